@@ -1,0 +1,68 @@
+"""The backend interface: one network call on the (K, 4, R, R) batch of a decision step.
+
+A backend is a small class: ``__init__(model_path, spec, threads, **options)`` loads the model,
+``infer(batch)`` returns ``(K, 2, o, o)`` float32 Q maps, ``close()`` frees it. The base class
+checks inputs and outputs and says exactly what it expected; subclasses implement
+``_infer_impl``. Heavy libraries are imported inside the subclass module, which the table in
+``edgeq.backends`` imports only when the backend is used. Torch-free, Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from ..errors import EdgeqError
+from ..spec import ModelSpec
+
+
+class Backend:
+    """Base class of all backends; see module docstring."""
+
+    name = "base"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
+        self.model_path = Path(model_path)
+        self.spec = spec
+        self.threads = threads
+        self.options = options
+
+    @property
+    def input_shape(self) -> Tuple[int, int, int, int]:
+        s = self.spec
+        return (s.num_rotations, 4, s.input_size, s.input_size)
+
+    @property
+    def output_shape(self) -> Tuple[int, int, int, int]:
+        s = self.spec
+        return (s.num_rotations, 2, s.output_size, s.output_size)
+
+    def infer(self, batch: np.ndarray) -> np.ndarray:
+        """Run the network on the stacked rotations; checks shapes, dtypes and finiteness."""
+        if not isinstance(batch, np.ndarray) or batch.dtype != np.float32:
+            got = batch.dtype if isinstance(batch, np.ndarray) else type(batch).__name__
+            raise EdgeqError(f"{self.name}: received input dtype {got}; expected float32")
+        if batch.shape != self.input_shape:
+            raise EdgeqError(f"{self.name}: received input shape {batch.shape}; expected {self.input_shape}")
+        out = self._infer_impl(batch)
+        if out.shape != self.output_shape:
+            raise EdgeqError(f"{self.name}: model returned shape {out.shape}; expected {self.output_shape}")
+        return out.astype(np.float32, copy=False)
+
+    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the model; the backend is unusable afterwards."""
+
+    def describe(self) -> str:
+        """One line: backend, device / provider, precision (for bench tables and logs)."""
+        return self.name
+
+    def __enter__(self) -> "Backend":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

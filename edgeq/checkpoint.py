@@ -1,0 +1,167 @@
+"""The edgeq checkpoint: one ``.pt`` with architecture, spec, weights and training metadata.
+
+Layout (a plain dict, so ``torch.load(weights_only=True)`` reads it without running code)::
+
+    {"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-160-4l",
+     "spec": {...ModelSpec.to_dict()...}, "state_dict": {...}, "meta": {...}}
+
+Checkpoints are untrusted files: they are only ever read with ``weights_only=True``, so a
+pickle payload (``__reduce__``) is refused before any of it runs. A bare VPG snapshot (a state
+dict with VPG's keys) is recognised and loads as the ``vpg`` architecture.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
+
+import torch
+from torch import nn
+
+from .errors import EdgeqError
+from .fileio import atomic_path
+from .models import create_model, default_spec, model_info
+from .models.vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
+from .spec import ModelSpec
+
+FORMAT = "edgeq-checkpoint"
+VERSION = 1
+
+
+@dataclass
+class Checkpoint:
+    arch: str
+    spec: ModelSpec
+    state_dict: Dict[str, torch.Tensor]
+    meta: Dict[str, Any] = field(default_factory=dict)
+    path: Optional[Path] = None
+    sha256: str = ""
+
+    def build_model(self, eval_mode: bool = True) -> nn.Module:
+        """The zoo model with these weights (strict load), in eval mode by default."""
+        model = create_model(self.arch)
+        try:
+            model.load_state_dict(self.state_dict, strict=True)
+        except RuntimeError as e:
+            first = str(e).strip().splitlines()
+            detail = " ".join(x.strip() for x in first[:3])
+            raise EdgeqError(f"{self.path or 'checkpoint'}: weights do not fit '{self.arch}': {detail[:300]}") from None
+        return model.eval() if eval_mode else model
+
+
+def save(
+    path: Union[str, Path],
+    model: nn.Module,
+    arch: str,
+    spec: Optional[ModelSpec] = None,
+    meta: Optional[Dict[str, Any]] = None,
+) -> Path:
+    """Write ``model``'s weights with its arch and spec to ``path`` (atomically)."""
+    info = model_info(arch)
+    spec = spec or default_spec(info.name)
+    if spec.arch != info.name or spec.input_size != info.input_size:
+        raise EdgeqError(
+            f"spec (arch {spec.arch}, input {spec.input_size}) does not match model "
+            f"'{info.name}' (input {info.input_size})"
+        )
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "arch": info.name,
+        "spec": spec.to_dict(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "meta": _plain(meta or {}),
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def _plain(obj: Any) -> Any:
+    """Metadata restricted to JSON-like values (weights_only loading accepts nothing else)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    return str(obj)
+
+
+def file_sha256(path: Union[str, Path]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load(path: Union[str, Path]) -> Checkpoint:
+    """Read an edgeq checkpoint or a bare VPG snapshot; never executes code from the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise EdgeqError(f"checkpoint '{path}' does not exist or is not a file")
+    raw = path.read_bytes()
+    try:
+        obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else "unsupported content"
+        if "weights_only" in str(e) or "Unsupported" in str(e) or "global" in str(e).lower():
+            reason = "it contains pickled code or objects, which edgeq never runs"
+        raise EdgeqError(f"refusing '{path}': {reason}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file): {msg[:200]}") from None
+    digest = hashlib.sha256(raw).hexdigest()
+    if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        return _from_payload(obj, path, digest)
+    if looks_like_vpg_state_dict(obj):
+        state = upgrade_vpg_state_dict(obj)
+        return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
+    if isinstance(obj, dict) and "state_dict" in obj and looks_like_vpg_state_dict(obj["state_dict"]):
+        state = upgrade_vpg_state_dict(obj["state_dict"])
+        return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
+    raise EdgeqError(
+        f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
+        "make one with 'edgeq init' or 'edgeq train'"
+    )
+
+
+def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
+    version = obj.get("version")
+    if version != VERSION:
+        raise EdgeqError(f"'{path}': checkpoint version {version!r} not supported (reads {VERSION})")
+    arch = obj.get("arch")
+    if not isinstance(arch, str):
+        raise EdgeqError(f"'{path}': checkpoint has no architecture name")
+    info = model_info(arch)
+    spec = ModelSpec.from_dict(obj.get("spec") or {})
+    state = obj.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise EdgeqError(f"'{path}': checkpoint state_dict is missing or not a tensor dict")
+    if spec.arch != info.name:
+        raise EdgeqError(f"'{path}': spec arch '{spec.arch}' differs from checkpoint arch '{arch}'")
+    meta = obj.get("meta") or {}
+    return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest)
+
+
+def load_model(path: Union[str, Path]) -> "tuple[nn.Module, Checkpoint]":
+    """Convenience: (eval-mode model, checkpoint) from a checkpoint file."""
+    ckpt = load(path)
+    return ckpt.build_model(), ckpt
+
+
+def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
+    """Write an initial-weights checkpoint of zoo model ``arch`` (reproducible from ``seed``)."""
+    info = model_info(arch)
+    torch.manual_seed(seed)
+    model = create_model(info.name)
+    from . import __version__
+
+    return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})

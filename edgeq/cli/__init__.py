@@ -1,0 +1,1 @@
+"""The ``edgeq`` command line: thin typer commands over the library."""

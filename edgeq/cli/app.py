@@ -1,0 +1,66 @@
+"""The ``edgeq`` command: each sub-command parses, calls one library function, prints.
+
+User errors (:class:`edgeq.errors.EdgeqError`) print one line ``error: ...`` on stderr and exit
+with status 2, never a traceback. Command groups live in their own modules and register here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import List, Optional
+
+import typer
+
+from ..errors import EdgeqError
+
+app = typer.Typer(
+    name="edgeq",
+    help="Deploy push-and-grasp Q-network policies on edge computers.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+# Modules that define `register(app)`; each owns its commands.
+COMMAND_MODULES = [
+    "edgeq.cli.zoo_cmds",
+    "edgeq.cli.export_cmds",
+    "edgeq.cli.runtime_cmds",
+    "edgeq.cli.sim_cmds",
+    "edgeq.cli.train_cmds",
+    "edgeq.cli.jetson_cmds",
+]
+
+for _mod in COMMAND_MODULES:
+    try:
+        importlib.import_module(_mod).register(app)
+    except ModuleNotFoundError as e:  # a command group not written yet / optional
+        if e.name != _mod:
+            raise
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    """Console entry point: run the app, turning EdgeqError into one line and exit 2."""
+    try:
+        rv = app(args=argv, standalone_mode=False)
+    except EdgeqError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted; no partial output was left behind", file=sys.stderr)
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as e:  # click usage errors come through here with standalone_mode=False
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            print(f"error: {e.format_message()}", file=sys.stderr)
+            sys.exit(2)
+        if isinstance(e, click.exceptions.Abort):
+            sys.exit(130)
+        raise
+    if isinstance(rv, int) and rv:
+        sys.exit(rv)

@@ -1,0 +1,114 @@
+"""Network output -> Q maps -> action (DESIGN.md §2.6-2.7). Torch-free, Python 3.8 compatible.
+
+The network returns ``(K, 2, o, o)`` coarse maps (o = 20) of the K rotated inputs. Each is
+rotated back (VPG's ``affine_grid`` matrix, nearest, zeros outside), upsampled bilinearly by
+``P / o`` and cropped to the heightmap: ``Q (2, K, H, W)``. The action is the argmax over
+(primitive, rotation, row, col); if it repeats the previous executed action, the second best.
+
+The argmax does not need the full 1.6M-value volume: between two coarse samples the bilinear
+interpolant is linear, so its maximum over the output pixels sits on the first or last pixel of
+each coarse interval (``geometry.candidate_rows``). Evaluating Q on those rows and columns only
+gives the exact argmax for a fraction of the work; the full maps are computed on demand.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+
+from .action import Action
+from .errors import EdgeqError
+from .geometry import affine_after, bilinear_matrix, candidate_rows, cv_remap_map, nearest_map, rotation_angles
+from .spec import ModelSpec
+
+
+class Postprocessor:
+    """Decodes network output into Q maps and an :class:`Action` for one spec."""
+
+    def __init__(self, spec: ModelSpec) -> None:
+        self.spec = spec
+        self.K = spec.num_rotations
+        self.o = spec.output_size
+        h, w = spec.heightmap_size
+        P = spec.pad_size
+        top, left = (P - h) // 2, (P - w) // 2
+        a = bilinear_matrix(self.o, P, spec.align_corners)
+        self.Ay = np.ascontiguousarray(a[top : top + h]).astype(np.float32)  # (H, o)
+        self.Ax = np.ascontiguousarray(a[left : left + w]).astype(np.float32)  # (W, o)
+        self.rows = candidate_rows(self.Ay)
+        self.cols = candidate_rows(self.Ax)
+        self.Ay_c = np.ascontiguousarray(self.Ay[self.rows])
+        self.AxT_c = np.ascontiguousarray(self.Ax[self.cols].T)
+        self.maps = [
+            cv_remap_map(*nearest_map(affine_after(t), self.o, spec.align_corners), self.o)
+            for t in rotation_angles(self.K)
+        ]
+
+    @property
+    def output_shape(self) -> Tuple[int, int, int, int]:
+        return (self.K, 2, self.o, self.o)
+
+    def unrotate(self, net_out: np.ndarray) -> np.ndarray:
+        """``(K, 2, o, o)`` network output -> ``(2, K, o, o)`` coarse maps in the heightmap frame."""
+        if net_out.shape != self.output_shape:
+            raise EdgeqError(f"network output shape {net_out.shape} != expected {self.output_shape}")
+        out = np.empty((2, self.K, self.o, self.o), dtype=np.float32)
+        x = net_out.astype(np.float32, copy=False)
+        for k, m in enumerate(self.maps):
+            img = np.ascontiguousarray(x[k].transpose(1, 2, 0))  # (o, o, 2)
+            r = cv2.remap(img, m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            out[:, k] = r.transpose(2, 0, 1)
+        return out
+
+    def full_q(self, coarse: np.ndarray) -> np.ndarray:
+        """``(2, K, o, o)`` coarse maps -> ``(2, K, H, W)`` Q maps (upsample + crop)."""
+        return np.matmul(np.matmul(self.Ay, coarse), self.Ax.T)
+
+    def best(self, coarse: np.ndarray, exclude: Optional[Tuple[int, int, int, int]] = None) -> Tuple[Tuple[int, int, int, int], float]:
+        """Argmax ``(p, k, row, col)`` of the full Q volume and its value, optionally excluding one index."""
+        cand = np.matmul(np.matmul(self.Ay_c, coarse), self.AxT_c)  # (2, K, nr, nc)
+        flat = int(np.argmax(cand))
+        p, k, i, j = np.unravel_index(flat, cand.shape)
+        key = (int(p), int(k), int(self.rows[i]), int(self.cols[j]))
+        value = float(cand[p, k, i, j])
+        if exclude is None or key != tuple(exclude):
+            return key, value
+        # Second best: best of the other (p, k) slices, or the same slice without that pixel.
+        p0, k0, r0, c0 = key
+        cand[p0, k0] = -np.inf
+        flat = int(np.argmax(cand))
+        p, k, i, j = np.unravel_index(flat, cand.shape)
+        other_key, other_val = (int(p), int(k), int(self.rows[i]), int(self.cols[j])), float(cand[p, k, i, j])
+        sl = self.Ay @ coarse[p0, k0] @ self.Ax.T
+        sl[r0, c0] = -np.inf
+        r, c = np.unravel_index(int(np.argmax(sl)), sl.shape)
+        same_val = float(sl[r, c])
+        if same_val > other_val:
+            return (p0, k0, int(r), int(c)), same_val
+        return other_key, other_val
+
+    def action(self, key: Tuple[int, int, int, int], q: float, depth: np.ndarray) -> Action:
+        """Build the Action for index ``(p, k, row, col)`` with VPG's robot position."""
+        p, k, row, col = key
+        s = self.spec
+        (xmin, _), (ymin, _), (zmin, _) = s.workspace
+        x = col * s.resolution + xmin
+        y = row * s.resolution + ymin
+        z = float(depth[row, col]) + zmin
+        return Action(
+            primitive=s.primitives[p],
+            rotation=k,
+            angle_deg=k * 360.0 / self.K,
+            pixel=(row, col),
+            q=q,
+            position=(float(x), float(y), z),
+        )
+
+    def decide(self, net_out: np.ndarray, depth: np.ndarray, previous: Optional[Action] = None) -> Tuple[Action, np.ndarray]:
+        """Network output -> (action, coarse maps ``(2, K, o, o)``); second best if it repeats ``previous``."""
+        coarse = self.unrotate(net_out)
+        exclude = previous.key() if previous is not None else None
+        key, q = self.best(coarse, exclude)
+        return self.action(key, q, depth), coarse
