@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import pickle
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,10 +112,12 @@ def load(path: Union[str, Path]) -> Checkpoint:
     try:
         obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else "unsupported content"
-        if "weights_only" in str(e) or "Unsupported" in str(e) or "global" in str(e).lower():
-            reason = "it contains pickled code or objects, which edgeq never runs"
-        raise EdgeqError(f"refusing '{path}': {reason}") from None
+        text = str(e)
+        m = re.search(r"GLOBAL ([\w.]+)", text)
+        if m or "Unsupported global" in text:
+            what = f" ({m.group(1)})" if m else ""
+            raise EdgeqError(f"refusing '{path}': it contains pickled code or objects{what}, which edgeq never runs") from None
+        raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file)") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file): {msg[:200]}") from None

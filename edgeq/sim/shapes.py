@@ -106,6 +106,23 @@ class Shape:
         span = self.vertices.max(axis=0) - self.vertices.min(axis=0)
         return (float(span[0]), float(span[1]), float(span[2]))
 
+    def collision_vertices(self, margin: float) -> List[List[float]]:
+        """Hull vertices moved ``margin`` inwards: Bullet grows a convex hull by its collision
+        margin, so the grown hull matches the true shape (and the heightmap) again."""
+        poly = self.polygon
+        n = len(poly)
+        edge_normals = []
+        for (u0, v0), (u1, v1) in zip(poly, poly[1:] + poly[:1]):
+            norm = math.hypot(u1 - u0, v1 - v0)
+            edge_normals.append(((v1 - v0) / norm, -(u1 - u0) / norm))
+        inset = []
+        for i, (u, v) in enumerate(poly):
+            (a0, b0), (a1, b1) = edge_normals[i - 1], edge_normals[i]
+            k = margin / (1.0 + a0 * a1 + b0 * b1)
+            inset.append((u - k * (a0 + a1), v - k * (b0 + b1)))
+        half = self.length / 2.0 - margin
+        return [list(self._to_xyz(u, v, w)) for w in (-half, half) for u, v in inset]
+
     def mesh(self) -> Tuple[List[List[float]], List[int], List[List[float]]]:
         """Flat-shaded triangle mesh (vertices, indices, per-vertex normals) for rendering."""
         n = len(self.polygon)

@@ -1,0 +1,30 @@
+# edgeq developer commands. `make setup` then `make test` on a fresh clone.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+
+.PHONY: setup test test-fast lint bench info clean
+
+setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO and dev extras
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --disable-pip-version-check -q -e ".[tools,sim,openvino,dev]"
+
+test:  ## the whole test suite (< 10 min on 2 cores)
+	$(BIN)/python -m pytest -q
+
+test-fast:  ## skip tests marked slow
+	$(BIN)/python -m pytest -q -m "not slow"
+
+lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a Jetson)
+	$(BIN)/ruff check edgeq tests
+	$(BIN)/python -m pytest -q tests/test_py38.py
+
+bench:  ## headline comparison: VPG loop vs FCN 160-4L torch / ORT fp32 / ORT int8 / OpenVINO int8
+	$(BIN)/edgeq bench --arch fcn-160-4l --backend vpg-loop,torch,ort-fp32,ort-int8,openvino \
+		--json export/bench.json --plot export/bench.png
+
+info:  ## the paper's Table 1, counted exactly
+	$(BIN)/edgeq info --all
+
+clean:
+	rm -rf .pytest_cache .ruff_cache build dist *.egg-info

@@ -1,0 +1,197 @@
+"""The backend table: every way edgeq can run a network, chosen by name.
+
+One row per backend: the module and class that implement it (imported only when the backend is
+used), the pip extra that installs its library, the model files it takes, and a description.
+``auto`` picks the fastest available backend for a file. A backend whose library is missing
+still appears here and fails when it is built, with :class:`~edgeq.errors.MissingDependency`
+naming the extra. Torch-free, Python 3.8 compatible.
+
+Adding a backend: write ``edgeq/backends/<module>.py`` with a :class:`~edgeq.backends.base.Backend`
+subclass and add its row to :data:`BACKENDS`; the Runtime and ``edgeq bench`` pick it up.
+A class may define ``read_spec(path) -> (ModelSpec, info dict)`` as a classmethod for file types
+other than ``.onnx`` (``.pt`` is handled here).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple, Type, Union
+
+from ..errors import EdgeqError, MissingDependency, choice_error
+from ..spec import ModelSpec
+from .base import Backend
+
+FP32 = "fp32"
+INT8 = "int8-qdq"
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """One row of the backend table."""
+
+    name: str
+    module: str  # inside edgeq.backends
+    cls: str
+    library: str  # import name of the library it needs (availability check)
+    extra: str  # pip extra of edgeq that installs it ("" = a core dependency)
+    suffixes: Tuple[str, ...]  # model files it loads
+    precisions: Tuple[str, ...]  # edgeq.info precisions it runs (ONNX files)
+    description: str
+
+    def available(self) -> bool:
+        """Whether the library can be imported here (does not import it)."""
+        try:
+            return importlib.util.find_spec(self.library) is not None
+        except (ImportError, ValueError):
+            return False
+
+    def load_class(self) -> Type[Backend]:
+        mod = importlib.import_module(f"{__name__}.{self.module}")
+        return getattr(mod, self.cls)
+
+
+BACKENDS: Tuple[BackendInfo, ...] = (
+    BackendInfo("torch", "torch_backend", "TorchBackend", "torch", "tools", (".pt",), (FP32,),
+                "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt"),
+    BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", (".pt",), (FP32,),
+                "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)"),
+    BackendInfo("ort-fp32", "onnxruntime_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
+                "ONNX Runtime fp32 (CUDA EP when present, else CPU)"),
+    BackendInfo("ort-int8", "onnxruntime_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (INT8,),
+                "ONNX Runtime INT8 on a QDQ .onnx (CUDA EP when present, else CPU)"),
+    BackendInfo("openvino", "openvino_backend", "OpenVINOBackend", "openvino", "openvino", (".onnx",),
+                (INT8, FP32), "OpenVINO CPU, runs a QDQ INT8 or fp32 .onnx"),
+    BackendInfo("trt-fp16", "tensorrt", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
+                (FP32,), "TensorRT FP16 engine (NVIDIA GPU / Jetson)"),
+    BackendInfo("trt-int8", "tensorrt", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
+                (INT8, FP32), "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)"),
+    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "torch2trt", (".pt",),
+                (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)"),
+)
+
+_BY_NAME: Dict[str, BackendInfo] = {b.name: b for b in BACKENDS}
+
+#: ``auto``'s preference per model file kind, fastest first.
+AUTO_ORDER: Dict[str, Tuple[str, ...]] = {
+    ".pt": ("torch",),
+    INT8: ("trt-int8", "openvino", "ort-int8"),
+    FP32: ("openvino", "ort-fp32"),  # auto never lowers precision (no trt-fp16 for an fp32 file)
+}
+
+
+def list_backends() -> List[BackendInfo]:
+    """All rows of the table, available or not."""
+    return list(BACKENDS)
+
+
+def backend_info(name: str) -> BackendInfo:
+    """The table row of ``name``; one-line error with a did-you-mean for unknown names."""
+    key = name.strip().lower() if isinstance(name, str) else name
+    if key not in _BY_NAME:
+        raise choice_error("backend", name, ["auto"] + list(_BY_NAME))
+    return _BY_NAME[key]
+
+
+def get_backend(name: str) -> Type[Backend]:
+    """The Backend class of ``name`` (imports its module, not its library)."""
+    return backend_info(name).load_class()
+
+
+def missing(info: BackendInfo, library: Optional[str] = None, pip_name: Optional[str] = None) -> MissingDependency:
+    """The MissingDependency error of a backend whose library failed to import."""
+    lib = library or info.library
+    err = MissingDependency(lib, info.extra or "tools", f"backend '{info.name}'")
+    if not info.extra:  # a core dependency: no extra installs it, pip install does
+        err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install {pip_name or lib}",)
+    return err
+
+
+def model_precision(path: Union[str, Path]) -> str:
+    """``fp32`` or ``int8-qdq`` from an .onnx file's edgeq.info (``fp32`` when unstated); ``.pt`` -> fp32."""
+    path = Path(path)
+    if path.suffix.lower() != ".onnx":
+        return FP32
+    from ..onnx_meta import read_spec
+
+    _, info = read_spec(path)
+    return str(info.get("precision", FP32))
+
+
+def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
+    """The row to use for ``model_path``: ``name``, or for ``auto`` the best available one."""
+    path = Path(model_path)
+    suffix = path.suffix.lower()
+    if name.strip().lower() != "auto":
+        info = backend_info(name)
+        if suffix not in info.suffixes:
+            raise EdgeqError(
+                f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; "
+                f"backends for {suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
+            )
+        return info
+    if suffix not in (".pt", ".onnx"):
+        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx or .pt file, or name a backend")
+    kind = ".pt" if suffix == ".pt" else model_precision(path)
+    for cand in AUTO_ORDER.get(kind, ()):
+        if _BY_NAME[cand].available():
+            return _BY_NAME[cand]
+    wanted = ", ".join(AUTO_ORDER.get(kind, ()))
+    raise EdgeqError(f"no backend available for '{path.name}' ({kind}); install one of: {wanted}")
+
+
+def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
+    """(spec, info dict) of a model file for backend ``info``; ``.pt`` needs torch (the torch rows)."""
+    path = Path(model_path)
+    if not path.is_file():
+        raise EdgeqError(f"model file '{path}' does not exist")
+    suffix = path.suffix.lower()
+    if suffix == ".onnx":
+        from ..onnx_meta import read_spec
+
+        return read_spec(path)
+    if suffix == ".pt":
+        try:
+            from ..checkpoint import load  # imports torch
+        except ImportError:
+            raise missing(info) from None
+
+        ckpt = load(path)
+        return ckpt.spec, {"precision": FP32, "checkpoint": ckpt}
+    cls = info.load_class()
+    reader = getattr(cls, "read_spec", None)
+    if reader is None:
+        raise EdgeqError(f"backend '{info.name}' cannot read the spec of '{path.name}'")
+    return reader(path)
+
+
+def create(
+    name: str, model_path: Union[str, Path], threads: Optional[int] = None, **options: Any
+) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+    """Build backend ``name`` (or ``auto``) on ``model_path``: (backend, spec, file info)."""
+    info = resolve(name, model_path)
+    spec, meta = read_model_spec(info, model_path)
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise EdgeqError(f"threads {threads!r} is not accepted; expected a positive int or None (library default)")
+    cls = info.load_class()
+    extra = dict(options)
+    if "checkpoint" in meta:  # already read: spare the backend a second load
+        extra.setdefault("checkpoint", meta.pop("checkpoint"))
+    backend = cls(Path(model_path), spec, threads, backend_name=info.name, file_info=meta, **extra)
+    return backend, spec, meta
+
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "BackendInfo",
+    "backend_info",
+    "create",
+    "get_backend",
+    "list_backends",
+    "missing",
+    "model_precision",
+    "resolve",
+]

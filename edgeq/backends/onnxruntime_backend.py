@@ -1,0 +1,86 @@
+"""ONNX Runtime backends ``ort-fp32`` and ``ort-int8``: one session, one batched call per step.
+
+``ort-int8`` runs a QDQ INT8 file (``edgeq.info`` precision ``int8-qdq``); ONNX Runtime fuses
+the QuantizeLinear/DequantizeLinear pairs into integer kernels. Each backend refuses a file of
+the other precision, so a benchmark row always says what it ran. The CUDA execution provider is
+used when this onnxruntime build has it, else the CPU one. Torch-free, Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from ..errors import EdgeqError
+from ..spec import ModelSpec
+from .base import Backend
+
+_EXPECTED = {"ort-fp32": "fp32", "ort-int8": "int8-qdq"}
+
+
+class OrtBackend(Backend):
+    """An ``onnxruntime.InferenceSession`` on an edgeq .onnx file."""
+
+    name = "ort"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
+        super().__init__(model_path, spec, threads, **options)
+        self.name = str(options.get("backend_name", "ort-fp32"))
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            from . import backend_info, missing
+
+            raise missing(backend_info(self.name)) from None
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads is not None:
+            so.intra_op_num_threads = int(threads)
+            so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        available = ort.get_available_providers()
+        providers: List[str] = ["CPUExecutionProvider"]
+        if "CUDAExecutionProvider" in available and not options.get("cpu_only", False):
+            providers.insert(0, "CUDAExecutionProvider")
+        try:
+            self.session = ort.InferenceSession(str(self.model_path), so, providers=providers)
+        except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise EdgeqError(f"{self.name}: cannot load '{self.model_path}': {first}") from None
+        self.providers = self.session.get_providers()
+        self.precision = self._check_precision(dict(self.session.get_modelmeta().custom_metadata_map))
+        inputs = self.session.get_inputs()
+        outputs = self.session.get_outputs()
+        if len(inputs) != 1 or len(outputs) != 1:
+            raise EdgeqError(f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; expected 1 and 1")
+        self.input_name = inputs[0].name
+        self.output_name = outputs[0].name
+
+    def _check_precision(self, props: Dict[str, str]) -> str:
+        try:
+            precision = str(json.loads(props.get("edgeq.info", "{}")).get("precision", "fp32"))
+        except ValueError:
+            precision = "fp32"
+        want = _EXPECTED.get(self.name)
+        if want is not None and precision != want:
+            other = "ort-fp32" if precision == "fp32" else "ort-int8"
+            hint = "quantize it first (edgeq quantize) or use" if want == "int8-qdq" else "use"
+            raise EdgeqError(
+                f"{self.name} runs {want} models but '{self.model_path.name}' is {precision} "
+                f"(edgeq.info precision); {hint} --backend {other}"
+            )
+        return precision
+
+    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+        return self.session.run([self.output_name], {self.input_name: batch})[0]
+
+    def close(self) -> None:
+        self.session = None  # type: ignore[assignment]
+
+    def describe(self) -> str:
+        dev = "CUDA" if self.providers and self.providers[0] == "CUDAExecutionProvider" else "CPU"
+        threads = f", {self.threads} threads" if self.threads else ""
+        return f"{self.name} (onnxruntime {dev}, {self.precision}{threads})"

@@ -1,0 +1,62 @@
+"""OpenVINO backend ``openvino``: the same QDQ INT8 or fp32 .onnx, compiled for the CPU.
+
+OpenVINO reads the ONNX file directly; QuantizeLinear/DequantizeLinear pairs become its
+low-precision (INT8) kernels, an fp32 file runs in fp32 (the precision hint is pinned to f32 so
+a CPU with bf16 units does not silently lower it). Latency hint, one infer request reused.
+Optional: ``pip install 'edgeq[openvino]'``. Torch-free, Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+
+from ..errors import EdgeqError
+from ..spec import ModelSpec
+from .base import Backend
+
+
+class OpenVINOBackend(Backend):
+    """A compiled OpenVINO model and its infer request."""
+
+    name = "openvino"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
+        super().__init__(model_path, spec, threads, **options)
+        self.name = str(options.get("backend_name", "openvino"))
+        try:
+            import openvino as ov
+        except ImportError:
+            from . import backend_info, missing
+
+            raise missing(backend_info(self.name)) from None
+        self.device = str(options.get("device", "CPU"))
+        info = options.get("file_info") or {}
+        self.precision = str(info.get("precision", "fp32"))
+        config: Dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
+        if threads is not None:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        try:
+            core = ov.Core()
+            model = core.read_model(str(self.model_path))
+            self.compiled = core.compile_model(model, self.device, config)
+        except Exception as e:  # OpenVINO raises RuntimeError with multi-line C++ traces
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise EdgeqError(f"{self.name}: cannot compile '{self.model_path}' for {self.device}: {first}") from None
+        self.request = self.compiled.create_infer_request()
+
+    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+        self.request.infer({0: batch})
+        # The output tensor is reused by the next call: copy it out.
+        return np.array(self.request.get_output_tensor(0).data, dtype=np.float32, copy=True)
+
+    def close(self) -> None:
+        self.request = None
+        self.compiled = None
+
+    def describe(self) -> str:
+        threads = f", {self.threads} threads" if self.threads else ""
+        return f"{self.name} (OpenVINO {self.device}, {self.precision}{threads})"
+

@@ -1,0 +1,73 @@
+"""PyTorch backends: ``torch`` (the eager fp32 reference, one batched call) and ``vpg-loop``.
+
+``vpg-loop`` runs the same network as VPG does today: one batch-1 forward pass per rotation,
+16 in a row, fp32 eager (VPG's trainer loops over rotations and calls the net on each). It
+exists so ``edgeq bench`` can measure what batching and quantization buy. Both load an edgeq
+checkpoint (``.pt``) through :mod:`edgeq.checkpoint` (``weights_only=True``), or take an
+in-memory module (``module=``, see ``Runtime.from_module``). torch is imported
+when the backend is built, never when this module is imported.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from ..spec import ModelSpec
+from .base import Backend
+
+
+class TorchBackend(Backend):
+    """Eager PyTorch fp32 on the CPU (or ``device=...``), the whole batch in one call."""
+
+    name = "torch"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
+        super().__init__(model_path, spec, threads, **options)
+        self.name = str(options.get("backend_name", type(self).name))
+        try:
+            import torch
+        except ImportError:
+            from . import backend_info, missing
+
+            raise missing(backend_info(self.name)) from None
+        from ..checkpoint import load
+
+        self._torch = torch
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        self.device = torch.device(str(options.get("device", "cpu")))
+        module = options.get("module")
+        if module is None:  # the usual case: an edgeq checkpoint file
+            ckpt = options.get("checkpoint") or load(self.model_path)
+            module = ckpt.build_model(eval_mode=True)
+        self.model = module.eval().to(self.device)
+        self.precision = "fp32"
+
+    def _forward(self, x: Any) -> Any:
+        return self.model(x)
+
+    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        with torch.inference_mode():
+            x = torch.from_numpy(batch).to(self.device)
+            y = self._forward(x)
+            return y.float().cpu().numpy()
+
+    def close(self) -> None:
+        self.model = None
+
+    def describe(self) -> str:
+        threads = self.threads or self._torch.get_num_threads()
+        return f"{self.name} (PyTorch eager {self.device.type}, fp32, {threads} threads)"
+
+
+class VPGLoopBackend(TorchBackend):
+    """VPG's way: one batch-1 forward pass per rotation, in sequence."""
+
+    name = "vpg-loop"
+
+    def _forward(self, x: Any) -> Any:
+        return self._torch.cat([self.model(x[k : k + 1]) for k in range(x.shape[0])], dim=0)

@@ -1,0 +1,1 @@
+"""``edgeq bench``: full decision steps (heightmap in, action out) timed per backend."""

@@ -1,0 +1,424 @@
+"""The tabletop world: blocks, gripper, primitives, heightmaps (see the package docstring)."""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import os
+import sys
+import time
+import weakref
+from dataclasses import dataclass
+from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ..errors import EdgeqError, choice_error
+from ..spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
+from . import gripper as gr
+from .heightmap import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
+from .scenarios import PathLike, Scenario, parse_scenario
+from .shapes import PALETTE, SHAPES
+
+Vec3 = Tuple[float, float, float]
+
+SOLVER_ITERATIONS = 20
+BLOCK_MASS = 0.1  # kg, every block
+BLOCK_FRICTION = 0.5
+COLLISION_MARGIN = 0.001  # PyBullet's default margin around convex hulls
+SPAWN_MARGIN = 0.1  # VPG drops blocks at least 10 cm inside the workspace edge (spawn_scale 1)
+PUSH_CLEARANCE = 0.01  # fingertips this far above the local surface while pushing
+GRASP_DEPTH = 0.03  # fingertips this far below the grasp point's surface ...
+GRASP_MIN_Z = 0.005  # ... but never lower than this above the table
+LIFT_HEIGHT = 0.10  # lift after a grasp before checking the fingers still hold a block
+MOVE_SPEED = 0.4  # m/s descend / lift
+PUSH_SPEED = 0.2  # m/s along the push
+EMPTY_DEPTH_M = 0.02  # VPG's "empty" test: fewer than EMPTY_PIXELS cells above 2 cm
+EMPTY_PIXELS = 300
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level prints on fds 1 and 2 (pybullet's banner, warnings) for a block."""
+    saved: List[Tuple[int, int]] = []
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+            fd = stream.fileno()
+        except (AttributeError, OSError, ValueError):  # no real fd (pytest capture, notebooks)
+            continue
+        saved.append((fd, os.dup(fd)))
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd, _ in saved:
+            os.dup2(null, fd)
+        yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers go to /dev/null, not out later
+        for fd, old in saved:
+            os.dup2(old, fd)
+            os.close(old)
+        os.close(null)
+
+
+with _quiet_stdout():
+    import pybullet as _pb
+
+
+def _disconnect(client: int) -> None:
+    """Close a physics client; pybullet prints its banner when a client closes at exit."""
+    with _quiet_stdout():
+        _pb.disconnect(physicsClientId=client)
+
+
+@dataclass(frozen=True)
+class SimObject:
+    """One block: ``name`` is unique in the scene (``shape#index``)."""
+
+    name: str
+    shape: str
+    rgb: Tuple[int, int, int]
+    body: int
+
+
+@dataclass(frozen=True)
+class PushResult:
+    """A push: ``changed`` is VPG's change test on the depth heightmap (its reward)."""
+
+    changed: bool
+    changed_pixels: int
+    start: Vec3  # fingertip point where the push began
+    end: Vec3  # where it ended (clamped to the workspace, as VPG does)
+    angle_rad: float
+    sim_ms: float
+    primitive: str = "push"
+
+    @property
+    def success(self) -> bool:
+        return self.changed
+
+
+@dataclass(frozen=True)
+class GraspResult:
+    """A grasp: ``success`` when both fingers still touch a block after lifting, jaw not shut."""
+
+    success: bool
+    opening: float  # metres between the fingers after lifting
+    object_name: Optional[str]  # the block removed from the scene on success
+    position: Vec3  # fingertip point of the closing
+    angle_rad: float
+    sim_ms: float
+    primitive: str = "grasp"
+
+
+def should_reset(depth: np.ndarray, actions_without_reward: int, limit: int = 10) -> bool:
+    """VPG's reset rule: the heightmap is empty (< 300 cells above 2 cm) or more than ``limit``
+    actions in a row earned no reward."""
+    empty = int(np.count_nonzero(depth > EMPTY_DEPTH_M)) < EMPTY_PIXELS
+    return empty or actions_without_reward > limit
+
+
+def spawn_scale_at(step: int, total_steps: int, start: float = 1.0, end: float = 0.5) -> float:
+    """Spawn-area scale shrinking quadratically from ``start`` to ``end`` over training."""
+    if total_steps <= 0:
+        raise EdgeqError(f"total_steps must be > 0, got {total_steps}")
+    t = min(max(step / total_steps, 0.0), 1.0)
+    return start + (end - start) * t * t
+
+
+class SimEnv:
+    """A seeded PyBullet DIRECT tabletop; the same seed and calls give bit-identical states."""
+
+    def __init__(
+        self,
+        seed: int = 0,
+        num_objects: int = 10,
+        spawn_scale: float = 1.0,
+        workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
+        resolution: float = DEFAULT_RESOLUTION,
+        heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
+    ) -> None:
+        self.workspace = tuple(tuple(float(v) for v in pair) for pair in workspace)
+        self.resolution = float(resolution)
+        self.heightmap_size = (int(heightmap_size[0]), int(heightmap_size[1]))
+        self.num_objects = self._check_count(num_objects)
+        self.spawn_scale = self._check_scale(spawn_scale)
+        self._rng = np.random.default_rng(seed)
+        with _quiet_stdout():
+            self._cid: int = _pb.connect(_pb.DIRECT)
+        self._finalizer = weakref.finalize(self, _disconnect, self._cid)
+        self.objects: List[SimObject] = []
+        self._build_world()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def __enter__(self) -> "SimEnv":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Disconnect the physics client (idempotent; also runs at exit, quietly)."""
+        self._finalizer()
+        self._cid = -1
+
+    @staticmethod
+    def _check_count(n: int) -> int:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or not 0 <= n <= 50:
+            raise EdgeqError(f"num_objects must be an integer in 0..50, got {n!r}")
+        return int(n)
+
+    @staticmethod
+    def _check_scale(s: float) -> float:
+        if not 0.0 < float(s) <= 1.5:
+            raise EdgeqError(f"spawn_scale must be in (0, 1.5], got {s!r}")
+        return float(s)
+
+    def _build_world(self) -> None:
+        """Fresh physics state: table, floor, gripper; no blocks."""
+        p, kw = _pb, {"physicsClientId": self._cid}
+        p.resetSimulation(**kw)
+        p.setPhysicsEngineParameter(fixedTimeStep=gr.DT, numSolverIterations=SOLVER_ITERATIONS,
+                                    deterministicOverlappingPairs=1, **kw)
+        p.setGravity(0, 0, -9.81, **kw)
+        (x0, x1), (y0, y1), _ = self.workspace
+        half = ((x1 - x0) / 2 + 0.05, (y1 - y0) / 2 + 0.05, 0.02)
+        centre = ((x0 + x1) / 2, (y0 + y1) / 2, -0.02)
+        rgba = [c / 255.0 for c in TABLE_RGB] + [1.0]
+        table = p.createMultiBody(0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half, **kw),
+                                  p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, **kw),
+                                  basePosition=centre, **kw)
+        p.changeDynamics(table, -1, lateralFriction=BLOCK_FRICTION, **kw)
+        floor = p.createCollisionShape(p.GEOM_PLANE, **kw)
+        p.createMultiBody(0, floor, basePosition=(0, 0, -0.5), **kw)
+        self._gripper = gr.Gripper(p, self._cid, park=(x0 - 0.4, y1 + 0.4, 0.6))
+        self.objects = []
+        self._count = 0
+
+    def clear(self) -> None:
+        """Empty table: a fresh physics state with no blocks (for hand-built scenes)."""
+        self._build_world()
+
+    # -- blocks ------------------------------------------------------------------------------
+    def add_object(self, shape: str, position: Sequence[float], orientation: Sequence[float] = (0, 0, 0),
+                   color: Optional[Sequence[float]] = None) -> SimObject:
+        """Create a block at ``position`` with XYZ Euler ``orientation``, RGB 0..1 ``color``."""
+        if shape not in SHAPES:
+            raise choice_error("shape", shape, SHAPES)
+        geo = SHAPES[shape]
+        rgb01 = tuple(color) if color is not None else PALETTE[int(self._rng.integers(len(PALETTE)))]
+        p, kw = _pb, {"physicsClientId": self._cid}
+        verts, idx, norms = geo.mesh()
+        col = p.createCollisionShape(p.GEOM_MESH, vertices=geo.collision_vertices(COLLISION_MARGIN), **kw)
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=norms,
+                                  rgbaColor=list(rgb01) + [1.0], **kw)
+        orn = p.getQuaternionFromEuler([float(a) for a in orientation])
+        body = p.createMultiBody(BLOCK_MASS, col, vis, basePosition=[float(v) for v in position],
+                                 baseOrientation=orn, **kw)
+        p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, rollingFriction=1e-4,
+                         spinningFriction=1e-3, **kw)
+        rgb = tuple(int(round(c * 255)) for c in rgb01)
+        obj = SimObject(f"{shape}#{self._count}", shape, rgb, body)  # type: ignore[arg-type]
+        self._count += 1
+        self.objects.append(obj)
+        return obj
+
+    def remove_object(self, name: str) -> None:
+        """Take a block out of the scene (a grasped block is handed away, as VPG does)."""
+        for obj in self.objects:
+            if obj.name == name:
+                _pb.removeBody(obj.body, physicsClientId=self._cid)
+                self.objects.remove(obj)
+                return
+        raise choice_error("object", name, [o.name for o in self.objects])
+
+    def pose(self, name: str) -> Tuple[Vec3, Tuple[float, float, float, float]]:
+        """Position (centroid) and quaternion (x, y, z, w) of a block."""
+        for obj in self.objects:
+            if obj.name == name:
+                pos, orn = _pb.getBasePositionAndOrientation(obj.body, physicsClientId=self._cid)
+                return tuple(pos), tuple(orn)  # type: ignore[return-value]
+        raise choice_error("object", name, [o.name for o in self.objects])
+
+    def settle(self, max_steps: int = 480, tol: float = 2e-3) -> int:
+        """Step until every block is nearly still (checked every 8 steps); returns steps taken."""
+        steps = 0
+        while steps < max_steps:
+            self._gripper.step(8)
+            steps += 8
+            moving = False
+            for obj in self.objects:
+                lin, ang = _pb.getBaseVelocity(obj.body, physicsClientId=self._cid)
+                if max(map(abs, lin)) > tol or max(map(abs, ang)) > 10 * tol:
+                    moving = True
+                    break
+            if not moving:
+                break
+        return steps
+
+    def reset(self, num_objects: Optional[int] = None, spawn_scale: Optional[float] = None,
+              seed: Optional[int] = None) -> None:
+        """New random scene (VPG add_objects): blocks dropped one by one in the spawn square.
+
+        The spawn square is centred on the workspace with half-size ``spawn_scale`` x (workspace
+        half-size - 10 cm); blocks that bounce out of the workspace are removed.
+        """
+        if num_objects is not None:
+            self.num_objects = self._check_count(num_objects)
+        if spawn_scale is not None:
+            self.spawn_scale = self._check_scale(spawn_scale)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._build_world()
+        (x0, x1), (y0, y1), _ = self.workspace
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        hx = self.spawn_scale * ((x1 - x0) / 2 - SPAWN_MARGIN)
+        hy = self.spawn_scale * ((y1 - y0) / 2 - SPAWN_MARGIN)
+        names = sorted(SHAPES)
+        top = 0.0
+        for _ in range(self.num_objects):
+            shape = names[int(self._rng.integers(len(names)))]
+            x, y = cx + self._rng.uniform(-hx, hx), cy + self._rng.uniform(-hy, hy)
+            rpy = self._rng.uniform(0.0, 2 * math.pi, size=3)
+            self.add_object(shape, (x, y, top + 0.06), rpy)
+            self._gripper.step(48)
+            top = self._top_height()
+        self.settle()
+        for name in self.objects_outside_workspace():
+            self.remove_object(name)
+
+    def load_scenario(self, scenario: Union[PathLike, Scenario], jitter_m: float = 0.0,
+                      jitter_rad: float = 0.0, seed: Optional[int] = None) -> Scenario:
+        """Replace the scene by a scenario (name, file or parsed), then let it settle.
+
+        ``jitter_m`` / ``jitter_rad`` shift each block's x, y and yaw uniformly by up to that
+        much (drawn from the env's RNG): the simulator is deterministic, so repeated evaluation
+        runs of one scenario differ only through this.
+        """
+        sc = scenario if isinstance(scenario, Scenario) else parse_scenario(scenario)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._build_world()
+        for o in sc.objects:
+            dx, dy = (self._rng.uniform(-jitter_m, jitter_m, size=2) if jitter_m > 0 else (0.0, 0.0))
+            dyaw = self._rng.uniform(-jitter_rad, jitter_rad) if jitter_rad > 0 else 0.0
+            x, y, z = o.position
+            rx, ry, rz = o.orientation
+            self.add_object(o.shape, (x + dx, y + dy, z), (rx, ry, rz + dyaw), o.color)
+        self.settle()
+        return sc
+
+    # -- observation -------------------------------------------------------------------------
+    def _bodies(self) -> List[Tuple[Any, Vec3, Any, Tuple[int, int, int]]]:
+        out = []
+        for obj in self.objects:
+            pos, orn = _pb.getBasePositionAndOrientation(obj.body, physicsClientId=self._cid)
+            out.append((SHAPES[obj.shape], pos, orn, obj.rgb))
+        return out
+
+    def heightmap(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Colour uint8 (H, W, 3) RGB and depth float32 (H, W), metres above the table."""
+        return rasterize_heightmap(self._bodies(), self.workspace, self.resolution, self.heightmap_size)
+
+    def _top_height(self) -> float:
+        tops = [0.0]
+        for obj in self.objects:
+            (_, _, _), (_, _, zmax) = _pb.getAABB(obj.body, physicsClientId=self._cid)
+            tops.append(zmax)
+        return float(max(tops))
+
+    def objects_outside_workspace(self) -> List[str]:
+        """Names of blocks whose centroid left the workspace in x or y, or fell below the table."""
+        (x0, x1), (y0, y1), _ = self.workspace
+        out = []
+        for obj in self.objects:
+            (x, y, z), _ = _pb.getBasePositionAndOrientation(obj.body, physicsClientId=self._cid)
+            if not (x0 <= x <= x1 and y0 <= y <= y1) or z < -0.01:
+                out.append(obj.name)
+        return out
+
+    def num_objects_in_workspace(self) -> int:
+        return len(self.objects) - len(self.objects_outside_workspace())
+
+    def camera_image(self, width: int = 640, height: int = 480) -> np.ndarray:
+        """A perspective RGB picture of the table (TinyRenderer), uint8 (height, width, 3)."""
+        (x0, x1), (y0, y1), _ = self.workspace
+        c = ((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
+        view = _pb.computeViewMatrix((c[0] + 0.45, c[1], 0.55), c, (0, 0, 1), physicsClientId=self._cid)
+        proj = _pb.computeProjectionMatrixFOV(55, width / height, 0.05, 3.0, physicsClientId=self._cid)
+        img = _pb.getCameraImage(width, height, view, proj, renderer=_pb.ER_TINY_RENDERER,
+                                 lightDirection=(0.3, 0.5, 1.0), physicsClientId=self._cid)
+        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))
+        return np.ascontiguousarray(rgba[:, :, :3])
+
+    # -- primitives --------------------------------------------------------------------------
+    def _local_max(self, depth: np.ndarray, x: float, y: float, half_width: float) -> float:
+        r, c = position_to_pixel(x, y, self.workspace, self.resolution)
+        k = int(round(half_width / self.resolution))
+        rows, cols = depth.shape
+        win = depth[max(r - k, 0) : min(r + k + 1, rows), max(c - k, 0) : min(c + k + 1, cols)]
+        return float(win.max()) if win.size else 0.0
+
+    def push(self, position: Sequence[float], angle_rad: float) -> PushResult:
+        """Push 10 cm along ``angle_rad`` from ``position`` with the closed fingers (VPG).
+
+        The fingertips go down to ``PUSH_CLEARANCE`` above the highest surface in a finger-wide
+        window around the start (VPG's safe z), then move straight; the end point is clamped to
+        the workspace as in VPG.
+        """
+        t0 = time.perf_counter()
+        x, y = float(position[0]), float(position[1])
+        _, before = self.heightmap()
+        z = max(self._local_max(before, x, y, gr.FINGER_WIDTH / 2), float(position[2]), 0.0) + PUSH_CLEARANCE
+        (x0, x1), (y0, y1), _ = self.workspace
+        ex = min(max(x + PUSH_LENGTH * math.cos(angle_rad), x0), x1)
+        ey = min(max(y + PUSH_LENGTH * math.sin(angle_rad), y0), y1)
+        g = self._gripper
+        g.teleport((x, y, self._top_height() + 0.02), angle_rad, 0.0)
+        start = g.move((x, y, z), MOVE_SPEED, stop_when_blocked=True)
+        g.move((ex, ey, start[2]), PUSH_SPEED)
+        g.move((ex, ey, start[2] + 0.08), MOVE_SPEED, settle=0)
+        end = g.position()
+        g.teleport(g.park_position, 0.0, gr.MAX_HALF_OPENING)
+        self.settle(max_steps=240)
+        changed, count = depth_changed(before, self.heightmap()[1])
+        ms = (time.perf_counter() - t0) * 1000.0
+        return PushResult(changed, count, start, (end[0], end[1], start[2]), float(angle_rad), ms)
+
+    def grasp(self, position: Sequence[float], angle_rad: float) -> GraspResult:
+        """Descend with the jaw axis at ``angle_rad``, close, lift; a held block is removed.
+
+        Fingertips go to ``GRASP_DEPTH`` below the point's surface (not under ``GRASP_MIN_Z``);
+        success needs both fingers touching the same block after the lift and an opening wider
+        than 2 mm, read from the simulated joints.
+        """
+        t0 = time.perf_counter()
+        x, y, z = (float(v) for v in position)
+        g = self._gripper
+        tip = max(z - GRASP_DEPTH, GRASP_MIN_Z)
+        g.teleport((x, y, self._top_height() + 0.02), angle_rad, gr.MAX_HALF_OPENING)
+        at = g.move((x, y, tip), MOVE_SPEED, stop_when_blocked=True)
+        g.set_fingers(0.0)
+        g.step(int(gr.MAX_HALF_OPENING / gr.FINGER_SPEED / gr.DT) + 24)
+        g.move((at[0], at[1], at[2] + LIFT_HEIGHT), MOVE_SPEED, settle=24)
+        opening = g.opening()
+        held = g.held_body([o.body for o in self.objects]) if opening > gr.MIN_HOLD_WIDTH else None
+        name = next((o.name for o in self.objects if o.body == held), None)
+        if name is not None:
+            self.remove_object(name)
+        g.teleport(g.park_position, 0.0, gr.MAX_HALF_OPENING)
+        self.settle(max_steps=240)
+        ms = (time.perf_counter() - t0) * 1000.0
+        return GraspResult(name is not None, opening, name, at, float(angle_rad), ms)
+
+    def execute(self, action: Any) -> Union[PushResult, GraspResult]:
+        """Run an :class:`edgeq.Runtime` action (``primitive``, ``position``, ``angle_deg``)."""
+        prim = getattr(action, "primitive", None)
+        if prim not in PRIMITIVES:
+            raise choice_error("primitive", prim, PRIMITIVES)
+        angle = math.radians(float(action.angle_deg))
+        if prim == "push":
+            return self.push(action.position, angle)
+        return self.grasp(action.position, angle)

@@ -1,0 +1,76 @@
+"""Rolling per-stage step timings of the runtime (preprocess, inference, postprocess, total).
+
+Each stage keeps its last ``window`` durations (default 1000 steps), so the figures describe the
+recent behaviour of a long-running robot loop, not its warm-up. Torch-free, Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+from typing import Deque, Dict, List, Tuple
+
+import numpy as np
+
+STAGES: Tuple[str, ...] = ("preprocess", "inference", "postprocess", "total")
+
+
+@dataclass(frozen=True)
+class StageStats:
+    """Milliseconds over the window, and the rate the mean allows."""
+
+    count: int
+    last: float
+    mean: float
+    p50: float
+    p90: float
+    p99: float
+
+    @property
+    def hz(self) -> float:
+        return 1000.0 / self.mean if self.mean > 0 else float("inf")
+
+    def to_dict(self) -> Dict[str, float]:
+        return {"count": self.count, "last_ms": self.last, "mean_ms": self.mean, "p50_ms": self.p50,
+                "p90_ms": self.p90, "p99_ms": self.p99, "hz": self.hz}
+
+
+class StepTimer:
+    """Records durations per stage; ``summary()`` gives :class:`StageStats` per stage."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self.window = int(window)
+        self._ms: Dict[str, Deque[float]] = {s: collections.deque(maxlen=self.window) for s in STAGES}
+
+    def record(self, pre: float, inference: float, post: float) -> None:
+        """One step's stage durations in seconds."""
+        for name, sec in (("preprocess", pre), ("inference", inference), ("postprocess", post),
+                          ("total", pre + inference + post)):
+            self._ms[name].append(sec * 1000.0)
+
+    def reset(self) -> None:
+        for d in self._ms.values():
+            d.clear()
+
+    def __len__(self) -> int:
+        return len(self._ms["total"])
+
+    def samples(self, stage: str) -> List[float]:
+        return list(self._ms[stage])
+
+    def summary(self) -> Dict[str, StageStats]:
+        out: Dict[str, StageStats] = {}
+        for name, d in self._ms.items():
+            if not d:
+                continue
+            a = np.asarray(d, dtype=np.float64)
+            p50, p90, p99 = np.percentile(a, [50, 90, 99])
+            out[name] = StageStats(len(a), float(a[-1]), float(a.mean()), float(p50), float(p90), float(p99))
+        return out
+
+    def format(self) -> str:
+        """A few lines for logs: per stage mean / p50 / p99 ms and Hz."""
+        lines = [f"{'stage':<12}{'last':>8}{'mean':>8}{'p50':>8}{'p90':>8}{'p99':>8}{'Hz':>8}"]
+        for name, s in self.summary().items():
+            lines.append(f"{name:<12}{s.last:8.2f}{s.mean:8.2f}{s.p50:8.2f}{s.p90:8.2f}{s.p99:8.2f}{s.hz:8.1f}")
+        return "\n".join(lines)

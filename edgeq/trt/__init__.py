@@ -1,0 +1,23 @@
+"""TensorRT support: engine building and running, implicit-INT8 calibration, build-fact sidecars.
+
+Everything imports without TensorRT; the functions that need it raise
+:class:`~edgeq.errors.MissingDependency` naming ``pip install 'edgeq[tensorrt]'`` (on a Jetson,
+TensorRT itself comes from JetPack: see ``runtimes/jetson-xavier-nx/``). Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+from .calibrator import CalibrationBatches, read_cache, write_cache
+from .metadata import EngineInfo, check_engine, mismatches, read_engine_info, sidecar_path, write_engine_info
+
+__all__ = [
+    "CalibrationBatches",
+    "EngineInfo",
+    "check_engine",
+    "mismatches",
+    "read_cache",
+    "read_engine_info",
+    "sidecar_path",
+    "write_cache",
+    "write_engine_info",
+]

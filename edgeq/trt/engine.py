@@ -1,0 +1,302 @@
+"""Build TensorRT engines from edgeq ONNX files, and run them. Torch-free, Python 3.8.
+
+``build_engine`` parses the ONNX with TensorRT's parser, fixes the optimization profile to the
+decision batch (min = opt = max = ``(K, 4, R, R)``, K = 16), and builds:
+
+- ``fp16``: ``BuilderFlag.FP16`` on an fp32 ONNX;
+- ``int8`` explicit: ``BuilderFlag.INT8`` (+ FP16 for the float head) on a QDQ ONNX
+  (``edgeq calibrate`` or ``edgeq qat``): the scales are in the graph, no calibrator; GPU only;
+- ``int8`` implicit: ``BuilderFlag.INT8`` + FP16 on an fp32 ONNX with an
+  ``IInt8EntropyCalibrator2`` fed by the runtime's Preprocessor; the cache is written for reuse
+  (and for ``trtexec --calib=``). Needed for DLA; deprecated from TensorRT 10.1 (warns);
+- optional DLA core with GPU fallback (fp16 or implicit int8 only).
+
+The engine, its sidecar (:mod:`edgeq.trt.metadata`) and the calibration cache are written
+atomically. :class:`EngineRunner` checks the sidecar against this machine before deserialising.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ..errors import EdgeqError
+from ..fileio import atomic_path
+from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..preprocess import Preprocessor
+from ..spec import ModelSpec
+from . import compat
+from .calibrator import CalibrationBatches, Heightmap, make_entropy_calibrator, read_cache
+from .metadata import EngineInfo, check_engine, read_engine_info, write_engine_info
+
+QDQ_PRECISIONS = ("int8-qdq",)
+DEFAULT_WORKSPACE = 1 << 30  # 1 GiB: plenty for FCN tactics, fits Xavier NX's 8 GB shared memory
+
+
+def file_sha256(path: Union[str, Path]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def default_cache_path(onnx_path: Union[str, Path]) -> Path:
+    """``model.onnx`` -> ``model.calib`` (the implicit-INT8 calibration cache beside it)."""
+    return Path(onnx_path).with_suffix(".calib")
+
+
+def resolve_int8_mode(precision: str, int8_mode: Optional[str], onnx_precision: str, dla_core: Optional[int]) -> Optional[str]:
+    """Check the precision / int8 mode / DLA combination for this ONNX; returns the int8 mode.
+
+    Rules: fp16 needs an fp32 ONNX; int8 explicit needs a QDQ ONNX and no DLA; int8 implicit
+    needs an fp32 ONNX. ``int8_mode=None`` picks explicit for a QDQ ONNX, implicit otherwise.
+    """
+    qdq = onnx_precision in QDQ_PRECISIONS
+    if precision not in ("fp16", "int8"):
+        raise EdgeqError(f"precision '{precision}' is not accepted; valid: fp16, int8")
+    if dla_core is not None and (not isinstance(dla_core, int) or dla_core < 0):
+        raise EdgeqError(f"DLA core {dla_core!r} is not accepted; expected 0 or 1 (Xavier NX has two)")
+    if precision == "fp16":
+        if int8_mode is not None:
+            raise EdgeqError(f"--int8-mode {int8_mode} applies to --precision int8 only")
+        if qdq:
+            raise EdgeqError("an fp16 engine needs an fp32 ONNX, this one is a QDQ int8 model; use --precision int8")
+        return None
+    mode = int8_mode or ("explicit" if qdq else "implicit")
+    if mode not in ("explicit", "implicit"):
+        raise EdgeqError(f"int8 mode '{mode}' is not accepted; valid: explicit, implicit")
+    if mode == "explicit" and not qdq:
+        raise EdgeqError(
+            f"explicit INT8 needs a QDQ ONNX (edgeq calibrate / edgeq qat), this one is {onnx_precision}; "
+            "or use --int8-mode implicit with calibration data"
+        )
+    if mode == "implicit" and qdq:
+        raise EdgeqError("implicit INT8 calibrates an fp32 ONNX, this one is already QDQ; use --int8-mode explicit")
+    if mode == "explicit" and dla_core is not None:
+        raise EdgeqError("DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 with --dla")
+    return mode
+
+
+def _parse_onnx(trt: Any, builder: Any, logger: Any, onnx_path: Path, version: Tuple[int, ...]) -> Any:
+    network = builder.create_network(compat.network_flags(trt, version))
+    parser = trt.OnnxParser(network, logger)
+    if not parser.parse(onnx_path.read_bytes()):
+        errors = [str(parser.get_error(i)) for i in range(parser.num_errors)]
+        first = errors[0].strip().splitlines()[0] if errors else "unknown parser error"
+        raise EdgeqError(f"TensorRT cannot parse '{onnx_path.name}': {first[:300]}")
+    return network, parser
+
+
+def _input_profile(trt: Any, builder: Any, network: Any, shape: Tuple[int, int, int, int]) -> Tuple[Optional[Any], str]:
+    """The fixed batch profile (None when the ONNX input is static and already that shape)."""
+    if network.num_inputs != 1 or network.num_outputs != 1:
+        raise EdgeqError(f"edgeq models have 1 input and 1 output; this ONNX has {network.num_inputs} and {network.num_outputs}")
+    inp = network.get_input(0)
+    dims = tuple(inp.shape)
+    if len(dims) != 4 or any(d not in (-1, s) for d, s in zip(dims, shape)):
+        raise EdgeqError(f"ONNX input '{inp.name}' has shape {dims}; expected {shape} (or dynamic batch)")
+    if -1 not in dims:
+        return None, inp.name
+    profile = builder.create_optimization_profile()
+    profile.set_shape(inp.name, shape, shape, shape)  # the decision batch, fixed
+    return profile, inp.name
+
+
+def build_engine(
+    onnx_path: Union[str, Path],
+    engine_path: Union[str, Path],
+    precision: str = "fp16",
+    int8_mode: Optional[str] = None,
+    calib_heightmaps: Optional[Sequence[Heightmap]] = None,
+    calib_images: Optional[int] = None,
+    calib_cache: Optional[Union[str, Path]] = None,
+    dla_core: Optional[int] = None,
+    workspace: int = DEFAULT_WORKSPACE,
+    device_index: int = 0,
+) -> EngineInfo:
+    """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts."""
+    onnx_path, engine_path = Path(onnx_path), Path(engine_path)
+    spec, onnx_info = read_spec(onnx_path)
+    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
+    cache = Path(calib_cache) if calib_cache is not None else (default_cache_path(engine_path) if mode == "implicit" else None)
+    if mode == "implicit" and read_cache(cache) is None and not calib_heightmaps:
+        raise EdgeqError(
+            f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'"
+        )
+    trt = compat.import_tensorrt("building TensorRT engines")
+    version = compat.tensorrt_version(trt)
+    dev = compat.CudaDevice(device_index)
+    shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
+    logger = trt.Logger(trt.Logger.WARNING)
+    calibrator = None
+    try:
+        with dev:
+            builder = trt.Builder(logger)
+            network, _parser = _parse_onnx(trt, builder, logger, onnx_path, version)
+            config = builder.create_builder_config()
+            compat.set_workspace(trt, config, workspace)
+            profile, input_name = _input_profile(trt, builder, network, shape)
+            if profile is not None:
+                config.add_optimization_profile(profile)
+            config.set_flag(trt.BuilderFlag.FP16)  # int8 builds too: layers left in float run fp16
+            calib_facts: Dict[str, Any] = {}
+            if precision == "int8":
+                config.set_flag(trt.BuilderFlag.INT8)
+            if mode == "implicit":
+                compat.warn_if_calibrator_deprecated(version)
+                batches = None
+                if read_cache(cache) is None:
+                    batches = CalibrationBatches(calib_heightmaps or [], Preprocessor(spec), calib_images)
+                    calib_facts["images"] = len(batches)
+                calibrator = make_entropy_calibrator(trt, dev.cuda, batches, cache)
+                config.int8_calibrator = calibrator
+                if profile is not None:
+                    config.set_calibration_profile(profile)
+            if dla_core is not None:
+                if dla_core >= builder.num_DLA_cores:
+                    raise EdgeqError(f"DLA core {dla_core} does not exist; this device has {builder.num_DLA_cores}")
+                config.default_device_type = trt.DeviceType.DLA
+                config.DLA_core = int(dla_core)
+                config.set_flag(trt.BuilderFlag.GPU_FALLBACK)
+            serialized = builder.build_serialized_network(network, config)
+            if serialized is None:
+                raise EdgeqError(f"TensorRT failed to build an engine from '{onnx_path.name}' (see its log above)")
+            data = bytes(memoryview(serialized))
+    finally:
+        if calibrator is not None:
+            calibrator.free()
+        name, cc = dev.name, dev.compute_capability
+        dev.close()
+    if mode == "implicit" and cache is not None and cache.is_file():
+        calib_facts["cache"] = cache.name
+        calib_facts["cache_sha256"] = file_sha256(cache)
+    info = EngineInfo(
+        trt_version=str(trt.__version__),
+        device_name=name,
+        compute_capability=cc,
+        precision=precision,
+        int8_mode=mode,
+        dla_core=dla_core,
+        spec=spec.to_dict(),
+        source_onnx_sha256=file_sha256(onnx_path),
+        edgeq_version=_edgeq_version(),
+        input_name=input_name,
+        output_name=str(onnx_info.get("output_name", OUTPUT_NAME)),
+        input_shape=list(shape),
+        calibration=calib_facts,
+    )
+    with atomic_path(engine_path) as tmp:
+        tmp.write_bytes(data)
+    write_engine_info(engine_path, info)
+    return info
+
+
+def _edgeq_version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+class EngineRunner:
+    """One deserialised engine with its buffers: ``run(batch) -> (K, 2, o, o)`` float32."""
+
+    def __init__(self, engine_path: Union[str, Path], spec: Optional[ModelSpec] = None,
+                 precision: Optional[str] = None, device_index: int = 0) -> None:
+        self.engine_path = Path(engine_path)
+        self.info = read_engine_info(self.engine_path)
+        trt = compat.import_tensorrt("running TensorRT engines")
+        self.trt = trt
+        self.version = compat.tensorrt_version(trt)
+        self.dev = compat.CudaDevice(device_index)
+        cuda = self.dev.cuda
+        try:
+            check_engine(self.engine_path, self.info, trt_version=str(trt.__version__), device_name=self.dev.name,
+                         compute_capability=self.dev.compute_capability, spec=spec, precision=precision)
+        except EdgeqError:
+            self.dev.close()
+            raise
+        s = self.info.model_spec
+        self.in_shape = (s.num_rotations, 4, s.input_size, s.input_size)
+        self.out_shape = (s.num_rotations, 2, s.output_size, s.output_size)
+        with self.dev:
+            self.logger = trt.Logger(trt.Logger.WARNING)
+            self.runtime = trt.Runtime(self.logger)
+            if self.info.dla_core is not None:
+                self.runtime.DLA_core = int(self.info.dla_core)
+            self.engine = self.runtime.deserialize_cuda_engine(self.engine_path.read_bytes())
+            if self.engine is None:
+                raise EdgeqError(f"TensorRT could not deserialise '{self.engine_path.name}'; rebuild it with edgeq build-engine")
+            self.context = self.engine.create_execution_context()
+            self.stream = cuda.Stream()
+            self.d_in = cuda.mem_alloc(int(np.prod(self.in_shape)) * 4)
+            self.d_out = cuda.mem_alloc(int(np.prod(self.out_shape)) * 4)
+            self.h_out = cuda.pagelocked_empty(self.out_shape, np.float32)
+            self._bindings = self._bind(self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME)
+
+    def _bind(self, input_name: str, output_name: str) -> Optional[List[int]]:
+        """Set the input shape and buffer addresses; bindings list (TensorRT < 10) or None."""
+        trt, engine, ctx = self.trt, self.engine, self.context
+        if compat.uses_tensor_api(self.version):
+            names = [engine.get_tensor_name(i) for i in range(engine.num_io_tensors)]
+            self._check_names(names, input_name, output_name)
+            for n in names:
+                if engine.get_tensor_dtype(n) != trt.float32:
+                    raise EdgeqError(f"engine tensor '{n}' is {engine.get_tensor_dtype(n)}; edgeq engines have float32 I/O")
+            if -1 in tuple(engine.get_tensor_shape(input_name)):
+                ctx.set_input_shape(input_name, self.in_shape)
+            self._check_out(tuple(ctx.get_tensor_shape(output_name)))
+            ctx.set_tensor_address(input_name, int(self.d_in))
+            ctx.set_tensor_address(output_name, int(self.d_out))
+            return None
+        names = [engine.get_binding_name(i) for i in range(engine.num_bindings)]
+        self._check_names(names, input_name, output_name)
+        i_in, i_out = engine.get_binding_index(input_name), engine.get_binding_index(output_name)
+        for i in (i_in, i_out):
+            if engine.get_binding_dtype(i) != trt.float32:
+                raise EdgeqError(f"engine binding '{names[i]}' is {engine.get_binding_dtype(i)}; edgeq engines have float32 I/O")
+        if -1 in tuple(engine.get_binding_shape(i_in)):
+            ctx.set_binding_shape(i_in, self.in_shape)
+        self._check_out(tuple(ctx.get_binding_shape(i_out)))
+        bindings = [0] * engine.num_bindings
+        bindings[i_in], bindings[i_out] = int(self.d_in), int(self.d_out)
+        return bindings
+
+    def _check_names(self, names: List[str], input_name: str, output_name: str) -> None:
+        if sorted(names) != sorted([input_name, output_name]):
+            raise EdgeqError(f"engine I/O tensors {names}; its sidecar says '{input_name}' -> '{output_name}'")
+
+    def _check_out(self, shape: Tuple[int, ...]) -> None:
+        if shape != self.out_shape:
+            raise EdgeqError(f"engine output shape {shape}; expected {self.out_shape} for its spec")
+
+    def run(self, batch: np.ndarray) -> np.ndarray:
+        """One batched call: host -> device, execute on the stream, device -> host."""
+        cuda = self.dev.cuda
+        with self.dev:
+            cuda.memcpy_htod(self.d_in, np.ascontiguousarray(batch, dtype=np.float32))
+            if self._bindings is None:
+                ok = self.context.execute_async_v3(stream_handle=self.stream.handle)
+            else:
+                ok = self.context.execute_async_v2(bindings=self._bindings, stream_handle=self.stream.handle)
+            cuda.memcpy_dtoh_async(self.h_out, self.d_out, self.stream)
+            self.stream.synchronize()
+        if not ok:
+            raise EdgeqError(f"TensorRT failed to execute '{self.engine_path.name}'")
+        return np.array(self.h_out, copy=True)
+
+    def close(self) -> None:
+        """Free buffers, context and engine, then release the CUDA context."""
+        if getattr(self, "engine", None) is None:
+            return
+        with self.dev:
+            for buf in (self.d_in, self.d_out):
+                with contextlib.suppress(self.dev.cuda.Error):  # e.g. LogicError on a dead context
+                    buf.free()
+            self.context = self.engine = self.runtime = None
+            self.stream = None
+        self.dev.close()

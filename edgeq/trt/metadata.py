@@ -1,0 +1,149 @@
+"""The facts an engine was built with, in a JSON sidecar ``<engine>.json``. Torch-free, Py 3.8.
+
+A TensorRT engine runs only with the TensorRT version and on the kind of device that built it;
+deserialising it elsewhere fails deep inside TensorRT, or worse, runs with the wrong spec. edgeq
+writes the build facts beside every engine and checks them before loading, so a mismatch is a
+one-line :class:`~edgeq.errors.EdgeqError` saying what differs and how to rebuild.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Union
+
+from ..errors import EdgeqError
+from ..fileio import atomic_write_text
+from ..spec import ModelSpec
+
+SIDECAR_FORMAT = "edgeq-trt-engine"
+SIDECAR_VERSION = 1
+PRECISIONS = ("fp16", "int8")
+INT8_MODES = ("explicit", "implicit")
+
+
+def sidecar_path(engine_path: Union[str, Path]) -> Path:
+    """``model.engine`` -> ``model.engine.json``."""
+    p = Path(engine_path)
+    return p.with_name(p.name + ".json")
+
+
+@dataclass(frozen=True)
+class EngineInfo:
+    """Build facts of one serialized engine (what its sidecar holds)."""
+
+    trt_version: str
+    device_name: str
+    compute_capability: str  # "7.2" on Xavier NX
+    precision: str  # fp16 | int8
+    int8_mode: Optional[str]  # explicit | implicit | None (fp16)
+    dla_core: Optional[int]
+    spec: Dict[str, Any]  # ModelSpec.to_dict()
+    source_onnx_sha256: str
+    edgeq_version: str
+    input_name: str = "heightmaps"
+    output_name: str = "q"
+    input_shape: List[int] = field(default_factory=list)
+    calibration: Dict[str, Any] = field(default_factory=dict)  # implicit INT8: images, cache sha256
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise EdgeqError(f"engine precision '{self.precision}' is not accepted; valid: {', '.join(PRECISIONS)}")
+        if self.precision == "int8" and self.int8_mode not in INT8_MODES:
+            raise EdgeqError(f"int8 mode '{self.int8_mode}' is not accepted; valid: {', '.join(INT8_MODES)}")
+        if self.precision == "fp16" and self.int8_mode is not None:
+            raise EdgeqError(f"an fp16 engine has no int8 mode (got '{self.int8_mode}')")
+
+    @property
+    def model_spec(self) -> ModelSpec:
+        return ModelSpec.from_dict(self.spec)
+
+    @property
+    def backend_name(self) -> str:
+        return f"trt-{self.precision}"
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["format"] = SIDECAR_FORMAT
+        d["version"] = SIDECAR_VERSION
+        return json.dumps(d, indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, where: str = "engine sidecar") -> "EngineInfo":
+        try:
+            d = json.loads(text)
+        except ValueError as e:
+            raise EdgeqError(f"{where} is not valid JSON: {e}") from None
+        if not isinstance(d, dict) or d.get("format") != SIDECAR_FORMAT:
+            raise EdgeqError(f"{where} is not an edgeq engine sidecar (no format '{SIDECAR_FORMAT}')")
+        if d.get("version") != SIDECAR_VERSION:
+            raise EdgeqError(f"{where}: sidecar version {d.get('version')!r} not supported (reads {SIDECAR_VERSION})")
+        names = {f.name for f in fields(cls)}
+        missing = sorted(n for n in names if n not in d and n not in ("input_name", "output_name", "input_shape", "calibration"))
+        if missing:
+            raise EdgeqError(f"{where} lacks field(s) {missing}")
+        kw = {k: v for k, v in d.items() if k in names}
+        try:
+            return cls(**kw)
+        except TypeError as e:
+            raise EdgeqError(f"{where}: {e}") from None
+
+
+def write_engine_info(engine_path: Union[str, Path], info: EngineInfo) -> Path:
+    """Write the sidecar of ``engine_path`` atomically; returns its path."""
+    path = sidecar_path(engine_path)
+    atomic_write_text(path, info.to_json() + "\n")
+    return path
+
+
+def read_engine_info(engine_path: Union[str, Path]) -> EngineInfo:
+    """The sidecar of ``engine_path``; one-line error when it or the engine is missing."""
+    engine_path = Path(engine_path)
+    if not engine_path.is_file():
+        raise EdgeqError(f"engine file '{engine_path}' does not exist")
+    side = sidecar_path(engine_path)
+    if not side.is_file():
+        raise EdgeqError(
+            f"engine '{engine_path}' has no sidecar '{side.name}' with its build facts; "
+            "build engines with 'edgeq build-engine MODEL.onnx'"
+        )
+    return EngineInfo.from_json(side.read_text(encoding="utf-8"), f"'{side}'")
+
+
+def mismatches(
+    info: EngineInfo,
+    trt_version: Optional[str] = None,
+    device_name: Optional[str] = None,
+    compute_capability: Optional[str] = None,
+    spec: Optional[ModelSpec] = None,
+    precision: Optional[str] = None,
+) -> List[str]:
+    """What differs between the engine's build facts and this machine / request (empty = fine)."""
+    out: List[str] = []
+    if trt_version is not None and trt_version != info.trt_version:
+        out.append(f"TensorRT {info.trt_version} built it, this is TensorRT {trt_version}")
+    if compute_capability is not None and compute_capability != info.compute_capability:
+        out.append(
+            f"built on {info.device_name} (compute {info.compute_capability}), this is "
+            f"{device_name or '?'} (compute {compute_capability})"
+        )
+    elif device_name is not None and device_name != info.device_name:
+        out.append(f"built on {info.device_name}, this is {device_name}")
+    if spec is not None and spec.to_dict() != info.model_spec.to_dict():
+        d_have, d_want = info.model_spec.to_dict(), spec.to_dict()
+        keys = sorted(k for k in set(d_have) | set(d_want) if d_have.get(k) != d_want.get(k))
+        out.append(f"its model spec differs in {', '.join(keys)}")
+    if precision is not None and precision != info.precision:
+        out.append(f"it is a {info.precision} engine, not {precision} (use backend '{info.backend_name}')")
+    return out
+
+
+def check_engine(engine_path: Union[str, Path], info: EngineInfo, **facts: Any) -> None:
+    """Refuse an engine whose build facts differ from ``facts`` (see :func:`mismatches`)."""
+    problems = mismatches(info, **facts)
+    if problems:
+        raise EdgeqError(
+            f"refusing engine '{Path(engine_path).name}': {'; '.join(problems)}; rebuild it on this machine "
+            "with 'edgeq build-engine MODEL.onnx'"
+        )

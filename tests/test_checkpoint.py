@@ -1,0 +1,124 @@
+"""Checkpoint file: round trip, VPG snapshots, and refusal of untrusted content."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from edgeq import checkpoint
+from edgeq.errors import EdgeqError
+from edgeq.models import create_model, default_spec, list_models, model_info
+from edgeq.spec import ModelSpec
+
+FCNS = [n for n in list_models() if n.startswith("fcn")]
+
+
+@pytest.mark.parametrize("name", FCNS)
+def test_save_load_identical_outputs(name: str, tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = create_model(name)
+    model.train()
+    with torch.no_grad():  # non-trivial BN statistics so eval() differs from init
+        model(torch.randn(4, 4, model_info(name).input_size, model_info(name).input_size))
+    model.eval()
+    spec = default_spec(name)
+    path = checkpoint.save(tmp_path / "m.pt", model, name, spec, meta={"iteration": 7, "note": "x"})
+    ckpt = checkpoint.load(path)
+    assert ckpt.arch == name and ckpt.spec == spec and ckpt.meta == {"iteration": 7, "note": "x"}
+    assert len(ckpt.sha256) == 64
+    x = torch.randn(2, 4, spec.input_size, spec.input_size)
+    with torch.no_grad():
+        assert torch.equal(model(x), ckpt.build_model()(x))
+
+
+def test_vpg_save_load_and_bare_snapshot(tmp_path: Path) -> None:
+    torch.manual_seed(2)
+    model = create_model("vpg").eval()
+    x = torch.randn(1, 4, 640, 640)
+    with torch.no_grad():
+        ref = model(x)
+    # edgeq checkpoint
+    ckpt = checkpoint.load(checkpoint.save(tmp_path / "vpg.pt", model, "vpg"))
+    with torch.no_grad():
+        assert torch.equal(ckpt.build_model()(x), ref)
+    # bare VPG snapshot (torch.save(model.state_dict())), with torchvision<0.3 dense-layer names
+    old = {}
+    for k, v in model.state_dict().items():
+        if k.endswith("num_batches_tracked"):
+            continue  # PyTorch 0.3 had no such buffer
+        for a in ("norm1", "norm2", "relu1", "relu2", "conv1", "conv2"):
+            if f".{a}." in k and "denselayer" in k:
+                k = k.replace(f".{a}.", f".{a[:-1]}.{a[-1]}.")
+        old[k] = v
+    assert any(".norm.1." in k for k in old)
+    torch.save(old, tmp_path / "snapshot-backup.reinforcement.pth")
+    snap = checkpoint.load(tmp_path / "snapshot-backup.reinforcement.pth")
+    assert snap.arch == "vpg" and snap.spec.input_size == 640
+    with torch.no_grad():
+        assert torch.equal(snap.build_model()(x), ref)
+
+
+class _Payload:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):  # would create the marker file if unpickled
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_pickle_payload_is_refused_and_never_runs(tmp_path: Path, run_cli) -> None:
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-160-4l", "x": _Payload(marker)}, evil)
+    assert not marker.exists()
+    with pytest.raises(EdgeqError, match="refusing"):
+        checkpoint.load(evil)
+    code, out, err = run_cli(["info", evil])
+    assert code == 2 and err.startswith("error: refusing") and len(err.strip().splitlines()) == 1
+    assert not marker.exists()
+
+
+def test_truncated_and_foreign_files_are_refused(tmp_path: Path, run_cli) -> None:
+    good = checkpoint.save(tmp_path / "good.pt", create_model("fcn-80-3l"), "fcn-80-3l")
+    data = good.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    for name, pattern in (("trunc.pt", "not a readable checkpoint"), ("text.pt", "not a readable checkpoint"), ("other.pt", "not an edgeq checkpoint")):
+        with pytest.raises(EdgeqError, match=pattern):
+            checkpoint.load(tmp_path / name)
+        code, _, err = run_cli(["info", tmp_path / name])
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(EdgeqError, match="does not exist"):
+        checkpoint.load(tmp_path / "missing.pt")
+
+
+def test_wrong_weights_for_arch_is_one_line_error(tmp_path: Path) -> None:
+    model = create_model("fcn-160-4l")
+    path = checkpoint.save(tmp_path / "m.pt", model, "fcn-160-4l")
+    obj = torch.load(path, weights_only=True)
+    obj["arch"] = "fcn-160-5l"
+    obj["spec"]["arch"] = "fcn-160-5l"
+    torch.save(obj, tmp_path / "bad.pt")
+    with pytest.raises(EdgeqError, match="do not fit 'fcn-160-5l'"):
+        checkpoint.load(tmp_path / "bad.pt").build_model()
+
+
+def test_spec_mismatch_on_save(tmp_path: Path) -> None:
+    with pytest.raises(EdgeqError, match="does not match"):
+        checkpoint.save(tmp_path / "m.pt", create_model("fcn-160-4l"), "fcn-160-4l", ModelSpec(arch="fcn-160-4l", input_size=80))
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_init_is_reproducible(tmp_path: Path, run_cli) -> None:
+    for name in ("a.pt", "b.pt"):
+        code, out, err = run_cli(["init", "--arch", "fcn-160-4l", "-o", tmp_path / name, "--seed", "3"])
+        assert code == 0, err
+    a, b = checkpoint.load(tmp_path / "a.pt"), checkpoint.load(tmp_path / "b.pt")
+    assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
+    assert a.meta["init_seed"] == 3 and a.spec.input_size == 160 and a.spec.num_rotations == 16
+    code, _, err = run_cli(["init", "--arch", "fcn-999", "-o", tmp_path / "c.pt"])
+    assert code == 2 and "valid:" in err and not (tmp_path / "c.pt").exists()
