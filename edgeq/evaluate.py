@@ -25,7 +25,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .errors import EdgeqError
+from .errors import EdgeqError, MissingDependency
 from .fileio import atomic_write_text
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -42,7 +42,7 @@ class MeanStd:
     n: int
 
     @classmethod
-    def of(cls, values: Sequence[float]) -> "MeanStd":
+    def of(cls, values: Sequence[float]) -> MeanStd:
         vals = [float(v) for v in values]
         if not vals:
             return cls(None, None, 0)
@@ -293,6 +293,7 @@ def evaluate(
         random = _positive_int("random", random)
     scenes = [] if random else _scenario_files(scenarios)
     pol, model_name = _load_policy(policy, backend)
+    owned = pol is not policy  # a Runtime we opened, so we close it
     plan: List[Tuple[str, Any, int, int]] = []  # (scenario name, scenario or None, index, run)
     if random:
         plan = [("random", None, i, 0) for i in range(random)]
@@ -321,6 +322,8 @@ def evaluate(
     finally:
         if bar is not None:
             bar.close()
+        if owned and callable(getattr(pol, "close", None)):
+            pol.close()
     return EvalReport(model_name, backend, config, list(results.values()))
 
 
@@ -328,7 +331,10 @@ class _Progress:
     """A rich progress bar over runs (rich comes with the CLI's typer)."""
 
     def __init__(self, total: int) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        try:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        except ImportError:
+            raise MissingDependency("rich", "tools", "the progress bar; or pass progress=False") from None
 
         self._p = Progress(TextColumn("evaluate"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                            TextColumn("{task.description}"), transient=False)

@@ -15,6 +15,12 @@ from typing import Iterator, Union
 PathLike = Union[str, "os.PathLike[str]"]
 
 
+def _default_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextlib.contextmanager
 def atomic_path(dest: PathLike) -> Iterator[Path]:
     """Yield a temporary path in ``dest``'s folder; on success it replaces ``dest`` atomically."""
@@ -22,6 +28,7 @@ def atomic_path(dest: PathLike) -> Iterator[Path]:
     dest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=str(dest.parent))
     os.close(fd)
+    os.chmod(tmp, _default_mode())  # mkstemp makes 0600; artifacts get the usual 0666 & ~umask
     tmp_path = Path(tmp)
     try:
         yield tmp_path

@@ -26,8 +26,6 @@ from .errors import EdgeqError
 from .geometry import affine_before, cv_remap_map, nearest_map, rotation_angles
 from .spec import ModelSpec
 
-SHRT_MAX = 32767
-
 
 def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
     """Validate a heightmap pair; returns (uint8 HxWx3, float32 HxW) with VPG's depth cleanup."""
@@ -78,26 +76,17 @@ class Preprocessor:
         f = self.P // self.R if self.R < self.P and self.P % self.R == 0 else 0
         self._factor = f if f and all(v % f == 0 for v in (self.top, self.left, h, w)) else 0
         self._raw = np.empty((h, w, 4), dtype=np.float32)
-        self._map = self._stacked_map()
+        self._maps = self._rotation_maps()
 
-    def _stacked_map(self) -> np.ndarray:
-        """One CV_16SC2 map producing all K rotations of the 4 planes in one ``cv2.remap``.
+    def _rotation_maps(self) -> List[np.ndarray]:
+        """K OpenCV CV_16SC2 ``(R, R)`` maps, one per rotation, shared by the 4 planes.
 
-        Source: the normalised image as planes stacked vertically, ``(4R, R)``; output:
-        ``(K*4*R, R)``, i.e. the ``(K, 4, R, R)`` batch in memory order.
+        One small map per rotation stays in cache while the 4 planes are resampled with it,
+        which measured ~1.5 ms for the K*4 planes at R = 160 against ~2.6 ms for a single
+        ``cv2.remap`` over a stacked ``(K*4*R, R)`` map (6.5 MB of map to read).
         """
         R = self.R
-        out = np.empty((self.K * 4 * R, R, 2), dtype=np.int16)
-        for k, t in enumerate(self.angles):
-            col, row = nearest_map(affine_before(t), R, self.spec.align_corners)
-            m = cv_remap_map(col, row, R).astype(np.int32)
-            bad = m[..., 0] < 0
-            for c in range(4):
-                mc = m.copy()
-                mc[..., 1] += c * R
-                mc[bad] = -16384
-                out[(k * 4 + c) * R : (k * 4 + c + 1) * R] = mc
-        return out
+        return [cv_remap_map(*nearest_map(affine_before(t), R, self.spec.align_corners), R) for t in self.angles]
 
     @property
     def batch_shape(self) -> Tuple[int, int, int, int]:
@@ -116,8 +105,8 @@ class Preprocessor:
             small += self.offset
             image = np.empty((self.R, self.R, 4), dtype=np.float32)
             image[...] = self.offset
-            t, l = self.top // f, self.left // f
-            image[t : t + h // f, l : l + w // f] = small
+            t, lf = self.top // f, self.left // f
+            image[t : t + h // f, lf : lf + w // f] = small
             return image
         padded = np.zeros((self.P, self.P, 4), dtype=np.float32)
         padded[self.top : self.top + h, self.left : self.left + w] = raw
@@ -139,18 +128,9 @@ class Preprocessor:
             out = np.empty(self.batch_shape, dtype=np.float32)
         elif out.shape != self.batch_shape or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise EdgeqError(f"out buffer {out.shape} {out.dtype} must be C-contiguous float32 {self.batch_shape}")
-        R = self.R
-        planes = np.ascontiguousarray(image.transpose(2, 0, 1)).reshape(4 * R, R)
-        flat = out.reshape(self.K * 4 * R, R)
-        step = max(1, (SHRT_MAX - 1) // (4 * R)) * 4 * R  # OpenCV's remap takes < 32767 rows
-        for r0 in range(0, flat.shape[0], step):
-            cv2.remap(
-                planes,
-                self._map[r0 : r0 + step],
-                None,
-                cv2.INTER_NEAREST,
-                dst=flat[r0 : r0 + step],
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
+        planes = np.ascontiguousarray(image.transpose(2, 0, 1))  # (4, R, R)
+        for k, m in enumerate(self._maps):
+            for c in range(4):
+                cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out

@@ -23,7 +23,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -33,7 +33,7 @@ from .errors import EdgeqError
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
 from .spec import ModelSpec
-from .timing import StageStats, StepTimer
+from .timing import STAGES, StageStats, StepTimer
 
 __all__ = ["Runtime", "Action"]
 
@@ -66,7 +66,7 @@ class Runtime:
         self._setup(stats_window)
 
     @classmethod
-    def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> "Runtime":
+    def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> Runtime:
         """A Runtime on an in-memory torch module (e.g. a network being trained); switches it to eval()."""
         from .backends.torch_backend import TorchBackend
 
@@ -164,6 +164,12 @@ class Runtime:
         """Per stage (preprocess, inference, postprocess, total): last/mean/p50/p90/p99 ms, hz."""
         return self._timer.summary()
 
+    def timings(self, stage: str = "total") -> List[float]:
+        """Milliseconds of ``stage`` for each step in the stats window, oldest first."""
+        if stage not in STAGES:
+            raise EdgeqError(f"unknown stage '{stage}'; valid: {', '.join(STAGES)}")
+        return self._timer.samples(stage)
+
     def stats_text(self) -> str:
         return self._timer.format()
 
@@ -178,7 +184,7 @@ class Runtime:
         with self._lock:
             self.backend.close()
 
-    def __enter__(self) -> "Runtime":
+    def __enter__(self) -> Runtime:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -9,20 +9,73 @@ upsample bilinearly by P/20, crop. ``align_corners=True`` is VPG's PyTorch 0.3 b
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from edgeq.models import default_spec
 from edgeq.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
 from edgeq.spec import ModelSpec
 
+# -- realistic heightmaps: blocks on a grey table (VPG sizes, stacked, 0.5 mm sensor noise) -------
+TABLE_RGB = (64, 64, 64)
+COLORS = ((78, 121, 167), (89, 161, 79), (156, 117, 95), (242, 142, 43), (237, 201, 72),
+          (186, 176, 172), (255, 87, 89), (176, 122, 161), (118, 183, 178), (255, 157, 167))
+
+
+def tabletop_scene(spec: ModelSpec, rng: np.random.Generator, max_blocks: int = 12) -> Tuple[np.ndarray, np.ndarray]:
+    """One (color uint8 (H,W,3), depth float32 (H,W)) heightmap of a random block scene."""
+    h, w = spec.heightmap_size
+    res = spec.resolution
+    ys = (np.arange(h) + 0.5) * res  # cell centres, metres from the workspace corner
+    xs = (np.arange(w) + 0.5) * res
+    gx, gy = np.meshgrid(xs, ys)
+    depth = np.zeros((h, w), dtype=np.float64)
+    color = np.empty((h, w, 3), dtype=np.uint8)
+    color[...] = TABLE_RGB
+    cx, cy = w * res / 2, h * res / 2
+    for _ in range(int(rng.integers(1, max_blocks + 1))):
+        px = cx + rng.uniform(-0.35, 0.35) * w * res
+        py = cy + rng.uniform(-0.35, 0.35) * h * res
+        a, b = rng.uniform(0.025, 0.05, size=2)
+        tall = rng.uniform(0.025, 0.1)
+        yaw = rng.uniform(0, np.pi)
+        dx, dy = gx - px, gy - py
+        if rng.random() < 0.25:  # cylinder
+            inside = dx * dx + dy * dy <= (a / 2) ** 2
+        else:
+            u = dx * np.cos(yaw) + dy * np.sin(yaw)
+            v = -dx * np.sin(yaw) + dy * np.cos(yaw)
+            inside = (np.abs(u) <= a / 2) & (np.abs(v) <= b / 2)
+        if not inside.any():
+            continue
+        top = depth[inside].max() + tall  # rests on whatever is below it
+        depth[inside] = top
+        color[inside] = COLORS[int(rng.integers(len(COLORS)))]
+    depth += rng.normal(0.0, 0.0005, size=depth.shape) * (depth > 0)
+    np.clip(depth, 0.0, None, out=depth)
+    return color, depth.astype(np.float32)
+
+
+def tabletop_scenes(spec: ModelSpec, n: int, seed: int = 0) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """``n`` scenes, reproducible from ``seed``."""
+    rng = np.random.default_rng(seed)
+    return [tabletop_scene(spec, rng) for _ in range(n)]
+
 
 class TinyQNet(nn.Module):
-    """(N, 4, R, R) -> (N, 2, 20, 20) with a few thousand parameters (R = 20 * 2**n)."""
+    """(N, 4, R, R) -> (N, 2, 20, 20) with a few thousand parameters (R = 20 * 2**n).
+
+    Random convolutions plus a term rising with the pooled depth, so that, like a trained
+    policy, its best actions lie on the blocks rather than on the flat empty table (where the
+    upsampled maps have exact ties and any pixel of the plateau is an argmax).
+    """
 
     def __init__(self, input_size: int = 160, seed: int = 0) -> None:
         super().__init__()
@@ -34,9 +87,11 @@ class TinyQNet(nn.Module):
             c, size = 8, size // 2
         layers += [nn.Conv2d(c, 8, 3, padding=1), nn.ReLU(), nn.Conv2d(8, 2, 1)]
         self.net = nn.Sequential(*layers)
+        self.pool = input_size // 20
+        self.register_buffer("depth_gain", torch.tensor([0.5, 0.7]).view(1, 2, 1, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return self.net(x) + self.depth_gain * F.avg_pool2d(x[:, 3:4], self.pool)
 
 
 def export_onnx(model: nn.Module, spec: ModelSpec, path: Path, info: Dict[str, Any] = None) -> Path:
@@ -45,8 +100,10 @@ def export_onnx(model: nn.Module, spec: ModelSpec, path: Path, info: Dict[str, A
 
     model = model.eval()
     x = torch.zeros(spec.num_rotations, 4, spec.input_size, spec.input_size)
-    torch.onnx.export(model, (x,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-                      opset_version=17, dynamo=False)
+    with warnings.catch_warnings():  # the TorchScript exporter announces its deprecation
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model, (x,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                          opset_version=17, dynamo=False)
     proto = onnx.load(str(path))
     meta = {"precision": "fp32", "input_name": INPUT_NAME, "output_name": OUTPUT_NAME}
     meta.update(info or {})
@@ -83,10 +140,15 @@ def quantize_qdq(fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[
     return out_path
 
 
-def _rotate(x: torch.Tensor, mat: List[List[float]]) -> torch.Tensor:
-    theta = torch.tensor([mat], dtype=torch.float32).expand(x.shape[0], 2, 3)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=True)
+def _rotate(x: torch.Tensor, mats: List[List[List[float]]]) -> torch.Tensor:
+    """grid_sample(nearest, zeros) of each image of ``x`` with its own 2x3 matrix."""
+    theta = torch.tensor(mats, dtype=torch.float32)
+    grid = F.affine_grid(theta, [len(mats)] + list(x.shape[1:]), align_corners=True)
     return F.grid_sample(x, grid, mode="nearest", padding_mode="zeros", align_corners=True)
+
+
+def _angles(spec: ModelSpec) -> List[float]:
+    return [k * 2 * math.pi / spec.num_rotations for k in range(spec.num_rotations)]
 
 
 def vpg_reference_batch(spec: ModelSpec, color: np.ndarray, depth: np.ndarray) -> torch.Tensor:
@@ -94,22 +156,21 @@ def vpg_reference_batch(spec: ModelSpec, color: np.ndarray, depth: np.ndarray) -
     h, w = spec.heightmap_size
     P, R = spec.pad_size, spec.input_size
     top, left = (P - h) // 2, (P - w) // 2
-    raw = torch.zeros(1, 4, P, P, dtype=torch.float64)
-    raw[0, :3, top : top + h, left : left + w] = torch.from_numpy(color.astype(np.float64)).permute(2, 0, 1)
-    raw[0, 3, top : top + h, left : left + w] = torch.from_numpy(np.nan_to_num(depth).astype(np.float64))
-    mean = torch.tensor(spec.color_mean, dtype=torch.float64).view(1, 3, 1, 1)
-    std = torch.tensor(spec.color_std, dtype=torch.float64).view(1, 3, 1, 1)
-    x = torch.cat([(raw[:, :3] / 255.0 - mean) / std, (raw[:, 3:] - spec.depth_mean) / spec.depth_std], dim=1)
+    raw = np.zeros((4, P, P), dtype=np.float64)  # VPG pads the raw heightmaps with zeros
+    raw[:3, top : top + h, left : left + w] = color.transpose(2, 0, 1)
+    raw[3, top : top + h, left : left + w] = np.nan_to_num(depth)
+    mean = np.array(spec.color_mean).reshape(3, 1, 1)
+    std = np.array(spec.color_std).reshape(3, 1, 1)
+    raw[:3] = (raw[:3] / 255.0 - mean) / std
+    raw[3] = (raw[3] - spec.depth_mean) / spec.depth_std
+    x = torch.from_numpy(raw[None])
     if R > P:  # VPG: scipy zoom(order=0) x2
         x = F.interpolate(x, size=(R, R), mode="nearest")
     elif R < P:
         x = F.avg_pool2d(x, P // R)
-    x = x.float()
-    rots = []
-    for k in range(spec.num_rotations):
-        t = k * 2 * math.pi / spec.num_rotations
-        rots.append(_rotate(x, [[math.cos(-t), math.sin(-t), 0.0], [-math.sin(-t), math.cos(-t), 0.0]]))
-    return torch.cat(rots, dim=0)
+    x = x.float().expand(spec.num_rotations, -1, -1, -1)
+    mats = [[[math.cos(-t), math.sin(-t), 0.0], [-math.sin(-t), math.cos(-t), 0.0]] for t in _angles(spec)]
+    return _rotate(x, mats)
 
 
 def vpg_reference_q_from_output(spec: ModelSpec, out: torch.Tensor) -> np.ndarray:
@@ -117,13 +178,10 @@ def vpg_reference_q_from_output(spec: ModelSpec, out: torch.Tensor) -> np.ndarra
     h, w = spec.heightmap_size
     P = spec.pad_size
     top, left = (P - h) // 2, (P - w) // 2
-    maps = []
-    for k in range(spec.num_rotations):
-        t = k * 2 * math.pi / spec.num_rotations
-        back = _rotate(out[k : k + 1].float(), [[math.cos(t), math.sin(t), 0.0], [-math.sin(t), math.cos(t), 0.0]])
-        up = F.interpolate(back, scale_factor=P / spec.output_size, mode="bilinear", align_corners=True)
-        maps.append(up[0, :, top : top + h, left : left + w])
-    return torch.stack(maps, dim=1).numpy()
+    mats = [[[math.cos(t), math.sin(t), 0.0], [-math.sin(t), math.cos(t), 0.0]] for t in _angles(spec)]
+    back = _rotate(out.float(), mats)
+    up = F.interpolate(back, scale_factor=P / spec.output_size, mode="bilinear", align_corners=True)
+    return up[:, :, top : top + h, left : left + w].permute(1, 0, 2, 3).numpy()
 
 
 def vpg_reference_q(model: nn.Module, spec: ModelSpec, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -135,3 +193,29 @@ def vpg_reference_q(model: nn.Module, spec: ModelSpec, color: np.ndarray, depth:
 
 def argmax_key(q: np.ndarray) -> Tuple[int, int, int, int]:
     return tuple(int(v) for v in np.unravel_index(int(np.argmax(q)), q.shape))  # type: ignore[return-value]
+
+
+# -- fixtures (imported by tests/runtime/conftest.py and tests/backends/conftest.py) --------------
+@pytest.fixture(scope="session")
+def spec() -> ModelSpec:
+    return default_spec("fcn-160-4l")
+
+
+@pytest.fixture(scope="session")
+def tiny(spec: ModelSpec) -> TinyQNet:
+    return TinyQNet(spec.input_size, seed=1).eval()
+
+
+@pytest.fixture(scope="session")
+def scenes(spec: ModelSpec) -> List[Tuple[np.ndarray, np.ndarray]]:
+    return tabletop_scenes(spec, 50, seed=7)
+
+
+@pytest.fixture(scope="session")
+def onnx_path(tmp_path_factory: pytest.TempPathFactory, tiny: TinyQNet, spec: ModelSpec) -> Path:
+    return export_onnx(tiny, spec, tmp_path_factory.mktemp("onnx") / "tiny.onnx")
+
+
+@pytest.fixture(scope="session")
+def int8_path(tmp_path_factory: pytest.TempPathFactory, onnx_path: Path, spec: ModelSpec, scenes) -> Path:  # type: ignore[no-untyped-def]
+    return quantize_qdq(onnx_path, tmp_path_factory.mktemp("onnx") / "tiny.int8.onnx", spec, scenes[:8])

@@ -109,6 +109,10 @@ def missing(info: BackendInfo, library: Optional[str] = None, pip_name: Optional
     return err
 
 
+def _install_hint(info: BackendInfo) -> str:
+    return f"pip install 'edgeq[{info.extra}]'" if info.extra else f"pip install {info.library}"
+
+
 def model_precision(path: Union[str, Path]) -> str:
     """``fp32`` or ``int8-qdq`` from an .onnx file's edgeq.info (``fp32`` when unstated); ``.pt`` -> fp32."""
     path = Path(path)
@@ -138,7 +142,7 @@ def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
     for cand in AUTO_ORDER.get(kind, ()):
         if _BY_NAME[cand].available():
             return _BY_NAME[cand]
-    wanted = ", ".join(AUTO_ORDER.get(kind, ()))
+    wanted = ", ".join(f"{n} ({_install_hint(_BY_NAME[n])})" for n in AUTO_ORDER.get(kind, ()))
     raise EdgeqError(f"no backend available for '{path.name}' ({kind}); install one of: {wanted}")
 
 

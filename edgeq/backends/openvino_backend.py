@@ -48,8 +48,9 @@ class OpenVINOBackend(Backend):
         self.request = self.compiled.create_infer_request()
 
     def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
-        self.request.infer({0: batch})
-        # The output tensor is reused by the next call: copy it out.
+        # share_inputs: OpenVINO reads the caller's buffer in place (no 6.5 MB copy at R = 160);
+        # the output tensor is reused by the next call, so it is copied out (51 KB).
+        self.request.infer({0: batch}, share_inputs=True)
         return np.array(self.request.get_output_tensor(0).data, dtype=np.float32, copy=True)
 
     def close(self) -> None:

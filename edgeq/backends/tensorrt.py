@@ -7,7 +7,7 @@ A backend loads either
 - an edgeq ``X.onnx``: the engine is built on first use into ``X.trt-fp16.engine`` /
   ``X.trt-int8.engine`` beside it and reused while its sidecar still matches (same ONNX hash,
   TensorRT, GPU). ``trt-int8`` on a QDQ ONNX builds explicit INT8; on an fp32 ONNX it needs the
-  calibration cache ``X.calib`` (made by ``edgeq build-engine --precision int8 --calib-data``).
+  calibration cache ``X.trt-int8.calib`` (made by ``edgeq build-engine --precision int8``).
 
 Options (``Runtime(..., **options)``): ``dla_core`` (int, builds only), ``device`` (CUDA index),
 ``calib_cache`` (path), ``rebuild`` (bool: ignore a cached engine).
@@ -77,7 +77,7 @@ class TensorRTBackend(Backend):
                 name, cc = compat.device_facts(device)
                 if not mismatches(info, str(trt.__version__), name, cc, self.spec, self.precision):
                     return engine
-        cache = options.get("calib_cache") or default_cache_path(self.model_path)
+        cache = options.get("calib_cache") or default_cache_path(engine)
         build_engine(self.model_path, engine, self.precision, calib_cache=cache,
                      dla_core=options.get("dla_core"), device_index=device)
         return engine

@@ -1,1 +1,20 @@
-"""``edgeq bench``: full decision steps (heightmap in, action out) timed per backend."""
+"""``edgeq bench``: full decision steps (heightmap in, action out) timed per backend.
+
+Library use::
+
+    from edgeq.bench import run_bench, format_table
+    report = run_bench("torch,ort-fp32,ort-int8", arch="fcn-160-4l")
+    print(format_table(report))
+
+Backends may carry their own model: ``vpg-loop@vpg`` runs VPG's network in VPG's per-rotation
+loop beside the FCN backends of ``arch``.
+"""
+
+from __future__ import annotations
+
+from .prepare import ModelFiles, needed_kind
+from .report import format_table, write_json, write_plot
+from .run import BenchReport, BenchRow, parse_entries, run_bench
+
+__all__ = ["BenchReport", "BenchRow", "ModelFiles", "format_table", "needed_kind", "parse_entries",
+           "run_bench", "write_json", "write_plot"]

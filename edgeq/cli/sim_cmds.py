@@ -13,6 +13,7 @@ import typer
 
 from ..errors import EdgeqError
 
+
 def _scenario_arg(text: Optional[str]) -> Union[None, str, List[str]]:
     """A folder, a file, a name, or comma-separated names/files."""
     if text is None:

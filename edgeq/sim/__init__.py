@@ -29,7 +29,8 @@ Public API:
 
 - :class:`SimEnv` -- the world: ``reset``, ``load_scenario``, ``heightmap``, ``push``, ``grasp``,
   ``execute``, ``num_objects_in_workspace``, ``objects_outside_workspace``, ``camera_image``,
-  ``close``; a context manager.
+  ``close``; a context manager. For hand-built scenes: ``clear``, ``add_object``, ``pose``,
+  ``remove_object``, ``settle``; ``objects`` lists the blocks (:class:`SimObject`).
 - :class:`PushResult`, :class:`GraspResult` -- what a primitive did (both have ``success``).
 - :class:`SimObject` -- one block in the world (name, shape, colour, body id).
 - :class:`Scenario`, :class:`ObjectSpec`, :func:`parse_scenario`, :func:`list_scenarios`,
@@ -39,11 +40,13 @@ Public API:
 - :func:`should_reset`, :func:`spawn_scale_at` -- VPG's reset rule and shrinking spawn area,
   for the trainer that drives the loop.
 - :data:`SHAPES` -- the block shapes by name.
+- ``edgeq.sim.show`` (PNG views, Q maps) and ``python -m edgeq.sim.timing`` (cost per call).
 """
 
 from __future__ import annotations
 
 from .heightmap import depth_changed, rasterize_heightmap
+from .results import GraspResult, PushResult, SimObject, should_reset, spawn_scale_at
 from .scenarios import (
     ObjectSpec,
     Scenario,
@@ -54,14 +57,7 @@ from .scenarios import (
     scenario_dir,
 )
 from .shapes import SHAPES, Shape
-from .world import (
-    GraspResult,
-    PushResult,
-    SimEnv,
-    SimObject,
-    should_reset,
-    spawn_scale_at,
-)
+from .world import SimEnv
 
 __all__ = [
     "SHAPES",

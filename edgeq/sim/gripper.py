@@ -143,9 +143,3 @@ class Gripper:
                     break
         self.step(settle)
         return self._target
-
-    def park(self) -> None:
-        """Lift straight up out of reach, then jump to the parking pose with the jaw open."""
-        x, y, _ = self._target
-        self.teleport((x, y, self.park_position[2]), 0.0, self.opening() / 2)
-        self.teleport(self.park_position, 0.0, MAX_HALF_OPENING)

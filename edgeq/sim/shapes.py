@@ -65,12 +65,15 @@ class Shape:
     ``lying`` False: (u, v, w) = (x, y, z), the polygon is the footprint (cube, cylinder ...).
     ``lying`` True: (u, v, w) = (x, z, y), the polygon is the upright cross-section (a prism
     resting on a side face, a half-cylinder on its flat face).
+    ``collision``: "hull" (a convex hull of the vertices), or Bullet's cheaper exact primitives
+    "box" and "cylinder" (the heightmap's 20-gon lies within 0.2 mm of that true circle).
     """
 
     name: str
     polygon: Tuple[Tuple[float, float], ...]
     length: float
     lying: bool = False
+    collision: str = "hull"
     vertices: np.ndarray = field(init=False, repr=False, compare=False)
     normals: np.ndarray = field(init=False, repr=False, compare=False)  # (F, 3) outward
     offsets: np.ndarray = field(init=False, repr=False, compare=False)  # (F,) n . p <= d
@@ -96,6 +99,11 @@ class Shape:
         return (u, w, v) if self.lying else (u, v, w)
 
     @property
+    def curved(self) -> bool:
+        """Round sides (cylinder, half-cylinder): such blocks can roll."""
+        return len(self.polygon) > 6
+
+    @property
     def rest_z(self) -> float:
         """Height of the centroid above the table in the natural resting pose."""
         return float(-self.vertices[:, 2].min())
@@ -110,7 +118,6 @@ class Shape:
         """Hull vertices moved ``margin`` inwards: Bullet grows a convex hull by its collision
         margin, so the grown hull matches the true shape (and the heightmap) again."""
         poly = self.polygon
-        n = len(poly)
         edge_normals = []
         for (u0, v0), (u1, v1) in zip(poly, poly[1:] + poly[:1]):
             norm = math.hypot(u1 - u0, v1 - v0)
@@ -147,13 +154,13 @@ class Shape:
 
 def _build() -> Dict[str, Shape]:
     shapes = [
-        Shape("cube", tuple(_rect(0.03, 0.03)), 0.03),
-        Shape("long_box", tuple(_rect(0.05, 0.025)), 0.025),
-        Shape("cylinder", tuple(_ngon(0.015, 20)), 0.04),
+        Shape("cube", tuple(_rect(0.03, 0.03)), 0.03, collision="box"),
+        Shape("long_box", tuple(_rect(0.05, 0.025)), 0.025, collision="box"),
+        Shape("cylinder", tuple(_ngon(0.015, 20)), 0.04, collision="cylinder"),
         Shape("triangular_prism", tuple(_ngon(0.04 / math.sqrt(3), 3, math.pi / 2)), 0.03, lying=True),
         Shape("half_cylinder", tuple(_half_disc(0.025, 12)), 0.03, lying=True),
         Shape("hexagonal_prism", tuple(_ngon(0.02, 6)), 0.025),
-        Shape("slab", tuple(_rect(0.05, 0.04)), 0.018),
+        Shape("slab", tuple(_rect(0.05, 0.04)), 0.018, collision="box"),
     ]
     return {s.name: s for s in shapes}
 

@@ -9,15 +9,15 @@ import os
 import sys
 import time
 import weakref
-from dataclasses import dataclass
 from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..errors import EdgeqError, choice_error
+from ..errors import EdgeqError, MissingDependency, choice_error
 from ..spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
 from . import gripper as gr
 from .heightmap import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
+from .results import GraspResult, PushResult, SimObject
 from .scenarios import PathLike, Scenario, parse_scenario
 from .shapes import PALETTE, SHAPES
 
@@ -26,6 +26,7 @@ Vec3 = Tuple[float, float, float]
 SOLVER_ITERATIONS = 20
 BLOCK_MASS = 0.1  # kg, every block
 BLOCK_FRICTION = 0.5
+ROLLING_FRICTION = 1e-3  # curved blocks only
 COLLISION_MARGIN = 0.001  # PyBullet's default margin around convex hulls
 SPAWN_MARGIN = 0.1  # VPG drops blocks at least 10 cm inside the workspace edge (spawn_scale 1)
 PUSH_CLEARANCE = 0.01  # fingertips this far above the local surface while pushing
@@ -34,8 +35,7 @@ GRASP_MIN_Z = 0.005  # ... but never lower than this above the table
 LIFT_HEIGHT = 0.10  # lift after a grasp before checking the fingers still hold a block
 MOVE_SPEED = 0.4  # m/s descend / lift
 PUSH_SPEED = 0.2  # m/s along the push
-EMPTY_DEPTH_M = 0.02  # VPG's "empty" test: fewer than EMPTY_PIXELS cells above 2 cm
-EMPTY_PIXELS = 300
+SETTLE_STEPS = 120  # at most this many steps (0.5 s) for the blocks to come to rest after a primitive
 
 
 @contextlib.contextmanager
@@ -63,69 +63,26 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(null)
 
 
-with _quiet_stdout():
-    import pybullet as _pb
+_pb: Any = None  # the pybullet module, imported on first use (it is the optional extra "sim")
+
+
+def _load_pybullet() -> Any:
+    """Import pybullet quietly, or say how to install it."""
+    global _pb
+    if _pb is None:
+        try:
+            with _quiet_stdout():
+                import pybullet
+        except ImportError:
+            raise MissingDependency("pybullet", "sim", "the simulator") from None
+        _pb = pybullet
+    return _pb
 
 
 def _disconnect(client: int) -> None:
     """Close a physics client; pybullet prints its banner when a client closes at exit."""
     with _quiet_stdout():
         _pb.disconnect(physicsClientId=client)
-
-
-@dataclass(frozen=True)
-class SimObject:
-    """One block: ``name`` is unique in the scene (``shape#index``)."""
-
-    name: str
-    shape: str
-    rgb: Tuple[int, int, int]
-    body: int
-
-
-@dataclass(frozen=True)
-class PushResult:
-    """A push: ``changed`` is VPG's change test on the depth heightmap (its reward)."""
-
-    changed: bool
-    changed_pixels: int
-    start: Vec3  # fingertip point where the push began
-    end: Vec3  # where it ended (clamped to the workspace, as VPG does)
-    angle_rad: float
-    sim_ms: float
-    primitive: str = "push"
-
-    @property
-    def success(self) -> bool:
-        return self.changed
-
-
-@dataclass(frozen=True)
-class GraspResult:
-    """A grasp: ``success`` when both fingers still touch a block after lifting, jaw not shut."""
-
-    success: bool
-    opening: float  # metres between the fingers after lifting
-    object_name: Optional[str]  # the block removed from the scene on success
-    position: Vec3  # fingertip point of the closing
-    angle_rad: float
-    sim_ms: float
-    primitive: str = "grasp"
-
-
-def should_reset(depth: np.ndarray, actions_without_reward: int, limit: int = 10) -> bool:
-    """VPG's reset rule: the heightmap is empty (< 300 cells above 2 cm) or more than ``limit``
-    actions in a row earned no reward."""
-    empty = int(np.count_nonzero(depth > EMPTY_DEPTH_M)) < EMPTY_PIXELS
-    return empty or actions_without_reward > limit
-
-
-def spawn_scale_at(step: int, total_steps: int, start: float = 1.0, end: float = 0.5) -> float:
-    """Spawn-area scale shrinking quadratically from ``start`` to ``end`` over training."""
-    if total_steps <= 0:
-        raise EdgeqError(f"total_steps must be > 0, got {total_steps}")
-    t = min(max(step / total_steps, 0.0), 1.0)
-    return start + (end - start) * t * t
 
 
 class SimEnv:
@@ -146,6 +103,7 @@ class SimEnv:
         self.num_objects = self._check_count(num_objects)
         self.spawn_scale = self._check_scale(spawn_scale)
         self._rng = np.random.default_rng(seed)
+        _load_pybullet()
         with _quiet_stdout():
             self._cid: int = _pb.connect(_pb.DIRECT)
         self._finalizer = weakref.finalize(self, _disconnect, self._cid)
@@ -153,7 +111,7 @@ class SimEnv:
         self._build_world()
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def __enter__(self) -> "SimEnv":
+    def __enter__(self) -> SimEnv:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -211,14 +169,22 @@ class SimEnv:
         rgb01 = tuple(color) if color is not None else PALETTE[int(self._rng.integers(len(PALETTE)))]
         p, kw = _pb, {"physicsClientId": self._cid}
         verts, idx, norms = geo.mesh()
-        col = p.createCollisionShape(p.GEOM_MESH, vertices=geo.collision_vertices(COLLISION_MARGIN), **kw)
+        if geo.collision == "box":  # Bullet's box keeps its margin inside: exact, and cheaper
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[e / 2 for e in geo.extent], **kw)
+        elif geo.collision == "cylinder":
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=geo.extent[0] / 2, height=geo.length, **kw)
+        else:
+            col = p.createCollisionShape(p.GEOM_MESH, vertices=geo.collision_vertices(COLLISION_MARGIN), **kw)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=norms,
                                   rgbaColor=list(rgb01) + [1.0], **kw)
         orn = p.getQuaternionFromEuler([float(a) for a in orientation])
         body = p.createMultiBody(BLOCK_MASS, col, vis, basePosition=[float(v) for v in position],
                                  baseOrientation=orn, **kw)
-        p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, rollingFriction=1e-4,
-                         spinningFriction=1e-3, **kw)
+        if geo.curved:  # rolling friction stops round blocks rolling for ever; costly, so only them
+            p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, rollingFriction=ROLLING_FRICTION,
+                             spinningFriction=ROLLING_FRICTION, **kw)
+        else:
+            p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, **kw)
         rgb = tuple(int(round(c * 255)) for c in rgb01)
         obj = SimObject(f"{shape}#{self._count}", shape, rgb, body)  # type: ignore[arg-type]
         self._count += 1
@@ -379,10 +345,9 @@ class SimEnv:
         g.teleport((x, y, self._top_height() + 0.02), angle_rad, 0.0)
         start = g.move((x, y, z), MOVE_SPEED, stop_when_blocked=True)
         g.move((ex, ey, start[2]), PUSH_SPEED)
-        g.move((ex, ey, start[2] + 0.08), MOVE_SPEED, settle=0)
         end = g.position()
-        g.teleport(g.park_position, 0.0, gr.MAX_HALF_OPENING)
-        self.settle(max_steps=240)
+        g.teleport(g.park_position, 0.0, gr.MAX_HALF_OPENING)  # out of the scene; nothing held
+        self.settle(max_steps=SETTLE_STEPS)
         changed, count = depth_changed(before, self.heightmap()[1])
         ms = (time.perf_counter() - t0) * 1000.0
         return PushResult(changed, count, start, (end[0], end[1], start[2]), float(angle_rad), ms)
@@ -401,15 +366,15 @@ class SimEnv:
         g.teleport((x, y, self._top_height() + 0.02), angle_rad, gr.MAX_HALF_OPENING)
         at = g.move((x, y, tip), MOVE_SPEED, stop_when_blocked=True)
         g.set_fingers(0.0)
-        g.step(int(gr.MAX_HALF_OPENING / gr.FINGER_SPEED / gr.DT) + 24)
-        g.move((at[0], at[1], at[2] + LIFT_HEIGHT), MOVE_SPEED, settle=24)
+        g.step(int(gr.MAX_HALF_OPENING / gr.FINGER_SPEED / gr.DT) + 12)
+        g.move((at[0], at[1], at[2] + LIFT_HEIGHT), MOVE_SPEED, settle=16)
         opening = g.opening()
         held = g.held_body([o.body for o in self.objects]) if opening > gr.MIN_HOLD_WIDTH else None
         name = next((o.name for o in self.objects if o.body == held), None)
         if name is not None:
             self.remove_object(name)
         g.teleport(g.park_position, 0.0, gr.MAX_HALF_OPENING)
-        self.settle(max_steps=240)
+        self.settle(max_steps=SETTLE_STEPS)
         ms = (time.perf_counter() - t0) * 1000.0
         return GraspResult(name is not None, opening, name, at, float(angle_rad), ms)
 

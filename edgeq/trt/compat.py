@@ -140,7 +140,7 @@ class CudaDevice:
         major, minor = self.device.compute_capability()
         return f"{major}.{minor}"
 
-    def __enter__(self) -> "CudaDevice":
+    def __enter__(self) -> CudaDevice:
         self.context.push()
         return self
 

@@ -300,3 +300,48 @@ class EngineRunner:
             self.context = self.engine = self.runtime = None
             self.stream = None
         self.dev.close()
+
+
+def calibration_heightmaps(spec: ModelSpec, data_dir: Optional[Union[str, Path]], n: int, seed: int = 0) -> Sequence[Heightmap]:
+    """``n`` heightmaps drawn at random (``seed``) from ``data_dir``, or synthetic tabletops."""
+    from ..data import Subset, SynthSource, open_source
+
+    if not isinstance(n, int) or n < 1:
+        raise EdgeqError(f"calibration image count {n!r} is not accepted; expected a positive int (paper: 500)")
+    if data_dir is None:
+        return SynthSource(n, seed, size=spec.heightmap_size, resolution=spec.resolution, workspace=spec.workspace)
+    source = open_source(data_dir)
+    return Subset(source, source.draw(min(n, len(source)), seed))
+
+
+def build_engine_cli(
+    onnx_path: Union[str, Path],
+    engine_path: Optional[Union[str, Path]] = None,
+    precision: str = "fp16",
+    int8_mode: Optional[str] = None,
+    calib_images: int = 500,
+    calib_data: Optional[Union[str, Path]] = None,
+    dla_core: Optional[int] = None,
+    seed: int = 0,
+) -> Tuple[Path, EngineInfo]:
+    """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it."""
+    onnx_path = Path(onnx_path)
+    engine_path = Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
+    if engine_path.suffix != ".engine":
+        raise EdgeqError(f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)")
+    spec, onnx_info = read_spec(onnx_path)
+    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
+    heightmaps = calibration_heightmaps(spec, calib_data, calib_images, seed) if mode == "implicit" else None
+    info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
+                        default_cache_path(engine_path) if mode == "implicit" else None, dla_core)
+    return engine_path, info
+
+
+def describe_engine(engine_path: Path, info: EngineInfo) -> str:
+    """Two lines for the CLI: what was built, for which device."""
+    mode = f" ({info.int8_mode})" if info.int8_mode else ""
+    dla = f", DLA core {info.dla_core} + GPU fallback" if info.dla_core is not None else ""
+    cal = f"; calibration cache {info.calibration['cache']}" if info.calibration.get("cache") else ""
+    return (f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
+            f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
+            "it runs only there")

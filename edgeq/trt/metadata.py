@@ -70,7 +70,7 @@ class EngineInfo:
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str, where: str = "engine sidecar") -> "EngineInfo":
+    def from_json(cls, text: str, where: str = "engine sidecar") -> EngineInfo:
         try:
             d = json.loads(text)
         except ValueError as e:

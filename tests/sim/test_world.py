@@ -13,7 +13,7 @@ from edgeq.sim import SHAPES, SimEnv, depth_changed, should_reset, spawn_scale_a
 from edgeq.sim.heightmap import TABLE_RGB
 from edgeq.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 
-CX, CY = -0.5, 0.0
+CX, CY = -0.5005, 0.0005  # off the 2 mm cell boundaries, so a 1e-5 m creep flips no cell
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def one_block(env: SimEnv, shape: str = "cube", x: float = CX, y: float = CY, ya
 
 def test_heightmap_is_exact_orthographic(env: SimEnv) -> None:
     # A 3 cm cube centred at (x, y): 15 x 15 cells of 2 mm, 3 cm high, red; rows are y, cols x.
-    x, y = -0.6, 0.1
+    x, y = -0.6005, 0.1005
     one_block(env, "cube", x, y)
     color, depth = env.heightmap()
     assert color.shape == (*DEFAULT_HEIGHTMAP, 3) and color.dtype == np.uint8
@@ -71,7 +71,7 @@ def test_grasp_isolated_cube_at_centre_succeeds(env: SimEnv, angle_deg: float) -
 
 
 def test_grasp_empty_table_fails(env: SimEnv) -> None:
-    one_block(env, "cube", x=-0.35, y=0.15)
+    one_block(env, "cube", x=-0.3505, y=0.1505)
     r = env.grasp((CX, CY, 0.0), 0.0)
     assert not r.success and r.object_name is None and r.opening < 0.002
     assert len(env.objects) == 1
@@ -81,8 +81,9 @@ def test_grasp_empty_table_fails(env: SimEnv) -> None:
 def test_push_moves_cube_10cm_along_the_angle(env: SimEnv, angle_deg: float) -> None:
     a = math.radians(angle_deg)
     name = one_block(env, "cube")
-    # Start just behind the cube: the finger's front face touches its back face.
-    back = 0.015 + 0.01 + 0.002
+    # Start just behind the cube, outside VPG's finger-wide safety window (an axis-aligned
+    # 2 cm square) so the fingers go down to the table instead of onto the cube.
+    back = 0.027 if angle_deg % 90 == 0 else 0.037
     r = env.push((CX - back * math.cos(a), CY - back * math.sin(a), 0.0), a)
     (x, y, _), _ = env.pose(name)
     moved = np.array([x - CX, y - CY])
@@ -93,7 +94,7 @@ def test_push_moves_cube_10cm_along_the_angle(env: SimEnv, angle_deg: float) -> 
 
 
 def test_push_in_free_space_changes_nothing(env: SimEnv) -> None:
-    one_block(env, "cube", x=-0.35, y=0.15)
+    one_block(env, "cube", x=-0.3505, y=0.1505)
     r = env.push((CX, CY, 0.0), 0.0)
     assert not r.changed and r.changed_pixels == 0
 

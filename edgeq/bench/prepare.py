@@ -1,0 +1,123 @@
+"""Model files for a benchmark: the checkpoint, its fp32 ONNX and its INT8 QDQ ONNX, made on demand.
+
+A benchmark names one model source (a zoo architecture with initial weights, a checkpoint, or an
+ONNX file) and several backends, each of which loads a different kind of file: ``.pt`` (torch,
+vpg-loop), fp32 ``.onnx`` (ort-fp32), INT8 QDQ ``.onnx`` (ort-int8, openvino, trt-int8). This
+module derives whichever a backend needs, with the project's own tools: ``edgeq.checkpoint``
+(initial weights), ``edgeq.export.export_onnx`` (fp32) and ``edgeq.quant.calibrate`` (INT8),
+and caches the results under ``export/bench/`` keyed by architecture + seed or file hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+from pathlib import Path
+from typing import Dict, Optional, Union
+
+from ..backends import FP32, INT8, BackendInfo
+from ..errors import EdgeqError
+
+PT = "pt"
+DEFAULT_CACHE = Path("export") / "bench"
+CALIBRATION_IMAGES = 64  # synthetic tabletops; the paper used 1000 (timings do not depend on it)
+
+
+def needed_kind(info: BackendInfo) -> str:
+    """Which file a backend runs in a benchmark: ``pt``, ``fp32`` or ``int8-qdq`` (INT8 preferred)."""
+    if ".pt" in info.suffixes and ".onnx" not in info.suffixes:
+        return PT
+    return INT8 if INT8 in info.precisions else FP32
+
+
+class ModelFiles:
+    """The files of one model source, derived lazily and cached on disk."""
+
+    def __init__(self, source: Union[str, Path], seed: int = 0, cache_dir: Path = DEFAULT_CACHE,
+                 calibration_images: int = CALIBRATION_IMAGES, progress: bool = False) -> None:
+        self.cache_dir = Path(cache_dir)
+        self.seed = int(seed)
+        self.calibration_images = int(calibration_images)
+        self.progress = progress
+        self.files: Dict[str, Path] = {}
+        path = Path(source)
+        if path.suffix.lower() in (".pt", ".onnx"):
+            if not path.is_file():
+                raise EdgeqError(f"model file '{path}' does not exist")
+            self.label = path.name
+            self.stem = f"{path.stem}-{_sha8(path)}"
+            if path.suffix.lower() == ".pt":
+                self.files[PT] = path
+            else:
+                from ..backends import model_precision
+
+                self.files[model_precision(path)] = path
+        else:
+            from ..models import model_info
+
+            self.arch = model_info(str(source)).name  # did-you-mean on a bad name
+            self.label = f"{self.arch} (initial weights, seed {self.seed})"
+            self.stem = f"{self.arch}-s{self.seed}"
+
+    def get(self, kind: str) -> Path:
+        """The file of ``kind`` (``pt`` | ``fp32`` | ``int8-qdq``), making it if needed."""
+        if kind in self.files:
+            return self.files[kind]
+        if kind == PT:
+            if not hasattr(self, "arch"):
+                raise EdgeqError(f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; give --model CKPT.pt or --arch")
+            path = self.cache_dir / f"{self.stem}.pt"
+            if not path.is_file():
+                from ..checkpoint import init_checkpoint
+
+                init_checkpoint(path, self.arch, self.seed)
+        elif kind == FP32:
+            if INT8 in self.files and PT not in self.files and not hasattr(self, "arch"):
+                raise EdgeqError(f"'{self.label}' is already INT8; an fp32 backend needs the fp32 .onnx or the checkpoint")
+            path = self.cache_dir / f"{self.stem}.onnx"
+            if not path.is_file():
+                _export(self.get(PT), path)
+        elif kind == INT8:
+            path = self.cache_dir / f"{self.stem}.int8.onnx"
+            if not path.is_file():
+                _quantize(self.get(FP32), path, self.calibration_images, self.seed, self.progress)
+        else:
+            raise EdgeqError(f"unknown model file kind '{kind}'; valid: {PT}, {FP32}, {INT8}")
+        self.files[kind] = path
+        return path
+
+
+def _sha8(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:8]
+
+
+def _export(checkpoint: Path, out: Path) -> None:
+    if importlib.util.find_spec("edgeq.export") is None:
+        raise EdgeqError("exporting needs edgeq.export, which this installation lacks; give --model of an .onnx file")
+    from ..export import export_onnx
+
+    export_onnx(checkpoint, out)
+
+
+def _quantize(fp32: Path, out: Path, images: int, seed: int, progress: bool) -> None:
+    """INT8 QDQ copy of ``fp32`` calibrated on synthetic tabletops, by ``edgeq.quant.calibrate``."""
+    try:
+        from ..quant.calibrate import CalibrationOptions, calibrate
+    except ImportError:
+        raise EdgeqError(
+            "INT8 preparation needs edgeq.quant.calibrate, which this installation lacks; "
+            "give --model of an INT8 .onnx file (edgeq calibrate)"
+        ) from None
+    opts = CalibrationOptions(images=images, seed=seed, heldout=0)
+    calibrate(fp32, None, opts, out, progress=progress)
+    if not Path(out).is_file():
+        raise EdgeqError(f"calibration did not write '{out}'")
+
+
+def describe_files(files: ModelFiles) -> Dict[str, Optional[str]]:
+    """``{kind: path}`` of the files made so far (for the JSON report)."""
+    return {k: str(v) for k, v in files.files.items()}

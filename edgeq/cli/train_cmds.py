@@ -1,0 +1,77 @@
+"""`edgeq train`, `edgeq train-plot` and `edgeq train-ship`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def train_cmd(
+    arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model to train (default fcn-160-4l; see `edgeq models`)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="Total actions to execute (default 2500)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of weights, exploration, replay and scenes (default 0)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default runs/<arch>-s<seed>)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    objects: Optional[int] = typer.Option(None, "--objects", help="Blocks per scene (default 10)."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
+    checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
+    from ..train import TrainConfig, load_run_config, train
+
+    given = {"arch": arch, "iterations": iterations, "seed": seed, "num_objects": objects,
+             "threads": threads, "checkpoint_every": checkpoint_every}
+    given = {k: v for k, v in given.items() if v is not None}
+    if resume:
+        if out is None:
+            from ..errors import EdgeqError
+
+            raise EdgeqError("--resume needs --out RUN_DIR, the run folder to continue")
+        config = load_run_config(out).replace(**given)
+    else:
+        config = TrainConfig(**given)
+    run_dir = out or Path("runs") / f"{config.arch}-s{config.seed}"
+    r = train(config, run_dir, resume=resume, progress=progress)
+    typer.echo(
+        f"trained {r.new_iterations} iterations ({r.iterations} in total) in {r.wall_s:.0f} s, "
+        f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp {_pct(r.grasp_success)}, "
+        f"push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}"
+    )
+
+
+def train_plot_cmd(
+    run_dir: Path = typer.Argument(..., help="Training run folder (edgeq or VPG log layout)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="PNG to write (default RUN_DIR/training.png)."),
+    window: int = typer.Option(200, "--window", help="Iterations per success-rate window (paper: 200)."),
+) -> None:
+    """Plot grasp and push success over training iterations (the paper's Figure 7) as a PNG."""
+    from ..train.plot import plot_run
+
+    path = plot_run(run_dir, output or run_dir / "training.png", window)
+    typer.echo(f"wrote {path}")
+
+
+def train_ship_cmd(
+    run_dir: Path = typer.Argument(..., help="Training run folder."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint to ship (default RUN_DIR/models/latest.pt)."),
+    zoo: Path = typer.Option(Path("edgeq/zoo"), "--to", help="Zoo folder to write <arch>.pt, README.md, training.png into."),
+    machine: Optional[str] = typer.Option(None, "--machine", help="Where it trained, for the README (default: CPU arch)."),
+) -> None:
+    """Ship a trained checkpoint into the zoo folder with its README (command, seed, wall time) and curves."""
+    from ..train.ship import ship
+
+    dest = ship(checkpoint or run_dir / "models" / "latest.pt", run_dir, zoo, machine)
+    typer.echo(f"wrote {dest}, {dest.parent / 'README.md'}, {dest.parent / 'training.png'}")
+
+
+def _pct(v: float) -> str:
+    return "-" if v != v else f"{100 * v:.1f}%"  # NaN: no such action in the window
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train_cmd)
+    app.command("train-plot")(train_plot_cmd)
+    app.command("train-ship")(train_ship_cmd)

@@ -1,0 +1,154 @@
+"""`edgeq calibrate`: QDQ INT8 from heightmaps, metadata kept, fidelity printed; bad input exits 2."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from edgeq.data import SynthSource, write_heightmaps
+from edgeq.data.readers import write_npz_heightmap
+from edgeq.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from edgeq.preprocess import Preprocessor
+from edgeq.quant import HeightmapCalibrationReader, head_nodes
+
+
+def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None:
+    model = tmp_path / "fcn.onnx"
+    shutil.copy(fp32_model, model)
+    code, out, err = run_cli(["calibrate", model, "--images", "8", "--heldout", "2", "--seed", "3"])
+    assert code == 0, err
+    q = tmp_path / "fcn.int8.onnx"  # default: beside the input
+    proto = onnx.load(str(q))
+    ops = [n.op_type for n in proto.graph.node]
+    assert ops.count("QuantizeLinear") > 0 and ops.count("DequantizeLinear") > 0
+    spec, info = read_spec(q)
+    spec32, info32 = read_spec(model)
+    assert spec == spec32 and info["precision"] == "int8-qdq" and info["source_sha256"] == info32["source_sha256"]
+    c = info["calibration"]
+    assert (c["method"], c["images"], c["seed"], c["per_channel"], c["heldout"]) == ("minmax", 8, 3, True, 2)
+    assert c["data"].startswith("synthetic") and c["excluded_nodes"] == head_nodes(onnx.load(str(model)))
+    # the head stays float: its weights are a plain initializer, not a DequantizeLinear output
+    head = [n for n in proto.graph.node if n.name in c["excluded_nodes"]]
+    inits = {t.name for t in proto.graph.initializer}
+    assert len(head) == 1 and head[0].op_type == "Conv" and head[0].input[1] in inits
+    # runs in ORT and stays close to fp32 on a realistic batch
+    x = Preprocessor(spec)(*SynthSource(1, seed=99)[0])
+    y8 = ort.InferenceSession(str(q), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+    y32 = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+    assert y8.shape == (16, 2, 20, 20) and np.abs(y8 - y32).max() < 0.1 * (y32.max() - y32.min())
+    assert "decision fidelity" in out and "top-1 action agreement" in out and "on 2 held-out" in out
+
+
+def test_reader_feeds_what_inference_sees_and_rewinds(fp32_model: Path) -> None:
+    spec, _ = read_spec(fp32_model)
+    src = SynthSource(5, seed=2)
+    seen = []
+    reader = HeightmapCalibrationReader(src, [4, 1], spec, on_image=seen.append)
+    first = [reader.get_next()[INPUT_NAME] for _ in range(2)]
+    assert reader.get_next() is None and len(seen) == 2
+    pre = Preprocessor(spec)
+    assert np.array_equal(first[0], pre(*src[4])) and np.array_equal(first[1], pre(*src[1]))
+    assert first[0].shape == (16, 4, 160, 160)
+    reader.rewind()
+    assert np.array_equal(reader.get_next()[INPUT_NAME], first[0])
+    reader.set_range(1, 2)
+    assert np.array_equal(reader.get_next()[INPUT_NAME], first[1]) and reader.get_next() is None
+
+
+@pytest.fixture
+def workdir(fp32_model: Path, tmp_path: Path) -> Path:
+    shutil.copy(fp32_model, tmp_path / "fcn.onnx")
+    return tmp_path
+
+
+def _nothing_written(d: Path) -> bool:
+    return not list(d.rglob("*.int8.onnx")) and not list(d.rglob(".*.tmp"))
+
+
+def test_too_few_images(workdir: Path, run_cli) -> None:
+    write_heightmaps(workdir / "npz", [SynthSource(3, seed=0)[i] for i in range(3)])
+    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "5", "--data", workdir / "npz"])
+    assert code == 2 and "asked for 5 heightmaps but npz folder" in err and "has only 3" in err
+    assert len(err.strip().splitlines()) == 1 and _nothing_written(workdir)
+
+
+def test_empty_folder(workdir: Path, run_cli) -> None:
+    (workdir / "empty").mkdir()
+    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "2", "--data", workdir / "empty"])
+    assert code == 2 and "is empty" in err and _nothing_written(workdir)
+
+
+def test_non_image_file_is_named(workdir: Path, run_cli) -> None:
+    write_heightmaps(workdir / "log", [SynthSource(3, seed=0)[i] for i in range(3)], fmt="vpg")
+    (workdir / "log" / "data" / "depth-heightmaps" / "000001.0.depth.png").write_text("not an image")
+    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", workdir / "log"])
+    assert code == 2 and "000001.0.depth.png" in err and _nothing_written(workdir)
+
+
+def test_mixed_sizes_are_named(workdir: Path, run_cli) -> None:
+    src = SynthSource(3, seed=0)
+    d = workdir / "npz"
+    for i in range(3):
+        c, dep = src[i]
+        if i == 2:
+            c, dep = c[:200, :200].copy(), dep[:200, :200].copy()
+        write_npz_heightmap(d / f"{i}.npz", c, dep)
+    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", d])
+    assert code == 2 and "2.npz': heightmap is 200x200" in err and _nothing_written(workdir)
+
+
+def test_non_onnx_input(tmp_path: Path, run_cli) -> None:
+    (tmp_path / "model.onnx").write_text("hello")
+    code, _, err = run_cli(["calibrate", tmp_path / "model.onnx", "--images", "2"])
+    assert code == 2 and "not a loadable ONNX model" in err and _nothing_written(tmp_path)
+    code, _, err = run_cli(["calibrate", tmp_path / "nope.onnx", "--images", "2"])
+    assert code == 2 and "does not exist" in err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--method", "entropi"], "did you mean 'entropy'"),
+    (["--images", "0"], "must be a whole number >= 1"),
+    (["--activations", "int4"], "unknown activation type"),
+])
+def test_bad_options(args, message, workdir: Path, run_cli) -> None:
+    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", *args])
+    assert code == 2 and message in err and _nothing_written(workdir)
+
+
+def test_interrupted_calibration_keeps_previous_file(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+
+    dest = workdir / "fcn.int8.onnx"
+    dest.write_bytes(b"previous int8 model")
+    real_save = onnx.save
+
+    def save_then_die(proto, path, *a, **k):
+        real_save(proto, path, *a, **k)
+        if str(path).endswith(".tmp"):  # the final artifact: cut it short, then "crash"
+            with open(path, "r+b") as f:
+                f.truncate(100)
+            raise OSError("disk full")
+    monkeypatch.setattr(onnx, "save", save_then_die)
+    with pytest.raises(OSError, match="disk full"):
+        calibrate(workdir / "fcn.onnx", None, CalibrationOptions(images=2, heldout=0))
+    assert dest.read_bytes() == b"previous int8 model"
+    assert not list(workdir.glob(".*.tmp"))
+
+
+def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
+    from edgeq.quant.calibrate import CalibrationOptions, calibrate, result_dict
+
+    npz = tmp_path / "npz"
+    write_heightmaps(npz, [SynthSource(2, seed=5)[i] for i in range(2)])
+    r = calibrate(fp32_model, npz, CalibrationOptions(images=2, heldout=2, per_channel=False, method="percentile"),
+                  tmp_path / "q.onnx")
+    d = result_dict(r)
+    assert json.loads(json.dumps(d))["info"]["calibration"]["per_channel"] is False
+    assert r.info["calibration"]["data"] == f"npz folder '{npz}'" and r.fidelity is None
+    assert "fidelity skipped" in r.note  # both went into calibration: nothing held out
