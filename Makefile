@@ -19,9 +19,9 @@ lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a
 	$(BIN)/ruff check edgeq tests
 	$(BIN)/python -m pytest -q tests/test_py38.py
 
-bench:  ## headline comparison: VPG loop vs FCN 160-4L torch / ORT fp32 / ORT int8 / OpenVINO int8
-	$(BIN)/edgeq bench --arch fcn-160-4l --backend vpg-loop,torch,ort-fp32,ort-int8,openvino \
-		--json export/bench.json --plot export/bench.png
+bench:  ## headline comparison: FCN 160-4L torch / ORT fp32 / ORT int8 / OpenVINO int8, then the VPG loop (slow)
+	$(BIN)/edgeq bench --arch fcn-160-4l --backend torch,ort-fp32,ort-int8,openvino,vpg-loop@vpg \
+		--steps 50 --warmup 5 --steps-slow 1 --json export/bench.json --plot export/bench.png
 
 info:  ## the paper's Table 1, counted exactly
 	$(BIN)/edgeq info --all

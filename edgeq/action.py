@@ -42,7 +42,7 @@ class Action:
         """(primitive index, rotation, row, col): what "the same action" means."""
         return (self.primitive_index, self.rotation, self.pixel[0], self.pixel[1])
 
-    def same_as(self, other: "Action") -> bool:
+    def same_as(self, other: Action) -> bool:
         return other is not None and self.key() == other.key()
 
     def to_dict(self) -> dict:

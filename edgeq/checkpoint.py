@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from .errors import EdgeqError
-from .fileio import atomic_path
+from .fileio import atomic_path, file_sha256
 from .models import create_model, default_spec, model_info
 from .models.vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
 from .spec import ModelSpec
@@ -95,14 +95,6 @@ def _plain(obj: Any) -> Any:
     return str(obj)
 
 
-def file_sha256(path: Union[str, Path]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def load(path: Union[str, Path]) -> Checkpoint:
     """Read an edgeq checkpoint or a bare VPG snapshot; never executes code from the file."""
     path = Path(path)
@@ -154,7 +146,7 @@ def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
     return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest)
 
 
-def load_model(path: Union[str, Path]) -> "tuple[nn.Module, Checkpoint]":
+def load_model(path: Union[str, Path]) -> tuple[nn.Module, Checkpoint]:
     """Convenience: (eval-mode model, checkpoint) from a checkpoint file."""
     ckpt = load(path)
     return ckpt.build_model(), ckpt

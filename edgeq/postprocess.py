@@ -20,7 +20,14 @@ import numpy as np
 
 from .action import Action
 from .errors import EdgeqError
-from .geometry import affine_after, bilinear_matrix, candidate_rows, cv_remap_map, nearest_map, rotation_angles
+from .geometry import (
+    affine_after,
+    bilinear_matrix,
+    candidate_rows,
+    cv_remap_map,
+    nearest_map,
+    rotation_angles,
+)
 from .spec import ModelSpec
 
 
@@ -64,7 +71,13 @@ class Postprocessor:
 
     def full_q(self, coarse: np.ndarray) -> np.ndarray:
         """``(2, K, o, o)`` coarse maps -> ``(2, K, H, W)`` Q maps (upsample + crop)."""
-        return np.matmul(np.matmul(self.Ay, coarse), self.Ax.T)
+        # Two plain 2-D products (numpy's stacked matmul is far slower for many small maps).
+        p, k, o, _ = coarse.shape
+        h, w = self.Ay.shape[0], self.Ax.shape[0]
+        cols = coarse.reshape(p * k * o, o).astype(np.float32, copy=False) @ self.Ax.T  # (p*k*o, W)
+        cols = cols.reshape(p * k, o, w).transpose(0, 2, 1).reshape(p * k * w, o)
+        q = (cols @ self.Ay.T).reshape(p * k, w, h).transpose(0, 2, 1)
+        return np.ascontiguousarray(q).reshape(p, k, h, w)
 
     def best(self, coarse: np.ndarray, exclude: Optional[Tuple[int, int, int, int]] = None) -> Tuple[Tuple[int, int, int, int], float]:
         """Argmax ``(p, k, row, col)`` of the full Q volume and its value, optionally excluding one index."""

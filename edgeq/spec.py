@@ -103,7 +103,7 @@ class ModelSpec:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "ModelSpec":
+    def from_dict(cls, d: Dict[str, Any]) -> ModelSpec:
         if not isinstance(d, dict):
             raise EdgeqError(f"model spec must be a mapping, got {type(d).__name__}")
         fmt = d.get("format", SPEC_FORMAT)
@@ -128,14 +128,14 @@ class ModelSpec:
             raise EdgeqError(f"invalid model spec: {e}") from None
 
     @classmethod
-    def from_json(cls, text: str) -> "ModelSpec":
+    def from_json(cls, text: str) -> ModelSpec:
         try:
             d = json.loads(text)
         except ValueError as e:
             raise EdgeqError(f"model spec is not valid JSON: {e}") from None
         return cls.from_dict(d)
 
-    def replace(self, **changes: Any) -> "ModelSpec":
+    def replace(self, **changes: Any) -> ModelSpec:
         d = asdict(self)
         d.update(changes)
         return type(self).from_dict(d)

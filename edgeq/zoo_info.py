@@ -39,8 +39,11 @@ def facts(name_or_path: str) -> ModelFacts:
     """Count a zoo model by name, or the model in a checkpoint file."""
     path = Path(name_or_path)
     if name_or_path.lower() in list_models():
+        import torch
+
         info = model_info(name_or_path)
-        model = create_model(info.name)
+        with torch.device("meta"):  # counting needs shapes only: no weights are initialised
+            model = create_model(info.name)
         spec = ModelSpec(arch=info.name, input_size=info.input_size)
         source = "zoo"
     elif path.suffix in (".pt", ".pth") or path.is_file():
@@ -64,7 +67,7 @@ def format_facts(f: ModelFacts) -> str:
     lines = [
         f"model            {f.name} ({f.source})",
         f"input            4 x {f.input_size} x {f.input_size} (normalised RGB-D), {f.num_rotations} rotations per step",
-        f"output           2 x 20 x 20 per rotation (push, grasp)",
+        "output           2 x 20 x 20 per rotation (push, grasp)",
         f"params           {f.params:,} ({human(f.params)})",
     ]
     if f.params_used != f.params:

@@ -11,7 +11,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
 @pytest.fixture
-def run_cli(capsys: pytest.CaptureFixture) -> "callable":
+def run_cli(capsys: pytest.CaptureFixture) -> callable:
     """Run the `edgeq` CLI in-process: returns (exit code, stdout, stderr)."""
     from edgeq.cli.app import main
 

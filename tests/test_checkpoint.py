@@ -37,7 +37,9 @@ def test_save_load_identical_outputs(name: str, tmp_path: Path) -> None:
 def test_vpg_save_load_and_bare_snapshot(tmp_path: Path) -> None:
     torch.manual_seed(2)
     model = create_model("vpg").eval()
-    x = torch.randn(1, 4, 640, 640)
+    # Weights are what a round trip must keep; DenseNet runs at any size, so a 128 x 128 input
+    # checks them at 1/25 of the cost of VPG's 640 x 640.
+    x = torch.randn(1, 4, 128, 128)
     with torch.no_grad():
         ref = model(x)
     # edgeq checkpoint

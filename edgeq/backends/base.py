@@ -61,7 +61,7 @@ class Backend:
         """One line: backend, device / provider, precision (for bench tables and logs)."""
         return self.name
 
-    def __enter__(self) -> "Backend":
+    def __enter__(self) -> Backend:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -4,8 +4,8 @@ Each entry is a backend, optionally with its own zoo model (``vpg-loop@vpg``: VP
 VPG's loop, beside FCN backends of the main model). For each: build an ``edgeq.Runtime`` on the
 file that backend runs (see :mod:`edgeq.bench.prepare`), warm up, then step through synthetic
 tabletops (``edgeq.data.synth``) with the repeat rule off so every backend sees the same
-decisions to make. A backend whose first step takes longer than ``slow_s`` runs only
-``steps_slow`` timed steps (VPG's loop at 640 is ~1.5 TMAC per step).
+decisions to make. A backend whose first step takes longer than ``slow_s`` gets no warm-up
+and ``steps_slow`` timed steps in all, the first included (VPG's loop at 640 is ~1.5 TMAC a step).
 
 Reported per backend: median / p90 / p99 step ms, Hz, inference share of the step, the step
 time outside the network, MACs per step and achieved GMAC/s, model file size, and decision
@@ -116,29 +116,42 @@ def bench_one(
     slow_s: float,
     threads: Optional[int],
     progress: Optional[Progress] = None,
+    log: Optional[Callable[[str], None]] = None,
 ) -> Tuple[Any, List[float], List[float], List[Tuple[int, int, int, int]]]:
     """(runtime, total ms per step, inference ms per step, action key per scene index)."""
     from ..runtime import Runtime
 
     rt = Runtime(path, backend=backend, threads=threads)
+    if log:
+        log(f"{backend}: first step ({rt.describe()})")
     t0 = time.perf_counter()
     actions = [rt.step(*scenes[0], previous=None).key()]
     slow = time.perf_counter() - t0 > slow_s
-    n_steps = min(steps, steps_slow) if slow else steps
-    n_warm = 0 if slow else max(0, warmup - 1)
+    if slow:  # no warm-up to spare: the first step is a timed one
+        first_total, first_inf = rt.timings("total"), rt.timings("inference")
+        n_warm, n_steps = 0, min(steps, steps_slow) - 1
+    else:
+        first_total, first_inf = [], []
+        n_warm, n_steps = max(0, warmup - 1), steps
+        rt.reset_stats()
     total = n_warm + n_steps
     for i in range(n_warm):
         rt.step(*scenes[(i + 1) % len(scenes)], previous=None)
         if progress:
             progress(backend, i + 1, total)
-    rt.reset_stats()
+    if not slow:
+        rt.reset_stats()
+    start = 1 if slow else 0  # scene index of the first timed step after the first one
     for i in range(n_steps):
-        a = rt.step(*scenes[i % len(scenes)], previous=None)
-        if i < len(scenes) and i > 0:
+        j = (start + i) % len(scenes)
+        a = rt.step(*scenes[j], previous=None)
+        if start + i < len(scenes) and start + i >= len(actions):
             actions.append(a.key())
         if progress:
             progress(backend, n_warm + i + 1, total)
-    return rt, rt.timings("total"), rt.timings("inference"), actions
+    totals = rt.timings("total") if slow else first_total + rt.timings("total")
+    infs = rt.timings("inference") if slow else first_inf + rt.timings("inference")
+    return rt, totals, infs, actions
 
 
 def run_bench(
@@ -177,7 +190,8 @@ def run_bench(
         if log:
             log(f"{name}: preparing {needed_kind(info)} model of {files[src].label}")
         path = files[src].get(needed_kind(info))
-        rt, total, inference, actions = bench_one(name, path, heightmaps, steps, warmup, steps_slow, slow_s, threads, progress)
+        rt, total, inference, actions = bench_one(name, path, heightmaps, steps, warmup, steps_slow, slow_s, threads,
+                                                 progress, log)
         tot, inf = np.asarray(total), np.asarray(inference)
         med = float(np.median(tot))
         macs = _macs_per_step(rt.spec, rt.file_info)

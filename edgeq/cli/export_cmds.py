@@ -25,7 +25,7 @@ def calibrate_cmd(
     model: Path = typer.Argument(..., help="fp32 ONNX model from `edgeq export`."),
     images: int = typer.Option(1000, "--images", help="Heightmaps drawn at random for calibration."),
     data: Optional[Path] = typer.Option(None, "--data", help="VPG log folder or .npz folder [default: synthetic tabletops]."),
-    method: str = typer.Option("minmax", "--method", help="Range method: minmax | entropy | percentile."),
+    method: str = typer.Option("percentile", "--method", help="Range method: minmax | entropy | percentile."),
     per_channel: bool = typer.Option(True, "--per-channel/--no-per-channel", help="Per-channel weight scales."),
     quantize_head: bool = typer.Option(False, "--quantize-head/--float-head", help="Quantize the final 1x1 head too."),
     activations: str = typer.Option("int8-sym", "--activations", help="Activation type: int8-sym (TensorRT) | uint8."),

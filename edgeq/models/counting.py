@@ -4,11 +4,14 @@ Conv: weight elements x output pixels (+ bias elements x output pixels); Linear:
 elements per sample; BatchNorm: 2*C per image (its affine weight and bias, once per image, as
 torchinfo counts any other parametrised layer); ReLU, pooling, upsampling, concatenation: 0.
 Counted per image with forward hooks on one dummy input, so only modules that actually run are
-counted (VPG's unused ImageNet classifiers contribute parameters but no MACs).
+counted (VPG's unused ImageNet classifiers contribute parameters but no MACs). The forward runs
+on a copy of the model on PyTorch's "meta" device: shapes only, no arithmetic, so counting the
+1.5 TMAC VPG network takes milliseconds.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import List
 
@@ -45,15 +48,13 @@ def count(model: nn.Module, input_size: int, in_channels: int = 4) -> Counts:
         elif own:  # BatchNorm, Linear, ...: parameter elements once per sample
             macs.append(sum(p.numel() for p in own))
 
-    leaves = [m for m in model.modules() if not list(m.children())]
+    meta = copy.deepcopy(model).to("meta").eval()
+    leaves = [m for m in meta.modules() if not list(m.children())]
     handles = [m.register_forward_hook(hook) for m in leaves]
-    was_training = model.training
     try:
-        model.eval()
         with torch.no_grad():
-            model(torch.zeros(1, in_channels, input_size, input_size))
+            meta(torch.zeros(1, in_channels, input_size, input_size, device="meta"))
     finally:
         for h in handles:
             h.remove()
-        model.train(was_training)
     return Counts(params=count_params(model), params_used=sum(used), macs=sum(macs))

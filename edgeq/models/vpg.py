@@ -83,9 +83,9 @@ VPG_KEY_PREFIXES = (
 )
 
 
-def upgrade_vpg_state_dict(state: Dict[str, torch.Tensor]) -> "OrderedDict[str, torch.Tensor]":
+def upgrade_vpg_state_dict(state: Dict[str, torch.Tensor]) -> OrderedDict[str, torch.Tensor]:
     """Rename old torchvision dense-layer keys ("norm.1" -> "norm1"); other keys unchanged."""
-    out: "OrderedDict[str, torch.Tensor]" = OrderedDict()
+    out: OrderedDict[str, torch.Tensor] = OrderedDict()
     for key, value in state.items():
         m = _OLD_DENSE_KEY.match(key)
         out[m.group(1) + m.group(2) if m else key] = value

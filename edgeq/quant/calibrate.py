@@ -6,10 +6,13 @@
 ``onnxruntime.quantization.quantize_static`` after ORT's ``quant_pre_process``. Held-out heightmaps
 (never used for calibration) then measure decision fidelity against the fp32 model.
 
-Defaults were chosen by measured decision fidelity (docs/quantization.md): min-max ranges,
-per-channel weights, the final 1x1 head kept in float (quantizing it clips the Q maxima the
-argmax depends on), activations signed int8 with zero point 0 (what TensorRT's explicit
-quantization requires, so the same file serves ORT on a CPU and TensorRT on the Jetson).
+Defaults were chosen by measured decision fidelity (docs/quantization.md): percentile
+(99.999 %) activation ranges (76 % top-1 agreement against 64 % for min-max; ORT's entropy
+clipped the input and broke decisions), per-channel weights, the final 1x1 head kept in float
+(never worse, and it keeps the Q maxima the argmax depends on), activations signed int8 with
+zero point 0: what TensorRT's explicit quantization requires, so the same file serves ORT on a
+CPU and TensorRT on the Jetson (``uint8`` measured a little better on ORT/x86 but TensorRT
+refuses it).
 Calibration is fed in chunks of CHUNK heightmaps so memory stays flat for 1000 images.
 """
 
@@ -54,7 +57,7 @@ class CalibrationOptions:
     """What :func:`calibrate` does; the defaults are the measured best (docs/quantization.md)."""
 
     images: int = 1000  # heightmaps drawn for calibration (the paper: 1000)
-    method: str = "minmax"  # activation range method: minmax | entropy | percentile
+    method: str = "percentile"  # activation range method: minmax | entropy | percentile
     per_channel: bool = True  # one weight scale per output channel
     quantize_head: bool = False  # also quantize the final 1x1 conv(s) producing Q
     activations: str = "int8-sym"  # int8-sym: signed, zero point 0 (TensorRT) | uint8: asymmetric

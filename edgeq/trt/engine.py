@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import EdgeqError
 from ..fileio import atomic_path
 from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..fileio import file_sha256
 from ..preprocess import Preprocessor
 from ..spec import ModelSpec
 from . import compat
@@ -35,14 +36,6 @@ from .metadata import EngineInfo, check_engine, read_engine_info, write_engine_i
 
 QDQ_PRECISIONS = ("int8-qdq",)
 DEFAULT_WORKSPACE = 1 << 30  # 1 GiB: plenty for FCN tactics, fits Xavier NX's 8 GB shared memory
-
-
-def file_sha256(path: Union[str, Path]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def default_cache_path(onnx_path: Union[str, Path]) -> Path:

@@ -49,9 +49,14 @@ def test_export_fcn_zoo(arch: str, tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_export_vpg_batch1(tmp_path: Path) -> None:
     ckpt = init_checkpoint(tmp_path / "vpg.pt", "vpg", seed=0)
+    # 92.6 GMAC per image: one parity pass (the exporter's, torch vs ORT at batch 1) is enough
     result = export_onnx(ckpt, tmp_path / "vpg.onnx", parity_batch=1)
-    assert result.parity.ok and result.folded > 0 and result.affine > 0
-    _check_against_torch(ckpt, result.path, batch=1)
+    assert result.parity.ok and result.parity.batch_sizes == [1] and result.parity.max_rel <= 1e-4
+    assert result.folded == 238 and result.affine == 250  # DenseNet's pre-activation BNs -> Mul+Add
+    spec, info = read_spec(result.path)
+    assert spec == load(ckpt).spec and info["arch"] == "vpg" and info["macs_per_image"] == 92_615_869_440
+    proto = onnx.load(str(result.path), load_external_data=False)
+    assert not [n for n in proto.graph.node if n.op_type == "BatchNormalization"]
 
 
 @pytest.mark.slow

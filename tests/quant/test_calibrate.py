@@ -21,7 +21,8 @@ from edgeq.quant import HeightmapCalibrationReader, head_nodes
 def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None:
     model = tmp_path / "fcn.onnx"
     shutil.copy(fp32_model, model)
-    code, out, err = run_cli(["calibrate", model, "--images", "8", "--heldout", "2", "--seed", "3"])
+    # min-max: the default percentile's histograms cost more time than the test needs
+    code, out, err = run_cli(["calibrate", model, "--images", "8", "--heldout", "2", "--seed", "3", "--method", "minmax"])
     assert code == 0, err
     q = tmp_path / "fcn.int8.onnx"  # default: beside the input
     proto = onnx.load(str(q))
@@ -136,7 +137,7 @@ def test_interrupted_calibration_keeps_previous_file(workdir: Path, monkeypatch:
             raise OSError("disk full")
     monkeypatch.setattr(onnx, "save", save_then_die)
     with pytest.raises(OSError, match="disk full"):
-        calibrate(workdir / "fcn.onnx", None, CalibrationOptions(images=2, heldout=0))
+        calibrate(workdir / "fcn.onnx", None, CalibrationOptions(images=2, heldout=0, method="minmax"))
     assert dest.read_bytes() == b"previous int8 model"
     assert not list(workdir.glob(".*.tmp"))
 
@@ -146,9 +147,10 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
 
     npz = tmp_path / "npz"
     write_heightmaps(npz, [SynthSource(2, seed=5)[i] for i in range(2)])
-    r = calibrate(fp32_model, npz, CalibrationOptions(images=2, heldout=2, per_channel=False, method="percentile"),
+    r = calibrate(fp32_model, npz, CalibrationOptions(images=2, heldout=2, per_channel=False),
                   tmp_path / "q.onnx")
     d = result_dict(r)
-    assert json.loads(json.dumps(d))["info"]["calibration"]["per_channel"] is False
+    c = json.loads(json.dumps(d))["info"]["calibration"]
+    assert c["per_channel"] is False and c["method"] == "percentile"  # the default
     assert r.info["calibration"]["data"] == f"npz folder '{npz}'" and r.fidelity is None
     assert "fidelity skipped" in r.note  # both went into calibration: nothing held out

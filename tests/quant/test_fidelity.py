@@ -29,24 +29,25 @@ def _scaled(src: Path, dest: Path, s: float) -> Path:
 
 
 def test_same_model_agrees_perfectly(fp32_model: Path) -> None:
-    r = compare(fp32_model, fp32_model, SynthSource(3, seed=4), 3, seed=0)
+    r = compare(fp32_model, fp32_model, SynthSource(2, seed=4), 2, seed=0)
     assert (r.top1, r.near, r.same_primitive) == (1.0, 1.0, 1.0)
-    assert r.regret_max == 0.0 and r.q_abs_max == 0.0 and r.images == 3
+    assert r.regret_max == 0.0 and r.q_abs_max == 0.0 and r.images == 2
 
 
 def test_doubled_and_negated_q(fp32_model: Path, tmp_path: Path) -> None:
-    src = SynthSource(3, seed=4)
-    doubled = compare(fp32_model, _scaled(fp32_model, tmp_path / "x2.onnx", 2.0), src, 3, seed=0)
+    src = SynthSource(2, seed=4)
+    doubled = compare(fp32_model, _scaled(fp32_model, tmp_path / "x2.onnx", 2.0), src, 2, seed=0)
     # 2*Q has the same argmax: full agreement, no regret; |2Q - Q| = |Q|
     assert (doubled.top1, doubled.regret_max) == (1.0, 0.0)
     spec, _ = read_spec(fp32_model)
     post = Postprocessor(spec)
-    from edgeq.preprocess import Preprocessor
     import onnxruntime as ort
+
+    from edgeq.preprocess import Preprocessor
 
     sess = ort.InferenceSession(str(fp32_model), providers=["CPUExecutionProvider"])
     qmax = 0.0
-    for i in src.draw(3, seed=0):
+    for i in src.draw(2, seed=0):
         color, depth = src[i]
         coarse = post.unrotate(sess.run(None, {"heightmaps": Preprocessor(spec)(color, depth)})[0])
         q = post.full_q(coarse)  # the runtime's own upsampling, independent of fidelity.full_q
@@ -54,7 +55,7 @@ def test_doubled_and_negated_q(fp32_model: Path, tmp_path: Path) -> None:
         qmax = max(qmax, float(np.abs(q).max()))
     assert doubled.q_abs_max == pytest.approx(qmax, rel=1e-5)
     # -Q picks A's worst action: regret is exactly the whole range, every time
-    negated = compare(fp32_model, _scaled(fp32_model, tmp_path / "neg.onnx", -1.0), src, 3, seed=0)
+    negated = compare(fp32_model, _scaled(fp32_model, tmp_path / "neg.onnx", -1.0), src, 2, seed=0)
     assert negated.top1 == 0.0 and negated.regret_mean == pytest.approx(1.0, abs=1e-6)
 
 

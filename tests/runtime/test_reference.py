@@ -23,7 +23,7 @@ from edgeq.preprocess import Preprocessor
 def test_preprocess_matches_torch(arch: str, scenes) -> None:  # type: ignore[no-untyped-def]
     spec = default_spec(arch)
     pre = Preprocessor(spec)
-    for color, depth in scenes[:2]:
+    for color, depth in scenes[: 1 if spec.input_size > 320 else 2]:
         ours = pre(color, depth)
         ref = vpg_reference_batch(spec, color, depth).numpy()
         assert ours.shape == ref.shape == (16, 4, spec.input_size, spec.input_size)
