@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from .errors import EdgeqError
-from .fileio import atomic_path, file_sha256
+from .fileio import atomic_path
 from .models import create_model, default_spec, model_info
 from .models.vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
 from .spec import ModelSpec

@@ -18,16 +18,14 @@ atomically. :class:`EngineRunner` checks the sidecar against this machine before
 from __future__ import annotations
 
 import contextlib
-import hashlib
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, file_sha256
 from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from ..fileio import file_sha256
 from ..preprocess import Preprocessor
 from ..spec import ModelSpec
 from . import compat
