@@ -51,3 +51,12 @@ def test_info_unknown_model(run_cli) -> None:
     code, out, err = run_cli(["info", "fcn-160-4k"])
     assert code == 2 and out == ""
     assert err.strip().splitlines() == [err.strip()] and "did you mean 'fcn-160-4l'" in err
+
+
+def test_usage_errors_are_one_line_exit_2(run_cli) -> None:
+    """Typer/click usage errors (unknown option, missing argument) get the same one-line treatment."""
+    for args in (["info", "--bogus"], ["export"], ["no-such-command"]):
+        code, out, err = run_cli(args)
+        assert code == 2, (args, err)
+        assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, (args, err)
+        assert "Traceback" not in err

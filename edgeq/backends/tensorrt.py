@@ -63,8 +63,9 @@ class TensorRTBackend(Backend):
 
     def _engine_for_onnx(self, options: Dict[str, Any], device: int) -> Path:
         """The cached engine of this ONNX, (re)built when missing or stale."""
+        from ..fileio import file_sha256
         from ..trt import compat
-        from ..trt.engine import build_engine, default_cache_path, file_sha256
+        from ..trt.engine import build_engine, default_cache_path
 
         engine = self.model_path.with_name(f"{self.model_path.stem}.{self.name}.engine")
         if engine.is_file() and not options.get("rebuild", False):

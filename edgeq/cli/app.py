@@ -8,11 +8,22 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import typer
 
 from ..errors import EdgeqError
+
+# typer >= 0.2x vendors click (its errors subclass typer.TyperException); older typer uses click.
+_USAGE_ERRORS: Tuple[type, ...] = (typer.TyperException,) if hasattr(typer, "TyperException") else ()
+_ABORT: Tuple[type, ...] = (typer.Abort,)
+try:
+    import click
+
+    _USAGE_ERRORS += (click.exceptions.ClickException,)
+    _ABORT += (click.exceptions.Abort,)
+except ImportError:
+    pass
 
 app = typer.Typer(
     name="edgeq",
@@ -53,14 +64,11 @@ def main(argv: Optional[List[str]] = None) -> None:
         sys.exit(130)
     except SystemExit:
         raise
-    except Exception as e:  # click usage errors come through here with standalone_mode=False
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            print(f"error: {e.format_message()}", file=sys.stderr)
-            sys.exit(2)
-        if isinstance(e, click.exceptions.Abort):
-            sys.exit(130)
-        raise
+    except _ABORT:
+        sys.exit(130)
+    except _USAGE_ERRORS as e:  # bad option / argument: typer's (vendored) click errors
+        fmt = getattr(e, "format_message", None)
+        print(f"error: {fmt() if callable(fmt) else e}", file=sys.stderr)
+        sys.exit(2)
     if isinstance(rv, int) and rv:
         sys.exit(rv)

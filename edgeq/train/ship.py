@@ -10,7 +10,7 @@ from typing import Optional, Union
 
 from .. import checkpoint
 from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text
+from ..fileio import atomic_path, atomic_write_text, file_sha256
 from .config import TrainConfig
 from .plot import plot_run
 
@@ -62,7 +62,7 @@ docs/training.md) in edgeq's PyBullet simulator.
 | iterations | {it} (of {config.iterations} planned; this is the checkpoint at iteration {it}) |
 | wall time | {hours:.2f} h on {where} |
 | running success at iteration {it} (previous {config.success_window} iterations, exploration on) | grasp {_pct(meta.get("grasp_success"))}, push {_pct(meta.get("push_success"))} |
-| sha256 | `{checkpoint.file_sha256(dest)}` |
+| sha256 | `{file_sha256(dest)}` |
 | size | {dest.stat().st_size / 1e6:.1f} MB (float32 weights, BatchNorm statistics, spec, training meta) |
 
 `training.png`: grasp and push success over the previous {config.success_window} iterations
