@@ -25,8 +25,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .errors import EdgeqError, MissingDependency
+from .errors import EdgeqError
 from .fileio import atomic_write_text
+from .progress import Bar
 
 PathLike = Union[str, "os.PathLike[str]"]
 MAX_ACTIONS = 30
@@ -303,7 +304,7 @@ def evaluate(
               "max_failures": max_failures, "seed": seed, "jitter_m": jitter_m, "jitter_deg": jitter_deg,
               "random_objects": random_objects if random else None}
     results: Dict[str, ScenarioResult] = {}
-    bar = _Progress(len(plan)) if progress else None
+    bar = Bar("evaluate", len(plan)) if progress else None
     try:
         with SimEnv(seed=seed, num_objects=random_objects) as env:
             for name, sc, index, run in plan:
@@ -318,31 +319,10 @@ def evaluate(
                 run_episode(env, pol, res, max_actions, max_failures)
                 results.setdefault(res.scenario, ScenarioResult(res.scenario, [])).runs.append(res)
                 if bar is not None:
-                    bar.advance(f"{name} run {run + 1}: {res.end_reason}")
+                    bar.advance(1, f"{name} run {run + 1}: {res.end_reason}")
     finally:
         if bar is not None:
             bar.close()
         if owned and callable(getattr(pol, "close", None)):
             pol.close()
     return EvalReport(model_name, backend, config, list(results.values()))
-
-
-class _Progress:
-    """A rich progress bar over runs (rich comes with the CLI's typer)."""
-
-    def __init__(self, total: int) -> None:
-        try:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-        except ImportError:
-            raise MissingDependency("rich", "tools", "the progress bar; or pass progress=False") from None
-
-        self._p = Progress(TextColumn("evaluate"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                           TextColumn("{task.description}"), transient=False)
-        self._p.start()
-        self._task = self._p.add_task("", total=total)
-
-    def advance(self, text: str) -> None:
-        self._p.update(self._task, advance=1, description=text)
-
-    def close(self) -> None:
-        self._p.stop()

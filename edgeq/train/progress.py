@@ -5,9 +5,11 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import defaultdict
-from typing import Any, DefaultDict, Iterator, Optional
+from typing import DefaultDict, Iterator
 
 import numpy as np
+
+from ..progress import Bar
 
 
 class Clock:
@@ -27,32 +29,15 @@ class Clock:
 
 
 class ProgressBar:
-    """rich progress bar with running grasp / push success (silent when disabled)."""
+    """The training bar with running grasp / push success (silent when disabled)."""
 
     def __init__(self, enabled: bool, start: int, total: int) -> None:
-        self.p: Optional[Any] = None
-        if not enabled:
-            return
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
-                          TimeElapsedColumn(), TimeRemainingColumn())
-        self.task = self.p.add_task("", total=total, completed=start)
-        self.p.start()
+        self.bar = Bar("train", total, enabled, completed=start)
 
     def advance(self, grasp: float, push: float, eps: float, loss: float) -> None:
-        if self.p is not None:
-            g = "-" if np.isnan(grasp) else f"{100 * grasp:.0f}%"
-            s = "-" if np.isnan(push) else f"{100 * push:.0f}%"
-            self.p.update(self.task, advance=1, description=f"grasp {g} push {s} eps {eps:.2f} loss {loss:.3f}")
+        g = "-" if np.isnan(grasp) else f"{100 * grasp:.0f}%"
+        s = "-" if np.isnan(push) else f"{100 * push:.0f}%"
+        self.bar.advance(1, f"grasp {g} push {s} eps {eps:.2f} loss {loss:.3f}")
 
     def close(self) -> None:
-        if self.p is not None:
-            self.p.stop()
+        self.bar.close()
