@@ -16,11 +16,11 @@ __all__ = ["Runtime", "Action", "ModelSpec", "EdgeqError", "__version__"]
 
 def __getattr__(name: str) -> Any:  # PEP 562: lazy public names
     if name in ("Runtime", "Action"):
-        from . import runtime
+        from .runtime import runtime
 
         return getattr(runtime, name)
     if name == "ModelSpec":
-        from .spec import ModelSpec
+        from .runtime.spec import ModelSpec
 
         return ModelSpec
     if name == "EdgeqError":

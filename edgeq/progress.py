@@ -6,7 +6,8 @@ it is imported only when a bar is actually shown.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+import contextlib
+from typing import Any, Callable, Iterator, Optional
 
 from .errors import MissingDependency
 
@@ -53,3 +54,10 @@ class Bar:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def progress_bar(description: str, total: int, enabled: bool = True) -> Iterator[Callable[[int], None]]:
+    """Yield ``advance(n)``; draws a :class:`Bar` on stderr while the block runs when ``enabled``."""
+    with Bar(description, total, enabled) as bar:
+        yield lambda n=1: bar.advance(n)

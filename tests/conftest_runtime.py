@@ -20,8 +20,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from edgeq.models import default_spec
-from edgeq.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
-from edgeq.spec import ModelSpec
+from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
+from edgeq.runtime.spec import ModelSpec
 
 # -- realistic heightmaps: blocks on a grey table (VPG sizes, stacked, 0.5 mm sensor noise) -------
 TABLE_RGB = (64, 64, 64)
@@ -119,7 +119,7 @@ def quantize_qdq(fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
-    from edgeq.preprocess import Preprocessor
+    from edgeq.runtime.preprocess import Preprocessor
 
     pre = Preprocessor(spec)
 

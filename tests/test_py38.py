@@ -1,8 +1,11 @@
 """The runtime path must run on a Jetson's Python 3.8 (JetPack 5.1.x): vermin checks the syntax
-and standard-library use of every runtime file needs nothing newer."""
+and standard-library use of every file the robot runs. The set of files is found mechanically:
+the whole ``edgeq/runtime/`` folder, plus every other edgeq module that importing it loads (the
+shared helpers), plus the robot-side CLI modules listed in ``edgeq.cli.ROBOT_MODULES`` when present."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -10,10 +13,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1] / "edgeq"
-RUNTIME_FILES = ["__init__.py", "spec.py", "errors.py", "fileio.py", "action.py", "geometry.py", "preprocess.py",
-                 "postprocess.py", "onnx_meta.py", "runtime.py", "heightmap.py"]
-RUNTIME_DIRS = ["backends", "trt"]
+PKG = Path(__file__).resolve().parents[1] / "edgeq"
 
 
 def _vermin() -> str:
@@ -24,10 +24,31 @@ def _vermin() -> str:
     return found
 
 
+def _robot_files() -> list:
+    code = (
+        "import importlib, json, pkgutil, sys\n"
+        "import edgeq.runtime\n"
+        "for m in pkgutil.walk_packages(edgeq.runtime.__path__, 'edgeq.runtime.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "try:\n"
+        "    import edgeq.cli as c\n"
+        "    for m in getattr(c, 'ROBOT_MODULES', ()):\n"
+        "        importlib.import_module(m)\n"
+        "except ImportError:\n"
+        "    pass\n"
+        "print(json.dumps(sorted(getattr(m, '__file__', None) or '' for n, m in sys.modules.items()\n"
+        "                        if n == 'edgeq' or n.startswith('edgeq.'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    files = {Path(f) for f in json.loads(out.stdout.strip().splitlines()[-1]) if f}
+    files |= set((PKG / "runtime").rglob("*.py"))
+    return sorted(files)
+
+
 def test_runtime_path_needs_no_python_newer_than_3_8() -> None:
-    targets = [ROOT / f for f in RUNTIME_FILES if (ROOT / f).is_file()] + [ROOT / d for d in RUNTIME_DIRS]
-    missing = [f for f in RUNTIME_FILES if not (ROOT / f).is_file()]
-    assert not missing, f"runtime files missing: {missing}"
-    cmd = [_vermin(), "--target=3.8-", "--no-tips", "--violations", *map(str, targets)]
+    files = _robot_files()
+    assert PKG / "runtime" / "runtime.py" in files and PKG / "errors.py" in files
+    cmd = [_vermin(), "--target=3.8-", "--no-tips", "--violations", *map(str, files)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, f"vermin found code needing Python > 3.8:\n{proc.stdout}{proc.stderr}"

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from edgeq.errors import EdgeqError
-from edgeq.spec import ModelSpec, pad_size
+from edgeq.runtime.spec import ModelSpec, pad_size
 
 
 def test_spec_defaults_are_vpg_values() -> None:

@@ -3,7 +3,7 @@
 A benchmark names one model source (a zoo architecture with initial weights, a checkpoint, or an
 ONNX file) and several backends, each of which loads a different kind of file: ``.pt`` (torch,
 vpg-loop), fp32 ``.onnx`` (ort-fp32), INT8 QDQ ``.onnx`` (ort-int8, openvino, trt-int8). This
-module derives whichever a backend needs, with the project's own tools: ``edgeq.checkpoint``
+module derives whichever a backend needs, with the project's own tools: ``edgeq.models.checkpoint``
 (initial weights), ``edgeq.export.export_onnx`` (fp32) and ``edgeq.quant.calibrate`` (INT8),
 and caches the results under ``export/bench/`` keyed by architecture + seed or file hash.
 """
@@ -15,8 +15,8 @@ import importlib.util
 from pathlib import Path
 from typing import Dict, Optional, Union
 
-from ..backends import FP32, INT8, BackendInfo
 from ..errors import EdgeqError
+from ..runtime.backends import FP32, INT8, BackendInfo
 
 PT = "pt"
 DEFAULT_CACHE = Path("export") / "bench"
@@ -49,7 +49,7 @@ class ModelFiles:
             if path.suffix.lower() == ".pt":
                 self.files[PT] = path
             else:
-                from ..backends import model_precision
+                from ..runtime.backends import model_precision
 
                 self.files[model_precision(path)] = path
         else:
@@ -68,7 +68,7 @@ class ModelFiles:
                 raise EdgeqError(f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; give --model CKPT.pt or --arch")
             path = self.cache_dir / f"{self.stem}.pt"
             if not path.is_file():
-                from ..checkpoint import init_checkpoint
+                from ..models.checkpoint import init_checkpoint
 
                 init_checkpoint(path, self.arch, self.seed)
         elif kind == FP32:

@@ -23,8 +23,8 @@ from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 import numpy as np
 
 from .. import __version__
-from ..backends import backend_info
 from ..errors import EdgeqError
+from ..runtime.backends import backend_info
 from .prepare import DEFAULT_CACHE, ModelFiles, needed_kind
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -119,7 +119,7 @@ def bench_one(
     log: Optional[Callable[[str], None]] = None,
 ) -> Tuple[Any, List[float], List[float], List[Tuple[int, int, int, int]]]:
     """(runtime, total ms per step, inference ms per step, action key per scene index)."""
-    from ..runtime import Runtime
+    from ..runtime.runtime import Runtime
 
     rt = Runtime(path, backend=backend, threads=threads)
     if log:

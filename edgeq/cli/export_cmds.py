@@ -53,7 +53,7 @@ def compare_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the report as JSON."),
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost?"""
-    from ..fidelity import compare_cli
+    from ..quant.fidelity import compare_cli
 
     report = compare_cli(a, b, data, images, seed, json_path)
     typer.echo(report.describe())

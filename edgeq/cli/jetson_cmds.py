@@ -19,7 +19,7 @@ def build_engine_cmd(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Engine [default: <model stem>.trt-<precision>.engine]."),
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
-    from ..trt.engine import build_engine_cli, describe_engine
+    from ..trt.build import build_engine_cli, describe_engine
 
     path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
     typer.echo(describe_engine(path, info))

@@ -24,7 +24,7 @@ def bench_cmd(
 ) -> None:
     """Time FULL decision steps (heightmap in, action out) per backend on realistic heightmaps."""
     from ..bench import format_table, run_bench, write_json, write_plot
-    from ..data.progress import progress_bar
+    from ..progress import progress_bar
 
     state = {"name": None, "bar": None, "cm": None}
 
@@ -52,7 +52,7 @@ def bench_cmd(
 
 def backends_cmd() -> None:
     """List the backends: name, whether its library is installed, the extra, what it runs."""
-    from ..backends import list_backends
+    from ..runtime.backends import list_backends
 
     for b in list_backends():
         mark = "yes" if b.available() else f"no (pip install 'edgeq[{b.extra}]')" if b.extra else "no"

@@ -1,4 +1,4 @@
-"""``edgeq evaluate`` and ``edgeq sim show``: thin typer commands over edgeq.evaluate / edgeq.sim.
+"""``edgeq evaluate`` and ``edgeq sim show``: thin typer commands over edgeq.sim.evaluate / edgeq.sim.
 
 Heavy imports (pybullet, the runtime) happen inside the commands so ``edgeq --help`` stays fast.
 Bad input raises :class:`edgeq.errors.EdgeqError`; the app prints it as one line and exits 2.
@@ -42,7 +42,7 @@ def evaluate_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    from ..evaluate import evaluate
+    from ..sim.evaluate import evaluate
 
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
@@ -84,7 +84,7 @@ def show_cmd(
         raise EdgeqError("give --scenario or --seed, not both")
     policy: Any = None
     if model is not None:
-        from ..runtime import Runtime
+        from ..runtime.runtime import Runtime
 
         policy = Runtime(model, backend=backend)
     with SimEnv(seed=0 if seed is None else seed, num_objects=num_objects) as env:

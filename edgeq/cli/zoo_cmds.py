@@ -14,7 +14,7 @@ def info_cmd(
 ) -> None:
     """Params and MACs (per image and per 16-rotation step) of a model."""
     from ..errors import EdgeqError
-    from ..zoo_info import facts, format_facts, format_table1
+    from ..models.facts import facts, format_facts, format_table1
 
     if all_:
         typer.echo(format_table1())
@@ -30,7 +30,7 @@ def init_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the initial weights."),
 ) -> None:
     """Write an initial-weights checkpoint, to try the toolchain before training."""
-    from ..checkpoint import init_checkpoint
+    from ..models.checkpoint import init_checkpoint
 
     path = init_checkpoint(output, arch, seed)
     typer.echo(f"wrote {path} ({arch}, initial weights, seed {seed})")

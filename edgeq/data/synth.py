@@ -19,7 +19,7 @@ from typing import Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 from .source import Heightmap, HeightmapSource
 
 SHAPES = ("cube", "long-box", "cylinder", "triangular-prism", "half-cylinder", "hexagonal-prism", "slab")
@@ -222,7 +222,7 @@ def synth_scenes(n: int, seed: int = 0) -> List[Heightmap]:
 def write_synth(folder: Union[str, Path], n: int, seed: int = 0, fmt: str = "npz", progress: bool = False) -> Path:
     """Write the first ``n`` scenes of ``seed`` into a new (or empty) ``folder`` as npz or a VPG log."""
     from ..errors import EdgeqError
-    from .progress import progress_bar
+    from ..progress import progress_bar
     from .readers import write_npz_heightmap, write_vpg_heightmap
 
     folder = Path(folder)

@@ -5,11 +5,11 @@ written, the previous file at the destination stays as it was):
 
 1. build the model from the checkpoint (eval mode) and fold every BatchNorm (:mod:`.fold`);
 2. export with fixed names ``heightmaps`` -> ``q`` and a dynamic batch axis (the K rotations);
-3. store the :class:`~edgeq.spec.ModelSpec` and info (precision, names, MACs, edgeq version,
+3. store the :class:`~edgeq.runtime.spec.ModelSpec` and info (precision, names, MACs, edgeq version,
    checkpoint SHA-256, arch) as ``metadata_props``; check no BatchNormalization node remains;
 4. ``onnx.checker.check_model(full_check=True)``;
 5. parity: ONNX Runtime vs the unfolded torch model on the rotations of synthetic tabletop
-   heightmaps made by :class:`~edgeq.preprocess.Preprocessor` (what inference feeds), at two
+   heightmaps made by :class:`~edgeq.runtime.preprocess.Preprocessor` (what inference feeds), at two
    batch sizes. Max abs error must be <= ``tolerance`` x the range of torch's output.
 
 Exporter: torch 2.13 defaults to the dynamo exporter; edgeq uses the TorchScript exporter
@@ -32,11 +32,11 @@ import torch
 from torch import nn
 
 from .. import __version__
-from ..checkpoint import Checkpoint, load
 from ..errors import EdgeqError, choice_error
 from ..fileio import atomic_path
-from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
-from ..spec import ModelSpec
+from ..models.checkpoint import Checkpoint, load
+from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
+from ..runtime.spec import ModelSpec
 from .fold import fold_batchnorm
 
 DEFAULT_OPSET = 17
@@ -258,7 +258,7 @@ def _check_graph(proto: Any, where: Path) -> Dict[str, int]:
 def parity_inputs(spec: ModelSpec, batch: int, seed: int = 0) -> np.ndarray:
     """``batch`` preprocessed rotations of a synthetic tabletop, as inference would feed them."""
     from ..data.synth import SynthSource
-    from ..preprocess import Preprocessor
+    from ..runtime.preprocess import Preprocessor
 
     src = SynthSource(1, seed, spec.heightmap_size, spec.resolution, spec.workspace)
     x = Preprocessor(spec)(*src[0])

@@ -12,7 +12,7 @@ from typing import Any, Callable, Dict, List, Optional
 from torch import nn
 
 from ..errors import choice_error
-from ..spec import ModelSpec
+from ..runtime.spec import ModelSpec
 
 
 @dataclass(frozen=True)

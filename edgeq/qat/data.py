@@ -22,8 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..postprocess import Postprocessor
-from ..preprocess import Preprocessor
+from ..runtime.postprocess import Postprocessor
+from ..runtime.preprocess import Preprocessor
 
 Heightmap = Tuple[np.ndarray, np.ndarray]
 Key = Tuple[int, int, int, int]  # (primitive, rotation, row, col)

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from ..fileio import atomic_path
-from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
-from ..spec import ModelSpec
+from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
+from ..runtime.spec import ModelSpec
 from .fakequant import WEIGHT_RANGE, weight_scales
 from .model import QATNet
 

@@ -23,9 +23,9 @@ from torch import nn
 
 from ..errors import EdgeqError
 from ..fileio import atomic_path, atomic_write_text
-from ..postprocess import Postprocessor
-from ..preprocess import Preprocessor
-from ..spec import ModelSpec
+from ..runtime.postprocess import Postprocessor
+from ..runtime.preprocess import Preprocessor
+from ..runtime.spec import ModelSpec
 from .data import Heightmap, SimTransition, collect_sim_transitions, distill_loss, transition_loss
 from .fakequant import ACT_DTYPES, OBSERVERS
 from .model import QATNet
@@ -149,7 +149,7 @@ def run_qat(
 ) -> QATResult:
     """``edgeq qat``: checkpoint -> QDQ ONNX at ``out_path`` (+ ``.qat.png``, ``.qat.json``)."""
     from .. import __version__
-    from ..checkpoint import load
+    from ..models.checkpoint import load
     from .export import export_qdq_onnx
 
     if (data_dir is None) == (not sim):

@@ -2,7 +2,7 @@
 
 :func:`calibrate` draws ``images`` heightmaps at random (seeded) from a
 :class:`~edgeq.data.HeightmapSource`, turns each into its K rotated inputs with the same
-:class:`~edgeq.preprocess.Preprocessor` inference uses, and feeds those batches to
+:class:`~edgeq.runtime.preprocess.Preprocessor` inference uses, and feeds those batches to
 ``onnxruntime.quantization.quantize_static`` after ORT's ``quant_pre_process``. Held-out heightmaps
 (never used for calibration) then measure decision fidelity against the fp32 model.
 
@@ -40,12 +40,12 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from .. import __version__
 from ..data import HeightmapSource, Subset, SynthSource, open_source
-from ..data.progress import progress_bar
 from ..errors import EdgeqError, choice_error
 from ..fileio import atomic_path
-from ..onnx_meta import INPUT_NAME, metadata_props, read_spec
-from ..preprocess import Preprocessor
-from ..spec import ModelSpec
+from ..progress import progress_bar
+from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
+from ..runtime.preprocess import Preprocessor
+from ..runtime.spec import ModelSpec
 
 METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy, "percentile": CalibrationMethod.Percentile}
 ACTIVATIONS = ("int8-sym", "uint8")
@@ -81,7 +81,7 @@ class CalibrationResult:
     spec: ModelSpec
     info: Dict[str, Any]
     seconds: float
-    fidelity: Optional[Any] = None  # edgeq.fidelity.FidelityReport
+    fidelity: Optional[Any] = None  # edgeq.quant.fidelity.FidelityReport
     note: str = ""
 
     def describe(self) -> str:
@@ -246,7 +246,7 @@ def calibrate(
         _check_runs(tmp, spec, input_name)
     result = CalibrationResult(output, spec, new_info, 0.0)
     if held_idx:
-        from ..fidelity import compare
+        from .fidelity import compare
 
         result.fidelity = compare(model, output, Subset(source, held_idx), len(held_idx), options.seed, progress=progress)
     elif options.heldout:

@@ -27,11 +27,10 @@ import onnx
 import onnxruntime as ort
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from ..data.progress import progress_bar
-from ..fidelity import FidelityReport, ImageStats, image_stats, summarize
-from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from ..postprocess import Postprocessor
-from ..preprocess import Preprocessor
+from ..progress import progress_bar
+from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..runtime.postprocess import Postprocessor
+from ..runtime.preprocess import Preprocessor
 from .calibrate import (
     METHODS,
     CalibrationOptions,
@@ -40,6 +39,7 @@ from .calibrate import (
     quantize_qdq,
     resolve_source,
 )
+from .fidelity import FidelityReport, ImageStats, image_stats, summarize
 
 
 @dataclass(frozen=True)

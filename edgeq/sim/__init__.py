@@ -1,7 +1,7 @@
 """A PyBullet tabletop for push-and-grasp policies (VPG's simulation setup, DESIGN.md section 2).
 
 What it models: a table whose top is the plane z = 0, the VPG workspace
-(``edgeq.spec.DEFAULT_WORKSPACE``) on it, up to a few dozen rigid blocks of seven convex shapes
+(``edgeq.runtime.spec.DEFAULT_WORKSPACE``) on it, up to a few dozen rigid blocks of seven convex shapes
 (:data:`SHAPES`), and a floating parallel-jaw gripper with two box fingers that is moved by a
 fixed constraint (dt 1/240 s, 20 solver iterations, finger force 10 N). The robot frame is the
 world frame. Heightmaps are exact orthographic renders of the known object poses (224 x 224 at
@@ -40,12 +40,12 @@ Public API:
 - :func:`should_reset`, :func:`spawn_scale_at` -- VPG's reset rule and shrinking spawn area,
   for the trainer that drives the loop.
 - :data:`SHAPES` -- the block shapes by name.
-- ``edgeq.sim.show`` (PNG views, Q maps) and ``python -m edgeq.sim.timing`` (cost per call).
+- ``edgeq.sim.show`` (PNG views, Q maps) and ``python -m edgeq.sim.profile`` (cost per call).
 """
 
 from __future__ import annotations
 
-from .heightmap import depth_changed, rasterize_heightmap
+from .raster import depth_changed, rasterize_heightmap
 from .results import GraspResult, PushResult, SimObject, should_reset, spawn_scale_at
 from .scenarios import (
     ObjectSpec,

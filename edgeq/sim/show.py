@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import EdgeqError
 from ..fileio import atomic_path
-from ..spec import DEFAULT_RESOLUTION, PUSH_LENGTH
+from ..runtime.spec import DEFAULT_RESOLUTION, PUSH_LENGTH
 
 PathLike = Union[str, "os.PathLike[str]"]
 DEPTH_RANGE_M = 0.06  # depth colour scale: 0 .. 6 cm above the table

@@ -14,9 +14,9 @@ from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError, MissingDependency, choice_error
-from ..spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
+from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
 from . import gripper as gr
-from .heightmap import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
+from .raster import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
 from .results import GraspResult, PushResult, SimObject
 from .scenarios import PathLike, Scenario, parse_scenario
 from .shapes import PALETTE, SHAPES

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..errors import EdgeqError
 from ..fileio import atomic_write_bytes, atomic_write_text
-from ..spec import ModelSpec
+from ..runtime.spec import ModelSpec
 
 DEPTH_SCALE = 100000.0  # VPG: depth PNG value = metres * 100000
 PER_ITERATION_LOGS = ("executed-action", "reward-value", "label-value", "predicted-value", "is-exploit")

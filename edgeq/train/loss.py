@@ -1,6 +1,6 @@
 """The executed-pixel Q value and its Huber loss, differentiable, in the runtime's conventions.
 
-The runtime's :class:`edgeq.postprocess.Postprocessor` turns the coarse ``(K, 2, o, o)`` network
+The runtime's :class:`edgeq.runtime.postprocess.Postprocessor` turns the coarse ``(K, 2, o, o)`` network
 output into ``Q (2, K, H, W)``: undo rotation k (nearest sampling map), upsample bilinearly
 (matrices ``Ay``, ``Ax``) and crop. Each Q pixel is therefore a fixed weighted sum of at most
 four coarse cells of one rotation and one primitive. :class:`PixelQ` reads those cells and
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..postprocess import Postprocessor
+from ..runtime.postprocess import Postprocessor
 
 
 class PixelQ:

@@ -1,8 +1,8 @@
 """The networks and the update of deep Q-learning, without the simulator (DESIGN.md section 4).
 
 :class:`QLearner` holds the online and target networks, the optimizer and the runtime's own
-pre- and post-processing (:class:`edgeq.preprocess.Preprocessor`,
-:class:`edgeq.postprocess.Postprocessor`), so a state is seen, scored and decoded during training
+pre- and post-processing (:class:`edgeq.runtime.preprocess.Preprocessor`,
+:class:`edgeq.runtime.postprocess.Postprocessor`), so a state is seen, scored and decoded during training
 exactly as the deployed runtime does it. Both networks run in eval() mode (BatchNorm with fixed
 statistics, set once from a few scenes by :func:`init_batchnorm`): the function trained is the
 function deployed, whatever the batch size.
@@ -17,11 +17,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..action import Action
 from ..models import create_model
-from ..postprocess import Postprocessor
-from ..preprocess import Preprocessor
-from ..spec import ModelSpec
+from ..runtime.action import Action
+from ..runtime.postprocess import Postprocessor
+from ..runtime.preprocess import Preprocessor
+from ..runtime.spec import ModelSpec
 from .config import TrainConfig
 from .loss import PixelQ, huber_loss
 

@@ -8,9 +8,9 @@ import shutil
 from pathlib import Path
 from typing import Optional, Union
 
-from .. import checkpoint
 from ..errors import EdgeqError
 from ..fileio import atomic_path, atomic_write_text, file_sha256
+from ..models import checkpoint
 from .config import TrainConfig
 from .plot import plot_run
 

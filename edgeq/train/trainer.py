@@ -20,13 +20,13 @@ from typing import Any, List, Tuple, Union
 import numpy as np
 import torch
 
-from .. import __version__, checkpoint
+from .. import __version__
 from ..errors import EdgeqError
 from ..fileio import atomic_write_text
-from ..models import default_spec
+from ..models import checkpoint, default_spec
 from .config import TrainConfig
 from .logger import RunLogger, quantize_depth, read_log
-from .progress import Clock, ProgressBar
+from .meter import Clock, ProgressBar
 from .qlearning import QLearner, choose_action, init_batchnorm
 from .replay import RankReplay, Transition
 from .resume import check_resumable, load_resume, load_run_config, save_resume

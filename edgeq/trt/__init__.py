@@ -7,8 +7,15 @@ TensorRT itself comes from JetPack: see ``runtimes/jetson-xavier-nx/``). Python 
 
 from __future__ import annotations
 
+from ..runtime.trt.engine_info import (
+    EngineInfo,
+    check_engine,
+    mismatches,
+    read_engine_info,
+    sidecar_path,
+    write_engine_info,
+)
 from .calibrator import CalibrationBatches, read_cache, write_cache
-from .metadata import EngineInfo, check_engine, mismatches, read_engine_info, sidecar_path, write_engine_info
 
 __all__ = [
     "CalibrationBatches",

@@ -3,7 +3,7 @@
 Two parts, so the logic is testable without TensorRT:
 
 - :class:`CalibrationBatches`: a rewindable iterator over calibration heightmaps that yields the
-  exact ``(K, 4, R, R)`` float32 batches the runtime's :class:`~edgeq.preprocess.Preprocessor`
+  exact ``(K, 4, R, R)`` float32 batches the runtime's :class:`~edgeq.runtime.preprocess.Preprocessor`
   makes (one heightmap = one batch of its K rotations), in order, and restarts with ``reset()``;
 - cache IO: :func:`read_cache` / :func:`write_cache`. The cache file holds the bytes TensorRT
   hands to ``write_calibration_cache``, written verbatim (atomically), so ``trtexec --int8
@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import EdgeqError
 from ..fileio import atomic_write_bytes
-from ..preprocess import Preprocessor
+from ..runtime.preprocess import Preprocessor
 
 Heightmap = Tuple[np.ndarray, np.ndarray]  # (uint8 RGB (H,W,3), float metres (H,W))
 

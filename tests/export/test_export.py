@@ -10,10 +10,10 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from edgeq.checkpoint import init_checkpoint, load
 from edgeq.export import export_onnx, parity_inputs
 from edgeq.models import list_models
-from edgeq.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from edgeq.models.checkpoint import init_checkpoint, load
+from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
 
 FCN_MODELS = [m for m in list_models() if m != "vpg"]
 

@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from edgeq.checkpoint import init_checkpoint
 from edgeq.errors import EdgeqError
 from edgeq.export import export_onnx, fold_batchnorm
 from edgeq.models import create_model
+from edgeq.models.checkpoint import init_checkpoint
 from edgeq.models.densenet import _DenseBlock, _Transition
 
 

@@ -12,7 +12,7 @@ from torch import nn
 
 from edgeq.data import SynthSource
 from edgeq.models.fcn import ConvBN
-from edgeq.spec import ModelSpec
+from edgeq.runtime.spec import ModelSpec
 
 
 class TinyFCN(nn.Module):

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from edgeq.data import SynthSource, write_heightmaps
-from edgeq.onnx_meta import read_spec
+from edgeq.runtime.onnx_meta import read_spec
 
 
 @pytest.fixture(scope="module")
 def qat_run(tmp_path_factory):
     """One short QAT run of fcn-80-5l on 2 synthetic heightmaps (distillation)."""
-    from edgeq.checkpoint import init_checkpoint
     from edgeq.cli.app import main
+    from edgeq.models.checkpoint import init_checkpoint
 
     d = tmp_path_factory.mktemp("qat")
     ckpt = init_checkpoint(d / "m.pt", "fcn-80-5l", seed=0)

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from edgeq.errors import EdgeqError
-from edgeq.onnx_meta import read_spec
-from edgeq.postprocess import Postprocessor
-from edgeq.preprocess import Preprocessor
 from edgeq.qat.export import export_qdq_onnx
 from edgeq.qat.finetune import QATConfig, finetune, prepare
 from edgeq.qat.model import QATNet
+from edgeq.runtime.onnx_meta import read_spec
+from edgeq.runtime.postprocess import Postprocessor
+from edgeq.runtime.preprocess import Preprocessor
 
 
 def _batch(spec, scene) -> torch.Tensor:

@@ -9,8 +9,8 @@ import pytest
 
 @pytest.fixture(scope="session")
 def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from edgeq.checkpoint import init_checkpoint
     from edgeq.export import export_onnx
+    from edgeq.models.checkpoint import init_checkpoint
 
     d = tmp_path_factory.mktemp("fp32")
     ckpt = init_checkpoint(d / "fcn.pt", "fcn-160-4l", seed=0)

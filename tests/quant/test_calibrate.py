@@ -13,9 +13,9 @@ import pytest
 
 from edgeq.data import SynthSource, write_heightmaps
 from edgeq.data.readers import write_npz_heightmap
-from edgeq.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from edgeq.preprocess import Preprocessor
 from edgeq.quant import HeightmapCalibrationReader, head_nodes
+from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from edgeq.runtime.preprocess import Preprocessor
 
 
 def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None:

@@ -11,10 +11,10 @@ import pytest
 from onnx import numpy_helper
 
 from edgeq.data import SynthSource
-from edgeq.fidelity import compare, full_q
-from edgeq.onnx_meta import read_spec
-from edgeq.postprocess import Postprocessor
 from edgeq.quant import head_nodes
+from edgeq.quant.fidelity import compare, full_q
+from edgeq.runtime.onnx_meta import read_spec
+from edgeq.runtime.postprocess import Postprocessor
 
 
 def _scaled(src: Path, dest: Path, s: float) -> Path:
@@ -43,7 +43,7 @@ def test_doubled_and_negated_q(fp32_model: Path, tmp_path: Path) -> None:
     post = Postprocessor(spec)
     import onnxruntime as ort
 
-    from edgeq.preprocess import Preprocessor
+    from edgeq.runtime.preprocess import Preprocessor
 
     sess = ort.InferenceSession(str(fp32_model), providers=["CPUExecutionProvider"])
     qmax = 0.0
@@ -67,8 +67,8 @@ def test_cli_compare_writes_json(fp32_model: Path, tmp_path: Path, run_cli) -> N
 
 
 def test_compare_refuses_different_contracts(fp32_model: Path, tmp_path: Path, run_cli) -> None:
-    from edgeq.checkpoint import init_checkpoint
     from edgeq.export import export_onnx
+    from edgeq.models.checkpoint import init_checkpoint
 
     other = export_onnx(init_checkpoint(tmp_path / "s.pt", "fcn-80-3l"), tmp_path / "s.onnx", parity_batch=1).path
     code, _, err = run_cli(["compare", fp32_model, other, "--images", "2"])

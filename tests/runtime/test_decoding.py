@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edgeq.action import Action
 from edgeq.models import default_spec
-from edgeq.postprocess import Postprocessor
+from edgeq.runtime.action import Action
+from edgeq.runtime.postprocess import Postprocessor
 
 SPEC = default_spec("fcn-160-4l")
 

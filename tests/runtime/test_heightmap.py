@@ -1,4 +1,4 @@
-"""edgeq.heightmap.from_rgbd: a camera looking straight down at a box on the table (hand-worked).
+"""edgeq.runtime.camera.from_rgbd: a camera looking straight down at a box on the table (hand-worked).
 
 Camera 1 m above (x, y) = (-0.5, 0), optical axis down: camera-to-robot rotation diag(1, -1, -1).
 Pinhole fx = fy = 1000, 640 x 640 px (0.95 mm per pixel on the box top, finer than the 2 mm
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from edgeq.errors import EdgeqError
-from edgeq.heightmap import from_rgbd, heightmap_shape
-from edgeq.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from edgeq.runtime.camera import from_rgbd, heightmap_shape
+from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 
 F, N = 1000.0, 640
 K = np.array([[F, 0, (N - 1) / 2], [0, F, (N - 1) / 2], [0, 0, 1]])

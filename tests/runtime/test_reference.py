@@ -15,8 +15,8 @@ from conftest_runtime import (
 
 from edgeq import Runtime
 from edgeq.models import default_spec
-from edgeq.postprocess import Postprocessor
-from edgeq.preprocess import Preprocessor
+from edgeq.runtime.postprocess import Postprocessor
+from edgeq.runtime.preprocess import Preprocessor
 
 
 @pytest.mark.parametrize("arch", ["fcn-640-5l", "fcn-320-5l", "fcn-160-4l", "fcn-80-5l"])
@@ -67,7 +67,7 @@ def test_torch_and_ort_fp32_match_vpg_step(tiny: TinyQNet, onnx_path, spec, scen
 
 def test_checkpoint_through_torch_backend(tmp_path, scenes) -> None:  # type: ignore[no-untyped-def]
     """A real zoo checkpoint (.pt) on the torch backend: same action as the torch reference."""
-    from edgeq.checkpoint import init_checkpoint, load
+    from edgeq.models.checkpoint import init_checkpoint, load
 
     path = init_checkpoint(tmp_path / "fcn.pt", "fcn-80-5l", seed=0)
     ckpt = load(path)

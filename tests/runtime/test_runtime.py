@@ -17,7 +17,7 @@ from edgeq.errors import EdgeqError, MissingDependency
 
 
 def test_action_is_action_class() -> None:
-    from edgeq.action import Action as A
+    from edgeq.runtime.action import Action as A
 
     assert Action is A
 

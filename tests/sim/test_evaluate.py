@@ -1,4 +1,4 @@
-"""edgeq.evaluate and the CLI (evaluate, sim show): metrics, end rules, bad input, end to end."""
+"""edgeq.sim.evaluate and the CLI (evaluate, sim show): metrics, end rules, bad input, end to end."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from typing import Any, Tuple
 import numpy as np
 import pytest
 
-from edgeq.action import Action
 from edgeq.errors import EdgeqError
-from edgeq.evaluate import evaluate
-from edgeq.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from edgeq.runtime.action import Action
+from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from edgeq.sim.evaluate import evaluate
 
 (XMIN, XMAX), (YMIN, _), (ZMIN, _) = DEFAULT_WORKSPACE
 
@@ -130,7 +130,7 @@ def test_policy_without_step_is_refused() -> None:
 # -- through the real Runtime and the CLI --------------------------------------------------------
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from edgeq.checkpoint import init_checkpoint
+    from edgeq.models.checkpoint import init_checkpoint
 
     return init_checkpoint(tmp_path_factory.mktemp("model") / "fcn-80-5l.pt", "fcn-80-5l", seed=0)
 

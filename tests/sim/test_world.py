@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from edgeq.errors import EdgeqError
+from edgeq.runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 from edgeq.sim import SHAPES, SimEnv, depth_changed, should_reset, spawn_scale_at
-from edgeq.sim.heightmap import TABLE_RGB
-from edgeq.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from edgeq.sim.raster import TABLE_RGB
 
 CX, CY = -0.5005, 0.0005  # off the 2 mm cell boundaries, so a 1e-5 m creep flips no cell
 

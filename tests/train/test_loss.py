@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from edgeq.models import default_spec
-from edgeq.postprocess import Postprocessor
+from edgeq.runtime.postprocess import Postprocessor
 from edgeq.train.loss import PixelQ, huber_loss
 
 SPEC = default_spec("fcn-160-4l")

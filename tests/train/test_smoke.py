@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from edgeq import checkpoint
 from edgeq.errors import EdgeqError
+from edgeq.models import checkpoint
 from edgeq.train import TrainConfig, read_heightmap, read_log, train
 
 pytest.importorskip("pybullet")

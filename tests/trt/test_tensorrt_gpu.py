@@ -20,7 +20,7 @@ def trt_models(tmp_path_factory):
     from edgeq.data import SynthSource
     from edgeq.qat.export import export_qdq_onnx
     from edgeq.qat.finetune import QATConfig, prepare
-    from edgeq.spec import ModelSpec
+    from edgeq.runtime.spec import ModelSpec
 
     d = tmp_path_factory.mktemp("trt")
     spec = ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64))
@@ -41,8 +41,9 @@ def _ort(path, batch):
 
 @pytest.mark.parametrize("precision, which, mode", [("fp16", "fp32", None), ("int8", "qdq", "explicit"), ("int8", "fp32", "implicit")])
 def test_engine_agrees_with_onnxruntime(trt_models, precision, which, mode) -> None:
-    from edgeq.preprocess import Preprocessor
-    from edgeq.trt.engine import EngineRunner, build_engine
+    from edgeq.runtime.preprocess import Preprocessor
+    from edgeq.runtime.trt.runner import EngineRunner
+    from edgeq.trt.build import build_engine
 
     d, spec, scenes, fp32, qdq = trt_models
     onnx_path = fp32 if which == "fp32" else qdq
@@ -64,7 +65,7 @@ def test_runtime_runs_an_engine_and_refuses_a_foreign_one(trt_models) -> None:
 
     from edgeq.errors import EdgeqError
     from edgeq.runtime import Runtime
-    from edgeq.trt.engine import build_engine
+    from edgeq.trt.build import build_engine
 
     d, spec, scenes, fp32, _ = trt_models
     engine = d / "rt.engine"
@@ -81,7 +82,7 @@ def test_runtime_runs_an_engine_and_refuses_a_foreign_one(trt_models) -> None:
 @pytest.mark.torch2trt
 def test_torch2trt_module_round_trips(tmp_path) -> None:
     pytest.importorskip("torch2trt", reason="torch2trt is not installed (Jetson / NVIDIA GPU only)")
-    from edgeq.checkpoint import init_checkpoint
+    from edgeq.models.checkpoint import init_checkpoint
     from edgeq.runtime import Runtime
 
     ckpt = init_checkpoint(tmp_path / "m.pt", "fcn-80-5l")

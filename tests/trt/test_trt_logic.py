@@ -12,12 +12,18 @@ import pytest
 
 from edgeq.data import SynthSource
 from edgeq.errors import EdgeqError, MissingDependency
-from edgeq.preprocess import Preprocessor
-from edgeq.spec import ModelSpec
-from edgeq.trt import compat
+from edgeq.runtime.preprocess import Preprocessor
+from edgeq.runtime.spec import ModelSpec
+from edgeq.runtime.trt import compat
+from edgeq.runtime.trt.engine_info import (
+    EngineInfo,
+    check_engine,
+    read_engine_info,
+    sidecar_path,
+    write_engine_info,
+)
+from edgeq.trt.build import resolve_int8_mode
 from edgeq.trt.calibrator import CalibrationBatches, read_cache, write_cache
-from edgeq.trt.engine import resolve_int8_mode
-from edgeq.trt.metadata import EngineInfo, check_engine, read_engine_info, sidecar_path, write_engine_info
 
 SPEC = ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64))
 
@@ -150,8 +156,8 @@ def test_version_rules() -> None:
 
 
 def test_trt_backends_are_in_the_table_and_fail_with_the_install_hint(tmp_path, monkeypatch) -> None:
-    from edgeq import backends
-    from edgeq.backends.tensorrt import TensorRTBackend
+    from edgeq.runtime import backends
+    from edgeq.runtime.backends.tensorrt_backend import TensorRTBackend
 
     for name in ("trt-fp16", "trt-int8"):
         row = backends.backend_info(name)

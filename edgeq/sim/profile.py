@@ -1,6 +1,6 @@
 """Measure the simulator's cost per call (the figures in docs/sim.md).
 
-``python -m edgeq.sim.timing [scenes]`` resets ``scenes`` random 10-block scenes and in each
+``python -m edgeq.sim.profile [scenes]`` resets ``scenes`` random 10-block scenes and in each
 times one heightmap, one push (from 5 cm behind a block, towards it) and one grasp (at a block's
 centroid), and prints the medians in ms: wall-clock, and the process's CPU time (which stays
 meaningful on a machine shared with other jobs).

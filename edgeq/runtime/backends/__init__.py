@@ -6,7 +6,7 @@ used), the pip extra that installs its library, the model files it takes, and a 
 still appears here and fails when it is built, with :class:`~edgeq.errors.MissingDependency`
 naming the extra. Torch-free, Python 3.8 compatible.
 
-Adding a backend: write ``edgeq/backends/<module>.py`` with a :class:`~edgeq.backends.base.Backend`
+Adding a backend: write ``edgeq/runtime/backends/<module>.py`` with a :class:`~edgeq.runtime.backends.base.Backend`
 subclass and add its row to :data:`BACKENDS`; the Runtime and ``edgeq bench`` pick it up.
 A class may define ``read_spec(path) -> (ModelSpec, info dict)`` as a classmethod for file types
 other than ``.onnx`` (``.pt`` is handled here).
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Type, Union
 
-from ..errors import EdgeqError, MissingDependency, choice_error
+from ...errors import EdgeqError, MissingDependency, choice_error
 from ..spec import ModelSpec
 from .base import Backend
 
@@ -33,7 +33,7 @@ class BackendInfo:
     """One row of the backend table."""
 
     name: str
-    module: str  # inside edgeq.backends
+    module: str  # inside edgeq.runtime.backends
     cls: str
     library: str  # import name of the library it needs (availability check)
     extra: str  # pip extra of edgeq that installs it ("" = a core dependency)
@@ -58,15 +58,15 @@ BACKENDS: Tuple[BackendInfo, ...] = (
                 "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt"),
     BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", (".pt",), (FP32,),
                 "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)"),
-    BackendInfo("ort-fp32", "onnxruntime_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
+    BackendInfo("ort-fp32", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
                 "ONNX Runtime fp32 (CUDA EP when present, else CPU)"),
-    BackendInfo("ort-int8", "onnxruntime_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (INT8,),
+    BackendInfo("ort-int8", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (INT8,),
                 "ONNX Runtime INT8 on a QDQ .onnx (CUDA EP when present, else CPU)"),
     BackendInfo("openvino", "openvino_backend", "OpenVINOBackend", "openvino", "openvino", (".onnx",),
                 (INT8, FP32), "OpenVINO CPU, runs a QDQ INT8 or fp32 .onnx"),
-    BackendInfo("trt-fp16", "tensorrt", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
+    BackendInfo("trt-fp16", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
                 (FP32,), "TensorRT FP16 engine (NVIDIA GPU / Jetson)"),
-    BackendInfo("trt-int8", "tensorrt", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
+    BackendInfo("trt-int8", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
                 (INT8, FP32), "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)"),
     BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "torch2trt", (".pt",),
                 (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)"),
@@ -158,7 +158,7 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
         return read_spec(path)
     if suffix == ".pt":
         try:
-            from ..checkpoint import load  # imports torch
+            from ...models.checkpoint import load  # imports torch
         except ImportError:
             raise missing(info) from None
 

@@ -13,7 +13,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from ..errors import EdgeqError
+from ...errors import EdgeqError
 from ..spec import ModelSpec
 from .base import Backend
 

@@ -18,8 +18,8 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
+from ..errors import EdgeqError
 from .action import Action
-from .errors import EdgeqError
 from .geometry import (
     affine_after,
     bilinear_matrix,

@@ -7,9 +7,9 @@ import importlib
 
 import pytest
 
-from edgeq import backends
-from edgeq.backends.base import Backend
 from edgeq.errors import EdgeqError, MissingDependency
+from edgeq.runtime import backends
+from edgeq.runtime.backends.base import Backend
 
 
 def test_table_rows() -> None:
@@ -18,7 +18,7 @@ def test_table_rows() -> None:
         assert want in names
     assert len(set(names)) == len(names)
     rows = {b.name: b for b in backends.list_backends()}
-    assert (rows["trt-int8"].module, rows["trt-int8"].cls, rows["trt-int8"].extra) == ("tensorrt", "TensorRTBackend", "tensorrt")
+    assert (rows["trt-int8"].module, rows["trt-int8"].cls, rows["trt-int8"].extra) == ("tensorrt_backend", "TensorRTBackend", "tensorrt")
     assert (rows["torch2trt"].module, rows["torch2trt"].cls) == ("torch2trt_backend", "Torch2TRTBackend")
     assert rows["openvino"].extra == "openvino"
 
@@ -59,7 +59,7 @@ def test_precision_mismatch_is_explained(onnx_path, int8_path) -> None:  # type:
 
 @pytest.mark.parametrize("name, lib, extra", [("openvino", "openvino", "openvino"), ("ort-fp32", "onnxruntime", None)])
 def test_missing_library(name, lib, extra, onnx_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    from edgeq.onnx_meta import read_spec
+    from edgeq.runtime.onnx_meta import read_spec
 
     spec, info = read_spec(onnx_path)
     real_import = builtins.__import__
@@ -83,7 +83,7 @@ def test_missing_torch_for_checkpoint(tmp_path, monkeypatch) -> None:  # type: i
 
     path = tmp_path / "m.pt"
     path.write_bytes(b"x")
-    monkeypatch.delitem(sys.modules, "edgeq.checkpoint", raising=False)
+    monkeypatch.delitem(sys.modules, "edgeq.models.checkpoint", raising=False)
     real_import = builtins.__import__
 
     def fake(mod, *args, **kwargs):  # type: ignore[no-untyped-def]

@@ -4,7 +4,7 @@ A backend is a small class: ``__init__(model_path, spec, threads, **options)`` l
 ``infer(batch)`` returns ``(K, 2, o, o)`` float32 Q maps, ``close()`` frees it. The base class
 checks inputs and outputs and says exactly what it expected; subclasses implement
 ``_infer_impl``. Heavy libraries are imported inside the subclass module, which the table in
-``edgeq.backends`` imports only when the backend is used. Torch-free, Python 3.8 compatible.
+``edgeq.runtime.backends`` imports only when the backend is used. Torch-free, Python 3.8 compatible.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from ..errors import EdgeqError
+from ...errors import EdgeqError
 from ..spec import ModelSpec
 
 

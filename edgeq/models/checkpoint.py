@@ -24,11 +24,11 @@ from typing import Any, Dict, Optional, Union
 import torch
 from torch import nn
 
-from .errors import EdgeqError
-from .fileio import atomic_path
-from .models import create_model, default_spec, model_info
-from .models.vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
-from .spec import ModelSpec
+from ..errors import EdgeqError
+from ..fileio import atomic_path
+from ..runtime.spec import ModelSpec
+from . import create_model, default_spec, model_info
+from .vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
 
 FORMAT = "edgeq-checkpoint"
 VERSION = 1
@@ -157,6 +157,6 @@ def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
     info = model_info(arch)
     torch.manual_seed(seed)
     model = create_model(info.name)
-    from . import __version__
+    from .. import __version__
 
     return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})

@@ -14,7 +14,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from .errors import EdgeqError
+from ..errors import EdgeqError
 
 
 def heightmap_shape(workspace: Sequence[Sequence[float]], resolution: float) -> Tuple[int, int]:

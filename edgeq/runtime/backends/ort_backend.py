@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ..errors import EdgeqError
+from ...errors import EdgeqError
 from ..spec import ModelSpec
 from .base import Backend
 

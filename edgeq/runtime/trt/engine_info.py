@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
-from ..errors import EdgeqError
-from ..fileio import atomic_write_text
+from ...errors import EdgeqError
+from ...fileio import atomic_write_text
 from ..spec import ModelSpec
 
 SIDECAR_FORMAT = "edgeq-trt-engine"

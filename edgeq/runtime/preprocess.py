@@ -22,7 +22,7 @@ from typing import List, Optional, Tuple
 import cv2
 import numpy as np
 
-from .errors import EdgeqError
+from ..errors import EdgeqError
 from .geometry import affine_before, cv_remap_map, nearest_map, rotation_angles
 from .spec import ModelSpec
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from edgeq import backends
-from edgeq.preprocess import Preprocessor
+from edgeq.runtime import backends
+from edgeq.runtime.preprocess import Preprocessor
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_int8_backends_close_to_torch(name, int8_path, batch_and_ref) -> None:  
 
 
 def test_vpg_loop_equals_batched_torch(tmp_path, scenes) -> None:  # type: ignore[no-untyped-def]
-    from edgeq.checkpoint import init_checkpoint
+    from edgeq.models.checkpoint import init_checkpoint
 
     path = init_checkpoint(tmp_path / "m.pt", "fcn-80-5l", seed=2)
     batched, spec, _ = backends.create("torch", path)

@@ -27,9 +27,9 @@ from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
+from ..errors import EdgeqError
 from . import backends as _backends
 from .action import Action
-from .errors import EdgeqError
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
 from .spec import ModelSpec
@@ -129,7 +129,7 @@ class Runtime:
         previous: Any = REMEMBERED,
     ) -> Action:
         """One decision on a camera frame: builds the heightmap (VPG get_heightmap) then steps."""
-        from .heightmap import from_rgbd
+        from .camera import from_rgbd
 
         color, depth = from_rgbd(color_img, depth_img, intrinsics, camera_pose, self.spec.workspace, self.spec.resolution)
         if depth.shape != tuple(self.spec.heightmap_size):

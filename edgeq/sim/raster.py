@@ -16,7 +16,7 @@ from typing import Iterable, Sequence, Tuple
 
 import numpy as np
 
-from ..spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 from .shapes import Shape
 
 #: Colour of empty table cells in the colour heightmap (RGB).

@@ -20,9 +20,9 @@ from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
-from ..errors import EdgeqError
+from ...errors import EdgeqError
 from ..spec import ModelSpec
-from ..trt.metadata import mismatches, read_engine_info
+from ..trt.engine_info import mismatches, read_engine_info
 from .base import Backend
 
 
@@ -48,7 +48,7 @@ class TensorRTBackend(Backend):
             raise EdgeqError(f"TensorRTBackend serves trt-fp16 and trt-int8, not '{self.name}'")
         self.precision = self.name[len("trt-"):]
         _require_tensorrt(self.name)
-        from ..trt.engine import EngineRunner
+        from ..trt.runner import EngineRunner
 
         device = int(options.get("device", 0))
         suffix = self.model_path.suffix.lower()
@@ -63,9 +63,9 @@ class TensorRTBackend(Backend):
 
     def _engine_for_onnx(self, options: Dict[str, Any], device: int) -> Path:
         """The cached engine of this ONNX, (re)built when missing or stale."""
-        from ..fileio import file_sha256
+        from ...fileio import file_sha256
+        from ...trt.build import build_engine, default_cache_path
         from ..trt import compat
-        from ..trt.engine import build_engine, default_cache_path
 
         engine = self.model_path.with_name(f"{self.model_path.stem}.{self.name}.engine")
         if engine.is_file() and not options.get("rebuild", False):

@@ -1,7 +1,7 @@
 """Decision fidelity: does model B choose what model A chooses, and what does B's choice cost A?
 
-For each heightmap both models run the full decision step (:class:`~edgeq.preprocess.Preprocessor`,
-ONNX Runtime, :class:`~edgeq.postprocess.Postprocessor`) and we measure
+For each heightmap both models run the full decision step (:class:`~edgeq.runtime.preprocess.Preprocessor`,
+ONNX Runtime, :class:`~edgeq.runtime.postprocess.Postprocessor`) and we measure
 
 - top-1 agreement: the same action (primitive, rotation and pixel);
 - near agreement: the same primitive and rotation, pixel within 2 px (Euclidean);
@@ -21,11 +21,11 @@ from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
-from .errors import EdgeqError
-from .fileio import atomic_write_text
-from .onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from .postprocess import Postprocessor
-from .preprocess import Preprocessor
+from ..errors import EdgeqError
+from ..fileio import atomic_write_text
+from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..runtime.postprocess import Postprocessor
+from ..runtime.preprocess import Preprocessor
 
 NEAR_PX = 2.0
 
@@ -110,8 +110,8 @@ def compare(
     ``source``: a :class:`~edgeq.data.HeightmapSource`, a data folder, or None for synthetic
     tabletops (seed ``seed + 1000``, so not the scenes a default calibration used).
     """
-    from .data import HeightmapSource, SynthSource, open_source
-    from .data.progress import progress_bar
+    from ..data import HeightmapSource, SynthSource, open_source
+    from ..progress import progress_bar
 
     if not isinstance(n_images, int) or n_images < 1:
         raise EdgeqError(f"--images {n_images!r} must be a whole number >= 1")

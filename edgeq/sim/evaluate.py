@@ -25,9 +25,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .errors import EdgeqError
-from .fileio import atomic_write_text
-from .progress import Bar
+from ..errors import EdgeqError
+from ..fileio import atomic_write_text
+from ..progress import Bar
 
 PathLike = Union[str, "os.PathLike[str]"]
 MAX_ACTIONS = 30
@@ -193,7 +193,7 @@ def _positive_int(name: str, value: Any) -> int:
 
 def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> List[Any]:
     """Parsed scenarios from None (the shipped 10), a folder, a file or name, or a list."""
-    from .sim import parse_scenario, scenario_dir
+    from . import parse_scenario, scenario_dir
 
     if scenarios is None:
         items: List[Any] = sorted(scenario_dir().glob("*.txt"))
@@ -214,7 +214,7 @@ def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> Lis
 
 def _load_policy(policy: Any, backend: str) -> Tuple[Any, str]:
     if isinstance(policy, (str, os.PathLike)):
-        from .runtime import Runtime
+        from ..runtime.runtime import Runtime
 
         return Runtime(policy, backend=backend), os.fspath(policy)
     if not (callable(getattr(policy, "step", None)) and callable(getattr(policy, "reset", None))):
@@ -283,7 +283,7 @@ def evaluate(
     N freshly spawned scenes of ``random_objects`` blocks instead, one run each (``runs`` must
     then be left out or 1).
     """
-    from .sim import SimEnv
+    from . import SimEnv
 
     if random is not None and runs not in (None, 1):
         raise EdgeqError(f"runs={runs} applies to scenario files; random={random} runs each of its scenes once")

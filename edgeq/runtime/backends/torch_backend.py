@@ -3,7 +3,7 @@
 ``vpg-loop`` runs the same network as VPG does today: one batch-1 forward pass per rotation,
 16 in a row, fp32 eager (VPG's trainer loops over rotations and calls the net on each). It
 exists so ``edgeq bench`` can measure what batching and quantization buy. Both load an edgeq
-checkpoint (``.pt``) through :mod:`edgeq.checkpoint` (``weights_only=True``), or take an
+checkpoint (``.pt``) through :mod:`edgeq.models.checkpoint` (``weights_only=True``), or take an
 in-memory module (``module=``, see ``Runtime.from_module``). torch is imported
 when the backend is built, never when this module is imported.
 """
@@ -33,7 +33,7 @@ class TorchBackend(Backend):
             from . import backend_info, missing
 
             raise missing(backend_info(self.name)) from None
-        from ..checkpoint import load
+        from ...models.checkpoint import load
 
         self._torch = torch
         if threads is not None:

@@ -22,8 +22,8 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text
+from ...errors import EdgeqError
+from ...fileio import atomic_path, atomic_write_text
 from ..preprocess import Preprocessor
 from ..spec import ModelSpec
 from .base import Backend
@@ -55,7 +55,7 @@ class TorchCalibrationDataset:
 
 
 def _facts(trt_version: str, ckpt_sha: str, precision: str, spec: ModelSpec, device_name: str) -> Dict[str, Any]:
-    from .. import __version__
+    from ... import __version__
 
     return {"format": "edgeq-torch2trt", "trt_version": trt_version, "device_name": device_name,
             "precision": precision, "source_sha256": ckpt_sha, "spec": spec.to_dict(), "edgeq_version": __version__,
@@ -86,7 +86,7 @@ class Torch2TRTBackend(Backend):
         self.torch = torch
         ckpt = options.get("checkpoint")
         if ckpt is None:
-            from ..checkpoint import load
+            from ...models.checkpoint import load
 
             ckpt = load(self.model_path)
         saved = self.model_path.with_name(f"{self.model_path.stem}.torch2trt-{precision}.pth")
@@ -124,11 +124,11 @@ class Torch2TRTBackend(Backend):
             data = options.get("calib_data")
             if data is None:
                 raise EdgeqError("torch2trt int8 needs calibration heightmaps: pass calib_data=DIR")
-            from ..data import open_source
+            from ...data import open_source
 
             source = open_source(data)
             n = min(int(options.get("calib_images", 500)), len(source))
-            from ..data import Subset
+            from ...data import Subset
 
             subset = Subset(source, source.draw(n, seed=int(options.get("seed", 0))))
             kwargs.update(int8_mode=True, int8_calib_dataset=TorchCalibrationDataset(subset, self.spec))

@@ -2,7 +2,7 @@
 
 Keys in ``ModelProto.metadata_props``:
 
-- ``edgeq.spec``: the :class:`~edgeq.spec.ModelSpec` as JSON (required: without it a file is
+- ``edgeq.runtime.spec``: the :class:`~edgeq.runtime.spec.ModelSpec` as JSON (required: without it a file is
   not an edgeq model);
 - ``edgeq.info``: JSON with the rest: ``precision`` (``fp32`` | ``int8-qdq``), ``input_name``,
   ``output_name``, ``macs_per_image``, ``edgeq_version``, ``source_sha256`` (of the checkpoint),
@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
-from .errors import EdgeqError
+from ..errors import EdgeqError
 from .spec import ONNX_SPEC_KEY, ModelSpec
 
 INFO_KEY = "edgeq.info"

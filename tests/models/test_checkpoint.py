@@ -8,10 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from edgeq import checkpoint
 from edgeq.errors import EdgeqError
-from edgeq.models import create_model, default_spec, list_models, model_info
-from edgeq.spec import ModelSpec
+from edgeq.models import checkpoint, create_model, default_spec, list_models, model_info
+from edgeq.runtime.spec import ModelSpec
 
 FCNS = [n for n in list_models() if n.startswith("fcn")]
 

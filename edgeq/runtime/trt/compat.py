@@ -27,7 +27,7 @@ import re
 import warnings
 from typing import Any, Tuple
 
-from ..errors import EdgeqError, MissingDependency
+from ...errors import EdgeqError, MissingDependency
 
 MIN_VERSION = (8, 5)
 #: First TensorRT release whose implicit-INT8 calibrator API is deprecated.

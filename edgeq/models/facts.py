@@ -6,10 +6,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
-from .errors import EdgeqError
-from .models import create_model, list_models, model_info
-from .models.counting import count
-from .spec import ModelSpec
+from ..errors import EdgeqError
+from ..runtime.spec import ModelSpec
+from . import create_model, list_models, model_info
+from .counting import count
 
 
 @dataclass(frozen=True)
