@@ -41,13 +41,15 @@ class ModelFiles:
         self.progress = progress
         self.files: Dict[str, Path] = {}
         path = Path(source)
-        if path.suffix.lower() in (".pt", ".onnx"):
+        if path.suffix.lower() in (".pt", ".onnx", ".engine"):
             if not path.is_file():
                 raise EdgeqError(f"model file '{path}' does not exist")
             self.label = path.name
             self.stem = f"{path.stem}-{_sha8(path)}"
             if path.suffix.lower() == ".pt":
                 self.files[PT] = path
+            elif path.suffix.lower() == ".engine":  # a built TensorRT engine: the trt-* backends load it as is
+                self.files[FP32] = self.files[INT8] = path
             else:
                 from ..runtime.backends import model_precision
 

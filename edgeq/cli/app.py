@@ -2,17 +2,24 @@
 
 User errors (:class:`edgeq.errors.EdgeqError`) print one line ``error: ...`` on stderr and exit
 with status 2, never a traceback. Command groups live in their own modules and register here.
+
+Every command module imports only typer and light edgeq modules at the top and its library in the
+command's body, so all commands register on any install. On a runtime-only install (the robot:
+numpy, OpenCV, ONNX Runtime, no torch) a toolchain command that reaches for torch, onnx, pybullet
+or matplotlib fails in its body; :func:`main` turns that ``ModuleNotFoundError`` into one line
+naming the extra that installs the library (``MODULE_EXTRAS``), exit 2.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import typer
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, MissingDependency
 
 # typer >= 0.2x vendors click (its errors subclass typer.TyperException); older typer uses click.
 _USAGE_ERRORS: Tuple[type, ...] = (typer.TyperException,) if hasattr(typer, "TyperException") else ()
@@ -42,7 +49,22 @@ COMMAND_MODULES = [
     "edgeq.cli.sim_cmds",
     "edgeq.cli.train_cmds",
     "edgeq.cli.jetson_cmds",
+    "edgeq.cli.loop_cmds",
 ]
+
+# Optional libraries that commands import in their bodies -> the extra of edgeq that installs each
+# (tests/test_robot_install.py checks this against pyproject.toml).
+MODULE_EXTRAS: Dict[str, str] = {
+    "torch": "tools",
+    "onnx": "tools",
+    "onnxscript": "tools",
+    "matplotlib": "tools",
+    "pybullet": "sim",
+    "openvino": "openvino",
+    "tensorrt": "tensorrt",
+    "pycuda": "tensorrt",
+    "torch2trt": "torch2trt",
+}
 
 for _mod in COMMAND_MODULES:
     try:
@@ -52,12 +74,48 @@ for _mod in COMMAND_MODULES:
             raise
 
 
+def _is_installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def _command_name(argv: List[str]) -> str:
+    """``export`` or ``data synth``: the (sub)command that ``argv`` names, for messages."""
+    cmd, names = typer.main.get_command(app), []
+    for tok in argv:
+        sub = getattr(cmd, "commands", {}).get(tok)
+        if sub is None:
+            break
+        cmd = sub
+        names.append(tok)
+    return " ".join(names) or "this command"
+
+
+def missing_extra(error: ModuleNotFoundError, argv: List[str]) -> Optional[MissingDependency]:
+    """The one-line error for an optional library a command lacks, or None (a real bug)."""
+    top = (error.name or "").partition(".")[0]
+    extra = MODULE_EXTRAS.get(top)
+    if extra is None or _is_installed(top):
+        return None
+    return MissingDependency(top, extra, f"edgeq {_command_name(argv)}")
+
+
 def main(argv: Optional[List[str]] = None) -> None:
-    """Console entry point: run the app, turning EdgeqError into one line and exit 2."""
+    """Console entry point: run the app, turning EdgeqError and a missing optional library into one
+    line and exit 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
         rv = app(args=argv, standalone_mode=False)
     except EdgeqError as e:
         print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except ModuleNotFoundError as e:  # a toolchain command on a runtime-only install
+        missing = missing_extra(e, argv)
+        if missing is None:
+            raise
+        print(f"error: {missing}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
         print("interrupted; no partial output was left behind", file=sys.stderr)

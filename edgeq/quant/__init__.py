@@ -1,17 +1,13 @@
-"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format)."""
+"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format).
+
+The names below come from :mod:`edgeq.quant.calibrate` (which needs onnx) on first use, so that
+``edgeq.quant.fidelity`` (``edgeq compare``, onnxruntime only) imports on a runtime-only install.
+"""
 
 from __future__ import annotations
 
-from .calibrate import (
-    ACTIVATIONS,
-    METHODS,
-    CalibrationOptions,
-    CalibrationResult,
-    HeightmapCalibrationReader,
-    calibrate,
-    default_output,
-    head_nodes,
-)
+import importlib
+from typing import Any
 
 __all__ = [
     "ACTIVATIONS",
@@ -23,3 +19,12 @@ __all__ = [
     "default_output",
     "head_nodes",
 ]
+
+
+def __getattr__(name: str) -> Any:  # PEP 562: lazy public names
+    if name in __all__:
+        mod = importlib.import_module(".calibrate", __name__)
+        # bind them all here, so ``edgeq.quant.calibrate`` is the function (as an eager import made it)
+        globals().update({n: getattr(mod, n) for n in __all__})
+        return globals()[name]
+    raise AttributeError(f"module 'edgeq.quant' has no attribute {name!r}")
