@@ -52,8 +52,8 @@ COMMAND_MODULES = [
     "edgeq.cli.loop_cmds",
 ]
 
-# Optional libraries that commands import in their bodies -> the extra of edgeq that installs each
-# (tests/test_robot_install.py checks this against pyproject.toml).
+# Optional libraries that command bodies import -> the extra of edgeq that installs each (checked
+# against pyproject.toml by tests/test_robot_install.py). Backends name their own libraries.
 MODULE_EXTRAS: Dict[str, str] = {
     "torch": "tools",
     "onnx": "tools",
@@ -62,8 +62,6 @@ MODULE_EXTRAS: Dict[str, str] = {
     "pybullet": "sim",
     "openvino": "openvino",
     "tensorrt": "tensorrt",
-    "pycuda": "tensorrt",
-    "torch2trt": "torch2trt",
 }
 
 for _mod in COMMAND_MODULES:

@@ -304,9 +304,10 @@ def evaluate(
               "max_failures": max_failures, "seed": seed, "jitter_m": jitter_m, "jitter_deg": jitter_deg,
               "random_objects": random_objects if random else None}
     results: Dict[str, ScenarioResult] = {}
-    bar = Bar("evaluate", len(plan)) if progress else None
+    bar = None
     try:
         with SimEnv(seed=seed, num_objects=random_objects) as env:
+            bar = Bar("evaluate", len(plan)) if progress else None  # after pybullet loads (else one line)
             for name, sc, index, run in plan:
                 run_seed = int(np.random.SeedSequence([seed, index, run]).generate_state(1)[0])
                 if sc is None:
