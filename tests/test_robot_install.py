@@ -76,7 +76,8 @@ def test_core_dependencies_carry_the_cli_and_module_extras_name_real_extras() ->
     assert project["scripts"]["edgeq"] == "edgeq.cli:main"
 
 
-_BLOCKED_RUN = r"""
+# Makes the top-level modules named in argv[1] unimportable, as if not installed.
+_BLOCKER = r"""
 import contextlib, importlib.abc, io, json, sys
 BLOCKED = set(sys.argv[1].split(","))
 
@@ -87,6 +88,9 @@ class Block(importlib.abc.MetaPathFinder):
         return None
 
 sys.meta_path.insert(0, Block())
+"""
+# Runs the CLI commands given as JSON in argv[2]; prints [[exit code, stdout, stderr], ...].
+_BLOCKED_RUN = _BLOCKER + r"""
 from edgeq.cli.app import main
 results = []
 for argv in json.loads(sys.argv[2]):
@@ -129,6 +133,17 @@ def test_toolchain_commands_without_their_libraries_name_the_extra(tmp_path: Pat
         _one_line_error(code, err, extra)
     assert "torch is not installed (needed for edgeq export)" in results[0][2]
     assert list(tmp_path.iterdir()) == [], "a failed command left files behind"
+
+
+def test_without_typer_the_command_says_what_to_install() -> None:
+    """A ``--no-deps`` install that skipped the CLI's libraries: one line, exit 2."""
+    code = _BLOCKER + "from edgeq.cli import main\nmain(['--help'])\n"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-c", code, "typer,rich"], capture_output=True, text=True,
+                          timeout=120, cwd=str(ROOT), env=env)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip() == ("error: the edgeq command needs typer, which is not installed; "
+                                   "install it with: pip install 'typer>=0.12' 'rich>=13'"), proc.stderr
 
 
 def test_a_missing_library_that_is_no_extra_stays_a_traceback() -> None:
