@@ -240,7 +240,8 @@ def robot(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     assert proc.returncode == 0, proc.stdout + proc.stderr
     work = tmp / "work"
     work.mkdir()
-    driver = tmp / "edgeq_modules.py"  # runs the `edgeq` command, then lists the modules it loaded
+    (tmp / "driver").mkdir()  # a folder of its own: a script's folder goes first on sys.path
+    driver = tmp / "driver" / "edgeq_modules.py"  # runs the `edgeq` command, then lists the modules it loaded
     driver.write_text(
         "import atexit, json, sys\n"
         "out = sys.argv.pop(1)\n"
