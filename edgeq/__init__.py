@@ -11,7 +11,7 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = ["Runtime", "Action", "ModelSpec", "EdgeqError", "__version__"]
+__all__ = ["Runtime", "Action", "ModelSpec", "ClosedLoop", "EdgeqError", "__version__"]
 
 
 def __getattr__(name: str) -> Any:  # PEP 562: lazy public names
@@ -19,6 +19,10 @@ def __getattr__(name: str) -> Any:  # PEP 562: lazy public names
         from .runtime import runtime
 
         return getattr(runtime, name)
+    if name == "ClosedLoop":
+        from .runtime.closed_loop import ClosedLoop
+
+        return ClosedLoop
     if name == "ModelSpec":
         from .runtime.spec import ModelSpec
 

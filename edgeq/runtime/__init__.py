@@ -10,6 +10,8 @@ package, never the reverse.
   input/output contract that travels inside its file (``onnx_meta.py`` reads it);
 - ``preprocess.py`` / ``postprocess.py`` / ``geometry.py``: VPG's normalisation, rotations,
   un-rotation, upsampling and argmax; ``camera.py``: heightmap from a camera frame;
+- :class:`ClosedLoop` (``closed_loop.py``): decisions on the newest camera frame in a background
+  thread, smoothed targets (``filters.py``: One Euro), loop figures (``loop_stats.py``);
 - ``timing.py``: per-stage step timings; ``backends/``: the backend table and one file per
   backend (the torch ones import torch only when built); ``trt/``: TensorRT engines at run time.
 """
@@ -17,7 +19,8 @@ package, never the reverse.
 from __future__ import annotations
 
 from .action import Action
+from .closed_loop import ClosedLoop
 from .runtime import Runtime
 from .spec import ModelSpec
 
-__all__ = ["Runtime", "Action", "ModelSpec"]
+__all__ = ["Runtime", "Action", "ModelSpec", "ClosedLoop"]
