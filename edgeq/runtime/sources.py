@@ -59,3 +59,30 @@ def replay(frames: Sequence[Any], hz: float, loop: bool = True, limit: Optional[
         return color, depth, stamp
 
     return PacedSource(make, hz, limit)
+
+
+def run_replay(runtime: Any, frames: Sequence[Any], hz: float, seconds: float, warmup: int = 3,
+               progress: Optional[Callable[[float], None]] = None, **loop_options: Any) -> Any:
+    """A :class:`~edgeq.runtime.closed_loop.ClosedLoop` on ``frames`` replayed at ``hz`` for ``seconds``.
+
+    ``warmup`` steps on the first frame run first, outside the figures (a backend's first calls
+    are slow). Returns the stopped loop: ``stats_dict()``, ``stats_text()``, ``latest()``.
+    """
+    from .closed_loop import ClosedLoop
+
+    if not seconds > 0:
+        raise EdgeqError(f"seconds {seconds!r} is not accepted; expected > 0")
+    if len(frames) == 0:
+        raise EdgeqError("replay needs at least one heightmap; the sequence is empty")
+    color, depth = frames[0]
+    for _ in range(max(0, int(warmup))):
+        runtime.step(color, depth, previous=None)
+    runtime.reset_stats()
+    loop = ClosedLoop(runtime, replay(frames, hz), **loop_options)
+    with loop:
+        begin = time.perf_counter()
+        while time.perf_counter() - begin < seconds and loop.running:
+            loop.wait(timeout=0.25)
+            if progress is not None:
+                progress(time.perf_counter() - begin)
+    return loop

@@ -33,8 +33,8 @@ def _pct(a: np.ndarray) -> Dict[str, float]:
 
 
 def track(runtime: Any, config: SceneConfig, hz: float = 30.0, seconds: float = 20.0, render: str = "process",
-          smoothing: Union[Smoothing, Mapping[str, Any], None] = None, settle_s: float = 1.0,
-          progress: Optional[Callable[[float], None]] = None) -> Dict[str, Any]:
+          smoothing: Union[Smoothing, Mapping[str, Any], None] = None, track_mode: str = "grasp",
+          settle_s: float = 1.0, progress: Optional[Callable[[float], None]] = None) -> Dict[str, Any]:
     """Run the loop for ``seconds`` on the moving block; the report (figures, errors, series)."""
     camera = make_camera(config, hz, render)
     decisions: List[Decision] = []
@@ -48,7 +48,7 @@ def track(runtime: Any, config: SceneConfig, hz: float = 30.0, seconds: float = 
         runtime.reset_stats()
         t0 = time.perf_counter()
         camera.start(t0)
-        loop = ClosedLoop(runtime, camera, smoothing=smoothing, callback=decisions.append)
+        loop = ClosedLoop(runtime, camera, track=track_mode, smoothing=smoothing, callback=decisions.append)
         with loop:
             begin = time.perf_counter()
             while time.perf_counter() - begin < seconds:
@@ -62,7 +62,7 @@ def track(runtime: Any, config: SceneConfig, hz: float = 30.0, seconds: float = 
         camera.close()
     report = score(decisions, config, t0, settle_s)
     report.update({"loop": stats, "smoothing": loop.smoothing.to_dict(), "hz": hz, "seconds": seconds,
-                   "render": render, "scene": config.to_dict(), "camera_skipped": camera.skipped,
+                   "render": render, "track": track_mode, "scene": config.to_dict(), "camera_skipped": camera.skipped,
                    "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
                    "model": str(getattr(runtime, "model_path", "")), "runtime": runtime.describe()})
     return report

@@ -1,0 +1,139 @@
+"""``edgeq loop``: the closed loop (:class:`edgeq.ClosedLoop`) on a replayed log or a moving block.
+
+``--frames DIR --hz 30``: a VPG log or ``.npz`` folder replayed as a camera (robot side: no torch,
+no simulator). ``--sim --moving line|circle|hand``: one block moved along a path in the PyBullet
+simulator (``edgeq.sim.moving``), scored for how closely the smoothed target follows it. Both
+print the loop's figures; ``--json`` writes them, ``--plot`` a PNG of target vs block path.
+Imports are inside the command, so ``edgeq --help`` stays light; Python 3.8 syntax.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import typer
+
+from ..errors import EdgeqError
+
+
+def _smoothing(pos_cutoff: Optional[float], pos_beta: Optional[float], angle_cutoff: Optional[float],
+               angle_beta: Optional[float], d_cutoff: Optional[float]) -> Optional[Dict[str, Any]]:
+    """The smoothing options given on the command line (the rest: the model spec's or defaults)."""
+    pos = {k: v for k, v in (("min_cutoff", pos_cutoff), ("beta", pos_beta), ("d_cutoff", d_cutoff)) if v is not None}
+    ang = {k: v for k, v in (("min_cutoff", angle_cutoff), ("beta", angle_beta), ("d_cutoff", d_cutoff)) if v is not None}
+    out = {k: v for k, v in (("position", pos), ("angle", ang)) if v}
+    return out or None
+
+
+def _bar(seconds: float, enabled: bool) -> Any:
+    """A progress bar over the run's seconds and the ``advance(elapsed_s)`` that moves it."""
+    from ..progress import Bar
+
+    total = max(1, int(round(seconds)))
+    bar = Bar("loop", total, enabled=enabled)
+    done = [0]
+
+    def advance(elapsed: float) -> None:
+        n = min(int(elapsed), total) - done[0]
+        if n > 0:
+            bar.advance(n)
+            done[0] += n
+
+    return bar, advance
+
+
+def loop_cmd(
+    model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
+    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."),
+    frames: Optional[Path] = typer.Option(None, "--frames", help="VPG log or .npz folder replayed as the camera."),
+    sim: bool = typer.Option(False, "--sim", help="A block moving in the simulator instead of --frames."),
+    moving: str = typer.Option("line", "--moving", help="--sim path: line, circle or hand."),
+    speed: float = typer.Option(0.05, "--speed", help="--sim block speed, m/s."),
+    shape: str = typer.Option("long_box", "--shape", help="--sim block shape (edgeq.sim.SHAPES)."),
+    size: float = typer.Option(0.08, "--size", help="--sim path size, m (line half-length, circle radius)."),
+    render: str = typer.Option("process", "--render", help="--sim renderer: process (own GIL) or thread."),
+    hz: float = typer.Option(30.0, "--hz", help="Camera rate, frames per second."),
+    seconds: float = typer.Option(20.0, "--seconds", help="How long the loop runs."),
+    track: str = typer.Option("grasp", "--track", help="Target: the best grasp (paper) or the best action."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Backend threads [default: the backend's]."),
+    pos_cutoff: Optional[float] = typer.Option(None, "--pos-min-cutoff", help="One Euro position min cutoff, Hz."),
+    pos_beta: Optional[float] = typer.Option(None, "--pos-beta", help="One Euro position beta, Hz per m/s."),
+    angle_cutoff: Optional[float] = typer.Option(None, "--angle-min-cutoff", help="One Euro angle min cutoff, Hz."),
+    angle_beta: Optional[float] = typer.Option(None, "--angle-beta", help="One Euro angle beta, Hz per deg/s."),
+    d_cutoff: Optional[float] = typer.Option(None, "--d-cutoff", help="One Euro speed cutoff, Hz (both)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures (and --sim series) as JSON."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="--sim: PNG of target vs block path and errors."),
+    seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Closed loop: decide on the newest frame in the background, smooth the target, report rate and latency."""
+    if (frames is None) == (not sim):
+        raise EdgeqError("give exactly one of --frames DIR or --sim")
+    if not seconds > 0:
+        raise EdgeqError(f"--seconds {seconds!r} is not accepted; expected > 0")
+    if plot is not None and not sim:
+        raise EdgeqError("--plot draws the target against the block's path; it needs --sim")
+    smoothing = _smoothing(pos_cutoff, pos_beta, angle_cutoff, angle_beta, d_cutoff)
+    from ..runtime import Runtime
+
+    rt = Runtime(model, backend=backend, threads=threads)
+    typer.echo(f"{rt.describe()}; camera {hz:g} Hz, {seconds:g} s, load {os.getloadavg()[0]:.2f}", err=True)
+    bar, advance = _bar(seconds, progress)
+    try:
+        if sim:
+            report = _sim(rt, moving, speed, shape, size, render, hz, seconds, track, smoothing, seed, advance)
+        else:
+            report = _frames(rt, frames, hz, seconds, track, smoothing, advance)
+    finally:
+        bar.close()
+        rt.close()
+    from ..runtime.loop_stats import format_summary
+
+    typer.echo(format_summary(report["loop"]))
+    if sim:
+        from ..sim.tracking import format_tracking
+
+        typer.echo(format_tracking(report))
+    la = report["loadavg_after"]
+    typer.echo(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}" + (" (figures taken under load)" if la[0] > 1.5 else ""))
+    if json_path is not None:
+        from ..fileio import atomic_path
+
+        with atomic_path(json_path) as tmp:
+            Path(tmp).write_text(json.dumps(report, indent=1))
+        typer.echo(f"wrote {json_path}")
+    if plot is not None:
+        from ..sim.tracking import write_png
+
+        typer.echo(f"wrote {write_png(report, plot)}")
+
+
+def _frames(rt: Any, folder: Path, hz: float, seconds: float, track: str, smoothing: Any, advance: Any) -> Dict[str, Any]:
+    from ..data import open_source
+    from ..runtime.sources import run_replay
+
+    source = open_source(folder)
+    before = os.getloadavg()
+    loop = run_replay(rt, source, hz, seconds, progress=advance, track=track, smoothing=smoothing)
+    return {"loop": loop.stats_dict(), "smoothing": loop.smoothing.to_dict(), "frames": str(folder),
+            "frames_count": len(source), "hz": hz, "seconds": seconds, "runtime": rt.describe(),
+            "loadavg_before": list(before), "loadavg_after": list(os.getloadavg())}
+
+
+def _sim(rt: Any, moving: str, speed: float, shape: str, size: float, render: str, hz: float, seconds: float,
+         track: str, smoothing: Any, seed: int, advance: Any) -> Dict[str, Any]:
+    from ..sim.moving import BlockPath, SceneConfig
+    from ..sim.tracking import track as run_tracking
+
+    s = rt.spec
+    config = SceneConfig(BlockPath(moving, speed, size=size, seed=seed), shape, s.workspace, s.resolution,
+                         tuple(s.heightmap_size))
+    return run_tracking(rt, config, hz=hz, seconds=seconds, render=render, smoothing=smoothing, track_mode=track,
+                        progress=advance)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("loop")(loop_cmd)
