@@ -156,8 +156,13 @@ class AngleFilter:
         return float(self._f(u, t)) % self.period
 
 
-DEFAULT_POSITION = OneEuroParams(min_cutoff=1.0, beta=20.0, d_cutoff=1.0)  # beta per m/s
-DEFAULT_ANGLE = OneEuroParams(min_cutoff=1.0, beta=0.02, d_cutoff=1.0)  # beta per deg/s
+# Defaults chosen on recorded raw targets of the shipped FCN 160-4L (INT8) following a block at
+# 5 cm/s on the line, circle and hand paths (docs/closed_loop.md): position error is set by the
+# policy's 3.4 cm grid of candidate pixels and barely depends on them; for the angle, beta trades
+# jitter on a still block (the line: raw picks alternate between rotations) against lag while the
+# block turns (the circle: 36 deg/s).
+DEFAULT_POSITION = OneEuroParams(min_cutoff=1.0, beta=10.0, d_cutoff=1.0)  # beta: Hz per m/s
+DEFAULT_ANGLE = OneEuroParams(min_cutoff=1.0, beta=0.002, d_cutoff=1.0)  # beta: Hz per deg/s
 
 
 @dataclass(frozen=True)

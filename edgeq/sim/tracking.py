@@ -80,6 +80,7 @@ def score(decisions: List[Decision], config: SceneConfig, t0: float, settle_s: f
         rows.append((d.ready - t0, bx, by, axis, d.smoothed.position[0], d.smoothed.position[1], d.smoothed.angle_deg,
                      d.raw.position[0], d.raw.position[1], d.raw.angle_deg, d.action.angle_deg, cx, cy, axis_c, period))
     a = np.asarray(rows, dtype=np.float64).reshape(-1, 15)
+    stamps = [d.stamp - t0 for d in decisions]
     t = a[:, 0]
     period = a[0, 14] if len(a) else 180.0
     err = np.hypot(a[:, 4] - a[:, 1], a[:, 5] - a[:, 2]) * 100.0
@@ -103,7 +104,7 @@ def score(decisions: List[Decision], config: SceneConfig, t0: float, settle_s: f
         "raw_180_flips": int(np.sum(np.abs(raw360 - 180.0) <= 1e-6)),
         "smoothed_max_angle_step_deg": float(steps.max()) if steps.size else 0.0,
         "smoothed_max_position_step_cm": float(moved.max()) if moved.size else 0.0,
-        "series": {"t": t.tolist(), "block_x": a[:, 1].tolist(), "block_y": a[:, 2].tolist(),
+        "series": {"t": t.tolist(), "capture_t": stamps, "block_x": a[:, 1].tolist(), "block_y": a[:, 2].tolist(),
                    "block_axis_deg": a[:, 3].tolist(), "target_x": a[:, 4].tolist(), "target_y": a[:, 5].tolist(),
                    "target_angle_deg": a[:, 6].tolist(), "raw_x": a[:, 7].tolist(), "raw_y": a[:, 8].tolist(),
                    "raw_angle_deg": a[:, 9].tolist(), "position_error_cm": err.tolist(),
