@@ -45,6 +45,18 @@ def _bar(seconds: float, enabled: bool) -> Any:
     return bar, advance
 
 
+def _check(track: str, hz: float, smoothing: Optional[Dict[str, Any]]) -> None:
+    """Refuse bad options before the model loads."""
+    from ..runtime.closed_loop import TRACK_MODES
+    from ..runtime.filters import Smoothing
+
+    if track not in TRACK_MODES:
+        raise EdgeqError(f"track '{track}' is not accepted; valid: {', '.join(TRACK_MODES)}")
+    if not 0 < hz <= 10000:
+        raise EdgeqError(f"--hz {hz!r}: camera rate is not accepted; expected a number in (0, 10000]")
+    Smoothing.resolve(smoothing)
+
+
 def loop_cmd(
     model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."),
@@ -77,6 +89,13 @@ def loop_cmd(
     if plot is not None and not sim:
         raise EdgeqError("--plot draws the target against the block's path; it needs --sim")
     smoothing = _smoothing(pos_cutoff, pos_beta, angle_cutoff, angle_beta, d_cutoff)
+    _check(track, hz, smoothing)
+    if sim:
+        from ..sim.moving import RENDER_MODES, BlockPath
+
+        BlockPath(moving, speed, size=size, seed=seed)  # bad path values fail before the model loads
+        if render not in RENDER_MODES:
+            raise EdgeqError(f"--render '{render}' is not accepted; valid: {', '.join(RENDER_MODES)}")
     from ..runtime import Runtime
 
     rt = Runtime(model, backend=backend, threads=threads)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
@@ -113,7 +113,7 @@ class ClosedLoop:
     def __init__(
         self,
         runtime: Any,
-        source: Union[Callable[[], Any], Iterator[Any], None] = None,
+        source: Union[Callable[[], Any], Iterable[Any], None] = None,
         *,
         track: str = "grasp",
         smoothing: Union[Smoothing, Mapping[str, Any], None] = None,
@@ -124,7 +124,9 @@ class ClosedLoop:
         if track not in TRACK_MODES:
             raise EdgeqError(f"track '{track}' is not accepted; valid: {', '.join(TRACK_MODES)}")
         if source is not None and not callable(source) and not hasattr(source, "__next__"):
-            raise EdgeqError(f"frame source {type(source).__name__} is neither callable nor an iterator")
+            if not hasattr(source, "__iter__"):
+                raise EdgeqError(f"frame source {type(source).__name__} is neither callable nor iterable")
+            source = iter(source)
         self.runtime = runtime
         self.source = source
         self.track = track

@@ -14,15 +14,21 @@ Paths (``size`` is the half-length of the line, the radius of the circle and of 
   (minimum-jerk) profile at ``speed`` on average, turning it on the way, pausing at each point.
 
 Rendering runs in its own thread (the loop's frame grabber renders at each camera tick) or in its
-own process (``render="process"``: a child with its own PyBullet client and GIL sends frames
-through a pipe). The process keeps the simulator from competing with inference for the GIL.
+own process (``render="process"``: a child interpreter with its own PyBullet client and GIL sends
+frames through a pipe), which keeps the simulator from competing with inference for the GIL.
 """
 
 from __future__ import annotations
 
+import base64
 import math
-import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
 from dataclasses import asdict, dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -208,63 +214,85 @@ class ThreadCamera:
         self.scene.close()
 
 
-def _render_child(conn: Any, config: SceneConfig, hz: float, t0: float, stop: Any) -> None:
-    """The renderer process: a camera at ``hz`` whose frames go through ``conn`` until ``stop``."""
+def _render_child(fd: int, payload: str) -> None:
+    """The renderer process: a camera whose frames go through pipe ``fd`` until the reader closes it."""
+    config, hz, t0 = pickle.loads(base64.b64decode(payload))
+    conn = Connection(fd, readable=False)
     scene = config.build()
     paced = PacedSource(lambda tick, stamp: _frame(scene, stamp, t0), hz)
     try:
         conn.send(("ready", None))
-        while not stop.is_set():
+        while True:
             f = paced()
             conn.send(("frame", (f.color, f.depth, f.stamp, f.meta, paced.skipped)))
     except (BrokenPipeError, EOFError, OSError):
-        pass
+        pass  # the loop closed its end: done
     finally:
         scene.close()
         conn.close()
 
 
 class ProcessCamera:
-    """Renders in a child process (spawned: own PyBullet client, own GIL); frames come by pipe."""
+    """Renders in a child interpreter (own PyBullet client, own GIL); frames come through a pipe.
+
+    The child is a fresh ``python -c`` (not multiprocessing's spawn, which re-runs the parent's
+    main script and so cannot start from an unguarded console script such as ``edgeq``).
+    """
 
     def __init__(self, config: SceneConfig, hz: float) -> None:
         self.config, self.hz = config, float(hz)
         self.skipped = 0
-        self._proc: Any = None
-        self._ctx = mp.get_context("spawn")
-        self._stop = self._ctx.Event()
+        self._proc: Optional[subprocess.Popen] = None
+        self._conn: Optional[Connection] = None
+        self._closed = False
 
     def start(self, t0: float, timeout: float = 60.0) -> None:
-        recv, send = self._ctx.Pipe(duplex=False)
-        self._proc = self._ctx.Process(target=_render_child, args=(send, self.config, self.hz, t0, self._stop),
-                                       name="edgeq-sim-camera", daemon=True)
-        self._proc.start()
-        send.close()
-        self._conn = recv
-        if not recv.poll(timeout) or recv.recv()[0] != "ready":
+        r, w = os.pipe()
+        payload = base64.b64encode(pickle.dumps((self.config, self.hz, t0))).decode("ascii")
+        code = f"from edgeq.sim.moving import _render_child; _render_child({w}, {payload!r})"
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])  # where this edgeq package is imported from
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
+        self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(w,), env=env,
+                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        os.close(w)
+        self._conn = Connection(r, writable=False)
+        if not self._conn.poll(timeout) or self._conn.recv()[0] != "ready":
+            code_ = self._proc.poll()
             self.close()
-            raise EdgeqError(f"the simulator's renderer process did not start within {timeout:g} s")
+            raise EdgeqError(f"the simulator's renderer process did not start within {timeout:g} s"
+                             + (f" (exit code {code_})" if code_ is not None else ""))
 
     def __call__(self) -> Optional[Frame]:
-        while not self._stop.is_set():
-            if self._conn.poll(0.2):
+        conn, proc = self._conn, self._proc
+        if conn is None or proc is None:
+            raise EdgeqError("the simulator camera is not started; call start(t0) first")
+        while not self._closed:
+            if conn.poll(0.2):
                 try:
-                    _, (color, depth, stamp, meta, skipped) = self._conn.recv()
-                except EOFError:
-                    return None
+                    _, (color, depth, stamp, meta, skipped) = conn.recv()
+                except (EOFError, OSError):
+                    if self._closed:
+                        return None
+                    raise EdgeqError(f"the simulator's renderer process died (exit code {proc.wait()})") from None
                 self.skipped = skipped
                 return Frame(color, depth, stamp, meta=meta)
-            if not self._proc.is_alive():
-                raise EdgeqError(f"the simulator's renderer process died (exit code {self._proc.exitcode})")
+            if proc.poll() is not None:
+                raise EdgeqError(f"the simulator's renderer process died (exit code {proc.returncode})")
         return None
 
     def close(self) -> None:
-        self._stop.set()
+        """Close the pipe (the child ends at its next frame), then reap the child."""
+        self._closed = True
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
         if self._proc is not None:
-            self._proc.join(5.0)
-            if self._proc.is_alive():
+            try:
+                self._proc.wait(5.0)
+            except subprocess.TimeoutExpired:
                 self._proc.terminate()
-                self._proc.join(2.0)
+                self._proc.wait(2.0)
             self._proc = None
 
 
