@@ -157,11 +157,13 @@ class AngleFilter:
 
 
 # Defaults chosen on recorded raw targets of the shipped FCN 160-4L (INT8) following a block at
-# 5 cm/s on the line, circle and hand paths (docs/closed_loop.md): position error is set by the
-# policy's 3.4 cm grid of candidate pixels and barely depends on them; for the angle, beta trades
-# jitter on a still block (the line: raw picks alternate between rotations) against lag while the
-# block turns (the circle: 36 deg/s).
-DEFAULT_POSITION = OneEuroParams(min_cutoff=1.0, beta=10.0, d_cutoff=1.0)  # beta: Hz per m/s
+# 5 cm/s on the line, circle and hand paths (docs/closed_loop.md). The position error is set by
+# the policy's 3.4 cm grid of candidate pixels and barely depends on them; beta 2 keeps the
+# smoothed steps small when the pick switches grid points, smooths 1 cm jitter at 30 Hz to a
+# quarter, and still lets a 15 cm jump to another object through 90 % within 5 frames. For the
+# angle, beta trades jitter on a still block (the line: raw picks alternate between rotations)
+# against lag while the block turns (the circle: 36 deg/s).
+DEFAULT_POSITION = OneEuroParams(min_cutoff=1.0, beta=2.0, d_cutoff=1.0)  # beta: Hz per m/s
 DEFAULT_ANGLE = OneEuroParams(min_cutoff=1.0, beta=0.002, d_cutoff=1.0)  # beta: Hz per deg/s
 
 

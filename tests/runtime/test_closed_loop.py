@@ -76,20 +76,21 @@ def test_one_euro_equals_paper_pseudocode_on_noisy_irregular_signal() -> None:
 def test_jitter_is_smoothed_but_a_jump_passes_quickly() -> None:
     rng = np.random.default_rng(1)
     dt, n = 1 / 30, 300
-    still = 0.5 + rng.normal(0.0, 0.01, size=n)  # a still object, 1 cm jitter
-    params = OneEuroParams(1.0, 20.0, 1.0)
-    f = OneEuroFilter(params)
+    still = 0.5 + rng.normal(0.0, 0.01, size=n)  # a still object, 1 cm jitter, 30 Hz
+    f = OneEuroFilter(Smoothing().position)  # the defaults
     out = np.array([f(x, i * dt) for i, x in enumerate(still)])
-    assert np.std(out[30:]) < 0.5 * np.std(still[30:])  # a plain 1 Hz low-pass at 30 Hz: 0.31
+    assert np.std(out[30:]) < 0.35 * np.std(still[30:])
     # then the target jumps 15 cm to another object: the speed term opens the filter
     jump = [f(0.65, (n + i) * dt) for i in range(10)]
-    slow = OneEuroFilter(OneEuroParams(1.0, 0.0, 1.0))  # same filter without the speed term
-    for i, x in enumerate(out):
+    slow = OneEuroFilter(OneEuroParams(1.0, 0.0, 1.0))  # the same filter without the speed term
+    for i, x in enumerate(still):
         slow(x, i * dt)
+    last_slow = slow.value
     jump_slow = [slow(0.65, (n + i) * dt) for i in range(10)]
-    covered = (np.array(jump) - out[-1]) / 0.15
-    covered_slow = (np.array(jump_slow) - out[-1]) / 0.15
+    covered = (np.array(jump) - out[-1]) / (0.65 - out[-1])
+    covered_slow = (np.array(jump_slow) - last_slow) / (0.65 - last_slow)
     assert covered[4] > 0.85  # within 5 frames (0.17 s) most of the way
+    assert covered_slow[4] < 0.65  # a plain 1 Hz low-pass: 1 - (1 - 0.173)^5 = 0.61
     assert np.all(covered > covered_slow)
 
 
