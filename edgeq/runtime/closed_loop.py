@@ -355,8 +355,7 @@ class ClosedLoop:
 
     def stats_dict(self) -> Dict[str, Any]:
         """The loop's figures (``loop_stats``) with the runtime's per-stage timings under ``stages``."""
-        stats = getattr(self.runtime, "stats", None)
-        stages = {k: v.to_dict() for k, v in stats.items()} if isinstance(stats, dict) else None
+        stages = _stages(self.runtime)
         with self._cond:
             return self.stats.summary(stages)
 
@@ -373,3 +372,15 @@ def _spec_smoothing(runtime: Any) -> Optional[Mapping[str, Any]]:
     if not isinstance(layer, Mapping):
         raise EdgeqError(f"model spec extra 'closed_loop' must be a mapping, got {type(layer).__name__}")
     return layer.get("smoothing")
+
+
+def _stages(runtime: Any) -> Optional[Dict[str, Any]]:
+    """The runtime's per-stage timings; read while the worker may be appending to them."""
+    for _ in range(5):
+        try:
+            stats = getattr(runtime, "stats", None)
+        except RuntimeError:  # "deque mutated during iteration": a step finished meanwhile
+            time.sleep(0.001)
+            continue
+        return {k: v.to_dict() for k, v in stats.items()} if isinstance(stats, dict) else None
+    return None
