@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup test test-fast lint bench info clean
+.PHONY: setup test test-fast lint bench info clean trt-surfaces
 
 setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO and dev extras
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,9 @@ bench:  ## headline comparison: FCN 160-4L torch / ORT fp32 / ORT int8 / OpenVIN
 
 info:  ## the paper's Table 1, counted exactly
 	$(BIN)/edgeq info --all
+
+trt-surfaces:  ## re-record tests/trt/surfaces/*.json from TensorRT's binding wheels (network, cc); TRT_SOURCES=DIR adds 8.5
+	$(BIN)/python tests/trt/record_surfaces.py $(if $(TRT_SOURCES),--sources $(TRT_SOURCES))
 
 clean:
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
