@@ -50,12 +50,20 @@ def bench_cmd(
         typer.echo(f"wrote {write_plot(report, plot)}")
 
 
-def backends_cmd() -> None:
-    """List the backends: name, whether its library is installed, the extra, what it runs."""
-    from ..runtime.backends import list_backends
+def backends_cmd(
+    explain: bool = typer.Option(False, "--explain", help="Say why each backend can or cannot start here, and what auto picks."),
+) -> None:
+    """List the backends: name, whether it can start here (or the extra to install), what it runs."""
+    from ..runtime.backends import explain as explain_lines
+    from ..runtime.backends import install_hint, list_backends
 
+    if explain:
+        for line in explain_lines():
+            typer.echo(line)
+        return
     for b in list_backends():
-        mark = "yes" if b.available() else f"no (pip install 'edgeq[{b.extra}]')" if b.extra else "no"
+        why = b.why_not()
+        mark = "yes" if why is None else f"no ({install_hint(b)})" if not b.available() else f"no ({why})"
         typer.echo(f"{b.name:<10} {'/'.join(b.suffixes):<13} available: {mark:<36} {b.description}")
 
 

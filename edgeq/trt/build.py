@@ -1,33 +1,46 @@
-"""Build TensorRT engines from edgeq ONNX files, and run them. Torch-free, Python 3.8.
+"""Build TensorRT engines from edgeq ONNX files, with Polygraphy. Torch-free, Python 3.8.
 
-``build_engine`` parses the ONNX with TensorRT's parser, fixes the optimization profile to the
-decision batch (min = opt = max = ``(K, 4, R, R)``, K = 16), and builds:
+Polygraphy (NVIDIA's, pure Python, TensorRT >= 8.5) parses the ONNX (``NetworkFromOnnxBytes``),
+makes the builder config (``CreateConfig``: precision flags, the fixed decision-batch profile
+min = opt = max = ``(K, 4, R, R)``, workspace pool, DLA with GPU fallback), calibrates
+(``Calibrator``) and builds (``EngineBytesFromNetwork``). edgeq decides what to ask for per
+TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
 
-- ``fp16``: ``BuilderFlag.FP16`` on an fp32 ONNX;
-- ``int8`` explicit: ``BuilderFlag.INT8`` (+ FP16 for the float head) on a QDQ ONNX
-  (``edgeq calibrate`` or ``edgeq qat``): the scales are in the graph, no calibrator; GPU only;
-- ``int8`` implicit: ``BuilderFlag.INT8`` + FP16 on an fp32 ONNX with an
-  ``IInt8EntropyCalibrator2`` fed by the runtime's Preprocessor; the cache is written for reuse
-  (and for ``trtexec --calib=``). Needed for DLA; deprecated from TensorRT 10.1 (warns);
-- optional DLA core with GPU fallback (fp16 or implicit int8 only).
+- ``fp16``: FP16 flag on the fp32 ONNX before 10.12; from 10.12 a strongly typed network of an
+  fp16 copy of the ONNX (:mod:`edgeq.trt.fp16`, float32 I/O kept);
+- ``int8`` explicit (a QDQ ONNX from ``edgeq calibrate`` / ``edgeq qat``): INT8 + FP16 flags
+  before 10.12, a strongly typed network from 10.12; GPU only;
+- ``int8`` implicit (fp32 ONNX + entropy-v2 calibration through the runtime's Preprocessor, a
+  verbatim trtexec-readable cache): 8.5-10.x, a visible notice from 10.1, refused on 11;
+- optional DLA core (fp16 or implicit int8) with GPU fallback.
 
-The engine, its sidecar (:mod:`edgeq.runtime.trt.engine_info`) and the calibration cache are written
-atomically; :class:`edgeq.runtime.trt.runner.EngineRunner` runs them on the robot.
+The engine, its sidecar and the calibration cache (+ its own sidecar) are written atomically;
+:class:`edgeq.runtime.trt.runner.EngineRunner` runs them on the robot.
 """
 
 from __future__ import annotations
 
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 from ..errors import EdgeqError
 from ..fileio import atomic_path, file_sha256
-from ..runtime.onnx_meta import OUTPUT_NAME, read_spec
+from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
 from ..runtime.trt import compat
 from ..runtime.trt.engine_info import EngineInfo, write_engine_info
-from .calibrator import CalibrationBatches, Heightmap, make_entropy_calibrator, read_cache
+from .calibrator import (
+    CalibrationBatches,
+    Heightmap,
+    check_cache,
+    make_calibrator,
+    read_cache,
+    write_cache,
+    write_cache_facts,
+)
 
 QDQ_PRECISIONS = ("int8-qdq",)
 DEFAULT_WORKSPACE = 1 << 30  # 1 GiB: plenty for FCN tactics, fits Xavier NX's 8 GB shared memory
@@ -70,29 +83,89 @@ def resolve_int8_mode(precision: str, int8_mode: Optional[str], onnx_precision: 
     return mode
 
 
-def _parse_onnx(trt: Any, builder: Any, logger: Any, onnx_path: Path, version: Tuple[int, ...]) -> Any:
-    network = builder.create_network(compat.network_flags(trt, version))
-    parser = trt.OnnxParser(network, logger)
-    if not parser.parse(onnx_path.read_bytes()):
-        errors = [str(parser.get_error(i)) for i in range(parser.num_errors)]
-        first = errors[0].strip().splitlines()[0] if errors else "unknown parser error"
-        raise EdgeqError(f"TensorRT cannot parse '{onnx_path.name}': {first[:300]}")
-    return network, parser
+@dataclass(frozen=True)
+class BuildPlan:
+    """What edgeq asks TensorRT for, given the version, precision and int8 mode."""
+
+    strongly_typed: bool  # precision from the ONNX types (10.12+)
+    fp16_flag: bool  # BuilderFlag.FP16 (weakly typed only)
+    int8_flag: bool  # BuilderFlag.INT8 (weakly typed only)
+    convert_fp16: bool  # build from an fp16 copy of the ONNX
+    calibrate: bool  # implicit INT8: a calibrator (or its cache)
+    notice: Optional[str] = None  # printed before building
 
 
-def _input_profile(trt: Any, builder: Any, network: Any, shape: Tuple[int, int, int, int]) -> Tuple[Optional[Any], str]:
-    """The fixed batch profile (None when the ONNX input is static and already that shape)."""
-    if network.num_inputs != 1 or network.num_outputs != 1:
-        raise EdgeqError(f"edgeq models have 1 input and 1 output; this ONNX has {network.num_inputs} and {network.num_outputs}")
-    inp = network.get_input(0)
-    dims = tuple(inp.shape)
-    if len(dims) != 4 or any(d not in (-1, s) for d, s in zip(dims, shape)):
-        raise EdgeqError(f"ONNX input '{inp.name}' has shape {dims}; expected {shape} (or dynamic batch)")
-    if -1 not in dims:
-        return None, inp.name
-    profile = builder.create_optimization_profile()
-    profile.set_shape(inp.name, shape, shape, shape)  # the decision batch, fixed
-    return profile, inp.name
+def plan_build(version: Tuple[int, ...], precision: str, int8_mode: Optional[str]) -> BuildPlan:
+    """The build path for this TensorRT ``version`` (refuses implicit INT8 on 11 in one line)."""
+    if int8_mode == "implicit":
+        compat.refuse_implicit_int8(version)
+        return BuildPlan(False, True, True, False, True, compat.implicit_int8_notice(version))
+    typed = compat.strongly_typed(version)
+    if precision == "fp16":
+        return BuildPlan(typed, not typed, False, typed, False)
+    return BuildPlan(typed, not typed, not typed, False, False)
+
+
+def _dla_config(dla_core: int) -> Any:
+    """PostprocessConfig hook: the requested DLA core (Polygraphy's CreateConfig picks core 0)."""
+
+    def apply(builder: Any, network: Any, config: Any) -> None:
+        cores = int(builder.num_DLA_cores)
+        if dla_core >= cores:
+            raise EdgeqError(f"DLA core {dla_core} does not exist; this device has {cores}")
+        config.DLA_core = int(dla_core)
+
+    return apply
+
+
+def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: str, shape: Tuple[int, ...],
+                     workspace: int, dla_core: Optional[int], calibrator: Any) -> bytes:
+    """Network from the ONNX bytes, config, build: the serialized engine (Polygraphy's loaders)."""
+    from polygraphy.backend.trt import (
+        CreateConfig,
+        EngineBytesFromNetwork,
+        NetworkFromOnnxBytes,
+        PostprocessConfig,
+        Profile,
+    )
+
+    network = NetworkFromOnnxBytes(model_bytes, strongly_typed=plan.strongly_typed or None)
+    profile = Profile().add(input_name, min=shape, opt=shape, max=shape)  # the decision batch, fixed
+    config: Any = CreateConfig(
+        fp16=plan.fp16_flag, int8=plan.int8_flag, profiles=[profile], calibrator=calibrator,
+        memory_pool_limits={trt.MemoryPoolType.WORKSPACE: int(workspace)},
+        use_dla=dla_core is not None, allow_gpu_fallback=dla_core is not None,
+    )
+    if dla_core is not None:
+        config = PostprocessConfig(config, _dla_config(dla_core))
+    return bytes(EngineBytesFromNetwork(network, config)())
+
+
+def _run_build(trt: Any, version: Tuple[int, ...], onnx_name: str, *args: Any) -> bytes:
+    """:func:`polygraphy_build`, its failures as one-line EdgeqErrors naming the version."""
+    from polygraphy.exception import PolygraphyException
+
+    try:
+        return polygraphy_build(trt, *args)
+    except PolygraphyException as e:
+        first = (str(e).strip().splitlines() or ["(no message)"])[0][:300]
+        raise EdgeqError(f"TensorRT {compat.version_text(version)} could not build '{onnx_name}': {first}") from None
+    except AttributeError as e:  # a name this TensorRT lacks: say so instead of a traceback
+        raise EdgeqError(f"TensorRT {compat.version_text(version)} lacks an API edgeq used ({e}); "
+                         f"edgeq supports TensorRT {compat.SUPPORTED}, please report this") from None
+
+
+def _calibration_source(cache: Path, heightmaps: Optional[Sequence[Heightmap]], expected: Dict[str, Any]) -> Optional[bytes]:
+    """The existing cache to reuse (checked against its sidecar), or None to calibrate afresh."""
+    if heightmaps:
+        if cache.is_file():
+            compat.notice(f"recalibrating with the given calibration data; '{cache.name}' will be replaced")
+        return None
+    existing = read_cache(cache)
+    if existing is None:
+        raise EdgeqError(f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'")
+    check_cache(cache, **expected)
+    return existing
 
 
 def build_engine(
@@ -107,76 +180,58 @@ def build_engine(
     workspace: int = DEFAULT_WORKSPACE,
     device_index: int = 0,
 ) -> EngineInfo:
-    """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts."""
+    """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts.
+
+    Implicit INT8 calibrates on ``calib_heightmaps`` when given (replacing an existing cache),
+    otherwise reuses ``calib_cache`` after checking its sidecar.
+    """
     onnx_path, engine_path = Path(onnx_path), Path(engine_path)
     spec, onnx_info = read_spec(onnx_path)
     mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
-    cache = Path(calib_cache) if calib_cache is not None else (default_cache_path(engine_path) if mode == "implicit" else None)
-    if mode == "implicit" and read_cache(cache) is None and not calib_heightmaps:
-        raise EdgeqError(
-            f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'"
-        )
     trt = compat.import_tensorrt("building TensorRT engines")
     version = compat.tensorrt_version(trt)
+    plan = plan_build(version, precision, mode)
     dev = compat.CudaDevice(device_index)
+    name, cc = dev.name, dev.compute_capability
+    onnx_sha = file_sha256(onnx_path)
+    input_name = str(onnx_info.get("input_name", INPUT_NAME))
     shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
-    logger = trt.Logger(trt.Logger.WARNING)
-    calibrator = None
-    try:
+    cache = Path(calib_cache) if calib_cache is not None else default_cache_path(engine_path)
+    facts = {"trt_version": str(trt.__version__), "device_name": name, "compute_capability": cc, "source_onnx_sha256": onnx_sha}
+    calib_facts: Dict[str, Any] = {}
+    existing = _calibration_source(cache, calib_heightmaps, facts) if plan.calibrate else None
+    if plan.notice:
+        compat.notice(plan.notice)
+    model_bytes = onnx_path.read_bytes()
+    if plan.convert_fp16:
+        from .fp16 import to_fp16_bytes
+
+        model_bytes = to_fp16_bytes(model_bytes, onnx_path.name)
+    with tempfile.TemporaryDirectory(prefix=".edgeq-calib-", dir=str(engine_path.parent)) as scratch:
+        scratch_cache = Path(scratch) / "cache"
+        calibrator = batches = None
+        if plan.calibrate:
+            if existing is not None:
+                scratch_cache.write_bytes(existing)
+            else:
+                batches = CalibrationBatches(calib_heightmaps or [], Preprocessor(spec), calib_images)
+                calib_facts["images"] = len(batches)
+            calibrator = make_calibrator(batches, input_name, scratch_cache)
         with dev:
-            builder = trt.Builder(logger)
-            network, _parser = _parse_onnx(trt, builder, logger, onnx_path, version)
-            config = builder.create_builder_config()
-            compat.set_workspace(trt, config, workspace)
-            profile, input_name = _input_profile(trt, builder, network, shape)
-            if profile is not None:
-                config.add_optimization_profile(profile)
-            config.set_flag(trt.BuilderFlag.FP16)  # int8 builds too: layers left in float run fp16
-            calib_facts: Dict[str, Any] = {}
-            if precision == "int8":
-                config.set_flag(trt.BuilderFlag.INT8)
-            if mode == "implicit":
-                compat.warn_if_calibrator_deprecated(version)
-                batches = None
-                if read_cache(cache) is None:
-                    batches = CalibrationBatches(calib_heightmaps or [], Preprocessor(spec), calib_images)
-                    calib_facts["images"] = len(batches)
-                calibrator = make_entropy_calibrator(trt, dev.cuda, batches, cache)
-                config.int8_calibrator = calibrator
-                if profile is not None:
-                    config.set_calibration_profile(profile)
-            if dla_core is not None:
-                if dla_core >= builder.num_DLA_cores:
-                    raise EdgeqError(f"DLA core {dla_core} does not exist; this device has {builder.num_DLA_cores}")
-                config.default_device_type = trt.DeviceType.DLA
-                config.DLA_core = int(dla_core)
-                config.set_flag(trt.BuilderFlag.GPU_FALLBACK)
-            serialized = builder.build_serialized_network(network, config)
-            if serialized is None:
-                raise EdgeqError(f"TensorRT failed to build an engine from '{onnx_path.name}' (see its log above)")
-            data = bytes(memoryview(serialized))
-    finally:
-        if calibrator is not None:
-            calibrator.free()
-        name, cc = dev.name, dev.compute_capability
-        dev.close()
-    if mode == "implicit" and cache is not None and cache.is_file():
-        calib_facts["cache"] = cache.name
-        calib_facts["cache_sha256"] = file_sha256(cache)
+            data = _run_build(trt, version, onnx_path.name, model_bytes, plan, input_name, shape, workspace, dla_core, calibrator)
+        if batches is not None:
+            made = read_cache(scratch_cache)
+            if made is None:
+                raise EdgeqError(f"TensorRT wrote no calibration cache while building '{engine_path.name}'")
+            write_cache(cache, made)
+            write_cache_facts(cache, dict(facts, images=len(batches), spec=spec.to_dict()))
+    if plan.calibrate:
+        calib_facts.update(cache=cache.name, cache_sha256=file_sha256(cache), reused=existing is not None)
     info = EngineInfo(
-        trt_version=str(trt.__version__),
-        device_name=name,
-        compute_capability=cc,
-        precision=precision,
-        int8_mode=mode,
-        dla_core=dla_core,
-        spec=spec.to_dict(),
-        source_onnx_sha256=file_sha256(onnx_path),
-        edgeq_version=_edgeq_version(),
-        input_name=input_name,
-        output_name=str(onnx_info.get("output_name", OUTPUT_NAME)),
-        input_shape=list(shape),
-        calibration=calib_facts,
+        trt_version=str(trt.__version__), device_name=name, compute_capability=cc, precision=precision,
+        int8_mode=mode, dla_core=dla_core, spec=spec.to_dict(), source_onnx_sha256=onnx_sha,
+        edgeq_version=_edgeq_version(), input_name=input_name,
+        output_name=str(onnx_info.get("output_name", OUTPUT_NAME)), input_shape=list(shape), calibration=calib_facts,
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)
@@ -212,16 +267,25 @@ def build_engine_cli(
     dla_core: Optional[int] = None,
     seed: int = 0,
 ) -> Tuple[Path, EngineInfo]:
-    """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it."""
+    """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it.
+
+    Implicit INT8: ``--calib-data`` always (re)calibrates; without it an existing cache is
+    reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
+    """
     onnx_path = Path(onnx_path)
     engine_path = Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
     if engine_path.suffix != ".engine":
         raise EdgeqError(f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)")
     spec, onnx_info = read_spec(onnx_path)
     mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
-    heightmaps = calibration_heightmaps(spec, calib_data, calib_images, seed) if mode == "implicit" else None
+    cache = default_cache_path(engine_path)
+    heightmaps = None
+    if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
+        if calib_data is None:
+            compat.notice("no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better")
+        heightmaps = calibration_heightmaps(spec, calib_data, calib_images, seed)
     info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
-                        default_cache_path(engine_path) if mode == "implicit" else None, dla_core)
+                        cache if mode == "implicit" else None, dla_core)
     return engine_path, info
 
 
@@ -229,7 +293,10 @@ def describe_engine(engine_path: Path, info: EngineInfo) -> str:
     """Two lines for the CLI: what was built, for which device."""
     mode = f" ({info.int8_mode})" if info.int8_mode else ""
     dla = f", DLA core {info.dla_core} + GPU fallback" if info.dla_core is not None else ""
-    cal = f"; calibration cache {info.calibration['cache']}" if info.calibration.get("cache") else ""
+    cal = ""
+    if info.calibration.get("cache"):
+        how = "reused" if info.calibration.get("reused") else f"calibrated on {info.calibration.get('images')} heightmaps"
+        cal = f"; calibration cache {info.calibration['cache']} ({how})"
     return (f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
             f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
             "it runs only there")

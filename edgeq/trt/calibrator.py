@@ -8,8 +8,10 @@ Two parts, so the logic is testable without TensorRT:
 - cache IO: :func:`read_cache` / :func:`write_cache`. The cache file holds the bytes TensorRT
   hands to ``write_calibration_cache``, written verbatim (atomically), so ``trtexec --int8
   --calib=FILE`` reads the same file;
-- :func:`make_entropy_calibrator`: the thin ``trt.IInt8EntropyCalibrator2`` subclass, defined
-  only when TensorRT imports, that copies each batch to the GPU (pycuda) in ``get_batch``.
+- the cache's sidecar ``<cache>.json`` (sha256, TensorRT version, device, source ONNX): a cache
+  that changed since, or was made elsewhere, is refused (:func:`check_cache`);
+- :func:`make_calibrator`: Polygraphy's entropy-v2 ``Calibrator`` fed with those batches (it
+  copies each to the GPU itself).
 
 Calibration caches depend on the GPU and TensorRT version: calibrate on the target device.
 Torch-free, Python 3.8 compatible.
@@ -17,13 +19,14 @@ Torch-free, Python 3.8 compatible.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import atomic_write_bytes
+from ..fileio import atomic_write_bytes, atomic_write_text, file_sha256
 from ..runtime.preprocess import Preprocessor
 
 Heightmap = Tuple[np.ndarray, np.ndarray]  # (uint8 RGB (H,W,3), float metres (H,W))
@@ -100,50 +103,73 @@ def write_cache(path: Union[str, Path], data: Any) -> Path:
     return Path(path)
 
 
-def make_entropy_calibrator(
-    trt: Any, cuda: Any, batches: Optional[CalibrationBatches], cache_path: Optional[Union[str, Path]]
-) -> Any:
-    """A ``trt.IInt8EntropyCalibrator2`` over ``batches`` (None: cache only), caching at ``cache_path``.
+CACHE_SIDECAR_FORMAT = "edgeq-trt-calibration"
 
-    ``cuda`` is ``pycuda.driver`` with a current context. With a cache present and
-    ``batches`` None, TensorRT reads the cache and never asks for a batch.
+
+def cache_sidecar_path(cache_path: Union[str, Path]) -> Path:
+    """``model.calib`` -> ``model.calib.json`` (where and from what the cache was made)."""
+    p = Path(cache_path)
+    return p.with_name(p.name + ".json")
+
+
+def write_cache_facts(cache_path: Union[str, Path], facts: Dict[str, Any]) -> Dict[str, Any]:
+    """Write the cache's sidecar: its sha256 plus ``facts`` (TensorRT, device, ONNX, images)."""
+    full = dict(facts, format=CACHE_SIDECAR_FORMAT, sha256=file_sha256(cache_path))
+    atomic_write_text(cache_sidecar_path(cache_path), json.dumps(full, indent=2, sort_keys=True) + "\n")
+    return full
+
+
+def check_cache(cache_path: Union[str, Path], **expected: Any) -> Dict[str, Any]:
+    """Refuse, in one line, a cache without a sidecar, changed since (sha256), or made elsewhere.
+
+    ``expected`` holds the facts that must match (``trt_version``, ``device_name``,
+    ``source_onnx_sha256``, ...). Returns the sidecar's facts.
     """
+    cache_path = Path(cache_path)
+    side = cache_sidecar_path(cache_path)
+    hint = "recalibrate with --calib-data DIR (or delete the cache)"
+    if not side.is_file():
+        raise EdgeqError(f"calibration cache '{cache_path.name}' has no sidecar '{side.name}', so where it was made is unknown; {hint}")
+    try:
+        facts = json.loads(side.read_text(encoding="utf-8"))
+    except ValueError:
+        facts = None
+    if not isinstance(facts, dict) or facts.get("format") != CACHE_SIDECAR_FORMAT:
+        raise EdgeqError(f"'{side.name}' is not an edgeq calibration-cache sidecar; {hint}")
+    if facts.get("sha256") != file_sha256(cache_path):
+        raise EdgeqError(f"calibration cache '{cache_path.name}' does not match its sidecar (sha256 differs: "
+                         f"it changed after edgeq wrote it); {hint}")
+    wrong = [f"{k} is {facts.get(k)!r}, here {v!r}" for k, v in expected.items() if v is not None and facts.get(k) != v]
+    if wrong:
+        raise EdgeqError(f"calibration cache '{cache_path.name}' was made elsewhere ({'; '.join(wrong)}); {hint}")
+    return facts
 
-    class EntropyCalibrator(trt.IInt8EntropyCalibrator2):  # type: ignore[misc, name-defined]
-        def __init__(self) -> None:
-            trt.IInt8EntropyCalibrator2.__init__(self)
-            self.batches = batches
-            self.cache_path = cache_path
-            self.device_input = None
-            self.batches_given = 0
-            if batches is not None:
-                batches.reset()
-                self.device_input = cuda.mem_alloc(int(np.prod(batches.batch_shape)) * 4)
 
-        def get_batch_size(self) -> int:
-            # Explicit-batch networks carry the batch in the input shape; TensorRT wants 1 here.
-            return 1
+class Feeds:
+    """Polygraphy's calibration data loader: ``{input_name: batch}`` per heightmap, rewindable."""
 
-        def get_batch(self, names: List[str]) -> Optional[List[int]]:
-            if self.batches is None:
-                return None
+    def __init__(self, batches: CalibrationBatches, input_name: str) -> None:
+        self.batches = batches
+        self.input_name = input_name
+        self.given = 0
+
+    def __iter__(self) -> Iterator[Dict[str, np.ndarray]]:
+        self.batches.reset()
+        while True:
             batch = self.batches.next_batch()
             if batch is None:
-                return None
-            cuda.memcpy_htod(self.device_input, batch)
-            self.batches_given += 1
-            return [int(self.device_input)]
+                return
+            self.given += 1
+            yield {self.input_name: batch}
 
-        def read_calibration_cache(self) -> Optional[bytes]:
-            return read_cache(self.cache_path)
 
-        def write_calibration_cache(self, cache: Any) -> None:
-            if self.cache_path is not None:
-                write_cache(self.cache_path, cache)
+def make_calibrator(batches: Optional[CalibrationBatches], input_name: str, cache_file: Path) -> Any:
+    """Polygraphy's entropy-v2 ``Calibrator`` over ``batches`` (None: the cache in ``cache_file`` only).
 
-        def free(self) -> None:
-            if self.device_input is not None:
-                self.device_input.free()
-                self.device_input = None
+    ``cache_file`` is a scratch file Polygraphy reads and writes (non-atomically); the caller
+    copies its bytes verbatim to the real cache afterwards (:func:`write_cache`).
+    """
+    from polygraphy.backend.trt import Calibrator
 
-    return EntropyCalibrator()
+    feeds: Any = Feeds(batches, input_name) if batches is not None else []
+    return Calibrator(feeds, cache=str(cache_file))

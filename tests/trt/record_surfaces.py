@@ -107,10 +107,17 @@ def record_module(trt: Any, label: str) -> Dict[str, Any]:
     """The surface of an imported ``tensorrt`` module: classes, members, enums, functions."""
     classes: Dict[str, Any] = {}
     functions: Dict[str, Member] = {}
+    attributes: Dict[str, str] = {}
     for name in sorted(vars(trt)):
         if name.startswith("_"):
             continue
         obj = getattr(trt, name)
+        if not isinstance(obj, type) and isinstance(type(obj), type) and hasattr(type(obj), "__members__"):
+            attributes[name] = f"{type(obj).__name__}.{obj.name}"  # e.g. float32 = DataType.FLOAT
+            continue
+        if isinstance(obj, type) and obj.__name__ != name:
+            attributes[name] = obj.__name__  # an alias, e.g. ResizeMode = InterpolationMode
+            continue
         if isinstance(obj, type):
             members = getattr(obj, "__members__", None)
             entry: Dict[str, Any] = {"members": {}}
@@ -126,7 +133,8 @@ def record_module(trt: Any, label: str) -> Dict[str, Any]:
             classes[name] = entry
         elif callable(obj):
             functions[name] = _params_from_doc(getattr(obj, "__doc__", "") or "")
-    return {"version": str(trt.__version__), "from": label, "functions": functions, "classes": classes}
+    return {"version": str(trt.__version__), "from": label, "functions": functions, "classes": classes,
+            "attributes": attributes}
 
 
 # ---- recording pybind11 sources (TensorRT 8.5) ------------------------------------------------
@@ -267,6 +275,17 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
                 if parent and parent is not classes[name]:
                     for k, v in parent["members"].items():
                         classes[name]["members"].setdefault(k, v)
+    attributes: Dict[str, str] = {}
+    for a in re.finditer(r"m\.attr\(\"(\w+)\"\)\s*=\s*(?:(\w+)::k(\w+)|m\.attr\(\"(\w+)\"\))", src):
+        name, enum_cls, value, alias = a.groups()
+        if alias:
+            attributes[name] = alias
+        elif enum_cls in cpp_to_py and "enum" in classes[cpp_to_py[enum_cls]]:
+            py_enum = cpp_to_py[enum_cls]
+            cpp_vals = cpp_enums.get(enum_cls, {})
+            num = cpp_vals.get("k" + value)
+            names = [k for k, v in classes[py_enum]["enum"].items() if v == num]
+            attributes[name] = f"{py_enum}.{names[0]}" if names else f"{py_enum}.?"
     init = root / "python" / "packaging" / "tensorrt" / "__init__.py"
     if init.is_file():
         text = init.read_text()
@@ -279,7 +298,7 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
     for entry in classes.values():
         entry["members"] = dict(sorted(entry["members"].items()))
     return {"version": version, "from": "sources", "functions": dict(sorted(functions.items())),
-            "classes": dict(sorted(classes.items()))}
+            "classes": dict(sorted(classes.items())), "attributes": dict(sorted(attributes.items()))}
 
 
 # ---- driver --------------------------------------------------------------------------------------

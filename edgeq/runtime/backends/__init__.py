@@ -40,6 +40,7 @@ class BackendInfo:
     suffixes: Tuple[str, ...]  # model files it loads
     precisions: Tuple[str, ...]  # edgeq.info precisions it runs (ONNX files)
     description: str
+    install: str = ""  # how to install the library when no pip extra can (torch2trt: from source)
 
     def available(self) -> bool:
         """Whether the library can be imported here (does not import it)."""
@@ -51,6 +52,17 @@ class BackendInfo:
     def load_class(self) -> Type[Backend]:
         mod = importlib.import_module(f"{__name__}.{self.module}")
         return getattr(mod, self.cls)
+
+    def why_not(self) -> Optional[str]:
+        """Why this backend cannot start here (one line), or None when it can as far as is known.
+
+        Beyond "is the library installed", a class may define ``probe() -> Optional[str]`` (the
+        TensorRT rows check the version and for a CUDA device; torch2trt that it imports).
+        """
+        if not self.available():
+            return f"{self.library} is not installed ({install_hint(self)})"
+        probe = getattr(self.load_class(), "probe", None)
+        return probe() if probe is not None else None
 
 
 BACKENDS: Tuple[BackendInfo, ...] = (
@@ -68,8 +80,9 @@ BACKENDS: Tuple[BackendInfo, ...] = (
                 (FP32,), "TensorRT FP16 engine (NVIDIA GPU / Jetson)"),
     BackendInfo("trt-int8", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
                 (INT8, FP32), "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)"),
-    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "torch2trt", (".pt",),
-                (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)"),
+    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "", (".pt",),
+                (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)",
+                "from source: github.com/NVIDIA-AI-IOT/torch2trt (see runtimes/jetson-xavier-nx/README.md)"),
 )
 
 _BY_NAME: Dict[str, BackendInfo] = {b.name: b for b in BACKENDS}
@@ -104,12 +117,17 @@ def missing(info: BackendInfo, library: Optional[str] = None, pip_name: Optional
     """The MissingDependency error of a backend whose library failed to import."""
     lib = library or info.library
     err = MissingDependency(lib, info.extra or "tools", f"backend '{info.name}'")
-    if not info.extra:  # a core dependency: no extra installs it, pip install does
+    if info.install and lib == info.library:  # not on the package index
+        err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it {info.install}",)
+    elif not info.extra:  # a core dependency: no extra installs it, pip install does
         err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install {pip_name or lib}",)
     return err
 
 
-def _install_hint(info: BackendInfo) -> str:
+def install_hint(info: BackendInfo) -> str:
+    """How to install a backend's library: its extra, a pip name, or the row's own words."""
+    if info.install:
+        return info.install
     return f"pip install 'edgeq[{info.extra}]'" if info.extra else f"pip install {info.library}"
 
 
@@ -142,8 +160,66 @@ def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
     for cand in AUTO_ORDER.get(kind, ()):
         if _BY_NAME[cand].available():
             return _BY_NAME[cand]
-    wanted = ", ".join(f"{n} ({_install_hint(_BY_NAME[n])})" for n in AUTO_ORDER.get(kind, ()))
+    wanted = ", ".join(f"{n} ({install_hint(_BY_NAME[n])})" for n in AUTO_ORDER.get(kind, ()))
     raise EdgeqError(f"no backend available for '{path.name}' ({kind}); install one of: {wanted}")
+
+
+def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
+    """``auto``'s rows for ``model_path``, in order of preference (fastest first)."""
+    path = Path(model_path)
+    suffix = path.suffix.lower()
+    if suffix not in (".pt", ".onnx"):
+        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx or .pt file, or name a backend")
+    kind = ".pt" if suffix == ".pt" else model_precision(path)
+    return [_BY_NAME[n] for n in AUTO_ORDER.get(kind, ())]
+
+
+def _short(e: BaseException) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _with_auto_note(backend: Backend, note: str) -> Backend:
+    """Make ``backend.describe()`` (and so ``Runtime.describe()``) say how auto chose it."""
+    plain = backend.describe
+    backend.auto_note = note  # type: ignore[attr-defined]
+    backend.describe = lambda: f"{plain()} [{note}]"  # type: ignore[method-assign]
+    return backend
+
+
+def _create_auto(model_path: Path, threads: Optional[int], options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+    """Try ``auto``'s candidates in order; the first that starts wins, the others say why not."""
+    skipped: List[str] = []
+    for info in candidates(model_path):
+        if not info.available():
+            skipped.append(f"{info.name} ({info.library} not installed)")
+            continue
+        try:
+            backend, spec, meta = _create_row(info, model_path, threads, options)
+        except EdgeqError as e:  # MissingDependency included: cannot start here, try the next
+            skipped.append(f"{info.name} ({_short(e)})")
+            continue
+        note = f"auto chose {info.name}" + (f"; skipped {'; '.join(skipped)}" if skipped else "")
+        return _with_auto_note(backend, note), spec, meta
+    wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in candidates(model_path))
+    raise EdgeqError(f"no backend can run '{Path(model_path).name}' here: {'; '.join(skipped) or 'none listed'}; "
+                     f"install one of: {wanted}")
+
+
+def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
+    """Lines for ``edgeq backends --explain``: each row, whether it can start and why not; auto's order."""
+    lines = []
+    for b in BACKENDS:
+        why = b.why_not()
+        lines.append(f"{b.name:<10} {'can start' if why is None else 'cannot start: ' + why}")
+    kinds = {".pt": "checkpoint .pt", FP32: "fp32 .onnx", INT8: "int8-qdq .onnx"}
+    for kind, order in AUTO_ORDER.items():
+        first = next((n for n in order if _BY_NAME[n].why_not() is None), None)
+        lines.append(f"auto for a {kinds.get(kind, kind)}: tries {' > '.join(order)}; here it picks {first or 'none'}")
+    if model_path is not None:
+        names = [b.name for b in candidates(model_path)]
+        lines.append(f"auto for '{Path(model_path).name}': tries {' > '.join(names)}")
+    return lines
 
 
 def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
@@ -174,11 +250,24 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
 def create(
     name: str, model_path: Union[str, Path], threads: Optional[int] = None, **options: Any
 ) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
-    """Build backend ``name`` (or ``auto``) on ``model_path``: (backend, spec, file info)."""
-    info = resolve(name, model_path)
-    spec, meta = read_model_spec(info, model_path)
+    """Build backend ``name`` (or ``auto``) on ``model_path``: (backend, spec, file info).
+
+    ``auto`` tries its candidates in order and falls back when one cannot start here (library
+    missing, no GPU, unsupported TensorRT); the chosen backend's ``describe()`` says which it
+    chose and why the others were skipped.
+    """
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise EdgeqError(f"threads {threads!r} is not accepted; expected a positive int or None (library default)")
+    if isinstance(name, str) and name.strip().lower() == "auto":
+        if not Path(model_path).is_file():
+            raise EdgeqError(f"model file '{model_path}' does not exist")
+        return _create_auto(Path(model_path), threads, options)
+    return _create_row(resolve(name, model_path), model_path, threads, options)
+
+
+def _create_row(info: BackendInfo, model_path: Union[str, Path], threads: Optional[int],
+                options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+    spec, meta = read_model_spec(info, model_path)
     cls = info.load_class()
     extra = dict(options)
     if "checkpoint" in meta:  # already read: spare the backend a second load
@@ -192,8 +281,11 @@ __all__ = [
     "Backend",
     "BackendInfo",
     "backend_info",
+    "candidates",
     "create",
+    "explain",
     "get_backend",
+    "install_hint",
     "list_backends",
     "missing",
     "model_precision",

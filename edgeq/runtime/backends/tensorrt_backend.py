@@ -11,6 +11,10 @@ A backend loads either
 
 Options (``Runtime(..., **options)``): ``dla_core`` (int, builds only), ``device`` (CUDA index),
 ``calib_cache`` (path), ``rebuild`` (bool: ignore a cached engine).
+
+Both work through the generic backend interface (``infer(batch)`` on the decision batch), so
+everything built on :func:`edgeq.runtime.backends.create` (``Runtime``, ``edgeq bench``,
+``edgeq compare --backend-b trt-int8``) runs them unchanged.
 """
 
 from __future__ import annotations
@@ -20,26 +24,42 @@ from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, MissingDependency
 from ..spec import ModelSpec
 from ..trt.engine_info import mismatches, read_engine_info
 from .base import Backend
 
 
 def _require_tensorrt(name: str) -> None:
-    """MissingDependency (with the install hint of the backend table) when TensorRT is absent."""
+    """MissingDependency (install hint of the backend table) when TensorRT is absent; one-line
+    EdgeqError when it is broken or of an unsupported version."""
+    from ..trt import compat
+
     try:
-        import tensorrt  # noqa: F401
-    except ImportError:
+        compat.import_tensorrt(f"backend '{name}'")
+    except MissingDependency:
         from . import backend_info, missing
 
         raise missing(backend_info(name)) from None
+
+
+def probe() -> Optional[str]:
+    """Why the trt-* backends cannot start here (TensorRT, its version, polygraphy, a CUDA device), or None."""
+    from ..trt import compat
+
+    try:
+        compat.import_tensorrt()
+        compat.CudaDevice(0)
+    except EdgeqError as e:  # MissingDependency included
+        return str(e)
+    return None
 
 
 class TensorRTBackend(Backend):
     """A TensorRT engine for one decision batch ``(K, 4, R, R)``."""
 
     name = "trt"
+    probe = staticmethod(probe)
 
     def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
         super().__init__(model_path, spec, threads, **options)

@@ -1,10 +1,23 @@
 """Backend ``torch2trt``: an edgeq checkpoint converted with NVIDIA's torch2trt (Jetson path).
 
 ``torch2trt(model, [x], fp16_mode=..., int8_mode=..., int8_calib_dataset=..., max_batch_size=16)``
-returns a ``TRTModule``; edgeq saves its ``state_dict()`` beside the checkpoint as
-``<ckpt>.torch2trt-<precision>.pth`` (+ ``.json`` build facts) and reloads it with
-``TRTModule().load_state_dict(torch.load(path, weights_only=True))``, as torch2trt documents.
-A saved module is reused only when its facts (checkpoint sha256, TensorRT version, GPU) match.
+returns a ``TRTModule``. Its ``state_dict()`` holds the engine as a ``bytearray``, which
+``torch.load(weights_only=True)`` accepts only from torch 2.5 (JetPack 5's torch is older), so
+edgeq stores the engine OUTSIDE the pickle: ``<ckpt>.torch2trt-<precision>.engine`` (the
+serialized engine), ``<ckpt>.torch2trt-<precision>.pth`` (the rest of the state dict: names
+and flatteners, plain lists and dicts) and ``.pth.json`` (build facts with the engine's
+sha256). Reloading reads the ``.pth`` with ``weights_only=True``, puts the engine bytes back and
+calls ``TRTModule().load_state_dict``. A saved module is reused only when its facts (checkpoint
+sha256, TensorRT version, GPU, engine sha256) match.
+
+torch2trt source: github.com/NVIDIA-AI-IOT/torch2trt (not on the package index). Works from
+v0.5.0 (19a3176) to master 4e820ae on TensorRT 8.5-10.x (10.x needs master, commit dedb240
+"many trt 10 fixes" on); v0.4.0 builds implicit-batch networks whose calibrator copies one
+sample per batch slot, so a 16-rotation item cannot be calibrated. torch2trt picks its default
+calibrator by comparing version *strings* (``trt.__version__ >= '5.1'``, False for "10.x"),
+so edgeq always passes ``int8_calib_algorithm=ENTROPY_CALIBRATION_2``. On TensorRT 11
+``import torch2trt`` fails (it subclasses ``trt.IInt8Calibrator``, removed in 11): the backend
+is then unavailable, with one line saying so.
 
 INT8 calibration data: :class:`TorchCalibrationDataset`, whose item ``i`` is ``[tensor]`` (a
 list of input tensors, torch2trt's convention), the 16-rotation batch the runtime's
@@ -54,6 +67,67 @@ class TorchCalibrationDataset:
         return [torch.from_numpy(self.pre(color, depth)).to(self.device)]
 
 
+def _import_torch2trt() -> Any:
+    """(tensorrt, torch, torch2trt module); MissingDependency / one-line EdgeqError otherwise."""
+    try:
+        import tensorrt as trt
+        import torch
+        import torch2trt
+    except ImportError as e:
+        from . import backend_info, missing
+
+        raise missing(backend_info("torch2trt"), library=(e.name or "torch2trt").split(".")[0]) from None
+    except Exception as e:  # noqa: BLE001 - e.g. AttributeError on TensorRT 11: one line, backend unavailable
+        import tensorrt as trt
+
+        raise EdgeqError(f"torch2trt does not import with TensorRT {getattr(trt, '__version__', '?')} "
+                         f"({type(e).__name__}: {str(e).strip()[:120]}); torch2trt needs TensorRT 8.5-10.x") from None
+    return trt, torch, torch2trt
+
+
+def probe() -> Optional[str]:
+    """Why torch2trt cannot start here (not installed, does not import, no CUDA torch), or None."""
+    try:
+        _, torch, _ = _import_torch2trt()
+    except EdgeqError as e:
+        return str(e)
+    return None if torch.cuda.is_available() else "torch has no CUDA here (torch2trt needs an NVIDIA GPU / Jetson)"
+
+
+def save_module(module: Any, saved: Path, facts: Dict[str, Any]) -> None:
+    """Write a TRTModule as engine file + small state dict + facts, each atomically."""
+    import torch
+
+    state = dict(module.state_dict())
+    engine = bytes(state.pop("engine"))
+    engine_path = saved.with_suffix(".engine")
+    with atomic_path(engine_path) as tmp:
+        tmp.write_bytes(engine)
+    with atomic_path(saved) as tmp:
+        torch.save(state, str(tmp))
+    from ...fileio import file_sha256
+
+    full = dict(facts, engine=engine_path.name, engine_sha256=file_sha256(engine_path))
+    atomic_write_text(saved.with_name(saved.name + ".json"), json.dumps(full, indent=2, sort_keys=True) + "\n")
+
+
+def load_state(saved: Path) -> Dict[str, Any]:
+    """The TRTModule state dict of ``save_module``'s files, read with ``weights_only=True``."""
+    import torch
+
+    engine_path = saved.with_suffix(".engine")
+    try:
+        state = torch.load(str(saved), map_location="cpu", weights_only=True)
+        engine = engine_path.read_bytes()
+    except (RuntimeError, pickle.UnpicklingError, KeyError, EOFError, OSError) as e:
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first}; rebuild it (option rebuild=True)") from None
+    if not isinstance(state, dict) or "engine" in state:
+        raise EdgeqError(f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it (option rebuild=True)")
+    state["engine"] = bytearray(engine)
+    return state
+
+
 def _facts(trt_version: str, ckpt_sha: str, precision: str, spec: ModelSpec, device_name: str) -> Dict[str, Any]:
     from ... import __version__
 
@@ -73,14 +147,7 @@ class Torch2TRTBackend(Backend):
         if precision not in PRECISIONS:
             raise EdgeqError(f"torch2trt precision '{precision}' is not accepted; valid: {', '.join(PRECISIONS)}")
         self.precision = precision
-        try:
-            import tensorrt as trt
-            import torch
-            from torch2trt import TRTModule
-        except ImportError as e:
-            from . import backend_info, missing
-
-            raise missing(backend_info("torch2trt"), library=(e.name or "torch2trt").split(".")[0]) from None
+        trt, torch, t2t = _import_torch2trt()
         if not torch.cuda.is_available():
             raise EdgeqError("torch2trt needs torch with CUDA (a Jetson's JetPack torch or an NVIDIA GPU)")
         self.torch = torch
@@ -93,27 +160,28 @@ class Torch2TRTBackend(Backend):
         facts = _facts(str(trt.__version__), ckpt.sha256, precision, spec, torch.cuda.get_device_name(0))
         if not self._reusable(saved, facts) or options.get("rebuild", False):
             self._convert(ckpt, saved, facts, options)
-        self.module = TRTModule()
-        try:
-            self.module.load_state_dict(torch.load(str(saved), map_location="cuda", weights_only=True))
-        except (RuntimeError, pickle.UnpicklingError, KeyError, EOFError, OSError) as e:
-            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first}; rebuild it (option rebuild=True)") from None
+        self.module = t2t.TRTModule()
+        self.module.load_state_dict(load_state(saved))
+
+    probe = staticmethod(probe)
 
     @staticmethod
     def _reusable(saved: Path, facts: Dict[str, Any]) -> bool:
-        side = saved.with_name(saved.name + ".json")
-        if not saved.is_file() or not side.is_file():
+        from ...fileio import file_sha256
+
+        side, engine = saved.with_name(saved.name + ".json"), saved.with_suffix(".engine")
+        if not saved.is_file() or not side.is_file() or not engine.is_file():
             return False
         try:
             have = json.loads(side.read_text(encoding="utf-8"))
         except ValueError:
             return False
         keys = ("trt_version", "device_name", "precision", "source_sha256", "spec")
-        return all(have.get(k) == facts[k] for k in keys)
+        return all(have.get(k) == facts[k] for k in keys) and have.get("engine_sha256") == file_sha256(engine)
 
     def _convert(self, ckpt: Any, saved: Path, facts: Dict[str, Any], options: Dict[str, Any]) -> None:
         """torch2trt conversion as documented; writes the state dict and its facts atomically."""
+        import tensorrt as trt
         from torch2trt import torch2trt
 
         torch = self.torch
@@ -131,7 +199,9 @@ class Torch2TRTBackend(Backend):
             from ...data import Subset
 
             subset = Subset(source, source.draw(n, seed=int(options.get("seed", 0))))
-            kwargs.update(int8_mode=True, int8_calib_dataset=TorchCalibrationDataset(subset, self.spec))
+            # the algorithm explicitly: torch2trt's default compares version strings ('10.x' < '5.1')
+            kwargs.update(int8_mode=True, int8_calib_dataset=TorchCalibrationDataset(subset, self.spec),
+                          int8_calib_algorithm=trt.CalibrationAlgoType.ENTROPY_CALIBRATION_2)
             facts = dict(facts, calib_images=n, calib_data=source.description)
         with torch.no_grad():
             model_trt = torch2trt(model, [x], **kwargs)
@@ -139,9 +209,7 @@ class Torch2TRTBackend(Backend):
             got = model_trt(x)
         if tuple(got.shape) != tuple(ref.shape):
             raise EdgeqError(f"torch2trt module returns {tuple(got.shape)}; the model returns {tuple(ref.shape)}")
-        with atomic_path(saved) as tmp:
-            torch.save(model_trt.state_dict(), str(tmp))
-        atomic_write_text(saved.with_name(saved.name + ".json"), json.dumps(facts, indent=2, sort_keys=True) + "\n")
+        save_module(model_trt, saved, facts)
 
     def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
         torch = self.torch

@@ -1,39 +1,44 @@
 """TensorRT / CUDA imports and version differences, in one place. Torch-free, Python 3.8.
 
-edgeq supports TensorRT 8.5 (JetPack 5.1.x on Xavier NX, the newest it gets) to 10.x. What
-differs between them, and which path edgeq takes:
+edgeq supports TensorRT 8.5 (JetPack 5.1.x on Xavier NX, the newest it gets) to 11.x. What
+differs between them, and which path edgeq takes (the surfaces in ``tests/trt/surfaces`` are the
+record of each version's Python API):
 
-- network creation: 8.x needs ``1 << NetworkDefinitionCreationFlag.EXPLICIT_BATCH``; in 10.x
-  explicit batch is the only mode and the flag is deprecated (edgeq passes 0);
-- workspace: ``config.set_memory_pool_limit(MemoryPoolType.WORKSPACE, n)`` (8.4+) else the old
-  ``config.max_workspace_size``;
-- I/O at run time: 8.x uses bindings (``num_bindings``, ``get_binding_index``,
-  ``execute_async_v2``); 10.x removed them for the tensor API (``num_io_tensors``,
-  ``get_tensor_name``, ``set_tensor_address``, ``execute_async_v3``). edgeq uses bindings before
-  10 (the path JetPack 5's TensorRT 8.5 was tested with) and the tensor API from 10;
-- implicit INT8 calibrators are deprecated from 10.1: edgeq still builds with them and warns.
+- run time: the tensor API (``num_io_tensors``, ``get_tensor_name``, ``set_input_shape``,
+  ``set_tensor_address``, ``execute_async_v3``), present from 8.5 on, is the only path; the binding
+  API (deprecated in 8.5, gone in 10.0) is never used;
+- build precision: before 10.12, weakly typed networks with ``BuilderFlag.FP16`` / ``INT8``;
+  from 10.12 (flags deprecated) and on 11 (flags, calibrators and ``EXPLICIT_BATCH`` removed)
+  strongly typed networks, precision from the ONNX: explicit INT8 from the QDQ file, FP16 from
+  an fp16 copy of the ONNX made at build time;
+- implicit INT8 (entropy-v2 calibrator + cache): normal on 8.5-10.0, deprecated from 10.1 (a
+  visible notice), refused on 11 with one line naming the explicit alternative.
 
-Device memory goes through **pycuda** (``pip install pycuda``, which compiles against the CUDA
-of the machine, JetPack's included): one documented path. The primary CUDA context is retained
-and pushed around each call, which is the context TensorRT's runtime API uses as well.
-
+Device memory and streams go through the CUDA runtime library (``libcudart``, found by
+``polygraphy.cuda``, NVIDIA's pure-Python wrapper) with ctypes: nothing compiles on the Jetson.
 Every import here is lazy: the module imports on any machine, and the functions raise
-:class:`~edgeq.errors.MissingDependency` with the install command when a library is absent.
+:class:`~edgeq.errors.MissingDependency` / :class:`~edgeq.errors.EdgeqError` in one line.
 """
 
 from __future__ import annotations
 
+import ctypes
 import re
-import warnings
-from typing import Any, Tuple
+import sys
+from typing import Any, Optional, Tuple
 
 from ...errors import EdgeqError, MissingDependency
 
 MIN_VERSION = (8, 5)
-#: First TensorRT release whose implicit-INT8 calibrator API is deprecated.
+#: First TensorRT major edgeq does not know (its API is unrecorded).
+FIRST_UNKNOWN_MAJOR = 12
+#: First release whose implicit-INT8 calibrator API is deprecated.
 CALIBRATOR_DEPRECATED = (10, 1)
-#: First TensorRT release without the bindings API.
-TENSOR_API_FROM = (10, 0)
+#: First release whose precision flags are deprecated: edgeq builds strongly typed from here.
+STRONGLY_TYPED_FROM = (10, 12)
+#: First release without weak typing (no precision flags, no calibrators).
+WEAK_TYPING_REMOVED = (11, 0)
+SUPPORTED = "8.5 to 11.x"
 
 
 def parse_version(text: str) -> Tuple[int, ...]:
@@ -51,53 +56,67 @@ def parse_version(text: str) -> Tuple[int, ...]:
     return tuple(parts)
 
 
+def version_text(version: Tuple[int, ...]) -> str:
+    return ".".join(str(v) for v in version)
+
+
 def check_supported(version: Tuple[int, ...]) -> None:
-    """Refuse TensorRT older than 8.5 with a one-line error."""
+    """Refuse TensorRT older than 8.5 or newer than the last recorded major, in one line."""
     if tuple(version[:2]) < MIN_VERSION:
-        have = ".".join(str(v) for v in version)
-        raise EdgeqError(f"TensorRT {have} is too old; edgeq needs TensorRT >= 8.5 (JetPack >= 5.1)")
+        raise EdgeqError(f"TensorRT {version_text(version)} is too old; edgeq supports TensorRT {SUPPORTED} (JetPack >= 5.1)")
+    if version[0] >= FIRST_UNKNOWN_MAJOR:
+        raise EdgeqError(f"TensorRT {version_text(version)} is newer than edgeq knows; edgeq supports TensorRT {SUPPORTED}")
 
 
-def uses_tensor_api(version: Tuple[int, ...]) -> bool:
-    """True when the run-time I/O goes through the tensor API (TensorRT >= 10)."""
-    return tuple(version[:2]) >= TENSOR_API_FROM
+def strongly_typed(version: Tuple[int, ...]) -> bool:
+    """True where edgeq builds strongly typed networks (precision from the ONNX types)."""
+    return tuple(version[:2]) >= STRONGLY_TYPED_FROM
 
 
-def network_flags(trt: Any, version: Tuple[int, ...]) -> int:
-    """``create_network`` flags: explicit batch before 10, default (0) from 10."""
-    if uses_tensor_api(version):
-        return 0
-    return 1 << int(trt.NetworkDefinitionCreationFlag.EXPLICIT_BATCH)
+def implicit_int8_available(version: Tuple[int, ...]) -> bool:
+    """True where calibrators exist (before 11.0)."""
+    return tuple(version[:2]) < WEAK_TYPING_REMOVED
 
 
-def set_workspace(trt: Any, config: Any, nbytes: int) -> None:
-    """Workspace limit with whichever API this TensorRT has."""
-    if hasattr(config, "set_memory_pool_limit"):
-        config.set_memory_pool_limit(trt.MemoryPoolType.WORKSPACE, int(nbytes))
-    else:  # before 8.4 (kept for clarity; check_supported refuses those)
-        config.max_workspace_size = int(nbytes)
-
-
-def warn_if_calibrator_deprecated(version: Tuple[int, ...]) -> bool:
-    """Warn that implicit INT8 is deprecated on TensorRT >= 10.1; returns whether it warned."""
-    if tuple(version[:2]) >= CALIBRATOR_DEPRECATED:
-        warnings.warn(
-            "implicit INT8 (calibrator) is deprecated from TensorRT 10.1; prefer explicit INT8 from a "
-            "QDQ model (edgeq calibrate / edgeq qat, then --int8-mode explicit)",
-            DeprecationWarning,
-            stacklevel=3,
+def refuse_implicit_int8(version: Tuple[int, ...]) -> None:
+    """One-line refusal of implicit INT8 on a TensorRT without calibrators."""
+    if not implicit_int8_available(version):
+        raise EdgeqError(
+            f"implicit INT8 (calibration) does not exist in TensorRT {version_text(version)} (removed in 11.0); "
+            "use explicit INT8: make a QDQ model with 'edgeq calibrate MODEL.onnx' or 'edgeq qat', then "
+            "'edgeq build-engine MODEL.int8.onnx --precision int8'"
         )
-        return True
-    return False
+
+
+def implicit_int8_notice(version: Tuple[int, ...]) -> Optional[str]:
+    """The deprecation notice for implicit INT8 on this version, or None."""
+    if tuple(version[:2]) >= CALIBRATOR_DEPRECATED:
+        return (f"implicit INT8 (calibrator) is deprecated from TensorRT 10.1 (this is {version_text(version)}) and "
+                "removed in 11.0; prefer explicit INT8 from a QDQ model (edgeq calibrate / edgeq qat)")
+    return None
+
+
+def notice(message: str) -> None:
+    """Print a notice the user sees (stderr), unlike a DeprecationWarning Python hides."""
+    print(f"edgeq: note: {message}", file=sys.stderr)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return (text.splitlines()[0] if text else type(e).__name__)[:200]
 
 
 def import_tensorrt(purpose: str = "TensorRT engines") -> Any:
-    """The ``tensorrt`` module, or MissingDependency naming the install command."""
+    """The supported ``tensorrt`` module; MissingDependency / one-line EdgeqError otherwise."""
     try:
         import tensorrt as trt
-    except ImportError:
-        raise MissingDependency("tensorrt", "tensorrt", purpose) from None
-    check_supported(parse_version(trt.__version__))
+    except ImportError as e:
+        if getattr(e, "name", None) in (None, "tensorrt"):
+            raise MissingDependency("tensorrt", "tensorrt", purpose) from None
+        raise EdgeqError(f"TensorRT is installed but does not import ({_first_line(e)}); needed for {purpose}") from None
+    except Exception as e:  # noqa: BLE001 - a broken install (OSError from libnvinfer, AttributeError) is one line
+        raise EdgeqError(f"TensorRT is installed but does not import ({type(e).__name__}: {_first_line(e)})") from None
+    check_supported(parse_version(getattr(trt, "__version__", "0")))
     return trt
 
 
@@ -105,59 +124,102 @@ def tensorrt_version(trt: Any) -> Tuple[int, ...]:
     return parse_version(trt.__version__)
 
 
-def import_pycuda(purpose: str = "TensorRT device memory") -> Any:
-    """``pycuda.driver``, initialised; MissingDependency when pycuda is absent."""
+# ---- CUDA runtime (libcudart through ctypes) -------------------------------------------------------
+
+H2D, D2H = 1, 2  # cudaMemcpyKind
+_ATTR_CC_MAJOR, _ATTR_CC_MINOR = 75, 76  # cudaDevAttrComputeCapabilityMajor / Minor
+_PROPS_BYTES = 8192  # larger than any cudaDeviceProp; its first field is char name[256]
+
+
+def load_cudart(purpose: str = "TensorRT device memory") -> Any:
+    """The CUDA runtime library (ctypes CDLL), located by ``polygraphy.cuda``."""
     try:
-        import pycuda.driver as cuda
+        from polygraphy import cuda as pg_cuda
     except ImportError:
-        raise MissingDependency("pycuda", "tensorrt", purpose) from None
-    cuda.init()
-    if cuda.Device.count() < 1:
-        raise EdgeqError("no CUDA device found; TensorRT backends need an NVIDIA GPU or a Jetson")
-    return cuda
+        raise MissingDependency("polygraphy", "tensorrt", purpose) from None
+    try:
+        path = pg_cuda.wrapper().handle._name
+    except Exception as e:  # noqa: BLE001 - OSError / PolygraphyException: no libcudart here
+        raise EdgeqError(f"no CUDA runtime library (libcudart) found ({_first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson") from None
+    lib = ctypes.CDLL(path)  # a private handle: argtypes set here do not touch Polygraphy's
+    vp, sz = ctypes.c_void_p, ctypes.c_size_t
+    for name, args in (("cudaMemcpyAsync", [vp, vp, sz, ctypes.c_int, vp]), ("cudaStreamSynchronize", [vp]),
+                       ("cudaMalloc", [ctypes.POINTER(vp), sz]), ("cudaFree", [vp]),
+                       ("cudaStreamCreate", [ctypes.POINTER(vp)]), ("cudaStreamDestroy", [vp]),
+                       ("cudaSetDevice", [ctypes.c_int]), ("cudaGetDeviceCount", [ctypes.POINTER(ctypes.c_int)]),
+                       ("cudaGetDeviceProperties", [ctypes.c_char_p, ctypes.c_int]),
+                       ("cudaDeviceGetAttribute", [ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int])):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, ctypes.c_int
+    return lib
 
 
 class CudaDevice:
-    """The primary context of one CUDA device, pushed around each use (pycuda).
+    """One CUDA device through the runtime API: buffers, a stream, its name and compute capability.
 
-    ``with dev:`` makes it current for the calling thread; TensorRT's runtime API uses the same
-    primary context, so buffers allocated here are valid for the engine.
+    TensorRT uses the runtime API's primary context of the current device, so ``with dev:``
+    (``cudaSetDevice``) around every use is all the context handling needed.
     """
 
-    def __init__(self, index: int = 0) -> None:
-        self.cuda = import_pycuda()
-        if not 0 <= index < self.cuda.Device.count():
-            raise EdgeqError(f"CUDA device {index} does not exist; this machine has {self.cuda.Device.count()}")
-        self.device = self.cuda.Device(index)
-        self.context = self.device.retain_primary_context()
+    def __init__(self, index: int = 0, cudart: Any = None) -> None:
+        self.cudart = cudart if cudart is not None else load_cudart()
+        count = ctypes.c_int(0)
+        status = self.cudart.cudaGetDeviceCount(ctypes.byref(count))
+        if status != 0 or count.value < 1:
+            raise EdgeqError(f"no CUDA device found (cudaGetDeviceCount: error {status}); "
+                             "TensorRT backends need an NVIDIA GPU or a Jetson")
+        if not isinstance(index, int) or not 0 <= index < count.value:
+            raise EdgeqError(f"CUDA device {index!r} does not exist; this machine has {count.value}")
+        self.index = index
+        self.check(self.cudart.cudaSetDevice(index), "cudaSetDevice")
+
+    def check(self, status: int, what: str) -> None:
+        if status != 0:
+            raise EdgeqError(f"CUDA call {what} failed with error {status} on device {self.index}")
 
     @property
     def name(self) -> str:
-        return str(self.device.name())
+        buf = ctypes.create_string_buffer(_PROPS_BYTES)
+        self.check(self.cudart.cudaGetDeviceProperties(buf, self.index), "cudaGetDeviceProperties")
+        return buf.raw[:256].split(b"\0", 1)[0].decode("utf-8", "replace")
 
     @property
     def compute_capability(self) -> str:
-        major, minor = self.device.compute_capability()
-        return f"{major}.{minor}"
+        major, minor = ctypes.c_int(0), ctypes.c_int(0)
+        self.check(self.cudart.cudaDeviceGetAttribute(ctypes.byref(major), _ATTR_CC_MAJOR, self.index), "cudaDeviceGetAttribute")
+        self.check(self.cudart.cudaDeviceGetAttribute(ctypes.byref(minor), _ATTR_CC_MINOR, self.index), "cudaDeviceGetAttribute")
+        return f"{major.value}.{minor.value}"
+
+    def malloc(self, nbytes: int) -> int:
+        ptr = ctypes.c_void_p()
+        self.check(self.cudart.cudaMalloc(ctypes.byref(ptr), int(nbytes)), f"cudaMalloc({nbytes})")
+        return int(ptr.value or 0)
+
+    def free(self, ptr: int) -> None:
+        if ptr:
+            self.check(self.cudart.cudaFree(ptr), "cudaFree")
+
+    def stream(self) -> int:
+        ptr = ctypes.c_void_p()
+        self.check(self.cudart.cudaStreamCreate(ctypes.byref(ptr)), "cudaStreamCreate")
+        return int(ptr.value or 0)
+
+    def destroy_stream(self, stream: int) -> None:
+        if stream:
+            self.check(self.cudart.cudaStreamDestroy(stream), "cudaStreamDestroy")
 
     def __enter__(self) -> CudaDevice:
-        self.context.push()
+        self.check(self.cudart.cudaSetDevice(self.index), "cudaSetDevice")
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.cuda.Context.pop()
+        return None
 
     def close(self) -> None:
-        """Release the retained primary context (after every buffer of it is freed)."""
-        ctx, self.context = self.context, None
-        if ctx is not None:
-            ctx.detach()
+        """Nothing to release: the runtime API's primary context outlives the process's use of it."""
 
 
 def device_facts(index: int = 0) -> Tuple[str, str]:
     """(device name, compute capability "X.Y") of CUDA device ``index``."""
     dev = CudaDevice(index)
-    try:
-        return dev.name, dev.compute_capability
-    finally:
-        dev.close()
+    return dev.name, dev.compute_capability

@@ -2,15 +2,17 @@
 
 :class:`EngineRunner` checks the engine's sidecar against this machine (TensorRT version, device,
 model spec, precision) before deserialising, then holds the context, stream and device buffers
-for one ``(K, 4, R, R) -> (K, 2, o, o)`` call per decision. Engine building lives in the toolchain
+for one ``(K, 4, R, R) -> (K, 2, o, o)`` call per decision. It uses the tensor API only
+(``set_input_shape``, ``set_tensor_address``, ``execute_async_v3``: TensorRT 8.5 to 11), and the
+call is four C calls from Python (copy in, execute, copy out, synchronise) with everything else
+prepared once: it is on the 16 ms hot path. Engine building lives in the toolchain
 (:mod:`edgeq.trt.build`). Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
-from typing import List, Optional, Tuple, Union
+from typing import Any, List, Optional, Union
 
 import numpy as np
 
@@ -25,97 +27,86 @@ class EngineRunner:
     """One deserialised engine with its buffers: ``run(batch) -> (K, 2, o, o)`` float32."""
 
     def __init__(self, engine_path: Union[str, Path], spec: Optional[ModelSpec] = None,
-                 precision: Optional[str] = None, device_index: int = 0) -> None:
+                 precision: Optional[str] = None, device_index: int = 0, cudart: Any = None) -> None:
         self.engine_path = Path(engine_path)
         self.info = read_engine_info(self.engine_path)
-        trt = compat.import_tensorrt("running TensorRT engines")
-        self.trt = trt
-        self.version = compat.tensorrt_version(trt)
-        self.dev = compat.CudaDevice(device_index)
-        cuda = self.dev.cuda
-        try:
-            check_engine(self.engine_path, self.info, trt_version=str(trt.__version__), device_name=self.dev.name,
-                         compute_capability=self.dev.compute_capability, spec=spec, precision=precision)
-        except EdgeqError:
-            self.dev.close()
-            raise
+        self.trt = trt = compat.import_tensorrt("running TensorRT engines")
+        self.dev = compat.CudaDevice(device_index, cudart)
+        check_engine(self.engine_path, self.info, trt_version=str(trt.__version__), device_name=self.dev.name,
+                     compute_capability=self.dev.compute_capability, spec=spec, precision=precision)
         s = self.info.model_spec
         self.in_shape = (s.num_rotations, 4, s.input_size, s.input_size)
         self.out_shape = (s.num_rotations, 2, s.output_size, s.output_size)
-        with self.dev:
-            self.logger = trt.Logger(trt.Logger.WARNING)
-            self.runtime = trt.Runtime(self.logger)
-            if self.info.dla_core is not None:
-                self.runtime.DLA_core = int(self.info.dla_core)
-            self.engine = self.runtime.deserialize_cuda_engine(self.engine_path.read_bytes())
-            if self.engine is None:
-                raise EdgeqError(f"TensorRT could not deserialise '{self.engine_path.name}'; rebuild it with edgeq build-engine")
-            self.context = self.engine.create_execution_context()
-            self.stream = cuda.Stream()
-            self.d_in = cuda.mem_alloc(int(np.prod(self.in_shape)) * 4)
-            self.d_out = cuda.mem_alloc(int(np.prod(self.out_shape)) * 4)
-            self.h_out = cuda.pagelocked_empty(self.out_shape, np.float32)
-            self._bindings = self._bind(self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME)
+        self.d_in = self.d_out = self.stream = 0
+        self.engine: Any = None
+        try:
+            with self.dev:
+                self._load(trt)
+        except BaseException:
+            self.close()
+            raise
 
-    def _bind(self, input_name: str, output_name: str) -> Optional[List[int]]:
-        """Set the input shape and buffer addresses; bindings list (TensorRT < 10) or None."""
-        trt, engine, ctx = self.trt, self.engine, self.context
-        if compat.uses_tensor_api(self.version):
-            names = [engine.get_tensor_name(i) for i in range(engine.num_io_tensors)]
-            self._check_names(names, input_name, output_name)
-            for n in names:
-                if engine.get_tensor_dtype(n) != trt.float32:
-                    raise EdgeqError(f"engine tensor '{n}' is {engine.get_tensor_dtype(n)}; edgeq engines have float32 I/O")
-            if -1 in tuple(engine.get_tensor_shape(input_name)):
-                ctx.set_input_shape(input_name, self.in_shape)
-            self._check_out(tuple(ctx.get_tensor_shape(output_name)))
-            ctx.set_tensor_address(input_name, int(self.d_in))
-            ctx.set_tensor_address(output_name, int(self.d_out))
-            return None
-        names = [engine.get_binding_name(i) for i in range(engine.num_bindings)]
-        self._check_names(names, input_name, output_name)
-        i_in, i_out = engine.get_binding_index(input_name), engine.get_binding_index(output_name)
-        for i in (i_in, i_out):
-            if engine.get_binding_dtype(i) != trt.float32:
-                raise EdgeqError(f"engine binding '{names[i]}' is {engine.get_binding_dtype(i)}; edgeq engines have float32 I/O")
-        if -1 in tuple(engine.get_binding_shape(i_in)):
-            ctx.set_binding_shape(i_in, self.in_shape)
-        self._check_out(tuple(ctx.get_binding_shape(i_out)))
-        bindings = [0] * engine.num_bindings
-        bindings[i_in], bindings[i_out] = int(self.d_in), int(self.d_out)
-        return bindings
+    def _load(self, trt: Any) -> None:
+        self.logger = trt.Logger(trt.Logger.WARNING)
+        self.runtime = trt.Runtime(self.logger)
+        if self.info.dla_core is not None:
+            self.runtime.DLA_core = int(self.info.dla_core)
+        self.engine = self.runtime.deserialize_cuda_engine(self.engine_path.read_bytes())
+        if self.engine is None:
+            raise EdgeqError(f"TensorRT could not deserialise '{self.engine_path.name}'; rebuild it with edgeq build-engine")
+        self.context = self.engine.create_execution_context()
+        input_name, output_name = self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME
+        self._check_tensors(trt, input_name, output_name)
+        if -1 in tuple(self.engine.get_tensor_shape(input_name)):
+            self.context.set_input_shape(input_name, self.in_shape)
+        out = tuple(self.context.get_tensor_shape(output_name))
+        if out != self.out_shape:
+            raise EdgeqError(f"engine output shape {out}; expected {self.out_shape} for its spec")
+        self.in_bytes = int(np.prod(self.in_shape)) * 4
+        self.out_bytes = int(np.prod(self.out_shape)) * 4
+        self.d_in, self.d_out = self.dev.malloc(self.in_bytes), self.dev.malloc(self.out_bytes)
+        self.stream = self.dev.stream()
+        for name, ptr in ((input_name, self.d_in), (output_name, self.d_out)):
+            if not self.context.set_tensor_address(name, ptr):
+                raise EdgeqError(f"TensorRT refused the buffer of tensor '{name}' in '{self.engine_path.name}'")
+        self.h_out = np.empty(self.out_shape, dtype=np.float32)
+        cudart = self.dev.cudart
+        self._memcpy, self._sync = cudart.cudaMemcpyAsync, cudart.cudaStreamSynchronize
+        self._execute = self.context.execute_async_v3
+        self._h_out_ptr = self.h_out.ctypes.data
 
-    def _check_names(self, names: List[str], input_name: str, output_name: str) -> None:
+    def _check_tensors(self, trt: Any, input_name: str, output_name: str) -> None:
+        engine = self.engine
+        names: List[str] = [engine.get_tensor_name(i) for i in range(engine.num_io_tensors)]
         if sorted(names) != sorted([input_name, output_name]):
             raise EdgeqError(f"engine I/O tensors {names}; its sidecar says '{input_name}' -> '{output_name}'")
-
-    def _check_out(self, shape: Tuple[int, ...]) -> None:
-        if shape != self.out_shape:
-            raise EdgeqError(f"engine output shape {shape}; expected {self.out_shape} for its spec")
+        for n in names:
+            if engine.get_tensor_dtype(n) != trt.DataType.FLOAT:
+                raise EdgeqError(f"engine tensor '{n}' is {engine.get_tensor_dtype(n)}; edgeq engines have float32 I/O")
+        if engine.get_tensor_mode(input_name) != trt.TensorIOMode.INPUT:
+            raise EdgeqError(f"engine tensor '{input_name}' is not an input")
 
     def run(self, batch: np.ndarray) -> np.ndarray:
-        """One batched call: host -> device, execute on the stream, device -> host."""
-        cuda = self.dev.cuda
-        with self.dev:
-            cuda.memcpy_htod(self.d_in, np.ascontiguousarray(batch, dtype=np.float32))
-            if self._bindings is None:
-                ok = self.context.execute_async_v3(stream_handle=self.stream.handle)
-            else:
-                ok = self.context.execute_async_v2(bindings=self._bindings, stream_handle=self.stream.handle)
-            cuda.memcpy_dtoh_async(self.h_out, self.d_out, self.stream)
-            self.stream.synchronize()
-        if not ok:
+        """One batched call: host -> device, execute on the stream, device -> host, synchronise."""
+        if batch.dtype != np.float32 or not batch.flags.c_contiguous:
+            batch = np.ascontiguousarray(batch, dtype=np.float32)
+        stream = self.stream
+        if self._memcpy(self.d_in, batch.ctypes.data, self.in_bytes, compat.H2D, stream):
+            raise EdgeqError(f"CUDA copy to the device failed for '{self.engine_path.name}'")
+        if not self._execute(stream):
             raise EdgeqError(f"TensorRT failed to execute '{self.engine_path.name}'")
-        return np.array(self.h_out, copy=True)
+        if self._memcpy(self._h_out_ptr, self.d_out, self.out_bytes, compat.D2H, stream) or self._sync(stream):
+            raise EdgeqError(f"CUDA copy from the device failed for '{self.engine_path.name}'")
+        return self.h_out.copy()
 
     def close(self) -> None:
-        """Free buffers, context and engine, then release the CUDA context."""
-        if getattr(self, "engine", None) is None:
+        """Free buffers, stream, context and engine (safe to call twice)."""
+        dev = getattr(self, "dev", None)
+        if dev is None:
             return
-        with self.dev:
-            for buf in (self.d_in, self.d_out):
-                with contextlib.suppress(self.dev.cuda.Error):  # e.g. LogicError on a dead context
-                    buf.free()
-            self.context = self.engine = self.runtime = None
-            self.stream = None
-        self.dev.close()
+        self.context = self.engine = self.runtime = None
+        for ptr in (self.d_in, self.d_out):
+            dev.free(ptr)
+        dev.destroy_stream(self.stream)
+        self.d_in = self.d_out = self.stream = 0
+        self.dev = None  # type: ignore[assignment]

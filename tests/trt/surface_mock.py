@@ -1,0 +1,287 @@
+"""Strict mocks of a recorded TensorRT Python API surface (``surfaces/<version>.json``).
+
+:func:`strict_tensorrt` makes a ``tensorrt`` module holding exactly the recorded names: each
+class is a ``unittest.mock.create_autospec(..., spec_set=True)`` of a class with the recorded
+members, whose methods take the recorded parameters, so using a name that version lacks (or
+calling a method with a wrong shape) raises, as the real bindings would. Enums are ``IntEnum``
+with the recorded values. :class:`TrtWorld` wires the factories (builder -> network -> config,
+runtime -> engine -> context) to strict instances, with an engine of edgeq's I/O shapes.
+
+What this proves: that edgeq's and Polygraphy's calls exist with those call shapes in that
+version. It proves nothing about numerics or about TensorRT's behaviour.
+"""
+
+from __future__ import annotations
+
+import enum
+import inspect
+import json
+import keyword
+import types
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+from unittest import mock
+
+SURFACES = Path(__file__).resolve().parent / "surfaces"
+#: Classes user code subclasses (calibrators, logger, callbacks): real classes, not mocks.
+SUBCLASSED = ("ILogger", "IInt8Calibrator", "IInt8EntropyCalibrator", "IInt8EntropyCalibrator2",
+              "IInt8MinMaxCalibrator", "IInt8LegacyCalibrator", "IProfiler", "IProgressMonitor",
+              "IAlgorithmSelector", "IGpuAllocator", "IErrorRecorder", "IOutputAllocator")
+
+
+def versions() -> List[str]:
+    return sorted((p.stem for p in SURFACES.glob("*.json")), key=lambda v: tuple(int(x) for x in v.split(".")))
+
+
+def load_surface(version: str) -> Dict[str, Any]:
+    return json.loads((SURFACES / f"{version}.json").read_text())
+
+
+def _stub(params: Any, method: bool = True) -> Any:
+    """A function with the recorded parameters (``"*"``: any), for autospec's signature checks."""
+
+    def f(*args: Any, **kwargs: Any) -> None:
+        return None
+
+    if params == "*" or not isinstance(params, list):
+        return f
+    ps = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD)] if method else []
+    for p in params:
+        name, has_default = p.rstrip("="), p.endswith("=")
+        if not name.isidentifier() or keyword.iskeyword(name):
+            return f
+        ps.append(inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                    default=None if has_default else inspect.Parameter.empty))
+    try:
+        f.__signature__ = inspect.Signature(ps)  # type: ignore[attr-defined]
+    except ValueError:  # a defaulted parameter before a plain one: accept any call
+        pass
+    return f
+
+
+class _Sentinel:
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __repr__(self) -> str:
+        return self.name
+
+
+def _spec_class(name: str, entry: Dict[str, Any]) -> type:
+    attrs: Dict[str, Any] = {}
+    for m, kind in entry["members"].items():
+        if m in ("__enter__", "__exit__", "__iter__", "__len__", "__getitem__", "__int__"):
+            attrs[m] = _stub("*")
+        elif kind == "property":
+            attrs[m] = None
+        elif kind == "attribute":
+            attrs[m] = _Sentinel(f"{name}.{m}")
+        else:
+            attrs[m] = _stub(kind)
+    if "__init__" not in attrs:
+        attrs["__init__"] = _stub("*")
+    return type(name, (), attrs)
+
+
+def strict_tensorrt(version: str) -> types.ModuleType:
+    """A ``tensorrt`` module of exactly the recorded surface of ``version``."""
+    surface = load_surface(version)
+    mod = types.ModuleType("tensorrt")
+    mod.__version__ = surface["version"]  # type: ignore[attr-defined]
+    mod.__file__ = f"<strict mock of TensorRT {surface['version']}>"
+    specs: Dict[str, type] = {}
+    mod._edgeq_specs = specs  # type: ignore[attr-defined]  # for instance(); not a TensorRT name
+    for name, entry in surface["classes"].items():
+        if entry.get("enum"):
+            setattr(mod, name, enum.IntEnum(name, entry["enum"]))
+        elif name in SUBCLASSED:
+            setattr(mod, name, _spec_class(name, entry))
+        else:
+            specs[name] = _spec_class(name, entry)
+            setattr(mod, name, mock.create_autospec(specs[name], spec_set=True))
+    for name, params in surface["functions"].items():
+        setattr(mod, name, mock.create_autospec(_stub(params, method=False)))
+    for name, target in surface.get("attributes", {}).items():  # float32 = DataType.FLOAT, aliases
+        cls_name, _, member = target.partition(".")
+        if hasattr(mod, cls_name):
+            setattr(mod, name, getattr(getattr(mod, cls_name), member) if member else getattr(mod, cls_name))
+    return mod
+
+
+def instance(trt: Any, cls_name: str) -> Any:
+    """A fresh strict instance mock of ``trt.<cls_name>`` (AttributeError if the version lacks it)."""
+    getattr(trt, cls_name)
+    return mock.create_autospec(trt._edgeq_specs[cls_name], spec_set=True, instance=True)
+
+
+class TrtWorld:
+    """The strict mock module with its factories wired up for one edgeq model.
+
+    ``layers`` are the network's layer types (``"QUANTIZE"`` marks a QDQ network); ``engine``
+    describes the deserialised engine's I/O (name -> (shape, mode)).
+    """
+
+    def __init__(self, version: str, input_name: str = "heightmaps", output_name: str = "q",
+                 in_shape: Tuple[int, ...] = (16, 4, 160, 160), out_shape: Tuple[int, ...] = (16, 2, 20, 20),
+                 qdq: bool = False, dla_cores: int = 0) -> None:
+        self.version = version
+        self.trt = trt = strict_tensorrt(version)
+        self.builder = instance(trt, "Builder")
+        trt.Builder.return_value = self.builder
+        self.network = instance(trt, "INetworkDefinition")
+        self.builder.create_network.return_value = self.network
+        self.config = instance(trt, "IBuilderConfig")
+        self.builder.create_builder_config.return_value = self.config
+        self.builder.num_DLA_cores = dla_cores
+        self._stateful_config()
+        self.profiles: List[Any] = []
+        self.builder.create_optimization_profile.side_effect = self._profile
+        self.builder.build_serialized_network.return_value = b"edgeq-mock-plan"
+        self.config.create_timing_cache.return_value = instance(trt, "ITimingCache")
+        self.parser = instance(trt, "OnnxParser")
+        trt.OnnxParser.return_value = self.parser
+        self.parser.parse.return_value = True
+        self.parser.num_errors = 0
+        tensor = instance(trt, "ITensor")
+        tensor.name, tensor.shape, tensor.dtype = input_name, in_shape, trt.DataType.FLOAT
+        tensor.is_shape_tensor = False
+        out = instance(trt, "ITensor")
+        out.name, out.shape, out.dtype = output_name, out_shape, trt.DataType.FLOAT
+        out.is_shape_tensor = False
+        self.network.num_inputs, self.network.num_outputs = 1, 1
+        self.network.get_input.side_effect = lambda i: [tensor][i]
+        self.network.get_output.side_effect = lambda i: [out][i]
+        kinds = ["CONVOLUTION", "ACTIVATION"] + (["QUANTIZE", "DEQUANTIZE"] if qdq else [])
+        self.layers = [self._layer(k) for k in kinds]
+        if hasattr(self.network, "__iter__"):
+            self.network.__iter__.side_effect = lambda: iter(self.layers)
+        self.network.__getitem__.side_effect = lambda i: self.layers[i]  # iteration where no __iter__
+        self.network.num_layers = len(self.layers)
+        self.network.get_layer.side_effect = lambda i: self.layers[i]
+        self.network.__len__.return_value = len(self.layers)
+        self._engine(input_name, output_name, in_shape, out_shape)
+
+    def _stateful_config(self) -> None:
+        """The builder config keeps the flags and pools set on it, and has TensorRT's defaults."""
+        trt, cfg = self.trt, self.config
+        self.set_flags: List[Any] = []
+        self.pools: Dict[Any, int] = {}
+        cfg.set_flag.side_effect = lambda f: self.set_flags.append(f) if f not in self.set_flags else None
+        cfg.clear_flag.side_effect = lambda f: self.set_flags.remove(f) if f in self.set_flags else None
+        cfg.get_flag.side_effect = lambda f: f in self.set_flags
+        cfg.set_memory_pool_limit.side_effect = lambda pool, n: self.pools.__setitem__(pool, n)
+        cfg.get_memory_pool_limit.side_effect = lambda pool: self.pools.get(pool, 1 << 30)
+        cfg.add_optimization_profile.side_effect = self._added_profile
+        cfg.num_optimization_profiles = 0
+        defaults = {"DLA_core": -1, "default_device_type": trt.DeviceType.GPU, "int8_calibrator": None,
+                    "engine_capability": list(trt.EngineCapability)[0], "profiling_verbosity": list(trt.ProfilingVerbosity)[0]}
+        for name, value in defaults.items():
+            if hasattr(cfg, name):
+                setattr(cfg, name, value)
+        for name, value in (("get_tactic_sources", 0), ("get_preview_feature", False), ("get_quantization_flag", False)):
+            if hasattr(cfg, name):
+                getattr(cfg, name).return_value = value
+
+    def _added_profile(self, profile: Any) -> int:
+        self.config.num_optimization_profiles += 1
+        return self.config.num_optimization_profiles - 1
+
+    def _layer(self, kind: str) -> Any:
+        layer = instance(self.trt, "ILayer")
+        layer.type = getattr(self.trt.LayerType, kind)
+        if hasattr(layer, "precision_is_set"):  # gone in 11 (strongly typed networks)
+            layer.precision_is_set = False
+        layer.name = kind.lower()
+        return layer
+
+    def _profile(self) -> Any:
+        p = instance(self.trt, "IOptimizationProfile")
+        self.profiles.append(p)
+        return p
+
+    def _engine(self, input_name: str, output_name: str, in_shape: Tuple[int, ...], out_shape: Tuple[int, ...]) -> None:
+        trt = self.trt
+        self.runtime = instance(trt, "Runtime")
+        trt.Runtime.return_value = self.runtime
+        self.engine = instance(trt, "ICudaEngine")
+        self.runtime.deserialize_cuda_engine.return_value = self.engine
+        self.context = instance(trt, "IExecutionContext")
+        self.engine.create_execution_context.return_value = self.context
+        names = [input_name, output_name]
+        shapes = {input_name: in_shape, output_name: out_shape}
+        self.engine.num_io_tensors = 2
+        self.engine.get_tensor_name.side_effect = lambda i: names[i]
+        self.engine.get_tensor_dtype.side_effect = lambda n: trt.DataType.FLOAT
+        self.engine.get_tensor_shape.side_effect = lambda n: shapes[n]
+        self.engine.get_tensor_mode.side_effect = lambda n: trt.TensorIOMode.INPUT if n == input_name else trt.TensorIOMode.OUTPUT
+        self.context.get_tensor_shape.side_effect = lambda n: shapes[n]
+        self.context.set_tensor_address.return_value = True
+        self.context.set_input_shape.return_value = True
+        self.context.execute_async_v3.return_value = True
+
+    def flags(self) -> List[str]:
+        """The BuilderFlag names set on the config (and not cleared), in order."""
+        return [f.name for f in self.set_flags]
+
+
+class FakeCudart:
+    """The CUDA runtime functions edgeq calls, over host memory (a device stand-in for tests).
+
+    ``cudaMalloc`` hands out numpy buffers by address; copies are real ``memmove``s, so data
+    written "to the device" can be read back. Returns 0 (cudaSuccess) like libcudart.
+    """
+
+    def __init__(self, devices: int = 1, name: bytes = b"Fake GPU", cc: Tuple[int, int] = (8, 7)) -> None:
+        import ctypes
+
+        import numpy as np
+
+        self._ctypes, self._np = ctypes, np
+        self.devices, self.device_name, self.cc = devices, name, cc
+        self.buffers: Dict[int, Any] = {}
+        self.calls: List[str] = []
+        self.streams = 0
+
+    def cudaGetDeviceCount(self, ref: Any) -> int:  # noqa: N802 - the C name
+        ref._obj.value = self.devices
+        return 0 if self.devices else 100
+
+    def cudaSetDevice(self, i: int) -> int:  # noqa: N802
+        return 0
+
+    def cudaGetDeviceProperties(self, buf: Any, i: int) -> int:  # noqa: N802
+        self._ctypes.memmove(buf, self.device_name + b"\0", len(self.device_name) + 1)
+        return 0
+
+    def cudaDeviceGetAttribute(self, ref: Any, attr: int, i: int) -> int:  # noqa: N802
+        ref._obj.value = self.cc[0] if attr == 75 else self.cc[1]
+        return 0
+
+    def cudaMalloc(self, ref: Any, n: int) -> int:  # noqa: N802
+        arr = self._np.zeros(int(n), dtype=self._np.uint8)
+        ptr = arr.ctypes.data
+        self.buffers[ptr] = arr
+        ref._obj.value = ptr
+        return 0
+
+    def cudaFree(self, ptr: int) -> int:  # noqa: N802
+        self.calls.append("free")
+        return 0 if self.buffers.pop(int(ptr), None) is not None else 1
+
+    def cudaStreamCreate(self, ref: Any) -> int:  # noqa: N802
+        self.streams += 1
+        ref._obj.value = 0x5000 + self.streams
+        return 0
+
+    def cudaStreamDestroy(self, s: int) -> int:  # noqa: N802
+        self.calls.append("destroy_stream")
+        return 0
+
+    def cudaMemcpyAsync(self, dst: int, src: int, n: int, kind: int, stream: Optional[int]) -> int:  # noqa: N802
+        self._ctypes.memmove(dst, src, n)
+        self.calls.append("h2d" if kind == 1 else "d2h")
+        return 0
+
+    def cudaStreamSynchronize(self, s: int) -> int:  # noqa: N802
+        self.calls.append("sync")
+        return 0
