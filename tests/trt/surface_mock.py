@@ -14,6 +14,7 @@ version. It proves nothing about numerics or about TensorRT's behaviour.
 from __future__ import annotations
 
 import enum
+import importlib.machinery
 import inspect
 import json
 import keyword
@@ -83,29 +84,49 @@ def _spec_class(name: str, entry: Dict[str, Any]) -> type:
     return type(name, (), attrs)
 
 
+class _StrictModule(types.ModuleType):
+    """A module whose names are exactly a surface's; class mocks are made on first use (speed)."""
+
+    def __init__(self, surface: Dict[str, Any]) -> None:
+        super().__init__("tensorrt")
+        self._surface = surface
+        self._edgeq_specs: Dict[str, type] = {}  # for instance(); not a TensorRT name
+        self.__version__ = surface["version"]
+        self.__file__ = f"<strict mock of TensorRT {surface['version']}>"
+        self.__spec__ = importlib.machinery.ModuleSpec("tensorrt", None)  # find_spec() sees it installed
+
+    def __getattr__(self, name: str) -> Any:
+        surface = self.__dict__.get("_surface")
+        if surface is None:
+            raise AttributeError(name)
+        value: Any
+        if name in surface["classes"]:
+            entry = surface["classes"][name]
+            if entry.get("enum"):
+                value = enum.IntEnum(name, entry["enum"])
+            elif name in SUBCLASSED:
+                value = _spec_class(name, entry)
+            else:
+                self._edgeq_specs[name] = _spec_class(name, entry)
+                value = mock.create_autospec(self._edgeq_specs[name], spec_set=True)
+        elif name in surface["functions"]:
+            value = mock.create_autospec(_stub(surface["functions"][name], method=False))
+        elif name in surface.get("attributes", {}):  # float32 = DataType.FLOAT, aliases
+            cls_name, _, member = surface["attributes"][name].partition(".")
+            value = getattr(getattr(self, cls_name), member) if member else getattr(self, cls_name)
+        else:
+            raise AttributeError(f"module 'tensorrt' (strict mock of {surface['version']}) has no attribute '{name}'")
+        setattr(self, name, value)
+        return value
+
+    def __dir__(self) -> List[str]:
+        s = self._surface
+        return sorted(set(s["classes"]) | set(s["functions"]) | set(s.get("attributes", {})))
+
+
 def strict_tensorrt(version: str) -> types.ModuleType:
     """A ``tensorrt`` module of exactly the recorded surface of ``version``."""
-    surface = load_surface(version)
-    mod = types.ModuleType("tensorrt")
-    mod.__version__ = surface["version"]  # type: ignore[attr-defined]
-    mod.__file__ = f"<strict mock of TensorRT {surface['version']}>"
-    specs: Dict[str, type] = {}
-    mod._edgeq_specs = specs  # type: ignore[attr-defined]  # for instance(); not a TensorRT name
-    for name, entry in surface["classes"].items():
-        if entry.get("enum"):
-            setattr(mod, name, enum.IntEnum(name, entry["enum"]))
-        elif name in SUBCLASSED:
-            setattr(mod, name, _spec_class(name, entry))
-        else:
-            specs[name] = _spec_class(name, entry)
-            setattr(mod, name, mock.create_autospec(specs[name], spec_set=True))
-    for name, params in surface["functions"].items():
-        setattr(mod, name, mock.create_autospec(_stub(params, method=False)))
-    for name, target in surface.get("attributes", {}).items():  # float32 = DataType.FLOAT, aliases
-        cls_name, _, member = target.partition(".")
-        if hasattr(mod, cls_name):
-            setattr(mod, name, getattr(getattr(mod, cls_name), member) if member else getattr(mod, cls_name))
-    return mod
+    return _StrictModule(load_surface(version))
 
 
 def instance(trt: Any, cls_name: str) -> Any:
@@ -169,8 +190,9 @@ class TrtWorld:
         cfg.set_flag.side_effect = lambda f: self.set_flags.append(f) if f not in self.set_flags else None
         cfg.clear_flag.side_effect = lambda f: self.set_flags.remove(f) if f in self.set_flags else None
         cfg.get_flag.side_effect = lambda f: f in self.set_flags
-        cfg.set_memory_pool_limit.side_effect = lambda pool, n: self.pools.__setitem__(pool, n)
-        cfg.get_memory_pool_limit.side_effect = lambda pool: self.pools.get(pool, 1 << 30)
+        if hasattr(cfg, "set_memory_pool_limit"):  # a surface test may have taken it out
+            cfg.set_memory_pool_limit.side_effect = lambda pool, n: self.pools.__setitem__(pool, n)
+            cfg.get_memory_pool_limit.side_effect = lambda pool: self.pools.get(pool, 1 << 30)
         cfg.add_optimization_profile.side_effect = self._added_profile
         cfg.num_optimization_profiles = 0
         defaults = {"DLA_core": -1, "default_device_type": trt.DeviceType.GPU, "int8_calibrator": None,
@@ -215,9 +237,9 @@ class TrtWorld:
         self.engine.get_tensor_shape.side_effect = lambda n: shapes[n]
         self.engine.get_tensor_mode.side_effect = lambda n: trt.TensorIOMode.INPUT if n == input_name else trt.TensorIOMode.OUTPUT
         self.context.get_tensor_shape.side_effect = lambda n: shapes[n]
-        self.context.set_tensor_address.return_value = True
-        self.context.set_input_shape.return_value = True
-        self.context.execute_async_v3.return_value = True
+        for method in ("set_tensor_address", "set_input_shape", "execute_async_v3"):
+            if hasattr(self.context, method):  # a surface test may have taken one out
+                getattr(self.context, method).return_value = True
 
     def flags(self) -> List[str]:
         """The BuilderFlag names set on the config (and not cleared), in order."""

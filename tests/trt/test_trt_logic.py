@@ -141,18 +141,95 @@ def test_precision_mode_and_dla_rules() -> None:
         resolve_int8_mode("bf16", None, "fp32", None)
 
 
+@pytest.mark.parametrize("version, precision, mode, want", [
+    ((8, 5, 2, 2), "fp16", None, (False, True, False, False, False)),
+    ((8, 5, 2, 2), "int8", "explicit", (False, True, True, False, False)),
+    ((8, 5, 2, 2), "int8", "implicit", (False, True, True, False, True)),
+    ((10, 11, 0), "int8", "explicit", (False, True, True, False, False)),
+    ((10, 12, 0), "fp16", None, (True, False, False, True, False)),  # flags deprecated: strongly typed
+    ((10, 12, 0), "int8", "explicit", (True, False, False, False, False)),
+    ((10, 16, 1), "int8", "implicit", (False, True, True, False, True)),  # deprecated, still there
+    ((11, 4, 0), "fp16", None, (True, False, False, True, False)),
+])
+def test_build_plan_per_version(version, precision, mode, want) -> None:
+    from edgeq.trt.build import plan_build
+
+    p = plan_build(version, precision, mode)
+    assert (p.strongly_typed, p.fp16_flag, p.int8_flag, p.convert_fp16, p.calibrate) == want
+    assert (p.notice is not None) == (mode == "implicit" and version >= (10, 1))
+
+
 def test_version_rules() -> None:
+    from edgeq.trt.build import plan_build
+
     assert compat.parse_version("8.5.2.2") == (8, 5, 2, 2)
     assert compat.parse_version("10.0.0b6") == (10, 0, 0)
-    assert not compat.uses_tensor_api((8, 5, 2)) and compat.uses_tensor_api((10, 3))
     compat.check_supported((8, 5, 2))
-    with pytest.raises(EdgeqError, match="too old"):
+    compat.check_supported((11, 4, 0, 106))
+    with pytest.raises(EdgeqError, match="too old; edgeq supports TensorRT 8.5 to 11.x"):
         compat.check_supported((8, 4, 3))
-    with warnings.catch_warnings(record=True) as w:
-        warnings.simplefilter("always")
-        assert not compat.warn_if_calibrator_deprecated((10, 0, 1))
-        assert compat.warn_if_calibrator_deprecated((10, 1, 0))
-    assert len(w) == 1 and "deprecated from TensorRT 10.1" in str(w[0].message)
+    with pytest.raises(EdgeqError, match="12.0 is newer than edgeq knows"):
+        compat.check_supported((12, 0))
+    with pytest.raises(EdgeqError) as e:
+        plan_build((11, 0, 0), "int8", "implicit")
+    msg = str(e.value)
+    assert "TensorRT 11.0.0" in msg and "explicit INT8" in msg and "edgeq calibrate" in msg and "\n" not in msg
+    assert compat.implicit_int8_notice((10, 0, 1)) is None and "10.1" in compat.implicit_int8_notice((10, 1, 0))
+
+
+def test_notices_are_printed_not_hidden_warnings(capsys) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a DeprecationWarning would raise here
+        compat.notice(compat.implicit_int8_notice((10, 3, 0)))
+    assert "deprecated from TensorRT 10.1" in capsys.readouterr().err
+
+
+def test_a_broken_tensorrt_install_is_one_line(tmp_path, monkeypatch) -> None:
+    pkg = tmp_path / "tensorrt"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("raise OSError('libnvinfer.so.10: cannot open shared object file')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "tensorrt", raising=False)
+    with pytest.raises(EdgeqError) as e:
+        compat.import_tensorrt()
+    assert "libnvinfer.so.10" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_cuda_without_a_device_or_library_is_one_line(monkeypatch) -> None:
+    from surface_mock import FakeCudart
+
+    with pytest.raises(EdgeqError, match="no CUDA device found"):
+        compat.CudaDevice(0, FakeCudart(devices=0))
+    with pytest.raises(EdgeqError, match="CUDA device 3 does not exist; this machine has 1"):
+        compat.CudaDevice(3, FakeCudart())
+    dev = compat.CudaDevice(0, FakeCudart(name=b"Xavier", cc=(7, 2)))
+    assert (dev.name, dev.compute_capability) == ("Xavier", "7.2")
+    pytest.importorskip("polygraphy")
+    import polygraphy.cuda.cuda as pg_cuda
+
+    def no_lib():
+        raise OSError("libcudart.so: cannot open shared object file")
+
+    monkeypatch.setattr(pg_cuda, "G_CUDA", None)
+    monkeypatch.setattr(pg_cuda, "Cuda", no_lib)
+    with pytest.raises(EdgeqError, match="no CUDA runtime library"):
+        compat.load_cudart()
+
+
+def test_cache_sidecar_refuses_changed_or_foreign_caches(tmp_path) -> None:
+    from edgeq.trt.calibrator import check_cache, write_cache_facts
+
+    cache = tmp_path / "m.calib"
+    write_cache(cache, b"TRT-8502-EntropyCalibration2\n")
+    with pytest.raises(EdgeqError, match="has no sidecar"):
+        check_cache(cache)
+    write_cache_facts(cache, {"trt_version": "8.5.2.2", "device_name": "Xavier"})
+    assert check_cache(cache, trt_version="8.5.2.2")["device_name"] == "Xavier"
+    with pytest.raises(EdgeqError, match="made elsewhere \\(trt_version is '8.5.2.2', here '10.3.0'\\)"):
+        check_cache(cache, trt_version="10.3.0")
+    cache.write_bytes(b"TRT-8502-EntropyCalibration2\nx\n")
+    with pytest.raises(EdgeqError, match="does not match its sidecar"):
+        check_cache(cache)
 
 
 def test_trt_backends_are_in_the_table_and_fail_with_the_install_hint(tmp_path, monkeypatch) -> None:
@@ -177,5 +254,7 @@ def test_trt_backends_are_in_the_table_and_fail_with_the_install_hint(tmp_path, 
 @pytest.mark.tensorrt
 def test_real_tensorrt_imports_and_is_supported() -> None:
     trt = pytest.importorskip("tensorrt", reason="TensorRT is not installed (JetPack / NVIDIA GPU only)")
-    compat.check_supported(compat.tensorrt_version(trt))
-    assert compat.network_flags(trt, compat.tensorrt_version(trt)) in (0, 1 << int(trt.NetworkDefinitionCreationFlag.EXPLICIT_BATCH))
+    version = compat.tensorrt_version(trt)
+    compat.check_supported(version)
+    assert hasattr(trt.IExecutionContext, "execute_async_v3")  # the runner's only execute call
+    assert hasattr(trt.BuilderFlag, "FP16") == (version < (11, 0))
