@@ -1,7 +1,13 @@
-"""Real TensorRT on an NVIDIA GPU / Jetson: engines built from edgeq ONNX files agree with ONNX
-Runtime, mismatched sidecars are refused, and torch2trt round-trips. Skipped without them."""
+"""Real TensorRT on an NVIDIA GPU / Jetson: engines built from the committed tiny ONNX files agree
+with ONNX Runtime, mismatched sidecars are refused, the calibration cache is reused and checked.
+
+Needs only what ``runtimes/jetson-xavier-nx/README.md`` installs (TensorRT from JetPack,
+polygraphy, onnxruntime, numpy): no torch, no onnx. Skipped without TensorRT or a CUDA device.
+"""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -10,27 +16,24 @@ pytestmark = pytest.mark.tensorrt
 
 
 @pytest.fixture(scope="module")
-def trt_models(tmp_path_factory):
+def gpu():
     pytest.importorskip("tensorrt", reason="TensorRT is not installed (JetPack / NVIDIA GPU only)")
-    pytest.importorskip("pycuda.driver", reason="pycuda is not installed (pip install pycuda)")
-    import torch
-    from conftest_runtime import export_onnx
-    from qat.conftest import TinyFCN
+    pytest.importorskip("polygraphy", reason="polygraphy is not installed (pip install polygraphy)")
+    from edgeq.errors import EdgeqError
+    from edgeq.runtime.trt import compat
 
-    from edgeq.data import SynthSource
-    from edgeq.qat.export import export_qdq_onnx
-    from edgeq.qat.finetune import QATConfig, prepare
-    from edgeq.runtime.spec import ModelSpec
+    try:
+        return compat.device_facts(0)
+    except EdgeqError as e:
+        pytest.skip(f"no usable CUDA device: {e}")
 
-    d = tmp_path_factory.mktemp("trt")
-    spec = ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64))
-    src = SynthSource(4, seed=2, size=spec.heightmap_size)
-    scenes = [src[i] for i in range(4)]
-    model = TinyFCN().eval()
-    fp32 = export_onnx(model, spec, d / "m.onnx")
-    qdq = export_qdq_onnx(prepare(model, spec, scenes, QATConfig(calib_images=4)), spec, d / "m.qdq.onnx", {})
-    torch.manual_seed(0)
-    return d, spec, scenes, fp32, qdq
+
+@pytest.fixture(scope="module")
+def scenes():
+    from conftest import FIXTURES
+
+    data = np.load(FIXTURES / "scenes.npz")
+    return list(zip(data["color"], data["depth"]))
 
 
 def _ort(path, batch):
@@ -40,16 +43,22 @@ def _ort(path, batch):
 
 
 @pytest.mark.parametrize("precision, which, mode", [("fp16", "fp32", None), ("int8", "qdq", "explicit"), ("int8", "fp32", "implicit")])
-def test_engine_agrees_with_onnxruntime(trt_models, precision, which, mode) -> None:
+def test_engine_agrees_with_onnxruntime(gpu, tiny_onnx, tiny_qdq, scenes, tmp_path, precision, which, mode) -> None:
+    import tensorrt as trt
+
+    from edgeq.runtime.onnx_meta import read_spec
     from edgeq.runtime.preprocess import Preprocessor
+    from edgeq.runtime.trt import compat
     from edgeq.runtime.trt.runner import EngineRunner
     from edgeq.trt.build import build_engine
 
-    d, spec, scenes, fp32, qdq = trt_models
-    onnx_path = fp32 if which == "fp32" else qdq
-    engine = d / f"{which}.{precision}.engine"
-    info = build_engine(onnx_path, engine, precision, mode, calib_heightmaps=scenes)
-    assert info.int8_mode == mode and (d / f"{which}.{precision}.engine.json").is_file()
+    if mode == "implicit" and not compat.implicit_int8_available(compat.tensorrt_version(trt)):
+        pytest.skip(f"TensorRT {trt.__version__} has no implicit INT8 (refusal tested in test_surfaces)")
+    onnx_path = tiny_onnx if which == "fp32" else tiny_qdq
+    spec = read_spec(onnx_path)[0]
+    engine = tmp_path / f"{which}.{precision}.engine"
+    info = build_engine(onnx_path, engine, precision, mode, calib_heightmaps=scenes if mode else None)
+    assert info.int8_mode == mode and (tmp_path / f"{engine.name}.json").is_file()
     if mode == "implicit":
         assert engine.with_suffix(".calib").stat().st_size > 0
     runner = EngineRunner(engine, spec, precision)
@@ -60,32 +69,61 @@ def test_engine_agrees_with_onnxruntime(trt_models, precision, which, mode) -> N
     assert got.shape == ref.shape and np.abs(got - ref).mean() < 0.02 * span
 
 
-def test_runtime_runs_an_engine_and_refuses_a_foreign_one(trt_models) -> None:
-    import json
-
+def test_runtime_runs_an_engine_and_refuses_a_foreign_one(gpu, tiny_onnx, scenes, tmp_path) -> None:
     from edgeq.errors import EdgeqError
     from edgeq.runtime import Runtime
     from edgeq.trt.build import build_engine
 
-    d, spec, scenes, fp32, _ = trt_models
-    engine = d / "rt.engine"
-    build_engine(fp32, engine, "fp16")
+    engine = tmp_path / "rt.engine"
+    build_engine(tiny_onnx, engine, "fp16")
     with Runtime(engine, backend="trt-fp16") as rt:
         assert rt.step(*scenes[1]).primitive in ("push", "grasp")
-    side = d / "rt.engine.json"
+    side = tmp_path / "rt.engine.json"
     facts = json.loads(side.read_text())
     side.write_text(json.dumps(dict(facts, trt_version="0.0.0")))
     with pytest.raises(EdgeqError, match="TensorRT 0.0.0 built it"):
         Runtime(engine, backend="trt-fp16")
 
 
-@pytest.mark.torch2trt
-def test_torch2trt_module_round_trips(tmp_path) -> None:
-    pytest.importorskip("torch2trt", reason="torch2trt is not installed (Jetson / NVIDIA GPU only)")
-    from edgeq.models.checkpoint import init_checkpoint
-    from edgeq.runtime import Runtime
+def test_cache_is_reused_and_a_changed_one_refused(gpu, tiny_onnx, scenes, tmp_path) -> None:
+    import tensorrt as trt
 
-    ckpt = init_checkpoint(tmp_path / "m.pt", "fcn-80-5l")
-    with Runtime(ckpt, backend="torch2trt") as rt:
-        a = rt.step(*__import__("edgeq.data", fromlist=["SynthSource"]).SynthSource(1)[0])
-    assert (tmp_path / "m.torch2trt-fp16.pth").is_file() and a.primitive in ("push", "grasp")
+    from edgeq.errors import EdgeqError
+    from edgeq.runtime.trt import compat
+    from edgeq.trt.build import build_engine
+
+    if not compat.implicit_int8_available(compat.tensorrt_version(trt)):
+        pytest.skip(f"TensorRT {trt.__version__} has no implicit INT8")
+    engine, cache = tmp_path / "c.engine", tmp_path / "c.calib"
+    build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes, calib_cache=cache)
+    made = cache.read_bytes()
+    info = build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+    assert info.calibration["reused"] and cache.read_bytes() == made
+    cache.write_bytes(made + b"\n")
+    with pytest.raises(EdgeqError, match="does not match its sidecar"):
+        build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+
+
+def test_runner_per_call_overhead_is_small(gpu, tiny_onnx, tmp_path) -> None:
+    """Prints EngineRunner.run vs a bare execute_async_v3 + sync on the real GPU (no speed assert)."""
+    import time
+
+    from edgeq.runtime.trt.runner import EngineRunner
+    from edgeq.trt.build import build_engine
+
+    build_engine(tiny_onnx, tmp_path / "o.engine", "fp16")
+    r = EngineRunner(tmp_path / "o.engine")
+    batch = np.zeros(r.in_shape, dtype=np.float32)
+    for _ in range(20):
+        r.run(batch)
+    t = time.perf_counter()
+    for _ in range(200):
+        r.run(batch)
+    full = (time.perf_counter() - t) / 200
+    t = time.perf_counter()
+    for _ in range(200):
+        r.context.execute_async_v3(r.stream)
+        r._sync(r.stream)
+    bare = (time.perf_counter() - t) / 200
+    r.close()
+    print(f"\nEngineRunner.run {full * 1e3:.3f} ms, bare execute_async_v3+sync {bare * 1e3:.3f} ms on {gpu[0]}")
