@@ -23,6 +23,8 @@ fi
 if [ -n "$qdq" ]; then
     "$edgeq" build-engine "$qdq" --precision int8 --int8-mode explicit
 fi
+# --calib-data recalibrates (replacing MODEL.trt-int8.calib); without it an existing cache is
+# reused only if it still matches its sidecar (MODEL.trt-int8.calib.json).
 # Optional: the same calibration cache drives trtexec (a second opinion on timings):
 #   /usr/src/tensorrt/bin/trtexec --onnx="$fp32" --int8 --fp16 --calib="${fp32%.onnx}.trt-int8.calib" \
 #       --shapes=heightmaps:16x4x160x160
