@@ -223,3 +223,19 @@ def test_a_name_missing_from_the_surface_fails(version, cls, member, says, trt_w
     with pytest.raises((AttributeError, EdgeqError), match=says):
         build_engine(tiny_onnx, tmp_path / "x.engine", "fp16")
         EngineRunner(tmp_path / "x.engine")
+
+
+def test_cli_implicit_int8_per_version(trt_world, tiny_onnx, run_cli) -> None:
+    """`edgeq build-engine --precision int8` on an fp32 ONNX: refused on 11, a visible notice on 10.x."""
+    trt_world("11.4.0.106")
+    code, _, err = run_cli(["build-engine", tiny_onnx, "--precision", "int8", "--calib-images", "2"])
+    assert code == 2 and "implicit INT8 (calibration) does not exist in TensorRT 11.4.0.106" in err
+    assert "edgeq calibrate" in err and "Traceback" not in err
+    world = trt_world("10.3.0")
+    _emulate_calibration(world, [])
+    code, out, err = run_cli(["build-engine", tiny_onnx, "--precision", "int8", "--calib-images", "2"])
+    assert code == 0 and "calibrated on 2 heightmaps" in out
+    assert "edgeq: note: implicit INT8 (calibrator) is deprecated from TensorRT 10.1" in err
+    assert "calibrating on synthetic tabletops" in err
+    code, out, _ = run_cli(["build-engine", tiny_onnx, "--precision", "int8"])  # the cache is reused
+    assert code == 0 and "(reused)" in out
