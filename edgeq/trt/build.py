@@ -142,9 +142,13 @@ def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: 
 
 
 def _run_build(trt: Any, version: Tuple[int, ...], onnx_name: str, *args: Any) -> bytes:
-    """:func:`polygraphy_build`, its failures as one-line EdgeqErrors naming the version."""
+    """:func:`polygraphy_build` with Polygraphy's log at warnings (TensorRT's own warnings still
+    show), its failures as one-line EdgeqErrors naming the version."""
     from polygraphy.exception import PolygraphyException
+    from polygraphy.logger import G_LOGGER
 
+    before, before_colors = G_LOGGER.module_severity, G_LOGGER.colors
+    G_LOGGER.module_severity, G_LOGGER.colors = G_LOGGER.WARNING, False
     try:
         return polygraphy_build(trt, *args)
     except PolygraphyException as e:
@@ -153,6 +157,8 @@ def _run_build(trt: Any, version: Tuple[int, ...], onnx_name: str, *args: Any) -
     except AttributeError as e:  # a name this TensorRT lacks: say so instead of a traceback
         raise EdgeqError(f"TensorRT {compat.version_text(version)} lacks an API edgeq used ({e}); "
                          f"edgeq supports TensorRT {compat.SUPPORTED}, please report this") from None
+    finally:
+        G_LOGGER.module_severity, G_LOGGER.colors = before, before_colors
 
 
 def _calibration_source(cache: Path, heightmaps: Optional[Sequence[Heightmap]], expected: Dict[str, Any]) -> Optional[bytes]:
