@@ -1,6 +1,6 @@
-"""TensorRT support: engine building and running, implicit-INT8 calibration, build-fact sidecars.
+"""TensorRT support: engine building (on Polygraphy), implicit-INT8 calibration, build-fact sidecars.
 
-Everything imports without TensorRT; the functions that need it raise
+Everything imports without TensorRT or Polygraphy; the functions that need them raise
 :class:`~edgeq.errors.MissingDependency` naming ``pip install 'edgeq[tensorrt]'`` (on a Jetson,
 TensorRT itself comes from JetPack: see ``runtimes/jetson-xavier-nx/``). Python 3.8 compatible.
 """

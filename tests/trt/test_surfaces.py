@@ -46,6 +46,8 @@ def test_every_supported_line_is_recorded() -> None:
 
 @pytest.mark.parametrize("version", VERSIONS)
 def test_fp16_engine_build_path(version, trt_world, tiny_onnx, tmp_path) -> None:
+    if not _weak(version):
+        pytest.importorskip("onnx", reason="the fp16 copy for strongly typed TensorRT needs onnx (toolchain)")
     world = trt_world(version)
     info = build_engine(tiny_onnx, tmp_path / "m.engine", "fp16")
     trt = world.trt
@@ -150,16 +152,16 @@ def test_dla_core_with_gpu_fallback(version, trt_world, tiny_onnx, tmp_path) -> 
     assert world.config.default_device_type == world.trt.DeviceType.DLA and world.config.DLA_core == 1
     assert "GPU_FALLBACK" in world.flags()
     with pytest.raises(EdgeqError, match="DLA core 2 does not exist; this device has 2"):
-        build_engine(tiny_onnx, tmp_path / "e.engine", "fp16", dla_core=2)
+        build_engine(tiny_onnx, tmp_path / "e.engine", "int8", "implicit", calib_heightmaps=scenes, dla_core=2)
 
 
 @pytest.mark.parametrize("version", VERSIONS)
-def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_onnx, tmp_path) -> None:
+def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_qdq, tmp_path) -> None:
     from edgeq.runtime.trt.runner import EngineRunner
 
-    world = trt_world(version)
-    build_engine(tiny_onnx, tmp_path / "r.engine", "fp16")
-    runner = EngineRunner(tmp_path / "r.engine", precision="fp16")
+    world = trt_world(version, qdq=True)
+    build_engine(tiny_qdq, tmp_path / "r.engine", "int8")
+    runner = EngineRunner(tmp_path / "r.engine", precision="int8")
     ctx, cudart = world.context, world.cudart
     addr = {c.args[0]: c.args[1] for c in ctx.set_tensor_address.call_args_list}
     assert set(addr) == {"heightmaps", "q"}
@@ -185,11 +187,11 @@ def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_onnx, tmp_path
 
 
 @pytest.mark.parametrize("version", ["8.5", "11.4.0.106"])
-def test_runner_refuses_a_foreign_engine(version, trt_world, tiny_onnx, tmp_path) -> None:
+def test_runner_refuses_a_foreign_engine(version, trt_world, tiny_qdq, tmp_path) -> None:
     from edgeq.runtime.trt.runner import EngineRunner
 
-    trt_world(version)
-    build_engine(tiny_onnx, tmp_path / "r.engine", "fp16")
+    trt_world(version, qdq=True)
+    build_engine(tiny_qdq, tmp_path / "r.engine", "int8")
     trt_world(version, cudart=FakeCudart(name=b"Jetson Xavier NX", cc=(7, 2)))
     with pytest.raises(EdgeqError, match=r"built on Fake GPU \(compute 8.7\), this is Jetson Xavier NX \(compute 7.2\)"):
         EngineRunner(tmp_path / "r.engine")
