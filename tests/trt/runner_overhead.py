@@ -9,7 +9,6 @@ call on this CPU, NOT GPU time and not copy time. Prints microseconds per call a
 
 from __future__ import annotations
 
-import ctypes
 import os
 import shutil
 import subprocess
@@ -36,19 +35,12 @@ int cudaStreamSynchronize(void *s) { return 0; }
 
 
 def _cudart(work: Path) -> Any:
+    from edgeq.runtime.trt import compat
+
     src, lib = work / "cudart.c", work / "libcudart_standin.so"
     src.write_text(NOOP_CUDART)
     subprocess.run(["cc", "-O2", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True)
-    cdll = ctypes.CDLL(str(lib))
-    vp, sz = ctypes.c_void_p, ctypes.c_size_t
-    for name, args in (("cudaMemcpyAsync", [vp, vp, sz, ctypes.c_int, vp]), ("cudaStreamSynchronize", [vp]),
-                       ("cudaMalloc", [ctypes.POINTER(vp), sz]), ("cudaFree", [vp]), ("cudaStreamCreate", [ctypes.POINTER(vp)]),
-                       ("cudaStreamDestroy", [vp]), ("cudaSetDevice", [ctypes.c_int]),
-                       ("cudaGetDeviceCount", [ctypes.POINTER(ctypes.c_int)]), ("cudaGetDeviceProperties", [ctypes.c_char_p, ctypes.c_int]),
-                       ("cudaDeviceGetAttribute", [ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int])):
-        getattr(cdll, name).argtypes = args
-        getattr(cdll, name).restype = ctypes.c_int
-    return cdll
+    return compat.open_cudart(str(lib))  # edgeq's own ctypes signatures
 
 
 def main() -> int:

@@ -19,6 +19,7 @@ from surface_mock import FakeCudart, load_surface, versions
 
 from edgeq.data import SynthSource
 from edgeq.errors import EdgeqError
+from edgeq.fileio import file_sha256
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.trt import compat
 from edgeq.runtime.trt.engine_info import read_engine_info
@@ -129,8 +130,7 @@ def test_implicit_int8_calibrates_reuses_and_refuses(version, trt_world, tiny_on
     cache.write_bytes(b"TRT-CACHE\nedited\n")
     with pytest.raises(EdgeqError, match="does not match its sidecar"):
         build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
-    cache_sidecar_path(cache).write_text(json.dumps(dict(side, sha256=__import__("edgeq.fileio").fileio.file_sha256(cache),
-                                                          device_name="Jetson Xavier NX")))
+    cache_sidecar_path(cache).write_text(json.dumps(dict(side, sha256=file_sha256(cache), device_name="Jetson Xavier NX")))
     with pytest.raises(EdgeqError, match="made elsewhere.*Jetson Xavier NX"):
         build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
     build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes[:2], calib_cache=cache)  # data wins

@@ -258,3 +258,24 @@ def test_real_tensorrt_imports_and_is_supported() -> None:
     compat.check_supported(version)
     assert hasattr(trt.IExecutionContext, "execute_async_v3")  # the runner's only execute call
     assert hasattr(trt.BuilderFlag, "FP16") == (version < (11, 0))
+
+
+def test_cuda_device_through_ctypes_on_a_compiled_stand_in(tmp_path) -> None:
+    """edgeq's ctypes signatures on a real shared library (a few-line libcudart stand-in)."""
+    import shutil
+    import subprocess
+
+    from runner_overhead import NOOP_CUDART
+
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    (tmp_path / "c.c").write_text(NOOP_CUDART)
+    lib = tmp_path / "libcudart_standin.so"
+    subprocess.run(["cc", "-shared", "-fPIC", "-o", str(lib), str(tmp_path / "c.c")], check=True)
+    dev = compat.CudaDevice(0, compat.open_cudart(str(lib)))
+    assert (dev.name, dev.compute_capability) == ("stand-in", "8.7")
+    ptr = dev.malloc(1 << 20)
+    stream = dev.stream()
+    assert ptr and stream == 0x5000
+    dev.free(ptr)
+    dev.destroy_stream(stream)

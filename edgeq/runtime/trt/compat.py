@@ -141,7 +141,13 @@ def load_cudart(purpose: str = "TensorRT device memory") -> Any:
         path = pg_cuda.wrapper().handle._name
     except Exception as e:  # noqa: BLE001 - OSError / PolygraphyException: no libcudart here
         raise EdgeqError(f"no CUDA runtime library (libcudart) found ({_first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson") from None
-    lib = ctypes.CDLL(path)  # a private handle: argtypes set here do not touch Polygraphy's
+    return open_cudart(path)
+
+
+def open_cudart(path: str) -> Any:
+    """A private ctypes handle on the CUDA runtime at ``path`` with the signatures edgeq calls
+    (argtypes set here do not touch Polygraphy's handle)."""
+    lib = ctypes.CDLL(path)
     vp, sz = ctypes.c_void_p, ctypes.c_size_t
     for name, args in (("cudaMemcpyAsync", [vp, vp, sz, ctypes.c_int, vp]), ("cudaStreamSynchronize", [vp]),
                        ("cudaMalloc", [ctypes.POINTER(vp), sz]), ("cudaFree", [vp]),
