@@ -185,11 +185,13 @@ def build_engine(
     dla_core: Optional[int] = None,
     workspace: int = DEFAULT_WORKSPACE,
     device_index: int = 0,
+    calib_note: Optional[str] = None,
 ) -> EngineInfo:
     """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts.
 
     Implicit INT8 calibrates on ``calib_heightmaps`` when given (replacing an existing cache),
-    otherwise reuses ``calib_cache`` after checking its sidecar.
+    otherwise reuses ``calib_cache`` after checking its sidecar. ``calib_note`` is printed when
+    calibration actually runs (the CLI's word on synthetic data).
     """
     onnx_path, engine_path = Path(onnx_path), Path(engine_path)
     spec, onnx_info = read_spec(onnx_path)
@@ -208,6 +210,8 @@ def build_engine(
     existing = _calibration_source(cache, calib_heightmaps, facts) if plan.calibrate else None
     if plan.notice:
         compat.notice(plan.notice)
+    if calib_note and existing is None and plan.calibrate:
+        compat.notice(calib_note)
     model_bytes = onnx_path.read_bytes()
     if plan.convert_fp16:
         from .fp16 import to_fp16_bytes
@@ -285,13 +289,13 @@ def build_engine_cli(
     spec, onnx_info = read_spec(onnx_path)
     mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
     cache = default_cache_path(engine_path)
-    heightmaps = None
+    heightmaps, note = None, None
     if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
         if calib_data is None:
-            compat.notice("no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better")
+            note = "no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better"
         heightmaps = calibration_heightmaps(spec, calib_data, calib_images, seed)
     info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
-                        cache if mode == "implicit" else None, dla_core)
+                        cache if mode == "implicit" else None, dla_core, calib_note=note)
     return engine_path, info
 
 
