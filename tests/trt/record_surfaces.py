@@ -8,7 +8,10 @@ nothing, see :data:`STAND_IN_C`), imports the bindings in a subprocess and write
 members (method parameter names, ``property``, enum values) and the module-level functions.
 TensorRT 8.5 (JetPack 5.1) has no wheel: ``--sources DIR`` (a checkout of NVIDIA/TensorRT at
 ``release/8.5``) parses its pybind11 sources (``python/src``) and C++ headers (enum values) instead;
-such a file says ``"from": "sources"``.
+such a file says ``"from": "sources"``, and a method whose parameters the sources do not name
+(``arg0`` bindings, or none) is recorded as ``"*"`` (any call shape). Checked against the
+8.6.1 wheel with the same parser on ``release/8.6``: members and enum values agree except enum
+aliases and a handful of unnamed parameters.
 
 The surface tests (:mod:`tests.trt.test_surfaces`) build strict mocks from these files, so they
 prove names and call shapes per version, never numerics. Needs ``cc`` and the network; run by hand.
@@ -261,7 +264,9 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
                 continue
             if d.group(1) in ("def", "def_static"):
                 open_at = d.start() + len(d.group(1)) + 1
-                params = _params(body[open_at:_balanced(body, open_at)])
+                params: Member = _params(body[open_at:_balanced(body, open_at)])
+                if not params:  # unnamed (arg0) or no parameters: the sources do not say which
+                    params = "*"
                 prev = entry["members"].get(mname)
                 entry["members"][mname] = "*" if prev is not None and prev != params else params
             else:
