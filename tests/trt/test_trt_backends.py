@@ -52,7 +52,7 @@ def test_backends_explain_says_why_trt_cannot_start(trt_world, run_cli) -> None:
     assert code == 0
     line = next(x for x in out.splitlines() if x.startswith("trt-int8"))
     assert "cannot start: no CUDA device found" in line
-    assert "auto for a int8-qdq .onnx: tries trt-int8 > openvino > ort-int8; here it picks openvino" in out
+    assert "auto for an int8-qdq .onnx: tries trt-int8 > openvino > ort-int8; here it picks openvino" in out
 
 
 def _fake_torch2trt(tmp_path, monkeypatch) -> None:

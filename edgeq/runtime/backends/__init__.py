@@ -212,10 +212,10 @@ def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
     for b in BACKENDS:
         why = b.why_not()
         lines.append(f"{b.name:<10} {'can start' if why is None else 'cannot start: ' + why}")
-    kinds = {".pt": "checkpoint .pt", FP32: "fp32 .onnx", INT8: "int8-qdq .onnx"}
+    kinds = {".pt": "a checkpoint .pt", FP32: "an fp32 .onnx", INT8: "an int8-qdq .onnx"}
     for kind, order in AUTO_ORDER.items():
         first = next((n for n in order if _BY_NAME[n].why_not() is None), None)
-        lines.append(f"auto for a {kinds.get(kind, kind)}: tries {' > '.join(order)}; here it picks {first or 'none'}")
+        lines.append(f"auto for {kinds.get(kind, kind)}: tries {' > '.join(order)}; here it picks {first or 'none'}")
     if model_path is not None:
         names = [b.name for b in candidates(model_path)]
         lines.append(f"auto for '{Path(model_path).name}': tries {' > '.join(names)}")
