@@ -8,7 +8,7 @@ The CLI prints that line and exits with status 2; library users catch it like a 
 from __future__ import annotations
 
 import difflib
-from typing import Iterable
+from typing import Iterable, Union
 
 
 class EdgeqError(ValueError):
@@ -33,3 +33,16 @@ def choice_error(kind: str, value: object, valid: Iterable[str]) -> EdgeqError:
     close = difflib.get_close_matches(str(value), valid, n=1, cutoff=0.6)
     hint = f"; did you mean '{close[0]}'?" if close else ""
     return EdgeqError(f"unknown {kind} '{value}'{hint} valid: {', '.join(valid)}")
+
+
+def first_line(error: Union[BaseException, str], limit: int = 200, lines: int = 1) -> str:
+    """The first ``lines`` non-empty lines of a library's error message, joined, at most ``limit`` chars.
+
+    Why: library errors (ONNX Runtime, torch, TensorRT) run to pages; an EdgeqError quotes only
+    their opening. An empty message gives the exception's type name (or "no details" for a
+    string), never an IndexError.
+    """
+    text = [x.strip() for x in str(error).splitlines() if x.strip()][: max(lines, 1)]
+    if not text:
+        return type(error).__name__ if isinstance(error, BaseException) else "no details"
+    return " ".join(text)[:limit]

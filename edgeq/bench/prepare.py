@@ -10,12 +10,12 @@ and caches the results under ``export/bench/`` keyed by architecture + seed or f
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 from pathlib import Path
 from typing import Dict, Optional, Union
 
 from ..errors import EdgeqError
+from ..fileio import file_sha256
 from ..runtime.backends import FP32, INT8, BackendInfo
 
 PT = "pt"
@@ -88,11 +88,7 @@ class ModelFiles:
 
 
 def _sha8(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:8]
+    return file_sha256(path)[:8]
 
 
 def _export(checkpoint: Path, out: Path) -> None:

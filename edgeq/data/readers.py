@@ -21,7 +21,7 @@ from typing import Iterable, List, Tuple, Union
 import cv2
 import numpy as np
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path
 from .source import Heightmap, HeightmapSource
 
@@ -94,7 +94,7 @@ class NpzFolderSource(HeightmapSource):
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             if isinstance(e, EdgeqError):
                 raise
-            raise EdgeqError(f"cannot read '{path}' as .npz: {str(e).splitlines()[0][:120] if str(e) else type(e).__name__}") from None
+            raise EdgeqError(f"cannot read '{path}' as .npz: {first_line(e, limit=120)}") from None
 
 
 def open_source(folder: PathLike) -> HeightmapSource:

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from .. import __version__
-from ..errors import EdgeqError, choice_error
+from ..errors import EdgeqError, choice_error, first_line
 from ..fileio import atomic_path
 from ..models.checkpoint import Checkpoint, load
 from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
@@ -169,7 +169,7 @@ def export_module(
         try:
             onnx.checker.check_model(str(tmp), full_check=True)
         except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as e:
-            raise EdgeqError(f"exported model fails onnx.checker: {str(e).strip().splitlines()[0][:200]}") from None
+            raise EdgeqError(f"exported model fails onnx.checker: {first_line(e)}") from None
         parity = check_parity(model, tmp, spec, parity_batch, tolerance)
         if not parity.ok:
             raise EdgeqError(f"export of {spec.arch} failed its {parity.describe()}; nothing written")

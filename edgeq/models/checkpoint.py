@@ -24,7 +24,7 @@ from typing import Any, Dict, Optional, Union
 import torch
 from torch import nn
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path
 from ..runtime.spec import ModelSpec
 from . import create_model, default_spec, model_info
@@ -49,9 +49,8 @@ class Checkpoint:
         try:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as e:
-            first = str(e).strip().splitlines()
-            detail = " ".join(x.strip() for x in first[:3])
-            raise EdgeqError(f"{self.path or 'checkpoint'}: weights do not fit '{self.arch}': {detail[:300]}") from None
+            detail = first_line(e, limit=300, lines=3)
+            raise EdgeqError(f"{self.path or 'checkpoint'}: weights do not fit '{self.arch}': {detail}") from None
         return model.eval() if eval_mode else model
 
 
@@ -111,8 +110,7 @@ def load(path: Union[str, Path]) -> Checkpoint:
             raise EdgeqError(f"refusing '{path}': it contains pickled code or objects{what}, which edgeq never runs") from None
         raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file)") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file): {msg[:200]}") from None
+        raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file): {first_line(e)}") from None
     digest = hashlib.sha256(raw).hexdigest()
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
         return _from_payload(obj, path, digest)

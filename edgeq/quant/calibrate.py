@@ -41,7 +41,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from .. import __version__
 from ..data import HeightmapSource, Subset, SynthSource, open_source
 from ..errors import EdgeqError, choice_error
-from ..fileio import atomic_path
+from ..fileio import atomic_path, file_sha256
 from ..progress import progress_bar
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
 from ..runtime.preprocess import Preprocessor
@@ -235,7 +235,7 @@ def calibrate(
         "quantize_nodes": n_q,
         "dequantize_nodes": n_dq,
         "onnxruntime": _ort_version(),
-        "fp32_sha256": _sha256(model),
+        "fp32_sha256": file_sha256(model),
     }
     del proto.metadata_props[:]
     for key, value in metadata_props(spec, new_info).items():
@@ -329,12 +329,6 @@ def _ort_version() -> str:
     import onnxruntime
 
     return onnxruntime.__version__
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def result_dict(result: CalibrationResult) -> Dict[str, Any]:

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from .spec import ONNX_SPEC_KEY, ModelSpec
 
 INFO_KEY = "edgeq.info"
@@ -37,8 +37,7 @@ def read_metadata_map(path: Union[str, Path]) -> Dict[str, str]:
     try:
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"'{path}' is not a loadable ONNX model: {first}") from None
+        raise EdgeqError(f"'{path}' is not a loadable ONNX model: {first_line(e)}") from None
     return dict(sess.get_modelmeta().custom_metadata_map)
 
 

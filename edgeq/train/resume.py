@@ -16,7 +16,7 @@ from typing import Any, Dict, Union
 import numpy as np
 import torch
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path
 from .config import TrainConfig
 from .qlearning import QLearner
@@ -69,8 +69,7 @@ def load_resume(path: Path, learner: QLearner, replay: RankReplay, rng: np.rando
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unreadable, truncated or foreign content: one line for the user
-        msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"cannot read resume state '{path}': {msg}") from None
+        raise EdgeqError(f"cannot read resume state '{path}': {first_line(e)}") from None
     if not isinstance(state, dict) or state.get("format") != RESUME_FORMAT:
         raise EdgeqError(f"'{path}' is not an edgeq training resume file")
     learner.model.load_state_dict(state["model"])

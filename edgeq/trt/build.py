@@ -20,7 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path, file_sha256
 from ..runtime.onnx_meta import OUTPUT_NAME, read_spec
 from ..runtime.preprocess import Preprocessor
@@ -75,8 +75,8 @@ def _parse_onnx(trt: Any, builder: Any, logger: Any, onnx_path: Path, version: T
     parser = trt.OnnxParser(network, logger)
     if not parser.parse(onnx_path.read_bytes()):
         errors = [str(parser.get_error(i)) for i in range(parser.num_errors)]
-        first = errors[0].strip().splitlines()[0] if errors else "unknown parser error"
-        raise EdgeqError(f"TensorRT cannot parse '{onnx_path.name}': {first[:300]}")
+        first = first_line(errors[0], limit=300) if errors else "unknown parser error"
+        raise EdgeqError(f"TensorRT cannot parse '{onnx_path.name}': {first}")
     return network, parser
 
 

@@ -13,7 +13,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, first_line
 from ..spec import ModelSpec
 from .base import Backend
 
@@ -43,8 +43,7 @@ class OpenVINOBackend(Backend):
             model = core.read_model(str(self.model_path))
             self.compiled = core.compile_model(model, self.device, config)
         except Exception as e:  # OpenVINO raises RuntimeError with multi-line C++ traces
-            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise EdgeqError(f"{self.name}: cannot compile '{self.model_path}' for {self.device}: {first}") from None
+            raise EdgeqError(f"{self.name}: cannot compile '{self.model_path}' for {self.device}: {first_line(e)}") from None
         self.request = self.compiled.create_infer_request()
 
     def _infer_impl(self, batch: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, first_line
 from ..spec import ModelSpec
 from .base import Backend
 
@@ -48,8 +48,7 @@ class OrtBackend(Backend):
         try:
             self.session = ort.InferenceSession(str(self.model_path), so, providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
-            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise EdgeqError(f"{self.name}: cannot load '{self.model_path}': {first}") from None
+            raise EdgeqError(f"{self.name}: cannot load '{self.model_path}': {first_line(e)}") from None
         self.providers = self.session.get_providers()
         self.precision = self._check_precision(dict(self.session.get_modelmeta().custom_metadata_map))
         inputs = self.session.get_inputs()

@@ -22,7 +22,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, first_line
 from ...fileio import atomic_path, atomic_write_text
 from ..preprocess import Preprocessor
 from ..spec import ModelSpec
@@ -97,8 +97,7 @@ class Torch2TRTBackend(Backend):
         try:
             self.module.load_state_dict(torch.load(str(saved), map_location="cuda", weights_only=True))
         except (RuntimeError, pickle.UnpicklingError, KeyError, EOFError, OSError) as e:
-            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first}; rebuild it (option rebuild=True)") from None
+            raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first_line(e)}; rebuild it (option rebuild=True)") from None
 
     @staticmethod
     def _reusable(saved: Path, facts: Dict[str, Any]) -> bool:
