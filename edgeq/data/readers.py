@@ -13,23 +13,20 @@ mismatched or unpaired file is refused with its name. Torch-free (numpy, OpenCV)
 
 from __future__ import annotations
 
-import re
 import zipfile
 from pathlib import Path
 from typing import Iterable, List, Tuple, Union
 
-import cv2
 import numpy as np
 
-from ..errors import EdgeqError, first_line
+from ..errors import EdgeqError, choice_error, first_line
 from ..fileio import atomic_path
 from .source import Heightmap, HeightmapSource
-
-DEPTH_SCALE = 100000.0  # VPG: depth PNG value = round(metres * 100000)
-_COLOR_RE = re.compile(r"^(\d+)\.(\w+)\.color\.png$")
-_DEPTH_RE = re.compile(r"^(\d+)\.(\w+)\.depth\.png$")
+from .vpg_format import COLOR_DIR, COLOR_NAME, DEPTH_DIR, DEPTH_NAME, read_pair, write_state
 
 PathLike = Union[str, Path]
+#: The folder layouts :func:`write_heightmaps` writes (and :func:`open_source` reads).
+FORMATS = ("npz", "vpg")
 
 
 class VPGLogSource(HeightmapSource):
@@ -51,20 +48,7 @@ class VPGLogSource(HeightmapSource):
         return str(self.pairs[index][0])
 
     def _load(self, index: int) -> Heightmap:
-        cpath, dpath = self.pairs[index]
-        bgr = cv2.imread(str(cpath), cv2.IMREAD_UNCHANGED)
-        if bgr is None:
-            raise EdgeqError(f"cannot read '{cpath}' as an image (expected a BGR uint8 PNG)")
-        if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
-            raise EdgeqError(f"'{cpath}' is {bgr.dtype} with shape {bgr.shape}; expected a 3-channel uint8 PNG")
-        raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise EdgeqError(f"cannot read '{dpath}' as an image (expected a uint16 PNG, metres * {DEPTH_SCALE:g})")
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise EdgeqError(f"'{dpath}' is {raw.dtype} with shape {raw.shape}; expected a 1-channel uint16 PNG")
-        if raw.shape != bgr.shape[:2]:
-            raise EdgeqError(f"'{dpath}' is {raw.shape[0]}x{raw.shape[1]} but its colour image is {bgr.shape[0]}x{bgr.shape[1]}")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), raw.astype(np.float32) / np.float32(DEPTH_SCALE)
+        return read_pair(*self.pairs[index])
 
 
 class NpzFolderSource(HeightmapSource):
@@ -117,24 +101,24 @@ def open_source(folder: PathLike) -> HeightmapSource:
 
 def _vpg_data_dirs(folder: Path) -> List[Path]:
     """The VPG ``data/`` folders at or just below ``folder``."""
-    if (folder / "color-heightmaps").is_dir():
+    if (folder / COLOR_DIR).is_dir():
         return [folder]
-    if (folder / "data" / "color-heightmaps").is_dir():
+    if (folder / "data" / COLOR_DIR).is_dir():
         return [folder / "data"]
     if not folder.is_dir():
         return []
-    return sorted(p / "data" for p in folder.iterdir() if (p / "data" / "color-heightmaps").is_dir())
+    return sorted(p / "data" for p in folder.iterdir() if (p / "data" / COLOR_DIR).is_dir())
 
 
 def _pair_files(data_dir: Path) -> List[Tuple[Path, Path]]:
-    cdir, ddir = data_dir / "color-heightmaps", data_dir / "depth-heightmaps"
+    cdir, ddir = data_dir / COLOR_DIR, data_dir / DEPTH_DIR
     if not ddir.is_dir():
         raise EdgeqError(f"'{cdir}' has no sibling '{ddir.name}' folder (VPG logs keep both)")
     colors = {}
     for p in sorted(cdir.iterdir()):
         if p.name.startswith("."):  # hidden files, e.g. another writer's temporary files
             continue
-        m = _COLOR_RE.match(p.name)
+        m = COLOR_NAME.match(p.name)
         if not m:
             raise EdgeqError(f"'{p}' is not a VPG colour heightmap; expected names like 000012.0.color.png")
         colors[(int(m.group(1)), m.group(2))] = p
@@ -142,7 +126,7 @@ def _pair_files(data_dir: Path) -> List[Tuple[Path, Path]]:
     for p in sorted(ddir.iterdir()):
         if p.name.startswith("."):
             continue
-        m = _DEPTH_RE.match(p.name)
+        m = DEPTH_NAME.match(p.name)
         if not m:
             raise EdgeqError(f"'{p}' is not a VPG depth heightmap; expected names like 000012.0.depth.png")
         depths[(int(m.group(1)), m.group(2))] = p
@@ -155,18 +139,7 @@ def _pair_files(data_dir: Path) -> List[Tuple[Path, Path]]:
 # -- writers (synthetic sets, tests, exporting a selection) -------------------------------------
 def write_vpg_heightmap(data_dir: PathLike, index: int, color: np.ndarray, depth: np.ndarray, mode: str = "0") -> None:
     """Write one heightmap pair as VPG's logger does (``data_dir`` is the log's ``data/``)."""
-    data_dir = Path(data_dir)
-    d = np.rint(np.clip(depth, 0.0, 65535 / DEPTH_SCALE) * DEPTH_SCALE).astype(np.uint16)
-    for sub, name, img in (
-        ("color-heightmaps", f"{index:06d}.{mode}.color.png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR)),
-        ("depth-heightmaps", f"{index:06d}.{mode}.depth.png", d),
-    ):
-        dest = data_dir / sub / name
-        ok, buf = cv2.imencode(".png", img)
-        if not ok:
-            raise EdgeqError(f"could not encode '{dest}' as PNG")
-        with atomic_path(dest) as tmp:
-            tmp.write_bytes(buf.tobytes())
+    write_state(data_dir, index, color, depth, mode)
 
 
 def write_npz_heightmap(path: PathLike, color: np.ndarray, depth: np.ndarray) -> None:
@@ -176,11 +149,17 @@ def write_npz_heightmap(path: PathLike, color: np.ndarray, depth: np.ndarray) ->
             np.savez_compressed(f, color=color.astype(np.uint8), depth=depth.astype(np.float32))
 
 
+def check_format(fmt: str) -> str:
+    """``fmt`` if it is a heightmap folder format edgeq writes, else a one-line error."""
+    if fmt not in FORMATS:
+        raise choice_error("heightmap format", fmt, FORMATS)
+    return fmt
+
+
 def write_heightmaps(folder: PathLike, pairs: Iterable[Heightmap], fmt: str = "npz") -> Path:
-    """Write heightmaps into ``folder`` as ``npz`` files or a ``vpg`` log layout."""
+    """Write heightmaps into ``folder`` as ``npz`` files or a ``vpg`` log layout (item i -> index i)."""
     folder = Path(folder)
-    if fmt not in ("npz", "vpg"):
-        raise EdgeqError(f"unknown heightmap format '{fmt}'; valid: npz, vpg")
+    check_format(fmt)
     for i, (color, depth) in enumerate(pairs):
         if fmt == "npz":
             write_npz_heightmap(folder / f"{i:06d}.npz", color, depth)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -223,20 +223,18 @@ def write_synth(folder: Union[str, Path], n: int, seed: int = 0, fmt: str = "npz
     """Write the first ``n`` scenes of ``seed`` into a new (or empty) ``folder`` as npz or a VPG log."""
     from ..errors import EdgeqError
     from ..progress import progress_bar
-    from .readers import write_npz_heightmap, write_vpg_heightmap
+    from .readers import check_format, write_heightmaps
 
     folder = Path(folder)
-    if fmt not in ("npz", "vpg"):
-        raise EdgeqError(f"unknown heightmap format '{fmt}'; valid: npz, vpg")
+    check_format(fmt)
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
         raise EdgeqError(f"output '{folder}' exists and is not an empty folder; choose a new folder")
     src = SynthSource(n, seed)
     with progress_bar(f"synth seed {seed}", n, progress) as advance:
-        for i in range(n):
-            color, depth = src[i]
-            if fmt == "npz":
-                write_npz_heightmap(folder / f"{i:06d}.npz", color, depth)
-            else:
-                write_vpg_heightmap(folder / "data", i, color, depth)
-            advance(1)
-    return folder
+
+        def scenes() -> Iterator[Heightmap]:
+            for i in range(n):
+                yield src[i]
+                advance(1)
+
+        return write_heightmaps(folder, scenes(), fmt)

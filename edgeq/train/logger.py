@@ -31,44 +31,21 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
-import cv2
 import numpy as np
 
+# VPG's PNG codec (one implementation, shared with the data readers); re-exported under the trainer's names.
+from ..data.vpg_format import quantize_depth
+from ..data.vpg_format import read_pair as read_heightmap
+from ..data.vpg_format import write_pair as write_heightmap
 from ..errors import EdgeqError
-from ..fileio import atomic_write_bytes, atomic_write_text
+from ..fileio import atomic_write_text
 from ..runtime.spec import ModelSpec
 
-DEPTH_SCALE = 100000.0  # VPG: depth PNG value = metres * 100000
+__all__ = ["RunLogger", "quantize_depth", "read_heightmap", "read_log", "success_rates", "write_heightmap"]
+
 PER_ITERATION_LOGS = ("executed-action", "reward-value", "label-value", "predicted-value", "is-exploit")
 EVENT_LOGS = ("grasp-success", "push-success", "clearance")
 LOG_COLUMNS = {"executed-action": 4, "grasp-success": 2, "push-success": 2}  # others: 1
-
-
-def quantize_depth(depth: np.ndarray) -> np.ndarray:
-    """Depth as it reads back from its PNG (1e-5 m steps), so replayed states equal acted ones."""
-    return (np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16).astype(np.float32) / DEPTH_SCALE)
-
-
-def _png(image: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise EdgeqError(f"could not encode a {image.shape} {image.dtype} image as PNG")
-    return buf.tobytes()
-
-
-def write_heightmap(color_path: Path, depth_path: Path, color: np.ndarray, depth: np.ndarray) -> None:
-    """RGB uint8 colour as BGR PNG, depth metres as uint16 PNG (VPG's encoding), atomically."""
-    atomic_write_bytes(color_path, _png(cv2.cvtColor(color, cv2.COLOR_RGB2BGR)))
-    atomic_write_bytes(depth_path, _png(np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)))
-
-
-def read_heightmap(color_path: Path, depth_path: Path) -> Tuple[np.ndarray, np.ndarray]:
-    """(RGB uint8, float32 metres) from a VPG colour / depth heightmap PNG pair."""
-    bgr = cv2.imread(str(color_path), cv2.IMREAD_COLOR)
-    raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-    if bgr is None or raw is None:
-        raise EdgeqError(f"cannot read heightmap '{color_path}' / '{depth_path}' (missing or corrupt)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), raw.astype(np.float32) / DEPTH_SCALE
 
 
 def _fmt(v: Union[int, float, bool]) -> str:
