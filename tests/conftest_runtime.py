@@ -19,48 +19,25 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from edgeq.data.synth import render_scene
 from edgeq.models import default_spec
 from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
 from edgeq.runtime.spec import ModelSpec
 
-# -- realistic heightmaps: blocks on a grey table (VPG sizes, stacked, 0.5 mm sensor noise) -------
-TABLE_RGB = (64, 64, 64)
-COLORS = ((78, 121, 167), (89, 161, 79), (156, 117, 95), (242, 142, 43), (237, 201, 72),
-          (186, 176, 172), (255, 87, 89), (176, 122, 161), (118, 183, 178), (255, 157, 167))
 
-
+# -- realistic heightmaps: the library's synthetic tabletops plus 0.5 mm sensor noise -------------
 def tabletop_scene(spec: ModelSpec, rng: np.random.Generator, max_blocks: int = 12) -> Tuple[np.ndarray, np.ndarray]:
-    """One (color uint8 (H,W,3), depth float32 (H,W)) heightmap of a random block scene."""
-    h, w = spec.heightmap_size
-    res = spec.resolution
-    ys = (np.arange(h) + 0.5) * res  # cell centres, metres from the workspace corner
-    xs = (np.arange(w) + 0.5) * res
-    gx, gy = np.meshgrid(xs, ys)
-    depth = np.zeros((h, w), dtype=np.float64)
-    color = np.empty((h, w, 3), dtype=np.uint8)
-    color[...] = TABLE_RGB
-    cx, cy = w * res / 2, h * res / 2
-    for _ in range(int(rng.integers(1, max_blocks + 1))):
-        px = cx + rng.uniform(-0.35, 0.35) * w * res
-        py = cy + rng.uniform(-0.35, 0.35) * h * res
-        a, b = rng.uniform(0.025, 0.05, size=2)
-        tall = rng.uniform(0.025, 0.1)
-        yaw = rng.uniform(0, np.pi)
-        dx, dy = gx - px, gy - py
-        if rng.random() < 0.25:  # cylinder
-            inside = dx * dx + dy * dy <= (a / 2) ** 2
-        else:
-            u = dx * np.cos(yaw) + dy * np.sin(yaw)
-            v = -dx * np.sin(yaw) + dy * np.cos(yaw)
-            inside = (np.abs(u) <= a / 2) & (np.abs(v) <= b / 2)
-        if not inside.any():
-            continue
-        top = depth[inside].max() + tall  # rests on whatever is below it
-        depth[inside] = top
-        color[inside] = COLORS[int(rng.integers(len(COLORS)))]
-    depth += rng.normal(0.0, 0.0005, size=depth.shape) * (depth > 0)
-    np.clip(depth, 0.0, None, out=depth)
-    return color, depth.astype(np.float32)
+    """One (color uint8 (H,W,3), depth float32 (H,W)) heightmap of a random block scene.
+
+    The scene is :func:`edgeq.data.synth.render_scene` (the simulator's blocks and colours); the
+    noise on the blocks is the tests' own: like a real depth camera, it breaks the exact ties of
+    flat block tops, so "the same action as VPG's torch step" is decided by the conventions under
+    test rather than by which of two equal pixels each library's argmax meets first.
+    """
+    n = int(rng.integers(1, max_blocks + 1))
+    color, depth = render_scene(rng, n, spec.heightmap_size, spec.resolution, spec.workspace)
+    noisy = depth + rng.normal(0.0, 0.0005, size=depth.shape) * (depth > 0)
+    return color, np.clip(noisy, 0.0, None).astype(np.float32)
 
 
 def tabletop_scenes(spec: ModelSpec, n: int, seed: int = 0) -> List[Tuple[np.ndarray, np.ndarray]]:

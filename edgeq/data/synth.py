@@ -1,150 +1,111 @@
-"""Synthetic tabletop heightmaps: VPG's toy blocks, random colours and poses, true heights.
+"""Synthetic tabletop heightmaps: the simulator's blocks, random colours and poses, true heights.
 
 Why: calibration and fidelity checks need realistic heightmaps on a fresh clone, before any
-simulator run or robot log exists. Each scene holds 1-12 of the seven block shapes (cube, long
-box, cylinder, triangular prism, half-cylinder, hexagonal prism, slab; VPG-sized, 2.5-6 cm),
-resting on the table or on a flat block top, at random yaw, in VPG's colours; half of the scenes
-are clustered so blocks touch. Heights are exact (flat tops, cylinder and prism profiles), cells
-are VPG's (224 x 224 at 2 mm, rows y, columns x, the VPG workspace), empty cells are the table.
+simulator run or robot log exists. A scene holds 1-12 of the simulator's seven block shapes
+(:data:`edgeq.sim.shapes.SHAPES`: cube, long box, cylinder, triangular prism, half-cylinder,
+hexagonal prism, slab), each scaled by 0.9-1.15, resting on the table or on a flat block top, at
+random yaw (cylinders lie down and prisms stand up half of the time), in VPG's palette
+(:data:`edgeq.sim.shapes.PALETTE`, jittered) or a random colour; half of the scenes are clustered
+so blocks touch. The heightmap is the simulator's own exact orthographic render
+(:func:`edgeq.sim.raster.rasterize_heightmap`): VPG's cells (224 x 224 at 2 mm, rows y, columns
+x, the VPG workspace), empty cells the table (:data:`edgeq.sim.raster.TABLE_RGB`, its brightness
+jittered a little per scene). So calibration data looks like what the policy sees in the
+simulator, and the shapes and colours are defined once.
 
 Scene ``i`` of seed ``s`` is a pure function of ``(s, i)``: :class:`SynthSource` renders any item
-on demand in any order, the same on every machine. Torch-free, numpy only.
+on demand in any order, the same on every machine. Torch-free and pybullet-free, numpy only.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
-from typing import Callable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from ..sim.raster import TABLE_RGB, Body, quat_to_matrix, rasterize_heightmap
+from ..sim.shapes import PALETTE, SHAPES, Shape
 from .source import Heightmap, HeightmapSource
 
-SHAPES = ("cube", "long-box", "cylinder", "triangular-prism", "half-cylinder", "hexagonal-prism", "slab")
-#: VPG's block colours (Tableau 10, RGB).
-PALETTE = (
-    (78, 121, 167), (89, 161, 79), (156, 117, 95), (242, 142, 43), (237, 201, 72),
-    (186, 176, 172), (255, 87, 89), (176, 122, 161), (118, 183, 178), (255, 157, 167),
-)
-TABLE_RGB = (64, 64, 64)  # empty cells, as edgeq.sim renders the table
 MAX_OBJECTS = 12
+#: Shapes that also appear turned 90 degrees about their long axis: a cylinder lying on its
+#: side, a triangular prism standing on its end.
+TIPPABLE = ("cylinder", "triangular_prism")
 
-# A profile maps local coordinates (u along the block's long axis, v across) to
-# (inside mask, height above the block's base, slope magnitude for shading).
-Profile = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray, np.ndarray]]
-
-
-def _box(a: float, b: float, h: float) -> Profile:
-    def f(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        inside = (np.abs(u) <= a / 2) & (np.abs(v) <= b / 2)
-        return inside, np.full(u.shape, h), np.zeros(u.shape)
-
-    return f
+Workspace = Sequence[Sequence[float]]
 
 
-def _polygon(radius: float, n: int, h: float, phase: float = 0.0) -> Profile:
-    """Upright regular n-gon prism (flat top at h): inside all n edge half-planes."""
-    apothem = radius * math.cos(math.pi / n)
-
-    def f(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        inside = np.ones(u.shape, dtype=bool)
-        for i in range(n):
-            a = phase + (2 * i + 1) * math.pi / n  # outward normal of edge i
-            inside &= u * math.cos(a) + v * math.sin(a) <= apothem
-        return inside, np.full(u.shape, h), np.zeros(u.shape)
-
-    return f
+def scaled(shape: Shape, s: float) -> Shape:
+    """``shape`` with every length multiplied by ``s`` (its faces recomputed)."""
+    return dataclasses.replace(shape, polygon=tuple((u * s, v * s) for u, v in shape.polygon), length=shape.length * s)
 
 
-def _disc(r: float, h: float) -> Profile:
-    def f(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return u * u + v * v <= r * r, np.full(u.shape, h), np.zeros(u.shape)
-
-    return f
-
-
-def _lying_round(length: float, r: float, full: bool) -> Profile:
-    """Cylinder (full) or half-cylinder (flat face down) lying along u: round top across v."""
-
-    def f(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        inside = (np.abs(u) <= length / 2) & (np.abs(v) <= r)
-        c = np.sqrt(np.clip(r * r - v * v, 0.0, None))
-        slope = np.abs(v) / np.maximum(c, 1e-4)
-        return inside, (r + c) if full else c, slope
-
-    return f
+def _quat_mul(a: Sequence[float], b: Sequence[float]) -> Tuple[float, float, float, float]:
+    """Hamilton product of two (x, y, z, w) quaternions: rotation ``b`` then ``a``."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
 
 
-def _tent(length: float, side: float) -> Profile:
-    """Triangular prism lying on a rectangular face: a ridge along u."""
-    peak = side * math.sqrt(3) / 2
-
-    def f(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        inside = (np.abs(u) <= length / 2) & (np.abs(v) <= side / 2)
-        return inside, peak * (1.0 - np.abs(v) / (side / 2)), np.full(u.shape, peak / (side / 2))
-
-    return f
-
-
-def make_profile(shape: str, rng: np.random.Generator) -> Tuple[Profile, float]:
-    """(profile, footprint radius) of one block of ``shape`` in a random resting pose."""
-    s = float(rng.uniform(0.9, 1.15))
-    if shape == "cube":
-        a = 0.03 * s
-        return _box(a, a, a), a * 0.71
-    if shape == "long-box":
-        return _box(0.06 * s, 0.025 * s, 0.025 * s), 0.033 * s
-    if shape == "slab":
-        return _box(0.05 * s, 0.04 * s, 0.012 * s), 0.032 * s
-    if shape == "cylinder":
-        r, length = 0.015 * s, 0.04 * s
-        if rng.random() < 0.5:
-            return _disc(r, length), r
-        return _lying_round(length, r, full=True), 0.025 * s
-    if shape == "half-cylinder":
-        return _lying_round(0.04 * s, 0.02 * s, full=False), 0.029 * s
-    if shape == "triangular-prism":
-        side, length = 0.035 * s, 0.04 * s
-        if rng.random() < 0.5:
-            return _polygon(side / math.sqrt(3), 3, length), side / math.sqrt(3)
-        return _tent(length, side), 0.027 * s
-    if shape == "hexagonal-prism":
-        return _polygon(0.018 * s, 6, 0.025 * s), 0.018 * s
-    raise ValueError(f"unknown shape {shape!r}")
+def random_block(rng: np.random.Generator) -> Tuple[Shape, Tuple[float, float, float, float], float, float]:
+    """(shape, orientation quaternion xyzw, centroid height above its support, footprint radius)."""
+    name = sorted(SHAPES)[int(rng.integers(len(SHAPES)))]
+    shape = scaled(SHAPES[name], float(rng.uniform(0.9, 1.15)))
+    quat = (0.0, 0.0, 0.0, 1.0)
+    if name in TIPPABLE and rng.random() < 0.5:
+        quat = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))  # 90 degrees about x
+    yaw = float(rng.uniform(0, math.pi))
+    quat = _quat_mul((0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)), quat)
+    verts = shape.vertices @ quat_to_matrix(quat).T
+    return shape, quat, float(-verts[:, 2].min()), float(np.hypot(verts[:, 0], verts[:, 1]).max())
 
 
-def _colour(rng: np.random.Generator) -> np.ndarray:
+def _colour(rng: np.random.Generator) -> Tuple[int, int, int]:
     if rng.random() < 0.75:
-        base = np.array(PALETTE[int(rng.integers(len(PALETTE)))], dtype=np.float64)
-        return np.clip(base + rng.uniform(-18, 18, 3), 0, 255)
-    return rng.uniform(20, 255, 3)
+        base = np.array(PALETTE[int(rng.integers(len(PALETTE)))], dtype=np.float64) * 255.0
+        rgb = np.clip(base + rng.uniform(-18, 18, 3), 0, 255)
+    else:
+        rgb = rng.uniform(20, 255, 3)
+    return tuple(int(v) for v in np.rint(rgb))  # type: ignore[return-value]
 
 
-def render_scene(
+def _window(x0: float, y0: float, radius: float, workspace: Workspace, resolution: float,
+            size: Tuple[int, int]) -> Tuple[int, int, int, int]:
+    """Cells (r0, r1, c0, c1), end exclusive, whose centres may lie under a disc of ``radius``."""
+    (xmin, _), (ymin, _), _ = workspace
+    c0 = max(int(math.floor((x0 - radius - xmin) / resolution)), 0)
+    c1 = min(int(math.ceil((x0 + radius - xmin) / resolution)) + 1, size[1])
+    r0 = max(int(math.floor((y0 - radius - ymin) / resolution)), 0)
+    r1 = min(int(math.ceil((y0 + radius - ymin) / resolution)) + 1, size[0])
+    return r0, r1, c0, c1
+
+
+def scene_bodies(
     rng: np.random.Generator,
     num_objects: Optional[int] = None,
     size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
     resolution: float = DEFAULT_RESOLUTION,
-    workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
-) -> Heightmap:
-    """One random tabletop: color uint8 (H, W, 3) RGB and depth float32 (H, W) metres."""
-    rows, cols = size
-    (xmin, xmax), (ymin, ymax), _ = workspace
-    xs = xmin + (np.arange(cols) + 0.5) * resolution
-    ys = ymin + (np.arange(rows) + 0.5) * resolution
-    depth = np.zeros((rows, cols))
-    color = np.empty((rows, cols, 3))
-    color[:] = np.clip(np.array(TABLE_RGB) + rng.uniform(-8, 8), 0, 255)
+    workspace: Workspace = DEFAULT_WORKSPACE,
+) -> List[Body]:
+    """The posed blocks of one random tabletop: (shape, centroid xyz, quaternion xyzw, rgb) each.
+
+    Blocks are placed one after another (up to 30 tries each); one that would overlap another
+    is moved elsewhere, or, now and then, stacked on a flat, fully supporting block top.
+    """
+    (xmin, xmax), (ymin, ymax), zlim = workspace
+    depth = np.zeros(size)  # heights so far, for the overlap test
     n = int(num_objects if num_objects is not None else rng.integers(1, MAX_OBJECTS + 1))
     clustered = rng.random() < 0.5
     margin = 0.04
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
     centres = [(cx + rng.uniform(-0.08, 0.08), cy + rng.uniform(-0.08, 0.08)) for _ in range(int(rng.integers(1, 4)))]
+    bodies: List[Body] = []
     for _ in range(n):
-        shape = SHAPES[int(rng.integers(len(SHAPES)))]
-        profile, radius = make_profile(shape, rng)
+        shape, quat, rest_z, radius = random_block(rng)
         rgb = _colour(rng)
         for _try in range(30):
             if clustered:
@@ -154,13 +115,10 @@ def render_scene(
                 x0, y0 = rng.uniform(xmin + margin, xmax - margin), rng.uniform(ymin + margin, ymax - margin)
             if not (xmin + radius <= x0 <= xmax - radius and ymin + radius <= y0 <= ymax - radius):
                 continue
-            c0, c1 = np.searchsorted(xs, [x0 - radius, x0 + radius])
-            r0, r1 = np.searchsorted(ys, [y0 - radius, y0 + radius])
-            yaw = rng.uniform(0, math.pi)
-            dx, dy = xs[c0:c1][None, :] - x0, ys[r0:r1][:, None] - y0
-            u = math.cos(yaw) * dx + math.sin(yaw) * dy
-            v = -math.sin(yaw) * dx + math.cos(yaw) * dy
-            inside, h, slope = profile(u, v)
+            r0, r1, c0, c1 = _window(x0, y0, radius, workspace, resolution, size)
+            window = ((xmin + c0 * resolution, xmin + c1 * resolution), (ymin + r0 * resolution, ymin + r1 * resolution), zlim)
+            _, alone = rasterize_heightmap([(shape, (x0, y0, rest_z), quat, rgb)], window, resolution, (r1 - r0, c1 - c0))
+            inside = alone > 0
             if not inside.any():
                 continue
             below = depth[r0:r1, c0:c1][inside]
@@ -171,13 +129,27 @@ def render_scene(
                     base = float(below.max())
                 else:
                     continue
-            top = base + h
-            win = inside & (top > depth[r0:r1, c0:c1])
-            shade = 1.0 / np.sqrt(1.0 + slope * slope)
-            depth[r0:r1, c0:c1][win] = top[win]
-            color[r0:r1, c0:c1][win] = (rgb[None, :] * (0.55 + 0.45 * shade[win])[:, None])
+            region = depth[r0:r1, c0:c1]
+            np.maximum(region, np.where(inside, alone + base, 0.0), out=region)
+            bodies.append((shape, (float(x0), float(y0), base + rest_z), quat, rgb))
             break
-    return np.rint(color).astype(np.uint8), depth.astype(np.float32)
+    return bodies
+
+
+def render_scene(
+    rng: np.random.Generator,
+    num_objects: Optional[int] = None,
+    size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
+    resolution: float = DEFAULT_RESOLUTION,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+) -> Heightmap:
+    """One random tabletop: color uint8 (H, W, 3) RGB and depth float32 (H, W) metres."""
+    size = (int(size[0]), int(size[1]))
+    table = np.clip(np.array(TABLE_RGB, dtype=np.float64) + rng.uniform(-8, 8), 0, 255)
+    bodies = scene_bodies(rng, num_objects, size, resolution, workspace)
+    color, depth = rasterize_heightmap(bodies, workspace, resolution, size)
+    color[depth == 0] = np.rint(table).astype(np.uint8)
+    return color, depth
 
 
 class SynthSource(HeightmapSource):
@@ -189,7 +161,7 @@ class SynthSource(HeightmapSource):
         seed: int = 0,
         size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
         resolution: float = DEFAULT_RESOLUTION,
-        workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
+        workspace: Workspace = DEFAULT_WORKSPACE,
     ) -> None:
         from ..errors import EdgeqError
 

@@ -1,14 +1,14 @@
-"""Synthetic tabletops: deterministic, random-access, VPG-shaped, true heights."""
+"""Synthetic tabletops: deterministic, random-access, the simulator's blocks, true heights."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 
-from edgeq.data.synth import SHAPES, SynthSource, _lying_round, _polygon, _tent, make_profile
+from edgeq.data.synth import SynthSource, scene_bodies
 from edgeq.errors import EdgeqError
+from edgeq.sim.raster import quat_to_matrix, rasterize_heightmap
+from edgeq.sim.shapes import SHAPES
 
 
 def test_scene_is_a_pure_function_of_seed_and_index() -> None:
@@ -38,31 +38,27 @@ def test_scenes_have_vpg_format_and_plausible_heights() -> None:
     assert min(occupied) > 0.002 and max(occupied) < 0.5
 
 
-def test_profiles_match_hand_worked_heights() -> None:
-    u = np.array([0.0, 0.0, 0.0])
-    v = np.array([0.0, 0.01, 0.02])
-    inside, h, _ = _lying_round(0.04, 0.02, full=True)(u, v)  # cylinder r = 2 cm lying down
-    assert inside.all()
-    assert h == pytest.approx([0.04, 0.02 + math.sqrt(0.02**2 - 0.01**2), 0.02])
-    _, h, _ = _lying_round(0.04, 0.02, full=False)(u, v)  # half-cylinder, flat side down
-    assert h == pytest.approx([0.02, math.sqrt(0.02**2 - 0.01**2), 0.0], abs=1e-12)
-    inside, h, _ = _tent(0.04, 0.02)(u, np.array([0.0, 0.005, 0.011]))  # triangular prism ridge
-    assert h[:2] == pytest.approx([0.02 * math.sqrt(3) / 2, 0.02 * math.sqrt(3) / 4])
-    assert list(inside) == [True, True, False]
-    # hexagon, circumradius 18 mm: a vertex on the u axis, an edge across v at the apothem 15.59 mm
-    inside, _, _ = _polygon(0.018, 6, 0.025)(np.array([0.0179, 0.0, 0.0]), np.array([0.0, 0.0155, 0.0157]))
-    assert list(inside) == [True, True, False]
-
-
-def test_every_shape_renders() -> None:
-    rng = np.random.default_rng(0)
-    assert len(SHAPES) == 7
-    for shape in SHAPES:
-        profile, radius = make_profile(shape, rng)
-        g = np.linspace(-radius, radius, 41)
-        u, v = np.meshgrid(g, g)
-        inside, h, _ = profile(u, v)
-        assert inside.any() and (h[inside] > 0).any()
+def test_blocks_are_the_simulators_scaled_and_resting() -> None:
+    """Each block is one of edgeq.sim's shapes scaled 0.9-1.15, resting on the table or a block top."""
+    seen = set()
+    for i in range(20):
+        rng = np.random.default_rng([5, i])
+        bodies = scene_bodies(rng)
+        _, depth = rasterize_heightmap(bodies)
+        for shape, pos, quat, rgb in bodies:
+            seen.add((shape.name, abs(quat[0]) > 0.1))  # tipped 90 degrees about x or not
+            ratio = np.array(shape.extent) / np.array(SHAPES[shape.name].extent)
+            assert np.allclose(ratio, ratio[0]) and 0.9 <= ratio[0] <= 1.15
+            verts = shape.vertices @ quat_to_matrix(quat).T + np.array(pos)
+            bottom, top = verts[:, 2].min(), verts[:, 2].max()
+            assert bottom == pytest.approx(0.0, abs=1e-9) or 0.01 < bottom < 0.08  # table, or stacked
+            # alone, its highest cell is its top (flat tops exactly; ridges and round tops within
+            # the 1 mm from a cell centre to the ridge), and in the scene nothing covers it lower
+            _, alone = rasterize_heightmap([(shape, pos, quat, rgb)])
+            assert top - 0.002 <= alone.max() <= top + 1e-6
+            assert (depth[alone > 0] >= alone[alone > 0] - 1e-6).all()
+    assert {name for name, _ in seen} == set(SHAPES)
+    assert ("cylinder", True) in seen and ("triangular_prism", True) in seen
 
 
 def test_bad_count_is_refused() -> None:
