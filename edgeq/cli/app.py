@@ -42,6 +42,7 @@ COMMAND_MODULES = [
     "edgeq.cli.sim_cmds",
     "edgeq.cli.train_cmds",
     "edgeq.cli.jetson_cmds",
+    "edgeq.cli.recipe_cmds",
 ]
 
 for _mod in COMMAND_MODULES:
