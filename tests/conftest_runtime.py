@@ -119,7 +119,7 @@ def quantize_qdq(fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[
 
 def _rotate(x: torch.Tensor, mats: List[List[List[float]]]) -> torch.Tensor:
     """grid_sample(nearest, zeros) of each image of ``x`` with its own 2x3 matrix."""
-    theta = torch.tensor(mats, dtype=torch.float32)
+    theta = torch.tensor(mats, dtype=x.dtype)
     grid = F.affine_grid(theta, [len(mats)] + list(x.shape[1:]), align_corners=True)
     return F.grid_sample(x, grid, mode="nearest", padding_mode="zeros", align_corners=True)
 
@@ -151,12 +151,12 @@ def vpg_reference_batch(spec: ModelSpec, color: np.ndarray, depth: np.ndarray) -
 
 
 def vpg_reference_q_from_output(spec: ModelSpec, out: torch.Tensor) -> np.ndarray:
-    """(K, 2, 20, 20) network output -> (2, K, H, W) Q maps, VPG's way."""
+    """(K, 2, 20, 20) network output -> (2, K, H, W) Q maps, VPG's way (float64 stays float64)."""
     h, w = spec.heightmap_size
     P = spec.pad_size
     top, left = (P - h) // 2, (P - w) // 2
     mats = [[[math.cos(t), math.sin(t), 0.0], [-math.sin(t), math.cos(t), 0.0]] for t in _angles(spec)]
-    back = _rotate(out.float(), mats)
+    back = _rotate(out if out.dtype == torch.float64 else out.float(), mats)
     up = F.interpolate(back, scale_factor=P / spec.output_size, mode="bilinear", align_corners=True)
     return up[:, :, top : top + h, left : left + w].permute(1, 0, 2, 3).numpy()
 

@@ -33,7 +33,7 @@ def test_save_load_identical_outputs(name: str, tmp_path: Path) -> None:
         assert torch.equal(model(x), ckpt.build_model()(x))
 
 
-def test_vpg_save_load_and_bare_snapshot(tmp_path: Path) -> None:
+def test_vpg_save_load(tmp_path: Path) -> None:
     torch.manual_seed(2)
     model = create_model("vpg").eval()
     # Weights are what a round trip must keep; DenseNet runs at any size, so a 128 x 128 input
@@ -45,21 +45,7 @@ def test_vpg_save_load_and_bare_snapshot(tmp_path: Path) -> None:
     ckpt = checkpoint.load(checkpoint.save(tmp_path / "vpg.pt", model, "vpg"))
     with torch.no_grad():
         assert torch.equal(ckpt.build_model()(x), ref)
-    # bare VPG snapshot (torch.save(model.state_dict())), with torchvision<0.3 dense-layer names
-    old = {}
-    for k, v in model.state_dict().items():
-        if k.endswith("num_batches_tracked"):
-            continue  # PyTorch 0.3 had no such buffer
-        for a in ("norm1", "norm2", "relu1", "relu2", "conv1", "conv2"):
-            if f".{a}." in k and "denselayer" in k:
-                k = k.replace(f".{a}.", f".{a[:-1]}.{a[-1]}.")
-        old[k] = v
-    assert any(".norm.1." in k for k in old)
-    torch.save(old, tmp_path / "snapshot-backup.reinforcement.pth")
-    snap = checkpoint.load(tmp_path / "snapshot-backup.reinforcement.pth")
-    assert snap.arch == "vpg" and snap.spec.input_size == 640
-    with torch.no_grad():
-        assert torch.equal(snap.build_model()(x), ref)
+    # a bare VPG-era snapshot: tests/models/test_vpg_snapshot.py (built without edgeq's model)
 
 
 class _Payload:

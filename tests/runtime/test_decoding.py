@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
+from conftest_runtime import vpg_reference_q_from_output
 
 from edgeq.models import default_spec
 from edgeq.runtime.action import Action
@@ -70,3 +72,26 @@ def test_second_best_may_be_another_rotation() -> None:
     assert second.key() == (0, 8, 120, 120)
     assert second.angle_deg == 180.0
     assert isinstance(second, Action) and second.q == pytest.approx(1.999 * w(168, 10) ** 2, rel=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_best_and_second_best_equal_the_full_volume_argmax(seed: int) -> None:
+    """On random maps: the best action is the argmax of VPG's full (2, K, H, W) Q volume (built
+    by torch, in float64), the second best the argmax of that volume with the best pixel masked."""
+    post = Postprocessor(SPEC)
+    rng = np.random.default_rng(seed)
+    net = rng.normal(size=(16, 2, 20, 20)).astype(np.float32)
+    depth = rng.uniform(0, 0.05, size=(224, 224)).astype(np.float32)
+    full = vpg_reference_q_from_output(SPEC, torch.from_numpy(net.astype(np.float64)))
+    assert full.shape == (2, 16, 224, 224) and full.dtype == np.float64
+    want = tuple(int(v) for v in np.unravel_index(int(np.argmax(full)), full.shape))
+    best, _ = post.decide(net, depth)
+    assert best.key() == want and best.q == pytest.approx(full[want], rel=1e-5)
+    masked = full.copy()
+    masked[want] = -np.inf
+    want2 = tuple(int(v) for v in np.unravel_index(int(np.argmax(masked)), masked.shape))
+    second, _ = post.decide(net, depth, previous=best)
+    assert second.key() == want2 and second.q == pytest.approx(full[want2], rel=1e-5)
+    # a previous action that is not the best changes nothing
+    other, _ = post.decide(net, depth, previous=second)
+    assert other.key() == want

@@ -70,11 +70,25 @@ def test_bad_camera_inputs() -> None:
     assert heightmap_shape(DEFAULT_WORKSPACE, DEFAULT_RESOLUTION) == (224, 224)
 
 
-def test_step_camera_equals_step_on_the_heightmap(onnx_path) -> None:  # type: ignore[no-untyped-def]
+def hand_heightmap() -> tuple[np.ndarray, np.ndarray]:
+    """The heightmap of :func:`render`'s frame, worked out by hand (module docstring), not by edgeq."""
+    depth = np.full((224, 224), 0.0001, dtype=np.float32)  # the table, 0.1 mm above zmin
+    color = np.full((224, 224, 3), 60, dtype=np.uint8)
+    depth[102:122, 102:122] = 0.0501  # the box top: rows (y) and columns (x) 102..121
+    color[102:122, 102:122] = (200, 30, 30)
+    return color, depth
+
+
+def test_step_camera_acts_on_the_hand_worked_heightmap(onnx_path) -> None:  # type: ignore[no-untyped-def]
     from edgeq import Runtime
 
     rt = Runtime(onnx_path, backend="ort-fp32")
-    color, depth = render()
-    a = rt.step_camera(color, depth, K, POSE, previous=None)
-    chm, dhm = from_rgbd(color, depth, K, POSE, rt.spec.workspace, rt.spec.resolution)
-    assert a == rt.step(chm, dhm, previous=None)
+    a = rt.step_camera(*render(), K, POSE, previous=None)
+    q_camera = rt.last_q
+    b = rt.step(*hand_heightmap(), previous=None)
+    assert (a.primitive, a.rotation, a.pixel) == (b.primitive, b.rotation, b.pixel)
+    # depth from the camera is float32 metres through a pose: equal to the hand value within 1e-7 m
+    assert a.q == pytest.approx(b.q, abs=1e-5) and a.position == pytest.approx(b.position, abs=1e-6)
+    np.testing.assert_allclose(q_camera, rt.last_q, rtol=0, atol=1e-4)
+    row, col = a.pixel
+    assert 102 - 12 <= row <= 121 + 12 and 102 - 12 <= col <= 121 + 12  # the policy acts at the box
