@@ -90,7 +90,7 @@ def test_small_pipeline_end_to_end(tmp_path: Path, run_cli) -> None:  # type: ig
         "model: ckpt/fcn.pt\nsummary: out/summary.json\n"
         "export: {output: out/fcn.onnx}\n"
         "calibrate: {images: 2, heldout: 1}\n"
-        "bench: {backend: ort-fp32, steps: 2, warmup: 0, cache: out/cache}\n"
+        "bench: {backend: ort-int8, steps: 2, warmup: 0, cache: out/cache}\n"
         "evaluate: {backend: ort-int8, scenarios: cross, runs: 1, max-actions: 2}\n"
     ))
     code, out, err = run_cli(["run", recipe, "--no-progress"])
@@ -101,7 +101,7 @@ def test_small_pipeline_end_to_end(tmp_path: Path, run_cli) -> None:  # type: ig
     assert list(summary["stages"]) == ["export", "calibrate", "bench", "evaluate"]
     assert summary["artifacts"] == [str(tmp_path / "out" / "fcn.onnx"), str(tmp_path / "out" / "fcn.int8.onnx")]
     assert read_spec(tmp_path / "out" / "fcn.int8.onnx")[1]["precision"] == "int8-qdq"
-    assert summary["stages"]["bench"]["rows"][0]["backend"] == "ort-fp32"
+    assert summary["stages"]["bench"]["rows"][0]["backend"] == "ort-int8"
     runs = summary["stages"]["evaluate"]["scenarios"][0]["runs"]
     assert len(runs) == 1 and 1 <= runs[0]["actions"] <= 2
     assert not list((tmp_path / "out").glob(".*.tmp"))  # atomic writes left nothing behind
