@@ -2,7 +2,7 @@
 
 Keys in ``ModelProto.metadata_props``:
 
-- ``edgeq.runtime.spec``: the :class:`~edgeq.runtime.spec.ModelSpec` as JSON (required: without it a file is
+- ``edgeq.spec``: the :class:`~edgeq.runtime.spec.ModelSpec` as JSON (required: without it a file is
   not an edgeq model);
 - ``edgeq.info``: JSON with the rest: ``precision`` (``fp32`` | ``int8-qdq``), ``input_name``,
   ``output_name``, ``macs_per_image``, ``edgeq_version``, ``source_sha256`` (of the checkpoint),

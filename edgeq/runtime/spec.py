@@ -1,7 +1,7 @@
 """The model spec: everything a deployed policy needs besides its weights.
 
 A :class:`ModelSpec` travels with the model: inside the edgeq checkpoint (``.pt``), in the ONNX
-metadata (key ``edgeq.runtime.spec``, JSON), and beside TensorRT engines. The runtime reads nothing else,
+metadata (key ``edgeq.spec``, JSON), and beside TensorRT engines. The runtime reads nothing else,
 so an exported file alone is enough to turn a heightmap into an action.
 
 Defaults are VPG's simulation values (DESIGN.md section 2). Torch-free and Python 3.8 compatible:
