@@ -5,13 +5,13 @@ shared helpers), plus the robot-side CLI modules listed in ``edgeq.cli.ROBOT_MOD
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from fresh_import import modules_after
 
 PKG = Path(__file__).resolve().parents[1] / "edgeq"
 
@@ -26,7 +26,7 @@ def _vermin() -> str:
 
 def _robot_files() -> list:
     code = (
-        "import importlib, json, pkgutil, sys\n"
+        "import importlib, pkgutil\n"
         "import edgeq.runtime\n"
         "for m in pkgutil.walk_packages(edgeq.runtime.__path__, 'edgeq.runtime.'):\n"
         "    importlib.import_module(m.name)\n"
@@ -36,12 +36,9 @@ def _robot_files() -> list:
         "        importlib.import_module(m)\n"
         "except ImportError:\n"
         "    pass\n"
-        "print(json.dumps(sorted(getattr(m, '__file__', None) or '' for n, m in sys.modules.items()\n"
-        "                        if n == 'edgeq' or n.startswith('edgeq.'))))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    files = {Path(f) for f in json.loads(out.stdout.strip().splitlines()[-1]) if f}
+    loaded = modules_after(code)
+    files = {Path(f) for n, f in loaded.items() if (n == "edgeq" or n.startswith("edgeq.")) and f}
     files |= set((PKG / "runtime").rglob("*.py"))
     return sorted(files)
 

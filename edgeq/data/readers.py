@@ -29,7 +29,19 @@ PathLike = Union[str, Path]
 FORMATS = ("npz", "vpg")
 
 
-class VPGLogSource(HeightmapSource):
+class _FileSource(HeightmapSource):
+    """A source with one file (or file pair) per item, listed when it opens; ``files`` name them."""
+
+    files: List[Path]
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def name_of(self, index: int) -> str:
+        return str(self.files[index])
+
+
+class VPGLogSource(_FileSource):
     """Heightmap pairs of one or more VPG log folders (``data/{color,depth}-heightmaps``)."""
 
     def __init__(self, folder: PathLike) -> None:
@@ -39,19 +51,14 @@ class VPGLogSource(HeightmapSource):
             self.pairs.extend(_pair_files(data_dir))
         if not self.pairs:
             raise EdgeqError(f"VPG log '{self.folder}' has no heightmaps in data/color-heightmaps")
+        self.files = [color for color, _ in self.pairs]
         self.description = f"VPG log '{self.folder}'"
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def name_of(self, index: int) -> str:
-        return str(self.pairs[index][0])
 
     def _load(self, index: int) -> Heightmap:
         return read_pair(*self.pairs[index])
 
 
-class NpzFolderSource(HeightmapSource):
+class NpzFolderSource(_FileSource):
     """One heightmap per ``.npz`` file (arrays ``color`` uint8 RGB, ``depth`` float32 metres)."""
 
     def __init__(self, folder: PathLike) -> None:
@@ -60,12 +67,6 @@ class NpzFolderSource(HeightmapSource):
         if not self.files:
             raise EdgeqError(f"'{self.folder}' has no .npz heightmaps")
         self.description = f"npz folder '{self.folder}'"
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    def name_of(self, index: int) -> str:
-        return str(self.files[index])
 
     def _load(self, index: int) -> Heightmap:
         path = self.files[index]

@@ -3,10 +3,11 @@ imports in a fresh interpreter without torch, onnx, typer or any toolchain packa
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
+
+from fresh_import import modules_after
 
 RUNTIME = Path(__file__).resolve().parents[2] / "edgeq" / "runtime"
 FORBIDDEN_LIBS = ("torch", "onnx", "typer", "onnxscript", "pybullet", "matplotlib")
@@ -23,16 +24,8 @@ def runtime_modules() -> list:
     return mods
 
 
-def _imported_after(modules: list) -> dict:
-    code = (
-        "import importlib, json, sys\n"
-        f"for m in {modules!r}:\n"
-        "    importlib.import_module(m)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+def _imported_after(modules: list) -> set:
+    return set(modules_after(f"import importlib\nfor m in {modules!r}:\n    importlib.import_module(m)\n"))
 
 
 def test_runtime_folder_is_found() -> None:
