@@ -50,6 +50,7 @@ COMMAND_MODULES = [
     "edgeq.cli.train_cmds",
     "edgeq.cli.jetson_cmds",
     "edgeq.cli.loop_cmds",
+    "edgeq.cli.recipe_cmds",
 ]
 
 # Optional libraries that command bodies import -> the extra of edgeq that installs each (checked

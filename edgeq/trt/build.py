@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path, file_sha256
 from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
 from ..runtime.preprocess import Preprocessor
@@ -152,7 +152,7 @@ def _run_build(trt: Any, version: Tuple[int, ...], onnx_name: str, *args: Any) -
     try:
         return polygraphy_build(trt, *args)
     except PolygraphyException as e:
-        first = (str(e).strip().splitlines() or ["(no message)"])[0][:300]
+        first = first_line(e, limit=300)
         raise EdgeqError(f"TensorRT {compat.version_text(version)} could not build '{onnx_name}': {first}") from None
     except AttributeError as e:  # a name this TensorRT lacks: say so instead of a traceback
         raise EdgeqError(f"TensorRT {compat.version_text(version)} lacks an API edgeq used ({e}); "

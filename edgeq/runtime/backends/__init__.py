@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Type, Union
 
-from ...errors import EdgeqError, MissingDependency, choice_error
+from ...errors import EdgeqError, MissingDependency, choice_error, first_line
 from ..spec import ModelSpec
 from .base import Backend
 
@@ -175,7 +175,7 @@ def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
 
 
 def _short(e: BaseException) -> str:
-    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    text = first_line(e, limit=1000)
     return text if len(text) <= 160 else text[:157] + "..."
 
 

@@ -35,7 +35,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, first_line
 from ...fileio import atomic_path, atomic_write_text
 from ..preprocess import Preprocessor
 from ..spec import ModelSpec
@@ -120,8 +120,7 @@ def load_state(saved: Path) -> Dict[str, Any]:
         state = torch.load(str(saved), map_location="cpu", weights_only=True)
         engine = engine_path.read_bytes()
     except (RuntimeError, pickle.UnpicklingError, KeyError, EOFError, OSError) as e:
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first}; rebuild it (option rebuild=True)") from None
+        raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first_line(e)}; rebuild it (option rebuild=True)") from None
     if not isinstance(state, dict) or "engine" in state:
         raise EdgeqError(f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it (option rebuild=True)")
     state["engine"] = bytearray(engine)

@@ -27,7 +27,7 @@ import re
 import sys
 from typing import Any, Optional, Tuple
 
-from ...errors import EdgeqError, MissingDependency
+from ...errors import EdgeqError, MissingDependency, first_line
 
 MIN_VERSION = (8, 5)
 #: First TensorRT major edgeq does not know (its API is unrecorded).
@@ -101,11 +101,6 @@ def notice(message: str) -> None:
     print(f"edgeq: note: {message}", file=sys.stderr)
 
 
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return (text.splitlines()[0] if text else type(e).__name__)[:200]
-
-
 def import_tensorrt(purpose: str = "TensorRT engines") -> Any:
     """The supported ``tensorrt`` module; MissingDependency / one-line EdgeqError otherwise."""
     try:
@@ -113,9 +108,9 @@ def import_tensorrt(purpose: str = "TensorRT engines") -> Any:
     except ImportError as e:
         if getattr(e, "name", None) in (None, "tensorrt"):
             raise MissingDependency("tensorrt", "tensorrt", purpose) from None
-        raise EdgeqError(f"TensorRT is installed but does not import ({_first_line(e)}); needed for {purpose}") from None
+        raise EdgeqError(f"TensorRT is installed but does not import ({first_line(e)}); needed for {purpose}") from None
     except Exception as e:  # noqa: BLE001 - a broken install (OSError from libnvinfer, AttributeError) is one line
-        raise EdgeqError(f"TensorRT is installed but does not import ({type(e).__name__}: {_first_line(e)})") from None
+        raise EdgeqError(f"TensorRT is installed but does not import ({type(e).__name__}: {first_line(e)})") from None
     check_supported(parse_version(getattr(trt, "__version__", "0")))
     return trt
 
@@ -140,7 +135,7 @@ def load_cudart(purpose: str = "TensorRT device memory") -> Any:
     try:
         path = pg_cuda.wrapper().handle._name
     except Exception as e:  # noqa: BLE001 - OSError / PolygraphyException: no libcudart here
-        raise EdgeqError(f"no CUDA runtime library (libcudart) found ({_first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson") from None
+        raise EdgeqError(f"no CUDA runtime library (libcudart) found ({first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson") from None
     return open_cudart(path)
 
 
