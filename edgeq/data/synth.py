@@ -97,6 +97,9 @@ def scene_bodies(
     is moved elsewhere, or, now and then, stacked on a flat, fully supporting block top.
     """
     (xmin, xmax), (ymin, ymax), zlim = workspace
+    # Place blocks where the heightmap sees them: a heightmap smaller than the workspace covers
+    # only its first size * resolution metres (rows are y, columns are x).
+    xmax, ymax = min(xmax, xmin + size[1] * resolution), min(ymax, ymin + size[0] * resolution)
     depth = np.zeros(size)  # heights so far, for the overlap test
     n = int(num_objects if num_objects is not None else rng.integers(1, MAX_OBJECTS + 1))
     clustered = rng.random() < 0.5
@@ -116,6 +119,8 @@ def scene_bodies(
             if not (xmin + radius <= x0 <= xmax - radius and ymin + radius <= y0 <= ymax - radius):
                 continue
             r0, r1, c0, c1 = _window(x0, y0, radius, workspace, resolution, size)
+            if r1 <= r0 or c1 <= c0:
+                continue
             window = ((xmin + c0 * resolution, xmin + c1 * resolution), (ymin + r0 * resolution, ymin + r1 * resolution), zlim)
             _, alone = rasterize_heightmap([(shape, (x0, y0, rest_z), quat, rgb)], window, resolution, (r1 - r0, c1 - c0))
             inside = alone > 0
