@@ -1,7 +1,19 @@
-"""Atomic file output: write to a temporary file beside the target, then rename.
+"""Atomic file output, crash leftovers and the run's scratch folder.
 
-An interrupted run (Ctrl-C, crash, full disk) never leaves a half-written artifact, and the
-previous file at the target path stays intact until the new one is complete.
+- :func:`atomic_path`: write to a temporary file beside the target, fsync it, rename it over the
+  target, fsync the folder. An interrupted run (Ctrl-C, SIGTERM, crash, power cut, full disk)
+  never leaves a half-written artifact; the previous file stays intact until the new one is
+  complete. Temporary names are ``.<name>.<pid>-<random>.edgeq-tmp<suffix>`` (the target's
+  suffix kept, so libraries that pick a format by suffix still work).
+- Leftovers: every temp file and scratch folder being used is registered; :func:`cleanup`
+  (called by the CLI's SIGINT/SIGTERM handling) removes them. One killed with SIGKILL cannot
+  clean up; the next :func:`atomic_path` in the same folder, and the next :func:`run_scratch`,
+  remove those of a process that no longer runs (the pid is in the name).
+- :func:`run_scratch`: one folder per process in the system temp folder
+  (``edgeq-run-<pid>-<random>``); the CLI points :mod:`tempfile` at it, so every temporary folder of
+  a run (edgeq's and the libraries') lives inside it and goes with it.
+
+Torch-free, Python 3.8 compatible (on the robot's runtime path).
 """
 
 from __future__ import annotations
@@ -9,11 +21,26 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
+import secrets
+import shutil
 import tempfile
+from collections import deque
 from pathlib import Path
-from typing import Iterator, Union
+from typing import Deque, Dict, Iterator, List, Optional, Union
+
+from .errors import EdgeqError
 
 PathLike = Union[str, "os.PathLike[str]"]
+
+TMP_MARK = ".edgeq-tmp"
+_TMP_RE = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}" + re.escape(TMP_MARK) + r"(\.[^./]*)?$")
+RUN_PREFIX = "edgeq-run-"
+_RUN_RE = re.compile(r"^" + re.escape(RUN_PREFIX) + r"(\d+)-[0-9a-f]{8}$")
+
+_live_tmp: Dict[Path, Path] = {}  # temp file -> its target, while being written
+_written: Deque[Path] = deque(maxlen=32)  # targets completed by this process (for the interrupt message)
+_run_dir: Optional[Path] = None
 
 
 def _default_mode() -> int:
@@ -22,22 +49,111 @@ def _default_mode() -> int:
     return 0o666 & ~mask
 
 
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    except OSError:
+        return True
+    return True
+
+
+def temp_name(dest: Path) -> Path:
+    """The temporary path used for ``dest`` by this process (random part fresh each call)."""
+    return dest.with_name(f".{dest.name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_MARK}{dest.suffix}")
+
+
+def sweep_stale(folder: PathLike) -> List[Path]:
+    """Remove edgeq temp files in ``folder`` whose writing process no longer runs; returns them."""
+    removed: List[Path] = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        m = _TMP_RE.match(name)
+        if m is None or _pid_alive(int(m.group(1))):
+            continue
+        p = Path(folder) / name
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    return removed
+
+
+def fsync_dir(folder: PathLike) -> None:
+    """Make a rename / create in ``folder`` durable (no-op where folders cannot be opened)."""
+    try:
+        fd = os.open(str(folder), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(str(path), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _os_error(dest: Path, e: OSError) -> BaseException:
+    """One line naming ``dest``; an OSError about another file (an input read while writing)
+    is passed on unchanged."""
+    if e.filename is not None and TMP_MARK not in str(e.filename) and Path(str(e.filename)) not in (dest, dest.parent):
+        if not str(dest).startswith(str(e.filename)):  # not a folder above dest either
+            return e
+    return EdgeqError(f"cannot write '{dest}': {e.strerror or type(e).__name__}")
+
+
 @contextlib.contextmanager
 def atomic_path(dest: PathLike) -> Iterator[Path]:
-    """Yield a temporary path in ``dest``'s folder; on success it replaces ``dest`` atomically."""
+    """Yield a temporary path in ``dest``'s folder; on success it replaces ``dest`` atomically.
+
+    The temp file is fsynced before the rename and the folder after it. OS errors (read-only
+    folder, full disk, a file where a folder should be) become one :class:`EdgeqError` naming
+    ``dest``; the temp file is removed on any failure or interrupt.
+    """
     dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=str(dest.parent))
-    os.close(fd)
-    os.chmod(tmp, _default_mode())  # mkstemp makes 0600; artifacts get the usual 0666 & ~umask
-    tmp_path = Path(tmp)
     try:
-        yield tmp_path
-        os.replace(tmp_path, dest)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _os_error(dest, e) from None
+    sweep_stale(dest.parent)
+    tmp = temp_name(dest)
+    _live_tmp[tmp] = dest
+    try:
+        try:
+            fd = os.open(str(tmp), os.O_WRONLY | os.O_CREAT | os.O_EXCL, _default_mode())
+            os.close(fd)
+            os.chmod(tmp, _default_mode())
+        except OSError as e:
+            raise _os_error(dest, e) from None
+        try:
+            yield tmp
+            if not tmp.is_file():
+                raise EdgeqError(f"cannot write '{dest}': the writer left no file")
+            _fsync_file(tmp)
+            os.replace(tmp, dest)
+            fsync_dir(dest.parent)
+        except OSError as e:
+            raise _os_error(dest, e) from None
+        _written.append(dest)
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        _live_tmp.pop(tmp, None)
 
 
 def atomic_write_bytes(dest: PathLike, data: bytes) -> None:
@@ -57,3 +173,63 @@ def file_sha256(path: PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+# -- the run's scratch folder ------------------------------------------------------------------
+def sweep_stale_runs(parent: Optional[PathLike] = None) -> List[Path]:
+    """Remove ``edgeq-run-*`` folders in the system temp folder whose process no longer runs."""
+    parent = Path(parent) if parent is not None else Path(tempfile.gettempdir())
+    removed: List[Path] = []
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return removed
+    for name in names:
+        m = _RUN_RE.match(name)
+        if m is None or _pid_alive(int(m.group(1))):
+            continue
+        shutil.rmtree(parent / name, ignore_errors=True)
+        removed.append(parent / name)
+    return removed
+
+
+def run_scratch(parent: Optional[PathLike] = None) -> Path:
+    """This process's one scratch folder (created on first use, after sweeping stale ones)."""
+    global _run_dir
+    if _run_dir is None or not _run_dir.is_dir():
+        parent = Path(parent) if parent is not None else Path(tempfile.gettempdir())
+        sweep_stale_runs(parent)
+        path = parent.resolve() / f"{RUN_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+        path.mkdir(mode=0o700)
+        _run_dir = path
+    return _run_dir
+
+
+def remove_run_scratch() -> None:
+    global _run_dir
+    if _run_dir is not None:
+        shutil.rmtree(_run_dir, ignore_errors=True)
+        _run_dir = None
+
+
+def in_progress() -> List[Path]:
+    """Targets being written right now (their temp files exist)."""
+    return list(_live_tmp.values())
+
+
+def written() -> List[Path]:
+    """Targets this process has completed (renamed into place)."""
+    return list(_written)
+
+
+def cleanup() -> List[Path]:
+    """Remove the temp files still registered and the run's scratch folder; returns the targets
+    whose write was abandoned (their previous file, if any, is untouched)."""
+    abandoned = []
+    for tmp, dest in list(_live_tmp.items()):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        _live_tmp.pop(tmp, None)
+        abandoned.append(dest)
+    remove_run_scratch()
+    return abandoned

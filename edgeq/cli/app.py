@@ -54,14 +54,18 @@ for _mod in COMMAND_MODULES:
 
 def main(argv: Optional[List[str]] = None) -> None:
     """Console entry point: run the app, turning EdgeqError into one line and exit 2."""
+    from . import guard  # SIGTERM/Ctrl-C handling and the run's scratch folder
+
+    guard.begin()
     try:
         rv = app(args=argv, standalone_mode=False)
     except EdgeqError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted; no partial output was left behind", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: one line saying what was kept, 130 / 143
+        guard.interrupted(e)
+    except (OSError, MemoryError) as e:
+        guard.os_failure(e)
     except SystemExit:
         raise
     except _ABORT:
@@ -70,5 +74,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         fmt = getattr(e, "format_message", None)
         print(f"error: {fmt() if callable(fmt) else e}", file=sys.stderr)
         sys.exit(2)
+    finally:
+        guard.end()
     if isinstance(rv, int) and rv:
         sys.exit(rv)

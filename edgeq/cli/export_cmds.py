@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .guard import DIR, guard
+
 
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="edgeq checkpoint (.pt) or VPG snapshot."),
@@ -15,8 +17,9 @@ def export_cmd(
     exporter: str = typer.Option("torchscript", "--exporter", help="torch exporter: torchscript | dynamo."),
 ) -> None:
     """Export a checkpoint to ONNX: BatchNorm folded, dynamic batch, spec in metadata, parity-checked."""
-    from ..export import export_onnx
+    from ..export import default_output, export_onnx
 
+    guard(inputs=[checkpoint], outputs={"-o": (output or default_output(checkpoint), ".onnx")})
     result = export_onnx(checkpoint, output, opset=opset, exporter=exporter)
     typer.echo(result.describe())
 
@@ -34,8 +37,10 @@ def calibrate_cmd(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
-    from ..quant.calibrate import CalibrationOptions, calibrate
+    from ..quant.calibrate import CalibrationOptions, calibrate, default_output
 
+    guard(inputs=[model, data], outputs={"-o": (output or default_output(model), ".onnx")}, seed=seed,
+          counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)})
     opts = CalibrationOptions(
         images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
         activations=activations, seed=seed, heldout=heldout,
@@ -55,6 +60,7 @@ def compare_cmd(
     """Decision fidelity of model B against model A: same actions? how much Q is lost?"""
     from ..quant.fidelity import compare_cli
 
+    guard(inputs=[a, b, data], outputs={"--json": (json_path, ".json")}, seed=seed, counts={"--images": (images, 1, 10**6)})
     report = compare_cli(a, b, data, images, seed, json_path)
     typer.echo(report.describe())
 
@@ -68,6 +74,7 @@ def synth_cmd(
     """Render synthetic tabletop heightmaps (VPG's seven block shapes, 224x224 at 2 mm)."""
     from ..data.synth import write_synth
 
+    guard(outputs={"-o": (output, DIR)}, seed=seed, counts={"-n": (n, 1, 10**7)})
     path = write_synth(output, n, seed, fmt, progress=True)
     typer.echo(f"wrote {n} synthetic heightmaps (seed {seed}, {fmt}) to {path}")
 

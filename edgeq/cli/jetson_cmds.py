@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .guard import guard
+
 
 def build_engine_cmd(
     model: Path = typer.Argument(..., help="edgeq ONNX: fp32 (fp16 / implicit int8) or QDQ int8 (explicit int8)."),
@@ -21,6 +23,7 @@ def build_engine_cmd(
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
     from ..trt.build import build_engine_cli, describe_engine
 
+    guard(inputs=[model, calib_data], outputs={"-o": (output, ".engine")}, seed=seed, counts={"--calib-images": (calib_images, 1, 10**6)})
     path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
     typer.echo(describe_engine(path, info))
 
@@ -42,6 +45,7 @@ def qat_cmd(
     """Quantization-aware fine-tuning (fake quant, straight-through estimator) -> QDQ ONNX."""
     from ..qat.finetune import QATConfig, run_qat
 
+    guard(inputs=[checkpoint, data], outputs={"-o": (output, ".onnx")}, seed=seed, counts={"--steps": (steps, 1, 10**7)})
     cfg = QATConfig(steps=steps, lr=lr, calib_images=calib_images, sim_transitions=transitions,
                     act_dtype=activations, observer=observer, quantize_head=quantize_head, seed=seed)
     result = run_qat(checkpoint, output, cfg, data, sim)

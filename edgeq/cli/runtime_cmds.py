@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .guard import DIR, guard
+
 
 def bench_cmd(
     backend: str = typer.Option(..., "--backend", "-b", help="Backends, comma-separated; NAME@ARCH gives one its own zoo model (e.g. vpg-loop@vpg)."),
@@ -26,6 +28,8 @@ def bench_cmd(
     from ..bench import format_table, run_bench, write_json, write_plot
     from ..progress import progress_bar
 
+    guard(inputs=[model], outputs={"--json": (json_path, ".json"), "--plot": (plot, ".png"), "--cache": (cache, DIR)},
+          seed=seed, counts={"--steps": (steps, 1, 10**7), "--warmup": (warmup, 0, 10**7), "--steps-slow": (steps_slow, 1, 10**7)})
     state = {"name": None, "bar": None, "cm": None}
 
     def progress(name: str, done: int, total: int) -> None:

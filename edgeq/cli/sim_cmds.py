@@ -12,6 +12,7 @@ from typing import Any, List, Optional, Union
 import typer
 
 from ..errors import EdgeqError
+from .guard import DIR, guard
 
 
 def _scenario_arg(text: Optional[str]) -> Union[None, str, List[str]]:
@@ -44,6 +45,8 @@ def evaluate_cmd(
 
     from ..sim.evaluate import evaluate
 
+    guard(inputs=[model], outputs={"--json": (json_path, ".json")}, seed=seed,
+          counts={"--runs": (runs, 1, 10**4), "--random": (random, 1, 10**5), "--max-actions": (max_actions, 1, 10**5)})
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
     report = evaluate(model, backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
@@ -80,6 +83,7 @@ def show_cmd(
     from ..sim import SimEnv
     from ..sim.show import save_views
 
+    guard(inputs=[model], outputs={"--out": (out, DIR)}, seed=seed, counts={"--objects": (num_objects, 1, 100)})
     if scenario is not None and seed is not None:
         raise EdgeqError("give --scenario or --seed, not both")
     policy: Any = None

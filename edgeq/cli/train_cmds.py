@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .guard import DIR, guard
+
 
 def train_cmd(
     arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model to train (default fcn-160-4l; see `edgeq models`)."),
@@ -22,6 +24,7 @@ def train_cmd(
     """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
     from ..train import TrainConfig, load_run_config, train
 
+    guard(outputs={"--out": (out, DIR)}, seed=seed)
     given = {"arch": arch, "iterations": iterations, "seed": seed, "num_objects": objects,
              "threads": threads, "checkpoint_every": checkpoint_every}
     given = {k: v for k, v in given.items() if v is not None}
@@ -50,6 +53,7 @@ def train_plot_cmd(
     """Plot grasp and push success over training iterations (the paper's Figure 7) as a PNG."""
     from ..train.plot import plot_run
 
+    guard(inputs=[run_dir], outputs={"-o": (output or run_dir / "training.png", ".png")})
     path = plot_run(run_dir, output or run_dir / "training.png", window)
     typer.echo(f"wrote {path}")
 
@@ -63,6 +67,7 @@ def train_ship_cmd(
     """Ship a trained checkpoint into the zoo folder with its README (command, seed, wall time) and curves."""
     from ..train.ship import ship
 
+    guard(inputs=[checkpoint or run_dir / "models" / "latest.pt"], outputs={"--to": (zoo, DIR)})
     dest = ship(checkpoint or run_dir / "models" / "latest.pt", run_dir, zoo, machine)
     typer.echo(f"wrote {dest}, {dest.parent / 'README.md'}, {dest.parent / 'training.png'}")
 

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .guard import guard
+
 
 def info_cmd(
     model: Optional[str] = typer.Argument(None, help="Zoo model name or checkpoint file."),
@@ -32,6 +34,7 @@ def init_cmd(
     """Write an initial-weights checkpoint, to try the toolchain before training."""
     from ..models.checkpoint import init_checkpoint
 
+    guard(outputs={"-o": (output, ".pt")}, seed=seed)
     path = init_checkpoint(output, arch, seed)
     typer.echo(f"wrote {path} ({arch}, initial weights, seed {seed})")
 

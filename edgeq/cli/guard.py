@@ -1,0 +1,189 @@
+"""The output guard every command calls before it starts work, and the CLI's interrupt handling.
+
+:func:`guard` refuses, with one line and exit 2, before any work:
+
+- an output that resolves to one of the command's inputs (same path, a symlink to it, a hard
+  link: compared by resolved path and by ``os.stat`` device + inode), or to another output;
+- an output without its artifact's suffix (``--json`` must end in ``.json`` ...), a file output
+  that is an existing folder or not a regular file, a folder output that is a file;
+- an output whose folder cannot be written (a path under a file, a read-only or immutable
+  folder, ``/proc``): checked by creating and removing a probe file there, the only test that
+  agrees with the kernel (root passes mode checks);
+- a seed outside ``0 .. 2**32 - 1``, a count outside its bounds.
+
+:func:`begin` / :func:`interrupted` / :func:`end` are what ``edgeq.cli.app.main`` calls: SIGTERM
+and SIGINT both unwind the command (so every ``atomic_path`` removes its temp file), the run's
+scratch folder (:func:`edgeq.fileio.run_scratch`, where :mod:`tempfile` points during a run) is
+removed, and one line says what was kept. Exit 130 for Ctrl-C, 143 for SIGTERM.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, NoReturn, Optional, Sequence, Tuple, Union
+
+from .. import fileio
+from ..errors import EdgeqError
+
+PathLike = Union[str, "os.PathLike[str]"]
+DIR = "folder"  # the kind of an output that is a folder
+MAX_SEED = 2**32 - 1
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so the command unwinds like on Ctrl-C."""
+
+
+def _stat(path: Path) -> Optional[os.stat_result]:
+    try:
+        return os.stat(path)
+    except OSError:
+        return None
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file: equal resolved paths, or equal device and inode."""
+    if a.resolve() == b.resolve():
+        return True
+    sa, sb = _stat(a), _stat(b)
+    return sa is not None and sb is not None and (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def _writable_folder(option: str, path: Path) -> None:
+    """The nearest existing folder above ``path`` is a folder we can create files in."""
+    folder = path.parent
+    while not folder.exists():
+        if folder.is_symlink():  # dangling link
+            raise EdgeqError(f"{option} '{path}': '{folder}' is a broken link")
+        folder = folder.parent
+    if not folder.is_dir():
+        raise EdgeqError(f"{option} '{path}' is under '{folder}', which is a file, not a folder")
+    try:
+        probe = fileio.temp_name(folder / ".probe")
+        fd = os.open(str(probe), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise EdgeqError(f"{option} '{path}': cannot write in folder '{folder}': {e.strerror or e}") from None
+
+
+def _check_output(option: str, path: Path, kind: Union[str, Sequence[str]]) -> None:
+    if kind == DIR:
+        if path.exists() and not path.is_dir():
+            raise EdgeqError(f"{option} '{path}' is a file; expected a folder (it is created if missing)")
+        _writable_folder(option, path / "x")
+        return
+    suffixes = (kind,) if isinstance(kind, str) else tuple(kind)
+    if not any(path.name.lower().endswith(s) for s in suffixes):
+        raise EdgeqError(f"{option} '{path}' must end in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise EdgeqError(f"{option} '{path}' is a folder; give a file path ending in {' or '.join(suffixes)}")
+    if path.exists() and not path.is_file():
+        raise EdgeqError(f"{option} '{path}' exists and is not a regular file; choose another path")
+    _writable_folder(option, path)
+
+
+def guard(
+    inputs: Sequence[Optional[PathLike]] = (),
+    outputs: Optional[Mapping[str, Tuple[Optional[PathLike], Union[str, Sequence[str]]]]] = None,
+    seed: Optional[int] = None,
+    counts: Optional[Mapping[str, Tuple[Optional[int], int, int]]] = None,
+) -> None:
+    """Check a command's paths and numbers before it starts; see the module docstring.
+
+    ``outputs``: option name -> (path or None, artifact suffix(es) or :data:`DIR`);
+    ``counts``: option name -> (value or None, lowest, highest accepted).
+    """
+    if seed is not None and not (0 <= int(seed) <= MAX_SEED):
+        raise EdgeqError(f"--seed {seed} is not accepted; expected a whole number 0 .. {MAX_SEED}")
+    for option, (value, lo, hi) in (counts or {}).items():
+        if value is not None and not (lo <= int(value) <= hi):
+            raise EdgeqError(f"{option} {value} is not accepted; expected a whole number {lo} .. {hi:,}")
+    ins = [Path(p) for p in inputs if p is not None and str(p) != ""]
+    seen: List[Tuple[str, Path]] = []
+    for option, (value, kind) in (outputs or {}).items():
+        if value is None:
+            continue
+        path = Path(value)
+        for other in ins:
+            if same_file(path, other):
+                raise EdgeqError(f"{option} '{path}' is the input '{other}'; edgeq never writes over a file it reads")
+        for other_opt, other in seen:
+            if same_file(path, other):
+                raise EdgeqError(f"{option} '{path}' and {other_opt} '{other}' are the same file; give two paths")
+        _check_output(option, path, kind)
+        seen.append((option, path))
+
+
+# -- interrupts, the scratch folder --------------------------------------------------------------
+_state: Dict[str, Any] = {"handlers": None, "tempdir": None, "signalled": 0}
+
+
+def _handler(signum: int, frame: Any) -> None:
+    if _state["signalled"]:  # already unwinding: let the cleanup finish
+        return
+    _state["signalled"] = signum
+    if signum == signal.SIGTERM:
+        raise Terminated()
+    raise KeyboardInterrupt()
+
+
+def begin() -> None:
+    """Install the SIGINT/SIGTERM handlers and point :mod:`tempfile` at the run's scratch folder."""
+    _state["signalled"] = 0
+    if threading.current_thread() is threading.main_thread() and _state["handlers"] is None:
+        _state["handlers"] = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        for s in _state["handlers"]:
+            signal.signal(s, _handler)
+    _state["tempdir"] = tempfile.tempdir
+    try:
+        tempfile.tempdir = str(fileio.run_scratch())
+    except OSError:  # no writable temp folder: libraries will say so when they need one
+        pass
+
+
+def end() -> None:
+    """Remove the scratch folder, restore the handlers and :mod:`tempfile`; after a signal, say
+    what was kept and exit 130 / 143 (typer turns the interrupt into a silent exit 130)."""
+    try:
+        if _state["signalled"]:
+            interrupted(Terminated() if _state["signalled"] == signal.SIGTERM else KeyboardInterrupt())
+    finally:
+        fileio.remove_run_scratch()
+        tempfile.tempdir = _state["tempdir"]
+        handlers, _state["handlers"] = _state["handlers"], None
+        if handlers is not None:
+            for s, h in handlers.items():
+                with contextlib.suppress(ValueError, TypeError):
+                    signal.signal(s, h)
+
+
+def interrupted(exc: BaseException) -> NoReturn:
+    """After Ctrl-C / SIGTERM: remove leftovers, print one line saying what was kept, exit."""
+    term = isinstance(exc, Terminated) or _state["signalled"] == signal.SIGTERM
+    _state["signalled"] = 0
+    abandoned = fileio.cleanup()
+    tempfile.tempdir = _state["tempdir"]
+    parts = [f"kept {p} (complete)" for p in fileio.written()]
+    for p in abandoned:
+        parts.append(f"{p} not written ({'its previous file is unchanged' if p.exists() else 'no file made'})")
+    what = "; ".join(parts) if parts else "no output was written"
+    print(f"interrupted ({'SIGTERM' if term else 'Ctrl-C'}): {what}; temporary files removed", file=sys.stderr)
+    sys.exit(143 if term else 130)
+
+
+def os_failure(exc: BaseException) -> NoReturn:
+    """An OS error or a failed allocation that no library call turned into an EdgeqError: one line."""
+    if isinstance(exc, MemoryError):
+        print(f"error: out of memory ({exc or 'allocation failed'}); use smaller sizes or counts", file=sys.stderr)
+    else:
+        e = exc if isinstance(exc, OSError) else OSError(str(exc))
+        where = f"'{e.filename}': " if e.filename else ""
+        print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+    sys.exit(2)
