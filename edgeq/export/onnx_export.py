@@ -35,12 +35,14 @@ from .. import __version__
 from ..errors import EdgeqError, choice_error
 from ..fileio import atomic_path
 from ..models.checkpoint import Checkpoint, load
+from ..runtime.digest import graph_sha256, seal
 from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
 from ..runtime.spec import ModelSpec
 from .fold import fold_batchnorm
 
 DEFAULT_OPSET = 17
 MIN_OPSET = 13
+TORCHSCRIPT_MAX_OPSET = 20
 EXPORTERS = ("torchscript", "dynamo")
 DEFAULT_TOLERANCE = 1e-4  # of the output range
 BATCH_AXIS = "batch"
@@ -106,6 +108,8 @@ def export_onnx(
     tolerance: float = DEFAULT_TOLERANCE,
 ) -> ExportResult:
     """Export an edgeq checkpoint (or bare VPG snapshot) to a checked, parity-tested ONNX file."""
+    if output is not None:
+        check_options(output, opset, exporter, tolerance)
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load(checkpoint)
     if output is None:
         if ckpt.path is None:
@@ -128,13 +132,7 @@ def export_module(
     """Export a torch module taking ``(N, 4, R, R)`` to ``(N, 2, o, o)``, with ``spec``'s metadata."""
     import onnx
 
-    if exporter not in EXPORTERS:
-        raise choice_error("exporter", exporter, EXPORTERS)
-    if not isinstance(opset, int) or opset < MIN_OPSET:
-        raise EdgeqError(f"opset {opset!r} is not supported; use {MIN_OPSET} or newer (TensorRT 8.5 reads <= 17)")
-    output = Path(output)
-    if output.suffix != ".onnx":
-        raise EdgeqError(f"output '{output}' must end in .onnx")
+    output = check_options(output, opset, exporter, tolerance)
     t0 = time.perf_counter()
     model = model.eval()
     macs = _macs_per_image(model, spec)
@@ -165,7 +163,10 @@ def export_module(
             entry = proto.metadata_props.add()
             entry.key, entry.value = key, value
         proto.doc_string = f"edgeq {spec.arch} fp32"
+        graph_digest = seal(proto)
         onnx.save(proto, str(tmp))
+        if graph_sha256(tmp.read_bytes()) != graph_digest:
+            raise EdgeqError(f"{output}: the written graph does not match its digest; nothing written")
         try:
             onnx.checker.check_model(str(tmp), full_check=True)
         except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as e:
@@ -174,6 +175,30 @@ def export_module(
         if not parity.ok:
             raise EdgeqError(f"export of {spec.arch} failed its {parity.describe()}; nothing written")
     return ExportResult(output, spec, info, parity, report.folded, report.affine, time.perf_counter() - t0, ops)
+
+
+def max_opset(exporter: str) -> int:
+    """Newest opset the exporter writes: TorchScript's table ends at 20; dynamo follows onnx."""
+    if exporter == "torchscript":
+        return TORCHSCRIPT_MAX_OPSET
+    import onnx
+
+    return int(onnx.defs.onnx_opset_version())
+
+
+def check_options(output: Union[str, Path], opset: Any, exporter: Any, tolerance: Any) -> Path:
+    """One-line errors for export options, before any work; returns the output path."""
+    if exporter not in EXPORTERS:
+        raise choice_error("exporter", exporter, EXPORTERS)
+    top = max_opset(exporter)
+    if isinstance(opset, bool) or not isinstance(opset, int) or not MIN_OPSET <= opset <= top:
+        raise EdgeqError(f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} (TensorRT 8.5 reads <= 17)")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0 < tolerance < 1:
+        raise EdgeqError(f"tolerance {tolerance!r} is not accepted; expected a fraction of the output range in (0, 1)")
+    output = Path(output)
+    if output.suffix != ".onnx":
+        raise EdgeqError(f"output '{output}' must end in .onnx")
+    return output
 
 
 def _macs_per_image(model: nn.Module, spec: ModelSpec) -> int:
@@ -281,6 +306,12 @@ def check_parity(model: nn.Module, onnx_path: Path, spec: ModelSpec, batch: int,
         refs = [ref, ref[-1:]]
     else:
         refs = [ref]
+    want = (batch, 2, spec.output_size, spec.output_size)
+    if tuple(ref.shape) != want:
+        raise EdgeqError(
+            f"{spec.arch}: the model returns {tuple(ref.shape)} on a ({batch}, 4, {spec.input_size}, {spec.input_size}) "
+            f"batch but its spec needs {want}; the spec does not fit the architecture"
+        )
     for o, r in zip(outs, refs):
         if o.shape != r.shape:
             raise EdgeqError(f"{onnx_path}: ONNX Runtime returned {o.shape}, torch {r.shape}")

@@ -6,17 +6,24 @@ Layout (a plain dict, so ``torch.load(weights_only=True)`` reads it without runn
      "spec": {...ModelSpec.to_dict()...}, "state_dict": {...}, "meta": {...}}
 
 Checkpoints are untrusted files: they are only ever read with ``weights_only=True``, so a
-pickle payload (``__reduce__``) is refused before any of it runs. A bare VPG snapshot (a state
-dict with VPG's keys) is recognised and loads as the ``vpg`` architecture.
+pickle payload (``__reduce__``) is refused before any of it runs; whatever else torch's restricted
+unpickler raises on a corrupt file (IndexError, KeyError, ...) becomes one line. A bare VPG
+snapshot (a state dict with VPG's keys) is recognised and loads as the ``vpg`` architecture.
+
+Integrity: ``save`` stores ``weights_sha256``, the SHA-256 of the arch, the spec and every tensor
+(name, dtype, shape, bytes); ``load`` recomputes it and refuses a file that differs (a flipped
+byte). A file without one (a VPG snapshot, a checkpoint saved before digests) is accepted with a
+notice on the ``edgeq`` logger and ``Checkpoint.verified = False``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
+import logging
 import pickle
 import re
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional, Union
@@ -32,6 +39,28 @@ from .vpg import looks_like_vpg_state_dict, upgrade_vpg_state_dict
 
 FORMAT = "edgeq-checkpoint"
 VERSION = 1
+DIGEST_KEY = "weights_sha256"
+_log = logging.getLogger("edgeq")
+
+
+def weights_digest(arch: str, spec: Dict[str, Any], state: Dict[str, torch.Tensor]) -> str:
+    """SHA-256 of the arch, the spec (canonical JSON) and every tensor (name, dtype, shape, bytes)."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"arch": arch, "spec": spec}, sort_keys=True).encode())
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"\n{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def check_spec_fits(spec: ModelSpec, arch: str, input_size: int, where: str) -> None:
+    """The spec describes the architecture: same name and input size (else a one-line error)."""
+    if spec.arch != arch or spec.input_size != input_size:
+        raise EdgeqError(
+            f"{where}: spec (arch {spec.arch}, input_size {spec.input_size}) does not match architecture "
+            f"'{arch}' (input {input_size}); the spec must describe the weights it travels with"
+        )
 
 
 @dataclass
@@ -41,7 +70,8 @@ class Checkpoint:
     state_dict: Dict[str, torch.Tensor]
     meta: Dict[str, Any] = field(default_factory=dict)
     path: Optional[Path] = None
-    sha256: str = ""
+    sha256: str = ""  # of the whole file
+    verified: bool = False  # its weights_sha256 was present and matched
 
     def build_model(self, eval_mode: bool = True) -> nn.Module:
         """The zoo model with these weights (strict load), in eval mode by default."""
@@ -65,6 +95,7 @@ def save(
     """Write ``model``'s weights with its arch and spec to ``path`` (atomically)."""
     info = model_info(arch)
     spec = spec or default_spec(info.name)
+    check_spec_fits(spec, info.name, info.input_size, "the model")
     if spec.arch != info.name or spec.input_size != info.input_size:
         raise EdgeqError(
             f"spec (arch {spec.arch}, input {spec.input_size}) does not match model "
@@ -78,6 +109,7 @@ def save(
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": _plain(meta or {}),
     }
+    payload[DIGEST_KEY] = weights_digest(info.name, payload["spec"], payload["state_dict"])
     path = Path(path)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
@@ -110,17 +142,22 @@ def load(path: Union[str, Path]) -> Checkpoint:
             what = f" ({m.group(1)})" if m else ""
             raise EdgeqError(f"refusing '{path}': it contains pickled code or objects{what}, which edgeq never runs") from None
         raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file)") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError) as e:
+    except MemoryError:
+        raise EdgeqError(f"'{path}' is not a readable checkpoint: it asks for more memory than there is") from None
+    except Exception as e:  # torch's restricted unpickler on garbage: IndexError, KeyError, TypeError, ...
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file): {msg[:200]}") from None
+        raise EdgeqError(f"'{path}' is not a readable checkpoint (corrupt, truncated or not a torch file): {msg[:160]}") from None
     digest = hashlib.sha256(raw).hexdigest()
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
         return _from_payload(obj, path, digest)
-    if looks_like_vpg_state_dict(obj):
-        state = upgrade_vpg_state_dict(obj)
-        return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
-    if isinstance(obj, dict) and "state_dict" in obj and looks_like_vpg_state_dict(obj["state_dict"]):
-        state = upgrade_vpg_state_dict(obj["state_dict"])
+    vpg = obj if looks_like_vpg_state_dict(obj) else None
+    if vpg is None and isinstance(obj, dict) and "state_dict" in obj and looks_like_vpg_state_dict(obj["state_dict"]):
+        vpg = obj["state_dict"]
+    if vpg is not None:
+        if not all(isinstance(v, torch.Tensor) for v in vpg.values()):
+            raise EdgeqError(f"'{path}': VPG snapshot holds non-tensor values; not a usable state dict")
+        _log.warning(f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an integrity check")
+        state = upgrade_vpg_state_dict(vpg)
         return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
     raise EdgeqError(
         f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
@@ -140,10 +177,22 @@ def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
     state = obj.get("state_dict")
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise EdgeqError(f"'{path}': checkpoint state_dict is missing or not a tensor dict")
+    if not all(isinstance(k, str) for k in state):
+        raise EdgeqError(f"'{path}': checkpoint state_dict has non-string keys")
     if spec.arch != info.name:
         raise EdgeqError(f"'{path}': spec arch '{spec.arch}' differs from checkpoint arch '{arch}'")
+    check_spec_fits(spec, info.name, info.input_size, f"'{path}'")
     meta = obj.get("meta") or {}
-    return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest)
+    if not isinstance(meta, dict):
+        raise EdgeqError(f"'{path}': checkpoint meta is a {type(meta).__name__}; expected a mapping")
+    stored = obj.get(DIGEST_KEY)
+    if stored is None:
+        _log.warning(f"note: '{path}' carries no weight digest ({DIGEST_KEY}); loaded without an integrity check")
+    elif weights_digest(arch, obj.get("spec"), state) != stored:
+        raise EdgeqError(
+            f"'{path}' is corrupted: its arch, spec or weights do not match the digest stored when it was saved"
+        )
+    return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest, verified=stored is not None)
 
 
 def load_model(path: Union[str, Path]) -> tuple[nn.Module, Checkpoint]:

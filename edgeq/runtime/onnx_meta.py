@@ -16,16 +16,16 @@ from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
 from ..errors import EdgeqError
-from .spec import ONNX_SPEC_KEY, ModelSpec
+from . import digest
+from .spec import ONNX_SPEC_KEY, ModelSpec, check_io
 
 INFO_KEY = "edgeq.info"
 INPUT_NAME = "heightmaps"
 OUTPUT_NAME = "q"
 
 
-def read_metadata_map(path: Union[str, Path]) -> Dict[str, str]:
-    """``metadata_props`` of an ONNX file, read with onnxruntime (no onnx package needed)."""
-    path = Path(path)
+def _session(path: Path, optimize: bool = False) -> Any:
+    """An ONNX Runtime CPU session on ``path`` (unoptimised: cheapest to build); one-line errors."""
     if not path.is_file():
         raise EdgeqError(f"model file '{path}' does not exist")
     try:
@@ -34,12 +34,22 @@ def read_metadata_map(path: Union[str, Path]) -> Dict[str, str]:
         raise EdgeqError("onnxruntime is not installed; install it with: pip install onnxruntime") from None
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 3  # errors only: ORT's warnings are not ours to print
     try:
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise EdgeqError(f"'{path}' is not a loadable ONNX model: {first}") from None
-    return dict(sess.get_modelmeta().custom_metadata_map)
+        raise EdgeqError(f"'{path}' is not a loadable ONNX model: {first_line(e)}") from None
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of a library's (often multi-line, C++) error message, at most 200 characters."""
+    text = str(e).strip()
+    return text.splitlines()[0][:200] if text else type(e).__name__
+
+
+def read_metadata_map(path: Union[str, Path]) -> Dict[str, str]:
+    """``metadata_props`` of an ONNX file, read with onnxruntime (no onnx package needed)."""
+    return dict(_session(Path(path)).get_modelmeta().custom_metadata_map)
 
 
 def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSpec, Dict[str, Any]]:
@@ -52,12 +62,45 @@ def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSp
         info = json.loads(props.get(INFO_KEY, "{}"))
     except ValueError as e:
         raise EdgeqError(f"{where}: metadata '{INFO_KEY}' is not valid JSON: {e}") from None
+    if not isinstance(info, dict):
+        raise EdgeqError(f"{where}: metadata '{INFO_KEY}' is a JSON {type(info).__name__}; expected an object")
+    for key in ("precision", "input_name", "output_name"):
+        if key in info and not isinstance(info[key], str):
+            raise EdgeqError(f"{where}: '{INFO_KEY}' field {key} is {info[key]!r}; expected a string")
     return spec, info
 
 
+def check_graph(sess: Any, spec: ModelSpec, info: Dict[str, Any], where: str) -> None:
+    """The graph's input/output against the spec (:func:`~edgeq.runtime.spec.check_io`); where
+    dims are dynamic, one probe run on a batch of 1 (or the static batch) settles it."""
+    import numpy as np
+
+    ins = [(i.name, i.shape) for i in sess.get_inputs()]
+    outs = [(o.name, o.shape) for o in sess.get_outputs()]
+    if check_io(spec, ins, outs, str(info.get("input_name", INPUT_NAME)), where):
+        return
+    dim0 = ins[0][1][0] if ins[0][1] else None
+    n = dim0 if isinstance(dim0, int) and dim0 > 0 else 1
+    x = np.zeros((n, 4, spec.input_size, spec.input_size), dtype=np.float32)
+    try:
+        y = sess.run(None, {ins[0][0]: x})[0]
+    except Exception as e:  # ORT's own exception types
+        raise EdgeqError(f"{where}: a probe run on a {x.shape} batch (its spec's input) fails: {first_line(e)}") from None
+    want = (n, 2, spec.output_size, spec.output_size)
+    if tuple(y.shape) != want:
+        raise EdgeqError(f"{where}: a probe run on a {x.shape} batch returns {tuple(y.shape)}; its spec needs {want}")
+
+
 def read_spec(path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
-    """(spec, info) of an edgeq ONNX file; one-line error if it has none."""
-    return parse_metadata(read_metadata_map(path), f"'{path}'")
+    """(spec, info) of an edgeq ONNX file, its graph checked against the spec and its weight
+    digest verified (:mod:`~edgeq.runtime.digest`); one-line error otherwise."""
+    path = Path(path)
+    sess = _session(path)
+    props = dict(sess.get_modelmeta().custom_metadata_map)
+    spec, info = parse_metadata(props, f"'{path}'")
+    check_graph(sess, spec, info, f"'{path}'")
+    digest.verify(path, props)
+    return spec, info
 
 
 def metadata_props(spec: ModelSpec, info: Dict[str, Any]) -> Dict[str, str]:

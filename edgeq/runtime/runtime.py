@@ -20,10 +20,11 @@ as serial calls (steps run one at a time). For parallel throughput build one Run
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -47,6 +48,38 @@ class _Remembered:
 
 REMEMBERED: Any = _Remembered()
 
+#: Keyword options each backend reads (``Runtime(path, backend, **options)``); others are refused.
+BACKEND_OPTIONS: Dict[str, Tuple[str, ...]] = {
+    "torch": ("device",),
+    "vpg-loop": ("device",),
+    "ort-fp32": ("cpu_only",),
+    "ort-int8": ("cpu_only",),
+    "openvino": ("device",),
+    "trt-fp16": ("device", "dla_core", "calib_cache", "rebuild"),
+    "trt-int8": ("device", "dla_core", "calib_cache", "rebuild"),
+    "torch2trt": ("precision", "rebuild", "calib_data", "calib_images", "seed", "device"),
+}
+MAX_STATS_WINDOW = 10**7
+
+
+def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
+    if isinstance(model_path, bytes) or not isinstance(model_path, (str, os.PathLike)):
+        raise EdgeqError(f"model_path must be a file path (str or Path), got {type(model_path).__name__} {model_path!r}"[:200])
+    if not isinstance(backend, str):
+        raise EdgeqError(f"backend must be a name (str), got {type(backend).__name__}")
+    if isinstance(stats_window, bool) or not isinstance(stats_window, int) or not 1 <= stats_window <= MAX_STATS_WINDOW:
+        raise EdgeqError(f"stats_window {stats_window!r} is not accepted; expected a whole number of steps 1 .. {MAX_STATS_WINDOW:,}")
+    return Path(model_path)
+
+
+def _check_options(name: str, options: Dict[str, Any]) -> None:
+    allowed = BACKEND_OPTIONS.get(name)
+    unknown = sorted(set(options) - set(allowed)) if allowed is not None else []
+    if unknown:
+        raise EdgeqError(
+            f"unknown option(s) {', '.join(unknown)} for backend '{name}'; it accepts: {', '.join(allowed) or 'none'}"
+        )
+
 
 class Runtime:
     """A loaded policy: ``step(color, depth) -> Action`` with per-stage timings."""
@@ -59,10 +92,15 @@ class Runtime:
         stats_window: int = 1000,
         **options: Any,
     ) -> None:
-        if not isinstance(backend, str):
-            raise EdgeqError(f"backend must be a name (str), got {type(backend).__name__}")
-        self.model_path = Path(model_path)
+        self.model_path = _check_args(model_path, backend, stats_window)
+        if options:
+            _check_options(_backends.resolve(backend, self.model_path).name, options)
         self.backend, self.spec, self.file_info = _backends.create(backend, self.model_path, threads, **options)
+        try:
+            self.backend.verify()
+        except BaseException:
+            self.backend.close()
+            raise
         self._setup(stats_window)
 
     @classmethod
@@ -70,9 +108,13 @@ class Runtime:
         """A Runtime on an in-memory torch module (e.g. a network being trained); switches it to eval()."""
         from .backends.torch_backend import TorchBackend
 
+        if not isinstance(spec, ModelSpec):
+            raise EdgeqError(f"spec must be an edgeq ModelSpec, got {type(spec).__name__}")
         rt = cls.__new__(cls)
         rt.model_path = Path(f"<{type(model).__name__}>")
+        _check_args(rt.model_path, "torch", stats_window)
         rt.backend = TorchBackend(rt.model_path, spec, threads, module=model)
+        rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
         rt._setup(stats_window)
         return rt
@@ -86,6 +128,11 @@ class Runtime:
         self._coarse: Optional[np.ndarray] = None
         self._q: Optional[np.ndarray] = None
         self.previous_action: Optional[Action] = None
+        self._closed = False
+        ws = self.spec.workspace
+        # VPG's heightmaps hold heights inside the workspace (points above zmax are dropped);
+        # allow 10x that (sensor noise, stacked clutter), refuse what can only be a unit mix-up.
+        self.max_depth = max(10.0 * (ws[2][1] - ws[2][0]), 1.0)
 
     # -- the decision step --------------------------------------------------------------------
     def step(self, color: np.ndarray, depth: np.ndarray, previous: Any = REMEMBERED) -> Action:
@@ -97,8 +144,16 @@ class Runtime:
         if previous is not REMEMBERED and previous is not None and not isinstance(previous, Action):
             raise EdgeqError(f"previous must be an edgeq Action or None, got {type(previous).__name__}")
         with self._lock:
+            self._check_open()
             t0 = time.perf_counter()
             color, depth = check_heightmap(color, depth, self.spec.heightmap_size)
+            top = float(depth.max()) if depth.size else 0.0
+            if top > self.max_depth:
+                raise EdgeqError(
+                    f"depth max {top:.4g} m is not a height above the table in this workspace "
+                    f"(z extent {self.spec.workspace[2][1] - self.spec.workspace[2][0]:g} m); accepted: 0 .. {self.max_depth:g} m "
+                    "(metres, not millimetres)"
+                )
             pre = self.preprocessor
             batch = pre.rotate(pre.normalized(color, depth), out=self._batch)
             t1 = time.perf_counter()
@@ -131,6 +186,8 @@ class Runtime:
         """One decision on a camera frame: builds the heightmap (VPG get_heightmap) then steps."""
         from .camera import from_rgbd
 
+        self._check_open()
+        check_camera(intrinsics, camera_pose)
         color, depth = from_rgbd(color_img, depth_img, intrinsics, camera_pose, self.spec.workspace, self.spec.resolution)
         if depth.shape != tuple(self.spec.heightmap_size):
             raise EdgeqError(
@@ -138,6 +195,10 @@ class Runtime:
                 f"the model expects {tuple(self.spec.heightmap_size)}"
             )
         return self.step(color, depth, previous)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise EdgeqError(f"this Runtime on '{self.model_path.name}' is closed; create a new one")
 
     def reset(self) -> None:
         """Forget the previous action (a new scene) and the last Q maps; timings are kept."""
@@ -182,7 +243,9 @@ class Runtime:
 
     def close(self) -> None:
         with self._lock:
-            self.backend.close()
+            if not self._closed:
+                self._closed = True
+                self.backend.close()
 
     def __enter__(self) -> Runtime:
         return self
@@ -192,3 +255,22 @@ class Runtime:
 
     def __repr__(self) -> str:
         return f"Runtime({self.describe()})"
+
+
+def check_camera(intrinsics: Any, camera_pose: Any) -> None:
+    """Finite pinhole intrinsics with fx, fy > 0, and a finite rigid 4x4 camera-to-robot pose."""
+    try:
+        k = np.asarray(intrinsics, dtype=np.float64)
+        t = np.asarray(camera_pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EdgeqError("intrinsics and camera_pose must be numeric arrays (3x3 and 4x4)") from None
+    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise EdgeqError(
+            f"intrinsics {k.tolist() if k.size <= 9 else k.shape} are not accepted; expected a finite 3x3 "
+            "pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)"
+        )
+    if t.shape != (4, 4) or not np.isfinite(t).all():
+        raise EdgeqError(f"camera_pose {t.shape} is not accepted; expected a finite 4x4 camera-to-robot transform")
+    rot = t[:3, :3]
+    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3) or not np.allclose(t[3], (0, 0, 0, 1), atol=1e-6):
+        raise EdgeqError("camera_pose is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")

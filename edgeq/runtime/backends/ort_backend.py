@@ -67,7 +67,7 @@ class OrtBackend(Backend):
         want = _EXPECTED.get(self.name)
         if want is not None and precision != want:
             other = "ort-fp32" if precision == "fp32" else "ort-int8"
-            hint = "quantize it first (edgeq quantize) or use" if want == "int8-qdq" else "use"
+            hint = "quantize it first (edgeq calibrate) or use" if want == "int8-qdq" else "use"
             raise EdgeqError(
                 f"{self.name} runs {want} models but '{self.model_path.name}' is {precision} "
                 f"(edgeq.info precision); {hint} --backend {other}"
