@@ -3,8 +3,7 @@
 - :func:`atomic_path`: write to a temporary file beside the target, fsync it, rename it over the
   target, fsync the folder. An interrupted run (Ctrl-C, SIGTERM, crash, power cut, full disk)
   never leaves a half-written artifact; the previous file stays intact until the new one is
-  complete. Temporary names are ``.<name>.<pid>-<random>.edgeq-tmp<suffix>`` (the target's
-  suffix kept, so libraries that pick a format by suffix still work).
+  complete. Temporary names are ``.<name>.<pid>-<random>.edgeq.tmp``.
 - Leftovers: every temp file and scratch folder being used is registered; :func:`cleanup`
   (called by the CLI's SIGINT/SIGTERM handling) removes them. One killed with SIGKILL cannot
   clean up; the next :func:`atomic_path` in the same folder, and the next :func:`run_scratch`,
@@ -27,14 +26,15 @@ import shutil
 import tempfile
 from collections import deque
 from pathlib import Path
-from typing import Deque, Dict, Iterator, List, Optional, Union
+from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, TypeVar, Union
 
 from .errors import EdgeqError
 
 PathLike = Union[str, "os.PathLike[str]"]
+T = TypeVar("T")
 
-TMP_MARK = ".edgeq-tmp"
-_TMP_RE = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}" + re.escape(TMP_MARK) + r"(\.[^./]*)?$")
+TMP_MARK = ".edgeq.tmp"
+_TMP_RE = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}" + re.escape(TMP_MARK) + "$")
 RUN_PREFIX = "edgeq-run-"
 _RUN_RE = re.compile(r"^" + re.escape(RUN_PREFIX) + r"(\d+)-[0-9a-f]{8}$")
 
@@ -65,7 +65,7 @@ def _pid_alive(pid: int) -> bool:
 
 def temp_name(dest: Path) -> Path:
     """The temporary path used for ``dest`` by this process (random part fresh each call)."""
-    return dest.with_name(f".{dest.name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_MARK}{dest.suffix}")
+    return dest.with_name(f".{dest.name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_MARK}")
 
 
 def sweep_stale(folder: PathLike) -> List[Path]:
@@ -108,13 +108,17 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
+class WriteError(EdgeqError, OSError):
+    """An OS error while writing an artifact, as one line naming it (still an ``OSError``)."""
+
+
 def _os_error(dest: Path, e: OSError) -> BaseException:
     """One line naming ``dest``; an OSError about another file (an input read while writing)
     is passed on unchanged."""
     if e.filename is not None and TMP_MARK not in str(e.filename) and Path(str(e.filename)) not in (dest, dest.parent):
         if not str(dest).startswith(str(e.filename)):  # not a folder above dest either
             return e
-    return EdgeqError(f"cannot write '{dest}': {e.strerror or type(e).__name__}")
+    return WriteError(f"cannot write '{dest}': {e.strerror or str(e) or type(e).__name__}")
 
 
 @contextlib.contextmanager
@@ -233,3 +237,30 @@ def cleanup() -> List[Path]:
         abandoned.append(dest)
     remove_run_scratch()
     return abandoned
+
+
+@contextlib.contextmanager
+def working_folder(folder: PathLike) -> Iterator[Path]:
+    """Run a block with ``folder`` as the current folder (for libraries that write scratch files
+    into the cwd, e.g. ONNX Runtime's symbolic shape inference); restores it after. Process-wide:
+    use around single-threaded library calls, with absolute paths."""
+    old = os.getcwd()
+    os.chdir(folder)
+    try:
+        yield Path(folder)
+    finally:
+        os.chdir(old)
+
+
+def library_call(what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """Call a library function; whatever it raises (its own exception types, multi-line C++
+    messages) becomes one :class:`EdgeqError` line naming ``what``. EdgeqError, interrupts and
+    MemoryError pass through."""
+    try:
+        return fn(*args, **kwargs)
+    except (EdgeqError, MemoryError):
+        raise
+    except Exception as e:
+        text = str(e).strip()
+        first = text.splitlines()[0][:200] if text else type(e).__name__
+        raise EdgeqError(f"{what} failed: {first}") from None

@@ -104,7 +104,7 @@ def guard(
         raise EdgeqError(f"--seed {seed} is not accepted; expected a whole number 0 .. {MAX_SEED}")
     for option, (value, lo, hi) in (counts or {}).items():
         if value is not None and not (lo <= int(value) <= hi):
-            raise EdgeqError(f"{option} {value} is not accepted; expected a whole number {lo} .. {hi:,}")
+            raise EdgeqError(f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}")
     ins = [Path(p) for p in inputs if p is not None and str(p) != ""]
     seen: List[Tuple[str, Path]] = []
     for option, (value, kind) in (outputs or {}).items():

@@ -193,8 +193,8 @@ def check_options(output: Union[str, Path], opset: Any, exporter: Any, tolerance
     top = max_opset(exporter)
     if isinstance(opset, bool) or not isinstance(opset, int) or not MIN_OPSET <= opset <= top:
         raise EdgeqError(f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} (TensorRT 8.5 reads <= 17)")
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0 < tolerance < 1:
-        raise EdgeqError(f"tolerance {tolerance!r} is not accepted; expected a fraction of the output range in (0, 1)")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or tolerance != tolerance:
+        raise EdgeqError(f"tolerance {tolerance!r} is not accepted; expected a fraction of the output range")
     output = Path(output)
     if output.suffix != ".onnx":
         raise EdgeqError(f"output '{output}' must end in .onnx")

@@ -23,7 +23,7 @@ import io
 import json
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
@@ -41,8 +41,9 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from .. import __version__
 from ..data import HeightmapSource, Subset, SynthSource, open_source
 from ..errors import EdgeqError, choice_error
-from ..fileio import atomic_path
+from ..fileio import atomic_path, library_call, working_folder
 from ..progress import progress_bar
+from ..runtime.digest import seal
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
@@ -207,8 +208,8 @@ def calibrate(
 
     with tempfile.TemporaryDirectory(prefix="edgeq-calib-") as tmpdir:
         pre = Path(tmpdir) / "pre.onnx"
-        with contextlib.redirect_stdout(io.StringIO()):
-            quant_pre_process(str(model), str(pre))
+        with contextlib.redirect_stdout(io.StringIO()), working_folder(tmpdir):  # ORT may drop files in the cwd
+            library_call("ONNX Runtime's shape inference", quant_pre_process, str(model.resolve()), str(pre))
         pre_proto = onnx.load(str(pre))
         excluded = [] if options.quantize_head else head_nodes(pre_proto)
         qdq = Path(tmpdir) / "qdq.onnx"
@@ -241,16 +242,18 @@ def calibrate(
     for key, value in metadata_props(spec, new_info).items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
-    with atomic_path(output) as tmp:
+    seal(proto)
+    with atomic_path(output) as tmp:  # renamed into place only after the fidelity report
         onnx.save(proto, str(tmp))
         _check_runs(tmp, spec, input_name)
-    result = CalibrationResult(output, spec, new_info, 0.0)
-    if held_idx:
-        from .fidelity import compare
+        result = CalibrationResult(output, spec, new_info, 0.0)
+        if held_idx:
+            from .fidelity import compare
 
-        result.fidelity = compare(model, output, Subset(source, held_idx), len(held_idx), options.seed, progress=progress)
-    elif options.heldout:
-        result.note = f"fidelity skipped: all {len(source)} heightmaps of {source.description} went into calibration"
+            report = compare(model, tmp, Subset(source, held_idx), len(held_idx), options.seed, progress=progress)
+            result.fidelity = replace(report, b=str(output))
+        elif options.heldout:
+            result.note = f"fidelity skipped: all {len(source)} heightmaps of {source.description} went into calibration"
     result.seconds = time.perf_counter() - t0
     return result
 

@@ -103,6 +103,10 @@ def test_wrong_weights_for_arch_is_one_line_error(tmp_path: Path) -> None:
     obj = torch.load(path, weights_only=True)
     obj["arch"] = "fcn-160-5l"
     obj["spec"]["arch"] = "fcn-160-5l"
+    torch.save(obj, tmp_path / "tampered.pt")
+    with pytest.raises(EdgeqError, match="is corrupted"):  # the digest covers arch and spec
+        checkpoint.load(tmp_path / "tampered.pt")
+    del obj["weights_sha256"]  # a checkpoint without a digest: accepted, then the weights do not fit
     torch.save(obj, tmp_path / "bad.pt")
     with pytest.raises(EdgeqError, match="do not fit 'fcn-160-5l'"):
         checkpoint.load(tmp_path / "bad.pt").build_model()
