@@ -208,8 +208,9 @@ def calibrate(
 
     with tempfile.TemporaryDirectory(prefix="edgeq-calib-") as tmpdir:
         pre = Path(tmpdir) / "pre.onnx"
+        src = str(model.resolve())
         with contextlib.redirect_stdout(io.StringIO()), working_folder(tmpdir):  # ORT may drop files in the cwd
-            library_call("ONNX Runtime's shape inference", quant_pre_process, str(model.resolve()), str(pre))
+            library_call("ONNX Runtime's shape inference", quant_pre_process, src, str(pre))
         pre_proto = onnx.load(str(pre))
         excluded = [] if options.quantize_head else head_nodes(pre_proto)
         qdq = Path(tmpdir) / "qdq.onnx"
