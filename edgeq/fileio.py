@@ -40,6 +40,7 @@ _RUN_RE = re.compile(r"^" + re.escape(RUN_PREFIX) + r"(\d+)-[0-9a-f]{8}$")
 
 _live_tmp: Dict[Path, Path] = {}  # temp file -> its target, while being written
 _written: Deque[Path] = deque(maxlen=32)  # targets completed by this process (for the interrupt message)
+_abandoned: Deque[Path] = deque(maxlen=32)  # targets whose write was cut short (old file left as it was)
 _run_dir: Optional[Path] = None
 
 
@@ -154,6 +155,9 @@ def atomic_path(dest: PathLike) -> Iterator[Path]:
         except OSError as e:
             raise _os_error(dest, e) from None
         _written.append(dest)
+    except BaseException:
+        _abandoned.append(dest)
+        raise
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -228,15 +232,14 @@ def written() -> List[Path]:
 
 def cleanup() -> List[Path]:
     """Remove the temp files still registered and the run's scratch folder; returns the targets
-    whose write was abandoned (their previous file, if any, is untouched)."""
-    abandoned = []
+    whose write was abandoned in this process (their previous file, if any, is untouched)."""
     for tmp, dest in list(_live_tmp.items()):
         with contextlib.suppress(OSError):
             tmp.unlink()
         _live_tmp.pop(tmp, None)
-        abandoned.append(dest)
+        _abandoned.append(dest)
     remove_run_scratch()
-    return abandoned
+    return list(dict.fromkeys(_abandoned))
 
 
 @contextlib.contextmanager

@@ -122,11 +122,12 @@ def guard(
 
 
 # -- interrupts, the scratch folder --------------------------------------------------------------
-_state: Dict[str, Any] = {"handlers": None, "tempdir": None, "signalled": 0}
+_state: Dict[str, Any] = {"handlers": None, "tempdir": None, "signalled": 0, "closing": False}
 
 
 def _handler(signum: int, frame: Any) -> None:
-    if _state["signalled"]:  # already unwinding: let the cleanup finish
+    if _state["signalled"] or _state["closing"]:  # already unwinding / cleaning up: let it finish
+        _state["signalled"] = _state["signalled"] or signum
         return
     _state["signalled"] = signum
     if signum == signal.SIGTERM:
@@ -136,7 +137,7 @@ def _handler(signum: int, frame: Any) -> None:
 
 def begin() -> None:
     """Install the SIGINT/SIGTERM handlers and point :mod:`tempfile` at the run's scratch folder."""
-    _state["signalled"] = 0
+    _state["signalled"], _state["closing"] = 0, False
     if threading.current_thread() is threading.main_thread() and _state["handlers"] is None:
         _state["handlers"] = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in _state["handlers"]:
@@ -151,17 +152,19 @@ def begin() -> None:
 def end() -> None:
     """Remove the scratch folder, restore the handlers and :mod:`tempfile`; after a signal, say
     what was kept and exit 130 / 143 (typer turns the interrupt into a silent exit 130)."""
+    _state["closing"] = True  # a signal from here on is only recorded
     try:
+        fileio.remove_run_scratch()
         if _state["signalled"]:
             interrupted(Terminated() if _state["signalled"] == signal.SIGTERM else KeyboardInterrupt())
     finally:
-        fileio.remove_run_scratch()
         tempfile.tempdir = _state["tempdir"]
         handlers, _state["handlers"] = _state["handlers"], None
         if handlers is not None:
             for s, h in handlers.items():
                 with contextlib.suppress(ValueError, TypeError):
                     signal.signal(s, h)
+        _state["closing"] = False
 
 
 def interrupted(exc: BaseException) -> NoReturn:
@@ -170,7 +173,8 @@ def interrupted(exc: BaseException) -> NoReturn:
     _state["signalled"] = 0
     abandoned = fileio.cleanup()
     tempfile.tempdir = _state["tempdir"]
-    parts = [f"kept {p} (complete)" for p in fileio.written()]
+    done = list(dict.fromkeys(fileio.written()))
+    parts = [f"kept {', '.join(str(p) for p in done[:3])}{f' and {len(done) - 3} more' if len(done) > 3 else ''} (complete)"] if done else []
     for p in abandoned:
         parts.append(f"{p} not written ({'its previous file is unchanged' if p.exists() else 'no file made'})")
     what = "; ".join(parts) if parts else "no output was written"

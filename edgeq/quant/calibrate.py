@@ -323,10 +323,10 @@ def _check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    x = np.zeros((1, 4, spec.input_size, spec.input_size), dtype=np.float32)
+    x = np.zeros((spec.num_rotations, 4, spec.input_size, spec.input_size), dtype=np.float32)  # the decision batch
     y = sess.run(None, {input_name: x})[0]
-    if y.shape != (1, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
-        raise EdgeqError(f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected (1, 2, {spec.output_size}, {spec.output_size})")
+    if y.shape != (spec.num_rotations, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
+        raise EdgeqError(f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({spec.num_rotations}, 2, {spec.output_size}, {spec.output_size})")
 
 
 def _ort_version() -> str:

@@ -1,0 +1,145 @@
+"""Kill tests (slow): real SIGKILL / SIGTERM / SIGINT sent to `edgeq export` and `edgeq calibrate`
+running in a subprocess, at several moments (scratch folder made, temp file being written, temp
+file being checked / fidelity report running). After each: the target is the old file or a
+complete new one (it loads and its digest verifies), no temp file or scratch folder is left
+(SIGTERM / SIGINT: at once, with one line saying what was kept; SIGKILL: after the next run,
+which sweeps what a dead process left).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Dict, List
+
+import pytest
+
+pytestmark = pytest.mark.slow
+pytest.importorskip("torch")
+
+FIXTURES = Path(__file__).parent / "fixtures"
+OLD = b"the previous artifact"
+CLI = [sys.executable, "-c", "from edgeq.cli.app import main; main()"]
+
+
+def _leftovers(folder: Path, tmpdir: Path) -> List[str]:
+    tmp = [p.name for p in folder.iterdir() if ".edgeq.tmp" in p.name or p.name == "sym_shape_infer_temp.onnx"]
+    runs = [p.name for p in tmpdir.iterdir() if p.name.startswith("edgeq-run-")]
+    return tmp + runs
+
+
+def _wait(cond: Callable[[], bool], proc: subprocess.Popen, timeout: float = 120.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.005)
+    return False
+
+
+def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[subprocess.Popen], bool]:
+    """A function that waits for the moment ``name`` in a running command; False if it ended first."""
+
+    def scratch() -> bool:
+        return any(p.name.startswith("edgeq-run-") for p in tmpdir.iterdir())
+
+    def temp() -> bool:
+        return any(p.name.startswith(f".{target}.") and p.name.endswith(".edgeq.tmp") for p in folder.iterdir())
+
+    def wait(proc: subprocess.Popen) -> bool:
+        if name == "scratch":
+            return _wait(scratch, proc)
+        if not _wait(temp, proc):
+            return False
+        if name == "temp+0.4s":
+            time.sleep(0.4)
+        return proc.poll() is None
+
+    return wait
+
+
+def _run(args: List[str], cwd: Path, env: Dict[str, str], sig: int, moment: Callable[[subprocess.Popen], bool]) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(CLI + args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    hit = moment(proc)
+    if hit:
+        proc.send_signal(sig)
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(args, proc.returncode, out.decode(), err.decode() + ("" if hit else "\n[finished before the signal]"))
+
+
+def _check_target(path: Path) -> str:
+    """'old' or 'new' (a complete, loadable, digest-verified model); fails otherwise."""
+    from edgeq.runtime.onnx_meta import read_spec
+
+    data = path.read_bytes()
+    if data == OLD:
+        return "old"
+    read_spec(path)  # parses, graph fits the spec, digest matches
+    return "new"
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from edgeq.models.checkpoint import init_checkpoint
+
+    d = tmp_path_factory.mktemp("kill")
+    init_checkpoint(d / "c.pt", "fcn-80-3l")
+    shutil.copy(FIXTURES / "tiny-160.onnx", d / "m.onnx")
+    return d
+
+
+COMMANDS = {
+    "export": (["export", "c.pt", "-o", "out.onnx"], "out.onnx"),
+    "calibrate": (["calibrate", "m.onnx", "-o", "out.onnx", "--images", "4", "--heldout", "8", "--method", "minmax"], "out.onnx"),
+}
+SIGNALS = {"SIGKILL": signal.SIGKILL, "SIGTERM": signal.SIGTERM, "SIGINT": signal.SIGINT}
+MOMENTS = ("scratch", "temp", "temp+0.4s")
+CASES = [(c, s, m) for c in COMMANDS for s in SIGNALS for m in MOMENTS]
+_hits: Dict[str, int] = {}
+
+
+@pytest.mark.parametrize("command, sig, moment", CASES, ids=[f"{c}-{s}-{m}" for c, s, m in CASES])
+def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "run"
+    folder.mkdir()
+    for name in ("c.pt", "m.onnx"):
+        os.link(work / name, folder / name)
+    args, target = COMMANDS[command]
+    (folder / target).write_bytes(OLD)
+    tmpdir = tmp_path / "systemp"
+    tmpdir.mkdir()
+    env = dict(os.environ, TMPDIR=str(tmpdir), OMP_NUM_THREADS="1")
+    r = _run(args, folder, env, SIGNALS[sig], _moment(moment, folder, tmpdir, target))
+    finished = "[finished before the signal]" in r.stderr
+    state = _check_target(folder / target)
+    if finished:
+        assert r.returncode == 0 and state == "new", r.stderr[-800:]
+        return
+    _hits[sig] = _hits.get(sig, 0) + 1
+    if sig == "SIGKILL":
+        assert r.returncode == -signal.SIGKILL
+        # the next run (any command writing in that folder) sweeps what the dead process left
+        nxt = subprocess.run(CLI + ["init", "--arch", "fcn-80-3l", "-o", "next.pt"], cwd=folder, env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert nxt.returncode == 0, nxt.stderr[-800:]
+    else:
+        code = 143 if sig == "SIGTERM" else 130
+        lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+        assert r.returncode == code and lines and lines[-1].startswith("interrupted ("), r.stderr[-800:]
+        if state == "old":
+            assert "not written" in lines[-1] or "no output" in lines[-1], lines[-1]
+    assert _leftovers(folder, tmpdir) == [], r.stderr[-800:]
+
+
+def test_signals_were_delivered_mid_run() -> None:
+    """The kill cases above must mostly hit a running command, or they test nothing."""
+    if not _hits:
+        pytest.skip("run with the kill cases")
+    assert all(_hits.get(s, 0) >= 2 for s in SIGNALS), _hits
