@@ -26,7 +26,7 @@ import shutil
 import tempfile
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, TypeVar, Union
+from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, Set, TypeVar, Union
 
 from .errors import EdgeqError
 
@@ -42,6 +42,7 @@ _live_tmp: Dict[Path, Path] = {}  # temp file -> its target, while being written
 _written: Deque[Path] = deque(maxlen=32)  # targets completed by this process (for the interrupt message)
 _abandoned: Deque[Path] = deque(maxlen=32)  # targets whose write was cut short (old file left as it was)
 _run_dir: Optional[Path] = None
+_swept: Set[str] = set()  # folders already swept of stale temp files by this process
 
 
 def _default_mode() -> int:
@@ -135,7 +136,10 @@ def atomic_path(dest: PathLike) -> Iterator[Path]:
         dest.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise _os_error(dest, e) from None
-    sweep_stale(dest.parent)
+    folder_key = str(dest.parent.resolve())
+    if folder_key not in _swept:  # once per folder and process: a trainer writes thousands of files
+        _swept.add(folder_key)
+        sweep_stale(dest.parent)
     tmp = temp_name(dest)
     _live_tmp[tmp] = dest
     try:

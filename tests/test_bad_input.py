@@ -416,3 +416,45 @@ def test_checkpoint_digest(corpus: Path, caplog: pytest.LogCaptureFixture) -> No
     with caplog.at_level("WARNING", logger="edgeq"):
         shipped = load(Path(__file__).parents[1] / "edgeq" / "zoo" / "fcn-160-4l.pt")
     assert not shipped.verified and "carries no weight digest" in caplog.text
+
+
+# -- leftovers of dead runs are swept; write errors are one line ----------------------------------
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_stale_temp_files_and_run_folders_are_swept(tmp_path: Path) -> None:
+    from edgeq import fileio
+
+    dead = _dead_pid()
+    stale = tmp_path / f".a.onnx.{dead}-0123abcd.edgeq.tmp"
+    live = tmp_path / f".a.onnx.{os.getpid()}-0123abcd.edgeq.tmp"
+    other = tmp_path / ".a.onnx.zz.tmp"  # not edgeq's pattern: never touched
+    for p in (stale, live, other):
+        p.write_bytes(b"partial")
+    fileio.atomic_write_text(tmp_path / "b.json", "{}")
+    assert not stale.exists() and live.exists() and other.exists()
+    assert (tmp_path / "b.json").read_text() == "{}"
+    run = tmp_path / f"edgeq-run-{dead}-89abcdef"
+    (run / "edgeq-calib-x").mkdir(parents=True)
+    assert fileio.sweep_stale_runs(tmp_path) == [run] and not run.exists()
+
+
+def test_write_errors_are_one_line(tmp_path: Path) -> None:
+    from edgeq import fileio
+
+    (tmp_path / "f").write_text("a file")
+    for dest in (tmp_path / "f" / "x.json", Path("/proc/edgeq-x.json")):
+        with pytest.raises(fileio.WriteError, match="cannot write") as info:
+            fileio.atomic_write_text(dest, "{}")
+        assert "\n" not in str(info.value) and isinstance(info.value, OSError)
+    with pytest.raises(ZeroDivisionError):  # the writer's own failure passes through, temp file gone
+        with fileio.atomic_path(tmp_path / "g.json") as tmp:
+            tmp.write_text("half")
+            1 / 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
