@@ -212,8 +212,8 @@ def run_scratch(parent: Optional[PathLike] = None) -> Path:
         parent = Path(parent) if parent is not None else Path(tempfile.gettempdir())
         sweep_stale_runs(parent)
         path = parent.resolve() / f"{RUN_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+        _run_dir = path  # first: an interrupt right after mkdir still finds it to remove
         path.mkdir(mode=0o700)
-        _run_dir = path
     return _run_dir
 
 

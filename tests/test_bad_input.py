@@ -456,5 +456,5 @@ def test_write_errors_are_one_line(tmp_path: Path) -> None:
     with pytest.raises(ZeroDivisionError):  # the writer's own failure passes through, temp file gone
         with fileio.atomic_path(tmp_path / "g.json") as tmp:
             tmp.write_text("half")
-            1 / 0
+            raise ZeroDivisionError("the writer failed")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

@@ -146,7 +146,17 @@ def begin() -> None:
     try:
         tempfile.tempdir = str(fileio.run_scratch())
     except OSError:  # no writable temp folder: libraries will say so when they need one
-        pass
+        fileio.remove_run_scratch()
+    except KeyboardInterrupt as e:  # a signal already, before the command started
+        end_now(e)
+
+
+def end_now(exc: BaseException) -> NoReturn:
+    """Interrupted before ``main``'s try block: clean up and exit like :func:`end`."""
+    try:
+        interrupted(exc)
+    finally:
+        end()
 
 
 def end() -> None:
