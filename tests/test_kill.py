@@ -29,7 +29,9 @@ CLI = [sys.executable, "-c", "from edgeq.cli.app import main; main()"]
 
 def _leftovers(folder: Path, tmpdir: Path) -> List[str]:
     tmp = [p.name for p in folder.iterdir() if ".edgeq.tmp" in p.name or p.name == "sym_shape_infer_temp.onnx"]
-    runs = [p.name for p in tmpdir.iterdir() if p.name.startswith("edgeq-run-")]
+    # the system temp folder: nothing of a run (edgeq-run-*, edgeq-calib-*, ORT's pre.quant.* ...);
+    # ".ses" is onnxruntime's session-id file, written by `import onnxruntime` itself
+    runs = [p.name for p in tmpdir.iterdir() if p.name != ".ses"]
     return tmp + runs
 
 

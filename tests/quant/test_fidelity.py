@@ -13,6 +13,7 @@ from onnx import numpy_helper
 from edgeq.data import SynthSource
 from edgeq.quant import head_nodes
 from edgeq.quant.fidelity import compare, full_q
+from edgeq.runtime.digest import seal
 from edgeq.runtime.onnx_meta import read_spec
 from edgeq.runtime.postprocess import Postprocessor
 
@@ -24,6 +25,7 @@ def _scaled(src: Path, dest: Path, s: float) -> Path:
     for t in proto.graph.initializer:
         if t.name in head.input[1:]:
             t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) * np.float32(s), t.name))
+    seal(proto)  # a new model on purpose: its own weight digest (else it is refused as corrupted)
     onnx.save(proto, str(dest))
     return dest
 
