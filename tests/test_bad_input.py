@@ -263,7 +263,7 @@ CLI_CASES = [
     Case("images-huge-calibrate", ["calibrate", "m.onnx", "-o", "q.onnx", "--images", "100000000000"], 2, ("--images",)),
     Case("images-huge-compare", ["compare", "m.onnx", "m.int8.onnx", "--images", "100000000000"], 2, ("--images",)),
     Case("bench-zero-steps", BENCH[:-4] + ["--steps", "0", "--model", "m.onnx"], 2, ("--steps 0",)),
-    Case("evaluate-zero-runs", ["evaluate", "m.onnx", "--runs", "0"], 2, ("--runs 0",)),
+    Case("evaluate-zero-runs", ["evaluate", "m.onnx", "--runs", "0"], 2, ("runs must be an integer >= 1",)),
     Case("synth-zero", ["data", "synth", "-n", "0", "-o", "synth"], 2, ("-n 0",)),
     # valid input still works, and writes only what it was asked to
     Case("bench-valid", BENCH + ["--model", "m.onnx", "--json", "out/b.json"], 0, (), ("out/b.json", "out")),

@@ -45,8 +45,7 @@ def evaluate_cmd(
 
     from ..sim.evaluate import evaluate
 
-    guard(inputs=[model], outputs={"--json": (json_path, ".json")}, seed=seed,
-          counts={"--runs": (runs, 1, 10**4), "--random": (random, 1, 10**5), "--max-actions": (max_actions, 1, 10**5)})
+    guard(inputs=[model], outputs={"--json": (json_path, ".json")}, seed=seed)
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
     report = evaluate(model, backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
