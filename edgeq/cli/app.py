@@ -105,6 +105,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     """Console entry point: run the app, turning EdgeqError and a missing optional library into one
     line and exit 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    from . import guard  # SIGTERM/Ctrl-C handling and the run's scratch folder
+
+    guard.begin()
     try:
         rv = app(args=argv, standalone_mode=False)
     except EdgeqError as e:
@@ -116,9 +119,10 @@ def main(argv: Optional[List[str]] = None) -> None:
             raise
         print(f"error: {missing}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted; no partial output was left behind", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: one line saying what was kept, 130 / 143
+        guard.interrupted(e)
+    except (OSError, MemoryError) as e:
+        guard.os_failure(e)
     except SystemExit:
         raise
     except _ABORT:
@@ -127,5 +131,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         fmt = getattr(e, "format_message", None)
         print(f"error: {fmt() if callable(fmt) else e}", file=sys.stderr)
         sys.exit(2)
+    finally:
+        guard.end()
     if isinstance(rv, int) and rv:
         sys.exit(rv)
