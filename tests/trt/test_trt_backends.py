@@ -42,7 +42,8 @@ def test_auto_runs_the_engine_through_the_generic_interface(trt_world, tiny_qdq)
     with Runtime(tiny_qdq) as rt:
         assert "auto chose trt-int8" in rt.describe()
         rt.step(*SynthSource(1, seed=3)[0])
-    assert world.context.execute_async_v3.call_count == 2  # infer() above, then the step
+    # infer() above, the probe run at load (batch 1 is refused before any copy, the K batch runs), the step
+    assert world.context.execute_async_v3.call_count == 3
     assert world.builder.build_serialized_network.call_count == 1  # the second load reused the engine
 
 

@@ -87,7 +87,12 @@ class EngineRunner:
             raise EdgeqError(f"engine tensor '{input_name}' is not an input")
 
     def run(self, batch: np.ndarray) -> np.ndarray:
-        """One batched call: host -> device, execute on the stream, device -> host, synchronise."""
+        """One batched call: host -> device, execute on the stream, device -> host, synchronise.
+
+        The engine is built for the fixed decision batch: any other shape is refused before the
+        copy (which would otherwise read past the end of a smaller host buffer)."""
+        if tuple(batch.shape) != self.in_shape:
+            raise EdgeqError(f"engine '{self.engine_path.name}' takes a {self.in_shape} batch, got {tuple(batch.shape)}")
         if batch.dtype != np.float32 or not batch.flags.c_contiguous:
             batch = np.ascontiguousarray(batch, dtype=np.float32)
         stream = self.stream
