@@ -41,12 +41,12 @@ class ModelFiles:
         self.progress = progress
         self.files: Dict[str, Path] = {}
         path = Path(source)
-        if path.suffix.lower() in (".pt", ".onnx"):
+        if path.suffix.lower() in (".pt", ".pth", ".onnx"):
             if not path.is_file():
                 raise EdgeqError(f"model file '{path}' does not exist")
             self.label = path.name
             self.stem = f"{path.stem}-{_sha8(path)}"
-            if path.suffix.lower() == ".pt":
+            if path.suffix.lower() in (".pt", ".pth"):
                 self.files[PT] = path
             else:
                 from ..runtime.backends import model_precision

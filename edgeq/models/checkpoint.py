@@ -122,6 +122,13 @@ def load(path: Union[str, Path]) -> Checkpoint:
     if isinstance(obj, dict) and "state_dict" in obj and looks_like_vpg_state_dict(obj["state_dict"]):
         state = upgrade_vpg_state_dict(obj["state_dict"])
         return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
+    bare = obj.get("state_dict", obj) if isinstance(obj, dict) else None
+    if isinstance(bare, dict) and bare and all(isinstance(v, torch.Tensor) for v in bare.values()):
+        keys = ", ".join(repr(k) for k in list(bare)[:2])
+        raise EdgeqError(
+            f"'{path}' is a state dict of another model (keys {keys}, ...), not of VPG's reinforcement_net "
+            "(push_color_trunk.*, ..., pushnet.push-conv1.weight) nor an edgeq checkpoint"
+        )
     raise EdgeqError(
         f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
         "make one with 'edgeq init' or 'edgeq train'"

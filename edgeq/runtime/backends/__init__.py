@@ -9,7 +9,7 @@ naming the extra. Torch-free, Python 3.8 compatible.
 Adding a backend: write ``edgeq/runtime/backends/<module>.py`` with a :class:`~edgeq.runtime.backends.base.Backend`
 subclass and add its row to :data:`BACKENDS`; the Runtime and ``edgeq bench`` pick it up.
 A class may define ``read_spec(path) -> (ModelSpec, info dict)`` as a classmethod for file types
-other than ``.onnx`` (``.pt`` is handled here).
+other than ``.onnx`` (``.pt`` / ``.pth`` checkpoints and VPG snapshots are handled here).
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ from .base import Backend
 
 FP32 = "fp32"
 INT8 = "int8-qdq"
+#: Checkpoint files torch loads: edgeq's ``.pt`` and VPG's ``snapshot-*.reinforcement.pth``.
+TORCH_FILES = (".pt", ".pth")
 
 
 @dataclass(frozen=True)
@@ -54,9 +56,9 @@ class BackendInfo:
 
 
 BACKENDS: Tuple[BackendInfo, ...] = (
-    BackendInfo("torch", "torch_backend", "TorchBackend", "torch", "tools", (".pt",), (FP32,),
-                "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt"),
-    BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", (".pt",), (FP32,),
+    BackendInfo("torch", "torch_backend", "TorchBackend", "torch", "tools", TORCH_FILES, (FP32,),
+                "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt or VPG snapshot .pth"),
+    BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", TORCH_FILES, (FP32,),
                 "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)"),
     BackendInfo("ort-fp32", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
                 "ONNX Runtime fp32 (CUDA EP when present, else CPU)"),
@@ -68,7 +70,7 @@ BACKENDS: Tuple[BackendInfo, ...] = (
                 (FP32,), "TensorRT FP16 engine (NVIDIA GPU / Jetson)"),
     BackendInfo("trt-int8", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
                 (INT8, FP32), "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)"),
-    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "torch2trt", (".pt",),
+    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "torch2trt", TORCH_FILES,
                 (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)"),
 )
 
@@ -136,9 +138,9 @@ def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
                 f"backends for {suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
             )
         return info
-    if suffix not in (".pt", ".onnx"):
-        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx or .pt file, or name a backend")
-    kind = ".pt" if suffix == ".pt" else model_precision(path)
+    if suffix not in TORCH_FILES + (".onnx",):
+        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx, .pt or .pth file, or name a backend")
+    kind = ".pt" if suffix in TORCH_FILES else model_precision(path)
     for cand in AUTO_ORDER.get(kind, ()):
         if _BY_NAME[cand].available():
             return _BY_NAME[cand]
@@ -156,7 +158,7 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
         from ..onnx_meta import read_spec
 
         return read_spec(path)
-    if suffix == ".pt":
+    if suffix in TORCH_FILES:
         try:
             from ...models.checkpoint import load  # imports torch
         except ImportError:
