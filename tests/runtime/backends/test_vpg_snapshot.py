@@ -22,7 +22,7 @@ from edgeq.runtime import Runtime  # noqa: E402
 from edgeq.runtime.backends import resolve  # noqa: E402
 
 
-def _old_style(state: Dict[str, "torch.Tensor"]) -> Dict[str, "torch.Tensor"]:
+def _old_style(state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """VPG-era torchvision names: ``denselayer1.norm1.weight`` -> ``denselayer1.norm.1.weight``."""
     out = {}
     for k, v in state.items():
