@@ -194,11 +194,12 @@ def _positive_int(name: str, value: Any) -> int:
 def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> List[Any]:
     """Parsed scenarios from None (the shipped 10), a folder, a file or name, or a list."""
     from . import parse_scenario, scenario_dir
+    from .meshes import vpg_test_cases_dir
 
     if scenarios is None:
         items: List[Any] = sorted(scenario_dir().glob("*.txt"))
     elif isinstance(scenarios, (str, os.PathLike)):
-        path = Path(scenarios)
+        path = vpg_test_cases_dir() if os.fspath(scenarios) == "vpg" else Path(scenarios)
         if path.is_dir():
             items = sorted(path.glob("*.txt"))
             if not items:

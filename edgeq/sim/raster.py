@@ -59,6 +59,9 @@ def rasterize_heightmap(
         rot = quat_to_matrix(quat)
         p = np.asarray(pos, dtype=np.float64)
         verts = shape.vertices @ rot.T + p
+        if getattr(shape, "triangles", None) is not None:  # a mesh: its own triangles, not a hull
+            _raster_triangles(verts[shape.triangles], rgb, color, depth, (xmin, ymin), resolution, zcap)
+            continue
         c0 = max(int(math.ceil((verts[:, 0].min() - xmin) / resolution - 0.5)), 0)
         c1 = min(int(math.floor((verts[:, 0].max() - xmin) / resolution - 0.5)), cols - 1)
         r0 = max(int(math.ceil((verts[:, 1].min() - ymin) / resolution - 0.5)), 0)
@@ -84,6 +87,45 @@ def rasterize_heightmap(
         region[higher] = height[higher]
         color[r0 : r1 + 1, c0 : c1 + 1][higher] = np.asarray(rgb, dtype=np.uint8)
     return color, depth.astype(np.float32)
+
+
+def _raster_triangles(tri: np.ndarray, rgb: Sequence[int], color: np.ndarray, depth: np.ndarray,
+                      origin: Tuple[float, float], resolution: float, zcap: float) -> None:
+    """Raise ``depth`` to the highest triangle of ``tri`` (T, 3, 3) over each cell centre.
+
+    Cell centres on a triangle's edge count as inside (closed triangles, as the half-space test
+    of convex bodies); vertical triangles are skipped, their neighbours give the same heights.
+    """
+    rows, cols = depth.shape
+    lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+    c0 = max(int(math.ceil((lo[0] - origin[0]) / resolution - 0.5)), 0)
+    c1 = min(int(math.floor((hi[0] - origin[0]) / resolution - 0.5)), cols - 1)
+    r0 = max(int(math.ceil((lo[1] - origin[1]) / resolution - 0.5)), 0)
+    r1 = min(int(math.floor((hi[1] - origin[1]) / resolution - 0.5)), rows - 1)
+    if c1 < c0 or r1 < r0 or hi[2] <= 0.0:
+        return
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    keep = np.abs(area) > 1e-14
+    a, b, c, area = a[keep], b[keep], c[keep], area[keep]
+    xs = origin[0] + (np.arange(c0, c1 + 1) + 0.5) * resolution
+    ys = origin[1] + (np.arange(r0, r1 + 1) + 0.5) * resolution
+    X, Y = xs[None, None, :], ys[None, :, None]
+
+    def edge(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # signed area of (p, q, cell) / area
+        return ((q[:, 0] - p[:, 0])[:, None, None] * (Y - p[:, 1, None, None])
+                - (q[:, 1] - p[:, 1])[:, None, None] * (X - p[:, 0, None, None])) / area[:, None, None]
+
+    wa, wb, wc = edge(b, c), edge(c, a), edge(a, b)
+    tol = -1e-9
+    inside = (wa >= tol) & (wb >= tol) & (wc >= tol)
+    z = wa * a[:, 2, None, None] + wb * b[:, 2, None, None] + wc * c[:, 2, None, None]
+    top = np.where(inside, z, -np.inf).max(axis=0)
+    height = np.minimum(top, zcap)
+    region = depth[r0 : r1 + 1, c0 : c1 + 1]
+    higher = (height > region) & (height > 0.0)
+    region[higher] = height[higher]
+    color[r0 : r1 + 1, c0 : c1 + 1][higher] = np.asarray(rgb, dtype=np.uint8)
 
 
 def depth_changed(

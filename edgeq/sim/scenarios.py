@@ -1,10 +1,13 @@
 """Test scenarios in VPG's test-case format: one block a line, ``shape r g b x y z rx ry rz``.
 
-VPG's first field is a mesh file; edgeq's is a shape name from :data:`edgeq.sim.SHAPES`. Colour
-is RGB in 0..1, position metres in the robot frame (the block's centroid), orientation XYZ Euler
-angles in radians (VPG's V-REP convention). Blank lines and ``#`` comments are allowed. The 10
-shipped scenarios live in this package's ``scenarios/`` folder with PNG previews in
-``scenarios/png/``; any other ``.txt`` file or folder of them can be passed by path.
+The first field is an edgeq shape name from :data:`edgeq.sim.SHAPES` or one of VPG's block
+meshes (``0.obj`` ... ``8.obj``, shipped in ``edgeq/sim/objects/vpg/``; a path is read by its
+file name), so VPG's own test cases load unchanged. Colour is RGB in 0..1, position metres in
+the robot frame (the block's centre), orientation XYZ Euler angles in radians (edgeq shapes:
+PyBullet's order; VPG meshes: V-REP's ``Rx Ry Rz``, docs/sim.md). Blank lines and ``#``
+comments are allowed. The 10 shipped scenarios live in this package's ``scenarios/`` folder
+with PNG previews in ``scenarios/png/``; VPG's 11 in ``objects/vpg/test-cases/`` (the name
+``vpg`` for the folder); any other ``.txt`` file or folder of them can be passed by path.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 from typing import List, Sequence, Tuple, Union
 
 from ..errors import EdgeqError, choice_error
+from .meshes import is_mesh_name, mesh_shape
 from .shapes import SHAPES
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -91,7 +95,12 @@ def parse_scenario(name_or_path: PathLike) -> Scenario:
         if len(fields) != 10:
             raise EdgeqError(f"{where}: expected 10 fields '{FORMAT}', got {len(fields)}: {line!r}")
         shape = fields[0]
-        if shape not in SHAPES:
+        if is_mesh_name(shape):
+            try:
+                shape = mesh_shape(shape).name
+            except EdgeqError as e:
+                raise EdgeqError(f"{where}: {e}") from None
+        elif shape not in SHAPES:
             raise EdgeqError(f"{where}: " + str(choice_error("shape", shape, SHAPES)))
         rgb = _floats(fields[1:4], where, "r g b")
         if any(not 0.0 <= c <= 1.0 for c in rgb):
@@ -111,3 +120,10 @@ def format_scenario(objects: Sequence[ObjectSpec]) -> str:
         nums = [*o.color, *o.position, *o.orientation]
         rows.append(" ".join([o.shape] + [f"{v:.6g}" for v in nums]))
     return "\n".join(rows) + "\n"
+
+
+def in_workspace(sc: Scenario, workspace: Sequence[Sequence[float]]) -> List[ObjectSpec]:
+    """The blocks of ``sc`` whose (x, y) lies inside ``workspace``: VPG's test files park the
+    blocks that take no part outside it (or below the table), and VPG scores only those inside."""
+    (x0, x1), (y0, y1) = workspace[0], workspace[1]
+    return [o for o in sc.objects if x0 <= o.position[0] <= x1 and y0 <= o.position[1] <= y1 and o.position[2] > -0.01]

@@ -16,9 +16,10 @@ import numpy as np
 from ..errors import EdgeqError, MissingDependency, choice_error
 from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
 from . import gripper as gr
+from .meshes import euler_matrix, geometry, is_mesh_name, matrix_to_euler, matrix_to_quat
 from .raster import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
 from .results import GraspResult, PushResult, SimObject
-from .scenarios import PathLike, Scenario, parse_scenario
+from .scenarios import PathLike, Scenario, in_workspace, parse_scenario
 from .shapes import PALETTE, SHAPES
 
 Vec3 = Tuple[float, float, float]
@@ -162,10 +163,11 @@ class SimEnv:
     # -- blocks ------------------------------------------------------------------------------
     def add_object(self, shape: str, position: Sequence[float], orientation: Sequence[float] = (0, 0, 0),
                    color: Optional[Sequence[float]] = None) -> SimObject:
-        """Create a block at ``position`` with XYZ Euler ``orientation``, RGB 0..1 ``color``."""
-        if shape not in SHAPES:
-            raise choice_error("shape", shape, SHAPES)
-        geo = SHAPES[shape]
+        """Create a block at ``position`` with XYZ Euler ``orientation``, RGB 0..1 ``color``.
+
+        ``shape`` is an edgeq shape (PyBullet's Euler order) or a VPG mesh ``N.obj``, whose
+        ``orientation`` is V-REP's ``Rx Ry Rz`` (docs/sim.md)."""
+        geo = geometry(shape)
         rgb01 = tuple(color) if color is not None else PALETTE[int(self._rng.integers(len(PALETTE)))]
         p, kw = _pb, {"physicsClientId": self._cid}
         verts, idx, norms = geo.mesh()
@@ -177,7 +179,10 @@ class SimEnv:
             col = p.createCollisionShape(p.GEOM_MESH, vertices=geo.collision_vertices(COLLISION_MARGIN), **kw)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=norms,
                                   rgbaColor=list(rgb01) + [1.0], **kw)
-        orn = p.getQuaternionFromEuler([float(a) for a in orientation])
+        if is_mesh_name(shape):
+            orn = matrix_to_quat(euler_matrix(*(float(a) for a in orientation)))
+        else:
+            orn = p.getQuaternionFromEuler([float(a) for a in orientation])
         body = p.createMultiBody(BLOCK_MASS, col, vis, basePosition=[float(v) for v in position],
                                  baseOrientation=orn, **kw)
         if geo.curved:  # rolling friction stops round blocks rolling for ever; costly, so only them
@@ -267,11 +272,15 @@ class SimEnv:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._build_world()
-        for o in sc.objects:
+        for o in in_workspace(sc, self.workspace):
             dx, dy = (self._rng.uniform(-jitter_m, jitter_m, size=2) if jitter_m > 0 else (0.0, 0.0))
             dyaw = self._rng.uniform(-jitter_rad, jitter_rad) if jitter_rad > 0 else 0.0
             x, y, z = o.position
             rx, ry, rz = o.orientation
+            if is_mesh_name(o.shape):  # V-REP's Rx Ry Rz: the yaw jitter turns about world z
+                rot = euler_matrix(0.0, 0.0, dyaw) @ euler_matrix(rx, ry, rz)
+                (rx, ry, rz), dyaw = matrix_to_euler(rot), 0.0
+                z = max(z, -geometry(o.shape).bottom(rot) + 1e-4)  # never start inside the table
             self.add_object(o.shape, (x + dx, y + dy, z), (rx, ry, rz + dyaw), o.color)
         self.settle()
         return sc
@@ -281,7 +290,7 @@ class SimEnv:
         out = []
         for obj in self.objects:
             pos, orn = _pb.getBasePositionAndOrientation(obj.body, physicsClientId=self._cid)
-            out.append((SHAPES[obj.shape], pos, orn, obj.rgb))
+            out.append((geometry(obj.shape), pos, orn, obj.rgb))
         return out
 
     def heightmap(self) -> Tuple[np.ndarray, np.ndarray]:
