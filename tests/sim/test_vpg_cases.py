@@ -111,9 +111,8 @@ def test_case_heightmap_by_hand() -> None:
 
 
 def test_evaluate_runs_a_folder_of_vpg_cases() -> None:
-    from tests.sim.test_evaluate import CentroidGrasp
-
     from edgeq.sim.evaluate import evaluate
+    from tests.sim.test_evaluate import CentroidGrasp
 
     report = evaluate(CentroidGrasp(), scenarios="vpg", runs=1, max_actions=3, progress=False)
     assert [s.name for s in report.scenarios] == [p.stem for p in CASES]
