@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Dict, List, Optional
 
 import typer
 
@@ -18,6 +18,9 @@ def train_cmd(
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    settings: Optional[List[str]] = typer.Option(
+        None, "--set", help="Any TrainConfig field as FIELD=VALUE (repeatable), e.g. --set target_network=false."
+    ),
 ) -> None:
     """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
     from ..train import TrainConfig, load_run_config, train
@@ -25,6 +28,7 @@ def train_cmd(
     given = {"arch": arch, "iterations": iterations, "seed": seed, "num_objects": objects,
              "threads": threads, "checkpoint_every": checkpoint_every}
     given = {k: v for k, v in given.items() if v is not None}
+    given.update(_parse_settings(settings or []))
     if resume:
         if out is None:
             from ..errors import EdgeqError
@@ -40,6 +44,33 @@ def train_cmd(
         f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp {_pct(r.grasp_success)}, "
         f"push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}"
     )
+
+
+def _parse_settings(items: List[str]) -> Dict[str, Any]:
+    """``FIELD=VALUE`` strings as TrainConfig values, typed by the field's default."""
+    from dataclasses import fields
+
+    from ..errors import EdgeqError
+    from ..train import TrainConfig
+
+    types = {f.name: type(f.default) for f in fields(TrainConfig)}
+    out: Dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in types:
+            raise EdgeqError(f"--set '{item}': expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}")
+        kind = types[name]
+        if kind is bool:
+            if text.strip().lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise EdgeqError(f"--set '{item}': {name} takes true or false")
+            out[name] = text.strip().lower() in ("true", "1", "yes")
+            continue
+        try:
+            out[name] = kind(text)
+        except ValueError:
+            raise EdgeqError(f"--set '{item}': {name} takes a {kind.__name__}, got {text!r}") from None
+    return out
 
 
 def train_plot_cmd(

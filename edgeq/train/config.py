@@ -41,6 +41,12 @@ class TrainConfig:
     """Copy the online weights into the target network after this many updates (the paper
     keeps a fixed target network between updates but gives no interval; VPG had none)."""
 
+    target_network: bool = True
+    """Targets from a target network synced every ``target_sync_every`` updates (the paper).
+    False: from the online network before the update (VPG), whose forward pass on s' also
+    chooses the next action, one update late as in VPG: one 16-rotation forward per iteration
+    instead of two."""
+
     epsilon_start: float = 0.5
     """Exploration probability at iteration 0: ``max(start * decay**t, min)`` (VPG)."""
     epsilon_decay: float = 0.9998

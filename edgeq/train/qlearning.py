@@ -97,8 +97,13 @@ class QLearner:
         return self.post.unrotate(out)
 
     def target_value(self, color: np.ndarray, depth: np.ndarray) -> float:
-        """``max Q_target(s')`` over primitives, rotations and pixels (the runtime's full Q)."""
-        _, value = self.post.best(self.coarse(self.inputs(color, depth), target=True))
+        """``max Q_target(s')`` over primitives, rotations and pixels (the runtime's full Q);
+        the online network's with ``target_network=False`` (VPG)."""
+        return self.value(self.coarse(self.inputs(color, depth), target=self.config.target_network))
+
+    def value(self, coarse: np.ndarray) -> float:
+        """The largest Q of coarse maps over primitives, rotations and heightmap pixels."""
+        _, value = self.post.best(coarse)
         return value
 
     def trained_keys(self, key: Key) -> List[Key]:
