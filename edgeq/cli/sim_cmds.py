@@ -7,7 +7,7 @@ Bad input raises :class:`edgeq.errors.EdgeqError`; the app prints it as one line
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, List, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 import typer
 
@@ -25,7 +25,11 @@ def _scenario_arg(text: Optional[str]) -> Union[None, str, List[str]]:
 
 
 def evaluate_cmd(
-    model: str = typer.Argument(..., help="Model file (.onnx with edgeq spec, or .pt checkpoint)."),
+    models: List[str] = typer.Argument(..., help="Model file (.onnx with edgeq spec, .pt checkpoint, VPG .pth); "
+                                        "with --compare two or more, the baseline first."),
+    compare: bool = typer.Option(False, "--compare", help="Evaluate every model on the same scenarios and seeds; "
+                                 "print the paired differences to the first (e.g. fp32.onnx int8.onnx qat.onnx)."),
+    png_path: Optional[Path] = typer.Option(None, "--png", help="With --compare: the comparison chart (default beside --json)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."),
     scenarios: Optional[str] = typer.Option(
         None, "--scenarios", help="Scenario folder, file, or comma-separated names (default: the shipped 10)."
@@ -46,8 +50,13 @@ def evaluate_cmd(
 
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
-    report = evaluate(model, backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
-                      max_actions=max_actions, max_failures=max_failures, seed=seed, progress=progress)
+    options = dict(scenarios=_scenario_arg(scenarios), runs=runs, random=random, max_actions=max_actions,
+                   max_failures=max_failures, seed=seed, progress=progress)
+    if compare:
+        return _compare(models, backend, options, json_path, png_path)
+    if len(models) != 1:
+        raise EdgeqError(f"give one model ({len(models)} given); to evaluate several side by side add --compare")
+    report = evaluate(models[0], backend=backend, **options)
     table = Table(title=f"edgeq evaluate {report.model} ({backend})")
     for col in ("scenario", "runs", "completion %", "grasp success %", "action efficiency %"):
         table.add_column(col, justify="left" if col == "scenario" else "right")
@@ -66,6 +75,33 @@ def evaluate_cmd(
     )
     if json_path is not None:
         console.print(f"wrote {report.save_json(json_path)}")
+
+
+def _compare(models: List[str], backend: str, options: Dict[str, Any], json_path: Optional[Path],
+             png_path: Optional[Path]) -> None:
+    """``evaluate --compare``: the table of every model and of the paired differences."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from ..sim.compare import LABELS, METRICS, compare
+
+    result = compare(models, backend=backend, **options)
+    cfg = result.reports[0].config
+    table = Table(title=f"edgeq evaluate --compare ({backend}; same scenarios and seeds, "
+                        f"{cfg['runs']} run(s) each; std over scenarios, paired SE over runs)")
+    table.add_column("model")
+    for m in METRICS:
+        table.add_column(LABELS[m], justify="right")
+    rows = result.rows()
+    for i, row in enumerate(rows):
+        table.add_row(*row, end_section=i == len(models) - 1)
+    console = Console()
+    console.print(table)
+    if json_path is not None:
+        console.print(f"wrote {result.save_json(json_path)}")
+    png = png_path or (json_path.with_suffix(".png") if json_path is not None else None)
+    if png is not None:
+        console.print(f"wrote {result.save_png(png)}")
 
 
 def show_cmd(

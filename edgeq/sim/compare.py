@@ -1,0 +1,159 @@
+"""Several models on the same scenarios and seeds, with paired differences (the paper's Table 2).
+
+Every model meets exactly the same runs: the run seeds depend only on (seed, scenario, run),
+so run r of scenario s starts from the same jittered poses for each model. Each model's
+metrics are :func:`edgeq.sim.evaluate.evaluate`'s (mean and std over scenarios). The difference
+of a model to the first (the baseline, e.g. fp32) is paired per run: completion (0 or 100 per
+run), grasp success (runs where both grasped), action efficiency (runs both completed); its mean
+and standard error ``std(d, ddof=1) / sqrt(n)`` over the n pairs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+from ..errors import EdgeqError
+from ..fileio import atomic_path, atomic_write_text
+from .evaluate import EvalReport, RunResult, evaluate
+
+PathLike = Union[str, "os.PathLike[str]"]
+METRICS = ("completion", "grasp_success", "efficiency")
+LABELS = {"completion": "completion %", "grasp_success": "grasp success %", "efficiency": "action efficiency %"}
+
+
+@dataclass(frozen=True)
+class PairedDiff:
+    """Mean paired difference (model - baseline) in points, its standard error and n pairs."""
+
+    mean: Optional[float]
+    se: Optional[float]
+    n: int
+
+    @classmethod
+    def of(cls, diffs: Sequence[float]) -> PairedDiff:
+        d = [float(x) for x in diffs]
+        if not d:
+            return cls(None, None, 0)
+        se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else None
+        return cls(statistics.fmean(d), se, len(d))
+
+    def text(self) -> str:
+        if self.mean is None:
+            return "-"
+        return f"{self.mean:+.1f} ± {self.se:.1f} (n={self.n})" if self.se is not None else f"{self.mean:+.1f} (n=1)"
+
+
+def _run_value(r: RunResult, metric: str) -> Optional[float]:
+    if metric == "completion":
+        return 100.0 * r.completed
+    return r.grasp_success if metric == "grasp_success" else r.efficiency
+
+
+def paired(base: EvalReport, other: EvalReport) -> Dict[str, PairedDiff]:
+    """Per-run paired differences ``other - base`` of the three metrics."""
+    runs = {(r.scenario, r.run): r for s in base.scenarios for r in s.runs}
+    out = {}
+    for metric in METRICS:
+        diffs = []
+        for s in other.scenarios:
+            for r in s.runs:
+                b = runs.get((r.scenario, r.run))
+                if b is None or b.seed != r.seed:
+                    raise EdgeqError(f"run {r.scenario}/{r.run} is not paired (different seeds or scenarios)")
+                vb, vo = _run_value(b, metric), _run_value(r, metric)
+                if vb is not None and vo is not None:
+                    diffs.append(vo - vb)
+        out[metric] = PairedDiff.of(diffs)
+    return out
+
+
+@dataclass
+class CompareReport:
+    models: List[str]
+    reports: List[EvalReport]
+
+    def differences(self) -> List[Dict[str, PairedDiff]]:
+        """Paired differences of models 2.. to model 1."""
+        return [paired(self.reports[0], r) for r in self.reports[1:]]
+
+    def rows(self) -> List[Tuple[str, str, str, str]]:
+        out = []
+        for name, rep in zip(self.models, self.reports):
+            o = rep.overall()
+            out.append((name, *(o[m].text() for m in METRICS)))
+        for name, diff in zip(self.models[1:], self.differences()):
+            out.append((f"{name} - {self.models[0]} (paired)", *(diff[m].text() for m in METRICS)))
+        return out
+
+    def to_dict(self) -> Dict[str, Any]:
+        from dataclasses import asdict
+
+        return {
+            "models": self.models,
+            "baseline": self.models[0],
+            "config": self.reports[0].config,
+            "metrics_unit": "percent",
+            "overall": {n: {k: asdict(v) for k, v in r.overall().items()} for n, r in zip(self.models, self.reports)},
+            "paired_difference_to_baseline": {
+                n: {k: asdict(v) for k, v in d.items()} for n, d in zip(self.models[1:], self.differences())
+            },
+            "pushes": {n: sum(r.pushes for s in rep.scenarios for r in s.runs) for n, rep in zip(self.models, self.reports)},
+            "actions": {n: sum(r.actions for s in rep.scenarios for r in s.runs) for n, rep in zip(self.models, self.reports)},
+            "reports": [r.to_dict() for r in self.reports],
+        }
+
+    def save_json(self, path: PathLike) -> Path:
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        return Path(path)
+
+    def save_png(self, path: PathLike) -> Path:
+        """Bars: each metric per model (mean ± std over scenarios); the paired differences (± SE)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, (ax, dx) = plt.subplots(1, 2, figsize=(10, 4), dpi=110, gridspec_kw={"width_ratios": [3, 2]})
+        width = 0.8 / len(self.models)
+        for i, (name, rep) in enumerate(zip(self.models, self.reports)):
+            o = rep.overall()
+            xs = [j + i * width for j in range(len(METRICS))]
+            ax.bar(xs, [o[m].mean or 0.0 for m in METRICS], width, yerr=[o[m].std or 0.0 for m in METRICS],
+                   capsize=3, label=Path(name).name)
+        ax.set_xticks([j + 0.4 - width / 2 for j in range(len(METRICS))], [LABELS[m] for m in METRICS], fontsize=8)
+        ax.set_ylim(0, 105)
+        ax.legend(fontsize=8)
+        ax.set_title("mean ± std over scenarios", fontsize=9)
+        for i, (name, d) in enumerate(zip(self.models[1:], self.differences())):
+            xs = [j + i * width for j in range(len(METRICS))]
+            dx.bar(xs, [d[m].mean or 0.0 for m in METRICS], width, yerr=[d[m].se or 0.0 for m in METRICS],
+                   capsize=3, label=f"{Path(name).name} - {Path(self.models[0]).name}")
+        dx.axhline(0.0, color="black", linewidth=0.8)
+        dx.set_xticks(list(range(len(METRICS))), [LABELS[m].split(" %")[0] for m in METRICS], fontsize=8)
+        dx.set_title("paired difference to the baseline (points, ± SE)", fontsize=9)
+        dx.legend(fontsize=7)
+        fig.tight_layout()
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)
+        return path
+
+
+def compare(models: Sequence[Any], backend: str = "auto", **options: Any) -> CompareReport:
+    """Evaluate each model (a file, or a policy object as ``evaluate`` takes) on the same
+    scenarios and seeds (``options`` as for ``evaluate``)."""
+    models = list(models)
+    if len(models) < 2:
+        raise EdgeqError(f"compare needs at least two models (baseline first), got {len(models)}")
+    for m in models:
+        if isinstance(m, (str, os.PathLike)) and not Path(m).is_file():
+            raise EdgeqError(f"model file '{os.fspath(m)}' does not exist")
+    reports = [evaluate(m, backend=backend, **options) for m in models]
+    return CompareReport([r.model for r in reports], reports)
