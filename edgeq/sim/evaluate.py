@@ -284,8 +284,6 @@ def evaluate(
     N freshly spawned scenes of ``random_objects`` blocks instead, one run each (``runs`` must
     then be left out or 1).
     """
-    from . import SimEnv
-
     if random is not None and runs not in (None, 1):
         raise EdgeqError(f"runs={runs} applies to scenario files; random={random} runs each of its scenes once")
     runs = _positive_int("runs", 5 if runs is None else runs)
@@ -296,34 +294,54 @@ def evaluate(
     scenes = [] if random else _scenario_files(scenarios)
     pol, model_name = _load_policy(policy, backend)
     owned = pol is not policy  # a Runtime we opened, so we close it
-    plan: List[Tuple[str, Any, int, int]] = []  # (scenario name, scenario or None, index, run)
-    if random:
-        plan = [("random", None, i, 0) for i in range(random)]
-    else:
-        plan = [(sc.name, sc, i, r) for i, sc in enumerate(scenes) for r in range(runs)]
+    plan = _plan(scenes, runs, random)
     config = {"runs": 1 if random else runs, "random": random, "max_actions": max_actions,
               "max_failures": max_failures, "seed": seed, "jitter_m": jitter_m, "jitter_deg": jitter_deg,
               "random_objects": random_objects if random else None}
+    try:
+        results = _run_plan(plan, pol, config, progress)
+    finally:
+        if owned and callable(getattr(pol, "close", None)):
+            pol.close()
+    return EvalReport(model_name, backend, config, results)
+
+
+def run_seed(seed: int, index: int, run: int) -> int:
+    """Seed of run ``run`` of scenario ``index``: the same for every model (paired comparisons)."""
+    return int(np.random.SeedSequence([seed, index, run]).generate_state(1)[0])
+
+
+def _plan(scenes: List[Any], runs: int, random: Optional[int]) -> List[Tuple[str, Any, int, int]]:
+    """(scenario name, scenario or None for a random scene, index, run) of every run, in order."""
+    if random:
+        return [("random", None, i, 0) for i in range(random)]
+    return [(sc.name, sc, i, r) for i, sc in enumerate(scenes) for r in range(runs)]
+
+
+def _run_plan(plan: List[Tuple[str, Any, int, int]], policy: Any, config: Dict[str, Any],
+              progress: bool) -> List[ScenarioResult]:
+    """Load each planned scene (jittered by its run seed), run the policy on it, collect results."""
+    from . import SimEnv
+
     results: Dict[str, ScenarioResult] = {}
     bar = Bar("evaluate", len(plan)) if progress else None
+    jitter_rad = float(np.radians(config["jitter_deg"]))
     try:
-        with SimEnv(seed=seed, num_objects=random_objects) as env:
+        with SimEnv(seed=config["seed"], num_objects=config["random_objects"] or 10) as env:
             for name, sc, index, run in plan:
-                run_seed = int(np.random.SeedSequence([seed, index, run]).generate_state(1)[0])
+                seed = run_seed(config["seed"], index, run)
                 if sc is None:
-                    env.reset(seed=run_seed)
+                    env.reset(seed=seed)
                     name = f"random-{index}"
                 else:
-                    env.load_scenario(sc, jitter_m=jitter_m, jitter_rad=np.radians(jitter_deg), seed=run_seed)
+                    env.load_scenario(sc, jitter_m=config["jitter_m"], jitter_rad=jitter_rad, seed=seed)
                 res = RunResult(name if sc is not None else "random", run if sc is not None else index,
-                                run_seed, env.num_objects_in_workspace())
-                run_episode(env, pol, res, max_actions, max_failures)
+                                seed, env.num_objects_in_workspace())
+                run_episode(env, policy, res, config["max_actions"], config["max_failures"])
                 results.setdefault(res.scenario, ScenarioResult(res.scenario, [])).runs.append(res)
                 if bar is not None:
                     bar.advance(1, f"{name} run {run + 1}: {res.end_reason}")
     finally:
         if bar is not None:
             bar.close()
-        if owned and callable(getattr(pol, "close", None)):
-            pol.close()
-    return EvalReport(model_name, backend, config, list(results.values()))
+    return list(results.values())
