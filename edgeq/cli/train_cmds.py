@@ -102,7 +102,19 @@ def _pct(v: float) -> str:
     return "-" if v != v else f"{100 * v:.1f}%"  # NaN: no such action in the window
 
 
+def train_pushes_cmd(
+    run_dir: Path = typer.Argument(..., help="Training run folder."),
+    start: int = typer.Option(0, "--from", help="First iteration counted."),
+    end: Optional[int] = typer.Option(None, "--to", help="Iteration to stop before (default: all)."),
+) -> None:
+    """Do pushes pay off? Scene-change rate of pushes, greedy push share, grasp success after a push."""
+    from ..train.pushes import push_payoff
+
+    typer.echo(push_payoff(run_dir, start, end).text())
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train_cmd)
+    app.command("train-pushes")(train_pushes_cmd)
     app.command("train-plot")(train_plot_cmd)
     app.command("train-ship")(train_ship_cmd)
