@@ -126,3 +126,37 @@ def test_runtime_takes_the_trainers_greedy_action(run: Path) -> None:
     with runtime.Runtime(path, backend="torch") as rt:
         theirs = rt.step(color, depth, previous=None)
     assert mine.key() == theirs.key() and abs(mine.q - theirs.q) < 1e-4
+
+
+def test_vpg_scheme_one_forward_gives_label_and_next_action(tmp_path: Path) -> None:
+    """target_network=False (VPG): the forward on s' before the update gives the label's future
+    value and the next greedy action, so label[t] = r[t] + gamma * Q(s', a[t+1]) unless the
+    second-best rule applied at t+1."""
+    cfg = CONFIG.replace(iterations=6, target_network=False, replay_refresh_targets=False,
+                         epsilon_start=0.0, epsilon_min=0.0, checkpoint_every=6, snapshot_every=0)
+    from edgeq.train import qlearning
+
+    calls = []
+    original = qlearning.QLearner.coarse
+
+    def counting(self, batch, target=False):  # type: ignore[no-untyped-def]
+        calls.append(target)
+        return original(self, batch, target)
+
+    qlearning.QLearner.coarse = counting  # type: ignore[method-assign]
+    try:
+        train(cfg, tmp_path / "vpg", progress=False)
+    finally:
+        qlearning.QLearner.coarse = original  # type: ignore[method-assign]
+    label, reward = read_log(tmp_path / "vpg", "label-value")[:, 0], read_log(tmp_path / "vpg", "reward-value")[:, 0]
+    predicted = read_log(tmp_path / "vpg", "predicted-value")[:, 0]
+    resets = set(read_log(tmp_path / "vpg", "clearance").reshape(-1).astype(int).tolist())
+    pairs = [t for t in range(5) if t not in resets]
+    assert pairs
+    future = [(label[t] - reward[t]) / cfg.gamma for t in pairs]
+    nxt = [predicted[t + 1] for t in pairs]
+    # the next greedy action is the max (or the second best, where the max would repeat the last action)
+    assert all(q <= f + 1e-4 for q, f in zip(nxt, future))
+    assert any(abs(q - f) < 1e-4 for q, f in zip(nxt, future))
+    assert not any(calls)  # the target network is never run
+    assert len(calls) <= 6 + 1 + len(resets)  # one forward per iteration (+ the first state, + new scenes)
