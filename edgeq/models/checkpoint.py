@@ -126,8 +126,8 @@ def load(path: Union[str, Path]) -> Checkpoint:
     if isinstance(bare, dict) and bare and all(isinstance(v, torch.Tensor) for v in bare.values()):
         keys = ", ".join(repr(k) for k in list(bare)[:2])
         raise EdgeqError(
-            f"'{path}' is a state dict of another model (keys {keys}, ...), not of VPG's reinforcement_net "
-            "(push_color_trunk.*, ..., pushnet.push-conv1.weight) nor an edgeq checkpoint"
+            f"'{path}' is not an edgeq checkpoint nor a VPG snapshot: a state dict of another model (keys {keys}, ...), "
+            "not of VPG's reinforcement_net (push_color_trunk.*, ..., pushnet.push-conv1.weight)"
         )
     raise EdgeqError(
         f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
