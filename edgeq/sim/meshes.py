@@ -8,8 +8,8 @@ convex hull, so a groove or chamfer shows as it is modelled.
 Frames (measured, docs/sim.md "VPG's test cases"): V-REP places an imported mesh with its origin
 at the bounding-box centre; its shape frame is the mesh frame, except for meshes 0, 1, 7 and 8,
 whose V-REP frame has z along the mesh's x axis (:data:`FRAMES`). That is the only frame in
-which every resting block of VPG's 11 test files lies on the table (bottom within 1 mm of
-z = 0 for all 50 resting blocks); poses are then XYZ Euler angles applied as
+which the resting blocks of VPG's 11 test files lie on the table (bottom within 1.1 mm of
+z = 0 for 47 of 51, 4.2 mm for the four 2.obj); poses are then XYZ Euler angles applied as
 ``Rx(a) Ry(b) Rz(c)`` (V-REP's convention). The 8 meshes ship with VPG's BSD-2 licence in
 ``edgeq/sim/objects/vpg/``.
 """
