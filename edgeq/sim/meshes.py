@@ -176,3 +176,18 @@ def geometry(name: str) -> Any:
     if is_mesh_name(name):
         return mesh_shape(name)
     raise choice_error("shape", name, list(SHAPES) + sorted(p.name for p in vpg_objects_dir().glob("*.obj")))
+
+
+#: Block sets a random scene can be drawn from.
+BLOCK_SETS = ("edgeq", "vpg")
+
+
+def block_set(name: str) -> List[str]:
+    """Shape names of a block set: ``edgeq`` (the seven prisms) or ``vpg`` (VPG's 8 meshes)."""
+    from .shapes import SHAPES
+
+    if name == "edgeq":
+        return sorted(SHAPES)
+    if name == "vpg":
+        return sorted(p.name for p in vpg_objects_dir().glob("*.obj"))
+    raise choice_error("block set", name, BLOCK_SETS)

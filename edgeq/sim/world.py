@@ -16,11 +16,11 @@ import numpy as np
 from ..errors import EdgeqError, MissingDependency, choice_error
 from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
 from . import gripper as gr
-from .meshes import euler_matrix, geometry, is_mesh_name, matrix_to_euler, matrix_to_quat
+from .meshes import block_set, euler_matrix, geometry, is_mesh_name, matrix_to_euler, matrix_to_quat
 from .raster import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
 from .results import GraspResult, PushResult, SimObject
 from .scenarios import PathLike, Scenario, in_workspace, parse_scenario
-from .shapes import PALETTE, SHAPES
+from .shapes import PALETTE
 
 Vec3 = Tuple[float, float, float]
 
@@ -97,12 +97,14 @@ class SimEnv:
         workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
         resolution: float = DEFAULT_RESOLUTION,
         heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
+        blocks: str = "edgeq",
     ) -> None:
         self.workspace = tuple(tuple(float(v) for v in pair) for pair in workspace)
         self.resolution = float(resolution)
         self.heightmap_size = (int(heightmap_size[0]), int(heightmap_size[1]))
         self.num_objects = self._check_count(num_objects)
         self.spawn_scale = self._check_scale(spawn_scale)
+        self.block_names = block_set(blocks)  # what reset() drops: edgeq's shapes or VPG's meshes
         self._rng = np.random.default_rng(seed)
         _load_pybullet()
         with _quiet_stdout():
@@ -247,7 +249,7 @@ class SimEnv:
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         hx = self.spawn_scale * ((x1 - x0) / 2 - SPAWN_MARGIN)
         hy = self.spawn_scale * ((y1 - y0) / 2 - SPAWN_MARGIN)
-        names = sorted(SHAPES)
+        names = self.block_names
         top = 0.0
         for _ in range(self.num_objects):
             shape = names[int(self._rng.integers(len(names)))]

@@ -26,6 +26,8 @@ class TrainConfig:
     """Seeds the initial weights, the exploration and replay draws, and every scene."""
     num_objects: int = 10
     """Blocks dropped into a new scene (VPG: 10)."""
+    blocks: str = "edgeq"
+    """Block set of the scenes: ``edgeq`` (seven prisms, 2.5-5 cm) or ``vpg`` (VPG's 8 meshes, 2.5-10 cm)."""
 
     gamma: float = 0.5
     """Discount of the Q-learning target ``y = r + gamma * max Q_target(s')`` (VPG: 0.5)."""
@@ -102,6 +104,7 @@ class TrainConfig:
         checks = [
             ("iterations", self.iterations >= 1, ">= 1"),
             ("num_objects", 1 <= self.num_objects <= 50, "1..50"),
+            ("blocks", self.blocks in ("edgeq", "vpg"), "edgeq or vpg"),
             ("gamma", 0.0 <= self.gamma < 1.0, "in [0, 1)"),
             ("lr", self.lr > 0, "> 0"),
             ("momentum", 0.0 <= self.momentum < 1.0, "in [0, 1)"),

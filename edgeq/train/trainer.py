@@ -120,7 +120,8 @@ class _Run:
             if self.start >= config.iterations:
                 raise EdgeqError(f"'{run_dir}' already has {self.start} iterations; pass --iterations > {self.start} to continue")
         self.logger = RunLogger(run_dir)
-        self.env = SimEnv(seed=config.seed, num_objects=config.num_objects, spawn_scale=config.spawn_scale_start)
+        self.env = SimEnv(seed=config.seed, num_objects=config.num_objects, spawn_scale=config.spawn_scale_start,
+                          blocks=config.blocks)
         if resume:
             self.logger.truncate(self.start)  # rows written after the last checkpoint
         else:

@@ -117,3 +117,17 @@ def test_evaluate_runs_a_folder_of_vpg_cases() -> None:
     report = evaluate(CentroidGrasp(), scenarios="vpg", runs=1, max_actions=3, progress=False)
     assert [s.name for s in report.scenarios] == [p.stem for p in CASES]
     assert [s.runs[0].num_objects for s in report.scenarios][7] == 6
+
+
+def test_random_scenes_of_vpg_blocks() -> None:
+    from edgeq.sim import SimEnv
+
+    with SimEnv(seed=2, num_objects=4, blocks="vpg") as env:
+        env.reset()
+        assert env.objects and all(o.shape.endswith(".obj") for o in env.objects)
+        color, depth = env.heightmap()
+        assert (depth > 0.02).sum() > 300
+        seen = {tuple(c) for c in color[depth > 0]}
+        assert seen <= {o.rgb for o in env.objects}
+    with pytest.raises(EdgeqError, match="block set 'vgp'"):
+        SimEnv(blocks="vgp")
