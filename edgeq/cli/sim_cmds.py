@@ -32,7 +32,7 @@ def evaluate_cmd(
     png_path: Optional[Path] = typer.Option(None, "--png", help="With --compare: the comparison chart (default beside --json)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."),
     scenarios: Optional[str] = typer.Option(
-        None, "--scenarios", help="Scenario folder, file, or comma-separated names (default: the shipped 10)."
+        None, "--scenarios", help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: the shipped 10)."
     ),
     runs: Optional[int] = typer.Option(None, "--runs", help="Runs per scenario (default 5)."),
     random: Optional[int] = typer.Option(None, "--random", help="Evaluate N random scenes instead, one run each."),
