@@ -18,13 +18,14 @@ PathLike = Union[str, Path]
 
 
 def train_command(config: TrainConfig, run_name: str) -> str:
-    """The `edgeq train` command line that reproduces ``config`` (options off the CLI noted)."""
+    """The `edgeq train` command line that reproduces ``config`` (other fields as ``--set``)."""
     cmd = (f"edgeq train --arch {config.arch} --iterations {config.iterations} --seed {config.seed} "
            f"--objects {config.num_objects} --threads {config.threads} --out runs/{run_name}")
     default = TrainConfig(arch=config.arch)
     cli = {"arch", "iterations", "seed", "num_objects", "threads", "checkpoint_every", "log_every", "snapshot_every"}
-    other = [f"{k}={v!r}" for k, v in config.to_dict().items() if k not in cli and v != getattr(default, k)]
-    return cmd + (f"  # and TrainConfig({', '.join(other)})" if other else "")
+    other = [f" --set {k}={str(v).lower() if isinstance(v, bool) else v}"
+             for k, v in config.to_dict().items() if k not in cli and v != getattr(default, k)]
+    return cmd + "".join(other)
 
 
 def _pct(v: Optional[float]) -> str:
