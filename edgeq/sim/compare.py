@@ -82,13 +82,19 @@ class CompareReport:
         """Paired differences of models 2.. to model 1."""
         return [paired(self.reports[0], r) for r in self.reports[1:]]
 
+    def labels(self) -> List[str]:
+        """Short model names for tables: file names where they differ, else the full names."""
+        short = [Path(m).name for m in self.models]
+        return short if len(set(short)) == len(short) else list(self.models)
+
     def rows(self) -> List[Tuple[str, str, str, str]]:
         out = []
-        for name, rep in zip(self.models, self.reports):
+        names = self.labels()
+        for name, rep in zip(names, self.reports):
             o = rep.overall()
             out.append((name, *(o[m].text() for m in METRICS)))
-        for name, diff in zip(self.models[1:], self.differences()):
-            out.append((f"{name} - {self.models[0]} (paired)", *(diff[m].text() for m in METRICS)))
+        for name, diff in zip(names[1:], self.differences()):
+            out.append((f"{name} - {names[0]} (paired)", *(diff[m].text() for m in METRICS)))
         return out
 
     def to_dict(self) -> Dict[str, Any]:
@@ -121,19 +127,20 @@ class CompareReport:
 
         fig, (ax, dx) = plt.subplots(1, 2, figsize=(10, 4), dpi=110, gridspec_kw={"width_ratios": [3, 2]})
         width = 0.8 / len(self.models)
-        for i, (name, rep) in enumerate(zip(self.models, self.reports)):
+        names = self.labels()
+        for i, (name, rep) in enumerate(zip(names, self.reports)):
             o = rep.overall()
             xs = [j + i * width for j in range(len(METRICS))]
             ax.bar(xs, [o[m].mean or 0.0 for m in METRICS], width, yerr=[o[m].std or 0.0 for m in METRICS],
-                   capsize=3, label=Path(name).name)
+                   capsize=3, label=name)
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(METRICS))], [LABELS[m] for m in METRICS], fontsize=8)
         ax.set_ylim(0, 105)
         ax.legend(fontsize=8)
         ax.set_title("mean ± std over scenarios", fontsize=9)
-        for i, (name, d) in enumerate(zip(self.models[1:], self.differences())):
+        for i, (name, d) in enumerate(zip(names[1:], self.differences())):
             xs = [j + i * width for j in range(len(METRICS))]
             dx.bar(xs, [d[m].mean or 0.0 for m in METRICS], width, yerr=[d[m].se or 0.0 for m in METRICS],
-                   capsize=3, label=f"{Path(name).name} - {Path(self.models[0]).name}")
+                   capsize=3, label=f"{name} - {names[0]}")
         dx.axhline(0.0, color="black", linewidth=0.8)
         dx.set_xticks(list(range(len(METRICS))), [LABELS[m].split(" %")[0] for m in METRICS], fontsize=8)
         dx.set_title("paired difference to the baseline (points, ± SE)", fontsize=9)
