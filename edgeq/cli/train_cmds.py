@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Dict, List, Optional
 
 import typer
 
@@ -20,6 +20,9 @@ def train_cmd(
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    settings: Optional[List[str]] = typer.Option(
+        None, "--set", help="Any TrainConfig field as FIELD=VALUE (repeatable), e.g. --set target_network=false."
+    ),
 ) -> None:
     """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
     from ..train import TrainConfig, load_run_config, train
@@ -28,6 +31,7 @@ def train_cmd(
     given = {"arch": arch, "iterations": iterations, "seed": seed, "num_objects": objects,
              "threads": threads, "checkpoint_every": checkpoint_every}
     given = {k: v for k, v in given.items() if v is not None}
+    given.update(_parse_settings(settings or []))
     if resume:
         if out is None:
             from ..errors import EdgeqError
@@ -43,6 +47,33 @@ def train_cmd(
         f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp {_pct(r.grasp_success)}, "
         f"push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}"
     )
+
+
+def _parse_settings(items: List[str]) -> Dict[str, Any]:
+    """``FIELD=VALUE`` strings as TrainConfig values, typed by the field's default."""
+    from dataclasses import fields
+
+    from ..errors import EdgeqError
+    from ..train import TrainConfig
+
+    types = {f.name: type(f.default) for f in fields(TrainConfig)}
+    out: Dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in types:
+            raise EdgeqError(f"--set '{item}': expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}")
+        kind = types[name]
+        if kind is bool:
+            if text.strip().lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise EdgeqError(f"--set '{item}': {name} takes true or false")
+            out[name] = text.strip().lower() in ("true", "1", "yes")
+            continue
+        try:
+            out[name] = kind(text)
+        except ValueError:
+            raise EdgeqError(f"--set '{item}': {name} takes a {kind.__name__}, got {text!r}") from None
+    return out
 
 
 def train_plot_cmd(
@@ -76,7 +107,19 @@ def _pct(v: float) -> str:
     return "-" if v != v else f"{100 * v:.1f}%"  # NaN: no such action in the window
 
 
+def train_pushes_cmd(
+    run_dir: Path = typer.Argument(..., help="Training run folder."),
+    start: int = typer.Option(0, "--from", help="First iteration counted."),
+    end: Optional[int] = typer.Option(None, "--to", help="Iteration to stop before (default: all)."),
+) -> None:
+    """Do pushes pay off? Scene-change rate of pushes, greedy push share, grasp success after a push."""
+    from ..train.pushes import push_payoff
+
+    typer.echo(push_payoff(run_dir, start, end).text())
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train_cmd)
+    app.command("train-pushes")(train_pushes_cmd)
     app.command("train-plot")(train_plot_cmd)
     app.command("train-ship")(train_ship_cmd)

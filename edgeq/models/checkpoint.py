@@ -157,6 +157,13 @@ def load(path: Union[str, Path]) -> Checkpoint:
         _log.warning(f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an integrity check")
         state = upgrade_vpg_state_dict(vpg)
         return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
+    bare = obj.get("state_dict", obj) if isinstance(obj, dict) else None
+    if isinstance(bare, dict) and bare and all(isinstance(v, torch.Tensor) for v in bare.values()):
+        keys = ", ".join(repr(k) for k in list(bare)[:2])
+        raise EdgeqError(
+            f"'{path}' is not an edgeq checkpoint nor a VPG snapshot: a state dict of another model (keys {keys}, ...), "
+            "not of VPG's reinforcement_net (push_color_trunk.*, ..., pushnet.push-conv1.weight)"
+        )
     raise EdgeqError(
         f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
         "make one with 'edgeq init' or 'edgeq train'"

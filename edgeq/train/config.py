@@ -26,6 +26,8 @@ class TrainConfig:
     """Seeds the initial weights, the exploration and replay draws, and every scene."""
     num_objects: int = 10
     """Blocks dropped into a new scene (VPG: 10)."""
+    blocks: str = "edgeq"
+    """Block set of the scenes: ``edgeq`` (seven prisms, 2.5-5 cm) or ``vpg`` (VPG's 8 meshes, 2.5-10 cm)."""
 
     gamma: float = 0.5
     """Discount of the Q-learning target ``y = r + gamma * max Q_target(s')`` (VPG: 0.5)."""
@@ -40,6 +42,12 @@ class TrainConfig:
     target_sync_every: int = 100
     """Copy the online weights into the target network after this many updates (the paper
     keeps a fixed target network between updates but gives no interval; VPG had none)."""
+
+    target_network: bool = True
+    """Targets from a target network synced every ``target_sync_every`` updates (the paper).
+    False: from the online network before the update (VPG), whose forward pass on s' also
+    chooses the next action, one update late as in VPG: one 16-rotation forward per iteration
+    instead of two."""
 
     epsilon_start: float = 0.5
     """Exploration probability at iteration 0: ``max(start * decay**t, min)`` (VPG)."""
@@ -96,6 +104,7 @@ class TrainConfig:
         checks = [
             ("iterations", self.iterations >= 1, ">= 1"),
             ("num_objects", 1 <= self.num_objects <= 50, "1..50"),
+            ("blocks", self.blocks in ("edgeq", "vpg"), "edgeq or vpg"),
             ("gamma", 0.0 <= self.gamma < 1.0, "in [0, 1)"),
             ("lr", self.lr > 0, "> 0"),
             ("momentum", 0.0 <= self.momentum < 1.0, "in [0, 1)"),
