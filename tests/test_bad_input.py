@@ -400,12 +400,22 @@ def test_api_corpus(case: Case, corpus: Path, monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_onnx_digest_verified_and_absent_noted(corpus: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import onnx
+
     from edgeq.runtime import digest
     from edgeq.runtime.onnx_meta import read_metadata_map
 
     assert digest.verify(corpus / "sealed.onnx", read_metadata_map(corpus / "sealed.onnx")) is True
+    proto = onnx.load(str(corpus / "m.int8.onnx"))  # a file from before digests: drop the key
+    kept = [(e.key, e.value) for e in proto.metadata_props if e.key != digest.GRAPH_DIGEST_KEY]
+    del proto.metadata_props[:]
+    for k, v in kept:
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    unsealed = corpus.parent / "unsealed.onnx"  # outside the corpus folder, whose hashes other tests check
+    onnx.save(proto, str(unsealed))
     with caplog.at_level("WARNING", logger="edgeq"):
-        assert digest.verify(corpus / "m.int8.onnx", read_metadata_map(corpus / "m.int8.onnx")) is False
+        assert digest.verify(unsealed, read_metadata_map(unsealed)) is False
     assert "carries no weight digest" in caplog.text
 
 

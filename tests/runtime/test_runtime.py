@@ -98,7 +98,7 @@ def test_model_without_spec(tmp_path, tiny, spec) -> None:  # type: ignore[no-un
 def test_unknown_backend_did_you_mean(onnx_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(EdgeqError, match="unknown backend 'ort-fp23'; did you mean 'ort-fp32'"):
         Runtime(onnx_path, backend="ort-fp23")
-    with pytest.raises(EdgeqError, match="loads .pt files"):
+    with pytest.raises(EdgeqError, match=r"loads \.pt/\.pth files"):
         Runtime(onnx_path, backend="torch")
 
 
