@@ -1,19 +1,19 @@
 """INT8 post-training quantization of an exported model with ONNX Runtime (QDQ format).
 
-:func:`calibrate` draws ``images`` heightmaps at random (seeded) from a
-:class:`~edgeq.data.HeightmapSource`, turns each into its K rotated inputs with the same
-:class:`~edgeq.runtime.preprocess.Preprocessor` inference uses, and feeds those batches to
-``onnxruntime.quantization.quantize_static`` after ORT's ``quant_pre_process``. Held-out heightmaps
-(never used for calibration) then measure decision fidelity against the fp32 model.
+:func:`calibrate` runs named steps: :func:`check_inputs`, :func:`calibration_states` (policy
+states of the fp32 model in the simulator, a heightmap folder, or synthetic tabletops),
+:func:`quantize_candidate` (ORT's ``quant_pre_process``, activation ranges fed through the same
+:class:`~edgeq.runtime.preprocess.Preprocessor` inference uses, ``quantize_static``), the
+decision-fidelity report on held-out heightmaps (:mod:`edgeq.quant.fidelity`, never the
+calibration states), the optional gate (``min_top1`` / ``max_regret_p99``) and
+:func:`write_model`. A file that misses the gate is still written, with ``fidelity_gate.passed``
+false in its metadata, so a user can inspect it.
 
-Defaults were chosen by measured decision fidelity (docs/quantization.md): percentile
-(99.999 %) activation ranges (76 % top-1 agreement against 64 % for min-max; ORT's entropy
-clipped the input and broke decisions), per-channel weights, the final 1x1 head kept in float
-(never worse, and it keeps the Q maxima the argmax depends on), activations signed int8 with
-zero point 0: what TensorRT's explicit quantization requires, so the same file serves ORT on a
-CPU and TensorRT on the Jetson (``uint8`` measured a little better on ORT/x86 but TensorRT
-refuses it).
-Calibration is fed in chunks of CHUNK heightmaps so memory stays flat for 1000 images.
+Targets (``target``): ``tensorrt`` = signed int8 activations with zero point 0, what TensorRT's
+explicit quantization takes (the file also runs on ORT and OpenVINO); ``cpu`` = unsigned uint8
+activations, measured faster and more faithful on ORT and OpenVINO on x86 (docs/quantization.md).
+Defaults (docs/quantization.md): percentile (99.999 %) ranges, per-channel weights, the final 1x1
+head kept in float. Calibration is fed in chunks of CHUNK heightmaps so memory stays flat.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ import io
 import json
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import onnx
@@ -49,7 +49,9 @@ from ..runtime.spec import ModelSpec
 
 METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy, "percentile": CalibrationMethod.Percentile}
 ACTIVATIONS = ("int8-sym", "uint8")
+TARGETS = {"tensorrt": "int8-sym", "cpu": "uint8"}  # target -> activation type
 CHUNK = 8  # heightmaps per calibrator pass: bounds the intermediate outputs kept in memory
+States = Tuple[HeightmapSource, List[int]]
 
 
 @dataclass(frozen=True)
@@ -60,19 +62,41 @@ class CalibrationOptions:
     method: str = "percentile"  # activation range method: minmax | entropy | percentile
     per_channel: bool = True  # one weight scale per output channel
     quantize_head: bool = False  # also quantize the final 1x1 conv(s) producing Q
-    activations: str = "int8-sym"  # int8-sym: signed, zero point 0 (TensorRT) | uint8: asymmetric
-    seed: int = 0  # seed of the random draw (and of the synthetic set when no data is given)
+    activations: Optional[str] = None  # int8-sym | uint8; None: what the target takes
+    seed: int = 0  # seed of the random draw / of the calibration rollouts
     heldout: int = 100  # held-out heightmaps for the fidelity report; 0 skips it
+    target: str = "tensorrt"  # tensorrt (int8 symmetric activations) | cpu (uint8, ORT / OpenVINO on x86)
+    min_top1: Optional[float] = None  # gate: fidelity top-1 must reach this fraction
+    max_regret_p99: Optional[float] = None  # gate: regret p99 (share of the Q range) must stay below
+    float_nodes: Tuple[str, ...] = field(default_factory=tuple)  # conv nodes kept in float (mixed precision)
+
+    @property
+    def act_type(self) -> str:
+        return self.activations or TARGETS.get(self.target, "int8-sym")
 
     def check(self) -> None:
         if self.method not in METHODS:
             raise choice_error("calibration method", self.method, METHODS)
-        if self.activations not in ACTIVATIONS:
+        if self.target not in TARGETS:
+            raise choice_error("target", self.target, TARGETS)
+        if self.activations is not None and self.activations not in ACTIVATIONS:
             raise choice_error("activation type", self.activations, ACTIVATIONS)
+        if self.target == "tensorrt" and self.act_type != "int8-sym":
+            raise EdgeqError(f"--activations {self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); use --target cpu")
         if not isinstance(self.images, int) or self.images < 1:
             raise EdgeqError(f"--images {self.images!r} must be a whole number >= 1")
         if self.heldout < 0:
             raise EdgeqError(f"--heldout {self.heldout} must be >= 0")
+        if self.min_top1 is not None and not 0.0 <= self.min_top1 <= 1.0:
+            raise EdgeqError(f"--min-top1 {self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)")
+        if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
+            raise EdgeqError(f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)")
+        if self.gated and self.heldout == 0:
+            raise EdgeqError("--min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0")
+
+    @property
+    def gated(self) -> bool:
+        return self.min_top1 is not None or self.max_regret_p99 is not None
 
 
 @dataclass
@@ -84,10 +108,18 @@ class CalibrationResult:
     fidelity: Optional[Any] = None  # edgeq.quant.fidelity.FidelityReport
     note: str = ""
 
+    @property
+    def gate(self) -> Optional[Dict[str, Any]]:
+        return self.info.get("fidelity_gate")
+
+    @property
+    def failed(self) -> bool:
+        return self.gate is not None and not self.gate["passed"]
+
     def describe(self) -> str:
         c = self.info["calibration"]
         lines = [
-            f"wrote {self.path} (int8-qdq, {self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s)",
+            f"wrote {self.path} (int8-qdq, target {c['target']}, {self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s)",
             f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method {c['method']}, "
             f"per-channel {'on' if c['per_channel'] else 'off'}, activations {c['activations']}, "
             f"float nodes {c['excluded_nodes'] or 'none'}",
@@ -95,9 +127,16 @@ class CalibrationResult:
         ]
         if self.fidelity is not None:
             lines.append(self.fidelity.describe())
+        if self.gate is not None:
+            lines.append(gate_text(self.gate))
         if self.note:
             lines.append(self.note)
         return "\n".join(lines)
+
+
+def gate_text(gate: Dict[str, Any]) -> str:
+    verdict = "passed" if gate["passed"] else "FAILED (file kept, marked failed in its metadata)"
+    return f"fidelity gate {verdict}: " + "; ".join(gate["checks"])
 
 
 class HeightmapCalibrationReader(CalibrationDataReader):
@@ -147,10 +186,10 @@ def default_output(model: Union[str, Path]) -> Path:
 
 
 def resolve_source(data: Union[None, str, Path, HeightmapSource], spec: ModelSpec, count: int, seed: int) -> HeightmapSource:
-    """The given source, the folder's source, or (None) ``count`` synthetic tabletops of ``seed``."""
+    """The given source, the folder's source, or (None / ``synth``) ``count`` synthetic tabletops of ``seed``."""
     if isinstance(data, HeightmapSource):
         return data
-    if data is None:
+    if data is None or str(data) == "synth":
         return SynthSource(count, seed, spec.heightmap_size, spec.resolution, spec.workspace)
     return open_source(data)
 
@@ -171,14 +210,136 @@ def head_nodes(proto: onnx.ModelProto) -> List[str]:
     return sorted(heads)
 
 
+def conv_nodes(proto: onnx.ModelProto) -> List[str]:
+    """Names of the Conv nodes in graph order (the layers mixed precision chooses among)."""
+    return [n.name for n in proto.graph.node if n.op_type == "Conv"]
+
+
 def validate_items(source: HeightmapSource, indices: Sequence[int], spec: ModelSpec, progress: bool) -> None:
     """Read every chosen heightmap once, so a bad file fails before minutes of calibration."""
-    if isinstance(source, SynthSource) or (isinstance(source, Subset) and isinstance(source.source, SynthSource)):
+    base = source.source if isinstance(source, Subset) else source
+    if isinstance(base, SynthSource) or hasattr(base, "colors"):  # generated or already in memory
         return
     with progress_bar("checking heightmaps", len(indices), progress) as advance:
         for i in indices:
             source.check(i, spec.heightmap_size)
             advance(1)
+
+
+def check_inputs(model: Path, output: Optional[Union[str, Path]], options: CalibrationOptions) -> Tuple[ModelSpec, Dict[str, Any], Path]:
+    """Step 1: valid options, an fp32 edgeq ONNX input, an output that is not the input."""
+    options.check()
+    spec, info = read_spec(model)
+    if info.get("precision", "fp32") != "fp32":
+        raise EdgeqError(f"'{model}' is already {info.get('precision')}; calibrate the fp32 export")
+    out = Path(output) if output is not None else default_output(model)
+    if out.suffix != ".onnx":
+        raise EdgeqError(f"output '{out}' must end in .onnx")
+    if out.resolve() == model.resolve():
+        raise EdgeqError(f"output '{out}' would overwrite the input model; choose another path")
+    return spec, info, out
+
+
+def calibration_states(data: Any, model: Path, spec: ModelSpec, options: CalibrationOptions,
+                       progress: bool) -> Tuple[States, Optional[States]]:
+    """Step 2: (calibration, held-out) heightmaps. ``sim``: disjoint rollout streams of the fp32
+    model; a folder or synthetic set: a seeded random split of one source."""
+    if isinstance(data, (str, Path)) and str(data) == "sim":
+        from ..data.policy_states import calibration_and_heldout
+
+        calib, held = calibration_and_heldout(model, options.images, options.heldout, options.seed, progress=progress)
+        assert calib is not None  # images >= 1 was checked
+        held_states = (held, list(range(len(held)))) if held is not None else None
+        return (calib, list(range(len(calib)))), held_states
+    source = resolve_source(data, spec, options.images + options.heldout, options.seed)
+    calib_idx, held_idx = source.split(options.images, options.heldout, options.seed)
+    validate_items(source, calib_idx + held_idx, spec, progress)
+    return (source, calib_idx), ((source, held_idx) if held_idx else None)
+
+
+def preprocess_model(model: Path, workdir: Path) -> Path:
+    """ORT's ``quant_pre_process`` (shape inference, graph optimisation) into ``workdir``."""
+    pre = workdir / "pre.onnx"
+    with contextlib.redirect_stdout(io.StringIO()):
+        quant_pre_process(str(model), str(pre))
+    return pre
+
+
+def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, options: CalibrationOptions,
+                       input_name: str = INPUT_NAME, progress: bool = False, cache: Optional[Path] = None) -> List[str]:
+    """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns the float nodes."""
+    excluded = ([] if options.quantize_head else head_nodes(onnx.load(str(pre)))) + list(options.float_nodes)
+    cache = cache or out.with_name(out.stem + ".ranges.json")
+    source, indices = calib
+    with progress_bar(f"calibrating ({options.method})", len(indices), progress and not cache.exists()) as advance:
+        reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance)
+        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache)
+    return sorted(set(excluded))
+
+
+def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, calib: States,
+                     held: Optional[States], options: CalibrationOptions, excluded: List[str]) -> Dict[str, Any]:
+    """Step 4: the edgeq.info of the INT8 file (the fp32 file's plus how it was calibrated)."""
+    ops = [n.op_type for n in proto.graph.node]
+    n_q, n_dq = ops.count("QuantizeLinear"), ops.count("DequantizeLinear")
+    if n_q == 0 or n_dq == 0:
+        raise EdgeqError(f"ONNX Runtime inserted no QuantizeLinear/DequantizeLinear nodes into '{model}'")
+    new_info = dict(info)
+    new_info.update(precision="int8-qdq", edgeq_version=__version__, target=options.target)
+    new_info["calibration"] = {
+        "method": options.method, "images": len(calib[1]), "seed": options.seed,
+        "per_channel": options.per_channel, "activations": options.act_type, "target": options.target,
+        "weights": "int8-sym", "data": calib[0].description, "excluded_nodes": excluded,
+        "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
+        "quantize_nodes": n_q, "dequantize_nodes": n_dq,
+        "onnxruntime": _ort_version(), "fp32_sha256": _sha256(model),
+    }
+    return new_info
+
+
+def set_metadata(proto: onnx.ModelProto, spec: ModelSpec, info: Dict[str, Any]) -> None:
+    del proto.metadata_props[:]
+    for key, value in metadata_props(spec, info).items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+
+
+def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str, Any]]:
+    """Step 5: the gate's verdict on the fidelity report (None when no gate was asked)."""
+    if not options.gated:
+        return None
+    checks, passed = [], True
+    if options.min_top1 is not None:
+        ok = report.top1 >= options.min_top1
+        passed &= ok
+        checks.append(f"top-1 {100 * report.top1:.1f}% {'>=' if ok else '<'} {100 * options.min_top1:.1f}%")
+    if options.max_regret_p99 is not None:
+        ok = report.regret_p99 <= options.max_regret_p99
+        passed &= ok
+        checks.append(f"regret p99 {100 * report.regret_p99:.2f}% {'<=' if ok else '>'} {100 * options.max_regret_p99:.2f}%")
+    return {"passed": bool(passed), "min_top1": options.min_top1, "max_regret_p99": options.max_regret_p99,
+            "top1": report.top1, "regret_p99": report.regret_p99, "images": report.images, "checks": checks}
+
+
+def measure(model: Path, candidate: Path, held: States, progress: bool, label: str, backend_b: Optional[str] = None) -> Any:
+    """Decision fidelity of ``candidate`` (reported as ``label``) against the fp32 ``model`` on the held-out states."""
+    from .fidelity import Reference, Side
+
+    a, b = Side(model), Side(candidate, backend_b)
+    try:
+        ref = Reference(a, held[0], held[1], progress)
+        return ref.against(b, label, b.backend_name, progress)
+    finally:
+        a.close()
+        b.close()
+
+
+def write_model(proto: onnx.ModelProto, spec: ModelSpec, info: Dict[str, Any], output: Path) -> None:
+    """Step 6: metadata in, saved atomically beside the target, checked to load and run."""
+    set_metadata(proto, spec, info)
+    with atomic_path(output) as tmp:
+        onnx.save(proto, str(tmp))
+        _check_runs(tmp, spec, info.get("input_name", INPUT_NAME))
 
 
 def calibrate(
@@ -190,68 +351,28 @@ def calibrate(
 ) -> CalibrationResult:
     """Quantize the fp32 edgeq ONNX ``model`` to INT8 QDQ; see the module docstring."""
     t0 = time.perf_counter()
-    options.check()
     model = Path(model)
-    spec, info = read_spec(model)
-    if info.get("precision", "fp32") != "fp32":
-        raise EdgeqError(f"'{model}' is already {info.get('precision')}; calibrate the fp32 export")
-    output = Path(output) if output is not None else default_output(model)
-    if output.suffix != ".onnx":
-        raise EdgeqError(f"output '{output}' must end in .onnx")
-    if output.resolve() == model.resolve():
-        raise EdgeqError(f"output '{output}' would overwrite the input model; choose another path")
-    source = resolve_source(data, spec, options.images + options.heldout, options.seed)
-    calib_idx, held_idx = source.split(options.images, options.heldout, options.seed)
-    validate_items(source, calib_idx + held_idx, spec, progress)
-    input_name = info.get("input_name", INPUT_NAME)
-
+    spec, info, output = check_inputs(model, output, options)
+    calib, held = calibration_states(data, model, spec, options, progress)
     with tempfile.TemporaryDirectory(prefix="edgeq-calib-") as tmpdir:
-        pre = Path(tmpdir) / "pre.onnx"
-        with contextlib.redirect_stdout(io.StringIO()):
-            quant_pre_process(str(model), str(pre))
-        pre_proto = onnx.load(str(pre))
-        excluded = [] if options.quantize_head else head_nodes(pre_proto)
-        qdq = Path(tmpdir) / "qdq.onnx"
-        with progress_bar(f"calibrating ({options.method})", len(calib_idx), progress) as advance:
-            reader = HeightmapCalibrationReader(source, calib_idx, spec, input_name, advance)
-            quantize_qdq(pre, qdq, reader, options, excluded)
+        pre = preprocess_model(model, Path(tmpdir))
+        qdq = Path(tmpdir) / "candidate.onnx"
+        excluded = quantize_candidate(pre, qdq, calib, spec, options, info.get("input_name", INPUT_NAME), progress)
         proto = onnx.load(str(qdq))
-    ops = [n.op_type for n in proto.graph.node]
-    n_q, n_dq = ops.count("QuantizeLinear"), ops.count("DequantizeLinear")
-    if n_q == 0 or n_dq == 0:
-        raise EdgeqError(f"ONNX Runtime inserted no QuantizeLinear/DequantizeLinear nodes into '{model}'")
-    new_info = dict(info)
-    new_info.update(precision="int8-qdq", edgeq_version=__version__)
-    new_info["calibration"] = {
-        "method": options.method,
-        "images": len(calib_idx),
-        "seed": options.seed,
-        "per_channel": options.per_channel,
-        "activations": options.activations,
-        "weights": "int8-sym",
-        "data": source.description,
-        "excluded_nodes": excluded,
-        "heldout": len(held_idx),
-        "quantize_nodes": n_q,
-        "dequantize_nodes": n_dq,
-        "onnxruntime": _ort_version(),
-        "fp32_sha256": _sha256(model),
-    }
-    del proto.metadata_props[:]
-    for key, value in metadata_props(spec, new_info).items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
-    with atomic_path(output) as tmp:
-        onnx.save(proto, str(tmp))
-        _check_runs(tmp, spec, input_name)
-    result = CalibrationResult(output, spec, new_info, 0.0)
-    if held_idx:
-        from .fidelity import compare
-
-        result.fidelity = compare(model, output, Subset(source, held_idx), len(held_idx), options.seed, progress=progress)
-    elif options.heldout:
-        result.note = f"fidelity skipped: all {len(source)} heightmaps of {source.description} went into calibration"
-    result.seconds = time.perf_counter() - t0
+        new_info = calibration_info(model, info, proto, calib, held, options, excluded)
+        report = None
+        if held is not None:
+            set_metadata(proto, spec, new_info)
+            onnx.save(proto, str(qdq))
+            report = measure(model, qdq, held, progress, str(output))
+            new_info["fidelity"] = {k: getattr(report, k) for k in ("images", "top1", "near", "regret_p99", "source")}
+            gate = fidelity_gate(report, options)
+            if gate is not None:
+                new_info["fidelity_gate"] = gate
+    write_model(proto, spec, new_info, output)
+    result = CalibrationResult(output, spec, new_info, time.perf_counter() - t0, report)
+    if held is None and options.heldout:
+        result.note = f"fidelity skipped: all {len(calib[0])} heightmaps of {calib[0].description} went into calibration"
     return result
 
 
@@ -265,7 +386,7 @@ def compute_ranges(pre: Path, reader: HeightmapCalibrationReader, options: Calib
     """
     from onnxruntime.quantization import create_calibrator
 
-    sym = options.activations == "int8-sym"
+    sym = options.act_type == "int8-sym"
     extra: Dict[str, Any] = {"symmetric": sym}
     if options.method == "entropy":
         extra.update(num_bins=2048, num_quantized_bins=128)
@@ -297,7 +418,7 @@ def quantize_qdq(
     cache = cache or out.with_name(out.stem + ".ranges.json")
     if not cache.exists():
         save_tensors_data(compute_ranges(pre, reader, options, out.parent), cache)
-    sym = options.activations == "int8-sym"
+    sym = options.act_type == "int8-sym"
     with contextlib.redirect_stdout(io.StringIO()):
         quantize_static(
             str(pre),

@@ -1,33 +1,59 @@
 """Decision fidelity: does model B choose what model A chooses, and what does B's choice cost A?
 
-For each heightmap both models run the full decision step (:class:`~edgeq.runtime.preprocess.Preprocessor`,
-ONNX Runtime, :class:`~edgeq.runtime.postprocess.Postprocessor`) and we measure
+Both sides run the full decision step of the runtime: :class:`~edgeq.runtime.preprocess.Preprocessor`,
+any backend of the table (``edgeq.runtime.backends.create``: ``ort-fp32``, ``ort-int8``,
+``openvino``, ``trt-int8``, ``torch`` ...), :class:`~edgeq.runtime.postprocess.Postprocessor`
+(its argmax and its full-Q upsampling). Per heightmap we record
 
-- top-1 agreement: the same action (primitive, rotation and pixel);
-- near agreement: the same primitive and rotation, pixel within 2 px (Euclidean);
-- relative Q regret: ``(Q_A(a*) - Q_A(b*)) / (max Q_A - min Q_A)``: what A loses by executing
-  B's action, as a fraction of the range of A's Q volume (0 when they agree);
-- max / mean absolute Q error over the full ``(2, K, H, W)`` maps, also relative to A's range.
+- top-1: the same action (primitive, rotation and pixel); near: same primitive and rotation,
+  pixel within ``NEAR_PX`` (Euclidean); same primitive; same rotation within one step (circular);
+- regret ``(Q_A(a*) - Q_A(b*)) / (max Q_A - min Q_A)``: what A loses by executing B's action,
+  as a share of the range of A's Q volume (0 when they agree);
+- the fp32 margin ``(Q_A(a*) - Q_A(runner-up)) / range``, the runner-up being A's best action
+  that is not *near* a*: how close A's decision is to a tie, so disagreements can be split into
+  near-ties and real ones (:data:`MARGIN_BINS`);
+- max / mean ``|Q_A - Q_B|`` over the full ``(2, K, H, W)`` volume.
 
-Torch-free (numpy, OpenCV, ONNX Runtime): it runs where the runtime runs.
+Top-1 and near come with a 95 % Wilson interval, the regret p99 with a bootstrap interval.
+Torch-free.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
 from ..fileio import atomic_write_text
-from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..runtime.action import Action
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
+from ..runtime.spec import ModelSpec
+from .stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 
 NEAR_PX = 2.0
+CONTRACT = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
+Key = Tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class StateStats:
+    """Fidelity figures of one heightmap (see the module docstring)."""
+
+    top1: bool
+    near: bool
+    same_primitive: bool
+    same_rotation: bool
+    regret: float
+    margin: float
+    abs_max: float
+    abs_sum: float
+    rel_mean: float
+    cells: int
 
 
 @dataclass(frozen=True)
@@ -36,65 +62,202 @@ class FidelityReport:
     b: str
     source: str
     images: int
-    top1: float  # fraction of heightmaps with the same action
-    near: float  # same primitive and rotation, pixel within NEAR_PX
+    top1: float
+    near: float
     same_primitive: float
-    regret_mean: float  # relative Q regret, mean over heightmaps
+    same_rotation: float
+    regret_mean: float  # regret as a share of A's Q range
     regret_p95: float
+    regret_p99: float
     regret_max: float
-    q_abs_max: float  # max |Q_A - Q_B| over all maps
+    q_abs_max: float
     q_abs_mean: float
-    q_rel_mean: float  # mean |Q_A - Q_B| / range of Q_A, averaged over heightmaps
+    q_rel_mean: float  # mean |Q_A - Q_B| / range of Q_A
+    margin_median: float  # fp32 margin of A's decision, share of the range
+    top1_ci: Tuple[float, float] = (0.0, 1.0)  # 95 % Wilson
+    near_ci: Tuple[float, float] = (0.0, 1.0)
+    regret_p99_ci: Tuple[float, float] = (0.0, 0.0)  # 95 % bootstrap
+    by_margin: List[Dict[str, Any]] = field(default_factory=list)  # margin bin -> n, top1, near, regret
+    backend_a: str = ""
+    backend_b: str = ""
 
     def describe(self) -> str:
-        return (
-            f"decision fidelity of {Path(self.b).name} vs {Path(self.a).name} on {self.images} held-out heightmaps "
-            f"({self.source}):\n"
-            f"  top-1 action agreement {100 * self.top1:.1f}%, near (same primitive+rotation, <= {NEAR_PX:g} px) "
-            f"{100 * self.near:.1f}%, same primitive {100 * self.same_primitive:.1f}%\n"
-            f"  relative Q regret mean {self.regret_mean:.4f}, p95 {self.regret_p95:.4f}, max {self.regret_max:.4f}\n"
-            f"  |Q error| max {self.q_abs_max:.4g}, mean {self.q_abs_mean:.4g} ({100 * self.q_rel_mean:.2f}% of the Q range)"
-        )
+        lo, hi = self.top1_ci
+        lines = [
+            f"decision fidelity of {Path(self.b).name} ({self.backend_b}) vs {Path(self.a).name} ({self.backend_a}) "
+            f"on {self.images} held-out heightmaps ({self.source}):",
+            f"  top-1 action agreement {100 * self.top1:.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f}), "
+            f"near (same primitive+rotation, <= {NEAR_PX:g} px) {100 * self.near:.1f}% "
+            f"(CI {100 * self.near_ci[0]:.1f}-{100 * self.near_ci[1]:.1f}), "
+            f"same primitive {100 * self.same_primitive:.1f}%, same rotation +-1 {100 * self.same_rotation:.1f}%",
+            f"  regret (share of the Q range) mean {100 * self.regret_mean:.2f}%, p95 {100 * self.regret_p95:.2f}%, "
+            f"p99 {100 * self.regret_p99:.2f}% (CI {100 * self.regret_p99_ci[0]:.2f}-{100 * self.regret_p99_ci[1]:.2f}), "
+            f"max {100 * self.regret_max:.2f}%",
+            f"  |Q error| max {self.q_abs_max:.4g}, mean {self.q_abs_mean:.4g} ({100 * self.q_rel_mean:.2f}% of the Q range); "
+            f"fp32 margin median {100 * self.margin_median:.2f}% of the range",
+            "  agreement by fp32 margin:  " + "; ".join(
+                f"{b['bin']}: {b['n']} states, top-1 {100 * b['top1']:.0f}%, near {100 * b['near']:.0f}%"
+                for b in self.by_margin if b["n"]),
+        ]
+        return "\n".join(lines)
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
 
 
-class _Model:
-    """One ONNX model with its spec, run on CPU by ONNX Runtime."""
+def default_backend(path: Union[str, Path]) -> str:
+    """ONNX Runtime for the file's precision (``ort-fp32`` / ``ort-int8``); ``torch`` for a checkpoint."""
+    from ..runtime.backends import model_precision
 
-    def __init__(self, path: Union[str, Path]) -> None:
-        import onnxruntime as ort
+    if Path(path).suffix.lower() == ".pt":
+        return "torch"
+    return "ort-int8" if model_precision(path) == "int8-qdq" else "ort-fp32"
+
+
+class Side:
+    """One model on one backend of the runtime's table."""
+
+    def __init__(self, path: Union[str, Path], backend: Optional[str] = None, threads: Optional[int] = None) -> None:
+        from ..runtime.backends import create
 
         self.path = Path(path)
-        self.spec, self.info = read_spec(self.path)
-        self.sess = ort.InferenceSession(str(self.path), providers=["CPUExecutionProvider"])
-        self.input_name = self.info.get("input_name", INPUT_NAME)
-        self.output_name = self.info.get("output_name", OUTPUT_NAME)
+        self.backend_name = backend or default_backend(path)
+        self.backend, self.spec, self.info = create(self.backend_name, self.path, threads)
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        return self.sess.run([self.output_name], {self.input_name: batch})[0]
+        return self.backend.infer(batch)
+
+    def close(self) -> None:
+        self.backend.close()
 
 
-def full_q(post: Postprocessor, coarse: np.ndarray) -> np.ndarray:
-    """``Postprocessor.full_q`` as two plain matrix products (one BLAS call each, ~50x faster
-    than numpy's batched matmul over the (2, K) stack)."""
-    p, k, o, _ = coarse.shape
-    h, w = post.Ay.shape[0], post.Ax.shape[0]
-    t = coarse.reshape(p * k * o, o) @ post.Ax.T  # (p*k*o, W): columns upsampled
-    t = t.reshape(p * k, o, w).transpose(1, 0, 2).reshape(o, p * k * w)
-    q = post.Ay @ t  # (H, p*k*W)
-    return np.ascontiguousarray(q.reshape(h, p * k, w).transpose(1, 0, 2)).reshape(p, k, h, w)
-
-
-def _same_contract(a: _Model, b: _Model) -> None:
-    keys = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
-    diff = [k for k in keys if getattr(a.spec, k) != getattr(b.spec, k)]
+def same_contract(a: Side, b: Side) -> None:
+    diff = [k for k in CONTRACT if getattr(a.spec, k) != getattr(b.spec, k)]
     if diff:
         raise EdgeqError(
             f"'{a.path}' and '{b.path}' differ in {', '.join(f'{k} ({getattr(a.spec, k)} vs {getattr(b.spec, k)})' for k in diff)}; "
             "compare models that take the same heightmaps"
         )
+
+
+def margin_of(q: np.ndarray, key: Key) -> float:
+    """``Q[key]`` minus the best value not near ``key`` (same primitive+rotation within NEAR_PX)."""
+    p, k, r, c = key
+    flat = q.reshape(q.shape[0] * q.shape[1], -1).max(axis=1)
+    flat[p * q.shape[1] + k] = -np.inf
+    sl = q[p, k].copy()
+    rad = int(np.floor(NEAR_PX))
+    r0, r1, c0, c1 = max(r - rad, 0), min(r + rad + 1, sl.shape[0]), max(c - rad, 0), min(c + rad + 1, sl.shape[1])
+    yy, xx = np.mgrid[r0:r1, c0:c1]
+    disk = np.hypot(yy - r, xx - c) <= NEAR_PX
+    sl[r0:r1, c0:c1][disk] = -np.inf
+    return float(q[key]) - max(float(flat.max()), float(sl.max()))
+
+
+def state_stats(post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b: np.ndarray, key_b: Key) -> StateStats:
+    """Compare two decisions on one heightmap from their coarse maps ``(2, K, o, o)`` and argmax keys."""
+    qa, qb = post.full_q(coarse_a), post.full_q(coarse_b)
+    span = float(qa.max() - qa.min()) or 1.0
+    err = np.abs(qa - qb)
+    k = post.K
+    dk = abs(key_a[1] - key_b[1]) % k
+    return StateStats(
+        top1=key_a == key_b,
+        near=key_a[:2] == key_b[:2] and float(np.hypot(key_a[2] - key_b[2], key_a[3] - key_b[3])) <= NEAR_PX,
+        same_primitive=key_a[0] == key_b[0],
+        same_rotation=min(dk, k - dk) <= 1,
+        regret=(float(qa[key_a]) - float(qa[key_b])) / span,
+        margin=margin_of(qa, key_a) / span,
+        abs_max=float(err.max()),
+        abs_sum=float(err.sum(dtype=np.float64)),
+        rel_mean=float(err.mean(dtype=np.float64)) / span,
+        cells=int(err.size),
+    )
+
+
+class Reference:
+    """Model A's decisions on a fixed list of heightmaps, computed once, to compare many B's against."""
+
+    def __init__(self, side: Side, source: Any, indices: Sequence[int], progress: bool = False) -> None:
+        from ..progress import progress_bar
+
+        self.side, self.source, self.indices = side, source, [int(i) for i in indices]
+        self.spec: ModelSpec = side.spec
+        self.pre, self.post = Preprocessor(self.spec), Postprocessor(self.spec)
+        self.decisions: List[Tuple[np.ndarray, Key]] = []
+        with progress_bar(f"reference decisions ({side.backend_name})", len(self.indices), progress) as advance:
+            for i in self.indices:
+                act, coarse = self._decide(side, i)
+                self.decisions.append((coarse, act.key()))
+                advance(1)
+
+    def _decide(self, side: Any, i: int) -> Tuple[Action, np.ndarray]:
+        color, depth = self.source.check(i, self.spec.heightmap_size)
+        return self.post.decide(side(self.pre(color, depth)), depth)
+
+    def against(self, b: Any, label: str, backend_b: str = "", progress: bool = False) -> FidelityReport:
+        """Fidelity of ``b`` (a :class:`Side` or any ``batch -> (K, 2, o, o)`` callable) against A."""
+        from ..progress import progress_bar
+
+        stats: List[StateStats] = []
+        with progress_bar(f"comparing decisions ({label})", len(self.indices), progress) as advance:
+            for i, (coarse_a, key_a) in zip(self.indices, self.decisions):
+                act_b, coarse_b = self._decide(b, i)
+                stats.append(state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key()))
+                advance(1)
+        return summarize(str(self.side.path), label, self.source.description, stats, self.side.backend_name, backend_b)
+
+
+def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: str = "", backend_b: str = "") -> FidelityReport:
+    """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
+    if not stats:
+        raise EdgeqError("no heightmaps to compare")
+    n = len(stats)
+    r = np.asarray([s.regret for s in stats])
+    top1 = np.asarray([s.top1 for s in stats])
+    near = np.asarray([s.near for s in stats])
+    margins = np.asarray([s.margin for s in stats])
+    return FidelityReport(
+        a=a, b=b, source=source, images=n,
+        top1=float(top1.mean()), near=float(near.mean()),
+        same_primitive=float(np.mean([s.same_primitive for s in stats])),
+        same_rotation=float(np.mean([s.same_rotation for s in stats])),
+        regret_mean=float(r.mean()), regret_p95=float(np.percentile(r, 95)), regret_p99=float(np.percentile(r, 99)),
+        regret_max=float(r.max()),
+        q_abs_max=max(s.abs_max for s in stats),
+        q_abs_mean=sum(s.abs_sum for s in stats) / sum(s.cells for s in stats),
+        q_rel_mean=float(np.mean([s.rel_mean for s in stats])),
+        margin_median=float(np.median(margins)),
+        top1_ci=wilson(int(top1.sum()), n), near_ci=wilson(int(near.sum()), n),
+        regret_p99_ci=bootstrap_ci(r, lambda x: float(np.percentile(x, 99))),
+        by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
+        backend_a=backend_a, backend_b=backend_b,
+    )
+
+
+def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_images: int, seed: int,
+                   progress: bool = False) -> Any:
+    """Held-out heightmaps: ``"sim"`` = policy states of A (held-out stream of ``seed``), ``"synth"`` /
+    None = synthetic tabletops (seed ``seed + 1000``), a folder, or a HeightmapSource."""
+    from ..data import HeightmapSource, SynthSource, open_source
+
+    if isinstance(data, HeightmapSource):
+        return data
+    if data is None or str(data) == "synth":
+        return SynthSource(n_images, seed + 1000, spec.heightmap_size, spec.resolution, spec.workspace)
+    if str(data) == "sim":
+        from ..data.policy_states import HELDOUT_OFFSET, policy_states
+
+        return policy_states(_fp32_onnx(model_a), n_images, seed + HELDOUT_OFFSET, progress=progress)
+    return open_source(data)
+
+
+def _fp32_onnx(path: Union[str, Path]) -> Path:
+    """The reference policy that plays in the simulator must be an edgeq ONNX file."""
+    path = Path(path)
+    if path.suffix.lower() != ".onnx":
+        raise EdgeqError(f"--data sim rolls out an exported ONNX model; '{path.name}' is not one (run `edgeq export` first)")
+    return path
 
 
 def compare(
@@ -104,97 +267,33 @@ def compare(
     n_images: int = 100,
     seed: int = 0,
     progress: bool = False,
+    backend_a: Optional[str] = None,
+    backend_b: Optional[str] = None,
 ) -> FidelityReport:
     """Decision fidelity of model B against reference A on ``n_images`` heightmaps drawn with ``seed``.
 
-    ``source``: a :class:`~edgeq.data.HeightmapSource`, a data folder, or None for synthetic
-    tabletops (seed ``seed + 1000``, so not the scenes a default calibration used).
+    ``source``: see :func:`resolve_states`; the backends default to :func:`default_backend`.
     """
-    from ..data import HeightmapSource, SynthSource, open_source
-    from ..progress import progress_bar
-
     if not isinstance(n_images, int) or n_images < 1:
         raise EdgeqError(f"--images {n_images!r} must be a whole number >= 1")
-    a, b = _Model(a_path), _Model(b_path)
-    _same_contract(a, b)
-    spec = a.spec
-    if source is None:
-        source = SynthSource(n_images, seed + 1000, spec.heightmap_size, spec.resolution, spec.workspace)
-    elif not isinstance(source, HeightmapSource):
-        source = open_source(source)
-    indices = source.draw(n_images, seed)
-    pre, post = Preprocessor(spec), Postprocessor(spec)
-    stats: List[ImageStats] = []
-    with progress_bar("comparing decisions", len(indices), progress) as advance:
-        for i in indices:
-            color, depth = source.check(i, spec.heightmap_size)
-            x = pre(color, depth)
-            stats.append(image_stats(post, depth, a(x), b(x)))
-            advance(1)
-    return summarize(str(a.path), str(b.path), source.description, stats)
+    a = Side(a_path, backend_a)
+    b = Side(b_path, backend_b)
+    try:
+        same_contract(a, b)
+        states = resolve_states(source, a_path, a.spec, n_images, seed, progress)
+        indices = states.draw(n_images, seed) if len(states) != n_images else list(range(n_images))
+        ref = Reference(a, states, indices, progress)
+        return ref.against(b, str(b.path), b.backend_name, progress)
+    finally:
+        a.close()
+        b.close()
 
 
-@dataclass(frozen=True)
-class ImageStats:
-    """Fidelity figures of one heightmap (see :func:`summarize`)."""
-
-    top1: bool
-    near: bool
-    same_primitive: bool
-    regret: float
-    abs_max: float
-    abs_sum: float
-    rel_mean: float
-    cells: int
-
-
-def image_stats(post: Postprocessor, depth: np.ndarray, out_a: np.ndarray, out_b: np.ndarray) -> ImageStats:
-    """Compare two networks' outputs ``(K, 2, o, o)`` on one heightmap, through the decision step."""
-    act_a, coarse_a = post.decide(out_a, depth)
-    act_b, coarse_b = post.decide(out_b, depth)
-    qa, qb = full_q(post, coarse_a), full_q(post, coarse_b)
-    ka, kb = act_a.key(), act_b.key()
-    span = float(qa.max() - qa.min()) or 1.0
-    err = np.abs(qa - qb)
-    return ImageStats(
-        top1=ka == kb,
-        near=ka[:2] == kb[:2] and float(np.hypot(ka[2] - kb[2], ka[3] - kb[3])) <= NEAR_PX,
-        same_primitive=ka[0] == kb[0],
-        regret=(float(qa[ka]) - float(qa[kb])) / span,
-        abs_max=float(err.max()),
-        abs_sum=float(err.sum(dtype=np.float64)),
-        rel_mean=float(err.mean(dtype=np.float64)) / span,
-        cells=int(err.size),
-    )
-
-
-def summarize(a: str, b: str, source: str, stats: List[ImageStats]) -> FidelityReport:
-    """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
-    if not stats:
-        raise EdgeqError("no heightmaps to compare")
-    r = np.asarray([s.regret for s in stats])
-    return FidelityReport(
-        a=a, b=b, source=source, images=len(stats),
-        top1=float(np.mean([s.top1 for s in stats])),
-        near=float(np.mean([s.near for s in stats])),
-        same_primitive=float(np.mean([s.same_primitive for s in stats])),
-        regret_mean=float(r.mean()), regret_p95=float(np.percentile(r, 95)), regret_max=float(r.max()),
-        q_abs_max=max(s.abs_max for s in stats),
-        q_abs_mean=sum(s.abs_sum for s in stats) / sum(s.cells for s in stats),
-        q_rel_mean=float(np.mean([s.rel_mean for s in stats])),
-    )
-
-
-def compare_cli(
-    a_path: Union[str, Path],
-    b_path: Union[str, Path],
-    data: Optional[Union[str, Path]],
-    n_images: int,
-    seed: int,
-    json_path: Optional[Union[str, Path]] = None,
-) -> FidelityReport:
+def compare_cli(a_path: Union[str, Path], b_path: Union[str, Path], data: Any, n_images: int, seed: int,
+                json_path: Optional[Union[str, Path]] = None, backend_a: Optional[str] = None,
+                backend_b: Optional[str] = None) -> FidelityReport:
     """:func:`compare` with a progress bar, optionally writing the report as JSON (atomically)."""
-    report = compare(a_path, b_path, data, n_images, seed, progress=True)
+    report = compare(a_path, b_path, data, n_images, seed, True, backend_a, backend_b)
     if json_path is not None:
         atomic_write_text(json_path, json.dumps(report.to_dict(), indent=2, sort_keys=True) + "\n")
     return report

@@ -1,163 +1,113 @@
-"""Measure decision fidelity over quantization settings, to choose :func:`calibrate`'s defaults.
+"""Measure decision fidelity and speed over quantization settings, to choose the defaults.
 
-Grid: range method x activation type x per-channel weights x head (float or quantized). Each
-method and activation type is calibrated once (ORT's calibration cache), so ranges are the same
-across the other settings; the fp32 reference outputs on the held-out heightmaps are computed once. Prints a
-markdown table (docs/quantization.md holds the measured one)::
+Rows: calibration data (policy states ``sim`` / ``synth`` / a folder) x range method x activation
+type x float layers. Every row is measured against the same fp32 decisions on the same held-out
+policy states (the ``sim`` held-out stream, never calibration states); ranges are computed once
+per (data, method, activations). Prints a markdown table and writes JSON (docs/quantization.md)::
 
-    python -m edgeq.quant.sweep MODEL.onnx --images 200 --heldout 100 [--data DIR] [--seed 0]
+    python -m edgeq.quant.sweep MODEL.onnx --images 200 --heldout 300 \\
+        --row sim,percentile,int8-sym --row synth,percentile,int8-sym --row sim,percentile,uint8,/conv/Conv
 
-Latency is the mean ONNX Runtime time of one K-rotation batch on this machine, measured inside
-the fidelity loop: a rough figure (busy shared CPUs), not a benchmark.
+Speed: every row's file and the fp32 file through ONNX Runtime (and OpenVINO when installed),
+interleaved, median ms per 16-rotation batch, with the load average (:mod:`edgeq.quant.speed`).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
+import json
+import os
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-import numpy as np
-import onnx
-import onnxruntime as ort
-from onnxruntime.quantization.shape_inference import quant_pre_process
+from ..data.policy_states import HELDOUT_OFFSET, policy_states
+from ..fileio import atomic_write_text
+from ..runtime.onnx_meta import read_spec
+from .calibrate import CalibrationOptions, calibration_states
+from .fidelity import Reference, Side
+from .mixed import Workbench, speed_cost
 
-from ..progress import progress_bar
-from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from ..runtime.postprocess import Postprocessor
-from ..runtime.preprocess import Preprocessor
-from .calibrate import (
-    METHODS,
-    CalibrationOptions,
-    HeightmapCalibrationReader,
-    head_nodes,
-    quantize_qdq,
-    resolve_source,
-)
-from .fidelity import FidelityReport, ImageStats, image_stats, summarize
+Row = Tuple[str, str, str, Tuple[str, ...]]  # data, method, activations, float nodes
 
 
-@dataclass(frozen=True)
-class SweepRow:
-    options: CalibrationOptions
-    report: FidelityReport
-    ms_per_step: float
-    calib_seconds: float
+def parse_row(text: str) -> Row:
+    parts = text.split(",")
+    return (parts[0], parts[1], parts[2], tuple(p for p in parts[3:] if p))
 
 
-def sweep(
-    model: Union[str, Path],
-    data: Optional[Union[str, Path]] = None,
-    images: int = 200,
-    heldout: int = 100,
-    seed: int = 0,
-    grid: Optional[Sequence[Tuple[str, str, bool, bool]]] = None,
-    progress: bool = True,
-) -> List[SweepRow]:
-    """Quantize ``model`` with every setting of ``grid`` (default :func:`default_grid`) against fp32."""
-    spec, info = read_spec(model)
-    source = resolve_source(data, spec, images + heldout, seed)
-    calib_idx, held_idx = source.split(images, heldout, seed)
-    pre, post = Preprocessor(spec), Postprocessor(spec)
-    name_in = info.get("input_name", INPUT_NAME)
-    name_out = info.get("output_name", OUTPUT_NAME)
-    fp32 = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    ref, depths = [], []
-    with progress_bar("fp32 reference", len(held_idx), progress) as advance:
-        for i in held_idx:
-            color, depth = source.check(i, spec.heightmap_size)
-            ref.append(fp32.run([name_out], {name_in: pre(color, depth)})[0])
-            depths.append(depth)
-            advance(1)
-    rows: List[SweepRow] = []
+def sweep(model: Path, rows: Sequence[Row], images: int, heldout: int, seed: int = 0) -> Dict[str, Any]:
+    """Fidelity (+ speed) of every row against fp32 on ``heldout`` held-out policy states."""
+    spec, _ = read_spec(model)
+    held_states = policy_states(model, heldout, seed + HELDOUT_OFFSET, progress=True)
+    held = (held_states, list(range(len(held_states))))
+    fp32 = Side(model)
+    reference = Reference(fp32, held[0], held[1], progress=True)
+    out: List[Dict[str, Any]] = []
+    files: Dict[str, Path] = {}
     with tempfile.TemporaryDirectory(prefix="edgeq-sweep-") as tmp:
-        tmpdir = Path(tmp)
-        pre_path = tmpdir / "pre.onnx"
-        with contextlib.redirect_stdout(io.StringIO()):
-            quant_pre_process(str(model), str(pre_path))
-        heads = head_nodes(onnx.load(str(pre_path)))
-        for method, act, per_channel, quantize_head in grid or default_grid():
-            cache = tmpdir / f"{method}-{act}.ranges.json"
-            opts = CalibrationOptions(images, method, per_channel, quantize_head, act, seed, heldout)
-            out = tmpdir / "q.onnx"
+        benches: Dict[Tuple[str, str, str], Workbench] = {}
+        for data, method, act, float_nodes in rows:
+            key = (data, method, act)
+            opts = CalibrationOptions(images=images, method=method, activations=act, seed=seed, heldout=0,
+                                      target="cpu" if act == "uint8" else "tensorrt")
             t0 = time.perf_counter()
-            with progress_bar(f"calibrating {method}", len(calib_idx), progress and not cache.exists()) as advance:
-                reader = HeightmapCalibrationReader(source, calib_idx, spec, name_in, advance)
-                quantize_qdq(pre_path, out, reader, opts, [] if quantize_head else heads, cache)
-            calib_s = time.perf_counter() - t0
-            sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-            stats: List[ImageStats] = []
-            spent = 0.0
-            label = f"{method} {act} pc={per_channel} head={'int8' if quantize_head else 'fp32'}"
-            with progress_bar(label, len(held_idx), progress) as advance:
-                for i, out_a, depth in zip(held_idx, ref, depths):
-                    x = pre(*source.check(i, spec.heightmap_size))
-                    t1 = time.perf_counter()
-                    out_b = sess.run([name_out], {name_in: x})[0]
-                    spent += time.perf_counter() - t1
-                    stats.append(image_stats(post, depth, out_a, out_b))
-                    advance(1)
-            report = summarize(str(model), label, source.description, stats)
-            rows.append(SweepRow(opts, report, 1000 * spent / max(len(held_idx), 1), calib_s))
-    return rows
+            if key not in benches:
+                calib, _ = calibration_states(data, model, spec, opts, progress=True)
+                d = Path(tmp) / f"b{len(benches)}"
+                d.mkdir()
+                benches[key] = Workbench(model, calib, held, opts, d, progress=True, reference=reference)
+            bench = benches[key]
+            variant, path = bench.evaluate(float_nodes)
+            name = f"{data}-{method}-{act}" + ("-f" + "+".join(n.strip("/").split("/")[0] for n in float_nodes) if float_nodes else "")
+            files[name] = path
+            out.append({"name": name, "data": data, "method": method, "activations": act,
+                        "float_nodes": list(float_nodes), "seconds": time.perf_counter() - t0,
+                        "report": variant.report.to_dict(), "load_1min": os.getloadavg()[0]})
+        speed = speed_cost(model, files, spec)
+    fp32.close()
+    return {"model": str(model), "heldout": held_states.description, "images": images, "rows": out, "speed": speed}
 
 
-def default_grid() -> List[Tuple[str, str, bool, bool]]:
-    """(method, activations, per_channel, quantize_head): method x per-channel x head with TensorRT's
-    symmetric int8 activations, then asymmetric uint8 activations for min-max."""
-    grid = [(m, "int8-sym", pc, qh) for m in METHODS for pc in (True, False) for qh in (False, True)]
-    grid += [("minmax", "uint8", True, qh) for qh in (False, True)]
-    return grid
-
-
-def markdown(rows: List[SweepRow], fp32_ms: Optional[float] = None) -> str:
-    """The sweep as a markdown table, best top-1 agreement first within each method."""
-    head = (
-        "| method | activations | per-channel | head | top-1 % | near % | regret mean | regret p95 | "
-        "\\|dQ\\| mean % of range | ms / 16-batch |\n|---|---|---|---|---|---|---|---|---|---|"
-    )
-    lines = [head]
-    for r in rows:
-        o, f = r.options, r.report
+def markdown(result: Dict[str, Any]) -> str:
+    """The sweep as a markdown table."""
+    ms = result["speed"]["ms"]
+    lines = ["| calibration data | method | activations | float layers | top-1 % (95% CI) | near % | same prim. % | "
+             "regret mean % | p95 % | p99 % | max % | ORT ms | OpenVINO ms |", "|" + "---|" * 13]
+    for r in result["rows"]:
+        f = r["report"]
+        ort_ms, ov_ms = _ms(ms, r["name"], "ort-int8"), _ms(ms, r["name"], "openvino")
         lines.append(
-            f"| {o.method} | {o.activations} | {'on' if o.per_channel else 'off'} | "
-            f"{'int8' if o.quantize_head else 'float'} | {100 * f.top1:.1f} | {100 * f.near:.1f} | "
-            f"{f.regret_mean:.4f} | {f.regret_p95:.4f} | {100 * f.q_rel_mean:.2f} | {r.ms_per_step:.0f} |"
+            f"| {r['data']} | {r['method']} | {r['activations']} | {','.join(r['float_nodes']) or 'none'} | "
+            f"{100 * f['top1']:.1f} ({100 * f['top1_ci'][0]:.1f}-{100 * f['top1_ci'][1]:.1f}) | {100 * f['near']:.1f} | "
+            f"{100 * f['same_primitive']:.1f} | {100 * f['regret_mean']:.2f} | {100 * f['regret_p95']:.2f} | "
+            f"{100 * f['regret_p99']:.2f} | {100 * f['regret_max']:.2f} | {ort_ms} | {ov_ms} |"
         )
-    if fp32_ms is not None:
-        lines.append(f"\nfp32 reference: {fp32_ms:.0f} ms / 16-batch on the same machine.")
+    sp = result["speed"]
+    lines.append(f"\nfp32: ORT {_ms(ms, 'fp32', 'ort-fp32')} ms, OpenVINO {_ms(ms, 'fp32', 'openvino')} ms; load average during the speed runs {sp['load_1min']}"
+                 + (" (UNDER LOAD: ratios only)" if sp["under_load"] else ""))
     return "\n".join(lines)
 
 
-def _fp32_ms(model: Path, spec_input: int, k: int, repeats: int = 5) -> float:
-    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    x = np.zeros((k, 4, spec_input, spec_input), dtype=np.float32)
-    sess.run(None, {sess.get_inputs()[0].name: x})
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        sess.run(None, {sess.get_inputs()[0].name: x})
-    return 1000 * (time.perf_counter() - t0) / repeats
+def _ms(ms: Dict[str, float], name: str, backend: str) -> str:
+    v = ms.get(f"{name} [{backend}]")
+    return "-" if v is None else f"{v:.1f}"
 
 
 def main(argv: Optional[List[str]] = None) -> None:
     p = argparse.ArgumentParser(prog="python -m edgeq.quant.sweep", description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path)
     p.add_argument("--images", type=int, default=200)
-    p.add_argument("--heldout", type=int, default=100)
-    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--heldout", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--row", action="append", type=parse_row, required=True, help="data,method,activations[,float node...]")
+    p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    t0 = time.perf_counter()
-    rows = sweep(args.model, args.data, args.images, args.heldout, args.seed)
-    spec, _ = read_spec(args.model)
-    print(markdown(rows, _fp32_ms(args.model, spec.input_size, spec.num_rotations)))
-    print(f"\n{len(rows)} settings, {args.images} calibration + {args.heldout} held-out heightmaps "
-          f"({rows[0].report.source}), {time.perf_counter() - t0:.0f} s")
+    result = sweep(args.model, args.row, args.images, args.heldout, args.seed)
+    if args.json:
+        atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")
+    print(markdown(result))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,175 @@
+"""Policy states: the heightmaps a reference policy itself visits in the simulator.
+
+Decision fidelity and calibration should be measured where the policy acts, not on arbitrary
+tabletops: :func:`policy_states` plays the reference (fp32) model greedily in
+:class:`edgeq.sim.SimEnv` (the runtime's second-best rule: an exact repeat of the previous
+action is replaced by the runner-up; VPG's reset rule: empty table or more than 10 actions
+without reward) and records every heightmap it decided on. A seed names one stream of
+rollouts; :data:`HELDOUT_OFFSET` separates the held-out streams (fidelity) from the
+calibration / training streams, so they never share a scene.
+
+Rolling out costs a network call and a physics step per state, so the states are cached in one
+compressed ``.npz`` per (model file, scenes, seed) in ``cache_dir`` (default: a
+``policy-states`` folder beside the model); a cache holding at least the asked number is reused.
+Needs pybullet (the ``sim`` extra); torch-free.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+import numpy as np
+
+from ..errors import EdgeqError, choice_error
+from ..fileio import atomic_path
+from .source import Heightmap, HeightmapSource
+
+SCENES = ("random", "scenarios")
+HELDOUT_OFFSET = 100_000  # held-out stream of seed s: s + HELDOUT_OFFSET (calibration uses s)
+SCENARIO_ACTIONS = 30  # actions per scenario episode before the next scenario (scenes="scenarios")
+PathLike = Union[str, Path]
+
+
+class PolicyStates(HeightmapSource):
+    """Heightmaps held in memory (``colors (N, H, W, 3) uint8``, ``depths (N, H, W) float32``)."""
+
+    def __init__(self, colors: np.ndarray, depths: np.ndarray, description: str, meta: Optional[Dict[str, Any]] = None) -> None:
+        if len(colors) != len(depths):
+            raise EdgeqError(f"{len(colors)} colour and {len(depths)} depth heightmaps; expected the same number")
+        self.colors, self.depths = colors, depths
+        self.description = description
+        self.meta = dict(meta or {})
+
+    def __len__(self) -> int:
+        return len(self.colors)
+
+    def _load(self, index: int) -> Heightmap:
+        return self.colors[index], self.depths[index]
+
+    def head(self, n: int) -> PolicyStates:
+        """The first ``n`` states (a stream's prefix is the same rollout)."""
+        if n > len(self):
+            raise EdgeqError(f"asked for {n} policy states but {self.description} has {len(self)}")
+        meta = dict(self.meta, count=n)
+        return PolicyStates(self.colors[:n], self.depths[:n], _describe(meta), meta)
+
+
+@dataclass(frozen=True)
+class RolloutOptions:
+    """How :func:`rollout_states` plays: scene kind, objects per random scene, backend of the model."""
+
+    scenes: str = "random"  # random: VPG's randomly dropped blocks | scenarios: the 10 shipped test scenes
+    num_objects: int = 10
+    backend: str = "ort-fp32"
+
+    def check(self) -> None:
+        if self.scenes not in SCENES:
+            raise choice_error("policy-state scenes", self.scenes, SCENES)
+
+
+def _describe(meta: Dict[str, Any]) -> str:
+    return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
+            f"({meta['scenes']} scenes, seed {meta['seed']})")
+
+
+def rollout_states(model: PathLike, count: int, seed: int, options: RolloutOptions = RolloutOptions(),
+                   progress: bool = False) -> PolicyStates:
+    """Play ``model`` greedily in the simulator until ``count`` heightmaps were decided on."""
+    from ..progress import progress_bar
+    from ..runtime.runtime import Runtime
+    from ..sim import SimEnv, list_scenarios, should_reset
+
+    options.check()
+    if not isinstance(count, int) or count < 1:
+        raise EdgeqError(f"number of policy states {count!r} must be a whole number >= 1")
+    rt = Runtime(model, backend=options.backend)
+    s = rt.spec
+    colors: List[np.ndarray] = []
+    depths: List[np.ndarray] = []
+    names = list_scenarios() if options.scenes == "scenarios" else []
+    with rt, SimEnv(seed=seed, num_objects=options.num_objects, workspace=s.workspace, resolution=s.resolution,
+                    heightmap_size=s.heightmap_size) as env, \
+            progress_bar(f"rolling out {Path(model).name} (seed {seed})", count, progress) as advance:
+        episode = 0
+        while len(colors) < count:
+            _new_scene(env, names, episode, seed)
+            rt.reset()
+            dry = actions = 0
+            color, depth = env.heightmap()
+            while len(colors) < count:
+                colors.append(color)
+                depths.append(depth)
+                advance(1)
+                result = env.execute(rt.step(color, depth))
+                actions += 1
+                dry = 0 if result.success else dry + 1
+                color, depth = env.heightmap()
+                if should_reset(depth, dry) or env.objects_outside_workspace() or (names and actions >= SCENARIO_ACTIONS):
+                    break
+            episode += 1
+    meta = {"model": str(model), "model_sha256": _sha256(model), "seed": seed, "count": count,
+            "scenes": options.scenes, "num_objects": options.num_objects, "backend": options.backend,
+            "episodes": episode}
+    return PolicyStates(np.stack(colors), np.stack(depths).astype(np.float32), _describe(meta), meta)
+
+
+def _new_scene(env: Any, names: List[str], episode: int, seed: int) -> None:
+    """Random blocks (seeded stream) or the next shipped scenario, slightly jittered."""
+    if names:
+        env.load_scenario(names[episode % len(names)], jitter_m=0.005, jitter_rad=0.1, seed=seed * 1000 + episode)
+    else:
+        env.reset()
+
+
+def cache_file(model: PathLike, seed: int, scenes: str, cache_dir: Optional[PathLike] = None) -> Path:
+    """``<cache_dir>/<model stem>-<sha12>-<scenes>-seed<seed>.npz``."""
+    model = Path(model)
+    folder = Path(cache_dir) if cache_dir is not None else model.parent / "policy-states"
+    return folder / f"{model.stem}-{_sha256(model)[:12]}-{scenes}-seed{seed}.npz"
+
+
+def load_cache(path: Path) -> Optional[PolicyStates]:
+    """The states saved at ``path`` (None if absent)."""
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        return PolicyStates(z["colors"], z["depths"], _describe(meta), meta)
+
+
+def save_cache(states: PolicyStates, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, colors=states.colors, depths=states.depths, meta=np.asarray(json.dumps(states.meta)))
+    return path
+
+
+def policy_states(model: PathLike, count: int, seed: int, options: RolloutOptions = RolloutOptions(),
+                  cache_dir: Optional[PathLike] = None, progress: bool = False) -> PolicyStates:
+    """``count`` states of the ``seed`` stream of ``model``, from the cache or rolled out (and cached)."""
+    options.check()
+    path = cache_file(model, seed, options.scenes, cache_dir)
+    cached = load_cache(path)
+    if cached is not None and len(cached) >= count and cached.meta.get("num_objects") == options.num_objects:
+        return cached.head(count)
+    states = rollout_states(model, count, seed, options, progress)
+    save_cache(states, path)
+    return states
+
+
+def calibration_and_heldout(model: PathLike, n_calib: int, n_heldout: int, seed: int,
+                            options: RolloutOptions = RolloutOptions(), cache_dir: Optional[PathLike] = None,
+                            progress: bool = False) -> Tuple[Optional[PolicyStates], Optional[PolicyStates]]:
+    """States of the calibration stream (``seed``) and of the disjoint held-out stream."""
+    calib = policy_states(model, n_calib, seed, options, cache_dir, progress) if n_calib > 0 else None
+    held = policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress) if n_heldout > 0 else None
+    return calib, held
+
+
+def _sha256(path: PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
