@@ -28,26 +28,41 @@ def build_engine_cmd(
 def qat_cmd(
     checkpoint: Path = typer.Argument(..., help="Trained FP32 edgeq checkpoint (.pt), FCN family."),
     steps: int = typer.Option(200, "--steps", help="Fine-tuning steps (paper: 200)."),
-    data: Optional[Path] = typer.Option(None, "--data", help="Heightmap folder: distillation to the FP32 Q maps."),
-    sim: bool = typer.Option(False, "--sim", help="Simulator transitions of the FP32 policy: the trainer's loss."),
+    distill: bool = typer.Option(False, "--distill", help="Distil the FP32 Q maps (+ margin term) on unlabeled heightmaps (--data)."),
+    data: Optional[str] = typer.Option(None, "--data", help="Distillation heightmaps: sim (policy states of the checkpoint) | a policy-state .npz | a heightmap folder [--distill default: sim]."),
+    sim: bool = typer.Option(False, "--sim", help="Simulator transitions of the FP32 policy: the trainer's loss (the paper's QAT)."),
+    states: int = typer.Option(1000, "--states", help="Policy states rolled out for --data sim."),
     lr: float = typer.Option(1e-5, "--lr", help="Adam learning rate."),
+    margin_weight: float = typer.Option(1.0, "--margin-weight", help="Distillation: weight of the term keeping the FP32 argmax on top (0: Huber only)."),
     calib_images: int = typer.Option(32, "--calib-images", help="Heightmaps that calibrate the activation ranges first."),
     transitions: int = typer.Option(32, "--transitions", help="Simulator actions to collect (--sim)."),
     activations: str = typer.Option("int8", "--activations", help="int8 (symmetric, TensorRT) | uint8 (affine)."),
-    observer: str = typer.Option("freeze", "--observer", help="Activation ranges while fine-tuning: freeze | ema."),
+    observer: str = typer.Option("percentile", "--observer", help="Activation ranges: percentile | histogram | minmax."),
+    ema: bool = typer.Option(False, "--ema/--freeze", help="Track ranges by EMA while fine-tuning, or freeze them."),
     quantize_head: bool = typer.Option(False, "--quantize-head/--float-head", help="Quantize the 1x1 head too."),
-    seed: int = typer.Option(0, "--seed", help="Seed of batches and simulator."),
+    seed: int = typer.Option(0, "--seed", help="Seed of batches, simulator and held-out rollouts."),
+    heldout: int = typer.Option(0, "--heldout", help="Held-out policy states for a fidelity report (0: none)."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="FP32 ONNX of the checkpoint: its held-out policy states (the ones calibrate uses) [default: the checkpoint on torch]."),
+    min_top1: Optional[float] = typer.Option(None, "--min-top1", help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction."),
     output: Path = typer.Option(..., "-o", "--output", help="QDQ ONNX to write (+ .qat.png, .qat.json)."),
 ) -> None:
-    """Quantization-aware fine-tuning (fake quant, straight-through estimator) -> QDQ ONNX."""
-    from ..qat.finetune import QATConfig, run_qat
+    """Quantization-aware fine-tuning (torch fake quant, straight-through estimator) -> QDQ ONNX."""
+    from ..qat.finetune import QATConfig, fidelity_after, run_qat
 
-    cfg = QATConfig(steps=steps, lr=lr, calib_images=calib_images, sim_transitions=transitions,
-                    act_dtype=activations, observer=observer, quantize_head=quantize_head, seed=seed)
+    if distill and data is None:
+        data = "sim"
+    cfg = QATConfig(steps=steps, lr=lr, calib_images=calib_images, sim_transitions=transitions, states=states,
+                    act_dtype=activations, observer=observer, ema=ema, quantize_head=quantize_head, seed=seed,
+                    margin_weight=margin_weight if distill else 0.0)
     result = run_qat(checkpoint, output, cfg, data, sim)
     typer.echo(f"wrote {result.onnx_path} (QDQ int8, {result.objective} on {result.data}); "
                f"loss {result.loss_start:.4g} -> {result.loss_end:.4g} over {len(result.losses)} steps; "
                f"curve {result.png_path}")
+    if heldout or min_top1 is not None:
+        text, passed = fidelity_after(checkpoint, output, reference, heldout or 100, seed, min_top1)
+        typer.echo(text)
+        if not passed:
+            raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

@@ -6,10 +6,12 @@
   (the FP32 model is the fixed target network; no bootstrap when the scene emptied). The loss is
   the trainer's: Huber on the executed pixel only (:mod:`edgeq.train.loss`, ``PixelQ`` reads the
   pixel with the runtime's own rotation/upsampling), on that rotation's input.
-- **Heightmaps only** (``--data DIR``: a VPG log or an .npz folder, no rewards used):
-  distillation to the FP32 model's Q maps, Huber between the fake-quant and FP32 outputs over
-  every coarse cell of all 16 rotations. It keeps the quantized policy's decisions where the
-  FP32 policy's are, which is what "no loss of task performance" asks.
+- **Heightmaps only** (``--distill``: policy states of the FP32 model, a VPG log or an .npz
+  folder, no rewards used): distillation to the FP32 model's Q maps, Huber between the
+  fake-quant and FP32 outputs over every coarse cell of all 16 rotations, plus a margin term that
+  keeps the FP32 argmax on top of the runtime's decision volume (:mod:`edgeq.qat.decision`). It
+  keeps the quantized policy's decisions where the FP32 policy's are, which is what "no loss of
+  task performance" asks.
 """
 
 from __future__ import annotations
@@ -99,8 +101,18 @@ def transition_loss(net: nn.Module, pre: Preprocessor, post: Postprocessor, stat
     return huber_loss(q, target, beta)
 
 
-def distill_loss(net: nn.Module, teacher: nn.Module, x: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
-    """Huber between the fake-quant net's and the FP32 model's outputs, mean over every cell."""
+def distill_loss(net: nn.Module, teacher: nn.Module, x: torch.Tensor, beta: float = 1.0,
+                 volume: Optional[Callable[[torch.Tensor], torch.Tensor]] = None, margin_weight: float = 0.0,
+                 keep: float = 0.5) -> torch.Tensor:
+    """Huber between the fake-quant net's and the FP32 model's outputs (mean over every cell), plus
+    ``margin_weight`` times :func:`~edgeq.qat.decision.margin_loss` on the decision ``volume``
+    (``x`` must then be one heightmap's K rotations)."""
+    from .decision import margin_loss
+
     with torch.no_grad():
         target = teacher(x)
-    return F.smooth_l1_loss(net(x), target, reduction="mean", beta=beta)
+    out = net(x)
+    loss = F.smooth_l1_loss(out, target, reduction="mean", beta=beta)
+    if volume is not None and margin_weight > 0:
+        loss = loss + margin_weight * margin_loss(volume(out), volume(target), keep)
+    return loss

@@ -101,7 +101,7 @@ def _act_summary(net: QATNet) -> str:
         return "float"
     q = qs[0]
     kind = "int8 symmetric" if q.dtype == "int8" else "uint8 affine"
-    return f"{kind} per-tensor, observer {q.observer}"
+    return f"{kind} per-tensor, observer {q.observer}" + (" + ema" if q.ema else "")
 
 
 def export_qdq_onnx(net: QATNet, spec: ModelSpec, path: Union[str, Path], info: Dict[str, Any]) -> Path:

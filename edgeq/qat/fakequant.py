@@ -1,22 +1,29 @@
-"""Fake quantization with the straight-through estimator (DESIGN.md section 6).
+"""Fake quantization through torch's own kernels, with calibrated activation ranges (DESIGN.md 6).
 
 Uniform affine quantization: ``x_int = clamp(round(x / s) + z, qmin, qmax)``, ``x_hat = s (x_int - z)``.
-The forward pass returns ``x_hat`` (still float, so training continues in float); the backward
-pass lets the gradient through rounding unchanged where ``round(x / s) + z`` falls inside
-``[qmin, qmax]`` and blocks it (0) where the clamp saturates: the straight-through estimator.
-``round`` is half-to-even, as ONNX ``QuantizeLinear`` and TensorRT round, so the exported QDQ
-model computes the same numbers.
+The forward pass returns ``x_hat`` (still float, so training continues in float); the gradient
+is the straight-through estimator (1 where ``round(x / s) + z`` falls inside ``[qmin, qmax]``,
+0 where the clamp saturates). Both come from ``torch.fake_quantize_per_tensor_affine`` and
+``torch.fake_quantize_per_channel_affine``, which round half to even as ONNX ``QuantizeLinear``
+and TensorRT do, so the exported QDQ model computes the same numbers.
 
 Weights: per-output-channel symmetric int8 in ``[-127, 127]`` (``s_c = max|W_c| / 127``,
-``z = 0``). Activations: per-tensor, either symmetric int8 (``z = 0``, ``[-128, 127]``: what
-TensorRT's explicit mode accepts) or affine uint8 (``[0, 255]``, ONNX Runtime / OpenVINO only).
-Activation ranges come from an observer: calibrated first on real inputs, then frozen, or
-tracked by an exponential moving average during fine-tuning.
+``z = 0``). Activations: per tensor, symmetric int8 (``z = 0``, ``[-128, 127]``: what TensorRT's
+explicit mode accepts) or affine uint8 (``[0, 255]``, ONNX Runtime / OpenVINO only). Ranges are
+observed on real inputs before fine-tuning, by one of :data:`OBSERVERS`:
+
+- ``percentile``: per batch the 0.01 % / 99.99 % quantiles of the values (exact, ``kthvalue``),
+  averaged over batches: outliers do not stretch the grid;
+- ``histogram``: PyTorch's ``HistogramObserver`` (the range minimising the L2 quantization
+  error over a 2048-bin histogram);
+- ``minmax``: the extremes (kept for comparison; measured worst).
+
+Then frozen, or (``ema=True``) tracked by an exponential moving average while fine-tuning.
 """
 
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, List, Tuple
 
 import torch
 from torch import nn
@@ -25,29 +32,16 @@ from ..errors import EdgeqError, choice_error
 
 ACT_DTYPES = {"int8": (-128, 127), "uint8": (0, 255)}
 WEIGHT_RANGE = (-127, 127)
-OBSERVERS = ("freeze", "ema")
+OBSERVERS = ("percentile", "histogram", "minmax")
+PERCENTILE = 99.99
 EPS = 1e-8
 
 
-class FakeQuantSTE(torch.autograd.Function):
-    """``s * (clamp(round(x/s) + z, qmin, qmax) - z)`` with the straight-through gradient."""
-
-    @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, qmin: int, qmax: int) -> torch.Tensor:
-        q = torch.round(x / scale) + zero_point
-        inside = (q >= qmin) & (q <= qmax)
-        ctx.save_for_backward(inside)
-        return (torch.clamp(q, qmin, qmax) - zero_point) * scale
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> Tuple[Any, ...]:
-        (inside,) = ctx.saved_tensors
-        return grad * inside.to(grad.dtype), None, None, None, None
-
-
 def fake_quantize(x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, qmin: int, qmax: int) -> torch.Tensor:
-    """Fake-quantize ``x``; ``scale`` / ``zero_point`` broadcast against it (per tensor or channel)."""
-    return FakeQuantSTE.apply(x, scale, zero_point, qmin, qmax)
+    """Per-tensor fake quantization of ``x`` (straight-through gradient), torch's kernel."""
+    s = scale.detach().to(torch.float32).reshape(1)
+    z = zero_point.detach().round().to(torch.int32).reshape(1)
+    return torch.fake_quantize_per_tensor_affine(x, s, z, int(qmin), int(qmax))
 
 
 def affine_qparams(lo: float, hi: float, dtype: str) -> Tuple[float, int]:
@@ -70,31 +64,67 @@ def weight_scales(weight: torch.Tensor) -> torch.Tensor:
 
 
 def quantize_weight(weight: torch.Tensor) -> torch.Tensor:
-    """Per-channel symmetric int8 fake quantization of a conv weight (STE gradient)."""
-    scale = weight_scales(weight)
-    return fake_quantize(weight, scale, torch.zeros_like(scale), *WEIGHT_RANGE)
+    """Per-channel symmetric int8 fake quantization of a conv weight (straight-through gradient)."""
+    scale = weight_scales(weight).reshape(-1).to(torch.float32)
+    zero = torch.zeros(weight.shape[0], dtype=torch.int32)
+    return torch.fake_quantize_per_channel_affine(weight, scale, zero, 0, *WEIGHT_RANGE)
+
+
+def _quantiles(x: torch.Tensor, p: float) -> Tuple[float, float]:
+    """Exact (100 - p) % and p % quantiles of ``x`` by ``kthvalue`` (torch.quantile caps the size)."""
+    flat = x.detach().reshape(-1).float()
+    n = flat.numel()
+    k_hi = min(n, max(1, int(round(n * p / 100.0))))
+    k_lo = max(1, n - k_hi + 1)
+    return float(flat.kthvalue(k_lo).values), float(flat.kthvalue(k_hi).values)
 
 
 class ActivationQuantizer(nn.Module):
-    """Per-tensor activation fake-quant with a min/max observer.
+    """Per-tensor activation fake-quant whose range comes from an observer (see the module docstring).
 
-    States: ``observing`` (record min/max, pass the input through), then quantizing with the
-    range either frozen (``observer="freeze"``) or updated by an EMA with ``momentum``
-    (``observer="ema"``) on every training forward.
+    ``observing`` (after construction or :meth:`start_observing`): record, pass the input through;
+    :meth:`finish_observing` fixes ``lo`` / ``hi``; then it quantizes, the range frozen or (``ema``)
+    updated with ``momentum`` on every training forward.
     """
 
-    def __init__(self, dtype: str = "int8", observer: str = "freeze", momentum: float = 0.01) -> None:
+    def __init__(self, dtype: str = "int8", observer: str = "percentile", ema: bool = False, momentum: float = 0.01) -> None:
         super().__init__()
         if dtype not in ACT_DTYPES:
             raise choice_error("activation dtype", dtype, list(ACT_DTYPES))
         if observer not in OBSERVERS:
             raise choice_error("observer", observer, list(OBSERVERS))
-        self.dtype = dtype
-        self.observer = observer
-        self.momentum = float(momentum)
-        self.observing = True
+        self.dtype, self.observer, self.ema, self.momentum = dtype, observer, bool(ema), float(momentum)
         self.register_buffer("lo", torch.tensor(float("inf")))
         self.register_buffer("hi", torch.tensor(float("-inf")))
+        self.start_observing()
+
+    def start_observing(self) -> None:
+        self.observing = True
+        self.lo.fill_(float("inf"))
+        self.hi.fill_(float("-inf"))
+        self._seen: List[Tuple[float, float]] = []
+        self._hist: Any = None
+        if self.observer == "histogram":
+            from torch.ao.quantization.observer import HistogramObserver
+
+            sym = self.dtype == "int8"
+            self._hist = HistogramObserver(dtype=torch.qint8 if sym else torch.quint8,
+                                           qscheme=torch.per_tensor_symmetric if sym else torch.per_tensor_affine)
+
+    def finish_observing(self) -> None:
+        """Fix the range from what was observed; refuses if nothing was."""
+        if self.observer == "histogram" and self._hist is not None and torch.isfinite(self._hist.min_val):
+            scale, zero = (float(v) for v in self._hist.calculate_qparams())
+            qmin, qmax = (-128, 127) if self.dtype == "int8" else (0, 255)
+            self.lo.fill_((qmin - zero) * scale)
+            self.hi.fill_((qmax - zero) * scale)
+        elif self.observer == "percentile" and self._seen:
+            self.lo.fill_(sum(v[0] for v in self._seen) / len(self._seen))
+            self.hi.fill_(sum(v[1] for v in self._seen) / len(self._seen))
+        if not self.calibrated:
+            raise EdgeqError("activation quantizer was never calibrated; run calibrate() on real inputs first")
+        self.observing = False
+        self._hist, self._seen = None, []
 
     @property
     def calibrated(self) -> bool:
@@ -105,20 +135,28 @@ class ActivationQuantizer(nn.Module):
             raise EdgeqError("activation quantizer was never calibrated; run calibrate() on real inputs first")
         return affine_qparams(float(self.lo), float(self.hi), self.dtype)
 
+    def _observe(self, x: torch.Tensor) -> None:
+        with torch.no_grad():
+            self.lo.copy_(torch.minimum(self.lo, x.min()))
+            self.hi.copy_(torch.maximum(self.hi, x.max()))
+            if self.observer == "percentile":
+                self._seen.append(_quantiles(x, PERCENTILE))
+            elif self._hist is not None:
+                self._hist(x.detach().float())
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.observing:
-            with torch.no_grad():
-                self.lo.copy_(torch.minimum(self.lo, x.min()))
-                self.hi.copy_(torch.maximum(self.hi, x.max()))
+            self._observe(x)
             return x
-        if self.observer == "ema" and self.training:
+        if self.ema and self.training:
             with torch.no_grad():
                 m = self.momentum
-                self.lo.mul_(1 - m).add_(m * x.min())
-                self.hi.mul_(1 - m).add_(m * x.max())
+                lo, hi = _quantiles(x, PERCENTILE) if self.observer == "percentile" else (float(x.min()), float(x.max()))
+                self.lo.mul_(1 - m).add_(m * lo)
+                self.hi.mul_(1 - m).add_(m * hi)
         scale, zero = self.qparams()
         qmin, qmax = ACT_DTYPES[self.dtype]
         return fake_quantize(x, x.new_tensor(scale), x.new_tensor(float(zero)), qmin, qmax)
 
     def extra_repr(self) -> str:
-        return f"dtype={self.dtype}, observer={self.observer}, range=[{float(self.lo):.4g}, {float(self.hi):.4g}]"
+        return f"dtype={self.dtype}, observer={self.observer}, ema={self.ema}, range=[{float(self.lo):.4g}, {float(self.hi):.4g}]"

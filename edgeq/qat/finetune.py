@@ -15,7 +15,7 @@ import copy
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -41,12 +41,22 @@ class QATConfig:
     """Adam learning rate: small, the model is already trained."""
     batch: int = 4
     """Transitions per step (--sim); distillation uses one heightmap's 16 rotations per step."""
+    states: int = 1000
+    """Policy states rolled out for distillation when the data is ``sim``."""
     calib_images: int = 32
     """Heightmaps whose 16-rotation batches calibrate the activation ranges before fine-tuning."""
     act_dtype: str = "int8"
     """Activation quantization: int8 symmetric (TensorRT-compatible) or uint8 affine."""
-    observer: str = "freeze"
-    """Activation ranges after calibration: frozen, or tracked by an EMA while fine-tuning."""
+    observer: str = "percentile"
+    """Activation range observer: percentile | histogram | minmax (edgeq.qat.fakequant)."""
+    ema: bool = False
+    """Track the ranges by an EMA while fine-tuning (else frozen after calibration)."""
+    margin_weight: float = 1.0
+    """Distillation: weight of the margin term keeping the FP32 argmax on top (0: Huber only)."""
+    margin_keep: float = 0.5
+    """Distillation: share of the FP32 gap the student must keep below the FP32 argmax."""
+    distill_beta: float = 0.01
+    """Distillation: Huber threshold (Q units; below it the loss is quadratic)."""
     quantize_head: bool = False
     """Quantize the 1x1 head too (edgeq calibrate keeps it in float)."""
     sim_transitions: int = 32
@@ -57,7 +67,7 @@ class QATConfig:
     """Seeds the batch draws and the simulator."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch", "calib_images", "sim_transitions"):
+        for name in ("steps", "batch", "calib_images", "sim_transitions", "states"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise EdgeqError(f"QAT {name} {v!r} is not accepted; expected a positive int")
@@ -65,6 +75,9 @@ class QATConfig:
             raise EdgeqError(f"QAT lr {self.lr!r} is not accepted; expected > 0")
         if self.act_dtype not in ACT_DTYPES:
             raise EdgeqError(f"activation dtype '{self.act_dtype}' is not accepted; valid: {', '.join(ACT_DTYPES)}")
+        if self.margin_weight < 0 or not 0 <= self.margin_keep <= 1 or not self.distill_beta > 0:
+            raise EdgeqError(f"QAT margin weight {self.margin_weight} (>= 0), keep {self.margin_keep} (0..1), "
+                             f"beta {self.distill_beta} (> 0): one is not accepted")
         if self.observer not in OBSERVERS:
             raise EdgeqError(f"observer '{self.observer}' is not accepted; valid: {', '.join(OBSERVERS)}")
 
@@ -93,8 +106,8 @@ class QATResult:
 def prepare(model: nn.Module, spec: ModelSpec, calib: Sequence[Heightmap], config: QATConfig) -> QATNet:
     """Fold, insert fake quantization, calibrate on ``calib`` heightmaps (first N)."""
     if not calib:
-        raise EdgeqError("QAT needs heightmaps to calibrate on; give --data DIR or --sim")
-    net = QATNet.from_model(copy.deepcopy(model), config.act_dtype, config.observer, config.quantize_head)
+        raise EdgeqError("QAT needs heightmaps to calibrate on; give --data or --sim")
+    net = QATNet.from_model(copy.deepcopy(model), config.act_dtype, config.observer, config.quantize_head, config.ema)
     pre = Preprocessor(spec)
     n = min(config.calib_images, len(calib))
     net.calibrate(torch.from_numpy(pre(*calib[i])) for i in range(n))
@@ -114,9 +127,12 @@ def finetune(
 
     With ``transitions`` (states in ``heightmaps``): executed-pixel Huber loss on ``config.batch``
     random transitions per step; without: distillation to ``teacher`` on the 16 rotations of one
-    random heightmap per step.
+    random heightmap per step (Huber + margin term, :func:`~edgeq.qat.data.distill_loss`).
     """
+    from .decision import DecisionVolume
+
     pre, post = Preprocessor(spec), Postprocessor(spec)
+    volume = DecisionVolume(post)
     rng = np.random.default_rng(config.seed)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=config.lr)
     teacher = teacher.eval()
@@ -128,7 +144,8 @@ def finetune(
             loss = transition_loss(net, pre, post, heightmaps, [transitions[i] for i in idx])
         else:
             i = int(rng.integers(len(heightmaps)))
-            loss = distill_loss(net, teacher, torch.from_numpy(pre(*heightmaps[i])))
+            loss = distill_loss(net, teacher, torch.from_numpy(pre(*heightmaps[i])), config.distill_beta,
+                                volume, config.margin_weight, config.margin_keep)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -137,6 +154,24 @@ def finetune(
             progress()
     net.eval()
     return losses
+
+
+def distill_states(data: Any, checkpoint: Path, out_path: Path, config: QATConfig, progress: bool) -> Any:
+    """Heightmaps to distil on: ``sim`` (policy states of the checkpoint, cached beside the output),
+    a policy-state ``.npz`` cache, or a heightmap folder."""
+    from ..data import open_source
+    from ..data.policy_states import RolloutOptions, load_cache, policy_states
+
+    if str(data) == "sim":
+        return policy_states(checkpoint, config.states, config.seed, RolloutOptions(backend="torch"),
+                             out_path.parent / "policy-states", progress)
+    path = Path(data)
+    if path.suffix == ".npz" and path.is_file():
+        states = load_cache(path)
+        if states is None:
+            raise EdgeqError(f"'{path}' is not a policy-state file")
+        return states
+    return open_source(path)
 
 
 def run_qat(
@@ -150,51 +185,67 @@ def run_qat(
     """``edgeq qat``: checkpoint -> QDQ ONNX at ``out_path`` (+ ``.qat.png``, ``.qat.json``)."""
     from .. import __version__
     from ..models.checkpoint import load
+    from ..progress import Bar
     from .export import export_qdq_onnx
 
     if (data_dir is None) == (not sim):
-        raise EdgeqError("give exactly one data source: --data DIR (distillation) or --sim (simulator transitions)")
+        raise EdgeqError("give exactly one data source: --distill/--data (distillation on heightmaps) or --sim (simulator transitions)")
     ckpt = load(checkpoint)
     model, spec = ckpt.build_model(), ckpt.spec
+    out_path = Path(out_path)
     torch.manual_seed(config.seed)
-    with _Progress(show_progress) as bar:
-        transitions: Optional[List[SimTransition]] = None
-        if sim:
-            task = bar.add("playing the FP32 policy in the simulator", config.sim_transitions)
-            states, transitions = collect_sim_transitions(
+    transitions: Optional[List[SimTransition]] = None
+    if sim:
+        with Bar("playing the FP32 policy in the simulator", config.sim_transitions, show_progress) as bar:
+            heightmaps, transitions = collect_sim_transitions(
                 model, Preprocessor(spec), Postprocessor(spec), config.sim_transitions, config.seed, config.gamma,
-                on_step=lambda n: bar.update(task, n))
-            heightmaps: Sequence[Heightmap] = states
-            result = QATResult("sim-transitions", f"simulator, {len(transitions)} transitions (seed {config.seed})")
-        else:
-            from ..data import open_source
-
-            source = open_source(data_dir)
-            heightmaps = source
-            result = QATResult("distillation", f"{source.description}: {len(source)} heightmaps")
-        net = prepare(model, spec, heightmaps, config)
-        result.calib_batches = min(config.calib_images, len(heightmaps))
-        task = bar.add(f"QAT fine-tune ({result.objective})", config.steps)
-        step = [0]
-
-        def tick() -> None:
-            step[0] += 1
-            bar.update(task, step[0])
-
-        result.losses = finetune(net, model, spec, config, heightmaps, transitions, tick)
+                on_step=lambda n: bar.advance(1))
+        result = QATResult("sim-transitions", f"simulator, {len(transitions)} transitions (seed {config.seed})")
+    else:
+        heightmaps = distill_states(data_dir, Path(checkpoint), out_path, config, show_progress)
+        result = QATResult("distillation", f"{heightmaps.description}: {len(heightmaps)} heightmaps")
+    net = prepare(model, spec, heightmaps, config)
+    result.calib_batches = min(config.calib_images, len(heightmaps))
+    with Bar(f"QAT fine-tune ({result.objective})", config.steps, show_progress) as bar:
+        result.losses = finetune(net, model, spec, config, heightmaps, transitions, lambda: bar.advance(1))
     info: Dict[str, Any] = {
         "edgeq_version": __version__,
         "source_sha256": ckpt.sha256,
         "qat": dict(asdict(config), objective=result.objective, data=result.data,
                     loss_start=result.loss_start, loss_end=result.loss_end),
     }
-    out_path = Path(out_path)
     export_qdq_onnx(net, spec, out_path, info)
     result.onnx_path = str(out_path)
     result.png_path = str(write_loss_png(result, out_path.with_suffix(".qat.png")))
     summary = dict(asdict(result), loss_start=result.loss_start, loss_end=result.loss_end, config=asdict(config))
     atomic_write_text(out_path.with_suffix(".qat.json"), json.dumps(summary, indent=2) + "\n")
     return result
+
+
+def fidelity_after(checkpoint: Union[str, Path], out_path: Union[str, Path], reference: Optional[Union[str, Path]],
+                   heldout: int, seed: int, min_top1: Optional[float]) -> Tuple[str, bool]:
+    """Fidelity of the QAT file on held-out policy states, recorded (with the gate) in its metadata."""
+    import onnx
+
+    from ..quant.calibrate import CalibrationOptions, fidelity_gate, gate_text, set_metadata
+    from ..quant.fidelity import compare
+    from ..runtime.onnx_meta import read_spec
+
+    out_path = Path(out_path)
+    ref = Path(reference) if reference is not None else Path(checkpoint)
+    cache = None if reference is not None else out_path.parent / "policy-states"
+    report = compare(ref, out_path, "sim", heldout, seed, progress=True, cache_dir=cache)
+    gate = fidelity_gate(report, CalibrationOptions(min_top1=min_top1))
+    spec, info = read_spec(out_path)
+    info["fidelity"] = {k: getattr(report, k) for k in ("images", "top1", "near", "regret_p99", "source")}
+    if gate is not None:
+        info["fidelity_gate"] = gate
+    proto = onnx.load(str(out_path))
+    set_metadata(proto, spec, info)
+    with atomic_path(out_path) as tmp:
+        onnx.save(proto, str(tmp))
+    text = report.describe() + ("\n" + gate_text(gate) if gate is not None else "")
+    return text, gate is None or bool(gate["passed"])
 
 
 def write_loss_png(result: QATResult, path: Path) -> Path:
@@ -211,7 +262,7 @@ def write_loss_png(result: QATResult, path: Path) -> Path:
         k = max(2, len(y) // 20)
         ax.plot(np.arange(k, len(y) + 1), np.convolve(y, np.ones(k) / k, mode="valid"), lw=1.6, label=f"mean of {k}")
     ax.set_xlabel("QAT step")
-    ax.set_ylabel("Huber loss")
+    ax.set_ylabel("loss")
     ax.set_title(f"QAT fine-tune ({result.objective})", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -219,30 +270,3 @@ def write_loss_png(result: QATResult, path: Path) -> Path:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return path
-
-
-class _Progress:
-    """rich progress bars, or nothing (tests, non-interactive use)."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.bar: Any = None
-
-    def __enter__(self) -> _Progress:
-        if self.enabled:
-            from rich.progress import Progress
-
-            self.bar = Progress(transient=False)
-            self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(*exc)
-
-    def add(self, what: str, total: int) -> int:
-        return self.bar.add_task(what, total=total) if self.bar is not None else 0
-
-    def update(self, task: int, done: int) -> None:
-        if self.bar is not None:
-            self.bar.update(task, completed=done)

@@ -24,7 +24,7 @@ from .fakequant import ActivationQuantizer, quantize_weight
 class QuantConv(nn.Module):
     """Conv2d (folded bias) with optional fake-quantized input and weight, then optional ReLU."""
 
-    def __init__(self, conv: nn.Conv2d, relu: bool, quantize: bool, act_dtype: str, observer: str) -> None:
+    def __init__(self, conv: nn.Conv2d, relu: bool, quantize: bool, act_dtype: str, observer: str, ema: bool = False) -> None:
         super().__init__()
         if conv.groups != 1 or conv.dilation != (1, 1) or isinstance(conv.padding, str):
             raise EdgeqError("QAT supports plain convolutions (groups 1, dilation 1, numeric padding)")
@@ -35,7 +35,7 @@ class QuantConv(nn.Module):
         self.padding = tuple(conv.padding)
         self.relu = relu
         self.quantize = quantize
-        self.act_quant = ActivationQuantizer(act_dtype, observer) if quantize else None
+        self.act_quant = ActivationQuantizer(act_dtype, observer, ema) if quantize else None
 
     def quantized_weight(self) -> torch.Tensor:
         return quantize_weight(self.weight) if self.quantize else self.weight
@@ -65,15 +65,15 @@ class QATNet(nn.Module):
         self.layers = nn.ModuleList(layers)
 
     @classmethod
-    def from_model(cls, model: nn.Module, act_dtype: str = "int8", observer: str = "freeze",
-                   quantize_head: bool = False) -> QATNet:
+    def from_model(cls, model: nn.Module, act_dtype: str = "int8", observer: str = "percentile",
+                   quantize_head: bool = False, ema: bool = False) -> QATNet:
         """Fold BN (eval statistics) of a trained FCN and insert fake quantization."""
         model = model.eval()
         layers = []
         for block in _conv_bn_relu_blocks(model):
             folded = fuse_conv_bn_eval(block.conv, block.bn)
-            layers.append(QuantConv(folded, True, True, act_dtype, observer))
-        layers.append(QuantConv(model.head, False, quantize_head, act_dtype, observer))
+            layers.append(QuantConv(folded, True, True, act_dtype, observer, ema))
+        layers.append(QuantConv(model.head, False, quantize_head, act_dtype, observer, ema))
         return cls(layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -88,9 +88,7 @@ class QATNet(nn.Module):
     def calibrate(self, batches: Iterable[torch.Tensor]) -> int:
         """Observe activation ranges on float inputs, then quantize; returns the batches seen."""
         for q in self.quantizers():
-            q.observing = True
-            q.lo.fill_(float("inf"))
-            q.hi.fill_(float("-inf"))
+            q.start_observing()
         n = 0
         was_training = self.training
         self.eval()
@@ -101,5 +99,5 @@ class QATNet(nn.Module):
         if n == 0:
             raise EdgeqError("QAT calibration got no batches; give heightmaps (--data DIR) or use --sim")
         for q in self.quantizers():
-            q.observing = False
+            q.finish_observing()
         return n

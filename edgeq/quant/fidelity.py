@@ -9,9 +9,10 @@ any backend of the table (``edgeq.runtime.backends.create``: ``ort-fp32``, ``ort
   pixel within ``NEAR_PX`` (Euclidean); same primitive; same rotation within one step (circular);
 - regret ``(Q_A(a*) - Q_A(b*)) / (max Q_A - min Q_A)``: what A loses by executing B's action,
   as a share of the range of A's Q volume (0 when they agree);
-- the fp32 margin ``(Q_A(a*) - Q_A(runner-up)) / range``, the runner-up being A's best action
-  that is not *near* a*: how close A's decision is to a tie, so disagreements can be split into
-  near-ties and real ones (:data:`MARGIN_BINS`);
+- the fp32 margin ``(Q_A(a*) - Q_A(runner-up)) / range``, the runner-up being A's best *other
+  decision* (another primitive or rotation, or a pixel more than one coarse cell away): how close
+  A's decision is to a tie, so disagreements can be split into near-ties and real ones
+  (:data:`~edgeq.quant.stats.MARGIN_BINS`);
 - max / mean ``|Q_A - Q_B|`` over the full ``(2, K, H, W)`` volume.
 
 Top-1 and near come with a 95 % Wilson interval, the regret p99 with a bootstrap interval.
@@ -140,39 +141,48 @@ def same_contract(a: Side, b: Side) -> None:
         )
 
 
-def margin_of(q: np.ndarray, key: Key) -> float:
-    """``Q[key]`` minus the best value not near ``key`` (same primitive+rotation within NEAR_PX)."""
+def margin_of(q: np.ndarray, key: Key, radius: float) -> float:
+    """``Q[key]`` minus the best *other decision*: another primitive or rotation, or the same one
+    more than ``radius`` px away (a smooth Q map's neighbours of the argmax are the same decision)."""
     p, k, r, c = key
     flat = q.reshape(q.shape[0] * q.shape[1], -1).max(axis=1)
     flat[p * q.shape[1] + k] = -np.inf
-    sl = q[p, k].copy()
-    rad = int(np.floor(NEAR_PX))
-    r0, r1, c0, c1 = max(r - rad, 0), min(r + rad + 1, sl.shape[0]), max(c - rad, 0), min(c + rad + 1, sl.shape[1])
-    yy, xx = np.mgrid[r0:r1, c0:c1]
-    disk = np.hypot(yy - r, xx - c) <= NEAR_PX
-    sl[r0:r1, c0:c1][disk] = -np.inf
-    return float(q[key]) - max(float(flat.max()), float(sl.max()))
+    sl = q[p, k]
+    yy, xx = np.ogrid[: sl.shape[0], : sl.shape[1]]
+    far = (yy - r) ** 2 + (xx - c) ** 2 > radius * radius
+    same = float(sl[far].max()) if far.any() else -np.inf
+    other = max(float(flat.max()), same)
+    return float(q[key]) - other if np.isfinite(other) else 0.0
 
 
-def state_stats(post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b: np.ndarray, key_b: Key) -> StateStats:
-    """Compare two decisions on one heightmap from their coarse maps ``(2, K, o, o)`` and argmax keys."""
-    qa, qb = post.full_q(coarse_a), post.full_q(coarse_b)
+def decision_stats(qa: np.ndarray, qb: np.ndarray, key_a: Key, key_b: Key, radius: float) -> StateStats:
+    """Compare two decisions from their full Q volumes ``(2, K, H, W)`` and argmax keys."""
     span = float(qa.max() - qa.min()) or 1.0
     err = np.abs(qa - qb)
-    k = post.K
+    k = qa.shape[1]
     dk = abs(key_a[1] - key_b[1]) % k
     return StateStats(
-        top1=key_a == key_b,
-        near=key_a[:2] == key_b[:2] and float(np.hypot(key_a[2] - key_b[2], key_a[3] - key_b[3])) <= NEAR_PX,
+        top1=tuple(key_a) == tuple(key_b),
+        near=tuple(key_a[:2]) == tuple(key_b[:2]) and float(np.hypot(key_a[2] - key_b[2], key_a[3] - key_b[3])) <= NEAR_PX,
         same_primitive=key_a[0] == key_b[0],
         same_rotation=min(dk, k - dk) <= 1,
-        regret=(float(qa[key_a]) - float(qa[key_b])) / span,
-        margin=margin_of(qa, key_a) / span,
+        regret=(float(qa[tuple(key_a)]) - float(qa[tuple(key_b)])) / span,
+        margin=margin_of(qa, tuple(key_a), radius) / span,
         abs_max=float(err.max()),
         abs_sum=float(err.sum(dtype=np.float64)),
         rel_mean=float(err.mean(dtype=np.float64)) / span,
         cells=int(err.size),
     )
+
+
+def decision_radius(spec: ModelSpec) -> float:
+    """One coarse cell in heightmap pixels (P / o): farther than this is another decision."""
+    return spec.pad_size / spec.output_size
+
+
+def state_stats(post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b: np.ndarray, key_b: Key) -> StateStats:
+    """:func:`decision_stats` from coarse maps ``(2, K, o, o)``, upsampled by the runtime's ``full_q``."""
+    return decision_stats(post.full_q(coarse_a), post.full_q(coarse_b), key_a, key_b, decision_radius(post.spec))
 
 
 class Reference:
@@ -236,28 +246,27 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
 
 
 def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_images: int, seed: int,
-                   progress: bool = False) -> Any:
-    """Held-out heightmaps: ``"sim"`` = policy states of A (held-out stream of ``seed``), ``"synth"`` /
-    None = synthetic tabletops (seed ``seed + 1000``), a folder, or a HeightmapSource."""
+                   progress: bool = False, cache_dir: Optional[Union[str, Path]] = None) -> Any:
+    """Held-out heightmaps: ``"sim"`` = policy states of A (held-out stream of ``seed``, A on its
+    default backend), ``"synth"`` / None = synthetic tabletops (seed ``seed + 1000``), a policy-state
+    ``.npz``, a folder, or a HeightmapSource."""
     from ..data import HeightmapSource, SynthSource, open_source
 
     if isinstance(data, HeightmapSource):
         return data
     if data is None or str(data) == "synth":
         return SynthSource(n_images, seed + 1000, spec.heightmap_size, spec.resolution, spec.workspace)
+    from ..data.policy_states import HELDOUT_OFFSET, RolloutOptions, load_cache, policy_states
+
     if str(data) == "sim":
-        from ..data.policy_states import HELDOUT_OFFSET, policy_states
-
-        return policy_states(_fp32_onnx(model_a), n_images, seed + HELDOUT_OFFSET, progress=progress)
+        opts = RolloutOptions(backend=default_backend(model_a))
+        return policy_states(model_a, n_images, seed + HELDOUT_OFFSET, opts, cache_dir, progress)
+    if Path(data).suffix == ".npz" and Path(data).is_file():
+        states = load_cache(Path(data))
+        if states is None:
+            raise EdgeqError(f"'{data}' is not a policy-state file")
+        return states
     return open_source(data)
-
-
-def _fp32_onnx(path: Union[str, Path]) -> Path:
-    """The reference policy that plays in the simulator must be an edgeq ONNX file."""
-    path = Path(path)
-    if path.suffix.lower() != ".onnx":
-        raise EdgeqError(f"--data sim rolls out an exported ONNX model; '{path.name}' is not one (run `edgeq export` first)")
-    return path
 
 
 def compare(
@@ -269,6 +278,7 @@ def compare(
     progress: bool = False,
     backend_a: Optional[str] = None,
     backend_b: Optional[str] = None,
+    cache_dir: Optional[Union[str, Path]] = None,
 ) -> FidelityReport:
     """Decision fidelity of model B against reference A on ``n_images`` heightmaps drawn with ``seed``.
 
@@ -280,7 +290,7 @@ def compare(
     b = Side(b_path, backend_b)
     try:
         same_contract(a, b)
-        states = resolve_states(source, a_path, a.spec, n_images, seed, progress)
+        states = resolve_states(source, a_path, a.spec, n_images, seed, progress, cache_dir)
         indices = states.draw(n_images, seed) if len(states) != n_images else list(range(n_images))
         ref = Reference(a, states, indices, progress)
         return ref.against(b, str(b.path), b.backend_name, progress)

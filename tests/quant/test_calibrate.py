@@ -22,7 +22,8 @@ def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None
     model = tmp_path / "fcn.onnx"
     shutil.copy(fp32_model, model)
     # min-max: the default percentile's histograms cost more time than the test needs
-    code, out, err = run_cli(["calibrate", model, "--images", "8", "--heldout", "2", "--seed", "3", "--method", "minmax"])
+    code, out, err = run_cli(["calibrate", model, "--data", "synth", "--images", "8", "--heldout", "2", "--seed", "3",
+                              "--method", "minmax"])
     assert code == 0, err
     q = tmp_path / "fcn.int8.onnx"  # default: beside the input
     proto = onnx.load(str(q))
@@ -44,6 +45,8 @@ def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None
     y32 = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
     assert y8.shape == (16, 2, 20, 20) and np.abs(y8 - y32).max() < 0.1 * (y32.max() - y32.min())
     assert "decision fidelity" in out and "top-1 action agreement" in out and "on 2 held-out" in out
+    assert info["target"] == "tensorrt" and c["activations"] == "int8-sym" and info["fidelity"]["images"] == 2
+    assert "fidelity_gate" not in info  # no gate asked
 
 
 def test_reader_feeds_what_inference_sees_and_rewinds(fp32_model: Path) -> None:
@@ -116,6 +119,10 @@ def test_non_onnx_input(tmp_path: Path, run_cli) -> None:
     (["--method", "entropi"], "did you mean 'entropy'"),
     (["--images", "0"], "must be a whole number >= 1"),
     (["--activations", "int4"], "unknown activation type"),
+    (["--target", "jetson"], "unknown target 'jetson'"),
+    (["--activations", "uint8"], "does not run on TensorRT"),
+    (["--min-top1", "95"], "must be a fraction in [0, 1]"),
+    (["--min-top1", "0.9", "--heldout", "0"], "need held-out heightmaps"),
 ])
 def test_bad_options(args, message, workdir: Path, run_cli) -> None:
     code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", *args])
@@ -154,3 +161,44 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
     assert c["per_channel"] is False and c["method"] == "percentile"  # the default
     assert r.info["calibration"]["data"] == f"npz folder '{npz}'" and r.fidelity is None
     assert "fidelity skipped" in r.note  # both went into calibration: nothing held out
+
+
+def test_target_cpu_writes_uint8_activations_and_says_so(fp32_model: Path, tmp_path: Path) -> None:
+    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+
+    r = calibrate(fp32_model, "synth", CalibrationOptions(images=2, heldout=0, method="minmax", target="cpu"),
+                  tmp_path / "cpu.onnx")
+    _, info = read_spec(r.path)
+    assert info["target"] == "cpu" and info["calibration"]["activations"] == "uint8"
+    proto = onnx.load(str(r.path))
+    inits = {t.name: t for t in proto.graph.initializer}
+    zero_types = {inits[n.input[2]].data_type for n in proto.graph.node
+                  if n.op_type == "QuantizeLinear" and len(n.input) > 2 and n.input[2] in inits}
+    assert zero_types == {onnx.TensorProto.UINT8}  # activations only get QuantizeLinear; weights are int8 constants
+
+
+def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tmp_path: Path, run_cli,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fidelity the gate sees is a real measurement of a copy known to fail: -Q (test_fidelity)."""
+    import importlib
+
+    from edgeq.quant.fidelity import compare
+
+    from .test_fidelity import _shifted
+
+    negated = compare(fp32_model, _shifted(fp32_model, tmp_path / "neg.onnx", np.zeros(2), -1.0),
+                      SynthSource(2, seed=5), 2, seed=0)
+    assert negated.top1 == 0.0
+    cal = importlib.import_module("edgeq.quant.calibrate")  # the module, not the function edgeq.quant exports
+    monkeypatch.setattr(cal, "measure", lambda *a, **k: negated)
+    out_file = tmp_path / "gated.onnx"
+    args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",
+            "-o", out_file]
+    code, out, err = run_cli(args + ["--min-top1", "0.5", "--max-regret-p99", "0.01"])
+    assert code == 1, err
+    _, info = read_spec(out_file)  # kept, and marked
+    gate = info["fidelity_gate"]
+    assert gate["passed"] is False and gate["min_top1"] == 0.5 and gate["top1"] == 0.0
+    assert "fidelity gate FAILED" in out and "top-1 0.0% < 50.0%" in out and "regret p99 100.00% > 1.00%" in out
+    code, out, err = run_cli(args + ["--min-top1", "0.0"])
+    assert code == 0 and read_spec(out_file)[1]["fidelity_gate"]["passed"] is True and "gate passed" in out

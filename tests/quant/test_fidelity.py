@@ -1,75 +1,149 @@
-"""Decision fidelity against hand-worked cases: a model against itself, doubled, negated."""
+"""Decision fidelity against independent references: hand-made Q volumes with a known regret and
+margin, and an fp32 model against a copy shifted so that it must pick a known other action."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import onnx
 import pytest
-from onnx import numpy_helper
+from onnx import helper, numpy_helper
 
 from edgeq.data import SynthSource
-from edgeq.quant import head_nodes
-from edgeq.quant.fidelity import compare, full_q
-from edgeq.runtime.onnx_meta import read_spec
+from edgeq.quant.fidelity import compare, decision_stats, margin_of
+from edgeq.quant.stats import margin_table, wilson
+from edgeq.runtime.onnx_meta import OUTPUT_NAME, read_spec
 from edgeq.runtime.postprocess import Postprocessor
+from edgeq.runtime.preprocess import Preprocessor
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
-def _scaled(src: Path, dest: Path, s: float) -> Path:
-    """Copy of ``src`` whose final 1x1 conv (weights and bias) is multiplied by ``s``: Q_B = s * Q_A."""
+def _volume() -> np.ndarray:
+    """(2 primitives, 16 rotations, 30, 30): grasp k=3 peaks at 1.0, push k=5 at 0.9, else <= 0.2."""
+    q = np.zeros((2, 16, 30, 30), np.float32)
+    q[:, :, 2, 2] = 0.2
+    q[1, 3, 10, 10] = 1.0
+    q[1, 3, 10, 11] = 0.99  # a neighbour of the best: the same decision, not a runner-up
+    q[0, 5, 20, 4] = 0.9
+    return q
+
+
+def test_hand_made_pair_known_regret_and_margin() -> None:
+    qa = _volume()
+    qb = qa.copy()
+    qb[0, 5, 20, 4] = 1.1  # B prefers A's runner-up
+    s = decision_stats(qa, qb, (1, 3, 10, 10), (0, 5, 20, 4), radius=3.0)
+    assert (s.top1, s.near, s.same_primitive, s.same_rotation) == (False, False, False, False)
+    assert s.regret == pytest.approx(0.1)  # (1.0 - 0.9) / (1.0 - 0.0)
+    assert s.margin == pytest.approx(0.1)  # runner-up is the push at 0.9, not the 0.99 neighbour
+    assert s.abs_max == pytest.approx(0.2) and s.abs_sum == pytest.approx(0.2) and s.cells == qa.size
+    # a one-pixel slip on the same slice is near, costs 0.01 and is the same rotation
+    s = decision_stats(qa, qa, (1, 3, 10, 10), (1, 3, 10, 11), radius=3.0)
+    assert (s.top1, s.near, s.same_rotation) == (False, True, True) and s.regret == pytest.approx(0.01)
+    # rotation 15 vs 0 is one step (circular)
+    s = decision_stats(qa, qa, (1, 0, 10, 10), (1, 15, 10, 10), radius=3.0)
+    assert s.same_rotation and not s.near
+
+
+def test_margin_counts_far_pixels_of_the_same_slice() -> None:
+    q = _volume()
+    q[1, 3, 25, 25] = 0.95  # same primitive and rotation, far away: another object
+    assert margin_of(q, (1, 3, 10, 10), radius=3.0) == pytest.approx(0.05)
+    assert margin_of(q, (1, 3, 10, 10), radius=30.0) == pytest.approx(0.1)  # too close to count
+
+
+def test_wilson_interval_matches_newcombe_1998() -> None:
+    # Newcombe, Stat. Med. 17:857 (1998), table I: 81/263 -> 0.2553-0.3662; 0/20 -> 0-0.1611
+    lo, hi = wilson(81, 263)
+    assert (round(lo, 4), round(hi, 4)) == (0.2553, 0.3662)
+    lo, hi = wilson(0, 20)
+    assert lo == 0.0 and round(hi, 4) == 0.1611
+
+
+def test_margin_table_bins_by_hand() -> None:
+    m = np.array([0.001, 0.004, 0.004, 0.03, 0.2])
+    rows = margin_table(m, np.array([0, 1, 0, 1, 1], bool), np.array([1, 1, 0, 1, 1], bool), np.zeros(5))
+    got = {r["bin"]: (r["n"], r["top1"]) for r in rows if r["n"]}
+    assert got == {"0-0.25%": (1, 0.0), "0.25-0.5%": (2, 0.5), "2-5%": (1, 1.0), ">= 5%": (1, 1.0)}
+
+
+def _shifted(src: Path, dest: Path, shift: np.ndarray, scale: float = 1.0) -> Path:
+    """Copy of ``src`` whose output is ``scale * q + shift[c]`` on channel c (push, grasp) of every map."""
     proto = onnx.load(str(src))
-    (head,) = [n for n in proto.graph.node if n.name in head_nodes(proto)]
-    for t in proto.graph.initializer:
-        if t.name in head.input[1:]:
-            t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) * np.float32(s), t.name))
+    last = [n for n in proto.graph.node if OUTPUT_NAME in n.output][0]
+    last.output[list(last.output).index(OUTPUT_NAME)] = "q_raw"
+    proto.graph.initializer.append(numpy_helper.from_array(shift.reshape(1, 2, 1, 1).astype(np.float32), "q_shift"))
+    proto.graph.initializer.append(numpy_helper.from_array(np.array(scale, np.float32), "q_scale"))
+    proto.graph.node.append(helper.make_node("Mul", ["q_raw", "q_scale"], ["q_scaled"], name="scale"))
+    proto.graph.node.append(helper.make_node("Add", ["q_scaled", "q_shift"], [OUTPUT_NAME], name="shift"))
     onnx.save(proto, str(dest))
     return dest
 
 
-def test_same_model_agrees_perfectly(fp32_model: Path) -> None:
-    r = compare(fp32_model, fp32_model, SynthSource(2, seed=4), 2, seed=0)
-    assert (r.top1, r.near, r.same_primitive) == (1.0, 1.0, 1.0)
-    assert r.regret_max == 0.0 and r.q_abs_max == 0.0 and r.images == 2
+def test_negated_copy_picks_the_worst_action(tmp_path: Path) -> None:
+    """-Q's argmax is A's minimum: no agreement and a regret of the whole range, every time."""
+    a = FIXTURES / "tiny-160.onnx"
+    rep = compare(a, _shifted(a, tmp_path / "neg.onnx", np.zeros(2), -1.0), SynthSource(2, seed=4), 2, seed=0)
+    assert rep.top1 == 0.0 and rep.regret_mean == pytest.approx(1.0, abs=1e-6)
 
 
-def test_doubled_and_negated_q(fp32_model: Path, tmp_path: Path) -> None:
-    src = SynthSource(2, seed=4)
-    doubled = compare(fp32_model, _scaled(fp32_model, tmp_path / "x2.onnx", 2.0), src, 2, seed=0)
-    # 2*Q has the same argmax: full agreement, no regret; |2Q - Q| = |Q|
-    assert (doubled.top1, doubled.regret_max) == (1.0, 0.0)
-    spec, _ = read_spec(fp32_model)
-    post = Postprocessor(spec)
+def test_fp32_against_a_copy_that_must_flip(tmp_path: Path) -> None:
+    """Raising the losing primitive's maps by more than the gap makes B pick A's best action of that
+    primitive: the expected keys and regret come from A's own Q volume by a plain numpy argmax."""
     import onnxruntime as ort
 
-    from edgeq.runtime.preprocess import Preprocessor
+    a = tmp_path / "a.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", a)
+    spec, _ = read_spec(a)
+    src = SynthSource(3, seed=11)
+    pre, post = Preprocessor(spec), Postprocessor(spec)
+    sess = ort.InferenceSession(str(a), providers=["CPUExecutionProvider"])
+    qs = [post.full_q(post.unrotate(sess.run(None, {"heightmaps": pre(*src[i])})[0])) for i in range(3)]
+    best_p = [int(np.unravel_index(np.argmax(q), q.shape)[0]) for q in qs]
+    lose = 1 - best_p[0]
+    if any(p != best_p[0] for p in best_p):
+        pytest.skip("scenes disagree on the best primitive")
+    shift = np.zeros(2)
+    shift[lose] = 2.0 * max(float(q.max() - q.min()) for q in qs)  # far more than any gap
+    b = _shifted(a, tmp_path / "b.onnx", shift)
+    expected = []
+    for q in qs:
+        flat = int(np.argmax(q[lose]))
+        k, r, c = np.unravel_index(flat, q[lose].shape)
+        expected.append((float(q.max()) - float(q[lose, k, r, c])) / float(q.max() - q.min()))
+    rep = compare(a, b, src, 3, seed=0)
+    assert rep.top1 == 0.0 and rep.same_primitive == 0.0 and rep.images == 3
+    assert rep.regret_mean == pytest.approx(np.mean(expected), rel=1e-4, abs=1e-6)
+    assert rep.regret_max == pytest.approx(max(expected), rel=1e-4, abs=1e-6)
+    assert rep.backend_a == "ort-fp32" and rep.backend_b == "ort-fp32"
+    assert sum(row["n"] for row in rep.by_margin) == 3
+    if importlib.util.find_spec("openvino") is not None:
+        ov = compare(a, b, src, 3, seed=0, backend_b="openvino")  # the same check on another backend
+        assert ov.backend_b == "openvino" and ov.top1 == 0.0
+        assert ov.regret_mean == pytest.approx(rep.regret_mean, rel=1e-3, abs=1e-5)
 
-    sess = ort.InferenceSession(str(fp32_model), providers=["CPUExecutionProvider"])
-    qmax = 0.0
-    for i in src.draw(2, seed=0):
-        color, depth = src[i]
-        coarse = post.unrotate(sess.run(None, {"heightmaps": Preprocessor(spec)(color, depth)})[0])
-        q = post.full_q(coarse)  # the runtime's own upsampling, independent of fidelity.full_q
-        assert np.abs(full_q(post, coarse) - q).max() <= 1e-6 * np.abs(q).max()
-        qmax = max(qmax, float(np.abs(q).max()))
-    assert doubled.q_abs_max == pytest.approx(qmax, rel=1e-5)
-    # -Q picks A's worst action: regret is exactly the whole range, every time
-    negated = compare(fp32_model, _scaled(fp32_model, tmp_path / "neg.onnx", -1.0), src, 2, seed=0)
-    assert negated.top1 == 0.0 and negated.regret_mean == pytest.approx(1.0, abs=1e-6)
 
-
-def test_cli_compare_writes_json(fp32_model: Path, tmp_path: Path, run_cli) -> None:
-    code, out, err = run_cli(["compare", fp32_model, fp32_model, "--images", "2", "--json", tmp_path / "r.json"])
+def test_cli_compare_writes_json_and_takes_backends(tmp_path: Path, run_cli) -> None:
+    a = FIXTURES / "tiny-160.onnx"
+    b = _shifted(a, tmp_path / "b.onnx", np.zeros(2))  # same function, another graph
+    code, out, err = run_cli(["compare", a, b, "--data", "synth", "--images", "2", "--backend-b", "ort-fp32",
+                              "--json", tmp_path / "r.json"])
     assert code == 0, err
     d = json.loads((tmp_path / "r.json").read_text())
-    assert d["top1"] == 1.0 and d["images"] == 2 and "top-1 action agreement 100.0%" in out
+    assert d["top1"] == 1.0 and d["images"] == 2 and d["regret_max"] == 0.0 and "agreement by fp32 margin" in out
+    code, _, err = run_cli(["compare", a, b, "--data", "synth", "--images", "2", "--backend-b", "ort-int9"])
+    assert code == 2 and "ort-int8" in err
 
 
-def test_compare_refuses_different_contracts(fp32_model: Path, tmp_path: Path, run_cli) -> None:
+def test_compare_refuses_different_contracts(fp32_model: Path, run_cli) -> None:
     from edgeq.export import export_onnx
     from edgeq.models.checkpoint import init_checkpoint
 
-    other = export_onnx(init_checkpoint(tmp_path / "s.pt", "fcn-80-3l"), tmp_path / "s.onnx", parity_batch=1).path
-    code, _, err = run_cli(["compare", fp32_model, other, "--images", "2"])
+    other = export_onnx(init_checkpoint(fp32_model.parent / "s.pt", "fcn-80-3l"), fp32_model.parent / "s.onnx", parity_batch=1).path
+    code, _, err = run_cli(["compare", fp32_model, other, "--images", "2", "--data", "synth"])
     assert code == 2 and "differ in input_size (160 vs 80)" in err
