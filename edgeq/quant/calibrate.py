@@ -436,14 +436,15 @@ def quantize_qdq(
 
 
 def _check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
-    """The quantized model loads in ONNX Runtime and returns the K coarse maps."""
+    """The quantized model loads in ONNX Runtime and returns the K coarse maps of one decision batch."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    x = np.zeros((1, 4, spec.input_size, spec.input_size), dtype=np.float32)
+    k = spec.num_rotations
+    x = np.zeros((k, 4, spec.input_size, spec.input_size), dtype=np.float32)
     y = sess.run(None, {input_name: x})[0]
-    if y.shape != (1, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
-        raise EdgeqError(f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected (1, 2, {spec.output_size}, {spec.output_size})")
+    if y.shape != (k, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
+        raise EdgeqError(f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({k}, 2, {spec.output_size}, {spec.output_size})")
 
 
 def _ort_version() -> str:

@@ -1,4 +1,4 @@
-"""Fake quantization: the uniform affine formula (hand-worked numbers) and the STE gradient."""
+"""Fake quantization (torch's kernels): the uniform affine formula and the STE gradient by hand, observers."""
 
 from __future__ import annotations
 
@@ -33,20 +33,6 @@ def test_ste_gradient_is_one_inside_the_clamp_range_and_zero_outside() -> None:
     assert torch.equal(x.grad, torch.tensor([0.0, 3, 3, 3, 3, 0, 3, 3]))
 
 
-def test_matches_torch_builtin_fake_quantize_forward_and_gradient() -> None:
-    torch.manual_seed(0)
-    x = (torch.randn(2000) * 3).requires_grad_(True)
-    x_ref = x.detach().clone().requires_grad_(True)
-    y = fake_quantize(x, torch.tensor(0.02), torch.tensor(-3.0), -128, 127)
-    y_ref = torch.fake_quantize_per_tensor_affine(x_ref, 0.02, -3, -128, 127)
-    assert torch.allclose(y, y_ref, atol=1e-6)
-    g = torch.randn(2000)
-    y.backward(g)
-    y_ref.backward(g)
-    assert torch.equal(x.grad, x_ref.grad)
-    assert 0 < int((x.grad == 0).sum()) < 2000  # both regimes present
-
-
 def test_affine_qparams_by_hand() -> None:
     s, z = affine_qparams(-1.0, 3.0, "uint8")  # s = 4/255, z = round(0 + 1 / s) = round(63.75)
     assert s == pytest.approx(4 / 255) and z == 64
@@ -66,17 +52,40 @@ def test_weight_quantization_is_per_channel_symmetric() -> None:
     assert torch.allclose(q, torch.tensor([[1.27, -0.5, 0.01], [-0.254, 0.1, 0.0]]), atol=1e-7)
 
 
-def test_activation_observer_calibrates_then_quantizes() -> None:
-    q = ActivationQuantizer("int8")
+def test_minmax_observer_calibrates_then_quantizes() -> None:
+    q = ActivationQuantizer("int8", observer="minmax")
     x = torch.linspace(-2.0, 1.0, 101)
     assert torch.equal(q(x), x)  # observing: pass-through
-    q.observing = False
+    q.finish_observing()
     assert float(q.lo) == -2.0 and float(q.hi) == 1.0
     scale, zero = q.qparams()
     assert scale == pytest.approx(2.0 / 127) and zero == 0
     y = q(torch.tensor([0.3, 5.0]))
     assert torch.allclose(y, torch.tensor([round(0.3 / scale) * scale, 127 * scale]))
     fresh = ActivationQuantizer("uint8")
-    fresh.observing = False
     with pytest.raises(EdgeqError, match="never calibrated"):
-        fresh(x)
+        fresh.finish_observing()
+
+
+def test_percentile_observer_ignores_an_outlier_by_hand() -> None:
+    # 10000 values 0, 1/9999, ..., 1 and one 1000: n = 10001, the 99.99 % quantile is the
+    # round(10001 * 0.9999) = 10000th smallest value (1.0), the 0.01 % one the 2nd (1/9999)
+    q = ActivationQuantizer("uint8", observer="percentile")
+    q(torch.cat([torch.arange(10000) / 9999.0, torch.tensor([1000.0])]))
+    q.finish_observing()
+    assert float(q.hi) == pytest.approx(1.0) and float(q.lo) == pytest.approx(1 / 9999)
+    scale, zero = q.qparams()  # the range widened to include 0: [0, 1] on 255 steps
+    assert scale == pytest.approx(1 / 255) and zero == 0
+    assert float(q(torch.tensor([1000.0]))) == pytest.approx(1.0)  # the outlier saturates
+
+
+def test_histogram_observer_gives_a_symmetric_range_inside_the_data() -> None:
+    torch.manual_seed(0)
+    q = ActivationQuantizer("int8", observer="histogram")
+    xs = [torch.randn(20000) ** 3 for _ in range(3)]  # heavy tails
+    for x in xs:
+        q(x)
+    q.finish_observing()
+    a = torch.cat(xs).abs()
+    assert float(a.quantile(0.99)) < float(q.hi) <= float(a.max()) * 1.01
+    assert float(q.lo) == pytest.approx(-float(q.hi), rel=0.02)  # int8: symmetric

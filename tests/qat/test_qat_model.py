@@ -109,3 +109,48 @@ def test_qat_config_refuses_bad_values() -> None:
         QATConfig(steps=0)
     with pytest.raises(EdgeqError, match="observer 'median'"):
         QATConfig(observer="median")
+
+
+def test_decision_volume_is_the_runtimes_argmax(tiny_fcn, tiny_spec, tiny_scenes) -> None:
+    """Reference: the runtime's numpy/OpenCV un-rotation and candidate rows/columns."""
+    from edgeq.qat.decision import DecisionVolume
+
+    post = Postprocessor(tiny_spec)
+    vol = DecisionVolume(post)
+    with torch.no_grad():
+        out = tiny_fcn(_batch(tiny_spec, tiny_scenes[0]))
+    got = vol(out).numpy()
+    coarse = post.unrotate(out.numpy())
+    ref = np.matmul(np.matmul(post.Ay_c, coarse), post.AxT_c)
+    assert got.shape == ref.shape and np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
+    p, k, i, j = np.unravel_index(int(np.argmax(got)), got.shape)
+    key, _ = post.best(coarse)
+    assert key == (p, k, int(post.rows[i]), int(post.cols[j]))
+
+
+def test_margin_loss_by_hand() -> None:
+    from edgeq.qat.decision import margin_loss
+
+    t = torch.tensor([1.0, 0.8, 0.0])
+    # teacher's best is cell 0; cell 1 overtakes it in the student: relu(1.0 - 0.9 + 0.5 * 0.2) = 0.2,
+    # cell 2 stays below by more than half the teacher's gap: relu(0 - 0.9 + 0.5) = 0
+    assert float(margin_loss(torch.tensor([0.9, 1.0, 0.0]), t, keep=0.5, top=2)) == pytest.approx(0.1)
+    assert float(margin_loss(t.clone(), t, keep=0.5)) == 0.0
+
+
+def test_short_distillation_with_margin_reduces_its_loss(tiny_fcn, tiny_spec, tiny_scenes) -> None:
+    from edgeq.qat.data import distill_loss
+    from edgeq.qat.decision import DecisionVolume
+
+    cfg = QATConfig(steps=12, lr=1e-5, margin_weight=1.0, distill_beta=0.01, calib_images=4)
+    net = prepare(tiny_fcn, tiny_spec, tiny_scenes, cfg)
+    vol = DecisionVolume(Postprocessor(tiny_spec))
+    xs = [_batch(tiny_spec, s) for s in tiny_scenes]
+
+    def total() -> float:
+        with torch.no_grad():
+            return sum(float(distill_loss(net, tiny_fcn, x, 0.01, vol, 1.0)) for x in xs)
+
+    before = total()
+    losses = finetune(net, tiny_fcn, tiny_spec, cfg, tiny_scenes)
+    assert len(losses) == 12 and total() < before

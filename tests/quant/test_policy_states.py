@@ -1,0 +1,86 @@
+"""Policy states: seeded rollouts of the reference policy in the simulator, cached, disjoint streams;
+``--data sim`` in calibrate and compare; the mixed-precision search on a tiny model."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from edgeq.runtime.onnx_meta import read_spec
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+pytest.importorskip("pybullet")
+
+
+@pytest.fixture(scope="module")
+def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
+    """One small rollout per stream (2 calibration + 2 held-out states) through `edgeq calibrate --data sim`."""
+    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+
+    d = tmp_path_factory.mktemp("sim")
+    model = d / "tiny.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", model)
+    r = calibrate(model, "sim", CalibrationOptions(images=2, heldout=2, method="minmax"), d / "tiny.int8.onnx")
+    return model, r
+
+
+def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
+    from edgeq.data.policy_states import HELDOUT_OFFSET, cache_file, load_cache
+    from edgeq.sim import SimEnv
+
+    model, r = sim_calibrated
+    spec, _ = read_spec(model)
+    calib = load_cache(cache_file(model, 0, "random"))
+    held = load_cache(cache_file(model, HELDOUT_OFFSET, "random"))
+    assert len(calib) == 2 and len(held) == 2 and calib.meta["backend"] == "ort-fp32"
+    # the first state of a stream is the seeded simulator's first scene, as the env renders it
+    with SimEnv(seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size) as env:
+        env.reset()
+        color, depth = env.heightmap()
+    assert np.array_equal(calib[0][0], color) and np.array_equal(calib[0][1], depth)
+    assert not np.array_equal(held[0][1], calib[0][1])  # the held-out stream is another scene
+    c = r.info["calibration"]
+    assert "seed 0" in c["data"] and f"seed {HELDOUT_OFFSET}" in c["heldout_data"] and r.fidelity.images == 2
+
+
+def test_compare_data_sim_reuses_the_held_out_cache(sim_calibrated, run_cli, monkeypatch: pytest.MonkeyPatch) -> None:
+    import edgeq.data.policy_states as ps
+
+    model, r = sim_calibrated
+
+    def no_rollout(*a, **k):
+        raise AssertionError("rolled out again")
+
+    monkeypatch.setattr(ps, "rollout_states", no_rollout)
+    code, out, err = run_cli(["compare", model, r.path, "--data", "sim", "--images", "2"])
+    assert code == 0, err
+    assert "policy states: 2 heightmaps" in out and "seed 100000" in out
+
+
+def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
+    from edgeq.quant.calibrate import CalibrationOptions
+    from edgeq.quant.mixed import search
+
+    model = tmp_path / "tiny.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", model)
+    opts = CalibrationOptions(images=3, heldout=3, method="minmax", min_top1=1.0, max_regret_p99=0.0)
+    r = search(model, "synth", opts, tmp_path / "mixed.onnx")
+    mp = r.info["mixed_precision"]
+    proto = onnx.load(str(r.path))
+    inits = {t.name for t in proto.graph.initializer}
+    for node in proto.graph.node:  # every float layer reads a plain float weight, the others a DequantizeLinear
+        if node.op_type == "Conv":
+            assert (node.input[1] in inits) == (node.name in r.info["calibration"]["excluded_nodes"])
+    if not mp["all_int8"]["top1"] == 1.0 or mp["all_int8"]["regret_p99"] > 0:
+        from edgeq.quant import head_nodes
+
+        convs = [n.name for n in proto.graph.node if n.op_type == "Conv"]
+        trunk = [c for c in convs if c not in head_nodes(proto)]
+        assert [row["float_nodes"] for row in mp["sensitivity"]] == [[c] for c in trunk]  # one at a time
+        assert set(mp["float_nodes"]) <= set(convs)
+    assert r.info["fidelity_gate"]["passed"] == (r.fidelity.top1 >= 1.0 and r.fidelity.regret_p99 <= 0.0)
+    assert any(k.endswith("[ort-int8]") for k in mp["speed"]["ms"]) and "load_1min" in mp["speed"]
