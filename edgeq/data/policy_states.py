@@ -173,3 +173,31 @@ def calibration_and_heldout(model: PathLike, n_calib: int, n_heldout: int, seed:
 
 def _sha256(path: PathLike) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def executed_states(source: HeightmapSource) -> HeightmapSource:
+    """The heightmaps of a VPG log on which an action was executed (a row of
+    ``transitions/executed-action.log.txt``, VPG's ``[primitive, rotation, y, x]`` per iteration):
+    the states the logged policy acted on. Any other source, or a log without that file, is
+    returned unchanged."""
+    from .readers import VPGLogSource
+    from .source import Subset
+
+    if not isinstance(source, VPGLogSource):
+        return source
+    logs = [source.folder / "transitions" / "executed-action.log.txt",
+            source.folder.parent / "transitions" / "executed-action.log.txt"]
+    log = next((p for p in logs if p.is_file()), None)
+    if log is None:
+        return source
+    try:
+        rows = np.loadtxt(log, ndmin=2)
+    except ValueError as e:
+        raise EdgeqError(f"'{log}' is not a VPG executed-action log (rows of 4 numbers): {e}") from None
+    n = len(rows)
+    keep = [i for i, (color, _) in enumerate(source.pairs) if int(color.name.split(".")[0]) < n]
+    if not keep:
+        raise EdgeqError(f"'{log}' lists {n} executed actions but none of the log's heightmaps is one of them")
+    sub = Subset(source, keep)
+    sub.description = f"{source.description}, {len(keep)} executed states"
+    return sub

@@ -1,4 +1,9 @@
-"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format)."""
+"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format) judged by decisions.
+
+``calibrate`` (the steps, ``--target``, the fidelity gate), ``ort_quant`` (ORT's quantizer fed with
+heightmaps), ``fidelity`` (decision fidelity of any two models on any backends, on policy states),
+``mixed`` (per-layer sensitivity and mixed-precision search), ``sweep`` (measuring the defaults).
+"""
 
 from __future__ import annotations
 

@@ -139,12 +139,20 @@ def default_output(model: Union[str, Path]) -> Path:
 
 
 def resolve_source(data: Union[None, str, Path, HeightmapSource], spec: ModelSpec, count: int, seed: int) -> HeightmapSource:
-    """The given source, the folder's source, or (None / ``synth``) ``count`` synthetic tabletops of ``seed``."""
+    """The given source, a policy-state ``.npz``, a folder's source (a VPG log: its executed states),
+    or (None / ``synth``) ``count`` synthetic tabletops of ``seed``."""
     if isinstance(data, HeightmapSource):
         return data
     if data is None or str(data) == "synth":
         return SynthSource(count, seed, spec.heightmap_size, spec.resolution, spec.workspace)
-    return open_source(data)
+    from ..data.policy_states import executed_states, load_cache
+
+    if Path(data).suffix == ".npz" and Path(data).is_file():  # a policy-state cache
+        states = load_cache(Path(data))
+        if states is None:
+            raise EdgeqError(f"'{data}' is not a policy-state file")
+        return states
+    return executed_states(open_source(data))
 
 
 def head_nodes(proto: onnx.ModelProto) -> List[str]:

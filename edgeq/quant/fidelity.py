@@ -256,7 +256,13 @@ def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_imag
         return data
     if data is None or str(data) == "synth":
         return SynthSource(n_images, seed + 1000, spec.heightmap_size, spec.resolution, spec.workspace)
-    from ..data.policy_states import HELDOUT_OFFSET, RolloutOptions, load_cache, policy_states
+    from ..data.policy_states import (
+        HELDOUT_OFFSET,
+        RolloutOptions,
+        executed_states,
+        load_cache,
+        policy_states,
+    )
 
     if str(data) == "sim":
         opts = RolloutOptions(backend=default_backend(model_a))
@@ -266,7 +272,7 @@ def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_imag
         if states is None:
             raise EdgeqError(f"'{data}' is not a policy-state file")
         return states
-    return open_source(data)
+    return executed_states(open_source(data))
 
 
 def compare(

@@ -84,3 +84,19 @@ def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
         assert set(mp["float_nodes"]) <= set(convs)
     assert r.info["fidelity_gate"]["passed"] == (r.fidelity.top1 >= 1.0 and r.fidelity.regret_p99 <= 0.0)
     assert any(k.endswith("[ort-int8]") for k in mp["speed"]["ms"]) and "load_1min" in mp["speed"]
+
+
+def test_vpg_log_gives_its_executed_states(tmp_path: Path) -> None:
+    from edgeq.data import SynthSource, open_source, write_heightmaps
+    from edgeq.data.policy_states import executed_states
+
+    src = SynthSource(4, seed=2)
+    write_heightmaps(tmp_path / "log", [src[i] for i in range(4)], fmt="vpg")
+    log = open_source(tmp_path / "log")
+    assert executed_states(log) is log  # no transitions log: every heightmap
+    (tmp_path / "log" / "transitions").mkdir()
+    # VPG writes one row per executed action; the 4th heightmap was never acted on
+    np.savetxt(tmp_path / "log" / "transitions" / "executed-action.log.txt", np.array([[1, 3, 20, 30], [0, 0, 5, 5], [1, 8, 9, 9]]))
+    ex = executed_states(open_source(tmp_path / "log"))
+    assert len(ex) == 3 and "3 executed states" in ex.description
+    assert np.array_equal(ex[2][0], log[2][0])
