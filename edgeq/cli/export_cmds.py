@@ -22,7 +22,7 @@ def export_cmd(
 
 
 DATA_HELP = ("sim: policy states, rollouts of the fp32 model in the simulator (seeded; held-out streams never "
-             "calibrate) | synth: synthetic tabletops | a VPG log folder or .npz folder")
+             "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder")
 
 
 def calibrate_cmd(
