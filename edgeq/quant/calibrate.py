@@ -209,7 +209,8 @@ def calibration_states(data: Any, model: Path, spec: ModelSpec, options: Calibra
         from ..data.policy_states import calibration_and_heldout
 
         calib, held = calibration_and_heldout(model, options.images, options.heldout, options.seed, progress=progress)
-        assert calib is not None  # images >= 1 was checked
+        if calib is None:  # options.check() refuses images < 1; kept for callers that skip it
+            raise EdgeqError(f"--images {options.images} must be >= 1")
         held_states = (held, list(range(len(held)))) if held is not None else None
         return (calib, list(range(len(calib)))), held_states
     source = resolve_source(data, spec, options.images + options.heldout, options.seed)
