@@ -15,6 +15,7 @@ is all the search needs. The output stays a QDQ ONNX (ORT, OpenVINO, TensorRT ex
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -97,6 +98,9 @@ class Workbench:
             report = self.reference.against(side, label, side.backend_name, self.progress)
         finally:
             side.close()
+        if self.progress:  # each variant's figures as they come: a long search can be read while it runs
+            print(f"  {label}: top-1 {100 * report.top1:.1f}%, near {100 * report.near:.1f}%, "
+                  f"regret p99 {100 * report.regret_p99:.2f}%", file=sys.stderr, flush=True)
         return Variant(tuple(float_nodes), report), path
 
     def close(self) -> None:
@@ -125,11 +129,14 @@ def score(v: Variant) -> Tuple[float, float]:
 
 
 def greedy(bench: Workbench, base: Tuple[Variant, Path], single: List[Variant]) -> Tuple[Variant, Path, List[Variant]]:
-    """Add float layers, most helpful alone first, until the gate passes; returns the chosen one."""
+    """Add float layers, most helpful alone first, until the gate passes; returns the chosen one.
+
+    Stops one layer short of all-float (that file would be the fp32 model, and ORT writes no
+    QDQ node into it)."""
     order = [v.float_nodes[0] for v in sorted(single, key=score, reverse=True)]
     tried: List[Variant] = []
     chosen, path = base
-    for k in range(1, len(order) + 1):
+    for k in range(1, len(order)):
         if meets(chosen.report, bench.options):
             break
         if k == 1:  # measured already by the sensitivity pass
