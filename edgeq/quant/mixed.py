@@ -143,7 +143,10 @@ def greedy(bench: Workbench, base: Tuple[Variant, Path], single: List[Variant]) 
             chosen = next(v for v in single if v.float_nodes == (order[0],))
             path = bench.build(chosen.float_nodes)[0]
         else:
-            chosen, path = bench.evaluate(sorted(order[:k], key=bench.layers.index))
+            try:
+                chosen, path = bench.evaluate(sorted(order[:k], key=bench.layers.index))
+            except EdgeqError:  # ORT left too little to quantize (no QDQ node): nothing further to try
+                break
         tried.append(chosen)
     return chosen, path, tried
 
