@@ -89,6 +89,12 @@ def _check_output(option: str, path: Path, kind: Union[str, Sequence[str]]) -> N
     _writable_folder(option, path)
 
 
+def data_path(data: Optional[str]) -> Optional[Path]:
+    """A ``--data`` value as an input path for :func:`guard`: None for a source that names no file
+    (``sim``, ``synth``), so only files that are really read are protected."""
+    return Path(data) if data and Path(data).exists() else None
+
+
 def guard(
     inputs: Sequence[Optional[PathLike]] = (),
     outputs: Optional[Mapping[str, Tuple[Optional[PathLike], Union[str, Sequence[str]]]]] = None,

@@ -1,4 +1,8 @@
-"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format).
+"""INT8 post-training quantization (ONNX Runtime static quantization, QDQ format) judged by decisions.
+
+``calibrate`` (the steps, ``--target``, the fidelity gate), ``ort_quant`` (ORT's quantizer fed with
+heightmaps), ``fidelity`` (decision fidelity of any two models on any backends, on policy states),
+``mixed`` (per-layer sensitivity and mixed-precision search), ``sweep`` (measuring the defaults).
 
 The names below come from :mod:`edgeq.quant.calibrate` (which needs onnx) on first use, so that
 ``edgeq.quant.fidelity`` (``edgeq compare``, onnxruntime only) imports on a runtime-only install.
