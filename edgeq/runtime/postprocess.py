@@ -13,9 +13,8 @@ gives the exact argmax for a fraction of the work; the full maps are computed on
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
-import cv2
 import numpy as np
 
 from ..errors import EdgeqError
@@ -52,21 +51,25 @@ class Postprocessor:
             cv_remap_map(*nearest_map(affine_after(t), self.o, spec.align_corners), self.o)
             for t in rotation_angles(self.K)
         ]
+        self._gather = _unrotate_index(self.maps, self.o)
+        self._src = np.zeros((2, self.K * self.o * self.o + 1), dtype=np.float32)  # last slot: the zero outside
 
     @property
     def output_shape(self) -> Tuple[int, int, int, int]:
         return (self.K, 2, self.o, self.o)
 
     def unrotate(self, net_out: np.ndarray) -> np.ndarray:
-        """``(K, 2, o, o)`` network output -> ``(2, K, o, o)`` coarse maps in the heightmap frame."""
+        """``(K, 2, o, o)`` network output -> ``(2, K, o, o)`` coarse maps in the heightmap frame.
+
+        One gather with an index table made from the K nearest maps (the same values a
+        ``cv2.remap`` per rotation gives, zeros outside), instead of K remaps and transposes.
+        """
         if net_out.shape != self.output_shape:
             raise EdgeqError(f"network output shape {net_out.shape} != expected {self.output_shape}")
+        src = self._src
+        src[:, :-1].reshape(2, self.K, self.o * self.o)[...] = net_out.reshape(self.K, 2, -1).transpose(1, 0, 2)
         out = np.empty((2, self.K, self.o, self.o), dtype=np.float32)
-        x = net_out.astype(np.float32, copy=False)
-        for k, m in enumerate(self.maps):
-            img = np.ascontiguousarray(x[k].transpose(1, 2, 0))  # (o, o, 2)
-            r = cv2.remap(img, m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            out[:, k] = r.transpose(2, 0, 1)
+        np.take(src, self._gather, axis=1, out=out.reshape(2, -1))
         return out
 
     def full_q(self, coarse: np.ndarray) -> np.ndarray:
@@ -125,3 +128,14 @@ class Postprocessor:
         exclude = previous.key() if previous is not None else None
         key, q = self.best(coarse, exclude)
         return self.action(key, q, depth), coarse
+
+
+def _unrotate_index(maps: List[np.ndarray], o: int) -> np.ndarray:
+    """Flat source index into ``(K*o*o + 1)`` of every coarse output cell; ``K*o*o`` = outside (0)."""
+    K = len(maps)
+    idx = np.empty((K, o, o), dtype=np.intp)
+    for k, m in enumerate(maps):
+        col, row = m[..., 0].astype(np.intp), m[..., 1].astype(np.intp)
+        inside = (col >= 0) & (col < o) & (row >= 0) & (row < o)
+        idx[k] = np.where(inside, k * o * o + row * o + col, K * o * o)
+    return idx.reshape(-1)

@@ -55,7 +55,15 @@ def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tupl
 
 
 class Preprocessor:
-    """Turns one heightmap into the ``(K, 4, R, R)`` float32 batch of its K rotations."""
+    """Turns one heightmap into the ``(K, 4, R, R)`` float32 batch of its K rotations.
+
+    The fast path (measured, DESIGN.md §2 conventions unchanged, bit-identical to a remap per
+    plane): the normalised image lives in a reused ``(4, R, R)`` buffer whose padding is filled
+    once; only rotations ``k < K/4`` are resampled with their nearest maps, the others are exact
+    quarter turns of those (``cv2.rotate``/``cv2.flip``, ~3x cheaper than a remap), verified
+    against their own maps when the Preprocessor is built, with the few differing pixels (none for
+    the zoo's specs) patched from a list.
+    """
 
     def __init__(self, spec: ModelSpec) -> None:
         self.spec = spec
@@ -76,7 +84,10 @@ class Preprocessor:
         f = self.P // self.R if self.R < self.P and self.P % self.R == 0 else 0
         self._factor = f if f and all(v % f == 0 for v in (self.top, self.left, h, w)) else 0
         self._raw = np.empty((h, w, 4), dtype=np.float32)
+        self._planes = np.empty((4, self.R, self.R), dtype=np.float32)
+        self._planes[...] = self.offset[:, None, None]  # the padding: normalised raw 0, never rewritten
         self._maps = self._rotation_maps()
+        self._plan = _rotation_plan(self._maps, self.R)
 
     def _rotation_maps(self) -> List[np.ndarray]:
         """K OpenCV CV_16SC2 ``(R, R)`` maps, one per rotation, shared by the 4 planes.
@@ -92,22 +103,35 @@ class Preprocessor:
     def batch_shape(self) -> Tuple[int, int, int, int]:
         return (self.K, 4, self.R, self.R)
 
-    def normalized(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Normalised, padded and resampled ``(R, R, 4)`` float32 image, before rotation."""
+    def planes(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Normalised, padded and resampled ``(4, R, R)`` float32 planes (a reused buffer).
+
+        The buffer is overwritten by the next call; copy it to keep it.
+        """
+        f = self._factor
+        planes = self._planes
+        if f:  # block average of the heightmap only; the padding stays as filled in __init__
+            h, w = self.spec.heightmap_size
+            size = (w // f, h // f)
+            t, lf = self.top // f, self.left // f
+            rows, cols = slice(t, t + h // f), slice(lf, lf + w // f)
+            # uint8 sums are exact in float32, so colour averaged apart from depth is bit-identical
+            small = cv2.resize(color.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+            for c in range(3):
+                np.multiply(small[:, :, c], self.scale[c], out=planes[c, rows, cols])
+            np.multiply(cv2.resize(depth, size, interpolation=cv2.INTER_AREA), self.scale[3], out=planes[3, rows, cols])
+            for c in range(4):
+                planes[c, rows, cols] += self.offset[c]
+            return planes
+        planes[...] = self._padded(color, depth).transpose(2, 0, 1)
+        return planes
+
+    def _padded(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """The general path: pad the raw heightmap, resample to R, normalise; ``(R, R, 4)``."""
         h, w = self.spec.heightmap_size
         raw = self._raw
         raw[:, :, :3] = color
         raw[:, :, 3] = depth
-        f = self._factor
-        if f:
-            small = cv2.resize(raw, (w // f, h // f), interpolation=cv2.INTER_AREA)
-            small *= self.scale
-            small += self.offset
-            image = np.empty((self.R, self.R, 4), dtype=np.float32)
-            image[...] = self.offset
-            t, lf = self.top // f, self.left // f
-            image[t : t + h // f, lf : lf + w // f] = small
-            return image
         padded = np.zeros((self.P, self.P, 4), dtype=np.float32)
         padded[self.top : self.top + h, self.left : self.left + w] = raw
         if self.R != self.P:
@@ -117,20 +141,88 @@ class Preprocessor:
         padded += self.offset
         return padded
 
+    def normalized(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Normalised, padded and resampled ``(R, R, 4)`` image, before rotation.
+
+        A view of :meth:`planes`' reused buffer (no copy; overwritten by the next call), which
+        :meth:`rotate` recognises and reads in place.
+        """
+        return self.planes(color, depth).transpose(1, 2, 0)
+
     def __call__(self, color: np.ndarray, depth: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Validated heightmap -> ``(K, 4, R, R)`` float32 network input (rotation k at index k)."""
         color, depth = check_heightmap(color, depth, self.spec.heightmap_size)
-        return self.rotate(self.normalized(color, depth), out)
+        return self.rotate_planes(self.planes(color, depth), out)
 
     def rotate(self, image: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """All K rotations of a normalised ``(R, R, 4)`` image, as ``(K, 4, R, R)`` float32."""
+        return self.rotate_planes(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32), out)
+
+    def rotate_planes(self, planes: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """All K rotations of C-contiguous ``(4, R, R)`` planes, as ``(K, 4, R, R)`` float32."""
         if out is None:
             out = np.empty(self.batch_shape, dtype=np.float32)
         elif out.shape != self.batch_shape or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise EdgeqError(f"out buffer {out.shape} {out.dtype} must be C-contiguous float32 {self.batch_shape}")
-        planes = np.ascontiguousarray(image.transpose(2, 0, 1))  # (4, R, R)
-        for k, m in enumerate(self._maps):
+        flat = planes.reshape(4, -1)
+        for k, (base, code, m, fix) in enumerate(self._plan):
             for c in range(4):
-                cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                if m is not None:
+                    cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                elif code is None:
+                    np.copyto(out[k, c], planes[c])
+                elif code == _FLIP:
+                    cv2.flip(out[base, c], -1, dst=out[k, c])
+                else:
+                    cv2.rotate(out[base, c], code, dst=out[k, c])
+            if fix is not None:
+                dst, src, inside = fix
+                patch = out[k].reshape(4, -1)
+                patch[:, dst] = np.where(inside, flat[:, src], 0.0)
         return out
+
+
+_FLIP = -1  # a half turn, done with cv2.flip(-1)
+
+# one step of the plan: (base rotation, quarter-turn code, remap map, patch (dst, src, inside))
+_Step = Tuple[int, Optional[int], Optional[np.ndarray], Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]]
+
+
+def _rotation_plan(maps: List[np.ndarray], size: int) -> List[_Step]:
+    """How to make each rotation: a copy (identity map), a remap, or a quarter turn of an earlier one.
+
+    Rotation ``k + K/4`` samples the input at the points of rotation ``k`` turned by 90 degrees,
+    so its output is rotation ``k``'s output turned. That holds exactly when the turned map of
+    ``k`` equals the map of ``k + K/4`` pixel for pixel; pixels where rounding makes them differ
+    are listed and patched from the input, so the batch equals a remap of every plane.
+    """
+    valid = [(m[..., 0] >= 0) & (m[..., 0] < size) & (m[..., 1] >= 0) & (m[..., 1] < size) for m in maps]
+    norm = [np.where(v[..., None], m.astype(np.int32), np.int32(-1)) for m, v in zip(maps, valid)]
+    ident = np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)
+    K = len(maps)
+    quarter = K // 4 if K % 4 == 0 else 0
+    codes = {1: cv2.ROTATE_90_COUNTERCLOCKWISE, 2: _FLIP, 3: cv2.ROTATE_90_CLOCKWISE}
+    plan: List[_Step] = []
+    for k, m in enumerate(maps):
+        if np.array_equal(norm[k], ident):
+            plan.append((k, None, None, None))
+            continue
+        if not quarter or k < quarter:
+            plan.append((k, None, m, None))
+            continue
+        base, turns = k % quarter, k // quarter
+        code = codes[turns]
+        turned = cv2.flip(norm[base], -1) if code == _FLIP else cv2.rotate(norm[base], code)
+        diff = np.nonzero((turned != norm[k]).any(axis=-1).ravel())[0]
+        if diff.size > size * size // 20:  # not a quarter turn after all: remap it
+            plan.append((k, None, m, None))
+            continue
+        fix = None
+        if diff.size:
+            src = norm[k].reshape(-1, 2)[diff]
+            inside = src[:, 0] >= 0
+            flat_src = np.where(inside, src[:, 1] * size + src[:, 0], 0)
+            fix = (diff, flat_src, inside)
+        plan.append((base, code, None, fix))
+    return plan
