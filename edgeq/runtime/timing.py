@@ -7,12 +7,25 @@ recent behaviour of a long-running robot loop, not its warm-up. Torch-free, Pyth
 from __future__ import annotations
 
 import collections
+import os
 from dataclasses import dataclass
 from typing import Deque, Dict, List, Tuple
 
 import numpy as np
 
 STAGES: Tuple[str, ...] = ("preprocess", "inference", "postprocess", "total")
+
+
+def available_cores() -> int:
+    """Cores this process may run on (``os.sched_getaffinity``; ``os.cpu_count()`` where absent).
+
+    The backends' default thread count: a robot computer often pins the policy to a subset of
+    cores (taskset, cgroups), and more threads than those cores only queue behind each other.
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,10 @@
 
 OpenVINO reads the ONNX file directly; QuantizeLinear/DequantizeLinear pairs become its
 low-precision (INT8) kernels, an fp32 file runs in fp32 (the precision hint is pinned to f32 so
-a CPU with bf16 units does not silently lower it). Latency hint, one infer request reused.
+a CPU with bf16 units does not silently lower it). Latency hint, one stream, one infer request
+reused. Threads default to the cores the process may use; ``pin`` (option, default off) sets
+``ENABLE_CPU_PINNING``: pinned workers wait for their own core when a competitor holds it,
+unpinned ones move (docs/benchmarking.md has the measurement); ``streams`` sets NUM_STREAMS.
 Optional: ``pip install 'edgeq[openvino]'``. Torch-free, Python 3.8 compatible.
 """
 
@@ -15,7 +18,9 @@ import numpy as np
 
 from ...errors import EdgeqError
 from ..spec import ModelSpec
+from ..timing import available_cores
 from .base import Backend
+from .ort_backend import _flag
 
 
 class OpenVINOBackend(Backend):
@@ -35,9 +40,14 @@ class OpenVINOBackend(Backend):
         self.device = str(options.get("device", "CPU"))
         info = options.get("file_info") or {}
         self.precision = str(info.get("precision", "fp32"))
-        config: Dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
-        if threads is not None:
-            config["INFERENCE_NUM_THREADS"] = int(threads)
+        self.threads = int(threads) if threads is not None else available_cores()
+        self.pin = _flag(options.get("pin", False), "pin")
+        streams = options.get("streams", 1)
+        if not str(streams).isdigit() or int(streams) < 1:
+            raise EdgeqError(f"option streams={streams!r} is not accepted; expected a positive int")
+        config: Dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32",
+                                  "INFERENCE_NUM_THREADS": self.threads, "NUM_STREAMS": int(streams),
+                                  "ENABLE_CPU_PINNING": self.pin}
         try:
             core = ov.Core()
             model = core.read_model(str(self.model_path))
@@ -58,6 +68,6 @@ class OpenVINOBackend(Backend):
         self.compiled = None
 
     def describe(self) -> str:
-        threads = f", {self.threads} threads" if self.threads else ""
-        return f"{self.name} (OpenVINO {self.device}, {self.precision}{threads})"
+        pin = ", pinned" if self.pin else ""
+        return f"{self.name} (OpenVINO {self.device}, {self.precision}, {self.threads} threads{pin})"
 

@@ -4,6 +4,11 @@
 the QuantizeLinear/DequantizeLinear pairs into integer kernels. Each backend refuses a file of
 the other precision, so a benchmark row always says what it ran. The CUDA execution provider is
 used when this onnxruntime build has it, else the CPU one. Torch-free, Python 3.8 compatible.
+
+Threads default to the cores the process may use (``available_cores``). ``spin`` (option, default
+off) sets ``session.intra_op.allow_spinning``: spinning workers save a little on an idle
+machine but burn the core a competitor needs, so a step under one CPU-bound competitor was
+several times slower with it on (docs/benchmarking.md has the measurement).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import numpy as np
 
 from ...errors import EdgeqError
 from ..spec import ModelSpec
+from ..timing import available_cores
 from .base import Backend
 
 _EXPECTED = {"ort-fp32": "fp32", "ort-int8": "int8-qdq"}
@@ -35,11 +41,14 @@ class OrtBackend(Backend):
             from . import backend_info, missing
 
             raise missing(backend_info(self.name)) from None
+        self.threads = int(threads) if threads is not None else available_cores()
+        self.spin = _flag(options.get("spin", False), "spin")
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads is not None:
-            so.intra_op_num_threads = int(threads)
-            so.inter_op_num_threads = 1
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin else "0")
+        so.add_session_config_entry("session.inter_op.allow_spinning", "0")
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         available = ort.get_available_providers()
         providers: List[str] = ["CPUExecutionProvider"]
@@ -82,5 +91,17 @@ class OrtBackend(Backend):
 
     def describe(self) -> str:
         dev = "CUDA" if self.providers and self.providers[0] == "CUDAExecutionProvider" else "CPU"
-        threads = f", {self.threads} threads" if self.threads else ""
-        return f"{self.name} (onnxruntime {dev}, {self.precision}{threads})"
+        spin = ", spinning" if self.spin else ""
+        return f"{self.name} (onnxruntime {dev}, {self.precision}, {self.threads} threads{spin})"
+
+
+def _flag(value: Any, name: str) -> bool:
+    """A boolean backend option given as bool, 0/1 or a word (bench entries pass strings)."""
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("1", "true", "yes", "on"):
+        return True
+    if text in ("0", "false", "no", "off"):
+        return False
+    raise EdgeqError(f"option {name}={value!r} is not accepted; expected on/off (1/0, true/false)")
