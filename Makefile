@@ -19,9 +19,19 @@ lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a
 	$(BIN)/ruff check edgeq tests
 	$(BIN)/python -m pytest -q tests/test_py38.py
 
-bench:  ## headline comparison: FCN 160-4L torch / ORT fp32 / ORT int8 / OpenVINO int8, then the VPG loop (slow)
-	$(BIN)/edgeq bench --arch fcn-160-4l --backend torch,ort-fp32,ort-int8,openvino,vpg-loop@vpg \
-		--steps 50 --warmup 5 --steps-slow 1 --json export/bench.json --plot export/bench.png
+bench: export/fcn-160-4l.int8.onnx export/fcn-160-4l.u8.onnx  ## the shipped FCN 160-4L: edgeq INT8 vs torch fp32/bf16, ORT fp32, the VPG loop, the int8 peak; quiet and with 1 competitor (~3 min quiet)
+	$(BIN)/edgeq bench --model edgeq/zoo/fcn-160-4l.pt --peers \
+		--backend openvino@export/fcn-160-4l.u8.onnx,openvino@export/fcn-160-4l.int8.onnx,ort-int8@export/fcn-160-4l.u8.onnx,ort-int8@export/fcn-160-4l.int8.onnx \
+		--steps 100 --per-round 5 --warmup 10 --steps-slow 1 --load 1 --json export/bench.json --plot export/bench.png
+
+export/fcn-160-4l.onnx: edgeq/zoo/fcn-160-4l.pt
+	$(BIN)/edgeq export $< -o $@
+
+export/fcn-160-4l.int8.onnx: export/fcn-160-4l.onnx
+	$(BIN)/edgeq calibrate $< --images 64 -o $@
+
+export/fcn-160-4l.u8.onnx: export/fcn-160-4l.onnx
+	$(BIN)/edgeq calibrate $< --images 64 --activations uint8 -o $@
 
 info:  ## the paper's Table 1, counted exactly
 	$(BIN)/edgeq info --all

@@ -6,15 +6,17 @@ Library use::
     report = run_bench("torch,ort-fp32,ort-int8", arch="fcn-160-4l")
     print(format_table(report))
 
-Backends may carry their own model: ``vpg-loop@vpg`` runs VPG's network in VPG's per-rotation
-loop beside the FCN backends of ``arch``.
+Backends may carry options and their own model: ``openvino:pin=1``, ``vpg-loop@vpg`` (VPG's
+network in VPG's per-rotation loop beside the FCN backends of ``arch``). Backends are measured in
+interleaved rounds; ``load=N`` adds N CPU-bound competitors; :mod:`edgeq.bench.peers`,
+:mod:`edgeq.bench.soak` and :func:`format_compare` are the other modes (docs/benchmarking.md).
 """
 
 from __future__ import annotations
 
 from .prepare import ModelFiles, needed_kind
-from .report import format_table, write_json, write_plot
-from .run import BenchReport, BenchRow, parse_entries, run_bench
+from .report import format_compare, format_table, write_json, write_plot
+from .run import BenchReport, BenchRow, parse_entries, parse_entries_full, run_bench
 
-__all__ = ["BenchReport", "BenchRow", "ModelFiles", "format_table", "needed_kind", "parse_entries",
-           "run_bench", "write_json", "write_plot"]
+__all__ = ["BenchReport", "BenchRow", "ModelFiles", "format_compare", "format_table", "needed_kind", "parse_entries",
+           "parse_entries_full", "run_bench", "write_json", "write_plot"]

@@ -1,20 +1,24 @@
-"""Time full decision steps (heightmap in, action out) per backend, on realistic heightmaps.
+"""Time full decision steps (heightmap in, action out) per backend, interleaved, on realistic heightmaps.
 
-Each entry is a backend, optionally with its own zoo model (``vpg-loop@vpg``: VPG's network in
-VPG's loop, beside FCN backends of the main model). For each: build an ``edgeq.Runtime`` on the
-file that backend runs (see :mod:`edgeq.bench.prepare`), warm up, then step through synthetic
-tabletops (``edgeq.data.synth``) with the repeat rule off so every backend sees the same
-decisions to make. A backend whose first step takes longer than ``slow_s`` gets no warm-up
-and ``steps_slow`` timed steps in all, the first included (VPG's loop at 640 is ~1.5 TMAC a step).
+Each entry is a backend, optionally with options and its own zoo model
+(``openvino:pin=1``, ``vpg-loop@vpg``). The steps of a run, each a function below:
 
-Reported per backend: median / p90 / p99 step ms, Hz, inference share of the step, the step
-time outside the network, MACs per step and achieved GMAC/s, model file size, and decision
-agreement with the first entry running the same model (same action on the same heightmaps).
+1. ``prepare_entries``: the file each backend runs (:mod:`edgeq.bench.prepare`), an
+   ``edgeq.Runtime`` on it, one first step that tells slow backends (> ``slow_s``) from fast ones;
+2. ``warm_up`` the fast ones;
+3. ``measure_rounds``: ``rounds`` rounds, in each every fast backend takes ``per_round`` steps
+   (A B C A B C ..., the order rotated each round), a slow one a single step until it has
+   ``steps_slow``; with ``--load N`` each round is run twice, quiet and with N CPU-bound
+   competitors (:mod:`edgeq.bench.load`), so both phases see the same ambient load;
+4. ``summarise``: per backend median / p90 / p99 / min / IQR, CPU ms per step, the ratio to the
+   reference backend per round (with its spread), slowdown under load per round, decision
+   agreement with the first entry on the same model.
+
+The repeat rule is off so every backend sees the same decisions to make.
 """
 
 from __future__ import annotations
 
-import platform
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,17 +26,23 @@ from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .. import __version__
 from ..errors import EdgeqError
 from ..runtime.backends import backend_info
-from .prepare import DEFAULT_CACHE, ModelFiles, needed_kind
+from .load import Competitors, competitor_count
+from .prepare import DEFAULT_CACHE, PT, ModelFiles, needed_kind
+from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
+Log = Callable[[str], None]
+Scene = Tuple[np.ndarray, np.ndarray]
+
+#: bench-only peers that are not runtime backends (see :mod:`edgeq.bench.peers`)
+PEER_BACKENDS = ("torch-bf16",)
 
 
 @dataclass
 class BenchRow:
-    """The figures of one backend."""
+    """The figures of one backend (milliseconds per full step unless named otherwise)."""
 
     entry: str
     backend: str
@@ -46,14 +56,24 @@ class BenchRow:
     median_ms: float
     p90_ms: float
     p99_ms: float
+    min_ms: float
+    iqr_ms: float
+    tail: float  # p99 / p50
     hz: float
+    cpu_ms: float  # median CPU time of the process per step (all its threads)
     inference_ms: float
     outside_ms: float  # step time minus network time (preprocess + postprocess + checks)
     inference_share: float
+    step_per_network: float  # median step / median network time
     macs_per_step: Optional[int]
-    gmacs_per_s: Optional[float]
+    gmacs_per_s: Optional[float]  # over the network time
+    step_gmacs_per_s: Optional[float]  # over the whole step
+    ratio: Dict[str, float]  # this row's median / the reference's, per round: spread
+    ratio_to: Optional[str]
+    loaded: Optional[Dict[str, Any]]  # under --load: median, p99, tail, slowdown spread
     agreement: Optional[float]
     agreement_with: Optional[str]
+    options: Dict[str, Any] = field(default_factory=dict)
     actions: List[List[int]] = field(default_factory=list, repr=False)
 
 
@@ -62,36 +82,167 @@ class BenchReport:
     rows: List[BenchRow]
     settings: Dict[str, Any]
     machine: Dict[str, Any]
+    extra: Dict[str, Any] = field(default_factory=dict)  # peers: int8 peak, headline ratios
+
+    @property
+    def warning(self) -> Optional[str]:
+        return load_verdict(self.machine, int(self.settings.get("load") or 0))
 
     def to_dict(self) -> Dict[str, Any]:
-        return {"settings": self.settings, "machine": self.machine, "rows": [asdict(r) for r in self.rows]}
+        return {"settings": self.settings, "machine": self.machine, "warning": self.warning,
+                "rows": [asdict(r) for r in self.rows], **self.extra}
+
+
+@dataclass
+class Entry:
+    """One backend being measured: its runtime and the samples taken so far."""
+
+    name: str
+    source: str
+    options: Dict[str, Any]
+    label: str
+    path: Path
+    runtime: Any
+    slow: bool = False
+    next_scene: int = 0
+    samples: Dict[str, List[Tuple[int, float, float, float]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
+    actions: Dict[int, Tuple[int, int, int, int]] = field(default_factory=dict)
+
+    def step(self, scenes: List[Scene], phase: str, rnd: int) -> None:
+        """One timed step: (round, total ms, inference ms, CPU ms) into ``samples[phase]``."""
+        j = self.next_scene % len(scenes)
+        self.next_scene += 1
+        c0 = time.process_time()
+        action = self.runtime.step(*scenes[j], previous=None)
+        cpu = (time.process_time() - c0) * 1000.0
+        self.actions.setdefault(j, action.key())
+        total, inf = self.runtime.timings("total")[-1], self.runtime.timings("inference")[-1]
+        self.samples[phase].append((rnd, total, inf, cpu))
+
+
+def _parse_options(text: str) -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for item in filter(None, text.split(":")):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise EdgeqError(f"backend option '{item}' is not accepted; expected KEY=VALUE (e.g. openvino:pin=1)")
+        out[key.strip()] = value.strip()
+    return out
 
 
 def parse_entries(backends: Union[str, List[str]], default_source: str) -> List[Tuple[str, str]]:
     """``"vpg-loop@vpg,torch,ort-int8"`` -> [(backend, model source)], names checked."""
+    return [(name, src) for name, src, _ in parse_entries_full(backends, default_source)]
+
+
+def parse_entries_full(backends: Union[str, List[str]], default_source: str) -> List[Tuple[str, str, Dict[str, Any]]]:
+    """``"openvino:pin=1,vpg-loop@vpg"`` -> [(backend, model source, options)], names checked."""
     items = backends.split(",") if isinstance(backends, str) else list(backends)
-    out: List[Tuple[str, str]] = []
+    out: List[Tuple[str, str, Dict[str, Any]]] = []
     for raw in (x.strip() for x in items):
         if not raw:
             continue
-        name, _, source = raw.partition("@")
-        info = backend_info(name)  # unknown -> did-you-mean
-        out.append((info.name, source.strip() or default_source))
+        head, _, source = raw.partition("@")
+        name, _, opts = head.partition(":")
+        name = name.strip().lower()
+        if name not in PEER_BACKENDS:
+            name = backend_info(name).name  # unknown -> did-you-mean
+        out.append((name, source.strip() or default_source, _parse_options(opts)))
     if not out:
         raise EdgeqError("give at least one backend, e.g. --backend ort-fp32,ort-int8")
     return out
 
 
-def machine_info() -> Dict[str, Any]:
-    import os
+def _entry_label(name: str, src: str, options: Dict[str, Any], default_source: str) -> str:
+    opts = "".join(f":{k}={v}" for k, v in options.items())
+    return f"{name}{opts}" + (f"@{src}" if src != default_source else "")
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "edgeq": __version__}
+
+def _build_runtime(name: str, path: Path, threads: Optional[int], options: Dict[str, Any]) -> Any:
+    from ..runtime.runtime import Runtime
+
+    if name == "torch-bf16":
+        from .peers import bf16_runtime
+
+        return bf16_runtime(path, threads)
+    return Runtime(path, backend=name, threads=threads, **options)
+
+
+def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_source: str, scenes: List[Scene],
+                    slow_s: float, threads: Optional[int], seed: int, cache_dir: Path,
+                    progress: bool, log: Optional[Log]) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
+    """Files, runtimes and one first step per entry (the first step decides slow or fast)."""
+    files: Dict[str, ModelFiles] = {}
+    out: List[Entry] = []
+    for name, src, options in entries:
+        if src not in files:
+            files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress)
+        kind = PT if name in PEER_BACKENDS else needed_kind(backend_info(name))
+        if log:
+            log(f"{name}: preparing {kind} model of {files[src].label}")
+        path = files[src].get(kind)
+        rt = _build_runtime(name, path, threads, options)
+        e = Entry(name, src, options, _entry_label(name, src, options, default_source), path, rt)
+        if log:
+            log(f"{e.label}: first step ({rt.describe()})")
+        t0 = time.perf_counter()
+        e.actions[0] = rt.step(*scenes[0], previous=None).key()
+        e.next_scene = 1
+        e.slow = time.perf_counter() - t0 > slow_s
+        if e.slow:  # no warm-up to spare: the first step is a timed one
+            total, inf = rt.timings("total")[-1], rt.timings("inference")[-1]
+            e.samples["quiet"].append((0, total, inf, float("nan")))
+        out.append(e)
+    return out, files
+
+
+def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Optional[Progress]) -> None:
+    """Untimed steps of the fast entries (the first step already was one)."""
+    for e in entries:
+        if e.slow:
+            continue
+        for i in range(max(0, warmup - 1)):
+            e.runtime.step(*scenes[(e.next_scene + i) % len(scenes)], previous=None)
+            if progress:
+                progress(f"warm {e.label}", i + 1, warmup - 1)
+        e.runtime.reset_stats()
+
+
+def measure_rounds(entries: List[Entry], scenes: List[Scene], rounds: int, per_round: int, steps_slow: int,
+                   competitors: Optional[Competitors], progress: Optional[Progress]) -> None:
+    """Interleaved rounds (order rotated per round); quiet then loaded phase per round under --load."""
+    phases = ["quiet"] + (["loaded"] if competitors is not None and competitors.n else [])
+    total = rounds * len(phases)
+    done = 0
+    for rnd in range(rounds):
+        shift = rnd % len(entries)
+        order = entries[shift:] + entries[:shift]
+        for phase in phases:
+            if competitors is not None:
+                competitors.resume() if phase == "loaded" else competitors.pause()
+            for e in order:
+                if e.slow:
+                    if len(e.samples[phase]) < steps_slow:
+                        e.step(scenes, phase, rnd)
+                    continue
+                for _ in range(per_round):
+                    e.step(scenes, phase, rnd)
+            done += 1
+            if progress:
+                progress("rounds", done, total)
+    if competitors is not None:
+        competitors.pause()
+
+
+def _round_medians(samples: List[Tuple[int, float, float, float]]) -> Dict[int, float]:
+    by: Dict[int, List[float]] = {}
+    for rnd, total, _, _ in samples:
+        by.setdefault(rnd, []).append(total)
+    return {r: float(np.median(v)) for r, v in by.items()}
+
+
+def _per_round_ratio(a: Dict[int, float], b: Dict[int, float]) -> List[float]:
+    return [a[r] / b[r] for r in sorted(a) if r in b and b[r] > 0]
 
 
 def _macs_per_step(spec: Any, info: Dict[str, Any]) -> Optional[int]:
@@ -106,52 +257,56 @@ def _macs_per_step(spec: Any, info: Dict[str, Any]) -> Optional[int]:
     return int(per_image) * spec.num_rotations
 
 
-def bench_one(
-    backend: str,
-    path: Path,
-    scenes: List[Tuple[np.ndarray, np.ndarray]],
-    steps: int,
-    warmup: int,
-    steps_slow: int,
-    slow_s: float,
-    threads: Optional[int],
-    progress: Optional[Progress] = None,
-    log: Optional[Callable[[str], None]] = None,
-) -> Tuple[Any, List[float], List[float], List[Tuple[int, int, int, int]]]:
-    """(runtime, total ms per step, inference ms per step, action key per scene index)."""
-    from ..runtime.runtime import Runtime
+def _loaded_figures(e: Entry, quiet: Summary) -> Optional[Dict[str, Any]]:
+    if not e.samples["loaded"]:
+        return None
+    s = Summary.of([t for _, t, _, _ in e.samples["loaded"]])
+    slow = _per_round_ratio(_round_medians(e.samples["loaded"]), _round_medians(e.samples["quiet"]))
+    return {"steps": s.n, "median_ms": s.median, "p90_ms": s.p90, "p99_ms": s.p99, "min_ms": s.min,
+            "iqr_ms": s.iqr, "tail": s.tail, "slowdown": ratio_spread(slow) if slow else
+            {"n": 1, "median": s.median / quiet.median}}
 
-    rt = Runtime(path, backend=backend, threads=threads)
-    if log:
-        log(f"{backend}: first step ({rt.describe()})")
-    t0 = time.perf_counter()
-    actions = [rt.step(*scenes[0], previous=None).key()]
-    slow = time.perf_counter() - t0 > slow_s
-    if slow:  # no warm-up to spare: the first step is a timed one
-        first_total, first_inf = rt.timings("total"), rt.timings("inference")
-        n_warm, n_steps = 0, min(steps, steps_slow) - 1
-    else:
-        first_total, first_inf = [], []
-        n_warm, n_steps = max(0, warmup - 1), steps
-        rt.reset_stats()
-    total = n_warm + n_steps
-    for i in range(n_warm):
-        rt.step(*scenes[(i + 1) % len(scenes)], previous=None)
-        if progress:
-            progress(backend, i + 1, total)
-    if not slow:
-        rt.reset_stats()
-    start = 1 if slow else 0  # scene index of the first timed step after the first one
-    for i in range(n_steps):
-        j = (start + i) % len(scenes)
-        a = rt.step(*scenes[j], previous=None)
-        if start + i < len(scenes) and start + i >= len(actions):
-            actions.append(a.key())
-        if progress:
-            progress(backend, n_warm + i + 1, total)
-    totals = rt.timings("total") if slow else first_total + rt.timings("total")
-    infs = rt.timings("inference") if slow else first_inf + rt.timings("inference")
-    return rt, totals, infs, actions
+
+def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry], first: Optional[BenchRow]) -> BenchRow:
+    """The row of one entry: robust step statistics, ratios per round, load figures, agreement."""
+    rt, q = e.runtime, e.samples["quiet"]
+    tot = np.array([t for _, t, _, _ in q])
+    inf = np.array([i for _, _, i, _ in q])
+    cpu = [c for _, _, _, c in q if np.isfinite(c)]
+    s = Summary.of(tot)
+    med_inf = float(np.median(inf))
+    macs = _macs_per_step(rt.spec, rt.file_info)
+    ratio: Dict[str, float] = {}
+    if reference is not None:
+        ratio = ratio_spread(_per_round_ratio(_round_medians(q), _round_medians(reference.samples["quiet"])))
+    agreement = None
+    if first is not None:
+        common = [j for j in e.actions if j < len(first.actions)]
+        agreement = float(np.mean([tuple(first.actions[j]) == e.actions[j] for j in common])) if common else None
+    n_scenes = max(e.actions) + 1 if e.actions else 0
+    return BenchRow(
+        entry=e.label, backend=e.name, describe=rt.backend.describe(), model=files.label, arch=rt.spec.arch,
+        file=str(e.path), file_mb=Path(e.path).stat().st_size / 1e6,
+        precision="bf16" if e.name == "torch-bf16" else str(rt.file_info.get("precision", "fp32")),
+        steps=s.n, median_ms=s.median, p90_ms=s.p90, p99_ms=s.p99, min_ms=s.min, iqr_ms=s.iqr, tail=s.tail,
+        hz=1000.0 / s.median, cpu_ms=float(np.median(cpu)) if cpu else float("nan"),
+        inference_ms=med_inf, outside_ms=float(np.median(tot - inf)), inference_share=float(np.median(inf / tot)),
+        step_per_network=s.median / med_inf if med_inf > 0 else float("nan"), macs_per_step=macs,
+        gmacs_per_s=macs / (med_inf / 1000.0) / 1e9 if macs else None,
+        step_gmacs_per_s=macs / (s.median / 1000.0) / 1e9 if macs else None,
+        ratio=ratio, ratio_to=reference.label if reference is not None else None,
+        loaded=_loaded_figures(e, s), agreement=agreement, agreement_with=first.entry if first is not None else None,
+        options=dict(e.options), actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
+    )
+
+
+def _check_args(model: Any, arch: Any, **ints: int) -> None:
+    if (model is None) == (arch is None):
+        raise EdgeqError("give exactly one of --model PATH or --arch NAME")
+    lows = {"steps": 1, "warmup": 0, "steps_slow": 1, "scenes": 1, "per_round": 1, "seed": 0}
+    for name, v in ints.items():
+        if not isinstance(v, int) or isinstance(v, bool) or v < lows[name]:
+            raise EdgeqError(f"{name.replace('_', '-')} {v!r} is not accepted; expected an int >= {lows[name]}")
 
 
 def run_bench(
@@ -167,66 +322,45 @@ def run_bench(
     scenes: int = 32,
     cache_dir: Path = DEFAULT_CACHE,
     progress: Optional[Progress] = None,
-    log: Optional[Callable[[str], None]] = None,
+    log: Optional[Log] = None,
+    per_round: int = 5,
+    load: Optional[int] = None,
 ) -> BenchReport:
-    """Benchmark full steps of each backend; see the module docstring."""
-    if (model is None) == (arch is None):
-        raise EdgeqError("give exactly one of --model PATH or --arch NAME")
-    for name, v, low in (("steps", steps, 1), ("warmup", warmup, 0), ("steps-slow", steps_slow, 1), ("scenes", scenes, 1)):
-        if not isinstance(v, int) or v < low:
-            raise EdgeqError(f"{name} {v!r} is not accepted; expected an int >= {low}")
+    """Benchmark full steps of each backend in interleaved rounds; see the module docstring."""
+    _check_args(model, arch, steps=steps, warmup=warmup, steps_slow=steps_slow, scenes=scenes,
+                per_round=per_round, seed=seed)
+    n_load = competitor_count(load)
     source = str(model if model is not None else arch)
-    entries = parse_entries(backends, source)
+    entries = parse_entries_full(backends, source)
     from ..data.synth import synth_scenes
 
     heightmaps = synth_scenes(scenes, seed=seed)
-    files: Dict[str, ModelFiles] = {}
-    rows: List[BenchRow] = []
-    first_of: Dict[str, BenchRow] = {}
-    for name, src in entries:
-        info = backend_info(name)
-        if src not in files:
-            files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress is not None)
-        if log:
-            log(f"{name}: preparing {needed_kind(info)} model of {files[src].label}")
-        path = files[src].get(needed_kind(info))
-        rt, total, inference, actions = bench_one(name, path, heightmaps, steps, warmup, steps_slow, slow_s, threads,
-                                                 progress, log)
-        tot, inf = np.asarray(total), np.asarray(inference)
-        med = float(np.median(tot))
-        macs = _macs_per_step(rt.spec, rt.file_info)
-        ref = first_of.get(src)
-        agreement = None
-        if ref is not None:
-            n = min(len(ref.actions), len(actions))
-            agreement = float(np.mean([tuple(ref.actions[i]) == actions[i] for i in range(n)])) if n else None
-        row = BenchRow(
-            entry=f"{name}@{src}" if src != source else name,
-            backend=name,
-            describe=rt.backend.describe(),
-            model=files[src].label,
-            arch=rt.spec.arch,
-            file=str(path),
-            file_mb=Path(path).stat().st_size / 1e6,
-            precision=str(rt.file_info.get("precision", "fp32")),
-            steps=len(tot),
-            median_ms=med,
-            p90_ms=float(np.percentile(tot, 90)),
-            p99_ms=float(np.percentile(tot, 99)),
-            hz=1000.0 / med,
-            inference_ms=float(np.median(inf)),
-            outside_ms=float(np.median(tot - inf)),
-            inference_share=float(np.median(inf / tot)),
-            macs_per_step=macs,
-            gmacs_per_s=(macs / (float(np.median(inf)) / 1000.0) / 1e9) if macs else None,
-            agreement=agreement,
-            agreement_with=ref.entry if ref is not None else None,
-            actions=[list(a) for a in actions],
-        )
-        rt.close()
-        rows.append(row)
-        first_of.setdefault(src, row)
-    settings = {"model": str(model) if model is not None else None, "arch": arch, "backends": [f"{b}@{s}" for b, s in entries],
-                "steps": steps, "warmup": warmup, "steps_slow": steps_slow, "slow_s": slow_s, "threads": threads,
-                "seed": seed, "scenes": scenes, "heightmaps": f"edgeq.data.synth seed {seed}, {scenes} scenes"}
-    return BenchReport(rows, settings, machine_info())
+    machine = machine_info(threads)
+    runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,
+                                  progress is not None, log)
+    try:
+        warm_up(runs, heightmaps, warmup, progress)
+        rounds = max(1, -(-steps // per_round))
+        with Competitors(n_load) as comp:
+            measure_rounds(runs, heightmaps, rounds, per_round, steps_slow, comp if n_load else None, progress)
+        machine["load_end"] = load_now()
+        fast = [e for e in runs if not e.slow] or runs
+        reference = min(fast, key=lambda e: float(np.median([t for _, t, _, _ in e.samples["quiet"]])))
+        rows: List[BenchRow] = []
+        first_of: Dict[str, BenchRow] = {}
+        for e in runs:
+            row = summarise(e, files[e.source], reference if not e.slow else None, first_of.get(e.source))
+            if e.slow:  # its single steps fall in some rounds only: ratio of medians instead
+                ref_med = float(np.median([t for _, t, _, _ in reference.samples["quiet"]]))
+                row.ratio, row.ratio_to = {"n": 1, "median": row.median_ms / ref_med}, reference.label
+            rows.append(row)
+            first_of.setdefault(e.source, row)
+    finally:
+        for e in runs:
+            e.runtime.close()
+    settings = {"model": str(model) if model is not None else None, "arch": arch,
+                "backends": [_entry_label(n, s, o, "") for n, s, o in entries], "steps": steps,
+                "per_round": per_round, "rounds": rounds, "warmup": warmup, "steps_slow": steps_slow,
+                "slow_s": slow_s, "threads": threads, "load": n_load, "seed": seed, "scenes": scenes,
+                "heightmaps": f"edgeq.data.synth seed {seed}, {scenes} scenes"}
+    return BenchReport(rows, settings, machine)

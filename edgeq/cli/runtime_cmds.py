@@ -3,51 +3,119 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import typer
 
 
 def bench_cmd(
-    backend: str = typer.Option(..., "--backend", "-b", help="Backends, comma-separated; NAME@ARCH gives one its own zoo model (e.g. vpg-loop@vpg)."),
+    backend: Optional[str] = typer.Option(None, "--backend", "-b", help="Backends, comma-separated; NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@ARCH gives one its own zoo model (vpg-loop@vpg)."),
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (.pt) or ONNX file to bench."),
     arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model from initial weights (exported and quantized on the fly)."),
-    steps: int = typer.Option(100, "--steps", help="Timed steps per backend."),
+    steps: int = typer.Option(100, "--steps", help="Timed steps per backend (in interleaved rounds)."),
+    per_round: int = typer.Option(5, "--per-round", help="Steps per backend per round (rounds = steps / per-round)."),
     warmup: int = typer.Option(10, "--warmup", help="Untimed steps first."),
     steps_slow: int = typer.Option(3, "--steps-slow", help="Timed steps for a backend whose first step takes > --slow-s."),
     slow_s: float = typer.Option(2.0, "--slow-s", help="Seconds for the first step beyond which a backend counts as slow."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Threads per backend [default: the library's]."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Threads per backend [default: the cores this process may use]."),
+    load: int = typer.Option(0, "--load", help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load."),
+    peers: bool = typer.Option(False, "--peers", help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios."),
+    compare: Optional[List[Path]] = typer.Option(None, "--compare", help="Two bench JSON files (old, new): print their ratio table and exit."),
+    soak: Optional[int] = typer.Option(None, "--soak", help="Soak: this many steps of --model on --backend (one), RSS and latency drift."),
     seed: int = typer.Option(0, "--seed", help="Seed of the heightmaps and of --arch weights."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a bar chart PNG (step ms, log scale, Hz)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a bar chart PNG (step ms, log scale, Hz, load)."),
     cache: Path = typer.Option(Path("export") / "bench", "--cache", help="Folder for the models made on the fly."),
 ) -> None:
-    """Time FULL decision steps (heightmap in, action out) per backend on realistic heightmaps."""
+    """Time FULL decision steps (heightmap in, action out) per backend, interleaved, with the load recorded."""
     from ..bench import format_table, run_bench, write_json, write_plot
-    from ..progress import progress_bar
+    from ..errors import EdgeqError
 
-    state = {"name": None, "bar": None, "cm": None}
+    for out in (json_path, plot):
+        for inp in [model] + list(compare or []):
+            if out is not None and inp is not None and out.exists() and inp.exists() and out.resolve().samefile(inp):
+                raise EdgeqError(f"output '{out}' is an input of this command; choose another path")
+    if compare:
+        from ..bench.report import format_compare
 
-    def progress(name: str, done: int, total: int) -> None:
-        if state["name"] != name:
-            if state["cm"] is not None:
-                state["cm"].__exit__(None, None, None)
-            state["cm"] = progress_bar(f"{name:<10}", total)
-            state["bar"], state["name"] = state["cm"].__enter__(), name
-        state["bar"](1)
+        if len(compare) != 2:
+            raise EdgeqError(f"--compare takes two JSON files (old, new), got {len(compare)}")
+        typer.echo(format_compare(compare[0], compare[1]))
+        return
+    if soak is not None:
+        _soak(model, backend, soak, threads, seed, json_path)
+        return
+    if peers:
+        from ..bench.peers import peer_backends
 
+        backend = peer_backends(backend or "")
+    if not backend:
+        raise EdgeqError("give --backend NAMES (e.g. ort-int8,openvino), --peers, --soak N or --compare OLD NEW")
+    progress, close = _progress()
     try:
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
                            slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
-                           log=lambda m: typer.echo(m, err=True))
+                           log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load)
+        if peers:
+            from ..bench.peak import int8_peak
+            from ..bench.peers import headline
+
+            typer.echo("int8 peak: OpenVINO int8 convolutions", err=True)
+            peak = int8_peak(threads=threads)
+            report.extra["int8_peak"] = peak
+            report.extra["headline"] = headline(report, peak)
     finally:
-        if state["cm"] is not None:
-            state["cm"].__exit__(None, None, None)
+        close()
     typer.echo(format_table(report))
     if json_path is not None:
         typer.echo(f"wrote {write_json(report, json_path)}")
     if plot is not None:
         typer.echo(f"wrote {write_plot(report, plot)}")
+
+
+def _progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
+    """A progress callback that shows one bar per phase name, and its closer."""
+    from ..progress import progress_bar
+
+    state: Dict[str, Any] = {"name": None, "bar": None, "cm": None}
+
+    def progress(name: str, done: int, total: int) -> None:
+        if state["name"] != name:
+            close()
+            state["cm"] = progress_bar(f"{name:<14}", total)
+            state["bar"], state["name"] = state["cm"].__enter__(), name
+        state["bar"](1)
+
+    def close() -> None:
+        if state["cm"] is not None:
+            state["cm"].__exit__(None, None, None)
+            state["cm"] = None
+
+    return progress, close
+
+
+def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Optional[int], seed: int,
+          json_path: Optional[Path]) -> None:
+    import json
+
+    from ..bench.soak import format_soak, soak
+    from ..errors import EdgeqError
+    from ..fileio import atomic_write_text
+
+    if model is None:
+        raise EdgeqError("--soak needs --model FILE (an .onnx or .pt the runtime loads)")
+    if backend is not None and "," in backend:
+        raise EdgeqError(f"--soak runs one backend, got '{backend}'")
+    progress, close = _progress()
+    try:
+        report = soak(model, steps, backend or "auto", threads, window=min(1000, max(100, steps // 10)),
+                      warmup=min(500, steps // 10), seed=seed, progress=progress)
+    finally:
+        close()
+    typer.echo(format_soak(report))
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(report, indent=2) + "\n")
+        typer.echo(f"wrote {json_path}")
 
 
 def backends_cmd() -> None:

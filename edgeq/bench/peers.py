@@ -1,0 +1,80 @@
+"""``edgeq bench --peers``: what a user gets without edgeq, beside edgeq and the machine's limit.
+
+One run, interleaved like any other: torch fp32 eager on the batch (what a user writes without
+edgeq), torch bf16 (autocast; AMX where the CPU has it), ONNX Runtime fp32, VPG's per-rotation
+loop (one step: it takes seconds), the edgeq INT8 backends, and the int8 convolution peak of
+:mod:`edgeq.bench.peak`. Headline ratios: best edgeq step vs torch fp32 step, vs the VPG loop,
+and the best INT8 step's MAC/s as a share of the int8 peak.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from .run import BenchReport, BenchRow
+
+PEERS = ("torch", "torch-bf16", "ort-fp32", "vpg-loop@vpg")
+EDGEQ_INT8 = ("openvino", "ort-int8")
+
+
+def peer_backends(extra: str = "") -> str:
+    """The --peers backend list: the peers, then ``extra`` entries or else edgeq's INT8 backends."""
+    given = [x.strip() for x in extra.split(",") if x.strip()]
+    names = list(PEERS) + (given or list(EDGEQ_INT8))
+    seen: List[str] = []
+    for n in names:
+        if n not in seen:
+            seen.append(n)
+    return ",".join(seen)
+
+
+def bf16_runtime(path: Path, threads: Optional[int]) -> Any:
+    """An ``edgeq.Runtime`` whose network is the checkpoint's module under bf16 autocast."""
+    import torch
+
+    from ..models.checkpoint import load
+    from ..runtime.runtime import Runtime
+
+    ckpt = load(path)
+    net = ckpt.build_model(eval_mode=True)
+
+    class Bf16(torch.nn.Module):
+        def __init__(self, inner: torch.nn.Module) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return self.inner(x).float()
+
+    rt = Runtime.from_module(Bf16(net), ckpt.spec, threads=threads)
+    rt.file_info = {"precision": "bf16"}
+    rt.model_path = Path(path)
+    return rt
+
+
+def _best(rows: List[BenchRow], pred: Any) -> Optional[BenchRow]:
+    cand = [r for r in rows if pred(r)]
+    return min(cand, key=lambda r: r.median_ms) if cand else None
+
+
+def headline(report: BenchReport, peak: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+    """Best edgeq step vs torch fp32 and vs the VPG loop, and the share of the int8 peak."""
+    rows = report.rows
+    best = _best(rows, lambda r: r.backend in EDGEQ_INT8 or r.backend.startswith("trt"))
+    torch32 = _best(rows, lambda r: r.backend == "torch")
+    vpg = _best(rows, lambda r: r.backend == "vpg-loop")
+    out: Dict[str, Any] = {"best": best.entry if best else None}
+    if best is not None:
+        out["best_median_ms"] = best.median_ms
+        out["best_step_per_network"] = best.step_per_network
+        if torch32 is not None:
+            out["vs_torch_fp32"] = torch32.median_ms / best.median_ms
+        if vpg is not None:
+            out["vs_vpg_loop"] = vpg.median_ms / best.median_ms
+        if peak is not None and best.step_gmacs_per_s:
+            out["int8_peak_gmacs_per_s"] = peak["gmacs_per_s"]
+            out["share_of_int8_peak_step"] = best.step_gmacs_per_s / peak["gmacs_per_s"]
+            out["share_of_int8_peak_network"] = (best.gmacs_per_s or 0.0) / peak["gmacs_per_s"]
+    return out
