@@ -18,17 +18,27 @@ import time
 from typing import Any, List, Optional
 
 _CHILD = r"""
-import ctypes, os, sys, time
+import os, sys, time
 parent, deadline = int(sys.argv[1]), float(sys.argv[2])
-try:
-    ctypes.CDLL(None).prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
-except Exception:
-    pass
 x = 0
 while time.time() < deadline and os.getppid() == parent:
     for i in range(200000):
         x = (x * 1103515245 + 12345) & 0xFFFFFFFF
 """
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGKILL when the parent dies (Linux ``PR_SET_PDEATHSIG``).
+
+    Set before exec, not in the child's Python code: the child is stopped right after it is
+    spawned, possibly before its interpreter has started.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the deadline and the parent-pid check remain
 
 
 class Competitors:
@@ -44,7 +54,8 @@ class Competitors:
         deadline = time.time() + self.max_seconds
         for _ in range(self.n):
             p = subprocess.Popen([sys.executable, "-c", _CHILD, str(os.getpid()), str(deadline)],
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
             self.procs.append(p)
         self.pause()
         return self

@@ -50,6 +50,8 @@ def bf16_runtime(path: Path, threads: Optional[int]) -> Any:
 
     rt = Runtime.from_module(Bf16(net), ckpt.spec, threads=threads)
     rt.file_info = {"precision": "bf16"}
+    n = threads or torch.get_num_threads()
+    rt.backend.describe = lambda: f"torch-bf16 (PyTorch eager cpu, bf16 autocast, {n} threads)"  # type: ignore[method-assign]
     rt.model_path = Path(path)
     return rt
 

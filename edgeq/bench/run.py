@@ -208,9 +208,11 @@ def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Op
         e.runtime.reset_stats()
 
 
-def measure_rounds(entries: List[Entry], scenes: List[Scene], rounds: int, per_round: int, steps_slow: int,
-                   competitors: Optional[Competitors], progress: Optional[Progress]) -> None:
-    """Interleaved rounds (order rotated per round); quiet then loaded phase per round under --load."""
+def measure_rounds(entries: List[Entry], scenes: List[Scene], steps: int, per_round: int, steps_slow: int,
+                   competitors: Optional[Competitors], progress: Optional[Progress]) -> int:
+    """Interleaved rounds (order rotated per round) until each fast entry has ``steps`` steps per phase;
+    under --load a quiet then a loaded phase per round. Returns the number of rounds."""
+    rounds = max(1, -(-steps // per_round))
     phases = ["quiet"] + (["loaded"] if competitors is not None and competitors.n else [])
     total = rounds * len(phases)
     done = 0
@@ -225,13 +227,14 @@ def measure_rounds(entries: List[Entry], scenes: List[Scene], rounds: int, per_r
                     if len(e.samples[phase]) < steps_slow:
                         e.step(scenes, phase, rnd)
                     continue
-                for _ in range(per_round):
+                for _ in range(min(per_round, steps - len(e.samples[phase]))):
                     e.step(scenes, phase, rnd)
             done += 1
             if progress:
                 progress("rounds", done, total)
     if competitors is not None:
         competitors.pause()
+    return rounds
 
 
 def _round_medians(samples: List[Tuple[int, float, float, float]]) -> Dict[int, float]:
@@ -340,9 +343,8 @@ def run_bench(
                                   progress is not None, log)
     try:
         warm_up(runs, heightmaps, warmup, progress)
-        rounds = max(1, -(-steps // per_round))
         with Competitors(n_load) as comp:
-            measure_rounds(runs, heightmaps, rounds, per_round, steps_slow, comp if n_load else None, progress)
+            rounds = measure_rounds(runs, heightmaps, steps, per_round, steps_slow, comp if n_load else None, progress)
         machine["load_end"] = load_now()
         fast = [e for e in runs if not e.slow] or runs
         reference = min(fast, key=lambda e: float(np.median([t for _, t, _, _ in e.samples["quiet"]])))

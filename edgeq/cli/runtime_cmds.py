@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import typer
 
@@ -20,7 +20,7 @@ def bench_cmd(
     threads: Optional[int] = typer.Option(None, "--threads", help="Threads per backend [default: the cores this process may use]."),
     load: int = typer.Option(0, "--load", help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load."),
     peers: bool = typer.Option(False, "--peers", help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios."),
-    compare: Optional[List[Path]] = typer.Option(None, "--compare", help="Two bench JSON files (old, new): print their ratio table and exit."),
+    compare: Optional[Tuple[Path, Path]] = typer.Option(None, "--compare", help="Two bench JSON files, OLD NEW: print their ratio table (new/old) and exit."),
     soak: Optional[int] = typer.Option(None, "--soak", help="Soak: this many steps of --model on --backend (one), RSS and latency drift."),
     seed: int = typer.Option(0, "--seed", help="Seed of the heightmaps and of --arch weights."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
@@ -31,6 +31,7 @@ def bench_cmd(
     from ..bench import format_table, run_bench, write_json, write_plot
     from ..errors import EdgeqError
 
+    compare = tuple(p for p in compare if p is not None) if compare else None  # type: ignore[assignment]
     for out in (json_path, plot):
         for inp in [model] + list(compare or []):
             if out is not None and inp is not None and out.exists() and inp.exists() and out.resolve().samefile(inp):
@@ -38,8 +39,6 @@ def bench_cmd(
     if compare:
         from ..bench.report import format_compare
 
-        if len(compare) != 2:
-            raise EdgeqError(f"--compare takes two JSON files (old, new), got {len(compare)}")
         typer.echo(format_compare(compare[0], compare[1]))
         return
     if soak is not None:
