@@ -9,7 +9,8 @@ Each entry is a backend, optionally with options and its own zoo model
 3. ``measure_rounds``: ``rounds`` rounds, in each every fast backend takes ``per_round`` steps
    (A B C A B C ..., the order rotated each round), a slow one a single step until it has
    ``steps_slow``; with ``--load N`` each round is run twice, quiet and with N CPU-bound
-   competitors (:mod:`edgeq.bench.load`), so both phases see the same ambient load;
+   competitors (:mod:`edgeq.bench.load`), so both phases see the same ambient load (slow
+   backends run in the quiet phase only);
 4. ``summarise``: per backend median / p90 / p99 / min / IQR, CPU ms per step, the ratio to the
    reference backend per round (with its spread), slowdown under load per round, decision
    agreement with the first entry on the same model.
@@ -223,8 +224,8 @@ def measure_rounds(entries: List[Entry], scenes: List[Scene], steps: int, per_ro
             if competitors is not None:
                 competitors.resume() if phase == "loaded" else competitors.pause()
             for e in order:
-                if e.slow:
-                    if len(e.samples[phase]) < steps_slow:
+                if e.slow:  # seconds a step: quiet steps only, a loaded one would say little
+                    if phase == "quiet" and len(e.samples[phase]) < steps_slow:
                         e.step(scenes, phase, rnd)
                     continue
                 for _ in range(min(per_round, steps - len(e.samples[phase]))):
