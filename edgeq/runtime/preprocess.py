@@ -17,7 +17,7 @@ Conventions (pinned by tests against VPG's torch code):
 
 from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -88,6 +88,7 @@ class Preprocessor:
         self._planes[...] = self.offset[:, None, None]  # the padding: normalised raw 0, never rewritten
         self._maps = self._rotation_maps()
         self._plan = _rotation_plan(self._maps, self.R)
+        self._groups = _groups(self._plan)
 
     def _rotation_maps(self) -> List[np.ndarray]:
         """K OpenCV CV_16SC2 ``(R, R)`` maps, one per rotation, shared by the 4 planes.
@@ -165,21 +166,27 @@ class Preprocessor:
         elif out.shape != self.batch_shape or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise EdgeqError(f"out buffer {out.shape} {out.dtype} must be C-contiguous float32 {self.batch_shape}")
         flat = planes.reshape(4, -1)
-        for k, (base, code, m, fix) in enumerate(self._plan):
+        # plane by plane, each base rotation then its quarter turns: the source plane and the
+        # freshly written base stay in cache while the turned copies are made from it
+        for group in self._groups:
             for c in range(4):
-                if m is not None:
-                    cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                elif code is None:
-                    np.copyto(out[k, c], planes[c])
-                elif code == _FLIP:
-                    cv2.flip(out[base, c], -1, dst=out[k, c])
-                else:
-                    cv2.rotate(out[base, c], code, dst=out[k, c])
-            if fix is not None:
-                dst, src, inside = fix
-                patch = out[k].reshape(4, -1)
-                patch[:, dst] = np.where(inside, flat[:, src], 0.0)
+                for k in group:
+                    base, code, m, _ = self._plan[k]
+                    if m is not None:
+                        cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                    elif code is None:
+                        np.copyto(out[k, c], planes[c])
+                    elif code == _FLIP:
+                        cv2.flip(out[base, c], -1, dst=out[k, c])
+                    else:
+                        cv2.rotate(out[base, c], code, dst=out[k, c])
+            for k in group:
+                fix = self._plan[k][3]
+                if fix is not None:
+                    dst, src, inside = fix
+                    patch = out[k].reshape(4, -1)
+                    patch[:, dst] = np.where(inside, flat[:, src], 0.0)
         return out
 
 
@@ -187,6 +194,14 @@ _FLIP = -1  # a half turn, done with cv2.flip(-1)
 
 # one step of the plan: (base rotation, quarter-turn code, remap map, patch (dst, src, inside))
 _Step = Tuple[int, Optional[int], Optional[np.ndarray], Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]]
+
+
+def _groups(plan: List[_Step]) -> List[List[int]]:
+    """Rotations grouped by the one they are made from, that one first: ``[[0, 4, 8, 12], ...]``."""
+    groups: Dict[int, List[int]] = {}
+    for k, (base, code, m, _) in enumerate(plan):
+        groups.setdefault(k if m is not None or code is None else base, []).append(k)
+    return [sorted(g, key=lambda k: (k != b, k)) for b, g in sorted(groups.items())]
 
 
 def _rotation_plan(maps: List[np.ndarray], size: int) -> List[_Step]:
