@@ -76,14 +76,15 @@ def _progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
     """A progress callback that shows one bar per phase name, and its closer."""
     from ..progress import progress_bar
 
-    state: Dict[str, Any] = {"name": None, "bar": None, "cm": None}
+    state: Dict[str, Any] = {"name": None, "bar": None, "cm": None, "done": 0}
 
     def progress(name: str, done: int, total: int) -> None:
         if state["name"] != name:
             close()
             state["cm"] = progress_bar(f"{name:<14}", total)
-            state["bar"], state["name"] = state["cm"].__enter__(), name
-        state["bar"](1)
+            state["bar"], state["name"], state["done"] = state["cm"].__enter__(), name, 0
+        state["bar"](done - state["done"])  # callers may report every n-th step
+        state["done"] = done
 
     def close() -> None:
         if state["cm"] is not None:
