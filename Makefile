@@ -22,7 +22,7 @@ lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a
 bench: export/fcn-160-4l.int8.onnx export/fcn-160-4l.u8.onnx  ## the shipped FCN 160-4L: edgeq INT8 vs torch fp32/bf16, ORT fp32, the VPG loop, the int8 peak; quiet and with 1 competitor (~3 min quiet)
 	$(BIN)/edgeq bench --model edgeq/zoo/fcn-160-4l.pt --peers \
 		--backend openvino@export/fcn-160-4l.u8.onnx,openvino@export/fcn-160-4l.int8.onnx,ort-int8@export/fcn-160-4l.u8.onnx,ort-int8@export/fcn-160-4l.int8.onnx \
-		--steps 100 --per-round 5 --warmup 10 --steps-slow 1 --load 1 --json export/bench.json --plot export/bench.png
+		--steps 60 --per-round 3 --warmup 10 --steps-slow 1 --load 1 --json export/bench.json --plot export/bench.png
 
 export/fcn-160-4l.onnx: edgeq/zoo/fcn-160-4l.pt
 	$(BIN)/edgeq export $< -o $@
