@@ -124,6 +124,11 @@ def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -
     if finished:
         assert r.returncode == 0 and state == "new", r.stderr[-800:]
         return
+    if sig != "SIGKILL" and r.returncode == -SIGNALS[sig] and state == "new":
+        # it landed after the command's work and cleanup, when main had given the default handlers
+        # back (calibrate writes its file last, after the fidelity report): the output is complete
+        assert _leftovers(folder, tmpdir) == [], r.stderr[-800:]
+        return
     _hits[sig] = _hits.get(sig, 0) + 1
     if sig == "SIGKILL":
         assert r.returncode == -signal.SIGKILL

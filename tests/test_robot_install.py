@@ -35,7 +35,9 @@ ZOO_MODEL = ROOT / "edgeq" / "zoo" / "fcn-160-4l.pt"
 # Libraries of the extras: none may be importable on the robot install.
 TOOLCHAIN_LIBS = ("torch", "torchvision", "onnx", "onnxscript", "matplotlib", "pybullet", "openvino", "nncf")
 # edgeq's toolchain packages: the robot-side commands must not load them.
-TOOLCHAIN_PACKAGES = ("edgeq.models", "edgeq.export", "edgeq.quant.calibrate", "edgeq.qat", "edgeq.train", "edgeq.sim")
+# edgeq.sim is not here: synthetic tabletops (bench, compare --data synth) draw the simulator's
+# block shapes with its rasterizer (numpy only; pybullet is imported only when a world is made).
+TOOLCHAIN_PACKAGES = ("edgeq.models", "edgeq.export", "edgeq.quant.calibrate", "edgeq.qat", "edgeq.train")
 ROBOT_COMMANDS = ("backends", "bench", "compare", "build-engine")
 WHEEL_LIMIT_MB = 16  # the shipped model is ~5 MB; anything far beyond it is an artifact swept in
 
@@ -338,7 +340,8 @@ def test_bench_on_onnx_and_engine(robot: SimpleNamespace) -> None:
 @pytest.mark.slow
 def test_compare_and_build_engine(robot: SimpleNamespace) -> None:
     out = robot.work / "compare.json"
-    proc = _edgeq(robot, "compare", FP32, INT8, "--images", 2, "--json", out)
+    # synthetic tabletops: the default policy states (--data sim) need the simulator, edgeq[sim]
+    proc = _edgeq(robot, "compare", FP32, INT8, "--images", 2, "--data", "synth", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert json.loads(out.read_text()), proc.stdout
     proc = _edgeq(robot, "build-engine", FP32, "--precision", "fp16", "-o", robot.work / "t.engine")

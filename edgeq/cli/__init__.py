@@ -29,7 +29,9 @@ _ROBOT_MODULES = (
     "edgeq.progress",
     "edgeq.bench",  # bench: prepare, run, report (the plot's matplotlib only on --plot)
     "edgeq.data",  # heightmap sources: synthetic tabletops, VPG logs, .npz folders
+    "edgeq.sim",  # the block shapes and rasterizer of synthetic tabletops (pybullet only for a world)
     "edgeq.quant.fidelity",  # compare
+    "edgeq.data.policy_states",  # compare --data sim / a policy-state .npz (the rollouts need edgeq[sim])
     "edgeq.trt.build",  # build-engine (tensorrt itself is imported at build time)
 )
 

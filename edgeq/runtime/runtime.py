@@ -52,9 +52,9 @@ REMEMBERED: Any = _Remembered()
 BACKEND_OPTIONS: Dict[str, Tuple[str, ...]] = {
     "torch": ("device",),
     "vpg-loop": ("device",),
-    "ort-fp32": ("cpu_only",),
-    "ort-int8": ("cpu_only",),
-    "openvino": ("device",),
+    "ort-fp32": ("cpu_only", "spin"),
+    "ort-int8": ("cpu_only", "spin"),
+    "openvino": ("device", "pin", "streams"),
     "trt-fp16": ("device", "dla_core", "calib_cache", "rebuild"),
     "trt-int8": ("device", "dla_core", "calib_cache", "rebuild"),
     "torch2trt": ("precision", "rebuild", "calib_data", "calib_images", "seed", "device"),

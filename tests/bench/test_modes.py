@@ -119,7 +119,7 @@ def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[
     code, out, err = run_cli(["bench", "--compare", INT8])
     assert code == 2 and "requires 2 arguments" in err
     code, out, err = run_cli(["bench", "--model", INT8, "--backend", "ort-int8", "--json", INT8])
-    assert code == 2 and "is an input of this command" in err
+    assert code == 2 and "is the input" in err and "never writes over a file it reads" in err
     code, out, err = run_cli(["bench", "--model", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
                               "--json", tmp_path / "a.json", "--cache", tmp_path])
     assert code == 0 and "machine:" in out and (tmp_path / "a.json").is_file()
