@@ -31,7 +31,7 @@ export/fcn-160-4l.int8.onnx: export/fcn-160-4l.onnx
 	$(BIN)/edgeq calibrate $< --images 64 -o $@
 
 export/fcn-160-4l.u8.onnx: export/fcn-160-4l.onnx
-	$(BIN)/edgeq calibrate $< --images 64 --activations uint8 -o $@
+	$(BIN)/edgeq calibrate $< --images 64 --target cpu -o $@
 
 info:  ## the paper's Table 1, counted exactly
 	$(BIN)/edgeq info --all
