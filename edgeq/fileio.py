@@ -269,3 +269,16 @@ def library_call(what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> 
         raise
     except Exception as e:
         raise EdgeqError(f"{what} failed: {first_line(e)}") from None
+
+
+def save_figure(fig: Any, path: Union[str, Path], dpi: Optional[int] = None) -> Path:
+    """Lay out a matplotlib figure, write it as a PNG atomically (temp file beside the target,
+    fsynced, renamed) and close it. Every plot edgeq writes goes through here."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", **({"dpi": dpi} if dpi else {}))
+    plt.close(fig)
+    return path

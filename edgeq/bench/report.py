@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text
+from ..fileio import atomic_write_text, save_figure
 from .run import BenchReport, BenchRow
 
 COLUMNS = ("backend", "model", "steps", "median ms", "p90", "p99", "min", "IQR", "p99/p50", "Hz", "cpu ms",
@@ -117,11 +117,7 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
     ax.set_title(title or f"edgeq bench: 16-rotation step, {m.get('cpu')} ({m.get('usable_cores')} cores)\n"
                  f"load {m.get('load_start')} -> {m.get('load_end')}, competitors {report.settings.get('load') or 0}"
                  + ("  NOT QUIET" if report.warning else ""), fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=120)
 
 
 def _read(path: Path) -> Dict[str, Any]:

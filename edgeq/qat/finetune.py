@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text
+from ..fileio import atomic_path, atomic_write_text, save_figure
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
@@ -265,8 +265,4 @@ def write_loss_png(result: QATResult, path: Path) -> Path:
     ax.set_ylabel("loss")
     ax.set_title(f"QAT fine-tune ({result.objective})", fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text
+from ..fileio import atomic_write_text, save_figure
 from .evaluate import EvalReport, RunResult, evaluate
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -145,12 +145,7 @@ class CompareReport:
         dx.set_xticks(list(range(len(METRICS))), [LABELS[m].split(" %")[0] for m in METRICS], fontsize=8)
         dx.set_title("paired difference to the baseline (points, ± SE)", fontsize=9)
         dx.legend(fontsize=7)
-        fig.tight_layout()
-        path = Path(path)
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png")
-        plt.close(fig)
-        return path
+        return save_figure(fig, path)
 
 
 def compare(models: Sequence[Any], backend: str = "auto", **options: Any) -> CompareReport:

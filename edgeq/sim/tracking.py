@@ -20,6 +20,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 
 import numpy as np
 
+from ..fileio import save_figure
 from ..runtime.closed_loop import ClosedLoop, Decision
 from ..runtime.filters import Smoothing, wrap
 from .moving import SceneConfig, grasp_axis, make_camera
@@ -119,7 +120,6 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..fileio import atomic_path
 
     s = report["series"]
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))
@@ -141,12 +141,7 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
     pe, ae, lp = report["position_error_cm"], report["angle_error_deg"], report["loop"]
     ax1.set_title(f"median {pe.get('median', math.nan):.2f} cm / p95 {pe.get('p95', math.nan):.2f} cm, "
                   f"angle median {ae.get('median', math.nan):.1f} deg; {lp.get('decisions_per_s', 0):.1f} decisions/s")
-    fig.tight_layout()
-    out = Path(path)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, dpi=110)
 
 
 def format_tracking(r: Dict[str, Any]) -> str:

@@ -8,7 +8,7 @@ from typing import Optional, Union
 import numpy as np
 
 from ..errors import EdgeqError, MissingDependency
-from ..fileio import atomic_path
+from ..fileio import save_figure
 from .logger import success_rates
 
 
@@ -41,9 +41,4 @@ def plot_run(run_dir: Union[str, Path], output: Union[str, Path], window: int = 
     ax.legend(loc="upper left", fontsize=8)
     last = [f"{name} {100 * rates[name][-1]:.0f}%" for name in ("grasp", "push") if np.isfinite(rates[name][-1])]
     ax.set_title(title or f"{Path(run_dir).name}: {it[-1]} iterations" + (f" ({', '.join(last)})" if last else ""), fontsize=10)
-    fig.tight_layout()
-    output = Path(output)
-    with atomic_path(output) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return output
+    return save_figure(fig, output)
