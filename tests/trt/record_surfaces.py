@@ -143,15 +143,21 @@ def record_module(trt: Any, label: str) -> Dict[str, Any]:
 # ---- recording pybind11 sources (TensorRT 8.5) ------------------------------------------------
 
 
+def _past_string(text: str, i: int) -> int:
+    """Index of the closing quote of the C++ string literal opening at ``text[i] == '"'``."""
+    i += 1
+    while i < len(text) and text[i] != '"':
+        i += 2 if text[i] == "\\" else 1
+    return i
+
+
 def _balanced(text: str, start: int) -> int:
     """Index just past the parenthesis group opening at ``text[start] == '('`` (strings skipped)."""
     depth, i, n = 0, start, len(text)
     while i < n:
         ch = text[i]
         if ch == '"':
-            i += 1
-            while i < n and text[i] != '"':
-                i += 2 if text[i] == "\\" else 1
+            i = _past_string(text, i)
         elif ch == "(":
             depth += 1
         elif ch == ")":
@@ -194,9 +200,7 @@ def _statements(src: str) -> List[str]:
     while i < n:
         ch = src[i]
         if ch == '"':
-            i += 1
-            while i < n and src[i] != '"':
-                i += 2 if src[i] == "\\" else 1
+            i = _past_string(src, i)
         elif ch == "(":
             depth += 1
         elif ch == ")":
