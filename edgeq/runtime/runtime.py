@@ -24,7 +24,7 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -48,17 +48,6 @@ class _Remembered:
 
 REMEMBERED: Any = _Remembered()
 
-#: Keyword options each backend reads (``Runtime(path, backend, **options)``); others are refused.
-BACKEND_OPTIONS: Dict[str, Tuple[str, ...]] = {
-    "torch": ("device",),
-    "vpg-loop": ("device",),
-    "ort-fp32": ("cpu_only", "spin"),
-    "ort-int8": ("cpu_only", "spin"),
-    "openvino": ("device", "pin", "streams"),
-    "trt-fp16": ("device", "dla_core", "calib_cache", "rebuild"),
-    "trt-int8": ("device", "dla_core", "calib_cache", "rebuild"),
-    "torch2trt": ("precision", "rebuild", "calib_data", "calib_images", "seed", "device"),
-}
 MAX_STATS_WINDOW = 10**7
 
 
@@ -73,8 +62,9 @@ def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
 
 
 def _check_options(name: str, options: Dict[str, Any]) -> None:
-    allowed = BACKEND_OPTIONS.get(name)
-    unknown = sorted(set(options) - set(allowed)) if allowed is not None else []
+    """Refuse keyword options the backend does not read (each class lists its own ``OPTIONS``)."""
+    allowed = tuple(_backends.backend_info(name).load_class().OPTIONS)
+    unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise EdgeqError(
             f"unknown option(s) {', '.join(unknown)} for backend '{name}'; it accepts: {', '.join(allowed) or 'none'}"

@@ -23,6 +23,9 @@ from ..spec import ModelSpec
 class Backend:
     """Base class of all backends; see module docstring."""
 
+    #: Keyword options this backend reads (``Runtime(path, backend, **options)``); others are refused.
+    OPTIONS: Tuple[str, ...] = ()
+
     name = "base"
 
     def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:

@@ -12,7 +12,7 @@ Optional: ``pip install 'edgeq[openvino]'``. Torch-free, Python 3.8 compatible.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -25,6 +25,8 @@ from .ort_backend import _flag
 
 class OpenVINOBackend(Backend):
     """A compiled OpenVINO model and its infer request."""
+
+    OPTIONS: Tuple[str, ...] = ("device", "pin", "streams")
 
     name = "openvino"
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -29,6 +29,8 @@ _EXPECTED = {"ort-fp32": "fp32", "ort-int8": "int8-qdq"}
 
 class OrtBackend(Backend):
     """An ``onnxruntime.InferenceSession`` on an edgeq .onnx file."""
+
+    OPTIONS: Tuple[str, ...] = ("cpu_only", "spin")
 
     name = "ort"
 

@@ -58,6 +58,8 @@ def probe() -> Optional[str]:
 class TensorRTBackend(Backend):
     """A TensorRT engine for one decision batch ``(K, 4, R, R)``."""
 
+    OPTIONS: Tuple[str, ...] = ("device", "dla_core", "calib_cache", "rebuild")
+
     name = "trt"
     probe = staticmethod(probe)
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import pickle
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -137,6 +137,8 @@ def _facts(trt_version: str, ckpt_sha: str, precision: str, spec: ModelSpec, dev
 
 class Torch2TRTBackend(Backend):
     """A torch2trt ``TRTModule`` of an edgeq checkpoint, on the GPU."""
+
+    OPTIONS: Tuple[str, ...] = ("precision", "rebuild", "calib_data", "calib_images", "seed", "device")
 
     name = "torch2trt"
 

@@ -11,7 +11,7 @@ when the backend is built, never when this module is imported.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
@@ -21,6 +21,8 @@ from .base import Backend
 
 class TorchBackend(Backend):
     """Eager PyTorch fp32 on the CPU (or ``device=...``), the whole batch in one call."""
+
+    OPTIONS: Tuple[str, ...] = ("device",)
 
     name = "torch"
 
