@@ -420,12 +420,19 @@ def test_onnx_digest_verified_and_absent_noted(corpus: Path, caplog: pytest.LogC
 
 
 def test_checkpoint_digest(corpus: Path, caplog: pytest.LogCaptureFixture) -> None:
-    from edgeq.models.checkpoint import load
+    import torch
+
+    from edgeq.models.checkpoint import DIGEST_KEY, load
 
     assert load(corpus / "c.pt").verified
+    assert load(Path(__file__).parents[1] / "edgeq" / "zoo" / "fcn-160-4l.pt").verified  # shipped with one
+    payload = torch.load(str(corpus / "c.pt"), weights_only=True)
+    del payload[DIGEST_KEY]  # a checkpoint from before digests
+    old = corpus.parent / "old.pt"  # outside the corpus folder, whose hashes other tests check
+    torch.save(payload, str(old))
     with caplog.at_level("WARNING", logger="edgeq"):
-        shipped = load(Path(__file__).parents[1] / "edgeq" / "zoo" / "fcn-160-4l.pt")
-    assert not shipped.verified and "carries no weight digest" in caplog.text
+        assert not load(old).verified
+    assert "carries no weight digest" in caplog.text
 
 
 # -- leftovers of dead runs are swept; write errors are one line ----------------------------------
