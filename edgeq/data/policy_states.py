@@ -16,7 +16,6 @@ Needs pybullet (the ``sim`` extra); torch-free.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError, choice_error
-from ..fileio import atomic_path
+from ..fileio import atomic_path, file_sha256
 from .source import Heightmap, HeightmapSource
 
 SCENES = ("random", "scenarios")
@@ -111,7 +110,7 @@ def rollout_states(model: PathLike, count: int, seed: int, options: RolloutOptio
                 if should_reset(depth, dry) or env.objects_outside_workspace() or (names and actions >= SCENARIO_ACTIONS):
                     break
             episode += 1
-    meta = {"model": str(model), "model_sha256": _sha256(model), "seed": seed, "count": count,
+    meta = {"model": str(model), "model_sha256": file_sha256(model), "seed": seed, "count": count,
             "scenes": options.scenes, "num_objects": options.num_objects, "backend": options.backend,
             "episodes": episode}
     return PolicyStates(np.stack(colors), np.stack(depths).astype(np.float32), _describe(meta), meta)
@@ -129,7 +128,7 @@ def cache_file(model: PathLike, seed: int, scenes: str, cache_dir: Optional[Path
     """``<cache_dir>/<model stem>-<sha12>-<scenes>-seed<seed>.npz``."""
     model = Path(model)
     folder = Path(cache_dir) if cache_dir is not None else model.parent / "policy-states"
-    return folder / f"{model.stem}-{_sha256(model)[:12]}-{scenes}-seed{seed}.npz"
+    return folder / f"{model.stem}-{file_sha256(model)[:12]}-{scenes}-seed{seed}.npz"
 
 
 def load_cache(path: Path) -> Optional[PolicyStates]:
@@ -169,10 +168,6 @@ def calibration_and_heldout(model: PathLike, n_calib: int, n_heldout: int, seed:
     calib = policy_states(model, n_calib, seed, options, cache_dir, progress) if n_calib > 0 else None
     held = policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress) if n_heldout > 0 else None
     return calib, held
-
-
-def _sha256(path: PathLike) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def executed_states(source: HeightmapSource) -> HeightmapSource:

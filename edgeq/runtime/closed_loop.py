@@ -375,12 +375,6 @@ def _spec_smoothing(runtime: Any) -> Optional[Mapping[str, Any]]:
 
 
 def _stages(runtime: Any) -> Optional[Dict[str, Any]]:
-    """The runtime's per-stage timings; read while the worker may be appending to them."""
-    for _ in range(5):
-        try:
-            stats = getattr(runtime, "stats", None)
-        except RuntimeError:  # "deque mutated during iteration": a step finished meanwhile
-            time.sleep(0.001)
-            continue
-        return {k: v.to_dict() for k, v in stats.items()} if isinstance(stats, dict) else None
-    return None
+    """The runtime's per-stage timings (its StepTimer is safe to read while the worker steps)."""
+    stats = getattr(runtime, "stats", None)
+    return {k: v.to_dict() for k, v in stats.items()} if isinstance(stats, dict) else None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import os
+import threading
 from dataclasses import dataclass
 from typing import Deque, Dict, List, Tuple
 
@@ -49,31 +50,40 @@ class StageStats:
 
 
 class StepTimer:
-    """Records durations per stage; ``summary()`` gives :class:`StageStats` per stage."""
+    """Records durations per stage; ``summary()`` gives :class:`StageStats` per stage.
+
+    Thread-safe: a closed loop records from its worker while the control thread reads the
+    figures, so the windows are copied under a small lock of their own (never the step's)."""
 
     def __init__(self, window: int = 1000) -> None:
         self.window = int(window)
         self._ms: Dict[str, Deque[float]] = {s: collections.deque(maxlen=self.window) for s in STAGES}
+        self._lock = threading.Lock()
 
     def record(self, pre: float, inference: float, post: float) -> None:
         """One step's stage durations in seconds."""
-        for name, sec in (("preprocess", pre), ("inference", inference), ("postprocess", post),
-                          ("total", pre + inference + post)):
-            self._ms[name].append(sec * 1000.0)
+        with self._lock:
+            for name, sec in (("preprocess", pre), ("inference", inference), ("postprocess", post),
+                              ("total", pre + inference + post)):
+                self._ms[name].append(sec * 1000.0)
 
     def reset(self) -> None:
-        for d in self._ms.values():
-            d.clear()
+        with self._lock:
+            for d in self._ms.values():
+                d.clear()
 
     def __len__(self) -> int:
         return len(self._ms["total"])
 
     def samples(self, stage: str) -> List[float]:
-        return list(self._ms[stage])
+        with self._lock:
+            return list(self._ms[stage])
 
     def summary(self) -> Dict[str, StageStats]:
+        with self._lock:
+            windows = {name: list(d) for name, d in self._ms.items()}
         out: Dict[str, StageStats] = {}
-        for name, d in self._ms.items():
+        for name, d in windows.items():
             if not d:
                 continue
             a = np.asarray(d, dtype=np.float64)
