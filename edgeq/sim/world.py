@@ -29,6 +29,7 @@ BLOCK_MASS = 0.1  # kg, every block
 BLOCK_FRICTION = 0.5
 ROLLING_FRICTION = 1e-3  # curved blocks only
 COLLISION_MARGIN = 0.001  # PyBullet's default margin around convex hulls
+PACKED_MARGIN = 0.05  # packed clusters stay this far inside the workspace edge
 SPAWN_MARGIN = 0.1  # VPG drops blocks at least 10 cm inside the workspace edge (spawn_scale 1)
 PUSH_CLEARANCE = 0.01  # fingertips this far above the local surface while pushing
 GRASP_DEPTH = 0.03  # fingertips this far below the grasp point's surface ...
@@ -258,6 +259,26 @@ class SimEnv:
             self.add_object(shape, (x, y, top + 0.06), rpy)
             self._gripper.step(48)
             top = self._top_height()
+        self.settle()
+        for name in self.objects_outside_workspace():
+            self.remove_object(name)
+
+    def reset_packed(self, num_objects: Optional[int] = None, seed: Optional[int] = None) -> None:
+        """New packed scene (``edgeq.sim.packed``): the blocks in 1-3 clusters of touching rows,
+        each inside the workspace less a ``PACKED_MARGIN`` border, then settled; blocks outside
+        the workspace are removed. There is no spawn schedule: clusters are clutter already."""
+        from .packed import packed_layout
+
+        if num_objects is not None:
+            self.num_objects = self._check_count(num_objects)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._build_world()
+        (x0, x1), (y0, y1), _ = self.workspace
+        half = ((x1 - x0) / 2 - PACKED_MARGIN, (y1 - y0) / 2 - PACKED_MARGIN)
+        for shape, position, orientation in packed_layout(self.num_objects, self.block_names,
+                                                          ((x0 + x1) / 2, (y0 + y1) / 2), half, self._rng):
+            self.add_object(shape, position, orientation)
         self.settle()
         for name in self.objects_outside_workspace():
             self.remove_object(name)

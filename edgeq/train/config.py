@@ -81,6 +81,10 @@ class TrainConfig:
     spawn_schedule_iterations: int = 2500
     """Iterations over which the spawn area shrinks; it stays at ``spawn_scale_end`` after."""
 
+    packed_share: float = 0.0
+    """Share of new scenes that are packed (``SimEnv.reset_packed``: 1-3 clusters of blocks
+    side by side, touching) instead of VPG's random drop; drawn per scene from its seed."""
+
     bn_init_scenes: int = 4
     """Scenes whose 16-rotation batches set the BatchNorm statistics before training. The
     network then trains and acts in eval() mode, exactly as edgeq deploys it (VPG ran
@@ -120,6 +124,7 @@ class TrainConfig:
             ("spawn_scale_start", 0.0 < self.spawn_scale_start <= 1.5, "in (0, 1.5]"),
             ("spawn_scale_end", 0.0 < self.spawn_scale_end <= 1.5, "in (0, 1.5]"),
             ("spawn_schedule_iterations", self.spawn_schedule_iterations >= 1, ">= 1"),
+            ("packed_share", 0.0 <= self.packed_share <= 1.0, "in [0, 1]"),
             ("bn_init_scenes", self.bn_init_scenes >= 0, ">= 0"),
             ("threads", self.threads >= 1, ">= 1"),
             ("checkpoint_every", self.checkpoint_every >= 1, ">= 1"),

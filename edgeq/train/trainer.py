@@ -146,8 +146,12 @@ class _Run:
         from ..sim import spawn_scale_at
 
         c = self.config
-        scale = spawn_scale_at(iteration, c.spawn_schedule_iterations, c.spawn_scale_start, c.spawn_scale_end)
-        self.env.reset(num_objects=c.num_objects, spawn_scale=scale, seed=scene_seed(c.seed, self.episode))
+        seed = scene_seed(c.seed, self.episode)
+        if c.packed_share > 0 and np.random.default_rng(scene_seed(c.seed, self.episode, tag=2)).random() < c.packed_share:
+            self.env.reset_packed(num_objects=c.num_objects, seed=seed)
+        else:
+            scale = spawn_scale_at(iteration, c.spawn_schedule_iterations, c.spawn_scale_start, c.spawn_scale_end)
+            self.env.reset(num_objects=c.num_objects, spawn_scale=scale, seed=seed)
         return _observe(self.env)
 
     def loop(self, progress: bool) -> TrainResult:
