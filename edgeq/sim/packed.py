@@ -54,7 +54,7 @@ def resting(shape: str) -> Tuple[float, float, float, np.ndarray]:
     return float(span[0]), float(span[1]), float(-v[:, 2].min()), turn
 
 
-def _orientation(shape: str, yaw: float) -> Tuple[float, float, float]:
+def rest_orientation(shape: str, yaw: float) -> Tuple[float, float, float]:
     """Euler angles of ``shape`` resting, turned by ``yaw`` about world z, in the convention
     ``SimEnv.add_object`` reads for it (PyBullet's for edgeq shapes, V-REP's for meshes)."""
     if not is_mesh_name(shape):
@@ -168,6 +168,6 @@ def packed_layout(num_objects: int, shapes: Sequence[str], centre: Tuple[float, 
         c, s = math.cos(yaw), math.sin(yaw)
         for shape, u, v, turned in blocks:
             z = resting(shape)[2] + 1e-4
-            poses.append((shape, (x + c * u - s * v, y + s * u + c * v, z), _orientation(shape, yaw + turned)))
+            poses.append((shape, (x + c * u - s * v, y + s * u + c * v, z), rest_orientation(shape, yaw + turned)))
         left -= len(blocks)
     return poses

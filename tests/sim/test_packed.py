@@ -10,7 +10,7 @@ import pytest
 
 from edgeq.runtime.spec import DEFAULT_WORKSPACE
 from edgeq.sim import SHAPES, SimEnv
-from edgeq.sim.packed import MAX_GAP, packed_layout
+from edgeq.sim.packed import MAX_GAP, packed_layout, rest_orientation, resting
 from edgeq.train import TrainConfig
 from edgeq.errors import EdgeqError
 
@@ -83,3 +83,35 @@ def test_reset_packed_settles_blocks_pressed_together() -> None:
 def test_trainer_config_refuses_bad_share() -> None:
     with pytest.raises(EdgeqError, match=r"packed_share 1.5 \(valid: in \[0, 1\]\)"):
         TrainConfig(packed_share=1.5)
+
+
+def _row(env: SimEnv, shape: str, n: int, turned: bool, rows: int = 1) -> tuple:
+    """``rows`` x ``n`` blocks 1 mm apart at the workspace centre; the middle block's grasp point."""
+    env.clear()
+    w, d, z, _ = resting(shape)
+    if turned:
+        w, d = d, w
+    for r in range(rows):
+        for c in range(n):
+            x, y = -0.5 + (c - (n - 1) / 2) * (w + 0.001), (r - (rows - 1) / 2) * (d + 0.001)
+            env.add_object(shape, (x, y, z + 1e-4), rest_orientation(shape, math.pi / 2 if turned else 0.0), (1, 0, 0))
+    env.settle()
+    return (-0.5, 0.0, 2 * z)
+
+
+# The 9 cm opening and 1 cm fingers decide, by hand: the open fingers land on the neighbours of
+# a block pressed between others, and a block longer than 9 cm fits the jaw only across.
+GRASP_CASES = [
+    ("cube", 3, False, 3, {0: False, 45: False, 90: False, 135: False}),  # centre of a 3 x 3
+    ("cube", 3, False, 1, {90: True}),  # middle of a row of 3: across the row the sides are free
+    ("3.obj", 3, True, 1, {0: False, 45: False, 90: False, 135: False}),  # VPG 10 cm blocks side by side
+    ("3.obj", 1, False, 1, {0: False, 90: True}),  # lone: along its 10 cm no, across yes
+]
+
+
+@pytest.mark.parametrize("shape,n,turned,rows,expect", GRASP_CASES)
+def test_what_clutter_does_to_a_grasp(shape: str, n: int, turned: bool, rows: int, expect: dict) -> None:
+    with SimEnv(seed=0) as env:
+        for angle, success in expect.items():
+            point = _row(env, shape, n, turned, rows)
+            assert env.grasp(point, math.radians(angle)).success is success, (shape, n, rows, angle)
