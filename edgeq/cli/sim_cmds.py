@@ -75,6 +75,7 @@ def evaluate_cmd(
         f"{int(t['steps'] or 0)} steps; runs end at {report.config['max_actions']} actions or "
         f"{report.config['max_failures']} consecutive failures"
     )
+    console.print(report.pushes_text())
     if json_path is not None:
         console.print(f"wrote {report.save_json(json_path)}")
 

@@ -148,6 +148,44 @@ class EvalReport:
             "grasp_ms": med([st.sim_ms for st in steps if st.primitive == "grasp"]),
         }
 
+    def pushes(self) -> Dict[str, Any]:
+        """Do the policy's pushes pay off? Counts over every run: pushes, the share that changed
+        the scene (VPG's test), and the success of a grasp that directly follows a changing push
+        against every other grasp (percent; None where there is none)."""
+        actions = pushes = changed = 0
+        after, other = [], []
+        for s in self.scenarios:
+            for r in s.runs:
+                prev: Optional[StepRecord] = None
+                for st in r.steps:
+                    actions += 1
+                    if st.primitive == "push":
+                        pushes += 1
+                        changed += st.success
+                    else:
+                        (after if prev is not None and prev.primitive == "push" and prev.success else other).append(st.success)
+                    prev = st
+
+        def pct(part: float, whole: float) -> Optional[float]:
+            return 100.0 * part / whole if whole else None
+
+        return {"actions": actions, "pushes": pushes, "push_share": pct(pushes, actions),
+                "push_changed": pct(changed, pushes),
+                "grasp_after_changing_push": pct(sum(after), len(after)), "n_after": len(after),
+                "grasp_otherwise": pct(sum(other), len(other)), "n_otherwise": len(other)}
+
+    def pushes_text(self) -> str:
+        p = self.pushes()
+
+        def f(v: Optional[float]) -> str:
+            return "-" if v is None else f"{v:.1f} %"
+
+        if not p["pushes"]:
+            return f"pushes: none in {p['actions']} actions"
+        return (f"pushes: {p['pushes']} of {p['actions']} actions ({f(p['push_share'])}), {f(p['push_changed'])} changed "
+                f"the scene; a grasp right after a changing push succeeded {f(p['grasp_after_changing_push'])} "
+                f"(n={p['n_after']}), other grasps {f(p['grasp_otherwise'])} (n={p['n_otherwise']})")
+
     def rows(self) -> List[Tuple[str, str, str, str, str]]:
         """Table rows: scenario, runs, completion %, grasp success %, action efficiency %."""
         out = []
@@ -177,6 +215,7 @@ class EvalReport:
             "overall": {k: asdict(v) for k, v in self.overall().items()},
             "overall_std_over": "runs" if self.config.get("random") else "scenarios",
             "timing_median_ms": self.timing(),
+            "pushes": self.pushes(),
             "scenarios": [scen(s) for s in self.scenarios],
         }
 

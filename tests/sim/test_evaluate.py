@@ -169,3 +169,21 @@ def test_cli_sim_show_with_q_maps(run_cli: Any, model_path: Path, tmp_path: Path
     assert cv2.imread(str(tmp_path / "heightmap.png")).shape == (224, 452, 3)
     code, _, err = run_cli(["sim", "show", "--scenario", "cross", "--seed", "1", "-o", tmp_path])
     assert code == 2 and "give --scenario or --seed, not both" in err
+
+
+def test_push_payoff_counts_by_hand() -> None:
+    from edgeq.sim.evaluate import EvalReport, RunResult, ScenarioResult, StepRecord
+
+    def st(prim: str, ok: bool) -> StepRecord:
+        return StepRecord(prim, ok, 0.0, 0.0, 0.0, 0.0)
+
+    # run 1: push(changed) grasp(ok) push(no change) grasp(fail) grasp(ok)
+    # run 2: grasp(fail) push(changed) push(changed) grasp(fail)
+    r1 = RunResult("a", 0, 0, 3, steps=[st("push", True), st("grasp", True), st("push", False), st("grasp", False), st("grasp", True)])
+    r2 = RunResult("a", 1, 1, 3, steps=[st("grasp", False), st("push", True), st("push", True), st("grasp", False)])
+    p = EvalReport("m", "b", {}, [ScenarioResult("a", [r1, r2])]).pushes()
+    assert (p["actions"], p["pushes"]) == (9, 4)
+    assert p["push_share"] == pytest.approx(100 * 4 / 9) and p["push_changed"] == pytest.approx(75.0)
+    # after a changing push: r1 grasp 1 (ok) and r2 grasp 2 (fail); the others: r1 grasps 2-3, r2 grasp 1
+    assert (p["n_after"], p["grasp_after_changing_push"]) == (2, pytest.approx(50.0))
+    assert (p["n_otherwise"], p["grasp_otherwise"]) == (3, pytest.approx(100 / 3))
