@@ -100,6 +100,8 @@ def _compare(models: List[str], backend: str, options: Dict[str, Any], json_path
         table.add_row(*row, end_section=i == len(models) - 1)
     console = Console()
     console.print(table)
+    for name, rep in zip(result.labels(), result.reports):
+        console.print(f"{name}: {rep.pushes_text()}")
     if json_path is not None:
         console.print(f"wrote {result.save_json(json_path)}")
     png = png_path or (json_path.with_suffix(".png") if json_path is not None else None)

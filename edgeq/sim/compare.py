@@ -83,9 +83,14 @@ class CompareReport:
         return [paired(self.reports[0], r) for r in self.reports[1:]]
 
     def labels(self) -> List[str]:
-        """Short model names for tables: file names where they differ, else the full names."""
-        short = [Path(m).name for m in self.models]
-        return short if len(set(short)) == len(short) else list(self.models)
+        """Short model names for tables: the fewest trailing path parts that tell them apart
+        (``a/m.onnx``, ``b/m.onnx`` -> ``a/m.onnx``, ``b/m.onnx``; ``x/a.onnx`` -> ``a.onnx``)."""
+        parts = [Path(m).parts for m in self.models]
+        for k in range(1, max(len(p) for p in parts) + 1):
+            short = ["/".join(p[-k:]) for p in parts]
+            if len(set(short)) == len(short):
+                return short
+        return list(self.models)
 
     def rows(self) -> List[Tuple[str, str, str, str]]:
         out = []

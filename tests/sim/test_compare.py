@@ -57,3 +57,11 @@ def test_cli_compare_writes_json_and_png(run_cli: Any, tmp_path: Path) -> None:
     assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
     code, _, err = run_cli(["evaluate", FIXTURES / "tiny-160.onnx", FIXTURES / "tiny-160.int8.onnx"])
     assert code == 2 and "add --compare" in err
+
+
+def test_labels_are_the_shortest_distinct_path_tails() -> None:
+    from edgeq.sim.compare import CompareReport
+
+    assert CompareReport(["export/fp32.onnx", "export/int8.onnx"], []).labels() == ["fp32.onnx", "int8.onnx"]
+    assert CompareReport(["runs/a/m.onnx", "runs/b/m.onnx"], []).labels() == ["a/m.onnx", "b/m.onnx"]
+    assert CompareReport(["m.onnx", "m.onnx"], []).labels() == ["m.onnx", "m.onnx"]  # the same file twice
