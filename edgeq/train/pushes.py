@@ -63,6 +63,8 @@ def push_payoff(run_dir: Union[str, Path], start: int = 0, end: Optional[int] = 
         if it + 1 < n:
             new_scene[it + 1] = True
     end = n if end is None else min(end, n)
+    if start < 0 or start >= end:
+        raise EdgeqError(f"--from {start} leaves no iterations: the run has {n} (valid: 0 <= --from < --to <= {n})")
     idx = np.arange(max(start, 1), end)
     grasp = idx[prim[idx] == 1]
     grasp = grasp[~new_scene[grasp]]
