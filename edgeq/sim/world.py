@@ -239,13 +239,7 @@ class SimEnv:
         The spawn square is centred on the workspace with half-size ``spawn_scale`` x (workspace
         half-size - 10 cm); blocks that bounce out of the workspace are removed.
         """
-        if num_objects is not None:
-            self.num_objects = self._check_count(num_objects)
-        if spawn_scale is not None:
-            self.spawn_scale = self._check_scale(spawn_scale)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self._build_world()
+        self._new_scene(num_objects, spawn_scale, seed)
         (x0, x1), (y0, y1), _ = self.workspace
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         hx = self.spawn_scale * ((x1 - x0) / 2 - SPAWN_MARGIN)
@@ -259,6 +253,20 @@ class SimEnv:
             self.add_object(shape, (x, y, top + 0.06), rpy)
             self._gripper.step(48)
             top = self._top_height()
+        self._settle_scene()
+
+    def _new_scene(self, num_objects: Optional[int], spawn_scale: Optional[float], seed: Optional[int]) -> None:
+        """Take the scene options given, reseed, and rebuild an empty world."""
+        if num_objects is not None:
+            self.num_objects = self._check_count(num_objects)
+        if spawn_scale is not None:
+            self.spawn_scale = self._check_scale(spawn_scale)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._build_world()
+
+    def _settle_scene(self) -> None:
+        """Let the new blocks come to rest, then drop those outside the workspace."""
         self.settle()
         for name in self.objects_outside_workspace():
             self.remove_object(name)
@@ -269,19 +277,13 @@ class SimEnv:
         the workspace are removed. There is no spawn schedule: clusters are clutter already."""
         from .packed import packed_layout
 
-        if num_objects is not None:
-            self.num_objects = self._check_count(num_objects)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self._build_world()
+        self._new_scene(num_objects, None, seed)
         (x0, x1), (y0, y1), _ = self.workspace
         half = ((x1 - x0) / 2 - PACKED_MARGIN, (y1 - y0) / 2 - PACKED_MARGIN)
         for shape, position, orientation in packed_layout(self.num_objects, self.block_names,
                                                           ((x0 + x1) / 2, (y0 + y1) / 2), half, self._rng):
             self.add_object(shape, position, orientation)
-        self.settle()
-        for name in self.objects_outside_workspace():
-            self.remove_object(name)
+        self._settle_scene()
 
     def load_scenario(self, scenario: Union[PathLike, Scenario], jitter_m: float = 0.0,
                       jitter_rad: float = 0.0, seed: Optional[int] = None) -> Scenario:
