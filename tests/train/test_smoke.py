@@ -160,3 +160,24 @@ def test_vpg_scheme_one_forward_gives_label_and_next_action(tmp_path: Path) -> N
     assert any(abs(q - f) < 1e-4 for q, f in zip(nxt, future))
     assert not any(calls)  # the target network is never run
     assert len(calls) <= 6 + 1 + len(resets)  # one forward per iteration (+ the first state, + new scenes)
+
+
+@pytest.mark.parametrize("share", [0.0, 1.0])
+def test_packed_share_picks_the_scene_kind(tmp_path: Path, share: float) -> None:
+    """packed_share 1: every scene is SimEnv.reset_packed of the scene's seed; 0: VPG's drop."""
+    from edgeq.sim import SimEnv, spawn_scale_at
+    from edgeq.train.trainer import _Run, scene_seed
+
+    cfg = CONFIG.replace(packed_share=share, num_objects=6)
+    run = _Run(cfg, tmp_path / "run", resume=False)
+    run.episode = 2
+    color, _ = run.new_scene(0)
+    with SimEnv(seed=0) as ref:
+        if share:
+            ref.reset_packed(num_objects=6, seed=scene_seed(cfg.seed, 2))
+        else:
+            ref.reset(num_objects=6, spawn_scale=spawn_scale_at(0, cfg.spawn_schedule_iterations,
+                                                                 cfg.spawn_scale_start, cfg.spawn_scale_end),
+                      seed=scene_seed(cfg.seed, 2))
+        np.testing.assert_array_equal(color, ref.heightmap()[0])
+    run.env.close()
