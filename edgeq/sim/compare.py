@@ -114,8 +114,8 @@ class CompareReport:
             "paired_difference_to_baseline": {
                 n: {k: asdict(v) for k, v in d.items()} for n, d in zip(self.models[1:], self.differences())
             },
-            "pushes": {n: sum(r.pushes for s in rep.scenarios for r in s.runs) for n, rep in zip(self.models, self.reports)},
-            "actions": {n: sum(r.actions for s in rep.scenarios for r in s.runs) for n, rep in zip(self.models, self.reports)},
+            "pushes": {n: rep.pushes()["pushes"] for n, rep in zip(self.models, self.reports)},
+            "actions": {n: rep.pushes()["actions"] for n, rep in zip(self.models, self.reports)},
             "reports": [r.to_dict() for r in self.reports],
         }
 

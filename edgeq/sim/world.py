@@ -294,9 +294,7 @@ class SimEnv:
         runs of one scenario differ only through this.
         """
         sc = scenario if isinstance(scenario, Scenario) else parse_scenario(scenario)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self._build_world()
+        self._new_scene(None, None, seed)
         for o in in_workspace(sc, self.workspace):
             dx, dy = (self._rng.uniform(-jitter_m, jitter_m, size=2) if jitter_m > 0 else (0.0, 0.0))
             dyaw = self._rng.uniform(-jitter_rad, jitter_rad) if jitter_rad > 0 else 0.0
