@@ -5,9 +5,9 @@ BIN    := $(VENV)/bin
 
 .PHONY: setup test test-fast lint bench info clean trt-surfaces
 
-setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO and dev extras (exact builds: constraints.txt)
+setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO, sweep (Ray) and dev extras (exact builds: constraints.txt)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --disable-pip-version-check -q -c constraints.txt -e ".[tools,sim,openvino,dev]"
+	$(BIN)/python -m pip install --disable-pip-version-check -q -c constraints.txt -e ".[tools,sim,openvino,sweep,dev]"
 
 test:  ## the whole test suite (< 10 min on 2 cores)
 	$(BIN)/python -m pytest -q

@@ -4,13 +4,23 @@
   target, fsync the folder. An interrupted run (Ctrl-C, SIGTERM, crash, power cut, full disk)
   never leaves a half-written artifact; the previous file stays intact until the new one is
   complete. Temporary names are ``.<name>.<pid>-<random>.edgeq.tmp``.
+- Ownership: a live temp file is held under an exclusive ``fcntl.flock`` by the process writing
+  it, and a live scratch folder ``edgeq-run-<pid>-<random>`` under one on its lock file
+  ``edgeq-run-<pid>-<random>.lock`` beside it, for the run's whole life. The kernel drops a lock
+  when its process dies, whatever PID namespace it ran in, so the sweepers
+  (:func:`sweep_stale`, :func:`sweep_stale_runs`) remove only what they can lock themselves:
+  never a file or folder of a live process, by PID liveness alone (PIDs repeat, and differ
+  between namespaces that share one ``/tmp``). A folder without a lock file (made by an older
+  edgeq) is left alone.
 - Leftovers: every temp file and scratch folder being used is registered; :func:`cleanup`
   (called by the CLI's SIGINT/SIGTERM handling) removes them. One killed with SIGKILL cannot
   clean up; the next :func:`atomic_path` in the same folder, and the next :func:`run_scratch`,
-  remove those of a process that no longer runs (the pid is in the name).
-- :func:`run_scratch`: one folder per process in the system temp folder
-  (``edgeq-run-<pid>-<random>``); the CLI points :mod:`tempfile` at it, so every temporary folder of
-  a run (edgeq's and the libraries') lives inside it and goes with it.
+  remove what they can lock.
+- :func:`run_scratch`: one folder per process, in ``$EDGEQ_SCRATCH`` when set (created if
+  missing), else in the system temp folder (``$TMPDIR``); the CLI points :mod:`tempfile` at it,
+  so every temporary folder of a run (edgeq's and the libraries') lives inside it and goes with
+  it. What a long run must keep when it dies (policy-state rollouts, calibration ranges) is
+  written beside its model or output instead, never here.
 
 Torch-free, Python 3.8 compatible (on the robot's runtime path).
 """
@@ -30,15 +40,25 @@ from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, Set, Ty
 
 from .errors import EdgeqError, first_line
 
+try:  # POSIX; elsewhere nothing can be proven dead, so the sweepers remove nothing
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
+
 PathLike = Union[str, "os.PathLike[str]"]
 T = TypeVar("T")
 
 TMP_MARK = ".edgeq.tmp"
 _TMP_RE = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}" + re.escape(TMP_MARK) + "$")
 RUN_PREFIX = "edgeq-run-"
+LOCK_SUFFIX = ".lock"
 _RUN_RE = re.compile(r"^" + re.escape(RUN_PREFIX) + r"(\d+)-[0-9a-f]{8}$")
+_RUN_LOCK_RE = re.compile(r"^" + re.escape(RUN_PREFIX) + r"(\d+)-[0-9a-f]{8}" + re.escape(LOCK_SUFFIX) + "$")
+SCRATCH_ENV = "EDGEQ_SCRATCH"
 
 _live_tmp: Dict[Path, Path] = {}  # temp file -> its target, while being written
+_live_fd: Dict[Path, int] = {}  # temp file -> the descriptor holding its lock
+_run_lock: Optional[int] = None  # descriptor holding the scratch folder's lock
 _written: Deque[Path] = deque(maxlen=32)  # targets completed by this process (for the interrupt message)
 _abandoned: Deque[Path] = deque(maxlen=32)  # targets whose write was cut short (old file left as it was)
 _run_dir: Optional[Path] = None
@@ -51,18 +71,50 @@ def _default_mode() -> int:
     return 0o666 & ~mask
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+def _lock(fd: int, wait: bool) -> bool:
+    """Take an exclusive flock on ``fd``: True when taken (``wait``: block until it is)."""
+    if fcntl is None:
         return False
-    except PermissionError:  # someone else's live process
-        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
     except OSError:
-        return True
+        return False
     return True
+
+
+def _same_inode(fd: int, path: Path) -> bool:
+    try:
+        a, b = os.fstat(fd), os.stat(str(path), follow_symlinks=False)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _create_locked(path: Path, mode: int) -> Optional[int]:
+    """Create ``path`` (O_EXCL) and hold an exclusive lock on it; None if a sweeper removed it
+    before the lock was taken (the caller picks another name). OSError passes on."""
+    fd = os.open(str(path), os.O_RDWR | os.O_CREAT | os.O_EXCL, mode)
+    if fcntl is not None:
+        _lock(fd, wait=True)  # a sweeper holding it now is removing it: wait, then see
+        if not _same_inode(fd, path):
+            os.close(fd)
+            return None
+    return fd
+
+
+def _take_stale(path: Path) -> Optional[int]:
+    """A descriptor locking ``path`` when no live process holds it (None when one does, or when
+    it cannot be opened or locked: then it is not ours to remove)."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(str(path), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError:
+        return None
+    if _lock(fd, wait=False) and _same_inode(fd, path):
+        return fd
+    os.close(fd)
+    return None
 
 
 def temp_name(dest: Path) -> Path:
@@ -71,20 +123,26 @@ def temp_name(dest: Path) -> Path:
 
 
 def sweep_stale(folder: PathLike) -> List[Path]:
-    """Remove edgeq temp files in ``folder`` whose writing process no longer runs; returns them."""
+    """Remove edgeq temp files in ``folder`` that no live process holds locked; returns them."""
     removed: List[Path] = []
     try:
         names = os.listdir(folder)
     except OSError:
         return removed
     for name in names:
-        m = _TMP_RE.match(name)
-        if m is None or _pid_alive(int(m.group(1))):
-            continue
         p = Path(folder) / name
-        with contextlib.suppress(OSError):
+        if _TMP_RE.match(name) is None or p in _live_tmp:
+            continue
+        fd = _take_stale(p)
+        if fd is None:
+            continue
+        try:
             p.unlink()
             removed.append(p)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
     return removed
 
 
@@ -144,8 +202,17 @@ def atomic_path(dest: PathLike) -> Iterator[Path]:
     _live_tmp[tmp] = dest
     try:
         try:
-            fd = os.open(str(tmp), os.O_WRONLY | os.O_CREAT | os.O_EXCL, _default_mode())
-            os.close(fd)
+            fd = None
+            for _ in range(8):  # a new name if a sweeper took the first one in the instant before its lock
+                fd = _create_locked(tmp, _default_mode())
+                if fd is not None:
+                    break
+                _live_tmp.pop(tmp, None)
+                tmp = temp_name(dest)
+                _live_tmp[tmp] = dest
+            if fd is None:
+                raise OSError(f"temporary file {tmp.name} was removed as it was made")
+            _live_fd[tmp] = fd
             os.chmod(tmp, _default_mode())
         except OSError as e:
             raise _os_error(dest, e) from None
@@ -166,6 +233,13 @@ def atomic_path(dest: PathLike) -> Iterator[Path]:
         with contextlib.suppress(OSError):
             tmp.unlink()
         _live_tmp.pop(tmp, None)
+        _close_lock(_live_fd.pop(tmp, None))
+
+
+def _close_lock(fd: Optional[int]) -> None:
+    if fd is not None:
+        with contextlib.suppress(OSError):
+            os.close(fd)
 
 
 def atomic_write_bytes(dest: PathLike, data: bytes) -> None:
@@ -188,45 +262,92 @@ def file_sha256(path: PathLike) -> str:
 
 
 # -- the run's scratch folder ------------------------------------------------------------------
+def scratch_parent(parent: Optional[PathLike] = None) -> Path:
+    """Where scratch folders live: ``parent``, else ``$EDGEQ_SCRATCH`` (created if missing), else
+    the system temp folder (``$TMPDIR``)."""
+    if parent is not None:
+        return Path(parent)
+    env = os.environ.get(SCRATCH_ENV, "")
+    if env.strip():
+        folder = Path(env).expanduser()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise WriteError(f"{SCRATCH_ENV}='{env}' cannot be used as the scratch folder: "
+                             f"{e.strerror or e}; give a writable folder") from None
+        if not folder.is_dir():
+            raise WriteError(f"{SCRATCH_ENV}='{env}' is not a folder; give a writable folder")
+        return folder
+    return Path(tempfile.gettempdir())
+
+
+def _lock_path(folder: Path) -> Path:
+    return folder.with_name(folder.name + LOCK_SUFFIX)
+
+
 def sweep_stale_runs(parent: Optional[PathLike] = None) -> List[Path]:
-    """Remove ``edgeq-run-*`` folders in the system temp folder whose process no longer runs."""
-    parent = Path(parent) if parent is not None else Path(tempfile.gettempdir())
+    """Remove scratch folders (and their lock files) in ``parent`` (default: :func:`scratch_parent`)
+    whose lock no live process holds; returns the folders (or lone lock files) removed. A folder
+    without a lock file beside it is never removed."""
+    parent = scratch_parent(parent)
     removed: List[Path] = []
     try:
         names = os.listdir(parent)
     except OSError:
         return removed
-    for name in names:
-        m = _RUN_RE.match(name)
-        if m is None or _pid_alive(int(m.group(1))):
+    for name in sorted(names):
+        if _RUN_LOCK_RE.match(name) is None:
             continue
-        shutil.rmtree(parent / name, ignore_errors=True)
-        removed.append(parent / name)
+        lock = parent / name
+        folder = parent / name[: -len(LOCK_SUFFIX)]
+        if _run_dir is not None and folder == _run_dir:
+            continue
+        fd = _take_stale(lock)
+        if fd is None:
+            continue
+        try:
+            if folder.is_dir() and not folder.is_symlink():
+                shutil.rmtree(folder, ignore_errors=True)
+                removed.append(folder)
+            else:
+                removed.append(lock)
+            with contextlib.suppress(OSError):
+                lock.unlink()  # last: until now, the lock keeps every other sweeper out
+        finally:
+            os.close(fd)
     return removed
 
 
 def run_scratch(parent: Optional[PathLike] = None) -> Path:
-    """This process's one scratch folder (created on first use, after sweeping stale ones)."""
-    global _run_dir
+    """This process's one scratch folder (created on first use, after sweeping stale ones),
+    held under its lock until :func:`remove_run_scratch`."""
+    global _run_dir, _run_lock
     if _run_dir is None or not _run_dir.is_dir():
-        parent = Path(parent) if parent is not None else Path(tempfile.gettempdir())
-        sweep_stale_runs(parent)
-        path = parent.resolve() / f"{RUN_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
-        _run_dir = path  # first: an interrupt right after mkdir still finds it to remove
-        path.mkdir(mode=0o700)
+        remove_run_scratch()
+        base = scratch_parent(parent)
+        sweep_stale_runs(base)
+        for _ in range(8):
+            path = base.resolve() / f"{RUN_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+            fd = _create_locked(_lock_path(path), 0o600)  # the lock first: the folder is never unowned
+            if fd is None:
+                continue
+            _run_dir, _run_lock = path, fd  # first: an interrupt right after mkdir still finds it to remove
+            path.mkdir(mode=0o700)
+            break
+        else:
+            raise WriteError(f"cannot make a scratch folder in '{base}': its lock files kept disappearing")
     return _run_dir
 
 
 def remove_run_scratch() -> None:
-    global _run_dir
+    global _run_dir, _run_lock
     if _run_dir is not None:
         shutil.rmtree(_run_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            _lock_path(_run_dir).unlink()
         _run_dir = None
-
-
-def in_progress() -> List[Path]:
-    """Targets being written right now (their temp files exist)."""
-    return list(_live_tmp.values())
+    _close_lock(_run_lock)
+    _run_lock = None
 
 
 def written() -> List[Path]:
@@ -241,6 +362,7 @@ def cleanup() -> List[Path]:
         with contextlib.suppress(OSError):
             tmp.unlink()
         _live_tmp.pop(tmp, None)
+        _close_lock(_live_fd.pop(tmp, None))
         _abandoned.append(dest)
     remove_run_scratch()
     return list(dict.fromkeys(_abandoned))

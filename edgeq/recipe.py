@@ -25,32 +25,107 @@ import difflib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from .errors import EdgeqError, MissingDependency
-from .fileio import atomic_write_text
+from .fileio import PathLike, atomic_write_text
 
 STAGES = ("export", "calibrate", "bench", "evaluate")
+#: The options a recipe may give each stage: the command's own options (``edgeq <stage> --help``),
+#: whose kinds and defaults :func:`schema` reads from the command's definition in ``edgeq.cli``, so
+#: a recipe and the command line take the same names, types and defaults.
+STAGE_OPTIONS: Dict[str, Tuple[str, ...]] = {
+    "export": ("model", "output", "opset", "exporter"),
+    "calibrate": ("model", "images", "data", "method", "per-channel", "quantize-head", "target", "activations", "seed",
+                  "heldout", "min-top1", "max-regret-p99", "output"),
+    "bench": ("model", "arch", "backend", "quantize", "steps", "per-round", "warmup", "steps-slow", "slow-s", "threads",
+              "load", "seed", "json", "plot", "cache"),
+    "evaluate": ("model", "backend", "scenarios", "runs", "random", "max-actions", "max-failures", "seed", "json"),
+}
+#: Options whose recipe kind is not their command-line type: lists, and files read rather than written.
+KIND_OVERRIDES: Dict[str, Dict[str, str]] = {
+    "calibrate": {"model": "input", "data": "input"},
+    "bench": {"model": "input", "backend": "list"},
+    "evaluate": {"model": "input", "scenarios": "list"},
+    "export": {"model": "input"},
+}
+
+
+def _command(stage: str) -> Callable[..., Any]:
+    from .cli import export_cmds, runtime_cmds, sim_cmds  # the command definitions (typer; no torch)
+
+    return {"export": export_cmds.export_cmd, "calibrate": export_cmds.calibrate_cmd,
+            "bench": runtime_cmds.bench_cmd, "evaluate": sim_cmds.evaluate_cmd}[stage]
+
+
+def command_options(stage: str) -> Dict[str, Tuple[str, str, Any]]:
+    """``recipe key -> (python parameter, kind, CLI default)`` of a stage, read from its command."""
+    import inspect
+    import typing
+
+    cmd = _command(stage)
+    hints = typing.get_type_hints(cmd)
+    out: Dict[str, Tuple[str, str, Any]] = {}
+    for name, param in inspect.signature(cmd).parameters.items():
+        info = param.default
+        decls = [d for d in (getattr(info, "param_decls", None) or ()) if d.startswith("--")]
+        key = decls[0].split("/")[0][2:] if decls else name.replace("_", "-")
+        if name in ("models", "checkpoint", "a"):
+            key = "model"
+        if key not in STAGE_OPTIONS[stage]:
+            continue
+        hint = hints.get(name)
+        base = [t for t in typing.get_args(hint) if t is not type(None)] or [hint]
+        t = base[0]
+        kind = {bool: "bool", int: "int", float: "float", str: "str", Path: "path"}.get(t, "list" if typing.get_origin(t) is list else "str")
+        kind = KIND_OVERRIDES.get(stage, {}).get(key, kind)
+        out[key] = (name, kind, getattr(info, "default", None))
+    return out
+
+
+def schema() -> Dict[str, Dict[str, str]]:
+    """Accepted keys and their kinds per stage (derived from the commands, in their order)."""
+    out: Dict[str, Dict[str, str]] = {}
+    for stage in STAGES:
+        opts = command_options(stage)
+        out[stage] = {k: opts[k][1] for k in STAGE_OPTIONS[stage] if k in opts}
+    return out
+
+
+def cli_defaults(stage: str) -> Dict[str, Any]:
+    """The command line's default of every option a stage takes (e.g. calibrate's data: None = sim)."""
+    return {k: d for k, (_, _, d) in command_options(stage).items() if k != "model"}
+
+
+class _LazySchema(dict):  # type: ignore[type-arg]
+    """:data:`SCHEMA`: computed from the commands on first use (importing edgeq.cli only then)."""
+
+    def _fill(self) -> None:
+        if not dict.__len__(self):
+            self.update(schema())
+
+    def __getitem__(self, key: str) -> Dict[str, str]:
+        self._fill()
+        return dict.__getitem__(self, key)
+
+    def __iter__(self) -> Any:
+        self._fill()
+        return dict.__iter__(self)
+
+    def __len__(self) -> int:
+        self._fill()
+        return dict.__len__(self)
+
+    def items(self) -> Any:
+        self._fill()
+        return dict.items(self)
+
+
 #: Accepted keys and their kinds: int, float, bool, str, list (a string or a list of strings),
 #: path (written), input (read: must exist unless an earlier stage makes it).
-SCHEMA: Dict[str, Dict[str, str]] = {
-    "export": {"model": "input", "output": "path", "opset": "int", "exporter": "str"},
-    "calibrate": {
-        "model": "input", "images": "int", "data": "input", "method": "str", "per-channel": "bool",
-        "quantize-head": "bool", "activations": "str", "seed": "int", "heldout": "int", "output": "path",
-    },
-    "bench": {
-        "model": "input", "arch": "str", "backend": "list", "steps": "int", "warmup": "int",
-        "steps-slow": "int", "slow-s": "float", "threads": "int", "seed": "int", "json": "path",
-        "plot": "path", "cache": "path",
-    },
-    "evaluate": {
-        "model": "input", "backend": "str", "scenarios": "list", "runs": "int", "random": "int",
-        "max-actions": "int", "max-failures": "int", "seed": "int", "json": "path",
-    },
-}
+SCHEMA: Dict[str, Dict[str, str]] = _LazySchema()
 TOP_LEVEL = {"model": "input", "summary": "path", **{s: "stage" for s in STAGES}}
 KIND_TEXT = {
     "int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
@@ -58,7 +133,6 @@ KIND_TEXT = {
     "stage": "a mapping of options (or nothing, for the defaults)",
 }
 
-PathLike = Union[str, Path]
 Echo = Callable[[str], None]
 
 
@@ -116,18 +190,81 @@ def load_recipe(path: PathLike) -> Recipe:
 
 
 def _read_yaml(path: Path) -> Any:
+    """The recipe's YAML (``yaml.safe_load`` semantics), bounded before anything is built: at most
+    MAX_YAML_BYTES of UTF-8 text, MAX_YAML_DEPTH levels of nesting and MAX_YAML_NODES nodes once
+    aliases are expanded (a few hundred bytes of nested aliases would otherwise expand to
+    gigabytes); each limit is one line naming the file."""
     try:
         import yaml
     except ImportError:
         raise MissingDependency("pyyaml", "tools", "recipes") from None
+    from .runtime.bounds import MAX_YAML_BYTES, read_bounded
+
+    data = read_bounded(path, f"recipe '{path}'", MAX_YAML_BYTES)
     try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise EdgeqError(f"{path}: not a text file; expected a YAML recipe") from None
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_yaml_size(path, node)
+        return loader.construct_document(node)
+    except RecursionError:
+        raise EdgeqError(f"{path}: YAML nested too deeply to read; accepted: at most "
+                         f"{_yaml_limits()[0]} levels") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         raise EdgeqError(f"{path}: not valid YAML{where}: {getattr(e, 'problem', None) or e}") from None
+    finally:
+        loader.dispose()
+
+
+def _yaml_limits() -> Tuple[int, int]:
+    from .runtime.bounds import MAX_YAML_DEPTH, MAX_YAML_NODES
+
+    return MAX_YAML_DEPTH, MAX_YAML_NODES
+
+
+def _check_yaml_size(path: Path, root: Any) -> None:
+    """Depth and expanded node count of a composed YAML node graph, computed without expanding it
+    (an alias is the same node object: each node is counted once, times the paths reaching it)."""
+    import yaml
+
+    max_depth, max_nodes = _yaml_limits()
+    count: Dict[int, int] = {}
+    depth: Dict[int, int] = {}
+    stack: List[Tuple[Any, bool]] = [(root, False)]
+    on_path: set = set()
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if isinstance(node, yaml.ScalarNode):
+            count[key], depth[key] = 1, 0
+            continue
+        children = [c for pair in node.value for c in pair] if isinstance(node, yaml.MappingNode) else list(node.value)
+        if done:
+            on_path.discard(key)
+            count[key] = 1 + sum(count[id(c)] for c in children)
+            depth[key] = 1 + max((depth[id(c)] for c in children), default=0)
+            if depth[key] > max_depth:
+                raise EdgeqError(f"{path}: the YAML nests {depth[key]} levels deep; accepted: at most {max_depth}")
+            if count[key] > max_nodes:
+                raise EdgeqError(f"{path}: the YAML expands to more than {max_nodes:,} values (aliases included); "
+                                 f"accepted: at most {max_nodes:,}")
+            continue
+        if key in count:
+            continue
+        if key in on_path:  # a recursive alias (a node inside itself)
+            raise EdgeqError(f"{path}: the YAML refers to a value inside itself (a recursive alias); not accepted")
+        on_path.add(key)
+        stack.append((node, True))
+        if len(on_path) > max_depth + 1:
+            raise EdgeqError(f"{path}: the YAML nests more than {max_depth} levels deep; accepted: at most {max_depth}")
+        stack.extend((c, False) for c in children if id(c) not in count)
 
 
 def _check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, str]) -> None:
@@ -176,15 +313,36 @@ def _check_flow(recipe: Recipe) -> None:
             reads.append((f"{name}.model", opts["model"]))
         elif not (name == "bench" and "arch" in opts) and recipe.model is None and not made:
             raise EdgeqError(f"{recipe.path}: '{name}' has no model; give '{name}.model' or a top-level 'model'")
-        if name == "bench" and "backend" not in opts:
-            raise EdgeqError(f"{recipe.path}: 'bench.backend' is missing; expected backend names, e.g. [ort-fp32, ort-int8]")
         if name in ("export", "calibrate"):
             made.append(_artifact_path(recipe, name))
-    for key, out in [("summary", recipe.summary)] + [(f"{n}.{k}", v) for n, o in recipe.stages.items()
-                                                     for k, v in o.items() if SCHEMA[n][k] == "path"]:
-        for what, src in reads:
-            if out.resolve() == src.resolve():
-                raise EdgeqError(f"{recipe.path}: '{key}' would write over '{src}', the recipe's {what}; choose another file")
+    _check_outputs(recipe, reads, made)
+
+
+#: what each written key must be: its artifact's suffix, or a folder
+OUTPUT_KINDS = {"summary": ".json", "export.output": ".onnx", "calibrate.output": ".onnx", "bench.json": ".json",
+                "bench.plot": ".png", "bench.cache": "folder", "evaluate.json": ".json"}
+
+
+def _check_outputs(recipe: Recipe, reads: List[Tuple[str, Path]], made: List[Path]) -> None:
+    """The commands' output guard (:func:`edgeq.outputs.check_outputs`) on the whole recipe, before
+    its first stage: every file it will write (the summary, each stage's named outputs and the
+    models export and calibrate make, also where they default) is none of the files it reads
+    (through links too), no two are one file, each has its suffix and a writable folder."""
+    from .outputs import check_outputs
+
+    outputs: Dict[str, Tuple[Optional[Path], str]] = {"summary": (recipe.summary, OUTPUT_KINDS["summary"])}
+    artifacts = iter(made)
+    for name, opts in recipe.stages.items():
+        if name in ("export", "calibrate"):
+            key = f"{name}.output"
+            outputs[key] = (next(artifacts), OUTPUT_KINDS[key])
+        for k, v in opts.items():
+            key = f"{name}.{k}"
+            if SCHEMA[name][k] == "path" and key not in outputs:
+                outputs[key] = (v, OUTPUT_KINDS.get(key, ".json"))
+    # a read that an earlier stage makes is that stage's output, checked as such
+    inputs = [(f"the recipe's {what}", src) for what, src in reads if not any(src == m for m in made)]
+    check_outputs(inputs, {f"'{k}'": v for k, v in outputs.items()}, prefix=f"{recipe.path}: ")
 
 
 def _exists(recipe: Recipe, key: str, p: Path, made: List[Path], folder: bool = False) -> None:
@@ -262,53 +420,69 @@ def _jsonable(obj: Any) -> Any:
 Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
 
 
-def _run_export(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .export import export_onnx
+def _kwargs(stage: str, opts: Dict[str, Any]) -> Dict[str, Any]:
+    """A stage's options as the keyword arguments of its command's ``run_*`` function."""
+    names = command_options(stage)
+    return {names[k][0]: v for k, v in opts.items() if k in names and k != "model"}
 
-    kw = {k: opts[k] for k in ("opset", "exporter") if k in opts}
-    r = export_onnx(model, opts.get("output"), **kw)
-    result = {"path": str(r.path), "info": r.info, "parity": asdict(r.parity), "ops": r.ops}
-    return r.describe(), result, Path(r.path)
+
+def _run_export(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
+    from .cli.export_cmds import run_export
+
+    kw = _kwargs("export", opts)
+    return run_export(model, **{k: v for k, v in kw.items() if k in ("output", "opset", "exporter")})
 
 
 def _run_calibrate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .quant.calibrate import CalibrationOptions, calibrate, result_dict
+    from .cli.export_cmds import check_calibrate, run_calibrate
 
-    names = {"images": "images", "method": "method", "per-channel": "per_channel", "quantize-head": "quantize_head",
-             "activations": "activations", "seed": "seed", "heldout": "heldout"}
-    options = CalibrationOptions(**{names[k]: v for k, v in opts.items() if k in names})
-    r = calibrate(model, opts.get("data"), options, opts.get("output"), progress=progress)
-    return r.describe(), result_dict(r), Path(r.path)
+    kw = {**{k: v for k, v in _kwargs("calibrate", cli_defaults_kw("calibrate")).items()}, **_kwargs("calibrate", opts)}
+    kw["data"] = check_calibrate(model, None if kw.get("data") is None else str(kw["data"]), kw["images"], kw["heldout"])
+    text, result, artifact, _failed = run_calibrate(model, **kw)
+    return text, result, artifact
 
 
 def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool) -> Outcome:
     from .bench import format_table, run_bench, write_json, write_plot
+    from .cli.runtime_cmds import _progress, check_bench
 
-    names = {"steps": "steps", "warmup": "warmup", "steps-slow": "steps_slow", "slow-s": "slow_s",
-             "threads": "threads", "seed": "seed", "cache": "cache_dir", "arch": "arch"}
-    kw = {names[k]: v for k, v in opts.items() if k in names}
-    report = run_bench(",".join(opts["backend"]), model=model, **kw)
+    kw = {**_kwargs("bench", cli_defaults_kw("bench")), **_kwargs("bench", opts)}
+    backend = kw.pop("backend")
+    backend = ",".join(backend) if isinstance(backend, list) else str(backend)
+    json_path, plot, cache = kw.pop("json_path", None), kw.pop("plot", None), kw.pop("cache")
+    backend = check_bench(backend, model, kw.get("arch"), kw["seed"], cache, kw["quantize"], log=_note)
+    bar, close = _progress() if progress else (None, lambda: None)
+    try:
+        report = run_bench(backend, model=None if kw.get("arch") else model, cache_dir=cache, progress=bar, **kw)
+    finally:
+        close()
     lines = [format_table(report)]
-    if "json" in opts:
-        lines.append(f"wrote {write_json(report, opts['json'])}")
-    if "plot" in opts:
-        lines.append(f"wrote {write_plot(report, opts['plot'])}")
+    if json_path is not None:
+        lines.append(f"wrote {write_json(report, json_path)}")
+    if plot is not None:
+        lines.append(f"wrote {write_plot(report, plot)}")
     return "\n".join(lines), report.to_dict(), None
 
 
 def _run_evaluate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .sim.evaluate import evaluate
+    from .cli.sim_cmds import run_evaluate
 
-    names = {"backend": "backend", "runs": "runs", "random": "random", "max-actions": "max_actions",
-             "max-failures": "max_failures", "seed": "seed"}
-    kw = {names[k]: v for k, v in opts.items() if k in names}
-    if "scenarios" in opts:
-        kw["scenarios"] = opts["scenarios"][0] if len(opts["scenarios"]) == 1 else opts["scenarios"]
-    report = evaluate(str(model), progress=progress, **kw)
-    header = ("scenario", "runs", "completion %", "grasp success %", "action efficiency %")
-    rows = [header] + list(report.rows())
-    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
-    if "json" in opts:
-        lines.append(f"wrote {report.save_json(opts['json'])}")
-    return "\n".join(lines), report.to_dict(), None
+    kw = {**_kwargs("evaluate", cli_defaults_kw("evaluate")), **_kwargs("evaluate", opts)}
+    json_path = kw.pop("json_path", None)
+    text, result, _ = run_evaluate(str(model), **kw)
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(_jsonable(result), indent=2) + "\n")
+        text += f"\nwrote {json_path}"
+    return text, result, None
+
+
+def cli_defaults_kw(stage: str) -> Dict[str, Any]:
+    """:func:`cli_defaults` without the outputs (a recipe writes only the files it names)."""
+    return {k: v for k, v in cli_defaults(stage).items() if command_options(stage)[k][1] not in ("path",)
+            or k == "cache"}
+
+
+def _note(line: str) -> None:
+    import sys
+
+    print(line, file=sys.stderr, flush=True)

@@ -9,11 +9,11 @@ export:                       # edgeq export edgeq/zoo/fcn-160-4l.pt
   opset: 17
 
 calibrate:                    # edgeq calibrate export/fcn-160-4l.onnx --images 32 --heldout 20
-  images: 32                  # -> export/fcn-160-4l.int8.onnx, then decision fidelity
+  images: 32                  # policy states (the CLI's default --data sim) -> export/fcn-160-4l.int8.onnx, then fidelity
   heldout: 20
   seed: 0
 
-bench:                        # edgeq bench --model export/fcn-160-4l.int8.onnx --backend ort-int8,openvino
+bench:                        # edgeq bench export/fcn-160-4l.int8.onnx --backend ort-int8,openvino
   backend: [ort-int8, openvino]
   steps: 20
   warmup: 3

@@ -123,7 +123,7 @@ def test_toolchain_commands_without_their_libraries_name_the_extra(tmp_path: Pat
         (["export", str(ZOO_MODEL), "-o", str(tmp_path / "m.onnx")], "tools"),
         (["calibrate", str(FP32), "-o", str(tmp_path / "m.int8.onnx")], "tools"),
         (["qat", str(ZOO_MODEL), "--sim", "-o", str(tmp_path / "q.onnx")], "tools"),
-        (["train", "--iterations", "1", "--out", str(tmp_path / "run")], "tools"),
+        (["train", "--iterations", "1", "-o", str(tmp_path / "run")], "tools"),
         (["info", "--all"], "tools"),
         (["init", "-o", str(tmp_path / "i.pt")], "tools"),
         (["evaluate", str(FP32)], "sim"),

@@ -1,7 +1,7 @@
 """``edgeq bench --peers``: what a user gets without edgeq, beside edgeq and the machine's limit.
 
 One run, interleaved like any other: torch fp32 eager on the batch (what a user writes without
-edgeq), torch bf16 (autocast; AMX where the CPU has it), ONNX Runtime fp32, VPG's per-rotation
+edgeq), torch bf16 (the ``torch-bf16`` backend: autocast, AMX where the CPU has it), ONNX Runtime fp32, VPG's per-rotation
 loop (one step: it takes seconds), the edgeq INT8 backends, and the int8 convolution peak of
 :mod:`edgeq.bench.peak`. Headline ratios: best edgeq step vs torch fp32 step, vs the VPG loop,
 and the best INT8 step's MAC/s as a share of the int8 peak.
@@ -9,7 +9,6 @@ and the best INT8 step's MAC/s as a share of the int8 peak.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from .run import BenchReport, BenchRow
@@ -27,33 +26,6 @@ def peer_backends(extra: str = "") -> str:
         if n not in seen:
             seen.append(n)
     return ",".join(seen)
-
-
-def bf16_runtime(path: Path, threads: Optional[int]) -> Any:
-    """An ``edgeq.Runtime`` whose network is the checkpoint's module under bf16 autocast."""
-    import torch
-
-    from ..models.checkpoint import load
-    from ..runtime.runtime import Runtime
-
-    ckpt = load(path)
-    net = ckpt.build_model(eval_mode=True)
-
-    class Bf16(torch.nn.Module):
-        def __init__(self, inner: torch.nn.Module) -> None:
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                return self.inner(x).float()
-
-    rt = Runtime.from_module(Bf16(net), ckpt.spec, threads=threads)
-    rt.file_info = {"precision": "bf16"}
-    n = threads or torch.get_num_threads()
-    rt.backend.describe = lambda: f"torch-bf16 (PyTorch eager cpu, bf16 autocast, {n} threads)"  # type: ignore[method-assign]
-    rt.model_path = Path(path)
-    return rt
 
 
 def _best(rows: List[BenchRow], pred: Any) -> Optional[BenchRow]:

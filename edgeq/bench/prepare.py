@@ -34,7 +34,9 @@ class ModelFiles:
     """The files of one model source, derived lazily and cached on disk."""
 
     def __init__(self, source: Union[str, Path], seed: int = 0, cache_dir: Path = DEFAULT_CACHE,
-                 calibration_images: int = CALIBRATION_IMAGES, progress: bool = False) -> None:
+                 calibration_images: int = CALIBRATION_IMAGES, progress: bool = False, quantize: bool = False) -> None:
+        self.quantize = bool(quantize)  # may an INT8 copy of an fp32 file be made (--quantize)?
+        self.source_kind: Optional[str] = None  # the kind of a model file given (None: a zoo arch, an engine)
         self.cache_dir = Path(cache_dir)
         self.seed = int(seed)
         self.calibration_images = int(calibration_images)
@@ -48,18 +50,41 @@ class ModelFiles:
             self.stem = f"{path.stem}-{_sha8(path)}"
             if path.suffix.lower() in (".pt", ".pth"):
                 self.files[PT] = path
+                self.source_kind = PT
             elif path.suffix.lower() == ".engine":  # a built TensorRT engine: the trt-* backends load it as is
                 self.files[FP32] = self.files[INT8] = path
             else:
                 from ..runtime.backends import model_precision
 
-                self.files[model_precision(path)] = path
+                self.source_kind = model_precision(path)
+                self.files[self.source_kind] = path
         else:
             from ..models import model_info
 
             self.arch = model_info(str(source)).name  # did-you-mean on a bad name
             self.label = f"{self.arch} (initial weights, seed {self.seed})"
             self.stem = f"{self.arch}-s{self.seed}"
+
+    def kind_for(self, info: BackendInfo) -> str:
+        """The file ``info``'s backend runs: the given file as it is when the backend runs its
+        precision (openvino on an fp32 .onnx times fp32), else :func:`needed_kind`."""
+        if self.source_kind in info.precisions:
+            return str(self.source_kind)
+        return needed_kind(info)
+
+    def conversion(self, kind: str) -> Optional[str]:
+        """What making ``kind`` would change about the given model (lower its precision), or None."""
+        if kind != INT8 or INT8 in self.files or self.source_kind is None:
+            return None
+        return (f"an INT8 copy of '{self.label}' ({self.source_kind}), calibrated on {self.calibration_images} "
+                f"synthetic tabletops (seed {self.seed})")
+
+    def check(self, kind: str, backend: str) -> None:
+        """Refuse a precision conversion that was not asked for (``--quantize``)."""
+        what = self.conversion(kind)
+        if what is not None and not self.quantize:
+            raise EdgeqError(f"backend '{backend}' runs INT8 files, and '{self.label}' is {self.source_kind}; give an "
+                             f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or --quantize to time {what}")
 
     def get(self, kind: str) -> Path:
         """The file of ``kind`` (``pt`` | ``fp32`` | ``int8-qdq``), making it if needed."""
@@ -80,6 +105,7 @@ class ModelFiles:
             if not path.is_file():
                 _export(self.get(PT), path)
         elif kind == INT8:
+            self.check(kind, "int8")
             path = self.cache_dir / f"{self.stem}.int8.onnx"
             if not path.is_file():
                 _quantize(self.get(FP32), path, self.calibration_images, self.seed, self.progress)
@@ -115,7 +141,3 @@ def _quantize(fp32: Path, out: Path, images: int, seed: int, progress: bool) -> 
     if not Path(out).is_file():
         raise EdgeqError(f"calibration did not write '{out}'")
 
-
-def describe_files(files: ModelFiles) -> Dict[str, Optional[str]]:
-    """``{kind: path}`` of the files made so far (for the JSON report)."""
-    return {k: str(v) for k, v in files.files.items()}

@@ -17,7 +17,7 @@ from ..fileio import atomic_write_text, save_figure
 from .run import BenchReport, BenchRow
 
 COLUMNS = ("backend", "model", "steps", "median ms", "p90", "p99", "min", "IQR", "p99/p50", "Hz", "cpu ms",
-           "step/net", "outside ms", "GMAC/s", "x ref", "ratio IQR", "agree")
+           "step/net", "outside ms", "GMAC/s", "x ref", "ratio IQR", "agree", "refine")
 LOAD_COLUMNS = ("loaded ms", "loaded p99", "slowdown", "loaded p99/p50")
 
 
@@ -30,16 +30,40 @@ def _cells(r: BenchRow, with_load: bool) -> List[str]:
     ratio = r.ratio or {}
     spread = f"{ratio['p25']:.2f}-{ratio['p75']:.2f}" if "p25" in ratio and ratio.get("n", 0) > 1 else "-"
     cells = [
-        r.entry, f"{r.arch} {r.precision}", str(r.steps), _f(r.median_ms, ".2f"), _f(r.p90_ms), _f(r.p99_ms),
+        r.entry, f"{r.arch} {r.precision}", _steps(r), _f(r.median_ms, ".2f"), _f(r.p90_ms), _f(r.p99_ms),
         _f(r.min_ms), _f(r.iqr_ms, ".2f"), _f(r.tail, ".2f"), f"{r.hz:.2f}" if r.hz < 10 else f"{r.hz:.1f}",
         _f(r.cpu_ms), _f(r.step_per_network, ".2f"), _f(r.outside_ms, ".2f"),
-        _f(r.step_gmacs_per_s, ".0f"), _f(ratio.get("median"), ".2f"), spread, agree,
+        _f(r.step_gmacs_per_s, ".0f"), _f(ratio.get("median"), ".2f"), spread, agree, _refine_cell(r),
     ]
     if with_load:
         ld = r.loaded or {}
         slow = ld.get("slowdown") or {}
         cells += [_f(ld.get("median_ms"), ".2f"), _f(ld.get("p99_ms")), _f(slow.get("median"), ".2f"), _f(ld.get("tail"), ".2f")]
     return cells
+
+
+def _refine_cell(r: BenchRow) -> str:
+    """``adaptive 2.9 rot 21.0 ms 22%``: mode, rotations re-scored per step, float-pass ms and share."""
+    f = r.refine
+    if not f:
+        return "-"
+    return f"{f['mode']} {f['rotations_mean']:.1f} rot {f['float_ms']:.1f} ms {100 * f['float_share']:.0f}%"
+
+
+def _steps(r: BenchRow) -> str:
+    """Timed steps; ``3*`` when the slow rule gave fewer than --steps (explained under the table)."""
+    return f"{r.steps}*" if r.slow or (r.steps_requested is not None and r.steps < r.steps_requested) else str(r.steps)
+
+
+def slow_note(report: BenchReport) -> Optional[str]:
+    """The line that explains the ``*`` of the steps column, or None when every backend got --steps."""
+    slow = [r for r in report.rows if _steps(r).endswith("*")]
+    if not slow:
+        return None
+    s = report.settings
+    return (f"* slow rule: first step > {s.get('slow_s')} s, so {', '.join(r.entry for r in slow)} timed "
+            f"{'/'.join(sorted({str(r.steps) for r in slow}))} quiet steps instead of --steps {s.get('steps')} "
+            f"(--steps-slow {s.get('steps_slow')}, --slow-s)")
 
 
 def _grid(rows: List[List[str]], left: int = 2) -> List[str]:
@@ -51,7 +75,7 @@ def _grid(rows: List[List[str]], left: int = 2) -> List[str]:
 
 def load_line(machine: Dict[str, Any], settings: Dict[str, Any]) -> str:
     m = machine
-    return (f"machine: {m.get('cpu')}, {m.get('cores')} cores ({m.get('usable_cores')} usable), "
+    return (f"machine: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), {m.get('cores')} cores ({m.get('usable_cores')} usable), "
             f"{m.get('threads')} threads per backend; load average (1/5/15 min) {m.get('load_start')} at start, "
             f"{m.get('load_end')} at end; competitors: {settings.get('load') or 0}")
 
@@ -77,6 +101,12 @@ def format_table(report: BenchReport) -> str:
                          f"({h['int8_peak_gmacs_per_s']:.0f} GMAC/s; network alone "
                          f"{100 * h['share_of_int8_peak_network']:.0f}%)")
         lines.append("; ".join(parts))
+    note = slow_note(report)
+    if note:
+        lines.append(note)
+    if any(r.refine for r in report.rows):
+        lines.append("refine: INT8 re-scored by its float twin (mode, mean rotations re-scored of K per step, "
+                     "median float-pass ms and its share of the step); '-': plain")
     lines.append(load_line(report.machine, s) + f"; full steps on {s['heightmaps']}")
     if report.warning:
         lines.append(report.warning)
@@ -89,35 +119,69 @@ def write_json(report: BenchReport, path: Path) -> Path:
 
 
 def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> Path:
-    """Horizontal bars of median step ms per backend (log scale), p99 whiskers, loaded medians, load."""
+    """Horizontal bars of median step ms per backend, p99 whiskers, loaded medians (when measured).
+
+    The picture states what a reader needs without the terminal: the model(s), each backend with
+    its precision and timed steps (the slow rule marked), the machine, threads and load. The axis
+    is linear unless the medians span more than 30x (then log), and ends just past the labels.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = report.rows
-    fig, ax = plt.subplots(figsize=(9, 0.6 * len(rows) + 2.0))
-    labels = [f"{r.entry}\n{r.arch} {r.precision}" for r in rows]
+    s, m = report.settings, report.machine
+    fig, ax = plt.subplots(figsize=(9, 0.55 * len(rows) + 2.4))
+    labels = [f"{_short_entry(r.entry)}  ({r.precision})\n{r.steps} steps" + (" (slow rule)" if _steps(r).endswith("*") else "")
+              for r in rows]
     values = [r.median_ms for r in rows]
     colors = ["#b07aa1" if r.backend == "vpg-loop" else "#59a14f" if "int8" in r.precision else "#4e79a7" for r in rows]
     y = list(range(len(rows)))[::-1]
     err = [[0.0] * len(rows), [max(0.0, r.p99_ms - r.median_ms) for r in rows]]
-    ax.barh(y, values, color=colors, xerr=err, error_kw={"elinewidth": 0.8, "capsize": 2})
+    ax.barh(y, values, color=colors, xerr=err, error_kw={"elinewidth": 0.8, "capsize": 2}, height=0.6)
+    loaded = [(yi, r.loaded["median_ms"]) for yi, r in zip(y, rows) if r.loaded and r.loaded.get("median_ms")]
+    for yi, v in loaded:
+        ax.plot([v], [yi], marker="v", color="#e15759", markersize=7, linestyle="none")
+    right = max(max(r.p99_ms for r in rows), max((v for _, v in loaded), default=0.0))
+    log = max(values) / max(min(values), 1e-9) > 30
+    if log:
+        ax.set_xscale("log")
+        ax.set_xlim(min(values) / 1.5, right * 4)
+    else:
+        ax.set_xlim(0, right * 1.45)
     for yi, r in zip(y, rows):
-        if r.loaded:
-            ax.plot([r.loaded["median_ms"]], [yi], marker="v", color="#e15759")
-    ax.set_xscale("log")
+        end = max(r.median_ms, r.p99_ms, (r.loaded or {}).get("median_ms") or 0.0)
+        ax.text(end * 1.2 if log else end + 0.04 * right, yi, f"{r.median_ms:.2f} ms  {r.hz:.3g} Hz",
+                va="center", fontsize=8)
     ax.set_yticks(y)
     ax.set_yticklabels(labels, fontsize=8)
-    ax.set_xlabel("full decision step, median ms (log scale; whisker: p99; red: median with competitors)")
-    for yi, r in zip(y, rows):
-        ax.text(max(r.median_ms, r.p99_ms) * 1.1, yi, f"{r.median_ms:.2f} ms  {r.hz:.3g} Hz", va="center", fontsize=8)
-    ax.set_xlim(min(values) / 2, max(max(values), max(r.p99_ms for r in rows)) * 10)
-    m = report.machine
-    ax.set_title(title or f"edgeq bench: 16-rotation step, {m.get('cpu')} ({m.get('usable_cores')} cores)\n"
-                 f"load {m.get('load_start')} -> {m.get('load_end')}, competitors {report.settings.get('load') or 0}"
-                 + ("  NOT QUIET" if report.warning else ""), fontsize=9)
+    ax.set_ylim(-0.6, len(rows) - 0.4)
+    parts = ["full decision step, median ms" + (" (log scale)" if log else ""), "whisker: p99"]
+    if loaded:
+        parts.append(f"red triangle: median with {s.get('load')} competitor(s)")
+    ax.set_xlabel("; ".join(parts), fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    models = sorted({r.model for r in rows})
+    warn = "\nNOT QUIET: the load average exceeds the cores left free; compare ratios, not ms" if report.warning else ""
+    ax.set_title(title or (
+        f"edgeq bench, one 16-rotation step: {', '.join(models)}\n"
+        f"{m.get('cpu')} (int8 class {m.get('int8_class', '?')}), {m.get('usable_cores')} cores, {m.get('threads')} threads per backend, "
+        f"{s.get('rounds')} interleaved rounds of {s.get('per_round')} steps\n"
+        f"load average {_load(m.get('load_start'))} at start, {_load(m.get('load_end'))} at end, "
+        f"competitors {s.get('load') or 0}{warn}"), fontsize=8.5, loc="left")
+    fig.tight_layout()
     return save_figure(fig, path, dpi=120)
+
+
+def _short_entry(entry: str) -> str:
+    """``ort-int8@/long/path/m.int8.onnx`` -> ``ort-int8@m.int8.onnx`` (the axis has room for names)."""
+    head, at, src = entry.partition("@")
+    return head + at + Path(src).name if at else entry
+
+
+def _load(v: Any) -> str:
+    return "/".join(f"{x:.2f}" for x in v) if isinstance(v, (list, tuple)) else str(v)
 
 
 def _read(path: Path) -> Dict[str, Any]:
@@ -149,6 +213,6 @@ def format_compare(old_path: Path, new_path: Path) -> str:
     lines = _grid(rows, left=1)
     for tag, d in (("old", old), ("new", new)):
         m = d.get("machine", {})
-        lines.append(f"{tag}: {m.get('cpu')}, load {m.get('load_start')} -> {m.get('load_end')}"
+        lines.append(f"{tag}: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), load {m.get('load_start')} -> {m.get('load_end')}"
                      + (f"  ({d['warning']})" if d.get("warning") else ""))
     return "\n".join(lines)

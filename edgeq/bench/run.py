@@ -29,16 +29,17 @@ import numpy as np
 
 from ..errors import EdgeqError
 from ..runtime.backends import backend_info
+from ..runtime.cpu import int8_class, isa_info
 from .load import Competitors, competitor_count
-from .prepare import DEFAULT_CACHE, PT, ModelFiles, needed_kind
+from .prepare import DEFAULT_CACHE, PT, ModelFiles
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
 Log = Callable[[str], None]
 Scene = Tuple[np.ndarray, np.ndarray]
 
-#: bench-only peers that are not runtime backends (see :mod:`edgeq.bench.peers`)
-PEER_BACKENDS = ("torch-bf16",)
+#: bench-only peers that are not runtime backends (none left: torch-bf16 is a backend row now)
+PEER_BACKENDS: Tuple[str, ...] = ()
 
 
 @dataclass
@@ -76,6 +77,11 @@ class BenchRow:
     agreement_with: Optional[str]
     options: Dict[str, Any] = field(default_factory=dict)
     actions: List[List[int]] = field(default_factory=list, repr=False)
+    #: the float re-scoring stage of a refined INT8 row (edgeq.runtime.refine): its mode, the
+    #: median float-pass ms, its share of the step, rotations re-scored per step (mean, max)
+    refine: Optional[Dict[str, Any]] = None
+    steps_requested: Optional[int] = None  # --steps; fewer timed (steps < this) only by the slow rule
+    slow: bool = False  # first step > slow_s: timed --steps-slow steps in the quiet phase only
 
 
 @dataclass
@@ -108,6 +114,7 @@ class Entry:
     next_scene: int = 0
     samples: Dict[str, List[Tuple[int, float, float, float]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
     actions: Dict[int, Tuple[int, int, int, int]] = field(default_factory=dict)
+    refined: Dict[str, List[Tuple[float, int]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
 
     def step(self, scenes: List[Scene], phase: str, rnd: int) -> None:
         """One timed step: (round, total ms, inference ms, CPU ms) into ``samples[phase]``."""
@@ -119,6 +126,8 @@ class Entry:
         self.actions.setdefault(j, action.key())
         total, inf = self.runtime.timings("total")[-1], self.runtime.timings("inference")[-1]
         self.samples[phase].append((rnd, total, inf, cpu))
+        if action.rescored:  # a refined INT8 step: float-pass ms and rotations re-scored
+            self.refined[phase].append((self.runtime.timings("refine")[-1], len(action.rescored)))
 
 
 def _parse_options(text: str) -> Dict[str, Any]:
@@ -162,27 +171,32 @@ def _entry_label(name: str, src: str, options: Dict[str, Any], default_source: s
 def _build_runtime(name: str, path: Path, threads: Optional[int], options: Dict[str, Any]) -> Any:
     from ..runtime.runtime import Runtime
 
-    if name == "torch-bf16":
-        from .peers import bf16_runtime
-
-        return bf16_runtime(path, threads)
     return Runtime(path, backend=name, threads=threads, **options)
 
 
 def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_source: str, scenes: List[Scene],
                     slow_s: float, threads: Optional[int], seed: int, cache_dir: Path,
-                    progress: bool, log: Optional[Log]) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
-    """Files, runtimes and one first step per entry (the first step decides slow or fast)."""
+                    progress: bool, log: Optional[Log], quantize: bool = False,
+                    refine_rows: Tuple[str, ...] = ()) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
+    """Files, runtimes and one first step per entry (the first step decides slow or fast).
+
+    ``refine_rows`` (e.g. ``("0", "4")``): an entry whose INT8 file names its float twin and that
+    sets no ``refine`` option is also timed with each of these (plain INT8, fixed k), beside its
+    default (adaptive) row."""
     files: Dict[str, ModelFiles] = {}
     out: List[Entry] = []
-    for name, src, options in entries:
+    todo = list(entries)
+    while todo:
+        name, src, options = todo.pop(0)
         if src not in files:
-            files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress)
-        kind = PT if name in PEER_BACKENDS else needed_kind(backend_info(name))
+            files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress, quantize=quantize)
+        kind = PT if name in PEER_BACKENDS else files[src].kind_for(backend_info(name))
         if log:
             log(f"{name}: preparing {kind} model of {files[src].label}")
         path = files[src].get(kind)
         rt = _build_runtime(name, path, threads, options)
+        if refine_rows and "refine" not in options and getattr(rt, "refine_policy", None) is not None and rt.refine_policy.active:
+            todo[0:0] = [(name, src, {**options, "refine": v}) for v in refine_rows]
         e = Entry(name, src, options, _entry_label(name, src, options, default_source), path, rt)
         if log:
             log(f"{e.label}: first step ({rt.describe()})")
@@ -301,7 +315,24 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry], first: Op
         ratio=ratio, ratio_to=reference.label if reference is not None else None,
         loaded=_loaded_figures(e, s), agreement=agreement, agreement_with=first.entry if first is not None else None,
         options=dict(e.options), actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
+        refine=_refine_figures(e, s.median),
     )
+
+
+def _refine_figures(e: Entry, median_ms: float) -> Optional[Dict[str, Any]]:
+    """Mode, float-pass median ms and share of the step, rotations re-scored (mean, max)."""
+    r = e.refined["quiet"]
+    policy = getattr(e.runtime, "refine_policy", None)
+    if not r or policy is None:
+        return None
+    ms = np.array([m for m, _ in r])
+    k = np.array([n for _, n in r])
+    out = {"mode": policy.mode, "float_ms": float(np.median(ms)), "float_share": float(np.median(ms)) / median_ms,
+           "rotations_mean": float(k.mean()), "rotations_max": int(k.max()),
+           "float_backend": e.runtime.float_backend.describe()}
+    if policy.mode == "adaptive":
+        out["bound"] = policy.bound
+    return out
 
 
 def _check_args(model: Any, arch: Any, **ints: int) -> None:
@@ -329,10 +360,18 @@ def run_bench(
     log: Optional[Log] = None,
     per_round: int = 5,
     load: Optional[int] = None,
+    quantize: bool = False,
+    refine_rows: Tuple[str, ...] = (),
 ) -> BenchReport:
-    """Benchmark full steps of each backend in interleaved rounds; see the module docstring."""
+    """Benchmark full steps of each backend in interleaved rounds; see the module docstring.
+
+    ``refine_rows``: see :func:`prepare_entries` (``edgeq bench --refine-rows 0,4``)."""
     _check_args(model, arch, steps=steps, warmup=warmup, steps_slow=steps_slow, scenes=scenes,
                 per_round=per_round, seed=seed)
+    if threads is not None:  # the backends' range (edgeq.runtime.bounds), before any work
+        from ..runtime.bounds import MAX_THREADS, whole
+
+        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
     n_load = competitor_count(load)
     source = str(model if model is not None else arch)
     entries = parse_entries_full(backends, source)
@@ -340,8 +379,13 @@ def run_bench(
 
     heightmaps = synth_scenes(scenes, seed=seed)
     machine = machine_info(threads)
+    machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
+    from ..runtime.refine import parse_refine
+
+    for v in refine_rows:
+        parse_refine(v, 64)
     runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,
-                                  progress is not None, log)
+                                  progress is not None, log, quantize, tuple(refine_rows))
     try:
         warm_up(runs, heightmaps, warmup, progress)
         with Competitors(n_load) as comp:
@@ -356,6 +400,7 @@ def run_bench(
             if e.slow:  # its single steps fall in some rounds only: ratio of medians instead
                 ref_med = float(np.median([t for _, t, _, _ in reference.samples["quiet"]]))
                 row.ratio, row.ratio_to = {"n": 1, "median": row.median_ms / ref_med}, reference.label
+            row.slow, row.steps_requested = e.slow, steps
             rows.append(row)
             first_of.setdefault(e.source, row)
     finally:
@@ -364,6 +409,7 @@ def run_bench(
     settings = {"model": str(model) if model is not None else None, "arch": arch,
                 "backends": [_entry_label(n, s, o, "") for n, s, o in entries], "steps": steps,
                 "per_round": per_round, "rounds": rounds, "warmup": warmup, "steps_slow": steps_slow,
-                "slow_s": slow_s, "threads": threads, "load": n_load, "seed": seed, "scenes": scenes,
+                "slow_s": slow_s, "threads": threads, "load": n_load, "seed": seed, "scenes": scenes, "quantize": quantize,
+                "refine_rows": list(refine_rows),
                 "heightmaps": f"edgeq.data.synth seed {seed}, {scenes} scenes"}
     return BenchReport(rows, settings, machine)

@@ -77,7 +77,7 @@ def load_now() -> List[float]:
 
 def machine_info(threads: Optional[int] = None) -> Dict[str, Any]:
     """CPU, cores (all / usable by this process), threads the backends use, load at the start."""
-    from .. import __version__
+    from ..version import __version__
 
     cores = available_cores()
     return {"cpu": cpu_model(), "cores": os.cpu_count(), "usable_cores": cores,
@@ -98,17 +98,6 @@ def load_verdict(machine: Dict[str, Any], competitors: int = 0) -> Optional[str]
         return (f"WARNING: load average {worst:.2f} on {cores} cores (other work ~{other:.1f} cores): "
                 f"these are figures of a busy machine, not its quiet figures; compare ratios, not ms")
     return None
-
-
-class CpuClock:
-    """Wall and CPU seconds of this process (CPU time is less sensitive to other jobs)."""
-
-    def __init__(self) -> None:
-        self.wall = time.perf_counter()
-        self.cpu = time.process_time()
-
-    def elapsed(self) -> Dict[str, float]:
-        return {"wall_s": time.perf_counter() - self.wall, "cpu_s": time.process_time() - self.cpu}
 
 
 def rss_mb() -> float:

@@ -26,13 +26,15 @@ _ROBOT_MODULES = (
     "edgeq.cli.export_cmds",  # compare
     "edgeq.cli.jetson_cmds",  # build-engine
     "edgeq.cli.loop_cmds",  # loop
+    "edgeq.cli.common",  # every command: --version, --progress, old spellings, -o / --json reports
+    "edgeq.cli.preflight",  # every command: what it needs, checked before its first unit of work
     "edgeq.progress",
     "edgeq.bench",  # bench: prepare, run, report (the plot's matplotlib only on --plot)
     "edgeq.data",  # heightmap sources: synthetic tabletops, VPG logs, .npz folders
     "edgeq.sim",  # the block shapes and rasterizer of synthetic tabletops (pybullet only for a world)
     "edgeq.quant.fidelity",  # compare
     "edgeq.data.policy_states",  # compare --data sim / a policy-state .npz (the rollouts need edgeq[sim])
-    "edgeq.trt.build",  # build-engine (tensorrt itself is imported at build time)
+    "edgeq.engine",  # build-engine (tensorrt itself is imported at build time, in edgeq.runtime.trt.build)
 )
 
 

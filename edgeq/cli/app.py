@@ -39,6 +39,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 # Modules that define `register(app)`; each owns its commands.
@@ -51,6 +52,7 @@ COMMAND_MODULES = [
     "edgeq.cli.jetson_cmds",
     "edgeq.cli.loop_cmds",
     "edgeq.cli.recipe_cmds",
+    "edgeq.cli.sweep_cmds",
 ]
 
 # Optional libraries that command bodies import -> the extra of edgeq that installs each (checked
@@ -71,6 +73,33 @@ for _mod in COMMAND_MODULES:
     except ModuleNotFoundError as e:  # a command group not written yet / optional
         if e.name != _mod:
             raise
+
+
+def _version_option(value: bool) -> None:
+    from .common import version
+
+    if value:
+        typer.echo(f"edgeq {version()}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    _version: bool = typer.Option(False, "--version", is_eager=True, callback=_version_option, help="Print edgeq's version and exit."),
+) -> None:
+    """Deploy push-and-grasp Q-network policies on edge computers."""
+
+
+def _share_options(group: typer.Typer) -> None:
+    """Every command gets ``--version`` and ``--progress/--no-progress`` (edgeq.cli.common)."""
+    from .common import with_common
+
+    for info in group.registered_commands:
+        if info.callback is not None and not getattr(info.callback, "edgeq_common", False):
+            info.callback = with_common(info.callback)
+    for sub in group.registered_groups:
+        if sub.typer_instance is not None:
+            _share_options(sub.typer_instance)
 
 
 def _is_installed(module: str) -> bool:
@@ -105,11 +134,20 @@ def main(argv: Optional[List[str]] = None) -> None:
     """Console entry point: run the app, turning EdgeqError and a missing optional library into one
     line and exit 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    from . import guard  # SIGTERM/Ctrl-C handling and the run's scratch folder
+    from .. import progress
+    from . import (
+        common,  # old spellings of renamed options
+        guard,  # SIGTERM/Ctrl-C handling and the run's scratch folder
+    )
 
+    progress.set_enabled(True)
+    _share_options(app)
+    command = typer.main.get_command(app)
+    names, start = common.command_path(command, argv)
+    argv = argv[:start] + common.rewrite(" ".join(names), argv[start:], lambda line: print(line, file=sys.stderr))
     guard.begin()
     try:
-        rv = app(args=argv, standalone_mode=False)
+        rv = command.main(args=argv, prog_name="edgeq", standalone_mode=False)
     except EdgeqError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -133,5 +171,6 @@ def main(argv: Optional[List[str]] = None) -> None:
         sys.exit(2)
     finally:
         guard.end()
+        progress.set_enabled(True)  # --no-progress holds for this run only (main may run again in-process)
     if isinstance(rv, int) and rv:
         sys.exit(rv)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Dict, Optional, Tuple
 
 import typer
 
+from .common import REPORT_SUFFIXES, finish, json_target
 from .guard import DIR, data_path, guard
+
+Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
 
 
 def export_cmd(
@@ -15,23 +18,37 @@ def export_cmd(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="ONNX file [default: export/<ckpt stem>.onnx]."),
     opset: int = typer.Option(17, "--opset", help="ONNX opset (TensorRT 8.5 on Jetson reads <= 17)."),
     exporter: str = typer.Option("torchscript", "--exporter", help="torch exporter: torchscript | dynamo."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made (path, spec, parity, ops) as JSON (- : on stdout)."),
 ) -> None:
     """Export a checkpoint to ONNX: BatchNorm folded, dynamic batch, spec in metadata, parity-checked."""
-    from ..export import default_output, export_onnx
+    from ..export import default_output
+    from . import preflight
 
-    guard(inputs=[checkpoint], outputs={"-o": (output or default_output(checkpoint), ".onnx")})
-    result = export_onnx(checkpoint, output, opset=opset, exporter=exporter)
-    typer.echo(result.describe())
+    guard(inputs=[checkpoint], outputs={"-o": (output or default_output(checkpoint), ".onnx"),
+                                        "--json": (json_target(json_path), ".json")})
+    preflight.library("onnx", "edgeq export")
+    text, result, _ = run_export(checkpoint, output=output, opset=opset, exporter=exporter)
+    finish(text, result, json_path)
+
+
+def run_export(checkpoint: Path, output: Optional[Path] = None, opset: int = 17, exporter: str = "torchscript") -> Outcome:
+    """``edgeq export`` (and the recipe's export stage): (text, JSON result, the ONNX made)."""
+    from ..export import export_onnx
+    from ..export.onnx_export import result_dict
+
+    r = export_onnx(checkpoint, output, opset=opset, exporter=exporter)
+    return r.describe(), result_dict(r), Path(r.path)
 
 
 DATA_HELP = ("sim: policy states, rollouts of the fp32 model in the simulator (seeded; held-out streams never "
-             "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder")
+             "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder "
+             "[default: sim; synth where the simulator is not installed]")
 
 
 def calibrate_cmd(
     model: Path = typer.Argument(..., help="fp32 ONNX model from `edgeq export`."),
     images: int = typer.Option(1000, "--images", help="Heightmaps for calibration."),
-    data: str = typer.Option("sim", "--data", help=DATA_HELP),
+    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
     method: str = typer.Option("percentile", "--method", help="Range method: minmax | entropy | percentile."),
     per_channel: bool = typer.Option(True, "--per-channel/--no-per-channel", help="Per-channel weight scales."),
     quantize_head: bool = typer.Option(False, "--quantize-head/--float-head", help="Quantize the final 1x1 head too."),
@@ -43,60 +60,111 @@ def calibrate_cmd(
     max_regret_p99: Optional[float] = typer.Option(None, "--max-regret-p99", help="Gate: exit 1 if the regret p99 (share of the Q range) exceeds this, e.g. 0.01."),
     float_nodes: Optional[str] = typer.Option(None, "--float-nodes", help="Comma-separated Conv node names to keep in float (mixed precision)."),
     mixed: bool = typer.Option(False, "--mixed-precision", help="Search the fewest float layers meeting the gate (needs --min-top1 or --max-regret-p99)."),
+    refine: str = typer.Option("auto", "--refine", help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere): auto (run time re-scores adaptively, bound measured on the held-out states), k (the k best rotations by default), or 0 (plain INT8, no twin)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
-    from ..quant.calibrate import CalibrationOptions, calibrate, default_output
+    from ..quant.calibrate import default_output
 
-    guard(inputs=[model, data_path(data)], outputs={"-o": (output or default_output(model), ".onnx")}, seed=seed,
+    guard(inputs=[model, data_path(data)], outputs={"-o": (output or default_output(model), ".onnx"),
+                                                    "--json": (json_target(json_path), ".json")}, seed=seed,
           counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)})
+    data = check_calibrate(model, data, images, heldout)
+    text, result, _, failed = run_calibrate(model, images=images, data=data, method=method, per_channel=per_channel,
+                                            quantize_head=quantize_head, target=target, activations=activations, seed=seed,
+                                            heldout=heldout, min_top1=min_top1, max_regret_p99=max_regret_p99,
+                                            float_nodes=float_nodes, mixed=mixed, output=output, refine=refine)
+    finish(text, result, json_path)
+    if failed:
+        raise typer.Exit(1)
+
+
+def check_calibrate(model: Path, data: Optional[str], images: int, heldout: int) -> str:
+    """Before the first rollout: onnx, the data source (and the simulator for sim), disk for the states."""
+    from . import preflight
+
+    preflight.library("onnx", "edgeq calibrate")
+    data = preflight.data_source(data, [model], note=lambda m: typer.echo(m, err=True))
+    if data == "sim":
+        preflight.heightmaps_space(Path(model).parent / "policy-states", images + heldout, "caching the policy states")
+    return data
+
+
+def run_calibrate(model: Path, images: int = 1000, data: str = "sim", method: str = "percentile", per_channel: bool = True,
+                  quantize_head: bool = False, target: str = "tensorrt", activations: Optional[str] = None, seed: int = 0,
+                  heldout: int = 100, min_top1: Optional[float] = None, max_regret_p99: Optional[float] = None,
+                  float_nodes: Optional[str] = None, mixed: bool = False, output: Optional[Path] = None,
+                  refine: str = "auto") -> Tuple[str, Dict[str, Any], Path, bool]:
+    """``edgeq calibrate`` (and the recipe's stage): (text, JSON result, the INT8 file, gate failed)."""
+    from ..progress import enabled
+    from ..quant.calibrate import CalibrationOptions, calibrate, result_dict
+
     opts = CalibrationOptions(
         images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
         activations=activations, seed=seed, heldout=heldout, target=target, min_top1=min_top1,
         max_regret_p99=max_regret_p99, float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
+        refine=refine,
     )
     if mixed:
-        from ..quant.mixed import search_cli
+        from ..quant.mixed import search
 
-        result = search_cli(model, data, opts, output)
+        result = search(model, data, opts, output, progress=enabled())
     else:
-        result = calibrate(model, data, opts, output, progress=True)
-    typer.echo(result.describe())
-    if result.failed:
-        raise typer.Exit(1)
+        result = calibrate(model, data, opts, output, progress=enabled())
+    return result.describe(), result_dict(result), Path(result.path), bool(result.failed)
+
+
+REFINE_HELP = ("INT8 re-scored by its float twin: auto (the file's default: adaptive), 0 (plain INT8), "
+               "or k (the k best rotations).")
 
 
 def compare_cmd(
     a: Path = typer.Argument(..., help="Reference model (e.g. the fp32 ONNX)."),
     b: Path = typer.Argument(..., help="Model to compare (e.g. the int8 ONNX)."),
     images: int = typer.Option(100, "--images", help="Heightmaps to compare on."),
-    data: str = typer.Option("sim", "--data", help=DATA_HELP.replace("never calibrate", "the same as calibrate's report")),
+    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP.replace("never calibrate", "the same as calibrate's report")),
     seed: int = typer.Option(0, "--seed", help="Seed of the draw / of the held-out rollouts."),
     backend_a: Optional[str] = typer.Option(None, "--backend-a", help="Backend of A (any of `edgeq backends`) [default: ort for its precision]."),
     backend_b: Optional[str] = typer.Option(None, "--backend-b", help="Backend of B, e.g. openvino or trt-int8 [default: ort for its precision]."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the report as JSON."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the report as JSON (- : on stdout)."),
+    refine: str = typer.Option("auto", "--refine", help=REFINE_HELP),
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were the ties?"""
-    from ..quant.fidelity import compare_cli
+    from ..quant.fidelity import compare
+    from . import preflight
 
-    guard(inputs=[a, b, data_path(data)], outputs={"--json": (json_path, ".json")}, seed=seed,
-          counts={"--images": (images, 1, 10**6)})
-    report = compare_cli(a, b, data, images, seed, json_path, backend_a, backend_b)
-    typer.echo(report.describe())
+    guard(inputs=[a, b, data_path(data)], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
+          seed=seed, counts={"--images": (images, 1, 10**6)})
+    preflight.backends([x for x in (backend_a, backend_b) if x])
+    data = preflight.data_source(data, [a], note=lambda m: typer.echo(m, err=True))
+    if data == "sim":
+        preflight.heightmaps_space(Path(a).parent / "policy-states", images, "caching the policy states")
+    from ..progress import enabled
+
+    report = compare(a, b, data, images, seed, enabled(), backend_a, backend_b, refine=refine)
+    finish(report.describe(), report.to_dict(), json_path, output)
 
 
 def synth_cmd(
-    n: int = typer.Option(..., "-n", help="Number of heightmaps."),
+    images: int = typer.Option(..., "--images", help="Number of heightmaps (old spelling: -n)."),
     output: Path = typer.Option(..., "-o", "--output", help="Folder to write."),
     seed: int = typer.Option(0, "--seed", help="Seed (scene i of seed s is always the same)."),
     fmt: str = typer.Option("npz", "--format", help="npz (one file per heightmap) | vpg (VPG log layout)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
 ) -> None:
     """Render synthetic tabletop heightmaps (VPG's seven block shapes, 224x224 at 2 mm)."""
     from ..data.synth import write_synth
+    from ..progress import enabled
+    from . import preflight
 
-    guard(outputs={"-o": (output, DIR)}, seed=seed, counts={"-n": (n, 1, 10**7)})
-    path = write_synth(output, n, seed, fmt, progress=True)
-    typer.echo(f"wrote {n} synthetic heightmaps (seed {seed}, {fmt}) to {path}")
+    guard(outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")}, seed=seed,
+          counts={"--images": (images, 1, 10**7)})
+    preflight.heightmaps_space(output, images, f"{images} heightmaps")
+    path = write_synth(output, images, seed, fmt, progress=enabled())
+    finish(f"wrote {images} synthetic heightmaps (seed {seed}, {fmt}) to {path}",
+           {"folder": str(path), "images": images, "seed": seed, "format": fmt}, json_path)
 
 
 def register(app: typer.Typer) -> None:

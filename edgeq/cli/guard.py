@@ -20,7 +20,6 @@ removed, and one line says what was kept. Exit 130 for Ctrl-C, 143 for SIGTERM.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import sys
 import tempfile
@@ -30,8 +29,8 @@ from typing import Any, Dict, List, Mapping, NoReturn, Optional, Sequence, Tuple
 
 from .. import fileio
 from ..errors import EdgeqError
+from ..fileio import PathLike
 
-PathLike = Union[str, "os.PathLike[str]"]
 DIR = "folder"  # the kind of an output that is a folder
 MAX_SEED = 2**32 - 1
 
@@ -40,53 +39,8 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread so the command unwinds like on Ctrl-C."""
 
 
-def _stat(path: Path) -> Optional[os.stat_result]:
-    try:
-        return os.stat(path)
-    except OSError:
-        return None
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """Whether two paths name one file: equal resolved paths, or equal device and inode."""
-    if a.resolve() == b.resolve():
-        return True
-    sa, sb = _stat(a), _stat(b)
-    return sa is not None and sb is not None and (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
-
-
-def _writable_folder(option: str, path: Path) -> None:
-    """The nearest existing folder above ``path`` is a folder we can create files in."""
-    folder = path.parent
-    while not folder.exists():
-        if folder.is_symlink():  # dangling link
-            raise EdgeqError(f"{option} '{path}': '{folder}' is a broken link")
-        folder = folder.parent
-    if not folder.is_dir():
-        raise EdgeqError(f"{option} '{path}' is under '{folder}', which is a file, not a folder")
-    try:
-        probe = fileio.temp_name(folder / ".probe")
-        fd = os.open(str(probe), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise EdgeqError(f"{option} '{path}': cannot write in folder '{folder}': {e.strerror or e}") from None
-
-
-def _check_output(option: str, path: Path, kind: Union[str, Sequence[str]]) -> None:
-    if kind == DIR:
-        if path.exists() and not path.is_dir():
-            raise EdgeqError(f"{option} '{path}' is a file; expected a folder (it is created if missing)")
-        _writable_folder(option, path / "x")
-        return
-    suffixes = (kind,) if isinstance(kind, str) else tuple(kind)
-    if not any(path.name.lower().endswith(s) for s in suffixes):
-        raise EdgeqError(f"{option} '{path}' must end in {' or '.join(suffixes)}")
-    if path.is_dir():
-        raise EdgeqError(f"{option} '{path}' is a folder; give a file path ending in {' or '.join(suffixes)}")
-    if path.exists() and not path.is_file():
-        raise EdgeqError(f"{option} '{path}' exists and is not a regular file; choose another path")
-    _writable_folder(option, path)
+# the one output guard, shared with recipes (edgeq.outputs)
+from ..outputs import _check_output, _writable_folder, same_file  # noqa: E402,F401
 
 
 def data_path(data: Optional[str]) -> Optional[Path]:

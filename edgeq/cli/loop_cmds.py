@@ -9,7 +9,6 @@ Imports are inside the command, so ``edgeq --help`` stays light; Python 3.8 synt
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any, Dict, Optional
@@ -33,7 +32,7 @@ def _bar(seconds: float, enabled: bool) -> Any:
     from ..progress import Bar
 
     total = max(1, int(round(seconds)))
-    bar = Bar("loop", total, enabled=enabled)
+    bar = Bar("loop (seconds)", total, enabled=enabled)
     done = [0]
 
     def advance(elapsed: float) -> None:
@@ -60,6 +59,7 @@ def _check(track: str, hz: float, smoothing: Optional[Dict[str, Any]]) -> None:
 def loop_cmd(
     model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."),
+    refine: str = typer.Option("auto", "--refine", help="An INT8 file re-scored by its float twin: auto (the file's default: adaptive), 0 (plain INT8), or k (the k best rotations)."),
     frames: Optional[Path] = typer.Option(None, "--frames", help="VPG log or .npz folder replayed as the camera."),
     sim: bool = typer.Option(False, "--sim", help="A block moving in the simulator instead of --frames."),
     moving: str = typer.Option("line", "--moving", help="--sim path: line, circle or hand."),
@@ -76,7 +76,8 @@ def loop_cmd(
     angle_cutoff: Optional[float] = typer.Option(None, "--angle-min-cutoff", help="One Euro angle min cutoff, Hz."),
     angle_beta: Optional[float] = typer.Option(None, "--angle-beta", help="One Euro angle beta, Hz per deg/s."),
     d_cutoff: Optional[float] = typer.Option(None, "--d-cutoff", help="One Euro speed cutoff, Hz (both)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures (and --sim series) as JSON."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json (figures and --sim series) or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures (and --sim series) as JSON (- : on stdout)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="--sim: PNG of target vs block path and errors."),
     seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -88,8 +89,18 @@ def loop_cmd(
         raise EdgeqError(f"--seconds {seconds!r} is not accepted; expected > 0")
     if plot is not None and not sim:
         raise EdgeqError("--plot draws the target against the block's path; it needs --sim")
+    from . import preflight
+    from .common import REPORT_SUFFIXES, finish, json_target
+    from .guard import guard
+
+    guard(inputs=[model, frames], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"),
+                                           "--plot": (plot, ".png")}, seed=seed)
     smoothing = _smoothing(pos_cutoff, pos_beta, angle_cutoff, angle_beta, d_cutoff)
     _check(track, hz, smoothing)
+    preflight.backends([backend])
+    preflight.plot(plot)
+    if sim:
+        preflight.library("pybullet", "edgeq loop --sim (the simulator)")
     if sim:
         from ..sim.moving import RENDER_MODES, BlockPath
 
@@ -98,12 +109,16 @@ def loop_cmd(
             raise EdgeqError(f"--render '{render}' is not accepted; valid: {', '.join(RENDER_MODES)}")
     from ..runtime import Runtime
 
-    rt = Runtime(model, backend=backend, threads=threads)
+    rt = Runtime(model, backend=backend, threads=threads, refine=refine)
     typer.echo(f"{rt.describe()}; camera {hz:g} Hz, {seconds:g} s, load {os.getloadavg()[0]:.2f}", err=True)
     bar, advance = _bar(seconds, progress)
     try:
         if sim:
             report = _sim(rt, moving, speed, shape, size, render, hz, seconds, track, smoothing, seed, advance)
+            report.setdefault("runtime", rt.describe())
+            report.setdefault("hz", hz)
+            report.setdefault("seconds", seconds)
+            report.setdefault("machine", f"{_cpu()}, {os.cpu_count()} cores; ")
         else:
             report = _frames(rt, frames, hz, seconds, track, smoothing, advance)
     finally:
@@ -111,23 +126,28 @@ def loop_cmd(
         rt.close()
     from ..runtime.loop_stats import format_summary
 
-    typer.echo(format_summary(report["loop"]))
+    lines = [format_summary(report["loop"])]
     if sim:
         from ..sim.tracking import format_tracking
 
-        typer.echo(format_tracking(report))
+        lines.append(format_tracking(report))
     la = report["loadavg_after"]
-    typer.echo(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}" + (" (figures taken under load)" if la[0] > 1.5 else ""))
-    if json_path is not None:
-        from ..fileio import atomic_path
-
-        with atomic_path(json_path) as tmp:
-            Path(tmp).write_text(json.dumps(report, indent=1))
-        typer.echo(f"wrote {json_path}")
+    lines.append(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}" + (" (figures taken under load)" if la[0] > 1.5 else ""))
+    finish("\n".join(lines), report, json_path, output)
     if plot is not None:
         from ..sim.tracking import write_png
 
         typer.echo(f"wrote {write_png(report, plot)}")
+
+
+def _cpu() -> str:
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), platform.machine())
+    except OSError:
+        return platform.machine()
 
 
 def _frames(rt: Any, folder: Path, hz: float, seconds: float, track: str, smoothing: Any, advance: Any) -> Dict[str, Any]:

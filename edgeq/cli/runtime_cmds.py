@@ -11,31 +11,37 @@ from .guard import DIR, guard
 
 
 def bench_cmd(
-    backend: Optional[str] = typer.Option(None, "--backend", "-b", help="Backends, comma-separated; NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@ARCH gives one its own zoo model (vpg-loop@vpg)."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (.pt) or ONNX file to bench."),
-    arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model from initial weights (exported and quantized on the fly)."),
+    model: Optional[Path] = typer.Argument(None, help="Checkpoint (.pt) or ONNX file to bench (or --arch)."),
+    arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize quantized, on the fly)."),
+    backend: str = typer.Option("auto", "--backend", "-b", help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, ort-int8@m.int8.onnx)."),
+    refine_rows: Optional[str] = typer.Option(None, "--refine-rows", help="Also time each refined INT8 entry this way, e.g. 0,4: plain INT8 and the 4 best rotations re-scored, beside its default (adaptive) row; one entry's own mode: NAME:refine=K."),
+    quantize: bool = typer.Option(False, "--quantize", help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without it they need an INT8 file."),
     steps: int = typer.Option(100, "--steps", help="Timed steps per backend (in interleaved rounds)."),
     per_round: int = typer.Option(5, "--per-round", help="Steps per backend per round (rounds = steps / per-round)."),
     warmup: int = typer.Option(10, "--warmup", help="Untimed steps first."),
-    steps_slow: int = typer.Option(3, "--steps-slow", help="Timed steps for a backend whose first step takes > --slow-s."),
+    steps_slow: int = typer.Option(3, "--steps-slow", help="Timed steps for a backend whose first step takes > --slow-s (marked in the table and JSON)."),
     slow_s: float = typer.Option(2.0, "--slow-s", help="Seconds for the first step beyond which a backend counts as slow."),
     threads: Optional[int] = typer.Option(None, "--threads", help="Threads per backend [default: the cores this process may use]."),
     load: int = typer.Option(0, "--load", help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load."),
-    peers: bool = typer.Option(False, "--peers", help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios."),
+    peers: bool = typer.Option(False, "--peers", help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios (implies --quantize)."),
     compare: Optional[Tuple[Path, Path]] = typer.Option(None, "--compare", help="Two bench JSON files, OLD NEW: print their ratio table (new/old) and exit."),
-    soak: Optional[int] = typer.Option(None, "--soak", help="Soak: this many steps of --model on --backend (one), RSS and latency drift."),
+    soak: Optional[int] = typer.Option(None, "--soak", help="Soak: this many steps of MODEL on --backend (one), RSS and latency drift."),
     seed: int = typer.Option(0, "--seed", help="Seed of the heightmaps and of --arch weights."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a bar chart PNG (step ms, log scale, Hz, load)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json (the figures) or .txt/.md/.log (the table)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON (- : on stdout)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, machine, load)."),
     cache: Path = typer.Option(Path("export") / "bench", "--cache", help="Folder for the models made on the fly."),
 ) -> None:
     """Time FULL decision steps (heightmap in, action out) per backend, interleaved, with the load recorded."""
-    from ..bench import format_table, run_bench, write_json, write_plot
+    from ..bench import format_table, run_bench, write_plot
     from ..errors import EdgeqError
+    from . import preflight
+    from .common import REPORT_SUFFIXES, finish, json_target
 
     compare = tuple(p for p in compare if p is not None) if compare else None  # type: ignore[assignment]
     guard(inputs=[model] + list(compare or []),
-          outputs={"--json": (json_path, ".json"), "--plot": (plot, ".png"), "--cache": (cache, DIR)},
+          outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"), "--plot": (plot, ".png"),
+                   "--cache": (cache, DIR)},
           seed=seed, counts={"--steps": (steps, 1, 10**7), "--warmup": (warmup, 0, 10**7), "--steps-slow": (steps_slow, 1, 10**7),
                              "--load": (load, 0, 64), "--soak": (soak, 1, 10**9), "--per-round": (per_round, 1, 10**7)})
     if compare:
@@ -43,20 +49,24 @@ def bench_cmd(
 
         typer.echo(format_compare(compare[0], compare[1]))
         return
+    preflight.plot(plot)
     if soak is not None:
-        _soak(model, backend, soak, threads, seed, json_path)
+        _soak(model, backend, soak, threads, seed, json_target(json_path) or (output if output and output.suffix == ".json" else None))
         return
+    if (model is None) == (arch is None):
+        raise EdgeqError("give exactly one of MODEL (a .onnx, .pt or .engine file) or --arch NAME")
     if peers:
         from ..bench.peers import peer_backends
 
-        backend = peer_backends(backend or "")
-    if not backend:
-        raise EdgeqError("give --backend NAMES (e.g. ort-int8,openvino), --peers, --soak N or --compare OLD NEW")
+        backend = peer_backends("" if backend == "auto" else backend)
+        quantize = True
+    backend = check_bench(backend, model, arch, seed, cache, quantize, log=lambda m: typer.echo(m, err=True))
     progress, close = _progress()
     try:
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
                            slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
-                           log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load)
+                           log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load, quantize=quantize,
+                           refine_rows=tuple(v.strip() for v in (refine_rows or "").split(",") if v.strip()))
         if peers:
             from ..bench.peak import int8_peak
             from ..bench.peers import headline
@@ -67,11 +77,70 @@ def bench_cmd(
             report.extra["headline"] = headline(report, peak)
     finally:
         close()
-    typer.echo(format_table(report))
-    if json_path is not None:
-        typer.echo(f"wrote {write_json(report, json_path)}")
+    finish(format_table(report), report.to_dict(), json_path, output)
     if plot is not None:
         typer.echo(f"wrote {write_plot(report, plot)}")
+
+
+def auto_backend(model: Optional[Path], arch: Optional[str]) -> str:
+    """What ``--backend auto`` means for one model: the first of auto's candidates that can start here."""
+    from ..errors import EdgeqError
+    from ..runtime.backends import AUTO_ORDER, FP32, backend_info, candidates, install_hint
+
+    if model is not None and model.suffix.lower() == ".engine":
+        raise EdgeqError(f"auto cannot tell the precision of the engine '{model.name}'; give --backend trt-fp16 or trt-int8")
+    if model is not None and model.suffix.lower() == ".onnx":  # CPU rows by a cached measurement (autotune)
+        from ..runtime.backends.autotune import measured_choice
+
+        chosen, _ = measured_choice(model)
+        if chosen is not None:
+            return chosen
+    rows = candidates(model) if model is not None else [backend_info(n) for n in AUTO_ORDER[FP32]]
+    skipped = []
+    for info in rows:
+        why = info.why_not()
+        if why is None:
+            return info.name
+        skipped.append(f"{info.name}: {why}")
+    raise EdgeqError(f"no backend can run '{model or arch}' here ({'; '.join(skipped)}); install one of: "
+                     + ", ".join(f"{b.name} ({install_hint(b)})" for b in rows))
+
+
+def check_bench(backend: str, model: Optional[Path], arch: Optional[str], seed: int, cache: Path, quantize: bool,
+                log: Any) -> str:
+    """Before any model is made or step timed: ``auto`` resolved, every backend able to start here,
+    every file conversion allowed (an INT8 copy only with --quantize; said in the log). Returns the
+    backend list to run."""
+    from ..bench import ModelFiles, parse_entries_full
+    from ..bench.run import PEER_BACKENDS
+    from ..runtime.backends import backend_info
+    from . import preflight
+
+    source = str(model if model is not None else arch)
+    items = []
+    for raw in backend.split(","):
+        head, at, src = raw.strip().partition("@")
+        name, colon, opts = head.partition(":")
+        if name.strip().lower() == "auto":
+            chosen = auto_backend(Path(src) if src else model, None if src else arch)
+            log(f"auto chose {chosen} for {src or source}")
+            head = chosen + colon + opts
+        items.append(head + at + src)
+    backend = ",".join(i for i in items if i)
+    entries = parse_entries_full(backend, source)
+    preflight.backends([n for n, _, _ in entries])
+    files: Dict[str, Any] = {}
+    for name, src, _ in entries:
+        if name in PEER_BACKENDS:
+            continue
+        if src not in files:
+            files[src] = ModelFiles(src, seed=seed, cache_dir=cache, quantize=quantize)
+        kind = files[src].kind_for(backend_info(name))
+        files[src].check(kind, name)
+        what = files[src].conversion(kind)
+        if what is not None:
+            log(f"note: {name} will time {what} (--quantize)")
+    return backend
 
 
 def _progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
@@ -105,9 +174,12 @@ def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Op
     from ..fileio import atomic_write_text
 
     if model is None:
-        raise EdgeqError("--soak needs --model FILE (an .onnx or .pt the runtime loads)")
+        raise EdgeqError("--soak needs MODEL (an .onnx or .pt the runtime loads)")
     if backend is not None and "," in backend:
         raise EdgeqError(f"--soak runs one backend, got '{backend}'")
+    from . import preflight
+
+    preflight.backends([backend or "auto"])
     progress, close = _progress()
     try:
         report = soak(model, steps, backend or "auto", threads, window=min(1000, max(100, steps // 10)),
@@ -122,19 +194,27 @@ def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Op
 
 def backends_cmd(
     explain: bool = typer.Option(False, "--explain", help="Say why each backend can or cannot start here, and what auto picks."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the backends as JSON (- : on stdout)."),
 ) -> None:
     """List the backends: name, whether it can start here (or the extra to install), what it runs."""
     from ..runtime.backends import explain as explain_lines
     from ..runtime.backends import install_hint, list_backends
+    from .common import REPORT_SUFFIXES, finish, json_target
 
-    if explain:
-        for line in explain_lines():
-            typer.echo(line)
-        return
+    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    lines, rows = [], []
     for b in list_backends():
         why = b.why_not()
         mark = "yes" if why is None else f"no ({install_hint(b)})" if not b.available() else f"no ({why})"
-        typer.echo(f"{b.name:<10} {'/'.join(b.suffixes):<13} available: {mark:<36} {b.description}")
+        lines.append(f"{b.name:<10} {'/'.join(b.suffixes):<13} available: {mark:<36} {b.description}")
+        rows.append({"name": b.name, "can_start": why is None, "why_not": why, "install": install_hint(b),
+                     "files": list(b.suffixes), "precisions": list(b.precisions), "description": b.description})
+    data: Dict[str, Any] = {"backends": rows}
+    if explain:
+        lines = explain_lines()
+        data["explain"] = lines
+    finish("\n".join(lines), data, json_path, output)
 
 
 def register(app: typer.Typer) -> None:

@@ -6,6 +6,7 @@ Bad input raises :class:`edgeq.errors.EdgeqError`; the app prints it as one line
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
@@ -30,7 +31,6 @@ def evaluate_cmd(
                                         "with --compare two or more, the baseline first."),
     compare: bool = typer.Option(False, "--compare", help="Evaluate every model on the same scenarios and seeds; "
                                  "print the paired differences to the first (e.g. fp32.onnx int8.onnx qat.onnx)."),
-    png_path: Optional[Path] = typer.Option(None, "--png", help="With --compare: the comparison chart (default beside --json)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."),
     scenarios: Optional[str] = typer.Option(
         None, "--scenarios", help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: the shipped 10)."
@@ -39,56 +39,101 @@ def evaluate_cmd(
     random: Optional[int] = typer.Option(None, "--random", help="Evaluate N random scenes instead, one run each."),
     max_actions: int = typer.Option(30, "--max-actions", help="Action cap per run (a run at the cap fails)."),
     max_failures: int = typer.Option(10, "--max-failures", help="Consecutive failed actions that end a run."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON here."),
     seed: int = typer.Option(0, "--seed", help="Seed of the pose jitter and random scenes."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON (- : on stdout)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="With --compare: the comparison chart PNG [default: beside --json]."),
+    refine: str = typer.Option("auto", "--refine", help="INT8 files re-scored by their float twin: auto (the file's default: adaptive), 0 (plain INT8), or k (the k best rotations)."),
 ) -> None:
     """Greedy policy in the simulator: completion, grasp success and action efficiency (%)."""
-    from rich.console import Console
-    from rich.table import Table
+    from . import preflight
+    from .common import REPORT_SUFFIXES, finish, json_target
 
-    from ..sim.evaluate import evaluate
-
-    guard(inputs=list(models), outputs={"--json": (json_path, ".json"), "--png": (png_path, ".png")}, seed=seed)
+    guard(inputs=list(models), outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"),
+                                        "--plot": (plot, ".png")}, seed=seed)
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
-    options = dict(scenarios=_scenario_arg(scenarios), runs=runs, random=random, max_actions=max_actions,
-                   max_failures=max_failures, seed=seed, progress=progress)
-    if compare:
-        return _compare(models, backend, options, json_path, png_path)
-    if len(models) != 1:
+    if not compare and len(models) != 1:
         raise EdgeqError(f"give one model ({len(models)} given); to evaluate several side by side add --compare")
-    report = evaluate(models[0], backend=backend, **options)
+    if plot is not None and not compare:
+        raise EdgeqError("--plot draws the paired comparison; it needs --compare A B")
+    preflight.library("pybullet", "edgeq evaluate (the simulator)")
+    preflight.backends([backend])
+    if compare:
+        png = plot or (json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None)
+        preflight.plot(png)
+        return _compare(models, backend, dict(scenarios=_scenario_arg(scenarios), runs=runs, random=random,
+                                              max_actions=max_actions, max_failures=max_failures, seed=seed,
+                                              refine=refine),
+                        json_path, output, png)
+    text, data, _ = run_evaluate(models[0], backend=backend, scenarios=scenarios, runs=runs, random=random,
+                                 max_actions=max_actions, max_failures=max_failures, seed=seed, refine=refine)
+    finish(text, data, json_path, output)
+
+
+def run_evaluate(model: str, backend: str = "auto", scenarios: Union[None, str, List[str]] = None, runs: Optional[int] = None,
+                 random: Optional[int] = None, max_actions: int = 30, max_failures: int = 10, seed: int = 0,
+                 refine: str = "auto") -> Any:
+    """``edgeq evaluate`` on one model (and the recipe's stage): (text, JSON report, None)."""
+    from ..progress import enabled
+    from ..sim.evaluate import evaluate
+
+    if isinstance(scenarios, str):
+        scenarios = _scenario_arg(scenarios)
+    elif isinstance(scenarios, list):
+        scenarios = scenarios[0] if len(scenarios) == 1 else list(scenarios)
+    report = evaluate(str(model), backend=backend, scenarios=scenarios, runs=runs, random=random, max_actions=max_actions,
+                      max_failures=max_failures, seed=seed, progress=enabled(), refine=refine)
+    return evaluate_text(report, backend), report.to_dict(), None
+
+
+def evaluate_text(report: Any, backend: str) -> str:
+    """The evaluate table (the one definition the command and recipes print) and its two summary lines."""
+    from rich.table import Table
+
     table = Table(title=f"edgeq evaluate {report.model} ({backend})")
     for col in ("scenario", "runs", "completion %", "grasp success %", "action efficiency %"):
         table.add_column(col, justify="left" if col == "scenario" else "right")
     rows = report.rows()
     for i, row in enumerate(rows):
         table.add_row(*row, end_section=i == len(rows) - 2)
-    console = Console()
-    console.print(table)
     t = report.timing()
     fmt = {k: ("-" if v is None else f"{v:.1f}") for k, v in t.items()}
-    console.print(
+    lines = [
+        f"runtime: {report.config.get('runtime', backend)}",
         f"median ms per step: heightmap {fmt['heightmap_ms']}, policy {fmt['policy_ms']}, "
         f"sim {fmt['sim_ms']} (push {fmt['push_ms']}, grasp {fmt['grasp_ms']}); "
         f"{int(t['steps'] or 0)} steps; runs end at {report.config['max_actions']} actions or "
-        f"{report.config['max_failures']} consecutive failures"
-    )
-    console.print(report.pushes_text())
-    if json_path is not None:
-        console.print(f"wrote {report.save_json(json_path)}")
+        f"{report.config['max_failures']} consecutive failures",
+        report.pushes_text(),
+    ]
+    return render(table) + "\n".join(lines)
+
+
+def render(table: Any) -> str:
+    """A rich table as text: the terminal's width on one, never cut in a log (edgeq.progress.console)."""
+    import io
+
+    from rich.console import Console
+
+    from ..progress import LOG_WIDTH, is_terminal
+
+    buf = io.StringIO()
+    width = Console().width if is_terminal(sys.stdout) else LOG_WIDTH
+    Console(file=buf, width=width, force_terminal=False, color_system=None).print(table)
+    return buf.getvalue()
 
 
 def _compare(models: List[str], backend: str, options: Dict[str, Any], json_path: Optional[Path],
-             png_path: Optional[Path]) -> None:
+             output: Optional[Path], png: Optional[Path]) -> None:
     """``evaluate --compare``: the table of every model and of the paired differences."""
-    from rich.console import Console
     from rich.table import Table
 
+    from ..progress import enabled
     from ..sim.compare import LABELS, METRICS, compare
+    from .common import finish
 
-    result = compare(models, backend=backend, **options)
+    result = compare(models, backend=backend, progress=enabled(), **options)
     cfg = result.reports[0].config
     table = Table(title=f"edgeq evaluate --compare ({backend}; same scenarios and seeds, "
                         f"{cfg['runs']} run(s) each; std over scenarios, paired SE over runs)")
@@ -98,32 +143,35 @@ def _compare(models: List[str], backend: str, options: Dict[str, Any], json_path
     rows = result.rows()
     for i, row in enumerate(rows):
         table.add_row(*row, end_section=i == len(models) - 1)
-    console = Console()
-    console.print(table)
-    for name, rep in zip(result.labels(), result.reports):
-        console.print(f"{name}: {rep.pushes_text()}")
-    if json_path is not None:
-        console.print(f"wrote {result.save_json(json_path)}")
-    png = png_path or (json_path.with_suffix(".png") if json_path is not None else None)
+    text = render(table) + "\n".join(f"{name}: {rep.pushes_text()}" for name, rep in zip(result.labels(), result.reports))
+    finish(text, result.to_dict(), json_path, output)
     if png is not None:
-        console.print(f"wrote {result.save_png(png)}")
+        typer.echo(f"wrote {result.save_png(png, backend=backend)}")
 
 
 def show_cmd(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder for the PNGs."),
+    model: Optional[str] = typer.Argument(None, help="Model: also save its push/grasp Q maps and print its action."),
+    output: Path = typer.Option(..., "-o", "--output", help="Folder for the PNGs."),
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Scenario name or file."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Random scene with this seed (default 0)."),
     num_objects: int = typer.Option(10, "--objects", help="Blocks in a random scene."),
-    model: Optional[str] = typer.Option(None, "--model", help="Also save its push/grasp Q maps and action."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend for --model."),
+    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend for MODEL."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the files and the chosen action as JSON (- : on stdout)."),
 ) -> None:
-    """Save PNGs of a scene: camera view, colour and depth heightmaps, Q maps with --model."""
+    """Save PNGs of a scene: camera view, colour and depth heightmaps, Q maps and the chosen action with a model."""
+    from . import preflight
+    from .common import finish, json_target
+
+    guard(inputs=[model], outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")}, seed=seed,
+          counts={"--objects": (num_objects, 1, 100)})
+    if scenario is not None and seed is not None:
+        raise EdgeqError("give --scenario or --seed, not both")
+    preflight.library("pybullet", "edgeq sim show (the simulator)")
+    if model is not None:
+        preflight.backends([backend])
     from ..sim import SimEnv
     from ..sim.show import save_views
 
-    guard(inputs=[model], outputs={"--out": (out, DIR)}, seed=seed, counts={"--objects": (num_objects, 1, 100)})
-    if scenario is not None and seed is not None:
-        raise EdgeqError("give --scenario or --seed, not both")
     policy: Any = None
     if model is not None:
         from ..runtime.runtime import Runtime
@@ -134,9 +182,14 @@ def show_cmd(
             env.load_scenario(scenario)
         else:
             env.reset()
-        paths = save_views(env, out, policy)
-    for name, path in paths.items():
-        typer.echo(f"{name}: {path}")
+        paths = save_views(env, output, policy)
+    action = paths.pop("action", None)
+    lines = [f"{name}: {path}" for name, path in paths.items()]
+    data: Dict[str, Any] = {"files": {k: str(v) for k, v in paths.items()}}
+    if action is not None:
+        lines.append(f"action: {action['text']}")
+        data["action"] = action
+    finish("\n".join(lines), data, json_path)
 
 
 def register(app: typer.Typer) -> None:

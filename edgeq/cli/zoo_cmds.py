@@ -3,48 +3,68 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Dict, Optional
 
 import typer
 
+from .common import REPORT_SUFFIXES, finish, json_target
 from .guard import guard
+
+
+def _facts_dict(f: Any) -> Dict[str, Any]:
+    from dataclasses import asdict
+
+    d = asdict(f)
+    d["macs_per_step"] = f.macs_per_step
+    return d
 
 
 def info_cmd(
     model: Optional[str] = typer.Argument(None, help="Zoo model name or checkpoint file."),
     all_: bool = typer.Option(False, "--all", help="Table 1 reproduction: every zoo model."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the counts as JSON (- : on stdout)."),
 ) -> None:
     """Params and MACs (per image and per 16-rotation step) of a model."""
     from ..errors import EdgeqError
-    from ..models.facts import facts, format_facts, format_table1
+    from ..models.facts import facts, format_facts, format_table1, table1
 
+    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
     if all_:
-        typer.echo(format_table1())
+        rows = table1()
+        finish(format_table1(rows), {"models": [_facts_dict(f) for f in rows]}, json_path, output)
         return
     if model is None:
         raise EdgeqError("give a zoo model name or checkpoint file, or --all")
-    typer.echo(format_facts(facts(model)))
+    f = facts(model)
+    finish(format_facts(f), _facts_dict(f), json_path, output)
 
 
 def init_cmd(
     arch: str = typer.Option("fcn-160-4l", "--arch", help="Zoo model name (see `edgeq models`)."),
     output: Path = typer.Option(..., "-o", "--output", help="Checkpoint file to write (.pt)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial weights."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
 ) -> None:
     """Write an initial-weights checkpoint, to try the toolchain before training."""
     from ..models.checkpoint import init_checkpoint
 
-    guard(outputs={"-o": (output, ".pt")}, seed=seed)
+    guard(outputs={"-o": (output, ".pt"), "--json": (json_target(json_path), ".json")}, seed=seed)
     path = init_checkpoint(output, arch, seed)
-    typer.echo(f"wrote {path} ({arch}, initial weights, seed {seed})")
+    finish(f"wrote {path} ({arch}, initial weights, seed {seed})", {"path": str(path), "arch": arch, "seed": seed}, json_path)
 
 
-def models_cmd() -> None:
+def models_cmd(
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the zoo as JSON (- : on stdout)."),
+) -> None:
     """List the zoo models."""
     from ..models import list_models, model_info
 
-    for name in list_models():
-        typer.echo(f"{name:<12} {model_info(name).description}")
+    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    names = list_models()
+    finish("\n".join(f"{n:<12} {model_info(n).description}" for n in names),
+           {"models": [{"name": n, "description": model_info(n).description} for n in names]}, json_path, output)
 
 
 def register(app: typer.Typer) -> None:

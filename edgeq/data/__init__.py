@@ -6,6 +6,7 @@ Torch-free.
 
 from __future__ import annotations
 
+from .calibration import calibration_set, calibration_source
 from .readers import NpzFolderSource, VPGLogSource, open_source, write_heightmaps
 from .source import Heightmap, HeightmapSource, Subset
 from .synth import SynthSource, render_scene, synth_scenes
@@ -17,6 +18,8 @@ __all__ = [
     "Subset",
     "SynthSource",
     "VPGLogSource",
+    "calibration_set",
+    "calibration_source",
     "open_source",
     "render_scene",
     "synth_scenes",

@@ -10,27 +10,35 @@ calibration / training streams, so they never share a scene.
 
 Rolling out costs a network call and a physics step per state, so the states are cached in one
 compressed ``.npz`` per (model file, scenes, seed) in ``cache_dir`` (default: a
-``policy-states`` folder beside the model); a cache holding at least the asked number is reused.
-Needs pybullet (the ``sim`` extra); torch-free.
+``policy-states`` folder beside the model, where a user sees it), written atomically as soon as
+a stream is rolled out: a run that dies later (in calibration, in the fidelity report) keeps it,
+and its rerun rolls out nothing again. A cache holding at least the asked number is reused. A
+cache that cannot be read (truncated, garbled, arrays of the wrong shape or type) is reported in
+one line on the ``edgeq`` logger and rolled out again, replacing it; given explicitly as data
+(``--data states.npz``), the same problem is a one-line error. Needs pybullet (the ``sim``
+extra); torch-free.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from ..errors import EdgeqError, choice_error
-from ..fileio import atomic_path, file_sha256
+from ..fileio import PathLike, atomic_path, file_sha256
 from .source import Heightmap, HeightmapSource
 
 SCENES = ("random", "scenarios")
 HELDOUT_OFFSET = 100_000  # held-out stream of seed s: s + HELDOUT_OFFSET (calibration uses s)
 SCENARIO_ACTIONS = 30  # actions per scenario episode before the next scenario (scenes="scenarios")
-PathLike = Union[str, Path]
+MAX_CACHE_ARRAY_BYTES = 8 << 30  # one array of a policy-state file, uncompressed
+_log = logging.getLogger("edgeq")
 
 
 class PolicyStates(HeightmapSource):
@@ -131,13 +139,50 @@ def cache_file(model: PathLike, seed: int, scenes: str, cache_dir: Optional[Path
     return folder / f"{model.stem}-{file_sha256(model)[:12]}-{scenes}-seed{seed}.npz"
 
 
-def load_cache(path: Path) -> Optional[PolicyStates]:
-    """The states saved at ``path`` (None if absent)."""
+def load_cache(path: Path, strict: bool = True) -> Optional[PolicyStates]:
+    """The states saved at ``path`` (None if absent). A file that is not a readable policy-state
+    file is a one-line :class:`EdgeqError` (``strict``) or, for a cache, a logged note and None
+    (the caller rolls out again and replaces it)."""
     if not path.is_file():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        return PolicyStates(z["colors"], z["depths"], _describe(meta), meta)
+    try:
+        return _read_states(path)
+    except EdgeqError as e:
+        if strict:
+            raise
+        _log.warning(f"note: {e}; rolling out again (the file is replaced)")
+        return None
+
+
+def _read_states(path: Path) -> PolicyStates:
+    from ..runtime.bounds import json_text
+
+    bad = f"policy-state file '{path}' is not readable"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = sorted({"colors", "depths", "meta"} - set(z.files))
+            if missing:
+                raise EdgeqError(f"{bad}: it lacks {', '.join(missing)} (expected colors, depths, meta)")
+            for name in ("colors", "depths"):
+                size = z.zip.getinfo(f"{name}.npy").file_size
+                if size > MAX_CACHE_ARRAY_BYTES:
+                    raise EdgeqError(f"{bad}: its {name} array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}")
+            meta = json_text(str(z["meta"]), f"{bad}: its meta")
+            colors, depths = z["colors"], z["depths"]
+    except EdgeqError:
+        raise
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as e:
+        raise EdgeqError(f"{bad} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no details'})"[:300]) from None
+    if not isinstance(meta, dict) or not {"model", "seed", "count", "scenes"} <= set(meta):
+        raise EdgeqError(f"{bad}: its meta is not a policy-state record (model, seed, count, scenes)")
+    if colors.dtype != np.uint8 or colors.ndim != 4 or colors.shape[3:] != (3,):
+        raise EdgeqError(f"{bad}: colors are {colors.dtype} {colors.shape}; expected uint8 (N, H, W, 3)")
+    if depths.dtype != np.float32 or depths.shape != colors.shape[:3]:
+        raise EdgeqError(f"{bad}: depths are {depths.dtype} {depths.shape}; expected float32 {colors.shape[:3]}")
+    if len(colors) < 1:
+        raise EdgeqError(f"{bad}: it holds no states")
+    meta["count"] = len(colors)
+    return PolicyStates(colors, depths, _describe(meta), meta)
 
 
 def save_cache(states: PolicyStates, path: Path) -> Path:
@@ -153,7 +198,7 @@ def policy_states(model: PathLike, count: int, seed: int, options: RolloutOption
     """``count`` states of the ``seed`` stream of ``model``, from the cache or rolled out (and cached)."""
     options.check()
     path = cache_file(model, seed, options.scenes, cache_dir)
-    cached = load_cache(path)
+    cached = load_cache(path, strict=False)  # a corrupt cache: one note, rolled out again
     if cached is not None and len(cached) >= count and cached.meta.get("num_objects") == options.num_objects:
         return cached.head(count)
     states = rollout_states(model, count, seed, options, progress)

@@ -1,6 +1,6 @@
 """Heightmaps users already have: VPG log folders and folders of ``.npz`` files (calib_data/README.md).
 
-- VPG log (DESIGN.md section 8): ``data/color-heightmaps/%06d.<mode>.color.png`` (BGR uint8) and
+- VPG log (docs/design.md §8): ``data/color-heightmaps/%06d.<mode>.color.png`` (BGR uint8) and
   ``data/depth-heightmaps/%06d.<mode>.depth.png`` (uint16, metres = value / 100000). The folder
   given may be the log folder (holding ``data/``), its ``data/`` folder itself, or a folder whose
   sub-folders are logs (e.g. a training run's output); all logs found are read, in name order.
@@ -15,16 +15,15 @@ from __future__ import annotations
 
 import zipfile
 from pathlib import Path
-from typing import Iterable, List, Tuple, Union
+from typing import Iterable, List, Tuple
 
 import numpy as np
 
 from ..errors import EdgeqError, choice_error, first_line
-from ..fileio import atomic_path
+from ..fileio import PathLike, atomic_path
 from .source import Heightmap, HeightmapSource
 from .vpg_format import COLOR_DIR, COLOR_NAME, DEPTH_DIR, DEPTH_NAME, read_pair, write_state
 
-PathLike = Union[str, Path]
 #: The folder layouts :func:`write_heightmaps` writes (and :func:`open_source` reads).
 FORMATS = ("npz", "vpg")
 

@@ -1,6 +1,6 @@
 """VPG's heightmap files, one implementation for the trainer's logger and the data readers.
 
-VPG (logger.py, DESIGN.md section 8) stores each state as two PNGs: the colour heightmap as BGR
+VPG (logger.py, docs/design.md §8) stores each state as two PNGs: the colour heightmap as BGR
 uint8 and the depth heightmap as uint16 with ``value = round(metres * 100000)`` (10 um steps,
 at most 0.65535 m). Names are ``%06d.<mode>.color.png`` / ``%06d.<mode>.depth.png`` under
 ``data/color-heightmaps`` and ``data/depth-heightmaps`` (``mode`` is ``0`` for the state an
@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Tuple, Union
+from typing import Tuple
 
 import cv2
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import atomic_write_bytes
+from ..fileio import PathLike, atomic_write_bytes
 
 #: VPG: depth PNG value = round(metres * DEPTH_SCALE).
 DEPTH_SCALE = 100000.0
@@ -26,7 +26,6 @@ DEPTH_DIR = "depth-heightmaps"
 COLOR_NAME = re.compile(r"^(\d+)\.(\w+)\.color\.png$")
 DEPTH_NAME = re.compile(r"^(\d+)\.(\w+)\.depth\.png$")
 
-PathLike = Union[str, Path]
 
 
 def file_names(index: int, mode: str = "0") -> Tuple[str, str]:

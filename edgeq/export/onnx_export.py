@@ -31,13 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from .. import __version__
 from ..errors import EdgeqError, choice_error, first_line
 from ..fileio import atomic_path
 from ..models.checkpoint import Checkpoint, load
 from ..runtime.digest import graph_sha256, seal
 from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
 from ..runtime.spec import ModelSpec
+from ..version import __version__
 from .fold import fold_batchnorm
 
 DEFAULT_OPSET = 17

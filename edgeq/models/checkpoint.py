@@ -200,17 +200,11 @@ def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
     return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest, verified=stored is not None)
 
 
-def load_model(path: Union[str, Path]) -> tuple[nn.Module, Checkpoint]:
-    """Convenience: (eval-mode model, checkpoint) from a checkpoint file."""
-    ckpt = load(path)
-    return ckpt.build_model(), ckpt
-
-
 def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
     """Write an initial-weights checkpoint of zoo model ``arch`` (reproducible from ``seed``)."""
     info = model_info(arch)
     torch.manual_seed(seed)
     model = create_model(info.name)
-    from .. import __version__
+    from ..version import __version__
 
     return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})

@@ -22,7 +22,7 @@ class ModelInfo:
     input_size: int
     builder: Callable[..., nn.Module]
     paper_macs: str  # the paper's Table 1 (or text) figure, per image
-    exact_macs: int  # the exact per-image count by DESIGN.md section 3's convention
+    exact_macs: int  # the exact per-image count by docs/design.md §3's convention
     exact_params: int
     description: str = ""
 
@@ -54,7 +54,7 @@ def create_model(name: str, **kw: Any) -> nn.Module:
 
 
 def default_spec(name: str, **overrides: Any) -> ModelSpec:
-    """The model spec of zoo model ``name`` with DESIGN.md section 2 defaults."""
+    """The model spec of zoo model ``name`` with docs/design.md §2 defaults."""
     info = model_info(name)
     return ModelSpec(arch=info.name, input_size=info.input_size, **overrides)
 

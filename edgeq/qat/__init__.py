@@ -1,4 +1,4 @@
-"""Quantization-aware training (DESIGN.md section 6): fake quantization (torch's kernels, straight-through
+"""Quantization-aware training (docs/design.md §6): fake quantization (torch's kernels, straight-through
 estimator), BN-folded QAT networks of the FCN family, fine-tuning, and QDQ ONNX export.
 
 ``edgeq qat CKPT --data DIR | --sim -o OUT.onnx`` runs :func:`edgeq.qat.finetune.run_qat`. Needs torch.

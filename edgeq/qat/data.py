@@ -1,4 +1,4 @@
-"""What QAT fine-tunes on, and its two losses (DESIGN.md sections 4 and 6).
+"""What QAT fine-tunes on, and its two losses (docs/design.md §4 and §6).
 
 - **Transitions from the simulator** (``--sim``): the FP32 model plays greedy (second-best
   rule) in :class:`edgeq.sim.SimEnv`; each executed action gives a reward (grasp success 1,

@@ -1,4 +1,4 @@
-"""Fake quantization through torch's own kernels, with calibrated activation ranges (DESIGN.md 6).
+"""Fake quantization through torch's own kernels, with calibrated activation ranges (docs/design.md §6).
 
 Uniform affine quantization: ``x_int = clamp(round(x / s) + z, qmin, qmax)``, ``x_hat = s (x_int - z)``.
 The forward pass returns ``x_hat`` (still float, so training continues in float); the gradient

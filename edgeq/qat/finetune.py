@@ -1,6 +1,6 @@
 """Quantization-aware fine-tuning: FP32 checkpoint -> fake-quant fine-tune -> QDQ ONNX.
 
-Steps (DESIGN.md section 6; paper: 200 steps): load the trained FP32 model, fold BatchNorm,
+Steps (docs/design.md §6; paper: 200 steps): load the trained FP32 model, fold BatchNorm,
 insert fake quantization (:class:`~edgeq.qat.model.QATNet`), calibrate the activation ranges on
 real inputs, then fine-tune with the straight-through estimator on either simulator
 transitions (the trainer's executed-pixel Huber loss) or heightmaps (distillation to the FP32 Q
@@ -183,9 +183,9 @@ def run_qat(
     show_progress: bool = True,
 ) -> QATResult:
     """``edgeq qat``: checkpoint -> QDQ ONNX at ``out_path`` (+ ``.qat.png``, ``.qat.json``)."""
-    from .. import __version__
     from ..models.checkpoint import load
     from ..progress import Bar
+    from ..version import __version__
     from .export import export_qdq_onnx
 
     if (data_dir is None) == (not sim):

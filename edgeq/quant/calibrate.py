@@ -27,18 +27,20 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import onnx
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from .. import __version__
-from ..data import HeightmapSource, Subset, SynthSource, open_source
+from ..data import HeightmapSource, Subset, calibration_source
 from ..errors import EdgeqError, choice_error
 from ..fileio import atomic_path, file_sha256, library_call, working_folder
 from ..progress import progress_bar
+from ..runtime.cpu import int8_class
 from ..runtime.digest import seal
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
 from ..runtime.spec import ModelSpec
-from .ort_quant import CHUNK, METHODS, HeightmapCalibrationReader, _check_runs, compute_ranges, quantize_qdq
+from ..version import __version__
+from .ort_quant import CHUNK, METHODS, HeightmapCalibrationReader, check_runs, compute_ranges, quantize_qdq
 
 __all__ = ["ACTIVATIONS", "CHUNK", "METHODS", "TARGETS", "CalibrationOptions", "CalibrationResult",
            "HeightmapCalibrationReader", "calibrate", "compute_ranges", "default_output", "head_nodes", "quantize_qdq"]
@@ -63,6 +65,14 @@ class CalibrationOptions:
     min_top1: Optional[float] = None  # gate: fidelity top-1 must reach this fraction
     max_regret_p99: Optional[float] = None  # gate: regret p99 (share of the Q range) must stay below
     float_nodes: Tuple[str, ...] = field(default_factory=tuple)  # conv nodes kept in float (mixed precision)
+    #: the float twin: "auto" (named in the file, adaptive re-scoring at run time with the bound
+    #: measured on the held-out states), a number k (the file's default is to re-score the k best
+    #: rotations) or "off" / 0 (plain INT8: no twin named). See edgeq.runtime.refine.
+    refine: Union[str, int] = "auto"
+    #: 7-bit weights [-64, 64] (ORT's reduce_range): no u8 x s8 pair sum can saturate int16 on CPUs
+    #: without VNNI (AVX2, AVX-512BW), so the file computes the same numbers on every CPU class
+    #: (edgeq.runtime.cpu; measured in docs/quantization.md). False: 8-bit weights [-127, 127].
+    reduce_range: bool = True
 
     @property
     def act_type(self) -> str:
@@ -85,6 +95,11 @@ class CalibrationOptions:
             raise EdgeqError(f"--min-top1 {self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)")
         if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
             raise EdgeqError(f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)")
+        from ..runtime.refine import parse_refine
+
+        word, _ = parse_refine(self.refine, 64)  # the file's K is checked again in check_inputs
+        if word == "adaptive":
+            raise EdgeqError("--refine adaptive is what auto writes; give auto, 0 (no float twin) or a number of rotations")
         if self.gated and self.heldout == 0:
             raise EdgeqError("--min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0")
 
@@ -99,8 +114,9 @@ class CalibrationResult:
     spec: ModelSpec
     info: Dict[str, Any]
     seconds: float
-    fidelity: Optional[Any] = None  # edgeq.quant.fidelity.FidelityReport
+    fidelity: Optional[Any] = None  # edgeq.quant.fidelity.FidelityReport (of the file's default mode)
     note: str = ""
+    modes: Dict[str, Any] = field(default_factory=dict)  # mode -> FidelityReport (plain and refined)
 
     @property
     def gate(self) -> Optional[Dict[str, Any]]:
@@ -115,10 +131,18 @@ class CalibrationResult:
         lines = [
             f"wrote {self.path} (int8-qdq, target {c['target']}, {self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s)",
             f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method {c['method']}, "
-            f"per-channel {'on' if c['per_channel'] else 'off'}, activations {c['activations']}, "
+            f"per-channel {'on' if c['per_channel'] else 'off'}, activations {c['activations']}, weights {c.get('weights', 'int8-sym')}, "
+            f"calibrated on int8 class {c.get('int8_class', '?')}, "
             f"float nodes {c['excluded_nodes'] or 'none'}",
             f"QDQ: {c['quantize_nodes']} QuantizeLinear, {c['dequantize_nodes']} DequantizeLinear",
         ]
+        r = self.info.get("refine")
+        if r:
+            how = (f"adaptive (bound {r['bound']:.4g} = largest rotation gap of {r['bound_states']} held-out states)"
+                   if r["default"] == "adaptive" else f"the {r['default_k']} best rotations")
+            lines.append(f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)")
+        if self.modes:
+            lines.append(modes_table(self.modes))
         if self.fidelity is not None:
             lines.append(self.fidelity.describe())
         if self.gate is not None:
@@ -126,6 +150,15 @@ class CalibrationResult:
         if self.note:
             lines.append(self.note)
         return "\n".join(lines)
+
+
+def modes_table(modes: Dict[str, Any]) -> str:
+    """One line per mode: top-1, near, regret p99, rotations re-scored (plain text, any width)."""
+    lines = [f"{'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}"]
+    for name, r in modes.items():
+        lines.append(f"{name:<18}{100 * r.top1:7.1f}%{100 * r.near:7.1f}%{100 * r.regret_p99:11.3f}%"
+                     f"{r.rescored_mean:8.2f}/{r.rescored_max:<2}")
+    return "\n".join(lines)
 
 
 def gate_text(gate: Dict[str, Any]) -> str:
@@ -141,19 +174,8 @@ def default_output(model: Union[str, Path]) -> Path:
 
 def resolve_source(data: Union[None, str, Path, HeightmapSource], spec: ModelSpec, count: int, seed: int) -> HeightmapSource:
     """The given source, a policy-state ``.npz``, a folder's source (a VPG log: its executed states),
-    or (None / ``synth``) ``count`` synthetic tabletops of ``seed``."""
-    if isinstance(data, HeightmapSource):
-        return data
-    if data is None or str(data) == "synth":
-        return SynthSource(count, seed, spec.heightmap_size, spec.resolution, spec.workspace)
-    from ..data.policy_states import executed_states, load_cache
-
-    if Path(data).suffix == ".npz" and Path(data).is_file():  # a policy-state cache
-        states = load_cache(Path(data))
-        if states is None:
-            raise EdgeqError(f"'{data}' is not a policy-state file")
-        return states
-    return executed_states(open_source(data))
+    or (None / ``synth``) ``count`` synthetic tabletops of ``seed``: :func:`edgeq.data.calibration_source`."""
+    return calibration_source(data, spec, count, seed)
 
 
 def head_nodes(proto: onnx.ModelProto) -> List[str]:
@@ -178,14 +200,11 @@ def conv_nodes(proto: onnx.ModelProto) -> List[str]:
 
 
 def validate_items(source: HeightmapSource, indices: Sequence[int], spec: ModelSpec, progress: bool) -> None:
-    """Read every chosen heightmap once, so a bad file fails before minutes of calibration."""
-    base = source.source if isinstance(source, Subset) else source
-    if isinstance(base, SynthSource) or hasattr(base, "colors"):  # generated or already in memory
-        return
-    with progress_bar("checking heightmaps", len(indices), progress) as advance:
-        for i in indices:
-            source.check(i, spec.heightmap_size)
-            advance(1)
+    """Read every chosen heightmap once, so a bad file fails before minutes of calibration: the
+    checks ``Runtime.step`` makes (size, dtype, depth in metres), :func:`edgeq.data.checks.check_heightmaps`."""
+    from ..data.checks import check_heightmaps
+
+    check_heightmaps(source, indices, spec, progress)
 
 
 def check_inputs(model: Path, output: Optional[Union[str, Path]], options: CalibrationOptions) -> Tuple[ModelSpec, Dict[str, Any], Path]:
@@ -199,7 +218,61 @@ def check_inputs(model: Path, output: Optional[Union[str, Path]], options: Calib
         raise EdgeqError(f"output '{out}' must end in .onnx")
     if out.resolve() == model.resolve():
         raise EdgeqError(f"output '{out}' would overwrite the input model; choose another path")
+    from ..runtime.refine import parse_refine
+
+    parse_refine(options.refine, spec.num_rotations)
+    if refine_on(options):
+        twin_copy(model, out, check_only=True)
     return spec, info, out
+
+
+def refine_on(options: CalibrationOptions) -> bool:
+    """Whether the INT8 file names its float twin (every --refine but 0 / off)."""
+    return str(options.refine).strip().lower() not in ("0", "off")
+
+
+def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[Path]:
+    """The float twin lives beside the INT8 file under the fp32 file's name: nothing to do when the
+    output is beside the input; else a copy (``check_only``: only check it can be made). A different
+    file of that name there is refused, never overwritten; ONNX files with external weights are
+    not copied (write the INT8 file beside them)."""
+    dest = output.parent / model.name
+    if dest.resolve() == model.resolve():
+        return None
+    if dest.exists():
+        if dest.is_file() and file_sha256(dest) == file_sha256(model):
+            return None
+        raise EdgeqError(f"'{dest}' exists and is not '{model}'; the INT8 file's float twin goes there under that name: "
+                         "choose another output folder, or --refine 0 for no twin")
+    proto = onnx.load(str(model), load_external_data=False)
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
+        raise EdgeqError(f"'{model}' keeps its weights in external files; write the INT8 file beside it "
+                         "(its float twin) or give --refine 0")
+    if check_only:
+        return None
+    with atomic_path(dest) as tmp:
+        tmp.write_bytes(model.read_bytes())
+    return dest
+
+
+def refine_info(model: Path, options: CalibrationOptions, gaps: Optional[List[float]], spec: ModelSpec) -> Dict[str, Any]:
+    """The ``refine`` entry of an INT8 file: its float twin (name, sha256) and the adaptive bound:
+    the largest rotation gap on the held-out states (None without held-out states: then the
+    file's default is the 4 best rotations)."""
+    from ..runtime.refine import bound_from_gaps, parse_refine
+
+    word, k = parse_refine(options.refine, spec.num_rotations)
+    entry: Dict[str, Any] = {"float_model": model.name, "float_sha256": file_sha256(model)}
+    if gaps:
+        g = np.asarray(gaps, dtype=np.float64)
+        entry.update(bound=bound_from_gaps(g), bound_states=int(g.size),
+                     gap_p50=float(np.percentile(g, 50)), gap_p95=float(np.percentile(g, 95)),
+                     gap_p99=float(np.percentile(g, 99)))
+    if word == "fixed" or not gaps:
+        entry.update(default="fixed", default_k=k or 4)
+    else:
+        entry.update(default="adaptive")
+    return entry
 
 
 def calibration_states(data: Any, model: Path, spec: ModelSpec, options: CalibrationOptions,
@@ -253,7 +326,8 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
     new_info["calibration"] = {
         "method": options.method, "images": len(calib[1]), "seed": options.seed,
         "per_channel": options.per_channel, "activations": options.act_type, "target": options.target,
-        "weights": "int8-sym", "data": calib[0].description, "excluded_nodes": excluded,
+        "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym", "reduce_range": options.reduce_range,
+        "int8_class": int8_class(), "data": calib[0].description, "excluded_nodes": excluded,
         "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
         "quantize_nodes": n_q, "dequantize_nodes": n_dq,
         "onnxruntime": _ort_version(), "fp32_sha256": file_sha256(model),
@@ -287,14 +361,21 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
             "top1": report.top1, "regret_p99": report.regret_p99, "images": report.images, "checks": checks}
 
 
-def measure(model: Path, candidate: Path, held: States, progress: bool, label: str, backend_b: Optional[str] = None) -> Any:
-    """Decision fidelity of ``candidate`` (reported as ``label``) against the fp32 ``model`` on the held-out states."""
+def fidelity_summary(report: Any) -> Dict[str, Any]:
+    """The figures of a fidelity report an INT8 file keeps in its metadata."""
+    return report.summary()
+
+
+def measure_modes(model: Path, candidate: Path, held: States, progress: bool, label: str,
+                  backend_b: Optional[str] = None) -> Tuple[Dict[str, Any], List[float]]:
+    """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states, plain and
+    refined (:meth:`edgeq.quant.fidelity.Reference.modes`), and the states' rotation gaps."""
     from .fidelity import Reference, Side
 
     a, b = Side(model), Side(candidate, backend_b)
     try:
         ref = Reference(a, held[0], held[1], progress)
-        return ref.against(b, label, b.backend_name, progress)
+        return ref.modes(b, label, b.backend_name, progress=progress)
     finally:
         a.close()
         b.close()
@@ -305,12 +386,12 @@ def write_model(proto: onnx.ModelProto, spec: ModelSpec, info: Dict[str, Any], o
     set_metadata(proto, spec, info)
     with atomic_path(output) as tmp:
         onnx.save(proto, str(tmp))
-        _check_runs(tmp, spec, info.get("input_name", INPUT_NAME))
+        check_runs(tmp, spec, info.get("input_name", INPUT_NAME))
 
 
 def calibrate(
     model: Union[str, Path],
-    data: Union[None, str, Path, HeightmapSource] = None,
+    data: Union[None, str, Path, HeightmapSource] = "sim",
     options: CalibrationOptions = CalibrationOptions(),
     output: Optional[Union[str, Path]] = None,
     progress: bool = False,
@@ -323,20 +404,36 @@ def calibrate(
     with tempfile.TemporaryDirectory(prefix="edgeq-calib-") as tmpdir:
         pre = preprocess_model(model, Path(tmpdir))
         qdq = Path(tmpdir) / "candidate.onnx"
-        excluded = quantize_candidate(pre, qdq, calib, spec, options, info.get("input_name", INPUT_NAME), progress)
+        from ..resume import forget_ranges, ranges_cache  # ranges kept beside the output: a rerun resumes
+
+        excluded = quantize_candidate(pre, qdq, calib, spec, options, info.get("input_name", INPUT_NAME), progress,
+                                      cache=ranges_cache(model, output, calib, options))
         proto = onnx.load(str(qdq))
         new_info = calibration_info(model, info, proto, calib, held, options, excluded)
-        report = None
+        report, reports, gaps = None, {}, None
         if held is not None:
             set_metadata(proto, spec, new_info)
             onnx.save(proto, str(qdq))
-            report = measure(model, qdq, held, progress, str(output))
-            new_info["fidelity"] = {k: getattr(report, k) for k in ("images", "top1", "near", "regret_p99", "source")}
+            reports, gaps = measure_modes(model, qdq, held, progress, str(output))
+            report = reports["int8"]
+            new_info["fidelity"] = fidelity_summary(report)
+        if refine_on(options):
+            new_info["refine"] = refine_info(model, options, gaps, spec)
+            if reports:
+                new_info["fidelity_refined"] = {m: fidelity_summary(r) for m, r in reports.items() if m != "int8"}
+                default = "refine adaptive" if new_info["refine"]["default"] == "adaptive" else f"refine k={new_info['refine']['default_k']}"
+                report = reports.get(default, report)
+        if report is not None:
             gate = fidelity_gate(report, options)
             if gate is not None:
+                gate["mode"] = report.mode
                 new_info["fidelity_gate"] = gate
+        if refine_on(options):
+            twin_copy(model, output)
     write_model(proto, spec, new_info, output)
+    forget_ranges(output)
     result = CalibrationResult(output, spec, new_info, time.perf_counter() - t0, report)
+    result.modes = reports
     if held is None and options.heldout:
         result.note = f"fidelity skipped: all {len(calib[0])} heightmaps of {calib[0].description} went into calibration"
     return result
@@ -352,4 +449,6 @@ def result_dict(result: CalibrationResult) -> Dict[str, Any]:
     d: Dict[str, Any] = {"path": str(result.path), "seconds": result.seconds, "info": result.info}
     if result.fidelity is not None:
         d["fidelity"] = asdict(result.fidelity)
+    if result.modes:
+        d["modes"] = {m: asdict(r) for m, r in result.modes.items()}
     return json.loads(json.dumps(d))

@@ -16,11 +16,17 @@ any backend of the table (``edgeq.runtime.backends.create``: ``ort-fp32``, ``ort
 - max / mean ``|Q_A - Q_B|`` over the full ``(2, K, H, W)`` volume.
 
 Top-1 and near come with a 95 % Wilson interval, the regret p99 with a bootstrap interval.
-Torch-free.
+
+Refined INT8 (:mod:`edgeq.runtime.refine`): :meth:`Reference.modes` judges one INT8 file in
+several modes from a single INT8 pass per heightmap: plain, the k best rotations re-scored, and
+adaptive with a bound set on the *other* half of the states (two-fold cross-fitting, so the
+bound never judges the states it was measured on). The float maps of the re-scored rotations
+are A's own (A is the float twin), taken from A's reference pass. Torch-free.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +61,8 @@ class StateStats:
     abs_sum: float
     rel_mean: float
     cells: int
+    rescored: int = 0  # rotations the float twin re-scored (refined modes)
+    gap: float = 0.0  # INT8 best minus the INT8 score of A's best rotation (Q units)
 
 
 @dataclass(frozen=True)
@@ -81,12 +89,18 @@ class FidelityReport:
     by_margin: List[Dict[str, Any]] = field(default_factory=list)  # margin bin -> n, top1, near, regret
     backend_a: str = ""
     backend_b: str = ""
+    mode: str = "int8"  # int8 (plain) | refine k=N | refine adaptive
+    rescored_mean: float = 0.0  # rotations re-scored by the float twin per step (refined modes)
+    rescored_max: int = 0
+    cpu: str = ""  # the CPU and its int8 class the figures were measured on
+    others: List[Dict[str, Any]] = field(default_factory=list)  # the same states in the other modes (summaries)
 
     def describe(self) -> str:
         lo, hi = self.top1_ci
+        mode = "" if self.mode == "int8" else f" [{self.mode}: {self.rescored_mean:.2f} rotations re-scored on average, max {self.rescored_max}]"
         lines = [
-            f"decision fidelity of {Path(self.b).name} ({self.backend_b}) vs {Path(self.a).name} ({self.backend_a}) "
-            f"on {self.images} held-out heightmaps ({self.source}):",
+            f"decision fidelity of {Path(self.b).name} ({self.backend_b}){mode} vs {Path(self.a).name} ({self.backend_a}) "
+            f"on {self.images} held-out heightmaps ({self.source}){' on ' + self.cpu if self.cpu else ''}:",
             f"  top-1 action agreement {100 * self.top1:.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f}), "
             f"near (same primitive+rotation, <= {NEAR_PX:g} px) {100 * self.near:.1f}% "
             f"(CI {100 * self.near_ci[0]:.1f}-{100 * self.near_ci[1]:.1f}), "
@@ -100,7 +114,18 @@ class FidelityReport:
                 f"{b['bin']}: {b['n']} states, top-1 {100 * b['top1']:.0f}%, near {100 * b['near']:.0f}%"
                 for b in self.by_margin if b["n"]),
         ]
+        if self.others:
+            lines.append(f"  {'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}")
+            for o in [self.summary()] + self.others:
+                lines.append(f"  {o['mode']:<18}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
+                             f"{o['rescored_mean']:8.2f}/{o['rescored_max']:<2}")
         return "\n".join(lines)
+
+    def summary(self) -> Dict[str, Any]:
+        """The headline figures (what an INT8 file keeps in its metadata)."""
+        keys = ("images", "top1", "near", "regret_p95", "regret_p99", "regret_max", "source", "mode",
+                "rescored_mean", "rescored_max", "cpu")
+        return {k: getattr(self, k) for k in keys}
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
@@ -195,15 +220,78 @@ class Reference:
         self.spec: ModelSpec = side.spec
         self.pre, self.post = Preprocessor(self.spec), Postprocessor(self.spec)
         self.decisions: List[Tuple[np.ndarray, Key]] = []
+        self.nets: List[np.ndarray] = []  # A's network output per heightmap (the float twin's maps)
         with progress_bar(f"reference decisions ({side.backend_name})", len(self.indices), progress) as advance:
             for i in self.indices:
-                act, coarse = self._decide(side, i)
+                net = np.asarray(side(self._batch(i)), dtype=np.float32)
+                act, coarse = self.post.decide(net, self._depth(i))
                 self.decisions.append((coarse, act.key()))
+                self.nets.append(net)
                 advance(1)
+
+    def _batch(self, i: int) -> np.ndarray:
+        color, depth = self.source.check(i, self.spec.heightmap_size)
+        return self.pre(color, depth)
+
+    def _depth(self, i: int) -> np.ndarray:
+        return self.source.check(i, self.spec.heightmap_size)[1]
 
     def _decide(self, side: Any, i: int) -> Tuple[Action, np.ndarray]:
         color, depth = self.source.check(i, self.spec.heightmap_size)
         return self.post.decide(side(self.pre(color, depth)), depth)
+
+    def modes(self, b: Any, label: str, backend_b: str = "", fixed: Sequence[int] = (1, 2, 4),
+              progress: bool = False, bound: Optional[float] = None,
+              twin: Any = None) -> Tuple[Dict[str, FidelityReport], List[float]]:
+        """Fidelity of INT8 model ``b`` plain, refined with the ``fixed`` k's and adaptive, from one
+        pass of ``b`` per heightmap; and each heightmap's rotation gap
+        (:func:`edgeq.runtime.refine.rotation_gap`), from which the stored bound is taken.
+
+        ``bound``: the adaptive bound to judge (an INT8 file's own); None: cross-fitted halves.
+        ``twin``: the float twin when it is not A (a :class:`Side`); None: A's own maps."""
+        from ..progress import progress_bar
+        from ..runtime.refine import RefinePolicy, bound_from_gaps, refined_decision, rotation_gap
+
+        n = len(self.indices)
+        nets8: List[np.ndarray] = []
+        with progress_bar(f"INT8 decisions ({label})", n, progress) as advance:
+            for i in self.indices:
+                nets8.append(np.asarray(b(self._batch(i)), dtype=np.float32))
+                advance(1)
+        gaps = [rotation_gap(self.post, self.post.unrotate(n8), key[1]) for n8, (_, key) in zip(nets8, self.decisions)]
+        K = self.spec.num_rotations
+        policies: List[Tuple[str, Any]] = [("int8", None)] + [(f"refine k={k}", [RefinePolicy("fixed", k)] * n) for k in fixed]
+        if bound is not None:
+            policies.append(("refine adaptive", [RefinePolicy("adaptive", K, float(bound))] * n))
+        elif n >= 2:  # adaptive: each half judged with the bound of the other half
+            halves = [bound_from_gaps(gaps[1::2]), bound_from_gaps(gaps[0::2])]
+            policies.append(("refine adaptive", [RefinePolicy("adaptive", K, halves[j % 2]) for j in range(n)]))
+        twin_nets = None
+        if twin is not None:
+            with progress_bar(f"float twin ({twin.backend_name})", n, progress) as advance:
+                twin_nets = []
+                for i in self.indices:
+                    twin_nets.append(np.asarray(twin(self._batch(i)), dtype=np.float32))
+                    advance(1)
+        reports: Dict[str, FidelityReport] = {}
+        for mode, per_state in policies:
+            stats: List[StateStats] = []
+            for j, i in enumerate(self.indices):
+                coarse_a, key_a = self.decisions[j]
+                depth = self._depth(i)
+                rescored = 0
+                if per_state is None:
+                    act_b, coarse_b = self.post.decide(nets8[j], depth)
+                else:
+                    net_a = self.nets[j] if twin_nets is None else twin_nets[j]
+                    act_b, coarse_b, rec = refined_decision(self.post, self._batch(i), nets8[j], lambda _x, _n=net_a: _n,
+                                                            per_state[j], depth, None, pad_to_full=True)
+                    rescored = len(rec.rotations)
+                s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
+                stats.append(dataclasses.replace(s, rescored=rescored, gap=gaps[j]))
+            reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
+                                      self.side.backend_name, backend_b, mode)
+        return reports, gaps
 
     def against(self, b: Any, label: str, backend_b: str = "", progress: bool = False) -> FidelityReport:
         """Fidelity of ``b`` (a :class:`Side` or any ``batch -> (K, 2, o, o)`` callable) against A."""
@@ -218,7 +306,8 @@ class Reference:
         return summarize(str(self.side.path), label, self.source.description, stats, self.side.backend_name, backend_b)
 
 
-def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: str = "", backend_b: str = "") -> FidelityReport:
+def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: str = "", backend_b: str = "",
+              mode: str = "int8") -> FidelityReport:
     """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
     if not stats:
         raise EdgeqError("no heightmaps to compare")
@@ -241,7 +330,8 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
         top1_ci=wilson(int(top1.sum()), n), near_ci=wilson(int(near.sum()), n),
         regret_p99_ci=bootstrap_ci(r, lambda x: float(np.percentile(x, 99))),
         by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
-        backend_a=backend_a, backend_b=backend_b,
+        backend_a=backend_a, backend_b=backend_b, mode=mode,
+        rescored_mean=float(np.mean([s.rescored for s in stats])), rescored_max=int(max(s.rescored for s in stats)),
     )
 
 
@@ -285,10 +375,14 @@ def compare(
     backend_a: Optional[str] = None,
     backend_b: Optional[str] = None,
     cache_dir: Optional[Union[str, Path]] = None,
+    refine: Union[str, int] = "auto",
 ) -> FidelityReport:
     """Decision fidelity of model B against reference A on ``n_images`` heightmaps drawn with ``seed``.
 
     ``source``: see :func:`resolve_states`; the backends default to :func:`default_backend`.
+    ``refine``: for an INT8 B that names its float twin, the mode the headline figures are of
+    (``auto``: the file's default, as ``Runtime`` runs it; ``0``: plain INT8; ``k``: the k best
+    rotations); the report also lists plain, k = 1, 2, 4 and adaptive with the file's bound.
     """
     if not isinstance(n_images, int) or n_images < 1:
         raise EdgeqError(f"--images {n_images!r} must be a whole number >= 1")
@@ -298,11 +392,53 @@ def compare(
         same_contract(a, b)
         states = resolve_states(source, a_path, a.spec, n_images, seed, progress, cache_dir)
         indices = states.draw(n_images, seed) if len(states) != n_images else list(range(n_images))
+        from ..data.checks import check_heightmaps  # Runtime.step's checks, before any work
+
+        check_heightmaps(states, indices, a.spec, progress)
         ref = Reference(a, states, indices, progress)
-        return ref.against(b, str(b.path), b.backend_name, progress)
+        from ..runtime.refine import parse_refine, twin_entry
+
+        word, k = parse_refine(refine, a.spec.num_rotations)
+        entry = twin_entry(b.info, b.path.name) if str(b.info.get("precision", "")).startswith("int8") else None
+        if entry is None or word == "off":
+            if word not in ("off", "auto"):
+                raise EdgeqError(f"--refine {refine} needs an INT8 file that names its float twin; '{b.path.name}' does not")
+            return ref.against(b, str(b.path), b.backend_name, progress)
+        return _refined_report(ref, a, b, entry, word, k, progress)
     finally:
         a.close()
         b.close()
+
+
+def _refined_report(ref: Reference, a: Side, b: Side, entry: Dict[str, Any], word: str, k: int, progress: bool) -> FidelityReport:
+    """The headline report of B's refine mode, with the other modes' summaries attached."""
+    from ..fileio import file_sha256
+    from ..runtime.refine import open_twin
+
+    twin = None
+    if file_sha256(a.path) != entry["float_sha256"]:  # judge B's own twin, not A
+        twin = Side.__new__(Side)
+        twin.path, twin.backend_name = b.path.parent / entry["float_model"], "auto"
+        twin.backend = open_twin(b.path, entry, b.spec, b.backend_name, "ort-fp32")
+        twin.spec, twin.info = b.spec, {"precision": "fp32"}
+    try:
+        fixed = sorted({1, 2, 4} | ({k} if word == "fixed" else set()))
+        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.get("bound"), twin)
+    finally:
+        if twin is not None:
+            twin.close()
+    if word == "fixed":
+        main = f"refine k={k}"
+    elif word == "adaptive" or entry.get("default") == "adaptive":
+        if "refine adaptive" not in reports:
+            raise EdgeqError(f"'{b.path.name}' has no measured adaptive bound; give --refine k")
+        main = "refine adaptive"
+    else:
+        main = f"refine k={int(entry.get('default_k', 4))}"
+        if main not in reports:
+            reports.update(ref.modes(b, str(b.path), b.backend_name, (int(entry.get("default_k", 4)),), progress)[0])
+    head = reports[main]
+    return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])
 
 
 def compare_cli(a_path: Union[str, Path], b_path: Union[str, Path], data: Any, n_images: int, seed: int,

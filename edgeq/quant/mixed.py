@@ -8,7 +8,7 @@ interleaved with the all-INT8 and fp32 files). Activation ranges are computed on
 by every variant (ORT's calibration cache), and the fp32 decisions are computed once, so each
 variant costs one INT8 pass over the held-out states.
 
-Written by hand over ORT's quantizer rather than NNCF: measured in DESIGN.md section 10, NNCF's
+Written by hand over ORT's quantizer rather than NNCF: measured in docs/design.md §6.3, NNCF's
 PTQ gave the same top-1 as ORT's percentile ranges on this network, and ``nodes_to_exclude``
 is all the search needs. The output stays a QDQ ONNX (ORT, OpenVINO, TensorRT explicit).
 """

@@ -23,6 +23,7 @@ from onnxruntime.quantization import (
 
 from ..data import HeightmapSource
 from ..errors import EdgeqError
+from ..runtime.calibration import CalibrationBatches
 from ..runtime.onnx_meta import INPUT_NAME
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
@@ -32,7 +33,10 @@ CHUNK = 8  # heightmaps per calibrator pass: bounds the intermediate outputs kep
 
 
 class HeightmapCalibrationReader(CalibrationDataReader):
-    """Rewindable ORT data reader: one ``(K, 4, R, R)`` batch per heightmap, as inference feeds it."""
+    """Rewindable ORT data reader: one ``(K, 4, R, R)`` batch per heightmap, as inference feeds it.
+
+    A thin adapter (``get_next`` / ``rewind``) over the one feeder
+    :class:`edgeq.runtime.calibration.CalibrationBatches`."""
 
     def __init__(
         self,
@@ -42,33 +46,27 @@ class HeightmapCalibrationReader(CalibrationDataReader):
         input_name: str = INPUT_NAME,
         on_image: Optional[Callable[[int], None]] = None,
     ) -> None:
-        self.source = source
-        self.indices = [int(i) for i in indices]
+        self.batches = CalibrationBatches(source, Preprocessor(spec), indices=indices)
         self.spec = spec
-        self.pre = Preprocessor(spec)
         self.input_name = input_name
         self.on_image = on_image
-        self.set_range(0, len(self.indices))
 
     def get_next(self) -> Optional[Dict[str, np.ndarray]]:
-        if self.pos >= self.end:
+        batch = self.batches.next_batch()  # a fresh array each time: ORT may keep references
+        if batch is None:
             return None
-        color, depth = self.source.check(self.indices[self.pos], self.spec.heightmap_size)
-        self.pos += 1
-        batch = self.pre(color, depth)  # a fresh array each time: ORT may keep references
         if self.on_image is not None:
             self.on_image(1)
         return {self.input_name: batch}
 
     def rewind(self) -> None:
-        self.pos = self.start
+        self.batches.reset()
 
     def __len__(self) -> int:
-        return len(self.indices)
+        return len(self.batches)
 
     def set_range(self, start_index: int, end_index: int) -> None:
-        self.start, self.end = int(start_index), min(int(end_index), len(self.indices))
-        self.pos = self.start
+        self.batches.set_range(start_index, end_index)
 
 
 def compute_ranges(pre: Path, reader: HeightmapCalibrationReader, options: Any, workdir: Path) -> Any:
@@ -111,8 +109,14 @@ def quantize_qdq(
     from onnxruntime.quantization import save_tensors_data
 
     cache = cache or out.with_name(out.stem + ".ranges.json")
-    if not cache.exists():
-        save_tensors_data(compute_ranges(pre, reader, options, out.parent), cache)
+    if not cache.exists():  # computed in the work folder, then put in place atomically (edgeq.resume)
+        from ..fileio import atomic_path
+
+        fresh = out.with_name(out.stem + ".ranges.new.json")
+        save_tensors_data(compute_ranges(pre, reader, options, out.parent), fresh)
+        with atomic_path(cache) as tmp:
+            tmp.write_bytes(fresh.read_bytes())
+        fresh.unlink()
     sym = options.act_type == "int8-sym"
     with contextlib.redirect_stdout(io.StringIO()):
         quantize_static(
@@ -123,6 +127,9 @@ def quantize_qdq(
             per_channel=options.per_channel,
             activation_type=QuantType.QInt8 if sym else QuantType.QUInt8,
             weight_type=QuantType.QInt8,
+            # 7-bit weights [-64, 64] (options.reduce_range): no u8 x s8 pair sum can pass int16 on
+            # CPUs without VNNI (255 * 64 * 2 = 32640 <= 32767); see edgeq.runtime.cpu
+            reduce_range=bool(getattr(options, "reduce_range", False)),
             nodes_to_exclude=list(excluded),
             calibrate_method=METHODS[options.method],
             extra_options={"ActivationSymmetric": sym, "WeightSymmetric": True},
@@ -130,7 +137,7 @@ def quantize_qdq(
         )
 
 
-def _check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
+def check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
     """The quantized model loads in ONNX Runtime and returns the K coarse maps of one decision batch."""
     import onnxruntime as ort
 

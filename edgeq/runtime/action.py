@@ -23,6 +23,8 @@ class Action:
     pixel: Tuple[int, int]  # (row, col) in the heightmap
     q: float
     position: Tuple[float, float, float]  # metres, robot frame
+    #: rotations the float twin re-scored in a refined INT8 step, best INT8 score first; () otherwise
+    rescored: Tuple[int, ...] = ()
 
     @property
     def primitive_index(self) -> int:
@@ -42,9 +44,6 @@ class Action:
         """(primitive index, rotation, row, col): what "the same action" means."""
         return (self.primitive_index, self.rotation, self.pixel[0], self.pixel[1])
 
-    def same_as(self, other: Action) -> bool:
-        return other is not None and self.key() == other.key()
-
     def to_dict(self) -> dict:
         return {
             "primitive": self.primitive,
@@ -53,4 +52,5 @@ class Action:
             "pixel": list(self.pixel),
             "q": self.q,
             "position": list(self.position),
+            **({"rescored": list(self.rescored)} if self.rescored else {}),
         }

@@ -12,13 +12,16 @@ smoothed so the motion has no jumps. What robot code writes::
                 controller.follow(d.smoothed.position, d.smoothed.angle_deg)
         print(loop.stats_text())
 
-Threads: a *grabber* pulls frames from the source (a callable or an iterator that blocks until
-the camera's next frame) into a one-frame slot; a *worker* takes the slot's frame, runs the
-runtime and publishes a :class:`Decision`. A frame that arrives while the slot is still full
-replaces it: the replaced one is dropped and counted, so the worker always decides on the newest
-frame and never falls behind the camera. Without a source, :meth:`ClosedLoop.submit` fills the
-slot (e.g. from a ROS callback). An error in the source, the runtime or the callback stops the
-loop and is raised again in the caller by the next :meth:`latest` / :meth:`wait` / :meth:`stop`.
+Two parts, each in its own module: the thread machinery (:mod:`edgeq.runtime.loop_threads`: a
+*grabber* pulls frames from the source into a one-frame slot, a *worker* decides on the slot's
+newest frame, a frame that arrives while the slot is full replaces it and is counted as dropped;
+runs have generations, so ``stop()`` then ``start()`` never runs two grabbers on one source) and
+the target choice (:mod:`edgeq.runtime.loop_target`: heightmap, runtime step, raw and smoothed
+target). Without a source, :meth:`ClosedLoop.submit` fills the slot (e.g. from a ROS callback).
+An error in the source, the runtime or the callback stops the loop and is raised again in the
+caller by the next :meth:`latest` / :meth:`wait` / :meth:`stop`. Every frame is checked when it
+is made (:class:`Frame`): a finite stamp, and for a camera frame intrinsics and pose refused as
+``Runtime.step_camera`` refuses them.
 
 While running, the loop owns the runtime (do not step it from another thread). Each decision
 ignores the runtime's "no exact repeat" rule (``previous=None``): a still block must keep its
@@ -28,20 +31,35 @@ target. ``track="grasp"`` (the paper's) follows the best grasp even when a push 
 
 from __future__ import annotations
 
-import threading
+import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
 from .action import Action
-from .filters import Smoothing, TargetFilter
+from .bounds import MAX_STAMP, MAX_STATS_WINDOW, whole
+from .filters import Smoothing
 from .loop_stats import LoopStats, format_summary
+from .loop_target import TRACK_MODES, Target, TargetChooser
+from .loop_threads import LatestFrameThreads
+
+__all__ = ["ClosedLoop", "Decision", "Frame", "Target", "TRACK_MODES", "as_frame"]
 
 Clock = Callable[[], float]
-TRACK_MODES = ("grasp", "best")
+
+
+def check_stamp(stamp: Any) -> float:
+    """A frame stamp as a finite float (NaN or inf would freeze the smoothed target for good)."""
+    try:
+        t = float(stamp)
+    except (TypeError, ValueError):
+        raise EdgeqError(f"frame stamp {stamp!r} is not accepted; expected a finite number of seconds") from None
+    if not math.isfinite(t) or abs(t) > MAX_STAMP:
+        raise EdgeqError(f"frame stamp {stamp!r} is not accepted; expected finite seconds, |stamp| <= {MAX_STAMP:g}")
+    return t
 
 
 @dataclass(frozen=True)
@@ -50,6 +68,9 @@ class Frame:
 
     ``stamp``: capture time in seconds on the loop's clock (``time.perf_counter`` by default; on
     Linux that clock is shared by all processes). ``meta`` travels to the decision untouched.
+    ``depth_scale``: metres per depth unit of a camera frame (VPG's camera_depth_scale.txt).
+    Checked when made: a finite stamp; a camera frame needs both intrinsics and pose, each
+    refused as ``Runtime.step_camera`` refuses them, and a finite depth scale > 0.
     """
 
     color: np.ndarray
@@ -58,21 +79,18 @@ class Frame:
     intrinsics: Optional[np.ndarray] = None
     pose: Optional[np.ndarray] = None
     meta: Any = None
+    depth_scale: float = 1.0
 
+    def __post_init__(self) -> None:
+        from .bounds import MAX_DEPTH_SCALE, finite
+        from .camera import check_camera
 
-@dataclass(frozen=True)
-class Target:
-    """What a controller follows: robot-frame position (m), angle (deg), primitive, Q value."""
-
-    position: Tuple[float, float, float]
-    angle_deg: float
-    primitive: str
-    q: float
-    stamp: float  # capture time of the frame it was decided on
-
-    def to_dict(self) -> Dict[str, Any]:
-        return {"position": list(self.position), "angle_deg": self.angle_deg, "primitive": self.primitive,
-                "q": self.q, "stamp": self.stamp}
+        object.__setattr__(self, "stamp", check_stamp(self.stamp))
+        if self.intrinsics is not None or self.pose is not None:
+            if self.intrinsics is None or self.pose is None:
+                raise EdgeqError("a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing")
+            check_camera(self.intrinsics, self.pose)
+            finite("depth_scale", self.depth_scale, 0.0, MAX_DEPTH_SCALE, lo_open=True, unit="metres per depth unit")
 
 
 @dataclass(frozen=True)
@@ -100,7 +118,7 @@ def as_frame(item: Any, clock: Clock) -> Frame:
     if isinstance(item, Frame):
         return item
     if isinstance(item, tuple) and len(item) in (2, 3):
-        stamp = float(item[2]) if len(item) == 3 else clock()
+        stamp = item[2] if len(item) == 3 else clock()
         return Frame(item[0], item[1], stamp)
     raise EdgeqError(
         f"frame source gave {type(item).__name__}; expected an edgeq Frame, (color, depth) or (color, depth, stamp)"
@@ -127,62 +145,42 @@ class ClosedLoop:
             if not hasattr(source, "__iter__"):
                 raise EdgeqError(f"frame source {type(source).__name__} is neither callable nor iterable")
             source = iter(source)
+        if not callable(clock):
+            raise EdgeqError(f"clock {clock!r} is not accepted; expected a function returning seconds")
         self.runtime = runtime
         self.source = source
         self.track = track
-        spec_layer = _spec_smoothing(runtime)
-        self.smoothing = Smoothing.resolve(spec_layer, smoothing)
+        self.smoothing = Smoothing.resolve(_spec_smoothing(runtime), smoothing)
         self.callback = callback
         self.clock = clock
-        self.stats = LoopStats(stats_window)
-        self._filter = TargetFilter(self.smoothing)
-        self._cond = threading.Condition()
-        self._threads: Tuple[threading.Thread, ...] = ()
-        self._stop = threading.Event()
-        self._pending: Optional[Tuple[Frame, int]] = None
-        self._latest: Optional[Decision] = None
-        self._error: Optional[BaseException] = None
-        self._error_raised = False
-        self._source_done = False
-        self._running = False
+        self.stats = LoopStats(whole("stats_window", stats_window, 1, MAX_STATS_WINDOW, "decisions"))
+        self._chooser = TargetChooser(runtime, track, self.smoothing)
+        self._threads = LatestFrameThreads(source, lambda item: as_frame(item, self.clock), self._decide,
+                                           self.stats, clock, self._on_start)
 
     # -- lifetime -------------------------------------------------------------------------------
-    def start(self) -> ClosedLoop:
-        """Start the threads (again after :meth:`stop`: figures, filter and last target restart)."""
-        with self._cond:
-            if self._running:
-                raise EdgeqError("this ClosedLoop is already running; stop() it before start()")
-            self._stop.clear()
-            self._pending, self._latest, self._error, self._error_raised = None, None, None, False
-            self._source_done = False
-            self._filter.reset()
-            self.stats.reset()
-            self.stats.started_at = self.clock()
-            self._running = True
-        threads = [threading.Thread(target=self._work, name="edgeq-loop-worker", daemon=True)]
-        if self.source is not None:
-            threads.append(threading.Thread(target=self._grab, name="edgeq-loop-grabber", daemon=True))
-        self._threads = tuple(threads)
-        for t in threads:
-            t.start()
+    def start(self, timeout: float = 5.0) -> ClosedLoop:
+        """Start the threads (again after :meth:`stop`: figures, filter and last target restart).
+
+        Refuses while running, and when the previous run's grabber is still blocked in the
+        source's read after ``timeout`` seconds (a second grabber on one source is never started)."""
+        self._threads.start(timeout)
         return self
+
+    def _on_start(self) -> None:
+        self._chooser.reset()
+        self.stats.reset()
+        self.stats.started_at = self.clock()
 
     def stop(self, timeout: float = 5.0, raise_error: bool = True) -> None:
         """Stop and join the threads; re-raises a worker error not yet raised in the caller.
 
-        A source blocked in its own read is left to finish in its daemon thread after ``timeout``.
+        A source blocked in its own read is left to finish in its daemon thread after ``timeout``;
+        what it returns then is dropped (its run is over).
         """
-        self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
-        for t in self._threads:
-            if t is not threading.current_thread():
-                t.join(timeout)
-        self._threads = ()
-        with self._cond:
-            self._running = False
+        self._threads.stop(timeout)
         if raise_error:
-            self._raise(once=True)
+            self._threads.raise_error(once=True)
 
     def __enter__(self) -> ClosedLoop:
         return self.start()
@@ -193,123 +191,40 @@ class ClosedLoop:
     @property
     def running(self) -> bool:
         """True while the worker runs (False after stop, an error or the end of the source)."""
-        return self._running and not self._stop.is_set() and any(t.is_alive() for t in self._threads)
+        return self._threads.running
 
     # -- input ----------------------------------------------------------------------------------
     def submit(self, color: Any, depth: Any = None, stamp: Optional[float] = None,
-               intrinsics: Optional[np.ndarray] = None, pose: Optional[np.ndarray] = None, meta: Any = None) -> None:
-        """Hand the loop a new frame (a :class:`Frame`, or its fields); replaces one not yet taken."""
+               intrinsics: Optional[np.ndarray] = None, pose: Optional[np.ndarray] = None, meta: Any = None,
+               depth_scale: float = 1.0) -> None:
+        """Hand the loop a new frame (a :class:`Frame`, or its fields); replaces one not yet taken.
+        A bad frame (stamp, intrinsics, pose) is refused here, in the caller, in one line."""
         if self.source is not None:
             raise EdgeqError("this ClosedLoop reads its own source; submit() is for a loop built without one")
-        self._raise()
+        self._threads.raise_error()
         frame = color if isinstance(color, Frame) else Frame(
-            color, depth, self.clock() if stamp is None else float(stamp), intrinsics, pose, meta)
-        self._put(frame)
-
-    def _put(self, frame: Frame) -> None:
-        with self._cond:
-            replaced = self._pending is not None
-            self.stats.frame_arrived(self.clock(), replaced)
-            self._pending = (frame, self.stats.frames)
-            self._cond.notify_all()
-
-    def _grab(self) -> None:
-        src = self.source
-        try:
-            while not self._stop.is_set():
-                try:
-                    item = next(src) if hasattr(src, "__next__") else src()  # type: ignore[operator,arg-type]
-                except StopIteration:
-                    item = None
-                if item is None:  # the source ended (an exhausted iterator, a callable's None)
-                    break
-                self._put(as_frame(item, self.clock))
-        except BaseException as e:  # noqa: BLE001 - handed to the caller, never swallowed
-            self._fail(e)
-        finally:
-            with self._cond:
-                self._source_done = True
-                self._cond.notify_all()
+            color, depth, self.clock() if stamp is None else stamp, intrinsics, pose, meta, depth_scale)
+        self._threads.put(frame)
 
     # -- the worker -----------------------------------------------------------------------------
-    def _work(self) -> None:
-        try:
-            while True:
-                with self._cond:
-                    while self._pending is None and not self._stop.is_set() and not self._source_done:
-                        self._cond.wait()
-                    if self._stop.is_set() or self._pending is None:
-                        return
-                    frame, number = self._pending
-                    self._pending = None
-                decision = self._decide(frame, number)
-                if self.callback is not None:
-                    self.callback(decision)
-        except BaseException as e:  # noqa: BLE001 - handed to the caller, never swallowed
-            self._fail(e)
-        finally:
-            with self._cond:
-                self._cond.notify_all()  # wake wait() callers: the loop ended
-
     def _decide(self, frame: Frame, number: int) -> Decision:
         taken = self.clock()
-        color, depth = frame.color, frame.depth
-        if frame.intrinsics is not None or frame.pose is not None:
-            color, depth = self._heightmap(frame)
-        action = self.runtime.step(color, depth, previous=None)
-        raw = self._raw_target(action, depth, frame.stamp)
-        pos, ang = self._filter(raw.position, raw.angle_deg, frame.stamp)
-        smoothed = Target(pos, ang, raw.primitive, raw.q, frame.stamp)
+        action, raw, smoothed = self._chooser(frame)
         ready = self.clock()
-        with self._cond:
+        with self._threads.cond:
             index = self.stats.decisions
             self.stats.decided(frame.stamp, taken, ready)
             d = Decision(index, raw, smoothed, action, frame.stamp, taken, ready, number, frame.meta)
-            self._latest = d
-            self._cond.notify_all()
+            self._threads.publish(d)
+        if self.callback is not None:
+            self.callback(d)
         return d
-
-    def _heightmap(self, frame: Frame) -> Tuple[np.ndarray, np.ndarray]:
-        """A camera frame's heightmap (what ``Runtime.step_camera`` builds), kept for the target's z."""
-        from .camera import from_rgbd
-
-        if frame.intrinsics is None or frame.pose is None:
-            raise EdgeqError("a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing")
-        spec = self.runtime.spec
-        color, depth = from_rgbd(frame.color, frame.depth, frame.intrinsics, frame.pose, spec.workspace, spec.resolution)
-        if depth.shape != tuple(spec.heightmap_size):
-            raise EdgeqError(f"workspace {spec.workspace} at {spec.resolution} m/px gives a {depth.shape} heightmap; "
-                             f"the model expects {tuple(spec.heightmap_size)}")
-        return color, depth
-
-    def _raw_target(self, action: Action, depth: np.ndarray, stamp: float) -> Target:
-        if self.track == "grasp" and action.primitive != "grasp":
-            post = self.runtime.postprocessor
-            key, q = post.best(self.runtime.last_coarse[1:2])  # the grasp maps only
-            action = post.action((1,) + tuple(key[1:]), q, depth)
-        angle = float(action.angle_deg) % self.smoothing.angle_period
-        return Target(tuple(float(v) for v in action.position), angle, action.primitive, float(action.q), stamp)  # type: ignore[arg-type]
-
-    # -- errors ---------------------------------------------------------------------------------
-    def _fail(self, e: BaseException) -> None:
-        with self._cond:
-            if self._error is None:
-                self._error = e
-            self._stop.set()
-            self._cond.notify_all()
-
-    def _raise(self, once: bool = False) -> None:
-        e = self._error
-        if e is None or (once and self._error_raised):
-            return
-        self._error_raised = True
-        raise e
 
     # -- output ---------------------------------------------------------------------------------
     def latest(self) -> Optional[Decision]:
         """The newest decision, or None before the first; never blocks. Raises a worker error."""
-        self._raise()
-        return self._latest
+        self._threads.raise_error()
+        return self._threads.latest
 
     @property
     def target(self) -> Optional[Target]:
@@ -325,38 +240,19 @@ class ClosedLoop:
     def wait(self, timeout: Optional[float] = None, after: Optional[int] = None) -> Optional[Decision]:
         """Block until a decision newer than index ``after`` (default: the current newest) exists.
 
-        Returns it, or None on timeout or when the loop ended without one. Raises a worker error.
+        Returns it, or None on timeout, after :meth:`stop`, or when the loop ended without one.
+        Raises a worker error, and an :class:`EdgeqError` before the first :meth:`start`.
         """
-        with self._cond:
-            last = self._latest.index if self._latest is not None else -1
-            want = last if after is None else after
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while self._error is None and (self._latest is None or self._latest.index <= want):
-                if self._stop.is_set() or (self._source_done and self._pending is None and not self._worker_busy()):
-                    break
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    break
-                self._cond.wait(left if left is not None else 0.1)
-        self._raise()
-        d = self._latest
-        return d if d is not None and d.index > want else None
-
-    def _worker_busy(self) -> bool:
-        return bool(self._threads) and self._threads[0].is_alive()
+        return self._threads.wait(timeout, after)
 
     def join(self, timeout: Optional[float] = None) -> bool:
         """Wait for the source to end and its last frame to be decided; True when it did."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        for t in self._threads:
-            t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
-        self._raise()
-        return not any(t.is_alive() for t in self._threads)
+        return self._threads.join(timeout)
 
     def stats_dict(self) -> Dict[str, Any]:
         """The loop's figures (``loop_stats``) with the runtime's per-stage timings under ``stages``."""
         stages = _stages(self.runtime)
-        with self._cond:
+        with self._threads.cond:
             return self.stats.summary(stages)
 
     def stats_text(self) -> str:

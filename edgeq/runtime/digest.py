@@ -3,17 +3,25 @@
 The digest is the SHA-256 of the serialized ``GraphProto`` (field 7 of ``ModelProto``: every
 weight, i.e. every initializer, and the nodes), stored under the metadata key
 :data:`GRAPH_DIGEST_KEY`, which lies outside the graph. It is read straight from the file's
-protobuf wire format (a dozen lines here), so the robot needs no onnx package. A flipped byte in
-any weight changes it; a file without the key (exported before digests, or by another tool) is
+protobuf wire format (a few dozen lines here), so the robot needs no onnx package. A flipped byte
+in any weight changes it; a file without the key (exported before digests, or by another tool) is
 accepted with a notice.
+
+Weights stored outside the file (ONNX external data: a tensor whose ``data_location`` is
+EXTERNAL, its bytes at ``location`` / ``offset`` / ``length`` in a file beside the model) are
+covered too: after the graph's bytes, the digest takes, for every external tensor in graph order
+(initializers, sparse initializers, node attributes and subgraphs), its location, offset and
+length and the SHA-256 of those bytes. A file without external data has the same digest as
+before. A location outside the model's folder (absolute, ``..``) is refused.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import os
 from pathlib import Path
-from typing import Any, Dict, Set, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Set, Tuple, Union
 
 from ..errors import EdgeqError
 
@@ -63,13 +71,146 @@ def graph_bytes(data: Union[bytes, memoryview]) -> memoryview:
     raise ValueError("no graph")
 
 
-def graph_sha256(data: Union[bytes, memoryview]) -> str:
-    return hashlib.sha256(graph_bytes(data)).hexdigest()
+def _fields(view: memoryview) -> Iterator[Tuple[int, int, Any]]:
+    """(field, wire type, value) of one message: an int for varints, a memoryview for bytes."""
+    i = 0
+    while i < len(view):
+        key, i = _varint(view, i)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _varint(view, i)
+        elif wire == 1:
+            value, i = view[i : i + 8], i + 8
+        elif wire == 5:
+            value, i = view[i : i + 4], i + 4
+        elif wire == 2:
+            n, i = _varint(view, i)
+            if i + n > len(view):
+                raise ValueError("truncated field")
+            value, i = view[i : i + n], i + n
+        else:
+            raise ValueError(f"wire type {wire}")
+        if i > len(view):
+            raise ValueError("truncated field")
+        yield field, wire, value
 
 
-def seal(proto: Any) -> str:
-    """Store the graph digest in an ``onnx.ModelProto``'s metadata (replacing any); returns it."""
-    digest = graph_sha256(proto.SerializeToString())
+# field numbers (onnx.proto3) of the messages that hold tensors
+_GRAPH_NODE, _GRAPH_INIT, _GRAPH_SPARSE = 1, 5, 15
+_NODE_ATTR = 5
+_ATTR_T, _ATTR_G, _ATTR_TENSORS, _ATTR_GRAPHS, _ATTR_SPARSE, _ATTR_SPARSES = 5, 6, 10, 11, 22, 23
+_SPARSE_VALUES, _SPARSE_INDICES = 1, 2
+_TENSOR_EXTERNAL, _TENSOR_LOCATION, _TENSOR_NAME = 13, 14, 8
+_EXTERNAL = 1  # TensorProto.DataLocation.EXTERNAL
+MAX_GRAPH_NESTING = 32  # subgraphs inside node attributes
+
+
+def _external(tensor: memoryview) -> Optional[Dict[str, str]]:
+    """A TensorProto's external-data entries (key -> value), or None when its data is inline."""
+    entries: Dict[str, str] = {}
+    location = 0
+    for f, w, v in _fields(tensor):
+        if f == _TENSOR_EXTERNAL and w == 2:
+            kv = {ff: bytes(vv).decode("utf-8", "replace") for ff, ww, vv in _fields(v) if ww == 2}
+            entries[kv.get(1, "")] = kv.get(2, "")
+        elif f == _TENSOR_LOCATION and w == 0:
+            location = v
+        elif f == _TENSOR_NAME and w == 2:
+            entries.setdefault("\0name", bytes(v).decode("utf-8", "replace"))
+    if location != _EXTERNAL and not any(k != "\0name" for k in entries):
+        return None
+    return entries
+
+
+def external_tensors(graph: memoryview, depth: int = 0) -> List[Dict[str, str]]:
+    """Every external tensor of a serialized graph, in order (subgraphs included)."""
+    if depth > MAX_GRAPH_NESTING:
+        raise ValueError(f"subgraphs nested deeper than {MAX_GRAPH_NESTING} levels")
+    out: List[Dict[str, str]] = []
+
+    def tensor(v: memoryview) -> None:
+        ext = _external(v)
+        if ext is not None:
+            out.append(ext)
+
+    def sparse(v: memoryview) -> None:
+        for f, w, x in _fields(v):
+            if f in (_SPARSE_VALUES, _SPARSE_INDICES) and w == 2:
+                tensor(x)
+
+    for f, w, v in _fields(graph):
+        if w != 2:
+            continue
+        if f == _GRAPH_INIT:
+            tensor(v)
+        elif f == _GRAPH_SPARSE:
+            sparse(v)
+        elif f == _GRAPH_NODE:
+            for nf, nw, attr in _fields(v):
+                if nf != _NODE_ATTR or nw != 2:
+                    continue
+                for af, aw, x in _fields(attr):
+                    if aw != 2:
+                        continue
+                    if af in (_ATTR_T, _ATTR_TENSORS):
+                        tensor(x)
+                    elif af in (_ATTR_SPARSE, _ATTR_SPARSES):
+                        sparse(x)
+                    elif af in (_ATTR_G, _ATTR_GRAPHS):
+                        out.extend(external_tensors(x, depth + 1))
+    return out
+
+
+def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
+    """``location offset length sha256`` of one external tensor's bytes in ``folder``."""
+    name = entry.get("\0name", "?")
+    loc = entry.get("location", "")
+    parts = Path(loc).parts
+    if not loc or os.path.isabs(loc) or ".." in parts or "\0" in loc:
+        raise ValueError(f"tensor '{name}' keeps its data at {loc!r}; accepted: a file inside the model's folder")
+    try:
+        offset = int(entry.get("offset", "0") or 0)
+        length = int(entry["length"]) if entry.get("length", "") != "" else -1
+    except ValueError:
+        raise ValueError(f"tensor '{name}': external offset/length {entry.get('offset')!r}/{entry.get('length')!r} are not whole numbers") from None
+    path = folder / loc
+    try:
+        size = path.stat().st_size
+        if offset < 0 or offset > size or (length >= 0 and offset + length > size):
+            raise ValueError(f"tensor '{name}' needs bytes {offset}..{offset + max(length, 0)} of '{loc}', which has {size}")
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            f.seek(offset)
+            left = size - offset if length < 0 else length
+            while left > 0:
+                chunk = f.read(min(left, 1 << 20))
+                if not chunk:
+                    break
+                h.update(chunk)
+                left -= len(chunk)
+    except OSError as e:
+        raise ValueError(f"tensor '{name}': cannot read its external data '{loc}': {e.strerror or e}") from None
+    return f"{loc}\0{offset}\0{length}\0{h.hexdigest()}\0".encode("utf-8")
+
+
+def graph_sha256(data: Union[bytes, memoryview], folder: Optional[Union[str, Path]] = None) -> str:
+    """The digest of a serialized model: its graph, then its external tensors' bytes (read from
+    ``folder``, the model file's folder; a model with external data needs it)."""
+    graph = graph_bytes(data)
+    h = hashlib.sha256(graph)
+    external = external_tensors(graph)
+    if external:
+        if folder is None:
+            raise ValueError("the model keeps weights in external data files; give the folder they are in")
+        for entry in external:
+            h.update(_external_bytes_digest(entry, Path(folder)))
+    return h.hexdigest()
+
+
+def seal(proto: Any, folder: Optional[Union[str, Path]] = None) -> str:
+    """Store the digest in an ``onnx.ModelProto``'s metadata (replacing any); returns it.
+    ``folder``: where the model's external data files are (only for a model that has some)."""
+    digest = graph_sha256(proto.SerializeToString(), folder)
     keep = [p for p in proto.metadata_props if p.key != GRAPH_DIGEST_KEY]
     del proto.metadata_props[:]
     for p in keep:
@@ -92,7 +233,7 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
             _log.warning(f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an integrity check")
         return False
     try:
-        actual = graph_sha256(path.read_bytes())
+        actual = graph_sha256(path.read_bytes(), path.parent)
     except ValueError as e:
         raise EdgeqError(f"'{path}' is not a well-formed ONNX file ({e})") from None
     if actual != stored:

@@ -31,6 +31,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError
+from .bounds import MAX_ANGLE_PERIOD, MAX_BETA, MAX_CUTOFF_HZ, finite
 
 Number = Union[float, np.ndarray]
 
@@ -57,12 +58,8 @@ class OneEuroParams:
 
     def __post_init__(self) -> None:
         for name in ("min_cutoff", "d_cutoff"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0 or not math.isfinite(v):
-                raise EdgeqError(f"One Euro {name} {v!r} is not accepted; expected a number > 0 (Hz)")
-        b = self.beta
-        if not isinstance(b, (int, float)) or isinstance(b, bool) or not b >= 0 or not math.isfinite(b):
-            raise EdgeqError(f"One Euro beta {b!r} is not accepted; expected a number >= 0")
+            finite(f"One Euro {name}", getattr(self, name), 0.0, MAX_CUTOFF_HZ, lo_open=True, unit="Hz")
+        finite("One Euro beta", self.beta, 0.0, MAX_BETA, unit="Hz per unit of speed")
 
     @classmethod
     def from_value(cls, value: Union[OneEuroParams, Mapping[str, Any], None], default: OneEuroParams) -> OneEuroParams:
@@ -102,9 +99,13 @@ class OneEuroFilter:
     def __call__(self, x: Union[float, Sequence[float], np.ndarray], t: float) -> Number:
         """Filter sample ``x`` taken at time ``t`` (seconds); returns the estimate.
 
-        A sample not later than the previous one (``t <= t_prev``) leaves the state unchanged.
+        A sample not later than the previous one (``t <= t_prev``) leaves the state unchanged. A
+        non-finite time or sample is refused (it would freeze or poison the estimate for good).
         """
+        t = finite("One Euro sample time", t, unit="seconds")
         v = np.asarray(x, dtype=np.float64)
+        if not np.isfinite(v).all():
+            raise EdgeqError(f"One Euro sample {v.tolist() if v.size <= 8 else v.shape} is not accepted; expected finite values")
         if self._x is None:
             self._x, self._dx, self._t = v.copy(), np.zeros_like(v), float(t)
             return _out(self._x)
@@ -136,9 +137,7 @@ class AngleFilter:
     """One Euro on an angle in degrees modulo ``period`` (180: parallel-jaw grasp symmetry)."""
 
     def __init__(self, params: Optional[OneEuroParams] = None, period: float = 180.0) -> None:
-        if not isinstance(period, (int, float)) or not period > 0:
-            raise EdgeqError(f"angle period {period!r} is not accepted; expected degrees > 0 (180 or 360)")
-        self.period = float(period)
+        self.period = finite("angle period", period, 0.0, MAX_ANGLE_PERIOD, lo_open=True, unit="degrees (180 or 360)")
         self._f = OneEuroFilter(params)
 
     @property
@@ -196,9 +195,8 @@ class Smoothing:
             unknown = sorted(set(layer) - {"position", "angle", "angle_period"})
             if unknown:
                 raise EdgeqError(f"unknown smoothing key(s) {unknown}; valid: angle, angle_period, position")
-            period = layer.get("angle_period", out.angle_period)
-            if not isinstance(period, (int, float)) or isinstance(period, bool) or not period > 0:
-                raise EdgeqError(f"smoothing angle_period {period!r} is not accepted; expected degrees > 0")
+            period = finite("smoothing angle_period", layer.get("angle_period", out.angle_period), 0.0,
+                            MAX_ANGLE_PERIOD, lo_open=True, unit="degrees (180 or 360)")
             out = cls(OneEuroParams.from_value(layer.get("position"), out.position),
                       OneEuroParams.from_value(layer.get("angle"), out.angle), float(period))
         return out

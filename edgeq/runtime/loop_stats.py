@@ -35,7 +35,9 @@ class LoopStats:
     """Counts and a rolling window of (capture, taken, ready) times, in seconds."""
 
     def __init__(self, window: int = 1000) -> None:
-        self.window = int(window)
+        from .bounds import MAX_STATS_WINDOW, whole
+
+        self.window = whole("stats_window", window, 1, MAX_STATS_WINDOW, "decisions")
         self.reset()
 
     def reset(self) -> None:

@@ -17,6 +17,7 @@ from typing import Any, Dict, Tuple, Union
 
 from ..errors import EdgeqError, first_line
 from . import digest
+from .bounds import MAX_JSON_BYTES, json_text
 from .spec import ONNX_SPEC_KEY, ModelSpec, check_io
 
 INFO_KEY = "edgeq.info"
@@ -43,7 +44,16 @@ def _session(path: Path, optimize: bool = False) -> Any:
 
 def read_metadata_map(path: Union[str, Path]) -> Dict[str, str]:
     """``metadata_props`` of an ONNX file, read with onnxruntime (no onnx package needed)."""
-    return dict(_session(Path(path)).get_modelmeta().custom_metadata_map)
+    return _metadata(_session(Path(path)), Path(path))
+
+
+def _metadata(sess: Any, path: Path) -> Dict[str, str]:
+    """The session's metadata map; bytes that are not UTF-8 are one line naming the file."""
+    try:
+        return dict(sess.get_modelmeta().custom_metadata_map)
+    except UnicodeDecodeError as e:
+        raise EdgeqError(f"'{path}': its metadata is not UTF-8 text ({e.reason} at byte {e.start}); "
+                         "expected the UTF-8 JSON edgeq export writes") from None
 
 
 def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSpec, Dict[str, Any]]:
@@ -51,11 +61,9 @@ def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSp
         raise EdgeqError(
             f"{where} carries no edgeq spec (metadata key '{ONNX_SPEC_KEY}'); export it with 'edgeq export CKPT'"
         )
-    spec = ModelSpec.from_json(props[ONNX_SPEC_KEY])
-    try:
-        info = json.loads(props.get(INFO_KEY, "{}"))
-    except ValueError as e:
-        raise EdgeqError(f"{where}: metadata '{INFO_KEY}' is not valid JSON: {e}") from None
+    spec_dict = json_text(props[ONNX_SPEC_KEY], f"{where}: metadata '{ONNX_SPEC_KEY}'", MAX_JSON_BYTES)
+    spec = ModelSpec.from_dict(spec_dict)
+    info = json_text(props.get(INFO_KEY, "{}"), f"{where}: metadata '{INFO_KEY}'", MAX_JSON_BYTES)
     if not isinstance(info, dict):
         raise EdgeqError(f"{where}: metadata '{INFO_KEY}' is a JSON {type(info).__name__}; expected an object")
     for key in ("precision", "input_name", "output_name"):
@@ -90,7 +98,7 @@ def read_spec(path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
     digest verified (:mod:`~edgeq.runtime.digest`); one-line error otherwise."""
     path = Path(path)
     sess = _session(path)
-    props = dict(sess.get_modelmeta().custom_metadata_map)
+    props = _metadata(sess, path)
     spec, info = parse_metadata(props, f"'{path}'")
     check_graph(sess, spec, info, f"'{path}'")
     digest.verify(path, props)

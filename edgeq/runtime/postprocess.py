@@ -1,4 +1,4 @@
-"""Network output -> Q maps -> action (DESIGN.md §2.6-2.7). Torch-free, Python 3.8 compatible.
+"""Network output -> Q maps -> action (docs/design.md §2.6-2.7). Torch-free, Python 3.8 compatible.
 
 The network returns ``(K, 2, o, o)`` coarse maps (o = 20) of the K rotated inputs. Each is
 rotated back (VPG's ``affine_grid`` matrix, nearest, zeros outside), upsampled bilinearly by
@@ -13,7 +13,7 @@ gives the exact argmax for a fraction of the work; the full maps are computed on
 
 from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -82,9 +82,25 @@ class Postprocessor:
         q = (cols @ self.Ay.T).reshape(p * k, w, h).transpose(0, 2, 1)
         return np.ascontiguousarray(q).reshape(p, k, h, w)
 
-    def best(self, coarse: np.ndarray, exclude: Optional[Tuple[int, int, int, int]] = None) -> Tuple[Tuple[int, int, int, int], float]:
-        """Argmax ``(p, k, row, col)`` of the full Q volume and its value, optionally excluding one index."""
-        cand = np.matmul(np.matmul(self.Ay_c, coarse), self.AxT_c)  # (2, K, nr, nc)
+    def candidates(self, coarse: np.ndarray) -> np.ndarray:
+        """``(2, k, nr, nc)``: the upsampled Q on the candidate rows and columns, where every
+        slice's maximum over the heightmap lies (see the module docstring)."""
+        return np.matmul(np.matmul(self.Ay_c, coarse), self.AxT_c)
+
+    def best(self, coarse: np.ndarray, exclude: Optional[Tuple[int, int, int, int]] = None,
+             rotations: Optional[Sequence[int]] = None) -> Tuple[Tuple[int, int, int, int], float]:
+        """Argmax ``(p, k, row, col)`` of the full Q volume and its value, optionally excluding one
+        index; ``rotations``: consider only these rotations (the float-re-scored ones)."""
+        if rotations is not None:
+            sel = np.asarray(rotations, dtype=np.intp)
+            if sel.size == 0:
+                raise EdgeqError("best() needs at least one rotation")
+            sub_exclude = None
+            if exclude is not None and int(exclude[1]) in set(sel.tolist()):
+                sub_exclude = (exclude[0], int(np.flatnonzero(sel == int(exclude[1]))[0]), exclude[2], exclude[3])
+            (p, j, r, c), value = self.best(np.ascontiguousarray(coarse[:, sel]), sub_exclude)
+            return (p, int(sel[j]), r, c), value
+        cand = self.candidates(coarse)  # (2, K, nr, nc)
         flat = int(np.argmax(cand))
         p, k, i, j = np.unravel_index(flat, cand.shape)
         key = (int(p), int(k), int(self.rows[i]), int(self.cols[j]))
@@ -106,13 +122,13 @@ class Postprocessor:
         return other_key, other_val
 
     def action(self, key: Tuple[int, int, int, int], q: float, depth: np.ndarray) -> Action:
-        """Build the Action for index ``(p, k, row, col)`` with VPG's robot position."""
+        """Build the Action for index ``(p, k, row, col)``; its position by ``target.action_position``."""
+        from .target import action_position, coarse_spacing
+
         p, k, row, col = key
         s = self.spec
-        (xmin, _), (ymin, _), (zmin, _) = s.workspace
-        x = col * s.resolution + xmin
-        y = row * s.resolution + ymin
-        z = float(depth[row, col]) + zmin
+        x, y, z = action_position(s.primitives[p], row, col, k * 360.0 / self.K, depth, s.workspace, s.resolution,
+                                  coarse_spacing(s.pad_size, self.o, s.align_corners))
         return Action(
             primitive=s.primitives[p],
             rotation=k,

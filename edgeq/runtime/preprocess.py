@@ -1,4 +1,4 @@
-"""Heightmap -> network input batch: normalise, pad, resample, 16 rotations (DESIGN.md §2.2-2.4).
+"""Heightmap -> network input batch: normalise, pad, resample, 16 rotations (docs/design.md §2.2-2.4).
 
 One implementation serves inference (``edgeq.Runtime``), calibration and training, so the network
 always sees exactly the same inputs. Torch-free, Python 3.8 compatible.
@@ -57,7 +57,7 @@ def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tupl
 class Preprocessor:
     """Turns one heightmap into the ``(K, 4, R, R)`` float32 batch of its K rotations.
 
-    The fast path (measured, DESIGN.md §2 conventions unchanged, bit-identical to a remap per
+    The fast path (measured, docs/design.md §2 conventions unchanged, bit-identical to a remap per
     plane): the normalised image lives in a reused ``(4, R, R)`` buffer whose padding is filled
     once; only rotations ``k < K/4`` are resampled with their nearest maps, the others are exact
     quarter turns of those (``cv2.rotate``/``cv2.flip``, ~3x cheaper than a remap), verified

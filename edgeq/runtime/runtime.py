@@ -1,12 +1,17 @@
 """``edgeq.Runtime``: heightmap in, action out, one batched network call per decision.
 
-What robot code embeds (DESIGN.md section 2)::
+What robot code embeds (docs/design.md §2)::
 
     rt = edgeq.Runtime("fcn-160-4l.int8.onnx")            # backend="auto": fastest available
     action = rt.step(color, depth)                         # uint8 (H,W,3) RGB, float (H,W) m
     action.primitive, action.position, action.angle_deg
     rt.stats["total"].p50, rt.last_q                       # timings; Q maps (2, K, H, W)
     rt.reset()                                             # new scene: forget the last action
+
+An INT8 file made by ``edgeq calibrate`` names its float twin (the fp32 model it came from); by
+default (``refine="auto"``) a step then re-scores the rotations the INT8 error could confuse
+with the twin and decides on the float maps (:mod:`edgeq.runtime.refine`), so the INT8 file
+decides like its fp32 policy. ``refine=0`` runs plain INT8; ``refine=k`` re-scores the k best.
 
 The model file carries its spec (``.onnx`` metadata or the ``.pt`` checkpoint), so nothing else
 is needed. A step: validate, normalise, pad, resample and rotate K ways (one ``(K,4,R,R)``
@@ -20,19 +25,23 @@ as serial calls (steps run one at a time). For parallel throughput build one Run
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Deque, Dict, List, Optional, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
 from . import backends as _backends
 from .action import Action
+from .bounds import max_heightmap_depth
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
+from .refine import RefinePolicy, Refined, open_twin, parse_refine, refined_decision, twin_entry
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -80,18 +89,51 @@ class Runtime:
         backend: str = "auto",
         threads: Optional[int] = None,
         stats_window: int = 1000,
+        refine: Union[str, int] = "auto",
+        refine_backend: str = "auto",
         **options: Any,
     ) -> None:
+        """``refine``: ``"auto"`` (adaptive re-scoring when the INT8 file names its float twin,
+        else none), ``"adaptive"``, ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
+        rotations); ``refine_backend``: the twin's backend (``auto``: TensorRT FP16 beside a
+        TensorRT INT8 model, else the fastest fp32 backend here). ``options``: the backend's."""
         self.model_path = _check_args(model_path, backend, stats_window)
+        if not isinstance(refine_backend, str):
+            raise EdgeqError(f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}")
         if options:
             _check_options(_backends.resolve(backend, self.model_path).name, options)
         self.backend, self.spec, self.file_info = _backends.create(backend, self.model_path, threads, **options)
+        self.float_backend: Any = None
         try:
             self.backend.verify()
+            self.refine_policy = self._open_refine(refine, refine_backend, threads)
         except BaseException:
             self.backend.close()
             raise
         self._setup(stats_window)
+
+    def _open_refine(self, refine: Any, refine_backend: str, threads: Optional[int]) -> RefinePolicy:
+        """The re-scoring policy of this file and ``refine``; opens the float twin when it is used."""
+        word, k = parse_refine(refine, self.spec.num_rotations)
+        precision = str(self.file_info.get("precision", "fp32"))
+        is_int8 = precision.startswith("int8")
+        entry = twin_entry(self.file_info, self.model_path.name) if is_int8 else None
+        self.refine_note = ""
+        if word == "off" or (word == "auto" and entry is None):
+            if is_int8 and word == "auto":
+                self.refine_note = "plain INT8: the file names no float twin (made with --refine 0 or by an older edgeq)"
+            return RefinePolicy("off")
+        if not is_int8:
+            raise EdgeqError(f"refine={refine!r} re-scores an INT8 model with its float twin; '{self.model_path.name}' is {precision}")
+        if entry is None:
+            raise EdgeqError(
+                f"'{self.model_path.name}' names no float twin to re-score with (made with --refine 0 or by an older "
+                "edgeq); re-run edgeq calibrate, or run plain INT8 with refine=0"
+            )
+        self.float_backend = open_twin(self.model_path, entry, self.spec, self.backend.name, refine_backend, threads)
+        if word == "fixed":
+            return RefinePolicy("fixed", k)
+        return RefinePolicy("adaptive", self.spec.num_rotations, float(entry["bound"]))
 
     @classmethod
     def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> Runtime:
@@ -103,9 +145,10 @@ class Runtime:
         rt = cls.__new__(cls)
         rt.model_path = Path(f"<{type(model).__name__}>")
         _check_args(rt.model_path, "torch", stats_window)
-        rt.backend = TorchBackend(rt.model_path, spec, threads, module=model)
+        rt.backend = TorchBackend(rt.model_path, spec, threads, loaded=model)
         rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
+        rt.float_backend, rt.refine_policy, rt.refine_note = None, RefinePolicy("off"), ""
         rt._setup(stats_window)
         return rt
 
@@ -117,12 +160,14 @@ class Runtime:
         self._timer = StepTimer(stats_window)
         self._coarse: Optional[np.ndarray] = None
         self._q: Optional[np.ndarray] = None
+        self.last_refined: Optional[Refined] = None
+        self._rescored: Deque[int] = collections.deque(maxlen=int(stats_window))
         self.previous_action: Optional[Action] = None
         self._closed = False
         ws = self.spec.workspace
         # VPG's heightmaps hold heights inside the workspace (points above zmax are dropped);
         # allow 10x that (sensor noise, stacked clutter), refuse what can only be a unit mix-up.
-        self.max_depth = max(10.0 * (ws[2][1] - ws[2][0]), 1.0)
+        self.max_depth = max_heightmap_depth(ws)  # edgeq.runtime.bounds: also calibration data's rule
 
     # -- the decision step --------------------------------------------------------------------
     def step(self, color: np.ndarray, depth: np.ndarray, previous: Any = REMEMBERED) -> Action:
@@ -156,11 +201,22 @@ class Runtime:
                     f"for '{self.model_path.name}'; the model or its quantization is broken"
                 )
             prev = self.previous_action if previous is REMEMBERED else previous
-            action, coarse = self.postprocessor.decide(net_out, depth, prev)
+            refine_s: Optional[float] = None
+            if self.refine_policy.active:
+                action, coarse, rec = refined_decision(
+                    self.postprocessor, batch, net_out, self.float_backend.infer, self.refine_policy, depth, prev,
+                    pad_to_full=not self.float_backend.any_batch,
+                )
+                action = dataclasses.replace(action, rescored=rec.rotations)
+                refine_s = rec.float_seconds
+                self.last_refined = rec
+                self._rescored.append(len(rec.rotations))
+            else:
+                action, coarse = self.postprocessor.decide(net_out, depth, prev)
             t3 = time.perf_counter()
             self._coarse, self._q = coarse, None
             self.previous_action = action
-            self._timer.record(t1 - t0, t2 - t1, t3 - t2)
+            self._timer.record(t1 - t0, t2 - t1, t3 - t2 - (refine_s or 0.0), refine_s)
             return action
 
     __call__ = step
@@ -172,13 +228,15 @@ class Runtime:
         intrinsics: np.ndarray,
         camera_pose: np.ndarray,
         previous: Any = REMEMBERED,
+        depth_scale: float = 1.0,
     ) -> Action:
-        """One decision on a camera frame: builds the heightmap (VPG get_heightmap) then steps."""
+        """One decision on a camera frame: builds the heightmap (VPG get_heightmap) then steps.
+        ``depth_scale``: metres per depth-image unit (VPG's camera_depth_scale.txt; 0.001 for mm)."""
         from .camera import from_rgbd
 
         self._check_open()
-        check_camera(intrinsics, camera_pose)
-        color, depth = from_rgbd(color_img, depth_img, intrinsics, camera_pose, self.spec.workspace, self.spec.resolution)
+        color, depth = from_rgbd(color_img, depth_img, intrinsics, camera_pose, self.spec.workspace,
+                                 self.spec.resolution, depth_scale)  # checks intrinsics, pose, scale
         if depth.shape != tuple(self.spec.heightmap_size):
             raise EdgeqError(
                 f"workspace {self.spec.workspace} at {self.spec.resolution} m/px gives a {depth.shape} heightmap; "
@@ -199,8 +257,19 @@ class Runtime:
     # -- results ------------------------------------------------------------------------------
     @property
     def last_coarse(self) -> Optional[np.ndarray]:
-        """``(2, K, o, o)`` coarse Q maps of the last step, in the heightmap frame."""
+        """``(2, K, o, o)`` coarse Q maps of the last step, in the heightmap frame (a refined step:
+        the float twin's maps on the re-scored rotations, ``last_refined.rotations``, INT8 elsewhere)."""
         return self._coarse
+
+    def refine_stats(self) -> Dict[str, Any]:
+        """The re-scoring stage over the stats window: mode, steps, rotations re-scored (mean, max)."""
+        counts = list(self._rescored)
+        out: Dict[str, Any] = {"mode": self.refine_policy.mode, "steps": len(counts)}
+        if self.refine_policy.mode == "adaptive":
+            out["bound"] = self.refine_policy.bound
+        if counts:
+            out.update(rotations_mean=float(np.mean(counts)), rotations_max=int(max(counts)))
+        return out
 
     @property
     def last_q(self) -> Optional[np.ndarray]:
@@ -222,20 +291,32 @@ class Runtime:
         return self._timer.samples(stage)
 
     def stats_text(self) -> str:
-        return self._timer.format()
+        text = self._timer.format()
+        r = self.refine_stats()
+        if r.get("steps"):
+            text += f"\nrefine      {r['mode']}: {r['rotations_mean']:.2f} of {self.spec.num_rotations} rotations re-scored on average (max {r['rotations_max']})"
+        return text
 
     def reset_stats(self) -> None:
         self._timer.reset()
+        self._rescored.clear()
 
     # -- lifetime -----------------------------------------------------------------------------
     def describe(self) -> str:
-        return f"{self.spec.arch} on {self.backend.describe()} ({self.model_path.name})"
+        text = f"{self.spec.arch} on {self.backend.describe()} ({self.model_path.name})"
+        if self.refine_policy.active:
+            text += f"; {self.refine_policy.describe()} on {self.float_backend.describe()}"
+        elif self.refine_note:
+            text += f"; {self.refine_note}"
+        return text
 
     def close(self) -> None:
         with self._lock:
             if not self._closed:
                 self._closed = True
                 self.backend.close()
+                if self.float_backend is not None:
+                    self.float_backend.close()
 
     def __enter__(self) -> Runtime:
         return self
@@ -248,19 +329,8 @@ class Runtime:
 
 
 def check_camera(intrinsics: Any, camera_pose: Any) -> None:
-    """Finite pinhole intrinsics with fx, fy > 0, and a finite rigid 4x4 camera-to-robot pose."""
-    try:
-        k = np.asarray(intrinsics, dtype=np.float64)
-        t = np.asarray(camera_pose, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise EdgeqError("intrinsics and camera_pose must be numeric arrays (3x3 and 4x4)") from None
-    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise EdgeqError(
-            f"intrinsics {k.tolist() if k.size <= 9 else k.shape} are not accepted; expected a finite 3x3 "
-            "pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)"
-        )
-    if t.shape != (4, 4) or not np.isfinite(t).all():
-        raise EdgeqError(f"camera_pose {t.shape} is not accepted; expected a finite 4x4 camera-to-robot transform")
-    rot = t[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3) or not np.allclose(t[3], (0, 0, 0, 1), atol=1e-6):
-        raise EdgeqError("camera_pose is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")
+    """Finite pinhole intrinsics with fx, fy > 0, and a finite rigid 4x4 camera-to-robot pose
+    (one implementation: :func:`edgeq.runtime.camera.check_camera`)."""
+    from .camera import check_camera as check
+
+    check(intrinsics, camera_pose)

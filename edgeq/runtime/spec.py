@@ -4,7 +4,7 @@ A :class:`ModelSpec` travels with the model: inside the edgeq checkpoint (``.pt`
 metadata (key ``edgeq.spec``, JSON), and beside TensorRT engines. The runtime reads nothing else,
 so an exported file alone is enough to turn a heightmap into an action.
 
-Defaults are VPG's simulation values (DESIGN.md section 2). Torch-free and Python 3.8 compatible:
+Defaults are VPG's simulation values (docs/design.md §2). Torch-free and Python 3.8 compatible:
 this module is on the robot's runtime path.
 """
 

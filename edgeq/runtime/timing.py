@@ -10,11 +10,12 @@ import collections
 import os
 import threading
 from dataclasses import dataclass
-from typing import Deque, Dict, List, Tuple
+from typing import Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 
-STAGES: Tuple[str, ...] = ("preprocess", "inference", "postprocess", "total")
+#: ``refine``: the float twin's pass on the re-scored rotations (refined INT8 steps only).
+STAGES: Tuple[str, ...] = ("preprocess", "inference", "refine", "postprocess", "total")
 
 
 def available_cores() -> int:
@@ -60,11 +61,14 @@ class StepTimer:
         self._ms: Dict[str, Deque[float]] = {s: collections.deque(maxlen=self.window) for s in STAGES}
         self._lock = threading.Lock()
 
-    def record(self, pre: float, inference: float, post: float) -> None:
-        """One step's stage durations in seconds."""
+    def record(self, pre: float, inference: float, post: float, refine: Optional[float] = None) -> None:
+        """One step's stage durations in seconds (``refine``: None when the step had no float stage)."""
         with self._lock:
-            for name, sec in (("preprocess", pre), ("inference", inference), ("postprocess", post),
-                              ("total", pre + inference + post)):
+            stages = [("preprocess", pre), ("inference", inference), ("postprocess", post),
+                      ("total", pre + inference + post + (refine or 0.0))]
+            if refine is not None:
+                stages.append(("refine", refine))
+            for name, sec in stages:
                 self._ms[name].append(sec * 1000.0)
 
     def reset(self) -> None:
@@ -83,7 +87,8 @@ class StepTimer:
         with self._lock:
             windows = {name: list(d) for name, d in self._ms.items()}
         out: Dict[str, StageStats] = {}
-        for name, d in windows.items():
+        for name in STAGES:
+            d = windows[name]
             if not d:
                 continue
             a = np.asarray(d, dtype=np.float64)

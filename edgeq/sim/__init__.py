@@ -1,4 +1,4 @@
-"""A PyBullet tabletop for push-and-grasp policies (VPG's simulation setup, DESIGN.md section 2).
+"""A PyBullet tabletop for push-and-grasp policies (VPG's simulation setup, docs/design.md §2).
 
 What it models: a table whose top is the plane z = 0, the VPG workspace
 (``edgeq.runtime.spec.DEFAULT_WORKSPACE``) on it, up to a few dozen rigid blocks of seven convex shapes

@@ -16,13 +16,12 @@ import os
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from ..errors import EdgeqError
-from ..fileio import atomic_write_text, save_figure
+from ..fileio import PathLike, atomic_write_text, save_figure
 from .evaluate import EvalReport, RunResult, evaluate
 
-PathLike = Union[str, "os.PathLike[str]"]
 METRICS = ("completion", "grasp_success", "efficiency")
 LABELS = {"completion": "completion %", "grasp_success": "grasp success %", "efficiency": "action efficiency %"}
 
@@ -123,34 +122,73 @@ class CompareReport:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
         return Path(path)
 
-    def save_png(self, path: PathLike) -> Path:
-        """Bars: each metric per model (mean ± std over scenarios); the paired differences (± SE)."""
+    def save_png(self, path: PathLike, backend: Optional[str] = None) -> Path:
+        """Bars: each metric per model (mean ± std over scenarios, n above each bar); the paired
+        differences (± SE, n pairs). A metric with no value (no grasp, no completed run) gets no bar,
+        only "n/a" at its place. The title states the scenarios, runs, backend, seed and machine."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, (ax, dx) = plt.subplots(1, 2, figsize=(10, 4), dpi=110, gridspec_kw={"width_ratios": [3, 2]})
+        fig, (ax, dx) = plt.subplots(1, 2, figsize=(11, 4.6), dpi=110, gridspec_kw={"width_ratios": [3, 2]})
         width = 0.8 / len(self.models)
         names = self.labels()
         for i, (name, rep) in enumerate(zip(names, self.reports)):
             o = rep.overall()
             xs = [j + i * width for j in range(len(METRICS))]
-            ax.bar(xs, [o[m].mean or 0.0 for m in METRICS], width, yerr=[o[m].std or 0.0 for m in METRICS],
-                   capsize=3, label=name)
+            have = [(x, o[m]) for x, m in zip(xs, METRICS) if o[m].mean is not None]
+            bars = ax.bar([x for x, _ in have], [v.mean for _, v in have], width, yerr=[v.std or 0.0 for _, v in have],
+                          capsize=3, label=name, color=f"C{i}")
+            for b, (_, v) in zip(bars, have):
+                ax.text(b.get_x() + b.get_width() / 2, v.mean + (v.std or 0.0) + 1, f"{v.mean:.1f}\nn={v.n}",
+                        ha="center", va="bottom", fontsize=6.5)
+            for x, m in zip(xs, METRICS):
+                if o[m].mean is None:
+                    ax.text(x, 2, "n/a", ha="center", va="bottom", fontsize=7, color=f"C{i}")
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(METRICS))], [LABELS[m] for m in METRICS], fontsize=8)
-        ax.set_ylim(0, 105)
-        ax.legend(fontsize=8)
-        ax.set_title("mean ± std over scenarios", fontsize=9)
+        ax.set_ylim(0, 125)
+        ax.set_xlim(-0.5, len(METRICS) - 0.5 + 0.8 - width)
+        ax.legend(fontsize=7, loc="upper center", ncol=len(self.models), bbox_to_anchor=(0.5, 1.0), frameon=False)
+        over = "runs" if self.reports[0].config.get("random") else "scenarios"
+        ax.set_title(f"mean ± std over {over}; n: {over} with a value", fontsize=9)
         for i, (name, d) in enumerate(zip(names[1:], self.differences())):
             xs = [j + i * width for j in range(len(METRICS))]
-            dx.bar(xs, [d[m].mean or 0.0 for m in METRICS], width, yerr=[d[m].se or 0.0 for m in METRICS],
-                   capsize=3, label=f"{name} - {names[0]}")
+            have = [(x, d[m]) for x, m in zip(xs, METRICS) if d[m].mean is not None]
+            dx.bar([x for x, _ in have], [v.mean for _, v in have], width, yerr=[v.se or 0.0 for _, v in have],
+                   capsize=3, label=f"{name} - {names[0]}", color=f"C{i + 1}")
+            for x, v in have:
+                dx.annotate(f"n={v.n}", (x, 0), xytext=(0, -10 if v.mean >= 0 else 4), textcoords="offset points",
+                            ha="center", fontsize=6.5)
+            for x, m in zip(xs, METRICS):
+                if d[m].mean is None:
+                    dx.text(x, 0, "n/a", ha="center", va="bottom", fontsize=7, color=f"C{i + 1}")
         dx.axhline(0.0, color="black", linewidth=0.8)
+        dx.set_xlim(-0.6, len(METRICS) - 0.4 + max(0, len(self.models) - 2) * width)
         dx.set_xticks(list(range(len(METRICS))), [LABELS[m].split(" %")[0] for m in METRICS], fontsize=8)
-        dx.set_title("paired difference to the baseline (points, ± SE)", fontsize=9)
+        dx.set_title("paired difference to the baseline (points, ± SE; n: paired runs)", fontsize=9)
         dx.legend(fontsize=7)
+        cfg = self.reports[0].config
+        n_sc = len(self.reports[0].scenarios)
+        what = (f"{cfg.get('random')} random scenes" if cfg.get("random") else
+                f"{n_sc} scenario{'s' if n_sc != 1 else ''} x {cfg.get('runs')} run{'s' if cfg.get('runs') != 1 else ''}")
+        fig.suptitle(f"edgeq evaluate --compare: {what}, same seeds (seed {cfg.get('seed')}), backend "
+                     f"{backend or self.reports[0].backend}; runs end at {cfg.get('max_actions')} actions or "
+                     f"{cfg.get('max_failures')} failures\n{_machine()}", fontsize=9)
         return save_figure(fig, path)
+
+
+def _machine() -> str:
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return f"{cpu}, {os.cpu_count()} cores; load average {load:.2f} when drawn (timings are not shown)"
 
 
 def compare(models: Sequence[Any], backend: str = "auto", **options: Any) -> CompareReport:

@@ -1,4 +1,4 @@
-"""Evaluate a policy in the simulator on the test scenarios (DESIGN.md section 5).
+"""Evaluate a policy in the simulator on the test scenarios (docs/design.md §5).
 
 A run loads one scene, then repeats: heightmap -> ``policy.step`` (greedy, with the runtime's
 second-best rule) -> execute the action. It is *completed* when no block is left; it *fails* when
@@ -26,10 +26,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import atomic_write_text
+from ..fileio import PathLike, atomic_write_text
 from ..progress import Bar
 
-PathLike = Union[str, "os.PathLike[str]"]
 MAX_ACTIONS = 30
 MAX_FAILURES = 10
 
@@ -224,9 +223,12 @@ class EvalReport:
         return Path(path)
 
 
-def _positive_int(name: str, value: Any) -> int:
+def _positive_int(name: str, value: Any, hi: int) -> int:
+    """A count checked before any work: whole, >= 1 and <= ``hi`` (docs/robustness.md lists them)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise EdgeqError(f"{name} must be an integer >= 1, got {value!r}")
+    if value > hi:
+        raise EdgeqError(f"{name} must be an integer >= 1 and <= {hi:,}, got {value!r}")
     return int(value)
 
 
@@ -252,11 +254,11 @@ def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> Lis
     return [parse_scenario(s) for s in items]
 
 
-def _load_policy(policy: Any, backend: str) -> Tuple[Any, str]:
+def _load_policy(policy: Any, backend: str, refine: Any = "auto") -> Tuple[Any, str]:
     if isinstance(policy, (str, os.PathLike)):
         from ..runtime.runtime import Runtime
 
-        return Runtime(policy, backend=backend), os.fspath(policy)
+        return Runtime(policy, backend=backend, refine=refine), os.fspath(policy)
     if not (callable(getattr(policy, "step", None)) and callable(getattr(policy, "reset", None))):
         raise EdgeqError(
             f"policy must be a model path or an object with step(color, depth) and reset(), "
@@ -315,28 +317,37 @@ def evaluate(
     jitter_deg: float = 1.0,
     random_objects: int = 10,
     progress: bool = True,
+    refine: Union[str, int] = "auto",
 ) -> EvalReport:
     """Run ``policy`` (a model path for :class:`edgeq.Runtime`, or any object with
     ``step(color, depth) -> action`` and ``reset()``) on scenarios and report the metrics.
 
     ``runs`` is the number of runs per scenario (default 5, VPG's n). ``random`` = N evaluates
     N freshly spawned scenes of ``random_objects`` blocks instead, one run each (``runs`` must
-    then be left out or 1).
+    then be left out or 1). ``refine``: an INT8 file's re-scoring by its float twin (``Runtime``'s
+    ``refine``: auto = the file's default, 0 = plain INT8, k = the k best rotations).
     """
     if random is not None and runs not in (None, 1):
         raise EdgeqError(f"runs={runs} applies to scenario files; random={random} runs each of its scenes once")
-    runs = _positive_int("runs", 5 if runs is None else runs)
-    max_actions = _positive_int("max_actions", max_actions)
-    max_failures = _positive_int("max_failures", max_failures)
+    from ..runtime import bounds
+
+    runs = _positive_int("runs", 5 if runs is None else runs, bounds.MAX_RUNS)
+    max_actions = _positive_int("max_actions", max_actions, bounds.MAX_ACTIONS)
+    max_failures = _positive_int("max_failures", max_failures, bounds.MAX_ACTIONS)
     if random is not None:
-        random = _positive_int("random", random)
+        random = _positive_int("random", random, bounds.MAX_RANDOM_SCENES)
+    random_objects = _positive_int("random_objects", random_objects, bounds.MAX_OBJECTS)
+    seed = bounds.whole("seed", seed, 0, bounds.MAX_SEED)
+    jitter_m = bounds.finite("jitter_m", jitter_m, 0.0, 0.05, unit="metres")
+    jitter_deg = bounds.finite("jitter_deg", jitter_deg, 0.0, 180.0, unit="degrees")
     scenes = [] if random else _scenario_files(scenarios)
-    pol, model_name = _load_policy(policy, backend)
+    pol, model_name = _load_policy(policy, backend, refine)
     owned = pol is not policy  # a Runtime we opened, so we close it
     plan = _plan(scenes, runs, random)
     config = {"runs": 1 if random else runs, "random": random, "max_actions": max_actions,
               "max_failures": max_failures, "seed": seed, "jitter_m": jitter_m, "jitter_deg": jitter_deg,
-              "random_objects": random_objects if random else None}
+              "random_objects": random_objects if random else None, "refine": str(refine),
+              "runtime": pol.describe() if callable(getattr(pol, "describe", None)) else type(pol).__name__}
     try:
         results = _run_plan(plan, pol, config, progress)
     finally:

@@ -1,7 +1,7 @@
 """A floating parallel-jaw gripper: a palm and two box fingers on prismatic joints.
 
 The gripper is one PyBullet multibody held by a fixed constraint to a moving target pose
-(DESIGN.md section 9), so it pushes and grasps with bounded forces instead of being teleported
+(docs/design.md §9), so it pushes and grasps with bounded forces instead of being teleported
 through objects. Its base frame is the tool point: the centre between the fingertips. Local x is
 the jaw axis (the fingers close along it), so yaw = the action's angle puts the jaw at that
 angle. Finger joint q is each finger's offset from the centre: the opening is 2 q.

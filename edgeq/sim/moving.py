@@ -160,9 +160,9 @@ class MovingBlock:
         if setter is not None:
             setter(self.obj.name, position, (0.0, 0.0, yaw))
             return
-        from .world import _load_pybullet
+        from .world import load_pybullet
 
-        pb = _load_pybullet()
+        pb = load_pybullet()
         quat = pb.getQuaternionFromEuler((0.0, 0.0, yaw))
         pb.resetBasePositionAndOrientation(self.obj.body, position, quat, physicsClientId=self.env._cid)
 

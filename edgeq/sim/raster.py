@@ -5,7 +5,7 @@ rows (VPG utils.get_heightmap: rows are y, columns are x). Its value is the high
 block over the cell's centre, in metres above the table (z = 0); empty cells are 0 and show
 :data:`TABLE_RGB`. Each block is a convex polytope ``n . p <= d``; the vertical line through a
 cell centre meets it in the interval [max of lower bounds, min of upper bounds], so the top is
-exact with no ray casting (DESIGN.md section 9: ~3 ms, and no 16384-ray limit to trip over).
+exact with no ray casting (docs/design.md §9: ~3 ms, and no 16384-ray limit to trip over).
 Torch-free and pybullet-free: plain numpy on poses.
 """
 

@@ -15,13 +15,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Sequence, Tuple, Union
+from typing import List, Sequence, Tuple
 
 from ..errors import EdgeqError, choice_error
+from ..fileio import PathLike
 from .meshes import is_mesh_name, mesh_shape
 from .shapes import SHAPES
 
-PathLike = Union[str, "os.PathLike[str]"]
 FORMAT = "shape r g b x y z rx ry rz"
 
 

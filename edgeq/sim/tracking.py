@@ -122,14 +122,15 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
 
 
     s = report["series"]
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5.6), gridspec_kw={"width_ratios": [1, 1.3]})
     ax0.plot(s["block_x"], s["block_y"], "-", color="0.6", lw=3, label="block centre")
     ax0.plot(s["raw_x"], s["raw_y"], ".", ms=3, color="tab:red", alpha=0.4, label="raw target")
     ax0.plot(s["target_x"], s["target_y"], "-", color="tab:blue", lw=1, label="smoothed target")
-    ax0.set_aspect("equal")
+    ax0.set_aspect("equal", adjustable="datalim")
+    ax0.margins(0.15)
     ax0.set_xlabel("x (m)")
     ax0.set_ylabel("y (m)")
-    ax0.legend(loc="upper right", fontsize=8)
+    ax0.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=8, frameon=False)
     sc = report["scene"]["path"]
     ax0.set_title(f"{sc['kind']} at {100 * sc['speed']:.0f} cm/s, {report['scene']['shape']}")
     ax1.plot(s["t"], s["position_error_cm"], color="tab:blue", lw=1, label="position error (cm)")
@@ -140,7 +141,14 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
     ax2.set_ylabel(f"angle error (deg, mod {report['angle_symmetry_deg']:g})", color="tab:orange")
     pe, ae, lp = report["position_error_cm"], report["angle_error_deg"], report["loop"]
     ax1.set_title(f"median {pe.get('median', math.nan):.2f} cm / p95 {pe.get('p95', math.nan):.2f} cm, "
-                  f"angle median {ae.get('median', math.nan):.1f} deg; {lp.get('decisions_per_s', 0):.1f} decisions/s")
+                  f"angle median {ae.get('median', math.nan):.1f} deg; {lp.get('decisions_per_s', 0):.1f} decisions/s",
+                  fontsize=9)
+    la = report.get("loadavg_after") or []
+    head = [f"edgeq loop --sim: {report.get('runtime', 'model and backend not recorded')}",
+            f"camera {report.get('hz', '?')} Hz for {report.get('seconds', '?')} s, {report.get('decisions_scored', '?')} "
+            f"decisions scored; {report.get('machine', '')}"
+            + (f"load average {la[0]:.2f} after the run" if la else "")]
+    fig.suptitle("\n".join(head), fontsize=9)
     return save_figure(fig, path, dpi=110)
 
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import EdgeqError, MissingDependency, choice_error
 from ..runtime.spec import DEFAULT_HEIGHTMAP, DEFAULT_RESOLUTION, DEFAULT_WORKSPACE, PRIMITIVES, PUSH_LENGTH
+from ..runtime.target import push_height
 from . import gripper as gr
 from .meshes import block_set, euler_matrix, geometry, is_mesh_name, matrix_to_euler, matrix_to_quat
 from .raster import TABLE_RGB, depth_changed, position_to_pixel, rasterize_heightmap
@@ -68,7 +69,7 @@ def _quiet_stdout() -> Iterator[None]:
 _pb: Any = None  # the pybullet module, imported on first use (it is the optional extra "sim")
 
 
-def _load_pybullet() -> Any:
+def load_pybullet() -> Any:
     """Import pybullet quietly, or say how to install it."""
     global _pb
     if _pb is None:
@@ -107,7 +108,7 @@ class SimEnv:
         self.spawn_scale = self._check_scale(spawn_scale)
         self.block_names = block_set(blocks)  # what reset() drops: edgeq's shapes or VPG's meshes
         self._rng = np.random.default_rng(seed)
-        _load_pybullet()
+        load_pybullet()
         with _quiet_stdout():
             self._cid: int = _pb.connect(_pb.DIRECT)
         self._finalizer = weakref.finalize(self, _disconnect, self._cid)
@@ -352,24 +353,19 @@ class SimEnv:
         return np.ascontiguousarray(rgba[:, :, :3])
 
     # -- primitives --------------------------------------------------------------------------
-    def _local_max(self, depth: np.ndarray, x: float, y: float, half_width: float) -> float:
-        r, c = position_to_pixel(x, y, self.workspace, self.resolution)
-        k = int(round(half_width / self.resolution))
-        rows, cols = depth.shape
-        win = depth[max(r - k, 0) : min(r + k + 1, rows), max(c - k, 0) : min(c + k + 1, cols)]
-        return float(win.max()) if win.size else 0.0
-
     def push(self, position: Sequence[float], angle_rad: float) -> PushResult:
         """Push 10 cm along ``angle_rad`` from ``position`` with the closed fingers (VPG).
 
         The fingertips go down to ``PUSH_CLEARANCE`` above the highest surface in a finger-wide
-        window around the start (VPG's safe z), then move straight; the end point is clamped to
-        the workspace as in VPG.
+        window around the start (VPG's safe z, ``edgeq.runtime.target.push_height``: the z an
+        :class:`Action` push already carries), or above ``position``'s z if that is higher, then
+        move straight; the end point is clamped to the workspace as in VPG.
         """
         t0 = time.perf_counter()
         x, y = float(position[0]), float(position[1])
         _, before = self.heightmap()
-        z = max(self._local_max(before, x, y, gr.FINGER_WIDTH / 2), float(position[2]), 0.0) + PUSH_CLEARANCE
+        r, c = position_to_pixel(x, y, self.workspace, self.resolution)
+        z = max(push_height(before, r, c, self.resolution, gr.FINGER_WIDTH / 2), float(position[2]), 0.0) + PUSH_CLEARANCE
         (x0, x1), (y0, y1), _ = self.workspace
         ex = min(max(x + PUSH_LENGTH * math.cos(angle_rad), x0), x1)
         ey = min(max(y + PUSH_LENGTH * math.sin(angle_rad), y0), y1)

@@ -1,4 +1,4 @@
-"""Options of a training run: one dataclass, one docstring per field (DESIGN.md section 4).
+"""Options of a training run: one dataclass, one docstring per field (docs/design.md §4).
 
 Defaults are the paper's and VPG's values; fields that neither fixes (target sync interval,
 checkpoint cadence, spawn schedule length) say so. A run folder keeps its config as

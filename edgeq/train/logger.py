@@ -1,4 +1,4 @@
-"""Training logs in VPG's folder format (DESIGN.md section 8), plus what resuming needs.
+"""Training logs in VPG's folder format (docs/design.md §8), plus what resuming needs.
 
 A run folder::
 

@@ -1,4 +1,4 @@
-"""The networks and the update of deep Q-learning, without the simulator (DESIGN.md section 4).
+"""The networks and the update of deep Q-learning, without the simulator (docs/design.md §4).
 
 :class:`QLearner` holds the online and target networks, the optimizer and the runtime's own
 pre- and post-processing (:class:`edgeq.runtime.preprocess.Preprocessor`,

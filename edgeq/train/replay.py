@@ -1,4 +1,4 @@
-"""Rank-based stochastic prioritized replay (VPG's experience replay, DESIGN.md section 4).
+"""Rank-based stochastic prioritized replay (VPG's experience replay, docs/design.md §4).
 
 Every executed action stays in the memory as a :class:`Transition` (its heightmaps are on disk
 in the run folder, so the memory holds only indices and numbers). To replay, the candidates are

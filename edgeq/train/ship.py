@@ -6,15 +6,13 @@ import math
 import platform
 import shutil
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional
 
 from ..errors import EdgeqError
-from ..fileio import atomic_path, atomic_write_text, file_sha256
+from ..fileio import PathLike, atomic_path, atomic_write_text, file_sha256
 from ..models import checkpoint
 from .config import TrainConfig
 from .plot import plot_run
-
-PathLike = Union[str, Path]
 
 
 def train_command(config: TrainConfig, run_name: str) -> str:
@@ -46,7 +44,10 @@ def ship(source: PathLike, run_dir: PathLike, zoo_dir: PathLike, machine: Option
     with atomic_path(dest) as tmp:
         shutil.copyfile(source, tmp)
     plot_run(run_dir, zoo_dir / "training.png", config.success_window,
-             title=f"{ckpt.arch}, seed {config.seed}: {it} training iterations", last=it)
+             title=(f"{ckpt.arch} on {config.blocks}'s blocks"
+                    + (f", {100 * config.packed_share:.0f}% packed scenes" if config.packed_share else "")
+                    + f", {'target network' if config.target_network else 'one forward (VPG)'}, seed {config.seed}: "
+                    f"{it} training iterations ({Path(run_dir).name})"), last=it)
     hours = float(meta.get("wall_s", 0.0)) / 3600.0
     where = machine or f"{platform.machine()} CPU, {config.threads} torch thread(s)"
     text = f"""# edgeq model zoo: shipped weights

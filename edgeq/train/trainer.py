@@ -1,4 +1,4 @@
-"""`edgeq train`: the paper's deep Q-learning in the simulator, one named step at a time (DESIGN.md 4).
+"""`edgeq train`: the paper's deep Q-learning in the simulator, one named step at a time (docs/design.md §4).
 
 One iteration (:meth:`_Run.iteration`): **act** on the heightmap s epsilon-greedily (random
 primitive, greedy place and angle, as VPG); **execute** in the simulator and reward r (grasp
@@ -21,15 +21,15 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, List, Optional, Tuple, Union
+from typing import Any, Callable, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
 
-from .. import __version__
 from ..errors import EdgeqError
 from ..fileio import atomic_write_text
 from ..models import checkpoint, default_spec
+from ..version import __version__
 from .config import TrainConfig
 from .logger import RunLogger, quantize_depth, read_log
 from .meter import Clock, ProgressBar
@@ -78,13 +78,17 @@ def window_rate(prims: List[int], rewards: List[float], primitive: int, window: 
     return float((r[mask] > 0).mean()) if mask.any() else float("nan")
 
 
-def train(config: TrainConfig, run_dir: Union[str, Path], resume: bool = False, progress: bool = True) -> TrainResult:
-    """Train ``config.arch`` in the simulator into ``run_dir`` (or continue it with ``resume``)."""
+def train(config: TrainConfig, run_dir: Union[str, Path], resume: bool = False, progress: bool = True,
+          on_iteration: Optional[Callable[[int, float, float], None]] = None) -> TrainResult:
+    """Train ``config.arch`` in the simulator into ``run_dir`` (or continue it with ``resume``).
+
+    ``on_iteration(done, grasp, push)`` is called after each iteration and its checkpoint, if any
+    (``edgeq sweep`` reports to Ray Tune from it)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
         run = _Run(config, Path(run_dir), resume)
-        return run.loop(progress)
+        return run.loop(progress, on_iteration)
     finally:
         torch.set_num_threads(threads)
 
@@ -154,7 +158,7 @@ class _Run:
             self.env.reset(num_objects=c.num_objects, spawn_scale=scale, seed=seed)
         return _observe(self.env)
 
-    def loop(self, progress: bool) -> TrainResult:
+    def loop(self, progress: bool, on_iteration: Optional[Callable[[int, float, float], None]] = None) -> TrainResult:
         """Iterations ``start .. config.iterations``, with reports and checkpoints."""
         c = self.config
         self.state = self.new_scene(self.start)
@@ -169,6 +173,8 @@ class _Run:
                 self.grasp, self.push = (window_rate(self.prims, self.rewards, p, c.success_window) for p in (1, 0))
                 bar.advance(self.grasp, self.push, c.epsilon(it), step.loss)
                 self.report(it + 1, step.loss)
+                if on_iteration is not None:
+                    on_iteration(it + 1, self.grasp, self.push)
         finally:
             bar.close()
             self.env.close()

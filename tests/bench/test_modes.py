@@ -109,18 +109,18 @@ def test_soak_reports_memory_and_drift(tmp_path: Path) -> None:
 
 
 def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    code, out, err = run_cli(["bench", "--model", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
+    code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
                               "--load", "65", "--cache", tmp_path])
     assert code == 2 and "load 65 is not accepted" in err and len(err.strip().splitlines()) == 1
-    code, out, err = run_cli(["bench", "--model", INT8])
-    assert code == 2 and "give --backend NAMES" in err
+    code, out, err = run_cli(["bench", "--backend", "ort-int8"])  # --backend defaults to auto; a model is needed
+    assert code == 2 and "give exactly one of MODEL" in err
     code, out, err = run_cli(["bench", "--soak", "300", "--backend", "ort-int8"])
-    assert code == 2 and "--soak needs --model" in err
+    assert code == 2 and "--soak needs MODEL" in err
     code, out, err = run_cli(["bench", "--compare", INT8])
     assert code == 2 and "requires 2 arguments" in err
-    code, out, err = run_cli(["bench", "--model", INT8, "--backend", "ort-int8", "--json", INT8])
+    code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--json", INT8])
     assert code == 2 and "is the input" in err and "never writes over a file it reads" in err
-    code, out, err = run_cli(["bench", "--model", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
+    code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
                               "--json", tmp_path / "a.json", "--cache", tmp_path])
     assert code == 0 and "machine:" in out and (tmp_path / "a.json").is_file()
     code, out, err = run_cli(["bench", "--compare", tmp_path / "a.json", tmp_path / "a.json"])

@@ -1,4 +1,4 @@
-"""Dev-only check: the zoo's recorded exact MAC and parameter counts (DESIGN.md section 3, the
+"""Dev-only check: the zoo's recorded exact MAC and parameter counts (docs/design.md §3, the
 paper's Table 1 counted the torchinfo way) against edgeq's counter AND against torchinfo itself,
 an independent counter that runs the real forward pass."""
 

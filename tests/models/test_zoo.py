@@ -1,4 +1,4 @@
-"""The model zoo reproduces the paper's Table 1 and VPG's figures exactly (DESIGN.md §3)."""
+"""The model zoo reproduces the paper's Table 1 and VPG's figures exactly (docs/design.md §3)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from edgeq.errors import EdgeqError
 from edgeq.models import create_model, list_models, model_info
 from edgeq.models.counting import count
 
-# Independent reference: DESIGN.md §3 table (exact MACs per image, params).
+# Independent reference: docs/design.md §3 table (exact MACs per image, params).
 TABLE1 = {
     "fcn-640-5l": (640, 3_493_276_384, 1_308_418),
     "fcn-320-5l": (320, 1_138_895_584, 1_308_418),

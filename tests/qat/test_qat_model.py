@@ -43,47 +43,170 @@ def test_non_fcn_model_is_refused() -> None:
         QATNet.from_model(torch.nn.Sequential(torch.nn.Conv2d(4, 2, 1)))
 
 
-@pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
-def test_qdq_onnx_matches_fake_quant_model_in_onnxruntime(tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype) -> None:
-    import onnxruntime as ort
+# Parity of the exported QDQ file with the fake-quant torch model, and why it depends on the CPU.
+#
+# Exact int8 arithmetic makes ONNX Runtime / OpenVINO compute the fake-quant model's numbers up to
+# rounding flips: a value within float32 error of a half step rounds to the neighbouring level in
+# one implementation and not the other. FLIP_BOUND below is what one such flip of one activation at
+# the last quantized conv's input can move an output: one step s times the largest |weight| it meets
+# on each path to the output (the float layers after it summed in L1). The tests allow two
+# coincident flips (max) and flips on at most 1 % of the outputs (mean). Measured on an AVX2 CPU
+# (AMD EPYC Zen 3), 7-bit weights: max 0.15-0.19 % of the span against a bound of 0.68-1.4 %.
+#
+# The arithmetic is exact only where the CPU sums int8 products into int32 (VNNI, AMX, ARM
+# dot product). Without VNNI (AVX2, AVX-512BW), u8 x s8 products are summed in neighbour pairs into
+# a saturating int16 (VPMADDUBSW): 255 * 127 * 2 = 64770 > 32767 clips, so 8-bit weights give
+# errors of 4-10 % of the span on ONNX Runtime (uint8) and OpenVINO, 26 % on OpenVINO with int8
+# activations (run as u8 + 128); 7-bit weights [-64, 64] cannot (255 * 64 * 2 = 32640). So the
+# ISA-independent tests below use 7-bit weights (what `edgeq calibrate` writes for CPU files), and
+# the 8-bit ones run where the CPU has int32 sums, or check the saturation model where it has not.
 
-    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
-    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {"source_sha256": "x"})
-    spec, info = read_spec(path)
-    assert spec == tiny_spec and info["precision"] == "int8-qdq" and info["quantization"] == "qat"
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    kinds = [n.op_type for n in __import__("onnx").load(str(path)).graph.node]
-    assert kinds.count("QuantizeLinear") == 6 and kinds.count("DequantizeLinear") == 6  # 3 convs x (x, w)
-    post = Postprocessor(tiny_spec)
-    for scene in tiny_scenes:
-        x = _batch(tiny_spec, scene)
+SEVEN_BIT = (-64, 64)
+MAX_FLIPS, FLIP_SHARE = 2, 0.01
+
+
+@pytest.fixture
+def seven_bit_weights(monkeypatch: pytest.MonkeyPatch) -> None:
+    import edgeq.qat.fakequant as fq
+
+    monkeypatch.setattr(fq, "WEIGHT_RANGE", SEVEN_BIT)  # weight_scales / quantize_weight read it per call
+
+
+def flip_bound(net: QATNet) -> float:
+    """Largest output change from one one-step flip of one input activation of the last quantized conv."""
+    layers = net.layers
+    last = max(i for i, layer in enumerate(layers) if layer.quantize)
+    step, _ = layers[last].act_quant.qparams()
+    w = layers[last].quantized_weight().detach().abs()
+    d = step * w.reshape(w.shape[0], -1).amax(1)  # per channel after the last quantized conv (ReLU: 1-Lipschitz)
+    for layer in layers[last + 1:]:  # float layers: L1 over their inputs
+        d = (layer.weight.detach().abs().sum((2, 3)) * d).sum(1)
+    return float(d.max())
+
+
+def _assert_parity(net: QATNet, spec, scenes, run) -> None:  # type: ignore[no-untyped-def]
+    post = Postprocessor(spec)
+    bound = flip_bound(net)
+    for scene in scenes:
+        x = _batch(spec, scene)
         with torch.no_grad():
             ref = net(x).numpy()
-        got = sess.run(None, {"heightmaps": x.numpy()})[0]
-        span = float(ref.max() - ref.min())
-        # equal but for rare one-step rounding flips where float sums differ in the last bit
-        assert np.abs(got - ref).max() < 0.03 * span
-        assert np.abs(got - ref).mean() < 1e-3 * span
+        got = run(x.numpy())
+        assert got.shape == ref.shape
+        err = np.abs(got - ref)
+        assert err.max() <= MAX_FLIPS * bound, f"max |error| {err.max():.4g} > {MAX_FLIPS} flips of {bound:.4g}"
+        assert err.mean() <= FLIP_SHARE * MAX_FLIPS * bound, f"mean |error| {err.mean():.4g}"
         a_ref, coarse_ref = post.decide(ref, scene[1])
         a_got, _ = post.decide(got, scene[1])
         if a_got.key() != a_ref.key():  # a near-tie: the other choice must be as good
             q_ref = post.full_q(coarse_ref)
             p, k, r, c = a_got.key()
-            assert q_ref[p, k, r, c] >= a_ref.q - 2 * np.abs(got - ref).max()
+            assert q_ref[p, k, r, c] >= a_ref.q - 2 * err.max()
 
 
-def test_qdq_onnx_runs_in_openvino(tiny_fcn, tiny_spec, tiny_scenes, tmp_path) -> None:
+def _ort(path):  # type: ignore[no-untyped-def]
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return lambda x: sess.run(None, {"heightmaps": x})[0]
+
+
+def _openvino(path):  # type: ignore[no-untyped-def]
     ov = pytest.importorskip("openvino")
-    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes)
-    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {})
     compiled = ov.Core().compile_model(str(path), "CPU")
-    x = _batch(tiny_spec, tiny_scenes[1])
-    with torch.no_grad():
-        ref = net(x).numpy()
-    got = compiled(x.numpy())[0]
-    span = float(ref.max() - ref.min())
-    assert got.shape == ref.shape
-    assert np.abs(got - ref).mean() < 5e-3 * span
+    return lambda x: compiled(x)[0]
+
+
+@pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
+def test_qdq_onnx_matches_fake_quant_model_in_onnxruntime(seven_bit_weights, tiny_fcn, tiny_spec, tiny_scenes,  # type: ignore[no-untyped-def]
+                                                          tmp_path, act_dtype) -> None:
+    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
+    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {"source_sha256": "x"})
+    spec, info = read_spec(path)
+    assert spec == tiny_spec and info["precision"] == "int8-qdq" and info["quantization"] == "qat"
+    kinds = [n.op_type for n in __import__("onnx").load(str(path)).graph.node]
+    assert kinds.count("QuantizeLinear") == 6 and kinds.count("DequantizeLinear") == 6  # 3 convs x (x, w)
+    _assert_parity(net, tiny_spec, tiny_scenes, _ort(path))
+
+
+@pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
+def test_qdq_onnx_runs_in_openvino(seven_bit_weights, tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype) -> None:  # type: ignore[no-untyped-def]
+    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
+    run = _openvino(export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {}))
+    _assert_parity(net, tiny_spec, tiny_scenes[:2], run)
+
+
+def test_exact_integer_reference_is_the_fake_quant_model(tiny_fcn, tiny_spec, tiny_scenes, tmp_path) -> None:
+    """The numpy reference of tests/qat/int8_arith.py (ONNX's QDQ semantics in int64) against torch."""
+    from .int8_arith import qdq_reference
+
+    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype="uint8")
+    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {})
+    _assert_parity(net, tiny_spec, tiny_scenes[:1], lambda x: qdq_reference(str(path), x))
+
+
+def _int32_sums_expected(runner: str, act_dtype: str) -> bool:
+    """Whether ``runner`` computes 8-bit weights exactly on this CPU: int32 sums (VNNI, AMX, ARM dot
+    product), or ONNX Runtime's s8 x s8 kernel (sign moved to the weights: |s8| * s8 pairs <= 32512)."""
+    from edgeq.runtime.cpu import int8_class, saturates_u8s8
+
+    return not saturates_u8s8(int8_class()) or (runner == "onnxruntime" and act_dtype == "int8")
+
+
+@pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
+@pytest.mark.parametrize("runner", ["onnxruntime", "openvino"])
+def test_8bit_weights_match_where_the_cpu_sums_int8_in_int32(tiny_fcn, tiny_spec, tiny_scenes, tmp_path,  # type: ignore[no-untyped-def]
+                                                            runner, act_dtype) -> None:
+    from edgeq.runtime.cpu import int8_class
+
+    if not _int32_sums_expected(runner, act_dtype):
+        pytest.skip(f"int8 class {int8_class()}: {runner}'s u8 x s8 pairs saturate int16 with 8-bit weights "
+                    + ("(test_8bit_weights_saturate_as_modelled_in_openvino checks that instead)" if runner == "openvino"
+                       else "(the 7-bit parity tests cover the exporter here)"))
+    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
+    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {})
+    _assert_parity(net, tiny_spec, tiny_scenes[:2], (_ort if runner == "onnxruntime" else _openvino)(path))
+
+
+_OV_ONE = """
+import sys, numpy as np, openvino as ov
+c = ov.Core().compile_model(sys.argv[1], "CPU")
+np.save(sys.argv[3], c(np.load(sys.argv[2]))[0])
+"""
+
+
+@pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
+def test_8bit_weights_saturate_as_modelled_in_openvino(tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype) -> None:  # type: ignore[no-untyped-def]
+    """Where the CPU has no int32 int8 sums, OpenVINO computes the pair-saturating model of
+    tests/qat/int8_arith.py, not the exact one; on newer x86 CPUs the same is asked of OpenVINO under
+    ONEDNN_MAX_CPU_ISA=AVX2 (skipped when the build's int8 convolutions ignore that switch)."""
+    import os
+    import platform
+    import subprocess
+    import sys
+
+    from edgeq.runtime.cpu import int8_class, saturates_u8s8
+
+    from .int8_arith import qdq_reference
+
+    pytest.importorskip("openvino")
+    native = saturates_u8s8(int8_class())
+    if not native and platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip(f"int8 class {int8_class()}: no AVX2 to emulate on this CPU")
+    net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
+    path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {})
+    x = _batch(tiny_spec, tiny_scenes[1]).numpy()
+    np.save(tmp_path / "x.npy", x)
+    env = dict(os.environ, **({} if native else {"ONEDNN_MAX_CPU_ISA": "AVX2"}))
+    subprocess.run([sys.executable, "-c", _OV_ONE, str(path), str(tmp_path / "x.npy"), str(tmp_path / "y.npy")],
+                   env=env, check=True, timeout=120)
+    got = np.load(tmp_path / "y.npy")
+    bound = MAX_FLIPS * flip_bound(net)
+    off_exact = float(np.abs(got - qdq_reference(str(path), x)).max())
+    if not native and off_exact <= bound:
+        pytest.skip(f"int8 class {int8_class()}: this OpenVINO's int8 convolutions ignore ONEDNN_MAX_CPU_ISA=AVX2")
+    assert off_exact > bound  # the exact arithmetic is not what ran: saturation happened
+    assert float(np.abs(got - qdq_reference(str(path), x, pairs="saturate")).max()) <= bound
 
 
 def test_short_qat_reduces_the_trainers_loss_on_a_fixed_batch(tiny_fcn, tiny_spec, tiny_scenes) -> None:

@@ -190,7 +190,7 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
                       SynthSource(2, seed=5), 2, seed=0)
     assert negated.top1 == 0.0
     cal = importlib.import_module("edgeq.quant.calibrate")  # the module, not the function edgeq.quant exports
-    monkeypatch.setattr(cal, "measure", lambda *a, **k: negated)
+    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [0.0, 0.0]))
     out_file = tmp_path / "gated.onnx"
     args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",
             "-o", out_file]
@@ -202,3 +202,40 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
     assert "fidelity gate FAILED" in out and "top-1 0.0% < 50.0%" in out and "regret p99 100.00% > 1.00%" in out
     code, out, err = run_cli(args + ["--min-top1", "0.0"])
     assert code == 0 and read_spec(out_file)[1]["fidelity_gate"]["passed"] is True and "gate passed" in out
+
+
+def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path, run_cli) -> None:
+    """The INT8 file names its fp32 source as its float twin (name + sha256 + adaptive bound);
+    written elsewhere, the twin is copied beside it; a different file of that name is refused
+    before any work; --refine 0 names none."""
+    from edgeq.fileio import file_sha256
+    from edgeq.runtime import Runtime
+
+    out = tmp_path / "deploy" / "q.onnx"
+    out.parent.mkdir()
+    args = ["calibrate", fp32_model, "--data", "synth", "--images", "4", "--heldout", "4", "--method", "minmax"]
+    code, text, err = run_cli(args + ["-o", out])
+    assert code == 0, err
+    _, info = read_spec(out)
+    r = info["refine"]
+    twin = out.parent / fp32_model.name
+    assert r["float_model"] == fp32_model.name and r["float_sha256"] == file_sha256(fp32_model) == file_sha256(twin)
+    assert r["default"] == "adaptive" and r["bound_states"] == 4 and r["bound"] >= r["gap_p99"] >= r["gap_p50"] >= 0
+    modes = info["fidelity_refined"]
+    assert set(modes) == {"refine k=1", "refine k=2", "refine k=4", "refine adaptive"}
+    assert modes["refine k=4"]["rescored_mean"] == 4 and "float twin" in text and "refine adaptive" in text
+    with Runtime(out, backend="ort-int8") as rt:
+        assert rt.refine_policy.mode == "adaptive" and rt.refine_policy.bound == r["bound"]
+    # another file under the twin's name beside a new output: refused before work, left as it was
+    other = tmp_path / "other" / "q.onnx"
+    other.parent.mkdir()
+    (other.parent / fp32_model.name).write_bytes(b"not this model")
+    code, text, err = run_cli(args + ["-o", other])
+    assert code == 2 and "exists and is not" in err and len(err.strip().splitlines()) == 1
+    assert (other.parent / fp32_model.name).read_bytes() == b"not this model" and not other.exists()
+    # --refine 0: plain INT8, no twin named
+    plain = tmp_path / "plain" / "q.onnx"
+    plain.parent.mkdir()
+    code, text, err = run_cli(args + ["-o", plain, "--refine", "0"])
+    assert code == 0, err
+    assert "refine" not in read_spec(plain)[1] and not (plain.parent / fp32_model.name).exists()

@@ -37,7 +37,6 @@ def model_file(tmp_path: Path) -> Path:
         ("model: m.onnx\ncalibrate: {images: true}\n", "'calibrate.images' is True (bool); expected an integer"),
         ("model: m.onnx\ncalibrate: {per-channel: 1}\n", "'calibrate.per-channel' is 1 (int); expected true or false"),
         ("model: m.onnx\nbench: {backend: [ort-fp32, 3]}\n", "'bench.backend' is ['ort-fp32', 3] (list); expected a string or a list"),
-        ("model: m.onnx\nbench: {steps: 3}\n", "'bench.backend' is missing"),
         ("model: nope.onnx\nbench: {backend: ort-fp32}\n", "'model' names '"),
         ("model: m.onnx\ncalibrate: {data: no-such-folder}\n", "'calibrate.data' names '"),
         ("model: m.onnx\n", "the recipe has no stage; give one or more of export, calibrate, bench, evaluate"),

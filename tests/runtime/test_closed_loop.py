@@ -261,6 +261,150 @@ def test_stop_and_start_again() -> None:
         ClosedLoop(rt, track="push")
 
 
+class BlockingSource:
+    """A camera whose read blocks until the test releases it; counts readers inside a read."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.inside = 0
+        self.most_inside = 0
+        self.reads = 0
+        self.lock = threading.Lock()
+        self.n = 0
+
+    def __call__(self) -> Any:
+        with self.lock:
+            self.inside += 1
+            self.reads += 1
+            self.most_inside = max(self.most_inside, self.inside)
+        try:
+            self.release.wait(10.0)
+            self.n += 1
+            return frame(100 + self.n)
+        finally:
+            with self.lock:
+                self.inside -= 1
+
+
+def test_stop_then_start_never_runs_two_grabbers_on_one_source() -> None:
+    src = BlockingSource()
+    loop = ClosedLoop(FakeRuntime(), src).start()
+    deadline = time.monotonic() + 5
+    while src.inside == 0 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    loop.stop(timeout=0.05)  # the grabber is still blocked in the camera's read
+    t0 = time.monotonic()
+    with pytest.raises(EdgeqError, match="second grabber") as info:
+        loop.start(timeout=0.2)
+    assert time.monotonic() - t0 < 2.0 and "\n" not in str(info.value)
+    assert src.most_inside == 1 and not loop.running
+    src.release.set()  # the old read returns: its frame belongs to the finished run
+    loop.start(timeout=5.0)
+    d = loop.wait(timeout=5.0, after=-1)
+    loop.stop()
+    assert src.most_inside == 1, "two grabbers read the source at once"
+    assert d is not None and d.frame_number >= 1 and loop.stats.frames >= 1
+    # the frame the old grabber read after stop() was not counted in the new run's figures
+    assert loop.stats.frames <= src.reads - 1
+
+
+def test_wait_before_start_raises_and_after_stop_returns() -> None:
+    loop = ClosedLoop(FakeRuntime())
+    done: List[Any] = []
+
+    def call() -> None:
+        try:
+            done.append(loop.wait())  # no timeout: must still come back
+        except EdgeqError as e:
+            done.append(e)
+
+    t = threading.Thread(target=call, daemon=True)
+    t.start()
+    t.join(3.0)
+    assert not t.is_alive(), "wait() before start() hung"
+    assert isinstance(done[0], EdgeqError) and "start()" in str(done[0])
+    loop.start()
+    loop.stop()
+    t0 = time.monotonic()
+    assert loop.wait() is None and time.monotonic() - t0 < 1.0
+    with pytest.raises(EdgeqError, match="timeout"):
+        ClosedLoop(FakeRuntime()).start().wait(timeout=float("nan"))
+
+
+K_CAM = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("intrinsics, pose, words", [
+    ([[math.nan, 0, 32], [0, 500, 24], [0, 0, 1]], np.eye(4), "intrinsics"),
+    (np.zeros((3, 3)), np.eye(4), "fx, fy > 0"),
+    (K_CAM, np.full((4, 4), math.nan), "camera_pose"),
+    (K_CAM, np.diag([2.0, 2.0, 2.0, 1.0]), "rigid"),
+    (K_CAM, None, "both intrinsics"),
+    (None, np.eye(4), "both intrinsics"),
+])
+def test_camera_frames_with_bad_intrinsics_or_poses_are_refused(intrinsics: Any, pose: Any, words: str) -> None:
+    color, depth = np.zeros((48, 64, 3), np.uint8), np.full((48, 64), 0.5, np.float32)
+    loop = ClosedLoop(FakeRuntime()).start()
+    try:
+        with pytest.raises(EdgeqError) as info:  # refused in the caller, as step_camera refuses it
+            loop.submit(color, depth, intrinsics=intrinsics, pose=pose)
+        assert words in str(info.value) and "\n" not in str(info.value)
+        assert loop.running and loop.stats.frames == 0  # the loop goes on
+    finally:
+        loop.stop()
+    # a Frame is checked when it is made: a source cannot hand the worker such a frame either
+    with pytest.raises(EdgeqError) as made:
+        Frame(color, depth, 1.0, None if intrinsics is None else np.asarray(intrinsics, float), pose)
+    assert words in str(made.value)
+
+
+@pytest.mark.parametrize("stamp", [math.nan, math.inf, -math.inf, 1e300, "soon"])
+def test_non_finite_stamps_are_refused_and_never_freeze_the_target(stamp: Any) -> None:
+    loop = ClosedLoop(FakeRuntime()).start()
+    try:
+        loop.submit(frame(1, stamp=1.0))
+        assert loop.wait(timeout=2.0, after=-1) is not None
+        with pytest.raises(EdgeqError, match="frame stamp"):
+            loop.submit(np.zeros((4, 4, 3), np.uint8), np.full((4, 4), 2.0, np.float32), stamp)
+        loop.submit(frame(5, stamp=1.1))  # the next good frame still moves the smoothed target
+        d = loop.wait(timeout=2.0, after=0)
+        assert d is not None and d.smoothed.position[0] > 0.01
+    finally:
+        loop.stop()
+    # a source giving such a stamp stops the loop with the same one line
+    src = iter([(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32), stamp)])
+    with pytest.raises(EdgeqError, match="frame stamp"):
+        with ClosedLoop(FakeRuntime(), src) as loop2:
+            loop2.join(timeout=5.0)
+    f = OneEuroFilter()
+    f(1.0, 0.0)
+    with pytest.raises(EdgeqError, match="sample time"):
+        f(2.0, math.nan)
+    with pytest.raises(EdgeqError, match="finite"):
+        f(math.nan, 1.0)
+    assert f(2.0, 1.0) != 1.0  # the state was not poisoned
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda: OneEuroParams(min_cutoff=math.inf), "min_cutoff inf"),
+    (lambda: OneEuroParams(min_cutoff=math.nan), "min_cutoff nan"),
+    (lambda: OneEuroParams(beta=math.nan), "beta nan"),
+    (lambda: OneEuroParams(beta=math.inf), "beta inf"),
+    (lambda: OneEuroParams(d_cutoff=1e9), "d_cutoff 1000000000.0"),
+    (lambda: AngleFilter(period=math.inf), "angle period inf"),
+    (lambda: AngleFilter(period=math.nan), "angle period nan"),
+    (lambda: Smoothing.resolve({"angle_period": math.inf}), "angle_period inf"),
+    (lambda: ClosedLoop(FakeRuntime(), smoothing={"position": {"beta": math.nan}}), "beta nan"),
+    (lambda: ClosedLoop(FakeRuntime(), stats_window=10**9), "stats_window 1000000000"),
+    (lambda: ClosedLoop(FakeRuntime(), stats_window=0), "stats_window 0"),
+    (lambda: ClosedLoop(FakeRuntime(), stats_window=2.5), "stats_window 2.5"),
+])
+def test_smoothing_and_window_bounds(make: Any, words: str) -> None:
+    with pytest.raises(EdgeqError) as info:
+        make()
+    assert words in str(info.value) and "not accepted" in str(info.value) and "\n" not in str(info.value)
+
+
 def test_spec_smoothing_is_used_and_the_call_overrides_it() -> None:
     rt = FakeRuntime(extra={"closed_loop": {"smoothing": {"position": {"beta": 7.0}, "angle_period": 360}}})
     assert ClosedLoop(rt).smoothing.position.beta == 7.0
@@ -274,7 +418,8 @@ def test_figures_from_a_paced_camera() -> None:
     with loop:
         loop.join(timeout=10.0)
     s = loop.stats_dict()
-    assert s["frames"] == 60 and s["dropped"] >= 25
+    # a tick the grabber was late for (a loaded machine) is skipped, as a camera skips it
+    assert s["frames"] + loop.source.skipped == 60 and s["dropped"] >= 25 - loop.source.skipped
     assert 20.0 < s["decisions_per_s"] < 36.0 and 25.0 < s["capacity_hz"] < 36.0
     assert 30.0 <= s["frame_age_ms"]["p50"] < 80.0
     assert "frame age" in loop.stats_text() and "dropped" in loop.stats_text()

@@ -1,4 +1,4 @@
-"""The numpy runtime reproduces VPG's torch decision step (conventions pinned, DESIGN.md §2)."""
+"""The numpy runtime reproduces VPG's torch decision step (conventions pinned, docs/design.md §2)."""
 
 from __future__ import annotations
 

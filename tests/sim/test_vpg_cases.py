@@ -33,7 +33,7 @@ def test_all_vpg_cases_parse_with_their_meshes() -> None:
         assert len(sc.objects) == 10 and all(o.shape.endswith(".obj") for o in sc.objects)
         inside.append(len(in_workspace(sc, DEFAULT_WORKSPACE)))
     assert all(3 <= n <= 7 for n in inside)
-    assert inside[7] == 6  # DESIGN.md 10: VPG scores test-10-obj-07 with --num_obj_complete 6
+    assert inside[7] == 6  # docs/design.md §5.2: VPG scores test-10-obj-07 with --num_obj_complete 6
 
 
 def test_unknown_mesh_is_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]

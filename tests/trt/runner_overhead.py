@@ -47,8 +47,8 @@ def main() -> int:
     import numpy as np
     from surface_mock import TrtWorld
 
+    from edgeq.runtime.trt.build import build_engine
     from edgeq.runtime.trt.runner import EngineRunner
-    from edgeq.trt.build import build_engine
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -22,9 +22,9 @@ from edgeq.errors import EdgeqError
 from edgeq.fileio import file_sha256
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.trt import compat
+from edgeq.runtime.trt.build import build_engine
+from edgeq.runtime.trt.calibrator import cache_sidecar_path
 from edgeq.runtime.trt.engine_info import read_engine_info
-from edgeq.trt.build import build_engine
-from edgeq.trt.calibrator import cache_sidecar_path
 
 pytest.importorskip("polygraphy", reason="polygraphy builds the engines (pip install 'edgeq[tensorrt]')")
 

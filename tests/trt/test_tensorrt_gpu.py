@@ -49,8 +49,8 @@ def test_engine_agrees_with_onnxruntime(gpu, tiny_onnx, tiny_qdq, scenes, tmp_pa
     from edgeq.runtime.onnx_meta import read_spec
     from edgeq.runtime.preprocess import Preprocessor
     from edgeq.runtime.trt import compat
+    from edgeq.runtime.trt.build import build_engine
     from edgeq.runtime.trt.runner import EngineRunner
-    from edgeq.trt.build import build_engine
 
     if mode == "implicit" and not compat.implicit_int8_available(compat.tensorrt_version(trt)):
         pytest.skip(f"TensorRT {trt.__version__} has no implicit INT8 (refusal tested in test_surfaces)")
@@ -72,7 +72,7 @@ def test_engine_agrees_with_onnxruntime(gpu, tiny_onnx, tiny_qdq, scenes, tmp_pa
 def test_runtime_runs_an_engine_and_refuses_a_foreign_one(gpu, tiny_onnx, scenes, tmp_path) -> None:
     from edgeq.errors import EdgeqError
     from edgeq.runtime import Runtime
-    from edgeq.trt.build import build_engine
+    from edgeq.runtime.trt.build import build_engine
 
     engine = tmp_path / "rt.engine"
     build_engine(tiny_onnx, engine, "fp16")
@@ -90,7 +90,7 @@ def test_cache_is_reused_and_a_changed_one_refused(gpu, tiny_onnx, scenes, tmp_p
 
     from edgeq.errors import EdgeqError
     from edgeq.runtime.trt import compat
-    from edgeq.trt.build import build_engine
+    from edgeq.runtime.trt.build import build_engine
 
     if not compat.implicit_int8_available(compat.tensorrt_version(trt)):
         pytest.skip(f"TensorRT {trt.__version__} has no implicit INT8")
@@ -108,8 +108,8 @@ def test_runner_per_call_overhead_is_small(gpu, tiny_onnx, tmp_path) -> None:
     """Prints EngineRunner.run vs a bare execute_async_v3 + sync on the real GPU (no speed assert)."""
     import time
 
+    from edgeq.runtime.trt.build import build_engine
     from edgeq.runtime.trt.runner import EngineRunner
-    from edgeq.trt.build import build_engine
 
     build_engine(tiny_onnx, tmp_path / "o.engine", "fp16")
     r = EngineRunner(tmp_path / "o.engine")

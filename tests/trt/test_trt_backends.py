@@ -104,7 +104,8 @@ class _Module:
 
 def test_torch2trt_module_is_saved_with_the_engine_outside_the_pickle(tmp_path) -> None:
     torch = pytest.importorskip("torch")
-    from edgeq.runtime.backends.torch2trt_backend import Torch2TRTBackend, load_state, save_module
+    from edgeq.export.torch2trt import save_module
+    from edgeq.runtime.backends.torch2trt_backend import Torch2TRTBackend, load_state
 
     engine = bytes(range(256)) * 4
     saved = tmp_path / "m.torch2trt-fp16.pth"

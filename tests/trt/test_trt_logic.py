@@ -12,9 +12,12 @@ import pytest
 
 from edgeq.data import SynthSource
 from edgeq.errors import EdgeqError, MissingDependency
+from edgeq.runtime.calibration import CalibrationBatches
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.spec import ModelSpec
 from edgeq.runtime.trt import compat
+from edgeq.runtime.trt.build import resolve_int8_mode
+from edgeq.runtime.trt.calibrator import read_cache, write_cache
 from edgeq.runtime.trt.engine_info import (
     EngineInfo,
     check_engine,
@@ -22,8 +25,6 @@ from edgeq.runtime.trt.engine_info import (
     sidecar_path,
     write_engine_info,
 )
-from edgeq.trt.build import resolve_int8_mode
-from edgeq.trt.calibrator import CalibrationBatches, read_cache, write_cache
 
 SPEC = ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64))
 
@@ -152,7 +153,7 @@ def test_precision_mode_and_dla_rules() -> None:
     ((11, 4, 0), "fp16", None, (True, False, False, True, False)),
 ])
 def test_build_plan_per_version(version, precision, mode, want) -> None:
-    from edgeq.trt.build import plan_build
+    from edgeq.runtime.trt.build import plan_build
 
     p = plan_build(version, precision, mode)
     assert (p.strongly_typed, p.fp16_flag, p.int8_flag, p.convert_fp16, p.calibrate) == want
@@ -160,7 +161,7 @@ def test_build_plan_per_version(version, precision, mode, want) -> None:
 
 
 def test_version_rules() -> None:
-    from edgeq.trt.build import plan_build
+    from edgeq.runtime.trt.build import plan_build
 
     assert compat.parse_version("8.5.2.2") == (8, 5, 2, 2)
     assert compat.parse_version("10.0.0b6") == (10, 0, 0)
@@ -217,7 +218,7 @@ def test_cuda_without_a_device_or_library_is_one_line(monkeypatch) -> None:
 
 
 def test_cache_sidecar_refuses_changed_or_foreign_caches(tmp_path) -> None:
-    from edgeq.trt.calibrator import check_cache, write_cache_facts
+    from edgeq.runtime.trt.calibrator import check_cache, write_cache_facts
 
     cache = tmp_path / "m.calib"
     write_cache(cache, b"TRT-8502-EntropyCalibration2\n")

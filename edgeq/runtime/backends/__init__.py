@@ -18,16 +18,20 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Type, Union
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple, Type, Union
 
 from ...errors import EdgeqError, MissingDependency, choice_error, first_line
 from ..spec import ModelSpec
-from .base import Backend
+
+if TYPE_CHECKING:  # the classes import base.py; the table only names it (base asks the table for install hints)
+    from .base import Backend
 
 FP32 = "fp32"
 INT8 = "int8-qdq"
 #: Checkpoint files torch loads: edgeq's ``.pt`` and VPG's ``snapshot-*.reinforcement.pth``.
 TORCH_FILES = (".pt", ".pth")
+#: Every model file a backend loads: checkpoints, ONNX files, TensorRT engines (see :func:`file_kind`).
+MODEL_FILES = TORCH_FILES + (".onnx", ".engine")
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,8 @@ BACKENDS: Tuple[BackendInfo, ...] = (
                 "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt or VPG snapshot .pth"),
     BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", TORCH_FILES, (FP32,),
                 "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)"),
+    BackendInfo("torch-bf16", "torch_backend", "TorchBF16Backend", "torch", "tools", TORCH_FILES, (FP32,),
+                "PyTorch eager under bf16 autocast, batched (a bench peer: AMX where the CPU has it)"),
     BackendInfo("ort-fp32", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
                 "ONNX Runtime fp32 (CUDA EP when present, else CPU)"),
     BackendInfo("ort-int8", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (INT8,),
@@ -94,6 +100,8 @@ AUTO_ORDER: Dict[str, Tuple[str, ...]] = {
     ".pt": ("torch",),
     INT8: ("trt-int8", "openvino", "ort-int8"),
     FP32: ("openvino", "ort-fp32"),  # auto never lowers precision (no trt-fp16 for an fp32 file)
+    "engine-fp16": ("trt-fp16",),  # an engine runs at the precision it was built for
+    "engine-int8": ("trt-int8",),
 }
 
 
@@ -144,6 +152,23 @@ def model_precision(path: Union[str, Path]) -> str:
     return str(info.get("precision", FP32))
 
 
+def file_kind(path: Union[str, Path]) -> str:
+    """What a model file is, the one rule ``auto`` (:func:`resolve`, :func:`candidates`) orders
+    backends by: ``.pt`` for a checkpoint (``.pt``, ``.pth``), an ``.onnx`` file's precision
+    (``fp32`` / ``int8-qdq``), ``engine-<precision>`` for a TensorRT engine (from its sidecar)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in TORCH_FILES:
+        return ".pt"
+    if suffix == ".onnx":
+        return model_precision(path)
+    if suffix == ".engine":
+        from ..trt.engine_info import read_engine_info
+
+        return f"engine-{read_engine_info(path).precision}"
+    raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a {', '.join(MODEL_FILES)} file, or name a backend")
+
+
 def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
     """The row to use for ``model_path``: ``name``, or for ``auto`` the best available one."""
     path = Path(model_path)
@@ -156,9 +181,7 @@ def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
                 f"backends for {suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
             )
         return info
-    if suffix not in TORCH_FILES + (".onnx",):
-        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx, .pt or .pth file, or name a backend")
-    kind = ".pt" if suffix in TORCH_FILES else model_precision(path)
+    kind = file_kind(path)
     for cand in AUTO_ORDER.get(kind, ()):
         if _BY_NAME[cand].available():
             return _BY_NAME[cand]
@@ -168,12 +191,7 @@ def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
 
 def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
     """``auto``'s rows for ``model_path``, in order of preference (fastest first)."""
-    path = Path(model_path)
-    suffix = path.suffix.lower()
-    if suffix not in (".pt", ".onnx"):
-        raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a .onnx or .pt file, or name a backend")
-    kind = ".pt" if suffix == ".pt" else model_precision(path)
-    return [_BY_NAME[n] for n in AUTO_ORDER.get(kind, ())]
+    return [_BY_NAME[n] for n in AUTO_ORDER.get(file_kind(model_path), ())]
 
 
 def _short(e: BaseException) -> str:
@@ -190,9 +208,13 @@ def _with_auto_note(backend: Backend, note: str) -> Backend:
 
 
 def _create_auto(model_path: Path, threads: Optional[int], options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
-    """Try ``auto``'s candidates in order; the first that starts wins, the others say why not."""
+    """Try ``auto``'s candidates in order; the first that starts wins, the others say why not.
+    The CPU rows are ordered by a measurement, once per machine and model (:mod:`.autotune`)."""
+    from .autotune import tuned_order
+
     skipped: List[str] = []
-    for info in candidates(model_path):
+    order, tune_note = tuned_order(model_path, candidates(model_path), threads, options, _create_row)
+    for info in order:
         if not info.available():
             skipped.append(f"{info.name} ({info.library} not installed)")
             continue
@@ -201,7 +223,8 @@ def _create_auto(model_path: Path, threads: Optional[int], options: Dict[str, An
         except EdgeqError as e:  # MissingDependency included: cannot start here, try the next
             skipped.append(f"{info.name} ({_short(e)})")
             continue
-        note = f"auto chose {info.name}" + (f"; skipped {'; '.join(skipped)}" if skipped else "")
+        note = (f"auto chose {info.name}" + (f" ({tune_note})" if tune_note else "")
+                + (f"; skipped {'; '.join(skipped)}" if skipped else ""))
         return _with_auto_note(backend, note), spec, meta
     wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in candidates(model_path))
     raise EdgeqError(f"no backend can run '{Path(model_path).name}' here: {'; '.join(skipped) or 'none listed'}; "
@@ -221,7 +244,10 @@ def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
     if model_path is not None:
         names = [b.name for b in candidates(model_path)]
         lines.append(f"auto for '{Path(model_path).name}': tries {' > '.join(names)}")
-    return lines
+    from .autotune import explain_lines  # the CPU's int8 class; auto's measured choice
+
+    return lines + explain_lines(Path(model_path) if model_path is not None else None,
+                                 candidates(model_path) if model_path is not None else ())
 
 
 def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
@@ -258,8 +284,10 @@ def create(
     missing, no GPU, unsupported TensorRT); the chosen backend's ``describe()`` says which it
     chose and why the others were skipped.
     """
-    if threads is not None and (not isinstance(threads, int) or threads < 1):
-        raise EdgeqError(f"threads {threads!r} is not accepted; expected a positive int or None (library default)")
+    if threads is not None:  # before any work: a huge count allocates a thread pool (and its stacks)
+        from ..bounds import MAX_THREADS, whole
+
+        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
     if isinstance(name, str) and name.strip().lower() == "auto":
         if not Path(model_path).is_file():
             raise EdgeqError(f"model file '{model_path}' does not exist")
@@ -271,21 +299,22 @@ def _create_row(info: BackendInfo, model_path: Union[str, Path], threads: Option
                 options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
     spec, meta = read_model_spec(info, model_path)
     cls = info.load_class()
-    extra = dict(options)
-    if "checkpoint" in meta:  # already read: spare the backend a second load
-        extra.setdefault("checkpoint", meta.pop("checkpoint"))
-    backend = cls(Path(model_path), spec, threads, backend_name=info.name, file_info=meta, **extra)
+    loaded = meta.pop("checkpoint", None)  # already read: spare the backend a second load
+    backend = cls(Path(model_path), spec, threads, name=info.name, file_info=meta, loaded=loaded, **options)
+    from ..cpu import note_saturation  # one line when this CPU class changes an 8-bit-weight file's numbers
+
+    note_saturation(model_path, meta, info.name)
     return backend, spec, meta
 
 
 __all__ = [
     "BACKENDS",
-    "Backend",
     "BackendInfo",
     "backend_info",
     "candidates",
     "create",
     "explain",
+    "file_kind",
     "get_backend",
     "install_hint",
     "list_backends",

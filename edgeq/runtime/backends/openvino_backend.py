@@ -19,8 +19,7 @@ import numpy as np
 from ...errors import EdgeqError, first_line
 from ..spec import ModelSpec
 from ..timing import available_cores
-from .base import Backend
-from .ort_backend import _flag
+from .base import Backend, flag_option
 
 
 class OpenVINOBackend(Backend):
@@ -30,20 +29,14 @@ class OpenVINOBackend(Backend):
 
     name = "openvino"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
-        super().__init__(model_path, spec, threads, **options)
-        self.name = str(options.get("backend_name", "openvino"))
-        try:
-            import openvino as ov
-        except ImportError:
-            from . import backend_info, missing
-
-            raise missing(backend_info(self.name)) from None
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+        super().__init__(model_path, spec, threads, **kwargs)
+        options = self.options
+        ov = self._require("openvino")
         self.device = str(options.get("device", "CPU"))
-        info = options.get("file_info") or {}
-        self.precision = str(info.get("precision", "fp32"))
+        self.precision = str(self.file_info.get("precision", "fp32"))
         self.threads = int(threads) if threads is not None else available_cores()
-        self.pin = _flag(options.get("pin", False), "pin")
+        self.pin = flag_option(options.get("pin", False), "pin")
         streams = options.get("streams", 1)
         if not str(streams).isdigit() or int(streams) < 1:
             raise EdgeqError(f"option streams={streams!r} is not accepted; expected a positive int")

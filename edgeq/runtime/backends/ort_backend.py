@@ -22,7 +22,7 @@ import numpy as np
 from ...errors import EdgeqError, first_line
 from ..spec import ModelSpec
 from ..timing import available_cores
-from .base import Backend
+from .base import Backend, flag_option
 
 _EXPECTED = {"ort-fp32": "fp32", "ort-int8": "int8-qdq"}
 
@@ -32,19 +32,14 @@ class OrtBackend(Backend):
 
     OPTIONS: Tuple[str, ...] = ("cpu_only", "spin")
 
-    name = "ort"
+    name = "ort-fp32"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
-        super().__init__(model_path, spec, threads, **options)
-        self.name = str(options.get("backend_name", "ort-fp32"))
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            from . import backend_info, missing
-
-            raise missing(backend_info(self.name)) from None
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+        super().__init__(model_path, spec, threads, **kwargs)
+        options = self.options
+        ort = self._require("onnxruntime")
         self.threads = int(threads) if threads is not None else available_cores()
-        self.spin = _flag(options.get("spin", False), "spin")
+        self.spin = flag_option(options.get("spin", False), "spin")
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.intra_op_num_threads = self.threads
@@ -67,6 +62,7 @@ class OrtBackend(Backend):
         if len(inputs) != 1 or len(outputs) != 1:
             raise EdgeqError(f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; expected 1 and 1")
         self.input_name = inputs[0].name
+        self.any_batch = not isinstance(inputs[0].shape[0], int)  # a symbolic (dynamic) batch axis
         self.output_name = outputs[0].name
 
     def _check_precision(self, props: Dict[str, str]) -> str:
@@ -95,14 +91,3 @@ class OrtBackend(Backend):
         spin = ", spinning" if self.spin else ""
         return f"{self.name} (onnxruntime {dev}, {self.precision}, {self.threads} threads{spin})"
 
-
-def _flag(value: Any, name: str) -> bool:
-    """A boolean backend option given as bool, 0/1 or a word (bench entries pass strings)."""
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in ("1", "true", "yes", "on"):
-        return True
-    if text in ("0", "false", "no", "off"):
-        return False
-    raise EdgeqError(f"option {name}={value!r} is not accepted; expected on/off (1/0, true/false)")

@@ -60,12 +60,13 @@ class TensorRTBackend(Backend):
 
     OPTIONS: Tuple[str, ...] = ("device", "dla_core", "calib_cache", "rebuild")
 
-    name = "trt"
     probe = staticmethod(probe)
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
-        super().__init__(model_path, spec, threads, **options)
-        self.name = str(options.get("backend_name", "trt-fp16"))
+    name = "trt-fp16"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+        super().__init__(model_path, spec, threads, **kwargs)
+        options = self.options
         if self.name not in ("trt-fp16", "trt-int8"):
             raise EdgeqError(f"TensorRTBackend serves trt-fp16 and trt-int8, not '{self.name}'")
         self.precision = self.name[len("trt-"):]
@@ -86,8 +87,8 @@ class TensorRTBackend(Backend):
     def _engine_for_onnx(self, options: Dict[str, Any], device: int) -> Path:
         """The cached engine of this ONNX, (re)built when missing or stale."""
         from ...fileio import file_sha256
-        from ...trt.build import build_engine, default_cache_path
         from ..trt import compat
+        from ..trt.build import build_engine, default_cache_path
 
         engine = self.model_path.with_name(f"{self.model_path.stem}.{self.name}.engine")
         if engine.is_file() and not options.get("rebuild", False):

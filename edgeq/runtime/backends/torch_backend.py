@@ -1,11 +1,12 @@
-"""PyTorch backends: ``torch`` (the eager fp32 reference, one batched call) and ``vpg-loop``.
+"""PyTorch backends: ``torch`` (the eager fp32 reference, one batched call), ``torch-bf16`` and ``vpg-loop``.
 
 ``vpg-loop`` runs the same network as VPG does today: one batch-1 forward pass per rotation,
 16 in a row, fp32 eager (VPG's trainer loops over rotations and calls the net on each). It
 exists so ``edgeq bench`` can measure what batching and quantization buy. Both load an edgeq
-checkpoint (``.pt``) through :mod:`edgeq.models.checkpoint` (``weights_only=True``), or take an
-in-memory module (``module=``, see ``Runtime.from_module``). torch is imported
-when the backend is built, never when this module is imported.
+checkpoint (``.pt``) or VPG snapshot that :func:`edgeq.runtime.backends.create` read through the
+toolchain's :mod:`edgeq.models.checkpoint` (``weights_only=True``) and hands in as ``loaded``, or an
+in-memory module (``loaded=module``, see ``Runtime.from_module``). torch is imported when the
+backend is built, never when this module is imported.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from ...errors import EdgeqError
 from ..spec import ModelSpec
 from .base import Backend
 
@@ -26,25 +28,19 @@ class TorchBackend(Backend):
 
     name = "torch"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **options: Any) -> None:
-        super().__init__(model_path, spec, threads, **options)
-        self.name = str(options.get("backend_name", type(self).name))
-        try:
-            import torch
-        except ImportError:
-            from . import backend_info, missing
-
-            raise missing(backend_info(self.name)) from None
-        from ...models.checkpoint import load
-
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+        super().__init__(model_path, spec, threads, **kwargs)
+        torch = self._require("torch")
         self._torch = torch
         if threads is not None:
             torch.set_num_threads(int(threads))
-        self.device = torch.device(str(options.get("device", "cpu")))
-        module = options.get("module")
-        if module is None:  # the usual case: an edgeq checkpoint file
-            ckpt = options.get("checkpoint") or load(self.model_path)
-            module = ckpt.build_model(eval_mode=True)
+        self.device = torch.device(str(self.options.get("device", "cpu")))
+        module = self.loaded
+        if module is None:
+            raise EdgeqError(f"{self.name}: no model was handed in for '{self.model_path.name}' "
+                             "(build it with edgeq.runtime.backends.create, which reads the checkpoint)")
+        if hasattr(module, "build_model"):  # a checkpoint read by the toolchain (edgeq.models.checkpoint)
+            module = module.build_model(eval_mode=True)
         self.model = module.eval().to(self.device)
         self.precision = "fp32"
 
@@ -64,6 +60,26 @@ class TorchBackend(Backend):
     def describe(self) -> str:
         threads = self.threads or self._torch.get_num_threads()
         return f"{self.name} (PyTorch eager {self.device.type}, fp32, {threads} threads)"
+
+
+class TorchBF16Backend(TorchBackend):
+    """The same batched call under bf16 autocast (CPU: AMX where present): what torch alone gets
+    from lower precision, a peer in ``edgeq bench --peers``."""
+
+    name = "torch-bf16"
+
+    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+        super().__init__(model_path, spec, threads, **kwargs)
+        self.precision = "bf16"
+
+    def _forward(self, x: Any) -> Any:
+        torch = self._torch
+        with torch.autocast(self.device.type, dtype=torch.bfloat16):
+            return self.model(x).float()
+
+    def describe(self) -> str:
+        threads = self.threads or self._torch.get_num_threads()
+        return f"{self.name} (PyTorch eager {self.device.type}, bf16 autocast, {threads} threads)"
 
 
 class VPGLoopBackend(TorchBackend):

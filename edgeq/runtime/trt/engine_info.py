@@ -71,10 +71,9 @@ class EngineInfo:
 
     @classmethod
     def from_json(cls, text: str, where: str = "engine sidecar") -> EngineInfo:
-        try:
-            d = json.loads(text)
-        except ValueError as e:
-            raise EdgeqError(f"{where} is not valid JSON: {e}") from None
+        from ..bounds import json_text  # size, nesting and encoding limits first
+
+        d = json_text(text, where)
         if not isinstance(d, dict) or d.get("format") != SIDECAR_FORMAT:
             raise EdgeqError(f"{where} is not an edgeq engine sidecar (no format '{SIDECAR_FORMAT}')")
         if d.get("version") != SIDECAR_VERSION:
@@ -108,7 +107,9 @@ def read_engine_info(engine_path: Union[str, Path]) -> EngineInfo:
             f"engine '{engine_path}' has no sidecar '{side.name}' with its build facts; "
             "build engines with 'edgeq build-engine MODEL.onnx'"
         )
-    return EngineInfo.from_json(side.read_text(encoding="utf-8"), f"'{side}'")
+    from ..bounds import read_bounded
+
+    return EngineInfo.from_json(read_bounded(side, f"'{side}'"), f"'{side}'")  # type: ignore[arg-type]
 
 
 def mismatches(

@@ -5,8 +5,8 @@ model spec, precision) before deserialising, then holds the context, stream and 
 for one ``(K, 4, R, R) -> (K, 2, o, o)`` call per decision. It uses the tensor API only
 (``set_input_shape``, ``set_tensor_address``, ``execute_async_v3``: TensorRT 8.5 to 11), and the
 call is four C calls from Python (copy in, execute, copy out, synchronise) with everything else
-prepared once: it is on the 16 ms hot path. Engine building lives in the toolchain
-(:mod:`edgeq.trt.build`). Torch-free, Python 3.8.
+prepared once: it is on the 16 ms hot path. Engines are built beside it, on the target
+(:mod:`edgeq.runtime.trt.build`). Torch-free, Python 3.8.
 """
 
 from __future__ import annotations

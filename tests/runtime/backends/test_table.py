@@ -47,7 +47,7 @@ def test_auto_choice(onnx_path, int8_path, tmp_path, monkeypatch) -> None:  # ty
     assert backends.resolve("auto", int8_path).name == "ort-int8"
     assert backends.resolve("auto", tmp_path / "x.pt").name == "torch"
     with pytest.raises(EdgeqError, match="cannot choose a backend"):
-        backends.resolve("auto", tmp_path / "x.engine")
+        backends.resolve("auto", tmp_path / "x.h5")
 
 
 def test_precision_mismatch_is_explained(onnx_path, int8_path) -> None:  # type: ignore[no-untyped-def]
@@ -72,7 +72,7 @@ def test_missing_library(name, lib, extra, onnx_path, monkeypatch) -> None:  # t
     cls = backends.get_backend(name)  # importing the module is fine without the library
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(MissingDependency) as e:
-        cls(onnx_path, spec, None, backend_name=name, file_info=info)
+        cls(onnx_path, spec, None, name=name, file_info=info)
     msg = str(e.value)
     assert lib in msg and "\n" not in msg
     assert (f"pip install 'edgeq[{extra}]'" in msg) if extra else ("pip install onnxruntime" in msg)

@@ -4,14 +4,14 @@ A strongly typed network runs each layer in the type its tensors have, so FP16 c
 ONNX itself: every float32 initializer and ``Constant`` becomes float16, the graph input is cast
 to float16 right after it and the output back to float32 right before it (the engine's I/O stays
 float32, as the runner and the sidecar expect). Inputs that ONNX requires in float32 (Resize's
-roi/scales) are kept. Needs ``onnx`` (toolchain); the model is converted in memory.
+roi/scales) are kept. Needs the ``onnx`` library (imported when called, ``edgeq[tools]``); the model is converted in memory.
 """
 
 from __future__ import annotations
 
 from typing import Dict, Set, Tuple
 
-from ..errors import EdgeqError, MissingDependency
+from ...errors import EdgeqError, MissingDependency
 
 #: (op type, input index) pairs that must stay float32.
 KEEP_FLOAT32: Set[Tuple[str, int]] = {("Resize", 1), ("Resize", 2), ("Upsample", 1)}

@@ -1,4 +1,4 @@
-"""Build TensorRT engines from edgeq ONNX files, with Polygraphy. Torch-free, Python 3.8.
+"""Build TensorRT engines from edgeq ONNX files, with Polygraphy, on the robot. Torch-free, Python 3.8.
 
 Polygraphy (NVIDIA's, pure Python, TensorRT >= 8.5) parses the ONNX (``NetworkFromOnnxBytes``),
 makes the builder config (``CreateConfig``: precision flags, the fixed decision-batch profile
@@ -7,7 +7,7 @@ min = opt = max = ``(K, 4, R, R)``, workspace pool, DLA with GPU fallback), cali
 TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
 
 - ``fp16``: FP16 flag on the fp32 ONNX before 10.12; from 10.12 a strongly typed network of an
-  fp16 copy of the ONNX (:mod:`edgeq.trt.fp16`, float32 I/O kept);
+  fp16 copy of the ONNX (:mod:`edgeq.runtime.trt.fp16`, float32 I/O kept);
 - ``int8`` explicit (a QDQ ONNX from ``edgeq calibrate`` / ``edgeq qat``): INT8 + FP16 flags
   before 10.12, a strongly typed network from 10.12; GPU only;
 - ``int8`` implicit (fp32 ONNX + entropy-v2 calibration through the runtime's Preprocessor, a
@@ -15,7 +15,10 @@ TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
 - optional DLA core (fp16 or implicit int8) with GPU fallback.
 
 The engine, its sidecar and the calibration cache (+ its own sidecar) are written atomically;
-:class:`edgeq.runtime.trt.runner.EngineRunner` runs them on the robot.
+:class:`edgeq.runtime.trt.runner.EngineRunner` runs them. Engines are tied to the TensorRT
+version and GPU that built them, so building runs on the target: the ``trt-*`` backends build
+on first use from here, and ``edgeq build-engine`` (:mod:`edgeq.engine`, which adds calibration
+heightmaps from :mod:`edgeq.data`) calls :func:`build_engine`.
 """
 
 from __future__ import annotations
@@ -25,22 +28,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
-from ..errors import EdgeqError, first_line
-from ..fileio import atomic_path, file_sha256
-from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
-from ..runtime.preprocess import Preprocessor
-from ..runtime.spec import ModelSpec
-from ..runtime.trt import compat
-from ..runtime.trt.engine_info import EngineInfo, write_engine_info
+from ...errors import EdgeqError, first_line
+from ...fileio import atomic_path, file_sha256
+from ..calibration import CalibrationBatches, Heightmap
+from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
+from ..preprocess import Preprocessor
+from . import compat
 from .calibrator import (
-    CalibrationBatches,
-    Heightmap,
     check_cache,
     make_calibrator,
     read_cache,
     write_cache,
     write_cache_facts,
 )
+from .engine_info import EngineInfo, write_engine_info
 
 QDQ_PRECISIONS = ("int8-qdq",)
 DEFAULT_WORKSPACE = 1 << 30  # 1 GiB: plenty for FCN tactics, fits Xavier NX's 8 GB shared memory
@@ -250,63 +251,6 @@ def build_engine(
 
 
 def _edgeq_version() -> str:
-    from .. import __version__
+    from ...version import __version__
 
     return __version__
-
-
-def calibration_heightmaps(spec: ModelSpec, data_dir: Optional[Union[str, Path]], n: int, seed: int = 0) -> Sequence[Heightmap]:
-    """``n`` heightmaps drawn at random (``seed``) from ``data_dir``, or synthetic tabletops."""
-    from ..data import Subset, SynthSource, open_source
-
-    if not isinstance(n, int) or n < 1:
-        raise EdgeqError(f"calibration image count {n!r} is not accepted; expected a positive int (paper: 500)")
-    if data_dir is None:
-        return SynthSource(n, seed, size=spec.heightmap_size, resolution=spec.resolution, workspace=spec.workspace)
-    source = open_source(data_dir)
-    return Subset(source, source.draw(min(n, len(source)), seed))
-
-
-def build_engine_cli(
-    onnx_path: Union[str, Path],
-    engine_path: Optional[Union[str, Path]] = None,
-    precision: str = "fp16",
-    int8_mode: Optional[str] = None,
-    calib_images: int = 500,
-    calib_data: Optional[Union[str, Path]] = None,
-    dla_core: Optional[int] = None,
-    seed: int = 0,
-) -> Tuple[Path, EngineInfo]:
-    """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it.
-
-    Implicit INT8: ``--calib-data`` always (re)calibrates; without it an existing cache is
-    reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
-    """
-    onnx_path = Path(onnx_path)
-    engine_path = Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
-    if engine_path.suffix != ".engine":
-        raise EdgeqError(f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)")
-    spec, onnx_info = read_spec(onnx_path)
-    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
-    cache = default_cache_path(engine_path)
-    heightmaps, note = None, None
-    if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
-        if calib_data is None:
-            note = "no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better"
-        heightmaps = calibration_heightmaps(spec, calib_data, calib_images, seed)
-    info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
-                        cache if mode == "implicit" else None, dla_core, calib_note=note)
-    return engine_path, info
-
-
-def describe_engine(engine_path: Path, info: EngineInfo) -> str:
-    """Two lines for the CLI: what was built, for which device."""
-    mode = f" ({info.int8_mode})" if info.int8_mode else ""
-    dla = f", DLA core {info.dla_core} + GPU fallback" if info.dla_core is not None else ""
-    cal = ""
-    if info.calibration.get("cache"):
-        how = "reused" if info.calibration.get("reused") else f"calibrated on {info.calibration.get('images')} heightmaps"
-        cal = f"; calibration cache {info.calibration['cache']} ({how})"
-    return (f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
-            f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
-            "it runs only there")

@@ -1,17 +1,15 @@
 """Implicit INT8 calibration for TensorRT: 16-rotation batches and the calibration cache.
 
-Two parts, so the logic is testable without TensorRT:
+The batches come from :class:`edgeq.runtime.calibration.CalibrationBatches` (the one rewindable
+feeder every calibrator shares); what is TensorRT's here is testable without TensorRT:
 
-- :class:`CalibrationBatches`: a rewindable iterator over calibration heightmaps that yields the
-  exact ``(K, 4, R, R)`` float32 batches the runtime's :class:`~edgeq.runtime.preprocess.Preprocessor`
-  makes (one heightmap = one batch of its K rotations), in order, and restarts with ``reset()``;
 - cache IO: :func:`read_cache` / :func:`write_cache`. The cache file holds the bytes TensorRT
   hands to ``write_calibration_cache``, written verbatim (atomically), so ``trtexec --int8
   --calib=FILE`` reads the same file;
 - the cache's sidecar ``<cache>.json`` (sha256, TensorRT version, device, source ONNX): a cache
   that changed since, or was made elsewhere, is refused (:func:`check_cache`);
-- :func:`make_calibrator`: Polygraphy's entropy-v2 ``Calibrator`` fed with those batches (it
-  copies each to the GPU itself).
+- :class:`Feeds`, the thin adapter to Polygraphy's data loader, and :func:`make_calibrator`:
+  Polygraphy's entropy-v2 ``Calibrator`` fed with those batches (it copies each to the GPU itself).
 
 Calibration caches depend on the GPU and TensorRT version: calibrate on the target device.
 Torch-free, Python 3.8 compatible.
@@ -21,66 +19,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Dict, Iterator, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, Optional, Union
 
 import numpy as np
 
-from ..errors import EdgeqError
-from ..fileio import atomic_write_bytes, atomic_write_text, file_sha256
-from ..runtime.preprocess import Preprocessor
-
-Heightmap = Tuple[np.ndarray, np.ndarray]  # (uint8 RGB (H,W,3), float metres (H,W))
-
-
-class CalibrationBatches:
-    """Preprocessed ``(K, 4, R, R)`` batches of calibration heightmaps, in order, rewindable.
-
-    ``heightmaps`` is a sequence (``len`` + indexing, read again after ``reset``) of
-    ``(color, depth)`` pairs; ``limit`` keeps the first N of them.
-    """
-
-    def __init__(self, heightmaps: Sequence[Heightmap], preprocessor: Preprocessor, limit: Optional[int] = None) -> None:
-        if not hasattr(heightmaps, "__len__") or not hasattr(heightmaps, "__getitem__"):
-            raise EdgeqError(
-                f"calibration heightmaps must be a sequence (len + indexing, rewindable), got {type(heightmaps).__name__}"
-            )
-        if limit is not None and (not isinstance(limit, int) or limit < 1):
-            raise EdgeqError(f"calibration image count {limit!r} is not accepted; expected a positive int")
-        self.heightmaps = heightmaps
-        self.preprocessor = preprocessor
-        self.count = len(heightmaps) if limit is None else min(limit, len(heightmaps))
-        if self.count < 1:
-            raise EdgeqError("no calibration heightmaps: give a data folder with heightmaps (--calib-data)")
-        self.position = 0
-        self._buffer = np.empty(preprocessor.batch_shape, dtype=np.float32)
-
-    @property
-    def batch_shape(self) -> Tuple[int, int, int, int]:
-        return self.preprocessor.batch_shape
-
-    def __len__(self) -> int:
-        return self.count
-
-    def reset(self) -> None:
-        """Start again from the first heightmap."""
-        self.position = 0
-
-    def next_batch(self) -> Optional[np.ndarray]:
-        """The next batch (a reused C-contiguous buffer), or None when all were given."""
-        if self.position >= self.count:
-            return None
-        color, depth = self.heightmaps[self.position]
-        self.position += 1
-        return self.preprocessor(color, depth, out=self._buffer)
-
-    def __iter__(self) -> Iterator[np.ndarray]:
-        """Fresh copies of every batch from the start (for inspection and tests)."""
-        self.reset()
-        while True:
-            b = self.next_batch()
-            if b is None:
-                return
-            yield b.copy()
+from ...errors import EdgeqError
+from ...fileio import atomic_write_bytes, atomic_write_text, file_sha256
+from ..calibration import CalibrationBatches
 
 
 def read_cache(path: Optional[Union[str, Path]]) -> Optional[bytes]:
@@ -146,17 +91,21 @@ def check_cache(cache_path: Union[str, Path], **expected: Any) -> Dict[str, Any]
 
 
 class Feeds:
-    """Polygraphy's calibration data loader: ``{input_name: batch}`` per heightmap, rewindable."""
+    """Polygraphy's calibration data loader: ``{input_name: batch}`` per heightmap, rewindable.
+
+    Each batch is written into one reused C-contiguous buffer (Polygraphy copies it to the GPU
+    before asking for the next)."""
 
     def __init__(self, batches: CalibrationBatches, input_name: str) -> None:
         self.batches = batches
         self.input_name = input_name
         self.given = 0
+        self._buffer = np.empty(batches.batch_shape, dtype=np.float32)
 
     def __iter__(self) -> Iterator[Dict[str, np.ndarray]]:
         self.batches.reset()
         while True:
-            batch = self.batches.next_batch()
+            batch = self.batches.next_batch(out=self._buffer)
             if batch is None:
                 return
             self.given += 1

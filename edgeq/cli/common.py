@@ -1,0 +1,177 @@
+"""What every edgeq command shares: ``--version``, ``-h``, ``--progress/--no-progress``, the old
+spellings of renamed options, and the writing of a command's report (``-o`` / ``--json``).
+
+The vocabulary (README, "Commands"): the model is the first positional argument; ``-o/--output``
+is the command's output (a model, a folder, or for a command that only measures, its report:
+``.json`` as JSON, ``.txt`` / ``.md`` / ``.log`` as the printed text); ``--json PATH`` writes what
+the command measured or made as JSON (``--json -``: on stdout, instead of the table); ``--plot
+PATH`` every picture; ``--images N`` every count of heightmaps; ``--progress/--no-progress``,
+``--version`` and ``-h/--help`` on every command.
+
+:func:`with_common` adds the shared options to every command of the app; :func:`rewrite` turns
+an old spelling (:data:`DEPRECATED`) into the new one with a one-line note on stderr, for one more
+release. Torch-free, Python 3.8 syntax (the robot commands import it).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import typer
+
+#: The release from which an old spelling is refused.
+REMOVED_IN = "edgeq 0.2"
+#: command -> {old option: new option, or None when its value becomes the positional model}.
+DEPRECATED: Dict[str, Dict[str, Optional[str]]] = {
+    "bench": {"--model": None},
+    "sim show": {"--out": "-o/--output", "--model": None},
+    "train": {"--out": "-o/--output"},
+    "train-ship": {"--to": "-o/--output"},
+    "evaluate": {"--png": "--plot"},
+    "build-engine": {"--calib-images": "--images", "--calib-data": "--data"},
+    "qat": {"--states": "--images"},
+    "data synth": {"-n": "--images"},
+}
+#: Suffixes of ``-o`` on a command whose output is its report.
+REPORT_SUFFIXES = (".json", ".txt", ".md", ".log")
+Echo = Callable[[str], None]
+
+
+def version() -> str:
+    try:
+        from importlib.metadata import version as dist_version
+
+        return dist_version("edgeq")
+    except Exception:  # not installed as a distribution (a source tree on sys.path)
+        from ..version import __version__
+
+        return __version__
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"edgeq {version()}")
+        raise typer.Exit(0)
+
+
+def with_common(func: Callable[..., Any]) -> Callable[..., Any]:
+    """``func`` (a typer command) with ``--version`` and, unless it has its own, ``--progress/--no-progress``
+    (which sets :func:`edgeq.progress.set_enabled` for the whole run)."""
+    from .. import progress as progress_mod
+
+    sig = inspect.signature(func)
+    own = "progress" in sig.parameters
+    extra = [inspect.Parameter("edgeq_version", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(
+        False, "--version", is_eager=True, callback=_print_version, help="Print edgeq's version and exit."))]
+    if not own:
+        extra.append(inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(
+            True, "--progress/--no-progress", help="Progress on stderr: a bar in a terminal, plain lines in a log.")))
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        kwargs.pop("edgeq_version", None)
+        shown = kwargs["progress"] if own else kwargs.pop("progress", True)
+        progress_mod.set_enabled(bool(shown))
+        return func(*args, **kwargs)
+
+    params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) if p.kind == inspect.Parameter.POSITIONAL_OR_KEYWORD else p
+              for p in sig.parameters.values()]
+    wrapper.__signature__ = sig.replace(parameters=params + extra)  # type: ignore[attr-defined]
+    hints = dict(getattr(func, "__annotations__", {}))
+    hints.update({p.name: bool for p in extra})
+    wrapper.__annotations__ = hints
+    wrapper.edgeq_common = True  # type: ignore[attr-defined]
+    return wrapper
+
+
+def command_path(group: Any, argv: Sequence[str]) -> Tuple[List[str], int]:
+    """(names, index): the (sub)command ``argv`` names and where its own arguments start."""
+    names: List[str] = []
+    cmd = group
+    for i, tok in enumerate(argv):
+        sub = getattr(cmd, "commands", {}).get(tok)
+        if sub is None:
+            return names, i
+        names.append(tok)
+        cmd = sub
+    return names, len(argv)
+
+
+def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
+    """``args`` of ``command`` with old spellings replaced; one ``warn`` line per old spelling."""
+    table = DEPRECATED.get(command, {})
+    out: List[str] = []
+    told = set()
+    for i, tok in enumerate(args):
+        if tok == "--":
+            out.extend(args[i:])
+            break
+        name, eq, value = tok.partition("=")
+        if name not in table:
+            out.append(tok)
+            continue
+        new = table[name]
+        if name not in told:
+            told.add(name)
+            how = f"give the model as the first argument: edgeq {command} MODEL" if new is None else f"use {new}"
+            warn(f"note: {name} of 'edgeq {command}' is deprecated; {how} ({name} is accepted until {REMOVED_IN})")
+        if new is None:
+            if eq:
+                out.append(value)
+            continue
+        flag = new.split("/")[-1]
+        out.append(f"{flag}={value}" if eq else flag)
+    return out
+
+
+def json_target(path: Optional[Path]) -> Optional[Path]:
+    """The file ``--json`` writes, for the output guard: None for none or ``-`` (stdout)."""
+    return None if path is None or str(path) == "-" else path
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` as plain JSON values (paths and other objects as their text; NaN as null)."""
+    import math
+
+    def fix(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {str(k): fix(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [fix(v) for v in x]
+        return x
+
+    return fix(json.loads(json.dumps(obj, default=str)))
+
+
+def finish(text: str, data: Dict[str, Any], json_path: Optional[Path] = None, report: Optional[Path] = None,
+           echo: Optional[Echo] = None) -> None:
+    """Print ``text`` (or with ``--json -`` the JSON instead), then write ``--json`` and a report ``-o``."""
+    from ..fileio import atomic_write_text
+
+    say = echo or typer.echo
+    body = json.dumps(jsonable(data), indent=2) + "\n"
+    if json_path is not None and str(json_path) == "-":
+        sys.stdout.write(body)
+        sys.stdout.flush()
+    elif text:
+        say(text)
+    wrote: List[str] = []
+    if json_target(json_path) is not None:
+        atomic_write_text(json_path, body)
+        wrote.append(str(json_path))
+    if report is not None:
+        atomic_write_text(report, body if Path(report).suffix.lower() == ".json" else text.rstrip("\n") + "\n")
+        wrote.append(str(report))
+    if wrote:
+        line = f"wrote {', '.join(wrote)}"
+        if json_path is not None and str(json_path) == "-":
+            typer.echo(line, err=True)
+        else:
+            say(line)

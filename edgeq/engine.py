@@ -1,0 +1,65 @@
+"""``edgeq build-engine``: the toolchain's side of building a TensorRT engine on the target.
+
+Building itself runs on the robot and lives in the runtime (:func:`edgeq.runtime.trt.build.build_engine`,
+which the ``trt-*`` backends also call on first use). What this module adds is what only the
+command needs: the default engine path and, for implicit INT8, the calibration heightmaps drawn
+by :func:`edgeq.data.calibration_set` (a heightmap folder, or synthetic tabletops with a notice).
+Torch-free (numpy, OpenCV; TensorRT and Polygraphy when it builds), Python 3.8 compatible.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Tuple, Union
+
+from .data.calibration import calibration_set
+from .errors import EdgeqError
+from .runtime.onnx_meta import read_spec
+from .runtime.trt.build import build_engine, default_cache_path, resolve_int8_mode
+from .runtime.trt.calibrator import read_cache
+from .runtime.trt.engine_info import EngineInfo
+
+
+def build_engine_cli(
+    onnx_path: Union[str, Path],
+    engine_path: Optional[Union[str, Path]] = None,
+    precision: str = "fp16",
+    int8_mode: Optional[str] = None,
+    calib_images: int = 500,
+    calib_data: Optional[Union[str, Path]] = None,
+    dla_core: Optional[int] = None,
+    seed: int = 0,
+) -> Tuple[Path, EngineInfo]:
+    """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it.
+
+    Implicit INT8: ``--calib-data`` always (re)calibrates; without it an existing cache is
+    reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
+    """
+    onnx_path = Path(onnx_path)
+    engine_path = Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
+    if engine_path.suffix != ".engine":
+        raise EdgeqError(f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)")
+    spec, onnx_info = read_spec(onnx_path)
+    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
+    cache = default_cache_path(engine_path)
+    heightmaps, note = None, None
+    if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
+        if calib_data is None:
+            note = "no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better"
+        heightmaps = calibration_set(calib_data, spec, calib_images, seed)
+    info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
+                        cache if mode == "implicit" else None, dla_core, calib_note=note)
+    return engine_path, info
+
+
+def describe_engine(engine_path: Path, info: EngineInfo) -> str:
+    """Two lines for the CLI: what was built, for which device."""
+    mode = f" ({info.int8_mode})" if info.int8_mode else ""
+    dla = f", DLA core {info.dla_core} + GPU fallback" if info.dla_core is not None else ""
+    cal = ""
+    if info.calibration.get("cache"):
+        how = "reused" if info.calibration.get("reused") else f"calibrated on {info.calibration.get('images')} heightmaps"
+        cal = f"; calibration cache {info.calibration['cache']} ({how})"
+    return (f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
+            f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
+            "it runs only there")

@@ -1,0 +1,246 @@
+"""INT8 proposes, a float model decides: the re-scoring stage of a decision step.
+
+An INT8 network's Q error is about as large as the margins between distinct graspable objects,
+so its argmax often lands on another object at another rotation (docs/design.md §6.3). The
+rotations are few (K = 16) and the error is largely shared across them, so the INT8 maps rank
+rotations well even where their argmax is wrong. A refined step therefore
+
+1. runs the INT8 network on all K rotations (one batched call), as a plain step does;
+2. scores each rotation by its INT8 best, ``s_r = max over primitives and heightmap pixels``;
+3. picks the rotations worth a second look: the ``k`` best (``fixed``), or every rotation whose
+   ``s_r`` is within ``bound`` of the best (``adaptive``; ``bound`` is measured by ``edgeq
+   calibrate`` on held-out policy states and stored in the INT8 file);
+4. runs the float twin (the fp32 model the INT8 file was made from) on those rotations only, one
+   batched call of ``k`` rotations;
+5. decides by argmax over the float maps of those rotations, the second-best rule included.
+
+The decision equals the float model's own whenever the float model's best rotation is among the
+re-scored ones. Cost: the INT8 pass plus ``k / K`` of a float pass. Torch-free, Python 3.8.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Tuple
+
+import numpy as np
+
+from ..errors import EdgeqError
+from .action import Action
+from .postprocess import Postprocessor
+
+MODES = ("off", "fixed", "adaptive")
+#: ``Runtime(refine=...)`` words; an int k >= 1 means fixed k, 0 means off.
+WORDS = ("auto", "adaptive", "off")
+
+
+@dataclass(frozen=True)
+class RefinePolicy:
+    """How many rotations the float twin re-scores.
+
+    ``mode``: ``off`` (plain INT8), ``fixed`` (the ``k`` best rotations by INT8 score) or
+    ``adaptive`` (every rotation within ``bound`` Q units of the INT8 best, at most ``k``).
+    """
+
+    mode: str
+    k: int = 0
+    bound: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise EdgeqError(f"refine mode '{self.mode}' is not accepted; valid: {', '.join(MODES)}")
+        if self.mode != "off" and (isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1):
+            raise EdgeqError(f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1")
+        if self.mode == "adaptive" and not (math.isfinite(self.bound) and self.bound >= 0):
+            raise EdgeqError(f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0")
+
+    @property
+    def active(self) -> bool:
+        return self.mode != "off"
+
+    def describe(self) -> str:
+        if self.mode == "off":
+            return "plain INT8"
+        if self.mode == "fixed":
+            return f"refined: float twin re-scores the {self.k} best rotations"
+        return f"refined (adaptive): float twin re-scores rotations within {self.bound:.4g} of the INT8 best (at most {self.k})"
+
+
+def parse_refine(value: Any, num_rotations: int) -> Tuple[str, int]:
+    """``Runtime(refine=...)`` -> (word, k): ``auto`` / ``adaptive`` / ``off`` or fixed ``k``.
+
+    Accepted: ``"auto"`` (default: adaptive when the INT8 file names a float twin), ``"adaptive"``,
+    ``0`` / ``"0"`` / ``"off"`` (plain INT8), or a whole number ``1 .. K`` (fixed k)."""
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in WORDS:
+            return text, 0
+        if text.isdigit():
+            value = int(text)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= num_rotations:
+        raise EdgeqError(
+            f"refine {value!r} is not accepted; expected auto, adaptive, off, or a number of rotations 0 .. {num_rotations}"
+        )
+    return ("off", 0) if value == 0 else ("fixed", int(value))
+
+
+def rotation_scores(post: Postprocessor, coarse: np.ndarray) -> np.ndarray:
+    """``(K,)``: each rotation's best Q over both primitives and every heightmap pixel.
+
+    Exact for the upsampled maps: the bilinear interpolant's maximum lies on the candidate rows
+    and columns that :meth:`Postprocessor.best` also evaluates."""
+    cand = post.candidates(coarse)  # (2, K, nr, nc)
+    return cand.max(axis=(0, 2, 3))
+
+
+def select_rotations(scores: np.ndarray, policy: RefinePolicy) -> np.ndarray:
+    """Rotation indices to re-score, best INT8 score first (ties: lower index first)."""
+    order = np.argsort(-scores, kind="stable")
+    if policy.mode == "fixed":
+        return order[: min(policy.k, len(order))]
+    if policy.mode == "adaptive":
+        keep = scores[order] >= scores[order[0]] - policy.bound
+        return order[: max(1, min(int(keep.sum()), policy.k))]
+    raise EdgeqError("select_rotations needs a fixed or adaptive policy")
+
+
+def rotation_gap(post: Postprocessor, coarse_int8: np.ndarray, float_rotation: int) -> float:
+    """How far below the INT8 best the float model's best rotation scores in INT8 (>= 0).
+
+    What the adaptive bound must cover: a state whose gap exceeds the bound has its float-best
+    rotation skipped."""
+    s = rotation_scores(post, coarse_int8)
+    return float(s.max() - s[int(float_rotation)])
+
+
+@dataclass(frozen=True)
+class Refined:
+    """What the re-scoring stage did in one step."""
+
+    rotations: Tuple[int, ...]  # re-scored, best INT8 score first
+    scores: Tuple[float, ...]  # INT8 score of every rotation (index = rotation)
+    float_seconds: float
+
+
+def refined_decision(
+    post: Postprocessor,
+    batch: np.ndarray,
+    net_int8: np.ndarray,
+    float_infer: Callable[[np.ndarray], np.ndarray],
+    policy: RefinePolicy,
+    depth: np.ndarray,
+    previous: Optional[Action] = None,
+    pad_to_full: bool = False,
+) -> Tuple[Action, np.ndarray, Refined]:
+    """One refined decision (see the module docstring).
+
+    ``batch``: the ``(K, 4, R, R)`` rotated inputs the INT8 network saw; ``net_int8`` its
+    ``(K, 2, o, o)`` output; ``float_infer``: the float twin on ``(k, 4, R, R)`` -> ``(k, 2, o, o)``
+    (``pad_to_full``: it takes the whole K batch only, as a fixed-batch engine does). Returns the
+    action, the coarse maps it was made on ``(2, K, o, o)`` (float where re-scored, INT8
+    elsewhere) and a :class:`Refined` record.
+    """
+    coarse_int8 = post.unrotate(net_int8)
+    scores = rotation_scores(post, coarse_int8)
+    sel = select_rotations(scores, policy)
+    t0 = time.perf_counter()
+    if pad_to_full:
+        out = np.asarray(float_infer(batch))[sel]
+    else:
+        out = np.asarray(float_infer(np.ascontiguousarray(batch[sel])))
+    seconds = time.perf_counter() - t0
+    if out.shape != (len(sel),) + net_int8.shape[1:]:
+        raise EdgeqError(f"float twin returned shape {out.shape}; expected {(len(sel),) + net_int8.shape[1:]}")
+    if not np.isfinite(out).all():
+        raise EdgeqError(f"float twin returned {int(out.size - np.isfinite(out).sum())} non-finite Q value(s) (NaN/inf)")
+    mixed = np.array(net_int8, dtype=np.float32, copy=True)
+    mixed[sel] = out
+    coarse = post.unrotate(mixed)
+    exclude = previous.key() if previous is not None else None
+    key, q = post.best(coarse, exclude, rotations=sel)
+    record = Refined(tuple(int(r) for r in sel), tuple(float(v) for v in scores), float(seconds))
+    return post.action(key, q, depth), coarse, record
+
+
+def bound_from_gaps(gaps: Any) -> float:
+    """The adaptive bound stored in an INT8 file: the largest gap seen on the held-out states.
+
+    With ``n`` exchangeable states, a new state's gap exceeds the largest of ``n`` with
+    probability at most ``1 / (n + 1)``; docs/quantization.md has the measured trade-off."""
+    g = np.asarray(gaps, dtype=np.float64)
+    if g.size == 0 or not np.isfinite(g).all() or (g < 0).any():
+        raise EdgeqError("the adaptive bound needs at least one finite, non-negative rotation gap")
+    return float(g.max())
+
+
+__all__ = [
+    "MODES",
+    "RefinePolicy",
+    "Refined",
+    "bound_from_gaps",
+    "parse_refine",
+    "refined_decision",
+    "rotation_gap",
+    "rotation_scores",
+    "select_rotations",
+    "open_twin",
+    "twin_entry",
+]
+
+
+def twin_entry(file_info: Any, where: str) -> Optional[dict]:
+    """The INT8 file's ``refine`` metadata (float twin name, its sha256, the adaptive bound), checked."""
+    entry = file_info.get("refine") if isinstance(file_info, dict) else None
+    if entry is None:
+        return None
+    if not isinstance(entry, dict):
+        raise EdgeqError(f"'{where}': edgeq.info refine is {type(entry).__name__}; expected an object")
+    name, sha, bound = entry.get("float_model"), entry.get("float_sha256"), entry.get("bound")
+    if not isinstance(name, str) or not name or len(name) > 255 or "\x00" in name or name.startswith(("/", "\\")):
+        raise EdgeqError(f"'{where}': refine.float_model {name!r} is not a relative file name")
+    if not isinstance(sha, str) or len(sha) != 64:
+        raise EdgeqError(f"'{where}': refine.float_sha256 {sha!r} is not a sha256 hex digest")
+    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or bound < 0:
+        raise EdgeqError(f"'{where}': refine.bound {bound!r} is not a finite Q difference >= 0")
+    return entry
+
+
+def open_twin(int8_path: Any, entry: dict, spec: Any, main_backend: str, backend: str = "auto",
+              threads: Optional[int] = None) -> Any:
+    """The float twin named by an INT8 file, on a float backend: checked to exist beside the INT8
+    file, to have the recorded sha256 and to take the same heightmaps. ``backend="auto"``: TensorRT
+    FP16 when the INT8 model runs on TensorRT, else the fastest fp32 backend here."""
+    from pathlib import Path
+
+    from ..fileio import file_sha256
+    from . import backends as _backends
+
+    int8_path = Path(int8_path)
+    path = int8_path.parent / entry["float_model"]
+    if not path.is_file():
+        raise EdgeqError(
+            f"'{int8_path.name}' is refined by its float twin '{entry['float_model']}', which is missing beside it; "
+            "deploy both files together, or run plain INT8 with refine=0 (--refine 0)"
+        )
+    if file_sha256(path) != entry["float_sha256"]:
+        raise EdgeqError(
+            f"float twin '{path.name}' is not the model '{int8_path.name}' was calibrated from (sha256 differs); "
+            "put the matching fp32 file beside it, or run plain INT8 with refine=0 (--refine 0)"
+        )
+    if backend.strip().lower() == "auto" and main_backend.startswith("trt-"):
+        backend = "trt-fp16"
+    twin, twin_spec, twin_info = _backends.create(backend, path, threads)
+    try:
+        if str(twin_info.get("precision", "fp32")) != "fp32":
+            raise EdgeqError(f"float twin '{path.name}' is {twin_info.get('precision')}; expected an fp32 model")
+        diff = [k for k in ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace",
+                            "align_corners", "primitives") if getattr(twin_spec, k) != getattr(spec, k)]
+        if diff:
+            raise EdgeqError(f"float twin '{path.name}' takes other heightmaps than '{int8_path.name}' ({', '.join(diff)} differ)")
+        twin.verify()
+    except BaseException:
+        twin.close()
+        raise
+    return twin

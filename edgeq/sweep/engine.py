@@ -1,0 +1,216 @@
+"""Running a study on Ray Tune: one Tune trial per study trial, in one study folder.
+
+- Embedded (no ``address``): ``ray.init(address="local", num_cpus=...)`` starts a local Ray with
+  the machine's usable cores (``os.sched_getaffinity``) unless ``cpus`` says otherwise; its temp
+  and session folders live in the study folder (``STUDY/.ray``, or a short folder under the
+  system temp folder when that path is too long for Ray's unix sockets). ``address``
+  (``auto``, ``ray://HOST:10001``) joins an existing cluster instead.
+- Each trial asks for ``resources.cpus-per-trial`` CPUs (default 1), so Ray runs
+  ``cpus // cpus-per-trial`` trials at a time (``resources.max-concurrent`` caps it).
+- ``FailureConfig(max_failures=resources.max-failures)``: a trial whose worker dies is started
+  again from its last checkpoint (the trainer's resume folder; :mod:`edgeq.sweep.trial`).
+- ``resume=True``: ``Tuner.restore`` of ``STUDY/tune``: finished trials are kept, unfinished and
+  errored ones continue from their checkpoints. Without it a folder that already holds a study
+  (or anything else) is refused: a study never overwrites another.
+
+Tune's own console output is off; :class:`~edgeq.sweep.progress.TrialProgress` prints one line
+per trial. At the end the report (table, JSON, PNG) is written into the study folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+from ..errors import EdgeqError, MissingDependency
+from ..fileio import atomic_write_text
+from .study import Study
+
+Echo = Callable[[str], None]
+STUDY_FILE = "study.json"
+TUNE_NAME = "tune"
+#: Longest Ray temp folder: Ray puts unix sockets ~60 characters below it (limit 107).
+MAX_RAY_TEMP = 44
+
+
+def import_ray() -> Any:
+    """``ray`` and ``ray.tune``, or one line naming the extra that installs them."""
+    try:
+        import ray
+        import ray.tune  # noqa: F401
+    except ImportError:
+        raise MissingDependency("ray[tune]", "sweep", "edgeq sweep") from None
+    return ray
+
+
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def ray_temp_dir(study_dir: Path) -> Tuple[Path, bool]:
+    """``(STUDY/.ray, True)``, or ``(/tmp/edgeq-ray-<hash>, False)`` when that path is too long
+    for Ray's sockets (the latter is removed when the study ends)."""
+    own = study_dir.resolve() / ".ray"
+    if len(str(own)) <= MAX_RAY_TEMP:
+        return own, True
+    tag = hashlib.sha256(str(own).encode()).hexdigest()[:10]
+    root = Path("/tmp") if Path("/tmp").is_dir() else Path(tempfile.gettempdir())
+    return root / f"edgeq-ray-{tag}", False
+
+
+def prepare_folder(study: Study, resume: bool) -> Path:
+    """Create the study folder (refusing one that holds anything) or check the one to resume."""
+    out = study.output
+    saved = out / STUDY_FILE
+    if resume:
+        if not saved.is_file():
+            raise EdgeqError(f"'{out}' holds no study to resume (no {STUDY_FILE}); run without --resume to start it")
+        digest = json.loads(saved.read_text(encoding="utf-8")).get("digest")
+        if digest != study.digest():
+            raise EdgeqError(f"cannot resume '{out}': {study.path.name} now gives other trials or stage options than "
+                             f"the study in that folder; restore the file or start a new study with -o")
+        if not (out / TUNE_NAME).is_dir():
+            raise EdgeqError(f"'{out}' has no Ray Tune state ({TUNE_NAME}/); the study stopped before it started")
+        return out
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        what = "a study" if saved.exists() else "other files"
+        raise EdgeqError(f"'{out}' already holds {what}; pass --resume to continue it or choose another folder with -o")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(saved, json.dumps({**study.to_dict(), "digest": study.digest(), "created": time.time()},
+                                        indent=2) + "\n")
+    atomic_write_text(out / "study.yaml", study.path.read_text(encoding="utf-8"))
+    return out
+
+
+def _start_ray(ray: Any, study_dir: Path, address: Optional[str], cpus: Optional[int]) -> Dict[str, Any]:
+    common = {"log_to_driver": False, "logging_level": logging.WARNING, "include_dashboard": False,
+              "runtime_env": {"env_vars": {"RAY_AIR_NEW_OUTPUT": "0"}}}
+    if address:
+        if cpus is not None:
+            raise EdgeqError("--cpus applies to the embedded Ray; a cluster (--address) brings its own CPUs")
+        try:
+            ctx = ray.init(address=address, **common)
+        except Exception as e:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError ...
+            from ..errors import first_line
+
+            raise EdgeqError(f"cannot reach the Ray cluster at '{address}': {first_line(e)}") from None
+        return {"mode": "cluster", "address": address, "cpus": int(ray.cluster_resources().get("CPU", 0)),
+                "dashboard": getattr(ctx, "dashboard_url", None)}
+    n = usable_cpus() if cpus is None else cpus
+    if n < 1:
+        raise EdgeqError(f"--cpus {cpus} must be >= 1")
+    temp, inside = ray_temp_dir(study_dir)
+    temp.mkdir(parents=True, exist_ok=True)
+    ray.init(address="local", num_cpus=n, _temp_dir=str(temp), **common)
+    return {"mode": "embedded", "cpus": n, "temp_dir": str(temp), "temp_in_study": inside}
+
+
+def run_study(study: Study, resume: bool = False, address: Optional[str] = None, cpus: Optional[int] = None,
+              echo: Echo = print, progress: bool = True, tty: Optional[bool] = None) -> Dict[str, Any]:
+    """Run (or with ``resume`` continue) ``study`` on Ray Tune; returns the study summary
+    (also written to ``STUDY/summary.json``) and writes the report."""
+    ray = import_ray()
+    from ray import tune
+    from ray.tune.logger import JsonLoggerCallback
+
+    from .progress import TrialProgress
+    from .report import write_report
+    from .trial import read_trial, trial_dir, tune_trial
+
+    out = prepare_folder(study, resume)
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables are off (verbose=0) either way
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no tensorboard / csv: result.json only
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # snapshots are small here
+    finished = {t.name for t in study.trials if read_trial(trial_dir(out, t.name)).get("status") == "done"}
+    owned = not ray.is_initialized()
+    t_start = time.perf_counter()
+    engine = _start_ray(ray, out, address, cpus) if owned else {"mode": "existing", "cpus": int(ray.cluster_resources().get("CPU", 0))}
+    t_ray = time.perf_counter() - t_start
+    res = study.resources
+    per = res["cpus-per-trial"]
+    slots = max(engine["cpus"] // per, 1)
+    if res.get("max-concurrent"):
+        slots = min(slots, res["max-concurrent"])
+    echo(f"study {study.name}: {len(study.trials)} trials in {out}; Ray {ray.__version__} {engine['mode']} "
+         f"({engine['cpus']} CPUs, {per} per trial: {slots} at a time, up to {res['max-failures']} retries each)"
+         + (f"; {len(finished)} finished trials kept" if resume else ""))
+    reporter = TrialProgress(study, echo, enabled=progress, tty=tty, skip=finished if resume else set())
+    trainable = tune.with_resources(tune_trial, {"cpu": per})
+    try:
+        if resume:
+            tuner = tune.Tuner.restore(str((out / TUNE_NAME).resolve()), trainable, resume_unfinished=True,
+                                       resume_errored=True)
+            _add_callback(tuner, reporter)
+        else:
+            specs = [{"name": t.name, "group": t.group, "train": t.train, "varies": t.varies} for t in study.trials]
+            stages = json.loads(json.dumps(study.to_dict()["stages"]))
+            tuner = tune.Tuner(
+                trainable,
+                param_space={"study_dir": str(out.resolve()), "stages": stages, "trial": tune.grid_search(specs)},
+                tune_config=tune.TuneConfig(max_concurrent_trials=slots, reuse_actors=False,
+                                            trial_name_creator=trial_label, trial_dirname_creator=trial_label),
+                run_config=tune.RunConfig(
+                    name=TUNE_NAME, storage_path=str(out.resolve()), verbose=0,
+                    callbacks=[reporter, JsonLoggerCallback()],
+                    failure_config=tune.FailureConfig(max_failures=res["max-failures"]),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1)),
+            )
+        with reporter:
+            grid = tuner.fit()
+    finally:
+        if owned:
+            ray.shutdown()
+            if engine.get("temp_in_study") is False:
+                shutil.rmtree(engine["temp_dir"], ignore_errors=True)
+    wall = time.perf_counter() - t_start
+    errors: List[str] = []
+    for r in grid:
+        if r.error is not None:
+            name = (r.config or {}).get("trial", {}).get("name", "?")
+            errors.append(f"{name}: {_error_line(r.error)}")
+    summary = {"study": study.name, "folder": str(out), "engine": engine, "ray_version": ray.__version__,
+               "ray_start_s": round(t_ray, 3), "wall_s": round(wall, 3), "resumed": resume,
+               "kept_finished": sorted(finished) if resume else [], "errors": errors,
+               "trials": {t.name: read_trial(trial_dir(out, t.name)).get("status", "not started") for t in study.trials}}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    report = write_report(out)
+    echo(f"{sum(s == 'done' for s in summary['trials'].values())} of {len(study.trials)} trials done in {wall:.0f} s; "
+         f"wrote {report['table']}, {report['json']}" + (f", {report['plot']}" if report.get("plot") else ""))
+    for e in errors:
+        echo(f"trial failed: {e}")
+    return summary
+
+
+def trial_label(trial: Any) -> str:
+    """Tune's name and folder of a trial (``STUDY/tune/<name>``): the study trial's name."""
+    return str(trial.config["trial"]["name"])
+
+
+def _add_callback(tuner: Any, callback: Any) -> None:
+    """Tuner.restore keeps the saved RunConfig; the progress callback is this process's own."""
+    inner = getattr(tuner, "_local_tuner", None)  # None with a ray:// client: the tuner runs on the cluster
+    run_config = inner.get_run_config() if inner is not None else None
+    if run_config is None:
+        return
+    run_config.callbacks = [c for c in (run_config.callbacks or []) if type(c).__name__ != type(callback).__name__]
+    run_config.callbacks.append(callback)
+
+
+def _error_line(error: BaseException) -> str:
+    from ..errors import first_line
+
+    text = str(error)
+    for line in reversed(text.splitlines()):  # Tune wraps the trial's exception; its last line names it
+        if line.strip() and not line.startswith(" "):
+            return line.strip()[:200]
+    return first_line(error)

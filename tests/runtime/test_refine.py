@@ -1,0 +1,272 @@
+"""INT8 proposes, the float twin decides (edgeq.runtime.refine), checked against brute force.
+
+References: the full upsampled Q volume from ``Postprocessor.full_q`` and numpy's argmax over
+it (not the candidate-row shortcut the runtime uses), maps built by hand, and torch/ONNX Runtime
+runs of a tiny network exported twice (fp32 twin and INT8).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Tuple
+
+import numpy as np
+import pytest
+
+from edgeq.errors import EdgeqError
+from edgeq.fileio import file_sha256
+from edgeq.runtime import Runtime
+from edgeq.runtime.action import Action
+from edgeq.runtime.postprocess import Postprocessor
+from edgeq.runtime.refine import (
+    RefinePolicy,
+    parse_refine,
+    refined_decision,
+    rotation_gap,
+    rotation_scores,
+    select_rotations,
+)
+
+Key = Tuple[int, int, int, int]
+
+
+def brute_best(q: np.ndarray, rotations, exclude=None) -> Key:
+    """Argmax of the full (2, K, H, W) volume over the given rotations, skipping ``exclude``."""
+    masked = np.full_like(q, -np.inf)
+    masked[:, list(rotations)] = q[:, list(rotations)]
+    if exclude is not None:
+        masked[tuple(exclude)] = -np.inf
+    return tuple(int(v) for v in np.unravel_index(int(np.argmax(masked)), q.shape))  # type: ignore[return-value]
+
+
+def random_case(spec, rng: np.random.Generator, noise: float):
+    """A float net output with distinct objects and an INT8 one = float + noise."""
+    K, o = spec.num_rotations, spec.output_size
+    f = rng.normal(0.0, 0.05, (K, 2, o, o)).astype(np.float32)
+    for _ in range(4):  # a few "objects": bumps at random rotations and cells
+        k, p, r, c = rng.integers(K), rng.integers(2), rng.integers(3, o - 3), rng.integers(3, o - 3)
+        f[k, p, r - 1 : r + 2, c - 1 : c + 2] += rng.uniform(0.5, 1.0)
+    return f, (f + rng.normal(0.0, noise, f.shape)).astype(np.float32)
+
+
+def test_refined_decision_is_the_float_decision_when_its_rotation_is_rescored(spec) -> None:  # type: ignore[no-untyped-def]
+    post = Postprocessor(spec)
+    rng = np.random.default_rng(0)
+    depth = np.zeros(spec.heightmap_size, np.float32)
+    batch = rng.normal(size=(spec.num_rotations, 4, 2, 2)).astype(np.float32)  # handed to the float stub only
+    checked = 0
+    for case in range(40):
+        f, n8 = random_case(spec, rng, noise=0.15)
+        qf = post.full_q(post.unrotate(f))
+        want = brute_best(qf, range(spec.num_rotations))
+        for policy in (RefinePolicy("fixed", 1 + case % 5), RefinePolicy("adaptive", 16, 0.2)):
+            seen = []
+
+            def float_stub(x: np.ndarray, _f=f, _seen=seen) -> np.ndarray:
+                idx = [int(np.flatnonzero((batch == row).all(axis=(1, 2, 3)))[0]) for row in x]
+                _seen.append(idx)
+                return _f[idx]
+
+            act, coarse, rec = refined_decision(post, batch, n8, float_stub, policy, depth)
+            assert seen == [list(rec.rotations)]  # the float stage ran once, on exactly those rotations
+            np.testing.assert_array_equal(coarse[:, list(rec.rotations)], post.unrotate(f)[:, list(rec.rotations)])
+            if want[1] in rec.rotations:
+                assert act.key() == want
+                checked += 1
+            else:  # the best float action among the re-scored rotations
+                assert act.key() == brute_best(qf, rec.rotations)
+    assert checked > 20
+
+
+def test_second_best_rule_on_the_float_maps(spec) -> None:  # type: ignore[no-untyped-def]
+    post = Postprocessor(spec)
+    rng = np.random.default_rng(1)
+    depth = np.zeros(spec.heightmap_size, np.float32)
+    batch = np.zeros((spec.num_rotations, 4, 2, 2), np.float32)
+    for _ in range(10):
+        f, n8 = random_case(spec, rng, noise=0.05)
+        qf = post.full_q(post.unrotate(f))
+        policy = RefinePolicy("fixed", 3)
+        first, _, rec = refined_decision(post, batch, n8, lambda x, _f=f: _f, policy, depth, pad_to_full=True)
+        again, _, rec2 = refined_decision(post, batch, n8, lambda x, _f=f: _f, policy, depth, previous=first, pad_to_full=True)
+        assert rec2.rotations == rec.rotations
+        assert again.key() != first.key()
+        assert again.key() == brute_best(qf, rec.rotations, exclude=first.key())
+
+
+def test_adaptive_bound_never_skips_a_rotation_within_it(spec) -> None:  # type: ignore[no-untyped-def]
+    post = Postprocessor(spec)
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        _, n8 = random_case(spec, rng, noise=0.2)
+        q8 = post.full_q(post.unrotate(n8))
+        per_rotation = q8.max(axis=(0, 2, 3))  # brute force over every heightmap pixel
+        np.testing.assert_allclose(rotation_scores(post, post.unrotate(n8)), per_rotation, rtol=0, atol=1e-5)
+        bound = float(rng.uniform(0.0, 0.6))
+        sel = select_rotations(per_rotation, RefinePolicy("adaptive", 16, bound))
+        within = set(np.flatnonzero(per_rotation >= per_rotation.max() - bound).tolist())
+        assert set(sel.tolist()) == within
+        assert int(sel[0]) == int(np.argmax(per_rotation))
+        assert list(per_rotation[sel]) == sorted(per_rotation[sel], reverse=True)
+        # the gap of any rotation is what the bound must reach to re-score it
+        r = int(rng.integers(spec.num_rotations))
+        gap = rotation_gap(post, post.unrotate(n8), r)
+        assert abs(gap - (per_rotation.max() - per_rotation[r])) < 1e-5
+        assert r in select_rotations(per_rotation, RefinePolicy("adaptive", 16, gap + 1e-6)).tolist()
+
+
+def test_fixed_k_takes_the_k_best() -> None:
+    s = np.array([0.1, 0.9, 0.5, 0.9, 0.2])
+    assert select_rotations(s, RefinePolicy("fixed", 3)).tolist() == [1, 3, 2]
+    assert select_rotations(s, RefinePolicy("fixed", 9)).tolist() == [1, 3, 2, 4, 0]
+    assert select_rotations(s, RefinePolicy("adaptive", 2, 10.0)).tolist() == [1, 3]  # the cap
+
+
+@pytest.mark.parametrize("value, want", [("auto", ("auto", 0)), ("0", ("off", 0)), (0, ("off", 0)), ("off", ("off", 0)),
+                                         (4, ("fixed", 4)), ("16", ("fixed", 16)), ("adaptive", ("adaptive", 0))])
+def test_parse_refine(value, want) -> None:  # type: ignore[no-untyped-def]
+    assert parse_refine(value, 16) == want
+
+
+@pytest.mark.parametrize("value", [17, -1, "x", 2.5, True, None, "nan"])
+def test_parse_refine_refuses(value) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(EdgeqError, match="refine") as e:
+        parse_refine(value, 16)
+    assert "\n" not in str(e.value) and "0 .. 16" in str(e.value)
+
+
+# -- the Runtime on real files: an fp32 twin and its INT8 copy ---------------------------------
+def export_dynamic(model, spec, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """The tiny net with a dynamic batch axis, as edgeq export writes it."""
+    import warnings
+
+    import onnx
+    import torch
+
+    from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
+
+    x = torch.zeros(spec.num_rotations, 4, spec.input_size, spec.input_size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model.eval(), (x,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                          opset_version=17, dynamo=False, dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}})
+    proto = onnx.load(str(path))
+    for k, v in metadata_props(spec, {"precision": "fp32", "input_name": INPUT_NAME, "output_name": OUTPUT_NAME}).items():
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save(proto, str(path))
+    return path
+
+
+def with_twin(int8: Path, twin: Path, dest: Path, **entry) -> Path:  # type: ignore[no-untyped-def]
+    """A copy of ``int8`` in ``dest`` naming ``twin`` (copied beside it) in its edgeq.info."""
+    import onnx
+
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy(twin, dest / twin.name)
+    proto = onnx.load(str(int8))
+    for e in proto.metadata_props:
+        if e.key == "edgeq.info":
+            info = json.loads(e.value)
+            info["refine"] = {"float_model": twin.name, "float_sha256": file_sha256(twin), "bound": 1e6,
+                              "default": "adaptive", **entry}
+            e.value = json.dumps(info)
+    out = dest / int8.name
+    onnx.save(proto, str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory, tiny, spec, scenes):  # type: ignore[no-untyped-def]
+    from conftest_runtime import quantize_qdq
+
+    folder = tmp_path_factory.mktemp("refine")
+    fp32 = export_dynamic(tiny, spec, folder / "tiny.onnx")
+    int8 = quantize_qdq(fp32, folder / "tiny.int8.onnx", spec, scenes[:8])
+    return fp32, int8
+
+
+def test_runtime_refined_with_a_wide_bound_decides_like_fp32(pair, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    fp32, int8 = pair
+    refined = with_twin(int8, fp32, tmp_path / "deploy")
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(refined, backend="ort-int8") as rt:
+        assert rt.refine_policy.mode == "adaptive" and rt.float_backend.any_batch
+        assert "float twin re-scores" in rt.describe()
+        for color, depth in scenes[:6]:
+            want = ref.step(color, depth, previous=None)
+            got = rt.step(color, depth, previous=None)
+            assert len(got.rescored) == 16  # a bound of 1e6 Q re-scores every rotation
+            assert got.key() == want.key()
+            assert abs(got.q - want.q) <= 1e-5 * max(1.0, abs(want.q))  # float rounding of batch k vs 16
+        stats = rt.stats
+        assert {"inference", "refine", "postprocess", "total"} <= set(stats)
+        assert rt.refine_stats()["rotations_mean"] == 16.0
+        assert "refine" in rt.stats_text()
+        samples = [rt.timings(s) for s in ("preprocess", "inference", "refine", "postprocess", "total")]
+        for parts in zip(*samples):
+            assert abs(sum(parts[:4]) - parts[4]) < 1e-6
+
+
+def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    fp32, int8 = pair
+    refined = with_twin(int8, fp32, tmp_path / "deploy")
+    color, depth = scenes[0]
+    with Runtime(refined, backend="ort-int8", refine=2) as rt, Runtime(int8, backend="ort-int8") as plain, \
+            Runtime(refined, backend="ort-int8", refine=0) as off:
+        a = rt.step(color, depth, previous=None)
+        assert len(a.rescored) == 2 and rt.refine_policy.mode == "fixed"
+        p = plain.step(color, depth, previous=None)
+        o = off.step(color, depth, previous=None)
+        assert o.key() == p.key() and o.rescored == () and "refine" not in off.stats
+        assert "names no float twin" in plain.describe()
+        # the refined action is the best float action among the two re-scored rotations
+        with Runtime(fp32, backend="ort-fp32") as ref:
+            ref.step(color, depth, previous=None)
+            q = ref.last_q
+        assert a.key() == brute_best(q, a.rescored)
+
+
+def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A twin that takes the whole K batch only (a fixed-batch engine) runs padded, same decision."""
+    refined = with_twin(int8_path, onnx_path, tmp_path / "deploy")
+    color, depth = scenes[1]
+    with Runtime(refined, backend="ort-int8", refine=3) as rt, Runtime(onnx_path, backend="ort-fp32") as ref:
+        assert not rt.float_backend.any_batch
+        a = rt.step(color, depth, previous=None)
+        ref.step(color, depth, previous=None)
+        assert a.key() == brute_best(ref.last_q, a.rescored)
+
+
+def test_missing_or_mismatched_twin_is_one_line(pair, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    fp32, int8 = pair
+    refined = with_twin(int8, fp32, tmp_path / "deploy")
+    (tmp_path / "deploy" / fp32.name).unlink()
+    with pytest.raises(EdgeqError, match="float twin 'tiny.onnx', which is missing beside it") as e:
+        Runtime(refined, backend="ort-int8")
+    assert "\n" not in str(e.value) and "refine=0" in str(e.value)
+    # the twin present but another file (another model's weights) under that name
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(int8, other / fp32.name)
+    shutil.copy(other / fp32.name, tmp_path / "deploy" / fp32.name)
+    with pytest.raises(EdgeqError, match="sha256 differs"):
+        Runtime(refined, backend="ort-int8")
+    # plain INT8 still runs when asked
+    with Runtime(refined, backend="ort-int8", refine=0) as rt:
+        assert rt.refine_policy.mode == "off"
+
+
+def test_refine_on_a_file_without_a_twin_is_refused(pair) -> None:  # type: ignore[no-untyped-def]
+    fp32, int8 = pair
+    with pytest.raises(EdgeqError, match="names no float twin"):
+        Runtime(int8, backend="ort-int8", refine=4)
+    with pytest.raises(EdgeqError, match="is fp32"):
+        Runtime(fp32, backend="ort-fp32", refine="adaptive")
+
+
+def test_action_dict_names_rescored() -> None:
+    a = Action("grasp", 3, 67.5, (10, 20), 0.5, (0.0, 0.0, 0.0), rescored=(3, 5))
+    assert a.to_dict()["rescored"] == [3, 5]
+    assert "rescored" not in Action("grasp", 3, 67.5, (10, 20), 0.5, (0.0, 0.0, 0.0)).to_dict()

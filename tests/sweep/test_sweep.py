@@ -1,0 +1,220 @@
+"""`edgeq sweep` on a local Ray with 2 CPUs: a 2-trial study of a tiny FCN end to end (its report
+against edgeq's own evaluate of the same model), a trial worker killed with SIGKILL and retried,
+the driver killed and the study resumed (finished trials kept), the study file's checks, and the
+one-line error without Ray. Ray's temp and session folders live in each study folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ray.tune")
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIOS = ROOT / "edgeq" / "sim" / "scenarios"
+TRAIN = {"arch": "fcn-80-3l", "iterations": 8, "num_objects": 2, "bn_init_scenes": 1, "target_network": False,
+         "replay_refresh_targets": False, "checkpoint_every": 4, "log_every": 2, "snapshot_every": 0}
+
+
+def _yaml(path: Path, body: Dict[str, Any]) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
+    return path
+
+
+def _log(run: Path, name: str) -> np.ndarray:
+    from edgeq.train import read_log
+
+    return read_log(run, name)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> Dict[str, Any]:
+    """The 2-trial study (seeds 0 and 1), run once through the CLI; what it printed."""
+    from edgeq.cli.app import main
+
+    base = tmp_path_factory.mktemp("sw")
+    scen = base / "scen"
+    scen.mkdir()
+    for name in ("cross", "tight-row"):
+        shutil.copy(SCENARIOS / f"{name}.txt", scen)
+    path = _yaml(base / "tiny.yaml", {"name": "tiny", "grid": {"seed": [0, 1]}, "train": TRAIN,
+                                      "evaluate": {"scenarios": ["scen"], "runs": 1, "max-actions": 3},
+                                      "calibrate": {"images": 2, "heldout": 2}})
+    out = base / "st"
+    t = time.perf_counter()
+    import contextlib
+    import io
+
+    buf, err = io.StringIO(), io.StringIO()
+    code = 0
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+        try:
+            main(["sweep", str(path), "-o", str(out)])
+        except SystemExit as e:
+            code = int(e.code or 0)
+    return {"yaml": path, "out": out, "code": code, "stdout": buf.getvalue(), "stderr": err.getvalue(),
+            "seconds": time.perf_counter() - t, "scen": scen}
+
+
+def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[str, Any]) -> None:
+    import ray
+
+    from edgeq.sim.evaluate import evaluate
+
+    assert study["code"] == 0, study["stdout"] + study["stderr"]
+    assert not ray.is_initialized()  # shut down after the study
+    out = study["out"]
+    assert (out / ".ray").is_dir()  # Ray's temp and session folders stay in the study folder
+    lines = study["stdout"].splitlines()
+    assert any(line.startswith("[fcn-80-3l-s0] train it ") and "ETA" in line for line in lines), lines  # plain progress
+    assert any(line == "[fcn-80-3l-s1] finished" for line in lines), lines
+    report = json.loads((out / "report.json").read_text())
+    rows = {r["name"]: r for r in report["trials"]}
+    assert sorted(rows) == ["fcn-80-3l-s0", "fcn-80-3l-s1"]
+    for name, row in rows.items():
+        run = out / "trials" / name
+        assert row["status"] == "done" and row["train"]["iterations"] == 8
+        assert len(_log(run, "executed-action")) == 8  # the trainer's own VPG-format run folder
+        for precision, model, backend in (("fp32", "model.onnx", "ort-fp32"), ("int8", "model.int8.onnx", "ort-int8")):
+            ref = evaluate(str(run / "sweep" / model), backend=backend, scenarios=study["scen"], runs=1,
+                           max_actions=3, progress=False).overall()
+            got = row["sets"]["scen"][precision]
+            for metric in ("completion", "grasp_success", "efficiency"):
+                assert got[metric] == ref[metric].mean, (name, precision, metric)
+        cal = json.loads((run / "sweep" / "calibrate.json").read_text())
+        assert row["fidelity"]["top1"] == cal["fidelity"]["top1"]
+    (config,) = report["configs"]  # one configuration, two seeds: mean over seeds
+    fp = config["sets"]["scen"]["fp32"]["completion"]
+    assert fp["n"] == 2 and fp["mean"] == pytest.approx(np.mean([rows[n]["sets"]["scen"]["fp32"]["completion"] for n in rows]))
+    table = (out / "report.md").read_text()
+    assert "| fcn-80-3l | 2 | scen | fp32 |" in table and "| fcn-80-3l-s1 | done | 1 | 8 |" in table
+    assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_command_and_a_second_study_never_overwrites(study: Dict[str, Any], run_cli: Any, tmp_path: Path) -> None:
+    out = study["out"]
+    code, stdout, err = run_cli(["sweep", "report", out, "-o", tmp_path / "t.md", "--json", tmp_path / "t.json",
+                                 "--plot", tmp_path / "t.png"])
+    assert code == 0, err
+    assert json.loads((tmp_path / "t.json").read_text())["trials"] == json.loads((out / "report.json").read_text())["trials"]
+    assert "| fcn-80-3l-s0 | done |" in stdout and (tmp_path / "t.png").is_file()
+    before = (out / "study.json").read_bytes()
+    code, _, err = run_cli(["sweep", study["yaml"], "-o", out])
+    assert code == 2 and "already holds a study; pass --resume" in err and len(err.strip().splitlines()) == 1
+    assert (out / "study.json").read_bytes() == before
+
+
+def _wait(cond: Any, what: str, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def _trial(out: Path, name: str) -> Dict[str, Any]:
+    from edgeq.sweep.trial import read_trial
+
+    try:
+        return read_trial(out / "trials" / name)
+    except ValueError:  # mid-rename on some file systems: try again
+        return {}
+
+
+def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, Any], run_cli: Any,
+                                                             tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Trial s0's worker gets SIGKILL after its first checkpoint: Ray retries it from there. Then the
+    driver (and its embedded Ray) gets SIGKILL while s0 restarts; `--resume` keeps the finished
+    s1 and continues s0. s0's logs up to its resume point equal the uninterrupted s0 of the study
+    above (same seed and config)."""
+    tmp_path = tmp_path_factory.mktemp("f")  # short: Ray's sockets live in STUDY/.ray (107-byte limit)
+    path = _yaml(tmp_path / "fault.yaml", {
+        "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 4}],
+        "train": {k: v for k, v in TRAIN.items() if k != "iterations"},
+        "resources": {"max-failures": 3}})
+    out = tmp_path / "st"
+    log = open(tmp_path / "driver.log", "w")
+    driver = subprocess.Popen([sys.executable, "-m", "edgeq", "sweep", str(path), "-o", str(out)], cwd=str(tmp_path),
+                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    a, b = "fcn-80-3l-iterations-8-s0", "fcn-80-3l-iterations-4-s1"
+    try:
+        _wait(lambda: any((out / "tune" / a).glob("checkpoint_*/edgeq-checkpoint.json")) and _trial(out, a).get("attempts"),
+              "s0's first checkpoint, persisted by Tune")
+        os.kill(_trial(out, a)["attempts"][0]["pid"], signal.SIGKILL)  # the trial's Ray worker
+        _wait(lambda: _trial(out, b).get("status") == "done" and len(_trial(out, a).get("attempts", [])) == 2,
+              "s1 done and s0 retried")
+        assert _trial(out, a).get("status") != "done"
+        os.killpg(driver.pid, signal.SIGKILL)  # the driver and the Ray it started
+        driver.wait(30)
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+            driver.wait(30)
+        log.close()
+    with pytest.raises(ProcessLookupError):  # nothing of that Ray is left running
+        for _ in range(50):
+            os.killpg(driver.pid, 0)
+            time.sleep(0.1)
+    retried = _trial(out, a)["attempts"][1]
+    assert retried["resumed_from"] == 4 and retried["tune_checkpoint"] == 4  # Ray's retry, from the last checkpoint
+
+    code, stdout, err = run_cli(["sweep", path, "-o", out, "--resume", "--no-progress"])
+    assert code == 0, stdout + err
+    assert "1 finished trials kept" in stdout
+    ta, tb = _trial(out, a), _trial(out, b)
+    assert len(tb["attempts"]) == 1 and tb["status"] == "done"  # the finished trial did not run again
+    assert ta["status"] == "done" and len(ta["attempts"]) == 3 and ta["stages"]["train"]["iterations"] == 8
+    k = ta["attempts"][2]["resumed_from"]
+    assert k in (4, 8)
+    ref, got = study["out"] / "trials" / "fcn-80-3l-s0", out / "trials" / a
+    for name in ("executed-action", "reward-value", "predicted-value", "label-value", "is-exploit"):
+        assert np.array_equal(_log(got, name)[:k], _log(ref, name)[:k]), name
+    assert len(_log(got, "executed-action")) == 8
+
+
+def test_study_file_errors_are_one_line(run_cli: Any, tmp_path: Path) -> None:
+    good = {"grid": {"seed": [0]}, "train": TRAIN}
+    cases = [
+        ({**good, "evalute": {}}, "unknown key 'evalute'; did you mean 'evaluate'?"),
+        ({**good, "grid": {"seed": ["a"]}}, "'grid.seed' is 'a' (str); expected an integer"),
+        ({**good, "grid": {"sed": [0]}}, "unknown TrainConfig field 'grid.sed'; did you mean 'seed'?"),
+        ({**good, "evaluate": {"scenarios": ["nowhere"]}}, "'evaluate.scenarios' names 'nowhere'"),
+        ({**good, "calibrate": {"data": "missing-dir"}}, "which does not exist"),
+        ({**good, "evaluate": {"runs": "two"}}, "'evaluate.runs' is 'two' (str); expected an integer"),
+        ({**good, "train": {**TRAIN, "iterations": 0}}, "iterations 0 (valid: >= 1)"),
+        ({**good, "resources": {"cpus-per-trial": 0}}, "'resources.cpus-per-trial' is 0"),
+    ]
+    for body, message in cases:
+        code, _, err = run_cli(["sweep", _yaml(tmp_path / "s.yaml", body), "-o", tmp_path / "out"])
+        assert code == 2 and message in err, (body, err)
+        assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    code, _, err = run_cli(["sweep", tmp_path / "none.yaml"])
+    assert code == 2 and "does not exist" in err
+    (tmp_path / "bad.yaml").write_text("grid: [\n")
+    code, _, err = run_cli(["sweep", tmp_path / "bad.yaml"])
+    assert code == 2 and "not valid YAML" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_without_ray_the_command_says_so_in_one_line(run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = _yaml(tmp_path / "s.yaml", {"grid": {"seed": [0]}, "train": TRAIN})
+    for mod in [m for m in sys.modules if m == "ray" or m.startswith("ray.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as where it is not installed
+    code, _, err = run_cli(["sweep", path, "-o", tmp_path / "out"])
+    assert code == 2, err
+    assert err.strip() == ("error: ray[tune] is not installed (needed for edgeq sweep); "
+                           "install it with: pip install 'edgeq[sweep]'")
+    assert not (tmp_path / "out").exists()
