@@ -39,16 +39,16 @@ STAGES = ("export", "calibrate", "bench", "evaluate")
 STAGE_OPTIONS: Dict[str, Tuple[str, ...]] = {
     "export": ("model", "output", "opset", "exporter"),
     "calibrate": ("model", "images", "data", "method", "per-channel", "quantize-head", "target", "activations", "seed",
-                  "heldout", "min-top1", "max-regret-p99", "output"),
+                  "heldout", "min-top1", "max-regret-p99", "refine", "output"),
     "bench": ("model", "arch", "backend", "quantize", "steps", "per-round", "warmup", "steps-slow", "slow-s", "threads",
-              "load", "seed", "json", "plot", "cache"),
-    "evaluate": ("model", "backend", "scenarios", "runs", "random", "max-actions", "max-failures", "seed", "json"),
+              "load", "seed", "json", "plot", "cache", "refine-rows"),
+    "evaluate": ("model", "backend", "scenarios", "runs", "random", "max-actions", "max-failures", "seed", "refine", "json"),
 }
 #: Options whose recipe kind is not their command-line type: lists, and files read rather than written.
 KIND_OVERRIDES: Dict[str, Dict[str, str]] = {
-    "calibrate": {"model": "input", "data": "input"},
-    "bench": {"model": "input", "backend": "list"},
-    "evaluate": {"model": "input", "scenarios": "list"},
+    "calibrate": {"model": "input", "data": "input", "refine": "refine"},
+    "bench": {"model": "input", "backend": "list", "refine-rows": "list"},
+    "evaluate": {"model": "input", "scenarios": "list", "refine": "refine"},
     "export": {"model": "input"},
 }
 
@@ -131,6 +131,7 @@ KIND_TEXT = {
     "int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
     "list": "a string or a list of strings", "path": "a file path", "input": "the path of an existing file",
     "stage": "a mapping of options (or nothing, for the defaults)",
+    "refine": "auto, adaptive, off or a number of rotations",
 }
 
 Echo = Callable[[str], None]
@@ -286,6 +287,7 @@ def _value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
         or (isinstance(value, list) and bool(value) and all(isinstance(v, str) and v.strip() for v in value)),
         "path": isinstance(value, str) and value.strip() != "",
         "input": isinstance(value, str) and value.strip() != "",
+        "refine": (isinstance(value, str) and value.strip() != "") or (isinstance(value, int) and not isinstance(value, bool)),
     }[kind]
     if not ok:
         raise EdgeqError(f"{path}: '{key}' is {value!r} ({type(value).__name__}); expected {KIND_TEXT[kind]}")
@@ -293,6 +295,11 @@ def _value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
         return Path(os.path.normpath(base / Path(value).expanduser()))
     if kind == "list":
         return [value] if isinstance(value, str) else list(value)
+    if kind == "refine":
+        from .runtime.refine import parse_refine
+
+        parse_refine(value, 64)  # the word or a count; the model's K bounds it again at run time
+        return str(value)
     return float(value) if kind == "float" else value
 
 

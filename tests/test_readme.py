@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from edgeq.data import SynthSource
 
@@ -45,5 +46,12 @@ def test_robot_code_example_runs_on_the_shipped_model(tmp_path: Path) -> None:
     assert action.primitive in ("push", "grasp") and 0 <= action.rotation < 16
     row, col = action.pixel
     x, y, z = action.position
-    assert np.isclose(x, col * 0.002 - 0.724) and np.isclose(y, row * 0.002 - 0.224)
-    assert np.isclose(z, depth[row, col] - 0.0001, atol=1e-6)
+    # edgeq.runtime.target: within one coarse cell (16 px) of the chosen cell's centre; z the height
+    # at the target (a grasp) or at least the cell's own height (a push's safe z)
+    cx, cy = (col + 0.5) * 0.002 - 0.724, (row + 0.5) * 0.002 - 0.224
+    assert abs(x - cx) <= 16 * 0.002 + 1e-9 and abs(y - cy) <= 16 * 0.002 + 1e-9
+    tr, tc = int((y + 0.224) // 0.002), int((x + 0.724) // 0.002)
+    if action.primitive == "grasp":
+        assert np.isclose(z, depth[tr, tc] - 0.0001, atol=1e-6)
+    else:
+        assert (x, y) == pytest.approx((cx, cy)) and z >= depth[row, col] - 0.0001 - 1e-6

@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -361,7 +361,7 @@ def run_bench(
     per_round: int = 5,
     load: Optional[int] = None,
     quantize: bool = False,
-    refine_rows: Tuple[str, ...] = (),
+    refine_rows: Optional[Sequence[str]] = (),
 ) -> BenchReport:
     """Benchmark full steps of each backend in interleaved rounds; see the module docstring.
 
@@ -382,6 +382,7 @@ def run_bench(
     machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
     from ..runtime.refine import parse_refine
 
+    refine_rows = tuple(v.strip() for item in (refine_rows or ()) for v in str(item).split(",") if v.strip())
     for v in refine_rows:
         parse_refine(v, 64)
     runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,

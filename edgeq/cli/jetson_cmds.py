@@ -21,6 +21,7 @@ def build_engine_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the random draw of calibration heightmaps."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Engine [default: <model stem>.trt-<precision>.engine]."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the engine's build facts as JSON (- : on stdout)."),
+    refine: Optional[int] = typer.Option(None, "--refine", help="Also build the INT8 file's float twin as an FP16 engine for 1..K rotations tuned for this many (e.g. 4), beside it: <twin stem>.trt-fp16.engine, what the trt-int8 backend re-scores with."),
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
     from ..engine import build_engine_cli, describe_engine
@@ -30,8 +31,20 @@ def build_engine_cmd(
           seed=seed, counts={"--images": (calib_images, 1, 10**6)})
     preflight.library("tensorrt", "edgeq build-engine")  # the engine is built on the target, with its CUDA device
     preflight.library("polygraphy", "edgeq build-engine")
+    twin = None
+    if refine is not None:
+        from ..engine import twin_engine_plan
+
+        twin = twin_engine_plan(model, refine)  # a file without a twin is refused before the first build
     path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
-    finish(describe_engine(path, info), {"engine": str(path), "info": info}, json_path)
+    text, data = describe_engine(path, info), {"engine": str(path), "info": info}
+    if twin is not None:
+        from ..engine import build_twin_engine
+
+        tpath, tinfo = build_twin_engine(*twin)
+        text += "\n" + describe_engine(tpath, tinfo)
+        data["twin_engine"], data["twin_info"] = str(tpath), tinfo
+    finish(text, data, json_path)
 
 
 def qat_cmd(

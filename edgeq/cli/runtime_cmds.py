@@ -66,7 +66,7 @@ def bench_cmd(
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
                            slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
                            log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load, quantize=quantize,
-                           refine_rows=tuple(v.strip() for v in (refine_rows or "").split(",") if v.strip()))
+                           refine_rows=[refine_rows] if refine_rows else ())
         if peers:
             from ..bench.peak import int8_peak
             from ..bench.peers import headline

@@ -93,7 +93,8 @@ def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resol
             or (cc.min() == 0 and c0 > 0) or (cc.max() == mask.shape[1] - 1 and c1 < w)):
         return None
     fr, fc = float(rr.mean()), float(cc.mean())
-    if not region[int(math.floor(fr + 0.5)), int(math.floor(fc + 0.5))] or max(abs(fr - (row - r0)), abs(fc - (col - c0))) > cell_px:
+    on_it = region[int(math.floor(fr + 0.5)), int(math.floor(fc + 0.5))]
+    if not on_it or max(abs(fr - (row - r0)), abs(fc - (col - c0))) > cell_px:
         return None
     # (2) it fits between the open jaws
     a = math.radians(angle_deg)

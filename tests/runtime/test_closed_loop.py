@@ -456,7 +456,13 @@ def test_grasp_target_is_the_best_grasp_of_the_full_q_maps(tiny_rt: Runtime) -> 
             k, r, c = np.unravel_index(int(np.argmax(q[1])), q[1].shape)
             assert d.raw.primitive == "grasp"
             res, (x0, _), (y0, _) = tiny_rt.spec.resolution, *tiny_rt.spec.workspace[:2]
-            assert d.raw.position[:2] == pytest.approx((c * res + x0, r * res + y0), abs=1e-9)
+            # the target is that cell's grasp position (edgeq.runtime.target: the object's centre
+            # under it, within one coarse cell of the cell centre, or the cell centre itself)
+            want = tiny_rt.postprocessor.action((1, int(k), int(r), int(c)), float(q[1, k, r, c]), depth).position
+            assert d.raw.position == pytest.approx(want, abs=1e-9)
+            spacing = tiny_rt.spec.pad_size / tiny_rt.spec.output_size * res
+            assert abs(d.raw.position[0] - ((c + 0.5) * res + x0)) <= spacing + 1e-9
+            assert abs(d.raw.position[1] - ((r + 0.5) * res + y0)) <= spacing + 1e-9
             assert d.raw.angle_deg == pytest.approx((k * 22.5) % 180.0)
             assert d.raw.q == pytest.approx(float(q[1, k, r, c]), rel=1e-4)
 

@@ -69,7 +69,7 @@ def test_saturation_note_names_the_files_whose_numbers_change_on_this_class() ->
     note = cpu.saturation_note("m.int8.onnx", w8, "openvino", "avx2")
     assert note is not None and "'m.int8.onnx' has 8-bit weights" in note and "avx2" in note and "\n" not in note
     assert cpu.saturation_note("m.int8.onnx", w8, "ort-int8", "avx512") is not None
-    assert cpu.saturation_note("m.int8.onnx", s8, "ort-int8", "avx2") is None  # ORT's s8 x s8 kernel: no int16 pairs
+    assert cpu.saturation_note("m.int8.onnx", s8, "ort-int8", "avx2") is not None  # measured: ORT's s8 files too
     assert cpu.saturation_note("m.int8.onnx", s8, "openvino", "avx2") is not None  # OpenVINO runs s8 as u8 + 128
     for info, backend, cls in ((w7, "openvino", "avx2"), (qat7, "ort-int8", "avx2"), (w8, "openvino", "amx"),
                                (w8, "openvino", "arm-dotprod"), (w8, "trt-int8", "avx2"), ({"precision": "fp32"}, "openvino", "avx2")):

@@ -35,8 +35,9 @@ def test_planted_max_at_rotation_0() -> None:
     assert action.primitive == "grasp" and action.rotation == 0 and action.angle_deg == 0.0
     assert action.pixel == (120, 120)
     assert action.q == pytest.approx(2.0 * w(168, 10) ** 2, rel=1e-6)
-    # x = col * 0.002 - 0.724, y = row * 0.002 - 0.224, z = depth + zmin (-0.0001)
-    assert action.position == pytest.approx((-0.484, 0.016, 0.0499), abs=1e-7)
+    # the object under the cell is that one raised cell: its centre, x = (col + 0.5) * 0.002 - 0.724,
+    # y = (row + 0.5) * 0.002 - 0.224, z = its height + zmin (-0.0001) (edgeq.runtime.target)
+    assert action.position == pytest.approx((-0.483, 0.017, 0.0499), abs=1e-7)
 
 
 def test_planted_max_at_90_degrees_and_second_best() -> None:
@@ -50,7 +51,8 @@ def test_planted_max_at_90_degrees_and_second_best() -> None:
     # coarse row 5 peaks at pixel 84 (5.0031), col 9 at 151 (8.9937): heightmap (36, 103)
     assert (best.primitive, best.rotation, best.angle_deg, best.pixel) == ("push", 4, 90.0, (36, 103))
     assert best.q == pytest.approx(w(84, 5) * w(151, 9), rel=1e-6)
-    assert best.position == pytest.approx((103 * 0.002 - 0.724, 36 * 0.002 - 0.224, 0.0199), abs=1e-7)
+    # a push starts at the chosen cell's centre; z: the highest surface around it (VPG's safe z)
+    assert best.position == pytest.approx((103.5 * 0.002 - 0.724, 36.5 * 0.002 - 0.224, 0.0199), abs=1e-7)
     assert best.direction == pytest.approx((0.0, 1.0), abs=1e-12)
     # Repeating it: the next best pixel of that slice. Candidates: (84, 152): w(84,5)*w(152,9)
     # = 0.99687 * 0.94671; (83, 151): 0.94357 * 0.99373. The first wins -> heightmap (36, 104).

@@ -5,9 +5,10 @@ is the column over the point ``x = xmin + (c + 0.5) res``, ``y = ymin + (r + 0.5
 binning by floor, edgeq's rasterizer), and a block fills the cells whose centre lies inside its
 footprint. Exact cases: a point-symmetric footprint centred on a point of the half-cell lattice
 (a cell centre or a cell corner), with no cell centre on its outline, fills a point-symmetric set
-of cells, whose mean is the true centre to rounding. General case: an axis-aligned rectangle fills a product of two runs of
-consecutive cells; the mean of a run of integers in ``[u - a, u + a]`` is within 0.5 of ``u``, so
-each coordinate is within ``res / 2`` of the true centre.
+of cells, whose mean is the true centre to rounding. General case: an axis-aligned rectangle
+fills a product of two runs of consecutive cells; the mean of a run of integers in
+``[u - a, u + a]`` is within 0.5 of ``u``, so each coordinate is within ``res / 2`` of the
+true centre.
 """
 
 from __future__ import annotations
@@ -236,3 +237,29 @@ def test_postprocessor_action_keeps_vpg_pixel_and_refines_position() -> None:
     assert action.pixel == (120, 120) and action.key() == (1, 0, 120, 120)
     assert action.position == pytest.approx((x0, y0, 0.03 + ZMIN), abs=1e-7)
     assert CELL == pytest.approx(319 / 19)
+
+
+# -- the simulator goes where the Action says ------------------------------------------------------
+def test_simulator_grasps_at_the_refined_position() -> None:
+    """A long box placed (not dropped) on the simulated table, centred on a cell centre, long side
+    at 100 deg: its rasterized heightmap gives its centre exactly (module docstring), and
+    ``SimEnv.execute`` closes the jaws (along x, 10 deg off across the box) there and takes it,
+    for a planted grasp at pixel (120, 120), 1.7 cm from the centre."""
+    pytest.importorskip("pybullet")
+    from edgeq.sim import SimEnv
+    from edgeq.sim.shapes import SHAPES
+
+    x0, y0 = on_lattice(127, 125)
+    with SimEnv(seed=0, num_objects=0) as env:
+        env.clear()
+        env.add_object("long_box", (x0, y0, SHAPES["long_box"].rest_z), (0.0, 0.0, math.radians(100.0)))
+        _, depth = env.heightmap()
+        post = Postprocessor(ModelSpec())
+        net = np.zeros((16, 2, 20, 20), dtype=np.float32)
+        net[0, 1, 10, 10] = 2.0  # grasp, rotation 0: pixel (120, 120) (test_decoding.py)
+        action, _ = post.decide(net, depth)
+        assert action.pixel == (120, 120) and action.angle_deg == 0.0
+        assert action.position == pytest.approx((x0, y0, 0.025 + ZMIN), abs=1e-6)
+        result = env.execute(action)
+        assert result.success and result.object_name.startswith("long_box")
+        assert result.position[:2] == pytest.approx(action.position[:2], abs=RES)

@@ -122,3 +122,46 @@ def test_torch2trt_module_is_saved_with_the_engine_outside_the_pickle(tmp_path) 
     torch.save({"engine": bytearray(engine)}, str(saved))
     with pytest.raises(EdgeqError, match="not an edgeq torch2trt module"):
         load_state(saved)
+
+
+def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None:
+    """``build-engine --refine k``: the float twin's FP16 engine has a 1..K profile tuned for k, and
+    the runner sets the context's input shape per batch, copying only n rotations each way."""
+    from edgeq.runtime.onnx_meta import read_spec
+    from edgeq.runtime.trt.build import build_engine, profile_shapes
+    from edgeq.runtime.trt.engine_info import read_engine_info
+    from edgeq.runtime.trt.runner import EngineRunner
+
+    spec, _ = read_spec(tiny_onnx)
+    assert profile_shapes(spec) == ((16, 4, 160, 160),) * 3
+    assert profile_shapes(spec, 4) == ((1, 4, 160, 160), (4, 4, 160, 160), (16, 4, 160, 160))
+    for bad in (0, 17, True):
+        with pytest.raises(Exception, match="--refine"):
+            profile_shapes(spec, bad)
+    world = trt_world("8.5", in_shape=(-1, 4, 160, 160), out_shape=(-1, 2, 20, 20))
+    engine = tiny_onnx.with_name("tiny-160.trt-fp16.engine")
+    info = build_engine(tiny_onnx, engine, "fp16", batch_opt=4)
+    assert info.batch_range == [1, 4, 16] and read_engine_info(engine).batch_range == [1, 4, 16]
+    set_shapes = [tuple(tuple(a) for a in c[0][1:]) for p in world.profiles for c in p.set_shape.call_args_list]
+    assert ((1, 4, 160, 160), (4, 4, 160, 160), (16, 4, 160, 160)) in set_shapes  # TensorRT's profile min/opt/max
+    shapes = {"heightmaps": (16, 4, 160, 160), "q": (16, 2, 20, 20)}
+
+    def set_shape(name, shape):  # type: ignore[no-untyped-def]
+        shapes["heightmaps"], shapes["q"] = tuple(shape), (shape[0], 2, 20, 20)
+        return True
+
+    world.context.get_tensor_shape.side_effect = lambda n: shapes[n]
+    world.context.set_input_shape.side_effect = set_shape
+    runner = EngineRunner(engine, spec, "fp16")
+    assert runner.dynamic
+    out = runner.run(np.zeros((3, 4, 160, 160), np.float32))
+    assert out.shape == (3, 2, 20, 20)
+    assert world.context.set_input_shape.call_args[0] == ("heightmaps", (3, 4, 160, 160))
+    copies = [c for c in world.cudart.calls if c[0] == "cudaMemcpyAsync"] if hasattr(world.cudart, "calls") else []
+    if copies:  # the fake CUDA records its copies: n rotations each way, not K
+        assert copies[-2][3] == 3 * 4 * 160 * 160 * 4 and copies[-1][3] == 3 * 2 * 20 * 20 * 4
+    runner.run(np.zeros((3, 4, 160, 160), np.float32))
+    assert world.context.set_input_shape.call_count == 2  # once at load (K), once for 3: not again
+    with pytest.raises(Exception, match=r"takes a \(1\.\.16, 4, 160, 160\) batch"):
+        runner.run(np.zeros((17, 4, 160, 160), np.float32))
+    runner.close()

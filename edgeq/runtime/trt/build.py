@@ -119,8 +119,21 @@ def _dla_config(dla_core: int) -> Any:
     return apply
 
 
+def profile_shapes(spec: Any, batch_opt: Optional[int] = None) -> Tuple[Tuple[int, ...], Tuple[int, ...], Tuple[int, ...]]:
+    """(min, opt, max) input shapes of the optimisation profile: the fixed decision batch K, or
+    for a float twin (``batch_opt`` = k) any batch 1..K tuned for k rotations."""
+    K, r = spec.num_rotations, spec.input_size
+    full = (K, 4, r, r)
+    if batch_opt is None:
+        return full, full, full
+    if isinstance(batch_opt, bool) or not isinstance(batch_opt, int) or not 1 <= batch_opt <= K:
+        raise EdgeqError(f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {K}")
+    return (1, 4, r, r), (batch_opt, 4, r, r), full
+
+
 def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: str, shape: Tuple[int, ...],
-                     workspace: int, dla_core: Optional[int], calibrator: Any) -> bytes:
+                     workspace: int, dla_core: Optional[int], calibrator: Any,
+                     shapes: Optional[Tuple[Tuple[int, ...], ...]] = None) -> bytes:
     """Network from the ONNX bytes, config, build: the serialized engine (Polygraphy's loaders)."""
     from polygraphy.backend.trt import (
         CreateConfig,
@@ -131,7 +144,8 @@ def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: 
     )
 
     network = NetworkFromOnnxBytes(model_bytes, strongly_typed=plan.strongly_typed or None)
-    profile = Profile().add(input_name, min=shape, opt=shape, max=shape)  # the decision batch, fixed
+    lo, opt, hi = shapes or (shape, shape, shape)  # default: the decision batch, fixed
+    profile = Profile().add(input_name, min=lo, opt=opt, max=hi)
     config: Any = CreateConfig(
         fp16=plan.fp16_flag, int8=plan.int8_flag, profiles=[profile], calibrator=calibrator,
         memory_pool_limits={trt.MemoryPoolType.WORKSPACE: int(workspace)},
@@ -187,12 +201,14 @@ def build_engine(
     workspace: int = DEFAULT_WORKSPACE,
     device_index: int = 0,
     calib_note: Optional[str] = None,
+    batch_opt: Optional[int] = None,
 ) -> EngineInfo:
     """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts.
 
     Implicit INT8 calibrates on ``calib_heightmaps`` when given (replacing an existing cache),
     otherwise reuses ``calib_cache`` after checking its sidecar. ``calib_note`` is printed when
-    calibration actually runs (the CLI's word on synthetic data).
+    calibration actually runs (the CLI's word on synthetic data). ``batch_opt`` = k: an engine
+    for any batch 1..K tuned for k (the float twin of a refined INT8 model), else batch K only.
     """
     onnx_path, engine_path = Path(onnx_path), Path(engine_path)
     spec, onnx_info = read_spec(onnx_path)
@@ -205,6 +221,7 @@ def build_engine(
     onnx_sha = file_sha256(onnx_path)
     input_name = str(onnx_info.get("input_name", INPUT_NAME))
     shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
+    shapes = profile_shapes(spec, batch_opt)
     cache = Path(calib_cache) if calib_cache is not None else default_cache_path(engine_path)
     facts = {"trt_version": str(trt.__version__), "device_name": name, "compute_capability": cc, "source_onnx_sha256": onnx_sha}
     calib_facts: Dict[str, Any] = {}
@@ -229,7 +246,8 @@ def build_engine(
                 calib_facts["images"] = len(batches)
             calibrator = make_calibrator(batches, input_name, scratch_cache)
         with dev:
-            data = _run_build(trt, version, onnx_path.name, model_bytes, plan, input_name, shape, workspace, dla_core, calibrator)
+            data = _run_build(trt, version, onnx_path.name, model_bytes, plan, input_name, shape, workspace, dla_core,
+                              calibrator, shapes)
         if batches is not None:
             made = read_cache(scratch_cache)
             if made is None:
@@ -243,6 +261,7 @@ def build_engine(
         int8_mode=mode, dla_core=dla_core, spec=spec.to_dict(), source_onnx_sha256=onnx_sha,
         edgeq_version=_edgeq_version(), input_name=input_name,
         output_name=str(onnx_info.get("output_name", OUTPUT_NAME)), input_shape=list(shape), calibration=calib_facts,
+        batch_range=[shapes[0][0], shapes[1][0], shapes[2][0]] if batch_opt is not None else [],
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)

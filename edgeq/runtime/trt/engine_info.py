@@ -46,6 +46,9 @@ class EngineInfo:
     output_name: str = "q"
     input_shape: List[int] = field(default_factory=list)
     calibration: Dict[str, Any] = field(default_factory=dict)  # implicit INT8: images, cache sha256
+    #: [min, opt, max] batch of an engine built for a range of batches (a float twin re-scoring
+    #: 1..K rotations, ``edgeq build-engine --refine``); [] = the fixed decision batch K
+    batch_range: List[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:

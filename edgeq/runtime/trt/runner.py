@@ -57,8 +57,11 @@ class EngineRunner:
         self.context = self.engine.create_execution_context()
         input_name, output_name = self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME
         self._check_tensors(trt, input_name, output_name)
+        self.input_name = input_name
+        self.dynamic = bool(self.info.batch_range) and -1 in tuple(self.engine.get_tensor_shape(input_name))
         if -1 in tuple(self.engine.get_tensor_shape(input_name)):
             self.context.set_input_shape(input_name, self.in_shape)
+        self._batch = self.in_shape[0]
         out = tuple(self.context.get_tensor_shape(output_name))
         if out != self.out_shape:
             raise EdgeqError(f"engine output shape {out}; expected {self.out_shape} for its spec")
@@ -89,20 +92,29 @@ class EngineRunner:
     def run(self, batch: np.ndarray) -> np.ndarray:
         """One batched call: host -> device, execute on the stream, device -> host, synchronise.
 
-        The engine is built for the fixed decision batch: any other shape is refused before the
-        copy (which would otherwise read past the end of a smaller host buffer)."""
-        if tuple(batch.shape) != self.in_shape:
-            raise EdgeqError(f"engine '{self.engine_path.name}' takes a {self.in_shape} batch, got {tuple(batch.shape)}")
+        An engine built for the fixed decision batch takes that shape only; one built for a range
+        (``batch_range``, a float twin) takes 1..K rotations, the context's input shape set when
+        the batch changes. Any other shape is refused before the copy (which would otherwise read
+        past the end of a smaller host buffer); buffers are sized for K."""
+        n = int(batch.shape[0]) if batch.ndim == 4 else 0
+        if tuple(batch.shape[1:]) != self.in_shape[1:] or not (n == self.in_shape[0] or (self.dynamic and 1 <= n <= self.in_shape[0])):
+            want = f"(1..{self.in_shape[0]}, {', '.join(map(str, self.in_shape[1:]))})" if self.dynamic else str(self.in_shape)
+            raise EdgeqError(f"engine '{self.engine_path.name}' takes a {want} batch, got {tuple(batch.shape)}")
         if batch.dtype != np.float32 or not batch.flags.c_contiguous:
             batch = np.ascontiguousarray(batch, dtype=np.float32)
+        if n != self._batch:
+            if not self.context.set_input_shape(self.input_name, (n,) + self.in_shape[1:]):
+                raise EdgeqError(f"TensorRT refused batch {n} for '{self.engine_path.name}' (its profile: {self.info.batch_range})")
+            self._batch = n
+        in_bytes, out_bytes = self.in_bytes // self.in_shape[0] * n, self.out_bytes // self.out_shape[0] * n
         stream = self.stream
-        if self._memcpy(self.d_in, batch.ctypes.data, self.in_bytes, compat.H2D, stream):
+        if self._memcpy(self.d_in, batch.ctypes.data, in_bytes, compat.H2D, stream):
             raise EdgeqError(f"CUDA copy to the device failed for '{self.engine_path.name}'")
         if not self._execute(stream):
             raise EdgeqError(f"TensorRT failed to execute '{self.engine_path.name}'")
-        if self._memcpy(self._h_out_ptr, self.d_out, self.out_bytes, compat.D2H, stream) or self._sync(stream):
+        if self._memcpy(self._h_out_ptr, self.d_out, out_bytes, compat.D2H, stream) or self._sync(stream):
             raise EdgeqError(f"CUDA copy from the device failed for '{self.engine_path.name}'")
-        return self.h_out.copy()
+        return self.h_out[:n].copy()
 
     def close(self) -> None:
         """Free buffers, stream, context and engine (safe to call twice)."""
