@@ -43,7 +43,7 @@ def same_file(a: Path, b: Path) -> bool:
     return sa is not None and sb is not None and (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
 
 
-def _writable_folder(option: str, path: Path) -> None:
+def writable_folder(option: str, path: Path) -> None:
     """The nearest existing folder above ``path`` is a folder we can create files in."""
     folder = path.parent
     while not folder.exists():
@@ -61,11 +61,11 @@ def _writable_folder(option: str, path: Path) -> None:
         raise EdgeqError(f"{option} '{path}': cannot write in folder '{folder}': {e.strerror or e}") from None
 
 
-def _check_output(option: str, path: Path, kind: Kind) -> None:
+def check_output(option: str, path: Path, kind: Kind) -> None:
     if kind == DIR:
         if path.exists() and not path.is_dir():
             raise EdgeqError(f"{option} '{path}' is a file; expected a folder (it is created if missing)")
-        _writable_folder(option, path / "x")
+        writable_folder(option, path / "x")
         return
     suffixes = (kind,) if isinstance(kind, str) else tuple(kind)
     if not any(path.name.lower().endswith(s) for s in suffixes):
@@ -74,7 +74,7 @@ def _check_output(option: str, path: Path, kind: Kind) -> None:
         raise EdgeqError(f"{option} '{path}' is a folder; give a file path ending in {' or '.join(suffixes)}")
     if path.exists() and not path.is_file():
         raise EdgeqError(f"{option} '{path}' exists and is not a regular file; choose another path")
-    _writable_folder(option, path)
+    writable_folder(option, path)
 
 
 def check_outputs(
@@ -96,7 +96,7 @@ def check_outputs(
         if str(p) != "":
             ins.append((name, Path(p)))
     seen: List[Tuple[str, Path]] = []
-    for option, (value, kind) in (outputs or {}).items():
+    for option, (value, _kind) in (outputs or {}).items():
         if value is None:
             continue
         path = Path(value)
@@ -113,6 +113,6 @@ def check_outputs(
         if value is None:
             continue
         try:
-            _check_output(option, Path(value), kind)
+            check_output(option, Path(value), kind)
         except EdgeqError as e:
             raise EdgeqError(f"{prefix}{e}") from None

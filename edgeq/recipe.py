@@ -39,7 +39,7 @@ STAGES = ("export", "calibrate", "bench", "evaluate")
 STAGE_OPTIONS: Dict[str, Tuple[str, ...]] = {
     "export": ("model", "output", "opset", "exporter"),
     "calibrate": ("model", "images", "data", "method", "per-channel", "quantize-head", "target", "activations", "seed",
-                  "heldout", "min-top1", "max-regret-p99", "refine", "output"),
+                  "heldout", "min-top1", "max-regret-p99", "refine", "refine-coverage", "weights-7bit", "output"),
     "bench": ("model", "arch", "backend", "quantize", "steps", "per-round", "warmup", "steps-slow", "slow-s", "threads",
               "load", "seed", "json", "plot", "cache", "refine-rows"),
     "evaluate": ("model", "backend", "scenarios", "runs", "random", "max-actions", "max-failures", "seed", "refine", "json"),
@@ -159,14 +159,9 @@ class StageResult:
 def load_recipe(path: PathLike) -> Recipe:
     """Read and check ``path``; every problem is one EdgeqError naming the key."""
     path = Path(path)
-    if not path.is_file():
-        raise EdgeqError(f"recipe '{path}' does not exist" if not path.exists() else f"recipe '{path}' is not a file")
-    raw = _read_yaml(path)
-    if not isinstance(raw, dict):
-        raise EdgeqError(f"{path}: a recipe is a YAML mapping with keys {', '.join(TOP_LEVEL)}; got {type(raw).__name__}")
+    raw = read_mapping(path, "recipe", TOP_LEVEL)
     base = path.parent
-    _check_keys(path, "", raw, TOP_LEVEL)
-    top = {k: _value(path, k, raw[k], kind, base) for k, kind in TOP_LEVEL.items() if k in raw and kind != "stage"}
+    top = {k: check_value(path, k, raw[k], kind, base) for k, kind in TOP_LEVEL.items() if k in raw and kind != "stage"}
     stages: Dict[str, Dict[str, Any]] = {}
     for name in STAGES:
         if name not in raw:
@@ -175,8 +170,8 @@ def load_recipe(path: PathLike) -> Recipe:
         if not isinstance(body, dict):
             raise EdgeqError(f"{path}: '{name}' is {body!r}; expected {KIND_TEXT['stage']}")
         body = {str(k).replace("_", "-"): v for k, v in body.items()}
-        _check_keys(path, name + ".", body, SCHEMA[name])
-        stages[name] = {k: _value(path, f"{name}.{k}", v, SCHEMA[name][k], base) for k, v in body.items()}
+        check_keys(path, name + ".", body, SCHEMA[name])
+        stages[name] = {k: check_value(path, f"{name}.{k}", v, SCHEMA[name][k], base) for k, v in body.items()}
     if not stages:
         raise EdgeqError(f"{path}: the recipe has no stage; give one or more of {', '.join(STAGES)}")
     ev = stages.get("evaluate", {})
@@ -190,7 +185,20 @@ def load_recipe(path: PathLike) -> Recipe:
     return recipe
 
 
-def _read_yaml(path: Path) -> Any:
+def read_mapping(path: Path, kind: str, keys: Any) -> Dict[str, Any]:
+    """A YAML file that must be a mapping of ``keys`` (a recipe, a study): read bounded
+    (:func:`read_yaml`), its top-level keys checked; one EdgeqError naming the file otherwise."""
+    if not path.is_file():
+        raise EdgeqError(f"{kind} '{path}' does not exist" if not path.exists() else f"{kind} '{path}' is not a file")
+    raw = read_yaml(path)
+    if not isinstance(raw, dict):
+        raise EdgeqError(f"{path}: a {kind} is a YAML mapping with keys {', '.join(keys)}; got {type(raw).__name__}")
+    raw = {str(k): v for k, v in raw.items()}
+    check_keys(path, "", raw, keys)
+    return raw
+
+
+def read_yaml(path: Path) -> Any:
     """The recipe's YAML (``yaml.safe_load`` semantics), bounded before anything is built: at most
     MAX_YAML_BYTES of UTF-8 text, MAX_YAML_DEPTH levels of nesting and MAX_YAML_NODES nodes once
     aliases are expanded (a few hundred bytes of nested aliases would otherwise expand to
@@ -268,7 +276,7 @@ def _check_yaml_size(path: Path, root: Any) -> None:
         stack.extend((c, False) for c in children if id(c) not in count)
 
 
-def _check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, str]) -> None:
+def check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, str]) -> None:
     for key in body:
         if key not in valid:
             close = difflib.get_close_matches(str(key), list(valid), n=1, cutoff=0.6)
@@ -276,7 +284,7 @@ def _check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, 
             raise EdgeqError(f"{path}: unknown key '{prefix}{key}'{hint} valid: {', '.join(valid)}")
 
 
-def _value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
+def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
     """``value`` of ``key`` checked against ``kind``; paths made absolute from the recipe's folder."""
     ok = {
         "int": isinstance(value, int) and not isinstance(value, bool),
@@ -451,14 +459,14 @@ def _run_calibrate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome
 
 def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool) -> Outcome:
     from .bench import format_table, run_bench, write_json, write_plot
-    from .cli.runtime_cmds import _progress, check_bench
+    from .cli.runtime_cmds import bench_progress, check_bench
 
     kw = {**_kwargs("bench", cli_defaults_kw("bench")), **_kwargs("bench", opts)}
     backend = kw.pop("backend")
     backend = ",".join(backend) if isinstance(backend, list) else str(backend)
     json_path, plot, cache = kw.pop("json_path", None), kw.pop("plot", None), kw.pop("cache")
     backend = check_bench(backend, model, kw.get("arch"), kw["seed"], cache, kw["quantize"], log=_note)
-    bar, close = _progress() if progress else (None, lambda: None)
+    bar, close = bench_progress() if progress else (None, lambda: None)
     try:
         report = run_bench(backend, model=None if kw.get("arch") else model, cache_dir=cache, progress=bar, **kw)
     finally:

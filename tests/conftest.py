@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from typing import List, Tuple
 
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# auto's measured choices (edgeq.runtime.backends.autotune) are cached per test session, never in ~/.cache
+os.environ["EDGEQ_CACHE"] = tempfile.mkdtemp(prefix="edgeq-test-cache-")
 
 
 @pytest.fixture

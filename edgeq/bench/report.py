@@ -140,6 +140,11 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
     y = list(range(len(rows)))[::-1]
     err = [[0.0] * len(rows), [max(0.0, r.p99_ms - r.median_ms) for r in rows]]
     ax.barh(y, values, color=colors, xerr=err, error_kw={"elinewidth": 0.8, "capsize": 2}, height=0.6)
+    refined = [(yi, r) for yi, r in zip(y, rows) if r.refine]
+    for yi, r in refined:  # the float twin's share of the step, at the bar's end
+        f = r.refine
+        ax.barh([yi], [f["float_ms"]], left=[r.median_ms - f["float_ms"]], color="#f28e2b", height=0.6)
+        ax.text(r.median_ms - f["float_ms"] / 2, yi, f"{f['rotations_mean']:.1f} rot", ha="center", va="center", fontsize=7)
     loaded = [(yi, r.loaded["median_ms"]) for yi, r in zip(y, rows) if r.loaded and r.loaded.get("median_ms")]
     for yi, v in loaded:
         ax.plot([v], [yi], marker="v", color="#e15759", markersize=7, linestyle="none")
@@ -160,7 +165,10 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
     parts = ["full decision step, median ms" + (" (log scale)" if log else ""), "whisker: p99"]
     if loaded:
         parts.append(f"red triangle: median with {s.get('load')} competitor(s)")
-    ax.set_xlabel("; ".join(parts), fontsize=9)
+    label = "; ".join(parts)
+    if refined:
+        label += "\norange: the float twin re-scoring INT8's best rotations (median ms; rotations per step)"
+    ax.set_xlabel(label, fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     models = sorted({r.model for r in rows})
     warn = "\nNOT QUIET: the load average exceeds the cores left free; compare ratios, not ms" if report.warning else ""

@@ -34,6 +34,7 @@ _ROBOT_MODULES = (
     "edgeq.sim",  # the block shapes and rasterizer of synthetic tabletops (pybullet only for a world)
     "edgeq.quant.fidelity",  # compare
     "edgeq.data.policy_states",  # compare --data sim / a policy-state .npz (the rollouts need edgeq[sim])
+    "edgeq.data.checks",  # compare: heightmaps checked like Runtime.step checks them, before any work
     "edgeq.engine",  # build-engine (tensorrt itself is imported at build time, in edgeq.runtime.trt.build)
 )
 

@@ -61,6 +61,8 @@ def calibrate_cmd(
     float_nodes: Optional[str] = typer.Option(None, "--float-nodes", help="Comma-separated Conv node names to keep in float (mixed precision)."),
     mixed: bool = typer.Option(False, "--mixed-precision", help="Search the fewest float layers meeting the gate (needs --min-top1 or --max-regret-p99)."),
     refine: str = typer.Option("auto", "--refine", help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere): auto (run time re-scores adaptively, bound measured on the held-out states), k (the k best rotations by default), or 0 (plain INT8, no twin)."),
+    reduce_range: bool = typer.Option(True, "--weights-7bit/--weights-8bit", help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT)."),
+    refine_coverage: float = typer.Option(0.99, "--refine-coverage", help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability (conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores more rotations."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."),
 ) -> None:
@@ -74,7 +76,8 @@ def calibrate_cmd(
     text, result, _, failed = run_calibrate(model, images=images, data=data, method=method, per_channel=per_channel,
                                             quantize_head=quantize_head, target=target, activations=activations, seed=seed,
                                             heldout=heldout, min_top1=min_top1, max_regret_p99=max_regret_p99,
-                                            float_nodes=float_nodes, mixed=mixed, output=output, refine=refine)
+                                            float_nodes=float_nodes, mixed=mixed, output=output, refine=refine,
+                                            refine_coverage=refine_coverage, reduce_range=reduce_range)
     finish(text, result, json_path)
     if failed:
         raise typer.Exit(1)
@@ -95,7 +98,8 @@ def run_calibrate(model: Path, images: int = 1000, data: str = "sim", method: st
                   quantize_head: bool = False, target: str = "tensorrt", activations: Optional[str] = None, seed: int = 0,
                   heldout: int = 100, min_top1: Optional[float] = None, max_regret_p99: Optional[float] = None,
                   float_nodes: Optional[str] = None, mixed: bool = False, output: Optional[Path] = None,
-                  refine: str = "auto") -> Tuple[str, Dict[str, Any], Path, bool]:
+                  refine: str = "auto", refine_coverage: float = 0.99,
+                  reduce_range: bool = True) -> Tuple[str, Dict[str, Any], Path, bool]:
     """``edgeq calibrate`` (and the recipe's stage): (text, JSON result, the INT8 file, gate failed)."""
     from ..progress import enabled
     from ..quant.calibrate import CalibrationOptions, calibrate, result_dict
@@ -104,7 +108,7 @@ def run_calibrate(model: Path, images: int = 1000, data: str = "sim", method: st
         images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
         activations=activations, seed=seed, heldout=heldout, target=target, min_top1=min_top1,
         max_regret_p99=max_regret_p99, float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
-        refine=refine,
+        refine=refine, refine_coverage=refine_coverage, reduce_range=reduce_range,
     )
     if mixed:
         from ..quant.mixed import search

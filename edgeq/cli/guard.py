@@ -40,7 +40,7 @@ class Terminated(KeyboardInterrupt):
 
 
 # the one output guard, shared with recipes (edgeq.outputs)
-from ..outputs import _check_output, _writable_folder, same_file  # noqa: E402,F401
+from ..outputs import check_output, same_file, writable_folder  # noqa: E402,F401
 
 
 def data_path(data: Optional[str]) -> Optional[Path]:
@@ -77,7 +77,7 @@ def guard(
         for other_opt, other in seen:
             if same_file(path, other):
                 raise EdgeqError(f"{option} '{path}' and {other_opt} '{other}' are the same file; give two paths")
-        _check_output(option, path, kind)
+        check_output(option, path, kind)
         seen.append((option, path))
 
 

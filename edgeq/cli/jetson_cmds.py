@@ -29,13 +29,18 @@ def build_engine_cmd(
 
     guard(inputs=[model, calib_data], outputs={"-o": (output, ".engine"), "--json": (json_target(json_path), ".json")},
           seed=seed, counts={"--images": (calib_images, 1, 10**6)})
-    preflight.library("tensorrt", "edgeq build-engine")  # the engine is built on the target, with its CUDA device
-    preflight.library("polygraphy", "edgeq build-engine")
+    from ..runtime.onnx_meta import read_spec
+    from ..runtime.trt.build import resolve_int8_mode
+
+    _, onnx_info = read_spec(model)  # the options against the file first: a bad pair needs no TensorRT to say so
+    resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla)
     twin = None
     if refine is not None:
         from ..engine import twin_engine_plan
 
         twin = twin_engine_plan(model, refine)  # a file without a twin is refused before the first build
+    preflight.library("tensorrt", "edgeq build-engine")  # the engine is built on the target, with its CUDA device
+    preflight.library("polygraphy", "edgeq build-engine")
     path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
     text, data = describe_engine(path, info), {"engine": str(path), "info": info}
     if twin is not None:

@@ -61,7 +61,7 @@ def bench_cmd(
         backend = peer_backends("" if backend == "auto" else backend)
         quantize = True
     backend = check_bench(backend, model, arch, seed, cache, quantize, log=lambda m: typer.echo(m, err=True))
-    progress, close = _progress()
+    progress, close = bench_progress()
     try:
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
                            slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
@@ -90,7 +90,7 @@ def auto_backend(model: Optional[Path], arch: Optional[str]) -> str:
     if model is not None and model.suffix.lower() == ".engine":
         raise EdgeqError(f"auto cannot tell the precision of the engine '{model.name}'; give --backend trt-fp16 or trt-int8")
     if model is not None and model.suffix.lower() == ".onnx":  # CPU rows by a cached measurement (autotune)
-        from ..runtime.backends.autotune import measured_choice
+        from ..runtime.backends import measured_choice
 
         chosen, _ = measured_choice(model)
         if chosen is not None:
@@ -143,7 +143,7 @@ def check_bench(backend: str, model: Optional[Path], arch: Optional[str], seed: 
     return backend
 
 
-def _progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
+def bench_progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
     """A progress callback that shows one bar per phase name, and its closer."""
     from ..progress import progress_bar
 
@@ -180,7 +180,7 @@ def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Op
     from . import preflight
 
     preflight.backends([backend or "auto"])
-    progress, close = _progress()
+    progress, close = bench_progress()
     try:
         report = soak(model, steps, backend or "auto", threads, window=min(1000, max(100, steps // 10)),
                       warmup=min(500, steps // 10), seed=seed, progress=progress)

@@ -31,7 +31,7 @@ import numpy as np
 import onnx
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from ..data import HeightmapSource, Subset, calibration_source
+from ..data import HeightmapSource, calibration_source
 from ..errors import EdgeqError, choice_error
 from ..fileio import atomic_path, file_sha256, library_call, working_folder
 from ..progress import progress_bar
@@ -69,6 +69,9 @@ class CalibrationOptions:
     #: measured on the held-out states), a number k (the file's default is to re-score the k best
     #: rotations) or "off" / 0 (plain INT8: no twin named). See edgeq.runtime.refine.
     refine: Union[str, int] = "auto"
+    #: the adaptive rule's coverage: the float-best rotation of a new state is re-scored with at
+    #: least this probability (split-conformal quantile of the held-out states' gaps and ranks)
+    refine_coverage: float = 0.99
     #: 7-bit weights [-64, 64] (ORT's reduce_range): no u8 x s8 pair sum can saturate int16 on CPUs
     #: without VNNI (AVX2, AVX-512BW), so the file computes the same numbers on every CPU class
     #: (edgeq.runtime.cpu; measured in docs/quantization.md). False: 8-bit weights [-127, 127].
@@ -98,6 +101,10 @@ class CalibrationOptions:
         from ..runtime.refine import parse_refine
 
         word, _ = parse_refine(self.refine, 64)  # the file's K is checked again in check_inputs
+        from ..runtime.refine import conformal_index
+
+        cov = self.refine_coverage
+        conformal_index(1, float(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else cov)
         if word == "adaptive":
             raise EdgeqError("--refine adaptive is what auto writes; give auto, 0 (no float twin) or a number of rotations")
         if self.gated and self.heldout == 0:
@@ -138,7 +145,9 @@ class CalibrationResult:
         ]
         r = self.info.get("refine")
         if r:
-            how = (f"adaptive (bound {r['bound']:.4g} = largest rotation gap of {r['bound_states']} held-out states)"
+            how = (f"adaptive: the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
+                   f"(gap and rank of the fp32-best rotation on {r['bound_states']} held-out states, "
+                   f"conformal at {100 * r['coverage']:.1f} %)"
                    if r["default"] == "adaptive" else f"the {r['default_k']} best rotations")
             lines.append(f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)")
         if self.modes:
@@ -255,20 +264,25 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     return dest
 
 
-def refine_info(model: Path, options: CalibrationOptions, gaps: Optional[List[float]], spec: ModelSpec) -> Dict[str, Any]:
-    """The ``refine`` entry of an INT8 file: its float twin (name, sha256) and the adaptive bound:
-    the largest rotation gap on the held-out states (None without held-out states: then the
-    file's default is the 4 best rotations)."""
-    from ..runtime.refine import bound_from_gaps, parse_refine
+def refine_info(model: Path, options: CalibrationOptions, measured: Optional[List[Tuple[float, int]]],
+                spec: ModelSpec) -> Dict[str, Any]:
+    """The ``refine`` entry of an INT8 file: its float twin (name, sha256) and the adaptive rule
+    measured on the held-out states: the bound (largest rotation gap) and the largest number of
+    rotations (one beyond the worst rank of the fp32-best rotation); without held-out states the
+    file's default is the 4 best rotations."""
+    from ..runtime.refine import bound_from_gaps, cap_from_ranks, parse_refine
 
     word, k = parse_refine(options.refine, spec.num_rotations)
     entry: Dict[str, Any] = {"float_model": model.name, "float_sha256": file_sha256(model)}
-    if gaps:
-        g = np.asarray(gaps, dtype=np.float64)
-        entry.update(bound=bound_from_gaps(g), bound_states=int(g.size),
+    if measured:
+        g = np.asarray([m[0] for m in measured], dtype=np.float64)
+        ranks = [m[1] for m in measured]
+        cov = float(options.refine_coverage)
+        entry.update(bound=bound_from_gaps(g, cov), max_rotations=cap_from_ranks(ranks, spec.num_rotations, cov),
+                     coverage=cov, bound_states=int(g.size), gap_max=float(g.max()), rank_max=int(max(ranks)),
                      gap_p50=float(np.percentile(g, 50)), gap_p95=float(np.percentile(g, 95)),
                      gap_p99=float(np.percentile(g, 99)))
-    if word == "fixed" or not gaps:
+    if word == "fixed" or not measured:
         entry.update(default="fixed", default_k=k or 4)
     else:
         entry.update(default="adaptive")
@@ -367,7 +381,7 @@ def fidelity_summary(report: Any) -> Dict[str, Any]:
 
 
 def measure_modes(model: Path, candidate: Path, held: States, progress: bool, label: str,
-                  backend_b: Optional[str] = None) -> Tuple[Dict[str, Any], List[float]]:
+                  backend_b: Optional[str] = None, coverage: float = 0.99) -> Tuple[Dict[str, Any], List[Tuple[float, int]]]:
     """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states, plain and
     refined (:meth:`edgeq.quant.fidelity.Reference.modes`), and the states' rotation gaps."""
     from .fidelity import Reference, Side
@@ -375,7 +389,7 @@ def measure_modes(model: Path, candidate: Path, held: States, progress: bool, la
     a, b = Side(model), Side(candidate, backend_b)
     try:
         ref = Reference(a, held[0], held[1], progress)
-        return ref.modes(b, label, b.backend_name, progress=progress)
+        return ref.modes(b, label, b.backend_name, progress=progress, coverage=coverage)
     finally:
         a.close()
         b.close()
@@ -414,7 +428,7 @@ def calibrate(
         if held is not None:
             set_metadata(proto, spec, new_info)
             onnx.save(proto, str(qdq))
-            reports, gaps = measure_modes(model, qdq, held, progress, str(output))
+            reports, gaps = measure_modes(model, qdq, held, progress, str(output), coverage=options.refine_coverage)
             report = reports["int8"]
             new_info["fidelity"] = fidelity_summary(report)
         if refine_on(options):

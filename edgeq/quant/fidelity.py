@@ -242,15 +242,24 @@ class Reference:
 
     def modes(self, b: Any, label: str, backend_b: str = "", fixed: Sequence[int] = (1, 2, 4),
               progress: bool = False, bound: Optional[float] = None,
-              twin: Any = None) -> Tuple[Dict[str, FidelityReport], List[float]]:
+              twin: Any = None, cap: Optional[int] = None,
+              coverage: float = 0.99) -> Tuple[Dict[str, FidelityReport], List[Tuple[float, int]]]:
         """Fidelity of INT8 model ``b`` plain, refined with the ``fixed`` k's and adaptive, from one
         pass of ``b`` per heightmap; and each heightmap's rotation gap
         (:func:`edgeq.runtime.refine.rotation_gap`), from which the stored bound is taken.
 
-        ``bound``: the adaptive bound to judge (an INT8 file's own); None: cross-fitted halves.
-        ``twin``: the float twin when it is not A (a :class:`Side`); None: A's own maps."""
+        ``bound`` / ``cap``: the adaptive bound and largest rotation count to judge (an INT8
+        file's own); None: each half judged with those of the other half (cross-fitting).
+        ``twin``: the float twin when it is not A (a :class:`Side`); None: A's own maps.
+        Returns the reports and each heightmap's (gap, rank) of A's best rotation."""
         from ..progress import progress_bar
-        from ..runtime.refine import RefinePolicy, bound_from_gaps, refined_decision, rotation_gap
+        from ..runtime.refine import (
+            RefinePolicy,
+            bound_from_gaps,
+            cap_from_ranks,
+            gap_and_rank,
+            refined_decision,
+        )
 
         n = len(self.indices)
         nets8: List[np.ndarray] = []
@@ -258,14 +267,17 @@ class Reference:
             for i in self.indices:
                 nets8.append(np.asarray(b(self._batch(i)), dtype=np.float32))
                 advance(1)
-        gaps = [rotation_gap(self.post, self.post.unrotate(n8), key[1]) for n8, (_, key) in zip(nets8, self.decisions)]
+        measured = [gap_and_rank(self.post, self.post.unrotate(n8), key[1]) for n8, (_, key) in zip(nets8, self.decisions)]
+        gaps = [g for g, _ in measured]
+        ranks = [r for _, r in measured]
         K = self.spec.num_rotations
         policies: List[Tuple[str, Any]] = [("int8", None)] + [(f"refine k={k}", [RefinePolicy("fixed", k)] * n) for k in fixed]
         if bound is not None:
-            policies.append(("refine adaptive", [RefinePolicy("adaptive", K, float(bound))] * n))
-        elif n >= 2:  # adaptive: each half judged with the bound of the other half
-            halves = [bound_from_gaps(gaps[1::2]), bound_from_gaps(gaps[0::2])]
-            policies.append(("refine adaptive", [RefinePolicy("adaptive", K, halves[j % 2]) for j in range(n)]))
+            policies.append(("refine adaptive", [RefinePolicy("adaptive", int(cap or K), float(bound))] * n))
+        elif n >= 2:  # adaptive: each half judged with the bound and cap of the other half
+            halves = [RefinePolicy("adaptive", cap_from_ranks(ranks[1::2], K, coverage), bound_from_gaps(gaps[1::2], coverage)),
+                      RefinePolicy("adaptive", cap_from_ranks(ranks[0::2], K, coverage), bound_from_gaps(gaps[0::2], coverage))]
+            policies.append(("refine adaptive", [halves[j % 2] for j in range(n)]))
         twin_nets = None
         if twin is not None:
             with progress_bar(f"float twin ({twin.backend_name})", n, progress) as advance:
@@ -291,7 +303,7 @@ class Reference:
                 stats.append(dataclasses.replace(s, rescored=rescored, gap=gaps[j]))
             reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
                                       self.side.backend_name, backend_b, mode)
-        return reports, gaps
+        return reports, measured
 
     def against(self, b: Any, label: str, backend_b: str = "", progress: bool = False) -> FidelityReport:
         """Fidelity of ``b`` (a :class:`Side` or any ``batch -> (K, 2, o, o)`` callable) against A."""
@@ -311,6 +323,8 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
     """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
     if not stats:
         raise EdgeqError("no heightmaps to compare")
+    from ..runtime.cpu import cpu_label
+
     n = len(stats)
     r = np.asarray([s.regret for s in stats])
     top1 = np.asarray([s.top1 for s in stats])
@@ -332,6 +346,7 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
         by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
         backend_a=backend_a, backend_b=backend_b, mode=mode,
         rescored_mean=float(np.mean([s.rescored for s in stats])), rescored_max=int(max(s.rescored for s in stats)),
+        cpu=cpu_label(),
     )
 
 
@@ -423,7 +438,8 @@ def _refined_report(ref: Reference, a: Side, b: Side, entry: Dict[str, Any], wor
         twin.spec, twin.info = b.spec, {"precision": "fp32"}
     try:
         fixed = sorted({1, 2, 4} | ({k} if word == "fixed" else set()))
-        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.get("bound"), twin)
+        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.get("bound"), twin,
+                               entry.get("max_rotations"))
     finally:
         if twin is not None:
             twin.close()

@@ -83,7 +83,7 @@ def saturates_u8s8(cls: str) -> bool:
 def read_cpuinfo(path: str = "/proc/cpuinfo", limit: int = 4 << 20) -> Tuple[str, FrozenSet[str]]:
     """(CPU model name, flags) from the first processor of ``/proc/cpuinfo``; ("", {}) when unreadable."""
     try:
-        with open(path, "r", errors="replace") as fh:
+        with open(path, errors="replace") as fh:
             text = fh.read(limit)
     except OSError:
         return "", frozenset()

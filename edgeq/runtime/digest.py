@@ -48,26 +48,9 @@ def _varint(data: memoryview, i: int) -> Tuple[int, int]:
 
 def graph_bytes(data: Union[bytes, memoryview]) -> memoryview:
     """The serialized graph inside a serialized ``ModelProto`` (top-level field 7)."""
-    view = memoryview(data)
-    i = 0
-    while i < len(view):
-        key, i = _varint(view, i)
-        field, wire = key >> 3, key & 7
-        if wire == 0:
-            _, i = _varint(view, i)
-        elif wire == 1:
-            i += 8
-        elif wire == 5:
-            i += 4
-        elif wire == 2:
-            n, i = _varint(view, i)
-            if i + n > len(view):
-                raise ValueError("truncated field")
-            if field == _GRAPH_FIELD:
-                return view[i : i + n]
-            i += n
-        else:
-            raise ValueError(f"wire type {wire}")
+    for field, wire, value in _fields(memoryview(data)):
+        if field == _GRAPH_FIELD and wire == 2:
+            return value
     raise ValueError("no graph")
 
 
@@ -190,7 +173,7 @@ def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
                 left -= len(chunk)
     except OSError as e:
         raise ValueError(f"tensor '{name}': cannot read its external data '{loc}': {e.strerror or e}") from None
-    return f"{loc}\0{offset}\0{length}\0{h.hexdigest()}\0".encode("utf-8")
+    return f"{loc}\0{offset}\0{length}\0{h.hexdigest()}\0".encode()
 
 
 def graph_sha256(data: Union[bytes, memoryview], folder: Optional[Union[str, Path]] = None) -> str:

@@ -111,8 +111,28 @@ def rotation_gap(post: Postprocessor, coarse_int8: np.ndarray, float_rotation: i
 
     What the adaptive bound must cover: a state whose gap exceeds the bound has its float-best
     rotation skipped."""
+    return gap_and_rank(post, coarse_int8, float_rotation)[0]
+
+
+def gap_and_rank(post: Postprocessor, coarse_int8: np.ndarray, float_rotation: int) -> Tuple[float, int]:
+    """(gap, rank) of the float model's best rotation among the INT8 scores: the gap as in
+    :func:`rotation_gap`; the rank = how many rotations INT8 scores strictly higher (0 = its best)."""
     s = rotation_scores(post, coarse_int8)
-    return float(s.max() - s[int(float_rotation)])
+    mine = s[int(float_rotation)]
+    return float(s.max() - mine), int((s > mine).sum())
+
+
+def cap_from_ranks(ranks: Any, num_rotations: int, coverage: float = 0.99) -> int:
+    """The adaptive mode's largest number of rotations: the split-conformal quantile (as
+    :func:`bound_from_gaps`) of the INT8 rank of the float-best rotation on the held-out states,
+    plus one (rank r needs r + 1 rotations), at most K.
+
+    The gap is heavy-tailed (one state with a large INT8 error sets a bound under which every
+    state re-scores many rotations); the rank of the float-best rotation stays small."""
+    r = np.sort(np.asarray(ranks, dtype=np.int64))
+    if r.size == 0 or (r < 0).any():
+        raise EdgeqError("the adaptive cap needs at least one non-negative rotation rank")
+    return int(min(num_rotations, int(r[conformal_index(int(r.size), coverage)]) + 1))
 
 
 @dataclass(frozen=True)
@@ -164,15 +184,24 @@ def refined_decision(
     return post.action(key, q, depth), coarse, record
 
 
-def bound_from_gaps(gaps: Any) -> float:
-    """The adaptive bound stored in an INT8 file: the largest gap seen on the held-out states.
+def conformal_index(n: int, coverage: float) -> int:
+    """0-based index into ``n`` sorted held-out values of the split-conformal quantile: a new,
+    exchangeable state's value is at most that one with probability >= ``coverage`` (the
+    ``ceil((n + 1) * coverage)``-th smallest; the largest when ``n`` is too small for that)."""
+    if not (isinstance(coverage, float) and 0.0 < coverage < 1.0):
+        raise EdgeqError(f"refine coverage {coverage!r} is not accepted; expected a fraction in (0, 1), e.g. 0.99")
+    return int(min(n, math.ceil((n + 1) * coverage))) - 1
 
-    With ``n`` exchangeable states, a new state's gap exceeds the largest of ``n`` with
-    probability at most ``1 / (n + 1)``; docs/quantization.md has the measured trade-off."""
-    g = np.asarray(gaps, dtype=np.float64)
+
+def bound_from_gaps(gaps: Any, coverage: float = 0.99) -> float:
+    """The adaptive bound stored in an INT8 file: the split-conformal quantile of the held-out
+    states' rotation gaps at ``coverage`` (with 100 states and 0.99, the largest gap), so the
+    float-best rotation of a new state lies within it with probability >= ``coverage``.
+    docs/quantization.md has the measured trade-off between coverage and rotations re-scored."""
+    g = np.sort(np.asarray(gaps, dtype=np.float64))
     if g.size == 0 or not np.isfinite(g).all() or (g < 0).any():
         raise EdgeqError("the adaptive bound needs at least one finite, non-negative rotation gap")
-    return float(g.max())
+    return float(g[conformal_index(int(g.size), coverage)])
 
 
 __all__ = [
@@ -180,6 +209,9 @@ __all__ = [
     "RefinePolicy",
     "Refined",
     "bound_from_gaps",
+    "cap_from_ranks",
+    "conformal_index",
+    "gap_and_rank",
     "parse_refine",
     "refined_decision",
     "rotation_gap",
@@ -197,7 +229,10 @@ def twin_entry(file_info: Any, where: str) -> Optional[dict]:
         return None
     if not isinstance(entry, dict):
         raise EdgeqError(f"'{where}': edgeq.info refine is {type(entry).__name__}; expected an object")
-    name, sha, bound = entry.get("float_model"), entry.get("float_sha256"), entry.get("bound")
+    name, sha, bound = entry.get("float_model"), entry.get("float_sha256"), entry.get("bound", 0.0)
+    cap = entry.get("max_rotations", 64)
+    if isinstance(cap, bool) or not isinstance(cap, int) or not 1 <= cap <= 64:
+        raise EdgeqError(f"'{where}': refine.max_rotations {cap!r} is not a number of rotations 1 .. 64")
     if not isinstance(name, str) or not name or len(name) > 255 or "\x00" in name or name.startswith(("/", "\\")):
         raise EdgeqError(f"'{where}': refine.float_model {name!r} is not a relative file name")
     if not isinstance(sha, str) or len(sha) != 64:

@@ -41,7 +41,7 @@ from .action import Action
 from .bounds import max_heightmap_depth
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
-from .refine import RefinePolicy, Refined, open_twin, parse_refine, refined_decision, twin_entry
+from .refine import Refined, RefinePolicy, open_twin, parse_refine, refined_decision, twin_entry
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -133,7 +133,15 @@ class Runtime:
         self.float_backend = open_twin(self.model_path, entry, self.spec, self.backend.name, refine_backend, threads)
         if word == "fixed":
             return RefinePolicy("fixed", k)
-        return RefinePolicy("adaptive", self.spec.num_rotations, float(entry["bound"]))
+        if entry.get("bound") is None:
+            if word == "adaptive":
+                raise EdgeqError(f"'{self.model_path.name}' has no measured adaptive bound (calibrated without held-out "
+                                 "states); give refine=k")
+            return RefinePolicy("fixed", int(entry.get("default_k", 4)))
+        if word == "auto" and entry.get("default") == "fixed":
+            return RefinePolicy("fixed", int(entry.get("default_k", 4)))
+        cap = min(self.spec.num_rotations, int(entry.get("max_rotations", self.spec.num_rotations)))
+        return RefinePolicy("adaptive", cap, float(entry["bound"]))
 
     @classmethod
     def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> Runtime:

@@ -34,7 +34,7 @@ from typing import Any, Dict, List, Optional
 
 from ..errors import EdgeqError
 from ..fileio import PathLike
-from ..recipe import KIND_TEXT, _check_keys, _read_yaml
+from ..recipe import KIND_TEXT, check_keys, read_mapping
 
 #: Scenario sets a study evaluates on: edgeq's 10 scenarios, VPG's 11 test cases.
 SCENARIO_SETS = ("edgeq", "vpg")
@@ -117,9 +117,9 @@ def _train_value(path: Path, key: str, name: str, value: Any, types: Dict[str, t
 
 
 def _stage_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
-    from ..recipe import _value
+    from ..recipe import check_value
 
-    return _value(path, key, value, kind, base)
+    return check_value(path, key, value, kind, base)
 
 
 def _mapping(path: Path, key: str, value: Any, what: str) -> Dict[str, Any]:
@@ -133,13 +133,7 @@ def _mapping(path: Path, key: str, value: Any, what: str) -> Dict[str, Any]:
 def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     """Read and check the study file ``path``; ``output`` overrides its study folder."""
     path = Path(path)
-    if not path.is_file():
-        raise EdgeqError(f"study '{path}' does not exist" if not path.exists() else f"study '{path}' is not a file")
-    raw = _read_yaml(path)
-    if not isinstance(raw, dict):
-        raise EdgeqError(f"{path}: a study is a YAML mapping with keys {', '.join(TOP_LEVEL)}; got {type(raw).__name__}")
-    raw = {str(k): v for k, v in raw.items()}
-    _check_keys(path, "", raw, TOP_LEVEL)
+    raw = read_mapping(path, "study", TOP_LEVEL)
     base = path.parent
     types = _train_types()
 
@@ -193,7 +187,7 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
             continue
         body = _mapping(path, stage, raw[stage], KIND_TEXT["stage"])
         body = {str(k).replace("_", "-"): v for k, v in body.items()}
-        _check_keys(path, stage + ".", body, SCHEMA[stage])
+        check_keys(path, stage + ".", body, SCHEMA[stage])
         stages[stage] = {k: _stage_value(path, f"{stage}.{k}", v, SCHEMA[stage][k], base) for k, v in body.items()}
     resources = {"cpus-per-trial": 1, "max-failures": 2, **stages.pop("resources", {})}
     for k, lo in (("cpus-per-trial", 1), ("max-failures", 0), ("max-concurrent", 1)):

@@ -101,6 +101,9 @@ def run_trial(spec: Dict[str, Any], stages: Dict[str, Dict[str, Any]], study_dir
     folder = trial_dir(study_dir, spec["name"])
     record = _Record(folder, spec)
     config = TrainConfig.from_dict(spec["train"])
+    if record.data.get("status") == "done":  # finished before the driver died, unknown to Tune's saved state
+        report({"stage": "done", "done": True}, None)
+        return record.data
     record.data["attempts"].append({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
                                     "resumed_from": _resume_iteration(folder), **(attempt or {})})
     record.data["status"] = "running"

@@ -47,7 +47,7 @@ def test_non_fcn_model_is_refused() -> None:
 #
 # Exact int8 arithmetic makes ONNX Runtime / OpenVINO compute the fake-quant model's numbers up to
 # rounding flips: a value within float32 error of a half step rounds to the neighbouring level in
-# one implementation and not the other. FLIP_BOUND below is what one such flip of one activation at
+# one implementation and not the other. flip_bound() below is what one such flip of one activation at
 # the last quantized conv's input can move an output: one step s times the largest |weight| it meets
 # on each path to the output (the float layers after it summed in L1). The tests allow two
 # coincident flips (max) and flips on at most 1 % of the outputs (mean). Measured on an AVX2 CPU
@@ -58,7 +58,7 @@ def test_non_fcn_model_is_refused() -> None:
 # a saturating int16 (VPMADDUBSW): 255 * 127 * 2 = 64770 > 32767 clips, so 8-bit weights give
 # errors of 4-10 % of the span on ONNX Runtime (uint8) and OpenVINO, 26 % on OpenVINO with int8
 # activations (run as u8 + 128); 7-bit weights [-64, 64] cannot (255 * 64 * 2 = 32640). So the
-# ISA-independent tests below use 7-bit weights (what `edgeq calibrate` writes for CPU files), and
+# ISA-independent tests below use 7-bit weights (what `edgeq calibrate` writes by default), and
 # the 8-bit ones run where the CPU has int32 sums, or check the saturation model where it has not.
 
 SEVEN_BIT = (-64, 64)
@@ -146,8 +146,9 @@ def test_exact_integer_reference_is_the_fake_quant_model(tiny_fcn, tiny_spec, ti
 
 
 def _int32_sums_expected(runner: str, act_dtype: str) -> bool:
-    """Whether ``runner`` computes 8-bit weights exactly on this CPU: int32 sums (VNNI, AMX, ARM dot
-    product), or ONNX Runtime's s8 x s8 kernel (sign moved to the weights: |s8| * s8 pairs <= 32512)."""
+    """Whether ``runner`` computes this file's 8-bit weights exactly on this CPU: int32 sums (VNNI, AMX,
+    ARM dot product), or ONNX Runtime with int8 activations (measured exact on this file on an AVX2
+    CPU, AMD EPYC Zen 3; the calibrated shipped model's int8-sym file is not: docs/benchmarking.md)."""
     from edgeq.runtime.cpu import int8_class, saturates_u8s8
 
     return not saturates_u8s8(int8_class()) or (runner == "onnxruntime" and act_dtype == "int8")

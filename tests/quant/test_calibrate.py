@@ -190,7 +190,7 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
                       SynthSource(2, seed=5), 2, seed=0)
     assert negated.top1 == 0.0
     cal = importlib.import_module("edgeq.quant.calibrate")  # the module, not the function edgeq.quant exports
-    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [0.0, 0.0]))
+    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [(0.0, 0), (0.0, 0)]))
     out_file = tmp_path / "gated.onnx"
     args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",
             "-o", out_file]
@@ -221,11 +221,14 @@ def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path
     twin = out.parent / fp32_model.name
     assert r["float_model"] == fp32_model.name and r["float_sha256"] == file_sha256(fp32_model) == file_sha256(twin)
     assert r["default"] == "adaptive" and r["bound_states"] == 4 and r["bound"] >= r["gap_p99"] >= r["gap_p50"] >= 0
+    assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.99: the largest rank, + 1
+    assert r["bound"] == r["gap_max"] and r["coverage"] == 0.99
     modes = info["fidelity_refined"]
     assert set(modes) == {"refine k=1", "refine k=2", "refine k=4", "refine adaptive"}
     assert modes["refine k=4"]["rescored_mean"] == 4 and "float twin" in text and "refine adaptive" in text
     with Runtime(out, backend="ort-int8") as rt:
         assert rt.refine_policy.mode == "adaptive" and rt.refine_policy.bound == r["bound"]
+        assert rt.refine_policy.k == r["max_rotations"]
     # another file under the twin's name beside a new output: refused before work, left as it was
     other = tmp_path / "other" / "q.onnx"
     other.parent.mkdir()

@@ -117,6 +117,35 @@ def test_adaptive_bound_never_skips_a_rotation_within_it(spec) -> None:  # type:
         assert r in select_rotations(per_rotation, RefinePolicy("adaptive", 16, gap + 1e-6)).tolist()
 
 
+def test_rank_and_the_cap_that_keeps_it(spec) -> None:  # type: ignore[no-untyped-def]
+    from edgeq.runtime.refine import cap_from_ranks, gap_and_rank
+
+    post = Postprocessor(spec)
+    f, n8 = random_case(spec, np.random.default_rng(5), noise=0.2)
+    per_rotation = post.full_q(post.unrotate(n8)).max(axis=(0, 2, 3))
+    for r in range(spec.num_rotations):
+        gap, rank = gap_and_rank(post, post.unrotate(n8), r)
+        assert rank == int((per_rotation > per_rotation[r] + 1e-6).sum())
+        # a cap of rank + 1 rotations, best first, is the least that still re-scores r
+        assert r in select_rotations(per_rotation, RefinePolicy("adaptive", rank + 1, gap + 1e-6)).tolist()
+    assert cap_from_ranks([0, 0, 3, 1], 16) == 4 and cap_from_ranks([15], 16) == 16  # n = 4 at 0.99: the largest, + 1
+    with pytest.raises(EdgeqError):
+        cap_from_ranks([], 16)
+
+
+def test_conformal_bound_and_cap_by_hand() -> None:
+    from edgeq.runtime.refine import bound_from_gaps, cap_from_ranks, conformal_index
+
+    # n = 100: the ceil(101 * c)-th smallest; 0.99 -> the 100th (the largest), 0.9 -> the 91st
+    assert conformal_index(100, 0.99) == 99 and conformal_index(100, 0.9) == 90 and conformal_index(4, 0.99) == 3
+    gaps = np.random.default_rng(0).permutation(np.arange(100) / 100.0)
+    assert bound_from_gaps(gaps, 0.99) == 0.99 and bound_from_gaps(gaps, 0.9) == 0.90
+    assert cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.9) == 1 and cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.99) == 10
+    for bad in (0.0, 1.0, 1, float("nan"), "0.9"):
+        with pytest.raises(EdgeqError, match="coverage"):
+            bound_from_gaps(gaps, bad)  # type: ignore[arg-type]
+
+
 def test_fixed_k_takes_the_k_best() -> None:
     s = np.array([0.1, 0.9, 0.5, 0.9, 0.2])
     assert select_rotations(s, RefinePolicy("fixed", 3)).tolist() == [1, 3, 2]

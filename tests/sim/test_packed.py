@@ -8,11 +8,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from edgeq.errors import EdgeqError
 from edgeq.runtime.spec import DEFAULT_WORKSPACE
 from edgeq.sim import SHAPES, SimEnv
 from edgeq.sim.packed import MAX_GAP, packed_layout, rest_orientation, resting
 from edgeq.train import TrainConfig
-from edgeq.errors import EdgeqError
 
 CENTRE, HALF = (-0.5, 0.0), (0.174, 0.174)  # what reset_packed uses
 

@@ -307,6 +307,17 @@ def _create_row(info: BackendInfo, model_path: Union[str, Path], threads: Option
     return backend, spec, meta
 
 
+def measured_choice(model_path: Union[str, Path], threads: Optional[int] = None,
+                    options: Optional[Dict[str, Any]] = None) -> Tuple[Optional[str], str]:
+    """(the row ``auto`` would use for this file here, note): the first row of the measured
+    order (:func:`edgeq.runtime.backends.autotune.tuned_order`, measuring once if nothing is
+    cached) that can start; None when none can (``edgeq bench --backend auto``)."""
+    from .autotune import tuned_order
+
+    order, note = tuned_order(Path(model_path), candidates(model_path), threads, dict(options or {}), _create_row)
+    return next((i.name for i in order if i.why_not() is None), None), note
+
+
 __all__ = [
     "BACKENDS",
     "BackendInfo",
@@ -318,6 +329,7 @@ __all__ = [
     "get_backend",
     "install_hint",
     "list_backends",
+    "measured_choice",
     "missing",
     "model_precision",
     "resolve",

@@ -242,16 +242,6 @@ def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], 
     return [next(slots) if i in cpu_rows else i for i in infos], note
 
 
-def measured_choice(model_path: Path, threads: Optional[int] = None,
-                    options: Optional[Dict[str, Any]] = None) -> Tuple[Optional[str], str]:
-    """(the row ``auto`` would use for this file here, note): :func:`tuned_order`'s first row that
-    can start (measuring once if nothing is cached); None when none can (``edgeq bench --backend auto``)."""
-    from . import _create_row, candidates
-
-    order, note = tuned_order(Path(model_path), candidates(model_path), threads, dict(options or {}), _create_row)
-    return next((i.name for i in order if i.why_not() is None), None), note
-
-
 def _load() -> Tuple[float, ...]:
     try:
         return tuple(round(v, 2) for v in os.getloadavg())
@@ -288,4 +278,4 @@ def explain_lines(model_path: Optional[Path] = None, infos: Sequence[Any] = ()) 
 
 
 __all__ = ["CACHE_ENV", "MODE_ENV", "cache_key", "cache_root", "cached_note", "explain_lines", "load_record",
-           "measure", "measured_choice", "mode", "record_path", "save_record", "tuned_order"]
+           "measure", "mode", "record_path", "save_record", "tuned_order"]
