@@ -151,7 +151,9 @@ class CalibrationResult:
                    if r["default"] == "adaptive" else f"the {r['default_k']} best rotations")
             lines.append(f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)")
         if self.modes:
-            lines.append(modes_table(self.modes))
+            from .fidelity import modes_lines
+
+            lines += modes_lines([r.summary() for r in self.modes.values()])
         if self.fidelity is not None:
             lines.append(self.fidelity.describe())
         if self.gate is not None:
@@ -159,15 +161,6 @@ class CalibrationResult:
         if self.note:
             lines.append(self.note)
         return "\n".join(lines)
-
-
-def modes_table(modes: Dict[str, Any]) -> str:
-    """One line per mode: top-1, near, regret p99, rotations re-scored (plain text, any width)."""
-    lines = [f"{'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}"]
-    for name, r in modes.items():
-        lines.append(f"{name:<18}{100 * r.top1:7.1f}%{100 * r.near:7.1f}%{100 * r.regret_p99:11.3f}%"
-                     f"{r.rescored_mean:8.2f}/{r.rescored_max:<2}")
-    return "\n".join(lines)
 
 
 def gate_text(gate: Dict[str, Any]) -> str:
@@ -375,11 +368,6 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
             "top1": report.top1, "regret_p99": report.regret_p99, "images": report.images, "checks": checks}
 
 
-def fidelity_summary(report: Any) -> Dict[str, Any]:
-    """The figures of a fidelity report an INT8 file keeps in its metadata."""
-    return report.summary()
-
-
 def measure_modes(model: Path, candidate: Path, held: States, progress: bool, label: str,
                   backend_b: Optional[str] = None, coverage: float = 0.99) -> Tuple[Dict[str, Any], List[Tuple[float, int]]]:
     """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states, plain and
@@ -430,11 +418,11 @@ def calibrate(
             onnx.save(proto, str(qdq))
             reports, gaps = measure_modes(model, qdq, held, progress, str(output), coverage=options.refine_coverage)
             report = reports["int8"]
-            new_info["fidelity"] = fidelity_summary(report)
+            new_info["fidelity"] = report.summary()
         if refine_on(options):
             new_info["refine"] = refine_info(model, options, gaps, spec)
             if reports:
-                new_info["fidelity_refined"] = {m: fidelity_summary(r) for m, r in reports.items() if m != "int8"}
+                new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
                 default = "refine adaptive" if new_info["refine"]["default"] == "adaptive" else f"refine k={new_info['refine']['default_k']}"
                 report = reports.get(default, report)
         if report is not None:

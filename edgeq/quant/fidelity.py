@@ -43,6 +43,7 @@ from ..runtime.spec import ModelSpec
 from .stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 
 NEAR_PX = 2.0
+_NO_BATCH = np.empty(0, dtype=np.float32)  # Reference.modes: the twin's maps are cached, nothing to feed
 CONTRACT = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
 Key = Tuple[int, int, int, int]
 
@@ -115,10 +116,7 @@ class FidelityReport:
                 for b in self.by_margin if b["n"]),
         ]
         if self.others:
-            lines.append(f"  {'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}")
-            for o in [self.summary()] + self.others:
-                lines.append(f"  {o['mode']:<18}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
-                             f"{o['rescored_mean']:8.2f}/{o['rescored_max']:<2}")
+            lines += ["  " + line for line in modes_lines([self.summary()] + self.others)]
         return "\n".join(lines)
 
     def summary(self) -> Dict[str, Any]:
@@ -129,6 +127,15 @@ class FidelityReport:
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
+
+
+def modes_lines(summaries: Sequence[Dict[str, Any]]) -> List[str]:
+    """The table of one INT8 file's modes (plain, k, adaptive): top-1, near, regret p99, re-scored."""
+    lines = [f"{'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}"]
+    for o in summaries:
+        lines.append(f"{o['mode']:<18}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
+                     f"{o['rescored_mean']:8.2f}/{o['rescored_max']:<2}")
+    return lines
 
 
 def default_backend(path: Union[str, Path]) -> str:
@@ -149,6 +156,13 @@ class Side:
         self.path = Path(path)
         self.backend_name = backend or default_backend(path)
         self.backend, self.spec, self.info = create(self.backend_name, self.path, threads)
+
+    @classmethod
+    def of(cls, backend: Any, path: Union[str, Path], spec: ModelSpec, info: Dict[str, Any]) -> Side:
+        """A Side on a backend opened elsewhere (e.g. an INT8 file's float twin, by open_twin)."""
+        side = cls.__new__(cls)
+        side.path, side.backend_name, side.backend, side.spec, side.info = Path(path), backend.name, backend, spec, info
+        return side
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         return self.backend.infer(batch)
@@ -223,8 +237,9 @@ class Reference:
         self.nets: List[np.ndarray] = []  # A's network output per heightmap (the float twin's maps)
         with progress_bar(f"reference decisions ({side.backend_name})", len(self.indices), progress) as advance:
             for i in self.indices:
-                net = np.asarray(side(self._batch(i)), dtype=np.float32)
-                act, coarse = self.post.decide(net, self._depth(i))
+                color, depth = self.source.check(i, self.spec.heightmap_size)
+                net = np.asarray(side(self.pre(color, depth)), dtype=np.float32)
+                act, coarse = self.post.decide(net, depth)
                 self.decisions.append((coarse, act.key()))
                 self.nets.append(net)
                 advance(1)
@@ -296,7 +311,8 @@ class Reference:
                     act_b, coarse_b = self.post.decide(nets8[j], depth)
                 else:
                     net_a = self.nets[j] if twin_nets is None else twin_nets[j]
-                    act_b, coarse_b, rec = refined_decision(self.post, self._batch(i), nets8[j], lambda _x, _n=net_a: _n,
+                    # the float maps are the twin's full output, already computed: no batch to run
+                    act_b, coarse_b, rec = refined_decision(self.post, _NO_BATCH, nets8[j], lambda _x, _n=net_a: _n,
                                                             per_state[j], depth, None, pad_to_full=True)
                     rescored = len(rec.rotations)
                 s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
@@ -432,12 +448,11 @@ def _refined_report(ref: Reference, a: Side, b: Side, entry: Dict[str, Any], wor
 
     twin = None
     if file_sha256(a.path) != entry["float_sha256"]:  # judge B's own twin, not A
-        twin = Side.__new__(Side)
-        twin.path, twin.backend_name = b.path.parent / entry["float_model"], "auto"
-        twin.backend = open_twin(b.path, entry, b.spec, b.backend_name, "ort-fp32")
-        twin.spec, twin.info = b.spec, {"precision": "fp32"}
+        twin = Side.of(open_twin(b.path, entry, b.spec, b.backend_name, "ort-fp32"),
+                       b.path.parent / entry["float_model"], b.spec, {"precision": "fp32"})
+    default_k = int(entry.get("default_k", 4))
     try:
-        fixed = sorted({1, 2, 4} | ({k} if word == "fixed" else set()))
+        fixed = sorted({1, 2, 4, k if word == "fixed" else default_k})
         reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.get("bound"), twin,
                                entry.get("max_rotations"))
     finally:
@@ -450,9 +465,7 @@ def _refined_report(ref: Reference, a: Side, b: Side, entry: Dict[str, Any], wor
             raise EdgeqError(f"'{b.path.name}' has no measured adaptive bound; give --refine k")
         main = "refine adaptive"
     else:
-        main = f"refine k={int(entry.get('default_k', 4))}"
-        if main not in reports:
-            reports.update(ref.modes(b, str(b.path), b.backend_name, (int(entry.get("default_k", 4)),), progress)[0])
+        main = f"refine k={default_k}"
     head = reports[main]
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])
 
