@@ -250,11 +250,14 @@ def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ign
         o = off.step(color, depth, previous=None)
         assert o.key() == p.key() and o.rescored == () and "refine" not in off.stats
         assert "names no float twin" in plain.describe()
-        # the refined action is the best float action among the two re-scored rotations
+        # the refined action is the best float action among the two re-scored rotations; the twin
+        # ran a batch of 2 and the reference one of 16, so their fp32 sums may round differently:
+        # the chosen action's reference Q is the best one up to float32 rounding of the range
         with Runtime(fp32, backend="ort-fp32") as ref:
             ref.step(color, depth, previous=None)
             q = ref.last_q
-        assert a.key() == brute_best(q, a.rescored)
+        best = brute_best(q, a.rescored)
+        assert a.key()[1] in a.rescored and q[best] - q[a.key()] <= 1e-5 * float(q.max() - q.min())
 
 
 def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
