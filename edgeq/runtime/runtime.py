@@ -109,6 +109,8 @@ class Runtime:
             self.refine_policy = self._open_refine(refine, refine_backend, threads)
         except BaseException:
             self.backend.close()
+            if self.float_backend is not None:
+                self.float_backend.close()
             raise
         self._setup(stats_window)
 
@@ -133,12 +135,10 @@ class Runtime:
         self.float_backend = open_twin(self.model_path, entry, self.spec, self.backend.name, refine_backend, threads)
         if word == "fixed":
             return RefinePolicy("fixed", k)
-        if entry.get("bound") is None:
-            if word == "adaptive":
-                raise EdgeqError(f"'{self.model_path.name}' has no measured adaptive bound (calibrated without held-out "
-                                 "states); give refine=k")
-            return RefinePolicy("fixed", int(entry.get("default_k", 4)))
-        if word == "auto" and entry.get("default") == "fixed":
+        if word == "adaptive" and entry.get("bound") is None:
+            raise EdgeqError(f"'{self.model_path.name}' has no measured adaptive bound (calibrated without held-out "
+                             "states); give refine=k")
+        if word == "auto" and (entry.get("bound") is None or entry.get("default") == "fixed"):  # the file's default
             return RefinePolicy("fixed", int(entry.get("default_k", 4)))
         cap = min(self.spec.num_rotations, int(entry.get("max_rotations", self.spec.num_rotations)))
         return RefinePolicy("adaptive", cap, float(entry["bound"]))
