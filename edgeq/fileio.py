@@ -33,6 +33,7 @@ import os
 import re
 import secrets
 import shutil
+import stat
 import tempfile
 from collections import deque
 from pathlib import Path
@@ -252,10 +253,74 @@ def atomic_write_text(dest: PathLike, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
-def file_sha256(path: PathLike) -> str:
-    """Hex SHA-256 of a file, read in 1 MiB chunks."""
+# -- reading back: regular files only, within a size bound ----------------------------------------
+_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """``value`` (a path, a string) quoted for an error line: at most ``limit`` characters, its
+    middle cut, bytes that are not UTF-8 shown as escapes (a name is never re-encoded into an error)."""
+    text = os.fsdecode(value) if isinstance(value, (bytes, os.PathLike)) else str(value)
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+    if len(text) > limit:
+        text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2):]} ({len(text):,} characters)"
+    return f"'{text}'"
+
+
+def open_regular(path: PathLike, where: Optional[str] = None) -> int:
+    """A read-only descriptor of ``path`` when it is a regular file: opened without blocking
+    (``O_NONBLOCK``: a FIFO returns at once instead of waiting for a writer) and checked with
+    ``fstat`` on the descriptor itself (no race with a rename). Anything else (a FIFO, a device,
+    a socket, a folder, a name with a NUL byte) is one :class:`EdgeqError` line naming it."""
+    where = where or shown(path)
+    if "\x00" in os.fsdecode(path):
+        raise EdgeqError(f"{where}: a path with a NUL byte cannot name a file; give a plain path")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise EdgeqError(f"cannot read {where}: {e.strerror or e}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+    except OSError as e:  # pragma: no cover - fstat on an open descriptor
+        os.close(fd)
+        raise EdgeqError(f"cannot read {where}: {e.strerror or e}") from None
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = next((text for test, text in _KINDS if test(mode)), "not a regular file")
+        raise EdgeqError(f"{where} is {kind}; expected a regular file")
+    return fd
+
+
+def read_regular(path: PathLike, where: Optional[str] = None, max_bytes: int = 1 << 20) -> bytes:
+    """The bytes of the regular file ``path`` (:func:`open_regular`), refused in one line when it
+    holds more than ``max_bytes``; never more than ``max_bytes + 1`` bytes are read (a file that
+    grows while read is caught too). The one reader of every file edgeq reads back."""
+    where = where or shown(path)
+    fd = open_regular(path, where)
+    try:
+        size = os.fstat(fd).st_size
+        if size > max_bytes:
+            raise EdgeqError(f"{where} is {size:,} bytes; accepted: at most {max_bytes:,}")
+        with os.fdopen(os.dup(fd), "rb") as f:
+            data = f.read(max_bytes + 1)
+    except OSError as e:
+        raise EdgeqError(f"cannot read {where}: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise EdgeqError(f"{where} is over {max_bytes:,} bytes; accepted: at most {max_bytes:,}")
+    return data
+
+
+def file_sha256(path: PathLike, max_bytes: Optional[int] = None) -> str:
+    """Hex SHA-256 of a regular file (:func:`open_regular`: a FIFO is refused, never waited on),
+    read in 1 MiB chunks; ``max_bytes``: refuse a larger file before hashing any of it."""
+    fd = open_regular(path)
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with os.fdopen(fd, "rb") as f:
+        if max_bytes is not None and os.fstat(f.fileno()).st_size > max_bytes:
+            raise EdgeqError(f"{shown(path)} is {os.fstat(f.fileno()).st_size:,} bytes; accepted: at most {max_bytes:,}")
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()

@@ -7,7 +7,13 @@ wherever a finite value is meant). The ranges are listed in ``docs/robustness.md
 
 :func:`json_text` parses JSON from a file (ONNX metadata, engine sidecars) with a size and a
 nesting limit checked before the parser runs, so a hostile file ends in one line naming it and
-the limit, never in a ``RecursionError``, a ``UnicodeDecodeError`` or an out-of-memory kill.
+the limit, never in a ``RecursionError``, a ``UnicodeDecodeError`` or an out-of-memory kill;
+:func:`read_json_file` reads it through :func:`edgeq.fileio.read_regular` (regular files only,
+opened without blocking, a size bound). :func:`parse_count` is the one parser of a whole number
+given as text (an option, a ``NAME:refine=K`` suffix): ASCII digits only (``str.isdigit`` takes
+``'²'``, which ``int`` refuses), at most as many digits as its upper bound has, so a 5000-digit
+string is refused before any conversion. Error lines quote at most :data:`QUOTE_CHARS` characters
+of a value (:func:`quote`).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import re
 from typing import Any, Optional, Union
 
 from ..errors import EdgeqError
+from ..fileio import read_regular, shown
 
 # -- the ranges (docs/robustness.md lists them) --------------------------------------------------
 MAX_THREADS = 256  # backend intra-op threads (ONNX Runtime, OpenVINO, torch)
@@ -38,6 +45,8 @@ MAX_JSON_DEPTH = 32  # nesting of JSON objects and arrays
 MAX_YAML_BYTES = 1 << 20  # a recipe file
 MAX_YAML_DEPTH = 32  # nesting of a recipe's mappings and lists
 MAX_YAML_NODES = 100_000  # nodes after alias expansion (a recipe has a few dozen)
+MAX_JSON_DIGITS = 40  # digits of one JSON integer (every bound edgeq has fits in 20)
+QUOTE_CHARS = 80  # characters of a bad value quoted in an error line
 
 Number = Union[int, float]
 
@@ -82,6 +91,37 @@ def finite(name: str, value: Any, lo: Optional[float] = None, hi: Optional[float
     return v
 
 
+def quote(value: Any, limit: int = QUOTE_CHARS) -> str:
+    """``repr``-like quoting of a bad value for an error line, at most ``limit`` characters."""
+    if isinstance(value, str):
+        return shown(value, limit)
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 3]}... ({len(text):,} characters)"
+
+
+_ASCII_DIGITS = frozenset("0123456789")
+
+
+def parse_count(text: Any, name: str, lo: int, hi: int, unit: str = "") -> int:
+    """A whole number ``lo .. hi`` given as text: optional surrounding spaces, ASCII digits only
+    (no sign, no ``_``, no ``'²'``), at most as many digits as ``hi`` (plus leading zeros up to 8);
+    otherwise one line naming ``name``, quoting at most :data:`QUOTE_CHARS` characters of it and
+    saying what is accepted. Ints pass through :func:`whole`."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        return whole(name, text, lo, hi, unit)
+    what = f" {unit}" if unit else ""
+    accepted = f"expected a whole number {lo:,} .. {hi:,}{what} in ASCII digits"
+    if not isinstance(text, str):
+        raise EdgeqError(f"{name} {quote(text)} is not accepted; {accepted}")
+    digits = text.strip()
+    if not digits or len(digits) > len(str(hi)) + 8 or not set(digits) <= _ASCII_DIGITS:
+        raise EdgeqError(f"{name} {quote(text)} is not accepted; {accepted}")
+    value = int(digits)
+    if not lo <= value <= hi:
+        raise EdgeqError(f"{name} {quote(text)} is not accepted; {accepted}")
+    return value
+
+
 def range_text(lo: Optional[float], hi: Optional[float], lo_open: bool = False, unit: str = "") -> str:
     u = f" {unit}" if unit else ""
     if lo is not None and hi is not None:
@@ -113,6 +153,16 @@ def json_depth(text: str, limit: int) -> int:
     return deepest
 
 
+class _LongNumber(Exception):
+    """A JSON integer with more digits than any bound (converting it is quadratic in its length)."""
+
+
+def _json_int(text: str) -> int:
+    if len(text) > MAX_JSON_DIGITS + 1:
+        raise _LongNumber(len(text.lstrip("-")))
+    return int(text)
+
+
 def json_text(data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYTES,
               max_depth: int = MAX_JSON_DEPTH) -> Any:
     """Parse JSON from ``where`` (a file, a metadata key) within a size and a nesting limit."""
@@ -127,7 +177,9 @@ def json_text(data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYT
     if json_depth(data, max_depth) > max_depth:
         raise EdgeqError(f"{where} nests JSON deeper than {max_depth} levels; accepted: at most {max_depth}")
     try:
-        return json.loads(data)
+        return json.loads(data, parse_int=_json_int)
+    except _LongNumber as e:
+        raise EdgeqError(f"{where} holds a number of {e.args[0]:,} digits; accepted: at most {MAX_JSON_DIGITS}") from None
     except RecursionError:  # pragma: no cover - the depth check comes first
         raise EdgeqError(f"{where} nests JSON too deeply; accepted: at most {max_depth} levels") from None
     except ValueError as e:
@@ -135,25 +187,15 @@ def json_text(data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYT
 
 
 def read_bounded(path: Any, where: Optional[str] = None, max_bytes: int = MAX_JSON_BYTES) -> bytes:
-    """The bytes of a small file (a sidecar, a recipe), refused in one line above ``max_bytes``."""
-    import os
-
-    where = where or f"'{path}'"
-    try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            data = f.read(max_bytes + 1) if size <= max_bytes else b""
-    except OSError as e:
-        raise EdgeqError(f"cannot read {where}: {e.strerror or e}") from None
-    if size > max_bytes or len(data) > max_bytes:
-        raise EdgeqError(f"{where} is {max(size, len(data)):,} bytes; accepted: at most {max_bytes:,}")
-    return data
+    """The bytes of a small file (a sidecar, a recipe, a record): :func:`edgeq.fileio.read_regular`
+    (a regular file, never a FIFO waited on), refused in one line above ``max_bytes``."""
+    return read_regular(path, where or shown(path), max_bytes)
 
 
 def read_json_file(path: Any, where: Optional[str] = None, max_bytes: int = MAX_JSON_BYTES,
                    max_depth: int = MAX_JSON_DEPTH) -> Any:
     """A JSON file read with :func:`json_text`'s limits (never more than ``max_bytes + 1`` read)."""
-    where = where or f"'{path}'"
+    where = where or shown(path)
     return json_text(read_bounded(path, where, max_bytes), where, max_bytes, max_depth)
 
 
