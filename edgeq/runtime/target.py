@@ -23,7 +23,17 @@ workspace, ``docs/closed_loop.md``), while the heightmap resolves the scene at 2
 - **Push**: VPG's start point, the chosen cell, is kept (a push starts beside an object, not on
   it); z is VPG's safe z: the highest surface within ``PUSH_WINDOW`` of the cell.
 
-Positions are cell centres: a heightmap cell ``(row, col)`` holds the points with
+**VPG's rule on request** (``position="vpg"``, :func:`vpg_position`): the position VPG's
+``main.py`` computes and hands to ``robot.grasp`` / ``robot.push`` (its ``primitive_position``):
+``x = col * res + xmin``, ``y = row * res + ymin`` (the cell's corner, not its centre),
+``z = depth[row, col] + zmin``; for a push z is the safe z above. What VPG's robot.py then does
+with it is that robot's motion, not the decision, and stays the robot's: ``robot.grasp`` lowers z
+to ``max(z - 0.04, zmin + 0.02)`` in VPG's simulator (``max(z - 0.05, zmin)`` on the UR5),
+``robot.push`` raises it by 2.6 cm to the fingertip in the simulator (``max(z + 0.005, zmin +
+0.005)`` on the UR5).
+
+Positions of the default rule (``position="object"``) are cell centres: a heightmap cell
+``(row, col)`` holds the points with
 ``floor((x - xmin) / res) = col`` (VPG's ``get_heightmap``, edgeq's rasterizer), so its centre is
 ``x = (col + 0.5) * res + xmin``, ``y = (row + 0.5) * res + ymin``; z is ``height + zmin``.
 """
@@ -36,6 +46,8 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from ..errors import EdgeqError
+
 OBJECT_HEIGHT = 0.01  # m: a cell higher than this is part of an object (the lowest block is 1.8 cm)
 MAX_OPENING = 0.09  # m: the parallel jaw's largest opening (edgeq's simulated gripper)
 FINGER_WIDTH = 0.02  # m: across the closing axis (edgeq's gripper)
@@ -43,6 +55,9 @@ FINGER_THICKNESS = 0.01  # m: along the closing axis
 PUSH_WINDOW = FINGER_WIDTH / 2  # m: VPG's safe-z half-window (round(0.01 / res) cells)
 
 Position = Tuple[float, float, float]
+
+#: the rules for where an action goes: edgeq's (the default) and VPG's own (module docstring)
+POSITION_RULES = ("object", "vpg")
 
 
 def coarse_spacing(pad_size: int, output_size: int, align_corners: bool) -> float:
@@ -135,3 +150,33 @@ def action_position(primitive: str, row: int, col: int, angle_deg: float, depth:
     hr = min(max(int(math.floor(fr + 0.5)), 0), depth.shape[0] - 1)
     hc = min(max(int(math.floor(fc + 0.5)), 0), depth.shape[1] - 1)
     return (x, y, float(depth[hr, hc]) + zmin)
+
+
+def vpg_position(primitive: str, row: int, col: int, depth: np.ndarray, workspace: Sequence[Sequence[float]],
+                 resolution: float) -> Position:
+    """VPG's ``primitive_position`` of a ``primitive`` at cell ``(row, col)`` (main.py): the cell's
+    corner ``(col * res + xmin, row * res + ymin)``, z the height there plus zmin; a push's z is
+    VPG's safe z (the highest height within 1 cm, :func:`push_height`) plus zmin."""
+    x = float(col * resolution + workspace[0][0])
+    y = float(row * resolution + workspace[1][0])
+    zmin = float(workspace[2][0])
+    if primitive == "push":
+        return (x, y, push_height(depth, row, col, resolution) + zmin)
+    return (x, y, float(depth[row, col]) + zmin)
+
+
+def check_position_rule(rule: object) -> str:
+    """``rule`` if it names a position rule (:data:`POSITION_RULES`), else a one-line EdgeqError."""
+    if not isinstance(rule, str) or rule not in POSITION_RULES:
+        raise EdgeqError(f"position {rule!r} is not accepted; expected one of: {', '.join(POSITION_RULES)} "
+                         "(object: edgeq's rule, the object's centre for a grasp; vpg: VPG's primitive_position)")
+    return rule
+
+
+def position_by_rule(rule: str, primitive: str, row: int, col: int, angle_deg: float, depth: np.ndarray,
+                     workspace: Sequence[Sequence[float]], resolution: float, cell_px: float) -> Position:
+    """Robot-frame (x, y, z) of an action by ``rule``: ``"object"`` :func:`action_position`, ``"vpg"``
+    :func:`vpg_position`."""
+    if check_position_rule(rule) == "vpg":
+        return vpg_position(primitive, row, col, depth, workspace, resolution)
+    return action_position(primitive, row, col, angle_deg, depth, workspace, resolution, cell_px)
