@@ -15,10 +15,21 @@ built to measure, a few milliseconds).
 - **The key**: CPU model, int8 class, the model file's SHA-256, the libraries' versions, edgeq's
   version, threads, candidates and options. Any change is another key, so another measurement.
 - **The cache**: one JSON file per key in ``$EDGEQ_CACHE/autotune`` (default
-  ``$XDG_CACHE_HOME/edgeq`` or ``~/.cache/edgeq``), written atomically (:mod:`edgeq.fileio`),
-  read with a size bound (:data:`MAX_BYTES`) and checked field by field; a file that is too
-  large, not JSON or not a record for this key is ignored and measured again. A folder that
-  cannot be written leaves the measurement uncached (said in the note), never an error.
+  ``$XDG_CACHE_HOME/edgeq`` or ``~/.cache/edgeq``; none when no home folder can be found, e.g.
+  HOME unset for a service account without a passwd entry: then nothing is cached), written
+  atomically (:mod:`edgeq.fileio`), read back by the one record reader
+  (:func:`edgeq.runtime.records.read_record`: a regular file only, never a FIFO waited on, at
+  most :data:`MAX_BYTES`, nesting bounded, :data:`RECORD`'s types and ranges). An entry that
+  does not pass is ignored, said in one line in the note, and measured again.
+- **One measurement at a time**: measure-and-write runs under an exclusive ``fcntl.flock`` on a
+  lock file beside the entry (waited on at most :data:`LOCK_WAIT_S`); a start that waited reads
+  what the other one cached instead of measuring at half speed beside it.
+- **Only quiet, decisive measurements are kept**: not cached (said in the note, measured again
+  at the next start) when the 1-minute load average before measuring was above
+  :data:`BUSY_LOAD` per usable core, or when the winner's spread overlaps the runner-up's
+  (its p75 at or above the other's p25). The choice is still used for this run.
+- A row that fails to start (its library missing, or raising on import, a model it cannot
+  compile) is left out of the measurement with its reason.
 - ``EDGEQ_AUTOTUNE``: ``on`` (default), ``off`` (rule order, nothing measured or read: the
   deterministic fallback), ``remeasure`` (measure again and replace the record).
 
@@ -27,17 +38,24 @@ Torch-free, Python 3.8 compatible.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ...errors import EdgeqError, choice_error, first_line
 from ..cpu import cpu_facts
+from ..records import array, integer, json_value, mapping, number, obj, read_record, text
+
+try:  # POSIX; elsewhere measurements are not serialised
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
 
 CACHE_ENV = "EDGEQ_CACHE"
 MODE_ENV = "EDGEQ_AUTOTUNE"
@@ -49,6 +67,16 @@ WARMUP = 2
 ROUNDS = 7
 MIN_ROUNDS = 3
 BUDGET_S = 8.0
+LOCK_WAIT_S = 60.0  # longest wait for another start's measurement (a few builds + BUDGET_S)
+BUSY_LOAD = 0.5  # 1-minute load average per usable core above which a measurement is not cached
+MIN_MS, MAX_MS = 1e-3, 1e6  # a network call on a full batch: above 1 us, below 1000 s
+#: What a cache entry must hold (read back by :func:`edgeq.runtime.records.read_record`).
+TIMES = obj({"median_ms": number(MIN_MS, MAX_MS), "p25_ms": number(MIN_MS, MAX_MS),
+             "p75_ms": number(MIN_MS, MAX_MS), "n": integer(1, 1_000_000)}, optional=("n",))
+RECORD = obj({"version": integer(VERSION, VERSION), "key": json_value(10_000),
+              "measured": mapping(TIMES, max_len=len(MEASURED), min_len=2, key_schema=text(32, MEASURED)),
+              "choice": text(32, MEASURED), "measured_at": text(64),
+              "load": array(number(0.0, 1e6), max_len=3)}, optional=("measured_at", "load"))
 #: distributions whose version is part of the key, per backend row
 LIBRARIES: Dict[str, Tuple[str, ...]] = {
     "openvino": ("openvino",),
@@ -68,12 +96,21 @@ def mode() -> str:
     return value
 
 
-def cache_root() -> Path:
-    """``$EDGEQ_CACHE``, else ``$XDG_CACHE_HOME/edgeq``, else ``~/.cache/edgeq``."""
-    if os.environ.get(CACHE_ENV):
-        return Path(os.environ[CACHE_ENV]).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "edgeq"
+def cache_root() -> Optional[Path]:
+    """``$EDGEQ_CACHE``, else ``$XDG_CACHE_HOME/edgeq``, else ``~/.cache/edgeq``; None when there
+    is no home folder to find (HOME unset and no passwd entry): then nothing is cached."""
+    try:
+        if os.environ.get(CACHE_ENV):
+            return Path(os.environ[CACHE_ENV]).expanduser()
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "edgeq"
+    except (RuntimeError, KeyError, OSError):  # Path.home() / expanduser() without a home
+        return None
+
+
+def _where() -> str:
+    root = cache_root()
+    return str(root / "autotune") if root is not None else "no cache (no home folder; set EDGEQ_CACHE)"
 
 
 def _version(dist: str) -> Optional[str]:
@@ -115,41 +152,84 @@ def _cores() -> int:
     return available_cores()
 
 
-def record_path(key: Dict[str, Any]) -> Path:
+def record_path(key: Dict[str, Any]) -> Optional[Path]:
+    """The cache entry of ``key``; None when there is no cache (:func:`cache_root`)."""
+    root = cache_root()
+    if root is None:
+        return None
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:32]
-    return cache_root() / "autotune" / f"{digest}.json"
+    return root / "autotune" / f"{digest}.json"
 
 
-def load_record(path: Path, key: Dict[str, Any]) -> Optional[Dict[str, Any]]:
-    """The record at ``path`` when it is a complete record of ``key``; None otherwise (measure again)."""
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read(MAX_BYTES + 1)
-    except OSError:
+def check_record(path: Path, key: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+    """The record at ``path`` when it is a complete record of ``key``; None when there is none.
+    An entry that is there but unusable (not a regular file, too large, not JSON, outside
+    :data:`RECORD`, another key, a choice that is not its fastest) raises one EdgeqError line."""
+    if not os.path.lexists(str(path)):
         return None
-    if len(data) > MAX_BYTES:
-        return None
-    try:
-        rec = json.loads(data.decode("utf-8"))
-    except (ValueError, UnicodeDecodeError):
-        return None
-    if not isinstance(rec, dict) or rec.get("version") != VERSION or rec.get("key") != key:
-        return None
-    measured, choice = rec.get("measured"), rec.get("choice")
-    if not isinstance(measured, dict) or choice not in measured or choice not in key["candidates"]:
-        return None
-    for name, m in measured.items():
-        if name not in key["candidates"] or not isinstance(m, dict):
-            return None
-        if not all(isinstance(m.get(f), (int, float)) and m[f] > 0 for f in ("median_ms", "p25_ms", "p75_ms")):
-            return None
+    rec = read_record(path, RECORD, f"autotune cache entry '{path.name}'", MAX_BYTES)
+    if rec["key"] != key:
+        raise EdgeqError(f"autotune cache entry '{path.name}' is the record of another key")
+    m = rec["measured"]
+    bad = [n for n in m if n not in key["candidates"]]
+    if bad:
+        raise EdgeqError(f"autotune cache entry '{path.name}': 'measured.{bad[0]}' is not a candidate of this file")
+    for n, t in m.items():
+        if not t["p25_ms"] <= t["median_ms"] <= t["p75_ms"]:
+            raise EdgeqError(f"autotune cache entry '{path.name}': 'measured.{n}' has p25 <= median <= p75 false")
+    if rec["choice"] not in m or m[rec["choice"]]["median_ms"] != min(t["median_ms"] for t in m.values()):
+        raise EdgeqError(f"autotune cache entry '{path.name}': 'choice' {rec['choice']!r} is not its fastest row")
     return rec
 
 
-def save_record(path: Path, rec: Dict[str, Any]) -> Optional[str]:
+def load_record(path: Optional[Path], key: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+    """The record at ``path`` when it is a complete record of ``key``; None otherwise (measure again)."""
+    if path is None:
+        return None
+    try:
+        return check_record(path, key)
+    except EdgeqError:
+        return None
+
+
+@contextlib.contextmanager
+def measuring_lock(path: Optional[Path]) -> Iterator[bool]:
+    """Hold an exclusive flock on ``<entry>.lock`` beside the cache entry (at most
+    :data:`LOCK_WAIT_S` waited for); yields whether it is held (False: no cache, no fcntl, a
+    folder that cannot be written, or the wait ran out: measure without it)."""
+    if path is None or fcntl is None:
+        yield False
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(str(path.with_name(path.name + ".lock")), os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0),
+                     0o644)
+    except OSError:
+        yield False
+        return
+    held = False
+    try:
+        deadline = time.monotonic() + LOCK_WAIT_S
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                held = True
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+        yield held
+    finally:
+        os.close(fd)  # closing drops the lock
+
+
+def save_record(path: Optional[Path], rec: Dict[str, Any]) -> Optional[str]:
     """Write ``rec`` atomically; the reason in one line when it could not be (never raises)."""
     from ...fileio import atomic_write_text
 
+    if path is None:
+        return "no cache folder (no home folder; set EDGEQ_CACHE)"
     try:
         atomic_write_text(path, json.dumps(rec, indent=1, sort_keys=True) + "\n")
     except (EdgeqError, OSError) as e:
@@ -169,6 +249,9 @@ def measure(model_path: Path, infos: Sequence[Any], threads: Optional[int], opti
                 backend, spec, _ = create(info, model_path, threads, options)
             except EdgeqError as e:
                 failed.append(f"{info.name} ({first_line(e, limit=160)})")
+                continue
+            except Exception as e:  # noqa: BLE001 - a library raising on import (OpenVINO's RuntimeError ...)
+                failed.append(f"{info.name} (failed to start: {type(e).__name__}: {first_line(e, limit=140)})")
                 continue
             built.append((info.name, backend))
             if batch is None:
@@ -212,6 +295,16 @@ def _when(rec: Dict[str, Any]) -> str:
     return f"{rec.get('measured_at', '?')}, load {'/'.join(f'{v:.2f}' for v in load)}" if load else str(rec.get("measured_at", "?"))
 
 
+def why_not_cached(measured: Dict[str, Dict[str, float]], load: Tuple[float, ...], cores: int) -> Optional[str]:
+    """Why a measurement must not be kept (module docstring), or None when it may."""
+    if load and load[0] > BUSY_LOAD * max(cores, 1):
+        return f"load {load[0]:.2f} on {cores} cores while measuring; measured again at the next start"
+    ranked = sorted(measured, key=lambda n: measured[n]["median_ms"])
+    if len(ranked) > 1 and measured[ranked[0]]["p75_ms"] >= measured[ranked[1]]["p25_ms"]:
+        return (f"{ranked[0]} and {ranked[1]} overlap (IQRs); too close to call, measured again at the next start")
+    return None
+
+
 def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any],
                 create: Create) -> Tuple[List[Any], str]:
     """``infos`` (auto's rule order) with its CPU rows reordered fastest first, and a one-line note
@@ -223,18 +316,32 @@ def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], 
         return infos, (f"{MODE_ENV}=off: rule order" if how == "off" and len(cpu_rows) > 1 else "")
     key = cache_key(Path(model_path), [i.name for i in cpu_rows], threads, options)
     path = record_path(key)
-    rec = load_record(path, key) if how == "on" else None
-    if rec is not None:
-        note = f"measured fastest on this machine ({_when(rec)}): {summary(rec)}"
-    else:
-        measured, failed = measure(Path(model_path), cpu_rows, threads, options, create)
-        if len(measured) < 2:
-            return infos, "not measured: " + ("; ".join(failed) or "fewer than two CPU backends start") + "; rule order"
-        rec = {"version": VERSION, "key": key, "measured": measured,
-               "choice": min(measured, key=lambda n: measured[n]["median_ms"]),
-               "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"), "load": list(_load())}
-        why = save_record(path, rec)
-        note = f"measured now: {summary(rec)}" + (f" (not cached: {why})" if why else "")
+    ignored = ""
+    rec = None
+    with measuring_lock(path) as held:
+        if how == "on" and path is not None:  # read under the lock: a start that waited finds the other's entry
+            try:
+                rec = check_record(path, key)
+            except EdgeqError as e:
+                ignored = f"; ignored the cached entry: {first_line(e, limit=160)}"
+        if rec is not None:
+            note = f"measured fastest on this machine ({_when(rec)}): {summary(rec)}"
+        else:
+            load = _load()
+            measured, failed = measure(Path(model_path), cpu_rows, threads, options, create)
+            if len(measured) < 2:
+                return infos, ("not measured: " + ("; ".join(failed) or "fewer than two CPU backends start")
+                               + "; rule order" + ignored)
+            rec = {"version": VERSION, "key": key, "measured": measured,
+                   "choice": min(measured, key=lambda n: measured[n]["median_ms"]),
+                   "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"), "load": list(load)}
+            why = why_not_cached(measured, load, _cores())
+            if why is None and not held and path is not None and fcntl is not None:
+                why = "another start held the cache lock; measured again at the next start"
+            if why is None:
+                why = save_record(path, rec)
+            skipped = f"; skipped {'; '.join(failed)}" if failed else ""
+            note = f"measured now: {summary(rec)}" + (f" (not cached: {why})" if why else "") + skipped + ignored
     m = rec["measured"]
     ranked = sorted((i for i in cpu_rows if i.name in m), key=lambda i: m[i.name]["median_ms"])
     ranked += [i for i in cpu_rows if i.name not in m]
@@ -261,7 +368,7 @@ def cached_note(model_path: Path, infos: Sequence[Any], threads: Optional[int] =
     rec = load_record(record_path(key), key)
     if rec is None:
         return (f"not measured yet here: the first auto start times {', '.join(i.name for i in cpu_rows)} "
-                f"(a few seconds, once) and caches it in {cache_root() / 'autotune'}")
+                f"(a few seconds, once) and caches it in {_where()}")
     return f"cached measurement ({_when(rec)}): {summary(rec)} -> {rec['choice']}"
 
 
@@ -270,12 +377,13 @@ def explain_lines(model_path: Optional[Path] = None, infos: Sequence[Any] = ()) 
     from ..cpu import isa_line
 
     lines = [isa_line(),
-             f"auto on CPUs: measures its CPU backends once per machine and model, cached in {cache_root() / 'autotune'} "
+             f"auto on CPUs: measures its CPU backends once per machine and model, cached in {_where()} "
              f"({MODE_ENV}={mode()}; off: rule order)"]
     if model_path is not None:
         lines.append(f"auto for '{Path(model_path).name}': {cached_note(Path(model_path), infos)}")
     return lines
 
 
-__all__ = ["CACHE_ENV", "MODE_ENV", "cache_key", "cache_root", "cached_note", "explain_lines", "load_record",
-           "measure", "mode", "record_path", "save_record", "tuned_order"]
+__all__ = ["CACHE_ENV", "MODE_ENV", "RECORD", "cache_key", "cache_root", "cached_note", "check_record", "explain_lines",
+           "load_record", "measure", "measuring_lock", "mode", "record_path", "save_record", "tuned_order",
+           "why_not_cached"]

@@ -72,6 +72,9 @@ class Backend:
 
             top = (getattr(e, "name", None) or library).split(".")[0]
             raise missing(backend_info(self.name), library=top if top != library.split(".")[0] else None) from None
+        except Exception as e:  # noqa: BLE001 - installed but broken (OpenVINO raising RuntimeError on import)
+            raise EdgeqError(f"{self.name}: {library} is installed but fails to import: "
+                             f"{type(e).__name__}: {first_line(e, limit=160)}") from None
 
     @property
     def input_shape(self) -> Tuple[int, int, int, int]:

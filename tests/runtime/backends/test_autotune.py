@@ -67,6 +67,7 @@ ROWS = [Row("trt-int8"), Row("openvino"), Row("ort-int8")]
 def model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
+    monkeypatch.setattr(autotune, "_load", lambda: (0.0, 0.0, 0.0))  # a quiet machine: measurements are kept
     path = tmp_path / "m.int8.onnx"
     path.write_bytes(b"model bytes")
     return path
@@ -165,6 +166,7 @@ def test_runtime_auto_measures_once_and_explains(onnx_path, int8_path, tmp_path,
 
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
+    monkeypatch.setattr(autotune, "why_not_cached", lambda *a: None)  # kept even on a busy test machine
     be, _, _ = backends.create("auto", int8_path)
     assert "measured now: " in be.describe() and "openvino" in be.describe() and "ort-int8" in be.describe()
     first = be.name
