@@ -8,8 +8,10 @@ keep those inside the workspace's x and y limits and below its z top, and bin th
 in order, so the last = highest point wins; done here explicitly). Rows are y, columns are x.
 Depth is ``z - zmin`` with negatives set to 0; then, as VPG does, every cell whose value equals
 ``-zmin`` exactly is set to NaN, which VPG's main loop turns into 0: empty cells, and with VPG's
-``zmin = -0.0001`` also a cell whose highest point lies exactly at z = 0. NaN depth pixels are
-dropped. Intrinsics, pose, depth scale, workspace and resolution are checked first
+``zmin = -0.0001`` also a cell whose highest point lies exactly at z = 0. Depth pixels that are
+not finite are "no point here" and dropped, as ROS REP 117 defines them for float depth images
+(+Inf: beyond the sensor's range, -Inf: too close, NaN: no measurement) and as VPG's
+``get_heightmap`` drops them (their points are never inside the workspace). Intrinsics, pose, depth scale, workspace and resolution are checked first
 (:func:`check_camera`), for every caller (``Runtime.step_camera``, ``ClosedLoop``).
 Torch-free, Python 3.8 compatible.
 """
@@ -76,10 +78,8 @@ def _check(color: object, depth: object, intrinsics: object, pose: object, depth
     scale = finite("depth_scale", depth_scale, 0.0, MAX_DEPTH_SCALE, lo_open=True,
                    unit="metres per depth unit (1 for metres, 0.001 for millimetres)")
     z = depth.astype(np.float64) * scale
-    with np.errstate(invalid="ignore"):
-        if np.isinf(z).any():
-            raise EdgeqError("depth image has infinite values; expected finite metres (NaN marks a pixel without depth)")
-        top = float(np.nanmax(z)) if z.size and not np.isnan(z).all() else 0.0
+    z[~np.isfinite(z)] = np.nan  # REP 117: +-Inf and NaN mark "no point here"; NaN drops the point below
+    top = float(np.nanmax(z)) if z.size and not np.isnan(z).all() else 0.0
     if top > MAX_CAMERA_DEPTH_M:
         raise EdgeqError(f"depth image max {top:.4g} m (depth_scale {scale:g}) is not accepted; expected metres "
                          f"0 .. {MAX_CAMERA_DEPTH_M:g} (give depth_scale 0.001 for a millimetre image)")
