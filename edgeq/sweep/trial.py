@@ -16,12 +16,19 @@ other stages write under its ``sweep/``:
 ``sweep/trial.json`` records each finished stage (written atomically after it), so a trial that
 starts again skips what is done. :func:`tune_trial` is the Ray Tune function trainable around
 :func:`run_trial`: it reports the trainer's progress and, at every trainer checkpoint, a Tune
-checkpoint naming that iteration (the state itself is the trainer's resume folder).
+checkpoint holding that iteration's ``models/resume.pt`` and ``models/latest.pt``.
+
+A retry never loses iterations that either resume source holds. Tune registers a checkpoint only
+when its driver has processed the report (a save round trip after the worker already wrote the
+checkpoint to storage), so a worker killed in between is retried with Tune's previous checkpoint
+or none, while the run folder already holds the newer state; and a run folder can lag Tune's
+checkpoint when it was lost or rolled back. :func:`resume_source` picks the newer of the two; a
+newer Tune checkpoint is copied into the run folder before training continues. Each attempt in
+``trial.json`` names both iterations and the source used.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -38,6 +45,10 @@ Report = Callable[[Dict[str, Any], Optional[int]], None]  # (metrics, checkpoint
 #: What the trainer writes in its run folder (removed when a run died before its first checkpoint).
 RUN_PARTS = ("data", "transitions", "models", "info", "config.json", "progress.log", "training.png")
 TRIAL_FILE = "trial.json"
+#: The Tune checkpoint's marker file, beside copies of :data:`STATE_FILES`.
+MARKER = "edgeq-checkpoint.json"
+#: The trainer's state a Tune checkpoint carries (under ``models/`` in the run folder).
+STATE_FILES = ("resume.pt", "latest.pt")
 
 
 def trial_dir(study_dir: Path, name: str) -> Path:
@@ -235,26 +246,71 @@ def _bench(fp32: Path, int8: Optional[Path], opts: Dict[str, Any], out: Path, re
 
 
 # -- Ray Tune ------------------------------------------------------------------------------
+def write_tune_checkpoint(folder: Path, run_dir: Path, name: str, iteration: int) -> None:
+    """Fill ``folder`` (an empty temp folder) as the Tune checkpoint of ``run_dir`` after
+    ``iteration`` iterations: the marker and copies of the trainer's state files."""
+    for part in STATE_FILES:
+        shutil.copyfile(run_dir / "models" / part, folder / part)
+    payload = {"trial": name, "iteration": iteration, "state": list(STATE_FILES)}
+    (folder / MARKER).write_text(json.dumps(payload) + "\n", encoding="utf-8")
+
+
+def tune_checkpoint_iteration(folder: Path) -> Optional[int]:
+    """The iteration a Tune checkpoint folder holds, or None when it holds no complete state
+    (a marker of an older edgeq without the state files, or an unreadable one)."""
+    try:
+        marker = json.loads((folder / MARKER).read_text(encoding="utf-8"))
+        iteration = int(marker["iteration"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not all((folder / part).is_file() for part in STATE_FILES):
+        return None
+    return iteration
+
+
+def resume_source(run_dir: Path, tune_folder: Optional[Path]) -> Dict[str, Any]:
+    """Choose where a starting trial continues from: the newer of the run folder's
+    ``models/resume.pt`` and the Tune checkpoint in ``tune_folder``. A newer Tune checkpoint is
+    copied into the run folder (each file atomically). Returns what the attempt records:
+    ``tune_checkpoint`` and ``folder_checkpoint`` (iterations or None) and ``resume_source``
+    (``"tune"``, ``"folder"``, or None when neither holds a checkpoint)."""
+    tune_it = tune_checkpoint_iteration(tune_folder) if tune_folder is not None else None
+    folder_it = _resume_iteration(run_dir)
+    source: Optional[str] = None
+    if tune_it is not None and (folder_it is None or tune_it > folder_it):
+        from ..fileio import atomic_path
+
+        (run_dir / "models").mkdir(parents=True, exist_ok=True)
+        for part in STATE_FILES:
+            with atomic_path(run_dir / "models" / part) as tmp:
+                shutil.copyfile(tune_folder / part, tmp)
+        source = "tune"
+    elif folder_it is not None:
+        source = "folder"
+    return {"tune_checkpoint": tune_it, "folder_checkpoint": folder_it, "resume_source": source}
+
+
 def tune_trial(config: Dict[str, Any]) -> None:
     """The Ray Tune function trainable: one trial, reporting to Tune (see the module docstring)."""
     from ray import tune
 
     study_dir = Path(config["study_dir"])
-    attempt: Dict[str, Any] = {"tune_checkpoint": None}
+    name = config["trial"]["name"]
+    run_dir = trial_dir(study_dir, name)
     restored = tune.get_checkpoint()
-    if restored is not None:  # a retry: the trainer's resume folder holds the state; note what Tune had
-        with restored.as_directory() as d, contextlib.suppress(OSError, ValueError, KeyError):
-            attempt["tune_checkpoint"] = json.loads((Path(d) / "edgeq-checkpoint.json").read_text(encoding="utf-8"))["iteration"]
+    if restored is None:
+        attempt = resume_source(run_dir, None)
+    else:
+        with restored.as_directory() as d:
+            attempt = resume_source(run_dir, Path(d))
 
     def report(metrics: Dict[str, Any], ckpt_iteration: Optional[int]) -> None:
-        metrics = {"trial": config["trial"]["name"], "pid": os.getpid(), **metrics}
+        metrics = {"trial": name, "pid": os.getpid(), **metrics}
         if ckpt_iteration is None:
             tune.report(metrics)
             return
         with tempfile.TemporaryDirectory(prefix="edgeq-tune-ckpt-") as d:
-            payload = {"trial": config["trial"]["name"], "iteration": ckpt_iteration,
-                       "resume_state": "models/resume.pt"}
-            (Path(d) / "edgeq-checkpoint.json").write_text(json.dumps(payload) + "\n", encoding="utf-8")
+            write_tune_checkpoint(Path(d), run_dir, name, ckpt_iteration)
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(d))
 
     run_trial(config["trial"], config["stages"], study_dir, report, attempt)
