@@ -262,9 +262,13 @@ def shown(value: Any, limit: int = 80) -> str:
     """``value`` (a path, a string) quoted for an error line: at most ``limit`` characters, its
     middle cut, bytes that are not UTF-8 shown as escapes (a name is never re-encoded into an error)."""
     text = os.fsdecode(value) if isinstance(value, (bytes, os.PathLike)) else str(value)
+    n = len(text)
+    if n > 4 * limit:  # escape only what can be shown
+        text = text[: 2 * limit] + text[-2 * limit:]
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
     text = text.encode("utf-8", "backslashreplace").decode("utf-8")
     if len(text) > limit:
-        text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2):]} ({len(text):,} characters)"
+        text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2):]} ({n:,} characters)"
     return f"'{text}'"
 
 

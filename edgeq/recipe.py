@@ -284,6 +284,21 @@ def check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, s
             raise EdgeqError(f"{path}: unknown key '{prefix}{key}'{hint} valid: {', '.join(valid)}")
 
 
+def _check_text(path: Path, key: str, text: str, is_path: bool) -> None:
+    """A string from a recipe or study: no NUL byte (no OS call takes one), and a path must be
+    encodable as a file name (a lone surrogate is not)."""
+    from .runtime.bounds import quote
+
+    if "\x00" in text:
+        raise EdgeqError(f"{path}: '{key}' {quote(text)} holds a NUL byte; expected a plain "
+                         f"{'path' if is_path else 'string'}")
+    if is_path:
+        try:
+            os.fsencode(text).decode("utf-8")
+        except (UnicodeError, ValueError):
+            raise EdgeqError(f"{path}: '{key}' {quote(text)} is not a UTF-8 file name; rename the file") from None
+
+
 def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
     """``value`` of ``key`` checked against ``kind``; paths made absolute from the recipe's folder."""
     ok = {
@@ -298,7 +313,11 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
         "refine": (isinstance(value, str) and value.strip() != "") or (isinstance(value, int) and not isinstance(value, bool)),
     }[kind]
     if not ok:
-        raise EdgeqError(f"{path}: '{key}' is {value!r} ({type(value).__name__}); expected {KIND_TEXT[kind]}")
+        from .runtime.bounds import quote
+
+        raise EdgeqError(f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {KIND_TEXT[kind]}")
+    for text in ([value] if isinstance(value, str) else value if isinstance(value, list) else []):
+        _check_text(path, key, text, kind in ("path", "input") or kind == "list")
     if kind in ("path", "input"):
         return Path(os.path.normpath(base / Path(value).expanduser()))
     if kind == "list":

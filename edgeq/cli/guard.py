@@ -1,15 +1,10 @@
 """The output guard every command calls before it starts work, and the CLI's interrupt handling.
 
-:func:`guard` refuses, with one line and exit 2, before any work:
-
-- an output that resolves to one of the command's inputs (same path, a symlink to it, a hard
-  link: compared by resolved path and by ``os.stat`` device + inode), or to another output;
-- an output without its artifact's suffix (``--json`` must end in ``.json`` ...), a file output
-  that is an existing folder or not a regular file, a folder output that is a file;
-- an output whose folder cannot be written (a path under a file, a read-only or immutable
-  folder, ``/proc``): checked by creating and removing a probe file there, the only test that
-  agrees with the kernel (root passes mode checks);
-- a seed outside ``0 .. 2**32 - 1``, a count outside its bounds.
+:func:`guard` refuses, with one line and exit 2, before any work: what
+:func:`edgeq.outputs.check_outputs` refuses (an output that is one of the command's inputs, by
+resolved path or device + inode; two outputs that are one file; a wrong suffix or kind; an
+unwritable folder; implemented there once, for commands, recipes and studies alike), and a seed
+outside ``0 .. 2**32 - 1`` or a count outside its bounds.
 
 :func:`begin` / :func:`interrupted` / :func:`end` are what ``edgeq.cli.app.main`` calls: SIGTERM
 and SIGINT both unwind the command (so every ``atomic_path`` removes its temp file), the run's
@@ -25,7 +20,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, NoReturn, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Mapping, NoReturn, Optional, Sequence, Tuple, Union
 
 from .. import fileio
 from ..errors import EdgeqError
@@ -40,7 +35,7 @@ class Terminated(KeyboardInterrupt):
 
 
 # the one output guard, shared with recipes (edgeq.outputs)
-from ..outputs import check_output, same_file, writable_folder  # noqa: E402,F401
+from ..outputs import check_output, check_outputs, same_file, writable_folder  # noqa: E402,F401
 
 
 def data_path(data: Optional[str]) -> Optional[Path]:
@@ -50,13 +45,15 @@ def data_path(data: Optional[str]) -> Optional[Path]:
 
 
 def guard(
-    inputs: Sequence[Optional[PathLike]] = (),
+    inputs: Sequence[Union[None, PathLike, Tuple[str, PathLike]]] = (),
     outputs: Optional[Mapping[str, Tuple[Optional[PathLike], Union[str, Sequence[str]]]]] = None,
     seed: Optional[int] = None,
     counts: Optional[Mapping[str, Tuple[Optional[int], int, int]]] = None,
 ) -> None:
-    """Check a command's paths and numbers before it starts; see the module docstring.
+    """Check a command's paths and numbers before it starts; see the module docstring. The paths
+    are checked by :func:`edgeq.outputs.check_outputs`, the one output guard.
 
+    ``inputs``: every file the command reads (or ``(what, path)`` pairs, named in the message);
     ``outputs``: option name -> (path or None, artifact suffix(es) or :data:`DIR`);
     ``counts``: option name -> (value or None, lowest, highest accepted).
     """
@@ -65,20 +62,7 @@ def guard(
     for option, (value, lo, hi) in (counts or {}).items():
         if value is not None and not (lo <= int(value) <= hi):
             raise EdgeqError(f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}")
-    ins = [Path(p) for p in inputs if p is not None and str(p) != ""]
-    seen: List[Tuple[str, Path]] = []
-    for option, (value, kind) in (outputs or {}).items():
-        if value is None:
-            continue
-        path = Path(value)
-        for other in ins:
-            if same_file(path, other):
-                raise EdgeqError(f"{option} '{path}' is the input '{other}'; edgeq never writes over a file it reads")
-        for other_opt, other in seen:
-            if same_file(path, other):
-                raise EdgeqError(f"{option} '{path}' and {other_opt} '{other}' are the same file; give two paths")
-        check_output(option, path, kind)
-        seen.append((option, path))
+    check_outputs(inputs, outputs)
 
 
 # -- interrupts, the scratch folder --------------------------------------------------------------

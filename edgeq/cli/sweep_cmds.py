@@ -38,11 +38,14 @@ def sweep_cmd(
         table = output or study_dir / "report.md"
         jpath = json_path or study_dir / "report.json"
         png = plot or study_dir / "report.png"
-        guard(inputs=[study_dir], outputs={"-o": (table, ".md"), "--json": (jpath, ".json"), "--plot": (png, ".png")})
-        from ..sweep.report import write_report
+        from ..sweep.report import format_table, report_inputs, write_report
 
+        guard(inputs=report_inputs(study_dir),
+              outputs={"-o": (table, ".md"), "--json": (jpath, ".json"), "--plot": (png, ".png")})
         r = write_report(study_dir, table, jpath, png)
-        typer.echo(r["table"].read_text(encoding="utf-8").rstrip())
+        for note in r["report"].get("notes", []):
+            typer.echo(f"note: {note}", err=True)
+        typer.echo(format_table(r["report"]).rstrip())
         typer.echo(f"wrote {r['table']}, {r['json']}" + (f", {r['plot']}" if r["plot"] else " (no training logs to plot)"))
         return
     if study_dir is not None:

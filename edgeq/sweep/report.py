@@ -6,21 +6,55 @@ and action efficiency (percent, :meth:`edgeq.sim.evaluate.EvalReport.overall`) o
 set for the fp32 model and its INT8 file, the INT8 file's policy-state fidelity, the training's
 final running success. Per configuration (the trials that differ only by seed): the mean and the
 standard error of the mean over seeds (``std(ddof=1) / sqrt(n)``; none for one seed).
+
+Every record is read by the one reader (:func:`edgeq.runtime.records.read_record`: regular files
+only, a size bound, nesting bounded, a schema): ``study.json`` (at most :data:`MAX_STUDY_BYTES`;
+a bad one is one line naming the key), each ``trial.json`` (at most :data:`MAX_TRIAL_BYTES`; a
+partial or garbage one is one ``note:`` line naming the trial and the key, and that trial is
+left out of the figures). :func:`report_inputs` lists every file a report reads, for the output
+guard (no report is written over the study's own records).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
-from ..errors import EdgeqError
-from ..fileio import PathLike, atomic_write_text, save_figure
-from .trial import read_trial, trial_dir
+from ..errors import EdgeqError, first_line
+from ..fileio import PathLike, atomic_write_text, open_regular, save_figure
+from ..runtime.records import array, integer, json_value, mapping, nullable, number, obj, read_record, text
+from .trial import TRIAL_FILE, trial_dir
 
 METRICS = ("completion", "grasp_success", "efficiency")
 HEAD = {"completion": "completion %", "grasp_success": "grasp success %", "efficiency": "efficiency %"}
+STUDY_FILE = "study.json"
+#: Bounds of the records read back: a study.json holds each trial's TrainConfig (~1 KB; at
+#: edgeq.sweep.study.MAX_TRIALS trials ~10 MB); a trial.json holds its stages' summaries (~10 KB).
+MAX_STUDY_BYTES = 32 << 20
+MAX_TRIAL_BYTES = 4 << 20
+MAX_LOG_BYTES = 256 << 20  # a training run's transitions log read for the curves
+_FIN = number(-1e12, 1e12)
+_NAME = text(200, nonempty=True)
+TRIAL_SPEC = obj({"name": _NAME, "group": text(4000),
+                  "train": obj({"arch": _NAME, "seed": integer(0, 2**32 - 1)}, optional=("seed",))})
+STUDY_RECORD = obj({"name": text(200), "trials": array(TRIAL_SPEC, max_len=1 << 20, min_len=1)})
+_EVAL = obj({"sets": mapping(obj({"overall": obj({m: obj({"mean": nullable(_FIN)}) for m in METRICS})}), 100)})
+TRIAL_RECORD = obj({
+    "status": text(64), "attempts": array(json_value(10_000), 100_000),
+    "train": json_value(10_000),
+    "stages": obj({
+        "train": nullable(obj({"grasp_success": nullable(_FIN), "iterations": nullable(integer(0, 10**12))},
+                              optional=("grasp_success", "iterations"))),
+        "evaluate-fp32": nullable(_EVAL), "evaluate-int8": nullable(_EVAL),
+        "calibrate": nullable(obj({"fidelity": nullable(obj({"top1": nullable(_FIN), "regret_p99": nullable(_FIN)},
+                                                            optional=("top1", "regret_p99")))},
+                                  optional=("fidelity",))),
+        "bench": nullable(obj({"rows": array(obj({"entry": text(1000), "median_ms": nullable(_FIN)}), 10_000)})),
+    }, optional=("train", "evaluate-fp32", "evaluate-int8", "calibrate", "bench")),
+}, optional=("status", "attempts", "train", "stages"))
 
 
 def mean_se(values: List[Optional[float]]) -> Dict[str, Any]:
@@ -41,22 +75,64 @@ def _ms_text(d: Dict[str, Any], scale: float = 1.0, of: Optional[int] = None) ->
 
 
 def load_study_dir(study_dir: PathLike) -> Dict[str, Any]:
+    """``study.json`` of ``study_dir``, checked (:data:`STUDY_RECORD`; trial names plain and unique)."""
     study_dir = Path(study_dir)
-    path = study_dir / "study.json"
-    if not path.is_file():
-        raise EdgeqError(f"'{study_dir}' is not a study folder (no study.json); give the folder `edgeq sweep` wrote")
+    path = study_dir / STUDY_FILE
+    if not path.exists():
+        raise EdgeqError(f"'{study_dir}' is not a study folder (no {STUDY_FILE}); give the folder `edgeq sweep` wrote")
+    study = read_record(path, STUDY_RECORD, f"'{path}'", MAX_STUDY_BYTES)
+    seen = set()
+    for i, t in enumerate(study["trials"]):
+        name = t["name"]
+        if name in (".", "..") or "/" in name or "\\" in name or "\x00" in name:
+            raise EdgeqError(f"'{path}': 'trials[{i}].name' {name[:80]!r} is not a plain folder name")
+        if name in seen:
+            raise EdgeqError(f"'{path}': 'trials[{i}].name' {name[:80]!r} is given twice")
+        seen.add(name)
+    return study
+
+
+def read_trial_record(study_dir: Path, name: str) -> Dict[str, Any]:
+    """A trial's ``sweep/trial.json`` checked by :data:`TRIAL_RECORD` ({} when it has none yet)."""
+    path = trial_dir(study_dir, name) / "sweep" / TRIAL_FILE
+    if not os.path.lexists(path):
+        return {}
+    return read_record(path, TRIAL_RECORD, f"trial {name}: '{path}'", MAX_TRIAL_BYTES)
+
+
+def report_inputs(study_dir: PathLike) -> List[Tuple[str, Path]]:
+    """Every file ``edgeq sweep report`` reads, and the study's own files, as ``(what, path)``
+    for the output guard: the study's record, its copy of the study file, its summary, and per
+    trial its record and the training logs its curves are read from."""
+    study_dir = Path(study_dir)
+    out = [("the study's record", study_dir / STUDY_FILE), ("the study's copy of its file", study_dir / "study.yaml"),
+           ("the study's summary", study_dir / "summary.json")]
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as e:
-        raise EdgeqError(f"'{path}' is not valid JSON: {e}") from None
+        trials = load_study_dir(study_dir)["trials"]
+    except EdgeqError:
+        return out  # the report itself says what is wrong with study.json
+    for t in trials:
+        run = trial_dir(study_dir, t["name"])
+        out.append((f"trial {t['name']}'s record", run / "sweep" / TRIAL_FILE))
+        out += [(f"trial {t['name']}'s training log", run / "transitions" / f"{log}.log.txt")
+                for log in ("executed-action", "reward-value")]
+    return out
 
 
-def trial_row(study_dir: Path, spec: Dict[str, Any]) -> Dict[str, Any]:
-    """One trial's figures from its record (None where a stage did not run)."""
-    rec = read_trial(trial_dir(study_dir, spec["name"]))
-    stages = rec.get("stages", {})
+def trial_row(study_dir: Path, spec: Dict[str, Any], notes: Optional[List[str]] = None) -> Dict[str, Any]:
+    """One trial's figures from its record (None where a stage did not run). A record that cannot
+    be read or does not fit :data:`TRIAL_RECORD` is one line in ``notes`` and a row without figures."""
+    try:
+        rec = read_trial_record(study_dir, spec["name"])
+        bad = False
+    except EdgeqError as e:
+        if notes is not None:
+            notes.append(f"left out {first_line(e, limit=300)}")
+        rec, bad = {}, True
+    stages = rec.get("stages") or {}
     row: Dict[str, Any] = {"name": spec["name"], "group": spec["group"], "seed": spec["train"].get("seed", 0),
-                           "arch": spec["train"]["arch"], "status": rec.get("status", "not started"),
+                           "arch": spec["train"]["arch"],
+                           "status": "unreadable record" if bad else rec.get("status", "not started"),
                            "attempts": len(rec.get("attempts", [])), "train": stages.get("train"), "sets": {}}
     for precision in ("fp32", "int8"):
         ev = stages.get(f"evaluate-{precision}")
@@ -72,7 +148,8 @@ def trial_row(study_dir: Path, spec: Dict[str, Any]) -> Dict[str, Any]:
 def build_report(study_dir: PathLike) -> Dict[str, Any]:
     study_dir = Path(study_dir)
     study = load_study_dir(study_dir)
-    rows = [trial_row(study_dir, t) for t in study["trials"]]
+    notes: List[str] = []
+    rows = [trial_row(study_dir, t, notes) for t in study["trials"]]
     groups: Dict[str, List[Dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault(r["group"], []).append(r)
@@ -95,7 +172,7 @@ def build_report(study_dir: PathLike) -> Dict[str, Any]:
         configs.append(c)
     return {"format": "edgeq-sweep-report", "version": 1, "study": study["name"], "folder": str(study_dir),
             "metrics_unit": "percent; mean ± standard error over seeds",
-            "configs": configs, "trials": rows}
+            "configs": configs, "trials": rows, "notes": notes}
 
 
 def format_table(report: Dict[str, Any]) -> str:
@@ -157,8 +234,21 @@ def plot_curves(study_dir: PathLike, report: Dict[str, Any], output: PathLike, w
             run = trial_dir(study_dir, name)
             if not (run / "transitions" / "executed-action.log.txt").is_file():
                 continue
-            cfg = read_trial(run).get("train", {})
-            rates = success_rates(run, min(window, int(cfg.get("success_window", window))))
+            try:
+                for log in ("executed-action", "reward-value"):  # regular files of a bounded size
+                    fd = open_regular(run / "transitions" / f"{log}.log.txt")
+                    size = os.fstat(fd).st_size
+                    os.close(fd)
+                    if size > MAX_LOG_BYTES:
+                        raise EdgeqError(f"'{run / 'transitions' / log}.log.txt' is {size:,} bytes; "
+                                         f"accepted: at most {MAX_LOG_BYTES:,}")
+                cfg = read_trial_record(study_dir, name).get("train") or {}
+                sw = cfg.get("success_window", window) if isinstance(cfg, dict) else window
+                sw = sw if isinstance(sw, int) and not isinstance(sw, bool) and 1 <= sw <= 10**6 else window
+                rates = success_rates(run, min(window, sw))
+            except (EdgeqError, ValueError) as e:  # a garbage log: its curve is left out
+                report.setdefault("notes", []).append(f"no curve for trial {name}: {first_line(e, limit=200)}")
+                continue
             if rates["iteration"].size == 0:
                 continue
             seed = next((t["seed"] for t in report["trials"] if t["name"] == name), si)

@@ -19,7 +19,17 @@ The file is read with ``yaml.safe_load`` and checked whole before anything runs:
 a value of the wrong type, a TrainConfig value out of range or a missing input file is one
 :class:`EdgeqError` naming the key (the CLI prints it and exits 2). Stage option names take
 dashes or underscores. Every trial's TrainConfig is built here, so a bad grid value fails before
-Ray starts.
+Ray starts; every value of a trial is checked here too (seeds ``0 .. 2**32 - 1``, integers within
+:data:`MAX_INT`, finite numbers), so nothing is first refused inside a trial after Ray started.
+
+Bounds: at most :data:`MAX_TRIALS` trials, counted from the grid's and the list's sizes before
+anything is expanded (a 1000 x 1000 x 1000 grid is one line, not an out-of-memory kill). Why
+10,000: every trial trains a network (minutes to hours) and Ray Tune holds every trial of a grid
+in its driver and in each experiment checkpoint; the paper's study has a few dozen, so 10,000 is
+far beyond any real study while keeping ``study.json`` (~1 KB a trial) near 10 MB, under the
+report's read bound. The checks are linear in the number of trials. ``resources`` are bounded
+here (``cpus-per-trial`` 1 .. :data:`MAX_CPUS`) and checked against the cluster's CPUs when Ray
+has started (:mod:`edgeq.sweep.engine`).
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -35,6 +46,7 @@ from typing import Any, Dict, List, Optional
 from ..errors import EdgeqError
 from ..fileio import PathLike
 from ..recipe import KIND_TEXT, check_keys, read_mapping
+from ..runtime.bounds import quote
 
 #: Scenario sets a study evaluates on: edgeq's 10 scenarios, VPG's 11 test cases.
 SCENARIO_SETS = ("edgeq", "vpg")
@@ -52,6 +64,11 @@ SCHEMA: Dict[str, Dict[str, str]] = {
 TOP_LEVEL = {"name": "str", "output": "path", "grid": "grid", "trials": "trials", "train": "train",
              **{s: "stage" for s in ("evaluate", "calibrate", "bench", "resources")}}
 EVAL_BACKENDS = ("ort-fp32", "torch", "openvino")
+MAX_TRIALS = 10_000  # module docstring: why
+MAX_CPUS = 4096  # CPUs per trial (as --cpus)
+MAX_FAILURES = 100  # retries per trial
+MAX_INT = 10**12  # any other integer of a trial's TrainConfig (iterations, sizes ...)
+MAX_SEED = 2**32 - 1
 INT8_BACKENDS = ("ort-int8", "openvino")
 
 
@@ -107,12 +124,18 @@ def _train_value(path: Path, key: str, name: str, value: Any, types: Dict[str, t
         hint = f"; did you mean '{close[0]}'?" if close else ""
         raise EdgeqError(f"{path}: unknown TrainConfig field '{key}'{hint} valid: {', '.join(sorted(types))}")
     kind = types[name]
-    ok = {bool: isinstance(value, bool), int: isinstance(value, int) and not isinstance(value, bool),
-          float: isinstance(value, (int, float)) and not isinstance(value, bool),
-          str: isinstance(value, str) and value.strip() != ""}[kind]
+    lo, hi = (0, MAX_SEED) if name == "seed" else (-MAX_INT, MAX_INT)
+    ok = {bool: isinstance(value, bool),
+          int: isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi,
+          float: isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) <= 1e300
+          and math.isfinite(value),
+          str: isinstance(value, str) and value.strip() != "" and len(value) <= 1000 and "\x00" not in value}.get(kind)
+    if ok is None:  # a field of another type (a list, None): the TrainConfig checks it
+        return value
     if not ok:
-        want = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[kind]
-        raise EdgeqError(f"{path}: '{key}' is {value!r} ({type(value).__name__}); expected {want}")
+        want = {bool: "true or false", int: f"an integer {lo:,} .. {hi:,}", float: "a finite number",
+                str: "a non-empty string of at most 1,000 characters without NUL bytes"}[kind]
+        raise EdgeqError(f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {want}")
     return float(value) if kind is float else value
 
 
@@ -168,6 +191,13 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     if both:
         raise EdgeqError(f"{path}: {', '.join(both)} given in both 'grid' and 'trials'; give each field in one of them")
 
+    count = len(listed)
+    for values in grid.values():  # counted before anything is expanded
+        count *= len(values)
+        if count > MAX_TRIALS:
+            sizes = " x ".join(str(len(v)) for v in grid.values())
+            raise EdgeqError(f"{path}: the grid ({sizes}) and {len(listed)} listed trial(s) give more than "
+                             f"{MAX_TRIALS:,} trials; accepted: at most {MAX_TRIALS:,} trials per study")
     combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] if grid else [{}]
     varying_keys = sorted(set(grid) | {k for item in listed for k in item})
     specs: List[TrialSpec] = []
@@ -175,11 +205,13 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     for item in listed:
         for combo in combos:
             cfg = {**shared, **item, **combo}
-            specs.append(_trial(path, cfg, varying_keys, seen))
-    names = [s.name for s in specs]
-    twins = sorted({n for n in names if names.count(n) > 1})
+            spec = _trial(path, cfg, varying_keys, seen)
+            seen[spec.name] = seen.get(spec.name, 0) + 1
+            specs.append(spec)
+    twins = sorted(n for n, c in seen.items() if c > 1)  # one pass: linear in the trials
     if twins:
-        raise EdgeqError(f"{path}: the grid and trials give the same trial twice ({', '.join(twins)})")
+        more = f" and {len(twins) - 5} more" if len(twins) > 5 else ""
+        raise EdgeqError(f"{path}: the grid and trials give the same trial twice ({', '.join(twins[:5])}{more})")
 
     stages: Dict[str, Dict[str, Any]] = {"train": {}}
     for stage in ("evaluate", "calibrate", "bench", "resources"):
@@ -189,10 +221,15 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
         body = {str(k).replace("_", "-"): v for k, v in body.items()}
         check_keys(path, stage + ".", body, SCHEMA[stage])
         stages[stage] = {k: _stage_value(path, f"{stage}.{k}", v, SCHEMA[stage][k], base) for k, v in body.items()}
+        for k, v in stages[stage].items():  # checked here, not first inside a trial after Ray started
+            lo, hi = (0, MAX_SEED) if k == "seed" else (0, MAX_INT)
+            if SCHEMA[stage][k] == "int" and not lo <= v <= hi:
+                raise EdgeqError(f"{path}: '{stage}.{k}' is {quote(v)}; expected a whole number {lo:,} .. {hi:,}")
     resources = {"cpus-per-trial": 1, "max-failures": 2, **stages.pop("resources", {})}
-    for k, lo in (("cpus-per-trial", 1), ("max-failures", 0), ("max-concurrent", 1)):
-        if k in resources and resources[k] < lo:
-            raise EdgeqError(f"{path}: 'resources.{k}' is {resources[k]}; expected an integer >= {lo}")
+    for k, lo, hi in (("cpus-per-trial", 1, MAX_CPUS), ("max-failures", 0, MAX_FAILURES),
+                      ("max-concurrent", 1, MAX_TRIALS)):
+        if k in resources and not lo <= resources[k] <= hi:
+            raise EdgeqError(f"{path}: 'resources.{k}' is {quote(resources[k])}; expected a whole number {lo} .. {hi:,}")
     _check_stages(path, stages)
     for spec in specs:  # one torch thread per CPU of the trial unless the study says otherwise
         spec.train.setdefault("threads", resources["cpus-per-trial"])
