@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,12 +45,19 @@ _log = logging.getLogger("edgeq")
 class PolicyStates(HeightmapSource):
     """Heightmaps held in memory (``colors (N, H, W, 3) uint8``, ``depths (N, H, W) float32``)."""
 
-    def __init__(self, colors: np.ndarray, depths: np.ndarray, description: str, meta: Optional[Dict[str, Any]] = None) -> None:
+    def __init__(self, colors: np.ndarray, depths: np.ndarray, description: str, meta: Optional[Dict[str, Any]] = None,
+                 outputs: Optional[np.ndarray] = None) -> None:
         if len(colors) != len(depths):
             raise EdgeqError(f"{len(colors)} colour and {len(depths)} depth heightmaps; expected the same number")
+        if outputs is not None and len(outputs) != len(colors):
+            raise EdgeqError(f"{len(outputs)} network outputs for {len(colors)} heightmaps; expected one per heightmap")
         self.colors, self.depths = colors, depths
         self.description = description
         self.meta = dict(meta or {})
+        #: the rolling-out model's network output on each state ``(N, K, 2, o, o)`` float32, when
+        #: kept (held-out sets): the fp32 reference of a fidelity report, computed once
+        #: (``meta["outputs_backend"]`` names the backend, ``meta["model_sha256"]`` the model)
+        self.outputs = outputs
 
     def __len__(self) -> int:
         return len(self.colors)
@@ -62,7 +70,16 @@ class PolicyStates(HeightmapSource):
         if n > len(self):
             raise EdgeqError(f"asked for {n} policy states but {self.description} has {len(self)}")
         meta = dict(self.meta, count=n)
-        return PolicyStates(self.colors[:n], self.depths[:n], _describe(meta), meta)
+        if "scene_sizes" in meta:  # the scenes the first n states come from
+            sizes, left = [], n
+            for size in meta["scene_sizes"]:
+                if left <= 0:
+                    break
+                sizes.append(min(int(size), left))
+                left -= sizes[-1]
+            meta.update(scene_sizes=sizes, scene_count=len(sizes))
+        outputs = self.outputs[:n] if self.outputs is not None else None
+        return PolicyStates(self.colors[:n], self.depths[:n], _describe(meta), meta, outputs)
 
 
 @dataclass(frozen=True)
@@ -79,6 +96,11 @@ class RolloutOptions:
 
 
 def _describe(meta: Dict[str, Any]) -> str:
+    if meta.get("sampling") == "scenes":
+        per = meta.get("per_scene")
+        return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts from "
+                f"{meta.get('scene_count', '?')} independent {meta['scenes']} scenes "
+                f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set {meta['seed']})")
     return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
             f"({meta['scenes']} scenes, seed {meta['seed']})")
 
@@ -169,6 +191,12 @@ def _read_states(path: Path) -> PolicyStates:
                     raise EdgeqError(f"{bad}: its {name} array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}")
             meta = json_text(str(z["meta"]), f"{bad}: its meta")
             colors, depths = z["colors"], z["depths"]
+            outputs = None
+            if "outputs" in z.files:
+                size = z.zip.getinfo("outputs.npy").file_size
+                if size > MAX_CACHE_ARRAY_BYTES:
+                    raise EdgeqError(f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}")
+                outputs = z["outputs"]
     except EdgeqError:
         raise
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as e:
@@ -181,15 +209,27 @@ def _read_states(path: Path) -> PolicyStates:
         raise EdgeqError(f"{bad}: depths are {depths.dtype} {depths.shape}; expected float32 {colors.shape[:3]}")
     if len(colors) < 1:
         raise EdgeqError(f"{bad}: it holds no states")
+    if outputs is not None:
+        if outputs.dtype != np.float32 or outputs.ndim != 5 or len(outputs) != len(colors) or outputs.shape[2] != 2:
+            raise EdgeqError(f"{bad}: outputs are {outputs.dtype} {outputs.shape}; expected float32 ({len(colors)}, K, 2, o, o)")
+        if not np.isfinite(outputs).all() or not isinstance(meta.get("outputs_backend"), str):
+            raise EdgeqError(f"{bad}: its outputs are not finite or name no backend")
+    sizes = meta.get("scene_sizes")
+    if sizes is not None and (not isinstance(sizes, list) or not all(isinstance(x, int) and x >= 1 for x in sizes)
+                              or sum(sizes) != len(colors)):
+        raise EdgeqError(f"{bad}: its scene sizes do not add up to its {len(colors)} states")
     meta["count"] = len(colors)
-    return PolicyStates(colors, depths, _describe(meta), meta)
+    return PolicyStates(colors, depths, _describe(meta), meta, outputs)
 
 
 def save_cache(states: PolicyStates, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, colors=states.colors, depths=states.depths, meta=np.asarray(json.dumps(states.meta)))
+            arrays = {"colors": states.colors, "depths": states.depths, "meta": np.asarray(json.dumps(states.meta))}
+            if states.outputs is not None:
+                arrays["outputs"] = states.outputs
+            np.savez_compressed(f, **arrays)
     return path
 
 
@@ -213,6 +253,65 @@ def calibration_and_heldout(model: PathLike, n_calib: int, n_heldout: int, seed:
     calib = policy_states(model, n_calib, seed, options, cache_dir, progress) if n_calib > 0 else None
     held = policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress) if n_heldout > 0 else None
     return calib, held
+
+
+def scene_cache_file(model: PathLike, seed: int, scenes: str, per_scene: Optional[int],
+                     cache_dir: Optional[PathLike] = None) -> Path:
+    """``<cache_dir>/<model stem>-<sha12>-<scenes>-set<seed>-per<M|all>.npz`` (independent scenes)."""
+    model = Path(model)
+    folder = Path(cache_dir) if cache_dir is not None else model.parent / "policy-states"
+    return folder / f"{model.stem}-{file_sha256(model)[:12]}-{scenes}-set{seed}-per{per_scene or 'all'}.npz"
+
+
+def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int] = None,
+                 options: RolloutOptions = RolloutOptions(), cache_dir: Optional[PathLike] = None,
+                 progress: bool = False, keep_outputs: bool = False, workers: Optional[int] = None) -> PolicyStates:
+    """``count`` states of ``model``'s greedy play, at most ``per_scene`` per scene (None: whole
+    episodes), from about ``count / per_scene`` scenes each started from its own seed
+    (:func:`edgeq.data.scene_rollouts.scene_seed` of ``(seed, scene)``): independent scenes, so
+    exchangeable samples for a conformal bound, and the same states however many ``workers``
+    processes play them (default :func:`~edgeq.data.scene_rollouts.default_workers`).
+
+    ``meta["scene_count"]`` is the number of scenes, ``meta["scene_sizes"]`` the states of each;
+    ``keep_outputs`` keeps the network output of every state (``states.outputs``: the fp32
+    reference of a fidelity report, so it is never computed again). Cached like
+    :func:`policy_states` (:func:`scene_cache_file`; a longer set serves a shorter request, a set
+    without outputs is rolled out again when they are asked for)."""
+    from ..progress import progress_bar
+    from .scene_rollouts import SceneJob, default_workers, play_scenes
+
+    options.check()
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise EdgeqError(f"number of policy states {count!r} must be a whole number >= 1")
+    if per_scene is not None and (isinstance(per_scene, bool) or not isinstance(per_scene, int) or per_scene < 1):
+        raise EdgeqError(f"states per scene {per_scene!r} must be a whole number >= 1 (or None: whole episodes)")
+    path = scene_cache_file(model, seed, options.scenes, per_scene, cache_dir)
+    cached = load_cache(path, strict=False)  # a corrupt cache: one note, rolled out again
+    sha = file_sha256(model)
+    if (cached is not None and len(cached) >= count and cached.meta.get("num_objects") == options.num_objects
+            and cached.meta.get("model_sha256") == sha and cached.meta.get("sampling") == "scenes"
+            and (not keep_outputs or (cached.outputs is not None and cached.meta.get("outputs_backend") == options.backend))):
+        return cached.head(count)
+    workers = default_workers(count) if workers is None else int(workers)
+    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
+    job = SceneJob(str(model), seed, per_scene, options.scenes, options.num_objects, options.backend, keep_outputs, threads)
+    per = f"at most {per_scene} per scene" if per_scene else "whole episodes"
+    label = f"rolling out {Path(model).name} (scene set {seed}, {per}, {workers} process{'es' if workers > 1 else ''})"
+    with progress_bar(label, count, progress) as advance:
+        played = play_scenes(job, count, workers, advance)
+    colors = np.concatenate([p[0] for p in played])[:count]
+    depths = np.concatenate([p[1] for p in played])[:count]
+    outputs = np.concatenate([p[2] for p in played])[:count] if keep_outputs else None
+    sizes = [len(p[0]) for p in played]
+    sizes[-1] -= sum(sizes) - count
+    meta = {"model": str(model), "model_sha256": sha, "seed": seed, "count": count, "scenes": options.scenes,
+            "num_objects": options.num_objects, "backend": options.backend, "sampling": "scenes",
+            "per_scene": per_scene, "scene_count": len(sizes), "scene_sizes": sizes, "episodes": len(sizes)}
+    if keep_outputs:
+        meta["outputs_backend"] = options.backend
+    states = PolicyStates(colors, depths, _describe(meta), meta, outputs)
+    save_cache(states, path)
+    return states
 
 
 def executed_states(source: HeightmapSource) -> HeightmapSource:
