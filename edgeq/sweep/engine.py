@@ -19,6 +19,7 @@ per trial. At the end the report (table, JSON, PNG) is written into the study fo
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -38,6 +39,8 @@ STUDY_FILE = "study.json"
 TUNE_NAME = "tune"
 #: Longest Ray temp folder: Ray puts unix sockets ~60 characters below it (limit 107).
 MAX_RAY_TEMP = 44
+#: Longest wait for a cluster address (``--address HOST:PORT``) to answer.
+CONNECT_TIMEOUT_S = 10.0
 
 
 def import_ray() -> Any:
@@ -75,7 +78,10 @@ def prepare_folder(study: Study, resume: bool) -> Path:
     if resume:
         if not saved.is_file():
             raise EdgeqError(f"'{out}' holds no study to resume (no {STUDY_FILE}); run without --resume to start it")
-        digest = json.loads(saved.read_text(encoding="utf-8")).get("digest")
+        from ..runtime.records import obj, read_record, text
+        from .report import MAX_STUDY_BYTES
+
+        digest = read_record(saved, obj({"digest": text(64)}), f"'{saved}'", MAX_STUDY_BYTES)["digest"]
         if digest != study.digest():
             raise EdgeqError(f"cannot resume '{out}': {study.path.name} now gives other trials or stage options than "
                              f"the study in that folder; restore the file or start a new study with -o")
@@ -92,12 +98,43 @@ def prepare_folder(study: Study, resume: bool) -> Path:
     return out
 
 
+def _undo_folder(out: Path, fresh: bool) -> None:
+    """Remove what :func:`prepare_folder` and a failed Ray start made in ``out`` (the folder too
+    when this run created it), so the same command can be run again."""
+    for name in (STUDY_FILE, "study.yaml"):
+        with contextlib.suppress(OSError):
+            (out / name).unlink()
+    temp, inside = ray_temp_dir(out)
+    shutil.rmtree(temp, ignore_errors=True)
+    if fresh:
+        with contextlib.suppress(OSError):
+            out.rmdir()  # only when empty
+
+
+def check_address(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """A ``HOST:PORT`` / ``ray://HOST:PORT`` cluster address answers a TCP connect within
+    ``timeout_s`` (Ray itself retries an unreachable address for minutes); ``auto`` and other
+    forms are left to Ray."""
+    import socket
+
+    rest = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isascii() or not port.isdigit() or len(port) > 5 or not host:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise EdgeqError(f"cannot reach the Ray cluster at '{address[:80]}' within {timeout_s:g} s: "
+                         f"{e.strerror or e or 'timed out'}; check the address, or run without --address") from None
+
+
 def _start_ray(ray: Any, study_dir: Path, address: Optional[str], cpus: Optional[int]) -> Dict[str, Any]:
     common = {"log_to_driver": False, "logging_level": logging.WARNING, "include_dashboard": False,
               "runtime_env": {"env_vars": {"RAY_AIR_NEW_OUTPUT": "0"}}}
     if address:
         if cpus is not None:
             raise EdgeqError("--cpus applies to the embedded Ray; a cluster (--address) brings its own CPUs")
+        check_address(address)
         try:
             ctx = ray.init(address=address, **common)
         except Exception as e:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError ...
@@ -127,6 +164,7 @@ def run_study(study: Study, resume: bool = False, address: Optional[str] = None,
     from .report import write_report
     from .trial import read_trial, trial_dir, tune_trial
 
+    fresh = not resume and not study.output.exists()
     out = prepare_folder(study, resume)
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables are off (verbose=0) either way
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no tensorboard / csv: result.json only
@@ -134,10 +172,20 @@ def run_study(study: Study, resume: bool = False, address: Optional[str] = None,
     finished = {t.name for t in study.trials if read_trial(trial_dir(out, t.name)).get("status") == "done"}
     owned = not ray.is_initialized()
     t_start = time.perf_counter()
-    engine = _start_ray(ray, out, address, cpus) if owned else {"mode": "existing", "cpus": int(ray.cluster_resources().get("CPU", 0))}
-    t_ray = time.perf_counter() - t_start
     res = study.resources
     per = res["cpus-per-trial"]
+    try:  # a start that fails leaves the folder as it was: a rerun (not a resume) must be possible
+        engine = _start_ray(ray, out, address, cpus) if owned else {"mode": "existing", "cpus": int(ray.cluster_resources().get("CPU", 0))}
+        if per > engine["cpus"]:
+            raise EdgeqError(f"resources.cpus-per-trial is {per} but the Ray {engine['mode']} has {engine['cpus']} CPUs: "
+                             f"no trial could ever start; lower cpus-per-trial or give more CPUs")
+    except BaseException:
+        if owned and ray.is_initialized():
+            ray.shutdown()
+        if not resume:
+            _undo_folder(out, fresh)
+        raise
+    t_ray = time.perf_counter() - t_start
     slots = max(engine["cpus"] // per, 1)
     if res.get("max-concurrent"):
         slots = min(slots, res["max-concurrent"])
