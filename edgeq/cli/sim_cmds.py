@@ -15,6 +15,26 @@ import typer
 from ..errors import EdgeqError
 from .guard import DIR, guard
 
+REFINE_HELP = ("INT8 files re-scored by their float twin: auto (the file's default: adaptive), "
+               "0 (plain INT8), or k (the k best rotations).")
+POSITION_HELP = ("Where the robot goes for the chosen cell: object (edgeq's rule: a grasp at the centre "
+                 "of the object under it, cell centres) or vpg (VPG's primitive_position: the cell's "
+                 "corner, its height).")
+
+
+def position_option(position: str) -> Dict[str, Any]:
+    """The ``Runtime(...)`` keyword of ``--position``: ``{"position": rule}`` when this Runtime takes
+    it, else ``{}`` for the default rule (``sim show`` applies VPG's rule itself then; others refuse)."""
+    import inspect
+
+    from ..runtime.runtime import Runtime
+    from ..runtime.target import check_position_rule
+
+    check_position_rule(position)
+    if "position" in inspect.signature(Runtime.__init__).parameters:
+        return {"position": position}
+    return {}
+
 
 def _scenario_arg(text: Optional[str]) -> Union[None, str, List[str]]:
     """A folder, a file, a name, or comma-separated names/files."""
@@ -157,8 +177,11 @@ def show_cmd(
     num_objects: int = typer.Option(10, "--objects", help="Blocks in a random scene."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend for MODEL."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the files and the chosen action as JSON (- : on stdout)."),
+    refine: str = typer.Option("auto", "--refine", help=REFINE_HELP),
+    position: str = typer.Option("object", "--position", help=POSITION_HELP),
 ) -> None:
-    """Save PNGs of a scene: camera view, colour and depth heightmaps, Q maps and the chosen action with a model."""
+    """Save PNGs of a scene: camera view, heightmaps on metric axes, and with a model the push and grasp
+    Q maps on one colour scale with the chosen action and the robot's target (decision.png)."""
     from . import preflight
     from .common import finish, json_target
 
@@ -166,7 +189,11 @@ def show_cmd(
           counts={"--objects": (num_objects, 1, 100)})
     if scenario is not None and seed is not None:
         raise EdgeqError("give --scenario or --seed, not both")
+    from ..runtime.target import check_position_rule
+
+    check_position_rule(position)
     preflight.library("pybullet", "edgeq sim show (the simulator)")
+    preflight.library("matplotlib", "edgeq sim show (the annotated figures)")
     if model is not None:
         preflight.backends([backend])
     from ..sim import SimEnv
@@ -176,13 +203,17 @@ def show_cmd(
     if model is not None:
         from ..runtime.runtime import Runtime
 
-        policy = Runtime(model, backend=backend)
-    with SimEnv(seed=0 if seed is None else seed, num_objects=num_objects) as env:
-        if scenario is not None:
-            env.load_scenario(scenario)
-        else:
-            env.reset()
-        paths = save_views(env, output, policy)
+        policy = Runtime(model, backend=backend, refine=refine, **position_option(position))
+    try:
+        with SimEnv(seed=0 if seed is None else seed, num_objects=num_objects) as env:
+            if scenario is not None:
+                env.load_scenario(scenario)
+            else:
+                env.reset()
+            paths = save_views(env, output, policy, position=position)
+    finally:
+        if policy is not None:
+            policy.close()
     action = paths.pop("action", None)
     lines = [f"{name}: {path}" for name, path in paths.items()]
     data: Dict[str, Any] = {"files": {k: str(v) for k, v in paths.items()}}

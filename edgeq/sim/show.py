@@ -1,22 +1,30 @@
-"""PNGs of what the robot sees: scene camera, colour and depth heightmaps, Q maps with the action.
+"""PNGs of what the robot sees and why it acts: scene camera, heightmaps, Q maps with the action.
 
-Images are RGB uint8 arrays until :func:`write_png` encodes them (OpenCV) and writes atomically.
-A Q map is drawn for each primitive at its best rotation, as a heat map over the colour
-heightmap, with the chosen action on it: a push as an arrow 10 cm long along its angle, a grasp
-as the jaw line across the pixel.
+``color.png`` and ``depth.png`` are the raw heightmaps (one pixel per cell). ``heightmap.png``,
+``q_push.png``, ``q_grasp.png`` and ``decision.png`` are annotated figures (matplotlib): axes in
+metres in the robot frame (x along the columns, y along the rows, downwards as in the heightmap:
+cell ``(row, col)`` spans ``x = xmin + col * res`` .. ``+ res``), a colour bar on every map, and
+on the Q maps the action: the chosen cell, the robot's target (``Action.position``: for a grasp
+by edgeq's rule the centre of the object under the cell) and the primitive's white line, drawn
+from the target: a push's 10 cm path along its angle, a grasp's open jaws (9 cm, the gripper's
+largest opening) along the closing axis. Each primitive is shown at its best rotation (the chosen
+one for the chosen primitive); the push and grasp maps share ONE colour scale, so their colours
+compare.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import PathLike, atomic_path
-from ..runtime.spec import DEFAULT_RESOLUTION, PUSH_LENGTH
+from ..fileio import PathLike, atomic_path, save_figure
+from ..runtime.spec import PUSH_LENGTH
+from ..runtime.target import MAX_OPENING
 
 DEPTH_RANGE_M = 0.06  # depth colour scale: 0 .. 6 cm above the table
 
@@ -52,111 +60,364 @@ def depth_image(depth: np.ndarray, max_m: float = DEPTH_RANGE_M) -> np.ndarray:
     return colorize(depth, 0.0, max_m)
 
 
-def heightmap_pair(color: np.ndarray, depth: np.ndarray, gap: int = 4) -> np.ndarray:
-    """Colour and depth heightmaps side by side (the scenario previews)."""
-    sep = np.full((color.shape[0], gap, 3), 255, dtype=np.uint8)
-    return np.concatenate([color, sep, depth_image(depth)], axis=1)
+@dataclass(frozen=True)
+class Frame:
+    """The metric frame of a heightmap: cell ``(row, col)`` spans ``x = xmin + col * res .. + res``
+    and ``y = ymin + row * res .. + res`` (VPG's ``get_heightmap``: rows are y, columns are x)."""
+
+    workspace: Tuple[Tuple[float, float], ...]
+    resolution: float
+    shape: Tuple[int, int]  # (rows, cols)
+
+    @classmethod
+    def of(cls, workspace: Any, resolution: float, shape: Tuple[int, ...]) -> Frame:
+        return cls(
+            tuple((float(a), float(b)) for a, b in workspace),
+            float(resolution),
+            (int(shape[0]), int(shape[1])),
+        )
+
+    def extent(self) -> Tuple[float, float, float, float]:
+        """imshow's (left, right, bottom, top): row 0 at the top, as the heightmap is stored."""
+        (x0, _), (y0, _) = self.workspace[0], self.workspace[1]
+        h, w = self.shape
+        return (x0, x0 + w * self.resolution, y0 + h * self.resolution, y0)
+
+    def centre(self, row: float, col: float) -> Tuple[float, float]:
+        """Robot-frame (x, y) of the centre of cell ``(row, col)``."""
+        return (
+            self.workspace[0][0] + (col + 0.5) * self.resolution,
+            self.workspace[1][0] + (row + 0.5) * self.resolution,
+        )
+
+    def cells(self) -> str:
+        return f"{self.shape[0]} x {self.shape[1]} cells of {1000 * self.resolution:g} mm"
 
 
-def draw_action(img: np.ndarray, primitive: str, pixel: Tuple[int, int], angle_rad: float,
-                resolution: float = DEFAULT_RESOLUTION) -> np.ndarray:
-    """Copy of ``img`` with the action drawn: push arrow or grasp jaw line, centre circle."""
-    cv2 = _cv2()
-    out = np.ascontiguousarray(img.copy())
-    row, col = int(pixel[0]), int(pixel[1])
-    dx, dy = math.cos(angle_rad), math.sin(angle_rad)  # columns are x, rows are y
-    if primitive == "push":
-        n = PUSH_LENGTH / resolution
-        cv2.arrowedLine(out, (col, row), (int(round(col + dx * n)), int(round(row + dy * n))),
-                        (255, 255, 255), 2, tipLength=0.2)
+@dataclass
+class Mark:
+    """One primitive's action drawn on its Q map: the cell, the robot's target, the angle."""
+
+    primitive: str
+    pixel: Tuple[int, int]
+    angle_deg: float
+    target: Tuple[float, float, float]  # robot-frame metres
+    chosen: bool
+    rule: str  # the position rule that made ``target`` (edgeq.runtime.target.POSITION_RULES)
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _metric_axes(ax: Any, frame: Frame, title: str) -> None:
+    ax.set_xlabel("x (m, robot frame; columns)", fontsize=8)
+    ax.set_ylabel("y (m, robot frame; rows, downwards)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.set_title(title, fontsize=8.5, loc="left")
+
+
+def heightmap_figure(
+    color: np.ndarray, depth: np.ndarray, frame: Frame, path: PathLike, max_m: float = DEPTH_RANGE_M
+) -> Path:
+    """heightmap.png: the colour and depth heightmaps side by side on metric axes, the depth with
+    its colour bar (cm above the table; ``max_m`` and higher at the top colour)."""
+    plt = _plt()
+    fig, (a, b, bar) = plt.subplots(1, 3, figsize=(11, 5.0), gridspec_kw={"width_ratios": [1, 1, 0.05]})
+    a.imshow(color, extent=frame.extent(), interpolation="nearest")
+    _metric_axes(a, frame, f"colour heightmap, {frame.cells()}")
+    im = b.imshow(
+        depth * 100.0,
+        extent=frame.extent(),
+        cmap="viridis",
+        vmin=0.0,
+        vmax=max_m * 100.0,
+        interpolation="nearest",
+    )
+    _metric_axes(b, frame, f"depth heightmap: height above the table (max {100 * float(depth.max()):.1f} cm)")
+    fig.colorbar(im, cax=bar).set_label(
+        f"height above the table (cm; {100 * max_m:g} and higher: top colour)", fontsize=8
+    )
+    bar.tick_params(labelsize=7)
+    return save_figure(fig, path, dpi=100)
+
+
+def _draw_mark(ax: Any, m: Mark, frame: Frame) -> List[Any]:
+    """Draw the action of ``m`` on ``ax``; returns the legend handles (what each mark is)."""
+    from matplotlib.lines import Line2D
+
+    a = math.radians(m.angle_deg)
+    d = (math.cos(a), math.sin(a))  # (x, y): the rotation angle in the robot frame
+    x, y, z = m.target
+    style = "-" if m.chosen else "--"
+    handles = []
+    if m.primitive == "push":
+        end = (x + PUSH_LENGTH * d[0], y + PUSH_LENGTH * d[1])
+        ax.annotate(
+            "",
+            xy=end,
+            xytext=(x, y),
+            arrowprops={
+                "arrowstyle": "-|>",
+                "color": "white",
+                "lw": 2,
+                "linestyle": style,
+                "mutation_scale": 14,
+            },
+        )
+        what = f"push path: from the target {100 * PUSH_LENGTH:g} cm along {m.angle_deg:.1f} deg"
     else:
-        n = 0.045 / resolution  # the open jaw's half width
-        cv2.line(out, (int(round(col - dx * n)), int(round(row - dy * n))),
-                 (int(round(col + dx * n)), int(round(row + dy * n))), (255, 255, 255), 2)
-    cv2.circle(out, (col, row), 4, (255, 0, 0), -1)
-    return out
+        h = MAX_OPENING / 2
+        ax.plot(
+            [x - h * d[0], x + h * d[0]],
+            [y - h * d[1], y + h * d[1]],
+            color="white",
+            lw=2.5,
+            ls=style,
+            solid_capstyle="butt",
+        )
+        what = f"open jaws: {100 * MAX_OPENING:g} cm across the target, closing along {m.angle_deg:.1f} deg"
+    handles.append(Line2D([], [], color="white", lw=2.5, ls=style, label=what))
+    ax.plot([x], [y], "X", ms=12, mfc="#ff2fd0", mec="white", mew=1.0, zorder=4)
+    handles.append(
+        Line2D(
+            [],
+            [],
+            ls="none",
+            marker="X",
+            ms=10,
+            mfc="#ff2fd0",
+            mec="white",
+            label=f"{'robot target' if m.chosen else 'its target'} ({target_rule(m, frame)}): "
+            f"x {x:.3f} y {y:.3f} z {z:.4f} m",
+        )
+    )
+    cx, cy = frame.centre(*m.pixel)
+    ax.plot([cx], [cy], "o", ms=4.5, mfc="red", mec="white", mew=0.7, zorder=5)
+    handles.append(
+        Line2D(
+            [],
+            [],
+            ls="none",
+            marker="o",
+            ms=5,
+            mfc="red",
+            mec="white",
+            label=f"{'chosen' if m.chosen else 'best'} cell (row {m.pixel[0]}, col {m.pixel[1]}): "
+            f"centre x {cx:.3f} y {cy:.3f} m",
+        )
+    )
+    return handles
 
 
-def q_map_image(q: np.ndarray, color: np.ndarray, alpha: float = 0.6) -> np.ndarray:
-    """One (H, W) Q map as a heat map blended over the colour heightmap."""
-    heat = colorize(q, float(q.min()), float(q.max()))
-    return (alpha * heat + (1 - alpha) * color).astype(np.uint8)
+def target_rule(m: Mark, frame: Frame) -> str:
+    """How ``m.target`` was made, in words: which rule, and for edgeq's grasp whether it is the object's
+    centre or (no object the open jaws can take there) the cell itself."""
+    if m.rule == "vpg":
+        return "VPG's rule: the cell's corner" + (", VPG's safe z" if m.primitive == "push" else "")
+    if m.primitive == "push":
+        return "the cell's centre, VPG's safe z"
+    cx, cy = frame.centre(*m.pixel)
+    if abs(m.target[0] - cx) < 1e-9 and abs(m.target[1] - cy) < 1e-9:
+        return "the cell: no object the open jaws can take there"
+    return "the centre of the object under the cell"
 
 
-def colour_bar(height: int, vmin: float, vmax: float, width: int = 16, label_w: int = 70) -> np.ndarray:
-    """A vertical viridis bar (vmax at the top) with its top, middle and bottom values written beside it."""
-    cv2 = _cv2()
-    ramp = np.linspace(vmax, vmin, height)[:, None].repeat(width, axis=1)
-    bar = colorize(ramp, vmin, vmax)
-    panel = np.full((height, width + label_w, 3), 255, dtype=np.uint8)
-    panel[:, :width] = bar
-    for frac, value in ((0.0, vmax), (0.5, (vmin + vmax) / 2), (1.0, vmin)):
-        y = int(round(frac * (height - 1)))
-        cv2.line(panel, (width, y), (width + 4, y), (0, 0, 0), 1)
-        cv2.putText(panel, f"{value:.3g}", (width + 6, min(max(y + 4, 10), height - 3)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    return panel
+def q_figure(
+    panels: List[Dict[str, Any]],
+    color: np.ndarray,
+    frame: Frame,
+    vmin: float,
+    vmax: float,
+    path: PathLike,
+    alpha: float = 0.6,
+) -> Path:
+    """Q maps side by side (each ``{"q": (H, W), "title": str, "mark": Mark}``), blended over the
+    colour heightmap on metric axes, with ONE colour bar ``vmin .. vmax`` shared by every panel."""
+    plt = _plt()
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
 
-
-def captioned(img: np.ndarray, lines: List[str], vmin: float, vmax: float, scale: int = 2) -> np.ndarray:
-    """``img`` enlarged ``scale`` times, a colour bar of ``vmin .. vmax`` on its right, ``lines`` above it."""
-    cv2 = _cv2()
-    big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    body = np.concatenate([big, np.full((big.shape[0], 6, 3), 255, np.uint8), colour_bar(big.shape[0], vmin, vmax)], axis=1)
-    head = np.full((18 * len(lines) + 8, body.shape[1], 3), 255, dtype=np.uint8)
-    for i, line in enumerate(lines):
-        cv2.putText(head, line, (4, 18 * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return np.concatenate([head, body], axis=0)
+    n = len(panels)
+    fig, axes = plt.subplots(
+        1, n + 1, figsize=(5.6 * n + 0.9, 6.6), gridspec_kw={"width_ratios": [1] * n + [0.05]}
+    )
+    norm = Normalize(vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1e-9)
+    for ax, panel in zip(axes[:n], panels):
+        ax.imshow(color, extent=frame.extent(), interpolation="nearest")
+        ax.imshow(
+            panel["q"], extent=frame.extent(), cmap="viridis", norm=norm, alpha=alpha, interpolation="nearest"
+        )
+        _metric_axes(ax, frame, panel["title"])
+        handles = _draw_mark(ax, panel["mark"], frame)
+        (x0, x1), (y0, y1) = (frame.extent()[0], frame.extent()[1]), (frame.extent()[3], frame.extent()[2])
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y1, y0)
+        leg = ax.legend(
+            handles=handles,
+            loc="upper left",
+            bbox_to_anchor=(0.0, -0.1),
+            fontsize=7,
+            frameon=True,
+            facecolor="#4a4a4a",
+            edgecolor="none",
+            labelcolor="white",
+            borderaxespad=0.0,
+        )
+        leg.get_frame().set_alpha(1.0)
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), cax=axes[n])
+    bar.set_label(
+        "Q: one scale for the push and grasp maps (min .. max of both; q_push, q_grasp, decision.png)"
+        if n > 1 or panels[0].get("shared")
+        else "Q",
+        fontsize=8,
+    )
+    axes[n].tick_params(labelsize=7)
+    return save_figure(fig, path, dpi=100)
 
 
 def action_text(action: Any) -> str:
-    """The chosen action as one line: ``grasp at pixel (row 112, col 80), 45.0 deg, x -0.564 y 0.000 z 0.021 m, Q 0.734``."""
+    """The chosen action as one line: ``grasp at pixel (row 112, col 80), rotation 2 (45.0 deg),
+    x -0.564 y 0.000 z 0.0209 m, Q 0.734``."""
     x, y, z = (float(v) for v in action.position)
     q = getattr(action, "q", None)
-    return (f"{action.primitive} at pixel (row {action.pixel[0]}, col {action.pixel[1]}), rotation {action.rotation} "
-            f"({float(action.angle_deg):.1f} deg), x {x:.3f} y {y:.3f} z {z:.3f} m"
-            + (f", Q {float(q):.3f}" if q is not None else ""))
+    return (
+        f"{action.primitive} at pixel (row {action.pixel[0]}, col {action.pixel[1]}), "
+        f"rotation {action.rotation} "
+        f"({float(action.angle_deg):.1f} deg), x {x:.3f} y {y:.3f} z {z:.4f} m"
+        + (f", Q {float(q):.3f}" if q is not None else "")
+    )
 
 
-def save_views(env: Any, out_dir: PathLike, policy: Optional[Any] = None) -> Dict[str, Any]:
-    """Save scene.png, color.png, depth.png, heightmap.png (and with a policy that has
-    ``step`` and ``last_q``, q_push.png and q_grasp.png: each primitive's Q map at its best
-    rotation with a colour bar, its rotation and best Q, and the chosen action drawn) into
-    ``out_dir``. Returns the written paths by view name, and with a policy ``"action"``: the
-    chosen action as a dict (``text`` the line the command prints)."""
+def _hint_target(
+    name: str, row: int, col: int, angle_deg: float, depth: np.ndarray, spec: Any, frame: Frame, rule: str
+) -> Tuple[float, float, float]:
+    """Where the robot would go for the unchosen primitive's best cell, by the same position rule."""
+    from ..runtime.target import coarse_spacing, position_by_rule, vpg_position
+
+    if rule == "vpg":
+        return vpg_position(name, row, col, depth, frame.workspace, frame.resolution)
+    if spec is None:  # a policy without a model spec: the cell's centre at its height
+        x, y = frame.centre(row, col)
+        return (x, y, float(depth[row, col]) + frame.workspace[2][0])
+    cell_px = coarse_spacing(spec.pad_size, spec.output_size, spec.align_corners)
+    return position_by_rule(
+        rule, name, row, col, angle_deg, depth, frame.workspace, frame.resolution, cell_px
+    )
+
+
+def save_views(
+    env: Any, out_dir: PathLike, policy: Optional[Any] = None, position: str = "object"
+) -> Dict[str, Any]:
+    """Save scene.png, color.png, depth.png, heightmap.png (and with a policy that has ``step``
+    and ``last_q``: q_push.png, q_grasp.png and decision.png, each primitive's Q map at its best
+    rotation on one shared colour scale, with the chosen action and the robot's target drawn) into
+    ``out_dir``. ``position``: the position rule of the target (``"object"``, edgeq's; ``"vpg"``,
+    VPG's ``primitive_position``, :func:`edgeq.runtime.target.vpg_position`). Returns the written
+    paths by view name, and with a policy ``"action"``: the chosen action as a dict (``text`` the
+    line the command prints)."""
+    from ..runtime.target import check_position_rule, vpg_position
+
+    check_position_rule(position)
     out = Path(out_dir)
     color, depth = env.heightmap()
+    spec = getattr(policy, "spec", None)
+    ws, res = (spec.workspace, spec.resolution) if spec is not None else (env.workspace, env.resolution)
+    frame = Frame.of(ws, res, depth.shape)
     paths: Dict[str, Any] = {
         "scene": write_png(out / "scene.png", env.camera_image()),
         "color": write_png(out / "color.png", color),
         "depth": write_png(out / "depth.png", depth_image(depth)),
-        "heightmap": write_png(out / "heightmap.png", heightmap_pair(color, depth)),
+        "heightmap": heightmap_figure(color, depth, frame, out / "heightmap.png"),
     }
     if policy is None:
         return paths
     policy.reset()
     action = policy.step(color, depth)
+    if position == "vpg":  # the same as the runtime's own when it applies the rule; here for any runtime
+        action = replace(
+            action,
+            position=vpg_position(
+                action.primitive,
+                int(action.pixel[0]),
+                int(action.pixel[1]),
+                depth,
+                frame.workspace,
+                frame.resolution,
+            ),
+        )
     q = np.asarray(policy.last_q)  # (2 primitives, rotations, H, W)
     n_rot = q.shape[1]
-    chosen_q = float(q[0 if action.primitive == "push" else 1, action.rotation, action.pixel[0], action.pixel[1]])
+    chosen_q = float(
+        q[0 if action.primitive == "push" else 1, action.rotation, action.pixel[0], action.pixel[1]]
+    )
+    panels: List[Dict[str, Any]] = []
     for index, name in enumerate(("push", "grasp")):
-        k = int(np.unravel_index(int(np.argmax(q[index])), q[index].shape)[0])
-        if action.primitive == name:
-            k = int(action.rotation)
+        chosen = action.primitive == name
+        k = (
+            int(action.rotation)
+            if chosen
+            else int(np.unravel_index(int(np.argmax(q[index])), q[index].shape)[0])
+        )
         qmap = q[index, k]
-        img = q_map_image(qmap, color)
-        r, c = np.unravel_index(int(np.argmax(qmap)), qmap.shape)
-        if action.primitive == name:
-            img = draw_action(img, name, action.pixel, math.radians(float(action.angle_deg)), env.resolution)
-            state = f"CHOSEN: Q {chosen_q:.3f} at (row {action.pixel[0]}, col {action.pixel[1]})"
-        else:  # the best pixel of this primitive, as a hint
-            img = draw_action(img, name, (int(r), int(c)), 2 * math.pi * k / n_rot, env.resolution)
+        angle = 360.0 * k / n_rot
+        if chosen:
+            mark = Mark(
+                name,
+                (int(action.pixel[0]), int(action.pixel[1])),
+                float(action.angle_deg),
+                tuple(float(v) for v in action.position),
+                True,
+                position,
+            )  # type: ignore[arg-type]
+            state = f"CHOSEN, Q {chosen_q:.3f}"
+        else:
+            r, c = (int(v) for v in np.unravel_index(int(np.argmax(qmap)), qmap.shape))
+            mark = Mark(
+                name,
+                (r, c),
+                angle,
+                _hint_target(name, r, c, angle, depth, spec, frame, position),
+                False,
+                position,
+            )
             state = f"not chosen: best Q {float(qmap[r, c]):.3f} < {chosen_q:.3f} ({action.primitive})"
-        lines = [f"{name} Q, rotation {k} of {n_rot} ({360.0 * k / n_rot:.1f} deg), this rotation's range",
-                 state]
-        paths[f"q_{name}"] = write_png(out / f"q_{name}.png", captioned(img, lines, float(qmap.min()), float(qmap.max())))
+        best = ", its best" if not chosen else ""
+        title = f"{name} Q at rotation {k} of {n_rot} ({angle:.1f} deg{best})\n{state}"
+        panels.append({"q": qmap, "title": title, "mark": mark, "shared": True})
+    vmin = min(float(p["q"].min()) for p in panels)
+    vmax = max(float(p["q"].max()) for p in panels)
+    for p in panels:
+        paths[f"q_{p['mark'].primitive}"] = q_figure(
+            [p], color, frame, vmin, vmax, out / f"q_{p['mark'].primitive}.png"
+        )
+    paths["decision"] = q_figure(panels, color, frame, vmin, vmax, out / "decision.png")
     x, y, z = (float(v) for v in action.position)
-    paths["action"] = {"primitive": action.primitive, "rotation": int(action.rotation), "angle_deg": float(action.angle_deg),
-                       "pixel": [int(action.pixel[0]), int(action.pixel[1])], "position": [x, y, z], "q": chosen_q,
-                       "text": action_text(action).split(", Q ")[0] + f", Q {chosen_q:.3f}"}
+    other = panels[1 - action.primitive_index]["mark"]
+    paths["action"] = {
+        "primitive": action.primitive,
+        "rotation": int(action.rotation),
+        "angle_deg": float(action.angle_deg),
+        "pixel": [int(action.pixel[0]), int(action.pixel[1])],
+        "position": [x, y, z],
+        "position_rule": position,
+        "q": chosen_q,
+        "q_scale": [vmin, vmax],
+        "target": target_rule(panels[action.primitive_index]["mark"], frame),
+        "other": {
+            "primitive": other.primitive,
+            "rotation": int(round(other.angle_deg * n_rot / 360.0)),
+            "pixel": list(other.pixel),
+            "position": [float(v) for v in other.target],
+            "q": float(q[1 - action.primitive_index].max()),
+        },
+        "text": action_text(action).split(", Q ")[0]
+        + f", Q {chosen_q:.3f}; target: "
+        + target_rule(panels[action.primitive_index]["mark"], frame),
+    }
     return paths

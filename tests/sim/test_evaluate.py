@@ -163,10 +163,11 @@ def test_cli_sim_show_with_q_maps(run_cli: Any, model_path: Path, tmp_path: Path
     code, stdout, err = run_cli(["sim", "show", "--scenario", "cross", "--model", model_path,
                                  "--backend", "torch", "-o", tmp_path])
     assert code == 0, err
-    for name in ("scene", "color", "depth", "heightmap", "q_push", "q_grasp"):
+    for name in ("scene", "color", "depth", "heightmap", "q_push", "q_grasp", "decision"):
         img = cv2.imread(str(tmp_path / f"{name}.png"))
         assert img is not None and img.std() > 0, name
-    assert cv2.imread(str(tmp_path / "heightmap.png")).shape == (224, 452, 3)
+    assert cv2.imread(str(tmp_path / "color.png")).shape == (224, 224, 3)  # the raw heightmap, a pixel a cell
+    assert "target: " in stdout
     code, _, err = run_cli(["sim", "show", "--scenario", "cross", "--seed", "1", "-o", tmp_path])
     assert code == 2 and "give --scenario or --seed, not both" in err
 
