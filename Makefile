@@ -24,6 +24,15 @@ bench: export/fcn-160-4l.int8.onnx export/fcn-160-4l.u8.onnx  ## the shipped FCN
 		--backend openvino@export/fcn-160-4l.u8.onnx,openvino@export/fcn-160-4l.int8.onnx,ort-int8@export/fcn-160-4l.u8.onnx,ort-int8@export/fcn-160-4l.int8.onnx \
 		--steps 60 --per-round 3 --warmup 10 --steps-slow 1 --load 1 --json export/bench.json --plot export/bench.png
 
+.PHONY: wheel
+wheel:  ## the robot's wheel into dist/ (pip install dist/edgeq-*.whl there): built offline from a clean copy of the sources, as tests/test_robot_install.py does
+	rm -rf build/wheel-src && mkdir -p build/wheel-src dist
+	$(BIN)/python -c "import shutil; shutil.copytree('edgeq', 'build/wheel-src/edgeq', ignore=shutil.ignore_patterns('__pycache__', '*.pyc'))"
+	cp pyproject.toml README.md build/wheel-src/
+	$(BIN)/python -m pip wheel --no-deps --no-build-isolation --no-index --disable-pip-version-check -q -w dist build/wheel-src
+	rm -rf build/wheel-src
+	@ls -l dist/edgeq-*.whl
+
 export/fcn-160-4l.onnx: edgeq/zoo/fcn-160-4l.pt
 	$(BIN)/edgeq export $< -o $@
 
