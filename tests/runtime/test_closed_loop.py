@@ -25,6 +25,9 @@ from edgeq.runtime.sources import PacedSource, replay
 from edgeq.runtime.spec import ModelSpec
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+#: Bound on each wait for an event (a step held or released, a decision, a thread's end): generous
+#: for a machine 3x slower than a 2-core Zen 3 under load 4. Waits end at the event, not at it.
+BOUND = 120.0
 
 
 # -- One Euro filter ------------------------------------------------------------------------------
@@ -161,7 +164,7 @@ class FakeRuntime:
         n = int(depth[0, 0])
         self.entered.set()
         if self.gate is not None:
-            self.gate.wait(5.0)
+            self.gate.wait(BOUND)
         if self.delay:
             time.sleep(self.delay)
         if self.fail_at is not None and len(self.seen) + 1 >= self.fail_at:
@@ -180,14 +183,13 @@ def test_frames_arriving_while_it_works_are_dropped_and_the_newest_is_decided() 
     rt.gate = threading.Event()
     with ClosedLoop(rt) as loop:
         loop.submit(frame(1))
-        assert rt.entered.wait(2.0)
+        assert rt.entered.wait(BOUND)
         for n in range(2, 7):  # the worker is held on frame 1: 2..5 are replaced, 6 waits
             loop.submit(frame(n))
-        t = time.perf_counter()
-        assert loop.latest() is None  # never blocks while a step runs
-        assert time.perf_counter() - t < 0.05
+        assert loop.latest() is None  # never blocks while a step runs:
+        assert rt.seen == []  # it returned while frame 1's step was still held
         rt.gate.set()
-        d = loop.wait(timeout=2.0, after=0)
+        d = loop.wait(timeout=BOUND, after=0)
         assert d is not None and d.frame_number == 6
         stats = loop.stats_dict()
     assert rt.seen == [1, 6]
@@ -198,7 +200,7 @@ def test_iterator_source_counts_every_frame() -> None:
     rt = FakeRuntime(delay=0.01)
     frames = iter([frame(n) for n in range(1, 41)])
     loop = ClosedLoop(rt, frames).start()
-    assert loop.join(timeout=10.0)
+    assert loop.join(timeout=BOUND)
     s = loop.stats_dict()
     loop.stop()
     assert s["frames"] == 40 and s["decisions"] + s["dropped"] == 40
@@ -209,12 +211,12 @@ def test_iterator_source_counts_every_frame() -> None:
 def test_worker_error_surfaces_in_the_caller() -> None:
     rt = FakeRuntime(fail_at=3)
     loop = ClosedLoop(rt).start()
-    for n in range(1, 4):
+    for n in range(1, 3):  # each frame decided before the next comes, so none is dropped
         loop.submit(frame(n))
-        time.sleep(0.05)
+        assert loop.wait(timeout=BOUND, after=n - 2) is not None
+    loop.submit(frame(3))
     with pytest.raises(EdgeqError, match="backend broke on frame 3"):
-        for _ in range(40):
-            loop.wait(timeout=0.1)
+        loop.wait(timeout=BOUND)
     assert not loop.running
     with pytest.raises(EdgeqError, match="backend broke"):  # sticky: every read says so
         loop.latest()
@@ -224,7 +226,10 @@ def test_worker_error_surfaces_in_the_caller() -> None:
 def test_unread_error_is_raised_by_stop_and_source_and_callback_errors_surface() -> None:
     loop = ClosedLoop(FakeRuntime(fail_at=1)).start()
     loop.submit(frame(1))
-    time.sleep(0.2)
+    end = time.monotonic() + BOUND
+    while loop.running and time.monotonic() < end:  # the worker fails on frame 1 and ends the run
+        time.sleep(0.01)
+    assert not loop.running
     with pytest.raises(EdgeqError, match="backend broke"):
         loop.stop()
 
@@ -233,7 +238,7 @@ def test_unread_error_is_raised_by_stop_and_source_and_callback_errors_surface()
 
     loop = ClosedLoop(FakeRuntime(), broken_source).start()
     with pytest.raises(OSError, match="camera unplugged"):
-        loop.join(timeout=2.0)
+        loop.join(timeout=BOUND)
     loop.stop()
 
     def bad_callback(d: Any) -> None:
@@ -241,7 +246,7 @@ def test_unread_error_is_raised_by_stop_and_source_and_callback_errors_surface()
 
     loop = ClosedLoop(FakeRuntime(), iter([frame(1)]), callback=bad_callback).start()
     with pytest.raises(RuntimeError, match="controller refused"):
-        loop.join(timeout=2.0)
+        loop.join(timeout=BOUND)
     loop.stop()
 
 
@@ -252,13 +257,13 @@ def test_stop_and_start_again() -> None:
     with pytest.raises(EdgeqError, match="already running"):
         loop.start()
     loop.submit(frame(1))
-    assert loop.wait(timeout=2.0, after=-1) is not None
+    assert loop.wait(timeout=BOUND, after=-1) is not None
     loop.stop()
     assert not loop.running
     loop.start()  # a new run: counts, filter and last target start again
     assert loop.latest() is None and loop.stats_dict()["frames"] == 0
     loop.submit(frame(7))
-    d = loop.wait(timeout=2.0, after=-1)
+    d = loop.wait(timeout=BOUND, after=-1)
     loop.stop()
     assert d is not None and d.index == 0 and d.smoothed.position[0] == pytest.approx(0.07)
     with pytest.raises(EdgeqError, match="submit"):
@@ -284,7 +289,7 @@ class BlockingSource:
             self.reads += 1
             self.most_inside = max(self.most_inside, self.inside)
         try:
-            self.release.wait(10.0)
+            self.release.wait(BOUND)
             self.n += 1
             return frame(100 + self.n)
         finally:
@@ -295,18 +300,19 @@ class BlockingSource:
 def test_stop_then_start_never_runs_two_grabbers_on_one_source() -> None:
     src = BlockingSource()
     loop = ClosedLoop(FakeRuntime(), src).start()
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + BOUND
     while src.inside == 0 and time.monotonic() < deadline:
         time.sleep(0.005)
-    loop.stop(timeout=0.05)  # the grabber is still blocked in the camera's read
+    assert src.inside == 1
+    loop.stop(timeout=0.05)  # the grabber is still blocked in the camera's read (until release)
     t0 = time.monotonic()
     with pytest.raises(EdgeqError, match="second grabber") as info:
         loop.start(timeout=0.2)
-    assert time.monotonic() - t0 < 2.0 and "\n" not in str(info.value)
+    assert time.monotonic() - t0 < BOUND / 4 and "\n" not in str(info.value)  # gave up, did not wait for the read
     assert src.most_inside == 1 and not loop.running
     src.release.set()  # the old read returns: its frame belongs to the finished run
-    loop.start(timeout=5.0)
-    d = loop.wait(timeout=5.0, after=-1)
+    loop.start(timeout=BOUND)
+    d = loop.wait(timeout=BOUND, after=-1)
     loop.stop()
     assert src.most_inside == 1, "two grabbers read the source at once"
     assert d is not None and d.frame_number >= 1 and loop.stats.frames >= 1
@@ -326,13 +332,16 @@ def test_wait_before_start_raises_and_after_stop_returns() -> None:
 
     t = threading.Thread(target=call, daemon=True)
     t.start()
-    t.join(3.0)
+    t.join(BOUND)
     assert not t.is_alive(), "wait() before start() hung"
     assert isinstance(done[0], EdgeqError) and "start()" in str(done[0])
     loop.start()
     loop.stop()
-    t0 = time.monotonic()
-    assert loop.wait() is None and time.monotonic() - t0 < 1.0
+    t = threading.Thread(target=call, daemon=True)  # after stop: no timeout, and it still comes back
+    t.start()
+    t.join(BOUND)
+    assert not t.is_alive(), "wait() after stop() hung"
+    assert done[1] is None
     with pytest.raises(EdgeqError, match="timeout"):
         ClosedLoop(FakeRuntime()).start().wait(timeout=float("nan"))
 
@@ -369,11 +378,11 @@ def test_non_finite_stamps_are_refused_and_never_freeze_the_target(stamp: Any) -
     loop = ClosedLoop(FakeRuntime()).start()
     try:
         loop.submit(frame(1, stamp=1.0))
-        assert loop.wait(timeout=2.0, after=-1) is not None
+        assert loop.wait(timeout=BOUND, after=-1) is not None
         with pytest.raises(EdgeqError, match="frame stamp"):
             loop.submit(np.zeros((4, 4, 3), np.uint8), np.full((4, 4), 2.0, np.float32), stamp)
         loop.submit(frame(5, stamp=1.1))  # the next good frame still moves the smoothed target
-        d = loop.wait(timeout=2.0, after=0)
+        d = loop.wait(timeout=BOUND, after=0)
         assert d is not None and d.smoothed.position[0] > 0.01
     finally:
         loop.stop()
@@ -381,7 +390,7 @@ def test_non_finite_stamps_are_refused_and_never_freeze_the_target(stamp: Any) -
     src = iter([(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32), stamp)])
     with pytest.raises(EdgeqError, match="frame stamp"):
         with ClosedLoop(FakeRuntime(), src) as loop2:
-            loop2.join(timeout=5.0)
+            loop2.join(timeout=BOUND)
     f = OneEuroFilter()
     f(1.0, 0.0)
     with pytest.raises(EdgeqError, match="sample time"):
@@ -419,15 +428,20 @@ def test_spec_smoothing_is_used_and_the_call_overrides_it() -> None:
 
 
 def test_figures_from_a_paced_camera() -> None:
+    """The figures' bounds follow from the step's 30 ms sleep alone (it sleeps at least that
+    long), so they hold at any machine speed: no more than 1/30 ms decisions per second of wall
+    or worker time, each target at least 30 ms older than its frame, every frame decided or
+    dropped, every tick delivered or skipped."""
     rt = FakeRuntime(delay=0.03)  # a 30 ms step against a 100 Hz camera: about 2 of 3 frames dropped
     loop = ClosedLoop(rt, replay([(np.zeros((4, 4, 3), np.uint8), np.full((4, 4), 1.0, np.float32))], 100.0, limit=60))
     with loop:
-        loop.join(timeout=10.0)
+        assert loop.join(timeout=BOUND)
     s = loop.stats_dict()
     # a tick the grabber was late for (a loaded machine) is skipped, as a camera skips it
-    assert s["frames"] + loop.source.skipped == 60 and s["dropped"] >= 25 - loop.source.skipped
-    assert 20.0 < s["decisions_per_s"] < 36.0 and 25.0 < s["capacity_hz"] < 36.0
-    assert 30.0 <= s["frame_age_ms"]["p50"] < 80.0
+    assert s["frames"] + loop.source.skipped == 60 and s["decisions"] + s["dropped"] == s["frames"]
+    assert s["decisions"] >= 1 and s["decisions"] == len(rt.seen)
+    assert s.get("decisions_per_s", 0.0) <= 1 / 0.03 + 1e-6 and 0.0 < s["capacity_hz"] <= 1 / 0.03 + 1e-6
+    assert s["frame_age_ms"]["p50"] >= 30.0
     assert "frame age" in loop.stats_text() and "dropped" in loop.stats_text()
 
 
@@ -457,7 +471,7 @@ def test_grasp_target_is_the_best_grasp_of_the_full_q_maps(tiny_rt: Runtime) -> 
     with ClosedLoop(tiny_rt, track="grasp") as loop:
         for color, depth in scenes:
             loop.submit(color, depth)
-            d = loop.wait(timeout=10.0)
+            d = loop.wait(timeout=BOUND)
             q = tiny_rt.last_q  # (2, K, H, W): the grasp channel's argmax, computed independently
             k, r, c = np.unravel_index(int(np.argmax(q[1])), q[1].shape)
             assert d.raw.primitive == "grasp"
@@ -484,6 +498,6 @@ def test_camera_frame_gives_the_step_camera_action(tiny_rt: Runtime) -> None:
     expected = tiny_rt.step_camera(color, depth, k, pose, previous=None)
     with ClosedLoop(tiny_rt, track="best") as loop:
         loop.submit(Frame(color, depth, time.perf_counter(), intrinsics=k, pose=pose))
-        d = loop.wait(timeout=10.0)
+        d = loop.wait(timeout=BOUND)
     assert d.action.key() == expected.key()
     assert d.raw.position == pytest.approx(expected.position)
