@@ -18,9 +18,23 @@ def _state(pid: int) -> str:
         return f.read().rsplit(")", 1)[1].split()[0]
 
 
-def _gone(pid: int, within: float = 10.0) -> bool:
-    end = time.time() + within
-    while time.time() < end:
+#: Bound on each wait for a process event: generous for a machine 3x slower than a 2-core Zen 3
+#: under load 4; the waits end at the event.
+BOUND = 120.0
+
+
+def _until(cond, within: float = BOUND) -> bool:  # type: ignore[no-untyped-def]
+    end = time.monotonic() + within
+    while not cond():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _gone(pid: int, within: float = BOUND) -> bool:
+    end = time.monotonic() + within
+    while time.monotonic() < end:
         try:
             if _state(pid) in ("Z", "X"):
                 return True
@@ -32,16 +46,15 @@ def _gone(pid: int, within: float = 10.0) -> bool:
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs Linux /proc")
 def test_pause_resume_and_exit() -> None:
-    with Competitors(2, max_seconds=60) as comp:
+    with Competitors(2, max_seconds=600) as comp:
         pids = [p.pid for p in comp.procs]
         assert comp.alive() == 2
-        time.sleep(0.2)
-        assert all(_state(p) == "T" for p in pids)  # stopped until resumed
+        assert _until(lambda: all(_state(p) == "T" for p in pids))  # stopped until resumed
         comp.resume()
+        assert _until(lambda: all(_state(p) in ("R", "S") for p in pids))
         t0 = time.process_time()
         time.sleep(0.3)
-        assert all(_state(p) in ("R", "S") for p in pids)
-        assert time.process_time() - t0 < 0.2  # they burn their own CPU, not ours
+        assert time.process_time() - t0 < 0.2  # they burn their own CPU, not ours (ours: asleep)
         comp.pause()
     assert all(_gone(p) for p in pids)
 
@@ -50,12 +63,10 @@ def test_pause_resume_and_exit() -> None:
 def test_competitors_die_with_a_killed_parent(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pidfile = tmp_path / "pids"
     code = ("import sys, time\nfrom edgeq.bench.load import Competitors\n"
-            f"c = Competitors(1, max_seconds=60).__enter__()\nopen({str(pidfile)!r}, 'w').write(str(c.procs[0].pid))\n"
-            "time.sleep(60)\n")
+            f"c = Competitors(1, max_seconds=600).__enter__()\nopen({str(pidfile)!r}, 'w').write(str(c.procs[0].pid))\n"
+            "time.sleep(600)\n")
     parent = subprocess.Popen([sys.executable, "-c", code])
-    end = time.time() + 30
-    while not (pidfile.exists() and pidfile.read_text()) and time.time() < end:
-        time.sleep(0.05)
+    assert _until(lambda: pidfile.exists() and pidfile.read_text() != "" or parent.poll() is not None)
     child = int(pidfile.read_text())
     parent.kill()  # SIGKILL: no cleanup code runs in the parent
     parent.wait()
