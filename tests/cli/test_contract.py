@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from pathlib import Path
 
 import typer
@@ -83,9 +82,8 @@ def test_a_missing_backend_fails_before_any_work(run_cli, monkeypatch, tmp_path:
     from edgeq.runtime import backends
 
     monkeypatch.setattr(backends.BackendInfo, "why_not", lambda self: None if self.name.startswith("ort") else "tensorrt is not installed (pip install 'edgeq[tensorrt]')")
-    t0 = time.perf_counter()
     code, out, err = run_cli(["bench", FP32, "--backend", "ort-fp32,trt-int8", "--quantize", "--cache", tmp_path])
-    assert code == 2 and time.perf_counter() - t0 < 10
+    assert code == 2  # before any work: no stage line and an empty cache folder (below), whatever the machine's speed
     assert err.strip().splitlines()[-1].startswith("error: backend 'trt-int8' cannot start here: tensorrt is not installed")
     _no_stage(err)
     assert not list(tmp_path.iterdir())  # nothing was calibrated or exported
