@@ -262,6 +262,10 @@ def shown(value: Any, limit: int = 80) -> str:
     """``value`` (a path, a string) quoted for an error line: at most ``limit`` characters, its
     middle cut, bytes that are not UTF-8 shown as escapes (a name is never re-encoded into an error)."""
     text = os.fsdecode(value) if isinstance(value, (bytes, os.PathLike)) else str(value)
+    try:  # bytes of a name that are not UTF-8 (surrogate escapes) shown as \xff, as the bytes they are
+        text = os.fsencode(text).decode("utf-8", "backslashreplace")
+    except (UnicodeError, ValueError):
+        pass
     n = len(text)
     if n > 4 * limit:  # escape only what can be shown
         text = text[: 2 * limit] + text[-2 * limit:]
@@ -270,6 +274,20 @@ def shown(value: Any, limit: int = 80) -> str:
     if len(text) > limit:
         text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2):]} ({n:,} characters)"
     return f"'{text}'"
+
+
+def check_file_name(path: PathLike, what: str = "file") -> None:
+    """A path a library can be given: no NUL byte, and (where the library takes UTF-8 text, as
+    ONNX Runtime, OpenVINO and TensorRT do) a name that is valid UTF-8. One line naming the name,
+    so the user learns that the name was refused, not the file."""
+    text = os.fsdecode(path)
+    if "\x00" in text:
+        raise EdgeqError(f"{what} {shown(text)}: a path with a NUL byte cannot name a file; give a plain path")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise EdgeqError(f"{what} {shown(text)}: its name is not valid UTF-8, which the model libraries "
+                         "cannot open; rename the file (UTF-8 letters, digits, '-', '_', '.')") from None
 
 
 def open_regular(path: PathLike, where: Optional[str] = None) -> int:
@@ -283,6 +301,11 @@ def open_regular(path: PathLike, where: Optional[str] = None) -> int:
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as e:
+        with contextlib.suppress(OSError):  # a socket cannot be opened at all: say what it is
+            mode = os.stat(path).st_mode
+            kind = next((text for test, text in _KINDS if test(mode)), None)
+            if kind is not None:
+                raise EdgeqError(f"{where} is {kind}; expected a regular file") from None
         raise EdgeqError(f"cannot read {where}: {e.strerror or e}") from None
     try:
         mode = os.fstat(fd).st_mode

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
 from ..errors import EdgeqError, first_line
+from ..fileio import check_file_name
 from . import digest
 from .bounds import MAX_JSON_BYTES, json_text
 from .spec import ONNX_SPEC_KEY, ModelSpec, check_io
@@ -27,6 +28,7 @@ OUTPUT_NAME = "q"
 
 def _session(path: Path, optimize: bool = False) -> Any:
     """An ONNX Runtime CPU session on ``path`` (unoptimised: cheapest to build); one-line errors."""
+    check_file_name(path, "model file")  # a name ORT cannot take is not "not a loadable ONNX model"
     if not path.is_file():
         raise EdgeqError(f"model file '{path}' does not exist")
     try:

@@ -125,7 +125,19 @@ def boolean() -> Schema:
 
 def nullable(inner: Schema) -> Schema:
     """``null`` or what ``inner`` accepts."""
-    return Schema(f"null or {inner.what}", lambda v, key: None if v is None else inner.check(v, key))
+    what = f"null or {inner.what}"
+
+    def check(v: Any, key: str) -> Any:
+        if v is None:
+            return None
+        try:
+            return inner.check(v, key)
+        except RecordError as e:
+            if e.key == key:  # this value itself, not one inside it
+                raise RecordError(key, v, what) from None
+            raise
+
+    return Schema(what, check)
 
 
 def array(item: Schema, max_len: int, min_len: int = 0) -> Schema:

@@ -14,7 +14,7 @@ from edgeq.errors import EdgeqError
 from edgeq.runtime.camera import from_rgbd
 from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 
-from .test_heightmap import K, POSE, hand_heightmap, render, vpg_get_heightmap
+from .test_heightmap import POSE, K, hand_heightmap, render, vpg_get_heightmap
 
 
 def _marked(kinds: tuple) -> tuple:
