@@ -188,3 +188,25 @@ def test_measure_skips_a_row_that_raises_anything(model: Path) -> None:
 
     order, note = autotune.tuned_order(model, ROWS, None, {}, Make({"ort-int8": 1.0}))
     assert order == ROWS and "openvino (failed to start: RuntimeError: OpenVINO exploded on import)" in note
+
+
+def test_runtime_auto_with_a_fifo_as_its_cache_entry_starts(int8_path, tmp_path: Path,  # type: ignore[no-untyped-def]
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The real rows: Runtime(backend="auto") finds a FIFO where its entry should be, says so, measures."""
+    pytest.importorskip("openvino")
+    from edgeq import Runtime
+    from edgeq.runtime.backends import candidates
+
+    monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
+    rows = [i.name for i in candidates(int8_path) if i.name in autotune.MEASURED and i.available()]
+    path = autotune.record_path(autotune.cache_key(Path(int8_path), rows, None, {}))
+    path.parent.mkdir(parents=True)
+    os.mkfifo(path)
+    out: Dict[str, Any] = {}
+    t = threading.Thread(target=lambda: out.update(rt=Runtime(int8_path, backend="auto")), daemon=True)
+    t.start()
+    t.join(300)
+    assert not t.is_alive() and "rt" in out
+    text = out["rt"].describe()
+    assert "is a FIFO (named pipe)" in text and "ignored the cached entry" in text and "measured now" in text
