@@ -1,7 +1,8 @@
 """`edgeq sweep` on a local Ray with 2 CPUs: a 2-trial study of a tiny FCN end to end (its report
 against edgeq's own evaluate of the same model), a trial worker killed with SIGKILL and retried,
 the driver killed and the study resumed (finished trials kept), the study file's checks, and the
-one-line error without Ray. Ray's temp and session folders live in each study folder."""
+one-line error without Ray. Ray's temp and session folders live in each study folder. What a
+retry continues from is tested without Ray in test_trial_resume.py."""
 
 from __future__ import annotations
 
@@ -116,11 +117,19 @@ def test_report_command_and_a_second_study_never_overwrites(study: Dict[str, Any
     assert (out / "study.json").read_bytes() == before
 
 
-def _wait(cond: Any, what: str, timeout: float = 60.0) -> None:
-    end = time.monotonic() + timeout
+#: Bound on each wait for an event of the fault test below (a trial's progress under Ray): generous
+#: for a machine 3x slower than a 2-core Zen 3 under load 4; the waits end at the event, not at it.
+EVENT_BOUND_S = 600.0
+
+
+def _wait(cond: Any, what: str, driver: subprocess.Popen[bytes], log: Path) -> None:
+    """Poll ``cond`` until true; fail at once if the driver exited, or after EVENT_BOUND_S."""
+    end = time.monotonic() + EVENT_BOUND_S
     while not cond():
+        if driver.poll() is not None:
+            raise AssertionError(f"the driver exited ({driver.returncode}) before {what}:\n{log.read_text()[-3000:]}")
         if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
+            raise AssertionError(f"no {what} within {EVENT_BOUND_S:.0f} s:\n{log.read_text()[-3000:]}")
         time.sleep(0.05)
 
 
@@ -133,42 +142,57 @@ def _trial(out: Path, name: str) -> Dict[str, Any]:
         return {}
 
 
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (SIGSTOP), from /proc/PID/stat."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] == "T"
+
+
 def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, Any], run_cli: Any,
                                                              tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Trial s0's worker gets SIGKILL after its first checkpoint: Ray retries it from there. Then the
-    driver (and its embedded Ray) gets SIGKILL while s0 restarts; `--resume` keeps the finished
-    s1 and continues s0. s0's logs up to its resume point equal the uninterrupted s0 of the study
-    above (same seed and config)."""
+    """Trial s0's worker kills itself (SIGKILL) right after its report of the checkpoint at
+    iteration 4 returns, when Tune has registered that checkpoint (tests/sweep/fault_driver.py):
+    Ray retries it, handing it that checkpoint. The retry stops itself (SIGSTOP) after its first
+    report; once s1 is done the test kills the driver (and its embedded Ray) with SIGKILL;
+    `--resume` keeps the finished s1 and continues s0 from its iteration-4 state. s0's logs up to
+    there equal the uninterrupted s0 of the study above (same seed and config). Every fault
+    happens at a report, so the outcome does not depend on the machine's speed."""
     tmp_path = tmp_path_factory.mktemp("f")  # short: Ray's sockets live in STUDY/.ray (107-byte limit)
     path = _yaml(tmp_path / "fault.yaml", {
         "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 4}],
         "train": {k: v for k, v in TRAIN.items() if k != "iterations"},
         "resources": {"max-failures": 3}})
     out = tmp_path / "st"
-    log = open(tmp_path / "driver.log", "w")
-    driver = subprocess.Popen([sys.executable, "-m", "edgeq", "sweep", str(path), "-o", str(out)], cwd=str(tmp_path),
-                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     a, b = "fcn-80-3l-iterations-8-s0", "fcn-80-3l-iterations-4-s1"
+    log_path = tmp_path / "driver.log"
+    log = open(log_path, "w")
+    driver = subprocess.Popen([sys.executable, str(Path(__file__).with_name("fault_driver.py")), a,
+                               "sweep", str(path), "-o", str(out), "--no-progress"], cwd=str(tmp_path),
+                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        _wait(lambda: any((out / "tune" / a).glob("checkpoint_*/edgeq-checkpoint.json")) and _trial(out, a).get("attempts"),
-              "s0's first checkpoint, persisted by Tune")
-        os.kill(_trial(out, a)["attempts"][0]["pid"], signal.SIGKILL)  # the trial's Ray worker
-        _wait(lambda: _trial(out, b).get("status") == "done" and len(_trial(out, a).get("attempts", [])) == 2,
-              "s1 done and s0 retried")
+        _wait(lambda: _trial(out, b).get("status") == "done" and len(_trial(out, a).get("attempts", [])) == 2
+              and _stopped(_trial(out, a)["attempts"][1]["pid"]), "s1 done and s0's retry stopped", driver, log_path)
         assert _trial(out, a).get("status") != "done"
         os.killpg(driver.pid, signal.SIGKILL)  # the driver and the Ray it started
-        driver.wait(30)
+        driver.wait(EVENT_BOUND_S)
     finally:
         if driver.poll() is None:
             os.killpg(driver.pid, signal.SIGKILL)
-            driver.wait(30)
+            driver.wait(EVENT_BOUND_S)
         log.close()
-    with pytest.raises(ProcessLookupError):  # nothing of that Ray is left running
-        for _ in range(50):
+    end = time.monotonic() + EVENT_BOUND_S
+    with pytest.raises(ProcessLookupError):  # nothing of that Ray is left running (its processes are reaped)
+        while time.monotonic() < end:
             os.killpg(driver.pid, 0)
             time.sleep(0.1)
-    retried = _trial(out, a)["attempts"][1]
-    assert retried["resumed_from"] == 4 and retried["tune_checkpoint"] == 4  # Ray's retry, from the last checkpoint
+    first, retried = _trial(out, a)["attempts"]
+    assert first["resume_source"] is None  # a first start
+    # Ray's retry, handed the checkpoint Tune registered; the run folder holds the same iteration
+    assert (retried["tune_checkpoint"], retried["folder_checkpoint"], retried["resume_source"],
+            retried["resumed_from"]) == (4, 4, "folder", 4)
 
     code, stdout, err = run_cli(["sweep", path, "-o", out, "--resume", "--no-progress"])
     assert code == 0, stdout + err
@@ -176,11 +200,11 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
     ta, tb = _trial(out, a), _trial(out, b)
     assert len(tb["attempts"]) == 1 and tb["status"] == "done"  # the finished trial did not run again
     assert ta["status"] == "done" and len(ta["attempts"]) == 3 and ta["stages"]["train"]["iterations"] == 8
-    k = ta["attempts"][2]["resumed_from"]
-    assert k in (4, 8)
+    third = ta["attempts"][2]
+    assert third["resumed_from"] == 4 and third["tune_checkpoint"] in (None, 4)  # Tune's saved state may predate it
     ref, got = study["out"] / "trials" / "fcn-80-3l-s0", out / "trials" / a
     for name in ("executed-action", "reward-value", "predicted-value", "label-value", "is-exploit"):
-        assert np.array_equal(_log(got, name)[:k], _log(ref, name)[:k]), name
+        assert np.array_equal(_log(got, name)[:4], _log(ref, name)[:4]), name
     assert len(_log(got, "executed-action")) == 8
 
 
