@@ -25,15 +25,22 @@ def _f(v: Optional[float], fmt: str = ".1f") -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
-def _cells(r: BenchRow, with_load: bool) -> List[str]:
-    agree = "ref" if r.agreement_with is None else f"{100 * r.agreement:.0f}%" if r.agreement is not None else "-"
+def _is_ref(r: BenchRow, rows: List[BenchRow]) -> bool:
+    """The reference row: marked in the run; a JSON of an older edgeq: the first row."""
+    return r.reference or (not any(x.reference for x in rows) and r is rows[0])
+
+
+def _cells(r: BenchRow, with_load: bool, ref: bool = False) -> List[str]:
+    """One row's cells; the reference row (``ref``) reads ``ref`` in both ``x ref`` and ``agree``."""
+    agree = "ref" if ref else f"{100 * r.agreement:.0f}%" if r.agreement is not None else "-"
     ratio = r.ratio or {}
-    spread = f"{ratio['p25']:.2f}-{ratio['p75']:.2f}" if "p25" in ratio and ratio.get("n", 0) > 1 else "-"
+    spread = f"{ratio['p25']:.2f}-{ratio['p75']:.2f}" if "p25" in ratio and ratio.get("n", 0) > 1 and not ref else "-"
+    x_ref = "ref" if ref else _f(ratio.get("median"), ".2f")
     cells = [
         r.entry, f"{r.arch} {r.precision}", _steps(r), _f(r.median_ms, ".2f"), _f(r.p90_ms), _f(r.p99_ms),
         _f(r.min_ms), _f(r.iqr_ms, ".2f"), _f(r.tail, ".2f"), f"{r.hz:.2f}" if r.hz < 10 else f"{r.hz:.1f}",
         _f(r.cpu_ms), _f(r.step_per_network, ".2f"), _f(r.outside_ms, ".2f"),
-        _f(r.step_gmacs_per_s, ".0f"), _f(ratio.get("median"), ".2f"), spread, agree, _refine_cell(r),
+        _f(r.step_gmacs_per_s, ".0f"), x_ref, spread, agree, _refine_cell(r),
     ]
     if with_load:
         ld = r.loaded or {}
@@ -84,11 +91,17 @@ def format_table(report: BenchReport) -> str:
     """Fixed-width table: one row per backend, ratios to the reference, load and headline lines."""
     with_load = any(r.loaded for r in report.rows)
     header = list(COLUMNS) + (list(LOAD_COLUMNS) if with_load else [])
-    lines = _grid([header] + [_cells(r, with_load) for r in report.rows])
-    ref = next((r.ratio_to for r in report.rows if r.ratio_to), None)
+    rows = report.rows
+    lines = _grid([header] + [_cells(r, with_load, _is_ref(r, rows)) for r in rows])
+    ref = next(r for r in rows if _is_ref(r, rows))
     s = report.settings
-    lines.append(f"x ref: median step / {ref}'s, per round ({s.get('rounds')} interleaved rounds of "
-                 f"{s.get('per_round')} steps), IQR of those ratios; cpu ms: process CPU per step")
+    other = [r.entry for r in rows if r.agreement is None and not _is_ref(r, rows)]
+    slow = " (a slow row: ratio of medians)" if any(r.slow for r in rows) else ""
+    lines.append(f"ref: {ref.entry} (the first backend given), the one reference of x ref and agree. "
+                 f"x ref: median step / ref's, per round ({s.get('rounds')} interleaved rounds of "
+                 f"{s.get('per_round')} steps), IQR of those ratios{slow}; agree: same action as ref on the "
+                 f"same heightmaps" + (f" ('-': {', '.join(other)}, another architecture)" if other else "")
+                 + "; cpu ms: process CPU per step")
     h = report.extra.get("headline")
     if h and h.get("best"):
         parts = [f"best edgeq step {h['best']} {h['best_median_ms']:.2f} ms, step/network {h['best_step_per_network']:.2f}"]
@@ -110,6 +123,10 @@ def format_table(report: BenchReport) -> str:
     lines.append(load_line(report.machine, s) + f"; full steps on {s['heightmaps']}")
     if report.warning:
         lines.append(report.warning)
+    v = report.extra.get("verdict")
+    if v:
+        busy = " (a busy machine's figures: the ratio holds better than the ms)" if report.warning else ""
+        lines.append(v["text"] + busy)
     return "\n".join(lines)
 
 

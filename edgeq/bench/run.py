@@ -12,8 +12,14 @@ Each entry is a backend, optionally with options and its own zoo model
    competitors (:mod:`edgeq.bench.load`), so both phases see the same ambient load (slow
    backends run in the quiet phase only);
 4. ``summarise``: per backend median / p90 / p99 / min / IQR, CPU ms per step, the ratio to the
-   reference backend per round (with its spread), slowdown under load per round, decision
-   agreement with the first entry on the same model.
+   reference row per round (with its spread), slowdown under load per round, decision agreement
+   with the reference row (rows of another architecture: none);
+5. the verdict (:mod:`edgeq.bench.verdict`): which file and backend to deploy here, and why.
+
+The reference is ONE row, the first backend given (``--peers``: torch fp32, what a user writes
+without edgeq): ``x ref`` and ``agree`` of every row are against it. Before the timed steps, when
+they will take over a minute, ``log`` gets an estimate of their duration
+(:mod:`edgeq.bench.estimate`).
 
 The repeat rule is off so every backend sees the same decisions to make.
 """
@@ -28,8 +34,9 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError
-from ..runtime.backends import backend_info
+from ..runtime.backends import backend_info, check_threads
 from ..runtime.cpu import int8_class, isa_info
+from .estimate import LONG_S, probe
 from .load import Competitors, competitor_count
 from .prepare import DEFAULT_CACHE, PT, ModelFiles
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
@@ -73,7 +80,7 @@ class BenchRow:
     ratio: Dict[str, float]  # this row's median / the reference's, per round: spread
     ratio_to: Optional[str]
     loaded: Optional[Dict[str, Any]]  # under --load: median, p99, tail, slowdown spread
-    agreement: Optional[float]
+    agreement: Optional[float]  # same action as the reference row, share of the heightmaps
     agreement_with: Optional[str]
     options: Dict[str, Any] = field(default_factory=dict)
     actions: List[List[int]] = field(default_factory=list, repr=False)
@@ -82,6 +89,7 @@ class BenchRow:
     refine: Optional[Dict[str, Any]] = None
     steps_requested: Optional[int] = None  # --steps; fewer timed (steps < this) only by the slow rule
     slow: bool = False  # first step > slow_s: timed --steps-slow steps in the quiet phase only
+    reference: bool = False  # the one reference row of x ref and agree (the first backend given)
 
 
 @dataclass
@@ -111,6 +119,7 @@ class Entry:
     path: Path
     runtime: Any
     slow: bool = False
+    first_s: float = 0.0  # the first step's wall time, seconds
     next_scene: int = 0
     samples: Dict[str, List[Tuple[int, float, float, float]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
     actions: Dict[int, Tuple[int, int, int, int]] = field(default_factory=dict)
@@ -203,7 +212,8 @@ def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_sour
         t0 = time.perf_counter()
         e.actions[0] = rt.step(*scenes[0], previous=None).key()
         e.next_scene = 1
-        e.slow = time.perf_counter() - t0 > slow_s
+        e.first_s = time.perf_counter() - t0
+        e.slow = e.first_s > slow_s
         if e.slow:  # no warm-up to spare: the first step is a timed one
             total, inf = rt.timings("total")[-1], rt.timings("inference")[-1]
             e.samples["quiet"].append((0, total, inf, float("nan")))
@@ -211,15 +221,17 @@ def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_sour
     return out, files
 
 
-def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Optional[Progress]) -> None:
-    """Untimed steps of the fast entries (the first step already was one)."""
+def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Optional[Progress],
+            done: int = 1) -> None:
+    """Untimed steps of the fast entries (``done`` of the ``warmup`` were taken already)."""
     for e in entries:
         if e.slow:
             continue
-        for i in range(max(0, warmup - 1)):
-            e.runtime.step(*scenes[(e.next_scene + i) % len(scenes)], previous=None)
+        left = max(0, warmup - done)
+        for i in range(left):
+            e.runtime.step(*scenes[(e.next_scene + done - 1 + i) % len(scenes)], previous=None)
             if progress:
-                progress(f"warm {e.label}", i + 1, warmup - 1)
+                progress(f"warm {e.label}", i + 1, left)
         e.runtime.reset_stats()
 
 
@@ -285,8 +297,9 @@ def _loaded_figures(e: Entry, quiet: Summary) -> Optional[Dict[str, Any]]:
             {"n": 1, "median": s.median / quiet.median}}
 
 
-def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry], first: Optional[BenchRow]) -> BenchRow:
-    """The row of one entry: robust step statistics, ratios per round, load figures, agreement."""
+def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry]) -> BenchRow:
+    """The row of one entry: robust step statistics, ratios per round (to ``reference``), load
+    figures (agreement: :func:`_rows`, against the reference row)."""
     rt, q = e.runtime, e.samples["quiet"]
     tot = np.array([t for _, t, _, _ in q])
     inf = np.array([i for _, _, i, _ in q])
@@ -297,10 +310,6 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry], first: Op
     ratio: Dict[str, float] = {}
     if reference is not None:
         ratio = ratio_spread(_per_round_ratio(_round_medians(q), _round_medians(reference.samples["quiet"])))
-    agreement = None
-    if first is not None:
-        common = [j for j in e.actions if j < len(first.actions)]
-        agreement = float(np.mean([tuple(first.actions[j]) == e.actions[j] for j in common])) if common else None
     n_scenes = max(e.actions) + 1 if e.actions else 0
     return BenchRow(
         entry=e.label, backend=e.name, describe=rt.backend.describe(), model=files.label, arch=rt.spec.arch,
@@ -313,7 +322,7 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry], first: Op
         gmacs_per_s=macs / (med_inf / 1000.0) / 1e9 if macs else None,
         step_gmacs_per_s=macs / (s.median / 1000.0) / 1e9 if macs else None,
         ratio=ratio, ratio_to=reference.label if reference is not None else None,
-        loaded=_loaded_figures(e, s), agreement=agreement, agreement_with=first.entry if first is not None else None,
+        loaded=_loaded_figures(e, s), agreement=None, agreement_with=None,
         options=dict(e.options), actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
         refine=_refine_figures(e, s.median),
     )
@@ -368,10 +377,7 @@ def run_bench(
     ``refine_rows``: see :func:`prepare_entries` (``edgeq bench --refine-rows 0,4``)."""
     _check_args(model, arch, steps=steps, warmup=warmup, steps_slow=steps_slow, scenes=scenes,
                 per_round=per_round, seed=seed)
-    if threads is not None:  # the backends' range (edgeq.runtime.bounds), before any work
-        from ..runtime.bounds import MAX_THREADS, whole
-
-        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
+    check_threads(threads)  # the backends' one bound, before any work
     n_load = competitor_count(load)
     source = str(model if model is not None else arch)
     entries = parse_entries_full(backends, source)
@@ -388,22 +394,16 @@ def run_bench(
     runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,
                                   progress is not None, log, quantize, tuple(refine_rows))
     try:
-        warm_up(runs, heightmaps, warmup, progress)
+        plan = probe(runs, heightmaps, warmup, steps, steps_slow, n_load, int(machine["threads"]),
+                     int(machine["usable_cores"]))
+        if log and plan.seconds > LONG_S:
+            log(plan.line())
+        warm_up(runs, heightmaps, warmup, progress, done=2 if warmup >= 2 else 1)
         with Competitors(n_load) as comp:
             rounds = measure_rounds(runs, heightmaps, steps, per_round, steps_slow, comp if n_load else None, progress)
         machine["load_end"] = load_now()
-        fast = [e for e in runs if not e.slow] or runs
-        reference = min(fast, key=lambda e: float(np.median([t for _, t, _, _ in e.samples["quiet"]])))
-        rows: List[BenchRow] = []
-        first_of: Dict[str, BenchRow] = {}
-        for e in runs:
-            row = summarise(e, files[e.source], reference if not e.slow else None, first_of.get(e.source))
-            if e.slow:  # its single steps fall in some rounds only: ratio of medians instead
-                ref_med = float(np.median([t for _, t, _, _ in reference.samples["quiet"]]))
-                row.ratio, row.ratio_to = {"n": 1, "median": row.median_ms / ref_med}, reference.label
-            row.slow, row.steps_requested = e.slow, steps
-            rows.append(row)
-            first_of.setdefault(e.source, row)
+        rows = _rows(runs, files, steps)
+        verdict = _verdict(runs, rows)
     finally:
         for e in runs:
             e.runtime.close()
@@ -411,6 +411,37 @@ def run_bench(
                 "backends": [_entry_label(n, s, o, "") for n, s, o in entries], "steps": steps,
                 "per_round": per_round, "rounds": rounds, "warmup": warmup, "steps_slow": steps_slow,
                 "slow_s": slow_s, "threads": threads, "load": n_load, "seed": seed, "scenes": scenes, "quantize": quantize,
-                "refine_rows": list(refine_rows),
+                "refine_rows": list(refine_rows), "reference": rows[0].entry, "estimate": plan.to_dict(),
                 "heightmaps": f"edgeq.data.synth seed {seed}, {scenes} scenes"}
-    return BenchReport(rows, settings, machine)
+    return BenchReport(rows, settings, machine, extra={"verdict": verdict} if verdict else {})
+
+
+def _median(e: Entry) -> float:
+    return float(np.median([t for _, t, _, _ in e.samples["quiet"]]))
+
+
+def _rows(runs: List[Entry], files: Dict[str, ModelFiles], steps: int) -> List[BenchRow]:
+    """One row per entry, against ONE reference: the first entry (ratios per round; a slow row or
+    a slow reference: the ratio of medians; agreement on rows of the reference's architecture,
+    whatever their file or precision: another architecture, e.g. VPG's net, decides otherwise)."""
+    ref = runs[0]
+    rows: List[BenchRow] = []
+    for e in runs:
+        per_round = not e.slow and not ref.slow
+        row = summarise(e, files[e.source], ref if per_round else None)
+        if not per_round:  # single steps in some rounds only
+            row.ratio, row.ratio_to = {"n": 1, "median": row.median_ms / _median(ref)}, ref.label
+        if e is not ref and e.runtime.spec.arch == ref.runtime.spec.arch:  # an INT8 file of it too
+            common = [j for j in e.actions if j in ref.actions]
+            same = [ref.actions[j] == e.actions[j] for j in common]
+            row.agreement = float(np.mean(same)) if common else None
+            row.agreement_with = ref.label
+        row.slow, row.steps_requested, row.reference = e.slow, steps, e is ref
+        rows.append(row)
+    return rows
+
+
+def _verdict(runs: List[Entry], rows: List[BenchRow]) -> Optional[Dict[str, Any]]:
+    from .verdict import verdict
+
+    return verdict(rows, [_round_medians(e.samples["quiet"]) for e in runs], rows[0])

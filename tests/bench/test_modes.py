@@ -50,7 +50,8 @@ def test_interleaved_rounds_and_load(tmp_path: Path) -> None:
     a, b = rep.rows
     assert rep.settings["rounds"] == 3 and rep.settings["load"] == 1
     assert a.steps == b.steps == 6 and a.loaded["steps"] == b.loaded["steps"] == 6
-    ref = min(rep.rows, key=lambda r: r.median_ms)
+    ref = rep.rows[0]  # the one reference row: the first backend given
+    assert ref.reference and not b.reference
     assert ref.ratio["median"] == 1.0 and ref.ratio["n"] == 3  # the reference against itself, per round
     assert a.ratio_to == b.ratio_to == ref.entry
     assert a.loaded["slowdown"]["n"] == 3 and a.loaded["tail"] == pytest.approx(a.loaded["p99_ms"] / a.loaded["median_ms"])
