@@ -98,15 +98,16 @@ class CalibrationOptions:
             raise EdgeqError(f"--min-top1 {self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)")
         if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
             raise EdgeqError(f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)")
-        from ..runtime.refine import parse_refine
+        from ..runtime.refine import parse_request
 
-        word, _ = parse_refine(self.refine, 64)  # the file's K is checked again in check_inputs
+        word = parse_request(self.refine, 64).word  # the file's K is checked again in check_inputs
         from ..runtime.refine import conformal_index
 
         cov = self.refine_coverage
         conformal_index(1, float(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else cov)
-        if word == "adaptive":
-            raise EdgeqError("--refine adaptive is what auto writes; give auto, 0 (no float twin) or a number of rotations")
+        if word in ("adaptive", "cells", "twin"):
+            raise EdgeqError(f"--refine {word} is not a calibration choice: auto writes both rules (cells where the "
+                             "network allows, and rotations); give auto, 0 (no float twin) or a number of rotations")
         if self.gated and self.heldout == 0:
             raise EdgeqError("--min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0")
 
@@ -145,11 +146,20 @@ class CalibrationResult:
         ]
         r = self.info.get("refine")
         if r:
-            how = (f"adaptive: the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
-                   f"(gap and rank of the fp32-best rotation on {r['bound_states']} held-out states, "
-                   f"conformal at {100 * r['coverage']:.1f} %)"
-                   if r["default"] == "adaptive" else f"the {r['default_k']} best rotations")
+            c = r.get("cells")
+            if r["default"] == "cells" and c:
+                scenes = f" from {c['scenes']} scenes" if c.get("scenes") else ""
+                how = (f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} best "
+                       f"rotations (pixel gap of the fp32 decision on {c['states']} held-out states{scenes}, "
+                       f"conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})")
+            elif r["default"] == "adaptive":
+                how = (f"the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
+                       f"(on {r['bound_states']} held-out states, conformal at {100 * r['coverage']:.1f} %)")
+            else:
+                how = f"the {r['default_k']} best rotations"
             lines.append(f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)")
+            if r.get("cells_refused"):
+                lines.append(f"cells rule: none ({r['cells_refused']})")
         if self.modes:
             from .fidelity import modes_lines
 
@@ -220,9 +230,9 @@ def check_inputs(model: Path, output: Optional[Union[str, Path]], options: Calib
         raise EdgeqError(f"output '{out}' must end in .onnx")
     if out.resolve() == model.resolve():
         raise EdgeqError(f"output '{out}' would overwrite the input model; choose another path")
-    from ..runtime.refine import parse_refine
+    from ..runtime.refine import parse_request
 
-    parse_refine(options.refine, spec.num_rotations)
+    parse_request(options.refine, spec.num_rotations)
     if refine_on(options):
         twin_copy(model, out, check_only=True)
     return spec, info, out
@@ -257,41 +267,98 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     return dest
 
 
-def refine_info(model: Path, options: CalibrationOptions, measured: Optional[List[Tuple[float, int]]],
-                spec: ModelSpec) -> Dict[str, Any]:
-    """The ``refine`` entry of an INT8 file: its float twin (name, sha256) and the adaptive rule
-    measured on the held-out states: the bound (largest rotation gap) and the largest number of
-    rotations (one beyond the worst rank of the fp32-best rotation); without held-out states the
-    file's default is the 4 best rotations."""
-    from ..runtime.refine import bound_from_gaps, cap_from_ranks, parse_refine
+def refine_info(model: Path, options: CalibrationOptions, measured: Optional[List[Dict[str, Any]]],
+                spec: ModelSpec, cells: Optional[Tuple[Path, Any]] = None, held_meta: Optional[Dict[str, Any]] = None,
+                reports: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """The ``refine`` entry of an INT8 file (format 2, :mod:`edgeq.runtime.refine.twin`): its float
+    twin (name, sha256); the cells rule (its cells graph, the pixel bound and rotation cap fitted
+    on the held-out policy states at ``--refine-coverage``, their number and scenes) where the
+    network's receptive field is local; the whole-rotation rule; the file's default mode."""
+    from ..runtime.refine import bound_from_gaps, cap_from_ranks, parse_request
 
-    word, k = parse_refine(options.refine, spec.num_rotations)
-    entry: Dict[str, Any] = {"float_model": model.name, "float_sha256": file_sha256(model)}
+    request = parse_request(options.refine, spec.num_rotations)
+    entry: Dict[str, Any] = {"format": 2, "float_model": model.name, "float_sha256": file_sha256(model)}
+    cov = float(options.refine_coverage)
     if measured:
-        g = np.asarray([m[0] for m in measured], dtype=np.float64)
-        ranks = [m[1] for m in measured]
-        cov = float(options.refine_coverage)
+        g = np.asarray([m["gap"] for m in measured], dtype=np.float64)
+        ranks = [m["rank"] for m in measured]
         entry.update(bound=bound_from_gaps(g, cov), max_rotations=cap_from_ranks(ranks, spec.num_rotations, cov),
                      coverage=cov, bound_states=int(g.size), gap_max=float(g.max()), rank_max=int(max(ranks)),
-                     gap_p50=float(np.percentile(g, 50)), gap_p95=float(np.percentile(g, 95)),
-                     gap_p99=float(np.percentile(g, 99)))
-    if word == "fixed" or not measured:
-        entry.update(default="fixed", default_k=k or 4)
+                     gap_p50=float(np.percentile(g, 50)), gap_p95=float(np.percentile(g, 95)))
+        if cells is not None:
+            pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
+            c: Dict[str, Any] = {"model": cells[0].name, "sha256": file_sha256(cells[0]),
+                                 "block": int(cells[1].block), "bound": bound_from_gaps(pg, cov),
+                                 "cap": cap_from_ranks(ranks, spec.num_rotations, cov), "coverage": cov,
+                                 "states": int(pg.size), "pixel_gap_p50": float(np.percentile(pg, 50)),
+                                 "pixel_gap_p95": float(np.percentile(pg, 95)), "pixel_gap_max": float(pg.max())}
+            scenes = (held_meta or {}).get("scenes")
+            if isinstance(scenes, int) and not isinstance(scenes, bool) and scenes >= 1:
+                c["scenes"] = scenes
+            rep = (reports or {}).get("cells")
+            if rep is not None:
+                c["float_work_mean"] = float(rep.float_work_mean)
+                c["windows_mean"] = float(rep.float_work_mean / max(cells[1].block_cost, 1e-9))
+            entry["cells"] = c
+    if request.word == "fixed" or not measured:
+        entry.update(default="fixed", default_k=request.k or 4)
     else:
-        entry.update(default="adaptive")
+        entry.update(default="cells" if "cells" in entry else "adaptive", default_k=4)
     return entry
+
+
+def cells_model(model: Path, spec: ModelSpec, workdir: Path) -> Tuple[Optional[Tuple[Path, Any]], str]:
+    """The twin's cells graph in ``workdir`` and its geometry; (None, why) when the network's
+    receptive field cannot be derived (whole-rotation re-scoring only)."""
+    from ..export.cells import write_cells_model
+
+    path = workdir / f"{model.stem}.cells.onnx"
+    try:
+        geo = write_cells_model(model, path, spec.input_size, file_sha256(model))
+    except EdgeqError as e:
+        return None, str(e)
+    return (path, geo), ""
+
+
+def cells_copy(made: Path, output: Path) -> Path:
+    """Put the cells graph beside the INT8 file (same content there already: nothing to do; an
+    older cells graph of that name: replaced; any other file: refused, never overwritten)."""
+    dest = output.parent / made.name
+    if dest.exists():
+        if dest.is_file() and file_sha256(dest) == file_sha256(made):
+            return dest
+        from ..runtime.onnx_meta import read_metadata_map
+
+        try:
+            kind = json.loads(read_metadata_map(dest).get("edgeq.info", "{}")).get("kind")
+        except (EdgeqError, ValueError):
+            kind = None
+        if kind != "cells":
+            raise EdgeqError(f"'{dest}' exists and is not an edgeq cells graph; the INT8 file's cells graph goes there "
+                             "under that name: choose another output folder, or --refine 0")
+    with atomic_path(dest) as tmp:
+        tmp.write_bytes(made.read_bytes())
+    return dest
 
 
 def calibration_states(data: Any, model: Path, spec: ModelSpec, options: CalibrationOptions,
                        progress: bool) -> Tuple[States, Optional[States]]:
-    """Step 2: (calibration, held-out) heightmaps. ``sim``: disjoint rollout streams of the fp32
-    model; a folder or synthetic set: a seeded random split of one source."""
+    """Step 2: (calibration, held-out) heightmaps. ``sim``: policy states of the fp32 model from
+    disjoint scene sets (:func:`edgeq.data.policy_states.scene_states`); a folder or synthetic
+    set: a seeded random split of one source."""
     if isinstance(data, (str, Path)) and str(data) == "sim":
-        from ..data.policy_states import calibration_and_heldout
+        from ..data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, scene_states
 
-        calib, held = calibration_and_heldout(model, options.images, options.heldout, options.seed, progress=progress)
-        if calib is None:  # options.check() refuses images < 1; kept for callers that skip it
+        if options.images < 1:  # options.check() refuses it; kept for callers that skip it
             raise EdgeqError(f"--images {options.images} must be >= 1")
+        # calibration: whole episodes of independent scenes; held-out (the refine bound's states):
+        # at most HELDOUT_PER_SCENE per scene, with the fp32 outputs the rollout computed (the reference)
+        calib = scene_states(model, options.images, options.seed, None, progress=progress)
+        held = (scene_states(model, options.heldout, options.seed + HELDOUT_OFFSET, HELDOUT_PER_SCENE,
+                             progress=progress, keep_outputs=True) if options.heldout > 0 else None)
+        if held is not None and refine_on(options):  # every table of these states says so
+            held.description += ("; the file's refine bound is fitted on these states (its adaptive rows: "
+                                 "each half judged with the bound of the other half)")
         held_states = (held, list(range(len(held)))) if held is not None else None
         return (calib, list(range(len(calib)))), held_states
     source = resolve_source(data, spec, options.images + options.heldout, options.seed)
@@ -336,10 +403,18 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
         "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym", "reduce_range": options.reduce_range,
         "int8_class": int8_class(), "data": calib[0].description, "excluded_nodes": excluded,
         "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
+        "heldout_states": state_set(held[0], held[1]) if held else None,
         "quantize_nodes": n_q, "dequantize_nodes": n_dq,
         "onnxruntime": _ort_version(), "fp32_sha256": file_sha256(model),
     }
     return new_info
+
+
+def state_set(source: Any, indices: Sequence[int]) -> Dict[str, Any]:
+    """:func:`edgeq.quant.reference_cache.state_set`: the held-out states the bound is fitted on."""
+    from .reference_cache import state_set as _state_set
+
+    return _state_set(source, indices)
 
 
 def set_metadata(proto: onnx.ModelProto, spec: ModelSpec, info: Dict[str, Any]) -> None:
@@ -369,15 +444,17 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
 
 
 def measure_modes(model: Path, candidate: Path, held: States, progress: bool, label: str,
-                  backend_b: Optional[str] = None, coverage: float = 0.99) -> Tuple[Dict[str, Any], List[Tuple[float, int]]]:
-    """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states, plain and
-    refined (:meth:`edgeq.quant.fidelity.Reference.modes`), and the states' rotation gaps."""
+                  backend_b: Optional[str] = None, coverage: float = 0.99,
+                  cells: Any = None) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
+    """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states in every refine
+    mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted), and what each state
+    measures for the bounds."""
     from .fidelity import Reference, Side
 
     a, b = Side(model), Side(candidate, backend_b)
     try:
         ref = Reference(a, held[0], held[1], progress)
-        return ref.modes(b, label, b.backend_name, progress=progress, coverage=coverage)
+        return ref.modes(b, label, b.backend_name, progress=progress, coverage=coverage, cells=cells)
     finally:
         a.close()
         b.close()
@@ -413,18 +490,28 @@ def calibrate(
         proto = onnx.load(str(qdq))
         new_info = calibration_info(model, info, proto, calib, held, options, excluded)
         report, reports, gaps = None, {}, None
+        cells, cells_why = (None, "")
+        if refine_on(options):
+            cells, cells_why = cells_model(model, spec, Path(tmpdir))
         if held is not None:
             set_metadata(proto, spec, new_info)
             onnx.save(proto, str(qdq))
-            reports, gaps = measure_modes(model, qdq, held, progress, str(output), coverage=options.refine_coverage)
+            reports, gaps = measure_modes(model, qdq, held, progress, str(output), coverage=options.refine_coverage,
+                                          cells=cells[1] if cells is not None else None)
             report = reports["int8"]
             new_info["fidelity"] = report.summary()
         if refine_on(options):
-            new_info["refine"] = refine_info(model, options, gaps, spec)
+            meta = getattr(held[0], "meta", None) if held is not None else None
+            new_info["refine"] = refine_info(model, options, gaps, spec, cells, meta if isinstance(meta, dict) else None,
+                                             reports)
+            if cells is None:
+                new_info["refine"]["cells_refused"] = cells_why[:300]
             if reports:
                 new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
-                default = "refine adaptive" if new_info["refine"]["default"] == "adaptive" else f"refine k={new_info['refine']['default_k']}"
-                report = reports.get(default, report)
+                default = new_info["refine"]["default"]
+                label = {"cells": "cells", "adaptive": "rotations adaptive"}.get(
+                    default, f"rotations k={new_info['refine']['default_k']}")
+                report = reports.get(label, report)
         if report is not None:
             gate = fidelity_gate(report, options)
             if gate is not None:
@@ -432,6 +519,8 @@ def calibrate(
                 new_info["fidelity_gate"] = gate
         if refine_on(options):
             twin_copy(model, output)
+            if cells is not None and "cells" in new_info["refine"]:
+                cells_copy(cells[0], output)
     write_model(proto, spec, new_info, output)
     forget_ranges(output)
     result = CalibrationResult(output, spec, new_info, time.perf_counter() - t0, report)

@@ -43,7 +43,6 @@ from ..runtime.spec import ModelSpec
 from .stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 
 NEAR_PX = 2.0
-_NO_BATCH = np.empty(0, dtype=np.float32)  # Reference.modes: the twin's maps are cached, nothing to feed
 CONTRACT = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
 Key = Tuple[int, int, int, int]
 
@@ -62,8 +61,9 @@ class StateStats:
     abs_sum: float
     rel_mean: float
     cells: int
-    rescored: int = 0  # rotations the float twin re-scored (refined modes)
+    rescored: int = 0  # rotations the float twin touched (refined modes)
     gap: float = 0.0  # INT8 best minus the INT8 score of A's best rotation (Q units)
+    float_work: float = 0.0  # rotation-equivalents of float work in this step (refined modes)
 
 
 @dataclass(frozen=True)
@@ -90,15 +90,18 @@ class FidelityReport:
     by_margin: List[Dict[str, Any]] = field(default_factory=list)  # margin bin -> n, top1, near, regret
     backend_a: str = ""
     backend_b: str = ""
-    mode: str = "int8"  # int8 (plain) | refine k=N | refine adaptive
-    rescored_mean: float = 0.0  # rotations re-scored by the float twin per step (refined modes)
+    mode: str = "int8"  # a refine Mode label: int8 | cells | rotations k=N | rotations adaptive | fp32 twin
+    rescored_mean: float = 0.0  # rotations the float twin touched per step (refined modes)
     rescored_max: int = 0
+    float_work_mean: float = 0.0  # rotation-equivalents of float work per step (refined modes)
+    float_work_max: float = 0.0
     cpu: str = ""  # the CPU and its int8 class the figures were measured on
     others: List[Dict[str, Any]] = field(default_factory=list)  # the same states in the other modes (summaries)
 
     def describe(self) -> str:
         lo, hi = self.top1_ci
-        mode = "" if self.mode == "int8" else f" [{self.mode}: {self.rescored_mean:.2f} rotations re-scored on average, max {self.rescored_max}]"
+        mode = "" if self.mode == "int8" else (f" [{self.mode}: float work {self.float_work_mean:.2f} "
+                                               f"rotation-equivalents per step, max {self.float_work_max:.2f}]")
         lines = [
             f"decision fidelity of {Path(self.b).name} ({self.backend_b}){mode} vs {Path(self.a).name} ({self.backend_a}) "
             f"on {self.images} held-out heightmaps ({self.source}){' on ' + self.cpu if self.cpu else ''}:",
@@ -122,7 +125,7 @@ class FidelityReport:
     def summary(self) -> Dict[str, Any]:
         """The headline figures (what an INT8 file keeps in its metadata)."""
         keys = ("images", "top1", "near", "regret_p95", "regret_p99", "regret_max", "source", "mode",
-                "rescored_mean", "rescored_max", "cpu")
+                "rescored_mean", "rescored_max", "float_work_mean", "float_work_max", "cpu")
         return {k: getattr(self, k) for k in keys}
 
     def to_dict(self) -> Dict[str, Any]:
@@ -130,11 +133,13 @@ class FidelityReport:
 
 
 def modes_lines(summaries: Sequence[Dict[str, Any]]) -> List[str]:
-    """The table of one INT8 file's modes (plain, k, adaptive): top-1, near, regret p99, re-scored."""
-    lines = [f"{'mode':<18}{'top-1':>8}{'near':>8}{'regret p99':>12}{'re-scored':>11}"]
+    """The table of one INT8 file's modes: top-1, near, regret p99, and the float work per step
+    in rotation-equivalents (one = one rotation's fp32 pass; the fp32 twin alone costs K)."""
+    lines = [f"{'mode':<20}{'top-1':>8}{'near':>8}{'regret p99':>12}{'float work (rot-eq)':>22}"]
     for o in summaries:
-        lines.append(f"{o['mode']:<18}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
-                     f"{o['rescored_mean']:8.2f}/{o['rescored_max']:<2}")
+        fw = f"{o.get('float_work_mean', 0.0):.2f} (max {o.get('float_work_max', 0.0):.2f})"
+        lines.append(f"{o['mode']:<20}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
+                     f"{fw:>22}")
     return lines
 
 
@@ -227,15 +232,43 @@ def state_stats(post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b:
 class Reference:
     """Model A's decisions on a fixed list of heightmaps, computed once, to compare many B's against."""
 
-    def __init__(self, side: Side, source: Any, indices: Sequence[int], progress: bool = False) -> None:
-        from ..progress import progress_bar
+    def __init__(self, side: Side, source: Any, indices: Sequence[int], progress: bool = False,
+                 cache_dir: Union[None, str, Path, bool] = None) -> None:
+        """A's outputs come from the rollout that made the states when it kept them, else from
+        the reference cache (:mod:`edgeq.quant.reference_cache`; ``cache_dir`` None: the
+        ``policy-states`` folder beside A, False: no cache), else they are computed (and cached)."""
+        from ..progress import note, progress_bar
+        from . import reference_cache
 
         self.side, self.source, self.indices = side, source, [int(i) for i in indices]
         self.spec: ModelSpec = side.spec
         self.pre, self.post = Preprocessor(self.spec), Postprocessor(self.spec)
         self.decisions: List[Tuple[np.ndarray, Key]] = []
         self.nets: List[np.ndarray] = []  # A's network output per heightmap (the float twin's maps)
-        with progress_bar(f"reference decisions ({side.backend_name})", len(self.indices), progress) as advance:
+        #: where A's outputs came from: "rollout", the cache file, or "" (computed by this Reference)
+        self.reused = ""
+        n, label = len(self.indices), f"reference decisions ({side.backend_name})"
+        K, o = self.spec.num_rotations, self.spec.output_size
+        nets = reference_cache.outputs_of(source, self.indices, side.path, side.backend_name)
+        key = path = None
+        if nets is not None:
+            self.reused = "rollout"
+        elif cache_dir is not False:
+            digest = reference_cache.states_digest(source, self.indices, self.spec.heightmap_size)
+            key = reference_cache.reference_key(side.path, side.backend_name, self.spec, digest)
+            path = reference_cache.cache_path(side.path, key, None if cache_dir is None else cache_dir)
+            nets = reference_cache.load(path, key, n, (K, 2, o, o))
+            self.reused = str(path) if nets is not None else ""
+        if nets is not None:
+            if progress:
+                where = "the rollout that made the states" if self.reused == "rollout" else f"cache {path}"
+                note(f"{label}: {n} from {where}, not computed again")
+            for j, i in enumerate(self.indices):
+                act, coarse = self.post.decide(nets[j], self._depth(i))
+                self.decisions.append((coarse, act.key()))
+                self.nets.append(np.asarray(nets[j], dtype=np.float32))
+            return
+        with progress_bar(label, n, progress) as advance:
             for i in self.indices:
                 color, depth = self.source.check(i, self.spec.heightmap_size)
                 net = np.asarray(side(self.pre(color, depth)), dtype=np.float32)
@@ -243,6 +276,8 @@ class Reference:
                 self.decisions.append((coarse, act.key()))
                 self.nets.append(net)
                 advance(1)
+        if path is not None and key is not None and self.nets:
+            reference_cache.save(path, key, np.stack(self.nets))
 
     def _batch(self, i: int) -> np.ndarray:
         color, depth = self.source.check(i, self.spec.heightmap_size)
@@ -258,22 +293,29 @@ class Reference:
     def modes(self, b: Any, label: str, backend_b: str = "", fixed: Sequence[int] = (1, 2, 4),
               progress: bool = False, bound: Optional[float] = None,
               twin: Any = None, cap: Optional[int] = None,
-              coverage: float = 0.99) -> Tuple[Dict[str, FidelityReport], List[Tuple[float, int]]]:
-        """Fidelity of INT8 model ``b`` plain, refined with the ``fixed`` k's and adaptive, from one
-        pass of ``b`` per heightmap; and each heightmap's rotation gap
-        (:func:`edgeq.runtime.refine.rotation_gap`), from which the stored bound is taken.
+              coverage: float = 0.99, cells: Optional[Any] = None,
+              cells_rule: Optional[Tuple[float, int]] = None) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
+        """Fidelity of INT8 model ``b`` in every refine mode, from one pass of ``b`` per heightmap:
+        plain (``int8``), ``rotations k=N`` for the ``fixed`` k's, ``rotations adaptive``, ``cells``
+        (when ``cells``, the twin's :class:`~edgeq.runtime.refine.CellGeometry`, is given) and the
+        ``fp32 twin`` alone; and what each heightmap's float-best action measures against the INT8
+        maps (``gap``/``rank``: its rotation's, ``pixel_gap``: its pixel's), from which the stored
+        bounds are taken.
 
-        ``bound`` / ``cap``: the adaptive bound and largest rotation count to judge (an INT8
-        file's own); None: each half judged with those of the other half (cross-fitting).
-        ``twin``: the float twin when it is not A (a :class:`Side`); None: A's own maps.
-        Returns the reports and each heightmap's (gap, rank) of A's best rotation."""
+        ``bound`` / ``cap``: the rotation rule to judge, ``cells_rule`` = (bound, cap) the cells
+        rule (an INT8 file's own); None: each half judged with the rule fitted on the other half
+        (cross-fitting). ``twin``: the float twin when it is not A (a :class:`Side`); None: A's
+        own maps. The float values a refined step needs are taken from the twin's full pass
+        (cells re-scoring gives exactly those values: tests/runtime/test_cells.py)."""
         from ..progress import progress_bar
         from ..runtime.refine import (
-            RefinePolicy,
+            CellRule,
+            Mode,
             bound_from_gaps,
             cap_from_ranks,
             gap_and_rank,
-            refined_decision,
+            pixel_gap,
+            refined_step,
         )
 
         n = len(self.indices)
@@ -282,17 +324,34 @@ class Reference:
             for i in self.indices:
                 nets8.append(np.asarray(b(self._batch(i)), dtype=np.float32))
                 advance(1)
-        measured = [gap_and_rank(self.post, self.post.unrotate(n8), key[1]) for n8, (_, key) in zip(nets8, self.decisions)]
-        gaps = [g for g, _ in measured]
-        ranks = [r for _, r in measured]
+        measured: List[Dict[str, Any]] = []
+        for n8, (_, key) in zip(nets8, self.decisions):
+            c8 = self.post.unrotate(n8)
+            g, r = gap_and_rank(self.post, c8, key[1])
+            measured.append({"gap": g, "rank": r, "pixel_gap": pixel_gap(self.post, c8, key)})
+        gaps = [m["gap"] for m in measured]
+        ranks = [m["rank"] for m in measured]
+        pgaps = [m["pixel_gap"] for m in measured]
         K = self.spec.num_rotations
-        policies: List[Tuple[str, Any]] = [("int8", None)] + [(f"refine k={k}", [RefinePolicy("fixed", k)] * n) for k in fixed]
+
+        def halves(make: Any) -> List[Any]:
+            odd, even = make(1), make(0)
+            return [odd if j % 2 == 0 else even for j in range(n)]
+
+        policies: List[Tuple[str, Any]] = [("int8", None)]
+        policies += [(Mode("rotations", k=k).label, [Mode("rotations", k=k)] * n) for k in fixed]
         if bound is not None:
-            policies.append(("refine adaptive", [RefinePolicy("adaptive", int(cap or K), float(bound))] * n))
-        elif n >= 2:  # adaptive: each half judged with the bound and cap of the other half
-            halves = [RefinePolicy("adaptive", cap_from_ranks(ranks[1::2], K, coverage), bound_from_gaps(gaps[1::2], coverage)),
-                      RefinePolicy("adaptive", cap_from_ranks(ranks[0::2], K, coverage), bound_from_gaps(gaps[0::2], coverage))]
-            policies.append(("refine adaptive", [halves[j % 2] for j in range(n)]))
+            policies.append(("rotations adaptive", [Mode("rotations", k=int(cap or K), bound=float(bound))] * n))
+        elif n >= 2:
+            policies.append(("rotations adaptive", halves(lambda h: Mode(
+                "rotations", k=cap_from_ranks(ranks[h::2], K, coverage), bound=bound_from_gaps(gaps[h::2], coverage)))))
+        rule = CellRule(self.post) if cells is not None else None
+        if cells is not None:
+            if cells_rule is not None:
+                policies.append(("cells", [Mode("cells", bound=float(cells_rule[0]), cap=int(cells_rule[1]))] * n))
+            elif n >= 2:
+                policies.append(("cells", halves(lambda h: Mode(
+                    "cells", bound=bound_from_gaps(pgaps[h::2], coverage), cap=cap_from_ranks(ranks[h::2], K, coverage)))))
         twin_nets = None
         if twin is not None:
             with progress_bar(f"float twin ({twin.backend_name})", n, progress) as advance:
@@ -306,19 +365,29 @@ class Reference:
             for j, i in enumerate(self.indices):
                 coarse_a, key_a = self.decisions[j]
                 depth = self._depth(i)
-                rescored = 0
+                touched, work = 0, 0.0
                 if per_state is None:
                     act_b, coarse_b = self.post.decide(nets8[j], depth)
                 else:
                     net_a = self.nets[j] if twin_nets is None else twin_nets[j]
-                    # the float maps are the twin's full output, already computed: no batch to run
-                    act_b, coarse_b, rec = refined_decision(self.post, _NO_BATCH, nets8[j], lambda _x, _n=net_a: _n,
-                                                            per_state[j], depth, None, pad_to_full=True)
-                    rescored = len(rec.rotations)
+                    blk = cells.block if cells is not None else 0
+
+                    def cells_infer(w: np.ndarray, _n: np.ndarray = net_a, _b: int = blk) -> np.ndarray:
+                        return np.stack([_n[k, :, r0:r0 + _b, c0:c0 + _b] for k, r0, c0 in w])
+
+                    act_b, coarse_b, rec = refined_step(
+                        self.post, rule, per_state[j], nets8[j], depth, None, lambda sel, _n=net_a: _n[sel],
+                        cells_infer, blk, cells.block_cost if cells is not None else 1.0)
+                    touched, work = len(rec.rotations), rec.float_work
                 s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
-                stats.append(dataclasses.replace(s, rescored=rescored, gap=gaps[j]))
+                stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
             reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
                                       self.side.backend_name, backend_b, mode)
+        if twin_nets is None:  # the twin is A: its decisions are A's own, at a full float pass
+            stats = [dataclasses.replace(state_stats(self.post, c, k, c, k), rescored=K, float_work=float(K))
+                     for c, k in self.decisions]
+            reports["fp32 twin"] = summarize(str(self.side.path), str(self.side.path), self.source.description, stats,
+                                             self.side.backend_name, self.side.backend_name, "fp32 twin")
         return reports, measured
 
     def against(self, b: Any, label: str, backend_b: str = "", progress: bool = False) -> FidelityReport:
@@ -362,15 +431,19 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
         by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
         backend_a=backend_a, backend_b=backend_b, mode=mode,
         rescored_mean=float(np.mean([s.rescored for s in stats])), rescored_max=int(max(s.rescored for s in stats)),
+        float_work_mean=float(np.mean([s.float_work for s in stats])),
+        float_work_max=float(max(s.float_work for s in stats)),
         cpu=cpu_label(),
     )
 
 
 def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_images: int, seed: int,
                    progress: bool = False, cache_dir: Optional[Union[str, Path]] = None) -> Any:
-    """Held-out heightmaps: ``"sim"`` = policy states of A (held-out stream of ``seed``, A on its
-    default backend), ``"synth"`` / None = synthetic tabletops (seed ``seed + 1000``), a policy-state
-    ``.npz``, a folder, or a HeightmapSource."""
+    """Held-out heightmaps: ``"sim"`` = policy states of A (A on its default backend) from the
+    compare scene set of ``seed`` (``seed + COMPARE_OFFSET``, at most ``HELDOUT_PER_SCENE`` per
+    scene: never the states calibrate fits a refine bound on), with A's outputs kept by the
+    rollout (the reference); ``"synth"`` / None = synthetic tabletops (seed ``seed + 1000``), a
+    policy-state ``.npz``, a folder, or a HeightmapSource."""
     from ..data import HeightmapSource, SynthSource, open_source
 
     if isinstance(data, HeightmapSource):
@@ -378,16 +451,18 @@ def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_imag
     if data is None or str(data) == "synth":
         return SynthSource(n_images, seed + 1000, spec.heightmap_size, spec.resolution, spec.workspace)
     from ..data.policy_states import (
-        HELDOUT_OFFSET,
+        COMPARE_OFFSET,
+        HELDOUT_PER_SCENE,
         RolloutOptions,
         executed_states,
         load_cache,
-        policy_states,
+        scene_states,
     )
 
     if str(data) == "sim":
         opts = RolloutOptions(backend=default_backend(model_a))
-        return policy_states(model_a, n_images, seed + HELDOUT_OFFSET, opts, cache_dir, progress)
+        return scene_states(model_a, n_images, seed + COMPARE_OFFSET, HELDOUT_PER_SCENE, opts, cache_dir, progress,
+                            keep_outputs=True)
     if Path(data).suffix == ".npz" and Path(data).is_file():
         states = load_cache(Path(data))
         if states is None:
@@ -426,46 +501,60 @@ def compare(
         from ..data.checks import check_heightmaps  # Runtime.step's checks, before any work
 
         check_heightmaps(states, indices, a.spec, progress)
+        states = _with_bound_note(states, indices, b.info)
         ref = Reference(a, states, indices, progress)
-        from ..runtime.refine import parse_refine, twin_entry
+        from ..runtime.refine import file_request, parse_request
 
-        word, k = parse_refine(refine, a.spec.num_rotations)
-        entry = twin_entry(b.info, b.path.name) if str(b.info.get("precision", "")).startswith("int8") else None
-        if entry is None or word == "off":
-            if word not in ("off", "auto"):
-                raise EdgeqError(f"--refine {refine} needs an INT8 file that names its float twin; '{b.path.name}' does not")
+        request = parse_request(refine, a.spec.num_rotations)
+        mode, entry, _ = file_request(b.info, b.path.name, request, a.spec.num_rotations)
+        if entry is None or mode.kind == "plain":
             return ref.against(b, str(b.path), b.backend_name, progress)
-        return _refined_report(ref, a, b, entry, word, k, progress)
+        return _refined_report(ref, a, b, entry, mode, progress)
     finally:
         a.close()
         b.close()
 
 
-def _refined_report(ref: Reference, a: Side, b: Side, entry: Dict[str, Any], word: str, k: int, progress: bool) -> FidelityReport:
-    """The headline report of B's refine mode, with the other modes' summaries attached."""
+def _with_bound_note(states: Any, indices: Sequence[int], info_b: Dict[str, Any]) -> Any:
+    """``states`` whose description (what every fidelity table of them prints) also says whether
+    B's refine bound was fitted on them (:func:`edgeq.quant.reference_cache.bound_note`)."""
+    if not isinstance(info_b.get("refine"), dict):
+        return states
+    from .reference_cache import bound_note, state_set
+
+    note = bound_note(info_b, state_set(states, indices))
+    try:
+        states.description = f"{states.description}; {note}"
+    except AttributeError:  # a source whose description cannot be set: left as it is
+        pass
+    return states
+
+
+def _refined_report(ref: Reference, a: Side, b: Side, entry: Any, mode: Any, progress: bool) -> FidelityReport:
+    """The headline report of B's refine ``mode`` (a :class:`edgeq.runtime.refine.Mode`), with
+    the other modes' summaries attached (float values from B's own twin: A when it is the twin)."""
     from ..fileio import file_sha256
-    from ..runtime.refine import open_twin
+    from ..runtime.refine.twin import beside, check_sha, read_cells_geometry
 
     twin = None
-    if file_sha256(a.path) != entry["float_sha256"]:  # judge B's own twin, not A
-        twin = Side.of(open_twin(b.path, entry, b.spec, b.backend_name, "ort-fp32"),
-                       b.path.parent / entry["float_model"], b.spec, {"precision": "fp32"})
-    default_k = int(entry.get("default_k", 4))
+    if file_sha256(a.path) != entry.float_sha256:  # judge B's own twin, not A
+        path = beside(b.path, entry.float_model, "float twin")
+        check_sha(path, entry.float_sha256, b.path.name, "float twin")
+        twin = Side(path, "ort-fp32")
+    geo = None
+    if entry.cells is not None:
+        path = beside(b.path, entry.cells.model, "cells graph")
+        check_sha(path, entry.cells.sha256, b.path.name, "cells graph")
+        geo = read_cells_geometry(path)
     try:
-        fixed = sorted({1, 2, 4, k if word == "fixed" else default_k})
-        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.get("bound"), twin,
-                               entry.get("max_rotations"))
+        fixed = sorted({1, 2, 4, mode.k if mode.kind == "rotations" and not mode.adaptive else entry.default_k})
+        cells_rule = (entry.cells.bound, entry.cells.cap) if entry.cells is not None else None
+        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.bound, twin,
+                               entry.max_rotations, cells=geo, cells_rule=cells_rule)
     finally:
         if twin is not None:
             twin.close()
-    if word == "fixed":
-        main = f"refine k={k}"
-    elif word == "adaptive" or entry.get("default") == "adaptive":
-        if "refine adaptive" not in reports:
-            raise EdgeqError(f"'{b.path.name}' has no measured adaptive bound; give --refine k")
-        main = "refine adaptive"
-    else:
-        main = f"refine k={default_k}"
+    main = mode.label if mode.label in reports else "int8"
     head = reports[main]
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])
 

@@ -25,13 +25,12 @@ as serial calls (steps run one at a time). For parallel throughput build one Run
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Deque, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -41,7 +40,7 @@ from .action import Action
 from .bounds import max_heightmap_depth
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
-from .refine import Refined, RefinePolicy, open_twin, parse_refine, refined_decision, twin_entry
+from .refine import Mode, Refiner, StepRecord
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -93,55 +92,41 @@ class Runtime:
         refine_backend: str = "auto",
         **options: Any,
     ) -> None:
-        """``refine``: ``"auto"`` (adaptive re-scoring when the INT8 file names its float twin,
-        else none), ``"adaptive"``, ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
+        """``refine``: ``"auto"`` (the INT8 file's own mode: cell re-scoring where its network
+        allows, else whole rotations; with ``backend="auto"`` also the faster exact path of this
+        machine, refined INT8 or the fp32 twin alone), ``"cells"``, ``"adaptive"``, ``"twin"``
+        (the fp32 twin alone), ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
         rotations); ``refine_backend``: the twin's backend (``auto``: TensorRT FP16 beside a
         TensorRT INT8 model, else the fastest fp32 backend here). ``options``: the backend's."""
         self.model_path = _check_args(model_path, backend, stats_window)
-        if not isinstance(refine_backend, str):
-            raise EdgeqError(f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}")
         if options:
             _check_options(_backends.resolve(backend, self.model_path).name, options)
         self.backend, self.spec, self.file_info = _backends.create(backend, self.model_path, threads, **options)
-        self.float_backend: Any = None
+        self.refiner: Any = None
         try:
             self.backend.verify()
-            self.refine_policy = self._open_refine(refine, refine_backend, threads)
+            self.refiner = Refiner(self.model_path, self.spec, self.file_info, self.backend.name, refine,
+                                   refine_backend, threads, stats_window)
+            self.path_note = ""
+            if backend.strip().lower() == "auto" and not self.refiner.request.forced and self.refiner.mode.refines:
+                from .refine.choice import choose_path
+
+                self.path_note = choose_path(self.backend, self.refiner, threads)
         except BaseException:
             self.backend.close()
-            if self.float_backend is not None:
-                self.float_backend.close()
+            if self.refiner is not None:
+                self.refiner.close()
             raise
         self._setup(stats_window)
 
-    def _open_refine(self, refine: Any, refine_backend: str, threads: Optional[int]) -> RefinePolicy:
-        """The re-scoring policy of this file and ``refine``; opens the float twin when it is used."""
-        word, k = parse_refine(refine, self.spec.num_rotations)
-        precision = str(self.file_info.get("precision", "fp32"))
-        is_int8 = precision.startswith("int8")
-        entry = twin_entry(self.file_info, self.model_path.name) if is_int8 else None
-        self.refine_note = ""
-        if word == "off" or (word == "auto" and entry is None):
-            if is_int8 and word == "auto":
-                self.refine_note = "plain INT8: the file names no float twin (made with --refine 0 or by an older edgeq)"
-            return RefinePolicy("off")
-        if not is_int8:
-            raise EdgeqError(f"refine={refine!r} re-scores an INT8 model with its float twin; '{self.model_path.name}' is {precision}")
-        if entry is None:
-            raise EdgeqError(
-                f"'{self.model_path.name}' names no float twin to re-score with (made with --refine 0 or by an older "
-                "edgeq); re-run edgeq calibrate, or run plain INT8 with refine=0"
-            )
-        self.float_backend = open_twin(self.model_path, entry, self.spec, self.backend.name, refine_backend, threads)
-        if word == "fixed":
-            return RefinePolicy("fixed", k)
-        if word == "adaptive" and entry.get("bound") is None:
-            raise EdgeqError(f"'{self.model_path.name}' has no measured adaptive bound (calibrated without held-out "
-                             "states); give refine=k")
-        if word == "auto" and (entry.get("bound") is None or entry.get("default") == "fixed"):  # the file's default
-            return RefinePolicy("fixed", int(entry.get("default_k", 4)))
-        cap = min(self.spec.num_rotations, int(entry.get("max_rotations", self.spec.num_rotations)))
-        return RefinePolicy("adaptive", cap, float(entry["bound"]))
+    @property
+    def refine_mode(self) -> Mode:
+        """The mode a step runs (a value: ``.kind``, ``.label``, ``.bound``, ...)."""
+        return self.refiner.mode
+
+    @property
+    def refine_note(self) -> str:
+        return self.refiner.note
 
     @classmethod
     def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> Runtime:
@@ -156,7 +141,7 @@ class Runtime:
         rt.backend = TorchBackend(rt.model_path, spec, threads, loaded=model)
         rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
-        rt.float_backend, rt.refine_policy, rt.refine_note = None, RefinePolicy("off"), ""
+        rt.refiner, rt.path_note = Refiner(rt.model_path, spec, rt.file_info, "torch", "off"), ""
         rt._setup(stats_window)
         return rt
 
@@ -168,8 +153,6 @@ class Runtime:
         self._timer = StepTimer(stats_window)
         self._coarse: Optional[np.ndarray] = None
         self._q: Optional[np.ndarray] = None
-        self.last_refined: Optional[Refined] = None
-        self._rescored: Deque[int] = collections.deque(maxlen=int(stats_window))
         self.previous_action: Optional[Action] = None
         self._closed = False
         ws = self.spec.workspace
@@ -200,7 +183,8 @@ class Runtime:
             pre = self.preprocessor
             batch = pre.rotate(pre.normalized(color, depth), out=self._batch)
             t1 = time.perf_counter()
-            net_out = self.backend.infer(batch)
+            refiner = self.refiner
+            net_out = self.backend.infer(batch) if refiner.uses_int8 else refiner.twin.infer(batch)
             t2 = time.perf_counter()
             if not np.isfinite(net_out).all():
                 bad = int(net_out.size - np.isfinite(net_out).sum())
@@ -210,15 +194,10 @@ class Runtime:
                 )
             prev = self.previous_action if previous is REMEMBERED else previous
             refine_s: Optional[float] = None
-            if self.refine_policy.active:
-                action, coarse, rec = refined_decision(
-                    self.postprocessor, batch, net_out, self.float_backend.infer, self.refine_policy, depth, prev,
-                    pad_to_full=not self.float_backend.any_batch,
-                )
+            if refiner.mode.refines:
+                action, coarse, rec = refiner.decide(batch, net_out, depth, prev)
                 action = dataclasses.replace(action, rescored=rec.rotations)
                 refine_s = rec.float_seconds
-                self.last_refined = rec
-                self._rescored.append(len(rec.rotations))
             else:
                 action, coarse = self.postprocessor.decide(net_out, depth, prev)
             t3 = time.perf_counter()
@@ -269,15 +248,15 @@ class Runtime:
         the float twin's maps on the re-scored rotations, ``last_refined.rotations``, INT8 elsewhere)."""
         return self._coarse
 
+    @property
+    def last_refined(self) -> Optional[StepRecord]:
+        """What the re-scoring stage did in the last step (None: no refined step yet)."""
+        return self.refiner.last
+
     def refine_stats(self) -> Dict[str, Any]:
-        """The re-scoring stage over the stats window: mode, steps, rotations re-scored (mean, max)."""
-        counts = list(self._rescored)
-        out: Dict[str, Any] = {"mode": self.refine_policy.mode, "steps": len(counts)}
-        if self.refine_policy.mode == "adaptive":
-            out["bound"] = self.refine_policy.bound
-        if counts:
-            out.update(rotations_mean=float(np.mean(counts)), rotations_max=int(max(counts)))
-        return out
+        """The re-scoring stage over the stats window: mode, steps, rotations touched, cell
+        blocks and float work (rotation-equivalents) per step."""
+        return self.refiner.stats()
 
     @property
     def last_q(self) -> Optional[np.ndarray]:
@@ -302,29 +281,32 @@ class Runtime:
         text = self._timer.format()
         r = self.refine_stats()
         if r.get("steps"):
-            text += f"\nrefine      {r['mode']}: {r['rotations_mean']:.2f} of {self.spec.num_rotations} rotations re-scored on average (max {r['rotations_max']})"
+            text += (f"\nrefine      {self.refiner.mode.label}: float work {r['float_work_mean']:.2f} rotation-equivalents"
+                     f" per step (max {r['float_work_max']:.2f}); {r['rotations_mean']:.2f} of {self.spec.num_rotations}"
+                     " rotations touched on average")
         return text
 
     def reset_stats(self) -> None:
         self._timer.reset()
-        self._rescored.clear()
+        self.refiner.reset_stats()
 
     # -- lifetime -----------------------------------------------------------------------------
     def describe(self) -> str:
-        text = f"{self.spec.arch} on {self.backend.describe()} ({self.model_path.name})"
-        if self.refine_policy.active:
-            text += f"; {self.refine_policy.describe()} on {self.float_backend.describe()}"
-        elif self.refine_note:
-            text += f"; {self.refine_note}"
-        return text
+        """Several short lines: the model and backend, the refine stage, the path choice."""
+        lines = [f"{self.spec.arch} ({self.model_path.name}) on {self.backend.describe()}"]
+        extra = self.refiner.describe()
+        if extra:
+            lines.append(extra)
+        if self.path_note:
+            lines.append(self.path_note)
+        return "\n".join(lines)
 
     def close(self) -> None:
         with self._lock:
             if not self._closed:
                 self._closed = True
                 self.backend.close()
-                if self.float_backend is not None:
-                    self.float_backend.close()
+                self.refiner.close()
 
     def __enter__(self) -> Runtime:
         return self
@@ -333,7 +315,7 @@ class Runtime:
         self.close()
 
     def __repr__(self) -> str:
-        return f"Runtime({self.describe()})"
+        return f"Runtime({'; '.join(self.describe().splitlines())})"
 
 
 def check_camera(intrinsics: Any, camera_pose: Any) -> None:

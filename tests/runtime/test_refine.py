@@ -21,6 +21,7 @@ from edgeq.runtime import Runtime
 from edgeq.runtime.action import Action
 from edgeq.runtime.postprocess import Postprocessor
 from edgeq.runtime.refine import (
+    Mode,
     RefinePolicy,
     parse_refine,
     refined_decision,
@@ -221,7 +222,7 @@ def test_runtime_refined_with_a_wide_bound_decides_like_fp32(pair, scenes, tmp_p
     fp32, int8 = pair
     refined = with_twin(int8, fp32, tmp_path / "deploy")
     with Runtime(fp32, backend="ort-fp32") as ref, Runtime(refined, backend="ort-int8") as rt:
-        assert rt.refine_policy.mode == "adaptive" and rt.float_backend.any_batch
+        assert rt.refine_mode.adaptive and rt.refiner.twin.any_batch
         assert "float twin re-scores" in rt.describe()
         for color, depth in scenes[:6]:
             want = ref.step(color, depth, previous=None)
@@ -245,7 +246,7 @@ def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ign
     with Runtime(refined, backend="ort-int8", refine=2) as rt, Runtime(int8, backend="ort-int8") as plain, \
             Runtime(refined, backend="ort-int8", refine=0) as off:
         a = rt.step(color, depth, previous=None)
-        assert len(a.rescored) == 2 and rt.refine_policy.mode == "fixed"
+        assert len(a.rescored) == 2 and rt.refine_mode == Mode("rotations", k=2)
         p = plain.step(color, depth, previous=None)
         o = off.step(color, depth, previous=None)
         assert o.key() == p.key() and o.rescored == () and "refine" not in off.stats
@@ -265,7 +266,7 @@ def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> 
     refined = with_twin(int8_path, onnx_path, tmp_path / "deploy")
     color, depth = scenes[1]
     with Runtime(refined, backend="ort-int8", refine=3) as rt, Runtime(onnx_path, backend="ort-fp32") as ref:
-        assert not rt.float_backend.any_batch
+        assert not rt.refiner.twin.any_batch
         a = rt.step(color, depth, previous=None)
         ref.step(color, depth, previous=None)
         assert a.key() == brute_best(ref.last_q, a.rescored)
@@ -287,7 +288,7 @@ def test_missing_or_mismatched_twin_is_one_line(pair, tmp_path) -> None:  # type
         Runtime(refined, backend="ort-int8")
     # plain INT8 still runs when asked
     with Runtime(refined, backend="ort-int8", refine=0) as rt:
-        assert rt.refine_policy.mode == "off"
+        assert rt.refine_mode.kind == "plain"
 
 
 def test_refine_on_a_file_without_a_twin_is_refused(pair) -> None:  # type: ignore[no-untyped-def]

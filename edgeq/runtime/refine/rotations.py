@@ -27,9 +27,9 @@ from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
-from ..errors import EdgeqError
-from .action import Action
-from .postprocess import Postprocessor
+from ...errors import EdgeqError
+from ..action import Action
+from ..postprocess import Postprocessor
 
 MODES = ("off", "fixed", "adaptive")
 #: ``Runtime(refine=...)`` words; an int k >= 1 means fixed k, 0 means off.
@@ -249,8 +249,8 @@ def open_twin(int8_path: Any, entry: dict, spec: Any, main_backend: str, backend
     FP16 when the INT8 model runs on TensorRT, else the fastest fp32 backend here."""
     from pathlib import Path
 
-    from ..fileio import file_sha256
-    from . import backends as _backends
+    from ...fileio import file_sha256
+    from .. import backends as _backends
 
     int8_path = Path(int8_path)
     path = int8_path.parent / entry["float_model"]
