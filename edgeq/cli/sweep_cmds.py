@@ -56,7 +56,10 @@ def sweep_cmd(
     from ..sweep.study import load_study
 
     study = load_study(Path(target), output)
-    guard(outputs={"-o": (study.output, DIR)}, counts={"--cpus": (cpus, 1, 4096)})
+    reads = [("the study file", study.path)]
+    if "data" in study.stages.get("calibrate", {}):
+        reads.append(("calibrate.data", study.stages["calibrate"]["data"]))
+    guard(inputs=reads, outputs={"-o": (study.output, DIR)}, counts={"--cpus": (cpus, 1, 4096)})
     from ..sweep.engine import import_ray, run_study
 
     import_ray()  # one line naming edgeq[sweep] before anything is written
