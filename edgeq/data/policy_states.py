@@ -37,6 +37,11 @@ from .source import Heightmap, HeightmapSource
 
 SCENES = ("random", "scenarios")
 HELDOUT_OFFSET = 100_000  # held-out stream of seed s: s + HELDOUT_OFFSET (calibration uses s)
+#: compare's default states of seed s: the scene set s + COMPARE_OFFSET, disjoint from calibrate's
+#: held-out set (the one an INT8 file's refine bound is fitted on)
+COMPARE_OFFSET = 200_000
+#: calibrate's held-out set (and compare's): at most this many states per scene, from independent scenes
+HELDOUT_PER_SCENE = 2
 SCENARIO_ACTIONS = 30  # actions per scenario episode before the next scenario (scenes="scenarios")
 MAX_CACHE_ARRAY_BYTES = 8 << 30  # one array of a policy-state file, uncompressed
 _log = logging.getLogger("edgeq")
@@ -77,7 +82,7 @@ class PolicyStates(HeightmapSource):
                     break
                 sizes.append(min(int(size), left))
                 left -= sizes[-1]
-            meta.update(scene_sizes=sizes, scene_count=len(sizes))
+            meta.update(scene_sizes=sizes, scenes=len(sizes))
         outputs = self.outputs[:n] if self.outputs is not None else None
         return PolicyStates(self.colors[:n], self.depths[:n], _describe(meta), meta, outputs)
 
@@ -99,7 +104,7 @@ def _describe(meta: Dict[str, Any]) -> str:
     if meta.get("sampling") == "scenes":
         per = meta.get("per_scene")
         return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts from "
-                f"{meta.get('scene_count', '?')} independent {meta['scenes']} scenes "
+                f"{meta['scenes']} independent {meta.get('scene_kind', 'random')} scenes "
                 f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set {meta['seed']})")
     return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
             f"({meta['scenes']} scenes, seed {meta['seed']})")
@@ -218,6 +223,8 @@ def _read_states(path: Path) -> PolicyStates:
     if sizes is not None and (not isinstance(sizes, list) or not all(isinstance(x, int) and x >= 1 for x in sizes)
                               or sum(sizes) != len(colors)):
         raise EdgeqError(f"{bad}: its scene sizes do not add up to its {len(colors)} states")
+    if meta.get("sampling") == "scenes" and (sizes is None or meta.get("scenes") != len(sizes)):
+        raise EdgeqError(f"{bad}: its number of scenes does not match its scene sizes")
     meta["count"] = len(colors)
     return PolicyStates(colors, depths, _describe(meta), meta, outputs)
 
@@ -272,7 +279,8 @@ def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int
     exchangeable samples for a conformal bound, and the same states however many ``workers``
     processes play them (default :func:`~edgeq.data.scene_rollouts.default_workers`).
 
-    ``meta["scene_count"]`` is the number of scenes, ``meta["scene_sizes"]`` the states of each;
+    ``meta["scenes"]`` is the number of scenes (an int here; the scene kind is ``meta["scene_kind"]``),
+    ``meta["scene_sizes"]`` the states of each;
     ``keep_outputs`` keeps the network output of every state (``states.outputs``: the fp32
     reference of a fidelity report, so it is never computed again). Cached like
     :func:`policy_states` (:func:`scene_cache_file`; a longer set serves a shorter request, a set
@@ -290,6 +298,7 @@ def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int
     sha = file_sha256(model)
     if (cached is not None and len(cached) >= count and cached.meta.get("num_objects") == options.num_objects
             and cached.meta.get("model_sha256") == sha and cached.meta.get("sampling") == "scenes"
+            and cached.meta.get("scene_kind") == options.scenes and cached.meta.get("per_scene") == per_scene
             and (not keep_outputs or (cached.outputs is not None and cached.meta.get("outputs_backend") == options.backend))):
         return cached.head(count)
     workers = default_workers(count) if workers is None else int(workers)
@@ -304,9 +313,9 @@ def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int
     outputs = np.concatenate([p[2] for p in played])[:count] if keep_outputs else None
     sizes = [len(p[0]) for p in played]
     sizes[-1] -= sum(sizes) - count
-    meta = {"model": str(model), "model_sha256": sha, "seed": seed, "count": count, "scenes": options.scenes,
-            "num_objects": options.num_objects, "backend": options.backend, "sampling": "scenes",
-            "per_scene": per_scene, "scene_count": len(sizes), "scene_sizes": sizes, "episodes": len(sizes)}
+    meta = {"model": str(model), "model_sha256": sha, "seed": seed, "count": count, "scenes": len(sizes),
+            "scene_kind": options.scenes, "num_objects": options.num_objects, "backend": options.backend,
+            "sampling": "scenes", "per_scene": per_scene, "scene_sizes": sizes, "episodes": len(sizes)}
     if keep_outputs:
         meta["outputs_backend"] = options.backend
     states = PolicyStates(colors, depths, _describe(meta), meta, outputs)

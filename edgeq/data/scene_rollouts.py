@@ -6,7 +6,9 @@ states depend on ``(seed, j)`` only, never on which process played it or what it
 That makes the scenes independent samples (what a conformal bound fitted on them needs) and lets
 :func:`play_scenes` hand them to ``workers`` processes (each one Runtime and one SimEnv, ONNX
 Runtime with ``cpu_count // workers`` threads) and still return the same states as one process:
-the scenes ``0 .. J`` in order, ``J`` the first scene at which ``count`` states are reached.
+the scenes ``0 .. J`` in order, ``J`` the first scene at which ``count`` states are reached
+(states stream back one by one, so the set is complete as soon as its last state is played;
+workers still playing later scenes are then stopped).
 
 A worker that fails sends its error back (one line, raised here as :class:`EdgeqError`); one
 that dies is noticed within a second. Workers are forked where the OS can (nothing of the parent's
@@ -101,8 +103,10 @@ class Player:
             raise
         self.names = list_scenarios() if job.scenes == "scenarios" else []
 
-    def play(self, scene: int) -> SceneResult:
-        """The states of scene ``scene``: its first heightmap, then one per action, up to ``per_scene``."""
+    def play(self, scene: int, on_state: Optional[Callable[[np.ndarray, np.ndarray, Optional[np.ndarray]], None]] = None
+             ) -> SceneResult:
+        """The states of scene ``scene``: its first heightmap, then one per action, up to
+        ``per_scene``; ``on_state(color, depth, output)`` is called as each one is decided on."""
         from ..sim import should_reset
 
         job, env, rt = self.job, self.env, self.rt
@@ -120,18 +124,21 @@ class Player:
         color, depth = env.heightmap()
         while len(colors) < limit:
             colors.append(color)
-            depths.append(depth)
-            result = env.execute(rt.step(color, depth))
+            depths.append(depth.astype(np.float32, copy=False))
+            action = rt.step(color, depth)
             if job.keep_outputs:
                 outputs.append(self.recorder.last)
+            if on_state is not None:
+                on_state(colors[-1], depths[-1], outputs[-1] if job.keep_outputs else None)
             if len(colors) >= limit:
                 break
+            result = env.execute(action)
             dry = 0 if result.success else dry + 1
             color, depth = env.heightmap()
             if should_reset(depth, dry) or env.objects_outside_workspace():
                 break
         outs = np.stack(outputs) if job.keep_outputs else None
-        return np.stack(colors), np.stack(depths).astype(np.float32), outs
+        return np.stack(colors), np.stack(depths), outs
 
     def close(self) -> None:
         try:
@@ -141,7 +148,14 @@ class Player:
 
 
 def _worker(job: SceneJob, tasks: Any, results: Any) -> None:
-    """A worker process: play the scenes it is given until it gets None."""
+    """A worker process: play the scenes it is given, sending each state as it comes, until None."""
+    import signal
+
+    # the parent stops a worker with SIGTERM and handles Ctrl-C itself; a forked worker must not
+    # run the parent's handlers (the CLI's turn SIGTERM into an exception with a traceback)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    results.cancel_join_thread()  # exit without waiting for states the parent no longer reads
     player = None
     try:
         player = Player(job)
@@ -149,7 +163,8 @@ def _worker(job: SceneJob, tasks: Any, results: Any) -> None:
             scene = tasks.get()
             if scene is None:
                 break
-            results.put(("ok", scene, player.play(scene)))
+            player.play(scene, lambda c, d, o, _s=scene: results.put(("state", _s, (c, d, o))))
+            results.put(("end", scene, None))
     except BaseException as e:  # sent back whole: the parent raises it as one line
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
         results.put(("error", -1, f"{type(e).__name__}: {text}"[:500]))
@@ -189,6 +204,22 @@ def play_scenes(job: SceneJob, count: int, workers: int = 1,
     return _play_parallel(job, count, workers, advance)
 
 
+def _enough(parts: Dict[int, List[Tuple[Any, Any, Any]]], ended: set, count: int) -> Optional[List[int]]:
+    """States taken from each scene 0..J once scenes 0..J-1 ended and J has what is still needed."""
+    taken: List[int] = []
+    total, j = 0, 0
+    while j in parts:
+        have = len(parts[j])
+        if total + have >= count:
+            return taken + [count - total]
+        if j not in ended:
+            return None
+        taken.append(have)
+        total += have
+        j += 1
+    return None
+
+
 def _play_parallel(job: SceneJob, count: int, workers: int, advance: Callable[[int], None]) -> List[SceneResult]:
     # fork where there is one: spawn would import the caller's main module again, which breaks a
     # script without a __main__ guard; each worker opens its own ORT session and pybullet client
@@ -197,19 +228,22 @@ def _play_parallel(job: SceneJob, count: int, workers: int, advance: Callable[[i
     procs = [ctx.Process(target=_worker, args=(job, tasks, results), daemon=True) for _ in range(workers)]
     for p in procs:
         p.start()
-    received: Dict[int, SceneResult] = {}
+    parts: Dict[int, List[Tuple[Any, Any, Any]]] = {}
+    ended: set = set()
     issued = shown = 0
     try:
         while True:
-            last = _prefix(received, count)
-            if last is not None:
+            taken = _enough(parts, ended, count)
+            if taken is not None:
                 break
-            in_flight = issued - len(received)
-            sizes = [len(r[0]) for r in received.values()]
+            sizes = [len(parts[j]) for j in ended]
             per = float(np.mean(sizes)) if sizes else float(job.per_scene or 8)
-            # keep every worker busy, one scene queued each, while the scenes under way may fall short
-            while in_flight < 2 * workers and (len(received) == issued or sum(sizes) + in_flight * per < count + per):
+            under_way = sum(len(v) for v in parts.values())
+            in_flight = issued - len(ended)
+            # every worker busy and one scene queued each, while the scenes under way may fall short
+            while in_flight < 2 * workers and (in_flight == 0 or under_way + in_flight * per < count + per):
                 tasks.put(issued)
+                parts.setdefault(issued, [])
                 issued += 1
                 in_flight += 1
             try:
@@ -222,16 +256,25 @@ def _play_parallel(job: SceneJob, count: int, workers: int, advance: Callable[[i
                 continue
             if kind == "error":
                 raise EdgeqError(f"rollout worker failed: {payload}")
-            received[scene] = payload
-            step = min(len(payload[0]), count - shown)
-            shown += step
-            advance(step)
+            if kind == "end":
+                ended.add(scene)
+                continue
+            parts[scene].append(payload)
+            if shown < count - 1:  # the last one when the states are complete
+                shown += 1
+                advance(1)
     finally:
-        for _ in procs:
-            tasks.put(None)
+        for p in procs:  # the scenes still under way are not needed
+            p.terminate()
         for p in procs:
             p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=5)
-    return [received[j] for j in range(last + 1)]
+        tasks.cancel_join_thread()
+        for q in (tasks, results):
+            q.close()
+    advance(count - shown)
+    out: List[SceneResult] = []
+    for j, n in enumerate(taken):
+        got = parts[j][:n]
+        outs = np.stack([g[2] for g in got]) if job.keep_outputs else None
+        out.append((np.stack([g[0] for g in got]), np.stack([g[1] for g in got]), outs))
+    return out

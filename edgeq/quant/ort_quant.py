@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from onnxruntime.quantization import (
@@ -29,14 +29,25 @@ from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
 
 METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy, "percentile": CalibrationMethod.Percentile}
-CHUNK = 8  # heightmaps per calibrator pass: bounds the intermediate outputs kept in memory
+CHUNK = 8  # batches per calibrator pass: bounds the intermediate outputs kept in memory
+
+
+def calibration_rotations(position: int, rotations: int, k: int) -> List[int]:
+    """The ``rotations`` of the ``k`` a calibration heightmap at ``position`` contributes: evenly
+    spaced, the offset moving with the position, so consecutive heightmaps cover all ``k``."""
+    if rotations >= k:
+        return list(range(k))
+    step = k // rotations
+    return [(position % step + j * step) % k for j in range(rotations)]
 
 
 class HeightmapCalibrationReader(CalibrationDataReader):
-    """Rewindable ORT data reader: one ``(K, 4, R, R)`` batch per heightmap, as inference feeds it.
-
-    A thin adapter (``get_next`` / ``rewind``) over the one feeder
-    :class:`edgeq.runtime.calibration.CalibrationBatches`."""
+    """Rewindable ORT data reader over the one feeder :class:`edgeq.runtime.calibration.CalibrationBatches`
+    (``get_next`` / ``rewind``): the ``(K, 4, R, R)`` batch inference feeds for each heightmap,
+    or, with ``rotations`` < K, :func:`calibration_rotations` of each heightmap, those of
+    ``K // rotations`` heightmaps packed into one batch of at most K rows (the 16 rotations of one
+    heightmap are strongly correlated; fewer per heightmap cut the calibration pass, measured in
+    docs/quantization.md)."""
 
     def __init__(
         self,
@@ -45,19 +56,40 @@ class HeightmapCalibrationReader(CalibrationDataReader):
         spec: ModelSpec,
         input_name: str = INPUT_NAME,
         on_image: Optional[Callable[[int], None]] = None,
+        rotations: Optional[int] = None,
     ) -> None:
         self.batches = CalibrationBatches(source, Preprocessor(spec), indices=indices)
         self.spec = spec
         self.input_name = input_name
         self.on_image = on_image
+        k = spec.num_rotations
+        if rotations is not None and (isinstance(rotations, bool) or not isinstance(rotations, int) or not 1 <= rotations):
+            raise EdgeqError(f"calibration rotations per heightmap {rotations!r} must be a whole number 1 .. {k}")
+        self.rotations = k if rotations is None else min(int(rotations), k)
+        #: heightmaps packed into one batch
+        self.per_batch = 1 if self.rotations >= k else max(1, k // self.rotations)
 
     def get_next(self) -> Optional[Dict[str, np.ndarray]]:
-        batch = self.batches.next_batch()  # a fresh array each time: ORT may keep references
-        if batch is None:
+        k = self.spec.num_rotations
+        if self.rotations >= k:
+            batch = self.batches.next_batch()  # a fresh array each time: ORT may keep references
+            if batch is None:
+                return None
+            if self.on_image is not None:
+                self.on_image(1)
+            return {self.input_name: batch}
+        parts: List[np.ndarray] = []
+        for _ in range(self.per_batch):
+            position = self.batches.position
+            batch = self.batches.next_batch()
+            if batch is None:
+                break
+            parts.append(batch[calibration_rotations(position, self.rotations, k)])
+            if self.on_image is not None:
+                self.on_image(1)
+        if not parts:
             return None
-        if self.on_image is not None:
-            self.on_image(1)
-        return {self.input_name: batch}
+        return {self.input_name: np.ascontiguousarray(np.concatenate(parts))}
 
     def rewind(self) -> None:
         self.batches.reset()
@@ -89,12 +121,27 @@ def compute_ranges(pre: Path, reader: HeightmapCalibrationReader, options: Any, 
         pre, [], augmented_model_path=str(workdir / "augmented.onnx"),
         calibrate_method=METHODS[options.method], extra_options=extra,
     )
-    n = len(reader)
+    if options.method == "percentile" and sym:  # ORT's histogram of |x|, without its sort per chunk
+        from .stats import FastAbsHistogramCollector
+
+        calibrator.collector = FastAbsHistogramCollector(
+            method="percentile", symmetric=True, num_bins=2048, num_quantized_bins=128, percentile=99.999,
+            scenario="same")
     with contextlib.redirect_stdout(io.StringIO()):  # ORT's histogram chatter
-        for start in range(0, n, CHUNK):
-            reader.set_range(start, start + CHUNK)
+        for start, end in chunk_ranges(len(reader), reader.per_batch):
+            reader.set_range(start, end)
             calibrator.collect_data(reader)
         return calibrator.compute_data()
+
+
+def chunk_ranges(n: int, per_batch: int = 1) -> List[Tuple[int, int]]:
+    """Heightmap ranges of one calibrator pass each: CHUNK batches of ``per_batch`` heightmaps,
+    then the heightmaps left over (a smaller batch) on their own, so the batches of one pass
+    have one shape (ORT stacks them)."""
+    full = (n // per_batch) * per_batch
+    step = CHUNK * per_batch
+    ranges = [(s, min(s + step, full)) for s in range(0, full, step)]
+    return ranges + ([(full, n)] if full < n else [])
 
 
 def quantize_qdq(
