@@ -5,9 +5,9 @@
 out) and the activation ranges of the calibration pass (ORT's calibration tensors). The ranges
 are kept beside the output as ``<output stem>.calib-<key>.ranges.json`` (written atomically),
 where ``<key>`` is a SHA-256 of everything they depend on: the fp32 model's bytes, the range
-method, the activation type, the calibration heightmaps (their source and indices) and the ONNX
-Runtime version. A rerun with the same inputs reuses them and skips the calibration pass; any
-change gives another key. They are removed once the output is written. Nothing here lives in
+method, the activation type, the calibration heightmaps (their source and indices), the rotations
+per heightmap and the ONNX Runtime version. A rerun with the same inputs reuses them and skips the
+calibration pass; any change gives another key. They are removed once the output is written. Nothing here lives in
 the run's scratch folder, which goes with the run.
 """
 
@@ -35,7 +35,7 @@ def ranges_key(model: Path, calib: Tuple[Any, Sequence[int]], options: Any) -> s
     source, indices = calib
     facts = {"model": file_sha256(model), "method": options.method, "activations": options.act_type,
              "data": getattr(source, "description", type(source).__name__), "indices": [int(i) for i in indices],
-             "onnxruntime": ort, "format": 1}
+             "onnxruntime": ort, "rotations": getattr(options, "calib_rotations", None), "format": 2}
     return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -76,6 +76,11 @@ class CalibrationOptions:
     #: without VNNI (AVX2, AVX-512BW), so the file computes the same numbers on every CPU class
     #: (edgeq.runtime.cpu; measured in docs/quantization.md). False: 8-bit weights [-127, 127].
     reduce_range: bool = True
+    #: rotations of each calibration heightmap fed to the range calibrator (evenly spaced, the
+    #: offset moving from one heightmap to the next; edgeq.quant.ort_quant.calibration_rotations):
+    #: the 16 of one heightmap are strongly correlated, so 4 give the ranges of 16 at a quarter of
+    #: the cost (measured in docs/quantization.md); 16 (or more): all of them
+    calib_rotations: int = 4
 
     @property
     def act_type(self) -> str:
@@ -92,6 +97,9 @@ class CalibrationOptions:
             raise EdgeqError(f"--activations {self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); use --target cpu")
         if not isinstance(self.images, int) or self.images < 1:
             raise EdgeqError(f"--images {self.images!r} must be a whole number >= 1")
+        r = self.calib_rotations
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise EdgeqError(f"calibration rotations per heightmap {r!r} must be a whole number >= 1 (16: all of them)")
         if self.heldout < 0:
             raise EdgeqError(f"--heldout {self.heldout} must be >= 0")
         if self.min_top1 is not None and not 0.0 <= self.min_top1 <= 1.0:
@@ -382,9 +390,15 @@ def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, opt
     excluded = ([] if options.quantize_head else head_nodes(onnx.load(str(pre)))) + list(options.float_nodes)
     cache = cache or out.with_name(out.stem + ".ranges.json")
     source, indices = calib
-    with progress_bar(f"calibrating ({options.method})", len(indices), progress and not cache.exists()) as advance:
-        reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance)
+    rotations = min(int(getattr(options, "calib_rotations", spec.num_rotations)), spec.num_rotations)
+    label = f"calibrating ({options.method}, {rotations} of {spec.num_rotations} rotations per heightmap)"
+    with progress_bar(label, len(indices), progress and not cache.exists()) as advance:
+        reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance, rotations=rotations)
         quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache)
+        if progress and not cache.exists():
+            from ..progress import note
+
+            note("calibrating: ranges cached; writing the QDQ model")
     return sorted(set(excluded))
 
 
@@ -400,6 +414,7 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
     new_info["calibration"] = {
         "method": options.method, "images": len(calib[1]), "seed": options.seed,
         "per_channel": options.per_channel, "activations": options.act_type, "target": options.target,
+        "rotations_per_image": min(int(options.calib_rotations), spec_rotations(info)),
         "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym", "reduce_range": options.reduce_range,
         "int8_class": int8_class(), "data": calib[0].description, "excluded_nodes": excluded,
         "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
@@ -408,6 +423,12 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
         "onnxruntime": _ort_version(), "fp32_sha256": file_sha256(model),
     }
     return new_info
+
+
+def spec_rotations(info: Dict[str, Any]) -> int:
+    """The rotations of the model the ``edgeq.info`` belongs to (16 unless it says otherwise)."""
+    k = info.get("num_rotations", 16)
+    return int(k) if isinstance(k, int) and not isinstance(k, bool) and k >= 1 else 16
 
 
 def state_set(source: Any, indices: Sequence[int]) -> Dict[str, Any]:
