@@ -1,9 +1,11 @@
 """The layering of docs/layout.md, checked on the source with ``ast`` (no module is imported).
 
 - ``edgeq/runtime/`` imports nothing of the toolchain: every ``import`` / ``from ... import``
-  anywhere in its files (functions included, relative imports resolved) names the runtime itself,
-  a shared helper (:data:`SHARED`), or is one of the lazy imports of :data:`ALLOWED_LAZY`, each
-  inside a function and each listed in docs/layout.md;
+  anywhere in its files (functions included, relative imports resolved) names the runtime itself
+  or a shared helper (:data:`SHARED`); there is no allowed list. The toolchain code two backends
+  call (the checkpoint reader, the torch2trt conversion) is registered in ``edgeq.providers``;
+- every import in edgeq follows the import order that docs/layout.md states (its order line,
+  parsed here), except the climbing imports the doc names one by one, each still in the code;
 - no import cycle anywhere in edgeq (imports under ``if TYPE_CHECKING:`` never run and are left out);
 - docs/layout.md and the README's layout name what the tree holds, and nothing it does not.
 """
@@ -19,14 +21,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "edgeq"
 LAYOUT = ROOT / "docs" / "layout.md"
 
-#: What the runtime may import from the rest of edgeq: errors, atomic files, the version string.
-SHARED = ("edgeq.errors", "edgeq.fileio", "edgeq.version")
-
-#: (runtime file, toolchain module) pairs the runtime may import, lazily (inside a function) only.
-ALLOWED_LAZY = (
-    ("edgeq/runtime/backends/__init__.py", "edgeq.models.checkpoint"),  # the torch rows read a .pt / .pth
-    ("edgeq/runtime/backends/torch2trt_backend.py", "edgeq.export.torch2trt"),  # conversion on first use
-)
+#: What the runtime may import from the rest of edgeq: errors, atomic files, the version string, and the
+#: table of functions the toolchain lends it (``edgeq.providers``).
+SHARED = ("edgeq.errors", "edgeq.fileio", "edgeq.version", "edgeq.providers")
+#: The line of docs/layout.md that states the import order (floors separated by ``<-``).
+ORDER_LEAD = "Import order:"
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:
@@ -79,8 +78,8 @@ def imports_of(path: Path, modules: Dict[str, Path], with_type_checking: bool = 
                 yield t, node.lineno, id(node) in in_function
 
 
-def upward_imports(pkg: Path = PKG, allowed: Tuple[Tuple[str, str], ...] = ALLOWED_LAZY) -> List[str]:
-    """The runtime's imports of toolchain modules that the rule does not allow, one line each."""
+def upward_imports(pkg: Path = PKG) -> List[str]:
+    """The runtime's imports of edgeq modules that are neither the runtime nor shared, one line each."""
     modules = edgeq_modules(pkg)
     bad = []
     for path in sorted((pkg / "runtime").rglob("*.py")):
@@ -88,11 +87,58 @@ def upward_imports(pkg: Path = PKG, allowed: Tuple[Tuple[str, str], ...] = ALLOW
         for target, line, lazy in imports_of(path, modules):
             if target == "edgeq.runtime" or target.startswith("edgeq.runtime.") or target in SHARED:
                 continue
-            if (rel, target) in allowed and lazy:
-                continue
-            how = "a module-level import" if (rel, target) in allowed else "not an allowed import"
-            bad.append(f"{rel}:{line} imports {target} ({how})")
+            bad.append(f"{rel}:{line} imports {target}" + (" (inside a function)" if lazy else ""))
     return bad
+
+
+def room(module: str) -> str:
+    """The folder or top-level module of edgeq a module belongs to (``edgeq.quant.calibrate`` -> ``quant``);
+    ``edgeq`` for the package top."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "edgeq"
+
+
+def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
+    """({room: floor}, {(room, room) climbing imports the doc names}) from docs/layout.md's text."""
+    lines = [line for line in text.splitlines() if line.startswith(ORDER_LEAD)]
+    assert len(lines) == 1, f"docs/layout.md has {len(lines)} lines starting {ORDER_LEAD!r}; expected 1"
+    floors: Dict[str, int] = {}
+    for i, floor in enumerate(lines[0][len(ORDER_LEAD):].strip().rstrip(".").split("<-")):
+        names = re.findall(r"`([^`]+)`", floor)
+        assert names, f"an empty floor in the order line: {floor!r}"
+        for n in names:
+            assert n not in floors, f"the order line names {n} twice"
+            floors[n] = i
+    climbing = set(re.findall(r"^- climbs: `([^`]+)` -> `([^`]+)`", text, flags=re.M))
+    return floors, climbing
+
+
+def order_breaks(pkg: Path, floors: Dict[str, int], climbing: Set[Tuple[str, str]]) -> Tuple[List[str], Set[Tuple[str, str]]]:
+    """(imports that do not go down the stated floors, one line each; the named climbs that were seen).
+
+    Every import counts, inside functions too (TYPE_CHECKING ones never run). Rooms of one floor do
+    not import each other; the package top (``edgeq/__init__.py``) stands above every floor."""
+    modules = edgeq_modules(pkg)
+    rooms = {room(m) for m in modules} - {"edgeq"}
+    bad = [f"docs/layout.md's order line does not place {r}" for r in sorted(rooms - set(floors))]
+    bad += [f"docs/layout.md's order line names {r}, which is not in edgeq" for r in sorted(set(floors) - rooms)]
+    seen: Set[Tuple[str, str]] = set()
+    for name, path in modules.items():
+        for target, line, _ in imports_of(path, modules, with_type_checking=False):
+            a, b = room(name), room(target)
+            if b == "edgeq" and a != "edgeq":
+                bad.append(f"{path.relative_to(pkg.parent).as_posix()}:{line} {a} imports the package top")
+                continue
+            if a == b or a == "edgeq" or a not in floors or b not in floors:
+                continue
+            if floors[b] < floors[a]:
+                continue
+            if (a, b) in climbing:
+                seen.add((a, b))
+                continue
+            how = "same floor" if floors[a] == floors[b] else "a higher floor"
+            bad.append(f"{path.relative_to(pkg.parent).as_posix()}:{line} {a} imports {b} ({how})")
+    return bad, seen
 
 
 def import_cycle(pkg: Path = PKG) -> Optional[List[str]]:
@@ -125,19 +171,22 @@ def import_cycle(pkg: Path = PKG) -> Optional[List[str]]:
 
 
 # -- the rules on this tree -------------------------------------------------------------------
-def test_runtime_imports_no_toolchain_module_except_the_allowed_lazy_ones() -> None:
+def test_runtime_imports_no_toolchain_module() -> None:
     assert upward_imports() == []
 
 
-def test_every_allowed_lazy_import_is_used_and_shown_in_layout() -> None:
-    modules = edgeq_modules()
+def test_every_import_follows_the_order_docs_layout_states() -> None:
+    floors, climbing = stated_order(LAYOUT.read_text(encoding="utf-8"))
+    bad, seen = order_breaks(PKG, floors, climbing)
+    assert bad == []
+    assert seen == climbing, f"docs/layout.md names climbing imports that are gone: drop {sorted(climbing - seen)}"
+
+
+def test_layout_names_the_runtime_s_shared_helpers() -> None:
     text = LAYOUT.read_text(encoding="utf-8")
-    for rel, target in ALLOWED_LAZY:
-        used = [lazy for t, _, lazy in imports_of(ROOT / rel, modules) if t == target]
-        assert used and all(used), f"{rel} no longer imports {target} lazily: drop it from ALLOWED_LAZY"
-        assert f"`{rel}` -> `{target}`" in text, f"docs/layout.md does not list {rel} -> {target}"
-    listed = re.findall(r"^- `(edgeq/runtime/[^`]+)` -> `([^`]+)`", text, flags=re.M)
-    assert sorted(listed) == sorted(ALLOWED_LAZY), "docs/layout.md lists other lazy imports than the test allows"
+    runtime_part = text.split("## The toolchain", 1)[0]
+    for helper in SHARED:
+        assert f"`{helper}`" in runtime_part, f"docs/layout.md's runtime section does not name {helper}"
 
 
 def test_no_import_cycles_in_edgeq() -> None:
@@ -155,19 +204,38 @@ def _write(root: Path, files: Dict[str, str]) -> Path:
 
 def test_an_upward_import_is_found_also_when_lazy_or_relative(tmp_path: Path) -> None:
     pkg = _write(tmp_path, {
-        "edgeq/__init__.py": "", "edgeq/errors.py": "", "edgeq/models/__init__.py": "",
+        "edgeq/__init__.py": "", "edgeq/errors.py": "", "edgeq/providers.py": "", "edgeq/models/__init__.py": "",
         "edgeq/models/checkpoint.py": "", "edgeq/data/__init__.py": "",
-        "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\n",
+        "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. import providers\n",
         "edgeq/runtime/spec.py": "def f():\n    from ..data import open_source\n",
         "edgeq/runtime/backends/__init__.py": "from ...models.checkpoint import load\n",
-        "edgeq/runtime/backends/ok.py": "def g():\n    from ...models.checkpoint import load\n",
     })
-    allowed = (("edgeq/runtime/backends/__init__.py", "edgeq.models.checkpoint"),
-               ("edgeq/runtime/backends/ok.py", "edgeq.models.checkpoint"))
-    assert upward_imports(pkg, allowed) == [
-        "edgeq/runtime/backends/__init__.py:1 imports edgeq.models.checkpoint (a module-level import)",
-        "edgeq/runtime/spec.py:2 imports edgeq.data (not an allowed import)",
+    assert upward_imports(pkg) == [
+        "edgeq/runtime/backends/__init__.py:1 imports edgeq.models.checkpoint",
+        "edgeq/runtime/spec.py:2 imports edgeq.data (inside a function)",
     ]
+
+
+def test_an_import_against_the_stated_order_is_found(tmp_path: Path) -> None:
+    pkg = _write(tmp_path, {
+        "edgeq/__init__.py": "def f():\n    from .cli import app\n", "edgeq/errors.py": "",
+        "edgeq/runtime/__init__.py": "from ..errors import x\n",
+        "edgeq/data/__init__.py": "from ..runtime import y\n",
+        "edgeq/sim/__init__.py": "def g():\n    from ..data import z\n",
+        "edgeq/cli/__init__.py": "from ..data import z\n",
+        "edgeq/recipe.py": "from .cli import app\nfrom .data import z\n",
+    })
+    text = ("Import order: `errors` <- `runtime` <- `sim`, `data` <- `recipe` <- `cli`.\n\n"
+            "- climbs: `recipe` -> `cli`: its types\n")
+    floors, climbing = stated_order(text)
+    assert floors == {"errors": 0, "runtime": 1, "sim": 2, "data": 2, "recipe": 3, "cli": 4}
+    assert climbing == {("recipe", "cli")}
+    bad, seen = order_breaks(pkg, floors, climbing)
+    assert bad == ["edgeq/sim/__init__.py:2 sim imports data (same floor)"] and seen == climbing
+    floors.pop("errors")
+    bad, _ = order_breaks(pkg, floors, set())
+    assert bad[0] == "docs/layout.md's order line does not place errors"
+    assert "edgeq/recipe.py:1 recipe imports cli (a higher floor)" in bad
 
 
 def test_a_cycle_is_found_also_through_lazy_imports(tmp_path: Path) -> None:

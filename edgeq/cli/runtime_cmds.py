@@ -60,7 +60,8 @@ def bench_cmd(
 
         backend = peer_backends("" if backend == "auto" else backend)
         quantize = True
-    backend = check_bench(backend, model, arch, seed, cache, quantize, log=lambda m: typer.echo(m, err=True))
+    backend = check_bench(backend, model, arch, seed, cache, quantize, log=lambda m: typer.echo(m, err=True),
+                          threads=threads)
     progress, close = bench_progress()
     try:
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
@@ -82,32 +83,16 @@ def bench_cmd(
         typer.echo(f"wrote {write_plot(report, plot)}")
 
 
-def auto_backend(model: Optional[Path], arch: Optional[str]) -> str:
-    """What ``--backend auto`` means for one model: the first of auto's candidates that can start here."""
-    from ..errors import EdgeqError
-    from ..runtime.backends import AUTO_ORDER, FP32, backend_info, candidates, install_hint
+def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[int] = None) -> str:
+    """What ``--backend auto`` means for one model: the row the runtime's one rule picks here
+    (:func:`edgeq.runtime.backends.choose`; with no file yet, ``--arch``: the rule for an fp32 model)."""
+    from ..runtime.backends import FP32, choose
 
-    if model is not None and model.suffix.lower() == ".engine":
-        raise EdgeqError(f"auto cannot tell the precision of the engine '{model.name}'; give --backend trt-fp16 or trt-int8")
-    if model is not None and model.suffix.lower() == ".onnx":  # CPU rows by a cached measurement (autotune)
-        from ..runtime.backends import measured_choice
-
-        chosen, _ = measured_choice(model)
-        if chosen is not None:
-            return chosen
-    rows = candidates(model) if model is not None else [backend_info(n) for n in AUTO_ORDER[FP32]]
-    skipped = []
-    for info in rows:
-        why = info.why_not()
-        if why is None:
-            return info.name
-        skipped.append(f"{info.name}: {why}")
-    raise EdgeqError(f"no backend can run '{model or arch}' here ({'; '.join(skipped)}); install one of: "
-                     + ", ".join(f"{b.name} ({install_hint(b)})" for b in rows))
+    return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
 
 
 def check_bench(backend: str, model: Optional[Path], arch: Optional[str], seed: int, cache: Path, quantize: bool,
-                log: Any) -> str:
+                log: Any, threads: Optional[int] = None) -> str:
     """Before any model is made or step timed: ``auto`` resolved, every backend able to start here,
     every file conversion allowed (an INT8 copy only with --quantize; said in the log). Returns the
     backend list to run."""
@@ -122,7 +107,7 @@ def check_bench(backend: str, model: Optional[Path], arch: Optional[str], seed: 
         head, at, src = raw.strip().partition("@")
         name, colon, opts = head.partition(":")
         if name.strip().lower() == "auto":
-            chosen = auto_backend(Path(src) if src else model, None if src else arch)
+            chosen = auto_backend(Path(src) if src else model, None if src else arch, threads)
             log(f"auto chose {chosen} for {src or source}")
             head = chosen + colon + opts
         items.append(head + at + src)

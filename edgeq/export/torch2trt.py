@@ -7,7 +7,8 @@ returns a ``TRTModule``. Its ``state_dict()`` holds the engine as a ``bytearray`
 (the serialized engine), ``<ckpt>.torch2trt-<precision>.pth`` (the rest of the state dict: names
 and flatteners, plain lists and dicts) and ``.pth.json`` (build facts with the engine's sha256).
 The backend (:mod:`edgeq.runtime.backends.torch2trt_backend`) reloads those files and calls
-:func:`convert` (its one lazy import of the toolchain) only when they are missing or stale.
+:func:`convert` only when they are missing or stale; this module registers :func:`convert` in
+:mod:`edgeq.providers` at import, so the runtime calls it without importing the toolchain.
 
 torch2trt picks its default calibrator by comparing version *strings* (``trt.__version__ >=
 '5.1'``, False for "10.x"), so edgeq always passes ``int8_calib_algorithm=ENTROPY_CALIBRATION_2``.
@@ -22,6 +23,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
+from .. import providers
 from ..errors import EdgeqError
 from ..fileio import atomic_path, atomic_write_text, file_sha256
 from ..runtime.calibration import CalibrationBatches
@@ -103,3 +105,6 @@ def convert(
     if tuple(got.shape) != tuple(ref.shape):
         raise EdgeqError(f"torch2trt module returns {tuple(got.shape)}; the model returns {tuple(ref.shape)}")
     save_module(model_trt, saved, facts)
+
+
+providers.register("torch2trt", convert)  # what the runtime's torch2trt backend converts with (edgeq.providers)

@@ -31,6 +31,7 @@ from typing import Any, Dict, Optional, Union
 import torch
 from torch import nn
 
+from .. import providers
 from ..errors import EdgeqError, first_line
 from ..fileio import atomic_path
 from ..runtime.spec import ModelSpec
@@ -208,3 +209,6 @@ def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
     from ..version import __version__
 
     return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})
+
+
+providers.register("checkpoint", load)  # what the runtime's torch rows read a .pt / .pth with (edgeq.providers)

@@ -2,9 +2,13 @@
 
 One row per backend: the module and class that implement it (imported only when the backend is
 used), the pip extra that installs its library, the model files it takes, and a description.
-``auto`` picks the fastest available backend for a file. A backend whose library is missing
-still appears here and fails when it is built, with :class:`~edgeq.errors.MissingDependency`
-naming the extra. Torch-free, Python 3.8 compatible.
+``auto`` picks the fastest backend that can start here for a file, by one rule (:func:`choose`),
+which :func:`open_backend` (the Runtime), ``edgeq bench`` and ``edgeq backends --explain`` all
+follow; the options are checked against the row actually built. A backend whose library is
+missing still appears here and fails when it is built, with :class:`~edgeq.errors.MissingDependency`
+naming the extra. The two pieces of toolchain code the table needs (the checkpoint reader of the
+torch rows, the torch2trt conversion) are registered by the toolchain in :mod:`edgeq.providers`:
+this package imports nothing above the runtime. Torch-free, Python 3.8 compatible.
 
 Adding a backend: write ``edgeq/runtime/backends/<module>.py`` with a :class:`~edgeq.runtime.backends.base.Backend`
 subclass and add its row to :data:`BACKENDS`; the Runtime and ``edgeq bench`` pick it up.
@@ -18,14 +22,16 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple, Type, Union
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Mapping, Optional, Tuple, Type, TypeVar, Union
 
+from ... import providers
 from ...errors import EdgeqError, MissingDependency, choice_error, first_line
 from ..spec import ModelSpec
 
 if TYPE_CHECKING:  # the classes import base.py; the table only names it (base asks the table for install hints)
     from .base import Backend
 
+T = TypeVar("T")
 FP32 = "fp32"
 INT8 = "int8-qdq"
 #: Checkpoint files torch loads: edgeq's ``.pt`` and VPG's ``snapshot-*.reinforcement.pth``.
@@ -169,29 +175,47 @@ def file_kind(path: Union[str, Path]) -> str:
     raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a {', '.join(MODEL_FILES)} file, or name a backend")
 
 
-def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
-    """The row to use for ``model_path``: ``name``, or for ``auto`` the best available one."""
-    path = Path(model_path)
+def check_threads(threads: Optional[int]) -> None:
+    """The one bound on ``threads`` (1 .. MAX_THREADS, or None: the library default), checked
+    before any work: a huge count allocates a thread pool (and its stacks)."""
+    if threads is not None:
+        from ..bounds import MAX_THREADS, whole
+
+        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
+
+
+def check_options(info: BackendInfo, options: Mapping[str, Any]) -> None:
+    """Refuse keyword options the row's class does not read (each class lists its own ``OPTIONS``)."""
+    allowed = tuple(info.load_class().OPTIONS)
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise EdgeqError(
+            f"unknown option(s) {', '.join(unknown)} for backend '{info.name}'; it accepts: {', '.join(allowed) or 'none'}"
+        )
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The row a backend name means for a model file here (:func:`choose`), and why."""
+
+    info: BackendInfo
+    #: for ``auto``: ``auto chose openvino (measured ...); skipped trt-int8 (...)``; "" for a named row
+    note: str = ""
+
+
+def _named(name: str, path: Path) -> BackendInfo:
+    info = backend_info(name)
     suffix = path.suffix.lower()
-    if name.strip().lower() != "auto":
-        info = backend_info(name)
-        if suffix not in info.suffixes:
-            raise EdgeqError(
-                f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; "
-                f"backends for {suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
-            )
-        return info
-    kind = file_kind(path)
-    for cand in AUTO_ORDER.get(kind, ()):
-        if _BY_NAME[cand].available():
-            return _BY_NAME[cand]
-    wanted = ", ".join(f"{n} ({install_hint(_BY_NAME[n])})" for n in AUTO_ORDER.get(kind, ()))
-    raise EdgeqError(f"no backend available for '{path.name}' ({kind}); install one of: {wanted}")
+    if suffix not in info.suffixes:
+        raise EdgeqError(
+            f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; backends for "
+            f"{suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
+        )
+    return info
 
 
-def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
-    """``auto``'s rows for ``model_path``, in order of preference (fastest first)."""
-    return [_BY_NAME[n] for n in AUTO_ORDER.get(file_kind(model_path), ())]
+def _is_auto(name: Any) -> bool:
+    return isinstance(name, str) and name.strip().lower() == "auto"
 
 
 def _short(e: BaseException) -> str:
@@ -199,36 +223,83 @@ def _short(e: BaseException) -> str:
     return text if len(text) <= 160 else text[:157] + "..."
 
 
-def _with_auto_note(backend: Backend, note: str) -> Backend:
-    """Make ``backend.describe()`` (and so ``Runtime.describe()``) say how auto chose it."""
-    plain = backend.describe
-    backend.auto_note = note  # type: ignore[attr-defined]
-    backend.describe = lambda: f"{plain()} [{note}]"  # type: ignore[method-assign]
-    return backend
+def _cannot_start(info: BackendInfo) -> Optional[str]:
+    """:meth:`BackendInfo.why_not` in the few words of auto's note."""
+    if not info.available():
+        return f"{info.library} not installed"
+    why = info.why_not()
+    return None if why is None else _short(EdgeqError(why))
 
 
-def _create_auto(model_path: Path, threads: Optional[int], options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
-    """Try ``auto``'s candidates in order; the first that starts wins, the others say why not.
-    The CPU rows are ordered by a measurement, once per machine and model (:mod:`.autotune`)."""
+def _auto_order(model_path: Optional[Path], kind: Optional[str], threads: Optional[int],
+                options: Dict[str, Any]) -> Tuple[List[BackendInfo], str]:
+    """auto's rows in the order it tries them, and how that order was set: the rule order of the
+    file's kind (:data:`AUTO_ORDER`), its CPU rows fastest first as measured here (:mod:`.autotune`)."""
+    if model_path is None:  # no file yet (``edgeq bench --arch``): the rule order of ``kind``
+        if kind not in AUTO_ORDER:
+            raise choice_error("file kind", kind, list(AUTO_ORDER))
+        return [_BY_NAME[n] for n in AUTO_ORDER[kind]], ""
+    rows = [_BY_NAME[n] for n in AUTO_ORDER.get(kind or file_kind(model_path), ())]
     from .autotune import tuned_order
 
+    return tuned_order(model_path, rows, threads, options, _measured_row)
+
+
+def _first_that_starts(what: str, order: List[BackendInfo], tune_note: str, options: Dict[str, Any],
+                       start: Callable[[BackendInfo], T]) -> Tuple[BackendInfo, T, str]:
+    """auto's one rule: the first row of ``order`` that can start here and whose ``start`` does not
+    fail; its options are checked before it starts (an unknown option is an error, not a skip)."""
     skipped: List[str] = []
-    order, tune_note = tuned_order(model_path, candidates(model_path), threads, options, _create_row)
     for info in order:
-        if not info.available():
-            skipped.append(f"{info.name} ({info.library} not installed)")
-            continue
-        try:
-            backend, spec, meta = _create_row(info, model_path, threads, options)
-        except EdgeqError as e:  # MissingDependency included: cannot start here, try the next
-            skipped.append(f"{info.name} ({_short(e)})")
-            continue
-        note = (f"auto chose {info.name}" + (f" ({tune_note})" if tune_note else "")
-                + (f"; skipped {'; '.join(skipped)}" if skipped else ""))
-        return _with_auto_note(backend, note), spec, meta
-    wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in candidates(model_path))
-    raise EdgeqError(f"no backend can run '{Path(model_path).name}' here: {'; '.join(skipped) or 'none listed'}; "
-                     f"install one of: {wanted}")
+        why = _cannot_start(info)
+        if why is None:
+            check_options(info, options)
+            try:
+                made = start(info)
+            except EdgeqError as e:  # MissingDependency included: cannot start here, try the next
+                why = _short(e)
+            else:
+                note = (f"auto chose {info.name}" + (f" ({tune_note})" if tune_note else "")
+                        + (f"; skipped {'; '.join(skipped)}" if skipped else ""))
+                return info, made, note
+        skipped.append(f"{info.name} ({why})")
+    wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in order)
+    raise EdgeqError(f"no backend can run {what} here: {'; '.join(skipped) or 'none listed'}; install one of: {wanted}")
+
+
+def choose(name: str, model_path: Optional[Union[str, Path]], threads: Optional[int] = None,
+           options: Optional[Mapping[str, Any]] = None, kind: Optional[str] = None) -> Choice:
+    """What backend ``name`` means for ``model_path`` here: the one rule that :func:`open_backend`,
+    the Runtime, ``edgeq bench`` and ``edgeq backends --explain`` all follow.
+
+    A named row: that row, when it loads files of this suffix. ``auto``: the rows of the file's
+    kind (:func:`file_kind`; ``kind`` when there is no file yet, e.g. ``fp32``), CPU rows in the
+    order measured on this machine (:mod:`.autotune`), and the first that can start here (library
+    installed, its probe passes); :attr:`Choice.note` says why, and what it skipped. ``options``
+    (when given) are checked against the row chosen."""
+    opts = dict(options or {})
+    check_threads(threads)
+    path = Path(model_path) if model_path is not None else None
+    if not _is_auto(name):
+        if path is None:
+            raise EdgeqError(f"backend '{name}' needs a model file to check what it loads")
+        info = _named(name, path)
+        check_options(info, opts)
+        return Choice(info)
+    order, tune_note = _auto_order(path, kind, threads, opts)
+    what = f"'{path.name}'" if path is not None else f"an {kind} model"
+    info, _, note = _first_that_starts(what, order, tune_note, opts, lambda i: None)
+    return Choice(info, note)
+
+
+def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
+    """The row :func:`choose` picks for ``model_path`` (kept for callers that need only the row)."""
+    return choose(name, model_path).info
+
+
+def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
+    """``auto``'s rows for ``model_path``, in rule order (before any measurement)."""
+    return [_BY_NAME[n] for n in AUTO_ORDER.get(file_kind(model_path), ())]
 
 
 def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
@@ -239,8 +310,11 @@ def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
         lines.append(f"{b.name:<10} {'can start' if why is None else 'cannot start: ' + why}")
     kinds = {".pt": "a checkpoint .pt", FP32: "an fp32 .onnx", INT8: "an int8-qdq .onnx"}
     for kind, order in AUTO_ORDER.items():
-        first = next((n for n in order if _BY_NAME[n].why_not() is None), None)
-        lines.append(f"auto for {kinds.get(kind, kind)}: tries {' > '.join(order)}; here it picks {first or 'none'}")
+        try:
+            first = choose("auto", None, kind=kind).info.name
+        except EdgeqError:
+            first = "none"
+        lines.append(f"auto for {kinds.get(kind, kind)}: tries {' > '.join(order)}; here it picks {first}")
     if model_path is not None:
         names = [b.name for b in candidates(model_path)]
         lines.append(f"auto for '{Path(model_path).name}': tries {' > '.join(names)}")
@@ -250,8 +324,25 @@ def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
                                  candidates(model_path) if model_path is not None else ())
 
 
+def _provided(role: str, info: BackendInfo) -> Any:
+    """The toolchain's function for ``role`` (:mod:`edgeq.providers`); the backend's install hint
+    when the library it needs is missing, one line saying what to import when none is registered."""
+    try:
+        fn = providers.get(role)
+    except ImportError as e:
+        top = (getattr(e, "name", None) or info.library).split(".")[0]
+        if top == "edgeq":  # the toolchain itself is broken: not a missing library
+            raise
+        raise missing(info, library=top if top != info.library else None) from None
+    if fn is None:
+        raise EdgeqError(f"backend '{info.name}' needs {providers.ROLES[role]}, and none is registered: "
+                         f"import edgeq (or that module) first, with torch installed ({install_hint(info)})")
+    return fn
+
+
 def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:
-    """(spec, info dict) of a model file for backend ``info``; ``.pt`` needs torch (the torch rows)."""
+    """(spec, info dict) of a model file for backend ``info``; ``.pt`` needs the toolchain's checkpoint
+    reader (torch), found through :mod:`edgeq.providers`."""
     path = Path(model_path)
     if not path.is_file():
         raise EdgeqError(f"model file '{path}' does not exist")
@@ -261,12 +352,7 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
 
         return read_spec(path)
     if suffix in TORCH_FILES:
-        try:
-            from ...models.checkpoint import load  # imports torch
-        except ImportError:
-            raise missing(info) from None
-
-        ckpt = load(path)
+        ckpt = _provided("checkpoint", info)(path)
         return ckpt.spec, {"precision": FP32, "checkpoint": ckpt}
     cls = info.load_class()
     reader = getattr(cls, "read_spec", None)
@@ -275,28 +361,35 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
     return reader(path)
 
 
-def create(
+def open_backend(
     name: str, model_path: Union[str, Path], threads: Optional[int] = None, **options: Any
 ) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
     """Build backend ``name`` (or ``auto``) on ``model_path``: (backend, spec, file info).
 
-    ``auto`` tries its candidates in order and falls back when one cannot start here (library
-    missing, no GPU, unsupported TensorRT); the chosen backend's ``describe()`` says which it
-    chose and why the others were skipped.
-    """
-    if threads is not None:  # before any work: a huge count allocates a thread pool (and its stacks)
-        from ..bounds import MAX_THREADS, whole
+    The row built is the row :func:`choose` picks, and ``options`` are checked against that row
+    before anything is built (one line: ``unknown option(s) ... for backend '...'; it accepts:
+    ...``). ``auto`` falls back to its next row when one cannot start here (library missing, no
+    GPU, unsupported TensorRT, a build that fails); the backend's :attr:`~.base.Backend.auto_note`
+    (shown by ``describe()``) says which it chose and why the others were skipped."""
+    check_threads(threads)
+    if not _is_auto(name):
+        return _build(choose(name, model_path, options=options).info, model_path, threads, options)
+    path = Path(model_path)
+    if not path.is_file():
+        raise EdgeqError(f"model file '{path}' does not exist")
+    order, tune_note = _auto_order(path, None, threads, options)
+    _, made, note = _first_that_starts(f"'{path.name}'", order, tune_note, options,
+                                       lambda info: _build(info, path, threads, options))
+    made[0].auto_note = note
+    return made
 
-        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
-    if isinstance(name, str) and name.strip().lower() == "auto":
-        if not Path(model_path).is_file():
-            raise EdgeqError(f"model file '{model_path}' does not exist")
-        return _create_auto(Path(model_path), threads, options)
-    return _create_row(resolve(name, model_path), model_path, threads, options)
+
+#: The name the toolchain calls :func:`open_backend` by.
+create = open_backend
 
 
-def _create_row(info: BackendInfo, model_path: Union[str, Path], threads: Optional[int],
-                options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+def _build(info: BackendInfo, model_path: Union[str, Path], threads: Optional[int],
+           options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
     spec, meta = read_model_spec(info, model_path)
     cls = info.load_class()
     loaded = meta.pop("checkpoint", None)  # already read: spare the backend a second load
@@ -307,30 +400,31 @@ def _create_row(info: BackendInfo, model_path: Union[str, Path], threads: Option
     return backend, spec, meta
 
 
-def measured_choice(model_path: Union[str, Path], threads: Optional[int] = None,
-                    options: Optional[Dict[str, Any]] = None) -> Tuple[Optional[str], str]:
-    """(the row ``auto`` would use for this file here, note): the first row of the measured
-    order (:func:`edgeq.runtime.backends.autotune.tuned_order`, measuring once if nothing is
-    cached) that can start; None when none can (``edgeq bench --backend auto``)."""
-    from .autotune import tuned_order
-
-    order, note = tuned_order(Path(model_path), candidates(model_path), threads, dict(options or {}), _create_row)
-    return next((i.name for i in order if i.why_not() is None), None), note
+def _measured_row(info: BackendInfo, model_path: Path, threads: Optional[int],
+                  options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+    """What :mod:`.autotune` builds to time a row: the row, its options checked like any other start."""
+    check_options(info, options)
+    return _build(info, model_path, threads, options)
 
 
 __all__ = [
+    "AUTO_ORDER",
     "BACKENDS",
     "BackendInfo",
+    "Choice",
     "backend_info",
     "candidates",
+    "check_options",
+    "check_threads",
+    "choose",
     "create",
     "explain",
     "file_kind",
     "get_backend",
     "install_hint",
     "list_backends",
-    "measured_choice",
     "missing",
     "model_precision",
+    "open_backend",
     "resolve",
 ]

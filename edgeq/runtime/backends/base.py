@@ -8,7 +8,7 @@ needs as explicit arguments (its table name, the file's ``edgeq.info``, a model 
 already read) so the user's ``**options`` hold only the options the class lists in ``OPTIONS``;
 :meth:`Backend._require` imports the backend's library or raises the install hint. The base class
 checks inputs and outputs and says exactly what it expected; subclasses implement
-``_infer_impl``. :meth:`Backend.verify` (called by ``Runtime`` right after loading) runs one probe
+``_infer_impl`` (and ``_describe_impl``: ``describe()`` adds how ``auto`` chose the backend). :meth:`Backend.verify` (called by ``Runtime`` right after loading) runs one probe
 batch through the loaded model, so a graph that does not fit its spec, or that the library
 cannot run, is refused at load with one line and never reaches ``step``. Heavy libraries are imported inside the subclass module, which the table in
 ``edgeq.runtime.backends`` imports only when the backend is used. Torch-free, Python 3.8 compatible.
@@ -59,6 +59,9 @@ class Backend:
         #: subclass from the graph); engines built for a fixed batch take K only, and a float
         #: re-scoring stage then pads its batch to K.
         self.any_batch = False
+        #: how ``auto`` chose this backend and what it skipped (set by the table when auto built it;
+        #: :meth:`describe` appends it); "" for a backend named by the caller
+        self.auto_note = ""
 
     def _require(self, library: str) -> Any:
         """Import ``library`` for this backend, or raise MissingDependency with its install hint."""
@@ -143,7 +146,12 @@ class Backend:
         """Release the model; the backend is unusable afterwards."""
 
     def describe(self) -> str:
-        """One line: backend, device / provider, precision (for bench tables and logs)."""
+        """One line: backend, device / provider, precision, and how ``auto`` chose it (for bench
+        tables and logs). Subclasses implement ``_describe_impl``."""
+        text = self._describe_impl()
+        return f"{text} [{self.auto_note}]" if self.auto_note else text
+
+    def _describe_impl(self) -> str:
         return self.name
 
     def __enter__(self) -> Backend:

@@ -61,7 +61,7 @@ class OpenVINOBackend(Backend):
         self.request = None
         self.compiled = None
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         pin = ", pinned" if self.pin else ""
         return f"{self.name} (OpenVINO {self.device}, {self.precision}, {self.threads} threads{pin})"
 

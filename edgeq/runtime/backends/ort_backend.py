@@ -13,9 +13,8 @@ several times slower with it on (docs/benchmarking.md has the measurement).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
 import numpy as np
 
@@ -37,6 +36,7 @@ class OrtBackend(Backend):
     def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         options = self.options
+        self.precision = self._check_precision()
         ort = self._require("onnxruntime")
         self.threads = int(threads) if threads is not None else available_cores()
         self.spin = flag_option(options.get("spin", False), "spin")
@@ -56,7 +56,6 @@ class OrtBackend(Backend):
         except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
             raise EdgeqError(f"{self.name}: cannot load '{self.model_path}': {first_line(e)}") from None
         self.providers = self.session.get_providers()
-        self.precision = self._check_precision(dict(self.session.get_modelmeta().custom_metadata_map))
         inputs = self.session.get_inputs()
         outputs = self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) != 1:
@@ -65,11 +64,10 @@ class OrtBackend(Backend):
         self.any_batch = not isinstance(inputs[0].shape[0], int)  # a symbolic (dynamic) batch axis
         self.output_name = outputs[0].name
 
-    def _check_precision(self, props: Dict[str, str]) -> str:
-        try:
-            precision = str(json.loads(props.get("edgeq.info", "{}")).get("precision", "fp32"))
-        except ValueError:
-            precision = "fp32"
+    def _check_precision(self) -> str:
+        """The file's precision (its ``edgeq.info``, which the table read: ``file_info``), refused
+        when this row runs the other one."""
+        precision = str(self.file_info.get("precision", "fp32"))
         want = _EXPECTED.get(self.name)
         if want is not None and precision != want:
             other = "ort-fp32" if precision == "fp32" else "ort-int8"
@@ -86,7 +84,7 @@ class OrtBackend(Backend):
     def close(self) -> None:
         self.session = None  # type: ignore[assignment]
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         dev = "CUDA" if self.providers and self.providers[0] == "CUDAExecutionProvider" else "CPU"
         spin = ", spinning" if self.spin else ""
         return f"{self.name} (onnxruntime {dev}, {self.precision}, {self.threads} threads{spin})"

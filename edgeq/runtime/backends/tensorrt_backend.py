@@ -128,7 +128,7 @@ class TensorRTBackend(Backend):
             runner.close()
             self.runner = None  # type: ignore[assignment]
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         info = self.runner.info if getattr(self, "runner", None) is not None else None
         if info is None:
             return self.name

@@ -8,8 +8,9 @@ and ``.pth.json`` (build facts with the engine's sha256), written by
 2.5, hence the engine outside the pickle), puts the engine bytes back and calls
 ``TRTModule().load_state_dict``. A saved module is reused only when its facts (checkpoint
 sha256, TensorRT version, GPU, precision, spec, engine sha256) match; otherwise the backend
-converts the checkpoint, which the backend table read (``loaded``), through its one lazy import
-of the toolchain, :func:`edgeq.export.torch2trt.convert` (torch2trt itself, the calibration set).
+converts the checkpoint, which the backend table read (``loaded``), with the conversion the
+toolchain registers in :mod:`edgeq.providers` (:func:`edgeq.export.torch2trt.convert`: torch2trt
+itself, the calibration set); the runtime does not import it.
 
 torch2trt source: github.com/NVIDIA-AI-IOT/torch2trt (not on the package index). Works from
 v0.5.0 (19a3176) to master 4e820ae on TensorRT 8.5-10.x (10.x needs master, commit dedb240
@@ -115,8 +116,9 @@ class Torch2TRTBackend(Backend):
         saved = self.model_path.with_name(f"{self.model_path.stem}.torch2trt-{precision}.pth")
         facts = reuse_facts(str(trt.__version__), ckpt.sha256, precision, spec, torch.cuda.get_device_name(0))
         if not self._reusable(saved, facts) or options.get("rebuild", False):
-            from ...export.torch2trt import convert  # toolchain: torch2trt conversion, calibration data
+            from . import _provided, backend_info
 
+            convert = _provided("torch2trt", backend_info(self.name))  # the toolchain's (edgeq.providers)
             convert(ckpt, spec, saved, facts, precision, options.get("calib_data"),
                     int(options.get("calib_images", 500)), int(options.get("seed", 0)))
         self.module = t2t.TRTModule()
@@ -145,5 +147,5 @@ class Torch2TRTBackend(Backend):
     def close(self) -> None:
         self.module = None  # type: ignore[assignment]
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         return f"torch2trt ({self.precision}, max batch {MAX_BATCH})"

@@ -57,7 +57,7 @@ class TorchBackend(Backend):
     def close(self) -> None:
         self.model = None
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         threads = self.threads or self._torch.get_num_threads()
         return f"{self.name} (PyTorch eager {self.device.type}, fp32, {threads} threads)"
 
@@ -77,7 +77,7 @@ class TorchBF16Backend(TorchBackend):
         with torch.autocast(self.device.type, dtype=torch.bfloat16):
             return self.model(x).float()
 
-    def describe(self) -> str:
+    def _describe_impl(self) -> str:
         threads = self.threads or self._torch.get_num_threads()
         return f"{self.name} (PyTorch eager {self.device.type}, bf16 autocast, {threads} threads)"
 

@@ -177,4 +177,4 @@ def test_runtime_auto_measures_once_and_explains(onnx_path, int8_path, tmp_path,
     lines = backends.explain(int8_path)
     assert any(line.startswith("int8 class: ") for line in lines)
     assert any("cached measurement" in line and f"-> {first}" in line for line in lines)
-    assert backends.measured_choice(int8_path)[0] == first
+    assert backends.choose("auto", int8_path).info.name == first  # the CLI and bench ask the same rule
