@@ -360,29 +360,32 @@ class Reference:
                     twin_nets.append(np.asarray(twin(self._batch(i)), dtype=np.float32))
                     advance(1)
         reports: Dict[str, FidelityReport] = {}
-        for mode, per_state in policies:
-            stats: List[StateStats] = []
-            for j, i in enumerate(self.indices):
-                coarse_a, key_a = self.decisions[j]
-                depth = self._depth(i)
-                touched, work = 0, 0.0
-                if per_state is None:
-                    act_b, coarse_b = self.post.decide(nets8[j], depth)
-                else:
-                    net_a = self.nets[j] if twin_nets is None else twin_nets[j]
-                    blk = cells.block if cells is not None else 0
+        # one line at most every progress interval: the modes are judged per state, no network runs
+        with progress_bar(f"judging {len(policies)} modes ({label})", n * len(policies), progress) as advance_modes:
+            for mode, per_state in policies:
+                stats: List[StateStats] = []
+                for j, i in enumerate(self.indices):
+                    coarse_a, key_a = self.decisions[j]
+                    depth = self._depth(i)
+                    touched, work = 0, 0.0
+                    if per_state is None:
+                        act_b, coarse_b = self.post.decide(nets8[j], depth)
+                    else:
+                        net_a = self.nets[j] if twin_nets is None else twin_nets[j]
+                        blk = cells.block if cells is not None else 0
 
-                    def cells_infer(w: np.ndarray, _n: np.ndarray = net_a, _b: int = blk) -> np.ndarray:
-                        return np.stack([_n[k, :, r0:r0 + _b, c0:c0 + _b] for k, r0, c0 in w])
+                        def cells_infer(w: np.ndarray, _n: np.ndarray = net_a, _b: int = blk) -> np.ndarray:
+                            return np.stack([_n[k, :, r0:r0 + _b, c0:c0 + _b] for k, r0, c0 in w])
 
-                    act_b, coarse_b, rec = refined_step(
-                        self.post, rule, per_state[j], nets8[j], depth, None, lambda sel, _n=net_a: _n[sel],
-                        cells_infer, blk, cells.block_cost if cells is not None else 1.0)
-                    touched, work = len(rec.rotations), rec.float_work
-                s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
-                stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
-            reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
-                                      self.side.backend_name, backend_b, mode)
+                        act_b, coarse_b, rec = refined_step(
+                            self.post, rule, per_state[j], nets8[j], depth, None, lambda sel, _n=net_a: _n[sel],
+                            cells_infer, blk, cells.block_cost if cells is not None else 1.0)
+                        touched, work = len(rec.rotations), rec.float_work
+                    s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
+                    stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
+                    advance_modes(1)
+                reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
+                                          self.side.backend_name, backend_b, mode)
         if twin_nets is None:  # the twin is A: its decisions are A's own, at a full float pass
             stats = [dataclasses.replace(state_stats(self.post, c, k, c, k), rescored=K, float_work=float(K))
                      for c, k in self.decisions]
