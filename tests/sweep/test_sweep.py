@@ -41,7 +41,25 @@ def _log(run: Path, name: str) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory: pytest.TempPathFactory) -> Dict[str, Any]:
+def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """One local Ray for this module's in-process studies (one start instead of one per study):
+    `edgeq sweep` joins a Ray the process already runs ("existing") and leaves it running. The
+    embedded mode (edgeq starts and stops its own Ray) runs in the fault test's driver."""
+    import logging
+
+    import ray
+
+    from edgeq.sweep.engine import usable_cpus
+
+    temp = tmp_path_factory.mktemp("ray")  # short: Ray's unix sockets live below it (107-byte limit)
+    ray.init(address="local", num_cpus=usable_cpus(), _temp_dir=str(temp), include_dashboard=False,
+             log_to_driver=False, logging_level=logging.WARNING)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory, ray_cluster: Any) -> Dict[str, Any]:
     """The 2-trial study (seeds 0 and 1), run once through the CLI; what it printed."""
     from edgeq.cli.app import main
 
@@ -69,16 +87,19 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Dict[str, Any]:
             "seconds": time.perf_counter() - t, "scen": scen}
 
 
+@pytest.mark.slow  # the 2-trial study under Ray (module fixture)
 def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[str, Any]) -> None:
     import ray
 
     from edgeq.sim.evaluate import evaluate
 
     assert study["code"] == 0, study["stdout"] + study["stderr"]
-    assert not ray.is_initialized()  # shut down after the study
+    assert ray.is_initialized()  # a Ray the study did not start is left running
     out = study["out"]
-    assert (out / ".ray").is_dir()  # Ray's temp and session folders stay in the study folder
+    assert not (out / ".ray").exists()  # nor given a temp folder in the study
     lines = study["stdout"].splitlines()
+    cpus = ray.cluster_resources()["CPU"]
+    assert f"Ray {ray.__version__} existing ({cpus:.0f} CPUs, 1 per trial:" in lines[0], lines[0]
     assert any(line.startswith("[fcn-80-3l-s0] train it ") and "ETA" in line for line in lines), lines  # plain progress
     assert any(line == "[fcn-80-3l-s1] finished" for line in lines), lines
     report = json.loads((out / "report.json").read_text())
@@ -104,6 +125,7 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # the 2-trial study under Ray (module fixture)
 def test_report_command_and_a_second_study_never_overwrites(study: Dict[str, Any], run_cli: Any, tmp_path: Path) -> None:
     out = study["out"]
     code, stdout, err = run_cli(["sweep", "report", out, "-o", tmp_path / "t.md", "--json", tmp_path / "t.json",
@@ -151,6 +173,7 @@ def _stopped(pid: int) -> bool:
     return stat[stat.rindex(")") + 2] == "T"
 
 
+@pytest.mark.slow  # a 2-trial study killed twice and resumed
 def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, Any], run_cli: Any,
                                                              tmp_path_factory: pytest.TempPathFactory) -> None:
     """Trial s0's worker kills itself (SIGKILL) right after its report of the checkpoint at
@@ -162,11 +185,11 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
     happens at a report, so the outcome does not depend on the machine's speed."""
     tmp_path = tmp_path_factory.mktemp("f")  # short: Ray's sockets live in STUDY/.ray (107-byte limit)
     path = _yaml(tmp_path / "fault.yaml", {
-        "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 4}],
+        "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 2}],
         "train": {k: v for k, v in TRAIN.items() if k != "iterations"},
         "resources": {"max-failures": 3}})
     out = tmp_path / "st"
-    a, b = "fcn-80-3l-iterations-8-s0", "fcn-80-3l-iterations-4-s1"
+    a, b = "fcn-80-3l-iterations-8-s0", "fcn-80-3l-iterations-2-s1"
     log_path = tmp_path / "driver.log"
     log = open(log_path, "w")
     driver = subprocess.Popen([sys.executable, str(Path(__file__).with_name("fault_driver.py")), a,
@@ -183,6 +206,11 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
             os.killpg(driver.pid, signal.SIGKILL)
             driver.wait(EVENT_BOUND_S)
         log.close()
+    from edgeq.sweep.engine import usable_cpus
+
+    head = [line for line in log_path.read_text().splitlines() if line.startswith("study ")]
+    assert head and f" embedded ({usable_cpus()} CPUs, 1 per trial:" in head[0], head
+    assert (out / ".ray").is_dir()  # an embedded Ray's temp and session folders stay in the study folder
     end = time.monotonic() + EVENT_BOUND_S
     with pytest.raises(ProcessLookupError):  # nothing of that Ray is left running (its processes are reaped)
         while time.monotonic() < end:

@@ -81,6 +81,7 @@ def _attempts(study: Path) -> List[Dict[str, Any]]:
     return read_trial(study / "trials" / NAME)["attempts"]
 
 
+@pytest.mark.slow  # 9 training iterations and 2 exports
 def test_a_retry_continues_from_the_newer_of_the_run_folder_and_tunes_checkpoint(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     from edgeq.sweep.trial import STATE_FILES, read_trial
