@@ -8,7 +8,8 @@
 - Each trial asks for ``resources.cpus-per-trial`` CPUs (default 1), so Ray runs
   ``cpus // cpus-per-trial`` trials at a time (``resources.max-concurrent`` caps it).
 - ``FailureConfig(max_failures=resources.max-failures)``: a trial whose worker dies is started
-  again from its last checkpoint (the trainer's resume folder; :mod:`edgeq.sweep.trial`).
+  again from the newer of its last Tune checkpoint and the trainer's resume folder
+  (:mod:`edgeq.sweep.trial`: Tune may not have registered the newest one yet).
 - ``resume=True``: ``Tuner.restore`` of ``STUDY/tune``: finished trials are kept, unfinished and
   errored ones continue from their checkpoints. Without it a folder that already holds a study
   (or anything else) is refused: a study never overwrites another.
