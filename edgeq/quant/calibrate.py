@@ -387,10 +387,13 @@ def preprocess_model(model: Path, workdir: Path) -> Path:
 def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, options: CalibrationOptions,
                        input_name: str = INPUT_NAME, progress: bool = False, cache: Optional[Path] = None) -> List[str]:
     """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns the float nodes."""
-    excluded = ([] if options.quantize_head else head_nodes(onnx.load(str(pre)))) + list(options.float_nodes)
+    proto = onnx.load(str(pre))
+    excluded = ([] if options.quantize_head else head_nodes(proto)) + list(options.float_nodes)
     cache = cache or out.with_name(out.stem + ".ranges.json")
     source, indices = calib
     rotations = min(int(getattr(options, "calib_rotations", spec.num_rotations)), spec.num_rotations)
+    if not batch_is_dynamic(proto, input_name):  # a fixed batch of K takes every rotation of one heightmap
+        rotations = spec.num_rotations
     label = f"calibrating ({options.method}, {rotations} of {spec.num_rotations} rotations per heightmap)"
     with progress_bar(label, len(indices), progress and not cache.exists()) as advance:
         reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance, rotations=rotations)
@@ -400,6 +403,15 @@ def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, opt
 
             note("calibrating: ranges cached; writing the QDQ model")
     return sorted(set(excluded))
+
+
+def batch_is_dynamic(proto: onnx.ModelProto, input_name: str) -> bool:
+    """Whether the model's input batch dimension is free (packed calibration batches need it)."""
+    for inp in proto.graph.input:
+        if inp.name == input_name:
+            dims = inp.type.tensor_type.shape.dim
+            return bool(dims) and not dims[0].HasField("dim_value")
+    return False
 
 
 def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, calib: States,
@@ -414,7 +426,8 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
     new_info["calibration"] = {
         "method": options.method, "images": len(calib[1]), "seed": options.seed,
         "per_channel": options.per_channel, "activations": options.act_type, "target": options.target,
-        "rotations_per_image": min(int(options.calib_rotations), spec_rotations(info)),
+        "rotations_per_image": (min(int(options.calib_rotations), spec_rotations(info))
+                                if batch_is_dynamic(proto, info.get("input_name", INPUT_NAME)) else spec_rotations(info)),
         "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym", "reduce_range": options.reduce_range,
         "int8_class": int8_class(), "data": calib[0].description, "excluded_nodes": excluded,
         "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
