@@ -21,9 +21,9 @@ def _find_provider(role: str) -> None:
     """Import the toolchain module that registers ``role`` in :mod:`edgeq.providers` (ImportError
     when it needs a library that is missing: torch)."""
     if role == "checkpoint":
-        from .models import checkpoint  # noqa: F401  (registers load; imports torch)
+        import edgeq.models.checkpoint  # noqa: F401  (registers load; imports torch)
     elif role == "torch2trt":
-        from .export import torch2trt  # noqa: F401  (registers convert)
+        import edgeq.export.torch2trt  # noqa: F401  (registers convert)
 
 
 _providers.add_finder(_find_provider)

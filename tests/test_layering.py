@@ -113,7 +113,8 @@ def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
     return floors, climbing
 
 
-def order_breaks(pkg: Path, floors: Dict[str, int], climbing: Set[Tuple[str, str]]) -> Tuple[List[str], Set[Tuple[str, str]]]:
+def order_breaks(pkg: Path, floors: Dict[str, int],
+                 climbing: Set[Tuple[str, str]]) -> Tuple[List[str], Set[Tuple[str, str]]]:
     """(imports that do not go down the stated floors, one line each; the named climbs that were seen).
 
     Every import counts, inside functions too (TYPE_CHECKING ones never run). Rooms of one floor do
@@ -121,7 +122,8 @@ def order_breaks(pkg: Path, floors: Dict[str, int], climbing: Set[Tuple[str, str
     modules = edgeq_modules(pkg)
     rooms = {room(m) for m in modules} - {"edgeq"}
     bad = [f"docs/layout.md's order line does not place {r}" for r in sorted(rooms - set(floors))]
-    bad += [f"docs/layout.md's order line names {r}, which is not in edgeq" for r in sorted(set(floors) - rooms)]
+    bad += [f"docs/layout.md's order line names {r}, which is not in edgeq"
+            for r in sorted(set(floors) - rooms)]
     seen: Set[Tuple[str, str]] = set()
     for name, path in modules.items():
         for target, line, _ in imports_of(path, modules, with_type_checking=False):
@@ -179,7 +181,8 @@ def test_every_import_follows_the_order_docs_layout_states() -> None:
     floors, climbing = stated_order(LAYOUT.read_text(encoding="utf-8"))
     bad, seen = order_breaks(PKG, floors, climbing)
     assert bad == []
-    assert seen == climbing, f"docs/layout.md names climbing imports that are gone: drop {sorted(climbing - seen)}"
+    gone = sorted(climbing - seen)
+    assert not gone, f"docs/layout.md names climbing imports that are gone: drop {gone}"
 
 
 def test_layout_names_the_runtime_s_shared_helpers() -> None:
@@ -204,8 +207,8 @@ def _write(root: Path, files: Dict[str, str]) -> Path:
 
 def test_an_upward_import_is_found_also_when_lazy_or_relative(tmp_path: Path) -> None:
     pkg = _write(tmp_path, {
-        "edgeq/__init__.py": "", "edgeq/errors.py": "", "edgeq/providers.py": "", "edgeq/models/__init__.py": "",
-        "edgeq/models/checkpoint.py": "", "edgeq/data/__init__.py": "",
+        "edgeq/__init__.py": "", "edgeq/errors.py": "", "edgeq/providers.py": "",
+        "edgeq/models/__init__.py": "", "edgeq/models/checkpoint.py": "", "edgeq/data/__init__.py": "",
         "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. import providers\n",
         "edgeq/runtime/spec.py": "def f():\n    from ..data import open_source\n",
         "edgeq/runtime/backends/__init__.py": "from ...models.checkpoint import load\n",

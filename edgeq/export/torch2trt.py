@@ -107,4 +107,4 @@ def convert(
     save_module(model_trt, saved, facts)
 
 
-providers.register("torch2trt", convert)  # what the runtime's torch2trt backend converts with (edgeq.providers)
+providers.register("torch2trt", convert)  # the runtime's torch2trt backend converts with it

@@ -211,4 +211,4 @@ def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
     return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})
 
 
-providers.register("checkpoint", load)  # what the runtime's torch rows read a .pt / .pth with (edgeq.providers)
+providers.register("checkpoint", load)  # the runtime's torch rows read a .pt / .pth with it

@@ -189,9 +189,8 @@ def check_options(info: BackendInfo, options: Mapping[str, Any]) -> None:
     allowed = tuple(info.load_class().OPTIONS)
     unknown = sorted(set(options) - set(allowed))
     if unknown:
-        raise EdgeqError(
-            f"unknown option(s) {', '.join(unknown)} for backend '{info.name}'; it accepts: {', '.join(allowed) or 'none'}"
-        )
+        raise EdgeqError(f"unknown option(s) {', '.join(unknown)} for backend '{info.name}'; "
+                         f"it accepts: {', '.join(allowed) or 'none'}")
 
 
 @dataclass(frozen=True)
@@ -207,10 +206,9 @@ def _named(name: str, path: Path) -> BackendInfo:
     info = backend_info(name)
     suffix = path.suffix.lower()
     if suffix not in info.suffixes:
-        raise EdgeqError(
-            f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; backends for "
-            f"{suffix or 'this file'}: {', '.join(b.name for b in BACKENDS if suffix in b.suffixes) or 'none'}"
-        )
+        others = ", ".join(b.name for b in BACKENDS if suffix in b.suffixes) or "none"
+        raise EdgeqError(f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; "
+                         f"backends for {suffix or 'this file'}: {others}")
     return info
 
 
@@ -264,7 +262,8 @@ def _first_that_starts(what: str, order: List[BackendInfo], tune_note: str, opti
                 return info, made, note
         skipped.append(f"{info.name} ({why})")
     wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in order)
-    raise EdgeqError(f"no backend can run {what} here: {'; '.join(skipped) or 'none listed'}; install one of: {wanted}")
+    raise EdgeqError(f"no backend can run {what} here: {'; '.join(skipped) or 'none listed'}; "
+                     f"install one of: {wanted}")
 
 
 def choose(name: str, model_path: Optional[Union[str, Path]], threads: Optional[int] = None,

@@ -8,10 +8,12 @@ needs as explicit arguments (its table name, the file's ``edgeq.info``, a model 
 already read) so the user's ``**options`` hold only the options the class lists in ``OPTIONS``;
 :meth:`Backend._require` imports the backend's library or raises the install hint. The base class
 checks inputs and outputs and says exactly what it expected; subclasses implement
-``_infer_impl`` (and ``_describe_impl``: ``describe()`` adds how ``auto`` chose the backend). :meth:`Backend.verify` (called by ``Runtime`` right after loading) runs one probe
-batch through the loaded model, so a graph that does not fit its spec, or that the library
-cannot run, is refused at load with one line and never reaches ``step``. Heavy libraries are imported inside the subclass module, which the table in
-``edgeq.runtime.backends`` imports only when the backend is used. Torch-free, Python 3.8 compatible.
+``_infer_impl`` (and ``_describe_impl``: ``describe()`` adds how ``auto`` chose the backend).
+:meth:`Backend.verify` (called by ``Runtime`` right after loading) runs one probe batch through
+the loaded model, so a graph that does not fit its spec, or that the library cannot run, is
+refused at load with one line and never reaches ``step``. Heavy libraries are imported inside the
+subclass module, which the table in ``edgeq.runtime.backends`` imports only when the backend is
+used. Torch-free, Python 3.8 compatible.
 """
 
 from __future__ import annotations

@@ -111,10 +111,9 @@ def test_a_checkpoint_opens_through_the_reader_the_toolchain_registered(tmp_path
     pytest.importorskip("torch")
     import sys
 
+    import edgeq.models
     from edgeq import providers
     from edgeq.models.checkpoint import init_checkpoint
-
-    import edgeq.models
 
     path = init_checkpoint(tmp_path / "m.pt", "fcn-160-4l")
     monkeypatch.setattr(providers, "_REGISTERED", {})
@@ -138,7 +137,8 @@ def test_no_registered_reader_is_one_line_naming_what_to_import(tmp_path, monkey
     with pytest.raises(EdgeqError) as e:
         backends.create("torch", path)
     msg = str(e.value)
-    assert "\n" not in msg and "needs a reader of edgeq checkpoints" in msg and "edgeq.models.checkpoint" in msg
+    assert "\n" not in msg and "needs a reader of edgeq checkpoints" in msg
+    assert "edgeq.models.checkpoint" in msg
     assert "pip install 'edgeq[tools]'" in msg
 
 
@@ -170,23 +170,26 @@ def _measured_first(monkeypatch: pytest.MonkeyPatch, first: str) -> None:
     monkeypatch.setattr(autotune, "tuned_order", tuned)
 
 
-def test_choose_and_create_agree_and_options_are_checked_against_the_row_built(int8_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_choose_and_create_agree_and_the_options_are_checked_on_the_row_built(  # type: ignore[no-untyped-def]
+        int8_path, monkeypatch) -> None:
     pytest.importorskip("openvino")
     _measured_first(monkeypatch, "ort-int8")  # the rule order says openvino; the measurement ort-int8
     choice = backends.choose("auto", int8_path)
-    assert choice.info.name == "ort-int8" and choice.note.startswith("auto chose ort-int8 (measured: ort-int8 fastest)")
-    backend, _, _ = backends.open_backend("auto", int8_path, spin=True)  # an ORT option: fine on the row built
+    assert choice.info.name == "ort-int8"
+    assert choice.note.startswith("auto chose ort-int8 (measured: ort-int8 fastest)")
+    backend, _, _ = backends.open_backend("auto", int8_path, spin=True)  # an ORT option: the row built
     try:
         assert backend.name == "ort-int8" and backend.spin
         assert backend.describe().endswith(f"[{choice.note}]") and backend.auto_note == choice.note
     finally:
         backend.close()
     with pytest.raises(EdgeqError) as e:
-        backends.open_backend("auto", int8_path, pin=True)  # OpenVINO's option, but ort-int8 is what auto builds
+        backends.open_backend("auto", int8_path, pin=True)  # OpenVINO's option; auto builds ort-int8
     assert str(e.value) == "unknown option(s) pin for backend 'ort-int8'; it accepts: cpu_only, spin"
     with pytest.raises(EdgeqError, match=r"^unknown option\(s\) pin for backend 'ort-int8'"):
         backends.choose("auto", int8_path, options={"pin": True})
-    with pytest.raises(EdgeqError, match=r"^unknown option\(s\) devcie for backend 'openvino'; it accepts: device, pin, streams$"):
+    accepts = r"it accepts: device, pin, streams$"
+    with pytest.raises(EdgeqError, match=r"^unknown option\(s\) devcie for backend 'openvino'; " + accepts):
         backends.open_backend("openvino", int8_path, devcie="CPU")
     assert backends.create is backends.open_backend
 
@@ -198,21 +201,24 @@ def test_a_row_that_fails_to_start_is_skipped_and_said(int8_path, monkeypatch) -
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.name != "openvino")
     choice = backends.choose("auto", int8_path)
     assert choice.info.name == "ort-int8"
-    assert choice.note.endswith("; skipped openvino (openvino not installed); trt-int8 (no CUDA device found)")
+    assert choice.note.endswith("; skipped openvino (openvino not installed); "
+                                "trt-int8 (no CUDA device found)")
     backend, _, _ = backends.create("auto", int8_path)
     try:
         assert backend.name == "ort-int8" and backend.auto_note == choice.note
     finally:
         backend.close()
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: False)
-    with pytest.raises(EdgeqError, match=r"^no backend can run 'tiny.int8.onnx' here: openvino \(openvino not installed\); trt-int8"):
+    none = r"^no backend can run 'tiny.int8.onnx' here: openvino \(openvino not installed\); trt-int8"
+    with pytest.raises(EdgeqError, match=none):
         backends.choose("auto", int8_path)
 
 
 def test_with_no_file_yet_auto_follows_the_rule_of_the_kind(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.library == "onnxruntime")
     choice = backends.choose("auto", None, kind=backends.FP32)
-    assert choice.info.name == "ort-fp32" and choice.note == "auto chose ort-fp32; skipped openvino (openvino not installed)"
+    assert choice.info.name == "ort-fp32"
+    assert choice.note == "auto chose ort-fp32; skipped openvino (openvino not installed)"
     with pytest.raises(EdgeqError, match="unknown file kind"):
         backends.choose("auto", None, kind="h5")
 
