@@ -318,7 +318,7 @@ def refine_info(model: Path, options: CalibrationOptions, measured: Optional[Lis
 def cells_model(model: Path, spec: ModelSpec, workdir: Path) -> Tuple[Optional[Tuple[Path, Any]], str]:
     """The twin's cells graph in ``workdir`` and its geometry; (None, why) when the network's
     receptive field cannot be derived (whole-rotation re-scoring only)."""
-    from ..export.cells import write_cells_model
+    from .cells_graph import write_cells_model
 
     path = workdir / f"{model.stem}.cells.onnx"
     try:

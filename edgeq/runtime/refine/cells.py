@@ -14,7 +14,7 @@ of the whole rotation:
   the first conv's own padding is).
 
 The graph that does this (``X.cells.onnx``) is made by the toolchain from the float twin
-(:mod:`edgeq.export.cells`), with its layer geometry in the ``edgeq.cells`` metadata; this
+(:mod:`edgeq.quant.cells_graph`), with its layer geometry in the ``edgeq.cells`` metadata; this
 module reads that geometry and builds crops and masks with numpy only. Torch-free, Python 3.8.
 """
 

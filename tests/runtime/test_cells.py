@@ -1,0 +1,358 @@
+"""Cell re-scoring (edgeq.runtime.refine: cells, rule, choice) against independent references.
+
+- The cells graph's Q at a block of cells equals torch's full forward pass of the same network
+  (BatchNorm in eval mode, unfolded: an independent computation) at those cells: random cells,
+  the four corners and edges (border cells, where the masks stand in for the convs' zero
+  padding), every rotation, two zoo architectures. Tolerance: the exporter's own parity bound,
+  1e-4 of the output range (float32 sums of up to 5*5*256 products per output over 9 convs, in
+  another order than torch's; measured errors are ~1e-6).
+- The pixel rule's decision equals the brute-force argmax of the full float Q volume (numpy over
+  ``Postprocessor.full_q``, not the candidate-row shortcut) whenever the bound covers the float
+  decision's INT8 gap, second-best rule included; no pixel within the bound is left without its
+  whole bilinear support re-scored.
+- The path choice follows the measured order (stub timings, no timer in the test).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edgeq.errors import EdgeqError
+from edgeq.fileio import file_sha256
+from edgeq.runtime.postprocess import Postprocessor
+from edgeq.runtime.refine import CellRule, Mode, pixel_gap, plan_windows, refined_step
+from edgeq.runtime.refine.cells import CellPlan, cover
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+
+def zoo_pair(arch: str, folder: Path, seed: int):  # type: ignore[no-untyped-def]
+    """A zoo network with random weights and non-trivial BatchNorm statistics, and its export."""
+    from edgeq.export.onnx_export import export_module
+    from edgeq.models import create_model, default_spec
+
+    torch.manual_seed(seed)
+    model = create_model(arch)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 1.5)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.1, 0.1)
+    model.eval()
+    spec = default_spec(arch)
+    path = export_module(model, spec, folder / f"{arch}.onnx").path
+    return model, spec, path
+
+
+@pytest.fixture(scope="module")
+def nets(tmp_path_factory):  # type: ignore[no-untyped-def]
+    folder = tmp_path_factory.mktemp("cells")
+    return {arch: zoo_pair(arch, folder, seed) for seed, arch in enumerate(("fcn-80-3l", "fcn-160-4l"))}
+
+
+@pytest.mark.parametrize("arch", ["fcn-80-3l", "fcn-160-4l"])
+@pytest.mark.parametrize("block", [1, 3, 4])
+def test_cells_equal_the_full_torch_pass(nets, arch, block) -> None:  # type: ignore[no-untyped-def]
+    from edgeq.quant.cells_graph import make_cells_model
+
+    model, spec, path = nets[arch]
+    cells, geo = make_cells_model(onnx.load(str(path)), spec.input_size, "0" * 64, block)
+    assert geo.stride == spec.input_size // spec.output_size and geo.output_size == spec.output_size
+    rng = np.random.default_rng(block)
+    K = spec.num_rotations
+    batch = rng.normal(size=(K, 4, spec.input_size, spec.input_size)).astype(np.float32)
+    with torch.no_grad():
+        ref = model(torch.from_numpy(batch)).numpy()
+    plan = CellPlan(geo)
+    hi = spec.output_size - block
+    edges = [(0, 0), (0, hi), (hi, 0), (hi, hi), (0, hi // 2), (hi // 2, 0), (hi, hi // 2), (hi // 2, hi)]
+    wins = [(k, i, j) for k in range(K) for i, j in edges[k % 4 : k % 4 + 3]]
+    wins += [(int(k), int(i), int(j)) for k, i, j in zip(rng.integers(0, K, 24), rng.integers(0, hi + 1, 24),
+                                                        rng.integers(0, hi + 1, 24))]
+    windows = np.asarray(wins, dtype=np.intp)
+    sess = ort.InferenceSession(cells.SerializeToString(), providers=["CPUExecutionProvider"])
+    q = sess.run(None, plan.feeds(plan.padded(batch), windows))[0]
+    tol = 1e-4 * float(ref.max() - ref.min())
+    for w, (k, i, j) in enumerate(windows):
+        np.testing.assert_allclose(q[w], ref[k, :, i : i + block, j : j + block], rtol=0, atol=tol)
+
+
+def test_cell_costs_follow_the_receptive_field(nets) -> None:  # type: ignore[no-untyped-def]
+    """FCN 160-4L by hand: 93-pixel field, stride 8, crop 93 + 8 (m - 1); MACs by the cone formula."""
+    from edgeq.quant.cells_graph import geometry
+
+    _, spec, path = nets["fcn-160-4l"]
+    g = geometry(onnx.load(str(path)), spec.input_size, block=3)
+    assert (g.field, g.stride, g.crop) == (93, 8, 109)
+    # sum over layers of C_in*C_out*k^2 * (r_l + c_l (m - 1))^2, r and c from docs/design.md §6.5
+    convs = [(4, 32, 5), (32, 32, 5), (32, 64, 5), (64, 64, 5), (64, 128, 3), (128, 128, 3), (128, 256, 3),
+             (256, 256, 3)]
+    r, c = (45, 41, 19, 15, 7, 5, 3, 1), (4, 4, 2, 2, 1, 1, 1, 1)
+    for m in (1, 3):
+        want = sum(ci * co * k * k * (rl + cl * (m - 1)) ** 2 for (ci, co, k), rl, cl in zip(convs, r, c)) + 256 * 2 * m * m
+        assert g.block_macs(m) == want
+    assert g.rotation_macs == 872652800 and abs(g.block_macs(1) / g.rotation_macs - 0.116) < 0.001
+
+
+def _chain_with(op: str) -> "onnx.ModelProto":
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.ones((2, 4, 3, 3), np.float32), "w")
+    nodes = [helper.make_node("Conv", ["x", "w"], ["a"], pads=[1, 1, 1, 1])]
+    if op == "MaxPool":
+        nodes.append(helper.make_node("MaxPool", ["a"], ["y"], kernel_shape=[2, 2], strides=[2, 2]))
+    else:  # a skip connection: Concat of two branches
+        nodes += [helper.make_node("Relu", ["a"], ["b"]), helper.make_node("Concat", ["a", "b"], ["y"], axis=1)]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], initializer=[w])
+    return helper.make_model(graph)
+
+
+@pytest.mark.parametrize("op", ["MaxPool", "Concat"])
+def test_a_field_that_cannot_be_derived_is_refused_in_one_line(op) -> None:  # type: ignore[no-untyped-def]
+    """VPG's DenseNet has pooling, concatenations and upsampling between its convs."""
+    from edgeq.quant.cells_graph import geometry
+
+    with pytest.raises(EdgeqError, match="receptive field") as e:
+        geometry(_chain_with(op), 8)
+    assert "\n" not in str(e.value) and "whole-rotation" in str(e.value)
+
+
+def test_cover_takes_every_needed_cell_once_per_window() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        needed = rng.random((20, 20)) < rng.uniform(0.0, 0.1)
+        wins = cover(needed, 4)
+        got = np.zeros_like(needed)
+        for i, j in wins:
+            assert 0 <= i <= 16 and 0 <= j <= 16
+            got[i : i + 4, j : j + 4] = True
+        assert (got | ~needed).all()
+        assert len(wins) <= int(needed.sum())
+    rows, whole = plan_windows(np.ones((3, 20, 20), bool), 4, 0.225)
+    assert whole == [0, 1, 2] and len(rows) == 0  # 25 windows cost more than a whole rotation
+
+
+# -- the pixel rule, brute force -----------------------------------------------------------------
+def brute(q: np.ndarray, exclude=None):  # type: ignore[no-untyped-def]
+    m = q.copy()
+    if exclude is not None:
+        m[tuple(exclude)] = -np.inf
+    return tuple(int(v) for v in np.unravel_index(int(np.argmax(m)), q.shape))
+
+
+def case(spec, rng, noise):  # type: ignore[no-untyped-def]
+    K, o = spec.num_rotations, spec.output_size
+    f = rng.normal(0.0, 0.05, (K, 2, o, o)).astype(np.float32)
+    for _ in range(5):
+        k, p, r, c = rng.integers(K), rng.integers(2), rng.integers(0, o), rng.integers(0, o)  # border bumps too
+        f[k, p, max(0, r - 1) : r + 2, max(0, c - 1) : c + 2] += rng.uniform(0.5, 1.0)
+    return f, (f + rng.normal(0.0, noise, f.shape)).astype(np.float32)
+
+
+def run_cells(post, rule, f, n8, bound, cap, prev=None, block=4):  # type: ignore[no-untyped-def]
+    calls = []
+
+    def cells_infer(w: np.ndarray) -> np.ndarray:
+        calls.append(len(w))
+        return np.stack([f[k, :, i : i + block, j : j + block] for k, i, j in w])
+
+    depth = np.zeros(post.spec.heightmap_size, np.float32)
+    out = refined_step(post, rule, Mode("cells", bound=float(bound), cap=cap), n8, depth, prev,
+                       lambda sel: f[sel], cells_infer, block, 0.225)
+    assert len(calls) <= 1  # all blocks of a step in one call
+    return out
+
+
+def test_cells_decision_is_the_float_decision_when_the_bound_covers_its_gap(spec) -> None:  # type: ignore[no-untyped-def]
+    post, rule = Postprocessor(spec), CellRule(Postprocessor(spec))
+    rng = np.random.default_rng(0)
+    checked = 0
+    for n in range(30):
+        f, n8 = case(spec, rng, noise=0.1)
+        qf, q8 = post.full_q(post.unrotate(f)), post.full_q(post.unrotate(n8))
+        want = brute(qf)
+        gap = float(q8.max() - q8[want])  # brute-force pixel gap
+        assert abs(pixel_gap(post, post.unrotate(n8), want) - gap) <= 1e-5
+        act, coarse, rec = run_cells(post, rule, f, n8, gap + 1e-6, spec.num_rotations)
+        assert act.key() == want and abs(act.q - float(qf[want])) <= 1e-5
+        assert rec.float_work < spec.num_rotations
+        # second-best rule on float values: the float runner-up when the best repeats
+        from edgeq.runtime.action import Action
+
+        prev = Action(spec.primitives[want[0]], want[1], want[1] * 22.5, (want[2], want[3]), 0.0, (0.0, 0.0, 0.0))
+        want2 = brute(qf, want)
+        q8x = q8.copy()
+        q8x[want] = -np.inf
+        gap2 = float(q8x.max() - q8[want2])
+        act2, _, _ = run_cells(post, rule, f, n8, max(gap2, 0.0) + 1e-6, spec.num_rotations, prev=prev)
+        assert act2.key() == want2
+        checked += 1
+    assert checked == 30
+
+
+def test_no_pixel_within_the_bound_is_left_unscored(spec) -> None:  # type: ignore[no-untyped-def]
+    post = Postprocessor(spec)
+    rule = CellRule(post)
+    rng = np.random.default_rng(1)
+    K = spec.num_rotations
+    for n in range(10):
+        _, n8 = case(spec, rng, noise=0.1)
+        c8 = post.unrotate(n8)
+        q8 = post.full_q(c8)
+        threshold = float(q8.max()) - float(rng.uniform(0.0, 0.3))
+        rotations = np.argsort(-q8.max(axis=(0, 2, 3)))[: 1 + n % K]
+        exact = rule.exact_in_heightmap(rule.needed(c8, threshold, rotations))
+        for p, k, y, x in zip(*np.nonzero(q8 >= threshold)):
+            if k not in rotations:
+                continue
+            rows, cols = np.flatnonzero(post.Ay[y]), np.flatnonzero(post.Ax[x])
+            assert exact[k][np.ix_(rows, cols)].all(), (p, k, y, x)
+
+
+# -- the Runtime on real files: fp32 twin, INT8 copy and cells graph ------------------------------
+@pytest.fixture(scope="module")
+def deployed(nets, tmp_path_factory):  # type: ignore[no-untyped-def]
+    from conftest_runtime import quantize_qdq, tabletop_scenes
+
+    from edgeq.quant.cells_graph import write_cells_model
+
+    _, spec, fp32 = nets["fcn-80-3l"]
+    folder = tmp_path_factory.mktemp("deploy")
+    scenes = tabletop_scenes(spec, 10, seed=5)
+    int8 = quantize_qdq(fp32, folder / "m.int8.onnx", spec, scenes[:6])
+    from edgeq.runtime.digest import seal
+
+    proto = onnx.load(str(int8))
+    seal(proto)  # the quantizer copied the fp32 file's weight digest; this file's own
+    onnx.save(proto, str(int8))
+    twin = folder / fp32.name
+    shutil.copy(fp32, twin)
+    cells = folder / "m.cells.onnx"
+    write_cells_model(twin, cells, spec.input_size, file_sha256(twin))
+    return spec, fp32, int8, twin, cells, scenes
+
+
+def name_twin(int8: Path, twin: Path, cells: Path, bound: float, dest: Path, cap: int = 16) -> Path:
+    proto = onnx.load(str(int8))
+    for e in proto.metadata_props:
+        if e.key == "edgeq.info":
+            info = json.loads(e.value)
+            info["refine"] = {"format": 2, "float_model": twin.name, "float_sha256": file_sha256(twin),
+                              "default": "cells", "default_k": 4, "bound": 1.0, "max_rotations": 16,
+                              "cells": {"model": cells.name, "sha256": file_sha256(cells), "bound": bound, "cap": cap}}
+            e.value = json.dumps(info)
+    from edgeq.runtime.digest import seal
+
+    seal(proto)  # the quantizer copied the fp32 file's weight digest; this file's own
+    onnx.save(proto, str(dest))
+    return dest
+
+
+def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    wide = name_twin(int8, twin, cells, 10.0, twin.parent / "wide.int8.onnx")
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(wide, backend="ort-int8") as rt:
+        assert rt.refine_mode.kind == "cells" and "cells" in rt.describe()
+        for color, depth in scenes:
+            want = ref.step(color, depth, previous=None)
+            got = rt.step(color, depth, previous=None)
+            assert got.key() == want.key()
+            assert abs(got.q - want.q) <= 1e-4 * max(1.0, abs(want.q))
+        assert rt.refine_stats()["float_work_mean"] == 16.0 and "float work" in rt.stats_text()  # all whole
+    # a bound below the Q span: cell blocks; the decision is fp32's wherever the bound covers the
+    # pixel gap of fp32's decision in the plain INT8 maps (measured here by brute force)
+    with Runtime(int8, backend="ort-int8", refine=0) as plain:
+        spans = []
+        for color, depth in scenes:
+            plain.step(color, depth, previous=None)
+            spans.append(float(plain.last_q.max() - plain.last_q.min()))
+    bound = 0.03 * min(spans)
+    tight = name_twin(int8, twin, cells, bound, twin.parent / "tight.int8.onnx")
+    covered = 0
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(tight, backend="ort-int8") as rt, \
+            Runtime(int8, backend="ort-int8", refine=0) as plain:
+        for color, depth in scenes:
+            want = ref.step(color, depth, previous=None)
+            plain.step(color, depth, previous=None)
+            q8 = plain.last_q
+            got = rt.step(color, depth, previous=None)
+            if float(q8.max() - q8[want.key()]) <= bound:
+                covered += 1
+                assert got.key() == want.key()
+        assert rt.refine_stats()["windows_mean"] > 0 and rt.refine_stats()["float_work_mean"] < 16
+    assert covered >= 3
+    with Runtime(wide, backend="ort-int8", refine="twin") as tw, Runtime(fp32, backend="ort-fp32") as ref:
+        color, depth = scenes[0]
+        assert tw.step(color, depth).key() == ref.step(color, depth).key() and tw.refine_mode.kind == "twin"
+
+
+def test_missing_or_other_cells_graph_is_one_line(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    dest = tmp_path / "d"
+    dest.mkdir()
+    shutil.copy(twin, dest / twin.name)
+    f = name_twin(int8, twin, cells, 0.1, dest / "x.int8.onnx")
+    with pytest.raises(EdgeqError, match="cells graph 'm.cells.onnx', which is missing beside it") as e:
+        Runtime(f, backend="ort-int8")
+    assert "\n" not in str(e.value)
+    shutil.copy(twin, dest / cells.name)  # another file under that name
+    with pytest.raises(EdgeqError, match="sha256 differs"):
+        Runtime(f, backend="ort-int8")
+    with Runtime(f, backend="ort-int8", refine=4) as rt:  # whole rotations need only the twin
+        assert rt.refine_mode == Mode("rotations", k=4)
+
+
+# -- the path choice ------------------------------------------------------------------------------
+def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from edgeq.runtime import Runtime
+    from edgeq.runtime.refine import choice
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    f = name_twin(int8, twin, cells, 0.1, twin.parent / "c.int8.onnx")
+    monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("os.getloadavg", lambda: (0.0, 0.0, 0.0))
+    from edgeq.runtime.backends import autotune
+
+    def backend_times(model_path, infos, threads, options, create):  # type: ignore[no-untyped-def]
+        # which INT8 backend auto picks is not under test: make it the same every time (ort-int8)
+        t = {i.name: 10.0 if i.name == "ort-int8" else 50.0 for i in infos}
+        return {n: {"median_ms": v, "p25_ms": v, "p75_ms": v, "n": 3} for n, v in t.items()}, []
+
+    monkeypatch.setattr(autotune, "measure", backend_times)
+
+    def times(refined: float, twin_ms: float):  # type: ignore[no-untyped-def]
+        def t(v: float):  # type: ignore[no-untyped-def]
+            return {"median_ms": v, "p25_ms": v * 0.99, "p75_ms": v * 1.01, "n": 7}
+
+        return lambda backend, refiner: {"measured": {"refined": t(refined), "twin": t(twin_ms)}, "int8_ms": 50.0}
+
+    monkeypatch.setattr(choice, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
+    with Runtime(f) as rt:
+        assert rt.refine_mode.kind == "twin" and "running the fp32 twin; decisions exact" in rt.describe()
+        assert "1.60x fp32" in rt.path_note
+    monkeypatch.setattr(choice, "measure", times(1.0, 1.0))  # not measured again: the cached choice holds
+    with Runtime(f) as rt:
+        assert rt.refine_mode.kind == "twin" and "cached" in rt.path_note, rt.path_note
+    monkeypatch.setenv("EDGEQ_AUTOTUNE", "remeasure")
+    monkeypatch.setattr(choice, "measure", times(60.0, 80.0))  # refined INT8 faster
+    with Runtime(f) as rt:
+        assert rt.refine_mode.kind == "cells" and "running refined INT8" in rt.path_note
+    monkeypatch.setattr(choice, "measure", times(60.0, 80.0))
+    monkeypatch.setattr("os.getloadavg", lambda: (9.0, 9.0, 9.0))  # busy: used, not kept
+    with Runtime(f) as rt:
+        assert rt.refine_mode.kind == "cells" and "not cached" in rt.path_note
+    with Runtime(f, refine="cells") as rt:  # a forced path is not measured
+        assert rt.refine_mode.kind == "cells" and rt.path_note == ""
