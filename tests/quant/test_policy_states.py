@@ -29,36 +29,41 @@ def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
-    from edgeq.data.policy_states import HELDOUT_OFFSET, cache_file, load_cache
+    from edgeq.data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, load_cache, scene_cache_file
+    from edgeq.data.scene_rollouts import scene_seed
     from edgeq.sim import SimEnv
 
     model, r = sim_calibrated
     spec, _ = read_spec(model)
-    calib = load_cache(cache_file(model, 0, "random"))
-    held = load_cache(cache_file(model, HELDOUT_OFFSET, "random"))
+    calib = load_cache(scene_cache_file(model, 0, "random", None))
+    held = load_cache(scene_cache_file(model, HELDOUT_OFFSET, "random", HELDOUT_PER_SCENE))
     assert len(calib) == 2 and len(held) == 2 and calib.meta["backend"] == "ort-fp32"
-    # the first state of a stream is the seeded simulator's first scene, as the env renders it
+    assert held.outputs is not None and calib.outputs is None  # the held-out set keeps the fp32 reference
+    # the first state of a set is its first scene's seeded simulator scene, as the env renders it
     with SimEnv(seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size) as env:
-        env.reset()
+        env.reset(seed=scene_seed(0, 0))
         color, depth = env.heightmap()
     assert np.array_equal(calib[0][0], color) and np.array_equal(calib[0][1], depth)
-    assert not np.array_equal(held[0][1], calib[0][1])  # the held-out stream is another scene
+    assert not np.array_equal(held[0][1], calib[0][1])  # the held-out set is other scenes
     c = r.info["calibration"]
-    assert "seed 0" in c["data"] and f"seed {HELDOUT_OFFSET}" in c["heldout_data"] and r.fidelity.images == 2
+    assert "set 0)" in c["data"] and f"set {HELDOUT_OFFSET})" in c["heldout_data"] and r.fidelity.images == 2
 
 
-def test_compare_data_sim_reuses_the_held_out_cache(sim_calibrated, run_cli, monkeypatch: pytest.MonkeyPatch) -> None:
-    import edgeq.data.policy_states as ps
+def test_compare_data_sim_rolls_out_its_own_scenes_once(sim_calibrated, run_cli, monkeypatch: pytest.MonkeyPatch) -> None:
+    from edgeq.data import scene_rollouts
+    from edgeq.data.policy_states import COMPARE_OFFSET
 
     model, r = sim_calibrated
+    code, out, err = run_cli(["compare", model, r.path, "--data", "sim", "--images", "2"])
+    assert code == 0, err
 
     def no_rollout(*a, **k):
         raise AssertionError("rolled out again")
 
-    monkeypatch.setattr(ps, "rollout_states", no_rollout)
-    code, out, err = run_cli(["compare", model, r.path, "--data", "sim", "--images", "2"])
+    monkeypatch.setattr(scene_rollouts, "play_scenes", no_rollout)
+    code, again, err = run_cli(["compare", model, r.path, "--data", "sim", "--images", "2"])
     assert code == 0, err
-    assert "policy states: 2 heightmaps" in out and "seed 100000" in out
+    assert "policy states: 2 heightmaps" in again and f"set {COMPARE_OFFSET})" in again
 
 
 def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
