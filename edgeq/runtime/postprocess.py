@@ -33,8 +33,11 @@ from .spec import ModelSpec
 class Postprocessor:
     """Decodes network output into Q maps and an :class:`Action` for one spec."""
 
-    def __init__(self, spec: ModelSpec) -> None:
+    def __init__(self, spec: ModelSpec, position: str = "object") -> None:
+        from .target import check_position_rule
+
         self.spec = spec
+        self.position = check_position_rule(position)  # where an action goes: edgeq's rule or VPG's
         self.K = spec.num_rotations
         self.o = spec.output_size
         h, w = spec.heightmap_size
@@ -122,13 +125,14 @@ class Postprocessor:
         return other_key, other_val
 
     def action(self, key: Tuple[int, int, int, int], q: float, depth: np.ndarray) -> Action:
-        """Build the Action for index ``(p, k, row, col)``; its position by ``target.action_position``."""
-        from .target import action_position, coarse_spacing
+        """Build the Action for index ``(p, k, row, col)``; its position by :attr:`position`'s rule
+        (``object``: :func:`edgeq.runtime.target.action_position`; ``vpg``: VPG's primitive_position)."""
+        from .target import coarse_spacing, position_by_rule
 
         p, k, row, col = key
         s = self.spec
-        x, y, z = action_position(s.primitives[p], row, col, k * 360.0 / self.K, depth, s.workspace, s.resolution,
-                                  coarse_spacing(s.pad_size, self.o, s.align_corners))
+        x, y, z = position_by_rule(self.position, s.primitives[p], row, col, k * 360.0 / self.K, depth, s.workspace,
+                                   s.resolution, coarse_spacing(s.pad_size, self.o, s.align_corners))
         return Action(
             primitive=s.primitives[p],
             rotation=k,

@@ -90,6 +90,7 @@ class Runtime:
         stats_window: int = 1000,
         refine: Union[str, int] = "auto",
         refine_backend: str = "auto",
+        position: str = "object",
         **options: Any,
     ) -> None:
         """``refine``: ``"auto"`` (the INT8 file's own mode: cell re-scoring where its network
@@ -97,7 +98,13 @@ class Runtime:
         machine, refined INT8 or the fp32 twin alone), ``"cells"``, ``"adaptive"``, ``"twin"``
         (the fp32 twin alone), ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
         rotations); ``refine_backend``: the twin's backend (``auto``: TensorRT FP16 beside a
-        TensorRT INT8 model, else the fastest fp32 backend here). ``options``: the backend's."""
+        TensorRT INT8 model, else the fastest fp32 backend here). ``position``: where an action
+        goes, ``"object"`` (edgeq's rule: cell centres, the object's centre for a grasp) or
+        ``"vpg"`` (VPG's own ``primitive_position``: the pixel's corner, its height + z min).
+        ``options``: the backend's."""
+        from .target import check_position_rule
+
+        self.position = check_position_rule(position)
         self.model_path = _check_args(model_path, backend, stats_window)
         if options:
             _check_options(_backends.resolve(backend, self.model_path).name, options)
@@ -117,7 +124,7 @@ class Runtime:
             if self.refiner is not None:
                 self.refiner.close()
             raise
-        self._setup(stats_window)
+        self._setup(stats_window, self.position)
 
     @property
     def refine_mode(self) -> Mode:
@@ -141,13 +148,14 @@ class Runtime:
         rt.backend = TorchBackend(rt.model_path, spec, threads, loaded=model)
         rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
-        rt.refiner, rt.path_note = Refiner(rt.model_path, spec, rt.file_info, "torch", "off"), ""
+        rt.refiner, rt.path_note, rt.position = Refiner(rt.model_path, spec, rt.file_info, "torch", "off"), "", "object"
         rt._setup(stats_window)
         return rt
 
-    def _setup(self, stats_window: int) -> None:
+    def _setup(self, stats_window: int, position: str = "object") -> None:
         self.preprocessor = Preprocessor(self.spec)
-        self.postprocessor = Postprocessor(self.spec)
+        self.postprocessor = Postprocessor(self.spec, position)
+        self.refiner.post = self.postprocessor  # one decision rule for plain and refined steps
         self._batch = np.empty(self.preprocessor.batch_shape, dtype=np.float32)
         self._lock = threading.RLock()
         self._timer = StepTimer(stats_window)
