@@ -50,11 +50,11 @@ def _cells(r: BenchRow, with_load: bool, ref: bool = False) -> List[str]:
 
 
 def _refine_cell(r: BenchRow) -> str:
-    """``adaptive 2.9 rot 21.0 ms 22%``: mode, rotations re-scored per step, float-pass ms and share."""
+    """``cells 0.9 rot-eq 21.0 ms 22%``: mode, float work per step (rotation-equivalents), float ms and share."""
     f = r.refine
     if not f:
         return "-"
-    return f"{f['mode']} {f['rotations_mean']:.1f} rot {f['float_ms']:.1f} ms {100 * f['float_share']:.0f}%"
+    return f"{f['mode']} {f['float_work_mean']:.1f} rot-eq {f['float_ms']:.1f} ms {100 * f['float_share']:.0f}%"
 
 
 def _steps(r: BenchRow) -> str:
@@ -118,8 +118,9 @@ def format_table(report: BenchReport) -> str:
     if note:
         lines.append(note)
     if any(r.refine for r in report.rows):
-        lines.append("refine: INT8 re-scored by its float twin (mode, mean rotations re-scored of K per step, "
-                     "median float-pass ms and its share of the step); '-': plain")
+        lines.append("refine: the float twin's part of the step (mode; float work per step in rotation-equivalents, "
+                     "1 = one rotation's fp32 pass, the twin alone 16; median float ms and share of the step); "
+                     "'-': plain")
     lines.append(load_line(report.machine, s) + f"; full steps on {s['heightmaps']}")
     if report.warning:
         lines.append(report.warning)
@@ -161,7 +162,8 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
     for yi, r in refined:  # the float twin's share of the step, at the bar's end
         f = r.refine
         ax.barh([yi], [f["float_ms"]], left=[r.median_ms - f["float_ms"]], color="#f28e2b", height=0.6)
-        ax.text(r.median_ms - f["float_ms"] / 2, yi, f"{f['rotations_mean']:.1f} rot", ha="center", va="center", fontsize=7)
+        ax.text(r.median_ms - f["float_ms"] / 2, yi, f"{f['float_work_mean']:.1f} rot-eq", ha="center", va="center",
+                fontsize=7)
     loaded = [(yi, r.loaded["median_ms"]) for yi, r in zip(y, rows) if r.loaded and r.loaded.get("median_ms")]
     for yi, v in loaded:
         ax.plot([v], [yi], marker="v", color="#e15759", markersize=7, linestyle="none")
@@ -184,7 +186,7 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
         parts.append(f"red triangle: median with {s.get('load')} competitor(s)")
     label = "; ".join(parts)
     if refined:
-        label += "\norange: the float twin re-scoring INT8's best rotations (median ms; rotations per step)"
+        label += "\norange: the float twin's part (median ms; float work in rotation-equivalents per step)"
     ax.set_xlabel(label, fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     models = sorted({r.model for r in rows})

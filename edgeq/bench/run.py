@@ -135,8 +135,9 @@ class Entry:
         self.actions.setdefault(j, action.key())
         total, inf = self.runtime.timings("total")[-1], self.runtime.timings("inference")[-1]
         self.samples[phase].append((rnd, total, inf, cpu))
-        if action.rescored:  # a refined INT8 step: float-pass ms and rotations re-scored
-            self.refined[phase].append((self.runtime.timings("refine")[-1], len(action.rescored)))
+        rec = getattr(self.runtime, "last_refined", None)
+        if action.rescored and rec is not None:  # a refined INT8 step: float-stage ms and float work
+            self.refined[phase].append((self.runtime.timings("refine")[-1], float(rec.float_work)))
 
 
 def _parse_options(text: str) -> Dict[str, Any]:
@@ -189,9 +190,9 @@ def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_sour
                     refine_rows: Tuple[str, ...] = ()) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
     """Files, runtimes and one first step per entry (the first step decides slow or fast).
 
-    ``refine_rows`` (e.g. ``("0", "4")``): an entry whose INT8 file names its float twin and that
-    sets no ``refine`` option is also timed with each of these (plain INT8, fixed k), beside its
-    default (adaptive) row."""
+    ``refine_rows`` (e.g. ``("0", "twin", "4")``): an entry whose INT8 file names its float twin and
+    that sets no ``refine`` option is also timed with each of these (plain INT8, the fp32 twin
+    alone, fixed k ...), beside its default (refined) row."""
     files: Dict[str, ModelFiles] = {}
     out: List[Entry] = []
     todo = list(entries)
@@ -204,7 +205,7 @@ def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_sour
             log(f"{name}: preparing {kind} model of {files[src].label}")
         path = files[src].get(kind)
         rt = _build_runtime(name, path, threads, options)
-        if refine_rows and "refine" not in options and getattr(rt, "refine_policy", None) is not None and rt.refine_policy.active:
+        if refine_rows and "refine" not in options and rt.refine_mode.refines:
             todo[0:0] = [(name, src, {**options, "refine": v}) for v in refine_rows]
         e = Entry(name, src, options, _entry_label(name, src, options, default_source), path, rt)
         if log:
@@ -329,18 +330,19 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry]) -> BenchR
 
 
 def _refine_figures(e: Entry, median_ms: float) -> Optional[Dict[str, Any]]:
-    """Mode, float-pass median ms and share of the step, rotations re-scored (mean, max)."""
+    """Mode, float-stage median ms and share of the step, float work per step (rotation-equivalents)."""
     r = e.refined["quiet"]
-    policy = getattr(e.runtime, "refine_policy", None)
-    if not r or policy is None:
+    mode = e.runtime.refine_mode
+    if mode.kind == "twin":
+        return {"mode": mode.label, "float_ms": median_ms, "float_share": 1.0, "float_work_mean": 16.0,
+                "float_work_max": 16.0, "float_backend": e.runtime.refiner.twin.describe(), "note": e.runtime.path_note}
+    if not r or not mode.refines:
         return None
     ms = np.array([m for m, _ in r])
-    k = np.array([n for _, n in r])
-    out = {"mode": policy.mode, "float_ms": float(np.median(ms)), "float_share": float(np.median(ms)) / median_ms,
-           "rotations_mean": float(k.mean()), "rotations_max": int(k.max()),
-           "float_backend": e.runtime.float_backend.describe()}
-    if policy.mode == "adaptive":
-        out["bound"] = policy.bound
+    w = np.array([n for _, n in r])
+    out = dict(mode.to_dict(), mode=mode.label, float_ms=float(np.median(ms)),
+               float_share=float(np.median(ms)) / median_ms, float_work_mean=float(w.mean()),
+               float_work_max=float(w.max()), float_backend=e.runtime.refiner.describe())
     return out
 
 
@@ -386,11 +388,14 @@ def run_bench(
     heightmaps = synth_scenes(scenes, seed=seed)
     machine = machine_info(threads)
     machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
-    from ..runtime.refine import parse_refine
+    from ..runtime.refine import parse_request
 
-    refine_rows = tuple(v.strip() for item in (refine_rows or ()) for v in str(item).split(",") if v.strip())
+    if refine_rows is None:  # default: plain INT8 and the fp32 twin alone beside the refined row
+        refine_rows = ("0", "twin")
+    refine_rows = tuple(v.strip() for item in refine_rows for v in str(item).split(",")
+                        if v.strip() and v.strip().lower() != "none")
     for v in refine_rows:
-        parse_refine(v, 64)
+        parse_request(v, 64)
     runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,
                                   progress is not None, log, quantize, tuple(refine_rows))
     try:

@@ -14,7 +14,7 @@ def bench_cmd(
     model: Optional[Path] = typer.Argument(None, help="Checkpoint (.pt) or ONNX file to bench (or --arch)."),
     arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize quantized, on the fly)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, ort-int8@m.int8.onnx)."),
-    refine_rows: Optional[str] = typer.Option(None, "--refine-rows", help="Also time each refined INT8 entry this way, e.g. 0,4: plain INT8 and the 4 best rotations re-scored, beside its default (adaptive) row; one entry's own mode: NAME:refine=K."),
+    refine_rows: Optional[str] = typer.Option(None, "--refine-rows", help="Also time each refined INT8 entry this way, beside its default (refined) row: a list of auto|cells|adaptive|twin|0|K (default 0,twin: plain INT8 and the fp32 twin alone, so the cheapest exact path is in the same interleaved run; none: no extra rows); one entry's own mode: NAME:refine=K."),
     quantize: bool = typer.Option(False, "--quantize", help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without it they need an INT8 file."),
     steps: int = typer.Option(100, "--steps", help="Timed steps per backend (in interleaved rounds)."),
     per_round: int = typer.Option(5, "--per-round", help="Steps per backend per round (rounds = steps / per-round)."),
@@ -67,7 +67,7 @@ def bench_cmd(
         report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
                            slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
                            log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load, quantize=quantize,
-                           refine_rows=[refine_rows] if refine_rows else ())
+                           refine_rows=[refine_rows] if refine_rows is not None else None)
         if peers:
             from ..bench.peak import int8_peak
             from ..bench.peers import headline
