@@ -4,6 +4,12 @@ file being checked / fidelity report running). After each: the target is the old
 complete new one (it loads and its digest verifies), no temp file or scratch folder is left
 (SIGTERM / SIGINT: at once, with one line saying what was kept; SIGKILL: after the next run,
 which sweeps what a dead process left).
+
+Each moment is an event of the command's own progress: a file it makes, then for the latest
+moment 0.4 s more of its CPU time (not of the wall clock, which a loaded machine stretches).
+Every outcome is checked, so a signal that lands just after the command finished passes as what
+it is (a complete new file, nothing left); only the count of mid-run hits
+(test_signals_were_delivered_mid_run) needs most signals to land while the command works.
 """
 
 from __future__ import annotations
@@ -35,6 +41,12 @@ def _leftovers(folder: Path, tmpdir: Path) -> List[str]:
     return tmp + runs
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used, from /proc/PID/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _wait(cond: Callable[[], bool], proc: subprocess.Popen, timeout: float = 120.0) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -60,8 +72,13 @@ def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[sub
             return _wait(scratch, proc)
         if not _wait(temp, proc):
             return False
-        if name == "temp+0.4s":
-            time.sleep(0.4)
+        if name == "temp+0.4s":  # 0.4 s more of the command's own CPU time
+            try:
+                start = _cpu_s(proc.pid)
+                if not _wait(lambda: _cpu_s(proc.pid) >= start + 0.4, proc):
+                    return False
+            except (OSError, IndexError, ValueError):  # it ended (and was reaped) meanwhile
+                return False
         return proc.poll() is None
 
     return wait
@@ -121,8 +138,9 @@ def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -
     r = _run(args, folder, env, SIGNALS[sig], _moment(moment, folder, tmpdir, target))
     finished = "[finished before the signal]" in r.stderr
     state = _check_target(folder / target)
-    if finished:
+    if finished or r.returncode == 0:  # done before the signal, or it landed as the process exited
         assert r.returncode == 0 and state == "new", r.stderr[-800:]
+        assert _leftovers(folder, tmpdir) == [], r.stderr[-800:]
         return
     if sig != "SIGKILL" and r.returncode == -SIGNALS[sig] and state == "new":
         # it landed after the command's work and cleanup, when main had given the default handlers
