@@ -323,9 +323,9 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
     if kind == "list":
         return [value] if isinstance(value, str) else list(value)
     if kind == "refine":
-        from .runtime.refine import parse_refine
+        from .runtime.refine import parse_request
 
-        parse_refine(value, 64)  # the word or a count; the model's K bounds it again at run time
+        parse_request(value, 64)  # the word or a count; the model's K bounds it again at run time
         return str(value)
     return float(value) if kind == "float" else value
 
