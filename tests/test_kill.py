@@ -10,10 +10,15 @@ moment 0.4 s more of its CPU time (not of the wall clock, which a loaded machine
 Every outcome is checked, so a signal that lands just after the command finished passes as what
 it is (a complete new file, nothing left); only the count of mid-run hits
 (test_signals_were_delivered_mid_run) needs most signals to land while the command works.
+
+The commands are forked from one warm interpreter (tests/fork_cli.py): each is its own process
+with its own environment, receiving real signals, without paying the interpreter's start and
+the imports of torch, onnx and ONNX Runtime 18 times over.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -21,7 +26,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Dict, List
+from typing import Callable, Dict, Iterator, List, Optional, Tuple
 
 import pytest
 
@@ -30,7 +35,72 @@ pytest.importorskip("torch")
 
 FIXTURES = Path(__file__).parent / "fixtures"
 OLD = b"the previous artifact"
-CLI = [sys.executable, "-c", "from edgeq.cli.app import main; main()"]
+FORK_CLI = Path(__file__).with_name("fork_cli.py")
+#: Bound on a command's run: generous for a machine 3x slower than a 2-core Zen 3 under load 4.
+BOUND = 300.0
+
+
+class _Forked:
+    """The part of subprocess.Popen these tests use, for a command forked by tests/fork_cli.py."""
+
+    def __init__(self, pid: int, out: Path, err: Path, rc: Path) -> None:
+        self.pid, self._out, self._err, self._rc = pid, out, err, rc
+        self.returncode: Optional[int] = None
+
+    def poll(self) -> Optional[int]:
+        if self.returncode is None and self._rc.exists():
+            self.returncode = int(self._rc.read_text())
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self.pid, sig)
+
+    def communicate(self, timeout: float) -> Tuple[bytes, bytes]:
+        end = time.monotonic() + timeout
+        while self.poll() is None:
+            if time.monotonic() > end:
+                os.kill(self.pid, signal.SIGKILL)
+                raise subprocess.TimeoutExpired(str(self.pid), timeout)
+            time.sleep(0.01)
+        return self._out.read_bytes(), self._err.read_bytes()
+
+
+class _ForkServer:
+    def __init__(self, folder: Path) -> None:
+        self.folder, self.jobs = folder, 0
+        tmp = folder / "tmp"
+        tmp.mkdir()
+        env = dict(os.environ, OMP_NUM_THREADS="1", TMPDIR=str(tmp))
+        self.proc = subprocess.Popen([sys.executable, str(FORK_CLI)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     env=env, cwd=str(folder), text=True)
+
+    def start(self, args: List[str], cwd: Path, env: Dict[str, str]) -> _Forked:
+        self.jobs += 1
+        base = self.folder / f"job{self.jobs}"
+        job = {"args": args, "cwd": str(cwd), "env": env, "out": f"{base}.out", "err": f"{base}.err", "rc": f"{base}.rc"}
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps(job) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        assert line.strip(), f"tests/fork_cli.py ended (exit {self.proc.poll()})"
+        return _Forked(int(line), Path(job["out"]), Path(job["err"]), Path(job["rc"]))
+
+    def run(self, args: List[str], cwd: Path, env: Dict[str, str]) -> subprocess.CompletedProcess:
+        child = self.start(args, cwd, env)
+        out, err = child.communicate(BOUND)
+        return subprocess.CompletedProcess(args, child.returncode, out.decode(), err.decode())
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(BOUND)
+
+
+@pytest.fixture(scope="module")
+def cli(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_ForkServer]:
+    server = _ForkServer(tmp_path_factory.mktemp("fork-cli"))
+    yield server
+    server.close()
 
 
 def _leftovers(folder: Path, tmpdir: Path) -> List[str]:
@@ -47,7 +117,7 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _wait(cond: Callable[[], bool], proc: subprocess.Popen, timeout: float = 120.0) -> bool:
+def _wait(cond: Callable[[], bool], proc: _Forked, timeout: float = 120.0) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
@@ -58,7 +128,7 @@ def _wait(cond: Callable[[], bool], proc: subprocess.Popen, timeout: float = 120
     return False
 
 
-def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[subprocess.Popen], bool]:
+def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[_Forked], bool]:
     """A function that waits for the moment ``name`` in a running command; False if it ended first."""
 
     def scratch() -> bool:
@@ -67,7 +137,7 @@ def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[sub
     def temp() -> bool:
         return any(p.name.startswith(f".{target}.") and p.name.endswith(".edgeq.tmp") for p in folder.iterdir())
 
-    def wait(proc: subprocess.Popen) -> bool:
+    def wait(proc: _Forked) -> bool:
         if name == "scratch":
             return _wait(scratch, proc)
         if not _wait(temp, proc):
@@ -84,12 +154,13 @@ def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[sub
     return wait
 
 
-def _run(args: List[str], cwd: Path, env: Dict[str, str], sig: int, moment: Callable[[subprocess.Popen], bool]) -> subprocess.CompletedProcess:
-    proc = subprocess.Popen(CLI + args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+def _run(cli: _ForkServer, args: List[str], cwd: Path, env: Dict[str, str], sig: int,
+         moment: Callable[[_Forked], bool]) -> subprocess.CompletedProcess:
+    proc = cli.start(args, cwd, env)
     hit = moment(proc)
     if hit:
         proc.send_signal(sig)
-    out, err = proc.communicate(timeout=300)
+    out, err = proc.communicate(BOUND)
     return subprocess.CompletedProcess(args, proc.returncode, out.decode(), err.decode() + ("" if hit else "\n[finished before the signal]"))
 
 
@@ -125,7 +196,7 @@ _hits: Dict[str, int] = {}
 
 
 @pytest.mark.parametrize("command, sig, moment", CASES, ids=[f"{c}-{s}-{m}" for c, s, m in CASES])
-def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -> None:
+def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path, cli: _ForkServer) -> None:
     folder = tmp_path / "run"
     folder.mkdir()
     for name in ("c.pt", "m.onnx"):
@@ -135,7 +206,7 @@ def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -
     tmpdir = tmp_path / "systemp"
     tmpdir.mkdir()
     env = dict(os.environ, TMPDIR=str(tmpdir), OMP_NUM_THREADS="1")
-    r = _run(args, folder, env, SIGNALS[sig], _moment(moment, folder, tmpdir, target))
+    r = _run(cli, args, folder, env, SIGNALS[sig], _moment(moment, folder, tmpdir, target))
     finished = "[finished before the signal]" in r.stderr
     state = _check_target(folder / target)
     if finished or r.returncode == 0:  # done before the signal, or it landed as the process exited
@@ -151,8 +222,7 @@ def test_kill(command: str, sig: str, moment: str, work: Path, tmp_path: Path) -
     if sig == "SIGKILL":
         assert r.returncode == -signal.SIGKILL
         # the next run (any command writing in that folder) sweeps what the dead process left
-        nxt = subprocess.run(CLI + ["init", "--arch", "fcn-80-3l", "-o", "next.pt"], cwd=folder, env=env,
-                             capture_output=True, text=True, timeout=300)
+        nxt = cli.run(["init", "--arch", "fcn-80-3l", "-o", "next.pt"], folder, env)
         assert nxt.returncode == 0, nxt.stderr[-800:]
     else:
         code = 143 if sig == "SIGTERM" else 130
