@@ -7,7 +7,7 @@ from typing import Any, Dict, Optional, Tuple
 
 import typer
 
-from .common import REPORT_SUFFIXES, finish, json_target
+from .common import REFINE_RUN_HELP, REPORT_SUFFIXES, finish, json_target
 from .guard import DIR, data_path, guard
 
 Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
@@ -60,7 +60,7 @@ def calibrate_cmd(
     max_regret_p99: Optional[float] = typer.Option(None, "--max-regret-p99", help="Gate: exit 1 if the regret p99 (share of the Q range) exceeds this, e.g. 0.01."),
     float_nodes: Optional[str] = typer.Option(None, "--float-nodes", help="Comma-separated Conv node names to keep in float (mixed precision)."),
     mixed: bool = typer.Option(False, "--mixed-precision", help="Search the fewest float layers meeting the gate (needs --min-top1 or --max-regret-p99)."),
-    refine: str = typer.Option("auto", "--refine", help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere): auto (run time re-scores adaptively, bound measured on the held-out states), k (the k best rotations by default), or 0 (plain INT8, no twin)."),
+    refine: str = typer.Option("auto", "--refine", help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere, with its cells graph): auto (run time re-scores the cells under the pixels within the pixel bound measured on the held-out states, or whole rotations where the network's receptive field is not local), k (the k best rotations by default), or 0 (plain INT8, no twin)."),
     reduce_range: bool = typer.Option(True, "--weights-7bit/--weights-8bit", help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT)."),
     refine_coverage: float = typer.Option(0.99, "--refine-coverage", help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability (conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores more rotations."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."),
@@ -116,11 +116,21 @@ def run_calibrate(model: Path, images: int = 1000, data: str = "sim", method: st
         result = search(model, data, opts, output, progress=enabled())
     else:
         result = calibrate(model, data, opts, output, progress=enabled())
-    return result.describe(), result_dict(result), Path(result.path), bool(result.failed)
+    text = result.describe()
+    if not result.failed:
+        from ..quant.advice import deploy_lines
+
+        advice = deploy_lines(Path(result.path))
+        text += "\n" + "\n".join(advice)
+        out = result_dict(result)
+        out["deploy"] = advice
+        return text, out, Path(result.path), False
+    return text, result_dict(result), Path(result.path), bool(result.failed)
 
 
-REFINE_HELP = ("INT8 re-scored by its float twin: auto (the file's default: adaptive), 0 (plain INT8), "
-               "or k (the k best rotations).")
+REFINE_HELP = ("INT8 re-scored by its float twin: auto (the file names its twin and both rules: cell "
+               "re-scoring where the network's receptive field is local, whole rotations otherwise), 0 (plain "
+               "INT8), or k (the file's default: the k best rotations).")
 
 
 def compare_cmd(
@@ -133,7 +143,7 @@ def compare_cmd(
     backend_b: Optional[str] = typer.Option(None, "--backend-b", help="Backend of B, e.g. openvino or trt-int8 [default: ort for its precision]."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the report as JSON (- : on stdout)."),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_HELP),
+    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were the ties?"""
     from ..quant.fidelity import compare

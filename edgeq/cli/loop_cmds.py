@@ -16,6 +16,7 @@ from typing import Any, Dict, Optional
 import typer
 
 from ..errors import EdgeqError
+from .common import REFINE_RUN_HELP
 
 
 def _smoothing(pos_cutoff: Optional[float], pos_beta: Optional[float], angle_cutoff: Optional[float],
@@ -59,7 +60,7 @@ def _check(track: str, hz: float, smoothing: Optional[Dict[str, Any]]) -> None:
 def loop_cmd(
     model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."),
-    refine: str = typer.Option("auto", "--refine", help="An INT8 file re-scored by its float twin: auto (the file's default: adaptive), 0 (plain INT8), or k (the k best rotations)."),
+    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
     frames: Optional[Path] = typer.Option(None, "--frames", help="VPG log or .npz folder replayed as the camera."),
     sim: bool = typer.Option(False, "--sim", help="A block moving in the simulator instead of --frames."),
     moving: str = typer.Option("line", "--moving", help="--sim path: line, circle or hand."),

@@ -13,10 +13,10 @@ from typing import Any, Dict, List, Optional, Union
 import typer
 
 from ..errors import EdgeqError
+from .common import REFINE_RUN_HELP
 from .guard import DIR, guard
 
-REFINE_HELP = ("INT8 files re-scored by their float twin: auto (the file's default: adaptive), "
-               "0 (plain INT8), or k (the k best rotations).")
+REFINE_HELP = REFINE_RUN_HELP
 POSITION_HELP = ("Where the robot goes for the chosen cell: object (edgeq's rule: a grasp at the centre "
                  "of the object under it, cell centres) or vpg (VPG's primitive_position: the cell's "
                  "corner, its height).")
@@ -63,7 +63,7 @@ def evaluate_cmd(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON (- : on stdout)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="With --compare: the comparison chart PNG [default: beside --json]."),
-    refine: str = typer.Option("auto", "--refine", help="INT8 files re-scored by their float twin: auto (the file's default: adaptive), 0 (plain INT8), or k (the k best rotations)."),
+    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
 ) -> None:
     """Greedy policy in the simulator: completion, grasp success and action efficiency (%)."""
     from . import preflight

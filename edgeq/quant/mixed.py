@@ -28,6 +28,12 @@ from ..errors import EdgeqError
 from ..runtime.onnx_meta import INPUT_NAME, read_spec
 from .calibrate import (
     CalibrationOptions,
+    cells_copy,
+    cells_model,
+    measure_modes,
+    refine_info,
+    refine_on,
+    twin_copy,
     CalibrationResult,
     States,
     calibration_info,
@@ -197,6 +203,20 @@ def search(model: Union[str, Path], data: Any, options: CalibrationOptions,
         report = chosen.report
         info["fidelity"] = {k: getattr(report, k) for k in ("images", "top1", "near", "regret_p99", "source")}
         info["fidelity_gate"] = fidelity_gate(report, options)
+        cells = None
+        if refine_on(options):  # the chosen file names its float twin and cells rule, as calibrate's do
+            cells, why = cells_model(model, spec, Path(tmp))
+            reports, measured = measure_modes(model, path, held, progress, str(output), coverage=options.refine_coverage,
+                                              cells=cells[1] if cells is not None else None)
+            meta = getattr(held[0], "meta", None)
+            info["refine"] = refine_info(model, options, measured, spec, cells, meta if isinstance(meta, dict) else None,
+                                         reports)
+            if cells is None:
+                info["refine"]["cells_refused"] = why[:300]
+            info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
+            twin_copy(model, output)
+            if cells is not None and "cells" in info["refine"]:
+                cells_copy(cells[0], output)
     write_model(proto, spec, info, output)
     return CalibrationResult(output, spec, info, time.perf_counter() - t0, report, note=describe_search(info["mixed_precision"]))
 

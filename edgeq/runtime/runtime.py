@@ -69,16 +69,6 @@ def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
     return Path(model_path)
 
 
-def _check_options(name: str, options: Dict[str, Any]) -> None:
-    """Refuse keyword options the backend does not read (each class lists its own ``OPTIONS``)."""
-    allowed = tuple(_backends.backend_info(name).load_class().OPTIONS)
-    unknown = sorted(set(options) - set(allowed))
-    if unknown:
-        raise EdgeqError(
-            f"unknown option(s) {', '.join(unknown)} for backend '{name}'; it accepts: {', '.join(allowed) or 'none'}"
-        )
-
-
 class Runtime:
     """A loaded policy: ``step(color, depth) -> Action`` with per-stage timings."""
 
@@ -106,9 +96,8 @@ class Runtime:
 
         self.position = check_position_rule(position)
         self.model_path = _check_args(model_path, backend, stats_window)
-        if options:
-            _check_options(_backends.resolve(backend, self.model_path).name, options)
-        self.backend, self.spec, self.file_info = _backends.create(backend, self.model_path, threads, **options)
+        # one auto rule: the row chosen is the row whose options are checked and which is built
+        self.backend, self.spec, self.file_info = _backends.open_backend(backend, self.model_path, threads, **options)
         self.refiner: Any = None
         try:
             self.backend.verify()
