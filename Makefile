@@ -9,10 +9,10 @@ setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO, s
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --disable-pip-version-check -q -c constraints.txt -e ".[tools,sim,openvino,sweep,dev]"
 
-test:  ## the whole test suite (< 10 min on 2 cores)
-	$(BIN)/python -m pytest -q
+test:  ## the whole test suite, every test CI runs; its time per CPU and its slowest tests: docs/testing.md
+	$(BIN)/python -m pytest -q --durations=25
 
-test-fast:  ## skip tests marked slow
+test-fast:  ## the edit-test loop: skips the tests marked slow (docs/testing.md)
 	$(BIN)/python -m pytest -q -m "not slow"
 
 lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a Jetson)
