@@ -30,13 +30,36 @@ class Row:
         return None if self.installed else "not installed"
 
 
+class StepClock:
+    """autotune's ``time`` module in these tests: the real one, except ``perf_counter``, which only
+    the fake backends move (each step by its own ms). The measured times are then exactly the
+    backends' own, at any machine speed and load (a 1 ms and a 3 ms sleep can overlap on a busy
+    machine, and overlapping spreads are, rightly, not cached)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(time, name)
+
+
+CLOCK = StepClock()
+
+
+def use_step_clock(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(autotune, "time", CLOCK)
+
+
 class Slow:
     def __init__(self, ms: float) -> None:
         self.ms, self.closed = ms, False
 
     def infer(self, batch: np.ndarray) -> np.ndarray:
         assert batch.shape == (16, 4, 24, 24) and batch.dtype == np.float32
-        time.sleep(self.ms / 1e3)
+        CLOCK.now += self.ms / 1e3
         return batch
 
     def close(self) -> None:
@@ -68,6 +91,7 @@ def model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
     monkeypatch.setattr(autotune, "_load", lambda: (0.0, 0.0, 0.0))  # a quiet machine: measurements are kept
+    use_step_clock(monkeypatch)
     path = tmp_path / "m.int8.onnx"
     path.write_bytes(b"model bytes")
     return path

@@ -13,7 +13,7 @@ import pytest
 
 from edgeq.runtime.backends import autotune
 
-from .test_autotune import ROWS, Factory
+from .test_autotune import ROWS, Factory, use_step_clock
 
 
 @pytest.fixture
@@ -21,6 +21,7 @@ def model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
     monkeypatch.setattr(autotune, "_load", lambda: (0.0, 0.0, 0.0))
+    use_step_clock(monkeypatch)
     path = tmp_path / "m.int8.onnx"
     path.write_bytes(b"model bytes")
     return path
