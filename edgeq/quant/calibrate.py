@@ -397,12 +397,24 @@ def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, opt
     label = f"calibrating ({options.method}, {rotations} of {spec.num_rotations} rotations per heightmap)"
     with progress_bar(label, len(indices), progress and not cache.exists()) as advance:
         reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance, rotations=rotations)
-        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache)
+        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache, kept_ranges(cache, source))
         if progress and not cache.exists():
             from ..progress import note
 
             note("calibrating: ranges cached; writing the QDQ model")
     return sorted(set(excluded))
+
+
+def kept_ranges(cache: Path, source: Any) -> Optional[Path]:
+    """Where the activation ranges of policy states are kept for later runs (the resume file beside
+    the output goes once the output is written): ``policy-states/ranges-<key>.json`` beside the
+    output, the key of :func:`edgeq.resume.ranges_key`. Only for scene-sampled policy states,
+    whose description and indices name their content; None for any other data."""
+    meta = getattr(source, "meta", None)
+    key = cache.name.split(".calib-")[-1].split(".")[0] if ".calib-" in cache.name else ""
+    if not isinstance(meta, dict) or meta.get("sampling") != "scenes" or len(key) != 16:
+        return None
+    return cache.parent / "policy-states" / f"ranges-{key}.json"
 
 
 def batch_is_dynamic(proto: onnx.ModelProto, input_name: str) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -30,6 +31,7 @@ from ..runtime.spec import ModelSpec
 
 METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy, "percentile": CalibrationMethod.Percentile}
 CHUNK = 8  # batches per calibrator pass: bounds the intermediate outputs kept in memory
+_log = logging.getLogger("edgeq")
 
 
 def calibration_rotations(position: int, rotations: int, k: int) -> List[int]:
@@ -151,18 +153,31 @@ def quantize_qdq(
     options: Any,
     excluded: Sequence[str],
     cache: Optional[Path] = None,
+    keep: Optional[Path] = None,
 ) -> None:
-    """Calibrate (or reuse the ranges in ``cache``), then ``quantize_static`` in QDQ format."""
+    """Calibrate (or reuse the ranges in ``cache``, or those kept at ``keep`` by an earlier run
+    when they pass :func:`kept_ranges_ok`), then ``quantize_static`` in QDQ format; fresh ranges
+    are also kept at ``keep``."""
     from onnxruntime.quantization import save_tensors_data
 
-    cache = cache or out.with_name(out.stem + ".ranges.json")
-    if not cache.exists():  # computed in the work folder, then put in place atomically (edgeq.resume)
-        from ..fileio import atomic_path
+    from ..fileio import atomic_path
 
+    cache = cache or out.with_name(out.stem + ".ranges.json")
+    if not cache.exists() and keep is not None and kept_ranges_ok(keep, pre):  # computed by an earlier run
+        with atomic_path(cache) as tmp:
+            tmp.write_bytes(keep.read_bytes())
+    if not cache.exists():  # computed in the work folder, then put in place atomically (edgeq.resume)
         fresh = out.with_name(out.stem + ".ranges.new.json")
         save_tensors_data(compute_ranges(pre, reader, options, out.parent), fresh)
         with atomic_path(cache) as tmp:
             tmp.write_bytes(fresh.read_bytes())
+        if keep is not None:
+            try:
+                keep.parent.mkdir(parents=True, exist_ok=True)
+                with atomic_path(keep) as tmp:
+                    tmp.write_bytes(fresh.read_bytes())
+            except OSError as e:  # the file does not need the kept copy
+                _log.warning(f"note: the activation ranges were not kept at '{keep}' ({type(e).__name__}: {e})")
         fresh.unlink()
     sym = options.act_type == "int8-sym"
     with contextlib.redirect_stdout(io.StringIO()):
@@ -182,6 +197,40 @@ def quantize_qdq(
             extra_options={"ActivationSymmetric": sym, "WeightSymmetric": True},
             calibration_cache_path=str(cache),
         )
+
+
+def kept_ranges_ok(path: Path, pre: Path) -> bool:
+    """Whether ``path`` holds activation ranges ORT can use for ``pre``: JSON within bounds, a
+    ranges record whose tensors are ``pre``'s, each with finite lowest <= highest. A file that is
+    not is a one-line note on the ``edgeq`` logger (the ranges are computed again, replacing it)."""
+    import onnx
+    from onnxruntime.quantization.calibrate import TensorsData
+
+    from ..runtime.bounds import json_text
+
+    if not path.is_file():
+        return False
+    try:
+        data = json_text(path.read_text(encoding="utf-8"), f"kept activation ranges '{path}'")
+        ranges = TensorsData.from_dict(data)
+        proto = onnx.load(str(pre), load_external_data=False)
+        names = {v.name for v in proto.graph.value_info} | {i.name for i in proto.graph.input}
+        names |= {o.name for o in proto.graph.output} | {o for n in proto.graph.node for o in n.output}
+        if not ranges.keys() or not set(ranges.keys()) <= names:
+            raise EdgeqError(f"kept activation ranges '{path}' name tensors the model does not have")
+        for name, td in ranges.items():
+            lo, hi = (float(np.asarray(v).reshape(-1)[0]) for v in td.range_value)
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+                raise EdgeqError(f"kept activation ranges '{path}': tensor {name!r} has range ({lo}, {hi})")
+    except EdgeqError as e:
+        _log.warning(f"note: {e}; computing the ranges again")
+        return False
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, IndexError, UnicodeDecodeError) as e:
+        first = str(e).splitlines()[0] if str(e) else "no details"
+        _log.warning(f"note: kept activation ranges '{path}' are not readable ({type(e).__name__}: {first[:200]}); "
+                     "computing the ranges again")
+        return False
+    return True
 
 
 def check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:

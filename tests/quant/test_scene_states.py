@@ -163,3 +163,30 @@ def test_compare_after_calibrate_uses_other_scenes_and_says_whether_the_bound_wa
     assert code == 0, err
     assert "the file's refine bound WAS fitted on these states" in out
     assert computed == [0, 0]  # both references came from the rollouts' kept outputs
+
+
+def test_a_second_calibrate_on_the_same_policy_states_reuses_the_kept_ranges(tiny: Path, monkeypatch, caplog) -> None:
+    pytest.importorskip("pybullet")
+    import json
+
+    from edgeq.quant import ort_quant
+    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+
+    opts = CalibrationOptions(images=2, heldout=2, method="minmax", refine="0")
+    first = calibrate(tiny, "sim", opts, tiny.parent / "a.int8.onnx")
+    kept = list((tiny.parent / "policy-states").glob("ranges-*.json"))
+    assert len(kept) == 1
+
+    def no_pass(*a: Any, **k: Any) -> Any:
+        raise AssertionError("calibrated again")
+
+    monkeypatch.setattr(ort_quant, "compute_ranges", no_pass)
+    second = calibrate(tiny, "sim", opts, tiny.parent / "a.int8.onnx")
+    assert second.info["calibration"] == first.info["calibration"]
+    for bad in ("{not json", json.dumps({"CLS": "TensorsData", "data": {}})):  # garbage: a note, calibrated again
+        kept[0].write_text(bad)
+        monkeypatch.undo()
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="edgeq"):
+            calibrate(tiny, "sim", opts, tiny.parent / "a.int8.onnx")
+        assert any("computing the ranges again" in r.getMessage() for r in caplog.records)
