@@ -66,22 +66,20 @@ def describe_engine(engine_path: Path, info: EngineInfo) -> str:
 
 
 def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path, Path, int]:
-    """(twin ONNX, its engine path, k) for ``build-engine --refine k``; checked before any build:
-    the file is INT8 and names a float twin that lies beside it with the recorded sha256."""
-    from .fileio import file_sha256
-    from .runtime.refine import twin_entry
+    """(twin ONNX, its engine path, k) for ``build-engine --refine k``; checked before any build by
+    the refine room's one check (:mod:`edgeq.runtime.refine.twin`): the file is INT8 and names a
+    float twin that lies beside it with the recorded sha256."""
+    from .runtime.refine.twin import beside, check_sha, refine_entry
 
     int8_onnx = Path(int8_onnx)
     spec, info = read_spec(int8_onnx)
     if not str(info.get("precision", "")).startswith("int8"):
         raise EdgeqError(f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is {info.get('precision', 'fp32')}")
-    entry = twin_entry(info, int8_onnx.name)
+    entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
     if entry is None:
         raise EdgeqError(f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq calibrate")
-    twin = int8_onnx.parent / entry["float_model"]
-    if not twin.is_file() or file_sha256(twin) != entry["float_sha256"]:
-        raise EdgeqError(f"float twin '{twin.name}' is missing beside '{int8_onnx.name}' or is another file; "
-                         "put the fp32 model it was calibrated from there")
+    twin = beside(int8_onnx, entry.float_model, "float twin")
+    check_sha(twin, entry.float_sha256, int8_onnx.name, "float twin")
     if isinstance(batch_opt, bool) or not isinstance(batch_opt, int) or not 1 <= batch_opt <= spec.num_rotations:
         raise EdgeqError(f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {spec.num_rotations}")
     # the name the trt-fp16 backend looks for beside its ONNX (TensorRTBackend._engine_for_onnx)
