@@ -484,10 +484,15 @@ def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool) -> O
     backend = kw.pop("backend")
     backend = ",".join(backend) if isinstance(backend, list) else str(backend)
     json_path, plot, cache = kw.pop("json_path", None), kw.pop("plot", None), kw.pop("cache")
-    backend = check_bench(backend, model, kw.get("arch"), kw["seed"], cache, kw["quantize"], log=_note)
+    from .bench.run import BenchOptions
+
+    rows = kw.pop("refine_rows", None)
+    options = BenchOptions(model=None if kw.get("arch") else model, cache=cache,
+                           refine_rows=tuple(rows) if rows is not None else None, **kw).check()
+    backend = check_bench(backend, options, log=_note)
     bar, close = bench_progress() if progress else (None, lambda: None)
     try:
-        report = run_bench(backend, model=None if kw.get("arch") else model, cache_dir=cache, progress=bar, **kw)
+        report = run_bench(backend, options, progress=bar)
     finally:
         close()
     lines = [format_table(report)]

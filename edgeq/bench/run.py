@@ -29,16 +29,17 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
-from ..runtime.backends import backend_info, check_threads
+from ..runtime.backends import backend_info
 from ..runtime.cpu import int8_class, isa_info
 from .estimate import LONG_S, probe
-from .load import Competitors, competitor_count
-from .prepare import DEFAULT_CACHE, PT, ModelFiles
+from .load import Competitors
+from .options import BenchOptions, bench_options
+from .prepare import PT, ModelFiles
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -346,78 +347,48 @@ def _refine_figures(e: Entry, median_ms: float) -> Optional[Dict[str, Any]]:
     return out
 
 
-def _check_args(model: Any, arch: Any, **ints: int) -> None:
-    if (model is None) == (arch is None):
-        raise EdgeqError("give exactly one of --model PATH or --arch NAME")
-    lows = {"steps": 1, "warmup": 0, "steps_slow": 1, "scenes": 1, "per_round": 1, "seed": 0}
-    for name, v in ints.items():
-        if not isinstance(v, int) or isinstance(v, bool) or v < lows[name]:
-            raise EdgeqError(f"{name.replace('_', '-')} {v!r} is not accepted; expected an int >= {lows[name]}")
-
-
 def run_bench(
     backends: Union[str, List[str]],
-    model: Optional[Union[str, Path]] = None,
-    arch: Optional[str] = None,
-    steps: int = 100,
-    warmup: int = 10,
-    steps_slow: int = 3,
-    slow_s: float = 2.0,
-    threads: Optional[int] = None,
-    seed: int = 0,
-    scenes: int = 32,
-    cache_dir: Path = DEFAULT_CACHE,
+    options: Optional[BenchOptions] = None,
     progress: Optional[Progress] = None,
     log: Optional[Log] = None,
-    per_round: int = 5,
-    load: Optional[int] = None,
-    quantize: bool = False,
-    refine_rows: Optional[Sequence[str]] = (),
+    **keywords: Any,
 ) -> BenchReport:
     """Benchmark full steps of each backend in interleaved rounds; see the module docstring.
 
-    ``refine_rows``: see :func:`prepare_entries` (``edgeq bench --refine-rows 0,4``)."""
-    _check_args(model, arch, steps=steps, warmup=warmup, steps_slow=steps_slow, scenes=scenes,
-                per_round=per_round, seed=seed)
-    check_threads(threads)  # the backends' one bound, before any work
-    n_load = competitor_count(load)
-    source = str(model if model is not None else arch)
+    ``options``: what to time and how (:class:`BenchOptions`, checked here before any work). The
+    keyword form of earlier releases (``run_bench(b, model=..., steps=..., cache_dir=...)``) still
+    works for one release: the keywords are laid over ``options``."""
+    options = bench_options(options, keywords).check()
+    n_load = int(options.load or 0)
+    source = options.source
     entries = parse_entries_full(backends, source)
     from ..data.synth import synth_scenes
 
-    heightmaps = synth_scenes(scenes, seed=seed)
-    machine = machine_info(threads)
+    heightmaps = synth_scenes(options.scenes, seed=options.seed)
+    machine = machine_info(options.threads)
     machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
-    from ..runtime.refine import parse_request
-
-    if refine_rows is None:  # default: plain INT8 and the fp32 twin alone beside the refined row
-        refine_rows = ("0", "twin")
-    refine_rows = tuple(v.strip() for item in refine_rows for v in str(item).split(",")
-                        if v.strip() and v.strip().lower() != "none")
-    for v in refine_rows:
-        parse_request(v, 64)
-    runs, files = prepare_entries(entries, source, heightmaps, slow_s, threads, seed, cache_dir,
-                                  progress is not None, log, quantize, tuple(refine_rows))
+    refine_rows = tuple(options.refine_rows or ())
+    runs, files = prepare_entries(entries, source, heightmaps, options.slow_s, options.threads, options.seed,
+                                  options.cache, progress is not None, log, options.quantize, refine_rows)
     try:
-        plan = probe(runs, heightmaps, warmup, steps, steps_slow, n_load, int(machine["threads"]),
-                     int(machine["usable_cores"]))
+        plan = probe(runs, heightmaps, options.warmup, options.steps, options.steps_slow, n_load,
+                     int(machine["threads"]), int(machine["usable_cores"]))
         if log and plan.seconds > LONG_S:
             log(plan.line())
-        warm_up(runs, heightmaps, warmup, progress, done=2 if warmup >= 2 else 1)
+        warm_up(runs, heightmaps, options.warmup, progress, done=2 if options.warmup >= 2 else 1)
         with Competitors(n_load) as comp:
-            rounds = measure_rounds(runs, heightmaps, steps, per_round, steps_slow, comp if n_load else None, progress)
+            rounds = measure_rounds(runs, heightmaps, options.steps, options.per_round, options.steps_slow,
+                                    comp if n_load else None, progress)
         machine["load_end"] = load_now()
-        rows = _rows(runs, files, steps)
+        rows = _rows(runs, files, options.steps)
         verdict = _verdict(runs, rows)
     finally:
         for e in runs:
             e.runtime.close()
-    settings = {"model": str(model) if model is not None else None, "arch": arch,
-                "backends": [_entry_label(n, s, o, "") for n, s, o in entries], "steps": steps,
-                "per_round": per_round, "rounds": rounds, "warmup": warmup, "steps_slow": steps_slow,
-                "slow_s": slow_s, "threads": threads, "load": n_load, "seed": seed, "scenes": scenes, "quantize": quantize,
-                "refine_rows": list(refine_rows), "reference": rows[0].entry, "estimate": plan.to_dict(),
-                "heightmaps": f"edgeq.data.synth seed {seed}, {scenes} scenes"}
+    settings = {**options.settings(), "backends": [_entry_label(n, s, o, "") for n, s, o in entries],
+                "rounds": rounds, "reference": rows[0].entry, "estimate": plan.to_dict(),
+                "heightmaps": f"edgeq.data.synth seed {options.seed}, {options.scenes} scenes"}
     return BenchReport(rows, settings, machine, extra={"verdict": verdict} if verdict else {})
 
 
@@ -450,3 +421,25 @@ def _verdict(runs: List[Entry], rows: List[BenchRow]) -> Optional[Dict[str, Any]
     from .verdict import verdict
 
     return verdict(rows, [_round_medians(e.samples["quiet"]) for e in runs], rows[0])
+
+
+def phase_progress() -> Tuple[Progress, Callable[[], None]]:
+    """A progress callback that shows one bar per phase name (``warm ...``, ``rounds``), and its closer."""
+    from ..progress import progress_bar
+
+    state: Dict[str, Any] = {"name": None, "bar": None, "cm": None, "done": 0}
+
+    def progress(name: str, done: int, total: int) -> None:
+        if state["name"] != name:
+            close()
+            state["cm"] = progress_bar(f"{name:<14}", total)
+            state["bar"], state["name"], state["done"] = state["cm"].__enter__(), name, 0
+        state["bar"](done - state["done"])  # callers may report every n-th step
+        state["done"] = done
+
+    def close() -> None:
+        if state["cm"] is not None:
+            state["cm"].__exit__(None, None, None)
+            state["cm"] = None
+
+    return progress, close

@@ -60,14 +60,16 @@ def bench_cmd(
 
         backend = peer_backends("" if backend == "auto" else backend)
         quantize = True
-    backend = check_bench(backend, model, arch, seed, cache, quantize, log=lambda m: typer.echo(m, err=True),
-                          threads=threads)
+    from ..bench.run import BenchOptions
+
+    options = BenchOptions(model=model, arch=arch, quantize=quantize, steps=steps, per_round=per_round,
+                           warmup=warmup, steps_slow=steps_slow, slow_s=slow_s, threads=threads, load=load,
+                           seed=seed, cache=cache,
+                           refine_rows=(refine_rows,) if refine_rows is not None else None).check()
+    backend = check_bench(backend, options, log=lambda m: typer.echo(m, err=True))
     progress, close = bench_progress()
     try:
-        report = run_bench(backend, model=model, arch=arch, steps=steps, warmup=warmup, steps_slow=steps_slow,
-                           slow_s=slow_s, threads=threads, seed=seed, cache_dir=cache, progress=progress,
-                           log=lambda m: typer.echo(m, err=True), per_round=per_round, load=load, quantize=quantize,
-                           refine_rows=[refine_rows] if refine_rows is not None else None)
+        report = run_bench(backend, options, progress=progress, log=lambda m: typer.echo(m, err=True))
         if peers:
             from ..bench.peak import int8_peak
             from ..bench.peers import headline
@@ -83,71 +85,20 @@ def bench_cmd(
         typer.echo(f"wrote {write_plot(report, plot)}")
 
 
-def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[int] = None) -> str:
-    """What ``--backend auto`` means for one model: the row the runtime's one rule picks here
-    (:func:`edgeq.runtime.backends.choose`; with no file yet, ``--arch``: the rule for an fp32 model)."""
-    from ..runtime.backends import FP32, choose
-
-    return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
-
-
-def check_bench(backend: str, model: Optional[Path], arch: Optional[str], seed: int, cache: Path, quantize: bool,
-                log: Any, threads: Optional[int] = None) -> str:
-    """Before any model is made or step timed: ``auto`` resolved, every backend able to start here,
-    every file conversion allowed (an INT8 copy only with --quantize; said in the log). Returns the
-    backend list to run."""
-    from ..bench import ModelFiles, parse_entries_full
-    from ..bench.run import PEER_BACKENDS
-    from ..runtime.backends import backend_info
+def check_bench(backend: str, options: Any, log: Any) -> str:
+    """:func:`edgeq.bench.checks.check_bench` with the command line's check that each backend can
+    start here (:func:`edgeq.cli.preflight.backends`)."""
+    from ..bench.checks import check_bench as check
     from . import preflight
 
-    source = str(model if model is not None else arch)
-    items = []
-    for raw in backend.split(","):
-        head, at, src = raw.strip().partition("@")
-        name, colon, opts = head.partition(":")
-        if name.strip().lower() == "auto":
-            chosen = auto_backend(Path(src) if src else model, None if src else arch, threads)
-            log(f"auto chose {chosen} for {src or source}")
-            head = chosen + colon + opts
-        items.append(head + at + src)
-    backend = ",".join(i for i in items if i)
-    entries = parse_entries_full(backend, source)
-    preflight.backends([n for n, _, _ in entries])
-    files: Dict[str, Any] = {}
-    for name, src, _ in entries:
-        if name in PEER_BACKENDS:
-            continue
-        if src not in files:
-            files[src] = ModelFiles(src, seed=seed, cache_dir=cache, quantize=quantize)
-        kind = files[src].kind_for(backend_info(name))
-        files[src].check(kind, name)
-        what = files[src].conversion(kind)
-        if what is not None:
-            log(f"note: {name} will time {what} (--quantize)")
-    return backend
+    return check(backend, options, log, can_start=preflight.backends)
 
 
 def bench_progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None]]:
     """A progress callback that shows one bar per phase name, and its closer."""
-    from ..progress import progress_bar
+    from ..bench.run import phase_progress
 
-    state: Dict[str, Any] = {"name": None, "bar": None, "cm": None, "done": 0}
-
-    def progress(name: str, done: int, total: int) -> None:
-        if state["name"] != name:
-            close()
-            state["cm"] = progress_bar(f"{name:<14}", total)
-            state["bar"], state["name"], state["done"] = state["cm"].__enter__(), name, 0
-        state["bar"](done - state["done"])  # callers may report every n-th step
-        state["done"] = done
-
-    def close() -> None:
-        if state["cm"] is not None:
-            state["cm"].__exit__(None, None, None)
-            state["cm"] = None
-
-    return progress, close
+    return phase_progress()
 
 
 def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Optional[int], seed: int,

@@ -1,0 +1,61 @@
+"""Before a benchmark makes a model or times a step: which backends it will run, and whether each can.
+
+``edgeq bench`` and the recipe's bench stage call :func:`check_bench` with the same
+:class:`~edgeq.bench.options.BenchOptions` they then give :func:`edgeq.bench.run_bench`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+from .options import BenchOptions
+
+Log = Callable[[str], None]
+
+
+def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[int] = None) -> str:
+    """What ``--backend auto`` means for one model: the row the runtime's one rule picks here
+    (:func:`edgeq.runtime.backends.choose`; with no file yet, ``--arch``: the rule for an fp32 model)."""
+    from ..runtime.backends import FP32, choose
+
+    return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
+
+
+def check_bench(backend: str, options: BenchOptions, log: Log,
+                can_start: Optional[Callable[[List[str]], None]] = None) -> str:
+    """``auto`` resolved, every backend able to start here (``can_start``, e.g.
+    :func:`edgeq.cli.preflight.backends`, when given), every file conversion allowed (an INT8 copy
+    only with ``quantize``; said in the log). Returns the backend list to run."""
+    from ..runtime.backends import backend_info
+    from .prepare import ModelFiles
+    from .run import PEER_BACKENDS, parse_entries_full
+
+    model = Path(options.model) if options.model is not None else None
+    source = options.source
+    items = []
+    for raw in backend.split(","):
+        head, at, src = raw.strip().partition("@")
+        name, colon, opts = head.partition(":")
+        if name.strip().lower() == "auto":
+            chosen = auto_backend(Path(src) if src else model, None if src else options.arch, options.threads)
+            log(f"auto chose {chosen} for {src or source}")
+            head = chosen + colon + opts
+        items.append(head + at + src)
+    backend = ",".join(i for i in items if i)
+    entries = parse_entries_full(backend, source)
+    if can_start is not None:
+        can_start([n for n, _, _ in entries])
+    files: Dict[str, Any] = {}
+    for name, src, _ in entries:
+        if name in PEER_BACKENDS:
+            continue
+        if src not in files:
+            files[src] = ModelFiles(src, seed=options.seed, cache_dir=options.cache,
+                                    quantize=options.quantize)
+        kind = files[src].kind_for(backend_info(name))
+        files[src].check(kind, name)
+        what = files[src].conversion(kind)
+        if what is not None:
+            log(f"note: {name} will time {what} (--quantize)")
+    return backend

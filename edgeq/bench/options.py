@@ -1,0 +1,117 @@
+"""What a benchmark does (:class:`BenchOptions`): ``edgeq bench`` builds it, :func:`edgeq.bench.run_bench`
+takes it whole, the recipe's and the study's ``bench`` keys are its fields, and the report's
+``settings`` are its values (``dataclasses.asdict``).
+
+The backends to time are not an option: they are ``run_bench``'s first argument.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Optional, Tuple, Union
+
+from ..errors import EdgeqError
+from .prepare import DEFAULT_CACHE
+
+#: the extra rows of a refined INT8 entry when none are asked for: plain INT8 and the fp32 twin alone
+DEFAULT_REFINE_ROWS = ("0", "twin")
+#: the lowest accepted value of each count
+LOWS = {"steps": 1, "warmup": 0, "steps_slow": 1, "scenes": 1, "per_round": 1, "seed": 0}
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """The options of one benchmark run; :meth:`check` says which value is wrong, in one line."""
+
+    #: the model file to time (a checkpoint, an ONNX file, an engine); give it or ``arch``
+    model: Optional[Union[str, Path]] = None
+    #: a zoo architecture with initial weights, exported (and with ``quantize`` quantized) on the fly
+    arch: Optional[str] = None
+    #: allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops)
+    quantize: bool = False
+    #: timed steps per backend, in interleaved rounds
+    steps: int = 100
+    #: steps per backend per round (rounds = steps / per_round)
+    per_round: int = 5
+    #: untimed steps first
+    warmup: int = 10
+    #: timed steps of a backend whose first step takes more than ``slow_s``
+    steps_slow: int = 3
+    #: seconds of a first step beyond which a backend counts as slow
+    slow_s: float = 2.0
+    #: threads per backend; None: the cores this process may use
+    threads: Optional[int] = None
+    #: CPU-bound competitor processes run in every other phase of each round (0 or None: none)
+    load: Optional[int] = None
+    #: seed of the heightmaps and of ``arch``'s initial weights
+    seed: int = 0
+    #: synthetic heightmaps the steps cycle through
+    scenes: int = 32
+    #: folder for the models made on the fly
+    cache: Path = DEFAULT_CACHE
+    #: extra rows of each refined INT8 entry (``0``, ``twin``, ``cells``, ``K`` ...; items may hold
+    #: comma-separated lists; ``none``: no extra rows); None: :data:`DEFAULT_REFINE_ROWS`
+    refine_rows: Optional[Tuple[str, ...]] = None
+
+    def check(self) -> BenchOptions:
+        """The options with their values checked and normalised (``load`` a count, ``refine_rows``
+        a flat tuple of checked modes); one EdgeqError naming the first bad field otherwise."""
+        from ..runtime.backends import check_threads
+        from ..runtime.refine import parse_request
+        from .load import competitor_count
+
+        if (self.model is None) == (self.arch is None):
+            raise EdgeqError("give exactly one of --model PATH or --arch NAME")
+        for name, low in LOWS.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise EdgeqError(f"{name.replace('_', '-')} {v!r} is not accepted; expected an int >= {low}")
+        if isinstance(self.slow_s, bool) or not isinstance(self.slow_s, (int, float)) or not self.slow_s >= 0:
+            raise EdgeqError(f"slow-s {self.slow_s!r} is not accepted; expected a number of seconds >= 0")
+        if not isinstance(self.quantize, bool):
+            raise EdgeqError(f"quantize {self.quantize!r} is not accepted; expected true or false")
+        check_threads(self.threads)  # the backends' one bound, before any work
+        rows = DEFAULT_REFINE_ROWS if self.refine_rows is None else self.refine_rows
+        if isinstance(rows, str):
+            rows = (rows,)
+        flat = tuple(v.strip() for item in rows for v in str(item).split(",")
+                     if v.strip() and v.strip().lower() != "none")
+        for v in flat:
+            parse_request(v, 64)  # the word or a count; each model's K bounds it again
+        return dataclasses.replace(self, load=competitor_count(self.load), refine_rows=flat,
+                                   slow_s=float(self.slow_s), cache=Path(self.cache))
+
+    @property
+    def source(self) -> str:
+        """The default model source of the entries: the model file, else the architecture."""
+        return str(self.model if self.model is not None else self.arch)
+
+    def settings(self) -> Dict[str, Any]:
+        """The options as the report's ``settings`` (JSON values: paths as text, tuples as lists)."""
+        def plain(v: Any) -> Any:
+            return str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+
+        return {k: plain(v) for k, v in dataclasses.asdict(self).items()}
+
+
+def bench_options(options: Optional[BenchOptions], keywords: Dict[str, Any]) -> BenchOptions:
+    """``options`` with the keyword form of earlier releases of :func:`edgeq.bench.run_bench` laid
+    over it (``cache_dir`` is the field ``cache``; that form's ``refine_rows`` default was none);
+    an unknown keyword is one line naming the fields."""
+    if options is not None and not isinstance(options, BenchOptions):
+        raise EdgeqError(f"options {options!r} is not accepted; expected a BenchOptions")
+    kw = dict(keywords)
+    if options is None and kw:  # the keyword form kept its default: no extra refine rows
+        kw.setdefault("refine_rows", ())
+    if "cache_dir" in kw:
+        kw["cache"] = kw.pop("cache_dir")
+    rows = kw.get("refine_rows")
+    if rows is not None:
+        kw["refine_rows"] = (rows,) if isinstance(rows, str) else tuple(rows)
+    names = [f.name for f in dataclasses.fields(BenchOptions)]
+    unknown = sorted(set(kw) - set(names))
+    if unknown:
+        raise EdgeqError(f"unknown bench option(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+    return dataclasses.replace(options or BenchOptions(), **kw)
