@@ -505,10 +505,13 @@ def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool) -> O
 
 def _run_evaluate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
     from .cli.sim_cmds import run_evaluate
+    from .sim.eval_options import EvalOptions
 
     kw = {**_kwargs("evaluate", cli_defaults_kw("evaluate")), **_kwargs("evaluate", opts)}
     json_path = kw.pop("json_path", None)
-    text, result, _ = run_evaluate(str(model), **kw)
+    scen = kw.pop("scenarios", None)
+    scen = scen[0] if isinstance(scen, list) and len(scen) == 1 else tuple(scen) if isinstance(scen, list) else scen
+    text, result, _ = run_evaluate(str(model), EvalOptions(scenarios=scen, **kw).check())
     if json_path is not None:
         atomic_write_text(json_path, json.dumps(_jsonable(result), indent=2) + "\n")
         text += f"\nwrote {json_path}"

@@ -6,7 +6,6 @@ Bad input raises :class:`edgeq.errors.EdgeqError`; the app prints it as one line
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
@@ -79,81 +78,56 @@ def evaluate_cmd(
         raise EdgeqError("--plot draws the paired comparison; it needs --compare A B")
     preflight.library("pybullet", "edgeq evaluate (the simulator)")
     preflight.backends([backend])
+    from ..sim.eval_options import EvalOptions
+
+    options = EvalOptions(backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
+                          max_actions=max_actions, max_failures=max_failures, seed=seed, refine=refine).check()
     if compare:
         png = plot or (json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None)
         preflight.plot(png)
-        return _compare(models, backend, dict(scenarios=_scenario_arg(scenarios), runs=runs, random=random,
-                                              max_actions=max_actions, max_failures=max_failures, seed=seed,
-                                              refine=refine),
-                        json_path, output, png)
-    text, data, _ = run_evaluate(models[0], backend=backend, scenarios=scenarios, runs=runs, random=random,
-                                 max_actions=max_actions, max_failures=max_failures, seed=seed, refine=refine)
+        return _compare(models, options, json_path, output, png)
+    text, data, _ = run_evaluate(models[0], options)
     finish(text, data, json_path, output)
 
 
-def run_evaluate(model: str, backend: str = "auto", scenarios: Union[None, str, List[str]] = None, runs: Optional[int] = None,
-                 random: Optional[int] = None, max_actions: int = 30, max_failures: int = 10, seed: int = 0,
-                 refine: str = "auto") -> Any:
-    """``edgeq evaluate`` on one model (and the recipe's stage): (text, JSON report, None)."""
+def run_evaluate(model: str, options: Any) -> Any:
+    """``edgeq evaluate`` on one model: (text, JSON report, None)."""
     from ..progress import enabled
+    from ..sim.eval_table import evaluate_text
     from ..sim.evaluate import evaluate
 
-    if isinstance(scenarios, str):
-        scenarios = _scenario_arg(scenarios)
-    elif isinstance(scenarios, list):
-        scenarios = scenarios[0] if len(scenarios) == 1 else list(scenarios)
-    report = evaluate(str(model), backend=backend, scenarios=scenarios, runs=runs, random=random, max_actions=max_actions,
-                      max_failures=max_failures, seed=seed, progress=enabled(), refine=refine)
-    return evaluate_text(report, backend), report.to_dict(), None
+    report = evaluate(str(model), options, progress=enabled())
+    return evaluate_text(report, options.backend), report.to_dict(), None
 
 
 def evaluate_text(report: Any, backend: str) -> str:
-    """The evaluate table (the one definition the command and recipes print) and its two summary lines."""
-    from rich.table import Table
+    """:func:`edgeq.sim.eval_table.evaluate_text` (imported when used: ``edgeq --help`` stays fast)."""
+    from ..sim.eval_table import evaluate_text as text
 
-    table = Table(title=f"edgeq evaluate {report.model} ({backend})")
-    for col in ("scenario", "runs", "completion %", "grasp success %", "action efficiency %"):
-        table.add_column(col, justify="left" if col == "scenario" else "right")
-    rows = report.rows()
-    for i, row in enumerate(rows):
-        table.add_row(*row, end_section=i == len(rows) - 2)
-    t = report.timing()
-    fmt = {k: ("-" if v is None else f"{v:.1f}") for k, v in t.items()}
-    lines = [
-        f"runtime: {report.config.get('runtime', backend)}",
-        f"median ms per step: heightmap {fmt['heightmap_ms']}, policy {fmt['policy_ms']}, "
-        f"sim {fmt['sim_ms']} (push {fmt['push_ms']}, grasp {fmt['grasp_ms']}); "
-        f"{int(t['steps'] or 0)} steps; runs end at {report.config['max_actions']} actions or "
-        f"{report.config['max_failures']} consecutive failures",
-        report.pushes_text(),
-    ]
-    return render(table) + "\n".join(lines)
+    return text(report, backend)
 
 
 def render(table: Any) -> str:
-    """A rich table as text: the terminal's width on one, never cut in a log (edgeq.progress.console)."""
-    import io
+    """:func:`edgeq.sim.eval_table.render` (imported when used)."""
+    from ..sim.eval_table import render as text
 
-    from rich.console import Console
-
-    from ..progress import LOG_WIDTH, is_terminal
-
-    buf = io.StringIO()
-    width = Console().width if is_terminal(sys.stdout) else LOG_WIDTH
-    Console(file=buf, width=width, force_terminal=False, color_system=None).print(table)
-    return buf.getvalue()
+    return text(table)
 
 
-def _compare(models: List[str], backend: str, options: Dict[str, Any], json_path: Optional[Path],
-             output: Optional[Path], png: Optional[Path]) -> None:
+def _compare(models: List[str], options: Any, json_path: Optional[Path], output: Optional[Path],
+             png: Optional[Path]) -> None:
     """``evaluate --compare``: the table of every model and of the paired differences."""
+    from dataclasses import asdict
+
     from rich.table import Table
 
     from ..progress import enabled
     from ..sim.compare import LABELS, METRICS, compare
     from .common import finish
 
-    result = compare(models, backend=backend, progress=enabled(), **options)
+    kw = asdict(options)
+    backend = kw.pop("backend")
+    result = compare(models, backend=backend, progress=enabled(), **kw)
     cfg = result.reports[0].config
     table = Table(title=f"edgeq evaluate --compare ({backend}; same scenarios and seeds, "
                         f"{cfg['runs']} run(s) each; std over scenarios, paired SE over runs)")

@@ -29,8 +29,7 @@ from ..errors import EdgeqError
 from ..fileio import PathLike, atomic_write_text
 from ..progress import Bar
 
-MAX_ACTIONS = 30
-MAX_FAILURES = 10
+from .eval_options import MAX_ACTIONS, MAX_FAILURES, EvalOptions, eval_options
 
 
 @dataclass(frozen=True)
@@ -223,15 +222,6 @@ class EvalReport:
         return Path(path)
 
 
-def _positive_int(name: str, value: Any, hi: int) -> int:
-    """A count checked before any work: whole, >= 1 and <= ``hi`` (docs/robustness.md lists them)."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise EdgeqError(f"{name} must be an integer >= 1, got {value!r}")
-    if value > hi:
-        raise EdgeqError(f"{name} must be an integer >= 1 and <= {hi:,}, got {value!r}")
-    return int(value)
-
-
 def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> List[Any]:
     """Parsed scenarios from None (the shipped 10), a folder, a file or name, or a list."""
     from . import parse_scenario, scenario_dir
@@ -254,11 +244,12 @@ def _scenario_files(scenarios: Union[None, PathLike, Sequence[PathLike]]) -> Lis
     return [parse_scenario(s) for s in items]
 
 
-def _load_policy(policy: Any, backend: str, refine: Any = "auto") -> Tuple[Any, str]:
+def _load_policy(policy: Any, options: EvalOptions) -> Tuple[Any, str]:
     if isinstance(policy, (str, os.PathLike)):
         from ..runtime.runtime import Runtime
 
-        return Runtime(policy, backend=backend, refine=refine), os.fspath(policy)
+        rt = Runtime(policy, backend=options.backend, refine=options.refine, position=options.position)
+        return rt, os.fspath(policy)
     if not (callable(getattr(policy, "step", None)) and callable(getattr(policy, "reset", None))):
         raise EdgeqError(
             f"policy must be a model path or an object with step(color, depth) and reset(), "
@@ -306,54 +297,36 @@ def run_episode(env: Any, policy: Any, result: RunResult, max_actions: int = MAX
 
 def evaluate(
     policy: Any,
-    backend: str = "auto",
-    scenarios: Union[None, PathLike, Sequence[PathLike]] = None,
-    runs: Optional[int] = None,
-    random: Optional[int] = None,
-    max_actions: int = MAX_ACTIONS,
-    max_failures: int = MAX_FAILURES,
-    seed: int = 0,
-    jitter_m: float = 0.0005,
-    jitter_deg: float = 1.0,
-    random_objects: int = 10,
+    options: Optional[EvalOptions] = None,
     progress: bool = True,
-    refine: Union[str, int] = "auto",
+    **keywords: Any,
 ) -> EvalReport:
     """Run ``policy`` (a model path for :class:`edgeq.Runtime`, or any object with
     ``step(color, depth) -> action`` and ``reset()``) on scenarios and report the metrics.
 
-    ``runs`` is the number of runs per scenario (default 5, VPG's n). ``random`` = N evaluates
-    N freshly spawned scenes of ``random_objects`` blocks instead, one run each (``runs`` must
-    then be left out or 1). ``refine``: an INT8 file's re-scoring by its float twin (``Runtime``'s
-    ``refine``: auto = the file's default, 0 = plain INT8, k = the k best rotations).
+    ``options`` (:class:`EvalOptions`, checked here before any work): ``runs`` per scenario
+    (default 5, VPG's n); ``random`` = N evaluates N freshly spawned scenes of ``random_objects``
+    blocks instead, one run each (``runs`` must then be left out or 1); ``backend``, ``refine`` and
+    ``position`` open a model path's ``Runtime`` (refine: auto = the file's default, 0 = plain INT8,
+    k = the k best rotations). The keyword form of earlier releases (``evaluate(p, runs=2, ...)``)
+    still works for one release: the keywords are laid over ``options``.
     """
-    if random is not None and runs not in (None, 1):
-        raise EdgeqError(f"runs={runs} applies to scenario files; random={random} runs each of its scenes once")
-    from ..runtime import bounds
-
-    runs = _positive_int("runs", 5 if runs is None else runs, bounds.MAX_RUNS)
-    max_actions = _positive_int("max_actions", max_actions, bounds.MAX_ACTIONS)
-    max_failures = _positive_int("max_failures", max_failures, bounds.MAX_ACTIONS)
-    if random is not None:
-        random = _positive_int("random", random, bounds.MAX_RANDOM_SCENES)
-    random_objects = _positive_int("random_objects", random_objects, bounds.MAX_OBJECTS)
-    seed = bounds.whole("seed", seed, 0, bounds.MAX_SEED)
-    jitter_m = bounds.finite("jitter_m", jitter_m, 0.0, 0.05, unit="metres")
-    jitter_deg = bounds.finite("jitter_deg", jitter_deg, 0.0, 180.0, unit="degrees")
-    scenes = [] if random else _scenario_files(scenarios)
-    pol, model_name = _load_policy(policy, backend, refine)
+    opts = eval_options(options, keywords).check()
+    scenes = [] if opts.random else _scenario_files(opts.scenarios)
+    pol, model_name = _load_policy(policy, opts)
     owned = pol is not policy  # a Runtime we opened, so we close it
-    plan = _plan(scenes, runs, random)
-    config = {"runs": 1 if random else runs, "random": random, "max_actions": max_actions,
-              "max_failures": max_failures, "seed": seed, "jitter_m": jitter_m, "jitter_deg": jitter_deg,
-              "random_objects": random_objects if random else None, "refine": str(refine),
+    plan = _plan(scenes, opts.runs, opts.random)
+    config = {"runs": 1 if opts.random else opts.runs, "random": opts.random, "max_actions": opts.max_actions,
+              "max_failures": opts.max_failures, "seed": opts.seed, "jitter_m": opts.jitter_m,
+              "jitter_deg": opts.jitter_deg, "random_objects": opts.random_objects if opts.random else None,
+              "refine": str(opts.refine), "position": opts.position,
               "runtime": pol.describe() if callable(getattr(pol, "describe", None)) else type(pol).__name__}
     try:
         results = _run_plan(plan, pol, config, progress)
     finally:
         if owned and callable(getattr(pol, "close", None)):
             pol.close()
-    return EvalReport(model_name, backend, config, results)
+    return EvalReport(model_name, opts.backend, config, results)
 
 
 def run_seed(seed: int, index: int, run: int) -> int:
