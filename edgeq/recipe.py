@@ -33,74 +33,104 @@ from .errors import EdgeqError, MissingDependency
 from .fileio import PathLike, atomic_write_text
 
 STAGES = ("export", "calibrate", "bench", "evaluate")
-#: The options a recipe may give each stage: the command's own options (``edgeq <stage> --help``),
-#: whose kinds and defaults :func:`schema` reads from the command's definition in ``edgeq.cli``, so
-#: a recipe and the command line take the same names, types and defaults.
-STAGE_OPTIONS: Dict[str, Tuple[str, ...]] = {
-    "export": ("model", "output", "opset", "exporter"),
-    "calibrate": ("model", "images", "data", "method", "per-channel", "quantize-head", "target", "activations", "seed",
-                  "heldout", "min-top1", "max-regret-p99", "refine", "refine-coverage", "weights-7bit", "output"),
-    "bench": ("model", "arch", "backend", "quantize", "steps", "per-round", "warmup", "steps-slow", "slow-s", "threads",
-              "load", "seed", "json", "plot", "cache", "refine-rows"),
-    "evaluate": ("model", "backend", "scenarios", "runs", "random", "max-actions", "max-failures", "seed", "refine", "json"),
+#: Each stage's keys are the fields of its options object (:func:`options_class`), with their kinds
+#: and defaults, so a recipe, the command line and the library take the same names, types and
+#: defaults. Export has none: its keys are :func:`edgeq.export.export_onnx`'s three keywords.
+#: Keys around the fields: the model a stage reads first, then what the stage takes beside its
+#: options object (calibrate's data, bench's backends), and last the files the recipe writes.
+KEYS_BEFORE: Dict[str, Dict[str, str]] = {
+    "export": {"model": "input", "output": "path", "opset": "int", "exporter": "str"},
+    "calibrate": {"model": "input", "data": "input"},
+    "bench": {"model": "input", "backend": "list"},
+    "evaluate": {"model": "input"},
 }
-#: Options whose recipe kind is not their command-line type: lists, and files read rather than written.
-KIND_OVERRIDES: Dict[str, Dict[str, str]] = {
-    "calibrate": {"model": "input", "data": "input", "refine": "refine"},
-    "bench": {"model": "input", "backend": "list", "refine-rows": "list"},
-    "evaluate": {"model": "input", "scenarios": "list", "refine": "refine"},
-    "export": {"model": "input"},
+KEYS_AFTER: Dict[str, Dict[str, str]] = {
+    "calibrate": {"output": "path"}, "bench": {"json": "path", "plot": "path"}, "evaluate": {"json": "path"},
 }
+#: Fields a recipe spells as the command line does, where that is not the field's name.
+KEY_NAMES: Dict[str, Dict[str, str]] = {"calibrate": {"reduce_range": "weights-7bit"}}
+#: Fields that are not recipe keys: bench's model is the stage's model key.
+NOT_KEYS: Dict[str, Tuple[str, ...]] = {"bench": ("model",)}
 
 
-def _command(stage: str) -> Callable[..., Any]:
-    from .cli import export_cmds, runtime_cmds, sim_cmds  # the command definitions (typer; no torch)
+def options_class(stage: str) -> Any:
+    """The options dataclass of ``stage`` (None for export), imported when first asked for."""
+    if stage == "calibrate":
+        from .quant.calibrate import CalibrationOptions  # lazy: onnx, onnxruntime
 
-    return {"export": export_cmds.export_cmd, "calibrate": export_cmds.calibrate_cmd,
-            "bench": runtime_cmds.bench_cmd, "evaluate": sim_cmds.evaluate_cmd}[stage]
+        return CalibrationOptions
+    if stage == "bench":
+        from .bench.options import BenchOptions
+
+        return BenchOptions
+    if stage == "evaluate":
+        from .sim.eval_options import EvalOptions
+
+        return EvalOptions
+    return None
 
 
-def command_options(stage: str) -> Dict[str, Tuple[str, str, Any]]:
-    """``recipe key -> (python parameter, kind, CLI default)`` of a stage, read from its command."""
-    import inspect
+def _kind(hint: Any) -> str:
+    """A field's recipe kind from its type: Optional[X] is X's; a tuple of strings (or a union
+    holding one) is a list; str-or-int is a refine value; a Path is a file written."""
     import typing
 
-    cmd = _command(stage)
-    hints = typing.get_type_hints(cmd)
+    args = [t for t in typing.get_args(hint) if t is not type(None)]
+    if typing.get_origin(hint) is typing.Union:
+        if any(typing.get_origin(t) in (tuple, list) for t in args):
+            return "list"
+        if str in args and int in args:
+            return "refine"
+        hint = args[0]
+    if typing.get_origin(hint) in (tuple, list):
+        return "list"
+    if isinstance(hint, type) and issubclass(hint, Path):
+        return "path"
+    return {bool: "bool", int: "int", float: "float", str: "str"}.get(hint, "str")
+
+
+def stage_fields(stage: str) -> Dict[str, Tuple[str, str, Any]]:
+    """``recipe key -> (field name, kind, default)`` of the fields of ``stage``'s options class."""
+    import dataclasses
+    import typing
+
+    cls = options_class(stage)
+    if cls is None:
+        return {}
+    hints = typing.get_type_hints(cls)
     out: Dict[str, Tuple[str, str, Any]] = {}
-    for name, param in inspect.signature(cmd).parameters.items():
-        info = param.default
-        decls = [d for d in (getattr(info, "param_decls", None) or ()) if d.startswith("--")]
-        key = decls[0].split("/")[0][2:] if decls else name.replace("_", "-")
-        if name in ("models", "checkpoint", "a"):
-            key = "model"
-        if key not in STAGE_OPTIONS[stage]:
+    for f in dataclasses.fields(cls):
+        if f.name in NOT_KEYS.get(stage, ()):
             continue
-        hint = hints.get(name)
-        base = [t for t in typing.get_args(hint) if t is not type(None)] or [hint]
-        t = base[0]
-        kind = {bool: "bool", int: "int", float: "float", str: "str", Path: "path"}.get(t, "list" if typing.get_origin(t) is list else "str")
-        kind = KIND_OVERRIDES.get(stage, {}).get(key, kind)
-        out[key] = (name, kind, getattr(info, "default", None))
+        key = KEY_NAMES.get(stage, {}).get(f.name, f.name.replace("_", "-"))
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        out[key] = (f.name, _kind(hints[f.name]), default)
     return out
+
+
+def stage_schema(stage: str) -> Dict[str, str]:
+    """Accepted keys of ``stage`` and their kinds, in order: the model, the stage's other inputs,
+    its options' fields, the files it writes."""
+    return {**KEYS_BEFORE[stage], **{k: kind for k, (_, kind, _) in stage_fields(stage).items()},
+            **KEYS_AFTER.get(stage, {})}
 
 
 def schema() -> Dict[str, Dict[str, str]]:
-    """Accepted keys and their kinds per stage (derived from the commands, in their order)."""
-    out: Dict[str, Dict[str, str]] = {}
-    for stage in STAGES:
-        opts = command_options(stage)
-        out[stage] = {k: opts[k][1] for k in STAGE_OPTIONS[stage] if k in opts}
-    return out
+    """Accepted keys and their kinds per stage (derived from the options classes)."""
+    return {stage: stage_schema(stage) for stage in STAGES}
 
 
-def cli_defaults(stage: str) -> Dict[str, Any]:
-    """The command line's default of every option a stage takes (e.g. calibrate's data: None = sim)."""
-    return {k: d for k, (_, _, d) in command_options(stage).items() if k != "model"}
+def stage_options(stage: str, opts: Dict[str, Any], **extra: Any) -> Any:
+    """The options object of ``stage`` from a stage's checked keys (lists as tuples; ``extra``:
+    fields the recipe sets itself, e.g. bench's model), unchecked."""
+    fields = stage_fields(stage)
+    kw = {name: (tuple(opts[k]) if kind == "list" and isinstance(opts[k], list) else opts[k])
+          for k, (name, kind, _) in fields.items() if k in opts}
+    return options_class(stage)(**kw, **extra)
 
 
 class _LazySchema(dict):  # type: ignore[type-arg]
-    """:data:`SCHEMA`: computed from the commands on first use (importing edgeq.cli only then)."""
+    """:data:`SCHEMA`: computed from the options classes on first use (importing them only then)."""
 
     def _fill(self) -> None:
         if not dict.__len__(self):
@@ -179,10 +209,24 @@ def load_recipe(path: PathLike) -> Recipe:
         raise EdgeqError(f"{path}: give 'evaluate.scenarios' or 'evaluate.random', not both")
     if "scenarios" in ev:  # names of shipped scenarios stay names; files are found beside the recipe
         ev["scenarios"] = [os.path.normpath(base / s) if (base / s).exists() else s for s in ev["scenarios"]]
+    for name, opts in stages.items():  # every value checked before any stage runs
+        _check_options(path, name, opts)
     summary = top.get("summary") or path.with_name(path.stem + ".summary.json")
     recipe = Recipe(path, top.get("model"), Path(summary), stages)
     _check_flow(recipe)
     return recipe
+
+
+def _check_options(path: Path, stage: str, opts: Dict[str, Any]) -> None:
+    """The stage's options object built from its keys and checked (its own one-line errors, named
+    by the recipe and the stage); a model file stands in for the one the stage will get."""
+    if options_class(stage) is None:
+        return
+    extra = {"model": Path("model.onnx")} if stage == "bench" and "arch" not in opts else {}
+    try:
+        stage_options(stage, opts, **extra).check()
+    except EdgeqError as e:
+        raise EdgeqError(f"{path}: '{stage}': {e}") from None
 
 
 def read_mapping(path: Path, kind: str, keys: Any) -> Dict[str, Any]:
@@ -421,10 +465,25 @@ def _stage_model(recipe: Recipe, stage: str, made: List[Path]) -> Path:
 
 
 # -- running ---------------------------------------------------------------------------------
-def run_recipe(path: PathLike, echo: Echo = print, progress: bool = True) -> Dict[str, Any]:
+@dataclass(frozen=True)
+class StageChecks:
+    """What a stage checks before its first unit of work beyond its library call's own checks.
+
+    ``edgeq run`` lends the command line's checks (:mod:`edgeq.cli.preflight`), so a recipe's stage
+    stops where its command would; a library caller gets the library's defaults."""
+
+    #: ``(model, data, options) -> data``: calibrate's data source (None: the library default, sim)
+    calibrate_data: Callable[[Path, Optional[str], Any], str] = lambda model, data, options: data or "sim"
+    #: ``(backend names) -> None``: every bench backend can start here (None: no check before the run)
+    bench_backends: Optional[Callable[[List[str]], None]] = None
+
+
+def run_recipe(path: PathLike, echo: Echo = print, progress: bool = True,
+               checks: Optional[StageChecks] = None) -> Dict[str, Any]:
     """Run the recipe at ``path``: its stages in order, each printed through ``echo``; returns
     the summary written (atomically) to the recipe's ``summary`` file."""
     recipe = load_recipe(path)
+    checks = checks or StageChecks()
     made: List[Path] = []
     results: List[StageResult] = []
     runners = {"export": _run_export, "calibrate": _run_calibrate, "bench": _run_bench, "evaluate": _run_evaluate}
@@ -432,7 +491,7 @@ def run_recipe(path: PathLike, echo: Echo = print, progress: bool = True) -> Dic
         model = None if name == "bench" and "arch" in opts and "model" not in opts else _stage_model(recipe, name, made)
         echo(f"== {name}" + (f" {model}" if model is not None else f" --arch {opts['arch']}"))
         start = time.perf_counter()
-        text, result, artifact = runners[name](opts, model, progress)
+        text, result, artifact = runners[name](opts, model, progress, checks)
         results.append(StageResult(name, round(time.perf_counter() - start, 3), result, artifact))
         echo(text)
         if artifact is not None:
@@ -454,74 +513,60 @@ def _jsonable(obj: Any) -> Any:
 Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
 
 
-def _kwargs(stage: str, opts: Dict[str, Any]) -> Dict[str, Any]:
-    """A stage's options as the keyword arguments of its command's ``run_*`` function."""
-    names = command_options(stage)
-    return {names[k][0]: v for k, v in opts.items() if k in names and k != "model"}
+def _run_export(opts: Dict[str, Any], model: Path, progress: bool, checks: StageChecks) -> Outcome:
+    from .export import export_onnx
+    from .export.onnx_export import result_dict
+
+    r = export_onnx(model, **{k: v for k, v in opts.items() if k in ("output", "opset", "exporter")})
+    return r.describe(), result_dict(r), Path(r.path)
 
 
-def _run_export(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .cli.export_cmds import run_export
+def _run_calibrate(opts: Dict[str, Any], model: Path, progress: bool, checks: StageChecks) -> Outcome:
+    from .progress import enabled
+    from .quant.run import run_calibrate
 
-    kw = _kwargs("export", opts)
-    return run_export(model, **{k: v for k, v in kw.items() if k in ("output", "opset", "exporter")})
-
-
-def _run_calibrate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .cli.export_cmds import check_calibrate, run_calibrate
-
-    kw = {**{k: v for k, v in _kwargs("calibrate", cli_defaults_kw("calibrate")).items()}, **_kwargs("calibrate", opts)}
-    kw["data"] = check_calibrate(model, None if kw.get("data") is None else str(kw["data"]), kw["images"], kw["heldout"])
-    text, result, artifact, _failed = run_calibrate(model, **kw)
+    options = stage_options("calibrate", opts)
+    data = checks.calibrate_data(model, None if opts.get("data") is None else str(opts["data"]), options)
+    text, result, artifact, _failed = run_calibrate(model, data, options, opts.get("output"),
+                                                    progress=progress and enabled())
     return text, result, artifact
 
 
-def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool) -> Outcome:
+def _run_bench(opts: Dict[str, Any], model: Optional[Path], progress: bool, checks: StageChecks) -> Outcome:
     from .bench import format_table, run_bench, write_json, write_plot
-    from .cli.runtime_cmds import bench_progress, check_bench
+    from .bench.checks import check_bench
+    from .bench.run import phase_progress
 
-    kw = {**_kwargs("bench", cli_defaults_kw("bench")), **_kwargs("bench", opts)}
-    backend = kw.pop("backend")
-    backend = ",".join(backend) if isinstance(backend, list) else str(backend)
-    json_path, plot, cache = kw.pop("json_path", None), kw.pop("plot", None), kw.pop("cache")
-    from .bench.run import BenchOptions
-
-    rows = kw.pop("refine_rows", None)
-    options = BenchOptions(model=None if kw.get("arch") else model, cache=cache,
-                           refine_rows=tuple(rows) if rows is not None else None, **kw).check()
-    backend = check_bench(backend, options, log=_note)
-    bar, close = bench_progress() if progress else (None, lambda: None)
+    options = stage_options("bench", opts, model=None if opts.get("arch") else model).check()
+    backend = ",".join(opts["backend"]) if "backend" in opts else "auto"
+    backend = check_bench(backend, options, log=_note, can_start=checks.bench_backends)
+    bar, close = phase_progress() if progress else (None, lambda: None)
     try:
         report = run_bench(backend, options, progress=bar)
     finally:
         close()
     lines = [format_table(report)]
-    if json_path is not None:
-        lines.append(f"wrote {write_json(report, json_path)}")
-    if plot is not None:
-        lines.append(f"wrote {write_plot(report, plot)}")
+    if opts.get("json") is not None:
+        lines.append(f"wrote {write_json(report, opts['json'])}")
+    if opts.get("plot") is not None:
+        lines.append(f"wrote {write_plot(report, opts['plot'])}")
     return "\n".join(lines), report.to_dict(), None
 
 
-def _run_evaluate(opts: Dict[str, Any], model: Path, progress: bool) -> Outcome:
-    from .cli.sim_cmds import run_evaluate
-    from .sim.eval_options import EvalOptions
+def _run_evaluate(opts: Dict[str, Any], model: Path, progress: bool, checks: StageChecks) -> Outcome:
+    from .progress import enabled
+    from .sim.eval_table import evaluate_text
+    from .sim.evaluate import evaluate
 
-    kw = {**_kwargs("evaluate", cli_defaults_kw("evaluate")), **_kwargs("evaluate", opts)}
-    json_path = kw.pop("json_path", None)
-    scen = kw.pop("scenarios", None)
-    scen = scen[0] if isinstance(scen, list) and len(scen) == 1 else tuple(scen) if isinstance(scen, list) else scen
-    text, result, _ = run_evaluate(str(model), EvalOptions(scenarios=scen, **kw).check())
-    if json_path is not None:
-        atomic_write_text(json_path, json.dumps(_jsonable(result), indent=2) + "\n")
-        text += f"\nwrote {json_path}"
+    scen = opts.get("scenarios")
+    options = stage_options("evaluate", {k: v for k, v in opts.items() if k != "scenarios"},
+                            scenarios=scen[0] if scen is not None and len(scen) == 1 else scen)
+    report = evaluate(str(model), options, progress=progress and enabled())
+    text, result = evaluate_text(report, options.backend), report.to_dict()
+    if opts.get("json") is not None:
+        atomic_write_text(opts["json"], json.dumps(_jsonable(result), indent=2) + "\n")
+        text += f"\nwrote {opts['json']}"
     return text, result, None
-
-
-def cli_defaults_kw(stage: str) -> Dict[str, Any]:
-    """:func:`cli_defaults` without the outputs (a recipe writes only the files it names)."""
-    return {k: v for k, v in cli_defaults(stage).items() if command_options(stage)[k][1] not in ("path",)
-            or k == "cache"}
 
 
 def _note(line: str) -> None:

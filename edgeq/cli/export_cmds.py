@@ -72,12 +72,18 @@ def calibrate_cmd(
     guard(inputs=[model, data_path(data)], outputs={"-o": (output or default_output(model), ".onnx"),
                                                     "--json": (json_target(json_path), ".json")}, seed=seed,
           counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)})
+    from ..progress import enabled
+    from ..quant.calibrate import CalibrationOptions
+    from ..quant.run import run_calibrate
+
+    options = CalibrationOptions(
+        images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
+        activations=activations, seed=seed, heldout=heldout, target=target, min_top1=min_top1,
+        max_regret_p99=max_regret_p99, float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
+        refine=refine, refine_coverage=refine_coverage, reduce_range=reduce_range,
+    )
     data = check_calibrate(model, data, images, heldout)
-    text, result, _, failed = run_calibrate(model, images=images, data=data, method=method, per_channel=per_channel,
-                                            quantize_head=quantize_head, target=target, activations=activations, seed=seed,
-                                            heldout=heldout, min_top1=min_top1, max_regret_p99=max_regret_p99,
-                                            float_nodes=float_nodes, mixed=mixed, output=output, refine=refine,
-                                            refine_coverage=refine_coverage, reduce_range=reduce_range)
+    text, result, _, failed = run_calibrate(model, data, options, output, mixed=mixed, progress=enabled())
     finish(text, result, json_path)
     if failed:
         raise typer.Exit(1)
@@ -92,40 +98,6 @@ def check_calibrate(model: Path, data: Optional[str], images: int, heldout: int)
     if data == "sim":
         preflight.heightmaps_space(Path(model).parent / "policy-states", images + heldout, "caching the policy states")
     return data
-
-
-def run_calibrate(model: Path, images: int = 1000, data: str = "sim", method: str = "percentile", per_channel: bool = True,
-                  quantize_head: bool = False, target: str = "tensorrt", activations: Optional[str] = None, seed: int = 0,
-                  heldout: int = 100, min_top1: Optional[float] = None, max_regret_p99: Optional[float] = None,
-                  float_nodes: Optional[str] = None, mixed: bool = False, output: Optional[Path] = None,
-                  refine: str = "auto", refine_coverage: float = 0.99,
-                  reduce_range: bool = True) -> Tuple[str, Dict[str, Any], Path, bool]:
-    """``edgeq calibrate`` (and the recipe's stage): (text, JSON result, the INT8 file, gate failed)."""
-    from ..progress import enabled
-    from ..quant.calibrate import CalibrationOptions, calibrate, result_dict
-
-    opts = CalibrationOptions(
-        images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
-        activations=activations, seed=seed, heldout=heldout, target=target, min_top1=min_top1,
-        max_regret_p99=max_regret_p99, float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
-        refine=refine, refine_coverage=refine_coverage, reduce_range=reduce_range,
-    )
-    if mixed:
-        from ..quant.mixed import search
-
-        result = search(model, data, opts, output, progress=enabled())
-    else:
-        result = calibrate(model, data, opts, output, progress=enabled())
-    text = result.describe()
-    if not result.failed:
-        from ..quant.advice import deploy_lines
-
-        advice = deploy_lines(Path(result.path))
-        text += "\n" + "\n".join(advice)
-        out = result_dict(result)
-        out["deploy"] = advice
-        return text, out, Path(result.path), False
-    return text, result_dict(result), Path(result.path), bool(result.failed)
 
 
 REFINE_HELP = ("INT8 re-scored by its float twin: auto (the file names its twin and both rules: cell "

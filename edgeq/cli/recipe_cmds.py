@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -29,9 +29,20 @@ def run_cmd(
         else:
             typer.echo(line, err=True)
 
-    summary = run_recipe(recipe, echo=echo, progress=progress)
+    summary = run_recipe(recipe, echo=echo, progress=progress, checks=stage_checks())
     if output is not None or json_path is not None:
         finish("\n".join(printed) if output is not None and output.suffix != ".json" else "", summary, json_path, output)
+
+
+def stage_checks() -> Any:
+    """The checks ``edgeq calibrate`` and ``edgeq bench`` make before their first unit of work,
+    lent to the recipe's stages (:class:`edgeq.recipe.StageChecks`)."""
+    from ..recipe import StageChecks
+    from . import preflight
+    from .export_cmds import check_calibrate
+
+    return StageChecks(calibrate_data=lambda model, data, o: check_calibrate(model, data, o.images, o.heldout),
+                       bench_backends=preflight.backends)
 
 
 def register(app: typer.Typer) -> None:

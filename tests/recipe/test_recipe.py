@@ -31,7 +31,7 @@ def model_file(tmp_path: Path) -> Path:
     "body, message",
     [
         ("model: m.onnx\nbench: {backend: ort-fp32, stepz: 3}\n",
-         "unknown key 'bench.stepz'; did you mean 'bench.steps'? valid: model, arch, backend"),
+         "unknown key 'bench.stepz'; did you mean 'bench.steps'? valid: model, backend, arch"),
         ("model: m.onnx\nbenchh: {backend: ort-fp32}\n", "unknown key 'benchh'; did you mean 'bench'?"),
         ("model: m.onnx\ncalibrate: {images: many}\n", "'calibrate.images' is 'many' (str); expected an integer"),
         ("model: m.onnx\ncalibrate: {images: true}\n", "'calibrate.images' is True (bool); expected an integer"),
