@@ -41,7 +41,7 @@ import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 from ..errors import EdgeqError
 from ..fileio import PathLike
@@ -52,15 +52,29 @@ from ..runtime.bounds import quote
 SCENARIO_SETS = ("edgeq", "vpg")
 STAGES = ("train", "evaluate", "calibrate", "bench")
 
-# Kinds as in edgeq.recipe: int, float, bool, str, list (string or list of strings), path.
-SCHEMA: Dict[str, Dict[str, str]] = {
-    "evaluate": {"scenarios": "list", "runs": "int", "max-actions": "int", "max-failures": "int", "seed": "int",
-                 "backend": "str", "int8-backend": "str"},
-    "calibrate": {"images": "int", "heldout": "int", "data": "input", "method": "str", "per-channel": "bool",
-                  "quantize-head": "bool", "activations": "str", "target": "str", "seed": "int"},
-    "bench": {"backend": "list", "steps": "int", "warmup": "int", "steps-slow": "int", "seed": "int"},
+#: The options a study gives each stage of a trial (edgeq.sweep.trial passes them on; the other
+#: fields of the stage's options object keep their defaults). Their kinds come from the options
+#: classes, as a recipe's (:func:`edgeq.recipe.stage_schema`); beside them, the study's own keys.
+STAGE_KEYS: Dict[str, Tuple[str, ...]] = {
+    "evaluate": ("scenarios", "runs", "max-actions", "max-failures", "seed", "backend"),
+    "calibrate": ("images", "heldout", "data", "method", "per-channel", "quantize-head", "activations", "target",
+                  "seed"),
+    "bench": ("backend", "steps", "warmup", "steps-slow", "seed"),
+}
+OWN_KEYS: Dict[str, Dict[str, str]] = {
+    "evaluate": {"int8-backend": "str"},
     "resources": {"cpus-per-trial": "int", "max-failures": "int", "max-concurrent": "int"},
 }
+
+
+def stage_schema(stage: str) -> Dict[str, str]:
+    """Accepted keys of a study's ``stage`` and their kinds (int, float, bool, str, list, input)."""
+    from ..recipe import stage_schema as recipe_schema
+
+    kinds = recipe_schema(stage) if stage in STAGE_KEYS else {}
+    return {**{k: kinds[k] for k in STAGE_KEYS.get(stage, ())}, **OWN_KEYS.get(stage, {})}
+
+
 TOP_LEVEL = {"name": "str", "output": "path", "grid": "grid", "trials": "trials", "train": "train",
              **{s: "stage" for s in ("evaluate", "calibrate", "bench", "resources")}}
 EVAL_BACKENDS = ("ort-fp32", "torch", "openvino")
@@ -219,11 +233,12 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
             continue
         body = _mapping(path, stage, raw[stage], KIND_TEXT["stage"])
         body = {str(k).replace("_", "-"): v for k, v in body.items()}
-        check_keys(path, stage + ".", body, SCHEMA[stage])
-        stages[stage] = {k: _stage_value(path, f"{stage}.{k}", v, SCHEMA[stage][k], base) for k, v in body.items()}
+        kinds = stage_schema(stage)
+        check_keys(path, stage + ".", body, kinds)
+        stages[stage] = {k: _stage_value(path, f"{stage}.{k}", v, kinds[k], base) for k, v in body.items()}
         for k, v in stages[stage].items():  # checked here, not first inside a trial after Ray started
             lo, hi = (0, MAX_SEED) if k == "seed" else (0, MAX_INT)
-            if SCHEMA[stage][k] == "int" and not lo <= v <= hi:
+            if kinds[k] == "int" and not lo <= v <= hi:
                 raise EdgeqError(f"{path}: '{stage}.{k}' is {quote(v)}; expected a whole number {lo:,} .. {hi:,}")
     resources = {"cpus-per-trial": 1, "max-failures": 2, **stages.pop("resources", {})}
     for k, lo, hi in (("cpus-per-trial", 1, MAX_CPUS), ("max-failures", 0, MAX_FAILURES),
@@ -284,6 +299,8 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
 
 
 def calibration_kwargs(opts: Dict[str, Any]) -> Dict[str, Any]:
-    names = {"images": "images", "heldout": "heldout", "method": "method", "per-channel": "per_channel",
-             "quantize-head": "quantize_head", "activations": "activations", "target": "target", "seed": "seed"}
+    """A study's calibrate keys as the fields of :class:`~edgeq.quant.calibrate.CalibrationOptions`."""
+    from ..recipe import stage_fields
+
+    names = {k: name for k, (name, _, _) in stage_fields("calibrate").items()}
     return {names[k]: v for k, v in opts.items() if k in names}

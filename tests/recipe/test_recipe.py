@@ -104,3 +104,49 @@ def test_small_pipeline_end_to_end(tmp_path: Path, run_cli) -> None:  # type: ig
     runs = summary["stages"]["evaluate"]["scenarios"][0]["runs"]
     assert len(runs) == 1 and 1 <= runs[0]["actions"] <= 2
     assert not list((tmp_path / "out").glob(".*.tmp"))  # atomic writes left nothing behind
+
+
+def test_stage_keys_are_the_options_fields() -> None:
+    """Each stage's keys, kinds and defaults come from its options dataclass (read here with
+    dataclasses.fields, independently of the recipe's reading)."""
+    import dataclasses
+
+    from edgeq.bench.options import BenchOptions
+    from edgeq.quant.calibrate import CalibrationOptions
+    from edgeq.recipe import schema, stage_fields
+    from edgeq.sim.eval_options import EvalOptions
+
+    s = schema()
+    for stage, cls, skip in (("calibrate", CalibrationOptions, ()), ("bench", BenchOptions, ("model",)),
+                             ("evaluate", EvalOptions, ())):
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in skip]
+        fields = stage_fields(stage)
+        assert [name for name, _, _ in fields.values()] == names
+        for f in dataclasses.fields(cls):
+            if f.name in names and f.default is not dataclasses.MISSING:
+                assert [d for n, _, d in fields.values() if n == f.name] == [f.default]
+        assert s[stage]["model"] == "input" and set(fields) <= set(s[stage])
+    assert s["calibrate"]["weights-7bit"] == "bool" and "reduce-range" not in s["calibrate"]
+    assert s["bench"]["steps"] == "int" and s["bench"]["slow-s"] == "float" and s["bench"]["cache"] == "path"
+    assert s["bench"]["refine-rows"] == "list" and s["evaluate"]["scenarios"] == "list"
+    assert s["evaluate"]["refine"] == "refine" and s["calibrate"]["min-top1"] == "float"
+
+
+def test_stage_values_are_checked_by_their_options_before_any_stage(tmp_path: Path, model_file: Path) -> None:
+    for body, message in (("bench: {backend: ort-fp32, steps: 0}", "'bench': steps 0 is not accepted"),
+                          ("evaluate: {runs: 0}", "'evaluate': runs must be an integer >= 1, got 0"),
+                          ("calibrate: {method: median}", "'calibrate': ")):
+        with pytest.raises(EdgeqError) as e:
+            load_recipe(_write(tmp_path, f"model: m.onnx\n{body}\n"))
+        assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_loading_a_recipe_imports_no_command_line_module(tmp_path: Path, model_file: Path) -> None:
+    import subprocess
+    import sys
+
+    recipe = _write(tmp_path, "model: m.onnx\nbench: {backend: ort-fp32, steps: 3}\nevaluate: {runs: 1}\n")
+    code = ("import sys; from edgeq.recipe import load_recipe, schema; load_recipe(sys.argv[1]); schema(); "
+            "print(sorted(m for m in sys.modules if m.startswith('edgeq.cli') or m == 'typer'))")
+    out = subprocess.run([sys.executable, "-c", code, str(recipe)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

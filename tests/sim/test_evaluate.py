@@ -188,3 +188,22 @@ def test_push_payoff_counts_by_hand() -> None:
     # after a changing push: r1 grasp 1 (ok) and r2 grasp 2 (fail); the others: r1 grasps 2-3, r2 grasp 1
     assert (p["n_after"], p["grasp_after_changing_push"]) == (2, pytest.approx(50.0))
     assert (p["n_otherwise"], p["grasp_otherwise"]) == (3, pytest.approx(100 / 3))
+
+
+def test_options_object_and_keyword_form_run_the_same_evaluation(isolated: Path) -> None:
+    from dataclasses import FrozenInstanceError
+
+    from edgeq.sim.evaluate import EvalOptions
+
+    opts = EvalOptions(scenarios=str(isolated), runs=1, max_actions=4, seed=3)
+    a = evaluate(CentroidGrasp(), opts, progress=False)
+    b = evaluate(CentroidGrasp(), scenarios=str(isolated), runs=1, max_actions=4, seed=3, progress=False)
+    assert a.config == b.config and a.config["max_actions"] == 4 and a.config["seed"] == 3
+    assert [r.seed for s in a.scenarios for r in s.runs] == [r.seed for s in b.scenarios for r in s.runs]
+    assert opts.check().runs == 1 and EvalOptions().check().runs == 5
+    with pytest.raises(FrozenInstanceError):
+        opts.runs = 2  # type: ignore[misc]
+    with pytest.raises(EdgeqError, match="unknown evaluate option.*runz; valid: backend, scenarios"):
+        evaluate(CentroidGrasp(), runz=1, progress=False)
+    with pytest.raises(EdgeqError, match="position"):
+        EvalOptions(position="corner").check()
