@@ -372,6 +372,13 @@ def calibration_states(data: Any, model: Path, spec: ModelSpec, options: Calibra
     source = resolve_source(data, spec, options.images + options.heldout, options.seed)
     calib_idx, held_idx = source.split(options.images, options.heldout, options.seed)
     validate_items(source, calib_idx + held_idx, spec, progress)
+    if held_idx and refine_on(options):  # a view of its own, so that its tables say what they are
+        from ..data.source import Subset
+
+        sub = Subset(source, held_idx)
+        sub.description = (f"{source.description}, {len(held_idx)} held out (seed {options.seed + 1}); the file's refine "
+                           "bound is fitted on these states (its adaptive rows: each half judged with the bound of the other half)")
+        return (source, calib_idx), (sub, list(range(len(held_idx))))
     return (source, calib_idx), ((source, held_idx) if held_idx else None)
 
 
