@@ -64,10 +64,16 @@ class Refiner:
         self.last: Optional[StepRecord] = None
         if self.entry is None or self.mode is PLAIN:
             return
+        if self.mode.kind == "cells" and self.request.word == "auto" and main_backend.startswith("trt-"):
+            # no TensorRT engine of the cells graph yet: whole rotations on the twin's FP16 engine
+            word = "adaptive" if self.entry.bound is not None else "fixed"
+            self.mode = self.entry.mode(word, self.entry.default_k, spec.num_rotations, self.model_path.name)
+            self.note = ("cells mode runs on ONNX Runtime / OpenVINO only (no TensorRT engine of the cells graph "
+                         "yet): whole rotations on the twin's engine; refine='cells' runs the cells on the CPU")
         try:
             check_kind(self.model_path, file_info, self.model_path.name)
             self._open_twin(main_backend, refine_backend)
-            if self.entry.cells is not None and self.request.word in ("auto", "cells"):
+            if self.entry.cells is not None and self.mode.kind == "cells":
                 self._open_cells(main_backend, refine_backend)
         except BaseException:
             self.close()
@@ -172,7 +178,7 @@ class Refiner:
     def describe(self) -> str:
         if self.mode.refines:
             on = self.cells.describe() if self.mode.kind == "cells" else self.twin.describe()
-            return f"{self.mode.describe()}, on {on}"
+            return f"{self.mode.describe()}, on {on}" + (f"; {self.note}" if self.note else "")
         if self.mode.kind == "twin":
             return f"{self.mode.describe()}: {self.twin.describe()}"
         return self.note
