@@ -36,8 +36,9 @@ def _shown(v: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _bound(entry: Dict[str, Any], key: str, where: str, required: bool = False) -> Optional[float]:
+def _bound(entry: Dict[str, Any], key: str, where: str, required: bool = False, prefix: str = "") -> Optional[float]:
     v = entry.get(key)
+    key = prefix + key
     if v is None and not required:
         return None
     if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, int) and abs(v) > MAX_BOUND):
@@ -48,8 +49,10 @@ def _bound(entry: Dict[str, Any], key: str, where: str, required: bool = False) 
     return v
 
 
-def _count(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str, default: Optional[int] = None) -> int:
+def _count(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str, default: Optional[int] = None,
+           prefix: str = "") -> int:
     v = entry.get(key, default)
+    key = prefix + key
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
         raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a whole number {lo} .. {hi}")
     return v
@@ -142,11 +145,12 @@ def refine_entry(file_info: Any, where: str, num_rotations: int) -> Optional[Ref
             raise EdgeqError(f"'{where}': edgeq.info refine.cells.coverage {_shown(cov)} is not a fraction in (0, 1)")
         cells = CellsEntry(
             model=_file_name(c.get("model"), "cells.model", where), sha256=_sha(c.get("sha256"), "cells.sha256", where),
-            bound=_bound(c, "bound", where, required=True),  # type: ignore[arg-type]
-            cap=_count(c, "cap", 1, 64, where), coverage=cov,
-            states=_count(c, "states", 1, 10**7, where) if c.get("states") is not None else None,
-            scenes=_count(c, "scenes", 1, 10**7, where) if c.get("scenes") is not None else None,
-            windows_mean=_bound(c, "windows_mean", where), float_work_mean=_bound(c, "float_work_mean", where))
+            bound=_bound(c, "bound", where, required=True, prefix="cells."),  # type: ignore[arg-type]
+            cap=_count(c, "cap", 1, 64, where, prefix="cells."), coverage=cov,
+            states=_count(c, "states", 1, 10**7, where, prefix="cells.") if c.get("states") is not None else None,
+            scenes=_count(c, "scenes", 1, 10**7, where, prefix="cells.") if c.get("scenes") is not None else None,
+            windows_mean=_bound(c, "windows_mean", where, prefix="cells."),
+            float_work_mean=_bound(c, "float_work_mean", where, prefix="cells."))
     if default == "cells" and cells is None:
         raise EdgeqError(f"'{where}': edgeq.info refine.default is cells but the entry has no cells rule")
     return RefineEntry(name, sha, default, default_k, bound, cap, cells)
