@@ -66,7 +66,8 @@ class EvalOptions:
         if not isinstance(self.backend, str) or not self.backend.strip():
             raise EdgeqError(f"backend {self.backend!r} is not accepted; expected a backend name "
                              "(edgeq backends)")
-        runs = positive_int("runs", DEFAULT_RUNS if self.runs is None else self.runs, bounds.MAX_RUNS)
+        default = 1 if self.random is not None else DEFAULT_RUNS  # a checked copy checks again the same
+        runs = positive_int("runs", default if self.runs is None else self.runs, bounds.MAX_RUNS)
         random = self.random
         out: Dict[str, Any] = dict(
             runs=runs,

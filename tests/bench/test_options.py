@@ -50,3 +50,9 @@ def test_keyword_form_is_laid_over_the_options() -> None:
     assert bench_options(base, {"warmup": 0}) == dataclasses.replace(base, warmup=0)
     with pytest.raises(EdgeqError, match="unknown bench option.*stepz; valid: model, arch"):
         bench_options(None, {"stepz": 3})
+
+
+def test_checked_options_check_again_the_same() -> None:
+    for o in (BenchOptions(arch="a"), BenchOptions(model="m.onnx", refine_rows=("none",), load=2)):
+        once = o.check()
+        assert once.check() == once

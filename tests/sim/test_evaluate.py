@@ -207,3 +207,12 @@ def test_options_object_and_keyword_form_run_the_same_evaluation(isolated: Path)
         evaluate(CentroidGrasp(), runz=1, progress=False)
     with pytest.raises(EdgeqError, match="position"):
         EvalOptions(position="corner").check()
+
+
+def test_checked_options_check_again_the_same() -> None:
+    from edgeq.sim.evaluate import EvalOptions
+
+    for opts in (EvalOptions(random=2), EvalOptions(runs=3), EvalOptions()):
+        once = opts.check()
+        assert once.check() == once
+    assert EvalOptions(random=2).check().runs == 1
