@@ -103,7 +103,8 @@ def stage_fields(stage: str) -> Dict[str, Tuple[str, str, Any]]:
         if f.name in NOT_KEYS.get(stage, ()):
             continue
         key = KEY_NAMES.get(stage, {}).get(f.name, f.name.replace("_", "-"))
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        factory: Any = f.default_factory
+        default = f.default if f.default is not dataclasses.MISSING else factory()
         out[key] = (f.name, _kind(hints[f.name]), default)
     return out
 

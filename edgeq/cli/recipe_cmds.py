@@ -41,8 +41,10 @@ def stage_checks() -> Any:
     from . import preflight
     from .export_cmds import check_calibrate
 
-    return StageChecks(calibrate_data=lambda model, data, o: check_calibrate(model, data, o.images, o.heldout),
-                       bench_backends=preflight.backends)
+    def calibrate_data(model: Path, data: Optional[str], options: Any) -> str:
+        return check_calibrate(model, data, options.images, options.heldout)
+
+    return StageChecks(calibrate_data=calibrate_data, bench_backends=preflight.backends)
 
 
 def register(app: typer.Typer) -> None:

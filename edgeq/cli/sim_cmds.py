@@ -81,7 +81,8 @@ def evaluate_cmd(
     from ..sim.eval_options import EvalOptions
 
     options = EvalOptions(backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
-                          max_actions=max_actions, max_failures=max_failures, seed=seed, refine=refine).check()
+                          max_actions=max_actions, max_failures=max_failures, seed=seed,
+                          refine=refine).check()
     if compare:
         png = plot or (json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None)
         preflight.plot(png)

@@ -37,14 +37,16 @@ def test_check_normalises_and_settings_are_the_fields() -> None:
     assert BenchOptions(arch="a").check().refine_rows == DEFAULT_REFINE_ROWS
     settings = o.settings()
     assert list(settings) == [f.name for f in dataclasses.fields(BenchOptions)]
-    assert settings["cache"] == "c" and settings["refine_rows"] == ["0", "4"] and settings["arch"] == "fcn-80-3l"
+    assert settings["cache"] == "c" and settings["refine_rows"] == ["0", "4"]
+    assert settings["arch"] == "fcn-80-3l"
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.steps = 3  # type: ignore[misc]
 
 
 def test_keyword_form_is_laid_over_the_options() -> None:
     o = bench_options(None, {"model": "m.onnx", "steps": 4, "cache_dir": Path("x")})
-    assert o == BenchOptions(model="m.onnx", steps=4, cache=Path("x"), refine_rows=())  # its old default: none
+    # the keyword form's old refine_rows default: none
+    assert o == BenchOptions(model="m.onnx", steps=4, cache=Path("x"), refine_rows=())
     base = BenchOptions(arch="a", steps=7)
     assert bench_options(base, {}) is base or bench_options(base, {}) == base
     assert bench_options(base, {"warmup": 0}) == dataclasses.replace(base, warmup=0)
