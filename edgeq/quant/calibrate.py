@@ -40,7 +40,15 @@ from ..runtime.digest import seal
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
 from ..runtime.spec import ModelSpec
 from ..version import __version__
-from .ort_quant import CHUNK, METHODS, HeightmapCalibrationReader, check_runs, compute_ranges, quantize_qdq
+from .ort_quant import (
+    CHUNK,
+    METHODS,
+    HeightmapCalibrationReader,
+    check_runs,
+    compute_ranges,
+    kept_ranges_ok,
+    quantize_qdq,
+)
 
 __all__ = ["ACTIVATIONS", "CHUNK", "METHODS", "TARGETS", "CalibrationOptions", "CalibrationResult",
            "HeightmapCalibrationReader", "calibrate", "compute_ranges", "default_output", "head_nodes", "quantize_qdq"]
@@ -402,13 +410,17 @@ def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, opt
     if not batch_is_dynamic(proto, input_name):  # a fixed batch of K takes every rotation of one heightmap
         rotations = spec.num_rotations
     label = f"calibrating ({options.method}, {rotations} of {spec.num_rotations} rotations per heightmap)"
+    keep = kept_ranges(cache, source)
+    from ..progress import note
+
+    if not cache.exists() and keep is not None and kept_ranges_ok(keep, pre):  # an earlier run's, validated
+        with atomic_path(cache) as tmp:
+            tmp.write_bytes(keep.read_bytes())
+        if progress:
+            note(f"{label}: activation ranges of these {len(indices)} states from {keep}, not computed again")
     with progress_bar(label, len(indices), progress and not cache.exists()) as advance:
         reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance, rotations=rotations)
-        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache, kept_ranges(cache, source))
-        if progress and not cache.exists():
-            from ..progress import note
-
-            note("calibrating: ranges cached; writing the QDQ model")
+        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache, keep)
     return sorted(set(excluded))
 
 
