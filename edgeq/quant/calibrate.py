@@ -86,9 +86,10 @@ class CalibrationOptions:
     reduce_range: bool = True
     #: rotations of each calibration heightmap fed to the range calibrator (evenly spaced, the
     #: offset moving from one heightmap to the next; edgeq.quant.ort_quant.calibration_rotations):
-    #: the 16 of one heightmap are strongly correlated, so 4 give the ranges of 16 at a quarter of
-    #: the cost (measured in docs/quantization.md); 16 (or more): all of them
-    calib_rotations: int = 4
+    #: the 16 of one heightmap are strongly correlated: 2 gave the fidelity of 16 (within its
+    #: interval; activation scales within 2 %) at an eighth of the cost (docs/quantization.md,
+    #: "Time"); 16 (or more): all of them
+    calib_rotations: int = 2
 
     @property
     def act_type(self) -> str:
