@@ -11,6 +11,8 @@ import onnx
 import onnxruntime as ort
 import pytest
 
+from edgeq.runtime.refine import Mode
+
 from edgeq.data import SynthSource, write_heightmaps
 from edgeq.data.readers import write_npz_heightmap
 from edgeq.quant import HeightmapCalibrationReader, head_nodes
@@ -190,7 +192,7 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
                       SynthSource(2, seed=5), 2, seed=0)
     assert negated.top1 == 0.0
     cal = importlib.import_module("edgeq.quant.calibrate")  # the module, not the function edgeq.quant exports
-    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [(0.0, 0), (0.0, 0)]))
+    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [{"gap": 0.0, "rank": 0, "pixel_gap": 0.0}] * 2))
     out_file = tmp_path / "gated.onnx"
     args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",
             "-o", out_file]
@@ -220,15 +222,17 @@ def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path
     r = info["refine"]
     twin = out.parent / fp32_model.name
     assert r["float_model"] == fp32_model.name and r["float_sha256"] == file_sha256(fp32_model) == file_sha256(twin)
-    assert r["default"] == "adaptive" and r["bound_states"] == 4 and r["bound"] >= r["gap_p99"] >= r["gap_p50"] >= 0
+    assert r["default"] == "cells" and r["bound_states"] == 4 and r["bound"] >= r["gap_p95"] >= r["gap_p50"] >= 0
     assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.99: the largest rank, + 1
     assert r["bound"] == r["gap_max"] and r["coverage"] == 0.99
+    c = r["cells"]  # the tiny net is a chain of convs: it has a cells graph, beside the output
+    assert c["bound"] == c["pixel_gap_max"] and c["cap"] == r["max_rotations"] and c["states"] == 4
+    assert c["sha256"] == file_sha256(out.parent / c["model"])
     modes = info["fidelity_refined"]
-    assert set(modes) == {"refine k=1", "refine k=2", "refine k=4", "refine adaptive"}
-    assert modes["refine k=4"]["rescored_mean"] == 4 and "float twin" in text and "refine adaptive" in text
+    assert set(modes) == {"rotations k=1", "rotations k=2", "rotations k=4", "rotations adaptive", "cells", "fp32 twin"}
+    assert modes["rotations k=4"]["float_work_mean"] == 4 and "float twin" in text and "cells" in text
     with Runtime(out, backend="ort-int8") as rt:
-        assert rt.refine_policy.mode == "adaptive" and rt.refine_policy.bound == r["bound"]
-        assert rt.refine_policy.k == r["max_rotations"]
+        assert rt.refine_mode == Mode("cells", bound=c["bound"], cap=c["cap"])
     # another file under the twin's name beside a new output: refused before work, left as it was
     other = tmp_path / "other" / "q.onnx"
     other.parent.mkdir()
