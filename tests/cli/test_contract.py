@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import atexit
 import io
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import typer
@@ -11,7 +14,11 @@ import typer
 from edgeq.cli.app import _share_options, app
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures"
-FP32, INT8 = FIX / "tiny-160.onnx", FIX / "tiny-160.int8.onnx"
+# copies in a folder of their own: commands cache policy states and fp32 references beside their
+# model, and a cache left beside the fixtures by one test must not change what another one sees
+_HERE = Path(tempfile.mkdtemp(prefix="edgeq-contract-"))
+atexit.register(shutil.rmtree, _HERE, True)
+FP32, INT8 = (Path(shutil.copy(FIX / n, _HERE / n)) for n in ("tiny-160.onnx", "tiny-160.int8.onnx"))
 #: Commands with nothing to write but their printed report still take -o (the report) and --json.
 
 
