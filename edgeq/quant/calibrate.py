@@ -284,6 +284,13 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     return dest
 
 
+#: Rotations the cells rule looks at beyond the held-out states' conformal rank quantile. The rank
+#: is discrete and its tail thin: on 200 fit states (largest rank 3) the 0.99 quantile gave a cap of
+#: 4, and 1 % of 300 states from other scenes had their fp32 decision at rank 4 (top-1 98.0 %); one
+#: more rotation gave 99.3 % for 0.06 rotation-equivalents more float work (docs/quantization.md).
+CELLS_CAP_MARGIN = 1
+
+
 def refine_info(model: Path, options: CalibrationOptions, measured: Optional[List[Dict[str, Any]]],
                 spec: ModelSpec, cells: Optional[Tuple[Path, Any]] = None, held_meta: Optional[Dict[str, Any]] = None,
                 reports: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
@@ -306,7 +313,8 @@ def refine_info(model: Path, options: CalibrationOptions, measured: Optional[Lis
             pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
             c: Dict[str, Any] = {"model": cells[0].name, "sha256": file_sha256(cells[0]),
                                  "block": int(cells[1].block), "bound": bound_from_gaps(pg, cov),
-                                 "cap": cap_from_ranks(ranks, spec.num_rotations, cov), "coverage": cov,
+                                 "cap": min(spec.num_rotations, cap_from_ranks(ranks, spec.num_rotations, cov)
+                                            + CELLS_CAP_MARGIN), "coverage": cov,
                                  "states": int(pg.size), "pixel_gap_p50": float(np.percentile(pg, 50)),
                                  "pixel_gap_p95": float(np.percentile(pg, 95)), "pixel_gap_max": float(pg.max())}
             scenes = (held_meta or {}).get("scenes")

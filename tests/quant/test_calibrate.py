@@ -226,7 +226,7 @@ def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path
     assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.99: the largest rank, + 1
     assert r["bound"] == r["gap_max"] and r["coverage"] == 0.99
     c = r["cells"]  # the tiny net is a chain of convs: it has a cells graph, beside the output
-    assert c["bound"] == c["pixel_gap_max"] and c["cap"] == r["max_rotations"] and c["states"] == 4
+    assert c["bound"] == c["pixel_gap_max"] and c["cap"] == min(16, r["max_rotations"] + 1) and c["states"] == 4
     assert c["sha256"] == file_sha256(out.parent / c["model"])
     modes = info["fidelity_refined"]
     assert set(modes) == {"rotations k=1", "rotations k=2", "rotations k=4", "rotations adaptive", "cells", "fp32 twin"}
