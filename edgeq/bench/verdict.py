@@ -29,7 +29,13 @@ def verdict(rows: Sequence[Any], round_medians: Sequence[Dict[int, float]],
     cand = [i for i, r in enumerate(rows) if r.backend not in NOT_DEPLOYED and not r.slow]
     if not cand:
         return None
-    order = sorted(cand, key=lambda i: rows[i].median_ms)
+    # decisions first: where the run holds rows that decide like the fp32 policy (an fp32 file, or
+    # INT8 refined by its float twin, or the twin alone), the verdict is the fastest of those; a
+    # faster plain INT8 row is named beside it with how often it agreed
+    exact = [i for i in cand if _exact(rows[i])]
+    inexact_first = sorted((i for i in cand if i not in exact), key=lambda i: rows[i].median_ms)
+    pool = exact or cand
+    order = sorted(pool, key=lambda i: rows[i].median_ms)
     best = rows[order[0]]
     out: Dict[str, Any] = {"entry": best.entry, "backend": best.backend, "file": best.file,
                            "options": dict(best.options or {}), "precision": best.precision,
@@ -53,6 +59,22 @@ def verdict(rows: Sequence[Any], round_medians: Sequence[Dict[int, float]],
         n = len(best.actions)
         why.append(f"same action as the reference ({reference.entry}) on {100 * best.agreement:.0f}% "
                    f"of {n} heightmaps")
+    if exact and inexact_first and rows[inexact_first[0]].median_ms < best.median_ms:
+        fast = rows[inexact_first[0]]
+        agree = f", same action as the reference on {100 * fast.agreement:.0f}%" if fast.agreement is not None else ""
+        why.append(f"the fastest exact path ({_mode(best)}); {fast.entry} is {best.median_ms / fast.median_ms:.2f}x "
+                   f"faster but plain INT8 decides otherwise{agree}")
+        out["faster_inexact"] = fast.entry
     out["text"] = (f"deploy on this machine: {Path(best.file).name} on {best.entry.partition('@')[0]}: "
                    + "; ".join(why) + f"; in code: {out['call']}")
     return out
+
+
+def _exact(row: Any) -> bool:
+    """Whether a row decides like its fp32 policy: fp32 precision, or a refined / twin-alone step."""
+    return not str(row.precision).startswith("int8") or bool(getattr(row, "refine", None))
+
+
+def _mode(row: Any) -> str:
+    f = getattr(row, "refine", None)
+    return str(f.get("mode")) if f else str(row.precision)

@@ -221,15 +221,20 @@ class CellPlan:
         out[:, :, m : m + r, m : m + r] = batch
         return out
 
-    def feeds(self, padded: np.ndarray, windows: np.ndarray) -> Dict[str, np.ndarray]:
-        """Inputs of the cells graph for ``windows`` = ``(n, 3)`` rows of (rotation, i0, j0)."""
+    def feeds(self, batch: np.ndarray, windows: np.ndarray) -> Dict[str, np.ndarray]:
+        """Inputs of the cells graph for ``windows`` = ``(n, 3)`` rows of (rotation, i0, j0): each
+        crop cut from the ``(K, C, R, R)`` rotated inputs, zero where it reaches past the image
+        (the first conv's own padding); a batch from :meth:`padded` (margin added) works too."""
         n = len(windows)
-        c = padded.shape[1]
-        s, m = self.crop, self.margin
-        crops = np.empty((n, c, s, s), dtype=np.float32)
+        c, side = batch.shape[1], batch.shape[2]
+        off = (side - self.geometry.input_size) // 2  # 0, or the margin of a padded batch
+        s = self.crop
+        crops = np.zeros((n, c, s, s), dtype=np.float32)
         for w, (k, i0, j0) in enumerate(windows):
-            y, x = self.input_origin[i0] + m, self.input_origin[j0] + m
-            crops[w] = padded[k, :, y : y + s, x : x + s]
+            y, x = int(self.input_origin[i0]) + off, int(self.input_origin[j0]) + off
+            y0, x0, y1, x1 = max(y, 0), max(x, 0), min(y + s, side), min(x + s, side)
+            if y1 > y0 and x1 > x0:
+                crops[w, :, y0 - y : y1 - y, x0 - x : x1 - x] = batch[k, :, y0:y1, x0:x1]
         out = {"crops": crops}
         for li, tab in zip(self.masked, self.masks):
             out[f"mask{li}_rows"] = tab[windows[:, 1]][:, None, :, None]

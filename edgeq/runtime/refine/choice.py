@@ -73,10 +73,8 @@ def measure(backend: Any, refiner: Any) -> Dict[str, Any]:
         rng = np.random.default_rng(1)
         windows = np.stack([rng.integers(0, spec.num_rotations, n), rng.integers(0, o - b + 1, n),
                             rng.integers(0, o - b + 1, n)], axis=1).astype(np.intp)
-        padded = refiner.plan.padded(batch)
-
         def float_part() -> None:
-            refiner.cells(refiner.plan.feeds(padded, windows))
+            refiner.cells(refiner.plan.feeds(batch, windows))
     else:
         sel = np.arange(n, dtype=np.intp)
         run = refiner._rotations_infer(batch)

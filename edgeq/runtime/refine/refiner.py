@@ -110,7 +110,9 @@ class Refiner:
                              f"cells; '{self.model_path.name}' has {self.spec.input_size} and {self.spec.output_size}")
         self.plan = CellPlan(geo)
         self.rule = CellRule(self.post)
-        kind = "openvino" if (main_backend == "openvino" or refine_backend == "openvino") else "ort"
+        # ONNX Runtime unless asked: on the few small crop batches of a step it is as fast as or
+        # faster than OpenVINO (AMD Zen 3, 2 threads: 2.6 vs 3-4 ms a 4 x 4 block at 2-4 blocks)
+        kind = "openvino" if refine_backend == "openvino" else "ort"
         self.cells = CellsRunner(path, self.plan, kind, self.threads)
 
     # -- a step -------------------------------------------------------------------------------
@@ -138,12 +140,9 @@ class Refiner:
 
     def _cells_infer(self, batch: np.ndarray):  # type: ignore[no-untyped-def]
         plan, runner = self.plan, self.cells
-        padded: Dict[str, np.ndarray] = {}
 
         def run(windows: np.ndarray) -> np.ndarray:
-            if "p" not in padded:
-                padded["p"] = plan.padded(batch)  # type: ignore[union-attr]
-            return runner(plan.feeds(padded["p"], windows))  # type: ignore[union-attr]
+            return runner(plan.feeds(batch, windows))  # type: ignore[union-attr]
 
         return run
 
