@@ -56,7 +56,7 @@ NOT_KEYS: Dict[str, Tuple[str, ...]] = {"bench": ("model",)}
 def options_class(stage: str) -> Any:
     """The options dataclass of ``stage`` (None for export), imported when first asked for."""
     if stage == "calibrate":
-        from .quant.calibrate import CalibrationOptions  # lazy: onnx, onnxruntime
+        from .quant.ptq import CalibrationOptions  # lazy: onnx, onnxruntime
 
         return CalibrationOptions
     if stage == "bench":
@@ -443,7 +443,7 @@ def _artifact_path(recipe: Recipe, stage: str) -> Path:
         from .export.onnx_export import default_output  # lazy: torch
 
         return Path(default_output(model))
-    from .quant.calibrate import default_output as int8_output  # lazy: onnx, onnxruntime
+    from .quant.ptq import default_output as int8_output  # lazy: onnx, onnxruntime
 
     return Path(int8_output(model))
 

@@ -87,7 +87,7 @@ if __name__ == "__main__":
 
     import edgeq.cli.app  # noqa: F401
     import edgeq.export  # noqa: F401
-    import edgeq.quant.calibrate  # noqa: F401
+    import edgeq.quant.ptq  # noqa: F401
     import edgeq.sim  # noqa: F401
 
     serve()

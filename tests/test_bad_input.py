@@ -807,7 +807,7 @@ def test_calibration_ranges_are_kept_for_the_rerun(tmp_path: Path, monkeypatch: 
     rerun uses them (ORT's calibrators are not called again) and removes them once written."""
     import importlib
 
-    cal = importlib.import_module("edgeq.quant.calibrate")
+    cal = importlib.import_module("edgeq.quant.ptq")
     ort_quant = importlib.import_module("edgeq.quant.ort_quant")
     CalibrationOptions = cal.CalibrationOptions
 

@@ -92,7 +92,7 @@ def upward_imports(pkg: Path = PKG) -> List[str]:
 
 
 def room(module: str) -> str:
-    """The folder or top-level module of edgeq a module belongs to (``edgeq.quant.calibrate`` -> ``quant``);
+    """The folder or top-level module of edgeq a module belongs to (``edgeq.quant.ptq`` -> ``quant``);
     ``edgeq`` for the package top."""
     parts = module.split(".")
     return parts[1] if len(parts) > 1 else "edgeq"

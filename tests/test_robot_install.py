@@ -37,7 +37,7 @@ TOOLCHAIN_LIBS = ("torch", "torchvision", "onnx", "onnxscript", "matplotlib", "p
 # edgeq's toolchain packages: the robot-side commands must not load them.
 # edgeq.sim is not here: synthetic tabletops (bench, compare --data synth) draw the simulator's
 # block shapes with its rasterizer (numpy only; pybullet is imported only when a world is made).
-TOOLCHAIN_PACKAGES = ("edgeq.models", "edgeq.export", "edgeq.quant.calibrate", "edgeq.qat", "edgeq.train")
+TOOLCHAIN_PACKAGES = ("edgeq.models", "edgeq.export", "edgeq.quant.ptq", "edgeq.qat", "edgeq.train")
 ROBOT_COMMANDS = ("backends", "bench", "compare", "build-engine")
 WHEEL_LIMIT_MB = 16  # the shipped model is ~5 MB; anything far beyond it is an artifact swept in
 

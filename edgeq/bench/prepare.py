@@ -4,7 +4,7 @@ A benchmark names one model source (a zoo architecture with initial weights, a c
 ONNX file) and several backends, each of which loads a different kind of file: ``.pt`` (torch,
 vpg-loop), fp32 ``.onnx`` (ort-fp32), INT8 QDQ ``.onnx`` (ort-int8, openvino, trt-int8). This
 module derives whichever a backend needs, with the project's own tools: ``edgeq.models.checkpoint``
-(initial weights), ``edgeq.export.export_onnx`` (fp32) and ``edgeq.quant.calibrate`` (INT8),
+(initial weights), ``edgeq.export.export_onnx`` (fp32) and ``edgeq.quant.ptq`` (INT8),
 and caches the results under ``export/bench/`` keyed by architecture + seed or file hash.
 """
 
@@ -128,12 +128,12 @@ def _export(checkpoint: Path, out: Path) -> None:
 
 
 def _quantize(fp32: Path, out: Path, images: int, seed: int, progress: bool) -> None:
-    """INT8 QDQ copy of ``fp32`` calibrated on synthetic tabletops, by ``edgeq.quant.calibrate``."""
+    """INT8 QDQ copy of ``fp32`` calibrated on synthetic tabletops, by ``edgeq.quant.ptq``."""
     try:
-        from ..quant.calibrate import CalibrationOptions, calibrate
+        from ..quant.ptq import CalibrationOptions, calibrate
     except ImportError:
         raise EdgeqError(
-            "INT8 preparation needs edgeq.quant.calibrate, which this installation lacks; "
+            "INT8 preparation needs edgeq.quant.ptq, which this installation lacks; "
             "give --model of an INT8 .onnx file (edgeq calibrate)"
         ) from None
     opts = CalibrationOptions(images=images, seed=seed, heldout=0)

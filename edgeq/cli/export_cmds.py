@@ -67,13 +67,13 @@ def calibrate_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
-    from ..quant.calibrate import default_output
+    from ..quant.ptq import default_output
 
     guard(inputs=[model, data_path(data)], outputs={"-o": (output or default_output(model), ".onnx"),
                                                     "--json": (json_target(json_path), ".json")}, seed=seed,
           counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)})
     from ..progress import enabled
-    from ..quant.calibrate import CalibrationOptions
+    from ..quant.ptq import CalibrationOptions
     from ..quant.run import run_calibrate
 
     options = CalibrationOptions(

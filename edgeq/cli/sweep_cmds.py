@@ -60,7 +60,7 @@ def sweep_cmd(
     if "data" in study.stages.get("calibrate", {}):
         reads.append(("calibrate.data", study.stages["calibrate"]["data"]))
     guard(inputs=reads, outputs={"-o": (study.output, DIR)}, counts={"--cpus": (cpus, 1, 4096)})
-    from ..sweep.engine import import_ray, run_study
+    from ..sweep.tuner import import_ray, run_study
 
     import_ray()  # one line naming edgeq[sweep] before anything is written
     summary = run_study(study, resume=resume, address=address, cpus=cpus, echo=typer.echo, progress=progress)

@@ -1,7 +1,7 @@
 """Calibration heightmaps: "n heightmaps from a folder or synthetic tabletops", in one place.
 
 Every INT8 path draws its calibration set here: ``edgeq calibrate`` (ONNX Runtime, through
-:func:`edgeq.quant.calibrate.resolve_source`), ``edgeq build-engine`` (TensorRT implicit INT8,
+:func:`edgeq.quant.ptq.resolve_source`), ``edgeq build-engine`` (TensorRT implicit INT8,
 :mod:`edgeq.engine`) and the torch2trt conversion (:mod:`edgeq.export.torch2trt`). The batches
 made of them come from the one feeder :class:`edgeq.runtime.calibration.CalibrationBatches`.
 Torch-free, Python 3.8 compatible.

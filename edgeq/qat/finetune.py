@@ -227,7 +227,7 @@ def fidelity_after(checkpoint: Union[str, Path], out_path: Union[str, Path], ref
     """Fidelity of the QAT file on held-out policy states, recorded (with the gate) in its metadata."""
     import onnx
 
-    from ..quant.calibrate import CalibrationOptions, fidelity_gate, gate_text, set_metadata
+    from ..quant.ptq import CalibrationOptions, fidelity_gate, gate_text, set_metadata
     from ..quant.fidelity import compare
     from ..runtime.onnx_meta import read_spec
 

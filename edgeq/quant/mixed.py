@@ -26,7 +26,7 @@ import onnx
 
 from ..errors import EdgeqError
 from ..runtime.onnx_meta import INPUT_NAME, read_spec
-from .calibrate import (
+from .ptq import (
     CalibrationOptions,
     cells_copy,
     cells_model,

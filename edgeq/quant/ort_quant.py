@@ -1,6 +1,6 @@
 """ONNX Runtime's static quantizer fed with heightmaps: the data reader, activation ranges, QDQ output.
 
-Kept apart from :mod:`edgeq.quant.calibrate` (the steps and the policy) so that the ORT-specific
+Kept apart from :mod:`edgeq.quant.ptq` (the steps and the policy) so that the ORT-specific
 calls are in one place: the rewindable data reader, ORT's calibrators called directly (so the
 histogram size reaches them), ``quantize_static`` in QDQ format with a reusable ranges cache.
 """

@@ -1,12 +1,12 @@
 """``edgeq calibrate`` as the command and the recipe's calibrate stage run it: the INT8 file (one
-:class:`~edgeq.quant.calibrate.CalibrationOptions`, taken whole), its fidelity, and what to deploy."""
+:class:`~edgeq.quant.ptq.CalibrationOptions`, taken whole), its fidelity, and what to deploy."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple, Union
 
-from .calibrate import CalibrationOptions
+from .ptq import CalibrationOptions
 
 Outcome = Tuple[str, Dict[str, Any], Path, bool]
 
@@ -16,7 +16,7 @@ def run_calibrate(model: Union[str, Path], data: Any, options: CalibrationOption
                   progress: bool = False) -> Outcome:
     """Calibrate ``model`` on ``data`` with ``options`` (``mixed``: search the fewest float layers
     that meet the gate, :func:`edgeq.quant.mixed.search`): (text, JSON result, the INT8 file, gate failed)."""
-    from .calibrate import calibrate, result_dict
+    from .ptq import calibrate, result_dict
 
     if mixed:
         from .mixed import search

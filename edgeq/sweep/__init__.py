@@ -22,8 +22,8 @@ __all__ = ["Study", "TrialSpec", "load_study", "run_study", "write_report", "bui
 
 
 def run_study(*args, **kwargs):  # type: ignore[no-untyped-def]
-    """See :func:`edgeq.sweep.engine.run_study` (imported on use: Ray is optional)."""
-    from .engine import run_study as _run
+    """See :func:`edgeq.sweep.tuner.run_study` (imported on use: Ray is optional)."""
+    from .tuner import run_study as _run
 
     return _run(*args, **kwargs)
 

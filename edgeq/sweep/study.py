@@ -29,7 +29,7 @@ in its driver and in each experiment checkpoint; the paper's study has a few doz
 far beyond any real study while keeping ``study.json`` (~1 KB a trial) near 10 MB, under the
 report's read bound. The checks are linear in the number of trials. ``resources`` are bounded
 here (``cpus-per-trial`` 1 .. :data:`MAX_CPUS`) and checked against the cluster's CPUs when Ray
-has started (:mod:`edgeq.sweep.engine`).
+has started (:mod:`edgeq.sweep.tuner`).
 """
 
 from __future__ import annotations
@@ -290,7 +290,7 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
     if cal is not None:
         if "data" in cal and not cal["data"].exists():
             raise EdgeqError(f"{path}: 'calibrate.data' names '{cal['data']}', which does not exist (paths are relative to the study)")
-        from ..quant.calibrate import CalibrationOptions
+        from ..quant.ptq import CalibrationOptions
 
         CalibrationOptions(**calibration_kwargs(cal)).check()
     b = stages.get("bench")
@@ -299,7 +299,7 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
 
 
 def calibration_kwargs(opts: Dict[str, Any]) -> Dict[str, Any]:
-    """A study's calibrate keys as the fields of :class:`~edgeq.quant.calibrate.CalibrationOptions`."""
+    """A study's calibrate keys as the fields of :class:`~edgeq.quant.ptq.CalibrationOptions`."""
     from ..recipe import stage_fields
 
     names = {k: name for k, (name, _, _) in stage_fields("calibrate").items()}

@@ -8,7 +8,7 @@ other stages write under its ``sweep/``:
   starts again);
 - export: :func:`edgeq.export.export_onnx` of ``models/latest.pt`` -> ``sweep/model.onnx``;
 - evaluate: :func:`edgeq.sim.evaluate.evaluate` per scenario set -> ``sweep/eval-fp32-<set>.json``;
-- calibrate: :func:`edgeq.quant.calibrate.calibrate` (policy states, held-out fidelity) ->
+- calibrate: :func:`edgeq.quant.ptq.calibrate` (policy states, held-out fidelity) ->
   ``sweep/model.int8.onnx``, ``sweep/calibrate.json``, then evaluate of the INT8 file ->
   ``sweep/eval-int8-<set>.json``;
 - bench: :func:`edgeq.bench.run_bench` -> ``sweep/bench.json``.
@@ -212,7 +212,7 @@ def _evaluate(model: Path, backend: str, opts: Dict[str, Any], out: Path, precis
 
 
 def _calibrate(fp32: Path, int8: Path, opts: Dict[str, Any], out: Path, report: Report) -> Dict[str, Any]:
-    from ..quant.calibrate import CalibrationOptions, calibrate, result_dict
+    from ..quant.ptq import CalibrationOptions, calibrate, result_dict
     from .study import calibration_kwargs
 
     report({"stage": "calibrate"}, None)

@@ -132,7 +132,7 @@ def test_bad_options(args, message, workdir: Path, run_cli) -> None:
 
 
 def test_interrupted_calibration_keeps_previous_file(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     dest = workdir / "fcn.int8.onnx"
     dest.write_bytes(b"previous int8 model")
@@ -152,7 +152,7 @@ def test_interrupted_calibration_keeps_previous_file(workdir: Path, monkeypatch:
 
 
 def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate, result_dict
+    from edgeq.quant.ptq import CalibrationOptions, calibrate, result_dict
 
     npz = tmp_path / "npz"
     write_heightmaps(npz, [SynthSource(2, seed=5)[i] for i in range(2)])
@@ -166,7 +166,7 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
 
 
 def test_target_cpu_writes_uint8_activations_and_says_so(fp32_model: Path, tmp_path: Path) -> None:
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     r = calibrate(fp32_model, "synth", CalibrationOptions(images=2, heldout=0, method="minmax", target="cpu"),
                   tmp_path / "cpu.onnx")
@@ -191,7 +191,7 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
     negated = compare(fp32_model, _shifted(fp32_model, tmp_path / "neg.onnx", np.zeros(2), -1.0),
                       SynthSource(2, seed=5), 2, seed=0)
     assert negated.top1 == 0.0
-    cal = importlib.import_module("edgeq.quant.calibrate")  # the module, not the function edgeq.quant exports
+    cal = importlib.import_module("edgeq.quant.ptq")  # the module, not the function edgeq.quant exports
     monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [{"gap": 0.0, "rank": 0, "pixel_gap": 0.0}] * 2))
     out_file = tmp_path / "gated.onnx"
     args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",

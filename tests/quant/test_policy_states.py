@@ -19,7 +19,7 @@ pytest.importorskip("pybullet")
 @pytest.fixture(scope="module")
 def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
     """One small rollout per stream (2 calibration + 2 held-out states) through `edgeq calibrate --data sim`."""
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     d = tmp_path_factory.mktemp("sim")
     model = d / "tiny.onnx"
@@ -67,7 +67,7 @@ def test_compare_data_sim_rolls_out_its_own_scenes_once(sim_calibrated, run_cli,
 
 
 def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
-    from edgeq.quant.calibrate import CalibrationOptions
+    from edgeq.quant.ptq import CalibrationOptions
     from edgeq.quant.mixed import search
 
     model = tmp_path / "tiny.onnx"

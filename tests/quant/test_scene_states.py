@@ -141,7 +141,7 @@ def test_compare_after_calibrate_uses_other_scenes_and_says_whether_the_bound_wa
     pytest.importorskip("pybullet")
     from edgeq.data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, scene_cache_file
     from edgeq.quant import fidelity
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     r = calibrate(tiny, "sim", CalibrationOptions(images=2, heldout=4, method="minmax"), tiny.parent / "tiny.int8.onnx")
     held = r.info["calibration"]["heldout_states"]
@@ -170,7 +170,7 @@ def test_a_second_calibrate_on_the_same_policy_states_reuses_the_kept_ranges(tin
     import json
 
     from edgeq.quant import ort_quant
-    from edgeq.quant.calibrate import CalibrationOptions, calibrate
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     opts = CalibrationOptions(images=2, heldout=2, method="minmax", refine="0")
     first = calibrate(tiny, "sim", opts, tiny.parent / "a.int8.onnx")

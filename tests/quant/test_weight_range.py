@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from edgeq.quant.calibrate import CalibrationOptions, calibrate
+from edgeq.quant.ptq import CalibrationOptions, calibrate
 from edgeq.runtime.cpu import CLASSES, weight_bits
 
 

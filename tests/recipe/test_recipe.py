@@ -112,7 +112,7 @@ def test_stage_keys_are_the_options_fields() -> None:
     import dataclasses
 
     from edgeq.bench.options import BenchOptions
-    from edgeq.quant.calibrate import CalibrationOptions
+    from edgeq.quant.ptq import CalibrationOptions
     from edgeq.recipe import schema, stage_fields
     from edgeq.sim.eval_options import EvalOptions
 

@@ -49,7 +49,7 @@ def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
     import ray
 
-    from edgeq.sweep.engine import usable_cpus
+    from edgeq.sweep.tuner import usable_cpus
 
     temp = tmp_path_factory.mktemp("ray")  # short: Ray's unix sockets live below it (107-byte limit)
     ray.init(address="local", num_cpus=usable_cpus(), _temp_dir=str(temp), include_dashboard=False,
@@ -206,7 +206,7 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
             os.killpg(driver.pid, signal.SIGKILL)
             driver.wait(EVENT_BOUND_S)
         log.close()
-    from edgeq.sweep.engine import usable_cpus
+    from edgeq.sweep.tuner import usable_cpus
 
     head = [line for line in log_path.read_text().splitlines() if line.startswith("study ")]
     assert head and f" embedded ({usable_cpus()} CPUs, 1 per trial:" in head[0], head

@@ -5,7 +5,7 @@ type x float layers. Every row is measured against the same fp32 decisions on th
 policy states (the ``sim`` held-out stream, never calibration states); ranges are computed once
 per (data, method, activations). Prints a markdown table and writes JSON (docs/quantization.md)::
 
-    python -m edgeq.quant.sweep MODEL.onnx --images 200 --heldout 300 \\
+    python -m edgeq.quant.variants MODEL.onnx --images 200 --heldout 300 \\
         --row sim,percentile,int8-sym --row synth,percentile,int8-sym --row sim,percentile,uint8,/conv/Conv
 
 Speed: every row's file and the fp32 file through ONNX Runtime (and OpenVINO when installed),
@@ -25,7 +25,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from ..data.policy_states import HELDOUT_OFFSET, policy_states
 from ..fileio import atomic_write_text
 from ..runtime.onnx_meta import read_spec
-from .calibrate import CalibrationOptions, calibration_states
+from .ptq import CalibrationOptions, calibration_states
 from .fidelity import Reference, Side
 from .mixed import Workbench, speed_cost
 
@@ -96,7 +96,7 @@ def _ms(ms: Dict[str, float], name: str, backend: str) -> str:
 
 
 def main(argv: Optional[List[str]] = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m edgeq.quant.sweep", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m edgeq.quant.variants", description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path)
     p.add_argument("--images", type=int, default=200)
     p.add_argument("--heldout", type=int, default=300)
