@@ -208,7 +208,7 @@ def test_unreachable_address_is_one_line_and_the_study_can_be_run_again(tmp_path
 
 def test_cpus_per_trial_above_the_cluster_is_refused_at_start(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("ray.tune")
-    from edgeq.sweep import engine
+    from edgeq.sweep import tuner as engine
     from edgeq.sweep.study import load_study
 
     (tmp_path / "out").mkdir()  # an empty folder the user made: kept, emptied again
