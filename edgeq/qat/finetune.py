@@ -227,8 +227,8 @@ def fidelity_after(checkpoint: Union[str, Path], out_path: Union[str, Path], ref
     """Fidelity of the QAT file on held-out policy states, recorded (with the gate) in its metadata."""
     import onnx
 
-    from ..quant.ptq import CalibrationOptions, fidelity_gate, gate_text, set_metadata
     from ..quant.fidelity import compare
+    from ..quant.ptq import CalibrationOptions, fidelity_gate, gate_text, set_metadata
     from ..runtime.onnx_meta import read_spec
 
     out_path = Path(out_path)

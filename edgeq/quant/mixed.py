@@ -26,28 +26,28 @@ import onnx
 
 from ..errors import EdgeqError
 from ..runtime.onnx_meta import INPUT_NAME, read_spec
+from .fidelity import FidelityReport, Reference, Side
 from .ptq import (
     CalibrationOptions,
-    cells_copy,
-    cells_model,
-    measure_modes,
-    refine_info,
-    refine_on,
-    twin_copy,
     CalibrationResult,
     States,
     calibration_info,
     calibration_states,
+    cells_copy,
+    cells_model,
     check_inputs,
     conv_nodes,
     fidelity_gate,
     head_nodes,
+    measure_modes,
     preprocess_model,
     quantize_candidate,
+    refine_info,
+    refine_on,
     set_metadata,
+    twin_copy,
     write_model,
 )
-from .fidelity import FidelityReport, Reference, Side
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from ..data.policy_states import HELDOUT_OFFSET, policy_states
 from ..fileio import atomic_write_text
 from ..runtime.onnx_meta import read_spec
-from .ptq import CalibrationOptions, calibration_states
 from .fidelity import Reference, Side
 from .mixed import Workbench, speed_cost
+from .ptq import CalibrationOptions, calibration_states
 
 Row = Tuple[str, str, str, Tuple[str, ...]]  # data, method, activations, float nodes
 

@@ -28,7 +28,6 @@ import numpy as np
 from ..errors import EdgeqError
 from ..fileio import PathLike, atomic_write_text
 from ..progress import Bar
-
 from .eval_options import MAX_ACTIONS, MAX_FAILURES, EvalOptions, eval_options
 
 

@@ -11,13 +11,12 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from edgeq.runtime.refine import Mode
-
 from edgeq.data import SynthSource, write_heightmaps
 from edgeq.data.readers import write_npz_heightmap
 from edgeq.quant import HeightmapCalibrationReader, head_nodes
 from edgeq.runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
 from edgeq.runtime.preprocess import Preprocessor
+from edgeq.runtime.refine import Mode
 
 
 def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None:

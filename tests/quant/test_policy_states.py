@@ -67,8 +67,8 @@ def test_compare_data_sim_rolls_out_its_own_scenes_once(sim_calibrated, run_cli,
 
 
 def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
-    from edgeq.quant.ptq import CalibrationOptions
     from edgeq.quant.mixed import search
+    from edgeq.quant.ptq import CalibrationOptions
 
     model = tmp_path / "tiny.onnx"
     shutil.copy(FIXTURES / "tiny-160.onnx", model)

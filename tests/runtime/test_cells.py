@@ -102,7 +102,7 @@ def test_cell_costs_follow_the_receptive_field(nets) -> None:  # type: ignore[no
     assert g.rotation_macs == 872652800 and abs(g.block_macs(1) / g.rotation_macs - 0.116) < 0.001
 
 
-def _chain_with(op: str) -> "onnx.ModelProto":
+def _chain_with(op: str) -> onnx.ModelProto:
     from onnx import TensorProto, helper, numpy_helper
 
     w = numpy_helper.from_array(np.ones((2, 4, 3, 3), np.float32), "w")
@@ -176,7 +176,7 @@ def test_cells_decision_is_the_float_decision_when_the_bound_covers_its_gap(spec
     post, rule = Postprocessor(spec), CellRule(Postprocessor(spec))
     rng = np.random.default_rng(0)
     checked = 0
-    for n in range(30):
+    for _ in range(30):
         f, n8 = case(spec, rng, noise=0.1)
         qf, q8 = post.full_q(post.unrotate(f)), post.full_q(post.unrotate(n8))
         want = brute(qf)

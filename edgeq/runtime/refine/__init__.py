@@ -21,8 +21,6 @@ from .mode import PLAIN, TWIN, WORDS, Mode, Request, parse_request
 from .refiner import Refiner, file_request
 from .rotations import (
     MODES,
-    open_twin,
-    twin_entry,
     Refined,
     RefinePolicy,
     bound_from_gaps,

@@ -1,4 +1,4 @@
-"""INT8 proposes, a float model decides: the re-scoring stage of a decision step.
+"""Whole-rotation re-scoring (the ``rotations`` modes): which rotations the float twin re-runs.
 
 An INT8 network's Q error is about as large as the margins between distinct graspable objects,
 so its argmax often lands on another object at another rotation (docs/design.md §6.3). The
@@ -15,7 +15,8 @@ rotations well even where their argmax is wrong. A refined step therefore
 5. decides by argmax over the float maps of those rotations, the second-best rule included.
 
 The decision equals the float model's own whenever the float model's best rotation is among the
-re-scored ones. Cost: the INT8 pass plus ``k / K`` of a float pass. Torch-free, Python 3.8.
+re-scored ones. Cost: the INT8 pass plus ``k / K`` of a float pass (a twin that takes only the
+whole K batch, a fixed-batch engine, runs all K: a whole float pass). Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
@@ -217,65 +218,4 @@ __all__ = [
     "rotation_gap",
     "rotation_scores",
     "select_rotations",
-    "open_twin",
-    "twin_entry",
 ]
-
-
-def twin_entry(file_info: Any, where: str) -> Optional[dict]:
-    """The INT8 file's ``refine`` metadata (float twin name, its sha256, the adaptive bound), checked."""
-    entry = file_info.get("refine") if isinstance(file_info, dict) else None
-    if entry is None:
-        return None
-    if not isinstance(entry, dict):
-        raise EdgeqError(f"'{where}': edgeq.info refine is {type(entry).__name__}; expected an object")
-    name, sha, bound = entry.get("float_model"), entry.get("float_sha256"), entry.get("bound", 0.0)
-    cap = entry.get("max_rotations", 64)
-    if isinstance(cap, bool) or not isinstance(cap, int) or not 1 <= cap <= 64:
-        raise EdgeqError(f"'{where}': refine.max_rotations {cap!r} is not a number of rotations 1 .. 64")
-    if not isinstance(name, str) or not name or len(name) > 255 or "\x00" in name or name.startswith(("/", "\\")):
-        raise EdgeqError(f"'{where}': refine.float_model {name!r} is not a relative file name")
-    if not isinstance(sha, str) or len(sha) != 64:
-        raise EdgeqError(f"'{where}': refine.float_sha256 {sha!r} is not a sha256 hex digest")
-    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or bound < 0:
-        raise EdgeqError(f"'{where}': refine.bound {bound!r} is not a finite Q difference >= 0")
-    return entry
-
-
-def open_twin(int8_path: Any, entry: dict, spec: Any, main_backend: str, backend: str = "auto",
-              threads: Optional[int] = None) -> Any:
-    """The float twin named by an INT8 file, on a float backend: checked to exist beside the INT8
-    file, to have the recorded sha256 and to take the same heightmaps. ``backend="auto"``: TensorRT
-    FP16 when the INT8 model runs on TensorRT, else the fastest fp32 backend here."""
-    from pathlib import Path
-
-    from ...fileio import file_sha256
-    from .. import backends as _backends
-
-    int8_path = Path(int8_path)
-    path = int8_path.parent / entry["float_model"]
-    if not path.is_file():
-        raise EdgeqError(
-            f"'{int8_path.name}' is refined by its float twin '{entry['float_model']}', which is missing beside it; "
-            "deploy both files together, or run plain INT8 with refine=0 (--refine 0)"
-        )
-    if file_sha256(path) != entry["float_sha256"]:
-        raise EdgeqError(
-            f"float twin '{path.name}' is not the model '{int8_path.name}' was calibrated from (sha256 differs); "
-            "put the matching fp32 file beside it, or run plain INT8 with refine=0 (--refine 0)"
-        )
-    if backend.strip().lower() == "auto" and main_backend.startswith("trt-"):
-        backend = "trt-fp16"
-    twin, twin_spec, twin_info = _backends.create(backend, path, threads)
-    try:
-        if str(twin_info.get("precision", "fp32")) != "fp32":
-            raise EdgeqError(f"float twin '{path.name}' is {twin_info.get('precision')}; expected an fp32 model")
-        diff = [k for k in ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace",
-                            "align_corners", "primitives") if getattr(twin_spec, k) != getattr(spec, k)]
-        if diff:
-            raise EdgeqError(f"float twin '{path.name}' takes other heightmaps than '{int8_path.name}' ({', '.join(diff)} differ)")
-        twin.verify()
-    except BaseException:
-        twin.close()
-        raise
-    return twin

@@ -25,7 +25,7 @@ from ..action import Action
 from ..postprocess import Postprocessor
 from .cells import check_finite, group_supports, plan_windows, rotation_equivalents
 from .mode import Mode
-from .rotations import rotation_scores, select_rotations, RefinePolicy
+from .rotations import RefinePolicy, rotation_scores, select_rotations
 
 #: Stands in for a cell that was not re-scored: any pixel that leans on one loses the argmax.
 UNSCORED = np.float32(-1e30)
