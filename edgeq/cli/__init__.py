@@ -30,9 +30,14 @@ _ROBOT_MODULES = (
     "edgeq.cli.preflight",  # every command: what it needs, checked before its first unit of work
     "edgeq.progress",
     "edgeq.bench",  # bench: prepare, run, report (the plot's matplotlib only on --plot)
+    "edgeq.bench.options",  # bench: the checked options
+    "edgeq.bench.checks",  # bench: what it needs, before work
+    "edgeq.bench.estimate",  # bench: its duration, said before it starts
+    "edgeq.bench.verdict",  # bench: what to deploy here
     "edgeq.data",  # heightmap sources: synthetic tabletops, VPG logs, .npz folders
     "edgeq.sim",  # the block shapes and rasterizer of synthetic tabletops (pybullet only for a world)
     "edgeq.quant.fidelity",  # compare
+    "edgeq.quant.reference_cache",  # compare: the fp32 reference of a state set, cached
     "edgeq.data.policy_states",  # compare --data sim / a policy-state .npz (the rollouts need edgeq[sim])
     "edgeq.data.checks",  # compare: heightmaps checked like Runtime.step checks them, before any work
     "edgeq.engine",  # build-engine (tensorrt itself is imported at build time, in edgeq.runtime.trt.build)
