@@ -33,6 +33,12 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 
+
+#: The twin on the reference's own backend: ``refine_backend="auto"`` picks the faster fp32 backend
+#: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
+#: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
+TWIN_ON = "ort-fp32"
+
 def zoo_pair(arch: str, folder: Path, seed: int):  # type: ignore[no-untyped-def]
     """A zoo network with random weights and non-trivial BatchNorm statistics, and its export."""
     from edgeq.export.onnx_export import export_module
@@ -262,7 +268,7 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
 
     spec, fp32, int8, twin, cells, scenes = deployed
     wide = name_twin(int8, twin, cells, 10.0, twin.parent / "wide.int8.onnx")
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(wide, backend="ort-int8") as rt:
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(wide, backend="ort-int8", refine_backend=TWIN_ON) as rt:
         assert rt.refine_mode.kind == "cells" and "cells" in rt.describe()
         for color, depth in scenes:
             want = ref.step(color, depth, previous=None)
@@ -280,7 +286,7 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
     bound = 0.03 * min(spans)
     tight = name_twin(int8, twin, cells, bound, twin.parent / "tight.int8.onnx")
     covered = 0
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(tight, backend="ort-int8") as rt, \
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(tight, backend="ort-int8", refine_backend=TWIN_ON) as rt, \
             Runtime(int8, backend="ort-int8", refine=0) as plain:
         for color, depth in scenes:
             want = ref.step(color, depth, previous=None)
@@ -292,7 +298,7 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
                 assert got.key() == want.key()
         assert rt.refine_stats()["windows_mean"] > 0 and rt.refine_stats()["float_work_mean"] < 16
     assert covered >= 3
-    with Runtime(wide, backend="ort-int8", refine="twin") as tw, Runtime(fp32, backend="ort-fp32") as ref:
+    with Runtime(wide, backend="ort-int8", refine="twin", refine_backend=TWIN_ON) as tw, Runtime(fp32, backend="ort-fp32") as ref:
         color, depth = scenes[0]
         assert tw.step(color, depth).key() == ref.step(color, depth).key() and tw.refine_mode.kind == "twin"
 

@@ -33,6 +33,12 @@ from edgeq.runtime.refine import (
 Key = Tuple[int, int, int, int]
 
 
+
+#: The twin on the reference's own backend: ``refine_backend="auto"`` picks the faster fp32 backend
+#: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
+#: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
+TWIN_ON = "ort-fp32"
+
 def brute_best(q: np.ndarray, rotations, exclude=None) -> Key:
     """Argmax of the full (2, K, H, W) volume over the given rotations, skipping ``exclude``."""
     masked = np.full_like(q, -np.inf)
@@ -221,7 +227,7 @@ def pair(tmp_path_factory, tiny, spec, scenes):  # type: ignore[no-untyped-def]
 def test_runtime_refined_with_a_wide_bound_decides_like_fp32(pair, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
     fp32, int8 = pair
     refined = with_twin(int8, fp32, tmp_path / "deploy")
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(refined, backend="ort-int8") as rt:
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(refined, backend="ort-int8", refine_backend=TWIN_ON) as rt:
         assert rt.refine_mode.adaptive and rt.refiner.twin.any_batch
         assert "float twin re-scores" in rt.describe()
         for color, depth in scenes[:6]:
@@ -243,7 +249,7 @@ def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ign
     fp32, int8 = pair
     refined = with_twin(int8, fp32, tmp_path / "deploy")
     color, depth = scenes[0]
-    with Runtime(refined, backend="ort-int8", refine=2) as rt, Runtime(int8, backend="ort-int8") as plain, \
+    with Runtime(refined, backend="ort-int8", refine=2, refine_backend=TWIN_ON) as rt, Runtime(int8, backend="ort-int8") as plain, \
             Runtime(refined, backend="ort-int8", refine=0) as off:
         a = rt.step(color, depth, previous=None)
         assert len(a.rescored) == 2 and rt.refine_mode == Mode("rotations", k=2)
@@ -265,7 +271,7 @@ def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> 
     """A twin that takes the whole K batch only (a fixed-batch engine) runs padded, same decision."""
     refined = with_twin(int8_path, onnx_path, tmp_path / "deploy")
     color, depth = scenes[1]
-    with Runtime(refined, backend="ort-int8", refine=3) as rt, Runtime(onnx_path, backend="ort-fp32") as ref:
+    with Runtime(refined, backend="ort-int8", refine=3, refine_backend=TWIN_ON) as rt, Runtime(onnx_path, backend="ort-fp32") as ref:
         assert not rt.refiner.twin.any_batch
         a = rt.step(color, depth, previous=None)
         ref.step(color, depth, previous=None)
