@@ -36,9 +36,13 @@ def build_engine_cli(
     reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
     """
     onnx_path = Path(onnx_path)
-    engine_path = Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
+    engine_path = (
+        Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
+    )
     if engine_path.suffix != ".engine":
-        raise EdgeqError(f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)")
+        raise EdgeqError(
+            f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)"
+        )
     spec, onnx_info = read_spec(onnx_path)
     mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
     cache = default_cache_path(engine_path)
@@ -47,8 +51,17 @@ def build_engine_cli(
         if calib_data is None:
             note = "no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better"
         heightmaps = calibration_set(calib_data, spec, calib_images, seed)
-    info = build_engine(onnx_path, engine_path, precision, mode, heightmaps, calib_images,
-                        cache if mode == "implicit" else None, dla_core, calib_note=note)
+    info = build_engine(
+        onnx_path,
+        engine_path,
+        precision,
+        mode,
+        heightmaps,
+        calib_images,
+        cache if mode == "implicit" else None,
+        dla_core,
+        calib_note=note,
+    )
     return engine_path, info
 
 
@@ -58,11 +71,17 @@ def describe_engine(engine_path: Path, info: EngineInfo) -> str:
     dla = f", DLA core {info.dla_core} + GPU fallback" if info.dla_core is not None else ""
     cal = ""
     if info.calibration.get("cache"):
-        how = "reused" if info.calibration.get("reused") else f"calibrated on {info.calibration.get('images')} heightmaps"
+        how = (
+            "reused"
+            if info.calibration.get("reused")
+            else f"calibrated on {info.calibration.get('images')} heightmaps"
+        )
         cal = f"; calibration cache {info.calibration['cache']} ({how})"
-    return (f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
-            f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
-            "it runs only there")
+    return (
+        f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
+        f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
+        "it runs only there"
+    )
 
 
 def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path, Path, int]:
@@ -74,14 +93,24 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
     int8_onnx = Path(int8_onnx)
     spec, info = read_spec(int8_onnx)
     if not str(info.get("precision", "")).startswith("int8"):
-        raise EdgeqError(f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is {info.get('precision', 'fp32')}")
+        raise EdgeqError(
+            f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is {info.get('precision', 'fp32')}"
+        )
     entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
     if entry is None:
-        raise EdgeqError(f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq calibrate")
+        raise EdgeqError(
+            f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq calibrate"
+        )
     twin = beside(int8_onnx, entry.float_model, "float twin")
     check_sha(twin, entry.float_sha256, int8_onnx.name, "float twin")
-    if isinstance(batch_opt, bool) or not isinstance(batch_opt, int) or not 1 <= batch_opt <= spec.num_rotations:
-        raise EdgeqError(f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {spec.num_rotations}")
+    if (
+        isinstance(batch_opt, bool)
+        or not isinstance(batch_opt, int)
+        or not 1 <= batch_opt <= spec.num_rotations
+    ):
+        raise EdgeqError(
+            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {spec.num_rotations}"
+        )
     # the name the trt-fp16 backend looks for beside its ONNX (TensorRTBackend._engine_for_onnx)
     return twin, twin.with_name(f"{twin.stem}.trt-fp16.engine"), batch_opt
 

@@ -20,9 +20,7 @@ class MissingDependency(EdgeqError):
 
     def __init__(self, library: str, extra: str, purpose: str = "") -> None:
         what = f" (needed for {purpose})" if purpose else ""
-        super().__init__(
-            f"{library} is not installed{what}; install it with: pip install 'edgeq[{extra}]'"
-        )
+        super().__init__(f"{library} is not installed{what}; install it with: pip install 'edgeq[{extra}]'")
         self.library = library
         self.extra = extra
 

@@ -176,7 +176,11 @@ class WriteError(EdgeqError, OSError):
 def _os_error(dest: Path, e: OSError) -> BaseException:
     """One line naming ``dest``; an OSError about another file (an input read while writing)
     is passed on unchanged."""
-    if e.filename is not None and TMP_MARK not in str(e.filename) and Path(str(e.filename)) not in (dest, dest.parent):
+    if (
+        e.filename is not None
+        and TMP_MARK not in str(e.filename)
+        and Path(str(e.filename)) not in (dest, dest.parent)
+    ):
         if not str(dest).startswith(str(e.filename)):  # not a folder above dest either
             return e
     return WriteError(f"cannot write '{dest}': {e.strerror or str(e) or type(e).__name__}")
@@ -254,8 +258,13 @@ def atomic_write_text(dest: PathLike, text: str) -> None:
 
 
 # -- reading back: regular files only, within a size bound ----------------------------------------
-_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
-          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
 
 
 def shown(value: Any, limit: int = 80) -> str:
@@ -268,11 +277,11 @@ def shown(value: Any, limit: int = 80) -> str:
         pass
     n = len(text)
     if n > 4 * limit:  # escape only what can be shown
-        text = text[: 2 * limit] + text[-2 * limit:]
+        text = text[: 2 * limit] + text[-2 * limit :]
     text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
     text = text.encode("utf-8", "backslashreplace").decode("utf-8")
     if len(text) > limit:
-        text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2):]} ({n:,} characters)"
+        text = f"{text[: limit // 2 - 2]}...{text[-(limit // 2 - 2) :]} ({n:,} characters)"
     return f"'{text}'"
 
 
@@ -282,12 +291,16 @@ def check_file_name(path: PathLike, what: str = "file") -> None:
     so the user learns that the name was refused, not the file."""
     text = os.fsdecode(path)
     if "\x00" in text:
-        raise EdgeqError(f"{what} {shown(text)}: a path with a NUL byte cannot name a file; give a plain path")
+        raise EdgeqError(
+            f"{what} {shown(text)}: a path with a NUL byte cannot name a file; give a plain path"
+        )
     try:
         text.encode("utf-8")
     except UnicodeEncodeError:
-        raise EdgeqError(f"{what} {shown(text)}: its name is not valid UTF-8, which the model libraries "
-                         "cannot open; rename the file (UTF-8 letters, digits, '-', '_', '.')") from None
+        raise EdgeqError(
+            f"{what} {shown(text)}: its name is not valid UTF-8, which the model libraries "
+            "cannot open; rename the file (UTF-8 letters, digits, '-', '_', '.')"
+        ) from None
 
 
 def open_regular(path: PathLike, where: Optional[str] = None) -> int:
@@ -347,7 +360,9 @@ def file_sha256(path: PathLike, max_bytes: Optional[int] = None) -> str:
     h = hashlib.sha256()
     with os.fdopen(fd, "rb") as f:
         if max_bytes is not None and os.fstat(f.fileno()).st_size > max_bytes:
-            raise EdgeqError(f"{shown(path)} is {os.fstat(f.fileno()).st_size:,} bytes; accepted: at most {max_bytes:,}")
+            raise EdgeqError(
+                f"{shown(path)} is {os.fstat(f.fileno()).st_size:,} bytes; accepted: at most {max_bytes:,}"
+            )
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
@@ -365,8 +380,10 @@ def scratch_parent(parent: Optional[PathLike] = None) -> Path:
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise WriteError(f"{SCRATCH_ENV}='{env}' cannot be used as the scratch folder: "
-                             f"{e.strerror or e}; give a writable folder") from None
+            raise WriteError(
+                f"{SCRATCH_ENV}='{env}' cannot be used as the scratch folder: "
+                f"{e.strerror or e}; give a writable folder"
+            ) from None
         if not folder.is_dir():
             raise WriteError(f"{SCRATCH_ENV}='{env}' is not a folder; give a writable folder")
         return folder

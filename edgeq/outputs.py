@@ -104,10 +104,14 @@ def check_outputs(
             if same_file(path, other) and what:
                 raise EdgeqError(f"{prefix}{option} would write over '{other}', {what}; choose another file")
             if same_file(path, other):
-                raise EdgeqError(f"{prefix}{option} '{path}' is the input '{other}'; edgeq never writes over a file it reads")
+                raise EdgeqError(
+                    f"{prefix}{option} '{path}' is the input '{other}'; edgeq never writes over a file it reads"
+                )
         for other_opt, other in seen:
             if same_file(path, other):
-                raise EdgeqError(f"{prefix}{option} '{path}' and {other_opt} '{other}' are the same file; give two paths")
+                raise EdgeqError(
+                    f"{prefix}{option} '{path}' and {other_opt} '{other}' are the same file; give two paths"
+                )
         seen.append((option, path))
     for option, (value, kind) in (outputs or {}).items():  # then each one's kind and folder
         if value is None:

@@ -80,7 +80,12 @@ class _Plain:
     """Plain progress lines for a log: start, at most one per ``every`` seconds, end."""
 
     def __init__(self, label: str, total: int, completed: int, every: float, stream: TextIO) -> None:
-        self.label, self.total, self.done, self.start_done = label.strip(), int(total), int(completed), int(completed)
+        self.label, self.total, self.done, self.start_done = (
+            label.strip(),
+            int(total),
+            int(completed),
+            int(completed),
+        )
         self.every, self.stream = every, stream
         self.t0 = time.monotonic()
         self.last_print = self.t0
@@ -120,8 +125,14 @@ class _Plain:
 class Bar:
     """``advance(n, text)`` moves it; a rich bar in a terminal, plain lines otherwise (see the module doc)."""
 
-    def __init__(self, label: str, total: int, enabled: bool = True, completed: int = 0,
-                 stream: Optional[TextIO] = None) -> None:
+    def __init__(
+        self,
+        label: str,
+        total: int,
+        enabled: bool = True,
+        completed: int = 0,
+        stream: Optional[TextIO] = None,
+    ) -> None:
         self._p: Optional[Any] = None
         self._plain: Optional[_Plain] = None
         if not enabled or not _state["enabled"]:
@@ -142,9 +153,16 @@ class Bar:
             )
         except ImportError:
             raise MissingDependency("rich", "tools", "progress bars; or give --no-progress") from None
-        self._p = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                           TimeRemainingColumn(), TextColumn("{task.description}"),
-                           console=Console(file=out), transient=False)
+        self._p = Progress(
+            TextColumn(label),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.description}"),
+            console=Console(file=out),
+            transient=False,
+        )
         self._task = self._p.add_task("", total=total, completed=completed)
         self._p.start()
 

@@ -45,7 +45,9 @@ KEYS_BEFORE: Dict[str, Dict[str, str]] = {
     "evaluate": {"model": "input"},
 }
 KEYS_AFTER: Dict[str, Dict[str, str]] = {
-    "calibrate": {"output": "path"}, "bench": {"json": "path", "plot": "path"}, "evaluate": {"json": "path"},
+    "calibrate": {"output": "path"},
+    "bench": {"json": "path", "plot": "path"},
+    "evaluate": {"json": "path"},
 }
 #: Fields a recipe spells as the command line does, where that is not the field's name.
 KEY_NAMES: Dict[str, Dict[str, str]] = {"calibrate": {"reduce_range": "weights-7bit"}}
@@ -112,8 +114,11 @@ def stage_fields(stage: str) -> Dict[str, Tuple[str, str, Any]]:
 def stage_schema(stage: str) -> Dict[str, str]:
     """Accepted keys of ``stage`` and their kinds, in order: the model, the stage's other inputs,
     its options' fields, the files it writes."""
-    return {**KEYS_BEFORE[stage], **{k: kind for k, (_, kind, _) in stage_fields(stage).items()},
-            **KEYS_AFTER.get(stage, {})}
+    return {
+        **KEYS_BEFORE[stage],
+        **{k: kind for k, (_, kind, _) in stage_fields(stage).items()},
+        **KEYS_AFTER.get(stage, {}),
+    }
 
 
 def schema() -> Dict[str, Dict[str, str]]:
@@ -125,8 +130,11 @@ def stage_options(stage: str, opts: Dict[str, Any], **extra: Any) -> Any:
     """The options object of ``stage`` from a stage's checked keys (lists as tuples; ``extra``:
     fields the recipe sets itself, e.g. bench's model), unchecked."""
     fields = stage_fields(stage)
-    kw = {name: (tuple(opts[k]) if kind == "list" and isinstance(opts[k], list) else opts[k])
-          for k, (name, kind, _) in fields.items() if k in opts}
+    kw = {
+        name: (tuple(opts[k]) if kind == "list" and isinstance(opts[k], list) else opts[k])
+        for k, (name, kind, _) in fields.items()
+        if k in opts
+    }
     return options_class(stage)(**kw, **extra)
 
 
@@ -159,8 +167,13 @@ class _LazySchema(dict):  # type: ignore[type-arg]
 SCHEMA: Dict[str, Dict[str, str]] = _LazySchema()
 TOP_LEVEL = {"model": "input", "summary": "path", **{s: "stage" for s in STAGES}}
 KIND_TEXT = {
-    "int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
-    "list": "a string or a list of strings", "path": "a file path", "input": "the path of an existing file",
+    "int": "an integer",
+    "float": "a number",
+    "bool": "true or false",
+    "str": "a string",
+    "list": "a string or a list of strings",
+    "path": "a file path",
+    "input": "the path of an existing file",
     "stage": "a mapping of options (or nothing, for the defaults)",
     "refine": "auto, adaptive, off or a number of rotations",
 }
@@ -192,7 +205,11 @@ def load_recipe(path: PathLike) -> Recipe:
     path = Path(path)
     raw = read_mapping(path, "recipe", TOP_LEVEL)
     base = path.parent
-    top = {k: check_value(path, k, raw[k], kind, base) for k, kind in TOP_LEVEL.items() if k in raw and kind != "stage"}
+    top = {
+        k: check_value(path, k, raw[k], kind, base)
+        for k, kind in TOP_LEVEL.items()
+        if k in raw and kind != "stage"
+    }
     stages: Dict[str, Dict[str, Any]] = {}
     for name in STAGES:
         if name not in raw:
@@ -202,7 +219,9 @@ def load_recipe(path: PathLike) -> Recipe:
             raise EdgeqError(f"{path}: '{name}' is {body!r}; expected {KIND_TEXT['stage']}")
         body = {str(k).replace("_", "-"): v for k, v in body.items()}
         check_keys(path, name + ".", body, SCHEMA[name])
-        stages[name] = {k: check_value(path, f"{name}.{k}", v, SCHEMA[name][k], base) for k, v in body.items()}
+        stages[name] = {
+            k: check_value(path, f"{name}.{k}", v, SCHEMA[name][k], base) for k, v in body.items()
+        }
     if not stages:
         raise EdgeqError(f"{path}: the recipe has no stage; give one or more of {', '.join(STAGES)}")
     ev = stages.get("evaluate", {})
@@ -234,10 +253,14 @@ def read_mapping(path: Path, kind: str, keys: Any) -> Dict[str, Any]:
     """A YAML file that must be a mapping of ``keys`` (a recipe, a study): read bounded
     (:func:`read_yaml`), its top-level keys checked; one EdgeqError naming the file otherwise."""
     if not path.is_file():
-        raise EdgeqError(f"{kind} '{path}' does not exist" if not path.exists() else f"{kind} '{path}' is not a file")
+        raise EdgeqError(
+            f"{kind} '{path}' does not exist" if not path.exists() else f"{kind} '{path}' is not a file"
+        )
     raw = read_yaml(path)
     if not isinstance(raw, dict):
-        raise EdgeqError(f"{path}: a {kind} is a YAML mapping with keys {', '.join(keys)}; got {type(raw).__name__}")
+        raise EdgeqError(
+            f"{path}: a {kind} is a YAML mapping with keys {', '.join(keys)}; got {type(raw).__name__}"
+        )
     raw = {str(k): v for k, v in raw.items()}
     check_keys(path, "", raw, keys)
     return raw
@@ -267,8 +290,9 @@ def read_yaml(path: Path) -> Any:
         _check_yaml_size(path, node)
         return loader.construct_document(node)
     except RecursionError:
-        raise EdgeqError(f"{path}: YAML nested too deeply to read; accepted: at most "
-                         f"{_yaml_limits()[0]} levels") from None
+        raise EdgeqError(
+            f"{path}: YAML nested too deeply to read; accepted: at most {_yaml_limits()[0]} levels"
+        ) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
@@ -299,25 +323,37 @@ def _check_yaml_size(path: Path, root: Any) -> None:
         if isinstance(node, yaml.ScalarNode):
             count[key], depth[key] = 1, 0
             continue
-        children = [c for pair in node.value for c in pair] if isinstance(node, yaml.MappingNode) else list(node.value)
+        children = (
+            [c for pair in node.value for c in pair]
+            if isinstance(node, yaml.MappingNode)
+            else list(node.value)
+        )
         if done:
             on_path.discard(key)
             count[key] = 1 + sum(count[id(c)] for c in children)
             depth[key] = 1 + max((depth[id(c)] for c in children), default=0)
             if depth[key] > max_depth:
-                raise EdgeqError(f"{path}: the YAML nests {depth[key]} levels deep; accepted: at most {max_depth}")
+                raise EdgeqError(
+                    f"{path}: the YAML nests {depth[key]} levels deep; accepted: at most {max_depth}"
+                )
             if count[key] > max_nodes:
-                raise EdgeqError(f"{path}: the YAML expands to more than {max_nodes:,} values (aliases included); "
-                                 f"accepted: at most {max_nodes:,}")
+                raise EdgeqError(
+                    f"{path}: the YAML expands to more than {max_nodes:,} values (aliases included); "
+                    f"accepted: at most {max_nodes:,}"
+                )
             continue
         if key in count:
             continue
         if key in on_path:  # a recursive alias (a node inside itself)
-            raise EdgeqError(f"{path}: the YAML refers to a value inside itself (a recursive alias); not accepted")
+            raise EdgeqError(
+                f"{path}: the YAML refers to a value inside itself (a recursive alias); not accepted"
+            )
         on_path.add(key)
         stack.append((node, True))
         if len(on_path) > max_depth + 1:
-            raise EdgeqError(f"{path}: the YAML nests more than {max_depth} levels deep; accepted: at most {max_depth}")
+            raise EdgeqError(
+                f"{path}: the YAML nests more than {max_depth} levels deep; accepted: at most {max_depth}"
+            )
         stack.extend((c, False) for c in children if id(c) not in count)
 
 
@@ -335,13 +371,17 @@ def _check_text(path: Path, key: str, text: str, is_path: bool) -> None:
     from .runtime.bounds import quote
 
     if "\x00" in text:
-        raise EdgeqError(f"{path}: '{key}' {quote(text)} holds a NUL byte; expected a plain "
-                         f"{'path' if is_path else 'string'}")
+        raise EdgeqError(
+            f"{path}: '{key}' {quote(text)} holds a NUL byte; expected a plain "
+            f"{'path' if is_path else 'string'}"
+        )
     if is_path:
         try:
             os.fsencode(text).decode("utf-8")
         except (UnicodeError, ValueError):
-            raise EdgeqError(f"{path}: '{key}' {quote(text)} is not a UTF-8 file name; rename the file") from None
+            raise EdgeqError(
+                f"{path}: '{key}' {quote(text)} is not a UTF-8 file name; rename the file"
+            ) from None
 
 
 def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
@@ -355,13 +395,16 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
         or (isinstance(value, list) and bool(value) and all(isinstance(v, str) and v.strip() for v in value)),
         "path": isinstance(value, str) and value.strip() != "",
         "input": isinstance(value, str) and value.strip() != "",
-        "refine": (isinstance(value, str) and value.strip() != "") or (isinstance(value, int) and not isinstance(value, bool)),
+        "refine": (isinstance(value, str) and value.strip() != "")
+        or (isinstance(value, int) and not isinstance(value, bool)),
     }[kind]
     if not ok:
         from .runtime.bounds import quote
 
-        raise EdgeqError(f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {KIND_TEXT[kind]}")
-    for text in ([value] if isinstance(value, str) else value if isinstance(value, list) else []):
+        raise EdgeqError(
+            f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {KIND_TEXT[kind]}"
+        )
+    for text in [value] if isinstance(value, str) else value if isinstance(value, list) else []:
         _check_text(path, key, text, kind in ("path", "input") or kind == "list")
     if kind in ("path", "input"):
         return Path(os.path.normpath(base / Path(value).expanduser()))
@@ -391,15 +434,24 @@ def _check_flow(recipe: Recipe) -> None:
             _exists(recipe, f"{name}.model", opts["model"], made)
             reads.append((f"{name}.model", opts["model"]))
         elif not (name == "bench" and "arch" in opts) and recipe.model is None and not made:
-            raise EdgeqError(f"{recipe.path}: '{name}' has no model; give '{name}.model' or a top-level 'model'")
+            raise EdgeqError(
+                f"{recipe.path}: '{name}' has no model; give '{name}.model' or a top-level 'model'"
+            )
         if name in ("export", "calibrate"):
             made.append(_artifact_path(recipe, name))
     _check_outputs(recipe, reads, made)
 
 
 #: what each written key must be: its artifact's suffix, or a folder
-OUTPUT_KINDS = {"summary": ".json", "export.output": ".onnx", "calibrate.output": ".onnx", "bench.json": ".json",
-                "bench.plot": ".png", "bench.cache": "folder", "evaluate.json": ".json"}
+OUTPUT_KINDS = {
+    "summary": ".json",
+    "export.output": ".onnx",
+    "calibrate.output": ".onnx",
+    "bench.json": ".json",
+    "bench.plot": ".png",
+    "bench.cache": "folder",
+    "evaluate.json": ".json",
+}
 
 
 def _check_outputs(recipe: Recipe, reads: List[Tuple[str, Path]], made: List[Path]) -> None:
@@ -428,7 +480,9 @@ def _exists(recipe: Recipe, key: str, p: Path, made: List[Path], folder: bool = 
     if any(p.resolve() == m.resolve() for m in made):
         return
     if not p.exists():
-        raise EdgeqError(f"{recipe.path}: '{key}' names '{p}', which does not exist (paths are relative to the recipe)")
+        raise EdgeqError(
+            f"{recipe.path}: '{key}' names '{p}', which does not exist (paths are relative to the recipe)"
+        )
     if folder != p.is_dir():
         raise EdgeqError(f"{recipe.path}: '{key}' names '{p}'; expected {'a folder' if folder else 'a file'}")
 
@@ -461,7 +515,9 @@ def _stage_model(recipe: Recipe, stage: str, made: List[Path]) -> Path:
     if made:
         return made[-1]
     if recipe.model is None:
-        raise EdgeqError(f"{recipe.path}: '{stage}' has no model; give '{stage}.model' or a top-level 'model'")
+        raise EdgeqError(
+            f"{recipe.path}: '{stage}' has no model; give '{stage}.model' or a top-level 'model'"
+        )
     return recipe.model
 
 
@@ -479,17 +535,27 @@ class StageChecks:
     bench_backends: Optional[Callable[[List[str]], None]] = None
 
 
-def run_recipe(path: PathLike, echo: Echo = print, progress: bool = True,
-               checks: Optional[StageChecks] = None) -> Dict[str, Any]:
+def run_recipe(
+    path: PathLike, echo: Echo = print, progress: bool = True, checks: Optional[StageChecks] = None
+) -> Dict[str, Any]:
     """Run the recipe at ``path``: its stages in order, each printed through ``echo``; returns
     the summary written (atomically) to the recipe's ``summary`` file."""
     recipe = load_recipe(path)
     checks = checks or StageChecks()
     made: List[Path] = []
     results: List[StageResult] = []
-    runners = {"export": _run_export, "calibrate": _run_calibrate, "bench": _run_bench, "evaluate": _run_evaluate}
+    runners = {
+        "export": _run_export,
+        "calibrate": _run_calibrate,
+        "bench": _run_bench,
+        "evaluate": _run_evaluate,
+    }
     for name, opts in recipe.stages.items():
-        model = None if name == "bench" and "arch" in opts and "model" not in opts else _stage_model(recipe, name, made)
+        model = (
+            None
+            if name == "bench" and "arch" in opts and "model" not in opts
+            else _stage_model(recipe, name, made)
+        )
         echo(f"== {name}" + (f" {model}" if model is not None else f" --arch {opts['arch']}"))
         start = time.perf_counter()
         text, result, artifact = runners[name](opts, model, progress, checks)
@@ -528,8 +594,9 @@ def _run_calibrate(opts: Dict[str, Any], model: Path, progress: bool, checks: St
 
     options = stage_options("calibrate", opts)
     data = checks.calibrate_data(model, None if opts.get("data") is None else str(opts["data"]), options)
-    text, result, artifact, _failed = run_calibrate(model, data, options, opts.get("output"),
-                                                    progress=progress and enabled())
+    text, result, artifact, _failed = run_calibrate(
+        model, data, options, opts.get("output"), progress=progress and enabled()
+    )
     return text, result, artifact
 
 
@@ -560,8 +627,11 @@ def _run_evaluate(opts: Dict[str, Any], model: Path, progress: bool, checks: Sta
     from .sim.evaluate import evaluate
 
     scen = opts.get("scenarios")
-    options = stage_options("evaluate", {k: v for k, v in opts.items() if k != "scenarios"},
-                            scenarios=scen[0] if scen is not None and len(scen) == 1 else scen)
+    options = stage_options(
+        "evaluate",
+        {k: v for k, v in opts.items() if k != "scenarios"},
+        scenarios=scen[0] if scen is not None and len(scen) == 1 else scen,
+    )
     report = evaluate(str(model), options, progress=progress and enabled())
     text, result = evaluate_text(report, options.backend), report.to_dict()
     if opts.get("json") is not None:

@@ -33,9 +33,16 @@ def ranges_key(model: Path, calib: Tuple[Any, Sequence[int]], options: Any) -> s
     except ImportError:  # pragma: no cover - calibrate needs it
         ort = "?"
     source, indices = calib
-    facts = {"model": file_sha256(model), "method": options.method, "activations": options.act_type,
-             "data": getattr(source, "description", type(source).__name__), "indices": [int(i) for i in indices],
-             "onnxruntime": ort, "rotations": getattr(options, "calib_rotations", None), "format": 2}
+    facts = {
+        "model": file_sha256(model),
+        "method": options.method,
+        "activations": options.act_type,
+        "data": getattr(source, "description", type(source).__name__),
+        "indices": [int(i) for i in indices],
+        "onnxruntime": ort,
+        "rotations": getattr(options, "calib_rotations", None),
+        "format": 2,
+    }
     return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -26,7 +26,9 @@ from edgeq.runtime.spec import ModelSpec
 
 
 # -- realistic heightmaps: the library's synthetic tabletops plus 0.5 mm sensor noise -------------
-def tabletop_scene(spec: ModelSpec, rng: np.random.Generator, max_blocks: int = 12) -> Tuple[np.ndarray, np.ndarray]:
+def tabletop_scene(
+    spec: ModelSpec, rng: np.random.Generator, max_blocks: int = 12
+) -> Tuple[np.ndarray, np.ndarray]:
     """One (color uint8 (H,W,3), depth float32 (H,W)) heightmap of a random block scene.
 
     The scene is :func:`edgeq.data.synth.render_scene` (the simulator's blocks and colours); the
@@ -79,8 +81,15 @@ def export_onnx(model: nn.Module, spec: ModelSpec, path: Path, info: Dict[str, A
     x = torch.zeros(spec.num_rotations, 4, spec.input_size, spec.input_size)
     with warnings.catch_warnings():  # the TorchScript exporter announces its deprecation
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(model, (x,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-                          opset_version=17, dynamo=False)
+        torch.onnx.export(
+            model,
+            (x,),
+            str(path),
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            opset_version=17,
+            dynamo=False,
+        )
     proto = onnx.load(str(path))
     meta = {"precision": "fp32", "input_name": INPUT_NAME, "output_name": OUTPUT_NAME}
     meta.update(info or {})
@@ -91,7 +100,9 @@ def export_onnx(model: nn.Module, spec: ModelSpec, path: Path, info: Dict[str, A
     return path
 
 
-def quantize_qdq(fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[Tuple[np.ndarray, np.ndarray]]) -> Path:
+def quantize_qdq(
+    fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[Tuple[np.ndarray, np.ndarray]]
+) -> Path:
     """A QDQ INT8 copy of ``fp32_path`` calibrated on ``scenes`` (ONNX Runtime's quantizer)."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
@@ -107,8 +118,15 @@ def quantize_qdq(fp32_path: Path, out_path: Path, spec: ModelSpec, scenes: List[
         def get_next(self):  # type: ignore[no-untyped-def]
             return next(self.it, None)
 
-    quantize_static(str(fp32_path), str(out_path), Reader(), quant_format=QuantFormat.QDQ,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True)
+    quantize_static(
+        str(fp32_path),
+        str(out_path),
+        Reader(),
+        quant_format=QuantFormat.QDQ,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        per_channel=True,
+    )
     proto = onnx.load(str(out_path))
     for e in proto.metadata_props:
         if e.key == "edgeq.info":

@@ -61,7 +61,9 @@ def _add_graph(dest: Path, props: Sequence[Any], two_inputs: bool = False) -> Pa
         graph = helper.make_graph([helper.make_node("Add", ["heightmaps", "b"], ["q"])], "add", [x, b], [y])
     else:
         one = helper.make_tensor("one", TensorProto.FLOAT, [1], [1.0])
-        graph = helper.make_graph([helper.make_node("Add", ["heightmaps", "one"], ["q"])], "add", [x], [y], [one])
+        graph = helper.make_graph(
+            [helper.make_node("Add", ["heightmaps", "one"], ["q"])], "add", [x], [y], [one]
+        )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     for p in props:
         e = model.metadata_props.add()
@@ -110,7 +112,9 @@ def _fuzzed_checkpoints(ckpt: Path, folder: Path) -> List[str]:
         (folder / f"flipped{i}.pt").write_bytes(bytes(b))
         names.append(f"flipped{i}.pt")
     small = folder / "small.pt"
-    torch.save({"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-80-3l", "spec": {"x": [1, 2, 3]}}, small)
+    torch.save(
+        {"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-80-3l", "spec": {"x": [1, 2, 3]}}, small
+    )
     zraw = small.read_bytes()
     start = zraw.find(b"data.pkl") + 8
     for i in range(6):  # garble bytes inside the pickle stream: IndexError, KeyError, UnpicklingError ...
@@ -228,8 +232,14 @@ def _hostile_files(m: Path, d: Path) -> None:
     # weights in external data, sealed over graph + data; then scaled x50 (and moved out of the folder)
     ext = d / "ext"
     ext.mkdir()
-    onnx.save_model(onnx.load(str(m)), str(ext / "e.onnx"), save_as_external_data=True,
-                    all_tensors_to_one_file=True, location="e.data", size_threshold=0)
+    onnx.save_model(
+        onnx.load(str(m)),
+        str(ext / "e.onnx"),
+        save_as_external_data=True,
+        all_tensors_to_one_file=True,
+        location="e.data",
+        size_threshold=0,
+    )
     sealed = onnx.load(str(ext / "e.onnx"), load_external_data=False)
     digest.seal(sealed, ext)
     onnx.save(sealed, str(ext / "e.onnx"))
@@ -256,19 +266,31 @@ def _hostile_files(m: Path, d: Path) -> None:
                 kv.value = "../ext/e.data"
     onnx.save(p, str(escape / "e.onnx"))
     # engine sidecars: nesting, size, encoding (no TensorRT needed to read them)
-    for name, data in (("deep", b"[" * 100000 + b"]" * 100000), ("huge", b'{"x": "' + b"y" * (3 << 20) + b'"}'),
-                       ("latin", b'{"format": "\xff\xfe"}')):
+    for name, data in (
+        ("deep", b"[" * 100000 + b"]" * 100000),
+        ("huge", b'{"x": "' + b"y" * (3 << 20) + b'"}'),
+        ("latin", b'{"format": "\xff\xfe"}'),
+    ):
         (d / f"{name}.engine").write_bytes(b"engine")
         (d / f"{name}.engine.json").write_bytes(data)
     # heightmaps the runtime refuses: millimetres, the wrong size; a corrupt policy-state file
     color = np.zeros((224, 224, 3), np.uint8)
-    for name, depth in (("mm", np.full((224, 224), 120.0, np.float32)), ("small", np.zeros((100, 100), np.float32))):
+    for name, depth in (
+        ("mm", np.full((224, 224), 120.0, np.float32)),
+        ("small", np.zeros((100, 100), np.float32)),
+    ):
         (d / f"hm-{name}").mkdir()
         for i in range(3):
-            np.savez(d / f"hm-{name}" / f"{i}.npz", color=color[: depth.shape[0], : depth.shape[1]], depth=depth)
+            np.savez(
+                d / f"hm-{name}" / f"{i}.npz", color=color[: depth.shape[0], : depth.shape[1]], depth=depth
+            )
     (d / "states-broken.npz").write_bytes(b"PK\x03\x04 not really a zip")
-    np.savez(d / "states-mm.npz", colors=np.zeros((4, 224, 224, 3), np.uint8), depths=np.full((4, 224, 224), 55.0, np.float32),
-             meta=np.asarray(json.dumps({"model": "m.onnx", "seed": 0, "count": 4, "scenes": "random"})))
+    np.savez(
+        d / "states-mm.npz",
+        colors=np.zeros((4, 224, 224, 3), np.uint8),
+        depths=np.full((4, 224, 224), 55.0, np.float32),
+        meta=np.asarray(json.dumps({"model": "m.onnx", "seed": 0, "count": 4, "scenes": "random"})),
+    )
 
 
 def _hashes(folder: Path) -> Dict[str, str]:
@@ -303,23 +325,52 @@ CLI_CASES = [
     Case("export-over-its-checkpoint", ["export", "c.onnx", "-o", "c.onnx"], 2, ("is the input", "c.onnx")),
     Case("calibrate-over-its-model", ["calibrate", "m.onnx", "-o", "m.onnx"], 2, ("is the input",)),
     # ... nor through a symlink or a hard link
-    Case("json-symlink-to-model", ["compare", "m.onnx", "m.int8.onnx", "--json", "link.json"], 2, ("is the input",)),
-    Case("json-hardlink-to-model", ["compare", "m.onnx", "m.int8.onnx", "--json", "hard.json"], 2, ("is the input",)),
+    Case(
+        "json-symlink-to-model",
+        ["compare", "m.onnx", "m.int8.onnx", "--json", "link.json"],
+        2,
+        ("is the input",),
+    ),
+    Case(
+        "json-hardlink-to-model",
+        ["compare", "m.onnx", "m.int8.onnx", "--json", "hard.json"],
+        2,
+        ("is the input",),
+    ),
     Case("bench-json-symlink", BENCH + ["m.onnx", "--json", "link.json"], 2, ("is the input",)),
-    Case("two-outputs-one-file", BENCH + ["m.onnx", "--json", "x.json", "--plot", "x.json"], 2, ("same file",)),
+    Case(
+        "two-outputs-one-file", BENCH + ["m.onnx", "--json", "x.json", "--plot", "x.json"], 2, ("same file",)
+    ),
     # suffixes
     Case("init-over-onnx", ["init", "-o", "m.onnx"], 2, ("-o", "must end in .pt")),
     Case("bench-plot-not-png", BENCH + ["m.onnx", "--plot", "p.jpg"], 2, ("must end in .png",)),
-    Case("compare-json-not-json", ["compare", "m.onnx", "m.int8.onnx", "--json", "r.txt"], 2, ("must end in .json",)),
+    Case(
+        "compare-json-not-json",
+        ["compare", "m.onnx", "m.int8.onnx", "--json", "r.txt"],
+        2,
+        ("must end in .json",),
+    ),
     Case("export-not-onnx", ["export", "c.pt", "-o", "x.pt"], 2, ("must end in .onnx",)),
     Case("calibrate-not-onnx", ["calibrate", "m.onnx", "-o", "q.engine"], 2, ("must end in .onnx",)),
     Case("train-plot-not-png", ["train-plot", ".", "-o", "m.onnx"], 2, ("must end in .png",)),
     Case("build-engine-not-engine", ["build-engine", "m.onnx", "-o", "e.onnx"], 2, ("must end in .engine",)),
     Case("qat-not-onnx", ["qat", "c.pt", "-o", "q.pt"], 2, ("must end in .onnx",)),
     # output paths the OS refuses: all before any work
-    Case("output-under-a-file", ["compare", "m.onnx", "m.int8.onnx", "--json", "m.onnx/r.json"], 2, ("which is a file",)),
-    Case("output-is-a-folder", ["compare", "m.onnx", "m.int8.onnx", "--json", "dir.json"], 2, ("is a folder",)),
-    Case("output-in-proc", BENCH + ["m.onnx", "--json", "/proc/edgeq.json"], 2, ("cannot write in folder", "/proc")),
+    Case(
+        "output-under-a-file",
+        ["compare", "m.onnx", "m.int8.onnx", "--json", "m.onnx/r.json"],
+        2,
+        ("which is a file",),
+    ),
+    Case(
+        "output-is-a-folder", ["compare", "m.onnx", "m.int8.onnx", "--json", "dir.json"], 2, ("is a folder",)
+    ),
+    Case(
+        "output-in-proc",
+        BENCH + ["m.onnx", "--json", "/proc/edgeq.json"],
+        2,
+        ("cannot write in folder", "/proc"),
+    ),
     Case("export-in-proc", ["export", "c.pt", "-o", "/proc/x.onnx"], 2, ("cannot write in folder",)),
     Case("folder-output-is-file", ["data", "synth", "--images", "1", "-o", "m.onnx"], 2, ("is a file",)),
     Case("bench-cache-is-file", BENCH + ["m.onnx", "--cache", "m.int8.onnx"], 2, ("--cache", "is a file")),
@@ -337,40 +388,97 @@ CLI_CASES = [
     Case("zero-std", ["calibrate", "zero-std.onnx", "-o", "q.onnx"], 2, ("color_std",)),
     Case("info-is-a-list", BENCH + ["info-list.onnx"], 2, ("edgeq.info", "list")),
     # graphs that do not match their spec are refused at load
-    Case("add-graph-auto", ["evaluate", "add.onnx", "--random", "1", "-b", "auto"], 2, ("does not match its spec",)),
-    Case("add-graph-openvino", BENCH[:2] + ["openvino"] + BENCH[3:] + ["add.onnx"], 2, ("does not match its spec",)),
+    Case(
+        "add-graph-auto",
+        ["evaluate", "add.onnx", "--random", "1", "-b", "auto"],
+        2,
+        ("does not match its spec",),
+    ),
+    Case(
+        "add-graph-openvino",
+        BENCH[:2] + ["openvino"] + BENCH[3:] + ["add.onnx"],
+        2,
+        ("does not match its spec",),
+    ),
     Case("add-graph-two-inputs", ["evaluate", "add2.onnx", "--random", "1"], 2, ("2 input(s)",)),
     Case("add-graph-calibrate", ["calibrate", "add.onnx", "-o", "q.onnx"], 2, ("does not match its spec",)),
-    Case("spec-160-on-80", ["compare", "claims-80.onnx", "claims-80.onnx"], 2, ("does not match its spec", "input_size 80")),
+    Case(
+        "spec-160-on-80",
+        ["compare", "claims-80.onnx", "claims-80.onnx"],
+        2,
+        ("does not match its spec", "input_size 80"),
+    ),
     Case("dynamic-dims-probe", BENCH + ["dyn-claims-80.onnx"], 2, ("probe run",)),
     Case("dynamic-dims-calibrate", ["calibrate", "dyn-claims-80.onnx", "-o", "q.onnx"], 2, ("probe run",)),
     # corrupt files: one line each, whatever torch's unpickler raised
-    *[Case(f"checkpoint-{n}", ["export", n, "-o", "x.onnx"], 2, (f"'{n}'",))
-      for n in ("random.pt", "truncated.pt", "flipped0.pt", "flipped1.pt", "flipped2.pt",
-                "pickle0.pt", "pickle1.pt", "pickle2.pt", "pickle3.pt", "pickle4.pt", "pickle5.pt")],
+    *[
+        Case(f"checkpoint-{n}", ["export", n, "-o", "x.onnx"], 2, (f"'{n}'",))
+        for n in (
+            "random.pt",
+            "truncated.pt",
+            "flipped0.pt",
+            "flipped1.pt",
+            "flipped2.pt",
+            "pickle0.pt",
+            "pickle1.pt",
+            "pickle2.pt",
+            "pickle3.pt",
+            "pickle4.pt",
+            "pickle5.pt",
+        )
+    ],
     Case("checkpoint-tampered", ["export", "tampered.pt", "-o", "x.onnx"], 2, ("is corrupted",)),
     Case("onnx-flipped-byte", BENCH + ["sealed-flipped.onnx"], 2, ("is corrupted",)),
-    Case("spec-vs-arch", ["export", "spec-vs-arch.pt", "-o", "x.onnx"], 2, ("does not match architecture", "input_size 160")),
+    Case(
+        "spec-vs-arch",
+        ["export", "spec-vs-arch.pt", "-o", "x.onnx"],
+        2,
+        ("does not match architecture", "input_size 160"),
+    ),
     Case("onnx-as-checkpoint", ["export", "m.onnx", "-o", "x.onnx"], 2, ("not a readable checkpoint",)),
     # numbers out of range, before any work
-    Case("calibrate-negative-seed", ["calibrate", "m.onnx", "-o", "q.onnx", "--seed", "-1"], 2, ("--seed -1",)),
+    Case(
+        "calibrate-negative-seed", ["calibrate", "m.onnx", "-o", "q.onnx", "--seed", "-1"], 2, ("--seed -1",)
+    ),
     Case("bench-negative-seed", BENCH + ["m.onnx", "--seed", "-1"], 2, ("--seed -1",)),
     Case("compare-negative-seed", ["compare", "m.onnx", "m.int8.onnx", "--seed", "-1"], 2, ("--seed -1",)),
     Case("init-negative-seed", ["init", "-o", "n.pt", "--seed", "-1"], 2, ("--seed -1",)),
     Case("seed-too-big", ["init", "-o", "n.pt", "--seed", str(2**40)], 2, ("--seed",)),
     Case("opset-99", ["export", "c.pt", "-o", "x.onnx", "--opset", "99"], 2, ("opset 99", "13 .. 20")),
     Case("opset-5", ["export", "c.pt", "-o", "x.onnx", "--opset", "5"], 2, ("opset 5",)),
-    Case("images-huge-calibrate", ["calibrate", "m.onnx", "-o", "q.onnx", "--images", "100000000000"], 2, ("--images",)),
-    Case("images-huge-compare", ["compare", "m.onnx", "m.int8.onnx", "--images", "100000000000"], 2, ("--images",)),
+    Case(
+        "images-huge-calibrate",
+        ["calibrate", "m.onnx", "-o", "q.onnx", "--images", "100000000000"],
+        2,
+        ("--images",),
+    ),
+    Case(
+        "images-huge-compare",
+        ["compare", "m.onnx", "m.int8.onnx", "--images", "100000000000"],
+        2,
+        ("--images",),
+    ),
     Case("bench-zero-steps", BENCH[:-4] + ["--steps", "0", "m.onnx"], 2, ("--steps 0",)),
     Case("evaluate-zero-runs", ["evaluate", "m.onnx", "--runs", "0"], 2, ("runs must be an integer >= 1",)),
     Case("synth-zero", ["data", "synth", "--images", "0", "-o", "synth"], 2, ("--images 0",)),
     # -- issue 27: bounds on every number, before any work -------------------------------------
-    Case("bench-threads-huge", ["bench", "m.onnx"] + BENCH[1:] + ["--threads", "100000"], 2, ("threads 100000", "1 .. 256")),
+    Case(
+        "bench-threads-huge",
+        ["bench", "m.onnx"] + BENCH[1:] + ["--threads", "100000"],
+        2,
+        ("threads 100000", "1 .. 256"),
+    ),
     Case("bench-threads-257", ["bench", "m.onnx"] + BENCH[1:] + ["--threads", "257"], 2, ("threads 257",)),
     Case("evaluate-runs-huge", ["evaluate", "m.onnx", "--runs", "1000000000"], 2, ("runs", "<= 10,000")),
-    Case("evaluate-random-huge", ["evaluate", "m.onnx", "--random", "1000000000"], 2, ("random", "<= 100,000")),
-    Case("evaluate-max-actions-huge", ["evaluate", "m.onnx", "--random", "1", "--max-actions", "1000000000"], 2, ("max_actions",)),
+    Case(
+        "evaluate-random-huge", ["evaluate", "m.onnx", "--random", "1000000000"], 2, ("random", "<= 100,000")
+    ),
+    Case(
+        "evaluate-max-actions-huge",
+        ["evaluate", "m.onnx", "--random", "1", "--max-actions", "1000000000"],
+        2,
+        ("max_actions",),
+    ),
     # -- parsers: YAML recipes (alias expansion, nesting, size, encoding) ------------------------
     Case("recipe-billion-laughs", ["run", "laughs.yaml"], 2, ("laughs.yaml", "100,000 values")),
     Case("recipe-laughs-6", ["run", "laughs6.yaml"], 2, ("laughs6.yaml", "100,000 values")),
@@ -380,34 +488,123 @@ CLI_CASES = [
     Case("recipe-binary", ["run", "binary.yaml"], 2, ("binary.yaml", "not a text file")),
     Case("recipe-too-big", ["run", "big.yaml"], 2, ("big.yaml", "at most 1,048,576")),
     # -- parsers: JSON in ONNX metadata and in engine sidecars -----------------------------------
-    Case("metadata-deep-info", ["bench", "deep-info.onnx"] + BENCH[1:], 2, ("deep-info.onnx", "edgeq.info", "deeper than 32")),
-    Case("metadata-deep-spec", ["compare", "deep-spec.onnx", "m.onnx"], 2, ("deep-spec.onnx", "edgeq.spec", "deeper than 32")),
-    Case("metadata-huge-info", ["bench", "huge-info.onnx"] + BENCH[1:], 2, ("huge-info.onnx", "at most 1,048,576")),
+    Case(
+        "metadata-deep-info",
+        ["bench", "deep-info.onnx"] + BENCH[1:],
+        2,
+        ("deep-info.onnx", "edgeq.info", "deeper than 32"),
+    ),
+    Case(
+        "metadata-deep-spec",
+        ["compare", "deep-spec.onnx", "m.onnx"],
+        2,
+        ("deep-spec.onnx", "edgeq.spec", "deeper than 32"),
+    ),
+    Case(
+        "metadata-huge-info",
+        ["bench", "huge-info.onnx"] + BENCH[1:],
+        2,
+        ("huge-info.onnx", "at most 1,048,576"),
+    ),
     Case("metadata-not-utf8", ["bench", "latin.onnx"] + BENCH[1:], 2, ("latin.onnx", "not UTF-8")),
-    Case("metadata-not-utf8-calibrate", ["calibrate", "latin.onnx", "-o", "q.onnx"], 2, ("latin.onnx", "not UTF-8")),
+    Case(
+        "metadata-not-utf8-calibrate",
+        ["calibrate", "latin.onnx", "-o", "q.onnx"],
+        2,
+        ("latin.onnx", "not UTF-8"),
+    ),
     # -- recipes use the commands' output guard, for the whole recipe, before the first stage ----
-    Case("recipe-summary-is-export", ["run", "r-summary-is-export.yaml"], 2, ("'summary'", "'export.output'", "same file")),
-    Case("recipe-bench-json-is-export", ["run", "r-bench-json-is-export.yaml"], 2, ("'bench.json'", "'export.output'", "same file")),
-    Case("recipe-evaluate-json-is-calibrate", ["run", "r-evaluate-json-is-calibrate.yaml"], 2, ("'evaluate.json'", "same file")),
-    Case("recipe-summary-is-link", ["run", "r-summary-is-link.yaml"], 2, ("'summary'", "would write over", "m.onnx")),
-    Case("recipe-summary-is-hardlink", ["run", "r-summary-is-hardlink.yaml"], 2, ("'summary'", "would write over", "m.onnx")),
-    Case("recipe-plot-is-calibrate-default", ["run", "r-plot-is-calibrate-default.yaml"], 2, ("'bench.plot'", "'calibrate.output'")),
-    Case("recipe-export-default-is-summary", ["run", "r-export-default-is-summary.yaml"], 2, ("'export.output'", "'summary'", "same file")),
-    Case("recipe-summary-not-json", ["run", "r-summary-not-json.yaml"], 2, ("'summary'", "must end in .json")),
+    Case(
+        "recipe-summary-is-export",
+        ["run", "r-summary-is-export.yaml"],
+        2,
+        ("'summary'", "'export.output'", "same file"),
+    ),
+    Case(
+        "recipe-bench-json-is-export",
+        ["run", "r-bench-json-is-export.yaml"],
+        2,
+        ("'bench.json'", "'export.output'", "same file"),
+    ),
+    Case(
+        "recipe-evaluate-json-is-calibrate",
+        ["run", "r-evaluate-json-is-calibrate.yaml"],
+        2,
+        ("'evaluate.json'", "same file"),
+    ),
+    Case(
+        "recipe-summary-is-link",
+        ["run", "r-summary-is-link.yaml"],
+        2,
+        ("'summary'", "would write over", "m.onnx"),
+    ),
+    Case(
+        "recipe-summary-is-hardlink",
+        ["run", "r-summary-is-hardlink.yaml"],
+        2,
+        ("'summary'", "would write over", "m.onnx"),
+    ),
+    Case(
+        "recipe-plot-is-calibrate-default",
+        ["run", "r-plot-is-calibrate-default.yaml"],
+        2,
+        ("'bench.plot'", "'calibrate.output'"),
+    ),
+    Case(
+        "recipe-export-default-is-summary",
+        ["run", "r-export-default-is-summary.yaml"],
+        2,
+        ("'export.output'", "'summary'", "same file"),
+    ),
+    Case(
+        "recipe-summary-not-json", ["run", "r-summary-not-json.yaml"], 2, ("'summary'", "must end in .json")
+    ),
     # -- weights verified wherever they live ------------------------------------------------------
     Case("external-data-scaled", ["bench", "ext-scaled/e.onnx"] + BENCH[1:], 2, ("e.onnx", "is corrupted")),
-    Case("external-data-graph-only-digest", ["bench", "ext-graph-sealed/e.onnx"] + BENCH[1:], 2, ("is corrupted",)),
+    Case(
+        "external-data-graph-only-digest",
+        ["bench", "ext-graph-sealed/e.onnx"] + BENCH[1:],
+        2,
+        ("is corrupted",),
+    ),
     Case("external-data-outside-folder", ["bench", "ext-escape/e.onnx"] + BENCH[1:], 2, ("e.onnx",)),
     # -- calibration data checked like run-time data, before any work ----------------------------
-    Case("calibrate-mm-heightmaps", ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "hm-mm", "--images", "2", "--heldout", "1"], 2,
-         ("depth max 120", "metres, not millimetres")),
-    Case("compare-mm-heightmaps", ["compare", "m.onnx", "m.int8.onnx", "--data", "hm-mm", "--images", "2"], 2, ("depth max 120",)),
-    Case("calibrate-small-heightmaps", ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "hm-small", "--images", "2", "--heldout", "1"], 2,
-         ("100x100", "224x224")),
-    Case("compare-small-heightmaps", ["compare", "m.onnx", "m.int8.onnx", "--data", "hm-small", "--images", "2"], 2, ("100x100",)),
-    Case("calibrate-broken-states", ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "states-broken.npz", "--images", "2"], 2,
-         ("states-broken.npz", "not readable")),
-    Case("compare-mm-states", ["compare", "m.onnx", "m.int8.onnx", "--data", "states-mm.npz", "--images", "2"], 2, ("depth max 55",)),
+    Case(
+        "calibrate-mm-heightmaps",
+        ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "hm-mm", "--images", "2", "--heldout", "1"],
+        2,
+        ("depth max 120", "metres, not millimetres"),
+    ),
+    Case(
+        "compare-mm-heightmaps",
+        ["compare", "m.onnx", "m.int8.onnx", "--data", "hm-mm", "--images", "2"],
+        2,
+        ("depth max 120",),
+    ),
+    Case(
+        "calibrate-small-heightmaps",
+        ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "hm-small", "--images", "2", "--heldout", "1"],
+        2,
+        ("100x100", "224x224"),
+    ),
+    Case(
+        "compare-small-heightmaps",
+        ["compare", "m.onnx", "m.int8.onnx", "--data", "hm-small", "--images", "2"],
+        2,
+        ("100x100",),
+    ),
+    Case(
+        "calibrate-broken-states",
+        ["calibrate", "m.onnx", "-o", "q.onnx", "--data", "states-broken.npz", "--images", "2"],
+        2,
+        ("states-broken.npz", "not readable"),
+    ),
+    Case(
+        "compare-mm-states",
+        ["compare", "m.onnx", "m.int8.onnx", "--data", "states-mm.npz", "--images", "2"],
+        2,
+        ("depth max 55",),
+    ),
     Case("external-data-valid", ["bench", "ext/e.onnx"] + BENCH[1:], 0),
     # valid input still works, and writes only what it was asked to
     Case("bench-valid", BENCH + ["m.onnx", "--json", "out/b.json"], 0, (), ("out/b.json", "out")),
@@ -415,7 +612,14 @@ CLI_CASES = [
     Case("info-checkpoint", ["info", "c.pt"], 0),
 ]
 if not ROOT:  # root writes in a chmod-555 folder anyway; the guard agrees with the kernel
-    CLI_CASES.append(Case("read-only-folder", ["compare", "m.onnx", "m.int8.onnx", "--json", "ro/r.json"], 2, ("cannot write",)))
+    CLI_CASES.append(
+        Case(
+            "read-only-folder",
+            ["compare", "m.onnx", "m.int8.onnx", "--json", "ro/r.json"],
+            2,
+            ("cannot write",),
+        )
+    )
 
 
 @pytest.mark.parametrize("case", CLI_CASES, ids=[c.id for c in CLI_CASES])
@@ -522,7 +726,12 @@ API_CASES = [
     Case("threads-negative", lambda d: _rt(d, threads=-1), 2, ("threads -1",)),
     Case("unknown-option", lambda d: _rt(d, devcie="cpu"), 2, ("unknown option", "devcie", "cpu_only")),
     Case("step-after-close", _closed_step, 2, ("closed",)),
-    Case("nan-intrinsics", lambda d: _camera(d, [[math.nan, 0, 32], [0, 500, 24], [0, 0, 1]]), 2, ("intrinsics",)),
+    Case(
+        "nan-intrinsics",
+        lambda d: _camera(d, [[math.nan, 0, 32], [0, 500, 24], [0, 0, 1]]),
+        2,
+        ("intrinsics",),
+    ),
     Case("zero-intrinsics", lambda d: _camera(d, np.zeros((3, 3))), 2, ("intrinsics", "fx, fy > 0")),
     Case("nan-pose", lambda d: _camera(d, K_OK, np.full((4, 4), math.nan)), 2, ("camera_pose",)),
     Case("non-rigid-pose", lambda d: _camera(d, K_OK, np.diag([2.0, 2.0, 2.0, 1.0])), 2, ("rigid",)),
@@ -535,22 +744,53 @@ API_CASES = [
     Case("runtime-dynamic-probe", _runtime("dyn-claims-80.onnx", backend="ort-fp32"), 2, ("probe run",)),
     Case("runtime-flipped", _runtime("sealed-flipped.onnx", backend="ort-fp32"), 2, ("is corrupted",)),
     Case("spec-nan-resolution", lambda d: _spec(resolution=math.nan), 2, ("resolution nan",)),
-    Case("spec-all-problems", lambda d: _spec(input_size=0, num_rotations=2.5, depth_std=-1), 2,
-         ("input_size 0", "num_rotations 2.5", "depth_std -1")),
+    Case(
+        "spec-all-problems",
+        lambda d: _spec(input_size=0, num_rotations=2.5, depth_std=-1),
+        2,
+        ("input_size 0", "num_rotations 2.5", "depth_std -1"),
+    ),
     Case("spec-bool-size", lambda d: _spec(input_size=True), 2, ("input_size True",)),
     Case("spec-inf-workspace", lambda d: _spec(workspace=((0, math.inf), (0, 1), (0, 1))), 2, ("workspace",)),
-    Case("spec-output-over-input", lambda d: _spec(input_size=16, output_size=20), 2, ("output_size 20", "at most")),
-    Case("export-opset-99", lambda d: __import__("edgeq.export", fromlist=["x"]).export_onnx(d / "c.pt", d / "x.onnx", opset=99), 2, ("opset 99",)),
-    Case("load-random-pt", lambda d: __import__("edgeq.models.checkpoint", fromlist=["x"]).load(d / "random.pt"), 2, ("checkpoint",)),
+    Case(
+        "spec-output-over-input",
+        lambda d: _spec(input_size=16, output_size=20),
+        2,
+        ("output_size 20", "at most"),
+    ),
+    Case(
+        "export-opset-99",
+        lambda d: __import__("edgeq.export", fromlist=["x"]).export_onnx(d / "c.pt", d / "x.onnx", opset=99),
+        2,
+        ("opset 99",),
+    ),
+    Case(
+        "load-random-pt",
+        lambda d: __import__("edgeq.models.checkpoint", fromlist=["x"]).load(d / "random.pt"),
+        2,
+        ("checkpoint",),
+    ),
     # -- issue 27: numbers, parsers, weights, camera frames --------------------------------------
     Case("threads-huge", lambda d: _rt(d, threads=100000), 2, ("threads 100000", "1 .. 256")),
     Case("threads-float", lambda d: _rt(d, threads=2.0), 2, ("threads 2.0",)),
-    Case("camera-nan-depth-scale", lambda d: _rt(d).step_camera(*_frame(), np.asarray(K_OK), np.eye(4), depth_scale=math.nan), 2,
-         ("depth_scale nan",)),
-    Case("camera-zero-depth-scale", lambda d: _rt(d).step_camera(*_frame(), np.asarray(K_OK), np.eye(4), depth_scale=0.0), 2,
-         ("depth_scale 0.0",)),
-    Case("camera-mm-without-scale", lambda d: _rt(d).step_camera(_frame()[0], _frame()[1] * 1000, np.asarray(K_OK), np.eye(4)), 2,
-         ("depth_scale 0.001",)),
+    Case(
+        "camera-nan-depth-scale",
+        lambda d: _rt(d).step_camera(*_frame(), np.asarray(K_OK), np.eye(4), depth_scale=math.nan),
+        2,
+        ("depth_scale nan",),
+    ),
+    Case(
+        "camera-zero-depth-scale",
+        lambda d: _rt(d).step_camera(*_frame(), np.asarray(K_OK), np.eye(4), depth_scale=0.0),
+        2,
+        ("depth_scale 0.0",),
+    ),
+    Case(
+        "camera-mm-without-scale",
+        lambda d: _rt(d).step_camera(_frame()[0], _frame()[1] * 1000, np.asarray(K_OK), np.eye(4)),
+        2,
+        ("depth_scale 0.001",),
+    ),
     Case("evaluate-runs-huge", lambda d: _evaluate(d, runs=10**9), 2, ("runs", "10,000")),
     Case("evaluate-nan-jitter", lambda d: _evaluate(d, jitter_m=math.nan), 2, ("jitter_m nan",)),
     Case("evaluate-seed-negative", lambda d: _evaluate(d, seed=-1), 2, ("seed -1",)),
@@ -558,11 +798,18 @@ API_CASES = [
     Case("runtime-huge-info", _runtime("huge-info.onnx", backend="ort-fp32"), 2, ("at most 1,048,576",)),
     Case("runtime-latin-metadata", _runtime("latin.onnx", backend="ort-fp32"), 2, ("not UTF-8",)),
     Case("runtime-external-scaled", _runtime("ext-scaled/e.onnx", backend="ort-fp32"), 2, ("is corrupted",)),
-    Case("runtime-external-graph-only", _runtime("ext-graph-sealed/e.onnx", backend="ort-fp32"), 2, ("is corrupted",)),
+    Case(
+        "runtime-external-graph-only",
+        _runtime("ext-graph-sealed/e.onnx", backend="ort-fp32"),
+        2,
+        ("is corrupted",),
+    ),
     Case("sidecar-deep", lambda d: _sidecar(d, "deep"), 2, ("deep.engine.json", "deeper than 32")),
     Case("sidecar-huge", lambda d: _sidecar(d, "huge"), 2, ("huge.engine.json", "at most 1,048,576")),
     Case("sidecar-latin", lambda d: _sidecar(d, "latin"), 2, ("latin.engine.json", "not UTF-8")),
-    Case("states-broken", lambda d: _states(d / "states-broken.npz"), 2, ("states-broken.npz", "not readable")),
+    Case(
+        "states-broken", lambda d: _states(d / "states-broken.npz"), 2, ("states-broken.npz", "not readable")
+    ),
     # valid calls work
     Case("runtime-external-valid", _runtime("ext/e.onnx", backend="ort-fp32"), 0),
     Case("runtime-valid-step", lambda d: _rt(d, stats_window=1).step(*_scene()), 0),
@@ -658,18 +905,35 @@ def test_stale_temp_files_and_run_folders_are_swept(tmp_path: Path) -> None:
     assert (tmp_path / "b.json").read_text() == "{}"
     # scratch folders: a killed run's (its lock died with it) goes; a live one's stays, as does a
     # folder without a lock file (an older edgeq's: nothing proves it dead)
-    killed = subprocess.run([sys.executable, "-c", "import os, sys; from edgeq import fileio; "
-                             "print(fileio.run_scratch(sys.argv[1])); os._exit(0)", str(tmp_path)],
-                            capture_output=True, text=True, timeout=60)
+    killed = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import os, sys; from edgeq import fileio; print(fileio.run_scratch(sys.argv[1])); os._exit(0)",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     run = Path(killed.stdout.strip())
     (run / "edgeq-calib-x").mkdir()
     legacy = tmp_path / f"edgeq-run-{dead}-89abcdef"
     legacy.mkdir()
     assert fileio.sweep_stale_runs(tmp_path) == [run]
     assert not run.exists() and not run.with_name(run.name + ".lock").exists() and legacy.is_dir()
-    live = subprocess.Popen([sys.executable, "-c", "import sys; from edgeq import fileio; "
-                             "print(fileio.run_scratch(sys.argv[1]), flush=True); sys.stdin.read()", str(tmp_path)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    live = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from edgeq import fileio; "
+            "print(fileio.run_scratch(sys.argv[1]), flush=True); sys.stdin.read()",
+            str(tmp_path),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         live_dir = Path(live.stdout.readline().strip())
         assert fileio.sweep_stale_runs(tmp_path) == []  # its PID may be anyone's here: the lock decides
@@ -743,16 +1007,36 @@ def test_two_runs_in_two_pid_namespaces_share_one_tmpdir(tmp_path: Path) -> None
     env.pop("EDGEQ_SCRATCH", None)
     go = tmp_path / "go"
     # sh is PID 1 in its namespace, python PID 2: PID 2 does not exist in the second namespace
-    first = subprocess.Popen(ns + ["sh", "-c", f'"{sys.executable}" -c "$0" "$1"; exit $?', LONG_RUN, str(go)],
-                             env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        ns + ["sh", "-c", f'"{sys.executable}" -c "$0" "$1"; exit $?', LONG_RUN, str(go)],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         t0 = time.monotonic()
         while not any(p.name.endswith(".lock") for p in tmpdir.iterdir()) and time.monotonic() - t0 < 60:
             assert first.poll() is None, first.communicate()
             time.sleep(0.02)
-        second = subprocess.run(ns + [sys.executable, "-c", "from edgeq.cli.app import main; main()", "init",
-                                      "--arch", "fcn-80-3l", "-o", str(tmp_path / "n.pt")],
-                                env=env, capture_output=True, text=True, timeout=120)
+        second = subprocess.run(
+            ns
+            + [
+                sys.executable,
+                "-c",
+                "from edgeq.cli.app import main; main()",
+                "init",
+                "--arch",
+                "fcn-80-3l",
+                "-o",
+                str(tmp_path / "n.pt"),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert second.returncode == 0, second.stderr[-800:]
         go.write_text("go")
         out, err = first.communicate(timeout=60)
@@ -773,8 +1057,21 @@ def test_calibrate_killed_after_rollouts_resumes_from_them(tmp_path: Path) -> No
     pytest.importorskip("pybullet")
     shutil.copy(FIXTURES / "tiny-160.onnx", tmp_path / "m.onnx")
     env = dict(os.environ, TMPDIR=str(tmp_path), OMP_NUM_THREADS="1")
-    args = [sys.executable, "-c", "from edgeq.cli.app import main; main()", "calibrate", "m.onnx", "-o", "q.onnx",
-            "--images", "2", "--heldout", "2", "--method", "minmax"]
+    args = [
+        sys.executable,
+        "-c",
+        "from edgeq.cli.app import main; main()",
+        "calibrate",
+        "m.onnx",
+        "-o",
+        "q.onnx",
+        "--images",
+        "2",
+        "--heldout",
+        "2",
+        "--method",
+        "minmax",
+    ]
     caches = tmp_path / "policy-states"
     proc = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -794,11 +1091,15 @@ def test_calibrate_killed_after_rollouts_resumes_from_them(tmp_path: Path) -> No
     assert len(stamps) == 2 and not (tmp_path / "q.onnx").exists()
     rerun = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-800:]
-    assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in caches.glob("*.npz")} == stamps  # no new rollout
+    assert {
+        p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in caches.glob("*.npz")
+    } == stamps  # no new rollout
     from edgeq.runtime.onnx_meta import read_spec
 
     assert read_spec(tmp_path / "q.onnx")[1]["precision"] == "int8-qdq"
-    left = sorted(p.name for p in tmp_path.iterdir() if p.name not in ("m.onnx", "q.onnx", "policy-states", ".ses"))
+    left = sorted(
+        p.name for p in tmp_path.iterdir() if p.name not in ("m.onnx", "q.onnx", "policy-states", ".ses")
+    )
     assert left == [], left  # no scratch folder, lock, temp file or kept ranges left
 
 
@@ -836,8 +1137,9 @@ def test_calibration_ranges_are_kept_for_the_rerun(tmp_path: Path, monkeypatch: 
 
     calib = (cal.resolve_source("synth", r.spec, 2, 0), [0, 1])
     other = CalibrationOptions(images=2, heldout=0, method="entropy", **plain)
-    assert ranges_cache(tmp_path / "m.onnx", tmp_path / "q.onnx", calib, opts) != \
-        ranges_cache(tmp_path / "m.onnx", tmp_path / "q.onnx", calib, other)
+    assert ranges_cache(tmp_path / "m.onnx", tmp_path / "q.onnx", calib, opts) != ranges_cache(
+        tmp_path / "m.onnx", tmp_path / "q.onnx", calib, other
+    )
 
 
 def _savez_path(make: Callable[[Any], Any], path: Path) -> None:
@@ -845,8 +1147,9 @@ def _savez_path(make: Callable[[Any], Any], path: Path) -> None:
         make(f)
 
 
-def test_corrupt_policy_state_cache_is_reported_once_and_rebuilt(tmp_path: Path, caplog: pytest.LogCaptureFixture,
-                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_corrupt_policy_state_cache_is_reported_once_and_rebuilt(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from edgeq.data import policy_states as ps
 
     shutil.copy(FIXTURES / "tiny-160.onnx", tmp_path / "m.onnx")
@@ -866,11 +1169,21 @@ def test_corrupt_policy_state_cache_is_reported_once_and_rebuilt(tmp_path: Path,
     broken = {
         "truncated": lambda p: p.write_bytes(b"PK\x03\x04" + b"\0" * 40),
         "not-a-zip": lambda p: p.write_bytes(b"\x93NUMPY garbage"),
-        "no-meta": lambda p: good(p, colors=np.zeros((2, 224, 224, 3), np.uint8), depths=np.zeros((2, 224, 224), np.float32)),
-        "bad-dtype": lambda p: good(p, colors=np.zeros((2, 224, 224, 3), np.float32), depths=np.zeros((2, 224, 224), np.float32),
-                                    meta=np.asarray(json.dumps({"model": "m", "seed": 0, "count": 2, "scenes": "random"}))),
-        "deep-meta": lambda p: good(p, colors=np.zeros((2, 224, 224, 3), np.uint8), depths=np.zeros((2, 224, 224), np.float32),
-                                    meta=np.asarray("[" * 50000 + "]" * 50000)),
+        "no-meta": lambda p: good(
+            p, colors=np.zeros((2, 224, 224, 3), np.uint8), depths=np.zeros((2, 224, 224), np.float32)
+        ),
+        "bad-dtype": lambda p: good(
+            p,
+            colors=np.zeros((2, 224, 224, 3), np.float32),
+            depths=np.zeros((2, 224, 224), np.float32),
+            meta=np.asarray(json.dumps({"model": "m", "seed": 0, "count": 2, "scenes": "random"})),
+        ),
+        "deep-meta": lambda p: good(
+            p,
+            colors=np.zeros((2, 224, 224, 3), np.uint8),
+            depths=np.zeros((2, 224, 224), np.float32),
+            meta=np.asarray("[" * 50000 + "]" * 50000),
+        ),
     }
     for kind, make in broken.items():
         make(path) if kind in ("truncated", "not-a-zip") else _savez_path(make, path)
@@ -880,9 +1193,16 @@ def test_corrupt_policy_state_cache_is_reported_once_and_rebuilt(tmp_path: Path,
             states = ps.policy_states(tmp_path / "m.onnx", 2, 0)
         notes = [r.getMessage() for r in caplog.records]
         assert calls == [2] and len(states) == 2, kind
-        assert len(notes) == 1 and "\n" not in notes[0] and str(path) in notes[0] and "rolling out again" in notes[0], (kind, notes)
+        assert (
+            len(notes) == 1
+            and "\n" not in notes[0]
+            and str(path) in notes[0]
+            and "rolling out again" in notes[0]
+        ), (kind, notes)
         calls.clear()
-        assert len(ps.policy_states(tmp_path / "m.onnx", 2, 0)) == 2 and calls == [], kind  # rebuilt: read now
+        assert len(ps.policy_states(tmp_path / "m.onnx", 2, 0)) == 2 and calls == [], (
+            kind
+        )  # rebuilt: read now
         with pytest.raises(EdgeqError, match="not readable"):  # given as data, the same file is an error
             make(path) if kind in ("truncated", "not-a-zip") else _savez_path(make, path)
             ps.load_cache(path)
@@ -892,7 +1212,11 @@ def test_corrupt_policy_state_cache_is_reported_once_and_rebuilt(tmp_path: Path,
 MEMORY_CASES = [
     ("recipe-billion-laughs", ["run", "laughs.yaml"], "100,000 values"),
     ("recipe-deep-flow", ["run", "deep-flow.yaml"], "32"),
-    ("bench-threads-huge", ["bench", "m.onnx", "-b", "ort-fp32", "--steps", "1", "--warmup", "0", "--threads", "100000"], "threads"),
+    (
+        "bench-threads-huge",
+        ["bench", "m.onnx", "-b", "ort-fp32", "--steps", "1", "--warmup", "0", "--threads", "100000"],
+        "threads",
+    ),
     ("evaluate-runs-huge", ["evaluate", "m.onnx", "--runs", "1000000000"], "runs"),
     ("metadata-deep-info", ["bench", "deep-info.onnx", "-b", "ort-fp32", "--steps", "1"], "deeper than 32"),
 ]
@@ -906,14 +1230,23 @@ def _limits() -> None:
 
 
 @pytest.mark.parametrize("name, argv, words", MEMORY_CASES, ids=[c[0] for c in MEMORY_CASES])
-def test_hostile_input_memory_and_time_bounded(name: str, argv: List[str], words: str, corpus: Path, tmp_path: Path) -> None:
+def test_hostile_input_memory_and_time_bounded(
+    name: str, argv: List[str], words: str, corpus: Path, tmp_path: Path
+) -> None:
     import subprocess
     import sys
 
     before = _hashes(corpus)
     env = dict(os.environ, TMPDIR=str(tmp_path), OMP_NUM_THREADS="1")
-    r = subprocess.run(["timeout", "60", sys.executable, "-c", "from edgeq.cli.app import main; main()", *argv],
-                       cwd=corpus, env=env, capture_output=True, text=True, preexec_fn=_limits, timeout=90)
+    r = subprocess.run(
+        ["timeout", "60", sys.executable, "-c", "from edgeq.cli.app import main; main()", *argv],
+        cwd=corpus,
+        env=env,
+        capture_output=True,
+        text=True,
+        preexec_fn=_limits,
+        timeout=90,
+    )
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
     assert r.returncode == 2, (r.returncode, r.stderr[-800:])  # 124: hung; -9 / 137: killed for memory
     assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], r.stderr[-800:]

@@ -71,13 +71,26 @@ class _ForkServer:
         tmp = folder / "tmp"
         tmp.mkdir()
         env = dict(os.environ, OMP_NUM_THREADS="1", TMPDIR=str(tmp))
-        self.proc = subprocess.Popen([sys.executable, str(FORK_CLI)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     env=env, cwd=str(folder), text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, str(FORK_CLI)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+            cwd=str(folder),
+            text=True,
+        )
 
     def start(self, args: List[str], cwd: Path, env: Dict[str, str]) -> _Forked:
         self.jobs += 1
         base = self.folder / f"job{self.jobs}"
-        job = {"args": args, "cwd": str(cwd), "env": env, "out": f"{base}.out", "err": f"{base}.err", "rc": f"{base}.rc"}
+        job = {
+            "args": args,
+            "cwd": str(cwd),
+            "env": env,
+            "out": f"{base}.out",
+            "err": f"{base}.err",
+            "rc": f"{base}.rc",
+        }
         assert self.proc.stdin is not None and self.proc.stdout is not None
         self.proc.stdin.write(json.dumps(job) + "\n")
         self.proc.stdin.flush()
@@ -104,7 +117,9 @@ def cli(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_ForkServer]:
 
 
 def _leftovers(folder: Path, tmpdir: Path) -> List[str]:
-    tmp = [p.name for p in folder.iterdir() if ".edgeq.tmp" in p.name or p.name == "sym_shape_infer_temp.onnx"]
+    tmp = [
+        p.name for p in folder.iterdir() if ".edgeq.tmp" in p.name or p.name == "sym_shape_infer_temp.onnx"
+    ]
     # the system temp folder: nothing of a run (edgeq-run-*, edgeq-calib-*, ORT's pre.quant.* ...);
     # ".ses" is onnxruntime's session-id file, written by `import onnxruntime` itself
     runs = [p.name for p in tmpdir.iterdir() if p.name != ".ses"]
@@ -135,7 +150,9 @@ def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[_Fo
         return any(p.name.startswith("edgeq-run-") for p in tmpdir.iterdir())
 
     def temp() -> bool:
-        return any(p.name.startswith(f".{target}.") and p.name.endswith(".edgeq.tmp") for p in folder.iterdir())
+        return any(
+            p.name.startswith(f".{target}.") and p.name.endswith(".edgeq.tmp") for p in folder.iterdir()
+        )
 
     def wait(proc: _Forked) -> bool:
         if name == "scratch":
@@ -154,14 +171,22 @@ def _moment(name: str, folder: Path, tmpdir: Path, target: str) -> Callable[[_Fo
     return wait
 
 
-def _run(cli: _ForkServer, args: List[str], cwd: Path, env: Dict[str, str], sig: int,
-         moment: Callable[[_Forked], bool]) -> subprocess.CompletedProcess:
+def _run(
+    cli: _ForkServer,
+    args: List[str],
+    cwd: Path,
+    env: Dict[str, str],
+    sig: int,
+    moment: Callable[[_Forked], bool],
+) -> subprocess.CompletedProcess:
     proc = cli.start(args, cwd, env)
     hit = moment(proc)
     if hit:
         proc.send_signal(sig)
     out, err = proc.communicate(BOUND)
-    return subprocess.CompletedProcess(args, proc.returncode, out.decode(), err.decode() + ("" if hit else "\n[finished before the signal]"))
+    return subprocess.CompletedProcess(
+        args, proc.returncode, out.decode(), err.decode() + ("" if hit else "\n[finished before the signal]")
+    )
 
 
 def _check_target(path: Path) -> str:
@@ -187,7 +212,10 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 COMMANDS = {
     "export": (["export", "c.pt", "-o", "out.onnx"], "out.onnx"),
-    "calibrate": (["calibrate", "m.onnx", "-o", "out.onnx", "--images", "4", "--heldout", "8", "--method", "minmax"], "out.onnx"),
+    "calibrate": (
+        ["calibrate", "m.onnx", "-o", "out.onnx", "--images", "4", "--heldout", "8", "--method", "minmax"],
+        "out.onnx",
+    ),
 }
 SIGNALS = {"SIGKILL": signal.SIGKILL, "SIGTERM": signal.SIGTERM, "SIGINT": signal.SIGINT}
 MOMENTS = ("scratch", "temp", "temp+0.4s")

@@ -47,7 +47,9 @@ def _type_checking_nodes(tree: ast.AST) -> Set[int]:
     return out
 
 
-def imports_of(path: Path, modules: Dict[str, Path], with_type_checking: bool = True) -> Iterator[Tuple[str, int, bool]]:
+def imports_of(
+    path: Path, modules: Dict[str, Path], with_type_checking: bool = True
+) -> Iterator[Tuple[str, int, bool]]:
     """(edgeq module imported, line, inside a function) for every import node of ``path``."""
     name = next(m for m, p in modules.items() if p == path)
     tree = ast.parse(path.read_text(encoding="utf-8"))
@@ -103,7 +105,7 @@ def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
     lines = [line for line in text.splitlines() if line.startswith(ORDER_LEAD)]
     assert len(lines) == 1, f"docs/layout.md has {len(lines)} lines starting {ORDER_LEAD!r}; expected 1"
     floors: Dict[str, int] = {}
-    for i, floor in enumerate(lines[0][len(ORDER_LEAD):].strip().rstrip(".").split("<-")):
+    for i, floor in enumerate(lines[0][len(ORDER_LEAD) :].strip().rstrip(".").split("<-")):
         names = re.findall(r"`([^`]+)`", floor)
         assert names, f"an empty floor in the order line: {floor!r}"
         for n in names:
@@ -113,8 +115,9 @@ def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
     return floors, climbing
 
 
-def order_breaks(pkg: Path, floors: Dict[str, int],
-                 climbing: Set[Tuple[str, str]]) -> Tuple[List[str], Set[Tuple[str, str]]]:
+def order_breaks(
+    pkg: Path, floors: Dict[str, int], climbing: Set[Tuple[str, str]]
+) -> Tuple[List[str], Set[Tuple[str, str]]]:
     """(imports that do not go down the stated floors, one line each; the named climbs that were seen).
 
     Every import counts, inside functions too (TYPE_CHECKING ones never run). Rooms of one floor do
@@ -122,8 +125,9 @@ def order_breaks(pkg: Path, floors: Dict[str, int],
     modules = edgeq_modules(pkg)
     rooms = {room(m) for m in modules} - {"edgeq"}
     bad = [f"docs/layout.md's order line does not place {r}" for r in sorted(rooms - set(floors))]
-    bad += [f"docs/layout.md's order line names {r}, which is not in edgeq"
-            for r in sorted(set(floors) - rooms)]
+    bad += [
+        f"docs/layout.md's order line names {r}, which is not in edgeq" for r in sorted(set(floors) - rooms)
+    ]
     seen: Set[Tuple[str, str]] = set()
     for name, path in modules.items():
         for target, line, _ in imports_of(path, modules, with_type_checking=False):
@@ -146,7 +150,10 @@ def order_breaks(pkg: Path, floors: Dict[str, int],
 def import_cycle(pkg: Path = PKG) -> Optional[List[str]]:
     """One import cycle among edgeq's modules (a list ending where it starts), or None."""
     modules = edgeq_modules(pkg)
-    graph = {m: sorted({t for t, _, _ in imports_of(p, modules, with_type_checking=False)}) for m, p in modules.items()}
+    graph = {
+        m: sorted({t for t, _, _ in imports_of(p, modules, with_type_checking=False)})
+        for m, p in modules.items()
+    }
     state: Dict[str, int] = {}  # 1 on the current path, 2 done
     path: List[str] = []
 
@@ -155,7 +162,7 @@ def import_cycle(pkg: Path = PKG) -> Optional[List[str]]:
         path.append(m)
         for d in graph[m]:
             if state.get(d) == 1:
-                return path[path.index(d):] + [d]
+                return path[path.index(d) :] + [d]
             if d not in state:
                 found = visit(d)
                 if found:
@@ -206,13 +213,20 @@ def _write(root: Path, files: Dict[str, str]) -> Path:
 
 
 def test_an_upward_import_is_found_also_when_lazy_or_relative(tmp_path: Path) -> None:
-    pkg = _write(tmp_path, {
-        "edgeq/__init__.py": "", "edgeq/errors.py": "", "edgeq/providers.py": "",
-        "edgeq/models/__init__.py": "", "edgeq/models/checkpoint.py": "", "edgeq/data/__init__.py": "",
-        "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. import providers\n",
-        "edgeq/runtime/spec.py": "def f():\n    from ..data import open_source\n",
-        "edgeq/runtime/backends/__init__.py": "from ...models.checkpoint import load\n",
-    })
+    pkg = _write(
+        tmp_path,
+        {
+            "edgeq/__init__.py": "",
+            "edgeq/errors.py": "",
+            "edgeq/providers.py": "",
+            "edgeq/models/__init__.py": "",
+            "edgeq/models/checkpoint.py": "",
+            "edgeq/data/__init__.py": "",
+            "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. import providers\n",
+            "edgeq/runtime/spec.py": "def f():\n    from ..data import open_source\n",
+            "edgeq/runtime/backends/__init__.py": "from ...models.checkpoint import load\n",
+        },
+    )
     assert upward_imports(pkg) == [
         "edgeq/runtime/backends/__init__.py:1 imports edgeq.models.checkpoint",
         "edgeq/runtime/spec.py:2 imports edgeq.data (inside a function)",
@@ -220,16 +234,22 @@ def test_an_upward_import_is_found_also_when_lazy_or_relative(tmp_path: Path) ->
 
 
 def test_an_import_against_the_stated_order_is_found(tmp_path: Path) -> None:
-    pkg = _write(tmp_path, {
-        "edgeq/__init__.py": "def f():\n    from .cli import app\n", "edgeq/errors.py": "",
-        "edgeq/runtime/__init__.py": "from ..errors import x\n",
-        "edgeq/data/__init__.py": "from ..runtime import y\n",
-        "edgeq/sim/__init__.py": "def g():\n    from ..data import z\n",
-        "edgeq/cli/__init__.py": "from ..data import z\n",
-        "edgeq/recipe.py": "from .cli import app\nfrom .data import z\n",
-    })
-    text = ("Import order: `errors` <- `runtime` <- `sim`, `data` <- `recipe` <- `cli`.\n\n"
-            "- climbs: `recipe` -> `cli`: its types\n")
+    pkg = _write(
+        tmp_path,
+        {
+            "edgeq/__init__.py": "def f():\n    from .cli import app\n",
+            "edgeq/errors.py": "",
+            "edgeq/runtime/__init__.py": "from ..errors import x\n",
+            "edgeq/data/__init__.py": "from ..runtime import y\n",
+            "edgeq/sim/__init__.py": "def g():\n    from ..data import z\n",
+            "edgeq/cli/__init__.py": "from ..data import z\n",
+            "edgeq/recipe.py": "from .cli import app\nfrom .data import z\n",
+        },
+    )
+    text = (
+        "Import order: `errors` <- `runtime` <- `sim`, `data` <- `recipe` <- `cli`.\n\n"
+        "- climbs: `recipe` -> `cli`: its types\n"
+    )
     floors, climbing = stated_order(text)
     assert floors == {"errors": 0, "runtime": 1, "sim": 2, "data": 2, "recipe": 3, "cli": 4}
     assert climbing == {("recipe", "cli")}
@@ -242,15 +262,21 @@ def test_an_import_against_the_stated_order_is_found(tmp_path: Path) -> None:
 
 
 def test_a_cycle_is_found_also_through_lazy_imports(tmp_path: Path) -> None:
-    pkg = _write(tmp_path, {
-        "edgeq/__init__.py": "", "edgeq/bench/__init__.py": "",
-        "edgeq/bench/run.py": "from .peers import x\n",
-        "edgeq/bench/peers.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats import y\n"
-                                "def f():\n    from . import run\n",
-        "edgeq/bench/stats.py": "from .peers import z\n",
-    })
+    pkg = _write(
+        tmp_path,
+        {
+            "edgeq/__init__.py": "",
+            "edgeq/bench/__init__.py": "",
+            "edgeq/bench/run.py": "from .peers import x\n",
+            "edgeq/bench/peers.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats import y\n"
+            "def f():\n    from . import run\n",
+            "edgeq/bench/stats.py": "from .peers import z\n",
+        },
+    )
     assert import_cycle(pkg) == ["edgeq.bench.peers", "edgeq.bench.run", "edgeq.bench.peers"]
-    (pkg / "bench" / "peers.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats import y\n")
+    (pkg / "bench" / "peers.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats import y\n"
+    )
     assert import_cycle(pkg) is None  # TYPE_CHECKING imports never run
 
 
@@ -280,7 +306,9 @@ def test_every_name_in_layout_exists() -> None:
     assert set(names) == {"edgeq/runtime", "edgeq"}
     for base, found in names.items():
         for n in found:
-            assert (ROOT / base / n.rstrip("/")).exists(), f"docs/layout.md names {base}/{n}, which does not exist"
+            assert (ROOT / base / n.rstrip("/")).exists(), (
+                f"docs/layout.md names {base}/{n}, which does not exist"
+            )
 
 
 def test_layout_names_every_package_and_every_module_of_the_two_layers() -> None:
@@ -288,9 +316,17 @@ def test_layout_names_every_package_and_every_module_of_the_two_layers() -> None
     shown = {f"{b}/{n.rstrip('/')}" for b, found in names.items() for n in found}
     shown |= set(names)  # a section's own folder (edgeq/runtime)
     want = {p.relative_to(ROOT).as_posix() for p in _packages() if p != PKG}
-    want |= {p.relative_to(ROOT).as_posix() for d in (PKG, PKG / "runtime") for p in d.glob("*.py")
-             if p.name not in ("__init__.py", "__main__.py")}
-    missing = sorted(w for w in want if w not in shown and not any(w.startswith(s + "/") for s in shown if s.endswith("backends")))
+    want |= {
+        p.relative_to(ROOT).as_posix()
+        for d in (PKG, PKG / "runtime")
+        for p in d.glob("*.py")
+        if p.name not in ("__init__.py", "__main__.py")
+    }
+    missing = sorted(
+        w
+        for w in want
+        if w not in shown and not any(w.startswith(s + "/") for s in shown if s.endswith("backends"))
+    )
     assert missing == [], f"docs/layout.md does not name: {missing}"
 
 
@@ -301,21 +337,31 @@ def test_readme_layout_names_every_package_and_nothing_else() -> None:
     top = {p.name + "/" for p in _packages() if p.parent == PKG} | {"edgeq/", "zoo/"}
     nested = {p.name + "/" for p in _packages() if p.parent != PKG and p != PKG}
     assert top <= named, f"README layout does not name: {sorted(top - named)}"
-    assert named <= top | nested, f"README layout names folders that do not exist: {sorted(named - top - nested)}"
+    assert named <= top | nested, (
+        f"README layout names folders that do not exist: {sorted(named - top - nested)}"
+    )
 
 
 # -- the design the code cites is in the repo -------------------------------------------------
 def test_every_design_reference_names_a_section_of_docs_design_md() -> None:
     design = (ROOT / "docs" / "design.md").read_text(encoding="utf-8")
     sections = set(re.findall(r"^#{2,3} (\d+(?:\.\d+)?)\.? ", design, flags=re.M))
-    files = [p for d in ("edgeq", "tests", "docs", "examples", "runtimes") for p in (ROOT / d).rglob("*")
-             if p.suffix in (".py", ".md", ".yaml", ".txt") and p.is_file()] + [ROOT / "README.md"]
+    files = [
+        p
+        for d in ("edgeq", "tests", "docs", "examples", "runtimes")
+        for p in (ROOT / d).rglob("*")
+        if p.suffix in (".py", ".md", ".yaml", ".txt") and p.is_file()
+    ] + [ROOT / "README.md"]
     cited: Dict[str, Set[str]] = {}
     for p in files:
         text = p.read_text(encoding="utf-8", errors="replace")
         outside = "DESIGN" + ".md"  # the notes this project started from, not in the repo
-        assert outside not in text, f"{p.relative_to(ROOT)} cites {outside}, which is not in the repo: cite docs/design.md"
-        for ref in re.findall(r"design\.md`? ((?:§\d+(?:\.\d+)?(?:-\d+(?:\.\d+)?)?(?:,? (?:and )?)?)+)", text):
+        assert outside not in text, (
+            f"{p.relative_to(ROOT)} cites {outside}, which is not in the repo: cite docs/design.md"
+        )
+        for ref in re.findall(
+            r"design\.md`? ((?:§\d+(?:\.\d+)?(?:-\d+(?:\.\d+)?)?(?:,? (?:and )?)?)+)", text
+        ):
             for num in re.findall(r"§(\d+(?:\.\d+)?)(?:-(\d+(?:\.\d+)?))?", ref):
                 for n in num:
                     if n:

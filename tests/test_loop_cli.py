@@ -21,8 +21,23 @@ def _frames(folder: Path) -> Path:
 def test_loop_replays_a_folder_and_writes_json(tmp_path: Path, run_cli) -> None:
     frames = _frames(tmp_path / "frames")
     out = tmp_path / "loop.json"
-    code, stdout, err = run_cli(["loop", FIXTURES / "tiny-160.onnx", "-b", "ort-fp32", "--frames", frames,
-                                 "--hz", "20", "--seconds", "1", "--no-progress", "--json", out])
+    code, stdout, err = run_cli(
+        [
+            "loop",
+            FIXTURES / "tiny-160.onnx",
+            "-b",
+            "ort-fp32",
+            "--frames",
+            frames,
+            "--hz",
+            "20",
+            "--seconds",
+            "1",
+            "--no-progress",
+            "--json",
+            out,
+        ]
+    )
     assert code == 0, err
     assert "frame age" in stdout and "dropped" in stdout and "load average" in stdout
     r = json.loads(out.read_text())

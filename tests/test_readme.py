@@ -35,7 +35,9 @@ def test_quick_start_model_ships_with_the_project() -> None:
 def test_robot_code_example_runs_on_the_shipped_model(tmp_path: Path) -> None:
     from edgeq.export import export_onnx
 
-    onnx_path = export_onnx(ROOT / "edgeq" / "zoo" / "fcn-160-4l.pt", tmp_path / "m.onnx", parity_batch=2).path
+    onnx_path = export_onnx(
+        ROOT / "edgeq" / "zoo" / "fcn-160-4l.pt", tmp_path / "m.onnx", parity_batch=2
+    ).path
     code = _blocks("python")[0]
     assert 'Runtime("export/fcn-160-4l.int8.onnx"' in code
     code = code.replace("export/fcn-160-4l.int8.onnx", str(onnx_path))

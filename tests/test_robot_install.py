@@ -92,7 +92,9 @@ class Block(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Block())
 """
 # Runs the CLI commands given as JSON in argv[2]; prints [[exit code, stdout, stderr], ...].
-_BLOCKED_RUN = _BLOCKER + r"""
+_BLOCKED_RUN = (
+    _BLOCKER
+    + r"""
 from edgeq.cli.app import main
 results = []
 for argv in json.loads(sys.argv[2]):
@@ -105,6 +107,7 @@ for argv in json.loads(sys.argv[2]):
     results.append([code, out.getvalue(), err.getvalue()])
 print(json.dumps(results))
 """
+)
 
 
 def _run_blocked(commands: List[List[str]], cwd: Path) -> List[List]:
@@ -130,7 +133,9 @@ def test_toolchain_commands_without_their_libraries_name_the_extra(tmp_path: Pat
         (["sim", "show", "-o", str(tmp_path / "show")], "sim"),
     ]
     (help_code, help_out, _), *results = _run_blocked([["--help"]] + [c for c, _ in cases], ROOT)
-    assert help_code == 0 and all(c in help_out for c in ROBOT_COMMANDS + ("export", "train", "sim")), help_out
+    assert help_code == 0 and all(c in help_out for c in ROBOT_COMMANDS + ("export", "train", "sim")), (
+        help_out
+    )
     for (_, extra), (code, _, err) in zip(cases, results):
         _one_line_error(code, err, extra)
     assert "torch is not installed (needed for edgeq export)" in results[0][2]
@@ -141,11 +146,19 @@ def test_without_typer_the_command_says_what_to_install() -> None:
     """A ``--no-deps`` install that skipped the CLI's libraries: one line, exit 2."""
     code = _BLOCKER + "from edgeq.cli import main\nmain(['--help'])\n"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    proc = subprocess.run([sys.executable, "-c", code, "typer,rich"], capture_output=True, text=True,
-                          timeout=120, cwd=str(ROOT), env=env)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "typer,rich"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=str(ROOT),
+        env=env,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert proc.stderr.strip() == ("error: the edgeq command needs typer, which is not installed; "
-                                   "install it with: pip install 'typer>=0.12' 'rich>=13'"), proc.stderr
+    assert proc.stderr.strip() == (
+        "error: the edgeq command needs typer, which is not installed; "
+        "install it with: pip install 'typer>=0.12' 'rich>=13'"
+    ), proc.stderr
 
 
 def test_a_missing_library_that_is_no_extra_stays_a_traceback() -> None:
@@ -170,20 +183,43 @@ def _clean_env() -> Dict[str, str]:
 
 
 def _sh(argv: List[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([str(a) for a in argv], capture_output=True, text=True, timeout=timeout,
-                          cwd=str(cwd), env=_clean_env())
+    return subprocess.run(
+        [str(a) for a in argv],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=str(cwd),
+        env=_clean_env(),
+    )
 
 
 def _build_wheel(tmp: Path) -> Path:
     if importlib.util.find_spec("setuptools") is None:
-        pytest.fail("setuptools is needed to build the wheel offline; install it with: pip install 'edgeq[dev]'")
+        pytest.fail(
+            "setuptools is needed to build the wheel offline; install it with: pip install 'edgeq[dev]'"
+        )
     src = tmp / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(ROOT / name, src / name)
     shutil.copytree(ROOT / "edgeq", src / "edgeq", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-    proc = _sh([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                "--disable-pip-version-check", "-q", "-w", tmp / "dist", src], tmp)
+    proc = _sh(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--disable-pip-version-check",
+            "-q",
+            "-w",
+            tmp / "dist",
+            src,
+        ],
+        tmp,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (wheel,) = (tmp / "dist").glob("edgeq-*.whl")
     return wheel
@@ -197,7 +233,11 @@ def _core_distributions(wheel: Path) -> List[importlib.metadata.Distribution]:
         from pip._vendor.packaging.requirements import Requirement
     with zipfile.ZipFile(wheel) as z:
         meta = z.read(next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))).decode()
-    todo = [Requirement(ln.split(":", 1)[1].strip()) for ln in meta.splitlines() if ln.startswith("Requires-Dist:")]
+    todo = [
+        Requirement(ln.split(":", 1)[1].strip())
+        for ln in meta.splitlines()
+        if ln.startswith("Requires-Dist:")
+    ]
     seen: Dict[str, importlib.metadata.Distribution] = {}
     while todo:
         req = todo.pop()
@@ -235,10 +275,25 @@ def robot(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     proc = _sh([sys.executable, "-m", "venv", env], tmp)
     assert proc.returncode == 0, proc.stderr
     python = env / "bin" / "python"
-    site = Path(_sh([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp).stdout.strip())
+    site = Path(
+        _sh([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp).stdout.strip()
+    )
     for dist in _core_distributions(wheel):
         _link_distribution(dist, site)
-    proc = _sh([python, "-m", "pip", "install", "--no-deps", "--no-index", "--disable-pip-version-check", "-q", wheel], tmp)
+    proc = _sh(
+        [
+            python,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "--no-index",
+            "--disable-pip-version-check",
+            "-q",
+            wheel,
+        ],
+        tmp,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     work = tmp / "work"
     work.mkdir()
@@ -252,8 +307,15 @@ def robot(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
         "from edgeq.cli import main\n"
         "main()\n"
     )
-    return SimpleNamespace(wheel=wheel, python=python, edgeq=env / "bin" / "edgeq", site=site, work=work,
-                           driver=driver, loaded=set())
+    return SimpleNamespace(
+        wheel=wheel,
+        python=python,
+        edgeq=env / "bin" / "edgeq",
+        site=site,
+        work=work,
+        driver=driver,
+        loaded=set(),
+    )
 
 
 def _edgeq(robot: SimpleNamespace, *args: object, audit: bool = True) -> subprocess.CompletedProcess:
@@ -277,7 +339,9 @@ def test_robot_install_is_runtime_only(robot: SimpleNamespace) -> None:
     proc = _sh([robot.python, "-c", code], robot.work)
     assert proc.returncode == 0, proc.stderr
     edgeq_file, importable = json.loads(proc.stdout)
-    assert robot.site.resolve() in Path(edgeq_file).resolve().parents, edgeq_file  # the wheel, not the checkout
+    assert robot.site.resolve() in Path(edgeq_file).resolve().parents, (
+        edgeq_file
+    )  # the wheel, not the checkout
     assert importable == [], f"toolchain libraries leaked into the robot install: {importable}"
     proc = _sh([robot.python, "-m", "pip", "check", "--disable-pip-version-check"], robot.work)
     assert proc.returncode == 0, proc.stdout + proc.stderr  # every core dependency is there
@@ -293,10 +357,15 @@ def test_wheel_carries_the_package_and_its_data_and_nothing_else(robot: SimpleNa
     assert {n.split("/")[0] for n in names} == {"edgeq", dist_info}, "only the package and its metadata"
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
     in_wheel = {n for n in names if n.startswith("edgeq/")}
-    in_checkout = {p.relative_to(ROOT).as_posix() for p in (ROOT / "edgeq").rglob("*")
-                   if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"}
-    assert in_wheel == in_checkout, (f"missing from the wheel: {sorted(in_checkout - in_wheel)}; "
-                                     f"not in the package: {sorted(in_wheel - in_checkout)}")
+    in_checkout = {
+        p.relative_to(ROOT).as_posix()
+        for p in (ROOT / "edgeq").rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"
+    }
+    assert in_wheel == in_checkout, (
+        f"missing from the wheel: {sorted(in_checkout - in_wheel)}; "
+        f"not in the package: {sorted(in_wheel - in_checkout)}"
+    )
     assert "edgeq/zoo/fcn-160-4l.pt" in in_wheel and "edgeq/zoo/README.md" in in_wheel
     size_mb = robot.wheel.stat().st_size / 1e6
     print(f"wheel {robot.wheel.name}: {size_mb:.1f} MB, {len(names)} files")
@@ -323,8 +392,9 @@ def test_help_backends_and_a_toolchain_command(robot: SimpleNamespace) -> None:
 @pytest.mark.slow
 def test_bench_on_onnx_and_engine(robot: SimpleNamespace) -> None:
     out = robot.work / "bench.json"
-    proc = _edgeq(robot, "bench", "--model", INT8, "--backend", "ort-int8", "--steps", 3, "--warmup", 1,
-                  "--json", out)
+    proc = _edgeq(
+        robot, "bench", "--model", INT8, "--backend", "ort-int8", "--steps", 3, "--warmup", 1, "--json", out
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (row,) = json.loads(out.read_text())["rows"]
     assert row["backend"] == "ort-int8" and row["median_ms"] > 0, row

@@ -35,7 +35,16 @@ def test_spec_round_trip_and_errors() -> None:
 def test_info_all_reproduces_table1(run_cli) -> None:
     code, out, err = run_cli(["info", "--all"])
     assert code == 0, err
-    for figure in ("3,493,276,384", "872,655,520", "616,655,392", "92,615,869,440", "32,186,144", "28,086,144", "872.66M", "13.96"):
+    for figure in (
+        "3,493,276,384",
+        "872,655,520",
+        "616,655,392",
+        "92,615,869,440",
+        "32,186,144",
+        "28,086,144",
+        "872.66M",
+        "13.96",
+    ):
         assert figure in out, figure
 
 

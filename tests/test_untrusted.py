@@ -58,11 +58,20 @@ def test_only_regular_files_are_read_and_a_fifo_never_blocks(tmp_path: Path, kin
         s.bind(str(p))
     elif kind == "nul":
         p = tmp_path / "x\x00.json"
-    words = {"fifo": "is a FIFO (named pipe); expected a regular file", "folder": "is a folder",
-             "char-device": "is a character device", "socket": "is a socket", "nul": "NUL byte",
-             "missing": "cannot read"}[kind]
-    for read in (lambda: fileio.read_regular(p), lambda: read_json_file(p), lambda: fileio.file_sha256(p),
-                 lambda: R.read_record(p, R.json_value())):
+    words = {
+        "fifo": "is a FIFO (named pipe); expected a regular file",
+        "folder": "is a folder",
+        "char-device": "is a character device",
+        "socket": "is a socket",
+        "nul": "NUL byte",
+        "missing": "cannot read",
+    }[kind]
+    for read in (
+        lambda: fileio.read_regular(p),
+        lambda: read_json_file(p),
+        lambda: fileio.file_sha256(p),
+        lambda: R.read_record(p, R.json_value()),
+    ):
         with pytest.raises(EdgeqError, match=words.replace("(", r"\(").replace(")", r"\)")) as e:
             _in_time(read)
         assert "\n" not in str(e.value)
@@ -82,12 +91,15 @@ def test_size_bound_before_reading(tmp_path: Path) -> None:
         fileio.read_regular(tmp_path / "ok.json", max_bytes=7)
 
 
-@pytest.mark.parametrize("text, words", [
-    ("[" * 30_000 + "]" * 30_000, "nests JSON deeper than 32 levels"),
-    ('{"a": ' + "9" * 5000 + "}", "holds a number of 5,000 digits"),
-    ("\xff", "not UTF-8"),
-    ("{", "not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[" * 30_000 + "]" * 30_000, "nests JSON deeper than 32 levels"),
+        ('{"a": ' + "9" * 5000 + "}", "holds a number of 5,000 digits"),
+        ("\xff", "not UTF-8"),
+        ("{", "not valid JSON"),
+    ],
+)
 def test_json_limits_are_one_line(tmp_path: Path, text: str, words: str) -> None:
     p = tmp_path / "r.json"
     p.write_bytes(text.encode("latin-1") if text == "\xff" else text.encode())
@@ -97,33 +109,45 @@ def test_json_limits_are_one_line(tmp_path: Path, text: str, words: str) -> None
 
 
 # -- schemas ------------------------------------------------------------------------------------
-REC = R.obj({"n": R.integer(0, 100), "ms": R.number(1e-3, 1e6), "name": R.text(16, ("a", "b")),
-             "flag": R.boolean(), "xs": R.array(R.number(0, 1), 3), "opt": R.nullable(R.integer(0, 9)),
-             "by": R.mapping(R.obj({"v": R.integer(0, 5)}), 2)}, optional=("opt", "by"))
+REC = R.obj(
+    {
+        "n": R.integer(0, 100),
+        "ms": R.number(1e-3, 1e6),
+        "name": R.text(16, ("a", "b")),
+        "flag": R.boolean(),
+        "xs": R.array(R.number(0, 1), 3),
+        "opt": R.nullable(R.integer(0, 9)),
+        "by": R.mapping(R.obj({"v": R.integer(0, 5)}), 2),
+    },
+    optional=("opt", "by"),
+)
 GOOD = {"n": 5, "ms": 2, "name": "a", "flag": False, "xs": [0.5], "by": {"k": {"v": 1}}}
 
 
-@pytest.mark.parametrize("change, words", [
-    ({"n": True}, "'n' is True; expected a whole number 0 .. 100"),  # bool is not int
-    ({"n": 2.0}, "'n' is 2.0"),
-    ({"n": 10**400}, "'n' is 1000000000"),
-    ({"n": -1}, "'n' is -1"),
-    ({"ms": 1e-300}, "'ms' is 1e-300; expected a finite number >= 0.001"),
-    ({"ms": 10**400}, "'ms' is 1000000000"),
-    ({"ms": float("nan")}, "'ms' is nan"),
-    ({"ms": float("inf")}, "'ms' is inf"),
-    ({"ms": "1"}, "'ms' is '1'"),
-    ({"name": []}, "'name' is []; expected one of a, b"),
-    ({"name": "c"}, "'name' is 'c'"),
-    ({"flag": 0}, "'flag' is 0; expected true or false"),
-    ({"xs": "abc"}, "'xs' is 'abc'"),
-    ({"xs": [0.5, 2]}, "'xs[1]' is 2"),
-    ({"xs": [0] * 4}, "'xs' is [0, 0, 0, 0]; expected an array of 0 .. 3"),
-    ({"opt": "x"}, "'opt' is 'x'; expected null or"),
-    ({"by": {"k": {"v": 9}}}, "'by.k.v' is 9"),
-    ({"by": {"a": {"v": 1}, "b": {"v": 1}, "c": {"v": 1}}}, "'by' is"),
-    ({"n": None}, "'n' is null"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"n": True}, "'n' is True; expected a whole number 0 .. 100"),  # bool is not int
+        ({"n": 2.0}, "'n' is 2.0"),
+        ({"n": 10**400}, "'n' is 1000000000"),
+        ({"n": -1}, "'n' is -1"),
+        ({"ms": 1e-300}, "'ms' is 1e-300; expected a finite number >= 0.001"),
+        ({"ms": 10**400}, "'ms' is 1000000000"),
+        ({"ms": float("nan")}, "'ms' is nan"),
+        ({"ms": float("inf")}, "'ms' is inf"),
+        ({"ms": "1"}, "'ms' is '1'"),
+        ({"name": []}, "'name' is []; expected one of a, b"),
+        ({"name": "c"}, "'name' is 'c'"),
+        ({"flag": 0}, "'flag' is 0; expected true or false"),
+        ({"xs": "abc"}, "'xs' is 'abc'"),
+        ({"xs": [0.5, 2]}, "'xs[1]' is 2"),
+        ({"xs": [0] * 4}, "'xs' is [0, 0, 0, 0]; expected an array of 0 .. 3"),
+        ({"opt": "x"}, "'opt' is 'x'; expected null or"),
+        ({"by": {"k": {"v": 9}}}, "'by.k.v' is 9"),
+        ({"by": {"a": {"v": 1}, "b": {"v": 1}, "c": {"v": 1}}}, "'by' is"),
+        ({"n": None}, "'n' is null"),
+    ],
+)
 def test_schema_types_and_ranges_name_the_key(change: Dict[str, Any], words: str) -> None:
     with pytest.raises(EdgeqError) as e:
         R.check_record({**GOOD, **change}, REC, "rec.json")
@@ -132,7 +156,9 @@ def test_schema_types_and_ranges_name_the_key(change: Dict[str, Any], words: str
 
 
 def test_schema_accepts_the_good_record_and_names_a_missing_key() -> None:
-    assert R.check_record(GOOD, REC, "r")["ms"] == 2.0 and isinstance(R.check_record(GOOD, REC, "r")["ms"], float)
+    assert R.check_record(GOOD, REC, "r")["ms"] == 2.0 and isinstance(
+        R.check_record(GOOD, REC, "r")["ms"], float
+    )
     bad = dict(GOOD)
     del bad["flag"]
     with pytest.raises(EdgeqError, match="'flag' is missing; expected true or false"):
@@ -152,8 +178,9 @@ def test_a_huge_value_is_quoted_within_the_limit() -> None:
 
 
 # -- numbers given as text --------------------------------------------------------------------------
-@pytest.mark.parametrize("text", ["²", "١٢", "３", "9" * 5000, "-1", "+1", "1_0", "1.0", "0x10", "", " ", "1e3",
-                                  "17", "4\x00"])
+@pytest.mark.parametrize(
+    "text", ["²", "١٢", "３", "9" * 5000, "-1", "+1", "1_0", "1.0", "0x10", "", " ", "1e3", "17", "4\x00"]
+)
 def test_parse_count_takes_ascii_digits_within_the_bound_only(text: str) -> None:
     assert "²".isdigit() and "١٢".isdigit()  # the trap: str.isdigit accepts these
     with pytest.raises(EdgeqError) as e:
@@ -186,10 +213,16 @@ def test_a_model_whose_name_is_not_utf8_is_refused_for_its_name(tmp_path: Path) 
 def test_recipe_paths_with_a_nul_byte_or_bad_bytes(tmp_path: Path) -> None:
     from edgeq.recipe import load_recipe
 
-    for model, words in (("m\x00.onnx", "holds a NUL byte"), (os.fsdecode(b"\xff.onnx"), "not a UTF-8 file name")):
+    for model, words in (
+        ("m\x00.onnx", "holds a NUL byte"),
+        (os.fsdecode(b"\xff.onnx"), "not a UTF-8 file name"),
+    ):
         p = tmp_path / "r.yaml"
-        p.write_text(json.dumps({"model": model, "bench": {"backend": "ort-fp32"}}), encoding="utf-8",
-                     errors="surrogateescape")
+        p.write_text(
+            json.dumps({"model": model, "bench": {"backend": "ort-fp32"}}),
+            encoding="utf-8",
+            errors="surrogateescape",
+        )
         before = sorted(os.listdir(tmp_path))
         with pytest.raises(EdgeqError, match=words) as e:
             load_recipe(p)
@@ -205,8 +238,10 @@ def test_guard_is_the_one_output_check(tmp_path: Path) -> None:
     src = tmp_path / "in.json"
     src.write_text("{}")
     os.link(src, tmp_path / "link.json")
-    for check in (lambda: guard(inputs=[src], outputs={"--json": (tmp_path / "link.json", ".json")}),
-                  lambda: check_outputs([src], {"--json": (tmp_path / "link.json", ".json")})):
+    for check in (
+        lambda: guard(inputs=[src], outputs={"--json": (tmp_path / "link.json", ".json")}),
+        lambda: check_outputs([src], {"--json": (tmp_path / "link.json", ".json")}),
+    ):
         with pytest.raises(EdgeqError, match="is the input"):
             check()
     with pytest.raises(EdgeqError, match="would write over .*the study's record"):

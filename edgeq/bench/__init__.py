@@ -18,5 +18,16 @@ from .prepare import ModelFiles, needed_kind
 from .report import format_compare, format_table, write_json, write_plot
 from .run import BenchReport, BenchRow, parse_entries, parse_entries_full, run_bench
 
-__all__ = ["BenchReport", "BenchRow", "ModelFiles", "format_compare", "format_table", "needed_kind", "parse_entries",
-           "parse_entries_full", "run_bench", "write_json", "write_plot"]
+__all__ = [
+    "BenchReport",
+    "BenchRow",
+    "ModelFiles",
+    "format_compare",
+    "format_table",
+    "needed_kind",
+    "parse_entries",
+    "parse_entries_full",
+    "run_bench",
+    "write_json",
+    "write_plot",
+]

@@ -22,8 +22,9 @@ def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[i
     return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
 
 
-def check_bench(backend: str, options: BenchOptions, log: Log,
-                can_start: Optional[Callable[[List[str]], None]] = None) -> str:
+def check_bench(
+    backend: str, options: BenchOptions, log: Log, can_start: Optional[Callable[[List[str]], None]] = None
+) -> str:
     """``auto`` resolved, every backend able to start here (``can_start``, e.g.
     :func:`edgeq.cli.preflight.backends`, when given), every file conversion allowed (an INT8 copy
     only with ``quantize``; said in the log). Returns the backend list to run."""
@@ -51,8 +52,9 @@ def check_bench(backend: str, options: BenchOptions, log: Log,
         if name in PEER_BACKENDS:
             continue
         if src not in files:
-            files[src] = ModelFiles(src, seed=options.seed, cache_dir=options.cache,
-                                    quantize=options.quantize)
+            files[src] = ModelFiles(
+                src, seed=options.seed, cache_dir=options.cache, quantize=options.quantize
+            )
         kind = files[src].kind_for(backend_info(name))
         files[src].check(kind, name)
         what = files[src].conversion(kind)

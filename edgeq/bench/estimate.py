@@ -43,8 +43,17 @@ def loaded_factor(threads: int, competitors: int, usable_cores: int) -> float:
     return max(1.0, (max(threads, 1) + competitors) / max(usable_cores, 1))
 
 
-def estimate(step_s: List[float], slow_first_s: List[float], warmup_left: int, steps: int, steps_slow: int,
-             competitors: int, threads: int, usable_cores: int, probed: bool) -> Estimate:
+def estimate(
+    step_s: List[float],
+    slow_first_s: List[float],
+    warmup_left: int,
+    steps: int,
+    steps_slow: int,
+    competitors: int,
+    threads: int,
+    usable_cores: int,
+    probed: bool,
+) -> Estimate:
     """The duration of the timed part of a run (module docstring). ``step_s``: the probe (or first)
     step of each fast backend, seconds; ``slow_first_s``: the first step of each slow one."""
     factor = loaded_factor(threads, competitors, usable_cores)
@@ -53,16 +62,26 @@ def estimate(step_s: List[float], slow_first_s: List[float], warmup_left: int, s
     what = "a probe step" if probed else "the first step"
     parts = [f"{what} of each of {len(step_s)} fast backend(s) x ({warmup_left} warm-up + {steps} steps"]
     if competitors > 0:
-        parts.append(f" + {steps} loaded steps at {factor:.2f}x: {threads} threads and {competitors} "
-                     f"competitor(s) on {usable_cores} cores")
+        parts.append(
+            f" + {steps} loaded steps at {factor:.2f}x: {threads} threads and {competitors} "
+            f"competitor(s) on {usable_cores} cores"
+        )
     parts.append(")")
     if slow_first_s:
         parts.append(f" + {len(slow_first_s)} slow backend(s) x {max(steps_slow - 1, 0)} more steps")
     return Estimate(seconds, "".join(parts))
 
 
-def probe(entries: List[Any], scenes: List[Any], warmup: int, steps: int, steps_slow: int, n_load: int,
-          threads: int, usable_cores: int) -> Estimate:
+def probe(
+    entries: List[Any],
+    scenes: List[Any],
+    warmup: int,
+    steps: int,
+    steps_slow: int,
+    n_load: int,
+    threads: int,
+    usable_cores: int,
+) -> Estimate:
     """The duration of the timed steps to come for ``edgeq.bench.run.Entry`` objects (module
     docstring): with ``warmup`` >= 2 each fast entry takes its second step here, timed, as its
     first warm-up step."""
@@ -77,5 +96,14 @@ def probe(entries: List[Any], scenes: List[Any], warmup: int, steps: int, steps_
             fast.append(time.perf_counter() - t0)
         else:
             fast.append(e.first_s)
-    return estimate(fast, [e.first_s for e in entries if e.slow], max(0, warmup - 2) if probed else 0, steps,
-                    steps_slow, n_load, threads, usable_cores, probed)
+    return estimate(
+        fast,
+        [e.first_s for e in entries if e.slow],
+        max(0, warmup - 2) if probed else 0,
+        steps,
+        steps_slow,
+        n_load,
+        threads,
+        usable_cores,
+        probed,
+    )

@@ -53,9 +53,13 @@ class Competitors:
     def __enter__(self) -> Competitors:
         deadline = time.time() + self.max_seconds
         for _ in range(self.n):
-            p = subprocess.Popen([sys.executable, "-c", _CHILD, str(os.getpid()), str(deadline)],
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                 preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+            p = subprocess.Popen(
+                [sys.executable, "-c", _CHILD, str(os.getpid()), str(deadline)],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            )
             self.procs.append(p)
         self.pause()
         return self

@@ -76,12 +76,21 @@ class BenchOptions:
         rows = DEFAULT_REFINE_ROWS if self.refine_rows is None else self.refine_rows
         if isinstance(rows, str):
             rows = (rows,)
-        flat = tuple(v.strip() for item in rows for v in str(item).split(",")
-                     if v.strip() and v.strip().lower() != "none")
+        flat = tuple(
+            v.strip()
+            for item in rows
+            for v in str(item).split(",")
+            if v.strip() and v.strip().lower() != "none"
+        )
         for v in flat:
             parse_request(v, 64)  # the word or a count; each model's K bounds it again
-        return dataclasses.replace(self, load=competitor_count(self.load), refine_rows=flat,
-                                   slow_s=float(self.slow_s), cache=Path(self.cache))
+        return dataclasses.replace(
+            self,
+            load=competitor_count(self.load),
+            refine_rows=flat,
+            slow_s=float(self.slow_s),
+            cache=Path(self.cache),
+        )
 
     @property
     def source(self) -> str:
@@ -90,6 +99,7 @@ class BenchOptions:
 
     def settings(self) -> Dict[str, Any]:
         """The options as the report's ``settings`` (JSON values: paths as text, tuples as lists)."""
+
         def plain(v: Any) -> Any:
             return str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
 

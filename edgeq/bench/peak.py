@@ -17,7 +17,9 @@ import numpy as np
 from ..errors import EdgeqError
 
 
-def conv_model(batch: int, channels: int, size: int, kernel: int, layers: int = 4, activations: str = "uint8") -> bytes:
+def conv_model(
+    batch: int, channels: int, size: int, kernel: int, layers: int = 4, activations: str = "uint8"
+) -> bytes:
     """Serialized ONNX of ``layers`` QDQ int8 convolutions ``channels -> channels`` with ReLU between.
 
     Convolutions, as the networks are made of, and the op OpenVINO's low-precision passes lower
@@ -28,10 +30,12 @@ def conv_model(batch: int, channels: int, size: int, kernel: int, layers: int = 
 
     rng = np.random.default_rng(0)
     act = TensorProto.UINT8 if activations == "uint8" else TensorProto.INT8
-    inits = [numpy_helper.from_array(np.array(0.01, np.float32), "w_s"),
-             numpy_helper.from_array(np.array(0, np.int8), "w_z"),
-             numpy_helper.from_array(np.array(0.02, np.float32), "x_s"),
-             helper.make_tensor("x_z", act, [], [0])]
+    inits = [
+        numpy_helper.from_array(np.array(0.01, np.float32), "w_s"),
+        numpy_helper.from_array(np.array(0, np.int8), "w_z"),
+        numpy_helper.from_array(np.array(0.02, np.float32), "x_s"),
+        helper.make_tensor("x_z", act, [], [0]),
+    ]
     nodes = []
     x = "x"
     for i in range(layers):
@@ -46,14 +50,27 @@ def conv_model(batch: int, channels: int, size: int, kernel: int, layers: int = 
         ]
         x = f"r{i}"
     shape = [batch, channels, size, size]
-    graph = helper.make_graph(nodes, "int8_convs", [helper.make_tensor_value_info("x", TensorProto.FLOAT, shape)],
-                              [helper.make_tensor_value_info(x, TensorProto.FLOAT, shape)], inits)
+    graph = helper.make_graph(
+        nodes,
+        "int8_convs",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, shape)],
+        [helper.make_tensor_value_info(x, TensorProto.FLOAT, shape)],
+        inits,
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     return model.SerializeToString()
 
 
-def int8_peak(batch: int = 16, channels: int = 256, size: int = 40, kernel: int = 3, layers: int = 4,
-              repeats: int = 10, threads: Optional[int] = None, activations: str = "uint8") -> Dict[str, Any]:
+def int8_peak(
+    batch: int = 16,
+    channels: int = 256,
+    size: int = 40,
+    kernel: int = 3,
+    layers: int = 4,
+    repeats: int = 10,
+    threads: Optional[int] = None,
+    activations: str = "uint8",
+) -> Dict[str, Any]:
     """Best-of-``repeats`` int8 convolution on OpenVINO CPU: ``{gmacs_per_s, best_ms, median_ms, ...}``."""
     try:
         import openvino as ov
@@ -64,8 +81,16 @@ def int8_peak(batch: int = 16, channels: int = 256, size: int = 40, kernel: int 
     threads = threads or available_cores()
     core = ov.Core()
     model = core.read_model(conv_model(batch, channels, size, kernel, layers, activations), b"")
-    compiled = core.compile_model(model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads,
-                                                 "INFERENCE_PRECISION_HINT": "f32", "NUM_STREAMS": 1})
+    compiled = core.compile_model(
+        model,
+        "CPU",
+        {
+            "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_NUM_THREADS": threads,
+            "INFERENCE_PRECISION_HINT": "f32",
+            "NUM_STREAMS": 1,
+        },
+    )
     req = compiled.create_infer_request()
     x = np.random.default_rng(1).uniform(0, 4, size=(batch, channels, size, size)).astype(np.float32)
     for _ in range(3):
@@ -77,6 +102,13 @@ def int8_peak(batch: int = 16, channels: int = 256, size: int = 40, kernel: int 
         ms.append((time.perf_counter() - t0) * 1e3)
     best = min(ms)
     macs = layers * batch * size * size * channels * channels * kernel * kernel
-    return {"library": f"OpenVINO {ov.__version__} CPU", "shape": {"batch": batch, "channels": channels, "size": size, "kernel": kernel, "layers": layers}, "activations": activations,
-            "threads": threads, "macs": macs, "best_ms": best, "median_ms": float(np.median(ms)),
-            "gmacs_per_s": macs / (best / 1e3) / 1e9}
+    return {
+        "library": f"OpenVINO {ov.__version__} CPU",
+        "shape": {"batch": batch, "channels": channels, "size": size, "kernel": kernel, "layers": layers},
+        "activations": activations,
+        "threads": threads,
+        "macs": macs,
+        "best_ms": best,
+        "median_ms": float(np.median(ms)),
+        "gmacs_per_s": macs / (best / 1e3) / 1e9,
+    }

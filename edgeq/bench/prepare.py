@@ -33,8 +33,15 @@ def needed_kind(info: BackendInfo) -> str:
 class ModelFiles:
     """The files of one model source, derived lazily and cached on disk."""
 
-    def __init__(self, source: Union[str, Path], seed: int = 0, cache_dir: Path = DEFAULT_CACHE,
-                 calibration_images: int = CALIBRATION_IMAGES, progress: bool = False, quantize: bool = False) -> None:
+    def __init__(
+        self,
+        source: Union[str, Path],
+        seed: int = 0,
+        cache_dir: Path = DEFAULT_CACHE,
+        calibration_images: int = CALIBRATION_IMAGES,
+        progress: bool = False,
+        quantize: bool = False,
+    ) -> None:
         self.quantize = bool(quantize)  # may an INT8 copy of an fp32 file be made (--quantize)?
         self.source_kind: Optional[str] = None  # the kind of a model file given (None: a zoo arch, an engine)
         self.cache_dir = Path(cache_dir)
@@ -51,7 +58,9 @@ class ModelFiles:
             if path.suffix.lower() in (".pt", ".pth"):
                 self.files[PT] = path
                 self.source_kind = PT
-            elif path.suffix.lower() == ".engine":  # a built TensorRT engine: the trt-* backends load it as is
+            elif (
+                path.suffix.lower() == ".engine"
+            ):  # a built TensorRT engine: the trt-* backends load it as is
                 self.files[FP32] = self.files[INT8] = path
             else:
                 from ..runtime.backends import model_precision
@@ -76,15 +85,19 @@ class ModelFiles:
         """What making ``kind`` would change about the given model (lower its precision), or None."""
         if kind != INT8 or INT8 in self.files or self.source_kind is None:
             return None
-        return (f"an INT8 copy of '{self.label}' ({self.source_kind}), calibrated on {self.calibration_images} "
-                f"synthetic tabletops (seed {self.seed})")
+        return (
+            f"an INT8 copy of '{self.label}' ({self.source_kind}), calibrated on {self.calibration_images} "
+            f"synthetic tabletops (seed {self.seed})"
+        )
 
     def check(self, kind: str, backend: str) -> None:
         """Refuse a precision conversion that was not asked for (``--quantize``)."""
         what = self.conversion(kind)
         if what is not None and not self.quantize:
-            raise EdgeqError(f"backend '{backend}' runs INT8 files, and '{self.label}' is {self.source_kind}; give an "
-                             f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or --quantize to time {what}")
+            raise EdgeqError(
+                f"backend '{backend}' runs INT8 files, and '{self.label}' is {self.source_kind}; give an "
+                f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or --quantize to time {what}"
+            )
 
     def get(self, kind: str) -> Path:
         """The file of ``kind`` (``pt`` | ``fp32`` | ``int8-qdq``), making it if needed."""
@@ -92,7 +105,9 @@ class ModelFiles:
             return self.files[kind]
         if kind == PT:
             if not hasattr(self, "arch"):
-                raise EdgeqError(f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; give --model CKPT.pt or --arch")
+                raise EdgeqError(
+                    f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; give --model CKPT.pt or --arch"
+                )
             path = self.cache_dir / f"{self.stem}.pt"
             if not path.is_file():
                 from ..models.checkpoint import init_checkpoint
@@ -100,7 +115,9 @@ class ModelFiles:
                 init_checkpoint(path, self.arch, self.seed)
         elif kind == FP32:
             if INT8 in self.files and PT not in self.files and not hasattr(self, "arch"):
-                raise EdgeqError(f"'{self.label}' is already INT8; an fp32 backend needs the fp32 .onnx or the checkpoint")
+                raise EdgeqError(
+                    f"'{self.label}' is already INT8; an fp32 backend needs the fp32 .onnx or the checkpoint"
+                )
             path = self.cache_dir / f"{self.stem}.onnx"
             if not path.is_file():
                 _export(self.get(PT), path)
@@ -121,7 +138,9 @@ def _sha8(path: Path) -> str:
 
 def _export(checkpoint: Path, out: Path) -> None:
     if importlib.util.find_spec("edgeq.export") is None:
-        raise EdgeqError("exporting needs edgeq.export, which this installation lacks; give --model of an .onnx file")
+        raise EdgeqError(
+            "exporting needs edgeq.export, which this installation lacks; give --model of an .onnx file"
+        )
     from ..export import export_onnx
 
     export_onnx(checkpoint, out)
@@ -140,4 +159,3 @@ def _quantize(fp32: Path, out: Path, images: int, seed: int, progress: bool) -> 
     calibrate(fp32, None, opts, out, progress=progress)
     if not Path(out).is_file():
         raise EdgeqError(f"calibration did not write '{out}'")
-

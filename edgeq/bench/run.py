@@ -105,8 +105,13 @@ class BenchReport:
         return load_verdict(self.machine, int(self.settings.get("load") or 0))
 
     def to_dict(self) -> Dict[str, Any]:
-        return {"settings": self.settings, "machine": self.machine, "warning": self.warning,
-                "rows": [asdict(r) for r in self.rows], **self.extra}
+        return {
+            "settings": self.settings,
+            "machine": self.machine,
+            "warning": self.warning,
+            "rows": [asdict(r) for r in self.rows],
+            **self.extra,
+        }
 
 
 @dataclass
@@ -122,7 +127,9 @@ class Entry:
     slow: bool = False
     first_s: float = 0.0  # the first step's wall time, seconds
     next_scene: int = 0
-    samples: Dict[str, List[Tuple[int, float, float, float]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
+    samples: Dict[str, List[Tuple[int, float, float, float]]] = field(
+        default_factory=lambda: {"quiet": [], "loaded": []}
+    )
     actions: Dict[int, Tuple[int, int, int, int]] = field(default_factory=dict)
     refined: Dict[str, List[Tuple[float, int]]] = field(default_factory=lambda: {"quiet": [], "loaded": []})
 
@@ -146,7 +153,9 @@ def _parse_options(text: str) -> Dict[str, Any]:
     for item in filter(None, text.split(":")):
         key, eq, value = item.partition("=")
         if not eq or not key.strip():
-            raise EdgeqError(f"backend option '{item}' is not accepted; expected KEY=VALUE (e.g. openvino:pin=1)")
+            raise EdgeqError(
+                f"backend option '{item}' is not accepted; expected KEY=VALUE (e.g. openvino:pin=1)"
+            )
         out[key.strip()] = value.strip()
     return out
 
@@ -156,7 +165,9 @@ def parse_entries(backends: Union[str, List[str]], default_source: str) -> List[
     return [(name, src) for name, src, _ in parse_entries_full(backends, default_source)]
 
 
-def parse_entries_full(backends: Union[str, List[str]], default_source: str) -> List[Tuple[str, str, Dict[str, Any]]]:
+def parse_entries_full(
+    backends: Union[str, List[str]], default_source: str
+) -> List[Tuple[str, str, Dict[str, Any]]]:
     """``"openvino:pin=1,vpg-loop@vpg"`` -> [(backend, model source, options)], names checked."""
     items = backends.split(",") if isinstance(backends, str) else list(backends)
     out: List[Tuple[str, str, Dict[str, Any]]] = []
@@ -185,10 +196,19 @@ def _build_runtime(name: str, path: Path, threads: Optional[int], options: Dict[
     return Runtime(path, backend=name, threads=threads, **options)
 
 
-def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_source: str, scenes: List[Scene],
-                    slow_s: float, threads: Optional[int], seed: int, cache_dir: Path,
-                    progress: bool, log: Optional[Log], quantize: bool = False,
-                    refine_rows: Tuple[str, ...] = ()) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
+def prepare_entries(
+    entries: List[Tuple[str, str, Dict[str, Any]]],
+    default_source: str,
+    scenes: List[Scene],
+    slow_s: float,
+    threads: Optional[int],
+    seed: int,
+    cache_dir: Path,
+    progress: bool,
+    log: Optional[Log],
+    quantize: bool = False,
+    refine_rows: Tuple[str, ...] = (),
+) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
     """Files, runtimes and one first step per entry (the first step decides slow or fast).
 
     ``refine_rows`` (e.g. ``("0", "twin", "4")``): an entry whose INT8 file names its float twin and
@@ -223,8 +243,9 @@ def prepare_entries(entries: List[Tuple[str, str, Dict[str, Any]]], default_sour
     return out, files
 
 
-def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Optional[Progress],
-            done: int = 1) -> None:
+def warm_up(
+    entries: List[Entry], scenes: List[Scene], warmup: int, progress: Optional[Progress], done: int = 1
+) -> None:
     """Untimed steps of the fast entries (``done`` of the ``warmup`` were taken already)."""
     for e in entries:
         if e.slow:
@@ -237,8 +258,15 @@ def warm_up(entries: List[Entry], scenes: List[Scene], warmup: int, progress: Op
         e.runtime.reset_stats()
 
 
-def measure_rounds(entries: List[Entry], scenes: List[Scene], steps: int, per_round: int, steps_slow: int,
-                   competitors: Optional[Competitors], progress: Optional[Progress]) -> int:
+def measure_rounds(
+    entries: List[Entry],
+    scenes: List[Scene],
+    steps: int,
+    per_round: int,
+    steps_slow: int,
+    competitors: Optional[Competitors],
+    progress: Optional[Progress],
+) -> int:
     """Interleaved rounds (order rotated per round) until each fast entry has ``steps`` steps per phase;
     under --load a quiet then a loaded phase per round. Returns the number of rounds."""
     rounds = max(1, -(-steps // per_round))
@@ -294,9 +322,16 @@ def _loaded_figures(e: Entry, quiet: Summary) -> Optional[Dict[str, Any]]:
         return None
     s = Summary.of([t for _, t, _, _ in e.samples["loaded"]])
     slow = _per_round_ratio(_round_medians(e.samples["loaded"]), _round_medians(e.samples["quiet"]))
-    return {"steps": s.n, "median_ms": s.median, "p90_ms": s.p90, "p99_ms": s.p99, "min_ms": s.min,
-            "iqr_ms": s.iqr, "tail": s.tail, "slowdown": ratio_spread(slow) if slow else
-            {"n": 1, "median": s.median / quiet.median}}
+    return {
+        "steps": s.n,
+        "median_ms": s.median,
+        "p90_ms": s.p90,
+        "p99_ms": s.p99,
+        "min_ms": s.min,
+        "iqr_ms": s.iqr,
+        "tail": s.tail,
+        "slowdown": ratio_spread(slow) if slow else {"n": 1, "median": s.median / quiet.median},
+    }
 
 
 def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry]) -> BenchRow:
@@ -314,18 +349,37 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry]) -> BenchR
         ratio = ratio_spread(_per_round_ratio(_round_medians(q), _round_medians(reference.samples["quiet"])))
     n_scenes = max(e.actions) + 1 if e.actions else 0
     return BenchRow(
-        entry=e.label, backend=e.name, describe=rt.backend.describe(), model=files.label, arch=rt.spec.arch,
-        file=str(e.path), file_mb=Path(e.path).stat().st_size / 1e6,
+        entry=e.label,
+        backend=e.name,
+        describe=rt.backend.describe(),
+        model=files.label,
+        arch=rt.spec.arch,
+        file=str(e.path),
+        file_mb=Path(e.path).stat().st_size / 1e6,
         precision="bf16" if e.name == "torch-bf16" else str(rt.file_info.get("precision", "fp32")),
-        steps=s.n, median_ms=s.median, p90_ms=s.p90, p99_ms=s.p99, min_ms=s.min, iqr_ms=s.iqr, tail=s.tail,
-        hz=1000.0 / s.median, cpu_ms=float(np.median(cpu)) if cpu else float("nan"),
-        inference_ms=med_inf, outside_ms=float(np.median(tot - inf)), inference_share=float(np.median(inf / tot)),
-        step_per_network=s.median / med_inf if med_inf > 0 else float("nan"), macs_per_step=macs,
+        steps=s.n,
+        median_ms=s.median,
+        p90_ms=s.p90,
+        p99_ms=s.p99,
+        min_ms=s.min,
+        iqr_ms=s.iqr,
+        tail=s.tail,
+        hz=1000.0 / s.median,
+        cpu_ms=float(np.median(cpu)) if cpu else float("nan"),
+        inference_ms=med_inf,
+        outside_ms=float(np.median(tot - inf)),
+        inference_share=float(np.median(inf / tot)),
+        step_per_network=s.median / med_inf if med_inf > 0 else float("nan"),
+        macs_per_step=macs,
         gmacs_per_s=macs / (med_inf / 1000.0) / 1e9 if macs else None,
         step_gmacs_per_s=macs / (s.median / 1000.0) / 1e9 if macs else None,
-        ratio=ratio, ratio_to=reference.label if reference is not None else None,
-        loaded=_loaded_figures(e, s), agreement=None, agreement_with=None,
-        options=dict(e.options), actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
+        ratio=ratio,
+        ratio_to=reference.label if reference is not None else None,
+        loaded=_loaded_figures(e, s),
+        agreement=None,
+        agreement_with=None,
+        options=dict(e.options),
+        actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
         refine=_refine_figures(e, s.median),
     )
 
@@ -335,15 +389,28 @@ def _refine_figures(e: Entry, median_ms: float) -> Optional[Dict[str, Any]]:
     r = e.refined["quiet"]
     mode = e.runtime.refine_mode
     if mode.kind == "twin":
-        return {"mode": mode.label, "float_ms": median_ms, "float_share": 1.0, "float_work_mean": 16.0,
-                "float_work_max": 16.0, "float_backend": e.runtime.refiner.twin.describe(), "note": e.runtime.path_note}
+        return {
+            "mode": mode.label,
+            "float_ms": median_ms,
+            "float_share": 1.0,
+            "float_work_mean": 16.0,
+            "float_work_max": 16.0,
+            "float_backend": e.runtime.refiner.twin.describe(),
+            "note": e.runtime.path_note,
+        }
     if not r or not mode.refines:
         return None
     ms = np.array([m for m, _ in r])
     w = np.array([n for _, n in r])
-    out = dict(mode.to_dict(), mode=mode.label, float_ms=float(np.median(ms)),
-               float_share=float(np.median(ms)) / median_ms, float_work_mean=float(w.mean()),
-               float_work_max=float(w.max()), float_backend=e.runtime.refiner.describe())
+    out = dict(
+        mode.to_dict(),
+        mode=mode.label,
+        float_ms=float(np.median(ms)),
+        float_share=float(np.median(ms)) / median_ms,
+        float_work_mean=float(w.mean()),
+        float_work_max=float(w.max()),
+        float_backend=e.runtime.refiner.describe(),
+    )
     return out
 
 
@@ -369,26 +436,57 @@ def run_bench(
     machine = machine_info(options.threads)
     machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
     refine_rows = tuple(options.refine_rows or ())
-    runs, files = prepare_entries(entries, source, heightmaps, options.slow_s, options.threads, options.seed,
-                                  options.cache, progress is not None, log, options.quantize, refine_rows)
+    runs, files = prepare_entries(
+        entries,
+        source,
+        heightmaps,
+        options.slow_s,
+        options.threads,
+        options.seed,
+        options.cache,
+        progress is not None,
+        log,
+        options.quantize,
+        refine_rows,
+    )
     try:
-        plan = probe(runs, heightmaps, options.warmup, options.steps, options.steps_slow, n_load,
-                     int(machine["threads"]), int(machine["usable_cores"]))
+        plan = probe(
+            runs,
+            heightmaps,
+            options.warmup,
+            options.steps,
+            options.steps_slow,
+            n_load,
+            int(machine["threads"]),
+            int(machine["usable_cores"]),
+        )
         if log and plan.seconds > LONG_S:
             log(plan.line())
         warm_up(runs, heightmaps, options.warmup, progress, done=2 if options.warmup >= 2 else 1)
         with Competitors(n_load) as comp:
-            rounds = measure_rounds(runs, heightmaps, options.steps, options.per_round, options.steps_slow,
-                                    comp if n_load else None, progress)
+            rounds = measure_rounds(
+                runs,
+                heightmaps,
+                options.steps,
+                options.per_round,
+                options.steps_slow,
+                comp if n_load else None,
+                progress,
+            )
         machine["load_end"] = load_now()
         rows = _rows(runs, files, options.steps)
         verdict = _verdict(runs, rows)
     finally:
         for e in runs:
             e.runtime.close()
-    settings = {**options.settings(), "backends": [_entry_label(n, s, o, "") for n, s, o in entries],
-                "rounds": rounds, "reference": rows[0].entry, "estimate": plan.to_dict(),
-                "heightmaps": f"edgeq.data.synth seed {options.seed}, {options.scenes} scenes"}
+    settings = {
+        **options.settings(),
+        "backends": [_entry_label(n, s, o, "") for n, s, o in entries],
+        "rounds": rounds,
+        "reference": rows[0].entry,
+        "estimate": plan.to_dict(),
+        "heightmaps": f"edgeq.data.synth seed {options.seed}, {options.scenes} scenes",
+    }
     return BenchReport(rows, settings, machine, extra={"verdict": verdict} if verdict else {})
 
 

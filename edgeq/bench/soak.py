@@ -26,18 +26,30 @@ def _varied(scenes: List[Any], i: int, rng: np.random.Generator) -> Any:
     color, depth = scenes[i % len(scenes)]
     shift = tuple(int(v) for v in rng.integers(-8, 9, size=2))
     c = np.roll(color, shift, axis=(0, 1))
-    d = np.roll(depth, shift, axis=(0, 1)) + rng.normal(0, 0.0005, size=depth.shape).astype(np.float32) * (depth > 0)
+    d = np.roll(depth, shift, axis=(0, 1)) + rng.normal(0, 0.0005, size=depth.shape).astype(np.float32) * (
+        depth > 0
+    )
     return c, np.maximum(d, 0.0).astype(np.float32)
 
 
-def soak(model: Path, steps: int, backend: str = "auto", threads: Optional[int] = None, window: int = 1000,
-         warmup: int = 500, seed: int = 0, progress: Optional[Callable[[str, int, int], None]] = None) -> Dict[str, Any]:
+def soak(
+    model: Path,
+    steps: int,
+    backend: str = "auto",
+    threads: Optional[int] = None,
+    window: int = 1000,
+    warmup: int = 500,
+    seed: int = 0,
+    progress: Optional[Callable[[str, int, int], None]] = None,
+) -> Dict[str, Any]:
     """Run ``steps`` steps; the report dict described in the module docstring."""
     from ..data.synth import synth_scenes
     from ..runtime.runtime import Runtime
 
     if not isinstance(steps, int) or steps < 2 * window or warmup >= steps:
-        raise EdgeqError(f"soak steps {steps!r} is not accepted; expected an int >= 2 x window ({2 * window}) and > warmup")
+        raise EdgeqError(
+            f"soak steps {steps!r} is not accepted; expected an int >= 2 x window ({2 * window}) and > warmup"
+        )
     machine = machine_info(threads)
     rng = np.random.default_rng(seed)
     scenes = synth_scenes(64, seed=seed)
@@ -62,20 +74,39 @@ def soak(model: Path, steps: int, backend: str = "auto", threads: Optional[int] 
     return _soak_report(ms, rss, warmup, window, describe, machine, cpu_s, wall_s)
 
 
-def _soak_report(ms: List[float], rss: List[List[float]], warmup: int, window: int, describe: str,
-                 machine: Dict[str, Any], cpu_s: float, wall_s: float) -> Dict[str, Any]:
+def _soak_report(
+    ms: List[float],
+    rss: List[List[float]],
+    warmup: int,
+    window: int,
+    describe: str,
+    machine: Dict[str, Any],
+    cpu_s: float,
+    wall_s: float,
+) -> Dict[str, Any]:
     after = ms[warmup:]
-    windows = [Summary.of(after[i:i + window]) for i in range(0, len(after) - window + 1, window)]
+    windows = [Summary.of(after[i : i + window]) for i in range(0, len(after) - window + 1, window)]
     rss_warm = next(v for n, v in rss if n >= warmup)
     overall = Summary.of(after)
     first, last = windows[0], windows[-1]
     report = {
-        "runtime": describe, "steps": len(ms), "warmup": warmup, "window": window, "machine": machine,
-        "rss_mb_after_warmup": rss_warm, "rss_mb_end": rss[-1][1], "rss_growth_mb": rss[-1][1] - rss_warm,
-        "rss_mb": rss, "p50_ms": overall.median, "p99_ms": overall.p99, "tail": overall.tail,
-        "p50_drift": last.median / first.median, "p99_drift": last.p99 / first.p99,
+        "runtime": describe,
+        "steps": len(ms),
+        "warmup": warmup,
+        "window": window,
+        "machine": machine,
+        "rss_mb_after_warmup": rss_warm,
+        "rss_mb_end": rss[-1][1],
+        "rss_growth_mb": rss[-1][1] - rss_warm,
+        "rss_mb": rss,
+        "p50_ms": overall.median,
+        "p99_ms": overall.p99,
+        "tail": overall.tail,
+        "p50_drift": last.median / first.median,
+        "p99_drift": last.p99 / first.p99,
         "windows": [{"p50_ms": w.median, "p99_ms": w.p99} for w in windows],
-        "cpu_ms_per_step": cpu_s / len(ms) * 1000.0, "wall_s": wall_s,
+        "cpu_ms_per_step": cpu_s / len(ms) * 1000.0,
+        "wall_s": wall_s,
     }
     report["warning"] = load_verdict(machine)
     return report

@@ -52,11 +52,23 @@ def ratio_spread(per_round: Sequence[float]) -> Dict[str, float]:
     """Median, p25, p75, min and max of per-round ratios (``n`` rounds)."""
     a = np.asarray([r for r in per_round if np.isfinite(r)], dtype=np.float64)
     if a.size == 0:
-        return {"n": 0, "median": float("nan"), "p25": float("nan"), "p75": float("nan"),
-                "min": float("nan"), "max": float("nan")}
+        return {
+            "n": 0,
+            "median": float("nan"),
+            "p25": float("nan"),
+            "p75": float("nan"),
+            "min": float("nan"),
+            "max": float("nan"),
+        }
     p25, p50, p75 = np.percentile(a, [25, 50, 75])
-    return {"n": int(a.size), "median": float(p50), "p25": float(p25), "p75": float(p75),
-            "min": float(a.min()), "max": float(a.max())}
+    return {
+        "n": int(a.size),
+        "median": float(p50),
+        "p25": float(p25),
+        "p75": float(p75),
+        "min": float(a.min()),
+        "max": float(a.max()),
+    }
 
 
 def cpu_model() -> str:
@@ -80,9 +92,16 @@ def machine_info(threads: Optional[int] = None) -> Dict[str, Any]:
     from ..version import __version__
 
     cores = available_cores()
-    return {"cpu": cpu_model(), "cores": os.cpu_count(), "usable_cores": cores,
-            "threads": threads if threads is not None else cores, "python": platform.python_version(),
-            "edgeq": __version__, "load_start": load_now(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    return {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "usable_cores": cores,
+        "threads": threads if threads is not None else cores,
+        "python": platform.python_version(),
+        "edgeq": __version__,
+        "load_start": load_now(),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
 
 
 def load_verdict(machine: Dict[str, Any], competitors: int = 0) -> Optional[str]:
@@ -95,8 +114,10 @@ def load_verdict(machine: Dict[str, Any], competitors: int = 0) -> Optional[str]
     # the benchmark itself keeps ~1 core busy, and --load N adds N competitors during its rounds
     other = worst - 1.0 - competitors
     if other > QUIET_LOAD_PER_CORE * cores:
-        return (f"WARNING: load average {worst:.2f} on {cores} cores (other work ~{other:.1f} cores): "
-                f"these are figures of a busy machine, not its quiet figures; compare ratios, not ms")
+        return (
+            f"WARNING: load average {worst:.2f} on {cores} cores (other work ~{other:.1f} cores): "
+            f"these are figures of a busy machine, not its quiet figures; compare ratios, not ms"
+        )
     return None
 
 

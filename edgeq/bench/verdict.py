@@ -22,8 +22,9 @@ def _call(row: Any) -> str:
     return f"edgeq.Runtime('{row.file}', backend='{row.backend}'{opts})"
 
 
-def verdict(rows: Sequence[Any], round_medians: Sequence[Dict[int, float]],
-            reference: Optional[Any] = None) -> Optional[Dict[str, Any]]:
+def verdict(
+    rows: Sequence[Any], round_medians: Sequence[Dict[int, float]], reference: Optional[Any] = None
+) -> Optional[Dict[str, Any]]:
     """The deploy verdict of a run's ``rows`` (``round_medians[i]``: row i's quiet median step per
     round), or None when no row is a candidate. ``reference``: the row the agreement is with."""
     cand = [i for i, r in enumerate(rows) if r.backend not in NOT_DEPLOYED and not r.slow]
@@ -37,9 +38,16 @@ def verdict(rows: Sequence[Any], round_medians: Sequence[Dict[int, float]],
     pool = exact or cand
     order = sorted(pool, key=lambda i: rows[i].median_ms)
     best = rows[order[0]]
-    out: Dict[str, Any] = {"entry": best.entry, "backend": best.backend, "file": best.file,
-                           "options": dict(best.options or {}), "precision": best.precision,
-                           "median_ms": best.median_ms, "hz": best.hz, "call": _call(best)}
+    out: Dict[str, Any] = {
+        "entry": best.entry,
+        "backend": best.backend,
+        "file": best.file,
+        "options": dict(best.options or {}),
+        "precision": best.precision,
+        "median_ms": best.median_ms,
+        "hz": best.hz,
+        "call": _call(best),
+    }
     why: List[str] = [f"the fastest full step here, {best.median_ms:.2f} ms ({best.hz:.1f} Hz)"]
     if len(order) > 1:
         nxt = rows[order[1]]
@@ -49,24 +57,38 @@ def verdict(rows: Sequence[Any], round_medians: Sequence[Dict[int, float]],
         iqr = f", IQR {spread['p25']:.2f}-{spread['p75']:.2f}" if spread["n"] > 1 else ""
         tie = spread["n"] > 1 and spread["p25"] <= 1.0
         out["tie"] = tie
-        why.append(f"{spread['median']:.2f}x faster than the next, {nxt.entry} {nxt.median_ms:.2f} ms "
-                   f"(median of {spread['n']} per-round ratios{iqr}"
-                   + ("; the ratios' IQR reaches 1: either will do here" if tie else "") + ")")
+        why.append(
+            f"{spread['median']:.2f}x faster than the next, {nxt.entry} {nxt.median_ms:.2f} ms "
+            f"(median of {spread['n']} per-round ratios{iqr}"
+            + ("; the ratios' IQR reaches 1: either will do here" if tie else "")
+            + ")"
+        )
     else:
         why.append("the only backend timed (add others with -b to compare)")
     if reference is not None and best is not reference and best.agreement is not None:
         out.update(agreement=best.agreement, agreement_with=reference.entry)
         n = len(best.actions)
-        why.append(f"same action as the reference ({reference.entry}) on {100 * best.agreement:.0f}% "
-                   f"of {n} heightmaps")
+        why.append(
+            f"same action as the reference ({reference.entry}) on {100 * best.agreement:.0f}% "
+            f"of {n} heightmaps"
+        )
     if exact and inexact_first and rows[inexact_first[0]].median_ms < best.median_ms:
         fast = rows[inexact_first[0]]
-        agree = f", same action as the reference on {100 * fast.agreement:.0f}%" if fast.agreement is not None else ""
-        why.append(f"the fastest exact path ({_mode(best)}); {fast.entry} is {best.median_ms / fast.median_ms:.2f}x "
-                   f"faster but plain INT8 decides otherwise{agree}")
+        agree = (
+            f", same action as the reference on {100 * fast.agreement:.0f}%"
+            if fast.agreement is not None
+            else ""
+        )
+        why.append(
+            f"the fastest exact path ({_mode(best)}); {fast.entry} is {best.median_ms / fast.median_ms:.2f}x "
+            f"faster but plain INT8 decides otherwise{agree}"
+        )
         out["faster_inexact"] = fast.entry
-    out["text"] = (f"deploy on this machine: {Path(best.file).name} on {best.entry.partition('@')[0]}: "
-                   + "; ".join(why) + f"; in code: {out['call']}")
+    out["text"] = (
+        f"deploy on this machine: {Path(best.file).name} on {best.entry.partition('@')[0]}: "
+        + "; ".join(why)
+        + f"; in code: {out['call']}"
+    )
     return out
 
 

@@ -58,7 +58,10 @@ def main(argv: Optional[List[str]] = None) -> None:
         top = (e.name or "").partition(".")[0]
         if top not in CLI_LIBRARIES:
             raise
-        print(f"error: the edgeq command needs {top}, which is not installed; "
-              "install it with: pip install 'typer>=0.12' 'rich>=13'", file=sys.stderr)
+        print(
+            f"error: the edgeq command needs {top}, which is not installed; "
+            "install it with: pip install 'typer>=0.12' 'rich>=13'",
+            file=sys.stderr,
+        )
         sys.exit(2)
     app_main(argv)

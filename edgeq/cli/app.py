@@ -85,7 +85,9 @@ def _version_option(value: bool) -> None:
 
 @app.callback()
 def _root(
-    _version: bool = typer.Option(False, "--version", is_eager=True, callback=_version_option, help="Print edgeq's version and exit."),
+    _version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_version_option, help="Print edgeq's version and exit."
+    ),
 ) -> None:
     """Deploy push-and-grasp Q-network policies on edge computers."""
 
@@ -144,7 +146,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     _share_options(app)
     command = typer.main.get_command(app)
     names, start = common.command_path(command, argv)
-    argv = argv[:start] + common.rewrite(" ".join(names), argv[start:], lambda line: print(line, file=sys.stderr))
+    argv = argv[:start] + common.rewrite(
+        " ".join(names), argv[start:], lambda line: print(line, file=sys.stderr)
+    )
     guard.begin()
     try:
         rv = command.main(args=argv, prog_name="edgeq", standalone_mode=False)

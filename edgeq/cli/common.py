@@ -66,11 +66,33 @@ def with_common(func: Callable[..., Any]) -> Callable[..., Any]:
 
     sig = inspect.signature(func)
     own = "progress" in sig.parameters
-    extra = [inspect.Parameter("edgeq_version", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(
-        False, "--version", is_eager=True, callback=_print_version, help="Print edgeq's version and exit."))]
+    extra = [
+        inspect.Parameter(
+            "edgeq_version",
+            inspect.Parameter.KEYWORD_ONLY,
+            annotation=bool,
+            default=typer.Option(
+                False,
+                "--version",
+                is_eager=True,
+                callback=_print_version,
+                help="Print edgeq's version and exit.",
+            ),
+        )
+    ]
     if not own:
-        extra.append(inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(
-            True, "--progress/--no-progress", help="Progress on stderr: a bar in a terminal, plain lines in a log.")))
+        extra.append(
+            inspect.Parameter(
+                "progress",
+                inspect.Parameter.KEYWORD_ONLY,
+                annotation=bool,
+                default=typer.Option(
+                    True,
+                    "--progress/--no-progress",
+                    help="Progress on stderr: a bar in a terminal, plain lines in a log.",
+                ),
+            )
+        )
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -79,8 +101,12 @@ def with_common(func: Callable[..., Any]) -> Callable[..., Any]:
         progress_mod.set_enabled(bool(shown))
         return func(*args, **kwargs)
 
-    params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) if p.kind == inspect.Parameter.POSITIONAL_OR_KEYWORD else p
-              for p in sig.parameters.values()]
+    params = [
+        p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+        if p.kind == inspect.Parameter.POSITIONAL_OR_KEYWORD
+        else p
+        for p in sig.parameters.values()
+    ]
     wrapper.__signature__ = sig.replace(parameters=params + extra)  # type: ignore[attr-defined]
     hints = dict(getattr(func, "__annotations__", {}))
     hints.update({p.name: bool for p in extra})
@@ -118,8 +144,14 @@ def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
         new = table[name]
         if name not in told:
             told.add(name)
-            how = f"give the model as the first argument: edgeq {command} MODEL" if new is None else f"use {new}"
-            warn(f"note: {name} of 'edgeq {command}' is deprecated; {how} ({name} is accepted until {REMOVED_IN})")
+            how = (
+                f"give the model as the first argument: edgeq {command} MODEL"
+                if new is None
+                else f"use {new}"
+            )
+            warn(
+                f"note: {name} of 'edgeq {command}' is deprecated; {how} ({name} is accepted until {REMOVED_IN})"
+            )
         if new is None:
             if eq:
                 out.append(value)
@@ -150,8 +182,13 @@ def jsonable(obj: Any) -> Any:
     return fix(json.loads(json.dumps(obj, default=str)))
 
 
-def finish(text: str, data: Dict[str, Any], json_path: Optional[Path] = None, report: Optional[Path] = None,
-           echo: Optional[Echo] = None) -> None:
+def finish(
+    text: str,
+    data: Dict[str, Any],
+    json_path: Optional[Path] = None,
+    report: Optional[Path] = None,
+    echo: Optional[Echo] = None,
+) -> None:
     """Print ``text`` (or with ``--json -`` the JSON instead), then write ``--json`` and a report ``-o``."""
     from ..fileio import atomic_write_text
 
@@ -167,7 +204,9 @@ def finish(text: str, data: Dict[str, Any], json_path: Optional[Path] = None, re
         atomic_write_text(json_path, body)
         wrote.append(str(json_path))
     if report is not None:
-        atomic_write_text(report, body if Path(report).suffix.lower() == ".json" else text.rstrip("\n") + "\n")
+        atomic_write_text(
+            report, body if Path(report).suffix.lower() == ".json" else text.rstrip("\n") + "\n"
+        )
         wrote.append(str(report))
     if wrote:
         line = f"wrote {', '.join(wrote)}"
@@ -178,7 +217,9 @@ def finish(text: str, data: Dict[str, Any], json_path: Optional[Path] = None, re
 
 
 #: ``--refine`` of every command that runs a model (one text: the modes of edgeq.runtime.refine).
-REFINE_RUN_HELP = ("How an INT8 file with a float twin decides: auto (the file's default: cell re-scoring where it "
-                   "has a cells graph, else whole rotations; with --backend auto also the faster exact path here, "
-                   "refined INT8 or the fp32 twin alone), cells, adaptive (whole rotations within the file's bound), "
-                   "twin (the fp32 twin alone), 0 (plain INT8), or k (the k best rotations).")
+REFINE_RUN_HELP = (
+    "How an INT8 file with a float twin decides: auto (the file's default: cell re-scoring where it "
+    "has a cells graph, else whole rotations; with --backend auto also the faster exact path here, "
+    "refined INT8 or the fp32 twin alone), cells, adaptive (whole rotations within the file's bound), "
+    "twin (the fp32 twin alone), 0 (plain INT8), or k (the k best rotations)."
+)

@@ -15,23 +15,34 @@ Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
 
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="edgeq checkpoint (.pt) or VPG snapshot."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="ONNX file [default: export/<ckpt stem>.onnx]."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="ONNX file [default: export/<ckpt stem>.onnx]."
+    ),
     opset: int = typer.Option(17, "--opset", help="ONNX opset (TensorRT 8.5 on Jetson reads <= 17)."),
     exporter: str = typer.Option("torchscript", "--exporter", help="torch exporter: torchscript | dynamo."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made (path, spec, parity, ops) as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write what was made (path, spec, parity, ops) as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Export a checkpoint to ONNX: BatchNorm folded, dynamic batch, spec in metadata, parity-checked."""
     from ..export import default_output
     from . import preflight
 
-    guard(inputs=[checkpoint], outputs={"-o": (output or default_output(checkpoint), ".onnx"),
-                                        "--json": (json_target(json_path), ".json")})
+    guard(
+        inputs=[checkpoint],
+        outputs={
+            "-o": (output or default_output(checkpoint), ".onnx"),
+            "--json": (json_target(json_path), ".json"),
+        },
+    )
     preflight.library("onnx", "edgeq export")
     text, result, _ = run_export(checkpoint, output=output, opset=opset, exporter=exporter)
     finish(text, result, json_path)
 
 
-def run_export(checkpoint: Path, output: Optional[Path] = None, opset: int = 17, exporter: str = "torchscript") -> Outcome:
+def run_export(
+    checkpoint: Path, output: Optional[Path] = None, opset: int = 17, exporter: str = "torchscript"
+) -> Outcome:
     """``edgeq export`` (and the recipe's export stage): (text, JSON result, the ONNX made)."""
     from ..export import export_onnx
     from ..export.onnx_export import result_dict
@@ -40,9 +51,11 @@ def run_export(checkpoint: Path, output: Optional[Path] = None, opset: int = 17,
     return r.describe(), result_dict(r), Path(r.path)
 
 
-DATA_HELP = ("sim: policy states, rollouts of the fp32 model in the simulator (seeded; held-out streams never "
-             "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder "
-             "[default: sim; synth where the simulator is not installed]")
+DATA_HELP = (
+    "sim: policy states, rollouts of the fp32 model in the simulator (seeded; held-out streams never "
+    "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder "
+    "[default: sim; synth where the simulator is not installed]"
+)
 
 
 def calibrate_cmd(
@@ -50,37 +63,95 @@ def calibrate_cmd(
     images: int = typer.Option(1000, "--images", help="Heightmaps for calibration."),
     data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
     method: str = typer.Option("percentile", "--method", help="Range method: minmax | entropy | percentile."),
-    per_channel: bool = typer.Option(True, "--per-channel/--no-per-channel", help="Per-channel weight scales."),
-    quantize_head: bool = typer.Option(False, "--quantize-head/--float-head", help="Quantize the final 1x1 head too."),
-    target: str = typer.Option("tensorrt", "--target", help="tensorrt (int8 symmetric activations; also runs on ORT/OpenVINO) | cpu (uint8 activations: ORT/OpenVINO on x86)."),
-    activations: Optional[str] = typer.Option(None, "--activations", help="Override the target's activation type: int8-sym | uint8."),
+    per_channel: bool = typer.Option(
+        True, "--per-channel/--no-per-channel", help="Per-channel weight scales."
+    ),
+    quantize_head: bool = typer.Option(
+        False, "--quantize-head/--float-head", help="Quantize the final 1x1 head too."
+    ),
+    target: str = typer.Option(
+        "tensorrt",
+        "--target",
+        help="tensorrt (int8 symmetric activations; also runs on ORT/OpenVINO) | cpu (uint8 activations: ORT/OpenVINO on x86).",
+    ),
+    activations: Optional[str] = typer.Option(
+        None, "--activations", help="Override the target's activation type: int8-sym | uint8."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random draw / calibration rollouts."),
-    heldout: int = typer.Option(100, "--heldout", help="Held-out heightmaps for the fidelity report (0: skip)."),
-    min_top1: Optional[float] = typer.Option(None, "--min-top1", help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction, e.g. 0.95."),
-    max_regret_p99: Optional[float] = typer.Option(None, "--max-regret-p99", help="Gate: exit 1 if the regret p99 (share of the Q range) exceeds this, e.g. 0.01."),
-    float_nodes: Optional[str] = typer.Option(None, "--float-nodes", help="Comma-separated Conv node names to keep in float (mixed precision)."),
-    mixed: bool = typer.Option(False, "--mixed-precision", help="Search the fewest float layers meeting the gate (needs --min-top1 or --max-regret-p99)."),
-    refine: str = typer.Option("auto", "--refine", help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere, with its cells graph): auto (run time re-scores the cells under the pixels within the pixel bound measured on the held-out states, or whole rotations where the network's receptive field is not local), k (the k best rotations by default), or 0 (plain INT8, no twin)."),
-    reduce_range: bool = typer.Option(True, "--weights-7bit/--weights-8bit", help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT)."),
-    refine_coverage: float = typer.Option(0.99, "--refine-coverage", help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability (conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores more rotations."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."),
+    heldout: int = typer.Option(
+        100, "--heldout", help="Held-out heightmaps for the fidelity report (0: skip)."
+    ),
+    min_top1: Optional[float] = typer.Option(
+        None,
+        "--min-top1",
+        help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction, e.g. 0.95.",
+    ),
+    max_regret_p99: Optional[float] = typer.Option(
+        None,
+        "--max-regret-p99",
+        help="Gate: exit 1 if the regret p99 (share of the Q range) exceeds this, e.g. 0.01.",
+    ),
+    float_nodes: Optional[str] = typer.Option(
+        None, "--float-nodes", help="Comma-separated Conv node names to keep in float (mixed precision)."
+    ),
+    mixed: bool = typer.Option(
+        False,
+        "--mixed-precision",
+        help="Search the fewest float layers meeting the gate (needs --min-top1 or --max-regret-p99).",
+    ),
+    refine: str = typer.Option(
+        "auto",
+        "--refine",
+        help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere, with its cells graph): auto (run time re-scores the cells under the pixels within the pixel bound measured on the held-out states, or whole rotations where the network's receptive field is not local), k (the k best rotations by default), or 0 (plain INT8, no twin).",
+    ),
+    reduce_range: bool = typer.Option(
+        True,
+        "--weights-7bit/--weights-8bit",
+        help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT).",
+    ),
+    refine_coverage: float = typer.Option(
+        0.99,
+        "--refine-coverage",
+        help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability (conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores more rotations.",
+    ),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."
+    ),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
     from ..quant.ptq import default_output
 
-    guard(inputs=[model, data_path(data)], outputs={"-o": (output or default_output(model), ".onnx"),
-                                                    "--json": (json_target(json_path), ".json")}, seed=seed,
-          counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)})
+    guard(
+        inputs=[model, data_path(data)],
+        outputs={
+            "-o": (output or default_output(model), ".onnx"),
+            "--json": (json_target(json_path), ".json"),
+        },
+        seed=seed,
+        counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)},
+    )
     from ..progress import enabled
     from ..quant.ptq import CalibrationOptions
     from ..quant.run import run_calibrate
 
     options = CalibrationOptions(
-        images=images, method=method, per_channel=per_channel, quantize_head=quantize_head,
-        activations=activations, seed=seed, heldout=heldout, target=target, min_top1=min_top1,
-        max_regret_p99=max_regret_p99, float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
-        refine=refine, refine_coverage=refine_coverage, reduce_range=reduce_range,
+        images=images,
+        method=method,
+        per_channel=per_channel,
+        quantize_head=quantize_head,
+        activations=activations,
+        seed=seed,
+        heldout=heldout,
+        target=target,
+        min_top1=min_top1,
+        max_regret_p99=max_regret_p99,
+        float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
+        refine=refine,
+        refine_coverage=refine_coverage,
+        reduce_range=reduce_range,
     )
     data = check_calibrate(model, data, images, heldout)
     text, result, _, failed = run_calibrate(model, data, options, output, mixed=mixed, progress=enabled())
@@ -96,33 +167,51 @@ def check_calibrate(model: Path, data: Optional[str], images: int, heldout: int)
     preflight.library("onnx", "edgeq calibrate")
     data = preflight.data_source(data, [model], note=lambda m: typer.echo(m, err=True))
     if data == "sim":
-        preflight.heightmaps_space(Path(model).parent / "policy-states", images + heldout, "caching the policy states")
+        preflight.heightmaps_space(
+            Path(model).parent / "policy-states", images + heldout, "caching the policy states"
+        )
     return data
 
 
-REFINE_HELP = ("INT8 re-scored by its float twin: auto (the file names its twin and both rules: cell "
-               "re-scoring where the network's receptive field is local, whole rotations otherwise), 0 (plain "
-               "INT8), or k (the file's default: the k best rotations).")
+REFINE_HELP = (
+    "INT8 re-scored by its float twin: auto (the file names its twin and both rules: cell "
+    "re-scoring where the network's receptive field is local, whole rotations otherwise), 0 (plain "
+    "INT8), or k (the file's default: the k best rotations)."
+)
 
 
 def compare_cmd(
     a: Path = typer.Argument(..., help="Reference model (e.g. the fp32 ONNX)."),
     b: Path = typer.Argument(..., help="Model to compare (e.g. the int8 ONNX)."),
     images: int = typer.Option(100, "--images", help="Heightmaps to compare on."),
-    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP.replace("never calibrate", "the same as calibrate's report")),
+    data: Optional[str] = typer.Option(
+        None, "--data", help=DATA_HELP.replace("never calibrate", "the same as calibrate's report")
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the draw / of the held-out rollouts."),
-    backend_a: Optional[str] = typer.Option(None, "--backend-a", help="Backend of A (any of `edgeq backends`) [default: ort for its precision]."),
-    backend_b: Optional[str] = typer.Option(None, "--backend-b", help="Backend of B, e.g. openvino or trt-int8 [default: ort for its precision]."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the report as JSON (- : on stdout)."),
+    backend_a: Optional[str] = typer.Option(
+        None, "--backend-a", help="Backend of A (any of `edgeq backends`) [default: ort for its precision]."
+    ),
+    backend_b: Optional[str] = typer.Option(
+        None, "--backend-b", help="Backend of B, e.g. openvino or trt-int8 [default: ort for its precision]."
+    ),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Also write the report as JSON (- : on stdout)."
+    ),
     refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were the ties?"""
     from ..quant.fidelity import compare
     from . import preflight
 
-    guard(inputs=[a, b, data_path(data)], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
-          seed=seed, counts={"--images": (images, 1, 10**6)})
+    guard(
+        inputs=[a, b, data_path(data)],
+        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
+        seed=seed,
+        counts={"--images": (images, 1, 10**6)},
+    )
     preflight.backends([x for x in (backend_a, backend_b) if x])
     data = preflight.data_source(data, [a], note=lambda m: typer.echo(m, err=True))
     if data == "sim":
@@ -138,19 +227,27 @@ def synth_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Folder to write."),
     seed: int = typer.Option(0, "--seed", help="Seed (scene i of seed s is always the same)."),
     fmt: str = typer.Option("npz", "--format", help="npz (one file per heightmap) | vpg (VPG log layout)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write what was made as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Render synthetic tabletop heightmaps (VPG's seven block shapes, 224x224 at 2 mm)."""
     from ..data.synth import write_synth
     from ..progress import enabled
     from . import preflight
 
-    guard(outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")}, seed=seed,
-          counts={"--images": (images, 1, 10**7)})
+    guard(
+        outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")},
+        seed=seed,
+        counts={"--images": (images, 1, 10**7)},
+    )
     preflight.heightmaps_space(output, images, f"{images} heightmaps")
     path = write_synth(output, images, seed, fmt, progress=enabled())
-    finish(f"wrote {images} synthetic heightmaps (seed {seed}, {fmt}) to {path}",
-           {"folder": str(path), "images": images, "seed": seed, "format": fmt}, json_path)
+    finish(
+        f"wrote {images} synthetic heightmaps (seed {seed}, {fmt}) to {path}",
+        {"folder": str(path), "images": images, "seed": seed, "format": fmt},
+        json_path,
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -61,7 +61,9 @@ def guard(
         raise EdgeqError(f"--seed {seed} is not accepted; expected a whole number 0 .. {MAX_SEED}")
     for option, (value, lo, hi) in (counts or {}).items():
         if value is not None and not (lo <= int(value) <= hi):
-            raise EdgeqError(f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}")
+            raise EdgeqError(
+                f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}"
+            )
     check_outputs(inputs, outputs)
 
 
@@ -128,18 +130,31 @@ def interrupted(exc: BaseException) -> NoReturn:
     abandoned = fileio.cleanup()
     tempfile.tempdir = _state["tempdir"]
     done = list(dict.fromkeys(fileio.written()))
-    parts = [f"kept {', '.join(str(p) for p in done[:3])}{f' and {len(done) - 3} more' if len(done) > 3 else ''} (complete)"] if done else []
+    parts = (
+        [
+            f"kept {', '.join(str(p) for p in done[:3])}{f' and {len(done) - 3} more' if len(done) > 3 else ''} (complete)"
+        ]
+        if done
+        else []
+    )
     for p in abandoned:
-        parts.append(f"{p} not written ({'its previous file is unchanged' if p.exists() else 'no file made'})")
+        parts.append(
+            f"{p} not written ({'its previous file is unchanged' if p.exists() else 'no file made'})"
+        )
     what = "; ".join(parts) if parts else "no output was written"
-    print(f"interrupted ({'SIGTERM' if term else 'Ctrl-C'}): {what}; temporary files removed", file=sys.stderr)
+    print(
+        f"interrupted ({'SIGTERM' if term else 'Ctrl-C'}): {what}; temporary files removed", file=sys.stderr
+    )
     sys.exit(143 if term else 130)
 
 
 def os_failure(exc: BaseException) -> NoReturn:
     """An OS error or a failed allocation that no library call turned into an EdgeqError: one line."""
     if isinstance(exc, MemoryError):
-        print(f"error: out of memory ({exc or 'allocation failed'}); use smaller sizes or counts", file=sys.stderr)
+        print(
+            f"error: out of memory ({exc or 'allocation failed'}); use smaller sizes or counts",
+            file=sys.stderr,
+        )
     else:
         e = exc if isinstance(exc, OSError) else OSError(str(exc))
         where = f"'{e.filename}': " if e.filename else ""

@@ -12,34 +12,62 @@ from .guard import data_path, guard
 
 
 def build_engine_cmd(
-    model: Path = typer.Argument(..., help="edgeq ONNX: fp32 (fp16 / implicit int8) or QDQ int8 (explicit int8)."),
+    model: Path = typer.Argument(
+        ..., help="edgeq ONNX: fp32 (fp16 / implicit int8) or QDQ int8 (explicit int8)."
+    ),
     precision: str = typer.Option("fp16", "--precision", help="fp16 | int8."),
-    int8_mode: Optional[str] = typer.Option(None, "--int8-mode", help="explicit (QDQ ONNX) | implicit (calibrator) [default: from the ONNX]."),
-    calib_images: int = typer.Option(500, "--images", help="Heightmaps for implicit INT8 calibration (paper: 500)."),
-    calib_data: Optional[Path] = typer.Option(None, "--data", help="Implicit INT8 calibration heightmaps: a VPG log folder or .npz folder [default: synthetic tabletops]."),
-    dla: Optional[int] = typer.Option(None, "--dla", help="DLA core (Xavier NX: 0 or 1), GPU fallback; fp16 or implicit int8."),
+    int8_mode: Optional[str] = typer.Option(
+        None, "--int8-mode", help="explicit (QDQ ONNX) | implicit (calibrator) [default: from the ONNX]."
+    ),
+    calib_images: int = typer.Option(
+        500, "--images", help="Heightmaps for implicit INT8 calibration (paper: 500)."
+    ),
+    calib_data: Optional[Path] = typer.Option(
+        None,
+        "--data",
+        help="Implicit INT8 calibration heightmaps: a VPG log folder or .npz folder [default: synthetic tabletops].",
+    ),
+    dla: Optional[int] = typer.Option(
+        None, "--dla", help="DLA core (Xavier NX: 0 or 1), GPU fallback; fp16 or implicit int8."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random draw of calibration heightmaps."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Engine [default: <model stem>.trt-<precision>.engine]."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the engine's build facts as JSON (- : on stdout)."),
-    refine: Optional[int] = typer.Option(None, "--refine", help="Also build the INT8 file's float twin as an FP16 engine for 1..K rotations tuned for this many (e.g. 4), beside it: <twin stem>.trt-fp16.engine, what the trt-int8 backend re-scores with."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Engine [default: <model stem>.trt-<precision>.engine]."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the engine's build facts as JSON (- : on stdout)."
+    ),
+    refine: Optional[int] = typer.Option(
+        None,
+        "--refine",
+        help="Also build the INT8 file's float twin as an FP16 engine for 1..K rotations tuned for this many (e.g. 4), beside it: <twin stem>.trt-fp16.engine, what the trt-int8 backend re-scores with.",
+    ),
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
     from ..engine import build_engine_cli, describe_engine
     from . import preflight
 
-    guard(inputs=[model, calib_data], outputs={"-o": (output, ".engine"), "--json": (json_target(json_path), ".json")},
-          seed=seed, counts={"--images": (calib_images, 1, 10**6)})
+    guard(
+        inputs=[model, calib_data],
+        outputs={"-o": (output, ".engine"), "--json": (json_target(json_path), ".json")},
+        seed=seed,
+        counts={"--images": (calib_images, 1, 10**6)},
+    )
     from ..runtime.onnx_meta import read_spec
     from ..runtime.trt.build import resolve_int8_mode
 
-    _, onnx_info = read_spec(model)  # the options against the file first: a bad pair needs no TensorRT to say so
+    _, onnx_info = read_spec(
+        model
+    )  # the options against the file first: a bad pair needs no TensorRT to say so
     resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla)
     twin = None
     if refine is not None:
         from ..engine import twin_engine_plan
 
         twin = twin_engine_plan(model, refine)  # a file without a twin is refused before the first build
-    preflight.library("tensorrt", "edgeq build-engine")  # the engine is built on the target, with its CUDA device
+    preflight.library(
+        "tensorrt", "edgeq build-engine"
+    )  # the engine is built on the target, with its CUDA device
     preflight.library("polygraphy", "edgeq build-engine")
     path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
     text, data = describe_engine(path, info), {"engine": str(path), "info": info}
@@ -55,46 +83,106 @@ def build_engine_cmd(
 def qat_cmd(
     checkpoint: Path = typer.Argument(..., help="Trained FP32 edgeq checkpoint (.pt), FCN family."),
     steps: int = typer.Option(200, "--steps", help="Fine-tuning steps (paper: 200)."),
-    distill: bool = typer.Option(False, "--distill", help="Distil the FP32 Q maps (+ margin term) on unlabeled heightmaps (--data)."),
-    data: Optional[str] = typer.Option(None, "--data", help="Distillation heightmaps: sim (policy states of the checkpoint) | a policy-state .npz | a heightmap folder [--distill default: sim]."),
-    sim: bool = typer.Option(False, "--sim", help="Simulator transitions of the FP32 policy: the trainer's loss (the paper's QAT)."),
-    states: int = typer.Option(1000, "--images", help="Heightmaps (policy states) rolled out for --data sim (old spelling: --states)."),
+    distill: bool = typer.Option(
+        False, "--distill", help="Distil the FP32 Q maps (+ margin term) on unlabeled heightmaps (--data)."
+    ),
+    data: Optional[str] = typer.Option(
+        None,
+        "--data",
+        help="Distillation heightmaps: sim (policy states of the checkpoint) | a policy-state .npz | a heightmap folder [--distill default: sim].",
+    ),
+    sim: bool = typer.Option(
+        False, "--sim", help="Simulator transitions of the FP32 policy: the trainer's loss (the paper's QAT)."
+    ),
+    states: int = typer.Option(
+        1000,
+        "--images",
+        help="Heightmaps (policy states) rolled out for --data sim (old spelling: --states).",
+    ),
     lr: float = typer.Option(1e-5, "--lr", help="Adam learning rate."),
-    margin_weight: float = typer.Option(1.0, "--margin-weight", help="Distillation: weight of the term keeping the FP32 argmax on top (0: Huber only)."),
-    calib_images: int = typer.Option(32, "--calib-images", help="Heightmaps that calibrate the activation ranges first."),
+    margin_weight: float = typer.Option(
+        1.0,
+        "--margin-weight",
+        help="Distillation: weight of the term keeping the FP32 argmax on top (0: Huber only).",
+    ),
+    calib_images: int = typer.Option(
+        32, "--calib-images", help="Heightmaps that calibrate the activation ranges first."
+    ),
     transitions: int = typer.Option(32, "--transitions", help="Simulator actions to collect (--sim)."),
-    activations: str = typer.Option("int8", "--activations", help="int8 (symmetric, TensorRT) | uint8 (affine)."),
-    observer: str = typer.Option("percentile", "--observer", help="Activation ranges: percentile | histogram | minmax."),
-    ema: bool = typer.Option(False, "--ema/--freeze", help="Track ranges by EMA while fine-tuning, or freeze them."),
-    quantize_head: bool = typer.Option(False, "--quantize-head/--float-head", help="Quantize the 1x1 head too."),
+    activations: str = typer.Option(
+        "int8", "--activations", help="int8 (symmetric, TensorRT) | uint8 (affine)."
+    ),
+    observer: str = typer.Option(
+        "percentile", "--observer", help="Activation ranges: percentile | histogram | minmax."
+    ),
+    ema: bool = typer.Option(
+        False, "--ema/--freeze", help="Track ranges by EMA while fine-tuning, or freeze them."
+    ),
+    quantize_head: bool = typer.Option(
+        False, "--quantize-head/--float-head", help="Quantize the 1x1 head too."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of batches, simulator and held-out rollouts."),
-    heldout: int = typer.Option(0, "--heldout", help="Held-out policy states for a fidelity report (0: none)."),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="FP32 ONNX of the checkpoint: its held-out policy states (the ones calibrate uses) [default: the checkpoint on torch]."),
-    min_top1: Optional[float] = typer.Option(None, "--min-top1", help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction."),
+    heldout: int = typer.Option(
+        0, "--heldout", help="Held-out policy states for a fidelity report (0: none)."
+    ),
+    reference: Optional[Path] = typer.Option(
+        None,
+        "--reference",
+        help="FP32 ONNX of the checkpoint: its held-out policy states (the ones calibrate uses) [default: the checkpoint on torch].",
+    ),
+    min_top1: Optional[float] = typer.Option(
+        None,
+        "--min-top1",
+        help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction.",
+    ),
     output: Path = typer.Option(..., "-o", "--output", help="QDQ ONNX to write (+ .qat.png, .qat.json)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the result as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Quantization-aware fine-tuning (torch fake quant, straight-through estimator) -> QDQ ONNX."""
     from ..qat.finetune import QATConfig, fidelity_after, run_qat
     from . import preflight
 
-    guard(inputs=[checkpoint, data_path(data)], outputs={"-o": (output, ".onnx"), "--json": (json_target(json_path), ".json")},
-          seed=seed, counts={"--steps": (steps, 1, 10**7)})
+    guard(
+        inputs=[checkpoint, data_path(data)],
+        outputs={"-o": (output, ".onnx"), "--json": (json_target(json_path), ".json")},
+        seed=seed,
+        counts={"--steps": (steps, 1, 10**7)},
+    )
     preflight.library("torch", "edgeq qat")
     if distill and data is None:
         data = preflight.data_source(None, [reference or checkpoint], note=lambda m: typer.echo(m, err=True))
     if sim or data == "sim":
         preflight.library("pybullet", "edgeq qat (" + ("--sim" if sim else "--data sim") + ")")
-    cfg = QATConfig(steps=steps, lr=lr, calib_images=calib_images, sim_transitions=transitions, states=states,
-                    act_dtype=activations, observer=observer, ema=ema, quantize_head=quantize_head, seed=seed,
-                    margin_weight=margin_weight if distill else 0.0)
+    cfg = QATConfig(
+        steps=steps,
+        lr=lr,
+        calib_images=calib_images,
+        sim_transitions=transitions,
+        states=states,
+        act_dtype=activations,
+        observer=observer,
+        ema=ema,
+        quantize_head=quantize_head,
+        seed=seed,
+        margin_weight=margin_weight if distill else 0.0,
+    )
     result = run_qat(checkpoint, output, cfg, data, sim)
-    text = (f"wrote {result.onnx_path} (QDQ int8, {result.objective} on {result.data}); "
-            f"loss {result.loss_start:.4g} -> {result.loss_end:.4g} over {len(result.losses)} steps; "
-            f"curve {result.png_path}")
-    data_out = {"onnx": str(result.onnx_path), "objective": result.objective, "data": str(result.data),
-                "loss_start": result.loss_start, "loss_end": result.loss_end, "steps": len(result.losses),
-                "curve": str(result.png_path)}
+    text = (
+        f"wrote {result.onnx_path} (QDQ int8, {result.objective} on {result.data}); "
+        f"loss {result.loss_start:.4g} -> {result.loss_end:.4g} over {len(result.losses)} steps; "
+        f"curve {result.png_path}"
+    )
+    data_out = {
+        "onnx": str(result.onnx_path),
+        "objective": result.objective,
+        "data": str(result.data),
+        "loss_start": result.loss_start,
+        "loss_end": result.loss_end,
+        "steps": len(result.losses),
+        "curve": str(result.png_path),
+    }
     passed = True
     if heldout or min_top1 is not None:
         fid, passed = fidelity_after(checkpoint, output, reference, heldout or 100, seed, min_top1)

@@ -19,11 +19,24 @@ from ..errors import EdgeqError
 from .common import REFINE_RUN_HELP
 
 
-def _smoothing(pos_cutoff: Optional[float], pos_beta: Optional[float], angle_cutoff: Optional[float],
-               angle_beta: Optional[float], d_cutoff: Optional[float]) -> Optional[Dict[str, Any]]:
+def _smoothing(
+    pos_cutoff: Optional[float],
+    pos_beta: Optional[float],
+    angle_cutoff: Optional[float],
+    angle_beta: Optional[float],
+    d_cutoff: Optional[float],
+) -> Optional[Dict[str, Any]]:
     """The smoothing options given on the command line (the rest: the model spec's or defaults)."""
-    pos = {k: v for k, v in (("min_cutoff", pos_cutoff), ("beta", pos_beta), ("d_cutoff", d_cutoff)) if v is not None}
-    ang = {k: v for k, v in (("min_cutoff", angle_cutoff), ("beta", angle_beta), ("d_cutoff", d_cutoff)) if v is not None}
+    pos = {
+        k: v
+        for k, v in (("min_cutoff", pos_cutoff), ("beta", pos_beta), ("d_cutoff", d_cutoff))
+        if v is not None
+    }
+    ang = {
+        k: v
+        for k, v in (("min_cutoff", angle_cutoff), ("beta", angle_beta), ("d_cutoff", d_cutoff))
+        if v is not None
+    }
     out = {k: v for k, v in (("position", pos), ("angle", ang)) if v}
     return out or None
 
@@ -59,9 +72,13 @@ def _check(track: str, hz: float, smoothing: Optional[Dict[str, Any]]) -> None:
 
 def loop_cmd(
     model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."),
+    backend: str = typer.Option(
+        "auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."
+    ),
     refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
-    frames: Optional[Path] = typer.Option(None, "--frames", help="VPG log or .npz folder replayed as the camera."),
+    frames: Optional[Path] = typer.Option(
+        None, "--frames", help="VPG log or .npz folder replayed as the camera."
+    ),
     sim: bool = typer.Option(False, "--sim", help="A block moving in the simulator instead of --frames."),
     moving: str = typer.Option("line", "--moving", help="--sim path: line, circle or hand."),
     speed: float = typer.Option(0.05, "--speed", help="--sim block speed, m/s."),
@@ -71,15 +88,29 @@ def loop_cmd(
     hz: float = typer.Option(30.0, "--hz", help="Camera rate, frames per second."),
     seconds: float = typer.Option(20.0, "--seconds", help="How long the loop runs."),
     track: str = typer.Option("grasp", "--track", help="Target: the best grasp (paper) or the best action."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Backend threads [default: the backend's]."),
-    pos_cutoff: Optional[float] = typer.Option(None, "--pos-min-cutoff", help="One Euro position min cutoff, Hz."),
+    threads: Optional[int] = typer.Option(
+        None, "--threads", help="Backend threads [default: the backend's]."
+    ),
+    pos_cutoff: Optional[float] = typer.Option(
+        None, "--pos-min-cutoff", help="One Euro position min cutoff, Hz."
+    ),
     pos_beta: Optional[float] = typer.Option(None, "--pos-beta", help="One Euro position beta, Hz per m/s."),
-    angle_cutoff: Optional[float] = typer.Option(None, "--angle-min-cutoff", help="One Euro angle min cutoff, Hz."),
-    angle_beta: Optional[float] = typer.Option(None, "--angle-beta", help="One Euro angle beta, Hz per deg/s."),
+    angle_cutoff: Optional[float] = typer.Option(
+        None, "--angle-min-cutoff", help="One Euro angle min cutoff, Hz."
+    ),
+    angle_beta: Optional[float] = typer.Option(
+        None, "--angle-beta", help="One Euro angle beta, Hz per deg/s."
+    ),
     d_cutoff: Optional[float] = typer.Option(None, "--d-cutoff", help="One Euro speed cutoff, Hz (both)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json (figures and --sim series) or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures (and --sim series) as JSON (- : on stdout)."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="--sim: PNG of target vs block path and errors."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json (figures and --sim series) or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the figures (and --sim series) as JSON (- : on stdout)."
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="--sim: PNG of target vs block path and errors."
+    ),
     seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
@@ -94,8 +125,15 @@ def loop_cmd(
     from .common import REPORT_SUFFIXES, finish, json_target
     from .guard import guard
 
-    guard(inputs=[model, frames], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"),
-                                           "--plot": (plot, ".png")}, seed=seed)
+    guard(
+        inputs=[model, frames],
+        outputs={
+            "-o": (output, REPORT_SUFFIXES),
+            "--json": (json_target(json_path), ".json"),
+            "--plot": (plot, ".png"),
+        },
+        seed=seed,
+    )
     smoothing = _smoothing(pos_cutoff, pos_beta, angle_cutoff, angle_beta, d_cutoff)
     _check(track, hz, smoothing)
     preflight.backends([backend])
@@ -115,7 +153,9 @@ def loop_cmd(
     bar, advance = _bar(seconds, progress)
     try:
         if sim:
-            report = _sim(rt, moving, speed, shape, size, render, hz, seconds, track, smoothing, seed, advance)
+            report = _sim(
+                rt, moving, speed, shape, size, render, hz, seconds, track, smoothing, seed, advance
+            )
             report.setdefault("runtime", rt.describe())
             report.setdefault("hz", hz)
             report.setdefault("seconds", seconds)
@@ -133,7 +173,10 @@ def loop_cmd(
 
         lines.append(format_tracking(report))
     la = report["loadavg_after"]
-    lines.append(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}" + (" (figures taken under load)" if la[0] > 1.5 else ""))
+    lines.append(
+        f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}"
+        + (" (figures taken under load)" if la[0] > 1.5 else "")
+    )
     finish("\n".join(lines), report, json_path, output)
     if plot is not None:
         from ..sim.tracking import write_png
@@ -146,33 +189,71 @@ def _cpu() -> str:
 
     try:
         with open("/proc/cpuinfo") as f:
-            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), platform.machine())
+            return next(
+                (line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
+                platform.machine(),
+            )
     except OSError:
         return platform.machine()
 
 
-def _frames(rt: Any, folder: Path, hz: float, seconds: float, track: str, smoothing: Any, advance: Any) -> Dict[str, Any]:
+def _frames(
+    rt: Any, folder: Path, hz: float, seconds: float, track: str, smoothing: Any, advance: Any
+) -> Dict[str, Any]:
     from ..data import open_source
     from ..runtime.sources import run_replay
 
     source = open_source(folder)
     before = os.getloadavg()
     loop = run_replay(rt, source, hz, seconds, progress=advance, track=track, smoothing=smoothing)
-    return {"loop": loop.stats_dict(), "smoothing": loop.smoothing.to_dict(), "frames": str(folder),
-            "frames_count": len(source), "hz": hz, "seconds": seconds, "runtime": rt.describe(),
-            "loadavg_before": list(before), "loadavg_after": list(os.getloadavg())}
+    return {
+        "loop": loop.stats_dict(),
+        "smoothing": loop.smoothing.to_dict(),
+        "frames": str(folder),
+        "frames_count": len(source),
+        "hz": hz,
+        "seconds": seconds,
+        "runtime": rt.describe(),
+        "loadavg_before": list(before),
+        "loadavg_after": list(os.getloadavg()),
+    }
 
 
-def _sim(rt: Any, moving: str, speed: float, shape: str, size: float, render: str, hz: float, seconds: float,
-         track: str, smoothing: Any, seed: int, advance: Any) -> Dict[str, Any]:
+def _sim(
+    rt: Any,
+    moving: str,
+    speed: float,
+    shape: str,
+    size: float,
+    render: str,
+    hz: float,
+    seconds: float,
+    track: str,
+    smoothing: Any,
+    seed: int,
+    advance: Any,
+) -> Dict[str, Any]:
     from ..sim.moving import BlockPath, SceneConfig
     from ..sim.tracking import track as run_tracking
 
     s = rt.spec
-    config = SceneConfig(BlockPath(moving, speed, size=size, seed=seed), shape, s.workspace, s.resolution,
-                         tuple(s.heightmap_size))
-    return run_tracking(rt, config, hz=hz, seconds=seconds, render=render, smoothing=smoothing, track_mode=track,
-                        progress=advance)
+    config = SceneConfig(
+        BlockPath(moving, speed, size=size, seed=seed),
+        shape,
+        s.workspace,
+        s.resolution,
+        tuple(s.heightmap_size),
+    )
+    return run_tracking(
+        rt,
+        config,
+        hz=hz,
+        seconds=seconds,
+        render=render,
+        smoothing=smoothing,
+        track_mode=track,
+        progress=advance,
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -31,8 +31,15 @@ HEIGHTMAP_BYTES = 224 * 224 * (3 + 4)
 #: Kept free beyond an estimate.
 MARGIN_BYTES = 64 * 2**20
 #: Libraries and the extra that installs each (as edgeq.cli.app.MODULE_EXTRAS).
-EXTRAS = {"matplotlib": "tools", "pybullet": "sim", "torch": "tools", "onnx": "tools", "tensorrt": "tensorrt",
-          "openvino": "openvino", "polygraphy": "tensorrt"}
+EXTRAS = {
+    "matplotlib": "tools",
+    "pybullet": "sim",
+    "torch": "tools",
+    "onnx": "tools",
+    "tensorrt": "tensorrt",
+    "openvino": "openvino",
+    "polygraphy": "tensorrt",
+}
 
 
 def installed(module: str) -> bool:
@@ -65,7 +72,9 @@ def backends(names: Iterable[str], model: Optional[object] = None) -> None:
         info = backend_info(key)
         why = info.why_not()
         if why is not None:
-            raise EdgeqError(f"backend '{info.name}' cannot start here: {why}; `edgeq backends --explain` lists the ones that can")
+            raise EdgeqError(
+                f"backend '{info.name}' cannot start here: {why}; `edgeq backends --explain` lists the ones that can"
+            )
 
 
 def _has_policy_cache(models: Sequence[Optional[object]]) -> bool:
@@ -79,20 +88,28 @@ def _has_policy_cache(models: Sequence[Optional[object]]) -> bool:
     return False
 
 
-def data_source(data: Optional[str], models: Sequence[Optional[object]] = (), option: str = "--data",
-                note: Optional[callable] = None) -> str:
+def data_source(
+    data: Optional[str],
+    models: Sequence[Optional[object]] = (),
+    option: str = "--data",
+    note: Optional[callable] = None,
+) -> str:
     """The ``--data`` to use: ``data``, or its default (``sim`` where the simulator is installed, else
     ``synth`` with a note); an explicit ``sim`` without pybullet must find its states cached."""
     if data is None:
         if installed("pybullet") or _has_policy_cache(models):
             return "sim"
         if note is not None:
-            note(f"note: {option} defaults to synth here (synthetic tabletops): pybullet is not installed, so no "
-                 f"policy states can be rolled out; pip install 'edgeq[sim]' for {option} sim, or give a VPG log folder")
+            note(
+                f"note: {option} defaults to synth here (synthetic tabletops): pybullet is not installed, so no "
+                f"policy states can be rolled out; pip install 'edgeq[sim]' for {option} sim, or give a VPG log folder"
+            )
         return "synth"
     if data == "sim" and not installed("pybullet") and not _has_policy_cache(models):
-        raise EdgeqError(f"{option} sim rolls out policy states in the simulator, but pybullet is not installed; "
-                         f"install it with: pip install 'edgeq[sim]', or give {option} synth or a VPG log / .npz folder")
+        raise EdgeqError(
+            f"{option} sim rolls out policy states in the simulator, but pybullet is not installed; "
+            f"install it with: pip install 'edgeq[sim]', or give {option} synth or a VPG log / .npz folder"
+        )
     return data
 
 
@@ -106,8 +123,10 @@ def space(folder: object, need: int, what: str) -> None:
     except OSError:
         return  # the output guard reports an unusable folder
     if free < need + MARGIN_BYTES:
-        raise EdgeqError(f"{what} needs about {_mb(need + MARGIN_BYTES)} free in '{p}', which has {_mb(free)}; "
-                         "free some space or choose another folder")
+        raise EdgeqError(
+            f"{what} needs about {_mb(need + MARGIN_BYTES)} free in '{p}', which has {_mb(free)}; "
+            "free some space or choose another folder"
+        )
 
 
 def heightmaps_space(folder: object, count: int, what: str) -> None:

@@ -9,17 +9,31 @@ import typer
 
 
 def run_cmd(
-    recipe: Path = typer.Argument(..., help="Recipe YAML (see examples/quickstart.yaml); its paths are relative to it."),
+    recipe: Path = typer.Argument(
+        ..., help="Recipe YAML (see examples/quickstart.yaml); its paths are relative to it."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress on stderr."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Also write the summary here: .json, or .txt/.md/.log (the printed results)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON summary here (- : on stdout) [always: the recipe's summary file]."),
+    output: Optional[Path] = typer.Option(
+        None,
+        "-o",
+        "--output",
+        help="Also write the summary here: .json, or .txt/.md/.log (the printed results).",
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None,
+        "--json",
+        help="Also write the JSON summary here (- : on stdout) [always: the recipe's summary file].",
+    ),
 ) -> None:
     """Run a recipe's stages in order, print each result, write one JSON summary."""
     from ..recipe import run_recipe
     from .common import REPORT_SUFFIXES, finish, json_target
     from .guard import guard
 
-    guard(inputs=[recipe], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    guard(
+        inputs=[recipe],
+        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
+    )
     printed = []
 
     def echo(line: str) -> None:
@@ -31,7 +45,12 @@ def run_cmd(
 
     summary = run_recipe(recipe, echo=echo, progress=progress, checks=stage_checks())
     if output is not None or json_path is not None:
-        finish("\n".join(printed) if output is not None and output.suffix != ".json" else "", summary, json_path, output)
+        finish(
+            "\n".join(printed) if output is not None and output.suffix != ".json" else "",
+            summary,
+            json_path,
+            output,
+        )
 
 
 def stage_checks() -> Any:

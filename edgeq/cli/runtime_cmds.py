@@ -12,25 +12,74 @@ from .guard import DIR, guard
 
 def bench_cmd(
     model: Optional[Path] = typer.Argument(None, help="Checkpoint (.pt) or ONNX file to bench (or --arch)."),
-    arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize quantized, on the fly)."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, ort-int8@m.int8.onnx)."),
-    refine_rows: Optional[str] = typer.Option(None, "--refine-rows", help="Also time each refined INT8 entry this way, beside its default (refined) row: a list of auto|cells|adaptive|twin|0|K (default 0,twin: plain INT8 and the fp32 twin alone, so the cheapest exact path is in the same interleaved run; none: no extra rows); one entry's own mode: NAME:refine=K."),
-    quantize: bool = typer.Option(False, "--quantize", help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without it they need an INT8 file."),
+    arch: Optional[str] = typer.Option(
+        None,
+        "--arch",
+        help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize quantized, on the fly).",
+    ),
+    backend: str = typer.Option(
+        "auto",
+        "--backend",
+        "-b",
+        help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, ort-int8@m.int8.onnx).",
+    ),
+    refine_rows: Optional[str] = typer.Option(
+        None,
+        "--refine-rows",
+        help="Also time each refined INT8 entry this way, beside its default (refined) row: a list of auto|cells|adaptive|twin|0|K (default 0,twin: plain INT8 and the fp32 twin alone, so the cheapest exact path is in the same interleaved run; none: no extra rows); one entry's own mode: NAME:refine=K.",
+    ),
+    quantize: bool = typer.Option(
+        False,
+        "--quantize",
+        help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without it they need an INT8 file.",
+    ),
     steps: int = typer.Option(100, "--steps", help="Timed steps per backend (in interleaved rounds)."),
-    per_round: int = typer.Option(5, "--per-round", help="Steps per backend per round (rounds = steps / per-round)."),
+    per_round: int = typer.Option(
+        5, "--per-round", help="Steps per backend per round (rounds = steps / per-round)."
+    ),
     warmup: int = typer.Option(10, "--warmup", help="Untimed steps first."),
-    steps_slow: int = typer.Option(3, "--steps-slow", help="Timed steps for a backend whose first step takes > --slow-s (marked in the table and JSON)."),
-    slow_s: float = typer.Option(2.0, "--slow-s", help="Seconds for the first step beyond which a backend counts as slow."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Threads per backend [default: the cores this process may use]."),
-    load: int = typer.Option(0, "--load", help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load."),
-    peers: bool = typer.Option(False, "--peers", help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios (implies --quantize)."),
-    compare: Optional[Tuple[Path, Path]] = typer.Option(None, "--compare", help="Two bench JSON files, OLD NEW: print their ratio table (new/old) and exit."),
-    soak: Optional[int] = typer.Option(None, "--soak", help="Soak: this many steps of MODEL on --backend (one), RSS and latency drift."),
+    steps_slow: int = typer.Option(
+        3,
+        "--steps-slow",
+        help="Timed steps for a backend whose first step takes > --slow-s (marked in the table and JSON).",
+    ),
+    slow_s: float = typer.Option(
+        2.0, "--slow-s", help="Seconds for the first step beyond which a backend counts as slow."
+    ),
+    threads: Optional[int] = typer.Option(
+        None, "--threads", help="Threads per backend [default: the cores this process may use]."
+    ),
+    load: int = typer.Option(
+        0,
+        "--load",
+        help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load.",
+    ),
+    peers: bool = typer.Option(
+        False,
+        "--peers",
+        help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios (implies --quantize).",
+    ),
+    compare: Optional[Tuple[Path, Path]] = typer.Option(
+        None, "--compare", help="Two bench JSON files, OLD NEW: print their ratio table (new/old) and exit."
+    ),
+    soak: Optional[int] = typer.Option(
+        None, "--soak", help="Soak: this many steps of MODEL on --backend (one), RSS and latency drift."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the heightmaps and of --arch weights."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json (the figures) or .txt/.md/.log (the table)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON (- : on stdout)."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, machine, load)."),
-    cache: Path = typer.Option(Path("export") / "bench", "--cache", help="Folder for the models made on the fly."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json (the figures) or .txt/.md/.log (the table)."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the figures as JSON (- : on stdout)."
+    ),
+    plot: Optional[Path] = typer.Option(
+        None,
+        "--plot",
+        help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, machine, load).",
+    ),
+    cache: Path = typer.Option(
+        Path("export") / "bench", "--cache", help="Folder for the models made on the fly."
+    ),
 ) -> None:
     """Time FULL decision steps (heightmap in, action out) per backend, interleaved, with the load recorded."""
     from ..bench import format_table, run_bench, write_plot
@@ -39,11 +88,24 @@ def bench_cmd(
     from .common import REPORT_SUFFIXES, finish, json_target
 
     compare = tuple(p for p in compare if p is not None) if compare else None  # type: ignore[assignment]
-    guard(inputs=[model] + list(compare or []),
-          outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"), "--plot": (plot, ".png"),
-                   "--cache": (cache, DIR)},
-          seed=seed, counts={"--steps": (steps, 1, 10**7), "--warmup": (warmup, 0, 10**7), "--steps-slow": (steps_slow, 1, 10**7),
-                             "--load": (load, 0, 64), "--soak": (soak, 1, 10**9), "--per-round": (per_round, 1, 10**7)})
+    guard(
+        inputs=[model] + list(compare or []),
+        outputs={
+            "-o": (output, REPORT_SUFFIXES),
+            "--json": (json_target(json_path), ".json"),
+            "--plot": (plot, ".png"),
+            "--cache": (cache, DIR),
+        },
+        seed=seed,
+        counts={
+            "--steps": (steps, 1, 10**7),
+            "--warmup": (warmup, 0, 10**7),
+            "--steps-slow": (steps_slow, 1, 10**7),
+            "--load": (load, 0, 64),
+            "--soak": (soak, 1, 10**9),
+            "--per-round": (per_round, 1, 10**7),
+        },
+    )
     if compare:
         from ..bench.report import format_compare
 
@@ -51,7 +113,14 @@ def bench_cmd(
         return
     preflight.plot(plot)
     if soak is not None:
-        _soak(model, backend, soak, threads, seed, json_target(json_path) or (output if output and output.suffix == ".json" else None))
+        _soak(
+            model,
+            backend,
+            soak,
+            threads,
+            seed,
+            json_target(json_path) or (output if output and output.suffix == ".json" else None),
+        )
         return
     if (model is None) == (arch is None):
         raise EdgeqError("give exactly one of MODEL (a .onnx, .pt or .engine file) or --arch NAME")
@@ -62,10 +131,21 @@ def bench_cmd(
         quantize = True
     from ..bench.run import BenchOptions
 
-    options = BenchOptions(model=model, arch=arch, quantize=quantize, steps=steps, per_round=per_round,
-                           warmup=warmup, steps_slow=steps_slow, slow_s=slow_s, threads=threads, load=load,
-                           seed=seed, cache=cache,
-                           refine_rows=(refine_rows,) if refine_rows is not None else None).check()
+    options = BenchOptions(
+        model=model,
+        arch=arch,
+        quantize=quantize,
+        steps=steps,
+        per_round=per_round,
+        warmup=warmup,
+        steps_slow=steps_slow,
+        slow_s=slow_s,
+        threads=threads,
+        load=load,
+        seed=seed,
+        cache=cache,
+        refine_rows=(refine_rows,) if refine_rows is not None else None,
+    ).check()
     backend = check_bench(backend, options, log=lambda m: typer.echo(m, err=True))
     progress, close = bench_progress()
     try:
@@ -101,8 +181,14 @@ def bench_progress() -> Tuple[Callable[[str, int, int], None], Callable[[], None
     return phase_progress()
 
 
-def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Optional[int], seed: int,
-          json_path: Optional[Path]) -> None:
+def _soak(
+    model: Optional[Path],
+    backend: Optional[str],
+    steps: int,
+    threads: Optional[int],
+    seed: int,
+    json_path: Optional[Path],
+) -> None:
     import json
 
     from ..bench.soak import format_soak, soak
@@ -118,8 +204,16 @@ def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Op
     preflight.backends([backend or "auto"])
     progress, close = bench_progress()
     try:
-        report = soak(model, steps, backend or "auto", threads, window=min(1000, max(100, steps // 10)),
-                      warmup=min(500, steps // 10), seed=seed, progress=progress)
+        report = soak(
+            model,
+            steps,
+            backend or "auto",
+            threads,
+            window=min(1000, max(100, steps // 10)),
+            warmup=min(500, steps // 10),
+            seed=seed,
+            progress=progress,
+        )
     finally:
         close()
     typer.echo(format_soak(report))
@@ -129,9 +223,15 @@ def _soak(model: Optional[Path], backend: Optional[str], steps: int, threads: Op
 
 
 def backends_cmd(
-    explain: bool = typer.Option(False, "--explain", help="Say why each backend can or cannot start here, and what auto picks."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the backends as JSON (- : on stdout)."),
+    explain: bool = typer.Option(
+        False, "--explain", help="Say why each backend can or cannot start here, and what auto picks."
+    ),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the backends as JSON (- : on stdout)."
+    ),
 ) -> None:
     """List the backends: name, whether it can start here (or the extra to install), what it runs."""
     from ..runtime.backends import explain as explain_lines
@@ -144,8 +244,17 @@ def backends_cmd(
         why = b.why_not()
         mark = "yes" if why is None else f"no ({install_hint(b)})" if not b.available() else f"no ({why})"
         lines.append(f"{b.name:<10} {'/'.join(b.suffixes):<13} available: {mark:<36} {b.description}")
-        rows.append({"name": b.name, "can_start": why is None, "why_not": why, "install": install_hint(b),
-                     "files": list(b.suffixes), "precisions": list(b.precisions), "description": b.description})
+        rows.append(
+            {
+                "name": b.name,
+                "can_start": why is None,
+                "why_not": why,
+                "install": install_hint(b),
+                "files": list(b.suffixes),
+                "precisions": list(b.precisions),
+                "description": b.description,
+            }
+        )
     data: Dict[str, Any] = {"backends": rows}
     if explain:
         lines = explain_lines()

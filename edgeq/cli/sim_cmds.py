@@ -16,9 +16,11 @@ from .common import REFINE_RUN_HELP
 from .guard import DIR, guard
 
 REFINE_HELP = REFINE_RUN_HELP
-POSITION_HELP = ("Where the robot goes for the chosen cell: object (edgeq's rule: a grasp at the centre "
-                 "of the object under it, cell centres) or vpg (VPG's primitive_position: the cell's "
-                 "corner, its height).")
+POSITION_HELP = (
+    "Where the robot goes for the chosen cell: object (edgeq's rule: a grasp at the centre "
+    "of the object under it, cell centres) or vpg (VPG's primitive_position: the cell's "
+    "corner, its height)."
+)
 
 
 def position_option(position: str) -> Dict[str, Any]:
@@ -46,45 +48,82 @@ def _scenario_arg(text: Optional[str]) -> Union[None, str, List[str]]:
 
 
 def evaluate_cmd(
-    models: List[str] = typer.Argument(..., help="Model file (.onnx with edgeq spec, .pt checkpoint, VPG .pth); "
-                                        "with --compare two or more, the baseline first."),
-    compare: bool = typer.Option(False, "--compare", help="Evaluate every model on the same scenarios and seeds; "
-                                 "print the paired differences to the first (e.g. fp32.onnx int8.onnx qat.onnx)."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."),
+    models: List[str] = typer.Argument(
+        ...,
+        help="Model file (.onnx with edgeq spec, .pt checkpoint, VPG .pth); "
+        "with --compare two or more, the baseline first.",
+    ),
+    compare: bool = typer.Option(
+        False,
+        "--compare",
+        help="Evaluate every model on the same scenarios and seeds; "
+        "print the paired differences to the first (e.g. fp32.onnx int8.onnx qat.onnx).",
+    ),
+    backend: str = typer.Option(
+        "auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."
+    ),
     scenarios: Optional[str] = typer.Option(
-        None, "--scenarios", help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: the shipped 10)."
+        None,
+        "--scenarios",
+        help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: the shipped 10).",
     ),
     runs: Optional[int] = typer.Option(None, "--runs", help="Runs per scenario (default 5)."),
-    random: Optional[int] = typer.Option(None, "--random", help="Evaluate N random scenes instead, one run each."),
+    random: Optional[int] = typer.Option(
+        None, "--random", help="Evaluate N random scenes instead, one run each."
+    ),
     max_actions: int = typer.Option(30, "--max-actions", help="Action cap per run (a run at the cap fails)."),
     max_failures: int = typer.Option(10, "--max-failures", help="Consecutive failed actions that end a run."),
     seed: int = typer.Option(0, "--seed", help="Seed of the pose jitter and random scenes."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON (- : on stdout)."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="With --compare: the comparison chart PNG [default: beside --json]."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the full report as JSON (- : on stdout)."
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="With --compare: the comparison chart PNG [default: beside --json]."
+    ),
     refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
 ) -> None:
     """Greedy policy in the simulator: completion, grasp success and action efficiency (%)."""
     from . import preflight
     from .common import REPORT_SUFFIXES, finish, json_target
 
-    guard(inputs=list(models), outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json"),
-                                        "--plot": (plot, ".png")}, seed=seed)
+    guard(
+        inputs=list(models),
+        outputs={
+            "-o": (output, REPORT_SUFFIXES),
+            "--json": (json_target(json_path), ".json"),
+            "--plot": (plot, ".png"),
+        },
+        seed=seed,
+    )
     if random is not None and scenarios is not None:
         raise EdgeqError("give --scenarios or --random, not both")
     if not compare and len(models) != 1:
-        raise EdgeqError(f"give one model ({len(models)} given); to evaluate several side by side add --compare")
+        raise EdgeqError(
+            f"give one model ({len(models)} given); to evaluate several side by side add --compare"
+        )
     if plot is not None and not compare:
         raise EdgeqError("--plot draws the paired comparison; it needs --compare A B")
     preflight.library("pybullet", "edgeq evaluate (the simulator)")
     preflight.backends([backend])
     from ..sim.eval_options import EvalOptions
 
-    options = EvalOptions(backend=backend, scenarios=_scenario_arg(scenarios), runs=runs, random=random,
-                          max_actions=max_actions, max_failures=max_failures, seed=seed,
-                          refine=refine).check()
+    options = EvalOptions(
+        backend=backend,
+        scenarios=_scenario_arg(scenarios),
+        runs=runs,
+        random=random,
+        max_actions=max_actions,
+        max_failures=max_failures,
+        seed=seed,
+        refine=refine,
+    ).check()
     if compare:
-        png = plot or (json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None)
+        png = plot or (
+            json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None
+        )
         preflight.plot(png)
         return _compare(models, options, json_path, output, png)
     text, data, _ = run_evaluate(models[0], options)
@@ -115,8 +154,9 @@ def render(table: Any) -> str:
     return text(table)
 
 
-def _compare(models: List[str], options: Any, json_path: Optional[Path], output: Optional[Path],
-             png: Optional[Path]) -> None:
+def _compare(
+    models: List[str], options: Any, json_path: Optional[Path], output: Optional[Path], png: Optional[Path]
+) -> None:
     """``evaluate --compare``: the table of every model and of the paired differences."""
     from dataclasses import asdict
 
@@ -130,28 +170,36 @@ def _compare(models: List[str], options: Any, json_path: Optional[Path], output:
     backend = kw.pop("backend")
     result = compare(models, backend=backend, progress=enabled(), **kw)
     cfg = result.reports[0].config
-    table = Table(title=f"edgeq evaluate --compare ({backend}; same scenarios and seeds, "
-                        f"{cfg['runs']} run(s) each; std over scenarios, paired SE over runs)")
+    table = Table(
+        title=f"edgeq evaluate --compare ({backend}; same scenarios and seeds, "
+        f"{cfg['runs']} run(s) each; std over scenarios, paired SE over runs)"
+    )
     table.add_column("model")
     for m in METRICS:
         table.add_column(LABELS[m], justify="right")
     rows = result.rows()
     for i, row in enumerate(rows):
         table.add_row(*row, end_section=i == len(models) - 1)
-    text = render(table) + "\n".join(f"{name}: {rep.pushes_text()}" for name, rep in zip(result.labels(), result.reports))
+    text = render(table) + "\n".join(
+        f"{name}: {rep.pushes_text()}" for name, rep in zip(result.labels(), result.reports)
+    )
     finish(text, result.to_dict(), json_path, output)
     if png is not None:
         typer.echo(f"wrote {result.save_png(png, backend=backend)}")
 
 
 def show_cmd(
-    model: Optional[str] = typer.Argument(None, help="Model: also save its push/grasp Q maps and print its action."),
+    model: Optional[str] = typer.Argument(
+        None, help="Model: also save its push/grasp Q maps and print its action."
+    ),
     output: Path = typer.Option(..., "-o", "--output", help="Folder for the PNGs."),
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Scenario name or file."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Random scene with this seed (default 0)."),
     num_objects: int = typer.Option(10, "--objects", help="Blocks in a random scene."),
     backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend for MODEL."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the files and the chosen action as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the files and the chosen action as JSON (- : on stdout)."
+    ),
     refine: str = typer.Option("auto", "--refine", help=REFINE_HELP),
     position: str = typer.Option("object", "--position", help=POSITION_HELP),
 ) -> None:
@@ -160,8 +208,12 @@ def show_cmd(
     from . import preflight
     from .common import finish, json_target
 
-    guard(inputs=[model], outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")}, seed=seed,
-          counts={"--objects": (num_objects, 1, 100)})
+    guard(
+        inputs=[model],
+        outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")},
+        seed=seed,
+        counts={"--objects": (num_objects, 1, 100)},
+    )
     if scenario is not None and seed is not None:
         raise EdgeqError("give --scenario or --seed, not both")
     from ..runtime.target import check_position_rule

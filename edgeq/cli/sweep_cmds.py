@@ -11,21 +11,42 @@ from .guard import DIR, guard
 
 
 def sweep_cmd(
-    target: str = typer.Argument(..., metavar="STUDY.yaml | report",
-                                 help="The study file to run, or `report` followed by a study folder."),
-    study_dir: Optional[Path] = typer.Argument(None, metavar="[STUDY_DIR]", help="With `report`: the study folder."),
+    target: str = typer.Argument(
+        ...,
+        metavar="STUDY.yaml | report",
+        help="The study file to run, or `report` followed by a study folder.",
+    ),
+    study_dir: Optional[Path] = typer.Argument(
+        None, metavar="[STUDY_DIR]", help="With `report`: the study folder."
+    ),
     output: Optional[Path] = typer.Option(
-        None, "-o", "--output",
+        None,
+        "-o",
+        "--output",
         help="Run: the study folder (default: the study's `output`, else studies/<name> beside the file). "
-             "Report: the table (default STUDY_DIR/report.md)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the study in its folder: finished trials are kept, "
-                                "unfinished ones continue from their last checkpoint."),
-    address: Optional[str] = typer.Option(None, "--address", help="Join a Ray cluster (auto, ray://HOST:10001) "
-                                          "instead of starting Ray here."),
-    cpus: Optional[int] = typer.Option(None, "--cpus", help="CPUs of the embedded Ray (default: the usable cores)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Report: the JSON (default STUDY_DIR/report.json)."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Report: the training curves PNG (default STUDY_DIR/report.png)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Print a line per trial as it goes."),
+        "Report: the table (default STUDY_DIR/report.md).",
+    ),
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Continue the study in its folder: finished trials are kept, "
+        "unfinished ones continue from their last checkpoint.",
+    ),
+    address: Optional[str] = typer.Option(
+        None, "--address", help="Join a Ray cluster (auto, ray://HOST:10001) instead of starting Ray here."
+    ),
+    cpus: Optional[int] = typer.Option(
+        None, "--cpus", help="CPUs of the embedded Ray (default: the usable cores)."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Report: the JSON (default STUDY_DIR/report.json)."
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="Report: the training curves PNG (default STUDY_DIR/report.png)."
+    ),
+    progress: bool = typer.Option(
+        True, "--progress/--no-progress", help="Print a line per trial as it goes."
+    ),
 ) -> None:
     """Train, evaluate, quantize and compare every trial of a study on Ray Tune; or write its report."""
     from ..errors import EdgeqError
@@ -40,19 +61,28 @@ def sweep_cmd(
         png = plot or study_dir / "report.png"
         from ..sweep.report import format_table, report_inputs, write_report
 
-        guard(inputs=report_inputs(study_dir),
-              outputs={"-o": (table, ".md"), "--json": (jpath, ".json"), "--plot": (png, ".png")})
+        guard(
+            inputs=report_inputs(study_dir),
+            outputs={"-o": (table, ".md"), "--json": (jpath, ".json"), "--plot": (png, ".png")},
+        )
         r = write_report(study_dir, table, jpath, png)
         for note in r["report"].get("notes", []):
             typer.echo(f"note: {note}", err=True)
         typer.echo(format_table(r["report"]).rstrip())
-        typer.echo(f"wrote {r['table']}, {r['json']}" + (f", {r['plot']}" if r["plot"] else " (no training logs to plot)"))
+        typer.echo(
+            f"wrote {r['table']}, {r['json']}"
+            + (f", {r['plot']}" if r["plot"] else " (no training logs to plot)")
+        )
         return
     if study_dir is not None:
-        raise EdgeqError(f"unexpected argument '{study_dir}'; run a study with `edgeq sweep STUDY.yaml`, "
-                         "report one with `edgeq sweep report STUDY_DIR`")
+        raise EdgeqError(
+            f"unexpected argument '{study_dir}'; run a study with `edgeq sweep STUDY.yaml`, "
+            "report one with `edgeq sweep report STUDY_DIR`"
+        )
     if json_path is not None or plot is not None:
-        raise EdgeqError("--json and --plot apply to `edgeq sweep report`; a study writes its report into its folder")
+        raise EdgeqError(
+            "--json and --plot apply to `edgeq sweep report`; a study writes its report into its folder"
+        )
     from ..sweep.study import load_study
 
     study = load_study(Path(target), output)

@@ -12,19 +12,35 @@ from .guard import DIR, guard
 
 
 def train_cmd(
-    arch: Optional[str] = typer.Option(None, "--arch", help="Zoo model to train (default fcn-160-4l; see `edgeq models`)."),
-    iterations: Optional[int] = typer.Option(None, "--iterations", help="Total actions to execute (default 2500)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of weights, exploration, replay and scenes (default 0)."),
-    out: Optional[Path] = typer.Option(None, "-o", "--output", help="Run folder (default runs/<arch>-s<seed>)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    arch: Optional[str] = typer.Option(
+        None, "--arch", help="Zoo model to train (default fcn-160-4l; see `edgeq models`)."
+    ),
+    iterations: Optional[int] = typer.Option(
+        None, "--iterations", help="Total actions to execute (default 2500)."
+    ),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", help="Seed of weights, exploration, replay and scenes (default 0)."
+    ),
+    out: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Run folder (default runs/<arch>-s<seed>)."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run in --out from its last checkpoint."
+    ),
     objects: Optional[int] = typer.Option(None, "--objects", help="Blocks per scene (default 10)."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
-    checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."),
+    checkpoint_every: Optional[int] = typer.Option(
+        None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     settings: Optional[List[str]] = typer.Option(
-        None, "--set", help="Any TrainConfig field as FIELD=VALUE (repeatable), e.g. --set target_network=false."
+        None,
+        "--set",
+        help="Any TrainConfig field as FIELD=VALUE (repeatable), e.g. --set target_network=false.",
     ),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the run's summary as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the run's summary as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
     from ..train import TrainConfig, load_run_config, train
@@ -33,8 +49,14 @@ def train_cmd(
     guard(outputs={"-o": (out, DIR), "--json": (json_target(json_path), ".json")}, seed=seed)
     preflight.library("torch", "edgeq train")
     preflight.library("pybullet", "edgeq train (the simulator)")
-    given = {"arch": arch, "iterations": iterations, "seed": seed, "num_objects": objects,
-             "threads": threads, "checkpoint_every": checkpoint_every}
+    given = {
+        "arch": arch,
+        "iterations": iterations,
+        "seed": seed,
+        "num_objects": objects,
+        "threads": threads,
+        "checkpoint_every": checkpoint_every,
+    }
     given = {k: v for k, v in given.items() if v is not None}
     given.update(_parse_settings(settings or []))
     if resume:
@@ -46,16 +68,29 @@ def train_cmd(
     else:
         config = TrainConfig(**given)
     run_dir = out or Path("runs") / f"{config.arch}-s{config.seed}"
-    preflight.space(run_dir, (config.iterations // max(1, config.checkpoint_every) + 2) * 6 * 2**20
-                    + config.iterations * 60 * 2**10, f"a {config.iterations}-iteration run (heightmaps, checkpoints)")
+    preflight.space(
+        run_dir,
+        (config.iterations // max(1, config.checkpoint_every) + 2) * 6 * 2**20
+        + config.iterations * 60 * 2**10,
+        f"a {config.iterations}-iteration run (heightmaps, checkpoints)",
+    )
     r = train(config, run_dir, resume=resume, progress=progress)
     finish(
         f"trained {r.new_iterations} iterations ({r.iterations} in total) in {r.wall_s:.0f} s, "
         f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp {_pct(r.grasp_success)}, "
         f"push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}",
-        {"run": str(run_dir), "checkpoint": str(r.checkpoint), "iterations": r.iterations, "new_iterations": r.new_iterations,
-         "wall_s": r.wall_s, "ms_per_iteration": r.ms_per_iteration, "grasp_success": r.grasp_success,
-         "push_success": r.push_success}, json_path)
+        {
+            "run": str(run_dir),
+            "checkpoint": str(r.checkpoint),
+            "iterations": r.iterations,
+            "new_iterations": r.new_iterations,
+            "wall_s": r.wall_s,
+            "ms_per_iteration": r.ms_per_iteration,
+            "grasp_success": r.grasp_success,
+            "push_success": r.push_success,
+        },
+        json_path,
+    )
 
 
 def _parse_settings(items: List[str]) -> Dict[str, Any]:
@@ -71,7 +106,9 @@ def _parse_settings(items: List[str]) -> Dict[str, Any]:
         name, sep, text = item.partition("=")
         name = name.strip()
         if not sep or name not in types:
-            raise EdgeqError(f"--set '{item}': expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}")
+            raise EdgeqError(
+                f"--set '{item}': expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}"
+            )
         kind = types[name]
         if kind is bool:
             if text.strip().lower() not in ("true", "false", "1", "0", "yes", "no"):
@@ -87,15 +124,25 @@ def _parse_settings(items: List[str]) -> Dict[str, Any]:
 
 def train_plot_cmd(
     run_dir: Path = typer.Argument(..., help="Training run folder (edgeq or VPG log layout)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="PNG to write (default RUN_DIR/training.png)."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="PNG to write (default RUN_DIR/training.png)."
+    ),
     window: int = typer.Option(200, "--window", help="Iterations per success-rate window (paper: 200)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write what was made as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Plot grasp and push success over training iterations (the paper's Figure 7) as a PNG."""
     from ..train.plot import plot_run
     from . import preflight
 
-    guard(inputs=[run_dir], outputs={"-o": (output or run_dir / "training.png", ".png"), "--json": (json_target(json_path), ".json")})
+    guard(
+        inputs=[run_dir],
+        outputs={
+            "-o": (output or run_dir / "training.png", ".png"),
+            "--json": (json_target(json_path), ".json"),
+        },
+    )
     preflight.library("matplotlib", "edgeq train-plot")
     path = plot_run(run_dir, output or run_dir / "training.png", window)
     finish(f"wrote {path}", {"output": str(path), "window": window}, json_path)
@@ -103,16 +150,30 @@ def train_plot_cmd(
 
 def train_ship_cmd(
     run_dir: Path = typer.Argument(..., help="Training run folder."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint to ship (default RUN_DIR/models/latest.pt)."),
-    zoo: Path = typer.Option(Path("edgeq/zoo"), "-o", "--output", help="Zoo folder to write <arch>.pt, README.md, training.png into."),
-    machine: Optional[str] = typer.Option(None, "--machine", help="Where it trained, for the README (default: CPU arch)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
+    checkpoint: Optional[Path] = typer.Option(
+        None, "--checkpoint", help="Checkpoint to ship (default RUN_DIR/models/latest.pt)."
+    ),
+    zoo: Path = typer.Option(
+        Path("edgeq/zoo"),
+        "-o",
+        "--output",
+        help="Zoo folder to write <arch>.pt, README.md, training.png into.",
+    ),
+    machine: Optional[str] = typer.Option(
+        None, "--machine", help="Where it trained, for the README (default: CPU arch)."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write what was made as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Ship a trained checkpoint into the zoo folder with its README (command, seed, wall time) and curves."""
     from ..train.ship import ship
     from . import preflight
 
-    guard(inputs=[checkpoint or run_dir / "models" / "latest.pt"], outputs={"-o": (zoo, DIR), "--json": (json_target(json_path), ".json")})
+    guard(
+        inputs=[checkpoint or run_dir / "models" / "latest.pt"],
+        outputs={"-o": (zoo, DIR), "--json": (json_target(json_path), ".json")},
+    )
     preflight.library("matplotlib", "edgeq train-ship (its training.png)")
     dest = ship(checkpoint or run_dir / "models" / "latest.pt", run_dir, zoo, machine)
     files = [dest, dest.parent / "README.md", dest.parent / "training.png"]
@@ -127,8 +188,12 @@ def train_pushes_cmd(
     run_dir: Path = typer.Argument(..., help="Training run folder."),
     start: int = typer.Option(0, "--from", help="First iteration counted."),
     end: Optional[int] = typer.Option(None, "--to", help="Iteration to stop before (default: all)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON (- : on stdout)."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the figures as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Do pushes pay off? Scene-change rate of pushes, greedy push share, grasp success after a push."""
     from dataclasses import asdict, is_dataclass
@@ -136,7 +201,10 @@ def train_pushes_cmd(
     from ..train.pushes import push_payoff
     from .common import REPORT_SUFFIXES
 
-    guard(inputs=[run_dir], outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    guard(
+        inputs=[run_dir],
+        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
+    )
     r = push_payoff(run_dir, start, end)
     finish(r.text(), asdict(r) if is_dataclass(r) else dict(vars(r)), json_path, output)
 

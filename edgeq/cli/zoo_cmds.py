@@ -22,8 +22,12 @@ def _facts_dict(f: Any) -> Dict[str, Any]:
 def info_cmd(
     model: Optional[str] = typer.Argument(None, help="Zoo model name or checkpoint file."),
     all_: bool = typer.Option(False, "--all", help="Table 1 reproduction: every zoo model."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the counts as JSON (- : on stdout)."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
+    ),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write the counts as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Params and MACs (per image and per 16-rotation step) of a model."""
     from ..errors import EdgeqError
@@ -44,18 +48,26 @@ def init_cmd(
     arch: str = typer.Option("fcn-160-4l", "--arch", help="Zoo model name (see `edgeq models`)."),
     output: Path = typer.Option(..., "-o", "--output", help="Checkpoint file to write (.pt)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial weights."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write what was made as JSON (- : on stdout)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write what was made as JSON (- : on stdout)."
+    ),
 ) -> None:
     """Write an initial-weights checkpoint, to try the toolchain before training."""
     from ..models.checkpoint import init_checkpoint
 
     guard(outputs={"-o": (output, ".pt"), "--json": (json_target(json_path), ".json")}, seed=seed)
     path = init_checkpoint(output, arch, seed)
-    finish(f"wrote {path} ({arch}, initial weights, seed {seed})", {"path": str(path), "arch": arch, "seed": seed}, json_path)
+    finish(
+        f"wrote {path} ({arch}, initial weights, seed {seed})",
+        {"path": str(path), "arch": arch, "seed": seed},
+        json_path,
+    )
 
 
 def models_cmd(
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the zoo as JSON (- : on stdout)."),
 ) -> None:
     """List the zoo models."""
@@ -63,8 +75,12 @@ def models_cmd(
 
     guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
     names = list_models()
-    finish("\n".join(f"{n:<12} {model_info(n).description}" for n in names),
-           {"models": [{"name": n, "description": model_info(n).description} for n in names]}, json_path, output)
+    finish(
+        "\n".join(f"{n:<12} {model_info(n).description}" for n in names),
+        {"models": [{"name": n, "description": model_info(n).description} for n in names]},
+        json_path,
+        output,
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -44,7 +44,9 @@ def calibration_set(data: CalibrationData, spec: ModelSpec, n: int, seed: int = 
     """``n`` calibration heightmaps: ``n`` synthetic tabletops, or ``n`` drawn at random with
     ``seed`` from :func:`calibration_source` (all of them when it holds fewer)."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise EdgeqError(f"calibration image count {n!r} is not accepted; expected a positive int (paper: 500)")
+        raise EdgeqError(
+            f"calibration image count {n!r} is not accepted; expected a positive int (paper: 500)"
+        )
     source = calibration_source(data, spec, n, seed)
     if isinstance(source, SynthSource) and len(source) == n:
         return source

@@ -18,7 +18,9 @@ from ..runtime.bounds import depth_range_error, max_heightmap_depth
 from .source import HeightmapSource, Subset
 
 
-def check_heightmaps(source: HeightmapSource, indices: Sequence[int], spec: Any, progress: bool = False) -> None:
+def check_heightmaps(
+    source: HeightmapSource, indices: Sequence[int], spec: Any, progress: bool = False
+) -> None:
     """Every chosen heightmap has the model's size, uint8 RGB and float depth in metres within
     the workspace's depth range; the first that does not is one :class:`EdgeqError`."""
     from ..progress import progress_bar
@@ -42,19 +44,34 @@ def check_heightmaps(source: HeightmapSource, indices: Sequence[int], spec: Any,
             advance(1)
 
 
-def _check_arrays(source: HeightmapSource, colors: np.ndarray, depths: np.ndarray, indices: Sequence[int],
-                  size: tuple, spec: Any, limit: float) -> None:
+def _check_arrays(
+    source: HeightmapSource,
+    colors: np.ndarray,
+    depths: np.ndarray,
+    indices: Sequence[int],
+    size: tuple,
+    spec: Any,
+    limit: float,
+) -> None:
     """The same checks, vectorised, on states held in memory (a policy-state file)."""
     where = getattr(source, "description", "heightmaps")
     if colors.dtype != np.uint8 or colors.ndim != 4 or colors.shape[3] != 3:
-        raise EdgeqError(f"{where}: colors are {colors.dtype} {colors.shape}; expected uint8 (N, H, W, 3) RGB")
+        raise EdgeqError(
+            f"{where}: colors are {colors.dtype} {colors.shape}; expected uint8 (N, H, W, 3) RGB"
+        )
     if depths.ndim != 3 or not np.issubdtype(depths.dtype, np.floating):
-        raise EdgeqError(f"{where}: depths are {depths.dtype} {depths.shape}; expected float (N, H, W) metres")
+        raise EdgeqError(
+            f"{where}: depths are {depths.dtype} {depths.shape}; expected float (N, H, W) metres"
+        )
     if colors.shape[1:3] != size or depths.shape[1:] != size:
-        raise EdgeqError(f"{where}: heightmaps are {colors.shape[1]}x{colors.shape[2]}, but the model expects "
-                         f"{size[0]}x{size[1]} (all heightmaps must match the model's heightmap_size)")
+        raise EdgeqError(
+            f"{where}: heightmaps are {colors.shape[1]}x{colors.shape[2]}, but the model expects "
+            f"{size[0]}x{size[1]} (all heightmaps must match the model's heightmap_size)"
+        )
     if len(colors) != len(depths):
-        raise EdgeqError(f"{where}: {len(colors)} colour and {len(depths)} depth heightmaps; expected the same number")
+        raise EdgeqError(
+            f"{where}: {len(colors)} colour and {len(depths)} depth heightmaps; expected the same number"
+        )
     idx = np.asarray(list(indices), dtype=np.int64)
     if idx.size == 0:
         return

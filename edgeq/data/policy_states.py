@@ -50,12 +50,22 @@ _log = logging.getLogger("edgeq")
 class PolicyStates(HeightmapSource):
     """Heightmaps held in memory (``colors (N, H, W, 3) uint8``, ``depths (N, H, W) float32``)."""
 
-    def __init__(self, colors: np.ndarray, depths: np.ndarray, description: str, meta: Optional[Dict[str, Any]] = None,
-                 outputs: Optional[np.ndarray] = None) -> None:
+    def __init__(
+        self,
+        colors: np.ndarray,
+        depths: np.ndarray,
+        description: str,
+        meta: Optional[Dict[str, Any]] = None,
+        outputs: Optional[np.ndarray] = None,
+    ) -> None:
         if len(colors) != len(depths):
-            raise EdgeqError(f"{len(colors)} colour and {len(depths)} depth heightmaps; expected the same number")
+            raise EdgeqError(
+                f"{len(colors)} colour and {len(depths)} depth heightmaps; expected the same number"
+            )
         if outputs is not None and len(outputs) != len(colors):
-            raise EdgeqError(f"{len(outputs)} network outputs for {len(colors)} heightmaps; expected one per heightmap")
+            raise EdgeqError(
+                f"{len(outputs)} network outputs for {len(colors)} heightmaps; expected one per heightmap"
+            )
         self.colors, self.depths = colors, depths
         self.description = description
         self.meta = dict(meta or {})
@@ -103,15 +113,20 @@ class RolloutOptions:
 def _describe(meta: Dict[str, Any]) -> str:
     if meta.get("sampling") == "scenes":
         per = meta.get("per_scene")
-        return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts from "
-                f"{meta['scenes']} independent {meta.get('scene_kind', 'random')} scenes "
-                f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set {meta['seed']})")
-    return (f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
-            f"({meta['scenes']} scenes, seed {meta['seed']})")
+        return (
+            f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts from "
+            f"{meta['scenes']} independent {meta.get('scene_kind', 'random')} scenes "
+            f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set {meta['seed']})"
+        )
+    return (
+        f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
+        f"({meta['scenes']} scenes, seed {meta['seed']})"
+    )
 
 
-def rollout_states(model: PathLike, count: int, seed: int, options: RolloutOptions = RolloutOptions(),
-                   progress: bool = False) -> PolicyStates:
+def rollout_states(
+    model: PathLike, count: int, seed: int, options: RolloutOptions = RolloutOptions(), progress: bool = False
+) -> PolicyStates:
     """Play ``model`` greedily in the simulator until ``count`` heightmaps were decided on."""
     from ..progress import progress_bar
     from ..runtime.runtime import Runtime
@@ -125,9 +140,13 @@ def rollout_states(model: PathLike, count: int, seed: int, options: RolloutOptio
     colors: List[np.ndarray] = []
     depths: List[np.ndarray] = []
     names = list_scenarios() if options.scenes == "scenarios" else []
-    with rt, SimEnv(seed=seed, num_objects=options.num_objects, workspace=s.workspace, resolution=s.resolution,
-                    heightmap_size=s.heightmap_size) as env, \
-            progress_bar(f"rolling out {Path(model).name} (seed {seed})", count, progress) as advance:
+    with rt, SimEnv(
+        seed=seed,
+        num_objects=options.num_objects,
+        workspace=s.workspace,
+        resolution=s.resolution,
+        heightmap_size=s.heightmap_size,
+    ) as env, progress_bar(f"rolling out {Path(model).name} (seed {seed})", count, progress) as advance:
         episode = 0
         while len(colors) < count:
             _new_scene(env, names, episode, seed)
@@ -142,19 +161,32 @@ def rollout_states(model: PathLike, count: int, seed: int, options: RolloutOptio
                 actions += 1
                 dry = 0 if result.success else dry + 1
                 color, depth = env.heightmap()
-                if should_reset(depth, dry) or env.objects_outside_workspace() or (names and actions >= SCENARIO_ACTIONS):
+                if (
+                    should_reset(depth, dry)
+                    or env.objects_outside_workspace()
+                    or (names and actions >= SCENARIO_ACTIONS)
+                ):
                     break
             episode += 1
-    meta = {"model": str(model), "model_sha256": file_sha256(model), "seed": seed, "count": count,
-            "scenes": options.scenes, "num_objects": options.num_objects, "backend": options.backend,
-            "episodes": episode}
+    meta = {
+        "model": str(model),
+        "model_sha256": file_sha256(model),
+        "seed": seed,
+        "count": count,
+        "scenes": options.scenes,
+        "num_objects": options.num_objects,
+        "backend": options.backend,
+        "episodes": episode,
+    }
     return PolicyStates(np.stack(colors), np.stack(depths).astype(np.float32), _describe(meta), meta)
 
 
 def _new_scene(env: Any, names: List[str], episode: int, seed: int) -> None:
     """Random blocks (seeded stream) or the next shipped scenario, slightly jittered."""
     if names:
-        env.load_scenario(names[episode % len(names)], jitter_m=0.005, jitter_rad=0.1, seed=seed * 1000 + episode)
+        env.load_scenario(
+            names[episode % len(names)], jitter_m=0.005, jitter_rad=0.1, seed=seed * 1000 + episode
+        )
     else:
         env.reset()
 
@@ -193,35 +225,53 @@ def _read_states(path: Path) -> PolicyStates:
             for name in ("colors", "depths"):
                 size = z.zip.getinfo(f"{name}.npy").file_size
                 if size > MAX_CACHE_ARRAY_BYTES:
-                    raise EdgeqError(f"{bad}: its {name} array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}")
+                    raise EdgeqError(
+                        f"{bad}: its {name} array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}"
+                    )
             meta = json_text(str(z["meta"]), f"{bad}: its meta")
             colors, depths = z["colors"], z["depths"]
             outputs = None
             if "outputs" in z.files:
                 size = z.zip.getinfo("outputs.npy").file_size
                 if size > MAX_CACHE_ARRAY_BYTES:
-                    raise EdgeqError(f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}")
+                    raise EdgeqError(
+                        f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}"
+                    )
                 outputs = z["outputs"]
     except EdgeqError:
         raise
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as e:
-        raise EdgeqError(f"{bad} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no details'})"[:300]) from None
+        raise EdgeqError(
+            f"{bad} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no details'})"[:300]
+        ) from None
     if not isinstance(meta, dict) or not {"model", "seed", "count", "scenes"} <= set(meta):
         raise EdgeqError(f"{bad}: its meta is not a policy-state record (model, seed, count, scenes)")
     if colors.dtype != np.uint8 or colors.ndim != 4 or colors.shape[3:] != (3,):
         raise EdgeqError(f"{bad}: colors are {colors.dtype} {colors.shape}; expected uint8 (N, H, W, 3)")
     if depths.dtype != np.float32 or depths.shape != colors.shape[:3]:
-        raise EdgeqError(f"{bad}: depths are {depths.dtype} {depths.shape}; expected float32 {colors.shape[:3]}")
+        raise EdgeqError(
+            f"{bad}: depths are {depths.dtype} {depths.shape}; expected float32 {colors.shape[:3]}"
+        )
     if len(colors) < 1:
         raise EdgeqError(f"{bad}: it holds no states")
     if outputs is not None:
-        if outputs.dtype != np.float32 or outputs.ndim != 5 or len(outputs) != len(colors) or outputs.shape[2] != 2:
-            raise EdgeqError(f"{bad}: outputs are {outputs.dtype} {outputs.shape}; expected float32 ({len(colors)}, K, 2, o, o)")
+        if (
+            outputs.dtype != np.float32
+            or outputs.ndim != 5
+            or len(outputs) != len(colors)
+            or outputs.shape[2] != 2
+        ):
+            raise EdgeqError(
+                f"{bad}: outputs are {outputs.dtype} {outputs.shape}; expected float32 ({len(colors)}, K, 2, o, o)"
+            )
         if not np.isfinite(outputs).all() or not isinstance(meta.get("outputs_backend"), str):
             raise EdgeqError(f"{bad}: its outputs are not finite or name no backend")
     sizes = meta.get("scene_sizes")
-    if sizes is not None and (not isinstance(sizes, list) or not all(isinstance(x, int) and x >= 1 for x in sizes)
-                              or sum(sizes) != len(colors)):
+    if sizes is not None and (
+        not isinstance(sizes, list)
+        or not all(isinstance(x, int) and x >= 1 for x in sizes)
+        or sum(sizes) != len(colors)
+    ):
         raise EdgeqError(f"{bad}: its scene sizes do not add up to its {len(colors)} states")
     if meta.get("sampling") == "scenes" and (sizes is None or meta.get("scenes") != len(sizes)):
         raise EdgeqError(f"{bad}: its number of scenes does not match its scene sizes")
@@ -233,15 +283,25 @@ def save_cache(states: PolicyStates, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            arrays = {"colors": states.colors, "depths": states.depths, "meta": np.asarray(json.dumps(states.meta))}
+            arrays = {
+                "colors": states.colors,
+                "depths": states.depths,
+                "meta": np.asarray(json.dumps(states.meta)),
+            }
             if states.outputs is not None:
                 arrays["outputs"] = states.outputs
             np.savez_compressed(f, **arrays)
     return path
 
 
-def policy_states(model: PathLike, count: int, seed: int, options: RolloutOptions = RolloutOptions(),
-                  cache_dir: Optional[PathLike] = None, progress: bool = False) -> PolicyStates:
+def policy_states(
+    model: PathLike,
+    count: int,
+    seed: int,
+    options: RolloutOptions = RolloutOptions(),
+    cache_dir: Optional[PathLike] = None,
+    progress: bool = False,
+) -> PolicyStates:
     """``count`` states of the ``seed`` stream of ``model``, from the cache or rolled out (and cached)."""
     options.check()
     path = cache_file(model, seed, options.scenes, cache_dir)
@@ -253,26 +313,45 @@ def policy_states(model: PathLike, count: int, seed: int, options: RolloutOption
     return states
 
 
-def calibration_and_heldout(model: PathLike, n_calib: int, n_heldout: int, seed: int,
-                            options: RolloutOptions = RolloutOptions(), cache_dir: Optional[PathLike] = None,
-                            progress: bool = False) -> Tuple[Optional[PolicyStates], Optional[PolicyStates]]:
+def calibration_and_heldout(
+    model: PathLike,
+    n_calib: int,
+    n_heldout: int,
+    seed: int,
+    options: RolloutOptions = RolloutOptions(),
+    cache_dir: Optional[PathLike] = None,
+    progress: bool = False,
+) -> Tuple[Optional[PolicyStates], Optional[PolicyStates]]:
     """States of the calibration stream (``seed``) and of the disjoint held-out stream."""
     calib = policy_states(model, n_calib, seed, options, cache_dir, progress) if n_calib > 0 else None
-    held = policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress) if n_heldout > 0 else None
+    held = (
+        policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress)
+        if n_heldout > 0
+        else None
+    )
     return calib, held
 
 
-def scene_cache_file(model: PathLike, seed: int, scenes: str, per_scene: Optional[int],
-                     cache_dir: Optional[PathLike] = None) -> Path:
+def scene_cache_file(
+    model: PathLike, seed: int, scenes: str, per_scene: Optional[int], cache_dir: Optional[PathLike] = None
+) -> Path:
     """``<cache_dir>/<model stem>-<sha12>-<scenes>-set<seed>-per<M|all>.npz`` (independent scenes)."""
     model = Path(model)
     folder = Path(cache_dir) if cache_dir is not None else model.parent / "policy-states"
     return folder / f"{model.stem}-{file_sha256(model)[:12]}-{scenes}-set{seed}-per{per_scene or 'all'}.npz"
 
 
-def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int] = None,
-                 options: RolloutOptions = RolloutOptions(), cache_dir: Optional[PathLike] = None,
-                 progress: bool = False, keep_outputs: bool = False, workers: Optional[int] = None) -> PolicyStates:
+def scene_states(
+    model: PathLike,
+    count: int,
+    seed: int,
+    per_scene: Optional[int] = None,
+    options: RolloutOptions = RolloutOptions(),
+    cache_dir: Optional[PathLike] = None,
+    progress: bool = False,
+    keep_outputs: bool = False,
+    workers: Optional[int] = None,
+) -> PolicyStates:
     """``count`` states of ``model``'s greedy play, at most ``per_scene`` per scene (None: whole
     episodes), from about ``count / per_scene`` scenes each started from its own seed
     (:func:`edgeq.data.scene_rollouts.scene_seed` of ``(seed, scene)``): independent scenes, so
@@ -291,19 +370,41 @@ def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int
     options.check()
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
         raise EdgeqError(f"number of policy states {count!r} must be a whole number >= 1")
-    if per_scene is not None and (isinstance(per_scene, bool) or not isinstance(per_scene, int) or per_scene < 1):
-        raise EdgeqError(f"states per scene {per_scene!r} must be a whole number >= 1 (or None: whole episodes)")
+    if per_scene is not None and (
+        isinstance(per_scene, bool) or not isinstance(per_scene, int) or per_scene < 1
+    ):
+        raise EdgeqError(
+            f"states per scene {per_scene!r} must be a whole number >= 1 (or None: whole episodes)"
+        )
     path = scene_cache_file(model, seed, options.scenes, per_scene, cache_dir)
     cached = load_cache(path, strict=False)  # a corrupt cache: one note, rolled out again
     sha = file_sha256(model)
-    if (cached is not None and len(cached) >= count and cached.meta.get("num_objects") == options.num_objects
-            and cached.meta.get("model_sha256") == sha and cached.meta.get("sampling") == "scenes"
-            and cached.meta.get("scene_kind") == options.scenes and cached.meta.get("per_scene") == per_scene
-            and (not keep_outputs or (cached.outputs is not None and cached.meta.get("outputs_backend") == options.backend))):
+    if (
+        cached is not None
+        and len(cached) >= count
+        and cached.meta.get("num_objects") == options.num_objects
+        and cached.meta.get("model_sha256") == sha
+        and cached.meta.get("sampling") == "scenes"
+        and cached.meta.get("scene_kind") == options.scenes
+        and cached.meta.get("per_scene") == per_scene
+        and (
+            not keep_outputs
+            or (cached.outputs is not None and cached.meta.get("outputs_backend") == options.backend)
+        )
+    ):
         return cached.head(count)
     workers = default_workers(count) if workers is None else int(workers)
     threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
-    job = SceneJob(str(model), seed, per_scene, options.scenes, options.num_objects, options.backend, keep_outputs, threads)
+    job = SceneJob(
+        str(model),
+        seed,
+        per_scene,
+        options.scenes,
+        options.num_objects,
+        options.backend,
+        keep_outputs,
+        threads,
+    )
     per = f"at most {per_scene} per scene" if per_scene else "whole episodes"
     label = f"rolling out {Path(model).name} (scene set {seed}, {per}, {workers} process{'es' if workers > 1 else ''})"
     with progress_bar(label, count, progress) as advance:
@@ -313,9 +414,20 @@ def scene_states(model: PathLike, count: int, seed: int, per_scene: Optional[int
     outputs = np.concatenate([p[2] for p in played])[:count] if keep_outputs else None
     sizes = [len(p[0]) for p in played]
     sizes[-1] -= sum(sizes) - count
-    meta = {"model": str(model), "model_sha256": sha, "seed": seed, "count": count, "scenes": len(sizes),
-            "scene_kind": options.scenes, "num_objects": options.num_objects, "backend": options.backend,
-            "sampling": "scenes", "per_scene": per_scene, "scene_sizes": sizes, "episodes": len(sizes)}
+    meta = {
+        "model": str(model),
+        "model_sha256": sha,
+        "seed": seed,
+        "count": count,
+        "scenes": len(sizes),
+        "scene_kind": options.scenes,
+        "num_objects": options.num_objects,
+        "backend": options.backend,
+        "sampling": "scenes",
+        "per_scene": per_scene,
+        "scene_sizes": sizes,
+        "episodes": len(sizes),
+    }
     if keep_outputs:
         meta["outputs_backend"] = options.backend
     states = PolicyStates(colors, depths, _describe(meta), meta, outputs)
@@ -333,8 +445,10 @@ def executed_states(source: HeightmapSource) -> HeightmapSource:
 
     if not isinstance(source, VPGLogSource):
         return source
-    logs = [source.folder / "transitions" / "executed-action.log.txt",
-            source.folder.parent / "transitions" / "executed-action.log.txt"]
+    logs = [
+        source.folder / "transitions" / "executed-action.log.txt",
+        source.folder.parent / "transitions" / "executed-action.log.txt",
+    ]
     log = next((p for p in logs if p.is_file()), None)
     if log is None:
         return source
@@ -345,7 +459,9 @@ def executed_states(source: HeightmapSource) -> HeightmapSource:
     n = len(rows)
     keep = [i for i, (color, _) in enumerate(source.pairs) if int(color.name.split(".")[0]) < n]
     if not keep:
-        raise EdgeqError(f"'{log}' lists {n} executed actions but none of the log's heightmaps is one of them")
+        raise EdgeqError(
+            f"'{log}' lists {n} executed actions but none of the log's heightmaps is one of them"
+        )
     sub = Subset(source, keep)
     sub.description = f"{source.description}, {len(keep)} executed states"
     return sub

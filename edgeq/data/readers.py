@@ -73,7 +73,9 @@ class NpzFolderSource(_FileSource):
             with np.load(str(path), allow_pickle=False) as z:
                 missing = [k for k in ("color", "depth") if k not in z.files]
                 if missing:
-                    raise EdgeqError(f"'{path}' lacks array(s) {missing}; expected 'color' (uint8 HxWx3 RGB) and 'depth' (float32 HxW m)")
+                    raise EdgeqError(
+                        f"'{path}' lacks array(s) {missing}; expected 'color' (uint8 HxWx3 RGB) and 'depth' (float32 HxW m)"
+                    )
                 return z["color"], z["depth"]
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             if isinstance(e, EdgeqError):
@@ -87,7 +89,9 @@ def open_source(folder: PathLike) -> HeightmapSource:
     if not folder.exists():
         raise EdgeqError(f"data folder '{folder}' does not exist")
     if not folder.is_dir():
-        raise EdgeqError(f"data path '{folder}' is not a folder; expected a VPG log folder or a folder of .npz heightmaps")
+        raise EdgeqError(
+            f"data path '{folder}' is not a folder; expected a VPG log folder or a folder of .npz heightmaps"
+        )
     if _vpg_data_dirs(folder):
         return VPGLogSource(folder)
     if any(folder.glob("*.npz")):
@@ -137,7 +141,9 @@ def _pair_files(data_dir: Path) -> List[Tuple[Path, Path]]:
 
 
 # -- writers (synthetic sets, tests, exporting a selection) -------------------------------------
-def write_vpg_heightmap(data_dir: PathLike, index: int, color: np.ndarray, depth: np.ndarray, mode: str = "0") -> None:
+def write_vpg_heightmap(
+    data_dir: PathLike, index: int, color: np.ndarray, depth: np.ndarray, mode: str = "0"
+) -> None:
     """Write one heightmap pair as VPG's logger does (``data_dir`` is the log's ``data/``)."""
     write_state(data_dir, index, color, depth, mode)
 

@@ -96,15 +96,23 @@ class Player:
         self.rt.backend = self.recorder
         s = self.rt.spec
         try:
-            self.env = SimEnv(seed=job.seed & 0xFFFFFFFF, num_objects=job.num_objects, workspace=s.workspace,
-                              resolution=s.resolution, heightmap_size=s.heightmap_size)
+            self.env = SimEnv(
+                seed=job.seed & 0xFFFFFFFF,
+                num_objects=job.num_objects,
+                workspace=s.workspace,
+                resolution=s.resolution,
+                heightmap_size=s.heightmap_size,
+            )
         except BaseException:
             self.rt.close()
             raise
         self.names = list_scenarios() if job.scenes == "scenarios" else []
 
-    def play(self, scene: int, on_state: Optional[Callable[[np.ndarray, np.ndarray, Optional[np.ndarray]], None]] = None
-             ) -> SceneResult:
+    def play(
+        self,
+        scene: int,
+        on_state: Optional[Callable[[np.ndarray, np.ndarray, Optional[np.ndarray]], None]] = None,
+    ) -> SceneResult:
         """The states of scene ``scene``: its first heightmap, then one per action, up to
         ``per_scene``; ``on_state(color, depth, output)`` is called as each one is decided on."""
         from ..sim import should_reset
@@ -184,8 +192,9 @@ def _prefix(received: Dict[int, SceneResult], count: int) -> Optional[int]:
     return None
 
 
-def play_scenes(job: SceneJob, count: int, workers: int = 1,
-                advance: Callable[[int], None] = lambda n: None) -> List[SceneResult]:
+def play_scenes(
+    job: SceneJob, count: int, workers: int = 1, advance: Callable[[int], None] = lambda n: None
+) -> List[SceneResult]:
     """Scenes ``0 .. J`` of ``job`` in order, ``J`` the first at which ``count`` states are reached."""
     if workers <= 1:
         received: Dict[int, SceneResult] = {}
@@ -220,7 +229,9 @@ def _enough(parts: Dict[int, List[Tuple[Any, Any, Any]]], ended: set, count: int
     return None
 
 
-def _play_parallel(job: SceneJob, count: int, workers: int, advance: Callable[[int], None]) -> List[SceneResult]:
+def _play_parallel(
+    job: SceneJob, count: int, workers: int, advance: Callable[[int], None]
+) -> List[SceneResult]:
     # fork where there is one: spawn would import the caller's main module again, which breaks a
     # script without a __main__ guard; each worker opens its own ORT session and pybullet client
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
@@ -251,8 +262,10 @@ def _play_parallel(job: SceneJob, count: int, workers: int, advance: Callable[[i
             except queue.Empty:
                 dead = [p for p in procs if not p.is_alive()]
                 if dead:
-                    raise EdgeqError(f"a rollout worker process died (exit code {dead[0].exitcode}); "
-                                     "rerun with EDGEQ_ROLLOUT_WORKERS=1 to see why") from None
+                    raise EdgeqError(
+                        f"a rollout worker process died (exit code {dead[0].exitcode}); "
+                        "rerun with EDGEQ_ROLLOUT_WORKERS=1 to see why"
+                    ) from None
                 continue
             if kind == "error":
                 raise EdgeqError(f"rollout worker failed: {payload}")

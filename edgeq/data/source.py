@@ -41,7 +41,9 @@ class HeightmapSource:
     def __getitem__(self, index: int) -> Heightmap:
         n = len(self)
         if not isinstance(index, (int, np.integer)) or not -n <= int(index) < n:
-            raise EdgeqError(f"heightmap index {index!r} is out of range for {self.description} ({n} heightmaps)")
+            raise EdgeqError(
+                f"heightmap index {index!r} is out of range for {self.description} ({n} heightmaps)"
+            )
         index = int(index) % n
         color, depth = self._load(index)
         return check_pair(color, depth, self.name_of(index))

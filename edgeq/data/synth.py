@@ -40,15 +40,21 @@ Workspace = Sequence[Sequence[float]]
 
 def scaled(shape: Shape, s: float) -> Shape:
     """``shape`` with every length multiplied by ``s`` (its faces recomputed)."""
-    return dataclasses.replace(shape, polygon=tuple((u * s, v * s) for u, v in shape.polygon), length=shape.length * s)
+    return dataclasses.replace(
+        shape, polygon=tuple((u * s, v * s) for u, v in shape.polygon), length=shape.length * s
+    )
 
 
 def _quat_mul(a: Sequence[float], b: Sequence[float]) -> Tuple[float, float, float, float]:
     """Hamilton product of two (x, y, z, w) quaternions: rotation ``b`` then ``a``."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
 
 
 def random_block(rng: np.random.Generator) -> Tuple[Shape, Tuple[float, float, float, float], float, float]:
@@ -73,8 +79,9 @@ def _colour(rng: np.random.Generator) -> Tuple[int, int, int]:
     return tuple(int(v) for v in np.rint(rgb))  # type: ignore[return-value]
 
 
-def _window(x0: float, y0: float, radius: float, workspace: Workspace, resolution: float,
-            size: Tuple[int, int]) -> Tuple[int, int, int, int]:
+def _window(
+    x0: float, y0: float, radius: float, workspace: Workspace, resolution: float, size: Tuple[int, int]
+) -> Tuple[int, int, int, int]:
     """Cells (r0, r1, c0, c1), end exclusive, whose centres may lie under a disc of ``radius``."""
     (xmin, _), (ymin, _), _ = workspace
     c0 = max(int(math.floor((x0 - radius - xmin) / resolution)), 0)
@@ -105,7 +112,9 @@ def scene_bodies(
     clustered = rng.random() < 0.5
     margin = 0.04
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
-    centres = [(cx + rng.uniform(-0.08, 0.08), cy + rng.uniform(-0.08, 0.08)) for _ in range(int(rng.integers(1, 4)))]
+    centres = [
+        (cx + rng.uniform(-0.08, 0.08), cy + rng.uniform(-0.08, 0.08)) for _ in range(int(rng.integers(1, 4)))
+    ]
     bodies: List[Body] = []
     for _ in range(n):
         shape, quat, rest_z, radius = random_block(rng)
@@ -121,8 +130,14 @@ def scene_bodies(
             r0, r1, c0, c1 = _window(x0, y0, radius, workspace, resolution, size)
             if r1 <= r0 or c1 <= c0:
                 continue
-            window = ((xmin + c0 * resolution, xmin + c1 * resolution), (ymin + r0 * resolution, ymin + r1 * resolution), zlim)
-            _, alone = rasterize_heightmap([(shape, (x0, y0, rest_z), quat, rgb)], window, resolution, (r1 - r0, c1 - c0))
+            window = (
+                (xmin + c0 * resolution, xmin + c1 * resolution),
+                (ymin + r0 * resolution, ymin + r1 * resolution),
+                zlim,
+            )
+            _, alone = rasterize_heightmap(
+                [(shape, (x0, y0, rest_z), quat, rgb)], window, resolution, (r1 - r0, c1 - c0)
+            )
             inside = alone > 0
             if not inside.any():
                 continue
@@ -196,7 +211,9 @@ def synth_scenes(n: int, seed: int = 0) -> List[Heightmap]:
     return [src[i] for i in range(n)]
 
 
-def write_synth(folder: Union[str, Path], n: int, seed: int = 0, fmt: str = "npz", progress: bool = False) -> Path:
+def write_synth(
+    folder: Union[str, Path], n: int, seed: int = 0, fmt: str = "npz", progress: bool = False
+) -> Path:
     """Write the first ``n`` scenes of ``seed`` into a new (or empty) ``folder`` as npz or a VPG log."""
     from ..errors import EdgeqError
     from ..progress import progress_bar

@@ -27,7 +27,6 @@ COLOR_NAME = re.compile(r"^(\d+)\.(\w+)\.color\.png$")
 DEPTH_NAME = re.compile(r"^(\d+)\.(\w+)\.depth\.png$")
 
 
-
 def file_names(index: int, mode: str = "0") -> Tuple[str, str]:
     """VPG's (colour, depth) file names of state ``index``."""
     return f"{index:06d}.{mode}.color.png", f"{index:06d}.{mode}.depth.png"
@@ -58,7 +57,9 @@ def _png(image: np.ndarray, dest: Path) -> bytes:
 def write_pair(color_path: PathLike, depth_path: PathLike, color: np.ndarray, depth: np.ndarray) -> None:
     """Write RGB uint8 ``color`` as a BGR PNG and ``depth`` metres as VPG's uint16 PNG, atomically."""
     color_path, depth_path = Path(color_path), Path(depth_path)
-    atomic_write_bytes(color_path, _png(cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2BGR), color_path))
+    atomic_write_bytes(
+        color_path, _png(cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2BGR), color_path)
+    )
     atomic_write_bytes(depth_path, _png(encode_depth(depth), depth_path))
 
 
@@ -68,12 +69,18 @@ def read_pair(color_path: PathLike, depth_path: PathLike) -> Tuple[np.ndarray, n
     if bgr is None:
         raise EdgeqError(f"cannot read '{color_path}' as an image (expected a BGR uint8 PNG)")
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
-        raise EdgeqError(f"'{color_path}' is {bgr.dtype} with shape {bgr.shape}; expected a 3-channel uint8 PNG")
+        raise EdgeqError(
+            f"'{color_path}' is {bgr.dtype} with shape {bgr.shape}; expected a 3-channel uint8 PNG"
+        )
     raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
     if raw is None:
-        raise EdgeqError(f"cannot read '{depth_path}' as an image (expected a uint16 PNG, metres * {DEPTH_SCALE:g})")
+        raise EdgeqError(
+            f"cannot read '{depth_path}' as an image (expected a uint16 PNG, metres * {DEPTH_SCALE:g})"
+        )
     if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise EdgeqError(f"'{depth_path}' is {raw.dtype} with shape {raw.shape}; expected a 1-channel uint16 PNG")
+        raise EdgeqError(
+            f"'{depth_path}' is {raw.dtype} with shape {raw.shape}; expected a 1-channel uint16 PNG"
+        )
     if raw.shape != bgr.shape[:2]:
         raise EdgeqError(
             f"'{depth_path}' is {raw.shape[0]}x{raw.shape[1]} but its colour image is {bgr.shape[0]}x{bgr.shape[1]}"
@@ -81,7 +88,9 @@ def read_pair(color_path: PathLike, depth_path: PathLike) -> Tuple[np.ndarray, n
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), decode_depth(raw)
 
 
-def write_state(data_dir: PathLike, index: int, color: np.ndarray, depth: np.ndarray, mode: str = "0") -> None:
+def write_state(
+    data_dir: PathLike, index: int, color: np.ndarray, depth: np.ndarray, mode: str = "0"
+) -> None:
     """Write state ``index`` into a VPG log's ``data/`` folder, as VPG's logger does."""
     data_dir = Path(data_dir)
     cname, dname = file_names(index, mode)

@@ -174,7 +174,9 @@ def export_module(
         parity = check_parity(model, tmp, spec, parity_batch, tolerance)
         if not parity.ok:
             raise EdgeqError(f"export of {spec.arch} failed its {parity.describe()}; nothing written")
-    return ExportResult(output, spec, info, parity, report.folded, report.affine, time.perf_counter() - t0, ops)
+    return ExportResult(
+        output, spec, info, parity, report.folded, report.affine, time.perf_counter() - t0, ops
+    )
 
 
 def max_opset(exporter: str) -> int:
@@ -192,7 +194,9 @@ def check_options(output: Union[str, Path], opset: Any, exporter: Any, tolerance
         raise choice_error("exporter", exporter, EXPORTERS)
     top = max_opset(exporter)
     if isinstance(opset, bool) or not isinstance(opset, int) or not MIN_OPSET <= opset <= top:
-        raise EdgeqError(f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} (TensorRT 8.5 reads <= 17)")
+        raise EdgeqError(
+            f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} (TensorRT 8.5 reads <= 17)"
+        )
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or tolerance != tolerance:
         raise EdgeqError(f"tolerance {tolerance!r} is not accepted; expected a fraction of the output range")
     output = Path(output)
@@ -239,8 +243,13 @@ def _torch_export(model: nn.Module, spec: ModelSpec, path: Path, opset: int, exp
                 batch = torch.export.Dim(BATCH_AXIS, min=1, max=4096)
                 with contextlib.redirect_stdout(io.StringIO()):  # its progress chatter
                     torch.onnx.export(
-                        model, (example,), str(path), dynamo=True, external_data=False,
-                        dynamic_shapes=({0: batch},), **kw,
+                        model,
+                        (example,),
+                        str(path),
+                        dynamo=True,
+                        external_data=False,
+                        dynamic_shapes=({0: batch},),
+                        **kw,
                     )
 
 
@@ -272,11 +281,15 @@ def _check_graph(proto: Any, where: Path) -> Dict[str, int]:
     ins = [i.name for i in proto.graph.input]
     outs = [o.name for o in proto.graph.output]
     if ins != [INPUT_NAME] or outs != [OUTPUT_NAME]:
-        raise EdgeqError(f"{where}: graph inputs {ins} / outputs {outs}; expected [{INPUT_NAME}] / [{OUTPUT_NAME}]")
+        raise EdgeqError(
+            f"{where}: graph inputs {ins} / outputs {outs}; expected [{INPUT_NAME}] / [{OUTPUT_NAME}]"
+        )
     for value in (proto.graph.input[0], proto.graph.output[0]):
         dim0 = value.type.tensor_type.shape.dim[0]
         if dim0.dim_param != BATCH_AXIS:
-            raise EdgeqError(f"{where}: '{value.name}' has a fixed batch axis ({dim0.dim_value}); expected dynamic")
+            raise EdgeqError(
+                f"{where}: '{value.name}' has a fixed batch axis ({dim0.dim_value}); expected dynamic"
+            )
     return ops
 
 

@@ -63,7 +63,9 @@ def save_module(module: Any, saved: Path, facts: Dict[str, Any]) -> None:
     with atomic_path(saved) as tmp:
         torch.save(state, str(tmp))
     full = dict(facts, engine=engine_path.name, engine_sha256=file_sha256(engine_path))
-    atomic_write_text(saved.with_name(saved.name + ".json"), json.dumps(full, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(
+        saved.with_name(saved.name + ".json"), json.dumps(full, indent=2, sort_keys=True) + "\n"
+    )
 
 
 def convert(
@@ -95,8 +97,11 @@ def convert(
         heightmaps = calibration_set(calib_data, spec, int(calib_images), int(seed))
         dataset = TorchCalibrationDataset(CalibrationBatches(heightmaps, Preprocessor(spec)))
         # the algorithm explicitly: torch2trt's default compares version strings ('10.x' < '5.1')
-        kwargs.update(int8_mode=True, int8_calib_dataset=dataset,
-                      int8_calib_algorithm=trt.CalibrationAlgoType.ENTROPY_CALIBRATION_2)
+        kwargs.update(
+            int8_mode=True,
+            int8_calib_dataset=dataset,
+            int8_calib_algorithm=trt.CalibrationAlgoType.ENTROPY_CALIBRATION_2,
+        )
         facts.update(calib_images=len(heightmaps), calib_data=heightmaps.description)
     with torch.no_grad():
         model_trt = torch2trt(model, [x], **kwargs)

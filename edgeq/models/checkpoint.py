@@ -81,7 +81,9 @@ class Checkpoint:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as e:
             detail = first_line(e, limit=300, lines=3)
-            raise EdgeqError(f"{self.path or 'checkpoint'}: weights do not fit '{self.arch}': {detail}") from None
+            raise EdgeqError(
+                f"{self.path or 'checkpoint'}: weights do not fit '{self.arch}': {detail}"
+            ) from None
         return model.eval() if eval_mode else model
 
 
@@ -140,22 +142,35 @@ def load(path: Union[str, Path]) -> Checkpoint:
         m = re.search(r"GLOBAL ([\w.]+)", text)
         if m or "Unsupported global" in text:
             what = f" ({m.group(1)})" if m else ""
-            raise EdgeqError(f"refusing '{path}': it contains pickled code or objects{what}, which edgeq never runs") from None
+            raise EdgeqError(
+                f"refusing '{path}': it contains pickled code or objects{what}, which edgeq never runs"
+            ) from None
         raise EdgeqError(f"'{path}' is not a readable checkpoint (truncated or not a torch file)") from None
     except MemoryError:
-        raise EdgeqError(f"'{path}' is not a readable checkpoint: it asks for more memory than there is") from None
+        raise EdgeqError(
+            f"'{path}' is not a readable checkpoint: it asks for more memory than there is"
+        ) from None
     except Exception as e:  # torch's restricted unpickler on garbage: IndexError, KeyError, TypeError, ...
-        raise EdgeqError(f"'{path}' is not a readable checkpoint (corrupt, truncated or not a torch file): {first_line(e, limit=160)}") from None
+        raise EdgeqError(
+            f"'{path}' is not a readable checkpoint (corrupt, truncated or not a torch file): {first_line(e, limit=160)}"
+        ) from None
     digest = hashlib.sha256(raw).hexdigest()
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
         return _from_payload(obj, path, digest)
     vpg = obj if looks_like_vpg_state_dict(obj) else None
-    if vpg is None and isinstance(obj, dict) and "state_dict" in obj and looks_like_vpg_state_dict(obj["state_dict"]):
+    if (
+        vpg is None
+        and isinstance(obj, dict)
+        and "state_dict" in obj
+        and looks_like_vpg_state_dict(obj["state_dict"])
+    ):
         vpg = obj["state_dict"]
     if vpg is not None:
         if not all(isinstance(v, torch.Tensor) for v in vpg.values()):
             raise EdgeqError(f"'{path}': VPG snapshot holds non-tensor values; not a usable state dict")
-        _log.warning(f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an integrity check")
+        _log.warning(
+            f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an integrity check"
+        )
         state = upgrade_vpg_state_dict(vpg)
         return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
     bare = obj.get("state_dict", obj) if isinstance(obj, dict) else None
@@ -193,7 +208,9 @@ def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
         raise EdgeqError(f"'{path}': checkpoint meta is a {type(meta).__name__}; expected a mapping")
     stored = obj.get(DIGEST_KEY)
     if stored is None:
-        _log.warning(f"note: '{path}' carries no weight digest ({DIGEST_KEY}); loaded without an integrity check")
+        _log.warning(
+            f"note: '{path}' carries no weight digest ({DIGEST_KEY}); loaded without an integrity check"
+        )
     elif weights_digest(arch, obj.get("spec"), state) != stored:
         raise EdgeqError(
             f"'{path}' is corrupted: its arch, spec or weights do not match the digest stored when it was saved"
@@ -208,7 +225,9 @@ def init_checkpoint(path: Union[str, Path], arch: str, seed: int = 0) -> Path:
     model = create_model(info.name)
     from ..version import __version__
 
-    return save(path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__})
+    return save(
+        path, model, info.name, meta={"init_seed": seed, "trained": False, "edgeq_version": __version__}
+    )
 
 
 providers.register("checkpoint", load)  # the runtime's torch rows read a .pt / .pth with it

@@ -56,7 +56,16 @@ def facts(name_or_path: str) -> ModelFacts:
         model_info(name_or_path)  # raises the did-you-mean error
         raise EdgeqError(f"'{name_or_path}' is neither a zoo model nor a file")
     c = count(model, spec.input_size)
-    return ModelFacts(info.name, spec.input_size, spec.num_rotations, c.params, c.params_used, c.macs, info.paper_macs, source)
+    return ModelFacts(
+        info.name,
+        spec.input_size,
+        spec.num_rotations,
+        c.params,
+        c.params_used,
+        c.macs,
+        info.paper_macs,
+        source,
+    )
 
 
 def table1() -> List[ModelFacts]:
@@ -91,6 +100,10 @@ def format_table1(rows: Optional[List[ModelFacts]] = None) -> str:
             f"{f.name:<12} {f.input_size:>5} {f.paper_macs:>10} {f.macs_per_image:>20,} "
             f"{f.macs_per_step / 1e9:>11.2f} {f.params:>12,} {f.params_used:>12,}"
         )
-    out.append("MACs counted as torchinfo does (conv weights x output pixels + bias; BatchNorm 2C per image).")
-    out.append("'params' counts every parameter (VPG: incl. four unused ImageNet classifiers); 'params used' only modules that run.")
+    out.append(
+        "MACs counted as torchinfo does (conv weights x output pixels + bias; BatchNorm 2C per image)."
+    )
+    out.append(
+        "'params' counts every parameter (VPG: incl. four unused ImageNet classifiers); 'params used' only modules that run."
+    )
     return "\n".join(out)

@@ -59,12 +59,8 @@ class VPGNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         color = x[:, :3]
         depth = x[:, 3:4].expand(-1, 3, -1, -1)
-        push = torch.cat(
-            (self.push_color_trunk.features(color), self.push_depth_trunk.features(depth)), 1
-        )
-        grasp = torch.cat(
-            (self.grasp_color_trunk.features(color), self.grasp_depth_trunk.features(depth)), 1
-        )
+        push = torch.cat((self.push_color_trunk.features(color), self.push_depth_trunk.features(depth)), 1)
+        grasp = torch.cat((self.grasp_color_trunk.features(color), self.grasp_depth_trunk.features(depth)), 1)
         return torch.cat((self.pushnet(push), self.graspnet(grasp)), 1)
 
 

@@ -10,5 +10,13 @@ from .fakequant import ActivationQuantizer, fake_quantize, quantize_weight
 from .finetune import QATConfig, QATResult, run_qat
 from .model import QATNet, QuantConv
 
-__all__ = ["ActivationQuantizer", "QATConfig", "QATNet", "QATResult", "QuantConv",
-           "fake_quantize", "quantize_weight", "run_qat"]
+__all__ = [
+    "ActivationQuantizer",
+    "QATConfig",
+    "QATNet",
+    "QATResult",
+    "QuantConv",
+    "fake_quantize",
+    "quantize_weight",
+    "run_qat",
+]

@@ -63,8 +63,13 @@ def collect_sim_transitions(
     h, w = pre.spec.heightmap_size
     states: List[Heightmap] = []
     transitions: List[SimTransition] = []
-    with SimEnv(seed=seed, num_objects=num_objects, workspace=pre.spec.workspace,
-                resolution=pre.spec.resolution, heightmap_size=(h, w)) as env:
+    with SimEnv(
+        seed=seed,
+        num_objects=num_objects,
+        workspace=pre.spec.workspace,
+        resolution=pre.spec.resolution,
+        heightmap_size=(h, w),
+    ) as env:
         env.reset()
         color, depth = env.heightmap()
         previous, dry = None, 0
@@ -72,12 +77,18 @@ def collect_sim_transitions(
             out = q_maps(model, pre, color, depth)
             action, _ = post.decide(out, depth, previous)
             result = env.execute(action)
-            reward = (1.0 if result.success else 0.0) if action.primitive == "grasp" else (0.5 if result.success else 0.0)
+            reward = (
+                (1.0 if result.success else 0.0)
+                if action.primitive == "grasp"
+                else (0.5 if result.success else 0.0)
+            )
             n_color, n_depth = env.heightmap()
             states.append((color, depth))
             empty = should_reset(n_depth, 0)
             bootstrap = 0.0 if empty else float(q_maps(model, pre, n_color, n_depth).max())
-            transitions.append(SimTransition(len(states) - 1, action.key(), reward, reward + gamma * bootstrap))
+            transitions.append(
+                SimTransition(len(states) - 1, action.key(), reward, reward + gamma * bootstrap)
+            )
             dry = 0 if reward > 0 else dry + 1
             previous = action
             if should_reset(n_depth, dry):
@@ -90,8 +101,14 @@ def collect_sim_transitions(
     return states, transitions
 
 
-def transition_loss(net: nn.Module, pre: Preprocessor, post: Postprocessor, states: Sequence[Heightmap],
-                    batch: Sequence[SimTransition], beta: float = 1.0) -> torch.Tensor:
+def transition_loss(
+    net: nn.Module,
+    pre: Preprocessor,
+    post: Postprocessor,
+    states: Sequence[Heightmap],
+    batch: Sequence[SimTransition],
+    beta: float = 1.0,
+) -> torch.Tensor:
     """The trainer's loss: Huber of Q(s, a) at the executed pixel against the target, summed."""
     from ..train.loss import PixelQ, huber_loss
 
@@ -101,9 +118,15 @@ def transition_loss(net: nn.Module, pre: Preprocessor, post: Postprocessor, stat
     return huber_loss(q, target, beta)
 
 
-def distill_loss(net: nn.Module, teacher: nn.Module, x: torch.Tensor, beta: float = 1.0,
-                 volume: Optional[Callable[[torch.Tensor], torch.Tensor]] = None, margin_weight: float = 0.0,
-                 keep: float = 0.5) -> torch.Tensor:
+def distill_loss(
+    net: nn.Module,
+    teacher: nn.Module,
+    x: torch.Tensor,
+    beta: float = 1.0,
+    volume: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
+    margin_weight: float = 0.0,
+    keep: float = 0.5,
+) -> torch.Tensor:
     """Huber between the fake-quant net's and the FP32 model's outputs (mean over every cell), plus
     ``margin_weight`` times :func:`~edgeq.qat.decision.margin_loss` on the decision ``volume``
     (``x`` must then be one heightmap's K rotations)."""

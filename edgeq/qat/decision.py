@@ -42,7 +42,9 @@ class DecisionVolume:
         return torch.matmul(torch.matmul(self.ay, coarse), self.axt)
 
 
-def margin_loss(student: torch.Tensor, teacher: torch.Tensor, keep: float = 0.5, top: int = 16) -> torch.Tensor:
+def margin_loss(
+    student: torch.Tensor, teacher: torch.Tensor, keep: float = 0.5, top: int = 16
+) -> torch.Tensor:
     """Hinge keeping the teacher's argmax on top of the student's volume (see the module docstring)."""
     s, t = student.reshape(-1), teacher.detach().reshape(-1)
     j = int(torch.argmax(t))

@@ -57,20 +57,52 @@ def build_qdq_graph(net: QATNet, spec: ModelSpec, info: Dict[str, Any]) -> Any:
             zdt = np.int8 if layer.act_quant.dtype == "int8" else np.uint8
             inits.append(numpy_helper.from_array(np.array(scale, dtype=np.float32), f"{p}.x_scale"))
             inits.append(numpy_helper.from_array(np.array(zero, dtype=zdt), f"{p}.x_zero"))
-            nodes.append(helper.make_node("QuantizeLinear", [x, f"{p}.x_scale", f"{p}.x_zero"], [f"{p}.xq"], name=f"{p}.quant_x"))
-            nodes.append(helper.make_node("DequantizeLinear", [f"{p}.xq", f"{p}.x_scale", f"{p}.x_zero"], [f"{p}.xdq"], name=f"{p}.dequant_x"))
+            nodes.append(
+                helper.make_node(
+                    "QuantizeLinear", [x, f"{p}.x_scale", f"{p}.x_zero"], [f"{p}.xq"], name=f"{p}.quant_x"
+                )
+            )
+            nodes.append(
+                helper.make_node(
+                    "DequantizeLinear",
+                    [f"{p}.xq", f"{p}.x_scale", f"{p}.x_zero"],
+                    [f"{p}.xdq"],
+                    name=f"{p}.dequant_x",
+                )
+            )
             ws = _np(weight_scales(layer.weight)).reshape(-1).astype(np.float32)
             inits.append(numpy_helper.from_array(ws, f"{p}.w_scale"))
             inits.append(numpy_helper.from_array(np.zeros(ws.shape, dtype=np.int8), f"{p}.w_zero"))
-            nodes.append(helper.make_node("QuantizeLinear", [w_name, f"{p}.w_scale", f"{p}.w_zero"], [f"{p}.wq"], name=f"{p}.quant_w", axis=0))
-            nodes.append(helper.make_node("DequantizeLinear", [f"{p}.wq", f"{p}.w_scale", f"{p}.w_zero"], [f"{p}.wdq"], name=f"{p}.dequant_w", axis=0))
+            nodes.append(
+                helper.make_node(
+                    "QuantizeLinear",
+                    [w_name, f"{p}.w_scale", f"{p}.w_zero"],
+                    [f"{p}.wq"],
+                    name=f"{p}.quant_w",
+                    axis=0,
+                )
+            )
+            nodes.append(
+                helper.make_node(
+                    "DequantizeLinear",
+                    [f"{p}.wq", f"{p}.w_scale", f"{p}.w_zero"],
+                    [f"{p}.wdq"],
+                    name=f"{p}.dequant_w",
+                    axis=0,
+                )
+            )
             conv_in, conv_w = f"{p}.xdq", f"{p}.wdq"
         k = int(layer.weight.shape[-1])
         out = f"{p}.conv" if layer.relu else OUTPUT_NAME
         nodes.append(
             helper.make_node(
-                "Conv", [conv_in, conv_w, f"{p}.bias"], [out], name=f"{p}.conv",
-                kernel_shape=[k, k], strides=list(layer.stride), pads=list(layer.padding) * 2,
+                "Conv",
+                [conv_in, conv_w, f"{p}.bias"],
+                [out],
+                name=f"{p}.conv",
+                kernel_shape=[k, k],
+                strides=list(layer.stride),
+                pads=list(layer.padding) * 2,
             )
         )
         if layer.relu:
@@ -87,9 +119,15 @@ def build_qdq_graph(net: QATNet, spec: ModelSpec, info: Dict[str, Any]) -> Any:
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="edgeq")
     model.ir_version = IR_VERSION
-    full_info = dict(info, precision=PRECISION, quantization="qat", input_name=INPUT_NAME, output_name=OUTPUT_NAME,
-                     weights=f"int8 per-channel symmetric [{WEIGHT_RANGE[0]}, {WEIGHT_RANGE[1]}]",
-                     activations=_act_summary(net))
+    full_info = dict(
+        info,
+        precision=PRECISION,
+        quantization="qat",
+        input_name=INPUT_NAME,
+        output_name=OUTPUT_NAME,
+        weights=f"int8 per-channel symmetric [{WEIGHT_RANGE[0]}, {WEIGHT_RANGE[1]}]",
+        activations=_act_summary(net),
+    )
     helper.set_model_props(model, metadata_props(spec, full_info))
     onnx.checker.check_model(model)
     return model

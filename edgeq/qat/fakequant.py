@@ -37,7 +37,9 @@ PERCENTILE = 99.99
 EPS = 1e-8
 
 
-def fake_quantize(x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, qmin: int, qmax: int) -> torch.Tensor:
+def fake_quantize(
+    x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, qmin: int, qmax: int
+) -> torch.Tensor:
     """Per-tensor fake quantization of ``x`` (straight-through gradient), torch's kernel."""
     s = scale.detach().to(torch.float32).reshape(1)
     z = zero_point.detach().round().to(torch.int32).reshape(1)
@@ -87,7 +89,9 @@ class ActivationQuantizer(nn.Module):
     updated with ``momentum`` on every training forward.
     """
 
-    def __init__(self, dtype: str = "int8", observer: str = "percentile", ema: bool = False, momentum: float = 0.01) -> None:
+    def __init__(
+        self, dtype: str = "int8", observer: str = "percentile", ema: bool = False, momentum: float = 0.01
+    ) -> None:
         super().__init__()
         if dtype not in ACT_DTYPES:
             raise choice_error("activation dtype", dtype, list(ACT_DTYPES))
@@ -108,8 +112,10 @@ class ActivationQuantizer(nn.Module):
             from torch.ao.quantization.observer import HistogramObserver
 
             sym = self.dtype == "int8"
-            self._hist = HistogramObserver(dtype=torch.qint8 if sym else torch.quint8,
-                                           qscheme=torch.per_tensor_symmetric if sym else torch.per_tensor_affine)
+            self._hist = HistogramObserver(
+                dtype=torch.qint8 if sym else torch.quint8,
+                qscheme=torch.per_tensor_symmetric if sym else torch.per_tensor_affine,
+            )
 
     def finish_observing(self) -> None:
         """Fix the range from what was observed; refuses if nothing was."""
@@ -122,7 +128,9 @@ class ActivationQuantizer(nn.Module):
             self.lo.fill_(sum(v[0] for v in self._seen) / len(self._seen))
             self.hi.fill_(sum(v[1] for v in self._seen) / len(self._seen))
         if not self.calibrated:
-            raise EdgeqError("activation quantizer was never calibrated; run calibrate() on real inputs first")
+            raise EdgeqError(
+                "activation quantizer was never calibrated; run calibrate() on real inputs first"
+            )
         self.observing = False
         self._hist, self._seen = None, []
 
@@ -132,7 +140,9 @@ class ActivationQuantizer(nn.Module):
 
     def qparams(self) -> Tuple[float, int]:
         if not self.calibrated:
-            raise EdgeqError("activation quantizer was never calibrated; run calibrate() on real inputs first")
+            raise EdgeqError(
+                "activation quantizer was never calibrated; run calibrate() on real inputs first"
+            )
         return affine_qparams(float(self.lo), float(self.hi), self.dtype)
 
     def _observe(self, x: torch.Tensor) -> None:
@@ -151,7 +161,11 @@ class ActivationQuantizer(nn.Module):
         if self.ema and self.training:
             with torch.no_grad():
                 m = self.momentum
-                lo, hi = _quantiles(x, PERCENTILE) if self.observer == "percentile" else (float(x.min()), float(x.max()))
+                lo, hi = (
+                    _quantiles(x, PERCENTILE)
+                    if self.observer == "percentile"
+                    else (float(x.min()), float(x.max()))
+                )
                 self.lo.mul_(1 - m).add_(m * lo)
                 self.hi.mul_(1 - m).add_(m * hi)
         scale, zero = self.qparams()

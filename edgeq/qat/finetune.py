@@ -74,10 +74,14 @@ class QATConfig:
         if not self.lr > 0:
             raise EdgeqError(f"QAT lr {self.lr!r} is not accepted; expected > 0")
         if self.act_dtype not in ACT_DTYPES:
-            raise EdgeqError(f"activation dtype '{self.act_dtype}' is not accepted; valid: {', '.join(ACT_DTYPES)}")
+            raise EdgeqError(
+                f"activation dtype '{self.act_dtype}' is not accepted; valid: {', '.join(ACT_DTYPES)}"
+            )
         if self.margin_weight < 0 or not 0 <= self.margin_keep <= 1 or not self.distill_beta > 0:
-            raise EdgeqError(f"QAT margin weight {self.margin_weight} (>= 0), keep {self.margin_keep} (0..1), "
-                             f"beta {self.distill_beta} (> 0): one is not accepted")
+            raise EdgeqError(
+                f"QAT margin weight {self.margin_weight} (>= 0), keep {self.margin_keep} (0..1), "
+                f"beta {self.distill_beta} (> 0): one is not accepted"
+            )
         if self.observer not in OBSERVERS:
             raise EdgeqError(f"observer '{self.observer}' is not accepted; valid: {', '.join(OBSERVERS)}")
 
@@ -99,7 +103,7 @@ class QATResult:
 
     @property
     def loss_end(self) -> float:
-        tail = self.losses[-max(1, len(self.losses) // 10):]
+        tail = self.losses[-max(1, len(self.losses) // 10) :]
         return float(np.mean(tail)) if tail else float("nan")
 
 
@@ -107,7 +111,9 @@ def prepare(model: nn.Module, spec: ModelSpec, calib: Sequence[Heightmap], confi
     """Fold, insert fake quantization, calibrate on ``calib`` heightmaps (first N)."""
     if not calib:
         raise EdgeqError("QAT needs heightmaps to calibrate on; give --data or --sim")
-    net = QATNet.from_model(copy.deepcopy(model), config.act_dtype, config.observer, config.quantize_head, config.ema)
+    net = QATNet.from_model(
+        copy.deepcopy(model), config.act_dtype, config.observer, config.quantize_head, config.ema
+    )
     pre = Preprocessor(spec)
     n = min(config.calib_images, len(calib))
     net.calibrate(torch.from_numpy(pre(*calib[i])) for i in range(n))
@@ -144,8 +150,15 @@ def finetune(
             loss = transition_loss(net, pre, post, heightmaps, [transitions[i] for i in idx])
         else:
             i = int(rng.integers(len(heightmaps)))
-            loss = distill_loss(net, teacher, torch.from_numpy(pre(*heightmaps[i])), config.distill_beta,
-                                volume, config.margin_weight, config.margin_keep)
+            loss = distill_loss(
+                net,
+                teacher,
+                torch.from_numpy(pre(*heightmaps[i])),
+                config.distill_beta,
+                volume,
+                config.margin_weight,
+                config.margin_keep,
+            )
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -163,8 +176,14 @@ def distill_states(data: Any, checkpoint: Path, out_path: Path, config: QATConfi
     from ..data.policy_states import RolloutOptions, load_cache, policy_states
 
     if str(data) == "sim":
-        return policy_states(checkpoint, config.states, config.seed, RolloutOptions(backend="torch"),
-                             out_path.parent / "policy-states", progress)
+        return policy_states(
+            checkpoint,
+            config.states,
+            config.seed,
+            RolloutOptions(backend="torch"),
+            out_path.parent / "policy-states",
+            progress,
+        )
     path = Path(data)
     if path.suffix == ".npz" and path.is_file():
         states = load_cache(path)
@@ -189,7 +208,9 @@ def run_qat(
     from .export import export_qdq_onnx
 
     if (data_dir is None) == (not sim):
-        raise EdgeqError("give exactly one data source: --distill/--data (distillation on heightmaps) or --sim (simulator transitions)")
+        raise EdgeqError(
+            "give exactly one data source: --distill/--data (distillation on heightmaps) or --sim (simulator transitions)"
+        )
     ckpt = load(checkpoint)
     model, spec = ckpt.build_model(), ckpt.spec
     out_path = Path(out_path)
@@ -198,9 +219,17 @@ def run_qat(
     if sim:
         with Bar("playing the FP32 policy in the simulator", config.sim_transitions, show_progress) as bar:
             heightmaps, transitions = collect_sim_transitions(
-                model, Preprocessor(spec), Postprocessor(spec), config.sim_transitions, config.seed, config.gamma,
-                on_step=lambda n: bar.advance(1))
-        result = QATResult("sim-transitions", f"simulator, {len(transitions)} transitions (seed {config.seed})")
+                model,
+                Preprocessor(spec),
+                Postprocessor(spec),
+                config.sim_transitions,
+                config.seed,
+                config.gamma,
+                on_step=lambda n: bar.advance(1),
+            )
+        result = QATResult(
+            "sim-transitions", f"simulator, {len(transitions)} transitions (seed {config.seed})"
+        )
     else:
         heightmaps = distill_states(data_dir, Path(checkpoint), out_path, config, show_progress)
         result = QATResult("distillation", f"{heightmaps.description}: {len(heightmaps)} heightmaps")
@@ -211,19 +240,32 @@ def run_qat(
     info: Dict[str, Any] = {
         "edgeq_version": __version__,
         "source_sha256": ckpt.sha256,
-        "qat": dict(asdict(config), objective=result.objective, data=result.data,
-                    loss_start=result.loss_start, loss_end=result.loss_end),
+        "qat": dict(
+            asdict(config),
+            objective=result.objective,
+            data=result.data,
+            loss_start=result.loss_start,
+            loss_end=result.loss_end,
+        ),
     }
     export_qdq_onnx(net, spec, out_path, info)
     result.onnx_path = str(out_path)
     result.png_path = str(write_loss_png(result, out_path.with_suffix(".qat.png")))
-    summary = dict(asdict(result), loss_start=result.loss_start, loss_end=result.loss_end, config=asdict(config))
+    summary = dict(
+        asdict(result), loss_start=result.loss_start, loss_end=result.loss_end, config=asdict(config)
+    )
     atomic_write_text(out_path.with_suffix(".qat.json"), json.dumps(summary, indent=2) + "\n")
     return result
 
 
-def fidelity_after(checkpoint: Union[str, Path], out_path: Union[str, Path], reference: Optional[Union[str, Path]],
-                   heldout: int, seed: int, min_top1: Optional[float]) -> Tuple[str, bool]:
+def fidelity_after(
+    checkpoint: Union[str, Path],
+    out_path: Union[str, Path],
+    reference: Optional[Union[str, Path]],
+    heldout: int,
+    seed: int,
+    min_top1: Optional[float],
+) -> Tuple[str, bool]:
     """Fidelity of the QAT file on held-out policy states, recorded (with the gate) in its metadata."""
     import onnx
 
@@ -260,7 +302,12 @@ def write_loss_png(result: QATResult, path: Path) -> Path:
     ax.plot(np.arange(1, len(y) + 1), y, lw=0.8, alpha=0.5, label="step loss")
     if len(y) >= 5:
         k = max(2, len(y) // 20)
-        ax.plot(np.arange(k, len(y) + 1), np.convolve(y, np.ones(k) / k, mode="valid"), lw=1.6, label=f"mean of {k}")
+        ax.plot(
+            np.arange(k, len(y) + 1),
+            np.convolve(y, np.ones(k) / k, mode="valid"),
+            lw=1.6,
+            label=f"mean of {k}",
+        )
     ax.set_xlabel("QAT step")
     ax.set_ylabel("loss")
     ax.set_title(f"QAT fine-tune ({result.objective})", fontsize=10)

@@ -24,7 +24,9 @@ from .fakequant import ActivationQuantizer, quantize_weight
 class QuantConv(nn.Module):
     """Conv2d (folded bias) with optional fake-quantized input and weight, then optional ReLU."""
 
-    def __init__(self, conv: nn.Conv2d, relu: bool, quantize: bool, act_dtype: str, observer: str, ema: bool = False) -> None:
+    def __init__(
+        self, conv: nn.Conv2d, relu: bool, quantize: bool, act_dtype: str, observer: str, ema: bool = False
+    ) -> None:
         super().__init__()
         if conv.groups != 1 or conv.dilation != (1, 1) or isinstance(conv.padding, str):
             raise EdgeqError("QAT supports plain convolutions (groups 1, dilation 1, numeric padding)")
@@ -49,7 +51,9 @@ class QuantConv(nn.Module):
 
 def _conv_bn_relu_blocks(model: nn.Module) -> List[nn.Module]:
     """The FCN's ConvBN blocks (Sequential conv / bn / relu), in forward order."""
-    blocks = [m for m in model.modules() if isinstance(m, nn.Sequential) and hasattr(m, "conv") and hasattr(m, "bn")]
+    blocks = [
+        m for m in model.modules() if isinstance(m, nn.Sequential) and hasattr(m, "conv") and hasattr(m, "bn")
+    ]
     if not blocks or not hasattr(model, "head") or not isinstance(model.head, nn.Conv2d):
         raise EdgeqError(
             f"QAT supports the FCN family (ConvBN blocks + 1x1 head); got {type(model).__name__}"
@@ -65,8 +69,14 @@ class QATNet(nn.Module):
         self.layers = nn.ModuleList(layers)
 
     @classmethod
-    def from_model(cls, model: nn.Module, act_dtype: str = "int8", observer: str = "percentile",
-                   quantize_head: bool = False, ema: bool = False) -> QATNet:
+    def from_model(
+        cls,
+        model: nn.Module,
+        act_dtype: str = "int8",
+        observer: str = "percentile",
+        quantize_head: bool = False,
+        ema: bool = False,
+    ) -> QATNet:
         """Fold BN (eval statistics) of a trained FCN and insert fake quantization."""
         model = model.eval()
         layers = []

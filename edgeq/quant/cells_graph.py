@@ -22,8 +22,24 @@ from ..errors import EdgeqError
 from ..runtime.refine.cells import CellGeometry, ConvGeometry
 
 #: Nodes that act on each value alone (a masked zero stays where the conv expects it).
-POINTWISE = {"Relu", "LeakyRelu", "Clip", "Sigmoid", "Tanh", "HardSigmoid", "HardSwish", "Elu", "Selu",
-             "PRelu", "Identity", "BatchNormalization", "Add", "Mul", "Sub", "Div"}
+POINTWISE = {
+    "Relu",
+    "LeakyRelu",
+    "Clip",
+    "Sigmoid",
+    "Tanh",
+    "HardSigmoid",
+    "HardSwish",
+    "Elu",
+    "Selu",
+    "PRelu",
+    "Identity",
+    "BatchNormalization",
+    "Add",
+    "Mul",
+    "Sub",
+    "Div",
+}
 
 #: The block side the cells graph is made for: a heightmap pixel's bilinear support lies inside a
 #: 3 x 3 block of rotated-frame cells; 4 x 4 lets nearby pixels share a crop (docs/design.md §6.5).
@@ -56,7 +72,10 @@ def conv_chain(proto: onnx.ModelProto) -> Tuple[List[onnx.NodeProto], str]:
         if node.op_type == "Conv":
             convs.append(node)
         elif node.op_type not in POINTWISE:
-            return [], f"it holds a {node.op_type} node ({node.name or '?'}), whose receptive field edgeq does not derive"
+            return (
+                [],
+                f"it holds a {node.op_type} node ({node.name or '?'}), whose receptive field edgeq does not derive",
+            )
         if len(node.output) != 1:
             return [], f"node {node.name or node.op_type} has {len(node.output)} outputs"
         current = node.output[0]
@@ -71,8 +90,10 @@ def geometry(proto: onnx.ModelProto, input_size: int, block: int = DEFAULT_BLOCK
     """The receptive-field geometry of a conv-chain graph for ``input_size`` inputs."""
     convs, why = conv_chain(proto)
     if why:
-        raise EdgeqError(f"cell re-scoring needs a network whose receptive field can be derived; {why}. "
-                         "Use whole-rotation re-scoring (--refine K or adaptive)")
+        raise EdgeqError(
+            f"cell re-scoring needs a network whose receptive field can be derived; {why}. "
+            "Use whole-rotation re-scoring (--refine K or adaptive)"
+        )
     weights = {i.name: i for i in proto.graph.initializer}
     layers = []
     size = int(input_size)
@@ -87,11 +108,27 @@ def geometry(proto: onnx.ModelProto, input_size: int, block: int = DEFAULT_BLOCK
         groups = int(_attr(node, "group", 1))
         auto = _attr(node, "auto_pad", b"NOTSET")
         auto = auto.decode() if isinstance(auto, bytes) else str(auto)
-        if auto != "NOTSET" or kh != kw or len(set(pads)) != 1 or len(set(strides)) != 1 or len(set(dil)) != 1:
-            raise EdgeqError(f"conv {node.name}: cell re-scoring needs square kernels with the same padding, stride "
-                             f"and dilation on every side (kernel {kh}x{kw}, pads {pads}, strides {strides})")
-        layer = ConvGeometry(kernel=kh, stride=strides[0], pad=pads[0], dilation=dil[0], in_size=size,
-                             c_in=c_in_g * groups, c_out=c_out, groups=groups)
+        if (
+            auto != "NOTSET"
+            or kh != kw
+            or len(set(pads)) != 1
+            or len(set(strides)) != 1
+            or len(set(dil)) != 1
+        ):
+            raise EdgeqError(
+                f"conv {node.name}: cell re-scoring needs square kernels with the same padding, stride "
+                f"and dilation on every side (kernel {kh}x{kw}, pads {pads}, strides {strides})"
+            )
+        layer = ConvGeometry(
+            kernel=kh,
+            stride=strides[0],
+            pad=pads[0],
+            dilation=dil[0],
+            in_size=size,
+            c_in=c_in_g * groups,
+            c_out=c_out,
+            groups=groups,
+        )
         layers.append(layer)
         size = layer.out_size
     return CellGeometry(tuple(layers), min(block, size))
@@ -120,11 +157,15 @@ def cells_graph(proto: onnx.ModelProto, geo: CellGeometry) -> onnx.ModelProto:
             if geo.layers[li].masked:
                 s = sides[li]
                 r, c = f"mask{li}_rows", f"mask{li}_cols"
-                inputs += [helper.make_tensor_value_info(r, TensorProto.FLOAT, ["n", 1, s, 1]),
-                           helper.make_tensor_value_info(c, TensorProto.FLOAT, ["n", 1, 1, s])]
+                inputs += [
+                    helper.make_tensor_value_info(r, TensorProto.FLOAT, ["n", 1, s, 1]),
+                    helper.make_tensor_value_info(c, TensorProto.FLOAT, ["n", 1, 1, s]),
+                ]
                 x = new.input[0]
                 nodes.append(helper.make_node("Mul", [x, r], [f"{x}__mr{li}"], name=f"mask{li}_r"))
-                nodes.append(helper.make_node("Mul", [f"{x}__mr{li}", c], [f"{x}__m{li}"], name=f"mask{li}_c"))
+                nodes.append(
+                    helper.make_node("Mul", [f"{x}__mr{li}", c], [f"{x}__m{li}"], name=f"mask{li}_c")
+                )
                 new.input[0] = f"{x}__m{li}"
             for a in new.attribute:
                 if a.name == "pads":
@@ -140,16 +181,26 @@ def cells_graph(proto: onnx.ModelProto, geo: CellGeometry) -> onnx.ModelProto:
     return model
 
 
-def make_cells_model(twin: onnx.ModelProto, input_size: int, twin_sha256: str, block: int = DEFAULT_BLOCK,
-                     metadata: Optional[Dict[str, str]] = None) -> Tuple[onnx.ModelProto, CellGeometry]:
+def make_cells_model(
+    twin: onnx.ModelProto,
+    input_size: int,
+    twin_sha256: str,
+    block: int = DEFAULT_BLOCK,
+    metadata: Optional[Dict[str, str]] = None,
+) -> Tuple[onnx.ModelProto, CellGeometry]:
     """The cells graph of ``twin`` with its ``edgeq.cells`` geometry and the twin's spec in the metadata."""
     geo = geometry(twin, input_size, block)
     model = cells_graph(twin, geo)
     props = {p.key: p.value for p in twin.metadata_props}
     if metadata:
         props.update(metadata)
-    info = {"precision": "fp32", "kind": "cells", "twin_sha256": twin_sha256,
-            "input_name": "crops", "output_name": twin.graph.output[0].name}
+    info = {
+        "precision": "fp32",
+        "kind": "cells",
+        "twin_sha256": twin_sha256,
+        "input_name": "crops",
+        "output_name": twin.graph.output[0].name,
+    }
     props["edgeq.info"] = json.dumps(info, sort_keys=True)
     props["edgeq.cells"] = json.dumps(geo.to_dict(), sort_keys=True)
     props.pop("edgeq.graph_sha256", None)
@@ -159,8 +210,9 @@ def make_cells_model(twin: onnx.ModelProto, input_size: int, twin_sha256: str, b
     return model, geo
 
 
-def write_cells_model(twin_path: Path, output: Path, input_size: int, twin_sha256: str,
-                      block: int = DEFAULT_BLOCK) -> CellGeometry:
+def write_cells_model(
+    twin_path: Path, output: Path, input_size: int, twin_sha256: str, block: int = DEFAULT_BLOCK
+) -> CellGeometry:
     """Write the cells graph of the twin at ``twin_path`` to ``output`` (atomically)."""
     from ..fileio import atomic_write_bytes
 

@@ -43,7 +43,15 @@ from ..runtime.spec import ModelSpec
 from .stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 
 NEAR_PX = 2.0
-CONTRACT = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
+CONTRACT = (
+    "input_size",
+    "output_size",
+    "num_rotations",
+    "heightmap_size",
+    "resolution",
+    "workspace",
+    "align_corners",
+)
 Key = Tuple[int, int, int, int]
 
 
@@ -96,12 +104,20 @@ class FidelityReport:
     float_work_mean: float = 0.0  # rotation-equivalents of float work per step (refined modes)
     float_work_max: float = 0.0
     cpu: str = ""  # the CPU and its int8 class the figures were measured on
-    others: List[Dict[str, Any]] = field(default_factory=list)  # the same states in the other modes (summaries)
+    others: List[Dict[str, Any]] = field(
+        default_factory=list
+    )  # the same states in the other modes (summaries)
 
     def describe(self) -> str:
         lo, hi = self.top1_ci
-        mode = "" if self.mode == "int8" else (f" [{self.mode}: float work {self.float_work_mean:.2f} "
-                                               f"rotation-equivalents per step, max {self.float_work_max:.2f}]")
+        mode = (
+            ""
+            if self.mode == "int8"
+            else (
+                f" [{self.mode}: float work {self.float_work_mean:.2f} "
+                f"rotation-equivalents per step, max {self.float_work_max:.2f}]"
+            )
+        )
         lines = [
             f"decision fidelity of {Path(self.b).name} ({self.backend_b}){mode} vs {Path(self.a).name} ({self.backend_a}) "
             f"on {self.images} held-out heightmaps ({self.source}){' on ' + self.cpu if self.cpu else ''}:",
@@ -114,9 +130,12 @@ class FidelityReport:
             f"max {100 * self.regret_max:.2f}%",
             f"  |Q error| max {self.q_abs_max:.4g}, mean {self.q_abs_mean:.4g} ({100 * self.q_rel_mean:.2f}% of the Q range); "
             f"fp32 margin median {100 * self.margin_median:.2f}% of the range",
-            "  agreement by fp32 margin:  " + "; ".join(
+            "  agreement by fp32 margin:  "
+            + "; ".join(
                 f"{b['bin']}: {b['n']} states, top-1 {100 * b['top1']:.0f}%, near {100 * b['near']:.0f}%"
-                for b in self.by_margin if b["n"]),
+                for b in self.by_margin
+                if b["n"]
+            ),
         ]
         if self.others:
             lines += ["  " + line for line in modes_lines([self.summary()] + self.others)]
@@ -124,8 +143,21 @@ class FidelityReport:
 
     def summary(self) -> Dict[str, Any]:
         """The headline figures (what an INT8 file keeps in its metadata)."""
-        keys = ("images", "top1", "near", "regret_p95", "regret_p99", "regret_max", "source", "mode",
-                "rescored_mean", "rescored_max", "float_work_mean", "float_work_max", "cpu")
+        keys = (
+            "images",
+            "top1",
+            "near",
+            "regret_p95",
+            "regret_p99",
+            "regret_max",
+            "source",
+            "mode",
+            "rescored_mean",
+            "rescored_max",
+            "float_work_mean",
+            "float_work_max",
+            "cpu",
+        )
         return {k: getattr(self, k) for k in keys}
 
     def to_dict(self) -> Dict[str, Any]:
@@ -138,8 +170,10 @@ def modes_lines(summaries: Sequence[Dict[str, Any]]) -> List[str]:
     lines = [f"{'mode':<20}{'top-1':>8}{'near':>8}{'regret p99':>12}{'float work (rot-eq)':>22}"]
     for o in summaries:
         fw = f"{o.get('float_work_mean', 0.0):.2f} (max {o.get('float_work_max', 0.0):.2f})"
-        lines.append(f"{o['mode']:<20}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
-                     f"{fw:>22}")
+        lines.append(
+            f"{o['mode']:<20}{100 * o['top1']:7.1f}%{100 * o['near']:7.1f}%{100 * o['regret_p99']:11.3f}%"
+            f"{fw:>22}"
+        )
     return lines
 
 
@@ -155,7 +189,9 @@ def default_backend(path: Union[str, Path]) -> str:
 class Side:
     """One model on one backend of the runtime's table."""
 
-    def __init__(self, path: Union[str, Path], backend: Optional[str] = None, threads: Optional[int] = None) -> None:
+    def __init__(
+        self, path: Union[str, Path], backend: Optional[str] = None, threads: Optional[int] = None
+    ) -> None:
         from ..runtime.backends import create
 
         self.path = Path(path)
@@ -166,7 +202,13 @@ class Side:
     def of(cls, backend: Any, path: Union[str, Path], spec: ModelSpec, info: Dict[str, Any]) -> Side:
         """A Side on a backend opened elsewhere (e.g. an INT8 file's float twin, by open_twin)."""
         side = cls.__new__(cls)
-        side.path, side.backend_name, side.backend, side.spec, side.info = Path(path), backend.name, backend, spec, info
+        side.path, side.backend_name, side.backend, side.spec, side.info = (
+            Path(path),
+            backend.name,
+            backend,
+            spec,
+            info,
+        )
         return side
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
@@ -207,7 +249,8 @@ def decision_stats(qa: np.ndarray, qb: np.ndarray, key_a: Key, key_b: Key, radiu
     dk = abs(key_a[1] - key_b[1]) % k
     return StateStats(
         top1=tuple(key_a) == tuple(key_b),
-        near=tuple(key_a[:2]) == tuple(key_b[:2]) and float(np.hypot(key_a[2] - key_b[2], key_a[3] - key_b[3])) <= NEAR_PX,
+        near=tuple(key_a[:2]) == tuple(key_b[:2])
+        and float(np.hypot(key_a[2] - key_b[2], key_a[3] - key_b[3])) <= NEAR_PX,
         same_primitive=key_a[0] == key_b[0],
         same_rotation=min(dk, k - dk) <= 1,
         regret=(float(qa[tuple(key_a)]) - float(qa[tuple(key_b)])) / span,
@@ -224,16 +267,26 @@ def decision_radius(spec: ModelSpec) -> float:
     return spec.pad_size / spec.output_size
 
 
-def state_stats(post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b: np.ndarray, key_b: Key) -> StateStats:
+def state_stats(
+    post: Postprocessor, coarse_a: np.ndarray, key_a: Key, coarse_b: np.ndarray, key_b: Key
+) -> StateStats:
     """:func:`decision_stats` from coarse maps ``(2, K, o, o)``, upsampled by the runtime's ``full_q``."""
-    return decision_stats(post.full_q(coarse_a), post.full_q(coarse_b), key_a, key_b, decision_radius(post.spec))
+    return decision_stats(
+        post.full_q(coarse_a), post.full_q(coarse_b), key_a, key_b, decision_radius(post.spec)
+    )
 
 
 class Reference:
     """Model A's decisions on a fixed list of heightmaps, computed once, to compare many B's against."""
 
-    def __init__(self, side: Side, source: Any, indices: Sequence[int], progress: bool = False,
-                 cache_dir: Union[None, str, Path, bool] = None) -> None:
+    def __init__(
+        self,
+        side: Side,
+        source: Any,
+        indices: Sequence[int],
+        progress: bool = False,
+        cache_dir: Union[None, str, Path, bool] = None,
+    ) -> None:
         """A's outputs come from the rollout that made the states when it kept them, else from
         the reference cache (:mod:`edgeq.quant.reference_cache`; ``cache_dir`` None: the
         ``policy-states`` folder beside A, False: no cache), else they are computed (and cached)."""
@@ -290,11 +343,20 @@ class Reference:
         color, depth = self.source.check(i, self.spec.heightmap_size)
         return self.post.decide(side(self.pre(color, depth)), depth)
 
-    def modes(self, b: Any, label: str, backend_b: str = "", fixed: Sequence[int] = (1, 2, 4),
-              progress: bool = False, bound: Optional[float] = None,
-              twin: Any = None, cap: Optional[int] = None,
-              coverage: float = 0.99, cells: Optional[Any] = None,
-              cells_rule: Optional[Tuple[float, int]] = None) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
+    def modes(
+        self,
+        b: Any,
+        label: str,
+        backend_b: str = "",
+        fixed: Sequence[int] = (1, 2, 4),
+        progress: bool = False,
+        bound: Optional[float] = None,
+        twin: Any = None,
+        cap: Optional[int] = None,
+        coverage: float = 0.99,
+        cells: Optional[Any] = None,
+        cells_rule: Optional[Tuple[float, int]] = None,
+    ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
         """Fidelity of INT8 model ``b`` in every refine mode, from one pass of ``b`` per heightmap:
         plain (``int8``), ``rotations k=N`` for the ``fixed`` k's, ``rotations adaptive``, ``cells``
         (when ``cells``, the twin's :class:`~edgeq.runtime.refine.CellGeometry`, is given) and the
@@ -341,17 +403,41 @@ class Reference:
         policies: List[Tuple[str, Any]] = [("int8", None)]
         policies += [(Mode("rotations", k=k).label, [Mode("rotations", k=k)] * n) for k in fixed]
         if bound is not None:
-            policies.append(("rotations adaptive", [Mode("rotations", k=int(cap or K), bound=float(bound))] * n))
+            policies.append(
+                ("rotations adaptive", [Mode("rotations", k=int(cap or K), bound=float(bound))] * n)
+            )
         elif n >= 2:
-            policies.append(("rotations adaptive", halves(lambda h: Mode(
-                "rotations", k=cap_from_ranks(ranks[h::2], K, coverage), bound=bound_from_gaps(gaps[h::2], coverage)))))
+            policies.append(
+                (
+                    "rotations adaptive",
+                    halves(
+                        lambda h: Mode(
+                            "rotations",
+                            k=cap_from_ranks(ranks[h::2], K, coverage),
+                            bound=bound_from_gaps(gaps[h::2], coverage),
+                        )
+                    ),
+                )
+            )
         rule = CellRule(self.post) if cells is not None else None
         if cells is not None:
             if cells_rule is not None:
-                policies.append(("cells", [Mode("cells", bound=float(cells_rule[0]), cap=int(cells_rule[1]))] * n))
+                policies.append(
+                    ("cells", [Mode("cells", bound=float(cells_rule[0]), cap=int(cells_rule[1]))] * n)
+                )
             elif n >= 2:
-                policies.append(("cells", halves(lambda h: Mode(
-                    "cells", bound=bound_from_gaps(pgaps[h::2], coverage), cap=cap_from_ranks(ranks[h::2], K, coverage)))))
+                policies.append(
+                    (
+                        "cells",
+                        halves(
+                            lambda h: Mode(
+                                "cells",
+                                bound=bound_from_gaps(pgaps[h::2], coverage),
+                                cap=cap_from_ranks(ranks[h::2], K, coverage),
+                            )
+                        ),
+                    )
+                )
         twin_nets = None
         if twin is not None:
             with progress_bar(f"float twin ({twin.backend_name})", n, progress) as advance:
@@ -361,7 +447,9 @@ class Reference:
                     advance(1)
         reports: Dict[str, FidelityReport] = {}
         # one line at most every progress interval: the modes are judged per state, no network runs
-        with progress_bar(f"judging {len(policies)} modes ({label})", n * len(policies), progress) as advance_modes:
+        with progress_bar(
+            f"judging {len(policies)} modes ({label})", n * len(policies), progress
+        ) as advance_modes:
             for mode, per_state in policies:
                 stats: List[StateStats] = []
                 for j, i in enumerate(self.indices):
@@ -375,22 +463,47 @@ class Reference:
                         blk = cells.block if cells is not None else 0
 
                         def cells_infer(w: np.ndarray, _n: np.ndarray = net_a, _b: int = blk) -> np.ndarray:
-                            return np.stack([_n[k, :, r0:r0 + _b, c0:c0 + _b] for k, r0, c0 in w])
+                            return np.stack([_n[k, :, r0 : r0 + _b, c0 : c0 + _b] for k, r0, c0 in w])
 
                         act_b, coarse_b, rec = refined_step(
-                            self.post, rule, per_state[j], nets8[j], depth, None, lambda sel, _n=net_a: _n[sel],
-                            cells_infer, blk, cells.block_cost if cells is not None else 1.0)
+                            self.post,
+                            rule,
+                            per_state[j],
+                            nets8[j],
+                            depth,
+                            None,
+                            lambda sel, _n=net_a: _n[sel],
+                            cells_infer,
+                            blk,
+                            cells.block_cost if cells is not None else 1.0,
+                        )
                         touched, work = len(rec.rotations), rec.float_work
                     s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
                     stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
                     advance_modes(1)
-                reports[mode] = summarize(str(self.side.path), label, self.source.description, stats,
-                                          self.side.backend_name, backend_b, mode)
+                reports[mode] = summarize(
+                    str(self.side.path),
+                    label,
+                    self.source.description,
+                    stats,
+                    self.side.backend_name,
+                    backend_b,
+                    mode,
+                )
         if twin_nets is None:  # the twin is A: its decisions are A's own, at a full float pass
-            stats = [dataclasses.replace(state_stats(self.post, c, k, c, k), rescored=K, float_work=float(K))
-                     for c, k in self.decisions]
-            reports["fp32 twin"] = summarize(str(self.side.path), str(self.side.path), self.source.description, stats,
-                                             self.side.backend_name, self.side.backend_name, "fp32 twin")
+            stats = [
+                dataclasses.replace(state_stats(self.post, c, k, c, k), rescored=K, float_work=float(K))
+                for c, k in self.decisions
+            ]
+            reports["fp32 twin"] = summarize(
+                str(self.side.path),
+                str(self.side.path),
+                self.source.description,
+                stats,
+                self.side.backend_name,
+                self.side.backend_name,
+                "fp32 twin",
+            )
         return reports, measured
 
     def against(self, b: Any, label: str, backend_b: str = "", progress: bool = False) -> FidelityReport:
@@ -403,11 +516,20 @@ class Reference:
                 act_b, coarse_b = self._decide(b, i)
                 stats.append(state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key()))
                 advance(1)
-        return summarize(str(self.side.path), label, self.source.description, stats, self.side.backend_name, backend_b)
+        return summarize(
+            str(self.side.path), label, self.source.description, stats, self.side.backend_name, backend_b
+        )
 
 
-def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: str = "", backend_b: str = "",
-              mode: str = "int8") -> FidelityReport:
+def summarize(
+    a: str,
+    b: str,
+    source: str,
+    stats: List[StateStats],
+    backend_a: str = "",
+    backend_b: str = "",
+    mode: str = "int8",
+) -> FidelityReport:
     """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
     if not stats:
         raise EdgeqError("no heightmaps to compare")
@@ -419,29 +541,46 @@ def summarize(a: str, b: str, source: str, stats: List[StateStats], backend_a: s
     near = np.asarray([s.near for s in stats])
     margins = np.asarray([s.margin for s in stats])
     return FidelityReport(
-        a=a, b=b, source=source, images=n,
-        top1=float(top1.mean()), near=float(near.mean()),
+        a=a,
+        b=b,
+        source=source,
+        images=n,
+        top1=float(top1.mean()),
+        near=float(near.mean()),
         same_primitive=float(np.mean([s.same_primitive for s in stats])),
         same_rotation=float(np.mean([s.same_rotation for s in stats])),
-        regret_mean=float(r.mean()), regret_p95=float(np.percentile(r, 95)), regret_p99=float(np.percentile(r, 99)),
+        regret_mean=float(r.mean()),
+        regret_p95=float(np.percentile(r, 95)),
+        regret_p99=float(np.percentile(r, 99)),
         regret_max=float(r.max()),
         q_abs_max=max(s.abs_max for s in stats),
         q_abs_mean=sum(s.abs_sum for s in stats) / sum(s.cells for s in stats),
         q_rel_mean=float(np.mean([s.rel_mean for s in stats])),
         margin_median=float(np.median(margins)),
-        top1_ci=wilson(int(top1.sum()), n), near_ci=wilson(int(near.sum()), n),
+        top1_ci=wilson(int(top1.sum()), n),
+        near_ci=wilson(int(near.sum()), n),
         regret_p99_ci=bootstrap_ci(r, lambda x: float(np.percentile(x, 99))),
         by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
-        backend_a=backend_a, backend_b=backend_b, mode=mode,
-        rescored_mean=float(np.mean([s.rescored for s in stats])), rescored_max=int(max(s.rescored for s in stats)),
+        backend_a=backend_a,
+        backend_b=backend_b,
+        mode=mode,
+        rescored_mean=float(np.mean([s.rescored for s in stats])),
+        rescored_max=int(max(s.rescored for s in stats)),
         float_work_mean=float(np.mean([s.float_work for s in stats])),
         float_work_max=float(max(s.float_work for s in stats)),
         cpu=cpu_label(),
     )
 
 
-def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_images: int, seed: int,
-                   progress: bool = False, cache_dir: Optional[Union[str, Path]] = None) -> Any:
+def resolve_states(
+    data: Any,
+    model_a: Union[str, Path],
+    spec: ModelSpec,
+    n_images: int,
+    seed: int,
+    progress: bool = False,
+    cache_dir: Optional[Union[str, Path]] = None,
+) -> Any:
     """Held-out heightmaps: ``"sim"`` = policy states of A (A on its default backend) from the
     compare scene set of ``seed`` (``seed + COMPARE_OFFSET``, at most ``HELDOUT_PER_SCENE`` per
     scene: never the states calibrate fits a refine bound on), with A's outputs kept by the
@@ -464,8 +603,16 @@ def resolve_states(data: Any, model_a: Union[str, Path], spec: ModelSpec, n_imag
 
     if str(data) == "sim":
         opts = RolloutOptions(backend=default_backend(model_a))
-        return scene_states(model_a, n_images, seed + COMPARE_OFFSET, HELDOUT_PER_SCENE, opts, cache_dir, progress,
-                            keep_outputs=True)
+        return scene_states(
+            model_a,
+            n_images,
+            seed + COMPARE_OFFSET,
+            HELDOUT_PER_SCENE,
+            opts,
+            cache_dir,
+            progress,
+            keep_outputs=True,
+        )
     if Path(data).suffix == ".npz" and Path(data).is_file():
         states = load_cache(Path(data))
         if states is None:
@@ -533,7 +680,9 @@ def _with_bound_note(states: Any, indices: Sequence[int], info_b: Dict[str, Any]
     return states
 
 
-def _refined_report(ref: Reference, a: Side, b: Side, entry: Any, mode: Any, progress: bool) -> FidelityReport:
+def _refined_report(
+    ref: Reference, a: Side, b: Side, entry: Any, mode: Any, progress: bool
+) -> FidelityReport:
     """The headline report of B's refine ``mode`` (a :class:`edgeq.runtime.refine.Mode`), with
     the other modes' summaries attached (float values from B's own twin: A when it is the twin)."""
     from ..fileio import file_sha256
@@ -550,10 +699,22 @@ def _refined_report(ref: Reference, a: Side, b: Side, entry: Any, mode: Any, pro
         check_sha(path, entry.cells.sha256, b.path.name, "cells graph")
         geo = read_cells_geometry(path)
     try:
-        fixed = sorted({1, 2, 4, mode.k if mode.kind == "rotations" and not mode.adaptive else entry.default_k})
+        fixed = sorted(
+            {1, 2, 4, mode.k if mode.kind == "rotations" and not mode.adaptive else entry.default_k}
+        )
         cells_rule = (entry.cells.bound, entry.cells.cap) if entry.cells is not None else None
-        reports, _ = ref.modes(b, str(b.path), b.backend_name, fixed, progress, entry.bound, twin,
-                               entry.max_rotations, cells=geo, cells_rule=cells_rule)
+        reports, _ = ref.modes(
+            b,
+            str(b.path),
+            b.backend_name,
+            fixed,
+            progress,
+            entry.bound,
+            twin,
+            entry.max_rotations,
+            cells=geo,
+            cells_rule=cells_rule,
+        )
     finally:
         if twin is not None:
             twin.close()
@@ -562,9 +723,16 @@ def _refined_report(ref: Reference, a: Side, b: Side, entry: Any, mode: Any, pro
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])
 
 
-def compare_cli(a_path: Union[str, Path], b_path: Union[str, Path], data: Any, n_images: int, seed: int,
-                json_path: Optional[Union[str, Path]] = None, backend_a: Optional[str] = None,
-                backend_b: Optional[str] = None) -> FidelityReport:
+def compare_cli(
+    a_path: Union[str, Path],
+    b_path: Union[str, Path],
+    data: Any,
+    n_images: int,
+    seed: int,
+    json_path: Optional[Union[str, Path]] = None,
+    backend_a: Optional[str] = None,
+    backend_b: Optional[str] = None,
+) -> FidelityReport:
     """:func:`compare` with a progress bar, optionally writing the report as JSON (atomically)."""
     report = compare(a_path, b_path, data, n_images, seed, True, backend_a, backend_b)
     if json_path is not None:

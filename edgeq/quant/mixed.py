@@ -59,15 +59,28 @@ class Variant:
 
     def row(self) -> Dict[str, Any]:
         r = self.report
-        return {"float_nodes": list(self.float_nodes), "top1": r.top1, "near": r.near,
-                "regret_p99": r.regret_p99, "regret_max": r.regret_max}
+        return {
+            "float_nodes": list(self.float_nodes),
+            "top1": r.top1,
+            "near": r.near,
+            "regret_p99": r.regret_p99,
+            "regret_max": r.regret_max,
+        }
 
 
 class Workbench:
     """Everything the variants share: preprocessed model, ranges cache, fp32 reference decisions."""
 
-    def __init__(self, model: Path, calib: States, held: States, options: CalibrationOptions, workdir: Path,
-                 progress: bool = False, reference: Optional[Reference] = None) -> None:
+    def __init__(
+        self,
+        model: Path,
+        calib: States,
+        held: States,
+        options: CalibrationOptions,
+        workdir: Path,
+        progress: bool = False,
+        reference: Optional[Reference] = None,
+    ) -> None:
         self.model, self.calib, self.held, self.options, self.workdir = model, calib, held, options, workdir
         self.progress = progress
         self.spec, self.info = read_spec(model)
@@ -88,8 +101,16 @@ class Workbench:
         self.count += 1
         out = self.workdir / f"variant-{self.count}.onnx"
         opts = _with(self.options, float_nodes=tuple(float_nodes))
-        excluded = quantize_candidate(self.pre, out, self.calib, self.spec, opts,
-                                      self.info.get("input_name", INPUT_NAME), self.progress, self.cache)
+        excluded = quantize_candidate(
+            self.pre,
+            out,
+            self.calib,
+            self.spec,
+            opts,
+            self.info.get("input_name", INPUT_NAME),
+            self.progress,
+            self.cache,
+        )
         proto = onnx.load(str(out))
         info = calibration_info(self.model, self.info, proto, self.calib, self.held, opts, excluded)
         set_metadata(proto, self.spec, info)
@@ -105,8 +126,12 @@ class Workbench:
         finally:
             side.close()
         if self.progress:  # each variant's figures as they come: a long search can be read while it runs
-            print(f"  {label}: top-1 {100 * report.top1:.1f}%, near {100 * report.near:.1f}%, "
-                  f"regret p99 {100 * report.regret_p99:.2f}%", file=sys.stderr, flush=True)
+            print(
+                f"  {label}: top-1 {100 * report.top1:.1f}%, near {100 * report.near:.1f}%, "
+                f"regret p99 {100 * report.regret_p99:.2f}%",
+                file=sys.stderr,
+                flush=True,
+            )
         return Variant(tuple(float_nodes), report), path
 
     def close(self) -> None:
@@ -134,7 +159,9 @@ def score(v: Variant) -> Tuple[float, float]:
     return (v.report.top1, -v.report.regret_p99)
 
 
-def greedy(bench: Workbench, base: Tuple[Variant, Path], single: List[Variant]) -> Tuple[Variant, Path, List[Variant]]:
+def greedy(
+    bench: Workbench, base: Tuple[Variant, Path], single: List[Variant]
+) -> Tuple[Variant, Path, List[Variant]]:
     """Add float layers, most helpful alone first, until the gate passes; returns the chosen one.
 
     Stops one layer short of all-float (that file would be the fp32 model, and ORT writes no
@@ -165,20 +192,33 @@ def speed_cost(model: Path, files: Dict[str, Path], spec: Any) -> Dict[str, Any]
 
     from .speed import interleaved_ms
 
-    batch = np.random.default_rng(0).standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size)).astype(np.float32)
-    runs: List[Tuple[str, Path, str]] = [("fp32", model, "ort-fp32")] + [(k, p, "ort-int8") for k, p in files.items()]
+    batch = (
+        np.random.default_rng(0)
+        .standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size))
+        .astype(np.float32)
+    )
+    runs: List[Tuple[str, Path, str]] = [("fp32", model, "ort-fp32")] + [
+        (k, p, "ort-int8") for k, p in files.items()
+    ]
     if importlib.util.find_spec("openvino") is not None:
         runs += [("fp32", model, "openvino")] + [(k, p, "openvino") for k, p in files.items()]
     return interleaved_ms(runs, batch)
 
 
-def search(model: Union[str, Path], data: Any, options: CalibrationOptions,
-           output: Optional[Union[str, Path]] = None, progress: bool = False) -> CalibrationResult:
+def search(
+    model: Union[str, Path],
+    data: Any,
+    options: CalibrationOptions,
+    output: Optional[Union[str, Path]] = None,
+    progress: bool = False,
+) -> CalibrationResult:
     """Mixed precision: the fewest float trunk layers that meet the gate; writes the chosen file."""
     t0 = time.perf_counter()
     model = Path(model)
     if not options.gated:
-        raise EdgeqError("--mixed-precision searches for a fidelity target; give --min-top1 and/or --max-regret-p99")
+        raise EdgeqError(
+            "--mixed-precision searches for a fidelity target; give --min-top1 and/or --max-regret-p99"
+        )
     spec, _, output = check_inputs(model, output, options)
     calib, held = calibration_states(data, model, spec, options, progress)
     if held is None:
@@ -188,15 +228,26 @@ def search(model: Union[str, Path], data: Any, options: CalibrationOptions,
         try:
             base, base_path = bench.evaluate([])
             single = [] if meets(base.report, options) else sensitivity(bench)
-            chosen, path, tried = (base, base_path, []) if not single else greedy(bench, (base, base_path), single)
+            chosen, path, tried = (
+                (base, base_path, []) if not single else greedy(bench, (base, base_path), single)
+            )
         finally:
             bench.close()
         proto = onnx.load(str(path))
-        info = calibration_info(model, bench.info, proto, calib, held, _with(options, float_nodes=chosen.float_nodes),
-                                sorted(set(head_nodes(onnx.load(str(bench.pre))) + list(chosen.float_nodes))))
+        info = calibration_info(
+            model,
+            bench.info,
+            proto,
+            calib,
+            held,
+            _with(options, float_nodes=chosen.float_nodes),
+            sorted(set(head_nodes(onnx.load(str(bench.pre))) + list(chosen.float_nodes))),
+        )
         info["mixed_precision"] = {
-            "float_nodes": list(chosen.float_nodes), "all_int8": base.row(),
-            "sensitivity": [v.row() for v in single], "tried": [v.row() for v in tried],
+            "float_nodes": list(chosen.float_nodes),
+            "all_int8": base.row(),
+            "sensitivity": [v.row() for v in single],
+            "tried": [v.row() for v in tried],
             "speed": speed_cost(model, {"all-int8": base_path, "chosen": path}, spec),
             "selected_on": "the held-out states of the report (selection and report share them)",
         }
@@ -206,11 +257,19 @@ def search(model: Union[str, Path], data: Any, options: CalibrationOptions,
         cells = None
         if refine_on(options):  # the chosen file names its float twin and cells rule, as calibrate's do
             cells, why = cells_model(model, spec, Path(tmp))
-            reports, measured = measure_modes(model, path, held, progress, str(output), coverage=options.refine_coverage,
-                                              cells=cells[1] if cells is not None else None)
+            reports, measured = measure_modes(
+                model,
+                path,
+                held,
+                progress,
+                str(output),
+                coverage=options.refine_coverage,
+                cells=cells[1] if cells is not None else None,
+            )
             meta = getattr(held[0], "meta", None)
-            info["refine"] = refine_info(model, options, measured, spec, cells, meta if isinstance(meta, dict) else None,
-                                         reports)
+            info["refine"] = refine_info(
+                model, options, measured, spec, cells, meta if isinstance(meta, dict) else None, reports
+            )
             if cells is None:
                 info["refine"]["cells_refused"] = why[:300]
             info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
@@ -218,21 +277,30 @@ def search(model: Union[str, Path], data: Any, options: CalibrationOptions,
             if cells is not None and "cells" in info["refine"]:
                 cells_copy(cells[0], output)
     write_model(proto, spec, info, output)
-    return CalibrationResult(output, spec, info, time.perf_counter() - t0, report, note=describe_search(info["mixed_precision"]))
+    return CalibrationResult(
+        output, spec, info, time.perf_counter() - t0, report, note=describe_search(info["mixed_precision"])
+    )
 
 
 def describe_search(mp: Dict[str, Any]) -> str:
     lines = ["mixed precision (one trunk layer float at a time, then greedy):"]
     for row in mp["sensitivity"]:
-        lines.append(f"  float {','.join(row['float_nodes'])}: top-1 {100 * row['top1']:.1f}%, regret p99 {100 * row['regret_p99']:.2f}%")
+        lines.append(
+            f"  float {','.join(row['float_nodes'])}: top-1 {100 * row['top1']:.1f}%, regret p99 {100 * row['regret_p99']:.2f}%"
+        )
     lines.append(f"  chosen float layers: {', '.join(mp['float_nodes']) or 'none'}")
     sp = mp["speed"]
-    lines.append("  speed (ms per decision batch, median, interleaved; load " + f"{sp['load_1min']}" +
-                 (", UNDER LOAD" if sp["under_load"] else "") + "): " +
-                 ", ".join(f"{k} {v:.1f}" for k, v in sp["ms"].items()))
+    lines.append(
+        "  speed (ms per decision batch, median, interleaved; load "
+        + f"{sp['load_1min']}"
+        + (", UNDER LOAD" if sp["under_load"] else "")
+        + "): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in sp["ms"].items())
+    )
     return "\n".join(lines)
 
 
-def search_cli(model: Union[str, Path], data: Any, options: CalibrationOptions,
-               output: Optional[Union[str, Path]] = None) -> CalibrationResult:
+def search_cli(
+    model: Union[str, Path], data: Any, options: CalibrationOptions, output: Optional[Union[str, Path]] = None
+) -> CalibrationResult:
     return search(model, data, options, output, progress=True)

@@ -29,7 +29,11 @@ from ..runtime.onnx_meta import INPUT_NAME
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
 
-METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy, "percentile": CalibrationMethod.Percentile}
+METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "entropy": CalibrationMethod.Entropy,
+    "percentile": CalibrationMethod.Percentile,
+}
 CHUNK = 8  # batches per calibrator pass: bounds the intermediate outputs kept in memory
 _log = logging.getLogger("edgeq")
 
@@ -65,8 +69,12 @@ class HeightmapCalibrationReader(CalibrationDataReader):
         self.input_name = input_name
         self.on_image = on_image
         k = spec.num_rotations
-        if rotations is not None and (isinstance(rotations, bool) or not isinstance(rotations, int) or not 1 <= rotations):
-            raise EdgeqError(f"calibration rotations per heightmap {rotations!r} must be a whole number 1 .. {k}")
+        if rotations is not None and (
+            isinstance(rotations, bool) or not isinstance(rotations, int) or not 1 <= rotations
+        ):
+            raise EdgeqError(
+                f"calibration rotations per heightmap {rotations!r} must be a whole number 1 .. {k}"
+            )
         self.rotations = k if rotations is None else min(int(rotations), k)
         #: heightmaps packed into one batch
         self.per_batch = 1 if self.rotations >= k else max(1, k // self.rotations)
@@ -120,15 +128,23 @@ def compute_ranges(pre: Path, reader: HeightmapCalibrationReader, options: Any, 
     elif options.method == "percentile":
         extra.update(num_bins=2048, percentile=99.999)
     calibrator = create_calibrator(
-        pre, [], augmented_model_path=str(workdir / "augmented.onnx"),
-        calibrate_method=METHODS[options.method], extra_options=extra,
+        pre,
+        [],
+        augmented_model_path=str(workdir / "augmented.onnx"),
+        calibrate_method=METHODS[options.method],
+        extra_options=extra,
     )
     if options.method == "percentile" and sym:  # ORT's histogram of |x|, without its sort per chunk
         from .stats import FastAbsHistogramCollector
 
         calibrator.collector = FastAbsHistogramCollector(
-            method="percentile", symmetric=True, num_bins=2048, num_quantized_bins=128, percentile=99.999,
-            scenario="same")
+            method="percentile",
+            symmetric=True,
+            num_bins=2048,
+            num_quantized_bins=128,
+            percentile=99.999,
+            scenario="same",
+        )
     with contextlib.redirect_stdout(io.StringIO()):  # ORT's histogram chatter
         for start, end in chunk_ranges(len(reader), reader.per_batch):
             reader.set_range(start, end)
@@ -177,7 +193,9 @@ def quantize_qdq(
                 with atomic_path(keep) as tmp:
                     tmp.write_bytes(fresh.read_bytes())
             except OSError as e:  # the file does not need the kept copy
-                _log.warning(f"note: the activation ranges were not kept at '{keep}' ({type(e).__name__}: {e})")
+                _log.warning(
+                    f"note: the activation ranges were not kept at '{keep}' ({type(e).__name__}: {e})"
+                )
         fresh.unlink()
     sym = options.act_type == "int8-sym"
     with contextlib.redirect_stdout(io.StringIO()):
@@ -227,8 +245,10 @@ def kept_ranges_ok(path: Path, pre: Path) -> bool:
         return False
     except (OSError, ValueError, TypeError, KeyError, AttributeError, IndexError, UnicodeDecodeError) as e:
         first = str(e).splitlines()[0] if str(e) else "no details"
-        _log.warning(f"note: kept activation ranges '{path}' are not readable ({type(e).__name__}: {first[:200]}); "
-                     "computing the ranges again")
+        _log.warning(
+            f"note: kept activation ranges '{path}' are not readable ({type(e).__name__}: {first[:200]}); "
+            "computing the ranges again"
+        )
         return False
     return True
 
@@ -242,4 +262,6 @@ def check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
     x = np.zeros((k, 4, spec.input_size, spec.input_size), dtype=np.float32)
     y = sess.run(None, {input_name: x})[0]
     if y.shape != (k, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
-        raise EdgeqError(f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({k}, 2, {spec.output_size}, {spec.output_size})")
+        raise EdgeqError(
+            f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({k}, 2, {spec.output_size}, {spec.output_size})"
+        )

@@ -50,8 +50,20 @@ from .ort_quant import (
     quantize_qdq,
 )
 
-__all__ = ["ACTIVATIONS", "CHUNK", "METHODS", "TARGETS", "CalibrationOptions", "CalibrationResult",
-           "HeightmapCalibrationReader", "calibrate", "compute_ranges", "default_output", "head_nodes", "quantize_qdq"]
+__all__ = [
+    "ACTIVATIONS",
+    "CHUNK",
+    "METHODS",
+    "TARGETS",
+    "CalibrationOptions",
+    "CalibrationResult",
+    "HeightmapCalibrationReader",
+    "calibrate",
+    "compute_ranges",
+    "default_output",
+    "head_nodes",
+    "quantize_qdq",
+]
 
 ACTIVATIONS = ("int8-sym", "uint8")
 TARGETS = {"tensorrt": "int8-sym", "cpu": "uint8"}  # target -> activation type
@@ -103,18 +115,24 @@ class CalibrationOptions:
         if self.activations is not None and self.activations not in ACTIVATIONS:
             raise choice_error("activation type", self.activations, ACTIVATIONS)
         if self.target == "tensorrt" and self.act_type != "int8-sym":
-            raise EdgeqError(f"--activations {self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); use --target cpu")
+            raise EdgeqError(
+                f"--activations {self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); use --target cpu"
+            )
         if not isinstance(self.images, int) or self.images < 1:
             raise EdgeqError(f"--images {self.images!r} must be a whole number >= 1")
         r = self.calib_rotations
         if isinstance(r, bool) or not isinstance(r, int) or r < 1:
-            raise EdgeqError(f"calibration rotations per heightmap {r!r} must be a whole number >= 1 (16: all of them)")
+            raise EdgeqError(
+                f"calibration rotations per heightmap {r!r} must be a whole number >= 1 (16: all of them)"
+            )
         if self.heldout < 0:
             raise EdgeqError(f"--heldout {self.heldout} must be >= 0")
         if self.min_top1 is not None and not 0.0 <= self.min_top1 <= 1.0:
             raise EdgeqError(f"--min-top1 {self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)")
         if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
-            raise EdgeqError(f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)")
+            raise EdgeqError(
+                f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)"
+            )
         from ..runtime.refine import parse_request
 
         word = parse_request(self.refine, 64).word  # the file's K is checked again in check_inputs
@@ -123,8 +141,10 @@ class CalibrationOptions:
         cov = self.refine_coverage
         conformal_index(1, float(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else cov)
         if word in ("adaptive", "cells", "twin"):
-            raise EdgeqError(f"--refine {word} is not a calibration choice: auto writes both rules (cells where the "
-                             "network allows, and rotations); give auto, 0 (no float twin) or a number of rotations")
+            raise EdgeqError(
+                f"--refine {word} is not a calibration choice: auto writes both rules (cells where the "
+                "network allows, and rotations); give auto, 0 (no float twin) or a number of rotations"
+            )
         if self.gated and self.heldout == 0:
             raise EdgeqError("--min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0")
 
@@ -166,15 +186,21 @@ class CalibrationResult:
             c = r.get("cells")
             if r["default"] == "cells" and c:
                 scenes = f" from {c['scenes']} scenes" if c.get("scenes") else ""
-                how = (f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} best "
-                       f"rotations (pixel gap of the fp32 decision on {c['states']} held-out states{scenes}, "
-                       f"conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})")
+                how = (
+                    f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} best "
+                    f"rotations (pixel gap of the fp32 decision on {c['states']} held-out states{scenes}, "
+                    f"conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})"
+                )
             elif r["default"] == "adaptive":
-                how = (f"the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
-                       f"(on {r['bound_states']} held-out states, conformal at {100 * r['coverage']:.1f} %)")
+                how = (
+                    f"the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
+                    f"(on {r['bound_states']} held-out states, conformal at {100 * r['coverage']:.1f} %)"
+                )
             else:
                 how = f"the {r['default_k']} best rotations"
-            lines.append(f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)")
+            lines.append(
+                f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)"
+            )
             if r.get("cells_refused"):
                 lines.append(f"cells rule: none ({r['cells_refused']})")
         if self.modes:
@@ -201,7 +227,9 @@ def default_output(model: Union[str, Path]) -> Path:
     return model.with_name(model.stem + ".int8.onnx")
 
 
-def resolve_source(data: Union[None, str, Path, HeightmapSource], spec: ModelSpec, count: int, seed: int) -> HeightmapSource:
+def resolve_source(
+    data: Union[None, str, Path, HeightmapSource], spec: ModelSpec, count: int, seed: int
+) -> HeightmapSource:
     """The given source, a policy-state ``.npz``, a folder's source (a VPG log: its executed states),
     or (None / ``synth``) ``count`` synthetic tabletops of ``seed``: :func:`edgeq.data.calibration_source`."""
     return calibration_source(data, spec, count, seed)
@@ -218,7 +246,15 @@ def head_nodes(proto: onnx.ModelProto) -> List[str]:
             continue
         if node.op_type in ("Conv", "Gemm", "MatMul", "ConvTranspose"):
             heads.append(node.name)
-        elif node.op_type in ("Concat", "Identity", "Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten"):
+        elif node.op_type in (
+            "Concat",
+            "Identity",
+            "Reshape",
+            "Transpose",
+            "Squeeze",
+            "Unsqueeze",
+            "Flatten",
+        ):
             todo.extend(i for i in node.input if i in producer)
     return sorted(heads)
 
@@ -236,7 +272,9 @@ def validate_items(source: HeightmapSource, indices: Sequence[int], spec: ModelS
     check_heightmaps(source, indices, spec, progress)
 
 
-def check_inputs(model: Path, output: Optional[Union[str, Path]], options: CalibrationOptions) -> Tuple[ModelSpec, Dict[str, Any], Path]:
+def check_inputs(
+    model: Path, output: Optional[Union[str, Path]], options: CalibrationOptions
+) -> Tuple[ModelSpec, Dict[str, Any], Path]:
     """Step 1: valid options, an fp32 edgeq ONNX input, an output that is not the input."""
     options.check()
     spec, info = read_spec(model)
@@ -271,12 +309,16 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     if dest.exists():
         if dest.is_file() and file_sha256(dest) == file_sha256(model):
             return None
-        raise EdgeqError(f"'{dest}' exists and is not '{model}'; the INT8 file's float twin goes there under that name: "
-                         "choose another output folder, or --refine 0 for no twin")
+        raise EdgeqError(
+            f"'{dest}' exists and is not '{model}'; the INT8 file's float twin goes there under that name: "
+            "choose another output folder, or --refine 0 for no twin"
+        )
     proto = onnx.load(str(model), load_external_data=False)
     if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
-        raise EdgeqError(f"'{model}' keeps its weights in external files; write the INT8 file beside it "
-                         "(its float twin) or give --refine 0")
+        raise EdgeqError(
+            f"'{model}' keeps its weights in external files; write the INT8 file beside it "
+            "(its float twin) or give --refine 0"
+        )
     if check_only:
         return None
     with atomic_path(dest) as tmp:
@@ -291,9 +333,15 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
 CELLS_CAP_MARGIN = 1
 
 
-def refine_info(model: Path, options: CalibrationOptions, measured: Optional[List[Dict[str, Any]]],
-                spec: ModelSpec, cells: Optional[Tuple[Path, Any]] = None, held_meta: Optional[Dict[str, Any]] = None,
-                reports: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+def refine_info(
+    model: Path,
+    options: CalibrationOptions,
+    measured: Optional[List[Dict[str, Any]]],
+    spec: ModelSpec,
+    cells: Optional[Tuple[Path, Any]] = None,
+    held_meta: Optional[Dict[str, Any]] = None,
+    reports: Optional[Dict[str, Any]] = None,
+) -> Dict[str, Any]:
     """The ``refine`` entry of an INT8 file (format 2, :mod:`edgeq.runtime.refine.twin`): its float
     twin (name, sha256); the cells rule (its cells graph, the pixel bound and rotation cap fitted
     on the held-out policy states at ``--refine-coverage``, their number and scenes) where the
@@ -306,17 +354,32 @@ def refine_info(model: Path, options: CalibrationOptions, measured: Optional[Lis
     if measured:
         g = np.asarray([m["gap"] for m in measured], dtype=np.float64)
         ranks = [m["rank"] for m in measured]
-        entry.update(bound=bound_from_gaps(g, cov), max_rotations=cap_from_ranks(ranks, spec.num_rotations, cov),
-                     coverage=cov, bound_states=int(g.size), gap_max=float(g.max()), rank_max=int(max(ranks)),
-                     gap_p50=float(np.percentile(g, 50)), gap_p95=float(np.percentile(g, 95)))
+        entry.update(
+            bound=bound_from_gaps(g, cov),
+            max_rotations=cap_from_ranks(ranks, spec.num_rotations, cov),
+            coverage=cov,
+            bound_states=int(g.size),
+            gap_max=float(g.max()),
+            rank_max=int(max(ranks)),
+            gap_p50=float(np.percentile(g, 50)),
+            gap_p95=float(np.percentile(g, 95)),
+        )
         if cells is not None:
             pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
-            c: Dict[str, Any] = {"model": cells[0].name, "sha256": file_sha256(cells[0]),
-                                 "block": int(cells[1].block), "bound": bound_from_gaps(pg, cov),
-                                 "cap": min(spec.num_rotations, cap_from_ranks(ranks, spec.num_rotations, cov)
-                                            + CELLS_CAP_MARGIN), "coverage": cov,
-                                 "states": int(pg.size), "pixel_gap_p50": float(np.percentile(pg, 50)),
-                                 "pixel_gap_p95": float(np.percentile(pg, 95)), "pixel_gap_max": float(pg.max())}
+            c: Dict[str, Any] = {
+                "model": cells[0].name,
+                "sha256": file_sha256(cells[0]),
+                "block": int(cells[1].block),
+                "bound": bound_from_gaps(pg, cov),
+                "cap": min(
+                    spec.num_rotations, cap_from_ranks(ranks, spec.num_rotations, cov) + CELLS_CAP_MARGIN
+                ),
+                "coverage": cov,
+                "states": int(pg.size),
+                "pixel_gap_p50": float(np.percentile(pg, 50)),
+                "pixel_gap_p95": float(np.percentile(pg, 95)),
+                "pixel_gap_max": float(pg.max()),
+            }
             scenes = (held_meta or {}).get("scenes")
             if isinstance(scenes, int) and not isinstance(scenes, bool) and scenes >= 1:
                 c["scenes"] = scenes
@@ -359,15 +422,18 @@ def cells_copy(made: Path, output: Path) -> Path:
         except (EdgeqError, ValueError):
             kind = None
         if kind != "cells":
-            raise EdgeqError(f"'{dest}' exists and is not an edgeq cells graph; the INT8 file's cells graph goes there "
-                             "under that name: choose another output folder, or --refine 0")
+            raise EdgeqError(
+                f"'{dest}' exists and is not an edgeq cells graph; the INT8 file's cells graph goes there "
+                "under that name: choose another output folder, or --refine 0"
+            )
     with atomic_path(dest) as tmp:
         tmp.write_bytes(made.read_bytes())
     return dest
 
 
-def calibration_states(data: Any, model: Path, spec: ModelSpec, options: CalibrationOptions,
-                       progress: bool) -> Tuple[States, Optional[States]]:
+def calibration_states(
+    data: Any, model: Path, spec: ModelSpec, options: CalibrationOptions, progress: bool
+) -> Tuple[States, Optional[States]]:
     """Step 2: (calibration, held-out) heightmaps. ``sim``: policy states of the fp32 model from
     disjoint scene sets (:func:`edgeq.data.policy_states.scene_states`); a folder or synthetic
     set: a seeded random split of one source."""
@@ -379,11 +445,23 @@ def calibration_states(data: Any, model: Path, spec: ModelSpec, options: Calibra
         # calibration: whole episodes of independent scenes; held-out (the refine bound's states):
         # at most HELDOUT_PER_SCENE per scene, with the fp32 outputs the rollout computed (the reference)
         calib = scene_states(model, options.images, options.seed, None, progress=progress)
-        held = (scene_states(model, options.heldout, options.seed + HELDOUT_OFFSET, HELDOUT_PER_SCENE,
-                             progress=progress, keep_outputs=True) if options.heldout > 0 else None)
+        held = (
+            scene_states(
+                model,
+                options.heldout,
+                options.seed + HELDOUT_OFFSET,
+                HELDOUT_PER_SCENE,
+                progress=progress,
+                keep_outputs=True,
+            )
+            if options.heldout > 0
+            else None
+        )
         if held is not None and refine_on(options):  # every table of these states says so
-            held.description += ("; the file's refine bound is fitted on these states (its adaptive rows: "
-                                 "each half judged with the bound of the other half)")
+            held.description += (
+                "; the file's refine bound is fitted on these states (its adaptive rows: "
+                "each half judged with the bound of the other half)"
+            )
         held_states = (held, list(range(len(held)))) if held is not None else None
         return (calib, list(range(len(calib)))), held_states
     source = resolve_source(data, spec, options.images + options.heldout, options.seed)
@@ -393,8 +471,10 @@ def calibration_states(data: Any, model: Path, spec: ModelSpec, options: Calibra
         from ..data.source import Subset
 
         sub = Subset(source, held_idx)
-        sub.description = (f"{source.description}, {len(held_idx)} held out (seed {options.seed + 1}); the file's refine "
-                           "bound is fitted on these states (its adaptive rows: each half judged with the bound of the other half)")
+        sub.description = (
+            f"{source.description}, {len(held_idx)} held out (seed {options.seed + 1}); the file's refine "
+            "bound is fitted on these states (its adaptive rows: each half judged with the bound of the other half)"
+        )
         return (source, calib_idx), (sub, list(range(len(held_idx))))
     return (source, calib_idx), ((source, held_idx) if held_idx else None)
 
@@ -408,8 +488,16 @@ def preprocess_model(model: Path, workdir: Path) -> Path:
     return pre
 
 
-def quantize_candidate(pre: Path, out: Path, calib: States, spec: ModelSpec, options: CalibrationOptions,
-                       input_name: str = INPUT_NAME, progress: bool = False, cache: Optional[Path] = None) -> List[str]:
+def quantize_candidate(
+    pre: Path,
+    out: Path,
+    calib: States,
+    spec: ModelSpec,
+    options: CalibrationOptions,
+    input_name: str = INPUT_NAME,
+    progress: bool = False,
+    cache: Optional[Path] = None,
+) -> List[str]:
     """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns the float nodes."""
     proto = onnx.load(str(pre))
     excluded = ([] if options.quantize_head else head_nodes(proto)) + list(options.float_nodes)
@@ -454,8 +542,15 @@ def batch_is_dynamic(proto: onnx.ModelProto, input_name: str) -> bool:
     return False
 
 
-def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, calib: States,
-                     held: Optional[States], options: CalibrationOptions, excluded: List[str]) -> Dict[str, Any]:
+def calibration_info(
+    model: Path,
+    info: Dict[str, Any],
+    proto: onnx.ModelProto,
+    calib: States,
+    held: Optional[States],
+    options: CalibrationOptions,
+    excluded: List[str],
+) -> Dict[str, Any]:
     """Step 4: the edgeq.info of the INT8 file (the fp32 file's plus how it was calibrated)."""
     ops = [n.op_type for n in proto.graph.node]
     n_q, n_dq = ops.count("QuantizeLinear"), ops.count("DequantizeLinear")
@@ -464,16 +559,29 @@ def calibration_info(model: Path, info: Dict[str, Any], proto: onnx.ModelProto, 
     new_info = dict(info)
     new_info.update(precision="int8-qdq", edgeq_version=__version__, target=options.target)
     new_info["calibration"] = {
-        "method": options.method, "images": len(calib[1]), "seed": options.seed,
-        "per_channel": options.per_channel, "activations": options.act_type, "target": options.target,
-        "rotations_per_image": (min(int(options.calib_rotations), spec_rotations(info))
-                                if batch_is_dynamic(proto, info.get("input_name", INPUT_NAME)) else spec_rotations(info)),
-        "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym", "reduce_range": options.reduce_range,
-        "int8_class": int8_class(), "data": calib[0].description, "excluded_nodes": excluded,
-        "heldout": len(held[1]) if held else 0, "heldout_data": held[0].description if held else None,
+        "method": options.method,
+        "images": len(calib[1]),
+        "seed": options.seed,
+        "per_channel": options.per_channel,
+        "activations": options.act_type,
+        "target": options.target,
+        "rotations_per_image": (
+            min(int(options.calib_rotations), spec_rotations(info))
+            if batch_is_dynamic(proto, info.get("input_name", INPUT_NAME))
+            else spec_rotations(info)
+        ),
+        "weights": "int7-sym [-64, 64]" if options.reduce_range else "int8-sym",
+        "reduce_range": options.reduce_range,
+        "int8_class": int8_class(),
+        "data": calib[0].description,
+        "excluded_nodes": excluded,
+        "heldout": len(held[1]) if held else 0,
+        "heldout_data": held[0].description if held else None,
         "heldout_states": state_set(held[0], held[1]) if held else None,
-        "quantize_nodes": n_q, "dequantize_nodes": n_dq,
-        "onnxruntime": _ort_version(), "fp32_sha256": file_sha256(model),
+        "quantize_nodes": n_q,
+        "dequantize_nodes": n_dq,
+        "onnxruntime": _ort_version(),
+        "fp32_sha256": file_sha256(model),
     }
     return new_info
 
@@ -512,14 +620,30 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
     if options.max_regret_p99 is not None:
         ok = report.regret_p99 <= options.max_regret_p99
         passed &= ok
-        checks.append(f"regret p99 {100 * report.regret_p99:.2f}% {'<=' if ok else '>'} {100 * options.max_regret_p99:.2f}%")
-    return {"passed": bool(passed), "min_top1": options.min_top1, "max_regret_p99": options.max_regret_p99,
-            "top1": report.top1, "regret_p99": report.regret_p99, "images": report.images, "checks": checks}
+        checks.append(
+            f"regret p99 {100 * report.regret_p99:.2f}% {'<=' if ok else '>'} {100 * options.max_regret_p99:.2f}%"
+        )
+    return {
+        "passed": bool(passed),
+        "min_top1": options.min_top1,
+        "max_regret_p99": options.max_regret_p99,
+        "top1": report.top1,
+        "regret_p99": report.regret_p99,
+        "images": report.images,
+        "checks": checks,
+    }
 
 
-def measure_modes(model: Path, candidate: Path, held: States, progress: bool, label: str,
-                  backend_b: Optional[str] = None, coverage: float = 0.99,
-                  cells: Any = None) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
+def measure_modes(
+    model: Path,
+    candidate: Path,
+    held: States,
+    progress: bool,
+    label: str,
+    backend_b: Optional[str] = None,
+    coverage: float = 0.99,
+    cells: Any = None,
+) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
     """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states in every refine
     mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted), and what each state
     measures for the bounds."""
@@ -559,8 +683,16 @@ def calibrate(
         qdq = Path(tmpdir) / "candidate.onnx"
         from ..resume import forget_ranges, ranges_cache  # ranges kept beside the output: a rerun resumes
 
-        excluded = quantize_candidate(pre, qdq, calib, spec, options, info.get("input_name", INPUT_NAME), progress,
-                                      cache=ranges_cache(model, output, calib, options))
+        excluded = quantize_candidate(
+            pre,
+            qdq,
+            calib,
+            spec,
+            options,
+            info.get("input_name", INPUT_NAME),
+            progress,
+            cache=ranges_cache(model, output, calib, options),
+        )
         proto = onnx.load(str(qdq))
         new_info = calibration_info(model, info, proto, calib, held, options, excluded)
         report, reports, gaps = None, {}, None
@@ -570,21 +702,30 @@ def calibrate(
         if held is not None:
             set_metadata(proto, spec, new_info)
             onnx.save(proto, str(qdq))
-            reports, gaps = measure_modes(model, qdq, held, progress, str(output), coverage=options.refine_coverage,
-                                          cells=cells[1] if cells is not None else None)
+            reports, gaps = measure_modes(
+                model,
+                qdq,
+                held,
+                progress,
+                str(output),
+                coverage=options.refine_coverage,
+                cells=cells[1] if cells is not None else None,
+            )
             report = reports["int8"]
             new_info["fidelity"] = report.summary()
         if refine_on(options):
             meta = getattr(held[0], "meta", None) if held is not None else None
-            new_info["refine"] = refine_info(model, options, gaps, spec, cells, meta if isinstance(meta, dict) else None,
-                                             reports)
+            new_info["refine"] = refine_info(
+                model, options, gaps, spec, cells, meta if isinstance(meta, dict) else None, reports
+            )
             if cells is None:
                 new_info["refine"]["cells_refused"] = cells_why[:300]
             if reports:
                 new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
                 default = new_info["refine"]["default"]
                 label = {"cells": "cells", "adaptive": "rotations adaptive"}.get(
-                    default, f"rotations k={new_info['refine']['default_k']}")
+                    default, f"rotations k={new_info['refine']['default_k']}"
+                )
                 report = reports.get(label, report)
         if report is not None:
             gate = fidelity_gate(report, options)

@@ -35,7 +35,15 @@ from ..runtime.spec import ModelSpec
 
 FORMAT = 1
 MAX_OUTPUT_BYTES = 4 << 30  # the outputs array of one reference file, uncompressed
-CONTRACT = ("input_size", "output_size", "num_rotations", "heightmap_size", "resolution", "workspace", "align_corners")
+CONTRACT = (
+    "input_size",
+    "output_size",
+    "num_rotations",
+    "heightmap_size",
+    "resolution",
+    "workspace",
+    "align_corners",
+)
 _log = logging.getLogger("edgeq")
 
 
@@ -71,8 +79,14 @@ def _library_versions() -> Dict[str, str]:
 def reference_key(model: PathLike, backend: str, spec: ModelSpec, digest: str) -> Dict[str, Any]:
     """Everything A's outputs on a state set depend on."""
     contract = {k: getattr(spec, k) for k in CONTRACT}
-    return {"format": FORMAT, "model_sha256": file_sha256(model), "backend": backend, "states": digest,
-            "contract": json.loads(json.dumps(contract)), "libraries": _library_versions()}
+    return {
+        "format": FORMAT,
+        "model_sha256": file_sha256(model),
+        "backend": backend,
+        "states": digest,
+        "contract": json.loads(json.dumps(contract)),
+        "libraries": _library_versions(),
+    }
 
 
 def cache_path(model: PathLike, key: Dict[str, Any], cache_dir: Optional[PathLike] = None) -> Path:
@@ -109,7 +123,9 @@ def load(path: Path, key: Dict[str, Any], count: int, shape: Tuple[int, ...]) ->
                 raise EdgeqError(f"{bad} lacks outputs or key")
             size = z.zip.getinfo("outputs.npy").file_size
             if size > MAX_OUTPUT_BYTES:
-                raise EdgeqError(f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_OUTPUT_BYTES:,}")
+                raise EdgeqError(
+                    f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_OUTPUT_BYTES:,}"
+                )
             stored = json_text(str(z["key"]), f"{bad}: its key")
             if stored != json.loads(json.dumps(key)):
                 raise EdgeqError(f"{bad} was made for another model, backend or state set")
@@ -119,13 +135,17 @@ def load(path: Path, key: Dict[str, Any], count: int, shape: Tuple[int, ...]) ->
         return None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as e:
         first = str(e).splitlines()[0] if str(e) else "no details"
-        _log.warning(f"note: {bad} is not readable ({type(e).__name__}: {first[:200]}); "
-                     "computing the reference again (the file is replaced)")
+        _log.warning(
+            f"note: {bad} is not readable ({type(e).__name__}: {first[:200]}); "
+            "computing the reference again (the file is replaced)"
+        )
         return None
     want = (count,) + tuple(shape)
     if outputs.dtype != np.float32 or outputs.shape != want or not np.isfinite(outputs).all():
-        _log.warning(f"note: {bad} holds {outputs.dtype} {outputs.shape} (finite: {bool(np.isfinite(outputs).all())}); "
-                     f"expected finite float32 {want}; computing the reference again (the file is replaced)")
+        _log.warning(
+            f"note: {bad} holds {outputs.dtype} {outputs.shape} (finite: {bool(np.isfinite(outputs).all())}); "
+            f"expected finite float32 {want}; computing the reference again (the file is replaced)"
+        )
         return None
     return outputs
 
@@ -137,8 +157,11 @@ def save(path: Path, key: Dict[str, Any], outputs: np.ndarray) -> Optional[Path]
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, outputs=np.asarray(outputs, dtype=np.float32),
-                                    key=np.asarray(json.dumps(key, sort_keys=True)))
+                np.savez_compressed(
+                    f,
+                    outputs=np.asarray(outputs, dtype=np.float32),
+                    key=np.asarray(json.dumps(key, sort_keys=True)),
+                )
     except OSError as e:
         _log.warning(f"note: the fp32 reference was not cached at '{path}' ({type(e).__name__}: {e})")
         return None
@@ -167,8 +190,10 @@ def bound_note(info: Dict[str, Any], states: Dict[str, Any]) -> str:
         return "the file does not record the states its refine bound was fitted on (made by an older edgeq)"
     if fitted["digest"] == states.get("digest"):
         return "the file's refine bound WAS fitted on these states"
-    same_set = all(fitted.get(k) == states.get(k) and fitted.get(k) is not None
-                   for k in ("seed", "sampling", "model_sha256"))
+    same_set = all(
+        fitted.get(k) == states.get(k) and fitted.get(k) is not None
+        for k in ("seed", "sampling", "model_sha256")
+    )
     if same_set:
         return "these states overlap the ones the file's refine bound was fitted on (the same scene set)"
     return "the file's refine bound was not fitted on these states (other scenes)"

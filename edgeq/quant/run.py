@@ -11,9 +11,14 @@ from .ptq import CalibrationOptions
 Outcome = Tuple[str, Dict[str, Any], Path, bool]
 
 
-def run_calibrate(model: Union[str, Path], data: Any, options: CalibrationOptions,
-                  output: Optional[Union[str, Path]] = None, mixed: bool = False,
-                  progress: bool = False) -> Outcome:
+def run_calibrate(
+    model: Union[str, Path],
+    data: Any,
+    options: CalibrationOptions,
+    output: Optional[Union[str, Path]] = None,
+    mixed: bool = False,
+    progress: bool = False,
+) -> Outcome:
     """Calibrate ``model`` on ``data`` with ``options`` (``mixed``: search the fewest float layers
     that meet the gate, :func:`edgeq.quant.mixed.search`): (text, JSON result, the INT8 file, gate failed)."""
     from .ptq import calibrate, result_dict

@@ -15,8 +15,12 @@ from typing import Any, Dict, List, Sequence, Tuple, Union
 import numpy as np
 
 
-def interleaved_ms(models: Sequence[Tuple[str, Union[str, Path], str]], batch: np.ndarray, rounds: int = 7,
-                   threads: Union[int, None] = None) -> Dict[str, Any]:
+def interleaved_ms(
+    models: Sequence[Tuple[str, Union[str, Path], str]],
+    batch: np.ndarray,
+    rounds: int = 7,
+    threads: Union[int, None] = None,
+) -> Dict[str, Any]:
     """Median ms of one ``batch`` call per (label, model, backend), keyed ``"label [backend]"``."""
     from ..runtime.backends import create
 
@@ -37,6 +41,7 @@ def interleaved_ms(models: Sequence[Tuple[str, Union[str, Path], str]], batch: n
             b.close()
     return {
         "ms": {f"{label} [{be}]": float(np.median(t)) for (label, _, be), t in zip(models, times)},
-        "load_1min": [round(load0, 2), round(load1, 2)], "rounds": rounds,
+        "load_1min": [round(load0, 2), round(load1, 2)],
+        "rounds": rounds,
         "under_load": max(load0, load1) > 1.5,
     }

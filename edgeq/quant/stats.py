@@ -22,7 +22,9 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> Tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def bootstrap_ci(x: np.ndarray, stat: Callable[[np.ndarray], float], reps: int = 1000, seed: int = 0) -> Tuple[float, float]:
+def bootstrap_ci(
+    x: np.ndarray, stat: Callable[[np.ndarray], float], reps: int = 1000, seed: int = 0
+) -> Tuple[float, float]:
     """95 % percentile-bootstrap interval of ``stat(x)``."""
     x = np.asarray(x, dtype=np.float64)
     if len(x) < 2:
@@ -37,18 +39,29 @@ def bin_label(lo: float, hi: float) -> str:
     return f">= {100 * lo:g}%" if math.isinf(hi) else f"{100 * lo:g}-{100 * hi:g}%"
 
 
-def margin_table(margins: np.ndarray, top1: np.ndarray, near: np.ndarray, regret: np.ndarray,
-                 edges: Sequence[float] = MARGIN_BINS) -> List[Dict[str, Any]]:
+def margin_table(
+    margins: np.ndarray,
+    top1: np.ndarray,
+    near: np.ndarray,
+    regret: np.ndarray,
+    edges: Sequence[float] = MARGIN_BINS,
+) -> List[Dict[str, Any]]:
     """Per fp32-margin bin: number of states, top-1 and near agreement, mean regret."""
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         m = (margins >= lo) & (margins < hi)
         n = int(m.sum())
-        rows.append({
-            "bin": bin_label(lo, hi), "lo": lo, "hi": hi if not math.isinf(hi) else None, "n": n,
-            "top1": float(top1[m].mean()) if n else 0.0, "near": float(near[m].mean()) if n else 0.0,
-            "regret_mean": float(regret[m].mean()) if n else 0.0,
-        })
+        rows.append(
+            {
+                "bin": bin_label(lo, hi),
+                "lo": lo,
+                "hi": hi if not math.isinf(hi) else None,
+                "n": n,
+                "top1": float(top1[m].mean()) if n else 0.0,
+                "near": float(near[m].mean()) if n else 0.0,
+                "regret_mean": float(regret[m].mean()) if n else 0.0,
+            }
+        )
     return rows
 
 
@@ -112,10 +125,17 @@ class FastAbsHistogramCollector:
                     amax = max(float(np.nanmax(np.absolute(a))) for a in arrays)
                     if amax > edges[-1]:  # widen by whole bins, as ORT does
                         width = edges[1] - edges[0]
-                        edges = np.hstack((edges, np.arange(edges[-1] + width, amax + width, width))).astype(dtype)
+                        edges = np.hstack((edges, np.arange(edges[-1] + width, amax + width, width))).astype(
+                            dtype
+                        )
                     hist = abs_histogram(arrays, edges)
                     hist[: len(old_hist)] += old_hist
-                    self.histogram_dict[tensor] = (hist, edges, min(old_min, min_value), max(old_max, max_value))
+                    self.histogram_dict[tensor] = (
+                        hist,
+                        edges,
+                        min(old_min, min_value),
+                        max(old_max, max_value),
+                    )
 
             def collect(self, name_to_arr: Dict[str, Any]) -> None:  # ORT's, without its print
                 if self.method == "percentile" and self.symmetric:

@@ -50,8 +50,14 @@ def sweep(model: Path, rows: Sequence[Row], images: int, heldout: int, seed: int
         benches: Dict[Tuple[str, str, str], Workbench] = {}
         for data, method, act, float_nodes in rows:
             key = (data, method, act)
-            opts = CalibrationOptions(images=images, method=method, activations=act, seed=seed, heldout=0,
-                                      target="cpu" if act == "uint8" else "tensorrt")
+            opts = CalibrationOptions(
+                images=images,
+                method=method,
+                activations=act,
+                seed=seed,
+                heldout=0,
+                target="cpu" if act == "uint8" else "tensorrt",
+            )
             t0 = time.perf_counter()
             if key not in benches:
                 calib, _ = calibration_states(data, model, spec, opts, progress=True)
@@ -60,21 +66,41 @@ def sweep(model: Path, rows: Sequence[Row], images: int, heldout: int, seed: int
                 benches[key] = Workbench(model, calib, held, opts, d, progress=True, reference=reference)
             bench = benches[key]
             variant, path = bench.evaluate(float_nodes)
-            name = f"{data}-{method}-{act}" + ("-f" + "+".join(n.strip("/").split("/")[0] for n in float_nodes) if float_nodes else "")
+            name = f"{data}-{method}-{act}" + (
+                "-f" + "+".join(n.strip("/").split("/")[0] for n in float_nodes) if float_nodes else ""
+            )
             files[name] = path
-            out.append({"name": name, "data": data, "method": method, "activations": act,
-                        "float_nodes": list(float_nodes), "seconds": time.perf_counter() - t0,
-                        "report": variant.report.to_dict(), "load_1min": os.getloadavg()[0]})
+            out.append(
+                {
+                    "name": name,
+                    "data": data,
+                    "method": method,
+                    "activations": act,
+                    "float_nodes": list(float_nodes),
+                    "seconds": time.perf_counter() - t0,
+                    "report": variant.report.to_dict(),
+                    "load_1min": os.getloadavg()[0],
+                }
+            )
         speed = speed_cost(model, files, spec)
     fp32.close()
-    return {"model": str(model), "heldout": held_states.description, "images": images, "rows": out, "speed": speed}
+    return {
+        "model": str(model),
+        "heldout": held_states.description,
+        "images": images,
+        "rows": out,
+        "speed": speed,
+    }
 
 
 def markdown(result: Dict[str, Any]) -> str:
     """The sweep as a markdown table."""
     ms = result["speed"]["ms"]
-    lines = ["| calibration data | method | activations | float layers | top-1 % (95% CI) | near % | same prim. % | "
-             "regret mean % | p95 % | p99 % | max % | ORT ms | OpenVINO ms |", "|" + "---|" * 13]
+    lines = [
+        "| calibration data | method | activations | float layers | top-1 % (95% CI) | near % | same prim. % | "
+        "regret mean % | p95 % | p99 % | max % | ORT ms | OpenVINO ms |",
+        "|" + "---|" * 13,
+    ]
     for r in result["rows"]:
         f = r["report"]
         ort_ms, ov_ms = _ms(ms, r["name"], "ort-int8"), _ms(ms, r["name"], "openvino")
@@ -85,8 +111,10 @@ def markdown(result: Dict[str, Any]) -> str:
             f"{100 * f['regret_p99']:.2f} | {100 * f['regret_max']:.2f} | {ort_ms} | {ov_ms} |"
         )
     sp = result["speed"]
-    lines.append(f"\nfp32: ORT {_ms(ms, 'fp32', 'ort-fp32')} ms, OpenVINO {_ms(ms, 'fp32', 'openvino')} ms; load average during the speed runs {sp['load_1min']}"
-                 + (" (UNDER LOAD: ratios only)" if sp["under_load"] else ""))
+    lines.append(
+        f"\nfp32: ORT {_ms(ms, 'fp32', 'ort-fp32')} ms, OpenVINO {_ms(ms, 'fp32', 'openvino')} ms; load average during the speed runs {sp['load_1min']}"
+        + (" (UNDER LOAD: ratios only)" if sp["under_load"] else "")
+    )
     return "\n".join(lines)
 
 
@@ -101,7 +129,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--images", type=int, default=200)
     p.add_argument("--heldout", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--row", action="append", type=parse_row, required=True, help="data,method,activations[,float node...]")
+    p.add_argument(
+        "--row",
+        action="append",
+        type=parse_row,
+        required=True,
+        help="data,method,activations[,float node...]",
+    )
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     result = sweep(args.model, args.row, args.images, args.heldout, args.seed)

@@ -67,8 +67,14 @@ def whole(name: str, value: Any, lo: int, hi: int, unit: str = "") -> int:
     return value
 
 
-def finite(name: str, value: Any, lo: Optional[float] = None, hi: Optional[float] = None,
-           lo_open: bool = False, unit: str = "") -> float:
+def finite(
+    name: str,
+    value: Any,
+    lo: Optional[float] = None,
+    hi: Optional[float] = None,
+    lo_open: bool = False,
+    unit: str = "",
+) -> float:
     """``value`` as a finite float within ``[lo, hi]`` (``(lo, hi]`` when ``lo_open``)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
     if not ok:
@@ -163,8 +169,9 @@ def _json_int(text: str) -> int:
     return int(text)
 
 
-def json_text(data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYTES,
-              max_depth: int = MAX_JSON_DEPTH) -> Any:
+def json_text(
+    data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYTES, max_depth: int = MAX_JSON_DEPTH
+) -> Any:
     """Parse JSON from ``where`` (a file, a metadata key) within a size and a nesting limit."""
     size = len(data.encode("utf-8", "surrogatepass") if isinstance(data, str) else data)
     if size > max_bytes:
@@ -179,7 +186,9 @@ def json_text(data: Union[str, bytes], where: str, max_bytes: int = MAX_JSON_BYT
     try:
         return json.loads(data, parse_int=_json_int)
     except _LongNumber as e:
-        raise EdgeqError(f"{where} holds a number of {e.args[0]:,} digits; accepted: at most {MAX_JSON_DIGITS}") from None
+        raise EdgeqError(
+            f"{where} holds a number of {e.args[0]:,} digits; accepted: at most {MAX_JSON_DIGITS}"
+        ) from None
     except RecursionError:  # pragma: no cover - the depth check comes first
         raise EdgeqError(f"{where} nests JSON too deeply; accepted: at most {max_depth} levels") from None
     except ValueError as e:
@@ -192,8 +201,9 @@ def read_bounded(path: Any, where: Optional[str] = None, max_bytes: int = MAX_JS
     return read_regular(path, where or shown(path), max_bytes)
 
 
-def read_json_file(path: Any, where: Optional[str] = None, max_bytes: int = MAX_JSON_BYTES,
-                   max_depth: int = MAX_JSON_DEPTH) -> Any:
+def read_json_file(
+    path: Any, where: Optional[str] = None, max_bytes: int = MAX_JSON_BYTES, max_depth: int = MAX_JSON_DEPTH
+) -> Any:
     """A JSON file read with :func:`json_text`'s limits (never more than ``max_bytes + 1`` read)."""
     where = where or shown(path)
     return json_text(read_bounded(path, where, max_bytes), where, max_bytes, max_depth)
@@ -213,5 +223,7 @@ def depth_range_error(top: float, workspace: Any, where: str = "") -> str:
     limit = max_heightmap_depth(workspace)
     extent = float(workspace[2][1]) - float(workspace[2][0])
     at = f"{where}: " if where else ""
-    return (f"{at}depth max {top:.4g} m is not a height above the table in this workspace "
-            f"(z extent {extent:g} m); accepted: 0 .. {limit:g} m (metres, not millimetres)")
+    return (
+        f"{at}depth max {top:.4g} m is not a height above the table in this workspace "
+        f"(z extent {extent:g} m); accepted: 0 .. {limit:g} m (metres, not millimetres)"
+    )

@@ -46,10 +46,14 @@ def check_camera(intrinsics: Any, camera_pose: Any) -> Tuple[np.ndarray, np.ndar
             "pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)"
         )
     if t.shape != (4, 4) or not np.isfinite(t).all():
-        raise EdgeqError(f"camera_pose {t.shape} is not accepted; expected a finite 4x4 camera-to-robot transform")
+        raise EdgeqError(
+            f"camera_pose {t.shape} is not accepted; expected a finite 4x4 camera-to-robot transform"
+        )
     rot = t[:3, :3]
     if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3) or not np.allclose(t[3], (0, 0, 0, 1), atol=1e-6):
-        raise EdgeqError("camera_pose is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")
+        raise EdgeqError(
+            "camera_pose is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)"
+        )
     return k, t
 
 
@@ -58,31 +62,49 @@ def _check_grid(workspace: Any, resolution: Any) -> Tuple[Tuple[Tuple[float, flo
     try:
         ws = tuple((float(a), float(b)) for a, b in workspace)
     except (TypeError, ValueError):
-        raise EdgeqError(f"workspace {workspace!r} is not accepted; expected 3 pairs (min, max) of metres") from None
+        raise EdgeqError(
+            f"workspace {workspace!r} is not accepted; expected 3 pairs (min, max) of metres"
+        ) from None
     if len(ws) != 3 or not all(np.isfinite(v).all() and v[0] < v[1] for v in ws):
-        raise EdgeqError(f"workspace {workspace!r} is not accepted; expected 3 finite (min, max) pairs with min < max")
+        raise EdgeqError(
+            f"workspace {workspace!r} is not accepted; expected 3 finite (min, max) pairs with min < max"
+        )
     return ws, res
 
 
-def _check(color: object, depth: object, intrinsics: object, pose: object, depth_scale: object = 1.0
-           ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    if not isinstance(depth, np.ndarray) or depth.ndim != 2 or not (
-            np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.unsignedinteger)):
+def _check(
+    color: object, depth: object, intrinsics: object, pose: object, depth_scale: object = 1.0
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    if (
+        not isinstance(depth, np.ndarray)
+        or depth.ndim != 2
+        or not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.unsignedinteger))
+    ):
         got = f"{depth.dtype} {depth.shape}" if isinstance(depth, np.ndarray) else type(depth).__name__
-        raise EdgeqError(f"depth image {got} is not accepted; expected a float (H, W) array in metres "
-                         "(or unsigned integer camera units with their depth_scale)")
+        raise EdgeqError(
+            f"depth image {got} is not accepted; expected a float (H, W) array in metres "
+            "(or unsigned integer camera units with their depth_scale)"
+        )
     if not isinstance(color, np.ndarray) or color.shape != depth.shape + (3,) or color.dtype != np.uint8:
         got = f"{color.dtype} {color.shape}" if isinstance(color, np.ndarray) else type(color).__name__
         raise EdgeqError(f"color image {got} is not accepted; expected uint8 RGB {depth.shape + (3,)}")
     k, t = check_camera(intrinsics, pose)
-    scale = finite("depth_scale", depth_scale, 0.0, MAX_DEPTH_SCALE, lo_open=True,
-                   unit="metres per depth unit (1 for metres, 0.001 for millimetres)")
+    scale = finite(
+        "depth_scale",
+        depth_scale,
+        0.0,
+        MAX_DEPTH_SCALE,
+        lo_open=True,
+        unit="metres per depth unit (1 for metres, 0.001 for millimetres)",
+    )
     z = depth.astype(np.float64) * scale
     z[~np.isfinite(z)] = np.nan  # REP 117: +-Inf and NaN mark "no point here"; NaN drops the point below
     top = float(np.nanmax(z)) if z.size and not np.isnan(z).all() else 0.0
     if top > MAX_CAMERA_DEPTH_M:
-        raise EdgeqError(f"depth image max {top:.4g} m (depth_scale {scale:g}) is not accepted; expected metres "
-                         f"0 .. {MAX_CAMERA_DEPTH_M:g} (give depth_scale 0.001 for a millimetre image)")
+        raise EdgeqError(
+            f"depth image max {top:.4g} m (depth_scale {scale:g}) is not accepted; expected metres "
+            f"0 .. {MAX_CAMERA_DEPTH_M:g} (give depth_scale 0.001 for a millimetre image)"
+        )
     return color, z, k, t
 
 

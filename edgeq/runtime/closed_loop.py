@@ -56,9 +56,13 @@ def check_stamp(stamp: Any) -> float:
     try:
         t = float(stamp)
     except (TypeError, ValueError):
-        raise EdgeqError(f"frame stamp {stamp!r} is not accepted; expected a finite number of seconds") from None
+        raise EdgeqError(
+            f"frame stamp {stamp!r} is not accepted; expected a finite number of seconds"
+        ) from None
     if not math.isfinite(t) or abs(t) > MAX_STAMP:
-        raise EdgeqError(f"frame stamp {stamp!r} is not accepted; expected finite seconds, |stamp| <= {MAX_STAMP:g}")
+        raise EdgeqError(
+            f"frame stamp {stamp!r} is not accepted; expected finite seconds, |stamp| <= {MAX_STAMP:g}"
+        )
     return t
 
 
@@ -88,9 +92,18 @@ class Frame:
         object.__setattr__(self, "stamp", check_stamp(self.stamp))
         if self.intrinsics is not None or self.pose is not None:
             if self.intrinsics is None or self.pose is None:
-                raise EdgeqError("a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing")
+                raise EdgeqError(
+                    "a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing"
+                )
             check_camera(self.intrinsics, self.pose)
-            finite("depth_scale", self.depth_scale, 0.0, MAX_DEPTH_SCALE, lo_open=True, unit="metres per depth unit")
+            finite(
+                "depth_scale",
+                self.depth_scale,
+                0.0,
+                MAX_DEPTH_SCALE,
+                lo_open=True,
+                unit="metres per depth unit",
+            )
 
 
 @dataclass(frozen=True)
@@ -155,8 +168,9 @@ class ClosedLoop:
         self.clock = clock
         self.stats = LoopStats(whole("stats_window", stats_window, 1, MAX_STATS_WINDOW, "decisions"))
         self._chooser = TargetChooser(runtime, track, self.smoothing)
-        self._threads = LatestFrameThreads(source, lambda item: as_frame(item, self.clock), self._decide,
-                                           self.stats, clock, self._on_start)
+        self._threads = LatestFrameThreads(
+            source, lambda item: as_frame(item, self.clock), self._decide, self.stats, clock, self._on_start
+        )
 
     # -- lifetime -------------------------------------------------------------------------------
     def start(self, timeout: float = 5.0) -> ClosedLoop:
@@ -194,16 +208,28 @@ class ClosedLoop:
         return self._threads.running
 
     # -- input ----------------------------------------------------------------------------------
-    def submit(self, color: Any, depth: Any = None, stamp: Optional[float] = None,
-               intrinsics: Optional[np.ndarray] = None, pose: Optional[np.ndarray] = None, meta: Any = None,
-               depth_scale: float = 1.0) -> None:
+    def submit(
+        self,
+        color: Any,
+        depth: Any = None,
+        stamp: Optional[float] = None,
+        intrinsics: Optional[np.ndarray] = None,
+        pose: Optional[np.ndarray] = None,
+        meta: Any = None,
+        depth_scale: float = 1.0,
+    ) -> None:
         """Hand the loop a new frame (a :class:`Frame`, or its fields); replaces one not yet taken.
         A bad frame (stamp, intrinsics, pose) is refused here, in the caller, in one line."""
         if self.source is not None:
             raise EdgeqError("this ClosedLoop reads its own source; submit() is for a loop built without one")
         self._threads.raise_error()
-        frame = color if isinstance(color, Frame) else Frame(
-            color, depth, self.clock() if stamp is None else stamp, intrinsics, pose, meta, depth_scale)
+        frame = (
+            color
+            if isinstance(color, Frame)
+            else Frame(
+                color, depth, self.clock() if stamp is None else stamp, intrinsics, pose, meta, depth_scale
+            )
+        )
         self._threads.put(frame)
 
     # -- the worker -----------------------------------------------------------------------------

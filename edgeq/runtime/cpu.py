@@ -27,7 +27,17 @@ from functools import lru_cache
 from typing import Dict, FrozenSet, Iterable, Optional, Tuple
 
 #: every class :func:`int8_class` returns, fastest int8 path first
-CLASSES: Tuple[str, ...] = ("amx", "avx512-vnni", "avx-vnni", "avx512", "avx2", "arm-i8mm", "arm-dotprod", "none", "unknown")
+CLASSES: Tuple[str, ...] = (
+    "amx",
+    "avx512-vnni",
+    "avx-vnni",
+    "avx512",
+    "avx2",
+    "arm-i8mm",
+    "arm-dotprod",
+    "none",
+    "unknown",
+)
 
 #: one line per class: the instruction that multiplies int8 and how its sums are kept
 DESCRIPTIONS: Dict[str, str] = {
@@ -118,8 +128,13 @@ def _sysctl(*names: str) -> Dict[str, str]:
 
 def _darwin() -> Tuple[str, FrozenSet[str]]:
     """macOS: Apple silicon's FEAT_DotProd / FEAT_I8MM, Intel Macs' leaf-7 features, as cpuinfo flags."""
-    v = _sysctl("machdep.cpu.brand_string", "hw.optional.arm.FEAT_DotProd", "hw.optional.arm.FEAT_I8MM",
-                "machdep.cpu.leaf7_features", "machdep.cpu.features")
+    v = _sysctl(
+        "machdep.cpu.brand_string",
+        "hw.optional.arm.FEAT_DotProd",
+        "hw.optional.arm.FEAT_I8MM",
+        "machdep.cpu.leaf7_features",
+        "machdep.cpu.features",
+    )
     flags = set()
     if v.get("hw.optional.arm.FEAT_DotProd") == "1":
         flags.add("asimddp")
@@ -154,11 +169,20 @@ def int8_class() -> str:
 def isa_info() -> Dict[str, object]:
     """The JSON record of this CPU's int8 path (bench JSON, calibration metadata, autotune cache keys)."""
     model, cls, flags = cpu_facts()
-    relevant = sorted(f for f in flags if f in ("amx_int8", "amx_tile", "avx512_vnni", "avx_vnni", "avx512bw", "avx2",
-                                               "asimddp", "i8mm", "ssse3"))
-    return {"cpu": model, "int8_class": cls, "machine": platform.machine(), "flags": relevant,
-            "int32_sums": cls not in SATURATING and not saturates_u8s8(cls) and cls != "unknown",
-            "description": DESCRIPTIONS[cls]}
+    relevant = sorted(
+        f
+        for f in flags
+        if f
+        in ("amx_int8", "amx_tile", "avx512_vnni", "avx_vnni", "avx512bw", "avx2", "asimddp", "i8mm", "ssse3")
+    )
+    return {
+        "cpu": model,
+        "int8_class": cls,
+        "machine": platform.machine(),
+        "flags": relevant,
+        "int32_sums": cls not in SATURATING and not saturates_u8s8(cls) and cls != "unknown",
+        "description": DESCRIPTIONS[cls],
+    }
 
 
 def isa_line() -> str:
@@ -177,12 +201,16 @@ def weight_bits(info: Dict[str, object]) -> int:
     """7 when an INT8 file's ``edgeq.info`` says its weights are 7-bit ([-64, 64], ``reduce_range``), else 8
     (edgeq calibrate records ``calibration.reduce_range``; a QAT export names its range in ``weights``)."""
     cal = info.get("calibration")
-    if isinstance(cal, dict) and (cal.get("reduce_range") is True or "[-64, 64]" in str(cal.get("weights", ""))):
+    if isinstance(cal, dict) and (
+        cal.get("reduce_range") is True or "[-64, 64]" in str(cal.get("weights", ""))
+    ):
         return 7
     return 7 if "[-64, 64]" in str(info.get("weights", "")) else 8
 
 
-def saturation_note(name: str, info: Dict[str, object], backend: str, cls: Optional[str] = None) -> Optional[str]:
+def saturation_note(
+    name: str, info: Dict[str, object], backend: str, cls: Optional[str] = None
+) -> Optional[str]:
     """One line when ``backend`` runs an INT8 file whose arithmetic saturates on this CPU class (8-bit
     weights on ``avx2`` / ``avx512``, either activation type: measured on the shipped model, ONNX
     Runtime lost 6 (uint8) and 8 (int8-sym) points of top-1 to it), else None."""
@@ -191,9 +219,11 @@ def saturation_note(name: str, info: Dict[str, object], backend: str, cls: Optio
         return None
     if backend not in ("openvino", "ort-int8"):
         return None
-    return (f"note: '{name}' has 8-bit weights and this CPU's int8 class is {cls} (no VNNI: u8 x s8 pairs sum into a "
-            f"saturating int16), so {backend} computes other Q values here than a VNNI/AMX/ARM CPU; for the same "
-            f"decisions on every CPU make it again with edgeq calibrate (7-bit weights, its default)")
+    return (
+        f"note: '{name}' has 8-bit weights and this CPU's int8 class is {cls} (no VNNI: u8 x s8 pairs sum into a "
+        f"saturating int16), so {backend} computes other Q values here than a VNNI/AMX/ARM CPU; for the same "
+        f"decisions on every CPU make it again with edgeq calibrate (7-bit weights, its default)"
+    )
 
 
 _noted: set = set()
@@ -212,5 +242,19 @@ def note_saturation(path: object, info: Dict[str, object], backend: str) -> Opti
     return text
 
 
-__all__ = ["CLASSES", "DESCRIPTIONS", "SATURATING", "classify", "cpu_facts", "cpu_label", "int8_class", "isa_info",
-           "isa_line", "note_saturation", "read_cpuinfo", "saturates_u8s8", "saturation_note", "weight_bits"]
+__all__ = [
+    "CLASSES",
+    "DESCRIPTIONS",
+    "SATURATING",
+    "classify",
+    "cpu_facts",
+    "cpu_label",
+    "int8_class",
+    "isa_info",
+    "isa_line",
+    "note_saturation",
+    "read_cpuinfo",
+    "saturates_u8s8",
+    "saturation_note",
+    "weight_bits",
+]

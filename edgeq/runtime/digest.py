@@ -150,17 +150,23 @@ def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
     loc = entry.get("location", "")
     parts = Path(loc).parts
     if not loc or os.path.isabs(loc) or ".." in parts or "\0" in loc:
-        raise ValueError(f"tensor '{name}' keeps its data at {loc!r}; accepted: a file inside the model's folder")
+        raise ValueError(
+            f"tensor '{name}' keeps its data at {loc!r}; accepted: a file inside the model's folder"
+        )
     try:
         offset = int(entry.get("offset", "0") or 0)
         length = int(entry["length"]) if entry.get("length", "") != "" else -1
     except ValueError:
-        raise ValueError(f"tensor '{name}': external offset/length {entry.get('offset')!r}/{entry.get('length')!r} are not whole numbers") from None
+        raise ValueError(
+            f"tensor '{name}': external offset/length {entry.get('offset')!r}/{entry.get('length')!r} are not whole numbers"
+        ) from None
     path = folder / loc
     try:
         size = path.stat().st_size
         if offset < 0 or offset > size or (length >= 0 and offset + length > size):
-            raise ValueError(f"tensor '{name}' needs bytes {offset}..{offset + max(length, 0)} of '{loc}', which has {size}")
+            raise ValueError(
+                f"tensor '{name}' needs bytes {offset}..{offset + max(length, 0)} of '{loc}', which has {size}"
+            )
         h = hashlib.sha256()
         with open(path, "rb") as f:
             f.seek(offset)
@@ -172,7 +178,9 @@ def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
                 h.update(chunk)
                 left -= len(chunk)
     except OSError as e:
-        raise ValueError(f"tensor '{name}': cannot read its external data '{loc}': {e.strerror or e}") from None
+        raise ValueError(
+            f"tensor '{name}': cannot read its external data '{loc}': {e.strerror or e}"
+        ) from None
     return f"{loc}\0{offset}\0{length}\0{h.hexdigest()}\0".encode()
 
 
@@ -213,7 +221,9 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
         key = str(path.resolve())
         if key not in _noted:
             _noted.add(key)
-            _log.warning(f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an integrity check")
+            _log.warning(
+                f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an integrity check"
+            )
         return False
     try:
         actual = graph_sha256(path.read_bytes(), path.parent)

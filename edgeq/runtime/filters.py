@@ -62,14 +62,18 @@ class OneEuroParams:
         finite("One Euro beta", self.beta, 0.0, MAX_BETA, unit="Hz per unit of speed")
 
     @classmethod
-    def from_value(cls, value: Union[OneEuroParams, Mapping[str, Any], None], default: OneEuroParams) -> OneEuroParams:
+    def from_value(
+        cls, value: Union[OneEuroParams, Mapping[str, Any], None], default: OneEuroParams
+    ) -> OneEuroParams:
         """Params from an instance, a mapping of some fields (the rest from ``default``) or None."""
         if value is None:
             return default
         if isinstance(value, OneEuroParams):
             return value
         if not isinstance(value, Mapping):
-            raise EdgeqError(f"One Euro parameters must be a mapping or OneEuroParams, got {type(value).__name__}")
+            raise EdgeqError(
+                f"One Euro parameters must be a mapping or OneEuroParams, got {type(value).__name__}"
+            )
         unknown = sorted(set(value) - {"min_cutoff", "beta", "d_cutoff"})
         if unknown:
             raise EdgeqError(f"unknown One Euro parameter(s) {unknown}; valid: beta, d_cutoff, min_cutoff")
@@ -105,12 +109,16 @@ class OneEuroFilter:
         t = finite("One Euro sample time", t, unit="seconds")
         v = np.asarray(x, dtype=np.float64)
         if not np.isfinite(v).all():
-            raise EdgeqError(f"One Euro sample {v.tolist() if v.size <= 8 else v.shape} is not accepted; expected finite values")
+            raise EdgeqError(
+                f"One Euro sample {v.tolist() if v.size <= 8 else v.shape} is not accepted; expected finite values"
+            )
         if self._x is None:
             self._x, self._dx, self._t = v.copy(), np.zeros_like(v), float(t)
             return _out(self._x)
         if v.shape != self._x.shape:
-            raise EdgeqError(f"One Euro sample shape {v.shape} differs from the first sample's {self._x.shape}")
+            raise EdgeqError(
+                f"One Euro sample shape {v.shape} differs from the first sample's {self._x.shape}"
+            )
         dt = float(t) - self._t
         if not dt > 0:
             return _out(self._x)
@@ -137,7 +145,9 @@ class AngleFilter:
     """One Euro on an angle in degrees modulo ``period`` (180: parallel-jaw grasp symmetry)."""
 
     def __init__(self, params: Optional[OneEuroParams] = None, period: float = 180.0) -> None:
-        self.period = finite("angle period", period, 0.0, MAX_ANGLE_PERIOD, lo_open=True, unit="degrees (180 or 360)")
+        self.period = finite(
+            "angle period", period, 0.0, MAX_ANGLE_PERIOD, lo_open=True, unit="degrees (180 or 360)"
+        )
         self._f = OneEuroFilter(params)
 
     @property
@@ -197,14 +207,27 @@ class Smoothing:
             unknown = sorted(set(layer) - {"position", "angle", "angle_period"})
             if unknown:
                 raise EdgeqError(f"unknown smoothing key(s) {unknown}; valid: angle, angle_period, position")
-            period = finite("smoothing angle_period", layer.get("angle_period", out.angle_period), 0.0,
-                            MAX_ANGLE_PERIOD, lo_open=True, unit="degrees (180 or 360)")
-            out = cls(OneEuroParams.from_value(layer.get("position"), out.position),
-                      OneEuroParams.from_value(layer.get("angle"), out.angle), float(period))
+            period = finite(
+                "smoothing angle_period",
+                layer.get("angle_period", out.angle_period),
+                0.0,
+                MAX_ANGLE_PERIOD,
+                lo_open=True,
+                unit="degrees (180 or 360)",
+            )
+            out = cls(
+                OneEuroParams.from_value(layer.get("position"), out.position),
+                OneEuroParams.from_value(layer.get("angle"), out.angle),
+                float(period),
+            )
         return out
 
     def to_dict(self) -> Dict[str, Any]:
-        return {"position": asdict(self.position), "angle": asdict(self.angle), "angle_period": self.angle_period}
+        return {
+            "position": asdict(self.position),
+            "angle": asdict(self.angle),
+            "angle_period": self.angle_period,
+        }
 
 
 class TargetFilter:
@@ -219,7 +242,9 @@ class TargetFilter:
         self.position.reset()
         self.angle.reset()
 
-    def __call__(self, position: Sequence[float], angle_deg: float, t: float) -> Tuple[Tuple[float, float, float], float]:
+    def __call__(
+        self, position: Sequence[float], angle_deg: float, t: float
+    ) -> Tuple[Tuple[float, float, float], float]:
         p = self.position(position, t)
         a = self.angle(angle_deg, t)
         return (float(p[0]), float(p[1]), float(p[2])), a  # type: ignore[index]

@@ -35,9 +35,7 @@ def unnormalize(u: np.ndarray, n: int, align_corners: bool) -> np.ndarray:
 
 def affine_before(theta: float) -> np.ndarray:
     """VPG's sampling matrix that rotates the network input by ``theta`` (radians)."""
-    return np.array(
-        [[math.cos(-theta), math.sin(-theta), 0.0], [-math.sin(-theta), math.cos(-theta), 0.0]]
-    )
+    return np.array([[math.cos(-theta), math.sin(-theta), 0.0], [-math.sin(-theta), math.cos(-theta), 0.0]])
 
 
 def affine_after(theta: float) -> np.ndarray:

@@ -27,8 +27,13 @@ def _pct(values: List[float]) -> Dict[str, float]:
         return {}
     a = np.asarray(values, dtype=np.float64)
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {"mean": float(a.mean()), "p50": float(p50), "p90": float(p90), "p99": float(p99),
-            "max": float(a.max())}
+    return {
+        "mean": float(a.mean()),
+        "p50": float(p50),
+        "p90": float(p90),
+        "p99": float(p99),
+        "max": float(a.max()),
+    }
 
 
 class LoopStats:
@@ -61,9 +66,13 @@ class LoopStats:
     def summary(self, stages: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
         """All figures as a plain dict (milliseconds and Hz); ``stages``: the runtime's stats."""
         t = list(self._times)
-        out: Dict[str, Any] = {"decisions": self.decisions, "frames": self.frames, "dropped": self.dropped,
-                               "dropped_fraction": self.dropped / self.frames if self.frames else 0.0,
-                               "window": len(t)}
+        out: Dict[str, Any] = {
+            "decisions": self.decisions,
+            "frames": self.frames,
+            "dropped": self.dropped,
+            "dropped_fraction": self.dropped / self.frames if self.frames else 0.0,
+            "window": len(t),
+        }
         ready = [r for _, _, r in t]
         if len(ready) >= 2 and ready[-1] > ready[0]:
             out["decisions_per_s"] = (len(ready) - 1) / (ready[-1] - ready[0])
@@ -106,5 +115,7 @@ def format_summary(s: Dict[str, Any]) -> str:
     if stages:
         lines.append(f"{'stage':<12}{'mean':>8}{'p50':>8}{'p90':>8}{'p99':>8}  ms")
         for name, st in stages.items():
-            lines.append(f"{name:<12}{st['mean_ms']:8.2f}{st['p50_ms']:8.2f}{st['p90_ms']:8.2f}{st['p99_ms']:8.2f}")
+            lines.append(
+                f"{name:<12}{st['mean_ms']:8.2f}{st['p50_ms']:8.2f}{st['p90_ms']:8.2f}{st['p99_ms']:8.2f}"
+            )
     return "\n".join(lines)

@@ -33,8 +33,13 @@ class Target:
     stamp: float  # capture time of the frame it was decided on
 
     def to_dict(self) -> Dict[str, Any]:
-        return {"position": list(self.position), "angle_deg": self.angle_deg, "primitive": self.primitive,
-                "q": self.q, "stamp": self.stamp}
+        return {
+            "position": list(self.position),
+            "angle_deg": self.angle_deg,
+            "primitive": self.primitive,
+            "q": self.q,
+            "stamp": self.stamp,
+        }
 
 
 class TargetChooser:
@@ -65,13 +70,24 @@ class TargetChooser:
         from .camera import from_rgbd
 
         if frame.intrinsics is None or frame.pose is None:
-            raise EdgeqError("a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing")
+            raise EdgeqError(
+                "a camera frame needs both intrinsics (3x3) and pose (4x4); one of them is missing"
+            )
         spec = self.runtime.spec
-        color, depth = from_rgbd(frame.color, frame.depth, frame.intrinsics, frame.pose, spec.workspace,
-                                 spec.resolution, getattr(frame, "depth_scale", 1.0))
+        color, depth = from_rgbd(
+            frame.color,
+            frame.depth,
+            frame.intrinsics,
+            frame.pose,
+            spec.workspace,
+            spec.resolution,
+            getattr(frame, "depth_scale", 1.0),
+        )
         if depth.shape != tuple(spec.heightmap_size):
-            raise EdgeqError(f"workspace {spec.workspace} at {spec.resolution} m/px gives a {depth.shape} heightmap; "
-                             f"the model expects {tuple(spec.heightmap_size)}")
+            raise EdgeqError(
+                f"workspace {spec.workspace} at {spec.resolution} m/px gives a {depth.shape} heightmap; "
+                f"the model expects {tuple(spec.heightmap_size)}"
+            )
         return color, depth
 
     def raw_target(self, action: Action, depth: np.ndarray, stamp: float) -> Target:
@@ -80,4 +96,6 @@ class TargetChooser:
             key, q = post.best(self.runtime.last_coarse[1:2])  # the grasp maps only
             action = post.action((1,) + tuple(key[1:]), q, depth)
         angle = float(action.angle_deg) % self.smoothing.angle_period
-        return Target(tuple(float(v) for v in action.position), angle, action.primitive, float(action.q), stamp)  # type: ignore[arg-type]
+        return Target(
+            tuple(float(v) for v in action.position), angle, action.primitive, float(action.q), stamp
+        )  # type: ignore[arg-type]

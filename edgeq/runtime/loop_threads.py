@@ -36,8 +36,15 @@ Clock = Callable[[], float]
 class LatestFrameThreads:
     """Grabber + worker on the newest frame; ``decide(frame, number) -> decision`` does the work."""
 
-    def __init__(self, source: Any, to_frame: Callable[[Any], Any], decide: Callable[[Any, int], Any],
-                 stats: LoopStats, clock: Clock, on_start: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        source: Any,
+        to_frame: Callable[[Any], Any],
+        decide: Callable[[Any, int], Any],
+        stats: LoopStats,
+        clock: Clock,
+        on_start: Callable[[], None],
+    ) -> None:
         self.source = source
         self.to_frame = to_frame
         self.decide = decide
@@ -69,7 +76,8 @@ class LatestFrameThreads:
             if any(t.is_alive() and t.name.endswith("grabber") for t in self._threads):
                 raise EdgeqError(
                     f"the frame source has not returned from its read of the previous run after {join_timeout:g} s; "
-                    "start() will not run a second grabber on it (make the source's read return, e.g. with a timeout)")
+                    "start() will not run a second grabber on it (make the source's read return, e.g. with a timeout)"
+                )
             with self.cond:
                 self._gen += 1
                 gen = self._gen
@@ -79,9 +87,15 @@ class LatestFrameThreads:
                 self.on_start()
                 self._running = self._started = True
             stop = self._stop
-            threads = [threading.Thread(target=self._work, args=(gen, stop), name="edgeq-loop-worker", daemon=True)]
+            threads = [
+                threading.Thread(target=self._work, args=(gen, stop), name="edgeq-loop-worker", daemon=True)
+            ]
             if self.source is not None:
-                threads.append(threading.Thread(target=self._grab, args=(gen, stop), name="edgeq-loop-grabber", daemon=True))
+                threads.append(
+                    threading.Thread(
+                        target=self._grab, args=(gen, stop), name="edgeq-loop-grabber", daemon=True
+                    )
+                )
             self._threads = tuple(threads)
             for t in threads:
                 t.start()
@@ -187,7 +201,9 @@ class LatestFrameThreads:
             raise EdgeqError(f"wait timeout {timeout!r} is not accepted; expected seconds >= 0 or None")
         with self.cond:
             if not self._started:
-                raise EdgeqError("this ClosedLoop was never started; start() it (or use 'with ClosedLoop(...)') before wait()")
+                raise EdgeqError(
+                    "this ClosedLoop was never started; start() it (or use 'with ClosedLoop(...)') before wait()"
+                )
             last = self.latest.index if self.latest is not None else -1
             want = last if after is None else after
             deadline = None if timeout is None else time.monotonic() + timeout

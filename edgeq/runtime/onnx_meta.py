@@ -54,8 +54,10 @@ def _metadata(sess: Any, path: Path) -> Dict[str, str]:
     try:
         return dict(sess.get_modelmeta().custom_metadata_map)
     except UnicodeDecodeError as e:
-        raise EdgeqError(f"'{path}': its metadata is not UTF-8 text ({e.reason} at byte {e.start}); "
-                         "expected the UTF-8 JSON edgeq export writes") from None
+        raise EdgeqError(
+            f"'{path}': its metadata is not UTF-8 text ({e.reason} at byte {e.start}); "
+            "expected the UTF-8 JSON edgeq export writes"
+        ) from None
 
 
 def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSpec, Dict[str, Any]]:
@@ -67,7 +69,9 @@ def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSp
     spec = ModelSpec.from_dict(spec_dict)
     info = json_text(props.get(INFO_KEY, "{}"), f"{where}: metadata '{INFO_KEY}'", MAX_JSON_BYTES)
     if not isinstance(info, dict):
-        raise EdgeqError(f"{where}: metadata '{INFO_KEY}' is a JSON {type(info).__name__}; expected an object")
+        raise EdgeqError(
+            f"{where}: metadata '{INFO_KEY}' is a JSON {type(info).__name__}; expected an object"
+        )
     for key in ("precision", "input_name", "output_name"):
         if key in info and not isinstance(info[key], str):
             raise EdgeqError(f"{where}: '{INFO_KEY}' field {key} is {info[key]!r}; expected a string")
@@ -89,10 +93,14 @@ def check_graph(sess: Any, spec: ModelSpec, info: Dict[str, Any], where: str) ->
     try:
         y = sess.run(None, {ins[0][0]: x})[0]
     except Exception as e:  # ORT's own exception types
-        raise EdgeqError(f"{where}: a probe run on a {x.shape} batch (its spec's input) fails: {first_line(e)}") from None
+        raise EdgeqError(
+            f"{where}: a probe run on a {x.shape} batch (its spec's input) fails: {first_line(e)}"
+        ) from None
     want = (n, 2, spec.output_size, spec.output_size)
     if tuple(y.shape) != want:
-        raise EdgeqError(f"{where}: a probe run on a {x.shape} batch returns {tuple(y.shape)}; its spec needs {want}")
+        raise EdgeqError(
+            f"{where}: a probe run on a {x.shape} batch returns {tuple(y.shape)}; its spec needs {want}"
+        )
 
 
 def read_spec(path: Union[str, Path]) -> Tuple[ModelSpec, Dict[str, Any]]:

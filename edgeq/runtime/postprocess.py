@@ -55,7 +55,9 @@ class Postprocessor:
             for t in rotation_angles(self.K)
         ]
         self._gather = _unrotate_index(self.maps, self.o)
-        self._src = np.zeros((2, self.K * self.o * self.o + 1), dtype=np.float32)  # last slot: the zero outside
+        self._src = np.zeros(
+            (2, self.K * self.o * self.o + 1), dtype=np.float32
+        )  # last slot: the zero outside
 
     @property
     def output_shape(self) -> Tuple[int, int, int, int]:
@@ -70,7 +72,9 @@ class Postprocessor:
         if net_out.shape != self.output_shape:
             raise EdgeqError(f"network output shape {net_out.shape} != expected {self.output_shape}")
         src = self._src
-        src[:, :-1].reshape(2, self.K, self.o * self.o)[...] = net_out.reshape(self.K, 2, -1).transpose(1, 0, 2)
+        src[:, :-1].reshape(2, self.K, self.o * self.o)[...] = net_out.reshape(self.K, 2, -1).transpose(
+            1, 0, 2
+        )
         out = np.empty((2, self.K, self.o, self.o), dtype=np.float32)
         np.take(src, self._gather, axis=1, out=out.reshape(2, -1))
         return out
@@ -90,8 +94,12 @@ class Postprocessor:
         slice's maximum over the heightmap lies (see the module docstring)."""
         return np.matmul(np.matmul(self.Ay_c, coarse), self.AxT_c)
 
-    def best(self, coarse: np.ndarray, exclude: Optional[Tuple[int, int, int, int]] = None,
-             rotations: Optional[Sequence[int]] = None) -> Tuple[Tuple[int, int, int, int], float]:
+    def best(
+        self,
+        coarse: np.ndarray,
+        exclude: Optional[Tuple[int, int, int, int]] = None,
+        rotations: Optional[Sequence[int]] = None,
+    ) -> Tuple[Tuple[int, int, int, int], float]:
         """Argmax ``(p, k, row, col)`` of the full Q volume and its value, optionally excluding one
         index; ``rotations``: consider only these rotations (the float-re-scored ones)."""
         if rotations is not None:
@@ -100,7 +108,12 @@ class Postprocessor:
                 raise EdgeqError("best() needs at least one rotation")
             sub_exclude = None
             if exclude is not None and int(exclude[1]) in set(sel.tolist()):
-                sub_exclude = (exclude[0], int(np.flatnonzero(sel == int(exclude[1]))[0]), exclude[2], exclude[3])
+                sub_exclude = (
+                    exclude[0],
+                    int(np.flatnonzero(sel == int(exclude[1]))[0]),
+                    exclude[2],
+                    exclude[3],
+                )
             (p, j, r, c), value = self.best(np.ascontiguousarray(coarse[:, sel]), sub_exclude)
             return (p, int(sel[j]), r, c), value
         cand = self.candidates(coarse)  # (2, K, nr, nc)
@@ -131,8 +144,17 @@ class Postprocessor:
 
         p, k, row, col = key
         s = self.spec
-        x, y, z = position_by_rule(self.position, s.primitives[p], row, col, k * 360.0 / self.K, depth, s.workspace,
-                                   s.resolution, coarse_spacing(s.pad_size, self.o, s.align_corners))
+        x, y, z = position_by_rule(
+            self.position,
+            s.primitives[p],
+            row,
+            col,
+            k * 360.0 / self.K,
+            depth,
+            s.workspace,
+            s.resolution,
+            coarse_spacing(s.pad_size, self.o, s.align_corners),
+        )
         return Action(
             primitive=s.primitives[p],
             rotation=k,
@@ -142,7 +164,9 @@ class Postprocessor:
             position=(float(x), float(y), z),
         )
 
-    def decide(self, net_out: np.ndarray, depth: np.ndarray, previous: Optional[Action] = None) -> Tuple[Action, np.ndarray]:
+    def decide(
+        self, net_out: np.ndarray, depth: np.ndarray, previous: Optional[Action] = None
+    ) -> Tuple[Action, np.ndarray]:
         """Network output -> (action, coarse maps ``(2, K, o, o)``); second best if it repeats ``previous``."""
         coarse = self.unrotate(net_out)
         exclude = previous.key() if previous is not None else None

@@ -37,17 +37,25 @@ def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tupl
     if color.dtype != np.uint8:
         raise EdgeqError(f"color dtype {color.dtype} is not accepted; expected uint8 RGB (H, W, 3)")
     if color.shape != (h, w, 3):
-        raise EdgeqError(f"color shape {color.shape} does not match the model's heightmap; expected ({h}, {w}, 3) uint8 RGB")
+        raise EdgeqError(
+            f"color shape {color.shape} does not match the model's heightmap; expected ({h}, {w}, 3) uint8 RGB"
+        )
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[:, :, 0]
     if depth.shape != (h, w):
-        raise EdgeqError(f"depth shape {depth.shape} does not match the model's heightmap; expected ({h}, {w}) float metres")
+        raise EdgeqError(
+            f"depth shape {depth.shape} does not match the model's heightmap; expected ({h}, {w}) float metres"
+        )
     if not np.issubdtype(depth.dtype, np.floating):
-        raise EdgeqError(f"depth dtype {depth.dtype} is not accepted; expected float32/float64 metres above the table")
+        raise EdgeqError(
+            f"depth dtype {depth.dtype} is not accepted; expected float32/float64 metres above the table"
+        )
     depth = depth.astype(np.float32, copy=False)
     if np.isinf(depth).any():
         n = int(np.isinf(depth).sum())
-        raise EdgeqError(f"depth has {n} infinite value(s); expected finite metres (NaN is read as 0 = empty)")
+        raise EdgeqError(
+            f"depth has {n} infinite value(s); expected finite metres (NaN is read as 0 = empty)"
+        )
     if np.isnan(depth).any() or (depth < 0).any():
         depth = np.nan_to_num(depth, nan=0.0)
         depth = np.maximum(depth, 0.0)
@@ -98,7 +106,9 @@ class Preprocessor:
         ``cv2.remap`` over a stacked ``(K*4*R, R)`` map (6.5 MB of map to read).
         """
         R = self.R
-        return [cv_remap_map(*nearest_map(affine_before(t), R, self.spec.align_corners), R) for t in self.angles]
+        return [
+            cv_remap_map(*nearest_map(affine_before(t), R, self.spec.align_corners), R) for t in self.angles
+        ]
 
     @property
     def batch_shape(self) -> Tuple[int, int, int, int]:
@@ -120,7 +130,11 @@ class Preprocessor:
             small = cv2.resize(color.astype(np.float32), size, interpolation=cv2.INTER_AREA)
             for c in range(3):
                 np.multiply(small[:, :, c], self.scale[c], out=planes[c, rows, cols])
-            np.multiply(cv2.resize(depth, size, interpolation=cv2.INTER_AREA), self.scale[3], out=planes[3, rows, cols])
+            np.multiply(
+                cv2.resize(depth, size, interpolation=cv2.INTER_AREA),
+                self.scale[3],
+                out=planes[3, rows, cols],
+            )
             for c in range(4):
                 planes[c, rows, cols] += self.offset[c]
             return planes
@@ -164,7 +178,9 @@ class Preprocessor:
         if out is None:
             out = np.empty(self.batch_shape, dtype=np.float32)
         elif out.shape != self.batch_shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise EdgeqError(f"out buffer {out.shape} {out.dtype} must be C-contiguous float32 {self.batch_shape}")
+            raise EdgeqError(
+                f"out buffer {out.shape} {out.dtype} must be C-contiguous float32 {self.batch_shape}"
+            )
         flat = planes.reshape(4, -1)
         # plane by plane, each base rotation then its quarter turns: the source plane and the
         # freshly written base stay in cache while the turned copies are made from it
@@ -173,8 +189,15 @@ class Preprocessor:
                 for k in group:
                     base, code, m, _ = self._plan[k]
                     if m is not None:
-                        cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, dst=out[k, c],
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                        cv2.remap(
+                            planes[c],
+                            m,
+                            None,
+                            cv2.INTER_NEAREST,
+                            dst=out[k, c],
+                            borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0,
+                        )
                     elif code is None:
                         np.copyto(out[k, c], planes[c])
                     elif code == _FLIP:

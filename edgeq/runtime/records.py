@@ -55,8 +55,11 @@ class RecordError(EdgeqError):
 
 def _show(value: Any) -> str:
     if isinstance(value, (dict, list)):
-        return f"a JSON {'object' if isinstance(value, dict) else 'array'} of {len(value):,} entries" \
-            if len(repr(value)) > 80 else quote(value)
+        return (
+            f"a JSON {'object' if isinstance(value, dict) else 'array'} of {len(value):,} entries"
+            if len(repr(value)) > 80
+            else quote(value)
+        )
     if value is None:
         return "null"
     return quote(value)
@@ -92,7 +95,7 @@ def number(lo: float, hi: float, lo_open: bool = False) -> Schema:
     def check(v: Any, key: str) -> Any:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             _fail(v, key, what)
-        f = float(v) if not isinstance(v, int) or abs(v) < 2 ** 1000 else math.inf
+        f = float(v) if not isinstance(v, int) or abs(v) < 2**1000 else math.inf
         if not math.isfinite(f) or (f <= lo if lo_open else f < lo) or f > hi:
             _fail(v, key, what)
         return f
@@ -102,12 +105,19 @@ def number(lo: float, hi: float, lo_open: bool = False) -> Schema:
 
 def text(max_len: int = 1000, choices: Optional[Sequence[str]] = None, nonempty: bool = False) -> Schema:
     """A JSON string of at most ``max_len`` characters (one of ``choices`` when given)."""
-    what = (f"one of {', '.join(choices)}" if choices is not None
-            else f"a {'non-empty ' if nonempty else ''}string of at most {max_len:,} characters")
+    what = (
+        f"one of {', '.join(choices)}"
+        if choices is not None
+        else f"a {'non-empty ' if nonempty else ''}string of at most {max_len:,} characters"
+    )
 
     def check(v: Any, key: str) -> Any:
-        if not isinstance(v, str) or len(v) > max_len or (nonempty and not v.strip()) \
-                or (choices is not None and v not in choices):
+        if (
+            not isinstance(v, str)
+            or len(v) > max_len
+            or (nonempty and not v.strip())
+            or (choices is not None and v not in choices)
+        ):
             _fail(v, key, what)
         return v
 
@@ -171,8 +181,10 @@ def obj(fields: Dict[str, Schema], optional: Iterable[str] = (), extra: bool = T
         if not extra:
             unknown = sorted(str(k) for k in v if k not in fields)
             if unknown:
-                raise EdgeqError(f"'{_sub(key, unknown[0])}' is not a field of this record; "
-                                 f"expected only {', '.join(fields)}")
+                raise EdgeqError(
+                    f"'{_sub(key, unknown[0])}' is not a field of this record; "
+                    f"expected only {', '.join(fields)}"
+                )
         return out
 
     return Schema(what, check)
@@ -224,8 +236,13 @@ def check_record(value: Any, schema: Schema, where: str) -> Any:
         raise EdgeqError(f"{where}: {e}") from None
 
 
-def read_record(path: PathLike, schema: Schema, where: Optional[str] = None, max_bytes: int = MAX_JSON_BYTES,
-                max_depth: int = MAX_JSON_DEPTH) -> Any:
+def read_record(
+    path: PathLike,
+    schema: Schema,
+    where: Optional[str] = None,
+    max_bytes: int = MAX_JSON_BYTES,
+    max_depth: int = MAX_JSON_DEPTH,
+) -> Any:
     """Read the JSON record at ``path`` (a regular file, at most ``max_bytes``, nesting at most
     ``max_depth``) and check it against ``schema`` (module docstring); one line naming the file
     (and the key) otherwise."""
@@ -234,5 +251,18 @@ def read_record(path: PathLike, schema: Schema, where: Optional[str] = None, max
     return check_record(json_text(data, where, max_bytes, max_depth), schema, where)
 
 
-__all__ = ["RecordError", "Schema", "array", "boolean", "check_record", "integer", "json_value", "mapping",
-           "nullable", "number", "obj", "read_record", "text"]
+__all__ = [
+    "RecordError",
+    "Schema",
+    "array",
+    "boolean",
+    "check_record",
+    "integer",
+    "json_value",
+    "mapping",
+    "nullable",
+    "number",
+    "obj",
+    "read_record",
+    "text",
+]

@@ -61,11 +61,21 @@ MAX_STATS_WINDOW = 10**7
 
 def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
     if isinstance(model_path, bytes) or not isinstance(model_path, (str, os.PathLike)):
-        raise EdgeqError(f"model_path must be a file path (str or Path), got {type(model_path).__name__} {model_path!r}"[:200])
+        raise EdgeqError(
+            f"model_path must be a file path (str or Path), got {type(model_path).__name__} {model_path!r}"[
+                :200
+            ]
+        )
     if not isinstance(backend, str):
         raise EdgeqError(f"backend must be a name (str), got {type(backend).__name__}")
-    if isinstance(stats_window, bool) or not isinstance(stats_window, int) or not 1 <= stats_window <= MAX_STATS_WINDOW:
-        raise EdgeqError(f"stats_window {stats_window!r} is not accepted; expected a whole number of steps 1 .. {MAX_STATS_WINDOW:,}")
+    if (
+        isinstance(stats_window, bool)
+        or not isinstance(stats_window, int)
+        or not 1 <= stats_window <= MAX_STATS_WINDOW
+    ):
+        raise EdgeqError(
+            f"stats_window {stats_window!r} is not accepted; expected a whole number of steps 1 .. {MAX_STATS_WINDOW:,}"
+        )
     return Path(model_path)
 
 
@@ -97,14 +107,28 @@ class Runtime:
         self.position = check_position_rule(position)
         self.model_path = _check_args(model_path, backend, stats_window)
         # one auto rule: the row chosen is the row whose options are checked and which is built
-        self.backend, self.spec, self.file_info = _backends.open_backend(backend, self.model_path, threads, **options)
+        self.backend, self.spec, self.file_info = _backends.open_backend(
+            backend, self.model_path, threads, **options
+        )
         self.refiner: Any = None
         try:
             self.backend.verify()
-            self.refiner = Refiner(self.model_path, self.spec, self.file_info, self.backend.name, refine,
-                                   refine_backend, threads, stats_window)
+            self.refiner = Refiner(
+                self.model_path,
+                self.spec,
+                self.file_info,
+                self.backend.name,
+                refine,
+                refine_backend,
+                threads,
+                stats_window,
+            )
             self.path_note = ""
-            if backend.strip().lower() == "auto" and not self.refiner.request.forced and self.refiner.mode.refines:
+            if (
+                backend.strip().lower() == "auto"
+                and not self.refiner.request.forced
+                and self.refiner.mode.refines
+            ):
                 from .refine.choice import choose_path
 
                 self.path_note = choose_path(self.backend, self.refiner, threads)
@@ -125,7 +149,9 @@ class Runtime:
         return self.refiner.note
 
     @classmethod
-    def from_module(cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000) -> Runtime:
+    def from_module(
+        cls, model: Any, spec: ModelSpec, threads: Optional[int] = None, stats_window: int = 1000
+    ) -> Runtime:
         """A Runtime on an in-memory torch module (e.g. a network being trained); switches it to eval()."""
         from .backends.torch_backend import TorchBackend
 
@@ -137,7 +163,11 @@ class Runtime:
         rt.backend = TorchBackend(rt.model_path, spec, threads, loaded=model)
         rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
-        rt.refiner, rt.path_note, rt.position = Refiner(rt.model_path, spec, rt.file_info, "torch", "off"), "", "object"
+        rt.refiner, rt.path_note, rt.position = (
+            Refiner(rt.model_path, spec, rt.file_info, "torch", "off"),
+            "",
+            "object",
+        )
         rt._setup(stats_window)
         return rt
 
@@ -219,8 +249,15 @@ class Runtime:
         from .camera import from_rgbd
 
         self._check_open()
-        color, depth = from_rgbd(color_img, depth_img, intrinsics, camera_pose, self.spec.workspace,
-                                 self.spec.resolution, depth_scale)  # checks intrinsics, pose, scale
+        color, depth = from_rgbd(
+            color_img,
+            depth_img,
+            intrinsics,
+            camera_pose,
+            self.spec.workspace,
+            self.spec.resolution,
+            depth_scale,
+        )  # checks intrinsics, pose, scale
         if depth.shape != tuple(self.spec.heightmap_size):
             raise EdgeqError(
                 f"workspace {self.spec.workspace} at {self.spec.resolution} m/px gives a {depth.shape} heightmap; "
@@ -278,9 +315,11 @@ class Runtime:
         text = self._timer.format()
         r = self.refine_stats()
         if r.get("steps"):
-            text += (f"\nrefine      {self.refiner.mode.label}: float work {r['float_work_mean']:.2f} rotation-equivalents"
-                     f" per step (max {r['float_work_max']:.2f}); {r['rotations_mean']:.2f} of {self.spec.num_rotations}"
-                     " rotations touched on average")
+            text += (
+                f"\nrefine      {self.refiner.mode.label}: float work {r['float_work_mean']:.2f} rotation-equivalents"
+                f" per step (max {r['float_work_max']:.2f}); {r['rotations_mean']:.2f} of {self.spec.num_rotations}"
+                " rotations touched on average"
+            )
         return text
 
     def reset_stats(self) -> None:

@@ -20,8 +20,13 @@ from ..errors import EdgeqError
 class PacedSource:
     """A callable camera at ``hz``: ``source()`` -> ``make(tick, stamp)``, or None after ``limit`` ticks."""
 
-    def __init__(self, make: Callable[[int, float], Any], hz: float, limit: Optional[int] = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        make: Callable[[int, float], Any],
+        hz: float,
+        limit: Optional[int] = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         if not isinstance(hz, (int, float)) or isinstance(hz, bool) or not 0 < hz <= 10000:
             raise EdgeqError(f"camera rate {hz!r} Hz is not accepted; expected a number in (0, 10000]")
         if limit is not None and limit < 0:
@@ -61,8 +66,15 @@ def replay(frames: Sequence[Any], hz: float, loop: bool = True, limit: Optional[
     return PacedSource(make, hz, limit)
 
 
-def run_replay(runtime: Any, frames: Sequence[Any], hz: float, seconds: float, warmup: int = 3,
-               progress: Optional[Callable[[float], None]] = None, **loop_options: Any) -> Any:
+def run_replay(
+    runtime: Any,
+    frames: Sequence[Any],
+    hz: float,
+    seconds: float,
+    warmup: int = 3,
+    progress: Optional[Callable[[float], None]] = None,
+    **loop_options: Any,
+) -> Any:
     """A :class:`~edgeq.runtime.closed_loop.ClosedLoop` on ``frames`` replayed at ``hz`` for ``seconds``.
 
     ``warmup`` steps on the first frame run first, outside the figures (a backend's first calls

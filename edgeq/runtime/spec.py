@@ -99,7 +99,9 @@ def _problems(s: Any) -> List[str]:
     if not _is_num(s.resolution) or float(s.resolution) <= 0:
         bad("resolution", s.resolution, "a finite number of metres per pixel > 0")
     ws = s.workspace
-    if not _seq(ws, 3) or not all(_seq(p, 2) and all(_is_num(x) for x in p) and float(p[0]) < float(p[1]) for p in ws):
+    if not _seq(ws, 3) or not all(
+        _seq(p, 2) and all(_is_num(x) for x in p) and float(p[0]) < float(p[1]) for p in ws
+    ):
         bad("workspace", ws, "3 pairs [min, max] of finite metres with min < max (x, y, z)")
     if not isinstance(s.align_corners, bool):
         bad("align_corners", s.align_corners, "true or false")
@@ -110,11 +112,19 @@ def _problems(s: Any) -> List[str]:
     if ok_in and ok_k:
         batch = 4 * s.num_rotations * 4 * s.input_size**2
         if batch > MAX_STEP_BYTES:
-            bad("input_size", s.input_size, f"a size whose {s.num_rotations}-rotation batch fits in {MAX_STEP_BYTES >> 30} GB (needs {batch / 2**30:.1f} GB)")
+            bad(
+                "input_size",
+                s.input_size,
+                f"a size whose {s.num_rotations}-rotation batch fits in {MAX_STEP_BYTES >> 30} GB (needs {batch / 2**30:.1f} GB)",
+            )
     if ok_hm and ok_k:
         q = 4 * 2 * s.num_rotations * int(hm[0]) * int(hm[1])
         if q > MAX_STEP_BYTES:
-            bad("heightmap_size", hm, f"a size whose Q maps fit in {MAX_STEP_BYTES >> 30} GB (needs {q / 2**30:.1f} GB)")
+            bad(
+                "heightmap_size",
+                hm,
+                f"a size whose Q maps fit in {MAX_STEP_BYTES >> 30} GB (needs {q / 2**30:.1f} GB)",
+            )
     return out
 
 
@@ -216,7 +226,11 @@ Dims = Sequence[Union[int, str, None]]
 
 
 def check_io(
-    spec: ModelSpec, inputs: Sequence[Tuple[str, Dims]], outputs: Sequence[Tuple[str, Dims]], input_name: str, where: str
+    spec: ModelSpec,
+    inputs: Sequence[Tuple[str, Dims]],
+    outputs: Sequence[Tuple[str, Dims]],
+    input_name: str,
+    where: str,
 ) -> bool:
     """Check a model graph's inputs and outputs (name, dims; str/None = dynamic) against ``spec``.
 
@@ -237,7 +251,9 @@ def check_io(
     for what, dims, want in (("input", idims, (k, 4, r, r)), ("output", odims, (k, 2, o, o))):
         dims = list(dims) if dims is not None else []
         if len(dims) != 4:
-            raise EdgeqError(f"{where}: graph {what} has rank {len(dims)} {tuple(dims)}; the spec needs rank 4 {want}")
+            raise EdgeqError(
+                f"{where}: graph {what} has rank {len(dims)} {tuple(dims)}; the spec needs rank 4 {want}"
+            )
         for i, (d, w) in enumerate(zip(dims, want)):
             if not isinstance(d, int) or isinstance(d, bool) or d <= 0:
                 static = static and i == 0

@@ -65,12 +65,19 @@ def coarse_spacing(pad_size: int, output_size: int, align_corners: bool) -> floa
     return (pad_size - 1) / (output_size - 1) if align_corners else pad_size / output_size
 
 
-def cell_centre(row: float, col: float, workspace: Sequence[Sequence[float]], resolution: float) -> Tuple[float, float]:
+def cell_centre(
+    row: float, col: float, workspace: Sequence[Sequence[float]], resolution: float
+) -> Tuple[float, float]:
     """Robot-frame (x, y) of the centre of heightmap cell ``(row, col)`` (fractional allowed)."""
-    return (float(workspace[0][0] + (col + 0.5) * resolution), float(workspace[1][0] + (row + 0.5) * resolution))
+    return (
+        float(workspace[0][0] + (col + 0.5) * resolution),
+        float(workspace[1][0] + (row + 0.5) * resolution),
+    )
 
 
-def push_height(depth: np.ndarray, row: int, col: int, resolution: float, half_width: float = PUSH_WINDOW) -> float:
+def push_height(
+    depth: np.ndarray, row: int, col: int, resolution: float, half_width: float = PUSH_WINDOW
+) -> float:
     """VPG's safe z of a push at cell ``(row, col)``: the highest height within ``half_width``
     (``round(half_width / res)`` cells each way, clipped to the map; 0 outside it)."""
     k = int(round(half_width / resolution))
@@ -79,8 +86,15 @@ def push_height(depth: np.ndarray, row: int, col: int, resolution: float, half_w
     return float(win.max()) if win.size else 0.0
 
 
-def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resolution: float,
-                  cell_px: float, object_height: float = OBJECT_HEIGHT) -> Optional[Tuple[float, float]]:
+def object_centre(
+    depth: np.ndarray,
+    row: int,
+    col: int,
+    angle_deg: float,
+    resolution: float,
+    cell_px: float,
+    object_height: float = OBJECT_HEIGHT,
+) -> Optional[Tuple[float, float]]:
     """Fractional ``(row, col)`` of the centre of the object under cell ``(row, col)``, or None.
 
     ``cell_px`` is the coarse output spacing in heightmap cells (``(P - 1) / (o - 1)`` = 16.8
@@ -89,7 +103,12 @@ def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resol
     """
     h, w = depth.shape
     reach = int(math.ceil(MAX_OPENING / resolution))
-    r0, r1, c0, c1 = max(row - reach, 0), min(row + reach + 1, h), max(col - reach, 0), min(col + reach + 1, w)
+    r0, r1, c0, c1 = (
+        max(row - reach, 0),
+        min(row + reach + 1, h),
+        max(col - reach, 0),
+        min(col + reach + 1, w),
+    )
     mask = np.ascontiguousarray(depth[r0:r1, c0:c1] > object_height)
     sr, sc = row - r0, col - c0
     k = int(math.floor(cell_px))  # the chosen sample's bilinear support: one coarse cell each way
@@ -104,8 +123,12 @@ def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resol
     region = labels == labels[sr, sc]
     rr, cc = np.nonzero(region)
     # (1) cut off by the window (not by the map's edge): larger than one object the jaws reach
-    if ((rr.min() == 0 and r0 > 0) or (rr.max() == mask.shape[0] - 1 and r1 < h)
-            or (cc.min() == 0 and c0 > 0) or (cc.max() == mask.shape[1] - 1 and c1 < w)):
+    if (
+        (rr.min() == 0 and r0 > 0)
+        or (rr.max() == mask.shape[0] - 1 and r1 < h)
+        or (cc.min() == 0 and c0 > 0)
+        or (cc.max() == mask.shape[1] - 1 and c1 < w)
+    ):
         return None
     fr, fc = float(rr.mean()), float(cc.mean())
     on_it = region[int(math.floor(fr + 0.5)), int(math.floor(fc + 0.5))]
@@ -122,7 +145,12 @@ def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resol
     hv = FINGER_WIDTH / 2 / resolution
     fr, fc = fr + r0, fc + c0
     m = int(math.ceil(math.hypot(hu, hv)))
-    b0r, b1r, b0c, b1c = max(int(fr) - m, 0), min(int(fr) + m + 2, h), max(int(fc) - m, 0), min(int(fc) + m + 2, w)
+    b0r, b1r, b0c, b1c = (
+        max(int(fr) - m, 0),
+        min(int(fr) + m + 2, h),
+        max(int(fc) - m, 0),
+        min(int(fc) + m + 2, w),
+    )
     gr, gc = np.mgrid[b0r:b1r, b0c:b1c]
     du, dv = (gc - fc) * ca + (gr - fr) * sa, -(gc - fc) * sa + (gr - fr) * ca
     band = (np.abs(du) <= hu) & (np.abs(dv) <= hv) & (depth[b0r:b1r, b0c:b1c] > object_height)
@@ -134,8 +162,16 @@ def object_centre(depth: np.ndarray, row: int, col: int, angle_deg: float, resol
     return fr, fc
 
 
-def action_position(primitive: str, row: int, col: int, angle_deg: float, depth: np.ndarray,
-                    workspace: Sequence[Sequence[float]], resolution: float, cell_px: float) -> Position:
+def action_position(
+    primitive: str,
+    row: int,
+    col: int,
+    angle_deg: float,
+    depth: np.ndarray,
+    workspace: Sequence[Sequence[float]],
+    resolution: float,
+    cell_px: float,
+) -> Position:
     """Robot-frame (x, y, z) of a ``primitive`` chosen at cell ``(row, col)`` (module docstring)."""
     zmin = float(workspace[2][0])
     if primitive == "push":
@@ -152,8 +188,14 @@ def action_position(primitive: str, row: int, col: int, angle_deg: float, depth:
     return (x, y, float(depth[hr, hc]) + zmin)
 
 
-def vpg_position(primitive: str, row: int, col: int, depth: np.ndarray, workspace: Sequence[Sequence[float]],
-                 resolution: float) -> Position:
+def vpg_position(
+    primitive: str,
+    row: int,
+    col: int,
+    depth: np.ndarray,
+    workspace: Sequence[Sequence[float]],
+    resolution: float,
+) -> Position:
     """VPG's ``primitive_position`` of a ``primitive`` at cell ``(row, col)`` (main.py): the cell's
     corner ``(col * res + xmin, row * res + ymin)``, z the height there plus zmin; a push's z is
     VPG's safe z (the highest height within 1 cm, :func:`push_height`) plus zmin."""
@@ -168,13 +210,24 @@ def vpg_position(primitive: str, row: int, col: int, depth: np.ndarray, workspac
 def check_position_rule(rule: object) -> str:
     """``rule`` if it names a position rule (:data:`POSITION_RULES`), else a one-line EdgeqError."""
     if not isinstance(rule, str) or rule not in POSITION_RULES:
-        raise EdgeqError(f"position {rule!r} is not accepted; expected one of: {', '.join(POSITION_RULES)} "
-                         "(object: edgeq's rule, the object's centre for a grasp; vpg: VPG's primitive_position)")
+        raise EdgeqError(
+            f"position {rule!r} is not accepted; expected one of: {', '.join(POSITION_RULES)} "
+            "(object: edgeq's rule, the object's centre for a grasp; vpg: VPG's primitive_position)"
+        )
     return rule
 
 
-def position_by_rule(rule: str, primitive: str, row: int, col: int, angle_deg: float, depth: np.ndarray,
-                     workspace: Sequence[Sequence[float]], resolution: float, cell_px: float) -> Position:
+def position_by_rule(
+    rule: str,
+    primitive: str,
+    row: int,
+    col: int,
+    angle_deg: float,
+    depth: np.ndarray,
+    workspace: Sequence[Sequence[float]],
+    resolution: float,
+    cell_px: float,
+) -> Position:
     """Robot-frame (x, y, z) of an action by ``rule``: ``"object"`` :func:`action_position`, ``"vpg"``
     :func:`vpg_position`."""
     if check_position_rule(rule) == "vpg":

@@ -46,8 +46,15 @@ class StageStats:
         return 1000.0 / self.mean if self.mean > 0 else float("inf")
 
     def to_dict(self) -> Dict[str, float]:
-        return {"count": self.count, "last_ms": self.last, "mean_ms": self.mean, "p50_ms": self.p50,
-                "p90_ms": self.p90, "p99_ms": self.p99, "hz": self.hz}
+        return {
+            "count": self.count,
+            "last_ms": self.last,
+            "mean_ms": self.mean,
+            "p50_ms": self.p50,
+            "p90_ms": self.p90,
+            "p99_ms": self.p99,
+            "hz": self.hz,
+        }
 
 
 class StepTimer:
@@ -64,8 +71,12 @@ class StepTimer:
     def record(self, pre: float, inference: float, post: float, refine: Optional[float] = None) -> None:
         """One step's stage durations in seconds (``refine``: None when the step had no float stage)."""
         with self._lock:
-            stages = [("preprocess", pre), ("inference", inference), ("postprocess", post),
-                      ("total", pre + inference + post + (refine or 0.0))]
+            stages = [
+                ("preprocess", pre),
+                ("inference", inference),
+                ("postprocess", post),
+                ("total", pre + inference + post + (refine or 0.0)),
+            ]
             if refine is not None:
                 stages.append(("refine", refine))
             for name, sec in stages:
@@ -100,5 +111,7 @@ class StepTimer:
         """A few lines for logs: per stage mean / p50 / p99 ms and Hz."""
         lines = [f"{'stage':<12}{'last':>8}{'mean':>8}{'p50':>8}{'p90':>8}{'p99':>8}{'Hz':>8}"]
         for name, s in self.summary().items():
-            lines.append(f"{name:<12}{s.last:8.2f}{s.mean:8.2f}{s.p50:8.2f}{s.p90:8.2f}{s.p99:8.2f}{s.hz:8.1f}")
+            lines.append(
+                f"{name:<12}{s.last:8.2f}{s.mean:8.2f}{s.p50:8.2f}{s.p90:8.2f}{s.p99:8.2f}{s.hz:8.1f}"
+            )
         return "\n".join(lines)

@@ -23,7 +23,11 @@ from ..fileio import PathLike, atomic_write_text, save_figure
 from .evaluate import EvalReport, RunResult, evaluate
 
 METRICS = ("completion", "grasp_success", "efficiency")
-LABELS = {"completion": "completion %", "grasp_success": "grasp success %", "efficiency": "action efficiency %"}
+LABELS = {
+    "completion": "completion %",
+    "grasp_success": "grasp success %",
+    "efficiency": "action efficiency %",
+}
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,11 @@ class PairedDiff:
     def text(self) -> str:
         if self.mean is None:
             return "-"
-        return f"{self.mean:+.1f} ± {self.se:.1f} (n={self.n})" if self.se is not None else f"{self.mean:+.1f} (n=1)"
+        return (
+            f"{self.mean:+.1f} ± {self.se:.1f} (n={self.n})"
+            if self.se is not None
+            else f"{self.mean:+.1f} (n=1)"
+        )
 
 
 def _run_value(r: RunResult, metric: str) -> Optional[float]:
@@ -109,7 +117,9 @@ class CompareReport:
             "baseline": self.models[0],
             "config": self.reports[0].config,
             "metrics_unit": "percent",
-            "overall": {n: {k: asdict(v) for k, v in r.overall().items()} for n, r in zip(self.models, self.reports)},
+            "overall": {
+                n: {k: asdict(v) for k, v in r.overall().items()} for n, r in zip(self.models, self.reports)
+            },
             "paired_difference_to_baseline": {
                 n: {k: asdict(v) for k, v in d.items()} for n, d in zip(self.models[1:], self.differences())
             },
@@ -138,28 +148,58 @@ class CompareReport:
             o = rep.overall()
             xs = [j + i * width for j in range(len(METRICS))]
             have = [(x, o[m]) for x, m in zip(xs, METRICS) if o[m].mean is not None]
-            bars = ax.bar([x for x, _ in have], [v.mean for _, v in have], width, yerr=[v.std or 0.0 for _, v in have],
-                          capsize=3, label=name, color=f"C{i}")
+            bars = ax.bar(
+                [x for x, _ in have],
+                [v.mean for _, v in have],
+                width,
+                yerr=[v.std or 0.0 for _, v in have],
+                capsize=3,
+                label=name,
+                color=f"C{i}",
+            )
             for b, (_, v) in zip(bars, have):
-                ax.text(b.get_x() + b.get_width() / 2, v.mean + (v.std or 0.0) + 1, f"{v.mean:.1f}\nn={v.n}",
-                        ha="center", va="bottom", fontsize=6.5)
+                ax.text(
+                    b.get_x() + b.get_width() / 2,
+                    v.mean + (v.std or 0.0) + 1,
+                    f"{v.mean:.1f}\nn={v.n}",
+                    ha="center",
+                    va="bottom",
+                    fontsize=6.5,
+                )
             for x, m in zip(xs, METRICS):
                 if o[m].mean is None:
                     ax.text(x, 2, "n/a", ha="center", va="bottom", fontsize=7, color=f"C{i}")
-        ax.set_xticks([j + 0.4 - width / 2 for j in range(len(METRICS))], [LABELS[m] for m in METRICS], fontsize=8)
+        ax.set_xticks(
+            [j + 0.4 - width / 2 for j in range(len(METRICS))], [LABELS[m] for m in METRICS], fontsize=8
+        )
         ax.set_ylim(0, 125)
         ax.set_xlim(-0.5, len(METRICS) - 0.5 + 0.8 - width)
-        ax.legend(fontsize=7, loc="upper center", ncol=len(self.models), bbox_to_anchor=(0.5, 1.0), frameon=False)
+        ax.legend(
+            fontsize=7, loc="upper center", ncol=len(self.models), bbox_to_anchor=(0.5, 1.0), frameon=False
+        )
         over = "runs" if self.reports[0].config.get("random") else "scenarios"
         ax.set_title(f"mean ± std over {over}; n: {over} with a value", fontsize=9)
         for i, (name, d) in enumerate(zip(names[1:], self.differences())):
             xs = [j + i * width for j in range(len(METRICS))]
             have = [(x, d[m]) for x, m in zip(xs, METRICS) if d[m].mean is not None]
-            dx.bar([x for x, _ in have], [v.mean for _, v in have], width, yerr=[v.se or 0.0 for _, v in have],
-                   capsize=3, label=f"{name} - {names[0]}", color=f"C{i + 1}")
+            dx.bar(
+                [x for x, _ in have],
+                [v.mean for _, v in have],
+                width,
+                yerr=[v.se or 0.0 for _, v in have],
+                capsize=3,
+                label=f"{name} - {names[0]}",
+                color=f"C{i + 1}",
+            )
             for x, v in have:
-                dx.annotate(f"n={v.n}", (x, 0), xytext=(0, -10 if v.mean >= 0 else 4), textcoords="offset points",
-                            ha="center", fontsize=6.5)
+                dx.annotate(
+                    f"n={v.n}",
+                    (x, 0),
+                    xytext=(0, -10 if v.mean >= 0 else 4),
+                    textcoords="offset points",
+                    ha="center",
+                    fontsize=6.5,
+                )
             for x, m in zip(xs, METRICS):
                 if d[m].mean is None:
                     dx.text(x, 0, "n/a", ha="center", va="bottom", fontsize=7, color=f"C{i + 1}")
@@ -170,11 +210,17 @@ class CompareReport:
         dx.legend(fontsize=7)
         cfg = self.reports[0].config
         n_sc = len(self.reports[0].scenarios)
-        what = (f"{cfg.get('random')} random scenes" if cfg.get("random") else
-                f"{n_sc} scenario{'s' if n_sc != 1 else ''} x {cfg.get('runs')} run{'s' if cfg.get('runs') != 1 else ''}")
-        fig.suptitle(f"edgeq evaluate --compare: {what}, same seeds (seed {cfg.get('seed')}), backend "
-                     f"{backend or self.reports[0].backend}; runs end at {cfg.get('max_actions')} actions or "
-                     f"{cfg.get('max_failures')} failures\n{_machine()}", fontsize=9)
+        what = (
+            f"{cfg.get('random')} random scenes"
+            if cfg.get("random")
+            else f"{n_sc} scenario{'s' if n_sc != 1 else ''} x {cfg.get('runs')} run{'s' if cfg.get('runs') != 1 else ''}"
+        )
+        fig.suptitle(
+            f"edgeq evaluate --compare: {what}, same seeds (seed {cfg.get('seed')}), backend "
+            f"{backend or self.reports[0].backend}; runs end at {cfg.get('max_actions')} actions or "
+            f"{cfg.get('max_failures')} failures\n{_machine()}",
+            fontsize=9,
+        )
         return save_figure(fig, path)
 
 

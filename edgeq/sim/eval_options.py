@@ -61,11 +61,14 @@ class EvalOptions:
         from ..runtime.target import check_position_rule
 
         if self.random is not None and self.runs not in (None, 1):
-            raise EdgeqError(f"runs={self.runs} applies to scenario files; random={self.random} runs each "
-                             "of its scenes once")
+            raise EdgeqError(
+                f"runs={self.runs} applies to scenario files; random={self.random} runs each "
+                "of its scenes once"
+            )
         if not isinstance(self.backend, str) or not self.backend.strip():
-            raise EdgeqError(f"backend {self.backend!r} is not accepted; expected a backend name "
-                             "(edgeq backends)")
+            raise EdgeqError(
+                f"backend {self.backend!r} is not accepted; expected a backend name (edgeq backends)"
+            )
         default = 1 if self.random is not None else DEFAULT_RUNS  # a checked copy checks again the same
         runs = positive_int("runs", default if self.runs is None else self.runs, bounds.MAX_RUNS)
         random = self.random

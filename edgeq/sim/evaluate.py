@@ -160,16 +160,24 @@ class EvalReport:
                         pushes += 1
                         changed += st.success
                     else:
-                        (after if prev is not None and prev.primitive == "push" and prev.success else other).append(st.success)
+                        (
+                            after if prev is not None and prev.primitive == "push" and prev.success else other
+                        ).append(st.success)
                     prev = st
 
         def pct(part: float, whole: float) -> Optional[float]:
             return 100.0 * part / whole if whole else None
 
-        return {"actions": actions, "pushes": pushes, "push_share": pct(pushes, actions),
-                "push_changed": pct(changed, pushes),
-                "grasp_after_changing_push": pct(sum(after), len(after)), "n_after": len(after),
-                "grasp_otherwise": pct(sum(other), len(other)), "n_otherwise": len(other)}
+        return {
+            "actions": actions,
+            "pushes": pushes,
+            "push_share": pct(pushes, actions),
+            "push_changed": pct(changed, pushes),
+            "grasp_after_changing_push": pct(sum(after), len(after)),
+            "n_after": len(after),
+            "grasp_otherwise": pct(sum(other), len(other)),
+            "n_otherwise": len(other),
+        }
 
     def pushes_text(self) -> str:
         p = self.pushes()
@@ -179,18 +187,24 @@ class EvalReport:
 
         if not p["pushes"]:
             return f"pushes: none in {p['actions']} actions"
-        return (f"pushes: {p['pushes']} of {p['actions']} actions ({f(p['push_share'])}), {f(p['push_changed'])} changed "
-                f"the scene; a grasp right after a changing push succeeded {f(p['grasp_after_changing_push'])} "
-                f"(n={p['n_after']}), other grasps {f(p['grasp_otherwise'])} (n={p['n_otherwise']})")
+        return (
+            f"pushes: {p['pushes']} of {p['actions']} actions ({f(p['push_share'])}), {f(p['push_changed'])} changed "
+            f"the scene; a grasp right after a changing push succeeded {f(p['grasp_after_changing_push'])} "
+            f"(n={p['n_after']}), other grasps {f(p['grasp_otherwise'])} (n={p['n_otherwise']})"
+        )
 
     def rows(self) -> List[Tuple[str, str, str, str, str]]:
         """Table rows: scenario, runs, completion %, grasp success %, action efficiency %."""
         out = []
         for s in self.scenarios:
-            out.append((s.name, str(len(s.runs)), f"{s.completion:.1f}", s.grasp_success.text(), s.efficiency.text()))
+            out.append(
+                (s.name, str(len(s.runs)), f"{s.completion:.1f}", s.grasp_success.text(), s.efficiency.text())
+            )
         o = self.overall()
         n = sum(len(s.runs) for s in self.scenarios)
-        out.append(("overall", str(n), o["completion"].text(), o["grasp_success"].text(), o["efficiency"].text()))
+        out.append(
+            ("overall", str(n), o["completion"].text(), o["grasp_success"].text(), o["efficiency"].text())
+        )
         return out
 
     def to_dict(self) -> Dict[str, Any]:
@@ -198,11 +212,20 @@ class EvalReport:
             runs = []
             for r in s.runs:
                 d = {k: v for k, v in asdict(r).items() if k != "steps"}
-                d.update(actions=r.actions, grasp_success=r.grasp_success, efficiency=r.efficiency,
-                         steps=[asdict(st) for st in r.steps])
+                d.update(
+                    actions=r.actions,
+                    grasp_success=r.grasp_success,
+                    efficiency=r.efficiency,
+                    steps=[asdict(st) for st in r.steps],
+                )
                 runs.append(d)
-            return {"name": s.name, "completion": s.completion, "grasp_success": asdict(s.grasp_success),
-                    "efficiency": asdict(s.efficiency), "runs": runs}
+            return {
+                "name": s.name,
+                "completion": s.completion,
+                "grasp_success": asdict(s.grasp_success),
+                "efficiency": asdict(s.efficiency),
+                "runs": runs,
+            }
 
         return {
             "model": self.model,
@@ -257,8 +280,9 @@ def _load_policy(policy: Any, options: EvalOptions) -> Tuple[Any, str]:
     return policy, type(policy).__name__
 
 
-def run_episode(env: Any, policy: Any, result: RunResult, max_actions: int = MAX_ACTIONS,
-                max_failures: int = MAX_FAILURES) -> RunResult:
+def run_episode(
+    env: Any, policy: Any, result: RunResult, max_actions: int = MAX_ACTIONS, max_failures: int = MAX_FAILURES
+) -> RunResult:
     """Act in ``env`` (already holding the scene) until cleared or failed; fills ``result``."""
     policy.reset()
     failures = 0
@@ -283,8 +307,16 @@ def run_episode(env: Any, policy: Any, result: RunResult, max_actions: int = MAX
         else:
             result.pushes += 1
             result.push_changes += ok
-        result.steps.append(StepRecord(action.primitive, ok, float(getattr(action, "q", float("nan"))),
-                                       (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3))
+        result.steps.append(
+            StepRecord(
+                action.primitive,
+                ok,
+                float(getattr(action, "q", float("nan"))),
+                (t1 - t0) * 1e3,
+                (t2 - t1) * 1e3,
+                (t3 - t2) * 1e3,
+            )
+        )
         failures = 0 if ok else failures + 1
         if env.objects_outside_workspace():
             result.end_reason = "a block left the workspace"
@@ -315,11 +347,19 @@ def evaluate(
     pol, model_name = _load_policy(policy, opts)
     owned = pol is not policy  # a Runtime we opened, so we close it
     plan = _plan(scenes, opts.runs, opts.random)
-    config = {"runs": 1 if opts.random else opts.runs, "random": opts.random, "max_actions": opts.max_actions,
-              "max_failures": opts.max_failures, "seed": opts.seed, "jitter_m": opts.jitter_m,
-              "jitter_deg": opts.jitter_deg, "random_objects": opts.random_objects if opts.random else None,
-              "refine": str(opts.refine), "position": opts.position,
-              "runtime": pol.describe() if callable(getattr(pol, "describe", None)) else type(pol).__name__}
+    config = {
+        "runs": 1 if opts.random else opts.runs,
+        "random": opts.random,
+        "max_actions": opts.max_actions,
+        "max_failures": opts.max_failures,
+        "seed": opts.seed,
+        "jitter_m": opts.jitter_m,
+        "jitter_deg": opts.jitter_deg,
+        "random_objects": opts.random_objects if opts.random else None,
+        "refine": str(opts.refine),
+        "position": opts.position,
+        "runtime": pol.describe() if callable(getattr(pol, "describe", None)) else type(pol).__name__,
+    }
     try:
         results = _run_plan(plan, pol, config, progress)
     finally:
@@ -340,8 +380,9 @@ def _plan(scenes: List[Any], runs: int, random: Optional[int]) -> List[Tuple[str
     return [(sc.name, sc, i, r) for i, sc in enumerate(scenes) for r in range(runs)]
 
 
-def _run_plan(plan: List[Tuple[str, Any, int, int]], policy: Any, config: Dict[str, Any],
-              progress: bool) -> List[ScenarioResult]:
+def _run_plan(
+    plan: List[Tuple[str, Any, int, int]], policy: Any, config: Dict[str, Any], progress: bool
+) -> List[ScenarioResult]:
     """Load each planned scene (jittered by its run seed), run the policy on it, collect results."""
     from . import SimEnv
 
@@ -358,8 +399,12 @@ def _run_plan(plan: List[Tuple[str, Any, int, int]], policy: Any, config: Dict[s
                     name = f"random-{index}"
                 else:
                     env.load_scenario(sc, jitter_m=config["jitter_m"], jitter_rad=jitter_rad, seed=seed)
-                res = RunResult(name if sc is not None else "random", run if sc is not None else index,
-                                seed, env.num_objects_in_workspace())
+                res = RunResult(
+                    name if sc is not None else "random",
+                    run if sc is not None else index,
+                    seed,
+                    env.num_objects_in_workspace(),
+                )
                 run_episode(env, policy, res, config["max_actions"], config["max_failures"])
                 results.setdefault(res.scenario, ScenarioResult(res.scenario, [])).runs.append(res)
                 if bar is not None:

@@ -39,17 +39,34 @@ class Gripper:
         t, w, L = FINGER_THICKNESS, FINGER_WIDTH, FINGER_LENGTH
         kw = {"physicsClientId": client}
         palm_half = (MAX_HALF_OPENING + t + 0.005, 0.015, 0.01)
-        palm_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=palm_half, collisionFramePosition=(0, 0, L + 0.01), **kw)
-        palm_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=palm_half, visualFramePosition=(0, 0, L + 0.01),
-                                       rgbaColor=(0.3, 0.3, 0.35, 1), **kw)
+        palm_col = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=palm_half, collisionFramePosition=(0, 0, L + 0.01), **kw
+        )
+        palm_vis = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=palm_half,
+            visualFramePosition=(0, 0, L + 0.01),
+            rgbaColor=(0.3, 0.3, 0.35, 1),
+            **kw,
+        )
         fingers_col: List[int] = []
         fingers_vis: List[int] = []
         for side in (1.0, -1.0):
             frame = (side * t / 2, 0.0, L / 2)
-            fingers_col.append(p.createCollisionShape(p.GEOM_BOX, halfExtents=(t / 2, w / 2, L / 2),
-                                                      collisionFramePosition=frame, **kw))
-            fingers_vis.append(p.createVisualShape(p.GEOM_BOX, halfExtents=(t / 2, w / 2, L / 2),
-                                                   visualFramePosition=frame, rgbaColor=(0.6, 0.6, 0.65, 1), **kw))
+            fingers_col.append(
+                p.createCollisionShape(
+                    p.GEOM_BOX, halfExtents=(t / 2, w / 2, L / 2), collisionFramePosition=frame, **kw
+                )
+            )
+            fingers_vis.append(
+                p.createVisualShape(
+                    p.GEOM_BOX,
+                    halfExtents=(t / 2, w / 2, L / 2),
+                    visualFramePosition=frame,
+                    rgbaColor=(0.6, 0.6, 0.65, 1),
+                    **kw,
+                )
+            )
         self.body: int = p.createMultiBody(
             baseMass=0.2,
             baseCollisionShapeIndex=palm_col,
@@ -69,7 +86,9 @@ class Gripper:
         )
         for link in (0, 1):
             p.changeDynamics(self.body, link, lateralFriction=FINGER_FRICTION, **kw)
-        self._constraint: int = p.createConstraint(self.body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), park, **kw)
+        self._constraint: int = p.createConstraint(
+            self.body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), park, **kw
+        )
         self._target: Vec3 = park
         self._orn: Tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
         self.teleport(park, 0.0, MAX_HALF_OPENING)
@@ -112,8 +131,15 @@ class Gripper:
     def set_fingers(self, half_opening: float) -> None:
         """Drive both fingers towards ``half_opening`` with the finger force limit."""
         for j in (0, 1):
-            self._p.setJointMotorControl2(self.body, j, self._p.POSITION_CONTROL, targetPosition=half_opening,
-                                          force=FINGER_FORCE, maxVelocity=FINGER_SPEED, physicsClientId=self._cid)
+            self._p.setJointMotorControl2(
+                self.body,
+                j,
+                self._p.POSITION_CONTROL,
+                targetPosition=half_opening,
+                force=FINGER_FORCE,
+                maxVelocity=FINGER_SPEED,
+                physicsClientId=self._cid,
+            )
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
@@ -131,15 +157,21 @@ class Gripper:
         steps = max(int(math.ceil(np.linalg.norm(goal - start) / (speed * DT))), 1)
         for i in range(1, steps + 1):
             self._target = tuple((start + (goal - start) * (i / steps)).tolist())  # type: ignore[assignment]
-            self._p.changeConstraint(self._constraint, self._target, self._orn, maxForce=ARM_FORCE,
-                                     physicsClientId=self._cid)
+            self._p.changeConstraint(
+                self._constraint, self._target, self._orn, maxForce=ARM_FORCE, physicsClientId=self._cid
+            )
             self._p.stepSimulation(physicsClientId=self._cid)
             if stop_when_blocked:
                 actual = np.asarray(self.position())
                 if np.linalg.norm(actual - np.asarray(self._target)) > 0.01:
                     self._target = tuple(actual.tolist())  # type: ignore[assignment]
-                    self._p.changeConstraint(self._constraint, self._target, self._orn, maxForce=ARM_FORCE,
-                                             physicsClientId=self._cid)
+                    self._p.changeConstraint(
+                        self._constraint,
+                        self._target,
+                        self._orn,
+                        maxForce=ARM_FORCE,
+                        physicsClientId=self._cid,
+                    )
                     break
         self.step(settle)
         return self._target

@@ -65,7 +65,9 @@ def read_obj(path: Path) -> Tuple[np.ndarray, np.ndarray]:
             raise EdgeqError(f"{path}:{number}: not an OBJ vertex or face line: {line.strip()!r}") from None
     v, t = np.asarray(verts, dtype=np.float64), np.asarray(tris, dtype=np.int64)
     if len(v) < 4 or len(t) < 4 or t.min() < 0 or t.max() >= len(v):
-        raise EdgeqError(f"mesh '{path}' has no usable triangles (needs >= 4 vertices and faces with valid indices)")
+        raise EdgeqError(
+            f"mesh '{path}' has no usable triangles (needs >= 4 vertices and faces with valid indices)"
+        )
     return v, t
 
 
@@ -136,7 +138,14 @@ def mesh_shape(name: str) -> MeshShape:
 
 def euler_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
     """V-REP's XYZ Euler angles as a rotation matrix, ``Rx(rx) Ry(ry) Rz(rz)``."""
-    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(rx),
+        math.sin(rx),
+        math.cos(ry),
+        math.sin(ry),
+        math.cos(rz),
+        math.sin(rz),
+    )
     rot_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     rot_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rot_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])

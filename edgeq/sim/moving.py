@@ -133,15 +133,26 @@ def grasp_axis(shape: str, yaw: float) -> Tuple[float, float]:
 class MovingBlock:
     """A :class:`edgeq.sim.SimEnv` with one block on an empty table, posed by :class:`BlockPath`."""
 
-    def __init__(self, path: BlockPath, shape: str = "long_box", workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
-                 resolution: float = DEFAULT_RESOLUTION, heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP) -> None:
+    def __init__(
+        self,
+        path: BlockPath,
+        shape: str = "long_box",
+        workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
+        resolution: float = DEFAULT_RESOLUTION,
+        heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
+    ) -> None:
         from .world import SimEnv
 
         if shape not in SHAPES:
             raise choice_error("shape", shape, SHAPES)
         self.path, self.shape = path, shape
-        self.env = SimEnv(seed=path.seed, num_objects=0, workspace=workspace, resolution=resolution,
-                          heightmap_size=heightmap_size)
+        self.env = SimEnv(
+            seed=path.seed,
+            num_objects=0,
+            workspace=workspace,
+            resolution=resolution,
+            heightmap_size=heightmap_size,
+        )
         self.env.clear()
         x, y, yaw = path.pose(0.0)
         self._z = SHAPES[shape].rest_z
@@ -253,15 +264,22 @@ class ProcessCamera:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # where this edgeq package is imported from
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
-        self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(w,), env=env,
-                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", code],
+            pass_fds=(w,),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+        )
         os.close(w)
         self._conn = Connection(r, writable=False)
         if not self._conn.poll(timeout) or self._conn.recv()[0] != "ready":
             code_ = self._proc.poll()
             self.close()
-            raise EdgeqError(f"the simulator's renderer process did not start within {timeout:g} s"
-                             + (f" (exit code {code_})" if code_ is not None else ""))
+            raise EdgeqError(
+                f"the simulator's renderer process did not start within {timeout:g} s"
+                + (f" (exit code {code_})" if code_ is not None else "")
+            )
 
     def __call__(self) -> Optional[Frame]:
         conn, proc = self._conn, self._proc
@@ -274,7 +292,9 @@ class ProcessCamera:
                 except (EOFError, OSError):
                     if self._closed:
                         return None
-                    raise EdgeqError(f"the simulator's renderer process died (exit code {proc.wait()})") from None
+                    raise EdgeqError(
+                        f"the simulator's renderer process died (exit code {proc.wait()})"
+                    ) from None
                 self.skipped = skipped
                 return Frame(color, depth, stamp, meta=meta)
             if proc.poll() is not None:

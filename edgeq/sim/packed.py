@@ -48,7 +48,9 @@ def resting(shape: str) -> Tuple[float, float, float, np.ndarray]:
         w, d, _ = geo.extent
         return w, d, geo.rest_z, np.eye(3)
     lowest = int(np.argmin(geo.extent))
-    turn = {0: euler_matrix(0.0, math.pi / 2, 0.0), 1: euler_matrix(math.pi / 2, 0.0, 0.0), 2: np.eye(3)}[lowest]
+    turn = {0: euler_matrix(0.0, math.pi / 2, 0.0), 1: euler_matrix(math.pi / 2, 0.0, 0.0), 2: np.eye(3)}[
+        lowest
+    ]
     v = geo.vertices @ turn.T
     span = v.max(axis=0) - v.min(axis=0)
     return float(span[0]), float(span[1]), float(-v[:, 2].min()), turn
@@ -71,13 +73,16 @@ def footprint(shape: str, turned: float) -> Tuple[float, float]:
     return (d, w) if turned else (w, d)
 
 
-def _cluster(shapes: Sequence[str], rows: int, cols: int,
-             rng: np.random.Generator) -> Tuple[List[Block], Tuple[float, float]]:
+def _cluster(
+    shapes: Sequence[str], rows: int, cols: int, rng: np.random.Generator
+) -> Tuple[List[Block], Tuple[float, float]]:
     """Blocks of one cluster in its own frame, and its half-sizes along u, v.
 
     Each row is one shape, lengthwise along the row or turned a quarter (side by side), drawn
     with equal odds: a long block is then touched on its ends or on its long sides."""
-    row_shapes = [(shapes[int(rng.integers(len(shapes)))], float(rng.random() < 0.5) * math.pi / 2) for _ in range(rows)]
+    row_shapes = [
+        (shapes[int(rng.integers(len(shapes)))], float(rng.random() < 0.5) * math.pi / 2) for _ in range(rows)
+    ]
     depths = [footprint(s, t)[1] for s, t in row_shapes]
     v, vs = 0.0, []
     for i, d in enumerate(depths):
@@ -119,9 +124,15 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
-def packed_layout(num_objects: int, shapes: Sequence[str], centre: Tuple[float, float],
-                  half_size: Tuple[float, float], rng: np.random.Generator,
-                  max_clusters: int = 3, tries: int = 40) -> List[Pose]:
+def packed_layout(
+    num_objects: int,
+    shapes: Sequence[str],
+    centre: Tuple[float, float],
+    half_size: Tuple[float, float],
+    rng: np.random.Generator,
+    max_clusters: int = 3,
+    tries: int = 40,
+) -> List[Pose]:
     """Poses of up to ``num_objects`` blocks in touching clusters.
 
     ``1..max_clusters`` clusters share the blocks; blocks left over (a grid holds fewer than its
@@ -155,7 +166,9 @@ def packed_layout(num_objects: int, shapes: Sequence[str], centre: Tuple[float, 
                 box = _corners(x, y, yaw, half)
                 if (box < lo).any() or (box > hi).any():
                     continue
-                grown = _corners(x, y, yaw, (half[0] + CLUSTER_CLEARANCE / 2, half[1] + CLUSTER_CLEARANCE / 2))
+                grown = _corners(
+                    x, y, yaw, (half[0] + CLUSTER_CLEARANCE / 2, half[1] + CLUSTER_CLEARANCE / 2)
+                )
                 if not any(_overlap(grown, other) for other in placed):
                     spot = (x, y)
                     break
@@ -168,6 +181,8 @@ def packed_layout(num_objects: int, shapes: Sequence[str], centre: Tuple[float, 
         c, s = math.cos(yaw), math.sin(yaw)
         for shape, u, v, turned in blocks:
             z = resting(shape)[2] + 1e-4
-            poses.append((shape, (x + c * u - s * v, y + s * u + c * v, z), rest_orientation(shape, yaw + turned)))
+            poses.append(
+                (shape, (x + c * u - s * v, y + s * u + c * v, z), rest_orientation(shape, yaw + turned))
+            )
         left -= len(blocks)
     return poses

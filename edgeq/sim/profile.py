@@ -40,7 +40,9 @@ def measure(scenes: int = 20, seed: int = 0, num_objects: int = 10) -> Dict[str,
             (x, y, z), _ = env.pose(env.objects[-1].name)
             timed("grasp", env.grasp, (x, y, z), angle)
     return {
-        k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in times.items() if v
+        k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v))
+        for k, v in times.items()
+        if v
     }
 
 

@@ -73,7 +73,11 @@ def rasterize_heightmap(
         n = shape.normals @ rot.T  # (F, 3) world-frame outward normals
         d = shape.offsets + n @ p
         # slack s: the face constraint reads n_z * z <= s at this column.
-        s = d[:, None, None] - n[:, 0, None, None] * xs[None, None, :] - n[:, 1, None, None] * ys[None, :, None]
+        s = (
+            d[:, None, None]
+            - n[:, 0, None, None] * xs[None, None, :]
+            - n[:, 1, None, None] * ys[None, :, None]
+        )
         nz = n[:, 2]
         up, low, vert = nz > 1e-9, nz < -1e-9, np.abs(nz) <= 1e-9
         top = (s[up] / nz[up, None, None]).min(axis=0)
@@ -89,8 +93,15 @@ def rasterize_heightmap(
     return color, depth.astype(np.float32)
 
 
-def _raster_triangles(tri: np.ndarray, rgb: Sequence[int], color: np.ndarray, depth: np.ndarray,
-                      origin: Tuple[float, float], resolution: float, zcap: float) -> None:
+def _raster_triangles(
+    tri: np.ndarray,
+    rgb: Sequence[int],
+    color: np.ndarray,
+    depth: np.ndarray,
+    origin: Tuple[float, float],
+    resolution: float,
+    zcap: float,
+) -> None:
     """Raise ``depth`` to the highest triangle of ``tri`` (T, 3, 3) over each cell centre.
 
     Cell centres on a triangle's edge count as inside (closed triangles, as the half-space test
@@ -113,8 +124,10 @@ def _raster_triangles(tri: np.ndarray, rgb: Sequence[int], color: np.ndarray, de
     X, Y = xs[None, None, :], ys[None, :, None]
 
     def edge(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # signed area of (p, q, cell) / area
-        return ((q[:, 0] - p[:, 0])[:, None, None] * (Y - p[:, 1, None, None])
-                - (q[:, 1] - p[:, 1])[:, None, None] * (X - p[:, 0, None, None])) / area[:, None, None]
+        return (
+            (q[:, 0] - p[:, 0])[:, None, None] * (Y - p[:, 1, None, None])
+            - (q[:, 1] - p[:, 1])[:, None, None] * (X - p[:, 0, None, None])
+        ) / area[:, None, None]
 
     wa, wb, wc = edge(b, c), edge(c, a), edge(a, b)
     tol = -1e-9
@@ -128,9 +141,7 @@ def _raster_triangles(tri: np.ndarray, rgb: Sequence[int], color: np.ndarray, de
     color[r0 : r1 + 1, c0 : c1 + 1][higher] = np.asarray(rgb, dtype=np.uint8)
 
 
-def depth_changed(
-    before: np.ndarray, after: np.ndarray, min_pixels: int = CHANGE_PIXELS
-) -> Tuple[bool, int]:
+def depth_changed(before: np.ndarray, after: np.ndarray, min_pixels: int = CHANGE_PIXELS) -> Tuple[bool, int]:
     """VPG's change test: (changed, number of cells with CHANGE_MIN_M < |dh| <= CHANGE_MAX_M)."""
     diff = np.abs(np.nan_to_num(after.astype(np.float64) - before.astype(np.float64)))
     count = int(np.count_nonzero((diff > CHANGE_MIN_M) & (diff <= CHANGE_MAX_M)))
@@ -138,8 +149,13 @@ def depth_changed(
 
 
 def position_to_pixel(
-    x: float, y: float, workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
+    x: float,
+    y: float,
+    workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
     resolution: float = DEFAULT_RESOLUTION,
 ) -> Tuple[int, int]:
     """(row, col) of the cell holding robot-frame point (x, y); may lie outside the map."""
-    return (int(math.floor((y - workspace[1][0]) / resolution)), int(math.floor((x - workspace[0][0]) / resolution)))
+    return (
+        int(math.floor((y - workspace[1][0]) / resolution)),
+        int(math.floor((x - workspace[0][0]) / resolution)),
+    )

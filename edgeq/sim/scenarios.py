@@ -126,4 +126,8 @@ def in_workspace(sc: Scenario, workspace: Sequence[Sequence[float]]) -> List[Obj
     """The blocks of ``sc`` whose (x, y) lies inside ``workspace``: VPG's test files park the
     blocks that take no part outside it (or below the table), and VPG scores only those inside."""
     (x0, x1), (y0, y1) = workspace[0], workspace[1]
-    return [o for o in sc.objects if x0 <= o.position[0] <= x1 and y0 <= o.position[1] <= y1 and o.position[2] > -0.01]
+    return [
+        o
+        for o in sc.objects
+        if x0 <= o.position[0] <= x1 and y0 <= o.position[1] <= y1 and o.position[2] > -0.01
+    ]

@@ -183,13 +183,33 @@ def _draw_mark(ax: Any, m: Mark, frame: Frame) -> List[Any]:
         )
         what = f"open jaws: {100 * MAX_OPENING:g} cm across the target, closing along {m.angle_deg:.1f} deg"
     handles.append(Line2D([], [], color="white", lw=2.5, ls=style, label=what))
-    _marker(ax, handles, x, y, "X", 12, "#ff2fd0", 1.0, 4,
-            f"{'robot target' if m.chosen else 'its target'} ({target_rule(m, frame)}): "
-            f"x {x:.3f} y {y:.3f} z {z:.4f} m")
+    _marker(
+        ax,
+        handles,
+        x,
+        y,
+        "X",
+        12,
+        "#ff2fd0",
+        1.0,
+        4,
+        f"{'robot target' if m.chosen else 'its target'} ({target_rule(m, frame)}): "
+        f"x {x:.3f} y {y:.3f} z {z:.4f} m",
+    )
     cx, cy = frame.centre(*m.pixel)
-    _marker(ax, handles, cx, cy, "o", 4.5, "red", 0.7, 5,
-            f"{'chosen' if m.chosen else 'best'} cell (row {m.pixel[0]}, col {m.pixel[1]}): "
-            f"centre x {cx:.3f} y {cy:.3f} m")
+    _marker(
+        ax,
+        handles,
+        cx,
+        cy,
+        "o",
+        4.5,
+        "red",
+        0.7,
+        5,
+        f"{'chosen' if m.chosen else 'best'} cell (row {m.pixel[0]}, col {m.pixel[1]}): "
+        f"centre x {cx:.3f} y {cy:.3f} m",
+    )
     return handles
 
 
@@ -406,5 +426,15 @@ def _marker(ax, handles, x, y, marker, ms, color, mew, zorder, label):  # type: 
     from matplotlib.lines import Line2D
 
     ax.plot([x], [y], marker, ms=ms, mfc=color, mec="white", mew=mew, zorder=zorder)
-    handles.append(Line2D([], [], ls="none", marker=marker, ms=ms * 0.85 if marker == "X" else ms + 0.5, mfc=color,
-                          mec="white", label=label))
+    handles.append(
+        Line2D(
+            [],
+            [],
+            ls="none",
+            marker=marker,
+            ms=ms * 0.85 if marker == "X" else ms + 0.5,
+            mfc=color,
+            mec="white",
+            label=label,
+        )
+    )

@@ -30,12 +30,26 @@ def _pct(a: np.ndarray) -> Dict[str, float]:
     if a.size == 0:
         return {}
     p50, p95, p99 = np.percentile(a, [50, 95, 99])
-    return {"median": float(p50), "p95": float(p95), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean())}
+    return {
+        "median": float(p50),
+        "p95": float(p95),
+        "p99": float(p99),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
 
 
-def track(runtime: Any, config: SceneConfig, hz: float = 30.0, seconds: float = 20.0, render: str = "process",
-          smoothing: Union[Smoothing, Mapping[str, Any], None] = None, track_mode: str = "grasp",
-          settle_s: float = 1.0, progress: Optional[Callable[[float], None]] = None) -> Dict[str, Any]:
+def track(
+    runtime: Any,
+    config: SceneConfig,
+    hz: float = 30.0,
+    seconds: float = 20.0,
+    render: str = "process",
+    smoothing: Union[Smoothing, Mapping[str, Any], None] = None,
+    track_mode: str = "grasp",
+    settle_s: float = 1.0,
+    progress: Optional[Callable[[float], None]] = None,
+) -> Dict[str, Any]:
     """Run the loop for ``seconds`` on the moving block; the report (figures, errors, series)."""
     camera = make_camera(config, hz, render)
     decisions: List[Decision] = []
@@ -62,10 +76,22 @@ def track(runtime: Any, config: SceneConfig, hz: float = 30.0, seconds: float = 
     finally:
         camera.close()
     report = score(decisions, config, t0, settle_s)
-    report.update({"loop": stats, "smoothing": loop.smoothing.to_dict(), "hz": hz, "seconds": seconds,
-                   "render": render, "track": track_mode, "scene": config.to_dict(), "camera_skipped": camera.skipped,
-                   "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-                   "model": str(getattr(runtime, "model_path", "")), "runtime": runtime.describe()})
+    report.update(
+        {
+            "loop": stats,
+            "smoothing": loop.smoothing.to_dict(),
+            "hz": hz,
+            "seconds": seconds,
+            "render": render,
+            "track": track_mode,
+            "scene": config.to_dict(),
+            "camera_skipped": camera.skipped,
+            "loadavg_before": list(load_before),
+            "loadavg_after": list(os.getloadavg()),
+            "model": str(getattr(runtime, "model_path", "")),
+            "runtime": runtime.describe(),
+        }
+    )
     return report
 
 
@@ -78,8 +104,25 @@ def score(decisions: List[Decision], config: SceneConfig, t0: float, settle_s: f
         cx, cy, cyaw = path.pose(d.stamp - t0)
         axis, period = grasp_axis(shape, yaw)
         axis_c, _ = grasp_axis(shape, cyaw)
-        rows.append((d.ready - t0, bx, by, axis, d.smoothed.position[0], d.smoothed.position[1], d.smoothed.angle_deg,
-                     d.raw.position[0], d.raw.position[1], d.raw.angle_deg, d.action.angle_deg, cx, cy, axis_c, period))
+        rows.append(
+            (
+                d.ready - t0,
+                bx,
+                by,
+                axis,
+                d.smoothed.position[0],
+                d.smoothed.position[1],
+                d.smoothed.angle_deg,
+                d.raw.position[0],
+                d.raw.position[1],
+                d.raw.angle_deg,
+                d.action.angle_deg,
+                cx,
+                cy,
+                axis_c,
+                period,
+            )
+        )
     a = np.asarray(rows, dtype=np.float64).reshape(-1, 15)
     stamps = [d.stamp - t0 for d in decisions]
     t = a[:, 0]
@@ -91,7 +134,9 @@ def score(decisions: List[Decision], config: SceneConfig, t0: float, settle_s: f
     raw_ang = np.abs([wrap(s - b, period) for s, b in zip(a[:, 9], a[:, 3])])
     keep = t >= t[0] + settle_s if len(t) else np.zeros(0, dtype=bool)
     steps = np.abs([wrap(y - x, 180.0) for x, y in zip(a[:-1, 6], a[1:, 6])]) if len(a) > 1 else np.zeros(0)
-    raw360 = np.abs([wrap(y - x, 360.0) for x, y in zip(a[:-1, 10], a[1:, 10])]) if len(a) > 1 else np.zeros(0)
+    raw360 = (
+        np.abs([wrap(y - x, 360.0) for x, y in zip(a[:-1, 10], a[1:, 10])]) if len(a) > 1 else np.zeros(0)
+    )
     moved = np.hypot(np.diff(a[:, 4]), np.diff(a[:, 5])) * 100.0 if len(a) > 1 else np.zeros(0)
     return {
         "decisions_scored": int(keep.sum()),
@@ -105,11 +150,21 @@ def score(decisions: List[Decision], config: SceneConfig, t0: float, settle_s: f
         "raw_180_flips": int(np.sum(np.abs(raw360 - 180.0) <= 1e-6)),
         "smoothed_max_angle_step_deg": float(steps.max()) if steps.size else 0.0,
         "smoothed_max_position_step_cm": float(moved.max()) if moved.size else 0.0,
-        "series": {"t": t.tolist(), "capture_t": stamps, "block_x": a[:, 1].tolist(), "block_y": a[:, 2].tolist(),
-                   "block_axis_deg": a[:, 3].tolist(), "target_x": a[:, 4].tolist(), "target_y": a[:, 5].tolist(),
-                   "target_angle_deg": a[:, 6].tolist(), "raw_x": a[:, 7].tolist(), "raw_y": a[:, 8].tolist(),
-                   "raw_angle_deg": a[:, 9].tolist(), "position_error_cm": err.tolist(),
-                   "angle_error_deg": list(map(float, ang))},
+        "series": {
+            "t": t.tolist(),
+            "capture_t": stamps,
+            "block_x": a[:, 1].tolist(),
+            "block_y": a[:, 2].tolist(),
+            "block_axis_deg": a[:, 3].tolist(),
+            "target_x": a[:, 4].tolist(),
+            "target_y": a[:, 5].tolist(),
+            "target_angle_deg": a[:, 6].tolist(),
+            "raw_x": a[:, 7].tolist(),
+            "raw_y": a[:, 8].tolist(),
+            "raw_angle_deg": a[:, 9].tolist(),
+            "position_error_cm": err.tolist(),
+            "angle_error_deg": list(map(float, ang)),
+        },
     }
 
 
@@ -119,7 +174,6 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
 
     s = report["series"]
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5.6), gridspec_kw={"width_ratios": [1, 1.3]})
@@ -140,14 +194,18 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
     ax2.plot(s["t"], s["angle_error_deg"], color="tab:orange", lw=1, label="angle error (deg)")
     ax2.set_ylabel(f"angle error (deg, mod {report['angle_symmetry_deg']:g})", color="tab:orange")
     pe, ae, lp = report["position_error_cm"], report["angle_error_deg"], report["loop"]
-    ax1.set_title(f"median {pe.get('median', math.nan):.2f} cm / p95 {pe.get('p95', math.nan):.2f} cm, "
-                  f"angle median {ae.get('median', math.nan):.1f} deg; {lp.get('decisions_per_s', 0):.1f} decisions/s",
-                  fontsize=9)
+    ax1.set_title(
+        f"median {pe.get('median', math.nan):.2f} cm / p95 {pe.get('p95', math.nan):.2f} cm, "
+        f"angle median {ae.get('median', math.nan):.1f} deg; {lp.get('decisions_per_s', 0):.1f} decisions/s",
+        fontsize=9,
+    )
     la = report.get("loadavg_after") or []
-    head = [f"edgeq loop --sim: {report.get('runtime', 'model and backend not recorded')}",
-            f"camera {report.get('hz', '?')} Hz for {report.get('seconds', '?')} s, {report.get('decisions_scored', '?')} "
-            f"decisions scored; {report.get('machine', '')}"
-            + (f"load average {la[0]:.2f} after the run" if la else "")]
+    head = [
+        f"edgeq loop --sim: {report.get('runtime', 'model and backend not recorded')}",
+        f"camera {report.get('hz', '?')} Hz for {report.get('seconds', '?')} s, {report.get('decisions_scored', '?')} "
+        f"decisions scored; {report.get('machine', '')}"
+        + (f"load average {la[0]:.2f} after the run" if la else ""),
+    ]
     fig.suptitle("\n".join(head), fontsize=9)
     return save_figure(fig, path, dpi=110)
 
@@ -156,15 +214,23 @@ def format_tracking(r: Dict[str, Any]) -> str:
     """The tracking lines printed under the loop figures."""
 
     def f(d: Dict[str, float], unit: str) -> str:
-        return (f"median {d.get('median', math.nan):.2f} {unit}, p95 {d.get('p95', math.nan):.2f}, "
-                f"max {d.get('max', math.nan):.2f}") if d else "-"
+        return (
+            (
+                f"median {d.get('median', math.nan):.2f} {unit}, p95 {d.get('p95', math.nan):.2f}, "
+                f"max {d.get('max', math.nan):.2f}"
+            )
+            if d
+            else "-"
+        )
 
-    return "\n".join([
-        f"tracking      {r['decisions_scored']} decisions after the first {r['settle_s']:g} s",
-        f"  position    smoothed {f(r['position_error_cm'], 'cm')} (raw {f(r['raw_position_error_cm'], 'cm')})",
-        f"  pick offset raw target vs block at capture: {f(r['raw_offset_at_capture_cm'], 'cm')}",
-        f"  angle       smoothed {f(r['angle_error_deg'], 'deg')} (raw {f(r['raw_angle_error_deg'], 'deg')}), "
-        f"mod {r['angle_symmetry_deg']:g}",
-        f"  jumps       raw 180-deg flips {r['raw_180_flips']}, smoothed max step "
-        f"{r['smoothed_max_angle_step_deg']:.1f} deg / {r['smoothed_max_position_step_cm']:.2f} cm",
-    ])
+    return "\n".join(
+        [
+            f"tracking      {r['decisions_scored']} decisions after the first {r['settle_s']:g} s",
+            f"  position    smoothed {f(r['position_error_cm'], 'cm')} (raw {f(r['raw_position_error_cm'], 'cm')})",
+            f"  pick offset raw target vs block at capture: {f(r['raw_offset_at_capture_cm'], 'cm')}",
+            f"  angle       smoothed {f(r['angle_error_deg'], 'deg')} (raw {f(r['raw_angle_error_deg'], 'deg')}), "
+            f"mod {r['angle_symmetry_deg']:g}",
+            f"  jumps       raw 180-deg flips {r['raw_180_flips']}, smoothed max step "
+            f"{r['smoothed_max_angle_step_deg']:.1f} deg / {r['smoothed_max_position_step_cm']:.2f} cm",
+        ]
+    )

@@ -143,16 +143,21 @@ class SimEnv:
         """Fresh physics state: table, floor, gripper; no blocks."""
         p, kw = _pb, {"physicsClientId": self._cid}
         p.resetSimulation(**kw)
-        p.setPhysicsEngineParameter(fixedTimeStep=gr.DT, numSolverIterations=SOLVER_ITERATIONS,
-                                    deterministicOverlappingPairs=1, **kw)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=gr.DT, numSolverIterations=SOLVER_ITERATIONS, deterministicOverlappingPairs=1, **kw
+        )
         p.setGravity(0, 0, -9.81, **kw)
         (x0, x1), (y0, y1), _ = self.workspace
         half = ((x1 - x0) / 2 + 0.05, (y1 - y0) / 2 + 0.05, 0.02)
         centre = ((x0 + x1) / 2, (y0 + y1) / 2, -0.02)
         rgba = [c / 255.0 for c in TABLE_RGB] + [1.0]
-        table = p.createMultiBody(0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half, **kw),
-                                  p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, **kw),
-                                  basePosition=centre, **kw)
+        table = p.createMultiBody(
+            0,
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=half, **kw),
+            p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, **kw),
+            basePosition=centre,
+            **kw,
+        )
         p.changeDynamics(table, -1, lateralFriction=BLOCK_FRICTION, **kw)
         floor = p.createCollisionShape(p.GEOM_PLANE, **kw)
         p.createMultiBody(0, floor, basePosition=(0, 0, -0.5), **kw)
@@ -165,8 +170,13 @@ class SimEnv:
         self._build_world()
 
     # -- blocks ------------------------------------------------------------------------------
-    def add_object(self, shape: str, position: Sequence[float], orientation: Sequence[float] = (0, 0, 0),
-                   color: Optional[Sequence[float]] = None) -> SimObject:
+    def add_object(
+        self,
+        shape: str,
+        position: Sequence[float],
+        orientation: Sequence[float] = (0, 0, 0),
+        color: Optional[Sequence[float]] = None,
+    ) -> SimObject:
         """Create a block at ``position`` with XYZ Euler ``orientation``, RGB 0..1 ``color``.
 
         ``shape`` is an edgeq shape (PyBullet's Euler order) or a VPG mesh ``N.obj``, whose
@@ -181,17 +191,25 @@ class SimEnv:
             col = p.createCollisionShape(p.GEOM_CYLINDER, radius=geo.extent[0] / 2, height=geo.length, **kw)
         else:
             col = p.createCollisionShape(p.GEOM_MESH, vertices=geo.collision_vertices(COLLISION_MARGIN), **kw)
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=norms,
-                                  rgbaColor=list(rgb01) + [1.0], **kw)
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=verts, indices=idx, normals=norms, rgbaColor=list(rgb01) + [1.0], **kw
+        )
         if is_mesh_name(shape):
             orn = matrix_to_quat(euler_matrix(*(float(a) for a in orientation)))
         else:
             orn = p.getQuaternionFromEuler([float(a) for a in orientation])
-        body = p.createMultiBody(BLOCK_MASS, col, vis, basePosition=[float(v) for v in position],
-                                 baseOrientation=orn, **kw)
+        body = p.createMultiBody(
+            BLOCK_MASS, col, vis, basePosition=[float(v) for v in position], baseOrientation=orn, **kw
+        )
         if geo.curved:  # rolling friction stops round blocks rolling for ever; costly, so only them
-            p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, rollingFriction=ROLLING_FRICTION,
-                             spinningFriction=ROLLING_FRICTION, **kw)
+            p.changeDynamics(
+                body,
+                -1,
+                lateralFriction=BLOCK_FRICTION,
+                rollingFriction=ROLLING_FRICTION,
+                spinningFriction=ROLLING_FRICTION,
+                **kw,
+            )
         else:
             p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, **kw)
         rgb = tuple(int(round(c * 255)) for c in rgb01)
@@ -233,8 +251,12 @@ class SimEnv:
                 break
         return steps
 
-    def reset(self, num_objects: Optional[int] = None, spawn_scale: Optional[float] = None,
-              seed: Optional[int] = None) -> None:
+    def reset(
+        self,
+        num_objects: Optional[int] = None,
+        spawn_scale: Optional[float] = None,
+        seed: Optional[int] = None,
+    ) -> None:
         """New random scene (VPG add_objects): blocks dropped one by one in the spawn square.
 
         The spawn square is centred on the workspace with half-size ``spawn_scale`` x (workspace
@@ -256,7 +278,9 @@ class SimEnv:
             top = self._top_height()
         self._settle_scene()
 
-    def _new_scene(self, num_objects: Optional[int], spawn_scale: Optional[float], seed: Optional[int]) -> None:
+    def _new_scene(
+        self, num_objects: Optional[int], spawn_scale: Optional[float], seed: Optional[int]
+    ) -> None:
         """Take the scene options given, reseed, and rebuild an empty world."""
         if num_objects is not None:
             self.num_objects = self._check_count(num_objects)
@@ -281,13 +305,19 @@ class SimEnv:
         self._new_scene(num_objects, None, seed)
         (x0, x1), (y0, y1), _ = self.workspace
         half = ((x1 - x0) / 2 - PACKED_MARGIN, (y1 - y0) / 2 - PACKED_MARGIN)
-        for shape, position, orientation in packed_layout(self.num_objects, self.block_names,
-                                                          ((x0 + x1) / 2, (y0 + y1) / 2), half, self._rng):
+        for shape, position, orientation in packed_layout(
+            self.num_objects, self.block_names, ((x0 + x1) / 2, (y0 + y1) / 2), half, self._rng
+        ):
             self.add_object(shape, position, orientation)
         self._settle_scene()
 
-    def load_scenario(self, scenario: Union[PathLike, Scenario], jitter_m: float = 0.0,
-                      jitter_rad: float = 0.0, seed: Optional[int] = None) -> Scenario:
+    def load_scenario(
+        self,
+        scenario: Union[PathLike, Scenario],
+        jitter_m: float = 0.0,
+        jitter_rad: float = 0.0,
+        seed: Optional[int] = None,
+    ) -> Scenario:
         """Replace the scene by a scenario (name, file or parsed), then let it settle.
 
         ``jitter_m`` / ``jitter_rad`` shift each block's x, y and yaw uniformly by up to that
@@ -297,7 +327,7 @@ class SimEnv:
         sc = scenario if isinstance(scenario, Scenario) else parse_scenario(scenario)
         self._new_scene(None, None, seed)
         for o in in_workspace(sc, self.workspace):
-            dx, dy = (self._rng.uniform(-jitter_m, jitter_m, size=2) if jitter_m > 0 else (0.0, 0.0))
+            dx, dy = self._rng.uniform(-jitter_m, jitter_m, size=2) if jitter_m > 0 else (0.0, 0.0)
             dyaw = self._rng.uniform(-jitter_rad, jitter_rad) if jitter_rad > 0 else 0.0
             x, y, z = o.position
             rx, ry, rz = o.orientation
@@ -347,8 +377,15 @@ class SimEnv:
         c = ((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
         view = _pb.computeViewMatrix((c[0] + 0.45, c[1], 0.55), c, (0, 0, 1), physicsClientId=self._cid)
         proj = _pb.computeProjectionMatrixFOV(55, width / height, 0.05, 3.0, physicsClientId=self._cid)
-        img = _pb.getCameraImage(width, height, view, proj, renderer=_pb.ER_TINY_RENDERER,
-                                 lightDirection=(0.3, 0.5, 1.0), physicsClientId=self._cid)
+        img = _pb.getCameraImage(
+            width,
+            height,
+            view,
+            proj,
+            renderer=_pb.ER_TINY_RENDERER,
+            lightDirection=(0.3, 0.5, 1.0),
+            physicsClientId=self._cid,
+        )
         rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))
         return np.ascontiguousarray(rgba[:, :, :3])
 
@@ -365,7 +402,10 @@ class SimEnv:
         x, y = float(position[0]), float(position[1])
         _, before = self.heightmap()
         r, c = position_to_pixel(x, y, self.workspace, self.resolution)
-        z = max(push_height(before, r, c, self.resolution, gr.FINGER_WIDTH / 2), float(position[2]), 0.0) + PUSH_CLEARANCE
+        z = (
+            max(push_height(before, r, c, self.resolution, gr.FINGER_WIDTH / 2), float(position[2]), 0.0)
+            + PUSH_CLEARANCE
+        )
         (x0, x1), (y0, y1), _ = self.workspace
         ex = min(max(x + PUSH_LENGTH * math.cos(angle_rad), x0), x1)
         ey = min(max(y + PUSH_LENGTH * math.sin(angle_rad), y0), y1)

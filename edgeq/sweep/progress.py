@@ -31,20 +31,39 @@ def _dur(s: Optional[float]) -> str:
 class TrialProgress(Callback):  # type: ignore[misc]
     """Tune callback printing a line per trial; ``with progress:`` around ``Tuner.fit``."""
 
-    def __init__(self, study: Any, echo: Callable[[str], None], enabled: bool = True, tty: Optional[bool] = None,
-                 skip: Optional[Set[str]] = None, interval: float = 15.0) -> None:
+    def __init__(
+        self,
+        study: Any,
+        echo: Callable[[str], None],
+        enabled: bool = True,
+        tty: Optional[bool] = None,
+        skip: Optional[Set[str]] = None,
+        interval: float = 15.0,
+    ) -> None:
         self.names = [t.name for t in study.trials]
         self.echo, self.enabled, self.interval = echo, enabled, interval
         self.tty = sys.stdout.isatty() if tty is None else tty
-        self.lines: Dict[str, str] = {n: "done earlier (kept)" if n in (skip or ()) else "pending" for n in self.names}
+        self.lines: Dict[str, str] = {
+            n: "done earlier (kept)" if n in (skip or ()) else "pending" for n in self.names
+        }
         self._stage: Dict[str, str] = {}
         self._last: Dict[str, float] = {}
         self._live: Any = None
         self._failures: Dict[str, int] = {}
 
     def __getstate__(self) -> Dict[str, Any]:  # Tune pickles its RunConfig; the printer stays here
-        return {"names": self.names, "echo": print, "enabled": False, "interval": self.interval, "tty": False,
-                "lines": {}, "_stage": {}, "_last": {}, "_live": None, "_failures": {}}
+        return {
+            "names": self.names,
+            "echo": print,
+            "enabled": False,
+            "interval": self.interval,
+            "tty": False,
+            "lines": {},
+            "_stage": {},
+            "_last": {},
+            "_live": None,
+            "_failures": {},
+        }
 
     # -- display ---------------------------------------------------------------------------
     def __enter__(self) -> TrialProgress:
@@ -89,14 +108,18 @@ class TrialProgress(Callback):  # type: ignore[misc]
     def on_trial_start(self, iteration: int, trials: Any, trial: Any, **info: Any) -> None:
         self._show(self._name(trial), "started", True)
 
-    def on_trial_result(self, iteration: int, trials: Any, trial: Any, result: Dict[str, Any], **info: Any) -> None:
+    def on_trial_result(
+        self, iteration: int, trials: Any, trial: Any, result: Dict[str, Any], **info: Any
+    ) -> None:
         name, stage = self._name(trial), str(result.get("stage", ""))
         changed = self._stage.get(name) != stage
         self._stage[name] = stage
         if stage == "train":
-            text = (f"train it {result.get('iteration')}/{result.get('iterations')} grasp {_pct(result.get('grasp_success'))} "
-                    f"push {_pct(result.get('push_success'))} {result.get('s_per_iteration', 0):.2f} s/it "
-                    f"ETA {_dur(result.get('eta_s'))}")
+            text = (
+                f"train it {result.get('iteration')}/{result.get('iterations')} grasp {_pct(result.get('grasp_success'))} "
+                f"push {_pct(result.get('push_success'))} {result.get('s_per_iteration', 0):.2f} s/it "
+                f"ETA {_dur(result.get('eta_s'))}"
+            )
         elif stage == "done":
             text = "stages done"
         else:
@@ -109,7 +132,9 @@ class TrialProgress(Callback):  # type: ignore[misc]
     def on_trial_recover(self, iteration: int, trials: Any, trial: Any, **info: Any) -> None:
         name = self._name(trial)
         self._failures[name] = self._failures.get(name, 0) + 1
-        self._show(name, f"worker failed (failure {self._failures[name]}); retrying from its last checkpoint", True)
+        self._show(
+            name, f"worker failed (failure {self._failures[name]}); retrying from its last checkpoint", True
+        )
 
     def on_trial_error(self, iteration: int, trials: Any, trial: Any, **info: Any) -> None:
         self._show(self._name(trial), "failed (no retries left); see its error in the study summary", True)

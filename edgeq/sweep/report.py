@@ -38,23 +38,54 @@ MAX_TRIAL_BYTES = 4 << 20
 MAX_LOG_BYTES = 256 << 20  # a training run's transitions log read for the curves
 _FIN = number(-1e12, 1e12)
 _NAME = text(200, nonempty=True)
-TRIAL_SPEC = obj({"name": _NAME, "group": text(4000),
-                  "train": obj({"arch": _NAME, "seed": integer(0, 2**32 - 1)}, optional=("seed",))})
+TRIAL_SPEC = obj(
+    {
+        "name": _NAME,
+        "group": text(4000),
+        "train": obj({"arch": _NAME, "seed": integer(0, 2**32 - 1)}, optional=("seed",)),
+    }
+)
 STUDY_RECORD = obj({"name": text(200), "trials": array(TRIAL_SPEC, max_len=1 << 20, min_len=1)})
-_EVAL = obj({"sets": mapping(obj({"overall": obj({m: obj({"mean": nullable(_FIN)}) for m in METRICS})}), 100)})
-TRIAL_RECORD = obj({
-    "status": text(64), "attempts": array(json_value(10_000), 100_000),
-    "train": json_value(10_000),
-    "stages": obj({
-        "train": nullable(obj({"grasp_success": nullable(_FIN), "iterations": nullable(integer(0, 10**12))},
-                              optional=("grasp_success", "iterations"))),
-        "evaluate-fp32": nullable(_EVAL), "evaluate-int8": nullable(_EVAL),
-        "calibrate": nullable(obj({"fidelity": nullable(obj({"top1": nullable(_FIN), "regret_p99": nullable(_FIN)},
-                                                            optional=("top1", "regret_p99")))},
-                                  optional=("fidelity",))),
-        "bench": nullable(obj({"rows": array(obj({"entry": text(1000), "median_ms": nullable(_FIN)}), 10_000)})),
-    }, optional=("train", "evaluate-fp32", "evaluate-int8", "calibrate", "bench")),
-}, optional=("status", "attempts", "train", "stages"))
+_EVAL = obj(
+    {"sets": mapping(obj({"overall": obj({m: obj({"mean": nullable(_FIN)}) for m in METRICS})}), 100)}
+)
+TRIAL_RECORD = obj(
+    {
+        "status": text(64),
+        "attempts": array(json_value(10_000), 100_000),
+        "train": json_value(10_000),
+        "stages": obj(
+            {
+                "train": nullable(
+                    obj(
+                        {"grasp_success": nullable(_FIN), "iterations": nullable(integer(0, 10**12))},
+                        optional=("grasp_success", "iterations"),
+                    )
+                ),
+                "evaluate-fp32": nullable(_EVAL),
+                "evaluate-int8": nullable(_EVAL),
+                "calibrate": nullable(
+                    obj(
+                        {
+                            "fidelity": nullable(
+                                obj(
+                                    {"top1": nullable(_FIN), "regret_p99": nullable(_FIN)},
+                                    optional=("top1", "regret_p99"),
+                                )
+                            )
+                        },
+                        optional=("fidelity",),
+                    )
+                ),
+                "bench": nullable(
+                    obj({"rows": array(obj({"entry": text(1000), "median_ms": nullable(_FIN)}), 10_000)})
+                ),
+            },
+            optional=("train", "evaluate-fp32", "evaluate-int8", "calibrate", "bench"),
+        ),
+    },
+    optional=("status", "attempts", "train", "stages"),
+)
 
 
 def mean_se(values: List[Optional[float]]) -> Dict[str, Any]:
@@ -79,7 +110,9 @@ def load_study_dir(study_dir: PathLike) -> Dict[str, Any]:
     study_dir = Path(study_dir)
     path = study_dir / STUDY_FILE
     if not path.exists():
-        raise EdgeqError(f"'{study_dir}' is not a study folder (no {STUDY_FILE}); give the folder `edgeq sweep` wrote")
+        raise EdgeqError(
+            f"'{study_dir}' is not a study folder (no {STUDY_FILE}); give the folder `edgeq sweep` wrote"
+        )
     study = read_record(path, STUDY_RECORD, f"'{path}'", MAX_STUDY_BYTES)
     seen = set()
     for i, t in enumerate(study["trials"]):
@@ -105,8 +138,11 @@ def report_inputs(study_dir: PathLike) -> List[Tuple[str, Path]]:
     for the output guard: the study's record, its copy of the study file, its summary, and per
     trial its record and the training logs its curves are read from."""
     study_dir = Path(study_dir)
-    out = [("the study's record", study_dir / STUDY_FILE), ("the study's copy of its file", study_dir / "study.yaml"),
-           ("the study's summary", study_dir / "summary.json")]
+    out = [
+        ("the study's record", study_dir / STUDY_FILE),
+        ("the study's copy of its file", study_dir / "study.yaml"),
+        ("the study's summary", study_dir / "summary.json"),
+    ]
     try:
         trials = load_study_dir(study_dir)["trials"]
     except EdgeqError:
@@ -114,8 +150,10 @@ def report_inputs(study_dir: PathLike) -> List[Tuple[str, Path]]:
     for t in trials:
         run = trial_dir(study_dir, t["name"])
         out.append((f"trial {t['name']}'s record", run / "sweep" / TRIAL_FILE))
-        out += [(f"trial {t['name']}'s training log", run / "transitions" / f"{log}.log.txt")
-                for log in ("executed-action", "reward-value")]
+        out += [
+            (f"trial {t['name']}'s training log", run / "transitions" / f"{log}.log.txt")
+            for log in ("executed-action", "reward-value")
+        ]
     return out
 
 
@@ -130,10 +168,16 @@ def trial_row(study_dir: Path, spec: Dict[str, Any], notes: Optional[List[str]] 
             notes.append(f"left out {first_line(e, limit=300)}")
         rec, bad = {}, True
     stages = rec.get("stages") or {}
-    row: Dict[str, Any] = {"name": spec["name"], "group": spec["group"], "seed": spec["train"].get("seed", 0),
-                           "arch": spec["train"]["arch"],
-                           "status": "unreadable record" if bad else rec.get("status", "not started"),
-                           "attempts": len(rec.get("attempts", [])), "train": stages.get("train"), "sets": {}}
+    row: Dict[str, Any] = {
+        "name": spec["name"],
+        "group": spec["group"],
+        "seed": spec["train"].get("seed", 0),
+        "arch": spec["train"]["arch"],
+        "status": "unreadable record" if bad else rec.get("status", "not started"),
+        "attempts": len(rec.get("attempts", [])),
+        "train": stages.get("train"),
+        "sets": {},
+    }
     for precision in ("fp32", "int8"):
         ev = stages.get(f"evaluate-{precision}")
         for label, s in (ev or {}).get("sets", {}).items():
@@ -156,9 +200,13 @@ def build_report(study_dir: PathLike) -> Dict[str, Any]:
     configs = []
     for group, members in groups.items():
         done = [m for m in members if m["status"] == "done"]
-        c: Dict[str, Any] = {"group": group, "trials": [m["name"] for m in members], "seeds": [m["seed"] for m in done],
-                             "train_grasp_success": mean_se([(m["train"] or {}).get("grasp_success") for m in done]),
-                             "sets": {}}
+        c: Dict[str, Any] = {
+            "group": group,
+            "trials": [m["name"] for m in members],
+            "seeds": [m["seed"] for m in done],
+            "train_grasp_success": mean_se([(m["train"] or {}).get("grasp_success") for m in done]),
+            "sets": {},
+        }
         labels = sorted({lab for m in done for lab in m["sets"]}, key=lambda s: (s != "edgeq", s))
         for label in labels:
             for precision in ("fp32", "int8"):
@@ -166,23 +214,35 @@ def build_report(study_dir: PathLike) -> Dict[str, Any]:
                 if not any(vals):
                     continue
                 c["sets"].setdefault(label, {})[precision] = {
-                    metric: mean_se([(v or {}).get(metric) for v in vals]) for metric in METRICS}
+                    metric: mean_se([(v or {}).get(metric) for v in vals]) for metric in METRICS
+                }
         c["fidelity_top1"] = mean_se([(m["fidelity"] or {}).get("top1") for m in done])
         c["fidelity_regret_p99"] = mean_se([(m["fidelity"] or {}).get("regret_p99") for m in done])
         configs.append(c)
-    return {"format": "edgeq-sweep-report", "version": 1, "study": study["name"], "folder": str(study_dir),
-            "metrics_unit": "percent; mean ± standard error over seeds",
-            "configs": configs, "trials": rows, "notes": notes}
+    return {
+        "format": "edgeq-sweep-report",
+        "version": 1,
+        "study": study["name"],
+        "folder": str(study_dir),
+        "metrics_unit": "percent; mean ± standard error over seeds",
+        "configs": configs,
+        "trials": rows,
+        "notes": notes,
+    }
 
 
 def format_table(report: Dict[str, Any]) -> str:
     """Markdown: Table 2 per configuration (mean ± s.e. over seeds), then one row per trial."""
-    lines = [f"# Study {report['study']}", "",
-             "Completion, grasp success and action efficiency (percent) on each scenario set, mean ± standard "
-             "error over seeds; INT8 rows carry the decision fidelity (top-1 agreement with fp32 on held-out "
-             "policy states).", "",
-             "| configuration | seeds | scenarios | model | completion % | grasp success % | efficiency % | top-1 vs fp32 % |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Study {report['study']}",
+        "",
+        "Completion, grasp success and action efficiency (percent) on each scenario set, mean ± standard "
+        "error over seeds; INT8 rows carry the decision fidelity (top-1 agreement with fp32 on held-out "
+        "policy states).",
+        "",
+        "| configuration | seeds | scenarios | model | completion % | grasp success % | efficiency % | top-1 vs fp32 % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for c in report["configs"]:
         if not c["sets"]:
             lines.append(f"| {c['group']} | {len(c['seeds'])} | - | - | - | - | - | - |")
@@ -190,11 +250,18 @@ def format_table(report: Dict[str, Any]) -> str:
             for precision, m in by.items():
                 fid = _ms_text(c["fidelity_top1"], 100) if precision == "int8" else ""
                 n = m["completion"]["n"]
-                lines.append(f"| {c['group']} | {n} | {label} | {precision} | "
-                             + " | ".join(_ms_text(m[k], of=n) for k in METRICS) + f" | {fid} |")
-    lines += ["", "Per trial:", "",
-              "| trial | status | attempts | iterations | train grasp % | scenarios | fp32 C / G / E | INT8 C / G / E | top-1 % |",
-              "|---|---|---|---|---|---|---|---|---|"]
+                lines.append(
+                    f"| {c['group']} | {n} | {label} | {precision} | "
+                    + " | ".join(_ms_text(m[k], of=n) for k in METRICS)
+                    + f" | {fid} |"
+                )
+    lines += [
+        "",
+        "Per trial:",
+        "",
+        "| trial | status | attempts | iterations | train grasp % | scenarios | fp32 C / G / E | INT8 C / G / E | top-1 % |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
 
     def cge(d: Optional[Dict[str, Any]]) -> str:
         return "-" if not d else " / ".join("-" if d[k] is None else f"{d[k]:.1f}" for k in METRICS)
@@ -206,13 +273,17 @@ def format_table(report: Dict[str, Any]) -> str:
         labels = list(r["sets"]) or ["-"]
         for label in labels:
             s = r["sets"].get(label, {})
-            lines.append(f"| {r['name']} | {r['status']} | {r['attempts']} | {tr.get('iterations', '-')} | "
-                         f"{'-' if g is None else f'{100 * g:.1f}'} | {label} | {cge(s.get('fp32'))} | {cge(s.get('int8'))} | "
-                         f"{'-' if top1 is None else f'{100 * top1:.1f}'} |")
+            lines.append(
+                f"| {r['name']} | {r['status']} | {r['attempts']} | {tr.get('iterations', '-')} | "
+                f"{'-' if g is None else f'{100 * g:.1f}'} | {label} | {cge(s.get('fp32'))} | {cge(s.get('int8'))} | "
+                f"{'-' if top1 is None else f'{100 * top1:.1f}'} |"
+            )
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(study_dir: PathLike, report: Dict[str, Any], output: PathLike, window: int = 200) -> Optional[Path]:
+def plot_curves(
+    study_dir: PathLike, report: Dict[str, Any], output: PathLike, window: int = 200
+) -> Optional[Path]:
     """Running grasp and push success of every trial (the paper's Figure 7), one colour per configuration."""
     from ..errors import MissingDependency
     from ..train.logger import success_rates
@@ -240,21 +311,31 @@ def plot_curves(study_dir: PathLike, report: Dict[str, Any], output: PathLike, w
                     size = os.fstat(fd).st_size
                     os.close(fd)
                     if size > MAX_LOG_BYTES:
-                        raise EdgeqError(f"'{run / 'transitions' / log}.log.txt' is {size:,} bytes; "
-                                         f"accepted: at most {MAX_LOG_BYTES:,}")
+                        raise EdgeqError(
+                            f"'{run / 'transitions' / log}.log.txt' is {size:,} bytes; "
+                            f"accepted: at most {MAX_LOG_BYTES:,}"
+                        )
                 cfg = read_trial_record(study_dir, name).get("train") or {}
                 sw = cfg.get("success_window", window) if isinstance(cfg, dict) else window
                 sw = sw if isinstance(sw, int) and not isinstance(sw, bool) and 1 <= sw <= 10**6 else window
                 rates = success_rates(run, min(window, sw))
             except (EdgeqError, ValueError) as e:  # a garbage log: its curve is left out
-                report.setdefault("notes", []).append(f"no curve for trial {name}: {first_line(e, limit=200)}")
+                report.setdefault("notes", []).append(
+                    f"no curve for trial {name}: {first_line(e, limit=200)}"
+                )
                 continue
             if rates["iteration"].size == 0:
                 continue
             seed = next((t["seed"] for t in report["trials"] if t["name"] == name), si)
             for ax, key in zip(axes, ("grasp", "push")):
-                ax.plot(rates["iteration"], 100 * rates[key], color=colours(gi % 10), linestyle=styles[si % len(styles)],
-                        linewidth=1.3, label=f"{c['group']} (seed {seed})")
+                ax.plot(
+                    rates["iteration"],
+                    100 * rates[key],
+                    color=colours(gi % 10),
+                    linestyle=styles[si % len(styles)],
+                    linewidth=1.3,
+                    label=f"{c['group']} (seed {seed})",
+                )
             drawn += 1
     if not drawn:
         plt.close(fig)
@@ -273,8 +354,12 @@ def plot_curves(study_dir: PathLike, report: Dict[str, Any], output: PathLike, w
     return save_figure(fig, output)
 
 
-def write_report(study_dir: PathLike, output: Optional[PathLike] = None, json_path: Optional[PathLike] = None,
-                 plot: Optional[PathLike] = None) -> Dict[str, Any]:
+def write_report(
+    study_dir: PathLike,
+    output: Optional[PathLike] = None,
+    json_path: Optional[PathLike] = None,
+    plot: Optional[PathLike] = None,
+) -> Dict[str, Any]:
     """Write the table (``report.md``), its JSON (``report.json``) and the curves (``report.png``)
     into the study folder unless other paths are given; returns the paths and the report."""
     study_dir = Path(study_dir)

@@ -57,8 +57,17 @@ STAGES = ("train", "evaluate", "calibrate", "bench")
 #: classes, as a recipe's (:func:`edgeq.recipe.stage_schema`); beside them, the study's own keys.
 STAGE_KEYS: Dict[str, Tuple[str, ...]] = {
     "evaluate": ("scenarios", "runs", "max-actions", "max-failures", "seed", "backend"),
-    "calibrate": ("images", "heldout", "data", "method", "per-channel", "quantize-head", "activations", "target",
-                  "seed"),
+    "calibrate": (
+        "images",
+        "heldout",
+        "data",
+        "method",
+        "per-channel",
+        "quantize-head",
+        "activations",
+        "target",
+        "seed",
+    ),
     "bench": ("backend", "steps", "warmup", "steps-slow", "seed"),
 }
 OWN_KEYS: Dict[str, Dict[str, str]] = {
@@ -75,8 +84,14 @@ def stage_schema(stage: str) -> Dict[str, str]:
     return {**{k: kinds[k] for k in STAGE_KEYS.get(stage, ())}, **OWN_KEYS.get(stage, {})}
 
 
-TOP_LEVEL = {"name": "str", "output": "path", "grid": "grid", "trials": "trials", "train": "train",
-             **{s: "stage" for s in ("evaluate", "calibrate", "bench", "resources")}}
+TOP_LEVEL = {
+    "name": "str",
+    "output": "path",
+    "grid": "grid",
+    "trials": "trials",
+    "train": "train",
+    **{s: "stage" for s in ("evaluate", "calibrate", "bench", "resources")},
+}
 EVAL_BACKENDS = ("ort-fp32", "torch", "openvino")
 MAX_TRIALS = 10_000  # module docstring: why
 MAX_CPUS = 4096  # CPUs per trial (as --cpus)
@@ -97,7 +112,9 @@ class TrialSpec:
     @property
     def group(self) -> str:
         """The configuration without its seed (trials of one group are averaged over seeds)."""
-        return ", ".join(f"{k}={v}" for k, v in sorted(self.varies.items()) if k != "seed") or self.train["arch"]
+        return (
+            ", ".join(f"{k}={v}" for k, v in sorted(self.varies.items()) if k != "seed") or self.train["arch"]
+        )
 
 
 @dataclass
@@ -112,10 +129,21 @@ class Study:
     resources: Dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> Dict[str, Any]:
-        stages = {k: {o: (str(v) if isinstance(v, Path) else v) for o, v in opts.items()} for k, opts in self.stages.items()}
-        return {"format": "edgeq-study", "version": 1, "name": self.name, "source": str(self.path),
-                "stages": stages, "resources": self.resources,
-                "trials": [{"name": t.name, "train": t.train, "varies": t.varies, "group": t.group} for t in self.trials]}
+        stages = {
+            k: {o: (str(v) if isinstance(v, Path) else v) for o, v in opts.items()}
+            for k, opts in self.stages.items()
+        }
+        return {
+            "format": "edgeq-study",
+            "version": 1,
+            "name": self.name,
+            "source": str(self.path),
+            "stages": stages,
+            "resources": self.resources,
+            "trials": [
+                {"name": t.name, "train": t.train, "varies": t.varies, "group": t.group} for t in self.trials
+            ],
+        }
 
     def digest(self) -> str:
         """What a resumed study must not change: the trials and the stages' options."""
@@ -139,16 +167,24 @@ def _train_value(path: Path, key: str, name: str, value: Any, types: Dict[str, t
         raise EdgeqError(f"{path}: unknown TrainConfig field '{key}'{hint} valid: {', '.join(sorted(types))}")
     kind = types[name]
     lo, hi = (0, MAX_SEED) if name == "seed" else (-MAX_INT, MAX_INT)
-    ok = {bool: isinstance(value, bool),
-          int: isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi,
-          float: isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) <= 1e300
-          and math.isfinite(value),
-          str: isinstance(value, str) and value.strip() != "" and len(value) <= 1000 and "\x00" not in value}.get(kind)
+    ok = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi,
+        float: isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and abs(value) <= 1e300
+        and math.isfinite(value),
+        str: isinstance(value, str) and value.strip() != "" and len(value) <= 1000 and "\x00" not in value,
+    }.get(kind)
     if ok is None:  # a field of another type (a list, None): the TrainConfig checks it
         return value
     if not ok:
-        want = {bool: "true or false", int: f"an integer {lo:,} .. {hi:,}", float: "a finite number",
-                str: "a non-empty string of at most 1,000 characters without NUL bytes"}[kind]
+        want = {
+            bool: "true or false",
+            int: f"an integer {lo:,} .. {hi:,}",
+            float: "a finite number",
+            str: "a non-empty string of at most 1,000 characters without NUL bytes",
+        }[kind]
         raise EdgeqError(f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {want}")
     return float(value) if kind is float else value
 
@@ -188,7 +224,9 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     for k, v in _mapping(path, "train", raw.get("train"), "a mapping of TrainConfig fields").items():
         shared[str(k)] = _train_value(path, f"train.{k}", str(k), v, types)
     grid: Dict[str, List[Any]] = {}
-    for k, v in _mapping(path, "grid", raw.get("grid"), "a mapping of TrainConfig field -> list of values").items():
+    for k, v in _mapping(
+        path, "grid", raw.get("grid"), "a mapping of TrainConfig field -> list of values"
+    ).items():
         values = v if isinstance(v, list) else [v]
         if not values:
             raise EdgeqError(f"{path}: 'grid.{k}' is an empty list; give one or more values")
@@ -196,22 +234,30 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     listed: List[Dict[str, Any]] = [{}]
     if "trials" in raw:
         if not isinstance(raw["trials"], list) or not raw["trials"]:
-            raise EdgeqError(f"{path}: 'trials' is {raw['trials']!r}; expected a list of mappings of TrainConfig fields")
+            raise EdgeqError(
+                f"{path}: 'trials' is {raw['trials']!r}; expected a list of mappings of TrainConfig fields"
+            )
         listed = []
         for i, item in enumerate(raw["trials"]):
             item = _mapping(path, f"trials[{i}]", item, "a mapping of TrainConfig fields")
-            listed.append({str(k): _train_value(path, f"trials[{i}].{k}", str(k), v, types) for k, v in item.items()})
+            listed.append(
+                {str(k): _train_value(path, f"trials[{i}].{k}", str(k), v, types) for k, v in item.items()}
+            )
     both = sorted({k for item in listed for k in item} & set(grid))
     if both:
-        raise EdgeqError(f"{path}: {', '.join(both)} given in both 'grid' and 'trials'; give each field in one of them")
+        raise EdgeqError(
+            f"{path}: {', '.join(both)} given in both 'grid' and 'trials'; give each field in one of them"
+        )
 
     count = len(listed)
     for values in grid.values():  # counted before anything is expanded
         count *= len(values)
         if count > MAX_TRIALS:
             sizes = " x ".join(str(len(v)) for v in grid.values())
-            raise EdgeqError(f"{path}: the grid ({sizes}) and {len(listed)} listed trial(s) give more than "
-                             f"{MAX_TRIALS:,} trials; accepted: at most {MAX_TRIALS:,} trials per study")
+            raise EdgeqError(
+                f"{path}: the grid ({sizes}) and {len(listed)} listed trial(s) give more than "
+                f"{MAX_TRIALS:,} trials; accepted: at most {MAX_TRIALS:,} trials per study"
+            )
     combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] if grid else [{}]
     varying_keys = sorted(set(grid) | {k for item in listed for k in item})
     specs: List[TrialSpec] = []
@@ -225,7 +271,9 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
     twins = sorted(n for n, c in seen.items() if c > 1)  # one pass: linear in the trials
     if twins:
         more = f" and {len(twins) - 5} more" if len(twins) > 5 else ""
-        raise EdgeqError(f"{path}: the grid and trials give the same trial twice ({', '.join(twins[:5])}{more})")
+        raise EdgeqError(
+            f"{path}: the grid and trials give the same trial twice ({', '.join(twins[:5])}{more})"
+        )
 
     stages: Dict[str, Dict[str, Any]] = {"train": {}}
     for stage in ("evaluate", "calibrate", "bench", "resources"):
@@ -239,12 +287,19 @@ def load_study(path: PathLike, output: Optional[PathLike] = None) -> Study:
         for k, v in stages[stage].items():  # checked here, not first inside a trial after Ray started
             lo, hi = (0, MAX_SEED) if k == "seed" else (0, MAX_INT)
             if kinds[k] == "int" and not lo <= v <= hi:
-                raise EdgeqError(f"{path}: '{stage}.{k}' is {quote(v)}; expected a whole number {lo:,} .. {hi:,}")
+                raise EdgeqError(
+                    f"{path}: '{stage}.{k}' is {quote(v)}; expected a whole number {lo:,} .. {hi:,}"
+                )
     resources = {"cpus-per-trial": 1, "max-failures": 2, **stages.pop("resources", {})}
-    for k, lo, hi in (("cpus-per-trial", 1, MAX_CPUS), ("max-failures", 0, MAX_FAILURES),
-                      ("max-concurrent", 1, MAX_TRIALS)):
+    for k, lo, hi in (
+        ("cpus-per-trial", 1, MAX_CPUS),
+        ("max-failures", 0, MAX_FAILURES),
+        ("max-concurrent", 1, MAX_TRIALS),
+    ):
         if k in resources and not lo <= resources[k] <= hi:
-            raise EdgeqError(f"{path}: 'resources.{k}' is {quote(resources[k])}; expected a whole number {lo} .. {hi:,}")
+            raise EdgeqError(
+                f"{path}: 'resources.{k}' is {quote(resources[k])}; expected a whole number {lo} .. {hi:,}"
+            )
     _check_stages(path, stages)
     for spec in specs:  # one torch thread per CPU of the trial unless the study says otherwise
         spec.train.setdefault("threads", resources["cpus-per-trial"])
@@ -275,12 +330,24 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
     ev = stages.get("evaluate")
     if ev is not None:
         ev.setdefault("scenarios", ["edgeq"])
-        bad = [s for s in ev["scenarios"] if s not in SCENARIO_SETS and not Path(s).exists() and not (path.parent / s).exists()]
+        bad = [
+            s
+            for s in ev["scenarios"]
+            if s not in SCENARIO_SETS and not Path(s).exists() and not (path.parent / s).exists()
+        ]
         if bad:
-            raise EdgeqError(f"{path}: 'evaluate.scenarios' names {bad[0]!r}, which is neither a scenario set "
-                             f"({', '.join(SCENARIO_SETS)}) nor an existing scenario folder (paths are relative to the study)")
-        ev["scenarios"] = [s if s in SCENARIO_SETS else os.path.normpath(path.parent / s) if (path.parent / s).exists() else s
-                           for s in ev["scenarios"]]
+            raise EdgeqError(
+                f"{path}: 'evaluate.scenarios' names {bad[0]!r}, which is neither a scenario set "
+                f"({', '.join(SCENARIO_SETS)}) nor an existing scenario folder (paths are relative to the study)"
+            )
+        ev["scenarios"] = [
+            s
+            if s in SCENARIO_SETS
+            else os.path.normpath(path.parent / s)
+            if (path.parent / s).exists()
+            else s
+            for s in ev["scenarios"]
+        ]
         if len(set(ev["scenarios"])) != len(ev["scenarios"]):
             raise EdgeqError(f"{path}: 'evaluate.scenarios' names a set twice: {ev['scenarios']}")
         for key, valid in (("backend", EVAL_BACKENDS), ("int8-backend", INT8_BACKENDS)):
@@ -289,13 +356,17 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
     cal = stages.get("calibrate")
     if cal is not None:
         if "data" in cal and not cal["data"].exists():
-            raise EdgeqError(f"{path}: 'calibrate.data' names '{cal['data']}', which does not exist (paths are relative to the study)")
+            raise EdgeqError(
+                f"{path}: 'calibrate.data' names '{cal['data']}', which does not exist (paths are relative to the study)"
+            )
         from ..quant.ptq import CalibrationOptions
 
         CalibrationOptions(**calibration_kwargs(cal)).check()
     b = stages.get("bench")
     if b is not None and "backend" not in b:
-        raise EdgeqError(f"{path}: 'bench.backend' is missing; expected backend names, e.g. [ort-fp32, ort-int8]")
+        raise EdgeqError(
+            f"{path}: 'bench.backend' is missing; expected backend names, e.g. [ort-fp32, ort-int8]"
+        )
 
 
 def calibration_kwargs(opts: Dict[str, Any]) -> Dict[str, Any]:

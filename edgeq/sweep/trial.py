@@ -67,10 +67,17 @@ class _Record:
 
     def __init__(self, folder: Path, spec: Dict[str, Any]) -> None:
         self.path = folder / "sweep" / TRIAL_FILE
-        self.data = read_trial(folder) or {"format": "edgeq-sweep-trial", "version": 1, "name": spec["name"],
-                                           "group": spec.get("group"), "train": spec["train"],
-                                           "varies": spec.get("varies", {}), "status": "running",
-                                           "attempts": [], "stages": {}}
+        self.data = read_trial(folder) or {
+            "format": "edgeq-sweep-trial",
+            "version": 1,
+            "name": spec["name"],
+            "group": spec.get("group"),
+            "train": spec["train"],
+            "varies": spec.get("varies", {}),
+            "status": "running",
+            "attempts": [],
+            "stages": {},
+        }
 
     def done(self, stage: str) -> bool:
         return stage in self.data["stages"]
@@ -102,8 +109,13 @@ def _clear_run(run_dir: Path) -> None:
             p.unlink()
 
 
-def run_trial(spec: Dict[str, Any], stages: Dict[str, Dict[str, Any]], study_dir: Path,
-              report: Optional[Report] = None, attempt: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+def run_trial(
+    spec: Dict[str, Any],
+    stages: Dict[str, Dict[str, Any]],
+    study_dir: Path,
+    report: Optional[Report] = None,
+    attempt: Optional[Dict[str, Any]] = None,
+) -> Dict[str, Any]:
     """Run (or finish) trial ``spec`` of the study in ``study_dir``; returns its record.
     ``attempt``: what the engine knows about this start (e.g. the Tune checkpoint it restored)."""
     from ..train import TrainConfig
@@ -115,8 +127,15 @@ def run_trial(spec: Dict[str, Any], stages: Dict[str, Dict[str, Any]], study_dir
     if record.data.get("status") == "done":  # finished before the driver died, unknown to Tune's saved state
         report({"stage": "done", "done": True}, None)
         return record.data
-    record.data["attempts"].append({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
-                                    "resumed_from": _resume_iteration(folder), **(attempt or {})})
+    record.data["attempts"].append(
+        {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": time.time(),
+            "resumed_from": _resume_iteration(folder),
+            **(attempt or {}),
+        }
+    )
     record.data["status"] = "running"
     record.save()
     out = folder / "sweep"
@@ -131,8 +150,14 @@ def run_trial(spec: Dict[str, Any], stages: Dict[str, Dict[str, Any]], study_dir
 
         t = time.perf_counter()
         r = export_onnx(latest, fp32)
-        record.stage("export", {"path": str(fp32.relative_to(folder)), "seconds": time.perf_counter() - t,
-                                "parity_max_abs": getattr(r.parity, "max_abs", None)})
+        record.stage(
+            "export",
+            {
+                "path": str(fp32.relative_to(folder)),
+                "seconds": time.perf_counter() - t,
+                "parity_max_abs": getattr(r.parity, "max_abs", None),
+            },
+        )
     ev = stages.get("evaluate")
     if ev is not None and not record.done("evaluate-fp32"):
         backend = ev.get("backend", "ort-fp32")
@@ -143,7 +168,9 @@ def run_trial(spec: Dict[str, Any], stages: Dict[str, Dict[str, Any]], study_dir
     if cal is not None and not record.done("calibrate"):
         record.stage("calibrate", _calibrate(fp32, int8, cal, out, report))
     if cal is not None and ev is not None and not record.done("evaluate-int8"):
-        record.stage("evaluate-int8", _evaluate(int8, ev.get("int8-backend", "ort-int8"), ev, out, "int8", report))
+        record.stage(
+            "evaluate-int8", _evaluate(int8, ev.get("int8-backend", "ort-int8"), ev, out, "int8", report)
+        )
     b = stages.get("bench")
     if b is not None and not record.done("bench"):
         record.stage("bench", _bench(fp32, int8 if cal is not None else None, b, out, report))
@@ -173,16 +200,31 @@ def _train(config: Any, folder: Path, record: _Record, report: Report) -> None:
             if not at_checkpoint and done % every:
                 return
             rate = (time.perf_counter() - t0) / max(done - first, 1)
-            report({"stage": "train", "iteration": done, "iterations": config.iterations,
-                    "grasp_success": _nan_none(grasp), "push_success": _nan_none(push),
-                    "s_per_iteration": rate, "eta_s": rate * (config.iterations - done)},
-                   done if at_checkpoint else None)
+            report(
+                {
+                    "stage": "train",
+                    "iteration": done,
+                    "iterations": config.iterations,
+                    "grasp_success": _nan_none(grasp),
+                    "push_success": _nan_none(push),
+                    "s_per_iteration": rate,
+                    "eta_s": rate * (config.iterations - done),
+                },
+                done if at_checkpoint else None,
+            )
 
         train(config, folder, resume=resume, progress=False, on_iteration=on_iteration)
     meta = checkpoint.load(folder / "models" / "latest.pt").meta
-    record.stage("train", {"iterations": meta.get("iteration"), "grasp_success": _nan_none(meta.get("grasp_success")),
-                           "push_success": _nan_none(meta.get("push_success")), "wall_s": meta.get("wall_s"),
-                           "success_window": meta.get("success_window")})
+    record.stage(
+        "train",
+        {
+            "iterations": meta.get("iteration"),
+            "grasp_success": _nan_none(meta.get("grasp_success")),
+            "push_success": _nan_none(meta.get("push_success")),
+            "wall_s": meta.get("wall_s"),
+            "success_window": meta.get("success_window"),
+        },
+    )
 
 
 def _nan_none(v: Any) -> Optional[float]:
@@ -193,7 +235,9 @@ def _scenarios(name: str) -> Any:
     return None if name == "edgeq" else name  # None: edgeq's 10; "vpg": VPG's test cases; else a folder
 
 
-def _evaluate(model: Path, backend: str, opts: Dict[str, Any], out: Path, precision: str, report: Report) -> Dict[str, Any]:
+def _evaluate(
+    model: Path, backend: str, opts: Dict[str, Any], out: Path, precision: str, report: Report
+) -> Dict[str, Any]:
     from ..sim.evaluate import evaluate
 
     names = {"runs": "runs", "max-actions": "max_actions", "max-failures": "max_failures", "seed": "seed"}
@@ -206,8 +250,13 @@ def _evaluate(model: Path, backend: str, opts: Dict[str, Any], out: Path, precis
         rep = evaluate(str(model), backend=backend, scenarios=_scenarios(scen), progress=False, **kw)
         path = rep.save_json(out / f"eval-{precision}-{label}.json")
         overall = {k: {"mean": v.mean, "std": v.std, "n": v.n} for k, v in rep.overall().items()}
-        result["sets"][label] = {"json": path.name, "overall": overall, "pushes": rep.pushes(),
-                                 "runs": sum(len(s.runs) for s in rep.scenarios), "seconds": time.perf_counter() - t}
+        result["sets"][label] = {
+            "json": path.name,
+            "overall": overall,
+            "pushes": rep.pushes(),
+            "runs": sum(len(s.runs) for s in rep.scenarios),
+            "seconds": time.perf_counter() - t,
+        }
     return result
 
 
@@ -216,15 +265,23 @@ def _calibrate(fp32: Path, int8: Path, opts: Dict[str, Any], out: Path, report: 
     from .study import calibration_kwargs
 
     report({"stage": "calibrate"}, None)
-    r = calibrate(fp32, opts.get("data"), CalibrationOptions(**calibration_kwargs(opts)), int8, progress=False)
+    r = calibrate(
+        fp32, opts.get("data"), CalibrationOptions(**calibration_kwargs(opts)), int8, progress=False
+    )
     d = result_dict(r)
     atomic_write_text(out / "calibrate.json", json.dumps(d, indent=2) + "\n")
     fid = d.get("fidelity")
     keep = ("images", "top1", "top1_ci", "near", "same_primitive", "regret_mean", "regret_p99", "source")
-    return {"path": int8.name, "seconds": r.seconds, "fidelity": {k: fid[k] for k in keep if k in fid} if fid else None}
+    return {
+        "path": int8.name,
+        "seconds": r.seconds,
+        "fidelity": {k: fid[k] for k in keep if k in fid} if fid else None,
+    }
 
 
-def _bench(fp32: Path, int8: Optional[Path], opts: Dict[str, Any], out: Path, report: Report) -> Dict[str, Any]:
+def _bench(
+    fp32: Path, int8: Optional[Path], opts: Dict[str, Any], out: Path, report: Report
+) -> Dict[str, Any]:
     from ..bench import run_bench, write_json
 
     report({"stage": "bench"}, None)
@@ -233,16 +290,29 @@ def _bench(fp32: Path, int8: Optional[Path], opts: Dict[str, Any], out: Path, re
         head, at, src = b.partition("@")
         if src == "int8" or (not at and head.strip().lower() in ("ort-int8", "trt-int8")):
             if int8 is None:
-                raise EdgeqError(f"bench backend '{b}' needs the INT8 file; add a calibrate stage to the study")
+                raise EdgeqError(
+                    f"bench backend '{b}' needs the INT8 file; add a calibrate stage to the study"
+                )
             entries.append(f"{head}@{int8}")
         else:
             entries.append(f"{head}@{fp32}" if not at or src == "fp32" else b)
     names = {"steps": "steps", "warmup": "warmup", "steps-slow": "steps_slow", "seed": "seed"}
     rep = run_bench(entries, model=fp32, **{names[k]: v for k, v in opts.items() if k in names})
     write_json(rep, out / "bench.json")
-    return {"json": "bench.json", "rows": [{"entry": r.entry, "backend": r.backend, "precision": r.precision,
-                                            "median_ms": r.median_ms, "p99_ms": r.p99_ms} for r in rep.rows],
-            "machine": {k: rep.machine.get(k) for k in ("cpu", "load_start", "load_end")}}
+    return {
+        "json": "bench.json",
+        "rows": [
+            {
+                "entry": r.entry,
+                "backend": r.backend,
+                "precision": r.precision,
+                "median_ms": r.median_ms,
+                "p99_ms": r.p99_ms,
+            }
+            for r in rep.rows
+        ],
+        "machine": {k: rep.machine.get(k) for k in ("cpu", "load_start", "load_end")},
+    }
 
 
 # -- Ray Tune ------------------------------------------------------------------------------

@@ -78,23 +78,33 @@ def prepare_folder(study: Study, resume: bool) -> Path:
     saved = out / STUDY_FILE
     if resume:
         if not saved.is_file():
-            raise EdgeqError(f"'{out}' holds no study to resume (no {STUDY_FILE}); run without --resume to start it")
+            raise EdgeqError(
+                f"'{out}' holds no study to resume (no {STUDY_FILE}); run without --resume to start it"
+            )
         from ..runtime.records import obj, read_record, text
         from .report import MAX_STUDY_BYTES
 
         digest = read_record(saved, obj({"digest": text(64)}), f"'{saved}'", MAX_STUDY_BYTES)["digest"]
         if digest != study.digest():
-            raise EdgeqError(f"cannot resume '{out}': {study.path.name} now gives other trials or stage options than "
-                             f"the study in that folder; restore the file or start a new study with -o")
+            raise EdgeqError(
+                f"cannot resume '{out}': {study.path.name} now gives other trials or stage options than "
+                f"the study in that folder; restore the file or start a new study with -o"
+            )
         if not (out / TUNE_NAME).is_dir():
-            raise EdgeqError(f"'{out}' has no Ray Tune state ({TUNE_NAME}/); the study stopped before it started")
+            raise EdgeqError(
+                f"'{out}' has no Ray Tune state ({TUNE_NAME}/); the study stopped before it started"
+            )
         return out
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         what = "a study" if saved.exists() else "other files"
-        raise EdgeqError(f"'{out}' already holds {what}; pass --resume to continue it or choose another folder with -o")
+        raise EdgeqError(
+            f"'{out}' already holds {what}; pass --resume to continue it or choose another folder with -o"
+        )
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(saved, json.dumps({**study.to_dict(), "digest": study.digest(), "created": time.time()},
-                                        indent=2) + "\n")
+    atomic_write_text(
+        saved,
+        json.dumps({**study.to_dict(), "digest": study.digest(), "created": time.time()}, indent=2) + "\n",
+    )
     atomic_write_text(out / "study.yaml", study.path.read_text(encoding="utf-8"))
     return out
 
@@ -118,20 +128,26 @@ def check_address(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
     forms are left to Ray."""
     import socket
 
-    rest = address[len("ray://"):] if address.startswith("ray://") else address
+    rest = address[len("ray://") :] if address.startswith("ray://") else address
     host, sep, port = rest.rpartition(":")
     if not sep or not port.isascii() or not port.isdigit() or len(port) > 5 or not host:
         return
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
     except OSError as e:
-        raise EdgeqError(f"cannot reach the Ray cluster at '{address[:80]}' within {timeout_s:g} s: "
-                         f"{e.strerror or e or 'timed out'}; check the address, or run without --address") from None
+        raise EdgeqError(
+            f"cannot reach the Ray cluster at '{address[:80]}' within {timeout_s:g} s: "
+            f"{e.strerror or e or 'timed out'}; check the address, or run without --address"
+        ) from None
 
 
 def _start_ray(ray: Any, study_dir: Path, address: Optional[str], cpus: Optional[int]) -> Dict[str, Any]:
-    common = {"log_to_driver": False, "logging_level": logging.WARNING, "include_dashboard": False,
-              "runtime_env": {"env_vars": {"RAY_AIR_NEW_OUTPUT": "0"}}}
+    common = {
+        "log_to_driver": False,
+        "logging_level": logging.WARNING,
+        "include_dashboard": False,
+        "runtime_env": {"env_vars": {"RAY_AIR_NEW_OUTPUT": "0"}},
+    }
     if address:
         if cpus is not None:
             raise EdgeqError("--cpus applies to the embedded Ray; a cluster (--address) brings its own CPUs")
@@ -142,8 +158,12 @@ def _start_ray(ray: Any, study_dir: Path, address: Optional[str], cpus: Optional
             from ..errors import first_line
 
             raise EdgeqError(f"cannot reach the Ray cluster at '{address}': {first_line(e)}") from None
-        return {"mode": "cluster", "address": address, "cpus": int(ray.cluster_resources().get("CPU", 0)),
-                "dashboard": getattr(ctx, "dashboard_url", None)}
+        return {
+            "mode": "cluster",
+            "address": address,
+            "cpus": int(ray.cluster_resources().get("CPU", 0)),
+            "dashboard": getattr(ctx, "dashboard_url", None),
+        }
     n = usable_cpus() if cpus is None else cpus
     if n < 1:
         raise EdgeqError(f"--cpus {cpus} must be >= 1")
@@ -153,8 +173,15 @@ def _start_ray(ray: Any, study_dir: Path, address: Optional[str], cpus: Optional
     return {"mode": "embedded", "cpus": n, "temp_dir": str(temp), "temp_in_study": inside}
 
 
-def run_study(study: Study, resume: bool = False, address: Optional[str] = None, cpus: Optional[int] = None,
-              echo: Echo = print, progress: bool = True, tty: Optional[bool] = None) -> Dict[str, Any]:
+def run_study(
+    study: Study,
+    resume: bool = False,
+    address: Optional[str] = None,
+    cpus: Optional[int] = None,
+    echo: Echo = print,
+    progress: bool = True,
+    tty: Optional[bool] = None,
+) -> Dict[str, Any]:
     """Run (or with ``resume`` continue) ``study`` on Ray Tune; returns the study summary
     (also written to ``STUDY/summary.json``) and writes the report."""
     ray = import_ray()
@@ -169,17 +196,25 @@ def run_study(study: Study, resume: bool = False, address: Optional[str] = None,
     out = prepare_folder(study, resume)
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables are off (verbose=0) either way
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no tensorboard / csv: result.json only
-    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # snapshots are small here
+    os.environ.setdefault(
+        "TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0"
+    )  # snapshots are small here
     finished = {t.name for t in study.trials if read_trial(trial_dir(out, t.name)).get("status") == "done"}
     owned = not ray.is_initialized()
     t_start = time.perf_counter()
     res = study.resources
     per = res["cpus-per-trial"]
     try:  # a start that fails leaves the folder as it was: a rerun (not a resume) must be possible
-        engine = _start_ray(ray, out, address, cpus) if owned else {"mode": "existing", "cpus": int(ray.cluster_resources().get("CPU", 0))}
+        engine = (
+            _start_ray(ray, out, address, cpus)
+            if owned
+            else {"mode": "existing", "cpus": int(ray.cluster_resources().get("CPU", 0))}
+        )
         if per > engine["cpus"]:
-            raise EdgeqError(f"resources.cpus-per-trial is {per} but the Ray {engine['mode']} has {engine['cpus']} CPUs: "
-                             f"no trial could ever start; lower cpus-per-trial or give more CPUs")
+            raise EdgeqError(
+                f"resources.cpus-per-trial is {per} but the Ray {engine['mode']} has {engine['cpus']} CPUs: "
+                f"no trial could ever start; lower cpus-per-trial or give more CPUs"
+            )
     except BaseException:
         if owned and ray.is_initialized():
             ray.shutdown()
@@ -190,29 +225,45 @@ def run_study(study: Study, resume: bool = False, address: Optional[str] = None,
     slots = max(engine["cpus"] // per, 1)
     if res.get("max-concurrent"):
         slots = min(slots, res["max-concurrent"])
-    echo(f"study {study.name}: {len(study.trials)} trials in {out}; Ray {ray.__version__} {engine['mode']} "
-         f"({engine['cpus']} CPUs, {per} per trial: {slots} at a time, up to {res['max-failures']} retries each)"
-         + (f"; {len(finished)} finished trials kept" if resume else ""))
+    echo(
+        f"study {study.name}: {len(study.trials)} trials in {out}; Ray {ray.__version__} {engine['mode']} "
+        f"({engine['cpus']} CPUs, {per} per trial: {slots} at a time, up to {res['max-failures']} retries each)"
+        + (f"; {len(finished)} finished trials kept" if resume else "")
+    )
     reporter = TrialProgress(study, echo, enabled=progress, tty=tty, skip=finished if resume else set())
     trainable = tune.with_resources(tune_trial, {"cpu": per})
     try:
         if resume:
-            tuner = tune.Tuner.restore(str((out / TUNE_NAME).resolve()), trainable, resume_unfinished=True,
-                                       resume_errored=True)
+            tuner = tune.Tuner.restore(
+                str((out / TUNE_NAME).resolve()), trainable, resume_unfinished=True, resume_errored=True
+            )
             _add_callback(tuner, reporter)
         else:
-            specs = [{"name": t.name, "group": t.group, "train": t.train, "varies": t.varies} for t in study.trials]
+            specs = [
+                {"name": t.name, "group": t.group, "train": t.train, "varies": t.varies} for t in study.trials
+            ]
             stages = json.loads(json.dumps(study.to_dict()["stages"]))
             tuner = tune.Tuner(
                 trainable,
-                param_space={"study_dir": str(out.resolve()), "stages": stages, "trial": tune.grid_search(specs)},
-                tune_config=tune.TuneConfig(max_concurrent_trials=slots, reuse_actors=False,
-                                            trial_name_creator=trial_label, trial_dirname_creator=trial_label),
+                param_space={
+                    "study_dir": str(out.resolve()),
+                    "stages": stages,
+                    "trial": tune.grid_search(specs),
+                },
+                tune_config=tune.TuneConfig(
+                    max_concurrent_trials=slots,
+                    reuse_actors=False,
+                    trial_name_creator=trial_label,
+                    trial_dirname_creator=trial_label,
+                ),
                 run_config=tune.RunConfig(
-                    name=TUNE_NAME, storage_path=str(out.resolve()), verbose=0,
+                    name=TUNE_NAME,
+                    storage_path=str(out.resolve()),
+                    verbose=0,
                     callbacks=[reporter, JsonLoggerCallback()],
                     failure_config=tune.FailureConfig(max_failures=res["max-failures"]),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1)),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                ),
             )
         with reporter:
             grid = tuner.fit()
@@ -227,14 +278,26 @@ def run_study(study: Study, resume: bool = False, address: Optional[str] = None,
         if r.error is not None:
             name = (r.config or {}).get("trial", {}).get("name", "?")
             errors.append(f"{name}: {_error_line(r.error)}")
-    summary = {"study": study.name, "folder": str(out), "engine": engine, "ray_version": ray.__version__,
-               "ray_start_s": round(t_ray, 3), "wall_s": round(wall, 3), "resumed": resume,
-               "kept_finished": sorted(finished) if resume else [], "errors": errors,
-               "trials": {t.name: read_trial(trial_dir(out, t.name)).get("status", "not started") for t in study.trials}}
+    summary = {
+        "study": study.name,
+        "folder": str(out),
+        "engine": engine,
+        "ray_version": ray.__version__,
+        "ray_start_s": round(t_ray, 3),
+        "wall_s": round(wall, 3),
+        "resumed": resume,
+        "kept_finished": sorted(finished) if resume else [],
+        "errors": errors,
+        "trials": {
+            t.name: read_trial(trial_dir(out, t.name)).get("status", "not started") for t in study.trials
+        },
+    }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     report = write_report(out)
-    echo(f"{sum(s == 'done' for s in summary['trials'].values())} of {len(study.trials)} trials done in {wall:.0f} s; "
-         f"wrote {report['table']}, {report['json']}" + (f", {report['plot']}" if report.get("plot") else ""))
+    echo(
+        f"{sum(s == 'done' for s in summary['trials'].values())} of {len(study.trials)} trials done in {wall:.0f} s; "
+        f"wrote {report['table']}, {report['json']}" + (f", {report['plot']}" if report.get("plot") else "")
+    )
     for e in errors:
         echo(f"trial failed: {e}")
     return summary
@@ -251,7 +314,9 @@ def _add_callback(tuner: Any, callback: Any) -> None:
     run_config = inner.get_run_config() if inner is not None else None
     if run_config is None:
         return
-    run_config.callbacks = [c for c in (run_config.callbacks or []) if type(c).__name__ != type(callback).__name__]
+    run_config.callbacks = [
+        c for c in (run_config.callbacks or []) if type(c).__name__ != type(callback).__name__
+    ]
     run_config.callbacks.append(callback)
 
 

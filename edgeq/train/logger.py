@@ -78,7 +78,14 @@ class RunLogger:
         self.info_dir = self.dir / "info"
         self.transitions_dir = self.dir / "transitions"
         self.models_dir = self.dir / "models"
-        for d in (self.color_dir, self.depth_dir, self.final_dir, self.info_dir, self.transitions_dir, self.models_dir):
+        for d in (
+            self.color_dir,
+            self.depth_dir,
+            self.final_dir,
+            self.info_dir,
+            self.transitions_dir,
+            self.models_dir,
+        ):
             d.mkdir(parents=True, exist_ok=True)
         for name in PER_ITERATION_LOGS + EVENT_LOGS:
             self._path(name).touch()
@@ -92,19 +99,28 @@ class RunLogger:
         exact orthographic top view of the known object poses, and the files say so."""
         (xmin, _), (ymin, _), _ = spec.workspace
         res = spec.resolution
-        no_camera = "# No camera: edgeq's simulator renders the heightmap directly (exact orthographic top view).\n"
+        no_camera = (
+            "# No camera: edgeq's simulator renders the heightmap directly (exact orthographic top view).\n"
+        )
         ortho = np.array([[1 / res, 0, -xmin / res], [0, 1 / res, -ymin / res], [0, 0, 1]])
         atomic_write_text(
             self.info_dir / "camera-intrinsics.txt",
-            no_camera + "# This matrix maps robot-frame (x, y, 1) to heightmap (col, row, 1); it is not a pinhole model.\n"
-            + "\n".join(" ".join(repr(float(v)) for v in row) for row in ortho) + "\n",
+            no_camera
+            + "# This matrix maps robot-frame (x, y, 1) to heightmap (col, row, 1); it is not a pinhole model.\n"
+            + "\n".join(" ".join(repr(float(v)) for v in row) for row in ortho)
+            + "\n",
         )
         atomic_write_text(
             self.info_dir / "camera-pose.txt",
-            no_camera + "# Identity: the heightmap frame is the robot frame.\n"
-            + "\n".join(" ".join(repr(float(v)) for v in row) for row in np.eye(4)) + "\n",
+            no_camera
+            + "# Identity: the heightmap frame is the robot frame.\n"
+            + "\n".join(" ".join(repr(float(v)) for v in row) for row in np.eye(4))
+            + "\n",
         )
-        atomic_write_text(self.info_dir / "camera-depth-scale.txt", no_camera + "# Depth heightmaps hold metres above the table.\n1.0\n")
+        atomic_write_text(
+            self.info_dir / "camera-depth-scale.txt",
+            no_camera + "# Depth heightmaps hold metres above the table.\n1.0\n",
+        )
         atomic_write_text(self.info_dir / "heightmap-resolution.txt", f"{res!r}\n")
         atomic_write_text(
             self.info_dir / "heightmap-boundaries.txt",
@@ -114,8 +130,14 @@ class RunLogger:
     # -- heightmaps --------------------------------------------------------------------------
     def state_paths(self, iteration: int, final: bool = False) -> Tuple[Path, Path]:
         if final:
-            return self.final_dir / f"{iteration:06d}.color.png", self.final_dir / f"{iteration:06d}.depth.png"
-        return self.color_dir / f"{iteration:06d}.0.color.png", self.depth_dir / f"{iteration:06d}.0.depth.png"
+            return (
+                self.final_dir / f"{iteration:06d}.color.png",
+                self.final_dir / f"{iteration:06d}.depth.png",
+            )
+        return (
+            self.color_dir / f"{iteration:06d}.0.color.png",
+            self.depth_dir / f"{iteration:06d}.0.depth.png",
+        )
 
     def save_state(self, iteration: int, color: np.ndarray, depth: np.ndarray, final: bool = False) -> None:
         write_heightmap(*self.state_paths(iteration, final), color, depth)
@@ -128,8 +150,16 @@ class RunLogger:
         with open(self._path(name), "a", encoding="utf-8") as f:
             f.write(" ".join(_fmt(v) for v in values) + "\n")
 
-    def log_iteration(self, iteration: int, key: Tuple[int, int, int, int], reward: float, label: float,
-                      predicted: float, exploit: bool, success: bool) -> None:
+    def log_iteration(
+        self,
+        iteration: int,
+        key: Tuple[int, int, int, int],
+        reward: float,
+        label: float,
+        predicted: float,
+        exploit: bool,
+        success: bool,
+    ) -> None:
         """One executed action; also its grasp-success or push-success row."""
         p, k, row, col = key
         self._append("executed-action", [p, k, row, col])
@@ -147,7 +177,9 @@ class RunLogger:
         for name in PER_ITERATION_LOGS:
             lines = self._path(name).read_text(encoding="utf-8").splitlines()
             if len(lines) < iterations:
-                raise EdgeqError(f"'{self._path(name)}' has {len(lines)} rows, fewer than the {iterations} iterations to resume from")
+                raise EdgeqError(
+                    f"'{self._path(name)}' has {len(lines)} rows, fewer than the {iterations} iterations to resume from"
+                )
             atomic_write_text(self._path(name), "".join(x + "\n" for x in lines[:iterations]))
         for name in EVENT_LOGS:
             lines = self._path(name).read_text(encoding="utf-8").splitlines()
@@ -155,7 +187,9 @@ class RunLogger:
             atomic_write_text(self._path(name), "".join(x + "\n" for x in kept))
 
 
-def success_rates(run_dir: Union[str, Path], window: int = 200, last: Optional[int] = None) -> Dict[str, np.ndarray]:
+def success_rates(
+    run_dir: Union[str, Path], window: int = 200, last: Optional[int] = None
+) -> Dict[str, np.ndarray]:
     """Per iteration t: success of the grasps / pushes among iterations (t - window, t].
 
     Returns ``iteration`` (1..N), ``grasp`` and ``push`` (NaN where the window holds none of that

@@ -35,11 +35,13 @@ class PushPayoff:
 
     def text(self) -> str:
         pct = lambda v: "-" if np.isnan(v) else f"{100 * v:.1f} %"  # noqa: E731
-        return (f"{self.iterations} iterations: {self.pushes} pushes, {pct(self.push_changed)} changed the scene; "
-                f"greedy actions that pushed {pct(self.greedy_push_share)} of {self.greedy_actions}; grasp success "
-                f"after a changing push {pct(self.grasp_success_after_changing_push)} "
-                f"(n={self.grasps_after_changing_push}) vs after anything else "
-                f"{pct(self.grasp_success_after_other)} (n={self.grasps_after_other})")
+        return (
+            f"{self.iterations} iterations: {self.pushes} pushes, {pct(self.push_changed)} changed the scene; "
+            f"greedy actions that pushed {pct(self.greedy_push_share)} of {self.greedy_actions}; grasp success "
+            f"after a changing push {pct(self.grasp_success_after_changing_push)} "
+            f"(n={self.grasps_after_changing_push}) vs after anything else "
+            f"{pct(self.grasp_success_after_other)} (n={self.grasps_after_other})"
+        )
 
 
 def _rate(x: np.ndarray) -> float:
@@ -64,7 +66,9 @@ def push_payoff(run_dir: Union[str, Path], start: int = 0, end: Optional[int] = 
             new_scene[it + 1] = True
     end = n if end is None else min(end, n)
     if start < 0 or start >= end:
-        raise EdgeqError(f"--from {start} leaves no iterations: the run has {n} (valid: 0 <= --from < --to <= {n})")
+        raise EdgeqError(
+            f"--from {start} leaves no iterations: the run has {n} (valid: 0 <= --from < --to <= {n})"
+        )
     idx = np.arange(max(start, 1), end)
     grasp = idx[prim[idx] == 1]
     grasp = grasp[~new_scene[grasp]]
@@ -74,8 +78,13 @@ def push_payoff(run_dir: Union[str, Path], start: int = 0, end: Optional[int] = 
     pushes = window[prim[window] == 0]
     greedy = window[exploit[window]]
     return PushPayoff(
-        iterations=int(end - start), pushes=int(pushes.size), push_changed=_rate(reward[pushes] > 0),
-        greedy_actions=int(greedy.size), greedy_push_share=_rate(prim[greedy] == 0),
-        grasps_after_changing_push=int(after_push.sum()), grasp_success_after_changing_push=_rate(ok[after_push]),
-        grasps_after_other=int((~after_push).sum()), grasp_success_after_other=_rate(ok[~after_push]),
+        iterations=int(end - start),
+        pushes=int(pushes.size),
+        push_changed=_rate(reward[pushes] > 0),
+        greedy_actions=int(greedy.size),
+        greedy_push_share=_rate(prim[greedy] == 0),
+        grasps_after_changing_push=int(after_push.sum()),
+        grasp_success_after_changing_push=_rate(ok[after_push]),
+        grasps_after_other=int((~after_push).sum()),
+        grasp_success_after_other=_rate(ok[~after_push]),
     )

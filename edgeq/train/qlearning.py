@@ -51,8 +51,13 @@ def init_batchnorm(model: nn.Module, batches: Sequence[np.ndarray]) -> None:
     model.eval()
 
 
-def choose_action(post: Postprocessor, coarse: np.ndarray, depth: np.ndarray,
-                  primitive: Optional[int] = None, previous: Optional[Action] = None) -> Action:
+def choose_action(
+    post: Postprocessor,
+    coarse: np.ndarray,
+    depth: np.ndarray,
+    primitive: Optional[int] = None,
+    previous: Optional[Action] = None,
+) -> Action:
     """Best action over both primitives, or over ``primitive`` only (VPG's exploration picks
     the primitive at random, the place and angle greedily); the second best when it would
     repeat ``previous`` exactly (paper sec. 2.5)."""

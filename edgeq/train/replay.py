@@ -59,7 +59,9 @@ class RankReplay:
         self.items.append(t)
         return len(self.items) - 1
 
-    def candidates(self, primitive: Optional[int] = None, other_than_reward: Optional[float] = None) -> List[int]:
+    def candidates(
+        self, primitive: Optional[int] = None, other_than_reward: Optional[float] = None
+    ) -> List[int]:
         """Indices of transitions with ``primitive`` whose reward differs from ``other_than_reward``."""
         return [
             i

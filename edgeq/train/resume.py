@@ -31,7 +31,9 @@ def load_run_config(run_dir: Union[str, Path]) -> TrainConfig:
     """The TrainConfig a run folder was started with (its ``config.json``)."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
-        raise EdgeqError(f"'{run_dir}' has no config.json; it is not an edgeq training run (nothing to resume)")
+        raise EdgeqError(
+            f"'{run_dir}' has no config.json; it is not an edgeq training run (nothing to resume)"
+        )
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
     except ValueError as e:
@@ -47,22 +49,41 @@ def check_resumable(config: TrainConfig, saved: TrainConfig, run_dir: Path) -> N
         raise EdgeqError(f"cannot resume '{run_dir}' with different options: {'; '.join(diff)}")
 
 
-def save_resume(path: Path, learner: QLearner, replay: RankReplay, rng: np.random.Generator,
-                iteration: int, episode: int, wall_s: float, config: TrainConfig) -> None:
+def save_resume(
+    path: Path,
+    learner: QLearner,
+    replay: RankReplay,
+    rng: np.random.Generator,
+    iteration: int,
+    episode: int,
+    wall_s: float,
+    config: TrainConfig,
+) -> None:
     """Write the resume state after ``iteration`` iterations, atomically."""
     payload = {
-        "format": RESUME_FORMAT, "version": 1, "iteration": iteration, "episode": episode, "wall_s": wall_s,
-        "updates": learner.updates, "target_version": learner.target_version,
-        "model": learner.model.state_dict(), "target": learner.target.state_dict(),
-        "optimizer": learner.optimizer.state_dict(), "replay": replay.state_dict(),
-        "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "python_rng": random.getstate(), "config": config.to_dict(),
+        "format": RESUME_FORMAT,
+        "version": 1,
+        "iteration": iteration,
+        "episode": episode,
+        "wall_s": wall_s,
+        "updates": learner.updates,
+        "target_version": learner.target_version,
+        "model": learner.model.state_dict(),
+        "target": learner.target.state_dict(),
+        "optimizer": learner.optimizer.state_dict(),
+        "replay": replay.state_dict(),
+        "numpy_rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "python_rng": random.getstate(),
+        "config": config.to_dict(),
     }
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 
 
-def load_resume(path: Path, learner: QLearner, replay: RankReplay, rng: np.random.Generator) -> Dict[str, Any]:
+def load_resume(
+    path: Path, learner: QLearner, replay: RankReplay, rng: np.random.Generator
+) -> Dict[str, Any]:
     """Restore networks, optimizer, replay and RNGs from ``path``; returns the state's counters."""
     if not path.is_file():
         raise EdgeqError(f"'{path}' does not exist; the run stopped before its first checkpoint")

@@ -17,12 +17,26 @@ from .plot import plot_run
 
 def train_command(config: TrainConfig, run_name: str) -> str:
     """The `edgeq train` command line that reproduces ``config`` (other fields as ``--set``)."""
-    cmd = (f"edgeq train --arch {config.arch} --iterations {config.iterations} --seed {config.seed} "
-           f"--objects {config.num_objects} --threads {config.threads} --out runs/{run_name}")
+    cmd = (
+        f"edgeq train --arch {config.arch} --iterations {config.iterations} --seed {config.seed} "
+        f"--objects {config.num_objects} --threads {config.threads} --out runs/{run_name}"
+    )
     default = TrainConfig(arch=config.arch)
-    cli = {"arch", "iterations", "seed", "num_objects", "threads", "checkpoint_every", "log_every", "snapshot_every"}
-    other = [f" --set {k}={str(v).lower() if isinstance(v, bool) else v}"
-             for k, v in config.to_dict().items() if k not in cli and v != getattr(default, k)]
+    cli = {
+        "arch",
+        "iterations",
+        "seed",
+        "num_objects",
+        "threads",
+        "checkpoint_every",
+        "log_every",
+        "snapshot_every",
+    }
+    other = [
+        f" --set {k}={str(v).lower() if isinstance(v, bool) else v}"
+        for k, v in config.to_dict().items()
+        if k not in cli and v != getattr(default, k)
+    ]
     return cmd + "".join(other)
 
 
@@ -43,11 +57,18 @@ def ship(source: PathLike, run_dir: PathLike, zoo_dir: PathLike, machine: Option
     dest = zoo_dir / f"{ckpt.arch}.pt"
     with atomic_path(dest) as tmp:
         shutil.copyfile(source, tmp)
-    plot_run(run_dir, zoo_dir / "training.png", config.success_window,
-             title=(f"{ckpt.arch} on {config.blocks}'s blocks"
-                    + (f", {100 * config.packed_share:.0f}% packed scenes" if config.packed_share else "")
-                    + f", {'target network' if config.target_network else 'one forward (VPG)'}, seed {config.seed}: "
-                    f"{it} training iterations ({Path(run_dir).name})"), last=it)
+    plot_run(
+        run_dir,
+        zoo_dir / "training.png",
+        config.success_window,
+        title=(
+            f"{ckpt.arch} on {config.blocks}'s blocks"
+            + (f", {100 * config.packed_share:.0f}% packed scenes" if config.packed_share else "")
+            + f", {'target network' if config.target_network else 'one forward (VPG)'}, seed {config.seed}: "
+            f"{it} training iterations ({Path(run_dir).name})"
+        ),
+        last=it,
+    )
     hours = float(meta.get("wall_s", 0.0)) / 3600.0
     where = machine or f"{platform.machine()} CPU, {config.threads} torch thread(s)"
     text = f"""# edgeq model zoo: shipped weights

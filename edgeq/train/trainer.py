@@ -78,8 +78,13 @@ def window_rate(prims: List[int], rewards: List[float], primitive: int, window: 
     return float((r[mask] > 0).mean()) if mask.any() else float("nan")
 
 
-def train(config: TrainConfig, run_dir: Union[str, Path], resume: bool = False, progress: bool = True,
-          on_iteration: Optional[Callable[[int, float, float], None]] = None) -> TrainResult:
+def train(
+    config: TrainConfig,
+    run_dir: Union[str, Path],
+    resume: bool = False,
+    progress: bool = True,
+    on_iteration: Optional[Callable[[int, float, float], None]] = None,
+) -> TrainResult:
     """Train ``config.arch`` in the simulator into ``run_dir`` (or continue it with ``resume``).
 
     ``on_iteration(done, grasp, push)`` is called after each iteration and its checkpoint, if any
@@ -111,7 +116,9 @@ class _Run:
         if resume:
             check_resumable(config, load_run_config(run_dir), run_dir)
         elif (run_dir / "config.json").exists():
-            raise EdgeqError(f"'{run_dir}' already holds a training run; pass --resume to continue it or choose another --out")
+            raise EdgeqError(
+                f"'{run_dir}' already holds a training run; pass --resume to continue it or choose another --out"
+            )
         torch.manual_seed(config.seed)
         random.seed(config.seed)
         self.learner = QLearner(config, self.spec)
@@ -120,12 +127,22 @@ class _Run:
         self.start, self.episode, self.wall_before = 0, 0, 0.0
         if resume:
             state = load_resume(self.resume_path, self.learner, self.replay, self.rng)
-            self.start, self.episode, self.wall_before = state["iteration"], state["episode"] + 1, state["wall_s"]
+            self.start, self.episode, self.wall_before = (
+                state["iteration"],
+                state["episode"] + 1,
+                state["wall_s"],
+            )
             if self.start >= config.iterations:
-                raise EdgeqError(f"'{run_dir}' already has {self.start} iterations; pass --iterations > {self.start} to continue")
+                raise EdgeqError(
+                    f"'{run_dir}' already has {self.start} iterations; pass --iterations > {self.start} to continue"
+                )
         self.logger = RunLogger(run_dir)
-        self.env = SimEnv(seed=config.seed, num_objects=config.num_objects, spawn_scale=config.spawn_scale_start,
-                          blocks=config.blocks)
+        self.env = SimEnv(
+            seed=config.seed,
+            num_objects=config.num_objects,
+            spawn_scale=config.spawn_scale_start,
+            blocks=config.blocks,
+        )
         if resume:
             self.logger.truncate(self.start)  # rows written after the last checkpoint
         else:
@@ -151,14 +168,21 @@ class _Run:
 
         c = self.config
         seed = scene_seed(c.seed, self.episode)
-        if c.packed_share > 0 and np.random.default_rng(scene_seed(c.seed, self.episode, tag=2)).random() < c.packed_share:
+        if (
+            c.packed_share > 0
+            and np.random.default_rng(scene_seed(c.seed, self.episode, tag=2)).random() < c.packed_share
+        ):
             self.env.reset_packed(num_objects=c.num_objects, seed=seed)
         else:
-            scale = spawn_scale_at(iteration, c.spawn_schedule_iterations, c.spawn_scale_start, c.spawn_scale_end)
+            scale = spawn_scale_at(
+                iteration, c.spawn_schedule_iterations, c.spawn_scale_start, c.spawn_scale_end
+            )
             self.env.reset(num_objects=c.num_objects, spawn_scale=scale, seed=seed)
         return _observe(self.env)
 
-    def loop(self, progress: bool, on_iteration: Optional[Callable[[int, float, float], None]] = None) -> TrainResult:
+    def loop(
+        self, progress: bool, on_iteration: Optional[Callable[[int, float, float], None]] = None
+    ) -> TrainResult:
         """Iterations ``start .. config.iterations``, with reports and checkpoints."""
         c = self.config
         self.state = self.new_scene(self.start)
@@ -170,7 +194,9 @@ class _Run:
         try:
             for it in range(self.start, c.iterations):
                 step = self.iteration(it)
-                self.grasp, self.push = (window_rate(self.prims, self.rewards, p, c.success_window) for p in (1, 0))
+                self.grasp, self.push = (
+                    window_rate(self.prims, self.rewards, p, c.success_window) for p in (1, 0)
+                )
                 bar.advance(self.grasp, self.push, c.epsilon(it), step.loss)
                 self.report(it + 1, step.loss)
                 if on_iteration is not None:
@@ -180,7 +206,16 @@ class _Run:
             self.env.close()
         n = c.iterations - self.start
         wall = time.perf_counter() - self.t0
-        return TrainResult(self.run_dir, c.iterations, n, self.grasp, self.push, wall, 1000.0 * wall / max(n, 1), self.ckpt_path)
+        return TrainResult(
+            self.run_dir,
+            c.iterations,
+            n,
+            self.grasp,
+            self.push,
+            wall,
+            1000.0 * wall / max(n, 1),
+            self.ckpt_path,
+        )
 
     def iteration(self, it: int) -> _Step:
         """act -> execute -> target -> learn -> log, then the next state (or a new scene)."""
@@ -192,7 +227,9 @@ class _Run:
             step.label = step.reward + self.config.gamma * self.future(step, next_state)
         self.learn(it, step, next_state)
         key = step.action.key()
-        self.logger.log_iteration(it, key, step.reward, step.label, step.action.q, not step.explore, step.success)
+        self.logger.log_iteration(
+            it, key, step.reward, step.label, step.action.q, not step.explore, step.success
+        )
         self.prims.append(key[0])
         self.rewards.append(step.reward)
         if step.reset:
@@ -252,9 +289,21 @@ class _Run:
         candidates = replay.candidates(key[0], step.reward) if c.replay_balance else None
         picks = [replay.sample(self.rng, candidates) for _ in range(c.replay_samples)]
         picks = [i for i in picks if i is not None]
-        index = replay.add(Transition(it, key[0], key[1], key[2], key[3], step.reward, bool(step.done),
-                                      bool(step.reset and not step.done), step.label, step.action.q,
-                                      self.learner.target_version))
+        index = replay.add(
+            Transition(
+                it,
+                key[0],
+                key[1],
+                key[2],
+                key[3],
+                step.reward,
+                bool(step.done),
+                bool(step.reset and not step.done),
+                step.label,
+                step.action.q,
+                self.learner.target_version,
+            )
+        )
         if step.reset and not step.done:
             self.logger.save_state(it, *next_state, final=True)
         items = [(step.batch, key, step.label)]
@@ -273,7 +322,11 @@ class _Run:
         if t.done:
             label = t.reward
         elif self.config.replay_refresh_targets and t.label_version != self.learner.target_version:
-            nxt = self.logger.load_state(t.iteration, final=True) if t.next_final else self.logger.load_state(t.iteration + 1)
+            nxt = (
+                self.logger.load_state(t.iteration, final=True)
+                if t.next_final
+                else self.logger.load_state(t.iteration + 1)
+            )
             label = t.reward + self.config.gamma * self.learner.target_value(*nxt)
         return batch, (t.primitive, t.rotation, t.row, t.col), label
 
@@ -283,10 +336,12 @@ class _Run:
         it = done_iters - 1
         if done_iters % c.log_every == 0 or done_iters == c.iterations:
             elapsed = time.perf_counter() - self.t0
-            line = (f"it {done_iters} grasp {self.grasp:.3f} push {self.push:.3f} eps {c.epsilon(it):.3f} "
-                    f"loss {loss:.4f} replay {len(self.replay)} scenes {self.episode} "
-                    f"s/it {elapsed / (done_iters - self.start):.2f} wall_s {self.wall_before + elapsed:.0f} "
-                    f"ms {self.clock.summary(done_iters - self.start)}")
+            line = (
+                f"it {done_iters} grasp {self.grasp:.3f} push {self.push:.3f} eps {c.epsilon(it):.3f} "
+                f"loss {loss:.4f} replay {len(self.replay)} scenes {self.episode} "
+                f"s/it {elapsed / (done_iters - self.start):.2f} wall_s {self.wall_before + elapsed:.0f} "
+                f"ms {self.clock.summary(done_iters - self.start)}"
+            )
             with open(self.run_dir / "progress.log", "a", encoding="utf-8") as f:
                 f.write(line + "\n")
         if done_iters % c.checkpoint_every == 0 or done_iters == c.iterations:
@@ -300,13 +355,22 @@ class _Run:
         if not last.done and not last.next_final:  # s' would be overwritten by a new scene on resume
             self.logger.save_state(done_iters - 1, *self.state, final=True)
             last.next_final = True
-        meta = {"iteration": done_iters, "seed": c.seed, "config": c.to_dict(),
-                "grasp_success": self.grasp, "push_success": self.push, "success_window": c.success_window,
-                "trained": True, "wall_s": self.wall_before + time.perf_counter() - self.t0,
-                "edgeq_version": __version__}
+        meta = {
+            "iteration": done_iters,
+            "seed": c.seed,
+            "config": c.to_dict(),
+            "grasp_success": self.grasp,
+            "push_success": self.push,
+            "success_window": c.success_window,
+            "trained": True,
+            "wall_s": self.wall_before + time.perf_counter() - self.t0,
+            "edgeq_version": __version__,
+        }
         checkpoint.save(self.ckpt_path, self.learner.model, c.arch, self.spec, meta)
         if c.snapshot_every and done_iters % c.snapshot_every == 0:
             snap = self.logger.models_dir / f"snapshot-{done_iters:06d}.pt"
             checkpoint.save(snap, self.learner.model, c.arch, self.spec, meta)
-        save_resume(self.resume_path, self.learner, self.replay, self.rng, done_iters, self.episode, meta["wall_s"], c)
+        save_resume(
+            self.resume_path, self.learner, self.replay, self.rng, done_iters, self.episode, meta["wall_s"], c
+        )
         plot_run(self.run_dir, self.run_dir / "training.png", c.success_window)

@@ -46,8 +46,10 @@ def main() -> None:
             if d is not None and d.index >= shown + 30:
                 shown = d.index
                 x, y, z = d.smoothed.position
-                print(f"target {d.index}: ({x:+.3f}, {y:+.3f}, {z:+.3f}) m, {d.smoothed.angle_deg:5.1f} deg, "
-                      f"frame age {1000 * d.age:.0f} ms")
+                print(
+                    f"target {d.index}: ({x:+.3f}, {y:+.3f}, {z:+.3f}) m, {d.smoothed.angle_deg:5.1f} deg, "
+                    f"frame age {1000 * d.age:.0f} ms"
+                )
             time.sleep(0.01)
     print(loop.stats_text())
     rt.close()

@@ -32,16 +32,20 @@ def _reference_batch(pre: Preprocessor, color: np.ndarray, depth: np.ndarray) ->
     s = pre.spec
     h, w = s.heightmap_size
     raw = np.zeros((pre.P, pre.P, 4), dtype=np.float32)
-    raw[pre.top:pre.top + h, pre.left:pre.left + w, :3] = color
-    raw[pre.top:pre.top + h, pre.left:pre.left + w, 3] = depth
+    raw[pre.top : pre.top + h, pre.left : pre.left + w, :3] = color
+    raw[pre.top : pre.top + h, pre.left : pre.left + w, 3] = depth
     if pre.R != pre.P:
-        raw = cv2.resize(raw, (pre.R, pre.R), interpolation=cv2.INTER_NEAREST if pre.R > pre.P else cv2.INTER_AREA)
+        raw = cv2.resize(
+            raw, (pre.R, pre.R), interpolation=cv2.INTER_NEAREST if pre.R > pre.P else cv2.INTER_AREA
+        )
     img = raw * pre.scale + pre.offset
     planes = np.ascontiguousarray(img.transpose(2, 0, 1))
     out = np.empty(pre.batch_shape, dtype=np.float32)
     for k, m in enumerate(pre._rotation_maps()):
         for c in range(4):
-            out[k, c] = cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            out[k, c] = cv2.remap(
+                planes[c], m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+            )
     return out
 
 
@@ -68,7 +72,9 @@ def test_quarter_turns_are_exact_copies_of_remaps() -> None:
     out = pre.rotate_planes(planes)
     for k, m in enumerate(pre._rotation_maps()):
         for c in range(4):
-            ref = cv2.remap(planes[c], m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            ref = cv2.remap(
+                planes[c], m, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+            )
             assert np.array_equal(out[k, c].view(np.uint32), ref.view(np.uint32)), (k, c)
 
 
@@ -85,7 +91,9 @@ def test_turn_plan_patches_differing_pixels() -> None:
     pre._maps, pre._plan = maps, plan
     planes = np.random.default_rng(1).normal(size=(4, pre.R, pre.R)).astype(np.float32)
     out = pre.rotate_planes(planes)
-    ref = cv2.remap(planes[2], maps[5], None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ref = cv2.remap(
+        planes[2], maps[5], None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     assert np.array_equal(out[5, 2], ref)
 
 
@@ -97,6 +105,12 @@ def test_unrotate_matches_a_remap_per_rotation() -> None:
         got = post.unrotate(net)
         for k, t in enumerate(rotation_angles(spec.num_rotations)):
             m = cv_remap_map(*nearest_map(affine_after(t), spec.output_size, ac), spec.output_size)
-            ref = cv2.remap(np.ascontiguousarray(net[k].transpose(1, 2, 0)), m, None, cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).transpose(2, 0, 1)
+            ref = cv2.remap(
+                np.ascontiguousarray(net[k].transpose(1, 2, 0)),
+                m,
+                None,
+                cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            ).transpose(2, 0, 1)
             assert np.array_equal(got[:, k], ref)

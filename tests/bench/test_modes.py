@@ -21,8 +21,11 @@ FP32 = FIX / "tiny-160.onnx"
 
 def test_entries_with_options() -> None:
     got = parse_entries_full("ort-int8:spin=1, openvino:pin=0:streams=1@x.onnx,torch-bf16", "m")
-    assert got == [("ort-int8", "m", {"spin": "1"}), ("openvino", "x.onnx", {"pin": "0", "streams": "1"}),
-                   ("torch-bf16", "m", {})]
+    assert got == [
+        ("ort-int8", "m", {"spin": "1"}),
+        ("openvino", "x.onnx", {"pin": "0", "streams": "1"}),
+        ("torch-bf16", "m", {}),
+    ]
     with pytest.raises(EdgeqError, match="expected KEY=VALUE"):
         parse_entries_full("ort-int8:spin", "m")
 
@@ -45,8 +48,16 @@ def test_backend_options_take_effect_and_bad_values_are_one_line() -> None:
 
 
 def test_interleaved_rounds_and_load(tmp_path: Path) -> None:
-    rep = run_bench("ort-int8,ort-int8:spin=1", model=INT8, steps=6, per_round=2, warmup=1, scenes=3,
-                    cache_dir=tmp_path, load=1)
+    rep = run_bench(
+        "ort-int8,ort-int8:spin=1",
+        model=INT8,
+        steps=6,
+        per_round=2,
+        warmup=1,
+        scenes=3,
+        cache_dir=tmp_path,
+        load=1,
+    )
     a, b = rep.rows
     assert rep.settings["rounds"] == 3 and rep.settings["load"] == 1
     assert a.steps == b.steps == 6 and a.loaded["steps"] == b.loaded["steps"] == 6
@@ -54,7 +65,9 @@ def test_interleaved_rounds_and_load(tmp_path: Path) -> None:
     assert ref.reference and not b.reference
     assert ref.ratio["median"] == 1.0 and ref.ratio["n"] == 3  # the reference against itself, per round
     assert a.ratio_to == b.ratio_to == ref.entry
-    assert a.loaded["slowdown"]["n"] == 3 and a.loaded["tail"] == pytest.approx(a.loaded["p99_ms"] / a.loaded["median_ms"])
+    assert a.loaded["slowdown"]["n"] == 3 and a.loaded["tail"] == pytest.approx(
+        a.loaded["p99_ms"] / a.loaded["median_ms"]
+    )
     assert b.agreement == 1.0 and b.options == {"spin": "1"}
     assert a.min_ms <= a.median_ms <= a.p90_ms <= a.p99_ms and a.tail == pytest.approx(a.p99_ms / a.median_ms)
     m = rep.machine
@@ -87,10 +100,26 @@ def test_headline_ratios() -> None:
 
     rep = run_bench("ort-int8", model=INT8, steps=1, warmup=0, scenes=1, cache_dir=Path("unused"))
     best = rep.rows[0]
-    torch_row = type(best)(**{**best.__dict__, "backend": "torch", "entry": "torch", "median_ms": best.median_ms * 12.5})
-    vpg_row = type(best)(**{**best.__dict__, "backend": "vpg-loop", "entry": "vpg-loop@vpg", "median_ms": best.median_ms * 3000})
-    h = headline(BenchReport([torch_row, vpg_row, best], rep.settings, rep.machine), {"gmacs_per_s": best.step_gmacs_per_s * 4})
-    assert h["best"] == "ort-int8" and h["vs_torch_fp32"] == pytest.approx(12.5) and h["vs_vpg_loop"] == pytest.approx(3000)
+    torch_row = type(best)(
+        **{**best.__dict__, "backend": "torch", "entry": "torch", "median_ms": best.median_ms * 12.5}
+    )
+    vpg_row = type(best)(
+        **{
+            **best.__dict__,
+            "backend": "vpg-loop",
+            "entry": "vpg-loop@vpg",
+            "median_ms": best.median_ms * 3000,
+        }
+    )
+    h = headline(
+        BenchReport([torch_row, vpg_row, best], rep.settings, rep.machine),
+        {"gmacs_per_s": best.step_gmacs_per_s * 4},
+    )
+    assert (
+        h["best"] == "ort-int8"
+        and h["vs_torch_fp32"] == pytest.approx(12.5)
+        and h["vs_vpg_loop"] == pytest.approx(3000)
+    )
     assert h["share_of_int8_peak_step"] == pytest.approx(0.25)
     assert peer_backends() == "torch,torch-bf16,ort-fp32,vpg-loop@vpg,openvino,ort-int8"
     assert peer_backends("openvino@a.onnx").endswith("vpg-loop@vpg,openvino@a.onnx")
@@ -110,10 +139,26 @@ def test_soak_reports_memory_and_drift(tmp_path: Path) -> None:
 
 
 def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
-                              "--load", "65", "--cache", tmp_path])
+    code, out, err = run_cli(
+        [
+            "bench",
+            INT8,
+            "--backend",
+            "ort-int8",
+            "--steps",
+            "2",
+            "--warmup",
+            "0",
+            "--load",
+            "65",
+            "--cache",
+            tmp_path,
+        ]
+    )
     assert code == 2 and "load 65 is not accepted" in err and len(err.strip().splitlines()) == 1
-    code, out, err = run_cli(["bench", "--backend", "ort-int8"])  # --backend defaults to auto; a model is needed
+    code, out, err = run_cli(
+        ["bench", "--backend", "ort-int8"]
+    )  # --backend defaults to auto; a model is needed
     assert code == 2 and "give exactly one of MODEL" in err
     code, out, err = run_cli(["bench", "--soak", "300", "--backend", "ort-int8"])
     assert code == 2 and "--soak needs MODEL" in err
@@ -121,8 +166,22 @@ def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[
     assert code == 2 and "requires 2 arguments" in err
     code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--json", INT8])
     assert code == 2 and "is the input" in err and "never writes over a file it reads" in err
-    code, out, err = run_cli(["bench", INT8, "--backend", "ort-int8", "--steps", "2", "--warmup", "0",
-                              "--json", tmp_path / "a.json", "--cache", tmp_path])
+    code, out, err = run_cli(
+        [
+            "bench",
+            INT8,
+            "--backend",
+            "ort-int8",
+            "--steps",
+            "2",
+            "--warmup",
+            "0",
+            "--json",
+            tmp_path / "a.json",
+            "--cache",
+            tmp_path,
+        ]
+    )
     assert code == 0 and "machine:" in out and (tmp_path / "a.json").is_file()
     code, out, err = run_cli(["bench", "--compare", tmp_path / "a.json", tmp_path / "a.json"])
     assert code == 0 and "new/old" in out

@@ -16,7 +16,11 @@ def test_conv_model_semantics(activations: str) -> None:
 
     blob = conv_model(batch=2, channels=4, size=5, kernel=3, layers=2, activations=activations)
     model = onnx.load_from_string(blob)
-    w = [numpy_helper.to_array(t).astype(np.float64) * 0.01 for t in model.graph.initializer if t.name.startswith("w") and t.name[1:].isdigit()]
+    w = [
+        numpy_helper.to_array(t).astype(np.float64) * 0.01
+        for t in model.graph.initializer
+        if t.name.startswith("w") and t.name[1:].isdigit()
+    ]
     x = np.random.default_rng(0).uniform(-1, 4, size=(2, 4, 5, 5)).astype(np.float32)
     lo, hi = (0, 255) if activations == "uint8" else (-128, 127)
     ref = x.astype(np.float64)
@@ -26,7 +30,7 @@ def test_conv_model_semantics(activations: str) -> None:
         out = np.zeros_like(q)
         for dy in range(3):
             for dx in range(3):
-                out += np.einsum("oc,nchw->nohw", wi[:, :, dy, dx], p[:, :, dy:dy + 5, dx:dx + 5])
+                out += np.einsum("oc,nchw->nohw", wi[:, :, dy, dx], p[:, :, dy : dy + 5, dx : dx + 5])
         ref = np.maximum(out, 0.0)
     got = ort.InferenceSession(blob, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)

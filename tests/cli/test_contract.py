@@ -40,7 +40,9 @@ def _leaves():
 
 
 def _opts(cmd):
-    return {o for p in cmd.params for o in list(getattr(p, "opts", [])) + list(getattr(p, "secondary_opts", []))}
+    return {
+        o for p in cmd.params for o in list(getattr(p, "opts", [])) + list(getattr(p, "secondary_opts", []))
+    }
 
 
 def test_every_command_takes_the_shared_vocabulary(run_cli) -> None:
@@ -88,10 +90,26 @@ def _no_stage(err: str) -> None:
 def test_a_missing_backend_fails_before_any_work(run_cli, monkeypatch, tmp_path: Path) -> None:
     from edgeq.runtime import backends
 
-    monkeypatch.setattr(backends.BackendInfo, "why_not", lambda self: None if self.name.startswith("ort") else "tensorrt is not installed (pip install 'edgeq[tensorrt]')")
-    code, out, err = run_cli(["bench", FP32, "--backend", "ort-fp32,trt-int8", "--quantize", "--cache", tmp_path])
-    assert code == 2  # before any work: no stage line and an empty cache folder (below), whatever the machine's speed
-    assert err.strip().splitlines()[-1].startswith("error: backend 'trt-int8' cannot start here: tensorrt is not installed")
+    monkeypatch.setattr(
+        backends.BackendInfo,
+        "why_not",
+        lambda self: (
+            None
+            if self.name.startswith("ort")
+            else "tensorrt is not installed (pip install 'edgeq[tensorrt]')"
+        ),
+    )
+    code, out, err = run_cli(
+        ["bench", FP32, "--backend", "ort-fp32,trt-int8", "--quantize", "--cache", tmp_path]
+    )
+    assert (
+        code == 2
+    )  # before any work: no stage line and an empty cache folder (below), whatever the machine's speed
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith("error: backend 'trt-int8' cannot start here: tensorrt is not installed")
+    )
     _no_stage(err)
     assert not list(tmp_path.iterdir())  # nothing was calibrated or exported
     code, _, err = run_cli(["compare", FP32, INT8, "--backend-b", "openvino", "--data", "synth"])
@@ -103,8 +121,12 @@ def test_missing_libraries_fail_before_any_work(run_cli, monkeypatch, tmp_path: 
     from edgeq.cli import preflight
 
     real = preflight.installed
-    monkeypatch.setattr(preflight, "installed", lambda m: False if m in ("matplotlib", "pybullet") else real(m))
-    code, _, err = run_cli(["bench", FP32, "--backend", "ort-fp32", "--plot", tmp_path / "b.png", "--cache", tmp_path])
+    monkeypatch.setattr(
+        preflight, "installed", lambda m: False if m in ("matplotlib", "pybullet") else real(m)
+    )
+    code, _, err = run_cli(
+        ["bench", FP32, "--backend", "ort-fp32", "--plot", tmp_path / "b.png", "--cache", tmp_path]
+    )
     assert code == 2 and "matplotlib is not installed (needed for --plot)" in err and "edgeq[tools]" in err
     _no_stage(err)
     code, _, err = run_cli(["evaluate", FP32, "--runs", "1"])
@@ -133,8 +155,21 @@ def test_bench_never_changes_precision_unasked(run_cli, tmp_path: Path) -> None:
     code, _, err = run_cli(["bench", FP32, "--backend", "ort-int8", "--cache", tmp_path])
     assert code == 2 and "'tiny-160.onnx' is fp32" in err and "--quantize" in err
     _no_stage(err)
-    code, out, err = run_cli(["bench", FP32, "--steps", "2", "--warmup", "0", "--cache", tmp_path, "--no-progress",
-                              "--json", tmp_path / "b.json"])
+    code, out, err = run_cli(
+        [
+            "bench",
+            FP32,
+            "--steps",
+            "2",
+            "--warmup",
+            "0",
+            "--cache",
+            tmp_path,
+            "--no-progress",
+            "--json",
+            tmp_path / "b.json",
+        ]
+    )
     assert code == 0, err
     assert "auto chose" in err
     row = json.loads((tmp_path / "b.json").read_text())["rows"][0]
@@ -144,11 +179,16 @@ def test_bench_never_changes_precision_unasked(run_cli, tmp_path: Path) -> None:
 def test_the_slow_rule_is_shown_in_table_and_json(tmp_path: Path) -> None:
     from edgeq.bench import format_table, run_bench
 
-    rep = run_bench("ort-fp32", model=FP32, steps=5, warmup=0, steps_slow=2, slow_s=0.0, scenes=2, cache_dir=tmp_path)
+    rep = run_bench(
+        "ort-fp32", model=FP32, steps=5, warmup=0, steps_slow=2, slow_s=0.0, scenes=2, cache_dir=tmp_path
+    )
     row = rep.rows[0]
     assert row.slow and row.steps == 2 and row.steps_requested == 5
     table = format_table(rep)
-    assert " 2*" in table and "* slow rule: first step > 0.0 s, so ort-fp32 timed 2 quiet steps instead of --steps 5" in table
+    assert (
+        " 2*" in table
+        and "* slow rule: first step > 0.0 s, so ort-fp32 timed 2 quiet steps instead of --steps 5" in table
+    )
     assert rep.to_dict()["rows"][0]["slow"] is True
 
 
@@ -166,7 +206,9 @@ def test_progress_in_a_log_is_plain_lines_with_count_rate_and_eta(monkeypatch) -
     lines = log.getvalue().splitlines()
     assert lines[0] == "calibrating (percentile): started, 0/100"
     assert lines[1] == "calibrating (percentile): 10/100 (10%), 2/s, elapsed 0:05, ETA 0:45"
-    assert len(lines) == 1 + 10 and lines[-1].startswith("calibrating (percentile): 100/100 (100%), 2/s, elapsed 0:50")
+    assert len(lines) == 1 + 10 and lines[-1].startswith(
+        "calibrating (percentile): 100/100 (100%), 2/s, elapsed 0:50"
+    )
     progress.set_enabled(False)
     try:
         quiet = io.StringIO()

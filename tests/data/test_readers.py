@@ -50,7 +50,9 @@ def test_vpg_log_written_by_hand_is_read(tmp_path: Path) -> None:
     cv2.imwrite(str(data / "depth-heightmaps" / "000007.0.depth.png"), d)
     color, depth = open_source(tmp_path)[0]
     assert tuple(color[10, 20]) == (0, 0, 255)  # RGB
-    assert depth[10, 20] == pytest.approx(0.02345, abs=1e-7) and depth.sum() == pytest.approx(0.02345, abs=1e-6)
+    assert depth[10, 20] == pytest.approx(0.02345, abs=1e-7) and depth.sum() == pytest.approx(
+        0.02345, abs=1e-6
+    )
 
 
 def test_npz_round_trip_is_exact(tmp_path: Path, scenes) -> None:

@@ -19,8 +19,10 @@ def test_files_are_what_vpgs_logger_writes(tmp_path) -> None:  # type: ignore[no
     raw = cv2.imread(str(tmp_path / "data" / "depth-heightmaps" / "000012.0.depth.png"), cv2.IMREAD_UNCHANGED)
     assert tuple(bgr[0, 0]) == (0, 0, 255)  # stored as BGR, as cv2.imwrite in VPG
     assert raw.dtype == np.uint16 and raw.tolist() == [[0, 1235, 10000], [65535, 65535, 0]]
-    c, d = read_pair(tmp_path / "data" / "color-heightmaps" / "000012.0.color.png",
-                     tmp_path / "data" / "depth-heightmaps" / "000012.0.depth.png")
+    c, d = read_pair(
+        tmp_path / "data" / "color-heightmaps" / "000012.0.color.png",
+        tmp_path / "data" / "depth-heightmaps" / "000012.0.depth.png",
+    )
     assert np.array_equal(c, color) and d.dtype == np.float32
     assert d[0, 1] == pytest.approx(0.01235, abs=1e-9) and d[1, 1] == pytest.approx(0.65535, abs=1e-9)
     np.testing.assert_array_equal(d, quantize_depth(depth))  # what the trainer acts on

@@ -87,10 +87,16 @@ def test_cli_default_output_and_summary(tmp_path: Path, monkeypatch: pytest.Monk
         (["export", "policy.pt", "--opset", "9"], "opset 9 is not supported"),
     ],
 )
-def test_cli_errors_exit_2_and_write_nothing(args, message, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, run_cli) -> None:
+def test_cli_errors_exit_2_and_write_nothing(
+    args, message, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, run_cli
+) -> None:
     monkeypatch.chdir(tmp_path)
     (tmp_path / "notes.pt").write_text("not a checkpoint")
     init_checkpoint(tmp_path / "policy.pt", "fcn-80-3l", seed=0)
     code, out, err = run_cli(args)
     assert code == 2 and message in err and err.startswith("error: ") and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "export").exists() and not list(tmp_path.glob("*.onnx")) and not list(tmp_path.glob(".*tmp"))
+    assert (
+        not (tmp_path / "export").exists()
+        and not list(tmp_path.glob("*.onnx"))
+        and not list(tmp_path.glob(".*tmp"))
+    )

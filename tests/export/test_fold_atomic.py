@@ -40,8 +40,13 @@ def test_fold_fcn_is_exact_and_bn_free() -> None:
 
 
 def test_fold_densenet_pre_activation_bn_becomes_affine() -> None:
-    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8), nn.ReLU(),
-                        _DenseBlock(2, 8, bn_size=2, growth_rate=4), _Transition(16, 8)).eval()
+    net = nn.Sequential(
+        nn.Conv2d(3, 8, 3, padding=1, bias=False),
+        nn.BatchNorm2d(8),
+        nn.ReLU(),
+        _DenseBlock(2, 8, bn_size=2, growth_rate=4),
+        _Transition(16, 8),
+    ).eval()
     _randomize_bn(net)
     folded, report = fold_batchnorm(net)
     # stem BN and each dense layer's norm2 follow a conv; norm1 (x2) and the transition's norm do not
@@ -68,7 +73,9 @@ def test_interrupted_write_keeps_previous_file(tmp_path: Path, monkeypatch: pyte
     with pytest.raises(KeyboardInterrupt):
         export_onnx(ckpt, dest)
     assert dest.read_bytes() == b"previous artifact"
-    assert [p.name for p in tmp_path.iterdir()] == sorted(["m.pt", "m.onnx"]) or set(p.name for p in tmp_path.iterdir()) == {"m.pt", "m.onnx"}
+    assert [p.name for p in tmp_path.iterdir()] == sorted(["m.pt", "m.onnx"]) or set(
+        p.name for p in tmp_path.iterdir()
+    ) == {"m.pt", "m.onnx"}
 
 
 def test_parity_failure_writes_nothing(tmp_path: Path) -> None:

@@ -59,7 +59,9 @@ class _Payload:
 def test_pickle_payload_is_refused_and_never_runs(tmp_path: Path, run_cli) -> None:
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
-    torch.save({"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-160-4l", "x": _Payload(marker)}, evil)
+    torch.save(
+        {"format": "edgeq-checkpoint", "version": 1, "arch": "fcn-160-4l", "x": _Payload(marker)}, evil
+    )
     assert not marker.exists()
     with pytest.raises(EdgeqError, match="refusing"):
         checkpoint.load(evil)
@@ -74,7 +76,11 @@ def test_truncated_and_foreign_files_are_refused(tmp_path: Path, run_cli) -> Non
     (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
-    for name, pattern in (("trunc.pt", "not a readable checkpoint"), ("text.pt", "not a readable checkpoint"), ("other.pt", "not an edgeq checkpoint")):
+    for name, pattern in (
+        ("trunc.pt", "not a readable checkpoint"),
+        ("text.pt", "not a readable checkpoint"),
+        ("other.pt", "not an edgeq checkpoint"),
+    ):
         with pytest.raises(EdgeqError, match=pattern):
             checkpoint.load(tmp_path / name)
         code, _, err = run_cli(["info", tmp_path / name])
@@ -100,7 +106,12 @@ def test_wrong_weights_for_arch_is_one_line_error(tmp_path: Path) -> None:
 
 def test_spec_mismatch_on_save(tmp_path: Path) -> None:
     with pytest.raises(EdgeqError, match="does not match"):
-        checkpoint.save(tmp_path / "m.pt", create_model("fcn-160-4l"), "fcn-160-4l", ModelSpec(arch="fcn-160-4l", input_size=80))
+        checkpoint.save(
+            tmp_path / "m.pt",
+            create_model("fcn-160-4l"),
+            "fcn-160-4l",
+            ModelSpec(arch="fcn-160-4l", input_size=80),
+        )
     assert not (tmp_path / "m.pt").exists()
 
 

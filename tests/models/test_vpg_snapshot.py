@@ -64,8 +64,15 @@ def vpg_snapshot(seed: int = 0) -> Dict[str, torch.Tensor]:
 
 
 def _bn_relu(x: torch.Tensor, sd: Dict[str, torch.Tensor], key: str) -> torch.Tensor:
-    y = F.batch_norm(x, sd[f"{key}.running_mean"], sd[f"{key}.running_var"], sd[f"{key}.weight"],
-                     sd[f"{key}.bias"], training=False, eps=1e-5)
+    y = F.batch_norm(
+        x,
+        sd[f"{key}.running_mean"],
+        sd[f"{key}.running_var"],
+        sd[f"{key}.weight"],
+        sd[f"{key}.bias"],
+        training=False,
+        eps=1e-5,
+    )
     return F.relu(y)
 
 
@@ -81,10 +88,19 @@ def _trunk(x: torch.Tensor, sd: Dict[str, torch.Tensor], trunk: str) -> torch.Te
             feats.append(F.conv2d(_bn_relu(y, sd, f"{p}.norm.2"), sd[f"{p}.conv.2.weight"], padding=1))
         x = torch.cat(feats, 1)
         if b < len(BLOCKS):
-            x = F.avg_pool2d(F.conv2d(_bn_relu(x, sd, f"{f}.transition{b}.norm"), sd[f"{f}.transition{b}.conv.weight"]), 2)
+            x = F.avg_pool2d(
+                F.conv2d(_bn_relu(x, sd, f"{f}.transition{b}.norm"), sd[f"{f}.transition{b}.conv.weight"]), 2
+            )
     key = f"{f}.norm5"  # VPG's features end at norm5: batch norm, no ReLU
-    return F.batch_norm(x, sd[f"{key}.running_mean"], sd[f"{key}.running_var"], sd[f"{key}.weight"],
-                        sd[f"{key}.bias"], training=False, eps=1e-5)
+    return F.batch_norm(
+        x,
+        sd[f"{key}.running_mean"],
+        sd[f"{key}.running_var"],
+        sd[f"{key}.weight"],
+        sd[f"{key}.bias"],
+        training=False,
+        eps=1e-5,
+    )
 
 
 def vpg_forward(sd: Dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:

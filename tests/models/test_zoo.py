@@ -62,7 +62,11 @@ def test_vpg_figures() -> None:
     assert round(c.macs / 1e9, 1) == 92.6
     assert c.params == 32_186_144 and round(c.params / 1e6, 2) == 32.19
     assert c.params_used == 28_086_144 and round(c.params_used / 1e6, 2) == 28.09
-    heads = [m for n, m in model.named_modules() if ("push-" in n or "grasp-" in n) and isinstance(m, torch.nn.Conv2d)]
+    heads = [
+        m
+        for n, m in model.named_modules()
+        if ("push-" in n or "grasp-" in n) and isinstance(m, torch.nn.Conv2d)
+    ]
     assert len(heads) == 4 and all(h.bias is None for h in heads)
 
 

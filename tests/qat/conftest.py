@@ -21,9 +21,13 @@ class TinyFCN(nn.Module):
     def __init__(self, seed: int = 0) -> None:
         super().__init__()
         torch.manual_seed(seed)
-        self.features = nn.Sequential(OrderedDict(
-            b1=ConvBN(4, 8, 3, 2), b2=ConvBN(8, 8, 3, 2), b3=ConvBN(8, 16, 3, 1),
-        ))
+        self.features = nn.Sequential(
+            OrderedDict(
+                b1=ConvBN(4, 8, 3, 2),
+                b2=ConvBN(8, 8, 3, 2),
+                b3=ConvBN(8, 16, 3, 1),
+            )
+        )
         self.head = nn.Conv2d(16, 2, 1, bias=True)
         with torch.no_grad():  # trained-looking BatchNorm statistics, a head with real range
             for m in self.modules():

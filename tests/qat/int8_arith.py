@@ -26,7 +26,9 @@ def _im2col(x: np.ndarray, k: int, stride: int, pad: int, fill: int) -> np.ndarr
     cols = np.empty((n, ho, wo, k, k, c), dtype=x.dtype)
     for i in range(k):
         for j in range(k):
-            cols[:, :, :, i, j, :] = xp[:, :, i:i + stride * ho:stride, j:j + stride * wo:stride].transpose(0, 2, 3, 1)
+            cols[:, :, :, i, j, :] = xp[
+                :, :, i : i + stride * ho : stride, j : j + stride * wo : stride
+            ].transpose(0, 2, 3, 1)
     return cols.reshape(n, ho, wo, k * k * c)
 
 

@@ -23,7 +23,21 @@ def qat_run(tmp_path_factory):
     src = SynthSource(2, seed=1)
     write_heightmaps(d / "data", [src[0], src[1]])
     out = d / "m.qat.onnx"
-    main(["qat", str(ckpt), "--distill", "--data", str(d / "data"), "--steps", "2", "--calib-images", "2", "-o", str(out)])
+    main(
+        [
+            "qat",
+            str(ckpt),
+            "--distill",
+            "--data",
+            str(d / "data"),
+            "--steps",
+            "2",
+            "--calib-images",
+            "2",
+            "-o",
+            str(out),
+        ]
+    )
     return d, out
 
 
@@ -33,7 +47,11 @@ def test_qat_cli_writes_a_qdq_onnx_with_metadata_curve_and_summary(qat_run) -> N
     d, out = qat_run
     spec, info = read_spec(out)
     assert spec.arch == "fcn-80-5l" and info["precision"] == "int8-qdq" and info["quantization"] == "qat"
-    assert info["qat"]["steps"] == 2 and info["qat"]["objective"] == "distillation" and len(info["source_sha256"]) == 64
+    assert (
+        info["qat"]["steps"] == 2
+        and info["qat"]["objective"] == "distillation"
+        and len(info["source_sha256"]) == 64
+    )
     assert info["qat"]["margin_weight"] == 1.0 and info["qat"]["observer"] == "percentile"
     summary = json.loads(out.with_suffix(".qat.json").read_text())
     assert len(summary["losses"]) == 2 and out.with_suffix(".qat.png").read_bytes()[:4] == b"\x89PNG"

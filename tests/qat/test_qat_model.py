@@ -78,8 +78,10 @@ def flip_bound(net: QATNet) -> float:
     last = max(i for i, layer in enumerate(layers) if layer.quantize)
     step, _ = layers[last].act_quant.qparams()
     w = layers[last].quantized_weight().detach().abs()
-    d = step * w.reshape(w.shape[0], -1).amax(1)  # per channel after the last quantized conv (ReLU: 1-Lipschitz)
-    for layer in layers[last + 1:]:  # float layers: L1 over their inputs
+    d = step * w.reshape(w.shape[0], -1).amax(
+        1
+    )  # per channel after the last quantized conv (ReLU: 1-Lipschitz)
+    for layer in layers[last + 1 :]:  # float layers: L1 over their inputs
         d = (layer.weight.detach().abs().sum((2, 3)) * d).sum(1)
     return float(d.max())
 
@@ -94,7 +96,9 @@ def _assert_parity(net: QATNet, spec, scenes, run) -> None:  # type: ignore[no-u
         got = run(x.numpy())
         assert got.shape == ref.shape
         err = np.abs(got - ref)
-        assert err.max() <= MAX_FLIPS * bound, f"max |error| {err.max():.4g} > {MAX_FLIPS} flips of {bound:.4g}"
+        assert err.max() <= MAX_FLIPS * bound, (
+            f"max |error| {err.max():.4g} > {MAX_FLIPS} flips of {bound:.4g}"
+        )
         assert err.mean() <= FLIP_SHARE * MAX_FLIPS * bound, f"mean |error| {err.mean():.4g}"
         a_ref, coarse_ref = post.decide(ref, scene[1])
         a_got, _ = post.decide(got, scene[1])
@@ -118,8 +122,14 @@ def _openvino(path):  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
-def test_qdq_onnx_matches_fake_quant_model_in_onnxruntime(seven_bit_weights, tiny_fcn, tiny_spec, tiny_scenes,  # type: ignore[no-untyped-def]
-                                                          tmp_path, act_dtype) -> None:
+def test_qdq_onnx_matches_fake_quant_model_in_onnxruntime(
+    seven_bit_weights,
+    tiny_fcn,
+    tiny_spec,
+    tiny_scenes,  # type: ignore[no-untyped-def]
+    tmp_path,
+    act_dtype,
+) -> None:
     net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
     path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {"source_sha256": "x"})
     spec, info = read_spec(path)
@@ -130,7 +140,9 @@ def test_qdq_onnx_matches_fake_quant_model_in_onnxruntime(seven_bit_weights, tin
 
 
 @pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
-def test_qdq_onnx_runs_in_openvino(seven_bit_weights, tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype) -> None:  # type: ignore[no-untyped-def]
+def test_qdq_onnx_runs_in_openvino(
+    seven_bit_weights, tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype
+) -> None:  # type: ignore[no-untyped-def]
     net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
     run = _openvino(export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {}))
     _assert_parity(net, tiny_spec, tiny_scenes[:2], run)
@@ -156,14 +168,25 @@ def _int32_sums_expected(runner: str, act_dtype: str) -> bool:
 
 @pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
 @pytest.mark.parametrize("runner", ["onnxruntime", "openvino"])
-def test_8bit_weights_match_where_the_cpu_sums_int8_in_int32(tiny_fcn, tiny_spec, tiny_scenes, tmp_path,  # type: ignore[no-untyped-def]
-                                                            runner, act_dtype) -> None:
+def test_8bit_weights_match_where_the_cpu_sums_int8_in_int32(
+    tiny_fcn,
+    tiny_spec,
+    tiny_scenes,
+    tmp_path,  # type: ignore[no-untyped-def]
+    runner,
+    act_dtype,
+) -> None:
     from edgeq.runtime.cpu import int8_class
 
     if not _int32_sums_expected(runner, act_dtype):
-        pytest.skip(f"int8 class {int8_class()}: {runner}'s u8 x s8 pairs saturate int16 with 8-bit weights "
-                    + ("(test_8bit_weights_saturate_as_modelled_in_openvino checks that instead)" if runner == "openvino"
-                       else "(the 7-bit parity tests cover the exporter here)"))
+        pytest.skip(
+            f"int8 class {int8_class()}: {runner}'s u8 x s8 pairs saturate int16 with 8-bit weights "
+            + (
+                "(test_8bit_weights_saturate_as_modelled_in_openvino checks that instead)"
+                if runner == "openvino"
+                else "(the 7-bit parity tests cover the exporter here)"
+            )
+        )
     net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes, act_dtype=act_dtype)
     path = export_qdq_onnx(net, tiny_spec, tmp_path / "q.onnx", {})
     _assert_parity(net, tiny_spec, tiny_scenes[:2], (_ort if runner == "onnxruntime" else _openvino)(path))
@@ -177,7 +200,9 @@ np.save(sys.argv[3], c(np.load(sys.argv[2]))[0])
 
 
 @pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
-def test_8bit_weights_saturate_as_modelled_in_openvino(tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype) -> None:  # type: ignore[no-untyped-def]
+def test_8bit_weights_saturate_as_modelled_in_openvino(
+    tiny_fcn, tiny_spec, tiny_scenes, tmp_path, act_dtype
+) -> None:  # type: ignore[no-untyped-def]
     """Where the CPU has no int32 int8 sums, OpenVINO computes the pair-saturating model of
     tests/qat/int8_arith.py, not the exact one; on newer x86 CPUs the same is asked of OpenVINO under
     ONEDNN_MAX_CPU_ISA=AVX2 (skipped when the build's int8 convolutions ignore that switch)."""
@@ -199,13 +224,19 @@ def test_8bit_weights_saturate_as_modelled_in_openvino(tiny_fcn, tiny_spec, tiny
     x = _batch(tiny_spec, tiny_scenes[1]).numpy()
     np.save(tmp_path / "x.npy", x)
     env = dict(os.environ, **({} if native else {"ONEDNN_MAX_CPU_ISA": "AVX2"}))
-    subprocess.run([sys.executable, "-c", _OV_ONE, str(path), str(tmp_path / "x.npy"), str(tmp_path / "y.npy")],
-                   env=env, check=True, timeout=120)
+    subprocess.run(
+        [sys.executable, "-c", _OV_ONE, str(path), str(tmp_path / "x.npy"), str(tmp_path / "y.npy")],
+        env=env,
+        check=True,
+        timeout=120,
+    )
     got = np.load(tmp_path / "y.npy")
     bound = MAX_FLIPS * flip_bound(net)
     off_exact = float(np.abs(got - qdq_reference(str(path), x)).max())
     if not native and off_exact <= bound:
-        pytest.skip(f"int8 class {int8_class()}: this OpenVINO's int8 convolutions ignore ONEDNN_MAX_CPU_ISA=AVX2")
+        pytest.skip(
+            f"int8 class {int8_class()}: this OpenVINO's int8 convolutions ignore ONEDNN_MAX_CPU_ISA=AVX2"
+        )
     assert off_exact > bound  # the exact arithmetic is not what ran: saturation happened
     assert float(np.abs(got - qdq_reference(str(path), x, pairs="saturate")).max()) <= bound
 
@@ -214,8 +245,12 @@ def test_short_qat_reduces_the_trainers_loss_on_a_fixed_batch(tiny_fcn, tiny_spe
     from edgeq.qat.data import SimTransition, transition_loss
 
     net = _calibrated(tiny_fcn, tiny_spec, tiny_scenes)
-    moves = [SimTransition(0, (1, 3, 30, 30), 1.0, 1.0), SimTransition(1, (0, 5, 20, 40), 0.5, 0.75),
-             SimTransition(2, (1, 12, 44, 18), 0.0, 0.2), SimTransition(3, (0, 0, 32, 32), 0.5, 0.5)]
+    moves = [
+        SimTransition(0, (1, 3, 30, 30), 1.0, 1.0),
+        SimTransition(1, (0, 5, 20, 40), 0.5, 0.75),
+        SimTransition(2, (1, 12, 44, 18), 0.0, 0.2),
+        SimTransition(3, (0, 0, 32, 32), 0.5, 0.5),
+    ]
     pre, post = Preprocessor(tiny_spec), Postprocessor(tiny_spec)
     with torch.no_grad():
         before = float(transition_loss(net, pre, post, tiny_scenes, moves))

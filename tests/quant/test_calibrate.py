@@ -23,8 +23,22 @@ def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None
     model = tmp_path / "fcn.onnx"
     shutil.copy(fp32_model, model)
     # min-max: the default percentile's histograms cost more time than the test needs
-    code, out, err = run_cli(["calibrate", model, "--data", "synth", "--images", "8", "--heldout", "2", "--seed", "3",
-                              "--method", "minmax"])
+    code, out, err = run_cli(
+        [
+            "calibrate",
+            model,
+            "--data",
+            "synth",
+            "--images",
+            "8",
+            "--heldout",
+            "2",
+            "--seed",
+            "3",
+            "--method",
+            "minmax",
+        ]
+    )
     assert code == 0, err
     q = tmp_path / "fcn.int8.onnx"  # default: beside the input
     proto = onnx.load(str(q))
@@ -32,7 +46,11 @@ def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None
     assert ops.count("QuantizeLinear") > 0 and ops.count("DequantizeLinear") > 0
     spec, info = read_spec(q)
     spec32, info32 = read_spec(model)
-    assert spec == spec32 and info["precision"] == "int8-qdq" and info["source_sha256"] == info32["source_sha256"]
+    assert (
+        spec == spec32
+        and info["precision"] == "int8-qdq"
+        and info["source_sha256"] == info32["source_sha256"]
+    )
     c = info["calibration"]
     assert (c["method"], c["images"], c["seed"], c["per_channel"], c["heldout"]) == ("minmax", 8, 3, True, 2)
     assert c["data"].startswith("synthetic") and c["excluded_nodes"] == head_nodes(onnx.load(str(model)))
@@ -42,8 +60,12 @@ def test_calibrate_fcn_160_4l(fp32_model: Path, tmp_path: Path, run_cli) -> None
     assert len(head) == 1 and head[0].op_type == "Conv" and head[0].input[1] in inits
     # runs in ORT and stays close to fp32 on a realistic batch
     x = Preprocessor(spec)(*SynthSource(1, seed=99)[0])
-    y8 = ort.InferenceSession(str(q), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
-    y32 = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+    y8 = ort.InferenceSession(str(q), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[
+        0
+    ]
+    y32 = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run(
+        [OUTPUT_NAME], {INPUT_NAME: x}
+    )[0]
     assert y8.shape == (16, 2, 20, 20) and np.abs(y8 - y32).max() < 0.1 * (y32.max() - y32.min())
     assert "decision fidelity" in out and "top-1 action agreement" in out and "on 2 held-out" in out
     assert info["target"] == "tensorrt" and c["activations"] == "int8-sym" and info["fidelity"]["images"] == 2
@@ -92,7 +114,9 @@ def test_empty_folder(workdir: Path, run_cli) -> None:
 def test_non_image_file_is_named(workdir: Path, run_cli) -> None:
     write_heightmaps(workdir / "log", [SynthSource(3, seed=0)[i] for i in range(3)], fmt="vpg")
     (workdir / "log" / "data" / "depth-heightmaps" / "000001.0.depth.png").write_text("not an image")
-    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", workdir / "log"])
+    code, _, err = run_cli(
+        ["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", workdir / "log"]
+    )
     assert code == 2 and "000001.0.depth.png" in err and _nothing_written(workdir)
 
 
@@ -104,7 +128,9 @@ def test_mixed_sizes_are_named(workdir: Path, run_cli) -> None:
         if i == 2:
             c, dep = c[:200, :200].copy(), dep[:200, :200].copy()
         write_npz_heightmap(d / f"{i}.npz", c, dep)
-    code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", d])
+    code, _, err = run_cli(
+        ["calibrate", workdir / "fcn.onnx", "--images", "3", "--heldout", "0", "--data", d]
+    )
     assert code == 2 and "2.npz': heightmap is 200x200" in err and _nothing_written(workdir)
 
 
@@ -116,15 +142,18 @@ def test_non_onnx_input(tmp_path: Path, run_cli) -> None:
     assert code == 2 and "does not exist" in err
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--method", "entropi"], "did you mean 'entropy'"),
-    (["--images", "0"], "must be a whole number >= 1"),
-    (["--activations", "int4"], "unknown activation type"),
-    (["--target", "jetson"], "unknown target 'jetson'"),
-    (["--activations", "uint8"], "does not run on TensorRT"),
-    (["--min-top1", "95"], "must be a fraction in [0, 1]"),
-    (["--min-top1", "0.9", "--heldout", "0"], "need held-out heightmaps"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--method", "entropi"], "did you mean 'entropy'"),
+        (["--images", "0"], "must be a whole number >= 1"),
+        (["--activations", "int4"], "unknown activation type"),
+        (["--target", "jetson"], "unknown target 'jetson'"),
+        (["--activations", "uint8"], "does not run on TensorRT"),
+        (["--min-top1", "95"], "must be a fraction in [0, 1]"),
+        (["--min-top1", "0.9", "--heldout", "0"], "need held-out heightmaps"),
+    ],
+)
 def test_bad_options(args, message, workdir: Path, run_cli) -> None:
     code, _, err = run_cli(["calibrate", workdir / "fcn.onnx", *args])
     assert code == 2 and message in err and _nothing_written(workdir)
@@ -143,6 +172,7 @@ def test_interrupted_calibration_keeps_previous_file(workdir: Path, monkeypatch:
             with open(path, "r+b") as f:
                 f.truncate(100)
             raise OSError("disk full")
+
     monkeypatch.setattr(onnx, "save", save_then_die)
     with pytest.raises(OSError, match="disk full"):
         calibrate(workdir / "fcn.onnx", None, CalibrationOptions(images=2, heldout=0, method="minmax"))
@@ -155,8 +185,9 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
 
     npz = tmp_path / "npz"
     write_heightmaps(npz, [SynthSource(2, seed=5)[i] for i in range(2)])
-    r = calibrate(fp32_model, npz, CalibrationOptions(images=2, heldout=2, per_channel=False),
-                  tmp_path / "q.onnx")
+    r = calibrate(
+        fp32_model, npz, CalibrationOptions(images=2, heldout=2, per_channel=False), tmp_path / "q.onnx"
+    )
     d = result_dict(r)
     c = json.loads(json.dumps(d))["info"]["calibration"]
     assert c["per_channel"] is False and c["method"] == "percentile"  # the default
@@ -167,19 +198,29 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
 def test_target_cpu_writes_uint8_activations_and_says_so(fp32_model: Path, tmp_path: Path) -> None:
     from edgeq.quant.ptq import CalibrationOptions, calibrate
 
-    r = calibrate(fp32_model, "synth", CalibrationOptions(images=2, heldout=0, method="minmax", target="cpu"),
-                  tmp_path / "cpu.onnx")
+    r = calibrate(
+        fp32_model,
+        "synth",
+        CalibrationOptions(images=2, heldout=0, method="minmax", target="cpu"),
+        tmp_path / "cpu.onnx",
+    )
     _, info = read_spec(r.path)
     assert info["target"] == "cpu" and info["calibration"]["activations"] == "uint8"
     proto = onnx.load(str(r.path))
     inits = {t.name: t for t in proto.graph.initializer}
-    zero_types = {inits[n.input[2]].data_type for n in proto.graph.node
-                  if n.op_type == "QuantizeLinear" and len(n.input) > 2 and n.input[2] in inits}
-    assert zero_types == {onnx.TensorProto.UINT8}  # activations only get QuantizeLinear; weights are int8 constants
+    zero_types = {
+        inits[n.input[2]].data_type
+        for n in proto.graph.node
+        if n.op_type == "QuantizeLinear" and len(n.input) > 2 and n.input[2] in inits
+    }
+    assert zero_types == {
+        onnx.TensorProto.UINT8
+    }  # activations only get QuantizeLinear; weights are int8 constants
 
 
-def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tmp_path: Path, run_cli,
-                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(
+    fp32_model: Path, tmp_path: Path, run_cli, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The fidelity the gate sees is a real measurement of a copy known to fail: -Q (test_fidelity)."""
     import importlib
 
@@ -187,20 +228,43 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(fp32_model: Path, tm
 
     from .test_fidelity import _shifted
 
-    negated = compare(fp32_model, _shifted(fp32_model, tmp_path / "neg.onnx", np.zeros(2), -1.0),
-                      SynthSource(2, seed=5), 2, seed=0)
+    negated = compare(
+        fp32_model,
+        _shifted(fp32_model, tmp_path / "neg.onnx", np.zeros(2), -1.0),
+        SynthSource(2, seed=5),
+        2,
+        seed=0,
+    )
     assert negated.top1 == 0.0
     cal = importlib.import_module("edgeq.quant.ptq")  # the module, not the function edgeq.quant exports
-    monkeypatch.setattr(cal, "measure_modes", lambda *a, **k: ({"int8": negated}, [{"gap": 0.0, "rank": 0, "pixel_gap": 0.0}] * 2))
+    monkeypatch.setattr(
+        cal,
+        "measure_modes",
+        lambda *a, **k: ({"int8": negated}, [{"gap": 0.0, "rank": 0, "pixel_gap": 0.0}] * 2),
+    )
     out_file = tmp_path / "gated.onnx"
-    args = ["calibrate", fp32_model, "--data", "synth", "--images", "2", "--heldout", "2", "--method", "minmax",
-            "-o", out_file]
+    args = [
+        "calibrate",
+        fp32_model,
+        "--data",
+        "synth",
+        "--images",
+        "2",
+        "--heldout",
+        "2",
+        "--method",
+        "minmax",
+        "-o",
+        out_file,
+    ]
     code, out, err = run_cli(args + ["--min-top1", "0.5", "--max-regret-p99", "0.01"])
     assert code == 1, err
     _, info = read_spec(out_file)  # kept, and marked
     gate = info["fidelity_gate"]
     assert gate["passed"] is False and gate["min_top1"] == 0.5 and gate["top1"] == 0.0
-    assert "fidelity gate FAILED" in out and "top-1 0.0% < 50.0%" in out and "regret p99 100.00% > 1.00%" in out
+    assert (
+        "fidelity gate FAILED" in out and "top-1 0.0% < 50.0%" in out and "regret p99 100.00% > 1.00%" in out
+    )
     code, out, err = run_cli(args + ["--min-top1", "0.0"])
     assert code == 0 and read_spec(out_file)[1]["fidelity_gate"]["passed"] is True and "gate passed" in out
 
@@ -214,21 +278,45 @@ def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path
 
     out = tmp_path / "deploy" / "q.onnx"
     out.parent.mkdir()
-    args = ["calibrate", fp32_model, "--data", "synth", "--images", "4", "--heldout", "4", "--method", "minmax"]
+    args = [
+        "calibrate",
+        fp32_model,
+        "--data",
+        "synth",
+        "--images",
+        "4",
+        "--heldout",
+        "4",
+        "--method",
+        "minmax",
+    ]
     code, text, err = run_cli(args + ["-o", out])
     assert code == 0, err
     _, info = read_spec(out)
     r = info["refine"]
     twin = out.parent / fp32_model.name
-    assert r["float_model"] == fp32_model.name and r["float_sha256"] == file_sha256(fp32_model) == file_sha256(twin)
-    assert r["default"] == "cells" and r["bound_states"] == 4 and r["bound"] >= r["gap_p95"] >= r["gap_p50"] >= 0
+    assert r["float_model"] == fp32_model.name and r["float_sha256"] == file_sha256(
+        fp32_model
+    ) == file_sha256(twin)
+    assert (
+        r["default"] == "cells" and r["bound_states"] == 4 and r["bound"] >= r["gap_p95"] >= r["gap_p50"] >= 0
+    )
     assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.99: the largest rank, + 1
     assert r["bound"] == r["gap_max"] and r["coverage"] == 0.99
     c = r["cells"]  # the tiny net is a chain of convs: it has a cells graph, beside the output
-    assert c["bound"] == c["pixel_gap_max"] and c["cap"] == min(16, r["max_rotations"] + 1) and c["states"] == 4
+    assert (
+        c["bound"] == c["pixel_gap_max"] and c["cap"] == min(16, r["max_rotations"] + 1) and c["states"] == 4
+    )
     assert c["sha256"] == file_sha256(out.parent / c["model"])
     modes = info["fidelity_refined"]
-    assert set(modes) == {"rotations k=1", "rotations k=2", "rotations k=4", "rotations adaptive", "cells", "fp32 twin"}
+    assert set(modes) == {
+        "rotations k=1",
+        "rotations k=2",
+        "rotations k=4",
+        "rotations adaptive",
+        "cells",
+        "fp32 twin",
+    }
     assert modes["rotations k=4"]["float_work_mean"] == 4 and "float twin" in text and "cells" in text
     with Runtime(out, backend="ort-int8") as rt:
         assert rt.refine_mode == Mode("cells", bound=c["bound"], cap=c["cap"])

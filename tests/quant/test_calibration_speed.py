@@ -27,7 +27,9 @@ def test_abs_histogram_counts_equal_numpy_on_the_same_edges() -> None:
     rng = np.random.default_rng(3)
     x = [rng.normal(0, 2, 5000).astype(np.float32), rng.normal(0, 5, 3000).astype(np.float32)]
     edges = np.linspace(0.1, 7.0, 2049).astype(np.float32)
-    edges = np.hstack((edges, np.arange(edges[-1] + (edges[1] - edges[0]), 9.0, edges[1] - edges[0]))).astype(np.float32)
+    edges = np.hstack((edges, np.arange(edges[-1] + (edges[1] - edges[0]), 9.0, edges[1] - edges[0]))).astype(
+        np.float32
+    )
     x.append(edges[::7].copy())  # values exactly on edges
     want, _ = np.histogram(np.abs(np.concatenate(x)), bins=edges)
     assert np.array_equal(abs_histogram(x, edges), want)
@@ -38,7 +40,14 @@ def test_fast_collector_gives_orts_histograms_and_ranges() -> None:
 
     from edgeq.quant.stats import FastAbsHistogramCollector
 
-    args = dict(method="percentile", symmetric=True, num_bins=2048, num_quantized_bins=128, percentile=99.9, scenario="same")
+    args = dict(
+        method="percentile",
+        symmetric=True,
+        num_bins=2048,
+        num_quantized_bins=128,
+        percentile=99.9,
+        scenario="same",
+    )
     ort, fast = HistogramCollector(**args), FastAbsHistogramCollector(**args)
     for chunk in _chunks(0):
         ort.collect({k: [a.copy() for a in v] for k, v in chunk.items()})
@@ -73,5 +82,5 @@ def test_rotations_per_heightmap_cover_every_rotation_and_pack_batches() -> None
     assert [len(b) for b in batches] == [16, 8]  # 4 heightmaps x 4 rotations, then 2 x 4
     for p in range(6):  # each heightmap's chosen rotations, exactly as inference makes them
         want = full(*src[p])[calibration_rotations(p, 4, 16)]
-        got = batches[p // 4][4 * (p % 4): 4 * (p % 4) + 4]
+        got = batches[p // 4][4 * (p % 4) : 4 * (p % 4) + 4]
         assert np.array_equal(got, want)

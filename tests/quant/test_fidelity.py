@@ -78,7 +78,9 @@ def _shifted(src: Path, dest: Path, shift: np.ndarray, scale: float = 1.0) -> Pa
     proto = onnx.load(str(src))
     last = [n for n in proto.graph.node if OUTPUT_NAME in n.output][0]
     last.output[list(last.output).index(OUTPUT_NAME)] = "q_raw"
-    proto.graph.initializer.append(numpy_helper.from_array(shift.reshape(1, 2, 1, 1).astype(np.float32), "q_shift"))
+    proto.graph.initializer.append(
+        numpy_helper.from_array(shift.reshape(1, 2, 1, 1).astype(np.float32), "q_shift")
+    )
     proto.graph.initializer.append(numpy_helper.from_array(np.array(scale, np.float32), "q_scale"))
     proto.graph.node.append(helper.make_node("Mul", ["q_raw", "q_scale"], ["q_scaled"], name="scale"))
     proto.graph.node.append(helper.make_node("Add", ["q_scaled", "q_shift"], [OUTPUT_NAME], name="shift"))
@@ -133,11 +135,26 @@ def test_fp32_against_a_copy_that_must_flip(tmp_path: Path) -> None:
 def test_cli_compare_writes_json_and_takes_backends(tmp_path: Path, run_cli) -> None:
     a = FIXTURES / "tiny-160.onnx"
     b = _shifted(a, tmp_path / "b.onnx", np.zeros(2))  # same function, another graph
-    code, out, err = run_cli(["compare", a, b, "--data", "synth", "--images", "2", "--backend-b", "ort-fp32",
-                              "--json", tmp_path / "r.json"])
+    code, out, err = run_cli(
+        [
+            "compare",
+            a,
+            b,
+            "--data",
+            "synth",
+            "--images",
+            "2",
+            "--backend-b",
+            "ort-fp32",
+            "--json",
+            tmp_path / "r.json",
+        ]
+    )
     assert code == 0, err
     d = json.loads((tmp_path / "r.json").read_text())
-    assert d["top1"] == 1.0 and d["images"] == 2 and d["regret_max"] == 0.0 and "agreement by fp32 margin" in out
+    assert (
+        d["top1"] == 1.0 and d["images"] == 2 and d["regret_max"] == 0.0 and "agreement by fp32 margin" in out
+    )
     code, _, err = run_cli(["compare", a, b, "--data", "synth", "--images", "2", "--backend-b", "ort-int9"])
     assert code == 2 and "ort-int8" in err
 
@@ -146,6 +163,8 @@ def test_compare_refuses_different_contracts(fp32_model: Path, run_cli) -> None:
     from edgeq.export import export_onnx
     from edgeq.models.checkpoint import init_checkpoint
 
-    other = export_onnx(init_checkpoint(fp32_model.parent / "s.pt", "fcn-80-3l"), fp32_model.parent / "s.onnx", parity_batch=1).path
+    other = export_onnx(
+        init_checkpoint(fp32_model.parent / "s.pt", "fcn-80-3l"), fp32_model.parent / "s.onnx", parity_batch=1
+    ).path
     code, _, err = run_cli(["compare", fp32_model, other, "--images", "2", "--data", "synth"])
     assert code == 2 and "differ in input_size (160 vs 80)" in err

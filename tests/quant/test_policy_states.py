@@ -24,7 +24,9 @@ def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("sim")
     model = d / "tiny.onnx"
     shutil.copy(FIXTURES / "tiny-160.onnx", model)
-    r = calibrate(model, "sim", CalibrationOptions(images=2, heldout=2, method="minmax"), d / "tiny.int8.onnx")
+    r = calibrate(
+        model, "sim", CalibrationOptions(images=2, heldout=2, method="minmax"), d / "tiny.int8.onnx"
+    )
     return model, r
 
 
@@ -40,7 +42,9 @@ def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
     assert len(calib) == 2 and len(held) == 2 and calib.meta["backend"] == "ort-fp32"
     assert held.outputs is not None and calib.outputs is None  # the held-out set keeps the fp32 reference
     # the first state of a set is its first scene's seeded simulator scene, as the env renders it
-    with SimEnv(seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size) as env:
+    with SimEnv(
+        seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size
+    ) as env:
         env.reset(seed=scene_seed(0, 0))
         color, depth = env.heightmap()
     assert np.array_equal(calib[0][0], color) and np.array_equal(calib[0][1], depth)
@@ -49,7 +53,9 @@ def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
     assert "set 0)" in c["data"] and f"set {HELDOUT_OFFSET})" in c["heldout_data"] and r.fidelity.images == 2
 
 
-def test_compare_data_sim_rolls_out_its_own_scenes_once(sim_calibrated, run_cli, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compare_data_sim_rolls_out_its_own_scenes_once(
+    sim_calibrated, run_cli, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from edgeq.data import scene_rollouts
     from edgeq.data.policy_states import COMPARE_OFFSET
 
@@ -77,7 +83,9 @@ def test_mixed_precision_search_keeps_layers_float(tmp_path: Path) -> None:
     mp = r.info["mixed_precision"]
     proto = onnx.load(str(r.path))
     inits = {t.name for t in proto.graph.initializer}
-    for node in proto.graph.node:  # every float layer reads a plain float weight, the others a DequantizeLinear
+    for (
+        node
+    ) in proto.graph.node:  # every float layer reads a plain float weight, the others a DequantizeLinear
         if node.op_type == "Conv":
             assert (node.input[1] in inits) == (node.name in r.info["calibration"]["excluded_nodes"])
     if not mp["all_int8"]["top1"] == 1.0 or mp["all_int8"]["regret_p99"] > 0:
@@ -101,7 +109,10 @@ def test_vpg_log_gives_its_executed_states(tmp_path: Path) -> None:
     assert executed_states(log) is log  # no transitions log: every heightmap
     (tmp_path / "log" / "transitions").mkdir()
     # VPG writes one row per executed action; the 4th heightmap was never acted on
-    np.savetxt(tmp_path / "log" / "transitions" / "executed-action.log.txt", np.array([[1, 3, 20, 30], [0, 0, 5, 5], [1, 8, 9, 9]]))
+    np.savetxt(
+        tmp_path / "log" / "transitions" / "executed-action.log.txt",
+        np.array([[1, 3, 20, 30], [0, 0, 5, 5], [1, 8, 9, 9]]),
+    )
     ex = executed_states(open_source(tmp_path / "log"))
     assert len(ex) == 3 and "3 executed states" in ex.description
     assert np.array_equal(ex[2][0], log[2][0])

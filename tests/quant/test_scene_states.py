@@ -43,14 +43,20 @@ def test_scene_states_are_independent_scenes_and_the_same_in_two_processes(tiny:
 
     one = scene_states(tiny, 5, 3, per_scene=2, cache_dir=tiny.parent / "c1", keep_outputs=True, workers=1)
     two = scene_states(tiny, 5, 3, per_scene=2, cache_dir=tiny.parent / "c2", keep_outputs=True, workers=2)
-    assert one.meta["scenes"] == 3 and one.meta["scene_sizes"] == [2, 2, 1] and "3 independent random scenes" in one.description
+    assert (
+        one.meta["scenes"] == 3
+        and one.meta["scene_sizes"] == [2, 2, 1]
+        and "3 independent random scenes" in one.description
+    )
     for a, b in ((one.colors, two.colors), (one.depths, two.depths), (one.outputs, two.outputs)):
         assert np.array_equal(a, b)
     # the rollout's kept outputs are the fp32 model's own on each state (the reference)
     np.testing.assert_allclose(one.outputs, _fp32_outputs(tiny, one), rtol=0, atol=1e-5)
     # each scene starts from its own seed: its first state is that seed's scene, as the env renders it
     spec, _ = read_spec(tiny)
-    with SimEnv(seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size) as env:
+    with SimEnv(
+        seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size
+    ) as env:
         for scene, first in ((0, 0), (1, 2), (2, 4)):
             env.reset(seed=scene_rollouts.scene_seed(3, scene))
             color, depth = env.heightmap()
@@ -61,7 +67,9 @@ def test_scene_states_are_independent_scenes_and_the_same_in_two_processes(tiny:
         raise AssertionError("rolled out again")
 
     monkeypatch.setattr(scene_rollouts, "play_scenes", no_rollout)
-    again = scene_states(tiny, 3, 3, per_scene=2, cache_dir=tiny.parent / "c1", keep_outputs=True)  # a prefix, cached
+    again = scene_states(
+        tiny, 3, 3, per_scene=2, cache_dir=tiny.parent / "c1", keep_outputs=True
+    )  # a prefix, cached
     assert len(again) == 3 and again.meta["scenes"] == 2 and again.meta["scene_sizes"] == [2, 1]
     assert np.array_equal(again.outputs, one.outputs[:3])
 
@@ -113,7 +121,9 @@ def test_reference_is_computed_once_per_state_set_and_a_bad_cache_is_rebuilt(tin
         bad = _Counting(side)
         with caplog.at_level("WARNING", logger="edgeq"):
             Reference(bad, src, [0, 2, 1])
-        assert bad.calls == 3 and any("computing the reference again" in r.getMessage() for r in caplog.records)
+        assert bad.calls == 3 and any(
+            "computing the reference again" in r.getMessage() for r in caplog.records
+        )
         off = _Counting(side)
         Reference(off, src, [0, 2, 1], cache_dir=False)
         assert off.calls == 3
@@ -124,7 +134,14 @@ def test_reference_is_computed_once_per_state_set_and_a_bad_cache_is_rebuilt(tin
 def test_reference_cache_refuses_another_key_or_shape(tmp_path: Path, caplog) -> None:
     from edgeq.quant import reference_cache as rc
 
-    key = {"format": 1, "model_sha256": "ab" * 32, "backend": "ort-fp32", "states": "cd" * 32, "contract": {}, "libraries": {}}
+    key = {
+        "format": 1,
+        "model_sha256": "ab" * 32,
+        "backend": "ort-fp32",
+        "states": "cd" * 32,
+        "contract": {},
+        "libraries": {},
+    }
     path = tmp_path / "r.npz"
     rc.save(path, key, np.zeros((2, 16, 2, 4, 4), np.float32))
     assert rc.load(path, key, 2, (16, 2, 4, 4)) is not None
@@ -137,13 +154,16 @@ def test_reference_cache_refuses_another_key_or_shape(tmp_path: Path, caplog) ->
 
 
 def test_compare_after_calibrate_uses_other_scenes_and_says_whether_the_bound_was_fitted_on_them(
-        tiny: Path, run_cli, monkeypatch) -> None:
+    tiny: Path, run_cli, monkeypatch
+) -> None:
     pytest.importorskip("pybullet")
     from edgeq.data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, scene_cache_file
     from edgeq.quant import fidelity
     from edgeq.quant.ptq import CalibrationOptions, calibrate
 
-    r = calibrate(tiny, "sim", CalibrationOptions(images=2, heldout=4, method="minmax"), tiny.parent / "tiny.int8.onnx")
+    r = calibrate(
+        tiny, "sim", CalibrationOptions(images=2, heldout=4, method="minmax"), tiny.parent / "tiny.int8.onnx"
+    )
     held = r.info["calibration"]["heldout_states"]
     assert held["count"] == 4 and held["scenes"] == 2 and held["per_scene"] == HELDOUT_PER_SCENE
     assert "the file's refine bound is fitted on these states" in r.info["calibration"]["heldout_data"]
@@ -157,15 +177,28 @@ def test_compare_after_calibrate_uses_other_scenes_and_says_whether_the_bound_wa
     monkeypatch.setattr(fidelity.Reference, "__init__", init)
     code, out, err = run_cli(["compare", tiny, r.path, "--data", "sim", "--images", "3"])
     assert code == 0, err
-    assert "the file's refine bound was not fitted on these states" in out and "scene seeds of set 200000" in out
-    code, out, err = run_cli(["compare", tiny, r.path, "--images", "4", "--data",
-                              scene_cache_file(tiny, HELDOUT_OFFSET, "random", HELDOUT_PER_SCENE)])
+    assert (
+        "the file's refine bound was not fitted on these states" in out and "scene seeds of set 200000" in out
+    )
+    code, out, err = run_cli(
+        [
+            "compare",
+            tiny,
+            r.path,
+            "--images",
+            "4",
+            "--data",
+            scene_cache_file(tiny, HELDOUT_OFFSET, "random", HELDOUT_PER_SCENE),
+        ]
+    )
     assert code == 0, err
     assert "the file's refine bound WAS fitted on these states" in out
     assert computed == [0, 0]  # both references came from the rollouts' kept outputs
 
 
-def test_a_second_calibrate_on_the_same_policy_states_reuses_the_kept_ranges(tiny: Path, monkeypatch, caplog) -> None:
+def test_a_second_calibrate_on_the_same_policy_states_reuses_the_kept_ranges(
+    tiny: Path, monkeypatch, caplog
+) -> None:
     pytest.importorskip("pybullet")
     import json
 
@@ -183,7 +216,10 @@ def test_a_second_calibrate_on_the_same_policy_states_reuses_the_kept_ranges(tin
     monkeypatch.setattr(ort_quant, "compute_ranges", no_pass)
     second = calibrate(tiny, "sim", opts, tiny.parent / "a.int8.onnx")
     assert second.info["calibration"] == first.info["calibration"]
-    for bad in ("{not json", json.dumps({"CLS": "TensorsData", "data": {}})):  # garbage: a note, calibrated again
+    for bad in (
+        "{not json",
+        json.dumps({"CLS": "TensorsData", "data": {}}),
+    ):  # garbage: a note, calibrated again
         kept[0].write_text(bad)
         monkeypatch.undo()
         caplog.clear()

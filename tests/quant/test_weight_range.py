@@ -18,8 +18,13 @@ def _weight_ints(path: Path) -> np.ndarray:
     """Every int8 initializer that feeds a DequantizeLinear as its data (the quantized weights)."""
     m = onnx.load(str(path))
     init = {t.name: t for t in m.graph.initializer}
-    vals = [numpy_helper.to_array(init[n.input[0]]).ravel() for n in m.graph.node
-            if n.op_type == "DequantizeLinear" and n.input[0] in init and init[n.input[0]].data_type == onnx.TensorProto.INT8]
+    vals = [
+        numpy_helper.to_array(init[n.input[0]]).ravel()
+        for n in m.graph.node
+        if n.op_type == "DequantizeLinear"
+        and n.input[0] in init
+        and init[n.input[0]].data_type == onnx.TensorProto.INT8
+    ]
     assert vals, "no int8 weights found"
     return np.concatenate(vals).astype(np.int64)
 
@@ -28,7 +33,9 @@ def _weight_ints(path: Path) -> np.ndarray:
 def test_weight_range_and_metadata(fp32_model: Path, tmp_path: Path, reduce_range: bool, limit: int) -> None:
     model = tmp_path / "fcn.onnx"
     shutil.copy(fp32_model, model)
-    opts = CalibrationOptions(images=2, heldout=0, method="minmax", target="cpu", refine=0, reduce_range=reduce_range)
+    opts = CalibrationOptions(
+        images=2, heldout=0, method="minmax", target="cpu", refine=0, reduce_range=reduce_range
+    )
     res = calibrate(model, "synth", opts, tmp_path / "q.int8.onnx")
     w = _weight_ints(res.path)
     # symmetric per-channel: each channel's largest |w| is the end of the range (255 * 64 * 2 = 32640 <= 32767)

@@ -12,7 +12,10 @@ from edgeq.errors import EdgeqError
 
 def test_parse_entries() -> None:
     assert parse_entries("vpg-loop@vpg, torch,ort-int8", "fcn-160-4l") == [
-        ("vpg-loop", "vpg"), ("torch", "fcn-160-4l"), ("ort-int8", "fcn-160-4l")]
+        ("vpg-loop", "vpg"),
+        ("torch", "fcn-160-4l"),
+        ("ort-int8", "fcn-160-4l"),
+    ]
     with pytest.raises(EdgeqError, match="did you mean 'ort-int8'"):
         parse_entries("ort-int9", "x")
     with pytest.raises(EdgeqError, match="at least one backend"):
@@ -39,7 +42,9 @@ def test_bench_rows_outputs_and_agreement(onnx_path, int8_path, tmp_path) -> Non
 
 
 def test_bench_slow_backend_takes_fewer_steps(onnx_path, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    report = run_bench("ort-fp32", model=onnx_path, steps=6, warmup=2, steps_slow=2, slow_s=0.0, scenes=3, cache_dir=tmp_path)
+    report = run_bench(
+        "ort-fp32", model=onnx_path, steps=6, warmup=2, steps_slow=2, slow_s=0.0, scenes=3, cache_dir=tmp_path
+    )
     assert report.rows[0].steps == 2
 
 
@@ -54,6 +59,10 @@ def test_bench_needs_the_right_file(int8_path, tmp_path) -> None:  # type: ignor
 
 def test_bench_cli_errors(run_cli) -> None:  # type: ignore[no-untyped-def]
     code, out, err = run_cli(["bench", "--arch", "fcn-160-4l", "--backend", "ort-fp33"])
-    assert code == 2 and err.startswith("error: unknown backend 'ort-fp33'") and len(err.strip().splitlines()) == 1
+    assert (
+        code == 2
+        and err.startswith("error: unknown backend 'ort-fp33'")
+        and len(err.strip().splitlines()) == 1
+    )
     code, out, err = run_cli(["bench", "--arch", "fcn-999", "--backend", "ort-fp32"])
     assert code == 2 and "unknown model 'fcn-999'" in err

@@ -31,8 +31,13 @@ def _imported_after(modules: list) -> set:
 def test_runtime_folder_is_found() -> None:
     mods = runtime_modules()
     # a few that must be there: the finder itself is what the other tests rely on
-    for m in ("edgeq.runtime", "edgeq.runtime.runtime", "edgeq.runtime.backends.ort_backend",
-              "edgeq.runtime.backends.torch_backend", "edgeq.runtime.trt.runner"):
+    for m in (
+        "edgeq.runtime",
+        "edgeq.runtime.runtime",
+        "edgeq.runtime.backends.ort_backend",
+        "edgeq.runtime.backends.torch_backend",
+        "edgeq.runtime.trt.runner",
+    ):
         assert m in mods
 
 

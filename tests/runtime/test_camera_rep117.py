@@ -33,13 +33,16 @@ def _marked(kinds: tuple) -> tuple:
 
 def _vpg(color: np.ndarray, depth: np.ndarray) -> tuple:
     with np.errstate(invalid="ignore"):  # VPG's numpy warns on inf * 0, then drops the NaN points
-        c, d = vpg_get_heightmap(color, depth.astype(np.float64), K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION)
+        c, d = vpg_get_heightmap(
+            color, depth.astype(np.float64), K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION
+        )
     d[np.isnan(d)] = 0  # VPG's main loop
     return c, d.astype(np.float32)
 
 
-@pytest.mark.parametrize("kinds", [(np.inf,), (-np.inf,), (np.nan,), (np.inf, -np.inf, np.nan)],
-                         ids=["+inf", "-inf", "nan", "all"])
+@pytest.mark.parametrize(
+    "kinds", [(np.inf,), (-np.inf,), (np.nan,), (np.inf, -np.inf, np.nan)], ids=["+inf", "-inf", "nan", "all"]
+)
 def test_rep117_markers_are_dropped_as_vpg_drops_them(kinds: tuple) -> None:
     color, _, marked, mask = _marked(kinds)
     removed = marked.copy()
@@ -58,8 +61,15 @@ def test_rep117_markers_are_dropped_as_vpg_drops_them(kinds: tuple) -> None:
 def test_a_millimetre_image_with_markers_and_a_scale() -> None:
     """A float millimetre image with +-inf markers, given its depth_scale: the same heightmap as in metres."""
     color, depth, marked, _ = _marked((np.inf, -np.inf, np.nan))
-    a = from_rgbd(color, marked.astype(np.float64) * 1000, K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION,
-                  depth_scale=0.001)
+    a = from_rgbd(
+        color,
+        marked.astype(np.float64) * 1000,
+        K,
+        POSE,
+        DEFAULT_WORKSPACE,
+        DEFAULT_RESOLUTION,
+        depth_scale=0.001,
+    )
     b = from_rgbd(color, marked, K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION)
     np.testing.assert_allclose(a[1], b[1], rtol=0, atol=1e-6)
 

@@ -33,11 +33,11 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 
-
 #: The twin on the reference's own backend: ``refine_backend="auto"`` picks the faster fp32 backend
 #: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
 #: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
 TWIN_ON = "ort-fp32"
+
 
 def zoo_pair(arch: str, folder: Path, seed: int):  # type: ignore[no-untyped-def]
     """A zoo network with random weights and non-trivial BatchNorm statistics, and its export."""
@@ -81,8 +81,10 @@ def test_cells_equal_the_full_torch_pass(nets, arch, block) -> None:  # type: ig
     hi = spec.output_size - block
     edges = [(0, 0), (0, hi), (hi, 0), (hi, hi), (0, hi // 2), (hi // 2, 0), (hi, hi // 2), (hi // 2, hi)]
     wins = [(k, i, j) for k in range(K) for i, j in edges[k % 4 : k % 4 + 3]]
-    wins += [(int(k), int(i), int(j)) for k, i, j in zip(rng.integers(0, K, 24), rng.integers(0, hi + 1, 24),
-                                                        rng.integers(0, hi + 1, 24))]
+    wins += [
+        (int(k), int(i), int(j))
+        for k, i, j in zip(rng.integers(0, K, 24), rng.integers(0, hi + 1, 24), rng.integers(0, hi + 1, 24))
+    ]
     windows = np.asarray(wins, dtype=np.intp)
     sess = ort.InferenceSession(cells.SerializeToString(), providers=["CPUExecutionProvider"])
     q = sess.run(None, plan.feeds(plan.padded(batch), windows))[0]
@@ -99,11 +101,22 @@ def test_cell_costs_follow_the_receptive_field(nets) -> None:  # type: ignore[no
     g = geometry(onnx.load(str(path)), spec.input_size, block=3)
     assert (g.field, g.stride, g.crop) == (93, 8, 109)
     # sum over layers of C_in*C_out*k^2 * (r_l + c_l (m - 1))^2, r and c from docs/design.md §6.5
-    convs = [(4, 32, 5), (32, 32, 5), (32, 64, 5), (64, 64, 5), (64, 128, 3), (128, 128, 3), (128, 256, 3),
-             (256, 256, 3)]
+    convs = [
+        (4, 32, 5),
+        (32, 32, 5),
+        (32, 64, 5),
+        (64, 64, 5),
+        (64, 128, 3),
+        (128, 128, 3),
+        (128, 256, 3),
+        (256, 256, 3),
+    ]
     r, c = (45, 41, 19, 15, 7, 5, 3, 1), (4, 4, 2, 2, 1, 1, 1, 1)
     for m in (1, 3):
-        want = sum(ci * co * k * k * (rl + cl * (m - 1)) ** 2 for (ci, co, k), rl, cl in zip(convs, r, c)) + 256 * 2 * m * m
+        want = (
+            sum(ci * co * k * k * (rl + cl * (m - 1)) ** 2 for (ci, co, k), rl, cl in zip(convs, r, c))
+            + 256 * 2 * m * m
+        )
         assert g.block_macs(m) == want
     assert g.rotation_macs == 872652800 and abs(g.block_macs(1) / g.rotation_macs - 0.116) < 0.001
 
@@ -116,9 +129,17 @@ def _chain_with(op: str) -> onnx.ModelProto:
     if op == "MaxPool":
         nodes.append(helper.make_node("MaxPool", ["a"], ["y"], kernel_shape=[2, 2], strides=[2, 2]))
     else:  # a skip connection: Concat of two branches
-        nodes += [helper.make_node("Relu", ["a"], ["b"]), helper.make_node("Concat", ["a", "b"], ["y"], axis=1)]
-    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], initializer=[w])
+        nodes += [
+            helper.make_node("Relu", ["a"], ["b"]),
+            helper.make_node("Concat", ["a", "b"], ["y"], axis=1),
+        ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        initializer=[w],
+    )
     return helper.make_model(graph)
 
 
@@ -159,7 +180,12 @@ def case(spec, rng, noise):  # type: ignore[no-untyped-def]
     K, o = spec.num_rotations, spec.output_size
     f = rng.normal(0.0, 0.05, (K, 2, o, o)).astype(np.float32)
     for _ in range(5):
-        k, p, r, c = rng.integers(K), rng.integers(2), rng.integers(0, o), rng.integers(0, o)  # border bumps too
+        k, p, r, c = (
+            rng.integers(K),
+            rng.integers(2),
+            rng.integers(0, o),
+            rng.integers(0, o),
+        )  # border bumps too
         f[k, p, max(0, r - 1) : r + 2, max(0, c - 1) : c + 2] += rng.uniform(0.5, 1.0)
     return f, (f + rng.normal(0.0, noise, f.shape)).astype(np.float32)
 
@@ -172,8 +198,18 @@ def run_cells(post, rule, f, n8, bound, cap, prev=None, block=4):  # type: ignor
         return np.stack([f[k, :, i : i + block, j : j + block] for k, i, j in w])
 
     depth = np.zeros(post.spec.heightmap_size, np.float32)
-    out = refined_step(post, rule, Mode("cells", bound=float(bound), cap=cap), n8, depth, prev,
-                       lambda sel: f[sel], cells_infer, block, 0.225)
+    out = refined_step(
+        post,
+        rule,
+        Mode("cells", bound=float(bound), cap=cap),
+        n8,
+        depth,
+        prev,
+        lambda sel: f[sel],
+        cells_infer,
+        block,
+        0.225,
+    )
     assert len(calls) <= 1  # all blocks of a step in one call
     return out
 
@@ -194,7 +230,9 @@ def test_cells_decision_is_the_float_decision_when_the_bound_covers_its_gap(spec
         # second-best rule on float values: the float runner-up when the best repeats
         from edgeq.runtime.action import Action
 
-        prev = Action(spec.primitives[want[0]], want[1], want[1] * 22.5, (want[2], want[3]), 0.0, (0.0, 0.0, 0.0))
+        prev = Action(
+            spec.primitives[want[0]], want[1], want[1] * 22.5, (want[2], want[3]), 0.0, (0.0, 0.0, 0.0)
+        )
         want2 = brute(qf, want)
         q8x = q8.copy()
         q8x[want] = -np.inf
@@ -252,9 +290,16 @@ def name_twin(int8: Path, twin: Path, cells: Path, bound: float, dest: Path, cap
     for e in proto.metadata_props:
         if e.key == "edgeq.info":
             info = json.loads(e.value)
-            info["refine"] = {"format": 2, "float_model": twin.name, "float_sha256": file_sha256(twin),
-                              "default": "cells", "default_k": 4, "bound": 1.0, "max_rotations": 16,
-                              "cells": {"model": cells.name, "sha256": file_sha256(cells), "bound": bound, "cap": cap}}
+            info["refine"] = {
+                "format": 2,
+                "float_model": twin.name,
+                "float_sha256": file_sha256(twin),
+                "default": "cells",
+                "default_k": 4,
+                "bound": 1.0,
+                "max_rotations": 16,
+                "cells": {"model": cells.name, "sha256": file_sha256(cells), "bound": bound, "cap": cap},
+            }
             e.value = json.dumps(info)
     from edgeq.runtime.digest import seal
 
@@ -268,7 +313,9 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
 
     spec, fp32, int8, twin, cells, scenes = deployed
     wide = name_twin(int8, twin, cells, 10.0, twin.parent / "wide.int8.onnx")
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(wide, backend="ort-int8", refine_backend=TWIN_ON) as rt:
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(
+        wide, backend="ort-int8", refine_backend=TWIN_ON
+    ) as rt:
         assert rt.refine_mode.kind == "cells" and "cells" in rt.describe()
         for color, depth in scenes:
             want = ref.step(color, depth, previous=None)
@@ -286,8 +333,9 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
     bound = 0.03 * min(spans)
     tight = name_twin(int8, twin, cells, bound, twin.parent / "tight.int8.onnx")
     covered = 0
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(tight, backend="ort-int8", refine_backend=TWIN_ON) as rt, \
-            Runtime(int8, backend="ort-int8", refine=0) as plain:
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(
+        tight, backend="ort-int8", refine_backend=TWIN_ON
+    ) as rt, Runtime(int8, backend="ort-int8", refine=0) as plain:
         for color, depth in scenes:
             want = ref.step(color, depth, previous=None)
             plain.step(color, depth, previous=None)
@@ -298,7 +346,9 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
                 assert got.key() == want.key()
         assert rt.refine_stats()["windows_mean"] > 0 and rt.refine_stats()["float_work_mean"] < 16
     assert covered >= 3
-    with Runtime(wide, backend="ort-int8", refine="twin", refine_backend=TWIN_ON) as tw, Runtime(fp32, backend="ort-fp32") as ref:
+    with Runtime(wide, backend="ort-int8", refine="twin", refine_backend=TWIN_ON) as tw, Runtime(
+        fp32, backend="ort-fp32"
+    ) as ref:
         color, depth = scenes[0]
         assert tw.step(color, depth).key() == ref.step(color, depth).key() and tw.refine_mode.kind == "twin"
 
@@ -343,7 +393,10 @@ def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch)
         def t(v: float):  # type: ignore[no-untyped-def]
             return {"median_ms": v, "p25_ms": v * 0.99, "p75_ms": v * 1.01, "n": 7}
 
-        return lambda backend, refiner: {"measured": {"refined": t(refined), "twin": t(twin_ms)}, "int8_ms": 50.0}
+        return lambda backend, refiner: {
+            "measured": {"refined": t(refined), "twin": t(twin_ms)},
+            "int8_ms": 50.0,
+        }
 
     monkeypatch.setattr(choice, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
     with Runtime(f) as rt:

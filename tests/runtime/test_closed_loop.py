@@ -308,7 +308,9 @@ def test_stop_then_start_never_runs_two_grabbers_on_one_source() -> None:
     t0 = time.monotonic()
     with pytest.raises(EdgeqError, match="second grabber") as info:
         loop.start(timeout=0.2)
-    assert time.monotonic() - t0 < BOUND / 4 and "\n" not in str(info.value)  # gave up, did not wait for the read
+    assert time.monotonic() - t0 < BOUND / 4 and "\n" not in str(
+        info.value
+    )  # gave up, did not wait for the read
     assert src.most_inside == 1 and not loop.running
     src.release.set()  # the old read returns: its frame belongs to the finished run
     loop.start(timeout=BOUND)
@@ -349,15 +351,20 @@ def test_wait_before_start_raises_and_after_stop_returns() -> None:
 K_CAM = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
 
 
-@pytest.mark.parametrize("intrinsics, pose, words", [
-    ([[math.nan, 0, 32], [0, 500, 24], [0, 0, 1]], np.eye(4), "intrinsics"),
-    (np.zeros((3, 3)), np.eye(4), "fx, fy > 0"),
-    (K_CAM, np.full((4, 4), math.nan), "camera_pose"),
-    (K_CAM, np.diag([2.0, 2.0, 2.0, 1.0]), "rigid"),
-    (K_CAM, None, "both intrinsics"),
-    (None, np.eye(4), "both intrinsics"),
-])
-def test_camera_frames_with_bad_intrinsics_or_poses_are_refused(intrinsics: Any, pose: Any, words: str) -> None:
+@pytest.mark.parametrize(
+    "intrinsics, pose, words",
+    [
+        ([[math.nan, 0, 32], [0, 500, 24], [0, 0, 1]], np.eye(4), "intrinsics"),
+        (np.zeros((3, 3)), np.eye(4), "fx, fy > 0"),
+        (K_CAM, np.full((4, 4), math.nan), "camera_pose"),
+        (K_CAM, np.diag([2.0, 2.0, 2.0, 1.0]), "rigid"),
+        (K_CAM, None, "both intrinsics"),
+        (None, np.eye(4), "both intrinsics"),
+    ],
+)
+def test_camera_frames_with_bad_intrinsics_or_poses_are_refused(
+    intrinsics: Any, pose: Any, words: str
+) -> None:
     color, depth = np.zeros((48, 64, 3), np.uint8), np.full((48, 64), 0.5, np.float32)
     loop = ClosedLoop(FakeRuntime()).start()
     try:
@@ -400,20 +407,23 @@ def test_non_finite_stamps_are_refused_and_never_freeze_the_target(stamp: Any) -
     assert f(2.0, 1.0) != 1.0  # the state was not poisoned
 
 
-@pytest.mark.parametrize("make, words", [
-    (lambda: OneEuroParams(min_cutoff=math.inf), "min_cutoff inf"),
-    (lambda: OneEuroParams(min_cutoff=math.nan), "min_cutoff nan"),
-    (lambda: OneEuroParams(beta=math.nan), "beta nan"),
-    (lambda: OneEuroParams(beta=math.inf), "beta inf"),
-    (lambda: OneEuroParams(d_cutoff=1e9), "d_cutoff 1000000000.0"),
-    (lambda: AngleFilter(period=math.inf), "angle period inf"),
-    (lambda: AngleFilter(period=math.nan), "angle period nan"),
-    (lambda: Smoothing.resolve({"angle_period": math.inf}), "angle_period inf"),
-    (lambda: ClosedLoop(FakeRuntime(), smoothing={"position": {"beta": math.nan}}), "beta nan"),
-    (lambda: ClosedLoop(FakeRuntime(), stats_window=10**9), "stats_window 1000000000"),
-    (lambda: ClosedLoop(FakeRuntime(), stats_window=0), "stats_window 0"),
-    (lambda: ClosedLoop(FakeRuntime(), stats_window=2.5), "stats_window 2.5"),
-])
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (lambda: OneEuroParams(min_cutoff=math.inf), "min_cutoff inf"),
+        (lambda: OneEuroParams(min_cutoff=math.nan), "min_cutoff nan"),
+        (lambda: OneEuroParams(beta=math.nan), "beta nan"),
+        (lambda: OneEuroParams(beta=math.inf), "beta inf"),
+        (lambda: OneEuroParams(d_cutoff=1e9), "d_cutoff 1000000000.0"),
+        (lambda: AngleFilter(period=math.inf), "angle period inf"),
+        (lambda: AngleFilter(period=math.nan), "angle period nan"),
+        (lambda: Smoothing.resolve({"angle_period": math.inf}), "angle_period inf"),
+        (lambda: ClosedLoop(FakeRuntime(), smoothing={"position": {"beta": math.nan}}), "beta nan"),
+        (lambda: ClosedLoop(FakeRuntime(), stats_window=10**9), "stats_window 1000000000"),
+        (lambda: ClosedLoop(FakeRuntime(), stats_window=0), "stats_window 0"),
+        (lambda: ClosedLoop(FakeRuntime(), stats_window=2.5), "stats_window 2.5"),
+    ],
+)
 def test_smoothing_and_window_bounds(make: Any, words: str) -> None:
     with pytest.raises(EdgeqError) as info:
         make()
@@ -433,7 +443,9 @@ def test_figures_from_a_paced_camera() -> None:
     or worker time, each target at least 30 ms older than its frame, every frame decided or
     dropped, every tick delivered or skipped."""
     rt = FakeRuntime(delay=0.03)  # a 30 ms step against a 100 Hz camera: about 2 of 3 frames dropped
-    loop = ClosedLoop(rt, replay([(np.zeros((4, 4, 3), np.uint8), np.full((4, 4), 1.0, np.float32))], 100.0, limit=60))
+    loop = ClosedLoop(
+        rt, replay([(np.zeros((4, 4, 3), np.uint8), np.full((4, 4), 1.0, np.float32))], 100.0, limit=60)
+    )
     with loop:
         assert loop.join(timeout=BOUND)
     s = loop.stats_dict()
@@ -478,7 +490,9 @@ def test_grasp_target_is_the_best_grasp_of_the_full_q_maps(tiny_rt: Runtime) -> 
             res, (x0, _), (y0, _) = tiny_rt.spec.resolution, *tiny_rt.spec.workspace[:2]
             # the target is that cell's grasp position (edgeq.runtime.target: the object's centre
             # under it, within one coarse cell of the cell centre, or the cell centre itself)
-            want = tiny_rt.postprocessor.action((1, int(k), int(r), int(c)), float(q[1, k, r, c]), depth).position
+            want = tiny_rt.postprocessor.action(
+                (1, int(k), int(r), int(c)), float(q[1, k, r, c]), depth
+            ).position
             assert d.raw.position == pytest.approx(want, abs=1e-9)
             spacing = tiny_rt.spec.pad_size / tiny_rt.spec.output_size * res
             assert abs(d.raw.position[0] - ((c + 0.5) * res + x0)) <= spacing + 1e-9

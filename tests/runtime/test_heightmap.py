@@ -57,7 +57,7 @@ def test_nan_pixels_and_cells_outside_the_view_are_zero() -> None:
     _, dhm = from_rgbd(color, depth, K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION)
     # camera column N/2 looks at x = -0.5 + 0.5/1000 * z: cells of x < -0.5 saw nothing
     assert (dhm[:, :111] == 0).all()
-    assert (dhm[102:122, 112:122] == pytest.approx(0.0501, abs=1e-6))
+    assert dhm[102:122, 112:122] == pytest.approx(0.0501, abs=1e-6)
     assert np.isfinite(dhm).all()
 
 
@@ -98,22 +98,34 @@ def test_step_camera_acts_on_the_hand_worked_heightmap(onnx_path) -> None:  # ty
 
 # -- VPG's get_heightmap, ported line by line (utils.py of andyzeng/visual-pushing-grasping) ----------
 def vpg_get_heightmap(color_img, depth_img, cam_intrinsics, cam_pose, workspace_limits, heightmap_resolution):  # type: ignore[no-untyped-def]
-    heightmap_size = np.round(((workspace_limits[1][1] - workspace_limits[1][0]) / heightmap_resolution,
-                               (workspace_limits[0][1] - workspace_limits[0][0]) / heightmap_resolution)).astype(int)
+    heightmap_size = np.round(
+        (
+            (workspace_limits[1][1] - workspace_limits[1][0]) / heightmap_resolution,
+            (workspace_limits[0][1] - workspace_limits[0][0]) / heightmap_resolution,
+        )
+    ).astype(int)
     im_h, im_w = depth_img.shape
     pix_x, pix_y = np.meshgrid(np.linspace(0, im_w - 1, im_w), np.linspace(0, im_h - 1, im_h))
     cam_pts_x = np.multiply(pix_x - cam_intrinsics[0][2], depth_img / cam_intrinsics[0][0])
     cam_pts_y = np.multiply(pix_y - cam_intrinsics[1][2], depth_img / cam_intrinsics[1][1])
     cam_pts_z = depth_img.copy()
-    surface_pts = np.concatenate((cam_pts_x.reshape(-1, 1), cam_pts_y.reshape(-1, 1), cam_pts_z.reshape(-1, 1)), axis=1)
+    surface_pts = np.concatenate(
+        (cam_pts_x.reshape(-1, 1), cam_pts_y.reshape(-1, 1), cam_pts_z.reshape(-1, 1)), axis=1
+    )
     color_pts = color_img.reshape(-1, 3)
-    surface_pts = np.transpose(np.dot(cam_pose[0:3, 0:3], np.transpose(surface_pts))
-                               + np.tile(cam_pose[0:3, 3:], (1, surface_pts.shape[0])))
+    surface_pts = np.transpose(
+        np.dot(cam_pose[0:3, 0:3], np.transpose(surface_pts))
+        + np.tile(cam_pose[0:3, 3:], (1, surface_pts.shape[0]))
+    )
     sort_z_ind = np.argsort(surface_pts[:, 2], kind="stable")
     surface_pts, color_pts = surface_pts[sort_z_ind], color_pts[sort_z_ind]
-    valid = ((surface_pts[:, 0] >= workspace_limits[0][0]) & (surface_pts[:, 0] < workspace_limits[0][1])
-             & (surface_pts[:, 1] >= workspace_limits[1][0]) & (surface_pts[:, 1] < workspace_limits[1][1])
-             & (surface_pts[:, 2] < workspace_limits[2][1]))
+    valid = (
+        (surface_pts[:, 0] >= workspace_limits[0][0])
+        & (surface_pts[:, 0] < workspace_limits[0][1])
+        & (surface_pts[:, 1] >= workspace_limits[1][0])
+        & (surface_pts[:, 1] < workspace_limits[1][1])
+        & (surface_pts[:, 2] < workspace_limits[2][1])
+    )
     surface_pts, color_pts = surface_pts[valid], color_pts[valid]
     color_heightmap = np.zeros((heightmap_size[0], heightmap_size[1], 3), dtype=np.uint8)
     depth_heightmap = np.zeros(heightmap_size)
@@ -155,18 +167,21 @@ def test_depth_scale_multiplies_the_depth_image_as_vpg() -> None:
     np.testing.assert_array_equal(c[1], d[1])
 
 
-@pytest.mark.parametrize("kw, words", [
-    ({"depth_scale": float("nan")}, "depth_scale nan"),
-    ({"depth_scale": 0.0}, "depth_scale 0.0"),
-    ({"depth_scale": -0.001}, "depth_scale -0.001"),
-    ({"depth_scale": float("inf")}, "depth_scale inf"),
-    ({"resolution": float("nan")}, "resolution nan"),
-    ({"resolution": float("inf")}, "resolution inf"),
-    ({"resolution": 0.0}, "resolution 0.0"),
-    ({"workspace": ((-0.7, float("inf")), (-0.2, 0.2), (0, 0.4))}, "workspace"),
-    ({"workspace": ((-0.7, float("nan")), (-0.2, 0.2), (0, 0.4))}, "workspace"),
-    ({"workspace": ((0.3, -0.2), (-0.2, 0.2), (0, 0.4))}, "min < max"),
-])
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"depth_scale": float("nan")}, "depth_scale nan"),
+        ({"depth_scale": 0.0}, "depth_scale 0.0"),
+        ({"depth_scale": -0.001}, "depth_scale -0.001"),
+        ({"depth_scale": float("inf")}, "depth_scale inf"),
+        ({"resolution": float("nan")}, "resolution nan"),
+        ({"resolution": float("inf")}, "resolution inf"),
+        ({"resolution": 0.0}, "resolution 0.0"),
+        ({"workspace": ((-0.7, float("inf")), (-0.2, 0.2), (0, 0.4))}, "workspace"),
+        ({"workspace": ((-0.7, float("nan")), (-0.2, 0.2), (0, 0.4))}, "workspace"),
+        ({"workspace": ((0.3, -0.2), (-0.2, 0.2), (0, 0.4))}, "min < max"),
+    ],
+)
 def test_bad_numbers_are_refused(kw: dict, words: str) -> None:
     color, depth = render()
     args = {"workspace": DEFAULT_WORKSPACE, "resolution": DEFAULT_RESOLUTION, **kw}

@@ -75,4 +75,6 @@ def test_checkpoint_through_torch_backend(tmp_path, scenes) -> None:  # type: ig
     rt = Runtime(path)  # auto -> torch for .pt
     assert rt.backend.name == "torch"
     for color, depth in scenes[:2]:
-        assert rt.step(color, depth, previous=None).key() == argmax_key(vpg_reference_q(model, ckpt.spec, color, depth))
+        assert rt.step(color, depth, previous=None).key() == argmax_key(
+            vpg_reference_q(model, ckpt.spec, color, depth)
+        )

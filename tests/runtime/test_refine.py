@@ -33,11 +33,11 @@ from edgeq.runtime.refine import (
 Key = Tuple[int, int, int, int]
 
 
-
 #: The twin on the reference's own backend: ``refine_backend="auto"`` picks the faster fp32 backend
 #: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
 #: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
 TWIN_ON = "ort-fp32"
+
 
 def brute_best(q: np.ndarray, rotations, exclude=None) -> Key:
     """Argmax of the full (2, K, H, W) volume over the given rotations, skipping ``exclude``."""
@@ -78,7 +78,9 @@ def test_refined_decision_is_the_float_decision_when_its_rotation_is_rescored(sp
 
             act, coarse, rec = refined_decision(post, batch, n8, float_stub, policy, depth)
             assert seen == [list(rec.rotations)]  # the float stage ran once, on exactly those rotations
-            np.testing.assert_array_equal(coarse[:, list(rec.rotations)], post.unrotate(f)[:, list(rec.rotations)])
+            np.testing.assert_array_equal(
+                coarse[:, list(rec.rotations)], post.unrotate(f)[:, list(rec.rotations)]
+            )
             if want[1] in rec.rotations:
                 assert act.key() == want
                 checked += 1
@@ -97,7 +99,9 @@ def test_second_best_rule_on_the_float_maps(spec) -> None:  # type: ignore[no-un
         qf = post.full_q(post.unrotate(f))
         policy = RefinePolicy("fixed", 3)
         first, _, rec = refined_decision(post, batch, n8, lambda x, _f=f: _f, policy, depth, pad_to_full=True)
-        again, _, rec2 = refined_decision(post, batch, n8, lambda x, _f=f: _f, policy, depth, previous=first, pad_to_full=True)
+        again, _, rec2 = refined_decision(
+            post, batch, n8, lambda x, _f=f: _f, policy, depth, previous=first, pad_to_full=True
+        )
         assert rec2.rotations == rec.rotations
         assert again.key() != first.key()
         assert again.key() == brute_best(qf, rec.rotations, exclude=first.key())
@@ -135,7 +139,9 @@ def test_rank_and_the_cap_that_keeps_it(spec) -> None:  # type: ignore[no-untype
         assert rank == int((per_rotation > per_rotation[r] + 1e-6).sum())
         # a cap of rank + 1 rotations, best first, is the least that still re-scores r
         assert r in select_rotations(per_rotation, RefinePolicy("adaptive", rank + 1, gap + 1e-6)).tolist()
-    assert cap_from_ranks([0, 0, 3, 1], 16) == 4 and cap_from_ranks([15], 16) == 16  # n = 4 at 0.99: the largest, + 1
+    assert (
+        cap_from_ranks([0, 0, 3, 1], 16) == 4 and cap_from_ranks([15], 16) == 16
+    )  # n = 4 at 0.99: the largest, + 1
     with pytest.raises(EdgeqError):
         cap_from_ranks([], 16)
 
@@ -144,10 +150,15 @@ def test_conformal_bound_and_cap_by_hand() -> None:
     from edgeq.runtime.refine import bound_from_gaps, cap_from_ranks, conformal_index
 
     # n = 100: the ceil(101 * c)-th smallest; 0.99 -> the 100th (the largest), 0.9 -> the 91st
-    assert conformal_index(100, 0.99) == 99 and conformal_index(100, 0.9) == 90 and conformal_index(4, 0.99) == 3
+    assert (
+        conformal_index(100, 0.99) == 99 and conformal_index(100, 0.9) == 90 and conformal_index(4, 0.99) == 3
+    )
     gaps = np.random.default_rng(0).permutation(np.arange(100) / 100.0)
     assert bound_from_gaps(gaps, 0.99) == 0.99 and bound_from_gaps(gaps, 0.9) == 0.90
-    assert cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.9) == 1 and cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.99) == 10
+    assert (
+        cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.9) == 1
+        and cap_from_ranks([0] * 95 + [1, 1, 2, 3, 9], 16, 0.99) == 10
+    )
     for bad in (0.0, 1.0, 1, float("nan"), "0.9"):
         with pytest.raises(EdgeqError, match="coverage"):
             bound_from_gaps(gaps, bad)  # type: ignore[arg-type]
@@ -160,8 +171,18 @@ def test_fixed_k_takes_the_k_best() -> None:
     assert select_rotations(s, RefinePolicy("adaptive", 2, 10.0)).tolist() == [1, 3]  # the cap
 
 
-@pytest.mark.parametrize("value, want", [("auto", ("auto", 0)), ("0", ("off", 0)), (0, ("off", 0)), ("off", ("off", 0)),
-                                         (4, ("fixed", 4)), ("16", ("fixed", 16)), ("adaptive", ("adaptive", 0))])
+@pytest.mark.parametrize(
+    "value, want",
+    [
+        ("auto", ("auto", 0)),
+        ("0", ("off", 0)),
+        (0, ("off", 0)),
+        ("off", ("off", 0)),
+        (4, ("fixed", 4)),
+        ("16", ("fixed", 16)),
+        ("adaptive", ("adaptive", 0)),
+    ],
+)
 def test_parse_refine(value, want) -> None:  # type: ignore[no-untyped-def]
     assert parse_refine(value, 16) == want
 
@@ -186,10 +207,20 @@ def export_dynamic(model, spec, path: Path) -> Path:  # type: ignore[no-untyped-
     x = torch.zeros(spec.num_rotations, 4, spec.input_size, spec.input_size)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(model.eval(), (x,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-                          opset_version=17, dynamo=False, dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}})
+        torch.onnx.export(
+            model.eval(),
+            (x,),
+            str(path),
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            opset_version=17,
+            dynamo=False,
+            dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+        )
     proto = onnx.load(str(path))
-    for k, v in metadata_props(spec, {"precision": "fp32", "input_name": INPUT_NAME, "output_name": OUTPUT_NAME}).items():
+    for k, v in metadata_props(
+        spec, {"precision": "fp32", "input_name": INPUT_NAME, "output_name": OUTPUT_NAME}
+    ).items():
         e = proto.metadata_props.add()
         e.key, e.value = k, v
     onnx.save(proto, str(path))
@@ -206,8 +237,13 @@ def with_twin(int8: Path, twin: Path, dest: Path, **entry) -> Path:  # type: ign
     for e in proto.metadata_props:
         if e.key == "edgeq.info":
             info = json.loads(e.value)
-            info["refine"] = {"float_model": twin.name, "float_sha256": file_sha256(twin), "bound": 1e6,
-                              "default": "adaptive", **entry}
+            info["refine"] = {
+                "float_model": twin.name,
+                "float_sha256": file_sha256(twin),
+                "bound": 1e6,
+                "default": "adaptive",
+                **entry,
+            }
             e.value = json.dumps(info)
     out = dest / int8.name
     onnx.save(proto, str(out))
@@ -227,7 +263,9 @@ def pair(tmp_path_factory, tiny, spec, scenes):  # type: ignore[no-untyped-def]
 def test_runtime_refined_with_a_wide_bound_decides_like_fp32(pair, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
     fp32, int8 = pair
     refined = with_twin(int8, fp32, tmp_path / "deploy")
-    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(refined, backend="ort-int8", refine_backend=TWIN_ON) as rt:
+    with Runtime(fp32, backend="ort-fp32") as ref, Runtime(
+        refined, backend="ort-int8", refine_backend=TWIN_ON
+    ) as rt:
         assert rt.refine_mode.adaptive and rt.refiner.twin.any_batch
         assert "float twin re-scores" in rt.describe()
         for color, depth in scenes[:6]:
@@ -249,8 +287,9 @@ def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ign
     fp32, int8 = pair
     refined = with_twin(int8, fp32, tmp_path / "deploy")
     color, depth = scenes[0]
-    with Runtime(refined, backend="ort-int8", refine=2, refine_backend=TWIN_ON) as rt, Runtime(int8, backend="ort-int8") as plain, \
-            Runtime(refined, backend="ort-int8", refine=0) as off:
+    with Runtime(refined, backend="ort-int8", refine=2, refine_backend=TWIN_ON) as rt, Runtime(
+        int8, backend="ort-int8"
+    ) as plain, Runtime(refined, backend="ort-int8", refine=0) as off:
         a = rt.step(color, depth, previous=None)
         assert len(a.rescored) == 2 and rt.refine_mode == Mode("rotations", k=2)
         p = plain.step(color, depth, previous=None)
@@ -271,7 +310,9 @@ def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> 
     """A twin that takes the whole K batch only (a fixed-batch engine) runs padded, same decision."""
     refined = with_twin(int8_path, onnx_path, tmp_path / "deploy")
     color, depth = scenes[1]
-    with Runtime(refined, backend="ort-int8", refine=3, refine_backend=TWIN_ON) as rt, Runtime(onnx_path, backend="ort-fp32") as ref:
+    with Runtime(refined, backend="ort-int8", refine=3, refine_backend=TWIN_ON) as rt, Runtime(
+        onnx_path, backend="ort-fp32"
+    ) as ref:
         assert not rt.refiner.twin.any_batch
         a = rt.step(color, depth, previous=None)
         ref.step(color, depth, previous=None)

@@ -47,7 +47,9 @@ def test_last_q_and_stats(onnx_path, scenes) -> None:  # type: ignore[no-untyped
     assert set(st) == {"preprocess", "inference", "postprocess", "total"}
     assert st["total"].count == 3  # rolling window
     assert st["total"].p50 > 0 and st["total"].hz == pytest.approx(1000.0 / st["total"].mean)
-    assert st["total"].mean == pytest.approx(st["preprocess"].mean + st["inference"].mean + st["postprocess"].mean)
+    assert st["total"].mean == pytest.approx(
+        st["preprocess"].mean + st["inference"].mean + st["postprocess"].mean
+    )
     assert st["preprocess"].p50 <= st["preprocess"].p99
 
 
@@ -119,7 +121,9 @@ def test_missing_library_fails_at_use(onnx_path, int8_path, monkeypatch) -> None
 def test_non_finite_network_output_is_refused(onnx_path, scenes) -> None:  # type: ignore[no-untyped-def]
     rt = Runtime(onnx_path, backend="ort-fp32")
     real = rt.backend._infer_impl
-    rt.backend._infer_impl = lambda b: np.where(np.arange(real(b).size).reshape(real(b).shape) == 5, np.nan, real(b))  # type: ignore[method-assign]
+    rt.backend._infer_impl = lambda b: np.where(
+        np.arange(real(b).size).reshape(real(b).shape) == 5, np.nan, real(b)
+    )  # type: ignore[method-assign]
     with pytest.raises(EdgeqError, match="returned 1 non-finite Q value"):
         rt.step(*scenes[0])
 

@@ -13,7 +13,9 @@ from edgeq.runtime import Runtime
 
 
 def test_vpg_position_rule_on_the_runtime(onnx_path, scenes) -> None:  # type: ignore[no-untyped-def]
-    with Runtime(onnx_path, backend="ort-fp32") as ours, Runtime(onnx_path, backend="ort-fp32", position="vpg") as vpg:
+    with Runtime(onnx_path, backend="ort-fp32") as ours, Runtime(
+        onnx_path, backend="ort-fp32", position="vpg"
+    ) as vpg:
         for color, depth in scenes[:4]:
             a = ours.step(color, depth, previous=None)
             b = vpg.step(color, depth, previous=None)

@@ -42,7 +42,9 @@ def cell_centres() -> tuple:
     return WS[0][0] + (cols + 0.5) * RES, WS[1][0] + (rows + 0.5) * RES
 
 
-def block(depth: np.ndarray, x0: float, y0: float, length: float, width: float, yaw_deg: float, height: float) -> None:
+def block(
+    depth: np.ndarray, x0: float, y0: float, length: float, width: float, yaw_deg: float, height: float
+) -> None:
     """Raise the cells whose centre lies in a ``length`` x ``width`` rectangle at (x0, y0), long side at yaw."""
     x, y = cell_centres()
     a = math.radians(yaw_deg)
@@ -54,7 +56,7 @@ def block(depth: np.ndarray, x0: float, y0: float, length: float, width: float, 
 
 def disc(depth: np.ndarray, x0: float, y0: float, radius: float, height: float) -> None:
     x, y = cell_centres()
-    inside = (x - x0) ** 2 + (y - y0) ** 2 < radius ** 2
+    inside = (x - x0) ** 2 + (y - y0) ** 2 < radius**2
     depth[inside] = np.maximum(depth[inside], height)
 
 
@@ -120,7 +122,9 @@ def test_grasp_takes_the_block_under_the_cell_when_the_fingers_pass_its_neighbou
     block(depth, xa, ya, 0.03, 0.03, 0.0, 0.03)
     block(depth, xb, ya, 0.03, 0.03, 0.0, 0.03)
     assert grasp(depth, 112, 104, 90.0)[:2] == pytest.approx((xa, ya), abs=EXACT)
-    assert grasp(depth, 112, 113, 90.0)[:2] == pytest.approx((xb, ya), abs=EXACT)  # the right cube's left edge
+    assert grasp(depth, 112, 113, 90.0)[:2] == pytest.approx(
+        (xb, ya), abs=EXACT
+    )  # the right cube's left edge
     assert grasp(depth, 112, 113, 270.0)[:2] == pytest.approx((xb, ya), abs=EXACT)
     assert grasp(depth, 112, 104, 0.0) == pytest.approx(vpg_cell(depth, 112, 104), abs=EXACT)
     assert grasp(depth, 112, 104, 45.0) == pytest.approx(vpg_cell(depth, 112, 104), abs=EXACT)
@@ -219,7 +223,9 @@ def test_push_keeps_the_cell_and_takes_the_safe_z() -> None:
     assert z == pytest.approx(0.04 + ZMIN, abs=1e-7)
     assert push_height(depth, 0, 0, RES) == 0.0  # window clipped at the map's corner
     block(depth, *on_lattice(100, 100), 0.03, 0.03, 0.0, 0.03)  # a block there: never the centroid
-    assert action_position("push", 100, 100, 0.0, depth, WS, RES, CELL)[:2] == pytest.approx(on_lattice(100, 100), abs=EXACT)
+    assert action_position("push", 100, 100, 0.0, depth, WS, RES, CELL)[:2] == pytest.approx(
+        on_lattice(100, 100), abs=EXACT
+    )
 
 
 # -- the runtime's Action --------------------------------------------------------------------------

@@ -26,21 +26,29 @@ VPG_SIM_WORKSPACE = np.asarray([[-0.724, -0.276], [-0.224, 0.224], [-0.0001, 0.4
 VPG_REAL_WORKSPACE = np.asarray([[0.3, 0.748], [-0.224, 0.224], [-0.255, -0.1]])  # main.py, real robot
 
 
-def vpg_main_position(primitive: str, best_pix_ind: tuple, valid_depth_heightmap: np.ndarray,
-                      workspace_limits: np.ndarray, heightmap_resolution: float) -> list:
+def vpg_main_position(
+    primitive: str,
+    best_pix_ind: tuple,
+    valid_depth_heightmap: np.ndarray,
+    workspace_limits: np.ndarray,
+    heightmap_resolution: float,
+) -> list:
     """VPG main.py, from ``best_pix_x = ...`` to ``primitive_position[2] = safe_z_position``."""
     best_pix_x = best_pix_ind[2]
     best_pix_y = best_pix_ind[1]
-    primitive_position = [best_pix_x * heightmap_resolution + workspace_limits[0][0],
-                          best_pix_y * heightmap_resolution + workspace_limits[1][0],
-                          valid_depth_heightmap[best_pix_y][best_pix_x] + workspace_limits[2][0]]
+    primitive_position = [
+        best_pix_x * heightmap_resolution + workspace_limits[0][0],
+        best_pix_y * heightmap_resolution + workspace_limits[1][0],
+        valid_depth_heightmap[best_pix_y][best_pix_x] + workspace_limits[2][0],
+    ]
     if primitive == "push":
         finger_width = 0.02
         safe_kernel_width = int(np.round((finger_width / 2) / heightmap_resolution))
         h, w = valid_depth_heightmap.shape
         local_region = valid_depth_heightmap[
-            max(best_pix_y - safe_kernel_width, 0):min(best_pix_y + safe_kernel_width + 1, h),
-            max(best_pix_x - safe_kernel_width, 0):min(best_pix_x + safe_kernel_width + 1, w)]
+            max(best_pix_y - safe_kernel_width, 0) : min(best_pix_y + safe_kernel_width + 1, h),
+            max(best_pix_x - safe_kernel_width, 0) : min(best_pix_x + safe_kernel_width + 1, w),
+        ]
         if local_region.size == 0:
             safe_z_position = workspace_limits[2][0]
         else:

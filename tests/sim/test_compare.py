@@ -27,8 +27,14 @@ class OffsetGrasp(CentroidGrasp):
 
 
 def test_paired_difference_by_hand() -> None:
-    res = compare([CentroidGrasp(), OffsetGrasp()], scenarios=["cross", "tight-row"], runs=2,
-                  max_actions=6, max_failures=3, progress=False)
+    res = compare(
+        [CentroidGrasp(), OffsetGrasp()],
+        scenarios=["cross", "tight-row"],
+        runs=2,
+        max_actions=6,
+        max_failures=3,
+        progress=False,
+    )
     base, other = res.reports
     seeds = [[r.seed for s in rep.scenarios for r in s.runs] for rep in res.reports]
     assert seeds[0] == seeds[1] and len(set(seeds[0])) == 4  # paired: the same 4 runs
@@ -46,14 +52,32 @@ def test_paired_difference_by_hand() -> None:
 
 def test_cli_compare_writes_json_and_png(run_cli: Any, tmp_path: Path) -> None:
     out = tmp_path / "table2.json"
-    code, stdout, err = run_cli(["evaluate", "--compare", FIXTURES / "tiny-160.onnx", FIXTURES / "tiny-160.int8.onnx",
-                                 "--scenarios", "cross", "--runs", "1", "--max-actions", "2", "--json", out,
-                                 "--no-progress"])
+    code, stdout, err = run_cli(
+        [
+            "evaluate",
+            "--compare",
+            FIXTURES / "tiny-160.onnx",
+            FIXTURES / "tiny-160.int8.onnx",
+            "--scenarios",
+            "cross",
+            "--runs",
+            "1",
+            "--max-actions",
+            "2",
+            "--json",
+            out,
+            "--no-progress",
+        ]
+    )
     assert code == 0, err
     assert "paired" in stdout
     data = json.loads(out.read_text())
     assert data["baseline"].endswith("tiny-160.onnx")
-    assert set(data["paired_difference_to_baseline"][data["models"][1]]) == {"completion", "grasp_success", "efficiency"}
+    assert set(data["paired_difference_to_baseline"][data["models"][1]]) == {
+        "completion",
+        "grasp_success",
+        "efficiency",
+    }
     assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
     code, _, err = run_cli(["evaluate", FIXTURES / "tiny-160.onnx", FIXTURES / "tiny-160.int8.onnx"])
     assert code == 2 and "add --compare" in err

@@ -55,8 +55,11 @@ class Fixed:
 @pytest.fixture
 def isolated(tmp_path: Path) -> Path:
     path = tmp_path / "three-cubes.txt"
-    path.write_text("".join(f"cube 0.2 0.4 0.8 {x} {y} 0.0155 0 0 0\n" for x, y in
-                            [(-0.6, -0.1), (-0.5, 0.08), (-0.38, 0.0)]))
+    path.write_text(
+        "".join(
+            f"cube 0.2 0.4 0.8 {x} {y} 0.0155 0 0 0\n" for x, y in [(-0.6, -0.1), (-0.5, 0.08), (-0.38, 0.0)]
+        )
+    )
     return path
 
 
@@ -137,8 +140,23 @@ def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_cli_evaluate_end_to_end(run_cli: Any, model_path: Path, tmp_path: Path) -> None:
     out = tmp_path / "eval.json"
-    code, stdout, err = run_cli(["evaluate", model_path, "--backend", "torch", "--scenarios", "cross",
-                                 "--runs", "1", "--max-actions", "2", "--json", out, "--no-progress"])
+    code, stdout, err = run_cli(
+        [
+            "evaluate",
+            model_path,
+            "--backend",
+            "torch",
+            "--scenarios",
+            "cross",
+            "--runs",
+            "1",
+            "--max-actions",
+            "2",
+            "--json",
+            out,
+            "--no-progress",
+        ]
+    )
     assert code == 0, err
     assert "cross" in stdout and "overall" in stdout and "median ms per step" in stdout
     d = json.loads(out.read_text())
@@ -160,8 +178,9 @@ def test_cli_bad_runs_is_one_line_error(run_cli: Any, model_path: Path) -> None:
 def test_cli_sim_show_with_q_maps(run_cli: Any, model_path: Path, tmp_path: Path) -> None:
     import cv2
 
-    code, stdout, err = run_cli(["sim", "show", "--scenario", "cross", "--model", model_path,
-                                 "--backend", "torch", "-o", tmp_path])
+    code, stdout, err = run_cli(
+        ["sim", "show", "--scenario", "cross", "--model", model_path, "--backend", "torch", "-o", tmp_path]
+    )
     assert code == 0, err
     for name in ("scene", "color", "depth", "heightmap", "q_push", "q_grasp", "decision"):
         img = cv2.imread(str(tmp_path / f"{name}.png"))
@@ -180,8 +199,16 @@ def test_push_payoff_counts_by_hand() -> None:
 
     # run 1: push(changed) grasp(ok) push(no change) grasp(fail) grasp(ok)
     # run 2: grasp(fail) push(changed) push(changed) grasp(fail)
-    r1 = RunResult("a", 0, 0, 3, steps=[st("push", True), st("grasp", True), st("push", False), st("grasp", False), st("grasp", True)])
-    r2 = RunResult("a", 1, 1, 3, steps=[st("grasp", False), st("push", True), st("push", True), st("grasp", False)])
+    r1 = RunResult(
+        "a",
+        0,
+        0,
+        3,
+        steps=[st("push", True), st("grasp", True), st("push", False), st("grasp", False), st("grasp", True)],
+    )
+    r2 = RunResult(
+        "a", 1, 1, 3, steps=[st("grasp", False), st("push", True), st("push", True), st("grasp", False)]
+    )
     p = EvalReport("m", "b", {}, [ScenarioResult("a", [r1, r2])]).pushes()
     assert (p["actions"], p["pushes"]) == (9, 4)
     assert p["push_share"] == pytest.approx(100 * 4 / 9) and p["push_changed"] == pytest.approx(75.0)

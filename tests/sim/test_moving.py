@@ -71,7 +71,7 @@ def test_rendered_block_sits_where_the_path_says() -> None:
             cx, cy = (cols.mean() + 0.5) * 0.002 - 0.724, (rows.mean() + 0.5) * 0.002 - 0.224
             assert (cx, cy) == pytest.approx((x, y), abs=0.002)
             assert depth.max() == pytest.approx(0.025, abs=0.002)  # a 2.5 cm tall box, nothing else
-            assert rows.size * 0.002 ** 2 == pytest.approx(0.05 * 0.025, rel=0.1)
+            assert rows.size * 0.002**2 == pytest.approx(0.05 * 0.025, rel=0.1)
     finally:
         scene.close()
 
@@ -102,13 +102,21 @@ def test_score_measures_distance_and_angle_modulo_180() -> None:
 def test_thread_camera_tracking_runs_end_to_end(tmp_path: Path) -> None:
     rt = Runtime(FIXTURES / "tiny-160.onnx", backend="ort-fp32")
     try:
-        r = track(rt, SceneConfig(BlockPath("line", speed=0.05)), hz=20.0, seconds=1.5, render="thread", settle_s=0.2)
+        r = track(
+            rt,
+            SceneConfig(BlockPath("line", speed=0.05)),
+            hz=20.0,
+            seconds=1.5,
+            render="thread",
+            settle_s=0.2,
+        )
     finally:
         rt.close()
     assert r["loop"]["decisions"] >= 3 and r["loop"]["frames"] >= r["loop"]["decisions"]
     assert r["decisions_scored"] >= 1 and "median" in r["position_error_cm"]
     assert r["loop"]["frames"] == r["loop"]["decisions"] + r["loop"]["dropped"] or r["loop"]["frames"] == (
-        r["loop"]["decisions"] + r["loop"]["dropped"] + 1)  # one frame may still wait at stop
+        r["loop"]["decisions"] + r["loop"]["dropped"] + 1
+    )  # one frame may still wait at stop
     png = write_png(r, tmp_path / "track.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

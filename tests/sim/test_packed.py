@@ -41,7 +41,9 @@ def test_layout_blocks_touch_without_overlap(seed: int) -> None:
     for shape, (x, y, z), (roll, pitch, yaw) in poses:
         assert roll == pitch == 0.0
         assert z == pytest.approx(SHAPES[shape].rest_z + 1e-4)
-        assert (np.abs(_rect(shape, x, y, yaw, 0.0) - CENTRE) <= np.array(HALF) + 1e-9).all()  # inside the square
+        assert (
+            np.abs(_rect(shape, x, y, yaw, 0.0) - CENTRE) <= np.array(HALF) + 1e-9
+        ).all()  # inside the square
     shrunk = [_rect(sh, x, y, yaw, -1e-4) for sh, (x, y, _), (_, _, yaw) in poses]
     grown = [_rect(sh, x, y, yaw, MAX_GAP / 2 + 1e-4) for sh, (x, y, _), (_, _, yaw) in poses]
     touching = 0
@@ -73,8 +75,12 @@ def test_reset_packed_settles_blocks_pressed_together() -> None:
             for b in bodies:
                 (x, y, z), _ = p.getBasePositionAndOrientation(b, physicsClientId=cid)
                 assert x0 <= x <= x1 and y0 <= y <= y1 and z < 0.05  # on the table, in the workspace
-                dists = [pt[8] for o in bodies if o != b
-                         for pt in p.getClosestPoints(b, o, 0.01, physicsClientId=cid)]
+                dists = [
+                    pt[8]
+                    for o in bodies
+                    if o != b
+                    for pt in p.getClosestPoints(b, o, 0.01, physicsClientId=cid)
+                ]
                 assert not dists or min(dists) > -0.002  # no block inside another
                 close += bool(dists) and min(dists) < 0.003
     assert close >= 0.8 * total
@@ -94,7 +100,9 @@ def _row(env: SimEnv, shape: str, n: int, turned: bool, rows: int = 1) -> tuple:
     for r in range(rows):
         for c in range(n):
             x, y = -0.5 + (c - (n - 1) / 2) * (w + 0.001), (r - (rows - 1) / 2) * (d + 0.001)
-            env.add_object(shape, (x, y, z + 1e-4), rest_orientation(shape, math.pi / 2 if turned else 0.0), (1, 0, 0))
+            env.add_object(
+                shape, (x, y, z + 1e-4), rest_orientation(shape, math.pi / 2 if turned else 0.0), (1, 0, 0)
+            )
     env.settle()
     return (-0.5, 0.0, 2 * z)
 

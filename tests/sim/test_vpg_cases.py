@@ -39,7 +39,9 @@ def test_all_vpg_cases_parse_with_their_meshes() -> None:
 def test_unknown_mesh_is_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
     bad = tmp_path / "case.txt"
     bad.write_text("5.obj 1 0 0 -0.5 0 0.03 0 0 0\n")
-    with pytest.raises(EdgeqError, match=r"case.txt:1: unknown mesh '5.obj'; VPG's block meshes: 0.obj, 1.obj"):
+    with pytest.raises(
+        EdgeqError, match=r"case.txt:1: unknown mesh '5.obj'; VPG's block meshes: 0.obj, 1.obj"
+    ):
         parse_scenario(bad)
 
 

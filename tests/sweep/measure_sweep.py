@@ -31,8 +31,17 @@ def study(folder: Path, name: str, train: dict, seeds: list, concurrent: int) ->
     from edgeq.sweep import load_study, run_study
 
     path = folder / f"{name}.yaml"
-    path.write_text(yaml.safe_dump({"name": name, "grid": {"seed": seeds}, "train": train,
-                                    "resources": {"max-concurrent": concurrent}}), encoding="utf-8")
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "name": name,
+                "grid": {"seed": seeds},
+                "train": train,
+                "resources": {"max-concurrent": concurrent},
+            }
+        ),
+        encoding="utf-8",
+    )
     s = load_study(path, folder / name)
     summary = run_study(s, echo=lambda line: None, progress=False)
     assert not summary["errors"], summary["errors"]
@@ -48,8 +57,13 @@ def main() -> None:
     if a.folder.exists():
         shutil.rmtree(a.folder)
     a.folder.mkdir(parents=True)
-    train = {"arch": a.arch, "iterations": a.iterations, "target_network": False, "replay_refresh_targets": False,
-             "snapshot_every": 0}
+    train = {
+        "arch": a.arch,
+        "iterations": a.iterations,
+        "target_network": False,
+        "replay_refresh_targets": False,
+        "snapshot_every": 0,
+    }
     out = {"cpu": cpu(), "usable_cores": len(os.sched_getaffinity(0)), "train": train}
 
     from edgeq.train import TrainConfig

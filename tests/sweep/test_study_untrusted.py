@@ -35,30 +35,60 @@ def _tree(folder: Path) -> Dict[str, str]:
 
 # -- load: every value bounded, trials counted before expansion ---------------------------------
 LOAD_CASES = [
-    ("grid-1000-cubed", {"grid": {"seed": list(range(1000)), "iterations": list(range(1, 1001)),
-                                  "num_objects": list(range(1, 1001))}}, "more than 10,000 trials"),
+    (
+        "grid-1000-cubed",
+        {
+            "grid": {
+                "seed": list(range(1000)),
+                "iterations": list(range(1, 1001)),
+                "num_objects": list(range(1, 1001)),
+            }
+        },
+        "more than 10,000 trials",
+    ),
     ("grid-10001", {"grid": {"seed": list(range(10_001))}}, "more than 10,000 trials"),
-    ("trials-times-grid", {"grid": {"seed": list(range(101))},
-                           "trials": [{"iterations": i} for i in range(1, 101)]}, "more than 10,000 trials"),
-    ("seed-minus-1", {"grid": {"seed": [0, -1]}}, "'grid.seed' is -1 (int); expected an integer 0 .. 4,294,967,295"),
+    (
+        "trials-times-grid",
+        {"grid": {"seed": list(range(101))}, "trials": [{"iterations": i} for i in range(1, 101)]},
+        "more than 10,000 trials",
+    ),
+    (
+        "seed-minus-1",
+        {"grid": {"seed": [0, -1]}},
+        "'grid.seed' is -1 (int); expected an integer 0 .. 4,294,967,295",
+    ),
     ("seed-2-32", {"trials": [{"seed": 2**32}]}, "'trials[0].seed' is 4294967296"),
     ("seed-bool", {"grid": {"seed": [True]}}, "'grid.seed' is True (bool)"),
     ("iterations-10-400", {"train": {**TRAIN, "iterations": 10**400}}, "'train.iterations' is 1000000000"),
     ("lr-inf", {"train": {**TRAIN, "lr": float("inf")}}, "'train.lr' is inf"),
-    ("cpus-10-9", {"resources": {"cpus-per-trial": 10**9}}, "'resources.cpus-per-trial' is 1000000000; expected a whole"),
+    (
+        "cpus-10-9",
+        {"resources": {"cpus-per-trial": 10**9}},
+        "'resources.cpus-per-trial' is 1000000000; expected a whole",
+    ),
     ("failures-huge", {"resources": {"max-failures": 10**6}}, "'resources.max-failures' is 1000000"),
     ("eval-seed-minus-1", {"evaluate": {"seed": -1}}, "'evaluate.seed' is -1"),
-    ("bench-steps-10-400", {"bench": {"backend": ["ort-fp32"], "steps": 10**400}}, "'bench.steps' is 1000000000"),
+    (
+        "bench-steps-10-400",
+        {"bench": {"backend": ["ort-fp32"], "steps": 10**400}},
+        "'bench.steps' is 1000000000",
+    ),
     ("nul-output", {"output": "out\x00put"}, "'output' 'out\\x00put' holds a NUL byte"),
     ("nul-name", {"name": "a\x00b"}, "'name' 'a\\x00b' holds a NUL byte"),
-    ("nul-data", {"calibrate": {"data": "calib\x00data"}}, "'calibrate.data' 'calib\\x00data' holds a NUL byte"),
+    (
+        "nul-data",
+        {"calibrate": {"data": "calib\x00data"}},
+        "'calibrate.data' 'calib\\x00data' holds a NUL byte",
+    ),
     ("nul-scenario", {"evaluate": {"scenarios": ["edgeq", "x\x00y"]}}, "holds a NUL byte"),
     ("long-arch", {"train": {**TRAIN, "arch": "a" * 100_000}}, "(100,000 characters)"),
 ]
 
 
 @pytest.mark.parametrize("name, change, words", LOAD_CASES, ids=[c[0] for c in LOAD_CASES])
-def test_bad_study_values_are_one_line_at_load(tmp_path: Path, name: str, change: Dict[str, Any], words: str) -> None:
+def test_bad_study_values_are_one_line_at_load(
+    tmp_path: Path, name: str, change: Dict[str, Any], words: str
+) -> None:
     from edgeq.sweep.study import load_study
 
     body = {"train": TRAIN, "grid": {"seed": [0]}, **change}
@@ -74,7 +104,9 @@ def test_bad_study_values_are_one_line_at_load(tmp_path: Path, name: str, change
 def test_ten_thousand_trials_load_and_twins_are_found_in_one_pass(tmp_path: Path) -> None:
     from edgeq.sweep.study import MAX_TRIALS, load_study
 
-    study = load_study(_yaml(tmp_path / "s.yaml", {"train": TRAIN, "grid": {"seed": list(range(MAX_TRIALS))}}))
+    study = load_study(
+        _yaml(tmp_path / "s.yaml", {"train": TRAIN, "grid": {"seed": list(range(MAX_TRIALS))}})
+    )
     assert len(study.trials) == MAX_TRIALS and len({t.name for t in study.trials}) == MAX_TRIALS
     twins = {"train": TRAIN, "grid": {"seed": [0, 1]}, "trials": [{"iterations": 8}, {"iterations": 8}]}
     with pytest.raises(EdgeqError, match="the same trial twice"):
@@ -84,16 +116,24 @@ def test_ten_thousand_trials_load_and_twins_are_found_in_one_pass(tmp_path: Path
 # -- the report: one reader, a note per bad trial record -----------------------------------------
 def _study_dir(tmp_path: Path) -> Path:
     st = tmp_path / "ST"
-    trials = [{"name": f"fcn-80-3l-s{s}", "group": "fcn-80-3l", "train": {"arch": "fcn-80-3l", "seed": s}}
-              for s in (0, 1)]
+    trials = [
+        {"name": f"fcn-80-3l-s{s}", "group": "fcn-80-3l", "train": {"arch": "fcn-80-3l", "seed": s}}
+        for s in (0, 1)
+    ]
     (st / "trials").mkdir(parents=True)
     (st / "study.json").write_text(json.dumps({"format": "edgeq-study", "name": "st", "trials": trials}))
     (st / "summary.json").write_text("{}")
     overall = {m: {"mean": 0.5} for m in ("completion", "grasp_success", "efficiency")}
     for t in trials:
-        rec = {"status": "done", "attempts": [{}], "train": t["train"],
-               "stages": {"train": {"iterations": 8, "grasp_success": 0.25},
-                          "evaluate-fp32": {"sets": {"edgeq": {"overall": overall}}}}}
+        rec = {
+            "status": "done",
+            "attempts": [{}],
+            "train": t["train"],
+            "stages": {
+                "train": {"iterations": 8, "grasp_success": 0.25},
+                "evaluate-fp32": {"sets": {"edgeq": {"overall": overall}}},
+            },
+        }
         (st / "trials" / t["name"] / "sweep").mkdir(parents=True)
         (st / "trials" / t["name"] / "sweep" / "trial.json").write_text(json.dumps(rec))
     return st
@@ -131,7 +171,9 @@ BAD_TRIALS: Dict[str, Callable[[Path], None]] = {
     "stages-text": _edit(lambda r: r.update(stages="abc")),
     "sets-list": _edit(lambda r: r["stages"]["evaluate-fp32"].update(sets=[1])),
     "overall-missing": _edit(lambda r: r["stages"]["evaluate-fp32"]["sets"]["edgeq"].pop("overall")),
-    "mean-text": _edit(lambda r: r["stages"]["evaluate-fp32"]["sets"]["edgeq"]["overall"]["completion"].update(mean="x")),
+    "mean-text": _edit(
+        lambda r: r["stages"]["evaluate-fp32"]["sets"]["edgeq"]["overall"]["completion"].update(mean="x")
+    ),
     "mean-huge": lambda p: p.write_text(p.read_text().replace('"mean": 0.5', '"mean": 1' + "0" * 400, 1)),
     "mean-nan": _edit(lambda r: r["stages"]["train"].update(grasp_success=float("nan"))),
     "attempts-number": _edit(lambda r: r.update(attempts=3)),
@@ -157,14 +199,23 @@ def test_report_skips_a_bad_trial_record_with_one_note(tmp_path: Path, bad: str,
     assert rows["fcn-80-3l-s0"]["sets"]["edgeq"]["fp32"]["completion"] == 0.5  # the good trial is reported
 
 
-@pytest.mark.parametrize("content, words", [
-    (None, "is 209,715,200 bytes; accepted: at most"),
-    ('{"name": "st", "trials": [{"name": "../../etc", "group": "g", "train": {"arch": "a"}}]}', "not a plain folder name"),
-    ('{"name": "st", "trials": [{"name": "a", "group": "g", "train": {"arch": "a", "seed": -1}}]}', "'trials[0].train.seed' is -1"),
-    ('{"name": "st"}', "'trials' is missing"),
-    ('{"name": "st", "trials": "abc"}', "'trials' is 'abc'"),
-    ("[" * 30_000 + "]" * 30_000, "nests JSON deeper than"),
-])
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (None, "is 209,715,200 bytes; accepted: at most"),
+        (
+            '{"name": "st", "trials": [{"name": "../../etc", "group": "g", "train": {"arch": "a"}}]}',
+            "not a plain folder name",
+        ),
+        (
+            '{"name": "st", "trials": [{"name": "a", "group": "g", "train": {"arch": "a", "seed": -1}}]}',
+            "'trials[0].train.seed' is -1",
+        ),
+        ('{"name": "st"}', "'trials' is missing"),
+        ('{"name": "st", "trials": "abc"}', "'trials' is 'abc'"),
+        ("[" * 30_000 + "]" * 30_000, "nests JSON deeper than"),
+    ],
+)
 def test_a_bad_study_json_is_one_line(tmp_path: Path, content: Any, words: str, run_cli: Any) -> None:
     st = _study_dir(tmp_path)
     if content is None:
@@ -173,16 +224,25 @@ def test_a_bad_study_json_is_one_line(tmp_path: Path, content: Any, words: str, 
         (st / "study.json").write_text(content)
     before = _tree(st)
     code, _, err = run_cli(["sweep", "report", st])
-    assert code == 2 and words in err and len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert code == 2 and words in err and len(err.strip().splitlines()) == 1 and err.startswith("error: "), (
+        err
+    )
     assert _tree(st) == before
 
 
-@pytest.mark.parametrize("option, target", [
-    ("--json", "study.json"), ("--json", "summary.json"), ("--json", "trials/fcn-80-3l-s0/sweep/trial.json"),
-    ("--json", "hardlink.json"), ("--json", "symlink.json"),
-])
-def test_report_outputs_never_write_over_a_file_it_reads(tmp_path: Path, option: str, target: str,
-                                                         run_cli: Any) -> None:
+@pytest.mark.parametrize(
+    "option, target",
+    [
+        ("--json", "study.json"),
+        ("--json", "summary.json"),
+        ("--json", "trials/fcn-80-3l-s0/sweep/trial.json"),
+        ("--json", "hardlink.json"),
+        ("--json", "symlink.json"),
+    ],
+)
+def test_report_outputs_never_write_over_a_file_it_reads(
+    tmp_path: Path, option: str, target: str, run_cli: Any
+) -> None:
     st = _study_dir(tmp_path)
     os.link(st / "study.json", st / "hardlink.json")
     os.symlink("trials/fcn-80-3l-s1/sweep/trial.json", st / "symlink.json")
@@ -206,14 +266,20 @@ def test_unreachable_address_is_one_line_and_the_study_can_be_run_again(tmp_path
         assert not (tmp_path / "out").exists()
 
 
-def test_cpus_per_trial_above_the_cluster_is_refused_at_start(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cpus_per_trial_above_the_cluster_is_refused_at_start(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pytest.importorskip("ray.tune")
     from edgeq.sweep import tuner as engine
     from edgeq.sweep.study import load_study
 
     (tmp_path / "out").mkdir()  # an empty folder the user made: kept, emptied again
-    study = load_study(_yaml(tmp_path / "s.yaml", {"train": TRAIN, "grid": {"seed": [0]},
-                                                   "resources": {"cpus-per-trial": 64}}), tmp_path / "out")
+    study = load_study(
+        _yaml(
+            tmp_path / "s.yaml", {"train": TRAIN, "grid": {"seed": [0]}, "resources": {"cpus-per-trial": 64}}
+        ),
+        tmp_path / "out",
+    )
     monkeypatch.setattr(engine, "_start_ray", lambda ray, out, address, cpus: {"mode": "embedded", "cpus": 2})
     with pytest.raises(EdgeqError, match="cpus-per-trial is 64 but the Ray embedded has 2 CPUs") as e:
         engine.run_study(study, echo=lambda s: None)

@@ -23,8 +23,17 @@ pytest.importorskip("ray.tune")
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "edgeq" / "sim" / "scenarios"
-TRAIN = {"arch": "fcn-80-3l", "iterations": 8, "num_objects": 2, "bn_init_scenes": 1, "target_network": False,
-         "replay_refresh_targets": False, "checkpoint_every": 4, "log_every": 2, "snapshot_every": 0}
+TRAIN = {
+    "arch": "fcn-80-3l",
+    "iterations": 8,
+    "num_objects": 2,
+    "bn_init_scenes": 1,
+    "target_network": False,
+    "replay_refresh_targets": False,
+    "checkpoint_every": 4,
+    "log_every": 2,
+    "snapshot_every": 0,
+}
 
 
 def _yaml(path: Path, body: Dict[str, Any]) -> Path:
@@ -52,8 +61,14 @@ def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Any:
     from edgeq.sweep.tuner import usable_cpus
 
     temp = tmp_path_factory.mktemp("ray")  # short: Ray's unix sockets live below it (107-byte limit)
-    ray.init(address="local", num_cpus=usable_cpus(), _temp_dir=str(temp), include_dashboard=False,
-             log_to_driver=False, logging_level=logging.WARNING)
+    ray.init(
+        address="local",
+        num_cpus=usable_cpus(),
+        _temp_dir=str(temp),
+        include_dashboard=False,
+        log_to_driver=False,
+        logging_level=logging.WARNING,
+    )
     yield ray
     ray.shutdown()
 
@@ -68,9 +83,16 @@ def study(tmp_path_factory: pytest.TempPathFactory, ray_cluster: Any) -> Dict[st
     scen.mkdir()
     for name in ("cross", "tight-row"):
         shutil.copy(SCENARIOS / f"{name}.txt", scen)
-    path = _yaml(base / "tiny.yaml", {"name": "tiny", "grid": {"seed": [0, 1]}, "train": TRAIN,
-                                      "evaluate": {"scenarios": ["scen"], "runs": 1, "max-actions": 3},
-                                      "calibrate": {"images": 2, "heldout": 2}})
+    path = _yaml(
+        base / "tiny.yaml",
+        {
+            "name": "tiny",
+            "grid": {"seed": [0, 1]},
+            "train": TRAIN,
+            "evaluate": {"scenarios": ["scen"], "runs": 1, "max-actions": 3},
+            "calibrate": {"images": 2, "heldout": 2},
+        },
+    )
     out = base / "st"
     t = time.perf_counter()
     import contextlib
@@ -83,8 +105,15 @@ def study(tmp_path_factory: pytest.TempPathFactory, ray_cluster: Any) -> Dict[st
             main(["sweep", str(path), "-o", str(out)])
         except SystemExit as e:
             code = int(e.code or 0)
-    return {"yaml": path, "out": out, "code": code, "stdout": buf.getvalue(), "stderr": err.getvalue(),
-            "seconds": time.perf_counter() - t, "scen": scen}
+    return {
+        "yaml": path,
+        "out": out,
+        "code": code,
+        "stdout": buf.getvalue(),
+        "stderr": err.getvalue(),
+        "seconds": time.perf_counter() - t,
+        "scen": scen,
+    }
 
 
 @pytest.mark.slow  # the 2-trial study under Ray (module fixture)
@@ -100,7 +129,9 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
     lines = study["stdout"].splitlines()
     cpus = ray.cluster_resources()["CPU"]
     assert f"Ray {ray.__version__} existing ({cpus:.0f} CPUs, 1 per trial:" in lines[0], lines[0]
-    assert any(line.startswith("[fcn-80-3l-s0] train it ") and "ETA" in line for line in lines), lines  # plain progress
+    assert any(line.startswith("[fcn-80-3l-s0] train it ") and "ETA" in line for line in lines), (
+        lines
+    )  # plain progress
     assert any(line == "[fcn-80-3l-s1] finished" for line in lines), lines
     report = json.loads((out / "report.json").read_text())
     rows = {r["name"]: r for r in report["trials"]}
@@ -109,9 +140,18 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
         run = out / "trials" / name
         assert row["status"] == "done" and row["train"]["iterations"] == 8
         assert len(_log(run, "executed-action")) == 8  # the trainer's own VPG-format run folder
-        for precision, model, backend in (("fp32", "model.onnx", "ort-fp32"), ("int8", "model.int8.onnx", "ort-int8")):
-            ref = evaluate(str(run / "sweep" / model), backend=backend, scenarios=study["scen"], runs=1,
-                           max_actions=3, progress=False).overall()
+        for precision, model, backend in (
+            ("fp32", "model.onnx", "ort-fp32"),
+            ("int8", "model.int8.onnx", "ort-int8"),
+        ):
+            ref = evaluate(
+                str(run / "sweep" / model),
+                backend=backend,
+                scenarios=study["scen"],
+                runs=1,
+                max_actions=3,
+                progress=False,
+            ).overall()
             got = row["sets"]["scen"][precision]
             for metric in ("completion", "grasp_success", "efficiency"):
                 assert got[metric] == ref[metric].mean, (name, precision, metric)
@@ -119,19 +159,37 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
         assert row["fidelity"]["top1"] == cal["fidelity"]["top1"]
     (config,) = report["configs"]  # one configuration, two seeds: mean over seeds
     fp = config["sets"]["scen"]["fp32"]["completion"]
-    assert fp["n"] == 2 and fp["mean"] == pytest.approx(np.mean([rows[n]["sets"]["scen"]["fp32"]["completion"] for n in rows]))
+    assert fp["n"] == 2 and fp["mean"] == pytest.approx(
+        np.mean([rows[n]["sets"]["scen"]["fp32"]["completion"] for n in rows])
+    )
     table = (out / "report.md").read_text()
     assert "| fcn-80-3l | 2 | scen | fp32 |" in table and "| fcn-80-3l-s1 | done | 1 | 8 |" in table
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.slow  # the 2-trial study under Ray (module fixture)
-def test_report_command_and_a_second_study_never_overwrites(study: Dict[str, Any], run_cli: Any, tmp_path: Path) -> None:
+def test_report_command_and_a_second_study_never_overwrites(
+    study: Dict[str, Any], run_cli: Any, tmp_path: Path
+) -> None:
     out = study["out"]
-    code, stdout, err = run_cli(["sweep", "report", out, "-o", tmp_path / "t.md", "--json", tmp_path / "t.json",
-                                 "--plot", tmp_path / "t.png"])
+    code, stdout, err = run_cli(
+        [
+            "sweep",
+            "report",
+            out,
+            "-o",
+            tmp_path / "t.md",
+            "--json",
+            tmp_path / "t.json",
+            "--plot",
+            tmp_path / "t.png",
+        ]
+    )
     assert code == 0, err
-    assert json.loads((tmp_path / "t.json").read_text())["trials"] == json.loads((out / "report.json").read_text())["trials"]
+    assert (
+        json.loads((tmp_path / "t.json").read_text())["trials"]
+        == json.loads((out / "report.json").read_text())["trials"]
+    )
     assert "| fcn-80-3l-s0 | done |" in stdout and (tmp_path / "t.png").is_file()
     before = (out / "study.json").read_bytes()
     code, _, err = run_cli(["sweep", study["yaml"], "-o", out])
@@ -149,7 +207,9 @@ def _wait(cond: Any, what: str, driver: subprocess.Popen[bytes], log: Path) -> N
     end = time.monotonic() + EVENT_BOUND_S
     while not cond():
         if driver.poll() is not None:
-            raise AssertionError(f"the driver exited ({driver.returncode}) before {what}:\n{log.read_text()[-3000:]}")
+            raise AssertionError(
+                f"the driver exited ({driver.returncode}) before {what}:\n{log.read_text()[-3000:]}"
+            )
         if time.monotonic() > end:
             raise AssertionError(f"no {what} within {EVENT_BOUND_S:.0f} s:\n{log.read_text()[-3000:]}")
         time.sleep(0.05)
@@ -174,8 +234,9 @@ def _stopped(pid: int) -> bool:
 
 
 @pytest.mark.slow  # a 2-trial study killed twice and resumed
-def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, Any], run_cli: Any,
-                                                             tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_killed_worker_is_retried_and_a_killed_driver_resumes(
+    study: Dict[str, Any], run_cli: Any, tmp_path_factory: pytest.TempPathFactory
+) -> None:
     """Trial s0's worker kills itself (SIGKILL) right after its report of the checkpoint at
     iteration 4 returns, when Tune has registered that checkpoint (tests/sweep/fault_driver.py):
     Ray retries it, handing it that checkpoint. The retry stops itself (SIGSTOP) after its first
@@ -184,20 +245,45 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
     there equal the uninterrupted s0 of the study above (same seed and config). Every fault
     happens at a report, so the outcome does not depend on the machine's speed."""
     tmp_path = tmp_path_factory.mktemp("f")  # short: Ray's sockets live in STUDY/.ray (107-byte limit)
-    path = _yaml(tmp_path / "fault.yaml", {
-        "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 2}],
-        "train": {k: v for k, v in TRAIN.items() if k != "iterations"},
-        "resources": {"max-failures": 3}})
+    path = _yaml(
+        tmp_path / "fault.yaml",
+        {
+            "trials": [{"seed": 0, "iterations": 8}, {"seed": 1, "iterations": 2}],
+            "train": {k: v for k, v in TRAIN.items() if k != "iterations"},
+            "resources": {"max-failures": 3},
+        },
+    )
     out = tmp_path / "st"
     a, b = "fcn-80-3l-iterations-8-s0", "fcn-80-3l-iterations-2-s1"
     log_path = tmp_path / "driver.log"
     log = open(log_path, "w")
-    driver = subprocess.Popen([sys.executable, str(Path(__file__).with_name("fault_driver.py")), a,
-                               "sweep", str(path), "-o", str(out), "--no-progress"], cwd=str(tmp_path),
-                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    driver = subprocess.Popen(
+        [
+            sys.executable,
+            str(Path(__file__).with_name("fault_driver.py")),
+            a,
+            "sweep",
+            str(path),
+            "-o",
+            str(out),
+            "--no-progress",
+        ],
+        cwd=str(tmp_path),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
-        _wait(lambda: _trial(out, b).get("status") == "done" and len(_trial(out, a).get("attempts", [])) == 2
-              and _stopped(_trial(out, a)["attempts"][1]["pid"]), "s1 done and s0's retry stopped", driver, log_path)
+        _wait(
+            lambda: (
+                _trial(out, b).get("status") == "done"
+                and len(_trial(out, a).get("attempts", [])) == 2
+                and _stopped(_trial(out, a)["attempts"][1]["pid"])
+            ),
+            "s1 done and s0's retry stopped",
+            driver,
+            log_path,
+        )
         assert _trial(out, a).get("status") != "done"
         os.killpg(driver.pid, signal.SIGKILL)  # the driver and the Ray it started
         driver.wait(EVENT_BOUND_S)
@@ -219,8 +305,12 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
     first, retried = _trial(out, a)["attempts"]
     assert first["resume_source"] is None  # a first start
     # Ray's retry, handed the checkpoint Tune registered; the run folder holds the same iteration
-    assert (retried["tune_checkpoint"], retried["folder_checkpoint"], retried["resume_source"],
-            retried["resumed_from"]) == (4, 4, "folder", 4)
+    assert (
+        retried["tune_checkpoint"],
+        retried["folder_checkpoint"],
+        retried["resume_source"],
+        retried["resumed_from"],
+    ) == (4, 4, "folder", 4)
 
     code, stdout, err = run_cli(["sweep", path, "-o", out, "--resume", "--no-progress"])
     assert code == 0, stdout + err
@@ -229,7 +319,10 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(study: Dict[str, A
     assert len(tb["attempts"]) == 1 and tb["status"] == "done"  # the finished trial did not run again
     assert ta["status"] == "done" and len(ta["attempts"]) == 3 and ta["stages"]["train"]["iterations"] == 8
     third = ta["attempts"][2]
-    assert third["resumed_from"] == 4 and third["tune_checkpoint"] in (None, 4)  # Tune's saved state may predate it
+    assert third["resumed_from"] == 4 and third["tune_checkpoint"] in (
+        None,
+        4,
+    )  # Tune's saved state may predate it
     ref, got = study["out"] / "trials" / "fcn-80-3l-s0", out / "trials" / a
     for name in ("executed-action", "reward-value", "predicted-value", "label-value", "is-exploit"):
         assert np.array_equal(_log(got, name)[:4], _log(ref, name)[:4]), name
@@ -260,13 +353,17 @@ def test_study_file_errors_are_one_line(run_cli: Any, tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
 
 
-def test_without_ray_the_command_says_so_in_one_line(run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_without_ray_the_command_says_so_in_one_line(
+    run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     path = _yaml(tmp_path / "s.yaml", {"grid": {"seed": [0]}, "train": TRAIN})
     for mod in [m for m in sys.modules if m == "ray" or m.startswith("ray.")]:
         monkeypatch.delitem(sys.modules, mod)
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as where it is not installed
     code, _, err = run_cli(["sweep", path, "-o", tmp_path / "out"])
     assert code == 2, err
-    assert err.strip() == ("error: ray[tune] is not installed (needed for edgeq sweep); "
-                           "install it with: pip install 'edgeq[sweep]'")
+    assert err.strip() == (
+        "error: ray[tune] is not installed (needed for edgeq sweep); "
+        "install it with: pip install 'edgeq[sweep]'"
+    )
     assert not (tmp_path / "out").exists()

@@ -25,7 +25,10 @@ def test_pixel_q_equals_runtime_full_q(post: Postprocessor) -> None:
     full = post.full_q(post.unrotate(net_out))  # (2, K, H, W)
     pq = PixelQ(post)
     h, w = SPEC.heightmap_size
-    keys = [(int(rng.integers(2)), int(rng.integers(16)), int(rng.integers(h)), int(rng.integers(w))) for _ in range(300)]
+    keys = [
+        (int(rng.integers(2)), int(rng.integers(16)), int(rng.integers(h)), int(rng.integers(w)))
+        for _ in range(300)
+    ]
     keys += [(1, 0, 0, 0), (0, 15, h - 1, w - 1), (1, 3, 0, w - 1), (0, 8, h // 2, w // 2)]
     out = torch.from_numpy(net_out)
     got = pq(out[[k for _, k, _, _ in keys]], keys).numpy()

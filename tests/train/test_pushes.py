@@ -13,7 +13,9 @@ from edgeq.train.pushes import push_payoff
 
 def _log(run: Path, name: str, rows: list) -> None:
     (run / "transitions").mkdir(parents=True, exist_ok=True)
-    (run / "transitions" / f"{name}.log.txt").write_text("".join(" ".join(str(v) for v in r) + "\n" for r in rows))
+    (run / "transitions" / f"{name}.log.txt").write_text(
+        "".join(" ".join(str(v) for v in r) + "\n" for r in rows)
+    )
 
 
 def test_push_payoff_by_hand(tmp_path: Path) -> None:
@@ -30,7 +32,9 @@ def test_push_payoff_by_hand(tmp_path: Path) -> None:
     assert (p.iterations, p.pushes) == (8, 3)
     assert math.isclose(p.push_changed, 2 / 3)
     assert p.greedy_actions == 6 and math.isclose(p.greedy_push_share, 2 / 6)
-    assert p.grasps_after_changing_push == 2 and math.isclose(p.grasp_success_after_changing_push, 0.5)  # it 1, 7
+    assert p.grasps_after_changing_push == 2 and math.isclose(
+        p.grasp_success_after_changing_push, 0.5
+    )  # it 1, 7
     assert p.grasps_after_other == 2 and math.isclose(p.grasp_success_after_other, 0.5)  # it 3, 4
     assert "3 pushes" in p.text()
     with pytest.raises(EdgeqError, match=r"--from 9 leaves no iterations: the run has 8"):

@@ -15,8 +15,16 @@ from edgeq.train import TrainConfig, read_heightmap, read_log, train
 
 pytest.importorskip("pybullet")
 
-CONFIG = TrainConfig(arch="fcn-80-5l", iterations=4, num_objects=3, bn_init_scenes=1,
-                     checkpoint_every=2, snapshot_every=2, log_every=1, seed=3)
+CONFIG = TrainConfig(
+    arch="fcn-80-5l",
+    iterations=4,
+    num_objects=3,
+    bn_init_scenes=1,
+    checkpoint_every=2,
+    snapshot_every=2,
+    log_every=1,
+    seed=3,
+)
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +100,10 @@ def test_calibration_reader_reads_the_run(run: Path) -> None:
     source = readers.open_source(run)
     assert len(source) >= 4
     color, depth = source[0]
-    want_c, want_d = read_heightmap(run / "data" / "color-heightmaps" / "000000.0.color.png",
-                                    run / "data" / "depth-heightmaps" / "000000.0.depth.png")
+    want_c, want_d = read_heightmap(
+        run / "data" / "color-heightmaps" / "000000.0.color.png",
+        run / "data" / "depth-heightmaps" / "000000.0.depth.png",
+    )
     np.testing.assert_array_equal(color, want_c)
     np.testing.assert_allclose(depth, want_d, atol=1e-7)
 
@@ -120,8 +130,10 @@ def test_runtime_takes_the_trainers_greedy_action(run: Path) -> None:
     path = run / "models" / "latest.pt"
     ckpt = checkpoint.load(path)
     learner = QLearner(TrainConfig(arch=ckpt.arch), ckpt.spec, ckpt.build_model())
-    color, depth = read_heightmap(run / "data" / "color-heightmaps" / "000001.0.color.png",
-                                  run / "data" / "depth-heightmaps" / "000001.0.depth.png")
+    color, depth = read_heightmap(
+        run / "data" / "color-heightmaps" / "000001.0.color.png",
+        run / "data" / "depth-heightmaps" / "000001.0.depth.png",
+    )
     mine = choose_action(learner.post, learner.coarse(learner.inputs(color, depth)), depth)
     with runtime.Runtime(path, backend="torch") as rt:
         theirs = rt.step(color, depth, previous=None)
@@ -132,8 +144,15 @@ def test_vpg_scheme_one_forward_gives_label_and_next_action(tmp_path: Path) -> N
     """target_network=False (VPG): the forward on s' before the update gives the label's future
     value and the next greedy action, so label[t] = r[t] + gamma * Q(s', a[t+1]) unless the
     second-best rule applied at t+1."""
-    cfg = CONFIG.replace(iterations=6, target_network=False, replay_refresh_targets=False,
-                         epsilon_start=0.0, epsilon_min=0.0, checkpoint_every=6, snapshot_every=0)
+    cfg = CONFIG.replace(
+        iterations=6,
+        target_network=False,
+        replay_refresh_targets=False,
+        epsilon_start=0.0,
+        epsilon_min=0.0,
+        checkpoint_every=6,
+        snapshot_every=0,
+    )
     from edgeq.train import qlearning
 
     calls = []
@@ -148,7 +167,10 @@ def test_vpg_scheme_one_forward_gives_label_and_next_action(tmp_path: Path) -> N
         train(cfg, tmp_path / "vpg", progress=False)
     finally:
         qlearning.QLearner.coarse = original  # type: ignore[method-assign]
-    label, reward = read_log(tmp_path / "vpg", "label-value")[:, 0], read_log(tmp_path / "vpg", "reward-value")[:, 0]
+    label, reward = (
+        read_log(tmp_path / "vpg", "label-value")[:, 0],
+        read_log(tmp_path / "vpg", "reward-value")[:, 0],
+    )
     predicted = read_log(tmp_path / "vpg", "predicted-value")[:, 0]
     resets = set(read_log(tmp_path / "vpg", "clearance").reshape(-1).astype(int).tolist())
     pairs = [t for t in range(5) if t not in resets]
@@ -176,8 +198,12 @@ def test_packed_share_picks_the_scene_kind(tmp_path: Path, share: float) -> None
         if share:
             ref.reset_packed(num_objects=6, seed=scene_seed(cfg.seed, 2))
         else:
-            ref.reset(num_objects=6, spawn_scale=spawn_scale_at(0, cfg.spawn_schedule_iterations,
-                                                                 cfg.spawn_scale_start, cfg.spawn_scale_end),
-                      seed=scene_seed(cfg.seed, 2))
+            ref.reset(
+                num_objects=6,
+                spawn_scale=spawn_scale_at(
+                    0, cfg.spawn_schedule_iterations, cfg.spawn_scale_start, cfg.spawn_scale_end
+                ),
+                seed=scene_seed(cfg.seed, 2),
+            )
         np.testing.assert_array_equal(color, ref.heightmap()[0])
     run.env.close()

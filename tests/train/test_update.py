@@ -29,7 +29,11 @@ def test_loss_goes_down_on_fixed_batch() -> None:
     learner = QLearner(TrainConfig(arch=ARCH), default_spec(ARCH))  # the paper's SGD settings
     states = [learner.inputs(*scene(rng)) for _ in range(3)]
     init_batchnorm(learner.model, [s[3:6] for s in states])
-    items = [(states[0], (0, 3, 100, 90), 1.0), (states[1], (0, 9, 50, 60), 0.5), (states[2], (0, 12, 150, 30), 0.0)]
+    items = [
+        (states[0], (0, 3, 100, 90), 1.0),
+        (states[1], (0, 9, 50, 60), 0.5),
+        (states[2], (0, 12, 150, 30), 0.0),
+    ]
     losses = [learner.update(items)[0] for _ in range(6)]
     assert losses[-1] < 0.5 * losses[0], losses
     assert all(b <= a * 1.02 for a, b in zip(losses, losses[1:])), losses

@@ -69,7 +69,7 @@ def _params_from_doc(doc: str) -> Member:
     first = (doc or "").strip().splitlines()[0] if (doc or "").strip() else ""
     if first.startswith("Overloaded function") or "(" not in first:
         return "*"
-    inner = first[first.index("(") + 1:]
+    inner = first[first.index("(") + 1 :]
     depth, cur, parts = 0, "", []
     for ch in inner:
         if ch in "([{":
@@ -136,8 +136,13 @@ def record_module(trt: Any, label: str) -> Dict[str, Any]:
             classes[name] = entry
         elif callable(obj):
             functions[name] = _params_from_doc(getattr(obj, "__doc__", "") or "")
-    return {"version": str(trt.__version__), "from": label, "functions": functions, "classes": classes,
-            "attributes": attributes}
+    return {
+        "version": str(trt.__version__),
+        "from": label,
+        "functions": functions,
+        "classes": classes,
+        "attributes": attributes,
+    }
 
 
 # ---- recording pybind11 sources (TensorRT 8.5) ------------------------------------------------
@@ -213,7 +218,9 @@ def _statements(src: str) -> List[str]:
 
 
 DECL = re.compile(r"py::(class_|enum_)<(.*?)>\s*(\w+)?\s*[({]\s*(\w+)\s*,\s*\"(\w+)\"", re.S)
-DEFS = re.compile(r"\.(def|def_static|def_property|def_property_readonly|def_readwrite|def_readonly)\(\s*\"(\w+)\"")
+DEFS = re.compile(
+    r"\.(def|def_static|def_property|def_property_readonly|def_readwrite|def_readonly)\(\s*\"(\w+)\""
+)
 
 
 def _params(call: str) -> List[str]:
@@ -252,13 +259,13 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
                     if ".export_values" in stmt:
                         for k in entry["enum"]:
                             owner["members"][k] = "attribute"
-            body = stmt[m.end():]
+            body = stmt[m.end() :]
         else:
             lead = re.match(r"\s*(\w+)\s*\.", stmt)
             if lead and lead.group(1) in var_to_py:
                 name, body = var_to_py[lead.group(1)], stmt
             for f in re.finditer(r"\bm\.def\(\s*\"(\w+)\"", stmt):
-                functions[f.group(1)] = _params(stmt[f.start() + 5: _balanced(stmt, f.start() + 5)])
+                functions[f.group(1)] = _params(stmt[f.start() + 5 : _balanced(stmt, f.start() + 5)])
         if name is None:
             continue
         entry = classes[name]
@@ -268,7 +275,7 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
                 continue
             if d.group(1) in ("def", "def_static"):
                 open_at = d.start() + len(d.group(1)) + 1
-                params: Member = _params(body[open_at:_balanced(body, open_at)])
+                params: Member = _params(body[open_at : _balanced(body, open_at)])
                 if not params:  # unnamed (arg0) or no parameters: the sources do not say which
                     params = "*"
                 prev = entry["members"].get(mname)
@@ -300,14 +307,23 @@ def record_sources(root: Path, version: str) -> Dict[str, Any]:
         text = init.read_text()
         for f in re.finditer(r"^def (\w+)\(([^)]*)\)", text, re.M):
             if not f.group(1).startswith("_"):
-                functions[f.group(1)] = [p.strip().split("=")[0] + ("=" if "=" in p else "") for p in f.group(2).split(",") if p.strip()]
+                functions[f.group(1)] = [
+                    p.strip().split("=")[0] + ("=" if "=" in p else "")
+                    for p in f.group(2).split(",")
+                    if p.strip()
+                ]
         for f in re.finditer(r"^\s*(\w+)\.(__enter__|__exit__) =", text, re.M):
             if f.group(1) in classes:
                 classes[f.group(1)]["members"][f.group(2)] = "*"
     for entry in classes.values():
         entry["members"] = dict(sorted(entry["members"].items()))
-    return {"version": version, "from": "sources", "functions": dict(sorted(functions.items())),
-            "classes": dict(sorted(classes.items())), "attributes": dict(sorted(attributes.items()))}
+    return {
+        "version": version,
+        "from": "sources",
+        "functions": dict(sorted(functions.items())),
+        "classes": dict(sorted(classes.items())),
+        "attributes": dict(sorted(attributes.items())),
+    }
 
 
 # ---- driver --------------------------------------------------------------------------------------
@@ -322,8 +338,19 @@ def _stand_ins(work: Path, major: int) -> Path:
     names = ["libnvinfer", "libnvonnxparser", "libnvinfer_plugin"] + (["libnvparsers"] if major == 8 else [])
     for n in names:
         so = f"{n}.so.{major}"
-        subprocess.run(["cc", "-shared", "-fPIC", f"-DPARSER_VERSION={major}000", "-o", str(out / so), str(c),
-                        f"-Wl,-soname,{so}"], check=True)
+        subprocess.run(
+            [
+                "cc",
+                "-shared",
+                "-fPIC",
+                f"-DPARSER_VERSION={major}000",
+                "-o",
+                str(out / so),
+                str(c),
+                f"-Wl,-soname,{so}",
+            ],
+            check=True,
+        )
     return out
 
 
@@ -331,16 +358,28 @@ def record_wheel(version: str, requirement: str, work: Path) -> Dict[str, Any]:
     """Download, unpack and record one binding wheel (in a subprocess with the stand-ins)."""
     wheels = work / "wheels"
     wheels.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "-d", str(wheels), requirement], check=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "-d", str(wheels), requirement],
+        check=True,
+    )
     wheel = next(p for p in wheels.glob("*.whl") if f"-{version}-" in p.name)
     target = work / "unpacked" / version
     with zipfile.ZipFile(wheel) as z:
         z.extractall(target)
-    env = dict(os.environ, PYTHONPATH=str(target), LD_LIBRARY_PATH=str(_stand_ins(work, int(version.split(".")[0]))))
-    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import record_surfaces as r, tensorrt_bindings as t; "
-            "print(json.dumps(r.record_module(t, sys.argv[2])))")
-    res = subprocess.run([sys.executable, "-c", code, str(HERE), f"wheel {requirement}"], env=env, check=True,
-                         capture_output=True, text=True)
+    env = dict(
+        os.environ, PYTHONPATH=str(target), LD_LIBRARY_PATH=str(_stand_ins(work, int(version.split(".")[0])))
+    )
+    code = (
+        "import json, sys; sys.path.insert(0, sys.argv[1]); import record_surfaces as r, tensorrt_bindings as t; "
+        "print(json.dumps(r.record_module(t, sys.argv[2])))"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code, str(HERE), f"wheel {requirement}"],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return json.loads(res.stdout)
 
 
@@ -365,7 +404,9 @@ def main(argv: Union[List[str], None] = None) -> int:
     if args.sources is not None:
         print(f"wrote {write_surface(record_sources(args.sources, args.source_version))}")
     elif not (SURFACES / f"{args.source_version}.json").is_file():
-        print("TensorRT 8.5 not recorded: pass --sources DIR (NVIDIA/TensorRT at release/8.5)", file=sys.stderr)
+        print(
+            "TensorRT 8.5 not recorded: pass --sources DIR (NVIDIA/TensorRT at release/8.5)", file=sys.stderr
+        )
     return 0
 
 

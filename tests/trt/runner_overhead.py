@@ -74,9 +74,16 @@ def main() -> int:
         copy = min(timeit.repeat(lambda: runner.h_out.copy(), number=n, repeat=5)) / n
         runner.close()
     print(f"bare execute_async_v3 call: {bare * 1e6:.2f} us")
-    print(f"EngineRunner.run:           {full * 1e6:.2f} us (of which output copy {copy * 1e6:.2f} us, 51 KB)")
-    print(f"Python + ctypes overhead:   {(full - bare) * 1e6:.2f} us per decision (no GPU time in these figures)")
-    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}" + (" (taken under load)" if load[0] > 1.5 else ""))
+    print(
+        f"EngineRunner.run:           {full * 1e6:.2f} us (of which output copy {copy * 1e6:.2f} us, 51 KB)"
+    )
+    print(
+        f"Python + ctypes overhead:   {(full - bare) * 1e6:.2f} us per decision (no GPU time in these figures)"
+    )
+    print(
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+        + (" (taken under load)" if load[0] > 1.5 else "")
+    )
     return 0
 
 

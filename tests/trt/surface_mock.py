@@ -25,13 +25,26 @@ from unittest import mock
 
 SURFACES = Path(__file__).resolve().parent / "surfaces"
 #: Classes user code subclasses (calibrators, logger, callbacks): real classes, not mocks.
-SUBCLASSED = ("ILogger", "IInt8Calibrator", "IInt8EntropyCalibrator", "IInt8EntropyCalibrator2",
-              "IInt8MinMaxCalibrator", "IInt8LegacyCalibrator", "IProfiler", "IProgressMonitor",
-              "IAlgorithmSelector", "IGpuAllocator", "IErrorRecorder", "IOutputAllocator")
+SUBCLASSED = (
+    "ILogger",
+    "IInt8Calibrator",
+    "IInt8EntropyCalibrator",
+    "IInt8EntropyCalibrator2",
+    "IInt8MinMaxCalibrator",
+    "IInt8LegacyCalibrator",
+    "IProfiler",
+    "IProgressMonitor",
+    "IAlgorithmSelector",
+    "IGpuAllocator",
+    "IErrorRecorder",
+    "IOutputAllocator",
+)
 
 
 def versions() -> List[str]:
-    return sorted((p.stem for p in SURFACES.glob("*.json")), key=lambda v: tuple(int(x) for x in v.split(".")))
+    return sorted(
+        (p.stem for p in SURFACES.glob("*.json")), key=lambda v: tuple(int(x) for x in v.split("."))
+    )
 
 
 def load_surface(version: str) -> Dict[str, Any]:
@@ -51,8 +64,13 @@ def _stub(params: Any, method: bool = True) -> Any:
         name, has_default = p.rstrip("="), p.endswith("=")
         if not name.isidentifier() or keyword.iskeyword(name):
             return f
-        ps.append(inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                                    default=None if has_default else inspect.Parameter.empty))
+        ps.append(
+            inspect.Parameter(
+                name,
+                inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                default=None if has_default else inspect.Parameter.empty,
+            )
+        )
     try:
         f.__signature__ = inspect.Signature(ps)  # type: ignore[attr-defined]
     except ValueError:  # a defaulted parameter before a plain one: accept any call
@@ -115,7 +133,9 @@ class _StrictModule(types.ModuleType):
             cls_name, _, member = surface["attributes"][name].partition(".")
             value = getattr(getattr(self, cls_name), member) if member else getattr(self, cls_name)
         else:
-            raise AttributeError(f"module 'tensorrt' (strict mock of {surface['version']}) has no attribute '{name}'")
+            raise AttributeError(
+                f"module 'tensorrt' (strict mock of {surface['version']}) has no attribute '{name}'"
+            )
         setattr(self, name, value)
         return value
 
@@ -142,9 +162,16 @@ class TrtWorld:
     describes the deserialised engine's I/O (name -> (shape, mode)).
     """
 
-    def __init__(self, version: str, input_name: str = "heightmaps", output_name: str = "q",
-                 in_shape: Tuple[int, ...] = (16, 4, 160, 160), out_shape: Tuple[int, ...] = (16, 2, 20, 20),
-                 qdq: bool = False, dla_cores: int = 0) -> None:
+    def __init__(
+        self,
+        version: str,
+        input_name: str = "heightmaps",
+        output_name: str = "q",
+        in_shape: Tuple[int, ...] = (16, 4, 160, 160),
+        out_shape: Tuple[int, ...] = (16, 2, 20, 20),
+        qdq: bool = False,
+        dla_cores: int = 0,
+    ) -> None:
         self.version = version
         self.trt = trt = strict_tensorrt(version)
         self.builder = instance(trt, "Builder")
@@ -195,12 +222,21 @@ class TrtWorld:
             cfg.get_memory_pool_limit.side_effect = lambda pool: self.pools.get(pool, 1 << 30)
         cfg.add_optimization_profile.side_effect = self._added_profile
         cfg.num_optimization_profiles = 0
-        defaults = {"DLA_core": -1, "default_device_type": trt.DeviceType.GPU, "int8_calibrator": None,
-                    "engine_capability": list(trt.EngineCapability)[0], "profiling_verbosity": list(trt.ProfilingVerbosity)[0]}
+        defaults = {
+            "DLA_core": -1,
+            "default_device_type": trt.DeviceType.GPU,
+            "int8_calibrator": None,
+            "engine_capability": list(trt.EngineCapability)[0],
+            "profiling_verbosity": list(trt.ProfilingVerbosity)[0],
+        }
         for name, value in defaults.items():
             if hasattr(cfg, name):
                 setattr(cfg, name, value)
-        for name, value in (("get_tactic_sources", 0), ("get_preview_feature", False), ("get_quantization_flag", False)):
+        for name, value in (
+            ("get_tactic_sources", 0),
+            ("get_preview_feature", False),
+            ("get_quantization_flag", False),
+        ):
             if hasattr(cfg, name):
                 getattr(cfg, name).return_value = value
 
@@ -221,7 +257,9 @@ class TrtWorld:
         self.profiles.append(p)
         return p
 
-    def _engine(self, input_name: str, output_name: str, in_shape: Tuple[int, ...], out_shape: Tuple[int, ...]) -> None:
+    def _engine(
+        self, input_name: str, output_name: str, in_shape: Tuple[int, ...], out_shape: Tuple[int, ...]
+    ) -> None:
         trt = self.trt
         self.runtime = instance(trt, "Runtime")
         trt.Runtime.return_value = self.runtime
@@ -235,7 +273,9 @@ class TrtWorld:
         self.engine.get_tensor_name.side_effect = lambda i: names[i]
         self.engine.get_tensor_dtype.side_effect = lambda n: trt.DataType.FLOAT
         self.engine.get_tensor_shape.side_effect = lambda n: shapes[n]
-        self.engine.get_tensor_mode.side_effect = lambda n: trt.TensorIOMode.INPUT if n == input_name else trt.TensorIOMode.OUTPUT
+        self.engine.get_tensor_mode.side_effect = lambda n: (
+            trt.TensorIOMode.INPUT if n == input_name else trt.TensorIOMode.OUTPUT
+        )
         self.context.get_tensor_shape.side_effect = lambda n: shapes[n]
         for method in ("set_tensor_address", "set_input_shape", "execute_async_v3"):
             if hasattr(self.context, method):  # a surface test may have taken one out

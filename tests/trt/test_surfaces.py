@@ -59,14 +59,20 @@ def test_fp16_engine_build_path(version, trt_world, tiny_onnx, tmp_path) -> None
         assert world.flags() == ["FP16"]
         assert tiny_onnx.read_bytes() == world.parser.parse.call_args.args[0]
     else:  # strongly typed from 10.12: precision from an fp16 copy of the ONNX, no flags
-        assert world.flags() == [] and network_flags == 1 << int(trt.NetworkDefinitionCreationFlag.STRONGLY_TYPED)
+        assert world.flags() == [] and network_flags == 1 << int(
+            trt.NetworkDefinitionCreationFlag.STRONGLY_TYPED
+        )
         assert b"edgeq_input_to_fp16" in world.parser.parse.call_args.args[0]
     (profile,) = world.profiles
     profile.set_shape.assert_called_once_with("heightmaps", SHAPE, SHAPE, SHAPE)
     assert world.pools == {trt.MemoryPoolType.WORKSPACE: 1 << 30}
     assert (tmp_path / "m.engine").read_bytes() == b"edgeq-mock-plan"
     back = read_engine_info(tmp_path / "m.engine")
-    assert back == info and (back.trt_version, back.device_name, back.compute_capability) == (version, "Fake GPU", "8.7")
+    assert back == info and (back.trt_version, back.device_name, back.compute_capability) == (
+        version,
+        "Fake GPU",
+        "8.7",
+    )
 
 
 @pytest.mark.parametrize("version", VERSIONS)
@@ -91,7 +97,9 @@ def _emulate_calibration(world, record):
                 ptrs = cal.get_batch(["heightmaps"])
                 if not ptrs:
                     break
-                record.append(np.ctypeslib.as_array((ctypes.c_float * n).from_address(ptrs[0])).reshape(SHAPE).copy())
+                record.append(
+                    np.ctypeslib.as_array((ctypes.c_float * n).from_address(ptrs[0])).reshape(SHAPE).copy()
+                )
             cal.write_calibration_cache(memoryview(b"TRT-CACHE\nheightmaps: 3c010a14\n"))
         return b"edgeq-mock-plan"
 
@@ -130,10 +138,14 @@ def test_implicit_int8_calibrates_reuses_and_refuses(version, trt_world, tiny_on
     cache.write_bytes(b"TRT-CACHE\nedited\n")
     with pytest.raises(EdgeqError, match="does not match its sidecar"):
         build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
-    cache_sidecar_path(cache).write_text(json.dumps(dict(side, sha256=file_sha256(cache), device_name="Jetson Xavier NX")))
+    cache_sidecar_path(cache).write_text(
+        json.dumps(dict(side, sha256=file_sha256(cache), device_name="Jetson Xavier NX"))
+    )
     with pytest.raises(EdgeqError, match="made elsewhere.*Jetson Xavier NX"):
         build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
-    build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes[:2], calib_cache=cache)  # data wins
+    build_engine(
+        tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes[:2], calib_cache=cache
+    )  # data wins
     assert len(batches) == 2 and "will be replaced" in capsys.readouterr().err
 
 
@@ -143,7 +155,9 @@ def load_spec(path):
     return read_spec(path)[0]
 
 
-@pytest.mark.parametrize("version", [v for v in VERSIONS if compat.implicit_int8_available(compat.parse_version(v))])
+@pytest.mark.parametrize(
+    "version", [v for v in VERSIONS if compat.implicit_int8_available(compat.parse_version(v))]
+)
 def test_dla_core_with_gpu_fallback(version, trt_world, tiny_onnx, tmp_path) -> None:
     world = trt_world(version, dla_cores=2)
     _emulate_calibration(world, [])
@@ -152,7 +166,9 @@ def test_dla_core_with_gpu_fallback(version, trt_world, tiny_onnx, tmp_path) -> 
     assert world.config.default_device_type == world.trt.DeviceType.DLA and world.config.DLA_core == 1
     assert "GPU_FALLBACK" in world.flags()
     with pytest.raises(EdgeqError, match="DLA core 2 does not exist; this device has 2"):
-        build_engine(tiny_onnx, tmp_path / "e.engine", "int8", "implicit", calib_heightmaps=scenes, dla_core=2)
+        build_engine(
+            tiny_onnx, tmp_path / "e.engine", "int8", "implicit", calib_heightmaps=scenes, dla_core=2
+        )
 
 
 @pytest.mark.parametrize("version", VERSIONS)
@@ -168,7 +184,9 @@ def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_qdq, tmp_path)
     out_n = 16 * 2 * 20 * 20
 
     def execute(stream):  # the "engine": q[k] = mean of input rotation k, read from the device buffer
-        x = np.ctypeslib.as_array((ctypes.c_float * int(np.prod(SHAPE))).from_address(addr["heightmaps"])).reshape(SHAPE)
+        x = np.ctypeslib.as_array(
+            (ctypes.c_float * int(np.prod(SHAPE))).from_address(addr["heightmaps"])
+        ).reshape(SHAPE)
         y = np.ctypeslib.as_array((ctypes.c_float * out_n).from_address(addr["q"])).reshape(16, 2, 20, 20)
         y[:] = x.mean(axis=(1, 2, 3))[:, None, None, None]
         return True
@@ -181,7 +199,9 @@ def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_qdq, tmp_path)
     assert cudart.calls[-3:] == ["h2d", "d2h", "sync"] or cudart.calls[-4:-1] == ["h2d", "d2h", "sync"]
     runner.close()
     assert cudart.buffers == {}
-    world.engine.get_tensor_shape.side_effect = lambda n: (-1, 4, 160, 160) if n == "heightmaps" else (16, 2, 20, 20)
+    world.engine.get_tensor_shape.side_effect = lambda n: (
+        (-1, 4, 160, 160) if n == "heightmaps" else (16, 2, 20, 20)
+    )
     EngineRunner(tmp_path / "r.engine").close()
     ctx.set_input_shape.assert_called_with("heightmaps", SHAPE)
 
@@ -193,21 +213,35 @@ def test_runner_refuses_a_foreign_engine(version, trt_world, tiny_qdq, tmp_path)
     trt_world(version, qdq=True)
     build_engine(tiny_qdq, tmp_path / "r.engine", "int8")
     trt_world(version, cudart=FakeCudart(name=b"Jetson Xavier NX", cc=(7, 2)))
-    with pytest.raises(EdgeqError, match=r"built on Fake GPU \(compute 8.7\), this is Jetson Xavier NX \(compute 7.2\)"):
+    with pytest.raises(
+        EdgeqError, match=r"built on Fake GPU \(compute 8.7\), this is Jetson Xavier NX \(compute 7.2\)"
+    ):
         EngineRunner(tmp_path / "r.engine")
 
 
 def test_no_cuda_device_is_one_line_on_trt11(trt_world, tiny_qdq, run_cli) -> None:
     trt_world("11.4.0.106", cudart=FakeCudart(devices=0))
     code, _, err = run_cli(["build-engine", tiny_qdq, "--precision", "int8"])
-    assert code == 2 and "no CUDA device found" in err and "Traceback" not in err and "AttributeError" not in err
+    assert (
+        code == 2 and "no CUDA device found" in err and "Traceback" not in err and "AttributeError" not in err
+    )
 
 
-@pytest.mark.parametrize("version, cls, member, says", [
-    ("10.3.0", "IExecutionContext", "execute_async_v3", "execute_async_v3"),
-    ("8.5", "IBuilderConfig", "set_memory_pool_limit", "memory_pool_limits in CreateConfig is not available on TensorRT version 8.5"),
-])
-def test_a_name_missing_from_the_surface_fails(version, cls, member, says, trt_world, tiny_onnx, tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize(
+    "version, cls, member, says",
+    [
+        ("10.3.0", "IExecutionContext", "execute_async_v3", "execute_async_v3"),
+        (
+            "8.5",
+            "IBuilderConfig",
+            "set_memory_pool_limit",
+            "memory_pool_limits in CreateConfig is not available on TensorRT version 8.5",
+        ),
+    ],
+)
+def test_a_name_missing_from_the_surface_fails(
+    version, cls, member, says, trt_world, tiny_onnx, tmp_path, monkeypatch
+) -> None:
     """The mocks are strict: take one name out of a surface and edgeq's code path breaks."""
     import surface_mock
 

@@ -39,11 +39,18 @@ def scenes():
 def _ort(path, batch):
     import onnxruntime as ort
 
-    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"heightmaps": batch})[0]
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"heightmaps": batch}
+    )[0]
 
 
-@pytest.mark.parametrize("precision, which, mode", [("fp16", "fp32", None), ("int8", "qdq", "explicit"), ("int8", "fp32", "implicit")])
-def test_engine_agrees_with_onnxruntime(gpu, tiny_onnx, tiny_qdq, scenes, tmp_path, precision, which, mode) -> None:
+@pytest.mark.parametrize(
+    "precision, which, mode",
+    [("fp16", "fp32", None), ("int8", "qdq", "explicit"), ("int8", "fp32", "implicit")],
+)
+def test_engine_agrees_with_onnxruntime(
+    gpu, tiny_onnx, tiny_qdq, scenes, tmp_path, precision, which, mode
+) -> None:
     import tensorrt as trt
 
     from edgeq.runtime.onnx_meta import read_spec
@@ -126,4 +133,6 @@ def test_runner_per_call_overhead_is_small(gpu, tiny_onnx, tmp_path) -> None:
         r._sync(r.stream)
     bare = (time.perf_counter() - t) / 200
     r.close()
-    print(f"\nEngineRunner.run {full * 1e3:.3f} ms, bare execute_async_v3+sync {bare * 1e3:.3f} ms on {gpu[0]}")
+    print(
+        f"\nEngineRunner.run {full * 1e3:.3f} ms, bare execute_async_v3+sync {bare * 1e3:.3f} ms on {gpu[0]}"
+    )

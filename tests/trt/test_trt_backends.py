@@ -67,14 +67,19 @@ def _fake_torch2trt(tmp_path, monkeypatch) -> None:
     monkeypatch.delitem(sys.modules, "torch2trt", raising=False)
 
 
-def test_torch2trt_on_tensorrt_11_is_unavailable_in_one_line(trt_world, tmp_path, monkeypatch, run_cli) -> None:
+def test_torch2trt_on_tensorrt_11_is_unavailable_in_one_line(
+    trt_world, tmp_path, monkeypatch, run_cli
+) -> None:
     pytest.importorskip("torch")
     from edgeq.runtime.backends.torch2trt_backend import probe
 
     trt_world("11.4.0.106")
     _fake_torch2trt(tmp_path, monkeypatch)
     why = probe()
-    assert why.startswith("torch2trt does not import with TensorRT 11.4.0.106 (AttributeError") and "\n" not in why
+    assert (
+        why.startswith("torch2trt does not import with TensorRT 11.4.0.106 (AttributeError")
+        and "\n" not in why
+    )
     code, out, _ = run_cli(["backends"])
     line = next(x for x in out.splitlines() if x.startswith("torch2trt"))
     assert "available: no (torch2trt does not import with TensorRT 11.4.0.106" in line
@@ -98,8 +103,13 @@ class _Module:
         self.engine = engine
 
     def state_dict(self):
-        return {"engine": bytearray(self.engine), "input_names": ["input_0"], "output_names": ["output_0"],
-                "input_flattener": {"schema": [0]}, "output_flattener": {"schema": [0]}}
+        return {
+            "engine": bytearray(self.engine),
+            "input_names": ["input_0"],
+            "output_names": ["output_0"],
+            "input_flattener": {"schema": [0]},
+            "output_flattener": {"schema": [0]},
+        }
 
 
 def test_torch2trt_module_is_saved_with_the_engine_outside_the_pickle(tmp_path) -> None:
@@ -109,10 +119,18 @@ def test_torch2trt_module_is_saved_with_the_engine_outside_the_pickle(tmp_path) 
 
     engine = bytes(range(256)) * 4
     saved = tmp_path / "m.torch2trt-fp16.pth"
-    facts = {"trt_version": "8.5.2.2", "device_name": "Xavier", "precision": "fp16", "source_sha256": "ab", "spec": {}}
+    facts = {
+        "trt_version": "8.5.2.2",
+        "device_name": "Xavier",
+        "precision": "fp16",
+        "source_sha256": "ab",
+        "spec": {},
+    }
     save_module(_Module(engine), saved, facts)
     assert (tmp_path / "m.torch2trt-fp16.engine").read_bytes() == engine
-    raw = torch.load(str(saved), weights_only=True)  # no bytearray inside: loads on any torch with weights_only
+    raw = torch.load(
+        str(saved), weights_only=True
+    )  # no bytearray inside: loads on any torch with weights_only
     assert "engine" not in raw and raw["input_names"] == ["input_0"]
     state = load_state(saved)
     assert isinstance(state["engine"], bytearray) and bytes(state["engine"]) == engine
@@ -142,8 +160,14 @@ def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None
     engine = tiny_onnx.with_name("tiny-160.trt-fp16.engine")
     info = build_engine(tiny_onnx, engine, "fp16", batch_opt=4)
     assert info.batch_range == [1, 4, 16] and read_engine_info(engine).batch_range == [1, 4, 16]
-    set_shapes = [tuple(tuple(a) for a in c[0][1:]) for p in world.profiles for c in p.set_shape.call_args_list]
-    assert ((1, 4, 160, 160), (4, 4, 160, 160), (16, 4, 160, 160)) in set_shapes  # TensorRT's profile min/opt/max
+    set_shapes = [
+        tuple(tuple(a) for a in c[0][1:]) for p in world.profiles for c in p.set_shape.call_args_list
+    ]
+    assert (
+        (1, 4, 160, 160),
+        (4, 4, 160, 160),
+        (16, 4, 160, 160),
+    ) in set_shapes  # TensorRT's profile min/opt/max
     shapes = {"heightmaps": (16, 4, 160, 160), "q": (16, 2, 20, 20)}
 
     def set_shape(name, shape):  # type: ignore[no-untyped-def]
@@ -157,7 +181,9 @@ def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None
     out = runner.run(np.zeros((3, 4, 160, 160), np.float32))
     assert out.shape == (3, 2, 20, 20)
     assert world.context.set_input_shape.call_args[0] == ("heightmaps", (3, 4, 160, 160))
-    copies = [c for c in world.cudart.calls if c[0] == "cudaMemcpyAsync"] if hasattr(world.cudart, "calls") else []
+    copies = (
+        [c for c in world.cudart.calls if c[0] == "cudaMemcpyAsync"] if hasattr(world.cudart, "calls") else []
+    )
     if copies:  # the fake CUDA records its copies: n rotations each way, not K
         assert copies[-2][3] == 3 * 4 * 160 * 160 * 4 and copies[-1][3] == 3 * 2 * 20 * 20 * 4
     runner.run(np.zeros((3, 4, 160, 160), np.float32))

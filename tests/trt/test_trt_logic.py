@@ -36,9 +36,19 @@ def scenes():
 
 
 def _info(**kw) -> EngineInfo:
-    d = dict(trt_version="8.5.2.2", device_name="Xavier", compute_capability="7.2", precision="int8",
-             int8_mode="implicit", dla_core=None, spec=SPEC.to_dict(), source_onnx_sha256="ab" * 32,
-             edgeq_version="0.1.0", input_shape=[16, 4, 80, 80], calibration={"images": 3})
+    d = dict(
+        trt_version="8.5.2.2",
+        device_name="Xavier",
+        compute_capability="7.2",
+        precision="int8",
+        int8_mode="implicit",
+        dla_core=None,
+        spec=SPEC.to_dict(),
+        source_onnx_sha256="ab" * 32,
+        edgeq_version="0.1.0",
+        input_shape=[16, 4, 80, 80],
+        calibration={"images": 3},
+    )
     d.update(kw)
     return EngineInfo(**d)
 
@@ -88,8 +98,15 @@ def test_engine_sidecar_round_trips(tmp_path) -> None:
     assert write_engine_info(engine, info) == sidecar_path(engine) == tmp_path / "m.engine.json"
     back = read_engine_info(engine)
     assert back == info and back.model_spec == SPEC and back.backend_name == "trt-int8"
-    check_engine(engine, back, trt_version="8.5.2.2", device_name="Xavier", compute_capability="7.2",
-                 spec=SPEC, precision="int8")
+    check_engine(
+        engine,
+        back,
+        trt_version="8.5.2.2",
+        device_name="Xavier",
+        compute_capability="7.2",
+        spec=SPEC,
+        precision="int8",
+    )
 
 
 @pytest.mark.parametrize(
@@ -97,7 +114,10 @@ def test_engine_sidecar_round_trips(tmp_path) -> None:
     [
         ({"trt_version": "10.3.0"}, "TensorRT 8.5.2.2 built it, this is TensorRT 10.3.0"),
         ({"device_name": "NVIDIA H100", "compute_capability": "9.0"}, "compute 7.2"),
-        ({"spec": ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64), num_rotations=8)}, "num_rotations"),
+        (
+            {"spec": ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64), num_rotations=8)},
+            "num_rotations",
+        ),
         ({"precision": "fp16"}, "use backend 'trt-int8'"),
     ],
 )
@@ -142,16 +162,19 @@ def test_precision_mode_and_dla_rules() -> None:
         resolve_int8_mode("bf16", None, "fp32", None)
 
 
-@pytest.mark.parametrize("version, precision, mode, want", [
-    ((8, 5, 2, 2), "fp16", None, (False, True, False, False, False)),
-    ((8, 5, 2, 2), "int8", "explicit", (False, True, True, False, False)),
-    ((8, 5, 2, 2), "int8", "implicit", (False, True, True, False, True)),
-    ((10, 11, 0), "int8", "explicit", (False, True, True, False, False)),
-    ((10, 12, 0), "fp16", None, (True, False, False, True, False)),  # flags deprecated: strongly typed
-    ((10, 12, 0), "int8", "explicit", (True, False, False, False, False)),
-    ((10, 16, 1), "int8", "implicit", (False, True, True, False, True)),  # deprecated, still there
-    ((11, 4, 0), "fp16", None, (True, False, False, True, False)),
-])
+@pytest.mark.parametrize(
+    "version, precision, mode, want",
+    [
+        ((8, 5, 2, 2), "fp16", None, (False, True, False, False, False)),
+        ((8, 5, 2, 2), "int8", "explicit", (False, True, True, False, False)),
+        ((8, 5, 2, 2), "int8", "implicit", (False, True, True, False, True)),
+        ((10, 11, 0), "int8", "explicit", (False, True, True, False, False)),
+        ((10, 12, 0), "fp16", None, (True, False, False, True, False)),  # flags deprecated: strongly typed
+        ((10, 12, 0), "int8", "explicit", (True, False, False, False, False)),
+        ((10, 16, 1), "int8", "implicit", (False, True, True, False, True)),  # deprecated, still there
+        ((11, 4, 0), "fp16", None, (True, False, False, True, False)),
+    ],
+)
 def test_build_plan_per_version(version, precision, mode, want) -> None:
     from edgeq.runtime.trt.build import plan_build
 
@@ -174,8 +197,12 @@ def test_version_rules() -> None:
     with pytest.raises(EdgeqError) as e:
         plan_build((11, 0, 0), "int8", "implicit")
     msg = str(e.value)
-    assert "TensorRT 11.0.0" in msg and "explicit INT8" in msg and "edgeq calibrate" in msg and "\n" not in msg
-    assert compat.implicit_int8_notice((10, 0, 1)) is None and "10.1" in compat.implicit_int8_notice((10, 1, 0))
+    assert (
+        "TensorRT 11.0.0" in msg and "explicit INT8" in msg and "edgeq calibrate" in msg and "\n" not in msg
+    )
+    assert compat.implicit_int8_notice((10, 0, 1)) is None and "10.1" in compat.implicit_int8_notice(
+        (10, 1, 0)
+    )
 
 
 def test_notices_are_printed_not_hidden_warnings(capsys) -> None:

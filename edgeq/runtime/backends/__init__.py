@@ -28,7 +28,9 @@ from ... import providers
 from ...errors import EdgeqError, MissingDependency, choice_error, first_line
 from ..spec import ModelSpec
 
-if TYPE_CHECKING:  # the classes import base.py; the table only names it (base asks the table for install hints)
+if (
+    TYPE_CHECKING
+):  # the classes import base.py; the table only names it (base asks the table for install hints)
     from .base import Backend
 
 T = TypeVar("T")
@@ -78,25 +80,97 @@ class BackendInfo:
 
 
 BACKENDS: Tuple[BackendInfo, ...] = (
-    BackendInfo("torch", "torch_backend", "TorchBackend", "torch", "tools", TORCH_FILES, (FP32,),
-                "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt or VPG snapshot .pth"),
-    BackendInfo("vpg-loop", "torch_backend", "VPGLoopBackend", "torch", "tools", TORCH_FILES, (FP32,),
-                "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)"),
-    BackendInfo("torch-bf16", "torch_backend", "TorchBF16Backend", "torch", "tools", TORCH_FILES, (FP32,),
-                "PyTorch eager under bf16 autocast, batched (a bench peer: AMX where the CPU has it)"),
-    BackendInfo("ort-fp32", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (FP32,),
-                "ONNX Runtime fp32 (CUDA EP when present, else CPU)"),
-    BackendInfo("ort-int8", "ort_backend", "OrtBackend", "onnxruntime", "", (".onnx",), (INT8,),
-                "ONNX Runtime INT8 on a QDQ .onnx (CUDA EP when present, else CPU)"),
-    BackendInfo("openvino", "openvino_backend", "OpenVINOBackend", "openvino", "openvino", (".onnx",),
-                (INT8, FP32), "OpenVINO CPU, runs a QDQ INT8 or fp32 .onnx"),
-    BackendInfo("trt-fp16", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
-                (FP32,), "TensorRT FP16 engine (NVIDIA GPU / Jetson)"),
-    BackendInfo("trt-int8", "tensorrt_backend", "TensorRTBackend", "tensorrt", "tensorrt", (".onnx", ".engine"),
-                (INT8, FP32), "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)"),
-    BackendInfo("torch2trt", "torch2trt_backend", "Torch2TRTBackend", "torch2trt", "", TORCH_FILES,
-                (FP32,), "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)",
-                "from source: github.com/NVIDIA-AI-IOT/torch2trt (see runtimes/jetson-xavier-nx/README.md)"),
+    BackendInfo(
+        "torch",
+        "torch_backend",
+        "TorchBackend",
+        "torch",
+        "tools",
+        TORCH_FILES,
+        (FP32,),
+        "PyTorch eager fp32, batched (the reference); edgeq checkpoint .pt or VPG snapshot .pth",
+    ),
+    BackendInfo(
+        "vpg-loop",
+        "torch_backend",
+        "VPGLoopBackend",
+        "torch",
+        "tools",
+        TORCH_FILES,
+        (FP32,),
+        "PyTorch eager fp32, 16 sequential batch-1 passes as VPG runs (the baseline)",
+    ),
+    BackendInfo(
+        "torch-bf16",
+        "torch_backend",
+        "TorchBF16Backend",
+        "torch",
+        "tools",
+        TORCH_FILES,
+        (FP32,),
+        "PyTorch eager under bf16 autocast, batched (a bench peer: AMX where the CPU has it)",
+    ),
+    BackendInfo(
+        "ort-fp32",
+        "ort_backend",
+        "OrtBackend",
+        "onnxruntime",
+        "",
+        (".onnx",),
+        (FP32,),
+        "ONNX Runtime fp32 (CUDA EP when present, else CPU)",
+    ),
+    BackendInfo(
+        "ort-int8",
+        "ort_backend",
+        "OrtBackend",
+        "onnxruntime",
+        "",
+        (".onnx",),
+        (INT8,),
+        "ONNX Runtime INT8 on a QDQ .onnx (CUDA EP when present, else CPU)",
+    ),
+    BackendInfo(
+        "openvino",
+        "openvino_backend",
+        "OpenVINOBackend",
+        "openvino",
+        "openvino",
+        (".onnx",),
+        (INT8, FP32),
+        "OpenVINO CPU, runs a QDQ INT8 or fp32 .onnx",
+    ),
+    BackendInfo(
+        "trt-fp16",
+        "tensorrt_backend",
+        "TensorRTBackend",
+        "tensorrt",
+        "tensorrt",
+        (".onnx", ".engine"),
+        (FP32,),
+        "TensorRT FP16 engine (NVIDIA GPU / Jetson)",
+    ),
+    BackendInfo(
+        "trt-int8",
+        "tensorrt_backend",
+        "TensorRTBackend",
+        "tensorrt",
+        "tensorrt",
+        (".onnx", ".engine"),
+        (INT8, FP32),
+        "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)",
+    ),
+    BackendInfo(
+        "torch2trt",
+        "torch2trt_backend",
+        "Torch2TRTBackend",
+        "torch2trt",
+        "",
+        TORCH_FILES,
+        (FP32,),
+        "torch2trt TRTModule built from a checkpoint (NVIDIA GPU / Jetson)",
+        "from source: github.com/NVIDIA-AI-IOT/torch2trt (see runtimes/jetson-xavier-nx/README.md)",
+    ),
 )
 
 _BY_NAME: Dict[str, BackendInfo] = {b.name: b for b in BACKENDS}
@@ -129,14 +203,18 @@ def get_backend(name: str) -> Type[Backend]:
     return backend_info(name).load_class()
 
 
-def missing(info: BackendInfo, library: Optional[str] = None, pip_name: Optional[str] = None) -> MissingDependency:
+def missing(
+    info: BackendInfo, library: Optional[str] = None, pip_name: Optional[str] = None
+) -> MissingDependency:
     """The MissingDependency error of a backend whose library failed to import."""
     lib = library or info.library
     err = MissingDependency(lib, info.extra or "tools", f"backend '{info.name}'")
     if info.install and lib == info.library:  # not on the package index
         err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it {info.install}",)
     elif not info.extra:  # a core dependency: no extra installs it, pip install does
-        err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install {pip_name or lib}",)
+        err.args = (
+            f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install {pip_name or lib}",
+        )
     return err
 
 
@@ -172,7 +250,9 @@ def file_kind(path: Union[str, Path]) -> str:
         from ..trt.engine_info import read_engine_info
 
         return f"engine-{read_engine_info(path).precision}"
-    raise EdgeqError(f"cannot choose a backend for '{path.name}'; give a {', '.join(MODEL_FILES)} file, or name a backend")
+    raise EdgeqError(
+        f"cannot choose a backend for '{path.name}'; give a {', '.join(MODEL_FILES)} file, or name a backend"
+    )
 
 
 def check_threads(threads: Optional[int]) -> None:
@@ -189,8 +269,10 @@ def check_options(info: BackendInfo, options: Mapping[str, Any]) -> None:
     allowed = tuple(info.load_class().OPTIONS)
     unknown = sorted(set(options) - set(allowed))
     if unknown:
-        raise EdgeqError(f"unknown option(s) {', '.join(unknown)} for backend '{info.name}'; "
-                         f"it accepts: {', '.join(allowed) or 'none'}")
+        raise EdgeqError(
+            f"unknown option(s) {', '.join(unknown)} for backend '{info.name}'; "
+            f"it accepts: {', '.join(allowed) or 'none'}"
+        )
 
 
 @dataclass(frozen=True)
@@ -207,8 +289,10 @@ def _named(name: str, path: Path) -> BackendInfo:
     suffix = path.suffix.lower()
     if suffix not in info.suffixes:
         others = ", ".join(b.name for b in BACKENDS if suffix in b.suffixes) or "none"
-        raise EdgeqError(f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; "
-                         f"backends for {suffix or 'this file'}: {others}")
+        raise EdgeqError(
+            f"backend '{info.name}' loads {'/'.join(info.suffixes)} files, not '{path.name}'; "
+            f"backends for {suffix or 'this file'}: {others}"
+        )
     return info
 
 
@@ -229,8 +313,9 @@ def _cannot_start(info: BackendInfo) -> Optional[str]:
     return None if why is None else _short(EdgeqError(why))
 
 
-def _auto_order(model_path: Optional[Path], kind: Optional[str], threads: Optional[int],
-                options: Dict[str, Any]) -> Tuple[List[BackendInfo], str]:
+def _auto_order(
+    model_path: Optional[Path], kind: Optional[str], threads: Optional[int], options: Dict[str, Any]
+) -> Tuple[List[BackendInfo], str]:
     """auto's rows in the order it tries them, and how that order was set: the rule order of the
     file's kind (:data:`AUTO_ORDER`), its CPU rows fastest first as measured here (:mod:`.autotune`)."""
     if model_path is None:  # no file yet (``edgeq bench --arch``): the rule order of ``kind``
@@ -243,8 +328,13 @@ def _auto_order(model_path: Optional[Path], kind: Optional[str], threads: Option
     return tuned_order(model_path, rows, threads, options, _measured_row)
 
 
-def _first_that_starts(what: str, order: List[BackendInfo], tune_note: str, options: Dict[str, Any],
-                       start: Callable[[BackendInfo], T]) -> Tuple[BackendInfo, T, str]:
+def _first_that_starts(
+    what: str,
+    order: List[BackendInfo],
+    tune_note: str,
+    options: Dict[str, Any],
+    start: Callable[[BackendInfo], T],
+) -> Tuple[BackendInfo, T, str]:
     """auto's one rule: the first row of ``order`` that can start here and whose ``start`` does not
     fail; its options are checked before it starts (an unknown option is an error, not a skip)."""
     skipped: List[str] = []
@@ -257,17 +347,26 @@ def _first_that_starts(what: str, order: List[BackendInfo], tune_note: str, opti
             except EdgeqError as e:  # MissingDependency included: cannot start here, try the next
                 why = _short(e)
             else:
-                note = (f"auto chose {info.name}" + (f" ({tune_note})" if tune_note else "")
-                        + (f"; skipped {'; '.join(skipped)}" if skipped else ""))
+                note = (
+                    f"auto chose {info.name}"
+                    + (f" ({tune_note})" if tune_note else "")
+                    + (f"; skipped {'; '.join(skipped)}" if skipped else "")
+                )
                 return info, made, note
         skipped.append(f"{info.name} ({why})")
     wanted = ", ".join(f"{b.name} ({install_hint(b)})" for b in order)
-    raise EdgeqError(f"no backend can run {what} here: {'; '.join(skipped) or 'none listed'}; "
-                     f"install one of: {wanted}")
+    raise EdgeqError(
+        f"no backend can run {what} here: {'; '.join(skipped) or 'none listed'}; install one of: {wanted}"
+    )
 
 
-def choose(name: str, model_path: Optional[Union[str, Path]], threads: Optional[int] = None,
-           options: Optional[Mapping[str, Any]] = None, kind: Optional[str] = None) -> Choice:
+def choose(
+    name: str,
+    model_path: Optional[Union[str, Path]],
+    threads: Optional[int] = None,
+    options: Optional[Mapping[str, Any]] = None,
+    kind: Optional[str] = None,
+) -> Choice:
     """What backend ``name`` means for ``model_path`` here: the one rule that :func:`open_backend`,
     the Runtime, ``edgeq bench`` and ``edgeq backends --explain`` all follow.
 
@@ -319,8 +418,10 @@ def explain(model_path: Optional[Union[str, Path]] = None) -> List[str]:
         lines.append(f"auto for '{Path(model_path).name}': tries {' > '.join(names)}")
     from .autotune import explain_lines  # the CPU's int8 class; auto's measured choice
 
-    return lines + explain_lines(Path(model_path) if model_path is not None else None,
-                                 candidates(model_path) if model_path is not None else ())
+    return lines + explain_lines(
+        Path(model_path) if model_path is not None else None,
+        candidates(model_path) if model_path is not None else (),
+    )
 
 
 def _provided(role: str, info: BackendInfo) -> Any:
@@ -334,8 +435,10 @@ def _provided(role: str, info: BackendInfo) -> Any:
             raise
         raise missing(info, library=top if top != info.library else None) from None
     if fn is None:
-        raise EdgeqError(f"backend '{info.name}' needs {providers.ROLES[role]}, and none is registered: "
-                         f"import edgeq (or that module) first, with torch installed ({install_hint(info)})")
+        raise EdgeqError(
+            f"backend '{info.name}' needs {providers.ROLES[role]}, and none is registered: "
+            f"import edgeq (or that module) first, with torch installed ({install_hint(info)})"
+        )
     return fn
 
 
@@ -377,8 +480,9 @@ def open_backend(
     if not path.is_file():
         raise EdgeqError(f"model file '{path}' does not exist")
     order, tune_note = _auto_order(path, None, threads, options)
-    _, made, note = _first_that_starts(f"'{path.name}'", order, tune_note, options,
-                                       lambda info: _build(info, path, threads, options))
+    _, made, note = _first_that_starts(
+        f"'{path.name}'", order, tune_note, options, lambda info: _build(info, path, threads, options)
+    )
     made[0].auto_note = note
     return made
 
@@ -387,8 +491,9 @@ def open_backend(
 create = open_backend
 
 
-def _build(info: BackendInfo, model_path: Union[str, Path], threads: Optional[int],
-           options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+def _build(
+    info: BackendInfo, model_path: Union[str, Path], threads: Optional[int], options: Dict[str, Any]
+) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
     spec, meta = read_model_spec(info, model_path)
     cls = info.load_class()
     loaded = meta.pop("checkpoint", None)  # already read: spare the backend a second load
@@ -399,8 +504,9 @@ def _build(info: BackendInfo, model_path: Union[str, Path], threads: Optional[in
     return backend, spec, meta
 
 
-def _measured_row(info: BackendInfo, model_path: Path, threads: Optional[int],
-                  options: Dict[str, Any]) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
+def _measured_row(
+    info: BackendInfo, model_path: Path, threads: Optional[int], options: Dict[str, Any]
+) -> Tuple[Backend, ModelSpec, Dict[str, Any]]:
     """What :mod:`.autotune` builds to time a row: the row, its options checked like any other start."""
     check_options(info, options)
     return _build(info, model_path, threads, options)

@@ -71,12 +71,26 @@ LOCK_WAIT_S = 60.0  # longest wait for another start's measurement (a few builds
 BUSY_LOAD = 0.5  # 1-minute load average per usable core above which a measurement is not cached
 MIN_MS, MAX_MS = 1e-3, 1e6  # a network call on a full batch: above 1 us, below 1000 s
 #: What a cache entry must hold (read back by :func:`edgeq.runtime.records.read_record`).
-TIMES = obj({"median_ms": number(MIN_MS, MAX_MS), "p25_ms": number(MIN_MS, MAX_MS),
-             "p75_ms": number(MIN_MS, MAX_MS), "n": integer(1, 1_000_000)}, optional=("n",))
-RECORD = obj({"version": integer(VERSION, VERSION), "key": json_value(10_000),
-              "measured": mapping(TIMES, max_len=len(MEASURED), min_len=2, key_schema=text(32, MEASURED)),
-              "choice": text(32, MEASURED), "measured_at": text(64),
-              "load": array(number(0.0, 1e6), max_len=3)}, optional=("measured_at", "load"))
+TIMES = obj(
+    {
+        "median_ms": number(MIN_MS, MAX_MS),
+        "p25_ms": number(MIN_MS, MAX_MS),
+        "p75_ms": number(MIN_MS, MAX_MS),
+        "n": integer(1, 1_000_000),
+    },
+    optional=("n",),
+)
+RECORD = obj(
+    {
+        "version": integer(VERSION, VERSION),
+        "key": json_value(10_000),
+        "measured": mapping(TIMES, max_len=len(MEASURED), min_len=2, key_schema=text(32, MEASURED)),
+        "choice": text(32, MEASURED),
+        "measured_at": text(64),
+        "load": array(number(0.0, 1e6), max_len=3),
+    },
+    optional=("measured_at", "load"),
+)
 #: distributions whose version is part of the key, per backend row
 LIBRARIES: Dict[str, Tuple[str, ...]] = {
     "openvino": ("openvino",),
@@ -135,15 +149,25 @@ def library_versions(names: Sequence[str]) -> Dict[str, str]:
     return out
 
 
-def cache_key(model_path: Path, names: Sequence[str], threads: Optional[int], options: Dict[str, Any]) -> Dict[str, Any]:
+def cache_key(
+    model_path: Path, names: Sequence[str], threads: Optional[int], options: Dict[str, Any]
+) -> Dict[str, Any]:
     """What a measurement depends on (see the module docstring)."""
     from ...fileio import file_sha256
     from ...version import __version__
 
     cpu, cls, _ = cpu_facts()
-    return {"cpu": cpu, "int8_class": cls, "cores": _cores(), "model_sha256": file_sha256(model_path),
-            "libraries": library_versions(names), "edgeq": __version__, "threads": threads,
-            "candidates": list(names), "options": {str(k): str(v) for k, v in sorted(options.items())}}
+    return {
+        "cpu": cpu,
+        "int8_class": cls,
+        "cores": _cores(),
+        "model_sha256": file_sha256(model_path),
+        "libraries": library_versions(names),
+        "edgeq": __version__,
+        "threads": threads,
+        "candidates": list(names),
+        "options": {str(k): str(v) for k, v in sorted(options.items())},
+    }
 
 
 def _cores() -> int:
@@ -173,12 +197,18 @@ def check_record(path: Path, key: Dict[str, Any]) -> Optional[Dict[str, Any]]:
     m = rec["measured"]
     bad = [n for n in m if n not in key["candidates"]]
     if bad:
-        raise EdgeqError(f"autotune cache entry '{path.name}': 'measured.{bad[0]}' is not a candidate of this file")
+        raise EdgeqError(
+            f"autotune cache entry '{path.name}': 'measured.{bad[0]}' is not a candidate of this file"
+        )
     for n, t in m.items():
         if not t["p25_ms"] <= t["median_ms"] <= t["p75_ms"]:
-            raise EdgeqError(f"autotune cache entry '{path.name}': 'measured.{n}' has p25 <= median <= p75 false")
+            raise EdgeqError(
+                f"autotune cache entry '{path.name}': 'measured.{n}' has p25 <= median <= p75 false"
+            )
     if rec["choice"] not in m or m[rec["choice"]]["median_ms"] != min(t["median_ms"] for t in m.values()):
-        raise EdgeqError(f"autotune cache entry '{path.name}': 'choice' {rec['choice']!r} is not its fastest row")
+        raise EdgeqError(
+            f"autotune cache entry '{path.name}': 'choice' {rec['choice']!r} is not its fastest row"
+        )
     return rec
 
 
@@ -202,8 +232,11 @@ def measuring_lock(path: Optional[Path]) -> Iterator[bool]:
         return
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(str(path.with_name(path.name + ".lock")), os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0),
-                     0o644)
+        fd = os.open(
+            str(path.with_name(path.name + ".lock")),
+            os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0),
+            0o644,
+        )
     except OSError:
         yield False
         return
@@ -237,8 +270,9 @@ def save_record(path: Optional[Path], rec: Dict[str, Any]) -> Optional[str]:
     return None
 
 
-def measure(model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any],
-            create: Create) -> Tuple[Dict[str, Dict[str, float]], List[str]]:
+def measure(
+    model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any], create: Create
+) -> Tuple[Dict[str, Dict[str, float]], List[str]]:
     """Interleaved network calls of every row that starts: ({name: {median_ms, p25_ms, p75_ms, n}}, [why not])."""
     built: List[Tuple[str, Any]] = []
     failed: List[str] = []
@@ -251,13 +285,16 @@ def measure(model_path: Path, infos: Sequence[Any], threads: Optional[int], opti
                 failed.append(f"{info.name} ({first_line(e, limit=160)})")
                 continue
             except Exception as e:  # noqa: BLE001 - a library raising on import (OpenVINO's RuntimeError ...)
-                failed.append(f"{info.name} (failed to start: {type(e).__name__}: {first_line(e, limit=140)})")
+                failed.append(
+                    f"{info.name} (failed to start: {type(e).__name__}: {first_line(e, limit=140)})"
+                )
                 continue
             built.append((info.name, backend))
             if batch is None:
                 rng = np.random.default_rng(0)  # normalised RGB-D is roughly unit scale
-                batch = np.clip(rng.standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size)),
-                                -2.5, 2.5).astype(np.float32)
+                batch = np.clip(
+                    rng.standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size)), -2.5, 2.5
+                ).astype(np.float32)
         if len(built) < 2 or batch is None:
             return {}, failed
         for _, b in built:
@@ -266,7 +303,7 @@ def measure(model_path: Path, infos: Sequence[Any], threads: Optional[int], opti
         times: Dict[str, List[float]] = {n: [] for n, _ in built}
         t_start = time.perf_counter()
         for rnd in range(ROUNDS):
-            order = built[rnd % len(built):] + built[:rnd % len(built)]
+            order = built[rnd % len(built) :] + built[: rnd % len(built)]
             for name, b in order:
                 t0 = time.perf_counter()
                 b.infer(batch)
@@ -286,27 +323,38 @@ def measure(model_path: Path, infos: Sequence[Any], threads: Optional[int], opti
 def summary(rec: Dict[str, Any]) -> str:
     """``openvino 74.9 ms (IQR 74.1-76.0) < ort-int8 82.9 ms (...)``, fastest first."""
     m = rec["measured"]
-    return " < ".join(f"{n} {m[n]['median_ms']:.1f} ms (IQR {m[n]['p25_ms']:.1f}-{m[n]['p75_ms']:.1f})"
-                      for n in sorted(m, key=lambda n: m[n]["median_ms"]))
+    return " < ".join(
+        f"{n} {m[n]['median_ms']:.1f} ms (IQR {m[n]['p25_ms']:.1f}-{m[n]['p75_ms']:.1f})"
+        for n in sorted(m, key=lambda n: m[n]["median_ms"])
+    )
 
 
 def _when(rec: Dict[str, Any]) -> str:
     load = rec.get("load") or []
-    return f"{rec.get('measured_at', '?')}, load {'/'.join(f'{v:.2f}' for v in load)}" if load else str(rec.get("measured_at", "?"))
+    return (
+        f"{rec.get('measured_at', '?')}, load {'/'.join(f'{v:.2f}' for v in load)}"
+        if load
+        else str(rec.get("measured_at", "?"))
+    )
 
 
-def why_not_cached(measured: Dict[str, Dict[str, float]], load: Tuple[float, ...], cores: int) -> Optional[str]:
+def why_not_cached(
+    measured: Dict[str, Dict[str, float]], load: Tuple[float, ...], cores: int
+) -> Optional[str]:
     """Why a measurement must not be kept (module docstring), or None when it may."""
     if load and load[0] > BUSY_LOAD * max(cores, 1):
         return f"load {load[0]:.2f} on {cores} cores while measuring; measured again at the next start"
     ranked = sorted(measured, key=lambda n: measured[n]["median_ms"])
     if len(ranked) > 1 and measured[ranked[0]]["p75_ms"] >= measured[ranked[1]]["p25_ms"]:
-        return (f"{ranked[0]} and {ranked[1]} overlap (IQRs); too close to call, measured again at the next start")
+        return (
+            f"{ranked[0]} and {ranked[1]} overlap (IQRs); too close to call, measured again at the next start"
+        )
     return None
 
 
-def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any],
-                create: Create) -> Tuple[List[Any], str]:
+def tuned_order(
+    model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any], create: Create
+) -> Tuple[List[Any], str]:
     """``infos`` (auto's rule order) with its CPU rows reordered fastest first, and a one-line note
     saying how (measured now, cached, or why not measured). GPU rows keep their places."""
     infos = list(infos)
@@ -319,7 +367,9 @@ def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], 
     ignored = ""
     rec = None
     with measuring_lock(path) as held:
-        if how == "on" and path is not None:  # read under the lock: a start that waited finds the other's entry
+        if (
+            how == "on" and path is not None
+        ):  # read under the lock: a start that waited finds the other's entry
             try:
                 rec = check_record(path, key)
             except EdgeqError as e:
@@ -330,18 +380,29 @@ def tuned_order(model_path: Path, infos: Sequence[Any], threads: Optional[int], 
             load = _load()
             measured, failed = measure(Path(model_path), cpu_rows, threads, options, create)
             if len(measured) < 2:
-                return infos, ("not measured: " + ("; ".join(failed) or "fewer than two CPU backends start")
-                               + "; rule order" + ignored)
-            rec = {"version": VERSION, "key": key, "measured": measured,
-                   "choice": min(measured, key=lambda n: measured[n]["median_ms"]),
-                   "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"), "load": list(load)}
+                return infos, (
+                    "not measured: "
+                    + ("; ".join(failed) or "fewer than two CPU backends start")
+                    + "; rule order"
+                    + ignored
+                )
+            rec = {
+                "version": VERSION,
+                "key": key,
+                "measured": measured,
+                "choice": min(measured, key=lambda n: measured[n]["median_ms"]),
+                "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+                "load": list(load),
+            }
             why = why_not_cached(measured, load, _cores())
             if why is None and not held and path is not None and fcntl is not None:
                 why = "another start held the cache lock; measured again at the next start"
             if why is None:
                 why = save_record(path, rec)
             skipped = f"; skipped {'; '.join(failed)}" if failed else ""
-            note = f"measured now: {summary(rec)}" + (f" (not cached: {why})" if why else "") + skipped + ignored
+            note = (
+                f"measured now: {summary(rec)}" + (f" (not cached: {why})" if why else "") + skipped + ignored
+            )
     m = rec["measured"]
     ranked = sorted((i for i in cpu_rows if i.name in m), key=lambda i: m[i.name]["median_ms"])
     ranked += [i for i in cpu_rows if i.name not in m]
@@ -356,8 +417,12 @@ def _load() -> Tuple[float, ...]:
         return ()
 
 
-def cached_note(model_path: Path, infos: Sequence[Any], threads: Optional[int] = None,
-                options: Optional[Dict[str, Any]] = None) -> str:
+def cached_note(
+    model_path: Path,
+    infos: Sequence[Any],
+    threads: Optional[int] = None,
+    options: Optional[Dict[str, Any]] = None,
+) -> str:
     """What ``auto`` knows for this file here, without measuring (``edgeq backends --explain``)."""
     cpu_rows = [i for i in infos if i.name in MEASURED and i.available()]
     if len(cpu_rows) < 2:
@@ -367,8 +432,10 @@ def cached_note(model_path: Path, infos: Sequence[Any], threads: Optional[int] =
     key = cache_key(Path(model_path), [i.name for i in cpu_rows], threads, dict(options or {}))
     rec = load_record(record_path(key), key)
     if rec is None:
-        return (f"not measured yet here: the first auto start times {', '.join(i.name for i in cpu_rows)} "
-                f"(a few seconds, once) and caches it in {_where()}")
+        return (
+            f"not measured yet here: the first auto start times {', '.join(i.name for i in cpu_rows)} "
+            f"(a few seconds, once) and caches it in {_where()}"
+        )
     return f"cached measurement ({_when(rec)}): {summary(rec)} -> {rec['choice']}"
 
 
@@ -376,14 +443,31 @@ def explain_lines(model_path: Optional[Path] = None, infos: Sequence[Any] = ()) 
     """The CPU's int8 class and auto's measured choice, for ``edgeq backends --explain``."""
     from ..cpu import isa_line
 
-    lines = [isa_line(),
-             f"auto on CPUs: measures its CPU backends once per machine and model, cached in {_where()} "
-             f"({MODE_ENV}={mode()}; off: rule order)"]
+    lines = [
+        isa_line(),
+        f"auto on CPUs: measures its CPU backends once per machine and model, cached in {_where()} "
+        f"({MODE_ENV}={mode()}; off: rule order)",
+    ]
     if model_path is not None:
         lines.append(f"auto for '{Path(model_path).name}': {cached_note(Path(model_path), infos)}")
     return lines
 
 
-__all__ = ["CACHE_ENV", "MODE_ENV", "RECORD", "cache_key", "cache_root", "cached_note", "check_record", "explain_lines",
-           "load_record", "measure", "measuring_lock", "mode", "record_path", "save_record", "tuned_order",
-           "why_not_cached"]
+__all__ = [
+    "CACHE_ENV",
+    "MODE_ENV",
+    "RECORD",
+    "cache_key",
+    "cache_root",
+    "cached_note",
+    "check_record",
+    "explain_lines",
+    "load_record",
+    "measure",
+    "measuring_lock",
+    "mode",
+    "record_path",
+    "save_record",
+    "tuned_order",
+    "why_not_cached",
+]

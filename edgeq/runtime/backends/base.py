@@ -68,7 +68,9 @@ class Backend:
     def _require(self, library: str) -> Any:
         """Import ``library`` for this backend, or raise MissingDependency with its install hint."""
         try:
-            mod = __import__(library)  # the import statement's path (tests stand in for a missing library there)
+            mod = __import__(
+                library
+            )  # the import statement's path (tests stand in for a missing library there)
             for part in library.split(".")[1:]:
                 mod = getattr(mod, part)
             return mod
@@ -76,10 +78,14 @@ class Backend:
             from . import backend_info, missing
 
             top = (getattr(e, "name", None) or library).split(".")[0]
-            raise missing(backend_info(self.name), library=top if top != library.split(".")[0] else None) from None
+            raise missing(
+                backend_info(self.name), library=top if top != library.split(".")[0] else None
+            ) from None
         except Exception as e:  # noqa: BLE001 - installed but broken (OpenVINO raising RuntimeError on import)
-            raise EdgeqError(f"{self.name}: {library} is installed but fails to import: "
-                             f"{type(e).__name__}: {first_line(e, limit=160)}") from None
+            raise EdgeqError(
+                f"{self.name}: {library} is installed but fails to import: "
+                f"{type(e).__name__}: {first_line(e, limit=160)}"
+            ) from None
 
     @property
     def input_shape(self) -> Tuple[int, int, int, int]:
@@ -107,7 +113,9 @@ class Backend:
         except EdgeqError:
             raise
         except Exception as e:  # the library's own exception types: one line, not a C++ trace
-            raise EdgeqError(f"{self.name}: inference on '{self.model_path.name}' failed: {first_line(e)}") from None
+            raise EdgeqError(
+                f"{self.name}: inference on '{self.model_path.name}' failed: {first_line(e)}"
+            ) from None
         want = (n,) + self.output_shape[1:]
         if out.shape != want:
             raise EdgeqError(f"{self.name}: model returned shape {out.shape}; expected {want}")
@@ -131,7 +139,9 @@ class Backend:
             try:
                 out = np.asarray(self._infer_impl(x))
             except MemoryError:
-                raise EdgeqError(f"{self.name}: not enough memory to run '{self.model_path.name}' on a {x.shape} batch") from None
+                raise EdgeqError(
+                    f"{self.name}: not enough memory to run '{self.model_path.name}' on a {x.shape} batch"
+                ) from None
             except Exception as e:  # the library's own exception types
                 first_error = first_error or first_line(e)
                 continue

@@ -29,7 +29,9 @@ class OpenVINOBackend(Backend):
 
     name = "openvino"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         options = self.options
         ov = self._require("openvino")
@@ -40,15 +42,21 @@ class OpenVINOBackend(Backend):
         streams = options.get("streams", 1)
         if not str(streams).isdigit() or int(streams) < 1:
             raise EdgeqError(f"option streams={streams!r} is not accepted; expected a positive int")
-        config: Dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32",
-                                  "INFERENCE_NUM_THREADS": self.threads, "NUM_STREAMS": int(streams),
-                                  "ENABLE_CPU_PINNING": self.pin}
+        config: Dict[str, Any] = {
+            "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_PRECISION_HINT": "f32",
+            "INFERENCE_NUM_THREADS": self.threads,
+            "NUM_STREAMS": int(streams),
+            "ENABLE_CPU_PINNING": self.pin,
+        }
         try:
             core = ov.Core()
             model = core.read_model(str(self.model_path))
             self.compiled = core.compile_model(model, self.device, config)
         except Exception as e:  # OpenVINO raises RuntimeError with multi-line C++ traces
-            raise EdgeqError(f"{self.name}: cannot compile '{self.model_path}' for {self.device}: {first_line(e)}") from None
+            raise EdgeqError(
+                f"{self.name}: cannot compile '{self.model_path}' for {self.device}: {first_line(e)}"
+            ) from None
         self.request = self.compiled.create_infer_request()
 
     def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
@@ -64,4 +72,3 @@ class OpenVINOBackend(Backend):
     def _describe_impl(self) -> str:
         pin = ", pinned" if self.pin else ""
         return f"{self.name} (OpenVINO {self.device}, {self.precision}, {self.threads} threads{pin})"
-

@@ -33,7 +33,9 @@ class OrtBackend(Backend):
 
     name = "ort-fp32"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         options = self.options
         self.precision = self._check_precision()
@@ -59,7 +61,9 @@ class OrtBackend(Backend):
         inputs = self.session.get_inputs()
         outputs = self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) != 1:
-            raise EdgeqError(f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; expected 1 and 1")
+            raise EdgeqError(
+                f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; expected 1 and 1"
+            )
         self.input_name = inputs[0].name
         self.any_batch = not isinstance(inputs[0].shape[0], int)  # a symbolic (dynamic) batch axis
         self.output_name = outputs[0].name
@@ -88,4 +92,3 @@ class OrtBackend(Backend):
         dev = "CUDA" if self.providers and self.providers[0] == "CUDAExecutionProvider" else "CPU"
         spin = ", spinning" if self.spin else ""
         return f"{self.name} (onnxruntime {dev}, {self.precision}, {self.threads} threads{spin})"
-

@@ -64,12 +64,14 @@ class TensorRTBackend(Backend):
 
     name = "trt-fp16"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         options = self.options
         if self.name not in ("trt-fp16", "trt-int8"):
             raise EdgeqError(f"TensorRTBackend serves trt-fp16 and trt-int8, not '{self.name}'")
-        self.precision = self.name[len("trt-"):]
+        self.precision = self.name[len("trt-") :]
         _require_tensorrt(self.name)
         from ..trt.runner import EngineRunner
 
@@ -102,8 +104,14 @@ class TensorRTBackend(Backend):
                 if not mismatches(info, str(trt.__version__), name, cc, self.spec, self.precision):
                     return engine
         cache = options.get("calib_cache") or default_cache_path(engine)
-        build_engine(self.model_path, engine, self.precision, calib_cache=cache,
-                     dla_core=options.get("dla_core"), device_index=device)
+        build_engine(
+            self.model_path,
+            engine,
+            self.precision,
+            calib_cache=cache,
+            dla_core=options.get("dla_core"),
+            device_index=device,
+        )
         return engine
 
     @classmethod

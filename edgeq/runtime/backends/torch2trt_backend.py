@@ -55,8 +55,10 @@ def _import_torch2trt() -> Any:
     except Exception as e:  # noqa: BLE001 - e.g. AttributeError on TensorRT 11: one line, backend unavailable
         import tensorrt as trt
 
-        raise EdgeqError(f"torch2trt does not import with TensorRT {getattr(trt, '__version__', '?')} "
-                         f"({type(e).__name__}: {str(e).strip()[:120]}); torch2trt needs TensorRT 8.5-10.x") from None
+        raise EdgeqError(
+            f"torch2trt does not import with TensorRT {getattr(trt, '__version__', '?')} "
+            f"({type(e).__name__}: {str(e).strip()[:120]}); torch2trt needs TensorRT 8.5-10.x"
+        ) from None
     return trt, torch, torch2trt
 
 
@@ -66,7 +68,11 @@ def probe() -> Optional[str]:
         _, torch, _ = _import_torch2trt()
     except EdgeqError as e:
         return str(e)
-    return None if torch.cuda.is_available() else "torch has no CUDA here (torch2trt needs an NVIDIA GPU / Jetson)"
+    return (
+        None
+        if torch.cuda.is_available()
+        else "torch has no CUDA here (torch2trt needs an NVIDIA GPU / Jetson)"
+    )
 
 
 def load_state(saved: Path) -> Dict[str, Any]:
@@ -78,17 +84,30 @@ def load_state(saved: Path) -> Dict[str, Any]:
         state = torch.load(str(saved), map_location="cpu", weights_only=True)
         engine = engine_path.read_bytes()
     except (RuntimeError, pickle.UnpicklingError, KeyError, EOFError, OSError) as e:
-        raise EdgeqError(f"cannot load torch2trt module '{saved.name}': {first_line(e)}; rebuild it (option rebuild=True)") from None
+        raise EdgeqError(
+            f"cannot load torch2trt module '{saved.name}': {first_line(e)}; rebuild it (option rebuild=True)"
+        ) from None
     if not isinstance(state, dict) or "engine" in state:
-        raise EdgeqError(f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it (option rebuild=True)")
+        raise EdgeqError(
+            f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it (option rebuild=True)"
+        )
     state["engine"] = bytearray(engine)
     return state
 
 
-def reuse_facts(trt_version: str, ckpt_sha: str, precision: str, spec: ModelSpec, device_name: str) -> Dict[str, Any]:
+def reuse_facts(
+    trt_version: str, ckpt_sha: str, precision: str, spec: ModelSpec, device_name: str
+) -> Dict[str, Any]:
     """The facts a saved module must match to be reused (the conversion stores them with more)."""
-    return {"format": "edgeq-torch2trt", "trt_version": trt_version, "device_name": device_name,
-            "precision": precision, "source_sha256": ckpt_sha, "spec": spec.to_dict(), "max_batch_size": MAX_BATCH}
+    return {
+        "format": "edgeq-torch2trt",
+        "trt_version": trt_version,
+        "device_name": device_name,
+        "precision": precision,
+        "source_sha256": ckpt_sha,
+        "spec": spec.to_dict(),
+        "max_batch_size": MAX_BATCH,
+    }
 
 
 class Torch2TRTBackend(Backend):
@@ -98,12 +117,16 @@ class Torch2TRTBackend(Backend):
 
     name = "torch2trt"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         options = self.options
         precision = str(options.get("precision", "fp16"))
         if precision not in PRECISIONS:
-            raise EdgeqError(f"torch2trt precision '{precision}' is not accepted; valid: {', '.join(PRECISIONS)}")
+            raise EdgeqError(
+                f"torch2trt precision '{precision}' is not accepted; valid: {', '.join(PRECISIONS)}"
+            )
         self.precision = precision
         trt, torch, t2t = _import_torch2trt()
         if not torch.cuda.is_available():
@@ -111,16 +134,26 @@ class Torch2TRTBackend(Backend):
         self.torch = torch
         ckpt = self.loaded
         if ckpt is None:
-            raise EdgeqError(f"{self.name}: no checkpoint was handed in for '{self.model_path.name}' "
-                             "(build it with edgeq.runtime.backends.create, which reads the checkpoint)")
+            raise EdgeqError(
+                f"{self.name}: no checkpoint was handed in for '{self.model_path.name}' "
+                "(build it with edgeq.runtime.backends.create, which reads the checkpoint)"
+            )
         saved = self.model_path.with_name(f"{self.model_path.stem}.torch2trt-{precision}.pth")
         facts = reuse_facts(str(trt.__version__), ckpt.sha256, precision, spec, torch.cuda.get_device_name(0))
         if not self._reusable(saved, facts) or options.get("rebuild", False):
             from . import _provided, backend_info
 
             convert = _provided("torch2trt", backend_info(self.name))  # the toolchain's (edgeq.providers)
-            convert(ckpt, spec, saved, facts, precision, options.get("calib_data"),
-                    int(options.get("calib_images", 500)), int(options.get("seed", 0)))
+            convert(
+                ckpt,
+                spec,
+                saved,
+                facts,
+                precision,
+                options.get("calib_data"),
+                int(options.get("calib_images", 500)),
+                int(options.get("seed", 0)),
+            )
         self.module = t2t.TRTModule()
         self.module.load_state_dict(load_state(saved))
 

@@ -28,7 +28,9 @@ class TorchBackend(Backend):
 
     name = "torch"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         torch = self._require("torch")
         self._torch = torch
@@ -37,8 +39,10 @@ class TorchBackend(Backend):
         self.device = torch.device(str(self.options.get("device", "cpu")))
         module = self.loaded
         if module is None:
-            raise EdgeqError(f"{self.name}: no model was handed in for '{self.model_path.name}' "
-                             "(build it with edgeq.runtime.backends.create, which reads the checkpoint)")
+            raise EdgeqError(
+                f"{self.name}: no model was handed in for '{self.model_path.name}' "
+                "(build it with edgeq.runtime.backends.create, which reads the checkpoint)"
+            )
         if hasattr(module, "build_model"):  # a checkpoint read by the toolchain (edgeq.models.checkpoint)
             module = module.build_model(eval_mode=True)
         self.model = module.eval().to(self.device)
@@ -68,7 +72,9 @@ class TorchBF16Backend(TorchBackend):
 
     name = "torch-bf16"
 
-    def __init__(self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any) -> None:
+    def __init__(
+        self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
+    ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
         self.precision = "bf16"
 

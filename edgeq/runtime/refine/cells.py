@@ -61,8 +61,16 @@ class ConvGeometry:
         return self.c_in * self.c_out // self.groups * self.kernel * self.kernel
 
     def to_dict(self) -> Dict[str, int]:
-        return {"kernel": self.kernel, "stride": self.stride, "pad": self.pad, "dilation": self.dilation,
-                "in_size": self.in_size, "c_in": self.c_in, "c_out": self.c_out, "groups": self.groups}
+        return {
+            "kernel": self.kernel,
+            "stride": self.stride,
+            "pad": self.pad,
+            "dilation": self.dilation,
+            "in_size": self.in_size,
+            "c_in": self.c_in,
+            "c_out": self.c_out,
+            "groups": self.groups,
+        }
 
 
 def _whole(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str) -> int:
@@ -84,10 +92,14 @@ class CellGeometry:
             raise EdgeqError("a cells graph needs at least one conv")
         for a, b in zip(self.layers, self.layers[1:]):
             if a.out_size != b.in_size or a.c_out != b.c_in:
-                raise EdgeqError(f"conv chain does not fit together: a {a.out_size}-wide map of {a.c_out} channels "
-                                 f"feeds a conv that takes {b.in_size} x {b.c_in}")
+                raise EdgeqError(
+                    f"conv chain does not fit together: a {a.out_size}-wide map of {a.c_out} channels "
+                    f"feeds a conv that takes {b.in_size} x {b.c_in}"
+                )
         if not 1 <= self.block <= min(MAX_BLOCK, self.output_size):
-            raise EdgeqError(f"cells block {self.block} is not accepted; expected 1 .. {min(MAX_BLOCK, self.output_size)}")
+            raise EdgeqError(
+                f"cells block {self.block} is not accepted; expected 1 .. {min(MAX_BLOCK, self.output_size)}"
+            )
 
     # -- sizes --------------------------------------------------------------------------------
     @property
@@ -142,7 +154,7 @@ class CellGeometry:
     @property
     def rotation_macs(self) -> int:
         """MACs of one full rotation through the same convs (the float twin's per-image cost)."""
-        return int(sum(g.macs_per_pixel * g.out_size ** 2 for g in self.layers))
+        return int(sum(g.macs_per_pixel * g.out_size**2 for g in self.layers))
 
     @property
     def block_cost(self) -> float:
@@ -151,8 +163,14 @@ class CellGeometry:
 
     # -- metadata -----------------------------------------------------------------------------
     def to_dict(self) -> Dict[str, Any]:
-        return {"format": 1, "block": self.block, "crop": self.crop, "field": self.field, "stride": self.stride,
-                "layers": [g.to_dict() for g in self.layers]}
+        return {
+            "format": 1,
+            "block": self.block,
+            "crop": self.crop,
+            "field": self.field,
+            "stride": self.stride,
+            "layers": [g.to_dict() for g in self.layers],
+        }
 
     @classmethod
     def from_dict(cls, entry: Any, where: str) -> CellGeometry:
@@ -168,15 +186,24 @@ class CellGeometry:
         for e in raw:
             if not isinstance(e, dict):
                 raise EdgeqError(f"'{where}': edgeq.cells layer is {type(e).__name__}; expected an object")
-            layers.append(ConvGeometry(
-                kernel=_whole(e, "kernel", 1, 64, where), stride=_whole(e, "stride", 1, 64, where),
-                pad=_whole(e, "pad", 0, 64, where), dilation=_whole(e, "dilation", 1, 64, where),
-                in_size=_whole(e, "in_size", 1, MAX_SIDE, where), c_in=_whole(e, "c_in", 1, 1 << 16, where),
-                c_out=_whole(e, "c_out", 1, 1 << 16, where), groups=_whole(e, "groups", 1, 1 << 16, where)))
+            layers.append(
+                ConvGeometry(
+                    kernel=_whole(e, "kernel", 1, 64, where),
+                    stride=_whole(e, "stride", 1, 64, where),
+                    pad=_whole(e, "pad", 0, 64, where),
+                    dilation=_whole(e, "dilation", 1, 64, where),
+                    in_size=_whole(e, "in_size", 1, MAX_SIDE, where),
+                    c_in=_whole(e, "c_in", 1, 1 << 16, where),
+                    c_out=_whole(e, "c_out", 1, 1 << 16, where),
+                    groups=_whole(e, "groups", 1, 1 << 16, where),
+                )
+            )
         geo = cls(tuple(layers), _whole(entry, "block", 1, MAX_BLOCK, where))
         if entry.get("crop") != geo.crop:
-            raise EdgeqError(f"'{where}': edgeq.cells crop {str(entry.get('crop'))[:20]!r} does not follow from its "
-                             f"layers ({geo.crop})")
+            raise EdgeqError(
+                f"'{where}': edgeq.cells crop {str(entry.get('crop'))[:20]!r} does not follow from its "
+                f"layers ({geo.crop})"
+            )
         return geo
 
 
@@ -310,8 +337,18 @@ def rotation_equivalents(n_windows: int, n_whole: int, block_cost: float) -> flo
 
 def check_finite(q: np.ndarray, what: str) -> None:
     if not np.isfinite(q).all():
-        raise EdgeqError(f"{what} returned {int(q.size - np.isfinite(q).sum())} non-finite Q value(s) (NaN/inf)")
+        raise EdgeqError(
+            f"{what} returned {int(q.size - np.isfinite(q).sum())} non-finite Q value(s) (NaN/inf)"
+        )
 
 
-__all__ = ["CellGeometry", "CellPlan", "ConvGeometry", "cover", "plan_windows", "rotation_equivalents",
-           "group_supports", "support_matrix"]
+__all__ = [
+    "CellGeometry",
+    "CellPlan",
+    "ConvGeometry",
+    "cover",
+    "plan_windows",
+    "rotation_equivalents",
+    "group_supports",
+    "support_matrix",
+]

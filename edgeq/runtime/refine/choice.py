@@ -35,12 +35,27 @@ ROUNDS = 7
 MIN_ROUNDS = 3
 BUDGET_S = 6.0
 MIN_MS, MAX_MS = 1e-3, 1e6
-TIMES = obj({"median_ms": number(MIN_MS, MAX_MS), "p25_ms": number(MIN_MS, MAX_MS),
-             "p75_ms": number(MIN_MS, MAX_MS), "n": integer(1, 1_000_000)}, optional=("n",))
-RECORD = obj({"version": integer(1, 1), "key": json_value(10_000),
-              "measured": mapping(TIMES, max_len=2, min_len=2, key_schema=text(16, PATHS)),
-              "choice": text(16, PATHS), "int8_ms": number(MIN_MS, MAX_MS), "measured_at": text(64),
-              "load": array(number(0.0, 1e6), max_len=3)}, optional=("measured_at", "load"))
+TIMES = obj(
+    {
+        "median_ms": number(MIN_MS, MAX_MS),
+        "p25_ms": number(MIN_MS, MAX_MS),
+        "p75_ms": number(MIN_MS, MAX_MS),
+        "n": integer(1, 1_000_000),
+    },
+    optional=("n",),
+)
+RECORD = obj(
+    {
+        "version": integer(1, 1),
+        "key": json_value(10_000),
+        "measured": mapping(TIMES, max_len=2, min_len=2, key_schema=text(16, PATHS)),
+        "choice": text(16, PATHS),
+        "int8_ms": number(MIN_MS, MAX_MS),
+        "measured_at": text(64),
+        "load": array(number(0.0, 1e6), max_len=3),
+    },
+    optional=("measured_at", "load"),
+)
 
 
 def typical_size(refiner: Any) -> int:
@@ -56,8 +71,9 @@ def typical_size(refiner: Any) -> int:
 
 def _batch(spec: Any) -> np.ndarray:
     rng = np.random.default_rng(0)
-    return np.clip(rng.standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size)),
-                   -2.5, 2.5).astype(np.float32)
+    return np.clip(
+        rng.standard_normal((spec.num_rotations, 4, spec.input_size, spec.input_size)), -2.5, 2.5
+    ).astype(np.float32)
 
 
 def measure(backend: Any, refiner: Any) -> Dict[str, Any]:
@@ -71,8 +87,15 @@ def measure(backend: Any, refiner: Any) -> Dict[str, Any]:
     if mode.kind == "cells":
         o, b = spec.output_size, refiner.plan.block
         rng = np.random.default_rng(1)
-        windows = np.stack([rng.integers(0, spec.num_rotations, n), rng.integers(0, o - b + 1, n),
-                            rng.integers(0, o - b + 1, n)], axis=1).astype(np.intp)
+        windows = np.stack(
+            [
+                rng.integers(0, spec.num_rotations, n),
+                rng.integers(0, o - b + 1, n),
+                rng.integers(0, o - b + 1, n),
+            ],
+            axis=1,
+        ).astype(np.intp)
+
         def float_part() -> None:
             refiner.cells(refiner.plan.feeds(batch, windows))
     else:
@@ -109,7 +132,7 @@ def measure(backend: Any, refiner: Any) -> Dict[str, Any]:
     del net8
     start = time.perf_counter()
     for rnd in range(ROUNDS):
-        for name, fn in (paths if rnd % 2 == 0 else paths[::-1]):
+        for name, fn in paths if rnd % 2 == 0 else paths[::-1]:
             t0 = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - t0) * 1e3)
@@ -118,7 +141,12 @@ def measure(backend: Any, refiner: Any) -> Dict[str, Any]:
     out: Dict[str, Any] = {}
     for name in PATHS:
         p25, med, p75 = np.percentile(times[name], [25, 50, 75])
-        out[name] = {"median_ms": float(med), "p25_ms": float(p25), "p75_ms": float(p75), "n": len(times[name])}
+        out[name] = {
+            "median_ms": float(med),
+            "p25_ms": float(p25),
+            "p75_ms": float(p75),
+            "n": len(times[name]),
+        }
     return {"measured": out, "int8_ms": float(np.median(times["int8"]))}
 
 
@@ -132,7 +160,9 @@ def note(rec: Dict[str, Any], cached: str = "") -> str:
     m = rec["measured"]
     _, cls, _ = cpu_facts()
     ratio = m["twin"]["median_ms"] / max(rec["int8_ms"], MIN_MS)
-    figures = f"refined INT8 {m['refined']['median_ms']:.1f} ms, fp32 twin {m['twin']['median_ms']:.1f} ms a step"
+    figures = (
+        f"refined INT8 {m['refined']['median_ms']:.1f} ms, fp32 twin {m['twin']['median_ms']:.1f} ms a step"
+    )
     if rec["choice"] == "twin":
         text_ = f"INT8 is {ratio:.2f}x fp32 on this CPU ({cls}): running the fp32 twin; decisions exact ({figures})"
     else:
@@ -146,8 +176,12 @@ def choose_path(backend: Any, refiner: Any, threads: Optional[int]) -> str:
 
     if autotune.mode() == "off":
         return ""
-    key = autotune.cache_key(refiner.model_path, ["path:" + backend.name, "path:" + refiner.twin.name], threads,
-                             {"mode": refiner.mode.label, "twin": refiner.twin.name})
+    key = autotune.cache_key(
+        refiner.model_path,
+        ["path:" + backend.name, "path:" + refiner.twin.name],
+        threads,
+        {"mode": refiner.mode.label, "twin": refiner.twin.name},
+    )
     path = autotune.record_path(key)
     if path is not None:
         path = path.with_name("path-" + path.name)
@@ -157,7 +191,10 @@ def choose_path(backend: Any, refiner: Any, threads: Optional[int]) -> str:
         try:
             rec = read_record(path, RECORD, f"path cache entry '{path.name}'", 64 * 1024)
             if rec["key"] != key or rec["choice"] != decide(rec):
-                rec, why = None, f"path cache entry '{path.name}' is not a record of this file; measured again"
+                rec, why = (
+                    None,
+                    f"path cache entry '{path.name}' is not a record of this file; measured again",
+                )
         except EdgeqError as e:
             rec, why = None, f"{first_line(e, limit=120)}; measured again"
     if rec is None:
@@ -170,8 +207,13 @@ def choose_path(backend: Any, refiner: Any, threads: Optional[int]) -> str:
                     rec = None
             if rec is None:
                 load = tuple(os.getloadavg()) if hasattr(os, "getloadavg") else ()
-                rec = dict(measure(backend, refiner), version=1, key=key, load=list(load),
-                           measured_at=datetime.datetime.now().isoformat(timespec="seconds"))
+                rec = dict(
+                    measure(backend, refiner),
+                    version=1,
+                    key=key,
+                    load=list(load),
+                    measured_at=datetime.datetime.now().isoformat(timespec="seconds"),
+                )
                 rec["choice"] = decide(rec)
                 not_kept = autotune.why_not_cached(rec["measured"], load, autotune._cores())
                 if not_kept:

@@ -45,9 +45,15 @@ def parse_request(value: Any, num_rotations: int) -> Request:
         if 0 < len(text) <= MAX_DIGITS and text.isascii() and text.isdigit():
             value = int(text)
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= num_rotations:
-        shown = repr(value) if not isinstance(value, str) else repr(value[:40] + ("..." if len(value) > 40 else ""))
-        raise EdgeqError(f"refine {shown} is not accepted; expected {', '.join(WORDS)} "
-                         f"or a number of rotations 0 .. {num_rotations}")
+        shown = (
+            repr(value)
+            if not isinstance(value, str)
+            else repr(value[:40] + ("..." if len(value) > 40 else ""))
+        )
+        raise EdgeqError(
+            f"refine {shown} is not accepted; expected {', '.join(WORDS)} "
+            f"or a number of rotations 0 .. {num_rotations}"
+        )
     return Request("off") if value == 0 else Request("fixed", int(value))
 
 
@@ -71,11 +77,18 @@ class Mode:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise EdgeqError(f"refine mode {self.kind!r} is not one of {', '.join(KINDS)}")
-        if self.kind == "rotations" and (isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1):
-            raise EdgeqError(f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1")
-        if self.bound is not None and not (isinstance(self.bound, float) and math.isfinite(self.bound)
-                                           and self.bound >= 0):
-            raise EdgeqError(f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0")
+        if self.kind == "rotations" and (
+            isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1
+        ):
+            raise EdgeqError(
+                f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1"
+            )
+        if self.bound is not None and not (
+            isinstance(self.bound, float) and math.isfinite(self.bound) and self.bound >= 0
+        ):
+            raise EdgeqError(
+                f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0"
+            )
         if self.kind == "cells" and (self.bound is None or self.cap < 1):
             raise EdgeqError("the cells mode needs a bound and a rotation cap >= 1")
 
@@ -109,11 +122,15 @@ class Mode:
         if self.kind == "twin":
             return "the fp32 twin alone (exact)"
         if self.kind == "cells":
-            return (f"refined: the float twin re-scores the cells under pixels within {self.bound:.4g} Q of the "
-                    f"INT8 best (in the {self.cap} best rotations)")
+            return (
+                f"refined: the float twin re-scores the cells under pixels within {self.bound:.4g} Q of the "
+                f"INT8 best (in the {self.cap} best rotations)"
+            )
         if self.adaptive:
-            return (f"refined: the float twin re-scores rotations within {self.bound:.4g} of the INT8 best "
-                    f"(at most {self.k})")
+            return (
+                f"refined: the float twin re-scores rotations within {self.bound:.4g} of the INT8 best "
+                f"(at most {self.k})"
+            )
         return f"refined: the float twin re-scores the {self.k} best rotations"
 
     def to_dict(self) -> Dict[str, Any]:

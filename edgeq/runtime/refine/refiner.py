@@ -20,8 +20,9 @@ from .rule import CellRule, StepRecord, refined_step
 from .twin import RefineEntry, beside, check_kind, check_sha, read_cells_geometry, refine_entry, same_spec
 
 
-def file_request(file_info: Dict[str, Any], where: str, request: Request, num_rotations: int
-                 ) -> Tuple[Mode, Optional[RefineEntry], str]:
+def file_request(
+    file_info: Dict[str, Any], where: str, request: Request, num_rotations: int
+) -> Tuple[Mode, Optional[RefineEntry], str]:
     """The mode ``request`` gives on a model file (before any twin is opened), the file's checked
     refine entry, and a note for ``describe`` (empty when there is nothing to say)."""
     precision = str(file_info.get("precision", "fp32"))
@@ -32,12 +33,20 @@ def file_request(file_info: Dict[str, Any], where: str, request: Request, num_ro
     if not is_int8:
         if request.word == "auto":
             return PLAIN, None, ""
-        raise EdgeqError(f"refine={request.text()!r} re-scores an INT8 model with its float twin; '{where}' is {precision}")
+        raise EdgeqError(
+            f"refine={request.text()!r} re-scores an INT8 model with its float twin; '{where}' is {precision}"
+        )
     if entry is None:
         if request.word == "auto":
-            return PLAIN, None, "plain INT8: the file names no float twin (made with --refine 0 or by an older edgeq)"
-        raise EdgeqError(f"'{where}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq "
-                         "calibrate, or run plain INT8 with refine=0")
+            return (
+                PLAIN,
+                None,
+                "plain INT8: the file names no float twin (made with --refine 0 or by an older edgeq)",
+            )
+        raise EdgeqError(
+            f"'{where}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq "
+            "calibrate, or run plain INT8 with refine=0"
+        )
     if request.word == "twin":
         return TWIN, entry, ""
     return entry.mode(request.word, request.k, num_rotations, where), entry, ""
@@ -46,15 +55,26 @@ def file_request(file_info: Dict[str, Any], where: str, request: Request, num_ro
 class Refiner:
     """An INT8 file's re-scoring stage (or its absence: mode ``plain``)."""
 
-    def __init__(self, model_path: Path, spec: Any, file_info: Dict[str, Any], main_backend: str,
-                 refine: Any = "auto", refine_backend: str = "auto", threads: Optional[int] = None,
-                 stats_window: int = 1000) -> None:
+    def __init__(
+        self,
+        model_path: Path,
+        spec: Any,
+        file_info: Dict[str, Any],
+        main_backend: str,
+        refine: Any = "auto",
+        refine_backend: str = "auto",
+        threads: Optional[int] = None,
+        stats_window: int = 1000,
+    ) -> None:
         if not isinstance(refine_backend, str):
-            raise EdgeqError(f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}")
+            raise EdgeqError(
+                f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}"
+            )
         self.model_path, self.spec, self.threads = Path(model_path), spec, threads
         self.request = parse_request(refine, spec.num_rotations)
-        self.mode, self.entry, self.note = file_request(file_info, self.model_path.name, self.request,
-                                                        spec.num_rotations)
+        self.mode, self.entry, self.note = file_request(
+            file_info, self.model_path.name, self.request, spec.num_rotations
+        )
         self.twin: Any = None
         self.cells: Any = None
         self.plan: Optional[CellPlan] = None
@@ -68,8 +88,10 @@ class Refiner:
             # no TensorRT engine of the cells graph yet: whole rotations on the twin's FP16 engine
             word = "adaptive" if self.entry.bound is not None else "fixed"
             self.mode = self.entry.mode(word, self.entry.default_k, spec.num_rotations, self.model_path.name)
-            self.note = ("cells mode runs on ONNX Runtime / OpenVINO only (no TensorRT engine of the cells graph "
-                         "yet): whole rotations on the twin's engine; refine='cells' runs the cells on the CPU")
+            self.note = (
+                "cells mode runs on ONNX Runtime / OpenVINO only (no TensorRT engine of the cells graph "
+                "yet): whole rotations on the twin's engine; refine='cells' runs the cells on the CPU"
+            )
         try:
             check_kind(self.model_path, file_info, self.model_path.name)
             self._open_twin(main_backend, refine_backend)
@@ -92,7 +114,9 @@ class Refiner:
         twin, twin_spec, twin_info = _backends.create(backend, path, self.threads)
         self.twin = twin
         if str(twin_info.get("precision", "fp32")) != "fp32":
-            raise EdgeqError(f"float twin '{path.name}' is {twin_info.get('precision')}; expected an fp32 model")
+            raise EdgeqError(
+                f"float twin '{path.name}' is {twin_info.get('precision')}; expected an fp32 model"
+            )
         check_kind(path, twin_info, path.name)
         same_spec(twin_spec, self.spec, path.name, self.model_path.name)
         twin.verify()
@@ -106,8 +130,10 @@ class Refiner:
         check_sha(path, c.sha256, self.model_path.name, "cells graph")
         geo = read_cells_geometry(path)
         if geo.input_size != self.spec.input_size or geo.output_size != self.spec.output_size:
-            raise EdgeqError(f"cells graph '{path.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
-                             f"cells; '{self.model_path.name}' has {self.spec.input_size} and {self.spec.output_size}")
+            raise EdgeqError(
+                f"cells graph '{path.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
+                f"cells; '{self.model_path.name}' has {self.spec.input_size} and {self.spec.output_size}"
+            )
         self.plan = CellPlan(geo)
         self.rule = CellRule(self.post)
         # ONNX Runtime unless asked: on the few small crop batches of a step it is as fast as or
@@ -146,14 +172,23 @@ class Refiner:
 
         return run
 
-    def decide(self, batch: np.ndarray, net_int8: np.ndarray, depth: np.ndarray,
-               previous: Optional[Action]) -> Tuple[Action, np.ndarray, StepRecord]:
+    def decide(
+        self, batch: np.ndarray, net_int8: np.ndarray, depth: np.ndarray, previous: Optional[Action]
+    ) -> Tuple[Action, np.ndarray, StepRecord]:
         """The refined decision on this step's INT8 output (mode cells or rotations)."""
         plan = self.plan
         action, coarse, rec = refined_step(
-            self.post, self.rule, self.mode, net_int8, depth, previous, self._rotations_infer(batch),
+            self.post,
+            self.rule,
+            self.mode,
+            net_int8,
+            depth,
+            previous,
+            self._rotations_infer(batch),
             self._cells_infer(batch) if plan is not None else None,
-            plan.block if plan is not None else 0, plan.geometry.block_cost if plan is not None else 1.0)
+            plan.block if plan is not None else 0,
+            plan.geometry.block_cost if plan is not None else 1.0,
+        )
         self.last = rec
         self._records.append(rec)
         return action, coarse, rec
@@ -165,10 +200,13 @@ class Refiner:
         out: Dict[str, Any] = dict(self.mode.to_dict(), mode=self.mode.kind, steps=len(recs))
         if recs:
             rot = [len(r.rotations) for r in recs]
-            out.update(rotations_mean=float(np.mean(rot)), rotations_max=int(max(rot)),
-                       windows_mean=float(np.mean([r.windows for r in recs])),
-                       float_work_mean=float(np.mean([r.float_work for r in recs])),
-                       float_work_max=float(max(r.float_work for r in recs)))
+            out.update(
+                rotations_mean=float(np.mean(rot)),
+                rotations_max=int(max(rot)),
+                windows_mean=float(np.mean([r.windows for r in recs])),
+                float_work_mean=float(np.mean([r.float_work for r in recs])),
+                float_work_max=float(max(r.float_work for r in recs)),
+            )
         return out
 
     def reset_stats(self) -> None:

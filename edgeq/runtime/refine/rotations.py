@@ -53,9 +53,13 @@ class RefinePolicy:
         if self.mode not in MODES:
             raise EdgeqError(f"refine mode '{self.mode}' is not accepted; valid: {', '.join(MODES)}")
         if self.mode != "off" and (isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1):
-            raise EdgeqError(f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1")
+            raise EdgeqError(
+                f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1"
+            )
         if self.mode == "adaptive" and not (math.isfinite(self.bound) and self.bound >= 0):
-            raise EdgeqError(f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0")
+            raise EdgeqError(
+                f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0"
+            )
 
     @property
     def active(self) -> bool:
@@ -173,9 +177,13 @@ def refined_decision(
         out = np.asarray(float_infer(np.ascontiguousarray(batch[sel])))
     seconds = time.perf_counter() - t0
     if out.shape != (len(sel),) + net_int8.shape[1:]:
-        raise EdgeqError(f"float twin returned shape {out.shape}; expected {(len(sel),) + net_int8.shape[1:]}")
+        raise EdgeqError(
+            f"float twin returned shape {out.shape}; expected {(len(sel),) + net_int8.shape[1:]}"
+        )
     if not np.isfinite(out).all():
-        raise EdgeqError(f"float twin returned {int(out.size - np.isfinite(out).sum())} non-finite Q value(s) (NaN/inf)")
+        raise EdgeqError(
+            f"float twin returned {int(out.size - np.isfinite(out).sum())} non-finite Q value(s) (NaN/inf)"
+        )
     mixed = np.array(net_int8, dtype=np.float32, copy=True)
     mixed[sel] = out
     coarse = post.unrotate(mixed)
@@ -190,7 +198,9 @@ def conformal_index(n: int, coverage: float) -> int:
     exchangeable state's value is at most that one with probability >= ``coverage`` (the
     ``ceil((n + 1) * coverage)``-th smallest; the largest when ``n`` is too small for that)."""
     if not (isinstance(coverage, float) and 0.0 < coverage < 1.0):
-        raise EdgeqError(f"refine coverage {coverage!r} is not accepted; expected a fraction in (0, 1), e.g. 0.99")
+        raise EdgeqError(
+            f"refine coverage {coverage!r} is not accepted; expected a fraction in (0, 1), e.g. 0.99"
+        )
     return int(min(n, math.ceil((n + 1) * coverage))) - 1
 
 

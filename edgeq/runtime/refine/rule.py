@@ -80,7 +80,9 @@ class CellRule:
         keep = np.zeros(self.K, dtype=bool)
         keep[np.asarray(rotations, dtype=np.intp)] = True
         hit &= keep[:, None, None]
-        cells = np.einsum("gi,kgh,hj->kij", self._rows, hit.astype(np.float32), self._cols) > 0  # heightmap frame
+        cells = (
+            np.einsum("gi,kgh,hj->kij", self._rows, hit.astype(np.float32), self._cols) > 0
+        )  # heightmap frame
         flat = np.zeros(self.K * self.o * self.o + 1, dtype=bool)
         flat[self.gather[cells.reshape(-1)]] = True
         return flat[:-1].reshape(self.K, self.o, self.o)
@@ -98,8 +100,12 @@ def pixel_q(post: Postprocessor, coarse: np.ndarray, key: Tuple[int, int, int, i
     return float(post.Ay[r] @ coarse[p, k] @ post.Ax[c])
 
 
-def pixel_gap(post: Postprocessor, coarse_int8: np.ndarray, key: Tuple[int, int, int, int],
-              exclude: Optional[Tuple[int, int, int, int]] = None) -> float:
+def pixel_gap(
+    post: Postprocessor,
+    coarse_int8: np.ndarray,
+    key: Tuple[int, int, int, int],
+    exclude: Optional[Tuple[int, int, int, int]] = None,
+) -> float:
     """What the cells bound must cover: the INT8 best Q minus the INT8 Q at the float model's
     chosen pixel ``key`` (>= 0)."""
     _, best = post.best(coarse_int8, exclude)
@@ -116,10 +122,18 @@ CellsInfer = Callable[[np.ndarray], np.ndarray]  # (n, 3) windows -> (n, 2, m, m
 RotationsInfer = Callable[[np.ndarray], np.ndarray]  # rotation indices -> (k, 2, o, o)
 
 
-def refined_step(post: Postprocessor, rule: Optional[CellRule], mode: Mode, net_int8: np.ndarray,
-                 depth: np.ndarray, previous: Optional[Action], rotations_infer: RotationsInfer,
-                 cells_infer: Optional[CellsInfer] = None, block: int = 0,
-                 block_cost: float = 1.0) -> Tuple[Action, np.ndarray, StepRecord]:
+def refined_step(
+    post: Postprocessor,
+    rule: Optional[CellRule],
+    mode: Mode,
+    net_int8: np.ndarray,
+    depth: np.ndarray,
+    previous: Optional[Action],
+    rotations_infer: RotationsInfer,
+    cells_infer: Optional[CellsInfer] = None,
+    block: int = 0,
+    block_cost: float = 1.0,
+) -> Tuple[Action, np.ndarray, StepRecord]:
     """One refined decision on the INT8 output ``net_int8`` ``(K, 2, o, o)``.
 
     Returns the action, the coarse maps it was made on (float where re-scored, INT8 elsewhere)
@@ -129,7 +143,9 @@ def refined_step(post: Postprocessor, rule: Optional[CellRule], mode: Mode, net_
     scores = rotation_scores(post, coarse8)
     K = post.K
     if mode.kind == "rotations":
-        policy = RefinePolicy("adaptive", mode.k, mode.bound) if mode.adaptive else RefinePolicy("fixed", mode.k)
+        policy = (
+            RefinePolicy("adaptive", mode.k, mode.bound) if mode.adaptive else RefinePolicy("fixed", mode.k)
+        )
         sel = select_rotations(scores, policy)
         windows = np.zeros((0, 3), dtype=np.intp)
         whole = [int(r) for r in sel]
@@ -151,7 +167,9 @@ def refined_step(post: Postprocessor, rule: Optional[CellRule], mode: Mode, net_
         q = np.asarray(cells_infer(windows), dtype=np.float32)
         b = block
         if q.shape != (len(windows), net_int8.shape[1], b, b):
-            raise EdgeqError(f"cells graph returned shape {q.shape}; expected {(len(windows), net_int8.shape[1], b, b)}")
+            raise EdgeqError(
+                f"cells graph returned shape {q.shape}; expected {(len(windows), net_int8.shape[1], b, b)}"
+            )
         check_finite(q, "cells graph")
         for (k, i0, j0), blk in zip(windows, q):
             mixed[k, :, i0 : i0 + b, j0 : j0 + b] = blk
@@ -160,7 +178,9 @@ def refined_step(post: Postprocessor, rule: Optional[CellRule], mode: Mode, net_
         sel_whole = np.asarray(whole, dtype=np.intp)
         out = np.asarray(rotations_infer(sel_whole), dtype=np.float32)
         if out.shape != (len(whole),) + net_int8.shape[1:]:
-            raise EdgeqError(f"float twin returned shape {out.shape}; expected {(len(whole),) + net_int8.shape[1:]}")
+            raise EdgeqError(
+                f"float twin returned shape {out.shape}; expected {(len(whole),) + net_int8.shape[1:]}"
+            )
         check_finite(out, "float twin")
         mixed[sel_whole] = out
         exact[sel_whole] = True
@@ -173,6 +193,12 @@ def refined_step(post: Postprocessor, rule: Optional[CellRule], mode: Mode, net_
         ex = rule.exact_in_heightmap(exact)  # type: ignore[union-attr]
         masked = np.where(ex[None], coarse, UNSCORED).astype(np.float32)
         key, qv = post.best(masked, exclude)
-    record = StepRecord(tuple(touched), int(len(windows)), len(whole),
-                        rotation_equivalents(len(windows), len(whole), block_cost), float(seconds), threshold)
+    record = StepRecord(
+        tuple(touched),
+        int(len(windows)),
+        len(whole),
+        rotation_equivalents(len(windows), len(whole), block_cost),
+        float(seconds),
+        threshold,
+    )
     return post.action(key, qv, depth), coarse, record

@@ -22,7 +22,9 @@ BACKENDS = ("ort", "openvino")
 class CellsRunner:
     """One loaded cells graph; ``__call__(feeds) -> (n, 2, m, m)``."""
 
-    def __init__(self, path: Path, plan: CellPlan, backend: str = "ort", threads: Optional[int] = None) -> None:
+    def __init__(
+        self, path: Path, plan: CellPlan, backend: str = "ort", threads: Optional[int] = None
+    ) -> None:
         if backend not in BACKENDS:
             raise EdgeqError(f"cells backend {backend!r} is not accepted; valid: {', '.join(BACKENDS)}")
         self.path, self.plan, self.backend = Path(path), plan, backend
@@ -36,7 +38,9 @@ class CellsRunner:
                 so.intra_op_num_threads = self.threads
                 so.inter_op_num_threads = 1
                 so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-                self.session: Any = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+                self.session: Any = ort.InferenceSession(
+                    str(self.path), so, providers=["CPUExecutionProvider"]
+                )
                 got = [i.name for i in self.session.get_inputs()]
                 self.output_name = self.session.get_outputs()[0].name
             else:
@@ -44,17 +48,24 @@ class CellsRunner:
 
                 core = ov.Core()
                 model = core.read_model(str(self.path))
-                cfg = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32",
-                       "INFERENCE_NUM_THREADS": self.threads}
+                cfg = {
+                    "PERFORMANCE_HINT": "LATENCY",
+                    "INFERENCE_PRECISION_HINT": "f32",
+                    "INFERENCE_NUM_THREADS": self.threads,
+                }
                 self.compiled = core.compile_model(model, "CPU", cfg)
                 self.request = self.compiled.create_infer_request()
                 got = [i.get_any_name() for i in self.compiled.inputs]
         except ImportError as e:
             raise EdgeqError(f"cells graph on {backend}: {first_line(e)}") from None
         except Exception as e:  # the libraries raise their own exception types
-            raise EdgeqError(f"cells graph '{self.path.name}' cannot be loaded on {backend}: {first_line(e)}") from None
+            raise EdgeqError(
+                f"cells graph '{self.path.name}' cannot be loaded on {backend}: {first_line(e)}"
+            ) from None
         if sorted(got) != sorted(names):
-            raise EdgeqError(f"cells graph '{self.path.name}' takes inputs {sorted(got)}; its geometry needs {sorted(names)}")
+            raise EdgeqError(
+                f"cells graph '{self.path.name}' takes inputs {sorted(got)}; its geometry needs {sorted(names)}"
+            )
 
     def __call__(self, feeds: Dict[str, np.ndarray]) -> np.ndarray:
         if self.backend == "ort":

@@ -36,21 +36,34 @@ def _shown(v: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _bound(entry: Dict[str, Any], key: str, where: str, required: bool = False, prefix: str = "") -> Optional[float]:
+def _bound(
+    entry: Dict[str, Any], key: str, where: str, required: bool = False, prefix: str = ""
+) -> Optional[float]:
     v = entry.get(key)
     key = prefix + key
     if v is None and not required:
         return None
     if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, int) and abs(v) > MAX_BOUND):
-        raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}")
+        raise EdgeqError(
+            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}"
+        )
     v = float(v)
     if not (math.isfinite(v) and 0 <= v <= MAX_BOUND):
-        raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}")
+        raise EdgeqError(
+            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}"
+        )
     return v
 
 
-def _count(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str, default: Optional[int] = None,
-           prefix: str = "") -> int:
+def _count(
+    entry: Dict[str, Any],
+    key: str,
+    lo: int,
+    hi: int,
+    where: str,
+    default: Optional[int] = None,
+    prefix: str = "",
+) -> int:
     v = entry.get(key, default)
     key = prefix + key
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
@@ -59,11 +72,19 @@ def _count(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str, defaul
 
 
 def _file_name(v: Any, key: str, where: str) -> str:
-    ok = (isinstance(v, str) and 0 < len(v) <= 255 and v not in (".", "..") and not v.startswith(".")
-          and not any(c in v for c in "/\\\x00") and v == v.strip())
+    ok = (
+        isinstance(v, str)
+        and 0 < len(v) <= 255
+        and v not in (".", "..")
+        and not v.startswith(".")
+        and not any(c in v for c in "/\\\x00")
+        and v == v.strip()
+    )
     if not ok:
-        raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a plain file name in the INT8 "
-                         "file's folder")
+        raise EdgeqError(
+            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a plain file name in the INT8 "
+            "file's folder"
+        )
     return v
 
 
@@ -109,13 +130,17 @@ class RefineEntry:
             k = self.default_k
         if word == "cells":
             if self.cells is None:
-                raise EdgeqError(f"'{where}' has no cells rule (its network's receptive field could not be derived, "
-                                 "or it was calibrated by an older edgeq); use refine=adaptive or a number of rotations")
+                raise EdgeqError(
+                    f"'{where}' has no cells rule (its network's receptive field could not be derived, "
+                    "or it was calibrated by an older edgeq); use refine=adaptive or a number of rotations"
+                )
             return Mode("cells", bound=self.cells.bound, cap=min(self.cells.cap, num_rotations))
         if word == "adaptive":
             if self.bound is None:
-                raise EdgeqError(f"'{where}' has no measured rotation bound (calibrated without held-out states); "
-                                 "give refine=k")
+                raise EdgeqError(
+                    f"'{where}' has no measured rotation bound (calibrated without held-out states); "
+                    "give refine=k"
+                )
             return Mode("rotations", k=min(self.max_rotations, num_rotations), bound=self.bound)
         return Mode("rotations", k=min(int(k), num_rotations))
 
@@ -131,7 +156,9 @@ def refine_entry(file_info: Any, where: str, num_rotations: int) -> Optional[Ref
     sha = _sha(entry.get("float_sha256"), "float_sha256", where)
     default = entry.get("default", "adaptive" if entry.get("bound") is not None else "fixed")
     if default not in DEFAULTS:
-        raise EdgeqError(f"'{where}': edgeq.info refine.default {_shown(default)} is not one of {', '.join(DEFAULTS)}")
+        raise EdgeqError(
+            f"'{where}': edgeq.info refine.default {_shown(default)} is not one of {', '.join(DEFAULTS)}"
+        )
     default_k = _count(entry, "default_k", 1, num_rotations, where, default=min(4, num_rotations))
     cap = _count(entry, "max_rotations", 1, 64, where, default=num_rotations)
     bound = _bound(entry, "bound", where)
@@ -142,15 +169,24 @@ def refine_entry(file_info: Any, where: str, num_rotations: int) -> Optional[Ref
             raise EdgeqError(f"'{where}': edgeq.info refine.cells is {type(c).__name__}; expected an object")
         cov = c.get("coverage")
         if cov is not None and (isinstance(cov, bool) or not isinstance(cov, float) or not 0 < cov < 1):
-            raise EdgeqError(f"'{where}': edgeq.info refine.cells.coverage {_shown(cov)} is not a fraction in (0, 1)")
+            raise EdgeqError(
+                f"'{where}': edgeq.info refine.cells.coverage {_shown(cov)} is not a fraction in (0, 1)"
+            )
         cells = CellsEntry(
-            model=_file_name(c.get("model"), "cells.model", where), sha256=_sha(c.get("sha256"), "cells.sha256", where),
+            model=_file_name(c.get("model"), "cells.model", where),
+            sha256=_sha(c.get("sha256"), "cells.sha256", where),
             bound=_bound(c, "bound", where, required=True, prefix="cells."),  # type: ignore[arg-type]
-            cap=_count(c, "cap", 1, 64, where, prefix="cells."), coverage=cov,
-            states=_count(c, "states", 1, 10**7, where, prefix="cells.") if c.get("states") is not None else None,
-            scenes=_count(c, "scenes", 1, 10**7, where, prefix="cells.") if c.get("scenes") is not None else None,
+            cap=_count(c, "cap", 1, 64, where, prefix="cells."),
+            coverage=cov,
+            states=_count(c, "states", 1, 10**7, where, prefix="cells.")
+            if c.get("states") is not None
+            else None,
+            scenes=_count(c, "scenes", 1, 10**7, where, prefix="cells.")
+            if c.get("scenes") is not None
+            else None,
             windows_mean=_bound(c, "windows_mean", where, prefix="cells."),
-            float_work_mean=_bound(c, "float_work_mean", where, prefix="cells."))
+            float_work_mean=_bound(c, "float_work_mean", where, prefix="cells."),
+        )
     if default == "cells" and cells is None:
         raise EdgeqError(f"'{where}': edgeq.info refine.default is cells but the entry has no cells rule")
     return RefineEntry(name, sha, default, default_k, bound, cap, cells)
@@ -162,12 +198,16 @@ def beside(int8_path: Path, name: str, what: str) -> Path:
     try:
         st = os.stat(path)
     except OSError:
-        raise EdgeqError(f"'{int8_path.name}' is refined by its {what} '{name}', which is missing beside it; deploy the "
-                         "files together, or run plain INT8 with refine=0 (--refine 0)") from None
+        raise EdgeqError(
+            f"'{int8_path.name}' is refined by its {what} '{name}', which is missing beside it; deploy the "
+            "files together, or run plain INT8 with refine=0 (--refine 0)"
+        ) from None
     if not stat.S_ISREG(st.st_mode):
         raise EdgeqError(f"{what} '{name}' beside '{int8_path.name}' is not a regular file")
     if st.st_size > MAX_TWIN_BYTES:
-        raise EdgeqError(f"{what} '{name}' is {st.st_size:,} bytes; a Q-network file is at most {MAX_TWIN_BYTES:,}")
+        raise EdgeqError(
+            f"{what} '{name}' is {st.st_size:,} bytes; a Q-network file is at most {MAX_TWIN_BYTES:,}"
+        )
     return path
 
 
@@ -175,8 +215,10 @@ def check_sha(path: Path, sha: str, int8_name: str, what: str) -> None:
     from ...fileio import file_sha256
 
     if file_sha256(path, max_bytes=MAX_TWIN_BYTES) != sha:
-        raise EdgeqError(f"{what} '{path.name}' is not the one '{int8_name}' was calibrated with (sha256 differs); "
-                         "put the matching file beside it, or run plain INT8 with refine=0 (--refine 0)")
+        raise EdgeqError(
+            f"{what} '{path.name}' is not the one '{int8_name}' was calibrated with (sha256 differs); "
+            "put the matching file beside it, or run plain INT8 with refine=0 (--refine 0)"
+        )
 
 
 def graph_has_quant_nodes(path: Path) -> bool:
@@ -191,7 +233,7 @@ def graph_has_quant_nodes(path: Path) -> bool:
                 return False
             if marker in tail + chunk:
                 return True
-            tail = chunk[-len(marker):]
+            tail = chunk[-len(marker) :]
 
 
 def check_kind(path: Path, info: Dict[str, Any], where: str) -> None:
@@ -201,7 +243,9 @@ def check_kind(path: Path, info: Dict[str, Any], where: str) -> None:
     precision = str(info.get("precision", "fp32"))
     has = graph_has_quant_nodes(path)
     if precision.startswith("int8") and not has:
-        raise EdgeqError(f"'{where}' is labelled {precision} but its graph has no quantized nodes; re-run edgeq calibrate")
+        raise EdgeqError(
+            f"'{where}' is labelled {precision} but its graph has no quantized nodes; re-run edgeq calibrate"
+        )
     if precision == "fp32" and has:
         raise EdgeqError(f"'{where}' is labelled fp32 but its graph holds quantized nodes")
 
@@ -211,8 +255,9 @@ def same_spec(a: Any, b: Any, twin_name: str, int8_name: str) -> None:
     da, db = a.to_dict(), b.to_dict()
     diff = sorted(k for k in set(da) | set(db) if k != "extra" and da.get(k) != db.get(k))
     if diff:
-        raise EdgeqError(f"float twin '{twin_name}' takes other heightmaps than '{int8_name}' "
-                         f"({', '.join(diff)} differ)")
+        raise EdgeqError(
+            f"float twin '{twin_name}' takes other heightmaps than '{int8_name}' ({', '.join(diff)} differ)"
+        )
 
 
 def read_cells_geometry(path: Path) -> Any:
@@ -229,5 +274,13 @@ def read_cells_geometry(path: Path) -> Any:
     return CellGeometry.from_dict(json_text(text, f"{path.name} edgeq.cells"), path.name)
 
 
-__all__ = ["CellsEntry", "RefineEntry", "beside", "check_kind", "check_sha", "read_cells_geometry", "refine_entry",
-           "same_spec"]
+__all__ = [
+    "CellsEntry",
+    "RefineEntry",
+    "beside",
+    "check_kind",
+    "check_sha",
+    "read_cells_geometry",
+    "refine_entry",
+    "same_spec",
+]

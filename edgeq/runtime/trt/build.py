@@ -52,7 +52,9 @@ def default_cache_path(onnx_path: Union[str, Path]) -> Path:
     return Path(onnx_path).with_suffix(".calib")
 
 
-def resolve_int8_mode(precision: str, int8_mode: Optional[str], onnx_precision: str, dla_core: Optional[int]) -> Optional[str]:
+def resolve_int8_mode(
+    precision: str, int8_mode: Optional[str], onnx_precision: str, dla_core: Optional[int]
+) -> Optional[str]:
     """Check the precision / int8 mode / DLA combination for this ONNX; returns the int8 mode.
 
     Rules: fp16 needs an fp32 ONNX; int8 explicit needs a QDQ ONNX and no DLA; int8 implicit
@@ -67,7 +69,9 @@ def resolve_int8_mode(precision: str, int8_mode: Optional[str], onnx_precision: 
         if int8_mode is not None:
             raise EdgeqError(f"--int8-mode {int8_mode} applies to --precision int8 only")
         if qdq:
-            raise EdgeqError("an fp16 engine needs an fp32 ONNX, this one is a QDQ int8 model; use --precision int8")
+            raise EdgeqError(
+                "an fp16 engine needs an fp32 ONNX, this one is a QDQ int8 model; use --precision int8"
+            )
         return None
     mode = int8_mode or ("explicit" if qdq else "implicit")
     if mode not in ("explicit", "implicit"):
@@ -78,9 +82,13 @@ def resolve_int8_mode(precision: str, int8_mode: Optional[str], onnx_precision: 
             "or use --int8-mode implicit with calibration data"
         )
     if mode == "implicit" and qdq:
-        raise EdgeqError("implicit INT8 calibrates an fp32 ONNX, this one is already QDQ; use --int8-mode explicit")
+        raise EdgeqError(
+            "implicit INT8 calibrates an fp32 ONNX, this one is already QDQ; use --int8-mode explicit"
+        )
     if mode == "explicit" and dla_core is not None:
-        raise EdgeqError("DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 with --dla")
+        raise EdgeqError(
+            "DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 with --dla"
+        )
     return mode
 
 
@@ -119,7 +127,9 @@ def _dla_config(dla_core: int) -> Any:
     return apply
 
 
-def profile_shapes(spec: Any, batch_opt: Optional[int] = None) -> Tuple[Tuple[int, ...], Tuple[int, ...], Tuple[int, ...]]:
+def profile_shapes(
+    spec: Any, batch_opt: Optional[int] = None
+) -> Tuple[Tuple[int, ...], Tuple[int, ...], Tuple[int, ...]]:
     """(min, opt, max) input shapes of the optimisation profile: the fixed decision batch K, or
     for a float twin (``batch_opt`` = k) any batch 1..K tuned for k rotations."""
     K, r = spec.num_rotations, spec.input_size
@@ -127,13 +137,23 @@ def profile_shapes(spec: Any, batch_opt: Optional[int] = None) -> Tuple[Tuple[in
     if batch_opt is None:
         return full, full, full
     if isinstance(batch_opt, bool) or not isinstance(batch_opt, int) or not 1 <= batch_opt <= K:
-        raise EdgeqError(f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {K}")
+        raise EdgeqError(
+            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {K}"
+        )
     return (1, 4, r, r), (batch_opt, 4, r, r), full
 
 
-def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: str, shape: Tuple[int, ...],
-                     workspace: int, dla_core: Optional[int], calibrator: Any,
-                     shapes: Optional[Tuple[Tuple[int, ...], ...]] = None) -> bytes:
+def polygraphy_build(
+    trt: Any,
+    model_bytes: bytes,
+    plan: BuildPlan,
+    input_name: str,
+    shape: Tuple[int, ...],
+    workspace: int,
+    dla_core: Optional[int],
+    calibrator: Any,
+    shapes: Optional[Tuple[Tuple[int, ...], ...]] = None,
+) -> bytes:
     """Network from the ONNX bytes, config, build: the serialized engine (Polygraphy's loaders)."""
     from polygraphy.backend.trt import (
         CreateConfig,
@@ -147,9 +167,13 @@ def polygraphy_build(trt: Any, model_bytes: bytes, plan: BuildPlan, input_name: 
     lo, opt, hi = shapes or (shape, shape, shape)  # default: the decision batch, fixed
     profile = Profile().add(input_name, min=lo, opt=opt, max=hi)
     config: Any = CreateConfig(
-        fp16=plan.fp16_flag, int8=plan.int8_flag, profiles=[profile], calibrator=calibrator,
+        fp16=plan.fp16_flag,
+        int8=plan.int8_flag,
+        profiles=[profile],
+        calibrator=calibrator,
         memory_pool_limits={trt.MemoryPoolType.WORKSPACE: int(workspace)},
-        use_dla=dla_core is not None, allow_gpu_fallback=dla_core is not None,
+        use_dla=dla_core is not None,
+        allow_gpu_fallback=dla_core is not None,
     )
     if dla_core is not None:
         config = PostprocessConfig(config, _dla_config(dla_core))
@@ -168,15 +192,21 @@ def _run_build(trt: Any, version: Tuple[int, ...], onnx_name: str, *args: Any) -
         return polygraphy_build(trt, *args)
     except PolygraphyException as e:
         first = first_line(e, limit=300)
-        raise EdgeqError(f"TensorRT {compat.version_text(version)} could not build '{onnx_name}': {first}") from None
+        raise EdgeqError(
+            f"TensorRT {compat.version_text(version)} could not build '{onnx_name}': {first}"
+        ) from None
     except AttributeError as e:  # a name this TensorRT lacks: say so instead of a traceback
-        raise EdgeqError(f"TensorRT {compat.version_text(version)} lacks an API edgeq used ({e}); "
-                         f"edgeq supports TensorRT {compat.SUPPORTED}, please report this") from None
+        raise EdgeqError(
+            f"TensorRT {compat.version_text(version)} lacks an API edgeq used ({e}); "
+            f"edgeq supports TensorRT {compat.SUPPORTED}, please report this"
+        ) from None
     finally:
         G_LOGGER.module_severity, G_LOGGER.colors = before, before_colors
 
 
-def _calibration_source(cache: Path, heightmaps: Optional[Sequence[Heightmap]], expected: Dict[str, Any]) -> Optional[bytes]:
+def _calibration_source(
+    cache: Path, heightmaps: Optional[Sequence[Heightmap]], expected: Dict[str, Any]
+) -> Optional[bytes]:
     """The existing cache to reuse (checked against its sidecar), or None to calibrate afresh."""
     if heightmaps:
         if cache.is_file():
@@ -184,7 +214,9 @@ def _calibration_source(cache: Path, heightmaps: Optional[Sequence[Heightmap]], 
         return None
     existing = read_cache(cache)
     if existing is None:
-        raise EdgeqError(f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'")
+        raise EdgeqError(
+            f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'"
+        )
     check_cache(cache, **expected)
     return existing
 
@@ -223,7 +255,12 @@ def build_engine(
     shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
     shapes = profile_shapes(spec, batch_opt)
     cache = Path(calib_cache) if calib_cache is not None else default_cache_path(engine_path)
-    facts = {"trt_version": str(trt.__version__), "device_name": name, "compute_capability": cc, "source_onnx_sha256": onnx_sha}
+    facts = {
+        "trt_version": str(trt.__version__),
+        "device_name": name,
+        "compute_capability": cc,
+        "source_onnx_sha256": onnx_sha,
+    }
     calib_facts: Dict[str, Any] = {}
     existing = _calibration_source(cache, calib_heightmaps, facts) if plan.calibrate else None
     if plan.notice:
@@ -246,8 +283,19 @@ def build_engine(
                 calib_facts["images"] = len(batches)
             calibrator = make_calibrator(batches, input_name, scratch_cache)
         with dev:
-            data = _run_build(trt, version, onnx_path.name, model_bytes, plan, input_name, shape, workspace, dla_core,
-                              calibrator, shapes)
+            data = _run_build(
+                trt,
+                version,
+                onnx_path.name,
+                model_bytes,
+                plan,
+                input_name,
+                shape,
+                workspace,
+                dla_core,
+                calibrator,
+                shapes,
+            )
         if batches is not None:
             made = read_cache(scratch_cache)
             if made is None:
@@ -257,10 +305,19 @@ def build_engine(
     if plan.calibrate:
         calib_facts.update(cache=cache.name, cache_sha256=file_sha256(cache), reused=existing is not None)
     info = EngineInfo(
-        trt_version=str(trt.__version__), device_name=name, compute_capability=cc, precision=precision,
-        int8_mode=mode, dla_core=dla_core, spec=spec.to_dict(), source_onnx_sha256=onnx_sha,
-        edgeq_version=_edgeq_version(), input_name=input_name,
-        output_name=str(onnx_info.get("output_name", OUTPUT_NAME)), input_shape=list(shape), calibration=calib_facts,
+        trt_version=str(trt.__version__),
+        device_name=name,
+        compute_capability=cc,
+        precision=precision,
+        int8_mode=mode,
+        dla_core=dla_core,
+        spec=spec.to_dict(),
+        source_onnx_sha256=onnx_sha,
+        edgeq_version=_edgeq_version(),
+        input_name=input_name,
+        output_name=str(onnx_info.get("output_name", OUTPUT_NAME)),
+        input_shape=list(shape),
+        calibration=calib_facts,
         batch_range=[shapes[0][0], shapes[1][0], shapes[2][0]] if batch_opt is not None else [],
     )
     with atomic_path(engine_path) as tmp:

@@ -74,7 +74,9 @@ def check_cache(cache_path: Union[str, Path], **expected: Any) -> Dict[str, Any]
     side = cache_sidecar_path(cache_path)
     hint = "recalibrate with --calib-data DIR (or delete the cache)"
     if not side.is_file():
-        raise EdgeqError(f"calibration cache '{cache_path.name}' has no sidecar '{side.name}', so where it was made is unknown; {hint}")
+        raise EdgeqError(
+            f"calibration cache '{cache_path.name}' has no sidecar '{side.name}', so where it was made is unknown; {hint}"
+        )
     try:
         facts = json.loads(side.read_text(encoding="utf-8"))
     except ValueError:
@@ -82,11 +84,19 @@ def check_cache(cache_path: Union[str, Path], **expected: Any) -> Dict[str, Any]
     if not isinstance(facts, dict) or facts.get("format") != CACHE_SIDECAR_FORMAT:
         raise EdgeqError(f"'{side.name}' is not an edgeq calibration-cache sidecar; {hint}")
     if facts.get("sha256") != file_sha256(cache_path):
-        raise EdgeqError(f"calibration cache '{cache_path.name}' does not match its sidecar (sha256 differs: "
-                         f"it changed after edgeq wrote it); {hint}")
-    wrong = [f"{k} is {facts.get(k)!r}, here {v!r}" for k, v in expected.items() if v is not None and facts.get(k) != v]
+        raise EdgeqError(
+            f"calibration cache '{cache_path.name}' does not match its sidecar (sha256 differs: "
+            f"it changed after edgeq wrote it); {hint}"
+        )
+    wrong = [
+        f"{k} is {facts.get(k)!r}, here {v!r}"
+        for k, v in expected.items()
+        if v is not None and facts.get(k) != v
+    ]
     if wrong:
-        raise EdgeqError(f"calibration cache '{cache_path.name}' was made elsewhere ({'; '.join(wrong)}); {hint}")
+        raise EdgeqError(
+            f"calibration cache '{cache_path.name}' was made elsewhere ({'; '.join(wrong)}); {hint}"
+        )
     return facts
 
 

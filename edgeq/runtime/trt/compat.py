@@ -63,9 +63,13 @@ def version_text(version: Tuple[int, ...]) -> str:
 def check_supported(version: Tuple[int, ...]) -> None:
     """Refuse TensorRT older than 8.5 or newer than the last recorded major, in one line."""
     if tuple(version[:2]) < MIN_VERSION:
-        raise EdgeqError(f"TensorRT {version_text(version)} is too old; edgeq supports TensorRT {SUPPORTED} (JetPack >= 5.1)")
+        raise EdgeqError(
+            f"TensorRT {version_text(version)} is too old; edgeq supports TensorRT {SUPPORTED} (JetPack >= 5.1)"
+        )
     if version[0] >= FIRST_UNKNOWN_MAJOR:
-        raise EdgeqError(f"TensorRT {version_text(version)} is newer than edgeq knows; edgeq supports TensorRT {SUPPORTED}")
+        raise EdgeqError(
+            f"TensorRT {version_text(version)} is newer than edgeq knows; edgeq supports TensorRT {SUPPORTED}"
+        )
 
 
 def strongly_typed(version: Tuple[int, ...]) -> bool:
@@ -91,8 +95,10 @@ def refuse_implicit_int8(version: Tuple[int, ...]) -> None:
 def implicit_int8_notice(version: Tuple[int, ...]) -> Optional[str]:
     """The deprecation notice for implicit INT8 on this version, or None."""
     if tuple(version[:2]) >= CALIBRATOR_DEPRECATED:
-        return (f"implicit INT8 (calibrator) is deprecated from TensorRT 10.1 (this is {version_text(version)}) and "
-                "removed in 11.0; prefer explicit INT8 from a QDQ model (edgeq calibrate / edgeq qat)")
+        return (
+            f"implicit INT8 (calibrator) is deprecated from TensorRT 10.1 (this is {version_text(version)}) and "
+            "removed in 11.0; prefer explicit INT8 from a QDQ model (edgeq calibrate / edgeq qat)"
+        )
     return None
 
 
@@ -108,9 +114,13 @@ def import_tensorrt(purpose: str = "TensorRT engines") -> Any:
     except ImportError as e:
         if getattr(e, "name", None) in (None, "tensorrt"):
             raise MissingDependency("tensorrt", "tensorrt", purpose) from None
-        raise EdgeqError(f"TensorRT is installed but does not import ({first_line(e)}); needed for {purpose}") from None
+        raise EdgeqError(
+            f"TensorRT is installed but does not import ({first_line(e)}); needed for {purpose}"
+        ) from None
     except Exception as e:  # noqa: BLE001 - a broken install (OSError from libnvinfer, AttributeError) is one line
-        raise EdgeqError(f"TensorRT is installed but does not import ({type(e).__name__}: {first_line(e)})") from None
+        raise EdgeqError(
+            f"TensorRT is installed but does not import ({type(e).__name__}: {first_line(e)})"
+        ) from None
     check_supported(parse_version(getattr(trt, "__version__", "0")))
     return trt
 
@@ -135,7 +145,9 @@ def load_cudart(purpose: str = "TensorRT device memory") -> Any:
     try:
         path = pg_cuda.wrapper().handle._name
     except Exception as e:  # noqa: BLE001 - OSError / PolygraphyException: no libcudart here
-        raise EdgeqError(f"no CUDA runtime library (libcudart) found ({first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson") from None
+        raise EdgeqError(
+            f"no CUDA runtime library (libcudart) found ({first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson"
+        ) from None
     return open_cudart(path)
 
 
@@ -144,12 +156,18 @@ def open_cudart(path: str) -> Any:
     (argtypes set here do not touch Polygraphy's handle)."""
     lib = ctypes.CDLL(path)
     vp, sz = ctypes.c_void_p, ctypes.c_size_t
-    for name, args in (("cudaMemcpyAsync", [vp, vp, sz, ctypes.c_int, vp]), ("cudaStreamSynchronize", [vp]),
-                       ("cudaMalloc", [ctypes.POINTER(vp), sz]), ("cudaFree", [vp]),
-                       ("cudaStreamCreate", [ctypes.POINTER(vp)]), ("cudaStreamDestroy", [vp]),
-                       ("cudaSetDevice", [ctypes.c_int]), ("cudaGetDeviceCount", [ctypes.POINTER(ctypes.c_int)]),
-                       ("cudaGetDeviceProperties", [ctypes.c_char_p, ctypes.c_int]),
-                       ("cudaDeviceGetAttribute", [ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int])):
+    for name, args in (
+        ("cudaMemcpyAsync", [vp, vp, sz, ctypes.c_int, vp]),
+        ("cudaStreamSynchronize", [vp]),
+        ("cudaMalloc", [ctypes.POINTER(vp), sz]),
+        ("cudaFree", [vp]),
+        ("cudaStreamCreate", [ctypes.POINTER(vp)]),
+        ("cudaStreamDestroy", [vp]),
+        ("cudaSetDevice", [ctypes.c_int]),
+        ("cudaGetDeviceCount", [ctypes.POINTER(ctypes.c_int)]),
+        ("cudaGetDeviceProperties", [ctypes.c_char_p, ctypes.c_int]),
+        ("cudaDeviceGetAttribute", [ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int]),
+    ):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, ctypes.c_int
     return lib
@@ -167,8 +185,10 @@ class CudaDevice:
         count = ctypes.c_int(0)
         status = self.cudart.cudaGetDeviceCount(ctypes.byref(count))
         if status != 0 or count.value < 1:
-            raise EdgeqError(f"no CUDA device found (cudaGetDeviceCount: error {status}); "
-                             "TensorRT backends need an NVIDIA GPU or a Jetson")
+            raise EdgeqError(
+                f"no CUDA device found (cudaGetDeviceCount: error {status}); "
+                "TensorRT backends need an NVIDIA GPU or a Jetson"
+            )
         if not isinstance(index, int) or not 0 <= index < count.value:
             raise EdgeqError(f"CUDA device {index!r} does not exist; this machine has {count.value}")
         self.index = index
@@ -187,8 +207,14 @@ class CudaDevice:
     @property
     def compute_capability(self) -> str:
         major, minor = ctypes.c_int(0), ctypes.c_int(0)
-        self.check(self.cudart.cudaDeviceGetAttribute(ctypes.byref(major), _ATTR_CC_MAJOR, self.index), "cudaDeviceGetAttribute")
-        self.check(self.cudart.cudaDeviceGetAttribute(ctypes.byref(minor), _ATTR_CC_MINOR, self.index), "cudaDeviceGetAttribute")
+        self.check(
+            self.cudart.cudaDeviceGetAttribute(ctypes.byref(major), _ATTR_CC_MAJOR, self.index),
+            "cudaDeviceGetAttribute",
+        )
+        self.check(
+            self.cudart.cudaDeviceGetAttribute(ctypes.byref(minor), _ATTR_CC_MINOR, self.index),
+            "cudaDeviceGetAttribute",
+        )
         return f"{major.value}.{minor.value}"
 
     def malloc(self, nbytes: int) -> int:

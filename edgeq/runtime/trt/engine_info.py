@@ -52,7 +52,9 @@ class EngineInfo:
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
-            raise EdgeqError(f"engine precision '{self.precision}' is not accepted; valid: {', '.join(PRECISIONS)}")
+            raise EdgeqError(
+                f"engine precision '{self.precision}' is not accepted; valid: {', '.join(PRECISIONS)}"
+            )
         if self.precision == "int8" and self.int8_mode not in INT8_MODES:
             raise EdgeqError(f"int8 mode '{self.int8_mode}' is not accepted; valid: {', '.join(INT8_MODES)}")
         if self.precision == "fp16" and self.int8_mode is not None:
@@ -80,9 +82,15 @@ class EngineInfo:
         if not isinstance(d, dict) or d.get("format") != SIDECAR_FORMAT:
             raise EdgeqError(f"{where} is not an edgeq engine sidecar (no format '{SIDECAR_FORMAT}')")
         if d.get("version") != SIDECAR_VERSION:
-            raise EdgeqError(f"{where}: sidecar version {d.get('version')!r} not supported (reads {SIDECAR_VERSION})")
+            raise EdgeqError(
+                f"{where}: sidecar version {d.get('version')!r} not supported (reads {SIDECAR_VERSION})"
+            )
         names = {f.name for f in fields(cls)}
-        missing = sorted(n for n in names if n not in d and n not in ("input_name", "output_name", "input_shape", "calibration"))
+        missing = sorted(
+            n
+            for n in names
+            if n not in d and n not in ("input_name", "output_name", "input_shape", "calibration")
+        )
         if missing:
             raise EdgeqError(f"{where} lacks field(s) {missing}")
         kw = {k: v for k, v in d.items() if k in names}

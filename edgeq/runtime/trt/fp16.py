@@ -23,12 +23,21 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
         import onnx
         from onnx import TensorProto, helper, numpy_helper
     except ImportError:
-        raise MissingDependency("onnx", "tools", "FP16 engines on TensorRT >= 10.12 (the ONNX is converted to fp16)") from None
+        raise MissingDependency(
+            "onnx", "tools", "FP16 engines on TensorRT >= 10.12 (the ONNX is converted to fp16)"
+        ) from None
     model = onnx.load_from_string(model_bytes)
     graph = model.graph
     if len(graph.input) != 1 or len(graph.output) != 1:
-        raise EdgeqError(f"'{name}' has {len(graph.input)} inputs and {len(graph.output)} outputs; edgeq models have 1 and 1")
-    keep = {node.input[i] for node in graph.node for (op, i) in KEEP_FLOAT32 if node.op_type == op and len(node.input) > i}
+        raise EdgeqError(
+            f"'{name}' has {len(graph.input)} inputs and {len(graph.output)} outputs; edgeq models have 1 and 1"
+        )
+    keep = {
+        node.input[i]
+        for node in graph.node
+        for (op, i) in KEEP_FLOAT32
+        if node.op_type == op and len(node.input) > i
+    }
     for init in graph.initializer:
         if init.data_type == TensorProto.FLOAT and init.name not in keep:
             init.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(init).astype("float16"), init.name))
@@ -36,7 +45,9 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
         if node.op_type == "Constant" and node.output[0] not in keep:
             for attr in node.attribute:
                 if attr.name == "value" and attr.t.data_type == TensorProto.FLOAT:
-                    attr.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(attr.t).astype("float16"), attr.t.name))
+                    attr.t.CopyFrom(
+                        numpy_helper.from_array(numpy_helper.to_array(attr.t).astype("float16"), attr.t.name)
+                    )
         if node.op_type == "Cast":
             for attr in node.attribute:
                 if attr.name == "to" and attr.i == TensorProto.FLOAT:
@@ -50,8 +61,13 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
         for i, y in enumerate(node.output):
             if y == out:
                 node.output[i] = out + "_fp16"
-    graph.node.insert(0, helper.make_node("Cast", [inp], [inp + "_fp16"], to=TensorProto.FLOAT16, name="edgeq_input_to_fp16"))
-    graph.node.append(helper.make_node("Cast", [out + "_fp16"], [out], to=TensorProto.FLOAT, name="edgeq_output_to_fp32"))
+    graph.node.insert(
+        0,
+        helper.make_node("Cast", [inp], [inp + "_fp16"], to=TensorProto.FLOAT16, name="edgeq_input_to_fp16"),
+    )
+    graph.node.append(
+        helper.make_node("Cast", [out + "_fp16"], [out], to=TensorProto.FLOAT, name="edgeq_output_to_fp32")
+    )
     for vi in graph.value_info:
         if vi.type.tensor_type.elem_type == TensorProto.FLOAT and vi.name not in keep:
             vi.type.tensor_type.elem_type = TensorProto.FLOAT16

@@ -26,14 +26,27 @@ from .engine_info import check_engine, read_engine_info
 class EngineRunner:
     """One deserialised engine with its buffers: ``run(batch) -> (K, 2, o, o)`` float32."""
 
-    def __init__(self, engine_path: Union[str, Path], spec: Optional[ModelSpec] = None,
-                 precision: Optional[str] = None, device_index: int = 0, cudart: Any = None) -> None:
+    def __init__(
+        self,
+        engine_path: Union[str, Path],
+        spec: Optional[ModelSpec] = None,
+        precision: Optional[str] = None,
+        device_index: int = 0,
+        cudart: Any = None,
+    ) -> None:
         self.engine_path = Path(engine_path)
         self.info = read_engine_info(self.engine_path)
         self.trt = trt = compat.import_tensorrt("running TensorRT engines")
         self.dev = compat.CudaDevice(device_index, cudart)
-        check_engine(self.engine_path, self.info, trt_version=str(trt.__version__), device_name=self.dev.name,
-                     compute_capability=self.dev.compute_capability, spec=spec, precision=precision)
+        check_engine(
+            self.engine_path,
+            self.info,
+            trt_version=str(trt.__version__),
+            device_name=self.dev.name,
+            compute_capability=self.dev.compute_capability,
+            spec=spec,
+            precision=precision,
+        )
         s = self.info.model_spec
         self.in_shape = (s.num_rotations, 4, s.input_size, s.input_size)
         self.out_shape = (s.num_rotations, 2, s.output_size, s.output_size)
@@ -53,7 +66,9 @@ class EngineRunner:
             self.runtime.DLA_core = int(self.info.dla_core)
         self.engine = self.runtime.deserialize_cuda_engine(self.engine_path.read_bytes())
         if self.engine is None:
-            raise EdgeqError(f"TensorRT could not deserialise '{self.engine_path.name}'; rebuild it with edgeq build-engine")
+            raise EdgeqError(
+                f"TensorRT could not deserialise '{self.engine_path.name}'; rebuild it with edgeq build-engine"
+            )
         self.context = self.engine.create_execution_context()
         input_name, output_name = self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME
         self._check_tensors(trt, input_name, output_name)
@@ -71,7 +86,9 @@ class EngineRunner:
         self.stream = self.dev.stream()
         for name, ptr in ((input_name, self.d_in), (output_name, self.d_out)):
             if not self.context.set_tensor_address(name, ptr):
-                raise EdgeqError(f"TensorRT refused the buffer of tensor '{name}' in '{self.engine_path.name}'")
+                raise EdgeqError(
+                    f"TensorRT refused the buffer of tensor '{name}' in '{self.engine_path.name}'"
+                )
         self.h_out = np.empty(self.out_shape, dtype=np.float32)
         cudart = self.dev.cudart
         self._memcpy, self._sync = cudart.cudaMemcpyAsync, cudart.cudaStreamSynchronize
@@ -82,10 +99,14 @@ class EngineRunner:
         engine = self.engine
         names: List[str] = [engine.get_tensor_name(i) for i in range(engine.num_io_tensors)]
         if sorted(names) != sorted([input_name, output_name]):
-            raise EdgeqError(f"engine I/O tensors {names}; its sidecar says '{input_name}' -> '{output_name}'")
+            raise EdgeqError(
+                f"engine I/O tensors {names}; its sidecar says '{input_name}' -> '{output_name}'"
+            )
         for n in names:
             if engine.get_tensor_dtype(n) != trt.DataType.FLOAT:
-                raise EdgeqError(f"engine tensor '{n}' is {engine.get_tensor_dtype(n)}; edgeq engines have float32 I/O")
+                raise EdgeqError(
+                    f"engine tensor '{n}' is {engine.get_tensor_dtype(n)}; edgeq engines have float32 I/O"
+                )
         if engine.get_tensor_mode(input_name) != trt.TensorIOMode.INPUT:
             raise EdgeqError(f"engine tensor '{input_name}' is not an input")
 
@@ -97,14 +118,24 @@ class EngineRunner:
         the batch changes. Any other shape is refused before the copy (which would otherwise read
         past the end of a smaller host buffer); buffers are sized for K."""
         n = int(batch.shape[0]) if batch.ndim == 4 else 0
-        if tuple(batch.shape[1:]) != self.in_shape[1:] or not (n == self.in_shape[0] or (self.dynamic and 1 <= n <= self.in_shape[0])):
-            want = f"(1..{self.in_shape[0]}, {', '.join(map(str, self.in_shape[1:]))})" if self.dynamic else str(self.in_shape)
-            raise EdgeqError(f"engine '{self.engine_path.name}' takes a {want} batch, got {tuple(batch.shape)}")
+        if tuple(batch.shape[1:]) != self.in_shape[1:] or not (
+            n == self.in_shape[0] or (self.dynamic and 1 <= n <= self.in_shape[0])
+        ):
+            want = (
+                f"(1..{self.in_shape[0]}, {', '.join(map(str, self.in_shape[1:]))})"
+                if self.dynamic
+                else str(self.in_shape)
+            )
+            raise EdgeqError(
+                f"engine '{self.engine_path.name}' takes a {want} batch, got {tuple(batch.shape)}"
+            )
         if batch.dtype != np.float32 or not batch.flags.c_contiguous:
             batch = np.ascontiguousarray(batch, dtype=np.float32)
         if n != self._batch:
             if not self.context.set_input_shape(self.input_name, (n,) + self.in_shape[1:]):
-                raise EdgeqError(f"TensorRT refused batch {n} for '{self.engine_path.name}' (its profile: {self.info.batch_range})")
+                raise EdgeqError(
+                    f"TensorRT refused batch {n} for '{self.engine_path.name}' (its profile: {self.info.batch_range})"
+                )
             self._batch = n
         in_bytes, out_bytes = self.in_bytes // self.in_shape[0] * n, self.out_bytes // self.out_shape[0] * n
         stream = self.stream

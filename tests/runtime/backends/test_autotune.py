@@ -112,7 +112,9 @@ def test_fastest_cpu_row_first_gpu_row_keeps_its_place_then_cached(model: Path) 
     order2, note2 = autotune.tuned_order(model, ROWS, None, {}, again)
     assert again.calls == [] and [r.name for r in order2] == ["trt-int8", "ort-int8", "openvino"]
     assert note2.startswith("measured fastest on this machine (") and "-> " not in note2
-    assert "cached measurement" in autotune.cached_note(model, ROWS) and "-> ort-int8" in autotune.cached_note(model, ROWS)
+    assert "cached measurement" in autotune.cached_note(
+        model, ROWS
+    ) and "-> ort-int8" in autotune.cached_note(model, ROWS)
 
 
 def test_another_model_threads_or_options_is_another_measurement(model: Path) -> None:
@@ -127,7 +129,9 @@ def test_another_model_threads_or_options_is_another_measurement(model: Path) ->
     assert make.calls and order[1].name == "ort-int8"
 
 
-@pytest.mark.parametrize("content", [b"{not json", b"[1, 2]", b'{"version": 1}', b" " * (autotune.MAX_BYTES + 1)])
+@pytest.mark.parametrize(
+    "content", [b"{not json", b"[1, 2]", b'{"version": 1}', b" " * (autotune.MAX_BYTES + 1)]
+)
 def test_a_bad_cache_file_is_measured_again(model: Path, content: bytes) -> None:
     autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 1.0, "ort-int8": 3.0}))
     (f,) = (model.parent / "cache" / "autotune").glob("*.json")
@@ -142,7 +146,9 @@ def test_a_record_of_another_key_is_not_used(model: Path) -> None:
     autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 1.0, "ort-int8": 3.0}))
     (f,) = (model.parent / "cache" / "autotune").glob("*.json")
     rec = json.loads(f.read_text())
-    rec["key"]["int8_class"] = "amx" if rec["key"]["int8_class"] != "amx" else "avx2"  # copied from another CPU
+    rec["key"]["int8_class"] = (
+        "amx" if rec["key"]["int8_class"] != "amx" else "avx2"
+    )  # copied from another CPU
     f.write_text(json.dumps(rec))
     make = Factory({"openvino": 1.0, "ort-int8": 3.0})
     autotune.tuned_order(model, ROWS, None, {}, make)
@@ -171,7 +177,11 @@ def test_nothing_to_measure_or_a_row_that_cannot_start(model: Path) -> None:
     assert autotune.tuned_order(model, one, None, {}, make) == (one, "") and make.calls == []
     make = Factory({"openvino": "openvino: cannot compile 'm.int8.onnx' for CPU: bad op", "ort-int8": 1.0})
     order, note = autotune.tuned_order(model, ROWS, None, {}, make)
-    assert order == ROWS and note.startswith("not measured: openvino (openvino: cannot compile") and "rule order" in note
+    assert (
+        order == ROWS
+        and note.startswith("not measured: openvino (openvino: cannot compile")
+        and "rule order" in note
+    )
     assert not list((model.parent / "cache").rglob("*.json"))
 
 

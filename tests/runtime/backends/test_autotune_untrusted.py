@@ -43,7 +43,7 @@ def _edit(rec: Dict[str, Any], change: str) -> Any:
         "choice-unknown": lambda: rec.update(choice="trt-int8"),
         "load-text": lambda: rec.update(load="abc"),
         "load-list-text": lambda: rec.update(load=["abc"]),
-        "huge-int": lambda: m["openvino"].update(median_ms=10 ** 400),
+        "huge-int": lambda: m["openvino"].update(median_ms=10**400),
         "tiny-float": lambda: m["ort-int8"].update(median_ms=1e-300, p25_ms=1e-300, p75_ms=1e-300),
         "bool": lambda: m["openvino"].update(median_ms=True),
         "nan": lambda: m["openvino"].update(median_ms=float("nan")),
@@ -57,8 +57,22 @@ def _edit(rec: Dict[str, Any], change: str) -> Any:
     return json.dumps(rec)  # NaN written as JSON's NaN, 10**400 as its 401 digits
 
 
-CHANGES = ["deep", "choice-list", "choice-unknown", "load-text", "load-list-text", "huge-int", "tiny-float", "bool",
-           "nan", "negative", "measured-list", "wrong-choice", "n-float", "version-bool"]
+CHANGES = [
+    "deep",
+    "choice-list",
+    "choice-unknown",
+    "load-text",
+    "load-list-text",
+    "huge-int",
+    "tiny-float",
+    "bool",
+    "nan",
+    "negative",
+    "measured-list",
+    "wrong-choice",
+    "n-float",
+    "version-bool",
+]
 
 
 @pytest.mark.parametrize("change", CHANGES)
@@ -80,7 +94,9 @@ def test_a_fifo_as_the_cache_entry_is_refused_at_once(model: Path) -> None:
     os.mkfifo(f)
     make = Factory({"openvino": 1.0, "ort-int8": 4.0})
     result: Dict[str, Any] = {}
-    t = threading.Thread(target=lambda: result.update(r=autotune.tuned_order(model, ROWS, None, {}, make)), daemon=True)
+    t = threading.Thread(
+        target=lambda: result.update(r=autotune.tuned_order(model, ROWS, None, {}, make)), daemon=True
+    )
     t.start()
     t.join(60)  # a hang would block here for ever; the reader opens with O_NONBLOCK and returns at once
     assert not t.is_alive()
@@ -104,18 +120,28 @@ def test_no_home_folder_means_no_cache_not_an_error(model: Path, monkeypatch: py
     assert "no cache" in " ".join(autotune.explain_lines())
 
 
-@pytest.mark.parametrize("load, spread, why", [
-    ((7.65, 5.0, 3.0), None, "load 7.65"),
-    ((0.0, 0.0, 0.0), "overlap", "overlap"),
-])
-def test_a_loaded_or_undecided_measurement_is_used_not_cached(model: Path, monkeypatch: pytest.MonkeyPatch,
-                                                              load: Any, spread: Any, why: str) -> None:
+@pytest.mark.parametrize(
+    "load, spread, why",
+    [
+        ((7.65, 5.0, 3.0), None, "load 7.65"),
+        ((0.0, 0.0, 0.0), "overlap", "overlap"),
+    ],
+)
+def test_a_loaded_or_undecided_measurement_is_used_not_cached(
+    model: Path, monkeypatch: pytest.MonkeyPatch, load: Any, spread: Any, why: str
+) -> None:
     monkeypatch.setattr(autotune, "_load", lambda: load)
     monkeypatch.setattr(autotune, "_cores", lambda: 2)
     if spread:
+
         def measured(*a: Any) -> Any:
-            return ({"openvino": {"median_ms": 10.0, "p25_ms": 9.0, "p75_ms": 12.0, "n": 7},
-                     "ort-int8": {"median_ms": 11.0, "p25_ms": 10.5, "p75_ms": 13.0, "n": 7}}, [])
+            return (
+                {
+                    "openvino": {"median_ms": 10.0, "p25_ms": 9.0, "p75_ms": 12.0, "n": 7},
+                    "ort-int8": {"median_ms": 11.0, "p25_ms": 10.5, "p75_ms": 13.0, "n": 7},
+                },
+                [],
+            )
 
         monkeypatch.setattr(autotune, "measure", measured)
     order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 1.0, "ort-int8": 6.0}))
@@ -124,7 +150,10 @@ def test_a_loaded_or_undecided_measurement_is_used_not_cached(model: Path, monke
 
 
 def test_pure_rule_for_caching() -> None:
-    quiet = {"a": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1}, "b": {"median_ms": 3.0, "p25_ms": 2.9, "p75_ms": 3.1}}
+    quiet = {
+        "a": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1},
+        "b": {"median_ms": 3.0, "p25_ms": 2.9, "p75_ms": 3.1},
+    }
     assert autotune.why_not_cached(quiet, (0.5,), 2) is None
     assert autotune.why_not_cached(quiet, (1.01,), 2) is not None  # 0.5 per core on 2 cores
     assert autotune.why_not_cached(quiet, (), 2) is None  # no load average on this system
@@ -145,22 +174,33 @@ def test_a_start_waits_for_the_lock_and_reads_what_the_other_cached(model: Path)
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the kernel says it is held
         os.close(fd)
         done: Dict[str, Any] = {}
-        t = threading.Thread(target=lambda: done.update(r=autotune.tuned_order(model, ROWS, None, {}, second)),
-                             daemon=True)
+        t = threading.Thread(
+            target=lambda: done.update(r=autotune.tuned_order(model, ROWS, None, {}, second)), daemon=True
+        )
         second = Factory({"openvino": 4.0, "ort-int8": 1.0})
         t.start()
         t.join(0.3)
         assert t.is_alive() and second.calls == []  # waiting, not measuring beside it
-        autotune.save_record(path, {"version": 1, "key": key, "choice": "openvino", "measured": {
-            "openvino": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1, "n": 7},
-            "ort-int8": {"median_ms": 4.0, "p25_ms": 3.9, "p75_ms": 4.1, "n": 7}}})
+        autotune.save_record(
+            path,
+            {
+                "version": 1,
+                "key": key,
+                "choice": "openvino",
+                "measured": {
+                    "openvino": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1, "n": 7},
+                    "ort-int8": {"median_ms": 4.0, "p25_ms": 3.9, "p75_ms": 4.1, "n": 7},
+                },
+            },
+        )
     t.join(60)
     assert not t.is_alive() and second.calls == [] and first.calls == []
     assert done["r"][1].startswith("measured fastest on this machine")
 
 
-def test_a_backend_whose_library_raises_on_import_is_skipped_with_its_reason(monkeypatch: pytest.MonkeyPatch,
-                                                                             tmp_path: Path) -> None:
+def test_a_backend_whose_library_raises_on_import_is_skipped_with_its_reason(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     """The real base class: a library that raises RuntimeError on import is one EdgeqError line."""
     from edgeq.errors import EdgeqError
     from edgeq.runtime.backends.base import Backend
@@ -191,8 +231,11 @@ def test_measure_skips_a_row_that_raises_anything(model: Path) -> None:
     assert order == ROWS and "openvino (failed to start: RuntimeError: OpenVINO exploded on import)" in note
 
 
-def test_runtime_auto_with_a_fifo_as_its_cache_entry_starts(int8_path, tmp_path: Path,  # type: ignore[no-untyped-def]
-                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_runtime_auto_with_a_fifo_as_its_cache_entry_starts(
+    int8_path,
+    tmp_path: Path,  # type: ignore[no-untyped-def]
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The real rows: Runtime(backend="auto") finds a FIFO where its entry should be, says so, measures."""
     pytest.importorskip("openvino")
     from edgeq import Runtime

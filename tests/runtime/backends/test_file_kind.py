@@ -13,23 +13,44 @@ from edgeq.runtime.spec import ModelSpec
 from edgeq.runtime.trt.engine_info import EngineInfo, write_engine_info
 
 SPEC = ModelSpec(arch="tiny", input_size=80, heightmap_size=(64, 64))
-SUFFIX_OF_KIND = {".pt": (".pt", ".pth"), backends.FP32: (".onnx",), backends.INT8: (".onnx",),
-                  "engine-fp16": (".engine",), "engine-int8": (".engine",)}
+SUFFIX_OF_KIND = {
+    ".pt": (".pt", ".pth"),
+    backends.FP32: (".onnx",),
+    backends.INT8: (".onnx",),
+    "engine-fp16": (".engine",),
+    "engine-int8": (".engine",),
+}
 
 
 def _engine(path: Path, precision: str) -> Path:
     path.write_bytes(b"not a real engine")
-    write_engine_info(path, EngineInfo(
-        trt_version="8.5.2.2", device_name="Xavier", compute_capability="7.2", precision=precision,
-        int8_mode="explicit" if precision == "int8" else None, dla_core=None, spec=SPEC.to_dict(),
-        source_onnx_sha256="ab" * 32, edgeq_version="0.1.0", input_shape=[16, 4, 80, 80], calibration={}))
+    write_engine_info(
+        path,
+        EngineInfo(
+            trt_version="8.5.2.2",
+            device_name="Xavier",
+            compute_capability="7.2",
+            precision=precision,
+            int8_mode="explicit" if precision == "int8" else None,
+            dla_core=None,
+            spec=SPEC.to_dict(),
+            source_onnx_sha256="ab" * 32,
+            edgeq_version="0.1.0",
+            input_shape=[16, 4, 80, 80],
+            calibration={},
+        ),
+    )
     return path
 
 
-def test_a_vpg_snapshot_pth_is_a_checkpoint_for_auto_and_for_named_rows(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_vpg_snapshot_pth_is_a_checkpoint_for_auto_and_for_named_rows(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pth, pt = tmp_path / "snapshot-000100.reinforcement.pth", tmp_path / "m.pt"
     assert backends.file_kind(pth) == backends.file_kind(pt) == ".pt"
-    assert [b.name for b in backends.candidates(pth)] == [b.name for b in backends.candidates(pt)] == ["torch"]
+    assert (
+        [b.name for b in backends.candidates(pth)] == [b.name for b in backends.candidates(pt)] == ["torch"]
+    )
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.library == "torch")
     assert backends.resolve("auto", pth).name == backends.resolve("torch", pth).name == "torch"
 
@@ -53,7 +74,9 @@ def test_an_engine_runs_at_the_precision_its_sidecar_states(tmp_path: Path) -> N
 
 
 def test_other_files_are_refused_naming_every_kind(tmp_path: Path) -> None:
-    with pytest.raises(EdgeqError, match=r"cannot choose a backend for 'm.h5'; give a \.pt, \.pth, \.onnx, \.engine file"):
+    with pytest.raises(
+        EdgeqError, match=r"cannot choose a backend for 'm.h5'; give a \.pt, \.pth, \.onnx, \.engine file"
+    ):
         backends.candidates(tmp_path / "m.h5")
     with pytest.raises(EdgeqError, match="cannot choose a backend"):
         backends.resolve("auto", tmp_path / "m.h5")

@@ -63,5 +63,7 @@ def test_input_checks(onnx_path, spec) -> None:  # type: ignore[no-untyped-def]
     be, _, _ = backends.create("ort-fp32", onnx_path)
     with pytest.raises(EdgeqError, match="received input dtype float64; expected float32"):
         be.infer(np.zeros((16, 4, 160, 160)))
-    with pytest.raises(EdgeqError, match=r"received input shape \(1, 4, 160, 160\); expected \(16, 4, 160, 160\)"):
+    with pytest.raises(
+        EdgeqError, match=r"received input shape \(1, 4, 160, 160\); expected \(16, 4, 160, 160\)"
+    ):
         be.infer(np.zeros((1, 4, 160, 160), dtype=np.float32))

@@ -14,11 +14,24 @@ from edgeq.runtime.backends.base import Backend
 
 def test_table_rows() -> None:
     names = [b.name for b in backends.list_backends()]
-    for want in ("torch", "vpg-loop", "ort-fp32", "ort-int8", "openvino", "trt-fp16", "trt-int8", "torch2trt"):
+    for want in (
+        "torch",
+        "vpg-loop",
+        "ort-fp32",
+        "ort-int8",
+        "openvino",
+        "trt-fp16",
+        "trt-int8",
+        "torch2trt",
+    ):
         assert want in names
     assert len(set(names)) == len(names)
     rows = {b.name: b for b in backends.list_backends()}
-    assert (rows["trt-int8"].module, rows["trt-int8"].cls, rows["trt-int8"].extra) == ("tensorrt_backend", "TensorRTBackend", "tensorrt")
+    assert (rows["trt-int8"].module, rows["trt-int8"].cls, rows["trt-int8"].extra) == (
+        "tensorrt_backend",
+        "TensorRTBackend",
+        "tensorrt",
+    )
     assert (rows["torch2trt"].module, rows["torch2trt"].cls) == ("torch2trt_backend", "Torch2TRTBackend")
     assert rows["openvino"].extra == "openvino"
 
@@ -43,7 +56,9 @@ def test_auto_choice(onnx_path, int8_path, tmp_path, monkeypatch) -> None:  # ty
     monkeypatch.setenv("EDGEQ_AUTOTUNE", "off")  # the rule order (the measured order: test_autotune.py)
     assert backends.resolve("auto", onnx_path).name == "openvino"
     assert backends.resolve("auto", int8_path).name == "openvino"
-    monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.library in ("onnxruntime", "torch"))
+    monkeypatch.setattr(
+        backends.BackendInfo, "available", lambda self: self.library in ("onnxruntime", "torch")
+    )
     assert backends.resolve("auto", onnx_path).name == "ort-fp32"
     assert backends.resolve("auto", int8_path).name == "ort-int8"
     assert backends.resolve("auto", tmp_path / "x.pt").name == "torch"
@@ -52,13 +67,19 @@ def test_auto_choice(onnx_path, int8_path, tmp_path, monkeypatch) -> None:  # ty
 
 
 def test_precision_mismatch_is_explained(onnx_path, int8_path) -> None:  # type: ignore[no-untyped-def]
-    with pytest.raises(EdgeqError, match=r"ort-int8 runs int8-qdq models but 'tiny.onnx' is fp32.*--backend ort-fp32"):
+    with pytest.raises(
+        EdgeqError, match=r"ort-int8 runs int8-qdq models but 'tiny.onnx' is fp32.*--backend ort-fp32"
+    ):
         backends.create("ort-int8", onnx_path)
-    with pytest.raises(EdgeqError, match=r"ort-fp32 runs fp32 models but 'tiny.int8.onnx' is int8-qdq.*--backend ort-int8"):
+    with pytest.raises(
+        EdgeqError, match=r"ort-fp32 runs fp32 models but 'tiny.int8.onnx' is int8-qdq.*--backend ort-int8"
+    ):
         backends.create("ort-fp32", int8_path)
 
 
-@pytest.mark.parametrize("name, lib, extra", [("openvino", "openvino", "openvino"), ("ort-fp32", "onnxruntime", None)])
+@pytest.mark.parametrize(
+    "name, lib, extra", [("openvino", "openvino", "openvino"), ("ort-fp32", "onnxruntime", None)]
+)
 def test_missing_library(name, lib, extra, onnx_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     from edgeq.runtime.onnx_meta import read_spec
 
@@ -171,7 +192,8 @@ def _measured_first(monkeypatch: pytest.MonkeyPatch, first: str) -> None:
 
 
 def test_choose_and_create_agree_and_the_options_are_checked_on_the_row_built(  # type: ignore[no-untyped-def]
-        int8_path, monkeypatch) -> None:
+    int8_path, monkeypatch
+) -> None:
     pytest.importorskip("openvino")
     _measured_first(monkeypatch, "ort-int8")  # the rule order says openvino; the measurement ort-int8
     choice = backends.choose("auto", int8_path)
@@ -196,13 +218,17 @@ def test_choose_and_create_agree_and_the_options_are_checked_on_the_row_built(  
 
 def test_a_row_that_fails_to_start_is_skipped_and_said(int8_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     _measured_first(monkeypatch, "openvino")
-    monkeypatch.setattr(backends.BackendInfo, "why_not",
-                        lambda self: "no CUDA device found" if self.name == "trt-int8" else None)
+    monkeypatch.setattr(
+        backends.BackendInfo,
+        "why_not",
+        lambda self: "no CUDA device found" if self.name == "trt-int8" else None,
+    )
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.name != "openvino")
     choice = backends.choose("auto", int8_path)
     assert choice.info.name == "ort-int8"
-    assert choice.note.endswith("; skipped openvino (openvino not installed); "
-                                "trt-int8 (no CUDA device found)")
+    assert choice.note.endswith(
+        "; skipped openvino (openvino not installed); trt-int8 (no CUDA device found)"
+    )
     backend, _, _ = backends.create("auto", int8_path)
     try:
         assert backend.name == "ort-int8" and backend.auto_note == choice.note

@@ -76,7 +76,10 @@ def test_info_and_bench_take_pth(vpg, run_cli) -> None:  # type: ignore[no-untyp
 def test_state_dict_of_another_model_is_one_line(tmp_path: Path, run_cli) -> None:  # type: ignore[no-untyped-def]
     other = tmp_path / "resnet.pth"
     torch.save({"conv1.weight": torch.zeros(8, 3, 3, 3), "fc.bias": torch.zeros(10)}, other)
-    with pytest.raises(EdgeqError, match=r"not an edgeq checkpoint.*state dict of another model \(keys 'conv1.weight'.*reinforcement_net"):
+    with pytest.raises(
+        EdgeqError,
+        match=r"not an edgeq checkpoint.*state dict of another model \(keys 'conv1.weight'.*reinforcement_net",
+    ):
         Runtime(other, backend="torch")
     code, out, err = run_cli(["info", other])
     assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
