@@ -1133,7 +1133,7 @@ def test_calibration_ranges_are_kept_for_the_rerun(tmp_path: Path, monkeypatch: 
     r = cal.calibrate(tmp_path / "m.onnx", "synth", opts, tmp_path / "q.onnx")
     assert r.path.is_file() and sorted(tmp_path.glob("q.calib-*.ranges.json")) == []
     # other options (another method) are another pass: not the kept ranges
-    from edgeq.resume import ranges_cache
+    from edgeq.ranges_cache import ranges_cache
 
     calib = (cal.resolve_source("synth", r.spec, 2, 0), [0, 1])
     other = CalibrationOptions(images=2, heldout=0, method="entropy", **plain)

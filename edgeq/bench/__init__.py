@@ -15,7 +15,7 @@ interleaved rounds; ``load=N`` adds N CPU-bound competitors; :mod:`edgeq.bench.p
 from __future__ import annotations
 
 from .prepare import ModelFiles, needed_kind
-from .report import format_compare, format_table, write_json, write_plot
+from .render import format_compare, format_table, write_json, write_plot
 from .run import BenchReport, BenchRow, parse_entries, parse_entries_full, run_bench
 
 __all__ = [

@@ -107,7 +107,7 @@ def bench_cmd(
         },
     )
     if compare:
-        from ..bench.report import format_compare
+        from ..bench.render import format_compare
 
         typer.echo(format_compare(compare[0], compare[1]))
         return

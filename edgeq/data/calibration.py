@@ -3,7 +3,7 @@
 Every INT8 path draws its calibration set here: ``edgeq calibrate`` (ONNX Runtime, through
 :func:`edgeq.quant.ptq.resolve_source`), ``edgeq build-engine`` (TensorRT implicit INT8,
 :mod:`edgeq.engine`) and the torch2trt conversion (:mod:`edgeq.export.torch2trt`). The batches
-made of them come from the one feeder :class:`edgeq.runtime.calibration.CalibrationBatches`.
+made of them come from the one feeder :class:`edgeq.runtime.calib_batches.CalibrationBatches`.
 Torch-free, Python 3.8 compatible.
 """
 

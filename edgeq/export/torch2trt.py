@@ -13,7 +13,7 @@ The backend (:mod:`edgeq.runtime.backends.torch2trt_backend`) reloads those file
 torch2trt picks its default calibrator by comparing version *strings* (``trt.__version__ >=
 '5.1'``, False for "10.x"), so edgeq always passes ``int8_calib_algorithm=ENTROPY_CALIBRATION_2``.
 INT8 calibration data: :class:`TorchCalibrationDataset`, the thin torch adapter over the one
-feeder :class:`edgeq.runtime.calibration.CalibrationBatches`, on heightmaps drawn by
+feeder :class:`edgeq.runtime.calib_batches.CalibrationBatches`, on heightmaps drawn by
 :func:`edgeq.data.calibration_set`. Needs torch with CUDA, TensorRT and torch2trt.
 """
 
@@ -26,7 +26,7 @@ from typing import Any, Dict, List, Optional, Union
 from .. import providers
 from ..errors import EdgeqError
 from ..fileio import atomic_path, atomic_write_text, file_sha256
-from ..runtime.calibration import CalibrationBatches
+from ..runtime.calib_batches import CalibrationBatches
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
 from ..version import __version__

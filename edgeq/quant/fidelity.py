@@ -12,7 +12,7 @@ any backend of the table (``edgeq.runtime.backends.create``: ``ort-fp32``, ``ort
 - the fp32 margin ``(Q_A(a*) - Q_A(runner-up)) / range``, the runner-up being A's best *other
   decision* (another primitive or rotation, or a pixel more than one coarse cell away): how close
   A's decision is to a tie, so disagreements can be split into near-ties and real ones
-  (:data:`~edgeq.quant.stats.MARGIN_BINS`);
+  (:data:`~edgeq.quant.fidelity_stats.MARGIN_BINS`);
 - max / mean ``|Q_A - Q_B|`` over the full ``(2, K, H, W)`` volume.
 
 Top-1 and near come with a 95 % Wilson interval, the regret p99 with a bootstrap interval.
@@ -40,7 +40,7 @@ from ..runtime.action import Action
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
-from .stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
+from .fidelity_stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 
 NEAR_PX = 2.0
 CONTRACT = (

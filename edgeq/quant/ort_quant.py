@@ -24,7 +24,7 @@ from onnxruntime.quantization import (
 
 from ..data import HeightmapSource
 from ..errors import EdgeqError
-from ..runtime.calibration import CalibrationBatches
+from ..runtime.calib_batches import CalibrationBatches
 from ..runtime.onnx_meta import INPUT_NAME
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
@@ -48,7 +48,7 @@ def calibration_rotations(position: int, rotations: int, k: int) -> List[int]:
 
 
 class HeightmapCalibrationReader(CalibrationDataReader):
-    """Rewindable ORT data reader over the one feeder :class:`edgeq.runtime.calibration.CalibrationBatches`
+    """Rewindable ORT data reader over the one feeder :class:`edgeq.runtime.calib_batches.CalibrationBatches`
     (``get_next`` / ``rewind``): the ``(K, 4, R, R)`` batch inference feeds for each heightmap,
     or, with ``rotations`` < K, :func:`calibration_rotations` of each heightmap, those of
     ``K // rotations`` heightmaps packed into one batch of at most K rows (the 16 rotations of one
@@ -135,7 +135,7 @@ def compute_ranges(pre: Path, reader: HeightmapCalibrationReader, options: Any, 
         extra_options=extra,
     )
     if options.method == "percentile" and sym:  # ORT's histogram of |x|, without its sort per chunk
-        from .stats import FastAbsHistogramCollector
+        from .histogram import FastAbsHistogramCollector
 
         calibrator.collector = FastAbsHistogramCollector(
             method="percentile",
@@ -182,7 +182,7 @@ def quantize_qdq(
     if not cache.exists() and keep is not None and kept_ranges_ok(keep, pre):  # computed by an earlier run
         with atomic_path(cache) as tmp:
             tmp.write_bytes(keep.read_bytes())
-    if not cache.exists():  # computed in the work folder, then put in place atomically (edgeq.resume)
+    if not cache.exists():  # computed in the work folder, then put in place atomically (edgeq.ranges_cache)
         fresh = out.with_name(out.stem + ".ranges.new.json")
         save_tensors_data(compute_ranges(pre, reader, options, out.parent), fresh)
         with atomic_path(cache) as tmp:

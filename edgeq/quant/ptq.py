@@ -524,7 +524,7 @@ def quantize_candidate(
 def kept_ranges(cache: Path, source: Any) -> Optional[Path]:
     """Where the activation ranges of policy states are kept for later runs (the resume file beside
     the output goes once the output is written): ``policy-states/ranges-<key>.json`` beside the
-    output, the key of :func:`edgeq.resume.ranges_key`. Only for scene-sampled policy states,
+    output, the key of :func:`edgeq.ranges_cache.ranges_key`. Only for scene-sampled policy states,
     whose description and indices name their content; None for any other data."""
     meta = getattr(source, "meta", None)
     key = cache.name.split(".calib-")[-1].split(".")[0] if ".calib-" in cache.name else ""
@@ -681,7 +681,8 @@ def calibrate(
     with tempfile.TemporaryDirectory(prefix="edgeq-calib-") as tmpdir:
         pre = preprocess_model(model, Path(tmpdir))
         qdq = Path(tmpdir) / "candidate.onnx"
-        from ..resume import forget_ranges, ranges_cache  # ranges kept beside the output: a rerun resumes
+        # ranges kept beside the output: a rerun resumes
+        from ..ranges_cache import forget_ranges, ranges_cache
 
         excluded = quantize_candidate(
             pre,

@@ -14,7 +14,7 @@
   errored ones continue from their checkpoints. Without it a folder that already holds a study
   (or anything else) is refused: a study never overwrites another.
 
-Tune's own console output is off; :class:`~edgeq.sweep.progress.TrialProgress` prints one line
+Tune's own console output is off; :class:`~edgeq.sweep.trial_lines.TrialProgress` prints one line
 per trial. At the end the report (table, JSON, PNG) is written into the study folder.
 """
 
@@ -188,9 +188,9 @@ def run_study(
     from ray import tune
     from ray.tune.logger import JsonLoggerCallback
 
-    from .progress import TrialProgress
     from .report import write_report
     from .trial import read_trial, trial_dir, tune_trial
+    from .trial_lines import TrialProgress
 
     fresh = not resume and not study.output.exists()
     out = prepare_folder(study, resume)

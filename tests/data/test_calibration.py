@@ -9,7 +9,7 @@ import pytest
 
 from edgeq.data import NpzFolderSource, SynthSource, calibration_set, calibration_source, write_heightmaps
 from edgeq.errors import EdgeqError
-from edgeq.runtime.calibration import CalibrationBatches
+from edgeq.runtime.calib_batches import CalibrationBatches
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.spec import ModelSpec
 

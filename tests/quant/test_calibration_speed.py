@@ -22,7 +22,7 @@ def _chunks(seed: int):
 
 
 def test_abs_histogram_counts_equal_numpy_on_the_same_edges() -> None:
-    from edgeq.quant.stats import abs_histogram
+    from edgeq.quant.histogram import abs_histogram
 
     rng = np.random.default_rng(3)
     x = [rng.normal(0, 2, 5000).astype(np.float32), rng.normal(0, 5, 3000).astype(np.float32)]
@@ -38,7 +38,7 @@ def test_abs_histogram_counts_equal_numpy_on_the_same_edges() -> None:
 def test_fast_collector_gives_orts_histograms_and_ranges() -> None:
     from onnxruntime.quantization.calibrate import HistogramCollector
 
-    from edgeq.quant.stats import FastAbsHistogramCollector
+    from edgeq.quant.histogram import FastAbsHistogramCollector
 
     args = dict(
         method="percentile",

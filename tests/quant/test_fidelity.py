@@ -15,7 +15,7 @@ from onnx import helper, numpy_helper
 
 from edgeq.data import SynthSource
 from edgeq.quant.fidelity import compare, decision_stats, margin_of
-from edgeq.quant.stats import margin_table, wilson
+from edgeq.quant.fidelity_stats import margin_table, wilson
 from edgeq.runtime.digest import seal
 from edgeq.runtime.onnx_meta import OUTPUT_NAME, read_spec
 from edgeq.runtime.postprocess import Postprocessor

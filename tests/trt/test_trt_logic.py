@@ -12,7 +12,7 @@ import pytest
 
 from edgeq.data import SynthSource
 from edgeq.errors import EdgeqError, MissingDependency
-from edgeq.runtime.calibration import CalibrationBatches
+from edgeq.runtime.calib_batches import CalibrationBatches
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.spec import ModelSpec
 from edgeq.runtime.trt import compat

@@ -30,7 +30,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 from ...errors import EdgeqError, first_line
 from ...fileio import atomic_path, file_sha256
-from ..calibration import CalibrationBatches, Heightmap
+from ..calib_batches import CalibrationBatches, Heightmap
 from ..onnx_meta import INPUT_NAME, OUTPUT_NAME, read_spec
 from ..preprocess import Preprocessor
 from . import compat

@@ -1,6 +1,6 @@
 """Implicit INT8 calibration for TensorRT: 16-rotation batches and the calibration cache.
 
-The batches come from :class:`edgeq.runtime.calibration.CalibrationBatches` (the one rewindable
+The batches come from :class:`edgeq.runtime.calib_batches.CalibrationBatches` (the one rewindable
 feeder every calibrator shares); what is TensorRT's here is testable without TensorRT:
 
 - cache IO: :func:`read_cache` / :func:`write_cache`. The cache file holds the bytes TensorRT
@@ -25,7 +25,7 @@ import numpy as np
 
 from ...errors import EdgeqError
 from ...fileio import atomic_write_bytes, atomic_write_text, file_sha256
-from ..calibration import CalibrationBatches
+from ..calib_batches import CalibrationBatches
 
 
 def read_cache(path: Optional[Union[str, Path]]) -> Optional[bytes]:

@@ -1,4 +1,4 @@
-"""What a long run keeps when it dies, so that its rerun does not repeat finished stages.
+"""The activation ranges a calibration keeps when it dies, so that its rerun skips the calibration pass.
 
 ``edgeq calibrate`` has two long stages before its file is written: the policy-state rollouts
 (cached beside the model by :mod:`edgeq.data.policy_states`, as soon as each stream is rolled
