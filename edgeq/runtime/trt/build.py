@@ -3,8 +3,9 @@
 Polygraphy (NVIDIA's, pure Python, TensorRT >= 8.5) parses the ONNX (``NetworkFromOnnxBytes``),
 makes the builder config (``CreateConfig``: precision flags, the fixed decision-batch profile
 min = opt = max = ``(K, 4, R, R)``, workspace pool, DLA with GPU fallback), calibrates
-(``Calibrator``) and builds (``EngineBytesFromNetwork``). edgeq decides what to ask for per
-TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
+(``Calibrator``) and builds (``EngineBytesFromNetwork``); :func:`build_cells_engine` builds the
+FP16 engine of a cells graph, one profile over all its inputs (crop blocks 1..max). edgeq
+decides what to ask for per TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
 
 - ``fp16``: FP16 flag on the fp32 ONNX before 10.12; from 10.12 a strongly typed network of an
   fp16 copy of the ONNX (:mod:`edgeq.runtime.trt.fp16`, float32 I/O kept);
@@ -15,10 +16,11 @@ TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
 - optional DLA core (fp16 or implicit int8) with GPU fallback.
 
 The engine, its sidecar and the calibration cache (+ its own sidecar) are written atomically;
-:class:`edgeq.runtime.trt.runner.EngineRunner` runs them. Engines are tied to the TensorRT
-version and GPU that built them, so building runs on the target: the ``trt-*`` backends build
-on first use from here, and ``edgeq build-engine`` (:mod:`edgeq.engine`, which adds calibration
-heightmaps from :mod:`edgeq.data`) calls :func:`build_engine`.
+:class:`edgeq.runtime.trt.runner.EngineRunner` (a cells engine: ``CellsEngineRunner``) runs
+them. Engines are tied to the TensorRT version and GPU that built them, so building runs on the
+target: the ``trt-*`` backends build on first use from here, and ``edgeq build-engine``
+(:mod:`edgeq.engine`, which adds calibration heightmaps from :mod:`edgeq.data`) calls
+:func:`build_engine`.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 from ...errors import EdgeqError, first_line
 from ...fileio import atomic_path, file_sha256
@@ -87,7 +89,8 @@ def resolve_int8_mode(
         )
     if mode == "explicit" and dla_core is not None:
         raise EdgeqError(
-            "DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 with --dla"
+            "DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 "
+            "with --dla"
         )
     return mode
 
@@ -143,18 +146,33 @@ def profile_shapes(
     return (1, 4, r, r), (batch_opt, 4, r, r), full
 
 
+#: One input of an optimisation profile: (name, min, opt, max shapes).
+ProfileInput = Tuple[str, Tuple[int, ...], Tuple[int, ...], Tuple[int, ...]]
+
+
+def _profile_covers(names: Sequence[str]) -> Any:
+    """PostprocessConfig hook: every input of the parsed network has a profile entry (Polygraphy
+    would fill a missing one with batch 1 for min, opt and max, silently)."""
+
+    def check(builder: Any, network: Any, config: Any) -> None:
+        have = [network.get_input(i).name for i in range(network.num_inputs)]
+        if sorted(have) != sorted(names):
+            raise EdgeqError(f"the network's inputs {have} are not the optimisation profile's {list(names)}")
+
+    return check
+
+
 def polygraphy_build(
     trt: Any,
     model_bytes: bytes,
     plan: BuildPlan,
-    input_name: str,
-    shape: Tuple[int, ...],
+    profile_inputs: Sequence[ProfileInput],
     workspace: int,
     dla_core: Optional[int],
     calibrator: Any,
-    shapes: Optional[Tuple[Tuple[int, ...], ...]] = None,
 ) -> bytes:
-    """Network from the ONNX bytes, config, build: the serialized engine (Polygraphy's loaders)."""
+    """Network from the ONNX bytes, config with one optimisation profile (an entry per input,
+    checked to cover the network's inputs), build: the serialized engine (Polygraphy's loaders)."""
     from polygraphy.backend.trt import (
         CreateConfig,
         EngineBytesFromNetwork,
@@ -164,8 +182,9 @@ def polygraphy_build(
     )
 
     network = NetworkFromOnnxBytes(model_bytes, strongly_typed=plan.strongly_typed or None)
-    lo, opt, hi = shapes or (shape, shape, shape)  # default: the decision batch, fixed
-    profile = Profile().add(input_name, min=lo, opt=opt, max=hi)
+    profile = Profile()
+    for name, lo, opt, hi in profile_inputs:
+        profile.add(name, min=lo, opt=opt, max=hi)
     config: Any = CreateConfig(
         fp16=plan.fp16_flag,
         int8=plan.int8_flag,
@@ -175,6 +194,7 @@ def polygraphy_build(
         use_dla=dla_core is not None,
         allow_gpu_fallback=dla_core is not None,
     )
+    config = PostprocessConfig(config, _profile_covers([p[0] for p in profile_inputs]))
     if dla_core is not None:
         config = PostprocessConfig(config, _dla_config(dla_core))
     return bytes(EngineBytesFromNetwork(network, config)())
@@ -289,12 +309,10 @@ def build_engine(
                 onnx_path.name,
                 model_bytes,
                 plan,
-                input_name,
-                shape,
+                [(input_name,) + tuple(shapes)],
                 workspace,
                 dla_core,
                 calibrator,
-                shapes,
             )
         if batches is not None:
             made = read_cache(scratch_cache)
@@ -319,6 +337,112 @@ def build_engine(
         input_shape=list(shape),
         calibration=calib_facts,
         batch_range=[shapes[0][0], shapes[1][0], shapes[2][0]] if batch_opt is not None else [],
+    )
+    with atomic_path(engine_path) as tmp:
+        tmp.write_bytes(data)
+    write_engine_info(engine_path, info)
+    return info
+
+
+def _graph_io(path: Path) -> Tuple[List[Tuple[str, List[Any]]], List[Tuple[str, List[Any]]]]:
+    """(name, dims) of an ONNX graph's inputs and outputs, read by ONNX Runtime (dims: an int, or
+    a name / None for a dynamic axis)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise EdgeqError("onnxruntime is not installed; install it with: pip install onnxruntime") from None
+    try:
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise EdgeqError(f"'{path.name}' is not a loadable ONNX model: {first_line(e)}") from None
+    return (
+        [(i.name, list(i.shape)) for i in sess.get_inputs()],
+        [(o.name, list(o.shape)) for o in sess.get_outputs()],
+    )
+
+
+def _fixed(dims: Sequence[Any]) -> bool:
+    return all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims)
+
+
+def cells_profile(
+    inputs: Sequence[Tuple[str, Sequence[Any]]], opt: int, hi: int, where: str
+) -> List[ProfileInput]:
+    """The one optimisation profile of a graph whose inputs share a dynamic batch axis (the cells
+    graph: crops and masks): every input ``(1 | opt | hi, *its fixed dims)``."""
+    for v in (opt, hi):
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise EdgeqError(f"'{where}': profile batch {v!r} is not a whole number")
+    if not 1 <= opt <= hi:
+        raise EdgeqError(f"'{where}': profile batch opt {opt}, max {hi}; expected 1 <= opt <= max")
+    out: List[ProfileInput] = []
+    for name, dims in inputs:
+        if not dims or _fixed(dims[:1]) or not _fixed(dims[1:]):
+            raise EdgeqError(
+                f"'{where}': input '{name}' has shape {list(dims)}; the inputs of a cells graph have a "
+                "dynamic batch axis first and fixed dims after it"
+            )
+        rest = tuple(int(d) for d in dims[1:])
+        out.append((name, (1,) + rest, (opt,) + rest, (hi,) + rest))
+    return out
+
+
+def build_cells_engine(
+    cells_onnx: Union[str, Path],
+    engine_path: Union[str, Path],
+    batch_opt: int,
+    batch_max: int,
+    input_names: Optional[Sequence[str]] = None,
+    workspace: int = DEFAULT_WORKSPACE,
+    device_index: int = 0,
+) -> EngineInfo:
+    """The FP16 engine of a cells graph (``edgeq build-engine --refine``): one optimisation
+    profile whose batch axis runs ``1 .. batch_max`` on every input, tuned for ``batch_opt``;
+    ``input_names`` (the plan's, in order) are checked against the graph's. Writes the engine
+    and its sidecar (inputs and profile recorded); returns its facts."""
+    from ..onnx_meta import parse_metadata, read_metadata_map
+
+    cells_onnx, engine_path = Path(cells_onnx), Path(engine_path)
+    where = cells_onnx.name
+    spec, meta = parse_metadata(read_metadata_map(cells_onnx), f"'{where}'")
+    if meta.get("kind") != "cells":
+        raise EdgeqError(f"'{where}' is not an edgeq cells graph (its edgeq.info has no kind 'cells')")
+    inputs, outputs = _graph_io(cells_onnx)
+    if input_names is not None and [n for n, _ in inputs] != list(input_names):
+        raise EdgeqError(
+            f"'{where}' takes inputs {[n for n, _ in inputs]}; its geometry needs {list(input_names)}"
+        )
+    if len(outputs) != 1 or not outputs[0][1] or not _fixed(outputs[0][1][1:]):
+        raise EdgeqError(f"'{where}' has outputs {outputs}; a cells graph has one (n, 2, m, m) output")
+    profile = cells_profile(inputs, batch_opt, batch_max, where)
+    trt = compat.import_tensorrt("building TensorRT engines")
+    version = compat.tensorrt_version(trt)
+    plan = plan_build(version, "fp16", None)
+    dev = compat.CudaDevice(device_index)
+    model_bytes = cells_onnx.read_bytes()
+    if plan.convert_fp16:
+        from .fp16 import to_fp16_bytes
+
+        model_bytes = to_fp16_bytes(model_bytes, where)
+    with dev:
+        data = _run_build(trt, version, where, model_bytes, plan, profile, workspace, None, None)
+    out_name, out_dims = outputs[0]
+    info = EngineInfo(
+        trt_version=str(trt.__version__),
+        device_name=dev.name,
+        compute_capability=dev.compute_capability,
+        precision="fp16",
+        int8_mode=None,
+        dla_core=None,
+        spec=spec.to_dict(),
+        source_onnx_sha256=file_sha256(cells_onnx),
+        edgeq_version=_edgeq_version(),
+        input_name=profile[0][0],
+        output_name=out_name,
+        input_shape=list(profile[0][3]),
+        batch_range=[1, batch_opt, batch_max],
+        profile=[{"name": n, "min": list(lo), "opt": list(o), "max": list(h)} for n, lo, o, h in profile],
+        output_shape=[batch_max] + [int(d) for d in out_dims[1:]],
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)

@@ -21,6 +21,23 @@ SIDECAR_FORMAT = "edgeq-trt-engine"
 SIDECAR_VERSION = 1
 PRECISIONS = ("fp16", "int8")
 INT8_MODES = ("explicit", "implicit")
+#: Sidecar fields an older edgeq did not write (their defaults hold).
+OPTIONAL = ("input_name", "output_name", "input_shape", "calibration", "profile", "output_shape")
+MAX_DIMS = 8
+
+
+def _profile_entry(p: Any) -> bool:
+    """One profile entry: ``{"name": str, "min"/"opt"/"max": shapes of one rank, min <= opt <= max}``."""
+    if not isinstance(p, dict) or not isinstance(p.get("name"), str) or not p["name"]:
+        return False
+    shapes = [p.get(k) for k in ("min", "opt", "max")]
+    if not all(isinstance(x, list) and 1 <= len(x) <= MAX_DIMS for x in shapes):
+        return False
+    if len({len(x) for x in shapes}) != 1:
+        return False
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for x in shapes for v in x):
+        return False
+    return all(a <= b <= c for a, b, c in zip(*shapes))
 
 
 def sidecar_path(engine_path: Union[str, Path]) -> Path:
@@ -49,6 +66,11 @@ class EngineInfo:
     #: [min, opt, max] batch of an engine built for a range of batches (a float twin re-scoring
     #: 1..K rotations, ``edgeq build-engine --refine``); [] = the fixed decision batch K
     batch_range: List[int] = field(default_factory=list)
+    #: engines of several inputs (the cells graph: crops and masks, ``build-engine --refine``):
+    #: its one optimisation profile, one ``{"name", "min", "opt", "max"}`` per input in the graph's
+    #: order, the batch axis first; [] = one input of the model spec's shape
+    profile: List[Dict[str, Any]] = field(default_factory=list)
+    output_shape: List[int] = field(default_factory=list)  # at the profile's max batch (profile engines)
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -59,6 +81,11 @@ class EngineInfo:
             raise EdgeqError(f"int8 mode '{self.int8_mode}' is not accepted; valid: {', '.join(INT8_MODES)}")
         if self.precision == "fp16" and self.int8_mode is not None:
             raise EdgeqError(f"an fp16 engine has no int8 mode (got '{self.int8_mode}')")
+        if not isinstance(self.profile, list) or not all(_profile_entry(p) for p in self.profile):
+            raise EdgeqError(
+                f"engine profile {str(self.profile)[:80]!r} is not a list of inputs, each a name with "
+                "min <= opt <= max shapes"
+            )
 
     @property
     def model_spec(self) -> ModelSpec:
@@ -86,11 +113,7 @@ class EngineInfo:
                 f"{where}: sidecar version {d.get('version')!r} not supported (reads {SIDECAR_VERSION})"
             )
         names = {f.name for f in fields(cls)}
-        missing = sorted(
-            n
-            for n in names
-            if n not in d and n not in ("input_name", "output_name", "input_shape", "calibration")
-        )
+        missing = sorted(n for n in names if n not in d and n not in OPTIONAL)
         if missing:
             raise EdgeqError(f"{where} lacks field(s) {missing}")
         kw = {k: v for k, v in d.items() if k in names}

@@ -1,10 +1,11 @@
 """An fp16 copy of an fp32 edgeq ONNX, for strongly typed TensorRT (10.12+) FP16 engines.
 
 A strongly typed network runs each layer in the type its tensors have, so FP16 comes from the
-ONNX itself: every float32 initializer and ``Constant`` becomes float16, the graph input is cast
-to float16 right after it and the output back to float32 right before it (the engine's I/O stays
-float32, as the runner and the sidecar expect). Inputs that ONNX requires in float32 (Resize's
-roi/scales) are kept. Needs the ``onnx`` library (imported when called, ``edgeq[tools]``); the model is converted in memory.
+ONNX itself: every float32 initializer and ``Constant`` becomes float16, each graph input (one,
+or a cells graph's crops and masks) is cast to float16 right after it and the output back to
+float32 right before it (the engine's I/O stays float32, as the runner and the sidecar expect).
+Inputs that ONNX requires in float32 (Resize's roi/scales) are kept. Needs the ``onnx`` library
+(imported when called, ``edgeq[tools]``); the model is converted in memory.
 """
 
 from __future__ import annotations
@@ -28,9 +29,12 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
         ) from None
     model = onnx.load_from_string(model_bytes)
     graph = model.graph
-    if len(graph.input) != 1 or len(graph.output) != 1:
+    inits = {i.name for i in graph.initializer}
+    feeds = [i.name for i in graph.input if i.name not in inits]
+    if not feeds or len(graph.output) != 1:
         raise EdgeqError(
-            f"'{name}' has {len(graph.input)} inputs and {len(graph.output)} outputs; edgeq models have 1 and 1"
+            f"'{name}' has {len(feeds)} inputs and {len(graph.output)} outputs; edgeq graphs have 1 or "
+            "more (a cells graph: crops and masks) and 1"
         )
     keep = {
         node.input[i]
@@ -52,8 +56,8 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
             for attr in node.attribute:
                 if attr.name == "to" and attr.i == TensorProto.FLOAT:
                     attr.i = TensorProto.FLOAT16
-    inp, out = graph.input[0].name, graph.output[0].name
-    renamed: Dict[str, str] = {inp: inp + "_fp16"}
+    out = graph.output[0].name
+    renamed: Dict[str, str] = {inp: inp + "_fp16" for inp in feeds}
     for node in graph.node:
         for i, x in enumerate(node.input):
             if x in renamed:
@@ -61,10 +65,11 @@ def to_fp16_bytes(model_bytes: bytes, name: str = "model") -> bytes:
         for i, y in enumerate(node.output):
             if y == out:
                 node.output[i] = out + "_fp16"
-    graph.node.insert(
-        0,
-        helper.make_node("Cast", [inp], [inp + "_fp16"], to=TensorProto.FLOAT16, name="edgeq_input_to_fp16"),
-    )
+    for i, inp in enumerate(feeds):
+        cast = "edgeq_input_to_fp16" + (f"_{i}" if i else "")
+        graph.node.insert(
+            i, helper.make_node("Cast", [inp], [inp + "_fp16"], to=TensorProto.FLOAT16, name=cast)
+        )
     graph.node.append(
         helper.make_node("Cast", [out + "_fp16"], [out], to=TensorProto.FLOAT, name="edgeq_output_to_fp32")
     )
