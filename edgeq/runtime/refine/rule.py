@@ -66,6 +66,7 @@ class CellRule:
         self._cols = np.zeros((len(self.c0), o), dtype=np.float32)
         self._cols[np.arange(len(self.c0)), self.c0] = 1
         self._cols[np.arange(len(self.c0)), self.c1] = 1
+        self._rows_t = np.ascontiguousarray(self._rows.T)
         self.gather = post._gather  # heightmap-frame cell -> flat network-output cell (K*o*o: outside)
 
     def patch_max(self, coarse: np.ndarray) -> np.ndarray:
@@ -80,9 +81,8 @@ class CellRule:
         keep = np.zeros(self.K, dtype=bool)
         keep[np.asarray(rotations, dtype=np.intp)] = True
         hit &= keep[:, None, None]
-        cells = (
-            np.einsum("gi,kgh,hj->kij", self._rows, hit.astype(np.float32), self._cols) > 0
-        )  # heightmap frame
+        # heightmap frame: rows^T @ hit @ cols as two plain products (einsum's naive loop: ~1 ms)
+        cells = (self._rows_t @ hit.astype(np.float32) @ self._cols) > 0
         flat = np.zeros(self.K * self.o * self.o + 1, dtype=bool)
         flat[self.gather[cells.reshape(-1)]] = True
         return flat[:-1].reshape(self.K, self.o, self.o)
