@@ -17,6 +17,7 @@ from ..postprocess import Postprocessor
 from .cells import CellPlan
 from .mode import PLAIN, TWIN, Mode, Request, parse_request
 from .rule import CellRule, StepRecord, refined_step
+from .runner import engine_path, missing_engine_note, on_tensorrt
 from .twin import RefineEntry, beside, check_kind, check_sha, read_cells_geometry, refine_entry, same_spec
 
 
@@ -65,7 +66,10 @@ class Refiner:
         refine_backend: str = "auto",
         threads: Optional[int] = None,
         stats_window: int = 1000,
+        post: Optional[Postprocessor] = None,
     ) -> None:
+        """``post``: the decision rule of the caller's plain steps (its position rule), so that plain
+        and refined steps decide by one rule; None: the spec's default."""
         if not isinstance(refine_backend, str):
             raise EdgeqError(
                 f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}"
@@ -77,21 +81,30 @@ class Refiner:
         )
         self.twin: Any = None
         self.cells: Any = None
+        self._cells_engine: Optional[Path] = None  # the cells graph's TensorRT engine, when used
         self.plan: Optional[CellPlan] = None
         self.rule: Optional[CellRule] = None
-        self.post = Postprocessor(spec)
+        self.post = post if post is not None else Postprocessor(spec)
         self._records: Deque[StepRecord] = collections.deque(maxlen=int(stats_window))
         self.last: Optional[StepRecord] = None
         if self.entry is None or self.mode is PLAIN:
             return
-        if self.mode.kind == "cells" and self.request.word == "auto" and main_backend.startswith("trt-"):
-            # no TensorRT engine of the cells graph yet: whole rotations on the twin's FP16 engine
-            word = "adaptive" if self.entry.bound is not None else "fixed"
-            self.mode = self.entry.mode(word, self.entry.default_k, spec.num_rotations, self.model_path.name)
-            self.note = (
-                "cells mode runs on ONNX Runtime / OpenVINO only (no TensorRT engine of the cells graph "
-                "yet): whole rotations on the twin's engine; refine='cells' runs the cells on the CPU"
-            )
+        if self.mode.kind == "cells" and on_tensorrt(main_backend, refine_backend):
+            assert self.entry.cells is not None
+            found = engine_path(self.model_path.parent / self.entry.cells.model)
+            why = missing_engine_note(self.model_path, self.entry.cells.model, self.entry.default_k)
+            if found.is_file():  # the cells graph's FP16 engine (edgeq build-engine --refine)
+                self._cells_engine = found
+            elif self.request.word == "auto":  # none: whole rotations on the twin's FP16 engine
+                word = "adaptive" if self.entry.bound is not None else "fixed"
+                self.mode = self.entry.mode(
+                    word, self.entry.default_k, spec.num_rotations, self.model_path.name
+                )
+                self.note = (
+                    f"{why}: whole rotations on the twin's engine; refine='cells' runs the cells on the CPU"
+                )
+            else:
+                self.note = f"{why}: the cells run on the CPU (ONNX Runtime)"
         try:
             check_kind(self.model_path, file_info, self.model_path.name)
             self._open_twin(main_backend, refine_backend)
@@ -122,7 +135,7 @@ class Refiner:
         twin.verify()
 
     def _open_cells(self, main_backend: str, refine_backend: str) -> None:
-        from .runner import CellsRunner
+        from .runner import CellsRunner, open_engine
 
         assert self.entry is not None and self.entry.cells is not None
         c = self.entry.cells
@@ -136,6 +149,9 @@ class Refiner:
             )
         self.plan = CellPlan(geo)
         self.rule = CellRule(self.post)
+        if self._cells_engine is not None:  # beside a TensorRT model: the cells graph's FP16 engine
+            self.cells = open_engine(self._cells_engine, self.plan, self.model_path, self.entry, self.spec)
+            return
         # ONNX Runtime unless asked: on the few small crop batches of a step it is as fast as or
         # faster than OpenVINO (AMD Zen 3, 2 threads: 2.6 vs 3-4 ms a 4 x 4 block at 2-4 blocks)
         kind = "openvino" if refine_backend == "openvino" else "ort"
