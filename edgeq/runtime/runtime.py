@@ -122,6 +122,7 @@ class Runtime:
                 refine_backend,
                 threads,
                 stats_window,
+                post=Postprocessor(self.spec, self.position),  # one decision rule, plain and refined
             )
             self.path_note = ""
             if (
@@ -137,7 +138,7 @@ class Runtime:
             if self.refiner is not None:
                 self.refiner.close()
             raise
-        self._setup(stats_window, self.position)
+        self._setup(stats_window)
 
     @property
     def refine_mode(self) -> Mode:
@@ -171,10 +172,9 @@ class Runtime:
         rt._setup(stats_window)
         return rt
 
-    def _setup(self, stats_window: int, position: str = "object") -> None:
+    def _setup(self, stats_window: int) -> None:
         self.preprocessor = Preprocessor(self.spec)
-        self.postprocessor = Postprocessor(self.spec, position)
-        self.refiner.post = self.postprocessor  # one decision rule for plain and refined steps
+        self.postprocessor = self.refiner.post  # one decision rule for plain and refined steps
         self._batch = np.empty(self.preprocessor.batch_shape, dtype=np.float32)
         self._lock = threading.RLock()
         self._timer = StepTimer(stats_window)
