@@ -3,12 +3,14 @@
 Building itself runs on the robot and lives in the runtime (:func:`edgeq.runtime.trt.build.build_engine`,
 which the ``trt-*`` backends also call on first use). What this module adds is what only the
 command needs: the default engine path and, for implicit INT8, the calibration heightmaps drawn
-by :func:`edgeq.data.calibration_set` (a heightmap folder, or synthetic tabletops with a notice).
+by :func:`edgeq.data.calibration_set` (a heightmap folder, or synthetic tabletops with a notice),
+and for ``--refine`` the INT8 file's float twin and cells graph, checked before the first build.
 Torch-free (numpy, OpenCV; TensorRT and Polygraphy when it builds), Python 3.8 compatible.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Tuple, Union
 
@@ -77,6 +79,9 @@ def describe_engine(engine_path: Path, info: EngineInfo) -> str:
             else f"calibrated on {info.calibration.get('images')} heightmaps"
         )
         cal = f"; calibration cache {info.calibration['cache']} ({how})"
+    if info.profile:
+        lo, opt, hi = info.batch_range
+        cal += f"; {len(info.profile)} inputs, crop blocks {lo}..{hi} (tuned for {opt})"
     return (
         f"wrote {engine_path} ({info.precision}{mode}{dla}) and {engine_path.name}.json{cal}\n"
         f"built with TensorRT {info.trt_version} on {info.device_name} (compute {info.compute_capability}); "
@@ -94,12 +99,14 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
     spec, info = read_spec(int8_onnx)
     if not str(info.get("precision", "")).startswith("int8"):
         raise EdgeqError(
-            f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is {info.get('precision', 'fp32')}"
+            f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is "
+            f"{info.get('precision', 'fp32')}"
         )
     entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
     if entry is None:
         raise EdgeqError(
-            f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq calibrate"
+            f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); "
+            "re-run edgeq calibrate"
         )
     twin = beside(int8_onnx, entry.float_model, "float twin")
     check_sha(twin, entry.float_sha256, int8_onnx.name, "float twin")
@@ -109,7 +116,8 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
         or not 1 <= batch_opt <= spec.num_rotations
     ):
         raise EdgeqError(
-            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {spec.num_rotations}"
+            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, "
+            f"1 .. {spec.num_rotations}"
         )
     # the name the trt-fp16 backend looks for beside its ONNX (TensorRTBackend._engine_for_onnx)
     return twin, twin.with_name(f"{twin.stem}.trt-fp16.engine"), batch_opt
@@ -118,3 +126,50 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
 def build_twin_engine(twin: Path, engine_path: Path, batch_opt: int) -> Tuple[Path, EngineInfo]:
     """The float twin's FP16 engine for 1..K rotations, tuned for ``batch_opt``."""
     return engine_path, build_engine(twin, engine_path, "fp16", batch_opt=batch_opt)
+
+
+@dataclass(frozen=True)
+class CellsEnginePlan:
+    """The cells graph's engine of ``build-engine --refine``: graph, engine, profile batches."""
+
+    cells_graph: Path
+    engine_path: Path
+    batch_opt: int  # the entry's mean crop blocks per step, rounded up
+    batch_max: int  # no step of the plan sends more (refine.runner.batch_range)
+    input_names: Tuple[str, ...]
+
+
+def cells_engine_plan(int8_onnx: Union[str, Path]) -> Optional[CellsEnginePlan]:
+    """The cells engine ``build-engine --refine`` builds for this INT8 file, checked before any
+    build like the twin (the graph lies beside the file with the recorded sha256, its geometry
+    fits the file); None when the file has no cells rule (whole-rotation re-scoring only)."""
+    from .runtime.refine.cells import CellPlan
+    from .runtime.refine.runner import batch_range, engine_path
+    from .runtime.refine.twin import beside, check_sha, read_cells_geometry, refine_entry
+
+    int8_onnx = Path(int8_onnx)
+    spec, info = read_spec(int8_onnx)
+    entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
+    if entry is None or entry.cells is None:
+        return None
+    graph = beside(int8_onnx, entry.cells.model, "cells graph")
+    check_sha(graph, entry.cells.sha256, int8_onnx.name, "cells graph")
+    geo = read_cells_geometry(graph)
+    if geo.input_size != spec.input_size or geo.output_size != spec.output_size:
+        raise EdgeqError(
+            f"cells graph '{graph.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
+            f"cells; '{int8_onnx.name}' has {spec.input_size} and {spec.output_size}"
+        )
+    opt, hi = batch_range(geo, entry.cells, spec.num_rotations)
+    names = tuple(CellPlan(geo).input_names())
+    return CellsEnginePlan(graph, engine_path(graph), opt, hi, names)
+
+
+def build_cells_engine_cli(plan: CellsEnginePlan) -> Tuple[Path, EngineInfo]:
+    """The cells graph's FP16 engine: every input's batch axis 1 .. max blocks, tuned for opt."""
+    from .runtime.trt.build import build_cells_engine
+
+    info = build_cells_engine(
+        plan.cells_graph, plan.engine_path, plan.batch_opt, plan.batch_max, plan.input_names
+    )
+    return plan.engine_path, info

@@ -25,7 +25,8 @@ def build_engine_cmd(
     calib_data: Optional[Path] = typer.Option(
         None,
         "--data",
-        help="Implicit INT8 calibration heightmaps: a VPG log folder or .npz folder [default: synthetic tabletops].",
+        help="Implicit INT8 calibration heightmaps: a VPG log folder or .npz folder "
+        "[default: synthetic tabletops].",
     ),
     dla: Optional[int] = typer.Option(
         None, "--dla", help="DLA core (Xavier NX: 0 or 1), GPU fallback; fp16 or implicit int8."
@@ -40,7 +41,10 @@ def build_engine_cmd(
     refine: Optional[int] = typer.Option(
         None,
         "--refine",
-        help="Also build the INT8 file's float twin as an FP16 engine for 1..K rotations tuned for this many (e.g. 4), beside it: <twin stem>.trt-fp16.engine, what the trt-int8 backend re-scores with.",
+        help="Also build, beside the INT8 file, its float twin as an FP16 engine for 1..K rotations "
+        "tuned for this many (e.g. 4), <twin stem>.trt-fp16.engine, and its cells graph as an FP16 "
+        "engine for 1..max crop blocks, <cells stem>.trt-fp16.engine: what the trt-int8 backend "
+        "re-scores with.",
     ),
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
@@ -60,11 +64,13 @@ def build_engine_cmd(
         model
     )  # the options against the file first: a bad pair needs no TensorRT to say so
     resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla)
-    twin = None
+    twin = cells = None
     if refine is not None:
-        from ..engine import twin_engine_plan
+        from ..engine import cells_engine_plan, twin_engine_plan
 
-        twin = twin_engine_plan(model, refine)  # a file without a twin is refused before the first build
+        # a file without its twin or cells graph (or with other ones) is refused before the first build
+        twin = twin_engine_plan(model, refine)
+        cells = cells_engine_plan(model)
     preflight.library(
         "tensorrt", "edgeq build-engine"
     )  # the engine is built on the target, with its CUDA device
@@ -77,6 +83,14 @@ def build_engine_cmd(
         tpath, tinfo = build_twin_engine(*twin)
         text += "\n" + describe_engine(tpath, tinfo)
         data["twin_engine"], data["twin_info"] = str(tpath), tinfo
+        if cells is not None:
+            from ..engine import build_cells_engine_cli
+
+            cpath, cinfo = build_cells_engine_cli(cells)
+            text += "\n" + describe_engine(cpath, cinfo)
+            data["cells_engine"], data["cells_info"] = str(cpath), cinfo
+        else:
+            text += "\nno cells engine: the file has no cells rule (whole-rotation re-scoring only)"
     finish(text, data, json_path)
 
 
@@ -89,7 +103,8 @@ def qat_cmd(
     data: Optional[str] = typer.Option(
         None,
         "--data",
-        help="Distillation heightmaps: sim (policy states of the checkpoint) | a policy-state .npz | a heightmap folder [--distill default: sim].",
+        help="Distillation heightmaps: sim (policy states of the checkpoint) | a policy-state .npz | "
+        "a heightmap folder [--distill default: sim].",
     ),
     sim: bool = typer.Option(
         False, "--sim", help="Simulator transitions of the FP32 policy: the trainer's loss (the paper's QAT)."
@@ -128,7 +143,8 @@ def qat_cmd(
     reference: Optional[Path] = typer.Option(
         None,
         "--reference",
-        help="FP32 ONNX of the checkpoint: its held-out policy states (the ones calibrate uses) [default: the checkpoint on torch].",
+        help="FP32 ONNX of the checkpoint: its held-out policy states (the ones calibrate uses) "
+        "[default: the checkpoint on torch].",
     ),
     min_top1: Optional[float] = typer.Option(
         None,
