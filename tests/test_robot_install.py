@@ -410,8 +410,12 @@ def test_bench_on_onnx_and_engine(robot: SimpleNamespace) -> None:
 @pytest.mark.slow
 def test_compare_and_build_engine(robot: SimpleNamespace) -> None:
     out = robot.work / "compare.json"
+    # copies: compare caches its states and fp32 reference beside model A, never in the source tree
+    fp32, int8 = robot.work / FP32.name, robot.work / INT8.name
+    shutil.copy2(FP32, fp32)
+    shutil.copy2(INT8, int8)
     # synthetic tabletops: the default policy states (--data sim) need the simulator, edgeq[sim]
-    proc = _edgeq(robot, "compare", FP32, INT8, "--images", 2, "--data", "synth", "--json", out)
+    proc = _edgeq(robot, "compare", fp32, int8, "--images", 2, "--data", "synth", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert json.loads(out.read_text()), proc.stdout
     proc = _edgeq(robot, "build-engine", FP32, "--precision", "fp16", "-o", robot.work / "t.engine")

@@ -34,23 +34,25 @@ def check_bench(
 
     model = Path(options.model) if options.model is not None else None
     source = options.source
-    items = []
+    # an auto row stays auto: it times the default Runtime (its backend and its path choice,
+    # refined INT8 or the fp32 twin); the files it needs are those of the backend auto picks here
+    chosen: Dict[str, str] = {}
     for raw in backend.split(","):
-        head, at, src = raw.strip().partition("@")
-        name, colon, opts = head.partition(":")
-        if name.strip().lower() == "auto":
-            chosen = auto_backend(Path(src) if src else model, None if src else options.arch, options.threads)
-            log(f"auto chose {chosen} for {src or source}")
-            head = chosen + colon + opts
-        items.append(head + at + src)
-    backend = ",".join(i for i in items if i)
+        head, _, src = raw.strip().partition("@")
+        src = src.strip()
+        if head.partition(":")[0].strip().lower() == "auto" and (src or source) not in chosen:
+            pick = auto_backend(Path(src) if src else model, None if src else options.arch, options.threads)
+            chosen[src or source] = pick
+            log(f"auto chose {pick} for {src or source}")
     entries = parse_entries_full(backend, source)
     if can_start is not None:
-        can_start([n for n, _, _ in entries])
+        can_start([chosen[s] if n == "auto" else n for n, s, _ in entries])
     files: Dict[str, Any] = {}
     for name, src, _ in entries:
         if name in PEER_BACKENDS:
             continue
+        if name == "auto":
+            name = chosen[src]
         if src not in files:
             files[src] = ModelFiles(
                 src, seed=options.seed, cache_dir=options.cache, quantize=options.quantize

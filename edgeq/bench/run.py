@@ -39,7 +39,7 @@ from ..runtime.cpu import int8_class, isa_info
 from .estimate import LONG_S, probe
 from .load import Competitors
 from .options import BenchOptions, bench_options
-from .prepare import PT, ModelFiles
+from .prepare import FP32, PT, ModelFiles
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -177,11 +177,11 @@ def parse_entries_full(
         head, _, source = raw.partition("@")
         name, _, opts = head.partition(":")
         name = name.strip().lower()
-        if name not in PEER_BACKENDS:
+        if name not in PEER_BACKENDS and name != "auto":  # auto: the default Runtime's own choice
             name = backend_info(name).name  # unknown -> did-you-mean
         out.append((name, source.strip() or default_source, _parse_options(opts)))
     if not out:
-        raise EdgeqError("give at least one backend, e.g. --backend ort-fp32,ort-int8")
+        raise EdgeqError("give at least one backend, e.g. backends=ort-fp32,ort-int8", params=("backends",))
     return out
 
 
@@ -221,14 +221,27 @@ def prepare_entries(
         name, src, options = todo.pop(0)
         if src not in files:
             files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress, quantize=quantize)
-        kind = PT if name in PEER_BACKENDS else files[src].kind_for(backend_info(name))
+        if name in PEER_BACKENDS:
+            kind = PT
+        elif name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
+            from .checks import auto_backend
+
+            arch = getattr(files[src], "arch", None)  # None: a model file (an engine: its file)
+            kind = files[src].source_kind or (
+                files[src].kind_for(backend_info(auto_backend(None, arch, threads))) if arch else FP32
+            )
+        else:
+            kind = files[src].kind_for(backend_info(name))
         if log:
             log(f"{name}: preparing {kind} model of {files[src].label}")
         path = files[src].get(kind)
         rt = _build_runtime(name, path, threads, options)
         if refine_rows and "refine" not in options and rt.refine_mode.refines:
             todo[0:0] = [(name, src, {**options, "refine": v}) for v in refine_rows]
-        e = Entry(name, src, options, _entry_label(name, src, options, default_source), path, rt)
+        label = _entry_label(name, src, options, default_source)
+        if name == "auto":  # say what the default Runtime runs here
+            label += f" ({rt.backend.name}, {rt.refine_mode.label})"
+        e = Entry(name, src, options, label, path, rt)
         if log:
             log(f"{e.label}: first step ({rt.describe()})")
         t0 = time.perf_counter()

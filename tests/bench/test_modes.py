@@ -185,3 +185,18 @@ def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[
     assert code == 0 and "machine:" in out and (tmp_path / "a.json").is_file()
     code, out, err = run_cli(["bench", "--compare", tmp_path / "a.json", tmp_path / "a.json"])
     assert code == 0 and "new/old" in out
+
+
+def test_auto_row_times_the_default_runtime(tmp_path: Path) -> None:
+    """An ``auto`` row is the Runtime a user gets with backend="auto" (its backend and its path
+    choice, refined INT8 or the twin alone), labelled with what it runs, not a copy of a named row."""
+    from edgeq import Runtime
+
+    rep = run_bench(
+        "auto,ort-int8", model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path
+    )
+    auto, named = rep.rows
+    with Runtime(INT8, backend="auto") as rt:
+        want = f"auto ({rt.backend.name}, {rt.refine_mode.label})"
+    assert auto.entry == want and auto.backend == "auto"
+    assert named.entry == "ort-int8" and named.agreement is not None
