@@ -12,15 +12,27 @@ from typing import Iterable, Union
 
 
 class EdgeqError(ValueError):
-    """A one-line, user-facing error (bad input, unusable file, missing optional library)."""
+    """A one-line, user-facing error (bad input, unusable file, missing optional library).
+
+    A message about an argument names the library's parameter, never a CLI flag: ``images=0``, or
+    ``heldout`` alone; ``params`` lists the parameters it names, and the CLI prints each as the flag
+    of its command that sets it (``--images 0``, ``--heldout``; ``name=True`` / ``name=False`` as a
+    switch's on / off flag; :func:`edgeq.cli.common.cli_message`).
+    """
+
+    def __init__(self, *args: object, params: Iterable[str] = ()) -> None:
+        super().__init__(*args)
+        self.params = tuple(params)
 
 
 class MissingDependency(EdgeqError):
     """An optional library is not installed; the message names the install command."""
 
-    def __init__(self, library: str, extra: str, purpose: str = "") -> None:
+    def __init__(self, library: str, extra: str, purpose: str = "", params: Iterable[str] = ()) -> None:
         what = f" (needed for {purpose})" if purpose else ""
-        super().__init__(f"{library} is not installed{what}; install it with: pip install 'edgeq[{extra}]'")
+        super().__init__(
+            f"{library} is not installed{what}; install it with: pip install 'edgeq[{extra}]'", params=params
+        )
         self.library = library
         self.extra = extra
 

@@ -152,7 +152,9 @@ class Bar:
                 TimeRemainingColumn,
             )
         except ImportError:
-            raise MissingDependency("rich", "tools", "progress bars; or give --no-progress") from None
+            raise MissingDependency(
+                "rich", "tools", "the bars of long stages; or give progress=False", params=("progress",)
+            ) from None
         self._p = Progress(
             TextColumn(label),
             BarColumn(),

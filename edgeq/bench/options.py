@@ -63,15 +63,20 @@ class BenchOptions:
         from .load import competitor_count
 
         if (self.model is None) == (self.arch is None):
-            raise EdgeqError("give exactly one of --model PATH or --arch NAME")
+            raise EdgeqError("give exactly one of model=PATH or arch=NAME", params=("model", "arch"))
         for name, low in LOWS.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise EdgeqError(f"{name.replace('_', '-')} {v!r} is not accepted; expected an int >= {low}")
+                raise EdgeqError(f"{name}={v!r} is not accepted; expected an int >= {low}", params=(name,))
         if isinstance(self.slow_s, bool) or not isinstance(self.slow_s, (int, float)) or not self.slow_s >= 0:
-            raise EdgeqError(f"slow-s {self.slow_s!r} is not accepted; expected a number of seconds >= 0")
+            raise EdgeqError(
+                f"slow_s={self.slow_s!r} is not accepted; expected a number of seconds >= 0",
+                params=("slow_s",),
+            )
         if not isinstance(self.quantize, bool):
-            raise EdgeqError(f"quantize {self.quantize!r} is not accepted; expected true or false")
+            raise EdgeqError(
+                f"quantize={self.quantize!r} is not accepted; expected true or false", params=("quantize",)
+            )
         check_threads(self.threads)  # the backends' one bound, before any work
         rows = DEFAULT_REFINE_ROWS if self.refine_rows is None else self.refine_rows
         if isinstance(rows, str):

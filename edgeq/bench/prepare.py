@@ -96,7 +96,8 @@ class ModelFiles:
         if what is not None and not self.quantize:
             raise EdgeqError(
                 f"backend '{backend}' runs INT8 files, and '{self.label}' is {self.source_kind}; give an "
-                f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or --quantize to time {what}"
+                f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or quantize=True to time {what}",
+                params=("quantize",),
             )
 
     def get(self, kind: str) -> Path:
@@ -106,7 +107,9 @@ class ModelFiles:
         if kind == PT:
             if not hasattr(self, "arch"):
                 raise EdgeqError(
-                    f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; give --model CKPT.pt or --arch"
+                    f"this backend needs a checkpoint (.pt), but the model is '{self.label}'; "
+                    "give a checkpoint (.pt) or arch=NAME",
+                    params=("arch",),
                 )
             path = self.cache_dir / f"{self.stem}.pt"
             if not path.is_file():
@@ -139,7 +142,7 @@ def _sha8(path: Path) -> str:
 def _export(checkpoint: Path, out: Path) -> None:
     if importlib.util.find_spec("edgeq.export") is None:
         raise EdgeqError(
-            "exporting needs edgeq.export, which this installation lacks; give --model of an .onnx file"
+            "exporting needs edgeq.export, which this installation lacks; give an .onnx file as the model"
         )
     from ..export import export_onnx
 
@@ -153,7 +156,7 @@ def _quantize(fp32: Path, out: Path, images: int, seed: int, progress: bool) -> 
     except ImportError:
         raise EdgeqError(
             "INT8 preparation needs edgeq.quant.ptq, which this installation lacks; "
-            "give --model of an INT8 .onnx file (edgeq calibrate)"
+            "give an INT8 .onnx file (edgeq calibrate) as the model"
         ) from None
     opts = CalibrationOptions(images=images, seed=seed, heldout=0)
     calibrate(fp32, None, opts, out, progress=progress)

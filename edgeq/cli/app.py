@@ -152,8 +152,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     guard.begin()
     try:
         rv = command.main(args=argv, prog_name="edgeq", standalone_mode=False)
-    except EdgeqError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except EdgeqError as e:  # the library's parameters it names, as this command's flags
+        message = common.cli_message(e, common.subcommand(command, names), " ".join(names))
+        print(f"error: {message}", file=sys.stderr)
         sys.exit(2)
     except ModuleNotFoundError as e:  # a toolchain command on a runtime-only install
         missing = missing_extra(e, argv)

@@ -161,6 +161,64 @@ def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
     return out
 
 
+#: command -> {library parameter: the command's parameter that sets it}, where the two names differ.
+PARAM_ALIASES: Dict[str, Dict[str, str]] = {
+    "bench": {"backends": "backend"},
+    "compare": {"n_images": "images"},
+    "qat": {"data_dir": "data"},
+    "train": {"run_dir": "out"},
+}
+# A parameter's name as a word of a message: not part of a longer name, a path or a quoted value.
+_BEFORE = r"(?<![\w./\\'\"-])"
+_AFTER = r"(?![\w=/\\'\"-]|\.\w)"
+
+
+def subcommand(group: Any, names: Sequence[str]) -> Any:
+    """The (sub)command object that ``names`` (from :func:`command_path`) reach in ``group``."""
+    cmd = group
+    for name in names:
+        cmd = getattr(cmd, "commands", {}).get(name, cmd)
+    return cmd
+
+
+def cli_message(error: BaseException, command: Any, name: str = "") -> str:
+    """``error``'s message as the command line says it: each library parameter it names
+    (:attr:`edgeq.errors.EdgeqError.params`) as the flag of ``command`` (a click command, called
+    ``name``) that sets it: ``images=0`` -> ``--images 0``, ``heldout`` -> ``--heldout``,
+    ``sim=True`` -> ``--sim``, ``progress=False`` -> ``--no-progress``; a positional argument as
+    its value (``model=CKPT.pt`` -> ``CKPT.pt``) or its name (``MODEL``). A parameter the command
+    has no flag for stays as the library names it. Every word of the message that is the name of
+    a listed parameter is taken for it (outside paths and quoted values): the library words its
+    message so."""
+    text = str(error)
+    params = getattr(error, "params", ())
+    if not params:
+        return text
+    aliases = PARAM_ALIASES.get(name, {})
+    by_name = {p.name: p for p in getattr(command, "params", [])}
+    for param in params:
+        option = by_name.get(aliases.get(param, param))
+        if option is not None:
+            text = _as_flag(text, param, option)
+    return text
+
+
+def _as_flag(text: str, param: str, option: Any) -> str:
+    import re
+
+    word = _BEFORE + re.escape(param)
+    if getattr(option, "param_type_name", "") != "option":  # a positional argument
+        text = re.sub(word + "=", "", text)
+        return re.sub(word + _AFTER, option.metavar or option.name.upper(), text)
+    flag = max([o for o in option.opts if o.startswith("--")] or option.opts, key=len)
+    if getattr(option, "is_flag", False):
+        text = re.sub(word + r"=True\b", flag, text)
+        if option.secondary_opts:
+            text = re.sub(word + r"=False\b", option.secondary_opts[0], text)
+    text = re.sub(word + "=", flag + " ", text)
+    return re.sub(word + _AFTER, flag, text)
+
+
 def json_target(path: Optional[Path]) -> Optional[Path]:
     """The file ``--json`` writes, for the output guard: None for none or ``-`` (stdout)."""
     return None if path is None or str(path) == "-" else path

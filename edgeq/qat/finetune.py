@@ -110,7 +110,9 @@ class QATResult:
 def prepare(model: nn.Module, spec: ModelSpec, calib: Sequence[Heightmap], config: QATConfig) -> QATNet:
     """Fold, insert fake quantization, calibrate on ``calib`` heightmaps (first N)."""
     if not calib:
-        raise EdgeqError("QAT needs heightmaps to calibrate on; give --data or --sim")
+        raise EdgeqError(
+            "QAT needs heightmaps to calibrate on; give data_dir or sim=True", params=("data_dir", "sim")
+        )
     net = QATNet.from_model(
         copy.deepcopy(model), config.act_dtype, config.observer, config.quantize_head, config.ema
     )
@@ -209,7 +211,9 @@ def run_qat(
 
     if (data_dir is None) == (not sim):
         raise EdgeqError(
-            "give exactly one data source: --distill/--data (distillation on heightmaps) or --sim (simulator transitions)"
+            "give exactly one data source: data_dir (distillation on heightmaps) or sim=True "
+            "(simulator transitions)",
+            params=("data_dir", "sim"),
         )
     ckpt = load(checkpoint)
     model, spec = ckpt.build_model(), ckpt.spec

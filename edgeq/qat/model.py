@@ -107,7 +107,10 @@ class QATNet(nn.Module):
             n += 1
         self.train(was_training)
         if n == 0:
-            raise EdgeqError("QAT calibration got no batches; give heightmaps (--data DIR) or use --sim")
+            raise EdgeqError(
+                "QAT calibration got no batches; give heightmaps (data_dir=DIR) or use sim=True",
+                params=("data_dir", "sim"),
+            )
         for q in self.quantizers():
             q.finish_observing()
         return n

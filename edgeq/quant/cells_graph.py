@@ -92,7 +92,8 @@ def geometry(proto: onnx.ModelProto, input_size: int, block: int = DEFAULT_BLOCK
     if why:
         raise EdgeqError(
             f"cell re-scoring needs a network whose receptive field can be derived; {why}. "
-            "Use whole-rotation re-scoring (--refine K or adaptive)"
+            "Use whole-rotation re-scoring (refine=K or adaptive)",
+            params=("refine",),
         )
     weights = {i.name: i for i in proto.graph.initializer}
     layers = []

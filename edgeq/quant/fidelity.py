@@ -641,7 +641,7 @@ def compare(
     rotations); the report also lists plain, k = 1, 2, 4 and adaptive with the file's bound.
     """
     if not isinstance(n_images, int) or n_images < 1:
-        raise EdgeqError(f"--images {n_images!r} must be a whole number >= 1")
+        raise EdgeqError(f"n_images={n_images!r} must be a whole number >= 1", params=("n_images",))
     a = Side(a_path, backend_a)
     b = Side(b_path, backend_b)
     try:

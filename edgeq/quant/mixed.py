@@ -217,12 +217,13 @@ def search(
     model = Path(model)
     if not options.gated:
         raise EdgeqError(
-            "--mixed-precision searches for a fidelity target; give --min-top1 and/or --max-regret-p99"
+            "mixed precision searches for a fidelity target; give min_top1 and/or max_regret_p99",
+            params=("min_top1", "max_regret_p99"),
         )
     spec, _, output = check_inputs(model, output, options)
     calib, held = calibration_states(data, model, spec, options, progress)
     if held is None:
-        raise EdgeqError("--mixed-precision needs held-out heightmaps; give --heldout N > 0")
+        raise EdgeqError("mixed precision needs held-out heightmaps; give heldout=N > 0", params=("heldout",))
     with tempfile.TemporaryDirectory(prefix="edgeq-mixed-") as tmp:
         bench = Workbench(model, calib, held, options, Path(tmp), progress)
         try:

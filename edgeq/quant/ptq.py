@@ -116,22 +116,27 @@ class CalibrationOptions:
             raise choice_error("activation type", self.activations, ACTIVATIONS)
         if self.target == "tensorrt" and self.act_type != "int8-sym":
             raise EdgeqError(
-                f"--activations {self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); use --target cpu"
+                f"activations={self.act_type} does not run on TensorRT (explicit INT8 takes int8-sym); "
+                "use target=cpu",
+                params=("activations", "target"),
             )
         if not isinstance(self.images, int) or self.images < 1:
-            raise EdgeqError(f"--images {self.images!r} must be a whole number >= 1")
+            raise EdgeqError(f"images={self.images!r} must be a whole number >= 1", params=("images",))
         r = self.calib_rotations
         if isinstance(r, bool) or not isinstance(r, int) or r < 1:
             raise EdgeqError(
                 f"calibration rotations per heightmap {r!r} must be a whole number >= 1 (16: all of them)"
             )
         if self.heldout < 0:
-            raise EdgeqError(f"--heldout {self.heldout} must be >= 0")
+            raise EdgeqError(f"heldout={self.heldout} must be >= 0", params=("heldout",))
         if self.min_top1 is not None and not 0.0 <= self.min_top1 <= 1.0:
-            raise EdgeqError(f"--min-top1 {self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)")
+            raise EdgeqError(
+                f"min_top1={self.min_top1} must be a fraction in [0, 1] (e.g. 0.95)", params=("min_top1",)
+            )
         if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
             raise EdgeqError(
-                f"--max-regret-p99 {self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)"
+                f"max_regret_p99={self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)",
+                params=("max_regret_p99",),
             )
         from ..runtime.refine import parse_request
 
@@ -142,11 +147,15 @@ class CalibrationOptions:
         conformal_index(1, float(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else cov)
         if word in ("adaptive", "cells", "twin"):
             raise EdgeqError(
-                f"--refine {word} is not a calibration choice: auto writes both rules (cells where the "
-                "network allows, and rotations); give auto, 0 (no float twin) or a number of rotations"
+                f"refine={word} is not a calibration choice: auto writes both rules (cells where the "
+                "network allows, and rotations); give auto, 0 (no float twin) or a number of rotations",
+                params=("refine",),
             )
         if self.gated and self.heldout == 0:
-            raise EdgeqError("--min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0")
+            raise EdgeqError(
+                "min_top1 / max_regret_p99 need held-out heightmaps; give heldout=N > 0",
+                params=("min_top1", "max_regret_p99", "heldout"),
+            )
 
     @property
     def gated(self) -> bool:
@@ -311,13 +320,15 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
             return None
         raise EdgeqError(
             f"'{dest}' exists and is not '{model}'; the INT8 file's float twin goes there under that name: "
-            "choose another output folder, or --refine 0 for no twin"
+            "choose another output folder, or refine=0 for no twin",
+            params=("refine",),
         )
     proto = onnx.load(str(model), load_external_data=False)
     if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
         raise EdgeqError(
             f"'{model}' keeps its weights in external files; write the INT8 file beside it "
-            "(its float twin) or give --refine 0"
+            "(its float twin) or give refine=0",
+            params=("refine",),
         )
     if check_only:
         return None
@@ -424,7 +435,8 @@ def cells_copy(made: Path, output: Path) -> Path:
         if kind != "cells":
             raise EdgeqError(
                 f"'{dest}' exists and is not an edgeq cells graph; the INT8 file's cells graph goes there "
-                "under that name: choose another output folder, or --refine 0"
+                "under that name: choose another output folder, or refine=0",
+                params=("refine",),
             )
     with atomic_path(dest) as tmp:
         tmp.write_bytes(made.read_bytes())
@@ -441,7 +453,7 @@ def calibration_states(
         from ..data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, scene_states
 
         if options.images < 1:  # options.check() refuses it; kept for callers that skip it
-            raise EdgeqError(f"--images {options.images} must be >= 1")
+            raise EdgeqError(f"images={options.images} must be >= 1", params=("images",))
         # calibration: whole episodes of independent scenes; held-out (the refine bound's states):
         # at most HELDOUT_PER_SCENE per scene, with the fp32 outputs the rollout computed (the reference)
         calib = scene_states(model, options.images, options.seed, None, progress=progress)

@@ -53,7 +53,7 @@ class CalibrationBatches:
         chosen = list(range(len(heightmaps))) if indices is None else [int(i) for i in indices]
         self.indices = chosen if limit is None else chosen[:limit]
         if not self.indices:
-            raise EdgeqError("no calibration heightmaps: give a data folder with heightmaps (--calib-data)")
+            raise EdgeqError("no calibration heightmaps: give calibration data that holds heightmaps")
         self.set_range(0, len(self.indices))
 
     @property

@@ -67,7 +67,8 @@ def push_payoff(run_dir: Union[str, Path], start: int = 0, end: Optional[int] = 
     end = n if end is None else min(end, n)
     if start < 0 or start >= end:
         raise EdgeqError(
-            f"--from {start} leaves no iterations: the run has {n} (valid: 0 <= --from < --to <= {n})"
+            f"start={start} leaves no iterations: the run has {n} (valid: 0 <= start < end <= {n})",
+            params=("start", "end"),
         )
     idx = np.arange(max(start, 1), end)
     grasp = idx[prim[idx] == 1]

@@ -117,7 +117,9 @@ class _Run:
             check_resumable(config, load_run_config(run_dir), run_dir)
         elif (run_dir / "config.json").exists():
             raise EdgeqError(
-                f"'{run_dir}' already holds a training run; pass --resume to continue it or choose another --out"
+                f"'{run_dir}' already holds a training run; pass resume=True to continue it or choose "
+                "another run_dir",
+                params=("resume", "run_dir"),
             )
         torch.manual_seed(config.seed)
         random.seed(config.seed)
@@ -134,7 +136,8 @@ class _Run:
             )
             if self.start >= config.iterations:
                 raise EdgeqError(
-                    f"'{run_dir}' already has {self.start} iterations; pass --iterations > {self.start} to continue"
+                    f"'{run_dir}' already has {self.start} iterations; pass iterations > {self.start} to continue",
+                    params=("iterations",),
                 )
         self.logger = RunLogger(run_dir)
         self.env = SimEnv(

@@ -14,12 +14,12 @@ from edgeq.errors import EdgeqError
 @pytest.mark.parametrize(
     "kw, message",
     [
-        ({}, "give exactly one of --model PATH or --arch NAME"),
-        ({"model": "m.onnx", "arch": "fcn-80-3l"}, "give exactly one of --model PATH or --arch NAME"),
-        ({"arch": "a", "steps": 0}, "steps 0 is not accepted; expected an int >= 1"),
-        ({"arch": "a", "per_round": True}, "per-round True is not accepted; expected an int >= 1"),
-        ({"arch": "a", "warmup": -1}, "warmup -1 is not accepted; expected an int >= 0"),
-        ({"arch": "a", "slow_s": -1.0}, "slow-s -1.0 is not accepted"),
+        ({}, "give exactly one of model=PATH or arch=NAME"),
+        ({"model": "m.onnx", "arch": "fcn-80-3l"}, "give exactly one of model=PATH or arch=NAME"),
+        ({"arch": "a", "steps": 0}, "steps=0 is not accepted; expected an int >= 1"),
+        ({"arch": "a", "per_round": True}, "per_round=True is not accepted; expected an int >= 1"),
+        ({"arch": "a", "warmup": -1}, "warmup=-1 is not accepted; expected an int >= 0"),
+        ({"arch": "a", "slow_s": -1.0}, "slow_s=-1.0 is not accepted"),
         ({"arch": "a", "load": 65}, "load 65 is not accepted; expected 0..64"),
         ({"arch": "a", "threads": 0}, "threads"),
         ({"arch": "a", "refine_rows": ("0", "nonsense")}, "nonsense"),

@@ -239,3 +239,61 @@ def test_tables_are_not_cut_in_a_log() -> None:
     text = render(t)
     assert all(f"a long column name {i}" in text for i in range(12))
     assert max(len(line) for line in text.splitlines()) > 200
+
+
+def test_a_library_error_names_the_parameter_and_the_cli_prints_the_flag(run_cli, tmp_path: Path) -> None:
+    """Issue 32: a library message names the library's parameters (``heldout=N``), never a flag;
+    the CLI prints each as the flag of the command that sets it (``--heldout N``)."""
+    import pytest
+
+    from edgeq.bench import parse_entries, run_bench
+    from edgeq.bench.options import BenchOptions
+    from edgeq.errors import EdgeqError
+    from edgeq.quant.ptq import CalibrationOptions
+
+    with pytest.raises(EdgeqError) as e:
+        CalibrationOptions(min_top1=0.9, heldout=0).check()
+    assert str(e.value) == "min_top1 / max_regret_p99 need held-out heightmaps; give heldout=N > 0"
+    assert "--" not in str(e.value)
+    out = tmp_path / "x.onnx"
+    code, _, err = run_cli(["calibrate", FP32, "--min-top1", "0.9", "--heldout", "0", "-o", out])
+    assert code == 2 and not out.exists()
+    assert err.strip() == (
+        "error: --min-top1 / --max-regret-p99 need held-out heightmaps; give --heldout N > 0"
+    )
+    code, _, err = run_cli(["calibrate", FP32, "--min-top1", "95", "-o", out])
+    assert code == 2 and err.strip() == "error: --min-top1 95.0 must be a fraction in [0, 1] (e.g. 0.95)"
+    # a switch: quantize=True is --quantize; a parameter the CLI names otherwise: backends is --backend
+    with pytest.raises(EdgeqError, match=r"or quantize=True to time"):
+        run_bench("ort-int8", BenchOptions(model=FP32, cache=tmp_path))
+    with pytest.raises(EdgeqError, match=r"e\.g\. backends=ort-fp32,ort-int8$"):
+        parse_entries(",", str(FP32))
+    code, _, err = run_cli(["bench", FP32, "--backend", "ort-int8", "--cache", tmp_path])
+    assert code == 2 and "or --quantize to time" in err and "quantize=True" not in err
+    code, _, err = run_cli(["bench", FP32, "--backend", ",", "--cache", tmp_path])
+    assert code == 2 and "e.g. --backend ort-fp32,ort-int8" in err, err
+
+
+def test_cli_message_turns_only_the_named_parameters_into_flags() -> None:
+    from edgeq.cli.common import cli_message, subcommand
+    from edgeq.errors import EdgeqError
+
+    _share_options(app)
+    root = typer.main.get_command(app)
+
+    def say(names, message, params):
+        return cli_message(EdgeqError(message, params=params), subcommand(root, names), " ".join(names))
+
+    msg = "'/runs/refine/m.onnx' exists: give refine=0; refine.onnx stays"
+    assert (
+        say(["calibrate"], msg, ("refine",))
+        == "'/runs/refine/m.onnx' exists: give --refine 0; refine.onnx stays"
+    )
+    assert say(["calibrate"], "or give progress=False", ("progress",)) == "or give --no-progress"
+    assert say(["qat"], "give data_dir or sim=True", ("data_dir", "sim")) == "give --data or --sim"
+    assert say(["train"], "choose another run_dir", ("run_dir",)) == "choose another --output"
+    assert say(["train-pushes"], "0 <= start < end", ("start", "end")) == "0 <= --from < --to"
+    assert say(["bench"], "one of model=PATH or arch=NAME", ("model", "arch")) == "one of PATH or --arch NAME"
+    # a recipe (edgeq run) sets the library's parameters by their names: they stay
+    assert say(["run"], "give heldout=N > 0", ("heldout",)) == "give heldout=N > 0"
+    assert say(["calibrate"], "give heldout=N > 0", ()) == "give heldout=N > 0"

@@ -51,7 +51,7 @@ def test_bench_slow_backend_takes_fewer_steps(onnx_path, tmp_path) -> None:  # t
 def test_bench_needs_the_right_file(int8_path, tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(EdgeqError, match="needs a checkpoint"):
         run_bench("torch", model=int8_path, steps=1, warmup=0, scenes=1, cache_dir=tmp_path)
-    with pytest.raises(EdgeqError, match="exactly one of --model PATH or --arch NAME"):
+    with pytest.raises(EdgeqError, match="exactly one of model=PATH or arch=NAME"):
         run_bench("ort-fp32", steps=1)
     report = run_bench("ort-int8", model=int8_path, steps=2, warmup=0, scenes=2, cache_dir=tmp_path)
     assert report.rows[0].precision == "int8-qdq"

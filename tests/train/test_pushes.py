@@ -37,5 +37,5 @@ def test_push_payoff_by_hand(tmp_path: Path) -> None:
     )  # it 1, 7
     assert p.grasps_after_other == 2 and math.isclose(p.grasp_success_after_other, 0.5)  # it 3, 4
     assert "3 pushes" in p.text()
-    with pytest.raises(EdgeqError, match=r"--from 9 leaves no iterations: the run has 8"):
+    with pytest.raises(EdgeqError, match=r"start=9 leaves no iterations: the run has 8"):
         push_payoff(tmp_path, start=9)

@@ -78,7 +78,8 @@ class OrtBackend(Backend):
             hint = "quantize it first (edgeq calibrate) or use" if want == "int8-qdq" else "use"
             raise EdgeqError(
                 f"{self.name} runs {want} models but '{self.model_path.name}' is {precision} "
-                f"(edgeq.info precision); {hint} --backend {other}"
+                f"(edgeq.info precision); {hint} backend={other}",
+                params=("backend",),
             )
         return precision
 

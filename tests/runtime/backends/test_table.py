@@ -68,11 +68,11 @@ def test_auto_choice(onnx_path, int8_path, tmp_path, monkeypatch) -> None:  # ty
 
 def test_precision_mismatch_is_explained(onnx_path, int8_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(
-        EdgeqError, match=r"ort-int8 runs int8-qdq models but 'tiny.onnx' is fp32.*--backend ort-fp32"
+        EdgeqError, match=r"ort-int8 runs int8-qdq models but 'tiny.onnx' is fp32.*backend=ort-fp32"
     ):
         backends.create("ort-int8", onnx_path)
     with pytest.raises(
-        EdgeqError, match=r"ort-fp32 runs fp32 models but 'tiny.int8.onnx' is int8-qdq.*--backend ort-int8"
+        EdgeqError, match=r"ort-fp32 runs fp32 models but 'tiny.int8.onnx' is int8-qdq.*backend=ort-int8"
     ):
         backends.create("ort-fp32", int8_path)
 
