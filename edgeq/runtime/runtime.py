@@ -74,7 +74,8 @@ def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
         or not 1 <= stats_window <= MAX_STATS_WINDOW
     ):
         raise EdgeqError(
-            f"stats_window {stats_window!r} is not accepted; expected a whole number of steps 1 .. {MAX_STATS_WINDOW:,}"
+            f"stats_window {stats_window!r} is not accepted; expected a whole number of steps "
+            f"1 .. {MAX_STATS_WINDOW:,}"
         )
     return Path(model_path)
 
@@ -204,7 +205,8 @@ class Runtime:
             if top > self.max_depth:
                 raise EdgeqError(
                     f"depth max {top:.4g} m is not a height above the table in this workspace "
-                    f"(z extent {self.spec.workspace[2][1] - self.spec.workspace[2][0]:g} m); accepted: 0 .. {self.max_depth:g} m "
+                    f"(z extent {self.spec.workspace[2][1] - self.spec.workspace[2][0]:g} m); "
+                    f"accepted: 0 .. {self.max_depth:g} m "
                     "(metres, not millimetres)"
                 )
             pre = self.preprocessor
@@ -260,7 +262,8 @@ class Runtime:
         )  # checks intrinsics, pose, scale
         if depth.shape != tuple(self.spec.heightmap_size):
             raise EdgeqError(
-                f"workspace {self.spec.workspace} at {self.spec.resolution} m/px gives a {depth.shape} heightmap; "
+                f"workspace {self.spec.workspace} at {self.spec.resolution} m/px gives a "
+                f"{depth.shape} heightmap; "
                 f"the model expects {tuple(self.spec.heightmap_size)}"
             )
         return self.step(color, depth, previous)
@@ -316,8 +319,9 @@ class Runtime:
         r = self.refine_stats()
         if r.get("steps"):
             text += (
-                f"\nrefine      {self.refiner.mode.label}: float work {r['float_work_mean']:.2f} rotation-equivalents"
-                f" per step (max {r['float_work_max']:.2f}); {r['rotations_mean']:.2f} of {self.spec.num_rotations}"
+                f"\nrefine      {self.refiner.mode.label}: float work {r['float_work_mean']:.2f} "
+                f"rotation-equivalents per step (max {r['float_work_max']:.2f}); "
+                f"{r['rotations_mean']:.2f} of {self.spec.num_rotations}"
                 " rotations touched on average"
             )
         return text

@@ -70,7 +70,10 @@ class RefinePolicy:
             return "plain INT8"
         if self.mode == "fixed":
             return f"refined: float twin re-scores the {self.k} best rotations"
-        return f"refined (adaptive): float twin re-scores rotations within {self.bound:.4g} of the INT8 best (at most {self.k})"
+        return (
+            f"refined (adaptive): float twin re-scores rotations within {self.bound:.4g} of the "
+            f"INT8 best (at most {self.k})"
+        )
 
 
 def parse_refine(value: Any, num_rotations: int) -> Tuple[str, int]:
@@ -86,7 +89,8 @@ def parse_refine(value: Any, num_rotations: int) -> Tuple[str, int]:
             value = int(text)
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= num_rotations:
         raise EdgeqError(
-            f"refine {value!r} is not accepted; expected auto, adaptive, off, or a number of rotations 0 .. {num_rotations}"
+            f"refine {value!r} is not accepted; expected auto, adaptive, off, or a number of "
+            f"rotations 0 .. {num_rotations}"
         )
     return ("off", 0) if value == 0 else ("fixed", int(value))
 
