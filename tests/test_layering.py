@@ -5,7 +5,7 @@
   or a shared helper (:data:`SHARED`); there is no allowed list. The toolchain code two backends
   call (the checkpoint reader, the torch2trt conversion) is registered in ``edgeq.providers``;
 - every import in edgeq follows the import order that docs/layout.md states (its order line,
-  parsed here), except the climbing imports the doc names one by one, each still in the code;
+  parsed here), with no exception: the doc says that no import climbs, and names none;
 - no import cycle anywhere in edgeq (imports under ``if TYPE_CHECKING:`` never run and are left out);
 - docs/layout.md and the README's layout name what the tree holds, and nothing it does not.
 """
@@ -100,8 +100,8 @@ def room(module: str) -> str:
     return parts[1] if len(parts) > 1 else "edgeq"
 
 
-def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
-    """({room: floor}, {(room, room) climbing imports the doc names}) from docs/layout.md's text."""
+def stated_order(text: str) -> Dict[str, int]:
+    """{room: floor} from docs/layout.md's order line."""
     lines = [line for line in text.splitlines() if line.startswith(ORDER_LEAD)]
     assert len(lines) == 1, f"docs/layout.md has {len(lines)} lines starting {ORDER_LEAD!r}; expected 1"
     floors: Dict[str, int] = {}
@@ -111,14 +111,11 @@ def stated_order(text: str) -> Tuple[Dict[str, int], Set[Tuple[str, str]]]:
         for n in names:
             assert n not in floors, f"the order line names {n} twice"
             floors[n] = i
-    climbing = set(re.findall(r"^- climbs: `([^`]+)` -> `([^`]+)`", text, flags=re.M))
-    return floors, climbing
+    return floors
 
 
-def order_breaks(
-    pkg: Path, floors: Dict[str, int], climbing: Set[Tuple[str, str]]
-) -> Tuple[List[str], Set[Tuple[str, str]]]:
-    """(imports that do not go down the stated floors, one line each; the named climbs that were seen).
+def order_breaks(pkg: Path, floors: Dict[str, int]) -> List[str]:
+    """The imports that do not go down the stated floors, one line each.
 
     Every import counts, inside functions too (TYPE_CHECKING ones never run). Rooms of one floor do
     not import each other; the package top (``edgeq/__init__.py``) stands above every floor."""
@@ -128,7 +125,6 @@ def order_breaks(
     bad += [
         f"docs/layout.md's order line names {r}, which is not in edgeq" for r in sorted(set(floors) - rooms)
     ]
-    seen: Set[Tuple[str, str]] = set()
     for name, path in modules.items():
         for target, line, _ in imports_of(path, modules, with_type_checking=False):
             a, b = room(name), room(target)
@@ -139,12 +135,9 @@ def order_breaks(
                 continue
             if floors[b] < floors[a]:
                 continue
-            if (a, b) in climbing:
-                seen.add((a, b))
-                continue
             how = "same floor" if floors[a] == floors[b] else "a higher floor"
             bad.append(f"{path.relative_to(pkg.parent).as_posix()}:{line} {a} imports {b} ({how})")
-    return bad, seen
+    return bad
 
 
 def import_cycle(pkg: Path = PKG) -> Optional[List[str]]:
@@ -185,11 +178,11 @@ def test_runtime_imports_no_toolchain_module() -> None:
 
 
 def test_every_import_follows_the_order_docs_layout_states() -> None:
-    floors, climbing = stated_order(LAYOUT.read_text(encoding="utf-8"))
-    bad, seen = order_breaks(PKG, floors, climbing)
-    assert bad == []
-    gone = sorted(climbing - seen)
-    assert not gone, f"docs/layout.md names climbing imports that are gone: drop {gone}"
+    text = LAYOUT.read_text(encoding="utf-8")
+    assert "No import climbs" in text and "- climbs:" not in text, (
+        "docs/layout.md says that no import climbs against its order line, and names none"
+    )
+    assert order_breaks(PKG, stated_order(text)) == []
 
 
 def test_layout_names_the_runtime_s_shared_helpers() -> None:
@@ -246,17 +239,14 @@ def test_an_import_against_the_stated_order_is_found(tmp_path: Path) -> None:
             "edgeq/recipe.py": "from .cli import app\nfrom .data import z\n",
         },
     )
-    text = (
-        "Import order: `errors` <- `runtime` <- `sim`, `data` <- `recipe` <- `cli`.\n\n"
-        "- climbs: `recipe` -> `cli`: its types\n"
-    )
-    floors, climbing = stated_order(text)
+    floors = stated_order("Import order: `errors` <- `runtime` <- `sim`, `data` <- `recipe` <- `cli`.\n")
     assert floors == {"errors": 0, "runtime": 1, "sim": 2, "data": 2, "recipe": 3, "cli": 4}
-    assert climbing == {("recipe", "cli")}
-    bad, seen = order_breaks(pkg, floors, climbing)
-    assert bad == ["edgeq/sim/__init__.py:2 sim imports data (same floor)"] and seen == climbing
+    assert order_breaks(pkg, floors) == [
+        "edgeq/recipe.py:1 recipe imports cli (a higher floor)",
+        "edgeq/sim/__init__.py:2 sim imports data (same floor)",
+    ]
     floors.pop("errors")
-    bad, _ = order_breaks(pkg, floors, set())
+    bad = order_breaks(pkg, floors)
     assert bad[0] == "docs/layout.md's order line does not place errors"
     assert "edgeq/recipe.py:1 recipe imports cli (a higher floor)" in bad
 
