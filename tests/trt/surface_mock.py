@@ -5,10 +5,13 @@ class is a ``unittest.mock.create_autospec(..., spec_set=True)`` of a class with
 members, whose methods take the recorded parameters, so using a name that version lacks (or
 calling a method with a wrong shape) raises, as the real bindings would. Enums are ``IntEnum``
 with the recorded values. :class:`TrtWorld` wires the factories (builder -> network -> config,
-runtime -> engine -> context) to strict instances, with an engine of edgeq's I/O shapes.
+runtime -> engine -> context) to strict instances, with an engine of edgeq's I/O shapes;
+with ``onnx_engines=True`` (:class:`OnnxEngines`) engines are built from the parsed ONNX, keep
+their optimisation profile and input shapes as TensorRT does, and execute on ONNX Runtime.
 
 What this proves: that edgeq's and Polygraphy's calls exist with those call shapes in that
-version. It proves nothing about numerics or about TensorRT's behaviour.
+version, and with :class:`OnnxEngines` that edgeq keeps the profile and shape rules TensorRT
+enforces. It proves nothing about TensorRT's numerics or anything else of its behaviour.
 """
 
 from __future__ import annotations
@@ -171,6 +174,7 @@ class TrtWorld:
         out_shape: Tuple[int, ...] = (16, 2, 20, 20),
         qdq: bool = False,
         dla_cores: int = 0,
+        onnx_engines: bool = False,
     ) -> None:
         self.version = version
         self.trt = trt = strict_tensorrt(version)
@@ -208,12 +212,15 @@ class TrtWorld:
         self.network.get_layer.side_effect = lambda i: self.layers[i]
         self.network.__len__.return_value = len(self.layers)
         self._engine(input_name, output_name, in_shape, out_shape)
+        if onnx_engines:
+            OnnxEngines(self)
 
     def _stateful_config(self) -> None:
         """The builder config keeps the flags and pools set on it, and has TensorRT's defaults."""
         trt, cfg = self.trt, self.config
         self.set_flags: List[Any] = []
         self.pools: Dict[Any, int] = {}
+        self.added_profiles: List[Any] = []  # IOptimizationProfile mocks given to the config
         cfg.set_flag.side_effect = lambda f: self.set_flags.append(f) if f not in self.set_flags else None
         cfg.clear_flag.side_effect = lambda f: self.set_flags.remove(f) if f in self.set_flags else None
         cfg.get_flag.side_effect = lambda f: f in self.set_flags
@@ -241,6 +248,7 @@ class TrtWorld:
                 getattr(cfg, name).return_value = value
 
     def _added_profile(self, profile: Any) -> int:
+        self.added_profiles.append(profile)
         self.config.num_optimization_profiles += 1
         return self.config.num_optimization_profiles - 1
 
@@ -284,6 +292,222 @@ class TrtWorld:
     def flags(self) -> List[str]:
         """The BuilderFlag names set on the config (and not cleared), in order."""
         return [f.name for f in self.set_flags]
+
+
+Dims = Tuple[int, ...]
+
+
+def _as_dims(shape: Any) -> Dims:
+    return tuple(int(d) for d in shape)
+
+
+def profile_shapes(profile: Any) -> Dict[str, Tuple[Dims, Dims, Dims]]:
+    """name -> (min, opt, max) of what was set on an IOptimizationProfile mock (``set_shape``)."""
+    out: Dict[str, Tuple[Dims, Dims, Dims]] = {}
+    for c in profile.set_shape.call_args_list:
+        args = list(c.args) + [c.kwargs[k] for k in ("input", "min", "opt", "max") if k in c.kwargs]
+        name, lo, opt, hi = args
+        out[str(name)] = (_as_dims(lo), _as_dims(opt), _as_dims(hi))
+    return out
+
+
+class OnnxEngines:
+    """TensorRT's build and run as edgeq's code sees them, over ONNX Runtime
+    (``TrtWorld(version, onnx_engines=True)``): the strict mocks keep checking every name and call
+    shape; this gives them the behaviour real TensorRT has where edgeq depends on it.
+
+    - ``OnnxParser.parse(model)`` reads the ONNX it is given (ONNX Runtime): the network's inputs
+      and outputs are the graph's, ``-1`` on dynamic axes;
+    - ``build_serialized_network`` checks the optimisation profiles as TensorRT does (a network
+      with dynamic inputs needs a profile; each profile has every dynamic input, of the input's
+      rank, its fixed dims unchanged, ``1 <= min <= opt <= max``) and returns None otherwise (a
+      failed build); the plan remembers the ONNX and the profile;
+    - a deserialised engine has the graph's I/O tensors (float32) and that profile
+      (``get_tensor_profile_shape``); each execution context keeps its own input shapes and
+      tensor addresses: ``set_input_shape`` returns False for an unknown input, a wrong rank or
+      fixed dim, or a dim outside the profile; the output's shape is known once every input's
+      is set (its dynamic axis = their common batch); ``execute_async_v3`` returns False unless
+      every dynamic input's shape and every I/O tensor's address is set, and otherwise runs the
+      ONNX in ONNX Runtime on the float32 bytes at the input addresses and writes the output at
+      its address (what a strongly typed build parsed, the fp16 copy, is what runs).
+
+    Not modelled: numerics of TensorRT's kernels, FP16 of a weakly typed build (the fp32 graph
+    runs), several profiles per context, streams (execution is synchronous).
+    """
+
+    def __init__(self, world: TrtWorld) -> None:
+        self.world = world
+        self.trt = world.trt
+        self.plans: Dict[bytes, Dict[str, Any]] = {}
+        self.engines: List[Any] = []
+        self.contexts: List[Any] = []
+        self.executions: List[Dict[str, Dims]] = []  # the input shapes of every execution
+        self._parsed: Optional[Tuple[bytes, List[Tuple[str, Dims]], List[Tuple[str, Dims]]]] = None
+        self._seen = 0  # profiles of earlier builds (the config mock is one object)
+        world.onnx = self
+        world.parser.parse.side_effect = self._parse
+        world.builder.build_serialized_network.side_effect = self._build
+        world.runtime.deserialize_cuda_engine.side_effect = self._deserialise
+
+    @staticmethod
+    def _session(model: bytes) -> Any:
+        import onnxruntime as ort
+
+        return ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+
+    def _tensor(self, name: str, shape: Dims) -> Any:
+        t = instance(self.trt, "ITensor")
+        t.name, t.shape, t.dtype, t.is_shape_tensor = name, shape, self.trt.DataType.FLOAT, False
+        return t
+
+    def _parse(self, model: Any, path: Any = None) -> bool:
+        model = bytes(model)
+        sess = self._session(model)
+
+        def dims(shape: Any) -> Dims:
+            return tuple(d if isinstance(d, int) and d > 0 else -1 for d in shape)
+
+        ins = [(i.name, dims(i.shape)) for i in sess.get_inputs()]
+        outs = [(o.name, dims(o.shape)) for o in sess.get_outputs()]
+        in_t = [self._tensor(n, s) for n, s in ins]
+        out_t = [self._tensor(n, s) for n, s in outs]
+        net = self.world.network
+        net.num_inputs, net.num_outputs = len(ins), len(outs)
+        net.get_input.side_effect = lambda i: in_t[i]
+        net.get_output.side_effect = lambda i: out_t[i]
+        self._parsed = (model, ins, outs)
+        return True
+
+    def _build(self, network: Any, config: Any) -> Optional[bytes]:
+        assert self._parsed is not None, "build_serialized_network before OnnxParser.parse"
+        model, ins, outs = self._parsed
+        profiles = [profile_shapes(p) for p in self.world.added_profiles[self._seen :]]
+        self._seen = len(self.world.added_profiles)
+        if any(-1 in s for _, s in ins) and not profiles:
+            return None  # "Network has dynamic or shape inputs, but no optimization profile"
+        for prof in profiles:
+            for name, shape in ins:
+                entry = prof.get(name)
+                if entry is None:
+                    if -1 in shape:
+                        return None  # the profile is missing values for a dynamic input
+                    continue
+                lo, opt, hi = entry
+                if not len(lo) == len(opt) == len(hi) == len(shape):
+                    return None
+                for d, a, b, c in zip(shape, lo, opt, hi):
+                    if not 1 <= a <= b <= c or (d != -1 and not a == b == c == d):
+                        return None
+        plan = b"edgeq-mock-plan:%d" % len(self.plans)
+        self.plans[plan] = {
+            "model": model,
+            "inputs": ins,
+            "outputs": outs,
+            "profile": profiles[0] if profiles else {},
+        }
+        return plan
+
+    def _deserialise(self, data: Any) -> Any:
+        plan = self.plans.get(bytes(data))
+        if plan is None:
+            return None  # TensorRT: not a plan of this TensorRT
+        trt = self.trt
+        engine = instance(trt, "ICudaEngine")
+        ins, outs, prof = dict(plan["inputs"]), dict(plan["outputs"]), plan["profile"]
+        names = list(ins) + list(outs)
+        shapes = dict(ins, **outs)
+        engine.num_io_tensors = len(names)
+        engine.num_optimization_profiles = 1
+        engine.get_tensor_name.side_effect = lambda i: names[i]
+        engine.get_tensor_dtype.side_effect = lambda n: trt.DataType.FLOAT
+        engine.get_tensor_shape.side_effect = lambda n: shapes[n]
+        engine.get_tensor_mode.side_effect = lambda n: (
+            trt.TensorIOMode.INPUT if n in ins else trt.TensorIOMode.OUTPUT
+        )
+
+        def profile_shape(name: str, index: int) -> List[Dims]:
+            if index != 0 or name not in ins:
+                raise RuntimeError(f"no profile {index} shape of '{name}'")
+            return list(prof.get(name, (ins[name],) * 3))
+
+        engine.get_tensor_profile_shape.side_effect = profile_shape
+        engine.create_execution_context.side_effect = lambda: self._context(plan)
+        self.engines.append(engine)
+        self.world.engine = engine
+        return engine
+
+    def _context(self, plan: Dict[str, Any]) -> Any:
+        import ctypes
+
+        import numpy as np
+
+        ctx = instance(self.trt, "IExecutionContext")
+        ins, outs, prof = dict(plan["inputs"]), dict(plan["outputs"]), plan["profile"]
+        set_shapes: Dict[str, Dims] = {}
+        addresses: Dict[str, int] = {}
+
+        def set_input_shape(name: str, shape: Any) -> bool:
+            shape = _as_dims(shape)
+            want = ins.get(name)
+            if want is None or len(shape) != len(want):
+                return False
+            if any(w != -1 and d != w for d, w in zip(shape, want)):
+                return False
+            lo, _, hi = prof.get(name, (want, want, want))
+            if any(not a <= d <= c for d, a, c in zip(shape, lo, hi)):
+                return False
+            set_shapes[name] = shape
+            return True
+
+        def current(name: str) -> Dims:
+            return set_shapes.get(name, ins[name])
+
+        def get_tensor_shape(name: str) -> Dims:
+            if name in ins:
+                return current(name)
+            now = [current(n) for n in ins]
+            batches = {s[0] for s in now}
+            if any(-1 in s for s in now) or len(batches) != 1:
+                return outs[name]
+            n = batches.pop()
+            return tuple(n if d == -1 else d for d in outs[name])
+
+        def set_tensor_address(name: str, ptr: int) -> bool:
+            if name not in ins and name not in outs:
+                return False
+            addresses[name] = int(ptr)
+            return True
+
+        def execute(stream: Any) -> bool:
+            now = {n: current(n) for n in ins}
+            if any(-1 in s for s in now.values()) or set(addresses) != set(ins) | set(outs):
+                return False
+            feeds = {
+                n: np.ctypeslib.as_array((ctypes.c_float * int(np.prod(s))).from_address(addresses[n]))
+                .reshape(s)
+                .copy()
+                for n, s in now.items()
+            }
+            if "session" not in plan:
+                plan["session"] = self._session(plan["model"])
+            results = plan["session"].run(None, feeds)
+            for name, y in zip(outs, results):
+                want = get_tensor_shape(name)
+                assert tuple(y.shape) == want, (
+                    f"ONNX Runtime gave {y.shape} for '{name}', TensorRT says {want}"
+                )
+                dst = np.ctypeslib.as_array((ctypes.c_float * y.size).from_address(addresses[name]))
+                dst[:] = np.asarray(y, dtype=np.float32).ravel()
+            self.executions.append(now)
+            return True
+
+        ctx.set_input_shape.side_effect = set_input_shape
+        ctx.get_tensor_shape.side_effect = get_tensor_shape
+        ctx.set_tensor_address.side_effect = set_tensor_address
+        ctx.execute_async_v3.side_effect = execute
+        self.contexts.append(ctx)
+        self.world.context = ctx
+        return ctx
 
 
 class FakeCudart:

@@ -275,3 +275,36 @@ def test_cli_implicit_int8_per_version(trt_world, tiny_onnx, run_cli) -> None:
     assert "calibrating on synthetic tabletops" in err
     code, out, _ = run_cli(["build-engine", tiny_onnx, "--precision", "int8"])  # the cache is reused
     assert code == 0 and "(reused)" in out
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_cells_engine_build_and_run_path(version, trt_world, tmp_path) -> None:
+    """``build-engine --refine``'s cells engine on every recorded API: one profile over all the
+    inputs, set_input_shape per input, get_tensor_profile_shape, the fp16 copy of a multi-input
+    graph from 10.12 (what the mock's ONNX Runtime then runs, hence the fp16 tolerance there)."""
+    pytest.importorskip("onnx", reason="the cells graph is made by the toolchain (onnx)")
+    from cells_files import SPEC, deploy
+
+    from edgeq.engine import build_cells_engine_cli, cells_engine_plan
+    from edgeq.runtime.refine.cells import CellPlan
+    from edgeq.runtime.refine.twin import read_cells_geometry
+    from edgeq.runtime.trt.runner import CellsEngineRunner
+
+    files = deploy(tmp_path / "d")
+    world = trt_world(version, onnx_engines=True)
+    path, info = build_cells_engine_cli(cells_engine_plan(files["int8"]))
+    assert world.flags() == (["FP16"] if _weak(version) else [])
+    if not _weak(version):
+        assert b"edgeq_input_to_fp16_6" in world.onnx.plans[path.read_bytes()]["model"]  # all 7 inputs
+    plan = CellPlan(read_cells_geometry(files["cells"]))
+    r = SPEC.input_size
+    batch = np.random.default_rng(0).standard_normal((SPEC.num_rotations, 4, r, r)).astype(np.float32)
+    feeds = plan.feeds(batch, np.array([[0, 0, 0], [3, 6, 6], [1, 2, 5]], dtype=np.intp))
+    runner = CellsEngineRunner(path, SPEC, info.source_onnx_sha256)
+    got = runner.run(feeds)
+    runner.close()
+    import onnxruntime as ort
+
+    want = ort.InferenceSession(str(files["cells"]), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    tol = (1e-6 if _weak(version) else 1e-2) * float(np.abs(want).max())
+    assert got.shape == (3, 2, 2, 2) and np.abs(got - want).max() <= tol
