@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from ..errors import EdgeqError
 from ..fileio import PathLike, atomic_write_text, save_figure
+from .eval_options import eval_options
 from .evaluate import EvalReport, RunResult, evaluate
 
 METRICS = ("completion", "grasp_success", "efficiency")
@@ -213,7 +214,8 @@ class CompareReport:
         what = (
             f"{cfg.get('random')} random scenes"
             if cfg.get("random")
-            else f"{n_sc} scenario{'s' if n_sc != 1 else ''} x {cfg.get('runs')} run{'s' if cfg.get('runs') != 1 else ''}"
+            else f"{n_sc} scenario{'s' if n_sc != 1 else ''} x "
+            f"{cfg.get('runs')} run{'s' if cfg.get('runs') != 1 else ''}"
         )
         fig.suptitle(
             f"edgeq evaluate --compare: {what}, same seeds (seed {cfg.get('seed')}), backend "
@@ -246,5 +248,7 @@ def compare(models: Sequence[Any], backend: str = "auto", **options: Any) -> Com
     for m in models:
         if isinstance(m, (str, os.PathLike)) and not Path(m).is_file():
             raise EdgeqError(f"model file '{os.fspath(m)}' does not exist")
-    reports = [evaluate(m, backend=backend, **options) for m in models]
+    progress = options.pop("progress", True)
+    opts = eval_options(None, {**options, "backend": backend})  # one EdgeqError for an unknown option
+    reports = [evaluate(m, opts, progress=progress) for m in models]
     return CompareReport([r.model for r in reports], reports)

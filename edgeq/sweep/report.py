@@ -240,7 +240,8 @@ def format_table(report: Dict[str, Any]) -> str:
         "error over seeds; INT8 rows carry the decision fidelity (top-1 agreement with fp32 on held-out "
         "policy states).",
         "",
-        "| configuration | seeds | scenarios | model | completion % | grasp success % | efficiency % | top-1 vs fp32 % |",
+        "| configuration | seeds | scenarios | model | completion % | grasp success % | efficiency % "
+        "| top-1 vs fp32 % |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for c in report["configs"]:
@@ -259,7 +260,8 @@ def format_table(report: Dict[str, Any]) -> str:
         "",
         "Per trial:",
         "",
-        "| trial | status | attempts | iterations | train grasp % | scenarios | fp32 C / G / E | INT8 C / G / E | top-1 % |",
+        "| trial | status | attempts | iterations | train grasp % | scenarios | fp32 C / G / E "
+        "| INT8 C / G / E | top-1 % |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -275,7 +277,8 @@ def format_table(report: Dict[str, Any]) -> str:
             s = r["sets"].get(label, {})
             lines.append(
                 f"| {r['name']} | {r['status']} | {r['attempts']} | {tr.get('iterations', '-')} | "
-                f"{'-' if g is None else f'{100 * g:.1f}'} | {label} | {cge(s.get('fp32'))} | {cge(s.get('int8'))} | "
+                f"{'-' if g is None else f'{100 * g:.1f}'} | {label} | {cge(s.get('fp32'))} | "
+                f"{cge(s.get('int8'))} | "
                 f"{'-' if top1 is None else f'{100 * top1:.1f}'} |"
             )
     return "\n".join(lines) + "\n"

@@ -338,7 +338,8 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
         if bad:
             raise EdgeqError(
                 f"{path}: 'evaluate.scenarios' names {bad[0]!r}, which is neither a scenario set "
-                f"({', '.join(SCENARIO_SETS)}) nor an existing scenario folder (paths are relative to the study)"
+                f"({', '.join(SCENARIO_SETS)}) nor an existing scenario folder "
+                "(paths are relative to the study)"
             )
         ev["scenarios"] = [
             s
@@ -357,7 +358,8 @@ def _check_stages(path: Path, stages: Dict[str, Dict[str, Any]]) -> None:
     if cal is not None:
         if "data" in cal and not cal["data"].exists():
             raise EdgeqError(
-                f"{path}: 'calibrate.data' names '{cal['data']}', which does not exist (paths are relative to the study)"
+                f"{path}: 'calibrate.data' names '{cal['data']}', which does not exist "
+                "(paths are relative to the study)"
             )
         from ..quant.ptq import CalibrationOptions
 

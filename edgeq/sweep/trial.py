@@ -238,6 +238,7 @@ def _scenarios(name: str) -> Any:
 def _evaluate(
     model: Path, backend: str, opts: Dict[str, Any], out: Path, precision: str, report: Report
 ) -> Dict[str, Any]:
+    from ..sim.eval_options import EvalOptions
     from ..sim.evaluate import evaluate
 
     names = {"runs": "runs", "max-actions": "max_actions", "max-failures": "max_failures", "seed": "seed"}
@@ -247,7 +248,8 @@ def _evaluate(
         label = scen if scen in ("edgeq", "vpg") else Path(scen).name
         report({"stage": f"evaluate {precision} {label}"}, None)
         t = time.perf_counter()
-        rep = evaluate(str(model), backend=backend, scenarios=_scenarios(scen), progress=False, **kw)
+        options = EvalOptions(backend=backend, scenarios=_scenarios(scen), **kw)
+        rep = evaluate(str(model), options, progress=False)
         path = rep.save_json(out / f"eval-{precision}-{label}.json")
         overall = {k: {"mean": v.mean, "std": v.std, "n": v.n} for k, v in rep.overall().items()}
         result["sets"][label] = {
@@ -283,6 +285,7 @@ def _bench(
     fp32: Path, int8: Optional[Path], opts: Dict[str, Any], out: Path, report: Report
 ) -> Dict[str, Any]:
     from ..bench import run_bench, write_json
+    from ..bench.options import BenchOptions
 
     report({"stage": "bench"}, None)
     entries = []
@@ -297,7 +300,9 @@ def _bench(
         else:
             entries.append(f"{head}@{fp32}" if not at or src == "fp32" else b)
     names = {"steps": "steps", "warmup": "warmup", "steps-slow": "steps_slow", "seed": "seed"}
-    rep = run_bench(entries, model=fp32, **{names[k]: v for k, v in opts.items() if k in names})
+    kw = {names[k]: v for k, v in opts.items() if k in names}
+    # refine_rows=(): no extra refine rows, as the keyword form of run_bench gave
+    rep = run_bench(entries, BenchOptions(model=fp32, refine_rows=(), **kw))
     write_json(rep, out / "bench.json")
     return {
         "json": "bench.json",

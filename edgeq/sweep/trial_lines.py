@@ -116,7 +116,8 @@ class TrialProgress(Callback):  # type: ignore[misc]
         self._stage[name] = stage
         if stage == "train":
             text = (
-                f"train it {result.get('iteration')}/{result.get('iterations')} grasp {_pct(result.get('grasp_success'))} "
+                f"train it {result.get('iteration')}/{result.get('iterations')} "
+                f"grasp {_pct(result.get('grasp_success'))} "
                 f"push {_pct(result.get('push_success'))} {result.get('s_per_iteration', 0):.2f} s/it "
                 f"ETA {_dur(result.get('eta_s'))}"
             )

@@ -227,7 +227,8 @@ def run_study(
         slots = min(slots, res["max-concurrent"])
     echo(
         f"study {study.name}: {len(study.trials)} trials in {out}; Ray {ray.__version__} {engine['mode']} "
-        f"({engine['cpus']} CPUs, {per} per trial: {slots} at a time, up to {res['max-failures']} retries each)"
+        f"({engine['cpus']} CPUs, {per} per trial: {slots} at a time, "
+        f"up to {res['max-failures']} retries each)"
         + (f"; {len(finished)} finished trials kept" if resume else "")
     )
     reporter = TrialProgress(study, echo, enabled=progress, tty=tty, skip=finished if resume else set())
@@ -295,7 +296,8 @@ def run_study(
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     report = write_report(out)
     echo(
-        f"{sum(s == 'done' for s in summary['trials'].values())} of {len(study.trials)} trials done in {wall:.0f} s; "
+        f"{sum(s == 'done' for s in summary['trials'].values())} of {len(study.trials)} trials done "
+        f"in {wall:.0f} s; "
         f"wrote {report['table']}, {report['json']}" + (f", {report['plot']}" if report.get("plot") else "")
     )
     for e in errors:

@@ -91,6 +91,7 @@ def study(tmp_path_factory: pytest.TempPathFactory, ray_cluster: Any) -> Dict[st
             "train": TRAIN,
             "evaluate": {"scenarios": ["scen"], "runs": 1, "max-actions": 3},
             "calibrate": {"images": 2, "heldout": 2},
+            "bench": {"backend": ["ort-fp32", "ort-int8"], "steps": 2, "warmup": 0},
         },
     )
     out = base / "st"
@@ -157,6 +158,19 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
                 assert got[metric] == ref[metric].mean, (name, precision, metric)
         cal = json.loads((run / "sweep" / "calibrate.json").read_text())
         assert row["fidelity"]["top1"] == cal["fidelity"]["top1"]
+        bench = json.loads((run / "sweep" / "bench.json").read_text())  # the study's options, taken whole
+        sweep = run.resolve() / "sweep"  # the trial's paths are absolute
+        assert bench["settings"]["backends"] == [
+            f"ort-fp32@{sweep / 'model.onnx'}",
+            f"ort-int8@{sweep / 'model.int8.onnx'}",
+        ]
+        assert (bench["settings"]["steps"], bench["settings"]["warmup"]) == (2, 0)
+        assert bench["settings"]["refine_rows"] == []  # no extra refine rows: one row per backend
+        bench_rows = _trial(out, name)["stages"]["bench"]["rows"]
+        assert [(r["backend"], r["precision"]) for r in bench_rows] == [
+            ("ort-fp32", "fp32"),
+            ("ort-int8", "int8-qdq"),
+        ]
     (config,) = report["configs"]  # one configuration, two seeds: mean over seeds
     fp = config["sets"]["scen"]["fp32"]["completion"]
     assert fp["n"] == 2 and fp["mean"] == pytest.approx(
