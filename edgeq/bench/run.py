@@ -224,11 +224,13 @@ def prepare_entries(
         if name in PEER_BACKENDS:
             kind = PT
         elif name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
-            from .checks import auto_backend
+            from ..runtime.backends import choose
 
-            arch = getattr(files[src], "arch", None)  # None: a model file (an engine: its file)
+            # a model file (an engine too) runs as given; for a zoo arch, what auto picks for fp32
             kind = files[src].source_kind or (
-                files[src].kind_for(backend_info(auto_backend(None, arch, threads))) if arch else FP32
+                files[src].kind_for(choose("auto", None, threads, kind=FP32).info)
+                if getattr(files[src], "arch", None)
+                else FP32
             )
         else:
             kind = files[src].kind_for(backend_info(name))
