@@ -401,7 +401,9 @@ def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch)
     monkeypatch.setattr(choice, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "twin" and "running the fp32 twin; decisions exact" in rt.describe()
-        assert "1.60x fp32" in rt.path_note
+        assert "1.60x fp32 on this CPU (" in rt.path_note
+    rec = {"measured": times(100.0, 80.0)(None, None)["measured"], "int8_ms": 50.0, "choice": "twin"}
+    assert choice.note(rec, "", "this GPU (TensorRT)").startswith("INT8 is 1.60x fp32 on this GPU (TensorRT)")
     monkeypatch.setattr(choice, "measure", times(1.0, 1.0))  # not measured again: the cached choice holds
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "twin" and "cached" in rt.path_note, rt.path_note

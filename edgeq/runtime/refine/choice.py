@@ -155,21 +155,24 @@ def decide(measured: Dict[str, Any]) -> str:
     return "twin" if m["twin"]["median_ms"] < m["refined"]["median_ms"] else "refined"
 
 
-def note(rec: Dict[str, Any], cached: str = "") -> str:
-    """The one line ``describe`` shows."""
+def note(rec: Dict[str, Any], cached: str = "", where: str = "") -> str:
+    """The one line ``describe`` shows; ``where``: the device both paths ran on (default: this
+    CPU and its int8 class)."""
     m = rec["measured"]
-    _, cls, _ = cpu_facts()
+    if not where:
+        _, cls, _ = cpu_facts()
+        where = f"this CPU ({cls})"
     ratio = m["twin"]["median_ms"] / max(rec["int8_ms"], MIN_MS)
     figures = (
         f"refined INT8 {m['refined']['median_ms']:.1f} ms, fp32 twin {m['twin']['median_ms']:.1f} ms a step"
     )
     if rec["choice"] == "twin":
         text_ = (
-            f"INT8 is {ratio:.2f}x fp32 on this CPU ({cls}): running the fp32 twin; "
+            f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; "
             f"decisions exact ({figures})"
         )
     else:
-        text_ = f"INT8 is {ratio:.2f}x fp32 on this CPU ({cls}): running refined INT8 ({figures})"
+        text_ = f"INT8 is {ratio:.2f}x fp32 on {where}: running refined INT8 ({figures})"
     return text_ + (f"; {cached}" if cached else "")
 
 
@@ -230,4 +233,5 @@ def choose_path(backend: Any, refiner: Any, threads: Optional[int]) -> str:
         why = why or f"cached {rec.get('measured_at', '')}".strip()
     if rec["choice"] == "twin":
         refiner.set_mode(TWIN)
-    return note(rec, why)
+    gpu = backend.name.startswith("trt-") or backend.name == "torch2trt"
+    return note(rec, why, "this GPU (TensorRT)" if gpu else "")
