@@ -15,9 +15,10 @@ class Action:
     key). ``position`` is where the gripper goes (:mod:`edgeq.runtime.target`): for a grasp the
     centre of the object under the cell when the jaws can take it there (else the cell's centre),
     z the height at that point; for a push the cell's centre at VPG's safe z. Cell centres are
-    ``x = (col + 0.5) * res + xmin``, ``y = (row + 0.5) * res + ymin``. ``angle_deg = rotation * 360 / K``. A push starts at
-    ``position`` and moves ``push_length`` metres along ``direction``; a grasp closes the jaws
-    across ``direction`` (the gripper's closing axis is the rotation angle, as in VPG).
+    ``x = (col + 0.5) * res + xmin``, ``y = (row + 0.5) * res + ymin``.
+    ``angle_deg = rotation * 360 / K``. A push starts at ``position`` and moves ``push_length``
+    metres along ``direction``; a grasp closes the jaws across ``direction`` (the gripper's closing
+    axis is the rotation angle, as in VPG).
     """
 
     primitive: str  # "push" | "grasp"

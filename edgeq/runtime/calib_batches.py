@@ -44,7 +44,8 @@ class CalibrationBatches:
     ) -> None:
         if not hasattr(heightmaps, "__len__") or not hasattr(heightmaps, "__getitem__"):
             raise EdgeqError(
-                f"calibration heightmaps must be a sequence (len + indexing, rewindable), got {type(heightmaps).__name__}"
+                "calibration heightmaps must be a sequence (len + indexing, rewindable), got "
+                f"{type(heightmaps).__name__}"
             )
         if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
             raise EdgeqError(f"calibration image count {limit!r} is not accepted; expected a positive int")

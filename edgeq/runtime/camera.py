@@ -11,8 +11,9 @@ Depth is ``z - zmin`` with negatives set to 0; then, as VPG does, every cell who
 ``zmin = -0.0001`` also a cell whose highest point lies exactly at z = 0. Depth pixels that are
 not finite are "no point here" and dropped, as ROS REP 117 defines them for float depth images
 (+Inf: beyond the sensor's range, -Inf: too close, NaN: no measurement) and as VPG's
-``get_heightmap`` drops them (their points are never inside the workspace). Intrinsics, pose, depth scale, workspace and resolution are checked first
-(:func:`check_camera`), for every caller (``Runtime.step_camera``, ``ClosedLoop``).
+``get_heightmap`` drops them (their points are never inside the workspace). Intrinsics, pose,
+depth scale, workspace and resolution are checked first (:func:`check_camera`), for every caller
+(``Runtime.step_camera``, ``ClosedLoop``).
 Torch-free, Python 3.8 compatible.
 """
 

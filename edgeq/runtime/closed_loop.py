@@ -127,14 +127,16 @@ class Decision:
 
 
 def as_frame(item: Any, clock: Clock) -> Frame:
-    """A source item as a :class:`Frame`: a Frame, ``(color, depth)`` (stamped now) or ``(color, depth, stamp)``."""
+    """A source item as a :class:`Frame`: a Frame, ``(color, depth)`` (stamped now) or
+    ``(color, depth, stamp)``."""
     if isinstance(item, Frame):
         return item
     if isinstance(item, tuple) and len(item) in (2, 3):
         stamp = item[2] if len(item) == 3 else clock()
         return Frame(item[0], item[1], stamp)
     raise EdgeqError(
-        f"frame source gave {type(item).__name__}; expected an edgeq Frame, (color, depth) or (color, depth, stamp)"
+        f"frame source gave {type(item).__name__}; expected an edgeq Frame, (color, depth) or "
+        "(color, depth, stamp)"
     )
 
 

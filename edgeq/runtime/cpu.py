@@ -46,7 +46,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "avx-vnni": "AVX-VNNI (VPDPBUSD on 256 bits): u8 x s8 products summed into int32",
     "avx512": "AVX-512BW without VNNI (VPMADDUBSW): u8 x s8 pairs summed into a saturating int16",
     "avx2": "AVX2 without VNNI (VPMADDUBSW): u8 x s8 pairs summed into a saturating int16",
-    "arm-i8mm": "ARM int8 matrix multiply (SMMLA/UMMLA) and dot product (SDOT): int8 products summed into int32",
+    "arm-i8mm": "ARM int8 matrix multiply (SMMLA/UMMLA) and dot product (SDOT): int8 products "
+    "summed into int32",
     "arm-dotprod": "ARM dot product (SDOT/UDOT): int8 products summed into int32",
     "none": "no int8 dot-product instructions",
     "unknown": "CPU flags not readable here",
@@ -86,7 +87,8 @@ def classify(flags: Iterable[str], machine: Optional[str] = None) -> str:
 
 
 def saturates_u8s8(cls: str) -> bool:
-    """Whether the class's u8 x s8 int8 kernels can clip pair sums (``avx2``, ``avx512``; x86 ``none`` too)."""
+    """Whether the class's u8 x s8 int8 kernels can clip pair sums (``avx2``, ``avx512``; x86
+    ``none`` too)."""
     return cls in SATURATING or (cls == "none" and platform.machine().lower() in X86)
 
 
@@ -220,9 +222,9 @@ def saturation_note(
     if backend not in ("openvino", "ort-int8"):
         return None
     return (
-        f"note: '{name}' has 8-bit weights and this CPU's int8 class is {cls} (no VNNI: u8 x s8 pairs sum into a "
-        f"saturating int16), so {backend} computes other Q values here than a VNNI/AMX/ARM CPU; for the same "
-        f"decisions on every CPU make it again with edgeq calibrate (7-bit weights, its default)"
+        f"note: '{name}' has 8-bit weights and this CPU's int8 class is {cls} (no VNNI: u8 x s8 pairs sum "
+        f"into a saturating int16), so {backend} computes other Q values here than a VNNI/AMX/ARM CPU; for "
+        "the same decisions on every CPU make it again with edgeq calibrate (7-bit weights, its default)"
     )
 
 
@@ -230,7 +232,8 @@ _noted: set = set()
 
 
 def note_saturation(path: object, info: Dict[str, object], backend: str) -> Optional[str]:
-    """Log :func:`saturation_note` once per file and backend in this process (logger ``edgeq``); returns it."""
+    """Log :func:`saturation_note` once per file and backend in this process (logger ``edgeq``);
+    returns it."""
     import logging
     import os
 

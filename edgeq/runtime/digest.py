@@ -158,14 +158,16 @@ def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
         length = int(entry["length"]) if entry.get("length", "") != "" else -1
     except ValueError:
         raise ValueError(
-            f"tensor '{name}': external offset/length {entry.get('offset')!r}/{entry.get('length')!r} are not whole numbers"
+            f"tensor '{name}': external offset/length {entry.get('offset')!r}/{entry.get('length')!r} are "
+            "not whole numbers"
         ) from None
     path = folder / loc
     try:
         size = path.stat().st_size
         if offset < 0 or offset > size or (length >= 0 and offset + length > size):
             raise ValueError(
-                f"tensor '{name}' needs bytes {offset}..{offset + max(length, 0)} of '{loc}', which has {size}"
+                f"tensor '{name}' needs bytes {offset}..{offset + max(length, 0)} of '{loc}', "
+                f"which has {size}"
             )
         h = hashlib.sha256()
         with open(path, "rb") as f:
@@ -222,7 +224,8 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
         if key not in _noted:
             _noted.add(key)
             _log.warning(
-                f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an integrity check"
+                f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an "
+                "integrity check"
             )
         return False
     try:

@@ -110,7 +110,8 @@ class OneEuroFilter:
         v = np.asarray(x, dtype=np.float64)
         if not np.isfinite(v).all():
             raise EdgeqError(
-                f"One Euro sample {v.tolist() if v.size <= 8 else v.shape} is not accepted; expected finite values"
+                f"One Euro sample {v.tolist() if v.size <= 8 else v.shape} is not accepted; "
+                "expected finite values"
             )
         if self._x is None:
             self._x, self._dx, self._t = v.copy(), np.zeros_like(v), float(t)

@@ -104,12 +104,14 @@ def format_summary(s: Dict[str, Any]) -> str:
 
     age, iv, wait = s.get("frame_age_ms", {}), s.get("interval_ms", {}), s.get("wait_ms", {})
     lines = [
-        f"decisions     {s['decisions']} ({get(s, 'decisions_per_s')}/s; capacity {get(s, 'capacity_hz')}/s of worker time)",
+        f"decisions     {s['decisions']} ({get(s, 'decisions_per_s')}/s; capacity {get(s, 'capacity_hz')}/s "
+        "of worker time)",
         f"frames        {s['frames']} received ({get(s, 'camera_hz')} Hz), {s['dropped']} dropped "
         f"({100.0 * s['dropped_fraction']:.1f} %)",
-        f"frame age     p50 {get(age, 'p50')} ms, p90 {get(age, 'p90')}, p99 {get(age, 'p99')}, max {get(age, 'max')} "
-        f"(capture -> target ready; waiting p50 {get(wait, 'p50')} ms)",
-        f"interval      mean {get(iv, 'mean')} ms, std {get(iv, 'std')} (jitter), p50 {get(iv, 'p50')}, p99 {get(iv, 'p99')}",
+        f"frame age     p50 {get(age, 'p50')} ms, p90 {get(age, 'p90')}, p99 {get(age, 'p99')}, max "
+        f"{get(age, 'max')} (capture -> target ready; waiting p50 {get(wait, 'p50')} ms)",
+        f"interval      mean {get(iv, 'mean')} ms, std {get(iv, 'std')} (jitter), p50 {get(iv, 'p50')}, p99 "
+        f"{get(iv, 'p99')}",
     ]
     stages = s.get("stages") or {}
     if stages:

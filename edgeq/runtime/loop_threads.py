@@ -75,8 +75,9 @@ class LatestFrameThreads:
                     t.join(join_timeout)
             if any(t.is_alive() and t.name.endswith("grabber") for t in self._threads):
                 raise EdgeqError(
-                    f"the frame source has not returned from its read of the previous run after {join_timeout:g} s; "
-                    "start() will not run a second grabber on it (make the source's read return, e.g. with a timeout)"
+                    "the frame source has not returned from its read of the previous run after "
+                    f"{join_timeout:g} s; start() will not run a second grabber on it (make the source's "
+                    "read return, e.g. with a timeout)"
                 )
             with self.cond:
                 self._gen += 1
@@ -202,7 +203,8 @@ class LatestFrameThreads:
         with self.cond:
             if not self._started:
                 raise EdgeqError(
-                    "this ClosedLoop was never started; start() it (or use 'with ClosedLoop(...)') before wait()"
+                    "this ClosedLoop was never started; start() it (or use 'with "
+                    "ClosedLoop(...)') before wait()"
                 )
             last = self.latest.index if self.latest is not None else -1
             want = last if after is None else after

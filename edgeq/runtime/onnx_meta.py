@@ -63,7 +63,8 @@ def _metadata(sess: Any, path: Path) -> Dict[str, str]:
 def parse_metadata(props: Dict[str, str], where: str = "model") -> Tuple[ModelSpec, Dict[str, Any]]:
     if ONNX_SPEC_KEY not in props:
         raise EdgeqError(
-            f"{where} carries no edgeq spec (metadata key '{ONNX_SPEC_KEY}'); export it with 'edgeq export CKPT'"
+            f"{where} carries no edgeq spec (metadata key '{ONNX_SPEC_KEY}'); export it with "
+            "'edgeq export CKPT'"
         )
     spec_dict = json_text(props[ONNX_SPEC_KEY], f"{where}: metadata '{ONNX_SPEC_KEY}'", MAX_JSON_BYTES)
     spec = ModelSpec.from_dict(spec_dict)

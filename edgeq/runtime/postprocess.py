@@ -167,7 +167,8 @@ class Postprocessor:
     def decide(
         self, net_out: np.ndarray, depth: np.ndarray, previous: Optional[Action] = None
     ) -> Tuple[Action, np.ndarray]:
-        """Network output -> (action, coarse maps ``(2, K, o, o)``); second best if it repeats ``previous``."""
+        """Network output -> (action, coarse maps ``(2, K, o, o)``); second best if it repeats
+        ``previous``."""
         coarse = self.unrotate(net_out)
         exclude = previous.key() if previous is not None else None
         key, q = self.best(coarse, exclude)

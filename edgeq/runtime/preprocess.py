@@ -38,13 +38,15 @@ def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tupl
         raise EdgeqError(f"color dtype {color.dtype} is not accepted; expected uint8 RGB (H, W, 3)")
     if color.shape != (h, w, 3):
         raise EdgeqError(
-            f"color shape {color.shape} does not match the model's heightmap; expected ({h}, {w}, 3) uint8 RGB"
+            f"color shape {color.shape} does not match the model's heightmap; expected ({h}, "
+            f"{w}, 3) uint8 RGB"
         )
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[:, :, 0]
     if depth.shape != (h, w):
         raise EdgeqError(
-            f"depth shape {depth.shape} does not match the model's heightmap; expected ({h}, {w}) float metres"
+            f"depth shape {depth.shape} does not match the model's heightmap; expected ({h}, "
+            f"{w}) float metres"
         )
     if not np.issubdtype(depth.dtype, np.floating):
         raise EdgeqError(

@@ -115,7 +115,8 @@ def _problems(s: Any) -> List[str]:
             bad(
                 "input_size",
                 s.input_size,
-                f"a size whose {s.num_rotations}-rotation batch fits in {MAX_STEP_BYTES >> 30} GB (needs {batch / 2**30:.1f} GB)",
+                f"a size whose {s.num_rotations}-rotation batch fits in {MAX_STEP_BYTES >> 30} GB (needs "
+                f"{batch / 2**30:.1f} GB)",
             )
     if ok_hm and ok_k:
         q = 4 * 2 * s.num_rotations * int(hm[0]) * int(hm[1])
@@ -240,8 +241,8 @@ def check_io(
     """
     if len(inputs) != 1 or len(outputs) != 1:
         raise EdgeqError(
-            f"{where}: graph has {len(inputs)} input(s) {[n for n, _ in inputs]} and {len(outputs)} output(s); "
-            f"an edgeq model has 1 input '{input_name}' (K, 4, R, R) and 1 output (K, 2, o, o)"
+            f"{where}: graph has {len(inputs)} input(s) {[n for n, _ in inputs]} and {len(outputs)} "
+            f"output(s); an edgeq model has 1 input '{input_name}' (K, 4, R, R) and 1 output (K, 2, o, o)"
         )
     (name, idims), (_, odims) = inputs[0], outputs[0]
     if name != input_name:

@@ -11,7 +11,8 @@ from fresh_import import modules_after
 
 RUNTIME = Path(__file__).resolve().parents[2] / "edgeq" / "runtime"
 FORBIDDEN_LIBS = ("torch", "onnx", "typer", "onnxscript", "pybullet", "matplotlib")
-#: edgeq modules outside edgeq.runtime that the runtime may use: the small shared helpers (tests/test_layering.py: SHARED).
+#: edgeq modules outside edgeq.runtime that the runtime may use: the small shared helpers
+#: (tests/test_layering.py: SHARED).
 SHARED_HELPERS = {"edgeq", "edgeq.errors", "edgeq.fileio", "edgeq.version", "edgeq.providers"}
 
 

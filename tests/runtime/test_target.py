@@ -45,7 +45,8 @@ def cell_centres() -> tuple:
 def block(
     depth: np.ndarray, x0: float, y0: float, length: float, width: float, yaw_deg: float, height: float
 ) -> None:
-    """Raise the cells whose centre lies in a ``length`` x ``width`` rectangle at (x0, y0), long side at yaw."""
+    """Raise the cells whose centre lies in a ``length`` x ``width`` rectangle at (x0, y0), long side
+    at yaw."""
     x, y = cell_centres()
     a = math.radians(yaw_deg)
     u = (x - x0) * math.cos(a) + (y - y0) * math.sin(a)

@@ -10,8 +10,9 @@ naming the extra. The two pieces of toolchain code the table needs (the checkpoi
 torch rows, the torch2trt conversion) are registered by the toolchain in :mod:`edgeq.providers`:
 this package imports nothing above the runtime. Torch-free, Python 3.8 compatible.
 
-Adding a backend: write ``edgeq/runtime/backends/<module>.py`` with a :class:`~edgeq.runtime.backends.base.Backend`
-subclass and add its row to :data:`BACKENDS`; the Runtime and ``edgeq bench`` pick it up.
+Adding a backend: write ``edgeq/runtime/backends/<module>.py`` with a
+:class:`~edgeq.runtime.backends.base.Backend` subclass and add its row to :data:`BACKENDS`; the
+Runtime and ``edgeq bench`` pick it up.
 A class may define ``read_spec(path) -> (ModelSpec, info dict)`` as a classmethod for file types
 other than ``.onnx`` (``.pt`` / ``.pth`` checkpoints and VPG snapshots are handled here).
 """
@@ -213,7 +214,8 @@ def missing(
         err.args = (f"{lib} is not installed (needed for backend '{info.name}'); install it {info.install}",)
     elif not info.extra:  # a core dependency: no extra installs it, pip install does
         err.args = (
-            f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install {pip_name or lib}",
+            f"{lib} is not installed (needed for backend '{info.name}'); install it with: pip install "
+            f"{pip_name or lib}",
         )
     return err
 

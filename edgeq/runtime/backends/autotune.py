@@ -139,7 +139,8 @@ def _version(dist: str) -> Optional[str]:
 
 
 def library_versions(names: Sequence[str]) -> Dict[str, str]:
-    """Installed versions of the libraries behind the rows ``names`` (read from package metadata, no import)."""
+    """Installed versions of the libraries behind the rows ``names`` (read from package metadata, no
+    import)."""
     out: Dict[str, str] = {}
     for name in names:
         for dist in LIBRARIES.get(name, ()):
@@ -273,7 +274,8 @@ def save_record(path: Optional[Path], rec: Dict[str, Any]) -> Optional[str]:
 def measure(
     model_path: Path, infos: Sequence[Any], threads: Optional[int], options: Dict[str, Any], create: Create
 ) -> Tuple[Dict[str, Dict[str, float]], List[str]]:
-    """Interleaved network calls of every row that starts: ({name: {median_ms, p25_ms, p75_ms, n}}, [why not])."""
+    """Interleaved network calls of every row that starts: ({name: {median_ms, p25_ms, p75_ms, n}},
+    [why not])."""
     built: List[Tuple[str, Any]] = []
     failed: List[str] = []
     batch: Optional[np.ndarray] = None

@@ -62,7 +62,8 @@ class OrtBackend(Backend):
         outputs = self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) != 1:
             raise EdgeqError(
-                f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; expected 1 and 1"
+                f"{self.name}: '{self.model_path}' has {len(inputs)} inputs and {len(outputs)} outputs; "
+                "expected 1 and 1"
             )
         self.input_name = inputs[0].name
         self.any_batch = not isinstance(inputs[0].shape[0], int)  # a symbolic (dynamic) batch axis

@@ -44,7 +44,8 @@ def _require_tensorrt(name: str) -> None:
 
 
 def probe() -> Optional[str]:
-    """Why the trt-* backends cannot start here (TensorRT, its version, polygraphy, a CUDA device), or None."""
+    """Why the trt-* backends cannot start here (TensorRT, its version, polygraphy, a CUDA device), or
+    None."""
     from ..trt import compat
 
     try:

@@ -76,7 +76,8 @@ def probe() -> Optional[str]:
 
 
 def load_state(saved: Path) -> Dict[str, Any]:
-    """The TRTModule state dict of the files :func:`edgeq.export.torch2trt.save_module` wrote, read with ``weights_only=True``."""
+    """The TRTModule state dict of the files :func:`edgeq.export.torch2trt.save_module` wrote, read
+    with ``weights_only=True``."""
     import torch
 
     engine_path = saved.with_suffix(".engine")
@@ -89,7 +90,8 @@ def load_state(saved: Path) -> Dict[str, Any]:
         ) from None
     if not isinstance(state, dict) or "engine" in state:
         raise EdgeqError(
-            f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it (option rebuild=True)"
+            f"'{saved.name}' is not an edgeq torch2trt module (engine stored beside it); rebuild it "
+            "(option rebuild=True)"
         )
     state["engine"] = bytearray(engine)
     return state

@@ -78,7 +78,8 @@ def test_state_dict_of_another_model_is_one_line(tmp_path: Path, run_cli) -> Non
     torch.save({"conv1.weight": torch.zeros(8, 3, 3, 3), "fc.bias": torch.zeros(10)}, other)
     with pytest.raises(
         EdgeqError,
-        match=r"not an edgeq checkpoint.*state dict of another model \(keys 'conv1.weight'.*reinforcement_net",
+        match=r"not an edgeq checkpoint.*state dict of another model \(keys "
+        r"'conv1.weight'.*reinforcement_net",
     ):
         Runtime(other, backend="torch")
     code, out, err = run_cli(["info", other])
