@@ -150,7 +150,8 @@ def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
                 else f"use {new}"
             )
             warn(
-                f"note: {name} of 'edgeq {command}' is deprecated; {how} ({name} is accepted until {REMOVED_IN})"
+                f"note: {name} of 'edgeq {command}' is deprecated; {how} ({name} is accepted "
+                f"until {REMOVED_IN})"
             )
         if new is None:
             if eq:

@@ -53,8 +53,8 @@ def run_export(
 
 DATA_HELP = (
     "sim: policy states, rollouts of the fp32 model in the simulator (seeded; held-out streams never "
-    "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or .npz folder "
-    "[default: sim; synth where the simulator is not installed]"
+    "calibrate) | synth: synthetic tabletops | a policy-state .npz | a VPG log (its executed states) or "
+    ".npz folder [default: sim; synth where the simulator is not installed]"
 )
 
 
@@ -72,7 +72,8 @@ def calibrate_cmd(
     target: str = typer.Option(
         "tensorrt",
         "--target",
-        help="tensorrt (int8 symmetric activations; also runs on ORT/OpenVINO) | cpu (uint8 activations: ORT/OpenVINO on x86).",
+        help="tensorrt (int8 symmetric activations; also runs on ORT/OpenVINO) | cpu (uint8 activations: "
+        "ORT/OpenVINO on x86).",
     ),
     activations: Optional[str] = typer.Option(
         None, "--activations", help="Override the target's activation type: int8-sym | uint8."
@@ -102,17 +103,24 @@ def calibrate_cmd(
     refine: str = typer.Option(
         "auto",
         "--refine",
-        help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere, with its cells graph): auto (run time re-scores the cells under the pixels within the pixel bound measured on the held-out states, or whole rotations where the network's receptive field is not local), k (the k best rotations by default), or 0 (plain INT8, no twin).",
+        help="Name the fp32 model as the INT8 file's float twin (copied beside the output if elsewhere, "
+        "with its cells graph): auto (run time re-scores the cells under the pixels within the pixel "
+        "bound measured on the held-out states, or whole rotations where the network's receptive field "
+        "is not local), k (the k best rotations by default), or 0 (plain INT8, no twin).",
     ),
     reduce_range: bool = typer.Option(
         True,
         "--weights-7bit/--weights-8bit",
-        help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT).",
+        help="7-bit weights [-64, 64] (default): the same INT8 arithmetic, hence the same decisions, on "
+        "every CPU class (AVX2 without VNNI saturates 8-bit u8 x s8 pair sums); 8-bit: finer weights "
+        "where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT).",
     ),
     refine_coverage: float = typer.Option(
         0.99,
         "--refine-coverage",
-        help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability (conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores more rotations.",
+        help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability "
+        "(conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores "
+        "more rotations.",
     ),
     output: Optional[Path] = typer.Option(
         None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."
@@ -202,7 +210,8 @@ def compare_cmd(
     ),
     refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
 ) -> None:
-    """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were the ties?"""
+    """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were
+    the ties?"""
     from ..quant.fidelity import compare
     from . import preflight
 

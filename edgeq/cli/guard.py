@@ -132,7 +132,9 @@ def interrupted(exc: BaseException) -> NoReturn:
     done = list(dict.fromkeys(fileio.written()))
     parts = (
         [
-            f"kept {', '.join(str(p) for p in done[:3])}{f' and {len(done) - 3} more' if len(done) > 3 else ''} (complete)"
+            "kept "
+            f"{', '.join(str(p) for p in done[:3])}{f' and {len(done) - 3} more' if len(done) > 3 else ''} "
+            "(complete)"
         ]
         if done
         else []

@@ -114,7 +114,8 @@ def loop_cmd(
     seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Closed loop: decide on the newest frame in the background, smooth the target, report rate and latency."""
+    """Closed loop: decide on the newest frame in the background, smooth the target, report rate and
+    latency."""
     if (frames is None) == (not sim):
         raise EdgeqError("give exactly one of --frames DIR or --sim")
     if not seconds > 0:

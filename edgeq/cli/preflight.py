@@ -73,7 +73,8 @@ def backends(names: Iterable[str], model: Optional[object] = None) -> None:
         why = info.why_not()
         if why is not None:
             raise EdgeqError(
-                f"backend '{info.name}' cannot start here: {why}; `edgeq backends --explain` lists the ones that can"
+                f"backend '{info.name}' cannot start here: {why}; `edgeq backends --explain` lists "
+                "the ones that can"
             )
 
 
@@ -101,8 +102,9 @@ def data_source(
             return "sim"
         if note is not None:
             note(
-                f"note: {option} defaults to synth here (synthetic tabletops): pybullet is not installed, so no "
-                f"policy states can be rolled out; pip install 'edgeq[sim]' for {option} sim, or give a VPG log folder"
+                f"note: {option} defaults to synth here (synthetic tabletops): pybullet is not installed, "
+                f"so no policy states can be rolled out; pip install 'edgeq[sim]' for {option} sim, or give "
+                "a VPG log folder"
             )
         return "synth"
     if data == "sim" and not installed("pybullet") and not _has_policy_cache(models):

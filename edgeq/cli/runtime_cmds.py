@@ -15,23 +15,30 @@ def bench_cmd(
     arch: Optional[str] = typer.Option(
         None,
         "--arch",
-        help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize quantized, on the fly).",
+        help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize "
+        "quantized, on the fly).",
     ),
     backend: str = typer.Option(
         "auto",
         "--backend",
         "-b",
-        help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, ort-int8@m.int8.onnx).",
+        help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend "
+        "option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, "
+        "ort-int8@m.int8.onnx).",
     ),
     refine_rows: Optional[str] = typer.Option(
         None,
         "--refine-rows",
-        help="Also time each refined INT8 entry this way, beside its default (refined) row: a list of auto|cells|adaptive|twin|0|K (default 0,twin: plain INT8 and the fp32 twin alone, so the cheapest exact path is in the same interleaved run; none: no extra rows); one entry's own mode: NAME:refine=K.",
+        help="Also time each refined INT8 entry this way, beside its default (refined) row: a list of "
+        "auto|cells|adaptive|twin|0|K (default 0,twin: plain INT8 and the fp32 twin alone, so the "
+        "cheapest exact path is in the same interleaved run; none: no extra rows); one entry's own "
+        "mode: NAME:refine=K.",
     ),
     quantize: bool = typer.Option(
         False,
         "--quantize",
-        help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without it they need an INT8 file.",
+        help="Allow an INT8 copy of an fp32 model for INT8-only backends (64 synthetic tabletops); without "
+        "it they need an INT8 file.",
     ),
     steps: int = typer.Option(100, "--steps", help="Timed steps per backend (in interleaved rounds)."),
     per_round: int = typer.Option(
@@ -52,12 +59,14 @@ def bench_cmd(
     load: int = typer.Option(
         0,
         "--load",
-        help="CPU-bound competitor processes, run in every other phase of each round: slowdown and p99/p50 under load.",
+        help="CPU-bound competitor processes, run in every other phase of each round: slowdown and "
+        "p99/p50 under load.",
     ),
     peers: bool = typer.Option(
         False,
         "--peers",
-        help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the headline ratios (implies --quantize).",
+        help="Add torch fp32 / torch bf16 / ORT fp32 / VPG loop / edgeq INT8 and the int8 peak, with the "
+        "headline ratios (implies --quantize).",
     ),
     compare: Optional[Tuple[Path, Path]] = typer.Option(
         None, "--compare", help="Two bench JSON files, OLD NEW: print their ratio table (new/old) and exit."
@@ -75,13 +84,15 @@ def bench_cmd(
     plot: Optional[Path] = typer.Option(
         None,
         "--plot",
-        help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, machine, load).",
+        help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, "
+        "machine, load).",
     ),
     cache: Path = typer.Option(
         Path("export") / "bench", "--cache", help="Folder for the models made on the fly."
     ),
 ) -> None:
-    """Time FULL decision steps (heightmap in, action out) per backend, interleaved, with the load recorded."""
+    """Time FULL decision steps (heightmap in, action out) per backend, interleaved, with the load
+    recorded."""
     from ..bench import format_table, run_bench, write_plot
     from ..errors import EdgeqError
     from . import preflight

@@ -65,7 +65,8 @@ def evaluate_cmd(
     scenarios: Optional[str] = typer.Option(
         None,
         "--scenarios",
-        help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: the shipped 10).",
+        help="Scenario folder, file, comma-separated names, or vpg (VPG's 11 test cases; default: "
+        "the shipped 10).",
     ),
     runs: Optional[int] = typer.Option(None, "--runs", help="Runs per scenario (default 5)."),
     random: Optional[int] = typer.Option(

@@ -1,4 +1,5 @@
-"""`edgeq sweep STUDY.yaml` (a study on Ray Tune) and `edgeq sweep report STUDY_DIR` (its table and curves)."""
+"""`edgeq sweep STUDY.yaml` (a study on Ray Tune) and `edgeq sweep report STUDY_DIR` (its table and
+curves)."""
 
 from __future__ import annotations
 

@@ -77,8 +77,8 @@ def train_cmd(
     r = train(config, run_dir, resume=resume, progress=progress)
     finish(
         f"trained {r.new_iterations} iterations ({r.iterations} in total) in {r.wall_s:.0f} s, "
-        f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp {_pct(r.grasp_success)}, "
-        f"push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}",
+        f"{r.ms_per_iteration:.0f} ms/iteration; last {config.success_window}: grasp "
+        f"{_pct(r.grasp_success)}, push {_pct(r.push_success)}\ncheckpoint: {r.checkpoint}",
         {
             "run": str(run_dir),
             "checkpoint": str(r.checkpoint),
