@@ -1,8 +1,9 @@
 """``edgeq bench --peers``: what a user gets without edgeq, beside edgeq and the machine's limit.
 
 One run, interleaved like any other: torch fp32 eager on the batch (what a user writes without
-edgeq), torch bf16 (the ``torch-bf16`` backend: autocast, AMX where the CPU has it), ONNX Runtime fp32, VPG's per-rotation
-loop (one step: it takes seconds), the edgeq INT8 backends, and the int8 convolution peak of
+edgeq), torch bf16 (the ``torch-bf16`` backend: autocast, AMX where the CPU has it), ONNX Runtime
+fp32, VPG's per-rotation loop (one step: it takes seconds), the edgeq INT8 backends, and the int8
+convolution peak of
 :mod:`edgeq.bench.peak`. Headline ratios: best edgeq step vs torch fp32 step, vs the VPG loop,
 and the best INT8 step's MAC/s as a share of the int8 peak.
 """

@@ -96,7 +96,8 @@ class ModelFiles:
         if what is not None and not self.quantize:
             raise EdgeqError(
                 f"backend '{backend}' runs INT8 files, and '{self.label}' is {self.source_kind}; give an "
-                f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or quantize=True to time {what}",
+                f"INT8 file ({backend}@FILE.int8.onnx, made by edgeq calibrate) or quantize=True "
+                f"to time {what}",
                 params=("quantize",),
             )
 

@@ -91,7 +91,8 @@ def _cells(r: BenchRow, with_load: bool, ref: bool = False) -> List[str]:
 
 
 def _refine_cell(r: BenchRow) -> str:
-    """``cells 0.9 rot-eq 21.0 ms 22%``: mode, float work per step (rotation-equivalents), float ms and share."""
+    """``cells 0.9 rot-eq 21.0 ms 22%``: mode, float work per step (rotation-equivalents), float ms
+    and share."""
     f = r.refine
     if not f:
         return "-"
@@ -135,9 +136,10 @@ def _grid(rows: List[List[str]], left: int = 2) -> List[str]:
 def load_line(machine: Dict[str, Any], settings: Dict[str, Any]) -> str:
     m = machine
     return (
-        f"machine: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), {m.get('cores')} cores ({m.get('usable_cores')} usable), "
-        f"{m.get('threads')} threads per backend; load average (1/5/15 min) {m.get('load_start')} at start, "
-        f"{m.get('load_end')} at end; competitors: {settings.get('load') or 0}"
+        f"machine: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), {m.get('cores')} cores "
+        f"({m.get('usable_cores')} usable), {m.get('threads')} threads per backend; load average (1/5/15 "
+        f"min) {m.get('load_start')} at start, {m.get('load_end')} at end; competitors: "
+        f"{settings.get('load') or 0}"
     )
 
 
@@ -162,7 +164,8 @@ def format_table(report: BenchReport) -> str:
     h = report.extra.get("headline")
     if h and h.get("best"):
         parts = [
-            f"best edgeq step {h['best']} {h['best_median_ms']:.2f} ms, step/network {h['best_step_per_network']:.2f}"
+            f"best edgeq step {h['best']} {h['best_median_ms']:.2f} ms, step/network "
+            f"{h['best_step_per_network']:.2f}"
         ]
         if "vs_torch_fp32" in h:
             parts.append(f"{h['vs_torch_fp32']:.1f}x torch fp32")
@@ -278,11 +281,11 @@ def write_plot(report: BenchReport, path: Path, title: Optional[str] = None) -> 
     ax.set_title(
         title
         or (
-            f"edgeq bench, one 16-rotation step: {', '.join(models)}\n"
-            f"{m.get('cpu')} (int8 class {m.get('int8_class', '?')}), {m.get('usable_cores')} cores, {m.get('threads')} threads per backend, "
-            f"{s.get('rounds')} interleaved rounds of {s.get('per_round')} steps\n"
-            f"load average {_load(m.get('load_start'))} at start, {_load(m.get('load_end'))} at end, "
-            f"competitors {s.get('load') or 0}{warn}"
+            f"edgeq bench, one 16-rotation step: {', '.join(models)}\n{m.get('cpu')} (int8 class "
+            f"{m.get('int8_class', '?')}), {m.get('usable_cores')} cores, {m.get('threads')} threads per "
+            f"backend, {s.get('rounds')} interleaved rounds of {s.get('per_round')} steps\nload average "
+            f"{_load(m.get('load_start'))} at start, {_load(m.get('load_end'))} at end, competitors "
+            f"{s.get('load') or 0}{warn}"
         ),
         fontsize=8.5,
         loc="left",
@@ -343,7 +346,7 @@ def format_compare(old_path: Path, new_path: Path) -> str:
     for tag, d in (("old", old), ("new", new)):
         m = d.get("machine", {})
         lines.append(
-            f"{tag}: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), load {m.get('load_start')} -> {m.get('load_end')}"
-            + (f"  ({d['warning']})" if d.get("warning") else "")
+            f"{tag}: {m.get('cpu')} (int8 class {m.get('int8_class', '?')}), load {m.get('load_start')} -> "
+            f"{m.get('load_end')}" + (f"  ({d['warning']})" if d.get("warning") else "")
         )
     return "\n".join(lines)

@@ -116,11 +116,12 @@ def format_soak(r: Dict[str, Any]) -> str:
     m = r["machine"]
     lines = [
         f"soak: {r['steps']} steps of {r['runtime']} (warm-up {r['warmup']}, windows of {r['window']})",
-        f"RSS after warm-up {r['rss_mb_after_warmup']:.1f} MB, at the end {r['rss_mb_end']:.1f} MB: growth {r['rss_growth_mb']:+.2f} MB",
+        f"RSS after warm-up {r['rss_mb_after_warmup']:.1f} MB, at the end {r['rss_mb_end']:.1f} MB: growth "
+        f"{r['rss_growth_mb']:+.2f} MB",
         f"step p50 {r['p50_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms, p99/p50 {r['tail']:.2f}; "
         f"drift first->last window: p50 x{r['p50_drift']:.2f}, p99 x{r['p99_drift']:.2f}",
-        f"CPU {r['cpu_ms_per_step']:.2f} ms per step, wall {r['wall_s']:.0f} s; load {m.get('load_start')} -> {m.get('load_end')} "
-        f"on {m.get('usable_cores')} cores ({m.get('cpu')})",
+        f"CPU {r['cpu_ms_per_step']:.2f} ms per step, wall {r['wall_s']:.0f} s; load {m.get('load_start')} "
+        f"-> {m.get('load_end')} on {m.get('usable_cores')} cores ({m.get('cpu')})",
     ]
     if r.get("warning"):
         lines.append(r["warning"])

@@ -63,9 +63,9 @@ def test_pause_resume_and_exit() -> None:
 def test_competitors_die_with_a_killed_parent(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pidfile = tmp_path / "pids"
     code = (
-        "import sys, time\nfrom edgeq.bench.load import Competitors\n"
-        f"c = Competitors(1, max_seconds=600).__enter__()\nopen({str(pidfile)!r}, 'w').write(str(c.procs[0].pid))\n"
-        "time.sleep(600)\n"
+        "import sys, time\nfrom edgeq.bench.load import Competitors\nc = Competitors(1, "
+        f"max_seconds=600).__enter__()\nopen({str(pidfile)!r}, "
+        "'w').write(str(c.procs[0].pid))\ntime.sleep(600)\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", code])
     assert _until(lambda: pidfile.exists() and pidfile.read_text() != "" or parent.poll() is not None)
