@@ -22,7 +22,8 @@ def deploy_lines(int8_path: Path) -> List[str]:
         rt = Runtime(int8_path, backend="auto")
     except EdgeqError as e:
         return [
-            f"deploy: could not open '{int8_path.name}' here to measure its paths ({first_line(e, limit=160)})"
+            f"deploy: could not open '{int8_path.name}' here to measure its paths "
+            f"({first_line(e, limit=160)})"
         ]
     try:
         mode, backend = rt.refine_mode, rt.backend.name
@@ -31,9 +32,9 @@ def deploy_lines(int8_path: Path) -> List[str]:
         if mode.kind == "twin":
             lines = [
                 f"deploy here: {what} runs the fp32 twin alone on {twin} (decisions exact); {rt.path_note}",
-                "INT8 does not pay on this CPU; the INT8 file is still the one for CPUs with VNNI or AMX and for "
-                "Jetson (TensorRT INT8), where INT8 runs 2-10x fp32: deploy the INT8 file, its twin and its cells "
-                "graph together, and the Runtime picks the faster exact path on each machine",
+                "INT8 does not pay on this CPU; the INT8 file is still the one for CPUs with VNNI or AMX "
+                "and for Jetson (TensorRT INT8), where INT8 runs 2-10x fp32: deploy the INT8 file, its twin "
+                "and its cells graph together, and the Runtime picks the faster exact path on each machine",
             ]
         elif mode.refines:
             lines = [
@@ -42,8 +43,8 @@ def deploy_lines(int8_path: Path) -> List[str]:
             ]
         else:
             lines = [
-                f"deploy here: {what} runs plain INT8 on {backend} (no float twin named: decisions may differ "
-                "from fp32; see the fidelity above)"
+                f"deploy here: {what} runs plain INT8 on {backend} (no float twin named: decisions may "
+                "differ from fp32; see the fidelity above)"
             ]
         return lines
     finally:

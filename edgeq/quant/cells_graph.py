@@ -74,7 +74,8 @@ def conv_chain(proto: onnx.ModelProto) -> Tuple[List[onnx.NodeProto], str]:
         elif node.op_type not in POINTWISE:
             return (
                 [],
-                f"it holds a {node.op_type} node ({node.name or '?'}), whose receptive field edgeq does not derive",
+                f"it holds a {node.op_type} node ({node.name or '?'}), whose receptive field edgeq "
+                "does not derive",
             )
         if len(node.output) != 1:
             return [], f"node {node.name or node.op_type} has {len(node.output)} outputs"

@@ -119,17 +119,20 @@ class FidelityReport:
             )
         )
         lines = [
-            f"decision fidelity of {Path(self.b).name} ({self.backend_b}){mode} vs {Path(self.a).name} ({self.backend_a}) "
-            f"on {self.images} held-out heightmaps ({self.source}){' on ' + self.cpu if self.cpu else ''}:",
-            f"  top-1 action agreement {100 * self.top1:.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f}), "
-            f"near (same primitive+rotation, <= {NEAR_PX:g} px) {100 * self.near:.1f}% "
-            f"(CI {100 * self.near_ci[0]:.1f}-{100 * self.near_ci[1]:.1f}), "
-            f"same primitive {100 * self.same_primitive:.1f}%, same rotation +-1 {100 * self.same_rotation:.1f}%",
-            f"  regret (share of the Q range) mean {100 * self.regret_mean:.2f}%, p95 {100 * self.regret_p95:.2f}%, "
-            f"p99 {100 * self.regret_p99:.2f}% (CI {100 * self.regret_p99_ci[0]:.2f}-{100 * self.regret_p99_ci[1]:.2f}), "
-            f"max {100 * self.regret_max:.2f}%",
-            f"  |Q error| max {self.q_abs_max:.4g}, mean {self.q_abs_mean:.4g} ({100 * self.q_rel_mean:.2f}% of the Q range); "
-            f"fp32 margin median {100 * self.margin_median:.2f}% of the range",
+            f"decision fidelity of {Path(self.b).name} ({self.backend_b}){mode} vs {Path(self.a).name} "
+            f"({self.backend_a}) on {self.images} held-out heightmaps "
+            f"({self.source}){' on ' + self.cpu if self.cpu else ''}:",
+            f"  top-1 action agreement {100 * self.top1:.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f}), near "
+            f"(same primitive+rotation, <= {NEAR_PX:g} px) {100 * self.near:.1f}% (CI "
+            f"{100 * self.near_ci[0]:.1f}-{100 * self.near_ci[1]:.1f}), same primitive "
+            f"{100 * self.same_primitive:.1f}%, same rotation +-1 {100 * self.same_rotation:.1f}%",
+            f"  regret (share of the Q range) mean {100 * self.regret_mean:.2f}%, p95 "
+            f"{100 * self.regret_p95:.2f}%, p99 {100 * self.regret_p99:.2f}% (CI "
+            f"{100 * self.regret_p99_ci[0]:.2f}-{100 * self.regret_p99_ci[1]:.2f}), max "
+            f"{100 * self.regret_max:.2f}%",
+            f"  |Q error| max {self.q_abs_max:.4g}, mean {self.q_abs_mean:.4g} "
+            f"({100 * self.q_rel_mean:.2f}% of the Q range); fp32 margin median "
+            f"{100 * self.margin_median:.2f}% of the range",
             "  agreement by fp32 margin:  "
             + "; ".join(
                 f"{b['bin']}: {b['n']} states, top-1 {100 * b['top1']:.0f}%, near {100 * b['near']:.0f}%"
@@ -222,8 +225,9 @@ def same_contract(a: Side, b: Side) -> None:
     diff = [k for k in CONTRACT if getattr(a.spec, k) != getattr(b.spec, k)]
     if diff:
         raise EdgeqError(
-            f"'{a.path}' and '{b.path}' differ in {', '.join(f'{k} ({getattr(a.spec, k)} vs {getattr(b.spec, k)})' for k in diff)}; "
-            "compare models that take the same heightmaps"
+            f"'{a.path}' and '{b.path}' differ in "
+            f"{', '.join(f'{k} ({getattr(a.spec, k)} vs {getattr(b.spec, k)})' for k in diff)}; compare "
+            "models that take the same heightmaps"
         )
 
 

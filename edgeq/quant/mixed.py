@@ -287,7 +287,8 @@ def describe_search(mp: Dict[str, Any]) -> str:
     lines = ["mixed precision (one trunk layer float at a time, then greedy):"]
     for row in mp["sensitivity"]:
         lines.append(
-            f"  float {','.join(row['float_nodes'])}: top-1 {100 * row['top1']:.1f}%, regret p99 {100 * row['regret_p99']:.2f}%"
+            f"  float {','.join(row['float_nodes'])}: top-1 {100 * row['top1']:.1f}%, regret p99 "
+            f"{100 * row['regret_p99']:.2f}%"
         )
     lines.append(f"  chosen float layers: {', '.join(mp['float_nodes']) or 'none'}")
     sp = mp["speed"]

@@ -263,5 +263,6 @@ def check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
     y = sess.run(None, {input_name: x})[0]
     if y.shape != (k, 2, spec.output_size, spec.output_size) or not np.isfinite(y).all():
         raise EdgeqError(
-            f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({k}, 2, {spec.output_size}, {spec.output_size})"
+            f"quantized model returns {y.shape} (finite: {bool(np.isfinite(y).all())}); expected ({k}, 2, "
+            f"{spec.output_size}, {spec.output_size})"
         )

@@ -135,7 +135,8 @@ class CalibrationOptions:
             )
         if self.max_regret_p99 is not None and not 0.0 <= self.max_regret_p99 <= 1.0:
             raise EdgeqError(
-                f"max_regret_p99={self.max_regret_p99} must be a fraction of the Q range in [0, 1] (e.g. 0.01)",
+                f"max_regret_p99={self.max_regret_p99} must be a fraction of the Q range "
+                "in [0, 1] (e.g. 0.01)",
                 params=("max_regret_p99",),
             )
         from ..runtime.refine import parse_request
@@ -183,11 +184,12 @@ class CalibrationResult:
     def describe(self) -> str:
         c = self.info["calibration"]
         lines = [
-            f"wrote {self.path} (int8-qdq, target {c['target']}, {self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s)",
-            f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method {c['method']}, "
-            f"per-channel {'on' if c['per_channel'] else 'off'}, activations {c['activations']}, weights {c.get('weights', 'int8-sym')}, "
-            f"calibrated on int8 class {c.get('int8_class', '?')}, "
-            f"float nodes {c['excluded_nodes'] or 'none'}",
+            f"wrote {self.path} (int8-qdq, target {c['target']}, {self.path.stat().st_size / 1e6:.1f} MB, "
+            f"{self.seconds:.1f} s)",
+            f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method "
+            f"{c['method']}, per-channel {'on' if c['per_channel'] else 'off'}, activations "
+            f"{c['activations']}, weights {c.get('weights', 'int8-sym')}, calibrated on int8 class "
+            f"{c.get('int8_class', '?')}, float nodes {c['excluded_nodes'] or 'none'}",
             f"QDQ: {c['quantize_nodes']} QuantizeLinear, {c['dequantize_nodes']} DequantizeLinear",
         ]
         r = self.info.get("refine")
@@ -196,9 +198,9 @@ class CalibrationResult:
             if r["default"] == "cells" and c:
                 scenes = f" from {c['scenes']} scenes" if c.get("scenes") else ""
                 how = (
-                    f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} best "
-                    f"rotations (pixel gap of the fp32 decision on {c['states']} held-out states{scenes}, "
-                    f"conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})"
+                    f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} "
+                    f"best rotations (pixel gap of the fp32 decision on {c['states']} held-out "
+                    f"states{scenes}, conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})"
                 )
             elif r["default"] == "adaptive":
                 how = (
@@ -208,7 +210,8 @@ class CalibrationResult:
             else:
                 how = f"the {r['default_k']} best rotations"
             lines.append(
-                f"float twin: {r['float_model']} beside it; at run time it re-scores {how} (--refine 0: plain INT8)"
+                f"float twin: {r['float_model']} beside it; at run time it re-scores {how} "
+                "(--refine 0: plain INT8)"
             )
             if r.get("cells_refused"):
                 lines.append(f"cells rule: none ({r['cells_refused']})")
@@ -275,7 +278,8 @@ def conv_nodes(proto: onnx.ModelProto) -> List[str]:
 
 def validate_items(source: HeightmapSource, indices: Sequence[int], spec: ModelSpec, progress: bool) -> None:
     """Read every chosen heightmap once, so a bad file fails before minutes of calibration: the
-    checks ``Runtime.step`` makes (size, dtype, depth in metres), :func:`edgeq.data.checks.check_heightmaps`."""
+    checks ``Runtime.step`` makes (size, dtype, depth in metres),
+    :func:`edgeq.data.checks.check_heightmaps`."""
     from ..data.checks import check_heightmaps
 
     check_heightmaps(source, indices, spec, progress)
@@ -485,7 +489,8 @@ def calibration_states(
         sub = Subset(source, held_idx)
         sub.description = (
             f"{source.description}, {len(held_idx)} held out (seed {options.seed + 1}); the file's refine "
-            "bound is fitted on these states (its adaptive rows: each half judged with the bound of the other half)"
+            "bound is fitted on these states (its adaptive rows: each half judged with the bound of "
+            "the other half)"
         )
         return (source, calib_idx), (sub, list(range(len(held_idx))))
     return (source, calib_idx), ((source, held_idx) if held_idx else None)
@@ -510,7 +515,8 @@ def quantize_candidate(
     progress: bool = False,
     cache: Optional[Path] = None,
 ) -> List[str]:
-    """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns the float nodes."""
+    """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns
+    the float nodes."""
     proto = onnx.load(str(pre))
     excluded = ([] if options.quantize_head else head_nodes(proto)) + list(options.float_nodes)
     cache = cache or out.with_name(out.stem + ".ranges.json")
@@ -633,7 +639,8 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
         ok = report.regret_p99 <= options.max_regret_p99
         passed &= ok
         checks.append(
-            f"regret p99 {100 * report.regret_p99:.2f}% {'<=' if ok else '>'} {100 * options.max_regret_p99:.2f}%"
+            f"regret p99 {100 * report.regret_p99:.2f}% {'<=' if ok else '>'} "
+            f"{100 * options.max_regret_p99:.2f}%"
         )
     return {
         "passed": bool(passed),
@@ -754,7 +761,10 @@ def calibrate(
     result = CalibrationResult(output, spec, new_info, time.perf_counter() - t0, report)
     result.modes = reports
     if held is None and options.heldout:
-        result.note = f"fidelity skipped: all {len(calib[0])} heightmaps of {calib[0].description} went into calibration"
+        result.note = (
+            f"fidelity skipped: all {len(calib[0])} heightmaps of {calib[0].description} went "
+            "into calibration"
+        )
     return result
 
 

@@ -143,8 +143,9 @@ def load(path: Path, key: Dict[str, Any], count: int, shape: Tuple[int, ...]) ->
     want = (count,) + tuple(shape)
     if outputs.dtype != np.float32 or outputs.shape != want or not np.isfinite(outputs).all():
         _log.warning(
-            f"note: {bad} holds {outputs.dtype} {outputs.shape} (finite: {bool(np.isfinite(outputs).all())}); "
-            f"expected finite float32 {want}; computing the reference again (the file is replaced)"
+            f"note: {bad} holds {outputs.dtype} {outputs.shape} (finite: "
+            f"{bool(np.isfinite(outputs).all())}); expected finite float32 {want}; computing the reference "
+            "again (the file is replaced)"
         )
         return None
     return outputs

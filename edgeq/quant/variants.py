@@ -97,8 +97,8 @@ def markdown(result: Dict[str, Any]) -> str:
     """The sweep as a markdown table."""
     ms = result["speed"]["ms"]
     lines = [
-        "| calibration data | method | activations | float layers | top-1 % (95% CI) | near % | same prim. % | "
-        "regret mean % | p95 % | p99 % | max % | ORT ms | OpenVINO ms |",
+        "| calibration data | method | activations | float layers | top-1 % (95% CI) | near % | same prim. "
+        "% | regret mean % | p95 % | p99 % | max % | ORT ms | OpenVINO ms |",
         "|" + "---|" * 13,
     ]
     for r in result["rows"]:
@@ -106,13 +106,15 @@ def markdown(result: Dict[str, Any]) -> str:
         ort_ms, ov_ms = _ms(ms, r["name"], "ort-int8"), _ms(ms, r["name"], "openvino")
         lines.append(
             f"| {r['data']} | {r['method']} | {r['activations']} | {','.join(r['float_nodes']) or 'none'} | "
-            f"{100 * f['top1']:.1f} ({100 * f['top1_ci'][0]:.1f}-{100 * f['top1_ci'][1]:.1f}) | {100 * f['near']:.1f} | "
-            f"{100 * f['same_primitive']:.1f} | {100 * f['regret_mean']:.2f} | {100 * f['regret_p95']:.2f} | "
-            f"{100 * f['regret_p99']:.2f} | {100 * f['regret_max']:.2f} | {ort_ms} | {ov_ms} |"
+            f"{100 * f['top1']:.1f} ({100 * f['top1_ci'][0]:.1f}-{100 * f['top1_ci'][1]:.1f}) | "
+            f"{100 * f['near']:.1f} | {100 * f['same_primitive']:.1f} | {100 * f['regret_mean']:.2f} | "
+            f"{100 * f['regret_p95']:.2f} | {100 * f['regret_p99']:.2f} | {100 * f['regret_max']:.2f} | "
+            f"{ort_ms} | {ov_ms} |"
         )
     sp = result["speed"]
     lines.append(
-        f"\nfp32: ORT {_ms(ms, 'fp32', 'ort-fp32')} ms, OpenVINO {_ms(ms, 'fp32', 'openvino')} ms; load average during the speed runs {sp['load_1min']}"
+        f"\nfp32: ORT {_ms(ms, 'fp32', 'ort-fp32')} ms, OpenVINO {_ms(ms, 'fp32', 'openvino')} ms; load "
+        f"average during the speed runs {sp['load_1min']}"
         + (" (UNDER LOAD: ratios only)" if sp["under_load"] else "")
     )
     return "\n".join(lines)

@@ -18,7 +18,8 @@ pytest.importorskip("pybullet")
 
 @pytest.fixture(scope="module")
 def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
-    """One small rollout per stream (2 calibration + 2 held-out states) through `edgeq calibrate --data sim`."""
+    """One small rollout per stream (2 calibration + 2 held-out states) through
+    `edgeq calibrate --data sim`."""
     from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     d = tmp_path_factory.mktemp("sim")

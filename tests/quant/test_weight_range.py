@@ -38,7 +38,8 @@ def test_weight_range_and_metadata(fp32_model: Path, tmp_path: Path, reduce_rang
     )
     res = calibrate(model, "synth", opts, tmp_path / "q.int8.onnx")
     w = _weight_ints(res.path)
-    # symmetric per-channel: each channel's largest |w| is the end of the range (255 * 64 * 2 = 32640 <= 32767)
+    # symmetric per-channel: each channel's largest |w| is the end of the range
+    # (255 * 64 * 2 = 32640 <= 32767)
     assert np.abs(w).max() == limit
     c = res.info["calibration"]
     assert c["reduce_range"] is reduce_range and c["int8_class"] in CLASSES
