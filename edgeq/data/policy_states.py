@@ -116,7 +116,8 @@ def _describe(meta: Dict[str, Any]) -> str:
         return (
             f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts from "
             f"{meta['scenes']} independent {meta.get('scene_kind', 'random')} scenes "
-            f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set {meta['seed']})"
+            f"({'at most ' + str(per) if per else 'whole episodes'} per scene, scene seeds of set "
+            f"{meta['seed']})"
         )
     return (
         f"policy states: {meta['count']} heightmaps of {Path(meta['model']).name} rollouts "
@@ -226,7 +227,8 @@ def _read_states(path: Path) -> PolicyStates:
                 size = z.zip.getinfo(f"{name}.npy").file_size
                 if size > MAX_CACHE_ARRAY_BYTES:
                     raise EdgeqError(
-                        f"{bad}: its {name} array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}"
+                        f"{bad}: its {name} array is {size:,} bytes; accepted: at most "
+                        f"{MAX_CACHE_ARRAY_BYTES:,}"
                     )
             meta = json_text(str(z["meta"]), f"{bad}: its meta")
             colors, depths = z["colors"], z["depths"]
@@ -235,7 +237,8 @@ def _read_states(path: Path) -> PolicyStates:
                 size = z.zip.getinfo("outputs.npy").file_size
                 if size > MAX_CACHE_ARRAY_BYTES:
                     raise EdgeqError(
-                        f"{bad}: its outputs array is {size:,} bytes; accepted: at most {MAX_CACHE_ARRAY_BYTES:,}"
+                        f"{bad}: its outputs array is {size:,} bytes; accepted: at most "
+                        f"{MAX_CACHE_ARRAY_BYTES:,}"
                     )
                 outputs = z["outputs"]
     except EdgeqError:
@@ -262,7 +265,8 @@ def _read_states(path: Path) -> PolicyStates:
             or outputs.shape[2] != 2
         ):
             raise EdgeqError(
-                f"{bad}: outputs are {outputs.dtype} {outputs.shape}; expected float32 ({len(colors)}, K, 2, o, o)"
+                f"{bad}: outputs are {outputs.dtype} {outputs.shape}; expected float32 "
+                f"({len(colors)}, K, 2, o, o)"
             )
         if not np.isfinite(outputs).all() or not isinstance(meta.get("outputs_backend"), str):
             raise EdgeqError(f"{bad}: its outputs are not finite or name no backend")
@@ -406,7 +410,10 @@ def scene_states(
         threads,
     )
     per = f"at most {per_scene} per scene" if per_scene else "whole episodes"
-    label = f"rolling out {Path(model).name} (scene set {seed}, {per}, {workers} process{'es' if workers > 1 else ''})"
+    label = (
+        f"rolling out {Path(model).name} (scene set {seed}, {per}, {workers} "
+        f"process{'es' if workers > 1 else ''})"
+    )
     with progress_bar(label, count, progress) as advance:
         played = play_scenes(job, count, workers, advance)
     colors = np.concatenate([p[0] for p in played])[:count]

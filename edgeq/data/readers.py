@@ -74,7 +74,8 @@ class NpzFolderSource(_FileSource):
                 missing = [k for k in ("color", "depth") if k not in z.files]
                 if missing:
                     raise EdgeqError(
-                        f"'{path}' lacks array(s) {missing}; expected 'color' (uint8 HxWx3 RGB) and 'depth' (float32 HxW m)"
+                        f"'{path}' lacks array(s) {missing}; expected 'color' (uint8 HxWx3 RGB) and 'depth' "
+                        "(float32 HxW m)"
                     )
                 return z["color"], z["depth"]
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:

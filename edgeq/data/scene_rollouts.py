@@ -54,7 +54,8 @@ def scene_seed(seed: int, scene: int) -> int:
 
 
 def default_workers(count: int) -> int:
-    """Processes for ``count`` states: ``EDGEQ_ROLLOUT_WORKERS`` if set, else 2 on 2+ cores (1 for few states)."""
+    """Processes for ``count`` states: ``EDGEQ_ROLLOUT_WORKERS`` if set, else 2 on 2+ cores (1 for
+    few states)."""
     text = os.environ.get("EDGEQ_ROLLOUT_WORKERS", "")
     if text.strip():
         try:

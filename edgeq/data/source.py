@@ -76,7 +76,8 @@ class HeightmapSource:
         return [int(i) for i in rng.choice(pool, size=n, replace=False)]
 
     def split(self, n: int, n_heldout: int, seed: int) -> Tuple[List[int], List[int]]:
-        """Disjoint random (calibration, held-out) index lists; held-out gets what is left, up to ``n_heldout``."""
+        """Disjoint random (calibration, held-out) index lists; held-out gets what is left, up to
+        ``n_heldout``."""
         if n < 1:
             raise EdgeqError(f"number of heightmaps {n} must be >= 1")
         first = self.draw(n, seed)

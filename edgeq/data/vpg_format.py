@@ -83,7 +83,8 @@ def read_pair(color_path: PathLike, depth_path: PathLike) -> Tuple[np.ndarray, n
         )
     if raw.shape != bgr.shape[:2]:
         raise EdgeqError(
-            f"'{depth_path}' is {raw.shape[0]}x{raw.shape[1]} but its colour image is {bgr.shape[0]}x{bgr.shape[1]}"
+            f"'{depth_path}' is {raw.shape[0]}x{raw.shape[1]} but its colour image is "
+            f"{bgr.shape[0]}x{bgr.shape[1]}"
         )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), decode_depth(raw)
 
