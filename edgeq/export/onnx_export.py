@@ -84,9 +84,11 @@ class ExportResult:
 
     def describe(self) -> str:
         lines = [
-            f"wrote {self.path} ({self.spec.arch}, fp32, opset {self.info['opset']}, {self.info['exporter']} exporter, "
-            f"{self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s)",
-            f"BatchNorm: {self.folded} folded into convs, {self.affine} as per-channel affine; 0 BatchNormalization nodes",
+            f"wrote {self.path} ({self.spec.arch}, fp32, opset {self.info['opset']}, "
+            f"{self.info['exporter']} exporter, {self.path.stat().st_size / 1e6:.1f} MB, "
+            f"{self.seconds:.1f} s)",
+            f"BatchNorm: {self.folded} folded into convs, {self.affine} as per-channel affine; 0 "
+            "BatchNormalization nodes",
             "ops: " + ", ".join(f"{k} {v}" for k, v in sorted(self.ops.items())),
             "onnx.checker (full_check): ok",
             self.parity.describe(),
@@ -195,7 +197,8 @@ def check_options(output: Union[str, Path], opset: Any, exporter: Any, tolerance
     top = max_opset(exporter)
     if isinstance(opset, bool) or not isinstance(opset, int) or not MIN_OPSET <= opset <= top:
         raise EdgeqError(
-            f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} (TensorRT 8.5 reads <= 17)"
+            f"opset {opset!r} is not supported by the {exporter} exporter; use {MIN_OPSET} .. {top} "
+            "(TensorRT 8.5 reads <= 17)"
         )
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or tolerance != tolerance:
         raise EdgeqError(f"tolerance {tolerance!r} is not accepted; expected a fraction of the output range")
@@ -322,8 +325,8 @@ def check_parity(model: nn.Module, onnx_path: Path, spec: ModelSpec, batch: int,
     want = (batch, 2, spec.output_size, spec.output_size)
     if tuple(ref.shape) != want:
         raise EdgeqError(
-            f"{spec.arch}: the model returns {tuple(ref.shape)} on a ({batch}, 4, {spec.input_size}, {spec.input_size}) "
-            f"batch but its spec needs {want}; the spec does not fit the architecture"
+            f"{spec.arch}: the model returns {tuple(ref.shape)} on a ({batch}, 4, {spec.input_size}, "
+            f"{spec.input_size}) batch but its spec needs {want}; the spec does not fit the architecture"
         )
     for o, r in zip(outs, refs):
         if o.shape != r.shape:

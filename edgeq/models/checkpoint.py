@@ -152,7 +152,8 @@ def load(path: Union[str, Path]) -> Checkpoint:
         ) from None
     except Exception as e:  # torch's restricted unpickler on garbage: IndexError, KeyError, TypeError, ...
         raise EdgeqError(
-            f"'{path}' is not a readable checkpoint (corrupt, truncated or not a torch file): {first_line(e, limit=160)}"
+            f"'{path}' is not a readable checkpoint (corrupt, truncated or not a torch file): "
+            f"{first_line(e, limit=160)}"
         ) from None
     digest = hashlib.sha256(raw).hexdigest()
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
@@ -169,7 +170,8 @@ def load(path: Union[str, Path]) -> Checkpoint:
         if not all(isinstance(v, torch.Tensor) for v in vpg.values()):
             raise EdgeqError(f"'{path}': VPG snapshot holds non-tensor values; not a usable state dict")
         _log.warning(
-            f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an integrity check"
+            f"note: '{path}' is a VPG snapshot: it carries no weight digest, loaded without an "
+            "integrity check"
         )
         state = upgrade_vpg_state_dict(vpg)
         return Checkpoint("vpg", default_spec("vpg"), dict(state), {"source": "vpg-snapshot"}, path, digest)
@@ -177,8 +179,9 @@ def load(path: Union[str, Path]) -> Checkpoint:
     if isinstance(bare, dict) and bare and all(isinstance(v, torch.Tensor) for v in bare.values()):
         keys = ", ".join(repr(k) for k in list(bare)[:2])
         raise EdgeqError(
-            f"'{path}' is not an edgeq checkpoint nor a VPG snapshot: a state dict of another model (keys {keys}, ...), "
-            "not of VPG's reinforcement_net (push_color_trunk.*, ..., pushnet.push-conv1.weight)"
+            f"'{path}' is not an edgeq checkpoint nor a VPG snapshot: a state dict of another model (keys "
+            f"{keys}, ...), not of VPG's reinforcement_net (push_color_trunk.*, ..., "
+            "pushnet.push-conv1.weight)"
         )
     raise EdgeqError(
         f"'{path}' is not an edgeq checkpoint (no format '{FORMAT}') nor a VPG snapshot; "
@@ -213,7 +216,8 @@ def _from_payload(obj: Dict[str, Any], path: Path, digest: str) -> Checkpoint:
         )
     elif weights_digest(arch, obj.get("spec"), state) != stored:
         raise EdgeqError(
-            f"'{path}' is corrupted: its arch, spec or weights do not match the digest stored when it was saved"
+            f"'{path}' is corrupted: its arch, spec or weights do not match the digest stored "
+            "when it was saved"
         )
     return Checkpoint(info.name, spec, dict(state), dict(meta), path, digest, verified=stored is not None)
 

@@ -75,7 +75,8 @@ def table1() -> List[ModelFacts]:
 def format_facts(f: ModelFacts) -> str:
     lines = [
         f"model            {f.name} ({f.source})",
-        f"input            4 x {f.input_size} x {f.input_size} (normalised RGB-D), {f.num_rotations} rotations per step",
+        f"input            4 x {f.input_size} x {f.input_size} (normalised RGB-D), {f.num_rotations} "
+        "rotations per step",
         "output           2 x 20 x 20 per rotation (push, grasp)",
         f"params           {f.params:,} ({human(f.params)})",
     ]
@@ -93,7 +94,10 @@ def format_facts(f: ModelFacts) -> str:
 
 def format_table1(rows: Optional[List[ModelFacts]] = None) -> str:
     rows = rows or table1()
-    head = f"{'model':<12} {'input':>5} {'paper MACs':>10} {'exact MACs / image':>20} {'GMAC / step':>11} {'params':>12} {'params used':>12}"
+    head = (
+        f"{'model':<12} {'input':>5} {'paper MACs':>10} {'exact MACs / image':>20} {'GMAC / step':>11} "
+        f"{'params':>12} {'params used':>12}"
+    )
     out = [head, "-" * len(head)]
     for f in rows:
         out.append(
@@ -104,6 +108,7 @@ def format_table1(rows: Optional[List[ModelFacts]] = None) -> str:
         "MACs counted as torchinfo does (conv weights x output pixels + bias; BatchNorm 2C per image)."
     )
     out.append(
-        "'params' counts every parameter (VPG: incl. four unused ImageNet classifiers); 'params used' only modules that run."
+        "'params' counts every parameter (VPG: incl. four unused ImageNet classifiers); 'params used' only "
+        "modules that run."
     )
     return "\n".join(out)
