@@ -173,4 +173,7 @@ class ActivationQuantizer(nn.Module):
         return fake_quantize(x, x.new_tensor(scale), x.new_tensor(float(zero)), qmin, qmax)
 
     def extra_repr(self) -> str:
-        return f"dtype={self.dtype}, observer={self.observer}, ema={self.ema}, range=[{float(self.lo):.4g}, {float(self.hi):.4g}]"
+        return (
+            f"dtype={self.dtype}, observer={self.observer}, ema={self.ema}, range=[{float(self.lo):.4g}, "
+            f"{float(self.hi):.4g}]"
+        )
