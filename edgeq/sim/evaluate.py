@@ -188,9 +188,10 @@ class EvalReport:
         if not p["pushes"]:
             return f"pushes: none in {p['actions']} actions"
         return (
-            f"pushes: {p['pushes']} of {p['actions']} actions ({f(p['push_share'])}), {f(p['push_changed'])} changed "
-            f"the scene; a grasp right after a changing push succeeded {f(p['grasp_after_changing_push'])} "
-            f"(n={p['n_after']}), other grasps {f(p['grasp_otherwise'])} (n={p['n_otherwise']})"
+            f"pushes: {p['pushes']} of {p['actions']} actions ({f(p['push_share'])}), "
+            f"{f(p['push_changed'])} changed the scene; a grasp right after a changing push succeeded "
+            f"{f(p['grasp_after_changing_push'])} (n={p['n_after']}), other grasps "
+            f"{f(p['grasp_otherwise'])} (n={p['n_otherwise']})"
         )
 
     def rows(self) -> List[Tuple[str, str, str, str, str]]:

@@ -153,7 +153,8 @@ def euler_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
 
 
 def matrix_to_euler(m: np.ndarray) -> Tuple[float, float, float]:
-    """V-REP XYZ Euler angles (a, b, c) with ``Rx(a) Ry(b) Rz(c) = m``, the inverse of :func:`euler_matrix`."""
+    """V-REP XYZ Euler angles (a, b, c) with ``Rx(a) Ry(b) Rz(c) = m``, the inverse of
+    :func:`euler_matrix`."""
     b = math.asin(max(-1.0, min(1.0, float(m[0, 2]))))
     return (math.atan2(-float(m[1, 2]), float(m[2, 2])), b, math.atan2(-float(m[0, 1]), float(m[0, 0])))
 

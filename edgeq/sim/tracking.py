@@ -202,8 +202,8 @@ def write_png(report: Dict[str, Any], path: Union[str, Path]) -> Path:
     la = report.get("loadavg_after") or []
     head = [
         f"edgeq loop --sim: {report.get('runtime', 'model and backend not recorded')}",
-        f"camera {report.get('hz', '?')} Hz for {report.get('seconds', '?')} s, {report.get('decisions_scored', '?')} "
-        f"decisions scored; {report.get('machine', '')}"
+        f"camera {report.get('hz', '?')} Hz for {report.get('seconds', '?')} s, "
+        f"{report.get('decisions_scored', '?')} decisions scored; {report.get('machine', '')}"
         + (f"load average {la[0]:.2f} after the run" if la else ""),
     ]
     fig.suptitle("\n".join(head), fontsize=9)
@@ -226,10 +226,11 @@ def format_tracking(r: Dict[str, Any]) -> str:
     return "\n".join(
         [
             f"tracking      {r['decisions_scored']} decisions after the first {r['settle_s']:g} s",
-            f"  position    smoothed {f(r['position_error_cm'], 'cm')} (raw {f(r['raw_position_error_cm'], 'cm')})",
+            f"  position    smoothed {f(r['position_error_cm'], 'cm')} (raw "
+            f"{f(r['raw_position_error_cm'], 'cm')})",
             f"  pick offset raw target vs block at capture: {f(r['raw_offset_at_capture_cm'], 'cm')}",
-            f"  angle       smoothed {f(r['angle_error_deg'], 'deg')} (raw {f(r['raw_angle_error_deg'], 'deg')}), "
-            f"mod {r['angle_symmetry_deg']:g}",
+            f"  angle       smoothed {f(r['angle_error_deg'], 'deg')} (raw "
+            f"{f(r['raw_angle_error_deg'], 'deg')}), mod {r['angle_symmetry_deg']:g}",
             f"  jumps       raw 180-deg flips {r['raw_180_flips']}, smoothed max step "
             f"{r['smoothed_max_angle_step_deg']:.1f} deg / {r['smoothed_max_position_step_cm']:.2f} cm",
         ]

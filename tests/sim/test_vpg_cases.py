@@ -91,9 +91,9 @@ def test_case_heightmap_by_hand() -> None:
     """test-10-obj-02: three blocks inside; the 5 cm cube 4.obj checked by hand.
 
     By hand: 4.obj spans +-2.5 cm on every axis (edges bevelled by 2 mm), so resting on the
-    table its top is 5.0 cm high and its footprint 5 x 5 cm = 625 cells of 2 mm, whatever its yaw; its colour is VPG's
-    (0.349, 0.631, 0.310) = RGB (89, 161, 79). The other two are 0.obj, whose tops are 5.1 cm
-    at the given poses (their mesh's y extent)."""
+    table its top is 5.0 cm high and its footprint 5 x 5 cm = 625 cells of 2 mm, whatever its yaw;
+    its colour is VPG's (0.349, 0.631, 0.310) = RGB (89, 161, 79). The other two are 0.obj, whose
+    tops are 5.1 cm at the given poses (their mesh's y extent)."""
     from edgeq.sim import SimEnv
 
     sc = parse_scenario(CASES[2])
