@@ -105,10 +105,8 @@ class RunLogger:
         ortho = np.array([[1 / res, 0, -xmin / res], [0, 1 / res, -ymin / res], [0, 0, 1]])
         atomic_write_text(
             self.info_dir / "camera-intrinsics.txt",
-            no_camera
-            + "# This matrix maps robot-frame (x, y, 1) to heightmap (col, row, 1); it is not a pinhole model.\n"
-            + "\n".join(" ".join(repr(float(v)) for v in row) for row in ortho)
-            + "\n",
+            no_camera + "# This matrix maps robot-frame (x, y, 1) to heightmap (col, row, 1); it is not a "
+            "pinhole model.\n" + "\n".join(" ".join(repr(float(v)) for v in row) for row in ortho) + "\n",
         )
         atomic_write_text(
             self.info_dir / "camera-pose.txt",
@@ -178,7 +176,8 @@ class RunLogger:
             lines = self._path(name).read_text(encoding="utf-8").splitlines()
             if len(lines) < iterations:
                 raise EdgeqError(
-                    f"'{self._path(name)}' has {len(lines)} rows, fewer than the {iterations} iterations to resume from"
+                    f"'{self._path(name)}' has {len(lines)} rows, fewer than the {iterations} iterations "
+                    "to resume from"
                 )
             atomic_write_text(self._path(name), "".join(x + "\n" for x in lines[:iterations]))
         for name in EVENT_LOGS:

@@ -36,9 +36,9 @@ class PushPayoff:
     def text(self) -> str:
         pct = lambda v: "-" if np.isnan(v) else f"{100 * v:.1f} %"  # noqa: E731
         return (
-            f"{self.iterations} iterations: {self.pushes} pushes, {pct(self.push_changed)} changed the scene; "
-            f"greedy actions that pushed {pct(self.greedy_push_share)} of {self.greedy_actions}; grasp success "
-            f"after a changing push {pct(self.grasp_success_after_changing_push)} "
+            f"{self.iterations} iterations: {self.pushes} pushes, {pct(self.push_changed)} changed the "
+            f"scene; greedy actions that pushed {pct(self.greedy_push_share)} of {self.greedy_actions}; "
+            f"grasp success after a changing push {pct(self.grasp_success_after_changing_push)} "
             f"(n={self.grasps_after_changing_push}) vs after anything else "
             f"{pct(self.grasp_success_after_other)} (n={self.grasps_after_other})"
         )

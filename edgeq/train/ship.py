@@ -71,6 +71,10 @@ def ship(source: PathLike, run_dir: PathLike, zoo_dir: PathLike, machine: Option
     )
     hours = float(meta.get("wall_s", 0.0)) / 3600.0
     where = machine or f"{platform.machine()} CPU, {config.threads} torch thread(s)"
+    success_head = (
+        f"running success at iteration {it} (previous {config.success_window} iterations, exploration on)"
+    )
+    success = f"grasp {_pct(meta.get('grasp_success'))}, push {_pct(meta.get('push_success'))}"
     text = f"""# edgeq model zoo: shipped weights
 
 ## `{ckpt.arch}.pt`
@@ -84,7 +88,7 @@ docs/training.md) in edgeq's PyBullet simulator.
 | seed | {config.seed} |
 | iterations | {it} (of {config.iterations} planned; this is the checkpoint at iteration {it}) |
 | wall time | {hours:.2f} h on {where} |
-| running success at iteration {it} (previous {config.success_window} iterations, exploration on) | grasp {_pct(meta.get("grasp_success"))}, push {_pct(meta.get("push_success"))} |
+| {success_head} | {success} |
 | sha256 | `{file_sha256(dest)}` |
 | size | {dest.stat().st_size / 1e6:.1f} MB (float32 weights, BatchNorm statistics, spec, training meta) |
 

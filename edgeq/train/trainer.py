@@ -136,7 +136,8 @@ class _Run:
             )
             if self.start >= config.iterations:
                 raise EdgeqError(
-                    f"'{run_dir}' already has {self.start} iterations; pass iterations > {self.start} to continue",
+                    f"'{run_dir}' already has {self.start} iterations; pass iterations > "
+                    f"{self.start} to continue",
                     params=("iterations",),
                 )
         self.logger = RunLogger(run_dir)
