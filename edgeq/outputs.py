@@ -105,7 +105,8 @@ def check_outputs(
                 raise EdgeqError(f"{prefix}{option} would write over '{other}', {what}; choose another file")
             if same_file(path, other):
                 raise EdgeqError(
-                    f"{prefix}{option} '{path}' is the input '{other}'; edgeq never writes over a file it reads"
+                    f"{prefix}{option} '{path}' is the input '{other}'; edgeq never writes over "
+                    "a file it reads"
                 )
         for other_opt, other in seen:
             if same_file(path, other):

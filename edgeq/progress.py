@@ -105,7 +105,10 @@ class _Plain:
         left = self.total - self.done
         eta = clock(left / rate) if rate > 0 and left > 0 else "-" if left > 0 else "0:00"
         extra = f", {self.text}" if self.text else ""
-        return f"{self.label}: {self.done}/{self.total}{pct}, {rate_text}, elapsed {clock(elapsed)}, ETA {eta}{extra}"
+        return (
+            f"{self.label}: {self.done}/{self.total}{pct}, {rate_text}, elapsed {clock(elapsed)}, "
+            f"ETA {eta}{extra}"
+        )
 
     def advance(self, n: int, text: Optional[str]) -> None:
         self.done += int(n)

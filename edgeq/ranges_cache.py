@@ -7,8 +7,8 @@ are kept beside the output as ``<output stem>.calib-<key>.ranges.json`` (written
 where ``<key>`` is a SHA-256 of everything they depend on: the fp32 model's bytes, the range
 method, the activation type, the calibration heightmaps (their source and indices), the rotations
 per heightmap and the ONNX Runtime version. A rerun with the same inputs reuses them and skips the
-calibration pass; any change gives another key. They are removed once the output is written. Nothing here lives in
-the run's scratch folder, which goes with the run.
+calibration pass; any change gives another key. They are removed once the output is written.
+Nothing here lives in the run's scratch folder, which goes with the run.
 """
 
 from __future__ import annotations
