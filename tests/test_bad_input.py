@@ -209,11 +209,14 @@ def _hostile_files(m: Path, d: Path) -> None:
     (d / "big.yaml").write_text("model: m.onnx\n# " + "x" * (2 << 20) + "\n")
     recipes = {
         "summary-is-export": "model: c.pt\nsummary: out.onnx\nexport: {output: out.onnx}\n",
-        "bench-json-is-export": "model: c.pt\nexport: {output: out.onnx}\nbench: {backend: ort-fp32, json: out.onnx}\n",
-        "evaluate-json-is-calibrate": "model: m.onnx\ncalibrate: {output: q.onnx}\nevaluate: {json: q.onnx}\n",
+        "bench-json-is-export": "model: c.pt\nexport: {output: out.onnx}\nbench: {backend: ort-fp32, "
+        "json: out.onnx}\n",
+        "evaluate-json-is-calibrate": "model: m.onnx\ncalibrate: {output: q.onnx}\nevaluate: "
+        "{json: q.onnx}\n",
         "summary-is-link": "model: m.onnx\nsummary: link.json\nbench: {backend: ort-fp32}\n",
         "summary-is-hardlink": "model: m.onnx\nsummary: hard.json\nbench: {backend: ort-fp32}\n",
-        "plot-is-calibrate-default": "model: m.onnx\ncalibrate: {}\nbench: {backend: ort-fp32, plot: m.int8.onnx}\n",
+        "plot-is-calibrate-default": "model: m.onnx\ncalibrate: {}\nbench: {backend: ort-fp32, plot: "
+        "m.int8.onnx}\n",
         "export-default-is-summary": "model: c.pt\nsummary: export/c.onnx\nexport: {}\n",
         "summary-not-json": "model: m.onnx\nsummary: s.txt\nbench: {backend: ort-fp32}\n",
     }

@@ -215,7 +215,8 @@ def test_an_upward_import_is_found_also_when_lazy_or_relative(tmp_path: Path) ->
             "edgeq/models/__init__.py": "",
             "edgeq/models/checkpoint.py": "",
             "edgeq/data/__init__.py": "",
-            "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. import providers\n",
+            "edgeq/runtime/__init__.py": "from . import spec\nfrom ..errors import x\nfrom .. "
+            "import providers\n",
             "edgeq/runtime/spec.py": "def f():\n    from ..data import open_source\n",
             "edgeq/runtime/backends/__init__.py": "from ...models.checkpoint import load\n",
         },
@@ -258,8 +259,8 @@ def test_a_cycle_is_found_also_through_lazy_imports(tmp_path: Path) -> None:
             "edgeq/__init__.py": "",
             "edgeq/bench/__init__.py": "",
             "edgeq/bench/run.py": "from .peers import x\n",
-            "edgeq/bench/peers.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats import y\n"
-            "def f():\n    from . import run\n",
+            "edgeq/bench/peers.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .stats "
+            "import y\ndef f():\n    from . import run\n",
             "edgeq/bench/stats.py": "from .peers import z\n",
         },
     )

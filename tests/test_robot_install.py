@@ -455,10 +455,9 @@ def test_robot_commands_load_only_python38_checked_modules(robot: SimpleNamespac
     if not robot.loaded:
         pytest.skip("runs after the command tests, which record what they load")
     code = (
-        "import importlib, json, pkgutil, sys, edgeq.cli, edgeq.runtime\n"
-        "for m in edgeq.cli.ROBOT_MODULES: importlib.import_module(m)\n"
-        "for m in pkgutil.walk_packages(edgeq.runtime.__path__, 'edgeq.runtime.'): importlib.import_module(m.name)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
+        "import importlib, json, pkgutil, sys, edgeq.cli, edgeq.runtime\nfor m in edgeq.cli.ROBOT_MODULES: "
+        "importlib.import_module(m)\nfor m in pkgutil.walk_packages(edgeq.runtime.__path__, "
+        "'edgeq.runtime.'): importlib.import_module(m.name)\nprint(json.dumps(sorted(sys.modules)))\n"
     )
     proc = _sh([robot.python, "-c", code], robot.work)
     assert proc.returncode == 0, proc.stderr
