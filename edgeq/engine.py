@@ -51,7 +51,10 @@ def build_engine_cli(
     heightmaps, note = None, None
     if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
         if calib_data is None:
-            note = "no --calib-data: calibrating on synthetic tabletops; real heightmaps calibrate better"
+            note = (
+                "no calibration data (--data): calibrating on synthetic tabletops; "
+                "real heightmaps calibrate better"
+            )
         heightmaps = calibration_set(calib_data, spec, calib_images, seed)
     info = build_engine(
         onnx_path,
@@ -99,8 +102,9 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
     spec, info = read_spec(int8_onnx)
     if not str(info.get("precision", "")).startswith("int8"):
         raise EdgeqError(
-            f"--refine builds the float twin of an INT8 file; '{int8_onnx.name}' is "
-            f"{info.get('precision', 'fp32')}"
+            f"batch_opt builds the float twin of an INT8 file; '{int8_onnx.name}' is "
+            f"{info.get('precision', 'fp32')}",
+            params=("batch_opt",),
         )
     entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
     if entry is None:
@@ -116,8 +120,9 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
         or not 1 <= batch_opt <= spec.num_rotations
     ):
         raise EdgeqError(
-            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, "
-            f"1 .. {spec.num_rotations}"
+            f"batch_opt={batch_opt!r} is not accepted; expected the rotations to tune for, "
+            f"1 .. {spec.num_rotations}",
+            params=("batch_opt",),
         )
     # the name the trt-fp16 backend looks for beside its ONNX (TensorRTBackend._engine_for_onnx)
     return twin, twin.with_name(f"{twin.stem}.trt-fp16.engine"), batch_opt

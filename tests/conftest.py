@@ -29,3 +29,17 @@ def run_cli(capsys: pytest.CaptureFixture) -> callable:
         return code, out, err
 
     return _run
+
+
+# The source tree's fixtures are read-only to the suite: a command that caches beside its model
+# (policy states, fp32 references) must be run on a copy. Listed at the start, checked at the end.
+_FIXTURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures")
+_FIXTURES_AT_START = sorted(os.listdir(_FIXTURES)) if os.path.isdir(_FIXTURES) else []
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    now = sorted(os.listdir(_FIXTURES)) if os.path.isdir(_FIXTURES) else []
+    new = [n for n in now if n not in _FIXTURES_AT_START]
+    if new:
+        session.exitstatus = 1
+        print(f"\nerror: the suite wrote into tests/fixtures: {', '.join(new)} (run commands on copies)")

@@ -165,6 +165,7 @@ def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
 #: command -> {library parameter: the command's parameter that sets it}, where the two names differ.
 PARAM_ALIASES: Dict[str, Dict[str, str]] = {
     "bench": {"backends": "backend"},
+    "build-engine": {"batch_opt": "refine", "dla_core": "dla"},
     "compare": {"n_images": "images"},
     "qat": {"data_dir": "data"},
     "train": {"run_dir": "out"},

@@ -192,9 +192,7 @@ def test_auto_row_times_the_default_runtime(tmp_path: Path) -> None:
     choice, refined INT8 or the twin alone), labelled with what it runs, not a copy of a named row."""
     from edgeq import Runtime
 
-    rep = run_bench(
-        "auto,ort-int8", model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path
-    )
+    rep = run_bench("auto,ort-int8", model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path)
     auto, named = rep.rows
     with Runtime(INT8, backend="auto") as rt:
         want = f"auto ({rt.backend.name}, {rt.refine_mode.label})"

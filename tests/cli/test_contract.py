@@ -9,6 +9,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import pytest
 import typer
 
 from edgeq.cli.app import _share_options, app
@@ -294,6 +295,18 @@ def test_cli_message_turns_only_the_named_parameters_into_flags() -> None:
     assert say(["train"], "choose another run_dir", ("run_dir",)) == "choose another --output"
     assert say(["train-pushes"], "0 <= start < end", ("start", "end")) == "0 <= --from < --to"
     assert say(["bench"], "one of model=PATH or arch=NAME", ("model", "arch")) == "one of PATH or --arch NAME"
+    # build-engine: the TensorRT builder's parameters under their flags
+    from edgeq.runtime.trt.build import resolve_int8_mode
+
+    with pytest.raises(EdgeqError) as e:
+        resolve_int8_mode("fp16", "explicit", "fp32", None)
+    assert str(e.value) == "int8_mode=explicit applies to precision=int8 only"
+    got = cli_message(e.value, subcommand(root, ["build-engine"]), "build-engine")
+    assert got == "--int8-mode explicit applies to --precision int8 only"
+    assert (
+        say(["build-engine"], "batch_opt=17 is not accepted; use dla_core", ("batch_opt", "dla_core"))
+        == "--refine 17 is not accepted; use --dla"
+    )
     # a recipe (edgeq run) sets the library's parameters by their names: they stay
     assert say(["run"], "give heldout=N > 0", ("heldout",)) == "give heldout=N > 0"
     assert say(["calibrate"], "give heldout=N > 0", ()) == "give heldout=N > 0"

@@ -91,7 +91,8 @@ def _shifted(src: Path, dest: Path, shift: np.ndarray, scale: float = 1.0) -> Pa
 
 def test_negated_copy_picks_the_worst_action(tmp_path: Path) -> None:
     """-Q's argmax is A's minimum: no agreement and a regret of the whole range, every time."""
-    a = FIXTURES / "tiny-160.onnx"
+    a = tmp_path / "a.onnx"  # a copy: compare caches its fp32 reference beside A, not in tests/fixtures
+    shutil.copy(FIXTURES / "tiny-160.onnx", a)
     rep = compare(a, _shifted(a, tmp_path / "neg.onnx", np.zeros(2), -1.0), SynthSource(2, seed=4), 2, seed=0)
     assert rep.top1 == 0.0 and rep.regret_mean == pytest.approx(1.0, abs=1e-6)
 
@@ -133,7 +134,8 @@ def test_fp32_against_a_copy_that_must_flip(tmp_path: Path) -> None:
 
 
 def test_cli_compare_writes_json_and_takes_backends(tmp_path: Path, run_cli) -> None:
-    a = FIXTURES / "tiny-160.onnx"
+    a = tmp_path / "a.onnx"  # a copy: compare caches its fp32 reference beside A, not in tests/fixtures
+    shutil.copy(FIXTURES / "tiny-160.onnx", a)
     b = _shifted(a, tmp_path / "b.onnx", np.zeros(2))  # same function, another graph
     code, out, err = run_cli(
         [

@@ -370,7 +370,8 @@ def record_wheel(version: str, requirement: str, work: Path) -> Dict[str, Any]:
         os.environ, PYTHONPATH=str(target), LD_LIBRARY_PATH=str(_stand_ins(work, int(version.split(".")[0])))
     )
     code = (
-        "import json, sys; sys.path.insert(0, sys.argv[1]); import record_surfaces as r, tensorrt_bindings as t; "
+        "import json, sys; sys.path.insert(0, sys.argv[1]); "
+        "import record_surfaces as r, tensorrt_bindings as t; "
         "print(json.dumps(r.record_module(t, sys.argv[2])))"
     )
     res = subprocess.run(

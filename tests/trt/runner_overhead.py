@@ -25,7 +25,10 @@ int cudaGetDeviceCount(int *n) { *n = 1; return 0; }
 int cudaSetDevice(int d) { return 0; }
 int cudaGetDeviceProperties(char *p, int d) { strcpy(p, "stand-in"); return 0; }
 int cudaDeviceGetAttribute(int *v, int a, int d) { *v = a == 75 ? 8 : 7; return 0; }
-int cudaMalloc(void **p, size_t n) { static char pool[1 << 24]; static size_t used; *p = pool + used; used += (n + 255) & ~255UL; return 0; }
+int cudaMalloc(void **p, size_t n) {
+    static char pool[1 << 24]; static size_t used;
+    *p = pool + used; used += (n + 255) & ~255UL; return 0;
+}
 int cudaFree(void *p) { return 0; }
 int cudaStreamCreate(void **s) { *s = (void *)0x5000; return 0; }
 int cudaStreamDestroy(void *s) { return 0; }
@@ -78,7 +81,8 @@ def main() -> int:
         f"EngineRunner.run:           {full * 1e6:.2f} us (of which output copy {copy * 1e6:.2f} us, 51 KB)"
     )
     print(
-        f"Python + ctypes overhead:   {(full - bare) * 1e6:.2f} us per decision (no GPU time in these figures)"
+        f"Python + ctypes overhead:   {(full - bare) * 1e6:.2f} us per decision "
+        "(no GPU time in these figures)"
     )
     print(
         f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"

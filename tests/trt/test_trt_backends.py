@@ -61,7 +61,8 @@ def _fake_torch2trt(tmp_path, monkeypatch) -> None:
     pkg = tmp_path / "t2t" / "torch2trt"
     pkg.mkdir(parents=True)
     (pkg / "__init__.py").write_text(
-        "import tensorrt as trt\n\n\nclass DatasetCalibrator(trt.IInt8Calibrator):\n    pass\n\n\nclass TRTModule:\n    pass\n"
+        "import tensorrt as trt\n\n\nclass DatasetCalibrator(trt.IInt8Calibrator):\n    pass\n\n\n"
+        "class TRTModule:\n    pass\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path / "t2t"))
     monkeypatch.delitem(sys.modules, "torch2trt", raising=False)
@@ -154,7 +155,7 @@ def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None
     assert profile_shapes(spec) == ((16, 4, 160, 160),) * 3
     assert profile_shapes(spec, 4) == ((1, 4, 160, 160), (4, 4, 160, 160), (16, 4, 160, 160))
     for bad in (0, 17, True):
-        with pytest.raises(Exception, match="--refine"):
+        with pytest.raises(Exception, match="batch_opt="):
             profile_shapes(spec, bad)
     world = trt_world("8.5", in_shape=(-1, 4, 160, 160), out_shape=(-1, 2, 20, 20))
     engine = tiny_onnx.with_name("tiny-160.trt-fp16.engine")

@@ -167,10 +167,7 @@ def note(rec: Dict[str, Any], cached: str = "", where: str = "") -> str:
         f"refined INT8 {m['refined']['median_ms']:.1f} ms, fp32 twin {m['twin']['median_ms']:.1f} ms a step"
     )
     if rec["choice"] == "twin":
-        text_ = (
-            f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; "
-            f"decisions exact ({figures})"
-        )
+        text_ = f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; decisions exact ({figures})"
     else:
         text_ = f"INT8 is {ratio:.2f}x fp32 on {where}: running refined INT8 ({figures})"
     return text_ + (f"; {cached}" if cached else "")

@@ -69,10 +69,13 @@ def resolve_int8_mode(
         raise EdgeqError(f"DLA core {dla_core!r} is not accepted; expected 0 or 1 (Xavier NX has two)")
     if precision == "fp16":
         if int8_mode is not None:
-            raise EdgeqError(f"--int8-mode {int8_mode} applies to --precision int8 only")
+            raise EdgeqError(
+                f"int8_mode={int8_mode} applies to precision=int8 only", params=("int8_mode", "precision")
+            )
         if qdq:
             raise EdgeqError(
-                "an fp16 engine needs an fp32 ONNX, this one is a QDQ int8 model; use --precision int8"
+                "an fp16 engine needs an fp32 ONNX, this one is a QDQ int8 model; use precision=int8",
+                params=("precision",),
             )
         return None
     mode = int8_mode or ("explicit" if qdq else "implicit")
@@ -81,16 +84,19 @@ def resolve_int8_mode(
     if mode == "explicit" and not qdq:
         raise EdgeqError(
             f"explicit INT8 needs a QDQ ONNX (edgeq calibrate / edgeq qat), this one is {onnx_precision}; "
-            "or use --int8-mode implicit with calibration data"
+            "or use int8_mode=implicit with calibration data",
+            params=("int8_mode",),
         )
     if mode == "implicit" and qdq:
         raise EdgeqError(
-            "implicit INT8 calibrates an fp32 ONNX, this one is already QDQ; use --int8-mode explicit"
+            "implicit INT8 calibrates an fp32 ONNX, this one is already QDQ; use int8_mode=explicit",
+            params=("int8_mode",),
         )
     if mode == "explicit" and dla_core is not None:
         raise EdgeqError(
-            "DLA takes no explicit (QDQ) quantization; use --int8-mode implicit or --precision fp16 "
-            "with --dla"
+            "DLA takes no explicit (QDQ) quantization; use int8_mode=implicit or precision=fp16 "
+            "with dla_core",
+            params=("int8_mode", "precision", "dla_core"),
         )
     return mode
 
@@ -141,7 +147,8 @@ def profile_shapes(
         return full, full, full
     if isinstance(batch_opt, bool) or not isinstance(batch_opt, int) or not 1 <= batch_opt <= K:
         raise EdgeqError(
-            f"--refine {batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {K}"
+            f"batch_opt={batch_opt!r} is not accepted; expected the rotations to tune for, 1 .. {K}",
+            params=("batch_opt",),
         )
     return (1, 4, r, r), (batch_opt, 4, r, r), full
 
@@ -235,7 +242,8 @@ def _calibration_source(
     existing = read_cache(cache)
     if existing is None:
         raise EdgeqError(
-            f"implicit INT8 needs calibration heightmaps (--calib-data DIR) or an existing cache '{cache}'"
+            f"implicit INT8 needs calibration heightmaps (calib_data=DIR) or an existing cache '{cache}'",
+            params=("calib_data",),
         )
     check_cache(cache, **expected)
     return existing

@@ -72,10 +72,11 @@ def check_cache(cache_path: Union[str, Path], **expected: Any) -> Dict[str, Any]
     """
     cache_path = Path(cache_path)
     side = cache_sidecar_path(cache_path)
-    hint = "recalibrate with --calib-data DIR (or delete the cache)"
+    hint = "recalibrate with calibration heightmaps (build-engine --data DIR), or delete the cache"
     if not side.is_file():
         raise EdgeqError(
-            f"calibration cache '{cache_path.name}' has no sidecar '{side.name}', so where it was made is unknown; {hint}"
+            f"calibration cache '{cache_path.name}' has no sidecar '{side.name}', so where it was made "
+            f"is unknown; {hint}"
         )
     try:
         facts = json.loads(side.read_text(encoding="utf-8"))

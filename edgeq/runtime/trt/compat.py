@@ -64,7 +64,8 @@ def check_supported(version: Tuple[int, ...]) -> None:
     """Refuse TensorRT older than 8.5 or newer than the last recorded major, in one line."""
     if tuple(version[:2]) < MIN_VERSION:
         raise EdgeqError(
-            f"TensorRT {version_text(version)} is too old; edgeq supports TensorRT {SUPPORTED} (JetPack >= 5.1)"
+            f"TensorRT {version_text(version)} is too old; edgeq supports TensorRT {SUPPORTED} "
+            "(JetPack >= 5.1)"
         )
     if version[0] >= FIRST_UNKNOWN_MAJOR:
         raise EdgeqError(
@@ -86,7 +87,8 @@ def refuse_implicit_int8(version: Tuple[int, ...]) -> None:
     """One-line refusal of implicit INT8 on a TensorRT without calibrators."""
     if not implicit_int8_available(version):
         raise EdgeqError(
-            f"implicit INT8 (calibration) does not exist in TensorRT {version_text(version)} (removed in 11.0); "
+            f"implicit INT8 (calibration) does not exist in TensorRT {version_text(version)} "
+            "(removed in 11.0); "
             "use explicit INT8: make a QDQ model with 'edgeq calibrate MODEL.onnx' or 'edgeq qat', then "
             "'edgeq build-engine MODEL.int8.onnx --precision int8'"
         )
@@ -96,7 +98,8 @@ def implicit_int8_notice(version: Tuple[int, ...]) -> Optional[str]:
     """The deprecation notice for implicit INT8 on this version, or None."""
     if tuple(version[:2]) >= CALIBRATOR_DEPRECATED:
         return (
-            f"implicit INT8 (calibrator) is deprecated from TensorRT 10.1 (this is {version_text(version)}) and "
+            f"implicit INT8 (calibrator) is deprecated from TensorRT 10.1 "
+            f"(this is {version_text(version)}) and "
             "removed in 11.0; prefer explicit INT8 from a QDQ model (edgeq calibrate / edgeq qat)"
         )
     return None
@@ -146,7 +149,8 @@ def load_cudart(purpose: str = "TensorRT device memory") -> Any:
         path = pg_cuda.wrapper().handle._name
     except Exception as e:  # noqa: BLE001 - OSError / PolygraphyException: no libcudart here
         raise EdgeqError(
-            f"no CUDA runtime library (libcudart) found ({first_line(e)}); TensorRT needs an NVIDIA GPU or a Jetson"
+            f"no CUDA runtime library (libcudart) found ({first_line(e)}); "
+            "TensorRT needs an NVIDIA GPU or a Jetson"
         ) from None
     return open_cudart(path)
 
