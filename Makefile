@@ -17,6 +17,7 @@ test-fast:  ## the edit-test loop: skips the tests marked slow (docs/testing.md)
 
 lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a Jetson)
 	$(BIN)/ruff check edgeq tests
+	$(BIN)/ruff format --check edgeq tests
 	$(BIN)/python -m pytest -q tests/test_py38.py
 
 bench: export/fcn-160-4l.int8.onnx export/fcn-160-4l.u8.onnx  ## the shipped FCN 160-4L: edgeq INT8 vs torch fp32/bf16, ORT fp32, the VPG loop, the int8 peak; quiet and with 1 competitor (~3 min quiet)
