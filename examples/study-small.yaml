@@ -1,8 +1,8 @@
 # A small study: 3 FCN configurations x 2 seeds, short runs.   edgeq sweep examples/study-small.yaml
-# Sized for 2 cores in under 20 minutes (docs/sweeps.md, "Cost"): 6 trials of 300 iterations of
-# VPG's one-forward scheme, 2 at a time, each then evaluated (fp32 and INT8) on edgeq's 10
-# scenarios once and calibrated on 50 policy states. 300 iterations only show the start of
-# learning; examples/study-paper.yaml is the paper's study. Paths are relative to this file.
+# Sized for 2 cores in under 20 minutes (measured: 13 min, docs/sweeps.md): 6 trials of 300
+# iterations of VPG's one-forward scheme, 2 at a time, each then evaluated (fp32 and INT8) on
+# edgeq's 10 scenarios once and calibrated on 50 policy states. 300 iterations only show the start
+# of learning; examples/study-paper.yaml is the paper's study. Paths are relative to this file.
 name: study-small
 output: ../studies/study-small
 

@@ -199,6 +199,9 @@ def run_study(
     os.environ.setdefault(
         "TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0"
     )  # snapshots are small here
+    # An embedded Ray's trial workers run at this process's priority, as `edgeq train` would: Ray's
+    # default lowers them by 15 (nice 15), so any other job on the machine slowed the trials.
+    os.environ.setdefault("RAY_worker_niceness", "0")
     finished = {t.name for t in study.trials if read_trial(trial_dir(out, t.name)).get("status") == "done"}
     owned = not ray.is_initialized()
     t_start = time.perf_counter()
@@ -269,11 +272,13 @@ def run_study(
         with reporter:
             grid = tuner.fit()
     finally:
+        t_fit_end = time.perf_counter()
         if owned:
             ray.shutdown()
             if engine.get("temp_in_study") is False:
                 shutil.rmtree(engine["temp_dir"], ignore_errors=True)
-    wall = time.perf_counter() - t_start
+    t_end = time.perf_counter()
+    wall, t_stop = t_end - t_start, t_end - t_fit_end  # t_stop: Ray's shutdown (~0 when Ray was not ours)
     errors: List[str] = []
     for r in grid:
         if r.error is not None:
@@ -285,6 +290,7 @@ def run_study(
         "engine": engine,
         "ray_version": ray.__version__,
         "ray_start_s": round(t_ray, 3),
+        "ray_stop_s": round(t_stop, 3),
         "wall_s": round(wall, 3),
         "resumed": resume,
         "kept_finished": sorted(finished) if resume else [],

@@ -254,7 +254,7 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(
     """Trial s0's worker kills itself (SIGKILL) right after its report of the checkpoint at
     iteration 4 returns, when Tune has registered that checkpoint (tests/sweep/fault_driver.py):
     Ray retries it, handing it that checkpoint. The retry stops itself (SIGSTOP) after its first
-    report; once s1 is done the test kills the driver (and its embedded Ray) with SIGKILL;
+    report; once s1 is done the test kills that worker, the driver and its embedded Ray with SIGKILL;
     `--resume` keeps the finished s1 and continues s0 from its iteration-4 state. s0's logs up to
     there equal the uninterrupted s0 of the study above (same seed and config). Every fault
     happens at a report, so the outcome does not depend on the machine's speed."""
@@ -299,6 +299,10 @@ def test_killed_worker_is_retried_and_a_killed_driver_resumes(
             log_path,
         )
         assert _trial(out, a).get("status") != "done"
+        # First the stopped retry, as a machine that dies takes it along: Ray's workers have process
+        # groups of their own, and one left stopped when its raylet dies is continued by the kernel
+        # (SIGCONT to an orphaned process group) and trains on until it notices (to iteration 8 here).
+        os.kill(_trial(out, a)["attempts"][1]["pid"], signal.SIGKILL)
         os.killpg(driver.pid, signal.SIGKILL)  # the driver and the Ray it started
         driver.wait(EVENT_BOUND_S)
     finally:
