@@ -109,7 +109,7 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
     entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
     if entry is None:
         raise EdgeqError(
-            f"'{int8_onnx.name}' names no float twin (made with --refine 0 or by an older edgeq); "
+            f"'{int8_onnx.name}' names no float twin (calibrated with refine=0 or by an older edgeq); "
             "re-run edgeq calibrate"
         )
     twin = beside(int8_onnx, entry.float_model, "float twin")

@@ -42,10 +42,10 @@ def file_request(
             return (
                 PLAIN,
                 None,
-                "plain INT8: the file names no float twin (made with --refine 0 or by an older edgeq)",
+                "plain INT8: the file names no float twin (calibrated with refine=0 or by an older edgeq)",
             )
         raise EdgeqError(
-            f"'{where}' names no float twin (made with --refine 0 or by an older edgeq); re-run edgeq "
+            f"'{where}' names no float twin (calibrated with refine=0 or by an older edgeq); re-run edgeq "
             "calibrate, or run plain INT8 with refine=0"
         )
     if request.word == "twin":
