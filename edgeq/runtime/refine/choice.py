@@ -28,6 +28,7 @@ from ...errors import EdgeqError, first_line
 from ..cpu import cpu_facts
 from ..records import array, integer, json_value, mapping, number, obj, read_record, text
 from .mode import TWIN
+from .runner import typical_blocks
 
 PATHS = ("refined", "twin")
 WARMUP = 1
@@ -63,8 +64,7 @@ def typical_size(refiner: Any) -> int:
     the file's calibrated mean, rounded up; without one, a conservative default."""
     entry, mode = refiner.entry, refiner.mode
     if mode.kind == "cells":
-        mean = getattr(entry.cells, "windows_mean", None) if entry is not None else None
-        return max(1, int(math.ceil(mean))) if mean else 8
+        return typical_blocks(entry.cells if entry is not None else None)
     mean = getattr(entry, "rotations_mean", None) if entry is not None else None
     return max(1, min(mode.k, int(math.ceil(mean)) if mean else mode.k))
 

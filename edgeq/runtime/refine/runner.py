@@ -25,6 +25,13 @@ BACKENDS = ("ort", "openvino", "trt")
 TYPICAL_BLOCKS = 8
 
 
+def typical_blocks(cells: Any) -> int:
+    """Cell blocks a typical step re-scores: the file's calibrated mean (``windows_mean`` of its
+    cells entry), rounded up; :data:`TYPICAL_BLOCKS` for a file that stores none."""
+    mean = getattr(cells, "windows_mean", None) if cells is not None else None
+    return max(1, int(math.ceil(mean))) if mean else TYPICAL_BLOCKS
+
+
 def engine_path(cells_graph: Path) -> Path:
     """``X.cells.onnx`` -> ``X.cells.trt-fp16.engine`` beside it (what ``build-engine --refine``
     writes and a ``trt-*`` Refiner looks for)."""
@@ -57,8 +64,7 @@ def batch_range(geometry: CellGeometry, cells: Any, num_rotations: int) -> Tuple
     (:data:`TYPICAL_BLOCKS` without one), at most max."""
     per = blocks_per_rotation(geometry)
     bound = min(int(cells.cap), int(num_rotations)) * per
-    mean = getattr(cells, "windows_mean", None)
-    opt = max(1, int(math.ceil(mean))) if mean else TYPICAL_BLOCKS
+    opt = typical_blocks(cells)
     hi = max(1, bound, opt)
     return min(opt, hi), hi
 
