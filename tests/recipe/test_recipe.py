@@ -183,7 +183,7 @@ def test_stage_keys_are_the_options_fields() -> None:
 
 def test_stage_values_are_checked_by_their_options_before_any_stage(tmp_path: Path, model_file: Path) -> None:
     for body, message in (
-        ("bench: {backend: ort-fp32, steps: 0}", "'bench': steps 0 is not accepted"),
+        ("bench: {backend: ort-fp32, steps: 0}", "'bench': steps=0 is not accepted"),
         ("evaluate: {runs: 0}", "'evaluate': runs must be an integer >= 1, got 0"),
         ("calibrate: {method: median}", "'calibrate': "),
     ):
