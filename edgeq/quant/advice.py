@@ -9,9 +9,29 @@ file is still the right one.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import Any, List, Optional
 
 from ..errors import EdgeqError, first_line
+
+
+def bound_line(cells: Any) -> Optional[str]:
+    """A line when the file's cells bound is the largest of its held-out gaps (too few states for
+    the coverage: one state sets it, and the bound varies a lot from one draw to the next), with
+    how many states make it a quantile; None otherwise or when the file does not say."""
+    from ..runtime.refine import conformal_index
+
+    n, cov = getattr(cells, "states", None), getattr(cells, "coverage", None)
+    if not isinstance(n, int) or not isinstance(cov, float) or n < 1:
+        return None
+    if conformal_index(n, cov) < n - 1:
+        return None
+    need = next((m for m in range(n, 10**6) if conformal_index(m, cov) < m - 1), None)
+    more = f"; at least {need} held-out states make it a quantile" if need else ""
+    return (
+        f"cells bound: the largest of {n} held-out pixel gaps at coverage {cov:g}, so one state sets "
+        f"it and it varies from draw to draw{more} (400 on the shipped model: top-1 99.7 % at 0.97 "
+        "rotation-equivalents, about a minute more; docs/quantization.md)"
+    )
 
 
 def deploy_lines(int8_path: Path) -> List[str]:
@@ -46,6 +66,10 @@ def deploy_lines(int8_path: Path) -> List[str]:
                 f"deploy here: {what} runs plain INT8 on {backend} (no float twin named: decisions may "
                 "differ from fp32; see the fidelity above)"
             ]
+        entry = rt.refiner.entry
+        note = bound_line(entry.cells) if entry is not None and entry.cells is not None else None
+        if note is not None and mode.kind in ("cells", "twin"):
+            lines.append(note)
         return lines
     finally:
         rt.close()
