@@ -29,8 +29,7 @@ def bound_line(cells: Any) -> Optional[str]:
     more = f"; at least {need} held-out states make it a quantile" if need else ""
     return (
         f"cells bound: the largest of {n} held-out pixel gaps at coverage {cov:g}, so one state sets "
-        f"it and it varies from draw to draw{more} (400 on the shipped model: top-1 99.7 % at 0.97 "
-        "rotation-equivalents, about a minute more; docs/quantization.md)"
+        f"it and it varies from draw to draw{more} (docs/quantization.md)"
     )
 
 
