@@ -5,23 +5,17 @@ shared helpers), plus the robot-side CLI modules listed in ``edgeq.cli.ROBOT_MOD
 
 from __future__ import annotations
 
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
-import pytest
+from dev_tools import dev_tool
 from fresh_import import modules_after
 
 PKG = Path(__file__).resolve().parents[1] / "edgeq"
 
 
 def _vermin() -> str:
-    exe = Path(sys.executable).with_name("vermin")
-    found = str(exe) if exe.is_file() else shutil.which("vermin")
-    if not found:
-        pytest.fail("vermin is not installed; install it with: pip install 'edgeq[dev]'")
-    return found
+    return dev_tool("vermin")
 
 
 def _robot_files() -> list:

@@ -10,16 +10,9 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 from .options import BenchOptions
+from .prepare import auto_backend
 
 Log = Callable[[str], None]
-
-
-def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[int] = None) -> str:
-    """What ``--backend auto`` means for one model: the row the runtime's one rule picks here
-    (:func:`edgeq.runtime.backends.choose`; with no file yet, ``--arch``: the rule for an fp32 model)."""
-    from ..runtime.backends import FP32, choose
-
-    return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
 
 
 def check_bench(

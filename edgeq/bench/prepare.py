@@ -30,6 +30,14 @@ def needed_kind(info: BackendInfo) -> str:
     return INT8 if INT8 in info.precisions else FP32
 
 
+def auto_backend(model: Optional[Path], arch: Optional[str], threads: Optional[int] = None) -> str:
+    """What ``--backend auto`` means for one model: the row the runtime's one rule picks here
+    (:func:`edgeq.runtime.backends.choose`; with no file yet, ``--arch``: the rule for an fp32 model)."""
+    from ..runtime.backends import choose
+
+    return choose("auto", model, threads, kind=None if model is not None else FP32).info.name
+
+
 class ModelFiles:
     """The files of one model source, derived lazily and cached on disk."""
 

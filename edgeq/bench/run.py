@@ -39,7 +39,7 @@ from ..runtime.cpu import int8_class, isa_info
 from .estimate import LONG_S, probe
 from .load import Competitors
 from .options import BenchOptions, bench_options
-from .prepare import FP32, PT, ModelFiles
+from .prepare import FP32, PT, ModelFiles, auto_backend
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -224,13 +224,10 @@ def prepare_entries(
         if name in PEER_BACKENDS:
             kind = PT
         elif name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
-            from ..runtime.backends import choose
-
             # a model file (an engine too) runs as given; for a zoo arch, what auto picks for fp32
+            arch = getattr(files[src], "arch", None)
             kind = files[src].source_kind or (
-                files[src].kind_for(choose("auto", None, threads, kind=FP32).info)
-                if getattr(files[src], "arch", None)
-                else FP32
+                files[src].kind_for(backend_info(auto_backend(None, arch, threads))) if arch else FP32
             )
         else:
             kind = files[src].kind_for(backend_info(name))

@@ -41,17 +41,9 @@ from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
 from .fidelity_stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
+from .reference_cache import CONTRACT  # the spec fields two models must share to be compared
 
 NEAR_PX = 2.0
-CONTRACT = (
-    "input_size",
-    "output_size",
-    "num_rotations",
-    "heightmap_size",
-    "resolution",
-    "workspace",
-    "align_corners",
-)
 Key = Tuple[int, int, int, int]
 
 

@@ -25,6 +25,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from ...errors import EdgeqError, first_line
+from ..backends.autotune import MAX_MS, MIN_MS, TIMES  # one timing schema for both caches
 from ..cpu import cpu_facts
 from ..records import array, integer, json_value, mapping, number, obj, read_record, text
 from .mode import TWIN
@@ -35,16 +36,6 @@ WARMUP = 1
 ROUNDS = 7
 MIN_ROUNDS = 3
 BUDGET_S = 6.0
-MIN_MS, MAX_MS = 1e-3, 1e6
-TIMES = obj(
-    {
-        "median_ms": number(MIN_MS, MAX_MS),
-        "p25_ms": number(MIN_MS, MAX_MS),
-        "p75_ms": number(MIN_MS, MAX_MS),
-        "n": integer(1, 1_000_000),
-    },
-    optional=("n",),
-)
 RECORD = obj(
     {
         "version": integer(1, 1),
