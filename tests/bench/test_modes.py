@@ -187,10 +187,13 @@ def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[
     assert code == 0 and "new/old" in out
 
 
-def test_auto_row_times_the_default_runtime(tmp_path: Path) -> None:
+def test_auto_row_times_the_default_runtime(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """An ``auto`` row is the Runtime a user gets with backend="auto" (its backend and its path
     choice, refined INT8 or the twin alone), labelled with what it runs, not a copy of a named row."""
     from edgeq import Runtime
+
+    # auto's rule order, nothing measured: two starts must not pick differently on close timings
+    monkeypatch.setenv("EDGEQ_AUTOTUNE", "off")
 
     rep = run_bench("auto,ort-int8", model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path)
     auto, named = rep.rows
