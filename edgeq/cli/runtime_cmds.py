@@ -22,7 +22,8 @@ def bench_cmd(
         "auto",
         "--backend",
         "-b",
-        help="Backends, comma-separated (auto: the fastest that starts here); NAME:KEY=VALUE sets a backend "
+        help="Backends, comma-separated (auto: the default Runtime here, the fastest backend that starts "
+        "and, on an INT8 file with a twin, its faster exact path); NAME:KEY=VALUE sets a backend "
         "option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, "
         "ort-int8@m.int8.onnx).",
     ),
