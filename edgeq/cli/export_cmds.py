@@ -62,7 +62,12 @@ def calibrate_cmd(
     model: Path = typer.Argument(..., help="fp32 ONNX model from `edgeq export`."),
     images: int = typer.Option(1000, "--images", help="Heightmaps for calibration."),
     data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
-    method: str = typer.Option("percentile", "--method", help="Range method: minmax | entropy | percentile."),
+    method: str = typer.Option(
+        "minmax",
+        "--method",
+        help="Range method: minmax (keeps the largest activations, where the best Q lies) | entropy | "
+        "percentile (clips the top 0.001 %).",
+    ),
     per_channel: bool = typer.Option(
         True, "--per-channel/--no-per-channel", help="Per-channel weight scales."
     ),
@@ -80,7 +85,10 @@ def calibrate_cmd(
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random draw / calibration rollouts."),
     heldout: int = typer.Option(
-        100, "--heldout", help="Held-out heightmaps for the fidelity report (0: skip)."
+        200,
+        "--heldout",
+        help="Held-out heightmaps for the fidelity report and the refine bounds (0: skip); 200 make the "
+        "default coverage's bound the largest pixel gap, about 400 make it a steadier quantile.",
     ),
     min_top1: Optional[float] = typer.Option(
         None,
@@ -116,11 +124,11 @@ def calibrate_cmd(
         "where the CPU sums in int32 (VNNI, AMX, ARM, TensorRT).",
     ),
     refine_coverage: float = typer.Option(
-        0.99,
+        0.995,  # edgeq.runtime.refine.DEFAULT_COVERAGE (not imported: --help stays light)
         "--refine-coverage",
-        help="Adaptive re-scoring: re-score the fp32-best rotation with at least this probability "
-        "(conformal quantile of the held-out states' INT8 gaps and ranks); higher re-scores "
-        "more rotations.",
+        help="Refinement's coverage: the fp32 decision's pixel (cells) or rotation (rotations "
+        "adaptive) is re-scored with at least this probability (conformal quantile of the held-out "
+        "states' INT8 gaps and ranks); higher re-scores more.",
     ),
     output: Optional[Path] = typer.Option(
         None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."

@@ -39,6 +39,8 @@ from ..fileio import atomic_write_text
 from ..runtime.action import Action
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
+from ..runtime.refine.rotations import DEFAULT_COVERAGE
+from ..runtime.refine.rotations import cells_rule as fit_cells_rule
 from ..runtime.spec import ModelSpec
 from .fidelity_stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 from .reference_cache import CONTRACT  # the spec fields two models must share to be compared
@@ -349,7 +351,7 @@ class Reference:
         bound: Optional[float] = None,
         twin: Any = None,
         cap: Optional[int] = None,
-        coverage: float = 0.99,
+        coverage: float = DEFAULT_COVERAGE,
         cells: Optional[Any] = None,
         cells_rule: Optional[Tuple[float, int]] = None,
     ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
@@ -428,8 +430,8 @@ class Reference:
                         halves(
                             lambda h: Mode(
                                 "cells",
-                                bound=bound_from_gaps(pgaps[h::2], coverage),
-                                cap=cap_from_ranks(ranks[h::2], K, coverage),
+                                bound=fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage)[0],
+                                cap=fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage)[1],
                             )
                         ),
                     )

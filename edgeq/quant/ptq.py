@@ -38,6 +38,7 @@ from ..progress import progress_bar
 from ..runtime.cpu import int8_class
 from ..runtime.digest import seal
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
+from ..runtime.refine.rotations import DEFAULT_COVERAGE
 from ..runtime.spec import ModelSpec
 from ..version import __version__
 from .ort_quant import (
@@ -75,12 +76,15 @@ class CalibrationOptions:
     """What :func:`calibrate` does; the defaults are the measured best (docs/quantization.md)."""
 
     images: int = 1000  # heightmaps drawn for calibration (the paper: 1000)
-    method: str = "percentile"  # activation range method: minmax | entropy | percentile
+    #: activation range method: minmax | entropy | percentile. Min-max keeps the largest
+    #: activations, where the best Q lies; percentile (99.999 %) clips them and, on the shipped
+    #: FCN, doubled the largest INT8 gaps at the decision (docs/quantization.md)
+    method: str = "minmax"
     per_channel: bool = True  # one weight scale per output channel
     quantize_head: bool = False  # also quantize the final 1x1 conv(s) producing Q
     activations: Optional[str] = None  # int8-sym | uint8; None: what the target takes
     seed: int = 0  # seed of the random draw / of the calibration rollouts
-    heldout: int = 100  # held-out heightmaps for the fidelity report; 0 skips it
+    heldout: int = 200  # held-out heightmaps for the fidelity report and the refine bounds; 0 skips it
     target: str = "tensorrt"  # tensorrt (int8 symmetric activations) | cpu (uint8, ORT / OpenVINO on x86)
     min_top1: Optional[float] = None  # gate: fidelity top-1 must reach this fraction
     max_regret_p99: Optional[float] = None  # gate: regret p99 (share of the Q range) must stay below
@@ -91,7 +95,7 @@ class CalibrationOptions:
     refine: Union[str, int] = "auto"
     #: the adaptive rule's coverage: the float-best rotation of a new state is re-scored with at
     #: least this probability (split-conformal quantile of the held-out states' gaps and ranks)
-    refine_coverage: float = 0.99
+    refine_coverage: float = DEFAULT_COVERAGE
     #: 7-bit weights [-64, 64] (ORT's reduce_range): no u8 x s8 pair sum can saturate int16 on CPUs
     #: without VNNI (AVX2, AVX-512BW), so the file computes the same numbers on every CPU class
     #: (edgeq.runtime.cpu; measured in docs/quantization.md). False: 8-bit weights [-127, 127].
@@ -341,13 +345,6 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     return dest
 
 
-#: Rotations the cells rule looks at beyond the held-out states' conformal rank quantile. The rank
-#: is discrete and its tail thin: on 200 fit states (largest rank 3) the 0.99 quantile gave a cap of
-#: 4, and 1 % of 300 states from other scenes had their fp32 decision at rank 4 (top-1 98.0 %); one
-#: more rotation gave 99.3 % for 0.06 rotation-equivalents more float work (docs/quantization.md).
-CELLS_CAP_MARGIN = 1
-
-
 def refine_info(
     model: Path,
     options: CalibrationOptions,
@@ -362,6 +359,7 @@ def refine_info(
     on the held-out policy states at ``--refine-coverage``, their number and scenes) where the
     network's receptive field is local; the whole-rotation rule; the file's default mode."""
     from ..runtime.refine import bound_from_gaps, cap_from_ranks, parse_request
+    from ..runtime.refine.rotations import CELLS_BOUND_MARGIN, cells_rule
 
     request = parse_request(options.refine, spec.num_rotations)
     entry: Dict[str, Any] = {"format": 2, "float_model": model.name, "float_sha256": file_sha256(model)}
@@ -385,10 +383,10 @@ def refine_info(
                 "model": cells[0].name,
                 "sha256": file_sha256(cells[0]),
                 "block": int(cells[1].block),
-                "bound": bound_from_gaps(pg, cov),
-                "cap": min(
-                    spec.num_rotations, cap_from_ranks(ranks, spec.num_rotations, cov) + CELLS_CAP_MARGIN
-                ),
+                "bound": cells_rule(pg, ranks, spec.num_rotations, cov)[0],
+                "cap": cells_rule(pg, ranks, spec.num_rotations, cov)[1],
+                "quantile": bound_from_gaps(pg, cov),
+                "margin": CELLS_BOUND_MARGIN,
                 "coverage": cov,
                 "states": int(pg.size),
                 "pixel_gap_p50": float(np.percentile(pg, 50)),
@@ -660,7 +658,7 @@ def measure_modes(
     progress: bool,
     label: str,
     backend_b: Optional[str] = None,
-    coverage: float = 0.99,
+    coverage: float = DEFAULT_COVERAGE,
     cells: Any = None,
 ) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
     """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states in every refine

@@ -190,9 +190,28 @@ def test_calibration_facts_json(fp32_model: Path, tmp_path: Path) -> None:
     )
     d = result_dict(r)
     c = json.loads(json.dumps(d))["info"]["calibration"]
-    assert c["per_channel"] is False and c["method"] == "percentile"  # the default
+    assert c["per_channel"] is False and c["method"] == "minmax"  # the default
     assert r.info["calibration"]["data"] == f"npz folder '{npz}'" and r.fidelity is None
     assert "fidelity skipped" in r.note  # both went into calibration: nothing held out
+
+
+def test_cli_defaults_are_the_library_defaults() -> None:
+    """``edgeq calibrate``'s defaults (range method, held-out states, refinement coverage) are the
+    library's, and the coverage is the one the runtime's bounds are documented for."""
+    import inspect
+
+    from edgeq.cli.export_cmds import calibrate_cmd
+    from edgeq.quant.ptq import CalibrationOptions
+    from edgeq.runtime.refine import DEFAULT_COVERAGE
+
+    flags = {k: v.default.default for k, v in inspect.signature(calibrate_cmd).parameters.items()}
+    lib = CalibrationOptions()
+    assert (flags["method"], flags["heldout"], flags["refine_coverage"]) == (
+        lib.method,
+        lib.heldout,
+        lib.refine_coverage,
+    )
+    assert lib.refine_coverage == DEFAULT_COVERAGE and lib.method == "minmax"
 
 
 def test_target_cpu_writes_uint8_activations_and_says_so(fp32_model: Path, tmp_path: Path) -> None:
@@ -301,11 +320,14 @@ def test_float_twin_is_named_copied_and_guarded(fp32_model: Path, tmp_path: Path
     assert (
         r["default"] == "cells" and r["bound_states"] == 4 and r["bound"] >= r["gap_p95"] >= r["gap_p50"] >= 0
     )
-    assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.99: the largest rank, + 1
-    assert r["bound"] == r["gap_max"] and r["coverage"] == 0.99
+    assert r["max_rotations"] == min(16, r["rank_max"] + 1)  # 4 states at 0.995: the largest rank, + 1
+    assert r["bound"] == r["gap_max"] and r["coverage"] == 0.995  # the default coverage
     c = r["cells"]  # the tiny net is a chain of convs: it has a cells graph, beside the output
     assert (
-        c["bound"] == c["pixel_gap_max"] and c["cap"] == min(16, r["max_rotations"] + 1) and c["states"] == 4
+        c["quantile"] == c["pixel_gap_max"]  # 4 states: the largest, times the margin
+        and c["bound"] == c["pixel_gap_max"] * c["margin"] == c["pixel_gap_max"] * 1.5
+        and c["cap"] == min(16, r["max_rotations"] + 1)
+        and c["states"] == 4
     )
     assert c["sha256"] == file_sha256(out.parent / c["model"])
     modes = info["fidelity_refined"]

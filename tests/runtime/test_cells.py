@@ -9,7 +9,8 @@
 - The pixel rule's decision equals the brute-force argmax of the full float Q volume (numpy over
   ``Postprocessor.full_q``, not the candidate-row shortcut) whenever the bound covers the float
   decision's INT8 gap, second-best rule included; no pixel within the bound is left without its
-  whole bilinear support re-scored.
+  whole bilinear support re-scored, and no other cell is re-scored (brute force over every
+  heightmap pixel).
 - The path choice follows the measured order (stub timings, no timer in the test).
 """
 
@@ -260,6 +261,29 @@ def test_no_pixel_within_the_bound_is_left_unscored(spec) -> None:  # type: igno
                 continue
             rows, cols = np.flatnonzero(post.Ay[y]), np.flatnonzero(post.Ax[x])
             assert exact[k][np.ix_(rows, cols)].all(), (p, k, y, x)
+
+
+def test_cells_needed_are_exactly_the_supports_of_the_pixels_within_the_bound(spec) -> None:  # type: ignore[no-untyped-def]
+    """Not a superset either: every cell re-scored is a corner of some pixel whose INT8 Q (brute
+    force, ``full_q``) is within the bound, in one of the rotations kept."""
+    post = Postprocessor(spec)
+    rule = CellRule(post)
+    rng = np.random.default_rng(2)
+    K, o = spec.num_rotations, post.o
+    for n in range(8):
+        _, n8 = case(spec, rng, noise=0.1)
+        c8 = post.unrotate(n8)
+        q8 = post.full_q(c8)
+        threshold = float(q8.max()) - float(rng.uniform(0.0, 0.3))
+        rotations = np.argsort(-q8.max(axis=(0, 2, 3)))[: 1 + 3 * n % K]
+        want = np.zeros((K, o, o), dtype=bool)  # heightmap frame
+        for _, k, y, x in zip(*np.nonzero(q8 >= threshold)):
+            if k in rotations:
+                want[k][np.ix_(np.flatnonzero(post.Ay[y]), np.flatnonzero(post.Ax[x]))] = True
+        flat = np.zeros(K * o * o + 1, dtype=bool)
+        flat[post._gather[want.reshape(-1)]] = True  # -> network-output cells (last slot: outside)
+        got = rule.needed(c8, threshold, rotations)
+        assert np.array_equal(got, flat[:-1].reshape(K, o, o)), n
 
 
 # -- the Runtime on real files: fp32 twin, INT8 copy and cells graph ------------------------------

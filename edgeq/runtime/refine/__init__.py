@@ -20,6 +20,7 @@ from .cells import CellGeometry, CellPlan, ConvGeometry, cover, plan_windows
 from .mode import PLAIN, TWIN, WORDS, Mode, Request, parse_request
 from .refiner import Refiner, file_request
 from .rotations import (
+    DEFAULT_COVERAGE,
     MODES,
     Refined,
     RefinePolicy,
@@ -47,6 +48,7 @@ __all__ = [
     "ConvGeometry",
     "Mode",
     "RefineEntry",
+    "DEFAULT_COVERAGE",
     "RefinePolicy",
     "Refined",
     "Refiner",

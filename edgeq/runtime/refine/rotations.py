@@ -131,7 +131,13 @@ def gap_and_rank(post: Postprocessor, coarse_int8: np.ndarray, float_rotation: i
     return float(s.max() - mine), int((s > mine).sum())
 
 
-def cap_from_ranks(ranks: Any, num_rotations: int, coverage: float = 0.99) -> int:
+#: The coverage an INT8 file's bounds are fitted at unless ``--refine-coverage`` says otherwise:
+#: a new state's float decision is re-scored with probability >= 0.995 (the fidelity target of
+#: 99.5 % top-1 agreement; with the default 200 held-out states, the largest pixel gap).
+DEFAULT_COVERAGE = 0.995
+
+
+def cap_from_ranks(ranks: Any, num_rotations: int, coverage: float = DEFAULT_COVERAGE) -> int:
     """The adaptive mode's largest number of rotations: the split-conformal quantile (as
     :func:`bound_from_gaps`) of the INT8 rank of the float-best rotation on the held-out states,
     plus one (rank r needs r + 1 rotations), at most K.
@@ -208,9 +214,9 @@ def conformal_index(n: int, coverage: float) -> int:
     return int(min(n, math.ceil((n + 1) * coverage))) - 1
 
 
-def bound_from_gaps(gaps: Any, coverage: float = 0.99) -> float:
+def bound_from_gaps(gaps: Any, coverage: float = DEFAULT_COVERAGE) -> float:
     """The adaptive bound stored in an INT8 file: the split-conformal quantile of the held-out
-    states' rotation gaps at ``coverage`` (with 100 states and 0.99, the largest gap), so the
+    states' rotation gaps at ``coverage`` (with 200 states and 0.995, the largest gap), so the
     float-best rotation of a new state lies within it with probability >= ``coverage``.
     docs/quantization.md has the measured trade-off between coverage and rotations re-scored."""
     g = np.sort(np.asarray(gaps, dtype=np.float64))
@@ -219,12 +225,42 @@ def bound_from_gaps(gaps: Any, coverage: float = 0.99) -> float:
     return float(g[conformal_index(int(g.size), coverage)])
 
 
+#: Rotations the cells rule looks at beyond the held-out states' conformal rank quantile. The rank
+#: is discrete and its tail thin: on 200 fit states (largest rank 3) the 0.99 quantile gave a cap of
+#: 4, and 1 % of 300 states from other scenes had their fp32 decision at rank 4 (top-1 98.0 %); one
+#: more rotation gave 99.3 % for 0.06 rotation-equivalents more float work (docs/quantization.md).
+CELLS_CAP_MARGIN = 1
+
+#: The cells bound is the pixel gaps' conformal quantile times this. The quantile of one draw of
+#: held-out states is itself random (with 200 states at 0.995 it is their largest gap: the realised
+#: coverage is Beta(200, 1), below 0.99 one draw in eight). On the shipped FCN (700 policy states,
+#: 400 scene-grouped re-draws of 200 fit / 300 judged) the margin raised the share of draws whose
+#: 300 judged states reach 99.5 % top-1 from 0.62 to 0.85 (uint8) and from 0.67 to 0.91 (int8-sym),
+#: for 0.16-0.27 rotation-equivalents more float work (docs/quantization.md).
+CELLS_BOUND_MARGIN = 1.5
+
+
+def cells_rule(
+    pixel_gaps: Any, ranks: Any, num_rotations: int, coverage: float = DEFAULT_COVERAGE
+) -> Tuple[float, int]:
+    """(bound, cap) of the cells rule from held-out states' pixel gaps and fp32-decision rotation
+    ranks: the gaps' conformal quantile at ``coverage`` times :data:`CELLS_BOUND_MARGIN`, and the
+    ranks' quantile plus one plus :data:`CELLS_CAP_MARGIN` rotations (at most K)."""
+    bound = bound_from_gaps(pixel_gaps, coverage) * CELLS_BOUND_MARGIN
+    cap = min(int(num_rotations), cap_from_ranks(ranks, num_rotations, coverage) + CELLS_CAP_MARGIN)
+    return float(bound), int(cap)
+
+
 __all__ = [
+    "CELLS_BOUND_MARGIN",
+    "CELLS_CAP_MARGIN",
+    "DEFAULT_COVERAGE",
     "MODES",
     "RefinePolicy",
     "Refined",
     "bound_from_gaps",
     "cap_from_ranks",
+    "cells_rule",
     "conformal_index",
     "gap_and_rank",
     "parse_refine",

@@ -3,13 +3,16 @@
 The pixel rule (cells mode). Let ``M`` be the INT8 step's best Q (after the second-best rule)
 and ``bound`` the file's calibrated pixel gap. Every heightmap pixel whose INT8 Q is at least
 ``M - bound`` is a candidate. A pixel's Q is a convex combination (bilinear weights) of at most
-four coarse cells of one rotation, so a coarse patch can hold a candidate only if its largest
-corner is at least ``M - bound``; the corners of every such patch are re-scored (a superset of
-what the candidates need). Un-rotating is a nearest lookup, so each heightmap-frame cell is one
-network output cell of that rotation (or a constant 0 outside the rotated image, exact either
-way). The decision is the argmax over the pixels whose whole support was re-scored, on float
-values: whenever the float model's own best pixel is a candidate (the calibrated coverage), the
-decision is the float model's, second-best rule included.
+four coarse cells of one rotation (one coarse patch). Along each axis the pixels of a patch
+are points of one segment of interpolation weights, so the bilinear Q is linear along a pixel row
+and along a pixel column, and its largest value over the patch's pixels lies at one of the
+patch's four extreme pixels. A patch holds a candidate exactly when one of those four pixels has
+INT8 Q >= ``M - bound``, and then its corners are re-scored: exactly the cells the candidates
+need (a test on the corners alone re-scored ~25 % more cells). Un-rotating is a nearest lookup,
+so each heightmap-frame cell is one network output cell of that rotation (or a constant 0
+outside the rotated image, exact either way). The decision is the argmax over the pixels whose
+whole support was re-scored, on float values: whenever the float model's own best pixel is a
+candidate (the calibrated coverage), the decision is the float model's, second-best rule included.
 """
 
 from __future__ import annotations
@@ -51,6 +54,44 @@ def _pairs(groups: list) -> Tuple[np.ndarray, np.ndarray]:
     return first, last
 
 
+def _extremes(a: np.ndarray, g0: np.ndarray, g1: np.ndarray) -> np.ndarray:
+    """``(2 G, o)``: for every support group ``(g0[i], g1[i])`` of the upsampling matrix ``a``
+    ``(H, o)``, the weight rows of its two extreme pixels (least and most weight on ``g0[i]``).
+
+    A pixel of the group interpolates between those two when the group's weight rows lie on one
+    segment (bilinear weights do: w and 1 - w), so a linear function of the weights is largest at
+    one of them; where the rows are not on one segment the group's rows are the two unit vectors
+    instead, i.e. the patch's corners (the corner test: a superset for convex weights)."""
+    o = a.shape[1]
+    out = np.zeros((2 * len(g0), o), dtype=np.float32)
+    for i, (u, v) in enumerate(zip(g0, g1)):
+        support = np.zeros(o, dtype=bool)
+        support[[u, v]] = True
+        rows = a[(a[:, support] != 0).all(axis=1) & (a[:, ~support] == 0).all(axis=1)]
+        if not len(rows):
+            out[2 * i, u] = out[2 * i + 1, v] = 1
+            continue
+        lo, hi = rows[int(np.argmin(rows[:, u]))], rows[int(np.argmax(rows[:, u]))]
+        span = hi[u] - lo[u]
+        t = (rows[:, u] - lo[u]) / span if span > 0 else np.zeros(len(rows))
+        on_segment = np.allclose(rows, lo + t[:, None] * (hi - lo), rtol=0, atol=1e-6)
+        if on_segment:
+            out[2 * i], out[2 * i + 1] = lo, hi
+        else:
+            out[2 * i, u] = out[2 * i + 1, v] = 1
+    return out
+
+
+def _end_weights(ends: np.ndarray, g0: np.ndarray, g1: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(2, G)`` weights of the two ends on the first and on the second coarse index of each
+    group (a one-index group keeps its whole weight on the first)."""
+    i = np.arange(len(g0))
+    first = np.stack([ends[2 * i, g0], ends[2 * i + 1, g0]]).astype(np.float32)
+    second = np.stack([ends[2 * i, g1], ends[2 * i + 1, g1]]).astype(np.float32)
+    second[:, g0 == g1] = 0
+    return first, second
+
+
 class CellRule:
     """The pixel rule on one model's postprocessor (tables made once)."""
 
@@ -68,16 +109,32 @@ class CellRule:
         self._cols[np.arange(len(self.c0)), self.c1] = 1
         self._rows_t = np.ascontiguousarray(self._rows.T)
         self.gather = post._gather  # heightmap-frame cell -> flat network-output cell (K*o*o: outside)
+        # weights of the two extreme pixel rows (columns) of every patch row (column) on its
+        # first and second coarse row: (2 ends, G) each
+        self._wy = _end_weights(_extremes(post.Ay, self.r0, self.r1), self.r0, self.r1)
+        self._wx = _end_weights(_extremes(post.Ax, self.c0, self.c1), self.c0, self.c1)
 
     def patch_max(self, coarse: np.ndarray) -> np.ndarray:
-        """``(2, K, Gr, Gc)``: the largest corner of every coarse patch a heightmap pixel uses."""
-        rows = np.maximum(coarse[:, :, self.r0, :], coarse[:, :, self.r1, :])
-        return np.maximum(rows[..., self.c0], rows[..., self.c1])
+        """``(2, K, Gr, Gc)``: the largest upsampled Q over the heightmap pixels of every coarse
+        patch (the largest of its four extreme pixels)."""
+        (ay, by), (ax, bx) = self._wy, self._wx
+        top, bottom = coarse[:, :, self.r0, :], coarse[:, :, self.r1, :]
+        best = None
+        for e in (0, 1):
+            rows = ay[e][:, None] * top + by[e][:, None] * bottom  # (2, K, Gr, o)
+            left, right = rows[..., self.c0], rows[..., self.c1]
+            for f in (0, 1):
+                q = ax[f] * left + bx[f] * right
+                best = q if best is None else np.maximum(best, q)
+        return best
 
     def needed(self, coarse: np.ndarray, threshold: float, rotations: np.ndarray) -> np.ndarray:
         """``(K, o, o)`` network-output cells to re-score: the corners of every patch, in
-        ``rotations``, whose largest corner is at least ``threshold`` (either primitive)."""
-        hit = (self.patch_max(coarse) >= threshold).any(axis=0)  # (K, Gr, Gc)
+        ``rotations``, with a heightmap pixel whose Q is at least ``threshold`` (either primitive).
+        The test allows for float32 rounding (the patch maxima are summed in another order than
+        :meth:`Postprocessor.full_q`), so it never drops a pixel within the bound."""
+        slack = 8 * float(np.finfo(np.float32).eps) * max(1.0, float(np.abs(coarse).max(initial=0.0)))
+        hit = (self.patch_max(coarse) >= threshold - slack).any(axis=0)  # (K, Gr, Gc)
         keep = np.zeros(self.K, dtype=bool)
         keep[np.asarray(rotations, dtype=np.intp)] = True
         hit &= keep[:, None, None]
