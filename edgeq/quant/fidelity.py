@@ -394,6 +394,9 @@ class Reference:
         pgaps = [m["pixel_gap"] for m in measured]
         K = self.spec.num_rotations
 
+        def cells_mode(bound: float, cap: int) -> Any:
+            return Mode("cells", bound=bound, cap=cap)
+
         def halves(make: Any) -> List[Any]:
             odd, even = make(1), make(0)
             return [odd if j % 2 == 0 else even for j in range(n)]
@@ -427,13 +430,7 @@ class Reference:
                 policies.append(
                     (
                         "cells",
-                        halves(
-                            lambda h: Mode(
-                                "cells",
-                                bound=fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage)[0],
-                                cap=fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage)[1],
-                            )
-                        ),
+                        halves(lambda h: cells_mode(*fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage))),
                     )
                 )
         twin_nets = None

@@ -379,12 +379,13 @@ def refine_info(
         )
         if cells is not None:
             pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
+            cells_bound, cells_cap = cells_rule(pg, ranks, spec.num_rotations, cov)
             c: Dict[str, Any] = {
                 "model": cells[0].name,
                 "sha256": file_sha256(cells[0]),
                 "block": int(cells[1].block),
-                "bound": cells_rule(pg, ranks, spec.num_rotations, cov)[0],
-                "cap": cells_rule(pg, ranks, spec.num_rotations, cov)[1],
+                "bound": cells_bound,
+                "cap": cells_cap,
                 "quantile": bound_from_gaps(pg, cov),
                 "margin": CELLS_BOUND_MARGIN,
                 "coverage": cov,

@@ -274,7 +274,11 @@ def test_cells_needed_are_exactly_the_supports_of_the_pixels_within_the_bound(sp
         _, n8 = case(spec, rng, noise=0.1)
         c8 = post.unrotate(n8)
         q8 = post.full_q(c8)
+        # a threshold no pixel lies within 1e-5 of the Q range of: float32 sums in another order
+        # (BLAS kernels differ between CPUs) move a pixel by a few ulp (~1e-7), never across it
         threshold = float(q8.max()) - float(rng.uniform(0.0, 0.3))
+        while np.abs(q8 - threshold).min() <= 1e-5 * float(np.ptp(q8)):
+            threshold -= 1e-4 * float(np.ptp(q8))
         rotations = np.argsort(-q8.max(axis=(0, 2, 3)))[: 1 + 3 * n % K]
         want = np.zeros((K, o, o), dtype=bool)  # heightmap frame
         for _, k, y, x in zip(*np.nonzero(q8 >= threshold)):
