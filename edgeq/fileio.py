@@ -91,6 +91,23 @@ def _same_inode(fd: int, path: Path) -> bool:
     return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM (delivered when the block ends) where the platform can."""
+    import signal
+
+    mask = getattr(signal, "pthread_sigmask", None)
+    if mask is None:
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = mask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        mask(signal.SIG_SETMASK, old)
+
+
 def _create_locked(path: Path, mode: int) -> Optional[int]:
     """Create ``path`` (O_EXCL) and hold an exclusive lock on it; None if a sweeper removed it
     before the lock was taken (the caller picks another name). OSError passes on."""
@@ -437,10 +454,13 @@ def run_scratch(parent: Optional[PathLike] = None) -> Path:
         sweep_stale_runs(base)
         for _ in range(8):
             path = base.resolve() / f"{RUN_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
-            fd = _create_locked(_lock_path(path), 0o600)  # the lock first: the folder is never unowned
-            if fd is None:
-                continue
-            _run_dir, _run_lock = path, fd  # first: an interrupt right after mkdir still finds it to remove
+            # SIGINT/SIGTERM held from creating the lock file until it is recorded: an interrupt in
+            # between would leave a lock file cleanup() does not know of
+            with _interrupts_held():
+                fd = _create_locked(_lock_path(path), 0o600)  # the lock first: the folder is never unowned
+                if fd is None:
+                    continue
+                _run_dir, _run_lock = path, fd  # first: an interrupt right after mkdir still finds it
             path.mkdir(mode=0o700)
             break
         else:
