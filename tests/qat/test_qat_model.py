@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from decisions import assert_in_best_set
+from sessions import openvino_compiled, ort_session, run_first_output
 
 from edgeq.errors import EdgeqError
 from edgeq.qat.export import export_qdq_onnx
@@ -100,25 +104,18 @@ def _assert_parity(net: QATNet, spec, scenes, run) -> None:  # type: ignore[no-u
             f"max |error| {err.max():.4g} > {MAX_FLIPS} flips of {bound:.4g}"
         )
         assert err.mean() <= FLIP_SHARE * MAX_FLIPS * bound, f"mean |error| {err.mean():.4g}"
-        a_ref, coarse_ref = post.decide(ref, scene[1])
+        _, coarse_ref = post.decide(ref, scene[1])
         a_got, _ = post.decide(got, scene[1])
-        if a_got.key() != a_ref.key():  # a near-tie: the other choice must be as good
-            q_ref = post.full_q(coarse_ref)
-            p, k, r, c = a_got.key()
-            assert q_ref[p, k, r, c] >= a_ref.q - 2 * err.max()
+        # a tiny random net's maps are flat: the decision may be any action within the error
+        assert_in_best_set(a_got.key(), post.full_q(coarse_ref), float(err.max()))
 
 
 def _ort(path):  # type: ignore[no-untyped-def]
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return lambda x: sess.run(None, {"heightmaps": x})[0]
+    return run_first_output(ort_session(path))
 
 
 def _openvino(path):  # type: ignore[no-untyped-def]
-    ov = pytest.importorskip("openvino")
-    compiled = ov.Core().compile_model(str(path), "CPU")
-    return lambda x: compiled(x)[0]
+    return run_first_output(openvino_compiled(path))
 
 
 @pytest.mark.parametrize("act_dtype", ["int8", "uint8"])
@@ -193,9 +190,10 @@ def test_8bit_weights_match_where_the_cpu_sums_int8_in_int32(
 
 
 _OV_ONE = """
-import sys, numpy as np, openvino as ov
-c = ov.Core().compile_model(sys.argv[1], "CPU")
-np.save(sys.argv[3], c(np.load(sys.argv[2]))[0])
+import sys, numpy as np
+sys.path.insert(0, sys.argv[4])
+from sessions import openvino_compiled
+np.save(sys.argv[3], openvino_compiled(sys.argv[1])(np.load(sys.argv[2]))[0])
 """
 
 
@@ -225,7 +223,15 @@ def test_8bit_weights_saturate_as_modelled_in_openvino(
     np.save(tmp_path / "x.npy", x)
     env = dict(os.environ, **({} if native else {"ONEDNN_MAX_CPU_ISA": "AVX2"}))
     subprocess.run(
-        [sys.executable, "-c", _OV_ONE, str(path), str(tmp_path / "x.npy"), str(tmp_path / "y.npy")],
+        [
+            sys.executable,
+            "-c",
+            _OV_ONE,
+            str(path),
+            str(tmp_path / "x.npy"),
+            str(tmp_path / "y.npy"),
+            str(Path(__file__).resolve().parents[1]),
+        ],
         env=env,
         check=True,
         timeout=120,

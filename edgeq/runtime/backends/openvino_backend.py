@@ -22,6 +22,18 @@ from ..timing import available_cores
 from .base import Backend, flag_option
 
 
+def compile_config(threads: int, streams: int = 1, pin: bool = False) -> Dict[str, Any]:
+    """The CPU plugin's settings edgeq compiles with: fp32 arithmetic for float layers (the plugin's
+    own default is bf16 on a CPU with bf16 units), latency hint, ``threads`` inference threads."""
+    return {
+        "PERFORMANCE_HINT": "LATENCY",
+        "INFERENCE_PRECISION_HINT": "f32",
+        "INFERENCE_NUM_THREADS": int(threads),
+        "NUM_STREAMS": int(streams),
+        "ENABLE_CPU_PINNING": bool(pin),
+    }
+
+
 class OpenVINOBackend(Backend):
     """A compiled OpenVINO model and its infer request."""
 
@@ -42,13 +54,7 @@ class OpenVINOBackend(Backend):
         streams = options.get("streams", 1)
         if not str(streams).isdigit() or int(streams) < 1:
             raise EdgeqError(f"option streams={streams!r} is not accepted; expected a positive int")
-        config: Dict[str, Any] = {
-            "PERFORMANCE_HINT": "LATENCY",
-            "INFERENCE_PRECISION_HINT": "f32",
-            "INFERENCE_NUM_THREADS": self.threads,
-            "NUM_STREAMS": int(streams),
-            "ENABLE_CPU_PINNING": self.pin,
-        }
+        config = compile_config(self.threads, int(streams), self.pin)
         try:
             core = ov.Core()
             model = core.read_model(str(self.model_path))
