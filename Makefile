@@ -21,7 +21,7 @@ lint:  ## ruff, and Python 3.8 compatibility of the runtime path (what runs on a
 	$(BIN)/python -m pytest -q tests/test_py38.py
 
 bench: export/fcn-160-4l.int8.onnx export/fcn-160-4l.u8.onnx  ## the shipped FCN 160-4L: edgeq INT8 vs torch fp32/bf16, ORT fp32, the VPG loop, the int8 peak; quiet and with 1 competitor (~3 min quiet)
-	$(BIN)/edgeq bench --model edgeq/zoo/fcn-160-4l.pt --peers \
+	$(BIN)/edgeq bench edgeq/zoo/fcn-160-4l.pt --peers \
 		--backend openvino@export/fcn-160-4l.u8.onnx,openvino@export/fcn-160-4l.int8.onnx,ort-int8@export/fcn-160-4l.u8.onnx,ort-int8@export/fcn-160-4l.int8.onnx \
 		--steps 60 --per-round 3 --warmup 10 --steps-slow 1 --load 1 --json export/bench.json --plot export/bench.png
 

@@ -2,8 +2,9 @@
 
 Library use::
 
-    from edgeq.bench import run_bench, format_table
-    report = run_bench("torch,ort-fp32,ort-int8", arch="fcn-160-4l")
+    from edgeq.bench import format_table, run_bench
+    from edgeq.bench.options import BenchOptions
+    report = run_bench("torch,ort-fp32,ort-int8", BenchOptions(arch="fcn-160-4l"))
     print(format_table(report))
 
 Backends may carry options and their own model: ``openvino:pin=1``, ``vpg-loop@vpg`` (VPG's

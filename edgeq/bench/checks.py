@@ -23,7 +23,7 @@ def check_bench(
     only with ``quantize``; said in the log). Returns the backend list to run."""
     from ..runtime.backends import backend_info
     from .prepare import ModelFiles
-    from .run import PEER_BACKENDS, parse_entries_full
+    from .run import parse_entries_full
 
     model = Path(options.model) if options.model is not None else None
     source = options.source
@@ -42,8 +42,6 @@ def check_bench(
         can_start([chosen[s] if n == "auto" else n for n, s, _ in entries])
     files: Dict[str, Any] = {}
     for name, src, _ in entries:
-        if name in PEER_BACKENDS:
-            continue
         if name == "auto":
             name = chosen[src]
         if src not in files:

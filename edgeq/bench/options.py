@@ -109,24 +109,3 @@ class BenchOptions:
             return str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
 
         return {k: plain(v) for k, v in dataclasses.asdict(self).items()}
-
-
-def bench_options(options: Optional[BenchOptions], keywords: Dict[str, Any]) -> BenchOptions:
-    """``options`` with the keyword form of earlier releases of :func:`edgeq.bench.run_bench` laid
-    over it (``cache_dir`` is the field ``cache``; that form's ``refine_rows`` default was none);
-    an unknown keyword is one line naming the fields."""
-    if options is not None and not isinstance(options, BenchOptions):
-        raise EdgeqError(f"options {options!r} is not accepted; expected a BenchOptions")
-    kw = dict(keywords)
-    if options is None and kw:  # the keyword form kept its default: no extra refine rows
-        kw.setdefault("refine_rows", ())
-    if "cache_dir" in kw:
-        kw["cache"] = kw.pop("cache_dir")
-    rows = kw.get("refine_rows")
-    if rows is not None:
-        kw["refine_rows"] = (rows,) if isinstance(rows, str) else tuple(rows)
-    names = [f.name for f in dataclasses.fields(BenchOptions)]
-    unknown = sorted(set(kw) - set(names))
-    if unknown:
-        raise EdgeqError(f"unknown bench option(s) {', '.join(unknown)}; valid: {', '.join(names)}")
-    return dataclasses.replace(options or BenchOptions(), **kw)

@@ -38,16 +38,13 @@ from ..runtime.backends import backend_info
 from ..runtime.cpu import int8_class, isa_info
 from .estimate import LONG_S, probe
 from .load import Competitors
-from .options import BenchOptions, bench_options
-from .prepare import FP32, PT, ModelFiles, auto_backend
+from .options import BenchOptions
+from .prepare import FP32, ModelFiles, auto_backend
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
 Log = Callable[[str], None]
 Scene = Tuple[np.ndarray, np.ndarray]
-
-#: bench-only peers that are not runtime backends (none left: torch-bf16 is a backend row now)
-PEER_BACKENDS: Tuple[str, ...] = ()
 
 
 @dataclass
@@ -177,7 +174,7 @@ def parse_entries_full(
         head, _, source = raw.partition("@")
         name, _, opts = head.partition(":")
         name = name.strip().lower()
-        if name not in PEER_BACKENDS and name != "auto":  # auto: the default Runtime's own choice
+        if name != "auto":  # auto: the default Runtime's own choice
             name = backend_info(name).name  # unknown -> did-you-mean
         out.append((name, source.strip() or default_source, _parse_options(opts)))
     if not out:
@@ -221,9 +218,7 @@ def prepare_entries(
         name, src, options = todo.pop(0)
         if src not in files:
             files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress, quantize=quantize)
-        if name in PEER_BACKENDS:
-            kind = PT
-        elif name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
+        if name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
             # a model file (an engine too) runs as given; for a zoo arch, what auto picks for fp32
             arch = getattr(files[src], "arch", None)
             kind = files[src].source_kind or (
@@ -428,17 +423,16 @@ def _refine_figures(e: Entry, median_ms: float) -> Optional[Dict[str, Any]]:
 
 def run_bench(
     backends: Union[str, List[str]],
-    options: Optional[BenchOptions] = None,
+    options: BenchOptions,
     progress: Optional[Progress] = None,
     log: Optional[Log] = None,
-    **keywords: Any,
 ) -> BenchReport:
     """Benchmark full steps of each backend in interleaved rounds; see the module docstring.
 
-    ``options``: what to time and how (:class:`BenchOptions`, checked here before any work). The
-    keyword form of earlier releases (``run_bench(b, model=..., steps=..., cache_dir=...)``) still
-    works for one release: the keywords are laid over ``options``."""
-    options = bench_options(options, keywords).check()
+    ``options``: what to time and how (:class:`BenchOptions`, checked here before any work)."""
+    if not isinstance(options, BenchOptions):
+        raise EdgeqError(f"options {options!r} is not accepted; expected a BenchOptions")
+    options = options.check()
     n_load = int(options.load or 0)
     source = options.source
     entries = parse_entries_full(backends, source)

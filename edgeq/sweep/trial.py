@@ -301,7 +301,7 @@ def _bench(
             entries.append(f"{head}@{fp32}" if not at or src == "fp32" else b)
     names = {"steps": "steps", "warmup": "warmup", "steps-slow": "steps_slow", "seed": "seed"}
     kw = {names[k]: v for k, v in opts.items() if k in names}
-    # refine_rows=(): no extra refine rows, as the keyword form of run_bench gave
+    # refine_rows=(): each file's own row only, no extra refine rows
     rep = run_bench(entries, BenchOptions(model=fp32, refine_rows=(), **kw))
     write_json(rep, out / "bench.json")
     return {

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from edgeq.bench import format_compare, parse_entries_full, run_bench, write_json
+from edgeq.bench.options import BenchOptions
 from edgeq.bench.peers import headline, peer_backends
 from edgeq.errors import EdgeqError
 
@@ -50,13 +51,9 @@ def test_backend_options_take_effect_and_bad_values_are_one_line() -> None:
 def test_interleaved_rounds_and_load(tmp_path: Path) -> None:
     rep = run_bench(
         "ort-int8,ort-int8:spin=1",
-        model=INT8,
-        steps=6,
-        per_round=2,
-        warmup=1,
-        scenes=3,
-        cache_dir=tmp_path,
-        load=1,
+        BenchOptions(
+            model=INT8, steps=6, per_round=2, warmup=1, scenes=3, cache=tmp_path, load=1, refine_rows=()
+        ),
     )
     a, b = rep.rows
     assert rep.settings["rounds"] == 3 and rep.settings["load"] == 1
@@ -77,7 +74,9 @@ def test_interleaved_rounds_and_load(tmp_path: Path) -> None:
 
 
 def test_compare_two_runs(tmp_path: Path) -> None:
-    rep = run_bench("ort-fp32", model=FP32, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path)
+    rep = run_bench(
+        "ort-fp32", BenchOptions(model=FP32, steps=2, per_round=1, warmup=0, scenes=2, cache=tmp_path)
+    )
     old = write_json(rep, tmp_path / "old.json")
     data = json.loads(old.read_text())
     data["rows"][0]["median_ms"] *= 2.0  # the "new" run is twice as slow
@@ -98,7 +97,10 @@ def test_compare_two_runs(tmp_path: Path) -> None:
 def test_headline_ratios() -> None:
     from edgeq.bench.run import BenchReport
 
-    rep = run_bench("ort-int8", model=INT8, steps=1, warmup=0, scenes=1, cache_dir=Path("unused"))
+    rep = run_bench(
+        "ort-int8",
+        BenchOptions(model=INT8, steps=1, warmup=0, scenes=1, cache=Path("unused"), refine_rows=()),
+    )
     best = rep.rows[0]
     torch_row = type(best)(
         **{**best.__dict__, "backend": "torch", "entry": "torch", "median_ms": best.median_ms * 12.5}
@@ -195,7 +197,10 @@ def test_auto_row_times_the_default_runtime(tmp_path: Path, monkeypatch) -> None
     # auto's rule order, nothing measured: two starts must not pick differently on close timings
     monkeypatch.setenv("EDGEQ_AUTOTUNE", "off")
 
-    rep = run_bench("auto,ort-int8", model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache_dir=tmp_path)
+    options = BenchOptions(
+        model=INT8, steps=2, per_round=1, warmup=0, scenes=2, cache=tmp_path, refine_rows=()
+    )
+    rep = run_bench("auto,ort-int8", options)
     auto, named = rep.rows
     with Runtime(INT8, backend="auto") as rt:
         want = f"auto ({rt.backend.name}, {rt.refine_mode.label})"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from edgeq.bench.options import DEFAULT_REFINE_ROWS, BenchOptions, bench_options
+from edgeq.bench.options import DEFAULT_REFINE_ROWS, BenchOptions
 from edgeq.errors import EdgeqError
 
 
@@ -41,17 +41,6 @@ def test_check_normalises_and_settings_are_the_fields() -> None:
     assert settings["arch"] == "fcn-80-3l"
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.steps = 3  # type: ignore[misc]
-
-
-def test_keyword_form_is_laid_over_the_options() -> None:
-    o = bench_options(None, {"model": "m.onnx", "steps": 4, "cache_dir": Path("x")})
-    # the keyword form's old refine_rows default: none
-    assert o == BenchOptions(model="m.onnx", steps=4, cache=Path("x"), refine_rows=())
-    base = BenchOptions(arch="a", steps=7)
-    assert bench_options(base, {}) is base or bench_options(base, {}) == base
-    assert bench_options(base, {"warmup": 0}) == dataclasses.replace(base, warmup=0)
-    with pytest.raises(EdgeqError, match="unknown bench option.*stepz; valid: model, arch"):
-        bench_options(None, {"stepz": 3})
 
 
 def test_checked_options_check_again_the_same() -> None:

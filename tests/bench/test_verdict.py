@@ -14,6 +14,7 @@ import pytest
 
 from edgeq.bench import format_table, run_bench
 from edgeq.bench.estimate import Estimate, estimate, loaded_factor
+from edgeq.bench.options import BenchOptions
 from edgeq.bench.verdict import verdict
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
@@ -102,12 +103,7 @@ def test_one_reference_row_and_the_verdict_line(tmp_path: Path, monkeypatch: pyt
     logged: List[str] = []
     rep = run_bench(
         f"ort-fp32,ort-int8@{INT8},ort-fp32:spin=1",
-        model=FP32,
-        steps=2,
-        per_round=1,
-        warmup=2,
-        scenes=2,
-        cache_dir=tmp_path,
+        BenchOptions(model=FP32, steps=2, per_round=1, warmup=2, scenes=2, cache=tmp_path, refine_rows=()),
         log=logged.append,
     )
     assert any(m.startswith("estimate: about 0 min") and "a probe step of each of 3" in m for m in logged)

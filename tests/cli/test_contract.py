@@ -179,9 +179,11 @@ def test_bench_never_changes_precision_unasked(run_cli, tmp_path: Path) -> None:
 
 def test_the_slow_rule_is_shown_in_table_and_json(tmp_path: Path) -> None:
     from edgeq.bench import format_table, run_bench
+    from edgeq.bench.options import BenchOptions
 
     rep = run_bench(
-        "ort-fp32", model=FP32, steps=5, warmup=0, steps_slow=2, slow_s=0.0, scenes=2, cache_dir=tmp_path
+        "ort-fp32",
+        BenchOptions(model=FP32, steps=5, warmup=0, steps_slow=2, slow_s=0.0, scenes=2, cache=tmp_path),
     )
     row = rep.rows[0]
     assert row.slow and row.steps == 2 and row.steps_requested == 5

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from edgeq.bench import format_table, parse_entries, run_bench, write_json, write_plot
+from edgeq.bench.options import BenchOptions
 from edgeq.errors import EdgeqError
 
 
@@ -23,7 +24,8 @@ def test_parse_entries() -> None:
 
 
 def test_bench_rows_outputs_and_agreement(onnx_path, int8_path, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    report = run_bench("ort-fp32,ort-fp32", model=onnx_path, steps=4, warmup=1, scenes=4, cache_dir=tmp_path)
+    options = BenchOptions(model=onnx_path, steps=4, warmup=1, scenes=4, cache=tmp_path)
+    report = run_bench("ort-fp32,ort-fp32", options)
     a, b = report.rows
     assert a.agreement is None and a.agreement_with is None
     assert b.agreement == 1.0 and b.agreement_with == "ort-fp32"  # deterministic: same decisions
@@ -43,17 +45,20 @@ def test_bench_rows_outputs_and_agreement(onnx_path, int8_path, tmp_path) -> Non
 
 def test_bench_slow_backend_takes_fewer_steps(onnx_path, tmp_path) -> None:  # type: ignore[no-untyped-def]
     report = run_bench(
-        "ort-fp32", model=onnx_path, steps=6, warmup=2, steps_slow=2, slow_s=0.0, scenes=3, cache_dir=tmp_path
+        "ort-fp32",
+        BenchOptions(model=onnx_path, steps=6, warmup=2, steps_slow=2, slow_s=0.0, scenes=3, cache=tmp_path),
     )
     assert report.rows[0].steps == 2
 
 
 def test_bench_needs_the_right_file(int8_path, tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(EdgeqError, match="needs a checkpoint"):
-        run_bench("torch", model=int8_path, steps=1, warmup=0, scenes=1, cache_dir=tmp_path)
+        run_bench("torch", BenchOptions(model=int8_path, steps=1, warmup=0, scenes=1, cache=tmp_path))
     with pytest.raises(EdgeqError, match="exactly one of model=PATH or arch=NAME"):
-        run_bench("ort-fp32", steps=1)
-    report = run_bench("ort-int8", model=int8_path, steps=2, warmup=0, scenes=2, cache_dir=tmp_path)
+        run_bench("ort-fp32", BenchOptions(steps=1))
+    report = run_bench(
+        "ort-int8", BenchOptions(model=int8_path, steps=2, warmup=0, scenes=2, cache=tmp_path, refine_rows=())
+    )
     assert report.rows[0].precision == "int8-qdq"
 
 
