@@ -12,7 +12,7 @@ false in its metadata, so a user can inspect it.
 Targets (``target``): ``tensorrt`` = signed int8 activations with zero point 0, what TensorRT's
 explicit quantization takes (the file also runs on ORT and OpenVINO); ``cpu`` = unsigned uint8
 activations, measured faster and more faithful on ORT and OpenVINO on x86 (docs/quantization.md).
-Defaults (docs/quantization.md): percentile (99.999 %) ranges, per-channel weights, the final 1x1
+Defaults (docs/quantization.md): min-max ranges, 7-bit per-channel weights, the final 1x1
 head kept in float. Calibration is fed in chunks of CHUNK heightmaps so memory stays flat.
 """
 

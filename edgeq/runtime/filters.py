@@ -168,13 +168,12 @@ class AngleFilter:
 
 # Defaults chosen on recorded raw targets of the shipped FCN 160-4L (INT8) following a block at
 # 5 cm/s on the line, circle and hand paths (docs/closed_loop.md). Raw grasp targets are object
-# centres (edgeq.runtime.target), no longer points of the policy's 3.4 cm output grid, so the
-# filter need not damp jumps between grid points: what is left is lag, and beta 20 (was 2, when
-# targets jumped across the grid) follows a 5 cm/s block with little of it (offline replay of
-# exact targets at this machine's unloaded rate, 10.8 decisions/s: line 0.84 / 0.92 cm median /
-# p95, hand 0.48 / 1.42 cm; beta 2: line 1.18 cm median). For the
-# angle, beta trades jitter on a still block (the line: raw picks alternate between rotations)
-# against lag while the block turns (the circle: 36 deg/s).
+# centres (edgeq.runtime.target), not points of the policy's 3.4 cm output grid, so the filter
+# need not damp jumps between grid points: what is left is lag, and position beta 20 follows a
+# 5 cm/s block with little of it (offline replay of exact targets at 10.8 decisions/s, AMD EPYC,
+# avx2: line 0.84 / 0.92 cm median / p95, hand 0.48 / 1.42 cm; beta 2: line 1.18 cm median).
+# For the angle, beta trades jitter on a still block (the line: raw picks alternate between
+# rotations) against lag while the block turns (the circle: 36 deg/s).
 DEFAULT_POSITION = OneEuroParams(min_cutoff=1.0, beta=20.0, d_cutoff=1.0)  # beta: Hz per m/s
 DEFAULT_ANGLE = OneEuroParams(min_cutoff=1.0, beta=0.002, d_cutoff=1.0)  # beta: Hz per deg/s
 
