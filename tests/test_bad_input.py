@@ -1,4 +1,4 @@
-"""The bad-input corpus (issue 16): every case is a row of one table, run in-process.
+"""The bad-input corpus: every case is a row of one table, run in-process.
 
 Each row: a command line (or a Python call), the exit status it must end with (2: a one-line
 ``error:``; 0: valid input that must work), words the line must contain, and the files it may
@@ -197,7 +197,7 @@ def _meta(src: Path, dest: Path, key: str, value: str) -> Path:
 
 
 def _hostile_files(m: Path, d: Path) -> None:
-    """Parsers' and numbers' corpus (issue 27): recipes, metadata, sidecars, external data, heightmaps."""
+    """Parsers' and numbers' corpus: recipes, metadata, sidecars, external data, heightmaps."""
     from edgeq.runtime import digest
 
     (d / "laughs.yaml").write_text(_laughs())
@@ -464,7 +464,7 @@ CLI_CASES = [
     Case("bench-zero-steps", BENCH[:-4] + ["--steps", "0", "m.onnx"], 2, ("--steps 0",)),
     Case("evaluate-zero-runs", ["evaluate", "m.onnx", "--runs", "0"], 2, ("runs must be an integer >= 1",)),
     Case("synth-zero", ["data", "synth", "--images", "0", "-o", "synth"], 2, ("--images 0",)),
-    # -- issue 27: bounds on every number, before any work -------------------------------------
+    # -- bounds on every number, before any work ----------------------------------------------
     Case(
         "bench-threads-huge",
         ["bench", "m.onnx"] + BENCH[1:] + ["--threads", "100000"],
@@ -773,7 +773,7 @@ API_CASES = [
         2,
         ("checkpoint",),
     ),
-    # -- issue 27: numbers, parsers, weights, camera frames --------------------------------------
+    # -- numbers, parsers, weights, camera frames ----------------------------------------------
     Case("threads-huge", lambda d: _rt(d, threads=100000), 2, ("threads 100000", "1 .. 256")),
     Case("threads-float", lambda d: _rt(d, threads=2.0), 2, ("threads 2.0",)),
     Case(

@@ -1,4 +1,4 @@
-"""Issue 33: every file edgeq reads is untrusted. The one reader (regular files only, without
+"""Every file edgeq reads is untrusted. The one reader (regular files only, without
 blocking, a size bound), the record schemas (types, ranges), the one text-number parser, and the
 names libraries cannot take. References: os.stat's file types, Python's own int / float rules,
 and hand-written expectations; no file is changed by a refusal."""

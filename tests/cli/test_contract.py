@@ -1,4 +1,4 @@
-"""Issue 24: one vocabulary, checks before work, progress in logs, the slow rule shown."""
+"""The CLI contract: one vocabulary, checks before work, progress in logs, the slow rule shown."""
 
 from __future__ import annotations
 
@@ -245,7 +245,7 @@ def test_tables_are_not_cut_in_a_log() -> None:
 
 
 def test_a_library_error_names_the_parameter_and_the_cli_prints_the_flag(run_cli, tmp_path: Path) -> None:
-    """Issue 32: a library message names the library's parameters (``heldout=N``), never a flag;
+    """A library message names the library's parameters (``heldout=N``), never a flag;
     the CLI prints each as the flag of the command that sets it (``--heldout N``)."""
     import pytest
 

@@ -1,4 +1,4 @@
-"""Issue 33, studies: bounds checked at load, records read back by the one reader, outputs never
+"""Studies: bounds checked at load, records read back by the one reader, outputs never
 over a file the report reads, a start that fails leaves the folder as it was. No Ray run here."""
 
 from __future__ import annotations

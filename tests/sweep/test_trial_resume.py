@@ -5,8 +5,8 @@ a chosen report, not at a moment.
 The promise (edgeq.sweep.trial): a retry loses no iteration that either resume source holds, the
 run folder's ``models/resume.pt`` or the Tune checkpoint Ray hands it. Tune registers a
 checkpoint only after its driver processes the report, so a worker killed in that window is
-retried with Tune's previous checkpoint while the folder holds the newer one (the race issue 31
-saw on a slow machine); the other way round, a folder that lost its newest state is refilled
+retried with Tune's previous checkpoint while the folder holds the newer one (a race a slow
+machine hits); the other way round, a folder that lost its newest state is refilled
 from Tune's copy. The reference for "lost nothing": a retry from either source continues from
 iteration 4 with the same state, so both retries write the same logs, bit for bit, and their
 first 4 rows equal the killed attempt's."""

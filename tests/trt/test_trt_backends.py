@@ -20,7 +20,7 @@ def test_auto_falls_back_when_tensorrt_cannot_start_and_says_why(trt_world, tiny
     from edgeq.runtime import Runtime, backends
 
     trt_world("10.3.0", cudart=FakeCudart(devices=0))
-    assert backends.backend_info("trt-int8").available()  # importable, so the old auto picked it
+    assert backends.backend_info("trt-int8").available()  # importable: availability alone does not start it
     with Runtime(tiny_qdq) as rt:
         text = rt.describe()
         assert rt.step(*SynthSource(1, seed=3)[0]).primitive in ("push", "grasp")

@@ -1,4 +1,4 @@
-"""Issue 33, autotune: values read back are checked, special files refused, a lock, quiet
+"""Autotune: values read back are checked, special files refused, a lock, quiet
 measurements only, a cache that may be absent, a backend that fails to import is skipped."""
 
 from __future__ import annotations
