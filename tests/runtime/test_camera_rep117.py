@@ -1,4 +1,4 @@
-"""Issue 33, class 7: ROS REP 117 depth markers (+Inf beyond range, -Inf too close, NaN no
+"""ROS REP 117 depth markers (+Inf beyond range, -Inf too close, NaN no
 measurement) are legal "no point here" values. The reference is VPG's ``get_heightmap`` (ported
 line by line in ``test_heightmap``): run on the same frame, and on the frame with those pixels
 removed (their depth set to 0: the point is the camera centre, above the workspace's z top,
@@ -9,12 +9,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from decisions import assert_same_decision
 
 from edgeq.errors import EdgeqError
 from edgeq.runtime.camera import from_rgbd
 from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 
-from .test_heightmap import POSE, K, hand_heightmap, render, vpg_get_heightmap
+from .test_heightmap import (
+    CAMERA_Q_ERROR,
+    OFF_BOX,
+    OFF_CELLS,
+    OFF_POSE,
+    POSE,
+    K,
+    hand_heightmap,
+    render,
+    vpg_get_heightmap,
+)
 
 
 def _marked(kinds: tuple) -> tuple:
@@ -88,10 +99,10 @@ def test_an_all_marker_frame_is_an_empty_table_and_a_big_finite_depth_still_refu
 def test_step_camera_keeps_its_frame_with_one_inf_pixel(onnx_path) -> None:  # type: ignore[no-untyped-def]
     from edgeq import Runtime
 
-    color, depth = render()
+    color, depth = render(OFF_BOX, OFF_POSE)
     depth[0, 0] = np.inf
     depth[5, 7] = -np.inf
     rt = Runtime(onnx_path, backend="ort-fp32")
-    a = rt.step_camera(color, depth, K, POSE, previous=None)
-    b = rt.step(*hand_heightmap(), previous=None)
-    assert (a.primitive, a.rotation, a.pixel) == (b.primitive, b.rotation, b.pixel)
+    a = rt.step_camera(color, depth, K, OFF_POSE, previous=None)
+    rt.step(*hand_heightmap(OFF_CELLS), previous=None)
+    assert_same_decision(a.key(), rt.last_q, CAMERA_Q_ERROR)

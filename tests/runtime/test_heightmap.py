@@ -25,15 +25,24 @@ POSE = np.eye(4)
 POSE[:3, :3] = np.diag([1.0, -1.0, -1.0])
 POSE[:3, 3] = (-0.5, 0.0, 1.0)
 BOX = (-0.5199, -0.4801, -0.0199, 0.0199, 0.05)  # x0, x1, y0, y1, top
+# The same box moved off the heightmap's centre along both axes by different amounts (columns
+# floor((x + 0.724) / 0.002) = 82..101, rows floor((y + 0.224) / 0.002) = 132..151), with the camera
+# moved over it (so the box hides no table cell): no mirror line through the heightmap's centre maps
+# the scene onto itself, so no two rotations tie exactly in Q.
+OFF_BOX = (-0.5599, -0.5201, 0.0401, 0.0799, 0.05)
+OFF_CELLS = (slice(132, 152), slice(82, 102))
+OFF_POSE = POSE.copy()
+OFF_POSE[:3, 3] = (-0.54, 0.06, 1.0)
 
 
-def render() -> tuple[np.ndarray, np.ndarray]:
+def render(box: tuple = BOX, pose: np.ndarray = POSE) -> tuple[np.ndarray, np.ndarray]:
     u, v = np.meshgrid(np.arange(N, dtype=np.float64), np.arange(N, dtype=np.float64))
     rx, ry = (u - K[0, 2]) / F, (v - K[1, 2]) / F  # camera ray per unit depth
     depth = np.full((N, N), 1.0)  # table at z = 0: 1 m from the camera
-    zc = 1.0 - BOX[4]
-    x, y = -0.5 + rx * zc, 0.0 - ry * zc  # robot-frame point on the box-top plane
-    on_top = (x >= BOX[0]) & (x <= BOX[1]) & (y >= BOX[2]) & (y <= BOX[3])
+    zc = 1.0 - box[4]
+    cx, cy = pose[0, 3], pose[1, 3]
+    x, y = cx + rx * zc, cy - ry * zc  # robot-frame point on the box-top plane
+    on_top = (x >= box[0]) & (x <= box[1]) & (y >= box[2]) & (y <= box[3])
     depth[on_top] = zc
     color = np.full((N, N, 3), 60, dtype=np.uint8)
     color[on_top] = (200, 30, 30)
@@ -72,28 +81,36 @@ def test_bad_camera_inputs() -> None:
     assert heightmap_shape(DEFAULT_WORKSPACE, DEFAULT_RESOLUTION) == (224, 224)
 
 
-def hand_heightmap() -> tuple[np.ndarray, np.ndarray]:
-    """The heightmap of :func:`render`'s frame, worked out by hand (module docstring), not by edgeq."""
+def hand_heightmap(cells: tuple = (slice(102, 122), slice(102, 122))) -> tuple[np.ndarray, np.ndarray]:
+    """The heightmap of :func:`render`'s frame, worked out by hand (module docstring), not by edgeq:
+    ``cells`` are the box top's rows (y) and columns (x), 102..121 for :data:`BOX`."""
     depth = np.zeros((224, 224), dtype=np.float32)  # the table at z = 0: VPG's rule gives 0
     color = np.full((224, 224, 3), 60, dtype=np.uint8)
-    depth[102:122, 102:122] = 0.0501  # the box top: rows (y) and columns (x) 102..121
-    color[102:122, 102:122] = (200, 30, 30)
+    depth[cells] = 0.0501
+    color[cells] = (200, 30, 30)
     return color, depth
 
 
+#: Q error between the camera path and the hand-worked heightmap: the camera's float32 depth through
+#: a pose puts heights within 1e-7 m of the hand values, and the network's fp32 rounding adds its own.
+CAMERA_Q_ERROR = 1e-4
+
+
 def test_step_camera_acts_on_the_hand_worked_heightmap(onnx_path) -> None:  # type: ignore[no-untyped-def]
+    from decisions import assert_same_decision
+
     from edgeq import Runtime
 
     rt = Runtime(onnx_path, backend="ort-fp32")
-    a = rt.step_camera(*render(), K, POSE, previous=None)
+    a = rt.step_camera(*render(OFF_BOX, OFF_POSE), K, OFF_POSE, previous=None)
     q_camera = rt.last_q
-    b = rt.step(*hand_heightmap(), previous=None)
-    assert (a.primitive, a.rotation, a.pixel) == (b.primitive, b.rotation, b.pixel)
-    # depth from the camera is float32 metres through a pose: equal to the hand value within 1e-7 m
-    assert a.q == pytest.approx(b.q, abs=1e-5) and a.position == pytest.approx(b.position, abs=1e-6)
-    np.testing.assert_allclose(q_camera, rt.last_q, rtol=0, atol=1e-4)
+    b = rt.step(*hand_heightmap(OFF_CELLS), previous=None)
+    np.testing.assert_allclose(q_camera, rt.last_q, rtol=0, atol=CAMERA_Q_ERROR)
+    assert_same_decision(a.key(), rt.last_q, CAMERA_Q_ERROR)
+    assert_same_decision(b.key(), rt.last_q, 0.0)
+    assert a.q == pytest.approx(b.q, abs=CAMERA_Q_ERROR) and a.position == pytest.approx(b.position, abs=1e-6)
     row, col = a.pixel
-    assert 102 - 12 <= row <= 121 + 12 and 102 - 12 <= col <= 121 + 12  # the policy acts at the box
+    assert 132 - 12 <= row <= 151 + 12 and 82 - 12 <= col <= 101 + 12  # the policy acts at the box
 
 
 # -- VPG's get_heightmap, ported line by line (utils.py of andyzeng/visual-pushing-grasping) ----------
