@@ -87,6 +87,17 @@ def assert_in_best_set(got: Sequence[int], q: np.ndarray, error: float) -> None:
     )
 
 
+def assert_same_or_tied(got: Sequence[int], q: np.ndarray, error: float) -> bool:
+    """For states the test cannot choose (a trained policy's, a random net's): where the reference
+    decision wins by more than ``2 * error``, ``got`` must equal it; otherwise it must be one of the
+    tied-best actions. Returns whether the margin decided (so a test can require that most did)."""
+    if margin(q) > 2.0 * error:
+        assert_same_decision(got, q, error)
+        return True
+    assert_in_best_set(got, q, error)
+    return False
+
+
 def tied_best(q: np.ndarray, error: float) -> Sequence[Key]:
     """Every action within ``2 * error`` of the reference best, best first."""
     values = np.asarray(q, dtype=np.float64)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from conftest_runtime import vpg_reference_q_from_output
+from decisions import assert_same_decision, best_key
 
 from edgeq.models import default_spec
 from edgeq.runtime.action import Action
@@ -86,14 +87,15 @@ def test_best_and_second_best_equal_the_full_volume_argmax(seed: int) -> None:
     depth = rng.uniform(0, 0.05, size=(224, 224)).astype(np.float32)
     full = vpg_reference_q_from_output(SPEC, torch.from_numpy(net.astype(np.float64)))
     assert full.shape == (2, 16, 224, 224) and full.dtype == np.float64
-    want = tuple(int(v) for v in np.unravel_index(int(np.argmax(full)), full.shape))
+    error = 8 * float(np.finfo(np.float32).eps) * float(np.abs(full).max())  # float32 upsampling
+    want = best_key(full)
     best, _ = post.decide(net, depth)
-    assert best.key() == want and best.q == pytest.approx(full[want], rel=1e-5)
-    masked = full.copy()
-    masked[want] = -np.inf
-    want2 = tuple(int(v) for v in np.unravel_index(int(np.argmax(masked)), masked.shape))
+    assert_same_decision(best.key(), full, error)
+    assert best.q == pytest.approx(full[want], rel=1e-5)
+    want2 = best_key(full, exclude=[want])
     second, _ = post.decide(net, depth, previous=best)
-    assert second.key() == want2 and second.q == pytest.approx(full[want2], rel=1e-5)
+    assert_same_decision(second.key(), full, error, previous=best.key())
+    assert second.q == pytest.approx(full[want2], rel=1e-5)
     # a previous action that is not the best changes nothing
     other, _ = post.decide(net, depth, previous=second)
-    assert other.key() == want
+    assert_same_decision(other.key(), full, error, previous=second.key())

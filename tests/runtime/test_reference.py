@@ -7,11 +7,11 @@ import pytest
 import torch
 from conftest_runtime import (
     TinyQNet,
-    argmax_key,
     vpg_reference_batch,
     vpg_reference_q,
     vpg_reference_q_from_output,
 )
+from decisions import assert_same_decision, assert_same_or_tied
 
 from edgeq import Runtime
 from edgeq.models import default_spec
@@ -39,16 +39,13 @@ def test_postprocess_matches_torch(spec, scenes) -> None:  # type: ignore[no-unt
         ours = post.full_q(post.unrotate(net_out))
         np.testing.assert_allclose(ours, ref, atol=1e-5, rtol=0)
         key, q = post.best(post.unrotate(net_out))
-        assert key == argmax_key(ref)
+        assert_same_decision(key, ref, 1e-5)
         assert q == pytest.approx(float(ref.max()), abs=1e-5)
 
 
-def _check(action, ref: np.ndarray, tie: float) -> bool:  # type: ignore[no-untyped-def]
-    """True when ``action`` is the reference argmax; otherwise it must be a tie within ``tie``."""
-    if action.key() == argmax_key(ref):
-        return True
-    assert ref[action.key()] == pytest.approx(float(ref.max()), abs=tie), (action, argmax_key(ref))
-    return False
+#: Q error of a step against VPG's torch step on the same net: torch on the same machine rounds
+#: alike up to operation order (1e-6 covers it); another library's fp32 kernels differ by up to 1e-4.
+TORCH_Q_ERROR, ORT_Q_ERROR = 1e-6, 1e-4
 
 
 def test_torch_and_ort_fp32_match_vpg_step(tiny: TinyQNet, onnx_path, spec, scenes) -> None:  # type: ignore[no-untyped-def]
@@ -56,13 +53,12 @@ def test_torch_and_ort_fp32_match_vpg_step(tiny: TinyQNet, onnx_path, spec, scen
     assert len(scenes) >= 50
     rt_torch = Runtime.from_module(tiny, spec)
     rt_ort = Runtime(onnx_path, backend="ort-fp32")
-    same_torch = same_ort = 0
+    decided = 0
     for color, depth in scenes:
         ref = vpg_reference_q(tiny, spec, color, depth)
-        same_torch += _check(rt_torch.step(color, depth, previous=None), ref, tie=1e-6)
-        same_ort += _check(rt_ort.step(color, depth, previous=None), ref, tie=1e-4)
-    assert same_torch == len(scenes)
-    assert same_ort >= len(scenes) - 1  # fp32 rounding of another library may flip one near-tie
+        assert_same_or_tied(rt_torch.step(color, depth, previous=None).key(), ref, TORCH_Q_ERROR)
+        decided += assert_same_or_tied(rt_ort.step(color, depth, previous=None).key(), ref, ORT_Q_ERROR)
+    assert decided >= len(scenes) // 2  # the scenes are mostly not near-ties: equality was tested
 
 
 def test_checkpoint_through_torch_backend(tmp_path, scenes) -> None:  # type: ignore[no-untyped-def]
@@ -75,6 +71,5 @@ def test_checkpoint_through_torch_backend(tmp_path, scenes) -> None:  # type: ig
     rt = Runtime(path)  # auto -> torch for .pt
     assert rt.backend.name == "torch"
     for color, depth in scenes[:2]:
-        assert rt.step(color, depth, previous=None).key() == argmax_key(
-            vpg_reference_q(model, ckpt.spec, color, depth)
-        )
+        ref = vpg_reference_q(model, ckpt.spec, color, depth)
+        assert_same_or_tied(rt.step(color, depth, previous=None).key(), ref, TORCH_Q_ERROR)

@@ -10,7 +10,8 @@ import threading
 
 import numpy as np
 import pytest
-from conftest_runtime import argmax_key, export_onnx
+from conftest_runtime import export_onnx
+from decisions import assert_same_or_tied
 
 from edgeq import Action, Runtime
 from edgeq.errors import EdgeqError, MissingDependency
@@ -42,7 +43,8 @@ def test_last_q_and_stats(onnx_path, scenes) -> None:  # type: ignore[no-untyped
         action = rt.step(color, depth, previous=None)
     q = rt.last_q
     assert q.shape == (2, 16, 224, 224) and q.dtype == np.float32
-    assert argmax_key(q) == action.key() and float(q.max()) == pytest.approx(action.q, abs=1e-6)
+    assert_same_or_tied(action.key(), q, 0.0)  # the decision is the argmax of the maps it reports
+    assert float(q.max()) == pytest.approx(action.q, abs=1e-6)
     st = rt.stats
     assert set(st) == {"preprocess", "inference", "postprocess", "total"}
     assert st["total"].count == 3  # rolling window
