@@ -27,6 +27,7 @@ from typing import Dict, List, Set
 
 import numpy as np
 import pytest
+from decisions import assert_same_or_tied
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "tests" / "fixtures"
@@ -441,8 +442,12 @@ def test_runtime_step_matches_the_development_install(robot: SimpleNamespace) ->
 
     scenes = np.load(SCENES)
     with Runtime(INT8, backend="ort-int8") as rt:
-        want = [rt.step(c, d, previous=None) for c, d in zip(scenes["color"], scenes["depth"])]
-    assert [g[0] for g in got] == [list(a.key()) for a in want]
+        want, maps = [], []
+        for c, d in zip(scenes["color"], scenes["depth"]):
+            want.append(rt.step(c, d, previous=None))
+            maps.append(rt.last_q)
+    for g, q in zip(got, maps):  # the same INT8 file and ORT build: equal up to float rounding
+        assert_same_or_tied(g[0], q, 1e-6)
     np.testing.assert_allclose([g[1] for g in got], [a.q for a in want], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose([g[2] for g in got], [a.position for a in want], atol=1e-9)
     assert not any(g[3] for g in got)

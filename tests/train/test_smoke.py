@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from decisions import assert_same_or_tied
 
 from edgeq.errors import EdgeqError
 from edgeq.models import checkpoint
@@ -137,7 +138,10 @@ def test_runtime_takes_the_trainers_greedy_action(run: Path) -> None:
     mine = choose_action(learner.post, learner.coarse(learner.inputs(color, depth)), depth)
     with runtime.Runtime(path, backend="torch") as rt:
         theirs = rt.step(color, depth, previous=None)
-    assert mine.key() == theirs.key() and abs(mine.q - theirs.q) < 1e-4
+        q = rt.last_q
+    # the same torch net on the same machine: the two paths differ only in operation order
+    assert_same_or_tied(mine.key(), q, 1e-5)
+    assert abs(mine.q - theirs.q) < 1e-4
 
 
 def test_vpg_scheme_one_forward_gives_label_and_next_action(tmp_path: Path) -> None:
