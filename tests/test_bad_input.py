@@ -250,7 +250,7 @@ def _hostile_files(m: Path, d: Path) -> None:
     scaled.mkdir()
     shutil.copy(ext / "e.onnx", scaled / "e.onnx")
     (scaled / "e.data").write_bytes((np.frombuffer((ext / "e.data").read_bytes(), np.float32) * 50).tobytes())
-    graph_only = d / "ext-graph-sealed"  # sealed the old way (graph bytes only), weights then scaled
+    graph_only = d / "ext-graph-sealed"  # digest over the graph bytes only (older files), weights then scaled
     graph_only.mkdir()
     p = onnx.load(str(ext / "e.onnx"), load_external_data=False)
     for e in p.metadata_props:
