@@ -1,7 +1,10 @@
 """``edgeq loop``: the closed loop (:class:`edgeq.ClosedLoop`) on a replayed log or a moving block.
 
 ``--frames DIR --hz 30``: a VPG log or ``.npz`` folder replayed as a camera (robot side: no torch,
-no simulator). ``--sim --moving line|circle|hand``: one block moved along a path in the PyBullet
+no simulator). ``--bag FILE``: a ROS 1 ``.bag``, ROS 2 ``.db3`` / ``.mcap`` replayed (every frame, or
+``--rate 1`` at its recorded rate); ``--realsense SERIAL|any|file.bag``: an Intel RealSense or its
+recording; both over :mod:`edgeq.robot.sessions`, ``--record out.mcap`` writing what was seen and
+decided. ``--sim --moving line|circle|hand``: one block moved along a path in the PyBullet
 simulator (``edgeq.sim.moving``), scored for how closely the smoothed target follows it. Both
 print the loop's figures; ``--json`` writes them, ``--plot`` a PNG of target vs block path.
 Imports are inside the command, so ``edgeq --help`` stays light; Python 3.8 syntax.
@@ -112,12 +115,62 @@ def loop_cmd(
         None, "--plot", help="--sim: PNG of target vs block path and errors."
     ),
     seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
+    bag: Optional[Path] = typer.Option(
+        None, "--bag", help="ROS 1 .bag, ROS 2 .db3 / .mcap (file or bag folder) replayed as the camera."
+    ),
+    realsense: Optional[str] = typer.Option(
+        None, "--realsense", help="An Intel RealSense: its serial, 'any', or a RealSense .bag recording."
+    ),
+    color_topic: Optional[str] = typer.Option(
+        None, "--color-topic", help="--bag colour topic [found by type]."
+    ),
+    depth_topic: Optional[str] = typer.Option(
+        None, "--depth-topic", help="--bag depth topic [found by type]."
+    ),
+    info_topic: Optional[str] = typer.Option(
+        None, "--info-topic", help="--bag CameraInfo topic [found by type]."
+    ),
+    base_frame: str = typer.Option("base_link", "--base-frame", help="--bag robot base frame in /tf."),
+    camera_frame: Optional[str] = typer.Option(
+        None, "--camera-frame", help="--bag camera frame in /tf [the depth image's frame_id]."
+    ),
+    pose: Optional[Path] = typer.Option(
+        None, "--pose", help="Camera pose file (VPG's camera_pose.txt, 4x4) instead of /tf."
+    ),
+    depth_scale_file: Optional[Path] = typer.Option(
+        None,
+        "--depth-scale-file",
+        help="--realsense: VPG's camera_depth_scale.txt (times the device's scale).",
+    ),
+    slop: float = typer.Option(0.02, "--slop", help="--bag colour/depth pairing tolerance, s."),
+    rate: float = typer.Option(
+        0.0, "--rate", help="--bag pace: 0 = as fast as possible (every frame), 1 = recorded rate."
+    ),
+    rectified: bool = typer.Option(
+        False, "--rectified", help="--bag images are rectified: intrinsics from CameraInfo P, D ignored."
+    ),
+    limit: Optional[int] = typer.Option(
+        None, "--limit", help="--bag / --realsense: at most this many frames."
+    ),
+    record: Optional[Path] = typer.Option(
+        None, "--record", help="--bag / --realsense: write what the loop saw and decided (.mcap, Foxglove)."
+    ),
+    decisions_bag: Optional[Path] = typer.Option(
+        None, "--decisions-bag", help="--bag: a new bag beside the input: its messages and the decisions."
+    ),
+    width: int = typer.Option(640, "--width", help="--realsense stream width, px."),
+    height: int = typer.Option(480, "--height", help="--realsense stream height, px."),
+    fps: int = typer.Option(30, "--fps", help="--realsense stream rate, frames per second."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Closed loop: decide on the newest frame in the background, smooth the target, report rate and
     latency."""
+    if bag is not None or realsense is not None:
+        if sum(v is not None and v is not False for v in (frames, sim or None, bag, realsense)) != 1:
+            raise EdgeqError("give exactly one of --frames DIR, --sim, --bag FILE or --realsense SOURCE")
+        return _robot(model, backend, refine, threads, track, bag, realsense, locals(), json_path, output)
     if (frames is None) == (not sim):
-        raise EdgeqError("give exactly one of --frames DIR or --sim")
+        raise EdgeqError("give exactly one of --frames DIR, --sim, --bag FILE or --realsense SOURCE")
     if not seconds > 0:
         raise EdgeqError(f"--seconds {seconds!r} is not accepted; expected > 0")
     if plot is not None and not sim:
@@ -183,6 +236,74 @@ def loop_cmd(
         from ..sim.tracking import write_png
 
         typer.echo(f"wrote {write_png(report, plot)}")
+
+
+def _robot(
+    model: Path,
+    backend: str,
+    refine: str,
+    threads: Optional[int],
+    track: str,
+    bag: Optional[Path],
+    realsense: Optional[str],
+    o: Dict[str, Any],
+    json_path: Optional[Path],
+    output: Optional[Path],
+) -> None:
+    """``--bag`` / ``--realsense``: the options checked, then :mod:`edgeq.robot.sessions`."""
+    from .common import REPORT_SUFFIXES, finish, json_target
+    from .guard import DIR, guard
+
+    rs_bag = Path(realsense) if realsense and realsense.lower().endswith(".bag") else None
+    guard(
+        inputs=[model, bag, rs_bag, o["pose"], o["depth_scale_file"]],
+        outputs={
+            "-o": (output, REPORT_SUFFIXES),
+            "--json": (json_target(json_path), ".json"),
+            "--record": (o["record"], ".mcap"),
+            "--decisions-bag": (o["decisions_bag"], ".bag" if str(bag).lower().endswith(".bag") else DIR),
+        },
+        counts={"--limit": (o["limit"], 1, 10_000_000)},
+    )
+    if bag is not None and not bag.exists():
+        raise EdgeqError(f"--bag '{bag}' does not exist")
+    if o["decisions_bag"] is not None and bag is None:
+        raise EdgeqError("--decisions-bag writes beside an input bag; it needs --bag")
+    if not 0 <= o["rate"] <= 1000:
+        raise EdgeqError(f"--rate {o['rate']!r} is not accepted; expected 0 (as fast as possible) .. 1000")
+    _check(track, 30.0, None)
+    from ..robot.poses import read_depth_scale, read_pose
+
+    cam_pose = read_pose(o["pose"]) if o["pose"] is not None else None
+    from ..robot import sessions
+    from ..runtime import Runtime
+    from . import preflight
+
+    preflight.backends([backend])
+    rate = o["rate"] or None
+    rt = Runtime(model, backend=backend, threads=threads, refine=refine)
+    typer.echo(f"{rt.describe()}; load {os.getloadavg()[0]:.2f}", err=True)
+    before = os.getloadavg()
+    try:
+        if bag is not None:
+            report = sessions.run_bag(
+                rt, bag, rate=rate, record=o["record"], decisions_bag=o["decisions_bag"], limit=o["limit"],
+                track=track, color_topic=o["color_topic"], depth_topic=o["depth_topic"],
+                info_topic=o["info_topic"], base_frame=o["base_frame"], camera_frame=o["camera_frame"],
+                pose=cam_pose, slop=o["slop"], rectified=o["rectified"],
+            )  # fmt: skip
+        else:
+            scale = read_depth_scale(o["depth_scale_file"]) if o["depth_scale_file"] is not None else 1.0
+            report = sessions.run_realsense(
+                rt, str(realsense), cam_pose, rate=rate or 1.0, record=o["record"], limit=o["limit"],
+                track=track, width=o["width"], height=o["height"], fps=o["fps"], depth_scale=scale,
+            )  # fmt: skip
+    finally:
+        rt.close()
+    report.update(runtime=rt.describe(), loadavg_before=list(before), loadavg_after=list(os.getloadavg()))
+    from ..robot.replay import summary
+
+    finish(summary(report), report, json_path, output)
 
 
 def _cpu() -> str:

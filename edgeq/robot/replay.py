@@ -204,3 +204,28 @@ def _report(
         report.update(wall_per_decision_ms=per, decision_step_ms=work, network_step_ms=total)
         report["overhead_fraction"] = per / work - 1.0
     return report
+
+
+def summary(report: Dict[str, Any]) -> str:
+    """A few lines of a replay report: what was decided, how fast, what was skipped, what was written."""
+    from ..runtime.loop_stats import format_summary
+
+    lat = report["latency_ms"]
+    lines = [
+        f"{report['decided']} decisions on {report['frames_given']} frames ({report['rate']}), "
+        f"{report['dropped_by_loop']} dropped by the loop; latency p50 {lat['p50'] or 0:.1f} ms, "
+        f"max {lat['max'] or 0:.1f} ms",
+    ]
+    if "overhead_fraction" in report:
+        lines.append(
+            f"wall {report['wall_per_decision_ms']:.1f} ms per decision, decision step "
+            f"{report['decision_step_ms']:.1f} ms (network {report['network_step_ms'] or 0:.1f} ms): "
+            f"replay overhead {100 * report['overhead_fraction']:+.1f} %"
+        )
+    skipped = {k: v for k, v in (report.get("skipped") or {}).items() if v}
+    lines.append("skipped: " + (", ".join(f"{k} {v}" for k, v in skipped.items()) or "none"))
+    for key in ("recording", "decisions_bag"):
+        if key in report:
+            lines.append(f"wrote {report[key]}")
+    lines.append(format_summary(report["loop"]))
+    return "\n".join(lines)
