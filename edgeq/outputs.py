@@ -4,6 +4,10 @@
 
 - an output that resolves to one of the inputs (same path, a symlink to it, a hard link:
   compared by resolved path and by ``os.stat`` device + inode), or to another output;
+- the same for the files a command writes beside its named outputs (an INT8 file's twin copy
+  and cells graph, an engine's sidecar, a curve beside a model, the ranges a dying calibration
+  keeps): each command declares them all, :func:`sidecar` names the fixed ones and
+  :class:`Matching` the ones whose name holds a key known only at run time;
 - an output without its artifact's suffix (``--json`` must end in ``.json`` ...), a file output
   that is an existing folder or not a regular file, a folder output that is a file;
 - an output whose folder cannot be written (a path under a file, a read-only or immutable
@@ -17,8 +21,10 @@ before its first stage) both call it. Torch-free.
 from __future__ import annotations
 
 import os
+import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from . import fileio
 from .errors import EdgeqError
@@ -41,6 +47,30 @@ def same_file(a: Path, b: Path) -> bool:
         return True
     sa, sb = _stat(a), _stat(b)
     return sa is not None and sb is not None and (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+@dataclass(frozen=True)
+class Matching:
+    """The files a command may write in ``folder`` under names fixed only at run time: every name
+    the regular expression ``pattern`` matches (``shown``: how a message writes them)."""
+
+    folder: Path
+    pattern: str
+    shown: str
+
+    def holds(self, path: Path) -> bool:
+        return re.match(self.pattern, path.name) is not None and same_file(path.parent, self.folder)
+
+    def __str__(self) -> str:
+        return str(self.folder / self.shown)
+
+
+def sidecar(option: str, path: Optional[PathLike], what: str, name: Any, kind: Kind) -> Dict[str, Any]:
+    """``{"<what> of <option>": (the sibling's path, kind)}``: a file written beside the output
+    ``path`` under ``name(path)`` (nothing when ``path`` is None), to declare with it."""
+    if path is None:
+        return {}
+    return {f"{what} of {option}": (name(Path(path)), kind)}
 
 
 def writable_folder(option: str, path: Path) -> None:
@@ -85,7 +115,8 @@ def check_outputs(
     """Refuse outputs that are inputs, twice named, of the wrong kind or unwritable (module doc).
 
     ``inputs``: paths (or ``(name, path)`` pairs, named in the message) the run reads;
-    ``outputs``: option name -> (path or None, artifact suffix(es) or :data:`DIR`);
+    ``outputs``: option name -> (path, :class:`Matching` or None, artifact suffix(es) or
+    :data:`DIR`): every file the run writes, the siblings of its named outputs included;
     ``prefix``: put before every message (a recipe's file name).
     """
     ins: List[Tuple[str, Path]] = []
@@ -96,10 +127,25 @@ def check_outputs(
         if str(p) != "":
             ins.append((name, Path(p)))
     seen: List[Tuple[str, Path]] = []
+    patterns: List[Tuple[str, Matching]] = [
+        (option, value) for option, (value, _kind) in (outputs or {}).items() if isinstance(value, Matching)
+    ]
+    for option, m in patterns:
+        for what, other in ins:
+            if m.holds(other):
+                raise EdgeqError(
+                    f"{prefix}{option} ({m}) would write over or remove the input '{other}'"
+                    f"{', ' + what if what else ''}; rename that file or choose another output"
+                )
     for option, (value, _kind) in (outputs or {}).items():
-        if value is None:
+        if value is None or isinstance(value, Matching):
             continue
         path = Path(value)
+        for other_opt, m in patterns:
+            if m.holds(path):
+                raise EdgeqError(
+                    f"{prefix}{option} '{path}' is a name {other_opt} ({m}) takes; give another path"
+                )
         for what, other in ins:
             if same_file(path, other) and what:
                 raise EdgeqError(f"{prefix}{option} would write over '{other}', {what}; choose another file")
@@ -118,6 +164,9 @@ def check_outputs(
         if value is None:
             continue
         try:
+            if isinstance(value, Matching):
+                writable_folder(option, value.folder / value.shown)
+                continue
             check_output(option, Path(value), kind)
         except EdgeqError as e:
             raise EdgeqError(f"{prefix}{e}") from None

@@ -52,10 +52,17 @@ def ranges_cache(model: Path, output: Path, calib: Tuple[Any, Sequence[int]], op
     return output.with_name(f"{output.stem}.calib-{ranges_key(Path(model), calib, options)}.ranges.json")
 
 
+def ranges_pattern(output: Path) -> str:
+    """The names (a regular expression) the kept ranges of ``output`` take beside it, whatever the
+    key: what the output guard refuses an input or another output to be named, and what
+    :func:`forget_ranges` removes."""
+    return "^" + re.escape(Path(output).stem) + RANGES_RE
+
+
 def forget_ranges(output: Path) -> List[Path]:
     """Remove the kept ranges of ``output`` (after it was written); returns what was removed."""
     output = Path(output)
-    pattern = re.compile("^" + re.escape(output.stem) + RANGES_RE)
+    pattern = re.compile(ranges_pattern(output))
     removed = []
     try:
         names = [p for p in output.parent.iterdir() if pattern.match(p.name)]

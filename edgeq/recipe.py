@@ -40,7 +40,7 @@ STAGES = ("export", "calibrate", "bench", "evaluate")
 #: options object (calibrate's data, bench's backends), and last the files the recipe writes.
 KEYS_BEFORE: Dict[str, Dict[str, str]] = {
     "export": {"model": "input", "output": "path", "opset": "int", "exporter": "str"},
-    "calibrate": {"model": "input", "data": "input"},
+    "calibrate": {"model": "input", "data": "data"},
     "bench": {"model": "input", "backend": "list"},
     "evaluate": {"model": "input"},
 }
@@ -49,6 +49,9 @@ KEYS_AFTER: Dict[str, Dict[str, str]] = {
     "bench": {"json": "path", "plot": "path"},
     "evaluate": {"json": "path"},
 }
+#: ``--data`` values that name no file: policy states rolled out in the simulator, synthetic
+#: tabletops (``edgeq calibrate --data``; ``edgeq.data.calibration.calibration_source``)
+DATA_WORDS = ("sim", "synth")
 #: Fields a recipe spells as the command line does, where that is not the field's name.
 KEY_NAMES: Dict[str, Dict[str, str]] = {"calibrate": {"reduce_range": "weights-7bit"}}
 #: Fields that are not recipe keys: bench's model is the stage's model key.
@@ -174,6 +177,7 @@ KIND_TEXT = {
     "list": "a string or a list of strings",
     "path": "a file path",
     "input": "the path of an existing file",
+    "data": f"{', '.join(DATA_WORDS)}, a policy-state .npz file or a heightmap folder (VPG log, .npz folder)",
     "stage": "a mapping of options (or nothing, for the defaults)",
     "refine": "auto, adaptive, off or a number of rotations",
 }
@@ -348,6 +352,8 @@ def _check_yaml_size(path: Path, root: Any) -> None:
             raise EdgeqError(
                 f"{path}: the YAML refers to a value inside itself (a recursive alias); not accepted"
             )
+        if isinstance(node, yaml.MappingNode):
+            _check_unique_keys(path, node)
         on_path.add(key)
         stack.append((node, True))
         if len(on_path) > max_depth + 1:
@@ -355,6 +361,26 @@ def _check_yaml_size(path: Path, root: Any) -> None:
                 f"{path}: the YAML nests more than {max_depth} levels deep; accepted: at most {max_depth}"
             )
         stack.extend((c, False) for c in children if id(c) not in count)
+
+
+def _check_unique_keys(path: Path, node: Any) -> None:
+    """A mapping that gives one key twice is refused (YAML's loader keeps the last without a word,
+    so the value a reader sees first is silently not the one used)."""
+    import yaml
+
+    seen: Dict[str, int] = {}
+    for k, _ in node.value:
+        if not isinstance(k, yaml.ScalarNode) or k.tag == "tag:yaml.org,2002:merge":
+            continue
+        line = k.start_mark.line + 1
+        if k.value in seen:
+            from .runtime.bounds import quote
+
+            raise EdgeqError(
+                f"{path}: key {quote(k.value)} is given twice in one mapping (lines {seen[k.value]} and "
+                f"{line}); give each key once"
+            )
+        seen[k.value] = line
 
 
 def check_keys(path: Path, prefix: str, body: Dict[Any, Any], valid: Dict[str, str]) -> None:
@@ -395,6 +421,7 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
         or (isinstance(value, list) and bool(value) and all(isinstance(v, str) and v.strip() for v in value)),
         "path": isinstance(value, str) and value.strip() != "",
         "input": isinstance(value, str) and value.strip() != "",
+        "data": isinstance(value, str) and value.strip() != "",
         "refine": (isinstance(value, str) and value.strip() != "")
         or (isinstance(value, int) and not isinstance(value, bool)),
     }[kind]
@@ -405,8 +432,10 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
             f"{path}: '{key}' is {quote(value)} ({type(value).__name__}); expected {KIND_TEXT[kind]}"
         )
     for text in [value] if isinstance(value, str) else value if isinstance(value, list) else []:
-        _check_text(path, key, text, kind in ("path", "input") or kind == "list")
-    if kind in ("path", "input"):
+        _check_text(path, key, text, kind in ("path", "input", "data") or kind == "list")
+    if kind == "data" and value.strip() in DATA_WORDS:  # a source that names no file, as --data
+        return value.strip()
+    if kind in ("path", "input", "data"):
         return Path(os.path.normpath(base / Path(value).expanduser()))
     if kind == "list":
         return [value] if isinstance(value, str) else list(value)
@@ -427,9 +456,10 @@ def _check_flow(recipe: Recipe) -> None:
         _exists(recipe, "model", recipe.model, made)
         reads.append(("model", recipe.model))
     for name, opts in recipe.stages.items():
-        if "data" in opts:
-            _exists(recipe, f"{name}.data", opts["data"], made, folder=True)
-            reads.append((f"{name}.data", opts["data"]))
+        if isinstance(opts.get("data"), Path):  # a file or a folder (the words name none)
+            data = opts["data"]
+            _exists(recipe, f"{name}.data", data, made, folder=not (data.suffix == ".npz" and data.is_file()))
+            reads.append((f"{name}.data", data))
         if "model" in opts:
             _exists(recipe, f"{name}.model", opts["model"], made)
             reads.append((f"{name}.model", opts["model"]))
@@ -467,6 +497,11 @@ def _check_outputs(recipe: Recipe, reads: List[Tuple[str, Path]], made: List[Pat
         if name in ("export", "calibrate"):
             key = f"{name}.output"
             outputs[key] = (next(artifacts), OUTPUT_KINDS[key])
+            if name == "calibrate":  # and beside it: the twin copy, cells graph, kept ranges
+                from .quant.run import calibrate_outputs
+
+                model = _stage_model(recipe, name, _previous_artifacts(recipe, name))
+                outputs.update(calibrate_outputs(model, outputs[key][0], opts.get("refine", "auto"), key))
         for k, v in opts.items():
             key = f"{name}.{k}"
             if SCHEMA[name][k] == "path" and key not in outputs:

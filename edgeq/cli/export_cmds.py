@@ -139,11 +139,12 @@ def calibrate_cmd(
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
     from ..quant.ptq import default_output
+    from ..quant.run import calibrate_outputs
 
     guard(
         inputs=[model, data_path(data)],
         outputs={
-            "-o": (output or default_output(model), ".onnx"),
+            **calibrate_outputs(model, output or default_output(model), refine),
             "--json": (json_target(json_path), ".json"),
         },
         seed=seed,
