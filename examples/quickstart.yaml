@@ -1,5 +1,5 @@
 # The README quick start as one recipe, on the shipped model:  edgeq run examples/quickstart.yaml
-# Sized to run in a few minutes on 2 cores; the README's full figures use --images 1000,
+# Sized to run in a few minutes on 2 cores; the README's commands and docs/results.md use --images 1000,
 # --steps 50 and all 10 scenarios x 5 runs. Paths are relative to this file.
 model: ../edgeq/zoo/fcn-160-4l.pt
 summary: ../export/quickstart.summary.json
