@@ -437,9 +437,27 @@ def scene_states(
     }
     if keep_outputs:
         meta["outputs_backend"] = options.backend
+        meta["outputs_digests"] = output_digests(sha, options.backend, colors, depths, outputs)
     states = PolicyStates(colors, depths, _describe(meta), meta, outputs)
     save_cache(states, path)
     return states
+
+
+def output_digests(model_sha256: str, backend: str, colors: Any, depths: Any, outputs: Any) -> List[str]:
+    """One SHA-256 per state of (the model file's sha256, the backend, the state's colour and depth
+    bytes, the network output kept for it): what ties a kept fp32 reference to its model and state
+    (:func:`edgeq.quant.reference_cache.outputs_of` checks it before a report trusts the outputs)."""
+    import hashlib
+
+    out = []
+    for arrays in zip(colors, depths, outputs):
+        h = hashlib.sha256(f"{model_sha256}|{backend}".encode())
+        for a in arrays:
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.data)
+        out.append(h.hexdigest())
+    return out
 
 
 def executed_states(source: HeightmapSource) -> HeightmapSource:

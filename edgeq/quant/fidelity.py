@@ -20,8 +20,10 @@ Top-1 and near come with a 95 % Wilson interval, the regret p99 with a bootstrap
 Refined INT8 (:mod:`edgeq.runtime.refine`): :meth:`Reference.modes` judges one INT8 file in
 several modes from a single INT8 pass per heightmap: plain, the k best rotations re-scored, and
 adaptive with a bound set on the *other* half of the states (two-fold cross-fitting, so the
-bound never judges the states it was measured on). The float maps of the re-scored rotations
-are A's own (A is the float twin), taken from A's reference pass. Torch-free.
+bound never judges the states it was measured on). The float maps of re-scored whole rotations
+are the twin's own pass (A's when A is the twin); the cells row runs the deployed cells graph
+through the runtime's refined step (:mod:`edgeq.quant.fidelity_cells`), never the twin's pass,
+so a wrong or broken cells graph shows in the report as it shows in a ``Runtime``. Torch-free.
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ from ..fileio import atomic_write_text
 from ..runtime.action import Action
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
-from ..runtime.refine.rotations import DEFAULT_COVERAGE
-from ..runtime.refine.rotations import cells_rule as fit_cells_rule
+from ..runtime.refine.rule import DEFAULT_COVERAGE
+from ..runtime.refine.rule import cells_rule as fit_cells_rule
 from ..runtime.spec import ModelSpec
 from .fidelity_stats import MARGIN_BINS, bootstrap_ci, margin_table, wilson
 from .reference_cache import CONTRACT  # the spec fields two models must share to be compared
@@ -189,11 +191,11 @@ class Side:
     def __init__(
         self, path: Union[str, Path], backend: Optional[str] = None, threads: Optional[int] = None
     ) -> None:
-        from ..runtime.backends import create
+        from ..runtime.backends import open_backend
 
         self.path = Path(path)
         self.backend_name = backend or default_backend(path)
-        self.backend, self.spec, self.info = create(self.backend_name, self.path, threads)
+        self.backend, self.spec, self.info = open_backend(self.backend_name, self.path, threads)
 
     @classmethod
     def of(cls, backend: Any, path: Union[str, Path], spec: ModelSpec, info: Dict[str, Any]) -> Side:
@@ -209,7 +211,9 @@ class Side:
         return side
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        return self.backend.infer(batch)
+        from ..runtime.backends.base import q_maps
+
+        return q_maps(self.backend, batch)
 
     def close(self) -> None:
         self.backend.close()
@@ -357,7 +361,7 @@ class Reference:
     ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
         """Fidelity of INT8 model ``b`` in every refine mode, from one pass of ``b`` per heightmap:
         plain (``int8``), ``rotations k=N`` for the ``fixed`` k's, ``rotations adaptive``, ``cells``
-        (when ``cells``, the twin's :class:`~edgeq.runtime.refine.CellGeometry`, is given) and the
+        (when ``cells``, the deployed cells graph, is given) and the
         ``fp32 twin`` alone; and what each heightmap's float-best action measures against the INT8
         maps (``gap``/``rank``: its rotation's, ``pixel_gap``: its pixel's), from which the stored
         bounds are taken.
@@ -365,12 +369,43 @@ class Reference:
         ``bound`` / ``cap``: the rotation rule to judge, ``cells_rule`` = (bound, cap) the cells
         rule (an INT8 file's own); None: each half judged with the rule fitted on the other half
         (cross-fitting). ``twin``: the float twin when it is not A (a :class:`Side`); None: A's
-        own maps. The float values a refined step needs are taken from the twin's full pass
-        (cells re-scoring gives exactly those values: tests/runtime/test_cells.py)."""
+        own maps. Whole rotations take the twin's full pass; the cells row runs ``cells``, the
+        cells graph that is deployed: a ``(path, geometry)`` pair (the graph calibrate is about to
+        put beside the INT8 file, :class:`~edgeq.quant.fidelity_cells.GraphCells`) or an object
+        with ``decide(mode, batch, net_int8, depth, twin_net)`` (the file's own Refiner,
+        :class:`~edgeq.quant.fidelity_cells.FileRefiner`)."""
+        step = cells
+        if isinstance(cells, tuple):  # the graph about to be deployed: run it, closed when done
+            from .fidelity_cells import GraphCells
+
+            step = GraphCells(cells[0], cells[1], self.post)
+        try:
+            return self._modes(
+                b, label, backend_b, fixed, progress, bound, twin, cap, coverage, step, cells_rule
+            )
+        finally:
+            if step is not cells:
+                step.close()
+
+    def _modes(
+        self,
+        b: Any,
+        label: str,
+        backend_b: str,
+        fixed: Sequence[int],
+        progress: bool,
+        bound: Optional[float],
+        twin: Any,
+        cap: Optional[int],
+        coverage: float,
+        cells: Any,
+        cells_rule: Optional[Tuple[float, int]],
+    ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
         from ..progress import progress_bar
         from ..runtime.refine import (
-            CellRule,
+            FloatSide,
             Mode,
+            StepInput,
             bound_from_gaps,
             cap_from_ranks,
             gap_and_rank,
@@ -420,7 +455,6 @@ class Reference:
                     ),
                 )
             )
-        rule = CellRule(self.post) if cells is not None else None
         if cells is not None:
             if cells_rule is not None:
                 policies.append(
@@ -455,23 +489,17 @@ class Reference:
                         act_b, coarse_b = self.post.decide(nets8[j], depth)
                     else:
                         net_a = self.nets[j] if twin_nets is None else twin_nets[j]
-                        blk = cells.block if cells is not None else 0
-
-                        def cells_infer(w: np.ndarray, _n: np.ndarray = net_a, _b: int = blk) -> np.ndarray:
-                            return np.stack([_n[k, :, r0 : r0 + _b, c0 : c0 + _b] for k, r0, c0 in w])
-
-                        act_b, coarse_b, rec = refined_step(
-                            self.post,
-                            rule,
-                            per_state[j],
-                            nets8[j],
-                            depth,
-                            None,
-                            lambda sel, _n=net_a: _n[sel],
-                            cells_infer,
-                            blk,
-                            cells.block_cost if cells is not None else 1.0,
-                        )
+                        if mode == "cells":  # the deployed cells graph, as a Runtime runs it
+                            act_b, coarse_b, rec = cells.decide(
+                                per_state[j], self._batch(i), nets8[j], depth, net_a
+                            )
+                        else:
+                            act_b, coarse_b, rec = refined_step(
+                                self.post,
+                                per_state[j],
+                                StepInput(nets8[j], depth, None),
+                                FloatSide(lambda sel, _n=net_a: _n[sel]),
+                            )
                         touched, work = len(rec.rotations), rec.float_work
                     s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
                     stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
@@ -679,21 +707,17 @@ def _refined_report(
     ref: Reference, a: Side, b: Side, entry: Any, mode: Any, progress: bool
 ) -> FidelityReport:
     """The headline report of B's refine ``mode`` (a :class:`edgeq.runtime.refine.Mode`), with
-    the other modes' summaries attached (float values from B's own twin: A when it is the twin)."""
+    the other modes' summaries attached. B's file set is opened by its own Refiner, as a
+    ``Runtime`` opens it (its checks, its cells graph: the cells row runs it); whole rotations take
+    B's own twin's pass (A's own maps when A is that twin)."""
     from ..fileio import file_sha256
-    from ..runtime.refine.twin import beside, check_sha, read_cells_geometry
+    from .fidelity_cells import FileRefiner
 
-    twin = None
-    if file_sha256(a.path) != entry.float_sha256:  # judge B's own twin, not A
-        path = beside(b.path, entry.float_model, "float twin")
-        check_sha(path, entry.float_sha256, b.path.name, "float twin")
-        twin = Side(path, "ort-fp32")
-    geo = None
-    if entry.cells is not None:
-        path = beside(b.path, entry.cells.model, "cells graph")
-        check_sha(path, entry.cells.sha256, b.path.name, "cells graph")
-        geo = read_cells_geometry(path)
+    files = FileRefiner(b.path, b.spec, b.info, b.backend_name, entry.cells is not None)
     try:
+        twin = None
+        if file_sha256(a.path) != entry.float_sha256:  # judge B's own twin, not A
+            twin = Side.of(files.twin, b.path.parent / entry.float_model, b.spec, {"precision": "fp32"})
         fixed = sorted(
             {1, 2, 4, mode.k if mode.kind == "rotations" and not mode.adaptive else entry.default_k}
         )
@@ -707,12 +731,11 @@ def _refined_report(
             entry.bound,
             twin,
             entry.max_rotations,
-            cells=geo,
+            cells=files if entry.cells is not None else None,
             cells_rule=cells_rule,
         )
     finally:
-        if twin is not None:
-            twin.close()
+        files.close()
     main = mode.label if mode.label in reports else "int8"
     head = reports[main]
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])

@@ -6,16 +6,20 @@ same for every INT8 file judged on those states, so it is kept:
 - policy states rolled out with ``keep_outputs`` (the held-out and compare sets of
   :func:`edgeq.data.policy_states.scene_states`) already hold A's network output on each state,
   computed while the rollout decided on it: :func:`outputs_of` takes them when they are this
-  model's (sha256) on this backend;
+  model's (sha256) on this backend and each chosen state's digest of (model, backend, state,
+  output), :func:`edgeq.data.policy_states.output_digests`, is the one the rollout recorded;
 - otherwise :func:`load` / :func:`save` keep A's outputs in
   ``<cache_dir>/<model stem>-<sha12>-reference-<key16>.npz`` (default ``cache_dir``: the
   ``policy-states`` folder beside the model), ``key`` a SHA-256 of the model's bytes, the backend,
   the library versions, the model's input contract and the states themselves (:func:`states_digest`
-  of the chosen heightmaps' bytes, in order).
+  of the chosen heightmaps' bytes, in order), and beside the outputs their digest with that key
+  (:func:`outputs_digest`), so outputs edited in place (negated, say) no longer match it.
 
-Caches are untrusted input: a file that does not parse, names another key, or holds arrays of
-another shape, type or non-finite values is reported in one line on the ``edgeq`` logger and
-computed again (replacing it). Torch-free.
+Caches are untrusted input: a file that does not parse, names another key, carries no digest or
+one its outputs do not match, or holds arrays of another shape, type or non-finite values is
+reported in one line on the ``edgeq`` logger and computed again (replacing it); kept rollout
+outputs that fail their digests are not used (the reference is computed and cached). A digest is
+not a signature: it catches an edit, not someone who recomputes it. Torch-free.
 """
 
 from __future__ import annotations
@@ -96,15 +100,49 @@ def cache_path(model: PathLike, key: Dict[str, Any], cache_dir: Optional[PathLik
     return folder / f"{model.stem}-{key['model_sha256'][:12]}-reference-{name}.npz"
 
 
+def outputs_digest(key: Dict[str, Any], outputs: np.ndarray) -> str:
+    """SHA-256 of a reference file's key (the model's sha256, the states' digest, the backend ...)
+    and the outputs kept for it: what the file carries so that its outputs cannot change alone."""
+    a = np.ascontiguousarray(outputs, dtype=np.float32)
+    h = hashlib.sha256(json.dumps(key, sort_keys=True).encode())
+    h.update(f"{a.dtype}{a.shape}".encode())
+    h.update(a.data)
+    return h.hexdigest()
+
+
 def outputs_of(source: Any, indices: Sequence[int], model: PathLike, backend: str) -> Optional[np.ndarray]:
-    """The outputs a rollout kept on these states, when they are ``model``'s (sha256) on ``backend``."""
+    """The outputs a rollout kept on these states, when they are ``model``'s (sha256) on ``backend``
+    and every chosen state's recorded digest matches its state and output (else None: one note on
+    the logger when they do not match, and the caller computes the reference)."""
+    from ..data.policy_states import output_digests
+
     outputs, meta = getattr(source, "outputs", None), getattr(source, "meta", None)
-    if not isinstance(outputs, np.ndarray) or not isinstance(meta, dict):
+    colors, depths = getattr(source, "colors", None), getattr(source, "depths", None)
+    if not all(isinstance(a, np.ndarray) for a in (outputs, colors, depths)) or not isinstance(meta, dict):
         return None
-    if meta.get("outputs_backend") != backend or meta.get("model_sha256") != file_sha256(model):
+    sha = file_sha256(model)
+    if meta.get("outputs_backend") != backend or meta.get("model_sha256") != sha:
         return None
     idx = np.asarray([int(i) for i in indices], dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= len(outputs)):
+        return None
+    recorded = meta.get("outputs_digests")
+    if not isinstance(recorded, list) or len(recorded) < len(outputs):
+        _log.warning(
+            f"note: the outputs kept with {getattr(source, 'description', 'these states')} carry no "
+            "digests (an older edgeq); computing the fp32 reference instead"
+        )
+        return None
+    got = output_digests(
+        sha, backend, (colors[i] for i in idx), (depths[i] for i in idx), (outputs[i] for i in idx)
+    )
+    bad = [int(i) for i, d in zip(idx, got) if recorded[int(i)] != d]
+    if bad:
+        _log.warning(
+            f"note: the outputs kept with {getattr(source, 'description', 'these states')} do not match "
+            f"their digests at {len(bad)} of {len(idx)} states (first: state {bad[0]}); computing the fp32 "
+            "reference instead"
+        )
         return None
     return outputs[idx]
 
@@ -130,6 +168,7 @@ def load(path: Path, key: Dict[str, Any], count: int, shape: Tuple[int, ...]) ->
             if stored != json.loads(json.dumps(key)):
                 raise EdgeqError(f"{bad} was made for another model, backend or state set")
             outputs = z["outputs"]
+            digest = str(z["digest"]) if "digest" in z.files else ""
     except EdgeqError as e:
         _log.warning(f"note: {e}; computing the reference again (the file is replaced)")
         return None
@@ -148,6 +187,12 @@ def load(path: Path, key: Dict[str, Any], count: int, shape: Tuple[int, ...]) ->
             "again (the file is replaced)"
         )
         return None
+    if digest != outputs_digest(key, outputs):
+        _log.warning(
+            f"note: {bad}: its outputs do not match {'its digest' if digest else 'any digest (none kept)'} "
+            "of model, states and outputs; computing the reference again (the file is replaced)"
+        )
+        return None
     return outputs
 
 
@@ -158,10 +203,12 @@ def save(path: Path, key: Dict[str, Any], outputs: np.ndarray) -> Optional[Path]
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
+                outputs = np.asarray(outputs, dtype=np.float32)
                 np.savez_compressed(
                     f,
-                    outputs=np.asarray(outputs, dtype=np.float32),
+                    outputs=outputs,
                     key=np.asarray(json.dumps(key, sort_keys=True)),
+                    digest=np.asarray(outputs_digest(key, outputs)),
                 )
     except OSError as e:
         _log.warning(f"note: the fp32 reference was not cached at '{path}' ({type(e).__name__}: {e})")

@@ -170,3 +170,82 @@ def test_compare_refuses_different_contracts(fp32_model: Path, run_cli) -> None:
     ).path
     code, _, err = run_cli(["compare", fp32_model, other, "--images", "2", "--data", "synth"])
     assert code == 2 and "differ in input_size (160 vs 80)" in err
+
+
+# -- the report measures what runs: the deployed cells graph, references that match their digest ---
+def _file_set_with_another_cells_graph(folder: Path) -> dict:
+    """A deployed file set whose cells graph is cut from another network yet records this twin
+    (the INT8 file's record names its sha256, the file sealed again): it opens like the right one,
+    and its cells hold the other network's values."""
+    from trt.cells_files import BLOCK, SPEC, chain_model, deploy
+
+    from edgeq.fileio import file_sha256
+    from edgeq.quant.cells_graph import write_cells_model
+
+    files = deploy(folder, bound=0.5, cap=4, windows_mean=2.0)
+    other = folder.parent / "other.onnx"
+    onnx.save(chain_model(seed=1), str(other))
+    write_cells_model(other, files["cells"], SPEC.input_size, file_sha256(files["twin"]), block=BLOCK)
+    proto = onnx.load(str(files["int8"]))
+    for e in proto.metadata_props:
+        if e.key == "edgeq.info":
+            info = json.loads(e.value)
+            info["refine"]["cells"]["sha256"] = file_sha256(files["cells"])
+            e.value = json.dumps(info)
+    seal(proto)
+    onnx.save(proto, str(files["int8"]))
+    return files
+
+
+def test_compare_cells_row_is_what_the_runtime_decides(tmp_path: Path) -> None:
+    """With another network's cells graph beside the INT8 file, the report's cells row counts the
+    decisions a Runtime on that file set makes (or both refuse the file set)."""
+    from trt.cells_files import SPEC
+
+    from edgeq.errors import EdgeqError
+    from edgeq.runtime import Runtime
+
+    files = _file_set_with_another_cells_graph(tmp_path / "d")
+    n = 12
+    from edgeq.data.policy_states import PolicyStates
+
+    rng = np.random.default_rng(3)  # random tabletops of the chain's 24 x 24 heightmaps
+    h, w = SPEC.heightmap_size
+    colors = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    depths = (rng.random((n, h, w)) * 0.05).astype(np.float32)
+    src = PolicyStates(colors, depths, "random tabletops", {})
+    try:
+        rep = compare(files["twin"], files["int8"], src, n, seed=0, refine="cells")
+    except EdgeqError as e:  # a file set refused as not one identity: the Runtime refuses it too
+        with pytest.raises(EdgeqError):
+            Runtime(files["int8"], backend="ort-int8", refine="cells", refine_backend="ort-fp32")
+        assert "cells graph" in str(e)
+        return
+    assert rep.mode == "cells" and rep.images == n
+    same = 0
+    with Runtime(files["twin"], backend="ort-fp32") as ref, Runtime(
+        files["int8"], backend="ort-int8", refine="cells", refine_backend="ort-fp32"
+    ) as rt:
+        for i in range(n):
+            color, depth = src.check(i, SPEC.heightmap_size)
+            same += rt.step(color, depth, previous=None).key() == ref.step(color, depth, previous=None).key()
+    assert rep.top1 == same / n
+    assert same < n  # the other network's cells really decide otherwise: the twin's pass would not
+
+
+def test_a_negated_reference_cache_is_made_again(tmp_path: Path) -> None:
+    """compare keeps A's outputs beside A; outputs negated in that file (key kept) do not match its
+    digest, so the reference is computed again and the report is the one made without a cache."""
+    a = tmp_path / "a.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", a)
+    b = _shifted(a, tmp_path / "b.onnx", np.zeros(2))  # the same function: every decision agrees
+    fresh = compare(a, b, SynthSource(2, seed=4), 2, seed=0)
+    assert fresh.top1 == 1.0
+    (cache,) = (tmp_path / "policy-states").glob("a-*-reference-*.npz")
+    with np.load(cache) as z:
+        kept = {k: z[k] for k in z.files}
+    np.savez_compressed(cache, **dict(kept, outputs=-kept["outputs"]))
+    again = compare(a, b, SynthSource(2, seed=4), 2, seed=0)
+    assert again.top1 == fresh.top1 and again.regret_max == fresh.regret_max
+    with np.load(cache) as z:  # made again, with the true outputs
+        assert np.array_equal(z["outputs"], kept["outputs"])

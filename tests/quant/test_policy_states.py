@@ -117,3 +117,33 @@ def test_vpg_log_gives_its_executed_states(tmp_path: Path) -> None:
     ex = executed_states(open_source(tmp_path / "log"))
     assert len(ex) == 3 and "3 executed states" in ex.description
     assert np.array_equal(ex[2][0], log[2][0])
+
+
+def test_kept_outputs_are_trusted_only_where_their_digests_match(tmp_path: Path) -> None:
+    """The fp32 outputs a rollout keeps are a report's reference only while each state's digest of
+    (model, backend, state, output) matches: negated outputs or an edited depth are not used."""
+    from edgeq.data.policy_states import PolicyStates, output_digests
+    from edgeq.fileio import file_sha256
+    from edgeq.quant.reference_cache import outputs_of
+
+    model = tmp_path / "a.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", model)
+    sha, rng = file_sha256(model), np.random.default_rng(0)
+    colors = rng.integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
+    depths = (rng.random((3, 8, 8)) * 0.05).astype(np.float32)
+    outputs = rng.standard_normal((3, 4, 2, 5, 5)).astype(np.float32)
+    meta = {
+        "model_sha256": sha,
+        "outputs_backend": "ort-fp32",
+        "outputs_digests": output_digests(sha, "ort-fp32", colors, depths, outputs),
+    }
+    kept = outputs_of(PolicyStates(colors, depths, "s", meta, outputs), [2, 0], model, "ort-fp32")
+    assert kept is not None and np.array_equal(kept, outputs[[2, 0]])
+    assert outputs_of(PolicyStates(colors, depths, "s", meta, -outputs), [2, 0], model, "ort-fp32") is None
+    edited = depths.copy()
+    edited[0, 4, 4] += 0.01
+    assert outputs_of(PolicyStates(colors, edited, "s", meta, outputs), [0], model, "ort-fp32") is None
+    assert outputs_of(PolicyStates(colors, edited, "s", meta, outputs), [1, 2], model, "ort-fp32") is not None
+    bare = {k: v for k, v in meta.items() if k != "outputs_digests"}  # kept by an older edgeq: no digests
+    assert outputs_of(PolicyStates(colors, depths, "s", bare, outputs), [0], model, "ort-fp32") is None
+    assert outputs_of(PolicyStates(colors, depths, "s", meta, outputs), [0], model, "openvino") is None
