@@ -124,7 +124,8 @@ class BagFrames:
 
     def _choose(self, color: Optional[str], depth: Optional[str], info: Optional[str]) -> None:
         conns = list(self.reader.connections)
-        images = [c for c in conns if c.msgtype in (IMAGE, COMPRESSED)]
+        # edgeq's own topics (a decisions bag read again) are never taken for the camera's
+        images = [c for c in conns if c.msgtype in (IMAGE, COMPRESSED) and not c.topic.startswith("/edgeq/")]
         kinds = {}
         for c in images:
             if c.msgtype == COMPRESSED:
@@ -132,9 +133,7 @@ class BagFrames:
                 continue
             first = self._first(c)
             enc = str(getattr(first, "encoding", ""))
-            kinds[c.topic] = (
-                "depth" if enc in m.DEPTH_ENCODINGS else "color" if enc in m.COLOR_ENCODINGS else ""
-            )
+            kinds[c.topic] = "depth" if enc in m.DEPTH_ENCODINGS else "color"  # unread: said when decoded
         self.color = _pick(
             [c for c in images if kinds[c.topic] == "color"], color, "colour", "--color-topic", conns
         )
