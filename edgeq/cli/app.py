@@ -51,6 +51,7 @@ COMMAND_MODULES = [
     "edgeq.cli.train_cmds",
     "edgeq.cli.jetson_cmds",
     "edgeq.cli.loop_cmds",
+    "edgeq.cli.robot_cmds",
     "edgeq.cli.recipe_cmds",
     "edgeq.cli.sweep_cmds",
 ]
