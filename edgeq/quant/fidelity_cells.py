@@ -29,39 +29,34 @@ from ..runtime.postprocess import Postprocessor
 
 
 class GraphCells:
-    """A cells graph file run on ONNX Runtime by the runtime's cells runner and refined step."""
+    """A cells graph file opened as the Refiner opens it on the CPU (ONNX Runtime, its inputs
+    checked against the plan's) and run through the runtime's refined step."""
 
     def __init__(self, path: Path, geometry: Any, post: Postprocessor, threads: Optional[int] = None) -> None:
-        from ..runtime.refine import CellPlan, CellRule
         from ..runtime.backends import open_backend
+        from ..runtime.refine import CellPlan, CellRule
 
         self.post = post
         self.plan = CellPlan(geometry)
         self.rule = CellRule(post)
-        self.runner, _, _ = open_backend("ort-fp32", Path(path), threads, cpu_only=True)
-        self.runner.expect_inputs(self.plan.input_names())
+        self.graph, _, _ = open_backend("ort-fp32", Path(path), threads, cpu_only=True)
+        self.graph.expect_inputs(self.plan.input_names())
 
     def decide(
         self, mode: Any, batch: np.ndarray, net_int8: np.ndarray, depth: np.ndarray, twin_net: np.ndarray
     ) -> Tuple[Any, np.ndarray, Any]:
-        from ..runtime.refine import refined_step
+        from ..runtime.refine import FloatSide, StepInput, refined_step
 
-        plan, runner = self.plan, self.runner
-        return refined_step(
-            self.post,
-            self.rule,
-            mode,
-            net_int8,
-            depth,
-            None,
-            lambda sel: twin_net[sel],
-            lambda windows: runner.infer(plan.feeds(batch, windows))[runner.output_name],
-            plan.block,
-            plan.geometry.block_cost,
-        )
+        plan, graph = self.plan, self.graph
+
+        def cells(windows: np.ndarray) -> np.ndarray:
+            return graph.infer(plan.feeds(batch, windows))[graph.output_name]
+
+        side = FloatSide(lambda sel: twin_net[sel], cells, self.rule, plan.block, plan.geometry.block_cost)
+        return refined_step(self.post, mode, StepInput(net_int8, depth, None), side)
 
     def close(self) -> None:
-        self.runner.close()
+        self.graph.close()
 
 
 def twin_backend(int8_backend: str) -> str:

@@ -185,7 +185,7 @@ def _file_set_with_another_cells_graph(folder: Path) -> dict:
     files = deploy(folder, bound=0.5, cap=4, windows_mean=2.0)
     other = folder.parent / "other.onnx"
     onnx.save(chain_model(seed=1), str(other))
-    write_cells_model(other, files["cells"], SPEC.input_size, file_sha256(files["twin"]), block=BLOCK)
+    geo = write_cells_model(other, files["cells"], SPEC.input_size, file_sha256(files["twin"]), block=BLOCK)
     proto = onnx.load(str(files["int8"]))
     for e in proto.metadata_props:
         if e.key == "edgeq.info":
@@ -194,26 +194,47 @@ def _file_set_with_another_cells_graph(folder: Path) -> dict:
             e.value = json.dumps(info)
     seal(proto)
     onnx.save(proto, str(files["int8"]))
-    return files
+    return dict(files, geometry=geo)
 
 
-def test_compare_cells_row_is_what_the_runtime_decides(tmp_path: Path) -> None:
-    """With another network's cells graph beside the INT8 file, the report's cells row counts the
-    decisions a Runtime on that file set makes (or both refuse the file set)."""
+def _random_tabletops(n: int):  # type: ignore[no-untyped-def]
     from trt.cells_files import SPEC
 
-    from edgeq.errors import EdgeqError
-    from edgeq.runtime import Runtime
-
-    files = _file_set_with_another_cells_graph(tmp_path / "d")
-    n = 12
     from edgeq.data.policy_states import PolicyStates
 
     rng = np.random.default_rng(3)  # random tabletops of the chain's 24 x 24 heightmaps
     h, w = SPEC.heightmap_size
     colors = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
     depths = (rng.random((n, h, w)) * 0.05).astype(np.float32)
-    src = PolicyStates(colors, depths, "random tabletops", {})
+    return PolicyStates(colors, depths, "random tabletops", {})
+
+
+def _runtime_agreement(files: dict, src, n: int) -> int:  # type: ignore[no-untyped-def]
+    """How many of the n states a Runtime on the file set (cells mode) decides as its fp32 twin."""
+    from trt.cells_files import SPEC
+
+    from edgeq.runtime import Runtime
+
+    same = 0
+    with Runtime(files["twin"], backend="ort-fp32") as ref, Runtime(
+        files["int8"], backend="ort-int8", refine="cells", refine_backend="ort-fp32"
+    ) as rt:
+        for i in range(n):
+            color, depth = src.check(i, SPEC.heightmap_size)
+            same += rt.step(color, depth, previous=None).key() == ref.step(color, depth, previous=None).key()
+    return same
+
+
+def test_compare_cells_row_is_what_the_runtime_decides(tmp_path: Path) -> None:
+    """With another network's cells graph beside the INT8 file, the report's cells row counts the
+    decisions a Runtime on that file set makes (or both refuse the file set)."""
+
+    from edgeq.errors import EdgeqError
+    from edgeq.runtime import Runtime
+
+    files = _file_set_with_another_cells_graph(tmp_path / "d")
+    n = 12
+    src = _random_tabletops(n)
     try:
         rep = compare(files["twin"], files["int8"], src, n, seed=0, refine="cells")
     except EdgeqError as e:  # a file set refused as not one identity: the Runtime refuses it too
@@ -222,15 +243,29 @@ def test_compare_cells_row_is_what_the_runtime_decides(tmp_path: Path) -> None:
         assert "cells graph" in str(e)
         return
     assert rep.mode == "cells" and rep.images == n
-    same = 0
-    with Runtime(files["twin"], backend="ort-fp32") as ref, Runtime(
-        files["int8"], backend="ort-int8", refine="cells", refine_backend="ort-fp32"
-    ) as rt:
-        for i in range(n):
-            color, depth = src.check(i, SPEC.heightmap_size)
-            same += rt.step(color, depth, previous=None).key() == ref.step(color, depth, previous=None).key()
+    same = _runtime_agreement(files, src, n)
     assert rep.top1 == same / n
     assert same < n  # the other network's cells really decide otherwise: the twin's pass would not
+
+
+def test_calibrate_cells_row_runs_the_graph_it_deploys(tmp_path: Path) -> None:
+    """calibrate judges the cells row before the file set exists, on the cells graph it is about to
+    put beside the INT8 file: with another network's graph there, the row counts what a Runtime on
+    the deployed set decides (the file's own cells rule judged on the same states)."""
+    from edgeq.quant.fidelity import Reference, Side
+
+    files = _file_set_with_another_cells_graph(tmp_path / "d")
+    n = 12
+    src = _random_tabletops(n)
+    a, b = Side(files["twin"]), Side(files["int8"])
+    try:
+        reports, _ = Reference(a, src, list(range(n)), cache_dir=False).modes(
+            b, "q", b.backend_name, cells=(files["cells"], files["geometry"]), cells_rule=(0.5, 4)
+        )
+    finally:
+        a.close()
+        b.close()
+    assert reports["cells"].top1 == _runtime_agreement(files, src, n) / n < 1.0
 
 
 def test_a_negated_reference_cache_is_made_again(tmp_path: Path) -> None:
