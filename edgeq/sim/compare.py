@@ -249,6 +249,6 @@ def compare(models: Sequence[Any], backend: str = "auto", **options: Any) -> Com
         if isinstance(m, (str, os.PathLike)) and not Path(m).is_file():
             raise EdgeqError(f"model file '{os.fspath(m)}' does not exist")
     progress = options.pop("progress", True)
-    opts = eval_options(None, {**options, "backend": backend})  # one EdgeqError for an unknown option
+    opts = eval_options({**options, "backend": backend})  # one EdgeqError for an unknown option
     reports = [evaluate(m, opts, progress=progress) for m in models]
     return CompareReport([r.model for r in reports], reports)

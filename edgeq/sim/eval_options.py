@@ -89,13 +89,11 @@ class EvalOptions:
         return dataclasses.replace(self, scenarios=scenarios, **out)
 
 
-def eval_options(options: Optional[EvalOptions], keywords: Dict[str, Any]) -> EvalOptions:
-    """``options`` with the keyword form of earlier releases of :func:`edgeq.sim.evaluate.evaluate`
-    laid over it; an unknown keyword is one line naming the fields."""
-    if options is not None and not isinstance(options, EvalOptions):
-        raise EdgeqError(f"options {options!r} is not accepted; expected an EvalOptions")
+def eval_options(fields: Dict[str, Any]) -> EvalOptions:
+    """:class:`EvalOptions` from a mapping of field names (a CLI's or a study's options); an
+    unknown name is one line naming the fields."""
     names = [f.name for f in dataclasses.fields(EvalOptions)]
-    unknown = sorted(set(keywords) - set(names))
+    unknown = sorted(set(fields) - set(names))
     if unknown:
         raise EdgeqError(f"unknown evaluate option(s) {', '.join(unknown)}; valid: {', '.join(names)}")
-    return dataclasses.replace(options or EvalOptions(), **keywords)
+    return EvalOptions(**fields)

@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import EdgeqError
 from ..fileio import PathLike, atomic_write_text
 from ..progress import Bar
-from .eval_options import MAX_ACTIONS, MAX_FAILURES, EvalOptions, eval_options
+from .eval_options import MAX_ACTIONS, MAX_FAILURES, EvalOptions
 
 
 @dataclass(frozen=True)
@@ -331,7 +331,6 @@ def evaluate(
     policy: Any,
     options: Optional[EvalOptions] = None,
     progress: bool = True,
-    **keywords: Any,
 ) -> EvalReport:
     """Run ``policy`` (a model path for :class:`edgeq.Runtime`, or any object with
     ``step(color, depth) -> action`` and ``reset()``) on scenarios and report the metrics.
@@ -340,10 +339,11 @@ def evaluate(
     (default 5, VPG's n); ``random`` = N evaluates N freshly spawned scenes of ``random_objects``
     blocks instead, one run each (``runs`` must then be left out or 1); ``backend``, ``refine`` and
     ``position`` open a model path's ``Runtime`` (refine: auto = the file's default, 0 = plain INT8,
-    k = the k best rotations). The keyword form of earlier releases (``evaluate(p, runs=2, ...)``)
-    still works for one release: the keywords are laid over ``options``.
+    k = the k best rotations).
     """
-    opts = eval_options(options, keywords).check()
+    if options is not None and not isinstance(options, EvalOptions):
+        raise EdgeqError(f"options {options!r} is not accepted; expected an EvalOptions")
+    opts = (options or EvalOptions()).check()
     scenes = [] if opts.random else _scenario_files(opts.scenarios)
     pol, model_name = _load_policy(policy, opts)
     owned = pol is not policy  # a Runtime we opened, so we close it

@@ -13,6 +13,7 @@ import pytest
 from edgeq.errors import EdgeqError
 from edgeq.runtime.action import Action
 from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
+from edgeq.sim.eval_options import EvalOptions
 from edgeq.sim.evaluate import evaluate
 
 (XMIN, XMAX), (YMIN, _), (ZMIN, _) = DEFAULT_WORKSPACE
@@ -64,7 +65,7 @@ def isolated(tmp_path: Path) -> Path:
 
 
 def test_scripted_policy_clears_isolated_blocks(isolated: Path, tmp_path: Path) -> None:
-    rep = evaluate(CentroidGrasp(), scenarios=isolated, runs=2, progress=False)
+    rep = evaluate(CentroidGrasp(), EvalOptions(scenarios=isolated, runs=2), progress=False)
     [sc] = rep.scenarios
     assert sc.name == "three-cubes" and len(sc.runs) == 2
     for run in sc.runs:
@@ -79,7 +80,9 @@ def test_scripted_policy_clears_isolated_blocks(isolated: Path, tmp_path: Path) 
 
 
 def test_run_fails_after_10_consecutive_failed_actions(isolated: Path) -> None:
-    rep = evaluate(Fixed("grasp", (5, 5)), scenarios=isolated, runs=1, max_actions=30, progress=False)
+    rep = evaluate(
+        Fixed("grasp", (5, 5)), EvalOptions(scenarios=isolated, runs=1, max_actions=30), progress=False
+    )
     run = rep.scenarios[0].runs[0]
     assert not run.completed and run.end_reason == "10 consecutive failed actions"
     assert run.actions == 10 and run.grasp_success == 0.0 and run.efficiency is None
@@ -87,7 +90,9 @@ def test_run_fails_after_10_consecutive_failed_actions(isolated: Path) -> None:
 
 
 def test_run_fails_at_the_action_cap(isolated: Path) -> None:
-    rep = evaluate(Fixed("grasp", (5, 5)), scenarios=isolated, runs=1, max_actions=3, progress=False)
+    rep = evaluate(
+        Fixed("grasp", (5, 5)), EvalOptions(scenarios=isolated, runs=1, max_actions=3), progress=False
+    )
     assert rep.scenarios[0].runs[0].end_reason == "action cap (3)"
     assert rep.scenarios[0].runs[0].actions == 3
 
@@ -96,14 +101,14 @@ def test_run_fails_when_a_block_leaves_the_workspace(tmp_path: Path) -> None:
     path = tmp_path / "edge.txt"
     path.write_text(f"cube 1 0 0 {XMAX - 0.02} 0 0.0155 0 0 0\n")
     row, col = int(round(-YMIN / DEFAULT_RESOLUTION)), int(round((XMAX - 0.07 - XMIN) / DEFAULT_RESOLUTION))
-    rep = evaluate(Fixed("push", (row, col)), scenarios=path, runs=1, progress=False)
+    rep = evaluate(Fixed("push", (row, col)), EvalOptions(scenarios=path, runs=1), progress=False)
     run = rep.scenarios[0].runs[0]
     assert run.end_reason == "a block left the workspace" and not run.completed
     assert run.pushes >= 1
 
 
 def test_random_scenes(tmp_path: Path) -> None:
-    rep = evaluate(CentroidGrasp(), random=2, max_actions=2, random_objects=4, progress=False)
+    rep = evaluate(CentroidGrasp(), EvalOptions(random=2, max_actions=2, random_objects=4), progress=False)
     assert [s.name for s in rep.scenarios] == ["random"]
     assert len(rep.scenarios[0].runs) == 2 and rep.config["random"] == 2
     assert rep.scenarios[0].runs[0].seed != rep.scenarios[0].runs[1].seed
@@ -122,12 +127,12 @@ def test_random_scenes(tmp_path: Path) -> None:
 )
 def test_bad_input(kwargs: Any, message: str) -> None:
     with pytest.raises(EdgeqError, match=message):
-        evaluate(CentroidGrasp(), progress=False, **kwargs)
+        evaluate(CentroidGrasp(), EvalOptions(**kwargs), progress=False)
 
 
 def test_policy_without_step_is_refused() -> None:
     with pytest.raises(EdgeqError, match="object with step.*got int"):
-        evaluate(3, scenarios="cross", progress=False)
+        evaluate(3, EvalOptions(scenarios="cross"), progress=False)
 
 
 # -- through the real Runtime and the CLI --------------------------------------------------------
@@ -217,21 +222,24 @@ def test_push_payoff_counts_by_hand() -> None:
     assert (p["n_otherwise"], p["grasp_otherwise"]) == (3, pytest.approx(100 / 3))
 
 
-def test_options_object_and_keyword_form_run_the_same_evaluation(isolated: Path) -> None:
+def test_options_object_and_a_mapping_of_fields_run_the_same_evaluation(isolated: Path) -> None:
     from dataclasses import FrozenInstanceError
 
-    from edgeq.sim.evaluate import EvalOptions
+    from edgeq.sim.eval_options import eval_options
 
     opts = EvalOptions(scenarios=str(isolated), runs=1, max_actions=4, seed=3)
     a = evaluate(CentroidGrasp(), opts, progress=False)
-    b = evaluate(CentroidGrasp(), scenarios=str(isolated), runs=1, max_actions=4, seed=3, progress=False)
+    fields = {"scenarios": str(isolated), "runs": 1, "max_actions": 4, "seed": 3}
+    b = evaluate(CentroidGrasp(), eval_options(fields), progress=False)
     assert a.config == b.config and a.config["max_actions"] == 4 and a.config["seed"] == 3
     assert [r.seed for s in a.scenarios for r in s.runs] == [r.seed for s in b.scenarios for r in s.runs]
     assert opts.check().runs == 1 and EvalOptions().check().runs == 5
     with pytest.raises(FrozenInstanceError):
         opts.runs = 2  # type: ignore[misc]
     with pytest.raises(EdgeqError, match="unknown evaluate option.*runz; valid: backend, scenarios"):
-        evaluate(CentroidGrasp(), runz=1, progress=False)
+        eval_options({"runz": 1})
+    with pytest.raises(EdgeqError, match="expected an EvalOptions"):
+        evaluate(CentroidGrasp(), {"runs": 1}, progress=False)  # type: ignore[arg-type]
     with pytest.raises(EdgeqError, match="position"):
         EvalOptions(position="corner").check()
 

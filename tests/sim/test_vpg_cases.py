@@ -113,10 +113,10 @@ def test_case_heightmap_by_hand() -> None:
 
 
 def test_evaluate_runs_a_folder_of_vpg_cases() -> None:
-    from edgeq.sim.evaluate import evaluate
+    from edgeq.sim.evaluate import EvalOptions, evaluate
     from tests.sim.test_evaluate import CentroidGrasp
 
-    report = evaluate(CentroidGrasp(), scenarios="vpg", runs=1, max_actions=3, progress=False)
+    report = evaluate(CentroidGrasp(), EvalOptions(scenarios="vpg", runs=1, max_actions=3), progress=False)
     assert [s.name for s in report.scenarios] == [p.stem for p in CASES]
     assert [s.runs[0].num_objects for s in report.scenarios][7] == 6
 

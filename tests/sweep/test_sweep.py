@@ -121,7 +121,7 @@ def study(tmp_path_factory: pytest.TempPathFactory, ray_cluster: Any) -> Dict[st
 def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[str, Any]) -> None:
     import ray
 
-    from edgeq.sim.evaluate import evaluate
+    from edgeq.sim.evaluate import EvalOptions, evaluate
 
     assert study["code"] == 0, study["stdout"] + study["stderr"]
     assert ray.is_initialized()  # a Ray the study did not start is left running
@@ -145,14 +145,8 @@ def test_study_runs_end_to_end_and_its_rows_equal_edgeqs_evaluate(study: Dict[st
             ("fp32", "model.onnx", "ort-fp32"),
             ("int8", "model.int8.onnx", "ort-int8"),
         ):
-            ref = evaluate(
-                str(run / "sweep" / model),
-                backend=backend,
-                scenarios=study["scen"],
-                runs=1,
-                max_actions=3,
-                progress=False,
-            ).overall()
+            options = EvalOptions(backend=backend, scenarios=study["scen"], runs=1, max_actions=3)
+            ref = evaluate(str(run / "sweep" / model), options, progress=False).overall()
             got = row["sets"]["scen"][precision]
             for metric in ("completion", "grasp_success", "efficiency"):
                 assert got[metric] == ref[metric].mean, (name, precision, metric)
