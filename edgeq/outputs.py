@@ -73,6 +73,29 @@ def sidecar(option: str, path: Optional[PathLike], what: str, name: Any, kind: K
     return {f"{what} of {option}": (name(Path(path)), kind)}
 
 
+def engine_files(what: str, engine: Optional[PathLike], calibration: bool = False) -> Dict[str, Any]:
+    """A TensorRT engine a command builds and the files written beside it, to declare with it: its
+    sidecar (:func:`edgeq.runtime.trt.engine_info.sidecar_path`) and, ``calibration`` (implicit
+    INT8), its calibration cache and the cache's facts (:func:`edgeq.runtime.trt.build.default_cache_path`,
+    :func:`edgeq.runtime.trt.calibrator.cache_sidecar_path`)."""
+    if engine is None:
+        return {}
+    from .runtime.trt.build import default_cache_path
+    from .runtime.trt.calibrator import cache_sidecar_path
+    from .runtime.trt.engine_info import sidecar_path
+
+    engine = Path(engine)
+    files: Dict[str, Any] = {
+        what: (engine, ".engine"),
+        f"the sidecar of {what}": (sidecar_path(engine), ".json"),
+    }
+    if calibration:
+        cache = default_cache_path(engine)
+        files[f"the calibration cache of {what}"] = (cache, ".calib")
+        files[f"the calibration facts of {what}"] = (cache_sidecar_path(cache), ".json")
+    return files
+
+
 def writable_folder(option: str, path: Path) -> None:
     """The nearest existing folder above ``path`` is a folder we can create files in."""
     folder = path.parent

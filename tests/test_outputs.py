@@ -41,7 +41,9 @@ def test_calibrate_refuses_an_output_that_is_one_of_its_siblings(
 ) -> None:
     before = {d: _files(src.parents[1] / d) for d in ("src", "out")}
     out = src.parents[1] / output
-    code, _, err = run_cli(["calibrate", src, "-o", out, "--data", "synth", "--images", "2", "--heldout", "2"])
+    code, _, err = run_cli(
+        ["calibrate", src, "-o", out, "--data", "synth", "--images", "2", "--heldout", "2"]
+    )
     assert code == 2 and sibling in err and "same file" in err and str(out) in err, err
     assert len(err.strip().splitlines()) == 1
     assert {d: _files(src.parents[1] / d) for d in ("src", "out")} == before  # nothing written
@@ -91,3 +93,27 @@ def test_qat_json_over_its_own_summary_is_refused(tmp_path: Path, run_cli) -> No
     assert code == 2 and "QAT summary of -o" in err and "same file" in err, err
     code, _, err = run_cli(["qat", ckpt, "-o", out, "--json", tmp_path / "q.qat.png.json"])
     assert "same file" not in err
+
+
+def test_build_engine_declares_sidecars_and_the_refine_engines(tmp_path: Path, run_cli) -> None:
+    from trt.cells_files import deploy
+
+    model = tmp_path / "m.onnx"
+    shutil.copy(FIXTURES / "tiny-160.onnx", model)
+    out = tmp_path / "x.engine"
+    code, _, err = run_cli(["build-engine", model, "-o", out, "--json", tmp_path / "x.engine.json"])
+    assert code == 2 and "the sidecar of -o" in err and "same file" in err, err
+    code, _, err = run_cli(["build-engine", model, "--json", tmp_path / "m.trt-fp16.engine.json"])
+    assert code == 2 and "the sidecar of -o" in err, err  # the default engine's sidecar
+    code, _, err = run_cli(
+        ["build-engine", model, "--precision", "int8", "-o", out, "--json", tmp_path / "x.calib.json"]
+    )
+    assert code == 2 and "the calibration facts of -o" in err, err
+    files = deploy(tmp_path / "d")  # an INT8 file with its twin m.onnx and cells graph beside it
+    twin_engine = files["twin"].with_name("m.trt-fp16.engine")
+    before = _files(tmp_path / "d")
+    code, _, err = run_cli(
+        ["build-engine", files["int8"], "--precision", "int8", "--refine", "2", "-o", twin_engine]
+    )
+    assert code == 2 and "the twin's engine" in err and "same file" in err, err
+    assert _files(tmp_path / "d") == before
