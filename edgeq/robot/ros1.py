@@ -213,14 +213,22 @@ class Ros1Node:
         self.runtime.reset_stats()
 
     def spin(self) -> Dict[str, Any]:
-        """Run until ROS shuts down or SIGINT; returns the figures."""
+        """Run until ROS shuts down or SIGINT (the node's normal stop: handled here, so the process
+        exits 0 after the figures); returns the figures."""
+        import signal
+
         rospy = self.rospy
+        stop = threading.Event()
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if main else None
         try:
-            while not rospy.is_shutdown():
-                self.loop.wait(timeout=0.5)
+            while not rospy.is_shutdown() and not stop.is_set():
+                self.loop.wait(timeout=0.25)
         except KeyboardInterrupt:
             pass
         finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
             rospy.signal_shutdown("edgeq node stopping")
             for s in self.subs:
                 s.unregister()

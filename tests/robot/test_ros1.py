@@ -145,7 +145,8 @@ def test_node_publishes_step_camera_s_actions(master, rt, frames) -> None:  # ty
         [
             sys.executable,
             "-m",
-            "edgeq.robot.ros1",
+            "edgeq",
+            "ros1",
             str(FIXTURES / "tiny-160.onnx"),
             "--backend",
             "ort-fp32",
@@ -160,35 +161,47 @@ def test_node_publishes_step_camera_s_actions(master, rt, frames) -> None:  # ty
         _wait(lambda: all(p.get_num_connections() > 0 for p in pubs.values()), "node subscriptions")
         _wait(lambda: all(s.get_num_connections() > 0 for s in subs), "node publishers")
         refs = []
-        for i, (color, depth) in enumerate(frames[:N]):
-            a = rt.step_camera(color, depth, K, POSE, previous=None)
-            refs.append((a, rt.last_q.copy()))
+
+        def publish(color, depth) -> int:  # type: ignore[no-untyped-def]
             stamp = rospy.Time.now().to_nsec()
-            info = _header(
-                CameraInfo(height=depth.shape[0], width=depth.shape[1], distortion_model="plumb_bob"),
-                stamp,
-                "camera_color_optical_frame",
-            )
+            info = CameraInfo(height=depth.shape[0], width=depth.shape[1], distortion_model="plumb_bob")
+            info = _header(info, stamp, "camera_color_optical_frame")
             info.K, info.D = [float(v) for v in K.ravel()], [0.0] * 5
             pubs["info"].publish(info)
             pubs["color"].publish(_image(stamp, color, "rgb8"))
             pubs["depth"].publish(_image(stamp, depth.astype("<f4"), "32FC1"))
+            return stamp
+
+        # the node's tf listener may not hold /tf_static yet: frame 0 until a first decision comes
+        first = []
+        deadline = time.monotonic() + BOUND
+        while not decisions:
+            assert time.monotonic() < deadline, f"no first decision within {BOUND:g} s"
+            first.append(publish(*frames[0]))
             with got:
-                assert got.wait_for(lambda s=stamp: s in decisions and s in actions, timeout=BOUND), (
-                    f"no decision for frame {i} within {BOUND:g} s"
+                got.wait_for(lambda: bool(decisions), timeout=2.0)
+        for i, (color, depth) in enumerate(frames[:N]):
+            a = rt.step_camera(color, depth, K, POSE, previous=None)
+            refs.append((a, rt.last_q.copy()))
+            stamps = first if i == 0 else [publish(color, depth)]
+            with got:
+                assert got.wait_for(
+                    lambda ss=stamps: any(s in decisions and s in actions for s in ss), BOUND
+                ), f"no decision for frame {i} within {BOUND:g} s"
+            for stamp in stamps:
+                if stamp not in decisions:
+                    continue
+                d, _ = decisions[stamp]
+                assert_same_decision(d["key"], refs[-1][1], error=0.0)
+                p = actions[stamp].pose
+                assert actions[stamp].header.frame_id == "base_link"
+                assert (p.position.x, p.position.y, p.position.z) == pytest.approx(a.position)
+                yaw = 2 * np.degrees(np.arctan2(p.orientation.z, p.orientation.w))
+                assert yaw % 360 == pytest.approx(a.angle_deg % 360)
+                print(
+                    f"frame {i}: node latency {d['latency_ms']:.1f} ms (depth stamp -> published), "
+                    f"pair handed to the loop {d['received_ms']:.1f} ms after the stamp"
                 )
-            d, received = decisions[stamp]
-            assert_same_decision(d["key"], refs[-1][1], error=0.0)
-            p = actions[stamp].pose
-            assert actions[stamp].header.frame_id == "base_link"
-            assert (p.position.x, p.position.y, p.position.z) == pytest.approx(a.position)
-            assert 2 * np.degrees(np.arctan2(p.orientation.z, p.orientation.w)) % 360 == pytest.approx(
-                a.angle_deg % 360
-            )
-            print(
-                f"frame {i}: node latency {d['latency_ms']:.1f} ms (depth stamp -> published), "
-                f"pair handed to the loop {d['received_ms']:.1f} ms after the stamp"
-            )
     finally:
         node.send_signal(signal.SIGINT)
         try:
@@ -202,4 +215,4 @@ def test_node_publishes_step_camera_s_actions(master, rt, frames) -> None:  # ty
     assert node.returncode == 0, err[-2000:]
     assert "Traceback" not in err, err[-2000:]
     figures = json.loads(err.strip().splitlines()[-1])
-    assert figures["loop"]["decisions"] == N and figures["skipped"]["no_transform"] == 0
+    assert figures["loop"]["decisions"] == len(decisions) >= N  # every decision was published
