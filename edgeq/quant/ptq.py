@@ -38,7 +38,7 @@ from ..progress import progress_bar
 from ..runtime.cpu import int8_class
 from ..runtime.digest import seal
 from ..runtime.onnx_meta import INPUT_NAME, metadata_props, read_spec
-from ..runtime.refine.rotations import DEFAULT_COVERAGE
+from ..runtime.refine.rule import DEFAULT_COVERAGE
 from ..runtime.spec import ModelSpec
 from ..version import __version__
 from .ort_quant import (
@@ -143,10 +143,9 @@ class CalibrationOptions:
                 "in [0, 1] (e.g. 0.01)",
                 params=("max_regret_p99",),
             )
-        from ..runtime.refine import parse_request
+        from ..runtime.refine import conformal_index, parse_request
 
-        word = parse_request(self.refine, 64).word  # the file's K is checked again in check_inputs
-        from ..runtime.refine import conformal_index
+        word = parse_request(self.refine).word  # k against the model's rotations: check_inputs
 
         cov = self.refine_coverage
         conformal_index(1, float(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else cov)
@@ -196,29 +195,31 @@ class CalibrationResult:
             f"{c.get('int8_class', '?')}, float nodes {c['excluded_nodes'] or 'none'}",
             f"QDQ: {c['quantize_nodes']} QuantizeLinear, {c['dequantize_nodes']} DequantizeLinear",
         ]
-        r = self.info.get("refine")
-        if r:
-            c = r.get("cells")
-            if r["default"] == "cells" and c:
-                scenes = f" from {c['scenes']} scenes" if c.get("scenes") else ""
+        if self.info.get("refine") is not None:
+            from ..runtime.refine import RefineRecord
+
+            r = RefineRecord.from_dict(self.info["refine"], f"'{self.path.name}'", self.spec.num_rotations)
+            c = r.cells
+            if r.default_word == "cells" and c is not None:
+                scenes = f" from {c.scenes} scenes" if c.scenes else ""
                 how = (
-                    f"the cells under pixels within {c['bound']:.4g} Q of the INT8 best, in the {c['cap']} "
-                    f"best rotations (pixel gap of the fp32 decision on {c['states']} held-out "
-                    f"states{scenes}, conformal at {100 * c['coverage']:.1f} %; cells graph {c['model']})"
+                    f"the cells under pixels within {c.bound:.4g} Q of the INT8 best, in the {c.cap} "
+                    f"best rotations (pixel gap of the fp32 decision on {c.states} held-out "
+                    f"states{scenes}, conformal at {100 * (c.coverage or 0):.1f} %; cells graph {c.model})"
                 )
-            elif r["default"] == "adaptive":
+            elif r.default_word == "adaptive":
                 how = (
-                    f"the rotations within {r['bound']:.4g} of the INT8 best, at most {r['max_rotations']} "
-                    f"(on {r['bound_states']} held-out states, conformal at {100 * r['coverage']:.1f} %)"
+                    f"the rotations within {r.bound:.4g} of the INT8 best, at most {r.max_rotations} "
+                    f"(on {r.bound_states} held-out states, conformal at {100 * (r.coverage or 0):.1f} %)"
                 )
             else:
-                how = f"the {r['default_k']} best rotations"
+                how = f"the {r.default_k} best rotations"
             lines.append(
-                f"float twin: {r['float_model']} beside it; at run time it re-scores {how} "
+                f"float twin: {r.float_model} beside it; at run time it re-scores {how} "
                 "(--refine 0: plain INT8)"
             )
-            if r.get("cells_refused"):
-                lines.append(f"cells rule: none ({r['cells_refused']})")
+            if r.cells_refused:
+                lines.append(f"cells rule: none ({r.cells_refused})")
         if self.modes:
             from .fidelity import modes_lines
 
@@ -312,7 +313,9 @@ def check_inputs(
 
 def refine_on(options: CalibrationOptions) -> bool:
     """Whether the INT8 file names its float twin (every --refine but 0 / off)."""
-    return str(options.refine).strip().lower() not in ("0", "off")
+    from ..runtime.refine import parse_request
+
+    return parse_request(options.refine).word != "off"
 
 
 def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[Path]:
@@ -345,31 +348,50 @@ def twin_copy(model: Path, output: Path, check_only: bool = False) -> Optional[P
     return dest
 
 
+@dataclass(frozen=True)
+class HeldOutFit:
+    """What the held-out states measured for the refine rules: per state ``measured`` (``gap``,
+    ``rank``, ``pixel_gap``: :meth:`edgeq.quant.fidelity.Reference.modes`), the fidelity ``reports``
+    by mode, and the source's ``meta`` (its number of ``scenes``)."""
+
+    measured: Optional[List[Dict[str, Any]]] = None
+    reports: Optional[Dict[str, Any]] = None
+    meta: Optional[Dict[str, Any]] = None
+
+
 def refine_info(
     model: Path,
     options: CalibrationOptions,
-    measured: Optional[List[Dict[str, Any]]],
     spec: ModelSpec,
-    cells: Optional[Tuple[Path, Any]] = None,
-    held_meta: Optional[Dict[str, Any]] = None,
-    reports: Optional[Dict[str, Any]] = None,
+    fit: HeldOutFit,
+    cells: Tuple[Optional[Tuple[Path, Any]], str] = (None, ""),
 ) -> Dict[str, Any]:
-    """The ``refine`` entry of an INT8 file (format 2, :mod:`edgeq.runtime.refine.twin`): its float
+    """The ``refine`` record of an INT8 file (:class:`edgeq.runtime.refine.RefineRecord`): its float
     twin (name, sha256); the cells rule (its cells graph, the pixel bound and rotation cap fitted
     on the held-out policy states at ``--refine-coverage``, their number and scenes) where the
-    network's receptive field is local; the whole-rotation rule; the file's default mode."""
-    from ..runtime.refine import bound_from_gaps, cap_from_ranks, parse_request
-    from ..runtime.refine.rotations import CELLS_BOUND_MARGIN, cells_rule
+    network's receptive field is local, else why not (``cells``: :func:`cells_model`'s answer);
+    the whole-rotation rule; the file's default mode."""
+    from ..runtime.refine import (
+        CellsRecord,
+        RefineRecord,
+        bound_from_gaps,
+        cap_from_ranks,
+        cells_rule,
+        parse_request,
+    )
+    from ..runtime.refine.rule import CELLS_BOUND_MARGIN
 
     request = parse_request(options.refine, spec.num_rotations)
-    entry: Dict[str, Any] = {"format": 2, "float_model": model.name, "float_sha256": file_sha256(model)}
-    cov = float(options.refine_coverage)
+    K, cov, measured = spec.num_rotations, float(options.refine_coverage), fit.measured
+    made, why = cells
+    fields: Dict[str, Any] = {"max_rotations": K}
+    cells_rec = None
     if measured:
         g = np.asarray([m["gap"] for m in measured], dtype=np.float64)
         ranks = [m["rank"] for m in measured]
-        entry.update(
+        fields.update(
             bound=bound_from_gaps(g, cov),
-            max_rotations=cap_from_ranks(ranks, spec.num_rotations, cov),
+            max_rotations=cap_from_ranks(ranks, K, cov),
             coverage=cov,
             bound_states=int(g.size),
             gap_max=float(g.max()),
@@ -377,36 +399,53 @@ def refine_info(
             gap_p50=float(np.percentile(g, 50)),
             gap_p95=float(np.percentile(g, 95)),
         )
-        if cells is not None:
+        if made is not None:
             pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
-            cells_bound, cells_cap = cells_rule(pg, ranks, spec.num_rotations, cov)
-            c: Dict[str, Any] = {
-                "model": cells[0].name,
-                "sha256": file_sha256(cells[0]),
-                "block": int(cells[1].block),
-                "bound": cells_bound,
-                "cap": cells_cap,
-                "quantile": bound_from_gaps(pg, cov),
-                "margin": CELLS_BOUND_MARGIN,
-                "coverage": cov,
-                "states": int(pg.size),
-                "pixel_gap_p50": float(np.percentile(pg, 50)),
-                "pixel_gap_p95": float(np.percentile(pg, 95)),
-                "pixel_gap_max": float(pg.max()),
-            }
-            scenes = (held_meta or {}).get("scenes")
-            if isinstance(scenes, int) and not isinstance(scenes, bool) and scenes >= 1:
-                c["scenes"] = scenes
-            rep = (reports or {}).get("cells")
-            if rep is not None:
-                c["float_work_mean"] = float(rep.float_work_mean)
-                c["windows_mean"] = float(rep.float_work_mean / max(cells[1].block_cost, 1e-9))
-            entry["cells"] = c
+            cells_bound, cells_cap = cells_rule(pg, ranks, K, cov)
+            scenes = (fit.meta or {}).get("scenes")
+            rep = (fit.reports or {}).get("cells")
+            cells_rec = CellsRecord(
+                model=made[0].name,
+                sha256=file_sha256(made[0]),
+                block=int(made[1].block),
+                bound=cells_bound,
+                cap=cells_cap,
+                quantile=bound_from_gaps(pg, cov),
+                margin=CELLS_BOUND_MARGIN,
+                coverage=cov,
+                states=int(pg.size),
+                scenes=scenes
+                if isinstance(scenes, int) and not isinstance(scenes, bool) and scenes >= 1
+                else None,
+                pixel_gap_p50=float(np.percentile(pg, 50)),
+                pixel_gap_p95=float(np.percentile(pg, 95)),
+                pixel_gap_max=float(pg.max()),
+                float_work_mean=float(rep.float_work_mean) if rep is not None else None,
+                windows_mean=float(rep.float_work_mean / max(made[1].block_cost, 1e-9))
+                if rep is not None
+                else None,
+            )
     if request.word == "fixed" or not measured:
-        entry.update(default="fixed", default_k=request.k or 4)
+        default, default_k = "fixed", request.k or min(4, K)
     else:
-        entry.update(default="cells" if "cells" in entry else "adaptive", default_k=4)
-    return entry
+        default, default_k = ("cells" if cells_rec is not None else "adaptive"), min(4, K)
+    record = RefineRecord(
+        float_model=model.name,
+        float_sha256=file_sha256(model),
+        default=default,
+        default_k=default_k,
+        cells=cells_rec,
+        cells_refused=why[:300] if made is None and why else None,
+        **fields,
+    )
+    return record.to_dict()
+
+
+def default_mode(info: Dict[str, Any], output: Path, spec: ModelSpec) -> Any:
+    """The mode the INT8 file's record gives ``refine=auto`` (:func:`edgeq.runtime.refine.resolve`)."""
+    from ..runtime.refine import Request, file_request
+
+    return file_request(info, output.name, Request("auto"), spec.num_rotations)[0]
 
 
 def cells_model(model: Path, spec: ModelSpec, workdir: Path) -> Tuple[Optional[Tuple[Path, Any]], str]:
@@ -728,24 +767,17 @@ def calibrate(
                 progress,
                 str(output),
                 coverage=options.refine_coverage,
-                cells=cells[1] if cells is not None else None,
+                cells=cells,  # (path, geometry): the cells row runs the graph deployed
             )
             report = reports["int8"]
             new_info["fidelity"] = report.summary()
         if refine_on(options):
             meta = getattr(held[0], "meta", None) if held is not None else None
-            new_info["refine"] = refine_info(
-                model, options, gaps, spec, cells, meta if isinstance(meta, dict) else None, reports
-            )
-            if cells is None:
-                new_info["refine"]["cells_refused"] = cells_why[:300]
+            fit = HeldOutFit(gaps, reports, meta if isinstance(meta, dict) else None)
+            new_info["refine"] = refine_info(model, options, spec, fit, (cells, cells_why))
             if reports:
                 new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
-                default = new_info["refine"]["default"]
-                label = {"cells": "cells", "adaptive": "rotations adaptive"}.get(
-                    default, f"rotations k={new_info['refine']['default_k']}"
-                )
-                report = reports.get(label, report)
+                report = reports.get(default_mode(new_info, output, spec).label, report)
         if report is not None:
             gate = fidelity_gate(report, options)
             if gate is not None:

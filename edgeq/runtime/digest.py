@@ -1,18 +1,20 @@
-"""Weight digests of edgeq ONNX files: written at export, verified at load. Torch- and onnx-free.
+"""Digests of edgeq ONNX files: written at export and calibrate, verified at load. Torch- and onnx-free.
 
 The digest is the SHA-256 of the serialized ``GraphProto`` (field 7 of ``ModelProto``: every
-weight, i.e. every initializer, and the nodes), stored under the metadata key
-:data:`GRAPH_DIGEST_KEY`, which lies outside the graph. It is read straight from the file's
-protobuf wire format (a few dozen lines here), so the robot needs no onnx package. A flipped byte
-in any weight changes it; a file without the key (exported before digests, or by another tool) is
-accepted with a notice.
+weight, i.e. every initializer, and the nodes) followed by every metadata entry but its own
+(field 14, sorted by key, each key and value length-prefixed): the edgeq spec and ``edgeq.info``
+with its refine record are covered like a weight, so a changed bound is refused as a changed
+weight is. It is stored under the metadata key :data:`GRAPH_DIGEST_KEY`, read straight from the
+file's protobuf wire format (a few dozen lines here), so the robot needs no onnx package. A file
+without the key (made by another tool) is accepted with a notice; a file sealed over its graph
+alone (edgeq before its metadata was covered) is accepted with a notice that its metadata is not.
 
 Weights stored outside the file (ONNX external data: a tensor whose ``data_location`` is
 EXTERNAL, its bytes at ``location`` / ``offset`` / ``length`` in a file beside the model) are
 covered too: after the graph's bytes, the digest takes, for every external tensor in graph order
 (initializers, sparse initializers, node attributes and subgraphs), its location, offset and
-length and the SHA-256 of those bytes. A file without external data has the same digest as
-before. A location outside the model's folder (absolute, ``..``) is refused.
+length and the SHA-256 of those bytes. A location outside the model's folder (absolute, ``..``)
+is refused.
 """
 
 from __future__ import annotations
@@ -186,10 +188,26 @@ def _external_bytes_digest(entry: Dict[str, str], folder: Path) -> bytes:
     return f"{loc}\0{offset}\0{length}\0{h.hexdigest()}\0".encode()
 
 
-def graph_sha256(data: Union[bytes, memoryview], folder: Optional[Union[str, Path]] = None) -> str:
+_METADATA_FIELD = 14  # ModelProto.metadata_props (StringStringEntryProto: key 1, value 2)
+
+
+def _metadata_entries(data: memoryview) -> List[Tuple[bytes, bytes]]:
+    out = []
+    for field, wire, value in _fields(data):
+        if field == _METADATA_FIELD and wire == 2:
+            kv = {f: bytes(v) for f, w, v in _fields(value) if w == 2}
+            out.append((kv.get(1, b""), kv.get(2, b"")))
+    return out
+
+
+def model_sha256(
+    data: Union[bytes, memoryview], folder: Optional[Union[str, Path]] = None, metadata: bool = True
+) -> str:
     """The digest of a serialized model: its graph, then its external tensors' bytes (read from
-    ``folder``, the model file's folder; a model with external data needs it)."""
-    graph = graph_bytes(data)
+    ``folder``, the model file's folder; a model with external data needs it), then (``metadata``)
+    every metadata entry but the digest's own."""
+    view = memoryview(data)
+    graph = graph_bytes(view)
     h = hashlib.sha256(graph)
     external = external_tensors(graph)
     if external:
@@ -197,13 +215,17 @@ def graph_sha256(data: Union[bytes, memoryview], folder: Optional[Union[str, Pat
             raise ValueError("the model keeps weights in external data files; give the folder they are in")
         for entry in external:
             h.update(_external_bytes_digest(entry, Path(folder)))
+    if metadata:
+        own = GRAPH_DIGEST_KEY.encode()
+        for key, value in sorted(e for e in _metadata_entries(view) if e[0] != own):
+            h.update(b"meta%d:%s%d:%s" % (len(key), key, len(value), value))
     return h.hexdigest()
 
 
 def seal(proto: Any, folder: Optional[Union[str, Path]] = None) -> str:
     """Store the digest in an ``onnx.ModelProto``'s metadata (replacing any); returns it.
     ``folder``: where the model's external data files are (only for a model that has some)."""
-    digest = graph_sha256(proto.SerializeToString(), folder)
+    digest = model_sha256(proto.SerializeToString(), folder)
     keep = [p for p in proto.metadata_props if p.key != GRAPH_DIGEST_KEY]
     del proto.metadata_props[:]
     for p in keep:
@@ -229,12 +251,23 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
             )
         return False
     try:
-        actual = graph_sha256(path.read_bytes(), path.parent)
+        data = path.read_bytes()
+        actual = model_sha256(data, path.parent)
+        graph_only = actual != stored and model_sha256(data, path.parent, metadata=False) == stored
     except ValueError as e:
         raise EdgeqError(f"'{path}' is not a well-formed ONNX file ({e})") from None
+    if graph_only:
+        key = str(path.resolve())
+        if key not in _noted:
+            _noted.add(key)
+            _log.warning(
+                f"note: '{path}' was sealed over its weights only (an older edgeq): its metadata (spec, "
+                "refine record) is not covered; export or calibrate it again to cover it"
+            )
+        return True
     if actual != stored:
         raise EdgeqError(
-            f"'{path}' is corrupted: its weights do not match the digest stored at export "
+            f"'{path}' is corrupted: its weights or metadata do not match the digest stored when it was made "
             f"(sha256 {actual[:12]}... vs {str(stored)[:12]}...); export it again"
         )
     return True

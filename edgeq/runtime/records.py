@@ -17,11 +17,29 @@ left anything there. :func:`read_record` reads it in three bounded steps:
    (``'measured.openvino.median_ms' is 1e-300; expected a finite number >= 0.001 ...``).
 
 :func:`check_record` applies a schema to a value already parsed (an ONNX metadata block).
+
+A record with a fixed set of fields is declared once, as a frozen dataclass whose fields say
+their schema, and that one declaration is both its writer and its reader::
+
+    @dataclass(frozen=True)
+    class Timing:
+        median_ms: float = declared(number(0.001, 1e7))
+        rounds: int = declared(integer(1, 1000))
+        note: Optional[str] = declared(text(200), default=None)  # may be missing
+
+    decode(Timing, {"median_ms": 2.5, "rounds": 7}, "cache entry 'x.json'")  # -> Timing(...)
+    encode(Timing(2.5, 7))  # -> {"median_ms": 2.5, "rounds": 7}: None fields left out
+
+:func:`decode` refuses a missing required field, a field the class does not declare and every
+value its schema refuses, in one line naming the key; a field whose type is another declared
+record is written ``declared(record(Inner))``; the class's ``__post_init__`` may add the checks
+that tie fields together (an :class:`EdgeqError`, prefixed with ``where`` like the others).
 Torch-free, Python 3.8 compatible.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -87,16 +105,16 @@ def integer(lo: int, hi: int) -> Schema:
     return Schema(what, check)
 
 
-def number(lo: float, hi: float, lo_open: bool = False) -> Schema:
-    """A finite JSON number (int or float, not a bool) within ``[lo, hi]`` (``(lo, hi]`` when
-    ``lo_open``); returned as a float."""
-    what = f"a finite number {'>' if lo_open else '>='} {lo:g} and <= {hi:g}"
+def number(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> Schema:
+    """A finite JSON number (int or float, not a bool) within ``[lo, hi]`` (an end left out when
+    ``lo_open`` / ``hi_open``); returned as a float."""
+    what = f"a finite number {'>' if lo_open else '>='} {lo:g} and {'<' if hi_open else '<='} {hi:g}"
 
     def check(v: Any, key: str) -> Any:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             _fail(v, key, what)
         f = float(v) if not isinstance(v, int) or abs(v) < 2**1000 else math.inf
-        if not math.isfinite(f) or (f <= lo if lo_open else f < lo) or f > hi:
+        if not math.isfinite(f) or (f <= lo if lo_open else f < lo) or (f >= hi if hi_open else f > hi):
             _fail(v, key, what)
         return f
 
@@ -228,6 +246,44 @@ def json_value(max_items: int = 100_000) -> Schema:
     return Schema(what, check)
 
 
+def declared(schema: Schema, **options: Any) -> Any:
+    """A dataclass field read back through ``schema`` (``options``: those of
+    :func:`dataclasses.field`, e.g. ``default=None`` for a field that may be missing)."""
+    return dataclasses.field(metadata={"schema": schema}, **options)
+
+
+def record(cls: Any) -> Schema:
+    """The schema of a dataclass declared with :func:`declared`: a JSON object with only its
+    fields (those with a default may be missing; an explicit null is refused), returned as an
+    instance of ``cls``."""
+    fields = dataclasses.fields(cls)
+    inner = obj(
+        {f.name: f.metadata["schema"] for f in fields},
+        optional=[f.name for f in fields if f.default is not dataclasses.MISSING],
+        extra=False,
+    )
+
+    def check(v: Any, key: str) -> Any:
+        return cls(**inner.check(v, key))
+
+    return Schema(inner.what, check)
+
+
+def decode(cls: Any, value: Any, where: str) -> Any:
+    """``value`` (parsed JSON, untrusted) as a ``cls`` record, or one line naming ``where`` and the key."""
+    return check_record(value, record(cls), where)
+
+
+def encode(rec: Any) -> Dict[str, Any]:
+    """A declared record as a JSON object: its fields, records within it encoded too, None left out."""
+    out: Dict[str, Any] = {}
+    for f in dataclasses.fields(rec):
+        v = getattr(rec, f.name)
+        if v is not None:
+            out[f.name] = encode(v) if dataclasses.is_dataclass(v) else v
+    return out
+
+
 def check_record(value: Any, schema: Schema, where: str) -> Any:
     """``value`` checked by ``schema``; a problem is one line ``<where>: '<key>' is ...``."""
     try:
@@ -257,6 +313,9 @@ __all__ = [
     "array",
     "boolean",
     "check_record",
+    "declared",
+    "decode",
+    "encode",
     "integer",
     "json_value",
     "mapping",
@@ -264,5 +323,6 @@ __all__ = [
     "number",
     "obj",
     "read_record",
+    "record",
     "text",
 ]

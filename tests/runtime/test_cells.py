@@ -22,11 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from decisions import assert_same_decision, assert_same_or_tied
 
 from edgeq.errors import EdgeqError
 from edgeq.fileio import file_sha256
 from edgeq.runtime.postprocess import Postprocessor
-from edgeq.runtime.refine import CellRule, Mode, pixel_gap, plan_windows, refined_step
+from edgeq.runtime.refine import CellRule, FloatSide, Mode, StepInput, pixel_gap, plan_windows, refined_step
 from edgeq.runtime.refine.cells import CellPlan, cover
 
 torch = pytest.importorskip("torch")
@@ -38,6 +39,20 @@ ort = pytest.importorskip("onnxruntime")
 #: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
 #: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
 TWIN_ON = "ort-fp32"
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+def rounding(q: np.ndarray) -> float:
+    """fp32 rounding between two evaluations of the same bilinear maps (the runtime's candidate
+    rows or a batch of k, against the full volume or a batch of 16): 8 ulp of the largest |Q|, times
+    4 for the two paths' orders of summation."""
+    return 4 * 8 * EPS32 * max(1.0, float(np.abs(q).max()))
+
+
+def crop_error(q: np.ndarray) -> float:
+    """A cell's Q through the cells graph against the full pass: the exporter's parity bound, 1e-4
+    of the output range (module docstring)."""
+    return 1e-4 * max(1.0, float(np.ptp(q)))
 
 
 def zoo_pair(arch: str, folder: Path, seed: int):  # type: ignore[no-untyped-def]
@@ -199,18 +214,8 @@ def run_cells(post, rule, f, n8, bound, cap, prev=None, block=4):  # type: ignor
         return np.stack([f[k, :, i : i + block, j : j + block] for k, i, j in w])
 
     depth = np.zeros(post.spec.heightmap_size, np.float32)
-    out = refined_step(
-        post,
-        rule,
-        Mode("cells", bound=float(bound), cap=cap),
-        n8,
-        depth,
-        prev,
-        lambda sel: f[sel],
-        cells_infer,
-        block,
-        0.225,
-    )
+    side = FloatSide(lambda sel: f[sel], cells_infer, rule, block, 0.225)
+    out = refined_step(post, Mode("cells", bound=float(bound), cap=cap), StepInput(n8, depth, prev), side)
     assert len(calls) <= 1  # all blocks of a step in one call
     return out
 
@@ -226,7 +231,8 @@ def test_cells_decision_is_the_float_decision_when_the_bound_covers_its_gap(spec
         gap = float(q8.max() - q8[want])  # brute-force pixel gap
         assert abs(pixel_gap(post, post.unrotate(n8), want) - gap) <= 1e-5
         act, coarse, rec = run_cells(post, rule, f, n8, gap + 1e-6, spec.num_rotations)
-        assert act.key() == want and abs(act.q - float(qf[want])) <= 1e-5
+        assert_same_decision(act.key(), qf, rounding(qf))
+        assert abs(act.q - float(qf[want])) <= rounding(qf)
         assert rec.float_work < spec.num_rotations
         # second-best rule on float values: the float runner-up when the best repeats
         from edgeq.runtime.action import Action
@@ -239,7 +245,7 @@ def test_cells_decision_is_the_float_decision_when_the_bound_covers_its_gap(spec
         q8x[want] = -np.inf
         gap2 = float(q8x.max() - q8[want2])
         act2, _, _ = run_cells(post, rule, f, n8, max(gap2, 0.0) + 1e-6, spec.num_rotations, prev=prev)
-        assert act2.key() == want2
+        assert_same_decision(act2.key(), qf, rounding(qf), previous=want)
         checked += 1
     assert checked == 30
 
@@ -313,7 +319,7 @@ def deployed(nets, tmp_path_factory):  # type: ignore[no-untyped-def]
     return spec, fp32, int8, twin, cells, scenes
 
 
-def name_twin(int8: Path, twin: Path, cells: Path, bound: float, dest: Path, cap: int = 16) -> Path:
+def name_twin(int8: Path, twin: Path, cells: Path, bound: float, dest: Path, cap: int = 16, **more) -> Path:  # type: ignore[no-untyped-def]
     proto = onnx.load(str(int8))
     for e in proto.metadata_props:
         if e.key == "edgeq.info":
@@ -326,7 +332,13 @@ def name_twin(int8: Path, twin: Path, cells: Path, bound: float, dest: Path, cap
                 "default_k": 4,
                 "bound": 1.0,
                 "max_rotations": 16,
-                "cells": {"model": cells.name, "sha256": file_sha256(cells), "bound": bound, "cap": cap},
+                "cells": {
+                    "model": cells.name,
+                    "sha256": file_sha256(cells),
+                    "bound": bound,
+                    "cap": cap,
+                    **more,
+                },
             }
             e.value = json.dumps(info)
     from edgeq.runtime.digest import seal
@@ -345,11 +357,13 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
         wide, backend="ort-int8", refine_backend=TWIN_ON
     ) as rt:
         assert rt.refine_mode.kind == "cells" and "cells" in rt.describe()
+        decided = 0
         for color, depth in scenes:
             want = ref.step(color, depth, previous=None)
-            got = rt.step(color, depth, previous=None)
-            assert got.key() == want.key()
-            assert abs(got.q - want.q) <= 1e-4 * max(1.0, abs(want.q))
+            got = rt.step(color, depth, previous=None)  # every rotation whole: a batch of 16 as fp32's
+            decided += assert_same_or_tied(got.key(), ref.last_q, rounding(ref.last_q))
+            assert abs(got.q - want.q) <= rounding(ref.last_q)
+        assert decided >= len(scenes) // 2
         assert rt.refine_stats()["float_work_mean"] == 16.0 and "float work" in rt.stats_text()  # all whole
     # a bound below the Q span: cell blocks; the decision is fp32's wherever the bound covers the
     # pixel gap of fp32's decision in the plain INT8 maps (measured here by brute force)
@@ -371,14 +385,17 @@ def test_runtime_cells_decides_like_fp32(deployed, tmp_path) -> None:  # type: i
             got = rt.step(color, depth, previous=None)
             if float(q8.max() - q8[want.key()]) <= bound:
                 covered += 1
-                assert got.key() == want.key()
+                assert_same_or_tied(got.key(), ref.last_q, crop_error(ref.last_q))
         assert rt.refine_stats()["windows_mean"] > 0 and rt.refine_stats()["float_work_mean"] < 16
     assert covered >= 3
     with Runtime(wide, backend="ort-int8", refine="twin", refine_backend=TWIN_ON) as tw, Runtime(
         fp32, backend="ort-fp32"
     ) as ref:
         color, depth = scenes[0]
-        assert tw.step(color, depth).key() == ref.step(color, depth).key() and tw.refine_mode.kind == "twin"
+        got = tw.step(color, depth)
+        ref.step(color, depth)
+        assert_same_or_tied(got.key(), ref.last_q, rounding(ref.last_q))
+        assert tw.refine_mode.kind == "twin" and "as asked" in tw.describe()
 
 
 def test_missing_or_other_cells_graph_is_one_line(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -397,6 +414,121 @@ def test_missing_or_other_cells_graph_is_one_line(deployed, tmp_path) -> None:  
         Runtime(f, backend="ort-int8")
     with Runtime(f, backend="ort-int8", refine=4) as rt:  # whole rotations need only the twin
         assert rt.refine_mode == Mode("rotations", k=4)
+
+
+# -- one identity: the INT8 file, its twin and its cells graph -------------------------------------
+def other_twin(twin: Path, dest: Path) -> Path:
+    """Another model of the same architecture: the twin with its first conv's weights scaled."""
+    proto = onnx.load(str(twin))
+    w = max(proto.graph.initializer, key=lambda t: len(t.raw_data))
+    w.raw_data = (np.frombuffer(w.raw_data, np.float32) * 1.5).astype(np.float32).tobytes()
+    onnx.save(proto, str(dest))
+    return dest
+
+
+def test_another_models_cells_graph_is_refused_though_its_sha256_was_rewritten(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The cells graph of another twin under the expected name, its sha256 written into the INT8
+    file's record and the file sealed again: the graph names the twin it was cut from."""
+    from edgeq.quant.cells_graph import write_cells_model
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    dest = tmp_path / "d"
+    dest.mkdir()
+    shutil.copy(twin, dest / twin.name)
+    other = other_twin(twin, tmp_path / "other.onnx")
+    write_cells_model(other, dest / cells.name, spec.input_size, file_sha256(other))
+    f = name_twin(int8, dest / twin.name, dest / cells.name, 0.1, dest / "x.int8.onnx")
+    with pytest.raises(EdgeqError, match="cut from another twin than 'm.onnx'|fcn-80-3l.onnx") as e:
+        Runtime(f, backend="ort-int8", refine_backend=TWIN_ON)
+    assert "\n" not in str(e.value) and "cells graph 'm.cells.onnx'" in str(e.value)
+    with Runtime(f, backend="ort-int8", refine=0) as rt:  # plain INT8 still runs when asked
+        assert rt.refine_mode.kind == "plain"
+
+
+def test_another_twin_is_refused_against_the_calibration_record(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Another twin under the twin's name, its sha256 rewritten into the refine record and the file
+    sealed again: the calibration record names the fp32 file the INT8 file was made from."""
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    dest = tmp_path / "d"
+    dest.mkdir()
+    real = name_twin(int8, twin, cells, 0.1, dest / "real.int8.onnx")
+    proto = onnx.load(str(real))
+    other = other_twin(twin, dest / twin.name)
+    for e in proto.metadata_props:
+        if e.key == "edgeq.info":
+            info = json.loads(e.value)
+            info.setdefault("calibration", {})["fp32_sha256"] = file_sha256(twin)
+            info["refine"]["float_sha256"] = file_sha256(other)
+            info["refine"]["default"], info["refine"]["default_k"] = "fixed", 2
+            del info["refine"]["cells"]
+            e.value = json.dumps(info)
+    from edgeq.runtime.digest import seal
+
+    seal(proto)
+    onnx.save(proto, str(dest / "x.int8.onnx"))
+    with pytest.raises(EdgeqError, match="differs from the fp32 file it was calibrated from") as e:
+        Runtime(dest / "x.int8.onnx", backend="ort-int8", refine="twin", refine_backend=TWIN_ON)
+    assert "\n" not in str(e.value)
+
+
+def test_a_changed_refine_bound_is_refused_as_corrupted(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """One byte of the refine record changed in place (bound 0.000244 -> 0.000144): the file's digest
+    covers its metadata, as it covers a weight."""
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    f = name_twin(int8, twin, cells, 0.000244, twin.parent / "flip.int8.onnx")
+    with Runtime(f, backend="ort-int8", refine_backend=TWIN_ON) as rt:
+        assert rt.refine_mode.bound == 0.000244
+    raw = f.read_bytes()
+    assert raw.count(b"0.000244") == 1
+    bad = twin.parent / "flipped.int8.onnx"
+    bad.write_bytes(raw.replace(b"0.000244", b"0.000144"))
+    with pytest.raises(EdgeqError, match="is corrupted") as e:
+        Runtime(bad, backend="ort-int8", refine_backend=TWIN_ON)
+    assert "\n" not in str(e.value)
+
+
+def test_a_cells_graph_whose_inputs_do_not_fit_its_geometry_is_refused_at_open(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The cells graph's recorded geometry says block 2 (crops of another side) while its graph takes
+    block 4 crops: refused in one line when the Runtime opens, not by the backend at the first step."""
+    from edgeq.runtime import Runtime
+    from edgeq.runtime.refine import CellGeometry
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    dest = tmp_path / "d"
+    dest.mkdir()
+    shutil.copy(twin, dest / twin.name)
+    proto = onnx.load(str(cells))
+    for e in proto.metadata_props:
+        if e.key == "edgeq.cells":
+            geo = json.loads(e.value)
+            assert geo["block"] == 4
+            geo["block"] = 2
+            geo["crop"] = CellGeometry(CellGeometry.from_dict(json.loads(e.value), "x").layers, 2).crop
+            e.value = json.dumps(geo)
+    onnx.save(proto, str(dest / cells.name))
+    f = name_twin(int8, dest / twin.name, dest / cells.name, 0.1, dest / "x.int8.onnx")
+    with pytest.raises(EdgeqError, match="its recorded geometry") as e:
+        Runtime(f, backend="ort-int8", refine_backend=TWIN_ON)
+    assert "\n" not in str(e.value) and "m.cells.onnx" in str(e.value)
+
+
+def test_a_count_beyond_what_the_plan_can_send_is_refused(deployed, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """windows_mean = 1e6 (the path choice would measure a step of that many blocks: tens of GiB)."""
+    from edgeq.runtime import Runtime
+
+    spec, fp32, int8, twin, cells, scenes = deployed
+    f = name_twin(int8, twin, cells, 0.1, twin.parent / "huge.int8.onnx", windows_mean=1e6)
+    with pytest.raises(EdgeqError, match="'cells.windows_mean' is 1e\\+06; expected at most") as e:
+        Runtime(f, backend="ort-int8", refine_backend=TWIN_ON)
+    assert "\n" not in str(e.value)
+    ok = name_twin(int8, twin, cells, 0.1, twin.parent / "fine.int8.onnx", windows_mean=6.0)
+    with Runtime(ok, backend="ort-int8", refine_backend=TWIN_ON) as rt:
+        assert rt.refine_mode.kind == "cells"
 
 
 # -- the path choice ------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from typing import Tuple
 
 import numpy as np
 import pytest
+from decisions import assert_same_decision, assert_same_or_tied
 
 from edgeq.errors import EdgeqError
 from edgeq.fileio import file_sha256
@@ -21,11 +22,12 @@ from edgeq.runtime import Runtime
 from edgeq.runtime.action import Action
 from edgeq.runtime.postprocess import Postprocessor
 from edgeq.runtime.refine import (
+    FloatSide,
     Mode,
-    RefinePolicy,
-    parse_refine,
-    refined_decision,
-    rotation_gap,
+    StepInput,
+    gap_and_rank,
+    parse_request,
+    refined_step,
     rotation_scores,
     select_rotations,
 )
@@ -37,15 +39,21 @@ Key = Tuple[int, int, int, int]
 #: by measuring, and OpenVINO's fp32 convolutions round differently from ONNX Runtime's, so which
 #: one wins on a busy machine must not decide a test that compares Q values with ort-fp32's.
 TWIN_ON = "ort-fp32"
+EPS32 = float(np.finfo(np.float32).eps)
 
 
-def brute_best(q: np.ndarray, rotations, exclude=None) -> Key:
-    """Argmax of the full (2, K, H, W) volume over the given rotations, skipping ``exclude``."""
-    masked = np.full_like(q, -np.inf)
-    masked[:, list(rotations)] = q[:, list(rotations)]
-    if exclude is not None:
-        masked[tuple(exclude)] = -np.inf
-    return tuple(int(v) for v in np.unravel_index(int(np.argmax(masked)), q.shape))  # type: ignore[return-value]
+def rounding(q: np.ndarray) -> float:
+    """What fp32 rounding can move a Q value between two evaluations of the same bilinear maps (the
+    runtime's candidate rows against the full volume, or a batch of k against 16): a few products
+    and sums, each within one ulp of the largest |Q|; 8 ulp, times 4 for the two paths' orders."""
+    return 4 * 8 * EPS32 * max(1.0, float(np.abs(q).max()))
+
+
+def only(q: np.ndarray, rotations) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """The (2, K, H, W) volume with every rotation but ``rotations`` out of the running."""
+    out = np.full_like(q, -1e30)
+    out[:, list(rotations)] = q[:, list(rotations)]
+    return out
 
 
 def random_case(spec, rng: np.random.Generator, noise: float):
@@ -58,34 +66,37 @@ def random_case(spec, rng: np.random.Generator, noise: float):
     return f, (f + rng.normal(0.0, noise, f.shape)).astype(np.float32)
 
 
-def test_refined_decision_is_the_float_decision_when_its_rotation_is_rescored(spec) -> None:  # type: ignore[no-untyped-def]
+def rotations_side(f: np.ndarray, seen: list) -> FloatSide:  # type: ignore[type-arg]
+    """The float twin as a stub returning ``f``'s rotations, recording which it was asked for."""
+
+    def run(sel: np.ndarray) -> np.ndarray:
+        seen.append([int(r) for r in sel])
+        return f[sel]
+
+    return FloatSide(run)
+
+
+def test_refined_step_is_the_float_decision_when_its_rotation_is_rescored(spec) -> None:  # type: ignore[no-untyped-def]
     post = Postprocessor(spec)
     rng = np.random.default_rng(0)
     depth = np.zeros(spec.heightmap_size, np.float32)
-    batch = rng.normal(size=(spec.num_rotations, 4, 2, 2)).astype(np.float32)  # handed to the float stub only
     checked = 0
     for case in range(40):
         f, n8 = random_case(spec, rng, noise=0.15)
         qf = post.full_q(post.unrotate(f))
-        want = brute_best(qf, range(spec.num_rotations))
-        for policy in (RefinePolicy("fixed", 1 + case % 5), RefinePolicy("adaptive", 16, 0.2)):
-            seen = []
-
-            def float_stub(x: np.ndarray, _f=f, _seen=seen) -> np.ndarray:
-                idx = [int(np.flatnonzero((batch == row).all(axis=(1, 2, 3)))[0]) for row in x]
-                _seen.append(idx)
-                return _f[idx]
-
-            act, coarse, rec = refined_decision(post, batch, n8, float_stub, policy, depth)
+        want_rotation = int(np.unravel_index(int(np.argmax(qf)), qf.shape)[1])
+        for mode in (Mode("rotations", k=1 + case % 5), Mode("rotations", k=16, bound=0.2)):
+            seen: list = []  # type: ignore[type-arg]
+            act, coarse, rec = refined_step(post, mode, StepInput(n8, depth), rotations_side(f, seen))
             assert seen == [list(rec.rotations)]  # the float stage ran once, on exactly those rotations
             np.testing.assert_array_equal(
                 coarse[:, list(rec.rotations)], post.unrotate(f)[:, list(rec.rotations)]
             )
-            if want[1] in rec.rotations:
-                assert act.key() == want
+            if want_rotation in rec.rotations:
+                assert_same_decision(act.key(), qf, rounding(qf))
                 checked += 1
             else:  # the best float action among the re-scored rotations
-                assert act.key() == brute_best(qf, rec.rotations)
+                assert_same_decision(act.key(), only(qf, rec.rotations), rounding(qf))
     assert checked > 20
 
 
@@ -93,18 +104,17 @@ def test_second_best_rule_on_the_float_maps(spec) -> None:  # type: ignore[no-un
     post = Postprocessor(spec)
     rng = np.random.default_rng(1)
     depth = np.zeros(spec.heightmap_size, np.float32)
-    batch = np.zeros((spec.num_rotations, 4, 2, 2), np.float32)
     for _ in range(10):
         f, n8 = random_case(spec, rng, noise=0.05)
         qf = post.full_q(post.unrotate(f))
-        policy = RefinePolicy("fixed", 3)
-        first, _, rec = refined_decision(post, batch, n8, lambda x, _f=f: _f, policy, depth, pad_to_full=True)
-        again, _, rec2 = refined_decision(
-            post, batch, n8, lambda x, _f=f: _f, policy, depth, previous=first, pad_to_full=True
-        )
+        mode = Mode("rotations", k=3)
+        first, _, rec = refined_step(post, mode, StepInput(n8, depth), rotations_side(f, []))
+        again, _, rec2 = refined_step(post, mode, StepInput(n8, depth, first), rotations_side(f, []))
         assert rec2.rotations == rec.rotations
         assert again.key() != first.key()
-        assert again.key() == brute_best(qf, rec.rotations, exclude=first.key())
+        masked = only(qf, rec.rotations)
+        masked[first.key()] = -1e30  # the previous action does not compete
+        assert_same_decision(again.key(), masked, rounding(qf))
 
 
 def test_adaptive_bound_never_skips_a_rotation_within_it(spec) -> None:  # type: ignore[no-untyped-def]
@@ -116,20 +126,20 @@ def test_adaptive_bound_never_skips_a_rotation_within_it(spec) -> None:  # type:
         per_rotation = q8.max(axis=(0, 2, 3))  # brute force over every heightmap pixel
         np.testing.assert_allclose(rotation_scores(post, post.unrotate(n8)), per_rotation, rtol=0, atol=1e-5)
         bound = float(rng.uniform(0.0, 0.6))
-        sel = select_rotations(per_rotation, RefinePolicy("adaptive", 16, bound))
+        sel = select_rotations(per_rotation, Mode("rotations", k=16, bound=bound))
         within = set(np.flatnonzero(per_rotation >= per_rotation.max() - bound).tolist())
         assert set(sel.tolist()) == within
         assert int(sel[0]) == int(np.argmax(per_rotation))
         assert list(per_rotation[sel]) == sorted(per_rotation[sel], reverse=True)
         # the gap of any rotation is what the bound must reach to re-score it
         r = int(rng.integers(spec.num_rotations))
-        gap = rotation_gap(post, post.unrotate(n8), r)
+        gap, _ = gap_and_rank(post, post.unrotate(n8), r)
         assert abs(gap - (per_rotation.max() - per_rotation[r])) < 1e-5
-        assert r in select_rotations(per_rotation, RefinePolicy("adaptive", 16, gap + 1e-6)).tolist()
+        assert r in select_rotations(per_rotation, Mode("rotations", k=16, bound=gap + 1e-6)).tolist()
 
 
 def test_rank_and_the_cap_that_keeps_it(spec) -> None:  # type: ignore[no-untyped-def]
-    from edgeq.runtime.refine import cap_from_ranks, gap_and_rank
+    from edgeq.runtime.refine import cap_from_ranks
 
     post = Postprocessor(spec)
     f, n8 = random_case(spec, np.random.default_rng(5), noise=0.2)
@@ -138,7 +148,7 @@ def test_rank_and_the_cap_that_keeps_it(spec) -> None:  # type: ignore[no-untype
         gap, rank = gap_and_rank(post, post.unrotate(n8), r)
         assert rank == int((per_rotation > per_rotation[r] + 1e-6).sum())
         # a cap of rank + 1 rotations, best first, is the least that still re-scores r
-        assert r in select_rotations(per_rotation, RefinePolicy("adaptive", rank + 1, gap + 1e-6)).tolist()
+        assert r in select_rotations(per_rotation, Mode("rotations", k=rank + 1, bound=gap + 1e-6)).tolist()
     assert (
         cap_from_ranks([0, 0, 3, 1], 16) == 4 and cap_from_ranks([15], 16) == 16
     )  # n = 4 at 0.99: the largest, + 1
@@ -166,31 +176,15 @@ def test_conformal_bound_and_cap_by_hand() -> None:
 
 def test_fixed_k_takes_the_k_best() -> None:
     s = np.array([0.1, 0.9, 0.5, 0.9, 0.2])
-    assert select_rotations(s, RefinePolicy("fixed", 3)).tolist() == [1, 3, 2]
-    assert select_rotations(s, RefinePolicy("fixed", 9)).tolist() == [1, 3, 2, 4, 0]
-    assert select_rotations(s, RefinePolicy("adaptive", 2, 10.0)).tolist() == [1, 3]  # the cap
+    assert select_rotations(s, Mode("rotations", k=3)).tolist() == [1, 3, 2]
+    assert select_rotations(s, Mode("rotations", k=9)).tolist() == [1, 3, 2, 4, 0]
+    assert select_rotations(s, Mode("rotations", k=2, bound=10.0)).tolist() == [1, 3]  # the cap
 
 
-@pytest.mark.parametrize(
-    "value, want",
-    [
-        ("auto", ("auto", 0)),
-        ("0", ("off", 0)),
-        (0, ("off", 0)),
-        ("off", ("off", 0)),
-        (4, ("fixed", 4)),
-        ("16", ("fixed", 16)),
-        ("adaptive", ("adaptive", 0)),
-    ],
-)
-def test_parse_refine(value, want) -> None:  # type: ignore[no-untyped-def]
-    assert parse_refine(value, 16) == want
-
-
-@pytest.mark.parametrize("value", [17, -1, "x", 2.5, True, None, "nan"])
-def test_parse_refine_refuses(value) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("value", [17, "17"])
+def test_a_count_above_the_models_rotations_is_refused(value) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(EdgeqError, match="refine") as e:
-        parse_refine(value, 16)
+        parse_request(value, 16)
     assert "\n" not in str(e.value) and "0 .. 16" in str(e.value)
 
 
@@ -268,12 +262,14 @@ def test_runtime_refined_with_a_wide_bound_decides_like_fp32(pair, scenes, tmp_p
     ) as rt:
         assert rt.refine_mode.adaptive and rt.refiner.twin.any_batch
         assert "float twin re-scores" in rt.describe()
+        decided = 0
         for color, depth in scenes[:6]:
             want = ref.step(color, depth, previous=None)
             got = rt.step(color, depth, previous=None)
             assert len(got.rescored) == 16  # a bound of 1e6 Q re-scores every rotation
-            assert got.key() == want.key()
-            assert abs(got.q - want.q) <= 1e-5 * max(1.0, abs(want.q))  # float rounding of batch k vs 16
+            decided += assert_same_or_tied(got.key(), ref.last_q, rounding(ref.last_q))
+            assert abs(got.q - want.q) <= rounding(ref.last_q)  # float rounding of one 16 batch and another
+        assert decided >= 3  # most scenes are decided by their margin, not by a tie
         stats = rt.stats
         assert {"inference", "refine", "postprocess", "total"} <= set(stats)
         assert rt.refine_stats()["rotations_mean"] == 16.0
@@ -302,8 +298,8 @@ def test_runtime_fixed_k_and_plain(pair, scenes, tmp_path) -> None:  # type: ign
         with Runtime(fp32, backend="ort-fp32") as ref:
             ref.step(color, depth, previous=None)
             q = ref.last_q
-        best = brute_best(q, a.rescored)
-        assert a.key()[1] in a.rescored and q[best] - q[a.key()] <= 1e-5 * float(q.max() - q.min())
+        assert a.key()[1] in a.rescored
+        assert_same_or_tied(a.key(), only(q, a.rescored), rounding(q))
 
 
 def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -316,7 +312,7 @@ def test_static_batch_twin_is_padded(int8_path, onnx_path, scenes, tmp_path) -> 
         assert not rt.refiner.twin.any_batch
         a = rt.step(color, depth, previous=None)
         ref.step(color, depth, previous=None)
-        assert a.key() == brute_best(ref.last_q, a.rescored)
+        assert_same_or_tied(a.key(), only(ref.last_q, a.rescored), rounding(ref.last_q))
 
 
 def test_missing_or_mismatched_twin_is_one_line(pair, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -1,5 +1,6 @@
-"""The INT8 file's refine entry and the user's refine value are untrusted input: every bad value
-is one line naming the key (or the value), never a traceback or a silent coercion."""
+"""The INT8 file's refine record and the user's refine value are untrusted input: every bad value
+is one line naming the key (or the value), never a traceback or a silent coercion; the record is
+one declaration, written and read back by the same class."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ import pytest
 
 from edgeq.errors import EdgeqError
 from edgeq.fileio import file_sha256
-from edgeq.runtime.refine import Mode, Request, parse_request, refine_entry
+from edgeq.runtime.refine import (
+    CellsRecord,
+    Mode,
+    ModelFile,
+    RefineRecord,
+    Request,
+    parse_request,
+    refine_record,
+    resolve,
+)
 
 GOOD = {
     "float_model": "m.onnx",
@@ -19,6 +29,7 @@ GOOD = {
     "bound": 0.1,
     "max_rotations": 4,
 }
+FILE = ModelFile("x", 16, "int8-qdq")
 
 
 @pytest.mark.parametrize(
@@ -33,6 +44,7 @@ GOOD = {
         ("off", Request("off")),
         (4, Request("fixed", 4)),
         (" 16 ", Request("fixed", 16)),
+        (Request("fixed", 3), Request("fixed", 3)),  # parsed once: a Request passes as it is
     ],
 )
 def test_parse_request(value, want) -> None:  # type: ignore[no-untyped-def]
@@ -47,47 +59,91 @@ def test_parse_request_refuses_in_one_short_line(value) -> None:  # type: ignore
     assert "\n" not in text and len(text) < 220 and "0 .. 16" in text
 
 
+def test_parse_request_without_the_model_leaves_k_to_resolve() -> None:
+    """Where the model is not known yet (a recipe, the CLI), the word is parsed once; the model's K
+    bounds it when the mode is resolved."""
+    req = parse_request("12")
+    assert req == Request("fixed", 12)
+    with pytest.raises(EdgeqError, match="0 .. 8"):
+        resolve(req, RefineRecord.from_dict(GOOD, "x", 16), ModelFile("x", 8, "int8-qdq"))
+
+
 @pytest.mark.parametrize(
     "key, value, says",
     [
-        ("default_k", "abc", "refine.default_k 'abc' is not a whole number 1 .. 16"),
-        ("default_k", [1], "refine.default_k [1]"),
-        ("default_k", None, "refine.default_k None"),
-        ("default_k", 2.7, "refine.default_k 2.7"),
-        ("bound", 10**400, "refine.bound"),
-        ("bound", -0.1, "refine.bound -0.1"),
-        ("bound", True, "refine.bound True"),
-        ("float_model", "../elsewhere/m.onnx", "not a plain file name"),
-        ("float_model", "/abs/m.onnx", "not a plain file name"),
-        ("float_model", "a\x00b.onnx", "not a plain file name"),
-        ("float_model", ".hidden.onnx", "not a plain file name"),
-        ("float_sha256", "xyz", "not a sha256 hex digest"),
-        ("default", "sometimes", "refine.default 'sometimes' is not one of cells, adaptive, fixed"),
-        ("max_rotations", 0, "refine.max_rotations 0"),
-        ("cells", "yes", "refine.cells is str"),
+        ("default_k", "abc", "'default_k' is 'abc'; expected a whole number 1 .. 64"),
+        ("default_k", [1], "'default_k' is [1]"),
+        ("default_k", None, "'default_k' is null"),
+        ("default_k", 2.7, "'default_k' is 2.7"),
+        ("default_k", 17, "'default_k' is 17; expected a whole number 1 .. 16"),
+        ("bound", 10**400, "'bound' is"),
+        ("bound", -0.1, "'bound' is -0.1"),
+        ("bound", True, "'bound' is True"),
+        ("float_model", "../elsewhere/m.onnx", "expected a plain file name"),
+        ("float_model", "/abs/m.onnx", "plain file name"),
+        ("float_model", "a\x00b.onnx", "plain file name"),
+        ("float_model", ".hidden.onnx", "plain file name"),
+        ("float_sha256", "xyz", "sha256 hex digest"),
+        ("default", "sometimes", "'default' is 'sometimes'; expected one of cells, adaptive, fixed"),
+        ("max_rotations", 0, "'max_rotations' is 0"),
+        ("surprise", 1, "'surprise' is not a field of this record"),
+        ("cells", "yes", "'cells' is 'yes'"),
         (
             "cells",
             {"model": "c.onnx", "sha256": "b" * 64, "bound": 1e-300 * 0, "cap": 99},
-            "refine.cells.cap 99",
+            "'cells.cap' is 99",
         ),
         (
             "cells",
             {"model": "c.onnx", "sha256": "b" * 64, "bound": float("inf"), "cap": 2},
-            "refine.cells.bound inf",
+            "'cells.bound' is inf",
         ),
+        (
+            "cells",
+            {"model": "c.onnx", "sha256": "b" * 64, "bound": 0.1, "cap": 2, "windows_mean": 1e30},
+            "'cells.windows_mean' is 1e+30",
+        ),
+        ("cells", {"model": "c.onnx", "sha256": "b" * 64, "bound": 0.1}, "'cells.cap' is missing"),
     ],
 )
-def test_a_bad_refine_entry_is_one_line_naming_the_key(key, value, says) -> None:  # type: ignore[no-untyped-def]
+def test_a_bad_refine_record_is_one_line_naming_the_key(key, value, says) -> None:  # type: ignore[no-untyped-def]
     entry = dict(GOOD, **{key: value})
-    if key == "default_k" and value is None:
-        entry["default_k"] = None
     with pytest.raises(EdgeqError) as e:
-        refine_entry({"refine": entry}, "x.int8.onnx", 16)
+        refine_record({"refine": entry}, "x.int8.onnx", 16)
     assert says in str(e.value) and "\n" not in str(e.value) and "'x.int8.onnx'" in str(e.value)
 
 
-def test_a_good_entry_gives_its_modes() -> None:
-    e = refine_entry(
+def test_one_record_both_ways() -> None:
+    """What calibrate writes is what every reader gets back, field for field, and the dict is
+    plain JSON (None fields left out)."""
+    rec = RefineRecord(
+        float_model="m.onnx",
+        float_sha256="a" * 64,
+        default="cells",
+        default_k=4,
+        bound=0.25,
+        max_rotations=5,
+        coverage=0.995,
+        bound_states=200,
+        cells=CellsRecord("m.cells.onnx", "b" * 64, bound=0.03, cap=3, block=4, states=200, windows_mean=6.5),
+    )
+    d = rec.to_dict()
+    assert json.loads(json.dumps(d)) == d
+    assert d["cells"] == {
+        "model": "m.cells.onnx",
+        "sha256": "b" * 64,
+        "bound": 0.03,
+        "cap": 3,
+        "block": 4,
+        "states": 200,
+        "windows_mean": 6.5,
+    }
+    assert "gap_max" not in d and "cells_refused" not in d
+    assert RefineRecord.from_dict(json.loads(json.dumps(d)), "x", 16) == rec
+
+
+def test_a_good_record_gives_its_modes() -> None:
+    e = refine_record(
         {
             "refine": dict(
                 GOOD,
@@ -106,20 +162,21 @@ def test_a_good_entry_gives_its_modes() -> None:
         16,
     )
     assert e is not None
-    assert e.mode("auto", 0, 16, "x") == Mode("cells", bound=0.03, cap=3)
-    assert e.mode("adaptive", 0, 16, "x") == Mode("rotations", k=4, bound=0.1)
-    assert e.mode("fixed", 2, 16, "x") == Mode("rotations", k=2)
+
+    def mode(word: str):  # type: ignore[no-untyped-def]
+        return resolve(parse_request(word, 16), e, FILE).mode
+
+    assert mode("auto") == Mode("cells", bound=0.03, cap=3)
+    assert mode("adaptive") == Mode("rotations", k=4, bound=0.1)
+    assert mode("2") == Mode("rotations", k=2)
     assert (
         Mode("cells", bound=0.03, cap=3).label == "cells" and Mode("rotations", k=2).label == "rotations k=2"
     )
-    old = refine_entry({"refine": GOOD}, "x", 16)  # a file of the previous wave: no cells rule
-    assert (
-        old is not None
-        and old.cells is None
-        and old.mode("auto", 0, 16, "x") == Mode("rotations", k=4, bound=0.1)
-    )
+    old = refine_record({"refine": GOOD}, "x", 16)  # a file with the whole-rotation rule only
+    assert old is not None and old.cells is None
+    assert resolve(Request("auto"), old, FILE).mode == Mode("rotations", k=4, bound=0.1)
     with pytest.raises(EdgeqError, match="has no cells rule"):
-        old.mode("cells", 0, 16, "x")
+        resolve(Request("cells"), old, FILE)
 
 
 def test_an_fp32_graph_labelled_int8_is_refused(onnx_path, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -8,68 +8,86 @@ An INT8 network's Q error is about as large as the margins between distinct gras
   every heightmap pixel whose INT8 Q lies within the file's calibrated pixel bound of the INT8
   best, as stride-aligned crops of the rotated input through the twin's cells graph
   (:mod:`.cells`, :mod:`.rule`), all in one batched call;
-- ``rotations``: whole rotations, the k best or those within a rotation bound (:mod:`.rotations`);
+- ``rotations``: whole rotations, the k best or those within a rotation bound (:mod:`.rule`);
 - ``twin``: the fp32 twin alone, where INT8 does not pay on this machine.
 
-:class:`Refiner` (:mod:`.refiner`) owns the twin, the cells graph, the mode and the counters;
-modes are values (:mod:`.mode`); the file's entry is read and checked once (:mod:`.twin`).
+Where to look: the mode is a value and is decided in one place (:mod:`.mode`: :func:`resolve`
+returns the mode and its reason); the file's refine record and the identity of its file set are
+:mod:`.twin`; which float values a step needs and the decision on them are :mod:`.rule`;
+:class:`Refiner` (:mod:`.refiner`) owns the twin, the cells graph, the mode and the counters.
 Torch-free, Python 3.8.
 """
 
 from .cells import CellGeometry, CellPlan, ConvGeometry, cover, plan_windows
-from .mode import PLAIN, TWIN, WORDS, Mode, Request, parse_request
-from .refiner import Refiner, file_request
-from .rotations import (
+from .mode import (
+    PLAIN,
+    TWIN,
+    WORDS,
+    Capabilities,
+    Mode,
+    ModelFile,
+    Request,
+    Resolution,
+    parse_request,
+    resolve,
+)
+from .refiner import RefineOptions, Refiner, file_request
+from .rule import (
     DEFAULT_COVERAGE,
-    MODES,
-    Refined,
-    RefinePolicy,
+    CellRule,
+    FloatSide,
+    StepInput,
+    StepRecord,
     bound_from_gaps,
     cap_from_ranks,
+    cells_rule,
     conformal_index,
     gap_and_rank,
-    parse_refine,
-    refined_decision,
-    rotation_gap,
+    pixel_gap,
+    pixel_q,
+    refined_step,
     rotation_scores,
     select_rotations,
 )
-from .rule import CellRule, StepRecord, pixel_gap, pixel_q, refined_step, rotation_rank
-from .twin import RefineEntry, refine_entry
+from .twin import CellsRecord, FileSet, RefineRecord, open_file_set, refine_record
 
 __all__ = [
-    "MODES",
+    "DEFAULT_COVERAGE",
     "PLAIN",
     "TWIN",
     "WORDS",
+    "Capabilities",
     "CellGeometry",
     "CellPlan",
     "CellRule",
+    "CellsRecord",
     "ConvGeometry",
+    "FileSet",
+    "FloatSide",
     "Mode",
-    "RefineEntry",
-    "DEFAULT_COVERAGE",
-    "RefinePolicy",
-    "Refined",
+    "ModelFile",
+    "RefineOptions",
+    "RefineRecord",
     "Refiner",
     "Request",
+    "Resolution",
+    "StepInput",
     "StepRecord",
     "bound_from_gaps",
     "cap_from_ranks",
+    "cells_rule",
     "conformal_index",
     "cover",
     "file_request",
     "gap_and_rank",
-    "parse_refine",
+    "open_file_set",
     "parse_request",
     "pixel_gap",
     "pixel_q",
     "plan_windows",
-    "refine_entry",
-    "refined_decision",
+    "refine_record",
     "refined_step",
-    "rotation_gap",
-    "rotation_rank",
+    "resolve",
     "rotation_scores",
     "select_rotations",
 ]

@@ -1,6 +1,12 @@
-"""Refine modes as values: what a user asks for (:class:`Request`) and what runs (:class:`Mode`).
+"""Refine modes as values, and the one place a mode is decided.
 
-A mode carries its own label and JSON form; nothing parses a label back. Torch-free, Python 3.8.
+A user's word is parsed once, where it enters (:func:`parse_request` -> :class:`Request`); what a
+step runs is a :class:`Mode`, a value every layer passes (it carries its own label and JSON form;
+nothing parses a label back). :func:`resolve` is the only function that decides which mode runs:
+from the request, the file (its precision and :class:`~.twin.RefineRecord`), the backend's
+capabilities (a TensorRT float side without the cells graph's engine) and the machine's measured
+choice (refined INT8 or the fp32 twin alone, :mod:`.choice`), it returns the mode and the reason,
+a short sentence ``describe`` and the reports print. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
@@ -10,11 +16,13 @@ from dataclasses import dataclass
 from typing import Any, Dict, Optional
 
 from ...errors import EdgeqError
+from ..bounds import integer
 
 #: What ``Runtime(refine=...)`` / ``--refine`` accept besides a number of rotations.
 WORDS = ("auto", "cells", "adaptive", "twin", "off")
 KINDS = ("plain", "cells", "rotations", "twin")
 MAX_DIGITS = 6
+MAX_K = 64  # rotations any model may have (ModelSpec); the model's own K is checked by resolve
 
 
 @dataclass(frozen=True)
@@ -33,28 +41,35 @@ class Request:
         return str(self.k) if self.word == "fixed" else self.word
 
 
-def parse_request(value: Any, num_rotations: int) -> Request:
+def parse_request(value: Any, num_rotations: Optional[int] = None) -> Request:
     """``auto`` (the file's default, and with ``backend="auto"`` the faster exact path),
     ``cells`` (INT8 + float twin on the cells that can change the decision), ``adaptive``
     (INT8 + twin on the rotations within the file's rotation bound), ``twin`` (the fp32 twin
-    alone), ``off`` / ``0`` (plain INT8) or ``k`` in ``1 .. K`` (INT8 + twin on the k best rotations)."""
+    alone), ``off`` / ``0`` (plain INT8) or ``k`` in ``1 .. K`` (INT8 + twin on the k best
+    rotations; ``num_rotations`` = K where the model is known, else :func:`resolve` checks it
+    against the model). A :class:`Request` is returned as it is."""
+    if isinstance(value, Request):
+        return value
+    top = MAX_K if num_rotations is None else int(num_rotations)
     if isinstance(value, str):
         text = value.strip().lower()
         if text in WORDS:
             return Request(text)
         if 0 < len(text) <= MAX_DIGITS and text.isascii() and text.isdigit():
             value = int(text)
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= num_rotations:
-        shown = (
-            repr(value)
-            if not isinstance(value, str)
-            else repr(value[:40] + ("..." if len(value) > 40 else ""))
-        )
-        raise EdgeqError(
-            f"refine {shown} is not accepted; expected {', '.join(WORDS)} "
-            f"or a number of rotations 0 .. {num_rotations}"
-        )
+    value = value if integer(value) is None else integer(value)  # a Python or numpy integer
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
+        raise _refused(value, "K" if num_rotations is None else str(top))
     return Request("off") if value == 0 else Request("fixed", int(value))
+
+
+def _refused(value: Any, top: str) -> EdgeqError:
+    shown = (
+        repr(value) if not isinstance(value, str) else repr(value[:40] + ("..." if len(value) > 40 else ""))
+    )
+    return EdgeqError(
+        f"refine {shown} is not accepted; expected {', '.join(WORDS)} or a number of rotations 0 .. {top}"
+    )
 
 
 @dataclass(frozen=True)
@@ -146,3 +161,144 @@ class Mode:
 
 PLAIN = Mode("plain")
 TWIN = Mode("twin")
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    """What :func:`resolve` needs of the model file: its name (for messages), rotations, precision."""
+
+    name: str
+    num_rotations: int
+    precision: str = "fp32"
+
+    @property
+    def int8(self) -> bool:
+        return self.precision.startswith("int8")
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What the float side can run: ``tensorrt`` (it runs on TensorRT), ``cells_engine`` (the cells
+    graph's TensorRT engine lies beside the file) and ``engine_hint`` (how to build a missing one)."""
+
+    tensorrt: bool = False
+    cells_engine: bool = False
+    engine_hint: str = ""
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The mode a step runs and why; ``caveat``: the mode is not the one asked for (or the file's
+    default), or runs somewhere other than expected, and the reason says so."""
+
+    mode: Mode
+    reason: str
+    caveat: bool = False
+
+
+def _rotations(record: Any, word: str, k: int, file: ModelFile) -> Mode:
+    K = file.num_rotations
+    if word == "adaptive":
+        if record.bound is None:
+            raise EdgeqError(
+                f"'{file.name}' has no measured rotation bound (calibrated without held-out states); "
+                "give refine=k"
+            )
+        return Mode("rotations", k=min(record.max_rotations or K, K), bound=record.bound)
+    return Mode("rotations", k=min(int(k), K))
+
+
+def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
+    """The mode ``request`` gives on an INT8 file with a float twin (before the backend's say)."""
+    if request.word == "twin":
+        return Resolution(TWIN, "refine=twin: the fp32 twin decides alone, as asked")
+    word, k = request.word, request.k
+    if word == "auto":
+        word, k = record.default_word, record.default_k
+        if word == "cells" and record.cells is None:
+            word = "adaptive" if record.bound is not None else "fixed"
+    if word == "cells":
+        c = record.cells
+        if c is None:
+            raise EdgeqError(
+                f"'{file.name}' has no cells rule (its network's receptive field could not be derived, "
+                "or it was calibrated by an older edgeq); use refine=adaptive or a number of rotations"
+            )
+        mode = Mode("cells", bound=c.bound, cap=min(c.cap, file.num_rotations))
+        fitted = f" fitted on {c.states} held-out states" if c.states else ""
+    else:
+        mode = _rotations(record, word, k, file)
+        fitted = (
+            f" fitted on {record.bound_states} held-out states"
+            if mode.adaptive and record.bound_states
+            else ""
+        )
+    if request.word == "auto":
+        why = f"the file's rule{fitted}"
+        if record.default_word == "cells" and mode.kind != "cells":
+            why += " (it has no cells rule)"
+        return Resolution(mode, why)
+    return Resolution(mode, f"refine={request.text()}, as asked{(': the rule' + fitted) if fitted else ''}")
+
+
+def resolve(
+    request: Request,
+    record: Any,
+    file: ModelFile,
+    backend: Capabilities = Capabilities(),
+    measured: Optional[str] = None,
+) -> Resolution:
+    """The mode a step runs on ``file`` and why (module docstring). ``record``: the file's
+    :class:`~.twin.RefineRecord` (None: it names no float twin); ``measured``: this machine's
+    measured choice between the two exact paths, ``"refined"`` or ``"twin"`` (None: not measured;
+    it only counts for ``auto``). A request the file cannot serve is a one-line error."""
+    if request.word == "fixed" and request.k > file.num_rotations:
+        raise _refused(request.k, str(file.num_rotations))
+    if request.word == "off":
+        return Resolution(PLAIN, "refine=0: plain INT8, as asked" if file.int8 else "")
+    if not file.int8:
+        if request.word == "auto":
+            return Resolution(PLAIN, "")
+        raise EdgeqError(
+            f"refine={request.text()!r} re-scores an INT8 model with its float twin; "
+            f"'{file.name}' is {file.precision}"
+        )
+    if record is None:
+        if request.word == "auto":
+            return Resolution(
+                PLAIN,
+                "plain INT8: the file names no float twin (calibrated with refine=0 or by an older edgeq)",
+                caveat=True,
+            )
+        raise EdgeqError(
+            f"'{file.name}' names no float twin (calibrated with refine=0 or by an older edgeq); "
+            "re-run edgeq calibrate, or run plain INT8 with refine=0"
+        )
+    res = _file_mode(request, record, file)
+    if res.mode.kind == "cells" and backend.tensorrt and not backend.cells_engine:
+        hint = backend.engine_hint or "no TensorRT engine of the cells graph beside the file"
+        if request.word == "auto":  # whole rotations on the twin's engine instead
+            word = "adaptive" if record.bound is not None else "fixed"
+            mode = _rotations(record, word, record.default_k, file)
+            why = "whole rotations on the twin's engine; refine='cells' runs the cells on the CPU"
+            res = Resolution(mode, f"{hint}: {why}", True)
+        else:
+            res = Resolution(res.mode, f"{hint}: the cells run on the CPU (ONNX Runtime)", True)
+    if measured == "twin" and request.word == "auto" and res.mode.refines:
+        return Resolution(TWIN, "measured on this machine: the fp32 twin alone is faster than refined INT8")
+    return res
+
+
+__all__ = [
+    "KINDS",
+    "PLAIN",
+    "TWIN",
+    "WORDS",
+    "Capabilities",
+    "Mode",
+    "ModelFile",
+    "Request",
+    "Resolution",
+    "parse_request",
+    "resolve",
+]

@@ -1,56 +1,58 @@
 """The refine room: one object that owns an INT8 file's float twin, its cells graph, the mode a
-step runs, the counters and their description. ``Runtime``, calibrate, compare, bench and the
-engine builder ask it; nothing else opens a twin or decides a mode. Torch-free, Python 3.8.
+step runs (decided by :func:`.mode.resolve`, with its reason), the counters and their
+description. ``Runtime``, calibrate, compare, bench and the engine builder ask it; nothing else
+opens a twin or decides a mode. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
 
 import collections
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Deque, Dict, Optional, Tuple
 
 import numpy as np
 
-from ...errors import EdgeqError
+from ...errors import EdgeqError, first_line
 from ..action import Action
+from ..backends.base import q_maps
 from ..postprocess import Postprocessor
+from ..trt.cells_engine import engine_path, missing_engine_note, on_tensorrt
 from .cells import CellPlan
-from .mode import PLAIN, TWIN, Mode, Request, parse_request
-from .rule import CellRule, StepRecord, refined_step
-from .runner import engine_path, missing_engine_note, on_tensorrt
-from .twin import RefineEntry, beside, check_kind, check_sha, read_cells_geometry, refine_entry, same_spec
+from .mode import PLAIN, TWIN, Capabilities, Mode, ModelFile, Request, Resolution, parse_request, resolve
+from .rule import CellRule, FloatSide, StepInput, StepRecord, refined_step
+from .twin import FileSet, RefineRecord, check_kind, open_file_set, refine_record, same_spec
+
+
+def model_file(file_info: Dict[str, Any], where: str, num_rotations: int) -> ModelFile:
+    """What :func:`.mode.resolve` needs of a model file's ``edgeq.info``."""
+    return ModelFile(where, num_rotations, str(file_info.get("precision", "fp32")))
 
 
 def file_request(
     file_info: Dict[str, Any], where: str, request: Request, num_rotations: int
-) -> Tuple[Mode, Optional[RefineEntry], str]:
-    """The mode ``request`` gives on a model file (before any twin is opened), the file's checked
-    refine entry, and a note for ``describe`` (empty when there is nothing to say)."""
-    precision = str(file_info.get("precision", "fp32"))
-    is_int8 = precision.startswith("int8")
-    entry = refine_entry(file_info, where, num_rotations) if is_int8 else None
-    if request.word == "off":
-        return PLAIN, entry, ""
-    if not is_int8:
-        if request.word == "auto":
-            return PLAIN, None, ""
-        raise EdgeqError(
-            f"refine={request.text()!r} re-scores an INT8 model with its float twin; '{where}' is {precision}"
-        )
-    if entry is None:
-        if request.word == "auto":
-            return (
-                PLAIN,
-                None,
-                "plain INT8: the file names no float twin (calibrated with refine=0 or by an older edgeq)",
-            )
-        raise EdgeqError(
-            f"'{where}' names no float twin (calibrated with refine=0 or by an older edgeq); re-run edgeq "
-            "calibrate, or run plain INT8 with refine=0"
-        )
-    if request.word == "twin":
-        return TWIN, entry, ""
-    return entry.mode(request.word, request.k, num_rotations, where), entry, ""
+) -> Tuple[Mode, Optional[RefineRecord], str]:
+    """The mode ``request`` gives on a model file before any twin is opened (no backend's say,
+    nothing measured), the file's checked refine record (None for a file without one) and the
+    reason (:func:`.mode.resolve`)."""
+    file = model_file(file_info, where, num_rotations)
+    record = refine_record(file_info, where, num_rotations) if file.int8 else None
+    res = resolve(request, record, file)
+    return res.mode, record, res.reason
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """How a :class:`Refiner` opens: the user's ``refine`` (parsed once, :func:`.mode.parse_request`),
+    the twin's backend (``auto``: TensorRT FP16 beside a TensorRT INT8 model, else the fastest fp32
+    backend here), threads, the stats window, and ``post``: the decision rule of the caller's plain
+    steps (its position rule), so that plain and refined steps decide by one rule."""
+
+    refine: Any = "auto"
+    refine_backend: str = "auto"
+    threads: Optional[int] = None
+    stats_window: int = 1000
+    post: Optional[Postprocessor] = None
 
 
 class Refiner:
@@ -62,100 +64,109 @@ class Refiner:
         spec: Any,
         file_info: Dict[str, Any],
         main_backend: str,
-        refine: Any = "auto",
-        refine_backend: str = "auto",
-        threads: Optional[int] = None,
-        stats_window: int = 1000,
-        post: Optional[Postprocessor] = None,
+        options: RefineOptions = RefineOptions(),
     ) -> None:
-        """``post``: the decision rule of the caller's plain steps (its position rule), so that plain
-        and refined steps decide by one rule; None: the spec's default."""
-        if not isinstance(refine_backend, str):
+        if not isinstance(options.refine_backend, str):
             raise EdgeqError(
-                f"refine_backend must be a backend name (str), got {type(refine_backend).__name__}"
+                f"refine_backend must be a backend name (str), got {type(options.refine_backend).__name__}"
             )
-        self.model_path, self.spec, self.threads = Path(model_path), spec, threads
-        self.request = parse_request(refine, spec.num_rotations)
-        self.mode, self.entry, self.note = file_request(
-            file_info, self.model_path.name, self.request, spec.num_rotations
-        )
+        self.model_path, self.spec, self.threads = Path(model_path), spec, options.threads
+        self.request = parse_request(options.refine)
+        self.file = model_file(file_info, self.model_path.name, spec.num_rotations)
+        self.entry = refine_record(file_info, self.file.name, spec.num_rotations) if self.file.int8 else None
         self.twin: Any = None
         self.cells: Any = None
-        self._cells_engine: Optional[Path] = None  # the cells graph's TensorRT engine, when used
         self.plan: Optional[CellPlan] = None
         self.rule: Optional[CellRule] = None
-        self.post = post if post is not None else Postprocessor(spec)
-        self._records: Deque[StepRecord] = collections.deque(maxlen=int(stats_window))
+        self.post = options.post if options.post is not None else Postprocessor(spec)
+        self._records: Deque[StepRecord] = collections.deque(maxlen=int(options.stats_window))
         self.last: Optional[StepRecord] = None
+        backend = options.refine_backend.strip().lower()
+        self.caps, cells_engine = Capabilities(), None
+        if self.entry is not None and self.entry.cells is not None and on_tensorrt(main_backend, backend):
+            found = engine_path(self.model_path.parent / self.entry.cells.model)
+            hint = missing_engine_note(self.model_path, self.entry.cells.model, self.entry.default_k)
+            self.caps = Capabilities(tensorrt=True, cells_engine=found.is_file(), engine_hint=hint)
+            cells_engine = found if found.is_file() else None
+        self.resolution = resolve(self.request, self.entry, self.file, self.caps)
         if self.entry is None or self.mode is PLAIN:
             return
-        if self.mode.kind == "cells" and on_tensorrt(main_backend, refine_backend):
-            assert self.entry.cells is not None
-            found = engine_path(self.model_path.parent / self.entry.cells.model)
-            why = missing_engine_note(self.model_path, self.entry.cells.model, self.entry.default_k)
-            if found.is_file():  # the cells graph's FP16 engine (edgeq build-engine --refine)
-                self._cells_engine = found
-            elif self.request.word == "auto":  # none: whole rotations on the twin's FP16 engine
-                word = "adaptive" if self.entry.bound is not None else "fixed"
-                self.mode = self.entry.mode(
-                    word, self.entry.default_k, spec.num_rotations, self.model_path.name
-                )
-                self.note = (
-                    f"{why}: whole rotations on the twin's engine; refine='cells' runs the cells on the CPU"
-                )
-            else:
-                self.note = f"{why}: the cells run on the CPU (ONNX Runtime)"
         try:
             check_kind(self.model_path, file_info, self.model_path.name)
-            self._open_twin(main_backend, refine_backend)
-            if self.entry.cells is not None and self.mode.kind == "cells":
-                self._open_cells(main_backend, refine_backend)
+            files = open_file_set(self.model_path, file_info, spec, with_cells=self.mode.kind == "cells")
+            self._open_twin(files, main_backend, backend)
+            if files.cells is not None:
+                self._open_cells(files, backend, cells_engine)
         except BaseException:
             self.close()
             raise
 
+    @property
+    def mode(self) -> Mode:
+        return self.resolution.mode
+
+    @property
+    def reason(self) -> str:
+        """Why this mode runs (a short sentence; empty for a plain fp32 file)."""
+        return self.resolution.reason
+
+    @property
+    def note(self) -> str:
+        """The reason where it is a caveat (the mode or where it runs is not what was asked)."""
+        return self.resolution.reason if self.resolution.caveat else ""
+
     # -- opening ------------------------------------------------------------------------------
-    def _open_twin(self, main_backend: str, refine_backend: str) -> None:
+    def _open_twin(self, files: FileSet, main_backend: str, backend: str) -> None:
         from .. import backends as _backends
 
-        assert self.entry is not None
-        path = beside(self.model_path, self.entry.float_model, "float twin")
-        check_sha(path, self.entry.float_sha256, self.model_path.name, "float twin")
-        backend = refine_backend.strip().lower()
         if backend == "auto":
             backend = "trt-fp16" if main_backend.startswith("trt-") else "auto"
-        twin, twin_spec, twin_info = _backends.create(backend, path, self.threads)
+        twin, twin_spec, twin_info = _backends.open_backend(backend, files.twin, self.threads)
         self.twin = twin
         if str(twin_info.get("precision", "fp32")) != "fp32":
             raise EdgeqError(
-                f"float twin '{path.name}' is {twin_info.get('precision')}; expected an fp32 model"
+                f"float twin '{files.twin.name}' is {twin_info.get('precision')}; expected an fp32 model"
             )
-        check_kind(path, twin_info, path.name)
-        same_spec(twin_spec, self.spec, path.name, self.model_path.name)
+        check_kind(files.twin, twin_info, files.twin.name)
+        same_spec(twin_spec, self.spec, files.twin.name, self.model_path.name)
         twin.verify()
 
-    def _open_cells(self, main_backend: str, refine_backend: str) -> None:
-        from .runner import CellsRunner, open_engine
+    def _open_cells(self, files: FileSet, backend: str, cells_engine: Optional[Path]) -> None:
+        from .. import backends as _backends
+        from ..trt.cells_engine import open_engine
 
-        assert self.entry is not None and self.entry.cells is not None
-        c = self.entry.cells
-        path = beside(self.model_path, c.model, "cells graph")
-        check_sha(path, c.sha256, self.model_path.name, "cells graph")
-        geo = read_cells_geometry(path)
-        if geo.input_size != self.spec.input_size or geo.output_size != self.spec.output_size:
-            raise EdgeqError(
-                f"cells graph '{path.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
-                f"cells; '{self.model_path.name}' has {self.spec.input_size} and {self.spec.output_size}"
-            )
-        self.plan = CellPlan(geo)
+        assert files.cells is not None and files.geometry is not None
+        self.plan = CellPlan(files.geometry)
         self.rule = CellRule(self.post)
-        if self._cells_engine is not None:  # beside a TensorRT model: the cells graph's FP16 engine
-            self.cells = open_engine(self._cells_engine, self.plan, self.model_path, self.entry, self.spec)
-            return
-        # ONNX Runtime unless asked: on the few small crop batches of a step it is as fast as or
-        # faster than OpenVINO (AMD Zen 3, 2 threads: 2.6 vs 3-4 ms a 4 x 4 block at 2-4 blocks)
-        kind = "openvino" if refine_backend == "openvino" else "ort"
-        self.cells = CellsRunner(path, self.plan, kind, self.threads)
+        if cells_engine is not None:  # beside a TensorRT model: the cells graph's FP16 engine
+            names = self.plan.input_names()
+            self.cells = open_engine(cells_engine, names, self.model_path, self.entry, self.spec)
+        else:
+            # ONNX Runtime unless asked: on the few small crop batches of a step it is as fast as or
+            # faster than OpenVINO (AMD Zen 3, 2 threads: 2.6 vs 3-4 ms a 4 x 4 block at 2-4 blocks)
+            kind, opts = ("openvino", {}) if backend == "openvino" else ("ort-fp32", {"cpu_only": True})
+            self.cells, _, _ = _backends.open_backend(kind, files.cells, self.threads, **opts)
+            self.cells.expect_inputs(self.plan.input_names())
+        self._probe_cells(files.cells.name)
+
+    def _probe_cells(self, name: str) -> None:
+        """One block through the opened cells graph: a graph that does not run on the feeds its
+        recorded geometry makes is refused now, in one line, not at the first step."""
+        g = self.plan.geometry  # type: ignore[union-attr]
+        batch = np.zeros((self.spec.num_rotations, g.layers[0].c_in, g.input_size, g.input_size), np.float32)
+        try:
+            feeds = self.plan.feeds(batch, np.zeros((1, 3), dtype=np.intp))  # type: ignore[union-attr]
+            out = self.cells.infer(feeds)[self.cells.output_name]
+        except Exception as e:  # the backend's own exception types
+            raise EdgeqError(
+                f"cells graph '{name}' does not run on the inputs its recorded geometry makes: "
+                f"{first_line(e)}"
+            ) from None
+        want = (1, 2, g.block, g.block)
+        if out.shape != want:
+            raise EdgeqError(
+                f"cells graph '{name}' returns {out.shape} for one block; its geometry needs {want}"
+            )
 
     # -- a step -------------------------------------------------------------------------------
     @property
@@ -163,20 +174,26 @@ class Refiner:
         return self.mode.uses_int8
 
     def set_mode(self, mode: Mode) -> None:
-        """Switch between the modes this file supports (the path choice of ``backend="auto"``)."""
+        """Switch to another mode this file's open parts serve: ``TWIN`` from the path choice of
+        ``backend="auto"`` (:mod:`.choice`: the fp32 twin alone measured faster on this machine; the
+        mode and its reason then come from :func:`.mode.resolve`), or a mode a fidelity report
+        judges."""
         if mode.kind == "cells" and self.cells is None:
             raise EdgeqError("this Runtime has no cells graph open")
         if mode.kind != "plain" and self.twin is None:
             raise EdgeqError("this Runtime has no float twin open")
-        self.mode = mode
+        if mode == TWIN and not self.request.forced:
+            self.resolution = resolve(self.request, self.entry, self.file, self.caps, measured="twin")
+        elif mode != self.mode:
+            self.resolution = Resolution(mode, f"{mode.label}: set by the caller")
 
     def _rotations_infer(self, batch: np.ndarray):  # type: ignore[no-untyped-def]
         twin = self.twin
 
         def run(sel: np.ndarray) -> np.ndarray:
             if getattr(twin, "any_batch", True):
-                return twin.infer(np.ascontiguousarray(batch[sel]))
-            return np.asarray(twin.infer(batch))[sel]  # a fixed-batch engine takes all K
+                return q_maps(twin, np.ascontiguousarray(batch[sel]))
+            return q_maps(twin, batch)[sel]  # a fixed-batch engine takes all K
 
         return run
 
@@ -184,7 +201,7 @@ class Refiner:
         plan, runner = self.plan, self.cells
 
         def run(windows: np.ndarray) -> np.ndarray:
-            return runner(plan.feeds(batch, windows))  # type: ignore[union-attr]
+            return runner.infer(plan.feeds(batch, windows))[runner.output_name]  # type: ignore[union-attr]
 
         return run
 
@@ -193,18 +210,14 @@ class Refiner:
     ) -> Tuple[Action, np.ndarray, StepRecord]:
         """The refined decision on this step's INT8 output (mode cells or rotations)."""
         plan = self.plan
-        action, coarse, rec = refined_step(
-            self.post,
-            self.rule,
-            self.mode,
-            net_int8,
-            depth,
-            previous,
+        side = FloatSide(
             self._rotations_infer(batch),
             self._cells_infer(batch) if plan is not None else None,
+            self.rule,
             plan.block if plan is not None else 0,
             plan.geometry.block_cost if plan is not None else 1.0,
         )
+        action, coarse, rec = refined_step(self.post, self.mode, StepInput(net_int8, depth, previous), side)
         self.last = rec
         self._records.append(rec)
         return action, coarse, rec
@@ -213,7 +226,9 @@ class Refiner:
     def stats(self) -> Dict[str, Any]:
         """Mode and, over the stats window, rotations touched, blocks and float work per step."""
         recs = list(self._records)
-        out: Dict[str, Any] = dict(self.mode.to_dict(), mode=self.mode.kind, steps=len(recs))
+        out: Dict[str, Any] = dict(
+            self.mode.to_dict(), mode=self.mode.kind, steps=len(recs), reason=self.reason
+        )
         if recs:
             rot = [len(r.rotations) for r in recs]
             out.update(
@@ -229,12 +244,14 @@ class Refiner:
         self._records.clear()
 
     def describe(self) -> str:
+        """The mode, where its float side runs, and why this mode (the resolution's reason)."""
+        why = f" ({self.reason})" if self.reason else ""
         if self.mode.refines:
             on = self.cells.describe() if self.mode.kind == "cells" else self.twin.describe()
-            return f"{self.mode.describe()}, on {on}" + (f"; {self.note}" if self.note else "")
+            return f"{self.mode.describe()}, on {on}{why}"
         if self.mode.kind == "twin":
-            return f"{self.mode.describe()}: {self.twin.describe()}"
-        return self.note
+            return f"{self.mode.describe()}: {self.twin.describe()}{why}"
+        return self.reason
 
     def close(self) -> None:
         for part in (self.twin, self.cells):
@@ -247,4 +264,4 @@ class Refiner:
         return self.plan.geometry.block_cost if self.plan is not None else None
 
 
-__all__ = ["Refiner", "file_request", "parse_request"]
+__all__ = ["RefineOptions", "Refiner", "file_request", "model_file"]

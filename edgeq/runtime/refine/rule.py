@@ -13,13 +13,24 @@ so each heightmap-frame cell is one network output cell of that rotation (or a c
 outside the rotated image, exact either way). The decision is the argmax over the pixels whose
 whole support was re-scored, on float values: whenever the float model's own best pixel is a
 candidate (the calibrated coverage), the decision is the float model's, second-best rule included.
+
+The rotation rule (rotations mode). The INT8 maps rank rotations well even where their argmax is
+wrong (the error is largely shared across the K rotations), so the float twin re-scores whole
+rotations: the ``k`` best by INT8 score, or those within the file's rotation ``bound`` of the best
+(at most ``k``), and decides by the argmax over them. The decision is the float model's whenever
+its best rotation is among them.
+
+Both rules' bound and cap are split-conformal quantiles of what held-out policy states measure
+(:func:`bound_from_gaps`, :func:`cap_from_ranks`, :func:`cells_rule`): a new, exchangeable
+state's float decision is among the re-scored ones with probability >= the coverage.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
@@ -28,7 +39,6 @@ from ..action import Action
 from ..postprocess import Postprocessor
 from .cells import check_finite, group_supports, plan_windows, rotation_equivalents
 from .mode import Mode
-from .rotations import RefinePolicy, rotation_scores, select_rotations
 
 #: Stands in for a cell that was not re-scored: any pixel that leans on one loses the argmax.
 UNSCORED = np.float32(-1e30)
@@ -115,18 +125,15 @@ class CellRule:
         self._wx = _end_weights(_extremes(post.Ax, self.c0, self.c1), self.c0, self.c1)
 
     def patch_max(self, coarse: np.ndarray) -> np.ndarray:
-        """``(2, K, Gr, Gc)``: the largest upsampled Q over the heightmap pixels of every coarse
-        patch (the largest of its four extreme pixels)."""
+        """``(2, k, Gr, Gc)`` for coarse maps ``(2, k, o, o)``: the largest upsampled Q over the
+        heightmap pixels of every coarse patch (the largest of its four extreme pixels), all
+        patches and all four extreme pixels in one array expression."""
         (ay, by), (ax, bx) = self._wy, self._wx
-        top, bottom = coarse[:, :, self.r0, :], coarse[:, :, self.r1, :]
-        best = None
-        for e in (0, 1):
-            rows = ay[e][:, None] * top + by[e][:, None] * bottom  # (2, K, Gr, o)
-            left, right = rows[..., self.c0], rows[..., self.c1]
-            for f in (0, 1):
-                q = ax[f] * left + bx[f] * right
-                best = q if best is None else np.maximum(best, q)
-        return best
+        top, bottom = coarse[:, :, self.r0, :], coarse[:, :, self.r1, :]  # (2, k, Gr, o)
+        rows = ay[:, None, None, :, None] * top + by[:, None, None, :, None] * bottom  # (2 ends, 2, k, Gr, o)
+        left, right = rows[..., self.c0], rows[..., self.c1]  # (2 ends, 2, k, Gr, Gc)
+        q = ax[:, None, None, None, None, :] * left + bx[:, None, None, None, None, :] * right
+        return q.max(axis=(0, 1))  # (2 column ends, 2 row ends, 2, k, Gr, Gc) -> (2, k, Gr, Gc)
 
     def needed(self, coarse: np.ndarray, threshold: float, rotations: np.ndarray) -> np.ndarray:
         """``(K, o, o)`` network-output cells to re-score: the corners of every patch, in
@@ -134,14 +141,15 @@ class CellRule:
         The test allows for float32 rounding (the patch maxima are summed in another order than
         :meth:`Postprocessor.full_q`), so it never drops a pixel within the bound."""
         slack = 8 * float(np.finfo(np.float32).eps) * max(1.0, float(np.abs(coarse).max(initial=0.0)))
-        hit = (self.patch_max(coarse) >= threshold - slack).any(axis=0)  # (K, Gr, Gc)
         keep = np.zeros(self.K, dtype=bool)
         keep[np.asarray(rotations, dtype=np.intp)] = True
-        hit &= keep[:, None, None]
+        sel = np.flatnonzero(keep)  # only these rotations' patches are tested
+        hit = (self.patch_max(coarse[:, sel]) >= threshold - slack).any(axis=0)  # (k, Gr, Gc)
         # heightmap frame: rows^T @ hit @ cols as two plain products (einsum's naive loop: ~1 ms)
-        cells = (self._rows_t @ hit.astype(np.float32) @ self._cols) > 0
+        cells = (self._rows_t @ hit.astype(np.float32) @ self._cols) > 0  # (k, o, o)
+        src = self.gather.reshape(self.K, self.o * self.o)[sel]  # their cells' network-output cells
         flat = np.zeros(self.K * self.o * self.o + 1, dtype=bool)
-        flat[self.gather[cells.reshape(-1)]] = True
+        flat[src[cells.reshape(len(sel), -1)]] = True
         return flat[:-1].reshape(self.K, self.o, self.o)
 
     def exact_in_heightmap(self, exact: np.ndarray) -> np.ndarray:
@@ -169,60 +177,76 @@ def pixel_gap(
     return max(0.0, best - pixel_q(post, coarse_int8, key))
 
 
-def rotation_rank(post: Postprocessor, coarse_int8: np.ndarray, rotation: int) -> int:
-    """How many rotations INT8 scores strictly above ``rotation`` (0 = its best)."""
-    s = rotation_scores(post, coarse_int8)
-    return int((s > s[int(rotation)]).sum())
-
-
 CellsInfer = Callable[[np.ndarray], np.ndarray]  # (n, 3) windows -> (n, 2, m, m)
 RotationsInfer = Callable[[np.ndarray], np.ndarray]  # rotation indices -> (k, 2, o, o)
 
 
+@dataclass(frozen=True)
+class StepInput:
+    """One step's INT8 output ``net_int8`` ``(K, 2, o, o)``, its heightmap ``depth`` (for the
+    action's position) and the previous action (the second-best rule's exclusion)."""
+
+    net_int8: np.ndarray
+    depth: np.ndarray
+    previous: Optional[Action] = None
+
+
+@dataclass(frozen=True)
+class FloatSide:
+    """What the float twin can re-score: whole rotations (``rotations``), and in the cells mode
+    cell blocks (``cells``, through the cells graph of ``block`` x ``block`` cells, each costing
+    ``block_cost`` rotations) chosen by ``rule``."""
+
+    rotations: RotationsInfer
+    cells: Optional[CellsInfer] = None
+    rule: Optional[CellRule] = None
+    block: int = 0
+    block_cost: float = 1.0
+
+
+def select_rotations(scores: np.ndarray, mode: Mode) -> np.ndarray:
+    """Rotation indices the rotations ``mode`` re-scores, best INT8 score first (ties: lower
+    index first): the ``k`` best, or (adaptive) those within ``bound`` of the best, at most ``k``."""
+    order = np.argsort(-scores, kind="stable")
+    if not mode.adaptive:
+        return order[: min(mode.k, len(order))]
+    keep = scores[order] >= scores[order[0]] - float(mode.bound)  # type: ignore[arg-type]
+    return order[: max(1, min(int(keep.sum()), mode.k))]
+
+
 def refined_step(
-    post: Postprocessor,
-    rule: Optional[CellRule],
-    mode: Mode,
-    net_int8: np.ndarray,
-    depth: np.ndarray,
-    previous: Optional[Action],
-    rotations_infer: RotationsInfer,
-    cells_infer: Optional[CellsInfer] = None,
-    block: int = 0,
-    block_cost: float = 1.0,
+    post: Postprocessor, mode: Mode, step: StepInput, float_side: FloatSide
 ) -> Tuple[Action, np.ndarray, StepRecord]:
-    """One refined decision on the INT8 output ``net_int8`` ``(K, 2, o, o)``.
+    """One refined decision (module docstring) in a cells or rotations ``mode``.
 
     Returns the action, the coarse maps it was made on (float where re-scored, INT8 elsewhere)
     and a :class:`StepRecord`."""
+    net_int8, fs = step.net_int8, float_side
     coarse8 = post.unrotate(net_int8)
-    exclude = previous.key() if previous is not None else None
+    exclude = step.previous.key() if step.previous is not None else None
     scores = rotation_scores(post, coarse8)
     K = post.K
     if mode.kind == "rotations":
-        policy = (
-            RefinePolicy("adaptive", mode.k, mode.bound) if mode.adaptive else RefinePolicy("fixed", mode.k)
-        )
-        sel = select_rotations(scores, policy)
+        sel = select_rotations(scores, mode)
         windows = np.zeros((0, 3), dtype=np.intp)
         whole = [int(r) for r in sel]
         threshold = None
     elif mode.kind == "cells":
-        if rule is None or cells_infer is None:
+        if fs.rule is None or fs.cells is None:
             raise EdgeqError("the cells mode needs the cells graph of the float twin")
         _, best8 = post.best(coarse8, exclude)
-        threshold = best8 - float(mode.bound)
+        threshold = best8 - float(mode.bound)  # type: ignore[arg-type]
         order = np.argsort(-scores, kind="stable")[: max(1, min(mode.cap, K))]
-        needed = rule.needed(coarse8, threshold, order)
-        windows, whole = plan_windows(needed, block, block_cost)
+        needed = fs.rule.needed(coarse8, threshold, order)
+        windows, whole = plan_windows(needed, fs.block, fs.block_cost)
     else:
         raise EdgeqError(f"refined_step needs a cells or rotations mode, not {mode.kind}")
     t0 = time.perf_counter()
     mixed = np.array(net_int8, dtype=np.float32, copy=True)
     exact = np.zeros((K, post.o, post.o), dtype=bool)
     if len(windows):
-        q = np.asarray(cells_infer(windows), dtype=np.float32)
-        b = block
+        q = np.asarray(fs.cells(windows), dtype=np.float32)  # type: ignore[misc]
+        b = fs.block
         if q.shape != (len(windows), net_int8.shape[1], b, b):
             raise EdgeqError(
                 f"cells graph returned shape {q.shape}; expected {(len(windows), net_int8.shape[1], b, b)}"
@@ -233,7 +257,7 @@ def refined_step(
             exact[k, i0 : i0 + b, j0 : j0 + b] = True
     if whole:
         sel_whole = np.asarray(whole, dtype=np.intp)
-        out = np.asarray(rotations_infer(sel_whole), dtype=np.float32)
+        out = np.asarray(fs.rotations(sel_whole), dtype=np.float32)
         if out.shape != (len(whole),) + net_int8.shape[1:]:
             raise EdgeqError(
                 f"float twin returned shape {out.shape}; expected {(len(whole),) + net_int8.shape[1:]}"
@@ -247,15 +271,93 @@ def refined_step(
     if mode.kind == "rotations":
         key, qv = post.best(coarse, exclude, rotations=np.asarray(whole, dtype=np.intp))
     else:
-        ex = rule.exact_in_heightmap(exact)  # type: ignore[union-attr]
+        ex = fs.rule.exact_in_heightmap(exact)  # type: ignore[union-attr]
         masked = np.where(ex[None], coarse, UNSCORED).astype(np.float32)
         key, qv = post.best(masked, exclude)
     record = StepRecord(
         tuple(touched),
         int(len(windows)),
         len(whole),
-        rotation_equivalents(len(windows), len(whole), block_cost),
+        rotation_equivalents(len(windows), len(whole), fs.block_cost),
         float(seconds),
         threshold,
     )
-    return post.action(key, qv, depth), coarse, record
+    return post.action(key, qv, step.depth), coarse, record
+
+
+# -- the rules' bound and cap, from held-out policy states ----------------------------------------
+def rotation_scores(post: Postprocessor, coarse: np.ndarray) -> np.ndarray:
+    """``(K,)``: each rotation's best Q over both primitives and every heightmap pixel.
+
+    Exact for the upsampled maps: the bilinear interpolant's maximum lies on the candidate rows
+    and columns that :meth:`Postprocessor.best` also evaluates."""
+    return post.candidates(coarse).max(axis=(0, 2, 3))
+
+
+def gap_and_rank(post: Postprocessor, coarse_int8: np.ndarray, float_rotation: int) -> Tuple[float, int]:
+    """What the rotation rule must cover for one state: how far below the INT8 best the float
+    model's best rotation scores in INT8 (>= 0), and its rank (how many rotations INT8 scores
+    strictly higher; 0 = its best)."""
+    s = rotation_scores(post, coarse_int8)
+    mine = s[int(float_rotation)]
+    return float(s.max() - mine), int((s > mine).sum())
+
+
+#: The coverage an INT8 file's bounds are fitted at unless ``--refine-coverage`` says otherwise:
+#: a new state's float decision is re-scored with probability >= 0.995 (the fidelity target of
+#: 99.5 % top-1 agreement; with the default 200 held-out states, the largest pixel gap).
+DEFAULT_COVERAGE = 0.995
+
+
+def conformal_index(n: int, coverage: float) -> int:
+    """0-based index into ``n`` sorted held-out values of the split-conformal quantile: a new,
+    exchangeable state's value is at most that one with probability >= ``coverage`` (the
+    ``ceil((n + 1) * coverage)``-th smallest; the largest when ``n`` is too small for that)."""
+    if not (isinstance(coverage, float) and 0.0 < coverage < 1.0):
+        raise EdgeqError(
+            f"refine coverage {coverage!r} is not accepted; expected a fraction in (0, 1), e.g. 0.99"
+        )
+    return int(min(n, math.ceil((n + 1) * coverage))) - 1
+
+
+def bound_from_gaps(gaps: Any, coverage: float = DEFAULT_COVERAGE) -> float:
+    """The split-conformal quantile of the held-out states' gaps at ``coverage`` (with 200 states
+    and 0.995, the largest gap): a new state's gap lies within it with probability >= ``coverage``.
+    docs/quantization.md has the measured trade-off between coverage and float work."""
+    g = np.sort(np.asarray(gaps, dtype=np.float64))
+    if g.size == 0 or not np.isfinite(g).all() or (g < 0).any():
+        raise EdgeqError("the adaptive bound needs at least one finite, non-negative rotation gap")
+    return float(g[conformal_index(int(g.size), coverage)])
+
+
+def cap_from_ranks(ranks: Any, num_rotations: int, coverage: float = DEFAULT_COVERAGE) -> int:
+    """The most rotations a rule looks at: the conformal quantile (as :func:`bound_from_gaps`) of
+    the INT8 rank of the float-best rotation on the held-out states, plus one (rank r needs r + 1
+    rotations), at most K. The gap is heavy-tailed (one state with a large INT8 error sets a bound
+    under which every state re-scores many rotations); the rank stays small."""
+    r = np.sort(np.asarray(ranks, dtype=np.int64))
+    if r.size == 0 or (r < 0).any():
+        raise EdgeqError("the adaptive cap needs at least one non-negative rotation rank")
+    return int(min(num_rotations, int(r[conformal_index(int(r.size), coverage)]) + 1))
+
+
+#: Rotations the cells rule looks at beyond the held-out states' conformal rank quantile: the rank
+#: is discrete and its tail thin (docs/quantization.md: one more rotation, 0.06 rotation-equivalents
+#: more float work, raised top-1 on states from other scenes from 98.0 % to 99.3 %).
+CELLS_CAP_MARGIN = 1
+
+#: The cells bound is the pixel gaps' conformal quantile times this: the quantile of one draw of
+#: held-out states is itself random (with 200 states at 0.995 it is their largest gap, a realised
+#: coverage of Beta(200, 1)); docs/quantization.md has the re-draw study behind 1.5.
+CELLS_BOUND_MARGIN = 1.5
+
+
+def cells_rule(
+    pixel_gaps: Any, ranks: Any, num_rotations: int, coverage: float = DEFAULT_COVERAGE
+) -> Tuple[float, int]:
+    """(bound, cap) of the cells rule from held-out states' pixel gaps and fp32-decision rotation
+    ranks: the gaps' conformal quantile at ``coverage`` times :data:`CELLS_BOUND_MARGIN`, and the
+    ranks' quantile plus one plus :data:`CELLS_CAP_MARGIN` rotations (at most K)."""
+    bound = bound_from_gaps(pixel_gaps, coverage) * CELLS_BOUND_MARGIN
+    cap = min(int(num_rotations), cap_from_ranks(ranks, num_rotations, coverage) + CELLS_CAP_MARGIN)
+    return float(bound), int(cap)

@@ -1,22 +1,26 @@
-"""The INT8 file's ``refine`` entry, its float twin and the twin's cells graph, checked.
+"""The INT8 file's refine record and its file set (the float twin, the cells graph): one identity.
 
-An INT8 file made by ``edgeq calibrate`` names, in ``edgeq.info``:
+An INT8 file made by ``edgeq calibrate`` carries a :class:`RefineRecord` in ``edgeq.info``
+(``refine``): its float twin (the fp32 model it was calibrated from: a plain file name in the INT8
+file's own folder and that file's sha256), the whole-rotation rule (``bound``, ``max_rotations``),
+the cells rule where the network's receptive field is local (:class:`CellsRecord`: the twin's
+cells graph, its sha256, the pixel ``bound`` and rotation ``cap`` fitted on held-out policy
+states) and the mode the file asks for (``default``, ``default_k``). The record is declared once
+(:mod:`edgeq.runtime.records`): calibrate writes it with :meth:`RefineRecord.to_dict`, every
+reader takes it back with :func:`refine_record`, strictly (types, ranges, unknown fields refused).
+The INT8 file's weight digest covers its metadata, so the record cannot change without the file
+being refused as corrupted (:mod:`edgeq.runtime.digest`).
 
-- ``float_model`` / ``float_sha256``: the fp32 model it was calibrated from (the *twin*), a plain
-  file name in the INT8 file's own folder;
-- ``cells``: the twin's cells graph (``model``, ``sha256``) and the pixel rule fitted on held-out
-  policy states (``bound``, ``cap``, ``coverage``, ``states``, ``scenes``), when the network's
-  receptive field could be derived;
-- ``bound`` / ``max_rotations``: the whole-rotation rule (older files have only this), and
-  ``default`` / ``default_k``: the mode the file asks for.
-
-Every field read back is checked for type and range here, once: a bad value is a one-line error
-naming the key. Torch-free, Python 3.8.
+:func:`open_file_set` is the one place the files beside it are tied to it: the twin's sha256 is
+the one the record names and the one the calibration recorded (``calibration.fp32_sha256``); the
+cells graph's sha256 is the one the record names, the twin it was cut from (its own
+``twin_sha256``) is the twin opened, its inputs are the ones its recorded geometry needs, and the
+record's counts fit what that geometry's plan can need. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 import os
 import stat
 from dataclasses import dataclass
@@ -24,172 +28,124 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from ...errors import EdgeqError
-from .mode import Mode
+from ..records import Schema, declared, decode, encode, integer, number, record, text
+from .cells import MAX_BLOCK, CellGeometry, CellPlan
 
 MAX_BOUND = 1e6  # Q units; a Q map's span is ~1
+MAX_ROTATIONS = 64
+MAX_STATES = 10**7
 MAX_TWIN_BYTES = 1 << 31  # 2 GiB: no Q-network twin is larger; checked before hashing
 DEFAULTS = ("cells", "adaptive", "fixed")
 
 
-def _shown(v: Any) -> str:
-    text = repr(v)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _bound(
-    entry: Dict[str, Any], key: str, where: str, required: bool = False, prefix: str = ""
-) -> Optional[float]:
-    v = entry.get(key)
-    key = prefix + key
-    if v is None and not required:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, int) and abs(v) > MAX_BOUND):
-        raise EdgeqError(
-            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}"
-        )
-    v = float(v)
-    if not (math.isfinite(v) and 0 <= v <= MAX_BOUND):
-        raise EdgeqError(
-            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a finite Q difference 0 .. {MAX_BOUND:g}"
-        )
-    return v
-
-
-def _count(
-    entry: Dict[str, Any],
-    key: str,
-    lo: int,
-    hi: int,
-    where: str,
-    default: Optional[int] = None,
-    prefix: str = "",
-) -> int:
-    v = entry.get(key, default)
-    key = prefix + key
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a whole number {lo} .. {hi}")
-    return v
-
-
-def _file_name(v: Any, key: str, where: str) -> str:
+def _file_name_check(v: Any, key: str) -> Any:
     ok = (
         isinstance(v, str)
         and 0 < len(v) <= 255
-        and v not in (".", "..")
         and not v.startswith(".")
         and not any(c in v for c in "/\\\x00")
         and v == v.strip()
     )
     if not ok:
-        raise EdgeqError(
-            f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a plain file name in the INT8 "
-            "file's folder"
-        )
+        from ..records import RecordError
+
+        raise RecordError(key, v, FILE_NAME.what)
     return v
 
 
-def _sha(v: Any, key: str, where: str) -> str:
+def _sha_check(v: Any, key: str) -> Any:
     if not (isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)):
-        raise EdgeqError(f"'{where}': edgeq.info refine.{key} {_shown(v)} is not a sha256 hex digest")
+        from ..records import RecordError
+
+        raise RecordError(key, v, SHA256.what)
     return v
 
 
-@dataclass(frozen=True)
-class CellsEntry:
-    model: str
-    sha256: str
-    bound: float
-    cap: int
-    coverage: Optional[float]
-    states: Optional[int]
-    scenes: Optional[int]
-    windows_mean: Optional[float] = None  # cell blocks per step on the held-out states
-    float_work_mean: Optional[float] = None  # rotation-equivalents per step on the held-out states
+FILE_NAME = Schema("a plain file name in the INT8 file's folder", _file_name_check)
+SHA256 = Schema("a sha256 hex digest (64 of 0-9a-f)", _sha_check)
+Q_DIFF = number(0.0, MAX_BOUND)
+FRACTION = number(0.0, 1.0, lo_open=True, hi_open=True)
+STATES = integer(1, MAX_STATES)
 
 
 @dataclass(frozen=True)
-class RefineEntry:
-    """The checked ``refine`` entry of an INT8 file."""
+class CellsRecord:
+    """The cells rule of an INT8 file: its cells graph and the pixel rule fitted for it."""
 
-    float_model: str
-    float_sha256: str
-    default: str  # cells | adaptive | fixed
-    default_k: int
-    bound: Optional[float]  # whole-rotation rule
-    max_rotations: int
-    cells: Optional[CellsEntry]
+    model: str = declared(FILE_NAME)
+    sha256: str = declared(SHA256)
+    bound: float = declared(Q_DIFF)  # the pixel gap a candidate may lie below the INT8 best
+    cap: int = declared(integer(1, MAX_ROTATIONS))  # rotations considered, best INT8 score first
+    block: Optional[int] = declared(integer(1, MAX_BLOCK), default=None)
+    quantile: Optional[float] = declared(Q_DIFF, default=None)  # the gaps' conformal quantile
+    margin: Optional[float] = declared(number(1.0, 100.0), default=None)  # bound = quantile x margin
+    coverage: Optional[float] = declared(FRACTION, default=None)
+    states: Optional[int] = declared(STATES, default=None)
+    scenes: Optional[int] = declared(STATES, default=None)
+    pixel_gap_p50: Optional[float] = declared(Q_DIFF, default=None)
+    pixel_gap_p95: Optional[float] = declared(Q_DIFF, default=None)
+    pixel_gap_max: Optional[float] = declared(Q_DIFF, default=None)
+    #: cell blocks per step on the held-out states (bounded at open by what the plan can send)
+    windows_mean: Optional[float] = declared(number(0.0, MAX_ROTATIONS * 4096.0**2), default=None)
+    #: rotation-equivalents of float work per step on the held-out states
+    float_work_mean: Optional[float] = declared(number(0.0, MAX_ROTATIONS), default=None)
 
-    def mode(self, word: str, k: int, num_rotations: int, where: str) -> Mode:
-        """The mode a request word (``auto``, ``cells``, ``adaptive``, ``fixed``) gives on this file."""
-        if word == "auto":
-            word = self.default
-            if word == "cells" and self.cells is None:
-                word = "adaptive" if self.bound is not None else "fixed"
-            if word == "adaptive" and self.bound is None:
-                word = "fixed"
-            k = self.default_k
-        if word == "cells":
-            if self.cells is None:
+
+@dataclass(frozen=True)
+class RefineRecord:
+    """The ``refine`` record of an INT8 file (module docstring)."""
+
+    float_model: str = declared(FILE_NAME)
+    float_sha256: str = declared(SHA256)
+    format: int = declared(integer(1, 2), default=2)
+    default: Optional[str] = declared(text(16, DEFAULTS), default=None)  # None: from the rules
+    default_k: int = declared(integer(1, MAX_ROTATIONS), default=4)
+    bound: Optional[float] = declared(Q_DIFF, default=None)  # the whole-rotation rule
+    max_rotations: Optional[int] = declared(integer(1, MAX_ROTATIONS), default=None)
+    coverage: Optional[float] = declared(FRACTION, default=None)
+    bound_states: Optional[int] = declared(STATES, default=None)
+    gap_max: Optional[float] = declared(Q_DIFF, default=None)
+    rank_max: Optional[int] = declared(integer(0, MAX_ROTATIONS), default=None)
+    gap_p50: Optional[float] = declared(Q_DIFF, default=None)
+    gap_p95: Optional[float] = declared(Q_DIFF, default=None)
+    cells: Optional[CellsRecord] = declared(record(CellsRecord), default=None)
+    cells_refused: Optional[str] = declared(text(300), default=None)  # why the file has no cells rule
+
+    def __post_init__(self) -> None:
+        if self.default == "cells" and self.cells is None:
+            raise EdgeqError("'default' is cells but the record has no cells rule")
+        if self.default == "adaptive" and self.bound is None:
+            raise EdgeqError("'default' is adaptive but the record has no rotation bound")
+
+    @property
+    def default_word(self) -> str:
+        """The mode the file asks for: ``default``, or what its rules allow (cells, adaptive, fixed)."""
+        if self.default is not None:
+            return self.default
+        return "cells" if self.cells is not None else "adaptive" if self.bound is not None else "fixed"
+
+    def to_dict(self) -> Dict[str, Any]:
+        return encode(self)
+
+    @classmethod
+    def from_dict(cls, value: Any, where: str, num_rotations: int) -> RefineRecord:
+        """``value`` read back (untrusted): one line naming ``where`` and the key otherwise."""
+        rec: RefineRecord = decode(cls, value, f"{where} edgeq.info refine")
+        for key in ("default_k", "max_rotations"):
+            if (getattr(rec, key) or 0) > num_rotations:
                 raise EdgeqError(
-                    f"'{where}' has no cells rule (its network's receptive field could not be derived, "
-                    "or it was calibrated by an older edgeq); use refine=adaptive or a number of rotations"
+                    f"{where} edgeq.info refine: '{key}' is {getattr(rec, key)}; expected a whole number "
+                    f"1 .. {num_rotations} (the model's rotations)"
                 )
-            return Mode("cells", bound=self.cells.bound, cap=min(self.cells.cap, num_rotations))
-        if word == "adaptive":
-            if self.bound is None:
-                raise EdgeqError(
-                    f"'{where}' has no measured rotation bound (calibrated without held-out states); "
-                    "give refine=k"
-                )
-            return Mode("rotations", k=min(self.max_rotations, num_rotations), bound=self.bound)
-        return Mode("rotations", k=min(int(k), num_rotations))
+        return rec if rec.max_rotations is not None else dataclasses.replace(rec, max_rotations=num_rotations)
 
 
-def refine_entry(file_info: Any, where: str, num_rotations: int) -> Optional[RefineEntry]:
-    """The INT8 file's ``refine`` entry, checked field by field (None: the file names no twin)."""
-    entry = file_info.get("refine") if isinstance(file_info, dict) else None
-    if entry is None:
+def refine_record(file_info: Any, where: str, num_rotations: int) -> Optional[RefineRecord]:
+    """The INT8 file's refine record, checked (None: the file names no float twin)."""
+    value = file_info.get("refine") if isinstance(file_info, dict) else None
+    if value is None:
         return None
-    if not isinstance(entry, dict):
-        raise EdgeqError(f"'{where}': edgeq.info refine is {type(entry).__name__}; expected an object")
-    name = _file_name(entry.get("float_model"), "float_model", where)
-    sha = _sha(entry.get("float_sha256"), "float_sha256", where)
-    default = entry.get("default", "adaptive" if entry.get("bound") is not None else "fixed")
-    if default not in DEFAULTS:
-        raise EdgeqError(
-            f"'{where}': edgeq.info refine.default {_shown(default)} is not one of {', '.join(DEFAULTS)}"
-        )
-    default_k = _count(entry, "default_k", 1, num_rotations, where, default=min(4, num_rotations))
-    cap = _count(entry, "max_rotations", 1, 64, where, default=num_rotations)
-    bound = _bound(entry, "bound", where)
-    cells = None
-    c = entry.get("cells")
-    if c is not None:
-        if not isinstance(c, dict):
-            raise EdgeqError(f"'{where}': edgeq.info refine.cells is {type(c).__name__}; expected an object")
-        cov = c.get("coverage")
-        if cov is not None and (isinstance(cov, bool) or not isinstance(cov, float) or not 0 < cov < 1):
-            raise EdgeqError(
-                f"'{where}': edgeq.info refine.cells.coverage {_shown(cov)} is not a fraction in (0, 1)"
-            )
-        cells = CellsEntry(
-            model=_file_name(c.get("model"), "cells.model", where),
-            sha256=_sha(c.get("sha256"), "cells.sha256", where),
-            bound=_bound(c, "bound", where, required=True, prefix="cells."),  # type: ignore[arg-type]
-            cap=_count(c, "cap", 1, 64, where, prefix="cells."),
-            coverage=cov,
-            states=_count(c, "states", 1, 10**7, where, prefix="cells.")
-            if c.get("states") is not None
-            else None,
-            scenes=_count(c, "scenes", 1, 10**7, where, prefix="cells.")
-            if c.get("scenes") is not None
-            else None,
-            windows_mean=_bound(c, "windows_mean", where, prefix="cells."),
-            float_work_mean=_bound(c, "float_work_mean", where, prefix="cells."),
-        )
-    if default == "cells" and cells is None:
-        raise EdgeqError(f"'{where}': edgeq.info refine.default is cells but the entry has no cells rule")
-    return RefineEntry(name, sha, default, default_k, bound, cap, cells)
+    return RefineRecord.from_dict(value, f"'{where}'", num_rotations)
 
 
 def beside(int8_path: Path, name: str, what: str) -> Path:
@@ -211,37 +167,127 @@ def beside(int8_path: Path, name: str, what: str) -> Path:
     return path
 
 
-def check_sha(path: Path, sha: str, int8_name: str, what: str) -> None:
+def _not_the_one(what: str, path: Path, int8_name: str, how: str) -> EdgeqError:
+    return EdgeqError(
+        f"{what} '{path.name}' is not the one '{int8_name}' was calibrated with ({how}); put the "
+        "matching file beside it, or run plain INT8 with refine=0 (--refine 0)"
+    )
+
+
+@dataclass(frozen=True)
+class FileSet:
+    """An INT8 file's twin and cells graph, checked to be the ones it was calibrated with."""
+
+    record: RefineRecord
+    twin: Path
+    cells: Optional[Path] = None
+    geometry: Optional[CellGeometry] = None
+
+
+def open_file_set(int8_path: Path, file_info: Dict[str, Any], spec: Any, with_cells: bool) -> FileSet:
+    """The INT8 file's float twin (and, ``with_cells``, its cells graph), checked as one identity
+    (module docstring); one line naming the file that does not belong otherwise."""
     from ...fileio import file_sha256
 
-    if file_sha256(path, max_bytes=MAX_TWIN_BYTES) != sha:
+    int8_path = Path(int8_path)
+    where = int8_path.name
+    rec = refine_record(file_info, where, spec.num_rotations)
+    if rec is None:
         raise EdgeqError(
-            f"{what} '{path.name}' is not the one '{int8_name}' was calibrated with (sha256 differs); "
-            "put the matching file beside it, or run plain INT8 with refine=0 (--refine 0)"
+            f"'{where}' names no float twin (calibrated with refine=0 or by an older edgeq); re-run edgeq "
+            "calibrate, or run plain INT8 with refine=0"
         )
+    twin = beside(int8_path, rec.float_model, "float twin")
+    twin_sha = file_sha256(twin, max_bytes=MAX_TWIN_BYTES)
+    if twin_sha != rec.float_sha256:
+        raise _not_the_one("float twin", twin, where, "sha256 differs from its refine record")
+    calibration = file_info.get("calibration")
+    calibrated = calibration.get("fp32_sha256") if isinstance(calibration, dict) else None
+    if calibrated is not None and calibrated != twin_sha:
+        raise _not_the_one(
+            "float twin", twin, where, "sha256 differs from the fp32 file it was calibrated from"
+        )
+    if not with_cells or rec.cells is None:
+        return FileSet(rec, twin)
+    c = rec.cells
+    cells = beside(int8_path, c.model, "cells graph")
+    if file_sha256(cells, max_bytes=MAX_TWIN_BYTES) != c.sha256:
+        raise _not_the_one("cells graph", cells, where, "sha256 differs from its refine record")
+    geo, info = read_cells_graph(cells)
+    if c.block is not None and c.block != geo.block:
+        raise _not_the_one("cells graph", cells, where, f"its block is {geo.block}, the record's {c.block}")
+    if info.get("twin_sha256") != twin_sha:
+        raise _not_the_one("cells graph", cells, where, f"it was cut from another twin than '{twin.name}'")
+    if geo.input_size != spec.input_size or geo.output_size != spec.output_size:
+        raise EdgeqError(
+            f"cells graph '{cells.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
+            f"cells; '{where}' has {spec.input_size} and {spec.output_size}"
+        )
+    most = max_windows(geo, c.cap, spec.num_rotations)
+    if c.windows_mean is not None and c.windows_mean > most:
+        raise EdgeqError(
+            f"'{where}' edgeq.info refine: 'cells.windows_mean' is {c.windows_mean:g}; expected at most "
+            f"{most} (the cell blocks its plan can send in one step)"
+        )
+    return FileSet(rec, twin, cells, geo)
 
 
-def graph_has_quant_nodes(path: Path) -> bool:
-    """Whether an ONNX file's graph holds QuantizeLinear/DequantizeLinear nodes (their op type
-    is stored as plain text in the protobuf; read in 16 MiB pieces, overlap kept)."""
-    marker = b"DequantizeLinear"
-    tail = b""
-    with open(path, "rb") as f:
-        while True:
-            chunk = f.read(1 << 24)
-            if not chunk:
-                return False
-            if marker in tail + chunk:
-                return True
-            tail = chunk[-len(marker) :]
+def max_windows(geometry: CellGeometry, cap: int, num_rotations: int) -> int:
+    """The most cell blocks one step can send: a rotation whose windows would cost a whole rotation
+    is re-scored whole instead, and the greedy cover never uses more than a map's distinct windows."""
+    cost = float(geometry.block_cost)
+    distinct = (geometry.output_size - geometry.block + 1) ** 2
+    per = distinct if cost <= 0 else min(distinct, int(1.0 / cost) + 1)
+    return min(int(cap), int(num_rotations)) * per
+
+
+def read_cells_graph(path: Path) -> Any:
+    """(geometry, ``edgeq.info``) of a cells graph, its inputs checked against what the geometry's
+    plan feeds (names and fixed dimensions), so a wrong graph is refused at open, not at a step."""
+    from ..bounds import json_text
+    from ..onnx_meta import _metadata, _session
+
+    sess = _session(path)
+    meta = _metadata(sess, path)
+    text_ = meta.get("edgeq.cells")
+    if not isinstance(text_, str):
+        raise EdgeqError(f"'{path.name}' is not an edgeq cells graph (no edgeq.cells metadata)")
+    geo = CellGeometry.from_dict(json_text(text_, f"{path.name} edgeq.cells"), path.name)
+    info = json_text(meta.get("edgeq.info", "{}"), f"{path.name} edgeq.info")
+    plan = CellPlan(geo)
+    want = {"crops": (None, geo.layers[0].c_in, plan.crop, plan.crop)}
+    for li in plan.masked:
+        want[f"mask{li}_rows"] = (None, 1, plan.sides[li], 1)
+        want[f"mask{li}_cols"] = (None, 1, 1, plan.sides[li])
+    got = {i.name: tuple(i.shape) for i in sess.get_inputs()}
+    fits = set(got) == set(want) and all(
+        len(got[n]) == 4
+        and all(w is None or g == w or not isinstance(g, int) for g, w in zip(got[n], want[n]))
+        for n in want
+    )
+    if not fits:
+        shown = ", ".join(f"{n} {list(s)}" for n, s in sorted(got.items()))[:200]
+        raise EdgeqError(
+            f"cells graph '{path.name}' takes {shown}; its recorded geometry (block {geo.block}, crop "
+            f"{plan.crop}) needs {', '.join(sorted(want))}: make it again with edgeq calibrate"
+        )
+    return geo, info if isinstance(info, dict) else {}
 
 
 def check_kind(path: Path, info: Dict[str, Any], where: str) -> None:
-    """The file's precision label agrees with its graph (an fp32 graph labelled int8 is refused)."""
+    """The file's precision label agrees with its graph (an fp32 graph labelled int8 is refused):
+    an ONNX graph holds QuantizeLinear/DequantizeLinear nodes exactly when it is quantized (the op
+    type is plain text in the protobuf; read in 16 MiB pieces, overlap kept)."""
     if path.suffix.lower() != ".onnx":
         return
+    marker, tail, has = b"DequantizeLinear", b"", False
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            if marker in tail + chunk:
+                has = True
+                break
+            tail = chunk[-len(marker) :]
     precision = str(info.get("precision", "fp32"))
-    has = graph_has_quant_nodes(path)
     if precision.startswith("int8") and not has:
         raise EdgeqError(
             f"'{where}' is labelled {precision} but its graph has no quantized nodes; re-run edgeq calibrate"
@@ -260,27 +306,15 @@ def same_spec(a: Any, b: Any, twin_name: str, int8_name: str) -> None:
         )
 
 
-def read_cells_geometry(path: Path) -> Any:
-    """The ``edgeq.cells`` geometry of a cells graph (ONNX Runtime reads the metadata)."""
-    from ..onnx_meta import read_metadata_map
-    from .cells import CellGeometry
-
-    meta = read_metadata_map(path)
-    text = meta.get("edgeq.cells")
-    if not isinstance(text, str):
-        raise EdgeqError(f"'{path.name}' is not an edgeq cells graph (no edgeq.cells metadata)")
-    from ..bounds import json_text
-
-    return CellGeometry.from_dict(json_text(text, f"{path.name} edgeq.cells"), path.name)
-
-
 __all__ = [
-    "CellsEntry",
-    "RefineEntry",
+    "CellsRecord",
+    "FileSet",
+    "RefineRecord",
     "beside",
     "check_kind",
-    "check_sha",
-    "read_cells_geometry",
-    "refine_entry",
+    "max_windows",
+    "open_file_set",
+    "read_cells_graph",
+    "refine_record",
     "same_spec",
 ]
