@@ -178,6 +178,10 @@ def check_outputs(
                     "a file it reads"
                 )
         for other_opt, other in seen:
+            if same_file(path, other) and str(path) == str(other):
+                raise EdgeqError(
+                    f"{prefix}{other_opt} and {option} are the same file '{path}'; give two paths"
+                )
             if same_file(path, other):
                 raise EdgeqError(
                     f"{prefix}{option} '{path}' and {other_opt} '{other}' are the same file; give two paths"

@@ -31,9 +31,15 @@ def _files(folder: Path) -> dict:
 @pytest.mark.parametrize(
     "output, sibling",
     [
-        ("out/a.onnx", "float twin's copy (a.onnx)"),  # the twin goes to out/a.onnx: the INT8 file's name
-        ("src/a.cells.onnx", "cells graph (a.cells.onnx)"),  # beside the model: the cells graph's name
-        ("out/a.cells.onnx", "cells graph (a.cells.onnx)"),
+        (
+            "out/a.onnx",
+            "float twin (copied beside -o under the fp32 file's name)",
+        ),  # the twin goes to out/a.onnx: the INT8 file's name
+        (
+            "src/a.cells.onnx",
+            "cells graph (written beside -o as a.cells.onnx)",
+        ),  # beside the model: the cells graph's name
+        ("out/a.cells.onnx", "cells graph (written beside -o as a.cells.onnx)"),
     ],
 )
 def test_calibrate_refuses_an_output_that_is_one_of_its_siblings(
@@ -80,7 +86,11 @@ def test_a_recipe_calibrate_output_over_its_twin_copy_is_refused(src: Path) -> N
     recipe.write_text("model: src/a.onnx\ncalibrate: {output: out/a.onnx, images: 2}\n")
     with pytest.raises(EdgeqError) as e:
         load_recipe(recipe)
-    assert "float twin's copy" in str(e.value) and "same file" in str(e.value) and "\n" not in str(e.value)
+    assert (
+        "the float twin (copied beside" in str(e.value)
+        and "same file" in str(e.value)
+        and "\n" not in str(e.value)
+    )
     recipe.write_text("model: src/a.onnx\ncalibrate: {output: out/a.onnx, images: 2, refine: 0}\n")
     assert load_recipe(recipe).stages["calibrate"]["output"] == root / "out" / "a.onnx"
 

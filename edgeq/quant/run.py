@@ -32,9 +32,9 @@ def calibrate_outputs(
     if refine_on(CalibrationOptions(refine=str(refine))):
         twin = output.parent / model.name
         if not same_file(twin, model):
-            files[f"the float twin's copy ({model.name}) beside {option}"] = (twin, ".onnx")
+            files[f"the float twin (copied beside {option} under the fp32 file's name)"] = (twin, ".onnx")
         cells = output.parent / f"{model.stem}.cells.onnx"
-        files[f"the cells graph ({cells.name}) beside {option}"] = (cells, ".onnx")
+        files[f"the cells graph (written beside {option} as {cells.name})"] = (cells, ".onnx")
     ranges = Matching(output.parent, ranges_pattern(output), f"{output.stem}.calib-<key>.ranges.json")
     files[f"the ranges kept beside {option}"] = (ranges, ".ranges.json")
     return files
