@@ -98,4 +98,5 @@ def run_realsense(
     with RealSenseFrames(source, pose=pose, **camera_options) as frames:
         report = _replay(runtime, frames, rate, record, "base_link", limit, progress, track)
         report["realsense"] = frames.describe()
+        report["skipped"] = frames.skipped()
     return report
