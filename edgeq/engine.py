@@ -19,7 +19,13 @@ from .errors import EdgeqError
 from .runtime.onnx_meta import read_spec
 from .runtime.trt.build import build_engine, default_cache_path, resolve_int8_mode
 from .runtime.trt.calibrator import read_cache
-from .runtime.trt.engine_info import EngineInfo
+from .runtime.trt.engine_info import EngineInfo, refine_command
+
+
+def default_engine_path(onnx_path: Union[str, Path], precision: str) -> Path:
+    """``<onnx stem>.trt-<precision>.engine`` beside the ONNX file."""
+    onnx_path = Path(onnx_path)
+    return onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
 
 
 def build_engine_cli(
@@ -38,9 +44,7 @@ def build_engine_cli(
     reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
     """
     onnx_path = Path(onnx_path)
-    engine_path = (
-        Path(engine_path) if engine_path else onnx_path.with_name(f"{onnx_path.stem}.trt-{precision}.engine")
-    )
+    engine_path = Path(engine_path) if engine_path else default_engine_path(onnx_path, precision)
     if engine_path.suffix != ".engine":
         raise EdgeqError(
             f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)"
@@ -92,11 +96,12 @@ def describe_engine(engine_path: Path, info: EngineInfo) -> str:
     )
 
 
-def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path, Path, int]:
-    """(twin ONNX, its engine path, k) for ``build-engine --refine k``; checked before any build by
+def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path, Path, int, str]:
+    """(twin ONNX, its engine path, k, the command that rebuilds it) for ``build-engine --refine
+    k``; checked before any build by
     the refine room's one check (:mod:`edgeq.runtime.refine.twin`): the file is INT8 and names a
     float twin that lies beside it with the recorded sha256."""
-    from .runtime.refine.twin import beside, check_sha, refine_entry
+    from .runtime.refine.twin import open_file_set
 
     int8_onnx = Path(int8_onnx)
     spec, info = read_spec(int8_onnx)
@@ -106,14 +111,7 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
             f"{info.get('precision', 'fp32')}",
             params=("batch_opt",),
         )
-    entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
-    if entry is None:
-        raise EdgeqError(
-            f"'{int8_onnx.name}' names no float twin (calibrated with refine=0 or by an older edgeq); "
-            "re-run edgeq calibrate"
-        )
-    twin = beside(int8_onnx, entry.float_model, "float twin")
-    check_sha(twin, entry.float_sha256, int8_onnx.name, "float twin")
+    twin = open_file_set(int8_onnx, info, spec, with_cells=False).twin
     if (
         isinstance(batch_opt, bool)
         or not isinstance(batch_opt, int)
@@ -125,12 +123,16 @@ def twin_engine_plan(int8_onnx: Union[str, Path], batch_opt: int) -> Tuple[Path,
             params=("batch_opt",),
         )
     # the name the trt-fp16 backend looks for beside its ONNX (TensorRTBackend._engine_for_onnx)
-    return twin, twin.with_name(f"{twin.stem}.trt-fp16.engine"), batch_opt
+    engine = twin.with_name(f"{twin.stem}.trt-fp16.engine")
+    return twin, engine, batch_opt, refine_command(int8_onnx.name, batch_opt)
 
 
-def build_twin_engine(twin: Path, engine_path: Path, batch_opt: int) -> Tuple[Path, EngineInfo]:
-    """The float twin's FP16 engine for 1..K rotations, tuned for ``batch_opt``."""
-    return engine_path, build_engine(twin, engine_path, "fp16", batch_opt=batch_opt)
+def build_twin_engine(
+    twin: Path, engine_path: Path, batch_opt: int, rebuild: str = ""
+) -> Tuple[Path, EngineInfo]:
+    """The float twin's FP16 engine for 1..K rotations, tuned for ``batch_opt``; ``rebuild``: the
+    command that rebuilds it, kept in its sidecar."""
+    return engine_path, build_engine(twin, engine_path, "fp16", batch_opt=batch_opt, rebuild=rebuild)
 
 
 @dataclass(frozen=True)
@@ -140,41 +142,44 @@ class CellsEnginePlan:
     cells_graph: Path
     engine_path: Path
     batch_opt: int  # the entry's mean crop blocks per step, rounded up
-    batch_max: int  # no step of the plan sends more (refine.runner.batch_range)
+    batch_max: int  # no step of the plan sends more (trt.cells_engine.batch_range)
     input_names: Tuple[str, ...]
+    rebuild: str = ""  # the command that rebuilds it (kept in its sidecar)
 
 
-def cells_engine_plan(int8_onnx: Union[str, Path]) -> Optional[CellsEnginePlan]:
+def cells_engine_plan(int8_onnx: Union[str, Path], k: Optional[int] = None) -> Optional[CellsEnginePlan]:
     """The cells engine ``build-engine --refine`` builds for this INT8 file, checked before any
     build like the twin (the graph lies beside the file with the recorded sha256, its geometry
-    fits the file); None when the file has no cells rule (whole-rotation re-scoring only)."""
+    fits the file); None when the file has no cells rule (whole-rotation re-scoring only). ``k``:
+    the ``--refine`` value, for the command that rebuilds it (default: the file's)."""
     from .runtime.refine.cells import CellPlan
-    from .runtime.refine.runner import batch_range, engine_path
-    from .runtime.refine.twin import beside, check_sha, read_cells_geometry, refine_entry
+    from .runtime.refine.twin import open_file_set, refine_record
+    from .runtime.trt.cells_engine import batch_range, engine_path
 
     int8_onnx = Path(int8_onnx)
     spec, info = read_spec(int8_onnx)
-    entry = refine_entry(info, int8_onnx.name, spec.num_rotations)
+    entry = refine_record(info, int8_onnx.name, spec.num_rotations)
     if entry is None or entry.cells is None:
         return None
-    graph = beside(int8_onnx, entry.cells.model, "cells graph")
-    check_sha(graph, entry.cells.sha256, int8_onnx.name, "cells graph")
-    geo = read_cells_geometry(graph)
-    if geo.input_size != spec.input_size or geo.output_size != spec.output_size:
-        raise EdgeqError(
-            f"cells graph '{graph.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
-            f"cells; '{int8_onnx.name}' has {spec.input_size} and {spec.output_size}"
-        )
+    files = open_file_set(int8_onnx, info, spec, with_cells=True)
+    graph, geo = files.cells, files.geometry
     opt, hi = batch_range(geo, entry.cells, spec.num_rotations)
     names = tuple(CellPlan(geo).input_names())
-    return CellsEnginePlan(graph, engine_path(graph), opt, hi, names)
+    rebuild = refine_command(int8_onnx.name, entry.default_k if k is None else k)
+    return CellsEnginePlan(graph, engine_path(graph), opt, hi, names, rebuild)
 
 
 def build_cells_engine_cli(plan: CellsEnginePlan) -> Tuple[Path, EngineInfo]:
-    """The cells graph's FP16 engine: every input's batch axis 1 .. max blocks, tuned for opt."""
+    """The cells graph's fp32 engine (TF32 off): every input's batch axis 1 .. max blocks, tuned
+    for opt."""
     from .runtime.trt.build import build_cells_engine
 
     info = build_cells_engine(
-        plan.cells_graph, plan.engine_path, plan.batch_opt, plan.batch_max, plan.input_names
+        plan.cells_graph,
+        plan.engine_path,
+        plan.batch_opt,
+        plan.batch_max,
+        plan.input_names,
+        rebuild=plan.rebuild,
     )
     return plan.engine_path, info

@@ -35,7 +35,9 @@ import secrets
 import shutil
 import stat
 import tempfile
+import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, Set, TypeVar, Union
 
@@ -347,6 +349,80 @@ def open_regular(path: PathLike, where: Optional[str] = None) -> int:
         kind = next((text for test, text in _KINDS if test(mode)), "not a regular file")
         raise EdgeqError(f"{where} is {kind}; expected a regular file")
     return fd
+
+
+def _kind(path: PathLike, follow: bool = False) -> Optional[str]:
+    """What ``path`` is when it is not a regular file (``a folder``, ``a FIFO`` ...), else None
+    (also when it does not exist); ``follow``: of what a link points to."""
+    try:
+        mode = os.stat(path).st_mode if follow else os.lstat(path).st_mode
+    except OSError:
+        return None
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    return next((text for test, text in _KINDS if test(mode)), None)
+
+
+@dataclass(frozen=True)
+class LockState:
+    """What :func:`exclusive_lock` got: whether the lock is held, how long it waited, and when it
+    is not held, why (one line: another process holds it, or the lock file cannot be one)."""
+
+    held: bool
+    waited_s: float = 0.0
+    why: str = ""
+
+
+_given_up: Set[str] = set()  # lock files whose wait ran out in this process: not waited on again
+
+
+@contextlib.contextmanager
+def exclusive_lock(path: PathLike, wait_s: float) -> Iterator[LockState]:
+    """Hold an exclusive ``fcntl.flock`` on the lock file ``path`` (made, with its folder, when
+    missing) for the block, waiting at most ``wait_s`` seconds for another process to drop it;
+    yields a :class:`LockState`. Never raises for the lock itself: a folder that cannot be made
+    or written, a lock path that is a folder, FIFO, device or link, no ``fcntl`` here, or a wait
+    that ran out yield ``held=False`` and the reason, so the caller goes on without it. A lock
+    whose wait ran out once is tried without waiting for the rest of the process (a holder that
+    outlasts one wait is not one measurement)."""
+    path = Path(path)
+    if fcntl is None:
+        yield LockState(False, 0.0, "no file locks on this platform")
+        return
+    fd = -1
+    try:
+        for above in reversed(path.parents):  # EDGEQ_CACHE naming a file, /dev/null ...
+            kind = _kind(above, follow=True) if os.path.exists(above) else "a folder"
+            if kind != "a folder":
+                raise OSError(0, f"{shown(above)} is {kind or 'a regular file'}, not a folder")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        kind = _kind(path)
+        if kind is not None:
+            raise OSError(0, f"it is {kind}, not a lock file")
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+        fd = os.open(str(path), flags | getattr(os, "O_CLOEXEC", 0), 0o644)
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(0, f"it is {_kind(path) or 'not a regular file'}, not a lock file")
+    except OSError as e:
+        if fd >= 0:
+            os.close(fd)
+        yield LockState(False, 0.0, f"cannot lock {shown(path)}: {e.strerror or e}")
+        return
+    try:
+        start = time.monotonic()
+        deadline = start + (0.0 if str(path) in _given_up else max(0.0, float(wait_s)))
+        held = _lock(fd, wait=False)
+        while not held and time.monotonic() < deadline:
+            time.sleep(0.05)
+            held = _lock(fd, wait=False)
+        waited = time.monotonic() - start
+        if held:
+            yield LockState(True, waited)
+        else:
+            _given_up.add(str(path))
+            yield LockState(False, waited, f"another process holds the lock {shown(path)}")
+    finally:
+        os.close(fd)  # closing drops the lock
 
 
 def read_regular(path: PathLike, where: Optional[str] = None, max_bytes: int = 1 << 20) -> bytes:

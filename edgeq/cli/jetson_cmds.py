@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 
+from ..outputs import engine_files, sidecar
 from .common import finish, json_target
 from .guard import data_path, guard
 
@@ -42,18 +43,23 @@ def build_engine_cmd(
         None,
         "--refine",
         help="Also build, beside the INT8 file, its float twin as an FP16 engine for 1..K rotations "
-        "tuned for this many (e.g. 4), <twin stem>.trt-fp16.engine, and its cells graph as an FP16 "
-        "engine for 1..max crop blocks, <cells stem>.trt-fp16.engine: what the trt-int8 backend "
-        "re-scores with.",
+        "tuned for this many (e.g. 4), <twin stem>.trt-fp16.engine, and its cells graph as an fp32 "
+        "engine (TF32 off) for 1..max crop blocks, <cells stem>.trt-fp32.engine: what the trt-int8 "
+        "backend re-scores with.",
     ),
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
-    from ..engine import build_engine_cli, describe_engine
+    from ..engine import build_engine_cli, default_engine_path, describe_engine
     from . import preflight
 
+    engine = output or default_engine_path(model, precision)
+    files = {  # what the build writes; with --refine also the twin's and cells graph's (below)
+        **engine_files("-o", engine, calibration=precision == "int8"),
+        "--json": (json_target(json_path), ".json"),
+    }
     guard(
         inputs=[model, calib_data],
-        outputs={"-o": (output, ".engine"), "--json": (json_target(json_path), ".json")},
+        outputs=files,
         seed=seed,
         counts={"--images": (calib_images, 1, 10**6)},
     )
@@ -70,7 +76,11 @@ def build_engine_cmd(
 
         # a file without its twin or cells graph (or with other ones) is refused before the first build
         twin = twin_engine_plan(model, refine)
-        cells = cells_engine_plan(model)
+        cells = cells_engine_plan(model, refine)
+        files.update(engine_files("the twin's engine", twin[1]))
+        files.update(engine_files("the cells graph's engine", cells.engine_path if cells else None))
+        graphs = [twin[0]] + ([cells.cells_graph] if cells is not None else [])
+        guard(inputs=[model, calib_data] + graphs, outputs=files)  # all of them, before the first build
     preflight.library(
         "tensorrt", "edgeq build-engine"
     )  # the engine is built on the target, with its CUDA device
@@ -162,7 +172,12 @@ def qat_cmd(
 
     guard(
         inputs=[checkpoint, data_path(data)],
-        outputs={"-o": (output, ".onnx"), "--json": (json_target(json_path), ".json")},
+        outputs={  # and beside -o: its loss curve and summary (edgeq.qat.finetune.run_qat)
+            "-o": (output, ".onnx"),
+            **sidecar("-o", output, "the loss curve", lambda p: p.with_suffix(".qat.png"), ".png"),
+            **sidecar("-o", output, "the QAT summary", lambda p: p.with_suffix(".qat.json"), ".json"),
+            "--json": (json_target(json_path), ".json"),
+        },
         seed=seed,
         counts={"--steps": (steps, 1, 10**7)},
     )

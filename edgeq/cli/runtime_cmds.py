@@ -246,13 +246,13 @@ def backends_cmd(
     ),
 ) -> None:
     """List the backends: name, whether it can start here (or the extra to install), what it runs."""
+    from ..runtime.backends import BACKENDS, install_hint
     from ..runtime.backends import explain as explain_lines
-    from ..runtime.backends import install_hint, list_backends
     from .common import REPORT_SUFFIXES, finish, json_target
 
     guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
     lines, rows = [], []
-    for b in list_backends():
+    for b in BACKENDS:
         why = b.why_not()
         mark = "yes" if why is None else f"no ({install_hint(b)})" if not b.available() else f"no ({why})"
         lines.append(f"{b.name:<10} {'/'.join(b.suffixes):<13} available: {mark:<36} {b.description}")
@@ -264,6 +264,7 @@ def backends_cmd(
                 "install": install_hint(b),
                 "files": list(b.suffixes),
                 "precisions": list(b.precisions),
+                "float_layers": b.float_precision(),
                 "description": b.description,
             }
         )

@@ -280,31 +280,30 @@ def test_cli_implicit_int8_per_version(trt_world, tiny_onnx, run_cli) -> None:
 @pytest.mark.parametrize("version", VERSIONS)
 def test_cells_engine_build_and_run_path(version, trt_world, tmp_path) -> None:
     """``build-engine --refine``'s cells engine on every recorded API: one profile over all the
-    inputs, set_input_shape per input, get_tensor_profile_shape, the fp16 copy of a multi-input
-    graph from 10.12 (what the mock's ONNX Runtime then runs, hence the fp16 tolerance there)."""
+    inputs, set_input_shape per input, get_tensor_profile_shape; fp32 with TF32 cleared on every
+    version (no FP16 flag, no fp16 copy from 10.12), so the mock's ONNX Runtime runs the fp32 graph."""
     pytest.importorskip("onnx", reason="the cells graph is made by the toolchain (onnx)")
     from cells_files import SPEC, deploy
 
     from edgeq.engine import build_cells_engine_cli, cells_engine_plan
     from edgeq.runtime.refine.cells import CellPlan
-    from edgeq.runtime.refine.twin import read_cells_geometry
+    from edgeq.runtime.refine.twin import read_cells_graph
     from edgeq.runtime.trt.runner import CellsEngineRunner
 
     files = deploy(tmp_path / "d")
     world = trt_world(version, onnx_engines=True)
     path, info = build_cells_engine_cli(cells_engine_plan(files["int8"]))
-    assert world.flags() == (["FP16"] if _weak(version) else [])
-    if not _weak(version):
-        assert b"edgeq_input_to_fp16_6" in world.onnx.plans[path.read_bytes()]["model"]  # all 7 inputs
-    plan = CellPlan(read_cells_geometry(files["cells"]))
+    assert world.flags() == [] and info.precision == "fp32"
+    assert world.onnx.plans[path.read_bytes()]["model"] == files["cells"].read_bytes()  # no fp16 copy
+    plan = CellPlan(read_cells_graph(files["cells"])[0])
     r = SPEC.input_size
     batch = np.random.default_rng(0).standard_normal((SPEC.num_rotations, 4, r, r)).astype(np.float32)
     feeds = plan.feeds(batch, np.array([[0, 0, 0], [3, 6, 6], [1, 2, 5]], dtype=np.intp))
-    runner = CellsEngineRunner(path, SPEC, info.source_onnx_sha256)
+    runner = CellsEngineRunner(path, SPEC)
     got = runner.run(feeds)
     runner.close()
     import onnxruntime as ort
 
     want = ort.InferenceSession(str(files["cells"]), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
-    tol = (1e-6 if _weak(version) else 1e-2) * float(np.abs(want).max())
+    tol = 1e-6 * float(np.abs(want).max())
     assert got.shape == (3, 2, 2, 2) and np.abs(got - want).max() <= tol

@@ -29,13 +29,14 @@ def test_auto_falls_back_when_tensorrt_cannot_start_and_says_why(trt_world, tiny
 
 
 def test_auto_runs_the_engine_through_the_generic_interface(trt_world, tiny_qdq) -> None:
-    """What Runtime, bench and `edgeq compare --backend-b trt-int8` use: create() + infer()."""
+    """What Runtime, bench and `edgeq compare --backend-b trt-int8` use: open_backend() + infer()."""
     from edgeq.runtime import Runtime, backends
 
     world = trt_world("8.5", qdq=True)
-    backend, spec, _ = backends.create("trt-int8", tiny_qdq)
-    out = backend.infer(np.zeros(backend.input_shape, dtype=np.float32))
-    assert out.shape == backend.output_shape and out.dtype == np.float32
+    backend, spec, _ = backends.open_backend("trt-int8", tiny_qdq)
+    got = backend.infer({"heightmaps": np.zeros(backend.input_shape, dtype=np.float32)})
+    out = got["q"]
+    assert list(got) == ["q"] and out.shape == backend.output_shape and out.dtype == np.float32
     assert "TensorRT 8.5, Fake GPU, int8 explicit" in backend.describe()
     backend.close()
     assert (tiny_qdq.parent / "tiny-160.int8.trt-int8.engine.json").is_file()

@@ -11,8 +11,12 @@ choice), not TensorRT's kernels.
 - the runner copies every input (border blocks, where the masks decide the values, equal ONNX
   Runtime's), sets every input's shape when the batch changes, refuses a batch outside the
   profile before any copy, and refuses an engine that is not what its sidecar says;
-- Refiner beside a trt-* model: cells on the engine when it lies beside the file, else whole
-  rotations with a note naming the command; its decisions equal the ONNX Runtime cells path.
+- the engine is fp32 with TF32 cleared (no FP16 flag, no fp16 copy of the graph): what runs is
+  the fp32 cells graph, so near-ties FP16 cannot separate decide as on the CPU;
+- Refiner beside a trt-* model: cells on the engine (through the ``trt-fp32`` backend) when it
+  lies beside the file, else whole rotations with a note naming the command that builds it; its
+  decisions equal the ONNX Runtime cells path; an engine of another cells graph, TensorRT or GPU
+  is refused naming the command that rebuilds that engine.
 """
 
 from __future__ import annotations
@@ -38,9 +42,9 @@ def files(tmp_path):  # type: ignore[no-untyped-def]
 
 
 def _geometry(files):  # type: ignore[no-untyped-def]
-    from edgeq.runtime.refine.twin import read_cells_geometry
+    from edgeq.runtime.refine.twin import read_cells_graph
 
-    return read_cells_geometry(files["cells"])
+    return read_cells_graph(files["cells"])[0]
 
 
 def _ort_cells(files, feeds):  # type: ignore[no-untyped-def]
@@ -68,7 +72,7 @@ def _batch(seed: int = 0) -> np.ndarray:
 # -- the profile's bound --------------------------------------------------------------------------
 def test_max_blocks_is_what_the_plan_can_send(files) -> None:  # type: ignore[no-untyped-def]
     from edgeq.runtime.refine.cells import plan_windows
-    from edgeq.runtime.refine.runner import batch_range, blocks_per_rotation
+    from edgeq.runtime.trt.cells_engine import batch_range, blocks_per_rotation
 
     geo = _geometry(files)
     o, cost = SPEC.output_size, geo.block_cost
@@ -103,7 +107,7 @@ def test_build_gives_every_input_the_crop_block_profile(version, trt_world, file
 
     world = trt_world(version, onnx_engines=True)
     plan = cells_engine_plan(files["int8"])
-    assert plan.engine_path == files["cells"].with_name("m.cells.trt-fp16.engine")
+    assert plan.engine_path == files["cells"].with_name("m.cells.trt-fp32.engine")
     assert (plan.batch_opt, plan.batch_max) == (3, 16)  # ceil(2.5); cap 4 x 4 blocks a rotation
     path, info = build_cells_engine_cli(plan)
     geo = _geometry(files)
@@ -118,8 +122,11 @@ def test_build_gives_every_input_the_crop_block_profile(version, trt_world, file
     back = read_engine_info(path)
     assert back == info and back.batch_range == [1, 3, 16] and back.output_shape == [16, 2, BLOCK, BLOCK]
     assert tuple(p["name"] for p in back.profile) == plan.input_names == tuple(tails)
-    assert back.precision == "fp16" and back.source_onnx_sha256 == file_sha256(files["cells"])
-    assert world.flags() == (["FP16"] if version == "8.5" else [])
+    assert back.precision == "fp32" and back.source_onnx_sha256 == file_sha256(files["cells"])
+    assert back.rebuild == "edgeq build-engine m.int8.onnx --precision int8 --refine 2"
+    # fp32 arithmetic: no lower-precision flag, TF32 cleared by edgeq's hook, the graph unconverted
+    assert world.flags() == [] and world.trt.BuilderFlag.TF32 in _cleared(world)
+    assert b"edgeq_input_to_fp16" not in world.onnx.plans[path.read_bytes()]["model"]
 
 
 def test_a_profile_without_every_input_is_refused(trt_world, files) -> None:  # type: ignore[no-untyped-def]
@@ -163,7 +170,7 @@ def test_runner_copies_every_input_and_sets_shapes_per_batch(version, trt_world,
     from edgeq.runtime.trt.runner import CellsEngineRunner
 
     world, path = _built(version, trt_world, files)
-    runner = CellsEngineRunner(path, SPEC, file_sha256(files["cells"]))
+    runner = CellsEngineRunner(path, SPEC)
     plan = CellPlan(_geometry(files))
     names = plan.input_names()
     assert runner.input_names == names and (runner.min_batch, runner.max_batch) == (1, 16)
@@ -215,8 +222,6 @@ def test_runner_refuses_an_engine_that_is_not_its_sidecar(trt_world, files, monk
     from edgeq.runtime.trt.runner import CellsEngineRunner, EngineRunner
 
     world, path = _built("8.5", trt_world, files)
-    with pytest.raises(EdgeqError, match="built from another cells graph.*edgeq build-engine m.int8.onnx"):
-        CellsEngineRunner(path, SPEC, "0" * 64, rebuild="edgeq build-engine m.int8.onnx --refine 2")
     side = sidecar_path(path)
     facts = json.loads(side.read_text())
     wider = [dict(p, max=[32] + p["max"][1:]) for p in facts["profile"]]
@@ -249,10 +254,10 @@ def test_runner_refuses_an_engine_that_is_not_its_sidecar(trt_world, files, monk
 # -- the Refiner ----------------------------------------------------------------------------------
 def _refiner(files, main, **kw):  # type: ignore[no-untyped-def]
     from edgeq.runtime.onnx_meta import read_spec
-    from edgeq.runtime.refine import Refiner
+    from edgeq.runtime.refine import RefineOptions, Refiner
 
     spec, info = read_spec(files["int8"])
-    return Refiner(files["int8"], spec, info, main, **kw)
+    return Refiner(files["int8"], spec, info, main, RefineOptions(**kw))
 
 
 def test_refiner_without_the_engine_runs_whole_rotations_and_names_the_command(trt_world, files) -> None:  # type: ignore[no-untyped-def]
@@ -260,14 +265,15 @@ def test_refiner_without_the_engine_runs_whole_rotations_and_names_the_command(t
     r = _refiner(files, "trt-int8")
     try:
         assert r.mode.kind == "rotations" and r.cells is None
-        assert "no TensorRT engine of the cells graph beside 'm.int8.onnx' (m.cells.trt-fp16.engine" in r.note
-        assert "'edgeq build-engine m.int8.onnx --refine 2' builds it" in r.note and r.note in r.describe()
+        assert "no TensorRT engine of the cells graph beside 'm.int8.onnx' (m.cells.trt-fp32.engine" in r.note
+        assert "'edgeq build-engine m.int8.onnx --precision int8 --refine 2' builds it" in r.note
+        assert r.note in r.describe()
         assert "whole rotations on the twin's engine" in r.note
     finally:
         r.close()
     r = _refiner(files, "trt-int8", refine="cells")  # forced: the cells on the CPU, said
     try:
-        assert r.mode.kind == "cells" and r.cells.backend == "ort" and "the cells run on the CPU" in r.note
+        assert r.mode.kind == "cells" and r.cells.name == "ort-fp32" and "the cells run on the CPU" in r.note
     finally:
         r.close()
 
@@ -279,7 +285,7 @@ def test_refiner_runs_the_cells_engine_and_decides_like_the_ort_cells_path(
     world = trt_world(version, onnx_engines=True)
     code, out, err = run_cli(["build-engine", files["int8"], "--precision", "int8", "--refine", "2"])
     assert code == 0, err
-    assert "m.cells.trt-fp16.engine (fp16)" in out and "7 inputs, crop blocks 1..16 (tuned for 3)" in out
+    assert "m.cells.trt-fp32.engine (fp32)" in out and "7 inputs, crop blocks 1..16 (tuned for 3)" in out
     assert "m.trt-fp16.engine" in out  # the twin's engine too
     int8 = ort.InferenceSession(str(files["int8"]), providers=["CPUExecutionProvider"])
     depth = np.zeros(SPEC.heightmap_size, dtype=np.float32)
@@ -287,8 +293,9 @@ def test_refiner_runs_the_cells_engine_and_decides_like_the_ort_cells_path(
     cpu = _refiner(files, "ort-int8", refine_backend="ort-fp32")
     try:
         assert trt.mode == cpu.mode and trt.mode.kind == "cells" and trt.note == ""
-        assert trt.cells.backend == "trt" and cpu.cells.backend == "ort"
-        assert "cells graph on TensorRT (m.cells.trt-fp16.engine: TensorRT" in trt.describe()
+        assert trt.cells.name == "trt-fp32" and cpu.cells.name == "ort-fp32"
+        assert "trt-fp32 (TensorRT " in trt.describe() and "fp32, TF32 off" in trt.describe()
+        assert "m.cells.trt-fp32.engine: 1..16 blocks" in trt.describe()
         runs = len(world.onnx.executions)
         blocks = []
         for seed in range(8):
@@ -328,3 +335,92 @@ def test_mock_engines_enforce_shapes_and_addresses(trt_world, files) -> None:  #
     assert ctx.set_input_shape(n, (2,) + tuple(engine.get_tensor_shape(n))[1:])
     assert ctx.execute_async_v3(0) is True and tuple(ctx.get_tensor_shape(names[-1])) == (2, 2, 2, 2)
     assert ctx.set_input_shape("crops", (2, 4, 19, 20)) is False  # a fixed dim
+
+
+def _cleared(world):  # type: ignore[no-untyped-def]
+    """The BuilderFlags the build cleared on its config."""
+    return [c.args[0] for c in world.config.clear_flag.call_args_list]
+
+
+# -- TensorRT paths: the rebuild hint, a rebuilt twin's profile, the cells engine like fp32 ------------
+def test_a_stale_cells_engine_names_the_command_that_rebuilds_it(trt_world, files, run_cli) -> None:  # type: ignore[no-untyped-def]
+    """Built by another TensorRT, or from another cells graph: refused, and the hint is the
+    command that builds that engine (both readings of 'build-engine MODEL.onnx' fail on it)."""
+    from edgeq.runtime.onnx_meta import read_spec
+    from edgeq.runtime.refine.twin import refine_record
+    from edgeq.runtime.trt.cells_engine import open_engine
+    from edgeq.runtime.trt.engine_info import sidecar_path
+
+    trt_world("8.5", onnx_engines=True)
+    code, _, err = run_cli(["build-engine", files["int8"], "--precision", "int8", "--refine", "2"])
+    assert code == 0, err
+    engine = files["cells"].with_name("m.cells.trt-fp32.engine")
+    spec, info = read_spec(files["int8"])
+    entry = refine_record(info, "m.int8.onnx", spec.num_rotations)
+    names = _plan_names(files)
+    command = "'edgeq build-engine m.int8.onnx --precision int8 --refine 2'"
+    open_engine(engine, names, files["int8"], entry, spec).close()  # as built: it opens
+    other = type("Entry", (), {"default_k": 2, "cells": type("C", (), {"sha256": "0" * 64})})
+    with pytest.raises(EdgeqError, match="built from another cells graph") as e:
+        open_engine(engine, names, files["int8"], other, spec)
+    assert command in str(e.value)
+    trt_world("10.3.0", onnx_engines=True)  # another TensorRT on this machine now
+    with pytest.raises(EdgeqError, match="TensorRT 8.5.* built it, this is TensorRT 10.3.0") as e:
+        open_engine(engine, names, files["int8"], entry, spec)
+    assert command in str(e.value) and "\n" not in str(e.value)
+    facts = json.loads(sidecar_path(engine).read_text())
+    sidecar_path(engine).write_text(json.dumps(dict(facts, rebuild="")))  # an engine that records none
+    with pytest.raises(EdgeqError, match="--precision int8 --refine K"):
+        open_engine(engine, names, files["int8"], entry, spec)
+
+
+def _plan_names(files):  # type: ignore[no-untyped-def]
+    from edgeq.runtime.refine.cells import CellPlan
+
+    return CellPlan(_geometry(files)).input_names()
+
+
+def test_a_rebuilt_twin_engine_keeps_its_profile(trt_world, files, run_cli) -> None:  # type: ignore[no-untyped-def]
+    """The twin's engine of --refine takes 1..K rotations tuned for k; when the trt-fp16 backend
+    rebuilds it (stale: another TensorRT), the rebuilt one has the same range and command."""
+    from edgeq.runtime import backends
+    from edgeq.runtime.trt.engine_info import read_engine_info
+
+    trt_world("8.5", onnx_engines=True)
+    code, _, err = run_cli(["build-engine", files["int8"], "--precision", "int8", "--refine", "2"])
+    assert code == 0, err
+    twin_engine = files["twin"].with_name("m.trt-fp16.engine")
+    built = read_engine_info(twin_engine)
+    assert built.batch_range == [1, 2, SPEC.num_rotations] and "--refine 2" in built.rebuild
+    world = trt_world("10.3.0", onnx_engines=True)  # the engine is stale here
+    backend, _, _ = backends.open_backend("trt-fp16", files["twin"])
+    try:
+        assert world.builder.build_serialized_network.call_count == 1  # rebuilt
+        again = read_engine_info(twin_engine)
+        assert again.trt_version.startswith("10.3") and again.batch_range == built.batch_range
+        assert again.rebuild == built.rebuild and backend.any_batch
+        r = SPEC.input_size
+        out = backend.infer({"heightmaps": np.zeros((2, 4, r, r), dtype=np.float32)})  # a re-score of 2
+        assert out["q"].shape == (2, 2, SPEC.output_size, SPEC.output_size)
+    finally:
+        backend.close()
+
+
+@pytest.mark.parametrize("version", ["8.5", "10.16.1.11", "11.4.0.106"])
+def test_the_cells_engine_is_fp32_on_every_tensorrt(version, trt_world, files) -> None:  # type: ignore[no-untyped-def]
+    """Strongly typed (10.12+) or not: the cells engine runs the fp32 graph with TF32 cleared, so on
+    a near-tie it gives the fp32 values (the mock executes the graph the build was given)."""
+    from edgeq.runtime import backends
+    from edgeq.runtime.refine.cells import CellPlan
+
+    world, path = _built(version, trt_world, files)
+    assert world.flags() == [] and world.trt.BuilderFlag.TF32 in _cleared(world)
+    assert world.onnx.plans[path.read_bytes()]["model"] == files["cells"].read_bytes()
+    cells, _, info = backends.open_backend("trt-fp32", path)
+    try:
+        assert info["kind"] == "cells" and cells.facts()["compute"] == "fp32"
+        feeds = CellPlan(_geometry(files)).feeds(_batch(4), _windows(5))
+        got = cells.infer(feeds)[cells.output_name]
+        np.testing.assert_allclose(got, _ort_cells(files, feeds), rtol=0, atol=1e-6)
+    finally:
+        cells.close()

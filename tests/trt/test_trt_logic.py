@@ -266,7 +266,7 @@ def test_trt_backends_are_in_the_table_and_fail_with_the_install_hint(tmp_path, 
 
     for name in ("trt-fp16", "trt-int8"):
         row = backends.backend_info(name)
-        assert row.extra == "tensorrt" and backends.get_backend(name) is TensorRTBackend
+        assert row.extra == "tensorrt" and backends.backend_info(name).load_class() is TensorRTBackend
     monkeypatch.setitem(sys.modules, "tensorrt", None)  # as if TensorRT were not installed
     engine = tmp_path / "m.engine"
     engine.write_bytes(b"plan")
@@ -274,7 +274,7 @@ def test_trt_backends_are_in_the_table_and_fail_with_the_install_hint(tmp_path, 
     spec, facts = TensorRTBackend.read_spec(engine)  # the sidecar needs no TensorRT
     assert spec == SPEC and facts["int8_mode"] == "implicit"
     with pytest.raises(MissingDependency, match=r"pip install 'edgeq\[tensorrt\]'"):
-        backends.create("trt-int8", engine)
+        backends.open_backend("trt-int8", engine)
     with pytest.raises(MissingDependency, match="tensorrt"):
         compat.import_tensorrt()
 

@@ -4,7 +4,10 @@ One row per backend: the module and class that implement it (imported only when 
 used), the pip extra that installs its library, the model files it takes, and a description.
 ``auto`` picks the fastest backend that can start here for a file, by one rule (:func:`choose`),
 which :func:`open_backend` (the Runtime), ``edgeq bench`` and ``edgeq backends --explain`` all
-follow; the options are checked against the row actually built. A backend whose library is
+follow; the options are checked against the row actually built. The public names: the table
+:data:`BACKENDS`, a row by name :func:`backend_info`, what a name means for a file
+:func:`choose`, and a backend built on a file :func:`open_backend` (a decision model, or a graph
+of named inputs such as the cells graph). A backend whose library is
 missing still appears here and fails when it is built, with :class:`~edgeq.errors.MissingDependency`
 naming the extra. The two pieces of toolchain code the table needs (the checkpoint reader of the
 torch rows, the torch2trt conversion) are registered by the toolchain in :mod:`edgeq.providers`:
@@ -27,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Callable, Dict, List, Mapping, Optional, 
 
 from ... import providers
 from ...errors import EdgeqError, MissingDependency, choice_error, first_line
+from ...fileio import check_regular
 from ..spec import ModelSpec
 
 if (
@@ -78,6 +82,16 @@ class BackendInfo:
             return f"{self.library} is not installed ({install_hint(self)})"
         probe = getattr(self.load_class(), "probe", None)
         return probe() if probe is not None else None
+
+    def float_precision(self) -> Optional[str]:
+        """The precision this row computes float layers at here, read back from its library
+        (``f32``, ``bf16`` ...); None when it cannot start here or it is not known."""
+        if self.why_not() is not None:
+            return None
+        try:
+            return self.load_class().float_precision()
+        except Exception:  # noqa: BLE001 - a library that starts but cannot compile a one-op model
+            return None
 
 
 BACKENDS: Tuple[BackendInfo, ...] = (
@@ -142,6 +156,17 @@ BACKENDS: Tuple[BackendInfo, ...] = (
         "OpenVINO CPU, runs a QDQ INT8 or fp32 .onnx",
     ),
     BackendInfo(
+        "openvino-bf16",
+        "openvino_backend",
+        "OpenVINOBF16Backend",
+        "openvino",
+        "openvino",
+        (".onnx",),
+        (FP32,),
+        "OpenVINO CPU, an fp32 .onnx with float layers at bf16 (the library's default where the CPU "
+        "has bf16 units; a bench peer)",
+    ),
+    BackendInfo(
         "trt-fp16",
         "tensorrt_backend",
         "TensorRTBackend",
@@ -162,6 +187,16 @@ BACKENDS: Tuple[BackendInfo, ...] = (
         "TensorRT INT8 engine: explicit (QDQ) or implicit (calibration cache)",
     ),
     BackendInfo(
+        "trt-fp32",
+        "tensorrt_backend",
+        "TensorRTBackend",
+        "tensorrt",
+        "tensorrt",
+        (".engine",),
+        (FP32,),
+        "TensorRT fp32 engine, TF32 off (the cells graph's engine of build-engine --refine)",
+    ),
+    BackendInfo(
         "torch2trt",
         "torch2trt_backend",
         "Torch2TRTBackend",
@@ -176,6 +211,10 @@ BACKENDS: Tuple[BackendInfo, ...] = (
 
 _BY_NAME: Dict[str, BackendInfo] = {b.name: b for b in BACKENDS}
 
+#: ``edgeq.info`` kind of a graph of several named inputs (the cells graph), opened by every
+#: backend like a model (:meth:`~edgeq.runtime.backends.base.Backend._graph_io`).
+GRAPH_KIND = "cells"
+
 #: ``auto``'s preference per model file kind, fastest first.
 AUTO_ORDER: Dict[str, Tuple[str, ...]] = {
     ".pt": ("torch",),
@@ -183,12 +222,8 @@ AUTO_ORDER: Dict[str, Tuple[str, ...]] = {
     FP32: ("openvino", "ort-fp32"),  # auto never lowers precision (no trt-fp16 for an fp32 file)
     "engine-fp16": ("trt-fp16",),  # an engine runs at the precision it was built for
     "engine-int8": ("trt-int8",),
+    "engine-fp32": ("trt-fp32",),
 }
-
-
-def list_backends() -> List[BackendInfo]:
-    """All rows of the table, available or not."""
-    return list(BACKENDS)
 
 
 def backend_info(name: str) -> BackendInfo:
@@ -197,11 +232,6 @@ def backend_info(name: str) -> BackendInfo:
     if key not in _BY_NAME:
         raise choice_error("backend", name, ["auto"] + list(_BY_NAME))
     return _BY_NAME[key]
-
-
-def get_backend(name: str) -> Type[Backend]:
-    """The Backend class of ``name`` (imports its module, not its library)."""
-    return backend_info(name).load_class()
 
 
 def missing(
@@ -257,13 +287,15 @@ def file_kind(path: Union[str, Path]) -> str:
     )
 
 
-def check_threads(threads: Optional[int]) -> None:
+def check_threads(threads: Optional[int]) -> Optional[int]:
     """The one bound on ``threads`` (1 .. MAX_THREADS, or None: the library default), checked
-    before any work: a huge count allocates a thread pool (and its stacks)."""
-    if threads is not None:
-        from ..bounds import MAX_THREADS, whole
+    before any work: a huge count allocates a thread pool (and its stacks). Returns it as an int
+    (``np.int64(2)`` -> 2: what backends and records are given) or None."""
+    if threads is None:
+        return None
+    from ..bounds import MAX_THREADS, whole
 
-        whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
+    return whole("threads", threads, 1, MAX_THREADS, "(or None: the library default)")
 
 
 def check_options(info: BackendInfo, options: Mapping[str, Any]) -> None:
@@ -378,7 +410,7 @@ def choose(
     installed, its probe passes); :attr:`Choice.note` says why, and what it skipped. ``options``
     (when given) are checked against the row chosen."""
     opts = dict(options or {})
-    check_threads(threads)
+    threads = check_threads(threads)
     path = Path(model_path) if model_path is not None else None
     if not _is_auto(name):
         if path is None:
@@ -390,11 +422,6 @@ def choose(
     what = f"'{path.name}'" if path is not None else f"an {kind} model"
     info, _, note = _first_that_starts(what, order, tune_note, opts, lambda i: None)
     return Choice(info, note)
-
-
-def resolve(name: str, model_path: Union[str, Path]) -> BackendInfo:
-    """The row :func:`choose` picks for ``model_path`` (kept for callers that need only the row)."""
-    return choose(name, model_path).info
 
 
 def candidates(model_path: Union[str, Path]) -> List[BackendInfo]:
@@ -448,13 +475,10 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
     """(spec, info dict) of a model file for backend ``info``; ``.pt`` needs the toolchain's checkpoint
     reader (torch), found through :mod:`edgeq.providers`."""
     path = Path(model_path)
-    if not path.is_file():
-        raise EdgeqError(f"model file '{path}' does not exist")
+    check_regular(path, "model file")  # a FIFO or a folder is named as what it is
     suffix = path.suffix.lower()
     if suffix == ".onnx":
-        from ..onnx_meta import read_spec
-
-        return read_spec(path)
+        return _onnx_spec(path)
     if suffix in TORCH_FILES:
         ckpt = _provided("checkpoint", info)(path)
         return ckpt.spec, {"precision": FP32, "checkpoint": ckpt}
@@ -463,6 +487,25 @@ def read_model_spec(info: BackendInfo, model_path: Union[str, Path]) -> Tuple[Mo
     if reader is None:
         raise EdgeqError(f"backend '{info.name}' cannot read the spec of '{path.name}'")
     return reader(path)
+
+
+def _onnx_spec(path: Path) -> Tuple[ModelSpec, Dict[str, Any]]:
+    """An .onnx file's (spec, info): a decision model's graph checked against its spec
+    (:func:`~edgeq.runtime.onnx_meta.read_spec`); a graph of named inputs (``edgeq.info`` kind
+    ``cells``: the twin's spec, its inputs and outputs read by the backend, its sha256 checked
+    by the file set that names it) as its metadata says."""
+    from ..onnx_meta import parse_metadata, read_metadata_map, read_spec
+
+    try:
+        return read_spec(path)
+    except EdgeqError:
+        try:
+            spec, info = parse_metadata(read_metadata_map(path), f"'{path}'")
+        except EdgeqError:
+            spec, info = None, {}
+        if spec is None or info.get("kind") != GRAPH_KIND:
+            raise
+        return spec, info
 
 
 def open_backend(
@@ -475,22 +518,17 @@ def open_backend(
     ...``). ``auto`` falls back to its next row when one cannot start here (library missing, no
     GPU, unsupported TensorRT, a build that fails); the backend's :attr:`~.base.Backend.auto_note`
     (shown by ``describe()``) says which it chose and why the others were skipped."""
-    check_threads(threads)
+    threads = check_threads(threads)
     if not _is_auto(name):
         return _build(choose(name, model_path, options=options).info, model_path, threads, options)
     path = Path(model_path)
-    if not path.is_file():
-        raise EdgeqError(f"model file '{path}' does not exist")
+    check_regular(path, "model file")  # a FIFO or a folder is named as what it is
     order, tune_note = _auto_order(path, None, threads, options)
     _, made, note = _first_that_starts(
         f"'{path.name}'", order, tune_note, options, lambda info: _build(info, path, threads, options)
     )
     made[0].auto_note = note
     return made
-
-
-#: The name the toolchain calls :func:`open_backend` by.
-create = open_backend
 
 
 def _build(
@@ -524,14 +562,10 @@ __all__ = [
     "check_options",
     "check_threads",
     "choose",
-    "create",
     "explain",
     "file_kind",
-    "get_backend",
     "install_hint",
-    "list_backends",
     "missing",
     "model_precision",
     "open_backend",
-    "resolve",
 ]

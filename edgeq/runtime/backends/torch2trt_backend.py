@@ -36,7 +36,7 @@ import numpy as np
 from ...errors import EdgeqError, first_line
 from ...fileio import file_sha256
 from ..spec import ModelSpec
-from .base import Backend
+from .base import Backend, Feeds
 
 PRECISIONS = ("fp16", "int8")
 MAX_BATCH = 16  # the decision batch (torch2trt's max_batch_size)
@@ -129,7 +129,7 @@ class Torch2TRTBackend(Backend):
             raise EdgeqError(
                 f"torch2trt precision '{precision}' is not accepted; valid: {', '.join(PRECISIONS)}"
             )
-        self.precision = precision
+        self.precision = self.compute = precision
         trt, torch, t2t = _import_torch2trt()
         if not torch.cuda.is_available():
             raise EdgeqError("torch2trt needs torch with CUDA (a Jetson's JetPack torch or an NVIDIA GPU)")
@@ -138,7 +138,7 @@ class Torch2TRTBackend(Backend):
         if ckpt is None:
             raise EdgeqError(
                 f"{self.name}: no checkpoint was handed in for '{self.model_path.name}' "
-                "(build it with edgeq.runtime.backends.create, which reads the checkpoint)"
+                "(build it with edgeq.runtime.backends.open_backend, which reads the checkpoint)"
             )
         saved = self.model_path.with_name(f"{self.model_path.stem}.torch2trt-{precision}.pth")
         facts = reuse_facts(str(trt.__version__), ckpt.sha256, precision, spec, torch.cuda.get_device_name(0))
@@ -173,11 +173,11 @@ class Torch2TRTBackend(Backend):
         keys = ("trt_version", "device_name", "precision", "source_sha256", "spec")
         return all(have.get(k) == facts[k] for k in keys) and have.get("engine_sha256") == file_sha256(engine)
 
-    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+    def _infer_impl(self, feeds: Feeds) -> Dict[str, np.ndarray]:
         torch = self.torch
         with torch.no_grad():
-            out = self.module(torch.from_numpy(batch).cuda())
-        return out.float().cpu().numpy()
+            out = self.module(torch.from_numpy(feeds[self.input_name]).cuda())
+        return {self.output_name: out.float().cpu().numpy()}
 
     def close(self) -> None:
         self.module = None  # type: ignore[assignment]

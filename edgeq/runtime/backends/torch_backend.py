@@ -3,7 +3,7 @@
 ``vpg-loop`` runs the same network as VPG does today: one batch-1 forward pass per rotation,
 16 in a row, fp32 eager (VPG's trainer loops over rotations and calls the net on each). It
 exists so ``edgeq bench`` can measure what batching and quantization buy. Both load an edgeq
-checkpoint (``.pt``) or VPG snapshot that :func:`edgeq.runtime.backends.create` read through the
+checkpoint (``.pt``) or VPG snapshot that :func:`edgeq.runtime.backends.open_backend` read through the
 toolchain's :mod:`edgeq.models.checkpoint` (``weights_only=True``) and hands in as ``loaded``, or an
 in-memory module (``loaded=module``, see ``Runtime.from_module``). torch is imported when the
 backend is built, never when this module is imported.
@@ -12,13 +12,13 @@ backend is built, never when this module is imported.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
 from ...errors import EdgeqError
 from ..spec import ModelSpec
-from .base import Backend
+from .base import Backend, Feeds
 
 
 class TorchBackend(Backend):
@@ -41,22 +41,30 @@ class TorchBackend(Backend):
         if module is None:
             raise EdgeqError(
                 f"{self.name}: no model was handed in for '{self.model_path.name}' "
-                "(build it with edgeq.runtime.backends.create, which reads the checkpoint)"
+                "(build it with edgeq.runtime.backends.open_backend, which reads the checkpoint)"
             )
         if hasattr(module, "build_model"):  # a checkpoint read by the toolchain (edgeq.models.checkpoint)
             module = module.build_model(eval_mode=True)
         self.model = module.eval().to(self.device)
         self.precision = "fp32"
+        self.compute = "f32"
 
     def _forward(self, x: Any) -> Any:
         return self.model(x)
 
-    def _infer_impl(self, batch: np.ndarray) -> np.ndarray:
+    def _infer_impl(self, feeds: Feeds) -> Dict[str, np.ndarray]:
         torch = self._torch
         with torch.inference_mode():
-            x = torch.from_numpy(batch).to(self.device)
+            x = torch.from_numpy(feeds[self.input_name]).to(self.device)
             y = self._forward(x)
-            return y.float().cpu().numpy()
+            return {self.output_name: y.float().cpu().numpy()}
+
+    def facts(self) -> Dict[str, Any]:
+        return dict(super().facts(), device=self.device.type)
+
+    @classmethod
+    def float_precision(cls) -> Optional[str]:
+        return "f32"
 
     def close(self) -> None:
         self.model = None
@@ -76,7 +84,11 @@ class TorchBF16Backend(TorchBackend):
         self, model_path: Path, spec: ModelSpec, threads: Optional[int] = None, **kwargs: Any
     ) -> None:
         super().__init__(model_path, spec, threads, **kwargs)
-        self.precision = "bf16"
+        self.compute = "bf16"
+
+    @classmethod
+    def float_precision(cls) -> Optional[str]:
+        return "bf16"
 
     def _forward(self, x: Any) -> Any:
         torch = self._torch

@@ -4,8 +4,11 @@ Polygraphy (NVIDIA's, pure Python, TensorRT >= 8.5) parses the ONNX (``NetworkFr
 makes the builder config (``CreateConfig``: precision flags, the fixed decision-batch profile
 min = opt = max = ``(K, 4, R, R)``, workspace pool, DLA with GPU fallback), calibrates
 (``Calibrator``) and builds (``EngineBytesFromNetwork``); :func:`build_cells_engine` builds the
-FP16 engine of a cells graph, one profile over all its inputs (crop blocks 1..max). edgeq
-decides what to ask for per TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
+fp32 engine of a cells graph (TF32 off), one profile over all its inputs (crop blocks 1..max).
+edgeq decides what to ask for per TensorRT version (:func:`plan_build`, see :mod:`edgeq.runtime.trt.compat`):
+
+- ``fp32``: no lower-precision flag, and TF32 cleared (and checked cleared) in the config: the
+  cells graph re-scores near-ties that FP16's rounding cannot separate (docs/design.md);
 
 - ``fp16``: FP16 flag on the fp32 ONNX before 10.12; from 10.12 a strongly typed network of an
   fp16 copy of the ONNX (:mod:`edgeq.runtime.trt.fp16`, float32 I/O kept);
@@ -111,6 +114,7 @@ class BuildPlan:
     convert_fp16: bool  # build from an fp16 copy of the ONNX
     calibrate: bool  # implicit INT8: a calibrator (or its cache)
     notice: Optional[str] = None  # printed before building
+    tf32: bool = True  # False: BuilderFlag.TF32 cleared (fp32 arithmetic, 23-bit mantissa)
 
 
 def plan_build(version: Tuple[int, ...], precision: str, int8_mode: Optional[str]) -> BuildPlan:
@@ -119,6 +123,8 @@ def plan_build(version: Tuple[int, ...], precision: str, int8_mode: Optional[str
         compat.refuse_implicit_int8(version)
         return BuildPlan(False, True, True, False, True, compat.implicit_int8_notice(version))
     typed = compat.strongly_typed(version)
+    if precision == "fp32":
+        return BuildPlan(typed, False, False, False, False, tf32=False)
     if precision == "fp16":
         return BuildPlan(typed, not typed, False, typed, False)
     return BuildPlan(typed, not typed, not typed, False, False)
@@ -134,6 +140,15 @@ def _dla_config(dla_core: int) -> Any:
         config.DLA_core = int(dla_core)
 
     return apply
+
+
+def _no_tf32(builder: Any, network: Any, config: Any) -> None:
+    """PostprocessConfig hook of an fp32 build: TF32 (a 10-bit mantissa, FP16's) cleared, and
+    checked cleared before the build starts."""
+    trt = compat.import_tensorrt("building TensorRT engines")
+    config.clear_flag(trt.BuilderFlag.TF32)
+    if config.get_flag(trt.BuilderFlag.TF32):
+        raise EdgeqError("TensorRT kept TF32 on for an fp32 engine")
 
 
 def profile_shapes(
@@ -202,6 +217,8 @@ def polygraphy_build(
         allow_gpu_fallback=dla_core is not None,
     )
     config = PostprocessConfig(config, _profile_covers([p[0] for p in profile_inputs]))
+    if not plan.tf32:
+        config = PostprocessConfig(config, _no_tf32)
     if dla_core is not None:
         config = PostprocessConfig(config, _dla_config(dla_core))
     return bytes(EngineBytesFromNetwork(network, config)())
@@ -262,6 +279,7 @@ def build_engine(
     device_index: int = 0,
     calib_note: Optional[str] = None,
     batch_opt: Optional[int] = None,
+    rebuild: str = "",
 ) -> EngineInfo:
     """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts.
 
@@ -269,6 +287,7 @@ def build_engine(
     otherwise reuses ``calib_cache`` after checking its sidecar. ``calib_note`` is printed when
     calibration actually runs (the CLI's word on synthetic data). ``batch_opt`` = k: an engine
     for any batch 1..K tuned for k (the float twin of a refined INT8 model), else batch K only.
+    ``rebuild``: the command that rebuilds it, kept in its sidecar ("" = derived from its facts).
     """
     onnx_path, engine_path = Path(onnx_path), Path(engine_path)
     spec, onnx_info = read_spec(onnx_path)
@@ -345,6 +364,7 @@ def build_engine(
         input_shape=list(shape),
         calibration=calib_facts,
         batch_range=[shapes[0][0], shapes[1][0], shapes[2][0]] if batch_opt is not None else [],
+        rebuild=rebuild,
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)
@@ -403,8 +423,9 @@ def build_cells_engine(
     input_names: Optional[Sequence[str]] = None,
     workspace: int = DEFAULT_WORKSPACE,
     device_index: int = 0,
+    rebuild: str = "",
 ) -> EngineInfo:
-    """The FP16 engine of a cells graph (``edgeq build-engine --refine``): one optimisation
+    """The fp32 engine of a cells graph, TF32 off (``edgeq build-engine --refine``): one optimisation
     profile whose batch axis runs ``1 .. batch_max`` on every input, tuned for ``batch_opt``;
     ``input_names`` (the plan's, in order) are checked against the graph's. Writes the engine
     and its sidecar (inputs and profile recorded); returns its facts."""
@@ -425,13 +446,9 @@ def build_cells_engine(
     profile = cells_profile(inputs, batch_opt, batch_max, where)
     trt = compat.import_tensorrt("building TensorRT engines")
     version = compat.tensorrt_version(trt)
-    plan = plan_build(version, "fp16", None)
+    plan = plan_build(version, "fp32", None)
     dev = compat.CudaDevice(device_index)
     model_bytes = cells_onnx.read_bytes()
-    if plan.convert_fp16:
-        from .fp16 import to_fp16_bytes
-
-        model_bytes = to_fp16_bytes(model_bytes, where)
     with dev:
         data = _run_build(trt, version, where, model_bytes, plan, profile, workspace, None, None)
     out_name, out_dims = outputs[0]
@@ -439,7 +456,7 @@ def build_cells_engine(
         trt_version=str(trt.__version__),
         device_name=dev.name,
         compute_capability=dev.compute_capability,
-        precision="fp16",
+        precision="fp32",
         int8_mode=None,
         dla_core=None,
         spec=spec.to_dict(),
@@ -451,6 +468,7 @@ def build_cells_engine(
         batch_range=[1, batch_opt, batch_max],
         profile=[{"name": n, "min": list(lo), "opt": list(o), "max": list(h)} for n, lo, o, h in profile],
         output_shape=[batch_max] + [int(d) for d in out_dims[1:]],
+        rebuild=rebuild,
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)

@@ -19,10 +19,10 @@ from ..spec import ModelSpec
 
 SIDECAR_FORMAT = "edgeq-trt-engine"
 SIDECAR_VERSION = 1
-PRECISIONS = ("fp16", "int8")
+PRECISIONS = ("fp16", "int8", "fp32")  # fp32: TF32 off (the cells graph's engine)
 INT8_MODES = ("explicit", "implicit")
 #: Sidecar fields an older edgeq did not write (their defaults hold).
-OPTIONAL = ("input_name", "output_name", "input_shape", "calibration", "profile", "output_shape")
+OPTIONAL = ("input_name", "output_name", "input_shape", "calibration", "profile", "output_shape", "rebuild")
 MAX_DIMS = 8
 
 
@@ -71,6 +71,9 @@ class EngineInfo:
     #: order, the batch axis first; [] = one input of the model spec's shape
     profile: List[Dict[str, Any]] = field(default_factory=list)
     output_shape: List[int] = field(default_factory=list)  # at the profile's max batch (profile engines)
+    #: the command that rebuilds this engine (``edgeq build-engine q.onnx --precision int8 --refine 4``
+    #: for a twin's or a cells graph's engine); "" = derived from the facts (:func:`rebuild_command`)
+    rebuild: str = ""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -79,8 +82,10 @@ class EngineInfo:
             )
         if self.precision == "int8" and self.int8_mode not in INT8_MODES:
             raise EdgeqError(f"int8 mode '{self.int8_mode}' is not accepted; valid: {', '.join(INT8_MODES)}")
-        if self.precision == "fp16" and self.int8_mode is not None:
-            raise EdgeqError(f"an fp16 engine has no int8 mode (got '{self.int8_mode}')")
+        if self.precision != "int8" and self.int8_mode is not None:
+            raise EdgeqError(f"an {self.precision} engine has no int8 mode (got '{self.int8_mode}')")
+        if not isinstance(self.rebuild, str) or len(self.rebuild) > 400:
+            raise EdgeqError(f"engine rebuild command {str(self.rebuild)[:40]!r} is not a short text")
         if not isinstance(self.profile, list) or not all(_profile_entry(p) for p in self.profile):
             raise EdgeqError(
                 f"engine profile {str(self.profile)[:80]!r} is not a list of inputs, each a name with "
@@ -174,11 +179,32 @@ def mismatches(
     return out
 
 
+def refine_command(int8_onnx: str, k: Any) -> str:
+    """The command that builds an INT8 file's engines with its twin's and cells graph's."""
+    return f"edgeq build-engine {int8_onnx} --precision int8 --refine {k}"
+
+
+def rebuild_command(engine_path: Union[str, Path], info: EngineInfo) -> str:
+    """The command that rebuilds this engine: the one its sidecar records, else what its facts
+    say (a twin's or a cells graph's engine comes from ``--refine`` on the INT8 file)."""
+    if info.rebuild:
+        return info.rebuild
+    if info.profile or info.batch_range:
+        return refine_command("MODEL.int8.onnx", "K")
+    stem = Path(engine_path).name
+    suffix = f".trt-{info.precision}.engine"
+    onnx = stem[: -len(suffix)] + ".onnx" if stem.endswith(suffix) else "MODEL.onnx"
+    mode = " --int8-mode implicit" if info.int8_mode == "implicit" else ""
+    dla = f" --dla {info.dla_core}" if info.dla_core is not None else ""
+    return f"edgeq build-engine {onnx} --precision {info.precision}{mode}{dla}"
+
+
 def check_engine(engine_path: Union[str, Path], info: EngineInfo, **facts: Any) -> None:
-    """Refuse an engine whose build facts differ from ``facts`` (see :func:`mismatches`)."""
+    """Refuse an engine whose build facts differ from ``facts`` (see :func:`mismatches`), naming
+    the command that rebuilds it (:func:`rebuild_command`)."""
     problems = mismatches(info, **facts)
     if problems:
         raise EdgeqError(
             f"refusing engine '{Path(engine_path).name}': {'; '.join(problems)}; rebuild it on this machine "
-            "with 'edgeq build-engine MODEL.onnx'"
+            f"with '{rebuild_command(engine_path, info)}'"
         )

@@ -24,7 +24,7 @@ from ...errors import EdgeqError
 from ..onnx_meta import INPUT_NAME, OUTPUT_NAME
 from ..spec import ModelSpec
 from . import compat
-from .engine_info import check_engine, read_engine_info
+from .engine_info import check_engine, read_engine_info, rebuild_command
 
 Shape = Tuple[int, ...]
 
@@ -85,7 +85,7 @@ class _Engine:
         if self.engine is None:
             raise EdgeqError(
                 f"TensorRT could not deserialise '{self.engine_path.name}'; "
-                "rebuild it with edgeq build-engine"
+                f"rebuild it with '{rebuild_command(self.engine_path, self.info)}'"
             )
         self.context = self.engine.create_execution_context()
 
@@ -182,7 +182,7 @@ class EngineRunner(_Engine):
     def _load(self, trt: Any) -> None:
         input_name, output_name = self.info.input_name or INPUT_NAME, self.info.output_name or OUTPUT_NAME
         self._check_tensors(trt, [input_name], [output_name])
-        self.input_name = input_name
+        self.input_name, self.output_name = input_name, output_name
         self.dynamic = bool(self.info.batch_range) and -1 in tuple(self.engine.get_tensor_shape(input_name))
         if -1 in tuple(self.engine.get_tensor_shape(input_name)):
             self.context.set_input_shape(input_name, self.in_shape)
@@ -232,8 +232,9 @@ class CellsEngineRunner(_Engine):
     """An engine of several named inputs sharing one dynamic batch axis, with the one
     optimisation profile its sidecar records: ``run(feeds) -> (n, ...)`` float32.
 
-    Built by ``edgeq build-engine X.int8.onnx --refine K`` from the cells graph (crops plus a row
-    and a column mask per padded conv, batch = the crop blocks of a step). At load the engine's
+    Built by ``edgeq build-engine X.int8.onnx --precision int8 --refine K`` from the cells graph
+    (crops plus a row and a column mask per padded conv, batch = the crop blocks of a step; fp32,
+    TF32 off); the ``trt-fp32`` backend runs it like any engine. At load the engine's
     inputs, their dynamic batch axis and their profile (``get_tensor_profile_shape``) are checked
     against the sidecar, and every input gets a device buffer for the profile's max batch. A run
     sets every input's shape when the batch changes (``set_input_shape`` per input: TensorRT
@@ -245,22 +246,16 @@ class CellsEngineRunner(_Engine):
         self,
         engine_path: Union[str, Path],
         spec: Optional[ModelSpec] = None,
-        source_sha256: Optional[str] = None,
+        precision: Optional[str] = "fp32",
         device_index: int = 0,
         cudart: Any = None,
-        rebuild: str = "edgeq build-engine MODEL.int8.onnx --refine K",
     ) -> None:
-        self._open(engine_path, spec, "fp16", device_index, cudart)
+        self._open(engine_path, spec, precision, device_index, cudart)
         info, name = self.info, self.engine_path.name
         if not info.profile or not info.output_shape:
             raise EdgeqError(
                 f"engine '{name}' records no input profile in its sidecar, so it is no cells engine; "
-                f"build that with '{rebuild}'"
-            )
-        if source_sha256 is not None and info.source_onnx_sha256 != source_sha256:
-            raise EdgeqError(
-                f"engine '{name}' was built from another cells graph (sha256 differs); rebuild it with "
-                f"'{rebuild}'"
+                f"build that with '{rebuild_command(self.engine_path, info)}'"
             )
         self.profile: List[Tuple[str, Shape, Shape, Shape]] = [
             (str(p["name"]), tuple(p["min"]), tuple(p["opt"]), tuple(p["max"])) for p in info.profile

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from edgeq.errors import EdgeqError
-from edgeq.runtime.backends import autotune
+from edgeq.runtime.backends import autotune, measured
 from edgeq.runtime.spec import ModelSpec
 
 SPEC = ModelSpec(arch="tiny", input_size=24, output_size=6, heightmap_size=(64, 64))
@@ -31,7 +31,7 @@ class Row:
 
 
 class StepClock:
-    """autotune's ``time`` module in these tests: the real one, except ``perf_counter``, which only
+    """The measurement helper's ``time`` module in these tests: the real one, except ``perf_counter``, which only
     the fake backends move (each step by its own ms). The measured times are then exactly the
     backends' own, at any machine speed and load (a 1 ms and a 3 ms sleep can overlap on a busy
     machine, and overlapping spreads are, rightly, not cached)."""
@@ -50,17 +50,20 @@ CLOCK = StepClock()
 
 
 def use_step_clock(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(autotune, "time", CLOCK)
+    monkeypatch.setattr(measured, "time", CLOCK)
 
 
 class Slow:
+    input_name, output_name = "heightmaps", "q"
+
     def __init__(self, ms: float) -> None:
         self.ms, self.closed = ms, False
 
-    def infer(self, batch: np.ndarray) -> np.ndarray:
-        assert batch.shape == (16, 4, 24, 24) and batch.dtype == np.float32
+    def infer(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        (batch,) = feeds.values()
+        assert list(feeds) == ["heightmaps"] and batch.shape == (16, 4, 24, 24) and batch.dtype == np.float32
         CLOCK.now += self.ms / 1e3
-        return batch
+        return {"q": batch}
 
     def close(self) -> None:
         self.closed = True
@@ -90,7 +93,9 @@ ROWS = [Row("trt-int8"), Row("openvino"), Row("ort-int8")]
 def model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
-    monkeypatch.setattr(autotune, "_load", lambda: (0.0, 0.0, 0.0))  # a quiet machine: measurements are kept
+    monkeypatch.setattr(
+        measured, "load_now", lambda: (0.0, 0.0, 0.0)
+    )  # a quiet machine: measurements are kept
     use_step_clock(monkeypatch)
     path = tmp_path / "m.int8.onnx"
     path.write_bytes(b"model bytes")
@@ -130,7 +135,7 @@ def test_another_model_threads_or_options_is_another_measurement(model: Path) ->
 
 
 @pytest.mark.parametrize(
-    "content", [b"{not json", b"[1, 2]", b'{"version": 1}', b" " * (autotune.MAX_BYTES + 1)]
+    "content", [b"{not json", b"[1, 2]", b'{"version": 1}', b" " * (measured.MAX_BYTES + 1)]
 )
 def test_a_bad_cache_file_is_measured_again(model: Path, content: bytes) -> None:
     autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 1.0, "ort-int8": 3.0}))
@@ -139,6 +144,7 @@ def test_a_bad_cache_file_is_measured_again(model: Path, content: bytes) -> None
     make = Factory({"openvino": 1.0, "ort-int8": 3.0})
     _, note = autotune.tuned_order(model, ROWS, None, {}, make)
     assert make.calls and note.startswith("measured now")
+    assert f"ignored the cached entry: cache entry '{f.name}'" in note  # said, not re-measured silently
     assert json.loads(f.read_text())["choice"] == "openvino"  # replaced by a good record
 
 
@@ -200,12 +206,12 @@ def test_runtime_auto_measures_once_and_explains(onnx_path, int8_path, tmp_path,
 
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
-    monkeypatch.setattr(autotune, "why_not_cached", lambda *a: None)  # kept even on a busy test machine
-    be, _, _ = backends.create("auto", int8_path)
+    monkeypatch.setattr(measured, "why_not_cached", lambda *a: None)  # kept even on a busy test machine
+    be, _, _ = backends.open_backend("auto", int8_path)
     assert "measured now: " in be.describe() and "openvino" in be.describe() and "ort-int8" in be.describe()
     first = be.name
     be.close()
-    be, _, _ = backends.create("auto", int8_path)
+    be, _, _ = backends.open_backend("auto", int8_path)
     assert be.name == first and "measured fastest on this machine" in be.describe()
     be.close()
     lines = backends.explain(int8_path)

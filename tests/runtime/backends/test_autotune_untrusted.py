@@ -1,4 +1,5 @@
-"""Autotune: values read back are checked, special files refused, a lock, quiet
+"""Autotune through the one measurement helper: values read back are checked, special files
+refused, one lock (its wait bounded and said, a lock that cannot be taken named), quiet
 measurements only, a cache that may be absent, a backend that fails to import is skipped."""
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ from typing import Any, Dict
 
 import pytest
 
-from edgeq.runtime.backends import autotune
+from edgeq import fileio
+from edgeq.runtime.backends import autotune, measured
 
 from .test_autotune import ROWS, Factory, use_step_clock
 
@@ -20,7 +22,7 @@ from .test_autotune import ROWS, Factory, use_step_clock
 def model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
-    monkeypatch.setattr(autotune, "_load", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(measured, "load_now", lambda: (0.0, 0.0, 0.0))
     use_step_clock(monkeypatch)
     path = tmp_path / "m.int8.onnx"
     path.write_bytes(b"model bytes")
@@ -114,7 +116,7 @@ def test_no_home_folder_means_no_cache_not_an_error(model: Path, monkeypatch: py
         raise RuntimeError("Could not determine home directory.")
 
     monkeypatch.setattr(pathlib.Path, "home", staticmethod(no_home))
-    assert autotune.cache_root() is None
+    assert measured.cache_root() is None
     order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 4.0, "ort-int8": 1.0}))
     assert order[1].name == "ort-int8" and "not cached: no cache folder" in note
     assert "no cache" in " ".join(autotune.explain_lines())
@@ -130,49 +132,63 @@ def test_no_home_folder_means_no_cache_not_an_error(model: Path, monkeypatch: py
 def test_a_loaded_or_undecided_measurement_is_used_not_cached(
     model: Path, monkeypatch: pytest.MonkeyPatch, load: Any, spread: Any, why: str
 ) -> None:
-    monkeypatch.setattr(autotune, "_load", lambda: load)
-    monkeypatch.setattr(autotune, "_cores", lambda: 2)
+    monkeypatch.setattr(measured, "load_now", lambda: load)
+    monkeypatch.setattr(measured, "cores", lambda: 2)
     if spread:
 
-        def measured(*a: Any) -> Any:
+        def overlapping(*a: Any) -> Any:
             return (
                 {
-                    "openvino": {"median_ms": 10.0, "p25_ms": 9.0, "p75_ms": 12.0, "n": 7},
-                    "ort-int8": {"median_ms": 11.0, "p25_ms": 10.5, "p75_ms": 13.0, "n": 7},
+                    "openvino": measured.Timings(10.0, 9.0, 12.0, 7),
+                    "ort-int8": measured.Timings(11.0, 10.5, 13.0, 7),
                 },
                 [],
             )
 
-        monkeypatch.setattr(autotune, "measure", measured)
+        monkeypatch.setattr(autotune, "measure", overlapping)
     order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 1.0, "ort-int8": 6.0}))
     assert order[1].name == "openvino" and "not cached: " in note and why in note
     assert not list((model.parent / "cache").rglob("*.json"))  # measured again next time
 
 
 def test_pure_rule_for_caching() -> None:
-    quiet = {
-        "a": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1},
-        "b": {"median_ms": 3.0, "p25_ms": 2.9, "p75_ms": 3.1},
-    }
-    assert autotune.why_not_cached(quiet, (0.5,), 2) is None
-    assert autotune.why_not_cached(quiet, (1.01,), 2) is not None  # 0.5 per core on 2 cores
-    assert autotune.why_not_cached(quiet, (), 2) is None  # no load average on this system
-    close = {**quiet, "b": {"median_ms": 1.2, "p25_ms": 1.1, "p75_ms": 1.3}}  # p75 of a == p25 of b
-    assert autotune.why_not_cached(close, (0.0,), 2) is not None
+    T = measured.Timings
+    quiet = {"a": T(1.0, 0.9, 1.1), "b": T(3.0, 2.9, 3.1)}
+    assert measured.why_not_cached(quiet, (0.5,), 2) is None
+    assert measured.why_not_cached(quiet, (1.01,), 2) is not None  # 0.5 per core on 2 cores
+    assert measured.why_not_cached(quiet, (), 2) is None  # no load average on this system
+    close = {**quiet, "b": T(1.2, 1.1, 1.3)}  # p75 of a == p25 of b
+    assert measured.why_not_cached(close, (0.0,), 2) is not None
+
+
+def _hold_lock_elsewhere(lock: Path) -> Any:
+    """Another process holding the cache lock until its stdin closes."""
+    import subprocess
+    import sys
+
+    code = (
+        "import fcntl, os, sys\n"
+        f"fd = os.open({str(lock)!r}, os.O_RDWR | os.O_CREAT)\n"
+        "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+        "print('held', flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+    return proc
 
 
 def test_a_start_waits_for_the_lock_and_reads_what_the_other_cached(model: Path) -> None:
-    import fcntl
+    from edgeq.fileio import exclusive_lock
 
     key = autotune.cache_key(model, ["openvino", "ort-int8"], None, {})
-    path = autotune.record_path(key)
+    path = measured.record_path(key)
     first = Factory({"openvino": 1.0, "ort-int8": 4.0})
-    with autotune.measuring_lock(path) as held:  # another start measuring now
-        assert held
-        fd = os.open(str(path) + ".lock", os.O_RDWR)
-        with pytest.raises(OSError):
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the kernel says it is held
-        os.close(fd)
+    with exclusive_lock(measured.cache_folder() / measured.LOCK_NAME, 1.0) as lock:  # another start measuring
+        assert lock.held
         done: Dict[str, Any] = {}
         t = threading.Thread(
             target=lambda: done.update(r=autotune.tuned_order(model, ROWS, None, {}, second)), daemon=True
@@ -181,21 +197,62 @@ def test_a_start_waits_for_the_lock_and_reads_what_the_other_cached(model: Path)
         t.start()
         t.join(0.3)
         assert t.is_alive() and second.calls == []  # waiting, not measuring beside it
-        autotune.save_record(
-            path,
-            {
-                "version": 1,
-                "key": key,
-                "choice": "openvino",
-                "measured": {
-                    "openvino": {"median_ms": 1.0, "p25_ms": 0.9, "p75_ms": 1.1, "n": 7},
-                    "ort-int8": {"median_ms": 4.0, "p25_ms": 3.9, "p75_ms": 4.1, "n": 7},
-                },
-            },
-        )
+        t1, t4 = measured.Timings(1.0, 0.9, 1.1, 7), measured.Timings(4.0, 3.9, 4.1, 7)
+        rec = measured.Record(key, {"openvino": t1, "ort-int8": t4}, "openvino", "2026-01-01 00:00:00")
+        assert measured.save_record(path, rec) is None
     t.join(60)
     assert not t.is_alive() and second.calls == [] and first.calls == []
     assert done["r"][1].startswith("measured fastest on this machine")
+
+
+def test_a_lock_held_elsewhere_bounds_the_wait_and_the_note_says_so(
+    model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another process keeps the cache lock: each start waits at most LOCK_WAIT_S once per
+    process, measures, uses the result, caches nothing, and its note says it waited and why."""
+    import time
+
+    monkeypatch.setattr(measured, "LOCK_WAIT_S", 0.6)
+    monkeypatch.setattr(fileio, "_given_up", set())
+    proc = _hold_lock_elsewhere(model.parent / "cache" / "autotune" / measured.LOCK_NAME)
+    try:
+        t0 = time.monotonic()
+        order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 4.0, "ort-int8": 1.0}))
+        first = time.monotonic() - t0
+        t0 = time.monotonic()
+        _, note2 = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 4.0, "ort-int8": 1.0}))
+        second = time.monotonic() - t0
+    finally:
+        proc.communicate("")
+    assert order[1].name == "ort-int8" and note.startswith("measured now")
+    assert "not cached: another process holds the lock" in note and "waited 0.6 s for the cache lock" in note
+    assert 0.55 <= first and second < 0.5  # the second start of this process does not wait again
+    assert "another process holds the lock" in note2 and "waited" not in note2
+    assert not list((model.parent / "cache").rglob("*.json"))
+
+
+@pytest.mark.parametrize("where", ["file", "devnull", "lock-folder"])
+def test_a_cache_that_cannot_be_locked_says_why(
+    model: Path, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    """EDGEQ_CACHE naming a file or /dev/null, or a lock path that is a folder: one honest line
+    (what the path is), never 'another start held the cache lock'."""
+    if where == "file":
+        blocker = model.parent / "cache-file"
+        blocker.write_text("a file where the cache folder should be")
+        monkeypatch.setenv("EDGEQ_CACHE", str(blocker))
+        want = "is a regular file, not a folder"
+    elif where == "devnull":
+        monkeypatch.setenv("EDGEQ_CACHE", os.devnull)
+        want = "'/dev/null' is a character device, not a folder"
+    else:
+        (model.parent / "cache" / "autotune" / measured.LOCK_NAME).mkdir(parents=True)
+        want = "it is a folder, not a lock file"
+    order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 4.0, "ort-int8": 1.0}))
+    assert order[1].name == "ort-int8" and f"not cached: cannot lock " in note and want in note
+    assert "another" not in note and "\n" not in note
+    if where != "lock-folder":
+        assert f"EDGEQ_CACHE={os.environ['EDGEQ_CACHE']}" in note
 
 
 def test_a_backend_whose_library_raises_on_import_is_skipped_with_its_reason(
@@ -244,7 +301,7 @@ def test_runtime_auto_with_a_fifo_as_its_cache_entry_starts(
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("EDGEQ_AUTOTUNE", raising=False)
     rows = [i.name for i in candidates(int8_path) if i.name in autotune.MEASURED and i.available()]
-    path = autotune.record_path(autotune.cache_key(Path(int8_path), rows, None, {}))
+    path = measured.record_path(autotune.cache_key(Path(int8_path), rows, None, {}))
     path.parent.mkdir(parents=True)
     os.mkfifo(path)
     out: Dict[str, Any] = {}

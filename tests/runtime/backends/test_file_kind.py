@@ -1,4 +1,4 @@
-"""One file-kind rule for the backend table: ``auto`` (``candidates`` and ``resolve``) and the
+"""One file-kind rule for the backend table: ``auto`` (``candidates`` and ``choose``) and the
 named rows agree on what a ``.pt``, ``.pth``, ``.onnx`` or ``.engine`` file is."""
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ SUFFIX_OF_KIND = {
     backends.INT8: (".onnx",),
     "engine-fp16": (".engine",),
     "engine-int8": (".engine",),
+    "engine-fp32": (".engine",),
 }
 
 
@@ -52,7 +53,7 @@ def test_a_vpg_snapshot_pth_is_a_checkpoint_for_auto_and_for_named_rows(
         [b.name for b in backends.candidates(pth)] == [b.name for b in backends.candidates(pt)] == ["torch"]
     )
     monkeypatch.setattr(backends.BackendInfo, "available", lambda self: self.library == "torch")
-    assert backends.resolve("auto", pth).name == backends.resolve("torch", pth).name == "torch"
+    assert backends.choose("auto", pth).info.name == backends.choose("torch", pth).info.name == "torch"
 
 
 def test_every_row_auto_names_loads_files_of_that_kind() -> None:
@@ -79,4 +80,4 @@ def test_other_files_are_refused_naming_every_kind(tmp_path: Path) -> None:
     ):
         backends.candidates(tmp_path / "m.h5")
     with pytest.raises(EdgeqError, match="cannot choose a backend"):
-        backends.resolve("auto", tmp_path / "m.h5")
+        backends.choose("auto", tmp_path / "m.h5")

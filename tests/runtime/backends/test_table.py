@@ -13,7 +13,7 @@ from edgeq.runtime.backends.base import Backend
 
 
 def test_table_rows() -> None:
-    names = [b.name for b in backends.list_backends()]
+    names = [b.name for b in backends.BACKENDS]
     for want in (
         "torch",
         "vpg-loop",
@@ -26,7 +26,7 @@ def test_table_rows() -> None:
     ):
         assert want in names
     assert len(set(names)) == len(names)
-    rows = {b.name: b for b in backends.list_backends()}
+    rows = {b.name: b for b in backends.BACKENDS}
     assert (rows["trt-int8"].module, rows["trt-int8"].cls, rows["trt-int8"].extra) == (
         "tensorrt_backend",
         "TensorRTBackend",
@@ -38,7 +38,7 @@ def test_table_rows() -> None:
 
 @pytest.mark.parametrize("name", ["torch", "vpg-loop", "ort-fp32", "ort-int8", "openvino"])
 def test_backend_modules_import_without_their_library(name: str) -> None:
-    cls = backends.get_backend(name)
+    cls = backends.backend_info(name).load_class()
     assert issubclass(cls, Backend)
     mod = importlib.import_module(cls.__module__)
     source = open(mod.__file__).read()
@@ -49,32 +49,32 @@ def test_backend_modules_import_without_their_library(name: str) -> None:
 
 def test_unknown_name() -> None:
     with pytest.raises(EdgeqError, match="unknown backend 'openvin'; did you mean 'openvino'"):
-        backends.get_backend("openvin")
+        backends.backend_info("openvin").load_class()
 
 
 def test_auto_choice(onnx_path, int8_path, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     monkeypatch.setenv("EDGEQ_AUTOTUNE", "off")  # the rule order (the measured order: test_autotune.py)
-    assert backends.resolve("auto", onnx_path).name == "openvino"
-    assert backends.resolve("auto", int8_path).name == "openvino"
+    assert backends.choose("auto", onnx_path).info.name == "openvino"
+    assert backends.choose("auto", int8_path).info.name == "openvino"
     monkeypatch.setattr(
         backends.BackendInfo, "available", lambda self: self.library in ("onnxruntime", "torch")
     )
-    assert backends.resolve("auto", onnx_path).name == "ort-fp32"
-    assert backends.resolve("auto", int8_path).name == "ort-int8"
-    assert backends.resolve("auto", tmp_path / "x.pt").name == "torch"
+    assert backends.choose("auto", onnx_path).info.name == "ort-fp32"
+    assert backends.choose("auto", int8_path).info.name == "ort-int8"
+    assert backends.choose("auto", tmp_path / "x.pt").info.name == "torch"
     with pytest.raises(EdgeqError, match="cannot choose a backend"):
-        backends.resolve("auto", tmp_path / "x.h5")
+        backends.choose("auto", tmp_path / "x.h5")
 
 
 def test_precision_mismatch_is_explained(onnx_path, int8_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(
         EdgeqError, match=r"ort-int8 runs int8-qdq models but 'tiny.onnx' is fp32.*backend=ort-fp32"
     ):
-        backends.create("ort-int8", onnx_path)
+        backends.open_backend("ort-int8", onnx_path)
     with pytest.raises(
         EdgeqError, match=r"ort-fp32 runs fp32 models but 'tiny.int8.onnx' is int8-qdq.*backend=ort-int8"
     ):
-        backends.create("ort-fp32", int8_path)
+        backends.open_backend("ort-fp32", int8_path)
 
 
 @pytest.mark.parametrize(
@@ -91,7 +91,7 @@ def test_missing_library(name, lib, extra, onnx_path, monkeypatch) -> None:  # t
             raise ImportError(f"No module named '{mod}'")
         return real_import(mod, *args, **kwargs)
 
-    cls = backends.get_backend(name)  # importing the module is fine without the library
+    cls = backends.backend_info(name).load_class()  # importing the module is fine without the library
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(MissingDependency) as e:
         cls(onnx_path, spec, None, name=name, file_info=info)
@@ -123,7 +123,7 @@ def test_missing_torch_for_checkpoint(tmp_path, monkeypatch) -> None:  # type: i
     path.write_bytes(b"x")
     _without_torch(monkeypatch)
     with pytest.raises(MissingDependency, match=r"torch is not installed .*edgeq\[tools\]"):
-        backends.create("torch", path)
+        backends.open_backend("torch", path)
 
 
 # -- the toolchain registers what the runtime calls (edgeq.providers) ---------------------------
@@ -140,7 +140,7 @@ def test_a_checkpoint_opens_through_the_reader_the_toolchain_registered(tmp_path
     monkeypatch.setattr(providers, "_REGISTERED", {})
     monkeypatch.delitem(sys.modules, "edgeq.models.checkpoint")  # as in a process that never imported it
     monkeypatch.delattr(edgeq.models, "checkpoint")  # both put back after the test
-    backend, spec, info = backends.create("torch", path)
+    backend, spec, info = backends.open_backend("torch", path)
     try:
         assert spec.arch == "fcn-160-4l" and info == {"precision": "fp32"}
         assert providers.get("checkpoint") is sys.modules["edgeq.models.checkpoint"].load
@@ -156,7 +156,7 @@ def test_no_registered_reader_is_one_line_naming_what_to_import(tmp_path, monkey
     monkeypatch.setattr(providers, "_REGISTERED", {})
     monkeypatch.setattr(providers, "_FINDERS", [])  # the package top's finder gone: nothing registers it
     with pytest.raises(EdgeqError) as e:
-        backends.create("torch", path)
+        backends.open_backend("torch", path)
     msg = str(e.value)
     assert "\n" not in msg and "needs a reader of edgeq checkpoints" in msg
     assert "edgeq.models.checkpoint" in msg
@@ -213,7 +213,7 @@ def test_choose_and_create_agree_and_the_options_are_checked_on_the_row_built(  
     accepts = r"it accepts: device, pin, streams$"
     with pytest.raises(EdgeqError, match=r"^unknown option\(s\) devcie for backend 'openvino'; " + accepts):
         backends.open_backend("openvino", int8_path, devcie="CPU")
-    assert backends.create is backends.open_backend
+    assert not any(hasattr(backends, n) for n in ("create", "resolve", "get_backend", "list_backends"))
 
 
 def test_a_row_that_fails_to_start_is_skipped_and_said(int8_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
@@ -229,7 +229,7 @@ def test_a_row_that_fails_to_start_is_skipped_and_said(int8_path, monkeypatch) -
     assert choice.note.endswith(
         "; skipped openvino (openvino not installed); trt-int8 (no CUDA device found)"
     )
-    backend, _, _ = backends.create("auto", int8_path)
+    backend, _, _ = backends.open_backend("auto", int8_path)
     try:
         assert backend.name == "ort-int8" and backend.auto_note == choice.note
     finally:
@@ -254,6 +254,6 @@ def test_threads_are_checked_once_before_any_work(int8_path) -> None:  # type: i
         with pytest.raises(EdgeqError, match="threads"):
             backends.check_threads(bad)
         with pytest.raises(EdgeqError, match="threads"):
-            backends.create("ort-int8", int8_path, threads=bad)
+            backends.open_backend("ort-int8", int8_path, threads=bad)
     backends.check_threads(None)
     backends.check_threads(2)

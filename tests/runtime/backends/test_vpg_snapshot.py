@@ -19,7 +19,7 @@ torch = pytest.importorskip("torch")
 from edgeq.errors import EdgeqError  # noqa: E402
 from edgeq.models import create_model  # noqa: E402
 from edgeq.runtime import Runtime  # noqa: E402
-from edgeq.runtime.backends import resolve  # noqa: E402
+from edgeq.runtime.backends import choose  # noqa: E402
 
 
 def _old_style(state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
@@ -53,7 +53,8 @@ def test_runtime_loads_vpg_snapshots(vpg) -> None:  # type: ignore[no-untyped-de
     x = torch.randn(1, 4, 64, 64)  # DenseNet runs at any size: weights checked at a fraction of 640's cost
     with torch.no_grad():
         ref = model(x)
-    assert resolve("auto", old).name == "torch" and resolve("auto", old.with_suffix(".pt")).name == "torch"
+    assert choose("auto", old).info.name == "torch"
+    assert choose("auto", old.with_suffix(".pt")).info.name == "torch"
     for path, backend in ((old, "torch"), (new, "torch"), (old, "vpg-loop")):
         rt = Runtime(path, backend=backend)
         assert rt.spec.arch == "vpg" and rt.spec.input_size == 640
