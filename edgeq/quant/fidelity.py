@@ -475,7 +475,8 @@ class Reference:
                     twin_nets.append(np.asarray(twin(self._batch(i)), dtype=np.float32))
                     advance(1)
         reports: Dict[str, FidelityReport] = {}
-        # one line at most every progress interval: the modes are judged per state, no network runs
+        # one line at most every progress interval: the modes are judged per state (the cells row runs
+        # the cells graph on the blocks each state needs)
         with progress_bar(
             f"judging {len(policies)} modes ({label})", n * len(policies), progress
         ) as advance_modes:
