@@ -3,11 +3,17 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup test test-fast lint bench info clean trt-surfaces
+.PHONY: setup setup-ros test test-fast lint bench info clean trt-surfaces
 
-setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO, sweep (Ray) and dev extras (exact builds: constraints.txt)
+setup:  ## create .venv and install edgeq with the tools, simulator, OpenVINO, sweep (Ray), ROS bag/MCAP/RealSense and dev extras (exact builds: constraints.txt)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --disable-pip-version-check -q -c constraints.txt -e ".[tools,sim,openvino,sweep,dev]"
+	$(BIN)/python -m pip install --disable-pip-version-check -q -c constraints.txt -e ".[tools,sim,openvino,sweep,ros,dev]"
+
+setup-ros: setup  ## as root: Debian's ROS 1 (ros-core, rospy, msgs, tf2) + libusb; .venv sees it via a .pth after its own packages (its numpy wins)
+	apt-get update -q
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -q ros-core python3-rospy python3-sensor-msgs python3-geometry-msgs python3-std-msgs python3-tf2-ros python3-visualization-msgs libusb-1.0-0
+	dirname "$$(dirname "$$(dpkg -L python3-rospy | grep '/rospy/__init__.py$$')")" > "$$($(BIN)/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")/edgeq-ros1.pth"
+	$(BIN)/python -c "import rospy, numpy, tf2_ros; assert 'dist-packages' not in numpy.__file__; print('rospy', rospy.__file__, '| numpy', numpy.__file__)"
 
 test:  ## the whole test suite, every test CI runs; its time per CPU and its slowest tests: docs/testing.md
 	$(BIN)/python -m pytest -q --durations=25
