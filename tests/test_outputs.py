@@ -93,6 +93,13 @@ def test_a_recipe_calibrate_output_over_its_twin_copy_is_refused(src: Path) -> N
     )
     recipe.write_text("model: src/a.onnx\ncalibrate: {output: out/a.onnx, images: 2, refine: 0}\n")
     assert load_recipe(recipe).stages["calibrate"]["output"] == root / "out" / "a.onnx"
+    (root / "other").mkdir()  # another model of the same name: its twin copy would replace src/a.onnx
+    shutil.copy(src, root / "other" / "a.onnx")
+    recipe.write_text("model: src/a.onnx\ncalibrate: {model: other/a.onnx, output: src/q.onnx}\n")
+    with pytest.raises(EdgeqError) as e:
+        load_recipe(recipe)
+    assert "the float twin (copied beside" in str(e.value) and "would write over" in str(e.value)
+    assert str(src) in str(e.value)
 
 
 def test_qat_json_over_its_own_summary_is_refused(tmp_path: Path, run_cli) -> None:
