@@ -20,8 +20,10 @@ module reads that geometry and builds crops and masks with numpy only. Torch-fre
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
-from typing import Any, Dict, List, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -156,9 +158,10 @@ class CellGeometry:
         """MACs of one full rotation through the same convs (the float twin's per-image cost)."""
         return int(sum(g.macs_per_pixel * g.out_size**2 for g in self.layers))
 
-    @property
+    @functools.cached_property
     def block_cost(self) -> float:
-        """One block as a share of one rotation's float work (the rotation-equivalent unit)."""
+        """One block as a share of one rotation's float work (the rotation-equivalent unit; worked
+        out once, as every refined step asks for it)."""
         return self.block_macs() / self.rotation_macs
 
     # -- metadata -----------------------------------------------------------------------------
@@ -230,6 +233,11 @@ class CellPlan:
                 tab[i0] = (idx >= 0) & (idx < layer.in_size)
             self.masks.append(tab)
         self.input_origin = np.array([g.origins(i0)[0] for i0 in range(n_origin)], dtype=np.intp)
+        # the same tables in the shapes the graph takes them: (n_origin, 1, side, 1) and (.., 1, side)
+        self._mask_feeds = [
+            (f"mask{li}_rows", tab[:, None, :, None].copy(), f"mask{li}_cols", tab[:, None, None, :].copy())
+            for li, tab in zip(self.masked, self.masks)
+        ]
 
     def input_names(self) -> List[str]:
         """The cells graph's inputs, in order: the crops, then a row and a column mask per masked conv."""
@@ -251,21 +259,29 @@ class CellPlan:
     def feeds(self, batch: np.ndarray, windows: np.ndarray) -> Dict[str, np.ndarray]:
         """Inputs of the cells graph for ``windows`` = ``(n, 3)`` rows of (rotation, i0, j0): each
         crop cut from the ``(K, C, R, R)`` rotated inputs, zero where it reaches past the image
-        (the first conv's own padding); a batch from :meth:`padded` (margin added) works too."""
+        (the first conv's own padding); a batch from :meth:`padded` (margin added) works too.
+
+        Origins and clipped extents of all crops are one array expression; the crops are then one
+        slice copy each: a single gather over all of them would first need the rotations copied
+        into a zero border (AMD Zen 3: 1.6-2.5x the time of the slice copies at 1-8 crops)."""
         n = len(windows)
         c, side = batch.shape[1], batch.shape[2]
         off = (side - self.geometry.input_size) // 2  # 0, or the margin of a padded batch
         s = self.crop
+        y, x = self.input_origin[windows[:, 1]] + off, self.input_origin[windows[:, 2]] + off
+        y0, x0 = np.maximum(y, 0), np.maximum(x, 0)
+        y1, x1 = np.minimum(y + s, side), np.minimum(x + s, side)
+        fits = (y1 > y0) & (x1 > x0)
         crops = np.zeros((n, c, s, s), dtype=np.float32)
-        for w, (k, i0, j0) in enumerate(windows):
-            y, x = int(self.input_origin[i0]) + off, int(self.input_origin[j0]) + off
-            y0, x0, y1, x1 = max(y, 0), max(x, 0), min(y + s, side), min(x + s, side)
-            if y1 > y0 and x1 > x0:
-                crops[w, :, y0 - y : y1 - y, x0 - x : x1 - x] = batch[k, :, y0:y1, x0:x1]
+        f = np.flatnonzero(fits)
+        boxes = np.stack([f, windows[f, 0], y0[f], y1[f], x0[f], x1[f], y[f], x[f]], axis=1)
+        for w, k, a0, a1, b0, b1, dy, dx in boxes.tolist():
+            crops[w, :, a0 - dy : a1 - dy, b0 - dx : b1 - dx] = batch[k, :, a0:a1, b0:b1]
         out = {"crops": crops}
-        for li, tab in zip(self.masked, self.masks):
-            out[f"mask{li}_rows"] = tab[windows[:, 1]][:, None, :, None]
-            out[f"mask{li}_cols"] = tab[windows[:, 2]][:, None, None, :]
+        i, j = windows[:, 1], windows[:, 2]
+        for rows_name, rows, cols_name, cols in self._mask_feeds:
+            out[rows_name] = rows.take(i, axis=0)
+            out[cols_name] = cols.take(j, axis=0)
         return out
 
     def scatter(self, net: np.ndarray, exact: np.ndarray, windows: np.ndarray, q: np.ndarray) -> None:
@@ -277,40 +293,88 @@ class CellPlan:
             exact[k, i0 : i0 + b, j0 : j0 + b] = True
 
 
+@functools.lru_cache(maxsize=8)
+def _cover_tables(o: int, block: int) -> Tuple[np.ndarray, np.ndarray]:
+    """For ``(o, o)`` maps flattened row-major: ``band[i]``, the cells of rows ``i .. i + block - 1``,
+    and ``outside[i0, j0]``, the cells outside the window at (i0, j0)."""
+    span = np.arange(o)
+    rows = (span[:, None] <= span[None, :]) & (span[None, :] < span[:, None] + block)  # [first row, row]
+    band = np.repeat(rows, o, axis=1)  # (o, o * o)
+    hi = o - block
+    inside = rows[: hi + 1, None, :, None] & rows[None, : hi + 1, None, :]  # (i0, j0, row, col)
+    outside = ~inside.reshape(hi + 1, hi + 1, o * o)
+    band.setflags(write=False)
+    outside.setflags(write=False)
+    return band, outside
+
+
+def _greedy(needed: np.ndarray, block: int, most: Optional[int]) -> Tuple[np.ndarray, np.ndarray]:
+    """The row-major greedy cover of every ``(o, o)`` map of ``needed`` ``(R, o, o)`` at once:
+    ``(n, 3)`` (map, i0, j0) rows, map by map in the order each map's windows were placed, and the
+    windows per map ``(R,)``. ``most``: stop covering a map once it has that many windows.
+
+    Each round places one window in every map with cells left: its first uncovered cell (row-major)
+    gives the top row, the leftmost uncovered column of rows ``i .. i + block - 1`` the first column,
+    both clamped inside the map; the window's cells are then covered. A map needs as many rounds
+    as it gets windows, so the rounds are the most windows of any map, not their sum."""
+    r, o = needed.shape[0], needed.shape[1]
+    band, outside = _cover_tables(o, block)
+    hi = o - block
+    flat = needed.reshape(r, o * o)
+    todo = np.flatnonzero(flat.any(axis=1))
+    left = flat[todo].astype(bool)  # the maps still being covered, one row each (a copy)
+    count = np.zeros(r, dtype=np.intp)
+    found: List[Tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    while len(todo):
+        i = np.argmax(left, axis=1) // o  # row of the first uncovered cell
+        j = np.argmax((left & band[i]).reshape(len(todo), o, o).any(axis=1), axis=1)
+        i0, j0 = np.minimum(i, hi), np.minimum(j, hi)
+        left &= outside[i0, j0]
+        found.append((todo, i0, j0))
+        count[todo] += 1
+        keep = left.any(axis=1)
+        if most is not None:
+            keep &= count[todo] < most
+        todo, left = todo[keep], left[keep]
+    if not found:
+        return np.zeros((0, 3), dtype=np.intp), count
+    rows = np.concatenate([np.stack(f, axis=1) for f in found])
+    placed = np.concatenate([np.full(len(f[0]), n) for n, f in enumerate(found)])
+    return rows[np.lexsort((placed, rows[:, 0]))].astype(np.intp), count  # by map, then as placed
+
+
 def cover(needed: np.ndarray, block: int) -> List[Tuple[int, int]]:
     """Origins of ``block x block`` windows that cover every True cell of one ``(o, o)`` map.
 
     Greedy, row-major: the first uncovered cell becomes the top row of a window whose columns
-    start at that cell, clamped inside the map; then everything the window covers is marked.
-    Deterministic; on the few small clusters a decision step has, near the minimum."""
-    o = needed.shape[0]
-    left = needed.copy()
-    out: List[Tuple[int, int]] = []
-    hi = o - block
-    while left.any():
-        i, j = np.unravel_index(int(np.argmax(left)), left.shape)
-        cols = np.flatnonzero(left[i : i + block].any(axis=0))
-        j = int(min(j, cols.min()))
-        i0, j0 = min(int(i), hi), min(j, hi)
-        out.append((i0, j0))
-        left[i0 : i0 + block, j0 : j0 + block] = False
-    return out
+    start at the leftmost uncovered cell of that row band, clamped inside the map; then everything
+    the window covers is marked. Deterministic; on the few small clusters a decision step has,
+    near the minimum."""
+    rows, _ = _greedy(needed[None], block, None)
+    return [(int(i), int(j)) for _, i, j in rows]
+
+
+def _most_windows(block_cost: float) -> Optional[int]:
+    """The fewest windows that cost at least one rotation (``n * block_cost >= 1``, the plan's own
+    float test); None when no count does (a cost of 0)."""
+    if not block_cost > 0:
+        return None
+    n = max(1, int(math.floor(1.0 / block_cost)))
+    while n > 1 and (n - 1) * block_cost >= 1.0:
+        n -= 1
+    while n * block_cost < 1.0:
+        n += 1
+    return n
 
 
 def plan_windows(needed: np.ndarray, block: int, block_cost: float) -> Tuple[np.ndarray, List[int]]:
-    """Windows for ``needed`` ``(K, o, o)`` cells: ``(n, 3)`` (rotation, i0, j0) rows, and the
-    rotations cheaper to re-score whole (their windows would cost at least one rotation)."""
-    rows: List[Tuple[int, int, int]] = []
-    whole: List[int] = []
-    for k in range(needed.shape[0]):
-        if not needed[k].any():
-            continue
-        wins = cover(needed[k], block)
-        if len(wins) * block_cost >= 1.0:
-            whole.append(k)
-        else:
-            rows += [(k, i, j) for i, j in wins]
-    return np.asarray(rows, dtype=np.intp).reshape(-1, 3), whole
+    """Windows for ``needed`` ``(K, o, o)`` cells: ``(n, 3)`` (rotation, i0, j0) rows, rotation by
+    rotation, and the rotations cheaper to re-score whole (their windows would cost at least one
+    rotation: covering such a rotation stops at that many windows)."""
+    most = _most_windows(block_cost)
+    rows, count = _greedy(needed, block, most)
+    whole = count >= most if most is not None else np.zeros(len(count), dtype=bool)
+    return rows[~whole[rows[:, 0]]], [int(k) for k in np.flatnonzero(whole)]
 
 
 def group_supports(a: np.ndarray) -> List[Tuple[int, ...]]:
