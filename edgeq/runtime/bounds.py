@@ -35,6 +35,20 @@ MAX_BETA = 1e6  # One Euro beta
 MAX_ANGLE_PERIOD = 360.0  # degrees
 MAX_DEPTH_SCALE = 1e3  # camera depth scale (image units -> metres); 0.001 for millimetres
 MAX_CAMERA_DEPTH_M = 100.0  # a camera depth pixel (after the scale), metres
+#: pixels of a camera frame: 4096 x 4096 (a 4K frame is 8.3 MP, the largest industrial depth
+#: cameras 5 MP); the heightmap's working arrays take about 100 bytes per valid pixel (1.7 GB here)
+MAX_FRAME_PIXELS = 1 << 24
+#: the share of heightmap cells a camera frame's points must fill before a decision is made on it:
+#: 1 % of VPG's 224 x 224 grid is a 4.5 x 4.5 cm patch of its 44.8 cm table, about one block; a
+#: frame that shows less (all NaN, all zero, a pose or an intrinsics off by orders of magnitude,
+#: millimetres read as metres) shows no scene, and a decision on it is a decision on nothing
+MIN_FRAME_CELLS = 0.01
+#: per element of R R^T - I of a camera pose's rotation: lengths change by at most 0.05 %, 0.5 mm
+#: at 1 m, a quarter of VPG's 2 mm cell (a pose printed with 4 decimals is within 1e-4)
+POSE_TOLERANCE = 1e-3
+#: the last rows of the pose (0 0 0 1) and of the intrinsics (0 0 1), and the intrinsics' skew and
+#: K[1][0] relative to fx: at 1e-6 of fx a skew moves a pixel by 1e-3 px at 1000 rows
+AFFINE_TOLERANCE = 1e-6
 MAX_RUNS = 10_000  # evaluate: runs per scenario
 MAX_RANDOM_SCENES = 100_000  # evaluate --random
 MAX_ACTIONS = 10_000  # evaluate: actions per run; failures in a row
@@ -51,20 +65,31 @@ QUOTE_CHARS = 80  # characters of a bad value quoted in an error line
 Number = Union[int, float]
 
 
-def whole(name: str, value: Any, lo: int, hi: int, unit: str = "") -> int:
-    """``value`` as an int in ``lo .. hi``; otherwise one line naming it and the range."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        try:  # numpy integers
-            import numpy as np
+def integer(value: Any) -> Optional[int]:
+    """``value`` as an int when it is a whole number given as one (a Python int or a numpy
+    integer such as ``np.int64(2)``; never a bool, a float or text), else None: the one test of
+    "an int was given" behind every count, size and thread number edgeq takes."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return int(value)
+    try:
+        import numpy as np
+    except ImportError:  # pragma: no cover - numpy is a runtime dependency
+        return None
+    return int(value) if isinstance(value, np.integer) else None
 
-            if isinstance(value, np.integer):
-                value = int(value)
-        except ImportError:  # pragma: no cover
-            pass
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+
+def whole(name: str, value: Any, lo: int, hi: int, unit: str = "") -> int:
+    """``value`` (:func:`integer`: a Python or numpy integer) as an int in ``lo .. hi``; otherwise
+    one line naming it and the range."""
+    n = integer(value)
+    if n is None or not lo <= n <= hi:
         what = f" {unit}" if unit else ""
-        raise EdgeqError(f"{name} {value!r} is not accepted; expected a whole number {lo:,} .. {hi:,}{what}")
-    return value
+        raise EdgeqError(
+            f"{name} {quote(value)} is not accepted; expected a whole number {lo:,} .. {hi:,}{what}"
+        )
+    return n
 
 
 def finite(
@@ -113,7 +138,7 @@ def parse_count(text: Any, name: str, lo: int, hi: int, unit: str = "") -> int:
     (no sign, no ``_``, no ``'²'``), at most as many digits as ``hi`` (plus leading zeros up to 8);
     otherwise one line naming ``name``, quoting at most :data:`QUOTE_CHARS` characters of it and
     saying what is accepted. Ints pass through :func:`whole`."""
-    if isinstance(text, int) and not isinstance(text, bool):
+    if integer(text) is not None:
         return whole(name, text, lo, hi, unit)
     what = f" {unit}" if unit else ""
     accepted = f"expected a whole number {lo:,} .. {hi:,}{what} in ASCII digits"

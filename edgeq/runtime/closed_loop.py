@@ -21,7 +21,11 @@ target). Without a source, :meth:`ClosedLoop.submit` fills the slot (e.g. from a
 An error in the source, the runtime or the callback stops the loop and is raised again in the
 caller by the next :meth:`latest` / :meth:`wait` / :meth:`stop`. Every frame is checked when it
 is made (:class:`Frame`): a finite stamp, and for a camera frame intrinsics and pose refused as
-``Runtime.step_camera`` refuses them.
+``Runtime.step_camera`` refuses them. A camera frame that shows too little of the workspace
+(:class:`edgeq.runtime.camera.EmptyFrame`: all NaN, all zero, a wrong pose or scale) is refused
+like any runtime error: the loop stops and publishes no target for it, so a controller never
+follows a decision made on nothing (``latest`` raises it; a caller that expects blind frames
+catches it and starts the loop again).
 
 While running, the loop owns the runtime (do not step it from another thread). Each decision
 ignores the runtime's "no exact repeat" rule (``previous=None``): a still block must keep its

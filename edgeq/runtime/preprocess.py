@@ -17,23 +17,32 @@ Conventions (pinned by tests against VPG's torch code):
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
 
 from ..errors import EdgeqError
+from .bounds import depth_range_error, max_heightmap_depth
 from .geometry import affine_before, cv_remap_map, nearest_map, rotation_angles
 from .spec import ModelSpec
 
 
-def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
-    """Validate a heightmap pair; returns (uint8 HxWx3, float32 HxW) with VPG's depth cleanup."""
+def check_heightmap(
+    color: object, depth: object, size: Tuple[int, int], workspace: Any = None
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Validate a heightmap pair; returns (uint8 HxWx3, float32 HxW) with VPG's depth cleanup.
+
+    NaN and cells a ``numpy.ma`` mask hides read as 0 (empty); with ``workspace``, a depth max
+    beyond :func:`~.bounds.max_heightmap_depth` is refused (checked on the values as given, so a
+    float64 1e300 is named as it is, never cast to float32 first)."""
     h, w = size
     if not isinstance(color, np.ndarray):
         raise EdgeqError(f"color must be a numpy array, got {type(color).__name__}")
     if not isinstance(depth, np.ndarray):
         raise EdgeqError(f"depth must be a numpy array, got {type(depth).__name__}")
+    if np.ma.isMaskedArray(color):
+        raise EdgeqError("color is a numpy masked array; expected a plain uint8 RGB (H, W, 3) array")
     if color.dtype != np.uint8:
         raise EdgeqError(f"color dtype {color.dtype} is not accepted; expected uint8 RGB (H, W, 3)")
     if color.shape != (h, w, 3):
@@ -52,12 +61,19 @@ def check_heightmap(color: object, depth: object, size: Tuple[int, int]) -> Tupl
         raise EdgeqError(
             f"depth dtype {depth.dtype} is not accepted; expected float32/float64 metres above the table"
         )
-    depth = depth.astype(np.float32, copy=False)
+    if np.ma.isMaskedArray(depth):  # a hidden cell is empty, as NaN is
+        depth = np.ma.filled(depth, np.nan)
     if np.isinf(depth).any():
         n = int(np.isinf(depth).sum())
         raise EdgeqError(
             f"depth has {n} infinite value(s); expected finite metres (NaN is read as 0 = empty)"
         )
+    if workspace is not None:
+        seen = ~np.isnan(depth)
+        top = float(depth[seen].max()) if seen.any() else 0.0
+        if top > max_heightmap_depth(workspace):
+            raise EdgeqError(depth_range_error(top, workspace))
+    depth = depth.astype(np.float32, copy=False)
     if np.isnan(depth).any() or (depth < 0).any():
         depth = np.nan_to_num(depth, nan=0.0)
         depth = np.maximum(depth, 0.0)
@@ -168,7 +184,7 @@ class Preprocessor:
 
     def __call__(self, color: np.ndarray, depth: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Validated heightmap -> ``(K, 4, R, R)`` float32 network input (rotation k at index k)."""
-        color, depth = check_heightmap(color, depth, self.spec.heightmap_size)
+        color, depth = check_heightmap(color, depth, self.spec.heightmap_size, self.spec.workspace)
         return self.rotate_planes(self.planes(color, depth), out)
 
     def rotate(self, image: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:

@@ -12,7 +12,7 @@ import pytest
 from decisions import assert_same_decision
 
 from edgeq.errors import EdgeqError
-from edgeq.runtime.camera import from_rgbd
+from edgeq.runtime.camera import EmptyFrame, from_rgbd
 from edgeq.runtime.spec import DEFAULT_RESOLUTION, DEFAULT_WORKSPACE
 
 from .test_heightmap import (
@@ -85,10 +85,10 @@ def test_a_millimetre_image_with_markers_and_a_scale() -> None:
     np.testing.assert_allclose(a[1], b[1], rtol=0, atol=1e-6)
 
 
-def test_an_all_marker_frame_is_an_empty_table_and_a_big_finite_depth_still_refused() -> None:
+def test_an_all_marker_frame_shows_no_scene_and_a_big_finite_depth_still_refused() -> None:
     color, depth = render()
-    _, d = from_rgbd(color, np.full_like(depth, np.inf), K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION)
-    assert (d == 0).all()
+    with pytest.raises(EmptyFrame, match="0 of 409,600 depth pixels have a reading"):
+        from_rgbd(color, np.full_like(depth, np.inf), K, POSE, DEFAULT_WORKSPACE, DEFAULT_RESOLUTION)
     with pytest.raises(EdgeqError, match="depth_scale 0.001") as e:  # the unit check sees finite values only
         far = depth * 1000
         far[0, 0] = np.inf
