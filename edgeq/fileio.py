@@ -305,21 +305,38 @@ def shown(value: Any, limit: int = 80) -> str:
 
 
 def check_file_name(path: PathLike, what: str = "file") -> None:
-    """A path a library can be given: no NUL byte, and (where the library takes UTF-8 text, as
-    ONNX Runtime, OpenVINO and TensorRT do) a name that is valid UTF-8. One line naming the name,
-    so the user learns that the name was refused, not the file."""
-    text = os.fsdecode(path)
-    if "\x00" in text:
+    """A path an OS call can be given: no NUL byte. One line naming the name, so the user learns
+    that the name was refused, not the file. (A name that is not valid UTF-8 is a name Linux
+    allows: a library that takes only UTF-8 text is given the file's bytes instead,
+    :func:`edgeq.runtime.onnx_meta.model_source`.)"""
+    if "\x00" in os.fsdecode(path):
         raise EdgeqError(
-            f"{what} {shown(text)}: a path with a NUL byte cannot name a file; give a plain path"
+            f"{what} {shown(path)}: a path with a NUL byte cannot name a file; give a plain path"
         )
+
+
+def is_utf8_name(path: PathLike) -> bool:
+    """Whether ``path``'s bytes are valid UTF-8 (what ONNX Runtime, OpenVINO and TensorRT take as a path)."""
     try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        raise EdgeqError(
-            f"{what} {shown(text)}: its name is not valid UTF-8, which the model libraries "
-            "cannot open; rename the file (UTF-8 letters, digits, '-', '_', '.')"
-        ) from None
+        os.fsencode(path).decode("utf-8")
+    except (UnicodeError, ValueError):
+        return False
+    return True
+
+
+def check_regular(path: PathLike, what: str = "file") -> None:
+    """One line when ``path`` is not a regular file, saying what it is: missing, a folder, a FIFO,
+    a device or a socket (a FIFO is never opened, so never waited on)."""
+    check_file_name(path, what)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise EdgeqError(f"{what} {shown(path)} does not exist") from None
+    except OSError as e:
+        raise EdgeqError(f"cannot read {what} {shown(path)}: {e.strerror or e}") from None
+    if not stat.S_ISREG(mode):
+        kind = next((text for test, text in _KINDS if test(mode)), "not a regular file")
+        raise EdgeqError(f"{what} {shown(path)} is {kind}; expected a regular file")
 
 
 def open_regular(path: PathLike, where: Optional[str] = None) -> int:
@@ -470,6 +487,9 @@ def scratch_parent(parent: Optional[PathLike] = None) -> Path:
     env = os.environ.get(SCRATCH_ENV, "")
     if env.strip():
         folder = Path(env).expanduser()
+        if folder.exists() and not folder.is_dir():
+            kind = next((text for test, text in _KINDS if test(folder.stat().st_mode)), "a regular file")
+            raise WriteError(f"{SCRATCH_ENV}='{env}' is {kind}, not a folder; give a writable folder")
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -556,8 +576,9 @@ def remove_run_scratch() -> None:
 
 
 def written() -> List[Path]:
-    """Targets this process has completed (renamed into place)."""
-    return list(_written)
+    """Targets this process has completed (renamed into place) that are still there: a file it
+    wrote in the run's scratch folder, or removed once used, is not kept, so never named as kept."""
+    return [p for p in _written if p.is_file()]
 
 
 def cleanup() -> List[Path]:

@@ -179,7 +179,7 @@ KIND_TEXT = {
     "input": "the path of an existing file",
     "data": f"{', '.join(DATA_WORDS)}, a policy-state .npz file or a heightmap folder (VPG log, .npz folder)",
     "stage": "a mapping of options (or nothing, for the defaults)",
-    "refine": "auto, adaptive, off or a number of rotations",
+    "refine": "auto, cells, adaptive, twin, off or a number of rotations",
 }
 
 Echo = Callable[[str], None]
@@ -442,7 +442,7 @@ def check_value(path: Path, key: str, value: Any, kind: str, base: Path) -> Any:
     if kind == "refine":
         from .runtime.refine import parse_request
 
-        parse_request(value, 64)  # the word or a count; the model's K bounds it again at run time
+        parse_request(value)  # the word or a count; the model's K bounds the count when the mode is resolved
         return str(value)
     return float(value) if kind == "float" else value
 

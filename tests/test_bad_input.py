@@ -200,6 +200,8 @@ def _hostile_files(m: Path, d: Path) -> None:
     """Parsers' and numbers' corpus: recipes, metadata, sidecars, external data, heightmaps."""
     from edgeq.runtime import digest
 
+    os.mkfifo(d / "fifo.onnx")  # a model path that is not a regular file: said as what it is
+    (d / "folder.onnx").mkdir()
     (d / "laughs.yaml").write_text(_laughs())
     (d / "laughs6.yaml").write_text(_laughs(6))
     (d / "deep-flow.yaml").write_text("export: " + "[" * 300 + "]" * 300 + "\n")
@@ -668,11 +670,16 @@ def _closed_step(d: Path) -> Any:
     return rt.step(*_scene())
 
 
-def _camera(d: Path, k: Any, pose: Any = None) -> Any:
+#: a camera 0.5 m above the table at (x, y) = (-0.5, 0), looking down (rotation diag(1, -1, -1)):
+#: with K_OK its 64 x 48 pixels see 6.4 x 4.8 cm of the table, 32 x 24 = 768 of the 224 x 224 cells
+DOWN = np.array([[1.0, 0, 0, -0.5], [0, -1.0, 0, 0], [0, 0, -1.0, 0.5], [0, 0, 0, 1]])
+
+
+def _camera(d: Path, k: Any, pose: Any = None, depth: Any = None, **kw: Any) -> Any:
     rt = _rt(d)
     color = np.zeros((48, 64, 3), np.uint8)
-    depth = np.full((48, 64), 0.5, np.float32)
-    return rt.step_camera(color, depth, np.asarray(k, dtype=float), np.eye(4) if pose is None else pose)
+    depth = np.full((48, 64), 0.5, np.float32) if depth is None else depth
+    return rt.step_camera(color, depth, np.asarray(k, dtype=float), DOWN if pose is None else pose, **kw)
 
 
 def _deep(d: Path, value: float) -> Any:
@@ -687,9 +694,10 @@ def _frame() -> Tuple[np.ndarray, np.ndarray]:
 
 
 def _evaluate(d: Path, **kw: Any) -> Any:
+    from edgeq.sim.eval_options import EvalOptions
     from edgeq.sim.evaluate import evaluate
 
-    return evaluate(str(d / "m.onnx"), backend="ort-fp32", progress=False, **kw)
+    return evaluate(str(d / "m.onnx"), EvalOptions(backend="ort-fp32", **kw), progress=False)
 
 
 def _sidecar(d: Path, name: str) -> Any:
@@ -818,7 +826,75 @@ API_CASES = [
     Case("runtime-valid-step", lambda d: _rt(d, stats_window=1).step(*_scene()), 0),
     Case("runtime-sealed", _runtime("sealed.onnx", backend="ort-fp32"), 0),
     Case("camera-valid", lambda d: _camera(d, K_OK), 0),
+    Case("camera-valid-uint16-mm", lambda d: _camera(d, K_OK, depth=_mm(500), depth_scale=0.001), 0),
+    # -- a decision on nothing; rotations, intrinsics, frame sizes ------------------------------
+    Case("camera-all-nan", lambda d: _camera(d, K_OK, depth=np.full((48, 64), np.nan)), 2, ("0 of 3,072",)),
+    Case("camera-all-inf", lambda d: _camera(d, K_OK, depth=np.full((48, 64), np.inf)), 2, ("0 of 3,072",)),
+    Case(
+        "camera-uint16-zero",
+        lambda d: _camera(d, K_OK, depth=_mm(0), depth_scale=0.001),
+        2,
+        ("0 of 3,072 depth pixels have a reading",),
+    ),
+    Case("camera-negative", lambda d: _camera(d, K_OK, depth=np.full((48, 64), -0.5)), 2, ("0 of 3,072",)),
+    Case("camera-far-pose", lambda d: _camera(d, K_OK, pose=_moved(DOWN, 1e30)), 2, ("0 fall inside",)),
+    Case(
+        "camera-huge-fx",
+        lambda d: _camera(d, [[1e300, 0, 32], [0, 1e300, 24], [0, 0, 1]]),
+        2,
+        ("3,072 fall inside", "filling 1 of 50,176"),
+    ),
+    Case("camera-metres-as-mm", lambda d: _camera(d, K_OK, depth_scale=0.001), 2, ("0 fall inside",)),
+    Case(
+        "camera-mirror-pose",
+        lambda d: _camera(d, K_OK, pose=DOWN @ np.diag([1.0, 1, -1, 1])),
+        2,
+        ("reflection",),
+    ),
+    Case("camera-skew", lambda d: _camera(d, [[500.0, 3, 32], [0, 500, 24], [0, 0, 1]]), 2, ("skew 3",)),
+    Case(
+        "camera-last-row", lambda d: _camera(d, [[500.0, 0, 32], [0, 500, 24], [0, 0, 2]]), 2, ("last row",)
+    ),
+    Case(
+        "camera-huge-frame",
+        lambda d: _camera(d, K_OK, depth=np.zeros((4097, 4097), np.uint16)),
+        2,
+        ("16,785,409 pixels", "16,777,216"),
+    ),
+    Case(
+        "camera-masked-all",
+        lambda d: _camera(d, K_OK, depth=np.ma.masked_all((48, 64), np.float32)),
+        2,
+        ("0 of 3,072",),
+    ),
+    Case("camera-float64-1e300", lambda d: _camera(d, K_OK, depth=np.full((48, 64), 1e300)), 2, ("1e+300",)),
+    Case("step-float64-1e300", lambda d: _rt(d).step(*_float64_scene(1e300)), 2, ("depth max 1e+300 m",)),
+    # -- messages that say what happened ----------------------------------------------------------
+    Case("threads-numpy-int", _runtime("m.onnx", threads=np.int64(2)), 0),
+    Case("stats-window-numpy-int", lambda d: _rt(d, stats_window=np.int32(10)).step(*_scene()), 0),
+    Case(
+        "stats-window-5e6", lambda d: _rt(d, stats_window=5_000_000), 2, ("stats_window 5000000", "1,000,000")
+    ),
+    Case("runtime-fifo", _runtime("fifo.onnx", backend="ort-fp32"), 2, ("is a FIFO", "regular file")),
+    Case("runtime-folder", _runtime("folder.onnx"), 2, ("is a folder", "regular file")),
 ]
+
+
+def _float64_scene(value: float) -> Tuple[np.ndarray, np.ndarray]:
+    color, depth = _scene()
+    depth = depth.astype(np.float64)
+    depth[10, 10] = value
+    return color, depth
+
+
+def _mm(value: int) -> np.ndarray:
+    return np.full((48, 64), value, np.uint16)
+
+
+def _moved(pose: np.ndarray, by: float) -> np.ndarray:
+    out = pose.copy()
+    out[:3, 3] += by
+    return out
 
 
 @pytest.mark.parametrize("case", API_CASES, ids=[c.id for c in API_CASES])

@@ -50,9 +50,10 @@ def test_loop_replays_a_folder_and_writes_json(tmp_path: Path, run_cli) -> None:
 def test_loop_bad_input_is_one_line(tmp_path: Path, run_cli) -> None:
     frames = _frames(tmp_path / "frames")
     model = FIXTURES / "tiny-160.onnx"
+    one = "exactly one of --frames DIR, --sim, --bag FILE or --realsense SOURCE"
     for args, msg in (
-        (["--frames", frames, "--sim"], "exactly one of --frames DIR or --sim"),
-        ([], "exactly one of --frames DIR or --sim"),
+        (["--frames", frames, "--sim"], one),
+        ([], one),
         (["--frames", frames, "--plot", tmp_path / "x.png"], "--plot"),
         (["--frames", frames, "--seconds", "0"], "--seconds"),
         (["--frames", frames, "--track", "push"], "track 'push'"),

@@ -198,18 +198,6 @@ def test_parse_count_accepts_what_int_would_within_range() -> None:
 
 
 # -- names a library cannot take ---------------------------------------------------------------------
-def test_a_model_whose_name_is_not_utf8_is_refused_for_its_name(tmp_path: Path) -> None:
-    from edgeq.runtime.onnx_meta import read_spec
-
-    name = os.fsdecode(os.fsencode(str(tmp_path)) + b"/\xff.onnx")
-    Path(name).write_bytes((FIXTURES / "tiny-160.onnx").read_bytes())
-    with pytest.raises(EdgeqError) as e:
-        read_spec(name)
-    msg = str(e.value)
-    assert "its name is not valid UTF-8" in msg and "\\xff.onnx" in msg and "not a loadable" not in msg
-    assert "\n" not in msg
-
-
 def test_recipe_paths_with_a_nul_byte_or_bad_bytes(tmp_path: Path) -> None:
     from edgeq.recipe import load_recipe
 

@@ -2,7 +2,9 @@
 takes it whole, the recipe's and the study's ``bench`` keys are its fields, and the report's
 ``settings`` are its values (``dataclasses.asdict``).
 
-The backends to time are not an option: they are ``run_bench``'s first argument.
+The backends to time are not an option: they are ``run_bench``'s first argument; the
+``KEY=VALUE`` items of each of its entries (``openvino:pin=1:threads=2``) are read and checked
+here too (:func:`entry_options`), before any work.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from .prepare import DEFAULT_CACHE
 
 #: the extra rows of a refined INT8 entry when none are asked for: plain INT8 and the fp32 twin alone
 DEFAULT_REFINE_ROWS = ("0", "twin")
+#: Runtime arguments a bench entry may set beside its backend's own options (``ort-int8:threads=2``)
+ENTRY_RUNTIME_KEYS = ("threads", "refine", "refine_backend", "position")
 #: the lowest accepted value of each count
 LOWS = {"steps": 1, "warmup": 0, "steps_slow": 1, "scenes": 1, "per_round": 1, "seed": 0}
 
@@ -88,7 +92,7 @@ class BenchOptions:
             if v.strip() and v.strip().lower() != "none"
         )
         for v in flat:
-            parse_request(v, 64)  # the word or a count; each model's K bounds it again
+            parse_request(v)  # the word or a count; each model's K bounds the count when resolved
         return dataclasses.replace(
             self,
             load=competitor_count(self.load),
@@ -109,3 +113,38 @@ class BenchOptions:
             return str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
 
         return {k: plain(v) for k, v in dataclasses.asdict(self).items()}
+
+
+def entry_options(name: str, text: str) -> Dict[str, Any]:
+    """The ``KEY=VALUE`` items after a bench entry's backend ``name`` (``openvino:pin=1:threads=2``),
+    checked before any work, each problem in one line: the form, the key (a Runtime argument of
+    :data:`ENTRY_RUNTIME_KEYS` or an option of that backend; ``auto``'s row checks its own), and
+    the values of ``threads`` (the backends' one bound, as ``--threads``) and ``refine``. Other
+    values stay text, read by their backend."""
+    from ..runtime.backends import backend_info
+    from ..runtime.bounds import MAX_THREADS, parse_count
+    from ..runtime.refine import parse_request
+
+    out: Dict[str, Any] = {}
+    for item in filter(None, text.split(":")):
+        key, eq, value = (x.strip() for x in item.partition("="))
+        if not eq or not key:
+            raise EdgeqError(
+                f"backend option '{item}' is not accepted; expected KEY=VALUE (e.g. openvino:pin=1)"
+            )
+        allowed = ENTRY_RUNTIME_KEYS + (
+            () if name == "auto" else tuple(backend_info(name).load_class().OPTIONS)
+        )
+        if key not in allowed:
+            raise EdgeqError(
+                f"backend option '{key}' of entry '{name}' is not accepted; it accepts: {', '.join(allowed)}"
+            )
+        if key in out:
+            raise EdgeqError(f"backend option '{key}' is given twice in entry '{name}'")
+        if key == "threads":
+            out[key] = parse_count(value, f"{name}:threads", 1, MAX_THREADS)
+        else:
+            if key == "refine":
+                parse_request(value)  # the word or a count; the model's K bounds the count when resolved
+            out[key] = value
+    return out

@@ -38,7 +38,7 @@ from ..runtime.backends import backend_info
 from ..runtime.cpu import int8_class, isa_info
 from .estimate import LONG_S, probe
 from .load import Competitors
-from .options import BenchOptions
+from .options import BenchOptions, entry_options
 from .prepare import FP32, ModelFiles, auto_backend
 from .stats import Summary, load_now, load_verdict, machine_info, ratio_spread
 
@@ -145,18 +145,6 @@ class Entry:
             self.refined[phase].append((self.runtime.timings("refine")[-1], float(rec.float_work)))
 
 
-def _parse_options(text: str) -> Dict[str, Any]:
-    out: Dict[str, Any] = {}
-    for item in filter(None, text.split(":")):
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            raise EdgeqError(
-                f"backend option '{item}' is not accepted; expected KEY=VALUE (e.g. openvino:pin=1)"
-            )
-        out[key.strip()] = value.strip()
-    return out
-
-
 def parse_entries(backends: Union[str, List[str]], default_source: str) -> List[Tuple[str, str]]:
     """``"vpg-loop@vpg,torch,ort-int8"`` -> [(backend, model source)], names checked."""
     return [(name, src) for name, src, _ in parse_entries_full(backends, default_source)]
@@ -176,7 +164,7 @@ def parse_entries_full(
         name = name.strip().lower()
         if name != "auto":  # auto: the default Runtime's own choice
             name = backend_info(name).name  # unknown -> did-you-mean
-        out.append((name, source.strip() or default_source, _parse_options(opts)))
+        out.append((name, source.strip() or default_source, entry_options(name, opts)))
     if not out:
         raise EdgeqError("give at least one backend, e.g. backends=ort-fp32,ort-int8", params=("backends",))
     return out
@@ -190,7 +178,9 @@ def _entry_label(name: str, src: str, options: Dict[str, Any], default_source: s
 def _build_runtime(name: str, path: Path, threads: Optional[int], options: Dict[str, Any]) -> Any:
     from ..runtime.runtime import Runtime
 
-    return Runtime(path, backend=name, threads=threads, **options)
+    opts = dict(options)
+    threads = opts.pop("threads", threads)  # an entry's own threads (ort-int8:threads=2) over --threads
+    return Runtime(path, backend=name, threads=threads, **opts)
 
 
 def prepare_entries(

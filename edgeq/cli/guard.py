@@ -15,6 +15,7 @@ removed, and one line says what was kept. Exit 130 for Ctrl-C, 143 for SIGTERM.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import tempfile
@@ -91,8 +92,12 @@ def begin() -> None:
     _state["tempdir"] = tempfile.tempdir
     try:
         tempfile.tempdir = str(fileio.run_scratch())
-    except OSError:  # no writable temp folder: libraries will say so when they need one
+    except OSError as e:  # no writable temp folder: libraries will say so when they need one
         fileio.remove_run_scratch()
+        if os.environ.get(fileio.SCRATCH_ENV, "").strip():  # a folder asked for by name: never ignored
+            print(f"error: {e}", file=sys.stderr)
+            end()
+            sys.exit(2)
     except KeyboardInterrupt as e:  # a signal already, before the command started
         end_now(e)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
 from ..errors import EdgeqError, first_line
-from ..fileio import check_file_name
+from ..fileio import check_regular, is_utf8_name, read_regular, shown
 from . import digest
 from .bounds import MAX_JSON_BYTES, json_text
 from .spec import ONNX_SPEC_KEY, ModelSpec, check_io
@@ -26,11 +26,35 @@ INPUT_NAME = "heightmaps"
 OUTPUT_NAME = "q"
 
 
+#: the largest ONNX file read into memory (protobuf's own limit on one serialized message)
+MAX_ONNX_BYTES = 2 << 30
+
+
+def model_source(path: Union[str, Path], what: str = "model file") -> Union[str, bytes]:
+    """What ONNX Runtime and OpenVINO are given to open the regular file ``path``
+    (:func:`edgeq.fileio.check_regular`: a FIFO or a folder is one line saying what it is): its
+    name when that is valid UTF-8, else the file's bytes. Linux names are bytes; both libraries
+    take a path only as UTF-8 text, and both open a model from memory. A model whose weights lie
+    in external data files is found only through its path: for such a name, one line."""
+    check_regular(path, what)
+    if is_utf8_name(path):
+        return str(path)
+    data = read_regular(path, shown(path), MAX_ONNX_BYTES)
+    try:
+        external = digest.external_tensors(digest.graph_bytes(data))
+    except ValueError:  # not an ONNX file: the library says so
+        external = []
+    if external:
+        raise EdgeqError(
+            f"{what} {shown(path)}: its name is not valid UTF-8 and its weights lie in external data "
+            "files, which the model libraries find only from a UTF-8 path; rename the file"
+        )
+    return data
+
+
 def _session(path: Path, optimize: bool = False) -> Any:
     """An ONNX Runtime CPU session on ``path`` (unoptimised: cheapest to build); one-line errors."""
-    check_file_name(path, "model file")  # a name ORT cannot take is not "not a loadable ONNX model"
-    if not path.is_file():
-        raise EdgeqError(f"model file '{path}' does not exist")
+    source = model_source(path)  # a name ORT cannot take is read as bytes, not "not a loadable model"
     try:
         import onnxruntime as ort
     except ImportError:
@@ -39,7 +63,7 @@ def _session(path: Path, optimize: bool = False) -> Any:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     so.log_severity_level = 3  # errors only: ORT's warnings are not ours to print
     try:
-        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(source, so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types (Fail, InvalidGraph, ...)
         raise EdgeqError(f"'{path}' is not a loadable ONNX model: {first_line(e)}") from None
 

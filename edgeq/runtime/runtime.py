@@ -30,17 +30,18 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
 from ..errors import EdgeqError
 from . import backends as _backends
 from .action import Action
-from .bounds import max_heightmap_depth
+from .backends.base import q_maps
+from .bounds import MAX_STATS_WINDOW, max_heightmap_depth, whole
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
-from .refine import Mode, Refiner, StepRecord
+from .refine import Mode, RefineOptions, Refiner, StepRecord
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -56,10 +57,11 @@ class _Remembered:
 
 REMEMBERED: Any = _Remembered()
 
-MAX_STATS_WINDOW = 10**7
 
-
-def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
+def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Tuple[Path, int]:
+    """The Runtime's own arguments, checked at the boundary: a model path (its file is checked by
+    the reader of its kind), a backend name, ``stats_window`` within :data:`MAX_STATS_WINDOW`
+    (the bound ClosedLoop and LoopStats take)."""
     if isinstance(model_path, bytes) or not isinstance(model_path, (str, os.PathLike)):
         raise EdgeqError(
             f"model_path must be a file path (str or Path), got {type(model_path).__name__} {model_path!r}"[
@@ -68,16 +70,8 @@ def _check_args(model_path: Any, backend: Any, stats_window: Any) -> Path:
         )
     if not isinstance(backend, str):
         raise EdgeqError(f"backend must be a name (str), got {type(backend).__name__}")
-    if (
-        isinstance(stats_window, bool)
-        or not isinstance(stats_window, int)
-        or not 1 <= stats_window <= MAX_STATS_WINDOW
-    ):
-        raise EdgeqError(
-            f"stats_window {stats_window!r} is not accepted; expected a whole number of steps "
-            f"1 .. {MAX_STATS_WINDOW:,}"
-        )
-    return Path(model_path)
+    window = whole("stats_window", stats_window, 1, MAX_STATS_WINDOW, "steps")
+    return Path(model_path), window
 
 
 class Runtime:
@@ -106,7 +100,8 @@ class Runtime:
         from .target import check_position_rule
 
         self.position = check_position_rule(position)
-        self.model_path = _check_args(model_path, backend, stats_window)
+        self.model_path, stats_window = _check_args(model_path, backend, stats_window)
+        threads = _backends.check_threads(threads)  # an int from here on (np.int64(2) included) or None
         # one auto rule: the row chosen is the row whose options are checked and which is built
         self.backend, self.spec, self.file_info = _backends.open_backend(
             backend, self.model_path, threads, **options
@@ -119,11 +114,9 @@ class Runtime:
                 self.spec,
                 self.file_info,
                 self.backend.name,
-                refine,
-                refine_backend,
-                threads,
-                stats_window,
-                post=Postprocessor(self.spec, self.position),  # one decision rule, plain and refined
+                RefineOptions(  # one decision rule, plain and refined
+                    refine, refine_backend, threads, stats_window, Postprocessor(self.spec, self.position)
+                ),
             )
             self.path_note = ""
             if (
@@ -160,13 +153,13 @@ class Runtime:
         if not isinstance(spec, ModelSpec):
             raise EdgeqError(f"spec must be an edgeq ModelSpec, got {type(spec).__name__}")
         rt = cls.__new__(cls)
-        rt.model_path = Path(f"<{type(model).__name__}>")
-        _check_args(rt.model_path, "torch", stats_window)
+        rt.model_path, stats_window = _check_args(Path(f"<{type(model).__name__}>"), "torch", stats_window)
+        threads = _backends.check_threads(threads)
         rt.backend = TorchBackend(rt.model_path, spec, threads, loaded=model)
         rt.backend.verify()
         rt.spec, rt.file_info = spec, {"precision": "fp32"}
         rt.refiner, rt.path_note, rt.position = (
-            Refiner(rt.model_path, spec, rt.file_info, "torch", "off"),
+            Refiner(rt.model_path, spec, rt.file_info, "torch", RefineOptions("off")),
             "",
             "object",
         )
@@ -200,20 +193,13 @@ class Runtime:
         with self._lock:
             self._check_open()
             t0 = time.perf_counter()
-            color, depth = check_heightmap(color, depth, self.spec.heightmap_size)
-            top = float(depth.max()) if depth.size else 0.0
-            if top > self.max_depth:
-                raise EdgeqError(
-                    f"depth max {top:.4g} m is not a height above the table in this workspace "
-                    f"(z extent {self.spec.workspace[2][1] - self.spec.workspace[2][0]:g} m); "
-                    f"accepted: 0 .. {self.max_depth:g} m "
-                    "(metres, not millimetres)"
-                )
+            # the depth range too (bounds.max_heightmap_depth, also calibration data's rule)
+            color, depth = check_heightmap(color, depth, self.spec.heightmap_size, self.spec.workspace)
             pre = self.preprocessor
             batch = pre.rotate(pre.normalized(color, depth), out=self._batch)
             t1 = time.perf_counter()
             refiner = self.refiner
-            net_out = self.backend.infer(batch) if refiner.uses_int8 else refiner.twin.infer(batch)
+            net_out = q_maps(self.backend if refiner.uses_int8 else refiner.twin, batch)
             t2 = time.perf_counter()
             if not np.isfinite(net_out).all():
                 bad = int(net_out.size - np.isfinite(net_out).sum())
