@@ -75,9 +75,9 @@ class _Recorder:
         self._backend = backend
         self.last: Optional[np.ndarray] = None
 
-    def infer(self, batch: np.ndarray) -> np.ndarray:
-        out = self._backend.infer(batch)
-        self.last = np.array(out, dtype=np.float32, copy=True)
+    def infer(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        out = self._backend.infer(feeds)
+        self.last = np.array(out[self._backend.output_name], dtype=np.float32, copy=True)
         return out
 
     def __getattr__(self, name: str) -> Any:

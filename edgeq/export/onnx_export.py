@@ -34,7 +34,7 @@ from torch import nn
 from ..errors import EdgeqError, choice_error, first_line
 from ..fileio import atomic_path
 from ..models.checkpoint import Checkpoint, load
-from ..runtime.digest import graph_sha256, seal
+from ..runtime.digest import model_sha256, seal
 from ..runtime.onnx_meta import INPUT_NAME, OUTPUT_NAME, metadata_props
 from ..runtime.spec import ModelSpec
 from ..version import __version__
@@ -167,7 +167,7 @@ def export_module(
         proto.doc_string = f"edgeq {spec.arch} fp32"
         graph_digest = seal(proto)
         onnx.save(proto, str(tmp))
-        if graph_sha256(tmp.read_bytes()) != graph_digest:
+        if model_sha256(tmp.read_bytes()) != graph_digest:
             raise EdgeqError(f"{output}: the written graph does not match its digest; nothing written")
         try:
             onnx.checker.check_model(str(tmp), full_check=True)

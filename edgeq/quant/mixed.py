@@ -25,11 +25,13 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import onnx
 
 from ..errors import EdgeqError
-from ..runtime.onnx_meta import INPUT_NAME, read_spec
+from ..runtime.onnx_meta import read_spec
 from .fidelity import FidelityReport, Reference, Side
 from .ptq import (
+    CalibrationJob,
     CalibrationOptions,
     CalibrationResult,
+    HeldOutFit,
     States,
     calibration_info,
     calibration_states,
@@ -101,18 +103,10 @@ class Workbench:
         self.count += 1
         out = self.workdir / f"variant-{self.count}.onnx"
         opts = _with(self.options, float_nodes=tuple(float_nodes))
-        excluded = quantize_candidate(
-            self.pre,
-            out,
-            self.calib,
-            self.spec,
-            opts,
-            self.info.get("input_name", INPUT_NAME),
-            self.progress,
-            self.cache,
-        )
+        job = CalibrationJob(self.model, self.spec, self.info, opts, self.calib, self.held, self.progress)
+        excluded = quantize_candidate(job, self.pre, out, self.cache)
         proto = onnx.load(str(out))
-        info = calibration_info(self.model, self.info, proto, self.calib, self.held, opts, excluded)
+        info = calibration_info(job, proto, excluded)
         set_metadata(proto, self.spec, info)
         onnx.save(proto, str(out))
         return out, proto, info
@@ -235,14 +229,11 @@ def search(
         finally:
             bench.close()
         proto = onnx.load(str(path))
+        job = CalibrationJob(
+            model, spec, bench.info, _with(options, float_nodes=chosen.float_nodes), calib, held, progress
+        )
         info = calibration_info(
-            model,
-            bench.info,
-            proto,
-            calib,
-            held,
-            _with(options, float_nodes=chosen.float_nodes),
-            sorted(set(head_nodes(onnx.load(str(bench.pre))) + list(chosen.float_nodes))),
+            job, proto, sorted(set(head_nodes(onnx.load(str(bench.pre))) + list(chosen.float_nodes)))
         )
         info["mixed_precision"] = {
             "float_nodes": list(chosen.float_nodes),
@@ -258,21 +249,11 @@ def search(
         cells = None
         if refine_on(options):  # the chosen file names its float twin and cells rule, as calibrate's do
             cells, why = cells_model(model, spec, Path(tmp))
-            reports, measured = measure_modes(
-                model,
-                path,
-                held,
-                progress,
-                str(output),
-                coverage=options.refine_coverage,
-                cells=cells[1] if cells is not None else None,
-            )
+            # cells (path, geometry): the cells row runs the graph deployed
+            reports, measured = measure_modes(job, path, str(output), cells=cells)
             meta = getattr(held[0], "meta", None)
-            info["refine"] = refine_info(
-                model, options, measured, spec, cells, meta if isinstance(meta, dict) else None, reports
-            )
-            if cells is None:
-                info["refine"]["cells_refused"] = why[:300]
+            fit = HeldOutFit(measured, reports, meta if isinstance(meta, dict) else None)
+            info["refine"] = refine_info(model, options, spec, fit, (cells, why))
             info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
             twin_copy(model, output)
             if cells is not None and "cells" in info["refine"]:

@@ -543,18 +543,25 @@ def preprocess_model(model: Path, workdir: Path) -> Path:
     return pre
 
 
-def quantize_candidate(
-    pre: Path,
-    out: Path,
-    calib: States,
-    spec: ModelSpec,
-    options: CalibrationOptions,
-    input_name: str = INPUT_NAME,
-    progress: bool = False,
-    cache: Optional[Path] = None,
-) -> List[str]:
-    """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` -> ``out``; returns
-    the float nodes."""
+@dataclass(frozen=True)
+class CalibrationJob:
+    """What every step of one calibration shares: the fp32 ``model``, its ``spec`` and
+    ``edgeq.info``, the options, the calibration and held-out states, and whether to show progress."""
+
+    model: Path
+    spec: ModelSpec
+    info: Dict[str, Any]
+    options: CalibrationOptions
+    calib: States
+    held: Optional[States] = None
+    progress: bool = False
+
+
+def quantize_candidate(job: CalibrationJob, pre: Path, out: Path, cache: Optional[Path] = None) -> List[str]:
+    """Step 3: activation ranges (or those in ``cache``) and ``quantize_static`` of the preprocessed
+    model ``pre`` -> ``out``; returns the float nodes."""
+    spec, options, calib, progress = job.spec, job.options, job.calib, job.progress
+    input_name = job.info.get("input_name", INPUT_NAME)
     proto = onnx.load(str(pre))
     excluded = ([] if options.quantize_head else head_nodes(proto)) + list(options.float_nodes)
     cache = cache or out.with_name(out.stem + ".ranges.json")
@@ -598,16 +605,9 @@ def batch_is_dynamic(proto: onnx.ModelProto, input_name: str) -> bool:
     return False
 
 
-def calibration_info(
-    model: Path,
-    info: Dict[str, Any],
-    proto: onnx.ModelProto,
-    calib: States,
-    held: Optional[States],
-    options: CalibrationOptions,
-    excluded: List[str],
-) -> Dict[str, Any]:
-    """Step 4: the edgeq.info of the INT8 file (the fp32 file's plus how it was calibrated)."""
+def calibration_info(job: CalibrationJob, proto: onnx.ModelProto, excluded: List[str]) -> Dict[str, Any]:
+    """Step 4: the edgeq.info of the INT8 file ``proto`` (the fp32 file's plus how it was calibrated)."""
+    model, info, calib, held, options = job.model, job.info, job.calib, job.held, job.options
     ops = [n.op_type for n in proto.graph.node]
     n_q, n_dq = ops.count("QuantizeLinear"), ops.count("DequantizeLinear")
     if n_q == 0 or n_dq == 0:
@@ -692,23 +692,19 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
 
 
 def measure_modes(
-    model: Path,
-    candidate: Path,
-    held: States,
-    progress: bool,
-    label: str,
-    backend_b: Optional[str] = None,
-    coverage: float = DEFAULT_COVERAGE,
-    cells: Any = None,
+    job: CalibrationJob, candidate: Path, label: str, cells: Any = None
 ) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
-    """Fidelity of ``candidate`` against the fp32 ``model`` on the held-out states in every refine
-    mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted), and what each state
-    measures for the bounds."""
+    """Fidelity of ``candidate`` against the job's fp32 model on its held-out states in every refine
+    mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted at the job's coverage),
+    and what each state measures for the bounds; ``cells``: the cells graph made for it."""
     from .fidelity import Reference, Side
 
-    a, b = Side(model), Side(candidate, backend_b)
+    assert job.held is not None
+    held, progress = job.held, job.progress
+    a, b = Side(job.model), Side(candidate)
     try:
         ref = Reference(a, held[0], held[1], progress)
+        coverage = job.options.refine_coverage
         return ref.modes(b, label, b.backend_name, progress=progress, coverage=coverage, cells=cells)
     finally:
         a.close()
@@ -741,18 +737,10 @@ def calibrate(
         # ranges kept beside the output: a rerun resumes
         from ..ranges_cache import forget_ranges, ranges_cache
 
-        excluded = quantize_candidate(
-            pre,
-            qdq,
-            calib,
-            spec,
-            options,
-            info.get("input_name", INPUT_NAME),
-            progress,
-            cache=ranges_cache(model, output, calib, options),
-        )
+        job = CalibrationJob(model, spec, info, options, calib, held, progress)
+        excluded = quantize_candidate(job, pre, qdq, cache=ranges_cache(model, output, calib, options))
         proto = onnx.load(str(qdq))
-        new_info = calibration_info(model, info, proto, calib, held, options, excluded)
+        new_info = calibration_info(job, proto, excluded)
         report, reports, gaps = None, {}, None
         cells, cells_why = (None, "")
         if refine_on(options):
@@ -760,15 +748,8 @@ def calibrate(
         if held is not None:
             set_metadata(proto, spec, new_info)
             onnx.save(proto, str(qdq))
-            reports, gaps = measure_modes(
-                model,
-                qdq,
-                held,
-                progress,
-                str(output),
-                coverage=options.refine_coverage,
-                cells=cells,  # (path, geometry): the cells row runs the graph deployed
-            )
+            # cells (path, geometry): the cells row runs the graph deployed
+            reports, gaps = measure_modes(job, qdq, str(output), cells=cells)
             report = reports["int8"]
             new_info["fidelity"] = report.summary()
         if refine_on(options):

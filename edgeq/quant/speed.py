@@ -22,18 +22,19 @@ def interleaved_ms(
     threads: Union[int, None] = None,
 ) -> Dict[str, Any]:
     """Median ms of one ``batch`` call per (label, model, backend), keyed ``"label [backend]"``."""
-    from ..runtime.backends import create
+    from ..runtime.backends import open_backend
+    from ..runtime.backends.base import q_maps
 
-    sides: List[Any] = [create(backend, path, threads)[0] for _, path, backend in models]
+    sides: List[Any] = [open_backend(backend, path, threads)[0] for _, path, backend in models]
     times: List[List[float]] = [[] for _ in sides]
     try:
         for b in sides:  # warm-up
-            b.infer(batch)
+            q_maps(b, batch)
         load0 = os.getloadavg()[0]
         for _ in range(rounds):
             for i, b in enumerate(sides):
                 t0 = time.perf_counter()
-                b.infer(batch)
+                q_maps(b, batch)
                 times[i].append(1000 * (time.perf_counter() - t0))
         load1 = os.getloadavg()[0]
     finally:

@@ -21,7 +21,12 @@ from edgeq.errors import EdgeqError
 
 from .scene import POSE, H, K, W
 
-rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 is not installed (pip install 'edgeq[ros]')")
+try:
+    import pyrealsense2 as rs
+except ModuleNotFoundError:
+    pytest.skip("pyrealsense2 is not installed (pip install 'edgeq[ros]')", allow_module_level=True)
+except ImportError as e:  # installed, but the system's libusb-1.0 is missing: `make setup-ros` installs it
+    pytest.skip(f"pyrealsense2 cannot load ({e}): run `make setup-ros`", allow_module_level=True)
 
 UNITS = 0.0001
 

@@ -541,28 +541,26 @@ def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch)
     monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr("os.getloadavg", lambda: (0.0, 0.0, 0.0))
     from edgeq.runtime.backends import autotune
+    from edgeq.runtime.backends.measured import Record, Timings
 
     def backend_times(model_path, infos, threads, options, create):  # type: ignore[no-untyped-def]
         # which INT8 backend auto picks is not under test: make it the same every time (ort-int8)
         t = {i.name: 10.0 if i.name == "ort-int8" else 50.0 for i in infos}
-        return {n: {"median_ms": v, "p25_ms": v, "p75_ms": v, "n": 3} for n, v in t.items()}, []
+        return {n: Timings(v, v, v, 3) for n, v in t.items()}, []
 
     monkeypatch.setattr(autotune, "measure", backend_times)
 
     def times(refined: float, twin_ms: float):  # type: ignore[no-untyped-def]
         def t(v: float):  # type: ignore[no-untyped-def]
-            return {"median_ms": v, "p25_ms": v * 0.99, "p75_ms": v * 1.01, "n": 7}
+            return Timings(v, v * 0.99, v * 1.01, 7)
 
-        return lambda backend, refiner: {
-            "measured": {"refined": t(refined), "twin": t(twin_ms)},
-            "int8_ms": 50.0,
-        }
+        return lambda backend, refiner: ({"refined": t(refined), "twin": t(twin_ms)}, {"int8_ms": 50.0}, [])
 
     monkeypatch.setattr(choice, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "twin" and "running the fp32 twin; decisions exact" in rt.describe()
         assert "1.60x fp32 on this CPU (" in rt.path_note
-    rec = {"measured": times(100.0, 80.0)(None, None)["measured"], "int8_ms": 50.0, "choice": "twin"}
+    rec = Record({}, times(100.0, 80.0)(None, None)[0], "twin", extra={"int8_ms": 50.0})
     assert choice.note(rec, "", "this GPU (TensorRT)").startswith("INT8 is 1.60x fp32 on this GPU (TensorRT)")
     monkeypatch.setattr(choice, "measure", times(1.0, 1.0))  # not measured again: the cached choice holds
     with Runtime(f) as rt:

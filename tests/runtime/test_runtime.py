@@ -122,10 +122,13 @@ def test_missing_library_fails_at_use(onnx_path, int8_path, monkeypatch) -> None
 
 def test_non_finite_network_output_is_refused(onnx_path, scenes) -> None:  # type: ignore[no-untyped-def]
     rt = Runtime(onnx_path, backend="ort-fp32")
-    real = rt.backend._infer_impl
-    rt.backend._infer_impl = lambda b: np.where(
-        np.arange(real(b).size).reshape(real(b).shape) == 5, np.nan, real(b)
-    )  # type: ignore[method-assign]
+    real, name = rt.backend._infer_impl, rt.backend.output_name
+
+    def one_nan(feeds):  # type: ignore[no-untyped-def]
+        q = real(feeds)[name]
+        return {name: np.where(np.arange(q.size).reshape(q.shape) == 5, np.nan, q)}
+
+    rt.backend._infer_impl = one_nan  # type: ignore[method-assign]
     with pytest.raises(EdgeqError, match="returned 1 non-finite Q value"):
         rt.step(*scenes[0])
 

@@ -12,7 +12,8 @@ twin alone (:mod:`edgeq.runtime.refine.choice`). Both go through here:
   by one function (:func:`decode_record`) with the one record reader
   (:func:`edgeq.runtime.records.read_record`: a regular file only, never a FIFO waited on, at
   most :data:`MAX_BYTES`, nesting bounded, :data:`RECORD`'s types and ranges), then checked
-  against its key (candidates, quartile order, the choice its fastest). An entry that does not
+  against its key (candidates, quartile order, the choice its fastest); the record is declared
+  once as a frozen dataclass (:func:`edgeq.runtime.records.declared`). An entry that does not
   pass is ignored, said in the note, and measured again.
 - **The cache**: one root (``$EDGEQ_CACHE``, else ``$XDG_CACHE_HOME/edgeq``, else
   ``~/.cache/edgeq``; none without a home folder: then nothing is cached), one folder
@@ -38,14 +39,14 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ...errors import EdgeqError, choice_error, first_line
-from ..records import array, integer, json_value, mapping, number, obj, read_record, text
+from ..records import array, declared, encode, integer, json_value, mapping, number, read_record, record, text
 
 CACHE_ENV = "EDGEQ_CACHE"
 MODE_ENV = "EDGEQ_AUTOTUNE"
@@ -57,46 +58,21 @@ LOCK_NAME = ".lock"
 LOCK_WAIT_S = 20.0  # the longest wait for another start's measurement (builds + a round budget)
 BUSY_LOAD = 0.5  # 1-minute load average per usable core above which a measurement is not cached
 MIN_MS, MAX_MS = 1e-3, 1e6  # one timed call: above 1 us, below 1000 s
-TIMES = obj(
-    {
-        "median_ms": number(MIN_MS, MAX_MS),
-        "p25_ms": number(MIN_MS, MAX_MS),
-        "p75_ms": number(MIN_MS, MAX_MS),
-        "n": integer(1, 1_000_000),
-    },
-    optional=("n",),
-)
-#: What a cache entry must hold (read back by :func:`edgeq.runtime.records.read_record`).
-RECORD = obj(
-    {
-        "version": integer(VERSION, VERSION),
-        "key": json_value(10_000),
-        "measured": mapping(TIMES, max_len=MAX_CANDIDATES, min_len=2, key_schema=text(32, nonempty=True)),
-        "choice": text(32),
-        "measured_at": text(64),
-        "load": array(number(0.0, 1e6), max_len=3),
-        "extra": mapping(number(MIN_MS, MAX_MS), max_len=4, key_schema=text(32, nonempty=True)),
-    },
-    optional=("measured_at", "load", "extra"),
-)
 
 
 @dataclass(frozen=True)
 class Timings:
     """One candidate's timed calls: median and quartiles (ms) over ``n`` calls."""
 
-    median_ms: float
-    p25_ms: float
-    p75_ms: float
-    n: int = 1
+    median_ms: float = declared(number(MIN_MS, MAX_MS))
+    p25_ms: float = declared(number(MIN_MS, MAX_MS))
+    p75_ms: float = declared(number(MIN_MS, MAX_MS))
+    n: int = declared(integer(1, 1_000_000), default=1)
 
     @classmethod
     def of(cls, ms: Sequence[float]) -> Timings:
         p25, med, p75 = np.percentile(np.asarray(ms, dtype=np.float64), [25, 50, 75])
         return cls(float(med), float(p25), float(p75), len(ms))
-
-    def to_dict(self) -> Dict[str, Any]:
-        return {"median_ms": self.median_ms, "p25_ms": self.p25_ms, "p75_ms": self.p75_ms, "n": self.n}
 
     def text(self) -> str:
         return f"{self.median_ms:.1f} ms (IQR {self.p25_ms:.1f}-{self.p75_ms:.1f})"
@@ -105,25 +81,28 @@ class Timings:
 @dataclass(frozen=True)
 class Record:
     """One cached measurement: its key, each candidate's :class:`Timings`, the fastest (``choice``),
-    when and under what load it ran, and named side figures (``extra``: the INT8 pass alone)."""
+    when and under what load it ran, and named side figures (``extra``: the INT8 pass alone).
+    Declared once (:mod:`edgeq.runtime.records`): :meth:`to_dict` writes it, :func:`decode_record`
+    reads it back."""
 
-    key: Dict[str, Any]
-    measured: Dict[str, Timings]
-    choice: str
-    measured_at: str = ""
-    load: Tuple[float, ...] = ()
-    extra: Dict[str, float] = field(default_factory=dict)
+    key: Dict[str, Any] = declared(json_value(10_000))
+    measured: Dict[str, Timings] = declared(
+        mapping(record(Timings), max_len=MAX_CANDIDATES, min_len=2, key_schema=text(32, nonempty=True))
+    )
+    choice: str = declared(text(32))
+    version: int = declared(integer(VERSION, VERSION), default=VERSION)
+    measured_at: str = declared(text(64), default="")
+    load: Tuple[float, ...] = declared(array(number(0.0, 1e6), max_len=3), default=())
+    extra: Optional[Dict[str, float]] = declared(
+        mapping(number(MIN_MS, MAX_MS), max_len=4, key_schema=text(32, nonempty=True)), default=None
+    )
 
     def to_dict(self) -> Dict[str, Any]:
-        return {
-            "version": VERSION,
-            "key": self.key,
-            "measured": {n: t.to_dict() for n, t in self.measured.items()},
-            "choice": self.choice,
-            "measured_at": self.measured_at,
-            "load": list(self.load),
-            "extra": dict(self.extra),
-        }
+        measured = {n: encode(t) for n, t in self.measured.items()}
+        return dict(encode(self), measured=measured, load=list(self.load))
+
+    def figure(self, name: str, default: float) -> float:
+        return float((self.extra or {}).get(name, default))
 
     def when(self) -> str:
         at = self.measured_at or "?"
@@ -133,6 +112,10 @@ class Record:
         """``openvino 74.9 ms (IQR 74.1-76.0) < ort-int8 82.9 ms (...)``, fastest first."""
         m = self.measured
         return " < ".join(f"{n} {m[n].text()}" for n in sorted(m, key=lambda n: m[n].median_ms))
+
+
+#: What a cache entry must hold (read back by :func:`edgeq.runtime.records.read_record`).
+RECORD = record(Record)
 
 
 def fastest(measured: Dict[str, Timings]) -> str:
@@ -188,10 +171,10 @@ def decode_record(path: Path, key: Dict[str, Any]) -> Optional[Record]:
     if not os.path.lexists(str(path)):
         return None
     where_ = f"cache entry '{path.name}'"
-    d = read_record(path, RECORD, where_, MAX_BYTES)
-    if d["key"] != key:
+    rec: Record = read_record(path, RECORD, where_, MAX_BYTES)
+    if rec.key != key:
         raise EdgeqError(f"{where_} is the record of another key")
-    measured = {str(n): Timings(**t) for n, t in d["measured"].items()}
+    measured = rec.measured
     bad = [n for n in measured if n not in key.get("candidates", ())]
     if bad:
         raise EdgeqError(f"{where_}: 'measured.{bad[0]}' is not a candidate of this file")
@@ -199,12 +182,9 @@ def decode_record(path: Path, key: Dict[str, Any]) -> Optional[Record]:
         if not t.p25_ms <= t.median_ms <= t.p75_ms:
             raise EdgeqError(f"{where_}: 'measured.{n}' has p25 <= median <= p75 false")
     order = [n for n in key["candidates"] if n in measured]
-    if d["choice"] != fastest({n: measured[n] for n in order}):
-        raise EdgeqError(f"{where_}: 'choice' {d['choice']!r} is not its fastest")
-    load = tuple(float(v) for v in d.get("load", ()))
-    return Record(
-        key, measured, str(d["choice"]), str(d.get("measured_at", "")), load, dict(d.get("extra", {}))
-    )
+    if rec.choice != fastest({n: measured[n] for n in order}):
+        raise EdgeqError(f"{where_}: 'choice' {rec.choice!r} is not its fastest")
+    return rec
 
 
 def save_record(path: Optional[Path], rec: Record) -> Optional[str]:
@@ -323,13 +303,14 @@ def measured_choice(key: Dict[str, Any], measure: Callable[[], Measurement]) -> 
         if len(measured) < 2:
             return Outcome(None, ignored=ignored, waited_s=lock.waited_s, failed=tuple(failed))
         order = [n for n in key["candidates"] if n in measured]
+        kept = {n: measured[n] for n in order}
         rec = Record(
             key,
-            {n: measured[n] for n in order},
-            fastest({n: measured[n] for n in order}),
-            time.strftime("%Y-%m-%d %H:%M:%S"),
-            load,
-            extra,
+            kept,
+            fastest(kept),
+            measured_at=time.strftime("%Y-%m-%d %H:%M:%S"),
+            load=load,
+            extra=dict(extra) or None,
         )
         why = why_not_cached(rec.measured, load, cores())
         if why is None and not lock.held:

@@ -113,7 +113,7 @@ def note(rec: _m.Record, cached: str = "", where: str = "") -> str:
     if not where:
         _, cls, _ = cpu_facts()
         where = f"this CPU ({cls})"
-    ratio = m["twin"].median_ms / max(rec.extra.get("int8_ms", _m.MIN_MS), _m.MIN_MS)
+    ratio = m["twin"].median_ms / max(rec.figure("int8_ms", _m.MIN_MS), _m.MIN_MS)
     figures = f"refined INT8 {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms a step"
     if rec.choice == "twin":
         text_ = f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; decisions exact ({figures})"

@@ -31,10 +31,10 @@ class Row:
 
 
 class StepClock:
-    """The measurement helper's ``time`` module in these tests: the real one, except ``perf_counter``, which only
-    the fake backends move (each step by its own ms). The measured times are then exactly the
-    backends' own, at any machine speed and load (a 1 ms and a 3 ms sleep can overlap on a busy
-    machine, and overlapping spreads are, rightly, not cached)."""
+    """The measurement helper's ``time`` module in these tests: the real one, except
+    ``perf_counter``, which only the fake backends move (each step by its own ms). The measured
+    times are then exactly the backends' own, at any machine speed and load (a 1 ms and a 3 ms
+    sleep can overlap on a busy machine, and overlapping spreads are, rightly, not cached)."""
 
     def __init__(self) -> None:
         self.now = 0.0

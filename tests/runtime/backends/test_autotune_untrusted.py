@@ -198,7 +198,9 @@ def test_a_start_waits_for_the_lock_and_reads_what_the_other_cached(model: Path)
         t.join(0.3)
         assert t.is_alive() and second.calls == []  # waiting, not measuring beside it
         t1, t4 = measured.Timings(1.0, 0.9, 1.1, 7), measured.Timings(4.0, 3.9, 4.1, 7)
-        rec = measured.Record(key, {"openvino": t1, "ort-int8": t4}, "openvino", "2026-01-01 00:00:00")
+        rec = measured.Record(
+            key, {"openvino": t1, "ort-int8": t4}, "openvino", measured_at="2026-01-01 00:00:00"
+        )
         assert measured.save_record(path, rec) is None
     t.join(60)
     assert not t.is_alive() and second.calls == [] and first.calls == []
@@ -249,7 +251,7 @@ def test_a_cache_that_cannot_be_locked_says_why(
         (model.parent / "cache" / "autotune" / measured.LOCK_NAME).mkdir(parents=True)
         want = "it is a folder, not a lock file"
     order, note = autotune.tuned_order(model, ROWS, None, {}, Factory({"openvino": 4.0, "ort-int8": 1.0}))
-    assert order[1].name == "ort-int8" and f"not cached: cannot lock " in note and want in note
+    assert order[1].name == "ort-int8" and "not cached: cannot lock " in note and want in note
     assert "another" not in note and "\n" not in note
     if where != "lock-folder":
         assert f"EDGEQ_CACHE={os.environ['EDGEQ_CACHE']}" in note
