@@ -11,7 +11,8 @@ and is counted as dropped). Per decision it publishes, stamped with the depth im
 - ``~action`` (``geometry_msgs/PoseStamped``, in the base frame): where the gripper goes, yawed by
   the action's angle;
 - ``~decision`` (``std_msgs/String``, JSON readable without edgeq): primitive, rotation, pixel,
-  angle, Q, position, key, the mode that decided, the input stamp, the node's latency;
+  angle, Q, position, key, the mode that decided, the input stamp, the node's latency (depth
+  stamp -> published), its wait for the worker and the decision step's own time;
 - ``~q_map`` (``sensor_msgs/Image`` 32FC1, when ``~publish_q`` is true): the best Q over
   rotations of the winning primitive's coarse map.
 
@@ -194,6 +195,8 @@ class Ros1Node:
             "stamp_ns": stamp,
             "latency_ms": latency * 1000.0,  # depth stamp -> published
             "received_ms": (d.meta["received"] - stamp / 1e9) * 1000.0,  # depth stamp -> pair handed over
+            "wait_ms": (d.taken - d.stamp) * 1000.0,  # handed over -> the worker took it
+            "step_ms": (d.ready - d.taken) * 1000.0,  # the decision step: heightmap, network, target
         }
         self.pub_action.publish(msg)
         self.pub_decision.publish(String(data=json.dumps(info)))

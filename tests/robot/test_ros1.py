@@ -193,6 +193,8 @@ def test_node_publishes_step_camera_s_actions(master, rt, frames) -> None:  # ty
                     continue
                 d, _ = decisions[stamp]
                 assert_same_decision(d["key"], refs[-1][1], error=0.0)
+                assert 0 < d["step_ms"] < d["latency_ms"]  # the step is a part of stamp -> published
+                assert d["wait_ms"] >= 0
                 p = actions[stamp].pose
                 assert actions[stamp].header.frame_id == "base_link"
                 assert (p.position.x, p.position.y, p.position.z) == pytest.approx(a.position)
