@@ -10,14 +10,21 @@ Torch-free (numpy, OpenCV; TensorRT and Polygraphy when it builds), Python 3.8 c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional, Tuple, Union
 
 from .data.calibration import calibration_set
 from .errors import EdgeqError
 from .runtime.onnx_meta import read_spec
-from .runtime.trt.build import build_engine, default_cache_path, resolve_int8_mode
+from .runtime.trt.build import (
+    CellsEnginePlan,
+    EngineOptions,
+    Int8Calibration,
+    build_engine,
+    default_cache_path,
+    resolve_int8_mode,
+)
 from .runtime.trt.calibrator import read_cache
 from .runtime.trt.engine_info import EngineInfo, refine_command
 
@@ -30,27 +37,27 @@ def default_engine_path(onnx_path: Union[str, Path], precision: str) -> Path:
 
 def build_engine_cli(
     onnx_path: Union[str, Path],
-    engine_path: Optional[Union[str, Path]] = None,
-    precision: str = "fp16",
-    int8_mode: Optional[str] = None,
-    calib_images: int = 500,
+    engine_path: Optional[Union[str, Path]],
+    options: EngineOptions,
     calib_data: Optional[Union[str, Path]] = None,
-    dla_core: Optional[int] = None,
+    calib_images: int = 500,
     seed: int = 0,
 ) -> Tuple[Path, EngineInfo]:
     """``edgeq build-engine``: default output ``<onnx stem>.trt-<precision>.engine`` beside it.
 
-    Implicit INT8: ``--calib-data`` always (re)calibrates; without it an existing cache is
-    reused (checked), and with no cache edgeq calibrates on synthetic tabletops (with a notice).
+    Implicit INT8: ``calib_data`` (``--calib-data``) always (re)calibrates, on ``calib_images``
+    heightmaps drawn with ``seed``; without it an existing cache is reused (checked), and with no
+    cache edgeq calibrates on synthetic tabletops (with a notice).
     """
     onnx_path = Path(onnx_path)
-    engine_path = Path(engine_path) if engine_path else default_engine_path(onnx_path, precision)
+    engine_path = Path(engine_path) if engine_path else default_engine_path(onnx_path, options.precision)
     if engine_path.suffix != ".engine":
         raise EdgeqError(
             f"engine path '{engine_path}' must end in .engine (the trt-* backends load .engine files)"
         )
     spec, onnx_info = read_spec(onnx_path)
-    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
+    onnx_precision = str(onnx_info.get("precision", "fp32"))
+    mode = resolve_int8_mode(options.precision, options.int8_mode, onnx_precision, options.dla_core)
     cache = default_cache_path(engine_path)
     heightmaps, note = None, None
     if mode == "implicit" and (calib_data is not None or read_cache(cache) is None):
@@ -60,17 +67,8 @@ def build_engine_cli(
                 "real heightmaps calibrate better"
             )
         heightmaps = calibration_set(calib_data, spec, calib_images, seed)
-    info = build_engine(
-        onnx_path,
-        engine_path,
-        precision,
-        mode,
-        heightmaps,
-        calib_images,
-        cache if mode == "implicit" else None,
-        dla_core,
-        calib_note=note,
-    )
+    calibration = Int8Calibration(heightmaps, calib_images, cache if mode == "implicit" else None, note)
+    info = build_engine(onnx_path, engine_path, replace(options, int8_mode=mode), calibration)
     return engine_path, info
 
 
@@ -132,19 +130,8 @@ def build_twin_engine(
 ) -> Tuple[Path, EngineInfo]:
     """The float twin's FP16 engine for 1..K rotations, tuned for ``batch_opt``; ``rebuild``: the
     command that rebuilds it, kept in its sidecar."""
-    return engine_path, build_engine(twin, engine_path, "fp16", batch_opt=batch_opt, rebuild=rebuild)
-
-
-@dataclass(frozen=True)
-class CellsEnginePlan:
-    """The cells graph's engine of ``build-engine --refine``: graph, engine, profile batches."""
-
-    cells_graph: Path
-    engine_path: Path
-    batch_opt: int  # the entry's mean crop blocks per step, rounded up
-    batch_max: int  # no step of the plan sends more (trt.cells_engine.batch_range)
-    input_names: Tuple[str, ...]
-    rebuild: str = ""  # the command that rebuilds it (kept in its sidecar)
+    options = EngineOptions(precision="fp16", batch_opt=batch_opt, rebuild=rebuild)
+    return engine_path, build_engine(twin, engine_path, options)
 
 
 def cells_engine_plan(int8_onnx: Union[str, Path], k: Optional[int] = None) -> Optional[CellsEnginePlan]:
@@ -174,12 +161,4 @@ def build_cells_engine_cli(plan: CellsEnginePlan) -> Tuple[Path, EngineInfo]:
     for opt."""
     from .runtime.trt.build import build_cells_engine
 
-    info = build_cells_engine(
-        plan.cells_graph,
-        plan.engine_path,
-        plan.batch_opt,
-        plan.batch_max,
-        plan.input_names,
-        rebuild=plan.rebuild,
-    )
-    return plan.engine_path, info
+    return plan.engine_path, build_cells_engine(plan)

@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Sequence
+
+from .options import BenchOptions
 
 LONG_S = 60.0  # an estimate above this is printed before the timed steps start
 
@@ -43,49 +45,47 @@ def loaded_factor(threads: int, competitors: int, usable_cores: int) -> float:
     return max(1.0, (max(threads, 1) + competitors) / max(usable_cores, 1))
 
 
-def estimate(
-    step_s: List[float],
-    slow_first_s: List[float],
-    warmup_left: int,
-    steps: int,
-    steps_slow: int,
-    competitors: int,
-    threads: int,
-    usable_cores: int,
-    probed: bool,
-) -> Estimate:
-    """The duration of the timed part of a run (module docstring). ``step_s``: the probe (or first)
-    step of each fast backend, seconds; ``slow_first_s``: the first step of each slow one."""
+@dataclass(frozen=True)
+class FirstSteps:
+    """The steps measured before the timed ones, seconds: the probe step of each fast backend
+    (``probed``; else its first step), and the first step of each slow one."""
+
+    fast_s: Sequence[float]
+    slow_s: Sequence[float]
+    probed: bool
+
+
+def estimate(first: FirstSteps, options: BenchOptions, threads: int, usable_cores: int) -> Estimate:
+    """The duration of the timed part of a run (module docstring) from its ``first`` steps and its
+    :class:`BenchOptions` (``warmup``, ``steps``, ``steps_slow``, ``load``),
+    with the backends' ``threads`` sharing ``usable_cores`` with the competitors."""
+    steps, steps_slow, competitors = options.steps, options.steps_slow, int(options.load or 0)
+    warmup_left = max(0, options.warmup - 2) if first.probed else 0
     factor = loaded_factor(threads, competitors, usable_cores)
     per_fast = warmup_left + steps * (1.0 + (factor if competitors > 0 else 0.0))
-    seconds = sum(t * per_fast for t in step_s) + sum(t * max(steps_slow - 1, 0) for t in slow_first_s)
-    what = "a probe step" if probed else "the first step"
-    parts = [f"{what} of each of {len(step_s)} fast backend(s) x ({warmup_left} warm-up + {steps} steps"]
+    seconds = sum(t * per_fast for t in first.fast_s) + sum(t * max(steps_slow - 1, 0) for t in first.slow_s)
+    what = "a probe step" if first.probed else "the first step"
+    parts = [
+        f"{what} of each of {len(first.fast_s)} fast backend(s) x ({warmup_left} warm-up + {steps} steps"
+    ]
     if competitors > 0:
         parts.append(
             f" + {steps} loaded steps at {factor:.2f}x: {threads} threads and {competitors} "
             f"competitor(s) on {usable_cores} cores"
         )
     parts.append(")")
-    if slow_first_s:
-        parts.append(f" + {len(slow_first_s)} slow backend(s) x {max(steps_slow - 1, 0)} more steps")
+    if first.slow_s:
+        parts.append(f" + {len(first.slow_s)} slow backend(s) x {max(steps_slow - 1, 0)} more steps")
     return Estimate(seconds, "".join(parts))
 
 
 def probe(
-    entries: List[Any],
-    scenes: List[Any],
-    warmup: int,
-    steps: int,
-    steps_slow: int,
-    n_load: int,
-    threads: int,
-    usable_cores: int,
+    entries: List[Any], scenes: List[Any], options: BenchOptions, threads: int, usable_cores: int
 ) -> Estimate:
     """The duration of the timed steps to come for ``edgeq.bench.run.Entry`` objects (module
-    docstring): with ``warmup`` >= 2 each fast entry takes its second step here, timed, as its
-    first warm-up step."""
-    probed = warmup >= 2
+    docstring): with ``options.warmup`` >= 2 each fast entry takes its second step here, timed, as
+    its first warm-up step."""
+    probed = options.warmup >= 2
     fast: List[float] = []
     for e in entries:
         if e.slow:
@@ -96,14 +96,5 @@ def probe(
             fast.append(time.perf_counter() - t0)
         else:
             fast.append(e.first_s)
-    return estimate(
-        fast,
-        [e.first_s for e in entries if e.slow],
-        max(0, warmup - 2) if probed else 0,
-        steps,
-        steps_slow,
-        n_load,
-        threads,
-        usable_cores,
-        probed,
-    )
+    first = FirstSteps(fast, [e.first_s for e in entries if e.slow], probed)
+    return estimate(first, options, threads, usable_cores)

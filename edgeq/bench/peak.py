@@ -10,6 +10,7 @@ is the best of ``repeats`` calls, MACs = N * H * W * C_in * C_out * k * k.
 from __future__ import annotations
 
 import time
+from dataclasses import asdict, dataclass
 from typing import Any, Dict, Optional
 
 import numpy as np
@@ -17,10 +18,26 @@ import numpy as np
 from ..errors import EdgeqError
 
 
-def conv_model(
-    batch: int, channels: int, size: int, kernel: int, layers: int = 4, activations: str = "uint8"
-) -> bytes:
-    """Serialized ONNX of ``layers`` QDQ int8 convolutions ``channels -> channels`` with ReLU between.
+@dataclass(frozen=True)
+class ConvStack:
+    """``layers`` int8 convolutions ``channels -> channels`` of ``kernel`` x ``kernel`` on a
+    ``(batch, channels, size, size)`` input."""
+
+    batch: int = 16
+    channels: int = 256
+    size: int = 40
+    kernel: int = 3
+    layers: int = 4
+
+    @property
+    def macs(self) -> int:
+        return (
+            self.layers * self.batch * self.size * self.size * self.channels * self.channels * self.kernel**2
+        )
+
+
+def conv_model(stack: ConvStack, activations: str = "uint8") -> bytes:
+    """Serialized ONNX of the ``stack``'s QDQ int8 convolutions with ReLU between.
 
     Convolutions, as the networks are made of, and the op OpenVINO's low-precision passes lower
     to int8 kernels from QDQ; several in a row so the float input/output conversions at the ends
@@ -38,7 +55,8 @@ def conv_model(
     ]
     nodes = []
     x = "x"
-    for i in range(layers):
+    channels, kernel = stack.channels, stack.kernel
+    for i in range(stack.layers):
         w = rng.integers(-3, 4, size=(channels, channels, kernel, kernel), dtype=np.int8)
         inits.append(numpy_helper.from_array(w, f"w{i}"))
         nodes += [
@@ -49,7 +67,7 @@ def conv_model(
             helper.make_node("Relu", [f"c{i}"], [f"r{i}"]),
         ]
         x = f"r{i}"
-    shape = [batch, channels, size, size]
+    shape = [stack.batch, channels, stack.size, stack.size]
     graph = helper.make_graph(
         nodes,
         "int8_convs",
@@ -62,11 +80,7 @@ def conv_model(
 
 
 def int8_peak(
-    batch: int = 16,
-    channels: int = 256,
-    size: int = 40,
-    kernel: int = 3,
-    layers: int = 4,
+    stack: ConvStack = ConvStack(),
     repeats: int = 10,
     threads: Optional[int] = None,
     activations: str = "uint8",
@@ -80,7 +94,7 @@ def int8_peak(
 
     threads = threads or available_cores()
     core = ov.Core()
-    model = core.read_model(conv_model(batch, channels, size, kernel, layers, activations), b"")
+    model = core.read_model(conv_model(stack, activations), b"")
     compiled = core.compile_model(
         model,
         "CPU",
@@ -92,7 +106,11 @@ def int8_peak(
         },
     )
     req = compiled.create_infer_request()
-    x = np.random.default_rng(1).uniform(0, 4, size=(batch, channels, size, size)).astype(np.float32)
+    x = (
+        np.random.default_rng(1)
+        .uniform(0, 4, size=(stack.batch, stack.channels, stack.size, stack.size))
+        .astype(np.float32)
+    )
     for _ in range(3):
         req.infer({0: x}, share_inputs=True)
     ms = []
@@ -101,14 +119,13 @@ def int8_peak(
         req.infer({0: x}, share_inputs=True)
         ms.append((time.perf_counter() - t0) * 1e3)
     best = min(ms)
-    macs = layers * batch * size * size * channels * channels * kernel * kernel
     return {
         "library": f"OpenVINO {ov.__version__} CPU",
-        "shape": {"batch": batch, "channels": channels, "size": size, "kernel": kernel, "layers": layers},
+        "shape": asdict(stack),
         "activations": activations,
         "threads": threads,
-        "macs": macs,
+        "macs": stack.macs,
         "best_ms": best,
         "median_ms": float(np.median(ms)),
-        "gmacs_per_s": macs / (best / 1e3) / 1e9,
+        "gmacs_per_s": stack.macs / (best / 1e3) / 1e9,
     }

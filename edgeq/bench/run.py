@@ -185,29 +185,29 @@ def _build_runtime(name: str, path: Path, threads: Optional[int], options: Dict[
 
 def prepare_entries(
     entries: List[Tuple[str, str, Dict[str, Any]]],
-    default_source: str,
+    options: BenchOptions,
     scenes: List[Scene],
-    slow_s: float,
-    threads: Optional[int],
-    seed: int,
-    cache_dir: Path,
     progress: bool,
     log: Optional[Log],
-    quantize: bool = False,
-    refine_rows: Tuple[str, ...] = (),
 ) -> Tuple[List[Entry], Dict[str, ModelFiles]]:
-    """Files, runtimes and one first step per entry (the first step decides slow or fast).
+    """Files, runtimes and one first step per entry (the first step decides slow or fast), as the
+    checked ``options`` say (their ``source``, ``slow_s``, ``threads``, ``seed``, ``cache`` and
+    ``quantize``).
 
-    ``refine_rows`` (e.g. ``("0", "twin", "4")``): an entry whose INT8 file names its float twin and
-    that sets no ``refine`` option is also timed with each of these (plain INT8, the fp32 twin
-    alone, fixed k ...), beside its default (refined) row."""
+    ``options.refine_rows`` (e.g. ``("0", "twin", "4")``): an entry whose INT8 file names its float
+    twin and that sets no ``refine`` option is also timed with each of these (plain INT8, the fp32
+    twin alone, fixed k ...), beside its default (refined) row."""
+    default_source, threads = options.source, options.threads
+    refine_rows = tuple(options.refine_rows or ())
     files: Dict[str, ModelFiles] = {}
     out: List[Entry] = []
     todo = list(entries)
     while todo:
-        name, src, options = todo.pop(0)
+        name, src, backend_options = todo.pop(0)
         if src not in files:
-            files[src] = ModelFiles(src, seed=seed, cache_dir=cache_dir, progress=progress, quantize=quantize)
+            files[src] = ModelFiles(
+                src, seed=options.seed, cache_dir=options.cache, progress=progress, quantize=options.quantize
+            )
         if name == "auto":  # the file as given, or the kind of the backend auto picks for an arch
             # a model file (an engine too) runs as given; for a zoo arch, what auto picks for fp32
             arch = getattr(files[src], "arch", None)
@@ -219,20 +219,20 @@ def prepare_entries(
         if log:
             log(f"{name}: preparing {kind} model of {files[src].label}")
         path = files[src].get(kind)
-        rt = _build_runtime(name, path, threads, options)
-        if refine_rows and "refine" not in options and rt.refine_mode.refines:
-            todo[0:0] = [(name, src, {**options, "refine": v}) for v in refine_rows]
-        label = _entry_label(name, src, options, default_source)
+        rt = _build_runtime(name, path, threads, backend_options)
+        if refine_rows and "refine" not in backend_options and rt.refine_mode.refines:
+            todo[0:0] = [(name, src, {**backend_options, "refine": v}) for v in refine_rows]
+        label = _entry_label(name, src, backend_options, default_source)
         if name == "auto":  # say what the default Runtime runs here
             label += f" ({rt.backend.name}, {rt.refine_mode.label})"
-        e = Entry(name, src, options, label, path, rt)
+        e = Entry(name, src, backend_options, label, path, rt)
         if log:
             log(f"{e.label}: first step ({rt.describe()})")
         t0 = time.perf_counter()
         e.actions[0] = rt.step(*scenes[0], previous=None).key()
         e.next_scene = 1
         e.first_s = time.perf_counter() - t0
-        e.slow = e.first_s > slow_s
+        e.slow = e.first_s > options.slow_s
         if e.slow:  # no warm-up to spare: the first step is a timed one
             total, inf = rt.timings("total")[-1], rt.timings("inference")[-1]
             e.samples["quiet"].append((0, total, inf, float("nan")))
@@ -258,14 +258,14 @@ def warm_up(
 def measure_rounds(
     entries: List[Entry],
     scenes: List[Scene],
-    steps: int,
-    per_round: int,
-    steps_slow: int,
+    options: BenchOptions,
     competitors: Optional[Competitors],
     progress: Optional[Progress],
 ) -> int:
-    """Interleaved rounds (order rotated per round) until each fast entry has ``steps`` steps per phase;
+    """Interleaved rounds (order rotated per round) until each fast entry has ``options.steps``
+    steps per phase, ``options.per_round`` per round (a slow one ``options.steps_slow``, quiet only);
     under --load a quiet then a loaded phase per round. Returns the number of rounds."""
+    steps, per_round, steps_slow = options.steps, options.per_round, options.steps_slow
     rounds = max(1, -(-steps // per_round))
     phases = ["quiet"] + (["loaded"] if competitors is not None and competitors.n else [])
     total = rounds * len(phases)
@@ -431,44 +431,14 @@ def run_bench(
     heightmaps = synth_scenes(options.scenes, seed=options.seed)
     machine = machine_info(options.threads)
     machine.update(int8_class=int8_class(), int8=isa_info())  # the CPU's int8 path (edgeq.runtime.cpu)
-    refine_rows = tuple(options.refine_rows or ())
-    runs, files = prepare_entries(
-        entries,
-        source,
-        heightmaps,
-        options.slow_s,
-        options.threads,
-        options.seed,
-        options.cache,
-        progress is not None,
-        log,
-        options.quantize,
-        refine_rows,
-    )
+    runs, files = prepare_entries(entries, options, heightmaps, progress is not None, log)
     try:
-        plan = probe(
-            runs,
-            heightmaps,
-            options.warmup,
-            options.steps,
-            options.steps_slow,
-            n_load,
-            int(machine["threads"]),
-            int(machine["usable_cores"]),
-        )
+        plan = probe(runs, heightmaps, options, int(machine["threads"]), int(machine["usable_cores"]))
         if log and plan.seconds > LONG_S:
             log(plan.line())
         warm_up(runs, heightmaps, options.warmup, progress, done=2 if options.warmup >= 2 else 1)
         with Competitors(n_load) as comp:
-            rounds = measure_rounds(
-                runs,
-                heightmaps,
-                options.steps,
-                options.per_round,
-                options.steps_slow,
-                comp if n_load else None,
-                progress,
-            )
+            rounds = measure_rounds(runs, heightmaps, options, comp if n_load else None, progress)
         machine["load_end"] = load_now()
         rows = _rows(runs, files, options.steps)
         verdict = _verdict(runs, rows)

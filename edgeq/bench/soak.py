@@ -13,6 +13,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
@@ -32,28 +33,47 @@ def _varied(scenes: List[Any], i: int, rng: np.random.Generator) -> Any:
     return c, np.maximum(d, 0.0).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class SoakOptions:
+    """What a soak runs: ``steps`` steps on one ``backend`` with ``threads``, figures per ``window``
+    steps after ``warmup`` steps, heightmaps and their noise drawn with ``seed``."""
+
+    steps: int
+    backend: str = "auto"
+    threads: Optional[int] = None
+    window: int = 1000
+    warmup: int = 500
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SoakSamples:
+    """What a soak measured: ms per step, ``[step, RSS MB]`` marks, the runtime's description, and
+    the CPU and wall seconds of the steps."""
+
+    ms: List[float]
+    rss: List[List[float]]
+    describe: str
+    cpu_s: float
+    wall_s: float
+
+
 def soak(
-    model: Path,
-    steps: int,
-    backend: str = "auto",
-    threads: Optional[int] = None,
-    window: int = 1000,
-    warmup: int = 500,
-    seed: int = 0,
-    progress: Optional[Callable[[str, int, int], None]] = None,
+    model: Path, options: SoakOptions, progress: Optional[Callable[[str, int, int], None]] = None
 ) -> Dict[str, Any]:
-    """Run ``steps`` steps; the report dict described in the module docstring."""
+    """Run ``options.steps`` steps; the report dict described in the module docstring."""
     from ..data.synth import synth_scenes
     from ..runtime.runtime import Runtime
 
+    steps, window, warmup = options.steps, options.window, options.warmup
     if not isinstance(steps, int) or steps < 2 * window or warmup >= steps:
         raise EdgeqError(
             f"soak steps {steps!r} is not accepted; expected an int >= 2 x window ({2 * window}) and > warmup"
         )
-    machine = machine_info(threads)
-    rng = np.random.default_rng(seed)
-    scenes = synth_scenes(64, seed=seed)
-    rt = Runtime(model, backend=backend, threads=threads, stats_window=window)
+    machine = machine_info(options.threads)
+    rng = np.random.default_rng(options.seed)
+    scenes = synth_scenes(64, seed=options.seed)
+    rt = Runtime(model, backend=options.backend, threads=options.threads, stats_window=window)
     ms: List[float] = []
     rss: List[List[float]] = []
     c0, w0 = time.process_time(), time.perf_counter()
@@ -69,28 +89,20 @@ def soak(
         describe = rt.describe()
     finally:
         rt.close()
-    cpu_s, wall_s = time.process_time() - c0, time.perf_counter() - w0
+    samples = SoakSamples(ms, rss, describe, time.process_time() - c0, time.perf_counter() - w0)
     machine["load_end"] = load_now()
-    return _soak_report(ms, rss, warmup, window, describe, machine, cpu_s, wall_s)
+    return _soak_report(samples, options, machine)
 
 
-def _soak_report(
-    ms: List[float],
-    rss: List[List[float]],
-    warmup: int,
-    window: int,
-    describe: str,
-    machine: Dict[str, Any],
-    cpu_s: float,
-    wall_s: float,
-) -> Dict[str, Any]:
+def _soak_report(samples: SoakSamples, options: SoakOptions, machine: Dict[str, Any]) -> Dict[str, Any]:
+    ms, rss, warmup, window = samples.ms, samples.rss, options.warmup, options.window
     after = ms[warmup:]
     windows = [Summary.of(after[i : i + window]) for i in range(0, len(after) - window + 1, window)]
     rss_warm = next(v for n, v in rss if n >= warmup)
     overall = Summary.of(after)
     first, last = windows[0], windows[-1]
     report = {
-        "runtime": describe,
+        "runtime": samples.describe,
         "steps": len(ms),
         "warmup": warmup,
         "window": window,
@@ -105,8 +117,8 @@ def _soak_report(
         "p50_drift": last.median / first.median,
         "p99_drift": last.p99 / first.p99,
         "windows": [{"p50_ms": w.median, "p99_ms": w.p99} for w in windows],
-        "cpu_ms_per_step": cpu_s / len(ms) * 1000.0,
-        "wall_s": wall_s,
+        "cpu_ms_per_step": samples.cpu_s / len(ms) * 1000.0,
+        "wall_s": samples.wall_s,
     }
     report["warning"] = load_verdict(machine)
     return report
@@ -139,7 +151,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     try:
-        r = soak(a.model, a.steps, a.backend, a.threads, a.window, a.warmup)
+        r = soak(a.model, SoakOptions(a.steps, a.backend, a.threads, a.window, a.warmup))
     except EdgeqError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -221,7 +221,7 @@ def compare_cmd(
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were
     the ties?"""
-    from ..quant.fidelity import compare
+    from ..quant.fidelity import CompareOptions, compare
     from . import preflight
 
     guard(
@@ -236,7 +236,10 @@ def compare_cmd(
         preflight.heightmaps_space(Path(a).parent / "policy-states", images, "caching the policy states")
     from ..progress import enabled
 
-    report = compare(a, b, data, images, seed, enabled(), backend_a, backend_b, refine=refine)
+    options = CompareOptions(
+        images=images, data=data, seed=seed, backend_a=backend_a, backend_b=backend_b, refine=refine
+    )
+    report = compare(a, b, options, enabled())
     finish(report.describe(), report.to_dict(), json_path, output)
 
 

@@ -50,6 +50,7 @@ def build_engine_cmd(
 ) -> None:
     """Build a TensorRT engine ON the target device (engines are device- and version-specific)."""
     from ..engine import build_engine_cli, default_engine_path, describe_engine
+    from ..runtime.trt.build import EngineOptions
     from . import preflight
 
     engine = output or default_engine_path(model, precision)
@@ -85,7 +86,8 @@ def build_engine_cmd(
         "tensorrt", "edgeq build-engine"
     )  # the engine is built on the target, with its CUDA device
     preflight.library("polygraphy", "edgeq build-engine")
-    path, info = build_engine_cli(model, output, precision, int8_mode, calib_images, calib_data, dla, seed)
+    options = EngineOptions(precision=precision, int8_mode=int8_mode, dla_core=dla)
+    path, info = build_engine_cli(model, output, options, calib_data, calib_images, seed)
     text, data = describe_engine(path, info), {"engine": str(path), "info": info}
     if twin is not None:
         from ..engine import build_twin_engine

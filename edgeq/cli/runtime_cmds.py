@@ -203,7 +203,7 @@ def _soak(
 ) -> None:
     import json
 
-    from ..bench.soak import format_soak, soak
+    from ..bench.soak import SoakOptions, format_soak, soak
     from ..errors import EdgeqError
     from ..fileio import atomic_write_text
 
@@ -216,16 +216,9 @@ def _soak(
     preflight.backends([backend or "auto"])
     progress, close = bench_progress()
     try:
-        report = soak(
-            model,
-            steps,
-            backend or "auto",
-            threads,
-            window=min(1000, max(100, steps // 10)),
-            warmup=min(500, steps // 10),
-            seed=seed,
-            progress=progress,
-        )
+        window, warmup = min(1000, max(100, steps // 10)), min(500, steps // 10)
+        options = SoakOptions(steps, backend or "auto", threads, window=window, warmup=warmup, seed=seed)
+        report = soak(model, options, progress)
     finally:
         close()
     typer.echo(format_soak(report))

@@ -273,14 +273,16 @@ def fidelity_after(
     """Fidelity of the QAT file on held-out policy states, recorded (with the gate) in its metadata."""
     import onnx
 
-    from ..quant.fidelity import compare
+    from ..quant.fidelity import CompareOptions, compare
     from ..quant.ptq import CalibrationOptions, fidelity_gate, gate_text, set_metadata
     from ..runtime.onnx_meta import read_spec
 
     out_path = Path(out_path)
     ref = Path(reference) if reference is not None else Path(checkpoint)
     cache = None if reference is not None else out_path.parent / "policy-states"
-    report = compare(ref, out_path, "sim", heldout, seed, progress=True, cache_dir=cache)
+    report = compare(
+        ref, out_path, CompareOptions(images=heldout, data="sim", seed=seed, cache_dir=cache), progress=True
+    )
     gate = fidelity_gate(report, CalibrationOptions(min_top1=min_top1))
     spec, info = read_spec(out_path)
     info["fidelity"] = {k: getattr(report, k) for k in ("images", "top1", "near", "regret_p99", "source")}

@@ -29,7 +29,6 @@ so a wrong or broken cells graph shows in the report as it shows in a ``Runtime`
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
@@ -37,7 +36,6 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import EdgeqError
-from ..fileio import atomic_write_text
 from ..runtime.action import Action
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
@@ -278,6 +276,29 @@ def state_stats(
     )
 
 
+@dataclass(frozen=True)
+class ModesPlan:
+    """The refine modes :meth:`Reference.modes` judges an INT8 file in.
+
+    ``fixed``: the k's of the ``rotations k=N`` rows. ``bound`` / ``cap``: the rotation rule to
+    judge, ``cells_rule`` = (bound, cap) the cells rule (an INT8 file's own); None: each half judged
+    with the rule fitted on the other half at ``coverage`` (cross-fitting). ``cells``: the cells
+    graph that is deployed, which runs the cells row: a ``(path, geometry)`` pair (the graph
+    calibrate is about to put beside the INT8 file, :class:`~edgeq.quant.fidelity_cells.GraphCells`)
+    or an object with ``decide(mode, batch, net_int8, depth, twin_net)`` (the file's own Refiner,
+    :class:`~edgeq.quant.fidelity_cells.FileRefiner`); None: no cells row. ``twin``: the float twin
+    when it is not A (a :class:`Side`), whose full pass the whole rotations take; None: A's own maps.
+    """
+
+    fixed: Tuple[int, ...] = (1, 2, 4)
+    bound: Optional[float] = None
+    cap: Optional[int] = None
+    cells_rule: Optional[Tuple[float, int]] = None
+    coverage: float = DEFAULT_COVERAGE
+    cells: Any = None
+    twin: Any = None
+
+
 class Reference:
     """Model A's decisions on a fixed list of heightmaps, computed once, to compare many B's against."""
 
@@ -346,60 +367,26 @@ class Reference:
         return self.post.decide(side(self.pre(color, depth)), depth)
 
     def modes(
-        self,
-        b: Any,
-        label: str,
-        backend_b: str = "",
-        fixed: Sequence[int] = (1, 2, 4),
-        progress: bool = False,
-        bound: Optional[float] = None,
-        twin: Any = None,
-        cap: Optional[int] = None,
-        coverage: float = DEFAULT_COVERAGE,
-        cells: Optional[Any] = None,
-        cells_rule: Optional[Tuple[float, int]] = None,
+        self, b: Any, label: str, backend_b: str = "", plan: ModesPlan = ModesPlan(), progress: bool = False
     ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
-        """Fidelity of INT8 model ``b`` in every refine mode, from one pass of ``b`` per heightmap:
-        plain (``int8``), ``rotations k=N`` for the ``fixed`` k's, ``rotations adaptive``, ``cells``
-        (when ``cells``, the deployed cells graph, is given) and the
-        ``fp32 twin`` alone; and what each heightmap's float-best action measures against the INT8
-        maps (``gap``/``rank``: its rotation's, ``pixel_gap``: its pixel's), from which the stored
-        bounds are taken.
-
-        ``bound`` / ``cap``: the rotation rule to judge, ``cells_rule`` = (bound, cap) the cells
-        rule (an INT8 file's own); None: each half judged with the rule fitted on the other half
-        (cross-fitting). ``twin``: the float twin when it is not A (a :class:`Side`); None: A's
-        own maps. Whole rotations take the twin's full pass; the cells row runs ``cells``, the
-        cells graph that is deployed: a ``(path, geometry)`` pair (the graph calibrate is about to
-        put beside the INT8 file, :class:`~edgeq.quant.fidelity_cells.GraphCells`) or an object
-        with ``decide(mode, batch, net_int8, depth, twin_net)`` (the file's own Refiner,
-        :class:`~edgeq.quant.fidelity_cells.FileRefiner`)."""
-        step = cells
+        """Fidelity of INT8 model ``b`` in every refine mode of ``plan``, from one pass of ``b`` per
+        heightmap: plain (``int8``), ``rotations k=N`` for the ``fixed`` k's, ``rotations adaptive``,
+        ``cells`` (when the plan names the deployed cells graph) and the ``fp32 twin`` alone; and
+        what each heightmap's float-best action measures against the INT8 maps (``gap``/``rank``:
+        its rotation's, ``pixel_gap``: its pixel's), from which the stored bounds are taken."""
+        cells = plan.cells
         if isinstance(cells, tuple):  # the graph about to be deployed: run it, closed when done
             from .fidelity_cells import GraphCells
 
-            step = GraphCells(cells[0], cells[1], self.post)
+            cells = GraphCells(plan.cells[0], plan.cells[1], self.post)
         try:
-            return self._modes(
-                b, label, backend_b, fixed, progress, bound, twin, cap, coverage, step, cells_rule
-            )
+            return self._modes(b, label, backend_b, dataclasses.replace(plan, cells=cells), progress)
         finally:
-            if step is not cells:
-                step.close()
+            if cells is not plan.cells:
+                cells.close()
 
     def _modes(
-        self,
-        b: Any,
-        label: str,
-        backend_b: str,
-        fixed: Sequence[int],
-        progress: bool,
-        bound: Optional[float],
-        twin: Any,
-        cap: Optional[int],
-        coverage: float,
-        cells: Any,
-        cells_rule: Optional[Tuple[float, int]],
+        self, b: Any, label: str, backend_b: str, plan: ModesPlan, progress: bool
     ) -> Tuple[Dict[str, FidelityReport], List[Dict[str, Any]]]:
         from ..progress import progress_bar
         from ..runtime.refine import (
@@ -428,6 +415,7 @@ class Reference:
         ranks = [m["rank"] for m in measured]
         pgaps = [m["pixel_gap"] for m in measured]
         K = self.spec.num_rotations
+        bound, cap, coverage, cells_rule = plan.bound, plan.cap, plan.coverage, plan.cells_rule
 
         def cells_mode(bound: float, cap: int) -> Any:
             return Mode("cells", bound=bound, cap=cap)
@@ -437,7 +425,7 @@ class Reference:
             return [odd if j % 2 == 0 else even for j in range(n)]
 
         policies: List[Tuple[str, Any]] = [("int8", None)]
-        policies += [(Mode("rotations", k=k).label, [Mode("rotations", k=k)] * n) for k in fixed]
+        policies += [(Mode("rotations", k=k).label, [Mode("rotations", k=k)] * n) for k in plan.fixed]
         if bound is not None:
             policies.append(
                 ("rotations adaptive", [Mode("rotations", k=int(cap or K), bound=float(bound))] * n)
@@ -455,7 +443,7 @@ class Reference:
                     ),
                 )
             )
-        if cells is not None:
+        if plan.cells is not None:
             if cells_rule is not None:
                 policies.append(
                     ("cells", [Mode("cells", bound=float(cells_rule[0]), cap=int(cells_rule[1]))] * n)
@@ -467,7 +455,7 @@ class Reference:
                         halves(lambda h: cells_mode(*fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage))),
                     )
                 )
-        twin_nets = None
+        twin, twin_nets = plan.twin, None
         if twin is not None:
             with progress_bar(f"float twin ({twin.backend_name})", n, progress) as advance:
                 twin_nets = []
@@ -491,7 +479,7 @@ class Reference:
                     else:
                         net_a = self.nets[j] if twin_nets is None else twin_nets[j]
                         if mode == "cells":  # the deployed cells graph, as a Runtime runs it
-                            act_b, coarse_b, rec = cells.decide(
+                            act_b, coarse_b, rec = plan.cells.decide(
                                 per_state[j], self._batch(i), nets8[j], depth, net_a
                             )
                         else:
@@ -505,28 +493,14 @@ class Reference:
                     s = state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key())
                     stats.append(dataclasses.replace(s, rescored=touched, gap=gaps[j], float_work=work))
                     advance_modes(1)
-                reports[mode] = summarize(
-                    str(self.side.path),
-                    label,
-                    self.source.description,
-                    stats,
-                    self.side.backend_name,
-                    backend_b,
-                    mode,
-                )
+                reports[mode] = self.summarize(stats, label, backend_b, mode)
         if twin_nets is None:  # the twin is A: its decisions are A's own, at a full float pass
             stats = [
                 dataclasses.replace(state_stats(self.post, c, k, c, k), rescored=K, float_work=float(K))
                 for c, k in self.decisions
             ]
-            reports["fp32 twin"] = summarize(
-                str(self.side.path),
-                str(self.side.path),
-                self.source.description,
-                stats,
-                self.side.backend_name,
-                self.side.backend_name,
-                "fp32 twin",
+            reports["fp32 twin"] = self.summarize(
+                stats, str(self.side.path), self.side.backend_name, "fp32 twin"
             )
         return reports, measured
 
@@ -540,78 +514,83 @@ class Reference:
                 act_b, coarse_b = self._decide(b, i)
                 stats.append(state_stats(self.post, coarse_a, key_a, coarse_b, act_b.key()))
                 advance(1)
-        return summarize(
-            str(self.side.path), label, self.source.description, stats, self.side.backend_name, backend_b
+        return self.summarize(stats, label, backend_b)
+
+    def summarize(
+        self, stats: List[StateStats], b: str, backend_b: str = "", mode: str = "int8"
+    ) -> FidelityReport:
+        """Aggregate per-heightmap figures of ``b`` (on ``backend_b``, in refine ``mode``) against A
+        into a :class:`FidelityReport`."""
+        if not stats:
+            raise EdgeqError("no heightmaps to compare")
+        from ..runtime.cpu import cpu_label
+
+        n = len(stats)
+        r = np.asarray([s.regret for s in stats])
+        top1 = np.asarray([s.top1 for s in stats])
+        near = np.asarray([s.near for s in stats])
+        margins = np.asarray([s.margin for s in stats])
+        return FidelityReport(
+            a=str(self.side.path),
+            b=b,
+            source=self.source.description,
+            images=n,
+            top1=float(top1.mean()),
+            near=float(near.mean()),
+            same_primitive=float(np.mean([s.same_primitive for s in stats])),
+            same_rotation=float(np.mean([s.same_rotation for s in stats])),
+            regret_mean=float(r.mean()),
+            regret_p95=float(np.percentile(r, 95)),
+            regret_p99=float(np.percentile(r, 99)),
+            regret_max=float(r.max()),
+            q_abs_max=max(s.abs_max for s in stats),
+            q_abs_mean=sum(s.abs_sum for s in stats) / sum(s.cells for s in stats),
+            q_rel_mean=float(np.mean([s.rel_mean for s in stats])),
+            margin_median=float(np.median(margins)),
+            top1_ci=wilson(int(top1.sum()), n),
+            near_ci=wilson(int(near.sum()), n),
+            regret_p99_ci=bootstrap_ci(r, lambda x: float(np.percentile(x, 99))),
+            by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
+            backend_a=self.side.backend_name,
+            backend_b=backend_b,
+            mode=mode,
+            rescored_mean=float(np.mean([s.rescored for s in stats])),
+            rescored_max=int(max(s.rescored for s in stats)),
+            float_work_mean=float(np.mean([s.float_work for s in stats])),
+            float_work_max=float(max(s.float_work for s in stats)),
+            cpu=cpu_label(),
         )
 
 
-def summarize(
-    a: str,
-    b: str,
-    source: str,
-    stats: List[StateStats],
-    backend_a: str = "",
-    backend_b: str = "",
-    mode: str = "int8",
-) -> FidelityReport:
-    """Aggregate per-heightmap figures into a :class:`FidelityReport`."""
-    if not stats:
-        raise EdgeqError("no heightmaps to compare")
-    from ..runtime.cpu import cpu_label
+@dataclass(frozen=True)
+class CompareOptions:
+    """What :func:`compare` does (``edgeq compare``'s options)."""
 
-    n = len(stats)
-    r = np.asarray([s.regret for s in stats])
-    top1 = np.asarray([s.top1 for s in stats])
-    near = np.asarray([s.near for s in stats])
-    margins = np.asarray([s.margin for s in stats])
-    return FidelityReport(
-        a=a,
-        b=b,
-        source=source,
-        images=n,
-        top1=float(top1.mean()),
-        near=float(near.mean()),
-        same_primitive=float(np.mean([s.same_primitive for s in stats])),
-        same_rotation=float(np.mean([s.same_rotation for s in stats])),
-        regret_mean=float(r.mean()),
-        regret_p95=float(np.percentile(r, 95)),
-        regret_p99=float(np.percentile(r, 99)),
-        regret_max=float(r.max()),
-        q_abs_max=max(s.abs_max for s in stats),
-        q_abs_mean=sum(s.abs_sum for s in stats) / sum(s.cells for s in stats),
-        q_rel_mean=float(np.mean([s.rel_mean for s in stats])),
-        margin_median=float(np.median(margins)),
-        top1_ci=wilson(int(top1.sum()), n),
-        near_ci=wilson(int(near.sum()), n),
-        regret_p99_ci=bootstrap_ci(r, lambda x: float(np.percentile(x, 99))),
-        by_margin=margin_table(margins, top1, near, r, MARGIN_BINS),
-        backend_a=backend_a,
-        backend_b=backend_b,
-        mode=mode,
-        rescored_mean=float(np.mean([s.rescored for s in stats])),
-        rescored_max=int(max(s.rescored for s in stats)),
-        float_work_mean=float(np.mean([s.float_work for s in stats])),
-        float_work_max=float(max(s.float_work for s in stats)),
-        cpu=cpu_label(),
-    )
+    images: int = 100  # held-out heightmaps to compare on
+    #: where they come from: "sim", "synth" / None, a policy-state .npz, a folder or a
+    #: HeightmapSource (:func:`resolve_states`)
+    data: Any = None
+    seed: int = 0  # seed of the draw / of the held-out rollouts
+    backend_a: Optional[str] = None  # None: :func:`default_backend`
+    backend_b: Optional[str] = None
+    #: for an INT8 B that names its float twin, the mode the headline figures are of (``auto``: the
+    #: file's default, as ``Runtime`` runs it; ``0``: plain INT8; ``k``: the k best rotations)
+    refine: Union[str, int] = "auto"
+    #: where "sim" keeps its policy states (None: the ``policy-states`` folder beside A)
+    cache_dir: Optional[Union[str, Path]] = None
 
 
 def resolve_states(
-    data: Any,
-    model_a: Union[str, Path],
-    spec: ModelSpec,
-    n_images: int,
-    seed: int,
-    progress: bool = False,
-    cache_dir: Optional[Union[str, Path]] = None,
+    options: CompareOptions, model_a: Union[str, Path], spec: ModelSpec, progress: bool
 ) -> Any:
-    """Held-out heightmaps: ``"sim"`` = policy states of A (A on its default backend) from the
-    compare scene set of ``seed`` (``seed + COMPARE_OFFSET``, at most ``HELDOUT_PER_SCENE`` per
-    scene: never the states calibrate fits a refine bound on), with A's outputs kept by the
-    rollout (the reference); ``"synth"`` / None = synthetic tabletops (seed ``seed + 1000``), a
-    policy-state ``.npz``, a folder, or a HeightmapSource."""
+    """Held-out heightmaps of ``options.data``: ``"sim"`` = policy states of A (A on its default
+    backend) from the compare scene set of ``options.seed`` (``seed + COMPARE_OFFSET``, at most
+    ``HELDOUT_PER_SCENE`` per scene: never the states calibrate fits a refine bound on), with A's
+    outputs kept by the rollout (the reference); ``"synth"`` / None = ``options.images`` synthetic
+    tabletops (seed ``seed + 1000``), a policy-state ``.npz``, a folder, or a HeightmapSource."""
     from ..data import HeightmapSource, SynthSource, open_source
 
+    data, n_images, seed = options.data, options.images, options.seed
     if isinstance(data, HeightmapSource):
         return data
     if data is None or str(data) == "synth":
@@ -633,7 +612,7 @@ def resolve_states(
             seed + COMPARE_OFFSET,
             HELDOUT_PER_SCENE,
             opts,
-            cache_dir,
+            options.cache_dir,
             progress,
             keep_outputs=True,
         )
@@ -648,30 +627,22 @@ def resolve_states(
 def compare(
     a_path: Union[str, Path],
     b_path: Union[str, Path],
-    source: Any = None,
-    n_images: int = 100,
-    seed: int = 0,
+    options: CompareOptions = CompareOptions(),
     progress: bool = False,
-    backend_a: Optional[str] = None,
-    backend_b: Optional[str] = None,
-    cache_dir: Optional[Union[str, Path]] = None,
-    refine: Union[str, int] = "auto",
 ) -> FidelityReport:
-    """Decision fidelity of model B against reference A on ``n_images`` heightmaps drawn with ``seed``.
-
-    ``source``: see :func:`resolve_states`; the backends default to :func:`default_backend`.
-    ``refine``: for an INT8 B that names its float twin, the mode the headline figures are of
-    (``auto``: the file's default, as ``Runtime`` runs it; ``0``: plain INT8; ``k``: the k best
-    rotations); the report also lists plain, k = 1, 2, 4 and adaptive with the file's bound.
-    """
+    """Decision fidelity of model B against reference A on ``options.images`` heightmaps drawn with
+    ``options.seed`` (:class:`CompareOptions`). For an INT8 B that names its float twin the report
+    is of the mode ``options.refine`` asks for, and also lists plain, k = 1, 2, 4 and adaptive with
+    the file's bound."""
+    n_images = options.images
     if not isinstance(n_images, int) or n_images < 1:
-        raise EdgeqError(f"n_images={n_images!r} must be a whole number >= 1", params=("n_images",))
-    a = Side(a_path, backend_a)
-    b = Side(b_path, backend_b)
+        raise EdgeqError(f"images={n_images!r} must be a whole number >= 1", params=("images",))
+    a = Side(a_path, options.backend_a)
+    b = Side(b_path, options.backend_b)
     try:
         same_contract(a, b)
-        states = resolve_states(source, a_path, a.spec, n_images, seed, progress, cache_dir)
-        indices = states.draw(n_images, seed) if len(states) != n_images else list(range(n_images))
+        states = resolve_states(options, a_path, a.spec, progress)
+        indices = states.draw(n_images, options.seed) if len(states) != n_images else list(range(n_images))
         from ..data.checks import check_heightmaps  # Runtime.step's checks, before any work
 
         check_heightmaps(states, indices, a.spec, progress)
@@ -679,7 +650,7 @@ def compare(
         ref = Reference(a, states, indices, progress)
         from ..runtime.refine import file_request, parse_request
 
-        request = parse_request(refine, a.spec.num_rotations)
+        request = parse_request(options.refine, a.spec.num_rotations)
         mode, entry, _ = file_request(b.info, b.path.name, request, a.spec.num_rotations)
         if entry is None or mode.kind == "plain":
             return ref.against(b, str(b.path), b.backend_name, progress)
@@ -722,38 +693,17 @@ def _refined_report(
         fixed = sorted(
             {1, 2, 4, mode.k if mode.kind == "rotations" and not mode.adaptive else entry.default_k}
         )
-        cells_rule = (entry.cells.bound, entry.cells.cap) if entry.cells is not None else None
-        reports, _ = ref.modes(
-            b,
-            str(b.path),
-            b.backend_name,
-            fixed,
-            progress,
-            entry.bound,
-            twin,
-            entry.max_rotations,
+        plan = ModesPlan(
+            fixed=tuple(fixed),
+            bound=entry.bound,
+            cap=entry.max_rotations,
+            cells_rule=(entry.cells.bound, entry.cells.cap) if entry.cells is not None else None,
             cells=files if entry.cells is not None else None,
-            cells_rule=cells_rule,
+            twin=twin,
         )
+        reports, _ = ref.modes(b, str(b.path), b.backend_name, plan, progress)
     finally:
         files.close()
     main = mode.label if mode.label in reports else "int8"
     head = reports[main]
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])
-
-
-def compare_cli(
-    a_path: Union[str, Path],
-    b_path: Union[str, Path],
-    data: Any,
-    n_images: int,
-    seed: int,
-    json_path: Optional[Union[str, Path]] = None,
-    backend_a: Optional[str] = None,
-    backend_b: Optional[str] = None,
-) -> FidelityReport:
-    """:func:`compare` with a progress bar, optionally writing the report as JSON (atomically)."""
-    report = compare(a_path, b_path, data, n_images, seed, True, backend_a, backend_b)
-    if json_path is not None:
-        atomic_write_text(json_path, json.dumps(report.to_dict(), indent=2, sort_keys=True) + "\n")
-    return report

@@ -15,6 +15,7 @@ is all the search needs. The output stays a QDQ ONNX (ORT, OpenVINO, TensorRT ex
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import tempfile
 import time
@@ -25,14 +26,12 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import onnx
 
 from ..errors import EdgeqError
-from ..runtime.onnx_meta import read_spec
 from .fidelity import FidelityReport, Reference, Side
 from .ptq import (
     CalibrationJob,
     CalibrationOptions,
     CalibrationResult,
     HeldOutFit,
-    States,
     calibration_info,
     calibration_states,
     cells_copy,
@@ -71,30 +70,24 @@ class Variant:
 
 
 class Workbench:
-    """Everything the variants share: preprocessed model, ranges cache, fp32 reference decisions."""
+    """Everything the variants share: the calibration ``job`` (with held-out states), the
+    preprocessed model and ranges cache in ``workdir``, the fp32 reference decisions (``reference``,
+    else computed on the job's held-out states)."""
 
-    def __init__(
-        self,
-        model: Path,
-        calib: States,
-        held: States,
-        options: CalibrationOptions,
-        workdir: Path,
-        progress: bool = False,
-        reference: Optional[Reference] = None,
-    ) -> None:
-        self.model, self.calib, self.held, self.options, self.workdir = model, calib, held, options, workdir
-        self.progress = progress
-        self.spec, self.info = read_spec(model)
-        self.pre = preprocess_model(model, workdir)
+    def __init__(self, job: CalibrationJob, workdir: Path, reference: Optional[Reference] = None) -> None:
+        assert job.held is not None
+        self.job, self.workdir = job, workdir
+        self.model, self.spec, self.info, self.options = job.model, job.spec, job.info, job.options
+        self.progress = job.progress
+        self.pre = preprocess_model(job.model, workdir)
         self.cache = workdir / "ranges.json"
         proto = onnx.load(str(self.pre))
         heads = set(head_nodes(proto))
         self.layers = [n for n in conv_nodes(proto) if n not in heads]
         self.fp32: Optional[Side] = None
         if reference is None:
-            self.fp32 = Side(model)
-            reference = Reference(self.fp32, held[0], held[1], progress)
+            self.fp32 = Side(job.model)
+            reference = Reference(self.fp32, job.held[0], job.held[1], job.progress)
         self.reference = reference
         self.count = 0
 
@@ -102,8 +95,7 @@ class Workbench:
         """Quantize with ``float_nodes`` kept float: (file with metadata, proto, info)."""
         self.count += 1
         out = self.workdir / f"variant-{self.count}.onnx"
-        opts = _with(self.options, float_nodes=tuple(float_nodes))
-        job = CalibrationJob(self.model, self.spec, self.info, opts, self.calib, self.held, self.progress)
+        job = dataclasses.replace(self.job, options=_with(self.options, float_nodes=tuple(float_nodes)))
         excluded = quantize_candidate(job, self.pre, out, self.cache)
         proto = onnx.load(str(out))
         info = calibration_info(job, proto, excluded)
@@ -214,12 +206,12 @@ def search(
             "mixed precision searches for a fidelity target; give min_top1 and/or max_regret_p99",
             params=("min_top1", "max_regret_p99"),
         )
-    spec, _, output = check_inputs(model, output, options)
+    spec, info, output = check_inputs(model, output, options)
     calib, held = calibration_states(data, model, spec, options, progress)
     if held is None:
         raise EdgeqError("mixed precision needs held-out heightmaps; give heldout=N > 0", params=("heldout",))
     with tempfile.TemporaryDirectory(prefix="edgeq-mixed-") as tmp:
-        bench = Workbench(model, calib, held, options, Path(tmp), progress)
+        bench = Workbench(CalibrationJob(model, spec, info, options, calib, held, progress), Path(tmp))
         try:
             base, base_path = bench.evaluate([])
             single = [] if meets(base.report, options) else sensitivity(bench)
@@ -229,9 +221,7 @@ def search(
         finally:
             bench.close()
         proto = onnx.load(str(path))
-        job = CalibrationJob(
-            model, spec, bench.info, _with(options, float_nodes=chosen.float_nodes), calib, held, progress
-        )
+        job = dataclasses.replace(bench.job, options=_with(options, float_nodes=chosen.float_nodes))
         info = calibration_info(
             job, proto, sorted(set(head_nodes(onnx.load(str(bench.pre))) + list(chosen.float_nodes)))
         )

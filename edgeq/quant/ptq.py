@@ -697,15 +697,15 @@ def measure_modes(
     """Fidelity of ``candidate`` against the job's fp32 model on its held-out states in every refine
     mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted at the job's coverage),
     and what each state measures for the bounds; ``cells``: the cells graph made for it."""
-    from .fidelity import Reference, Side
+    from .fidelity import ModesPlan, Reference, Side
 
     assert job.held is not None
     held, progress = job.held, job.progress
     a, b = Side(job.model), Side(candidate)
     try:
         ref = Reference(a, held[0], held[1], progress)
-        coverage = job.options.refine_coverage
-        return ref.modes(b, label, b.backend_name, progress=progress, coverage=coverage, cells=cells)
+        plan = ModesPlan(coverage=job.options.refine_coverage, cells=cells)
+        return ref.modes(b, label, b.backend_name, plan, progress)
     finally:
         a.close()
         b.close()

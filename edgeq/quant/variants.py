@@ -27,7 +27,7 @@ from ..fileio import atomic_write_text
 from ..runtime.onnx_meta import read_spec
 from .fidelity import Reference, Side
 from .mixed import Workbench, speed_cost
-from .ptq import CalibrationOptions, calibration_states
+from .ptq import CalibrationJob, CalibrationOptions, calibration_states
 
 Row = Tuple[str, str, str, Tuple[str, ...]]  # data, method, activations, float nodes
 
@@ -39,7 +39,7 @@ def parse_row(text: str) -> Row:
 
 def sweep(model: Path, rows: Sequence[Row], images: int, heldout: int, seed: int = 0) -> Dict[str, Any]:
     """Fidelity (+ speed) of every row against fp32 on ``heldout`` held-out policy states."""
-    spec, _ = read_spec(model)
+    spec, info = read_spec(model)
     held_states = policy_states(model, heldout, seed + HELDOUT_OFFSET, progress=True)
     held = (held_states, list(range(len(held_states))))
     fp32 = Side(model)
@@ -63,7 +63,8 @@ def sweep(model: Path, rows: Sequence[Row], images: int, heldout: int, seed: int
                 calib, _ = calibration_states(data, model, spec, opts, progress=True)
                 d = Path(tmp) / f"b{len(benches)}"
                 d.mkdir()
-                benches[key] = Workbench(model, calib, held, opts, d, progress=True, reference=reference)
+                job = CalibrationJob(model, spec, info, opts, calib, held, progress=True)
+                benches[key] = Workbench(job, d, reference)
             bench = benches[key]
             variant, path = bench.evaluate(float_nodes)
             name = f"{data}-{method}-{act}" + (

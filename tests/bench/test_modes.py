@@ -128,16 +128,16 @@ def test_headline_ratios() -> None:
 
 
 def test_soak_reports_memory_and_drift(tmp_path: Path) -> None:
-    from edgeq.bench.soak import format_soak, soak
+    from edgeq.bench.soak import SoakOptions, format_soak, soak
 
-    r = soak(INT8, 240, backend="ort-int8", window=100, warmup=40)
+    r = soak(INT8, SoakOptions(240, backend="ort-int8", window=100, warmup=40))
     assert r["steps"] == 240 and len(r["windows"]) == 2  # 200 steps after warm-up, windows of 100
     assert r["rss_growth_mb"] == pytest.approx(r["rss_mb_end"] - r["rss_mb_after_warmup"])
     assert r["tail"] == pytest.approx(r["p99_ms"] / r["p50_ms"])
     assert r["p50_drift"] == pytest.approx(r["windows"][-1]["p50_ms"] / r["windows"][0]["p50_ms"])
     assert "RSS after warm-up" in format_soak(r)
     with pytest.raises(EdgeqError, match="soak steps 150 is not accepted"):
-        soak(INT8, 150, window=100, warmup=10)
+        soak(INT8, SoakOptions(150, window=100, warmup=10))
 
 
 def test_cli_modes_and_errors(run_cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

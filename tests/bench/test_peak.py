@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edgeq.bench.peak import conv_model
+from edgeq.bench.peak import ConvStack, conv_model
 
 
 @pytest.mark.parametrize("activations", ["uint8", "int8"])
@@ -14,7 +14,7 @@ def test_conv_model_semantics(activations: str) -> None:
     onnx = pytest.importorskip("onnx")
     from onnx import numpy_helper
 
-    blob = conv_model(batch=2, channels=4, size=5, kernel=3, layers=2, activations=activations)
+    blob = conv_model(ConvStack(batch=2, channels=4, size=5, kernel=3, layers=2), activations=activations)
     model = onnx.load_from_string(blob)
     w = [
         numpy_helper.to_array(t).astype(np.float64) * 0.01
@@ -40,7 +40,7 @@ def test_int8_peak_runs() -> None:
     pytest.importorskip("openvino")
     from edgeq.bench.peak import int8_peak
 
-    r = int8_peak(batch=1, channels=16, size=8, kernel=3, layers=2, repeats=2)
+    r = int8_peak(ConvStack(batch=1, channels=16, size=8, kernel=3, layers=2), repeats=2)
     assert r["macs"] == 2 * 1 * 8 * 8 * 16 * 16 * 9
     assert r["gmacs_per_s"] == pytest.approx(r["macs"] / (r["best_ms"] / 1e3) / 1e9)
     assert r["best_ms"] <= r["median_ms"]

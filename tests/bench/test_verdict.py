@@ -13,7 +13,7 @@ from typing import Any, List
 import pytest
 
 from edgeq.bench import format_table, run_bench
-from edgeq.bench.estimate import Estimate, estimate, loaded_factor
+from edgeq.bench.estimate import Estimate, FirstSteps, estimate, loaded_factor
 from edgeq.bench.options import BenchOptions
 from edgeq.bench.verdict import verdict
 
@@ -22,17 +22,24 @@ FP32, INT8 = FIXTURES / "tiny-160.onnx", FIXTURES / "tiny-160.int8.onnx"
 
 
 def test_estimate_by_hand() -> None:
-    # 2 fast backends (0.1 s, 0.2 s a step), 8 warm-up steps left, 60 steps; one slow (3 s), 3 slow steps
-    quiet = estimate([0.1, 0.2], [3.0], 8, 60, 3, 0, 2, 2, True)
+    # 2 fast backends (0.1 s, 0.2 s a step), warm-up 10 (the first step and the probe are 2 of them:
+    # 8 left), 60 steps; one slow (3 s), 3 slow steps
+    first = FirstSteps([0.1, 0.2], [3.0], probed=True)
+    quiet = estimate(
+        first, BenchOptions(model="m", warmup=10, steps=60, steps_slow=3), threads=2, usable_cores=2
+    )
     assert quiet.seconds == pytest.approx(0.3 * (8 + 60) + 3.0 * 2)  # 26.4
     # 1 competitor, 2 threads on 2 cores: loaded steps at (2 + 1) / 2 = 1.5x
     assert loaded_factor(2, 1, 2) == 1.5 and loaded_factor(1, 1, 4) == 1.0 and loaded_factor(2, 0, 1) == 1.0
-    loaded = estimate([0.1, 0.2], [3.0], 8, 60, 3, 1, 2, 2, True)
+    loaded = estimate(
+        first, BenchOptions(model="m", warmup=10, steps=60, steps_slow=3, load=1), threads=2, usable_cores=2
+    )
     assert loaded.seconds == pytest.approx(0.3 * (8 + 60 + 60 * 1.5) + 6.0)  # 53.4
     assert "a probe step of each of 2 fast backend(s)" in loaded.how and "1.50x" in loaded.how
     assert "1 slow backend(s) x 2 more steps" in loaded.how
     assert Estimate(125.4, "x").line() == "estimate: about 2 min 05 s of timed steps (x)"
-    assert "the first step" in estimate([1.0], [], 0, 5, 3, 0, 1, 1, False).how
+    unprobed = estimate(FirstSteps([1.0], [], probed=False), BenchOptions(model="m", warmup=1, steps=5), 1, 1)
+    assert "the first step" in unprobed.how and "(0 warm-up + 5 steps" in unprobed.how
 
 
 def row(entry: str, ms: float, backend: str = "ort-int8", slow: bool = False, agreement: Any = None) -> Any:

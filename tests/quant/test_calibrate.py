@@ -243,16 +243,14 @@ def test_gate_fails_with_exit_1_keeps_the_file_and_marks_it(
     """The fidelity the gate sees is a real measurement of a copy known to fail: -Q (test_fidelity)."""
     import importlib
 
-    from edgeq.quant.fidelity import compare
+    from edgeq.quant.fidelity import CompareOptions, compare
 
     from .test_fidelity import _shifted
 
     negated = compare(
         fp32_model,
         _shifted(fp32_model, tmp_path / "neg.onnx", np.zeros(2), -1.0),
-        SynthSource(2, seed=5),
-        2,
-        seed=0,
+        CompareOptions(images=2, data=SynthSource(2, seed=5)),
     )
     assert negated.top1 == 0.0
     cal = importlib.import_module("edgeq.quant.ptq")  # the module, not the function edgeq.quant exports

@@ -14,7 +14,7 @@ import pytest
 from onnx import helper, numpy_helper
 
 from edgeq.data import SynthSource
-from edgeq.quant.fidelity import compare, decision_stats, margin_of
+from edgeq.quant.fidelity import CompareOptions, compare, decision_stats, margin_of
 from edgeq.quant.fidelity_stats import margin_table, wilson
 from edgeq.runtime.digest import seal
 from edgeq.runtime.onnx_meta import OUTPUT_NAME, read_spec
@@ -93,7 +93,8 @@ def test_negated_copy_picks_the_worst_action(tmp_path: Path) -> None:
     """-Q's argmax is A's minimum: no agreement and a regret of the whole range, every time."""
     a = tmp_path / "a.onnx"  # a copy: compare caches its fp32 reference beside A, not in tests/fixtures
     shutil.copy(FIXTURES / "tiny-160.onnx", a)
-    rep = compare(a, _shifted(a, tmp_path / "neg.onnx", np.zeros(2), -1.0), SynthSource(2, seed=4), 2, seed=0)
+    negated = _shifted(a, tmp_path / "neg.onnx", np.zeros(2), -1.0)
+    rep = compare(a, negated, CompareOptions(images=2, data=SynthSource(2, seed=4)))
     assert rep.top1 == 0.0 and rep.regret_mean == pytest.approx(1.0, abs=1e-6)
 
 
@@ -121,14 +122,16 @@ def test_fp32_against_a_copy_that_must_flip(tmp_path: Path) -> None:
         flat = int(np.argmax(q[lose]))
         k, r, c = np.unravel_index(flat, q[lose].shape)
         expected.append((float(q.max()) - float(q[lose, k, r, c])) / float(q.max() - q.min()))
-    rep = compare(a, b, src, 3, seed=0)
+    rep = compare(a, b, CompareOptions(images=3, data=src))
     assert rep.top1 == 0.0 and rep.same_primitive == 0.0 and rep.images == 3
     assert rep.regret_mean == pytest.approx(np.mean(expected), rel=1e-4, abs=1e-6)
     assert rep.regret_max == pytest.approx(max(expected), rel=1e-4, abs=1e-6)
     assert rep.backend_a == "ort-fp32" and rep.backend_b == "ort-fp32"
     assert sum(row["n"] for row in rep.by_margin) == 3
     if importlib.util.find_spec("openvino") is not None:
-        ov = compare(a, b, src, 3, seed=0, backend_b="openvino")  # the same check on another backend
+        ov = compare(
+            a, b, CompareOptions(images=3, data=src, backend_b="openvino")
+        )  # the same check on another backend
         assert ov.backend_b == "openvino" and ov.top1 == 0.0
         assert ov.regret_mean == pytest.approx(rep.regret_mean, rel=1e-3, abs=1e-5)
 
@@ -236,7 +239,7 @@ def test_compare_cells_row_is_what_the_runtime_decides(tmp_path: Path) -> None:
     n = 12
     src = _random_tabletops(n)
     try:
-        rep = compare(files["twin"], files["int8"], src, n, seed=0, refine="cells")
+        rep = compare(files["twin"], files["int8"], CompareOptions(images=n, data=src, refine="cells"))
     except EdgeqError as e:  # a file set refused as not one identity: the Runtime refuses it too
         with pytest.raises(EdgeqError):
             Runtime(files["int8"], backend="ort-int8", refine="cells", refine_backend="ort-fp32")
@@ -252,16 +255,15 @@ def test_calibrate_cells_row_runs_the_graph_it_deploys(tmp_path: Path) -> None:
     """calibrate judges the cells row before the file set exists, on the cells graph it is about to
     put beside the INT8 file: with another network's graph there, the row counts what a Runtime on
     the deployed set decides (the file's own cells rule judged on the same states)."""
-    from edgeq.quant.fidelity import Reference, Side
+    from edgeq.quant.fidelity import ModesPlan, Reference, Side
 
     files = _file_set_with_another_cells_graph(tmp_path / "d")
     n = 12
     src = _random_tabletops(n)
     a, b = Side(files["twin"]), Side(files["int8"])
     try:
-        reports, _ = Reference(a, src, list(range(n)), cache_dir=False).modes(
-            b, "q", b.backend_name, cells=(files["cells"], files["geometry"]), cells_rule=(0.5, 4)
-        )
+        plan = ModesPlan(cells_rule=(0.5, 4), cells=(files["cells"], files["geometry"]))
+        reports, _ = Reference(a, src, list(range(n)), cache_dir=False).modes(b, "q", b.backend_name, plan)
     finally:
         a.close()
         b.close()
@@ -274,13 +276,13 @@ def test_a_negated_reference_cache_is_made_again(tmp_path: Path) -> None:
     a = tmp_path / "a.onnx"
     shutil.copy(FIXTURES / "tiny-160.onnx", a)
     b = _shifted(a, tmp_path / "b.onnx", np.zeros(2))  # the same function: every decision agrees
-    fresh = compare(a, b, SynthSource(2, seed=4), 2, seed=0)
+    fresh = compare(a, b, CompareOptions(images=2, data=SynthSource(2, seed=4)))
     assert fresh.top1 == 1.0
     (cache,) = (tmp_path / "policy-states").glob("a-*-reference-*.npz")
     with np.load(cache) as z:
         kept = {k: z[k] for k in z.files}
     np.savez_compressed(cache, **dict(kept, outputs=-kept["outputs"]))
-    again = compare(a, b, SynthSource(2, seed=4), 2, seed=0)
+    again = compare(a, b, CompareOptions(images=2, data=SynthSource(2, seed=4)))
     assert again.top1 == fresh.top1 and again.regret_max == fresh.regret_max
     with np.load(cache) as z:  # made again, with the true outputs
         assert np.array_equal(z["outputs"], kept["outputs"])

@@ -50,7 +50,7 @@ def main() -> int:
     import numpy as np
     from surface_mock import TrtWorld
 
-    from edgeq.runtime.trt.build import build_engine
+    from edgeq.runtime.trt.build import EngineOptions, build_engine
     from edgeq.runtime.trt.runner import EngineRunner
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,7 +62,7 @@ def main() -> int:
 
         compat.load_cudart = lambda purpose="": cudart  # type: ignore[assignment]
         onnx = Path(shutil.copy(HERE.parent / "fixtures" / "tiny-160.onnx", work / "m.onnx"))
-        build_engine(onnx, work / "m.engine", "fp16")
+        build_engine(onnx, work / "m.engine", EngineOptions("fp16"))
         runner = EngineRunner(work / "m.engine")
 
         def execute(stream: int) -> bool:

@@ -22,7 +22,7 @@ from edgeq.errors import EdgeqError
 from edgeq.fileio import file_sha256
 from edgeq.runtime.preprocess import Preprocessor
 from edgeq.runtime.trt import compat
-from edgeq.runtime.trt.build import build_engine
+from edgeq.runtime.trt.build import EngineOptions, Int8Calibration, build_engine
 from edgeq.runtime.trt.calibrator import cache_sidecar_path
 from edgeq.runtime.trt.engine_info import read_engine_info
 
@@ -50,7 +50,7 @@ def test_fp16_engine_build_path(version, trt_world, tiny_onnx, tmp_path) -> None
     if not _weak(version):
         pytest.importorskip("onnx", reason="the fp16 copy for strongly typed TensorRT needs onnx (toolchain)")
     world = trt_world(version)
-    info = build_engine(tiny_onnx, tmp_path / "m.engine", "fp16")
+    info = build_engine(tiny_onnx, tmp_path / "m.engine", EngineOptions("fp16"))
     trt = world.trt
     network_flags = world.builder.create_network.call_args.kwargs["flags"]
     if _v(version) < (10, 0):
@@ -78,7 +78,7 @@ def test_fp16_engine_build_path(version, trt_world, tiny_onnx, tmp_path) -> None
 @pytest.mark.parametrize("version", VERSIONS)
 def test_explicit_int8_build_path(version, trt_world, tiny_qdq, tmp_path) -> None:
     world = trt_world(version, qdq=True)
-    info = build_engine(tiny_qdq, tmp_path / "q.engine", "int8")
+    info = build_engine(tiny_qdq, tmp_path / "q.engine", EngineOptions("int8"))
     assert info.int8_mode == "explicit" and info.calibration == {}
     assert world.flags() == (["FP16", "INT8"] if _weak(version) else [])
     if hasattr(world.config, "int8_calibrator"):
@@ -114,14 +114,21 @@ def test_implicit_int8_calibrates_reuses_and_refuses(version, trt_world, tiny_on
     engine, cache = tmp_path / "c.engine", tmp_path / "c.calib"
     if _v(version) >= (11, 0):
         with pytest.raises(EdgeqError) as e:
-            build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes, calib_cache=cache)
+            build_engine(
+                tiny_onnx,
+                engine,
+                EngineOptions("int8", "implicit"),
+                Int8Calibration(heightmaps=scenes, cache=cache),
+            )
         msg = str(e.value)
         assert "TensorRT 11.4.0.106" in msg and "edgeq calibrate" in msg and "\n" not in msg
         assert not engine.exists() and not cache.exists()
         return
     batches = []
     _emulate_calibration(world, batches)
-    info = build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes, calib_cache=cache)
+    info = build_engine(
+        tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(heightmaps=scenes, cache=cache)
+    )
     assert world.flags() == ["FP16", "INT8"]
     assert isinstance(world.config.int8_calibrator, world.trt.IInt8EntropyCalibrator2)
     world.config.set_calibration_profile.assert_called_once()
@@ -132,19 +139,24 @@ def test_implicit_int8_calibrates_reuses_and_refuses(version, trt_world, tiny_on
     err = capsys.readouterr().err
     assert ("deprecated from TensorRT 10.1" in err) == (_v(version) >= (10, 1))
     batches.clear()
-    info = build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)  # no data: reuse the cache
+    info = build_engine(
+        tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(cache=cache)
+    )  # no data: reuse the cache
     assert batches == [] and info.calibration["reused"]
     side = json.loads(cache_sidecar_path(cache).read_text())
     cache.write_bytes(b"TRT-CACHE\nedited\n")
     with pytest.raises(EdgeqError, match="does not match its sidecar"):
-        build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+        build_engine(tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(cache=cache))
     cache_sidecar_path(cache).write_text(
         json.dumps(dict(side, sha256=file_sha256(cache), device_name="Jetson Xavier NX"))
     )
     with pytest.raises(EdgeqError, match="made elsewhere.*Jetson Xavier NX"):
-        build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+        build_engine(tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(cache=cache))
     build_engine(
-        tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes[:2], calib_cache=cache
+        tiny_onnx,
+        engine,
+        EngineOptions("int8", "implicit"),
+        Int8Calibration(heightmaps=scenes[:2], cache=cache),
     )  # data wins
     assert len(batches) == 2 and "will be replaced" in capsys.readouterr().err
 
@@ -162,12 +174,20 @@ def test_dla_core_with_gpu_fallback(version, trt_world, tiny_onnx, tmp_path) -> 
     world = trt_world(version, dla_cores=2)
     _emulate_calibration(world, [])
     scenes = [SynthSource(1, seed=1)[0]]
-    build_engine(tiny_onnx, tmp_path / "d.engine", "int8", "implicit", calib_heightmaps=scenes, dla_core=1)
+    build_engine(
+        tiny_onnx,
+        tmp_path / "d.engine",
+        EngineOptions("int8", "implicit", dla_core=1),
+        Int8Calibration(scenes),
+    )
     assert world.config.default_device_type == world.trt.DeviceType.DLA and world.config.DLA_core == 1
     assert "GPU_FALLBACK" in world.flags()
     with pytest.raises(EdgeqError, match="DLA core 2 does not exist; this device has 2"):
         build_engine(
-            tiny_onnx, tmp_path / "e.engine", "int8", "implicit", calib_heightmaps=scenes, dla_core=2
+            tiny_onnx,
+            tmp_path / "e.engine",
+            EngineOptions("int8", "implicit", dla_core=2),
+            Int8Calibration(scenes),
         )
 
 
@@ -176,7 +196,7 @@ def test_runner_uses_the_tensor_api_only(version, trt_world, tiny_qdq, tmp_path)
     from edgeq.runtime.trt.runner import EngineRunner
 
     world = trt_world(version, qdq=True)
-    build_engine(tiny_qdq, tmp_path / "r.engine", "int8")
+    build_engine(tiny_qdq, tmp_path / "r.engine", EngineOptions("int8"))
     runner = EngineRunner(tmp_path / "r.engine", precision="int8")
     ctx, cudart = world.context, world.cudart
     addr = {c.args[0]: c.args[1] for c in ctx.set_tensor_address.call_args_list}
@@ -211,7 +231,7 @@ def test_runner_refuses_a_foreign_engine(version, trt_world, tiny_qdq, tmp_path)
     from edgeq.runtime.trt.runner import EngineRunner
 
     trt_world(version, qdq=True)
-    build_engine(tiny_qdq, tmp_path / "r.engine", "int8")
+    build_engine(tiny_qdq, tmp_path / "r.engine", EngineOptions("int8"))
     trt_world(version, cudart=FakeCudart(name=b"Jetson Xavier NX", cc=(7, 2)))
     with pytest.raises(
         EdgeqError, match=r"built on Fake GPU \(compute 8.7\), this is Jetson Xavier NX \(compute 7.2\)"
@@ -257,7 +277,7 @@ def test_a_name_missing_from_the_surface_fails(
     monkeypatch.setattr(surface_mock, "load_surface", without)
     trt_world(version)
     with pytest.raises((AttributeError, EdgeqError), match=says):
-        build_engine(tiny_onnx, tmp_path / "x.engine", "fp16")
+        build_engine(tiny_onnx, tmp_path / "x.engine", EngineOptions("fp16"))
         EngineRunner(tmp_path / "x.engine")
 
 

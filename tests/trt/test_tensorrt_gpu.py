@@ -56,7 +56,7 @@ def test_engine_agrees_with_onnxruntime(
     from edgeq.runtime.onnx_meta import read_spec
     from edgeq.runtime.preprocess import Preprocessor
     from edgeq.runtime.trt import compat
-    from edgeq.runtime.trt.build import build_engine
+    from edgeq.runtime.trt.build import EngineOptions, Int8Calibration, build_engine
     from edgeq.runtime.trt.runner import EngineRunner
 
     if mode == "implicit" and not compat.implicit_int8_available(compat.tensorrt_version(trt)):
@@ -64,7 +64,9 @@ def test_engine_agrees_with_onnxruntime(
     onnx_path = tiny_onnx if which == "fp32" else tiny_qdq
     spec = read_spec(onnx_path)[0]
     engine = tmp_path / f"{which}.{precision}.engine"
-    info = build_engine(onnx_path, engine, precision, mode, calib_heightmaps=scenes if mode else None)
+    info = build_engine(
+        onnx_path, engine, EngineOptions(precision, mode), Int8Calibration(scenes if mode else None)
+    )
     assert info.int8_mode == mode and (tmp_path / f"{engine.name}.json").is_file()
     if mode == "implicit":
         assert engine.with_suffix(".calib").stat().st_size > 0
@@ -79,10 +81,10 @@ def test_engine_agrees_with_onnxruntime(
 def test_runtime_runs_an_engine_and_refuses_a_foreign_one(gpu, tiny_onnx, scenes, tmp_path) -> None:
     from edgeq.errors import EdgeqError
     from edgeq.runtime import Runtime
-    from edgeq.runtime.trt.build import build_engine
+    from edgeq.runtime.trt.build import EngineOptions, build_engine
 
     engine = tmp_path / "rt.engine"
-    build_engine(tiny_onnx, engine, "fp16")
+    build_engine(tiny_onnx, engine, EngineOptions("fp16"))
     with Runtime(engine, backend="trt-fp16") as rt:
         assert rt.step(*scenes[1]).primitive in ("push", "grasp")
     side = tmp_path / "rt.engine.json"
@@ -97,28 +99,30 @@ def test_cache_is_reused_and_a_changed_one_refused(gpu, tiny_onnx, scenes, tmp_p
 
     from edgeq.errors import EdgeqError
     from edgeq.runtime.trt import compat
-    from edgeq.runtime.trt.build import build_engine
+    from edgeq.runtime.trt.build import EngineOptions, Int8Calibration, build_engine
 
     if not compat.implicit_int8_available(compat.tensorrt_version(trt)):
         pytest.skip(f"TensorRT {trt.__version__} has no implicit INT8")
     engine, cache = tmp_path / "c.engine", tmp_path / "c.calib"
-    build_engine(tiny_onnx, engine, "int8", "implicit", calib_heightmaps=scenes, calib_cache=cache)
+    build_engine(
+        tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(heightmaps=scenes, cache=cache)
+    )
     made = cache.read_bytes()
-    info = build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+    info = build_engine(tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(cache=cache))
     assert info.calibration["reused"] and cache.read_bytes() == made
     cache.write_bytes(made + b"\n")
     with pytest.raises(EdgeqError, match="does not match its sidecar"):
-        build_engine(tiny_onnx, engine, "int8", "implicit", calib_cache=cache)
+        build_engine(tiny_onnx, engine, EngineOptions("int8", "implicit"), Int8Calibration(cache=cache))
 
 
 def test_runner_per_call_overhead_is_small(gpu, tiny_onnx, tmp_path) -> None:
     """Prints EngineRunner.run vs a bare execute_async_v3 + sync on the real GPU (no speed assert)."""
     import time
 
-    from edgeq.runtime.trt.build import build_engine
+    from edgeq.runtime.trt.build import EngineOptions, build_engine
     from edgeq.runtime.trt.runner import EngineRunner
 
-    build_engine(tiny_onnx, tmp_path / "o.engine", "fp16")
+    build_engine(tiny_onnx, tmp_path / "o.engine", EngineOptions("fp16"))
     r = EngineRunner(tmp_path / "o.engine")
     batch = np.zeros(r.in_shape, dtype=np.float32)
     for _ in range(20):

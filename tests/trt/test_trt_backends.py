@@ -148,7 +148,7 @@ def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None
     """``build-engine --refine k``: the float twin's FP16 engine has a 1..K profile tuned for k, and
     the runner sets the context's input shape per batch, copying only n rotations each way."""
     from edgeq.runtime.onnx_meta import read_spec
-    from edgeq.runtime.trt.build import build_engine, profile_shapes
+    from edgeq.runtime.trt.build import EngineOptions, build_engine, profile_shapes
     from edgeq.runtime.trt.engine_info import read_engine_info
     from edgeq.runtime.trt.runner import EngineRunner
 
@@ -160,7 +160,7 @@ def test_refine_twin_engine_takes_1_to_k_rotations(trt_world, tiny_onnx) -> None
             profile_shapes(spec, bad)
     world = trt_world("8.5", in_shape=(-1, 4, 160, 160), out_shape=(-1, 2, 20, 20))
     engine = tiny_onnx.with_name("tiny-160.trt-fp16.engine")
-    info = build_engine(tiny_onnx, engine, "fp16", batch_opt=4)
+    info = build_engine(tiny_onnx, engine, EngineOptions("fp16", batch_opt=4))
     assert info.batch_range == [1, 4, 16] and read_engine_info(engine).batch_range == [1, 4, 16]
     set_shapes = [
         tuple(tuple(a) for a in c[0][1:]) for p in world.profiles for c in p.set_shape.call_args_list

@@ -136,10 +136,11 @@ def test_a_profile_without_every_input_is_refused(trt_world, files) -> None:  # 
     inputs, _ = build._graph_io(files["cells"])
     profile = build.cells_profile(inputs, 2, 4, "m.cells.onnx")
     plan = build.plan_build((10, 3, 0), "fp16", None)
+    options = build.EngineOptions(workspace=1 << 20)
     data = files["cells"].read_bytes()
     with pytest.raises(EdgeqError, match="not the optimisation profile's"):
-        build._run_build(world.trt, (10, 3), "m.cells.onnx", data, plan, profile[:-1], 1 << 20, None, None)
-    assert build._run_build(world.trt, (10, 3), "m", data, plan, profile, 1 << 20, None, None)
+        build._run_build(world.trt, (10, 3), "m.cells.onnx", data, plan, profile[:-1], options, None)
+    assert build._run_build(world.trt, (10, 3), "m", data, plan, profile, options, None)
     with pytest.raises(EdgeqError, match="dynamic batch axis first"):
         build.cells_profile([("crops", [4, 4, 19, 19])], 1, 2, "x")
 

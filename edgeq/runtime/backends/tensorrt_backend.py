@@ -109,7 +109,7 @@ class TensorRTBackend(Backend):
         """The cached engine of this ONNX, (re)built when missing or stale."""
         from ...fileio import file_sha256
         from ..trt import compat
-        from ..trt.build import build_engine, default_cache_path
+        from ..trt.build import EngineOptions, Int8Calibration, build_engine, default_cache_path
 
         engine = self.model_path.with_name(f"{self.model_path.stem}.{self.name}.engine")
         info = None
@@ -128,16 +128,14 @@ class TensorRTBackend(Backend):
         # the command that rebuilds it by hand
         kept = info if info is not None and info.precision == self.precision else None
         cache = options.get("calib_cache") or default_cache_path(engine)
-        build_engine(
-            self.model_path,
-            engine,
-            self.precision,
-            calib_cache=cache,
+        build = EngineOptions(
+            precision=self.precision,
             dla_core=options.get("dla_core"),
             device_index=device,
             batch_opt=kept.batch_range[1] if kept is not None and kept.batch_range else None,
             rebuild=kept.rebuild if kept is not None else "",
         )
+        build_engine(self.model_path, engine, build, Int8Calibration(cache=cache))
         return engine
 
     @classmethod

@@ -52,6 +52,47 @@ QDQ_PRECISIONS = ("int8-qdq",)
 DEFAULT_WORKSPACE = 1 << 30  # 1 GiB: plenty for FCN tactics, fits Xavier NX's 8 GB shared memory
 
 
+@dataclass(frozen=True)
+class EngineOptions:
+    """How an engine is built: ``precision`` and ``int8_mode`` (:func:`resolve_int8_mode`), the
+    ``dla_core`` (None: GPU only), the ``workspace`` pool in bytes, the CUDA ``device_index``, the
+    batch profile (``batch_opt`` = k: any batch 1..K tuned for k, the float twin of a refined INT8
+    model; None: batch K only) and ``rebuild``, the command that rebuilds it, kept in its sidecar
+    ("" = derived from its facts)."""
+
+    precision: str = "fp16"
+    int8_mode: Optional[str] = None
+    dla_core: Optional[int] = None
+    workspace: int = DEFAULT_WORKSPACE
+    device_index: int = 0
+    batch_opt: Optional[int] = None
+    rebuild: str = ""
+
+
+@dataclass(frozen=True)
+class Int8Calibration:
+    """What implicit INT8 calibrates on: ``heightmaps`` when given (replacing an existing cache),
+    at most ``images`` of them, else the ``cache`` (None: beside the engine), reused after its
+    sidecar is checked; ``note`` is printed when calibration actually runs."""
+
+    heightmaps: Optional[Sequence[Heightmap]] = None
+    images: Optional[int] = None
+    cache: Optional[Union[str, Path]] = None
+    note: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class CellsEnginePlan:
+    """The fp32 engine of a cells graph: graph, engine, profile batches, the graph's inputs."""
+
+    cells_graph: Path
+    engine_path: Path
+    batch_opt: int  # the entry's mean crop blocks per step, rounded up
+    batch_max: int  # no step of the plan sends more (trt.cells_engine.batch_range)
+    input_names: Tuple[str, ...]
+    rebuild: str = ""  # the command that rebuilds it (kept in its sidecar)
+
+
 def default_cache_path(onnx_path: Union[str, Path]) -> Path:
     """``model.onnx`` -> ``model.calib`` (the implicit-INT8 calibration cache beside it)."""
     return Path(onnx_path).with_suffix(".calib")
@@ -189,12 +230,13 @@ def polygraphy_build(
     model_bytes: bytes,
     plan: BuildPlan,
     profile_inputs: Sequence[ProfileInput],
-    workspace: int,
-    dla_core: Optional[int],
+    options: EngineOptions,
     calibrator: Any,
 ) -> bytes:
     """Network from the ONNX bytes, config with one optimisation profile (an entry per input,
-    checked to cover the network's inputs), build: the serialized engine (Polygraphy's loaders)."""
+    checked to cover the network's inputs), the ``options``' workspace and DLA core, build: the
+    serialized engine (Polygraphy's loaders)."""
+    dla_core = options.dla_core
     from polygraphy.backend.trt import (
         CreateConfig,
         EngineBytesFromNetwork,
@@ -212,7 +254,7 @@ def polygraphy_build(
         int8=plan.int8_flag,
         profiles=[profile],
         calibrator=calibrator,
-        memory_pool_limits={trt.MemoryPoolType.WORKSPACE: int(workspace)},
+        memory_pool_limits={trt.MemoryPoolType.WORKSPACE: int(options.workspace)},
         use_dla=dla_core is not None,
         allow_gpu_fallback=dla_core is not None,
     )
@@ -269,39 +311,25 @@ def _calibration_source(
 def build_engine(
     onnx_path: Union[str, Path],
     engine_path: Union[str, Path],
-    precision: str = "fp16",
-    int8_mode: Optional[str] = None,
-    calib_heightmaps: Optional[Sequence[Heightmap]] = None,
-    calib_images: Optional[int] = None,
-    calib_cache: Optional[Union[str, Path]] = None,
-    dla_core: Optional[int] = None,
-    workspace: int = DEFAULT_WORKSPACE,
-    device_index: int = 0,
-    calib_note: Optional[str] = None,
-    batch_opt: Optional[int] = None,
-    rebuild: str = "",
+    options: EngineOptions = EngineOptions(),
+    calibration: Int8Calibration = Int8Calibration(),
 ) -> EngineInfo:
-    """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8); returns its facts.
-
-    Implicit INT8 calibrates on ``calib_heightmaps`` when given (replacing an existing cache),
-    otherwise reuses ``calib_cache`` after checking its sidecar. ``calib_note`` is printed when
-    calibration actually runs (the CLI's word on synthetic data). ``batch_opt`` = k: an engine
-    for any batch 1..K tuned for k (the float twin of a refined INT8 model), else batch K only.
-    ``rebuild``: the command that rebuilds it, kept in its sidecar ("" = derived from its facts).
-    """
+    """Build ``engine_path`` (+ ``<engine>.json``, + cache for implicit int8) as ``options`` say;
+    returns its facts. Implicit INT8 calibrates as ``calibration`` says."""
     onnx_path, engine_path = Path(onnx_path), Path(engine_path)
+    precision, dla_core, batch_opt = options.precision, options.dla_core, options.batch_opt
     spec, onnx_info = read_spec(onnx_path)
-    mode = resolve_int8_mode(precision, int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
+    mode = resolve_int8_mode(precision, options.int8_mode, str(onnx_info.get("precision", "fp32")), dla_core)
     trt = compat.import_tensorrt("building TensorRT engines")
     version = compat.tensorrt_version(trt)
     plan = plan_build(version, precision, mode)
-    dev = compat.CudaDevice(device_index)
+    dev = compat.CudaDevice(options.device_index)
     name, cc = dev.name, dev.compute_capability
     onnx_sha = file_sha256(onnx_path)
     input_name = str(onnx_info.get("input_name", INPUT_NAME))
     shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
     shapes = profile_shapes(spec, batch_opt)
-    cache = Path(calib_cache) if calib_cache is not None else default_cache_path(engine_path)
+    cache = Path(calibration.cache) if calibration.cache is not None else default_cache_path(engine_path)
     facts = {
         "trt_version": str(trt.__version__),
         "device_name": name,
@@ -309,11 +337,11 @@ def build_engine(
         "source_onnx_sha256": onnx_sha,
     }
     calib_facts: Dict[str, Any] = {}
-    existing = _calibration_source(cache, calib_heightmaps, facts) if plan.calibrate else None
+    existing = _calibration_source(cache, calibration.heightmaps, facts) if plan.calibrate else None
     if plan.notice:
         compat.notice(plan.notice)
-    if calib_note and existing is None and plan.calibrate:
-        compat.notice(calib_note)
+    if calibration.note and existing is None and plan.calibrate:
+        compat.notice(calibration.note)
     model_bytes = onnx_path.read_bytes()
     if plan.convert_fp16:
         from .fp16 import to_fp16_bytes
@@ -326,7 +354,9 @@ def build_engine(
             if existing is not None:
                 scratch_cache.write_bytes(existing)
             else:
-                batches = CalibrationBatches(calib_heightmaps or [], Preprocessor(spec), calib_images)
+                batches = CalibrationBatches(
+                    calibration.heightmaps or [], Preprocessor(spec), calibration.images
+                )
                 calib_facts["images"] = len(batches)
             calibrator = make_calibrator(batches, input_name, scratch_cache)
         with dev:
@@ -337,8 +367,7 @@ def build_engine(
                 model_bytes,
                 plan,
                 [(input_name,) + tuple(shapes)],
-                workspace,
-                dla_core,
+                options,
                 calibrator,
             )
         if batches is not None:
@@ -364,7 +393,7 @@ def build_engine(
         input_shape=list(shape),
         calibration=calib_facts,
         batch_range=[shapes[0][0], shapes[1][0], shapes[2][0]] if batch_opt is not None else [],
-        rebuild=rebuild,
+        rebuild=options.rebuild,
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)
@@ -416,28 +445,22 @@ def cells_profile(
 
 
 def build_cells_engine(
-    cells_onnx: Union[str, Path],
-    engine_path: Union[str, Path],
-    batch_opt: int,
-    batch_max: int,
-    input_names: Optional[Sequence[str]] = None,
-    workspace: int = DEFAULT_WORKSPACE,
-    device_index: int = 0,
-    rebuild: str = "",
+    plan: CellsEnginePlan, workspace: int = DEFAULT_WORKSPACE, device_index: int = 0
 ) -> EngineInfo:
     """The fp32 engine of a cells graph, TF32 off (``edgeq build-engine --refine``): one optimisation
-    profile whose batch axis runs ``1 .. batch_max`` on every input, tuned for ``batch_opt``;
-    ``input_names`` (the plan's, in order) are checked against the graph's. Writes the engine
-    and its sidecar (inputs and profile recorded); returns its facts."""
+    profile whose batch axis runs ``1 .. plan.batch_max`` on every input, tuned for
+    ``plan.batch_opt``; ``plan.input_names`` (the refine plan's, in order) are checked against the
+    graph's. Writes the engine and its sidecar (inputs and profile recorded); returns its facts."""
     from ..onnx_meta import parse_metadata, read_metadata_map
 
-    cells_onnx, engine_path = Path(cells_onnx), Path(engine_path)
+    cells_onnx, engine_path = Path(plan.cells_graph), Path(plan.engine_path)
+    batch_opt, batch_max, input_names = plan.batch_opt, plan.batch_max, plan.input_names
     where = cells_onnx.name
     spec, meta = parse_metadata(read_metadata_map(cells_onnx), f"'{where}'")
     if meta.get("kind") != "cells":
         raise EdgeqError(f"'{where}' is not an edgeq cells graph (its edgeq.info has no kind 'cells')")
     inputs, outputs = _graph_io(cells_onnx)
-    if input_names is not None and [n for n, _ in inputs] != list(input_names):
+    if [n for n, _ in inputs] != list(input_names):
         raise EdgeqError(
             f"'{where}' takes inputs {[n for n, _ in inputs]}; its geometry needs {list(input_names)}"
         )
@@ -446,11 +469,12 @@ def build_cells_engine(
     profile = cells_profile(inputs, batch_opt, batch_max, where)
     trt = compat.import_tensorrt("building TensorRT engines")
     version = compat.tensorrt_version(trt)
-    plan = plan_build(version, "fp32", None)
+    fp32 = plan_build(version, "fp32", None)
+    options = EngineOptions(precision="fp32", workspace=workspace, device_index=device_index)
     dev = compat.CudaDevice(device_index)
     model_bytes = cells_onnx.read_bytes()
     with dev:
-        data = _run_build(trt, version, where, model_bytes, plan, profile, workspace, None, None)
+        data = _run_build(trt, version, where, model_bytes, fp32, profile, options, None)
     out_name, out_dims = outputs[0]
     info = EngineInfo(
         trt_version=str(trt.__version__),
@@ -468,7 +492,7 @@ def build_cells_engine(
         batch_range=[1, batch_opt, batch_max],
         profile=[{"name": n, "min": list(lo), "opt": list(o), "max": list(h)} for n, lo, o, h in profile],
         output_shape=[batch_max] + [int(d) for d in out_dims[1:]],
-        rebuild=rebuild,
+        rebuild=plan.rebuild,
     )
     with atomic_path(engine_path) as tmp:
         tmp.write_bytes(data)
