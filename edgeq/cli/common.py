@@ -166,7 +166,6 @@ def rewrite(command: str, args: Sequence[str], warn: Echo) -> List[str]:
 PARAM_ALIASES: Dict[str, Dict[str, str]] = {
     "bench": {"backends": "backend"},
     "build-engine": {"batch_opt": "refine", "dla_core": "dla"},
-    "compare": {"n_images": "images"},
     "qat": {"data_dir": "data"},
     "train": {"run_dir": "out"},
 }

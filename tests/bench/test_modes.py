@@ -123,8 +123,10 @@ def test_headline_ratios() -> None:
         and h["vs_vpg_loop"] == pytest.approx(3000)
     )
     assert h["share_of_int8_peak_step"] == pytest.approx(0.25)
-    assert peer_backends() == "torch,torch-bf16,ort-fp32,vpg-loop@vpg,openvino,ort-int8"
-    assert peer_backends("openvino@a.onnx").endswith("vpg-loop@vpg,openvino@a.onnx")
+    plain = "torch,torch-bf16,ort-fp32,vpg-loop@vpg,openvino,ort-int8"
+    assert peer_backends(bf16=False) == plain
+    assert peer_backends(bf16=True) == plain.replace("torch-bf16,", "torch-bf16,openvino-bf16,")
+    assert peer_backends("openvino@a.onnx", bf16=False).endswith("vpg-loop@vpg,openvino@a.onnx")
 
 
 def test_soak_reports_memory_and_drift(tmp_path: Path) -> None:
