@@ -124,7 +124,7 @@ class Runtime:
                 and not self.refiner.request.forced
                 and self.refiner.mode.refines
             ):
-                from .refine.choice import choose_path
+                from .refine.refiner import choose_path
 
                 self.path_note = choose_path(self.backend, self.refiner, threads)
         except BaseException:

@@ -1,4 +1,4 @@
-"""Cell re-scoring (edgeq.runtime.refine: cells, rule, choice) against independent references.
+"""Cell re-scoring (edgeq.runtime.refine: cells, rule, the path choice) against independent references.
 
 - The cells graph's Q at a block of cells equals torch's full forward pass of the same network
   (BatchNorm in eval mode, unfolded: an independent computation) at those cells: random cells,
@@ -534,7 +534,7 @@ def test_a_count_beyond_what_the_plan_can_send_is_refused(deployed, tmp_path) ->
 # -- the path choice ------------------------------------------------------------------------------
 def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     from edgeq.runtime import Runtime
-    from edgeq.runtime.refine import choice
+    from edgeq.runtime.refine import refiner as paths
 
     spec, fp32, int8, twin, cells, scenes = deployed
     f = name_twin(int8, twin, cells, 0.1, twin.parent / "c.int8.onnx")
@@ -556,20 +556,22 @@ def test_path_choice_follows_the_measured_order(deployed, tmp_path, monkeypatch)
 
         return lambda backend, refiner: ({"refined": t(refined), "twin": t(twin_ms)}, {"int8_ms": 50.0}, [])
 
-    monkeypatch.setattr(choice, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
+    monkeypatch.setattr(paths, "measure", times(100.0, 80.0))  # the twin is faster: fp32 alone runs
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "twin" and "running the fp32 twin; decisions exact" in rt.describe()
         assert "1.60x fp32 on this CPU (" in rt.path_note
     rec = Record({}, times(100.0, 80.0)(None, None)[0], "twin", extra={"int8_ms": 50.0})
-    assert choice.note(rec, "", "this GPU (TensorRT)").startswith("INT8 is 1.60x fp32 on this GPU (TensorRT)")
-    monkeypatch.setattr(choice, "measure", times(1.0, 1.0))  # not measured again: the cached choice holds
+    assert paths.path_note(rec, "", "this GPU (TensorRT)").startswith(
+        "INT8 is 1.60x fp32 on this GPU (TensorRT)"
+    )
+    monkeypatch.setattr(paths, "measure", times(1.0, 1.0))  # not measured again: the cached choice holds
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "twin" and "cached" in rt.path_note, rt.path_note
     monkeypatch.setenv("EDGEQ_AUTOTUNE", "remeasure")
-    monkeypatch.setattr(choice, "measure", times(60.0, 80.0))  # refined INT8 faster
+    monkeypatch.setattr(paths, "measure", times(60.0, 80.0))  # refined INT8 faster
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "cells" and "running refined INT8" in rt.path_note
-    monkeypatch.setattr(choice, "measure", times(60.0, 80.0))
+    monkeypatch.setattr(paths, "measure", times(60.0, 80.0))
     monkeypatch.setattr("os.getloadavg", lambda: (9.0, 9.0, 9.0))  # busy: used, not kept
     with Runtime(f) as rt:
         assert rt.refine_mode.kind == "cells" and "not cached" in rt.path_note

@@ -1,21 +1,10 @@
-"""Cell re-scoring: the float twin on the few output cells that can change the decision.
-
-A fully convolutional network without pooling or upsampling inside (the FCN family) computes
-each output cell from a fixed square of its input, the cell's receptive field. So the float Q
-of a block of ``m x m`` output cells can be computed from a crop of the rotated input instead
-of the whole rotation:
-
-- the crop's origin lies on the network's stride grid (cell ``i`` <- input ``stride * i - pad``),
-  its side is ``field + stride * (m - 1)``;
-- every conv runs with padding 0 (*valid*), and the activations that feed a padded conv are
-  multiplied by a 0/1 mask that keeps what lies inside that layer's full feature map. A full
-  pass pads each conv's input with zeros; the mask puts those zeros exactly where the full pass
-  has them, so border cells are exact too (the input crop is zero-extended past the image, as
-  the first conv's own padding is).
-
-The graph that does this (``X.cells.onnx``) is made by the toolchain from the float twin
-(:mod:`edgeq.quant.cells_graph`), with its layer geometry in the ``edgeq.cells`` metadata; this
-module reads that geometry and builds crops and masks with numpy only. Torch-free, Python 3.8.
+"""Cell re-scoring: the float Q of a block of ``m x m`` output cells from a crop of the rotated
+input (docs/design.md §6.5): the crop's origin on the network's stride grid, every conv with
+padding 0 and the activations feeding a padded conv multiplied by a 0/1 mask of what lies inside
+that layer's full map. The graph that does this (``X.cells.onnx``) is made from the float twin by
+:mod:`edgeq.quant.cells_graph`, its layer geometry in the ``edgeq.cells`` metadata; this module
+reads that geometry, builds crops and masks, and covers the cells a step needs with windows
+(numpy only). Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
@@ -23,11 +12,12 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from ...errors import EdgeqError
+from ..records import array, check_record, declared, encode, integer, obj, record
 
 #: The largest block side a cells graph may take (a 20 x 20 map is covered by one block of 20).
 MAX_BLOCK = 64
@@ -35,20 +25,24 @@ MAX_LAYERS = 256
 MAX_SIDE = 4096
 
 
+SMALL = integer(1, 64)
+CHANNELS = integer(1, 1 << 16)
+
+
 @dataclass(frozen=True)
 class ConvGeometry:
     """One conv of the chain: kernel, stride, padding (the same on all four sides), dilation,
-    the side of its full input map, channels in/out and groups (for the MAC count), and whether
-    its input is masked in the cells graph (every padded conv)."""
+    the side of its full input map, channels in/out and groups (for the MAC count); its input is
+    masked in the cells graph when it pads."""
 
-    kernel: int
-    stride: int
-    pad: int
-    dilation: int
-    in_size: int
-    c_in: int
-    c_out: int
-    groups: int = 1
+    kernel: int = declared(SMALL)
+    stride: int = declared(SMALL)
+    pad: int = declared(integer(0, 64))
+    dilation: int = declared(SMALL)
+    in_size: int = declared(integer(1, MAX_SIDE))
+    c_in: int = declared(CHANNELS)
+    c_out: int = declared(CHANNELS)
+    groups: int = declared(CHANNELS, default=1)
 
     @property
     def out_size(self) -> int:
@@ -61,25 +55,6 @@ class ConvGeometry:
     @property
     def macs_per_pixel(self) -> int:
         return self.c_in * self.c_out // self.groups * self.kernel * self.kernel
-
-    def to_dict(self) -> Dict[str, int]:
-        return {
-            "kernel": self.kernel,
-            "stride": self.stride,
-            "pad": self.pad,
-            "dilation": self.dilation,
-            "in_size": self.in_size,
-            "c_in": self.c_in,
-            "c_out": self.c_out,
-            "groups": self.groups,
-        }
-
-
-def _whole(entry: Dict[str, Any], key: str, lo: int, hi: int, where: str) -> int:
-    v = entry.get(key)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise EdgeqError(f"'{where}': edgeq.cells {key} {str(v)[:40]!r} is not a whole number {lo} .. {hi}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -172,42 +147,31 @@ class CellGeometry:
             "crop": self.crop,
             "field": self.field,
             "stride": self.stride,
-            "layers": [g.to_dict() for g in self.layers],
+            "layers": [encode(g) for g in self.layers],
         }
 
     @classmethod
     def from_dict(cls, entry: Any, where: str) -> CellGeometry:
-        """The ``edgeq.cells`` metadata of a cells graph, checked field by field."""
-        if not isinstance(entry, dict):
-            raise EdgeqError(f"'{where}': edgeq.cells is {type(entry).__name__}; expected an object")
-        if entry.get("format") != 1:
-            raise EdgeqError(f"'{where}': edgeq.cells format {str(entry.get('format'))[:20]!r} is not 1")
-        raw = entry.get("layers")
-        if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_LAYERS:
-            raise EdgeqError(f"'{where}': edgeq.cells layers is not a list of 1 .. {MAX_LAYERS} convs")
-        layers = []
-        for e in raw:
-            if not isinstance(e, dict):
-                raise EdgeqError(f"'{where}': edgeq.cells layer is {type(e).__name__}; expected an object")
-            layers.append(
-                ConvGeometry(
-                    kernel=_whole(e, "kernel", 1, 64, where),
-                    stride=_whole(e, "stride", 1, 64, where),
-                    pad=_whole(e, "pad", 0, 64, where),
-                    dilation=_whole(e, "dilation", 1, 64, where),
-                    in_size=_whole(e, "in_size", 1, MAX_SIDE, where),
-                    c_in=_whole(e, "c_in", 1, 1 << 16, where),
-                    c_out=_whole(e, "c_out", 1, 1 << 16, where),
-                    groups=_whole(e, "groups", 1, 1 << 16, where),
-                )
-            )
-        geo = cls(tuple(layers), _whole(entry, "block", 1, MAX_BLOCK, where))
-        if entry.get("crop") != geo.crop:
+        """The ``edgeq.cells`` metadata of a cells graph (untrusted), checked field by field."""
+        meta = check_record(entry, METADATA, f"'{where}' edgeq.cells")
+        geo = cls(tuple(meta["layers"]), meta["block"])
+        if meta["crop"] != geo.crop:
             raise EdgeqError(
-                f"'{where}': edgeq.cells crop {str(entry.get('crop'))[:20]!r} does not follow from its "
-                f"layers ({geo.crop})"
+                f"'{where}' edgeq.cells: 'crop' is {meta['crop']}; expected {geo.crop}, as its layers give"
             )
         return geo
+
+
+#: The ``edgeq.cells`` metadata of a cells graph (crop, field and stride follow from the layers;
+#: crop is checked on reading).
+METADATA = obj(
+    {
+        "format": integer(1, 1),
+        "block": integer(1, MAX_BLOCK),
+        "crop": integer(1, 1 << 20),
+        "layers": array(record(ConvGeometry), MAX_LAYERS, min_len=1),
+    }
+)
 
 
 class CellPlan:
@@ -221,23 +185,22 @@ class CellPlan:
         self.margin = g.margin
         self.sides = g.sides(g.block)
         self.masked = [i for i, layer in enumerate(g.layers) if layer.masked]
-        n_origin = self.o - self.block + 1
-        # masks[l][i0] = (side_l,) 0/1 for a block at output row (or column) i0
-        self.masks: List[np.ndarray] = []
+        starts = np.array([g.origins(i0) for i0 in range(self.o - self.block + 1)], dtype=np.intp)
+        self.input_origin = starts[:, 0]  # the input crop's origin for a block at output row i0
+        # per masked conv, 0/1 over its input crop for a block at output row (or column) i0, in the
+        # shapes the graph takes them: (n_origin, 1, side, 1) and (n_origin, 1, 1, side)
+        self._mask_feeds = []
         for li in self.masked:
-            layer = g.layers[li]
-            tab = np.zeros((n_origin, self.sides[li]), dtype=np.float32)
-            for i0 in range(n_origin):
-                o = g.origins(i0)[li]
-                idx = np.arange(o, o + self.sides[li])
-                tab[i0] = (idx >= 0) & (idx < layer.in_size)
-            self.masks.append(tab)
-        self.input_origin = np.array([g.origins(i0)[0] for i0 in range(n_origin)], dtype=np.intp)
-        # the same tables in the shapes the graph takes them: (n_origin, 1, side, 1) and (.., 1, side)
-        self._mask_feeds = [
-            (f"mask{li}_rows", tab[:, None, :, None].copy(), f"mask{li}_cols", tab[:, None, None, :].copy())
-            for li, tab in zip(self.masked, self.masks)
-        ]
+            idx = starts[:, li, None] + np.arange(self.sides[li])
+            tab = ((idx >= 0) & (idx < g.layers[li].in_size)).astype(np.float32)
+            self._mask_feeds.append(
+                (
+                    f"mask{li}_rows",
+                    tab[:, None, :, None].copy(),
+                    f"mask{li}_cols",
+                    tab[:, None, None, :].copy(),
+                )
+            )
 
     def input_names(self) -> List[str]:
         """The cells graph's inputs, in order: the crops, then a row and a column mask per masked conv."""
@@ -259,11 +222,9 @@ class CellPlan:
     def feeds(self, batch: np.ndarray, windows: np.ndarray) -> Dict[str, np.ndarray]:
         """Inputs of the cells graph for ``windows`` = ``(n, 3)`` rows of (rotation, i0, j0): each
         crop cut from the ``(K, C, R, R)`` rotated inputs, zero where it reaches past the image
-        (the first conv's own padding); a batch from :meth:`padded` (margin added) works too.
-
-        Origins and clipped extents of all crops are one array expression; the crops are then one
-        slice copy each: a single gather over all of them would first need the rotations copied
-        into a zero border (AMD Zen 3: 1.6-2.5x the time of the slice copies at 1-8 crops)."""
+        (the first conv's own padding); a batch from :meth:`padded` (margin added) works too. One
+        slice copy a crop: a single gather would first copy the rotations into a zero border (AMD
+        Zen 3: 1.6-2.5x the time at 1-8 crops)."""
         n = len(windows)
         c, side = batch.shape[1], batch.shape[2]
         off = (side - self.geometry.input_size) // 2  # 0, or the margin of a padded batch
@@ -283,14 +244,6 @@ class CellPlan:
             out[rows_name] = rows.take(i, axis=0)
             out[cols_name] = cols.take(j, axis=0)
         return out
-
-    def scatter(self, net: np.ndarray, exact: np.ndarray, windows: np.ndarray, q: np.ndarray) -> None:
-        """Write the cells graph's ``(n, 2, m, m)`` output into ``net`` ``(K, 2, o, o)`` and mark
-        those cells in ``exact`` ``(K, o, o)``."""
-        b = self.block
-        for (k, i0, j0), block in zip(windows, q):
-            net[k, :, i0 : i0 + b, j0 : j0 + b] = block
-            exact[k, i0 : i0 + b, j0 : j0 + b] = True
 
 
 @functools.lru_cache(maxsize=8)
@@ -344,12 +297,8 @@ def _greedy(needed: np.ndarray, block: int, most: Optional[int]) -> Tuple[np.nda
 
 
 def cover(needed: np.ndarray, block: int) -> List[Tuple[int, int]]:
-    """Origins of ``block x block`` windows that cover every True cell of one ``(o, o)`` map.
-
-    Greedy, row-major: the first uncovered cell becomes the top row of a window whose columns
-    start at the leftmost uncovered cell of that row band, clamped inside the map; then everything
-    the window covers is marked. Deterministic; on the few small clusters a decision step has,
-    near the minimum."""
+    """Origins of ``block x block`` windows that cover every True cell of one ``(o, o)`` map (the
+    greedy cover of :func:`plan_windows`, one map)."""
     rows, _ = _greedy(needed[None], block, None)
     return [(int(i), int(j)) for _, i, j in rows]
 
@@ -375,44 +324,3 @@ def plan_windows(needed: np.ndarray, block: int, block_cost: float) -> Tuple[np.
     rows, count = _greedy(needed, block, most)
     whole = count >= most if most is not None else np.zeros(len(count), dtype=bool)
     return rows[~whole[rows[:, 0]]], [int(k) for k in np.flatnonzero(whole)]
-
-
-def group_supports(a: np.ndarray) -> List[Tuple[int, ...]]:
-    """The distinct supports (coarse indices with nonzero weight) of an upsampling matrix's rows:
-    every output pixel row is a convex combination of the coarse rows of one of these groups."""
-    seen: Dict[Tuple[int, ...], None] = {}
-    for row in a:
-        seen[tuple(int(i) for i in np.flatnonzero(row))] = None
-    return list(seen)
-
-
-def support_matrix(groups: Sequence[Tuple[int, ...]], o: int) -> np.ndarray:
-    """``(G, o)`` 0/1: which coarse indices each group uses."""
-    out = np.zeros((len(groups), o), dtype=bool)
-    for g, idx in enumerate(groups):
-        out[g, list(idx)] = True
-    return out
-
-
-def rotation_equivalents(n_windows: int, n_whole: int, block_cost: float) -> float:
-    """Float work of one step in units of one rotation's float pass."""
-    return float(n_windows) * block_cost + float(n_whole)
-
-
-def check_finite(q: np.ndarray, what: str) -> None:
-    if not np.isfinite(q).all():
-        raise EdgeqError(
-            f"{what} returned {int(q.size - np.isfinite(q).sum())} non-finite Q value(s) (NaN/inf)"
-        )
-
-
-__all__ = [
-    "CellGeometry",
-    "CellPlan",
-    "ConvGeometry",
-    "cover",
-    "plan_windows",
-    "rotation_equivalents",
-    "group_supports",
-    "support_matrix",
-]

@@ -1,12 +1,10 @@
 """Refine modes as values, and the one place a mode is decided.
 
 A user's word is parsed once, where it enters (:func:`parse_request` -> :class:`Request`); what a
-step runs is a :class:`Mode`, a value every layer passes (it carries its own label and JSON form;
-nothing parses a label back). :func:`resolve` is the only function that decides which mode runs:
-from the request, the file (its precision and :class:`~.twin.RefineRecord`), the backend's
-capabilities (a TensorRT float side without the cells graph's engine) and the machine's measured
-choice (refined INT8 or the fp32 twin alone, :mod:`.choice`), it returns the mode and the reason,
-a short sentence ``describe`` and the reports print. Torch-free, Python 3.8.
+step runs is a :class:`Mode`, a value every layer passes. :func:`resolve` alone decides which mode
+runs, from the request, the file (its precision and :class:`~.twin.RefineRecord`), the backend's
+capabilities and the machine's measured path choice (:func:`.refiner.choose_path`), and returns
+the mode with its reason, the sentence ``describe`` and the reports print. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
@@ -16,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, Optional
 
 from ...errors import EdgeqError
-from ..bounds import integer
+from ..bounds import integer, quote
 
 #: What ``Runtime(refine=...)`` / ``--refine`` accept besides a number of rotations.
 WORDS = ("auto", "cells", "adaptive", "twin", "off")
@@ -51,24 +49,22 @@ def parse_request(value: Any, num_rotations: Optional[int] = None) -> Request:
     if isinstance(value, Request):
         return value
     top = MAX_K if num_rotations is None else int(num_rotations)
+    n = integer(value)  # a Python or numpy integer
     if isinstance(value, str):
         text = value.strip().lower()
         if text in WORDS:
             return Request(text)
         if 0 < len(text) <= MAX_DIGITS and text.isascii() and text.isdigit():
-            value = int(text)
-    value = value if integer(value) is None else integer(value)  # a Python or numpy integer
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
+            n = int(text)
+    if n is None or not 0 <= n <= top:
         raise _refused(value, "K" if num_rotations is None else str(top))
-    return Request("off") if value == 0 else Request("fixed", int(value))
+    return Request("off") if n == 0 else Request("fixed", n)
 
 
 def _refused(value: Any, top: str) -> EdgeqError:
-    shown = (
-        repr(value) if not isinstance(value, str) else repr(value[:40] + ("..." if len(value) > 40 else ""))
-    )
     return EdgeqError(
-        f"refine {shown} is not accepted; expected {', '.join(WORDS)} or a number of rotations 0 .. {top}"
+        f"refine {quote(value)} is not accepted; expected {', '.join(WORDS)} or a number of "
+        f"rotations 0 .. {top}"
     )
 
 
@@ -92,15 +88,11 @@ class Mode:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise EdgeqError(f"refine mode {self.kind!r} is not one of {', '.join(KINDS)}")
-        if self.kind == "rotations" and (
-            isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1
-        ):
+        if self.kind == "rotations" and (integer(self.k) or 0) < 1:
             raise EdgeqError(
                 f"refine k {self.k!r} is not accepted; expected a whole number of rotations >= 1"
             )
-        if self.bound is not None and not (
-            isinstance(self.bound, float) and math.isfinite(self.bound) and self.bound >= 0
-        ):
+        if self.bound is not None and not (isinstance(self.bound, float) and 0 <= self.bound < math.inf):
             raise EdgeqError(
                 f"refine bound {self.bound!r} is not accepted; expected a finite Q difference >= 0"
             )
@@ -213,10 +205,8 @@ def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
     if request.word == "twin":
         return Resolution(TWIN, "refine=twin: the fp32 twin decides alone, as asked")
     word, k = request.word, request.k
-    if word == "auto":
+    if word == "auto":  # a record's default word is one of the rules it holds
         word, k = record.default_word, record.default_k
-        if word == "cells" and record.cells is None:
-            word = "adaptive" if record.bound is not None else "fixed"
     if word == "cells":
         c = record.cells
         if c is None:
@@ -234,10 +224,7 @@ def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
             else ""
         )
     if request.word == "auto":
-        why = f"the file's rule{fitted}"
-        if record.default_word == "cells" and mode.kind != "cells":
-            why += " (it has no cells rule)"
-        return Resolution(mode, why)
+        return Resolution(mode, f"the file's rule{fitted}")
     return Resolution(mode, f"refine={request.text()}, as asked{(': the rule' + fitted) if fitted else ''}")
 
 
@@ -287,18 +274,3 @@ def resolve(
     if measured == "twin" and request.word == "auto" and res.mode.refines:
         return Resolution(TWIN, "measured on this machine: the fp32 twin alone is faster than refined INT8")
     return res
-
-
-__all__ = [
-    "KINDS",
-    "PLAIN",
-    "TWIN",
-    "WORDS",
-    "Capabilities",
-    "Mode",
-    "ModelFile",
-    "Request",
-    "Resolution",
-    "parse_request",
-    "resolve",
-]

@@ -1,42 +1,48 @@
 """The refine room: one object that owns an INT8 file's float twin, its cells graph, the mode a
 step runs (decided by :func:`.mode.resolve`, with its reason), the counters and their
-description. ``Runtime``, calibrate, compare, bench and the engine builder ask it; nothing else
-opens a twin or decides a mode. Torch-free, Python 3.8.
+description; and the path choice of ``backend="auto"`` between refined INT8 and the fp32 twin
+alone (:func:`choose_path`, docs/design.md §6.6). ``Runtime``, calibrate, compare, bench and the
+engine builder ask it; nothing else opens a twin or decides a mode. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
 
 import collections
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Deque, Dict, Optional, Tuple
+from typing import Any, Callable, Deque, Dict, Optional, Tuple
 
 import numpy as np
 
 from ...errors import EdgeqError, first_line
 from ..action import Action
+from ..backends import measured as _m
 from ..backends.base import q_maps
+from ..cpu import cpu_facts
 from ..postprocess import Postprocessor
-from ..trt.cells_engine import engine_path, missing_engine_note, on_tensorrt
+from ..trt.cells_engine import engine_path, missing_engine_note, on_tensorrt, typical_blocks
 from .cells import CellPlan
 from .mode import PLAIN, TWIN, Capabilities, Mode, ModelFile, Request, Resolution, parse_request, resolve
 from .rule import CellRule, FloatSide, StepInput, StepRecord, refined_step
 from .twin import FileSet, RefineRecord, check_kind, open_file_set, refine_record, same_spec
 
 
-def model_file(file_info: Dict[str, Any], where: str, num_rotations: int) -> ModelFile:
-    """What :func:`.mode.resolve` needs of a model file's ``edgeq.info``."""
-    return ModelFile(where, num_rotations, str(file_info.get("precision", "fp32")))
+def _file(
+    file_info: Dict[str, Any], where: str, num_rotations: int
+) -> Tuple[ModelFile, Optional[RefineRecord]]:
+    """What :func:`.mode.resolve` needs of a model file's ``edgeq.info``, and its checked refine
+    record (None for a file without one)."""
+    file = ModelFile(where, num_rotations, str(file_info.get("precision", "fp32")))
+    return file, refine_record(file_info, where, num_rotations) if file.int8 else None
 
 
 def file_request(
     file_info: Dict[str, Any], where: str, request: Request, num_rotations: int
 ) -> Tuple[Mode, Optional[RefineRecord], str]:
     """The mode ``request`` gives on a model file before any twin is opened (no backend's say,
-    nothing measured), the file's checked refine record (None for a file without one) and the
-    reason (:func:`.mode.resolve`)."""
-    file = model_file(file_info, where, num_rotations)
-    record = refine_record(file_info, where, num_rotations) if file.int8 else None
+    nothing measured), the file's checked refine record and the reason (:func:`.mode.resolve`)."""
+    file, record = _file(file_info, where, num_rotations)
     res = resolve(request, record, file)
     return res.mode, record, res.reason
 
@@ -72,8 +78,7 @@ class Refiner:
             )
         self.model_path, self.spec, self.threads = Path(model_path), spec, options.threads
         self.request = parse_request(options.refine)
-        self.file = model_file(file_info, self.model_path.name, spec.num_rotations)
-        self.entry = refine_record(file_info, self.file.name, spec.num_rotations) if self.file.int8 else None
+        self.file, self.entry = _file(file_info, self.model_path.name, spec.num_rotations)
         self.twin: Any = None
         self.cells: Any = None
         self.plan: Optional[CellPlan] = None
@@ -155,8 +160,7 @@ class Refiner:
         g = self.plan.geometry  # type: ignore[union-attr]
         batch = np.zeros((self.spec.num_rotations, g.layers[0].c_in, g.input_size, g.input_size), np.float32)
         try:
-            feeds = self.plan.feeds(batch, np.zeros((1, 3), dtype=np.intp))  # type: ignore[union-attr]
-            out = self.cells.infer(feeds)[self.cells.output_name]
+            out = self._cells_infer(batch)(np.zeros((1, 3), dtype=np.intp))
         except Exception as e:  # the backend's own exception types
             raise EdgeqError(
                 f"cells graph '{name}' does not run on the inputs its recorded geometry makes: "
@@ -174,10 +178,8 @@ class Refiner:
         return self.mode.uses_int8
 
     def set_mode(self, mode: Mode) -> None:
-        """Switch to another mode this file's open parts serve: ``TWIN`` from the path choice of
-        ``backend="auto"`` (:mod:`.choice`: the fp32 twin alone measured faster on this machine; the
-        mode and its reason then come from :func:`.mode.resolve`), or a mode a fidelity report
-        judges."""
+        """Switch to another mode this file's open parts serve: ``TWIN`` from the path choice (the
+        mode and its reason then come from :func:`.mode.resolve`), or a mode a fidelity report judges."""
         if mode.kind == "cells" and self.cells is None:
             raise EdgeqError("this Runtime has no cells graph open")
         if mode.kind != "plain" and self.twin is None:
@@ -187,7 +189,7 @@ class Refiner:
         elif mode != self.mode:
             self.resolution = Resolution(mode, f"{mode.label}: set by the caller")
 
-    def _rotations_infer(self, batch: np.ndarray):  # type: ignore[no-untyped-def]
+    def _rotations_infer(self, batch: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         twin = self.twin
 
         def run(sel: np.ndarray) -> np.ndarray:
@@ -197,7 +199,7 @@ class Refiner:
 
         return run
 
-    def _cells_infer(self, batch: np.ndarray):  # type: ignore[no-untyped-def]
+    def _cells_infer(self, batch: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         plan, runner = self.plan, self.cells
 
         def run(windows: np.ndarray) -> np.ndarray:
@@ -259,9 +261,94 @@ class Refiner:
                 part.close()
         self.twin = self.cells = None
 
-    @property
-    def cell_block_cost(self) -> Optional[float]:
-        return self.plan.geometry.block_cost if self.plan is not None else None
+
+# -- the path choice: refined INT8 or the fp32 twin alone, measured on this machine -----------------
+PATHS = ("refined", "twin")
+WARMUP = 1
+ROUNDS = 7
+MIN_ROUNDS = 3
+BUDGET_S = 6.0
 
 
-__all__ = ["RefineOptions", "Refiner", "file_request", "model_file"]
+def measure(backend: Any, refiner: Refiner) -> _m.Measurement:
+    """Interleaved rounds of both paths: the INT8 pass + the re-scoring call of the file's typical
+    size (its calibrated mean number of cell blocks; in the rotations mode, k rotations) + the rule's
+    own work, against the twin on all rotations + a plain decision. Returns ({refined, twin}:
+    Timings, {int8_ms: the INT8 pass alone}, [])."""
+    spec, post, mode = refiner.spec, refiner.post, refiner.mode
+    rng = np.random.default_rng(0)
+    shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
+    batch = np.clip(rng.standard_normal(shape), -2.5, 2.5).astype(np.float32)
+    depth = np.zeros(tuple(spec.heightmap_size), dtype=np.float32)
+    if mode.kind == "cells":
+        assert refiner.entry is not None and refiner.plan is not None
+        n, top = typical_blocks(refiner.entry.cells), spec.output_size - refiner.plan.block + 1
+        rng = np.random.default_rng(1)
+        picks = np.stack(
+            [rng.integers(0, spec.num_rotations, n), rng.integers(0, top, n), rng.integers(0, top, n)], axis=1
+        ).astype(np.intp)  # (n, 3) windows
+        float_part = refiner._cells_infer(batch)
+    else:
+        picks = np.arange(mode.k, dtype=np.intp)  # rotations
+        float_part = refiner._rotations_infer(batch)
+    int8_ms = []
+
+    def refined() -> None:
+        t0 = time.perf_counter()
+        out = q_maps(backend, batch)
+        int8_ms.append((time.perf_counter() - t0) * 1e3)
+        float_part(picks)
+        # the rule's own work (patch maxima, un-rotation, argmax on the masked maps)
+        coarse8 = post.unrotate(out)
+        _, best = post.best(coarse8)
+        if refiner.rule is not None:
+            refiner.rule.needed(coarse8, best - float(mode.bound or 0.0), np.arange(spec.num_rotations))
+        post.decide(out, depth)
+
+    def twin() -> None:
+        post.decide(q_maps(refiner.twin, batch), depth)
+
+    times = _m.interleaved([("refined", refined), ("twin", twin)], WARMUP, ROUNDS, MIN_ROUNDS, BUDGET_S)
+    timed = int8_ms[WARMUP:] or int8_ms
+    return times, {"int8_ms": max(float(np.median(timed)), _m.MIN_MS)}, []
+
+
+def path_note(rec: _m.Record, cached: str = "", where: str = "") -> str:
+    """The one line ``describe`` shows, e.g. ``INT8 is 0.96x fp32 on this CPU (avx2): running the
+    fp32 twin; decisions exact``; ``where``: the device both paths ran on (default: this CPU and
+    its int8 class)."""
+    m = rec.measured
+    if not where:
+        _, cls, _ = cpu_facts()
+        where = f"this CPU ({cls})"
+    ratio = m["twin"].median_ms / max(rec.figure("int8_ms", _m.MIN_MS), _m.MIN_MS)
+    figures = f"refined INT8 {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms a step"
+    if rec.choice == "twin":
+        text = f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; decisions exact ({figures})"
+    else:
+        text = f"INT8 is {ratio:.2f}x fp32 on {where}: running refined INT8 ({figures})"
+    return text + (f"; {cached}" if cached else "")
+
+
+def choose_path(backend: Any, refiner: Refiner, threads: Optional[int]) -> str:
+    """Measure (or read back, :func:`~edgeq.runtime.backends.measured.measured_choice`) the two
+    exact paths, switch ``refiner`` to the faster, return the note (empty with ``EDGEQ_AUTOTUNE=off``)."""
+    from ..backends import autotune
+
+    if _m.mode() == "off":
+        return ""
+    options: Dict[str, Any] = {"mode": refiner.mode.label, "main": backend.name, "twin": refiner.twin.name}
+    key = autotune.cache_key(
+        refiner.model_path, [backend.name, refiner.twin.name], threads, options, candidates=PATHS
+    )
+    got = _m.measured_choice(key, lambda: measure(backend, refiner))
+    rec = got.record
+    assert rec is not None  # both paths always run
+    if got.cached:
+        why = f"cached {rec.measured_at}".strip()
+    else:
+        why = f"not cached: {got.not_cached}" if got.not_cached else "measured now"
+    if rec.choice == "twin":
+        refiner.set_mode(TWIN)
+    gpu = backend.name.startswith("trt-") or backend.name == "torch2trt"
+    return path_note(rec, why + got.remarks(), "this GPU (TensorRT)" if gpu else "")

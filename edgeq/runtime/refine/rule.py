@@ -1,28 +1,14 @@
-"""Which float values a refined step needs, and the decision made on them. Torch-free, Python 3.8.
+"""Which float values a refined step needs, and the decision made on them (docs/design.md §6.4,
+§6.5). Torch-free, Python 3.8.
 
-The pixel rule (cells mode). Let ``M`` be the INT8 step's best Q (after the second-best rule)
-and ``bound`` the file's calibrated pixel gap. Every heightmap pixel whose INT8 Q is at least
-``M - bound`` is a candidate. A pixel's Q is a convex combination (bilinear weights) of at most
-four coarse cells of one rotation (one coarse patch). Along each axis the pixels of a patch
-are points of one segment of interpolation weights, so the bilinear Q is linear along a pixel row
-and along a pixel column, and its largest value over the patch's pixels lies at one of the
-patch's four extreme pixels. A patch holds a candidate exactly when one of those four pixels has
-INT8 Q >= ``M - bound``, and then its corners are re-scored: exactly the cells the candidates
-need (a test on the corners alone re-scored ~25 % more cells). Un-rotating is a nearest lookup,
-so each heightmap-frame cell is one network output cell of that rotation (or a constant 0
-outside the rotated image, exact either way). The decision is the argmax over the pixels whose
-whole support was re-scored, on float values: whenever the float model's own best pixel is a
-candidate (the calibrated coverage), the decision is the float model's, second-best rule included.
-
-The rotation rule (rotations mode). The INT8 maps rank rotations well even where their argmax is
-wrong (the error is largely shared across the K rotations), so the float twin re-scores whole
-rotations: the ``k`` best by INT8 score, or those within the file's rotation ``bound`` of the best
-(at most ``k``), and decides by the argmax over them. The decision is the float model's whenever
-its best rotation is among them.
-
-Both rules' bound and cap are split-conformal quantiles of what held-out policy states measure
-(:func:`bound_from_gaps`, :func:`cap_from_ranks`, :func:`cells_rule`): a new, exchangeable
-state's float decision is among the re-scored ones with probability >= the coverage.
+The pixel rule (cells mode): every heightmap pixel whose INT8 Q is at least ``M - bound`` (``M``:
+the INT8 best after the second-best rule) is a candidate; a coarse patch holds one exactly when
+one of its four extreme pixels does, and then its corners are re-scored; the decision is the
+argmax over the pixels whose whole support was re-scored, on float values. The rotation rule
+(rotations mode): the float twin re-scores the ``k`` best rotations by INT8 score, or those within
+the rotation ``bound`` (at most ``k``). Both rules' bound and cap are split-conformal quantiles of
+what held-out policy states measure (:func:`bound_from_gaps`, :func:`cap_from_ranks`,
+:func:`cells_rule`).
 """
 
 from __future__ import annotations
@@ -37,7 +23,7 @@ import numpy as np
 from ...errors import EdgeqError
 from ..action import Action
 from ..postprocess import Postprocessor
-from .cells import check_finite, group_supports, plan_windows, rotation_equivalents
+from .cells import plan_windows
 from .mode import Mode
 
 #: Stands in for a cell that was not re-scored: any pixel that leans on one loses the argmax.
@@ -56,12 +42,21 @@ class StepRecord:
     threshold: Optional[float] = None  # cells mode: M - bound
 
 
-def _pairs(groups: list) -> Tuple[np.ndarray, np.ndarray]:
-    first = np.array([g[0] for g in groups], dtype=np.intp)
-    last = np.array([g[-1] for g in groups], dtype=np.intp)
+def _groups(a: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The distinct supports of an upsampling matrix's rows (every output pixel row is a convex
+    combination of the coarse rows of one of them), as their first and last coarse index."""
+    groups = list({tuple(np.flatnonzero(row).tolist()): None for row in a})
     if any(len(g) > 2 for g in groups):
         raise EdgeqError("bilinear upsampling weights span more than two coarse cells")
-    return first, last
+    return np.array([g[0] for g in groups], dtype=np.intp), np.array([g[-1] for g in groups], dtype=np.intp)
+
+
+def _support(g0: np.ndarray, g1: np.ndarray, o: int) -> np.ndarray:
+    """``(G, o)`` 0/1: which coarse indices each group uses."""
+    out = np.zeros((len(g0), o), dtype=np.float32)
+    out[np.arange(len(g0)), g0] = 1
+    out[np.arange(len(g0)), g1] = 1
+    return out
 
 
 def _extremes(a: np.ndarray, g0: np.ndarray, g1: np.ndarray) -> np.ndarray:
@@ -108,16 +103,10 @@ class CellRule:
     def __init__(self, post: Postprocessor) -> None:
         self.post = post
         self.K, self.o = post.K, post.o
-        self.r0, self.r1 = _pairs(group_supports(post.Ay))
-        self.c0, self.c1 = _pairs(group_supports(post.Ax))
-        o = self.o
-        self._rows = np.zeros((len(self.r0), o), dtype=np.float32)
-        self._rows[np.arange(len(self.r0)), self.r0] = 1
-        self._rows[np.arange(len(self.r0)), self.r1] = 1
-        self._cols = np.zeros((len(self.c0), o), dtype=np.float32)
-        self._cols[np.arange(len(self.c0)), self.c0] = 1
-        self._cols[np.arange(len(self.c0)), self.c1] = 1
-        self._rows_t = np.ascontiguousarray(self._rows.T)
+        self.r0, self.r1 = _groups(post.Ay)
+        self.c0, self.c1 = _groups(post.Ax)
+        self._rows_t = np.ascontiguousarray(_support(self.r0, self.r1, self.o).T)
+        self._cols = _support(self.c0, self.c1, self.o)
         self.gather = post._gather  # heightmap-frame cell -> flat network-output cell (K*o*o: outside)
         # weights of the two extreme pixel rows (columns) of every patch row (column) on its
         # first and second coarse row: (2 ends, G) each
@@ -214,13 +203,23 @@ def select_rotations(scores: np.ndarray, mode: Mode) -> np.ndarray:
     return order[: max(1, min(int(keep.sum()), mode.k))]
 
 
+def _float_q(q: Any, shape: Tuple[int, ...], what: str) -> np.ndarray:
+    """The float side's output as float32, checked to have ``shape`` and finite values."""
+    q = np.asarray(q, dtype=np.float32)
+    if q.shape != shape:
+        raise EdgeqError(f"{what} returned shape {q.shape}; expected {shape}")
+    if not np.isfinite(q).all():
+        raise EdgeqError(
+            f"{what} returned {int(q.size - np.isfinite(q).sum())} non-finite Q value(s) (NaN/inf)"
+        )
+    return q
+
+
 def refined_step(
     post: Postprocessor, mode: Mode, step: StepInput, float_side: FloatSide
 ) -> Tuple[Action, np.ndarray, StepRecord]:
-    """One refined decision (module docstring) in a cells or rotations ``mode``.
-
-    Returns the action, the coarse maps it was made on (float where re-scored, INT8 elsewhere)
-    and a :class:`StepRecord`."""
+    """One refined decision (module docstring) in a cells or rotations ``mode``: the action, the
+    coarse maps it was made on (float where re-scored, INT8 elsewhere) and a :class:`StepRecord`."""
     net_int8, fs = step.net_int8, float_side
     coarse8 = post.unrotate(net_int8)
     exclude = step.previous.key() if step.previous is not None else None
@@ -245,25 +244,14 @@ def refined_step(
     mixed = np.array(net_int8, dtype=np.float32, copy=True)
     exact = np.zeros((K, post.o, post.o), dtype=bool)
     if len(windows):
-        q = np.asarray(fs.cells(windows), dtype=np.float32)  # type: ignore[misc]
         b = fs.block
-        if q.shape != (len(windows), net_int8.shape[1], b, b):
-            raise EdgeqError(
-                f"cells graph returned shape {q.shape}; expected {(len(windows), net_int8.shape[1], b, b)}"
-            )
-        check_finite(q, "cells graph")
+        q = _float_q(fs.cells(windows), (len(windows), net_int8.shape[1], b, b), "cells graph")  # type: ignore[misc]
         for (k, i0, j0), blk in zip(windows, q):
             mixed[k, :, i0 : i0 + b, j0 : j0 + b] = blk
             exact[k, i0 : i0 + b, j0 : j0 + b] = True
     if whole:
         sel_whole = np.asarray(whole, dtype=np.intp)
-        out = np.asarray(fs.rotations(sel_whole), dtype=np.float32)
-        if out.shape != (len(whole),) + net_int8.shape[1:]:
-            raise EdgeqError(
-                f"float twin returned shape {out.shape}; expected {(len(whole),) + net_int8.shape[1:]}"
-            )
-        check_finite(out, "float twin")
-        mixed[sel_whole] = out
+        mixed[sel_whole] = _float_q(fs.rotations(sel_whole), (len(whole),) + net_int8.shape[1:], "float twin")
         exact[sel_whole] = True
     seconds = time.perf_counter() - t0
     coarse = post.unrotate(mixed)
@@ -278,7 +266,7 @@ def refined_step(
         tuple(touched),
         int(len(windows)),
         len(whole),
-        rotation_equivalents(len(windows), len(whole), fs.block_cost),
+        float(len(windows) * fs.block_cost + len(whole)),  # rotation-equivalents
         float(seconds),
         threshold,
     )
@@ -287,10 +275,9 @@ def refined_step(
 
 # -- the rules' bound and cap, from held-out policy states ----------------------------------------
 def rotation_scores(post: Postprocessor, coarse: np.ndarray) -> np.ndarray:
-    """``(K,)``: each rotation's best Q over both primitives and every heightmap pixel.
-
-    Exact for the upsampled maps: the bilinear interpolant's maximum lies on the candidate rows
-    and columns that :meth:`Postprocessor.best` also evaluates."""
+    """``(K,)``: each rotation's best Q over both primitives and every heightmap pixel (exact: the
+    bilinear interpolant's maximum lies on the candidate rows and columns :meth:`Postprocessor.best`
+    also evaluates)."""
     return post.candidates(coarse).max(axis=(0, 2, 3))
 
 
@@ -322,8 +309,7 @@ def conformal_index(n: int, coverage: float) -> int:
 
 def bound_from_gaps(gaps: Any, coverage: float = DEFAULT_COVERAGE) -> float:
     """The split-conformal quantile of the held-out states' gaps at ``coverage`` (with 200 states
-    and 0.995, the largest gap): a new state's gap lies within it with probability >= ``coverage``.
-    docs/quantization.md has the measured trade-off between coverage and float work."""
+    and 0.995, the largest gap): a new state's gap lies within it with probability >= ``coverage``."""
     g = np.sort(np.asarray(gaps, dtype=np.float64))
     if g.size == 0 or not np.isfinite(g).all() or (g < 0).any():
         raise EdgeqError("the adaptive bound needs at least one finite, non-negative rotation gap")
@@ -333,22 +319,16 @@ def bound_from_gaps(gaps: Any, coverage: float = DEFAULT_COVERAGE) -> float:
 def cap_from_ranks(ranks: Any, num_rotations: int, coverage: float = DEFAULT_COVERAGE) -> int:
     """The most rotations a rule looks at: the conformal quantile (as :func:`bound_from_gaps`) of
     the INT8 rank of the float-best rotation on the held-out states, plus one (rank r needs r + 1
-    rotations), at most K. The gap is heavy-tailed (one state with a large INT8 error sets a bound
-    under which every state re-scores many rotations); the rank stays small."""
+    rotations), at most K."""
     r = np.sort(np.asarray(ranks, dtype=np.int64))
     if r.size == 0 or (r < 0).any():
         raise EdgeqError("the adaptive cap needs at least one non-negative rotation rank")
     return int(min(num_rotations, int(r[conformal_index(int(r.size), coverage)]) + 1))
 
 
-#: Rotations the cells rule looks at beyond the held-out states' conformal rank quantile: the rank
-#: is discrete and its tail thin (docs/quantization.md: one more rotation, 0.06 rotation-equivalents
-#: more float work, raised top-1 on states from other scenes from 98.0 % to 99.3 %).
+#: Rotations the cells rule looks at beyond the conformal rank quantile, and the factor on the pixel
+#: gaps' conformal quantile that makes its bound: the figures behind both are in docs/design.md §6.5.
 CELLS_CAP_MARGIN = 1
-
-#: The cells bound is the pixel gaps' conformal quantile times this: the quantile of one draw of
-#: held-out states is itself random (with 200 states at 0.995 it is their largest gap, a realised
-#: coverage of Beta(200, 1)); docs/quantization.md has the re-draw study behind 1.5.
 CELLS_BOUND_MARGIN = 1.5
 
 

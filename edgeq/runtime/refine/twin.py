@@ -1,21 +1,15 @@
 """The INT8 file's refine record and its file set (the float twin, the cells graph): one identity.
 
-An INT8 file made by ``edgeq calibrate`` carries a :class:`RefineRecord` in ``edgeq.info``
-(``refine``): its float twin (the fp32 model it was calibrated from: a plain file name in the INT8
-file's own folder and that file's sha256), the whole-rotation rule (``bound``, ``max_rotations``),
-the cells rule where the network's receptive field is local (:class:`CellsRecord`: the twin's
-cells graph, its sha256, the pixel ``bound`` and rotation ``cap`` fitted on held-out policy
-states) and the mode the file asks for (``default``, ``default_k``). The record is declared once
-(:mod:`edgeq.runtime.records`): calibrate writes it with :meth:`RefineRecord.to_dict`, every
-reader takes it back with :func:`refine_record`, strictly (types, ranges, unknown fields refused).
-The INT8 file's weight digest covers its metadata, so the record cannot change without the file
-being refused as corrupted (:mod:`edgeq.runtime.digest`).
+:class:`RefineRecord` (``refine`` in an INT8 file's ``edgeq.info``) names the float twin (a plain
+file name in the INT8 file's folder and its sha256), the whole-rotation rule, the cells rule
+(:class:`CellsRecord`) and the mode the file asks for. It is declared once
+(:mod:`edgeq.runtime.records`): calibrate writes it with :meth:`RefineRecord.to_dict`, every reader
+takes it back with :func:`refine_record`, strictly. The INT8 file's weight digest covers its
+metadata, so the record cannot change without the file being refused as corrupted.
 
-:func:`open_file_set` is the one place the files beside it are tied to it: the twin's sha256 is
-the one the record names and the one the calibration recorded (``calibration.fp32_sha256``); the
-cells graph's sha256 is the one the record names, the twin it was cut from (its own
-``twin_sha256``) is the twin opened, its inputs are the ones its recorded geometry needs, and the
-record's counts fit what that geometry's plan can need. Torch-free, Python 3.8.
+:func:`open_file_set` is the one place the files beside it are tied to it: sha256s as the record
+(and the calibration) names them, the cells graph cut from that twin, its inputs the ones its
+recorded geometry needs. Torch-free, Python 3.8.
 """
 
 from __future__ import annotations
@@ -25,10 +19,11 @@ import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Callable, Dict, Optional
 
 from ...errors import EdgeqError
-from ..records import Schema, declared, decode, encode, integer, number, record, text
+from ..records import RecordError, Schema, declared, decode, encode, integer, number, record, text
+from ..trt.cells_engine import blocks_per_rotation
 from .cells import MAX_BLOCK, CellGeometry, CellPlan
 
 MAX_BOUND = 1e6  # Q units; a Q map's span is ~1
@@ -38,31 +33,27 @@ MAX_TWIN_BYTES = 1 << 31  # 2 GiB: no Q-network twin is larger; checked before h
 DEFAULTS = ("cells", "adaptive", "fixed")
 
 
-def _file_name_check(v: Any, key: str) -> Any:
-    ok = (
-        isinstance(v, str)
-        and 0 < len(v) <= 255
-        and not v.startswith(".")
-        and not any(c in v for c in "/\\\x00")
-        and v == v.strip()
+def _matching(what: str, ok: Callable[[Any], bool]) -> Schema:
+    """A string schema that accepts what ``ok`` says yes to."""
+
+    def check(v: Any, key: str) -> Any:
+        if not (isinstance(v, str) and ok(v)):
+            raise RecordError(key, v, what)
+        return v
+
+    return Schema(what, check)
+
+
+def _plain_name(v: str) -> bool:
+    return (
+        0 < len(v) <= 255 and not v.startswith(".") and not any(c in v for c in "/\\\x00") and v == v.strip()
     )
-    if not ok:
-        from ..records import RecordError
-
-        raise RecordError(key, v, FILE_NAME.what)
-    return v
 
 
-def _sha_check(v: Any, key: str) -> Any:
-    if not (isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)):
-        from ..records import RecordError
-
-        raise RecordError(key, v, SHA256.what)
-    return v
-
-
-FILE_NAME = Schema("a plain file name in the INT8 file's folder", _file_name_check)
-SHA256 = Schema("a sha256 hex digest (64 of 0-9a-f)", _sha_check)
+FILE_NAME = _matching("a plain file name in the INT8 file's folder", _plain_name)
+SHA256 = _matching(
+    "a sha256 hex digest (64 of 0-9a-f)", lambda v: len(v) == 64 and set(v) <= set("0123456789abcdef")
+)
 Q_DIFF = number(0.0, MAX_BOUND)
 FRACTION = number(0.0, 1.0, lo_open=True, hi_open=True)
 STATES = integer(1, MAX_STATES)
@@ -142,7 +133,7 @@ class RefineRecord:
 
 def refine_record(file_info: Any, where: str, num_rotations: int) -> Optional[RefineRecord]:
     """The INT8 file's refine record, checked (None: the file names no float twin)."""
-    value = file_info.get("refine") if isinstance(file_info, dict) else None
+    value = file_info.get("refine")
     if value is None:
         return None
     return RefineRecord.from_dict(value, f"'{where}'", num_rotations)
@@ -178,7 +169,6 @@ def _not_the_one(what: str, path: Path, int8_name: str, how: str) -> EdgeqError:
 class FileSet:
     """An INT8 file's twin and cells graph, checked to be the ones it was calibrated with."""
 
-    record: RefineRecord
     twin: Path
     cells: Optional[Path] = None
     geometry: Optional[CellGeometry] = None
@@ -208,7 +198,7 @@ def open_file_set(int8_path: Path, file_info: Dict[str, Any], spec: Any, with_ce
             "float twin", twin, where, "sha256 differs from the fp32 file it was calibrated from"
         )
     if not with_cells or rec.cells is None:
-        return FileSet(rec, twin)
+        return FileSet(twin)
     c = rec.cells
     cells = beside(int8_path, c.model, "cells graph")
     if file_sha256(cells, max_bytes=MAX_TWIN_BYTES) != c.sha256:
@@ -223,22 +213,13 @@ def open_file_set(int8_path: Path, file_info: Dict[str, Any], spec: Any, with_ce
             f"cells graph '{cells.name}' is for {geo.input_size}-pixel inputs and {geo.output_size} "
             f"cells; '{where}' has {spec.input_size} and {spec.output_size}"
         )
-    most = max_windows(geo, c.cap, spec.num_rotations)
+    most = min(c.cap, spec.num_rotations) * blocks_per_rotation(geo)
     if c.windows_mean is not None and c.windows_mean > most:
         raise EdgeqError(
             f"'{where}' edgeq.info refine: 'cells.windows_mean' is {c.windows_mean:g}; expected at most "
             f"{most} (the cell blocks its plan can send in one step)"
         )
-    return FileSet(rec, twin, cells, geo)
-
-
-def max_windows(geometry: CellGeometry, cap: int, num_rotations: int) -> int:
-    """The most cell blocks one step can send: a rotation whose windows would cost a whole rotation
-    is re-scored whole instead, and the greedy cover never uses more than a map's distinct windows."""
-    cost = float(geometry.block_cost)
-    distinct = (geometry.output_size - geometry.block + 1) ** 2
-    per = distinct if cost <= 0 else min(distinct, int(1.0 / cost) + 1)
-    return min(int(cap), int(num_rotations)) * per
+    return FileSet(twin, cells, geo)
 
 
 def read_cells_graph(path: Path) -> Any:
@@ -304,17 +285,3 @@ def same_spec(a: Any, b: Any, twin_name: str, int8_name: str) -> None:
         raise EdgeqError(
             f"float twin '{twin_name}' takes other heightmaps than '{int8_name}' ({', '.join(diff)} differ)"
         )
-
-
-__all__ = [
-    "CellsRecord",
-    "FileSet",
-    "RefineRecord",
-    "beside",
-    "check_kind",
-    "max_windows",
-    "open_file_set",
-    "read_cells_graph",
-    "refine_record",
-    "same_spec",
-]
