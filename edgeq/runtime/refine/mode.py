@@ -15,6 +15,7 @@ from typing import Any, Dict, Optional
 
 from ...errors import EdgeqError
 from ..bounds import integer, quote
+from .twin import NO_TWIN, no_twin
 
 #: What ``Runtime(refine=...)`` / ``--refine`` accept besides a number of rotations.
 WORDS = ("auto", "cells", "adaptive", "twin", "off")
@@ -252,15 +253,8 @@ def resolve(
         )
     if record is None:
         if request.word == "auto":
-            return Resolution(
-                PLAIN,
-                "plain INT8: the file names no float twin (calibrated with refine=0 or by an older edgeq)",
-                caveat=True,
-            )
-        raise EdgeqError(
-            f"'{file.name}' names no float twin (calibrated with refine=0 or by an older edgeq); "
-            "re-run edgeq calibrate, or run plain INT8 with refine=0"
-        )
+            return Resolution(PLAIN, f"plain INT8: the file {NO_TWIN}", caveat=True)
+        raise no_twin(file.name)
     res = _file_mode(request, record, file)
     if res.mode.kind == "cells" and backend.tensorrt and not backend.cells_engine:
         hint = backend.engine_hint or "no TensorRT engine of the cells graph beside the file"

@@ -131,6 +131,14 @@ class RefineRecord:
         return rec if rec.max_rotations is not None else dataclasses.replace(rec, max_rotations=num_rotations)
 
 
+#: What an INT8 file without a refine record is.
+NO_TWIN = "names no float twin (calibrated with refine=0 or by an older edgeq)"
+
+
+def no_twin(where: str) -> EdgeqError:
+    return EdgeqError(f"'{where}' {NO_TWIN}; re-run edgeq calibrate, or run plain INT8 with refine=0")
+
+
 def refine_record(file_info: Any, where: str, num_rotations: int) -> Optional[RefineRecord]:
     """The INT8 file's refine record, checked (None: the file names no float twin)."""
     value = file_info.get("refine")
@@ -183,10 +191,7 @@ def open_file_set(int8_path: Path, file_info: Dict[str, Any], spec: Any, with_ce
     where = int8_path.name
     rec = refine_record(file_info, where, spec.num_rotations)
     if rec is None:
-        raise EdgeqError(
-            f"'{where}' names no float twin (calibrated with refine=0 or by an older edgeq); re-run edgeq "
-            "calibrate, or run plain INT8 with refine=0"
-        )
+        raise no_twin(where)
     twin = beside(int8_path, rec.float_model, "float twin")
     twin_sha = file_sha256(twin, max_bytes=MAX_TWIN_BYTES)
     if twin_sha != rec.float_sha256:
