@@ -14,7 +14,9 @@ SIGINT and prints:
 - the decision step the node's loop measured (``work_ms``: heightmap, network, target) and the
   runtime's network step (``stages.total``), from the node's figures at shutdown;
 - per frame, latency minus that frame's decision step (``step_ms`` of its decision): what the
-  node adds (transport, decoding, pairing, tf, hand-over, publishing; target: <= 5 ms).
+  node adds (transport, decoding, pairing, tf, hand-over, publishing; target: <= 5 ms);
+- after the node has stopped: how many of its decisions equal ``Runtime.step_camera`` on the
+  same frames (same model and backend), and which frames differ.
 
 Needs ROS 1 importable (``make setup-ros``); run it from a checkout of edgeq (the scene is the tests').
 """
@@ -170,6 +172,7 @@ def main() -> None:
         with got:
             got.wait_for(lambda: stamps[-1] in decisions, timeout=BOUND)
         timed = [decisions[s] for s in stamps if s in decisions]
+        keys = [tuple(decisions[s]["key"]) if s in decisions else None for s in stamps]
     finally:
         if node is not None:
             node.send_signal(signal.SIGINT)
@@ -186,6 +189,13 @@ def main() -> None:
     if node.returncode != 0:
         raise SystemExit(f"error: the node exited {node.returncode}: {err[-2000:]}")
     figures = json.loads(err.strip().splitlines()[-1])
+    from edgeq import Runtime
+
+    rt = Runtime(a.model, backend=a.backend)
+    try:
+        ref = [rt.step_camera(c, d, sc.K, sc.POSE, previous=None).key() for c, d in frames]
+    finally:
+        rt.close()
     lat = pct([d["latency_ms"] for d in timed])
     loop = figures["loop"]
     work, network = loop["work_ms"], loop["stages"]["total"]
@@ -206,6 +216,8 @@ def main() -> None:
         "received_ms": pct([d["received_ms"] for d in timed]),
         "wait_ms": pct([d["wait_ms"] for d in timed]),
         "publish_ms": pct([d["latency_ms"] - d["received_ms"] - d["wait_ms"] - d["step_ms"] for d in timed]),
+        "equal_to_step_camera": sum(k == r for k, r in zip(keys, ref)),
+        "different": [i for i, (k, r) in enumerate(zip(keys, ref)) if k is not None and k != r],
         "node_figures": figures,
         "loadavg": list(os.getloadavg()),
     }
