@@ -98,7 +98,9 @@ def color_image(msg: Any) -> np.ndarray:
     channels, order = COLOR_ENCODINGS[enc]
     rows = _rows(msg, channels, "colour")
     px = rows.reshape(rows.shape[0], -1, channels)
-    return np.ascontiguousarray(px[:, :, list(order)])
+    # slices for the orders that have one (a strided copy), an index list for mono8
+    pick = {(0, 1, 2): slice(0, 3), (2, 1, 0): slice(2, None, -1)}.get(order, list(order))
+    return px[:, :, pick].copy(order="C")
 
 
 def compressed_color(msg: Any) -> np.ndarray:
