@@ -3,12 +3,48 @@
 Every problem caused by the user's input (a bad value, a missing file, a model without a spec)
 raises :class:`EdgeqError` with a one-line message that names the bad value and what is accepted.
 The CLI prints that line and exits with status 2; library users catch it like a ``ValueError``.
+A message is one line whatever it quotes (:func:`one_line`): a file name holding a newline or
+another control character is shown escaped, the bytes of a name that are not UTF-8 as ``\\xff``.
 """
 
 from __future__ import annotations
 
+import codecs
 import difflib
-from typing import Iterable, Union
+import os
+from typing import Iterable, Tuple, Union
+
+#: The error handler the CLI prints with (:func:`edgeq.cli.guard.begin`): a file name's bytes
+#: that are not UTF-8 are printed as ``\\xff``, as an error line shows them, never a traceback
+#: (a UTF-8 locale's stdout refuses them: ``UnicodeEncodeError``).
+NAME_ERRORS = "edgeq-names"
+
+
+def _names(error: UnicodeError) -> Tuple[str, int]:
+    if not isinstance(error, UnicodeEncodeError):
+        raise error
+    bad = error.object[error.start : error.end]
+    shown = "".join(
+        f"\\x{ord(c) - 0xDC00:02x}" if 0xDC80 <= ord(c) <= 0xDCFF else c.encode("unicode_escape").decode()
+        for c in bad
+    )
+    return shown, error.end
+
+
+codecs.register_error(NAME_ERRORS, _names)
+
+
+def one_line(text: str) -> str:
+    """``text`` with every character that is not printable (newline, carriage return, tab, escape
+    codes) written as its Python escape, and the bytes of a file name that are not UTF-8 (the
+    surrogate escapes :func:`os.fsdecode` makes) as ``\\xff``: one line a terminal shows as it is."""
+    try:
+        text = os.fsencode(text).decode("utf-8", "backslashreplace")
+    except (UnicodeError, ValueError):  # a lone surrogate that is no escaped byte
+        pass
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 class EdgeqError(ValueError):
@@ -21,6 +57,8 @@ class EdgeqError(ValueError):
     """
 
     def __init__(self, *args: object, params: Iterable[str] = ()) -> None:
+        if len(args) == 1 and isinstance(args[0], str):
+            args = (one_line(args[0]),)
         super().__init__(*args)
         self.params = tuple(params)
 

@@ -234,3 +234,43 @@ def test_guard_is_the_one_output_check(tmp_path: Path) -> None:
             check()
     with pytest.raises(EdgeqError, match="would write over .*the study's record"):
         guard(inputs=[("the study's record", src)], outputs={"--json": (src, ".json")})
+
+
+# -- a command's inputs -----------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["fifo", "char-device", "socket"])
+def test_a_command_input_that_is_a_special_file_is_named_as_what_it_is(
+    tmp_path: Path, run_cli, kind: str
+) -> None:  # type: ignore[no-untyped-def]
+    """Each command's inputs, checked by the guard before any work: a model, a checkpoint, a
+    ``--data`` source that is a FIFO, a device or a socket is named as what it is, in one line,
+    exit 2, and never opened (a FIFO would wait for a writer)."""
+    import shutil
+
+    special = tmp_path / "special.onnx"
+    if kind == "fifo":
+        os.mkfifo(special)
+    elif kind == "char-device":
+        special = Path(os.devnull)
+    else:
+        import socket
+
+        sock = socket.socket(socket.AF_UNIX)
+        sock.bind(str(special))
+    words = {
+        "fifo": "is a FIFO (named pipe); expected a regular file",
+        "char-device": "is a character device; expected a regular file",
+        "socket": "is a socket; expected a regular file",
+    }[kind]
+    model = shutil.copy(FIXTURES / "tiny-160.onnx", tmp_path / "m.onnx")
+    for args in (
+        ["bench", special, "--backend", "ort-fp32", "--steps", "1"],
+        ["compare", model, special, "--images", "2", "--data", "synth"],
+        ["calibrate", model, "--images", "6", "--data", special, "-o", tmp_path / "q.int8.onnx"],
+        ["export", special, "-o", tmp_path / "e.onnx"],
+    ):
+        before = sorted(os.listdir(tmp_path))
+        code, out, err = _in_time(lambda a=args: run_cli(a))
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args[0], err)
+        assert words in lines[0] and fileio.shown(special) in lines[0], (args[0], lines[0])
+        assert sorted(os.listdir(tmp_path)) == before

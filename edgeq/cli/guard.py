@@ -3,13 +3,16 @@
 :func:`guard` refuses, with one line and exit 2, before any work: what
 :func:`edgeq.outputs.check_outputs` refuses (an output that is one of the command's inputs, by
 resolved path or device + inode; two outputs that are one file; a wrong suffix or kind; an
-unwritable folder; implemented there once, for commands, recipes and studies alike), and a seed
-outside ``0 .. 2**32 - 1`` or a count outside its bounds.
+unwritable folder; implemented there once, for commands, recipes and studies alike), an input
+that is a FIFO, a device or a socket (:func:`check_inputs`), and a seed outside ``0 .. 2**32 - 1``
+or a count outside its bounds.
 
 :func:`begin` / :func:`interrupted` / :func:`end` are what ``edgeq.cli.app.main`` calls: SIGTERM
 and SIGINT both unwind the command (so every ``atomic_path`` removes its temp file), the run's
 scratch folder (:func:`edgeq.fileio.run_scratch`, where :mod:`tempfile` points during a run) is
-removed, and one line says what was kept. Exit 130 for Ctrl-C, 143 for SIGTERM.
+removed, and one line says what was kept. Exit 130 for Ctrl-C, 143 for SIGTERM. During a run,
+stdout prints any file name (the bytes of one that are not UTF-8 as ``\\xff``, never a
+``UnicodeEncodeError`` after the work is done).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import stat
 import sys
 import tempfile
 import threading
@@ -24,7 +28,7 @@ from pathlib import Path
 from typing import Any, Dict, Mapping, NoReturn, Optional, Sequence, Tuple, Union
 
 from .. import fileio
-from ..errors import EdgeqError
+from ..errors import NAME_ERRORS, EdgeqError, one_line
 from ..fileio import PathLike
 
 DIR = "folder"  # the kind of an output that is a folder
@@ -65,7 +69,26 @@ def guard(
             raise EdgeqError(
                 f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}"
             )
+    check_inputs(inputs)
     check_outputs(inputs, outputs)
+
+
+def check_inputs(inputs: Sequence[Union[None, PathLike, Tuple[str, PathLike]]]) -> None:
+    """An input that is there is a regular file or a folder (a data folder): a FIFO, a device or
+    a socket is named as what it is, before any work and without being opened (a FIFO is never
+    waited on). A missing input is left to its reader (a zoo name is no file)."""
+    for item in inputs:
+        if item is None:
+            continue
+        what, path = item if isinstance(item, tuple) else ("", item)
+        if str(path) == "":
+            continue
+        try:
+            mode = os.stat(path).st_mode
+        except (OSError, ValueError):  # missing, unreadable, a NUL byte: its reader says which
+            continue
+        if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            fileio.check_regular(path, what or "input file")
 
 
 # -- interrupts, the scratch folder --------------------------------------------------------------
@@ -90,6 +113,7 @@ def begin() -> None:
         for s in _state["handlers"]:
             signal.signal(s, _handler)
     _state["tempdir"] = tempfile.tempdir
+    _state["stdout"] = _print_names(sys.stdout)
     try:
         tempfile.tempdir = str(fileio.run_scratch())
     except OSError as e:  # no writable temp folder: libraries will say so when they need one
@@ -100,6 +124,20 @@ def begin() -> None:
             sys.exit(2)
     except KeyboardInterrupt as e:  # a signal already, before the command started
         end_now(e)
+
+
+def _print_names(stream: Any) -> Optional[Tuple[Any, str]]:
+    """Let ``stream`` print any file name: a strict stdout (a UTF-8 locale's) takes the bytes of a
+    name that are not UTF-8 as ``\\xff`` (:data:`edgeq.errors.NAME_ERRORS`) instead of raising
+    after the work is done. Returns (stream, its errors) to restore, or None if unchanged."""
+    errors = getattr(stream, "errors", None)
+    if errors != "strict" or not hasattr(stream, "reconfigure"):
+        return None  # surrogateescape (a C locale's) writes the name's bytes as they are
+    try:
+        stream.reconfigure(errors=NAME_ERRORS)
+    except Exception:  # noqa: BLE001 - a stream that cannot change keeps its rule
+        return None
+    return stream, errors
 
 
 def end_now(exc: BaseException) -> NoReturn:
@@ -120,6 +158,10 @@ def end() -> None:
             interrupted(Terminated() if _state["signalled"] == signal.SIGTERM else KeyboardInterrupt())
     finally:
         tempfile.tempdir = _state["tempdir"]
+        stream, errors = _state.pop("stdout", None) or (None, None)
+        if stream is not None:
+            with contextlib.suppress(Exception):
+                stream.reconfigure(errors=errors)
         handlers, _state["handlers"] = _state["handlers"], None
         if handlers is not None:
             for s, h in handlers.items():
@@ -150,7 +192,8 @@ def interrupted(exc: BaseException) -> NoReturn:
         )
     what = "; ".join(parts) if parts else "no output was written"
     print(
-        f"interrupted ({'SIGTERM' if term else 'Ctrl-C'}): {what}; temporary files removed", file=sys.stderr
+        one_line(f"interrupted ({'SIGTERM' if term else 'Ctrl-C'}): {what}; temporary files removed"),
+        file=sys.stderr,
     )
     sys.exit(143 if term else 130)
 
@@ -164,6 +207,6 @@ def os_failure(exc: BaseException) -> NoReturn:
         )
     else:
         e = exc if isinstance(exc, OSError) else OSError(str(exc))
-        where = f"'{e.filename}': " if e.filename else ""
+        where = f"{fileio.shown(e.filename, 200)}: " if e.filename else ""
         print(f"error: {where}{e.strerror or e}", file=sys.stderr)
     sys.exit(2)
