@@ -138,8 +138,14 @@ def _take_stale(path: Path) -> Optional[int]:
 
 
 def temp_name(dest: Path) -> Path:
-    """The temporary path used for ``dest`` by this process (random part fresh each call)."""
-    return dest.with_name(f".{dest.name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_MARK}")
+    """The temporary path used for ``dest`` by this process (random part fresh each call). Its
+    name is valid UTF-8 even where ``dest``'s is not (each byte that is not shown as ``%ff``): the
+    temp file is what a library (ONNX Runtime, OpenVINO) opens to check an output before its
+    rename, and they take only UTF-8 paths."""
+    name = dest.name
+    if not is_utf8_name(name):
+        name = "".join(c if is_utf8_name(c) else f"%{ord(c) & 0xFF:02x}" for c in name)
+    return dest.with_name(f".{name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_MARK}")
 
 
 def sweep_stale(folder: PathLike) -> List[Path]:

@@ -10,11 +10,14 @@ for what it is, in one line, and what edgeq accepts elsewhere is accepted here t
 - a bench entry's options are checked before work, ``threads`` as ``--threads`` is;
 - a recipe takes what the command line takes (``calibrate.data: synth``) and refuses a key
   given twice;
-- a model whose name is not UTF-8 is opened from its bytes.
+- a model whose name is not UTF-8 is opened from its bytes, and calibrated under that name;
+- a message is one line whatever name it quotes (``edgeq.errors.one_line``, in ``EdgeqError``);
+- the measurement cache's note names a lock that cannot be taken, also on a busy machine.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 from pathlib import Path
@@ -27,6 +30,7 @@ from edgeq import fileio
 from edgeq.errors import EdgeqError
 from edgeq.runtime import ClosedLoop, Runtime
 from edgeq.runtime.bounds import MAX_STATS_WINDOW, integer, parse_count, whole
+from edgeq.runtime.digest import graph_bytes
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -213,3 +217,101 @@ def test_a_model_whose_name_is_not_utf8_is_opened_from_its_bytes(tmp_path: Path)
     with pytest.raises(EdgeqError, match="not valid UTF-8 and its weights lie in external data") as e:
         Runtime(ext, backend="ort-fp32")
     assert "\n" not in str(e.value)
+
+
+def test_a_model_whose_name_is_not_utf8_is_calibrated_under_that_name(run_cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """The INT8 file is checked by ONNX Runtime before its rename, at its temporary path: that
+    path is UTF-8 whatever the output's name (``edgeq.fileio.temp_name``); what the command
+    prints names it as an error line would (``edgeq.errors.NAME_ERRORS``). The graph made is
+    the one made under plain names (the same bytes in, the same seed), and the file set (the
+    INT8 file, its twin copied under the fp32 file's name) opens and decides."""
+    src = os.fsdecode(os.fsencode(str(tmp_path)) + b"/\xff-m.onnx")
+    shutil.copy(FIXTURES / "tiny-160.onnx", src)
+    shutil.copy(FIXTURES / "tiny-160.onnx", tmp_path / "plain.onnx")
+    out = os.fsdecode(os.fsencode(str(tmp_path)) + b"/q/\xfe.int8.onnx")
+    args = ["--images", "6", "--heldout", "0", "--data", "synth", "--no-progress"]
+    code, printed, err = run_cli(["calibrate", src, "-o", out] + args)
+    assert code == 0, err
+    # a strict stdout (a UTF-8 locale's, as capsys's) prints the name's bytes as an error line does
+    assert "wrote " in printed and "\\xfe.int8.onnx" in printed and "\\xff-m.onnx" in printed
+    code, _, err = run_cli(
+        ["calibrate", tmp_path / "plain.onnx", "-o", tmp_path / "r" / "p.int8.onnx"] + args
+    )
+    assert code == 0, err
+    assert os.path.isfile(os.path.join(os.path.dirname(out), os.path.basename(src)))  # the twin's copy
+    assert not [n for n in os.listdir(os.path.dirname(out)) if n.endswith(fileio.TMP_MARK)]
+    # the same calibration as under plain names: the same graph, bit for bit
+    plain = tmp_path / "r" / "p.int8.onnx"
+    assert (
+        hashlib.sha256(graph_bytes(Path(out).read_bytes())).digest()
+        == hashlib.sha256(graph_bytes(plain.read_bytes())).digest()
+    )
+    color, depth = _scene()
+    rt = Runtime(out, backend="ort-int8", refine="twin")  # its twin opened by its own name
+    assert rt.refine_mode.label == "fp32 twin"
+    rt.step(color, depth, previous=None)
+    rt.close()
+
+
+# -- one line, whatever a message quotes -----------------------------------------------------------
+def test_a_message_is_one_line_whatever_name_it_quotes(run_cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A file name may hold a newline, a carriage return, an escape code or bytes that are not
+    UTF-8 (Linux allows all but ``/`` and NUL): each message quoting one is still one line, the
+    character written as its Python escape (hand-written references below)."""
+    from edgeq.errors import one_line
+    from edgeq.runtime.digest import GRAPH_DIGEST_KEY
+
+    assert one_line("a\nb\rc\td\x1b[0m") == "a\\nb\\rc\\td\\x1b[0m"
+    assert (
+        one_line(os.fsdecode(b"\xff.onnx")) == "\\xff.onnx"
+        and one_line("caf\u00e9 \u00fc") == "caf\u00e9 \u00fc"
+    )
+    assert str(EdgeqError("model 'x\ny.onnx' is bad")) == "model 'x\\ny.onnx' is bad"
+    # a file whose stored digest does not match, under a name with a newline: the library's line
+    data = (FIXTURES / "tiny-160.onnx").read_bytes()
+    at = data.index(GRAPH_DIGEST_KEY.encode()) + len(GRAPH_DIGEST_KEY) + 2  # the digest's first hex digit
+    flipped = data[:at] + (b"0" if data[at : at + 1] != b"0" else b"1") + data[at + 1 :]
+    for name, shown in (("x\ny.onnx", "x\\ny.onnx"), ("x\ry\x1b.onnx", "x\\ry\\x1b.onnx")):
+        (tmp_path / name).write_bytes(flipped)
+        with pytest.raises(EdgeqError, match="is corrupted") as e:
+            Runtime(tmp_path / name, backend="ort-fp32")
+        assert "\n" not in str(e.value) and "\r" not in str(e.value) and shown in str(e.value)
+        # the command line's: a missing model, a corrupted one
+        for args in (
+            ["bench", tmp_path / ("no-" + name), "--backend", "ort-fp32", "--steps", "1"],
+            ["bench", tmp_path / name, "--backend", "ort-fp32", "--steps", "1"],
+        ):
+            code, out, err = run_cli(args)
+            lines = err.strip().splitlines()
+            assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+            assert shown in lines[0] and "\r" not in err
+
+
+# -- the measurement cache's note -------------------------------------------------------------------
+@pytest.mark.parametrize("where", ["file", "devnull", "lock-folder"])
+def test_a_cache_that_cannot_be_locked_is_named_on_a_busy_machine_too(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    """The lock is why nothing can be cached, whatever the load: the note names it first, then
+    the load it measured under (a note saying only "load 7.9" would promise a cache next time)."""
+    from edgeq.runtime.backends import measured
+
+    if where == "file":
+        (tmp_path / "plain").write_text("x")
+        monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "plain"))
+        want = "is a regular file, not a folder"
+    elif where == "devnull":
+        monkeypatch.setenv("EDGEQ_CACHE", os.devnull)
+        want = "'/dev/null' is a character device, not a folder"
+    else:
+        monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
+        (tmp_path / "cache" / "autotune" / measured.LOCK_NAME).mkdir(parents=True)
+        want = "it is a folder, not a lock file"
+    monkeypatch.setattr(measured, "load_now", lambda: (40.0, 40.0, 40.0))  # far above BUSY_LOAD a core
+    monkeypatch.delenv(measured.MODE_ENV, raising=False)
+    t1, t4 = measured.Timings(1.0, 0.9, 1.1, 5), measured.Timings(4.0, 3.9, 4.1, 5)
+    got = measured.measured_choice({"candidates": ["a", "b"]}, lambda: ({"a": t1, "b": t4}, {}, []))
+    assert got.record is not None and got.record.choice == "a" and not got.cached
+    note = got.not_cached
+    assert note.startswith("cannot lock ") and want in note and "\n" not in note, note
+    assert "load 40.00 on" in note and note.index(want) < note.index("load 40.00")

@@ -23,7 +23,7 @@ twin alone (:mod:`edgeq.runtime.refine.choice`). Both go through here:
   a start that waited reads what the other one cached instead of measuring at half speed beside
   it. A lock that cannot be taken (another process keeps it, ``EDGEQ_CACHE`` names a file,
   ``/dev/null``, a lock path that is a folder) means: measured, used, not cached, and the note
-  says why and how long it waited.
+  says why (that reason first, also on a busy machine) and how long it waited.
 - **Only quiet, decisive measurements are kept**: not when the 1-minute load average before
   measuring was above :data:`BUSY_LOAD` per usable core, nor when the winner's spread overlaps
   the runner-up's (its p75 at or above the other's p25). The choice is still used for this run.
@@ -312,18 +312,20 @@ def measured_choice(key: Dict[str, Any], measure: Callable[[], Measurement]) -> 
             load=load,
             extra=dict(extra) or None,
         )
-        why = why_not_cached(rec.measured, load, cores())
-        if why is None and not lock.held:
-            why = _lock_text(lock.why)
-        if why is None:
-            why = save_record(path, rec)
+        busy = why_not_cached(rec.measured, load, cores())
+        if not lock.held:  # first: no start can cache while it holds, whatever the load
+            why: Optional[str] = _lock_text(lock.why, busy)
+        else:
+            why = busy if busy is not None else save_record(path, rec)
         return Outcome(rec, False, ignored, why or "", lock.waited_s, tuple(failed))
 
 
-def _lock_text(why: str) -> str:
+def _lock_text(why: str, busy: Optional[str] = None) -> str:
+    """Why nothing was cached when the lock was not held; ``busy``: the other reason, when the
+    measurement would not have been kept anyway (the load, too close to call)."""
     root = cache_root()
     env = f" ({CACHE_ENV}={os.environ[CACHE_ENV]})" if os.environ.get(CACHE_ENV) and root is not None else ""
-    return f"{why}{env}; measured again at the next start"
+    return f"{why}{env}; {busy if busy is not None else 'measured again at the next start'}"
 
 
 class _no_lock:
