@@ -22,9 +22,9 @@ def test_readme_opens_with_setup_and_test_commands() -> None:
     first = re.search(r"```(\w*)\n(.*?)```", README, flags=re.S)
     assert first is not None
     commands = [line.split("#")[0].strip() for line in first.group(2).splitlines() if line.strip()]
-    assert commands == ["make setup", "make test"]
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert "make setup" in ci and "make test" in ci
+    assert commands == ["make setup", "make setup-ros", "make test"]
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert [line for line in ci if line.startswith("make ")] == commands  # CI runs what the README says
 
 
 def test_quick_start_model_ships_with_the_project() -> None:

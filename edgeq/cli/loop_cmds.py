@@ -298,9 +298,10 @@ def _robot(
                 rt, str(realsense), cam_pose, rate=rate or 1.0, record=o["record"], limit=o["limit"],
                 track=track, width=o["width"], height=o["height"], fps=o["fps"], depth_scale=scale,
             )  # fmt: skip
+        described = rt.describe()
     finally:
         rt.close()
-    report.update(runtime=rt.describe(), loadavg_before=list(before), loadavg_after=list(os.getloadavg()))
+    report.update(runtime=described, loadavg_before=list(before), loadavg_after=list(os.getloadavg()))
     from ..robot.replay import summary
 
     finish(summary(report), report, json_path, output)
