@@ -315,3 +315,30 @@ def test_a_cache_that_cannot_be_locked_is_named_on_a_busy_machine_too(
     note = got.not_cached
     assert note.startswith("cannot lock ") and want in note and "\n" not in note, note
     assert "load 40.00 on" in note and note.index(want) < note.index("load 40.00")
+
+
+def test_a_bad_path_choice_entry_is_said_and_measured_again(
+    run_cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    """The exact path an INT8 file takes (refined INT8 or its fp32 twin) is measured through the
+    one measurement helper: a cache entry edited after it was written is named in the path note,
+    and the paths are measured again (never read as if it were good, never dropped silently)."""
+    from edgeq.runtime.backends import measured
+
+    shutil.copy(FIXTURES / "tiny-160.onnx", tmp_path / "m.onnx")
+    args = ["--images", "6", "--heldout", "6", "--data", "synth", "--no-progress"]
+    code, _, err = run_cli(["calibrate", tmp_path / "m.onnx", "-o", tmp_path / "q" / "m.int8.onnx"] + args)
+    assert code == 0, err
+    monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv(measured.MODE_ENV, raising=False)
+    monkeypatch.setattr(measured, "why_not_cached", lambda *a: None)  # keep every measurement
+    with Runtime(tmp_path / "q" / "m.int8.onnx") as rt:
+        assert rt.path_note and "measured now" in rt.path_note, rt.path_note
+    entries = sorted((tmp_path / "cache" / "autotune").glob("*.json"))
+    assert entries
+    for f in entries:
+        f.write_text(f.read_text().replace('"median_ms"', '"median_msX"', 1))
+    with Runtime(tmp_path / "q" / "m.int8.onnx") as rt:
+        note = rt.path_note
+    assert "measured now" in note and "ignored the cached entry: cache entry '" in note, note
+    assert "'measured.refined.median_ms' is missing" in note or "'measured.twin.median_ms' is missing" in note
