@@ -2,7 +2,7 @@
 
 The INT8 file is opened as robot code opens it (``Runtime(path, backend="auto")``), so the
 advice is the path the robot would run here, with the ratio that decided it
-(:mod:`edgeq.runtime.refine.choice`), and where INT8 does not pay here, for which targets the
+(:func:`edgeq.runtime.refine.refiner.choose_path`), and where INT8 does not pay here, for which targets the
 file is still the right one.
 """
 
