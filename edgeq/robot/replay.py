@@ -160,12 +160,7 @@ def _record(d: Decision, mode: str) -> Dict[str, Any]:
         "stamp_ns": d.meta["stamp_ns"],
         "frame": d.meta["index"],
         "key": list(a.key()),
-        "primitive": a.primitive,
-        "rotation": a.rotation,
-        "pixel": list(a.pixel),
-        "angle_deg": a.angle_deg,
-        "q": a.q,
-        "position": list(a.position),
+        **a.to_dict(),
         "mode": mode,
         "age_ms": (d.ready - d.stamp) * 1000.0,
     }

@@ -184,12 +184,7 @@ class Ros1Node:
         latency = time.time() - stamp / 1e9
         self.latencies.append(latency)
         info = {
-            "primitive": a.primitive,
-            "rotation": a.rotation,
-            "pixel": list(a.pixel),
-            "angle_deg": a.angle_deg,
-            "q": a.q,
-            "position": list(a.position),
+            **a.to_dict(),
             "key": list(a.key()),
             "mode": self._mode(self.runtime, a),
             "stamp_ns": stamp,
