@@ -234,6 +234,20 @@ def test_a_model_whose_name_is_not_utf8_is_calibrated_under_that_name(run_cli, t
     assert code == 0, err
     # a strict stdout (a UTF-8 locale's, as capsys's) prints the name's bytes as an error line does
     assert "wrote " in printed and "\\xfe.int8.onnx" in printed and "\\xff-m.onnx" in printed
+    # a real process on a UTF-8 locale (stdout strict, stderr backslashreplace): both name it so
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONIOENCODING="utf-8:strict")
+    run = subprocess.run(
+        [sys.executable, "-m", "edgeq", "bench", src, "--backend", "ort-fp32", "--steps", "1"],
+        env=env,
+        capture_output=True,
+        timeout=300,
+    )
+    text = (run.stdout + run.stderr).decode("utf-8")  # valid UTF-8: no raw byte of the name
+    assert run.returncode == 0 and "Traceback" not in text, text[-2000:]
+    assert "\\xff-m.onnx" in run.stderr.decode() and "\\udc" not in text
     code, _, err = run_cli(
         ["calibrate", tmp_path / "plain.onnx", "-o", tmp_path / "r" / "p.int8.onnx"] + args
     )

@@ -113,7 +113,7 @@ def begin() -> None:
         for s in _state["handlers"]:
             signal.signal(s, _handler)
     _state["tempdir"] = tempfile.tempdir
-    _state["stdout"] = _print_names(sys.stdout)
+    _state["streams"] = [r for r in (_print_names(sys.stdout), _print_names(sys.stderr)) if r is not None]
     try:
         tempfile.tempdir = str(fileio.run_scratch())
     except OSError as e:  # no writable temp folder: libraries will say so when they need one
@@ -127,12 +127,13 @@ def begin() -> None:
 
 
 def _print_names(stream: Any) -> Optional[Tuple[Any, str]]:
-    """Let ``stream`` print any file name: a strict stdout (a UTF-8 locale's) takes the bytes of a
-    name that are not UTF-8 as ``\\xff`` (:data:`edgeq.errors.NAME_ERRORS`) instead of raising
-    after the work is done. Returns (stream, its errors) to restore, or None if unchanged."""
+    """Let ``stream`` print any file name as an error line shows it: a strict stdout (a UTF-8
+    locale's) and stderr (``backslashreplace``: ``\\udcff``) take the bytes of a name that are
+    not UTF-8 as ``\\xff`` (:data:`edgeq.errors.NAME_ERRORS`), never raising after the work is
+    done. Returns (stream, its errors) to restore, or None if unchanged."""
     errors = getattr(stream, "errors", None)
-    if errors != "strict" or not hasattr(stream, "reconfigure"):
-        return None  # surrogateescape (a C locale's) writes the name's bytes as they are
+    if errors not in ("strict", "backslashreplace") or not hasattr(stream, "reconfigure"):
+        return None  # surrogateescape (a C locale's stdout) writes the name's bytes as they are
     try:
         stream.reconfigure(errors=NAME_ERRORS)
     except Exception:  # noqa: BLE001 - a stream that cannot change keeps its rule
@@ -158,8 +159,7 @@ def end() -> None:
             interrupted(Terminated() if _state["signalled"] == signal.SIGTERM else KeyboardInterrupt())
     finally:
         tempfile.tempdir = _state["tempdir"]
-        stream, errors = _state.pop("stdout", None) or (None, None)
-        if stream is not None:
+        for stream, errors in _state.pop("streams", None) or ():
             with contextlib.suppress(Exception):
                 stream.reconfigure(errors=errors)
         handlers, _state["handlers"] = _state["handlers"], None
