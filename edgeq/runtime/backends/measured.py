@@ -2,7 +2,7 @@
 
 Two choices are measured on the machine that runs them, never ruled: which CPU backend runs a
 file fastest (:mod:`.autotune`) and which exact path an INT8 file takes, refined INT8 or its fp32
-twin alone (:mod:`edgeq.runtime.refine.choice`). Both go through here:
+twin alone (:func:`edgeq.runtime.refine.refiner.choose_path`). Both go through here:
 
 - **Timing**: :func:`interleaved` runs every candidate in rounds, the order rotated each round,
   untimed warm-up calls first, a round budget after a minimum of rounds; each candidate's times
