@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Dict, Optional, Union
 
 from ..errors import EdgeqError
-from ..fileio import file_sha256
+from ..fileio import check_regular, file_sha256
 from ..runtime.backends import FP32, INT8, BackendInfo
 
 PT = "pt"
@@ -59,8 +59,7 @@ class ModelFiles:
         self.files: Dict[str, Path] = {}
         path = Path(source)
         if path.suffix.lower() in (".pt", ".pth", ".onnx", ".engine"):
-            if not path.is_file():
-                raise EdgeqError(f"model file '{path}' does not exist")
+            check_regular(path, "model file")  # missing, a folder or a FIFO: named as what it is
             self.label = path.name
             self.stem = f"{path.stem}-{_sha8(path)}"
             if path.suffix.lower() in (".pt", ".pth"):

@@ -257,7 +257,9 @@ def check_runs(path: Path, spec: ModelSpec, input_name: str) -> None:
     """The quantized model loads in ONNX Runtime and returns the K coarse maps of one decision batch."""
     import onnxruntime as ort
 
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    from ..runtime.onnx_meta import model_source
+
+    sess = ort.InferenceSession(model_source(path), providers=["CPUExecutionProvider"])
     k = spec.num_rotations
     x = np.zeros((k, 4, spec.input_size, spec.input_size), dtype=np.float32)
     y = sess.run(None, {input_name: x})[0]

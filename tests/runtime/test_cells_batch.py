@@ -205,3 +205,18 @@ def test_every_pixel_within_the_bound_gets_its_float_q(rule) -> None:  # type: i
         assert within.any()
         # a pixel's Q is a weighted sum of its own support cells: the same values, the same sums
         assert np.array_equal(q_mixed[within], q_float[within])
+
+
+def test_cells_metadata_field_stride_and_crop_must_be_what_its_layers_give() -> None:
+    """Hand-worked chain (k5 s2 p2, k3 s1 p1, k3 s2 p1): one output cell sees 13 input pixels
+    ((1-1)*2+3 = 3, (3-1)*1+3 = 5, (5-1)*2+5 = 13), the stride is 2*1*2 = 4, and a block of 3
+    cells needs a 21-pixel crop ((3-1)*2+3 = 7, (7-1)+3 = 9, (9-1)*2+5 = 21)."""
+    from edgeq.errors import EdgeqError
+
+    good = small_plan().geometry.to_dict()
+    assert (good["field"], good["stride"], good["crop"]) == (13, 4, 21)
+    assert CellGeometry.from_dict(dict(good), "g") == small_plan().geometry
+    for name, wrong in (("field", 30), ("stride", 3), ("crop", 20)):
+        with pytest.raises(EdgeqError, match=f"'{name}' is {wrong}; expected ") as e:
+            CellGeometry.from_dict(dict(good, **{name: wrong}), "g")
+        assert "\n" not in str(e.value)

@@ -155,22 +155,27 @@ class CellGeometry:
         """The ``edgeq.cells`` metadata of a cells graph (untrusted), checked field by field."""
         meta = check_record(entry, METADATA, f"'{where}' edgeq.cells")
         geo = cls(tuple(meta["layers"]), meta["block"])
-        if meta["crop"] != geo.crop:
-            raise EdgeqError(
-                f"'{where}' edgeq.cells: 'crop' is {meta['crop']}; expected {geo.crop}, as its layers give"
-            )
+        for name in ("crop", "field", "stride"):
+            if name in meta and meta[name] != getattr(geo, name):
+                raise EdgeqError(
+                    f"'{where}' edgeq.cells: '{name}' is {meta[name]}; expected {getattr(geo, name)}, "
+                    "as its layers give"
+                )
         return geo
 
 
-#: The ``edgeq.cells`` metadata of a cells graph (crop, field and stride follow from the layers;
-#: crop is checked on reading).
+#: The ``edgeq.cells`` metadata of a cells graph (crop, field and stride follow from the layers
+#: and are checked against them on reading).
 METADATA = obj(
     {
         "format": integer(1, 1),
         "block": integer(1, MAX_BLOCK),
         "crop": integer(1, 1 << 20),
+        "field": integer(1, 1 << 20),
+        "stride": integer(1, 1 << 20),
         "layers": array(record(ConvGeometry), MAX_LAYERS, min_len=1),
-    }
+    },
+    optional=("field", "stride"),
 )
 
 
