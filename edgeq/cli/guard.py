@@ -54,13 +54,16 @@ def guard(
     outputs: Optional[Mapping[str, Tuple[Optional[PathLike], Union[str, Sequence[str]]]]] = None,
     seed: Optional[int] = None,
     counts: Optional[Mapping[str, Tuple[Optional[int], int, int]]] = None,
+    records: Sequence[Union[PathLike, Tuple[str, PathLike]]] = (),
 ) -> None:
     """Check a command's paths and numbers before it starts; see the module docstring. The paths
     are checked by :func:`edgeq.outputs.check_outputs`, the one output guard.
 
     ``inputs``: every file the command reads (or ``(what, path)`` pairs, named in the message);
     ``outputs``: option name -> (path or None, artifact suffix(es) or :data:`DIR`);
-    ``counts``: option name -> (value or None, lowest, highest accepted).
+    ``counts``: option name -> (value or None, lowest, highest accepted);
+    ``records``: files the command reads whose reader skips a bad one with a note (a study's
+    trial records): never written over, but not refused here for what they are.
     """
     if seed is not None and not (0 <= int(seed) <= MAX_SEED):
         raise EdgeqError(f"--seed {seed} is not accepted; expected a whole number 0 .. {MAX_SEED}")
@@ -70,7 +73,7 @@ def guard(
                 f"{option} {value} is not accepted: it must be a whole number >= {lo} and <= {hi:,}"
             )
     check_inputs(inputs)
-    check_outputs(inputs, outputs)
+    check_outputs(list(inputs) + list(records), outputs)
 
 
 def check_inputs(inputs: Sequence[Union[None, PathLike, Tuple[str, PathLike]]]) -> None:

@@ -63,7 +63,7 @@ def sweep_cmd(
         from ..sweep.report import format_table, report_inputs, write_report
 
         guard(
-            inputs=report_inputs(study_dir),
+            records=report_inputs(study_dir),  # a bad trial record is skipped with a note
             outputs={"-o": (table, ".md"), "--json": (jpath, ".json"), "--plot": (png, ".png")},
         )
         r = write_report(study_dir, table, jpath, png)
