@@ -318,7 +318,10 @@ class Runtime:
 
     # -- lifetime -----------------------------------------------------------------------------
     def describe(self) -> str:
-        """Several short lines: the model and backend, the refine stage, the path choice."""
+        """Several short lines: the model and backend, the refine stage, the path choice (after
+        :meth:`close`, what they were when it closed)."""
+        if self._closed:
+            return self._closed_description
         lines = [f"{self.spec.arch} ({self.model_path.name}) on {self.backend.describe()}"]
         extra = self.refiner.describe()
         if extra:
@@ -330,6 +333,7 @@ class Runtime:
     def close(self) -> None:
         with self._lock:
             if not self._closed:
+                self._closed_description = self.describe() + "\n(closed)"
                 self._closed = True
                 self.backend.close()
                 self.refiner.close()

@@ -346,3 +346,12 @@ def test_action_dict_names_rescored() -> None:
     a = Action("grasp", 3, 67.5, (10, 20), 0.5, (0.0, 0.0, 0.0), rescored=(3, 5))
     assert a.to_dict()["rescored"] == [3, 5]
     assert "rescored" not in Action("grasp", 3, 67.5, (10, 20), 0.5, (0.0, 0.0, 0.0)).to_dict()
+
+
+def test_a_closed_refined_runtime_still_describes_what_it_ran(pair, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    fp32, int8 = pair
+    refined = with_twin(int8, fp32, tmp_path / "deploy")
+    rt = Runtime(refined, backend="ort-int8", refine=2, refine_backend=TWIN_ON)
+    open_text = rt.describe()
+    rt.close()
+    assert rt.describe() == open_text + "\n(closed)" and "(closed)" in repr(rt)
