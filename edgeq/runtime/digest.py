@@ -33,6 +33,14 @@ _log = logging.getLogger("edgeq")
 _noted: Set[str] = set()
 
 
+def _note_once(path: Path, text: str) -> None:
+    """Log ``text`` the first time this process opens the file at ``path``."""
+    key = str(path.resolve())
+    if key not in _noted:
+        _noted.add(key)
+        _log.warning(text)
+
+
 def _varint(data: memoryview, i: int) -> Tuple[int, int]:
     value = shift = 0
     while True:
@@ -242,13 +250,11 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
     path = Path(path)
     stored = props.get(GRAPH_DIGEST_KEY)
     if stored is None:
-        key = str(path.resolve())
-        if key not in _noted:
-            _noted.add(key)
-            _log.warning(
-                f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an "
-                "integrity check"
-            )
+        _note_once(
+            path,
+            f"note: '{path}' carries no weight digest ({GRAPH_DIGEST_KEY}); loaded without an "
+            "integrity check",
+        )
         return False
     try:
         data = path.read_bytes()
@@ -257,13 +263,11 @@ def verify(path: Union[str, Path], props: Dict[str, str]) -> bool:
     except ValueError as e:
         raise EdgeqError(f"'{path}' is not a well-formed ONNX file ({e})") from None
     if graph_only:
-        key = str(path.resolve())
-        if key not in _noted:
-            _noted.add(key)
-            _log.warning(
-                f"note: '{path}' was sealed over its weights only (an older edgeq): its metadata (spec, "
-                "refine record) is not covered; export or calibrate it again to cover it"
-            )
+        _note_once(
+            path,
+            f"note: '{path}' was sealed over its weights only (an older edgeq): its metadata (spec, "
+            "refine record) is not covered; export or calibrate it again to cover it",
+        )
         return True
     if actual != stored:
         raise EdgeqError(
