@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -162,23 +163,31 @@ def chunk_ranges(n: int, per_batch: int = 1) -> List[Tuple[int, int]]:
     return ranges + ([(full, n)] if full < n else [])
 
 
-def quantize_qdq(
-    pre: Path,
-    out: Path,
-    reader: HeightmapCalibrationReader,
-    options: Any,
-    excluded: Sequence[str],
-    cache: Optional[Path] = None,
-    keep: Optional[Path] = None,
-) -> None:
-    """Calibrate (or reuse the ranges in ``cache``, or those kept at ``keep`` by an earlier run
-    when they pass :func:`kept_ranges_ok`), then ``quantize_static`` in QDQ format; fresh ranges
-    are also kept at ``keep``."""
+@dataclass(frozen=True)
+class QdqJob:
+    """One QDQ quantization: the preprocessed model ``pre`` -> ``out`` under ``options``
+    (:class:`edgeq.quant.ptq.CalibrationOptions`), the ``excluded`` nodes kept in float, the
+    activation ranges ``cache`` (None: beside ``out``) and ``keep``, where an earlier run's ranges
+    are kept for later runs (None: not kept)."""
+
+    pre: Path
+    out: Path
+    options: Any
+    excluded: Tuple[str, ...] = ()
+    cache: Optional[Path] = None
+    keep: Optional[Path] = None
+
+
+def quantize_qdq(job: QdqJob, reader: HeightmapCalibrationReader) -> None:
+    """Calibrate on ``reader`` (or reuse the ranges in ``job.cache``, or those kept at ``job.keep``
+    by an earlier run when they pass :func:`kept_ranges_ok`), then ``quantize_static`` in QDQ
+    format; fresh ranges are also kept at ``job.keep``."""
     from onnxruntime.quantization import save_tensors_data
 
     from ..fileio import atomic_path
 
-    cache = cache or out.with_name(out.stem + ".ranges.json")
+    pre, out, options, keep = job.pre, job.out, job.options, job.keep
+    cache = job.cache or out.with_name(out.stem + ".ranges.json")
     if not cache.exists() and keep is not None and kept_ranges_ok(keep, pre):  # computed by an earlier run
         with atomic_path(cache) as tmp:
             tmp.write_bytes(keep.read_bytes())
@@ -210,7 +219,7 @@ def quantize_qdq(
             # 7-bit weights [-64, 64] (options.reduce_range): no u8 x s8 pair sum can pass int16 on
             # CPUs without VNNI (255 * 64 * 2 = 32640 <= 32767); see edgeq.runtime.cpu
             reduce_range=bool(getattr(options, "reduce_range", False)),
-            nodes_to_exclude=list(excluded),
+            nodes_to_exclude=list(job.excluded),
             calibrate_method=METHODS[options.method],
             extra_options={"ActivationSymmetric": sym, "WeightSymmetric": True},
             calibration_cache_path=str(cache),

@@ -45,6 +45,7 @@ from .ort_quant import (
     CHUNK,
     METHODS,
     HeightmapCalibrationReader,
+    QdqJob,
     check_runs,
     compute_ranges,
     kept_ranges_ok,
@@ -580,7 +581,7 @@ def quantize_candidate(job: CalibrationJob, pre: Path, out: Path, cache: Optiona
             note(f"{label}: activation ranges of these {len(indices)} states from {keep}, not computed again")
     with progress_bar(label, len(indices), progress and not cache.exists()) as advance:
         reader = HeightmapCalibrationReader(source, indices, spec, input_name, advance, rotations=rotations)
-        quantize_qdq(pre, out, reader, options, sorted(set(excluded)), cache, keep)
+        quantize_qdq(QdqJob(pre, out, options, tuple(sorted(set(excluded))), cache, keep), reader)
     return sorted(set(excluded))
 
 
