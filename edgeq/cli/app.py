@@ -49,6 +49,7 @@ COMMAND_MODULES = [
     "edgeq.cli.runtime_cmds",
     "edgeq.cli.sim_cmds",
     "edgeq.cli.train_cmds",
+    "edgeq.cli.distill_cmds",
     "edgeq.cli.jetson_cmds",
     "edgeq.cli.loop_cmds",
     "edgeq.cli.robot_cmds",

@@ -1,4 +1,5 @@
-"""The edgeq model zoo: the paper's FCN family (Table 1) and the VPG DenseNet baseline."""
+"""The edgeq model zoo: the paper's FCN family (Table 1), the VPG DenseNet baseline and narrow
+FCN drafts (every layer's channels divided, same geometry) that ``edgeq distill`` trains."""
 
 from __future__ import annotations
 
@@ -35,6 +36,13 @@ for _name, _size, _layers, _paper, _macs, _params in _FCN_TABLE:
         )
     )
 
+# name, input size, layers, width divisor, exact MACs per image, params (not in the paper)
+_DRAFT_TABLE = [
+    ("fcn-160-4l-w2", 160, 4, 2, 223_336_160, 324_098),
+    ("fcn-160-4l-w4", 160, 4, 4, 58_420_480, 81_730),
+    ("fcn-160-4l-w8", 160, 4, 8, 15_898_640, 20_786),
+]
+
 register(
     ModelInfo(
         name="vpg",
@@ -47,6 +55,23 @@ register(
         description="VPG reinforcement_net: 4 DenseNet-121 trunks + 2 heads (Zeng et al. 2018)",
     )
 )
+
+for _name, _size, _layers, _div, _macs, _params in _DRAFT_TABLE:
+    register(
+        ModelInfo(
+            name=_name,
+            family="fcn",
+            input_size=_size,
+            builder=partial(FCN, input_size=_size, num_layers=_layers, width_divisor=_div),
+            paper_macs="-",
+            exact_macs=_macs,
+            exact_params=_params,
+            description=(
+                f"FCN {_size}x{_size}, {_layers} ConvBN layers at 1/{_div} of the channels: a draft "
+                f"(edgeq distill) for fcn-{_size}-{_layers}l"
+            ),
+        )
+    )
 
 __all__ = [
     "FCN",

@@ -21,7 +21,7 @@ class ModelInfo:
     family: str  # "fcn" | "vpg"
     input_size: int
     builder: Callable[..., nn.Module]
-    paper_macs: str  # the paper's Table 1 (or text) figure, per image
+    paper_macs: str  # the paper's Table 1 (or text) figure, per image ("-": not in the paper)
     exact_macs: int  # the exact per-image count by docs/design.md §3's convention
     exact_params: int
     description: str = ""
@@ -36,7 +36,7 @@ def register(info: ModelInfo) -> ModelInfo:
 
 
 def list_models() -> List[str]:
-    """Names of all zoo models, in Table 1 order then the VPG baseline."""
+    """Names of all zoo models, in Table 1 order, then the VPG baseline, then the narrow drafts."""
     return list(_REGISTRY)
 
 

@@ -10,7 +10,7 @@ import torch
 from edgeq.models import create_model
 from edgeq.models.counting import count
 
-from .test_zoo import TABLE1
+from .test_zoo import DRAFTS, TABLE1
 
 torchinfo = pytest.importorskip("torchinfo", reason="torchinfo is a dev dependency: pip install 'edgeq[dev]'")
 
@@ -25,4 +25,14 @@ def test_recorded_counts_match_edgeq_and_torchinfo(name: str) -> None:
     with torch.no_grad():
         theirs = torchinfo.summary(model, input_size=(1, 4, size, size), verbose=0, device="cpu")
     assert (ours.macs, ours.params) == (macs, params)
+    assert (theirs.total_mult_adds, theirs.total_params) == (macs, params)
+
+
+@pytest.mark.parametrize("name", list(DRAFTS))
+def test_draft_counts_match_edgeq_and_torchinfo(name: str) -> None:
+    size, _, macs, params = DRAFTS[name]
+    model = create_model(name).eval()
+    with torch.no_grad():
+        theirs = torchinfo.summary(model, input_size=(1, 4, size, size), verbose=0, device="cpu")
+    assert (count(model, size).macs, count(model, size).params) == (macs, params)
     assert (theirs.total_mult_adds, theirs.total_params) == (macs, params)

@@ -22,9 +22,61 @@ TABLE1 = {
     "fcn-80-3l": (80, 616_655_392, 1_217_026),
 }
 
+# Narrow drafts of FCN 160-4L, counted by hand with docs/design.md §3's rule: channels c = (32, 64,
+# 128, 256) / d; convs 5x5 at 80 and 40 px, 3x3 at 20 px; BatchNorm 2c per image, head (2c5 + 2) x 400.
+# d = 4: 4*8*25*6400 + 8*8*25*6400 + 8*16*25*1600 + 16*16*25*1600 + 16*32*9*400 + 32*32*9*400
+#        + 32*64*9*400 + 64*64*9*400 + 130*400 + 2*2*(8+16+32+64) = 58,420,480.
+DRAFTS = {
+    "fcn-160-4l-w2": (160, 2, 223_336_160, 324_098),
+    "fcn-160-4l-w4": (160, 4, 58_420_480, 81_730),
+    "fcn-160-4l-w8": (160, 8, 15_898_640, 20_786),
+}
 
-def test_zoo_lists_the_paper_models_and_vpg() -> None:
-    assert list_models() == list(TABLE1) + ["vpg"]
+
+def _draft_counts(d: int) -> tuple:
+    """(MACs per image, params) of FCN 160-4L at 1/d width, from the layer rule by arithmetic."""
+    c = [32 // d, 64 // d, 128 // d, 256 // d]
+    convs = [  # (cin, cout, k, output side)
+        (4, c[0], 5, 80), (c[0], c[0], 5, 80), (c[0], c[1], 5, 40), (c[1], c[1], 5, 40),
+        (c[1], c[2], 3, 20), (c[2], c[2], 3, 20), (c[2], c[3], 3, 20), (c[3], c[3], 3, 20),
+    ]  # fmt: skip
+    weights = [cin * cout * k * k for cin, cout, k, _ in convs]
+    bn = [2 * cout for _, cout, _, _ in convs]
+    head = 2 * c[3] + 2
+    macs = sum(w * side * side for w, (_, _, _, side) in zip(weights, convs)) + sum(bn) + head * 400
+    params = sum(weights) + sum(bn) + head
+    return macs, params
+
+
+def test_zoo_lists_the_paper_models_vpg_and_the_drafts() -> None:
+    assert list_models() == list(TABLE1) + ["vpg"] + list(DRAFTS)
+
+
+@pytest.mark.parametrize("name", list(DRAFTS))
+def test_draft_exact_macs_and_params(name: str) -> None:
+    size, d, macs, params = DRAFTS[name]
+    assert _draft_counts(d) == (macs, params)
+    model = create_model(name)
+    c = count(model, size)
+    assert (c.macs, c.params) == (macs, params)
+    info = model_info(name)
+    assert (info.input_size, info.exact_macs, info.exact_params) == (size, macs, params)
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    full = [m for m in create_model("fcn-160-4l").modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [(m.kernel_size, m.stride, m.padding) for m in convs] == [
+        (m.kernel_size, m.stride, m.padding) for m in full
+    ]
+    assert [m.out_channels for m in convs] == [m.out_channels // d for m in full[:-1]] + [2]
+    with torch.no_grad():
+        assert model.eval()(torch.randn(3, 4, size, size)).shape == (3, 2, 20, 20)
+
+
+def test_width_divisor_is_checked() -> None:
+    from edgeq.models.fcn import FCN
+
+    with pytest.raises(EdgeqError) as e:
+        FCN(160, 4, width_divisor=3)
+    assert "width_divisor 3" in str(e.value) and "1, 2, 4, 8, 16" in str(e.value)
 
 
 @pytest.mark.parametrize("name", list(TABLE1))
@@ -34,7 +86,8 @@ def test_fcn_exact_macs_and_params(name: str) -> None:
     c = count(model, size)
     assert c.macs == macs
     assert c.params == params
-    assert model_info(name).input_size == size
+    info = model_info(name)
+    assert (info.input_size, info.exact_macs, info.exact_params) == (size, macs, params)
 
 
 def test_fcn_160_4l_step_is_13_96_gmac() -> None:
