@@ -106,7 +106,7 @@ class FidelityReport:
         lo, hi = self.top1_ci
         mode = (
             ""
-            if self.mode == "int8"
+            if self.mode in ("int8", "draft alone")
             else (
                 f" [{self.mode}: float work {self.float_work_mean:.2f} "
                 f"rotation-equivalents per step, max {self.float_work_max:.2f}]"
@@ -297,6 +297,7 @@ class ModesPlan:
     coverage: float = DEFAULT_COVERAGE
     cells: Any = None
     twin: Any = None
+    proposer: str = "int8"  # what B is: an INT8 copy of A, or a draft (the rows' labels say which)
 
 
 class Reference:
@@ -400,9 +401,12 @@ class Reference:
             refined_step,
         )
 
-        n = len(self.indices)
+        n, by = len(self.indices), plan.proposer
+        plain, cells_label = Mode("plain", proposer=by).label, Mode("cells", 0, 0.0, 1, by).label
         nets8: List[np.ndarray] = []
-        with progress_bar(f"INT8 decisions ({label})", n, progress) as advance:
+        with progress_bar(
+            f"{'draft' if by == 'draft' else 'INT8'} decisions ({label})", n, progress
+        ) as advance:
             for i in self.indices:
                 nets8.append(np.asarray(b(self._batch(i)), dtype=np.float32))
                 advance(1)
@@ -418,40 +422,38 @@ class Reference:
         bound, cap, coverage, cells_rule = plan.bound, plan.cap, plan.coverage, plan.cells_rule
 
         def cells_mode(bound: float, cap: int) -> Any:
-            return Mode("cells", bound=bound, cap=cap)
+            return Mode("cells", bound=bound, cap=cap, proposer=by)
+
+        def rotations(k: int, bound: Optional[float] = None) -> Any:
+            return Mode("rotations", k=k, bound=bound, proposer=by)
 
         def halves(make: Any) -> List[Any]:
             odd, even = make(1), make(0)
             return [odd if j % 2 == 0 else even for j in range(n)]
 
-        policies: List[Tuple[str, Any]] = [("int8", None)]
-        policies += [(Mode("rotations", k=k).label, [Mode("rotations", k=k)] * n) for k in plan.fixed]
+        policies: List[Tuple[str, Any]] = [(plain, None)]
+        policies += [(rotations(k).label, [rotations(k)] * n) for k in plan.fixed]
+        adaptive = rotations(1, 0.0).label
         if bound is not None:
-            policies.append(
-                ("rotations adaptive", [Mode("rotations", k=int(cap or K), bound=float(bound))] * n)
-            )
+            policies.append((adaptive, [rotations(int(cap or K), float(bound))] * n))
         elif n >= 2:
             policies.append(
                 (
-                    "rotations adaptive",
+                    adaptive,
                     halves(
-                        lambda h: Mode(
-                            "rotations",
-                            k=cap_from_ranks(ranks[h::2], K, coverage),
-                            bound=bound_from_gaps(gaps[h::2], coverage),
+                        lambda h: rotations(
+                            cap_from_ranks(ranks[h::2], K, coverage), bound_from_gaps(gaps[h::2], coverage)
                         )
                     ),
                 )
             )
         if plan.cells is not None:
             if cells_rule is not None:
-                policies.append(
-                    ("cells", [Mode("cells", bound=float(cells_rule[0]), cap=int(cells_rule[1]))] * n)
-                )
+                policies.append((cells_label, [cells_mode(float(cells_rule[0]), int(cells_rule[1]))] * n))
             elif n >= 2:
                 policies.append(
                     (
-                        "cells",
+                        cells_label,
                         halves(lambda h: cells_mode(*fit_cells_rule(pgaps[h::2], ranks[h::2], K, coverage))),
                     )
                 )
@@ -478,7 +480,7 @@ class Reference:
                         act_b, coarse_b = self.post.decide(nets8[j], depth)
                     else:
                         net_a = self.nets[j] if twin_nets is None else twin_nets[j]
-                        if mode == "cells":  # the deployed cells graph, as a Runtime runs it
+                        if mode == cells_label:  # the deployed cells graph, as a Runtime runs it
                             act_b, coarse_b, rec = plan.cells.decide(
                                 per_state[j], self._batch(i), nets8[j], depth, net_a
                             )
@@ -683,6 +685,7 @@ def _refined_report(
     ``Runtime`` opens it (its checks, its cells graph: the cells row runs it); whole rotations take
     B's own twin's pass (A's own maps when A is that twin)."""
     from ..fileio import file_sha256
+    from ..runtime.refine import Mode
     from .fidelity_cells import FileRefiner
 
     files = FileRefiner(b.path, b.spec, b.info, b.backend_name, entry.cells is not None)
@@ -700,10 +703,11 @@ def _refined_report(
             cells_rule=(entry.cells.bound, entry.cells.cap) if entry.cells is not None else None,
             cells=files if entry.cells is not None else None,
             twin=twin,
+            proposer="draft" if entry.draft else "int8",
         )
         reports, _ = ref.modes(b, str(b.path), b.backend_name, plan, progress)
     finally:
         files.close()
-    main = mode.label if mode.label in reports else "int8"
+    main = mode.label if mode.label in reports else Mode("plain", proposer=plan.proposer).label
     head = reports[main]
     return dataclasses.replace(head, others=[r.summary() for m, r in reports.items() if m != main])

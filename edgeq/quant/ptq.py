@@ -186,38 +186,45 @@ class CalibrationResult:
         return self.gate is not None and not self.gate["passed"]
 
     def describe(self) -> str:
-        c = self.info["calibration"]
-        lines = [
-            f"wrote {self.path} (int8-qdq, target {c['target']}, {self.path.stat().st_size / 1e6:.1f} MB, "
-            f"{self.seconds:.1f} s)",
-            f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method "
-            f"{c['method']}, per-channel {'on' if c['per_channel'] else 'off'}, activations "
-            f"{c['activations']}, weights {c.get('weights', 'int8-sym')}, calibrated on int8 class "
-            f"{c.get('int8_class', '?')}, float nodes {c['excluded_nodes'] or 'none'}",
-            f"QDQ: {c['quantize_nodes']} QuantizeLinear, {c['dequantize_nodes']} DequantizeLinear",
-        ]
+        size = f"{self.path.stat().st_size / 1e6:.1f} MB, {self.seconds:.1f} s"
+        d, c = self.info.get("draft"), self.info.get("calibration")
+        if d is not None:
+            lines = [
+                f"wrote {self.path} (draft of {d['policy']}: {self.spec.arch}, "
+                f"{self.info.get('precision', 'fp32')}, {size}, made from {d['made_from']})"
+            ]
+        else:
+            lines = [
+                f"wrote {self.path} (int8-qdq, target {c['target']}, {size})",
+                f"calibration: {c['images']} heightmaps from {c['data']}, seed {c['seed']}, method "
+                f"{c['method']}, per-channel {'on' if c['per_channel'] else 'off'}, activations "
+                f"{c['activations']}, weights {c.get('weights', 'int8-sym')}, calibrated on int8 class "
+                f"{c.get('int8_class', '?')}, float nodes {c['excluded_nodes'] or 'none'}",
+                f"QDQ: {c['quantize_nodes']} QuantizeLinear, {c['dequantize_nodes']} DequantizeLinear",
+            ]
         if self.info.get("refine") is not None:
             from ..runtime.refine import RefineRecord
 
             r = RefineRecord.from_dict(self.info["refine"], f"'{self.path.name}'", self.spec.num_rotations)
+            who = "draft" if r.draft else "INT8"
             c = r.cells
             if r.default_word == "cells" and c is not None:
                 scenes = f" from {c.scenes} scenes" if c.scenes else ""
                 how = (
-                    f"the cells under pixels within {c.bound:.4g} Q of the INT8 best, in the {c.cap} "
+                    f"the cells under pixels within {c.bound:.4g} Q of the {who} best, in the {c.cap} "
                     f"best rotations (pixel gap of the fp32 decision on {c.states} held-out "
                     f"states{scenes}, conformal at {100 * (c.coverage or 0):.1f} %; cells graph {c.model})"
                 )
             elif r.default_word == "adaptive":
                 how = (
-                    f"the rotations within {r.bound:.4g} of the INT8 best, at most {r.max_rotations} "
+                    f"the rotations within {r.bound:.4g} of the {who} best, at most {r.max_rotations} "
                     f"(on {r.bound_states} held-out states, conformal at {100 * (r.coverage or 0):.1f} %)"
                 )
             else:
                 how = f"the {r.default_k} best rotations"
             lines.append(
                 f"float twin: {r.float_model} beside it; at run time it re-scores {how} "
-                "(--refine 0: plain INT8)"
+                f"(--refine 0: {'the draft alone' if r.draft else 'plain INT8'})"
             )
             if r.cells_refused:
                 lines.append(f"cells rule: none ({r.cells_refused})")
@@ -366,6 +373,7 @@ def refine_info(
     spec: ModelSpec,
     fit: HeldOutFit,
     cells: Tuple[Optional[Tuple[Path, Any]], str] = (None, ""),
+    proposer: str = "int8",
 ) -> Dict[str, Any]:
     """The ``refine`` record of an INT8 file (:class:`edgeq.runtime.refine.RefineRecord`): its float
     twin (name, sha256); the cells rule (its cells graph, the pixel bound and rotation cap fitted
@@ -374,6 +382,7 @@ def refine_info(
     the whole-rotation rule; the file's default mode."""
     from ..runtime.refine import (
         CellsRecord,
+        Mode,
         RefineRecord,
         bound_from_gaps,
         cap_from_ranks,
@@ -404,7 +413,7 @@ def refine_info(
             pg = np.asarray([m["pixel_gap"] for m in measured], dtype=np.float64)
             cells_bound, cells_cap = cells_rule(pg, ranks, K, cov)
             scenes = (fit.meta or {}).get("scenes")
-            rep = (fit.reports or {}).get("cells")
+            rep = (fit.reports or {}).get(Mode("cells", 0, 0.0, 1, proposer).label)
             cells_rec = CellsRecord(
                 model=made[0].name,
                 sha256=file_sha256(made[0]),
@@ -422,7 +431,7 @@ def refine_info(
                 pixel_gap_p95=float(np.percentile(pg, 95)),
                 pixel_gap_max=float(pg.max()),
                 float_work_mean=float(rep.float_work_mean) if rep is not None else None,
-                windows_mean=float(rep.float_work_mean / max(made[1].block_cost, 1e-9))
+                windows_mean=_blocks_mean(rep.float_work_mean, made[1], cells_cap)
                 if rep is not None
                 else None,
             )
@@ -437,9 +446,19 @@ def refine_info(
         default_k=default_k,
         cells=cells_rec,
         cells_refused=why[:300] if made is None and why else None,
+        proposer=None if proposer == "int8" else proposer,
         **fields,
     )
     return record.to_dict()
+
+
+def _blocks_mean(float_work: float, geometry: Any, cap: int) -> float:
+    """The float work of a step in cell blocks (what the path choice times a step with), at most what
+    the plan can send in one step: a rotation that would take more blocks is re-scored whole."""
+    from ..runtime.trt.cells_engine import blocks_per_rotation
+
+    per_block = max(float(geometry.block_cost), 1e-9)
+    return float(min(float_work / per_block, cap * blocks_per_rotation(geometry)))
 
 
 def default_mode(info: Dict[str, Any], output: Path, spec: ModelSpec) -> Any:
@@ -693,7 +712,7 @@ def fidelity_gate(report: Any, options: CalibrationOptions) -> Optional[Dict[str
 
 
 def measure_modes(
-    job: CalibrationJob, candidate: Path, label: str, cells: Any = None
+    job: CalibrationJob, candidate: Path, label: str, cells: Any = None, proposer: str = "int8"
 ) -> Tuple[Dict[str, Any], List[Dict[str, Any]]]:
     """Fidelity of ``candidate`` against the job's fp32 model on its held-out states in every refine
     mode (:meth:`edgeq.quant.fidelity.Reference.modes`, rules cross-fitted at the job's coverage),
@@ -705,7 +724,7 @@ def measure_modes(
     a, b = Side(job.model), Side(candidate)
     try:
         ref = Reference(a, held[0], held[1], progress)
-        plan = ModesPlan(coverage=job.options.refine_coverage, cells=cells)
+        plan = ModesPlan(coverage=job.options.refine_coverage, cells=cells, proposer=proposer)
         return ref.modes(b, label, b.backend_name, plan, progress)
     finally:
         a.close()
@@ -718,6 +737,132 @@ def write_model(proto: onnx.ModelProto, spec: ModelSpec, info: Dict[str, Any], o
     with atomic_path(output) as tmp:
         onnx.save(proto, str(tmp))
         check_runs(tmp, spec, info.get("input_name", INPUT_NAME))
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """The file the held-out states judge and the refine record is written for: its graph
+    ``proto`` and ``spec``, what it is to the fp32 model (``proposer``: its INT8 copy, or a draft)
+    and the working folder of the run."""
+
+    proto: onnx.ModelProto
+    spec: ModelSpec
+    workdir: Path
+    proposer: str = "int8"
+
+
+def fit_candidate(
+    job: CalibrationJob, cand: Candidate, new_info: Dict[str, Any], output: Path
+) -> Tuple[Optional[Any], Dict[str, Any]]:
+    """Steps 5-6 of either kind of file: its fidelity on the held-out states in every refine mode,
+    the refine record fitted on them (into ``new_info``), the gate, and the float twin and cells
+    graph put beside ``output``. Returns (the report of the file's default mode, every mode's)."""
+    model, spec, options, held = job.model, job.spec, job.options, job.held
+    report, reports, gaps = None, {}, None
+    cells, cells_why = (None, "")
+    if refine_on(options):
+        cells, cells_why = cells_model(model, spec, cand.workdir)
+    from ..runtime.refine import Mode
+
+    plain = Mode("plain", proposer=cand.proposer).label
+    if held is not None:
+        path = cand.workdir / "candidate.onnx"
+        set_metadata(cand.proto, cand.spec, new_info)
+        onnx.save(cand.proto, str(path))
+        # cells (path, geometry): the cells row runs the graph deployed
+        reports, gaps = measure_modes(job, path, str(output), cells=cells, proposer=cand.proposer)
+        report = reports[plain]
+        new_info["fidelity"] = report.summary()
+    if refine_on(options):
+        meta = getattr(held[0], "meta", None) if held is not None else None
+        fit = HeldOutFit(gaps, reports, meta if isinstance(meta, dict) else None)
+        new_info["refine"] = refine_info(model, options, spec, fit, (cells, cells_why), cand.proposer)
+        if reports:
+            new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != plain}
+            report = reports.get(default_mode(new_info, output, cand.spec).label, report)
+    if report is not None:
+        gate = fidelity_gate(report, options)
+        if gate is not None:
+            gate["mode"] = report.mode
+            new_info["fidelity_gate"] = gate
+    if refine_on(options):
+        twin_copy(model, output)
+        if cells is not None and "cells" in new_info["refine"]:
+            cells_copy(cells[0], output)
+    return report, reports
+
+
+def default_draft_output(model: Union[str, Path]) -> Path:
+    """``<policy stem>.draft.onnx`` beside the policy: where ``Runtime(policy, refine="draft")``
+    looks for it."""
+    from ..runtime.refine.twin import draft_name
+
+    model = Path(model)
+    return model.with_name(draft_name(model.name))
+
+
+#: what a draft file's edgeq.info keeps of the file it was made from (the rest is this run's)
+DRAFT_DROPPED = ("refine", "fidelity", "fidelity_refined", "fidelity_gate", "draft")
+
+
+def calibrate_draft(
+    model: Union[str, Path],
+    draft: Union[str, Path],
+    data: Union[None, str, Path, HeightmapSource] = "sim",
+    options: CalibrationOptions = CalibrationOptions(),
+    output: Optional[Union[str, Path]] = None,
+    progress: bool = False,
+) -> CalibrationResult:
+    """The draft file of the fp32 policy ``model``: the network ``draft`` (an edgeq ONNX file of
+    the policy's geometry, fp32 or INT8: ``edgeq distill``, ``edgeq export``, ``edgeq calibrate``)
+    with a refine record that names the policy as its float twin and the rules fitted, as for an
+    INT8 file, on the policy's held-out states (the draft's Q maps against the policy's fp32 Q);
+    written to ``output`` (default :func:`default_draft_output`), the twin and cells graph beside
+    it (docs/design.md §6.7)."""
+    from ..runtime.refine.twin import check_kind, same_spec
+
+    t0 = time.perf_counter()
+    model, draft = Path(model), Path(draft)
+    spec, info, output = check_inputs(
+        model, output if output is not None else default_draft_output(model), options
+    )
+    if not refine_on(options):
+        raise EdgeqError(
+            f"refine={options.refine!r}: a draft proposes for its policy's float cells; give auto",
+            params=("refine",),
+        )
+    if options.heldout < 1:
+        raise EdgeqError(
+            "a draft's bound is fitted on held-out policy states; give heldout=N >= 1", params=("heldout",)
+        )
+    dspec, dinfo = read_spec(draft)
+    if output.resolve() == draft.resolve():
+        raise EdgeqError(f"output '{output}' would overwrite the draft '{draft}'; choose another path")
+    same_spec(dspec, spec, draft.name, model.name, draft=True)
+    check_kind(draft, dinfo, draft.name)
+    calib, held = calibration_states(data, model, spec, options, progress)
+    if held is None:
+        raise EdgeqError("a draft's bound needs held-out states; the data gave none", params=("heldout",))
+    new_info = {k: v for k, v in dinfo.items() if k not in DRAFT_DROPPED}
+    new_info["draft"] = {
+        "policy": model.name,
+        "policy_sha256": file_sha256(model),
+        "made_from": draft.name,
+        "made_from_sha256": file_sha256(draft),
+        "heldout": len(held[1]),
+        "heldout_data": held[0].description,
+        "heldout_states": state_set(held[0], held[1]),
+        "edgeq_version": __version__,
+    }
+    job = CalibrationJob(model, spec, info, options, calib, held, progress)
+    with tempfile.TemporaryDirectory(prefix="edgeq-draft-") as tmpdir:
+        proto = onnx.load(str(draft))
+        cand = Candidate(proto, dspec, Path(tmpdir), "draft")
+        report, reports = fit_candidate(job, cand, new_info, output)
+    write_model(proto, dspec, new_info, output)
+    result = CalibrationResult(output, dspec, new_info, time.perf_counter() - t0, report)
+    result.modes = reports
+    return result
 
 
 def calibrate(
@@ -742,33 +887,7 @@ def calibrate(
         excluded = quantize_candidate(job, pre, qdq, cache=ranges_cache(model, output, calib, options))
         proto = onnx.load(str(qdq))
         new_info = calibration_info(job, proto, excluded)
-        report, reports, gaps = None, {}, None
-        cells, cells_why = (None, "")
-        if refine_on(options):
-            cells, cells_why = cells_model(model, spec, Path(tmpdir))
-        if held is not None:
-            set_metadata(proto, spec, new_info)
-            onnx.save(proto, str(qdq))
-            # cells (path, geometry): the cells row runs the graph deployed
-            reports, gaps = measure_modes(job, qdq, str(output), cells=cells)
-            report = reports["int8"]
-            new_info["fidelity"] = report.summary()
-        if refine_on(options):
-            meta = getattr(held[0], "meta", None) if held is not None else None
-            fit = HeldOutFit(gaps, reports, meta if isinstance(meta, dict) else None)
-            new_info["refine"] = refine_info(model, options, spec, fit, (cells, cells_why))
-            if reports:
-                new_info["fidelity_refined"] = {m: r.summary() for m, r in reports.items() if m != "int8"}
-                report = reports.get(default_mode(new_info, output, spec).label, report)
-        if report is not None:
-            gate = fidelity_gate(report, options)
-            if gate is not None:
-                gate["mode"] = report.mode
-                new_info["fidelity_gate"] = gate
-        if refine_on(options):
-            twin_copy(model, output)
-            if cells is not None and "cells" in new_info["refine"]:
-                cells_copy(cells[0], output)
+        report, reports = fit_candidate(job, Candidate(proto, spec, Path(tmpdir)), new_info, output)
     write_model(proto, spec, new_info, output)
     forget_ranges(output)
     result = CalibrationResult(output, spec, new_info, time.perf_counter() - t0, report)

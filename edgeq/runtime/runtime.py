@@ -39,9 +39,11 @@ from . import backends as _backends
 from .action import Action
 from .backends.base import q_maps
 from .bounds import MAX_STATS_WINDOW, max_heightmap_depth, whole
+from .onnx_meta import read_spec
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
-from .refine import Mode, RefineOptions, Refiner, StepRecord
+from .refine import Mode, RefineOptions, Refiner, StepRecord, parse_request
+from .refine.twin import draft_of
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -91,7 +93,9 @@ class Runtime:
         """``refine``: ``"auto"`` (the INT8 file's own mode: cell re-scoring where its network
         allows, else whole rotations; with ``backend="auto"`` also the faster exact path of this
         machine, refined INT8 or the fp32 twin alone), ``"cells"``, ``"adaptive"``, ``"twin"``
-        (the fp32 twin alone), ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
+        (the fp32 twin alone), ``"draft"`` (the policy's draft file beside ``model_path`` runs
+        instead and proposes, the policy's float cells decide: ``edgeq distill``, ``edgeq
+        calibrate --draft``), ``0`` / ``"off"`` (plain INT8) or ``k`` (re-score the k best
         rotations); ``refine_backend``: the twin's backend (``auto``: TensorRT FP16 beside a
         TensorRT INT8 model, else the fastest fp32 backend here). ``position``: where an action
         goes, ``"object"`` (edgeq's rule: cell centres, the object's centre for a grasp) or
@@ -102,6 +106,9 @@ class Runtime:
         self.position = check_position_rule(position)
         self.model_path, stats_window = _check_args(model_path, backend, stats_window)
         threads = _backends.check_threads(threads)  # an int from here on (np.int64(2) included) or None
+        if parse_request(refine).word == "draft" and self.model_path.suffix.lower() == ".onnx":
+            spec, info = read_spec(self.model_path)  # the policy's file: its draft runs instead
+            self.model_path = draft_of(self.model_path, info, spec.num_rotations)
         # one auto rule: the row chosen is the row whose options are checked and which is built
         self.backend, self.spec, self.file_info = _backends.open_backend(
             backend, self.model_path, threads, **options

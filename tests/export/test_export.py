@@ -41,7 +41,8 @@ def _check_against_torch(ckpt_path: Path, onnx_path: Path, batch: int) -> None:
 def test_export_fcn_zoo(arch: str, tmp_path: Path) -> None:
     ckpt = init_checkpoint(tmp_path / f"{arch}.pt", arch, seed=1)
     result = export_onnx(ckpt, tmp_path / f"{arch}.onnx", parity_batch=1)
-    assert result.parity.ok and result.affine == 0 and result.folded == 2 * int(arch[-2])
+    layers = int(arch.split("-")[2][0])  # fcn-160-4l, fcn-160-4l-w4: 4 ConvBN layers of two BNs each
+    assert result.parity.ok and result.affine == 0 and result.folded == 2 * layers
     assert set(result.ops) == {"Conv", "Relu"}
     _check_against_torch(ckpt, result.path, batch=2)  # a batch size the export never ran
 

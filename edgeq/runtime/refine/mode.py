@@ -18,8 +18,11 @@ from ..bounds import integer, quote
 from .twin import NO_TWIN, no_twin
 
 #: What ``Runtime(refine=...)`` / ``--refine`` accept besides a number of rotations.
-WORDS = ("auto", "cells", "adaptive", "twin", "off")
+WORDS = ("auto", "cells", "adaptive", "twin", "draft", "off")
 KINDS = ("plain", "cells", "rotations", "twin")
+#: What proposes in a refined step: the INT8 copy of the policy, or a distilled draft network
+#: (``edgeq distill``) whose file's refine record names the policy as its float twin.
+PROPOSERS = ("int8", "draft")
 MAX_DIGITS = 6
 MAX_K = 64  # rotations any model may have (ModelSpec); the model's own K is checked by resolve
 
@@ -42,7 +45,8 @@ class Request:
 
 def parse_request(value: Any, num_rotations: Optional[int] = None) -> Request:
     """``auto`` (the file's default, and with ``backend="auto"`` the faster exact path),
-    ``cells`` (INT8 + float twin on the cells that can change the decision), ``adaptive``
+    ``cells`` (INT8 + float twin on the cells that can change the decision), ``draft`` (the
+    policy's draft file beside it proposes, its float cells decide: :func:`.twin.draft_of`), ``adaptive``
     (INT8 + twin on the rotations within the file's rotation bound), ``twin`` (the fp32 twin
     alone), ``off`` / ``0`` (plain INT8) or ``k`` in ``1 .. K`` (INT8 + twin on the k best
     rotations; ``num_rotations`` = K where the model is known, else :func:`resolve` checks it
@@ -79,12 +83,15 @@ class Mode:
     - ``rotations``: the float twin on whole rotations, the ``k`` best (``bound`` None) or those
       within ``bound`` of the best rotation's INT8 score (at most ``k``);
     - ``twin``: the fp32 twin alone on all rotations (exact by definition; no INT8 pass).
+
+    ``proposer``: what runs on all rotations (:data:`PROPOSERS`): the INT8 file, or a draft.
     """
 
     kind: str
     k: int = 0
     bound: Optional[float] = None
     cap: int = 0
+    proposer: str = "int8"
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -99,6 +106,8 @@ class Mode:
             )
         if self.kind == "cells" and (self.bound is None or self.cap < 1):
             raise EdgeqError("the cells mode needs a bound and a rotation cap >= 1")
+        if self.proposer not in PROPOSERS:
+            raise EdgeqError(f"refine proposer {self.proposer!r} is not one of {', '.join(PROPOSERS)}")
 
     @property
     def uses_int8(self) -> bool:
@@ -114,35 +123,46 @@ class Mode:
         return self.kind == "rotations" and self.bound is not None
 
     @property
+    def draft(self) -> bool:
+        return self.proposer == "draft" and self.kind != "twin"
+
+    @property
     def label(self) -> str:
-        """Short name, used as the row label of every fidelity and bench table."""
-        if self.kind == "plain":
-            return "int8"
+        """Short name, used as the row label of every fidelity and bench table (a draft's rows:
+        ``draft`` for its cells rule, ``draft alone``, ``draft rotations ...``)."""
         if self.kind == "twin":
             return "fp32 twin"
+        if self.kind == "plain":
+            return "draft alone" if self.draft else "int8"
         if self.kind == "cells":
-            return "cells"
-        return "rotations adaptive" if self.adaptive else f"rotations k={self.k}"
+            return "draft" if self.draft else "cells"
+        text = "rotations adaptive" if self.adaptive else f"rotations k={self.k}"
+        return f"draft {text}" if self.draft else text
 
     def describe(self) -> str:
+        who = "draft" if self.draft else "INT8"
         if self.kind == "plain":
-            return "plain INT8"
+            return "the draft alone (not exact)" if self.draft else "plain INT8"
         if self.kind == "twin":
             return "the fp32 twin alone (exact)"
         if self.kind == "cells":
             return (
                 f"refined: the float twin re-scores the cells under pixels within {self.bound:.4g} Q of the "
-                f"INT8 best (in the {self.cap} best rotations)"
+                f"{who} best (in the {self.cap} best rotations)"
             )
         if self.adaptive:
             return (
-                f"refined: the float twin re-scores rotations within {self.bound:.4g} of the INT8 best "
+                f"refined: the float twin re-scores rotations within {self.bound:.4g} of the {who} best "
                 f"(at most {self.k})"
             )
-        return f"refined: the float twin re-scores the {self.k} best rotations"
+        return f"refined: the float twin re-scores the {self.k} best rotations" + (
+            " by draft score" if self.draft else ""
+        )
 
     def to_dict(self) -> Dict[str, Any]:
         out: Dict[str, Any] = {"kind": self.kind, "label": self.label}
+        if self.draft:
+            out["proposer"] = self.proposer
         if self.kind == "rotations":
             out["k"] = self.k
         if self.bound is not None:
@@ -163,10 +183,20 @@ class ModelFile:
     name: str
     num_rotations: int
     precision: str = "fp32"
+    draft: bool = False  # a draft's file: its refine record names the policy it proposes for
 
     @property
     def int8(self) -> bool:
         return self.precision.startswith("int8")
+
+    @property
+    def proposer(self) -> str:
+        return "draft" if self.draft else "int8"
+
+    @property
+    def proposes(self) -> bool:
+        """Whether a float twin can refine this file's steps (an INT8 file, or a draft)."""
+        return self.int8 or self.draft
 
 
 @dataclass(frozen=True)
@@ -197,8 +227,10 @@ def _rotations(record: Any, word: str, k: int, file: ModelFile) -> Mode:
                 f"'{file.name}' has no measured rotation bound (calibrated without held-out states); "
                 "give refine=k"
             )
-        return Mode("rotations", k=min(record.max_rotations or K, K), bound=record.bound)
-    return Mode("rotations", k=min(int(k), K))
+        return Mode(
+            "rotations", k=min(record.max_rotations or K, K), bound=record.bound, proposer=file.proposer
+        )
+    return Mode("rotations", k=min(int(k), K), proposer=file.proposer)
 
 
 def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
@@ -208,6 +240,8 @@ def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
     word, k = request.word, request.k
     if word == "auto":  # a record's default word is one of the rules it holds
         word, k = record.default_word, record.default_k
+    if word == "draft":  # on the draft's own file: its cells rule
+        word = "cells"
     if word == "cells":
         c = record.cells
         if c is None:
@@ -215,7 +249,7 @@ def _file_mode(request: Request, record: Any, file: ModelFile) -> Resolution:
                 f"'{file.name}' has no cells rule (its network's receptive field could not be derived, "
                 "or it was calibrated by an older edgeq); use refine=adaptive or a number of rotations"
             )
-        mode = Mode("cells", bound=c.bound, cap=min(c.cap, file.num_rotations))
+        mode = Mode("cells", bound=c.bound, cap=min(c.cap, file.num_rotations), proposer=file.proposer)
         fitted = f" fitted on {c.states} held-out states" if c.states else ""
     else:
         mode = _rotations(record, word, k, file)
@@ -242,9 +276,16 @@ def resolve(
     it only counts for ``auto``). A request the file cannot serve is a one-line error."""
     if request.word == "fixed" and request.k > file.num_rotations:
         raise _refused(request.k, str(file.num_rotations))
+    if request.word == "draft" and not file.draft:
+        raise EdgeqError(
+            f"refine='draft' runs a policy's draft file (made by edgeq distill, then edgeq calibrate "
+            f"--draft); '{file.name}' is not one"
+        )
     if request.word == "off":
+        if file.draft:
+            return Resolution(Mode("plain", proposer="draft"), "refine=0: the draft alone, as asked")
         return Resolution(PLAIN, "refine=0: plain INT8, as asked" if file.int8 else "")
-    if not file.int8:
+    if not file.proposes:
         if request.word == "auto":
             return Resolution(PLAIN, "")
         raise EdgeqError(

@@ -23,7 +23,7 @@ from ..cpu import cpu_facts
 from ..postprocess import Postprocessor
 from ..trt.cells_engine import engine_path, missing_engine_note, on_tensorrt, typical_blocks
 from .cells import CellPlan
-from .mode import PLAIN, TWIN, Capabilities, Mode, ModelFile, Request, Resolution, parse_request, resolve
+from .mode import TWIN, Capabilities, Mode, ModelFile, Request, Resolution, parse_request, resolve
 from .rule import CellRule, FloatSide, StepInput, StepRecord, refined_step
 from .twin import FileSet, RefineRecord, check_kind, open_file_set, refine_record, same_spec
 
@@ -34,7 +34,10 @@ def _file(
     """What :func:`.mode.resolve` needs of a model file's ``edgeq.info``, and its checked refine
     record (None for a file without one)."""
     file = ModelFile(where, num_rotations, str(file_info.get("precision", "fp32")))
-    return file, refine_record(file_info, where, num_rotations) if file.int8 else None
+    record = refine_record(file_info, where, num_rotations) if "refine" in file_info else None
+    if record is not None and record.draft:
+        return ModelFile(where, num_rotations, file.precision, draft=True), record
+    return file, record if file.int8 else None  # an fp32 file's record counts only as a draft's
 
 
 def file_request(
@@ -94,7 +97,7 @@ class Refiner:
             self.caps = Capabilities(tensorrt=True, cells_engine=found.is_file(), engine_hint=hint)
             cells_engine = found if found.is_file() else None
         self.resolution = resolve(self.request, self.entry, self.file, self.caps)
-        if self.entry is None or self.mode is PLAIN:
+        if self.entry is None or self.mode.kind == "plain":
             return
         try:
             check_kind(self.model_path, file_info, self.model_path.name)
@@ -133,7 +136,7 @@ class Refiner:
                 f"float twin '{files.twin.name}' is {twin_info.get('precision')}; expected an fp32 model"
             )
         check_kind(files.twin, twin_info, files.twin.name)
-        same_spec(twin_spec, self.spec, files.twin.name, self.model_path.name)
+        same_spec(twin_spec, self.spec, files.twin.name, self.model_path.name, self.file.draft)
         twin.verify()
 
     def _open_cells(self, files: FileSet, backend: str, cells_engine: Optional[Path]) -> None:

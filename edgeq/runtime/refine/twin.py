@@ -31,6 +31,8 @@ MAX_ROTATIONS = 64
 MAX_STATES = 10**7
 MAX_TWIN_BYTES = 1 << 31  # 2 GiB: no Q-network twin is larger; checked before hashing
 DEFAULTS = ("cells", "adaptive", "fixed")
+PROPOSERS = ("int8", "draft")  # what the record's file is: the policy's INT8 copy, or a draft
+DRAFT_SUFFIX = ".draft.onnx"  # the draft of policy ``P.onnx`` is ``P.draft.onnx`` beside it
 
 
 def _matching(what: str, ok: Callable[[Any], bool]) -> Schema:
@@ -101,12 +103,18 @@ class RefineRecord:
     gap_p95: Optional[float] = declared(Q_DIFF, default=None)
     cells: Optional[CellsRecord] = declared(record(CellsRecord), default=None)
     cells_refused: Optional[str] = declared(text(300), default=None)  # why the file has no cells rule
+    proposer: Optional[str] = declared(text(16, PROPOSERS), default=None)  # None: int8
 
     def __post_init__(self) -> None:
         if self.default == "cells" and self.cells is None:
             raise EdgeqError("'default' is cells but the record has no cells rule")
         if self.default == "adaptive" and self.bound is None:
             raise EdgeqError("'default' is adaptive but the record has no rotation bound")
+
+    @property
+    def draft(self) -> bool:
+        """Whether the record's file is a draft of the float twin (not its INT8 copy)."""
+        return self.proposer == "draft"
 
     @property
     def default_word(self) -> str:
@@ -140,11 +148,32 @@ def no_twin(where: str) -> EdgeqError:
 
 
 def refine_record(file_info: Any, where: str, num_rotations: int) -> Optional[RefineRecord]:
-    """The INT8 file's refine record, checked (None: the file names no float twin)."""
+    """The file's refine record, checked (None: the file names no float twin)."""
     value = file_info.get("refine")
     if value is None:
         return None
     return RefineRecord.from_dict(value, f"'{where}'", num_rotations)
+
+
+def draft_name(policy_name: str) -> str:
+    """The file name of the draft of the policy file ``policy_name``."""
+    return Path(policy_name).stem + DRAFT_SUFFIX
+
+
+def draft_of(model_path: Path, file_info: Dict[str, Any], num_rotations: int) -> Path:
+    """The draft file ``refine="draft"`` runs for ``model_path``: the file itself when it is a draft,
+    else the policy's draft beside it (the policy: an INT8 file's float twin, or the fp32 file)."""
+    rec = refine_record(file_info, model_path.name, num_rotations)
+    if rec is not None and rec.draft:
+        return model_path
+    policy = rec.float_model if rec is not None else model_path.name
+    name = draft_name(policy)
+    if not (model_path.parent / name).is_file():
+        raise EdgeqError(
+            f"refine='draft' runs the draft '{name}' beside '{model_path.name}', and there is none: make "
+            f"it with edgeq distill {policy} then edgeq calibrate {policy} --draft DRAFT.onnx"
+        )
+    return beside(model_path, name, "draft")
 
 
 def beside(int8_path: Path, name: str, what: str) -> Path:
@@ -198,7 +227,7 @@ def open_file_set(int8_path: Path, file_info: Dict[str, Any], spec: Any, with_ce
         raise _not_the_one("float twin", twin, where, "sha256 differs from its refine record")
     calibration = file_info.get("calibration")
     calibrated = calibration.get("fp32_sha256") if isinstance(calibration, dict) else None
-    if calibrated is not None and calibrated != twin_sha:
+    if calibrated is not None and calibrated != twin_sha and not rec.draft:  # a draft's: its own fp32
         raise _not_the_one(
             "float twin", twin, where, "sha256 differs from the fp32 file it was calibrated from"
         )
@@ -282,10 +311,12 @@ def check_kind(path: Path, info: Dict[str, Any], where: str) -> None:
         raise EdgeqError(f"'{where}' is labelled fp32 but its graph holds quantized nodes")
 
 
-def same_spec(a: Any, b: Any, twin_name: str, int8_name: str) -> None:
-    """The twin takes the same heightmaps as the INT8 file: the whole spec compared."""
+def same_spec(a: Any, b: Any, twin_name: str, int8_name: str, draft: bool = False) -> None:
+    """The twin takes the same heightmaps as the INT8 file: the whole spec compared (a draft's
+    architecture is its own: the rest must match)."""
     da, db = a.to_dict(), b.to_dict()
-    diff = sorted(k for k in set(da) | set(db) if k != "extra" and da.get(k) != db.get(k))
+    skip = ("extra", "arch") if draft else ("extra",)
+    diff = sorted(k for k in set(da) | set(db) if k not in skip and da.get(k) != db.get(k))
     if diff:
         raise EdgeqError(
             f"float twin '{twin_name}' takes other heightmaps than '{int8_name}' ({', '.join(diff)} differ)"
