@@ -10,7 +10,10 @@ PATH`` every picture; ``--images N`` every count of heightmaps; ``--progress/--n
 
 :func:`with_common` adds the shared options to every command of the app; :func:`rewrite` turns
 an old spelling (:data:`DEPRECATED`) into the new one with a one-line note on stderr, for one more
-release. Torch-free, Python 3.8 syntax (the robot commands import it).
+release. An option that several commands take is declared once here (:func:`backend_option`,
+:func:`json_option`, :func:`report_option`...), with the output guard's entries it needs
+(:func:`report_outputs`); :func:`library_options` hands a command's options to the library's
+options dataclass by name. Torch-free, Python 3.8 syntax (the robot commands import it).
 """
 
 from __future__ import annotations
@@ -282,3 +285,83 @@ REFINE_RUN_HELP = (
     "refined INT8 or the fp32 twin alone), cells, adaptive (whole rotations within the file's bound), "
     "twin (the fp32 twin alone), 0 (plain INT8), or k (the k best rotations)."
 )
+
+
+# The options that several commands take, each declared once (the vocabulary above). A command
+# passes its own help text where what the option means there differs.
+
+
+def model_argument(text: str = "Model file (.onnx with its edgeq spec, .engine, or .pt).") -> Any:
+    """The positional ``MODEL`` that a command runs."""
+    return typer.Argument(..., help=text)
+
+
+def run_dir_argument(text: str = "Training run folder.") -> Any:
+    """The positional ``RUN_DIR`` of the ``train-*`` commands."""
+    return typer.Argument(..., help=text)
+
+
+def backend_option(text: str = "Runtime backend (edgeq backends).") -> Any:
+    """``-b/--backend``: the backend that runs the model (``auto``: the default Runtime's)."""
+    return typer.Option("auto", "--backend", "-b", help=text)
+
+
+def refine_option() -> Any:
+    """``--refine`` of a command that runs a model: :data:`REFINE_RUN_HELP`."""
+    return typer.Option("auto", "--refine", help=REFINE_RUN_HELP)
+
+
+def threads_option(text: str = "Backend threads [default: the backend's].") -> Any:
+    """``--threads`` (None: the default of what runs)."""
+    return typer.Option(None, "--threads", help=text)
+
+
+def seed_option(text: str, default: Optional[int] = 0) -> Any:
+    """``--seed``: what it seeds is the command's ``text``."""
+    return typer.Option(default, "--seed", help=text)
+
+
+def output_option(text: str, default: Any = None) -> Any:
+    """``-o/--output``: the command's output (a model, a folder, a picture)."""
+    return typer.Option(default, "-o", "--output", help=text)
+
+
+def report_option(what: str = "the report", as_json: str = "", as_text: str = "") -> Any:
+    """``-o/--output`` of a command that only measures: its report, ``.json`` (what ``as_json``
+    says it holds) or ``.txt/.md/.log`` (``as_text``)."""
+    return output_option(f"Write {what}: .json{as_json} or .txt/.md/.log{as_text}.")
+
+
+def json_option(what: str = "what was made", text: str = "") -> Any:
+    """``--json PATH`` (``-``: on stdout): ``what`` the command measured or made, or its own ``text``."""
+    return typer.Option(None, "--json", help=text or f"Write {what} as JSON (- : on stdout).")
+
+
+def plot_option(text: str) -> Any:
+    """``--plot PATH``: the command's picture (PNG)."""
+    return typer.Option(None, "--plot", help=text)
+
+
+def progress_option(text: str = "Show a progress bar.") -> Any:
+    """``--progress/--no-progress`` of a command that says what its progress shows."""
+    return typer.Option(True, "--progress/--no-progress", help=text)
+
+
+def library_options(cls: Callable[..., Any], given: Dict[str, Any], **changed: Any) -> Any:
+    """The library's options ``cls`` (a dataclass) from a command's options ``given`` by name (its
+    ``locals()``): every field the command has an option of the same name for, then ``changed``
+    (the values the command turns into another type or takes from another option)."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    return cls(**{**{k: v for k, v in given.items() if k in names}, **changed})
+
+
+def json_outputs(json_path: Optional[Path]) -> Dict[str, Tuple[Any, Any]]:
+    """The output guard's entry of :func:`json_option` (:func:`edgeq.cli.guard.guard`)."""
+    return {"--json": (json_target(json_path), ".json")}
+
+
+def report_outputs(output: Optional[Path], json_path: Optional[Path]) -> Dict[str, Tuple[Any, Any]]:
+    """The output guard's entries of :func:`report_option` and :func:`json_option`."""
+    return {"-o": (output, REPORT_SUFFIXES), **json_outputs(json_path)}

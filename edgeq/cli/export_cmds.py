@@ -7,7 +7,17 @@ from typing import Any, Dict, Optional, Tuple
 
 import typer
 
-from .common import REFINE_RUN_HELP, REPORT_SUFFIXES, finish, json_target
+from .common import (
+    finish,
+    json_option,
+    json_outputs,
+    library_options,
+    output_option,
+    refine_option,
+    report_option,
+    report_outputs,
+    seed_option,
+)
 from .guard import DIR, data_path, guard
 
 Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
@@ -15,14 +25,10 @@ Outcome = Tuple[str, Dict[str, Any], Optional[Path]]
 
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="edgeq checkpoint (.pt) or VPG snapshot."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="ONNX file [default: export/<ckpt stem>.onnx]."
-    ),
+    output: Optional[Path] = output_option("ONNX file [default: export/<ckpt stem>.onnx]."),
     opset: int = typer.Option(17, "--opset", help="ONNX opset (TensorRT 8.5 on Jetson reads <= 17)."),
     exporter: str = typer.Option("torchscript", "--exporter", help="torch exporter: torchscript | dynamo."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made (path, spec, parity, ops) as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option("what was made (path, spec, parity, ops)"),
 ) -> None:
     """Export a checkpoint to ONNX: BatchNorm folded, dynamic batch, spec in metadata, parity-checked."""
     from ..export import default_output
@@ -32,7 +38,7 @@ def export_cmd(
         inputs=[checkpoint],
         outputs={
             "-o": (output or default_output(checkpoint), ".onnx"),
-            "--json": (json_target(json_path), ".json"),
+            **json_outputs(json_path),
         },
     )
     preflight.library("onnx", "edgeq export")
@@ -83,7 +89,7 @@ def calibrate_cmd(
     activations: Optional[str] = typer.Option(
         None, "--activations", help="Override the target's activation type: int8-sym | uint8."
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the random draw / calibration rollouts."),
+    seed: int = seed_option("Seed of the random draw / calibration rollouts."),
     heldout: int = typer.Option(
         200,
         "--heldout",
@@ -130,12 +136,8 @@ def calibrate_cmd(
         "adaptive) is re-scored with at least this probability (conformal quantile of the held-out "
         "states' INT8 gaps and ranks); higher re-scores more.",
     ),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="INT8 model [default: <model stem>.int8.onnx beside it]."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the result (file, calibration, fidelity) as JSON (- : on stdout)."
-    ),
+    output: Optional[Path] = output_option("INT8 model [default: <model stem>.int8.onnx beside it]."),
+    json_path: Optional[Path] = json_option("the result (file, calibration, fidelity)"),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
     from ..quant.ptq import default_output
@@ -145,7 +147,7 @@ def calibrate_cmd(
         inputs=[model, data_path(data)],
         outputs={
             **calibrate_outputs(model, output or default_output(model), refine),
-            "--json": (json_target(json_path), ".json"),
+            **json_outputs(json_path),
         },
         seed=seed,
         counts={"--images": (images, 1, 10**6), "--heldout": (heldout, 0, 10**6)},
@@ -154,22 +156,8 @@ def calibrate_cmd(
     from ..quant.ptq import CalibrationOptions
     from ..quant.run import run_calibrate
 
-    options = CalibrationOptions(
-        images=images,
-        method=method,
-        per_channel=per_channel,
-        quantize_head=quantize_head,
-        activations=activations,
-        seed=seed,
-        heldout=heldout,
-        target=target,
-        min_top1=min_top1,
-        max_regret_p99=max_regret_p99,
-        float_nodes=tuple(n for n in (float_nodes or "").split(",") if n),
-        refine=refine,
-        refine_coverage=refine_coverage,
-        reduce_range=reduce_range,
-    )
+    nodes = tuple(n for n in (float_nodes or "").split(",") if n)
+    options = library_options(CalibrationOptions, locals(), float_nodes=nodes)
     data = check_calibrate(model, data, images, heldout)
     text, result, _, failed = run_calibrate(model, data, options, output, mixed=mixed, progress=enabled())
     finish(text, result, json_path)
@@ -190,13 +178,6 @@ def check_calibrate(model: Path, data: Optional[str], images: int, heldout: int)
     return data
 
 
-REFINE_HELP = (
-    "INT8 re-scored by its float twin: auto (the file names its twin and both rules: cell "
-    "re-scoring where the network's receptive field is local, whole rotations otherwise), 0 (plain "
-    "INT8), or k (the file's default: the k best rotations)."
-)
-
-
 def compare_cmd(
     a: Path = typer.Argument(..., help="Reference model (e.g. the fp32 ONNX)."),
     b: Path = typer.Argument(..., help="Model to compare (e.g. the int8 ONNX)."),
@@ -204,20 +185,16 @@ def compare_cmd(
     data: Optional[str] = typer.Option(
         None, "--data", help=DATA_HELP.replace("never calibrate", "the same as calibrate's report")
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the draw / of the held-out rollouts."),
+    seed: int = seed_option("Seed of the draw / of the held-out rollouts."),
     backend_a: Optional[str] = typer.Option(
         None, "--backend-a", help="Backend of A (any of `edgeq backends`) [default: ort for its precision]."
     ),
     backend_b: Optional[str] = typer.Option(
         None, "--backend-b", help="Backend of B, e.g. openvino or trt-int8 [default: ort for its precision]."
     ),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Also write the report as JSON (- : on stdout)."
-    ),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
+    output: Optional[Path] = report_option(),
+    json_path: Optional[Path] = json_option(text="Also write the report as JSON (- : on stdout)."),
+    refine: str = refine_option(),
 ) -> None:
     """Decision fidelity of model B against model A: same actions? how much Q is lost? how close were
     the ties?"""
@@ -226,7 +203,7 @@ def compare_cmd(
 
     guard(
         inputs=[a, b, data_path(data)],
-        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
+        outputs=report_outputs(output, json_path),
         seed=seed,
         counts={"--images": (images, 1, 10**6)},
     )
@@ -236,21 +213,17 @@ def compare_cmd(
         preflight.heightmaps_space(Path(a).parent / "policy-states", images, "caching the policy states")
     from ..progress import enabled
 
-    options = CompareOptions(
-        images=images, data=data, seed=seed, backend_a=backend_a, backend_b=backend_b, refine=refine
-    )
+    options = library_options(CompareOptions, locals())
     report = compare(a, b, options, enabled())
     finish(report.describe(), report.to_dict(), json_path, output)
 
 
 def synth_cmd(
     images: int = typer.Option(..., "--images", help="Number of heightmaps (old spelling: -n)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Folder to write."),
-    seed: int = typer.Option(0, "--seed", help="Seed (scene i of seed s is always the same)."),
+    output: Path = output_option("Folder to write.", ...),
+    seed: int = seed_option("Seed (scene i of seed s is always the same)."),
     fmt: str = typer.Option("npz", "--format", help="npz (one file per heightmap) | vpg (VPG log layout)."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option(),
 ) -> None:
     """Render synthetic tabletop heightmaps (VPG's seven block shapes, 224x224 at 2 mm)."""
     from ..data.synth import write_synth
@@ -258,7 +231,7 @@ def synth_cmd(
     from . import preflight
 
     guard(
-        outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")},
+        outputs={"-o": (output, DIR), **json_outputs(json_path)},
         seed=seed,
         counts={"--images": (images, 1, 10**7)},
     )

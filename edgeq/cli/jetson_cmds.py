@@ -8,14 +8,20 @@ from typing import Optional
 import typer
 
 from ..outputs import engine_files, sidecar
-from .common import finish, json_target
+from .common import (
+    finish,
+    json_option,
+    json_outputs,
+    library_options,
+    model_argument,
+    output_option,
+    seed_option,
+)
 from .guard import data_path, guard
 
 
 def build_engine_cmd(
-    model: Path = typer.Argument(
-        ..., help="edgeq ONNX: fp32 (fp16 / implicit int8) or QDQ int8 (explicit int8)."
-    ),
+    model: Path = model_argument("edgeq ONNX: fp32 (fp16 / implicit int8) or QDQ int8 (explicit int8)."),
     precision: str = typer.Option("fp16", "--precision", help="fp16 | int8."),
     int8_mode: Optional[str] = typer.Option(
         None, "--int8-mode", help="explicit (QDQ ONNX) | implicit (calibrator) [default: from the ONNX]."
@@ -32,13 +38,9 @@ def build_engine_cmd(
     dla: Optional[int] = typer.Option(
         None, "--dla", help="DLA core (Xavier NX: 0 or 1), GPU fallback; fp16 or implicit int8."
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the random draw of calibration heightmaps."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Engine [default: <model stem>.trt-<precision>.engine]."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the engine's build facts as JSON (- : on stdout)."
-    ),
+    seed: int = seed_option("Seed of the random draw of calibration heightmaps."),
+    output: Optional[Path] = output_option("Engine [default: <model stem>.trt-<precision>.engine]."),
+    json_path: Optional[Path] = json_option("the engine's build facts"),
     refine: Optional[int] = typer.Option(
         None,
         "--refine",
@@ -56,7 +58,7 @@ def build_engine_cmd(
     engine = output or default_engine_path(model, precision)
     files = {  # what the build writes; with --refine also the twin's and cells graph's (below)
         **engine_files("-o", engine, calibration=precision == "int8"),
-        "--json": (json_target(json_path), ".json"),
+        **json_outputs(json_path),
     }
     guard(
         inputs=[model, calib_data],
@@ -148,7 +150,7 @@ def qat_cmd(
     quantize_head: bool = typer.Option(
         False, "--quantize-head/--float-head", help="Quantize the 1x1 head too."
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of batches, simulator and held-out rollouts."),
+    seed: int = seed_option("Seed of batches, simulator and held-out rollouts."),
     heldout: int = typer.Option(
         0, "--heldout", help="Held-out policy states for a fidelity report (0: none)."
     ),
@@ -163,10 +165,8 @@ def qat_cmd(
         "--min-top1",
         help="Gate: exit 1 (file kept, marked failed) if top-1 agreement is below this fraction.",
     ),
-    output: Path = typer.Option(..., "-o", "--output", help="QDQ ONNX to write (+ .qat.png, .qat.json)."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the result as JSON (- : on stdout)."
-    ),
+    output: Path = output_option("QDQ ONNX to write (+ .qat.png, .qat.json).", ...),
+    json_path: Optional[Path] = json_option("the result"),
 ) -> None:
     """Quantization-aware fine-tuning (torch fake quant, straight-through estimator) -> QDQ ONNX."""
     from ..qat.finetune import QATConfig, fidelity_after, run_qat
@@ -178,7 +178,7 @@ def qat_cmd(
             "-o": (output, ".onnx"),
             **sidecar("-o", output, "the loss curve", lambda p: p.with_suffix(".qat.png"), ".png"),
             **sidecar("-o", output, "the QAT summary", lambda p: p.with_suffix(".qat.json"), ".json"),
-            "--json": (json_target(json_path), ".json"),
+            **json_outputs(json_path),
         },
         seed=seed,
         counts={"--steps": (steps, 1, 10**7)},
@@ -188,17 +188,11 @@ def qat_cmd(
         data = preflight.data_source(None, [reference or checkpoint], note=lambda m: typer.echo(m, err=True))
     if sim or data == "sim":
         preflight.library("pybullet", "edgeq qat (" + ("--sim" if sim else "--data sim") + ")")
-    cfg = QATConfig(
-        steps=steps,
-        lr=lr,
-        calib_images=calib_images,
+    cfg = library_options(
+        QATConfig,
+        locals(),
         sim_transitions=transitions,
-        states=states,
         act_dtype=activations,
-        observer=observer,
-        ema=ema,
-        quantize_head=quantize_head,
-        seed=seed,
         margin_weight=margin_weight if distill else 0.0,
     )
     result = run_qat(checkpoint, output, cfg, data, sim)

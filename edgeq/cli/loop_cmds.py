@@ -13,13 +13,41 @@ Imports are inside the command, so ``edgeq --help`` stays light; Python 3.8 synt
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Callable, Dict, Optional
 
 import typer
 
 from ..errors import EdgeqError
-from .common import REFINE_RUN_HELP
+from .common import (
+    backend_option,
+    json_option,
+    model_argument,
+    plot_option,
+    progress_option,
+    refine_option,
+    report_option,
+    seed_option,
+    threads_option,
+)
+
+
+@dataclass(frozen=True)
+class Pace:
+    """What a replayed or simulated loop runs to: the camera rate ``hz``, for ``seconds``, the
+    ``track`` target, the ``smoothing`` options (None: the spec's) and ``advance(elapsed_s)``."""
+
+    hz: float
+    seconds: float
+    track: str
+    smoothing: Optional[Dict[str, Any]]
+    advance: Callable[[float], None]
+
+
+def _topic(name: str, what: str) -> Any:
+    """``--NAME-topic`` of ``--bag``: the topic of ``what`` (None: found by its message type)."""
+    return typer.Option(None, f"--{name}-topic", help=f"--bag {what} topic [found by type].")
 
 
 def _smoothing(
@@ -74,11 +102,9 @@ def _check(track: str, hz: float, smoothing: Optional[Dict[str, Any]]) -> None:
 
 
 def loop_cmd(
-    model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
-    backend: str = typer.Option(
-        "auto", "--backend", "-b", help="Runtime backend (edgeq backends), e.g. openvino."
-    ),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
+    model: Path = model_argument(),
+    backend: str = backend_option("Runtime backend (edgeq backends), e.g. openvino."),
+    refine: str = refine_option(),
     frames: Optional[Path] = typer.Option(
         None, "--frames", help="VPG log or .npz folder replayed as the camera."
     ),
@@ -91,9 +117,7 @@ def loop_cmd(
     hz: float = typer.Option(30.0, "--hz", help="Camera rate, frames per second."),
     seconds: float = typer.Option(20.0, "--seconds", help="How long the loop runs."),
     track: str = typer.Option("grasp", "--track", help="Target: the best grasp (paper) or the best action."),
-    threads: Optional[int] = typer.Option(
-        None, "--threads", help="Backend threads [default: the backend's]."
-    ),
+    threads: Optional[int] = threads_option(),
     pos_cutoff: Optional[float] = typer.Option(
         None, "--pos-min-cutoff", help="One Euro position min cutoff, Hz."
     ),
@@ -105,31 +129,19 @@ def loop_cmd(
         None, "--angle-beta", help="One Euro angle beta, Hz per deg/s."
     ),
     d_cutoff: Optional[float] = typer.Option(None, "--d-cutoff", help="One Euro speed cutoff, Hz (both)."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json (figures and --sim series) or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the figures (and --sim series) as JSON (- : on stdout)."
-    ),
-    plot: Optional[Path] = typer.Option(
-        None, "--plot", help="--sim: PNG of target vs block path and errors."
-    ),
-    seed: int = typer.Option(0, "--seed", help="--sim seed of the hand path."),
+    output: Optional[Path] = report_option(as_json=" (figures and --sim series)"),
+    json_path: Optional[Path] = json_option("the figures (and --sim series)"),
+    plot: Optional[Path] = plot_option("--sim: PNG of target vs block path and errors."),
+    seed: int = seed_option("--sim seed of the hand path."),
     bag: Optional[Path] = typer.Option(
         None, "--bag", help="ROS 1 .bag, ROS 2 .db3 / .mcap (file or bag folder) replayed as the camera."
     ),
     realsense: Optional[str] = typer.Option(
         None, "--realsense", help="An Intel RealSense: its serial, 'any', or a RealSense .bag recording."
     ),
-    color_topic: Optional[str] = typer.Option(
-        None, "--color-topic", help="--bag colour topic [found by type]."
-    ),
-    depth_topic: Optional[str] = typer.Option(
-        None, "--depth-topic", help="--bag depth topic [found by type]."
-    ),
-    info_topic: Optional[str] = typer.Option(
-        None, "--info-topic", help="--bag CameraInfo topic [found by type]."
-    ),
+    color_topic: Optional[str] = _topic("color", "colour"),
+    depth_topic: Optional[str] = _topic("depth", "depth"),
+    info_topic: Optional[str] = _topic("info", "CameraInfo"),
     base_frame: str = typer.Option("base_link", "--base-frame", help="--bag robot base frame in /tf."),
     camera_frame: Optional[str] = typer.Option(
         None, "--camera-frame", help="--bag camera frame in /tf [the depth image's frame_id]."
@@ -161,14 +173,14 @@ def loop_cmd(
     width: int = typer.Option(640, "--width", help="--realsense stream width, px."),
     height: int = typer.Option(480, "--height", help="--realsense stream height, px."),
     fps: int = typer.Option(30, "--fps", help="--realsense stream rate, frames per second."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Closed loop: decide on the newest frame in the background, smooth the target, report rate and
     latency."""
     if bag is not None or realsense is not None:
         if sum(v is not None and v is not False for v in (frames, sim or None, bag, realsense)) != 1:
             raise EdgeqError("give exactly one of --frames DIR, --sim, --bag FILE or --realsense SOURCE")
-        return _robot(model, backend, refine, threads, track, bag, realsense, locals(), json_path, output)
+        return _robot(locals())
     if (frames is None) == (not sim):
         raise EdgeqError("give exactly one of --frames DIR, --sim, --bag FILE or --realsense SOURCE")
     if not seconds > 0:
@@ -176,46 +188,39 @@ def loop_cmd(
     if plot is not None and not sim:
         raise EdgeqError("--plot draws the target against the block's path; it needs --sim")
     from . import preflight
-    from .common import REPORT_SUFFIXES, finish, json_target
+    from .common import finish, report_outputs
     from .guard import guard
 
     guard(
         inputs=[model, frames],
-        outputs={
-            "-o": (output, REPORT_SUFFIXES),
-            "--json": (json_target(json_path), ".json"),
-            "--plot": (plot, ".png"),
-        },
+        outputs={**report_outputs(output, json_path), "--plot": (plot, ".png")},
         seed=seed,
     )
     smoothing = _smoothing(pos_cutoff, pos_beta, angle_cutoff, angle_beta, d_cutoff)
     _check(track, hz, smoothing)
     preflight.backends([backend])
     preflight.plot(plot)
+    block = None
     if sim:
         preflight.library("pybullet", "edgeq loop --sim (the simulator)")
-    if sim:
         from ..sim.moving import RENDER_MODES, BlockPath
 
-        BlockPath(moving, speed, size=size, seed=seed)  # bad path values fail before the model loads
+        block = BlockPath(moving, speed, size=size, seed=seed)  # bad path values fail before the model loads
         if render not in RENDER_MODES:
             raise EdgeqError(f"--render '{render}' is not accepted; valid: {', '.join(RENDER_MODES)}")
-    from ..runtime import Runtime
-
-    rt = Runtime(model, backend=backend, threads=threads, refine=refine)
+    rt = _runtime(locals())
     typer.echo(f"{rt.describe()}; camera {hz:g} Hz, {seconds:g} s, load {os.getloadavg()[0]:.2f}", err=True)
     bar, advance = _bar(seconds, progress)
+    pace = Pace(hz, seconds, track, smoothing, advance)
     try:
         if sim:
-            report = _sim(
-                rt, moving, speed, shape, size, render, hz, seconds, track, smoothing, seed, advance
-            )
+            report = _sim(rt, pace, block, shape, render)
             report.setdefault("runtime", rt.describe())
             report.setdefault("hz", hz)
             report.setdefault("seconds", seconds)
             report.setdefault("machine", f"{_cpu()}, {os.cpu_count()} cores; ")
         else:
-            report = _frames(rt, frames, hz, seconds, track, smoothing, advance)
+            report = _frames(rt, frames, pace)
     finally:
         bar.close()
         rt.close()
@@ -238,28 +243,25 @@ def loop_cmd(
         typer.echo(f"wrote {write_png(report, plot)}")
 
 
-def _robot(
-    model: Path,
-    backend: str,
-    refine: str,
-    threads: Optional[int],
-    track: str,
-    bag: Optional[Path],
-    realsense: Optional[str],
-    o: Dict[str, Any],
-    json_path: Optional[Path],
-    output: Optional[Path],
-) -> None:
-    """``--bag`` / ``--realsense``: the options checked, then :mod:`edgeq.robot.sessions`."""
-    from .common import REPORT_SUFFIXES, finish, json_target
+def _runtime(o: Dict[str, Any]) -> Any:
+    """The :class:`edgeq.Runtime` of ``loop``'s options ``o`` (by name)."""
+    from ..runtime import Runtime
+
+    return Runtime(o["model"], backend=o["backend"], threads=o["threads"], refine=o["refine"])
+
+
+def _robot(o: Dict[str, Any]) -> None:
+    """``--bag`` / ``--realsense`` (``loop``'s options ``o``, by name): the options checked, then
+    :mod:`edgeq.robot.sessions`."""
+    from .common import finish, report_outputs
     from .guard import DIR, guard
 
+    bag, realsense, track = o["bag"], o["realsense"], o["track"]
     rs_bag = Path(realsense) if realsense and realsense.lower().endswith(".bag") else None
     guard(
-        inputs=[model, bag, rs_bag, o["pose"], o["depth_scale_file"]],
+        inputs=[o["model"], bag, rs_bag, o["pose"], o["depth_scale_file"]],
         outputs={
-            "-o": (output, REPORT_SUFFIXES),
-            "--json": (json_target(json_path), ".json"),
+            **report_outputs(o["output"], o["json_path"]),
             "--record": (o["record"], ".mcap"),
             "--decisions-bag": (o["decisions_bag"], ".bag" if str(bag).lower().endswith(".bag") else DIR),
         },
@@ -276,12 +278,11 @@ def _robot(
 
     cam_pose = read_pose(o["pose"]) if o["pose"] is not None else None
     from ..robot import sessions
-    from ..runtime import Runtime
     from . import preflight
 
-    preflight.backends([backend])
+    preflight.backends([o["backend"]])
     rate = o["rate"] or None
-    rt = Runtime(model, backend=backend, threads=threads, refine=refine)
+    rt = _runtime(o)
     typer.echo(f"{rt.describe()}; load {os.getloadavg()[0]:.2f}", err=True)
     before = os.getloadavg()
     try:
@@ -304,7 +305,7 @@ def _robot(
     report.update(runtime=described, loadavg_before=list(before), loadavg_after=list(os.getloadavg()))
     from ..robot.replay import summary
 
-    finish(summary(report), report, json_path, output)
+    finish(summary(report), report, o["json_path"], o["output"])
 
 
 def _cpu() -> str:
@@ -320,15 +321,17 @@ def _cpu() -> str:
         return platform.machine()
 
 
-def _frames(
-    rt: Any, folder: Path, hz: float, seconds: float, track: str, smoothing: Any, advance: Any
-) -> Dict[str, Any]:
+def _frames(rt: Any, folder: Path, pace: Pace) -> Dict[str, Any]:
+    """``--frames``: the folder replayed as the camera, and the loop's figures."""
     from ..data import open_source
     from ..runtime.sources import run_replay
 
     source = open_source(folder)
     before = os.getloadavg()
-    loop = run_replay(rt, source, hz, seconds, progress=advance, track=track, smoothing=smoothing)
+    hz, seconds = pace.hz, pace.seconds
+    loop = run_replay(
+        rt, source, hz, seconds, progress=pace.advance, track=pace.track, smoothing=pace.smoothing
+    )
     return {
         "loop": loop.stats_dict(),
         "smoothing": loop.smoothing.to_dict(),
@@ -342,40 +345,23 @@ def _frames(
     }
 
 
-def _sim(
-    rt: Any,
-    moving: str,
-    speed: float,
-    shape: str,
-    size: float,
-    render: str,
-    hz: float,
-    seconds: float,
-    track: str,
-    smoothing: Any,
-    seed: int,
-    advance: Any,
-) -> Dict[str, Any]:
-    from ..sim.moving import BlockPath, SceneConfig
+def _sim(rt: Any, pace: Pace, block: Any, shape: str, render: str) -> Dict[str, Any]:
+    """``--sim``: a ``shape`` block moved along ``block`` (an :class:`edgeq.sim.moving.BlockPath`)
+    in the simulator, rendered by ``render``, and how closely the target followed it."""
+    from ..sim.moving import SceneConfig
     from ..sim.tracking import track as run_tracking
 
     s = rt.spec
-    config = SceneConfig(
-        BlockPath(moving, speed, size=size, seed=seed),
-        shape,
-        s.workspace,
-        s.resolution,
-        tuple(s.heightmap_size),
-    )
+    config = SceneConfig(block, shape, s.workspace, s.resolution, tuple(s.heightmap_size))
     return run_tracking(
         rt,
         config,
-        hz=hz,
-        seconds=seconds,
+        hz=pace.hz,
+        seconds=pace.seconds,
         render=render,
-        smoothing=smoothing,
-        track_mode=track,
-        progress=advance,
+        smoothing=pace.smoothing,
+        track_mode=pace.track,
+        progress=pace.advance,
     )
 
 

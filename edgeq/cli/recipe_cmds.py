@@ -7,33 +7,27 @@ from typing import Any, Optional
 
 import typer
 
+from .common import json_option, output_option, progress_option
+
 
 def run_cmd(
     recipe: Path = typer.Argument(
         ..., help="Recipe YAML (see examples/quickstart.yaml); its paths are relative to it."
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress on stderr."),
-    output: Optional[Path] = typer.Option(
-        None,
-        "-o",
-        "--output",
-        help="Also write the summary here: .json, or .txt/.md/.log (the printed results).",
+    progress: bool = progress_option("Show progress on stderr."),
+    output: Optional[Path] = output_option(
+        "Also write the summary here: .json, or .txt/.md/.log (the printed results)."
     ),
-    json_path: Optional[Path] = typer.Option(
-        None,
-        "--json",
-        help="Also write the JSON summary here (- : on stdout) [always: the recipe's summary file].",
+    json_path: Optional[Path] = json_option(
+        text="Also write the JSON summary here (- : on stdout) [always: the recipe's summary file]."
     ),
 ) -> None:
     """Run a recipe's stages in order, print each result, write one JSON summary."""
     from ..recipe import run_recipe
-    from .common import REPORT_SUFFIXES, finish, json_target
+    from .common import finish, report_outputs
     from .guard import guard
 
-    guard(
-        inputs=[recipe],
-        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
-    )
+    guard(inputs=[recipe], outputs=report_outputs(output, json_path))
     printed = []
 
     def echo(line: str) -> None:

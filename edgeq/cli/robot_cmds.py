@@ -14,33 +14,33 @@ from typing import List, Optional
 
 import typer
 
-from .common import REFINE_RUN_HELP, REPORT_SUFFIXES, finish, json_target
+from .common import (
+    backend_option,
+    finish,
+    json_option,
+    model_argument,
+    refine_option,
+    report_option,
+    report_outputs,
+    threads_option,
+)
 
 
 def ros1_cmd(
     ctx: typer.Context,
-    model: Path = typer.Argument(..., help="Model file (.onnx with its edgeq spec, .engine, or .pt)."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend (edgeq backends)."),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
-    threads: Optional[int] = typer.Option(
-        None, "--threads", help="Backend threads [default: the backend's]."
-    ),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the figures at shutdown: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the figures at shutdown as JSON (- : on stdout)."
-    ),
+    model: Path = model_argument(),
+    backend: str = backend_option(),
+    refine: str = refine_option(),
+    threads: Optional[int] = threads_option(),
+    output: Optional[Path] = report_option("the figures at shutdown"),
+    json_path: Optional[Path] = json_option("the figures at shutdown"),
 ) -> None:
     """A ROS 1 node: colour, depth and camera info in; PoseStamped action and a JSON decision out."""
     from ..robot.ros1 import import_rospy, run
     from . import preflight
     from .guard import guard
 
-    guard(
-        inputs=[model],
-        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
-    )
+    guard(inputs=[model], outputs=report_outputs(output, json_path))
     import_rospy()  # one line naming `make setup-ros` before the model loads
     preflight.backends([backend])
     extra: List[str] = [a for a in ctx.args if ":=" in a]

@@ -7,6 +7,16 @@ from typing import Any, Callable, Dict, Optional, Tuple
 
 import typer
 
+from .common import (
+    backend_option,
+    json_option,
+    library_options,
+    plot_option,
+    report_option,
+    report_outputs,
+    seed_option,
+    threads_option,
+)
 from .guard import DIR, guard
 
 
@@ -18,14 +28,11 @@ def bench_cmd(
         help="Zoo model from initial weights, instead of MODEL (exported, and with --quantize "
         "quantized, on the fly).",
     ),
-    backend: str = typer.Option(
-        "auto",
-        "--backend",
-        "-b",
-        help="Backends, comma-separated (auto: the default Runtime here, the fastest backend that starts "
+    backend: str = backend_option(
+        "Backends, comma-separated (auto: the default Runtime here, the fastest backend that starts "
         "and, on an INT8 file with a twin, its faster exact path); NAME:KEY=VALUE sets a backend "
         "option (ort-int8:spin=1, openvino:pin=1), NAME@MODEL gives one its own model (vpg-loop@vpg, "
-        "ort-int8@m.int8.onnx).",
+        "ort-int8@m.int8.onnx)."
     ),
     refine_rows: Optional[str] = typer.Option(
         None,
@@ -54,9 +61,7 @@ def bench_cmd(
     slow_s: float = typer.Option(
         2.0, "--slow-s", help="Seconds for the first step beyond which a backend counts as slow."
     ),
-    threads: Optional[int] = typer.Option(
-        None, "--threads", help="Threads per backend [default: the cores this process may use]."
-    ),
+    threads: Optional[int] = threads_option("Threads per backend [default: the cores this process may use]."),
     load: int = typer.Option(
         0,
         "--load",
@@ -75,18 +80,11 @@ def bench_cmd(
     soak: Optional[int] = typer.Option(
         None, "--soak", help="Soak: this many steps of MODEL on --backend (one), RSS and latency drift."
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the heightmaps and of --arch weights."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json (the figures) or .txt/.md/.log (the table)."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the figures as JSON (- : on stdout)."
-    ),
-    plot: Optional[Path] = typer.Option(
-        None,
-        "--plot",
-        help="Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, "
-        "machine, load).",
+    seed: int = seed_option("Seed of the heightmaps and of --arch weights."),
+    output: Optional[Path] = report_option(as_json=" (the figures)", as_text=" (the table)"),
+    json_path: Optional[Path] = json_option("the figures"),
+    plot: Optional[Path] = plot_option(
+        "Write a bar chart PNG (step ms, p99, Hz, loaded medians; model, backends, steps, machine, load)."
     ),
     cache: Path = typer.Option(
         Path("export") / "bench", "--cache", help="Folder for the models made on the fly."
@@ -97,17 +95,12 @@ def bench_cmd(
     from ..bench import format_table, run_bench, write_plot
     from ..errors import EdgeqError
     from . import preflight
-    from .common import REPORT_SUFFIXES, finish, json_target
+    from .common import finish, json_target
 
     compare = tuple(p for p in compare if p is not None) if compare else None  # type: ignore[assignment]
     guard(
         inputs=[model] + list(compare or []),
-        outputs={
-            "-o": (output, REPORT_SUFFIXES),
-            "--json": (json_target(json_path), ".json"),
-            "--plot": (plot, ".png"),
-            "--cache": (cache, DIR),
-        },
+        outputs={**report_outputs(output, json_path), "--plot": (plot, ".png"), "--cache": (cache, DIR)},
         seed=seed,
         counts={
             "--steps": (steps, 1, 10**7),
@@ -143,21 +136,8 @@ def bench_cmd(
         quantize = True
     from ..bench.run import BenchOptions
 
-    options = BenchOptions(
-        model=model,
-        arch=arch,
-        quantize=quantize,
-        steps=steps,
-        per_round=per_round,
-        warmup=warmup,
-        steps_slow=steps_slow,
-        slow_s=slow_s,
-        threads=threads,
-        load=load,
-        seed=seed,
-        cache=cache,
-        refine_rows=(refine_rows,) if refine_rows is not None else None,
-    ).check()
+    rows = (refine_rows,) if refine_rows is not None else None
+    options = library_options(BenchOptions, locals(), refine_rows=rows).check()
     backend = check_bench(backend, options, log=lambda m: typer.echo(m, err=True))
     progress, close = bench_progress()
     try:
@@ -231,19 +211,15 @@ def backends_cmd(
     explain: bool = typer.Option(
         False, "--explain", help="Say why each backend can or cannot start here, and what auto picks."
     ),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the backends as JSON (- : on stdout)."
-    ),
+    output: Optional[Path] = report_option("the list"),
+    json_path: Optional[Path] = json_option("the backends"),
 ) -> None:
     """List the backends: name, whether it can start here (or the extra to install), what it runs."""
     from ..runtime.backends import BACKENDS, install_hint
     from ..runtime.backends import explain as explain_lines
-    from .common import REPORT_SUFFIXES, finish, json_target
+    from .common import finish
 
-    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    guard(outputs=report_outputs(output, json_path))
     lines, rows = [], []
     for b in BACKENDS:
         why = b.why_not()

@@ -12,10 +12,20 @@ from typing import Any, Dict, List, Optional, Union
 import typer
 
 from ..errors import EdgeqError
-from .common import REFINE_RUN_HELP
+from .common import (
+    backend_option,
+    json_option,
+    json_outputs,
+    library_options,
+    output_option,
+    plot_option,
+    refine_option,
+    report_option,
+    report_outputs,
+    seed_option,
+)
 from .guard import DIR, guard
 
-REFINE_HELP = REFINE_RUN_HELP
 POSITION_HELP = (
     "Where the robot goes for the chosen cell: object (edgeq's rule: a grasp at the centre "
     "of the object under it, cell centres) or vpg (VPG's primitive_position: the cell's "
@@ -59,9 +69,7 @@ def evaluate_cmd(
         help="Evaluate every model on the same scenarios and seeds; "
         "print the paired differences to the first (e.g. fp32.onnx int8.onnx qat.onnx).",
     ),
-    backend: str = typer.Option(
-        "auto", "--backend", "-b", help="Runtime backend, e.g. auto, torch, ort-fp32."
-    ),
+    backend: str = backend_option("Runtime backend, e.g. auto, torch, ort-fp32."),
     scenarios: Optional[str] = typer.Option(
         None,
         "--scenarios",
@@ -74,29 +82,19 @@ def evaluate_cmd(
     ),
     max_actions: int = typer.Option(30, "--max-actions", help="Action cap per run (a run at the cap fails)."),
     max_failures: int = typer.Option(10, "--max-failures", help="Consecutive failed actions that end a run."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the pose jitter and random scenes."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the full report as JSON (- : on stdout)."
-    ),
-    plot: Optional[Path] = typer.Option(
-        None, "--plot", help="With --compare: the comparison chart PNG [default: beside --json]."
-    ),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_RUN_HELP),
+    seed: int = seed_option("Seed of the pose jitter and random scenes."),
+    output: Optional[Path] = report_option(),
+    json_path: Optional[Path] = json_option("the full report"),
+    plot: Optional[Path] = plot_option("With --compare: the comparison chart PNG [default: beside --json]."),
+    refine: str = refine_option(),
 ) -> None:
     """Greedy policy in the simulator: completion, grasp success and action efficiency (%)."""
     from . import preflight
-    from .common import REPORT_SUFFIXES, finish, json_target
+    from .common import finish, json_target
 
     guard(
         inputs=list(models),
-        outputs={
-            "-o": (output, REPORT_SUFFIXES),
-            "--json": (json_target(json_path), ".json"),
-            "--plot": (plot, ".png"),
-        },
+        outputs={**report_outputs(output, json_path), "--plot": (plot, ".png")},
         seed=seed,
     )
     if random is not None and scenarios is not None:
@@ -111,16 +109,7 @@ def evaluate_cmd(
     preflight.backends([backend])
     from ..sim.eval_options import EvalOptions
 
-    options = EvalOptions(
-        backend=backend,
-        scenarios=_scenario_arg(scenarios),
-        runs=runs,
-        random=random,
-        max_actions=max_actions,
-        max_failures=max_failures,
-        seed=seed,
-        refine=refine,
-    ).check()
+    options = library_options(EvalOptions, locals(), scenarios=_scenario_arg(scenarios)).check()
     if compare:
         png = plot or (
             json_target(json_path).with_suffix(".png") if json_target(json_path) is not None else None
@@ -193,25 +182,23 @@ def show_cmd(
     model: Optional[str] = typer.Argument(
         None, help="Model: also save its push/grasp Q maps and print its action."
     ),
-    output: Path = typer.Option(..., "-o", "--output", help="Folder for the PNGs."),
+    output: Path = output_option("Folder for the PNGs.", ...),
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Scenario name or file."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Random scene with this seed (default 0)."),
+    seed: Optional[int] = seed_option("Random scene with this seed (default 0).", None),
     num_objects: int = typer.Option(10, "--objects", help="Blocks in a random scene."),
-    backend: str = typer.Option("auto", "--backend", "-b", help="Runtime backend for MODEL."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the files and the chosen action as JSON (- : on stdout)."
-    ),
-    refine: str = typer.Option("auto", "--refine", help=REFINE_HELP),
+    backend: str = backend_option("Runtime backend for MODEL."),
+    json_path: Optional[Path] = json_option("the files and the chosen action"),
+    refine: str = refine_option(),
     position: str = typer.Option("object", "--position", help=POSITION_HELP),
 ) -> None:
     """Save PNGs of a scene: camera view, heightmaps on metric axes, and with a model the push and grasp
     Q maps on one colour scale with the chosen action and the robot's target (decision.png)."""
     from . import preflight
-    from .common import finish, json_target
+    from .common import finish
 
     guard(
         inputs=[model],
-        outputs={"-o": (output, DIR), "--json": (json_target(json_path), ".json")},
+        outputs={"-o": (output, DIR), **json_outputs(json_path)},
         seed=seed,
         counts={"--objects": (num_objects, 1, 100)},
     )

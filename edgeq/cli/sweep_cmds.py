@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from .common import json_option, output_option, plot_option, progress_option
 from .guard import DIR, guard
 
 
@@ -20,12 +21,9 @@ def sweep_cmd(
     study_dir: Optional[Path] = typer.Argument(
         None, metavar="[STUDY_DIR]", help="With `report`: the study folder."
     ),
-    output: Optional[Path] = typer.Option(
-        None,
-        "-o",
-        "--output",
-        help="Run: the study folder (default: the study's `output`, else studies/<name> beside the file). "
-        "Report: the table (default STUDY_DIR/report.md).",
+    output: Optional[Path] = output_option(
+        "Run: the study folder (default: the study's `output`, else studies/<name> beside the file). "
+        "Report: the table (default STUDY_DIR/report.md)."
     ),
     resume: bool = typer.Option(
         False,
@@ -39,15 +37,9 @@ def sweep_cmd(
     cpus: Optional[int] = typer.Option(
         None, "--cpus", help="CPUs of the embedded Ray (default: the usable cores)."
     ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Report: the JSON (default STUDY_DIR/report.json)."
-    ),
-    plot: Optional[Path] = typer.Option(
-        None, "--plot", help="Report: the training curves PNG (default STUDY_DIR/report.png)."
-    ),
-    progress: bool = typer.Option(
-        True, "--progress/--no-progress", help="Print a line per trial as it goes."
-    ),
+    json_path: Optional[Path] = json_option(text="Report: the JSON (default STUDY_DIR/report.json)."),
+    plot: Optional[Path] = plot_option("Report: the training curves PNG (default STUDY_DIR/report.png)."),
+    progress: bool = progress_option("Print a line per trial as it goes."),
 ) -> None:
     """Train, evaluate, quantize and compare every trial of a study on Ray Tune; or write its report."""
     from ..errors import EdgeqError

@@ -7,7 +7,18 @@ from typing import Any, Dict, List, Optional
 
 import typer
 
-from .common import finish, json_target
+from .common import (
+    finish,
+    json_option,
+    json_outputs,
+    output_option,
+    progress_option,
+    report_option,
+    report_outputs,
+    run_dir_argument,
+    seed_option,
+    threads_option,
+)
 from .guard import DIR, guard
 
 
@@ -18,35 +29,29 @@ def train_cmd(
     iterations: Optional[int] = typer.Option(
         None, "--iterations", help="Total actions to execute (default 2500)."
     ),
-    seed: Optional[int] = typer.Option(
-        None, "--seed", help="Seed of weights, exploration, replay and scenes (default 0)."
-    ),
-    out: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Run folder (default runs/<arch>-s<seed>)."
-    ),
+    seed: Optional[int] = seed_option("Seed of weights, exploration, replay and scenes (default 0).", None),
+    out: Optional[Path] = output_option("Run folder (default runs/<arch>-s<seed>)."),
     resume: bool = typer.Option(
         False, "--resume", help="Continue the run in --out from its last checkpoint."
     ),
     objects: Optional[int] = typer.Option(None, "--objects", help="Blocks per scene (default 10)."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
+    threads: Optional[int] = threads_option("torch CPU threads (default 1)."),
     checkpoint_every: Optional[int] = typer.Option(
         None, "--checkpoint-every", help="Iterations between checkpoints (default 50)."
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
     settings: Optional[List[str]] = typer.Option(
         None,
         "--set",
         help="Any TrainConfig field as FIELD=VALUE (repeatable), e.g. --set target_network=false.",
     ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the run's summary as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option("the run's summary"),
 ) -> None:
     """Train a Q-network in the simulator (the paper's deep Q-learning); writes a VPG-format run folder."""
     from ..train import TrainConfig, load_run_config, train
     from . import preflight
 
-    guard(outputs={"-o": (out, DIR), "--json": (json_target(json_path), ".json")}, seed=seed)
+    guard(outputs={"-o": (out, DIR), **json_outputs(json_path)}, seed=seed)
     preflight.library("torch", "edgeq train")
     preflight.library("pybullet", "edgeq train (the simulator)")
     given = {
@@ -123,14 +128,10 @@ def _parse_settings(items: List[str]) -> Dict[str, Any]:
 
 
 def train_plot_cmd(
-    run_dir: Path = typer.Argument(..., help="Training run folder (edgeq or VPG log layout)."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="PNG to write (default RUN_DIR/training.png)."
-    ),
+    run_dir: Path = run_dir_argument("Training run folder (edgeq or VPG log layout)."),
+    output: Optional[Path] = output_option("PNG to write (default RUN_DIR/training.png)."),
     window: int = typer.Option(200, "--window", help="Iterations per success-rate window (paper: 200)."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option(),
 ) -> None:
     """Plot grasp and push success over training iterations (the paper's Figure 7) as a PNG."""
     from ..train.plot import plot_run
@@ -140,7 +141,7 @@ def train_plot_cmd(
         inputs=[run_dir],
         outputs={
             "-o": (output or run_dir / "training.png", ".png"),
-            "--json": (json_target(json_path), ".json"),
+            **json_outputs(json_path),
         },
     )
     preflight.library("matplotlib", "edgeq train-plot")
@@ -149,22 +150,17 @@ def train_plot_cmd(
 
 
 def train_ship_cmd(
-    run_dir: Path = typer.Argument(..., help="Training run folder."),
+    run_dir: Path = run_dir_argument(),
     checkpoint: Optional[Path] = typer.Option(
         None, "--checkpoint", help="Checkpoint to ship (default RUN_DIR/models/latest.pt)."
     ),
-    zoo: Path = typer.Option(
-        Path("edgeq/zoo"),
-        "-o",
-        "--output",
-        help="Zoo folder to write <arch>.pt, README.md, training.png into.",
+    zoo: Path = output_option(
+        "Zoo folder to write <arch>.pt, README.md, training.png into.", Path("edgeq/zoo")
     ),
     machine: Optional[str] = typer.Option(
         None, "--machine", help="Where it trained, for the README (default: CPU arch)."
     ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option(),
 ) -> None:
     """Ship a trained checkpoint into the zoo folder with its README (command, seed, wall time) and curves."""
     from ..train.ship import ship
@@ -172,7 +168,7 @@ def train_ship_cmd(
 
     guard(
         inputs=[checkpoint or run_dir / "models" / "latest.pt"],
-        outputs={"-o": (zoo, DIR), "--json": (json_target(json_path), ".json")},
+        outputs={"-o": (zoo, DIR), **json_outputs(json_path)},
     )
     preflight.library("matplotlib", "edgeq train-ship (its training.png)")
     dest = ship(checkpoint or run_dir / "models" / "latest.pt", run_dir, zoo, machine)
@@ -185,26 +181,18 @@ def _pct(v: float) -> str:
 
 
 def train_pushes_cmd(
-    run_dir: Path = typer.Argument(..., help="Training run folder."),
+    run_dir: Path = run_dir_argument(),
     start: int = typer.Option(0, "--from", help="First iteration counted."),
     end: Optional[int] = typer.Option(None, "--to", help="Iteration to stop before (default: all)."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the figures as JSON (- : on stdout)."
-    ),
+    output: Optional[Path] = report_option(),
+    json_path: Optional[Path] = json_option("the figures"),
 ) -> None:
     """Do pushes pay off? Scene-change rate of pushes, greedy push share, grasp success after a push."""
     from dataclasses import asdict, is_dataclass
 
     from ..train.pushes import push_payoff
-    from .common import REPORT_SUFFIXES
 
-    guard(
-        inputs=[run_dir],
-        outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")},
-    )
+    guard(inputs=[run_dir], outputs=report_outputs(output, json_path))
     r = push_payoff(run_dir, start, end)
     finish(r.text(), asdict(r) if is_dataclass(r) else dict(vars(r)), json_path, output)
 

@@ -7,7 +7,15 @@ from typing import Any, Dict, Optional
 
 import typer
 
-from .common import REPORT_SUFFIXES, finish, json_target
+from .common import (
+    finish,
+    json_option,
+    json_outputs,
+    output_option,
+    report_option,
+    report_outputs,
+    seed_option,
+)
 from .guard import guard
 
 
@@ -22,18 +30,14 @@ def _facts_dict(f: Any) -> Dict[str, Any]:
 def info_cmd(
     model: Optional[str] = typer.Argument(None, help="Zoo model name or checkpoint file."),
     all_: bool = typer.Option(False, "--all", help="Table 1 reproduction: every zoo model."),
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the report: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write the counts as JSON (- : on stdout)."
-    ),
+    output: Optional[Path] = report_option(),
+    json_path: Optional[Path] = json_option("the counts"),
 ) -> None:
     """Params and MACs (per image and per 16-rotation step) of a model."""
     from ..errors import EdgeqError
     from ..models.facts import facts, format_facts, format_table1, table1
 
-    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    guard(outputs=report_outputs(output, json_path))
     if all_:
         rows = table1()
         finish(format_table1(rows), {"models": [_facts_dict(f) for f in rows]}, json_path, output)
@@ -46,16 +50,14 @@ def info_cmd(
 
 def init_cmd(
     arch: str = typer.Option("fcn-160-4l", "--arch", help="Zoo model name (see `edgeq models`)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Checkpoint file to write (.pt)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the initial weights."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made as JSON (- : on stdout)."
-    ),
+    output: Path = output_option("Checkpoint file to write (.pt).", ...),
+    seed: int = seed_option("Seed of the initial weights."),
+    json_path: Optional[Path] = json_option(),
 ) -> None:
     """Write an initial-weights checkpoint, to try the toolchain before training."""
     from ..models.checkpoint import init_checkpoint
 
-    guard(outputs={"-o": (output, ".pt"), "--json": (json_target(json_path), ".json")}, seed=seed)
+    guard(outputs={"-o": (output, ".pt"), **json_outputs(json_path)}, seed=seed)
     path = init_checkpoint(output, arch, seed)
     finish(
         f"wrote {path} ({arch}, initial weights, seed {seed})",
@@ -65,15 +67,13 @@ def init_cmd(
 
 
 def models_cmd(
-    output: Optional[Path] = typer.Option(
-        None, "-o", "--output", help="Write the list: .json or .txt/.md/.log."
-    ),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the zoo as JSON (- : on stdout)."),
+    output: Optional[Path] = report_option("the list"),
+    json_path: Optional[Path] = json_option("the zoo"),
 ) -> None:
     """List the zoo models."""
     from ..models import list_models, model_info
 
-    guard(outputs={"-o": (output, REPORT_SUFFIXES), "--json": (json_target(json_path), ".json")})
+    guard(outputs=report_outputs(output, json_path))
     names = list_models()
     finish(
         "\n".join(f"{n:<12} {model_info(n).description}" for n in names),
