@@ -51,8 +51,6 @@ def test_every_command_takes_the_shared_vocabulary(run_cli) -> None:
     assert len(leaves) >= 19
     for path, cmd in leaves:
         opts = _opts(cmd)
-        if path == ["sweep"] or path[:1] == ["sweep"]:
-            continue  # another engineer's new command
         for flag in ("--version", "--progress", "--no-progress", "--json"):
             assert flag in opts, (path, flag)
         assert "-o" in opts and "--output" in opts, path
