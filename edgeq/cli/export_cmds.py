@@ -136,17 +136,31 @@ def calibrate_cmd(
         "adaptive) is re-scored with at least this probability (conformal quantile of the held-out "
         "states' INT8 gaps and ranks); higher re-scores more.",
     ),
+    draft: Optional[Path] = typer.Option(
+        None,
+        "--draft",
+        help="A draft network of the model's geometry (edgeq distill, then edgeq export; fp32 or INT8): "
+        "write the model's draft file (<model stem>.draft.onnx) instead of an INT8 file, its refine "
+        "rules fitted on the held-out states; Runtime(model, refine='draft') runs it.",
+    ),
     output: Optional[Path] = output_option("INT8 model [default: <model stem>.int8.onnx beside it]."),
     json_path: Optional[Path] = json_option("the result (file, calibration, fidelity)"),
 ) -> None:
     """INT8 static quantization (ONNX Runtime, QDQ) on heightmaps, then a decision-fidelity report."""
-    from ..quant.ptq import default_output
+    from ..quant.ptq import default_draft_output, default_output
     from ..quant.run import calibrate_outputs
 
+    if draft is not None and mixed:
+        from ..errors import EdgeqError
+
+        raise EdgeqError(
+            "--mixed-precision searches an INT8 file's float layers and --draft writes none: give one"
+        )
+    target_file = output or (default_draft_output(model) if draft is not None else default_output(model))
     guard(
-        inputs=[model, data_path(data)],
+        inputs=[model, data_path(data), draft],
         outputs={
-            **calibrate_outputs(model, output or default_output(model), refine),
+            **calibrate_outputs(model, target_file, refine),
             **json_outputs(json_path),
         },
         seed=seed,
@@ -157,7 +171,9 @@ def calibrate_cmd(
     from ..quant.run import run_calibrate
 
     nodes = tuple(n for n in (float_nodes or "").split(",") if n)
-    options = library_options(CalibrationOptions, locals(), float_nodes=nodes)
+    options = library_options(
+        CalibrationOptions, locals(), float_nodes=nodes, draft=None if draft is None else str(draft)
+    )
     data = check_calibrate(model, data, images, heldout)
     text, result, _, failed = run_calibrate(model, data, options, output, mixed=mixed, progress=enabled())
     finish(text, result, json_path)

@@ -56,8 +56,9 @@ def deploy_lines(int8_path: Path) -> List[str]:
                 "and its cells graph together, and the Runtime picks the faster exact path on each machine",
             ]
         elif mode.refines:
+            runs = "the draft proposing" if mode.draft else f"{mode.label} refined INT8"
             lines = [
-                f"deploy here: {what} runs {mode.label} refined INT8 on {backend} (twin on {twin})"
+                f"deploy here: {what} runs {runs} on {backend} (twin on {twin})"
                 + (f"; {rt.path_note}" if rt.path_note else "")
             ]
         else:

@@ -107,6 +107,10 @@ class CalibrationOptions:
     #: interval; activation scales within 2 %) at an eighth of the cost (docs/quantization.md,
     #: "Time"); 16 (or more): all of them
     calib_rotations: int = 2
+    #: a draft network of the model's geometry (``edgeq distill`` then ``edgeq export``, fp32 or
+    #: INT8): :func:`calibrate` then writes the model's draft file instead of an INT8 file
+    #: (:func:`calibrate_draft`)
+    draft: Optional[str] = None
 
     @property
     def act_type(self) -> str:
@@ -807,14 +811,13 @@ DRAFT_DROPPED = ("refine", "fidelity", "fidelity_refined", "fidelity_gate", "dra
 
 def calibrate_draft(
     model: Union[str, Path],
-    draft: Union[str, Path],
     data: Union[None, str, Path, HeightmapSource] = "sim",
     options: CalibrationOptions = CalibrationOptions(),
     output: Optional[Union[str, Path]] = None,
     progress: bool = False,
 ) -> CalibrationResult:
-    """The draft file of the fp32 policy ``model``: the network ``draft`` (an edgeq ONNX file of
-    the policy's geometry, fp32 or INT8: ``edgeq distill``, ``edgeq export``, ``edgeq calibrate``)
+    """The draft file of the fp32 policy ``model``: the network ``options.draft`` (an edgeq ONNX
+    file of the policy's geometry, fp32 or INT8: ``edgeq distill``, ``edgeq export``, ``edgeq calibrate``)
     with a refine record that names the policy as its float twin and the rules fitted, as for an
     INT8 file, on the policy's held-out states (the draft's Q maps against the policy's fp32 Q);
     written to ``output`` (default :func:`default_draft_output`), the twin and cells graph beside
@@ -822,7 +825,7 @@ def calibrate_draft(
     from ..runtime.refine.twin import check_kind, same_spec
 
     t0 = time.perf_counter()
-    model, draft = Path(model), Path(draft)
+    model, draft = Path(model), Path(str(options.draft))
     spec, info, output = check_inputs(
         model, output if output is not None else default_draft_output(model), options
     )
@@ -872,7 +875,10 @@ def calibrate(
     output: Optional[Union[str, Path]] = None,
     progress: bool = False,
 ) -> CalibrationResult:
-    """Quantize the fp32 edgeq ONNX ``model`` to INT8 QDQ; see the module docstring."""
+    """Quantize the fp32 edgeq ONNX ``model`` to INT8 QDQ; see the module docstring. With
+    ``options.draft``: the model's draft file instead (:func:`calibrate_draft`)."""
+    if options.draft is not None:
+        return calibrate_draft(model, data, options, output, progress)
     t0 = time.perf_counter()
     model = Path(model)
     spec, info, output = check_inputs(model, output, options)

@@ -131,15 +131,49 @@ class Runtime:
                 and not self.refiner.request.forced
                 and self.refiner.mode.refines
             ):
-                from .refine.refiner import choose_path
-
-                self.path_note = choose_path(self.backend, self.refiner, threads)
+                self._choose_path(threads, RefineOptions(refine, refine_backend, threads, stats_window))
         except BaseException:
             self.backend.close()
             if self.refiner is not None:
                 self.refiner.close()
             raise
         self._setup(stats_window)
+
+    def _choose_path(self, threads: Optional[int], options: RefineOptions) -> None:
+        """The measured choice among this machine's exact paths (:func:`.refine.refiner.choose_path`):
+        refined INT8, the fp32 twin alone, and where the policy's draft lies beside the INT8 file,
+        the draft; a chosen draft replaces this Runtime's model and refine stage."""
+        from .refine.refiner import DRAFT_PATH, Proposer, choose_path
+        from .refine.twin import draft_name
+
+        draft = None
+        entry = self.refiner.entry
+        if self.refiner.file.int8 and entry is not None:
+            path = self.model_path.parent / draft_name(entry.float_model)
+            if path.is_file():
+                opened, spec, info = _backends.open_backend("auto", path, threads)
+                try:
+                    post = Postprocessor(spec, self.position)
+                    opts = dataclasses.replace(options, refine="auto", post=post)
+                    draft = Proposer(path, opened, Refiner(path, spec, info, opened.name, opts), spec, info)
+                except BaseException:
+                    opened.close()
+                    raise
+        try:
+            self.path_note, choice = choose_path(self.backend, self.refiner, threads, draft)
+        except BaseException:
+            if draft is not None:
+                draft.close()
+            raise
+        if draft is None:
+            return
+        if choice != DRAFT_PATH:
+            draft.close()
+            return
+        self.backend.close()
+        self.refiner.close()
+        self.model_path, self.backend, self.refiner = draft.path, draft.backend, draft.refiner
+        self.spec, self.file_info = draft.spec, draft.info
 
     @property
     def refine_mode(self) -> Mode:

@@ -68,7 +68,7 @@ def files(tmp_path_factory):  # type: ignore[no-untyped-def]
     the draft is its copy with every tensor off by 5 % of its spread."""
     from edgeq.export.onnx_export import export_module
     from edgeq.models import checkpoint
-    from edgeq.quant.ptq import CalibrationOptions, calibrate_draft
+    from edgeq.quant.ptq import CalibrationOptions, calibrate
 
     folder = tmp_path_factory.mktemp("draft")
     ckpt = checkpoint.load(SHIPPED)
@@ -81,8 +81,8 @@ def files(tmp_path_factory):  # type: ignore[no-untyped-def]
     p_path = export_module(policy, spec, folder / "pol.onnx").path
     (folder / "raw").mkdir()
     raw = export_module(draft.eval(), spec, folder / "raw" / "d.onnx").path
-    options = CalibrationOptions(images=1, heldout=24, seed=0)
-    made = calibrate_draft(p_path, raw, data="synth", options=options).path
+    options = CalibrationOptions(images=1, heldout=24, seed=0, draft=str(raw))
+    made = calibrate(p_path, data="synth", options=options).path
     return spec, policy, p_path, made, raw
 
 
@@ -194,7 +194,8 @@ def test_a_draft_of_another_architecture(files, tmp_path) -> None:  # type: igno
     policy = folder / p_path.name
     shutil.copy(p_path, policy)
     other = export_module(_net("fcn-160-5l", 4), default_spec("fcn-160-5l"), tmp_path / "d5.onnx").path
-    made = calibrate_draft(policy, other, data="synth", options=CalibrationOptions(images=1, heldout=4)).path
+    options = CalibrationOptions(images=1, heldout=4, draft=str(other))
+    made = calibrate_draft(policy, data="synth", options=options).path
     with Runtime(policy, backend="ort-fp32", refine="draft", refine_backend=TWIN_ON) as rt:
         assert rt.model_path == made and rt.spec.arch == "fcn-160-5l" and rt.refine_mode.draft
         assert rt.refiner.twin is not None and rt.refiner.twin.spec.arch == "fcn-160-4l"
@@ -227,6 +228,74 @@ def test_what_is_refused_in_one_line(files, tmp_path) -> None:  # type: ignore[n
         Runtime(other / p_path.name, backend="ort-fp32", refine="draft")
     bigger = export_module(_net("fcn-80-3l", 3), default_spec("fcn-80-3l"), tmp_path / "small.onnx").path
     with pytest.raises(EdgeqError, match="takes other heightmaps"):
-        calibrate_draft(p_path, bigger, data="synth", options=CalibrationOptions(images=1, heldout=4))
+        calibrate_draft(p_path, "synth", CalibrationOptions(images=1, heldout=4, draft=str(bigger)))
     with pytest.raises(EdgeqError, match="give auto"):
-        calibrate_draft(p_path, raw, data="synth", options=CalibrationOptions(images=1, heldout=4, refine=0))
+        calibrate_draft(p_path, "synth", CalibrationOptions(images=1, heldout=4, refine=0, draft=str(raw)))
+
+
+def _int8_beside(policy: Path, spec, dest: Path) -> Path:  # type: ignore[no-untyped-def]
+    """An INT8 copy of the policy naming it as its float twin, with a cells rule (the draft's
+    cells graph, cut from the same policy), sealed as calibrate seals."""
+    from conftest_runtime import quantize_qdq, tabletop_scenes
+
+    from edgeq.runtime.digest import seal
+
+    int8 = quantize_qdq(policy, dest, spec, tabletop_scenes(spec, 3, seed=2))
+    cells = policy.with_name("pol.cells.onnx")
+    proto = onnx.load(str(int8))
+    for e in proto.metadata_props:
+        if e.key == "edgeq.info":
+            info = json.loads(e.value)
+            info["refine"] = {
+                "float_model": policy.name,
+                "float_sha256": file_sha256(policy),
+                "default": "cells",
+                "cells": {"model": cells.name, "sha256": file_sha256(cells), "bound": 0.05, "cap": 4},
+            }
+            e.value = json.dumps(info)
+    seal(proto)
+    onnx.save(proto, str(int8))
+    return int8
+
+
+def test_the_measured_path_choice_includes_the_draft(files, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from conftest_runtime import tabletop_scenes
+
+    from edgeq.runtime import Runtime
+    from edgeq.runtime.backends import autotune
+    from edgeq.runtime.backends.measured import Timings
+    from edgeq.runtime.refine import refiner as paths
+
+    spec, _, p_path, made, _ = files
+    int8 = _int8_beside(p_path, spec, p_path.with_name("pol.int8.onnx"))
+    monkeypatch.setenv("EDGEQ_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("os.getloadavg", lambda: (0.0, 0.0, 0.0))
+
+    def backend_times(model_path, infos, threads, options, create):  # type: ignore[no-untyped-def]
+        # which backend auto opens is not under test: ONNX Runtime every time
+        return {
+            i.name: Timings(*((10.0,) * 3 if i.name.startswith("ort-") else (50.0,) * 3), 3) for i in infos
+        }, []
+
+    monkeypatch.setattr(autotune, "measure", backend_times)
+
+    def times(refined: float, twin_ms: float, draft: float):  # type: ignore[no-untyped-def]
+        def t(v: float):  # type: ignore[no-untyped-def]
+            return Timings(v, v * 0.99, v * 1.01, 7)
+
+        def measure(backend, refiner, proposer=None):  # type: ignore[no-untyped-def]
+            assert proposer is not None and proposer.path == made  # the draft beside is a candidate
+            return {"refined": t(refined), "twin": t(twin_ms), "draft": t(draft)}, {"int8_ms": 50.0}, []
+
+        return measure
+
+    monkeypatch.setattr(paths, "measure", times(100.0, 160.0, 60.0))  # the draft is the fastest
+    with Runtime(int8) as rt:
+        assert rt.model_path == made and rt.refine_mode.label == "draft"
+        assert "running the draft; decisions exact" in rt.path_note and rt.spec.arch == spec.arch
+        color, depth = tabletop_scenes(spec, 1, seed=9)[0]
+        rt.step(color, depth)
+    monkeypatch.setenv("EDGEQ_AUTOTUNE", "remeasure")
+    monkeypatch.setattr(paths, "measure", times(60.0, 160.0, 100.0))  # refined INT8 the fastest
+    with Runtime(int8) as rt:
+        assert rt.model_path == int8 and rt.refine_mode.label == "cells" and "draft 100.0 ms" in rt.path_note

@@ -265,23 +265,38 @@ class Refiner:
         self.twin = self.cells = None
 
 
-# -- the path choice: refined INT8 or the fp32 twin alone, measured on this machine -----------------
+# -- the path choice: refined INT8, the fp32 twin alone or the draft, measured on this machine ------
 PATHS = ("refined", "twin")
+DRAFT_PATH = "draft"  # a third candidate where the policy's draft lies beside the INT8 file
 WARMUP = 1
 ROUNDS = 7
 MIN_ROUNDS = 3
 BUDGET_S = 6.0
 
 
-def measure(backend: Any, refiner: Refiner) -> _m.Measurement:
-    """Interleaved rounds of both paths: the INT8 pass + the re-scoring call of the file's typical
-    size (its calibrated mean number of cell blocks; in the rotations mode, k rotations) + the rule's
-    own work, against the twin on all rotations + a plain decision. Returns ({refined, twin}:
-    Timings, {int8_ms: the INT8 pass alone}, [])."""
+@dataclass
+class Proposer:
+    """A proposer opened beside a Runtime's own: its file, backend, Refiner, spec and ``edgeq.info``
+    (the draft of :func:`choose_path`'s third path)."""
+
+    path: Path
+    backend: Any
+    refiner: Refiner
+    spec: Any
+    info: Dict[str, Any]
+
+    def close(self) -> None:
+        self.backend.close()
+        self.refiner.close()
+
+
+def _refined_call(
+    backend: Any, refiner: Refiner, batch: np.ndarray, int8_ms: Optional[list] = None
+) -> Callable[[], None]:
+    """One refined step's work on ``batch``: the proposer's pass + the re-scoring call of the
+    file's typical size (its calibrated mean number of cell blocks; in the rotations mode, k
+    rotations) + the rule's own work (patch maxima, un-rotation, argmax on the masked maps)."""
     spec, post, mode = refiner.spec, refiner.post, refiner.mode
-    rng = np.random.default_rng(0)
-    shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
-    batch = np.clip(rng.standard_normal(shape), -2.5, 2.5).astype(np.float32)
     depth = np.zeros(tuple(spec.heightmap_size), dtype=np.float32)
     if mode.kind == "cells":
         assert refiner.entry is not None and refiner.plan is not None
@@ -294,24 +309,40 @@ def measure(backend: Any, refiner: Refiner) -> _m.Measurement:
     else:
         picks = np.arange(mode.k, dtype=np.intp)  # rotations
         float_part = refiner._rotations_infer(batch)
-    int8_ms = []
 
-    def refined() -> None:
+    def run() -> None:
         t0 = time.perf_counter()
         out = q_maps(backend, batch)
-        int8_ms.append((time.perf_counter() - t0) * 1e3)
+        if int8_ms is not None:
+            int8_ms.append((time.perf_counter() - t0) * 1e3)
         float_part(picks)
-        # the rule's own work (patch maxima, un-rotation, argmax on the masked maps)
         coarse8 = post.unrotate(out)
         _, best = post.best(coarse8)
         if refiner.rule is not None:
             refiner.rule.needed(coarse8, best - float(mode.bound or 0.0), np.arange(spec.num_rotations))
         post.decide(out, depth)
 
+    return run
+
+
+def measure(backend: Any, refiner: Refiner, draft: Optional[Proposer] = None) -> _m.Measurement:
+    """Interleaved rounds of the exact paths: refined INT8 (:func:`_refined_call`), the twin on all
+    rotations + a plain decision, and (``draft``) the draft's refined step. Returns ({refined,
+    twin[, draft]}: Timings, {int8_ms: the INT8 pass alone}, [])."""
+    spec, post = refiner.spec, refiner.post
+    rng = np.random.default_rng(0)
+    shape = (spec.num_rotations, 4, spec.input_size, spec.input_size)
+    batch = np.clip(rng.standard_normal(shape), -2.5, 2.5).astype(np.float32)
+    depth = np.zeros(tuple(spec.heightmap_size), dtype=np.float32)
+    int8_ms: list = []
+
     def twin() -> None:
         post.decide(q_maps(refiner.twin, batch), depth)
 
-    times = _m.interleaved([("refined", refined), ("twin", twin)], WARMUP, ROUNDS, MIN_ROUNDS, BUDGET_S)
+    calls = [("refined", _refined_call(backend, refiner, batch, int8_ms)), ("twin", twin)]
+    if draft is not None:
+        calls.append((DRAFT_PATH, _refined_call(draft.backend, draft.refiner, batch)))
+    times = _m.interleaved(calls, WARMUP, ROUNDS, MIN_ROUNDS, BUDGET_S)
     timed = int8_ms[WARMUP:] or int8_ms
     return times, {"int8_ms": max(float(np.median(timed)), _m.MIN_MS)}, []
 
@@ -325,28 +356,44 @@ def path_note(rec: _m.Record, cached: str = "", where: str = "") -> str:
         _, cls, _ = cpu_facts()
         where = f"this CPU ({cls})"
     ratio = m["twin"].median_ms / max(rec.figure("int8_ms", _m.MIN_MS), _m.MIN_MS)
-    figures = f"refined INT8 {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms a step"
+    figures = f"refined INT8 {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms"
+    if DRAFT_PATH in m:
+        figures += f", draft {m[DRAFT_PATH].median_ms:.1f} ms"
+    figures += " a step"
     if rec.choice == "twin":
         text = f"INT8 is {ratio:.2f}x fp32 on {where}: running the fp32 twin; decisions exact ({figures})"
+    elif rec.choice == DRAFT_PATH:
+        text = f"INT8 is {ratio:.2f}x fp32 on {where}: running the draft; decisions exact ({figures})"
     else:
         text = f"INT8 is {ratio:.2f}x fp32 on {where}: running refined INT8 ({figures})"
     return text + (f"; {cached}" if cached else "")
 
 
-def choose_path(backend: Any, refiner: Refiner, threads: Optional[int]) -> str:
-    """Measure (or read back, :func:`~edgeq.runtime.backends.measured.measured_choice`) the two
-    exact paths, switch ``refiner`` to the faster, return the note (empty with ``EDGEQ_AUTOTUNE=off``)."""
+def choose_path(
+    backend: Any, refiner: Refiner, threads: Optional[int], draft: Optional[Proposer] = None
+) -> Tuple[str, str]:
+    """Measure (or read back, :func:`~edgeq.runtime.backends.measured.measured_choice`) the exact
+    paths, switch ``refiner`` to the twin where it is the fastest, return (the note, the choice:
+    one of :data:`PATHS` or :data:`DRAFT_PATH`, which the caller then runs); ("", "refined") with
+    ``EDGEQ_AUTOTUNE=off``."""
     from ..backends import autotune
 
     if _m.mode() == "off":
-        return ""
+        return "", "refined"
     options: Dict[str, Any] = {"mode": refiner.mode.label, "main": backend.name, "twin": refiner.twin.name}
-    key = autotune.cache_key(
-        refiner.model_path, [backend.name, refiner.twin.name], threads, options, candidates=PATHS
+    names = [backend.name, refiner.twin.name]
+    candidates = PATHS
+    if draft is not None:
+        options.update(draft=draft.path.name, draft_backend=draft.backend.name)
+        names.append(draft.backend.name)
+        candidates = PATHS + (DRAFT_PATH,)
+    key = autotune.cache_key(refiner.model_path, names, threads, options, candidates=candidates)
+    got = _m.measured_choice(
+        key,
+        (lambda: measure(backend, refiner)) if draft is None else (lambda: measure(backend, refiner, draft)),
     )
-    got = _m.measured_choice(key, lambda: measure(backend, refiner))
     rec = got.record
-    assert rec is not None  # both paths always run
+    assert rec is not None  # every path always runs
     if got.cached:
         why = f"cached {rec.measured_at}".strip()
     else:
@@ -354,4 +401,4 @@ def choose_path(backend: Any, refiner: Refiner, threads: Optional[int]) -> str:
     if rec.choice == "twin":
         refiner.set_mode(TWIN)
     gpu = backend.name.startswith("trt-") or backend.name == "torch2trt"
-    return path_note(rec, why + got.remarks(), "this GPU (TensorRT)" if gpu else "")
+    return path_note(rec, why + got.remarks(), "this GPU (TensorRT)" if gpu else ""), rec.choice
