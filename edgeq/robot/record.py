@@ -242,7 +242,7 @@ def write_decisions_bag(
         ts = _typestore(ros1)
         mcap_storage = src.suffix.lower() == ".mcap" or any(p.suffix == ".mcap" for p in src.glob("*.mcap"))
         with _new_bag_path(dest, folder=not ros1) as out:
-            _copy(reader, ts, out, ros1, mcap_storage, records, base_frame)
+            _copy(reader, ts, _open_writer(out, ros1, mcap_storage), records, base_frame)
     except EdgeqError:
         raise
     except Exception as e:
@@ -252,19 +252,21 @@ def write_decisions_bag(
     return dest
 
 
-def _copy(
-    reader: Any, ts: Any, out: Path, ros1: bool, mcap_storage: bool, records: List[Any], base_frame: str
-) -> None:
+def _open_writer(out: Path, ros1: bool, mcap_storage: bool) -> Any:
+    """A ``rosbags`` writer of a new bag at ``out``: ROS 1, or ROS 2 with MCAP or SQLite storage."""
     if ros1:
         from rosbags.rosbag1 import Writer
 
-        writer = Writer(out)
-    else:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        return Writer(out)
+    from rosbags.rosbag2 import StoragePlugin, Writer
 
-        writer = Writer(
-            out, version=9, storage_plugin=StoragePlugin.MCAP if mcap_storage else StoragePlugin.SQLITE3
-        )
+    storage = StoragePlugin.MCAP if mcap_storage else StoragePlugin.SQLITE3
+    return Writer(out, version=9, storage_plugin=storage)
+
+
+def _copy(reader: Any, ts: Any, writer: Any, records: List[Any], base_frame: str) -> None:
+    """Every message of ``reader`` into ``writer``, with the decision topics of ``records`` in stamp order."""
+    ros1 = not reader.is2
     serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     with writer:
         conns = {}

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import queue
 import time
+from dataclasses import dataclass
 from typing import Any, Callable, Dict, Iterable, List, Optional
 
 import numpy as np
@@ -59,21 +60,37 @@ def best_maps(coarse: Optional[np.ndarray]) -> Optional[np.ndarray]:
     return None if coarse is None else np.asarray(coarse, dtype=np.float32).max(axis=1)
 
 
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How frames are replayed: at ``rate`` (None: as fast as possible; r: the recorded spacing
+    divided by r), the loop's ``track`` target and ``smoothing`` options, at most ``limit`` frames
+    (None: all of them)."""
+
+    rate: Optional[float] = None
+    track: str = "best"
+    smoothing: Any = None
+    limit: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        rate = self.rate
+        if rate is not None and not (isinstance(rate, (int, float)) and 0 < rate <= 1000):
+            raise EdgeqError(
+                f"rate {rate!r} is not accepted; expected a speed-up in (0, 1000] "
+                "or None (as fast as possible)"
+            )
+
+
 def run(
     runtime: Any,
     frames: Iterable[Any],
-    rate: Optional[float] = None,
+    options: Optional[ReplayOptions] = None,
     sink: Any = None,
-    track: str = "best",
-    smoothing: Any = None,
     progress: Optional[Callable[[int], None]] = None,
-    limit: Optional[int] = None,
 ) -> Dict[str, Any]:
-    """Replay ``frames`` through a :class:`ClosedLoop` on ``runtime``; returns the report (module doc)."""
-    if rate is not None and not (isinstance(rate, (int, float)) and 0 < rate <= 1000):
-        raise EdgeqError(
-            f"rate {rate!r} is not accepted; expected a speed-up in (0, 1000] or None (as fast as possible)"
-        )
+    """Replay ``frames`` through a :class:`ClosedLoop` on ``runtime`` as ``options`` say (None: the
+    defaults); returns the report (module doc)."""
+    options = options or ReplayOptions()
+    rate, limit = options.rate, options.limit
     seen = _Seen(runtime)
     out: queue.Queue[Dict[str, Any]] = queue.Queue()
 
@@ -88,7 +105,7 @@ def run(
             }
         )
 
-    loop = ClosedLoop(seen, track=track, smoothing=smoothing, callback=on_decision)
+    loop = ClosedLoop(seen, track=options.track, smoothing=options.smoothing, callback=on_decision)
     decisions: List[Dict[str, Any]] = []
     submitted = 0
     runtime.reset_stats()

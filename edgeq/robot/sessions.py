@@ -10,10 +10,13 @@ The CLI stays a list of options over these.
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Dict, Optional
+from typing import TYPE_CHECKING, Any, Dict, Optional
 
 from ..errors import EdgeqError
 from ..fileio import shown
+
+if TYPE_CHECKING:
+    from .replay import ReplayOptions
 
 
 def _check_model(runtime: Any) -> None:
@@ -30,14 +33,7 @@ def _check_model(runtime: Any) -> None:
 
 
 def _replay(
-    runtime: Any,
-    frames: Any,
-    rate: Optional[float],
-    record: Any,
-    base_frame: str,
-    limit: Optional[int],
-    progress: Any,
-    track: str,
+    runtime: Any, frames: Any, options: ReplayOptions, record: Any, base_frame: str, progress: Any
 ) -> Dict[str, Any]:
     from .record import McapRecorder
     from .replay import run
@@ -45,7 +41,7 @@ def _replay(
     _check_model(runtime)
     with contextlib.ExitStack() as stack:
         sink = stack.enter_context(McapRecorder(record, base_frame)) if record is not None else None
-        report = run(runtime, frames, rate, sink=sink, track=track, progress=progress, limit=limit)
+        report = run(runtime, frames, options, sink=sink, progress=progress)
         if not report["decisions"] and hasattr(frames, "no_frame_error"):
             raise frames.no_frame_error()
     if record is not None:
@@ -67,10 +63,12 @@ def run_bag(
     """Replay ``bag`` (see :class:`~edgeq.robot.bag.BagFrames` for ``frames_options``)."""
     from .bag import BagFrames
     from .record import write_decisions_bag
+    from .replay import ReplayOptions
 
     base = frames_options.get("base_frame", "base_link")
     with BagFrames(bag, **frames_options) as frames:
-        report = _replay(runtime, frames, rate, record, base, limit, progress, track)
+        options = ReplayOptions(rate=rate, track=track, limit=limit)
+        report = _replay(runtime, frames, options, record, base, progress)
         report["bag"] = str(bag)
         report["topics"] = frames.topics()
         report["skipped"] = frames.skipped()
@@ -92,11 +90,13 @@ def run_realsense(
 ) -> Dict[str, Any]:
     """Decide on a RealSense camera (serial, ``any``) or a RealSense ``.bag`` recording."""
     from .realsense import RealSenseFrames
+    from .replay import ReplayOptions
 
     if pose is None:
         raise EdgeqError(f"--realsense {shown(source)} needs the camera pose (VPG's camera_pose.txt)")
     with RealSenseFrames(source, pose=pose, **camera_options) as frames:
-        report = _replay(runtime, frames, rate, record, "base_link", limit, progress, track)
+        options = ReplayOptions(rate=rate, track=track, limit=limit)
+        report = _replay(runtime, frames, options, record, "base_link", progress)
         report["realsense"] = frames.describe()
         report["skipped"] = frames.skipped()
     return report
