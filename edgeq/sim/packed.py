@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 from typing import List, Sequence, Tuple
 
 import numpy as np
@@ -30,6 +31,14 @@ CLUSTER_CLEARANCE = 0.04  # m between the bounding rectangles of two clusters
 GRIDS: Tuple[Tuple[int, int], ...] = ((1, 2), (1, 3), (1, 4), (2, 2), (2, 3), (3, 3), (2, 4), (3, 4))
 
 Pose = Tuple[str, Tuple[float, float, float], Tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class Area:
+    """The rectangle the blocks of a packed scene lie inside: ``centre`` (x, y) +- ``half_size``."""
+
+    centre: Tuple[float, float]
+    half_size: Tuple[float, float]
 
 
 def _rows_of(n: int, rng: np.random.Generator) -> Tuple[int, int]:
@@ -127,8 +136,7 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
 def packed_layout(
     num_objects: int,
     shapes: Sequence[str],
-    centre: Tuple[float, float],
-    half_size: Tuple[float, float],
+    area: Area,
     rng: np.random.Generator,
     max_clusters: int = 3,
     tries: int = 40,
@@ -137,7 +145,7 @@ def packed_layout(
 
     ``1..max_clusters`` clusters share the blocks; blocks left over (a grid holds fewer than its
     share) form further clusters.
-    Every block lies inside the square ``centre`` +- ``half_size``, and each cluster's bounding
+    Every block lies inside ``area``, and each cluster's bounding
     rectangle, grown by ``CLUSTER_CLEARANCE / 2``, overlaps no other. A cluster that finds no
     free spot in ``tries`` draws loses its last row or column and tries again, down to one loose
     block, so a crowded square yields fewer blocks rather than overlapping ones. Each block is in
@@ -146,6 +154,7 @@ def packed_layout(
     """
     if num_objects < 1:
         raise ValueError(f"num_objects {num_objects} must be >= 1")
+    centre, half_size = area.centre, area.half_size
     left = num_objects
     n_clusters = int(rng.integers(1, max_clusters + 1))
     placed: List[np.ndarray] = []  # grown bounding rectangles

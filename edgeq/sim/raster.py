@@ -12,6 +12,7 @@ Torch-free and pybullet-free: plain numpy on poses.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Iterable, Sequence, Tuple
 
 import numpy as np
@@ -28,6 +29,18 @@ CHANGE_MIN_M = 0.01
 CHANGE_MAX_M = 0.3
 
 Body = Tuple[Shape, Sequence[float], Sequence[float], Sequence[int]]  # shape, xyz, quat xyzw, rgb
+
+
+@dataclass(frozen=True)
+class _Canvas:
+    """The heightmaps being drawn: ``color`` (H, W, 3) and ``depth`` (H, W), raised in place; cell
+    (0, 0)'s corner at ``origin`` (x, y), ``resolution`` metres per cell, heights capped at ``zcap``."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    origin: Tuple[float, float]
+    resolution: float
+    zcap: float
 
 
 def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
@@ -60,7 +73,8 @@ def rasterize_heightmap(
         p = np.asarray(pos, dtype=np.float64)
         verts = shape.vertices @ rot.T + p
         if getattr(shape, "triangles", None) is not None:  # a mesh: its own triangles, not a hull
-            _raster_triangles(verts[shape.triangles], rgb, color, depth, (xmin, ymin), resolution, zcap)
+            canvas = _Canvas(color, depth, (xmin, ymin), resolution, zcap)
+            _raster_triangles(verts[shape.triangles], rgb, canvas)
             continue
         c0 = max(int(math.ceil((verts[:, 0].min() - xmin) / resolution - 0.5)), 0)
         c1 = min(int(math.floor((verts[:, 0].max() - xmin) / resolution - 0.5)), cols - 1)
@@ -93,20 +107,14 @@ def rasterize_heightmap(
     return color, depth.astype(np.float32)
 
 
-def _raster_triangles(
-    tri: np.ndarray,
-    rgb: Sequence[int],
-    color: np.ndarray,
-    depth: np.ndarray,
-    origin: Tuple[float, float],
-    resolution: float,
-    zcap: float,
-) -> None:
-    """Raise ``depth`` to the highest triangle of ``tri`` (T, 3, 3) over each cell centre.
+def _raster_triangles(tri: np.ndarray, rgb: Sequence[int], canvas: _Canvas) -> None:
+    """Raise the canvas's depth to the highest triangle of ``tri`` (T, 3, 3) over each cell centre.
 
     Cell centres on a triangle's edge count as inside (closed triangles, as the half-space test
     of convex bodies); vertical triangles are skipped, their neighbours give the same heights.
     """
+    color, depth, origin = canvas.color, canvas.depth, canvas.origin
+    resolution, zcap = canvas.resolution, canvas.zcap
     rows, cols = depth.shape
     lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
     c0 = max(int(math.ceil((lo[0] - origin[0]) / resolution - 0.5)), 0)

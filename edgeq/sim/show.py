@@ -186,13 +186,8 @@ def _draw_mark(ax: Any, m: Mark, frame: Frame) -> List[Any]:
     _marker(
         ax,
         handles,
-        x,
-        y,
-        "X",
-        12,
-        "#ff2fd0",
-        1.0,
-        4,
+        (x, y),
+        _Dot("X", 12, "#ff2fd0", 1.0, 4),
         f"{'robot target' if m.chosen else 'its target'} ({target_rule(m, frame)}): "
         f"x {x:.3f} y {y:.3f} z {z:.4f} m",
     )
@@ -200,13 +195,8 @@ def _draw_mark(ax: Any, m: Mark, frame: Frame) -> List[Any]:
     _marker(
         ax,
         handles,
-        cx,
-        cy,
-        "o",
-        4.5,
-        "red",
-        0.7,
-        5,
+        (cx, cy),
+        _Dot("o", 4.5, "red", 0.7, 5),
         f"{'chosen' if m.chosen else 'best'} cell (row {m.pixel[0]}, col {m.pixel[1]}): "
         f"centre x {cx:.3f} y {cy:.3f} m",
     )
@@ -230,13 +220,13 @@ def q_figure(
     panels: List[Dict[str, Any]],
     color: np.ndarray,
     frame: Frame,
-    vmin: float,
-    vmax: float,
+    scale: Tuple[float, float],
     path: PathLike,
     alpha: float = 0.6,
 ) -> Path:
     """Q maps side by side (each ``{"q": (H, W), "title": str, "mark": Mark}``), blended over the
-    colour heightmap on metric axes, with ONE colour bar ``vmin .. vmax`` shared by every panel."""
+    colour heightmap on metric axes, with ONE colour bar ``scale`` (vmin, vmax) shared by every panel."""
+    vmin, vmax = scale
     plt = _plt()
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -292,11 +282,24 @@ def action_text(action: Any) -> str:
     )
 
 
+@dataclass(frozen=True)
+class _Placing:
+    """What a target is placed from: the ``depth`` heightmap in its ``frame``, the policy's model
+    ``spec`` (None: a policy without one) and the position ``rule``."""
+
+    depth: np.ndarray
+    frame: Frame
+    spec: Any
+    rule: str
+
+
 def _hint_target(
-    name: str, row: int, col: int, angle_deg: float, depth: np.ndarray, spec: Any, frame: Frame, rule: str
+    name: str, pixel: Tuple[int, int], angle_deg: float, placing: _Placing
 ) -> Tuple[float, float, float]:
     """Where the robot would go for the unchosen primitive's best cell, by the same position rule."""
     from ..runtime.target import coarse_spacing, position_by_rule, vpg_position
+
+    (row, col), depth, spec, frame, rule = pixel, placing.depth, placing.spec, placing.frame, placing.rule
 
     if rule == "vpg":
         return vpg_position(name, row, col, depth, frame.workspace, frame.resolution)
@@ -380,7 +383,7 @@ def save_views(
                 name,
                 (r, c),
                 angle,
-                _hint_target(name, r, c, angle, depth, spec, frame, position),
+                _hint_target(name, (r, c), angle, _Placing(depth, frame, spec, position)),
                 False,
                 position,
             )
@@ -392,9 +395,9 @@ def save_views(
     vmax = max(float(p["q"].max()) for p in panels)
     for p in panels:
         paths[f"q_{p['mark'].primitive}"] = q_figure(
-            [p], color, frame, vmin, vmax, out / f"q_{p['mark'].primitive}.png"
+            [p], color, frame, (vmin, vmax), out / f"q_{p['mark'].primitive}.png"
         )
-    paths["decision"] = q_figure(panels, color, frame, vmin, vmax, out / "decision.png")
+    paths["decision"] = q_figure(panels, color, frame, (vmin, vmax), out / "decision.png")
     x, y, z = (float(v) for v in action.position)
     other = panels[1 - action.primitive_index]["mark"]
     paths["action"] = {
@@ -421,19 +424,32 @@ def save_views(
     return paths
 
 
-def _marker(ax, handles, x, y, marker, ms, color, mew, zorder, label):  # type: ignore[no-untyped-def]
+@dataclass(frozen=True)
+class _Dot:
+    """How a point is drawn: matplotlib ``marker``, size ``ms``, face ``color``, white edge of width
+    ``mew``, at ``zorder``."""
+
+    marker: str
+    ms: float
+    color: str
+    mew: float
+    zorder: int
+
+
+def _marker(ax: Any, handles: List[Any], xy: Tuple[float, float], dot: _Dot, label: str) -> None:
     """One point on the map and its legend entry (the legend's marker a little smaller)."""
     from matplotlib.lines import Line2D
 
-    ax.plot([x], [y], marker, ms=ms, mfc=color, mec="white", mew=mew, zorder=zorder)
+    ms = dot.ms
+    ax.plot([xy[0]], [xy[1]], dot.marker, ms=ms, mfc=dot.color, mec="white", mew=dot.mew, zorder=dot.zorder)
     handles.append(
         Line2D(
             [],
             [],
             ls="none",
-            marker=marker,
-            ms=ms * 0.85 if marker == "X" else ms + 0.5,
-            mfc=color,
+            marker=dot.marker,
+            ms=ms * 0.85 if dot.marker == "X" else ms + 0.5,
+            mfc=dot.color,
             mec="white",
             label=label,
         )

@@ -300,13 +300,13 @@ class SimEnv:
         """New packed scene (``edgeq.sim.packed``): the blocks in 1-3 clusters of touching rows,
         each inside the workspace less a ``PACKED_MARGIN`` border, then settled; blocks outside
         the workspace are removed. There is no spawn schedule: clusters are clutter already."""
-        from .packed import packed_layout
+        from .packed import Area, packed_layout
 
         self._new_scene(num_objects, None, seed)
         (x0, x1), (y0, y1), _ = self.workspace
         half = ((x1 - x0) / 2 - PACKED_MARGIN, (y1 - y0) / 2 - PACKED_MARGIN)
         for shape, position, orientation in packed_layout(
-            self.num_objects, self.block_names, ((x0 + x1) / 2, (y0 + y1) / 2), half, self._rng
+            self.num_objects, self.block_names, Area(((x0 + x1) / 2, (y0 + y1) / 2), half), self._rng
         ):
             self.add_object(shape, position, orientation)
         self._settle_scene()

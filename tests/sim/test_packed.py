@@ -11,7 +11,7 @@ import pytest
 from edgeq.errors import EdgeqError
 from edgeq.runtime.spec import DEFAULT_WORKSPACE
 from edgeq.sim import SHAPES, SimEnv
-from edgeq.sim.packed import MAX_GAP, packed_layout, rest_orientation, resting
+from edgeq.sim.packed import MAX_GAP, Area, packed_layout, rest_orientation, resting
 from edgeq.train import TrainConfig
 
 CENTRE, HALF = (-0.5, 0.0), (0.174, 0.174)  # what reset_packed uses
@@ -36,7 +36,7 @@ def _intersect(a: np.ndarray, b: np.ndarray) -> bool:
 
 @pytest.mark.parametrize("seed", range(20))
 def test_layout_blocks_touch_without_overlap(seed: int) -> None:
-    poses = packed_layout(10, sorted(SHAPES), CENTRE, HALF, np.random.default_rng(seed))
+    poses = packed_layout(10, sorted(SHAPES), Area(CENTRE, HALF), np.random.default_rng(seed))
     assert 2 <= len(poses) <= 10
     for shape, (x, y, z), (roll, pitch, yaw) in poses:
         assert roll == pitch == 0.0
@@ -55,11 +55,11 @@ def test_layout_blocks_touch_without_overlap(seed: int) -> None:
 
 
 def test_layout_is_seeded_and_bad_count_refused() -> None:
-    a = packed_layout(10, sorted(SHAPES), CENTRE, HALF, np.random.default_rng(3))
-    b = packed_layout(10, sorted(SHAPES), CENTRE, HALF, np.random.default_rng(3))
+    a = packed_layout(10, sorted(SHAPES), Area(CENTRE, HALF), np.random.default_rng(3))
+    b = packed_layout(10, sorted(SHAPES), Area(CENTRE, HALF), np.random.default_rng(3))
     assert a == b
     with pytest.raises(ValueError, match="num_objects 0"):
-        packed_layout(0, sorted(SHAPES), CENTRE, HALF, np.random.default_rng(3))
+        packed_layout(0, sorted(SHAPES), Area(CENTRE, HALF), np.random.default_rng(3))
 
 
 def test_reset_packed_settles_blocks_pressed_together() -> None:
