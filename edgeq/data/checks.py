@@ -33,7 +33,7 @@ def check_heightmaps(
     limit = max_heightmap_depth(spec.workspace)
     colors, depths = getattr(base, "colors", None), getattr(base, "depths", None)
     if isinstance(colors, np.ndarray) and isinstance(depths, np.ndarray) and not isinstance(source, Subset):
-        _check_arrays(source, colors, depths, indices, size, spec, limit)
+        _check_arrays(source, colors, depths, indices, spec)
         return
     with progress_bar("checking heightmaps", len(indices), progress and len(indices) >= 100) as advance:
         for i in indices:
@@ -49,11 +49,11 @@ def _check_arrays(
     colors: np.ndarray,
     depths: np.ndarray,
     indices: Sequence[int],
-    size: tuple,
     spec: Any,
-    limit: float,
 ) -> None:
     """The same checks, vectorised, on states held in memory (a policy-state file)."""
+    size = tuple(spec.heightmap_size)
+    limit = max_heightmap_depth(spec.workspace)
     where = getattr(source, "description", "heightmaps")
     if colors.dtype != np.uint8 or colors.ndim != 4 or colors.shape[3] != 3:
         raise EdgeqError(

@@ -319,14 +319,15 @@ def policy_states(
 
 def calibration_and_heldout(
     model: PathLike,
-    n_calib: int,
-    n_heldout: int,
+    counts: Tuple[int, int],
     seed: int,
     options: RolloutOptions = RolloutOptions(),
     cache_dir: Optional[PathLike] = None,
     progress: bool = False,
 ) -> Tuple[Optional[PolicyStates], Optional[PolicyStates]]:
-    """States of the calibration stream (``seed``) and of the disjoint held-out stream."""
+    """States of the calibration stream (``seed``) and of the disjoint held-out stream, ``counts``
+    (calibration, held-out) of them (0: none)."""
+    n_calib, n_heldout = counts
     calib = policy_states(model, n_calib, seed, options, cache_dir, progress) if n_calib > 0 else None
     held = (
         policy_states(model, n_heldout, seed + HELDOUT_OFFSET, options, cache_dir, progress)
