@@ -7,7 +7,15 @@ from typing import Optional
 
 import typer
 
-from .common import finish, json_target
+from .common import (
+    finish,
+    json_option,
+    json_outputs,
+    library_options,
+    output_option,
+    seed_option,
+    threads_option,
+)
 from .guard import guard
 
 
@@ -16,7 +24,7 @@ def distill_cmd(
     arch: str = typer.Option(
         ..., "--arch", help="Zoo model of the draft, same input size as the policy (e.g. fcn-160-4l-w4)."
     ),
-    output: Path = typer.Option(..., "-o", "--output", help="The draft checkpoint to write (.pt)."),
+    output: Path = output_option("The draft checkpoint to write (.pt).", ...),
     images: int = typer.Option(
         1000, "--images", help="Training states of the seed's stream (calibrate's set, the same cache)."
     ),
@@ -25,19 +33,15 @@ def distill_cmd(
         4, "--batch-states", help="States per step (each with all its rotations)."
     ),
     lr: float = typer.Option(1e-3, "--lr", help="Adam's peak learning rate (cosine to 0)."),
-    seed: int = typer.Option(
-        0, "--seed", help="Seed of the state stream, the weights and the order (0 .. 99999)."
-    ),
+    seed: int = seed_option("Seed of the state stream, the weights and the order (0 .. 99999)."),
     loss: str = typer.Option("top", "--loss", help="top: weight the cells that decide; mse: plain fit."),
     top_weight: float = typer.Option(4.0, "--top-weight", help="top: extra weight near the best cell."),
     top_tau: float = typer.Option(0.05, "--top-tau", help="top: Q distance to the best that is 'near'."),
     rank_weight: float = typer.Option(1.0, "--rank-weight", help="top: weight of the ranking term."),
     scenes: str = typer.Option("random", "--scenes", help="Policy-state scenes: random or scenarios."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch and ORT threads (default: theirs)."),
+    threads: Optional[int] = threads_option("torch and ORT threads (default: theirs)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run of this output."),
-    json_path: Optional[Path] = typer.Option(
-        None, "--json", help="Write what was made as JSON (- : on stdout)."
-    ),
+    json_path: Optional[Path] = json_option(),
 ) -> None:
     """Train a draft FCN to reproduce POLICY's coarse Q maps on its own calibration states."""
     from .. import progress
@@ -46,23 +50,10 @@ def distill_cmd(
 
     guard(
         inputs=[policy],
-        outputs={"-o": (output, ".pt"), "--json": (json_target(json_path), ".json")},
+        outputs={"-o": (output, ".pt"), **json_outputs(json_path)},
         seed=seed,
     )
-    options = DistillOptions(
-        images=images,
-        epochs=epochs,
-        batch_states=batch_states,
-        lr=lr,
-        seed=seed,
-        threads=threads,
-        scenes=scenes,
-        loss=loss,
-        top_weight=top_weight,
-        top_tau=top_tau,
-        rank_weight=rank_weight,
-        resume=resume,
-    )
+    options = library_options(DistillOptions, locals())
     options.check()
     preflight.library("torch", "edgeq distill")
     preflight.library("matplotlib", "edgeq distill (the loss plot)")

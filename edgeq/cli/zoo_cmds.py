@@ -75,8 +75,9 @@ def models_cmd(
 
     guard(outputs=report_outputs(output, json_path))
     names = list_models()
+    w = max(len(n) for n in names)  # the name column: the longest name
     finish(
-        "\n".join(f"{n:<12} {model_info(n).description}" for n in names),
+        "\n".join(f"{n:<{w}} {model_info(n).description}" for n in names),
         {"models": [{"name": n, "description": model_info(n).description} for n in names]},
         json_path,
         output,

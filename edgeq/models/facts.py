@@ -94,14 +94,15 @@ def format_facts(f: ModelFacts) -> str:
 
 def format_table1(rows: Optional[List[ModelFacts]] = None) -> str:
     rows = rows or table1()
+    w = max(len("model"), *(len(f.name) for f in rows))  # the name column: the longest name
     head = (
-        f"{'model':<12} {'input':>5} {'paper MACs':>10} {'exact MACs / image':>20} {'GMAC / step':>11} "
+        f"{'model':<{w}} {'input':>5} {'paper MACs':>10} {'exact MACs / image':>20} {'GMAC / step':>11} "
         f"{'params':>12} {'params used':>12}"
     )
     out = [head, "-" * len(head)]
     for f in rows:
         out.append(
-            f"{f.name:<12} {f.input_size:>5} {f.paper_macs:>10} {f.macs_per_image:>20,} "
+            f"{f.name:<{w}} {f.input_size:>5} {f.paper_macs:>10} {f.macs_per_image:>20,} "
             f"{f.macs_per_step / 1e9:>11.2f} {f.params:>12,} {f.params_used:>12,}"
         )
     out.append(
