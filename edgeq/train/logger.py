@@ -28,6 +28,7 @@ image is written atomically; logs are appended and cut back to the last checkpoi
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
@@ -65,6 +66,20 @@ def read_log(run_dir: Union[str, Path], name: str) -> np.ndarray:
     if not rows:
         return np.zeros((0, LOG_COLUMNS.get(name, 1)))
     return np.array(rows, dtype=np.float64).reshape(len(rows), -1)
+
+
+@dataclass(frozen=True)
+class IterationRow:
+    """What one iteration logs: the executed action's ``key`` (primitive, rotation, row, col), its
+    ``reward``, the target ``label``, the ``predicted`` Q, whether it was an ``exploit`` step and
+    whether the primitive succeeded (``success``)."""
+
+    key: Tuple[int, int, int, int]
+    reward: float
+    label: float
+    predicted: float
+    exploit: bool
+    success: bool
 
 
 class RunLogger:
@@ -148,24 +163,15 @@ class RunLogger:
         with open(self._path(name), "a", encoding="utf-8") as f:
             f.write(" ".join(_fmt(v) for v in values) + "\n")
 
-    def log_iteration(
-        self,
-        iteration: int,
-        key: Tuple[int, int, int, int],
-        reward: float,
-        label: float,
-        predicted: float,
-        exploit: bool,
-        success: bool,
-    ) -> None:
+    def log_iteration(self, iteration: int, row: IterationRow) -> None:
         """One executed action; also its grasp-success or push-success row."""
-        p, k, row, col = key
-        self._append("executed-action", [p, k, row, col])
-        self._append("reward-value", [reward])
-        self._append("label-value", [label])
-        self._append("predicted-value", [predicted])
-        self._append("is-exploit", [exploit])
-        self._append("grasp-success" if p == 1 else "push-success", [iteration, success])
+        p, k, r, c = row.key
+        self._append("executed-action", [p, k, r, c])
+        self._append("reward-value", [row.reward])
+        self._append("label-value", [row.label])
+        self._append("predicted-value", [row.predicted])
+        self._append("is-exploit", [row.exploit])
+        self._append("grasp-success" if p == 1 else "push-success", [iteration, row.success])
 
     def log_clearance(self, iteration: int) -> None:
         self._append("clearance", [iteration])

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import random
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Union
+from typing import Any, Union
 
 import numpy as np
 import torch
@@ -49,23 +50,31 @@ def check_resumable(config: TrainConfig, saved: TrainConfig, run_dir: Path) -> N
         raise EdgeqError(f"cannot resume '{run_dir}' with different options: {'; '.join(diff)}")
 
 
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where a run stands in its resume file: ``iteration`` iterations done, in ``episode``, after
+    ``wall_s`` seconds of training."""
+
+    iteration: int
+    episode: int
+    wall_s: float
+
+
 def save_resume(
     path: Path,
     learner: QLearner,
     replay: RankReplay,
     rng: np.random.Generator,
-    iteration: int,
-    episode: int,
-    wall_s: float,
+    point: ResumePoint,
     config: TrainConfig,
 ) -> None:
-    """Write the resume state after ``iteration`` iterations, atomically."""
+    """Write the resume state at ``point``, atomically."""
     payload = {
         "format": RESUME_FORMAT,
         "version": 1,
-        "iteration": iteration,
-        "episode": episode,
-        "wall_s": wall_s,
+        "iteration": point.iteration,
+        "episode": point.episode,
+        "wall_s": point.wall_s,
         "updates": learner.updates,
         "target_version": learner.target_version,
         "model": learner.model.state_dict(),
@@ -81,10 +90,8 @@ def save_resume(
         torch.save(payload, tmp)
 
 
-def load_resume(
-    path: Path, learner: QLearner, replay: RankReplay, rng: np.random.Generator
-) -> Dict[str, Any]:
-    """Restore networks, optimizer, replay and RNGs from ``path``; returns the state's counters."""
+def load_resume(path: Path, learner: QLearner, replay: RankReplay, rng: np.random.Generator) -> ResumePoint:
+    """Restore networks, optimizer, replay and RNGs from ``path``; returns where the run stands."""
     if not path.is_file():
         raise EdgeqError(f"'{path}' does not exist; the run stopped before its first checkpoint")
     try:
@@ -102,7 +109,7 @@ def load_resume(
     rng.bit_generator.state = state["numpy_rng"]
     torch.set_rng_state(state["torch_rng"])
     random.setstate(_tuplify(state["python_rng"]))
-    return {k: state[k] for k in ("iteration", "episode", "wall_s")}
+    return ResumePoint(state["iteration"], state["episode"], state["wall_s"])
 
 
 def _tuplify(x: Any) -> Any:

@@ -31,7 +31,7 @@ from ..fileio import atomic_write_text
 from ..models import checkpoint, default_spec
 from ..version import __version__
 from .config import TrainConfig
-from .logger import RunLogger, quantize_depth, read_log
+from .logger import IterationRow, RunLogger, quantize_depth, read_log
 from .meter import Clock, ProgressBar
 from .qlearning import QLearner, choose_action, init_batchnorm
 from .replay import RankReplay, Transition
@@ -129,11 +129,7 @@ class _Run:
         self.start, self.episode, self.wall_before = 0, 0, 0.0
         if resume:
             state = load_resume(self.resume_path, self.learner, self.replay, self.rng)
-            self.start, self.episode, self.wall_before = (
-                state["iteration"],
-                state["episode"] + 1,
-                state["wall_s"],
-            )
+            self.start, self.episode, self.wall_before = state.iteration, state.episode + 1, state.wall_s
             if self.start >= config.iterations:
                 raise EdgeqError(
                     f"'{run_dir}' already has {self.start} iterations; pass iterations > "
@@ -231,9 +227,8 @@ class _Run:
             step.label = step.reward + self.config.gamma * self.future(step, next_state)
         self.learn(it, step, next_state)
         key = step.action.key()
-        self.logger.log_iteration(
-            it, key, step.reward, step.label, step.action.q, not step.explore, step.success
-        )
+        row = IterationRow(key, step.reward, step.label, step.action.q, not step.explore, step.success)
+        self.logger.log_iteration(it, row)
         self.prims.append(key[0])
         self.rewards.append(step.reward)
         if step.reset:
@@ -353,7 +348,7 @@ class _Run:
 
     def checkpoint(self, done_iters: int) -> None:
         from .plot import plot_run
-        from .resume import save_resume
+        from .resume import ResumePoint, save_resume
 
         c, last = self.config, self.replay[len(self.replay) - 1]
         if not last.done and not last.next_final:  # s' would be overwritten by a new scene on resume
@@ -374,7 +369,6 @@ class _Run:
         if c.snapshot_every and done_iters % c.snapshot_every == 0:
             snap = self.logger.models_dir / f"snapshot-{done_iters:06d}.pt"
             checkpoint.save(snap, self.learner.model, c.arch, self.spec, meta)
-        save_resume(
-            self.resume_path, self.learner, self.replay, self.rng, done_iters, self.episode, meta["wall_s"], c
-        )
+        point = ResumePoint(done_iters, self.episode, meta["wall_s"])
+        save_resume(self.resume_path, self.learner, self.replay, self.rng, point, c)
         plot_run(self.run_dir, self.run_dir / "training.png", c.success_window)

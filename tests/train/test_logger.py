@@ -9,7 +9,7 @@ import pytest
 
 from edgeq.errors import EdgeqError
 from edgeq.train import RunLogger, read_log, success_rates
-from edgeq.train.logger import quantize_depth, read_heightmap, write_heightmap
+from edgeq.train.logger import IterationRow, quantize_depth, read_heightmap, write_heightmap
 from edgeq.train.plot import plot_run
 
 # (primitive, reward) of 6 iterations: grasp ok, push no change, grasp fail, push ok, grasp ok, grasp fail
@@ -19,7 +19,8 @@ HISTORY = [(1, 1.0), (0, 0.0), (1, 0.0), (0, 0.5), (1, 1.0), (1, 0.0)]
 def fake_run(tmp_path: Path) -> Path:
     log = RunLogger(tmp_path / "run")
     for i, (p, r) in enumerate(HISTORY):
-        log.log_iteration(i, (p, i % 16, 10 + i, 20 + i), r, r + 0.1, 0.2, exploit=i % 2 == 0, success=r > 0)
+        row = IterationRow((p, i % 16, 10 + i, 20 + i), r, r + 0.1, 0.2, exploit=i % 2 == 0, success=r > 0)
+        log.log_iteration(i, row)
     log.log_clearance(4)
     return log.dir
 
