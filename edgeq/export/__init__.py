@@ -6,6 +6,7 @@ from .fold import ChannelAffine, FoldReport, fold_batchnorm
 from .onnx_export import (
     DEFAULT_OPSET,
     EXPORTERS,
+    ExportOptions,
     ExportResult,
     Parity,
     check_parity,
@@ -19,6 +20,7 @@ __all__ = [
     "DEFAULT_OPSET",
     "EXPORTERS",
     "ChannelAffine",
+    "ExportOptions",
     "ExportResult",
     "FoldReport",
     "Parity",

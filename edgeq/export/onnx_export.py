@@ -50,6 +50,18 @@ _BIG_STEP_MACS = 50e9  # per K-rotation step; above this, parity runs on a small
 
 
 @dataclass(frozen=True)
+class ExportOptions:
+    """How a module is exported: the ONNX ``opset``, the ``exporter`` (``torchscript`` or ``dynamo``),
+    the parity check's largest batch (None: all K rotations, 2 for a very large step) and its
+    ``tolerance`` (a fraction of the output range)."""
+
+    opset: int = DEFAULT_OPSET
+    exporter: str = "torchscript"
+    parity_batch: Optional[int] = None
+    tolerance: float = DEFAULT_TOLERANCE
+
+
+@dataclass(frozen=True)
 class Parity:
     """ONNX Runtime vs torch on realistic inputs."""
 
@@ -118,7 +130,8 @@ def export_onnx(
             raise EdgeqError("give an output path for a checkpoint that was not loaded from a file")
         output = default_output(ckpt.path)
     model = ckpt.build_model(eval_mode=True)
-    return export_module(model, ckpt.spec, output, ckpt.sha256, opset, exporter, parity_batch, tolerance)
+    options = ExportOptions(opset, exporter, parity_batch, tolerance)
+    return export_module(model, ckpt.spec, output, ckpt.sha256, options)
 
 
 def export_module(
@@ -126,13 +139,19 @@ def export_module(
     spec: ModelSpec,
     output: Union[str, Path],
     source_sha256: str = "",
-    opset: int = DEFAULT_OPSET,
-    exporter: str = "torchscript",
-    parity_batch: Optional[int] = None,
-    tolerance: float = DEFAULT_TOLERANCE,
+    options: Optional[ExportOptions] = None,
 ) -> ExportResult:
-    """Export a torch module taking ``(N, 4, R, R)`` to ``(N, 2, o, o)``, with ``spec``'s metadata."""
+    """Export a torch module taking ``(N, 4, R, R)`` to ``(N, 2, o, o)``, with ``spec``'s metadata,
+    as ``options`` say (None: the defaults)."""
     import onnx
+
+    options = options or ExportOptions()
+    opset, exporter, parity_batch, tolerance = (
+        options.opset,
+        options.exporter,
+        options.parity_batch,
+        options.tolerance,
+    )
 
     output = check_options(output, opset, exporter, tolerance)
     t0 = time.perf_counter()
