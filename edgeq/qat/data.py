@@ -41,6 +41,27 @@ class SimTransition:
     target: float
 
 
+@dataclass(frozen=True)
+class SimPlay:
+    """How the FP32 policy plays for its transitions: ``count`` greedy actions in a simulator of
+    ``num_objects`` blocks seeded ``seed``, targets discounted by ``gamma``."""
+
+    count: int
+    seed: int = 0
+    gamma: float = 0.5
+    num_objects: int = 10
+
+
+@dataclass(frozen=True)
+class Margin:
+    """The distillation's margin term: ``weight`` times :func:`~edgeq.qat.decision.margin_loss`
+    with ``keep`` on the decision ``volume`` of the outputs."""
+
+    volume: Callable[[torch.Tensor], torch.Tensor]
+    weight: float
+    keep: float = 0.5
+
+
 def q_maps(model: nn.Module, pre: Preprocessor, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """``(K, 2, o, o)`` network output of one heightmap (no gradient)."""
     with torch.no_grad():
@@ -51,15 +72,13 @@ def collect_sim_transitions(
     model: nn.Module,
     pre: Preprocessor,
     post: Postprocessor,
-    count: int,
-    seed: int = 0,
-    gamma: float = 0.5,
-    num_objects: int = 10,
+    play: SimPlay,
     on_step: Optional[Callable[[int], None]] = None,
 ) -> Tuple[List[Heightmap], List[SimTransition]]:
-    """Play ``count`` greedy actions of ``model`` in the simulator: (states, transitions)."""
+    """Play ``play.count`` greedy actions of ``model`` in the simulator: (states, transitions)."""
     from ..sim import SimEnv, should_reset
 
+    count, seed, gamma, num_objects = play.count, play.seed, play.gamma, play.num_objects
     h, w = pre.spec.heightmap_size
     states: List[Heightmap] = []
     transitions: List[SimTransition] = []
@@ -123,19 +142,16 @@ def distill_loss(
     teacher: nn.Module,
     x: torch.Tensor,
     beta: float = 1.0,
-    volume: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
-    margin_weight: float = 0.0,
-    keep: float = 0.5,
+    margin: Optional[Margin] = None,
 ) -> torch.Tensor:
     """Huber between the fake-quant net's and the FP32 model's outputs (mean over every cell), plus
-    ``margin_weight`` times :func:`~edgeq.qat.decision.margin_loss` on the decision ``volume``
-    (``x`` must then be one heightmap's K rotations)."""
+    the ``margin`` term (None: none; ``x`` must then be one heightmap's K rotations)."""
     from .decision import margin_loss
 
     with torch.no_grad():
         target = teacher(x)
     out = net(x)
     loss = F.smooth_l1_loss(out, target, reduction="mean", beta=beta)
-    if volume is not None and margin_weight > 0:
-        loss = loss + margin_weight * margin_loss(volume(out), volume(target), keep)
+    if margin is not None and margin.weight > 0:
+        loss = loss + margin.weight * margin_loss(margin.volume(out), margin.volume(target), margin.keep)
     return loss

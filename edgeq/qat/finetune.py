@@ -26,7 +26,15 @@ from ..fileio import atomic_path, atomic_write_text, save_figure
 from ..runtime.postprocess import Postprocessor
 from ..runtime.preprocess import Preprocessor
 from ..runtime.spec import ModelSpec
-from .data import Heightmap, SimTransition, collect_sim_transitions, distill_loss, transition_loss
+from .data import (
+    Heightmap,
+    Margin,
+    SimPlay,
+    SimTransition,
+    collect_sim_transitions,
+    distill_loss,
+    transition_loss,
+)
 from .fakequant import ACT_DTYPES, OBSERVERS
 from .model import QATNet
 
@@ -122,25 +130,34 @@ def prepare(model: nn.Module, spec: ModelSpec, calib: Sequence[Heightmap], confi
     return net
 
 
+@dataclass(frozen=True)
+class TuneData:
+    """What the fine-tune learns from: the ``heightmaps`` and, from the simulator, the
+    ``transitions`` over them (None: distillation on the heightmaps)."""
+
+    heightmaps: Sequence[Heightmap]
+    transitions: Optional[Sequence[SimTransition]] = None
+
+
 def finetune(
     net: QATNet,
     teacher: nn.Module,
     spec: ModelSpec,
     config: QATConfig,
-    heightmaps: Sequence[Heightmap],
-    transitions: Optional[Sequence[SimTransition]] = None,
+    data: TuneData,
     progress: Optional[Any] = None,
 ) -> List[float]:
     """``config.steps`` Adam steps on the fake-quant net; returns the loss of every step.
 
-    With ``transitions`` (states in ``heightmaps``): executed-pixel Huber loss on ``config.batch``
+    With ``data.transitions`` (states in ``data.heightmaps``): executed-pixel Huber loss on ``config.batch``
     random transitions per step; without: distillation to ``teacher`` on the 16 rotations of one
     random heightmap per step (Huber + margin term, :func:`~edgeq.qat.data.distill_loss`).
     """
     from .decision import DecisionVolume
 
+    heightmaps, transitions = data.heightmaps, data.transitions
     pre, post = Preprocessor(spec), Postprocessor(spec)
-    volume = DecisionVolume(post)
+    margin = Margin(DecisionVolume(post), config.margin_weight, config.margin_keep)
     rng = np.random.default_rng(config.seed)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=config.lr)
     teacher = teacher.eval()
@@ -153,13 +170,7 @@ def finetune(
         else:
             i = int(rng.integers(len(heightmaps)))
             loss = distill_loss(
-                net,
-                teacher,
-                torch.from_numpy(pre(*heightmaps[i])),
-                config.distill_beta,
-                volume,
-                config.margin_weight,
-                config.margin_keep,
+                net, teacher, torch.from_numpy(pre(*heightmaps[i])), config.distill_beta, margin
             )
         opt.zero_grad()
         loss.backward()
@@ -226,9 +237,7 @@ def run_qat(
                 model,
                 Preprocessor(spec),
                 Postprocessor(spec),
-                config.sim_transitions,
-                config.seed,
-                config.gamma,
+                SimPlay(config.sim_transitions, config.seed, config.gamma),
                 on_step=lambda n: bar.advance(1),
             )
         result = QATResult(
@@ -240,7 +249,8 @@ def run_qat(
     net = prepare(model, spec, heightmaps, config)
     result.calib_batches = min(config.calib_images, len(heightmaps))
     with Bar(f"QAT fine-tune ({result.objective})", config.steps, show_progress) as bar:
-        result.losses = finetune(net, model, spec, config, heightmaps, transitions, lambda: bar.advance(1))
+        data = TuneData(heightmaps, transitions)
+        result.losses = finetune(net, model, spec, config, data, lambda: bar.advance(1))
     info: Dict[str, Any] = {
         "edgeq_version": __version__,
         "source_sha256": ckpt.sha256,

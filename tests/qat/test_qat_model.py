@@ -12,7 +12,7 @@ from sessions import openvino_compiled, ort_session, run_first_output
 
 from edgeq.errors import EdgeqError
 from edgeq.qat.export import export_qdq_onnx
-from edgeq.qat.finetune import QATConfig, finetune, prepare
+from edgeq.qat.finetune import QATConfig, TuneData, finetune, prepare
 from edgeq.qat.model import QATNet
 from edgeq.runtime.onnx_meta import read_spec
 from edgeq.runtime.postprocess import Postprocessor
@@ -260,7 +260,9 @@ def test_short_qat_reduces_the_trainers_loss_on_a_fixed_batch(tiny_fcn, tiny_spe
     pre, post = Preprocessor(tiny_spec), Postprocessor(tiny_spec)
     with torch.no_grad():
         before = float(transition_loss(net, pre, post, tiny_scenes, moves))
-    losses = finetune(net, tiny_fcn, tiny_spec, QATConfig(steps=12, lr=1e-3, batch=4), tiny_scenes, moves)
+    losses = finetune(
+        net, tiny_fcn, tiny_spec, QATConfig(steps=12, lr=1e-3, batch=4), TuneData(tiny_scenes, moves)
+    )
     with torch.no_grad():
         after = float(transition_loss(net, pre, post, tiny_scenes, moves))
     assert losses[0] == pytest.approx(before, rel=1e-5)
@@ -304,7 +306,7 @@ def test_margin_loss_by_hand() -> None:
 
 
 def test_short_distillation_with_margin_reduces_its_loss(tiny_fcn, tiny_spec, tiny_scenes) -> None:
-    from edgeq.qat.data import distill_loss
+    from edgeq.qat.data import Margin, distill_loss
     from edgeq.qat.decision import DecisionVolume
 
     cfg = QATConfig(steps=12, lr=1e-5, margin_weight=1.0, distill_beta=0.01, calib_images=4)
@@ -314,10 +316,10 @@ def test_short_distillation_with_margin_reduces_its_loss(tiny_fcn, tiny_spec, ti
 
     def total() -> float:
         with torch.no_grad():
-            return sum(float(distill_loss(net, tiny_fcn, x, 0.01, vol, 1.0)) for x in xs)
+            return sum(float(distill_loss(net, tiny_fcn, x, 0.01, Margin(vol, 1.0))) for x in xs)
 
     before = total()
-    losses = finetune(net, tiny_fcn, tiny_spec, cfg, tiny_scenes)
+    losses = finetune(net, tiny_fcn, tiny_spec, cfg, TuneData(tiny_scenes))
     assert len(losses) == 12 and np.isfinite(total()) and np.isfinite(before)
     # the objective it optimises falls over the steps (a single before/after total on 4 scenes is
     # too noisy a measure at this learning rate: the activation ranges move with the weights)
