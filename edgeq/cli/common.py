@@ -281,9 +281,10 @@ def finish(
 #: ``--refine`` of every command that runs a model (one text: the modes of edgeq.runtime.refine).
 REFINE_RUN_HELP = (
     "How an INT8 file with a float twin decides: auto (the file's default: cell re-scoring where it "
-    "has a cells graph, else whole rotations; with --backend auto also the faster exact path here, "
-    "refined INT8 or the fp32 twin alone), cells, adaptive (whole rotations within the file's bound), "
-    "twin (the fp32 twin alone), 0 (plain INT8), or k (the k best rotations)."
+    "has a cells graph, else whole rotations; with --backend auto also the fastest exact path here: "
+    "refined INT8, the fp32 twin alone or the policy's draft beside it), cells, adaptive (whole "
+    "rotations within the file's bound), twin (the fp32 twin alone), draft (the policy's draft file "
+    "<policy>.draft.onnx proposes, its float cells decide), 0 (plain INT8), or k (the k best rotations)."
 )
 
 
