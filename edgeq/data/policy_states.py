@@ -131,7 +131,7 @@ def rollout_states(
     """Play ``model`` greedily in the simulator until ``count`` heightmaps were decided on."""
     from ..progress import progress_bar
     from ..runtime.runtime import Runtime
-    from ..sim import SimEnv, list_scenarios, should_reset
+    from ..sim import Grid, SimEnv, list_scenarios, should_reset
 
     options.check()
     if not isinstance(count, int) or count < 1:
@@ -141,13 +141,9 @@ def rollout_states(
     colors: List[np.ndarray] = []
     depths: List[np.ndarray] = []
     names = list_scenarios() if options.scenes == "scenarios" else []
-    with rt, SimEnv(
-        seed=seed,
-        num_objects=options.num_objects,
-        workspace=s.workspace,
-        resolution=s.resolution,
-        heightmap_size=s.heightmap_size,
-    ) as env, progress_bar(f"rolling out {Path(model).name} (seed {seed})", count, progress) as advance:
+    with rt, SimEnv(seed=seed, num_objects=options.num_objects, grid=Grid.of(s)) as env, progress_bar(
+        f"rolling out {Path(model).name} (seed {seed})", count, progress
+    ) as advance:
         episode = 0
         while len(colors) < count:
             _new_scene(env, names, episode, seed)

@@ -89,7 +89,7 @@ class Player:
 
     def __init__(self, job: SceneJob) -> None:
         from ..runtime.runtime import Runtime
-        from ..sim import SimEnv, list_scenarios
+        from ..sim import Grid, SimEnv, list_scenarios
 
         self.job = job
         self.rt = Runtime(job.model, backend=job.backend, threads=job.threads)
@@ -97,13 +97,7 @@ class Player:
         self.rt.backend = self.recorder
         s = self.rt.spec
         try:
-            self.env = SimEnv(
-                seed=job.seed & 0xFFFFFFFF,
-                num_objects=job.num_objects,
-                workspace=s.workspace,
-                resolution=s.resolution,
-                heightmap_size=s.heightmap_size,
-            )
+            self.env = SimEnv(seed=job.seed & 0xFFFFFFFF, num_objects=job.num_objects, grid=Grid.of(s))
         except BaseException:
             self.rt.close()
             raise

@@ -76,19 +76,12 @@ def collect_sim_transitions(
     on_step: Optional[Callable[[int], None]] = None,
 ) -> Tuple[List[Heightmap], List[SimTransition]]:
     """Play ``play.count`` greedy actions of ``model`` in the simulator: (states, transitions)."""
-    from ..sim import SimEnv, should_reset
+    from ..sim import Grid, SimEnv, should_reset
 
     count, seed, gamma, num_objects = play.count, play.seed, play.gamma, play.num_objects
-    h, w = pre.spec.heightmap_size
     states: List[Heightmap] = []
     transitions: List[SimTransition] = []
-    with SimEnv(
-        seed=seed,
-        num_objects=num_objects,
-        workspace=pre.spec.workspace,
-        resolution=pre.spec.resolution,
-        heightmap_size=(h, w),
-    ) as env:
+    with SimEnv(seed=seed, num_objects=num_objects, grid=Grid.of(pre.spec)) as env:
         env.reset()
         color, depth = env.heightmap()
         previous, dry = None, 0

@@ -57,11 +57,12 @@ from .scenarios import (
     scenario_dir,
 )
 from .shapes import SHAPES, Shape
-from .world import SimEnv
+from .world import Grid, SimEnv
 
 __all__ = [
     "SHAPES",
     "GraspResult",
+    "Grid",
     "ObjectSpec",
     "PushResult",
     "Scenario",

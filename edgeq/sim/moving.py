@@ -141,18 +141,12 @@ class MovingBlock:
         resolution: float = DEFAULT_RESOLUTION,
         heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
     ) -> None:
-        from .world import SimEnv
+        from .world import Grid, SimEnv
 
         if shape not in SHAPES:
             raise choice_error("shape", shape, SHAPES)
         self.path, self.shape = path, shape
-        self.env = SimEnv(
-            seed=path.seed,
-            num_objects=0,
-            workspace=workspace,
-            resolution=resolution,
-            heightmap_size=heightmap_size,
-        )
+        self.env = SimEnv(seed=path.seed, num_objects=0, grid=Grid(workspace, resolution, heightmap_size))
         self.env.clear()
         x, y, yaw = path.pose(0.0)
         self._z = SHAPES[shape].rest_z

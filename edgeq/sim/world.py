@@ -9,6 +9,7 @@ import os
 import sys
 import time
 import weakref
+from dataclasses import dataclass
 from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -88,22 +89,37 @@ def _disconnect(client: int) -> None:
         _pb.disconnect(physicsClientId=client)
 
 
+@dataclass(frozen=True)
+class Grid:
+    """The heightmap a :class:`SimEnv` renders: its ``workspace`` ((x), (y), (z) bounds, metres),
+    ``resolution`` (metres per cell) and ``heightmap_size`` (rows, cols); :meth:`of` a model spec."""
+
+    workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE
+    resolution: float = DEFAULT_RESOLUTION
+    heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP
+
+    @classmethod
+    def of(cls, spec: Any) -> Grid:
+        """The grid of ``spec`` (a :class:`~edgeq.runtime.spec.ModelSpec`): what the model sees."""
+        return cls(spec.workspace, spec.resolution, spec.heightmap_size)
+
+
 class SimEnv:
-    """A seeded PyBullet DIRECT tabletop; the same seed and calls give bit-identical states."""
+    """A seeded PyBullet DIRECT tabletop; the same seed and calls give bit-identical states.
+    ``grid``: the heightmap it renders (None: the default grid)."""
 
     def __init__(
         self,
         seed: int = 0,
         num_objects: int = 10,
         spawn_scale: float = 1.0,
-        workspace: Sequence[Sequence[float]] = DEFAULT_WORKSPACE,
-        resolution: float = DEFAULT_RESOLUTION,
-        heightmap_size: Tuple[int, int] = DEFAULT_HEIGHTMAP,
+        grid: Optional[Grid] = None,
         blocks: str = "edgeq",
     ) -> None:
-        self.workspace = tuple(tuple(float(v) for v in pair) for pair in workspace)
-        self.resolution = float(resolution)
-        self.heightmap_size = (int(heightmap_size[0]), int(heightmap_size[1]))
+        grid = grid or Grid()
+        self.workspace = tuple(tuple(float(v) for v in pair) for pair in grid.workspace)
+        self.resolution = float(grid.resolution)
+        self.heightmap_size = (int(grid.heightmap_size[0]), int(grid.heightmap_size[1]))
         self.num_objects = self._check_count(num_objects)
         self.spawn_scale = self._check_scale(spawn_scale)
         self.block_names = block_set(blocks)  # what reset() drops: edgeq's shapes or VPG's meshes

@@ -34,7 +34,7 @@ def sim_calibrated(tmp_path_factory: pytest.TempPathFactory):
 def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
     from edgeq.data.policy_states import HELDOUT_OFFSET, HELDOUT_PER_SCENE, load_cache, scene_cache_file
     from edgeq.data.scene_rollouts import scene_seed
-    from edgeq.sim import SimEnv
+    from edgeq.sim import Grid, SimEnv
 
     model, r = sim_calibrated
     spec, _ = read_spec(model)
@@ -43,9 +43,7 @@ def test_sim_states_are_the_policys_own_and_cached(sim_calibrated) -> None:
     assert len(calib) == 2 and len(held) == 2 and calib.meta["backend"] == "ort-fp32"
     assert held.outputs is not None and calib.outputs is None  # the held-out set keeps the fp32 reference
     # the first state of a set is its first scene's seeded simulator scene, as the env renders it
-    with SimEnv(
-        seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size
-    ) as env:
+    with SimEnv(seed=0, grid=Grid.of(spec)) as env:
         env.reset(seed=scene_seed(0, 0))
         color, depth = env.heightmap()
     assert np.array_equal(calib[0][0], color) and np.array_equal(calib[0][1], depth)

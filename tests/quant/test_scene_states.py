@@ -39,7 +39,7 @@ def test_scene_states_are_independent_scenes_and_the_same_in_two_processes(tiny:
     from edgeq.data import scene_rollouts
     from edgeq.data.policy_states import scene_states
     from edgeq.runtime.onnx_meta import read_spec
-    from edgeq.sim import SimEnv
+    from edgeq.sim import Grid, SimEnv
 
     one = scene_states(tiny, 5, 3, per_scene=2, cache_dir=tiny.parent / "c1", keep_outputs=True, workers=1)
     two = scene_states(tiny, 5, 3, per_scene=2, cache_dir=tiny.parent / "c2", keep_outputs=True, workers=2)
@@ -54,9 +54,7 @@ def test_scene_states_are_independent_scenes_and_the_same_in_two_processes(tiny:
     np.testing.assert_allclose(one.outputs, _fp32_outputs(tiny, one), rtol=0, atol=1e-5)
     # each scene starts from its own seed: its first state is that seed's scene, as the env renders it
     spec, _ = read_spec(tiny)
-    with SimEnv(
-        seed=0, workspace=spec.workspace, resolution=spec.resolution, heightmap_size=spec.heightmap_size
-    ) as env:
+    with SimEnv(seed=0, grid=Grid.of(spec)) as env:
         for scene, first in ((0, 0), (1, 2), (2, 4)):
             env.reset(seed=scene_rollouts.scene_seed(3, scene))
             color, depth = env.heightmap()
