@@ -30,6 +30,7 @@ so that it can propose where the policy's float cells graph decides (docs/design
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -485,19 +486,19 @@ def _batch(pre: Any, states: Any, idx: Sequence[int]) -> torch.Tensor:
 
 def _evaluate(
     model: torch.nn.Module,
-    pre: Any,
-    states: Any,
+    batch: Callable[[Sequence[int]], torch.Tensor],
     teacher: np.ndarray,
     idx: Sequence[int],
     loss_fn: Callable[..., torch.Tensor],
     bs: int,
 ) -> Dict[str, float]:
+    """Validation figures of ``model`` on the states ``idx`` (``batch(part)``: their network input)."""
     model.eval()
     ds, ts = [], []
     with torch.no_grad():
         for b in range(0, len(idx), bs):
             part = list(idx[b : b + bs])
-            ds.append(model(_batch(pre, states, part)).reshape(len(part), -1))
+            ds.append(model(batch(part)).reshape(len(part), -1))
             ts.append(torch.from_numpy(teacher[part]).reshape(len(part), -1))
     d, t = torch.cat(ds), torch.cat(ts)
     stats = top_cell_stats(d.numpy(), t.numpy())
@@ -618,7 +619,8 @@ def distill(
                 "lr": opt.param_groups[0]["lr"],
             }
             if val_idx:
-                rec.update(_evaluate(model, pre, states, targets, val_idx, loss_fn, options.batch_states))
+                batch = functools.partial(_batch, pre, states)
+                rec.update(_evaluate(model, batch, targets, val_idx, loss_fn, options.batch_states))
             history.append(rec)
             _save_resume(
                 files.resume,
