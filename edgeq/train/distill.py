@@ -467,14 +467,17 @@ def plot_history(history: List[Dict[str, float]], path: Path, title: str) -> Pat
         b2 = b.twinx()
         b2.plot(ep, [100 * h["val_agree"] for h in history], label="val argmax agreement", color="tab:green")
         b2.set_ylabel("argmax agreement (%)")
-        b2.legend(loc="upper right")
+        lines = b.get_lines() + b2.get_lines()  # one legend for both axes, below the curves
+        b.legend(
+            lines, [ln.get_label() for ln in lines], loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2
+        )
     a.set_yscale("log")
     a.set_xlabel("epoch")
     a.set_ylabel("loss")
     a.legend()
     b.set_xlabel("epoch")
     b.set_ylabel("top-cell gap (Q units)")
-    b.legend(loc="upper left")
+    fig.tight_layout()
     fig.suptitle(title)
     return save_figure(fig, path)
 
