@@ -48,7 +48,13 @@ def deploy_lines(int8_path: Path) -> List[str]:
         mode, backend = rt.refine_mode, rt.backend.name
         twin = rt.refiner.twin.name if rt.refiner.twin is not None else ""
         what = f"edgeq.Runtime('{int8_path.name}')"
-        if mode.kind == "twin":
+        if mode.kind == "twin" and rt.refiner.file.draft:
+            lines = [
+                f"deploy here: {what} runs the fp32 twin alone on {twin} (decisions exact); {rt.path_note}",
+                "the draft's bound names too many cells to be cheaper than the twin here (the fidelity "
+                "above gives its float work)",
+            ]
+        elif mode.kind == "twin":
             lines = [
                 f"deploy here: {what} runs the fp32 twin alone on {twin} (decisions exact); {rt.path_note}",
                 "INT8 does not pay on this CPU; the INT8 file is still the one for CPUs with VNNI or AMX "

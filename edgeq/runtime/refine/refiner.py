@@ -347,15 +347,22 @@ def measure(backend: Any, refiner: Refiner, draft: Optional[Proposer] = None) ->
     return times, {"int8_ms": max(float(np.median(timed)), _m.MIN_MS)}, []
 
 
-def path_note(rec: _m.Record, cached: str = "", where: str = "") -> str:
+def path_note(rec: _m.Record, cached: str = "", where: str = "", draft_file: bool = False) -> str:
     """The one line ``describe`` shows, e.g. ``INT8 is 0.96x fp32 on this CPU (avx2): running the
     fp32 twin; decisions exact``; ``where``: the device both paths ran on (default: this CPU and
-    its int8 class)."""
+    its int8 class); ``draft_file``: the Runtime's own file is a draft (its refined step is the
+    draft's)."""
     m = rec.measured
     if not where:
         _, cls, _ = cpu_facts()
         where = f"this CPU ({cls})"
     ratio = m["twin"].median_ms / max(rec.figure("int8_ms", _m.MIN_MS), _m.MIN_MS)
+    if draft_file:
+        figures = (
+            f"draft + cells {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms a step"
+        )
+        choice = "the fp32 twin; decisions exact" if rec.choice == "twin" else "the draft; decisions exact"
+        return f"on {where}: running {choice} ({figures})" + (f"; {cached}" if cached else "")
     figures = f"refined INT8 {m['refined'].median_ms:.1f} ms, fp32 twin {m['twin'].median_ms:.1f} ms"
     if DRAFT_PATH in m:
         figures += f", draft {m[DRAFT_PATH].median_ms:.1f} ms"
@@ -401,4 +408,5 @@ def choose_path(
     if rec.choice == "twin":
         refiner.set_mode(TWIN)
     gpu = backend.name.startswith("trt-") or backend.name == "torch2trt"
-    return path_note(rec, why + got.remarks(), "this GPU (TensorRT)" if gpu else ""), rec.choice
+    where = "this GPU (TensorRT)" if gpu else ""
+    return path_note(rec, why + got.remarks(), where, refiner.file.draft), rec.choice
