@@ -229,11 +229,12 @@ def state_set(source: Any, indices: Sequence[int], size: Optional[Tuple[int, int
 
 
 def bound_note(info: Dict[str, Any], states: Dict[str, Any]) -> str:
-    """Whether an INT8 file's refine bound was fitted on ``states`` (a :func:`state_set`), in words."""
+    """Whether a file's refine bound (an INT8 file's, or a draft's: ``draft``) was fitted on
+    ``states`` (a :func:`state_set`), in words."""
     if not isinstance(info.get("refine"), dict):
         return "no refine bound in the file"
-    cal = info.get("calibration") if isinstance(info.get("calibration"), dict) else {}
-    fitted = cal.get("heldout_states")
+    record = info.get("draft") if isinstance(info.get("draft"), dict) else info.get("calibration")
+    fitted = record.get("heldout_states") if isinstance(record, dict) else None
     if not isinstance(fitted, dict) or not isinstance(fitted.get("digest"), str):
         return "the file does not record the states its refine bound was fitted on (made by an older edgeq)"
     if fitted["digest"] == states.get("digest"):

@@ -98,6 +98,12 @@ def test_calibrate_writes_the_draft_beside_the_policy(files) -> None:  # type: i
     assert rec.cells is not None and rec.cells.states == 24 and rec.default_word == "cells"
     assert info["draft"]["made_from_sha256"] == file_sha256(raw)
     assert info["fidelity"]["mode"] == "draft alone" and "draft" in info["fidelity_refined"]
+    from edgeq.quant.reference_cache import bound_note
+
+    fitted = info["draft"]["heldout_states"]  # what compare says of the states it judges on
+    assert bound_note(info, fitted) == "the file's refine bound WAS fitted on these states"
+    other = dict(fitted, digest="0" * 64, seed=-1)
+    assert bound_note(info, other) == "the file's refine bound was not fitted on these states (other scenes)"
 
 
 def test_draft_decides_like_the_policy_where_its_bound_covers(files, tmp_path) -> None:  # type: ignore[no-untyped-def]
