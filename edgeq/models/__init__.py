@@ -4,6 +4,7 @@ FCN drafts (every layer's channels divided, same geometry) that ``edgeq distill`
 from __future__ import annotations
 
 from functools import partial
+from typing import Tuple
 
 from .fcn import FCN
 from .registry import ModelInfo, create_model, default_spec, list_models, model_info, register
@@ -22,19 +23,30 @@ _FCN_TABLE = [
     ("fcn-80-3l", 80, 3, "616.66M", 616_655_392, 1_217_026),
 ]
 
-for _name, _size, _layers, _paper, _macs, _params in _FCN_TABLE:
+
+def _register_fcn(row: Tuple[str, int, int, int, str, int, int]) -> None:
+    """One FCN of the zoo from its row (name, input size, layers, width divisor, paper MACs, exact
+    MACs per image, params): the paper's (divisor 1) or a draft at 1/divisor of its channels."""
+    name, size, layers, divisor, paper, macs, params = row
+    what = f"FCN {size}x{size}, {layers} ConvBN layers"
     register(
         ModelInfo(
-            name=_name,
+            name=name,
             family="fcn",
-            input_size=_size,
-            builder=partial(FCN, input_size=_size, num_layers=_layers),
-            paper_macs=_paper,
-            exact_macs=_macs,
-            exact_params=_params,
-            description=f"FCN {_size}x{_size}, {_layers} ConvBN layers (Ferraro et al. 2022)",
+            input_size=size,
+            builder=partial(FCN, input_size=size, num_layers=layers, width_divisor=divisor),
+            paper_macs=paper,
+            exact_macs=macs,
+            exact_params=params,
+            description=f"{what} (Ferraro et al. 2022)"
+            if divisor == 1
+            else f"{what} at 1/{divisor} of the channels: a draft (edgeq distill) for fcn-{size}-{layers}l",
         )
     )
+
+
+for _name, _size, _layers, _paper, _macs, _params in _FCN_TABLE:
+    _register_fcn((_name, _size, _layers, 1, _paper, _macs, _params))
 
 # name, input size, layers, width divisor, exact MACs per image, params (not in the paper)
 _DRAFT_TABLE = [
@@ -57,21 +69,7 @@ register(
 )
 
 for _name, _size, _layers, _div, _macs, _params in _DRAFT_TABLE:
-    register(
-        ModelInfo(
-            name=_name,
-            family="fcn",
-            input_size=_size,
-            builder=partial(FCN, input_size=_size, num_layers=_layers, width_divisor=_div),
-            paper_macs="-",
-            exact_macs=_macs,
-            exact_params=_params,
-            description=(
-                f"FCN {_size}x{_size}, {_layers} ConvBN layers at 1/{_div} of the channels: a draft "
-                f"(edgeq distill) for fcn-{_size}-{_layers}l"
-            ),
-        )
-    )
+    _register_fcn((_name, _size, _layers, _div, "-", _macs, _params))
 
 __all__ = [
     "FCN",
