@@ -73,6 +73,21 @@ class TinyQNet(nn.Module):
         return self.net(x) + self.depth_gain * F.avg_pool2d(x[:, 3:4], self.pool)
 
 
+def zoo_net(arch: str, seed: int) -> nn.Module:
+    """A zoo network with random weights and non-trivial BatchNorm statistics, in eval mode."""
+    from edgeq.models import create_model
+
+    torch.manual_seed(seed)
+    model = create_model(arch)
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 1.5)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.1, 0.1)
+    return model.eval()
+
+
 def export_onnx(model: nn.Module, spec: ModelSpec, path: Path, info: Dict[str, Any] = None) -> Path:
     """Export ``model`` to ONNX with edgeq's metadata (stand-in until edgeq.export lands)."""
     import onnx

@@ -88,6 +88,7 @@ class BenchRow:
     steps_requested: Optional[int] = None  # --steps; fewer timed (steps < this) only by the slow rule
     slow: bool = False  # first step > slow_s: timed --steps-slow steps in the quiet phase only
     reference: bool = False  # the one reference row of x ref and agree (the first backend given)
+    draft: bool = False  # the row's file is a policy's draft: it decides for the policy only refined
 
 
 @dataclass
@@ -378,6 +379,7 @@ def summarise(e: Entry, files: ModelFiles, reference: Optional[Entry]) -> BenchR
         options=dict(e.options),
         actions=[list(e.actions[j]) for j in range(n_scenes) if j in e.actions],
         refine=_refine_figures(e, s.median),
+        draft=bool(rt.refiner.file.draft),
     )
 
 
@@ -471,7 +473,7 @@ def _rows(runs: List[Entry], files: Dict[str, ModelFiles], steps: int) -> List[B
         row = summarise(e, files[e.source], ref if per_round else None)
         if not per_round:  # single steps in some rounds only
             row.ratio, row.ratio_to = {"n": 1, "median": row.median_ms / _median(ref)}, ref.label
-        if e is not ref and e.runtime.spec.arch == ref.runtime.spec.arch:  # an INT8 file of it too
+        if e is not ref and _decider(e) == _decider(ref):  # an INT8 file of it, or its refined draft
             common = [j for j in e.actions if j in ref.actions]
             same = [ref.actions[j] == e.actions[j] for j in common]
             row.agreement = float(np.mean(same)) if common else None
@@ -479,6 +481,14 @@ def _rows(runs: List[Entry], files: Dict[str, ModelFiles], steps: int) -> List[B
         row.slow, row.steps_requested, row.reference = e.slow, steps, e is ref
         rows.append(row)
     return rows
+
+
+def _decider(e: Entry) -> str:
+    """The architecture whose decisions a row's steps are: a refined draft's are its policy's."""
+    rt = e.runtime
+    if rt.refiner.file.draft and rt.refine_mode.refines and rt.refiner.twin is not None:
+        return str(rt.refiner.twin.spec.arch)
+    return str(rt.spec.arch)
 
 
 def _verdict(runs: List[Entry], rows: List[BenchRow]) -> Optional[Dict[str, Any]]:

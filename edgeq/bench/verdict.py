@@ -93,8 +93,10 @@ def verdict(
 
 
 def _exact(row: Any) -> bool:
-    """Whether a row decides like its fp32 policy: fp32 precision, or a refined / twin-alone step."""
-    return not str(row.precision).startswith("int8") or bool(getattr(row, "refine", None))
+    """Whether a row decides like its fp32 policy: the policy's fp32 file (not a draft's), or a
+    refined / twin-alone step."""
+    plain_fp32 = not str(row.precision).startswith("int8") and not getattr(row, "draft", False)
+    return plain_fp32 or bool(getattr(row, "refine", None))
 
 
 def _mode(row: Any) -> str:

@@ -88,6 +88,24 @@ def test_verdict_by_hand() -> None:
     assert verdict([vpg, slow], [{0: 1.0}, {0: 5.0}]) is None
 
 
+def test_a_draft_alone_is_never_the_exact_verdict() -> None:
+    """A policy's draft decides for it only refined: alone (fp32, but another network) it is not
+    exact, so a faster draft-alone row is named beside the exact verdict, never as it."""
+    twin = SimpleNamespace(**{**vars(row("ort-int8:refine=twin", 150.0)), "precision": "fp32"})
+    refined = SimpleNamespace(**{**vars(row("ort-int8", 90.0)), "refine": {"mode": "cells"}})
+    alone = SimpleNamespace(
+        **{**vars(row("ort-fp32:refine=0@d", 17.0, backend="ort-fp32")), "precision": "fp32"}
+    )
+    alone.draft = True
+    drafted = SimpleNamespace(**{**vars(alone), "entry": "ort-fp32:refine=draft", "median_ms": 170.0})
+    drafted.refine = {"mode": "draft"}
+    rounds: List[Any] = [{0: 150.0}, {0: 90.0}, {0: 17.0}, {0: 170.0}]
+    v = verdict([twin, refined, alone, drafted], rounds, twin)
+    assert v["entry"] == "ort-int8"
+    faster = verdict([twin, alone], rounds[::2], twin)
+    assert faster["entry"] == "ort-int8:refine=twin"  # the draft alone, though 9x faster, is not exact
+
+
 def _columns(text: str) -> List[dict]:
     """The fixed-width table as one dict per row, the column spans read off the dashes under the header."""
     import re

@@ -57,18 +57,12 @@ def crop_error(q: np.ndarray) -> float:
 
 def zoo_pair(arch: str, folder: Path, seed: int):  # type: ignore[no-untyped-def]
     """A zoo network with random weights and non-trivial BatchNorm statistics, and its export."""
-    from edgeq.export.onnx_export import export_module
-    from edgeq.models import create_model, default_spec
+    from conftest_runtime import zoo_net
 
-    torch.manual_seed(seed)
-    model = create_model(arch)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 1.5)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.uniform_(-0.1, 0.1)
-    model.eval()
+    from edgeq.export.onnx_export import export_module
+    from edgeq.models import default_spec
+
+    model = zoo_net(arch, seed)
     spec = default_spec(arch)
     path = export_module(model, spec, folder / f"{arch}.onnx").path
     return model, spec, path

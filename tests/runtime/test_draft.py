@@ -45,17 +45,9 @@ def error_of(q: np.ndarray) -> float:
 
 
 def _net(arch: str, seed: int):  # type: ignore[no-untyped-def]
-    from edgeq.models import create_model
+    from conftest_runtime import zoo_net
 
-    torch.manual_seed(seed)
-    model = create_model(arch)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 1.5)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.uniform_(-0.1, 0.1)
-    return model.eval()
+    return zoo_net(arch, seed)
 
 
 SHIPPED = Path(__file__).parents[2] / "edgeq" / "zoo" / "fcn-160-4l.pt"
