@@ -81,7 +81,8 @@ def verdict(
         )
         why.append(
             f"the fastest exact path ({_mode(best)}); {fast.entry} is {best.median_ms / fast.median_ms:.2f}x "
-            f"faster but plain INT8 decides otherwise{agree}"
+            f"faster but {'the draft alone' if getattr(fast, 'draft', False) else 'plain INT8'} decides "
+            f"otherwise{agree}"
         )
         out["faster_inexact"] = fast.entry
     out["text"] = (

@@ -104,6 +104,7 @@ def test_a_draft_alone_is_never_the_exact_verdict() -> None:
     assert v["entry"] == "ort-int8"
     faster = verdict([twin, alone], rounds[::2], twin)
     assert faster["entry"] == "ort-int8:refine=twin"  # the draft alone, though 9x faster, is not exact
+    assert "is 8.82x faster but the draft alone decides otherwise" in faster["text"]
 
 
 def _columns(text: str) -> List[dict]:
