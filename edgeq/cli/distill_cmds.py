@@ -34,7 +34,12 @@ def distill_cmd(
     ),
     lr: float = typer.Option(1e-3, "--lr", help="Adam's peak learning rate (cosine to 0)."),
     seed: int = seed_option("Seed of the state stream, the weights and the order (0 .. 99999)."),
-    loss: str = typer.Option("top", "--loss", help="top: weight the cells that decide; mse: plain fit."),
+    loss: str = typer.Option(
+        "mse",
+        "--loss",
+        help="mse: fit every Q value alike (measured the tighter bound); top: weight the cells near the "
+        "top and the draft's ranking of the policy's best cell.",
+    ),
     top_weight: float = typer.Option(4.0, "--top-weight", help="top: extra weight near the best cell."),
     top_tau: float = typer.Option(0.05, "--top-tau", help="top: Q distance to the best that is 'near'."),
     rank_weight: float = typer.Option(1.0, "--rank-weight", help="top: weight of the ranking term."),

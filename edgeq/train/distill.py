@@ -71,7 +71,9 @@ class DistillOptions:
     seed: int = 0  # state stream, weights and order; < HELDOUT_OFFSET
     threads: Optional[int] = None  # torch threads (None: torch's default)
     scenes: str = "random"  # policy-state scene kind (edgeq.data.policy_states.SCENES)
-    loss: str = "top"  # top | mse
+    #: mse | top. mse is the default: on the shipped policy's states (w4, 8 epochs) it left the
+    #: draft a validation top-cell gap of 0.070 Q against top's 0.201 (docs/design.md §6.7)
+    loss: str = "mse"
     top_weight: float = 4.0  # alpha: extra weight of the cells near the state's best
     top_tau: float = 0.05  # tau, Q units: how near the best a cell must be for that weight
     rank_weight: float = 1.0  # lambda: weight of the ranking term
