@@ -841,6 +841,11 @@ def calibrate_draft(
     dspec, dinfo = read_spec(draft)
     if output.resolve() == draft.resolve():
         raise EdgeqError(f"output '{output}' would overwrite the draft '{draft}'; choose another path")
+    if file_sha256(draft) == file_sha256(model):
+        raise EdgeqError(
+            f"draft '{draft}' is the policy '{model}' itself; give a cheaper network (edgeq distill)",
+            params=("draft",),
+        )
     same_spec(dspec, spec, draft.name, model.name, draft=True)
     check_kind(draft, dinfo, draft.name)
     calib, held = calibration_states(data, model, spec, options, progress)

@@ -148,7 +148,7 @@ class Runtime:
 
         draft = None
         entry = self.refiner.entry
-        if self.refiner.file.int8 and entry is not None:
+        if self.refiner.file.int8 and not self.refiner.file.draft and entry is not None:
             path = self.model_path.parent / draft_name(entry.float_model)
             if path.is_file():
                 opened, spec, info = _backends.open_backend("auto", path, threads)

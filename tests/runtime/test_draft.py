@@ -227,6 +227,8 @@ def test_what_is_refused_in_one_line(files, tmp_path) -> None:  # type: ignore[n
     bigger = export_module(_net("fcn-80-3l", 3), default_spec("fcn-80-3l"), tmp_path / "small.onnx").path
     with pytest.raises(EdgeqError, match="takes other heightmaps"):
         calibrate_draft(p_path, "synth", CalibrationOptions(images=1, heldout=4, draft=str(bigger)))
+    with pytest.raises(EdgeqError, match=r"is the policy '.*pol.onnx' itself"):
+        calibrate_draft(p_path, "synth", CalibrationOptions(images=1, heldout=4, draft=str(p_path)))
     with pytest.raises(EdgeqError, match="give auto"):
         calibrate_draft(p_path, "synth", CalibrationOptions(images=1, heldout=4, refine=0, draft=str(raw)))
 
@@ -297,3 +299,42 @@ def test_the_measured_path_choice_includes_the_draft(files, tmp_path, monkeypatc
     monkeypatch.setattr(paths, "measure", times(60.0, 160.0, 100.0))  # refined INT8 the fastest
     with Runtime(int8) as rt:
         assert rt.model_path == int8 and rt.refine_mode.label == "cells" and "draft 100.0 ms" in rt.path_note
+
+
+def test_an_int8_draft(files, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A draft may be INT8 itself: its bound is then fitted against the policy's fp32 directly, and
+    the Runtime runs it on an INT8 backend, the policy's float cells deciding."""
+    from conftest_runtime import quantize_qdq, tabletop_scenes, vpg_reference_q
+
+    from edgeq.quant.ptq import CalibrationOptions, calibrate_draft
+    from edgeq.runtime import Runtime
+    from edgeq.runtime.digest import seal
+
+    spec, policy, p_path, _, raw = files
+    folder = tmp_path / "int8"
+    folder.mkdir()
+    shutil.copy(p_path, folder / p_path.name)
+    q = quantize_qdq(raw, tmp_path / "d.int8.onnx", spec, tabletop_scenes(spec, 3, seed=4))
+    proto = onnx.load(str(q))
+    seal(proto)
+    onnx.save(proto, str(q))
+    options = CalibrationOptions(images=1, heldout=4, draft=str(q))
+    made = calibrate_draft(folder / p_path.name, "synth", options).path
+    with Runtime(folder / p_path.name, refine="draft", refine_backend=TWIN_ON) as rt:
+        assert rt.model_path == made and rt.backend.name in ("ort-int8", "openvino")
+        assert rt.refine_mode.label == "draft" and rt.path_note == ""  # forced: not measured
+        for color, depth in tabletop_scenes(spec, 2, seed=13):
+            q_ref = vpg_reference_q(policy, spec, color, depth)
+            got = rt.step(color, depth, previous=None)
+            assert np.isfinite(got.q) and got.primitive in ("push", "grasp")
+            if rt.last_refined.float_work >= spec.num_rotations:  # every cell re-scored: fp32's decision
+                assert_same_or_tied(got.key(), q_ref, error_of(q_ref))
+    from edgeq.runtime.refine import refiner as paths
+
+    seen = []
+    choose = paths.choose_path
+    monkeypatch.setattr(paths, "choose_path", lambda *a: (seen.append(a[3]), choose(*a))[1])
+    monkeypatch.setenv("EDGEQ_AUTOTUNE", "off")
+    with Runtime(made, refine_backend=TWIN_ON) as rt:  # auto on the draft file itself
+        assert rt.model_path == made and rt.refine_mode.label == "draft"
+    assert seen == [None]  # the draft's own file is no third candidate of itself
