@@ -473,6 +473,10 @@ def plot_history(history: List[Dict[str, float]], path: Path, title: str) -> Pat
         b.legend(
             lines, [ln.get_label() for ln in lines], loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2
         )
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in (a, b):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole
     a.set_yscale("log")
     a.set_xlabel("epoch")
     a.set_ylabel("loss")
