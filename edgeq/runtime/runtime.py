@@ -34,7 +34,7 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from ..errors import EdgeqError
+from ..errors import EdgeqError, first_line
 from . import backends as _backends
 from .action import Action
 from .backends.base import q_maps
@@ -43,7 +43,7 @@ from .onnx_meta import read_spec
 from .postprocess import Postprocessor
 from .preprocess import Preprocessor, check_heightmap
 from .refine import Mode, RefineOptions, Refiner, StepRecord, parse_request
-from .refine.twin import draft_of
+from .refine.twin import draft_beside, draft_of
 from .spec import ModelSpec
 from .timing import STAGES, StageStats, StepTimer
 
@@ -143,28 +143,24 @@ class Runtime:
         """The measured choice among this machine's exact paths (:func:`.refine.refiner.choose_path`):
         refined INT8, the fp32 twin alone, and where the policy's draft lies beside the INT8 file,
         the draft; a chosen draft replaces this Runtime's model and refine stage."""
-        from .refine.refiner import DRAFT_PATH, Proposer, choose_path
-        from .refine.twin import draft_name
+        from .refine.refiner import DRAFT_PATH, choose_path
 
-        draft = None
+        draft, skipped = None, ""
         entry = self.refiner.entry
         if self.refiner.file.int8 and not self.refiner.file.draft and entry is not None:
-            path = self.model_path.parent / draft_name(entry.float_model)
+            path = draft_beside(self.model_path, entry)
             if path.is_file():
-                opened, spec, info = _backends.open_backend("auto", path, threads)
                 try:
-                    post = Postprocessor(spec, self.position)
-                    opts = dataclasses.replace(options, refine="auto", post=post)
-                    draft = Proposer(path, opened, Refiner(path, spec, info, opened.name, opts), spec, info)
-                except BaseException:
-                    opened.close()
-                    raise
+                    draft = self._open_draft(path, threads, options)
+                except EdgeqError as e:  # a draft that does not open is no candidate: said, not fatal
+                    skipped = f"; the draft '{path.name}' beside it is not a candidate: {first_line(e)}"
         try:
             self.path_note, choice = choose_path(self.backend, self.refiner, threads, draft)
         except BaseException:
             if draft is not None:
                 draft.close()
             raise
+        self.path_note += skipped
         if draft is None:
             return
         if choice != DRAFT_PATH:
@@ -174,6 +170,25 @@ class Runtime:
         self.refiner.close()
         self.model_path, self.backend, self.refiner = draft.path, draft.backend, draft.refiner
         self.spec, self.file_info = draft.spec, draft.info
+
+    def _open_draft(self, path: Path, threads: Optional[int], options: RefineOptions) -> Any:
+        """The draft beside this INT8 file, opened as a proposer of its policy (a file that is no
+        refining draft of it is a one-line error)."""
+        from .refine.refiner import Proposer
+
+        opened, spec, info = _backends.open_backend("auto", path, threads)
+        try:
+            post = Postprocessor(spec, self.position)
+            opts = dataclasses.replace(options, refine="auto", post=post)
+            refiner = Refiner(path, spec, info, opened.name, opts)
+        except BaseException:
+            opened.close()
+            raise
+        if not (refiner.file.draft and refiner.mode.refines):
+            refiner.close()
+            opened.close()
+            raise EdgeqError(f"'{path.name}' is not a draft file (edgeq calibrate --draft makes one)")
+        return Proposer(path, opened, refiner, spec, info)
 
     @property
     def refine_mode(self) -> Mode:

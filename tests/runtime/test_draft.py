@@ -299,6 +299,24 @@ def test_the_measured_path_choice_includes_the_draft(files, tmp_path, monkeypatc
     monkeypatch.setattr(paths, "measure", times(60.0, 160.0, 100.0))  # refined INT8 the fastest
     with Runtime(int8) as rt:
         assert rt.model_path == int8 and rt.refine_mode.label == "cells" and "draft 100.0 ms" in rt.path_note
+    stale = tmp_path / "stale"  # beside it a file of the draft's name that is no draft: not fatal
+    stale.mkdir()
+    for f in (p_path, p_path.with_name("pol.cells.onnx"), int8):
+        shutil.copy(f, stale / f.name)
+    shutil.copy(files[4], stale / made.name)
+
+    def two_paths(backend, refiner, proposer=None):  # type: ignore[no-untyped-def]
+        assert proposer is None
+        t = Timings(60.0, 59.4, 60.6, 7)
+        return {"refined": t, "twin": Timings(160.0, 158.4, 161.6, 7)}, {"int8_ms": 50.0}, []
+
+    monkeypatch.setattr(paths, "measure", two_paths)
+    with Runtime(stale / int8.name) as rt:
+        assert rt.refine_mode.label == "cells" and "running refined INT8" in rt.path_note
+        assert (
+            "the draft 'pol.draft.onnx' beside it is not a candidate: 'pol.draft.onnx' is not a draft file"
+            in (rt.path_note)
+        )
 
 
 def test_an_int8_draft(files, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]

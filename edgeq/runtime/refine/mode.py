@@ -15,14 +15,11 @@ from typing import Any, Dict, Optional
 
 from ...errors import EdgeqError
 from ..bounds import integer, quote
-from .twin import NO_TWIN, no_twin
+from .twin import NO_TWIN, PROPOSERS, no_twin
 
 #: What ``Runtime(refine=...)`` / ``--refine`` accept besides a number of rotations.
 WORDS = ("auto", "cells", "adaptive", "twin", "draft", "off")
 KINDS = ("plain", "cells", "rotations", "twin")
-#: What proposes in a refined step: the INT8 copy of the policy, or a distilled draft network
-#: (``edgeq distill``) whose file's refine record names the policy as its float twin.
-PROPOSERS = ("int8", "draft")
 MAX_DIGITS = 6
 MAX_K = 64  # rotations any model may have (ModelSpec); the model's own K is checked by resolve
 

@@ -31,7 +31,9 @@ MAX_ROTATIONS = 64
 MAX_STATES = 10**7
 MAX_TWIN_BYTES = 1 << 31  # 2 GiB: no Q-network twin is larger; checked before hashing
 DEFAULTS = ("cells", "adaptive", "fixed")
-PROPOSERS = ("int8", "draft")  # what the record's file is: the policy's INT8 copy, or a draft
+#: What proposes in a refined step: the policy's INT8 copy, or a distilled draft network
+#: (``edgeq distill``) whose file's refine record names the policy as its float twin.
+PROPOSERS = ("int8", "draft")
 DRAFT_SUFFIX = ".draft.onnx"  # the draft of policy ``P.onnx`` is ``P.draft.onnx`` beside it
 
 
@@ -160,14 +162,21 @@ def draft_name(policy_name: str) -> str:
     return Path(policy_name).stem + DRAFT_SUFFIX
 
 
+def draft_beside(model_path: Path, record: Optional[RefineRecord]) -> Path:
+    """Where the policy's draft lies for ``model_path`` (it may be missing): beside it, named after
+    the policy (an INT8 file's float twin, or the fp32 file itself)."""
+    policy = record.float_model if record is not None else model_path.name
+    return model_path.parent / draft_name(policy)
+
+
 def draft_of(model_path: Path, file_info: Dict[str, Any], num_rotations: int) -> Path:
     """The draft file ``refine="draft"`` runs for ``model_path``: the file itself when it is a draft,
-    else the policy's draft beside it (the policy: an INT8 file's float twin, or the fp32 file)."""
+    else the policy's draft beside it (:func:`draft_beside`)."""
     rec = refine_record(file_info, model_path.name, num_rotations)
     if rec is not None and rec.draft:
         return model_path
     policy = rec.float_model if rec is not None else model_path.name
-    name = draft_name(policy)
+    name = draft_beside(model_path, rec).name
     if not (model_path.parent / name).is_file():
         raise EdgeqError(
             f"refine='draft' runs the draft '{name}' beside '{model_path.name}', and there is none: make "
