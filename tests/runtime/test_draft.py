@@ -176,8 +176,18 @@ def test_a_hand_built_one_block_scene(files) -> None:  # type: ignore[no-untyped
     depth[r : r + 12, c : c + 9] = 0.05 + 0.0004 * np.arange(9, dtype=np.float32)[None, :]
     color[r : r + 12, c : c + 9] = (200, 60, 30)
     q = vpg_reference_q(policy, spec, color, depth)
-    with Runtime(p_path, backend="ort-fp32", refine="draft", refine_backend=TWIN_ON) as rt:
-        assert_same_decision(rt.step(color, depth, previous=None).key(), q, error_of(q))
+    want = tuple(int(v) for v in np.unravel_index(int(np.argmax(q)), q.shape))
+    with Runtime(p_path, backend="ort-fp32", refine="draft", refine_backend=TWIN_ON) as rt, Runtime(
+        rt.model_path, backend="ort-fp32", refine=0
+    ) as alone:
+        got = rt.step(color, depth, previous=None).key()
+        alone.step(color, depth, previous=None)
+        qd, mode = alone.last_q, rt.refine_mode
+        per_rotation = qd.max(axis=(0, 2, 3))
+        rank = int((per_rotation > per_rotation[want[1]]).sum())
+        # the rule's promise holds where the draft's gap is within the bound, with room for rounding
+        assert float(qd.max() - qd[want]) + error_of(qd) <= mode.bound and rank < mode.cap
+        assert_same_decision(got, q, error_of(q))
 
 
 def test_a_draft_of_another_architecture(files, tmp_path) -> None:  # type: ignore[no-untyped-def]
